@@ -1,0 +1,80 @@
+"""The `cpf` console command: a thin dispatcher over sub-command modules.
+
+Each sub-command lives in its own module exposing ``configure(parser)`` and ``run(args) -> int``.
+Modules are imported only when their command is chosen, so `cpf check` does not pay for Zenoh
+or MAVSDK. Every `CpfError` ends the process with one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from protocol.errors import CpfError
+
+
+@dataclass(frozen=True)
+class Command:
+    module: str
+    summary: str
+
+
+COMMANDS: dict[str, Command] = {
+    "check": Command("agent.commands.check", "check a mission file and print its graph spectrum"),
+    "plan": Command("agent.commands.plan", "plan collision-free Bezier trajectories"),
+    "simulate": Command("agent.commands.simulate", "fly a mission headless, faster than real time"),
+    "sim": Command("sim.cli", "run the bundled MAVLink quadrotor simulator"),
+    "agent": Command("agent.runtime.cli", "run the agent of one vehicle"),
+    "fleet": Command("agent.fleet", "fly a whole mission: simulator, agents, Zenoh, report"),
+    "mission": Command("agent.commands.mission", "operator commands: start or abort a mission"),
+    "router": Command("agent.commands.router", "run a Zenoh router for field deployments"),
+}
+
+
+def _usage() -> str:
+    width = max(len(name) for name in COMMANDS)
+    lines = ["usage: cpf COMMAND [options]   (cpf COMMAND --help for its options)", "", "commands:"]
+    lines += [f"  {name:<{width}}  {cmd.summary}" for name, cmd in COMMANDS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help"):
+        print(_usage())
+        return 0 if args else 2
+    if args[0] == "--version":
+        from importlib.metadata import version
+
+        print(f"cpf {version('cpf')}")
+        return 0
+    name, rest = args[0], args[1:]
+    command = COMMANDS.get(name)
+    if command is None:
+        print(f"cpf: error: unknown command {name!r}; run `cpf --help` for the list", file=sys.stderr)
+        return 2
+    try:
+        module = importlib.import_module(command.module)
+    except ModuleNotFoundError as exc:
+        if exc.name and command.module.startswith(exc.name):
+            print(f"cpf: error: `cpf {name}` is not available in this build", file=sys.stderr)
+            return 2
+        raise
+    parser = argparse.ArgumentParser(prog=f"cpf {name}", description=command.summary)
+    module.configure(parser)
+    parsed = parser.parse_args(rest)
+    try:
+        return int(module.run(parsed) or 0)
+    except CpfError as exc:
+        print(f"cpf {name}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"cpf {name}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Sub-commands of `cpf` that are not the agent runtime itself."""

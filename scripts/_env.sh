@@ -1,0 +1,27 @@
+# Sourced by scripts/demo and scripts/test: make .venv and install the project into it.
+# Idempotent: reinstalls only when pyproject.toml changed since the last install.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+VENV="$ROOT/.venv"
+PY="${PYTHON:-python3.11}"
+command -v "$PY" >/dev/null 2>&1 || PY=python3
+
+ensure_venv() {
+    # $1: the extras to install, e.g. "" or "[test]"
+    local extras="$1"
+    if [ ! -x "$VENV/bin/python" ]; then
+        "$PY" - <<'PYCHECK' || { echo "cpf needs Python 3.11 or newer (found $($PY --version 2>&1))" >&2; exit 1; }
+import sys
+sys.exit(0 if sys.version_info >= (3, 11) else 1)
+PYCHECK
+        "$PY" -m venv "$VENV"
+    fi
+    local stamp="$VENV/.cpf-installed$extras"
+    local want
+    want="$(sha256sum "$ROOT/pyproject.toml" | cut -d' ' -f1)"
+    if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
+        "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check --upgrade pip
+        "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check -e "$ROOT$extras"
+        echo "$want" > "$stamp"
+    fi
+}
