@@ -54,7 +54,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     name, rest = args[0], args[1:]
     command = COMMANDS.get(name)
     if command is None:
-        print(f"cpf: error: unknown command {name!r}; run `cpf --help` for the list", file=sys.stderr)
+        print(f"cpf: error: unknown command {name!r}; see `cpf --help`", file=sys.stderr)
         return 2
     try:
         module = importlib.import_module(command.module)
