@@ -1,0 +1,69 @@
+"""Bezier curves of any degree on a time interval [0, t_f], evaluated in Bernstein form.
+
+p(t) = Σ_k P_k B_k,m(t / t_f). Derivatives are Bezier curves of lower degree with control points
+from forward differences, scaled by 1/t_f per order. Everything is vectorised over t.
+Units: control points in metres; t in seconds; derivatives in m/s and m/s².
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.special import comb
+
+
+def bernstein_matrix(degree: int, tau: np.ndarray) -> np.ndarray:
+    """B[i, k] = C(m, k) τ_i^k (1-τ_i)^(m-k) for τ in [0, 1]; shape (len(τ), degree+1)."""
+    tau = np.atleast_1d(np.asarray(tau, dtype=float))
+    k = np.arange(degree + 1)
+    return comb(degree, k) * tau[:, None] ** k * (1.0 - tau[:, None]) ** (degree - k)
+
+
+def derivative_points(points: np.ndarray, t_f_s: float) -> np.ndarray:
+    """Control points of dp/dt: m (P_{k+1} - P_k) / t_f (one degree lower)."""
+    degree = points.shape[0] - 1
+    if degree == 0:
+        return np.zeros_like(points)
+    return degree * np.diff(points, axis=0) / t_f_s
+
+
+@dataclass(frozen=True)
+class Bezier:
+    """A Bezier curve p: [0, t_f] → R^d. Evaluations outside [0, t_f] are clamped to the ends."""
+
+    points: np.ndarray  # (degree+1, d)
+    t_f_s: float
+    _d1: np.ndarray = field(init=False, repr=False, compare=False)
+    _d2: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        pts = np.array(self.points, dtype=float)
+        if pts.ndim != 2 or pts.shape[0] < 1:
+            raise ValueError("Bezier control points must be a (degree+1, d) array")
+        if not self.t_f_s > 0:
+            raise ValueError("Bezier duration t_f must be positive")
+        pts.setflags(write=False)
+        object.__setattr__(self, "points", pts)
+        d1 = derivative_points(pts, self.t_f_s)
+        object.__setattr__(self, "_d1", d1)
+        object.__setattr__(self, "_d2", derivative_points(d1, self.t_f_s))
+
+    @property
+    def degree(self) -> int:
+        return int(self.points.shape[0] - 1)
+
+    def _eval(self, pts: np.ndarray, t_s: np.ndarray | float) -> np.ndarray:
+        t = np.asarray(t_s, dtype=float)
+        tau = np.clip(t / self.t_f_s, 0.0, 1.0)
+        out = bernstein_matrix(pts.shape[0] - 1, tau.ravel()) @ pts
+        return out.reshape(*t.shape, pts.shape[1])
+
+    def position(self, t_s: np.ndarray | float) -> np.ndarray:
+        return self._eval(self.points, t_s)
+
+    def velocity(self, t_s: np.ndarray | float) -> np.ndarray:
+        return self._eval(self._d1, t_s)
+
+    def acceleration(self, t_s: np.ndarray | float) -> np.ndarray:
+        return self._eval(self._d2, t_s)

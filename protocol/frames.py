@@ -1,0 +1,128 @@
+"""Frames and units: the one module that converts between the mission frame and vehicle frames.
+
+- Mission frame: local ENU (east, north, up) in metres about the mission origin.
+- Vehicle frame: PX4 local NED (north, east, down) in metres about the vehicle's own local
+  origin (where its estimator started: the spawn point in SITL, power-on point in the field).
+- Geodetic: WGS-84 latitude/longitude in degrees, altitude in metres (AMSL).
+
+Geodetic ↔ local conversions go through ECEF, so they stay exact for vehicles kilometres apart.
+Vectors (velocity, acceleration) only need the axis swap plus the small rotation between two
+tangent planes, which `VehicleFrame` applies; positions also add the offset between origins.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+_A = 6378137.0  # WGS-84 semi-major axis, m
+_F = 1.0 / 298.257223563
+_E2 = _F * (2.0 - _F)
+
+# ENU ↔ NED swaps north and east and flips the vertical; the matrix is its own inverse.
+_ENU_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+@dataclass(frozen=True)
+class Geodetic:
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+
+
+def enu_to_ned(vec_enu: np.ndarray) -> np.ndarray:
+    """(e, n, u) → (n, e, d); works on (3,) and (..., 3) arrays."""
+    return np.asarray(vec_enu, dtype=float) @ _ENU_NED.T
+
+
+def ned_to_enu(vec_ned: np.ndarray) -> np.ndarray:
+    """(n, e, d) → (e, n, u); works on (3,) and (..., 3) arrays."""
+    return np.asarray(vec_ned, dtype=float) @ _ENU_NED.T
+
+
+def geodetic_to_ecef_m(point: Geodetic) -> np.ndarray:
+    lat, lon = math.radians(point.lat_deg), math.radians(point.lon_deg)
+    n = _A / math.sqrt(1.0 - _E2 * math.sin(lat) ** 2)
+    return np.array(
+        [
+            (n + point.alt_m) * math.cos(lat) * math.cos(lon),
+            (n + point.alt_m) * math.cos(lat) * math.sin(lon),
+            (n * (1.0 - _E2) + point.alt_m) * math.sin(lat),
+        ]
+    )
+
+
+def ecef_to_geodetic(ecef_m: np.ndarray) -> Geodetic:
+    """Bowring's iteration; converges to sub-millimetre in a few steps anywhere near the surface."""
+    x, y, z = (float(c) for c in ecef_m)
+    lon = math.atan2(y, x)
+    p = math.hypot(x, y)
+    lat = math.atan2(z, p * (1.0 - _E2))
+    alt = 0.0
+    for _ in range(8):
+        n = _A / math.sqrt(1.0 - _E2 * math.sin(lat) ** 2)
+        alt = p / math.cos(lat) - n if abs(lat) < math.radians(89.0) else z / math.sin(lat) - n * (
+            1.0 - _E2
+        )
+        lat = math.atan2(z, p * (1.0 - _E2 * n / (n + alt)))
+    return Geodetic(math.degrees(lat), math.degrees(lon), alt)
+
+
+def _ecef_to_enu_rotation(origin: Geodetic) -> np.ndarray:
+    lat, lon = math.radians(origin.lat_deg), math.radians(origin.lon_deg)
+    sl, cl, sp, cp = math.sin(lon), math.cos(lon), math.sin(lat), math.cos(lat)
+    return np.array([[-sl, cl, 0.0], [-sp * cl, -sp * sl, cp], [cp * cl, cp * sl, sp]])
+
+
+def geodetic_to_enu_m(point: Geodetic, origin: Geodetic) -> np.ndarray:
+    """Position of `point` in the local ENU frame about `origin`, metres."""
+    delta = geodetic_to_ecef_m(point) - geodetic_to_ecef_m(origin)
+    return _ecef_to_enu_rotation(origin) @ delta
+
+
+def enu_to_geodetic(pos_enu_m: np.ndarray, origin: Geodetic) -> Geodetic:
+    """Inverse of `geodetic_to_enu_m`."""
+    ecef = geodetic_to_ecef_m(origin) + _ecef_to_enu_rotation(origin).T @ np.asarray(pos_enu_m)
+    return ecef_to_geodetic(ecef)
+
+
+@dataclass(frozen=True)
+class VehicleFrame:
+    """Converts between the mission ENU frame and one vehicle's local NED frame.
+
+    `local_origin` is the geodetic point where the vehicle's local NED frame has its zero
+    (PX4 publishes it as the EKF global origin / home at power-on).
+    """
+
+    mission_origin: Geodetic
+    local_origin: Geodetic
+
+    def __post_init__(self) -> None:
+        offset = geodetic_to_enu_m(self.local_origin, self.mission_origin)
+        # Rotation from the vehicle's ENU tangent plane to the mission's ENU tangent plane.
+        rot = _ecef_to_enu_rotation(self.mission_origin) @ _ecef_to_enu_rotation(
+            self.local_origin
+        ).T
+        object.__setattr__(self, "_offset_enu_m", offset)
+        object.__setattr__(self, "_rot", rot)
+
+    @property
+    def local_origin_enu_m(self) -> np.ndarray:
+        """Where the vehicle's local origin sits in the mission frame, metres."""
+        return np.array(self._offset_enu_m)  # type: ignore[attr-defined]
+
+    def mission_vector_from_ned(self, vec_ned: np.ndarray) -> np.ndarray:
+        return ned_to_enu(vec_ned) @ self._rot.T  # type: ignore[attr-defined]
+
+    def ned_vector_from_mission(self, vec_enu: np.ndarray) -> np.ndarray:
+        return enu_to_ned(np.asarray(vec_enu, dtype=float) @ self._rot)  # type: ignore[attr-defined]
+
+    def mission_pos_from_ned(self, pos_ned_m: np.ndarray) -> np.ndarray:
+        return self.mission_vector_from_ned(pos_ned_m) + self._offset_enu_m  # type: ignore[attr-defined]
+
+    def ned_pos_from_mission(self, pos_enu_m: np.ndarray) -> np.ndarray:
+        return self.ned_vector_from_mission(
+            np.asarray(pos_enu_m, dtype=float) - self._offset_enu_m  # type: ignore[attr-defined]
+        )
