@@ -1,0 +1,196 @@
+"""The wire codec: round trips, every malformed case, fuzzing, authentication, replay, filters."""
+
+from __future__ import annotations
+
+import struct
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import protocol
+from protocol import Kind, Message, ProtocolError, Receiver, Sender
+from protocol import keys as keyexpr
+from protocol.wire import BODY_BYTES, TAGGED_BYTES, load_key, mission_id, with_state
+
+KEY = bytes(range(32))
+MID = mission_id("paper", b"[mission]\nname = 'paper'\n")
+
+
+def _msg(**kw) -> Message:
+    base = dict(
+        kind=Kind.EVENT, mission_id=MID, sender=2, seq=7, t_s=3.25, gamma=3.1, gamma_dot=1.25
+    )
+    base.update(kw)
+    return Message(**base)
+
+
+def test_sizes_are_fixed_and_well_under_64_bytes():
+    assert len(protocol.encode(_msg())) == BODY_BYTES < 48
+    assert len(protocol.encode(_msg(), KEY)) == TAGGED_BYTES < 64
+
+
+@pytest.mark.parametrize("kind", list(Kind))
+@pytest.mark.parametrize("key", [None, KEY])
+def test_round_trip_every_kind(kind, key):
+    message = _msg(kind=kind, flags=with_state(0x03, 9), seq=2**63 + 5)
+    back = protocol.decode(protocol.encode(message, key), key)
+    assert back == message
+    assert back.state_code == 9
+
+
+def test_gamma_dot_travels_as_float32():
+    back = protocol.decode(protocol.encode(_msg(gamma_dot=1.1)))
+    assert back.gamma_dot == pytest.approx(1.1, abs=1e-7)
+    assert back.gamma_dot == struct.unpack("<f", struct.pack("<f", 1.1))[0]
+
+
+def _body(**over) -> bytes:
+    fields = dict(
+        magic=b"CF", version=1, kind=1, sender=2, flags=0, mid=MID, seq=1, t=0.0, g=0.0, gd=1.0
+    )
+    fields.update(over)
+    return struct.pack("<2sBBBHQQddf", *fields.values())
+
+
+@pytest.mark.parametrize(
+    "data, words",
+    [
+        (b"", "expected 43 bytes"),
+        (_body()[:-1], "expected 43 bytes"),
+        (_body() + b"\0", "expected 43 bytes"),
+        (_body(magic=b"XX"), "bad magic"),
+        (_body(version=2), "protocol version 2"),
+        (_body(kind=0), "unknown message kind 0"),
+        (_body(kind=99), "unknown message kind 99"),
+        (_body(t=float("nan")), "non-finite"),
+        (_body(g=float("inf")), "non-finite"),
+        (_body(gd=float("-inf")), "non-finite"),
+        (_body() + bytes(16), "expected 43 bytes"),
+    ],
+)
+def test_malformed_records_raise_protocol_error(data, words):
+    with pytest.raises(ProtocolError, match=words):
+        protocol.decode(data)
+
+
+def test_tag_is_checked_and_required():
+    tagged = protocol.encode(_msg(), KEY)
+    with pytest.raises(ProtocolError, match="bad authentication tag"):
+        protocol.decode(tagged, b"another key 16 bytes")
+    with pytest.raises(ProtocolError, match="no authentication tag"):
+        protocol.decode(protocol.encode(_msg()), KEY)
+    with pytest.raises(ProtocolError, match="expected 59 bytes with tag"):
+        protocol.decode(tagged[:-1], KEY)
+    for i in range(TAGGED_BYTES):
+        flipped = bytearray(tagged)
+        flipped[i] ^= 0x40
+        with pytest.raises(ProtocolError, match="tag"):
+            protocol.decode(bytes(flipped), KEY)
+
+
+def test_short_keys_and_unencodable_messages_are_refused():
+    with pytest.raises(ProtocolError, match="at least 16"):
+        protocol.encode(_msg(), b"short")
+    with pytest.raises(ProtocolError, match="non-finite"):
+        protocol.encode(_msg(gamma=float("nan")))
+    with pytest.raises(ProtocolError, match="cannot encode"):
+        protocol.encode(_msg(sender=300))
+    with pytest.raises(ProtocolError, match="cannot encode"):
+        protocol.encode(_msg(seq=-1))
+
+
+@settings(max_examples=400, derandomize=True)
+@given(data=st.binary(max_size=80), keyed=st.booleans())
+def test_fuzzed_bytes_raise_only_protocol_error(data, keyed):
+    try:
+        protocol.decode(data, KEY if keyed else None)
+    except ProtocolError:
+        pass
+
+
+@settings(max_examples=300, derandomize=True)
+@given(position=st.integers(0, BODY_BYTES - 1), value=st.integers(0, 255))
+def test_mutated_valid_records_decode_or_raise_protocol_error(position, value):
+    data = bytearray(protocol.encode(_msg()))
+    data[position] = value
+    try:
+        message = protocol.decode(bytes(data))
+    except ProtocolError:
+        return
+    assert isinstance(message.kind, Kind)
+
+
+def test_receiver_counts_each_drop_reason_and_never_raises():
+    other = Sender(mission_id("other", b""), 2, key=KEY)
+    sender = Sender(MID, 2, key=KEY)
+    stranger = Sender(MID, 5, key=KEY)
+    rx = Receiver(MID, key=KEY, neighbours={2, 3})
+
+    first = sender.encode(Kind.EVENT, 0.0, 0.0, 1.0)
+    assert rx.accept(first) is not None
+    assert rx.accept(first) is None  # replayed
+    assert rx.accept(sender.encode(Kind.EVENT, 0.5, 0.5, 1.0)).t_s == 0.5
+    assert rx.accept(b"garbage") is None
+    assert rx.accept(protocol.encode(_msg(seq=10**18))) is None  # untagged: bad tag
+    assert rx.accept(other.encode(Kind.EVENT, 0.0)) is None
+    assert rx.accept(stranger.encode(Kind.EVENT, 0.0)) is None
+    assert rx.accept(stranger.encode(Kind.READY, 0.0)) is not None  # READY from anyone
+
+    assert rx.accepted == 3
+    assert rx.drops == {
+        "bad_tag": 1,
+        "malformed": 1,
+        "replay": 1,
+        "wrong_mission": 1,
+        "non_neighbour": 1,
+    }
+    assert rx.dropped == 5
+
+
+def test_receiver_rejects_older_sequence_but_tracks_kinds_apart():
+    rx = Receiver(MID)
+    newer = protocol.encode(_msg(seq=20))
+    older = protocol.encode(_msg(seq=19))
+    status = protocol.encode(_msg(kind=Kind.STATUS, seq=5))
+    assert rx.accept(newer) is not None
+    assert rx.accept(older) is None
+    assert rx.accept(status) is not None
+    assert rx.drops["replay"] == 1
+
+
+def test_restarted_sender_is_not_taken_for_a_replay():
+    rx = Receiver(MID)
+    assert rx.accept(Sender(MID, 2).encode(Kind.EVENT, 1.0)) is not None
+    assert rx.accept(Sender(MID, 2).encode(Kind.EVENT, 0.0)) is not None
+
+
+def test_mission_id_depends_on_name_and_contents():
+    assert mission_id("a", b"x") != mission_id("a", b"y")
+    assert mission_id("a", b"x") != mission_id("b", b"x")
+    assert 0 <= mission_id("a", b"x") < 2**64
+
+
+def test_key_expressions():
+    assert keyexpr.state(0xAB, 3) == "cpf/00000000000000ab/3/state"
+    assert keyexpr.status(0xAB, 3).endswith("/3/status")
+    assert keyexpr.cmd(0xAB) == "cpf/00000000000000ab/cmd"
+    assert keyexpr.alive(0xAB, 3).endswith("/3/alive")
+    assert keyexpr.vehicle_of(keyexpr.alive(0xAB, 12)) == 12
+    assert keyexpr.vehicle_of(keyexpr.cmd(0xAB)) is None
+
+
+def test_key_files(tmp_path):
+    good = tmp_path / "good.key"
+    good.write_text(KEY.hex() + "\n")
+    assert load_key(str(good)) == KEY
+    short = tmp_path / "short.key"
+    short.write_text("abcd")
+    with pytest.raises(protocol.ConfigError, match="short.key: key has 2 bytes"):
+        load_key(str(short))
+    bad = tmp_path / "bad.key"
+    bad.write_text("not hex")
+    with pytest.raises(protocol.ConfigError, match="bad.key: key file must hold"):
+        load_key(str(bad))
+    with pytest.raises(protocol.ConfigError, match="missing.key: cannot read"):
+        load_key(str(tmp_path / "missing.key"))
