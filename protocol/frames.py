@@ -63,8 +63,10 @@ def ecef_to_geodetic(ecef_m: np.ndarray) -> Geodetic:
     alt = 0.0
     for _ in range(8):
         n = _A / math.sqrt(1.0 - _E2 * math.sin(lat) ** 2)
-        alt = p / math.cos(lat) - n if abs(lat) < math.radians(89.0) else z / math.sin(lat) - n * (
-            1.0 - _E2
+        alt = (
+            p / math.cos(lat) - n
+            if abs(lat) < math.radians(89.0)
+            else z / math.sin(lat) - n * (1.0 - _E2)
         )
         lat = math.atan2(z, p * (1.0 - _E2 * n / (n + alt)))
     return Geodetic(math.degrees(lat), math.degrees(lon), alt)
@@ -102,9 +104,9 @@ class VehicleFrame:
     def __post_init__(self) -> None:
         offset = geodetic_to_enu_m(self.local_origin, self.mission_origin)
         # Rotation from the vehicle's ENU tangent plane to the mission's ENU tangent plane.
-        rot = _ecef_to_enu_rotation(self.mission_origin) @ _ecef_to_enu_rotation(
-            self.local_origin
-        ).T
+        rot = (
+            _ecef_to_enu_rotation(self.mission_origin) @ _ecef_to_enu_rotation(self.local_origin).T
+        )
         object.__setattr__(self, "_offset_enu_m", offset)
         object.__setattr__(self, "_rot", rot)
 

@@ -1,0 +1,309 @@
+"""The bus between agents: a `Bus` protocol, a Zenoh adapter and an in-memory adapter.
+
+Both adapters deliver every sample on the asyncio event loop they were made for, never on a
+library thread, and both treat the bus as lossy: between two turns of the loop only the latest
+sample per key is kept (a newer event of a neighbour supersedes an older one), so a burst can
+never queue up behind a busy loop. `superseded` counts the samples dropped that way.
+
+Zenoh runs its Python callbacks on its own threads. Those callbacks only store the payload under
+a short lock and, when no wake-up is pending, schedule one with `call_soon_threadsafe`; they
+never block and never touch agent state. Liveliness tokens are kept referenced by the bus
+(dropping a token undeclares it).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+SampleCallback = Callable[[str, bytes], None]
+AliveCallback = Callable[[str, bool], None]
+
+
+class Bus(Protocol):
+    """Publish/subscribe with liveliness; callbacks run on the owning event loop."""
+
+    def publish(self, key: str, payload: bytes) -> None: ...
+
+    def subscribe(self, key_expr: str, callback: SampleCallback) -> None: ...
+
+    def declare_alive(self, key: str) -> None: ...
+
+    def watch_alive(self, key_expr: str, callback: AliveCallback) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class _Coalescer:
+    """Latest payload per key, drained on the loop in one call per wake-up."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, callback: Callable[[str, Any], None]):
+        self._loop = loop
+        self._callback = callback
+        self._lock = threading.Lock()
+        self._latest: dict[str, Any] = {}
+        self._pending = False
+        self.superseded = 0
+
+    def offer(self, key: str, value: Any) -> None:
+        """Callable from any thread; never blocks beyond a dict assignment under a lock."""
+        with self._lock:
+            if key in self._latest:
+                self.superseded += 1
+            self._latest[key] = value
+            if self._pending:
+                return
+            self._pending = True
+        try:
+            self._loop.call_soon_threadsafe(self._drain)
+        except RuntimeError:  # the loop is closed: the process is shutting down
+            pass
+
+    def _drain(self) -> None:
+        with self._lock:
+            batch, self._latest, self._pending = self._latest, {}, False
+        for key, value in batch.items():
+            self._callback(key, value)
+
+
+# --- key expression matching for the in-memory bus (Zenoh semantics for `*` and `**`) -------
+
+
+def key_matches(key_expr: str, key: str) -> bool:
+    """Whether concrete `key` is matched by `key_expr` (`*` one chunk, `**` any chunks)."""
+    return _match(key_expr.split("/"), key.split("/"))
+
+
+def _match(pattern: list[str], chunks: list[str]) -> bool:
+    if not pattern:
+        return not chunks
+    head = pattern[0]
+    if head == "**":
+        return any(_match(pattern[1:], chunks[i:]) for i in range(len(chunks) + 1))
+    if not chunks:
+        return False
+    return (head == "*" or head == chunks[0]) and _match(pattern[1:], chunks[1:])
+
+
+class MemoryNetwork:
+    """A shared in-process 'network' that several `MemoryBus` endpoints join."""
+
+    def __init__(self) -> None:
+        self.buses: list[MemoryBus] = []
+        self.tokens: dict[str, int] = {}
+
+    def bus(self, loop: asyncio.AbstractEventLoop | None = None) -> MemoryBus:
+        bus = MemoryBus(self, loop or asyncio.get_running_loop())
+        self.buses.append(bus)
+        return bus
+
+
+@dataclass
+class MemoryBus:
+    """In-memory adapter: same delivery rules as Zenoh, no sockets. Made by `MemoryNetwork`."""
+
+    network: MemoryNetwork
+    loop: asyncio.AbstractEventLoop
+    _subs: list[tuple[str, _Coalescer]] = field(default_factory=list)
+    _watchers: list[tuple[str, _Coalescer]] = field(default_factory=list)
+    _own_tokens: list[str] = field(default_factory=list)
+    closed: bool = False
+
+    @property
+    def superseded(self) -> int:
+        return sum(c.superseded for _, c in self._subs)
+
+    def publish(self, key: str, payload: bytes) -> None:
+        if self.closed:
+            return
+        for bus in self.network.buses:
+            if bus.closed:
+                continue
+            for expr, coalescer in bus._subs:
+                if key_matches(expr, key):
+                    coalescer.offer(key, bytes(payload))
+
+    def subscribe(self, key_expr: str, callback: SampleCallback) -> None:
+        self._subs.append((key_expr, _Coalescer(self.loop, callback)))
+
+    def _announce(self, key: str, alive: bool) -> None:
+        for bus in self.network.buses:
+            if bus.closed:
+                continue
+            for expr, coalescer in bus._watchers:
+                if key_matches(expr, key):
+                    coalescer.offer(key, alive)
+
+    def declare_alive(self, key: str) -> None:
+        self._own_tokens.append(key)
+        self.network.tokens[key] = self.network.tokens.get(key, 0) + 1
+        self._announce(key, True)
+
+    def watch_alive(self, key_expr: str, callback: AliveCallback) -> None:
+        coalescer = _Coalescer(self.loop, callback)
+        self._watchers.append((key_expr, coalescer))
+        for key, count in self.network.tokens.items():
+            if count and key_matches(key_expr, key):
+                coalescer.offer(key, True)
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        for key in self._own_tokens:
+            self.network.tokens[key] -= 1
+            if not self.network.tokens[key]:
+                self._announce(key, False)
+        self._own_tokens.clear()
+
+
+# --- Zenoh ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TlsFiles:
+    """PEM files for Zenoh's TLS links (`tls/host:port` endpoints); mutual TLS when both
+    certificate and private key are given."""
+
+    root_ca: str
+    certificate: str | None = None
+    private_key: str | None = None
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """How one process joins the Zenoh network."""
+
+    mode: str = "peer"  # "peer", "client" or "router"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    tls: TlsFiles | None = None
+    multicast_scouting: bool = False
+
+
+ZENOH_MODES = ("peer", "client", "router")
+
+
+def zenoh_config(settings: ZenohSettings) -> Any:
+    """The `zenoh.Config` for `settings`: explicit endpoints, multicast scouting as given."""
+    import zenoh
+
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps(settings.mode))
+    config.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
+    config.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
+    config.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
+    if settings.tls is not None:
+        tls = {"root_ca_certificate": settings.tls.root_ca}
+        if settings.tls.certificate and settings.tls.private_key:
+            tls |= {
+                "listen_certificate": settings.tls.certificate,
+                "listen_private_key": settings.tls.private_key,
+                "connect_certificate": settings.tls.certificate,
+                "connect_private_key": settings.tls.private_key,
+                "enable_mtls": True,
+            }
+        config.insert_json5("transport/link/tls", json.dumps(tls))
+    return config
+
+
+def open_session(settings: ZenohSettings) -> Any:
+    """A Zenoh session for `settings`; a failure says which endpoints could not be used."""
+    import zenoh
+
+    from protocol.errors import ConfigError
+
+    try:
+        return zenoh.open(zenoh_config(settings))
+    except zenoh.ZError as exc:
+        endpoints = ", ".join(settings.listen + settings.connect) or "no endpoints"
+        raise ConfigError(
+            f"cannot open a Zenoh {settings.mode} session ({endpoints}): {exc}"
+        ) from None
+
+
+class ZenohBus:
+    """The real adapter over one Zenoh session."""
+
+    def __init__(
+        self, settings: ZenohSettings, loop: asyncio.AbstractEventLoop | None = None
+    ) -> None:
+        self.loop = loop or asyncio.get_running_loop()
+        self.session = open_session(settings)
+        self._publishers: dict[str, Any] = {}
+        self._declared: list[Any] = []  # subscribers and liveliness tokens, kept referenced
+        self._coalescers: list[_Coalescer] = []
+        self.closed = False
+
+    @property
+    def superseded(self) -> int:
+        return sum(c.superseded for c in self._coalescers)
+
+    def publish(self, key: str, payload: bytes) -> None:
+        if self.closed:
+            return
+        publisher = self._publishers.get(key)
+        if publisher is None:
+            import zenoh
+
+            publisher = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.DROP, express=True
+            )
+            self._publishers[key] = publisher
+        publisher.put(payload)
+
+    def subscribe(self, key_expr: str, callback: SampleCallback) -> None:
+        coalescer = _Coalescer(self.loop, callback)
+        self._coalescers.append(coalescer)
+
+        def on_sample(sample: Any) -> None:  # Zenoh thread
+            coalescer.offer(str(sample.key_expr), sample.payload.to_bytes())
+
+        self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
+
+    def declare_alive(self, key: str) -> None:
+        self._declared.append(self.session.liveliness().declare_token(key))
+
+    def watch_alive(self, key_expr: str, callback: AliveCallback) -> None:
+        import zenoh
+
+        coalescer = _Coalescer(self.loop, callback)
+        self._coalescers.append(coalescer)
+
+        def on_sample(sample: Any) -> None:  # Zenoh thread
+            coalescer.offer(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+        self._declared.append(
+            self.session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
+        )
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        for entity in reversed(self._declared):
+            entity.undeclare()
+        for publisher in self._publishers.values():
+            publisher.undeclare()
+        self._declared.clear()
+        self._publishers.clear()
+        self.session.close()
+
+
+def endpoints(values: Sequence[str]) -> tuple[str, ...]:
+    """Endpoints as given on a command line or in a file, each checked for a known scheme."""
+    from protocol.errors import ConfigError
+
+    out = []
+    for value in values:
+        scheme, sep, rest = value.partition("/")
+        if not sep or scheme not in ("tcp", "udp", "tls", "quic", "unixsock-stream") or not rest:
+            raise ConfigError(
+                f"endpoint {value!r} must look like tcp/127.0.0.1:7447 (or tls/..., udp/...)"
+            )
+        out.append(value)
+    return tuple(out)

@@ -1,0 +1,130 @@
+"""The bus adapters: in-memory semantics, and real Zenoh sessions on loopback."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+
+import pytest
+from agent_util import wait_for
+
+from agent.netutil import free_tcp_port
+from agent.runtime.bus import (
+    MemoryNetwork,
+    ZenohBus,
+    ZenohSettings,
+    endpoints,
+    key_matches,
+    open_session,
+)
+from protocol import ConfigError, Kind, Receiver, Sender
+from protocol import keys as keyexpr
+from protocol.wire import mission_id
+
+MID = mission_id("bus-test", b"")
+KEY = bytes(range(16, 48))
+
+
+def test_key_matching_follows_zenoh_wildcards():
+    assert key_matches("cpf/m/*/state", "cpf/m/3/state")
+    assert not key_matches("cpf/m/*/state", "cpf/m/3/status")
+    assert not key_matches("cpf/m/*/state", "cpf/m/3/x/state")
+    assert key_matches("cpf/**", "cpf/m/3/state")
+    assert key_matches("cpf/m/**/state", "cpf/m/state")
+    assert not key_matches("cpf/m/cmd", "cpf/n/cmd")
+
+
+async def test_memory_bus_delivers_on_the_loop_and_keeps_the_latest_per_key():
+    net = MemoryNetwork()
+    a, b = net.bus(), net.bus()
+    got: list[tuple[str, bytes, int]] = []
+    b.subscribe("cpf/m/*/state", lambda k, p: got.append((k, p, threading.get_ident())))
+    for i in range(5):
+        a.publish("cpf/m/1/state", bytes([i]))
+    a.publish("cpf/m/2/state", b"\x09")
+    a.publish("cpf/m/cmd", b"ignored")
+    assert got == []  # nothing is delivered inside publish()
+    await wait_for(lambda: len(got) == 2)
+    assert [(k, p) for k, p, _ in got] == [("cpf/m/1/state", b"\x04"), ("cpf/m/2/state", b"\x09")]
+    assert {t for *_, t in got} == {threading.get_ident()}
+    assert b.superseded == 4
+
+
+async def test_memory_bus_liveliness_history_and_loss():
+    net = MemoryNetwork()
+    a, b = net.bus(), net.bus()
+    a.declare_alive("cpf/m/1/alive")
+    seen: dict[str, bool] = {}
+    b.watch_alive("cpf/m/*/alive", lambda k, alive: seen.__setitem__(k, alive))
+    await wait_for(lambda: seen.get("cpf/m/1/alive") is True)
+    a.close()
+    await wait_for(lambda: seen.get("cpf/m/1/alive") is False)
+
+
+def test_bad_endpoints_and_unopenable_sessions_say_what_to_fix():
+    with pytest.raises(ConfigError, match="must look like tcp/127.0.0.1:7447"):
+        endpoints(["127.0.0.1:7447"])
+    assert endpoints(["tcp/127.0.0.1:7447"]) == ("tcp/127.0.0.1:7447",)
+    with pytest.raises(ConfigError, match="cannot open a Zenoh peer session"):
+        open_session(ZenohSettings(listen=("tcp/203.0.113.1:1",)))
+
+
+@pytest.fixture
+async def zenoh_pair():
+    port = free_tcp_port()
+    listen = ZenohSettings(mode="peer", listen=(f"tcp/127.0.0.1:{port}",))
+    connect = ZenohSettings(mode="peer", connect=(f"tcp/127.0.0.1:{port}",))
+    a = ZenohBus(listen)
+    b = ZenohBus(connect)
+    yield a, b
+    b.close()
+    a.close()
+
+
+@pytest.mark.integration
+async def test_zenoh_sessions_exchange_state_and_count_malformed(zenoh_pair):
+    a, b = zenoh_pair
+    rx = Receiver(MID, key=KEY, neighbours={1})
+    accepted = []
+    threads = set()
+
+    def on_state(key: str, payload: bytes) -> None:
+        threads.add(threading.get_ident())
+        message = rx.accept(payload)
+        if message is not None:
+            accepted.append((keyexpr.vehicle_of(key), message))
+
+    b.subscribe(keyexpr.all_states(MID), on_state)
+    tx = Sender(MID, 1, key=KEY)
+    stranger = Sender(MID, 4, key=KEY)
+    # Declarations take a moment to propagate: publish until the first sample arrives.
+    t_s = 0.0
+    while not accepted:
+        a.publish(keyexpr.state(MID, 1), tx.encode(Kind.EVENT, t_s, t_s, 1.0))
+        t_s += 0.1
+        await asyncio.sleep(0.05)
+        assert t_s < 50, "no sample crossed the Zenoh link"
+    before = len(accepted)
+    for payload in (b"\x00" * 7, b"CF" + bytes(57), stranger.encode(Kind.EVENT, 0.0)):
+        key = keyexpr.state(MID, 4) if payload[:2] == b"CF" else keyexpr.state(MID, 1)
+        a.publish(key, payload)
+        await asyncio.sleep(0.05)
+    a.publish(keyexpr.state(MID, 1), tx.encode(Kind.EVENT, 9.0, 9.0, 1.25))
+    await wait_for(lambda: len(accepted) == before + 1 and rx.dropped == 3)
+    vehicle, last = accepted[-1]
+    assert vehicle == 1 and last.t_s == 9.0 and last.gamma_dot == 1.25
+    assert rx.drops["malformed"] == 1
+    assert rx.drops["bad_tag"] == 1
+    assert rx.drops["non_neighbour"] == 1
+    assert threads == {threading.get_ident()}  # delivered on the loop, not a Zenoh thread
+
+
+@pytest.mark.integration
+async def test_zenoh_liveliness_is_seen_and_its_loss_too(zenoh_pair):
+    a, b = zenoh_pair
+    seen: dict[str, bool] = {}
+    b.watch_alive(keyexpr.all_alive(MID), lambda k, alive: seen.__setitem__(k, alive))
+    a.declare_alive(keyexpr.alive(MID, 3))
+    await wait_for(lambda: seen.get(keyexpr.alive(MID, 3)) is True)
+    a.close()
+    await wait_for(lambda: seen.get(keyexpr.alive(MID, 3)) is False)
