@@ -277,3 +277,23 @@ def load_key(path: str) -> bytes:
     if len(key) < MIN_KEY_BYTES:
         raise ConfigError(f"{path}: key has {len(key)} bytes; use at least 16 (32 hex digits)")
     return key
+
+
+def mission_id_of_file(path: str | Path) -> tuple[str, int]:
+    """(name, mission id) of a mission file, from its `[mission] name` and its bytes."""
+    import tomllib
+
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read mission file ({exc.strerror})") from None
+    try:
+        name = tomllib.loads(raw.decode("utf-8"))["mission"]["name"]
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{p}: not valid TOML ({exc})") from None
+    except (KeyError, TypeError):
+        raise ConfigError(f"{p}: mission.name: missing") from None
+    if not isinstance(name, str) or not name:
+        raise ConfigError(f"{p}: mission.name: must be a non-empty string")
+    return name, mission_id(name, raw)

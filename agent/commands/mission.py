@@ -1,0 +1,90 @@
+"""`cpf mission start|abort MISSION`: the operator's commands to a fleet.
+
+START carries a start epoch (Unix seconds, `--in` seconds from now): every agent's mission clock
+is wall-clock seconds since that epoch, so vehicles start together however late the command
+reached each of them. ABORT makes every agent hold, then land. Both are published on
+`cpf/<mission>/cmd` repeatedly for `--repeat-s` seconds (each copy with a new sequence
+number), because a freshly opened Zenoh session may take a moment to reach every agent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import time
+
+from agent.runtime.bus import ZENOH_MODES, ZenohBus, ZenohSettings, endpoints
+from protocol import keys
+from protocol.errors import ConfigError
+from protocol.wire import OPERATOR_ID, Kind, Sender, load_key, mission_id_of_file
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("action", choices=("start", "abort"))
+    parser.add_argument("mission", metavar="MISSION", help="the mission file the fleet flies")
+    parser.add_argument(
+        "--in", dest="in_s", type=float, default=3.0, help="start this many seconds from now"
+    )
+    parser.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="Zenoh endpoint of a router or agent, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    parser.add_argument("--mode", choices=ZENOH_MODES[:2], default="client")
+    parser.add_argument("--key-file", help="the mission's pre-shared key (hex), if it uses one")
+    parser.add_argument("--repeat-s", type=float, default=1.5, help="keep publishing this long")
+
+
+async def publish_command(
+    settings: ZenohSettings,
+    mission: int,
+    kind: Kind,
+    epoch_s: float,
+    *,
+    key: bytes | None = None,
+    repeat_s: float = 1.5,
+) -> set[int]:
+    """Publish one command repeatedly; returns the vehicles whose liveliness was seen."""
+    bus = ZenohBus(settings)
+    alive: set[int] = set()
+
+    def on_alive(key_str: str, is_alive: bool) -> None:
+        vehicle = keys.vehicle_of(key_str)
+        if vehicle is not None:
+            (alive.add if is_alive else alive.discard)(vehicle)
+
+    try:
+        bus.watch_alive(keys.all_alive(mission), on_alive)
+        sender = Sender(mission, OPERATOR_ID, key=key)
+        deadline = time.monotonic() + repeat_s
+        while True:
+            bus.publish(keys.cmd(mission), sender.encode(kind, epoch_s))
+            if time.monotonic() >= deadline:
+                break
+            await asyncio.sleep(0.1)
+    finally:
+        bus.close()
+    return alive
+
+
+def run(args: argparse.Namespace) -> int:
+    name, mission = mission_id_of_file(args.mission)
+    if not args.connect:
+        raise ConfigError("cpf mission needs --connect ENDPOINT (a router or an agent)")
+    if args.in_s < 0 or args.repeat_s < 0:
+        raise ConfigError("--in and --repeat-s must not be negative")
+    settings = ZenohSettings(mode=args.mode, connect=endpoints(args.connect))
+    key = load_key(args.key_file) if args.key_file else None
+    kind = Kind.START if args.action == "start" else Kind.ABORT
+    epoch_s = time.time() + args.in_s if kind is Kind.START else time.time()
+    alive = asyncio.run(
+        publish_command(settings, mission, kind, epoch_s, key=key, repeat_s=args.repeat_s)
+    )
+    seen = ", ".join(str(v) for v in sorted(alive)) or "none"
+    what = f"START at epoch {epoch_s:.3f} (in {args.in_s:g} s)" if kind is Kind.START else "ABORT"
+    print(
+        f"cpf mission: {what} sent to {name} ({keys.mission_segment(mission)}); "
+        f"agents alive: {seen}"
+    )
+    return 0

@@ -1,0 +1,402 @@
+"""The link to one PX4 vehicle: a `VehicleLink` protocol and its MAVSDK 4.1 adapter.
+
+MAVSDK 4.x on PyPI is a ctypes binding; its asyncio wrappers run every call in the event
+loop's default thread pool, where a few slow commands (arm, takeoff, a parameter read) were
+measured to stall the offboard setpoints behind them for seconds. So this adapter uses the
+synchronous plugin objects and two threads of its own:
+
+- `cpf-setpoint`: sends offboard setpoints. `send_setpoint` never blocks: it stores the newest
+  setpoint and wakes the thread, which always sends the latest one (older ones are dropped).
+- `cpf-command`: arm, takeoff, offboard start/stop, hold, land, rate requests, one at a time.
+
+Telemetry subscriptions (position-velocity NED, home, health, landed state, armed, flight mode,
+connection) run on MAVSDK's threads and only overwrite fields of `VehicleState` (the latest
+value of each); the time of the newest position sample tells the agent whether the link is
+alive. `hold_now()` is synchronous and safe from any thread, for the watchdog that catches a
+stalled event loop (MAVSDK would otherwise keep resending the last setpoint at 20 Hz).
+
+One `Mavsdk` instance per process, with the agent's own MAVLink system id.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from protocol.errors import CpfError, LinkLost
+from protocol.frames import Geodetic, enu_to_geodetic, ned_to_enu
+
+
+class VehicleRefused(CpfError, RuntimeError):
+    """The autopilot refused or did not acknowledge a command."""
+
+
+@dataclass
+class VehicleState:
+    """Latest telemetry, overwritten field by field from library threads."""
+
+    pos_ned_m: np.ndarray | None = None
+    vel_ned_m_s: np.ndarray | None = None
+    pos_monotonic_s: float = -math.inf  # when the newest position sample arrived
+    pos_samples: int = 0
+    home: Geodetic | None = None
+    home_local_ned_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    local_position_ok: bool = False
+    global_position_ok: bool = False
+    home_position_ok: bool = False
+    armable: bool = False
+    landed: str = "unknown"  # on_ground, in_air, taking_off, landing, unknown
+    armed: bool = False
+    flight_mode: str = "unknown"
+    connected: bool = False
+
+    @property
+    def healthy(self) -> bool:
+        return (
+            self.local_position_ok
+            and self.global_position_ok
+            and self.home_position_ok
+            and self.home is not None
+            and self.pos_ned_m is not None
+        )
+
+    def age_s(self, now_monotonic_s: float | None = None) -> float:
+        """Seconds since the newest position sample."""
+        now = time.monotonic() if now_monotonic_s is None else now_monotonic_s
+        return now - self.pos_monotonic_s
+
+    def local_origin(self) -> Geodetic:
+        """The geodetic point where the vehicle's local NED frame is zero.
+
+        PX4 reports home both as a geodetic point and in local NED; the local origin is home
+        moved back by home's local position.
+        """
+        if self.home is None:
+            raise LinkLost("no home position received yet")
+        offset_enu_m = ned_to_enu(-np.nan_to_num(self.home_local_ned_m))
+        if not np.any(offset_enu_m):
+            return self.home
+        return enu_to_geodetic(offset_enu_m, self.home)
+
+
+class VehicleLink(Protocol):
+    """What the agent needs from a vehicle. All `async` calls are bounded by the adapter."""
+
+    state: VehicleState
+
+    async def connect(self, timeout_s: float) -> None: ...
+
+    async def arm(self) -> None: ...
+
+    async def takeoff(self, altitude_m: float) -> None: ...
+
+    async def start_offboard(self, pos_ned_m: np.ndarray, yaw_deg: float) -> None: ...
+
+    def send_setpoint(
+        self,
+        pos_ned_m: np.ndarray,
+        vel_ned_m_s: np.ndarray,
+        acc_ned_m_s2: np.ndarray,
+        yaw_deg: float,
+    ) -> None: ...
+
+    async def hold(self) -> None: ...
+
+    def hold_now(self) -> bool: ...
+
+    async def land(self) -> None: ...
+
+    async def close(self) -> None: ...
+
+
+def _route_mavsdk_log(sink: Callable[[str, str], None] | None) -> None:
+    from mavsdk.logging import LogLevel, log_subscribe
+
+    def on_log(level: Any, message: str, _file: Any, _line: int) -> bool:
+        if sink is not None and level >= LogLevel.WARN:
+            sink(level.name.lower(), message)
+        return True  # never MAVSDK's own printing to stdout
+
+    log_subscribe(on_log)
+
+
+_LANDED = {0: "unknown", 1: "on_ground", 2: "in_air", 3: "taking_off", 4: "landing"}
+
+
+class MavsdkVehicle:
+    """`VehicleLink` over MAVSDK 4.1 (ctypes), one vehicle per process."""
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        own_system_id: int = 245,
+        command_timeout_s: float = 10.0,
+        log: Callable[[str, str], None] | None = None,
+    ):
+        """`log(level, text)` receives MAVSDK's warnings and errors (from its threads);
+        its chatter below WARN is dropped."""
+        self.url = url
+        self._log = log
+        self.own_system_id = own_system_id
+        self.command_timeout_s = command_timeout_s
+        self.state = VehicleState()
+        self.setpoints_sent = 0
+        self.setpoint_errors = 0
+        self.last_setpoint_error = ""
+        self._mavsdk: Any = None
+        self._system: Any = None
+        self._action: Any = None
+        self._offboard: Any = None
+        self._telemetry: Any = None
+        self._commands = ThreadPoolExecutor(1, thread_name_prefix="cpf-command")
+        self._pending: tuple[Any, ...] | None = None
+        self._pending_lock = threading.Condition()
+        self._setpoint_thread: threading.Thread | None = None
+        self._closing = False
+
+    # --- connection and telemetry ------------------------------------------------------------
+
+    async def connect(self, timeout_s: float) -> None:
+        """Open the MAVLink connection, wait for the autopilot, subscribe to telemetry."""
+        from mavsdk.asyncio import Configuration, Mavsdk, MavsdkConnectionError
+        from mavsdk.component_type import ComponentType
+
+        _route_mavsdk_log(self._log)
+        config = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
+        config.system_id = self.own_system_id
+        self._mavsdk = Mavsdk(config)
+        try:
+            await self._mavsdk.add_any_connection(self.url)
+        except MavsdkConnectionError as exc:
+            raise LinkLost(f"cannot open MAVLink connection {self.url}: {exc}") from None
+        system = await self._mavsdk.first_autopilot(timeout_s=timeout_s)
+        if system is None:
+            raise LinkLost(f"no autopilot heard on {self.url} within {timeout_s:g} s")
+        self._system = system._system
+        await self._run_command(self._attach)
+        self._setpoint_thread = threading.Thread(
+            target=self._setpoint_worker, name="cpf-setpoint", daemon=True
+        )
+        self._setpoint_thread.start()
+
+    def _attach(self) -> None:
+        from mavsdk.plugins.action import Action
+        from mavsdk.plugins.offboard import Offboard
+        from mavsdk.plugins.telemetry import Telemetry
+
+        self._action = Action(self._system)
+        self._offboard = Offboard(self._system)
+        self._telemetry = tel = Telemetry(self._system)
+        st = self.state
+        st.connected = True
+
+        def on_pv(pv: Any, _ud: Any) -> None:
+            p, v = pv.position, pv.velocity
+            st.pos_ned_m = np.array([p.north_m, p.east_m, p.down_m])
+            st.vel_ned_m_s = np.array([v.north_m_s, v.east_m_s, v.down_m_s])
+            st.pos_monotonic_s = time.monotonic()
+            st.pos_samples += 1
+
+        def on_home(home: Any, _ud: Any) -> None:
+            local = [home.local_north_m, home.local_east_m, home.local_down_m]
+            st.home_local_ned_m = np.nan_to_num(np.array(local, dtype=float))
+            st.home = Geodetic(home.latitude_deg, home.longitude_deg, home.absolute_altitude_m)
+
+        def on_health(h: Any, _ud: Any) -> None:
+            st.local_position_ok = bool(h.is_local_position_ok)
+            st.global_position_ok = bool(h.is_global_position_ok)
+            st.home_position_ok = bool(h.is_home_position_ok)
+            st.armable = bool(h.is_armable)
+
+        def on_landed(value: Any, _ud: Any) -> None:
+            st.landed = _LANDED.get(int(value), "unknown")
+
+        def on_armed(value: Any, _ud: Any) -> None:
+            st.armed = bool(value)
+
+        def on_mode(value: Any, _ud: Any) -> None:
+            st.flight_mode = getattr(value, "name", str(value))
+
+        def on_connected(connected: bool, _ud: Any) -> None:
+            st.connected = bool(connected)
+
+        tel.subscribe_position_velocity_ned(on_pv)
+        tel.subscribe_home(on_home)
+        tel.subscribe_health(on_health)
+        tel.subscribe_landed_state(on_landed)
+        tel.subscribe_armed(on_armed)
+        tel.subscribe_flight_mode(on_mode)
+        self._system.subscribe_is_connected(on_connected)
+        for setter in (tel.set_rate_position_velocity_ned,):
+            try:
+                setter(50.0)
+            except Exception:  # an autopilot may refuse rate requests
+                pass
+
+    # --- commands (cpf-command thread) -------------------------------------------------------
+
+    async def _run_command(self, fn: Callable[[], Any]) -> Any:
+        loop = asyncio.get_running_loop()
+        future = loop.run_in_executor(self._commands, fn)
+        try:
+            async with asyncio.timeout(self.command_timeout_s):
+                return await future
+        except TimeoutError:
+            raise VehicleRefused(
+                f"{getattr(fn, '__name__', 'command')} not acknowledged within "
+                f"{self.command_timeout_s:g} s"
+            ) from None
+
+    async def _action_call(self, name: str, *args: Any) -> None:
+        from mavsdk.plugins.action import ActionError
+
+        def call() -> None:
+            try:
+                getattr(self._action, name)(*args)
+            except ActionError as exc:
+                raise VehicleRefused(f"{name}: {exc}") from None
+
+        call.__name__ = name
+        await self._run_command(call)
+
+    async def arm(self) -> None:
+        await self._action_call("arm")
+
+    async def takeoff(self, altitude_m: float) -> None:
+        await self._action_call("set_takeoff_altitude", float(altitude_m))
+        await self._action_call("takeoff")
+
+    async def start_offboard(self, pos_ned_m: np.ndarray, yaw_deg: float) -> None:
+        """Stream a hold-here setpoint first (PX4 requires one), then switch to OFFBOARD."""
+        from mavsdk.plugins.offboard import OffboardError
+
+        zero = np.zeros(3)
+        for _ in range(5):
+            self.send_setpoint(pos_ned_m, zero, zero, yaw_deg)
+            await asyncio.sleep(0.05)
+
+        def start() -> None:
+            try:
+                self._offboard.start()
+            except OffboardError as exc:
+                raise VehicleRefused(f"offboard start: {exc}") from None
+
+        await self._run_command(start)
+
+    async def hold(self) -> None:
+        await self._action_call("hold")
+
+    def hold_now(self) -> bool:
+        """Command HOLD from the calling thread, bypassing the command thread. True if acked."""
+        if self._action is None:
+            return False
+        try:
+            self._action.hold()
+            return True
+        except Exception:  # last-resort path, report and carry on
+            return False
+
+    async def land(self) -> None:
+        await self._action_call("land")
+
+    # --- setpoints (cpf-setpoint thread) -----------------------------------------------------
+
+    def send_setpoint(
+        self,
+        pos_ned_m: np.ndarray,
+        vel_ned_m_s: np.ndarray,
+        acc_ned_m_s2: np.ndarray,
+        yaw_deg: float,
+    ) -> None:
+        """Queue the newest position-velocity-acceleration NED setpoint; never blocks."""
+        with self._pending_lock:
+            self._pending = (
+                tuple(float(x) for x in pos_ned_m),
+                tuple(float(x) for x in vel_ned_m_s),
+                tuple(float(x) for x in acc_ned_m_s2),
+                float(yaw_deg),
+            )
+            self._pending_lock.notify()
+
+    def _setpoint_worker(self) -> None:
+        from mavsdk.plugins.offboard import AccelerationNed, PositionNedYaw, VelocityNedYaw
+
+        while True:
+            with self._pending_lock:
+                while self._pending is None and not self._closing:
+                    self._pending_lock.wait()
+                if self._closing:
+                    return
+                (pn, pe, pd), (vn, ve, vd), (an, ae, ad), yaw = self._pending
+                self._pending = None
+            try:
+                self._offboard.set_position_velocity_acceleration_ned(
+                    PositionNedYaw(pn, pe, pd, yaw),
+                    VelocityNedYaw(vn, ve, vd, yaw),
+                    AccelerationNed(an, ae, ad),
+                )
+                self.setpoints_sent += 1
+            except Exception as exc:  # counted; the agent watches the link
+                self.setpoint_errors += 1
+                self.last_setpoint_error = str(exc)
+
+    # --- shutdown ----------------------------------------------------------------------------
+
+    async def close(self) -> None:
+        """Stop the threads and release MAVSDK. Does not command the vehicle."""
+        with self._pending_lock:
+            self._closing = True
+            self._pending_lock.notify()
+        if self._setpoint_thread is not None:
+            await asyncio.to_thread(self._setpoint_thread.join, 2.0)
+        self._commands.shutdown(wait=False, cancel_futures=True)
+        if self._mavsdk is not None:
+            mavsdk, self._mavsdk = self._mavsdk, None
+            await asyncio.to_thread(mavsdk.destroy)
+
+
+class Watchdog:
+    """A thread that calls `on_stall` once if `kick()` is not called for `timeout_s`.
+
+    The control loop kicks it every tick; if the event loop stalls (a blocking call, a
+    runaway computation), the vehicle would keep flying the last setpoint that MAVSDK keeps
+    resending, so the watchdog commands HOLD from its own thread.
+    """
+
+    def __init__(self, timeout_s: float, on_stall: Callable[[float], None]) -> None:
+        self.timeout_s = timeout_s
+        self._on_stall = on_stall
+        self._last = time.monotonic()
+        self._stop = threading.Event()
+        self.fired_after_s: float | None = None
+        self._thread = threading.Thread(target=self._run, name="cpf-watchdog", daemon=True)
+
+    def start(self) -> None:
+        self._last = time.monotonic()
+        self._thread.start()
+
+    def kick(self) -> None:
+        self._last = time.monotonic()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(1.0)
+
+    def _run(self) -> None:
+        period = min(0.05, self.timeout_s / 4)
+        while not self._stop.wait(period):
+            silent = time.monotonic() - self._last
+            if silent > self.timeout_s:
+                self.fired_after_s = silent
+                self._on_stall(silent)
+                return
