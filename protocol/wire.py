@@ -90,7 +90,7 @@ def with_state(flags: int, state_code: int) -> int:
 def mission_id(name: str, file_bytes: bytes) -> int:
     """The u64 that identifies a mission on the wire: a hash of its name and file contents."""
     digest = hashlib.sha256(name.encode() + b"\0" + file_bytes).digest()
-    return int.from_bytes(digest[:8], "little")
+    return int.from_bytes(digest[:8], "big")
 
 
 def initial_seq() -> int:
