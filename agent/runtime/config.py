@@ -18,10 +18,13 @@ file. Example (`configs/sim/*.toml`, `configs/field/*.toml`)::
     # tls = { root_ca = "ca.pem", certificate = "me.pem", private_key = "me.key" }
 
     [safety]
-    max_e_pf_m = 8.0                          # path-following error that aborts the mission
+    max_e_pf_m = 15.0                         # path-following error that aborts the mission
     geofence_radius_m = 500.0                 # horizontal, about the mission origin
     min_altitude_m = 2.0                      # above home, while coordinating
     link_loss_timeout_s = 1.5                 # no vehicle telemetry for this long: link lost
+
+    [flight]                                  # optional, see FlightTuning
+    run_up_accel_m_s2 = 3.0                   # flying start; 0 = start from the hover
 """
 
 from __future__ import annotations
@@ -41,7 +44,7 @@ _URL_SCHEMES = ("udpin://", "udpout://", "udp://", "tcpin://", "tcpout://", "tcp
 
 @dataclass(frozen=True)
 class SafetyLimits:
-    max_e_pf_m: float = 8.0
+    max_e_pf_m: float = 15.0
     geofence_radius_m: float = 500.0
     min_altitude_m: float = 2.0
     link_loss_timeout_s: float = 1.5
@@ -51,6 +54,30 @@ class SafetyLimits:
     staging_tolerance_m: float = 1.0
     takeoff_altitude_m: float = 5.0  # above home, before flying to the staging point
     land_timeout_s: float = 60.0
+
+
+@dataclass(frozen=True)
+class FlightTuning:
+    """How the lifecycle flies, apart from the safety limits ([flight] in the agent file)."""
+
+    staging_speed_m_s: float = 3.0  # carrot speed to the staging point
+    run_up_accel_m_s2: float = 3.0  # flying start: 0 hovers at p_d(0) + offset until t = 0
+    arrival_hold_s: float = 2.0  # hold the final point this long after γ reaches t_f
+    land_handover_m: float = 3.0  # descend in offboard to this height above home, then LAND
+    descent_speed_m_s: float = 3.0
+    abort_hold_s: float = 1.0  # hold this long before landing after an abort
+    status_period_s: float = 0.5
+    waiting_report_s: float = 5.0  # how often READY says why it is still waiting
+    max_late_start_s: float = 1.0  # a START epoch older than this is refused
+    auto_start_delay_s: float = 4.0  # --auto-start: epoch this far ahead
+    yaw_deg: float = 0.0
+    # Integral action on e_PF on top of the autopilot's position loop: PX4's velocity-loop
+    # integrator removes the along-track lag that drag causes at speed only slowly (seconds),
+    # and every metre of lag slows γ through ᾱ. 0 disables it.
+    pf_integral_per_s: float = 0.3
+    pf_integral_max_m: float = 2.0  # clamp of the correction
+    pf_integral_band_m: float = 3.0  # integrate only while e_PF is below this (no windup on
+    # the mission's initial offsets, which the coordination law itself absorbs)
 
 
 @dataclass(frozen=True)
@@ -64,6 +91,7 @@ class AgentConfig:
     key_file: str | None = None
     mavsdk_system_id: int = 0  # 0: 200 + vehicle_id
     safety: SafetyLimits = field(default_factory=SafetyLimits)
+    flight: FlightTuning = field(default_factory=FlightTuning)
 
     @property
     def own_system_id(self) -> int:
@@ -152,19 +180,20 @@ def _zenoh(table: Any, path: str, base: Path) -> ZenohSettings:
     return ZenohSettings(mode, listen, connect, tls, scouting)
 
 
-def _safety(table: Any, path: str) -> SafetyLimits:
+def _numbers(table: Any, path: str, section: str, cls: type, zero_ok: set[str] = frozenset()):
     if not isinstance(table, dict):
-        raise _err(path, "safety", "must be a table")
-    names = {f.name for f in fields(SafetyLimits)}
-    _take(table, path, "safety", names)
+        raise _err(path, section, "must be a table")
+    names = {f.name for f in fields(cls)}
+    _take(table, path, section, names)
     values = {}
     for name, value in table.items():
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise _err(path, f"safety.{name}", f"must be a number, got {value!r}")
-        if not math.isfinite(value) or value <= 0:
-            raise _err(path, f"safety.{name}", f"must be a positive finite number, got {value}")
+            raise _err(path, f"{section}.{name}", f"must be a number, got {value!r}")
+        low_ok = value >= 0 if name in zero_ok or name == "yaw_deg" else value > 0
+        if not math.isfinite(value) or not low_ok:
+            raise _err(path, f"{section}.{name}", f"must be a positive finite number, got {value}")
         values[name] = float(value)
-    return SafetyLimits(**values)
+    return cls(**values)
 
 
 def load_agent_config(path: str | Path) -> AgentConfig:
@@ -178,7 +207,7 @@ def load_agent_config(path: str | Path) -> AgentConfig:
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{name}: not valid TOML ({exc})") from None
     base = p.resolve().parent
-    _take(data, name, "", {"agent", "zenoh", "safety"})
+    _take(data, name, "", {"agent", "zenoh", "safety", "flight"})
     agent = data.get("agent")
     if not isinstance(agent, dict):
         raise _err(name, "agent", "missing table [agent]")
@@ -199,7 +228,14 @@ def load_agent_config(path: str | Path) -> AgentConfig:
         mavsdk_system_id=_int(
             name, "agent.mavsdk_system_id", agent.get("mavsdk_system_id", 0), 0, 255
         ),
-        safety=_safety(data.get("safety", {}), name),
+        safety=_numbers(data.get("safety", {}), name, "safety", SafetyLimits),
+        flight=_numbers(
+            data.get("flight", {}),
+            name,
+            "flight",
+            FlightTuning,
+            {"run_up_accel_m_s2", "pf_integral_per_s"},
+        ),
     )
 
 

@@ -1,0 +1,742 @@
+"""The agent of one vehicle: an explicit lifecycle around the coordination core.
+
+    CONNECT → HEALTH → ARM → TAKEOFF → STAGING → READY → COORDINATING → ARRIVED → LAND → DONE
+                        any phase ──(operator ABORT, safety limit, lost link, stall)──→ ABORT
+    ABORT: hold, then land.   SIGINT/SIGTERM: hold, then land cleanly (a second signal stops
+    waiting for touchdown).   Every transition is a line of the JSON-lines event log.
+
+- STAGING flies (offboard, a carrot at `staging_speed_m_s`) to p_d,i(0) + the mission's
+  initial offset for this vehicle, converted into the vehicle's own local NED frame
+  (`protocol.frames.VehicleFrame` from its home position and the mission origin).
+- READY hovers there, declares the liveliness token, announces READY on the status key and
+  waits for START (a start epoch on the command key; with `auto_start` the lowest vehicle id
+  publishes it once every vehicle of the mission is READY). While waiting it says, every
+  `waiting_report_s`, which vehicles are not ready and that no START has arrived.
+- COORDINATING runs the mission's control rate on absolute deadlines from the epoch: telemetry
+  → mission frame → `agent.core.coordination.VehicleCoordinator.step` (in-neighbour estimates
+  propagated from each sample's own mission time) → maybe publish an event → the
+  position-velocity-acceleration setpoint in local NED → one flight-log row.
+- ARRIVED keeps ticking (the core holds p_d(t_f)) for `arrival_hold_s`, then LAND descends in
+  offboard to `land_handover_m` above home and hands over to the autopilot's LAND.
+
+Each tick checks the operator, the safety limits, the vehicle link (no position sample for
+`link_loss_timeout_s`) and the watchdog (a stalled loop makes the watchdog thread command HOLD).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import enum
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from agent.runtime.bus import Bus
+from agent.runtime.clock import Clock, MissionClock, Ticker
+from agent.runtime.config import AgentConfig, FlightTuning
+from agent.runtime.events import EventLog
+from agent.runtime.vehicle import VehicleLink, VehicleRefused, Watchdog
+from protocol import keys
+from protocol.errors import CpfError, LinkLost
+from protocol.frames import VehicleFrame
+from protocol.wire import (
+    FLAG_ARRIVED,
+    FLAG_HOLDING,
+    FLAG_INITIAL,
+    Kind,
+    Message,
+    Receiver,
+    Sender,
+    with_state,
+)
+
+
+class Phase(enum.IntEnum):
+    CONNECT = 1
+    HEALTH = 2
+    ARM = 3
+    TAKEOFF = 4
+    STAGING = 5
+    READY = 6
+    COORDINATING = 7
+    ARRIVED = 8
+    LAND = 9
+    DONE = 10
+    ABORT = 11
+
+
+class Abort(CpfError):
+    """Ends the nominal flight: `kind` is operator, safety, link, stall or shutdown."""
+
+    def __init__(self, kind: str, why: str, **details: float) -> None:
+        super().__init__(why)
+        self.kind = kind
+        self.why = why
+        self.details = details
+
+
+EXTRA_COLUMNS = (
+    "rx_messages",
+    "rx_dropped",
+    "tx_messages",
+    "late_ticks",
+    "telemetry_age_s",
+    "setpoints_sent",
+    "pf_int_e_m",
+    "pf_int_n_m",
+    "pf_int_u_m",
+)
+
+
+class Agent:
+    def __init__(
+        self,
+        config: AgentConfig,
+        mission,  # protocol.mission.Mission
+        vehicle: VehicleLink,
+        bus: Bus,
+        clock: Clock,
+        events: EventLog,
+        *,
+        key: bytes | None = None,
+        auto_start: bool = False,
+        tuning: FlightTuning | None = None,
+    ) -> None:
+        from agent.core.coordination import VehicleCoordinator
+
+        self.cfg = config
+        self.mission = mission
+        self.vehicle = vehicle
+        self.bus = bus
+        self.clock = clock
+        self.events = events
+        self.auto_start = auto_start
+        self.tuning = tuning or config.flight
+        self.vid = config.vehicle_id
+        self.mid = mission.mission_id
+        self.coordinator = VehicleCoordinator(mission, self.vid)
+        self.neighbours = mission.in_neighbours(self.vid)
+        self.period_s = 1.0 / mission.rate_hz
+        self.phase = Phase.CONNECT
+        self.frame: VehicleFrame | None = None
+        self.mission_clock: MissionClock | None = None
+        self.sender = Sender(self.mid, self.vid, key=key)
+        self.state_rx = Receiver(self.mid, key=key, neighbours=self.neighbours)
+        self.status_rx = Receiver(self.mid, key=key)
+        self.cmd_rx = Receiver(self.mid, key=key)
+        self.pending: dict[int, object] = {}  # latest Sample per in-neighbour, not yet consumed
+        self.rx_messages = 0
+        self.tx_events = 0
+        self.peer_phase: dict[int, tuple[int, float]] = {}  # vehicle → (phase code, monotonic)
+        self.start_epoch_s: float | None = None
+        self.start_from: int | None = None
+        self.abort_request: str | None = None
+        self.stop_request: str | None = None
+        self.force_exit = False
+        self.watchdog: Watchdog | None = None
+        self.ticker: Ticker | None = None
+        self.last_tick = None
+        self.offboard = False
+        self.gamma = 0.0
+        self.gamma_dot = 0.0
+        self._flightlog = None
+        self._alive_declared = False
+        self.run_up_s = 0.0
+        self.run_up_enu = np.zeros(3)
+        self.run_up_acc = np.zeros(3)
+        self.staging_ned = np.zeros(3)
+        self.pf_int_enu_m = np.zeros(3)
+        self._pf_last: float | None = None
+
+    # --- bus -----------------------------------------------------------------------------
+
+    def _subscribe(self) -> None:
+        self.bus.subscribe(keys.all_states(self.mid), self._on_state)
+        self.bus.subscribe(keys.all_status(self.mid), self._on_status)
+        self.bus.subscribe(keys.cmd(self.mid), self._on_cmd)
+
+    def _accept(self, rx: Receiver, key: str, payload: bytes) -> Message | None:
+        message = rx.accept(payload)
+        if message is not None and keys.vehicle_of(key) not in (None, message.sender):
+            rx.drops["malformed"] += 1
+            rx.last_error = f"sender {message.sender} published on {key}"
+            return None
+        return message
+
+    def _on_state(self, key: str, payload: bytes) -> None:
+        if keys.vehicle_of(key) == self.vid:
+            return  # our own publication, delivered back locally
+        message = self._accept(self.state_rx, key, payload)
+        if message is None:
+            return
+        from agent.core.coordination import Sample
+
+        self.rx_messages += 1
+        self.pending[message.sender] = Sample(
+            message.sender, message.seq, message.t_s, message.gamma, message.gamma_dot
+        )
+
+    def _on_status(self, key: str, payload: bytes) -> None:
+        if keys.vehicle_of(key) == self.vid:
+            return
+        message = self._accept(self.status_rx, key, payload)
+        if message is not None and message.kind in (Kind.STATUS, Kind.READY):
+            code = Phase.READY if message.kind is Kind.READY else message.state_code
+            self.peer_phase[message.sender] = (code, self.clock.monotonic_s())
+
+    def _on_cmd(self, key: str, payload: bytes) -> None:
+        message = self.cmd_rx.accept(payload)
+        if message is None:
+            return
+        if message.kind is Kind.ABORT and self.abort_request is None:
+            self.abort_request = (
+                f"ABORT from {'operator' if message.sender == 0 else message.sender}"
+            )
+        elif message.kind is Kind.START and self.start_epoch_s is None:
+            self.start_epoch_s = message.t_s
+            self.start_from = message.sender
+            self.events.write("start_received", epoch_s=message.t_s, sender=message.sender)
+
+    def _publish(self, key: str, kind: Kind, t_s: float, flags: int = 0) -> None:
+        payload = self.sender.encode(kind, t_s, self.gamma, self.gamma_dot, flags)
+        self.bus.publish(key, payload)
+
+    def _status_flags(self) -> int:
+        flags = 0
+        if self.phase in (Phase.ARRIVED, Phase.LAND, Phase.DONE) and self.last_tick is not None:
+            flags |= FLAG_ARRIVED
+        if self.phase is Phase.ABORT:
+            flags |= FLAG_HOLDING
+        return with_state(flags, int(self.phase))
+
+    async def _status_loop(self) -> None:
+        while True:
+            t_s = self._mission_t() if self.mission_clock is not None else -1.0
+            kind = Kind.READY if self.phase is Phase.READY else Kind.STATUS
+            self._publish(keys.status(self.mid, self.vid), kind, t_s, self._status_flags())
+            await asyncio.sleep(self.tuning.status_period_s)
+
+    # --- lifecycle ---------------------------------------------------------------------------
+
+    def transition(self, phase: Phase, **why: object) -> None:
+        previous, self.phase = self.phase, phase
+        self.events.write("transition", **{"from": previous.name, "to": phase.name}, **why)
+
+    def request_stop(self, signal_name: str) -> None:
+        """Called from the signal handler: first signal lands cleanly, second stops waiting."""
+        if self.stop_request is None:
+            self.stop_request = signal_name
+            self.events.write("signal", signal=signal_name, action="hold and land")
+        else:
+            self.force_exit = True
+            self.events.write("signal", signal=signal_name, action="stop waiting for touchdown")
+
+    def _mission_t(self) -> float:
+        assert self.mission_clock is not None
+        return self.mission_clock.t_s(self.clock.monotonic_s())
+
+    def _check(self, now: float, *, link: bool = True) -> None:
+        """Raise `Abort` if anything says the nominal flight must end now."""
+        if self.stop_request is not None:
+            raise Abort("shutdown", f"{self.stop_request} received")
+        if self.abort_request is not None:
+            raise Abort("operator", self.abort_request)
+        if self.watchdog is not None and self.watchdog.fired_after_s is not None:
+            raise Abort(
+                "stall",
+                f"control loop stalled for {self.watchdog.fired_after_s:.2f} s; vehicle held",
+                stalled_s=self.watchdog.fired_after_s,
+            )
+        if link:
+            age = self.vehicle.state.age_s(now)
+            if age > self.cfg.safety.link_loss_timeout_s:
+                raise Abort(
+                    "link",
+                    f"vehicle link lost: no telemetry for {age:.2f} s",
+                    silent_s=age,
+                )
+
+    async def run(self) -> int:
+        """Fly the whole lifecycle; returns the process exit code (0 = landed as planned)."""
+        self._subscribe()
+        self.events.write(
+            "agent_started",
+            mission=self.mission.name,
+            mission_id=keys.mission_segment(self.mid),
+            neighbours=list(self.neighbours),
+            url=self.cfg.mavsdk_url,
+            auto_start=self.auto_start,
+        )
+        status = asyncio.create_task(self._status_loop(), name=f"status-{self.vid}")
+        code = 0
+        try:
+            try:
+                await self._fly()
+            except Abort as exc:
+                code = 0 if exc.kind == "shutdown" else 1
+                await self._abort(exc)
+            except (LinkLost, VehicleRefused) as exc:
+                code = 1
+                await self._abort(
+                    Abort("link" if isinstance(exc, LinkLost) else "vehicle", str(exc))
+                )
+        finally:
+            if self.watchdog is not None:
+                self.watchdog.stop()
+            status.cancel()
+            await asyncio.gather(status, return_exceptions=True)
+            if self._flightlog is not None:
+                self._flightlog.close()
+            self._final_report(code)
+        return code
+
+    def _final_report(self, code: int) -> None:
+        self.events.write(
+            "agent_finished",
+            exit_code=code,
+            phase=self.phase.name,
+            tx_events=self.tx_events,
+            tx_total=self.sender.sent,
+            rx_messages=self.rx_messages,
+            rx_dropped={
+                "state": self.state_rx.drops,
+                "status": self.status_rx.drops,
+                "cmd": self.cmd_rx.drops,
+            },
+            ticks=self.ticker.ticks if self.ticker else 0,
+            late_ticks=self.ticker.late_ticks if self.ticker else 0,
+        )
+
+    async def _fly(self) -> None:
+        safety = self.cfg.safety
+        self.events.write("transition", **{"from": None, "to": Phase.CONNECT.name})
+        self._check(self.clock.monotonic_s(), link=False)
+        await self._guard(self.vehicle.connect(safety.health_timeout_s), link=False)
+        self.transition(Phase.HEALTH)
+        await self._wait(
+            lambda: self.vehicle.state.healthy,
+            safety.health_timeout_s,
+            "vehicle not healthy (position, home)",
+        )
+        st = self.vehicle.state
+        self.frame = VehicleFrame(self.mission.origin, st.local_origin())
+        self.events.write(
+            "frame",
+            home=[st.home.lat_deg, st.home.lon_deg, st.home.alt_m],
+            local_origin_enu_m=[float(x) for x in self.frame.local_origin_enu_m],
+        )
+        if not (st.armed and st.landed == "in_air"):
+            self.transition(Phase.ARM)
+            await self._guard(self.vehicle.arm())
+            self.transition(Phase.TAKEOFF)
+            staging_up_m = self._staging_enu()[2] - self._home_up_m()
+            altitude = max(1.0, min(safety.takeoff_altitude_m, staging_up_m))
+            await self._guard(self.vehicle.takeoff(altitude))
+            await self._wait(
+                lambda: self._height_above_home() > 0.8 * altitude,
+                safety.staging_timeout_s,
+                "takeoff did not reach its altitude",
+            )
+        self.transition(Phase.STAGING)
+        await self._start_offboard()
+        await self._stage()
+        self.transition(Phase.READY)
+        if not self._alive_declared:
+            self.bus.declare_alive(keys.alive(self.mid, self.vid))
+            self._alive_declared = True
+        await self._ready()
+        self.transition(Phase.COORDINATING, epoch_s=self.start_epoch_s, start_from=self.start_from)
+        await self._coordinate()
+        self.transition(Phase.LAND)
+        await self._land()
+        self.transition(Phase.DONE)
+
+    # --- helpers for the phases -----------------------------------------------------------
+
+    def _home_up_m(self) -> float:
+        """Home's height in the mission frame (its local-frame point projected to ENU)."""
+        assert self.frame is not None
+        return float(self.frame.mission_pos_from_ned(self.vehicle.state.home_local_ned_m)[2])
+
+    def _height_above_home(self) -> float:
+        st = self.vehicle.state
+        if st.pos_ned_m is None:
+            return -math.inf
+        return float(st.home_local_ned_m[2] - st.pos_ned_m[2])
+
+    def _staging_enu(self) -> np.ndarray:
+        traj = self.coordinator.params.trajectory
+        offset = np.array(self.mission.vehicle(self.vid).initial_offset_enu_m)
+        return traj.position(0.0) + offset
+
+    async def _guard(self, coro, *, link: bool = True):
+        """Await a vehicle command while still honouring signals, ABORT and the link."""
+        task = asyncio.ensure_future(coro)
+        try:
+            while True:
+                done, _ = await asyncio.wait({task}, timeout=0.1)
+                if done:
+                    return task.result()
+                self._check(
+                    self.clock.monotonic_s(), link=link and self.vehicle.state.pos_samples > 0
+                )
+        finally:
+            if not task.done():
+                task.cancel()
+                await asyncio.gather(task, return_exceptions=True)
+
+    async def _wait(self, predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
+        """Poll telemetry at 10 Hz (with every check) until `predicate` holds."""
+        deadline = self.clock.monotonic_s() + timeout_s
+        while not predicate():
+            now = self.clock.monotonic_s()
+            self._check(now, link=self.vehicle.state.pos_samples > 0)
+            if now > deadline:
+                raise Abort("vehicle", f"{what} within {timeout_s:g} s")
+            await asyncio.sleep(0.1)
+
+    async def _start_offboard(self) -> None:
+        pos = np.array(self.vehicle.state.pos_ned_m)
+        await self.vehicle.start_offboard(pos, self.tuning.yaw_deg)
+        self.offboard = True
+        self.watchdog = Watchdog(self.cfg.safety.watchdog_s, self._on_stall)
+        self.watchdog.start()
+
+    def _on_stall(self, silent_s: float) -> None:  # watchdog thread
+        held = self.vehicle.hold_now()
+        self.events.write("watchdog", stalled_s=silent_s, hold_acknowledged=held)
+
+    async def _fly_to(
+        self,
+        target_ned: np.ndarray,
+        speed_m_s: float,
+        tol_m: float,
+        timeout_s: float,
+        what: str,
+        stop: Callable[[], bool] | None = None,
+    ) -> None:
+        """Carrot from the current position to `target_ned` at `speed_m_s`; returns on arrival
+        (within `tol_m`, nearly stopped) or when `stop()` holds."""
+        start = np.array(self.vehicle.state.pos_ned_m)
+        leg = target_ned - start
+        dist = float(np.linalg.norm(leg))
+        unit = leg / dist if dist > 1e-6 else np.zeros(3)
+        ticker = Ticker(self.clock, self.period_s, self.clock.monotonic_s())
+        t0 = ticker.origin
+        zero = np.zeros(3)
+        while True:
+            now = await ticker.wait()
+            self.watchdog.kick()
+            self._check(now)
+            along = min(dist, speed_m_s * (now - t0))
+            moving = along < dist
+            self.vehicle.send_setpoint(
+                start + unit * along,
+                unit * speed_m_s if moving else zero,
+                zero,
+                self.tuning.yaw_deg,
+            )
+            st = self.vehicle.state
+            here = float(np.linalg.norm(st.pos_ned_m - target_ned))
+            if stop is not None and stop():
+                return
+            if not moving and here < tol_m and float(np.linalg.norm(st.vel_ned_m_s)) < 0.3:
+                return
+            if now - t0 > timeout_s + dist / speed_m_s:
+                raise Abort("vehicle", f"{what}: still {here:.1f} m away after {now - t0:.0f} s")
+
+    def _run_up(self) -> tuple[float, np.ndarray, np.ndarray]:
+        """(duration T, start point, acceleration) of the flying start, mission ENU.
+
+        Accelerating uniformly from rest at the run-up point for T (a whole number of ticks)
+        reaches the staging point p_d(0) + offset at t = 0 with the velocity ṗ_d(0)·γ̇_d(0)
+        the coordination law starts from. T = 0: the vehicle starts from the hover.
+        """
+        staging = self._staging_enu()
+        params = self.coordinator.params
+        v0 = params.trajectory.velocity(0.0) * params.gamma_dot0
+        speed = float(np.linalg.norm(v0))
+        accel = self.tuning.run_up_accel_m_s2
+        if accel <= 0 or speed < 1e-6:
+            return 0.0, staging, np.zeros(3)
+        t_run = math.ceil(speed / accel / self.period_s) * self.period_s
+        return t_run, staging - 0.5 * v0 * t_run, v0 / t_run
+
+    async def _stage(self) -> None:
+        assert self.frame is not None
+        self.run_up_s, self.run_up_enu, self.run_up_acc = self._run_up()
+        target = self.frame.ned_pos_from_mission(self.run_up_enu)
+        self.staging_ned = target
+        if self.run_up_s:
+            self.events.write(
+                "run_up",
+                duration_s=self.run_up_s,
+                start_enu_m=[float(x) for x in self.run_up_enu],
+                staging_enu_m=[float(x) for x in self._staging_enu()],
+            )
+        await self._fly_to(
+            target,
+            self.tuning.staging_speed_m_s,
+            self.cfg.safety.staging_tolerance_m,
+            self.cfg.safety.staging_timeout_s,
+            "staging point not reached",
+        )
+
+    def _ready_vehicles(self) -> set[int]:
+        now = self.clock.monotonic_s()
+        ready = {self.vid}
+        for vid, (code, seen) in self.peer_phase.items():
+            if code == Phase.READY and now - seen < 3 * self.tuning.status_period_s + 1.0:
+                ready.add(vid)
+        return ready
+
+    async def _ready(self) -> None:
+        """Hover at the staging (or run-up) point until the START epoch is one tick (plus the
+        run-up) away."""
+        tuning = self.tuning
+        ticker = Ticker(self.clock, self.period_s, self.clock.monotonic_s())
+        self.ticker = ticker
+        next_report = ticker.origin + tuning.waiting_report_s
+        zero = np.zeros(3)
+        leader = self.vid == min(self.mission.ids)
+        auto_epoch: float | None = None
+        next_auto_publish = 0.0
+        while True:
+            now = await ticker.wait()
+            self.watchdog.kick()
+            self._check(now)
+            self.vehicle.send_setpoint(self.staging_ned, zero, zero, tuning.yaw_deg)
+            if self.start_epoch_s is not None:
+                late_s = self.clock.wall_s() - self.start_epoch_s
+                if late_s > tuning.max_late_start_s:
+                    self.events.write(
+                        "start_refused",
+                        epoch_s=self.start_epoch_s,
+                        why=f"START epoch is {late_s:.1f} s in the past; joining late would "
+                        "jump γ. Send a new START.",
+                    )
+                    self.start_epoch_s = None
+                elif late_s >= -self.period_s - self.run_up_s:
+                    if self.run_up_s and late_s > 2 * self.period_s - self.run_up_s:
+                        self.events.write(
+                            "run_up_skipped",
+                            why=f"START came {-late_s:.2f} s before its epoch; the run-up "
+                            f"needs {self.run_up_s:.2f} s, so the vehicle starts from the hover",
+                        )
+                        self.run_up_s = 0.0
+                        if late_s < -self.period_s:
+                            continue
+                    self.mission_clock = MissionClock.from_epoch(self.clock, self.start_epoch_s)
+                    return
+            missing = sorted(set(self.mission.ids) - self._ready_vehicles())
+            if self.auto_start and leader and not missing and auto_epoch is None:
+                auto_epoch = self.clock.wall_s() + tuning.auto_start_delay_s
+                self.events.write("auto_start", epoch_s=auto_epoch)
+            if auto_epoch is not None and now >= next_auto_publish:
+                self._publish(keys.cmd(self.mid), Kind.START, auto_epoch)
+                next_auto_publish = now + 0.2
+                if self.start_epoch_s is None:
+                    self.start_epoch_s, self.start_from = auto_epoch, self.vid
+            if now >= next_report and self.start_epoch_s is None:
+                next_report = now + tuning.waiting_report_s
+                why = "no START received on " + keys.cmd(self.mid)
+                if missing:
+                    why += f"; vehicles not READY: {missing}"
+                elif self.auto_start and not leader:
+                    why += f"; vehicle {min(self.mission.ids)} starts the mission"
+                self.events.write(
+                    "waiting_for_start",
+                    why=why,
+                    ready=sorted(self._ready_vehicles()),
+                    hovering_s=now - ticker.origin,
+                )
+
+    async def _coordinate(self) -> None:
+        from agent.flightlog import FlightLogWriter, log_path
+
+        assert self.frame is not None and self.mission_clock is not None
+        frame, vehicle, coord = self.frame, self.vehicle, self.coordinator
+        out = Path(self.cfg.log_dir)  # created by the CLI, with the event log
+        self._flightlog = log = FlightLogWriter(
+            log_path(out, self.vid), self.neighbours, EXTRA_COLUMNS
+        )
+        t_run = self.run_up_s
+        ticker = Ticker(self.clock, self.period_s, self.mission_clock.monotonic_at(-t_run))
+        ticker.k = ticker.first_index_at_or_after(self.clock.monotonic_s())
+        self.ticker = ticker
+        first = True
+        arrived_at: float | None = None
+        while True:
+            now = await ticker.wait()
+            self.watchdog.kick()
+            self._check(now)
+            t_s = self.mission_clock.t_s(now)
+            self.events.mission_t_s = t_s
+            st = vehicle.state
+            if t_s < -1e-9:  # flying start: uniform acceleration onto p_d(0) + offset
+                tau = min(t_run, t_s + t_run)
+                acc = self.run_up_acc
+                vehicle.send_setpoint(
+                    frame.ned_pos_from_mission(self.run_up_enu + 0.5 * acc * tau**2),
+                    frame.ned_vector_from_mission(acc * tau),
+                    frame.ned_vector_from_mission(acc),
+                    self.tuning.yaw_deg,
+                )
+                continue
+            # The newest position sample, carried forward by its age (a few ms at 50 Hz).
+            age_s = min(max(st.age_s(now), 0.0), 0.1)
+            pos_enu = frame.mission_pos_from_ned(st.pos_ned_m + st.vel_ned_m_s * age_s)
+            received = list(self.pending.values())
+            self.pending.clear()
+            sent = False
+            if first:
+                sample = coord.start(t_s)
+                self._send_event(sample, FLAG_INITIAL)
+                sent = True
+            tick = coord.step(t_s, pos_enu, received)
+            if tick.event is not None:
+                self._send_event(tick.event, FLAG_ARRIVED if tick.arrived else 0)
+                sent = True
+            self.gamma, self.gamma_dot = tick.gamma, tick.gamma_dot
+            sp = tick.setpoint
+            correction = self._pf_integral(tick, now)
+            vehicle.send_setpoint(
+                frame.ned_pos_from_mission(sp.pos_enu_m + correction),
+                frame.ned_vector_from_mission(sp.vel_enu_m_s),
+                frame.ned_vector_from_mission(sp.acc_enu_m_s2),
+                self.tuning.yaw_deg,
+            )
+            self.last_tick = tick
+            log.write_tick(
+                tick,
+                pos_enu,
+                sent,
+                {
+                    "rx_messages": self.rx_messages,
+                    "rx_dropped": self.state_rx.dropped,
+                    "tx_messages": self.tx_events,
+                    "late_ticks": ticker.late_ticks,
+                    "telemetry_age_s": st.age_s(now),
+                    "setpoints_sent": getattr(vehicle, "setpoints_sent", math.nan),
+                    "pf_int_e_m": correction[0],
+                    "pf_int_n_m": correction[1],
+                    "pf_int_u_m": correction[2],
+                },
+            )
+            first = False
+            self._check_limits(tick, pos_enu)
+            if tick.arrived and arrived_at is None:
+                arrived_at = t_s
+                self.transition(Phase.ARRIVED, gamma=tick.gamma, e_pf_m=tick.e_pf_m)
+            if arrived_at is not None and t_s - arrived_at >= self.tuning.arrival_hold_s:
+                return
+
+    def _pf_integral(self, tick, now: float) -> np.ndarray:
+        """The integral correction added to the position setpoint (mission ENU, metres)."""
+        tuning = self.tuning
+        dt = now - self._pf_last if self._pf_last is not None else 0.0
+        self._pf_last = now
+        if tick.arrived or tuning.pf_integral_per_s <= 0:
+            return self.pf_int_enu_m
+        if tick.e_pf_m < tuning.pf_integral_band_m:
+            self.pf_int_enu_m = self.pf_int_enu_m - tuning.pf_integral_per_s * dt * tick.e_pf_enu_m
+            norm = float(np.linalg.norm(self.pf_int_enu_m))
+            if norm > tuning.pf_integral_max_m:
+                self.pf_int_enu_m *= tuning.pf_integral_max_m / norm
+        return self.pf_int_enu_m
+
+    def _send_event(self, sample, flags: int) -> None:
+        payload = self.sender.encode(Kind.EVENT, sample.t_s, sample.gamma, sample.gamma_dot, flags)
+        self.bus.publish(keys.state(self.mid, self.vid), payload)
+        self.tx_events += 1
+
+    def _check_limits(self, tick, pos_enu: np.ndarray) -> None:
+        safety = self.cfg.safety
+        if tick.e_pf_m > safety.max_e_pf_m:
+            raise Abort(
+                "safety",
+                f"path-following error {tick.e_pf_m:.1f} m exceeds "
+                f"max_e_pf_m = {safety.max_e_pf_m:g}",
+                e_pf_m=tick.e_pf_m,
+            )
+        radius = float(np.hypot(pos_enu[0], pos_enu[1]))
+        if radius > safety.geofence_radius_m:
+            raise Abort(
+                "safety",
+                f"{radius:.0f} m from the mission origin, outside the "
+                f"geofence_radius_m = {safety.geofence_radius_m:g}",
+            )
+        height = self._height_above_home()
+        if height < safety.min_altitude_m:
+            raise Abort(
+                "safety",
+                f"{height:.1f} m above home, below min_altitude_m = {safety.min_altitude_m:g}",
+            )
+
+    async def _land(self) -> None:
+        """Descend in offboard to the hand-over height, then the autopilot's LAND."""
+        st = self.vehicle.state
+        handover = np.array(st.pos_ned_m)
+        handover[2] = st.home_local_ned_m[2] - self.tuning.land_handover_m
+        if handover[2] > st.pos_ned_m[2]:
+            await self._fly_to(
+                handover,
+                self.tuning.descent_speed_m_s,
+                1.0,
+                self.cfg.safety.land_timeout_s,
+                "descent",
+            )
+        await self._land_and_wait()
+
+    async def _land_and_wait(self) -> None:
+        if self.watchdog is not None:
+            self.watchdog.stop()
+            self.watchdog = None
+        await self.vehicle.land()
+        self.offboard = False
+        deadline = self.clock.monotonic_s() + self.cfg.safety.land_timeout_s
+        while self.vehicle.state.landed != "on_ground" or self.vehicle.state.armed:
+            if self.force_exit:
+                self.events.write("land_not_awaited", why="second signal")
+                return
+            if self.clock.monotonic_s() > deadline:
+                raise Abort("vehicle", "not on the ground within land_timeout_s")
+            if self.vehicle.state.age_s() > self.cfg.safety.link_loss_timeout_s:
+                raise Abort("link", "vehicle link lost while landing")
+            await asyncio.sleep(0.1)
+
+    async def _abort(self, exc: Abort) -> None:
+        """Hold, then land; bounded, and never raises."""
+        self.transition(Phase.ABORT, kind=exc.kind, why=exc.why, **exc.details)
+        if self.watchdog is not None:
+            self.watchdog.stop()
+            self.watchdog = None
+        st = self.vehicle.state
+        airborne = st.armed and st.landed not in ("on_ground", "unknown")
+        if not airborne and not self.offboard:
+            self.transition(Phase.DONE, why="vehicle on the ground")
+            return
+        if exc.kind == "link":
+            self.events.write(
+                "link_lost",
+                silent_s=exc.details.get("silent_s"),
+                why="the autopilot's own offboard-loss failsafe takes over",
+            )
+        try:
+            async with asyncio.timeout(self.cfg.safety.link_loss_timeout_s + 1.0):
+                await self.vehicle.hold()
+        except (CpfError, OSError, TimeoutError) as err:
+            self.events.write("hold_failed", why=str(err) or "not acknowledged")
+        if exc.kind == "link":
+            self.transition(Phase.DONE, why="link lost; vehicle left to its failsafe")
+            return
+        await asyncio.sleep(self.tuning.abort_hold_s)
+        self.transition(Phase.LAND)
+        try:
+            await self._land_and_wait()
+        except (Abort, CpfError, OSError) as err:
+            self.events.write("land_failed", why=str(err))
+            return
+        self.transition(Phase.DONE)

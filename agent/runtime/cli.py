@@ -1,0 +1,87 @@
+"""`cpf agent --config FILE`: run the agent of one vehicle until it has landed.
+
+Reads the agent file (command-line overrides win) and the mission it names, opens the Zenoh
+session and the MAVSDK link, and flies `agent.runtime.agent.Agent`. Writes
+`<log_dir>/flight-<id>.csv` and `<log_dir>/events-<id>.jsonl`. SIGINT/SIGTERM: hold and land;
+a second signal stops waiting for touchdown. Exit code 0 after a planned landing or a clean
+shutdown, 1 after an abort (operator, safety limit, lost link), 2 for bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import signal
+from pathlib import Path
+
+from agent.runtime.config import (
+    AgentConfig,
+    add_override_options,
+    apply_overrides,
+    load_agent_config,
+)
+from protocol.errors import ConfigError
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", required=True, metavar="FILE", help="the agent file (TOML)")
+    parser.add_argument(
+        "--auto-start",
+        action="store_true",
+        help="start once every vehicle of the mission is READY (lowest id sends START)",
+    )
+    add_override_options(parser)
+
+
+def events_path(log_dir: str | Path, vehicle_id: int) -> Path:
+    return Path(log_dir) / f"events-{vehicle_id}.jsonl"
+
+
+async def main(config: AgentConfig, mission, key: bytes | None, auto_start: bool) -> int:
+    from agent.runtime.agent import Agent
+    from agent.runtime.bus import ZenohBus
+    from agent.runtime.clock import WallClock
+    from agent.runtime.events import EventLog
+    from agent.runtime.vehicle import MavsdkVehicle
+
+    events = EventLog(events_path(config.log_dir, config.vehicle_id), config.vehicle_id)
+    bus = ZenohBus(config.zenoh)
+    vehicle = MavsdkVehicle(
+        config.mavsdk_url,
+        own_system_id=config.own_system_id,
+        log=lambda level, text: events.write("mavsdk", level=level, text=text),
+    )
+    agent = Agent(
+        config, mission, vehicle, bus, WallClock(), events, key=key, auto_start=auto_start
+    )
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, agent.request_stop, sig.name)
+    try:
+        return await agent.run()
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
+        await vehicle.close()
+        bus.close()
+        events.close()
+
+
+def run(args: argparse.Namespace) -> int:
+    from protocol.mission import load_mission
+
+    from protocol.wire import load_key
+
+    config = apply_overrides(load_agent_config(args.config), args)
+    mission = load_mission(config.mission)
+    if config.vehicle_id not in mission.ids:
+        raise ConfigError(
+            f"{config.path}: agent.vehicle_id: mission {mission.name!r} has no vehicle "
+            f"{config.vehicle_id} (it has {', '.join(map(str, mission.ids))})"
+        )
+    key = load_key(config.key_file) if config.key_file else None
+    try:
+        Path(config.log_dir).mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"{config.path}: agent.log_dir: cannot create it ({exc})") from None
+    return asyncio.run(main(config, mission, key, args.auto_start))

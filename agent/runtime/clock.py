@@ -1,0 +1,88 @@
+"""Time for the agent runtime: one injectable clock, and the mission clock derived from it.
+
+The mission clock is wall-clock seconds since the START epoch (GNSS/NTP-synchronised in the
+field, one machine in simulation), so every vehicle agrees on t = 0 however late START reached
+it. Periodic loops run on the monotonic clock, on absolute deadlines: the wall-clock epoch is
+mapped once onto the monotonic clock, so a wall-clock step (NTP slew) cannot stretch a tick.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+
+class Clock(Protocol):
+    def wall_s(self) -> float: ...  # Unix seconds
+
+    def monotonic_s(self) -> float: ...
+
+    async def sleep_until(self, monotonic_s: float) -> None: ...
+
+
+class WallClock:
+    """The real clock."""
+
+    def wall_s(self) -> float:
+        return time.time()
+
+    def monotonic_s(self) -> float:
+        return time.monotonic()
+
+    async def sleep_until(self, monotonic_s: float) -> None:
+        delay = monotonic_s - time.monotonic()
+        await asyncio.sleep(max(0.0, delay))
+
+
+@dataclass(frozen=True)
+class MissionClock:
+    """t = wall − epoch, read through the monotonic clock."""
+
+    epoch_wall_s: float
+    epoch_monotonic_s: float
+
+    @classmethod
+    def from_epoch(cls, clock: Clock, epoch_wall_s: float) -> MissionClock:
+        offset = clock.wall_s() - clock.monotonic_s()
+        return cls(epoch_wall_s, epoch_wall_s - offset)
+
+    def t_s(self, monotonic_s: float) -> float:
+        return monotonic_s - self.epoch_monotonic_s
+
+    def monotonic_at(self, t_s: float) -> float:
+        return self.epoch_monotonic_s + t_s
+
+
+class Ticker:
+    """Absolute deadlines `origin + k·period`; after an overrun it skips to the next deadline
+    still ahead and counts the ticks that were late or skipped."""
+
+    def __init__(self, clock: Clock, period_s: float, origin_monotonic_s: float) -> None:
+        self.clock = clock
+        self.period_s = period_s
+        self.origin = origin_monotonic_s
+        self.k = 0
+        self.ticks = 0
+        self.late_ticks = 0
+        self._late_after_s = 0.5 * period_s
+
+    def first_index_at_or_after(self, monotonic_s: float) -> int:
+        return max(0, math.ceil((monotonic_s - self.origin) / self.period_s - 1e-9))
+
+    async def wait(self) -> float:
+        """Sleep until the next deadline; returns the monotonic time the tick starts."""
+        deadline = self.origin + self.k * self.period_s
+        await self.clock.sleep_until(deadline)
+        now = self.clock.monotonic_s()
+        behind = now - deadline
+        if behind > self._late_after_s:
+            self.late_ticks += 1
+            skipped = int(behind / self.period_s)
+            self.late_ticks += skipped
+            self.k += skipped
+        self.k += 1
+        self.ticks += 1
+        return now

@@ -1,0 +1,77 @@
+"""The agent's JSON-lines event log: state transitions, commands, errors, one object a line.
+
+Each line has `wall_s` (Unix seconds), `t_s` (mission time, null before START), `vehicle` and
+`event`, plus fields of that event. Lines are flushed as they are written, and writes are
+serialised by a lock because MAVSDK and the watchdog report from their own threads. Every line
+is echoed to stdout as `cpf agent <id>: ...` so an operator watching a terminal sees it too.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, TextIO
+
+
+def _clean(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, float):
+        return round(value, 4)
+    return value
+
+
+class EventLog:
+    def __init__(self, path: str | Path, vehicle_id: int, echo: TextIO | None = sys.stdout):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.vehicle_id = vehicle_id
+        self._file = self.path.open("a", encoding="utf-8")
+        self._echo = echo
+        self._lock = threading.Lock()
+        self.mission_t_s: float | None = None  # set by the agent once the mission clock runs
+
+    def write(self, event: str, **fields: Any) -> None:
+        record = {
+            "wall_s": round(time.time(), 4),
+            "t_s": None if self.mission_t_s is None else round(self.mission_t_s, 4),
+            "vehicle": self.vehicle_id,
+            "event": event,
+        }
+        record.update({k: _clean(v) for k, v in fields.items()})
+        line = json.dumps(record)
+        with self._lock:
+            if self._file.closed:
+                return
+            self._file.write(line + "\n")
+            self._file.flush()
+            if self._echo is not None:
+                details = " ".join(
+                    f"{k}={v}"
+                    for k, v in record.items()
+                    if k not in ("wall_s", "vehicle", "event") and v is not None
+                )
+                print(
+                    f"cpf agent {self.vehicle_id}: {event} {details}".rstrip(),
+                    file=self._echo,
+                    flush=True,
+                )
+
+    def close(self) -> None:
+        with self._lock:
+            self._file.close()
+
+
+def read_events(path: str | Path) -> list[dict[str, Any]]:
+    """The records of an event log; a truncated last line (killed writer) is skipped."""
+    out = []
+    for line in Path(path).read_text(encoding="utf-8").splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return out
