@@ -128,7 +128,7 @@ def _tail(path: Path, lines: int = 8) -> str:
     return "\n".join("    " + line for line in text[-lines:])
 
 
-async def _wait_for_line(child: Child, needle: str, timeout_s: float) -> str:
+async def wait_for_line(child: Child, needle: str, timeout_s: float) -> str:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         text = child.log_path.read_text(errors="replace")
@@ -173,9 +173,10 @@ class LogTail:
             return None
 
 
-def _fleet_file(mission, base_port: int, gcs_port: int, seed: int) -> str:
-    """The simulator's fleet file: one vehicle per mission vehicle, on the ground under its
-    staging point (so staging is a vertical climb), system id = vehicle id."""
+def fleet_file(mission, base_port: int, gcs_port: int, seed: int, vehicles=None) -> str:
+    """The simulator's fleet file: one vehicle per mission vehicle (or per id in `vehicles`),
+    on the ground under its staging point (so staging is a vertical climb), system id =
+    vehicle id; the k-th vehicle of the file talks to UDP base_port + k."""
     from agent.core.bezier import Bezier
 
     o = mission.origin
@@ -189,6 +190,8 @@ def _fleet_file(mission, base_port: int, gcs_port: int, seed: int) -> str:
         "",
     ]
     for v in mission.vehicles:
+        if vehicles is not None and v.id not in vehicles:
+            continue
         start = Bezier(v.control_points_enu_m, mission.duration_s).position(0.0)
         e = float(start[0] + v.initial_offset_enu_m[0])
         n = float(start[1] + v.initial_offset_enu_m[1])
@@ -196,7 +199,7 @@ def _fleet_file(mission, base_port: int, gcs_port: int, seed: int) -> str:
     return "\n".join(lines)
 
 
-def _agent_file(
+def agent_file(
     mission_path: Path, vid: int, port: int, router: str, key: Path | None, out: Path
 ) -> str:
     lines = [
@@ -257,10 +260,10 @@ def prepare(args: argparse.Namespace, mission, out: Path) -> Plan:
     gcs = free_udp_block(1)
     router = f"tcp/127.0.0.1:{free_tcp_port()}"
     fleet_path = out / "agents" / "fleet.toml"
-    fleet_path.write_text(_fleet_file(mission, base, gcs, args.seed))
+    fleet_path.write_text(fleet_file(mission, base, gcs, args.seed))
     for k, vid in enumerate(mission.ids):
         path = out / "agents" / f"agent-{vid}.toml"
-        path.write_text(_agent_file(args.mission.resolve(), vid, base + k, router, key_path, out))
+        path.write_text(agent_file(args.mission.resolve(), vid, base + k, router, key_path, out))
     return Plan(base, router, fleet_path, key, key_path)
 
 
@@ -281,11 +284,11 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
     exit_codes: dict[int, int | None] = {}
     bus = None
     try:
-        await _wait_for_line(
+        await wait_for_line(
             procs.start("router", [*CPF, "router", "--listen", router]), "listening", 30
         )
         sim = procs.start("sim", [*CPF, "sim", "--fleet", str(plan.fleet_path)])
-        await _wait_for_line(sim, "sim ready", 60)
+        await wait_for_line(sim, "sim ready", 60)
         agents = {}
         for vid in mission.ids:
             path = out / "agents" / f"agent-{vid}.toml"

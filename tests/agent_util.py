@@ -3,7 +3,17 @@
 from __future__ import annotations
 
 import asyncio
+import json
+import signal
+import socket
+import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from agent.fleet import CPF, Child, Processes, agent_file, fleet_file, wait_for_line
+from agent.netutil import free_tcp_port, free_udp_block
+from agent.runtime.cli import events_path
 
 
 async def wait_for(predicate: Callable[[], bool], timeout_s: float = 5.0) -> None:
@@ -13,3 +23,135 @@ async def wait_for(predicate: Callable[[], bool], timeout_s: float = 5.0) -> Non
             return
         await asyncio.sleep(0.02)
     raise TimeoutError(f"condition not met within {timeout_s} s")
+
+
+# --- a rig of real processes: Zenoh router, bundled simulator, agents ----------------------
+
+
+KEY_HEX = "5a" * 32
+
+
+@dataclass
+class Rig:
+    """Router + simulator + one `cpf agent` per chosen vehicle of a mission, all stopped by PID."""
+
+    out: Path
+    mission_path: Path
+    vehicles: tuple[int, ...]
+    auto_start: bool = False
+    procs: Processes = field(init=False)
+    router: str = ""
+    gcs_port: int = 0
+    sim: Child | None = None
+    agents: dict[int, Child] = field(default_factory=dict)
+
+    async def start(self) -> Rig:
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "logs").mkdir(exist_ok=True)
+        self.procs = Processes(self.out / "logs")
+        from protocol.mission import load_mission
+
+        mission = load_mission(self.mission_path)
+        base = free_udp_block(len(self.vehicles))
+        self.gcs_port = free_udp_block(1)
+        self.router = f"tcp/127.0.0.1:{free_tcp_port()}"
+        key = self.out / "mission.key"
+        key.write_text(KEY_HEX)
+        fleet = self.out / "fleet.toml"
+        fleet.write_text(fleet_file(mission, base, self.gcs_port, 0, self.vehicles))
+        router = self.procs.start("router", [*CPF, "router", "--listen", self.router])
+        await wait_for_line(router, "listening", 30)
+        self.sim = self.procs.start("sim", [*CPF, "sim", "--fleet", str(fleet)])
+        await wait_for_line(self.sim, "sim ready", 60)
+        for k, vid in enumerate(self.vehicles):
+            path = self.out / f"agent-{vid}.toml"
+            path.write_text(
+                agent_file(self.mission_path.resolve(), vid, base + k, self.router, key, self.out)
+            )
+            argv = [*CPF, "agent", "--config", str(path)]
+            self.agents[vid] = self.procs.start(
+                f"agent-{vid}", argv + (["--auto-start"] if self.auto_start else [])
+            )
+        return self
+
+    def events(self, vid: int) -> list[dict]:
+        from agent.runtime.events import read_events
+
+        path = events_path(self.out, vid)
+        return read_events(path) if path.exists() else []
+
+    def transitions(self, vid: int) -> list[str]:
+        return [e["to"] for e in self.events(vid) if e["event"] == "transition"]
+
+    def rows(self, vid: int) -> int:
+        path = self.out / f"flight-{vid}.csv"
+        return max(0, len(path.read_text().splitlines()) - 1) if path.exists() else 0
+
+    def flight_t_s(self, vid: int) -> float:
+        path = self.out / f"flight-{vid}.csv"
+        if not path.exists():
+            return -1.0
+        lines = path.read_text().splitlines()
+        try:
+            return float(lines[-1].split(",")[0]) if len(lines) > 1 else -1.0
+        except ValueError:
+            return -1.0
+
+    async def wait_until(self, predicate, timeout_s: float, what: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not predicate():
+            if time.monotonic() > deadline:
+                tails = {c.name: c.log_path.read_text()[-800:] for c in self.procs.children}
+                raise AssertionError(f"{what} not within {timeout_s} s; logs: {json.dumps(tails)}")
+            await asyncio.sleep(0.2)
+
+    async def wait_agents(self, timeout_s: float) -> dict[int, int]:
+        await self.wait_until(
+            lambda: all(c.proc.poll() is not None for c in self.agents.values()),
+            timeout_s,
+            "agents exiting",
+        )
+        return {vid: c.proc.returncode for vid, c in self.agents.items()}
+
+    def signal_agent(self, vid: int, sig: int = signal.SIGTERM) -> None:
+        self.agents[vid].proc.send_signal(sig)
+
+    def kill_sim(self) -> None:
+        assert self.sim is not None
+        self.sim.proc.kill()
+        self.sim.proc.wait()
+
+    def armed(self, sysid: int, timeout_s: float = 5.0) -> bool | None:
+        """What the simulator tells a ground station: is vehicle `sysid` armed? None if silent."""
+        from pymavlink.dialects.v20 import common as mav
+
+        parser = mav.MAVLink(None)
+        parser.robust_parsing = True
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.bind(("127.0.0.1", self.gcs_port))
+            sock.settimeout(0.5)
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline:
+                try:
+                    data = sock.recv(4096)
+                except TimeoutError:
+                    continue
+                for msg in parser.parse_buffer(data) or []:
+                    if msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == sysid:
+                        return bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+        return None
+
+    def stop(self) -> None:
+        self.procs.stop_all(agent_timeout_s=20.0)
+
+    def pids(self) -> list[int]:
+        return self.procs.pids()
+
+
+def gone(pid: int) -> bool:
+    """True if no process with this PID runs any more (or it is a zombie of someone else)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] == "Z"
+    except FileNotFoundError:
+        return True

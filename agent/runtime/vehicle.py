@@ -393,7 +393,7 @@ class Watchdog:
             self._thread.join(1.0)
 
     def _run(self) -> None:
-        period = min(0.05, self.timeout_s / 4)
+        period = self.timeout_s / 4
         while not self._stop.wait(period):
             silent = time.monotonic() - self._last
             if silent > self.timeout_s:

@@ -1,0 +1,188 @@
+"""`cpf agent` processes flying the bundled simulator over real UDP MAVLink and real Zenoh.
+
+Four independent rigs (each its own router, simulator and agents on free ports) fly at the same
+time, so the whole module costs about one flight of wall time:
+
+- happy: both vehicles of tests/missions/pair.toml with --auto-start, through every phase;
+- no_start: one vehicle that never gets START, then SIGTERM while it hovers;
+- sigterm: one vehicle told to stop (SIGTERM) in the middle of the coordinated flight;
+- sim_killed: one vehicle whose simulator is killed in the middle of the coordinated flight.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import subprocess
+from pathlib import Path
+
+import pytest
+from agent_util import KEY_HEX, Rig, gone
+
+from agent.fleet import CPF
+
+PAIR = Path(__file__).parent / "missions" / "pair.toml"
+NOMINAL = [
+    "CONNECT",
+    "HEALTH",
+    "ARM",
+    "TAKEOFF",
+    "STAGING",
+    "READY",
+    "COORDINATING",
+    "ARRIVED",
+    "LAND",
+    "DONE",
+]
+pytestmark = pytest.mark.integration
+
+
+async def _happy(out: Path) -> dict:
+    rig = await Rig(out, PAIR, (1, 2), auto_start=True).start()
+    try:
+        codes = await rig.wait_agents(180)
+        armed = {vid: rig.armed(vid) for vid in rig.vehicles}
+        return {"rig": rig, "codes": codes, "armed": armed}
+    finally:
+        rig.stop()
+
+
+async def _no_start(out: Path) -> dict:
+    rig = await Rig(out, PAIR, (1,)).start()
+    try:
+        waits = lambda: [e for e in rig.events(1) if e["event"] == "waiting_for_start"]  # noqa: E731
+        await rig.wait_until(lambda: len(waits()) >= 2, 150, "two waiting_for_start reports")
+        phase_before_signal = rig.transitions(1)[-1]
+        rig.signal_agent(1)
+        codes = await rig.wait_agents(90)
+        return {
+            "rig": rig,
+            "codes": codes,
+            "before": phase_before_signal,
+            "armed": rig.armed(1),
+            "waits": waits(),
+        }
+    finally:
+        rig.stop()
+
+
+async def _start_when_ready(rig: Rig) -> None:
+    await rig.wait_until(lambda: "READY" in rig.transitions(1), 150, "READY")
+    key = rig.out / "mission.key"
+    key.write_text(KEY_HEX)
+    proc = await asyncio.create_subprocess_exec(
+        *CPF, "mission", "start", str(PAIR), "--in", "2", "--connect", rig.router,
+        "--key-file", str(key), "--repeat-s", "0.5", stdout=asyncio.subprocess.DEVNULL,
+    )  # fmt: skip
+    assert await proc.wait() == 0
+
+
+async def _sigterm(out: Path) -> dict:
+    rig = await Rig(out, PAIR, (1,)).start()
+    try:
+        await _start_when_ready(rig)
+        await rig.wait_until(lambda: rig.flight_t_s(1) >= 3.0, 60, "3 s of coordinated flight")
+        rig.signal_agent(1)
+        codes = await rig.wait_agents(90)
+        return {"rig": rig, "codes": codes, "armed": rig.armed(1)}
+    finally:
+        rig.stop()
+
+
+async def _sim_killed(out: Path) -> dict:
+    rig = await Rig(out, PAIR, (1,)).start()
+    try:
+        await _start_when_ready(rig)
+        await rig.wait_until(lambda: rig.flight_t_s(1) >= 3.0, 60, "3 s of coordinated flight")
+        rig.kill_sim()
+        codes = await rig.wait_agents(60)
+        return {"rig": rig, "codes": codes}
+    finally:
+        rig.stop()
+
+
+@pytest.fixture(scope="module")
+def flights(tmp_path_factory):
+    base = tmp_path_factory.mktemp("flights")
+
+    async def all_four():
+        names = ("happy", "no_start", "sigterm", "sim_killed")
+        runs = (_happy, _no_start, _sigterm, _sim_killed)
+        results = await asyncio.gather(
+            *(run(base / name) for name, run in zip(names, runs, strict=True)),
+            return_exceptions=True,
+        )
+        return dict(zip(names, results, strict=True))
+
+    return asyncio.run(all_four())
+
+
+def _result(flights, name: str) -> dict:
+    result = flights[name]
+    if isinstance(result, BaseException):
+        raise result
+    return result
+
+
+def test_lifecycle_happy_path(flights):
+    r = _result(flights, "happy")
+    rig = r["rig"]
+    assert r["codes"] == {1: 0, 2: 0}
+    for vid in (1, 2):
+        assert rig.transitions(vid) == NOMINAL
+        finished = [e for e in rig.events(vid) if e["event"] == "agent_finished"][0]
+        assert finished["rx_messages"] > 0  # it heard its neighbour
+        assert r["armed"][vid] is False  # the simulator says: landed and disarmed
+    started = [e for e in rig.events(2) if e["event"] == "transition" and e["to"] == "COORDINATING"]
+    assert started[0]["start_from"] == 1  # --auto-start: the lowest id sent START
+    assert all(gone(pid) for pid in rig.pids())
+
+
+def test_start_never_received_keeps_hovering_and_says_why(flights):
+    r = _result(flights, "no_start")
+    rig = r["rig"]
+    assert r["before"] == "READY"
+    for wait in r["waits"]:
+        assert "no START received" in wait["why"]
+        assert "vehicles not READY: [2]" in wait["why"]
+    assert r["waits"][-1]["hovering_s"] > r["waits"][0]["hovering_s"]
+    assert not (rig.out / "flight-1.csv").exists()  # never started coordinating
+    assert rig.transitions(1)[-3:] == ["ABORT", "LAND", "DONE"]
+    abort = [e for e in rig.events(1) if e.get("to") == "ABORT"][0]
+    assert abort["kind"] == "shutdown"
+    assert r["codes"] == {1: 0}
+    assert r["armed"] is False
+
+
+def test_sigterm_mid_flight_holds_and_lands(flights):
+    r = _result(flights, "sigterm")
+    rig = r["rig"]
+    transitions = rig.transitions(1)
+    assert transitions[-4:] == ["COORDINATING", "ABORT", "LAND", "DONE"]
+    assert 3.0 <= rig.flight_t_s(1) < 10.0  # stopped before the mission's end
+    assert r["codes"] == {1: 0}
+    assert r["armed"] is False  # on the ground, disarmed: not flying an old setpoint
+    assert all(gone(pid) for pid in rig.pids())
+
+
+def test_simulator_killed_mid_flight_is_a_lost_link_within_3_s(flights):
+    r = _result(flights, "sim_killed")
+    rig = r["rig"]
+    abort = [e for e in rig.events(1) if e.get("to") == "ABORT"]
+    assert len(abort) == 1 and abort[0]["kind"] == "link"
+    assert abort[0]["silent_s"] <= 3.0
+    assert "vehicle link lost" in abort[0]["why"]
+    assert rig.transitions(1)[-1] == "DONE"
+    assert r["codes"] == {1: 1}
+    assert all(gone(pid) for pid in rig.pids())
+
+
+def test_agent_file_for_another_mission_vehicle_is_refused(tmp_path):
+    path = tmp_path / "agent.toml"
+    path.write_text(
+        f'[agent]\nvehicle_id = 7\nmission = "{PAIR}"\nmavsdk_url = "udpin://127.0.0.1:1"\n'
+    )
+    proc = subprocess.run(
+        [*CPF, "agent", "--config", str(path)], capture_output=True, text=True, timeout=60
+    )
+    assert proc.returncode == 2
+    assert "agent.vehicle_id: mission 'pair' has no vehicle 7 (it has 1, 2)" in proc.stderr

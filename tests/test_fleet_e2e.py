@@ -1,0 +1,44 @@
+"""End to end: `cpf fleet` flies the paper's mission with real processes (router, simulator,
+five agents), real UDP MAVLink and real Zenoh, and reports like `cpf simulate`."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import pytest
+from agent_util import gone
+
+from agent.fleet import CPF
+
+PAPER = Path(__file__).parents[1] / "configs" / "missions" / "paper.toml"
+
+
+@pytest.mark.e2e
+def test_fleet_flies_the_paper_mission(tmp_path):
+    out = tmp_path / "fleet"
+    proc = subprocess.run(
+        [*CPF, "fleet", str(PAPER), "--sim", "--out", str(out), "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=400,
+    )
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert f"Report: {out}" in proc.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["vehicles"] == [1, 2, 3, 4, 5]
+    assert None not in summary["arrival_s"]  # every vehicle arrived
+    assert summary["arrival_spread_s"] <= 0.2
+    assert 18.0 <= summary["arrival_mean_s"] <= 18.8
+    assert summary["message_ratio"] <= 0.05
+    assert summary["min_separation_m"] >= 8.0
+    assert summary["agent_exit_codes"] == [0, 0, 0, 0, 0]
+    assert summary["figures"]
+    for name in summary["figures"]:
+        assert (out / name).stat().st_size > 10_000
+    for vid in summary["vehicles"]:
+        events = [json.loads(x) for x in (out / f"events-{vid}.jsonl").read_text().splitlines()]
+        assert [e["to"] for e in events if e["event"] == "transition"][-1] == "DONE"
+    assert len(summary["pids"]) == 7  # router, simulator, five agents: all stopped
+    assert all(gone(pid) for pid in summary["pids"])
