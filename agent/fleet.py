@@ -430,6 +430,6 @@ def run(args: argparse.Namespace) -> int:
         f"min separation {summary['min_separation_m']} m",
         flush=True,
     )
-    print(f"Report: {out} (summary.json, flight-<id>.csv, events-<id>.jsonl, *.png)")
+    print(f"cpf fleet: report in {out}", flush=True)
     ok = all(codes.get(v) == 0 for v in mission.ids) and not result["interrupted"]
     return 0 if ok else 1

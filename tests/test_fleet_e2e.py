@@ -25,7 +25,7 @@ def test_fleet_flies_the_paper_mission(tmp_path):
         timeout=400,
     )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
-    assert f"Report: {out}" in proc.stdout
+    assert f"report in {out}" in proc.stdout
     summary = json.loads((out / "summary.json").read_text())
     assert summary["vehicles"] == [1, 2, 3, 4, 5]
     assert None not in summary["arrival_s"]  # every vehicle arrived
