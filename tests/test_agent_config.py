@@ -127,3 +127,21 @@ def test_missing_file_is_one_line_and_exit_code_2(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0
     assert "none.toml: cannot read mission file" in proc.stderr
+
+
+CONFIGS = Path(__file__).parents[1] / "configs"
+
+
+@pytest.mark.parametrize("path", sorted((CONFIGS / "sim").glob("*.toml")), ids=lambda p: p.name)
+def test_shipped_simulator_agent_files_load(path):
+    cfg = load_agent_config(path)
+    assert cfg.mavsdk_url == f"udpin://127.0.0.1:{14539 + cfg.vehicle_id}"
+    assert Path(cfg.mission).name == "paper.toml"
+
+
+def test_field_templates_load_once_their_files_exist():
+    cfg = load_agent_config(CONFIGS / "field" / "vehicle-udp.toml")
+    assert cfg.key_file and cfg.zenoh.mode == "client"
+    # The TLS template names files that exist only on a vehicle: it says which.
+    with pytest.raises(ConfigError, match=r"vehicle\.toml: .*: no such file '/etc/cpf/"):
+        load_agent_config(CONFIGS / "field" / "vehicle.toml")

@@ -4,7 +4,9 @@ five agents), real UDP MAVLink and real Zenoh, and reports like `cpf simulate`."
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -42,3 +44,46 @@ def test_fleet_flies_the_paper_mission(tmp_path):
         assert [e["to"] for e in events if e["event"] == "transition"][-1] == "DONE"
     assert len(summary["pids"]) == 7  # router, simulator, five agents: all stopped
     assert all(gone(pid) for pid in summary["pids"])
+
+
+def _reached(out: Path, vid: int, phase: str) -> bool:
+    path = out / f"events-{vid}.jsonl"
+    return path.exists() and f'"to": "{phase}"' in path.read_text()
+
+
+@pytest.mark.e2e
+def test_interrupted_fleet_lands_and_stops_everything(tmp_path):
+    pair = Path(__file__).parent / "missions" / "pair.toml"
+    out = tmp_path / "fleet"
+    proc = subprocess.Popen(
+        [*CPF, "fleet", str(pair), "--sim", "--out", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        pids: list[int] = []
+        for line in proc.stdout:
+            if "agents (pids" in line:
+                pids = [int(p) for p in line.split("pids", 1)[1].strip(" )\n").split(", ")]
+                break
+        assert len(pids) == 2
+        deadline = time.monotonic() + 120
+        while not all(_reached(out, vid, "STAGING") for vid in (1, 2)):  # in the air
+            assert time.monotonic() < deadline and proc.poll() is None
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        rest = proc.stdout.read()
+        assert proc.wait(120) == 1
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stdout.close()
+    assert "failed: interrupted before START" in rest
+    assert all(gone(pid) for pid in pids)
+    for vid in (1, 2):
+        events = [json.loads(x) for x in (out / f"events-{vid}.jsonl").read_text().splitlines()]
+        transitions = [e["to"] for e in events if e["event"] == "transition"]
+        assert transitions[-1] == "DONE"
+        assert transitions[-3:] == ["ABORT", "LAND", "DONE"]  # SIGTERM from the fleet: hold, land
