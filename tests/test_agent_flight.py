@@ -1,12 +1,13 @@
 """`cpf agent` processes flying the bundled simulator over real UDP MAVLink and real Zenoh.
 
-Four independent rigs (each its own router, simulator and agents on free ports) fly at the same
+Five independent rigs (each its own router, simulator and agents on free ports) fly at the same
 time, so the whole module costs about one flight of wall time:
 
 - happy: both vehicles of tests/missions/pair.toml with --auto-start, through every phase;
 - no_start: one vehicle that never gets START, then SIGTERM while it hovers;
 - sigterm: one vehicle told to stop (SIGTERM) in the middle of the coordinated flight;
-- sim_killed: one vehicle whose simulator is killed in the middle of the coordinated flight.
+- sim_killed: one vehicle whose simulator is killed in the middle of the coordinated flight;
+- abort: one vehicle that gets `cpf mission abort` in the middle of the coordinated flight.
 """
 
 from __future__ import annotations
@@ -65,15 +66,19 @@ async def _no_start(out: Path) -> dict:
         rig.stop()
 
 
-async def _start_when_ready(rig: Rig) -> None:
-    await rig.wait_until(lambda: "READY" in rig.transitions(1), 150, "READY")
+async def _operator(rig: Rig, action: str) -> None:
     key = rig.out / "mission.key"
     key.write_text(KEY_HEX)
     proc = await asyncio.create_subprocess_exec(
-        *CPF, "mission", "start", str(PAIR), "--in", "2", "--connect", rig.router,
+        *CPF, "mission", action, str(PAIR), "--in", "2", "--connect", rig.router,
         "--key-file", str(key), "--repeat-s", "0.5", stdout=asyncio.subprocess.DEVNULL,
     )  # fmt: skip
     assert await proc.wait() == 0
+
+
+async def _start_when_ready(rig: Rig) -> None:
+    await rig.wait_until(lambda: "READY" in rig.transitions(1), 150, "READY")
+    await _operator(rig, "start")
 
 
 async def _sigterm(out: Path) -> dict:
@@ -100,20 +105,32 @@ async def _sim_killed(out: Path) -> dict:
         rig.stop()
 
 
+async def _abort(out: Path) -> dict:
+    rig = await Rig(out, PAIR, (1,)).start()
+    try:
+        await _start_when_ready(rig)
+        await rig.wait_until(lambda: rig.flight_t_s(1) >= 3.0, 60, "3 s of coordinated flight")
+        await _operator(rig, "abort")
+        codes = await rig.wait_agents(90)
+        return {"rig": rig, "codes": codes, "armed": rig.armed(1)}
+    finally:
+        rig.stop()
+
+
 @pytest.fixture(scope="module")
 def flights(tmp_path_factory):
     base = tmp_path_factory.mktemp("flights")
 
-    async def all_four():
-        names = ("happy", "no_start", "sigterm", "sim_killed")
-        runs = (_happy, _no_start, _sigterm, _sim_killed)
+    async def all_five():
+        names = ("happy", "no_start", "sigterm", "sim_killed", "abort")
+        runs = (_happy, _no_start, _sigterm, _sim_killed, _abort)
         results = await asyncio.gather(
             *(run(base / name) for name, run in zip(names, runs, strict=True)),
             return_exceptions=True,
         )
         return dict(zip(names, results, strict=True))
 
-    return asyncio.run(all_four())
+    return asyncio.run(all_five())
 
 
 def _result(flights, name: str) -> dict:
@@ -174,6 +191,16 @@ def test_simulator_killed_mid_flight_is_a_lost_link_within_3_s(flights):
     assert rig.transitions(1)[-1] == "DONE"
     assert r["codes"] == {1: 1}
     assert all(gone(pid) for pid in rig.pids())
+
+
+def test_operator_abort_mid_flight_holds_and_lands(flights):
+    r = _result(flights, "abort")
+    rig = r["rig"]
+    assert rig.transitions(1)[-4:] == ["COORDINATING", "ABORT", "LAND", "DONE"]
+    abort = [e for e in rig.events(1) if e.get("to") == "ABORT"][0]
+    assert abort["kind"] == "operator" and abort["why"] == "ABORT from operator"
+    assert r["codes"] == {1: 1}
+    assert r["armed"] is False
 
 
 def test_agent_file_for_another_mission_vehicle_is_refused(tmp_path):
