@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import asyncio
+import shutil
+import subprocess
 import threading
+from pathlib import Path
 
 import pytest
 from agent_util import wait_for
@@ -11,6 +14,7 @@ from agent_util import wait_for
 from agent.netutil import free_tcp_port
 from agent.runtime.bus import (
     MemoryNetwork,
+    TlsFiles,
     ZenohBus,
     ZenohSettings,
     endpoints,
@@ -128,3 +132,44 @@ async def test_zenoh_liveliness_is_seen_and_its_loss_too(zenoh_pair):
     await wait_for(lambda: seen.get(keyexpr.alive(MID, 3)) is True)
     a.close()
     await wait_for(lambda: seen.get(keyexpr.alive(MID, 3)) is False)
+
+
+def _certificates(tmp: Path) -> TlsFiles:
+    """A throw-away CA and one node certificate for localhost, made with the openssl CLI."""
+
+    def run(*args: str) -> None:
+        subprocess.run(["openssl", *args], cwd=tmp, check=True, capture_output=True, timeout=60)
+
+    run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem",
+        "-days", "2", "-subj", "/CN=cpf-test-ca")  # fmt: skip
+    run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "node.key", "-out", "node.csr",
+        "-subj", "/CN=localhost")  # fmt: skip
+    (tmp / "ext.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
+    run("x509", "-req", "-in", "node.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
+        "-CAcreateserial", "-out", "node.pem", "-days", "2", "-extfile", "ext.cnf")  # fmt: skip
+    return TlsFiles(str(tmp / "ca.pem"), str(tmp / "node.pem"), str(tmp / "node.key"))
+
+
+@pytest.mark.integration
+@pytest.mark.skipif(
+    shutil.which("openssl") is None, reason="needs the openssl CLI for certificates"
+)
+async def test_zenoh_over_mutual_tls(tmp_path):
+    tls = _certificates(tmp_path)
+    port = free_tcp_port()
+    a = ZenohBus(ZenohSettings(listen=(f"tls/localhost:{port}",), tls=tls))
+    b = ZenohBus(ZenohSettings(connect=(f"tls/localhost:{port}",), tls=tls))
+    try:
+        got: list[bytes] = []
+        b.subscribe("cpf/tls/**", lambda k, p: got.append(p))
+        for _ in range(250):
+            a.publish("cpf/tls/1/state", b"over tls")
+            await asyncio.sleep(0.02)
+            if got:
+                break
+        assert got and got[0] == b"over tls"
+        link = b.session.info.links()[0]
+        assert link.dst.startswith("tls/")
+    finally:
+        b.close()
+        a.close()
