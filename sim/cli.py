@@ -1,0 +1,110 @@
+"""`cpf sim`: run the bundled MAVLink quadrotor simulator (a PX4 SITL stand-in) for a fleet.
+
+    cpf sim --vehicles 3
+    cpf sim --fleet configs/fleets/three.toml --speed 2 --log truth.csv
+    cpf sim --vehicles 1 --offboard-base-port 24540 --gcs-port 24550 --control-port 24600
+
+Prints one `vehicle ...` line per vehicle when its sockets are up, then `sim ready ...`;
+SIGINT/SIGTERM end it cleanly with exit code 0 and a `sim stopped ...` line on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import signal
+import sys
+from dataclasses import replace
+from typing import TextIO
+
+from protocol.errors import ConfigError
+from protocol.frames import Geodetic
+from sim.config import DEFAULT_ORIGIN, FleetConfig, line_fleet, load_fleet
+from sim.fleet import Fleet
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    which = parser.add_mutually_exclusive_group()
+    which.add_argument("--vehicles", type=int, metavar="N", help="N vehicles 5 m apart (east)")
+    which.add_argument("--fleet", metavar="FILE", help="fleet file (TOML), see sim/config.py")
+    parser.add_argument("--speed", type=float, default=1.0, help="simulation time per wall time")
+    parser.add_argument("--seed", type=int, help="seed for wind gusts and GPS noise")
+    parser.add_argument("--physics-rate", type=float, metavar="HZ", help="default 250")
+    parser.add_argument("--bind", metavar="ADDR", help="address to bind and send to")
+    parser.add_argument("--offboard-base-port", type=int, metavar="PORT",
+                        help="vehicle k sends to PORT+k (default 14540)")  # fmt: skip
+    parser.add_argument("--gcs-port", type=int, metavar="PORT", help="default 14550")
+    parser.add_argument("--origin", metavar="LAT,LON,ALT", help="origin for --vehicles")
+    parser.add_argument("--control-port", type=int, metavar="PORT",
+                        help="UDP port for JSON fault/stats requests")  # fmt: skip
+    parser.add_argument("--log", metavar="CSV", help="write ground truth to this CSV file")
+    parser.add_argument("--log-rate", type=float, default=50.0, metavar="HZ")
+
+
+def _origin(text: str | None) -> Geodetic:
+    if text is None:
+        return DEFAULT_ORIGIN
+    try:
+        lat, lon, alt = (float(x) for x in text.split(","))
+    except ValueError:
+        raise ConfigError(f"--origin {text!r}: give LAT,LON,ALT in degrees and metres") from None
+    return Geodetic(lat, lon, alt)
+
+
+def build_config(args: argparse.Namespace) -> FleetConfig:
+    if args.fleet:
+        cfg = load_fleet(args.fleet)
+    else:
+        origin = _origin(args.origin)
+        cfg = FleetConfig(vehicles=line_fleet(args.vehicles or 1, origin), origin=origin)
+    overrides = {}
+    for name, arg in (("seed", "seed"), ("physics_rate_hz", "physics_rate"), ("bind", "bind"),
+                      ("offboard_base_port", "offboard_base_port"), ("gcs_port", "gcs_port")):
+        value = getattr(args, arg)
+        if value is not None:
+            overrides[name] = value
+    cfg = replace(cfg, **overrides)
+    if not 0.05 <= args.speed <= 50:
+        raise ConfigError(f"--speed {args.speed}: give a factor between 0.05 and 50")
+    if not 50 <= cfg.physics_rate_hz <= 2000:
+        raise ConfigError(f"--physics-rate {cfg.physics_rate_hz}: give 50 to 2000 Hz")
+    last = cfg.offboard_base_port + len(cfg.vehicles) - 1
+    if not (1 <= cfg.offboard_base_port and last <= 65535 and 1 <= cfg.gcs_port <= 65535):
+        raise ConfigError("ports: offboard base + vehicle count and gcs port must be 1..65535")
+    return cfg
+
+
+async def _main(args: argparse.Namespace, cfg: FleetConfig, log: TextIO | None) -> dict:
+    fleet = Fleet(cfg, speed=args.speed, log=log, log_rate_hz=args.log_rate)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    for k, ep in enumerate(fleet.endpoints):
+        h = ep.home
+        ports = " ".join(f"{link.name}={link.remote[0]}:{link.remote[1]}"
+                         f"(from :{link.sock.getsockname()[1]})" for link in ep.links)
+        print(f"vehicle {k} sysid={ep.vehicle.sysid} {ports} home={h.lat_deg:.7f},"
+              f"{h.lon_deg:.7f},{h.alt_m:.2f}", flush=True)  # fmt: skip
+    print(f"sim ready vehicles={len(fleet.endpoints)} seed={cfg.seed} "
+          f"physics_hz={cfg.physics_rate_hz:g} speed={args.speed:g}", flush=True)  # fmt: skip
+    await fleet.run(stop, args.control_port)
+    return fleet.stats()
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = build_config(args)
+    try:
+        log = open(args.log, "w", newline="") if args.log else None  # noqa: SIM115
+    except OSError as exc:
+        raise ConfigError(f"--log {args.log}: cannot write ({exc.strerror})") from None
+    try:
+        stats = asyncio.run(_main(args, cfg, log))
+    except OSError as exc:
+        raise ConfigError(f"cannot open the simulator's sockets: {exc}") from None
+    finally:
+        if log is not None:
+            log.close()
+    print(f"sim stopped {json.dumps(stats, sort_keys=True)}", file=sys.stderr, flush=True)
+    return 0

@@ -1,0 +1,298 @@
+"""The whole simulated fleet in one single-threaded asyncio process.
+
+Physics runs at a fixed step (default 1/250 s of simulation time); the loop wakes every
+`tick_s` of wall time, steps every vehicle until simulation time catches up with
+`speed × wall time` (skipping ahead, and counting it, if the CPU falls behind), then sends the
+telemetry that is due. Datagrams are read by `loop.add_reader` callbacks between ticks.
+
+Faults (from the fleet file or the control channel) act on one vehicle:
+push (external force), gust (extra wind), link_outage (both links silent both ways),
+motor_failure (one rotor, or all four with motor = 0), gps_noise (reported position only).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import csv
+import json
+import math
+import random
+import socket
+from dataclasses import dataclass, replace
+from typing import TextIO
+
+from protocol.frames import Geodetic
+from sim.config import FAULT_KINDS, Fault, FleetConfig
+from sim.link import GCS_RATES_HZ, OFFBOARD_RATES_HZ, Endpoint, Link
+from sim.model import Env
+from sim.vehicle import Vehicle
+
+
+@dataclass
+class _Active:
+    fault: Fault
+    until_s: float
+
+
+class Fleet:
+    """Vehicles, their endpoints, the fault schedule, and the loop that runs them."""
+
+    def __init__(
+        self,
+        cfg: FleetConfig,
+        speed: float = 1.0,
+        tick_s: float = 0.01,
+        log: TextIO | None = None,
+        log_rate_hz: float = 50.0,
+    ) -> None:
+        self.cfg = cfg
+        self.speed = speed
+        self.tick_s = tick_s
+        self.dt = 1.0 / cfg.physics_rate_hz
+        self.t_s = 0.0
+        self.steps = 0
+        self.overruns = 0
+        self.endpoints: list[Endpoint] = []
+        self._socks: list[tuple[socket.socket, Endpoint, Link]] = []
+        for k, spec in enumerate(cfg.vehicles):
+            vehicle = Vehicle(spec.sysid, yaw_rad=math.radians(spec.yaw_deg))
+            links = [
+                Link("offboard", self._socket(), (cfg.bind, cfg.offboard_base_port + k),
+                     dict(OFFBOARD_RATES_HZ)),
+                Link("gcs", self._socket(), (cfg.bind, cfg.gcs_port), dict(GCS_RATES_HZ)),
+            ]  # fmt: skip
+            ep = Endpoint(vehicle, spec.home, links, cfg.seed)
+            self.endpoints.append(ep)
+            self._socks += [(link.sock, ep, link) for link in links]
+        self._by_sysid = {ep.vehicle.sysid: ep for ep in self.endpoints}
+        self._pending = sorted(cfg.faults, key=lambda f: f.t_s)
+        self._active: list[_Active] = []
+        self._rng = random.Random(cfg.seed)
+        self._gust = {ep.vehicle.sysid: (0.0, 0.0, 0.0) for ep in self.endpoints}
+        self._log = csv.writer(log) if log is not None else None
+        self._log_period = 1.0 / log_rate_hz
+        self._log_next = 0.0
+        if self._log is not None:
+            self._log.writerow(
+                ["t_s", "sysid", "north_m", "east_m", "down_m", "vn_m_s", "ve_m_s", "vd_m_s",
+                 "roll_deg", "pitch_deg", "yaw_deg", "armed", "mode", "landed_state",
+                 "lat_deg", "lon_deg", "alt_m"]
+            )  # fmt: skip
+        self.control_sock: socket.socket | None = None
+
+    def _socket(self) -> socket.socket:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.setblocking(False)
+        sock.bind((self.cfg.bind, 0))
+        return sock
+
+    def endpoint(self, sysid: int) -> Endpoint:
+        return self._by_sysid[sysid]
+
+    # --- faults -----------------------------------------------------------------------
+
+    def inject(self, fault: Fault) -> None:
+        """Start a fault now (its t_s is ignored)."""
+        ep = self._by_sysid[fault.sysid]
+        until = self.t_s + fault.duration_s
+        if fault.kind == "link_outage":
+            ep.outage_until_s = max(ep.outage_until_s, until)
+        elif fault.kind == "motor_failure":
+            v = ep.vehicle
+            health = [0.0] * 4 if fault.motor == 0 else list(v.env.rotor_health)
+            if fault.motor:
+                health[fault.motor - 1] = 0.0
+            v.env = replace(v.env, rotor_health=tuple(health))
+            v._say(2, "Motor failure detected" if fault.motor else "Vehicle failure: motors off")
+            if fault.motor == 0:
+                v.kill()
+        elif fault.kind == "gps_noise":
+            ep.gps_noise_m = fault.sigma_m
+        self._active.append(_Active(fault, until))
+        ep.counters[f"fault_{fault.kind}"] += 1
+
+    def _faults_now(self) -> None:
+        while self._pending and self._pending[0].t_s <= self.t_s:
+            self.inject(self._pending.pop(0))
+        still = []
+        for a in self._active:
+            if self.t_s < a.until_s:
+                still.append(a)
+            elif a.fault.kind == "gps_noise":
+                self._by_sysid[a.fault.sysid].gps_noise_m = 0.0
+        self._active = still
+
+    def _env(self, ep: Endpoint) -> Env:
+        sysid = ep.vehicle.sysid
+        w = self.cfg.wind
+        gust = self._gust[sysid]
+        force = [0.0, 0.0, 0.0]
+        wind = [w.steady_ned_m_s[i] + gust[i] for i in range(3)]
+        for a in self._active:
+            if a.fault.sysid != sysid:
+                continue
+            if a.fault.kind == "push":
+                force = [force[i] + a.fault.force_ned_n[i] for i in range(3)]
+            elif a.fault.kind == "gust":
+                wind = [wind[i] + a.fault.wind_ned_m_s[i] for i in range(3)]
+        return replace(ep.vehicle.env, wind_ned_m_s=tuple(wind), force_ned_n=tuple(force))
+
+    def _update_gusts(self, dt: float) -> None:
+        w = self.cfg.wind
+        if w.gust_sigma_m_s <= 0.0:
+            return
+        a = math.exp(-dt / w.gust_tau_s)
+        b = w.gust_sigma_m_s * math.sqrt(1.0 - a * a)
+        g = self._rng.gauss
+        for sysid, (x, y, z) in self._gust.items():
+            gx, gy, gz = g(0.0, 1.0), g(0.0, 1.0), g(0.0, 1.0)
+            self._gust[sysid] = (a * x + b * gx, a * y + b * gy, a * z + 0.3 * b * gz)
+
+    # --- running ----------------------------------------------------------------------
+
+    def advance(self, until_s: float) -> None:
+        """Step every vehicle until simulation time reaches `until_s` (no I/O but logging)."""
+        dt = self.dt
+        while self.t_s + dt <= until_s + 1e-12:
+            self._faults_now()
+            for ep in self.endpoints:
+                ep.vehicle.tick(self.t_s, dt, self._env(ep))
+            self.t_s += dt
+            self.steps += 1
+            if self._log is not None and self.t_s >= self._log_next:
+                self._log_next += self._log_period
+                self._write_log()
+
+    def _write_log(self) -> None:
+        for ep in self.endpoints:
+            v = ep.vehicle
+            s = v.state
+            saved, ep.gps_noise_m = ep.gps_noise_m, 0.0
+            noise, ep._noise = ep._noise, (0.0, 0.0, 0.0)
+            g = ep.geodetic()
+            ep.gps_noise_m, ep._noise = saved, noise
+            r, p, y = (math.degrees(a) for a in s.euler_rad())
+            self._log.writerow(
+                [f"{self.t_s:.3f}", v.sysid, *(f"{c:.4f}" for c in s.pos_ned_m),
+                 *(f"{c:.4f}" for c in s.vel_ned_m_s), f"{r:.2f}", f"{p:.2f}", f"{y:.2f}",
+                 int(v.armed), v.mode.name, v.landed_state, f"{g.lat_deg:.8f}",
+                 f"{g.lon_deg:.8f}", f"{g.alt_m:.3f}"]
+            )  # fmt: skip
+
+    def send_due(self) -> None:
+        for ep in self.endpoints:
+            ep.send_due(self.t_s)
+
+    def _on_readable(self, sock: socket.socket, ep: Endpoint, link: Link) -> None:
+        for _ in range(64):
+            try:
+                data, addr = sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                ep.counters["rx_errors"] += 1
+                return
+            ep.receive(link, data, addr, self.t_s)
+
+    def stats(self) -> dict:
+        return {
+            "t_s": round(self.t_s, 3),
+            "steps": self.steps,
+            "overruns": self.overruns,
+            "vehicles": {
+                str(ep.vehicle.sysid): dict(ep.counters) | {
+                    "armed": ep.vehicle.armed,
+                    "mode": ep.vehicle.mode.name,
+                    "pos_ned_m": [round(c, 3) for c in ep.vehicle.state.pos_ned_m],
+                }
+                for ep in self.endpoints
+            },
+        }
+
+    def _on_control(self) -> None:
+        """JSON datagrams: {"cmd": "stats"} or {"cmd": "fault", "kind": ..., "vehicle": id,
+        "duration_s": ..., ...}. The reply is one JSON datagram; bad requests get an error."""
+        assert self.control_sock is not None
+        while True:
+            try:
+                data, addr = self.control_sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError, OSError):
+                return
+            try:
+                reply = self._control(json.loads(data))
+            except (ValueError, TypeError, KeyError) as exc:
+                reply = {"ok": False, "error": str(exc)}
+            try:
+                self.control_sock.sendto(json.dumps(reply).encode(), addr)
+            except OSError:
+                pass
+
+    def _control(self, req: dict) -> dict:
+        cmd = req.get("cmd")
+        if cmd == "stats":
+            return {"ok": True, **self.stats()}
+        if cmd == "fault":
+            kind = req["kind"]
+            if kind not in FAULT_KINDS:
+                raise ValueError(f"kind must be one of {list(FAULT_KINDS)}")
+            sysid = int(req["vehicle"])
+            if sysid not in self._by_sysid:
+                raise ValueError(f"no vehicle with system id {sysid}")
+            fault = Fault(
+                kind, sysid, self.t_s, float(req.get("duration_s", 0.0)),
+                tuple(float(c) for c in req.get("force_ned_n", (0, 0, 0))),
+                tuple(float(c) for c in req.get("wind_ned_m_s", (0, 0, 0))),
+                int(req.get("motor", 0)), float(req.get("sigma_m", 0.0)),
+            )  # fmt: skip
+            if not all(math.isfinite(c) for c in (*fault.force_ned_n, *fault.wind_ned_m_s,
+                                                  fault.duration_s, fault.sigma_m)):  # fmt: skip
+                raise ValueError("values must be finite")
+            self.inject(fault)
+            return {"ok": True, "t_s": round(self.t_s, 3)}
+        raise ValueError(f"unknown cmd {cmd!r}; use 'stats' or 'fault'")
+
+    async def run(self, stop: asyncio.Event, control_port: int | None = None) -> None:
+        loop = asyncio.get_running_loop()
+        for sock, ep, link in self._socks:
+            loop.add_reader(sock.fileno(), self._on_readable, sock, ep, link)
+        if control_port is not None:
+            self.control_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self.control_sock.setblocking(False)
+            self.control_sock.bind((self.cfg.bind, control_port))
+            loop.add_reader(self.control_sock.fileno(), self._on_control)
+        try:
+            wall0 = loop.time()
+            sim0 = self.t_s
+            next_wake = wall0
+            max_lag_s = 0.25 * self.speed
+            while not stop.is_set():
+                target = sim0 + (loop.time() - wall0) * self.speed
+                if target - self.t_s > max_lag_s:  # fell behind: skip ahead, count it
+                    self.overruns += 1
+                    sim0 -= target - self.t_s - max_lag_s
+                    target = self.t_s + max_lag_s
+                before = self.t_s
+                self.advance(target)
+                self._update_gusts(self.t_s - before)
+                self.send_due()
+                next_wake += self.tick_s
+                delay = next_wake - loop.time()
+                if delay < 0:
+                    next_wake = loop.time()
+                    delay = 0
+                await asyncio.sleep(delay)
+        finally:
+            for sock, _, _ in self._socks:
+                loop.remove_reader(sock.fileno())
+            if self.control_sock is not None:
+                loop.remove_reader(self.control_sock.fileno())
+            self.close()
+
+    def close(self) -> None:
+        for sock, _, _ in self._socks:
+            sock.close()
+        if self.control_sock is not None:
+            self.control_sock.close()
+
+    def home(self, sysid: int) -> Geodetic:
+        return self._by_sysid[sysid].home
