@@ -1,0 +1,77 @@
+"""Start `cpf sim` as a real process on free loopback ports, and stop it by its PID."""
+
+from __future__ import annotations
+
+import json
+import re
+import signal
+import socket
+import subprocess
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+from agent.netutil import LOOPBACK, free_port, free_udp_block
+
+_VEHICLE = re.compile(r"vehicle (\d+) sysid=(\d+) .* home=([-\d.]+),([-\d.]+),([-\d.]+)")
+
+
+@dataclass
+class SimProcess:
+    proc: subprocess.Popen
+    offboard_base_port: int
+    gcs_port: int
+    control_port: int
+    homes: dict[int, tuple[float, float, float]]  # sysid → (lat_deg, lon_deg, alt_m)
+    stopped: str = ""
+
+    def port(self, k: int) -> int:
+        return self.offboard_base_port + k
+
+    def control(self, request: dict, timeout_s: float = 5.0) -> dict:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.settimeout(timeout_s)
+            s.sendto(json.dumps(request).encode(), (LOOPBACK, self.control_port))
+            data, _ = s.recvfrom(65535)
+        return json.loads(data)
+
+    def stop(self) -> int:
+        """SIGINT, then wait; kill only if it does not end by itself. Returns the exit code."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                _, self.stopped = self.proc.communicate(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.communicate()
+        return self.proc.returncode
+
+
+@contextmanager
+def run_sim(*extra: str, vehicles: int = 1, gcs_port: int | None = None) -> Iterator[SimProcess]:
+    base = free_udp_block(vehicles)
+    gcs = gcs_port or free_port()
+    control = free_port()
+    args = ["--offboard-base-port", str(base), "--gcs-port", str(gcs), "--control-port",
+            str(control), *extra]  # fmt: skip
+    if "--fleet" not in extra:
+        args = ["--vehicles", str(vehicles), *args]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "agent.cli", "sim", *args],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    sim = SimProcess(proc, base, gcs, control, {})
+    try:
+        while True:
+            line = proc.stdout.readline()
+            if not line:
+                raise RuntimeError(f"cpf sim ended early: {proc.stderr.read()}")
+            m = _VEHICLE.match(line)
+            if m:
+                sim.homes[int(m[2])] = (float(m[3]), float(m[4]), float(m[5]))
+            if line.startswith("sim ready"):
+                break
+        yield sim
+    finally:
+        sim.stop()
