@@ -1,0 +1,191 @@
+"""`cpf sim` on the wire, seen with pymavlink as a ground station or a hostile peer would."""
+
+from __future__ import annotations
+
+import math
+import random
+import socket
+import time
+
+import pytest
+from pymavlink.dialects.v20 import common as mav
+from sim_process import run_sim
+
+from agent.netutil import LOOPBACK, free_port
+from protocol.frames import Geodetic, geodetic_to_enu_m
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
+
+
+class Peer:
+    """A pymavlink peer bound on `port`: the address the simulator sends to."""
+
+    def __init__(self, port: int, sysid: int = 245, compid: int = 190) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((LOOPBACK, port))
+        self.sock.settimeout(0.2)
+        self.mav = mav.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self.parser = mav.MAVLink(None)
+        self.parser.robust_parsing = True
+        self.sim_addr: dict[int, tuple[str, int]] = {}
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def recv(self, timeout_s: float = 5.0, want=lambda m: True):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except TimeoutError:
+                continue
+            for m in self.parser.parse_buffer(data) or []:
+                if m.get_type() == "BAD_DATA":
+                    continue
+                self.sim_addr[m.get_srcSystem()] = addr
+                if want(m):
+                    return m
+        return None
+
+    def send(self, sysid: int, msg) -> None:
+        self.sock.sendto(msg.pack(self.mav), self.sim_addr[sysid])
+
+    def command(self, sysid: int, cmd: int, *params: float, timeout_s: float = 5.0):
+        p = list(params) + [0.0] * (7 - len(params))
+        self.send(sysid, self.mav.command_long_encode(sysid, 1, cmd, 0, *p))
+        ack = self.recv(timeout_s, lambda m: m.get_type() == "COMMAND_ACK" and m.command == cmd)
+        assert ack is not None, f"no COMMAND_ACK for {cmd}"
+        return ack.result
+
+
+def test_ground_station_sees_every_vehicle_with_its_own_id_and_position():
+    gcs_port = free_port()
+    gcs = Peer(gcs_port)
+    try:
+        with run_sim(vehicles=3, gcs_port=gcs_port) as sim:
+            seen: dict[int, object] = {}
+            beats: dict[int, object] = {}
+            deadline = time.monotonic() + 10
+            while (len(seen) < 3 or len(beats) < 3) and time.monotonic() < deadline:
+                m = gcs.recv(1.0, lambda m: m.get_type() in ("GLOBAL_POSITION_INT", "HEARTBEAT"))
+                if m is None:
+                    continue
+                (seen if m.get_type() == "GLOBAL_POSITION_INT" else beats)[m.get_srcSystem()] = m
+            assert sorted(seen) == [1, 2, 3] and sorted(beats) == [1, 2, 3]
+            for sysid, hb in beats.items():
+                assert hb.type == mav.MAV_TYPE_QUADROTOR
+                assert hb.autopilot == mav.MAV_AUTOPILOT_PX4
+                assert hb.base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+                assert hb.custom_mode == (4 << 16) | (3 << 24)  # AUTO.LOITER (hold)
+                lat, lon, alt = sim.homes[sysid]
+                g = seen[sysid]
+                assert g.lat * 1e-7 == pytest.approx(lat, abs=1e-6)
+                assert g.lon * 1e-7 == pytest.approx(lon, abs=1e-6)
+                assert g.relative_alt == 0
+            spots = [geodetic_to_enu_m(Geodetic(*sim.homes[i]), Geodetic(*sim.homes[1]))
+                     for i in (1, 2, 3)]  # fmt: skip
+            gaps = [math.dist(spots[i], spots[j]) for i, j in ((0, 1), (1, 2), (0, 2))]
+            assert min(gaps) > 3.0  # distinct spawn points, hence distinct local origins
+            assert sim.stop() == 0
+    finally:
+        gcs.close()
+
+
+def _mutations(frame: bytes, rng: random.Random):
+    for _ in range(40):
+        b = bytearray(frame)
+        for _ in range(rng.randint(1, 3)):
+            b[rng.randrange(len(b))] = rng.randrange(256)
+        yield bytes(b)
+    yield frame[: len(frame) // 2]  # truncated
+    yield frame[:-1]
+    yield b""
+    yield frame[:5] + b"\xff" * 300  # claims a payload it does not have
+
+
+def test_garbage_is_counted_and_the_vehicle_keeps_answering():
+    with run_sim(vehicles=1) as sim:
+        peer = Peer(sim.port(0))
+        try:
+            assert peer.recv(5, lambda m: m.get_type() == "HEARTBEAT") is not None
+            rng = random.Random(20261214)
+            frame = peer.mav.command_long_encode(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+                                                 1, 0, 0, 0, 0, 0, 0).pack(peer.mav)  # fmt: skip
+            sp = peer.mav.set_position_target_local_ned_encode(
+                0, 1, 1, 1, 0x9F8, 1.0, 2.0, -3.0, 0, 0, 0, 0, 0, 0, 0.0, 0.0
+            ).pack(peer.mav)
+            junk = [rng.randbytes(rng.randint(1, 400)) for _ in range(60)]
+            junk += list(_mutations(frame, rng)) + list(_mutations(sp, rng))
+            junk = [j for j in junk if j not in (frame, sp)]
+            for j in junk:
+                peer.sock.sendto(j, peer.sim_addr[1])
+            # a MAVLink 1 frame and a message for another system: foreign, ignored
+            v1 = mav.MAVLink(None, srcSystem=9, srcComponent=9)
+            v1.WIRE_PROTOCOL_VERSION = "1.0"
+            peer.sock.sendto(v1.heartbeat_encode(6, 8, 0, 0, 0).pack(v1), peer.sim_addr[1])
+            peer.send(1, peer.mav.command_long_encode(7, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))
+
+            assert peer.command(1, mav.MAV_CMD_REQUEST_MESSAGE,
+                                mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == 0  # fmt: skip
+            stats = sim.control({"cmd": "stats"})["vehicles"]["1"]
+            assert stats["rx_garbage"] >= len([j for j in junk if j])
+            assert stats["rx_foreign"] >= 1
+            assert stats["armed"] is False  # nothing in the junk armed it
+            assert sim.proc.poll() is None
+            assert peer.recv(3, lambda m: m.get_type() == "HEARTBEAT") is not None
+        finally:
+            peer.close()
+        assert sim.stop() == 0
+
+
+def test_commands_are_answered_like_px4():
+    with run_sim("--speed", "2", vehicles=1) as sim:
+        peer = Peer(sim.port(0))
+        try:
+            assert peer.recv(5, lambda m: m.get_type() == "HEARTBEAT") is not None
+            # unknown commands: UNSUPPORTED, never silence
+            for cmd in (31000, mav.MAV_CMD_DO_SET_SERVO, mav.MAV_CMD_PREFLIGHT_CALIBRATION):
+                assert peer.command(1, cmd) == mav.MAV_RESULT_UNSUPPORTED
+            # OFFBOARD without a setpoint stream: refused
+            offboard = (mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
+            assert peer.command(1, mav.MAV_CMD_DO_SET_MODE, *offboard) == (
+                mav.MAV_RESULT_TEMPORARILY_REJECTED
+            )
+            text = peer.recv(3, lambda m: m.get_type() == "STATUSTEXT")
+            assert text is not None and "OFFBOARD" in text.text
+            # parameters: read, set (echoed), and used by the takeoff
+            peer.send(1, peer.mav.param_set_encode(1, 1, b"MIS_TAKEOFF_ALT", 3.5,
+                                                   mav.MAV_PARAM_TYPE_REAL32))  # fmt: skip
+            echo = peer.recv(3, lambda m: m.get_type() == "PARAM_VALUE")
+            assert echo.param_id == "MIS_TAKEOFF_ALT" and echo.param_value == 3.5
+            assert peer.command(1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+            nan = math.nan
+            assert peer.command(1, mav.MAV_CMD_NAV_TAKEOFF, nan, nan, nan, nan, nan, nan,
+                                nan) == mav.MAV_RESULT_ACCEPTED  # fmt: skip
+            up = peer.recv(30, lambda m: m.get_type() == "LOCAL_POSITION_NED" and m.z < -3.4)
+            assert up is not None and up.z == pytest.approx(-3.5, abs=0.2)
+            ext = peer.recv(3, lambda m: m.get_type() == "EXTENDED_SYS_STATE")
+            assert ext.landed_state in (mav.MAV_LANDED_STATE_IN_AIR, mav.MAV_LANDED_STATE_TAKEOFF)
+            # disarming in the air is refused; the heartbeat still says armed
+            assert peer.command(1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == (
+                mav.MAV_RESULT_TEMPORARILY_REJECTED
+            )
+            hb = peer.recv(3, lambda m: m.get_type() == "HEARTBEAT")
+            assert hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
+            # with a stream, OFFBOARD is accepted and flown
+            for _ in range(5):
+                peer.send(1, peer.mav.set_position_target_local_ned_encode(
+                    0, 1, 1, mav.MAV_FRAME_LOCAL_NED, 0x9F8, 2.0, 0.0, -3.5, 0, 0, 0, 0, 0, 0,
+                    0.0, 0.0))  # fmt: skip
+                time.sleep(0.05)
+            assert peer.command(1, mav.MAV_CMD_DO_SET_MODE, *offboard) == mav.MAV_RESULT_ACCEPTED
+            hb = peer.recv(3, lambda m: m.get_type() == "HEARTBEAT")
+            assert hb.custom_mode == 6 << 16
+            # the stream stops: failsafe to hold, announced
+            fs = peer.recv(10, lambda m: m.get_type() == "STATUSTEXT" and "offboard" in m.text)
+            assert fs is not None and fs.severity <= mav.MAV_SEVERITY_CRITICAL
+            hb = peer.recv(3, lambda m: m.get_type() == "HEARTBEAT")
+            assert hb.custom_mode == (4 << 16) | (3 << 24)
+        finally:
+            peer.close()
+        assert sim.stop() == 0
