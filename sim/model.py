@@ -43,8 +43,8 @@ class QuadParams:
     rotor_speed_max_rad_s: float = 1100.0
     rotor_idle_fraction: float = 0.1  # armed idle speed as a fraction of the maximum
     motor_tau_s: float = 0.02
-    drag_linear_n_s_m: float = 0.25
-    drag_quadratic_n_s2_m2: float = 0.02
+    drag_linear_n_s_m: float = 0.1
+    drag_quadratic_n_s2_m2: float = 0.01
     angular_damping: float = 0.002
     # PX4 multicopter position/velocity control
     mpc_xy_p: float = 0.95

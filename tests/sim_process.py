@@ -8,6 +8,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -29,6 +30,16 @@ class SimProcess:
     def port(self, k: int) -> int:
         return self.offboard_base_port + k
 
+    def wait_sim_time(self, t_s: float, timeout_s: float = 30.0) -> dict:
+        """Poll the control channel until simulation time reaches `t_s`."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            stats = self.control({"cmd": "stats"})
+            if stats["t_s"] >= t_s:
+                return stats
+            time.sleep(0.05)
+        raise TimeoutError(f"simulation time did not reach {t_s} s")
+
     def control(self, request: dict, timeout_s: float = 5.0) -> dict:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             s.settimeout(timeout_s)
@@ -40,11 +51,12 @@ class SimProcess:
         """SIGINT, then wait; kill only if it does not end by itself. Returns the exit code."""
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)
-            try:
-                _, self.stopped = self.proc.communicate(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.communicate()
+        try:
+            _, err = self.proc.communicate(timeout=10)
+            self.stopped += err or ""
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.communicate()
         return self.proc.returncode
 
 

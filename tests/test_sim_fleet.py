@@ -1,0 +1,156 @@
+"""Fleet files, fault injection and the `cpf sim` command line."""
+
+from __future__ import annotations
+
+import csv
+import math
+import signal
+import subprocess
+import sys
+import textwrap
+
+import pytest
+from sim_process import run_sim
+
+from protocol.errors import ConfigError
+from protocol.frames import Geodetic, geodetic_to_enu_m
+from sim.config import Fault, load_fleet
+from sim.fleet import Fleet
+from sim.vehicle import Mode
+
+FLEET = """
+[sim]
+seed = 3
+origin = { lat_deg = 47.0, lon_deg = 8.0, alt_m = 400.0 }
+[[vehicles]]
+offset_enu_m = [0.0, 0.0, 0.0]
+[[vehicles]]
+offset_enu_m = [10.0, 20.0, 0.0]
+yaw_deg = 90.0
+[[vehicles]]
+sysid = 7
+spawn = { lat_deg = 47.001, lon_deg = 8.0, alt_m = 401.0 }
+[[faults]]
+kind = "push"
+vehicle = 2
+t_s = 6.0
+force_ned_n = [20.0, 0.0, 0.0]
+duration_s = 0.5
+[[faults]]
+kind = "motor_failure"
+vehicle = 7
+t_s = 6.0
+"""
+
+
+def write(tmp_path, text: str, name: str = "fleet.toml"):
+    path = tmp_path / name
+    path.write_text(textwrap.dedent(text))
+    return path
+
+
+def test_fleet_file_spawns_each_vehicle_at_its_own_home(tmp_path):
+    cfg = load_fleet(write(tmp_path, FLEET))
+    assert [v.sysid for v in cfg.vehicles] == [1, 2, 7]
+    east, north, _ = geodetic_to_enu_m(cfg.vehicles[1].home, cfg.origin)
+    assert (east, north) == pytest.approx((10.0, 20.0), abs=1e-6)
+    assert cfg.vehicles[2].home == Geodetic(47.001, 8.0, 401.0)
+    assert cfg.vehicles[1].yaw_deg == 90.0
+
+
+@pytest.mark.parametrize(
+    ("text", "key"),
+    [
+        ("[sim]\nspeed = 2\n[[vehicles]]\n", "sim.speed"),
+        ("[[vehicles]]\nsysid = 1\n[[vehicles]]\nsysid = 1\n", "vehicles"),
+        ("[[vehicles]]\noffset_enu_m = [1, 2]\n", "vehicles[0].offset_enu_m"),
+        ("[[vehicles]]\n[[faults]]\nkind = 'meteor'\nvehicle = 1\nt_s = 1\n", "faults[0].kind"),
+        ("[[vehicles]]\n[[faults]]\nkind = 'push'\nvehicle = 4\nt_s = 1\nduration_s = 1\n",
+         "faults[0].vehicle"),
+        ("[sim]\nphysics_rate_hz = 5\n[[vehicles]]\n", "sim.physics_rate_hz"),
+        ("[sim\n", "not valid TOML"),
+    ],
+)  # fmt: skip
+def test_bad_fleet_files_name_file_and_key(tmp_path, text, key):
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as err:
+        load_fleet(path)
+    assert str(path) in str(err.value) and key in str(err.value)
+    assert "\n" not in str(err.value)
+
+
+def test_bad_fleet_file_is_one_line_and_exit_2(tmp_path):
+    path = write(tmp_path, "[[vehicles]]\ncolour = 'red'\n")
+    proc = subprocess.run([sys.executable, "-m", "agent.cli", "sim", "--fleet", str(path)],
+                          capture_output=True, text=True, timeout=30)  # fmt: skip
+    assert proc.returncode == 2
+    assert proc.stderr.count("\n") == 1 and "vehicles[0].colour" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def _hover_all(fleet: Fleet, alt: float = 3.0) -> None:
+    for ep in fleet.endpoints:
+        ep.vehicle.set_param("MIS_TAKEOFF_ALT", alt)
+        ep.vehicle.arm(fleet.t_s)
+        ep.vehicle.takeoff(fleet.t_s)
+    fleet.advance(5.0)
+
+
+def test_faults_from_the_fleet_file_hit_only_their_vehicle(tmp_path):
+    fleet = Fleet(load_fleet(write(tmp_path, FLEET)))
+    try:
+        _hover_all(fleet)
+        before = {ep.vehicle.sysid: ep.vehicle.state.pos_ned_m for ep in fleet.endpoints}
+        fleet.advance(7.0)
+        moved = {
+            ep.vehicle.sysid: math.dist(ep.vehicle.state.pos_ned_m, before[ep.vehicle.sysid])
+            for ep in fleet.endpoints
+        }
+        assert moved[2] > 0.3  # pushed
+        assert moved[1] < 0.05
+        assert fleet.endpoint(7).vehicle.state.on_ground  # motors failed: fell
+        assert not fleet.endpoint(7).vehicle.armed
+        fleet.advance(20.0)
+        v2 = fleet.endpoint(2).vehicle
+        assert math.dist(v2.state.pos_ned_m, before[2]) < 0.1  # and recovered its hold
+        assert v2.mode is Mode.HOLD
+    finally:
+        fleet.close()
+
+
+def test_gps_noise_and_link_outage_at_run_time(tmp_path):
+    fleet = Fleet(load_fleet(write(tmp_path, FLEET)))
+    try:
+        _hover_all(fleet)
+        ep = fleet.endpoint(1)
+        truth = ep.geodetic()
+        fleet.inject(Fault("gps_noise", 1, 0.0, duration_s=2.0, sigma_m=2.0))
+        fleet.inject(Fault("link_outage", 1, 0.0, duration_s=2.0))
+        fleet.advance(fleet.t_s + 0.1)
+        fleet.send_due()
+        noisy = ep.geodetic()
+        assert math.dist(geodetic_to_enu_m(noisy, truth), (0, 0, 0)) > 0.05
+        assert ep.counters["tx"] == 0  # nothing left during the outage
+        fleet.advance(fleet.t_s + 2.5)
+        fleet.send_due()
+        assert ep.gps_noise_m == 0.0 and ep.counters["tx"] > 0
+    finally:
+        fleet.close()
+
+
+def test_sigterm_ends_cleanly_and_ground_truth_is_logged(tmp_path):
+    log = tmp_path / "truth.csv"
+    with run_sim("--fleet", str(write(tmp_path, FLEET)), "--log", str(log), "--speed", "4",
+                 "--seed", "11") as sim:  # fmt: skip
+        reply = sim.control({"cmd": "fault", "kind": "gust", "vehicle": 2, "duration_s": 1.0,
+                             "wind_ned_m_s": [3.0, 0.0, 0.0]})  # fmt: skip
+        assert reply["ok"]
+        bad = sim.control({"cmd": "fault", "kind": "meteor", "vehicle": 2})
+        assert not bad["ok"] and "kind" in bad["error"]
+        sim.wait_sim_time(2.0)
+        sim.proc.send_signal(signal.SIGTERM)
+        assert sim.proc.wait(timeout=10) == 0
+    with log.open() as f:
+        rows = list(csv.DictReader(f))
+    assert {r["sysid"] for r in rows} == {"1", "2", "7"}
+    assert rows[0]["north_m"] and float(rows[-1]["t_s"]) > 0.0

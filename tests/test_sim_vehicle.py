@@ -1,0 +1,125 @@
+"""PX4-like modes, arming and failsafes of one vehicle, driven in simulation time only."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from sim.model import Setpoint
+from sim.vehicle import (
+    LANDED_ON_GROUND,
+    MAV_RESULT_ACCEPTED,
+    MAV_RESULT_TEMPORARILY_REJECTED,
+    Mode,
+    Vehicle,
+)
+
+DT = 1.0 / 250.0
+
+
+class Clock:
+    def __init__(self, v: Vehicle) -> None:
+        self.v, self.t = v, 0.0
+
+    def run(self, seconds: float, setpoint: Setpoint | None = None, sp_rate_hz: float = 20.0):
+        next_sp = self.t
+        for _ in range(int(round(seconds / DT))):
+            if setpoint is not None and self.t >= next_sp:
+                self.v.offboard_setpoint(self.t, setpoint)
+                next_sp += 1.0 / sp_rate_hz
+            self.v.tick(self.t, DT)
+            self.t += DT
+
+
+def flying(alt: float = 3.0) -> tuple[Vehicle, Clock]:
+    v = Vehicle()
+    c = Clock(v)
+    v.set_param("MIS_TAKEOFF_ALT", alt)
+    assert v.arm(c.t) == MAV_RESULT_ACCEPTED
+    assert v.takeoff(c.t) == MAV_RESULT_ACCEPTED
+    c.run(6.0)
+    return v, c
+
+
+def test_px4_custom_mode_encoding():
+    assert Mode.OFFBOARD.custom_mode == 6 << 16
+    assert Mode.HOLD.custom_mode == (4 << 16) | (3 << 24)
+    assert Mode.TAKEOFF.custom_mode == (4 << 16) | (2 << 24)
+    assert Mode.from_main_sub(4, 6) is Mode.LAND and Mode.from_main_sub(3, 0) is Mode.POSCTL
+
+
+def test_takeoff_climbs_to_mis_takeoff_alt_then_holds():
+    v, c = flying(4.0)
+    assert v.mode is Mode.HOLD
+    assert v.state.pos_ned_m[2] == pytest.approx(-4.0, abs=0.15)
+    assert any("Takeoff" in s.text for s in v.status)
+
+
+def test_offboard_needs_a_live_setpoint_stream():
+    v, c = flying()
+    assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_TEMPORARILY_REJECTED
+    c.run(1.0, Setpoint(pos_ned_m=(2.0, 0.0, -3.0)))
+    assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_ACCEPTED
+    c.run(1.0, Setpoint(pos_ned_m=(2.0, 0.0, -3.0)), sp_rate_hz=1.5)  # too slow to enter
+    v.request_mode(Mode.HOLD, c.t)
+    c.run(0.7)
+    assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_TEMPORARILY_REJECTED
+
+
+def test_offboard_loss_holds_then_applies_com_obl_rc_act():
+    v, c = flying()
+    v.set_param("COM_OBL_RC_ACT", 4)  # land
+    c.run(1.0, Setpoint(pos_ned_m=(2.0, 0.0, -3.0)))
+    v.request_mode(Mode.OFFBOARD, c.t)
+    c.run(5.0, Setpoint(pos_ned_m=(2.0, 0.0, -3.0)))
+    assert v.mode is Mode.OFFBOARD
+    c.run(v.params["COM_OF_LOSS_T"] + 0.1)
+    assert v.mode is Mode.HOLD
+    assert any("offboard" in s.text for s in v.status)
+    c.run(v.params["COM_FAIL_ACT_T"])
+    assert v.mode is Mode.LAND
+    c.run(15.0)
+    assert v.landed_state == LANDED_ON_GROUND and not v.armed
+
+
+def test_disarm_in_air_is_refused_and_arming_while_flying_changes_nothing():
+    v, c = flying()
+    assert v.disarm(c.t) == MAV_RESULT_TEMPORARILY_REJECTED and v.armed
+    assert v.arm(c.t) == MAV_RESULT_ACCEPTED and v.armed  # PX4: already armed, no change
+    assert v.takeoff(c.t) == MAV_RESULT_TEMPORARILY_REJECTED
+
+
+def test_land_touches_down_and_disarms():
+    v, c = flying()
+    v.land(c.t)
+    c.run(8.0)
+    assert v.state.on_ground and not v.armed
+    assert v.mode is Mode.HOLD
+
+
+def test_unused_arming_times_out():
+    v = Vehicle()
+    c = Clock(v)
+    v.arm(c.t)
+    c.run(v.params["COM_DISARM_PRFLT"] + 0.5)
+    assert not v.armed
+
+
+def test_rtl_returns_home_and_lands():
+    v, c = flying()
+    v.set_param("RTL_RETURN_ALT", 6.0)
+    c.run(1.0, Setpoint(pos_ned_m=(12.0, -5.0, -3.0)))
+    v.request_mode(Mode.OFFBOARD, c.t)
+    c.run(10.0, Setpoint(pos_ned_m=(12.0, -5.0, -3.0)))
+    v.return_to_launch(c.t)
+    c.run(30.0)
+    assert v.state.on_ground and math.hypot(*v.state.pos_ned_m[:2]) < 0.7
+
+
+def test_body_frame_velocity_is_rotated_by_heading():
+    v, c = flying()
+    v.offboard_local(c.t, 0x5C7, 8, (0, 0, 0), (1.0, 0.0, 0.0), (0, 0, 0), 0.0, 0.0)
+    sp = v._sp
+    assert sp is not None and sp.vel_ned_m_s[0] == pytest.approx(math.cos(v.state.yaw_rad))
+    assert not v.offboard_local(c.t, 0x9F8, 1, (math.inf, 0, 0), (0, 0, 0), (0, 0, 0), 0, 0)
