@@ -81,6 +81,8 @@ async def _main(args: argparse.Namespace, cfg: FleetConfig, log: TextIO | None) 
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
+    if args.control_port is not None:
+        fleet.open_control(args.control_port)
     for k, ep in enumerate(fleet.endpoints):
         h = ep.home
         ports = " ".join(f"{link.name}={link.remote[0]}:{link.remote[1]}"
@@ -89,7 +91,7 @@ async def _main(args: argparse.Namespace, cfg: FleetConfig, log: TextIO | None) 
               f"{h.lon_deg:.7f},{h.alt_m:.2f}", flush=True)  # fmt: skip
     print(f"sim ready vehicles={len(fleet.endpoints)} seed={cfg.seed} "
           f"physics_hz={cfg.physics_rate_hz:g} speed={args.speed:g}", flush=True)  # fmt: skip
-    await fleet.run(stop, args.control_port)
+    await fleet.run(stop)
     return fleet.stats()
 
 

@@ -251,14 +251,17 @@ class Fleet:
             return {"ok": True, "t_s": round(self.t_s, 3)}
         raise ValueError(f"unknown cmd {cmd!r}; use 'stats' or 'fault'")
 
-    async def run(self, stop: asyncio.Event, control_port: int | None = None) -> None:
+    def open_control(self, port: int) -> None:
+        """Bind the JSON control channel (before announcing readiness, so no request is lost)."""
+        self.control_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.control_sock.setblocking(False)
+        self.control_sock.bind((self.cfg.bind, port))
+
+    async def run(self, stop: asyncio.Event) -> None:
         loop = asyncio.get_running_loop()
         for sock, ep, link in self._socks:
             loop.add_reader(sock.fileno(), self._on_readable, sock, ep, link)
-        if control_port is not None:
-            self.control_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            self.control_sock.setblocking(False)
-            self.control_sock.bind((self.cfg.bind, control_port))
+        if self.control_sock is not None:
             loop.add_reader(self.control_sock.fileno(), self._on_control)
         try:
             wall0 = loop.time()
