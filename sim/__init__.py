@@ -1,1 +1,16 @@
-"""The bundled quadrotor simulator: pure physics and PX4-like modes, MAVLink endpoints over UDP."""
+"""The bundled quadrotor simulator: pure physics and PX4-like modes, MAVLink endpoints over UDP.
+
+In-process use (no sockets, no clock), e.g. for the headless `cpf simulate`:
+
+    from sim.model import QuadModel, Setpoint, Env, initial_state
+    model = QuadModel()                       # QuadParams(): Iris-like airframe, PX4 gains
+    state = initial_state(yaw_rad=0.0)        # on the ground at the local NED origin
+    sp = Setpoint(pos_ned_m=(5.0, 0.0, -10.0), vel_ned_m_s=(1.0, 0.0, 0.0),
+                  acc_ned_m_s2=(0.0, 0.0, 0.0), yaw_rad=0.0)   # NaN = "not given"
+    state = model.step(state, sp, 1 / 250)    # == sim.model.step(params, state, sp, dt, env)
+
+`Env(wind_ned_m_s, force_ned_n, rotor_health, motors_on)` carries disturbances and failures.
+`sim.vehicle.Vehicle` adds PX4 modes (arm, takeoff, offboard with loss failsafe, land, RTL)
+around the same model; `sim.fleet.Fleet` runs many vehicles with their MAVLink endpoints;
+`cpf sim` (sim/cli.py) is the command. See sim/MAVSDK_NOTES.md for what MAVSDK needs.
+"""
