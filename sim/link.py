@@ -364,7 +364,7 @@ class Endpoint:
             sub = int(p[2]) if math.isfinite(p[2]) else 0
             return v.request_mode(Mode.from_main_sub(main, sub), t_s)
         if cmd == mav.MAV_CMD_NAV_TAKEOFF:
-            alt = p[6] - self.home.alt_m if math.isfinite(p[6]) and not is_int else math.nan
+            alt = p[6] - self.home.alt_m if math.isfinite(p[6]) else math.nan  # AMSL → relative
             return v.takeoff(t_s, alt)
         if cmd == mav.MAV_CMD_NAV_LAND:
             return v.land(t_s)

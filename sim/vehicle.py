@@ -436,7 +436,6 @@ class Vehicle:
             ret_d = min(self._hold_pos[2] if self._rtl_phase == "return" else s.pos_ned_m[2],
                         -self.params["RTL_RETURN_ALT"])  # fmt: skip
             if self._rtl_phase == "climb":
-                x, y = self._hold_pos[:2] if self._hold_pos else s.pos_ned_m[:2]
                 return Setpoint((s.pos_ned_m[0], s.pos_ned_m[1], ret_d), yaw_rad=self._hold_yaw)
             dist = math.hypot(*s.pos_ned_m[:2])
             speed = min(self.params["MPC_XY_CRUISE"], self.model_params.mpc_xy_p * dist)

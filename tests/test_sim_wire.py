@@ -8,11 +8,15 @@ import socket
 import time
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mav
 from sim_process import run_sim
 
 from agent.netutil import LOOPBACK, free_port
 from protocol.frames import Geodetic, geodetic_to_enu_m
+from sim.link import GCS_RATES_HZ, Endpoint, Link
+from sim.vehicle import Vehicle
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 
@@ -89,6 +93,47 @@ def test_ground_station_sees_every_vehicle_with_its_own_id_and_position():
             assert sim.stop() == 0
     finally:
         gcs.close()
+
+
+def _valid_frames() -> list[bytes]:
+    m = mav.MAVLink(None, srcSystem=245, srcComponent=190)
+    nan = math.nan
+    msgs = [
+        m.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0),
+        m.command_long_encode(1, 1, 176, 0, 1, 6, 0, 0, 0, 0, 0),
+        m.command_long_encode(1, 1, 22, 0, nan, nan, nan, nan, nan, nan, nan),
+        m.command_int_encode(1, 1, 6, 192, 0, 0, 0, 0, 0, 0, 473977420, 85455940, 500.0),
+        m.set_position_target_local_ned_encode(0, 1, 1, 1, 0x800, 1, 2, -3, 0, 0, 0, 0, 0, 0,
+                                               0, 0),  # fmt: skip
+        m.set_position_target_global_int_encode(0, 1, 1, 6, 0x9F8, 473977420, 85455940, 5.0,
+                                                0, 0, 0, 0, 0, 0, 0, 0),  # fmt: skip
+        m.param_set_encode(1, 1, b"COM_OBL_RC_ACT", 1.0, mav.MAV_PARAM_TYPE_INT32),
+        m.param_request_read_encode(1, 1, b"", 3),
+        m.set_mode_encode(1, 1, 6 << 16),
+        m.heartbeat_encode(6, 8, 0, 0, 0),
+    ]
+    return [msg.pack(m) for msg in msgs]
+
+
+def _edit(frame: bytes, edits: list[tuple[int, int]]) -> bytes:
+    b = bytearray(frame)
+    for pos, value in edits:
+        if pos < len(b):
+            b[pos] = value
+        else:
+            b.append(value)
+    return bytes(b)
+
+
+_VALID_FRAMES = _valid_frames()
+
+
+@pytest.fixture(scope="module")
+def fuzz_endpoint():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind((LOOPBACK, 0))
+        link = Link("offboard", sock, (LOOPBACK, free_port()), dict(GCS_RATES_HZ))
+        yield Endpoint(Vehicle(1), Geodetic(47.0, 8.0, 400.0), [link])
 
 
 def _mutations(frame: bytes, rng: random.Random):
@@ -189,3 +234,18 @@ def test_commands_are_answered_like_px4():
         finally:
             peer.close()
         assert sim.stop() == 0
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=300) | st.builds(
+    lambda frame, edits: _edit(frame, edits),
+    st.sampled_from(_VALID_FRAMES),
+    st.lists(st.tuples(st.integers(0, 400), st.integers(0, 255)), min_size=1, max_size=4),
+))  # fmt: skip
+def test_no_datagram_can_raise_out_of_the_endpoint(fuzz_endpoint, datagram):
+    ep = fuzz_endpoint
+    before = sum(ep.counters.values())
+    ep.receive(ep.links[0], datagram, (LOOPBACK, 9), 1.0)
+    after = sum(ep.counters.values())
+    assert after > before or datagram == b""  # everything is counted somewhere
+    assert all(math.isfinite(c) for c in ep.vehicle.state.pos_ned_m)
