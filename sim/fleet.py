@@ -79,6 +79,7 @@ class Fleet:
                  "lat_deg", "lon_deg", "alt_m"]
             )  # fmt: skip
         self.control_sock: socket.socket | None = None
+        self.control_errors = 0
 
     def _socket(self) -> socket.socket:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -199,6 +200,7 @@ class Fleet:
             "t_s": round(self.t_s, 3),
             "steps": self.steps,
             "overruns": self.overruns,
+            "control_errors": self.control_errors,
             "vehicles": {
                 str(ep.vehicle.sysid): dict(ep.counters) | {
                     "armed": ep.vehicle.armed,
@@ -220,8 +222,9 @@ class Fleet:
                 return
             try:
                 reply = self._control(json.loads(data))
-            except (ValueError, TypeError, KeyError) as exc:
-                reply = {"ok": False, "error": str(exc)}
+            except (ValueError, TypeError, KeyError, AttributeError) as exc:
+                self.control_errors += 1
+                reply = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
             try:
                 self.control_sock.sendto(json.dumps(reply).encode(), addr)
             except OSError:

@@ -501,6 +501,16 @@ class Endpoint:
                 ),
             )
 
+    def _on_mission_request_list(self, link: Link, msg, t_s: float) -> None:
+        """No missions here: answer "0 items" so ground stations finish their handshake."""
+        if self._for_us(msg):
+            self._send(
+                link,
+                link.encoder.mission_count_encode(
+                    msg.get_srcSystem(), msg.get_srcComponent(), 0, msg.mission_type
+                ),
+            )
+
     def _on_timesync(self, link: Link, msg, t_s: float) -> None:
         if msg.tc1 == 0:
             self._send(link, link.encoder.timesync_encode(int(t_s * 1e9), msg.ts1))
@@ -517,6 +527,7 @@ _HANDLERS = {
     "SET_MODE": Endpoint._on_set_mode,
     "PING": Endpoint._on_ping,
     "TIMESYNC": Endpoint._on_timesync,
+    "MISSION_REQUEST_LIST": Endpoint._on_mission_request_list,
 }
 
 

@@ -40,7 +40,7 @@ class SimProcess:
             time.sleep(0.05)
         raise TimeoutError(f"simulation time did not reach {t_s} s")
 
-    def control(self, request: dict, timeout_s: float = 5.0) -> dict:
+    def control(self, request: dict | list, timeout_s: float = 5.0) -> dict:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             s.settimeout(timeout_s)
             s.sendto(json.dumps(request).encode(), (LOOPBACK, self.control_port))

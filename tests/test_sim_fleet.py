@@ -147,7 +147,8 @@ def test_sigterm_ends_cleanly_and_ground_truth_is_logged(tmp_path):
         assert reply["ok"]
         bad = sim.control({"cmd": "fault", "kind": "meteor", "vehicle": 2})
         assert not bad["ok"] and "kind" in bad["error"]
-        sim.wait_sim_time(2.0)
+        assert not sim.control([1, 2])["ok"]  # not even a request: answered, counted
+        assert sim.wait_sim_time(2.0)["control_errors"] == 2
         sim.proc.send_signal(signal.SIGTERM)
         assert sim.proc.wait(timeout=10) == 0
     with log.open() as f:
