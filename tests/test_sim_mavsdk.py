@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 from mavsdk.asyncio.plugins.offboard import PositionNedYaw
+from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import FlightMode
 from mavsdk_flight import (
     AccelerationNed,
@@ -46,7 +47,13 @@ async def test_mavsdk_flies_every_ned_offboard_call_and_fails_safe():
             home = await f.tel.home()
             assert (home.latitude_deg, home.longitude_deg) == pytest.approx(sim.homes[1][:2])
 
+            params = ParamAsync(f.system)  # PX4 INT32 parameters travel byte-wise
+            await params.set_param_int("COM_OBL_RC_ACT", 5)  # offboard loss: hold
+            assert await params.get_param_int("COM_OBL_RC_ACT") == 5
+            assert await params.get_param_float("COM_OF_LOSS_T") == pytest.approx(1.0)
+
             await f.takeoff(3.0)
+            assert await f.action.get_takeoff_altitude() == pytest.approx(3.0)
             pv = await f.pv()
             assert pv.position.down_m == pytest.approx(-3.0, abs=0.25)
             assert await f.tel.in_air()
