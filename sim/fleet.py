@@ -152,8 +152,10 @@ class Fleet:
     # --- running ----------------------------------------------------------------------
 
     def advance(self, until_s: float) -> None:
-        """Step every vehicle until simulation time reaches `until_s` (no I/O but logging)."""
+        """Step every vehicle until simulation time reaches `until_s` (no I/O but logging).
+        Gusts are drawn once per call, for the time it covered (the loop calls it per tick)."""
         dt = self.dt
+        start = self.t_s
         while self.t_s + dt <= until_s + 1e-12:
             self._faults_now()
             for ep in self.endpoints:
@@ -163,6 +165,7 @@ class Fleet:
             if self._log is not None and self.t_s >= self._log_next:
                 self._log_next += self._log_period
                 self._write_log()
+        self._update_gusts(self.t_s - start)
 
     def _write_log(self) -> None:
         for ep in self.endpoints:
@@ -277,9 +280,7 @@ class Fleet:
                     self.overruns += 1
                     sim0 -= target - self.t_s - max_lag_s
                     target = self.t_s + max_lag_s
-                before = self.t_s
                 self.advance(target)
-                self._update_gusts(self.t_s - before)
                 self.send_due()
                 next_wake += self.tick_s
                 delay = next_wake - loop.time()

@@ -155,3 +155,19 @@ def test_sigterm_ends_cleanly_and_ground_truth_is_logged(tmp_path):
         rows = list(csv.DictReader(f))
     assert {r["sysid"] for r in rows} == {"1", "2", "7"}
     assert rows[0]["north_m"] and float(rows[-1]["t_s"]) > 0.0
+
+
+def test_same_seed_same_flight(tmp_path):
+    text = FLEET.replace("seed = 3", "seed = 5\nwind = { gust_sigma_m_s = 1.5, gust_tau_s = 1.0 }")
+    runs = []
+    for _ in range(2):
+        fleet = Fleet(load_fleet(write(tmp_path, text)))
+        try:
+            _hover_all(fleet)
+            for _ in range(100):  # gusts are drawn per call, as the real loop does per tick
+                fleet.advance(fleet.t_s + 0.04)
+            runs.append([ep.vehicle.state for ep in fleet.endpoints])
+        finally:
+            fleet.close()
+    assert runs[0] == runs[1]
+    assert runs[0][0].pos_ned_m != (0.0, 0.0, -3.0)  # the gusts did move it

@@ -249,3 +249,27 @@ def test_no_datagram_can_raise_out_of_the_endpoint(fuzz_endpoint, datagram):
     after = sum(ep.counters.values())
     assert after > before or datagram == b""  # everything is counted somewhere
     assert all(math.isfinite(c) for c in ep.vehicle.state.pos_ned_m)
+
+
+def test_message_intervals_follow_set_message_interval():
+    with run_sim(vehicles=1) as sim:
+        peer = Peer(sim.port(0))
+        try:
+            assert peer.recv(5, lambda m: m.get_type() == "HEARTBEAT") is not None
+            local = mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+            assert peer.command(1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, local, 20000) == 0  # 50 Hz
+            stamps = []
+            while len(stamps) < 40:
+                m = peer.recv(5, lambda m: m.get_type() == "LOCAL_POSITION_NED")
+                assert m is not None
+                stamps.append(m.time_boot_ms)
+            mean_ms = (stamps[-1] - stamps[5]) / (len(stamps) - 6)  # simulation time
+            assert mean_ms == pytest.approx(20.0, abs=3.0)
+            assert peer.command(1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, local, -1) == 0  # off
+            peer.recv(0.5, lambda m: False)  # let in-flight ones pass
+            assert peer.recv(1.5, lambda m: m.get_type() == "LOCAL_POSITION_NED") is None
+            assert peer.command(1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1000) == (
+                mav.MAV_RESULT_UNSUPPORTED
+            )
+        finally:
+            peer.close()
