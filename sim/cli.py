@@ -4,8 +4,21 @@
     cpf sim --fleet configs/fleets/three.toml --speed 2 --log truth.csv
     cpf sim --vehicles 1 --offboard-base-port 24540 --gcs-port 24550 --control-port 24600
 
-Prints one `vehicle ...` line per vehicle when its sockets are up, then `sim ready ...`;
-SIGINT/SIGTERM end it cleanly with exit code 0 and a `sim stopped ...` line on stderr.
+Output contract (stdout, flushed), one line per vehicle k once its sockets are bound, then one
+ready line:
+
+    vehicle 0 sysid=1 offboard=127.0.0.1:14540(from :51465) gcs=127.0.0.1:14550(from :42569) \
+home=47.3977420,8.5455940,488.00
+    sim ready vehicles=1 seed=0 physics_hz=250 speed=1
+
+`home` is the vehicle's spawn point = its HOME_POSITION = the origin of its local NED frame.
+SIGINT/SIGTERM end it cleanly: exit code 0 and `sim stopped {json stats}` on stderr.
+
+Control channel (`--control-port`): one JSON datagram per request, one JSON reply:
+`{"cmd": "stats"}` → counters per vehicle (rx, tx, rx_garbage, rx_foreign, ack_<result>...);
+`{"cmd": "fault", "kind": "push", "vehicle": 2, "force_ned_n": [8, 0, 0], "duration_s": 0.5}`
+(kinds and fields as in fleet files: push, gust wind_ned_m_s, link_outage, motor_failure motor,
+gps_noise sigma_m) starts the fault now.
 """
 
 from __future__ import annotations

@@ -138,6 +138,7 @@ def test_gps_noise_and_link_outage_at_run_time(tmp_path):
         fleet.close()
 
 
+@pytest.mark.integration
 def test_sigterm_ends_cleanly_and_ground_truth_is_logged(tmp_path):
     log = tmp_path / "truth.csv"
     with run_sim("--fleet", str(write(tmp_path, FLEET)), "--log", str(log), "--speed", "4",
