@@ -51,6 +51,8 @@ async def test_mavsdk_flies_every_ned_offboard_call_and_fails_safe():
             await params.set_param_int("COM_OBL_RC_ACT", 5)  # offboard loss: hold
             assert await params.get_param_int("COM_OBL_RC_ACT") == 5
             assert await params.get_param_float("COM_OF_LOSS_T") == pytest.approx(1.0)
+            # A loaded CI machine can stall MAVSDK's 20 Hz stream; allow 2 s while tracking.
+            await params.set_param_float("COM_OF_LOSS_T", 2.0)
 
             await f.takeoff(3.0)
             assert await f.action.get_takeoff_altitude() == pytest.approx(3.0)
@@ -127,7 +129,8 @@ async def test_mavsdk_flies_every_ned_offboard_call_and_fails_safe():
             want = (math.cos(math.radians(30)), math.sin(math.radians(30)), 0.0)
             assert _vel_err(await f.pv(), want) < 0.2
 
-            # 7. offboard loss: the setpoint stream stops without a mode change
+            # 7. offboard loss (PX4's default COM_OF_LOSS_T again): the stream stops, no mode change
+            await params.set_param_float("COM_OF_LOSS_T", 1.0)
             await f.offboard.set_position_ned(PositionNedYaw(*target, 30.0))
             await f.wait_for(
                 "settled at target",
