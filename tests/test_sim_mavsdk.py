@@ -19,7 +19,7 @@ import pytest
 from mavsdk.asyncio.plugins.offboard import PositionNedYaw
 from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import FlightMode
-from mavsdk_flight import (
+from sim_mavsdk_flight import (
     AccelerationNed,
     VelocityBodyYawspeed,
     VelocityNedYaw,
@@ -154,7 +154,7 @@ async def test_mavsdk_flies_every_ned_offboard_call_and_fails_safe():
 
 
 def test_three_vehicles_each_flown_by_its_own_mavsdk_process():
-    script = Path(__file__).with_name("mavsdk_flight.py")
+    script = Path(__file__).with_name("sim_mavsdk_flight.py")
     targets = [(3.0, 0.0, 3.0), (0.0, 3.0, 4.0), (-3.0, -1.0, 5.0)]
     with run_sim("--speed", str(SPEED), vehicles=3) as sim:
         procs = [

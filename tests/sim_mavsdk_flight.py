@@ -1,7 +1,8 @@
 """Flights of `cpf sim` with MAVSDK 4.1's asyncio API, as a user's script would fly them.
 
-Used in-process by tests/test_sim_mavsdk.py, and as `python tests/mavsdk_flight.py PORT ...`
-(one MAVSDK per process) for the three-vehicle test; the latter prints one JSON line.
+Used in-process by tests/test_sim_mavsdk.py, and as
+`python tests/sim_mavsdk_flight.py PORT SPEED NORTH EAST ALT` (one MAVSDK per process) for the
+three-vehicle test; the latter prints one JSON line.
 Waits are on telemetry with timeouts, never bare sleeps to sequence the flight.
 """
 
