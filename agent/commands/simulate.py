@@ -1,0 +1,99 @@
+"""`cpf simulate MISSION --out DIR`: fly a mission headless, faster than real time.
+
+Runs `sim.harness.run_fleet` (real coordinators, in-memory bus, point-mass quadrotors) and
+`agent.report.write_report` on the flight logs it wrote: DIR gets summary.json,
+flight-<id>.csv and the PNG figures. `--trigger`, `--h`, `--loss`, `--delay-s` and `--seed`
+override the mission / bus so the event-triggered flight and the periodic baseline can be
+compared; all of them are recorded in the summary. wall_time_s counts the flight only, not
+the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+from pathlib import Path
+
+from protocol.errors import ConfigError
+from protocol.mission import Mission, load_mission
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("mission", type=Path, help="mission file (TOML)")
+    parser.add_argument("--out", type=Path, required=True, help="output directory")
+    parser.add_argument("--trigger", choices=("event", "periodic"), help="override trigger kind")
+    parser.add_argument("--h", type=float, help="constant event threshold h (s), sets c1=h, c2=0")
+    parser.add_argument("--loss", type=float, default=0.0, help="message loss probability")
+    parser.add_argument("--delay-s", type=float, default=0.0, help="bus delay (s)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the bus's random losses")
+    parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+
+
+def apply_overrides(mission: Mission, trigger: str | None, h: float | None) -> Mission:
+    trig = mission.trigger
+    if trigger is not None:
+        trig = dataclasses.replace(trig, kind=trigger)
+    if h is not None:
+        if not (math.isfinite(h) and h > 0):
+            raise ConfigError(f"--h: must be a positive number of seconds, got {h!r}")
+        trig = dataclasses.replace(trig, c1=h, c2=0.0)
+    return dataclasses.replace(mission, trigger=trig)
+
+
+def simulate(
+    mission: Mission,
+    out: Path,
+    *,
+    loss: float = 0.0,
+    delay_s: float = 0.0,
+    seed: int = 0,
+    figures: bool = True,
+) -> dict:
+    from agent.report import write_report
+    from sim.harness import run_fleet
+
+    if not (math.isfinite(loss) and 0.0 <= loss < 1.0):
+        raise ConfigError(f"--loss: must be within [0, 1), got {loss!r}")
+    if not (math.isfinite(delay_s) and delay_s >= 0.0):
+        raise ConfigError(f"--delay-s: must be a non-negative number of seconds, got {delay_s!r}")
+    run = run_fleet(mission, out, loss=loss, delay_s=delay_s, seed=seed)
+    t = mission.trigger
+    extra = {
+        "seed": seed,
+        "loss": loss,
+        "delay_s": delay_s,
+        "messages_lost": run.messages_lost,
+        "h": {"c1": t.c1, "c2": t.c2, "c3": t.c3} if t.kind == "event" else None,
+        "rate_hz": mission.rate_hz,
+        "vehicle_model": "pointmass",
+    }
+    return write_report(
+        mission,
+        out,
+        trigger=t.kind,
+        sim_time_s=run.sim_time_s,
+        wall_time_s=run.wall_time_s,
+        extra=extra,
+        figures=figures,
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    mission = apply_overrides(load_mission(args.mission), args.trigger, args.h)
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {args.out}: cannot create directory: {exc.strerror}") from None
+    s = simulate(
+        mission, args.out, loss=args.loss, delay_s=args.delay_s, seed=args.seed,
+        figures=not args.no_figures,
+    )
+    print(
+        f"{s['mission']} ({s['trigger']}): arrival mean {s['arrival_mean_s']} s, "
+        f"spread {s['arrival_spread_s']} s, messages {s['messages_sent']} "
+        f"({100 * (s['message_ratio'] or 0):.2f} % of periodic), "
+        f"{s['realtime_factor']}x real time"
+    )
+    print(f"wrote {args.out}/summary.json, flight-<id>.csv, *.png")
+    return 0

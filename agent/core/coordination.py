@@ -1,0 +1,308 @@
+"""The event-triggered time-coordination law of one vehicle: estimators, trigger, γ dynamics.
+
+    γ̈_i = −b(γ̇_i − γ̇_d(t)) − a Σ_{j∈N_i} (γ_i − γ̂_j) + ᾱ_i
+    ᾱ_i = k_PF ṗ_d,i(γ_i)ᵀ e_PF,i / (‖ṗ_d,i(γ_i)‖ + η),   e_PF,i = p_i − p_d,i(γ_i)
+
+Between events every receiver propagates γ̂̈_j = −b(γ̂̇_j − γ̇_d(t)) from the sample's OWN time
+(transport delay compensated), in closed form (agent.core.pace.propagate). Vehicle i runs the
+same estimator of itself and transmits (γ_i, γ̇_i) when |γ̂_i − γ_i| > h(t) = c1 + c2·e^(−c3 t)
+("event" trigger), or on every tick ("periodic" baseline). Between ticks the coupling term
+u = −a Σ(γ_i − γ̂_j) + ᾱ_i is held and (γ, γ̇) is advanced exactly, so ticks may be irregular.
+γ is clamped at t_f: on reaching it the vehicle is `arrived` for good, holds p_d(t_f) and
+γ̇ = γ̈ = 0; estimates of neighbours are clamped at t_f as well. Before anything is heard from a
+neighbour its estimate is the mission's initial condition (γ = 0, γ̇ = γ̇_d(0) at t = 0)
+propagated. Units: γ in seconds of mission time; t_s in seconds of mission time.
+
+Public API (pure: no clock, no I/O; the runtime and `cpf simulate` call exactly this):
+    Sample(vehicle_id, seq, t_s, gamma, gamma_dot)           what goes on the wire
+    CoordinatorParams.from_mission(mission, vehicle_id)
+    coordinator_start(params, t_s) -> (CoordinatorState, Sample)      the initial transmission
+    coordinator_step(params, state, t_s, pos_enu_m, received) -> (CoordinatorState, Tick)
+    VehicleCoordinator(mission, vehicle_id): .start(t_s) -> Sample,
+        .step(t_s, pos_enu_m, received: Iterable[Sample]) -> Tick, .state, .params
+    alpha_bar(k_pf, eta, pd_dot_enu_m_s, e_pf_enu_m) -> float
+    threshold(trigger, t_s) -> h(t)
+    estimate(params, sample, t_s) -> (gamma_hat, gamma_dot_hat)
+The class only holds a CoordinatorState and calls the functions, so both agree exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, replace
+from typing import NamedTuple
+
+import numpy as np
+
+from agent.core.bezier import Bezier
+from agent.core.pace import PaceSchedule, propagate
+from protocol.mission import Gains, Mission, Trigger
+
+
+class Sample(NamedTuple):
+    """(γ_j, γ̇_j) of vehicle j at its mission time t_s; seq counts its transmissions from 0."""
+
+    vehicle_id: int
+    seq: int
+    t_s: float
+    gamma: float
+    gamma_dot: float
+
+
+class NeighbourEstimate(NamedTuple):
+    vehicle_id: int
+    gamma_hat: float
+    gamma_dot_hat: float
+    sample_t_s: float  # time of the sample it is propagated from
+    heard: bool  # False while it is still the mission's initial condition
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    pos_enu_m: np.ndarray
+    vel_enu_m_s: np.ndarray
+    acc_enu_m_s2: np.ndarray
+
+
+@dataclass(frozen=True)
+class Tick:
+    t_s: float
+    gamma: float
+    gamma_dot: float
+    gamma_ddot: float
+    gamma_dot_d: float
+    alpha: float
+    e_pf_enu_m: np.ndarray
+    e_pf_m: float
+    h: float  # trigger threshold at t_s
+    self_error: float  # |γ̂_i − γ_i| before the trigger check
+    event: Sample | None  # to publish now, or None
+    setpoint: Setpoint
+    neighbours: tuple[NeighbourEstimate, ...]
+    arrived: bool
+    ignored_non_neighbour: int  # cumulative
+    ignored_stale: int  # cumulative: older than (or same as) the sample held
+    ignored_malformed: int  # cumulative: non-finite values
+
+
+@dataclass(frozen=True)
+class CoordinatorParams:
+    vehicle_id: int
+    neighbours: tuple[int, ...]
+    gains: Gains
+    trigger: Trigger
+    pace: PaceSchedule
+    t_f_s: float
+    trajectory: Bezier
+    gamma0: float = 0.0
+    gamma_dot0: float = 1.0
+
+    @classmethod
+    def from_mission(cls, mission: Mission, vehicle_id: int) -> CoordinatorParams:
+        pace = PaceSchedule.from_spec(mission.pace)
+        return cls(
+            vehicle_id=vehicle_id,
+            neighbours=mission.in_neighbours(vehicle_id),
+            gains=mission.gains,
+            trigger=mission.trigger,
+            pace=pace,
+            t_f_s=mission.duration_s,
+            trajectory=mission.trajectory(vehicle_id),
+            gamma0=0.0,
+            gamma_dot0=pace.rate(0.0),
+        )
+
+
+@dataclass(frozen=True)
+class CoordinatorState:
+    t_s: float
+    gamma: float
+    gamma_dot: float
+    u: float  # coupling term held until the next tick
+    arrived: bool
+    seq: int  # of the last own transmission
+    own: Sample  # last own transmission (the self-estimator's reset point)
+    held: tuple[Sample, ...]  # latest sample per in-neighbour, same order as params.neighbours
+    ignored_non_neighbour: int = 0
+    ignored_stale: int = 0
+    ignored_malformed: int = 0
+
+
+def alpha_bar(k_pf: float, eta: float, pd_dot_enu_m_s: np.ndarray, e_pf_enu_m: np.ndarray) -> float:
+    speed = math.sqrt(float(pd_dot_enu_m_s @ pd_dot_enu_m_s))
+    return k_pf * float(pd_dot_enu_m_s @ e_pf_enu_m) / (speed + eta)
+
+
+def threshold(trigger: Trigger, t_s: float) -> float:
+    return trigger.c1 + trigger.c2 * math.exp(-trigger.c3 * t_s)
+
+
+def _clamped(params: CoordinatorParams, g: float, gd: float) -> tuple[float, float]:
+    return (params.t_f_s, 0.0) if g >= params.t_f_s else (g, gd)
+
+
+def estimate(params: CoordinatorParams, sample: Sample, t_s: float) -> tuple[float, float]:
+    """γ̂, γ̂̇ at t_s propagated from `sample` (exact, clamped at t_f)."""
+    g, gd = propagate(params.pace, params.gains.b, sample.gamma, sample.gamma_dot, sample.t_s, t_s)
+    return _clamped(params, g, gd)
+
+
+def coordinator_start(params: CoordinatorParams, t_s: float) -> tuple[CoordinatorState, Sample]:
+    """Initial state (γ0, γ̇0) and the initial transmission at `t_s` (normally 0)."""
+    own = Sample(params.vehicle_id, 0, float(t_s), params.gamma0, params.gamma_dot0)
+    prior = tuple(
+        Sample(j, -1, 0.0, params.gamma0, params.gamma_dot0) for j in params.neighbours
+    )
+    state = CoordinatorState(
+        t_s=float(t_s),
+        gamma=params.gamma0,
+        gamma_dot=params.gamma_dot0,
+        u=0.0,
+        arrived=False,
+        seq=0,
+        own=own,
+        held=prior,
+    )
+    return state, own
+
+
+def _receive(params: CoordinatorParams, state: CoordinatorState, received: Iterable[Sample]):
+    held = list(state.held)
+    non_nb, stale, bad = state.ignored_non_neighbour, state.ignored_stale, state.ignored_malformed
+    for s in received:
+        try:
+            k = params.neighbours.index(s.vehicle_id)
+        except ValueError:
+            non_nb += 1
+            continue
+        if not all(math.isfinite(x) for x in (s.t_s, s.gamma, s.gamma_dot)):
+            bad += 1
+            continue
+        if (s.t_s, s.seq) <= (held[k].t_s, held[k].seq):
+            stale += 1
+            continue
+        held[k] = Sample(*s)
+    return tuple(held), non_nb, stale, bad
+
+
+def coordinator_step(
+    params: CoordinatorParams,
+    state: CoordinatorState,
+    t_s: float,
+    pos_enu_m: np.ndarray,
+    received: Iterable[Sample] = (),
+) -> tuple[CoordinatorState, Tick]:
+    """Advance to mission time `t_s` (≥ the previous tick) with the vehicle at `pos_enu_m`."""
+    t_s = float(t_s)
+    if t_s < state.t_s:
+        raise ValueError(f"coordinator time went backwards: {t_s} < {state.t_s}")
+    g_, b_ = params.gains, params.gains.b
+    arrived = state.arrived
+    if arrived:
+        gamma, gamma_dot = params.t_f_s, 0.0
+    else:
+        gamma, gamma_dot = propagate(
+            params.pace, b_, state.gamma, state.gamma_dot, state.t_s, t_s, state.u
+        )
+        if gamma >= params.t_f_s:
+            gamma, gamma_dot, arrived = params.t_f_s, 0.0, True
+
+    held, non_nb, stale, bad = _receive(params, state, received)
+    estimates = []
+    coupling = 0.0
+    for s in held:
+        gh, gdh = estimate(params, s, t_s)
+        estimates.append(NeighbourEstimate(s.vehicle_id, gh, gdh, s.t_s, s.seq >= 0))
+        coupling += gamma - gh
+
+    traj = params.trajectory
+    pd = traj.position(gamma)
+    pd_dot = traj.velocity(gamma)
+    pos = np.asarray(pos_enu_m, dtype=float)
+    e_pf = pos - pd
+    alpha = alpha_bar(g_.k_pf, g_.eta, pd_dot, e_pf)
+    gamma_dot_d = params.pace.rate(t_s)
+    if arrived:
+        u, gamma_ddot = 0.0, 0.0
+    else:
+        u = -g_.a * coupling + alpha
+        gamma_ddot = -b_ * (gamma_dot - gamma_dot_d) + u
+
+    own, seq = state.own, state.seq
+    h = threshold(params.trigger, t_s)
+    own_hat, _ = estimate(params, own, t_s)
+    self_error = abs(own_hat - gamma)
+    if params.trigger.kind == "periodic":
+        fire = t_s > own.t_s
+    else:
+        fire = self_error > h
+    event = None
+    if fire:
+        seq += 1
+        event = own = Sample(params.vehicle_id, seq, t_s, gamma, gamma_dot)
+
+    if arrived:
+        vel = np.zeros(3)
+        acc = np.zeros(3)
+    else:
+        vel = pd_dot * gamma_dot
+        acc = traj.acceleration(gamma) * gamma_dot**2 + pd_dot * gamma_ddot
+    new_state = replace(
+        state,
+        t_s=t_s,
+        gamma=gamma,
+        gamma_dot=gamma_dot,
+        u=u,
+        arrived=arrived,
+        seq=seq,
+        own=own,
+        held=held,
+        ignored_non_neighbour=non_nb,
+        ignored_stale=stale,
+        ignored_malformed=bad,
+    )
+    tick = Tick(
+        t_s=t_s,
+        gamma=gamma,
+        gamma_dot=gamma_dot,
+        gamma_ddot=gamma_ddot,
+        gamma_dot_d=gamma_dot_d,
+        alpha=alpha,
+        e_pf_enu_m=e_pf,
+        e_pf_m=float(np.linalg.norm(e_pf)),
+        h=h,
+        self_error=self_error,
+        event=event,
+        setpoint=Setpoint(pd, vel, acc),
+        neighbours=tuple(estimates),
+        arrived=arrived,
+        ignored_non_neighbour=non_nb,
+        ignored_stale=stale,
+        ignored_malformed=bad,
+    )
+    return new_state, tick
+
+
+class VehicleCoordinator:
+    """The coordination core of one vehicle: `start` once, then `step` every control tick."""
+
+    def __init__(self, mission: Mission, vehicle_id: int) -> None:
+        self.params = CoordinatorParams.from_mission(mission, vehicle_id)
+        self.state: CoordinatorState | None = None
+
+    @property
+    def vehicle_id(self) -> int:
+        return self.params.vehicle_id
+
+    def start(self, t_s: float = 0.0) -> Sample:
+        self.state, sample = coordinator_start(self.params, t_s)
+        return sample
+
+    def step(
+        self, t_s: float, pos_enu_m: np.ndarray, received: Iterable[Sample] = ()
+    ) -> Tick:
+        if self.state is None:
+            raise RuntimeError("VehicleCoordinator.step called before start")
+        self.state, tick = coordinator_step(self.params, self.state, t_s, pos_enu_m, received)
+        return tick

@@ -1,0 +1,169 @@
+"""Per-vehicle flight log: one CSV row per control tick, flushed on every row.
+
+A killed process loses at most the row being written. The file is `flight-<id>.csv`; the
+first row of a flight carries the initial transmission (`sent` = 1 at the start time), so
+"events" are the sent rows after the first. Columns (units in the names):
+
+    t_s, gamma, gamma_dot, gamma_ddot, gamma_dot_d, e_pf_m, pos_e_m, pos_n_m, pos_u_m,
+    sp_pos_e_m, sp_pos_n_m, sp_pos_u_m, sp_vel_e_m_s, sp_vel_n_m_s, sp_vel_u_m_s,
+    sp_acc_e_m_s2, sp_acc_n_m_s2, sp_acc_u_m_s2, alpha, h, self_error, sent, arrived,
+    then `gamma_hat_<j>` for each in-neighbour j, then any extra columns the caller names
+    (e.g. rx_messages, late_ticks).
+
+Public API:
+    FlightLogWriter(path, neighbours=(), extra_columns=()) — context manager;
+        .write_tick(tick, pos_enu_m, sent: bool, extra: dict | None = None), .close()
+    read_flight_log(path) -> FlightLog (column name → float numpy array, .vehicle_id)
+    log_path(out_dir, vehicle_id) -> Path
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import re
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from agent.core.coordination import Tick
+from protocol.errors import ConfigError
+
+BASE_COLUMNS = (
+    "t_s",
+    "gamma",
+    "gamma_dot",
+    "gamma_ddot",
+    "gamma_dot_d",
+    "e_pf_m",
+    "pos_e_m",
+    "pos_n_m",
+    "pos_u_m",
+    "sp_pos_e_m",
+    "sp_pos_n_m",
+    "sp_pos_u_m",
+    "sp_vel_e_m_s",
+    "sp_vel_n_m_s",
+    "sp_vel_u_m_s",
+    "sp_acc_e_m_s2",
+    "sp_acc_n_m_s2",
+    "sp_acc_u_m_s2",
+    "alpha",
+    "h",
+    "self_error",
+    "sent",
+    "arrived",
+)
+
+
+def log_path(out_dir: str | Path, vehicle_id: int) -> Path:
+    return Path(out_dir) / f"flight-{vehicle_id}.csv"
+
+
+def _fmt(x: float) -> str:
+    return repr(float(x)) if math.isfinite(x) else "nan"
+
+
+class FlightLogWriter:
+    def __init__(
+        self,
+        path: str | Path,
+        neighbours: Iterable[int] = (),
+        extra_columns: Iterable[str] = (),
+    ) -> None:
+        self.path = Path(path)
+        self.neighbours = tuple(neighbours)
+        self.extra_columns = tuple(extra_columns)
+        self.columns = (
+            BASE_COLUMNS + tuple(f"gamma_hat_{j}" for j in self.neighbours) + self.extra_columns
+        )
+        self._file = self.path.open("w", newline="", encoding="utf-8")
+        self._csv = csv.writer(self._file)
+        self._csv.writerow(self.columns)
+        self._file.flush()
+
+    def write_tick(
+        self,
+        tick: Tick,
+        pos_enu_m: np.ndarray,
+        sent: bool,
+        extra: Mapping[str, float] | None = None,
+    ) -> None:
+        sp = tick.setpoint
+        p = pos_enu_m
+        row = [
+            tick.t_s,
+            tick.gamma,
+            tick.gamma_dot,
+            tick.gamma_ddot,
+            tick.gamma_dot_d,
+            tick.e_pf_m,
+            p[0],
+            p[1],
+            p[2],
+            *sp.pos_enu_m,
+            *sp.vel_enu_m_s,
+            *sp.acc_enu_m_s2,
+            tick.alpha,
+            tick.h,
+            tick.self_error,
+        ]
+        cells = [_fmt(x) for x in row] + ["1" if sent else "0", "1" if tick.arrived else "0"]
+        est = {n.vehicle_id: n.gamma_hat for n in tick.neighbours}
+        cells += [_fmt(est.get(j, math.nan)) for j in self.neighbours]
+        extra = extra or {}
+        cells += [_fmt(extra.get(c, math.nan)) for c in self.extra_columns]
+        self._csv.writerow(cells)
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self) -> FlightLogWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@dataclass(frozen=True)
+class FlightLog:
+    vehicle_id: int
+    columns: dict[str, np.ndarray]
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.columns[name]
+
+    def __len__(self) -> int:
+        return len(self.columns["t_s"])
+
+    def pos_enu_m(self) -> np.ndarray:
+        return np.column_stack([self["pos_e_m"], self["pos_n_m"], self["pos_u_m"]])
+
+
+def read_flight_log(path: str | Path) -> FlightLog:
+    """Read a flight log; a truncated last row (killed writer) is dropped."""
+    path = Path(path)
+    m = re.fullmatch(r"flight-(\d+)\.csv", path.name)
+    if not m:
+        raise ConfigError(f"{path}: flight logs are named flight-<id>.csv")
+    with path.open(newline="", encoding="utf-8") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        raise ConfigError(f"{path}: empty flight log (no header)")
+    header = rows[0]
+    missing = [c for c in ("t_s", "gamma", "gamma_dot", "e_pf_m", "sent") if c not in header]
+    if missing:
+        raise ConfigError(f"{path}: not a cpf flight log, missing columns {missing}")
+    data = []
+    for r in rows[1:]:
+        if len(r) != len(header):
+            break
+        try:
+            data.append([float(c) for c in r])
+        except ValueError:
+            break
+    arr = np.array(data, dtype=float).reshape(-1, len(header))
+    return FlightLog(int(m.group(1)), {c: arr[:, k] for k, c in enumerate(header)})

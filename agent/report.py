@@ -1,0 +1,282 @@
+"""Flight report: summary.json and PNG figures computed from flight logs plus the mission.
+
+Works on any set of `flight-<id>.csv` files (from `cpf simulate` or from real agent processes,
+whose ticks need not be aligned): cross-vehicle quantities are taken on a common grid at the
+mission's control rate, with each log linearly interpolated onto it.
+
+summary.json keys (times in mission seconds):
+    mission, mission_id, trigger, vehicles, arrival_s (first time γ_i reaches t_f, interpolated
+    within the tick; null if never), arrival_mean_s, arrival_spread_s (max − min),
+    coordination_error_at_arrival_s (max_ij |γ_i − γ_j| at the first arrival),
+    settle_band_s, settle_s (first time after which max_ij |γ_i − γ_j| stays below the band),
+    events (sent rows after each log's first row, which is the initial transmission),
+    events_first_5s, min_inter_event_s (null if fewer than two events), messages_sent (all sent
+    rows), periodic_messages (ticks logged: what a broadcast at the control rate would send),
+    message_ratio, max_path_following_error_m (per vehicle and overall),
+    min_separation_m (flown, and when/which pair), sim_time_s, wall_time_s, plus caller extras
+    (seed, loss, delay_s, h, ...).
+
+Public API:
+    load_logs(out_dir, mission) -> dict[int, FlightLog]
+    summarize(mission, logs, *, trigger=None, settle_band_s=0.1, sim_time_s=None,
+              wall_time_s=None, extra=None) -> dict
+    draw_figures(mission, logs, out_dir) -> list[Path]
+    write_report(mission, out_dir, *, settle_band_s=0.1, wall_time_s=None, extra=None,
+                 figures=True) -> dict          (reads the logs, writes summary.json + PNGs)
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from agent.flightlog import FlightLog, log_path, read_flight_log
+from protocol.errors import ConfigError
+from protocol.mission import Mission
+
+
+def load_logs(out_dir: str | Path, mission: Mission) -> dict[int, FlightLog]:
+    logs = {}
+    for i in mission.ids:
+        path = log_path(out_dir, i)
+        if not path.exists():
+            raise ConfigError(f"{path}: missing flight log of vehicle {i}")
+        log = read_flight_log(path)
+        if len(log) == 0:
+            raise ConfigError(f"{path}: flight log of vehicle {i} has no rows")
+        logs[i] = log
+    return logs
+
+
+def _arrival(log: FlightLog, t_f: float) -> float | None:
+    t, g = log["t_s"], log["gamma"]
+    hit = np.flatnonzero(g >= t_f - 1e-9)
+    if hit.size == 0:
+        return None
+    k = int(hit[0])
+    if k == 0 or g[k] <= g[k - 1]:
+        return float(t[k])
+    return float(t[k - 1] + (t_f - g[k - 1]) / (g[k] - g[k - 1]) * (t[k] - t[k - 1]))
+
+
+def _grid(logs: dict[int, FlightLog], rate_hz: float) -> np.ndarray:
+    t0 = max(float(log["t_s"][0]) for log in logs.values())
+    t1 = min(float(log["t_s"][-1]) for log in logs.values())
+    n = max(int(math.floor((t1 - t0) * rate_hz + 1e-9)) + 1, 1)
+    return t0 + np.arange(n) / rate_hz
+
+
+def _on_grid(log: FlightLog, name: str, grid: np.ndarray) -> np.ndarray:
+    return np.interp(grid, log["t_s"], log[name])
+
+
+def _event_times(log: FlightLog) -> np.ndarray:
+    t, s = log["t_s"], log["sent"]
+    return t[1:][s[1:] > 0.5]
+
+
+def _r(x: float | None, nd: int = 4) -> float | None:
+    return None if x is None or not math.isfinite(x) else round(float(x), nd)
+
+
+def summarize(
+    mission: Mission,
+    logs: dict[int, FlightLog],
+    *,
+    trigger: str | None = None,
+    settle_band_s: float = 0.1,
+    sim_time_s: float | None = None,
+    wall_time_s: float | None = None,
+    extra: dict | None = None,
+) -> dict:
+    ids = [i for i in mission.ids if i in logs]
+    t_f = mission.duration_s
+    arrivals = [_arrival(logs[i], t_f) for i in ids]
+    arrived = [a for a in arrivals if a is not None]
+    grid = _grid({i: logs[i] for i in ids}, mission.rate_hz)
+    gam = np.vstack([_on_grid(logs[i], "gamma", grid) for i in ids])
+    spread = gam.max(axis=0) - gam.min(axis=0)
+
+    coord_at_arrival = None
+    if arrived:
+        first = min(arrived)
+        at = np.array([np.interp(first, logs[i]["t_s"], logs[i]["gamma"]) for i in ids])
+        coord_at_arrival = float(at.max() - at.min())
+    above = np.flatnonzero(spread >= settle_band_s)
+    if above.size == 0:
+        settle = float(grid[0])
+    elif above[-1] + 1 < grid.size:
+        settle = float(grid[above[-1] + 1])
+    else:
+        settle = None
+
+    events, first5, min_gap, sent = [], [], [], []
+    for i in ids:
+        ev = _event_times(logs[i])
+        events.append(int(ev.size))
+        first5.append(int((ev < float(logs[i]["t_s"][0]) + 5.0).sum()))
+        min_gap.append(_r(float(np.diff(ev).min())) if ev.size >= 2 else None)
+        sent.append(int((logs[i]["sent"] > 0.5).sum()))
+    periodic = sum(len(logs[i]) for i in ids)
+
+    pos = np.stack([np.column_stack([_on_grid(logs[i], c, grid) for c in
+                                     ("pos_e_m", "pos_n_m", "pos_u_m")]) for i in ids])
+    best = (math.inf, None, None)
+    for a, b in itertools.combinations(range(len(ids)), 2):
+        d = np.linalg.norm(pos[a] - pos[b], axis=1)
+        k = int(np.argmin(d))
+        if d[k] < best[0]:
+            best = (float(d[k]), (ids[a], ids[b]), float(grid[k]))
+    epf = [float(np.nanmax(logs[i]["e_pf_m"])) for i in ids]
+
+    kind = trigger or mission.trigger.kind
+    if sim_time_s is None:
+        sim_time_s = max(float(logs[i]["t_s"][-1] - logs[i]["t_s"][0]) for i in ids)
+    summary = {
+        "mission": mission.name,
+        "mission_id": mission.mission_id,
+        "trigger": kind,
+        "vehicles": ids,
+        "arrival_s": [_r(a) for a in arrivals],
+        "arrival_mean_s": _r(float(np.mean(arrived))) if arrived else None,
+        "arrival_spread_s": _r(max(arrived) - min(arrived)) if len(arrived) == len(ids)
+        else None,
+        "coordination_error_at_arrival_s": _r(coord_at_arrival, 5),
+        "settle_band_s": settle_band_s,
+        "settle_s": _r(settle),
+        "max_coordination_error_s": _r(float(spread.max()), 5),
+        "events": events,
+        "events_first_5s": first5,
+        "min_inter_event_s": min_gap,
+        "messages_sent": int(sum(sent)),
+        "messages_sent_per_vehicle": sent,
+        "periodic_messages": int(periodic),
+        "message_ratio": _r(sum(sent) / periodic, 5) if periodic else None,
+        "max_path_following_error_m": _r(max(epf), 3),
+        "max_path_following_error_per_vehicle_m": [_r(e, 3) for e in epf],
+        "min_separation_m": _r(best[0], 3) if best[1] else None,
+        "min_separation_pair": list(best[1]) if best[1] else None,
+        "min_separation_t_s": _r(best[2], 3),
+        "sim_time_s": _r(sim_time_s),
+        "wall_time_s": _r(wall_time_s),
+        "realtime_factor": _r(sim_time_s / wall_time_s, 1) if wall_time_s else None,
+    }
+    summary.update(extra or {})
+    return summary
+
+
+def draw_figures(mission: Mission, logs: dict[int, FlightLog], out_dir: str | Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    ids = [i for i in mission.ids if i in logs]
+    colours = {i: f"C{k % 10}" for k, i in enumerate(ids)}
+    paths = []
+
+    def save(fig, name):
+        fig.tight_layout()
+        p = out / name
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+
+    fig = plt.figure(figsize=(8, 6.5))
+    ax = fig.add_subplot(projection="3d")
+    tt = np.linspace(0.0, mission.duration_s, 300)
+    for i in ids:
+        pd = mission.trajectory(i).position(tt)
+        ax.plot(pd[:, 0], pd[:, 1], pd[:, 2], "-", color=colours[i], label=f"vehicle {i}")
+        p = logs[i].pos_enu_m()
+        ax.plot(p[:, 0], p[:, 1], p[:, 2], ":", color=colours[i], lw=2)
+        ax.scatter(*pd[0], color="tab:blue", s=18)
+        ax.scatter(*pd[-1], color="tab:red", s=18)
+    ax.set_xlabel("east x (m)")
+    ax.set_ylabel("north y (m)")
+    ax.set_zlabel("up z (m)")
+    ax.set_title("Trajectories: desired (solid), flown (dotted)")
+    ax.legend(loc="upper left", fontsize=8)
+    save(fig, "trajectories.png")
+
+    grid = _grid(logs, mission.rate_hz)
+    gam = {i: _on_grid(logs[i], "gamma", grid) for i in ids}
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for a, b in itertools.combinations(ids, 2):
+        ax.plot(grid, gam[a] - gam[b], lw=1, label=f"γ{a} − γ{b}")
+    ax.axhline(0.0, color="k", lw=0.5)
+    ax.set_xlabel("mission time t (s)")
+    ax.set_ylabel("γi − γj (s)")
+    ax.set_title("Coordination errors")
+    ax.grid(alpha=0.3)
+    ax.legend(ncol=5, fontsize=7)
+    save(fig, "coordination_error.png")
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for i in ids:
+        ax.plot(logs[i]["t_s"], logs[i]["gamma_dot"], color=colours[i], lw=1, label=f"γ̇{i}")
+    first = logs[ids[0]]
+    ax.plot(first["t_s"], first["gamma_dot_d"], "k--", lw=1.5, label="γ̇d")
+    ax.set_xlabel("mission time t (s)")
+    ax.set_ylabel("γ̇ (s/s)")
+    ax.set_title("Pace γ̇i against the desired pace γ̇d")
+    ax.grid(alpha=0.3)
+    ax.legend(ncol=3, fontsize=8)
+    save(fig, "gamma_dot.png")
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for i in ids:
+        ax.plot(logs[i]["t_s"], logs[i]["e_pf_m"], color=colours[i], lw=1, label=f"vehicle {i}")
+    ax.set_xlabel("mission time t (s)")
+    ax.set_ylabel("‖e_PF‖ (m)")
+    ax.set_title("Path-following errors")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    save(fig, "path_following_error.png")
+
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    for k, i in enumerate(ids):
+        ev = _event_times(logs[i])
+        ax.scatter(ev, np.full(ev.size, i), marker="|", s=140, color=colours[i])
+        ax.text(float(logs[i]["t_s"][-1]), i, f" {ev.size}", va="center", fontsize=8)
+    ax.set_yticks(ids)
+    ax.set_ylim(min(ids) - 0.7, max(ids) + 0.7)
+    ax.set_xlabel("mission time t (s)")
+    ax.set_ylabel("vehicle")
+    ax.set_title("Event-triggered transmission instants (count at the right)")
+    ax.grid(axis="x", alpha=0.3)
+    save(fig, "events.png")
+    return paths
+
+
+def write_report(
+    mission: Mission,
+    out_dir: str | Path,
+    *,
+    trigger: str | None = None,
+    settle_band_s: float = 0.1,
+    sim_time_s: float | None = None,
+    wall_time_s: float | None = None,
+    extra: dict | None = None,
+    figures: bool = True,
+) -> dict:
+    """Read flight-<id>.csv from `out_dir`, write summary.json (and figures), return the dict."""
+    logs = load_logs(out_dir, mission)
+    summary = summarize(
+        mission,
+        logs,
+        trigger=trigger,
+        settle_band_s=settle_band_s,
+        sim_time_s=sim_time_s,
+        wall_time_s=wall_time_s,
+        extra=extra,
+    )
+    if figures:
+        summary["figures"] = [p.name for p in draw_figures(mission, logs, out_dir)]
+    (Path(out_dir) / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary

@@ -1,0 +1,471 @@
+"""Mission files: TOML → frozen dataclasses, validated, and back.
+
+A mission is one TOML file (format in the team brief): `[mission]` (name, duration_s = planned
+t_f, rate_hz, origin), `[gains]` (a, b, k_pf, eta), `[trigger]` (kind "event" with h(t) =
+c1 + c2·exp(−c3·t), or "periodic"), `[pace]` (γ̇_d(t): initial rate, steps, optional
+ramp_per_s2), `[topology]` (edges [i, j] = i receives from j) and `[[vehicles]]` (id,
+control_points_enu_m of the Bezier p_d,i on [0, t_f] in the mission ENU frame, metres,
+initial_offset_enu_m).
+
+Public API:
+    load_mission(path) -> Mission            read + validate; raises ConfigError
+    parse_mission(data: bytes, source) -> Mission
+    format_mission(mission) -> str           TOML text that loads back to an equal Mission
+    Mission.vehicle(id) -> VehicleSpec, Mission.in_neighbours(id) -> tuple[int, ...],
+    Mission.ids, Mission.trajectory(id) -> Bezier, Mission.mission_id (u64 for the wire)
+
+ConfigError carries one line per problem, each `<file>: <key>: <what is wrong / what to do>`.
+`mission_id` is the first 8 bytes (big-endian) of sha256(name UTF-8 + b"\\0" + file bytes); it
+is not part of equality, so a formatted copy of a mission compares equal to the original.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import tomllib
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from protocol.errors import ConfigError
+from protocol.frames import Geodetic
+
+Vec3 = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class Gains:
+    a: float
+    b: float
+    k_pf: float
+    eta: float
+
+
+@dataclass(frozen=True)
+class Trigger:
+    """`kind` "event": transmit when |γ̂ − γ| > c1 + c2·exp(−c3·t); "periodic": every tick."""
+
+    kind: str
+    c1: float = 0.03
+    c2: float = 0.0
+    c3: float = 0.0
+
+
+@dataclass(frozen=True)
+class PaceStep:
+    t_s: float
+    rate: float
+
+
+@dataclass(frozen=True)
+class PaceSpec:
+    """γ̇_d(t) = initial, then `rate` from each step's t_s; ramp_per_s2 rate-limits the changes."""
+
+    initial: float = 1.0
+    steps: tuple[PaceStep, ...] = ()
+    ramp_per_s2: float | None = None
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    id: int
+    control_points_enu_m: tuple[Vec3, ...]
+    initial_offset_enu_m: Vec3 = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class Mission:
+    name: str
+    duration_s: float
+    rate_hz: float
+    origin: Geodetic
+    gains: Gains
+    trigger: Trigger
+    pace: PaceSpec
+    edges: tuple[tuple[int, int], ...]
+    vehicles: tuple[VehicleSpec, ...]
+    mission_id: int = field(default=0, compare=False)
+
+    @property
+    def ids(self) -> tuple[int, ...]:
+        return tuple(v.id for v in self.vehicles)
+
+    def vehicle(self, vehicle_id: int) -> VehicleSpec:
+        for v in self.vehicles:
+            if v.id == vehicle_id:
+                return v
+        raise KeyError(f"mission {self.name!r} has no vehicle {vehicle_id}")
+
+    def in_neighbours(self, vehicle_id: int) -> tuple[int, ...]:
+        """N_i: the vehicles `vehicle_id` receives from, ascending."""
+        self.vehicle(vehicle_id)
+        return tuple(sorted(j for i, j in self.edges if i == vehicle_id))
+
+    def out_neighbours(self, vehicle_id: int) -> tuple[int, ...]:
+        """The vehicles that receive from `vehicle_id`, ascending."""
+        self.vehicle(vehicle_id)
+        return tuple(sorted(i for i, j in self.edges if j == vehicle_id))
+
+    def trajectory(self, vehicle_id: int):
+        """p_d,i as an `agent.core.bezier.Bezier` on [0, duration_s]."""
+        from agent.core.bezier import Bezier
+
+        return Bezier(self.vehicle(vehicle_id).control_points_enu_m, self.duration_s)
+
+
+def reachable_from(root: int, edges: tuple[tuple[int, int], ...]) -> set[int]:
+    """Vehicles reached from `root` along j → i for every edge (i, j), root included."""
+    out: dict[int, list[int]] = {}
+    for i, j in edges:
+        out.setdefault(j, []).append(i)
+    seen, todo = {root}, deque([root])
+    while todo:
+        for nxt in out.get(todo.popleft(), ()):
+            if nxt not in seen:
+                seen.add(nxt)
+                todo.append(nxt)
+    return seen
+
+
+def spanning_tree_roots(ids: tuple[int, ...], edges: tuple[tuple[int, int], ...]) -> list[int]:
+    """Roots of a directed spanning tree (empty if the digraph has none)."""
+    return [r for r in ids if reachable_from(r, edges) >= set(ids)]
+
+
+# ---------------------------------------------------------------------------------- loading
+
+
+class _Problems:
+    def __init__(self, source: str) -> None:
+        self.source = source
+        self.lines: list[str] = []
+
+    def add(self, key: str, what: str) -> None:
+        self.lines.append(f"{self.source}: {key}: {what}")
+
+
+_SCHEMA: dict[str, dict[str, bool]] = {  # table → {key: required}
+    "mission": {"name": True, "duration_s": True, "rate_hz": False, "origin": True},
+    "gains": {"a": True, "b": True, "k_pf": True, "eta": True},
+    "trigger": {"kind": True, "c1": False, "c2": False, "c3": False},
+    "pace": {"initial": False, "steps": False, "ramp_per_s2": False},
+    "topology": {"edges": True},
+}
+_VEHICLE_KEYS = {"id": True, "control_points_enu_m": True, "initial_offset_enu_m": False}
+_ORIGIN_KEYS = ("lat_deg", "lon_deg", "alt_m")
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool)
+
+
+def _number(p: _Problems, key: str, x: Any, *, positive: bool = False, nonneg: bool = False):
+    if not _is_number(x):
+        p.add(key, f"expected a number, got {type(x).__name__} {x!r}")
+        return None
+    x = float(x)
+    if not math.isfinite(x):
+        p.add(key, f"expected a finite number, got {x!r}")
+        return None
+    if positive and not x > 0:
+        p.add(key, f"must be positive, got {x!r}")
+        return None
+    if nonneg and x < 0:
+        p.add(key, f"must not be negative, got {x!r}")
+        return None
+    return x
+
+
+def _vec3(p: _Problems, key: str, x: Any) -> Vec3 | None:
+    if (
+        not isinstance(x, list)
+        or len(x) != 3
+        or not all(_is_number(c) for c in x)
+    ):
+        p.add(key, f"expected [x, y, z] in metres, got {x!r}")
+        return None
+    if not all(math.isfinite(float(c)) for c in x):
+        p.add(key, f"expected finite numbers, got {x!r}")
+        return None
+    return (float(x[0]), float(x[1]), float(x[2]))
+
+
+def _table(p: _Problems, doc: dict, name: str) -> dict:
+    keys = _SCHEMA[name]
+    raw = doc.get(name)
+    if raw is None:
+        if any(keys.values()):
+            p.add(f"[{name}]", "missing table")
+        return {}
+    if not isinstance(raw, dict):
+        p.add(name, f"expected a table [{name}], got {type(raw).__name__}")
+        return {}
+    for k in raw:
+        if k not in keys:
+            p.add(f"{name}.{k}", f"unknown key (allowed: {', '.join(keys)})")
+    for k, required in keys.items():
+        if required and k not in raw:
+            p.add(f"{name}.{k}", "missing")
+    return raw
+
+
+def parse_mission(data: bytes, source: str = "<mission>") -> Mission:
+    """Validate TOML bytes; `source` names the file in error lines."""
+    p = _Problems(source)
+    try:
+        doc = tomllib.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+    for k in doc:
+        if k not in _SCHEMA and k != "vehicles":
+            p.add(k, f"unknown table (allowed: {', '.join([*_SCHEMA, 'vehicles'])})")
+
+    m = _table(p, doc, "mission")
+    name = m.get("name", "")
+    if "name" in m and (not isinstance(name, str) or not name.strip()):
+        p.add("mission.name", f"expected a non-empty string, got {name!r}")
+        name = ""
+    duration = _number(p, "mission.duration_s", m["duration_s"], positive=True) if (
+        "duration_s" in m
+    ) else None
+    rate = _number(p, "mission.rate_hz", m.get("rate_hz", 50), positive=True)
+    origin = None
+    if "origin" in m:
+        o = m["origin"]
+        if not isinstance(o, dict):
+            p.add("mission.origin", "expected { lat_deg = ..., lon_deg = ..., alt_m = ... }")
+        else:
+            for k in o:
+                if k not in _ORIGIN_KEYS:
+                    p.add(f"mission.origin.{k}", "unknown key (allowed: lat_deg, lon_deg, alt_m)")
+            vals = []
+            for k in _ORIGIN_KEYS:
+                if k not in o:
+                    p.add(f"mission.origin.{k}", "missing")
+                    vals.append(None)
+                else:
+                    vals.append(_number(p, f"mission.origin.{k}", o[k]))
+            if vals[0] is not None and not -90 <= vals[0] <= 90:
+                p.add("mission.origin.lat_deg", f"must be within [-90, 90], got {vals[0]!r}")
+            if vals[1] is not None and not -180 <= vals[1] <= 180:
+                p.add("mission.origin.lon_deg", f"must be within [-180, 180], got {vals[1]!r}")
+            if None not in vals:
+                origin = Geodetic(*vals)
+
+    g = _table(p, doc, "gains")
+    gains_vals = {
+        k: _number(p, f"gains.{k}", g[k], positive=True) for k in _SCHEMA["gains"] if k in g
+    }
+
+    t = _table(p, doc, "trigger")
+    kind = t.get("kind", "event")
+    if "kind" in t and kind not in ("event", "periodic"):
+        p.add("trigger.kind", f'expected "event" or "periodic", got {kind!r}')
+    c1 = _number(p, "trigger.c1", t.get("c1", 0.03), positive=True)
+    c2 = _number(p, "trigger.c2", t.get("c2", 0.0), nonneg=True)
+    c3 = _number(p, "trigger.c3", t.get("c3", 0.0), nonneg=True)
+
+    pc = _table(p, doc, "pace")
+    initial = _number(p, "pace.initial", pc.get("initial", 1.0), positive=True)
+    ramp = pc.get("ramp_per_s2")
+    if ramp is not None:
+        ramp = _number(p, "pace.ramp_per_s2", ramp, positive=True)
+    steps: list[PaceStep] = []
+    raw_steps = pc.get("steps", [])
+    if not isinstance(raw_steps, list):
+        p.add("pace.steps", "expected a list of { t_s = ..., rate = ... }")
+        raw_steps = []
+    for k, s in enumerate(raw_steps):
+        key = f"pace.steps[{k}]"
+        if not isinstance(s, dict) or set(s) != {"t_s", "rate"}:
+            p.add(key, f"expected {{ t_s = ..., rate = ... }}, got {s!r}")
+            continue
+        ts = _number(p, f"{key}.t_s", s["t_s"], nonneg=True)
+        rt = _number(p, f"{key}.rate", s["rate"], positive=True)
+        if ts is not None and rt is not None:
+            if steps and ts <= steps[-1].t_s:
+                p.add(f"{key}.t_s", f"steps must be in increasing time, {ts} <= {steps[-1].t_s}")
+            steps.append(PaceStep(ts, rt))
+
+    vehicles: list[VehicleSpec] = []
+    raw_vehicles = doc.get("vehicles")
+    if raw_vehicles is None:
+        p.add("[[vehicles]]", "missing: a mission needs at least one vehicle")
+        raw_vehicles = []
+    elif not isinstance(raw_vehicles, list) or not all(isinstance(v, dict) for v in raw_vehicles):
+        p.add("vehicles", "expected [[vehicles]] tables")
+        raw_vehicles = []
+    ids_seen: list[int] = []
+    for k, v in enumerate(raw_vehicles):
+        key = f"vehicles[{k}]"
+        for vk in v:
+            if vk not in _VEHICLE_KEYS:
+                p.add(f"{key}.{vk}", f"unknown key (allowed: {', '.join(_VEHICLE_KEYS)})")
+        for vk, req in _VEHICLE_KEYS.items():
+            if req and vk not in v:
+                p.add(f"{key}.{vk}", "missing")
+        vid = v.get("id")
+        if "id" in v and (not isinstance(vid, int) or isinstance(vid, bool) or vid < 1):
+            p.add(f"{key}.id", f"expected a positive integer, got {vid!r}")
+            vid = None
+        if isinstance(vid, int) and vid in ids_seen:
+            p.add(f"{key}.id", f"duplicate vehicle id {vid}")
+            vid = None
+        if isinstance(vid, int):
+            ids_seen.append(vid)
+        pts_raw = v.get("control_points_enu_m")
+        pts = None
+        if "control_points_enu_m" in v:
+            if not isinstance(pts_raw, list) or len(pts_raw) < 2 or not all(
+                isinstance(q, list) and len(q) == 3 and all(_is_number(c) for c in q)
+                for q in pts_raw
+            ):
+                p.add(
+                    f"{key}.control_points_enu_m",
+                    "expected a list of at least two [x, y, z] points in metres",
+                )
+            elif not all(math.isfinite(float(c)) for q in pts_raw for c in q):
+                p.add(f"{key}.control_points_enu_m", "expected finite numbers (no nan/inf)")
+            else:
+                pts = tuple((float(q[0]), float(q[1]), float(q[2])) for q in pts_raw)
+        off = _vec3(p, f"{key}.initial_offset_enu_m", v.get("initial_offset_enu_m", [0, 0, 0]))
+        if isinstance(vid, int) and pts is not None and off is not None:
+            vehicles.append(VehicleSpec(vid, pts, off))
+    if ids_seen:
+        missing = sorted(set(range(1, max(ids_seen) + 1)) - set(ids_seen))
+        if missing:
+            p.add("vehicles", f"ids must be 1..n; missing {missing}")
+
+    edges: list[tuple[int, int]] = []
+    topo = _table(p, doc, "topology")
+    raw_edges = topo.get("edges", [])
+    if not isinstance(raw_edges, list):
+        p.add("topology.edges", "expected a list of [i, j] pairs (i receives from j)")
+        raw_edges = []
+    for k, e in enumerate(raw_edges):
+        key = f"topology.edges[{k}]"
+        if not (
+            isinstance(e, list)
+            and len(e) == 2
+            and all(isinstance(x, int) and not isinstance(x, bool) for x in e)
+        ):
+            p.add(key, f"expected [i, j] with integer vehicle ids, got {e!r}")
+            continue
+        i, j = e
+        bad = [x for x in (i, j) if x not in ids_seen]
+        if bad:
+            p.add(key, f"names unknown vehicle(s) {bad}; known ids {sorted(ids_seen)}")
+            continue
+        if i == j:
+            p.add(key, f"self-loop [{i}, {j}]: a vehicle does not receive from itself")
+            continue
+        if (i, j) in edges:
+            p.add(key, f"duplicate edge [{i}, {j}]")
+            continue
+        edges.append((i, j))
+    ids = tuple(sorted(ids_seen))
+    if len(ids) > 1 and not p.lines and not spanning_tree_roots(ids, tuple(edges)):
+        best = max(ids, key=lambda r: (len(reachable_from(r, tuple(edges))), -r))
+        unreached = sorted(set(ids) - reachable_from(best, tuple(edges)))
+        p.add(
+            "topology.edges",
+            f"no directed spanning tree: from vehicle {best} (the best root) vehicles "
+            f"{unreached} cannot be reached; add edges [i, j] so every vehicle hears from it",
+        )
+
+    if p.lines:
+        raise ConfigError("\n".join(p.lines))
+    assert duration is not None and rate is not None and origin is not None
+    assert initial is not None and c1 is not None and c2 is not None and c3 is not None
+    digest = hashlib.sha256(name.encode("utf-8") + b"\0" + data).digest()
+    return Mission(
+        name=name,
+        duration_s=duration,
+        rate_hz=rate,
+        origin=origin,
+        gains=Gains(**gains_vals),  # type: ignore[arg-type]
+        trigger=Trigger(kind, c1, c2, c3),
+        pace=PaceSpec(initial, tuple(steps), ramp),
+        edges=tuple(edges),
+        vehicles=tuple(sorted(vehicles, key=lambda v: v.id)),
+        mission_id=int.from_bytes(digest[:8], "big"),
+    )
+
+
+def load_mission(path: str | Path) -> Mission:
+    """Read and validate a mission file; every problem is one line of the ConfigError."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read mission file: {exc.strerror}") from None
+    return parse_mission(data, path.name)
+
+
+# ---------------------------------------------------------------------------------- writing
+
+
+def _f(x: float) -> str:
+    return repr(float(x))
+
+
+def _toml_str(s: str) -> str:
+    out = s.replace("\\", "\\\\").replace('"', '\\"')
+    out = "".join(c if c.isprintable() else f"\\u{ord(c):04x}" for c in out)
+    return f'"{out}"'
+
+
+def _v(x: Vec3) -> str:
+    return "[" + ", ".join(_f(c) for c in x) + "]"
+
+
+def format_mission(mission: Mission) -> str:
+    """TOML text of `mission`; `parse_mission(text.encode())` gives back an equal Mission."""
+    m, g, t, pc = mission, mission.gains, mission.trigger, mission.pace
+    o = m.origin
+    lines = [
+        "[mission]",
+        f"name = {_toml_str(m.name)}",
+        f"duration_s = {_f(m.duration_s)}",
+        f"rate_hz = {_f(m.rate_hz)}",
+        f"origin = {{ lat_deg = {_f(o.lat_deg)}, lon_deg = {_f(o.lon_deg)}, "
+        f"alt_m = {_f(o.alt_m)} }}",
+        "",
+        "[gains]",
+        f"a = {_f(g.a)}",
+        f"b = {_f(g.b)}",
+        f"k_pf = {_f(g.k_pf)}",
+        f"eta = {_f(g.eta)}",
+        "",
+        "[trigger]",
+        f"kind = {_toml_str(t.kind)}",
+        f"c1 = {_f(t.c1)}",
+        f"c2 = {_f(t.c2)}",
+        f"c3 = {_f(t.c3)}",
+        "",
+        "[pace]",
+        f"initial = {_f(pc.initial)}",
+        "steps = ["
+        + ", ".join(f"{{ t_s = {_f(s.t_s)}, rate = {_f(s.rate)} }}" for s in pc.steps)
+        + "]",
+    ]
+    if pc.ramp_per_s2 is not None:
+        lines.append(f"ramp_per_s2 = {_f(pc.ramp_per_s2)}")
+    lines += [
+        "",
+        "[topology]",
+        "edges = [" + ", ".join(f"[{i}, {j}]" for i, j in m.edges) + "]",
+    ]
+    for v in m.vehicles:
+        lines += [
+            "",
+            "[[vehicles]]",
+            f"id = {v.id}",
+            "control_points_enu_m = [",
+            *(f"    {_v(q)}," for q in v.control_points_enu_m),
+            "]",
+            f"initial_offset_enu_m = {_v(v.initial_offset_enu_m)}",
+        ]
+    return "\n".join(lines) + "\n"

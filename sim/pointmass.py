@@ -1,0 +1,123 @@
+"""A translational quadrotor model that tracks position/velocity/acceleration setpoints.
+
+It imitates PX4's multicopter position controller in offboard mode, without attitude:
+    vel_cmd = vel_sp + K_pos ⊙ (pos_sp − pos)                 limited to the speed limits
+    acc_cmd = acc_sp + K_vel ⊙ (vel_cmd − vel) + K_int ⊙ ∫(vel_cmd − vel) dt
+              (horizontal norm limited to g·tan(tilt_max), vertical to the thrust margin)
+    ȧ = (acc_cmd − a) / lag_s                                  thrust/attitude response lag
+    v̇ = a − drag·v,  ṗ = v
+Gains and limits default to PX4 v1.14 parameters (MPC_XY_P 0.95, MPC_Z_P 1.0, MPC_XY_VEL_P_ACC
+1.8, MPC_XY_VEL_I_ACC 0.4, MPC_Z_VEL_P_ACC 4.0, MPC_Z_VEL_I_ACC 2.0, MPC_XY_VEL_MAX 12 m/s,
+MPC_Z_VEL_MAX_UP 3 m/s, MPC_Z_VEL_MAX_DN 1.5 m/s, MPC_TILTMAX_AIR 45°). Frame: mission ENU.
+
+Public API:
+    VehicleModel (Protocol): initial_state(pos_enu_m, vel_enu_m_s) -> state,
+        step(state, setpoint, dt_s) -> state, position_enu_m(state), velocity_enu_m_s(state)
+    PointMassParams (frozen), PointMassState (frozen), PointMass(params) implementing it.
+Pure: state in, new state out.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from agent.core.coordination import Setpoint
+
+G_M_S2 = 9.80665
+
+
+class VehicleModel(Protocol):
+    def initial_state(self, pos_enu_m: np.ndarray, vel_enu_m_s: np.ndarray) -> Any: ...
+
+    def step(self, state: Any, setpoint: Setpoint, dt_s: float) -> Any: ...
+
+    def position_enu_m(self, state: Any) -> np.ndarray: ...
+
+    def velocity_enu_m_s(self, state: Any) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class PointMassParams:
+    k_pos_xy: float = 0.95
+    k_pos_z: float = 1.0
+    k_vel_xy: float = 1.8
+    k_vel_z: float = 4.0
+    k_int_xy: float = 0.4
+    k_int_z: float = 2.0
+    vel_max_xy_m_s: float = 12.0
+    vel_max_up_m_s: float = 3.0
+    vel_max_down_m_s: float = 1.5
+    tilt_max_deg: float = 45.0
+    acc_max_up_m_s2: float = 4.0
+    lag_s: float = 0.08
+    drag_per_s: float = 0.05
+    substeps: int = 2
+
+
+@dataclass(frozen=True)
+class PointMassState:
+    pos_enu_m: np.ndarray
+    vel_enu_m_s: np.ndarray
+    acc_enu_m_s2: np.ndarray
+    vel_int_m_s: np.ndarray  # integral of the velocity error, m
+
+
+class PointMass:
+    def __init__(self, params: PointMassParams | None = None) -> None:
+        self.p = params or PointMassParams()
+        p = self.p
+        self._k_pos = np.array([p.k_pos_xy, p.k_pos_xy, p.k_pos_z])
+        self._k_vel = np.array([p.k_vel_xy, p.k_vel_xy, p.k_vel_z])
+        self._k_int = np.array([p.k_int_xy, p.k_int_xy, p.k_int_z])
+        self._acc_xy_max = G_M_S2 * math.tan(math.radians(p.tilt_max_deg))
+
+    def initial_state(self, pos_enu_m: np.ndarray, vel_enu_m_s: np.ndarray) -> PointMassState:
+        z = np.zeros(3)
+        return PointMassState(np.array(pos_enu_m, float), np.array(vel_enu_m_s, float), z, z)
+
+    def position_enu_m(self, state: PointMassState) -> np.ndarray:
+        return state.pos_enu_m
+
+    def velocity_enu_m_s(self, state: PointMassState) -> np.ndarray:
+        return state.vel_enu_m_s
+
+    def _limit_vel(self, v: np.ndarray) -> np.ndarray:
+        p = self.p
+        xy = math.hypot(v[0], v[1])
+        if xy > p.vel_max_xy_m_s:
+            v = v.copy()
+            v[:2] *= p.vel_max_xy_m_s / xy
+        if v[2] > p.vel_max_up_m_s or v[2] < -p.vel_max_down_m_s:
+            v = v.copy()
+            v[2] = min(max(v[2], -p.vel_max_down_m_s), p.vel_max_up_m_s)
+        return v
+
+    def _limit_acc(self, a: np.ndarray) -> np.ndarray:
+        xy = math.hypot(a[0], a[1])
+        if xy > self._acc_xy_max or abs(a[2]) > self.p.acc_max_up_m_s2:
+            a = a.copy()
+            if xy > self._acc_xy_max:
+                a[:2] *= self._acc_xy_max / xy
+            a[2] = min(max(a[2], -self.p.acc_max_up_m_s2), self.p.acc_max_up_m_s2)
+        return a
+
+    def step(self, state: PointMassState, setpoint: Setpoint, dt_s: float) -> PointMassState:
+        p = self.p
+        h = dt_s / p.substeps
+        keep = math.exp(-h / p.lag_s)
+        pos, vel, acc, vi = state.pos_enu_m, state.vel_enu_m_s, state.acc_enu_m_s2, state.vel_int_m_s
+        for _ in range(p.substeps):
+            vel_cmd = self._limit_vel(setpoint.vel_enu_m_s + self._k_pos * (setpoint.pos_enu_m - pos))
+            err = vel_cmd - vel
+            acc_raw = setpoint.acc_enu_m_s2 + self._k_vel * err + self._k_int * vi
+            acc_cmd = self._limit_acc(acc_raw)
+            if acc_cmd is acc_raw:  # anti-windup: integrate only when not saturated
+                vi = vi + err * h
+            acc = acc_cmd + (acc - acc_cmd) * keep
+            vel = vel + (acc - p.drag_per_s * vel) * h
+            pos = pos + vel * h
+        return PointMassState(pos, vel, acc, vi)
