@@ -12,7 +12,8 @@ summary.json keys (times in mission seconds):
     events (sent rows after each log's first row, which is the initial transmission),
     events_first_5s, min_inter_event_s (null if fewer than two events), messages_sent (all sent
     rows), periodic_messages (ticks logged: what a broadcast at the control rate would send),
-    message_ratio, max_path_following_error_m (per vehicle and overall),
+    message_ratio, max_path_following_error_m (per vehicle and overall, until each vehicle's
+    arrival; the hold at the final point is max_path_following_error_after_arrival_m),
     min_separation_m (flown, and when/which pair), sim_time_s, wall_time_s, plus caller extras
     (seed, loss, delay_s, h, ...).
 
@@ -58,9 +59,12 @@ def _arrival(log: FlightLog, t_f: float) -> float | None:
     if hit.size == 0:
         return None
     k = int(hit[0])
-    if k == 0 or g[k] <= g[k - 1]:
+    if k == 0:
         return float(t[k])
-    return float(t[k - 1] + (t_f - g[k - 1]) / (g[k] - g[k - 1]) * (t[k] - t[k - 1]))
+    # γ is clamped at t_f on the arrival row, so extrapolate from the row before at its rate.
+    dt, rate = t[k] - t[k - 1], log["gamma_dot"][k - 1]
+    frac = (t_f - g[k - 1]) / (rate * dt) if rate > 0 else 1.0
+    return float(t[k - 1] + min(max(frac, 0.0), 1.0) * dt)
 
 
 def _grid(logs: dict[int, FlightLog], rate_hz: float) -> np.ndarray:
@@ -131,7 +135,11 @@ def summarize(
         k = int(np.argmin(d))
         if d[k] < best[0]:
             best = (float(d[k]), (ids[a], ids[b]), float(grid[k]))
-    epf = [float(np.nanmax(logs[i]["e_pf_m"])) for i in ids]
+    epf, epf_hold = [], []
+    for i in ids:
+        e, done = logs[i]["e_pf_m"], logs[i]["arrived"] > 0.5
+        epf.append(float(np.nanmax(e[~done])) if (~done).any() else math.nan)
+        epf_hold.append(float(np.nanmax(e[done])) if done.any() else math.nan)
 
     kind = trigger or mission.trigger.kind
     if sim_time_s is None:
@@ -158,6 +166,8 @@ def summarize(
         "message_ratio": _r(sum(sent) / periodic, 5) if periodic else None,
         "max_path_following_error_m": _r(max(epf), 3),
         "max_path_following_error_per_vehicle_m": [_r(e, 3) for e in epf],
+        "max_path_following_error_after_arrival_m": _r(float(np.nanmax(epf_hold)), 3)
+        if not all(math.isnan(e) for e in epf_hold) else None,
         "min_separation_m": _r(best[0], 3) if best[1] else None,
         "min_separation_pair": list(best[1]) if best[1] else None,
         "min_separation_t_s": _r(best[2], 3),
@@ -240,7 +250,7 @@ def draw_figures(mission: Mission, logs: dict[int, FlightLog], out_dir: str | Pa
     save(fig, "path_following_error.png")
 
     fig, ax = plt.subplots(figsize=(8, 3.5))
-    for k, i in enumerate(ids):
+    for i in ids:
         ev = _event_times(logs[i])
         ax.scatter(ev, np.full(ev.size, i), marker="|", s=140, color=colours[i])
         ax.text(float(logs[i]["t_s"][-1]), i, f" {ev.size}", va="center", fontsize=8)

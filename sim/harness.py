@@ -112,7 +112,7 @@ def run_fleet(
         )
     rx = dict.fromkeys(coords, 0)
     try:
-        for i, c in coords.items():
+        for c in coords.values():
             bus.publish(c.start(0.0), 0.0)
         k, last_arrival = 0, None
         k_max = int(np.ceil(max_time_factor * mission.duration_s / dt))

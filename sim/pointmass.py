@@ -109,9 +109,11 @@ class PointMass:
         p = self.p
         h = dt_s / p.substeps
         keep = math.exp(-h / p.lag_s)
-        pos, vel, acc, vi = state.pos_enu_m, state.vel_enu_m_s, state.acc_enu_m_s2, state.vel_int_m_s
+        pos, vel = state.pos_enu_m, state.vel_enu_m_s
+        acc, vi = state.acc_enu_m_s2, state.vel_int_m_s
         for _ in range(p.substeps):
-            vel_cmd = self._limit_vel(setpoint.vel_enu_m_s + self._k_pos * (setpoint.pos_enu_m - pos))
+            vel_sp = setpoint.vel_enu_m_s + self._k_pos * (setpoint.pos_enu_m - pos)
+            vel_cmd = self._limit_vel(vel_sp)
             err = vel_cmd - vel
             acc_raw = setpoint.acc_enu_m_s2 + self._k_vel * err + self._k_int * vi
             acc_cmd = self._limit_acc(acc_raw)
