@@ -21,6 +21,7 @@ is not part of equality, so a formatted copy of a mission compares equal to the 
 
 from __future__ import annotations
 
+import difflib
 import hashlib
 import math
 import tomllib
@@ -202,13 +203,22 @@ def _table(p: _Problems, doc: dict, name: str) -> dict:
     if not isinstance(raw, dict):
         p.add(name, f"expected a table [{name}], got {type(raw).__name__}")
         return {}
+    _check_keys(p, name, raw, keys)
+    return raw
+
+
+def _check_keys(p: _Problems, prefix: str, raw: dict, keys: dict[str, bool]) -> None:
+    """Unknown and missing keys; a typo of a missing key is one line, not two."""
+    missing = [k for k, required in keys.items() if required and k not in raw]
     for k in raw:
         if k not in keys:
-            p.add(f"{name}.{k}", f"unknown key (allowed: {', '.join(keys)})")
-    for k, required in keys.items():
-        if required and k not in raw:
-            p.add(f"{name}.{k}", "missing")
-    return raw
+            near = difflib.get_close_matches(k, missing, n=1)
+            hint = f"; did you mean {near[0]!r}?" if near else ""
+            if near:
+                missing.remove(near[0])
+            p.add(f"{prefix}.{k}", f"unknown key{hint} (allowed: {', '.join(keys)})")
+    for k in missing:
+        p.add(f"{prefix}.{k}", "missing")
 
 
 def parse_mission(data: bytes, source: str = "<mission>") -> Mission:
@@ -300,12 +310,7 @@ def parse_mission(data: bytes, source: str = "<mission>") -> Mission:
     ids_seen: list[int] = []
     for k, v in enumerate(raw_vehicles):
         key = f"vehicles[{k}]"
-        for vk in v:
-            if vk not in _VEHICLE_KEYS:
-                p.add(f"{key}.{vk}", f"unknown key (allowed: {', '.join(_VEHICLE_KEYS)})")
-        for vk, req in _VEHICLE_KEYS.items():
-            if req and vk not in v:
-                p.add(f"{key}.{vk}", "missing")
+        _check_keys(p, key, v, _VEHICLE_KEYS)
         vid = v.get("id")
         if "id" in v and (not isinstance(vid, int) or isinstance(vid, bool) or vid < 1):
             p.add(f"{key}.id", f"expected a positive integer, got {vid!r}")
@@ -333,10 +338,14 @@ def parse_mission(data: bytes, source: str = "<mission>") -> Mission:
         off = _vec3(p, f"{key}.initial_offset_enu_m", v.get("initial_offset_enu_m", [0, 0, 0]))
         if isinstance(vid, int) and pts is not None and off is not None:
             vehicles.append(VehicleSpec(vid, pts, off))
+    n_before = len(p.lines)
     if ids_seen:
         missing = sorted(set(range(1, max(ids_seen) + 1)) - set(ids_seen))
-        if missing:
+        duplicates = any("duplicate vehicle id" in line for line in p.lines)
+        if missing and not duplicates:
             p.add("vehicles", f"ids must be 1..n; missing {missing}")
+    # Edges are checked against the ids only once the ids themselves are right.
+    ids_ok = len(p.lines) == n_before and not any(".id:" in line for line in p.lines)
 
     edges: list[tuple[int, int]] = []
     topo = _table(p, doc, "topology")
@@ -355,8 +364,10 @@ def parse_mission(data: bytes, source: str = "<mission>") -> Mission:
             continue
         i, j = e
         bad = [x for x in (i, j) if x not in ids_seen]
-        if bad:
+        if bad and ids_ok:
             p.add(key, f"names unknown vehicle(s) {bad}; known ids {sorted(ids_seen)}")
+            continue
+        if bad:
             continue
         if i == j:
             p.add(key, f"self-loop [{i}, {j}]: a vehicle does not receive from itself")
@@ -411,9 +422,13 @@ def _f(x: float) -> str:
     return repr(float(x))
 
 
+def _escape(c: str) -> str:
+    return f"\\u{ord(c):04x}" if ord(c) < 0x10000 else f"\\U{ord(c):08x}"
+
+
 def _toml_str(s: str) -> str:
     out = s.replace("\\", "\\\\").replace('"', '\\"')
-    out = "".join(c if c.isprintable() else f"\\u{ord(c):04x}" for c in out)
+    out = "".join(c if c.isprintable() else _escape(c) for c in out)
     return f'"{out}"'
 
 
