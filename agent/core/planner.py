@@ -1,0 +1,216 @@
+"""Collision-free Bezier trajectories with a common arrival time.
+
+In the spirit of the Bernstein/Bezier trajectory generator the paper uses (Cichella et al.):
+each vehicle's desired trajectory p_d,i on [0, t_f] is a Bezier curve of degree m whose first and
+last control points are fixed at the vehicle's start and end. The interior control points of all
+vehicles are optimised together (scipy SLSQP) to minimise the integrated squared acceleration
+Σ_i ∫ ‖p̈_d,i‖² dt subject to
+
+- separation: ‖p_d,i(t) − p_d,j(t)‖ ≥ d_min + margin at sample times, for every pair,
+- speed: ‖ṗ_d,i(t)‖ ≤ v_max at sample times,
+- acceleration: ‖p̈_d,i(t)‖ ≤ a_max at sample times,
+- optional boundary velocities (start and/or end at rest).
+
+The result is checked again on a dense grid; `PlanResult.min_separation_m` and where it occurs
+come from that dense check, not from the optimiser's samples. Everything is deterministic: the
+initial guess (straight lines, nudged apart by a seeded perturbation) depends only on `seed`.
+Units: metres, seconds, mission ENU frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import minimize
+from scipy.special import comb
+
+from agent.core.bezier import Bezier, bernstein_matrix
+
+
+@dataclass(frozen=True)
+class PlanRequest:
+    starts_enu_m: np.ndarray  # (n, 3)
+    ends_enu_m: np.ndarray  # (n, 3)
+    t_f_s: float
+    min_separation_m: float
+    max_speed_m_s: float
+    max_accel_m_s2: float = 6.0
+    degree: int = 7
+    start_at_rest: bool = False
+    end_at_rest: bool = False
+    margin_m: float = 0.5
+    samples: int = 120
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Closest:
+    """Where two trajectories come closest."""
+
+    distance_m: float
+    t_s: float
+    pair: tuple[int, int]  # 0-based indices into the request's vehicles
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    control_points_enu_m: np.ndarray  # (n, degree+1, 3)
+    closest: Closest
+    max_speed_m_s: float
+    max_accel_m_s2: float
+    cost: float
+    iterations: int
+    converged: bool
+    message: str
+
+    @property
+    def min_separation_m(self) -> float:
+        return self.closest.distance_m
+
+    def curves(self, t_f_s: float) -> list[Bezier]:
+        return [Bezier(pts, t_f_s) for pts in self.control_points_enu_m]
+
+
+def _difference_matrix(degree: int, order: int, t_f_s: float) -> np.ndarray:
+    """D such that D @ P are the control points of the order-th derivative of the curve P."""
+    d = np.eye(degree + 1)
+    for k in range(order):
+        m = degree - k
+        d = m * np.diff(d, axis=0) / t_f_s
+    return d
+
+
+def _gram(degree: int, t_f_s: float) -> np.ndarray:
+    """G[i, j] = ∫_0^t_f B_i,n(t/t_f) B_j,n(t/t_f) dt (exact)."""
+    k = np.arange(degree + 1)
+    num = comb(degree, k)[:, None] * comb(degree, k)[None, :]
+    den = comb(2 * degree, k[:, None] + k[None, :]) * (2 * degree + 1)
+    return t_f_s * num / den
+
+
+def min_pairwise_distance(curves: list[Bezier], t_s: np.ndarray) -> Closest:
+    """Closest approach over the sample times `t_s` among all pairs of curves."""
+    pos = np.stack([c.position(t_s) for c in curves])  # (n, T, 3)
+    best = Closest(float("inf"), 0.0, (0, 0))
+    for i in range(len(curves)):
+        for j in range(i + 1, len(curves)):
+            dist = np.linalg.norm(pos[i] - pos[j], axis=1)
+            k = int(np.argmin(dist))
+            if dist[k] < best.distance_m:
+                best = Closest(float(dist[k]), float(t_s[k]), (i, j))
+    return best
+
+
+def plan(req: PlanRequest) -> PlanResult:
+    """Optimise the interior control points of all vehicles; see the module docstring."""
+    starts = np.asarray(req.starts_enu_m, dtype=float)
+    ends = np.asarray(req.ends_enu_m, dtype=float)
+    n, m = starts.shape[0], req.degree
+    if m < 3:
+        raise ValueError("planner degree must be at least 3")
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+    # Interior points that the optimiser moves; boundary-at-rest pins P1 or P(m-1).
+    free = list(range(1, m))
+    if req.start_at_rest:
+        free.remove(1)
+    if req.end_at_rest:
+        free.remove(m - 1)
+    free_idx = np.array(free)
+
+    tau = np.linspace(0.0, 1.0, req.samples)[1:-1]
+    b0 = bernstein_matrix(m, tau)  # positions at samples, (T, m+1)
+    d1 = _difference_matrix(m, 1, req.t_f_s)
+    d2 = _difference_matrix(m, 2, req.t_f_s)
+    b1 = bernstein_matrix(m - 1, tau) @ d1  # velocity at samples as a map of P, (T, m+1)
+    b2 = bernstein_matrix(m - 2, tau) @ d2
+    hess = 2.0 * d2.T @ _gram(m - 2, req.t_f_s) @ d2  # cost per axis = ½ Pᵀ H P
+
+    def full(x: np.ndarray) -> np.ndarray:
+        pts = np.empty((n, m + 1, 3))
+        pts[:, 0], pts[:, -1] = starts, ends
+        if req.start_at_rest:
+            pts[:, 1] = starts
+        if req.end_at_rest:
+            pts[:, m - 1] = ends
+        pts[:, free_idx] = x.reshape(n, len(free), 3)
+        return pts
+
+    def grad_full_to_x(g: np.ndarray) -> np.ndarray:
+        return g[:, free_idx].ravel()
+
+    def cost(x: np.ndarray) -> tuple[float, np.ndarray]:
+        pts = full(x)
+        hp = np.einsum("ab,nbk->nak", hess, pts)
+        return 0.5 * float(np.sum(pts * hp)), grad_full_to_x(hp)
+
+    d_req = req.min_separation_m + req.margin_m
+
+    def separation(x: np.ndarray) -> np.ndarray:
+        pos = np.einsum("ta,nak->ntk", b0, full(x))
+        return np.concatenate(
+            [np.sum((pos[i] - pos[j]) ** 2, axis=1) - d_req**2 for i, j in pairs]
+        )
+
+    def separation_jac(x: np.ndarray) -> np.ndarray:
+        pos = np.einsum("ta,nak->ntk", b0, full(x))
+        rows = []
+        for i, j in pairs:
+            diff = 2.0 * (pos[i] - pos[j])  # (T, 3)
+            g = np.zeros((len(tau), n, m + 1, 3))
+            g[:, i] = b0[:, :, None] * diff[:, None, :]
+            g[:, j] = -g[:, i]
+            rows.append(g[:, :, free_idx].reshape(len(tau), -1))
+        return np.concatenate(rows)
+
+    def norm_limit(basis: np.ndarray, limit: float):
+        def fun(x: np.ndarray) -> np.ndarray:
+            v = np.einsum("ta,nak->ntk", basis, full(x))
+            return (limit**2 - np.sum(v**2, axis=2)).ravel()
+
+        def jac(x: np.ndarray) -> np.ndarray:
+            v = np.einsum("ta,nak->ntk", basis, full(x))
+            g = np.zeros((n, len(tau), n, m + 1, 3))
+            for i in range(n):
+                g[i, :, i] = -2.0 * basis[:, :, None] * v[i][:, None, :]
+            return g[:, :, :, free_idx].reshape(n * len(tau), -1)
+
+        return {"type": "ineq", "fun": fun, "jac": jac}
+
+    # Initial guess: straight lines at constant speed, nudged apart (seeded) so that
+    # symmetric crossings do not start the optimiser on a saddle.
+    rng = np.random.default_rng(req.seed)
+    s = np.arange(m + 1) / m
+    guess = starts[:, None, :] + s[None, :, None] * (ends - starts)[:, None, :]
+    bump = np.sin(np.pi * s)[None, :, None] * rng.normal(0.0, req.min_separation_m, (n, 1, 3))
+    x0 = grad_full_to_x(guess + bump)
+
+    constraints = [
+        {"type": "ineq", "fun": separation, "jac": separation_jac},
+        norm_limit(b1, req.max_speed_m_s),
+        norm_limit(b2, req.max_accel_m_s2),
+    ]
+    res = minimize(
+        cost,
+        x0,
+        jac=True,
+        method="SLSQP",
+        constraints=constraints,
+        options={"maxiter": 500, "ftol": 1e-9},
+    )
+    pts = full(res.x)
+    curves = [Bezier(p, req.t_f_s) for p in pts]
+    dense = np.linspace(0.0, req.t_f_s, 4001)
+    closest = min_pairwise_distance(curves, dense)
+    speed = max(float(np.linalg.norm(c.velocity(dense), axis=1).max()) for c in curves)
+    accel = max(float(np.linalg.norm(c.acceleration(dense), axis=1).max()) for c in curves)
+    return PlanResult(
+        control_points_enu_m=pts,
+        closest=closest,
+        max_speed_m_s=speed,
+        max_accel_m_s2=accel,
+        cost=float(res.fun),
+        iterations=int(res.nit),
+        converged=bool(res.success),
+        message=str(res.message),
+    )
