@@ -190,8 +190,9 @@ def draw_figures(mission: Mission, logs: dict[int, FlightLog], out_dir: str | Pa
     colours = {i: f"C{k % 10}" for k, i in enumerate(ids)}
     paths = []
 
-    def save(fig, name):
-        fig.tight_layout()
+    def save(fig, name, tight=True):
+        if tight:
+            fig.tight_layout()
         p = out / name
         fig.savefig(p, dpi=110)
         plt.close(fig)
@@ -212,7 +213,8 @@ def draw_figures(mission: Mission, logs: dict[int, FlightLog], out_dir: str | Pa
     ax.set_zlabel("up z (m)")
     ax.set_title("Trajectories: desired (solid), flown (dotted)")
     ax.legend(loc="upper left", fontsize=8)
-    save(fig, "trajectories.png")
+    fig.subplots_adjust(left=0.0, right=0.95, bottom=0.05, top=0.93)
+    save(fig, "trajectories.png", tight=False)
 
     grid = _grid(logs, mission.rate_hz)
     gam = {i: _on_grid(logs[i], "gamma", grid) for i in ids}
@@ -249,16 +251,19 @@ def draw_figures(mission: Mission, logs: dict[int, FlightLog], out_dir: str | Pa
     ax.legend(fontsize=8)
     save(fig, "path_following_error.png")
 
-    fig, ax = plt.subplots(figsize=(8, 3.5))
+    fig, ax = plt.subplots(figsize=(8, 0.5 * len(ids) + 1.8))
+    counts = []
     for i in ids:
         ev = _event_times(logs[i])
+        counts.append(ev.size)
         ax.scatter(ev, np.full(ev.size, i), marker="|", s=140, color=colours[i])
-        ax.text(float(logs[i]["t_s"][-1]), i, f" {ev.size}", va="center", fontsize=8)
-    ax.set_yticks(ids)
+    ax.set_yticks(ids, [f"{i} ({c})" for i, c in zip(ids, counts, strict=True)])
     ax.set_ylim(min(ids) - 0.7, max(ids) + 0.7)
+    ax.set_xlim(min(float(logs[i]["t_s"][0]) for i in ids),
+                max(float(logs[i]["t_s"][-1]) for i in ids))
     ax.set_xlabel("mission time t (s)")
-    ax.set_ylabel("vehicle")
-    ax.set_title("Event-triggered transmission instants (count at the right)")
+    ax.set_ylabel("vehicle (events)")
+    ax.set_title("Event-triggered transmission instants")
     ax.grid(axis="x", alpha=0.3)
     save(fig, "events.png")
     return paths
