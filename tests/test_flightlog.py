@@ -1,0 +1,56 @@
+"""Flight logs: every row is on disk as soon as it is written, and read back faithfully."""
+
+import numpy as np
+import pytest
+from conftest import line_mission
+
+from agent.core.coordination import VehicleCoordinator
+from agent.flightlog import BASE_COLUMNS, FlightLogWriter, read_flight_log
+from protocol.errors import ConfigError
+
+
+def test_rows_are_flushed_and_read_back(tmp_path):
+    m = line_mission(2)
+    c = VehicleCoordinator(m, 1)
+    c.start(0.0)
+    path = tmp_path / "flight-1.csv"
+    writer = FlightLogWriter(path, c.params.neighbours, ("rx_messages",))
+    ticks = []
+    for k in range(5):
+        pos = np.array([10.0, 0.3 * k, 10.0])
+        tick = c.step(0.02 * k, pos)
+        writer.write_tick(tick, pos, sent=k == 0, extra={"rx_messages": k})
+        ticks.append(tick)
+        # Readable while the writer is still open: nothing waits in a buffer.
+        assert len(read_flight_log(path)) == k + 1
+    writer.close()
+    log = read_flight_log(path)
+    assert log.vehicle_id == 1
+    assert set(BASE_COLUMNS) <= set(log.columns)
+    assert log["gamma"].tolist() == [t.gamma for t in ticks]
+    assert log["sent"].tolist() == [1, 0, 0, 0, 0]
+    assert log["gamma_hat_2"].tolist() == [t.neighbours[0].gamma_hat for t in ticks]
+    assert log["rx_messages"].tolist() == [0, 1, 2, 3, 4]
+    assert np.allclose(log.pos_enu_m()[:, 1], [0.0, 0.3, 0.6, 0.9, 1.2])
+
+
+def test_a_truncated_last_row_is_dropped(tmp_path):
+    path = tmp_path / "flight-3.csv"
+    m = line_mission(3)
+    c = VehicleCoordinator(m, 3)
+    c.start(0.0)
+    with FlightLogWriter(path) as w:
+        for k in range(3):
+            w.write_tick(c.step(0.02 * k, np.zeros(3)), np.zeros(3), sent=False)
+    text = path.read_text()
+    path.write_text(text[: len(text) - 25])  # a process killed mid-row
+    assert len(read_flight_log(path)) == 2
+
+
+def test_a_file_that_is_not_a_flight_log_is_refused(tmp_path):
+    path = tmp_path / "flight-1.csv"
+    path.write_text("a,b\n1,2\n")
+    with pytest.raises(ConfigError, match="missing columns"):
+        read_flight_log(path)
+    with pytest.raises(ConfigError, match="flight-<id>.csv"):
+        read_flight_log(tmp_path / "log.csv")

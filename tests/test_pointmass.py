@@ -1,0 +1,47 @@
+"""The translational quadrotor model tracks setpoints the way PX4 does, within its limits."""
+
+import numpy as np
+
+from agent.core.coordination import Setpoint
+from sim.pointmass import PointMass, PointMassParams
+
+
+def run(model, state, setpoint_at, seconds, dt=0.02):
+    out = []
+    for k in range(int(seconds / dt)):
+        state = model.step(state, setpoint_at(k * dt), dt)
+        out.append(state)
+    return out
+
+
+def test_converges_onto_a_moving_setpoint_with_feed_forward():
+    model = PointMass()
+    vel = np.array([0.0, 8.0, 0.0])
+    state = model.initial_state(np.array([3.0, -4.0, 20.0]), np.zeros(3))
+    states = run(model, state, lambda t: Setpoint(vel * t, vel, np.zeros(3)), 15.0)
+    err = [np.linalg.norm(s.pos_enu_m - vel * 0.02 * (k + 1)) for k, s in enumerate(states)]
+    # Air drag leaves a small lag that only the slow velocity integrator removes, as in PX4.
+    assert err[-1] < 0.25
+    assert max(err[-50:]) < 0.05 * err[0]
+
+
+def test_respects_speed_and_climb_limits():
+    p = PointMassParams()
+    model = PointMass(p)
+    state = model.initial_state(np.zeros(3), np.zeros(3))
+    far = Setpoint(np.array([500.0, 500.0, 200.0]), np.zeros(3), np.zeros(3))
+    states = run(model, state, lambda t: far, 20.0)
+    speeds_xy = [np.hypot(*s.vel_enu_m_s[:2]) for s in states]
+    climbs = [s.vel_enu_m_s[2] for s in states]
+    assert max(speeds_xy) <= p.vel_max_xy_m_s * 1.05
+    assert max(climbs) <= p.vel_max_up_m_s * 1.05
+    assert max(speeds_xy) > 0.9 * p.vel_max_xy_m_s
+
+
+def test_holds_a_fixed_point_after_braking():
+    model = PointMass()
+    state = model.initial_state(np.zeros(3), np.array([0.0, 10.0, 0.0]))
+    hold = Setpoint(np.zeros(3), np.zeros(3), np.zeros(3))
+    states = run(model, state, lambda t: hold, 20.0)
+    assert np.linalg.norm(states[-1].pos_enu_m) < 0.05
+    assert np.linalg.norm(states[-1].vel_enu_m_s) < 0.05
