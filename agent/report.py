@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.core.coordination import vehicle_trajectory
 from agent.flightlog import FlightLog, log_path, read_flight_log
 from protocol.errors import ConfigError
 from protocol.mission import Mission
@@ -202,7 +203,7 @@ def draw_figures(mission: Mission, logs: dict[int, FlightLog], out_dir: str | Pa
     ax = fig.add_subplot(projection="3d")
     tt = np.linspace(0.0, mission.duration_s, 300)
     for i in ids:
-        pd = mission.trajectory(i).position(tt)
+        pd = vehicle_trajectory(mission, i).position(tt)
         ax.plot(pd[:, 0], pd[:, 1], pd[:, 2], "-", color=colours[i], label=f"vehicle {i}")
         p = logs[i].pos_enu_m()
         ax.plot(p[:, 0], p[:, 1], p[:, 2], ":", color=colours[i], lw=2)

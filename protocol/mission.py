@@ -10,9 +10,10 @@ initial_offset_enu_m).
 Public API:
     load_mission(path) -> Mission            read + validate; raises ConfigError
     parse_mission(data: bytes, source) -> Mission
-    format_mission(mission) -> str           TOML text that loads back to an equal Mission
+    format_mission(mission, header="") -> str  TOML text that loads back to an equal Mission
     Mission.vehicle(id) -> VehicleSpec, Mission.in_neighbours(id) -> tuple[int, ...],
-    Mission.ids, Mission.trajectory(id) -> Bezier, Mission.mission_id (u64 for the wire)
+    Mission.out_neighbours(id), Mission.ids, Mission.mission_id (u64 for the wire)
+(the Bezier p_d,i of a vehicle: agent.core.coordination.vehicle_trajectory(mission, id))
 
 ConfigError carries one line per problem, each `<file>: <key>: <what is wrong / what to do>`.
 `mission_id` is the first 8 bytes (big-endian) of sha256(name UTF-8 + b"\\0" + file bytes); it
@@ -108,12 +109,6 @@ class Mission:
         """The vehicles that receive from `vehicle_id`, ascending."""
         self.vehicle(vehicle_id)
         return tuple(sorted(i for i, j in self.edges if j == vehicle_id))
-
-    def trajectory(self, vehicle_id: int):
-        """p_d,i as an `agent.core.bezier.Bezier` on [0, duration_s]."""
-        from agent.core.bezier import Bezier
-
-        return Bezier(self.vehicle(vehicle_id).control_points_enu_m, self.duration_s)
 
 
 def reachable_from(root: int, edges: tuple[tuple[int, int], ...]) -> set[int]:
@@ -436,11 +431,15 @@ def _v(x: Vec3) -> str:
     return "[" + ", ".join(_f(c) for c in x) + "]"
 
 
-def format_mission(mission: Mission) -> str:
-    """TOML text of `mission`; `parse_mission(text.encode())` gives back an equal Mission."""
+def format_mission(mission: Mission, header: str = "") -> str:
+    """TOML text of `mission`; `parse_mission(text.encode())` gives back an equal Mission.
+
+    `header` (any number of lines) is written first as `#` comments, e.g. how it was made.
+    """
     m, g, t, pc = mission, mission.gains, mission.trigger, mission.pace
     o = m.origin
-    lines = [
+    lines = [f"# {line}".rstrip() for line in header.splitlines()] + ([""] if header else [])
+    lines += [
         "[mission]",
         f"name = {_toml_str(m.name)}",
         f"duration_s = {_f(m.duration_s)}",

@@ -16,6 +16,7 @@ from agent.core.coordination import (
     coordinator_start,
     coordinator_step,
     estimate,
+    vehicle_trajectory,
 )
 from agent.core.pace import propagate
 from sim.pointmass import PointMass
@@ -124,7 +125,7 @@ def test_gamma_holds_t_f_after_arrival():
     final = [r[1] for r in history if r[1].arrived]
     assert final, "vehicle 1 never arrived"
     assert all(t.gamma == 3.0 and t.gamma_dot == 0.0 and t.gamma_ddot == 0.0 for t in final)
-    end = m.trajectory(1).position(3.0)
+    end = vehicle_trajectory(m, 1).position(3.0)
     assert all(np.array_equal(t.setpoint.pos_enu_m, end) for t in final)
     assert all(not t.setpoint.vel_enu_m_s.any() for t in final)
     # Once both have arrived nobody keeps transmitting.
@@ -140,7 +141,7 @@ def test_received_samples_are_propagated_from_their_own_time():
     a, b = VehicleCoordinator(m, 1), VehicleCoordinator(m, 1)
     for c in (a, b):
         c.start(0.0)
-    pos = m.trajectory(1).position(0.0)
+    pos = vehicle_trajectory(m, 1).position(0.0)
     a.step(1.0, pos, [sample])
     b.step(1.0, pos)
     b.step(1.3, pos, [sample])
@@ -154,12 +155,15 @@ def test_older_samples_and_strangers_are_ignored_and_counted():
     m = line_mission(3, edges=((1, 2), (2, 1), (3, 1)))
     c = VehicleCoordinator(m, 1)
     c.start(0.0)
-    pos = m.trajectory(1).position(0.0)
+    pos = vehicle_trajectory(m, 1).position(0.0)
     c.step(0.5, pos, [Sample(2, 3, 0.5, 0.6, 1.1)])
     tick = c.step(0.6, pos, [Sample(2, 2, 0.4, 9.0, 9.0), Sample(3, 1, 0.6, 9.0, 9.0),
                              Sample(2, 4, float("nan"), 1.0, 1.0)])
     assert tick.ignored_stale == 1 and tick.ignored_non_neighbour == 1
     assert tick.ignored_malformed == 1
+    junk = [(2,), ("x", 1, 0.7, 1.0, 1.0), (2, 5, 0.7, 1.0, 1.0, 9), None, (2, 5, 0.7, "a", 1.0)]
+    tick = c.step(0.7, pos, junk)
+    assert tick.ignored_malformed == 6 and tick.neighbours[0].sample_t_s == 0.5
     assert tick.neighbours[0].sample_t_s == 0.5
 
 
@@ -173,9 +177,9 @@ def test_time_going_backwards_is_refused():
     m = line_mission(1)
     c = VehicleCoordinator(m, 1)
     c.start(0.0)
-    c.step(1.0, m.trajectory(1).position(1.0))
+    c.step(1.0, vehicle_trajectory(m, 1).position(1.0))
     with pytest.raises(ValueError):
-        c.step(0.5, m.trajectory(1).position(1.0))
+        c.step(0.5, vehicle_trajectory(m, 1).position(1.0))
 
 
 @settings(max_examples=25, deadline=None)

@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from agent.core.coordination import vehicle_trajectory
 from protocol.errors import ConfigError
 from protocol.frames import Geodetic
 from protocol.mission import (
@@ -37,7 +38,7 @@ def test_loads_the_test_mission():
     assert m.out_neighbours(1) == (2, 3)
     assert m.vehicle(4).initial_offset_enu_m == (0.0, -4.0, 0.0)
     assert m.pace.steps == (PaceStep(11.58, 1.4),)
-    assert m.trajectory(1).position(0.0).tolist() == [-20.0, 0.0, 20.0]
+    assert vehicle_trajectory(m, 1).position(0.0).tolist() == [-20.0, 0.0, 20.0]
 
 
 def test_mission_id_is_64_bit_and_follows_the_bytes():
@@ -82,6 +83,13 @@ def missions(draw):
 def test_format_mission_loads_back_equal(mission):
     again = parse_mission(format_mission(mission).encode(), "x.toml")
     assert again == mission
+
+
+def test_format_mission_header_is_a_comment():
+    m = load_mission(FIVE)
+    text = format_mission(m, header="made by a test\nsecond line")
+    assert text.startswith("# made by a test\n# second line\n")
+    assert parse_mission(text.encode(), "h.toml") == m
 
 
 def replace_line(text: str, old: str, new: str) -> str:

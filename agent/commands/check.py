@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from agent.core import graph
+from agent.core.coordination import vehicle_trajectory
 from protocol.mission import Mission, load_mission
 
 
@@ -30,7 +31,9 @@ def _fmt(z: complex) -> str:
 
 def speed_range_m_s(mission: Mission, samples: int = 400) -> tuple[float, float]:
     t = np.linspace(0.0, mission.duration_s, samples)
-    speeds = [np.linalg.norm(mission.trajectory(i).velocity(t), axis=1) for i in mission.ids]
+    speeds = [
+        np.linalg.norm(vehicle_trajectory(mission, i).velocity(t), axis=1) for i in mission.ids
+    ]
     s = np.concatenate(speeds)
     return float(s.min()), float(s.max())
 

@@ -4,7 +4,9 @@ Runs `sim.harness.run_fleet` (real coordinators, in-memory bus, point-mass quadr
 `agent.report.write_report` on the flight logs it wrote: DIR gets summary.json,
 flight-<id>.csv and the PNG figures. `--trigger`, `--h`, `--loss`, `--delay-s` and `--seed`
 override the mission / bus so the event-triggered flight and the periodic baseline can be
-compared; all of them are recorded in the summary. wall_time_s counts the flight only, not
+compared; all of them are recorded in the summary. Vehicles start at p_d,i(0) + offset_i flying
+at the desired velocity (the paper's mid-mission disturbance), or hovering with
+`--start-at-rest`. wall_time_s counts the flight only, not
 the figures.
 """
 
@@ -27,6 +29,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loss", type=float, default=0.0, help="message loss probability")
     parser.add_argument("--delay-s", type=float, default=0.0, help="bus delay (s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the bus's random losses")
+    parser.add_argument(
+        "--start-at-rest",
+        action="store_true",
+        help="vehicles start hovering instead of already flying at the desired velocity",
+    )
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
 
@@ -48,6 +55,7 @@ def simulate(
     loss: float = 0.0,
     delay_s: float = 0.0,
     seed: int = 0,
+    start_moving: bool = True,
     figures: bool = True,
 ) -> dict:
     from agent.report import write_report
@@ -57,7 +65,9 @@ def simulate(
         raise ConfigError(f"--loss: must be within [0, 1), got {loss!r}")
     if not (math.isfinite(delay_s) and delay_s >= 0.0):
         raise ConfigError(f"--delay-s: must be a non-negative number of seconds, got {delay_s!r}")
-    run = run_fleet(mission, out, loss=loss, delay_s=delay_s, seed=seed)
+    run = run_fleet(
+        mission, out, loss=loss, delay_s=delay_s, seed=seed, start_moving=start_moving
+    )
     t = mission.trigger
     extra = {
         "seed": seed,
@@ -67,6 +77,7 @@ def simulate(
         "h": {"c1": t.c1, "c2": t.c2, "c3": t.c3} if t.kind == "event" else None,
         "rate_hz": mission.rate_hz,
         "vehicle_model": "pointmass",
+        "start": "moving" if start_moving else "rest",
     }
     return write_report(
         mission,
@@ -86,7 +97,12 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise ConfigError(f"--out {args.out}: cannot create directory: {exc.strerror}") from None
     s = simulate(
-        mission, args.out, loss=args.loss, delay_s=args.delay_s, seed=args.seed,
+        mission,
+        args.out,
+        loss=args.loss,
+        delay_s=args.delay_s,
+        seed=args.seed,
+        start_moving=not args.start_at_rest,
         figures=not args.no_figures,
     )
     print(

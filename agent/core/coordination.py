@@ -20,6 +20,7 @@ Public API (pure: no clock, no I/O; the runtime and `cpf simulate` call exactly 
     coordinator_step(params, state, t_s, pos_enu_m, received) -> (CoordinatorState, Tick)
     VehicleCoordinator(mission, vehicle_id): .start(t_s) -> Sample,
         .step(t_s, pos_enu_m, received: Iterable[Sample]) -> Tick, .state, .params
+    vehicle_trajectory(mission, vehicle_id) -> Bezier
     alpha_bar(k_pf, eta, pd_dot_enu_m_s, e_pf_enu_m) -> float
     threshold(trigger, t_s) -> h(t)
     estimate(params, sample, t_s) -> (gamma_hat, gamma_dot_hat)
@@ -83,7 +84,7 @@ class Tick:
     arrived: bool
     ignored_non_neighbour: int  # cumulative
     ignored_stale: int  # cumulative: older than (or same as) the sample held
-    ignored_malformed: int  # cumulative: non-finite values
+    ignored_malformed: int  # cumulative: not a 5-tuple of numbers, or non-finite
 
 
 @dataclass(frozen=True)
@@ -108,7 +109,7 @@ class CoordinatorParams:
             trigger=mission.trigger,
             pace=pace,
             t_f_s=mission.duration_s,
-            trajectory=mission.trajectory(vehicle_id),
+            trajectory=vehicle_trajectory(mission, vehicle_id),
             gamma0=0.0,
             gamma_dot0=pace.rate(0.0),
         )
@@ -127,6 +128,11 @@ class CoordinatorState:
     ignored_non_neighbour: int = 0
     ignored_stale: int = 0
     ignored_malformed: int = 0
+
+
+def vehicle_trajectory(mission: Mission, vehicle_id: int) -> Bezier:
+    """p_d,i of `vehicle_id` as a Bezier on [0, t_f], mission ENU metres."""
+    return Bezier(np.array(mission.vehicle(vehicle_id).control_points_enu_m), mission.duration_s)
 
 
 def alpha_bar(k_pf: float, eta: float, pd_dot_enu_m_s: np.ndarray, e_pf_enu_m: np.ndarray) -> float:
@@ -170,19 +176,25 @@ def coordinator_start(params: CoordinatorParams, t_s: float) -> tuple[Coordinato
 def _receive(params: CoordinatorParams, state: CoordinatorState, received: Iterable[Sample]):
     held = list(state.held)
     non_nb, stale, bad = state.ignored_non_neighbour, state.ignored_stale, state.ignored_malformed
-    for s in received:
+    for raw in received:
         try:
-            k = params.neighbours.index(s.vehicle_id)
-        except ValueError:
+            s = Sample(int(raw[0]), int(raw[1]), float(raw[2]), float(raw[3]), float(raw[4]))
+            if len(raw) != 5:
+                raise ValueError
+        except (TypeError, ValueError, IndexError, OverflowError):
+            bad += 1
+            continue
+        if s.vehicle_id not in params.neighbours:
             non_nb += 1
             continue
+        k = params.neighbours.index(s.vehicle_id)
         if not all(math.isfinite(x) for x in (s.t_s, s.gamma, s.gamma_dot)):
             bad += 1
             continue
         if (s.t_s, s.seq) <= (held[k].t_s, held[k].seq):
             stale += 1
             continue
-        held[k] = Sample(*s)
+        held[k] = s
     return tuple(held), non_nb, stale, bad
 
 
