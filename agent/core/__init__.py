@@ -1,1 +1,11 @@
-"""Pure coordination math: step functions of explicit state and parameters, no I/O, no clock."""
+"""Pure coordination math: step functions of explicit state and parameters, no I/O, no clock.
+
+Modules:
+    bezier        Bezier curves p_d,i(t) on [0, t_f] and their derivatives
+    pace          the desired pace γ̇_d(t) and the exact propagation of γ̈ = −b(γ̇ − γ̇_d) + u
+    coordination  one vehicle's coordinator: law, ᾱ, estimators, trigger, arrival, setpoints
+                  (VehicleCoordinator / coordinator_start / coordinator_step)
+    graph         Laplacian, Q matrix, spectrum, spanning-tree and strong-connectivity checks
+    planner       collision-free trajectory planning (`cpf plan`)
+The same objects run in an agent process, in `cpf simulate`, and in tests.
+"""
