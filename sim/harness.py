@@ -119,8 +119,10 @@ def run_fleet(
         while k <= k_max:
             t = k * dt
             ticks = {}
+            # Everyone's inbox is taken before anyone steps, so the vehicle order is irrelevant.
+            inboxes = {i: bus.deliver(i, t) for i in coords}
             for i, c in coords.items():
-                inbox = bus.deliver(i, t)
+                inbox = inboxes[i]
                 rx[i] += len(inbox)
                 pos = model.position_enu_m(states[i])
                 tick = c.step(t, pos, inbox)
