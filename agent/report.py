@@ -243,11 +243,17 @@ def draw_figures(mission: Mission, logs: dict[int, FlightLog], out_dir: str | Pa
     save(fig, "gamma_dot.png")
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
+    top = 0.0
     for i in ids:
-        ax.plot(logs[i]["t_s"], logs[i]["e_pf_m"], color=colours[i], lw=1, label=f"vehicle {i}")
+        t, e, done = logs[i]["t_s"], logs[i]["e_pf_m"], logs[i]["arrived"] > 0.5
+        ax.plot(t[~done], e[~done], color=colours[i], lw=1, label=f"vehicle {i}")
+        ax.plot(t[done], e[done], color=colours[i], lw=1, ls="--", alpha=0.35)
+        top = max(top, float(np.nanmax(e[~done])) if (~done).any() else 0.0)
+    if top > 0:
+        ax.set_ylim(-0.03 * top, 1.15 * top)
     ax.set_xlabel("mission time t (s)")
     ax.set_ylabel("‖e_PF‖ (m)")
-    ax.set_title("Path-following errors")
+    ax.set_title("Path-following errors (dashed: braking onto the final point after arrival)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     save(fig, "path_following_error.png")
