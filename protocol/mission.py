@@ -10,6 +10,7 @@ initial_offset_enu_m).
 Public API:
     load_mission(path) -> Mission            read + validate; raises ConfigError
     parse_mission(data: bytes, source) -> Mission
+    mission_from_doc(doc: dict, source) -> Mission   validate a parsed document (mission_id 0)
     format_mission(mission, header="") -> str  TOML text that loads back to an equal Mission
     Mission.vehicle(id) -> VehicleSpec, Mission.in_neighbours(id) -> tuple[int, ...],
     Mission.out_neighbours(id), Mission.ids, Mission.mission_id (u64 for the wire)
@@ -22,19 +23,17 @@ is not part of equality, so a formatted copy of a mission compares equal to the 
 
 from __future__ import annotations
 
-import difflib
 import hashlib
 import math
 import tomllib
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from protocol.errors import ConfigError
 from protocol.frames import Geodetic
-
-Vec3 = tuple[float, float, float]
+from protocol.validate import Problems, Vec3, check_keys, is_number, number, vec3
 
 
 @dataclass(frozen=True)
@@ -133,15 +132,6 @@ def spanning_tree_roots(ids: tuple[int, ...], edges: tuple[tuple[int, int], ...]
 # ---------------------------------------------------------------------------------- loading
 
 
-class _Problems:
-    def __init__(self, source: str) -> None:
-        self.source = source
-        self.lines: list[str] = []
-
-    def add(self, key: str, what: str) -> None:
-        self.lines.append(f"{self.source}: {key}: {what}")
-
-
 _SCHEMA: dict[str, dict[str, bool]] = {  # table → {key: required}
     "mission": {"name": True, "duration_s": True, "rate_hz": False, "origin": True},
     "gains": {"a": True, "b": True, "k_pf": True, "eta": True},
@@ -153,42 +143,7 @@ _VEHICLE_KEYS = {"id": True, "control_points_enu_m": True, "initial_offset_enu_m
 _ORIGIN_KEYS = ("lat_deg", "lon_deg", "alt_m")
 
 
-def _is_number(x: Any) -> bool:
-    return isinstance(x, int | float) and not isinstance(x, bool)
-
-
-def _number(p: _Problems, key: str, x: Any, *, positive: bool = False, nonneg: bool = False):
-    if not _is_number(x):
-        p.add(key, f"expected a number, got {type(x).__name__} {x!r}")
-        return None
-    x = float(x)
-    if not math.isfinite(x):
-        p.add(key, f"expected a finite number, got {x!r}")
-        return None
-    if positive and not x > 0:
-        p.add(key, f"must be positive, got {x!r}")
-        return None
-    if nonneg and x < 0:
-        p.add(key, f"must not be negative, got {x!r}")
-        return None
-    return x
-
-
-def _vec3(p: _Problems, key: str, x: Any) -> Vec3 | None:
-    if (
-        not isinstance(x, list)
-        or len(x) != 3
-        or not all(_is_number(c) for c in x)
-    ):
-        p.add(key, f"expected [x, y, z] in metres, got {x!r}")
-        return None
-    if not all(math.isfinite(float(c)) for c in x):
-        p.add(key, f"expected finite numbers, got {x!r}")
-        return None
-    return (float(x[0]), float(x[1]), float(x[2]))
-
-
-def _table(p: _Problems, doc: dict, name: str) -> dict:
+def _table(p: Problems, doc: dict, name: str) -> dict:
     keys = _SCHEMA[name]
     raw = doc.get(name)
     if raw is None:
@@ -198,31 +153,29 @@ def _table(p: _Problems, doc: dict, name: str) -> dict:
     if not isinstance(raw, dict):
         p.add(name, f"expected a table [{name}], got {type(raw).__name__}")
         return {}
-    _check_keys(p, name, raw, keys)
+    check_keys(p, name, raw, keys)
     return raw
-
-
-def _check_keys(p: _Problems, prefix: str, raw: dict, keys: dict[str, bool]) -> None:
-    """Unknown and missing keys; a typo of a missing key is one line, not two."""
-    missing = [k for k, required in keys.items() if required and k not in raw]
-    for k in raw:
-        if k not in keys:
-            near = difflib.get_close_matches(k, missing, n=1)
-            hint = f"; did you mean {near[0]!r}?" if near else ""
-            if near:
-                missing.remove(near[0])
-            p.add(f"{prefix}.{k}", f"unknown key{hint} (allowed: {', '.join(keys)})")
-    for k in missing:
-        p.add(f"{prefix}.{k}", "missing")
 
 
 def parse_mission(data: bytes, source: str = "<mission>") -> Mission:
     """Validate TOML bytes; `source` names the file in error lines."""
-    p = _Problems(source)
+    mission = mission_from_doc(load_toml(data, source), source)
+    digest = hashlib.sha256(mission.name.encode("utf-8") + b"\0" + data).digest()
+    return replace(mission, mission_id=int.from_bytes(digest[:8], "big"))
+
+
+def load_toml(data: bytes, source: str) -> dict[str, Any]:
+    """TOML bytes → document; a syntax error is one ConfigError line naming the file."""
     try:
-        doc = tomllib.loads(data.decode("utf-8"))
+        return tomllib.loads(data.decode("utf-8"))
     except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
         raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+
+
+def mission_from_doc(doc: dict[str, Any], source: str) -> Mission:
+    """Validate a parsed mission document. The result has mission_id 0: the id hashes the
+    file's bytes, which only `parse_mission` has."""
+    p = Problems(source)
     for k in doc:
         if k not in _SCHEMA and k != "vehicles":
             p.add(k, f"unknown table (allowed: {', '.join([*_SCHEMA, 'vehicles'])})")
@@ -232,10 +185,10 @@ def parse_mission(data: bytes, source: str = "<mission>") -> Mission:
     if "name" in m and (not isinstance(name, str) or not name.strip()):
         p.add("mission.name", f"expected a non-empty string, got {name!r}")
         name = ""
-    duration = _number(p, "mission.duration_s", m["duration_s"], positive=True) if (
+    duration = number(p, "mission.duration_s", m["duration_s"], positive=True) if (
         "duration_s" in m
     ) else None
-    rate = _number(p, "mission.rate_hz", m.get("rate_hz", 50), positive=True)
+    rate = number(p, "mission.rate_hz", m.get("rate_hz", 50), positive=True)
     origin = None
     if "origin" in m:
         o = m["origin"]
@@ -251,7 +204,7 @@ def parse_mission(data: bytes, source: str = "<mission>") -> Mission:
                     p.add(f"mission.origin.{k}", "missing")
                     vals.append(None)
                 else:
-                    vals.append(_number(p, f"mission.origin.{k}", o[k]))
+                    vals.append(number(p, f"mission.origin.{k}", o[k]))
             if vals[0] is not None and not -90 <= vals[0] <= 90:
                 p.add("mission.origin.lat_deg", f"must be within [-90, 90], got {vals[0]!r}")
             if vals[1] is not None and not -180 <= vals[1] <= 180:
@@ -261,22 +214,22 @@ def parse_mission(data: bytes, source: str = "<mission>") -> Mission:
 
     g = _table(p, doc, "gains")
     gains_vals = {
-        k: _number(p, f"gains.{k}", g[k], positive=True) for k in _SCHEMA["gains"] if k in g
+        k: number(p, f"gains.{k}", g[k], positive=True) for k in _SCHEMA["gains"] if k in g
     }
 
     t = _table(p, doc, "trigger")
     kind = t.get("kind", "event")
     if "kind" in t and kind not in ("event", "periodic"):
         p.add("trigger.kind", f'expected "event" or "periodic", got {kind!r}')
-    c1 = _number(p, "trigger.c1", t.get("c1", 0.03), positive=True)
-    c2 = _number(p, "trigger.c2", t.get("c2", 0.0), nonneg=True)
-    c3 = _number(p, "trigger.c3", t.get("c3", 0.0), nonneg=True)
+    c1 = number(p, "trigger.c1", t.get("c1", 0.03), positive=True)
+    c2 = number(p, "trigger.c2", t.get("c2", 0.0), nonneg=True)
+    c3 = number(p, "trigger.c3", t.get("c3", 0.0), nonneg=True)
 
     pc = _table(p, doc, "pace")
-    initial = _number(p, "pace.initial", pc.get("initial", 1.0), positive=True)
+    initial = number(p, "pace.initial", pc.get("initial", 1.0), positive=True)
     ramp = pc.get("ramp_per_s2")
     if ramp is not None:
-        ramp = _number(p, "pace.ramp_per_s2", ramp, positive=True)
+        ramp = number(p, "pace.ramp_per_s2", ramp, positive=True)
     steps: list[PaceStep] = []
     raw_steps = pc.get("steps", [])
     if not isinstance(raw_steps, list):
@@ -287,8 +240,8 @@ def parse_mission(data: bytes, source: str = "<mission>") -> Mission:
         if not isinstance(s, dict) or set(s) != {"t_s", "rate"}:
             p.add(key, f"expected {{ t_s = ..., rate = ... }}, got {s!r}")
             continue
-        ts = _number(p, f"{key}.t_s", s["t_s"], nonneg=True)
-        rt = _number(p, f"{key}.rate", s["rate"], positive=True)
+        ts = number(p, f"{key}.t_s", s["t_s"], nonneg=True)
+        rt = number(p, f"{key}.rate", s["rate"], positive=True)
         if ts is not None and rt is not None:
             if steps and ts <= steps[-1].t_s:
                 p.add(f"{key}.t_s", f"steps must be in increasing time, {ts} <= {steps[-1].t_s}")
@@ -305,7 +258,7 @@ def parse_mission(data: bytes, source: str = "<mission>") -> Mission:
     ids_seen: list[int] = []
     for k, v in enumerate(raw_vehicles):
         key = f"vehicles[{k}]"
-        _check_keys(p, key, v, _VEHICLE_KEYS)
+        check_keys(p, key, v, _VEHICLE_KEYS)
         vid = v.get("id")
         if "id" in v and (not isinstance(vid, int) or isinstance(vid, bool) or vid < 1):
             p.add(f"{key}.id", f"expected a positive integer, got {vid!r}")
@@ -319,7 +272,7 @@ def parse_mission(data: bytes, source: str = "<mission>") -> Mission:
         pts = None
         if "control_points_enu_m" in v:
             if not isinstance(pts_raw, list) or len(pts_raw) < 2 or not all(
-                isinstance(q, list) and len(q) == 3 and all(_is_number(c) for c in q)
+                isinstance(q, list) and len(q) == 3 and all(is_number(c) for c in q)
                 for q in pts_raw
             ):
                 p.add(
@@ -330,7 +283,7 @@ def parse_mission(data: bytes, source: str = "<mission>") -> Mission:
                 p.add(f"{key}.control_points_enu_m", "expected finite numbers (no nan/inf)")
             else:
                 pts = tuple((float(q[0]), float(q[1]), float(q[2])) for q in pts_raw)
-        off = _vec3(p, f"{key}.initial_offset_enu_m", v.get("initial_offset_enu_m", [0, 0, 0]))
+        off = vec3(p, f"{key}.initial_offset_enu_m", v.get("initial_offset_enu_m", [0, 0, 0]))
         if isinstance(vid, int) and pts is not None and off is not None:
             vehicles.append(VehicleSpec(vid, pts, off))
     n_before = len(p.lines)
@@ -381,11 +334,9 @@ def parse_mission(data: bytes, source: str = "<mission>") -> Mission:
             f"{unreached} cannot be reached; add edges [i, j] so every vehicle hears from it",
         )
 
-    if p.lines:
-        raise ConfigError("\n".join(p.lines))
+    p.raise_if_any()
     assert duration is not None and rate is not None and origin is not None
     assert initial is not None and c1 is not None and c2 is not None and c3 is not None
-    digest = hashlib.sha256(name.encode("utf-8") + b"\0" + data).digest()
     return Mission(
         name=name,
         duration_s=duration,
@@ -396,7 +347,6 @@ def parse_mission(data: bytes, source: str = "<mission>") -> Mission:
         pace=PaceSpec(initial, tuple(steps), ramp),
         edges=tuple(edges),
         vehicles=tuple(sorted(vehicles, key=lambda v: v.id)),
-        mission_id=int.from_bytes(digest[:8], "big"),
     )
 
 

@@ -1,0 +1,76 @@
+"""Validation helpers shared by every TOML file cpf reads (missions, planning specs, ...).
+
+A `Problems` collects one line per problem, `<file>: <key>: <what to fix>`, so a user sees every
+mistake of a file at once; `raise_if_any()` turns them into one ConfigError. The checkers add a
+line and return None for a bad value, so callers go on and find the next problem.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+from typing import Any
+
+from protocol.errors import ConfigError
+
+Vec3 = tuple[float, float, float]
+
+
+class Problems:
+    def __init__(self, source: str) -> None:
+        self.source = source
+        self.lines: list[str] = []
+
+    def add(self, key: str, what: str) -> None:
+        self.lines.append(f"{self.source}: {key}: {what}")
+
+    def raise_if_any(self) -> None:
+        if self.lines:
+            raise ConfigError("\n".join(self.lines))
+
+
+def is_number(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool)
+
+
+def number(
+    p: Problems, key: str, x: Any, *, positive: bool = False, nonneg: bool = False
+) -> float | None:
+    if not is_number(x):
+        p.add(key, f"expected a number, got {type(x).__name__} {x!r}")
+        return None
+    x = float(x)
+    if not math.isfinite(x):
+        p.add(key, f"expected a finite number, got {x!r}")
+        return None
+    if positive and not x > 0:
+        p.add(key, f"must be positive, got {x!r}")
+        return None
+    if nonneg and x < 0:
+        p.add(key, f"must not be negative, got {x!r}")
+        return None
+    return x
+
+
+def vec3(p: Problems, key: str, x: Any) -> Vec3 | None:
+    if not isinstance(x, list) or len(x) != 3 or not all(is_number(c) for c in x):
+        p.add(key, f"expected [x, y, z] in metres, got {x!r}")
+        return None
+    if not all(math.isfinite(float(c)) for c in x):
+        p.add(key, f"expected finite numbers, got {x!r}")
+        return None
+    return (float(x[0]), float(x[1]), float(x[2]))
+
+
+def check_keys(p: Problems, prefix: str, raw: dict, keys: dict[str, bool]) -> None:
+    """Unknown and missing keys; a typo of a missing key is one line, not two."""
+    missing = [k for k, required in keys.items() if required and k not in raw]
+    for k in raw:
+        if k not in keys:
+            near = difflib.get_close_matches(k, missing, n=1)
+            hint = f"; did you mean {near[0]!r}?" if near else ""
+            if near:
+                missing.remove(near[0])
+            p.add(f"{prefix}.{k}", f"unknown key{hint} (allowed: {', '.join(keys)})")
+    for k in missing:
+        p.add(f"{prefix}.{k}", "missing")
