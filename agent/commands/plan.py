@@ -1,0 +1,181 @@
+"""`cpf plan SPEC --out MISSION`: plan collision-free trajectories and write the mission file.
+
+A planning spec is a mission file whose vehicles give `start_enu_m` and `end_enu_m` instead of
+control points, plus a `[plan]` table:
+
+    [plan]
+    min_separation_m = 10.0     # required
+    max_speed_m_s = 8.0         # required, at pace 1
+    max_accel_m_s2 = 6.0
+    degree = 7                  # Bezier degree of every trajectory
+    seed = 0                    # initial-guess perturbation; recorded in the mission header
+    start_at_rest = false       # zero velocity at t = 0 (vehicles start from hover)
+    end_at_rest = false
+    margin_m = 0.5              # extra separation asked of the optimiser's samples
+
+Every other table is checked exactly as in a mission file. The mission is written only if the
+dense re-check of the planned trajectories keeps every pair at least `min_separation_m` apart
+and within the speed limit; otherwise the command says which vehicles, where and when.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agent.core.planner import PlanRequest, PlanResult, plan
+from protocol.errors import ConfigError
+from protocol.mission import Mission, format_mission, load_mission, load_toml, mission_from_doc
+from protocol.validate import Problems, check_keys, number, vec3
+
+_PLAN_KEYS = {
+    "min_separation_m": True,
+    "max_speed_m_s": True,
+    "max_accel_m_s2": False,
+    "degree": False,
+    "seed": False,
+    "start_at_rest": False,
+    "end_at_rest": False,
+    "margin_m": False,
+}
+_VEHICLE_KEYS = {"id": True, "start_enu_m": True, "end_enu_m": True, "initial_offset_enu_m": False}
+_SPEED_TOLERANCE = 1.01  # the optimiser meets limits on samples; allow 1 % between them
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("spec", type=Path, help="planning spec, e.g. configs/plans/paper.toml")
+    parser.add_argument("--out", type=Path, required=True, help="mission file to write")
+    parser.add_argument("--seed", type=int, help="override [plan].seed")
+    parser.add_argument("--force", action="store_true", help="overwrite an existing mission file")
+
+
+def _int(p: Problems, key: str, x: Any, lo: int) -> int | None:
+    if not isinstance(x, int) or isinstance(x, bool) or x < lo:
+        p.add(key, f"expected an integer >= {lo}, got {x!r}")
+        return None
+    return x
+
+
+def _bool(p: Problems, key: str, x: Any) -> bool | None:
+    if not isinstance(x, bool):
+        p.add(key, f"expected true or false, got {x!r}")
+        return None
+    return x
+
+
+def parse_spec(data: bytes, source: str) -> tuple[Mission, PlanRequest]:
+    """The spec's mission (straight-line placeholder trajectories) and the planner request."""
+    doc = load_toml(data, source)
+    p = Problems(source)
+    raw_plan = doc.pop("plan", None)
+    if not isinstance(raw_plan, dict):
+        p.add("[plan]", "missing table: a planning spec needs min_separation_m and max_speed_m_s")
+        raw_plan = {}
+    check_keys(p, "plan", raw_plan, _PLAN_KEYS)
+    sep = number(p, "plan.min_separation_m", raw_plan.get("min_separation_m", 0), positive=True)
+    speed = number(p, "plan.max_speed_m_s", raw_plan.get("max_speed_m_s", 0), positive=True)
+    accel = number(p, "plan.max_accel_m_s2", raw_plan.get("max_accel_m_s2", 6.0), positive=True)
+    margin = number(p, "plan.margin_m", raw_plan.get("margin_m", 0.5), nonneg=True)
+    degree = _int(p, "plan.degree", raw_plan.get("degree", 7), 3)
+    seed = _int(p, "plan.seed", raw_plan.get("seed", 0), 0)
+    at_rest = [
+        _bool(p, f"plan.{k}", raw_plan.get(k, False)) for k in ("start_at_rest", "end_at_rest")
+    ]
+
+    starts, ends = [], []
+    raw_vehicles = doc.get("vehicles")
+    if isinstance(raw_vehicles, list) and all(isinstance(v, dict) for v in raw_vehicles):
+        for k, v in enumerate(raw_vehicles):
+            check_keys(p, f"vehicles[{k}]", v, _VEHICLE_KEYS)
+            start = vec3(p, f"vehicles[{k}].start_enu_m", v.pop("start_enu_m", None))
+            end = vec3(p, f"vehicles[{k}].end_enu_m", v.pop("end_enu_m", None))
+            starts.append(start)
+            ends.append(end)
+            if start is not None and end is not None:
+                v["control_points_enu_m"] = [list(start), list(end)]
+    p.raise_if_any()
+    # The mission part is checked exactly like a mission file (ids, edges, gains, ...).
+    mission = mission_from_doc(doc, source)
+    order = np.argsort([int(v["id"]) for v in raw_vehicles])  # Mission.vehicles is id-sorted
+    assert sep is not None and speed is not None and accel is not None and margin is not None
+    assert degree is not None and seed is not None and None not in at_rest
+    request = PlanRequest(
+        starts_enu_m=np.array(starts)[order],
+        ends_enu_m=np.array(ends)[order],
+        t_f_s=mission.duration_s,
+        min_separation_m=sep,
+        max_speed_m_s=speed,
+        max_accel_m_s2=accel,
+        degree=degree,
+        start_at_rest=bool(at_rest[0]),
+        end_at_rest=bool(at_rest[1]),
+        margin_m=margin,
+        seed=seed,
+    )
+    return mission, request
+
+
+def _describe(mission: Mission, req: PlanRequest, result: PlanResult) -> list[str]:
+    c = result.closest
+    a, b = (mission.vehicles[k].id for k in c.pair)
+    where = result.curves(req.t_f_s)[c.pair[0]].position(c.t_s)
+    return [
+        f"optimiser: {'converged' if result.converged else 'did not converge'} after "
+        f"{result.iterations} iterations ({result.message})",
+        f"closest approach: {c.distance_m:.2f} m between vehicles {a} and {b} at t = "
+        f"{c.t_s:.2f} s, near ({where[0]:.1f}, {where[1]:.1f}, {where[2]:.1f}) m ENU "
+        f"(required {req.min_separation_m:g} m)",
+        f"peak speed {result.max_speed_m_s:.2f} m/s (limit {req.max_speed_m_s:g}), "
+        f"peak acceleration {result.max_accel_m_s2:.2f} m/s² (limit {req.max_accel_m_s2:g})",
+    ]
+
+
+def run(args: argparse.Namespace) -> int:
+    spec_path: Path = args.spec
+    try:
+        data = spec_path.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"{spec_path}: cannot read planning spec: {exc.strerror}") from None
+    mission, req = parse_spec(data, spec_path.name)
+    if args.seed is not None:
+        req = replace(req, seed=args.seed)
+    out: Path = args.out
+    if out.exists() and not args.force:
+        raise ConfigError(f"{out}: exists; pass --force to overwrite it")
+
+    result = plan(req)
+    report = _describe(mission, req, result)
+    print("\n".join(report))
+    if result.min_separation_m < req.min_separation_m:
+        raise ConfigError(
+            f"{spec_path.name}: plan violates the separation ({report[1]}); nothing written. "
+            "Move start/end points apart, lengthen duration_s, or try another plan.seed"
+        )
+    if result.max_speed_m_s > req.max_speed_m_s * _SPEED_TOLERANCE:
+        raise ConfigError(
+            f"{spec_path.name}: plan exceeds plan.max_speed_m_s ({report[2]}); nothing written. "
+            "Lengthen mission.duration_s or raise the limit"
+        )
+
+    planned = replace(
+        mission,
+        vehicles=tuple(
+            replace(v, control_points_enu_m=tuple(tuple(float(c) for c in q) for q in pts))
+            for v, pts in zip(mission.vehicles, result.control_points_enu_m, strict=True)
+        ),
+    )
+    header = "\n".join(
+        [f"Generated by `cpf plan {spec_path.as_posix()}` with plan.seed = {req.seed}.", *report]
+    )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(format_mission(planned, header=header), encoding="utf-8")
+    os.replace(tmp, out)
+    written = load_mission(out)
+    print(f"wrote {out} (mission {written.name!r}, id {written.mission_id:016x})")
+    return 0

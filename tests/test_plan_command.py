@@ -1,0 +1,124 @@
+"""`cpf plan`: from a planning spec to a mission file, refusing unsafe or bad input."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agent.core.coordination import vehicle_trajectory
+from agent.core.planner import min_pairwise_distance
+from protocol.mission import load_mission
+
+SPEC = """
+[mission]
+name = "swap"
+duration_s = 12.0
+origin = {{ lat_deg = 47.0, lon_deg = 8.0, alt_m = 400.0 }}
+
+[gains]
+a = 3.75
+b = 4.82
+k_pf = 1.5
+eta = 12.0
+
+[trigger]
+kind = "event"
+
+[topology]
+edges = [[1, 2], [2, 1]]
+
+[plan]
+min_separation_m = {sep}
+max_speed_m_s = 8.0
+seed = 2
+
+[[vehicles]]
+id = 2
+start_enu_m = [10.0, 0.0, 20.0]
+end_enu_m = [-10.0, 40.0, 20.0]
+
+[[vehicles]]
+id = 1
+start_enu_m = [-10.0, 0.0, 20.0]
+end_enu_m = [10.0, 40.0, 20.0]
+initial_offset_enu_m = [0.0, 3.0, 0.0]
+"""
+
+
+def cpf(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "agent.cli", *args], capture_output=True, text=True, timeout=120
+    )
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "spec.toml"
+    path.write_text(text)
+    return path
+
+
+def test_plan_writes_a_mission_whose_trajectories_keep_apart(tmp_path):
+    out = tmp_path / "swap.toml"
+    proc = cpf("plan", str(write(tmp_path, SPEC.format(sep=6.0))), "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert "closest approach" in proc.stdout
+    mission = load_mission(out)
+    assert mission.ids == (1, 2)
+    assert mission.vehicle(1).initial_offset_enu_m == (0.0, 3.0, 0.0)
+    curves = [vehicle_trajectory(mission, i) for i in mission.ids]
+    assert np.allclose(curves[0].position(0.0), [-10.0, 0.0, 20.0])
+    assert np.allclose(curves[0].position(mission.duration_s), [10.0, 40.0, 20.0])
+    t = np.linspace(0.0, mission.duration_s, 2001)
+    assert min_pairwise_distance(curves, t).distance_m >= 6.0
+
+
+def test_unreachable_separation_is_refused_and_nothing_is_written(tmp_path):
+    # 40 m apart at most on a 40 m long swap in 12 s at 8 m/s: 35 m cannot be kept.
+    out = tmp_path / "swap.toml"
+    proc = cpf("plan", str(write(tmp_path, SPEC.format(sep=35.0))), "--out", str(out))
+    assert proc.returncode == 2
+    assert "violates the separation" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not out.exists()
+
+
+def test_existing_mission_is_not_overwritten_without_force(tmp_path):
+    out = tmp_path / "swap.toml"
+    out.write_text("# my hand-edited mission\n")
+    proc = cpf("plan", str(write(tmp_path, SPEC.format(sep=6.0))), "--out", str(out))
+    assert proc.returncode == 2
+    assert "--force" in proc.stderr
+    assert out.read_text() == "# my hand-edited mission\n"
+
+
+@pytest.mark.parametrize(
+    ("edit", "expected"),
+    [
+        (lambda s: s.replace("[plan]\n", "[plann]\n"), "[plan]: missing table"),
+        (lambda s: s.replace("max_speed_m_s = 8.0", "max_speed = 8.0"), "plan.max_speed"),
+        (lambda s: s.replace("end_enu_m = [-10.0, 40.0, 20.0]", ""), "vehicles[0].end_enu_m"),
+        (lambda s: s.replace("[-10.0, 0.0, 20.0]", "[-10.0, 0.0]"), "vehicles[1].start_enu_m"),
+        (lambda s: s.replace("[[1, 2], [2, 1]]", "[]"), "no directed spanning tree"),
+        (lambda s: s.replace("seed = 2", "seed = -1"), "plan.seed"),
+    ],
+)
+def test_bad_spec_gives_one_line_naming_the_key(tmp_path, edit, expected):
+    out = tmp_path / "x.toml"
+    proc = cpf("plan", str(write(tmp_path, edit(SPEC.format(sep=6.0)))), "--out", str(out))
+    assert proc.returncode == 2
+    assert not out.exists()
+    assert expected in proc.stderr
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.splitlines()
+    assert all(line.startswith(("cpf plan: error:", "spec.toml:")) for line in lines)
+
+
+def test_paper_mission_is_what_its_spec_plans(tmp_path):
+    """configs/missions/paper.toml must be reproducible from configs/plans/paper.toml."""
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "paper.toml"
+    proc = cpf("plan", str(root / "configs/plans/paper.toml"), "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert load_mission(out) == load_mission(root / "configs/missions/paper.toml")
