@@ -8,16 +8,23 @@ Units: control points in metres; t in seconds; derivatives in m/s and m/s².
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 from scipy.special import comb
 
 
-def bernstein_matrix(degree: int, tau: np.ndarray) -> np.ndarray:
+@lru_cache(maxsize=64)
+def _binomials(degree: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    k = np.arange(degree + 1)
+    return comb(degree, k), k, degree - k
+
+
+def bernstein_matrix(degree: int, tau: np.ndarray | float) -> np.ndarray:
     """B[i, k] = C(m, k) τ_i^k (1-τ_i)^(m-k) for τ in [0, 1]; shape (len(τ), degree+1)."""
     tau = np.atleast_1d(np.asarray(tau, dtype=float))
-    k = np.arange(degree + 1)
-    return comb(degree, k) * tau[:, None] ** k * (1.0 - tau[:, None]) ** (degree - k)
+    c, k, rest = _binomials(degree)
+    return c * tau[:, None] ** k * (1.0 - tau[:, None]) ** rest
 
 
 def derivative_points(points: np.ndarray, t_f_s: float) -> np.ndarray:
@@ -54,9 +61,13 @@ class Bezier:
         return int(self.points.shape[0] - 1)
 
     def _eval(self, pts: np.ndarray, t_s: np.ndarray | float) -> np.ndarray:
+        if isinstance(t_s, float | int):  # the per-tick hot path: one time, no array overhead
+            tau = min(max(float(t_s) / self.t_f_s, 0.0), 1.0)
+            c, k, rest = _binomials(pts.shape[0] - 1)
+            return (c * tau**k * (1.0 - tau) ** rest) @ pts
         t = np.asarray(t_s, dtype=float)
-        tau = np.clip(t / self.t_f_s, 0.0, 1.0)
-        out = bernstein_matrix(pts.shape[0] - 1, tau.ravel()) @ pts
+        tau_a = np.clip(t / self.t_f_s, 0.0, 1.0)
+        out = bernstein_matrix(pts.shape[0] - 1, tau_a.ravel()) @ pts
         return out.reshape(*t.shape, pts.shape[1])
 
     def position(self, t_s: np.ndarray | float) -> np.ndarray:
