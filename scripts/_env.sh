@@ -20,8 +20,14 @@ PYCHECK
     local want
     want="$(sha256sum "$ROOT/pyproject.toml" | cut -d' ' -f1)"
     if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
-        "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check --upgrade pip
-        "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check -e "$ROOT$extras"
+        echo "Installing cpf$extras into $VENV (log: $VENV/pip.log) ..." >&2
+        if ! { "$VENV/bin/python" -m pip install --disable-pip-version-check --upgrade pip &&
+               "$VENV/bin/python" -m pip install --disable-pip-version-check -e "$ROOT$extras"; } \
+               >"$VENV/pip.log" 2>&1; then
+            tail -n 30 "$VENV/pip.log" >&2
+            echo "Installing cpf failed; the whole pip output is in $VENV/pip.log" >&2
+            exit 1
+        fi
         echo "$want" > "$stamp"
     fi
 }
