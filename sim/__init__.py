@@ -10,6 +10,8 @@ In-process use (no sockets, no clock), e.g. for the headless `cpf simulate`:
     state = model.step(state, sp, 1 / 250)    # == sim.model.step(params, state, sp, dt, env)
 
 `Env(wind_ned_m_s, force_ned_n, rotor_health, motors_on)` carries disturbances and failures.
+`sim.rigidbody.RigidBodyModel` is the same model behind the harness's `VehicleModel` protocol
+(mission ENU): `run_fleet(mission, out, model=RigidBodyModel())`.
 `sim.vehicle.Vehicle` adds PX4 modes (arm, takeoff, offboard with loss failsafe, land, RTL)
 around the same model; `sim.fleet.Fleet` runs many vehicles with their MAVLink endpoints;
 `cpf sim` (sim/cli.py) is the command. See sim/MAVSDK_NOTES.md for what MAVSDK needs.

@@ -1,0 +1,73 @@
+"""The rigid-body quadrotor (sim.model) behind the harness's `VehicleModel` protocol.
+
+`cpf simulate` flies `sim.pointmass.PointMass` by default; `RigidBodyModel` is the same
+contract with the full model of `cpf sim` (attitude, rotors, motor lag, tilt limit), so a
+headless run shows what the MAVLink simulator would do. Frame: mission ENU in and out; inside,
+a local NED frame with its origin at the mission origin (the ground is up = 0). The harness's
+control step `dt_s` is split into physics steps of at most 1 / physics_rate_hz.
+
+    model = RigidBodyModel()
+    s = model.initial_state(np.array([0.0, 0.0, 20.0]), np.array([0.0, 1.0, 0.0]))
+    s = model.step(s, setpoint, 0.02)      # setpoint: agent.core.coordination.Setpoint
+    model.position_enu_m(s), model.velocity_enu_m_s(s)
+
+Pure: state in, new state out.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from sim.model import CALM, GRAVITY_M_S2, Env, QuadParams, QuadState, Setpoint, quat_from_yaw, step
+
+
+def _ned(v) -> tuple[float, float, float]:
+    return (float(v[1]), float(v[0]), -float(v[2]))
+
+
+class RigidBodyModel:
+    """Implements sim.pointmass.VehicleModel with sim.model's quadrotor."""
+
+    def __init__(
+        self,
+        params: QuadParams | None = None,
+        physics_rate_hz: float = 250.0,
+        env: Env = CALM,
+    ) -> None:
+        self.params = params or QuadParams()
+        self.max_dt_s = 1.0 / physics_rate_hz
+        self.env = env
+
+    def initial_state(self, pos_enu_m: np.ndarray, vel_enu_m_s: np.ndarray) -> QuadState:
+        """Level, heading north, rotors at hover speed: flying if above the ground."""
+        p = self.params
+        pos = _ned(pos_enu_m)
+        airborne = pos[2] < 0.0
+        hover = math.sqrt(p.mass_kg * GRAVITY_M_S2 / 4.0 / p.thrust_coeff_n_s2)
+        return QuadState(
+            pos_ned_m=pos,
+            vel_ned_m_s=_ned(vel_enu_m_s) if airborne else (0.0, 0.0, 0.0),
+            q=quat_from_yaw(0.0),
+            rotor_rad_s=(hover,) * 4 if airborne else (0.0,) * 4,
+            on_ground=not airborne,
+        )
+
+    def step(self, state: QuadState, setpoint, dt_s: float) -> QuadState:
+        sp = Setpoint(
+            _ned(setpoint.pos_enu_m), _ned(setpoint.vel_enu_m_s), _ned(setpoint.acc_enu_m_s2)
+        )
+        n = max(1, math.ceil(dt_s / self.max_dt_s - 1e-9))
+        h = dt_s / n
+        for _ in range(n):
+            state = step(self.params, state, sp, h, self.env)
+        return state
+
+    def position_enu_m(self, state: QuadState) -> np.ndarray:
+        n, e, d = state.pos_ned_m
+        return np.array([e, n, -d])
+
+    def velocity_enu_m_s(self, state: QuadState) -> np.ndarray:
+        n, e, d = state.vel_ned_m_s
+        return np.array([e, n, -d])

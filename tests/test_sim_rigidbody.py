@@ -1,0 +1,38 @@
+"""The rigid-body model behind the headless harness's VehicleModel contract."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from agent.core.coordination import Setpoint
+from agent.report import write_report
+from protocol.mission import load_mission
+from sim.harness import run_fleet
+from sim.rigidbody import RigidBodyModel
+
+PAPER = Path(__file__).parents[1] / "configs" / "missions" / "paper.toml"
+
+
+def test_starts_flying_and_tracks_a_moving_enu_setpoint():
+    model = RigidBodyModel()
+    s = model.initial_state(np.array([1.0, 2.0, 20.0]), np.array([0.0, 1.0, 0.0]))
+    assert np.allclose(model.position_enu_m(s), [1.0, 2.0, 20.0])
+    assert np.allclose(model.velocity_enu_m_s(s), [0.0, 1.0, 0.0])
+    for k in range(250):  # 5 s at 50 Hz: north at 1 m/s with feed-forward
+        t = (k + 1) * 0.02
+        sp = Setpoint(np.array([1.0, 2.0 + t, 20.0]), np.array([0.0, 1.0, 0.0]), np.zeros(3))
+        s = model.step(s, sp, 0.02)
+    assert np.linalg.norm(model.position_enu_m(s) - [1.0, 7.0, 20.0]) < 0.1
+    assert np.linalg.norm(model.velocity_enu_m_s(s) - [0.0, 1.0, 0.0]) < 0.05
+
+
+def test_paper_mission_flown_headless_with_the_rigid_body_arrives_together(tmp_path):
+    mission = load_mission(PAPER)
+    run = run_fleet(mission, tmp_path, model=RigidBodyModel())
+    s = write_report(mission, tmp_path, trigger=mission.trigger.kind, sim_time_s=run.sim_time_s,
+                     wall_time_s=run.wall_time_s, extra={}, figures=False)  # fmt: skip
+    assert s["arrival_spread_s"] <= 0.1
+    assert s["coordination_error_at_arrival_s"] <= 0.05
+    assert 18.0 <= s["arrival_mean_s"] <= 19.2  # the paper flew 18.38 s
