@@ -1,6 +1,7 @@
 """`cpf simulate MISSION --out DIR`: fly a mission headless, faster than real time.
 
-Runs `sim.harness.run_fleet` (real coordinators, in-memory bus, point-mass quadrotors) and
+Runs `sim.harness.run_fleet` (real coordinators, in-memory bus, and the point-mass quadrotor
+or, with `--model rigidbody`, the bundled simulator's rigid-body model) and
 `agent.report.write_report` on the flight logs it wrote: DIR gets summary.json,
 flight-<id>.csv and the PNG figures. `--trigger`, `--h`, `--loss`, `--delay-s` and `--seed`
 override the mission / bus so the event-triggered flight and the periodic baseline can be
@@ -34,7 +35,29 @@ def configure(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="vehicles start hovering instead of already flying at the desired velocity",
     )
+    parser.add_argument(
+        "--model",
+        choices=tuple(MODELS),
+        default="pointmass",
+        help="vehicle model: PX4-like translational point mass (fast) or the bundled "
+        "simulator's rigid-body quadrotor",
+    )
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+
+
+def _pointmass():
+    from sim.pointmass import PointMass
+
+    return PointMass()
+
+
+def _rigidbody():
+    from sim.rigidbody import RigidBodyModel
+
+    return RigidBodyModel()
+
+
+MODELS = {"pointmass": _pointmass, "rigidbody": _rigidbody}
 
 
 def apply_overrides(mission: Mission, trigger: str | None, h: float | None) -> Mission:
@@ -57,6 +80,7 @@ def simulate(
     seed: int = 0,
     start_moving: bool = True,
     figures: bool = True,
+    model: str = "pointmass",
 ) -> dict:
     from agent.report import write_report
     from sim.harness import run_fleet
@@ -66,7 +90,13 @@ def simulate(
     if not (math.isfinite(delay_s) and delay_s >= 0.0):
         raise ConfigError(f"--delay-s: must be a non-negative number of seconds, got {delay_s!r}")
     run = run_fleet(
-        mission, out, loss=loss, delay_s=delay_s, seed=seed, start_moving=start_moving
+        mission,
+        out,
+        loss=loss,
+        delay_s=delay_s,
+        seed=seed,
+        start_moving=start_moving,
+        model=MODELS[model](),
     )
     t = mission.trigger
     extra = {
@@ -76,7 +106,7 @@ def simulate(
         "messages_lost": run.messages_lost,
         "h": {"c1": t.c1, "c2": t.c2, "c3": t.c3} if t.kind == "event" else None,
         "rate_hz": mission.rate_hz,
-        "vehicle_model": "pointmass",
+        "vehicle_model": model,
         "start": "moving" if start_moving else "rest",
     }
     return write_report(
@@ -104,6 +134,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         start_moving=not args.start_at_rest,
         figures=not args.no_figures,
+        model=args.model,
     )
     print(
         f"{s['mission']} ({s['trigger']}): arrival mean {s['arrival_mean_s']} s, "
