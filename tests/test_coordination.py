@@ -167,6 +167,28 @@ def test_older_samples_and_strangers_are_ignored_and_counted():
     assert tick.neighbours[0].sample_t_s == 0.5
 
 
+@pytest.mark.parametrize(
+    "sample",
+    [
+        Sample(2, 7, 1e6, 0.5, 1.0),  # stamped far in the future: would overflow exp(b·τ)
+        Sample(2, 7, 0.55, -1e300, 1.0),  # finite but absurd γ: would overflow γ̇²
+        Sample(2, 7, 0.55, 0.5, 1e200),
+        Sample(2, 7, -1e9, 0.5, 1.0),
+    ],
+)
+def test_absurd_but_finite_samples_are_dropped_not_fatal(sample):
+    m = line_mission(2, edges=((1, 2), (2, 1)))
+    c = VehicleCoordinator(m, 1)
+    c.start(0.0)
+    pos = vehicle_trajectory(m, 1).position(0.0)
+    tick = c.step(0.5, pos, [sample])
+    assert tick.ignored_malformed == 1 and not tick.neighbours[0].heard
+    # The neighbour is not poisoned: its next genuine sample is used.
+    tick = c.step(0.6, pos, [Sample(2, 1, 0.6, 0.62, 1.05)])
+    assert tick.neighbours[0].heard and tick.neighbours[0].gamma_hat == pytest.approx(0.62)
+    assert math.isfinite(tick.gamma) and math.isfinite(tick.gamma_ddot)
+
+
 def test_periodic_baseline_transmits_every_tick():
     m = line_mission(3, trigger=("periodic", 0.03, 0.0, 0.0))
     history = fly(m, 100)

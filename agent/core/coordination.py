@@ -84,7 +84,7 @@ class Tick:
     arrived: bool
     ignored_non_neighbour: int  # cumulative
     ignored_stale: int  # cumulative: older than (or same as) the sample held
-    ignored_malformed: int  # cumulative: not a 5-tuple of numbers, or non-finite
+    ignored_malformed: int  # cumulative: not a 5-tuple of numbers, non-finite or unbelievable
 
 
 @dataclass(frozen=True)
@@ -173,7 +173,26 @@ def coordinator_start(params: CoordinatorParams, t_s: float) -> tuple[Coordinato
     return state, own
 
 
-def _receive(params: CoordinatorParams, state: CoordinatorState, received: Iterable[Sample]):
+# A received sample is believable only if it could come from a vehicle flying this mission
+# with a clock synchronised to ours: not stamped further ahead than clock skew allows, γ near
+# [0, t_f], |γ̇| within a few times any sane pace. Anything else is counted as malformed and
+# dropped; a single absurd datagram must neither overflow the closed-form propagation nor
+# (stamped in the future) make every later genuine sample of that neighbour look stale.
+MAX_CLOCK_SKEW_S = 0.5
+MAX_GAMMA_DOT = 10.0
+
+
+def _believable(params: CoordinatorParams, s: Sample, t_now_s: float) -> bool:
+    if not all(math.isfinite(x) for x in (s.t_s, s.gamma, s.gamma_dot)):
+        return False
+    if s.t_s > t_now_s + MAX_CLOCK_SKEW_S or s.t_s < -MAX_CLOCK_SKEW_S:
+        return False
+    return -params.t_f_s <= s.gamma <= 2.0 * params.t_f_s and abs(s.gamma_dot) <= MAX_GAMMA_DOT
+
+
+def _receive(
+    params: CoordinatorParams, state: CoordinatorState, received: Iterable[Sample], t_s: float
+):
     held = list(state.held)
     non_nb, stale, bad = state.ignored_non_neighbour, state.ignored_stale, state.ignored_malformed
     for raw in received:
@@ -188,7 +207,7 @@ def _receive(params: CoordinatorParams, state: CoordinatorState, received: Itera
             non_nb += 1
             continue
         k = params.neighbours.index(s.vehicle_id)
-        if not all(math.isfinite(x) for x in (s.t_s, s.gamma, s.gamma_dot)):
+        if not _believable(params, s, t_s):
             bad += 1
             continue
         if (s.t_s, s.seq) <= (held[k].t_s, held[k].seq):
@@ -220,7 +239,7 @@ def coordinator_step(
         if gamma >= params.t_f_s:
             gamma, gamma_dot, arrived = params.t_f_s, 0.0, True
 
-    held, non_nb, stale, bad = _receive(params, state, received)
+    held, non_nb, stale, bad = _receive(params, state, received, t_s)
     estimates = []
     coupling = 0.0
     for s in held:
