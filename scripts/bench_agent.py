@@ -17,12 +17,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from protocol.mission import load_mission
-
 from agent.fleet import CPF, Processes, agent_file, fleet_file, wait_for_line
 from agent.netutil import free_tcp_port, free_udp_block
 from agent.runtime.bus import ZenohBus, ZenohSettings
 from protocol import keys
+from protocol.mission import load_mission
 from protocol.wire import OPERATOR_ID, Kind, Sender
 
 TICKS_PER_S = os.sysconf("SC_CLK_TCK")
@@ -66,7 +65,8 @@ async def bench(mission_path: Path, vid: int, out: Path) -> dict:
         deadline = time.monotonic() + 180
         while "READY" not in transitions():
             if agent.proc.poll() is not None or time.monotonic() > deadline:
-                raise SystemExit(f"agent did not get READY; see {agent.log_path}")
+                tail = "\n".join(agent.log_path.read_text().splitlines()[-15:])
+                raise SystemExit(f"agent did not get READY:\n{tail}")
             await asyncio.sleep(0.1)
         bus = ZenohBus(ZenohSettings(mode="client", connect=(router,)))
         epoch = time.time() + 3.0
@@ -79,7 +79,8 @@ async def bench(mission_path: Path, vid: int, out: Path) -> dict:
         cpu0, wall0 = cpu_s(agent.proc.pid), time.monotonic()
         while "ARRIVED" not in transitions():
             if agent.proc.poll() is not None:
-                raise SystemExit(f"agent exited early; see {agent.log_path}")
+                tail = "\n".join(agent.log_path.read_text().splitlines()[-15:])
+                raise SystemExit(f"agent exited early ({agent.proc.returncode}):\n{tail}")
             await asyncio.sleep(0.05)
         cpu1, wall1 = cpu_s(agent.proc.pid), time.monotonic()
         lifetime_cpu = cpu1
