@@ -227,6 +227,9 @@ def _progress_line(mission, phases: dict[int, int], tails: dict[int, LogTail]) -
         if row is None:
             parts.append(f"{vid}:{phase}")
             continue
+        if row.get("arrived", 0.0) > 0.5:
+            parts.append(f"{vid}:{phase} γ=t_f (arrived) tx={int(row.get('tx_messages', 0))}")
+            continue
         d_rate = row["gamma_dot"] - pace.rate(row["t_s"])
         parts.append(
             f"{vid}:{phase} γ={row['gamma']:.2f} γ̇−γ̇d={d_rate:+.3f} "
@@ -378,9 +381,8 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
 
 
 def run(args: argparse.Namespace) -> int:
-    from protocol.mission import load_mission
-
     from agent.report import write_report
+    from protocol.mission import load_mission
 
     if not args.sim:
         raise ConfigError(
