@@ -240,11 +240,10 @@ def _progress_line(mission, phases: dict[int, int], tails: dict[int, LogTail]) -
 
 @dataclass(frozen=True)
 class Plan:
-    """Ports, key and files of one fleet run, prepared before any process starts."""
+    """Key and output directories of one fleet run, prepared before any process starts."""
 
-    base_port: int
-    router: str
     fleet_path: Path
+    gcs_port: int
     key: bytes | None
     key_path: Path | None
 
@@ -259,15 +258,51 @@ def prepare(args: argparse.Namespace, mission, out: Path) -> Plan:
         key = secrets.token_bytes(32)
         key_path = out / "agents" / "mission.key"
         key_path.write_text(key.hex() + "\n")
-    base = free_udp_block(len(mission.vehicles))
-    gcs = free_udp_block(1)
-    router = f"tcp/127.0.0.1:{free_tcp_port()}"
-    fleet_path = out / "agents" / "fleet.toml"
-    fleet_path.write_text(fleet_file(mission, base, gcs, args.seed))
-    for k, vid in enumerate(mission.ids):
-        path = out / "agents" / f"agent-{vid}.toml"
-        path.write_text(agent_file(args.mission.resolve(), vid, base + k, router, key_path, out))
-    return Plan(base, router, fleet_path, key, key_path)
+    return Plan(out / "agents" / "fleet.toml", free_udp_block(1), key, key_path)
+
+
+_PORT_TAKEN = ("Address already in use", "cannot open the simulator's sockets")
+
+
+async def _start_retrying(procs: Processes, name: str, make_argv, ready: str, timeout_s: float):
+    """Start a child on ports picked just now; if another process took them in the meantime
+    (free ports are only free when asked), pick new ones and try again."""
+    for attempt in range(5):
+        argv, detail = make_argv()
+        child = procs.start(name, argv)
+        try:
+            await wait_for_line(child, ready, timeout_s)
+            return child, detail
+        except CpfError as exc:
+            if attempt == 4 or not any(t in str(exc) for t in _PORT_TAKEN):
+                raise
+            procs.children.remove(child)
+    raise AssertionError("unreachable")
+
+
+async def start_router(procs: Processes) -> tuple[Child, str]:
+    """A `cpf router` on a free loopback TCP port; returns it and its endpoint."""
+
+    def argv():
+        endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+        return [*CPF, "router", "--listen", endpoint], endpoint
+
+    return await _start_retrying(procs, "router", argv, "listening", 30)
+
+
+async def start_sim(
+    procs: Processes, mission, fleet_path: Path, gcs_port: int, seed: int, vehicles=None
+) -> tuple[Child, int]:
+    """The bundled simulator for `mission` on a free block of UDP ports; returns it and the
+    first port (vehicle k of the fleet file talks to first + k)."""
+    count = len(vehicles) if vehicles is not None else len(mission.vehicles)
+
+    def argv():
+        base = free_udp_block(count)
+        fleet_path.write_text(fleet_file(mission, base, gcs_port, seed, vehicles))
+        return [*CPF, "sim", "--fleet", str(fleet_path)], base
+
+    return await _start_retrying(procs, "sim", argv, "sim ready", 60)
 
 
 async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) -> dict:
@@ -278,7 +313,7 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
 
     wall0 = time.monotonic()
     key = plan.key
-    n, base, router = len(mission.vehicles), plan.base_port, plan.router
+    n = len(mission.vehicles)
     procs = Processes(out / "logs")
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -287,14 +322,14 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
     exit_codes: dict[int, int | None] = {}
     bus = None
     try:
-        await wait_for_line(
-            procs.start("router", [*CPF, "router", "--listen", router]), "listening", 30
-        )
-        sim = procs.start("sim", [*CPF, "sim", "--fleet", str(plan.fleet_path)])
-        await wait_for_line(sim, "sim ready", 60)
+        _, router = await start_router(procs)
+        _, base = await start_sim(procs, mission, plan.fleet_path, plan.gcs_port, args.seed)
         agents = {}
-        for vid in mission.ids:
+        for k, vid in enumerate(mission.ids):
             path = out / "agents" / f"agent-{vid}.toml"
+            path.write_text(
+                agent_file(args.mission.resolve(), vid, base + k, router, plan.key_path, out)
+            )
             agents[vid] = procs.start(f"agent-{vid}", [*CPF, "agent", "--config", str(path)])
         print(
             f"cpf fleet: router {router}, simulator on UDP {base}..{base + n - 1}, "

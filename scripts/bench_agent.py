@@ -17,8 +17,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from agent.fleet import CPF, Processes, agent_file, fleet_file, wait_for_line
-from agent.netutil import free_tcp_port, free_udp_block
+from agent.fleet import CPF, Processes, agent_file, start_router, start_sim
+from agent.netutil import free_udp_block
 from agent.runtime.bus import ZenohBus, ZenohSettings
 from protocol import keys
 from protocol.mission import load_mission
@@ -46,19 +46,12 @@ def events(path: Path) -> list[dict]:
 
 async def bench(mission_path: Path, vid: int, out: Path) -> dict:
     mission = load_mission(mission_path)
-    base, gcs = free_udp_block(1), free_udp_block(1)
-    router = f"tcp/127.0.0.1:{free_tcp_port()}"
     (out / "logs").mkdir(parents=True, exist_ok=True)
-    (out / "fleet.toml").write_text(fleet_file(mission, base, gcs, 0, (vid,)))
-    (out / "agent.toml").write_text(agent_file(mission_path, vid, base, router, None, out))
     procs = Processes(out / "logs")
     try:
-        await wait_for_line(
-            procs.start("router", [*CPF, "router", "--listen", router]), "listening", 30
-        )
-        await wait_for_line(
-            procs.start("sim", [*CPF, "sim", "--fleet", str(out / "fleet.toml")]), "sim ready", 60
-        )
+        _, router = await start_router(procs)
+        _, base = await start_sim(procs, mission, out / "fleet.toml", free_udp_block(1), 0, (vid,))
+        (out / "agent.toml").write_text(agent_file(mission_path, vid, base, router, None, out))
         agent = procs.start("agent", [*CPF, "agent", "--config", str(out / "agent.toml")])
         log = out / f"events-{vid}.jsonl"
         transitions = lambda: [e["to"] for e in events(log) if e["event"] == "transition"]  # noqa: E731

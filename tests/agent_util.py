@@ -11,8 +11,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from agent.fleet import CPF, Child, Processes, agent_file, fleet_file, wait_for_line
-from agent.netutil import free_tcp_port, free_udp_block
+from agent.fleet import CPF, Child, Processes, agent_file, start_router, start_sim
+from agent.netutil import free_udp_block
 from agent.runtime.cli import events_path
 
 
@@ -52,17 +52,13 @@ class Rig:
         from protocol.mission import load_mission
 
         mission = load_mission(self.mission_path)
-        base = free_udp_block(len(self.vehicles))
         self.gcs_port = free_udp_block(1)
-        self.router = f"tcp/127.0.0.1:{free_tcp_port()}"
         key = self.out / "mission.key"
         key.write_text(KEY_HEX)
-        fleet = self.out / "fleet.toml"
-        fleet.write_text(fleet_file(mission, base, self.gcs_port, 0, self.vehicles))
-        router = self.procs.start("router", [*CPF, "router", "--listen", self.router])
-        await wait_for_line(router, "listening", 30)
-        self.sim = self.procs.start("sim", [*CPF, "sim", "--fleet", str(fleet)])
-        await wait_for_line(self.sim, "sim ready", 60)
+        _, self.router = await start_router(self.procs)
+        self.sim, base = await start_sim(
+            self.procs, mission, self.out / "fleet.toml", self.gcs_port, 0, self.vehicles
+        )
         for k, vid in enumerate(self.vehicles):
             path = self.out / f"agent-{vid}.toml"
             path.write_text(

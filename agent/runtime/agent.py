@@ -28,6 +28,7 @@ from __future__ import annotations
 import asyncio
 import enum
 import math
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -232,6 +233,12 @@ class Agent:
         else:
             self.force_exit = True
             self.events.write("signal", signal=signal_name, action="stop waiting for touchdown")
+
+    def inject_stall(self) -> None:
+        """Fault injection (SIGUSR1): block the event loop past the watchdog's timeout."""
+        stall_s = 2.0 * self.cfg.safety.watchdog_s + 0.5
+        self.events.write("stall_injected", stall_s=stall_s)
+        time.sleep(stall_s)
 
     def _mission_t(self) -> float:
         assert self.mission_clock is not None

@@ -3,8 +3,10 @@
 Reads the agent file (command-line overrides win) and the mission it names, opens the Zenoh
 session and the MAVSDK link, and flies `agent.runtime.agent.Agent`. Writes
 `<log_dir>/flight-<id>.csv` and `<log_dir>/events-<id>.jsonl`. SIGINT/SIGTERM: hold and land;
-a second signal stops waiting for touchdown. Exit code 0 after a planned landing or a clean
-shutdown, 1 after an abort (operator, safety limit, lost link), 2 for bad input.
+a second signal stops waiting for touchdown. SIGUSR1 is fault injection: it blocks the event
+loop for longer than the watchdog allows, so the watchdog's hold can be seen to work.
+Exit code 0 after a planned landing or a clean shutdown, 1 after an abort (operator, safety
+limit, lost link, stall), 2 for bad input.
 """
 
 from __future__ import annotations
@@ -57,10 +59,11 @@ async def main(config: AgentConfig, mission, key: bytes | None, auto_start: bool
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, agent.request_stop, sig.name)
+    loop.add_signal_handler(signal.SIGUSR1, agent.inject_stall)
     try:
         return await agent.run()
     finally:
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1):
             loop.remove_signal_handler(sig)
         await vehicle.close()
         bus.close()
@@ -69,7 +72,6 @@ async def main(config: AgentConfig, mission, key: bytes | None, auto_start: bool
 
 def run(args: argparse.Namespace) -> int:
     from protocol.mission import load_mission
-
     from protocol.wire import load_key
 
     config = apply_overrides(load_agent_config(args.config), args)

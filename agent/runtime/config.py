@@ -48,7 +48,7 @@ class SafetyLimits:
     geofence_radius_m: float = 500.0
     min_altitude_m: float = 2.0
     link_loss_timeout_s: float = 1.5
-    watchdog_s: float = 0.5  # control loop silent this long: hold
+    watchdog_s: float = 1.0  # control loop silent this long: hold (PX4's COM_OF_LOSS_T)
     health_timeout_s: float = 60.0  # CONNECT + HEALTH
     staging_timeout_s: float = 90.0  # TAKEOFF + STAGING
     staging_tolerance_m: float = 1.0
