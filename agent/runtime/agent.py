@@ -5,17 +5,24 @@
     ABORT: hold, then land.   SIGINT/SIGTERM: hold, then land cleanly (a second signal stops
     waiting for touchdown).   Every transition is a line of the JSON-lines event log.
 
-- STAGING flies (offboard, a carrot at `staging_speed_m_s`) to p_d,i(0) + the mission's
+- STAGING flies (offboard, a carrot at `staging_speed_m_s`) towards p_d,i(0) + the mission's
   initial offset for this vehicle, converted into the vehicle's own local NED frame
-  (`protocol.frames.VehicleFrame` from its home position and the mission origin).
+  (`protocol.frames.VehicleFrame` from its home position and the mission origin). With a
+  flying start (`run_up_accel_m_s2` > 0) it stops short of that point, back along ṗ_d(0), so
+  that accelerating from there for T = |ṗ_d(0)·γ̇_d(0)| / a passes p_d,i(0) + offset at t = 0
+  with the velocity the coordination law starts from (as the paper's vehicles, already flying).
 - READY hovers there, declares the liveliness token, announces READY on the status key and
   waits for START (a start epoch on the command key; with `auto_start` the lowest vehicle id
   publishes it once every vehicle of the mission is READY). While waiting it says, every
-  `waiting_report_s`, which vehicles are not ready and that no START has arrived.
-- COORDINATING runs the mission's control rate on absolute deadlines from the epoch: telemetry
-  → mission frame → `agent.core.coordination.VehicleCoordinator.step` (in-neighbour estimates
-  propagated from each sample's own mission time) → maybe publish an event → the
-  position-velocity-acceleration setpoint in local NED → one flight-log row.
+  `waiting_report_s`, which vehicles are not ready and that no START has arrived. A START
+  whose epoch is more than `max_late_start_s` old is refused (γ would jump).
+- COORDINATING (from t = −T) runs the mission's control rate on absolute deadlines from the
+  epoch: telemetry → mission frame → `agent.core.coordination.VehicleCoordinator.step`
+  (in-neighbour estimates propagated from each sample's own mission time) → maybe publish an
+  event → the position-velocity-acceleration setpoint in local NED → one flight-log row.
+  The position setpoint carries a small integral correction of e_PF (`pf_integral_per_s`,
+  clamped, off outside `pf_integral_band_m`): PX4's velocity-loop integrator leaves an
+  along-track lag at speed for seconds, and ᾱ turns every metre of it into a slower γ.
 - ARRIVED keeps ticking (the core holds p_d(t_f)) for `arrival_hold_s`, then LAND descends in
   offboard to `land_handover_m` above home and hands over to the autopilot's LAND.
 
