@@ -1,0 +1,59 @@
+"""The runtime's clock: mission time from the START epoch, absolute deadlines, late ticks."""
+
+from __future__ import annotations
+
+import pytest
+
+from agent.runtime.clock import MissionClock, Ticker
+
+
+class FakeClock:
+    """Injectable clock: sleeping jumps to the deadline plus whatever `lag_s` says."""
+
+    def __init__(self, wall_s: float = 1000.0, monotonic_s: float = 50.0) -> None:
+        self.offset = wall_s - monotonic_s
+        self.now = monotonic_s
+        self.lag_s: list[float] = []
+
+    def wall_s(self) -> float:
+        return self.now + self.offset
+
+    def monotonic_s(self) -> float:
+        return self.now
+
+    async def sleep_until(self, monotonic_s: float) -> None:
+        self.now = max(self.now, monotonic_s) + (self.lag_s.pop(0) if self.lag_s else 0.0)
+
+
+def test_mission_time_is_wall_time_since_the_epoch_read_on_the_monotonic_clock():
+    clock = FakeClock()
+    mission = MissionClock.from_epoch(clock, epoch_wall_s=1003.0)
+    assert mission.t_s(clock.monotonic_s()) == pytest.approx(-3.0)
+    assert mission.monotonic_at(0.0) == pytest.approx(53.0)
+    clock.offset += 0.5  # the wall clock is stepped (NTP): ticks keep their spacing
+    assert mission.t_s(53.0) == pytest.approx(0.0)
+
+
+async def test_ticks_keep_absolute_deadlines_and_skip_ahead_after_an_overrun():
+    clock = FakeClock()
+    ticker = Ticker(clock, 0.02, clock.monotonic_s())
+    starts = [await ticker.wait() for _ in range(3)]
+    assert starts == pytest.approx([50.0, 50.02, 50.04])
+    clock.lag_s = [0.071]  # one tick starts 3.5 periods late
+    late = await ticker.wait()
+    assert late == pytest.approx(50.131)
+    following = await ticker.wait()
+    assert following == pytest.approx(50.14)  # back on the grid, not 50.151
+    assert ticker.late_ticks == 4  # the late tick and the three deadlines it swallowed
+    clock.lag_s = [0.005]  # a quarter period late is on time
+    await ticker.wait()
+    assert ticker.late_ticks == 4
+    assert ticker.ticks == 6
+
+
+def test_first_tick_index_after_a_late_start():
+    clock = FakeClock()
+    ticker = Ticker(clock, 0.02, 50.0)
+    assert ticker.first_index_at_or_after(49.0) == 0
+    assert ticker.first_index_at_or_after(50.0) == 0
+    assert ticker.first_index_at_or_after(50.031) == 2
