@@ -66,7 +66,7 @@ class FlightTuning:
     land_handover_m: float = 3.0  # descend in offboard to this height above home, then LAND
     descent_speed_m_s: float = 3.0
     abort_hold_s: float = 1.0  # hold this long before landing after an abort
-    status_period_s: float = 0.5
+    status_period_s: float = 1.0  # STATUS/READY on the status key (not coordination traffic)
     waiting_report_s: float = 5.0  # how often READY says why it is still waiting
     max_late_start_s: float = 1.0  # a START epoch older than this is refused
     auto_start_delay_s: float = 4.0  # --auto-start: epoch this far ahead
