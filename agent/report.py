@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from agent.core.coordination import vehicle_trajectory
+from agent.core.planner import closest_approach
 from agent.flightlog import FlightLog, log_path, read_flight_log
 from protocol.errors import ConfigError
 from protocol.mission import Mission
@@ -130,12 +131,12 @@ def summarize(
 
     pos = np.stack([np.column_stack([_on_grid(logs[i], c, grid) for c in
                                      ("pos_e_m", "pos_n_m", "pos_u_m")]) for i in ids])
-    best = (math.inf, None, None)
-    for a, b in itertools.combinations(range(len(ids)), 2):
-        d = np.linalg.norm(pos[a] - pos[b], axis=1)
-        k = int(np.argmin(d))
-        if d[k] < best[0]:
-            best = (float(d[k]), (ids[a], ids[b]), float(grid[k]))
+    closest = closest_approach(pos, grid)
+    best = (
+        (closest.distance_m, (ids[closest.pair[0]], ids[closest.pair[1]]), closest.t_s)
+        if math.isfinite(closest.distance_m)
+        else (math.inf, None, None)
+    )
     epf, epf_hold = [], []
     for i in ids:
         e, done = logs[i]["e_pf_m"], logs[i]["arrived"] > 0.5
@@ -165,7 +166,8 @@ def summarize(
         "messages_sent_per_vehicle": sent,
         "periodic_messages": int(periodic),
         "message_ratio": _r(sum(sent) / periodic, 5) if periodic else None,
-        "max_path_following_error_m": _r(max(epf), 3),
+        "max_path_following_error_m": _r(float(np.nanmax(epf)), 3)
+        if not all(math.isnan(e) for e in epf) else None,
         "max_path_following_error_per_vehicle_m": [_r(e, 3) for e in epf],
         "max_path_following_error_after_arrival_m": _r(float(np.nanmax(epf_hold)), 3)
         if not all(math.isnan(e) for e in epf_hold) else None,

@@ -141,6 +141,7 @@ _SCHEMA: dict[str, dict[str, bool]] = {  # table → {key: required}
 }
 _VEHICLE_KEYS = {"id": True, "control_points_enu_m": True, "initial_offset_enu_m": False}
 _ORIGIN_KEYS = ("lat_deg", "lon_deg", "alt_m")
+MIN_RATE_HZ, MAX_RATE_HZ = 5.0, 500.0  # control rate bounds
 
 
 def _table(p: Problems, doc: dict, name: str) -> dict:
@@ -189,6 +190,13 @@ def mission_from_doc(doc: dict[str, Any], source: str) -> Mission:
         "duration_s" in m
     ) else None
     rate = number(p, "mission.rate_hz", m.get("rate_hz", 50), positive=True)
+    if rate is not None and not MIN_RATE_HZ <= rate <= MAX_RATE_HZ:
+        p.add(
+            "mission.rate_hz",
+            f"must be within [{MIN_RATE_HZ:g}, {MAX_RATE_HZ:g}] Hz (PX4 offboard wants > 2 Hz; "
+            f"the paper flies 50 Hz), got {rate!r}",
+        )
+        rate = None
     origin = None
     if "origin" in m:
         o = m["origin"]

@@ -18,7 +18,7 @@ PYCHECK
     fi
     local stamp="$VENV/.cpf-installed$extras"
     local want
-    want="$(sha256sum "$ROOT/pyproject.toml" | cut -d' ' -f1)"
+    want="$("$VENV/bin/python" -c 'import hashlib, sys; print(hashlib.sha256(open(sys.argv[1], "rb").read()).hexdigest())' "$ROOT/pyproject.toml")"
     if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
         echo "Installing cpf$extras into $VENV (log: $VENV/pip.log) ..." >&2
         if ! { "$VENV/bin/python" -m pip install --disable-pip-version-check --upgrade pip &&

@@ -68,7 +68,7 @@ def missions(draw):
     return Mission(
         name=draw(st.text(min_size=1, max_size=12).filter(str.strip)),
         duration_s=draw(pos),
-        rate_hz=draw(pos),
+        rate_hz=draw(st.floats(5.0, 500.0)),
         origin=Geodetic(draw(st.floats(-90, 90)), draw(st.floats(-180, 180)), draw(finite)),
         gains=Gains(draw(pos), draw(pos), draw(pos), draw(pos)),
         trigger=Trigger(draw(st.sampled_from(["event", "periodic"])), draw(pos), 0.0, draw(pos)),
@@ -122,6 +122,8 @@ BAD = [
     ("unknown trigger", lambda t: replace_line(t, 'kind = "event"', 'kind = "sometimes"'),
      "trigger.kind", '"periodic"'),
     ("unknown table", lambda t: t + "\n[wind]\nspeed = 3\n", "wind", "unknown table"),
+    ("absurd control rate", lambda t: replace_line(t, "rate_hz = 50.0", "rate_hz = 1e6"),
+     "mission.rate_hz", "within [5, 500] Hz"),
     ("steps out of order", lambda t: replace_line(
         t, "steps = [{ t_s = 11.58, rate = 1.4 }]",
         "steps = [{ t_s = 11.58, rate = 1.4 }, { t_s = 5.0, rate = 1.0 }]"),

@@ -122,3 +122,22 @@ def test_paper_mission_is_what_its_spec_plans(tmp_path):
     proc = cpf("plan", str(root / "configs/plans/paper.toml"), "--out", str(out))
     assert proc.returncode == 0, proc.stderr
     assert load_mission(out) == load_mission(root / "configs/missions/paper.toml")
+
+
+def test_single_vehicle_spec_plans_without_a_separation_constraint(tmp_path):
+    one = SPEC.format(sep=6.0).replace("edges = [[1, 2], [2, 1]]", "edges = []")
+    one = one[: one.index("[[vehicles]]\nid = 2")] + one[one.index("[[vehicles]]\nid = 1") :]
+    out = tmp_path / "one.toml"
+    proc = cpf("plan", str(write(tmp_path, one)), "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert "single vehicle" in proc.stdout
+    assert load_mission(out).ids == (1,)
+
+
+@pytest.mark.parametrize("command", ["plan", "simulate"])
+def test_negative_seed_is_a_one_line_error(tmp_path, command):
+    root = Path(__file__).resolve().parents[1]
+    target = "configs/plans/paper.toml" if command == "plan" else "configs/missions/paper.toml"
+    proc = cpf(command, str(root / target), "--out", str(tmp_path / "o"), "--seed", "-1")
+    assert proc.returncode == 2
+    assert "--seed" in proc.stderr and "Traceback" not in proc.stderr

@@ -122,14 +122,20 @@ def parse_spec(data: bytes, source: str) -> tuple[Mission, PlanRequest]:
 
 def _describe(mission: Mission, req: PlanRequest, result: PlanResult) -> list[str]:
     c = result.closest
-    a, b = (mission.vehicles[k].id for k in c.pair)
-    where = result.curves(req.t_f_s)[c.pair[0]].position(c.t_s)
+    if len(mission.vehicles) < 2:
+        closest = "closest approach: none, a single vehicle"
+    else:
+        a, b = (mission.vehicles[k].id for k in c.pair)
+        where = result.curves(req.t_f_s)[c.pair[0]].position(c.t_s)
+        closest = (
+            f"closest approach: {c.distance_m:.2f} m between vehicles {a} and {b} at t = "
+            f"{c.t_s:.2f} s, near ({where[0]:.1f}, {where[1]:.1f}, {where[2]:.1f}) m ENU "
+            f"(required {req.min_separation_m:g} m)"
+        )
     return [
         f"optimiser: {'converged' if result.converged else 'did not converge'} after "
         f"{result.iterations} iterations ({result.message})",
-        f"closest approach: {c.distance_m:.2f} m between vehicles {a} and {b} at t = "
-        f"{c.t_s:.2f} s, near ({where[0]:.1f}, {where[1]:.1f}, {where[2]:.1f}) m ENU "
-        f"(required {req.min_separation_m:g} m)",
+        closest,
         f"peak speed {result.max_speed_m_s:.2f} m/s (limit {req.max_speed_m_s:g}), "
         f"peak acceleration {result.max_accel_m_s2:.2f} m/s² (limit {req.max_accel_m_s2:g})",
     ]
@@ -143,6 +149,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"{spec_path}: cannot read planning spec: {exc.strerror}") from None
     mission, req = parse_spec(data, spec_path.name)
     if args.seed is not None:
+        if args.seed < 0:
+            raise ConfigError(f"--seed: must be a non-negative integer, got {args.seed}")
         req = replace(req, seed=args.seed)
     out: Path = args.out
     if out.exists() and not args.force:

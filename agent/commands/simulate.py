@@ -87,6 +87,8 @@ def simulate(
 
     if not (math.isfinite(loss) and 0.0 <= loss < 1.0):
         raise ConfigError(f"--loss: must be within [0, 1), got {loss!r}")
+    if seed < 0:
+        raise ConfigError(f"--seed: must be a non-negative integer, got {seed}")
     if not (math.isfinite(delay_s) and delay_s >= 0.0):
         raise ConfigError(f"--delay-s: must be a non-negative number of seconds, got {delay_s!r}")
     run = run_fleet(

@@ -89,17 +89,25 @@ def _gram(degree: int, t_f_s: float) -> np.ndarray:
     return t_f_s * num / den
 
 
-def min_pairwise_distance(curves: list[Bezier], t_s: np.ndarray) -> Closest:
-    """Closest approach over the sample times `t_s` among all pairs of curves."""
-    pos = np.stack([c.position(t_s) for c in curves])  # (n, T, 3)
+def closest_approach(pos_m: np.ndarray, t_s: np.ndarray) -> Closest:
+    """Closest approach among all pairs of tracks `pos_m` (n, T, 3) sampled at `t_s` (T,).
+
+    Samples where either track is NaN (not flying there yet, or any more) are skipped; with
+    fewer than two tracks the distance is inf."""
     best = Closest(float("inf"), 0.0, (0, 0))
-    for i in range(len(curves)):
-        for j in range(i + 1, len(curves)):
-            dist = np.linalg.norm(pos[i] - pos[j], axis=1)
+    for i in range(pos_m.shape[0]):
+        for j in range(i + 1, pos_m.shape[0]):
+            dist = np.linalg.norm(pos_m[i] - pos_m[j], axis=1)
+            dist = np.where(np.isnan(dist), np.inf, dist)
             k = int(np.argmin(dist))
             if dist[k] < best.distance_m:
                 best = Closest(float(dist[k]), float(t_s[k]), (i, j))
     return best
+
+
+def min_pairwise_distance(curves: list[Bezier], t_s: np.ndarray) -> Closest:
+    """Closest approach over the sample times `t_s` among all pairs of curves."""
+    return closest_approach(np.stack([c.position(t_s) for c in curves]), t_s)
 
 
 def plan(req: PlanRequest) -> PlanResult:
@@ -185,11 +193,9 @@ def plan(req: PlanRequest) -> PlanResult:
     bump = np.sin(np.pi * s)[None, :, None] * rng.normal(0.0, req.min_separation_m, (n, 1, 3))
     x0 = grad_full_to_x(guess + bump)
 
-    constraints = [
-        {"type": "ineq", "fun": separation, "jac": separation_jac},
-        norm_limit(b1, req.max_speed_m_s),
-        norm_limit(b2, req.max_accel_m_s2),
-    ]
+    constraints = [norm_limit(b1, req.max_speed_m_s), norm_limit(b2, req.max_accel_m_s2)]
+    if pairs:
+        constraints.insert(0, {"type": "ineq", "fun": separation, "jac": separation_jac})
     res = minimize(
         cost,
         x0,
