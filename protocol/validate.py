@@ -74,3 +74,23 @@ def check_keys(p: Problems, prefix: str, raw: dict, keys: dict[str, bool]) -> No
             p.add(f"{prefix}.{k}", f"unknown key{hint} (allowed: {', '.join(keys)})")
     for k in missing:
         p.add(f"{prefix}.{k}", "missing")
+
+
+def within(p: Problems, key: str, x: Any, lo: float, hi: float) -> float | None:
+    """A finite number in [lo, hi]."""
+    v = number(p, key, x)
+    if v is not None and not lo <= v <= hi:
+        p.add(key, f"must be within [{lo:g}, {hi:g}], got {v!r}")
+        return None
+    return v
+
+
+def integer(p: Problems, key: str, x: Any, lo: int, hi: int) -> int | None:
+    """A whole number (not a float, not a bool) in [lo, hi]."""
+    if not isinstance(x, int) or isinstance(x, bool):
+        p.add(key, f"expected a whole number, got {type(x).__name__} {x!r}")
+        return None
+    if not lo <= x <= hi:
+        p.add(key, f"must be within [{lo}, {hi}], got {x!r}")
+        return None
+    return x

@@ -1,4 +1,5 @@
-"""Fleet files (TOML) for `cpf sim`, into frozen dataclasses; unknown keys are errors.
+"""Fleet files (TOML) for `cpf sim`, into frozen dataclasses; unknown keys are errors, and a
+file reports all its problems at once, one line each (protocol.validate, as mission files).
 
 ```toml
 [sim]
@@ -26,8 +27,7 @@ duration_s = 0.5
 
 from __future__ import annotations
 
-import math
-import tomllib
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,6 +36,8 @@ import numpy as np
 
 from protocol.errors import ConfigError
 from protocol.frames import Geodetic, enu_to_geodetic
+from protocol.mission import load_toml
+from protocol.validate import Problems, Vec3, check_keys, integer, vec3, within
 
 DEFAULT_ORIGIN = Geodetic(47.397742, 8.545594, 488.0)  # PX4 SITL's default home
 FAULT_KINDS = ("push", "gust", "link_outage", "motor_failure", "gps_noise")
@@ -90,136 +92,172 @@ def line_fleet(count: int, origin: Geodetic = DEFAULT_ORIGIN, spacing_m: float =
     )
 
 
-class _Reader:
-    def __init__(self, path: str) -> None:
-        self.path = path
-
-    def fail(self, key: str, what: str) -> ConfigError:
-        return ConfigError(f"{self.path}: {key}: {what}")
-
-    def table(self, data: Any, key: str, allowed: set[str]) -> dict:
-        if not isinstance(data, dict):
-            raise self.fail(key, "must be a table")
-        unknown = set(data) - allowed
-        if unknown:
-            raise self.fail(f"{key}.{sorted(unknown)[0]}", f"unknown key; use {sorted(allowed)}")
-        return data
-
-    def number(self, data: dict, key: str, name: str, default=None, lo=-math.inf, hi=math.inf):
-        if name not in data:
-            if default is None:
-                raise self.fail(f"{key}.{name}", "missing")
-            return default
-        v = data[name]
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-            raise self.fail(f"{key}.{name}", f"must be a finite number, got {v!r}")
-        if not lo <= v <= hi:
-            raise self.fail(f"{key}.{name}", f"must be within [{lo}, {hi}], got {v}")
-        return v
-
-    def integer(self, data: dict, key: str, name: str, default=None, lo=0, hi=65535) -> int:
-        v = data.get(name, default)
-        if v is None:
-            raise self.fail(f"{key}.{name}", "missing")
-        if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
-            raise self.fail(f"{key}.{name}", f"must be an integer within [{lo}, {hi}], got {v!r}")
-        return v
-
-    def vec3(self, data: dict, key: str, name: str, default=(0.0, 0.0, 0.0)):
-        v = data.get(name, default)
-        if (
-            not isinstance(v, list | tuple)
-            or len(v) != 3
-            or not all(isinstance(c, int | float) and not isinstance(c, bool) for c in v)
-            or not all(math.isfinite(c) for c in v)
-        ):
-            raise self.fail(f"{key}.{name}", f"must be three finite numbers, got {v!r}")
-        return (float(v[0]), float(v[1]), float(v[2]))
-
-    def geodetic(self, data: Any, key: str) -> Geodetic:
-        t = self.table(data, key, {"lat_deg", "lon_deg", "alt_m"})
-        return Geodetic(
-            float(self.number(t, key, "lat_deg", lo=-90, hi=90)),
-            float(self.number(t, key, "lon_deg", lo=-180, hi=180)),
-            float(self.number(t, key, "alt_m", lo=-500, hi=9000)),
-        )
+def _vec3_within(p: Problems, key: str, x: Any, limit: float, unit: str) -> Vec3 | None:
+    v = vec3(p, key, x)
+    if v is not None and max(abs(c) for c in v) > limit:
+        p.add(key, f"each component must be within ±{limit:g} {unit}, got {list(v)}")
+        return None
+    return v
 
 
-def load_fleet(path: str | Path) -> FleetConfig:
-    """Read and check a fleet file; every problem is one ConfigError naming file and key."""
-    path = str(path)
-    r = _Reader(path)
-    try:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such fleet file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
-    r.table(data, "(top level)", {"sim", "vehicles", "faults"})
-    sim = r.table(data.get("sim", {}), "sim", {
-        "physics_rate_hz", "seed", "origin", "bind", "offboard_base_port", "gcs_port", "wind",
-    })  # fmt: skip
-    origin = r.geodetic(sim["origin"], "sim.origin") if "origin" in sim else DEFAULT_ORIGIN
-    wind_t = r.table(sim.get("wind", {}), "sim.wind", {"steady_ned_m_s", "gust_sigma_m_s",
-                                                       "gust_tau_s"})  # fmt: skip
-    wind = Wind(
-        r.vec3(wind_t, "sim.wind", "steady_ned_m_s"),
-        float(r.number(wind_t, "sim.wind", "gust_sigma_m_s", 0.0, 0.0, 20.0)),
-        float(r.number(wind_t, "sim.wind", "gust_tau_s", 2.0, 0.05, 600.0)),
+def _geodetic(p: Problems, key: str, raw: Any) -> Geodetic | None:
+    if not isinstance(raw, dict):
+        p.add(key, f"expected {{ lat_deg = ..., lon_deg = ..., alt_m = ... }}, got {raw!r}")
+        return None
+    check_keys(p, key, raw, {"lat_deg": True, "lon_deg": True, "alt_m": True})
+    lat, lon, alt = (
+        within(p, f"{key}.{name}", raw[name], lo, hi) if name in raw else None
+        for name, lo, hi in (("lat_deg", -90, 90), ("lon_deg", -180, 180), ("alt_m", -500, 9000))
     )
+    return None if None in (lat, lon, alt) else Geodetic(lat, lon, alt)
+
+
+def _table(p: Problems, key: str, raw: Any, keys: dict[str, bool]) -> dict:
+    if not isinstance(raw, dict):
+        p.add(key, f"expected a table, got {type(raw).__name__} {raw!r}")
+        return {}
+    check_keys(p, key, raw, keys)
+    return raw
+
+
+# What each fault kind takes besides kind, vehicle and (in a fleet file) t_s: name → required.
+_FAULT_FIELDS: dict[str, dict[str, bool]] = {
+    "push": {"duration_s": True, "force_ned_n": True},
+    "gust": {"duration_s": True, "wind_ned_m_s": True},
+    "link_outage": {"duration_s": True},
+    "motor_failure": {"motor": False},  # permanent: the vehicle is lost
+    "gps_noise": {"duration_s": True, "sigma_m": True},
+}
+
+
+def parse_fault(
+    p: Problems, key: str, raw: Any, sysids: Collection[int], now_s: float | None = None
+) -> Fault | None:
+    """One fault: a fleet file's [[faults]] table (`now_s` None: `t_s` is required), or a
+    control-channel request (`now_s` given: it starts then, `t_s` is not accepted).
+    Every problem is added to `p`; None if there was any."""
+    if not isinstance(raw, dict):
+        p.add(key, f"expected a table {{ kind = ..., vehicle = ..., ... }}, got {raw!r}")
+        return None
+    kind = raw.get("kind")
+    if kind not in FAULT_KINDS:
+        p.add(f"{key}.kind", f"expected one of {', '.join(FAULT_KINDS)}, got {kind!r}")
+        return None
+    before = len(p.lines)
+    fields = _FAULT_FIELDS[kind]
+    check_keys(p, key, raw, {"kind": True, "vehicle": True} | (
+        {"t_s": True} if now_s is None else {}) | fields)  # fmt: skip
+    sysid = integer(p, f"{key}.vehicle", raw["vehicle"], 1, 254) if "vehicle" in raw else None
+    if sysid is not None and sysid not in sysids:
+        p.add(f"{key}.vehicle", f"no vehicle with system id {sysid} (have {sorted(sysids)})")
+    t_s = now_s
+    if now_s is None and "t_s" in raw:
+        t_s = within(p, f"{key}.t_s", raw["t_s"], 0.0, 1e7)
+    duration = 0.0
+    if "duration_s" in fields and "duration_s" in raw:
+        duration = within(p, f"{key}.duration_s", raw["duration_s"], 0.0, 1e6)
+        if duration == 0.0:
+            p.add(f"{key}.duration_s", "must be positive, got 0.0")
+    force = wind = (0.0, 0.0, 0.0)
+    if "force_ned_n" in fields and "force_ned_n" in raw:
+        force = _vec3_within(p, f"{key}.force_ned_n", raw["force_ned_n"], 200.0, "N")
+    if "wind_ned_m_s" in fields and "wind_ned_m_s" in raw:
+        wind = _vec3_within(p, f"{key}.wind_ned_m_s", raw["wind_ned_m_s"], 50.0, "m/s")
+    motor = 0
+    if "motor" in fields and "motor" in raw:
+        motor = integer(p, f"{key}.motor", raw["motor"], 0, 4)  # 0: all four
+    sigma = 0.0
+    if "sigma_m" in fields and "sigma_m" in raw:
+        sigma = within(p, f"{key}.sigma_m", raw["sigma_m"], 0.0, 50.0)
+    if len(p.lines) > before:
+        return None
+    return Fault(kind, sysid, t_s, duration, force, wind, motor, sigma)
+
+
+_SIM_KEYS = {k: False for k in ("physics_rate_hz", "seed", "origin", "bind",
+                                "offboard_base_port", "gcs_port", "wind")}  # fmt: skip
+_WIND_KEYS = {"steady_ned_m_s": False, "gust_sigma_m_s": False, "gust_tau_s": False}
+_VEHICLE_KEYS = {"sysid": False, "spawn": False, "offset_enu_m": False, "yaw_deg": False}
+
+
+def fleet_from_doc(doc: dict[str, Any], source: str) -> FleetConfig:
+    """Validate a parsed fleet document: one ConfigError with a line per problem."""
+    p = Problems(source)
+    for k in doc:
+        if k not in ("sim", "vehicles", "faults"):
+            p.add(k, "unknown table (allowed: sim, vehicles, faults)")
+    sim = _table(p, "sim", doc.get("sim", {}), _SIM_KEYS)
+    origin = _geodetic(p, "sim.origin", sim["origin"]) if "origin" in sim else DEFAULT_ORIGIN
+    w = _table(p, "sim.wind", sim.get("wind", {}), _WIND_KEYS)
+    wind = (
+        _vec3_within(p, "sim.wind.steady_ned_m_s", w.get("steady_ned_m_s", [0, 0, 0]), 30.0,
+                     "m/s"),
+        within(p, "sim.wind.gust_sigma_m_s", w.get("gust_sigma_m_s", 0.0), 0.0, 20.0),
+        within(p, "sim.wind.gust_tau_s", w.get("gust_tau_s", 2.0), 0.05, 600.0),
+    )  # fmt: skip
     bind = sim.get("bind", "127.0.0.1")
     if not isinstance(bind, str) or not bind:
-        raise r.fail("sim.bind", f"must be an address string, got {bind!r}")
+        p.add("sim.bind", f"expected an address string, got {bind!r}")
+    rate = within(p, "sim.physics_rate_hz", sim.get("physics_rate_hz", 250.0), 50.0, 2000.0)
+    seed = integer(p, "sim.seed", sim.get("seed", 0), 0, 2**31 - 1)
+    base = integer(p, "sim.offboard_base_port", sim.get("offboard_base_port", 14540), 1, 65535)
+    gcs = integer(p, "sim.gcs_port", sim.get("gcs_port", 14550), 1, 65535)
 
-    raw_vehicles = data.get("vehicles")
+    raw_vehicles = doc.get("vehicles")
     if not isinstance(raw_vehicles, list) or not raw_vehicles:
-        raise r.fail("vehicles", "give at least one [[vehicles]] table")
-    vehicles = []
+        p.add("vehicles", "give at least one [[vehicles]] table")
+        raw_vehicles = []
+    vehicles: list[VehicleSpec] = []
+    ids: list[int] = []  # every valid system id, even of a vehicle with other problems
     for k, raw in enumerate(raw_vehicles):
         key = f"vehicles[{k}]"
-        t = r.table(raw, key, {"sysid", "spawn", "offset_enu_m", "yaw_deg"})
-        sysid = r.integer(t, key, "sysid", k + 1, 1, 254)
+        t = _table(p, key, raw, _VEHICLE_KEYS)
+        sysid = integer(p, f"{key}.sysid", t.get("sysid", k + 1), 1, 254)
+        home = None
         if "spawn" in t and "offset_enu_m" in t:
-            raise r.fail(key, "give either spawn or offset_enu_m, not both")
-        if "spawn" in t:
-            home = r.geodetic(t["spawn"], f"{key}.spawn")
+            p.add(key, "give either spawn or offset_enu_m, not both")
+        elif "spawn" in t:
+            home = _geodetic(p, f"{key}.spawn", t["spawn"])
         else:
-            off = r.vec3(t, key, "offset_enu_m")
-            home = enu_to_geodetic(np.array(off), origin)
-        yaw = float(r.number(t, key, "yaw_deg", 0.0, -360.0, 360.0))
-        vehicles.append(VehicleSpec(sysid, home, yaw))
-    ids = [v.sysid for v in vehicles]
-    if len(set(ids)) != len(ids):
-        dup = next(i for i in ids if ids.count(i) > 1)
-        raise r.fail("vehicles", f"system id {dup} appears twice; MAVSDK merges such vehicles")
+            off = _vec3_within(p, f"{key}.offset_enu_m", t.get("offset_enu_m", [0, 0, 0]),
+                               1e5, "m")  # fmt: skip
+            if off is not None and origin is not None:
+                home = enu_to_geodetic(np.array(off), origin)
+        yaw = within(p, f"{key}.yaw_deg", t.get("yaw_deg", 0.0), -360.0, 360.0)
+        if sysid is not None:
+            ids.append(sysid)
+        if sysid is not None and home is not None and yaw is not None:
+            vehicles.append(VehicleSpec(sysid, home, yaw))
+    for dup in sorted({i for i in ids if ids.count(i) > 1}):
+        p.add("vehicles", f"system id {dup} appears twice; MAVSDK merges such vehicles")
+    if base is not None and base + len(raw_vehicles) - 1 > 65535:
+        p.add("sim.offboard_base_port", f"{base} + {len(raw_vehicles)} vehicles passes 65535")
 
-    faults = []
-    for k, raw in enumerate(data.get("faults", [])):
-        key = f"faults[{k}]"
-        t = r.table(raw, key, {"kind", "vehicle", "t_s", "duration_s", "force_ned_n",
-                               "wind_ned_m_s", "motor", "sigma_m"})  # fmt: skip
-        kind = t.get("kind")
-        if kind not in FAULT_KINDS:
-            raise r.fail(f"{key}.kind", f"must be one of {list(FAULT_KINDS)}, got {kind!r}")
-        sysid = r.integer(t, key, "vehicle", None, 1, 254)
-        if sysid not in ids:
-            raise r.fail(f"{key}.vehicle", f"no vehicle with system id {sysid}")
-        faults.append(Fault(
-            kind, sysid, float(r.number(t, key, "t_s", lo=0.0)),
-            float(r.number(t, key, "duration_s", 0.0 if kind == "motor_failure" else None,
-                           0.0, 1e6)),
-            r.vec3(t, key, "force_ned_n"), r.vec3(t, key, "wind_ned_m_s"),
-            r.integer(t, key, "motor", 0, 0, 4), float(r.number(t, key, "sigma_m", 0.0, 0, 100)),
-        ))  # fmt: skip
+    raw_faults = doc.get("faults", [])
+    if not isinstance(raw_faults, list):
+        p.add("faults", "expected [[faults]] tables")
+        raw_faults = []
+    faults = [parse_fault(p, f"faults[{k}]", raw, set(ids)) for k, raw in enumerate(raw_faults)]
+    p.raise_if_any()
     return FleetConfig(
         vehicles=tuple(vehicles),
         origin=origin,
-        physics_rate_hz=float(r.number(sim, "sim", "physics_rate_hz", 250.0, 50.0, 2000.0)),
-        seed=r.integer(sim, "sim", "seed", 0, 0, 2**31 - 1),
+        physics_rate_hz=rate,
+        seed=seed,
         bind=bind,
-        offboard_base_port=r.integer(sim, "sim", "offboard_base_port", 14540, 1, 65535),
-        gcs_port=r.integer(sim, "sim", "gcs_port", 14550, 1, 65535),
-        wind=wind,
+        offboard_base_port=base,
+        gcs_port=gcs,
+        wind=Wind(*wind),
         faults=tuple(faults),
     )
+
+
+def load_fleet(path: str | Path) -> FleetConfig:
+    """Read and check a fleet file; every problem is one line `<file>: <key>: <what to fix>`."""
+    path = str(path)
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read fleet file: {exc.strerror}") from None
+    return fleet_from_doc(load_toml(data, path), path)

@@ -65,7 +65,8 @@ def test_fleet_file_spawns_each_vehicle_at_its_own_home(tmp_path):
         ("[[vehicles]]\nsysid = 1\n[[vehicles]]\nsysid = 1\n", "vehicles"),
         ("[[vehicles]]\noffset_enu_m = [1, 2]\n", "vehicles[0].offset_enu_m"),
         ("[[vehicles]]\n[[faults]]\nkind = 'meteor'\nvehicle = 1\nt_s = 1\n", "faults[0].kind"),
-        ("[[vehicles]]\n[[faults]]\nkind = 'push'\nvehicle = 4\nt_s = 1\nduration_s = 1\n",
+        ("[[vehicles]]\n[[faults]]\nkind = 'push'\nvehicle = 4\nt_s = 1\nduration_s = 1\n"
+         "force_ned_n = [1, 0, 0]\n",
          "faults[0].vehicle"),
         ("[sim]\nphysics_rate_hz = 5\n[[vehicles]]\n", "sim.physics_rate_hz"),
         ("[sim\n", "not valid TOML"),
@@ -77,6 +78,42 @@ def test_bad_fleet_files_name_file_and_key(tmp_path, text, key):
         load_fleet(path)
     assert str(path) in str(err.value) and key in str(err.value)
     assert "\n" not in str(err.value)
+
+
+def test_a_fleet_file_reports_every_problem_one_line_each(tmp_path):
+    path = write(tmp_path, """
+        [sim]
+        seed = -1
+        physics_rate_hz = "fast"
+        origin = { lat_deg = 91.0, lon_deg = 8.0, alt_m = nan }
+        [[vehicles]]
+        yaw_deg = 720.0
+        [[vehicles]]
+        sysid = 300
+        offset_enu_m = [1.0, 2.0]
+        [[faults]]
+        kind = "motor_failure"
+        vehicle = 1
+        t_s = 1.0
+        motor = -1
+        [[faults]]
+        kind = "push"
+        vehicle = 1
+        t_s = -2.0
+        force_ned_n = [1.0, 0.0, 0.0]
+        duration_s = -1.0
+        sigma_m = 1.0
+    """)
+    with pytest.raises(ConfigError) as err:
+        load_fleet(path)
+    lines = str(err.value).splitlines()
+    keys = [line.split(": ")[1] for line in lines]
+    assert all(line.startswith(f"{path}: ") for line in lines), lines
+    assert sorted(keys) == sorted([
+        "sim.seed", "sim.physics_rate_hz", "sim.origin.lat_deg", "sim.origin.alt_m",
+        "vehicles[0].yaw_deg", "vehicles[1].sysid", "vehicles[1].offset_enu_m",
+        "faults[0].motor", "faults[1].t_s", "faults[1].duration_s", "faults[1].sigma_m",
+    ]), lines
 
 
 def test_bad_fleet_file_is_one_line_and_exit_2(tmp_path):
