@@ -21,8 +21,10 @@ import socket
 from dataclasses import dataclass, replace
 from typing import TextIO
 
+from protocol.errors import ConfigError
 from protocol.frames import Geodetic
-from sim.config import FAULT_KINDS, Fault, FleetConfig
+from protocol.validate import Problems
+from sim.config import Fault, FleetConfig, parse_fault
 from sim.link import GCS_RATES_HZ, OFFBOARD_RATES_HZ, Endpoint, Link
 from sim.model import Env
 from sim.vehicle import Vehicle
@@ -215,8 +217,7 @@ class Fleet:
         }
 
     def _on_control(self) -> None:
-        """JSON datagrams: {"cmd": "stats"} or {"cmd": "fault", "kind": ..., "vehicle": id,
-        "duration_s": ..., ...}. The reply is one JSON datagram; bad requests get an error."""
+        """Answer each datagram on the control channel with one JSON datagram."""
         assert self.control_sock is not None
         while True:
             try:
@@ -224,38 +225,42 @@ class Fleet:
             except (BlockingIOError, InterruptedError, OSError):
                 return
             try:
-                reply = self._control(json.loads(data))
-            except (ValueError, TypeError, KeyError, AttributeError) as exc:
-                self.control_errors += 1
-                reply = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
-            try:
-                self.control_sock.sendto(json.dumps(reply).encode(), addr)
+                self.control_sock.sendto(json.dumps(self.control_reply(data)).encode(), addr)
             except OSError:
                 pass
 
-    def _control(self, req: dict) -> dict:
+    def control_reply(self, data: bytes) -> dict:
+        """One control request → its reply; never raises. Requests are JSON objects:
+        {"cmd": "stats"}, or {"cmd": "fault", "kind": ..., "vehicle": id, ...} with the fields
+        of a fleet file's [[faults]] except t_s (it starts now). A bad request gets
+        {"ok": false, "error": "..."} and is counted in control_errors."""
+        try:
+            try:
+                req = json.loads(data.decode("utf-8"))
+            except ValueError as exc:  # also UnicodeDecodeError
+                raise ConfigError(f"control: not a JSON request in UTF-8 ({exc})") from None
+            return self._control(req)
+        except ConfigError as exc:
+            self.control_errors += 1
+            return {"ok": False, "error": "; ".join(str(exc).splitlines())}
+        except Exception as exc:  # noqa: BLE001 - one bad request must not stop the fleet
+            self.control_errors += 1
+            return {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+
+    def _control(self, req) -> dict:
+        if not isinstance(req, dict):
+            raise ConfigError('control: expected a JSON object {"cmd": "stats" | "fault", ...}')
         cmd = req.get("cmd")
         if cmd == "stats":
             return {"ok": True, **self.stats()}
         if cmd == "fault":
-            kind = req["kind"]
-            if kind not in FAULT_KINDS:
-                raise ValueError(f"kind must be one of {list(FAULT_KINDS)}")
-            sysid = int(req["vehicle"])
-            if sysid not in self._by_sysid:
-                raise ValueError(f"no vehicle with system id {sysid}")
-            fault = Fault(
-                kind, sysid, self.t_s, float(req.get("duration_s", 0.0)),
-                tuple(float(c) for c in req.get("force_ned_n", (0, 0, 0))),
-                tuple(float(c) for c in req.get("wind_ned_m_s", (0, 0, 0))),
-                int(req.get("motor", 0)), float(req.get("sigma_m", 0.0)),
-            )  # fmt: skip
-            if not all(math.isfinite(c) for c in (*fault.force_ned_n, *fault.wind_ned_m_s,
-                                                  fault.duration_s, fault.sigma_m)):  # fmt: skip
-                raise ValueError("values must be finite")
+            p = Problems("control")
+            raw = {k: v for k, v in req.items() if k != "cmd"}
+            fault = parse_fault(p, "fault", raw, self._by_sysid, now_s=self.t_s)
+            p.raise_if_any()
             self.inject(fault)
             return {"ok": True, "t_s": round(self.t_s, 3)}
-        raise ValueError(f"unknown cmd {cmd!r}; use 'stats' or 'fault'")
+        raise ConfigError(f"control: cmd: expected 'stats' or 'fault', got {cmd!r}")
 
     def open_control(self, port: int) -> None:
         """Bind the JSON control channel (before announcing readiness, so no request is lost)."""

@@ -40,10 +40,12 @@ class SimProcess:
             time.sleep(0.05)
         raise TimeoutError(f"simulation time did not reach {t_s} s")
 
-    def control(self, request: dict | list, timeout_s: float = 5.0) -> dict:
+    def control(self, request: dict | list | bytes, timeout_s: float = 5.0) -> dict:
+        """One request (JSON-encoded unless already bytes) → the reply."""
+        data = request if isinstance(request, bytes) else json.dumps(request).encode()
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             s.settimeout(timeout_s)
-            s.sendto(json.dumps(request).encode(), (LOOPBACK, self.control_port))
+            s.sendto(data, (LOOPBACK, self.control_port))
             data, _ = s.recvfrom(65535)
         return json.loads(data)
 

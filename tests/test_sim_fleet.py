@@ -186,13 +186,69 @@ def test_sigterm_ends_cleanly_and_ground_truth_is_logged(tmp_path):
         bad = sim.control({"cmd": "fault", "kind": "meteor", "vehicle": 2})
         assert not bad["ok"] and "kind" in bad["error"]
         assert not sim.control([1, 2])["ok"]  # not even a request: answered, counted
-        assert sim.wait_sim_time(2.0)["control_errors"] == 2
+        bad = sim.control({"cmd": "fault", "kind": "motor_failure", "vehicle": 2, "motor": 7})
+        assert not bad["ok"] and "fault.motor" in bad["error"]
+        bad = sim.control(b'{"cmd": "fault", "kind": "link_outage", "vehicle": 1e999}')
+        assert not bad["ok"] and "fault.vehicle" in bad["error"]
+        assert sim.wait_sim_time(2.0)["control_errors"] == 4
         sim.proc.send_signal(signal.SIGTERM)
         assert sim.proc.wait(timeout=10) == 0
     with log.open() as f:
         rows = list(csv.DictReader(f))
     assert {r["sysid"] for r in rows} == {"1", "2", "7"}
     assert rows[0]["north_m"] and float(rows[-1]["t_s"]) > 0.0
+
+
+PUSH = b'"kind": "push", "force_ned_n": [1, 0, 0]'
+
+
+@pytest.mark.parametrize(
+    ("request_", "key"),
+    [
+        (b'{"cmd": "fault", "kind": "motor_failure", "vehicle": 1, "motor": 7}', "fault.motor"),
+        (b'{"cmd": "fault", "kind": "motor_failure", "vehicle": 1, "motor": -1}', "fault.motor"),
+        (b'{"cmd": "fault", ' + PUSH + b', "vehicle": 1e999, "duration_s": 1}', "fault.vehicle"),
+        (b'{"cmd": "fault", ' + PUSH + b', "vehicle": 2.0, "duration_s": 1}', "fault.vehicle"),
+        (b'{"cmd": "fault", ' + PUSH + b', "vehicle": 3, "duration_s": 1}', "fault.vehicle"),
+        (b'{"cmd": "fault", ' + PUSH + b', "vehicle": 1, "duration_s": -1}', "fault.duration_s"),
+        (b'{"cmd": "fault", ' + PUSH + b', "vehicle": 1, "duration_s": 1e999}',
+         "fault.duration_s"),
+        (b'{"cmd": "fault", ' + PUSH + b', "vehicle": 1, "duration_s": 1, "t_s": 5}',
+         "fault.t_s"),
+        (b'{"cmd": "fault", "kind": "gust", "vehicle": 1, "wind_ned_m_s": [1, 0, 0]}',
+         "fault.duration_s"),
+        (b'{"cmd": "fault", "kind": "gps_noise", "vehicle": 1, "duration_s": 1, "sigma_m": 1e6}',
+         "fault.sigma_m"),
+        (b"[1, 2]", "JSON object"),
+        (b"\xff\x00 not json", "not a JSON request"),
+        (b'{"cmd": "fault", "kind": ', "not a JSON request"),
+        (b"[" * 100000 + b"]" * 100000, "RecursionError"),
+        (b'{"cmd": "launch"}', "cmd"),
+    ],
+)  # fmt: skip
+def test_bad_control_requests_are_answered_counted_and_change_nothing(tmp_path, request_, key):
+    fleet = Fleet(load_fleet(write(tmp_path, FLEET.split("[[faults]]")[0])))
+    try:
+        reply = fleet.control_reply(request_)
+        assert reply["ok"] is False and key in reply["error"], reply
+        assert "\n" not in reply["error"]
+        assert fleet.control_errors == 1
+        assert all(ep.vehicle.env.rotor_health == (1.0,) * 4 for ep in fleet.endpoints)
+        assert all(not ep.counters for ep in fleet.endpoints)  # no fault_* counted
+    finally:
+        fleet.close()
+
+
+def test_a_run_time_motor_failure_stops_the_rotor_it_names(tmp_path):
+    fleet = Fleet(load_fleet(write(tmp_path, FLEET.split("[[faults]]")[0])))
+    try:
+        reply = fleet.control_reply(b'{"cmd": "fault", "kind": "motor_failure", "vehicle": 2, '
+                                    b'"motor": 4}')  # fmt: skip
+        assert reply["ok"], reply
+        assert fleet.endpoint(2).vehicle.env.rotor_health == (1.0, 1.0, 1.0, 0.0)
+        assert fleet.endpoint(1).vehicle.env.rotor_health == (1.0,) * 4
+    finally:
+        fleet.close()
 
 
 def test_same_seed_same_flight(tmp_path):
