@@ -58,19 +58,49 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def _origin(text: str | None) -> Geodetic:
     if text is None:
         return DEFAULT_ORIGIN
+    what = "give LAT,LON,ALT: latitude -90..90 and longitude -180..180 in degrees, altitude " \
+        "-500..9000 m"  # fmt: skip
     try:
         lat, lon, alt = (float(x) for x in text.split(","))
     except ValueError:
-        raise ConfigError(f"--origin {text!r}: give LAT,LON,ALT in degrees and metres") from None
+        raise ConfigError(f"--origin {text!r}: {what}") from None
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180 and -500 <= alt <= 9000):  # also NaN
+        raise ConfigError(f"--origin {text!r}: {what}")
     return Geodetic(lat, lon, alt)
 
 
+def _check(ok: bool, option: str, value, what: str) -> None:
+    if not ok:
+        raise ConfigError(f"{option} {value}: {what}")
+
+
 def build_config(args: argparse.Namespace) -> FleetConfig:
+    """The fleet to run, from --fleet or --vehicles plus overrides; every option is checked
+    here, before any socket is opened, so a bad one is one ConfigError line naming it."""
+    _check(0.05 <= args.speed <= 50, "--speed", args.speed, "give a factor from 0.05 to 50")
+    _check(0 < args.log_rate <= 1000, "--log-rate", args.log_rate, "give 0 < HZ <= 1000")
+    if args.control_port is not None:
+        _check(1 <= args.control_port <= 65535, "--control-port", args.control_port,
+               "give a UDP port from 1 to 65535")  # fmt: skip
+    if args.seed is not None:
+        _check(0 <= args.seed < 2**31, "--seed", args.seed, "give 0 to 2147483647")
+    if args.physics_rate is not None:
+        _check(50 <= args.physics_rate <= 2000, "--physics-rate", args.physics_rate,
+               "give 50 to 2000 Hz")  # fmt: skip
+    for option, port in (("--offboard-base-port", args.offboard_base_port),
+                         ("--gcs-port", args.gcs_port)):  # fmt: skip
+        if port is not None:
+            _check(1 <= port <= 65535, option, port, "give a UDP port from 1 to 65535")
+    if args.bind is not None:
+        _check(bool(args.bind), "--bind", repr(args.bind), "give an IPv4 address")
     if args.fleet:
+        _check(args.origin is None, "--origin", args.origin, "not with --fleet; the fleet "
+               "file's [sim] origin applies")  # fmt: skip
         cfg = load_fleet(args.fleet)
     else:
         origin = _origin(args.origin)
-        cfg = FleetConfig(vehicles=line_fleet(args.vehicles or 1, origin), origin=origin)
+        count = 1 if args.vehicles is None else args.vehicles
+        cfg = FleetConfig(vehicles=line_fleet(count, origin), origin=origin)
     overrides = {}
     for name, arg in (("seed", "seed"), ("physics_rate_hz", "physics_rate"), ("bind", "bind"),
                       ("offboard_base_port", "offboard_base_port"), ("gcs_port", "gcs_port")):
@@ -78,13 +108,9 @@ def build_config(args: argparse.Namespace) -> FleetConfig:
         if value is not None:
             overrides[name] = value
     cfg = replace(cfg, **overrides)
-    if not 0.05 <= args.speed <= 50:
-        raise ConfigError(f"--speed {args.speed}: give a factor between 0.05 and 50")
-    if not 50 <= cfg.physics_rate_hz <= 2000:
-        raise ConfigError(f"--physics-rate {cfg.physics_rate_hz}: give 50 to 2000 Hz")
     last = cfg.offboard_base_port + len(cfg.vehicles) - 1
-    if not (1 <= cfg.offboard_base_port and last <= 65535 and 1 <= cfg.gcs_port <= 65535):
-        raise ConfigError("ports: offboard base + vehicle count and gcs port must be 1..65535")
+    _check(last <= 65535, "--offboard-base-port", cfg.offboard_base_port,
+           f"vehicle {len(cfg.vehicles) - 1} would send to port {last} > 65535")  # fmt: skip
     return cfg
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import csv
 import math
 import signal
@@ -14,6 +15,7 @@ from sim_process import run_sim
 
 from protocol.errors import ConfigError
 from protocol.frames import Geodetic, geodetic_to_enu_m
+from sim import cli as sim_cli
 from sim.config import Fault, load_fleet
 from sim.fleet import Fleet
 from sim.vehicle import Mode
@@ -122,6 +124,45 @@ def test_bad_fleet_file_is_one_line_and_exit_2(tmp_path):
                           capture_output=True, text=True, timeout=30)  # fmt: skip
     assert proc.returncode == 2
     assert proc.stderr.count("\n") == 1 and "vehicles[0].colour" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def _sim_args(*argv: str) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    sim_cli.configure(parser)
+    return parser.parse_args(argv)
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ("--origin", "nan,nan,nan"), ("--origin", "47,8"), ("--origin", "95,8,400"),
+        ("--log-rate", "0"), ("--log-rate", "nan"), ("--control-port", "70000"),
+        ("--control-port", "0"), ("--vehicles", "0"), ("--vehicles", "-3"), ("--seed", "-1"),
+        ("--speed", "0"), ("--speed", "-1"), ("--speed", "inf"), ("--physics-rate", "0"),
+        ("--physics-rate", "-250"), ("--gcs-port", "70000"),
+        ("--vehicles", "3", "--offboard-base-port", "65534"),
+    ],
+)  # fmt: skip
+def test_bad_sim_options_are_one_line_naming_the_option(argv):
+    with pytest.raises(ConfigError) as err:
+        sim_cli.build_config(_sim_args(*argv))
+    assert str(err.value).startswith(argv[-2]) and "\n" not in str(err.value), err.value
+
+
+def test_sim_options_make_the_fleet_they_say():
+    cfg = sim_cli.build_config(_sim_args("--vehicles", "2", "--origin", "47.0,8.0,400",
+                                         "--seed", "9", "--physics-rate", "500"))  # fmt: skip
+    assert [v.sysid for v in cfg.vehicles] == [1, 2]
+    assert cfg.vehicles[0].home == Geodetic(47.0, 8.0, 400.0)
+    assert (cfg.seed, cfg.physics_rate_hz) == (9, 500.0)
+
+
+def test_bad_sim_option_exits_2_without_traceback():
+    proc = subprocess.run([sys.executable, "-m", "agent.cli", "sim", "--control-port", "70000"],
+                          capture_output=True, text=True, timeout=30)  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.count("\n") == 1 and "--control-port 70000" in proc.stderr
     assert "Traceback" not in proc.stderr
 
 
