@@ -7,10 +7,10 @@ Behaviour follows PX4 where a MAVSDK user would notice it:
 - modes use PX4's custom_mode encoding (main << 16 | sub << 24);
 - ARM_DISARM / DO_SET_MODE / NAV_TAKEOFF / NAV_LAND / NAV_RETURN_TO_LAUNCH answer like PX4's
   commander: a refused transition is MAV_RESULT_TEMPORARILY_REJECTED with a STATUSTEXT;
-- OFFBOARD is entered only while setpoints stream (the last one younger than 0.5 s, i.e. more
-  than 2 Hz); when they stop for COM_OF_LOSS_T the vehicle holds, announces it, and after
-  COM_FAIL_ACT_T applies COM_OBL_RC_ACT (0,1,2,5 hold · 3 RTL · 4 land · 6 terminate ·
-  7 disarm);
+- OFFBOARD is entered only while setpoints stream at more than 2 Hz over the last second
+  (`offboard_stream_ok`); when they stop for COM_OF_LOSS_T the vehicle holds, announces it,
+  and after COM_FAIL_ACT_T applies COM_OBL_RC_ACT (0,1,2,5 hold · 3 RTL · 4 land ·
+  6 terminate · 7 disarm);
 - takeoff climbs to MIS_TAKEOFF_ALT at MPC_TKO_SPEED then holds; land descends at
   MPC_LAND_SPEED and disarms COM_DISARM_LAND seconds after touchdown; an armed vehicle that
   never takes off disarms after COM_DISARM_PRFLT.
@@ -119,6 +119,8 @@ _IGN_POS, _IGN_VEL, _IGN_ACC = 0x007, 0x038, 0x1C0
 _IGN_YAW, _IGN_YAW_RATE = 0x400, 0x800
 FRAME_LOCAL_NED, FRAME_LOCAL_OFFSET_NED, FRAME_BODY_NED, FRAME_BODY_OFFSET_NED = 1, 7, 8, 9
 _OFFBOARD_MAX_GAP_S = 0.5  # "more than 2 Hz"
+_OFFBOARD_WINDOW_S = 1.0  # "... for the last second"
+_OFFBOARD_MIN_IN_WINDOW = 3
 
 
 @dataclass
@@ -158,8 +160,9 @@ class Vehicle:
         self._takeoff_alt_m = 2.5
         self._rtl_phase = "climb"
         self._sp: Setpoint | None = None
-        self._sp_times: deque[float] = deque(maxlen=8)
+        self._sp_times: deque[float] = deque(maxlen=_OFFBOARD_MIN_IN_WINDOW)  # the newest
         self._sp_last_t = -math.inf
+        self._sp_stream_t = math.inf  # when the current unbroken setpoint stream began
         self._failsafe_t: float | None = None
         self._armed_t = 0.0
         self._landed_t: float | None = None
@@ -306,10 +309,18 @@ class Vehicle:
     # --- offboard ---------------------------------------------------------------------
 
     def offboard_stream_ok(self, t_s: float) -> bool:
+        """PX4's "setpoints at more than 2 Hz for the last second", made exact: the newest
+        setpoint is younger than 0.5 s, setpoints have come without a gap of 0.5 s or more
+        since at least 0.5 s ago (so one setpoint, or a stream just begun, is not enough), and
+        at least 3 came in the last second."""
         if t_s - self._sp_last_t >= _OFFBOARD_MAX_GAP_S:
             return False
-        recent = [t for t in self._sp_times if t > t_s - 1.0]
-        return all(b - a < _OFFBOARD_MAX_GAP_S for a, b in zip(recent, recent[1:], strict=False))
+        if t_s - self._sp_stream_t < _OFFBOARD_WINDOW_S - _OFFBOARD_MAX_GAP_S:
+            return False
+        return (
+            len(self._sp_times) == _OFFBOARD_MIN_IN_WINDOW
+            and t_s - self._sp_times[0] < _OFFBOARD_WINDOW_S
+        )
 
     def offboard_local(
         self,
@@ -349,6 +360,8 @@ class Vehicle:
         return True
 
     def offboard_setpoint(self, t_s: float, sp: Setpoint) -> None:
+        if t_s - self._sp_last_t >= _OFFBOARD_MAX_GAP_S:
+            self._sp_stream_t = t_s  # a gap: a new stream begins
         self._sp = sp
         self._sp_times.append(t_s)
         self._sp_last_t = t_s

@@ -79,6 +79,12 @@ class Flight:
         await self.wait_for("takeoff altitude", lambda pv: pv.position.down_m < -alt_m + 0.2)
         await self.wait_mode(FlightMode.HOLD)
 
+    async def start_offboard(self) -> None:
+        """offboard.start() once the setpoint MAVSDK repeats at 20 Hz has streamed for a
+        second: like PX4, the simulator refuses OFFBOARD on a single setpoint."""
+        await self.sim_sleep(1.0)
+        await self.offboard.start()
+
     async def land(self) -> None:
         await self.action.land()
         async with asyncio.timeout(40.0 / self.speed):
@@ -115,7 +121,7 @@ async def go_to(f: Flight, port: int, north: float, east: float, alt_m: float) -
     await f.takeoff(alt_m)
     target = (north, east, -alt_m)
     await f.offboard.set_position_ned(PositionNedYaw(*target, 0.0))
-    await f.offboard.start()
+    await f.start_offboard()
     pv = await f.wait_for("offboard target", lambda pv: dist(pv.position, target) < 0.3, 40.0)
     await f.offboard.stop()
     await f.land()

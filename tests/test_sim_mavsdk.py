@@ -63,7 +63,7 @@ async def test_mavsdk_flies_every_ned_offboard_call_and_fails_safe():
             # 1. position + yaw (type_mask 0x9F8)
             target = (4.0, 2.0, -4.0)
             await f.offboard.set_position_ned(PositionNedYaw(*target, 30.0))
-            await f.offboard.start()
+            await f.start_offboard()
             await f.wait_mode(FlightMode.OFFBOARD)
             await f.wait_for("position setpoint", lambda pv: dist(pv.position, target) < 0.2)
             await f.sim_sleep(2.0)

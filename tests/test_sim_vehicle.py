@@ -67,6 +67,29 @@ def test_offboard_needs_a_live_setpoint_stream():
     assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_TEMPORARILY_REJECTED
 
 
+def test_one_setpoint_is_not_a_stream_offboard_needs_over_2_hz_for_a_second():
+    v, c = flying()
+    sp = Setpoint(pos_ned_m=(2.0, 0.0, -3.0))
+    v.offboard_setpoint(c.t, sp)
+    assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_TEMPORARILY_REJECTED
+    c.run(0.3, sp)  # a stream, but only just begun
+    assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_TEMPORARILY_REJECTED
+    c.run(0.3, sp)
+    assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_ACCEPTED
+    assert v.mode is Mode.OFFBOARD
+
+
+@pytest.mark.parametrize(
+    ("rate_hz", "seconds", "accepted"),
+    [(3.5, 1.2, True), (1.9, 3.0, False), (20.0, 0.45, False), (20.0, 0.55, True)],
+)
+def test_offboard_entry_follows_rate_and_age_of_the_stream(rate_hz, seconds, accepted):
+    v, c = flying()
+    c.run(seconds, Setpoint(pos_ned_m=(2.0, 0.0, -3.0)), sp_rate_hz=rate_hz)
+    result = v.request_mode(Mode.OFFBOARD, c.t)
+    assert result == (MAV_RESULT_ACCEPTED if accepted else MAV_RESULT_TEMPORARILY_REJECTED)
+
+
 def test_offboard_loss_holds_then_applies_com_obl_rc_act():
     v, c = flying()
     v.set_param("COM_OBL_RC_ACT", 4)  # land

@@ -217,12 +217,19 @@ def test_commands_are_answered_like_px4():
             )
             hb = peer.recv(3, lambda m: m.get_type() == "HEARTBEAT")
             assert hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
-            # with a stream, OFFBOARD is accepted and flown
-            for _ in range(5):
-                peer.send(1, peer.mav.set_position_target_local_ned_encode(
-                    0, 1, 1, mav.MAV_FRAME_LOCAL_NED, 0x9F8, 2.0, 0.0, -3.5, 0, 0, 0, 0, 0, 0,
-                    0.0, 0.0))  # fmt: skip
-                time.sleep(0.05)
+            # one setpoint is not a stream: refused (PX4 wants > 2 Hz for the last second)
+            setpoint = peer.mav.set_position_target_local_ned_encode(
+                0, 1, 1, mav.MAV_FRAME_LOCAL_NED, 0x9F8, 2.0, 0.0, -3.5, 0, 0, 0, 0, 0, 0, 0, 0)
+            peer.send(1, setpoint)
+            assert peer.command(1, mav.MAV_CMD_DO_SET_MODE, *offboard) == (
+                mav.MAV_RESULT_TEMPORARILY_REJECTED
+            )
+            # with a stream for a second of simulation time, OFFBOARD is accepted and flown
+            t_end = sim.control({"cmd": "stats"})["t_s"] + 1.0
+            while sim.control({"cmd": "stats"})["t_s"] < t_end:
+                peer.send(1, setpoint)
+                peer.recv(0.02, lambda m: False)  # 20 Hz of wall time, 40 Hz simulated
+            peer.send(1, setpoint)
             assert peer.command(1, mav.MAV_CMD_DO_SET_MODE, *offboard) == mav.MAV_RESULT_ACCEPTED
             hb = peer.recv(3, lambda m: m.get_type() == "HEARTBEAT")
             assert hb.custom_mode == 6 << 16
