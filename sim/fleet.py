@@ -1,6 +1,8 @@
 """The whole simulated fleet in one single-threaded asyncio process.
 
-Physics runs at a fixed step (default 1/250 s of simulation time); the loop wakes every
+Physics runs at a fixed step (default 1/250 s of simulation time); seeded gusts change every
+GUST_STEP_S of simulation time inside that step loop, so a seed gives one flight however the
+wall clock slices it. The loop wakes every
 `tick_s` of wall time, steps every vehicle until simulation time catches up with
 `speed × wall time` (skipping ahead, and counting it, if the CPU falls behind), then sends the
 telemetry that is due. Datagrams are read by `loop.add_reader` callbacks between ticks.
@@ -28,6 +30,8 @@ from sim.config import Fault, FleetConfig, parse_fault
 from sim.link import GCS_RATES_HZ, OFFBOARD_RATES_HZ, Endpoint, Link
 from sim.model import Env
 from sim.vehicle import Vehicle
+
+GUST_STEP_S = 0.05  # gusts are redrawn on this simulation-time grid
 
 
 @dataclass
@@ -71,6 +75,7 @@ class Fleet:
         self._active: list[_Active] = []
         self._rng = random.Random(cfg.seed)
         self._gust = {ep.vehicle.sysid: (0.0, 0.0, 0.0) for ep in self.endpoints}
+        self._gust_every = max(1, round(GUST_STEP_S / self.dt))  # physics steps
         self._log = csv.writer(log) if log is not None else None
         self._log_period = 1.0 / log_rate_hz
         self._log_next = 0.0
@@ -155,10 +160,11 @@ class Fleet:
 
     def advance(self, until_s: float) -> None:
         """Step every vehicle until simulation time reaches `until_s` (no I/O but logging).
-        Gusts are drawn once per call, for the time it covered (the loop calls it per tick)."""
+        Depends only on the seed and the simulation time reached, not on how it is sliced."""
         dt = self.dt
-        start = self.t_s
         while self.t_s + dt <= until_s + 1e-12:
+            if self.steps % self._gust_every == 0:
+                self._update_gusts(self._gust_every * dt)
             self._faults_now()
             for ep in self.endpoints:
                 ep.vehicle.tick(self.t_s, dt, self._env(ep))
@@ -167,7 +173,6 @@ class Fleet:
             if self._log is not None and self.t_s >= self._log_next:
                 self._log_next += self._log_period
                 self._write_log()
-        self._update_gusts(self.t_s - start)
 
     def _write_log(self) -> None:
         for ep in self.endpoints:

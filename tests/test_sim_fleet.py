@@ -292,17 +292,27 @@ def test_a_run_time_motor_failure_stops_the_rotor_it_names(tmp_path):
         fleet.close()
 
 
-def test_same_seed_same_flight(tmp_path):
+def test_same_seed_same_flight_however_the_wall_clock_slices_it(tmp_path):
+    """The real loop calls advance() once per wall tick, at whatever simulation time the wall
+    clock says: two runs with one seed and different slicing must fly identically."""
     text = FLEET.replace("seed = 3", "seed = 5\nwind = { gust_sigma_m_s = 1.5, gust_tau_s = 1.0 }")
+    slicings = [lambda k: 0.04, lambda k: 0.013 + 0.05 * ((k * 7919) % 11) / 11]
     runs = []
-    for _ in range(2):
+    for chunk in slicings:
         fleet = Fleet(load_fleet(write(tmp_path, text)))
         try:
             _hover_all(fleet)
-            for _ in range(100):  # gusts are drawn per call, as the real loop does per tick
-                fleet.advance(fleet.t_s + 0.04)
-            runs.append([ep.vehicle.state for ep in fleet.endpoints])
+            gusts, k = [], 0
+            while fleet.t_s < 9.0 - fleet.dt / 2:
+                fleet.advance(min(9.0, fleet.t_s + chunk(k)))
+                gusts.append((round(fleet.t_s, 6), dict(fleet._gust)))
+                k += 1
+            runs.append(([ep.vehicle.state for ep in fleet.endpoints], gusts))
         finally:
             fleet.close()
-    assert runs[0] == runs[1]
-    assert runs[0][0].pos_ned_m != (0.0, 0.0, -3.0)  # the gusts did move it
+    (states_a, gusts_a), (states_b, gusts_b) = runs
+    assert states_a == states_b
+    common = sorted(set(dict(gusts_a)) & set(dict(gusts_b)))
+    assert len(common) > 10
+    assert [dict(gusts_a)[t] for t in common] == [dict(gusts_b)[t] for t in common]
+    assert states_a[0].pos_ned_m != (0.0, 0.0, -3.0)  # the gusts did move it
