@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mav
 
-from protocol.frames import Geodetic, enu_to_geodetic, geodetic_to_enu_m
+from protocol.frames import Geodetic, enu_to_geodetic, enu_to_ned, geodetic_to_enu_m
 from sim.model import Setpoint
 from sim.vehicle import (
     FORCE_MAGIC,
@@ -334,18 +334,29 @@ class Endpoint:
             return
         if msg.get_type() == "COMMAND_INT":
             params = [msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z]
-            is_int = True
+            frame = msg.frame
         else:
             params = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
                       msg.param7]  # fmt: skip
-            is_int = False
-        result = self._command(link, msg.command, params, is_int, t_s)
+            frame = None
+        result = self._command(link, msg.command, params, frame, t_s)
         self._ack(link, msg, msg.command, result)
         if self.vehicle.changed:
             self.vehicle.changed = False
             self._send_all(self._heartbeat)
 
-    def _command(self, link: Link, cmd: int, p: list[float], is_int: bool, t_s: float) -> int:
+    def _amsl_m(self, alt_m: float, frame: int | None) -> float | None:
+        """A command's altitude as AMSL: COMMAND_LONG and the GLOBAL frames give AMSL, the
+        GLOBAL_RELATIVE_ALT frames height above home. None for any other frame."""
+        if frame in (None, mav.MAV_FRAME_GLOBAL, mav.MAV_FRAME_GLOBAL_INT):
+            return alt_m
+        if frame in (mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+            return alt_m + self.home.alt_m
+        return None
+
+    def _command(self, link: Link, cmd: int, p: list[float], frame: int | None,
+                 t_s: float) -> int:  # fmt: skip
+        """`frame` is the COMMAND_INT frame, None for COMMAND_LONG."""
         v = self.vehicle
         if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
             force = int(round(p[1])) == FORCE_MAGIC if math.isfinite(p[1]) else False
@@ -364,8 +375,10 @@ class Endpoint:
             sub = int(p[2]) if math.isfinite(p[2]) else 0
             return v.request_mode(Mode.from_main_sub(main, sub), t_s)
         if cmd == mav.MAV_CMD_NAV_TAKEOFF:
-            alt = p[6] - self.home.alt_m if math.isfinite(p[6]) else math.nan  # AMSL → relative
-            return v.takeoff(t_s, alt)
+            amsl = self._amsl_m(p[6], frame)
+            if amsl is None:
+                return MAV_RESULT_DENIED
+            return v.takeoff(t_s, amsl - self.home.alt_m if math.isfinite(amsl) else math.nan)
         if cmd == mav.MAV_CMD_NAV_LAND:
             return v.land(t_s)
         if cmd == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH:
@@ -376,7 +389,7 @@ class Endpoint:
                 return MAV_RESULT_ACCEPTED
             return MAV_RESULT_DENIED
         if cmd == mav.MAV_CMD_DO_REPOSITION:
-            return self._reposition(p, is_int, t_s)
+            return self._reposition(p, frame, t_s)
         if cmd == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
             return self._set_interval(link, p[0], p[1])
         if cmd in (mav.MAV_CMD_REQUEST_MESSAGE, mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
@@ -405,16 +418,23 @@ class Endpoint:
         link.next_due[name] = self._t_s
         return MAV_RESULT_ACCEPTED
 
-    def _reposition(self, p: list[float], is_int: bool, t_s: float) -> int:
+    def _reposition(self, p: list[float], frame: int | None, t_s: float) -> int:
+        """DO_REPOSITION: hold at lat/lon (degrees, ×1e7 in COMMAND_INT), altitude per the
+        frame (NaN: the current one), yaw param4 in degrees (NaN: keep)."""
         v = self.vehicle
-        lat = p[4] * 1e-7 if is_int else p[4]
-        lon = p[5] * 1e-7 if is_int else p[5]
-        if not (math.isfinite(lat) and math.isfinite(lon)) or not v.armed:
+        lat = p[4] * 1e-7 if frame is not None else p[4]
+        lon = p[5] * 1e-7 if frame is not None else p[5]
+        amsl = self._amsl_m(p[6], frame)
+        if amsl is None or not (math.isfinite(lat) and math.isfinite(lon)) or not v.armed:
             return MAV_RESULT_DENIED
-        alt = p[6] if math.isfinite(p[6]) else self.home.alt_m - v.state.pos_ned_m[2]
-        e, n, u = geodetic_to_enu_m(Geodetic(lat, lon, alt), self.home)
-        v.request_mode(Mode.HOLD, t_s)
-        v._hold_pos = (float(n), float(e), float(-u))
+        if not math.isfinite(amsl):
+            amsl = self.home.alt_m - v.state.pos_ned_m[2]
+        result = v.request_mode(Mode.HOLD, t_s)
+        if result != MAV_RESULT_ACCEPTED:
+            return result
+        pos_ned_m = enu_to_ned(geodetic_to_enu_m(Geodetic(lat, lon, amsl), self.home))
+        yaw_rad = math.radians(p[3]) if math.isfinite(p[3]) else math.nan
+        v.hold_at(tuple(float(c) for c in pos_ned_m), yaw_rad)
         return MAV_RESULT_ACCEPTED
 
     def _on_setpoint_local(self, link: Link, msg, t_s: float) -> None:

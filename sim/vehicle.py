@@ -302,6 +302,13 @@ class Vehicle:
         self._say(SEVERITY_INFO, "Returning to launch")
         return MAV_RESULT_ACCEPTED
 
+    def hold_at(self, pos_ned_m: tuple[float, float, float], yaw_rad: float = math.nan) -> None:
+        """In HOLD, hold this local NED position (and yaw, unless NaN) instead: DO_REPOSITION."""
+        if self.mode == Mode.HOLD:
+            self._hold_pos = pos_ned_m
+            if math.isfinite(yaw_rad):
+                self._hold_yaw = yaw_rad
+
     def kill(self) -> None:
         """Motors off now, whatever the state (flight termination or a vehicle failure)."""
         self.armed, self.killed, self.changed = False, True, True

@@ -14,7 +14,7 @@ from pymavlink.dialects.v20 import common as mav
 from sim_process import run_sim
 
 from agent.netutil import LOOPBACK, free_port
-from protocol.frames import Geodetic, geodetic_to_enu_m
+from protocol.frames import Geodetic, enu_to_geodetic, geodetic_to_enu_m
 from sim.link import GCS_RATES_HZ, Endpoint, Link
 from sim.vehicle import Vehicle
 
@@ -280,3 +280,91 @@ def test_message_intervals_follow_set_message_interval():
             )
         finally:
             peer.close()
+
+
+class Bench:
+    """One Endpoint in this process, a pymavlink peer on a loopback socket, and the vehicle
+    stepped in simulation time: commands over real UDP without a simulator process."""
+
+    HOME = Geodetic(47.0, 8.0, 400.0)
+
+    def __init__(self) -> None:
+        self.sim_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sim_sock.bind((LOOPBACK, 0))
+        self.peer = Peer(0)
+        peer_addr = self.peer.sock.getsockname()
+        link = Link("offboard", self.sim_sock, peer_addr, dict(GCS_RATES_HZ))
+        self.ep = Endpoint(Vehicle(1), self.HOME, [link])
+        self.t_s = 0.0
+
+    def close(self) -> None:
+        self.sim_sock.close()
+        self.peer.close()
+
+    def command(self, msg) -> int:
+        self.ep.receive(self.ep.links[0], msg.pack(self.peer.mav),
+                        self.peer.sock.getsockname(), self.t_s)  # fmt: skip
+        ack = self.peer.recv(2, lambda m: m.get_type() == "COMMAND_ACK")
+        assert ack is not None
+        return ack.result
+
+    def run(self, seconds: float) -> None:
+        for _ in range(int(round(seconds * 250))):
+            self.ep.vehicle.tick(self.t_s, 1 / 250)
+            self.t_s += 1 / 250
+
+
+@pytest.fixture
+def bench():
+    b = Bench()
+    yield b
+    b.close()
+
+
+@pytest.mark.parametrize(
+    ("frame", "z", "height_m"),
+    [
+        (mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 4.0, 4.0),
+        (mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, 3.0, 3.0),
+        (mav.MAV_FRAME_GLOBAL_INT, 405.0, 5.0),  # AMSL
+        (mav.MAV_FRAME_GLOBAL, math.nan, 2.5),  # not given: MIS_TAKEOFF_ALT
+    ],
+)
+def test_command_int_takeoff_reads_its_altitude_in_the_frame_given(bench, frame, z, height_m):
+    m = bench.peer.mav
+    assert bench.command(m.command_long_encode(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+                                               1, 0, 0, 0, 0, 0, 0)) == 0  # fmt: skip
+    nan = math.nan
+    takeoff = m.command_int_encode(1, 1, frame, mav.MAV_CMD_NAV_TAKEOFF, 0, 0,
+                                   nan, nan, nan, nan, 0, 0, z)  # fmt: skip
+    assert bench.command(takeoff) == mav.MAV_RESULT_ACCEPTED
+    bench.run(8.0)
+    assert -bench.ep.vehicle.state.pos_ned_m[2] == pytest.approx(height_m, abs=0.2)
+
+
+def test_command_int_reposition_honours_its_frame_and_an_unknown_frame_is_denied(bench):
+    m = bench.peer.mav
+    bench.ep.vehicle.arm(bench.t_s)
+    bench.ep.vehicle.takeoff(bench.t_s, 3.0)
+    bench.run(5.0)
+    east, north = 8.0, -6.0
+    g = enu_to_geodetic((east, north, 0.0), Bench.HOME)
+    lat, lon = int(round(g.lat_deg * 1e7)), int(round(g.lon_deg * 1e7))
+    nan = math.nan
+
+    def reposition(frame, z):
+        return m.command_int_encode(1, 1, frame, mav.MAV_CMD_DO_REPOSITION, 0, 0,
+                                    -1, 1, 0, 90.0, lat, lon, z)  # fmt: skip
+
+    assert bench.command(reposition(mav.MAV_FRAME_LOCAL_NED, 6.0)) == mav.MAV_RESULT_DENIED
+    assert bench.command(reposition(mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 6.0)) == 0
+    bench.run(12.0)
+    s = bench.ep.vehicle.state
+    assert s.pos_ned_m == pytest.approx((north, east, -6.0), abs=0.2)
+    assert math.degrees(s.yaw_rad) == pytest.approx(90.0, abs=3.0)
+    assert bench.command(reposition(mav.MAV_FRAME_GLOBAL_INT, 404.0)) == 0  # AMSL
+    bench.run(8.0)
+    assert bench.ep.vehicle.state.pos_ned_m[2] == pytest.approx(-4.0, abs=0.2)
+    assert bench.command(reposition(mav.MAV_FRAME_GLOBAL_INT, nan)) == 0  # keep altitude
+    bench.run(3.0)
+    assert bench.ep.vehicle.state.pos_ned_m[2] == pytest.approx(-4.0, abs=0.2)
