@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mav
 
-from protocol.frames import Geodetic, enu_to_geodetic, enu_to_ned, geodetic_to_enu_m
+from protocol.frames import Geodetic, enu_to_geodetic, enu_to_ned, geodetic_to_enu_m, ned_to_enu
 from sim.model import Setpoint
 from sim.vehicle import (
     FORCE_MAGIC,
@@ -215,8 +215,7 @@ class Endpoint:
         return enc.local_position_ned_encode(self._boot_ms(), *p, *s.vel_ned_m_s)
 
     def geodetic(self) -> Geodetic:
-        n, e, d = self._reported_pos()
-        return enu_to_geodetic((e, n, -d), self.home)
+        return enu_to_geodetic(ned_to_enu(self._reported_pos()), self.home)
 
     def _global_position_int(self, enc):
         s = self.vehicle.state
@@ -460,9 +459,8 @@ class Endpoint:
             if not math.isfinite(alt):
                 self.counters["rx_bad_setpoint"] += 1
                 return
-            e, n, u = geodetic_to_enu_m(Geodetic(msg.lat_int * 1e-7, msg.lon_int * 1e-7, alt),
-                                        self.home)  # fmt: skip
-            pos = (float(n), float(e), float(-u))
+            target = Geodetic(msg.lat_int * 1e-7, msg.lon_int * 1e-7, alt)
+            pos = tuple(float(c) for c in enu_to_ned(geodetic_to_enu_m(target, self.home)))
         self.vehicle.offboard_local(
             t_s, msg.type_mask, 1, pos, (msg.vx, msg.vy, msg.vz), (msg.afx, msg.afy, msg.afz),
             msg.yaw, msg.yaw_rate,

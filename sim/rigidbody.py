@@ -20,11 +20,15 @@ import math
 
 import numpy as np
 
+from protocol.frames import enu_to_ned, ned_to_enu
 from sim.model import CALM, GRAVITY_M_S2, Env, QuadParams, QuadState, Setpoint, quat_from_yaw, step
 
 
-def _ned(v) -> tuple[float, float, float]:
-    return (float(v[1]), float(v[0]), -float(v[2]))
+def _ned(vec_enu) -> tuple[float, float, float]:
+    """Mission ENU → the model's NED, as the plain tuple sim.model takes (finite values only:
+    the matrix form of protocol.frames mixes a NaN into every component)."""
+    n, e, d = enu_to_ned(vec_enu)
+    return (float(n), float(e), float(d))
 
 
 class RigidBodyModel:
@@ -65,9 +69,7 @@ class RigidBodyModel:
         return state
 
     def position_enu_m(self, state: QuadState) -> np.ndarray:
-        n, e, d = state.pos_ned_m
-        return np.array([e, n, -d])
+        return ned_to_enu(state.pos_ned_m)
 
     def velocity_enu_m_s(self, state: QuadState) -> np.ndarray:
-        n, e, d = state.vel_ned_m_s
-        return np.array([e, n, -d])
+        return ned_to_enu(state.vel_ned_m_s)

@@ -8,6 +8,7 @@ import numpy as np
 
 from agent.core.coordination import Setpoint
 from agent.report import write_report
+from protocol.frames import enu_to_ned
 from protocol.mission import load_mission
 from sim.harness import run_fleet
 from sim.rigidbody import RigidBodyModel
@@ -36,3 +37,12 @@ def test_paper_mission_flown_headless_with_the_rigid_body_arrives_together(tmp_p
     assert s["arrival_spread_s"] <= 0.1
     assert s["coordination_error_at_arrival_s"] <= 0.05
     assert 18.0 <= s["arrival_mean_s"] <= 19.2  # the paper flew 18.38 s
+
+
+def test_enu_in_and_out_agree_with_protocol_frames():
+    model = RigidBodyModel()
+    pos, vel = np.array([3.0, -7.0, 12.0]), np.array([0.5, 2.0, -1.0])
+    s = model.initial_state(pos, vel)
+    assert s.pos_ned_m == tuple(enu_to_ned(pos)) and s.vel_ned_m_s == tuple(enu_to_ned(vel))
+    assert np.array_equal(model.position_enu_m(s), pos)
+    assert np.array_equal(model.velocity_enu_m_s(s), vel)
