@@ -216,6 +216,7 @@ class Fleet:
                     "armed": ep.vehicle.armed,
                     "mode": ep.vehicle.mode.name,
                     "pos_ned_m": [round(c, 3) for c in ep.vehicle.state.pos_ned_m],
+                    "vel_ned_m_s": [round(c, 3) for c in ep.vehicle.state.vel_ned_m_s],
                 }
                 for ep in self.endpoints
             },

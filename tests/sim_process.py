@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import re
 import signal
@@ -48,6 +49,32 @@ class SimProcess:
             s.sendto(data, (LOOPBACK, self.control_port))
             data, _ = s.recvfrom(65535)
         return json.loads(data)
+
+    async def control_async(self, request: dict, timeout_s: float = 5.0) -> dict:
+        """`control` without blocking the event loop (nor a thread of MAVSDK's executor)."""
+        loop = asyncio.get_running_loop()
+        reply: asyncio.Future[dict] = loop.create_future()
+
+        class _Reply(asyncio.DatagramProtocol):
+            def datagram_received(self, data: bytes, addr) -> None:
+                if not reply.done():
+                    reply.set_result(json.loads(data))
+
+        transport, _ = await loop.create_datagram_endpoint(
+            _Reply, remote_addr=(LOOPBACK, self.control_port)
+        )
+        try:
+            transport.sendto(json.dumps(request).encode())
+            async with asyncio.timeout(timeout_s):
+                return await reply
+        finally:
+            transport.close()
+
+    async def truth(self, sysid: int = 1) -> tuple[float, list[float], list[float]]:
+        """(simulation time s, position NED m, velocity NED m/s) of one vehicle, one snapshot."""
+        stats = await self.control_async({"cmd": "stats"})
+        v = stats["vehicles"][str(sysid)]
+        return stats["t_s"], v["pos_ned_m"], v["vel_ned_m_s"]
 
     def stop(self) -> int:
         """SIGINT, then wait; kill only if it does not end by itself. Returns the exit code."""

@@ -3,7 +3,8 @@
 One vehicle through every NED offboard setpoint call MAVSDK has, the offboard-loss failsafe,
 landing and auto-disarm; then three vehicles at once, each flown by its own MAVSDK process.
 The simulator runs at twice real time: MAVSDK still streams setpoints at 20 Hz of wall time,
-10 Hz of simulation time, well above PX4's 2 Hz.
+10 Hz of simulation time, well above PX4's 2 Hz. Tracking is judged in simulation time on
+the simulator's ground truth (its control channel), so a loaded machine cannot fake a lag.
 """
 
 from __future__ import annotations
@@ -77,51 +78,51 @@ async def test_mavsdk_flies_every_ned_offboard_call_and_fails_safe():
             await f.sim_sleep(4.0)
             assert _vel_err(await f.pv(), want) < 0.15
 
+            # Tracking is judged on the simulator's ground truth in simulation time (one
+            # control-channel snapshot gives t_s and the state together), never on wall time.
             # 3. position + velocity feed-forward (0x9C0): a ramp is tracked without lag
-            start = (await f.pv()).position
-            p0, v = (start.north_m, start.east_m, -4.0), (0.0, 1.0, 0.0)
-            loop = asyncio.get_running_loop()
-            t0 = loop.time()
+            t0, start, _ = await sim.truth()
+            p0, v = (start[0], start[1], -4.0), (0.0, 1.0, 0.0)
             errs = []
-            while (t := (loop.time() - t0) * SPEED) < 8.0:
+            while (t := (now := await sim.truth())[0] - t0) < 8.0:
                 p = tuple(p0[i] + v[i] * t for i in range(3))
+                if t > 5.0:
+                    errs.append(math.dist(now[1], p))
                 await f.offboard.set_position_velocity_ned(
                     PositionNedYaw(*p, 30.0), VelocityNedYaw(*v, 30.0)
                 )
-                if t > 5.0:
-                    errs.append(dist((await f.pv()).position, p))
                 await asyncio.sleep(0.05)
-            assert errs and max(errs) < 0.35
+            assert len(errs) > 5 and max(errs) < 0.35
 
             # 4. position + velocity + acceleration feed-forward (0x800): a circle
-            c = (await f.pv()).position
+            t0, c, _ = await sim.truth()
             r, w = 2.0, 0.5
-            center = (c.north_m - r, c.east_m, -4.0)
-            t0 = loop.time()
+            center = (c[0] - r, c[1], -4.0)
             errs = []
-            while (t := (loop.time() - t0) * SPEED) < 14.0:
+            while (t := (now := await sim.truth())[0] - t0) < 14.0:
                 ph = w * t
                 p = (center[0] + r * math.cos(ph), center[1] + r * math.sin(ph), -4.0)
                 vv = (-r * w * math.sin(ph), r * w * math.cos(ph), 0.0)
                 a = (-r * w * w * math.cos(ph), -r * w * w * math.sin(ph), 0.0)
+                if t > 8.0:
+                    errs.append(math.dist(now[1], p))
                 await f.offboard.set_position_velocity_acceleration_ned(
                     PositionNedYaw(*p, 30.0), VelocityNedYaw(*vv, 30.0), AccelerationNed(*a)
                 )
-                if t > 8.0:
-                    errs.append(dist((await f.pv()).position, p))
                 await asyncio.sleep(0.05)
-            assert errs and max(errs) < 0.35
+            assert len(errs) > 5 and max(errs) < 0.35
 
-            # 5. acceleration only (0xC3F): velocity grows at the commanded rate
+            # 5. acceleration only (0xC3F): velocity grows at the commanded rate (drag and
+            # the attitude transient cost a little; measured after the first 0.5 s)
             await f.offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 30.0))
             await f.wait_for("stop", lambda pv: _vel_err(pv, (0, 0, 0)) < 0.1)
-            v_before = (await f.pv()).velocity.north_m_s
-            t0 = loop.time()
             await f.offboard.set_acceleration_ned(AccelerationNed(0.5, 0.0, 0.0))
+            await f.sim_sleep(0.5)
+            t_a, _, v_a = await sim.truth()
             await f.sim_sleep(2.0)
-            dv = (await f.pv()).velocity.north_m_s - v_before
-            dt = (loop.time() - t0) * SPEED
-            assert dv == pytest.approx(0.5 * dt, rel=0.35)
+            t_b, _, v_b = await sim.truth()
+            assert t_b - t_a > 1.0
+            assert (v_b[0] - v_a[0]) / (t_b - t_a) == pytest.approx(0.5, rel=0.35)
 
             # 6. velocity in the body frame: forward at 30° heading
             await f.offboard.set_velocity_body(VelocityBodyYawspeed(1.0, 0.0, 0.0, 0.0))
