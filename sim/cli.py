@@ -3,6 +3,7 @@
     cpf sim --vehicles 3
     cpf sim --fleet configs/fleets/three.toml --speed 2 --log truth.csv
     cpf sim --vehicles 1 --offboard-base-port 24540 --gcs-port 24550 --control-port 24600
+    cpf sim --vehicles 2 --px4-ports     # also listen on 14580+k / 18570+k like PX4 SITL
 
 Output contract (stdout, flushed), one line per vehicle k once its sockets are bound, then one
 ready line:
@@ -36,6 +37,8 @@ from protocol.frames import Geodetic
 from sim.config import DEFAULT_ORIGIN, FleetConfig, line_fleet, load_fleet
 from sim.fleet import Fleet
 
+PX4_LOCAL_BASE_PORTS = (14580, 18570)  # where PX4 SITL instance k binds: +k
+
 
 def configure(parser: argparse.ArgumentParser) -> None:
     which = parser.add_mutually_exclusive_group()
@@ -48,6 +51,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--offboard-base-port", type=int, metavar="PORT",
                         help="vehicle k sends to PORT+k (default 14540)")  # fmt: skip
     parser.add_argument("--gcs-port", type=int, metavar="PORT", help="default 14550")
+    parser.add_argument("--offboard-local-base-port", type=int, metavar="PORT",
+                        help="bind vehicle k's offboard link on PORT+k (default: ephemeral)")
+    parser.add_argument("--gcs-local-base-port", type=int, metavar="PORT",
+                        help="bind vehicle k's ground-station link on PORT+k")
+    parser.add_argument("--px4-ports", action="store_true",
+                        help="bind like PX4 SITL: offboard link 14580+k, ground-station link "
+                             "18570+k, so a tool that sends to PX4's known ports connects")
     parser.add_argument("--origin", metavar="LAT,LON,ALT", help="origin for --vehicles")
     parser.add_argument("--control-port", type=int, metavar="PORT",
                         help="UDP port for JSON fault/stats requests")  # fmt: skip
@@ -87,8 +97,15 @@ def build_config(args: argparse.Namespace) -> FleetConfig:
     if args.physics_rate is not None:
         _check(50 <= args.physics_rate <= 2000, "--physics-rate", args.physics_rate,
                "give 50 to 2000 Hz")  # fmt: skip
+    if args.px4_ports:
+        for option in ("offboard_local_base_port", "gcs_local_base_port"):
+            _check(getattr(args, option) is None, "--px4-ports", "", f"not with "
+                   f"--{option.replace('_', '-')}; it sets both local base ports")  # fmt: skip
+        args.offboard_local_base_port, args.gcs_local_base_port = PX4_LOCAL_BASE_PORTS
     for option, port in (("--offboard-base-port", args.offboard_base_port),
-                         ("--gcs-port", args.gcs_port)):  # fmt: skip
+                         ("--gcs-port", args.gcs_port),
+                         ("--offboard-local-base-port", args.offboard_local_base_port),
+                         ("--gcs-local-base-port", args.gcs_local_base_port)):  # fmt: skip
         if port is not None:
             _check(1 <= port <= 65535, option, port, "give a UDP port from 1 to 65535")
     if args.bind is not None:
@@ -103,14 +120,20 @@ def build_config(args: argparse.Namespace) -> FleetConfig:
         cfg = FleetConfig(vehicles=line_fleet(count, origin), origin=origin)
     overrides = {}
     for name, arg in (("seed", "seed"), ("physics_rate_hz", "physics_rate"), ("bind", "bind"),
-                      ("offboard_base_port", "offboard_base_port"), ("gcs_port", "gcs_port")):
+                      ("offboard_base_port", "offboard_base_port"), ("gcs_port", "gcs_port"),
+                      ("offboard_local_base_port", "offboard_local_base_port"),
+                      ("gcs_local_base_port", "gcs_local_base_port")):
         value = getattr(args, arg)
         if value is not None:
             overrides[name] = value
     cfg = replace(cfg, **overrides)
-    last = cfg.offboard_base_port + len(cfg.vehicles) - 1
-    _check(last <= 65535, "--offboard-base-port", cfg.offboard_base_port,
-           f"vehicle {len(cfg.vehicles) - 1} would send to port {last} > 65535")  # fmt: skip
+    for option, first in (("--offboard-base-port", cfg.offboard_base_port),
+                          ("--offboard-local-base-port", cfg.offboard_local_base_port),
+                          ("--gcs-local-base-port", cfg.gcs_local_base_port)):  # fmt: skip
+        if first is not None:
+            last = first + len(cfg.vehicles) - 1
+            _check(last <= 65535, option, first,
+                   f"vehicle {len(cfg.vehicles) - 1} would use port {last} > 65535")  # fmt: skip
     return cfg
 
 

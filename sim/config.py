@@ -9,6 +9,8 @@ origin = { lat_deg = 47.397742, lon_deg = 8.545594, alt_m = 488.0 }   # mission 
 bind = "127.0.0.1"
 offboard_base_port = 14540      # vehicle k sends to offboard_base_port + k
 gcs_port = 14550
+# offboard_local_base_port = 14580  # bind vehicle k's links on fixed ports, as PX4 SITL
+# gcs_local_base_port = 18570       # does (default: ephemeral ports)
 wind = { steady_ned_m_s = [0.0, 0.0, 0.0], gust_sigma_m_s = 0.0, gust_tau_s = 2.0 }
 
 [[vehicles]]                    # vehicle k: system id k+1 unless `sysid` is given
@@ -78,6 +80,8 @@ class FleetConfig:
     bind: str = "127.0.0.1"
     offboard_base_port: int = 14540
     gcs_port: int = 14550
+    offboard_local_base_port: int | None = None  # None: an ephemeral port per link
+    gcs_local_base_port: int | None = None
     wind: Wind = field(default_factory=Wind)
     faults: tuple[Fault, ...] = ()
 
@@ -175,7 +179,8 @@ def parse_fault(
 
 
 _SIM_KEYS = {k: False for k in ("physics_rate_hz", "seed", "origin", "bind",
-                                "offboard_base_port", "gcs_port", "wind")}  # fmt: skip
+                                "offboard_base_port", "gcs_port", "offboard_local_base_port",
+                                "gcs_local_base_port", "wind")}  # fmt: skip
 _WIND_KEYS = {"steady_ned_m_s": False, "gust_sigma_m_s": False, "gust_tau_s": False}
 _VEHICLE_KEYS = {"sysid": False, "spawn": False, "offset_enu_m": False, "yaw_deg": False}
 
@@ -202,6 +207,10 @@ def fleet_from_doc(doc: dict[str, Any], source: str) -> FleetConfig:
     seed = integer(p, "sim.seed", sim.get("seed", 0), 0, 2**31 - 1)
     base = integer(p, "sim.offboard_base_port", sim.get("offboard_base_port", 14540), 1, 65535)
     gcs = integer(p, "sim.gcs_port", sim.get("gcs_port", 14550), 1, 65535)
+    local = {
+        name: integer(p, f"sim.{name}", sim[name], 1, 65535) if name in sim else None
+        for name in ("offboard_local_base_port", "gcs_local_base_port")
+    }
 
     raw_vehicles = doc.get("vehicles")
     if not isinstance(raw_vehicles, list) or not raw_vehicles:
@@ -230,8 +239,9 @@ def fleet_from_doc(doc: dict[str, Any], source: str) -> FleetConfig:
             vehicles.append(VehicleSpec(sysid, home, yaw))
     for dup in sorted({i for i in ids if ids.count(i) > 1}):
         p.add("vehicles", f"system id {dup} appears twice; MAVSDK merges such vehicles")
-    if base is not None and base + len(raw_vehicles) - 1 > 65535:
-        p.add("sim.offboard_base_port", f"{base} + {len(raw_vehicles)} vehicles passes 65535")
+    for name, first in (("offboard_base_port", base), *local.items()):
+        if first is not None and first + len(raw_vehicles) - 1 > 65535:
+            p.add(f"sim.{name}", f"{first} + {len(raw_vehicles)} vehicles passes 65535")
 
     raw_faults = doc.get("faults", [])
     if not isinstance(raw_faults, list):
@@ -247,6 +257,7 @@ def fleet_from_doc(doc: dict[str, Any], source: str) -> FleetConfig:
         bind=bind,
         offboard_base_port=base,
         gcs_port=gcs,
+        **local,
         wind=Wind(*wind),
         faults=tuple(faults),
     )

@@ -59,13 +59,20 @@ class Fleet:
         self.steps = 0
         self.overruns = 0
         self.endpoints: list[Endpoint] = []
+        self._owned: list[socket.socket] = []  # closed by close(), even if __init__ fails
+        self.control_sock: socket.socket | None = None
         self._socks: list[tuple[socket.socket, Endpoint, Link]] = []
         for k, spec in enumerate(cfg.vehicles):
             vehicle = Vehicle(spec.sysid, yaw_rad=math.radians(spec.yaw_deg))
+            off_local, gcs_local = (
+                0 if base is None else base + k
+                for base in (cfg.offboard_local_base_port, cfg.gcs_local_base_port)
+            )
             links = [
-                Link("offboard", self._socket(), (cfg.bind, cfg.offboard_base_port + k),
-                     dict(OFFBOARD_RATES_HZ)),
-                Link("gcs", self._socket(), (cfg.bind, cfg.gcs_port), dict(GCS_RATES_HZ)),
+                Link("offboard", self._socket(off_local),
+                     (cfg.bind, cfg.offboard_base_port + k), dict(OFFBOARD_RATES_HZ)),
+                Link("gcs", self._socket(gcs_local), (cfg.bind, cfg.gcs_port),
+                     dict(GCS_RATES_HZ)),
             ]  # fmt: skip
             ep = Endpoint(vehicle, spec.home, links, cfg.seed)
             self.endpoints.append(ep)
@@ -85,13 +92,19 @@ class Fleet:
                  "roll_deg", "pitch_deg", "yaw_deg", "armed", "mode", "landed_state",
                  "lat_deg", "lon_deg", "alt_m"]
             )  # fmt: skip
-        self.control_sock: socket.socket | None = None
         self.control_errors = 0
 
-    def _socket(self) -> socket.socket:
+    def _socket(self, port: int) -> socket.socket:
+        """A non-blocking UDP socket bound on `port` of the bind address (0: ephemeral)."""
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.setblocking(False)
-        sock.bind((self.cfg.bind, 0))
+        try:
+            sock.bind((self.cfg.bind, port))
+        except OSError:
+            sock.close()
+            self.close()
+            raise
+        self._owned.append(sock)
         return sock
 
     def endpoint(self, sysid: int) -> Endpoint:
@@ -307,7 +320,7 @@ class Fleet:
             self.close()
 
     def close(self) -> None:
-        for sock, _, _ in self._socks:
+        for sock in self._owned:
             sock.close()
         if self.control_sock is not None:
             self.control_sock.close()

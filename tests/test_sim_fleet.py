@@ -87,6 +87,7 @@ def test_a_fleet_file_reports_every_problem_one_line_each(tmp_path):
         [sim]
         seed = -1
         physics_rate_hz = "fast"
+        gcs_local_base_port = 70000
         origin = { lat_deg = 91.0, lon_deg = 8.0, alt_m = nan }
         [[vehicles]]
         yaw_deg = 720.0
@@ -112,7 +113,8 @@ def test_a_fleet_file_reports_every_problem_one_line_each(tmp_path):
     keys = [line.split(": ")[1] for line in lines]
     assert all(line.startswith(f"{path}: ") for line in lines), lines
     assert sorted(keys) == sorted([
-        "sim.seed", "sim.physics_rate_hz", "sim.origin.lat_deg", "sim.origin.alt_m",
+        "sim.seed", "sim.physics_rate_hz", "sim.gcs_local_base_port", "sim.origin.lat_deg",
+        "sim.origin.alt_m",
         "vehicles[0].yaw_deg", "vehicles[1].sysid", "vehicles[1].offset_enu_m",
         "faults[0].motor", "faults[1].t_s", "faults[1].duration_s", "faults[1].sigma_m",
     ]), lines

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import math
 import random
 import socket
@@ -13,8 +14,9 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mav
 from sim_process import run_sim
 
-from agent.netutil import LOOPBACK, free_port
+from agent.netutil import LOOPBACK, free_port, free_udp_block
 from protocol.frames import Geodetic, enu_to_geodetic, geodetic_to_enu_m
+from sim import cli as sim_cli
 from sim.link import GCS_RATES_HZ, Endpoint, Link
 from sim.vehicle import Vehicle
 
@@ -368,3 +370,32 @@ def test_command_int_reposition_honours_its_frame_and_an_unknown_frame_is_denied
     assert bench.command(reposition(mav.MAV_FRAME_GLOBAL_INT, nan)) == 0  # keep altitude
     bench.run(3.0)
     assert bench.ep.vehicle.state.pos_ned_m[2] == pytest.approx(-4.0, abs=0.2)
+
+
+def test_fixed_local_ports_let_a_tool_send_first_like_to_px4_sitl():
+    """With fixed local ports (PX4 SITL: 14580+k and 18570+k; free ones here), a peer that
+    only knows the port (MAVSDK udpout://, QGC's manual link) talks first and is answered."""
+    off, gcs = free_udp_block(2), free_udp_block(2)
+    with run_sim("--offboard-local-base-port", str(off), "--gcs-local-base-port", str(gcs),
+                 vehicles=2) as sim:  # fmt: skip
+        peer = Peer(0)
+        try:
+            for sysid, port in ((2, off + 1), (1, gcs)):
+                peer.sim_addr[sysid] = (LOOPBACK, port)
+                version = mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+                assert peer.command(sysid, mav.MAV_CMD_REQUEST_MESSAGE, version) == 0
+                hb = peer.recv(3, lambda m, s=sysid: m.get_type() == "HEARTBEAT"
+                               and m.get_srcSystem() == s)  # fmt: skip
+                assert hb is not None  # and it keeps talking to the peer
+        finally:
+            peer.close()
+        assert sim.stop() == 0
+
+
+def test_px4_ports_option_binds_where_px4_sitl_does():
+    parser = argparse.ArgumentParser()
+    sim_cli.configure(parser)
+    cfg = sim_cli.build_config(parser.parse_args(["--vehicles", "3", "--px4-ports"]))
+    assert (cfg.offboard_local_base_port, cfg.gcs_local_base_port) == (14580, 18570)
+    default = sim_cli.build_config(parser.parse_args(["--vehicles", "3"]))
+    assert (default.offboard_local_base_port, default.gcs_local_base_port) == (None, None)
