@@ -119,14 +119,7 @@ class Fleet:
         if fault.kind == "link_outage":
             ep.outage_until_s = max(ep.outage_until_s, until)
         elif fault.kind == "motor_failure":
-            v = ep.vehicle
-            health = [0.0] * 4 if fault.motor == 0 else list(v.env.rotor_health)
-            if fault.motor:
-                health[fault.motor - 1] = 0.0
-            v.env = replace(v.env, rotor_health=tuple(health))
-            v._say(2, "Motor failure detected" if fault.motor else "Vehicle failure: motors off")
-            if fault.motor == 0:
-                v.kill()
+            ep.vehicle.fail_motor(fault.motor)
         elif fault.kind == "gps_noise":
             ep.gps_noise_m = fault.sigma_m
         self._active.append(_Active(fault, until))

@@ -309,6 +309,19 @@ class Vehicle:
             if math.isfinite(yaw_rad):
                 self._hold_yaw = yaw_rad
 
+    def fail_motor(self, motor: int) -> None:
+        """Rotor `motor` (1..4) stops for good; 0: all four, the vehicle is off (a fault)."""
+        if motor not in range(5):
+            raise ValueError(f"motor must be 0..4, got {motor!r}")
+        health = [0.0] * 4 if motor == 0 else list(self.env.rotor_health)
+        if motor:
+            health[motor - 1] = 0.0
+        self.env = dataclasses.replace(self.env, rotor_health=tuple(health))
+        self._say(SEVERITY_CRITICAL, "Motor failure detected" if motor else
+                  "Vehicle failure: motors off")  # fmt: skip
+        if motor == 0:
+            self.kill()
+
     def kill(self) -> None:
         """Motors off now, whatever the state (flight termination or a vehicle failure)."""
         self.armed, self.killed, self.changed = False, True, True

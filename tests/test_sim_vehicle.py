@@ -146,3 +146,14 @@ def test_body_frame_velocity_is_rotated_by_heading():
     sp = v._sp
     assert sp is not None and sp.vel_ned_m_s[0] == pytest.approx(math.cos(v.state.yaw_rad))
     assert not v.offboard_local(c.t, 0x9F8, 1, (math.inf, 0, 0), (0, 0, 0), (0, 0, 0), 0, 0)
+
+
+def test_a_failed_rotor_is_the_one_named_and_a_bad_number_is_refused():
+    v, c = flying()
+    with pytest.raises(ValueError, match="motor"):
+        v.fail_motor(-1)  # would have been rotor 3 by Python indexing
+    assert v.env.rotor_health == (1.0, 1.0, 1.0, 1.0)
+    v.fail_motor(3)
+    assert v.env.rotor_health == (1.0, 1.0, 0.0, 1.0) and v.armed
+    c.run(3.0)
+    assert -v.state.pos_ned_m[2] < 0.5  # three rotors do not hold a quadrotor up: it fell
