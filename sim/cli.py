@@ -18,8 +18,9 @@ SIGINT/SIGTERM end it cleanly: exit code 0 and `sim stopped {json stats}` on std
 Control channel (`--control-port`): one JSON datagram per request, one JSON reply:
 `{"cmd": "stats"}` → counters per vehicle (rx, tx, rx_garbage, rx_foreign, ack_<result>...);
 `{"cmd": "fault", "kind": "push", "vehicle": 2, "force_ned_n": [8, 0, 0], "duration_s": 0.5}`
-(kinds and fields as in fleet files: push, gust wind_ned_m_s, link_outage, motor_failure motor,
-gps_noise sigma_m) starts the fault now.
+(kinds and fields as in fleet files, checked by the same parser, except t_s: push force_ned_n,
+gust wind_ned_m_s, link_outage, motor_failure motor, gps_noise sigma_m) starts the fault now.
+A bad request gets `{"ok": false, "error": "..."}` and is counted in control_errors.
 """
 
 from __future__ import annotations
