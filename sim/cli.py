@@ -3,6 +3,7 @@
     cpf sim --vehicles 3
     cpf sim --fleet configs/fleets/three.toml --speed 2 --log truth.csv
     cpf sim --vehicles 1 --offboard-base-port 24540 --gcs-port 24550 --control-port 24600
+    cpf sim --vehicles 2 --px4-ports     # also listen on 14580+k / 18570+k like PX4 SITL
 
 Output contract (stdout, flushed), one line per vehicle k once its sockets are bound, then one
 ready line:
@@ -17,8 +18,9 @@ SIGINT/SIGTERM end it cleanly: exit code 0 and `sim stopped {json stats}` on std
 Control channel (`--control-port`): one JSON datagram per request, one JSON reply:
 `{"cmd": "stats"}` → counters per vehicle (rx, tx, rx_garbage, rx_foreign, ack_<result>...);
 `{"cmd": "fault", "kind": "push", "vehicle": 2, "force_ned_n": [8, 0, 0], "duration_s": 0.5}`
-(kinds and fields as in fleet files: push, gust wind_ned_m_s, link_outage, motor_failure motor,
-gps_noise sigma_m) starts the fault now.
+(kinds and fields as in fleet files, checked by the same parser, except t_s: push force_ned_n,
+gust wind_ned_m_s, link_outage, motor_failure motor, gps_noise sigma_m) starts the fault now.
+A bad request gets `{"ok": false, "error": "..."}` and is counted in control_errors.
 """
 
 from __future__ import annotations
@@ -36,6 +38,8 @@ from protocol.frames import Geodetic
 from sim.config import DEFAULT_ORIGIN, FleetConfig, line_fleet, load_fleet
 from sim.fleet import Fleet
 
+PX4_LOCAL_BASE_PORTS = (14580, 18570)  # where PX4 SITL instance k binds: +k
+
 
 def configure(parser: argparse.ArgumentParser) -> None:
     which = parser.add_mutually_exclusive_group()
@@ -48,6 +52,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--offboard-base-port", type=int, metavar="PORT",
                         help="vehicle k sends to PORT+k (default 14540)")  # fmt: skip
     parser.add_argument("--gcs-port", type=int, metavar="PORT", help="default 14550")
+    parser.add_argument("--offboard-local-base-port", type=int, metavar="PORT",
+                        help="bind vehicle k's offboard link on PORT+k (default: ephemeral)")
+    parser.add_argument("--gcs-local-base-port", type=int, metavar="PORT",
+                        help="bind vehicle k's ground-station link on PORT+k")
+    parser.add_argument("--px4-ports", action="store_true",
+                        help="bind like PX4 SITL: offboard link 14580+k, ground-station link "
+                             "18570+k, so a tool that sends to PX4's known ports connects")
     parser.add_argument("--origin", metavar="LAT,LON,ALT", help="origin for --vehicles")
     parser.add_argument("--control-port", type=int, metavar="PORT",
                         help="UDP port for JSON fault/stats requests")  # fmt: skip
@@ -58,33 +69,72 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def _origin(text: str | None) -> Geodetic:
     if text is None:
         return DEFAULT_ORIGIN
+    what = "give LAT,LON,ALT: latitude -90..90 and longitude -180..180 in degrees, altitude " \
+        "-500..9000 m"  # fmt: skip
     try:
         lat, lon, alt = (float(x) for x in text.split(","))
     except ValueError:
-        raise ConfigError(f"--origin {text!r}: give LAT,LON,ALT in degrees and metres") from None
+        raise ConfigError(f"--origin {text!r}: {what}") from None
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180 and -500 <= alt <= 9000):  # also NaN
+        raise ConfigError(f"--origin {text!r}: {what}")
     return Geodetic(lat, lon, alt)
 
 
+def _check(ok: bool, option: str, value, what: str) -> None:
+    if not ok:
+        raise ConfigError(f"{option} {value}: {what}")
+
+
 def build_config(args: argparse.Namespace) -> FleetConfig:
+    """The fleet to run, from --fleet or --vehicles plus overrides; every option is checked
+    here, before any socket is opened, so a bad one is one ConfigError line naming it."""
+    _check(0.05 <= args.speed <= 50, "--speed", args.speed, "give a factor from 0.05 to 50")
+    _check(0 < args.log_rate <= 1000, "--log-rate", args.log_rate, "give 0 < HZ <= 1000")
+    if args.control_port is not None:
+        _check(1 <= args.control_port <= 65535, "--control-port", args.control_port,
+               "give a UDP port from 1 to 65535")  # fmt: skip
+    if args.seed is not None:
+        _check(0 <= args.seed < 2**31, "--seed", args.seed, "give 0 to 2147483647")
+    if args.physics_rate is not None:
+        _check(50 <= args.physics_rate <= 2000, "--physics-rate", args.physics_rate,
+               "give 50 to 2000 Hz")  # fmt: skip
+    if args.px4_ports:
+        for option in ("offboard_local_base_port", "gcs_local_base_port"):
+            _check(getattr(args, option) is None, "--px4-ports", "", f"not with "
+                   f"--{option.replace('_', '-')}; it sets both local base ports")  # fmt: skip
+        args.offboard_local_base_port, args.gcs_local_base_port = PX4_LOCAL_BASE_PORTS
+    for option, port in (("--offboard-base-port", args.offboard_base_port),
+                         ("--gcs-port", args.gcs_port),
+                         ("--offboard-local-base-port", args.offboard_local_base_port),
+                         ("--gcs-local-base-port", args.gcs_local_base_port)):  # fmt: skip
+        if port is not None:
+            _check(1 <= port <= 65535, option, port, "give a UDP port from 1 to 65535")
+    if args.bind is not None:
+        _check(bool(args.bind), "--bind", repr(args.bind), "give an IPv4 address")
     if args.fleet:
+        _check(args.origin is None, "--origin", args.origin, "not with --fleet; the fleet "
+               "file's [sim] origin applies")  # fmt: skip
         cfg = load_fleet(args.fleet)
     else:
         origin = _origin(args.origin)
-        cfg = FleetConfig(vehicles=line_fleet(args.vehicles or 1, origin), origin=origin)
+        count = 1 if args.vehicles is None else args.vehicles
+        cfg = FleetConfig(vehicles=line_fleet(count, origin), origin=origin)
     overrides = {}
     for name, arg in (("seed", "seed"), ("physics_rate_hz", "physics_rate"), ("bind", "bind"),
-                      ("offboard_base_port", "offboard_base_port"), ("gcs_port", "gcs_port")):
+                      ("offboard_base_port", "offboard_base_port"), ("gcs_port", "gcs_port"),
+                      ("offboard_local_base_port", "offboard_local_base_port"),
+                      ("gcs_local_base_port", "gcs_local_base_port")):
         value = getattr(args, arg)
         if value is not None:
             overrides[name] = value
     cfg = replace(cfg, **overrides)
-    if not 0.05 <= args.speed <= 50:
-        raise ConfigError(f"--speed {args.speed}: give a factor between 0.05 and 50")
-    if not 50 <= cfg.physics_rate_hz <= 2000:
-        raise ConfigError(f"--physics-rate {cfg.physics_rate_hz}: give 50 to 2000 Hz")
-    last = cfg.offboard_base_port + len(cfg.vehicles) - 1
-    if not (1 <= cfg.offboard_base_port and last <= 65535 and 1 <= cfg.gcs_port <= 65535):
-        raise ConfigError("ports: offboard base + vehicle count and gcs port must be 1..65535")
+    for option, first in (("--offboard-base-port", cfg.offboard_base_port),
+                          ("--offboard-local-base-port", cfg.offboard_local_base_port),
+                          ("--gcs-local-base-port", cfg.gcs_local_base_port)):  # fmt: skip
+        if first is not None:
+            last = first + len(cfg.vehicles) - 1
+            _check(last <= 65535, option, first,
+                   f"vehicle {len(cfg.vehicles) - 1} would use port {last} > 65535")  # fmt: skip
     return cfg
 
 

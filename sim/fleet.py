@@ -1,6 +1,8 @@
 """The whole simulated fleet in one single-threaded asyncio process.
 
-Physics runs at a fixed step (default 1/250 s of simulation time); the loop wakes every
+Physics runs at a fixed step (default 1/250 s of simulation time); seeded gusts change every
+GUST_STEP_S of simulation time inside that step loop, so a seed gives one flight however the
+wall clock slices it. The loop wakes every
 `tick_s` of wall time, steps every vehicle until simulation time catches up with
 `speed × wall time` (skipping ahead, and counting it, if the CPU falls behind), then sends the
 telemetry that is due. Datagrams are read by `loop.add_reader` callbacks between ticks.
@@ -21,11 +23,15 @@ import socket
 from dataclasses import dataclass, replace
 from typing import TextIO
 
+from protocol.errors import ConfigError
 from protocol.frames import Geodetic
-from sim.config import FAULT_KINDS, Fault, FleetConfig
+from protocol.validate import Problems
+from sim.config import Fault, FleetConfig, parse_fault
 from sim.link import GCS_RATES_HZ, OFFBOARD_RATES_HZ, Endpoint, Link
 from sim.model import Env
 from sim.vehicle import Vehicle
+
+GUST_STEP_S = 0.05  # gusts are redrawn on this simulation-time grid
 
 
 @dataclass
@@ -53,13 +59,20 @@ class Fleet:
         self.steps = 0
         self.overruns = 0
         self.endpoints: list[Endpoint] = []
+        self._owned: list[socket.socket] = []  # closed by close(), even if __init__ fails
+        self.control_sock: socket.socket | None = None
         self._socks: list[tuple[socket.socket, Endpoint, Link]] = []
         for k, spec in enumerate(cfg.vehicles):
             vehicle = Vehicle(spec.sysid, yaw_rad=math.radians(spec.yaw_deg))
+            off_local, gcs_local = (
+                0 if base is None else base + k
+                for base in (cfg.offboard_local_base_port, cfg.gcs_local_base_port)
+            )
             links = [
-                Link("offboard", self._socket(), (cfg.bind, cfg.offboard_base_port + k),
-                     dict(OFFBOARD_RATES_HZ)),
-                Link("gcs", self._socket(), (cfg.bind, cfg.gcs_port), dict(GCS_RATES_HZ)),
+                Link("offboard", self._socket(off_local),
+                     (cfg.bind, cfg.offboard_base_port + k), dict(OFFBOARD_RATES_HZ)),
+                Link("gcs", self._socket(gcs_local), (cfg.bind, cfg.gcs_port),
+                     dict(GCS_RATES_HZ)),
             ]  # fmt: skip
             ep = Endpoint(vehicle, spec.home, links, cfg.seed)
             self.endpoints.append(ep)
@@ -69,6 +82,7 @@ class Fleet:
         self._active: list[_Active] = []
         self._rng = random.Random(cfg.seed)
         self._gust = {ep.vehicle.sysid: (0.0, 0.0, 0.0) for ep in self.endpoints}
+        self._gust_every = max(1, round(GUST_STEP_S / self.dt))  # physics steps
         self._log = csv.writer(log) if log is not None else None
         self._log_period = 1.0 / log_rate_hz
         self._log_next = 0.0
@@ -78,13 +92,19 @@ class Fleet:
                  "roll_deg", "pitch_deg", "yaw_deg", "armed", "mode", "landed_state",
                  "lat_deg", "lon_deg", "alt_m"]
             )  # fmt: skip
-        self.control_sock: socket.socket | None = None
         self.control_errors = 0
 
-    def _socket(self) -> socket.socket:
+    def _socket(self, port: int) -> socket.socket:
+        """A non-blocking UDP socket bound on `port` of the bind address (0: ephemeral)."""
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.setblocking(False)
-        sock.bind((self.cfg.bind, 0))
+        try:
+            sock.bind((self.cfg.bind, port))
+        except OSError:
+            sock.close()
+            self.close()
+            raise
+        self._owned.append(sock)
         return sock
 
     def endpoint(self, sysid: int) -> Endpoint:
@@ -99,14 +119,7 @@ class Fleet:
         if fault.kind == "link_outage":
             ep.outage_until_s = max(ep.outage_until_s, until)
         elif fault.kind == "motor_failure":
-            v = ep.vehicle
-            health = [0.0] * 4 if fault.motor == 0 else list(v.env.rotor_health)
-            if fault.motor:
-                health[fault.motor - 1] = 0.0
-            v.env = replace(v.env, rotor_health=tuple(health))
-            v._say(2, "Motor failure detected" if fault.motor else "Vehicle failure: motors off")
-            if fault.motor == 0:
-                v.kill()
+            ep.vehicle.fail_motor(fault.motor)
         elif fault.kind == "gps_noise":
             ep.gps_noise_m = fault.sigma_m
         self._active.append(_Active(fault, until))
@@ -153,10 +166,11 @@ class Fleet:
 
     def advance(self, until_s: float) -> None:
         """Step every vehicle until simulation time reaches `until_s` (no I/O but logging).
-        Gusts are drawn once per call, for the time it covered (the loop calls it per tick)."""
+        Depends only on the seed and the simulation time reached, not on how it is sliced."""
         dt = self.dt
-        start = self.t_s
         while self.t_s + dt <= until_s + 1e-12:
+            if self.steps % self._gust_every == 0:
+                self._update_gusts(self._gust_every * dt)
             self._faults_now()
             for ep in self.endpoints:
                 ep.vehicle.tick(self.t_s, dt, self._env(ep))
@@ -165,7 +179,6 @@ class Fleet:
             if self._log is not None and self.t_s >= self._log_next:
                 self._log_next += self._log_period
                 self._write_log()
-        self._update_gusts(self.t_s - start)
 
     def _write_log(self) -> None:
         for ep in self.endpoints:
@@ -209,14 +222,14 @@ class Fleet:
                     "armed": ep.vehicle.armed,
                     "mode": ep.vehicle.mode.name,
                     "pos_ned_m": [round(c, 3) for c in ep.vehicle.state.pos_ned_m],
+                    "vel_ned_m_s": [round(c, 3) for c in ep.vehicle.state.vel_ned_m_s],
                 }
                 for ep in self.endpoints
             },
         }
 
     def _on_control(self) -> None:
-        """JSON datagrams: {"cmd": "stats"} or {"cmd": "fault", "kind": ..., "vehicle": id,
-        "duration_s": ..., ...}. The reply is one JSON datagram; bad requests get an error."""
+        """Answer each datagram on the control channel with one JSON datagram."""
         assert self.control_sock is not None
         while True:
             try:
@@ -224,38 +237,42 @@ class Fleet:
             except (BlockingIOError, InterruptedError, OSError):
                 return
             try:
-                reply = self._control(json.loads(data))
-            except (ValueError, TypeError, KeyError, AttributeError) as exc:
-                self.control_errors += 1
-                reply = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
-            try:
-                self.control_sock.sendto(json.dumps(reply).encode(), addr)
+                self.control_sock.sendto(json.dumps(self.control_reply(data)).encode(), addr)
             except OSError:
                 pass
 
-    def _control(self, req: dict) -> dict:
+    def control_reply(self, data: bytes) -> dict:
+        """One control request → its reply; never raises. Requests are JSON objects:
+        {"cmd": "stats"}, or {"cmd": "fault", "kind": ..., "vehicle": id, ...} with the fields
+        of a fleet file's [[faults]] except t_s (it starts now). A bad request gets
+        {"ok": false, "error": "..."} and is counted in control_errors."""
+        try:
+            try:
+                req = json.loads(data.decode("utf-8"))
+            except ValueError as exc:  # also UnicodeDecodeError
+                raise ConfigError(f"control: not a JSON request in UTF-8 ({exc})") from None
+            return self._control(req)
+        except ConfigError as exc:
+            self.control_errors += 1
+            return {"ok": False, "error": "; ".join(str(exc).splitlines())}
+        except Exception as exc:  # noqa: BLE001 - one bad request must not stop the fleet
+            self.control_errors += 1
+            return {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+
+    def _control(self, req) -> dict:
+        if not isinstance(req, dict):
+            raise ConfigError('control: expected a JSON object {"cmd": "stats" | "fault", ...}')
         cmd = req.get("cmd")
         if cmd == "stats":
             return {"ok": True, **self.stats()}
         if cmd == "fault":
-            kind = req["kind"]
-            if kind not in FAULT_KINDS:
-                raise ValueError(f"kind must be one of {list(FAULT_KINDS)}")
-            sysid = int(req["vehicle"])
-            if sysid not in self._by_sysid:
-                raise ValueError(f"no vehicle with system id {sysid}")
-            fault = Fault(
-                kind, sysid, self.t_s, float(req.get("duration_s", 0.0)),
-                tuple(float(c) for c in req.get("force_ned_n", (0, 0, 0))),
-                tuple(float(c) for c in req.get("wind_ned_m_s", (0, 0, 0))),
-                int(req.get("motor", 0)), float(req.get("sigma_m", 0.0)),
-            )  # fmt: skip
-            if not all(math.isfinite(c) for c in (*fault.force_ned_n, *fault.wind_ned_m_s,
-                                                  fault.duration_s, fault.sigma_m)):  # fmt: skip
-                raise ValueError("values must be finite")
+            p = Problems("control")
+            raw = {k: v for k, v in req.items() if k != "cmd"}
+            fault = parse_fault(p, "fault", raw, self._by_sysid, now_s=self.t_s)
+            p.raise_if_any()
             self.inject(fault)
             return {"ok": True, "t_s": round(self.t_s, 3)}
-        raise ValueError(f"unknown cmd {cmd!r}; use 'stats' or 'fault'")
+        raise ConfigError(f"control: cmd: expected 'stats' or 'fault', got {cmd!r}")
 
     def open_control(self, port: int) -> None:
         """Bind the JSON control channel (before announcing readiness, so no request is lost)."""
@@ -296,7 +313,7 @@ class Fleet:
             self.close()
 
     def close(self) -> None:
-        for sock, _, _ in self._socks:
+        for sock in self._owned:
             sock.close()
         if self.control_sock is not None:
             self.control_sock.close()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import math
 import random
 import socket
@@ -13,8 +14,9 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mav
 from sim_process import run_sim
 
-from agent.netutil import LOOPBACK, free_port
-from protocol.frames import Geodetic, geodetic_to_enu_m
+from agent.netutil import LOOPBACK, free_port, free_udp_block
+from protocol.frames import Geodetic, enu_to_geodetic, geodetic_to_enu_m
+from sim import cli as sim_cli
 from sim.link import GCS_RATES_HZ, Endpoint, Link
 from sim.vehicle import Vehicle
 
@@ -217,12 +219,19 @@ def test_commands_are_answered_like_px4():
             )
             hb = peer.recv(3, lambda m: m.get_type() == "HEARTBEAT")
             assert hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
-            # with a stream, OFFBOARD is accepted and flown
-            for _ in range(5):
-                peer.send(1, peer.mav.set_position_target_local_ned_encode(
-                    0, 1, 1, mav.MAV_FRAME_LOCAL_NED, 0x9F8, 2.0, 0.0, -3.5, 0, 0, 0, 0, 0, 0,
-                    0.0, 0.0))  # fmt: skip
-                time.sleep(0.05)
+            # one setpoint is not a stream: refused (PX4 wants > 2 Hz for the last second)
+            setpoint = peer.mav.set_position_target_local_ned_encode(
+                0, 1, 1, mav.MAV_FRAME_LOCAL_NED, 0x9F8, 2.0, 0.0, -3.5, 0, 0, 0, 0, 0, 0, 0, 0)
+            peer.send(1, setpoint)
+            assert peer.command(1, mav.MAV_CMD_DO_SET_MODE, *offboard) == (
+                mav.MAV_RESULT_TEMPORARILY_REJECTED
+            )
+            # with a stream for a second of simulation time, OFFBOARD is accepted and flown
+            t_end = sim.control({"cmd": "stats"})["t_s"] + 1.0
+            while sim.control({"cmd": "stats"})["t_s"] < t_end:
+                peer.send(1, setpoint)
+                peer.recv(0.02, lambda m: False)  # 20 Hz of wall time, 40 Hz simulated
+            peer.send(1, setpoint)
             assert peer.command(1, mav.MAV_CMD_DO_SET_MODE, *offboard) == mav.MAV_RESULT_ACCEPTED
             hb = peer.recv(3, lambda m: m.get_type() == "HEARTBEAT")
             assert hb.custom_mode == 6 << 16
@@ -273,3 +282,120 @@ def test_message_intervals_follow_set_message_interval():
             )
         finally:
             peer.close()
+
+
+class Bench:
+    """One Endpoint in this process, a pymavlink peer on a loopback socket, and the vehicle
+    stepped in simulation time: commands over real UDP without a simulator process."""
+
+    HOME = Geodetic(47.0, 8.0, 400.0)
+
+    def __init__(self) -> None:
+        self.sim_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sim_sock.bind((LOOPBACK, 0))
+        self.peer = Peer(0)
+        peer_addr = self.peer.sock.getsockname()
+        link = Link("offboard", self.sim_sock, peer_addr, dict(GCS_RATES_HZ))
+        self.ep = Endpoint(Vehicle(1), self.HOME, [link])
+        self.t_s = 0.0
+
+    def close(self) -> None:
+        self.sim_sock.close()
+        self.peer.close()
+
+    def command(self, msg) -> int:
+        self.ep.receive(self.ep.links[0], msg.pack(self.peer.mav),
+                        self.peer.sock.getsockname(), self.t_s)  # fmt: skip
+        ack = self.peer.recv(2, lambda m: m.get_type() == "COMMAND_ACK")
+        assert ack is not None
+        return ack.result
+
+    def run(self, seconds: float) -> None:
+        for _ in range(int(round(seconds * 250))):
+            self.ep.vehicle.tick(self.t_s, 1 / 250)
+            self.t_s += 1 / 250
+
+
+@pytest.fixture
+def bench():
+    b = Bench()
+    yield b
+    b.close()
+
+
+@pytest.mark.parametrize(
+    ("frame", "z", "height_m"),
+    [
+        (mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 4.0, 4.0),
+        (mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, 3.0, 3.0),
+        (mav.MAV_FRAME_GLOBAL_INT, 405.0, 5.0),  # AMSL
+        (mav.MAV_FRAME_GLOBAL, math.nan, 2.5),  # not given: MIS_TAKEOFF_ALT
+    ],
+)
+def test_command_int_takeoff_reads_its_altitude_in_the_frame_given(bench, frame, z, height_m):
+    m = bench.peer.mav
+    assert bench.command(m.command_long_encode(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+                                               1, 0, 0, 0, 0, 0, 0)) == 0  # fmt: skip
+    nan = math.nan
+    takeoff = m.command_int_encode(1, 1, frame, mav.MAV_CMD_NAV_TAKEOFF, 0, 0,
+                                   nan, nan, nan, nan, 0, 0, z)  # fmt: skip
+    assert bench.command(takeoff) == mav.MAV_RESULT_ACCEPTED
+    bench.run(8.0)
+    assert -bench.ep.vehicle.state.pos_ned_m[2] == pytest.approx(height_m, abs=0.2)
+
+
+def test_command_int_reposition_honours_its_frame_and_an_unknown_frame_is_denied(bench):
+    m = bench.peer.mav
+    bench.ep.vehicle.arm(bench.t_s)
+    bench.ep.vehicle.takeoff(bench.t_s, 3.0)
+    bench.run(5.0)
+    east, north = 8.0, -6.0
+    g = enu_to_geodetic((east, north, 0.0), Bench.HOME)
+    lat, lon = int(round(g.lat_deg * 1e7)), int(round(g.lon_deg * 1e7))
+    nan = math.nan
+
+    def reposition(frame, z):
+        return m.command_int_encode(1, 1, frame, mav.MAV_CMD_DO_REPOSITION, 0, 0,
+                                    -1, 1, 0, 90.0, lat, lon, z)  # fmt: skip
+
+    assert bench.command(reposition(mav.MAV_FRAME_LOCAL_NED, 6.0)) == mav.MAV_RESULT_DENIED
+    assert bench.command(reposition(mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 6.0)) == 0
+    bench.run(12.0)
+    s = bench.ep.vehicle.state
+    assert s.pos_ned_m == pytest.approx((north, east, -6.0), abs=0.2)
+    assert math.degrees(s.yaw_rad) == pytest.approx(90.0, abs=3.0)
+    assert bench.command(reposition(mav.MAV_FRAME_GLOBAL_INT, 404.0)) == 0  # AMSL
+    bench.run(8.0)
+    assert bench.ep.vehicle.state.pos_ned_m[2] == pytest.approx(-4.0, abs=0.2)
+    assert bench.command(reposition(mav.MAV_FRAME_GLOBAL_INT, nan)) == 0  # keep altitude
+    bench.run(3.0)
+    assert bench.ep.vehicle.state.pos_ned_m[2] == pytest.approx(-4.0, abs=0.2)
+
+
+def test_fixed_local_ports_let_a_tool_send_first_like_to_px4_sitl():
+    """With fixed local ports (PX4 SITL: 14580+k and 18570+k; free ones here), a peer that
+    only knows the port (MAVSDK udpout://, QGC's manual link) talks first and is answered."""
+    off, gcs = free_udp_block(2), free_udp_block(2)
+    with run_sim("--offboard-local-base-port", str(off), "--gcs-local-base-port", str(gcs),
+                 vehicles=2) as sim:  # fmt: skip
+        peer = Peer(0)
+        try:
+            for sysid, port in ((2, off + 1), (1, gcs)):
+                peer.sim_addr[sysid] = (LOOPBACK, port)
+                version = mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+                assert peer.command(sysid, mav.MAV_CMD_REQUEST_MESSAGE, version) == 0
+                hb = peer.recv(3, lambda m, s=sysid: m.get_type() == "HEARTBEAT"
+                               and m.get_srcSystem() == s)  # fmt: skip
+                assert hb is not None  # and it keeps talking to the peer
+        finally:
+            peer.close()
+        assert sim.stop() == 0
+
+
+def test_px4_ports_option_binds_where_px4_sitl_does():
+    parser = argparse.ArgumentParser()
+    sim_cli.configure(parser)
+    cfg = sim_cli.build_config(parser.parse_args(["--vehicles", "3", "--px4-ports"]))
+    assert (cfg.offboard_local_base_port, cfg.gcs_local_base_port) == (14580, 18570)
+    default = sim_cli.build_config(parser.parse_args(["--vehicles", "3"]))
+    assert (default.offboard_local_base_port, default.gcs_local_base_port) == (None, None)
