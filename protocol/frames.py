@@ -5,9 +5,14 @@
   origin (where its estimator started: the spawn point in SITL, power-on point in the field).
 - Geodetic: WGS-84 latitude/longitude in degrees, altitude in metres (AMSL).
 
-Geodetic ↔ local conversions go through ECEF, so they stay exact for vehicles kilometres apart.
-Vectors (velocity, acceleration) only need the axis swap plus the small rotation between two
-tangent planes, which `VehicleFrame` applies; positions also add the offset between origins.
+The mission frame is a true tangent plane: geodetic ↔ mission ENU goes through ECEF (WGS-84),
+exact for vehicles kilometres apart. A PX4 vehicle's local NED frame is NOT a tangent plane:
+PX4 maps local (x, y) to latitude/longitude with an azimuthal-equidistant projection on a
+sphere of radius 6 371 km about its origin, and altitude = origin altitude − z. `VehicleFrame`
+uses PX4's projection on the vehicle side and ECEF on the mission side, so positions agree with
+what a real PX4 vehicle reports however far it flies (a tangent plane would put it d²/2R too
+high: 8 cm at 1 km, 2 m at 5 km). Vectors (velocity, acceleration) only need the axis swap plus
+the small rotation between the two tangent planes at the origins.
 """
 
 from __future__ import annotations
@@ -88,6 +93,38 @@ def enu_to_geodetic(pos_enu_m: np.ndarray, origin: Geodetic) -> Geodetic:
     return ecef_to_geodetic(ecef)
 
 
+PX4_EARTH_RADIUS_M = 6371000.0  # the sphere of PX4's local ↔ global projection
+
+
+def px4_local_to_geodetic(pos_ned_m: np.ndarray, origin: Geodetic) -> Geodetic:
+    """Where PX4 says a vehicle is, given its local NED position about `origin`."""
+    x, y, z = (float(c) for c in pos_ned_m)
+    lat0, lon0 = math.radians(origin.lat_deg), math.radians(origin.lon_deg)
+    xr, yr = x / PX4_EARTH_RADIUS_M, y / PX4_EARTH_RADIUS_M
+    c = math.hypot(xr, yr)
+    if c == 0.0:
+        return Geodetic(origin.lat_deg, origin.lon_deg, origin.alt_m - z)
+    sin_c, cos_c = math.sin(c), math.cos(c)
+    lat = math.asin(cos_c * math.sin(lat0) + xr * sin_c * math.cos(lat0) / c)
+    lon = lon0 + math.atan2(
+        yr * sin_c, c * math.cos(lat0) * cos_c - xr * math.sin(lat0) * sin_c
+    )
+    return Geodetic(math.degrees(lat), math.degrees(lon), origin.alt_m - z)
+
+
+def geodetic_to_px4_local(point: Geodetic, origin: Geodetic) -> np.ndarray:
+    """PX4's local NED position (metres about `origin`) of a geodetic point."""
+    lat0, lon0 = math.radians(origin.lat_deg), math.radians(origin.lon_deg)
+    lat, lon = math.radians(point.lat_deg), math.radians(point.lon_deg)
+    cos_dlon = math.cos(lon - lon0)
+    arg = math.sin(lat0) * math.sin(lat) + math.cos(lat0) * math.cos(lat) * cos_dlon
+    c = math.acos(min(max(arg, -1.0), 1.0))
+    k = c / math.sin(c) if c != 0.0 else 1.0
+    x = k * (math.cos(lat0) * math.sin(lat) - math.sin(lat0) * math.cos(lat) * cos_dlon)
+    y = k * math.cos(lat) * math.sin(lon - lon0)
+    return np.array([x * PX4_EARTH_RADIUS_M, y * PX4_EARTH_RADIUS_M, origin.alt_m - point.alt_m])
+
+
 @dataclass(frozen=True)
 class VehicleFrame:
     """Converts between the mission ENU frame and one vehicle's local NED frame.
@@ -120,9 +157,9 @@ class VehicleFrame:
         return enu_to_ned(np.asarray(vec_enu, dtype=float) @ self._rot)  # type: ignore[attr-defined]
 
     def mission_pos_from_ned(self, pos_ned_m: np.ndarray) -> np.ndarray:
-        return self.mission_vector_from_ned(pos_ned_m) + self._offset_enu_m  # type: ignore[attr-defined]
+        point = px4_local_to_geodetic(pos_ned_m, self.local_origin)
+        return geodetic_to_enu_m(point, self.mission_origin)
 
     def ned_pos_from_mission(self, pos_enu_m: np.ndarray) -> np.ndarray:
-        return self.ned_vector_from_mission(
-            np.asarray(pos_enu_m, dtype=float) - self._offset_enu_m  # type: ignore[attr-defined]
-        )
+        point = enu_to_geodetic(np.asarray(pos_enu_m, dtype=float), self.mission_origin)
+        return geodetic_to_px4_local(point, self.local_origin)

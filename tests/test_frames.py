@@ -1,6 +1,7 @@
 """Frame conversions: the single place where mission ENU meets each vehicle's local NED."""
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -49,3 +50,24 @@ def test_vehicle_frame_maps_points_both_ways(oe, on, pe, pn, pu):
     # Vectors rotate only: a velocity keeps its length.
     v = np.array([3.0, -4.0, 1.0])
     assert np.isclose(np.linalg.norm(frame.ned_vector_from_mission(v)), np.linalg.norm(v))
+
+
+@settings(max_examples=50, deadline=None)
+@given(coord, coord, st.floats(-200.0, 50.0))
+def test_px4_projection_round_trip(n, e, d):
+    from protocol.frames import geodetic_to_px4_local, px4_local_to_geodetic
+
+    point = px4_local_to_geodetic(np.array([n, e, d]), ORIGIN)
+    assert np.allclose(geodetic_to_px4_local(point, ORIGIN), [n, e, d], atol=1e-6)
+
+
+def test_vehicle_frame_follows_px4_not_a_tangent_plane_far_away():
+    """5 km north at the vehicle's own altitude: PX4 keeps the altitude, so in the mission's
+    tangent plane the point lies d²/2R ≈ 2 m lower. PX4's sphere differs from WGS-84 by a few
+    parts per thousand in scale, so near the origin the two agree to that ratio."""
+    frame = VehicleFrame(ORIGIN, ORIGIN)
+    far = frame.mission_pos_from_ned(np.array([5000.0, 0.0, 0.0]))
+    assert far[2] == pytest.approx(-5000.0**2 / (2 * 6371000.0), abs=0.1)
+    assert far[1] == pytest.approx(5000.0, abs=5.0)
+    near = frame.mission_pos_from_ned(np.array([30.0, -40.0, -20.0]))
+    assert np.allclose(near, [-40.0, 30.0, 20.0], rtol=5e-3, atol=1e-6)
