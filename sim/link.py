@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mav
 
-from protocol.frames import Geodetic, enu_to_geodetic, enu_to_ned, geodetic_to_enu_m, ned_to_enu
+from protocol.frames import Geodetic, geodetic_to_px4_local, px4_local_to_geodetic
 from sim.model import Setpoint
 from sim.vehicle import (
     FORCE_MAGIC,
@@ -215,7 +215,7 @@ class Endpoint:
         return enc.local_position_ned_encode(self._boot_ms(), *p, *s.vel_ned_m_s)
 
     def geodetic(self) -> Geodetic:
-        return enu_to_geodetic(ned_to_enu(self._reported_pos()), self.home)
+        return px4_local_to_geodetic(self._reported_pos(), self.home)
 
     def _global_position_int(self, enc):
         s = self.vehicle.state
@@ -431,7 +431,7 @@ class Endpoint:
         result = v.request_mode(Mode.HOLD, t_s)
         if result != MAV_RESULT_ACCEPTED:
             return result
-        pos_ned_m = enu_to_ned(geodetic_to_enu_m(Geodetic(lat, lon, amsl), self.home))
+        pos_ned_m = geodetic_to_px4_local(Geodetic(lat, lon, amsl), self.home)
         yaw_rad = math.radians(p[3]) if math.isfinite(p[3]) else math.nan
         v.hold_at(tuple(float(c) for c in pos_ned_m), yaw_rad)
         return MAV_RESULT_ACCEPTED
@@ -460,7 +460,7 @@ class Endpoint:
                 self.counters["rx_bad_setpoint"] += 1
                 return
             target = Geodetic(msg.lat_int * 1e-7, msg.lon_int * 1e-7, alt)
-            pos = tuple(float(c) for c in enu_to_ned(geodetic_to_enu_m(target, self.home)))
+            pos = tuple(float(c) for c in geodetic_to_px4_local(target, self.home))
         self.vehicle.offboard_local(
             t_s, msg.type_mask, 1, pos, (msg.vx, msg.vy, msg.vz), (msg.afx, msg.afy, msg.afz),
             msg.yaw, msg.yaw_rate,
