@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import csv
 import math
 import signal
@@ -14,6 +15,7 @@ from sim_process import run_sim
 
 from protocol.errors import ConfigError
 from protocol.frames import Geodetic, geodetic_to_enu_m
+from sim import cli as sim_cli
 from sim.config import Fault, load_fleet
 from sim.fleet import Fleet
 from sim.vehicle import Mode
@@ -65,7 +67,8 @@ def test_fleet_file_spawns_each_vehicle_at_its_own_home(tmp_path):
         ("[[vehicles]]\nsysid = 1\n[[vehicles]]\nsysid = 1\n", "vehicles"),
         ("[[vehicles]]\noffset_enu_m = [1, 2]\n", "vehicles[0].offset_enu_m"),
         ("[[vehicles]]\n[[faults]]\nkind = 'meteor'\nvehicle = 1\nt_s = 1\n", "faults[0].kind"),
-        ("[[vehicles]]\n[[faults]]\nkind = 'push'\nvehicle = 4\nt_s = 1\nduration_s = 1\n",
+        ("[[vehicles]]\n[[faults]]\nkind = 'push'\nvehicle = 4\nt_s = 1\nduration_s = 1\n"
+         "force_ned_n = [1, 0, 0]\n",
          "faults[0].vehicle"),
         ("[sim]\nphysics_rate_hz = 5\n[[vehicles]]\n", "sim.physics_rate_hz"),
         ("[sim\n", "not valid TOML"),
@@ -79,12 +82,89 @@ def test_bad_fleet_files_name_file_and_key(tmp_path, text, key):
     assert "\n" not in str(err.value)
 
 
+def test_a_fleet_file_reports_every_problem_one_line_each(tmp_path):
+    path = write(tmp_path, """
+        [sim]
+        seed = -1
+        physics_rate_hz = "fast"
+        gcs_local_base_port = 70000
+        origin = { lat_deg = 91.0, lon_deg = 8.0, alt_m = nan }
+        [[vehicles]]
+        yaw_deg = 720.0
+        [[vehicles]]
+        sysid = 300
+        offset_enu_m = [1.0, 2.0]
+        [[faults]]
+        kind = "motor_failure"
+        vehicle = 1
+        t_s = 1.0
+        motor = -1
+        [[faults]]
+        kind = "push"
+        vehicle = 1
+        t_s = -2.0
+        force_ned_n = [1.0, 0.0, 0.0]
+        duration_s = -1.0
+        sigma_m = 1.0
+    """)
+    with pytest.raises(ConfigError) as err:
+        load_fleet(path)
+    lines = str(err.value).splitlines()
+    keys = [line.split(": ")[1] for line in lines]
+    assert all(line.startswith(f"{path}: ") for line in lines), lines
+    assert sorted(keys) == sorted([
+        "sim.seed", "sim.physics_rate_hz", "sim.gcs_local_base_port", "sim.origin.lat_deg",
+        "sim.origin.alt_m",
+        "vehicles[0].yaw_deg", "vehicles[1].sysid", "vehicles[1].offset_enu_m",
+        "faults[0].motor", "faults[1].t_s", "faults[1].duration_s", "faults[1].sigma_m",
+    ]), lines
+
+
 def test_bad_fleet_file_is_one_line_and_exit_2(tmp_path):
     path = write(tmp_path, "[[vehicles]]\ncolour = 'red'\n")
     proc = subprocess.run([sys.executable, "-m", "agent.cli", "sim", "--fleet", str(path)],
                           capture_output=True, text=True, timeout=30)  # fmt: skip
     assert proc.returncode == 2
     assert proc.stderr.count("\n") == 1 and "vehicles[0].colour" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def _sim_args(*argv: str) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    sim_cli.configure(parser)
+    return parser.parse_args(argv)
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ("--origin", "nan,nan,nan"), ("--origin", "47,8"), ("--origin", "95,8,400"),
+        ("--log-rate", "0"), ("--log-rate", "nan"), ("--control-port", "70000"),
+        ("--control-port", "0"), ("--vehicles", "0"), ("--vehicles", "-3"), ("--seed", "-1"),
+        ("--speed", "0"), ("--speed", "-1"), ("--speed", "inf"), ("--physics-rate", "0"),
+        ("--physics-rate", "-250"), ("--gcs-port", "70000"),
+        ("--vehicles", "3", "--offboard-base-port", "65534"),
+    ],
+)  # fmt: skip
+def test_bad_sim_options_are_one_line_naming_the_option(argv):
+    with pytest.raises(ConfigError) as err:
+        sim_cli.build_config(_sim_args(*argv))
+    assert str(err.value).startswith(argv[-2]) and "\n" not in str(err.value), err.value
+
+
+def test_sim_options_make_the_fleet_they_say():
+    cfg = sim_cli.build_config(_sim_args("--vehicles", "2", "--origin", "47.0,8.0,400",
+                                         "--seed", "9", "--physics-rate", "500"))  # fmt: skip
+    assert [v.sysid for v in cfg.vehicles] == [1, 2]
+    assert cfg.vehicles[0].home == Geodetic(47.0, 8.0, 400.0)
+    assert (cfg.seed, cfg.physics_rate_hz) == (9, 500.0)
+
+
+def test_bad_sim_option_exits_2_without_traceback():
+    proc = subprocess.run([sys.executable, "-m", "agent.cli", "sim", "--control-port", "70000"],
+                          capture_output=True, text=True, timeout=30)  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.count("\n") == 1 and "--control-port 70000" in proc.stderr
     assert "Traceback" not in proc.stderr
 
 
@@ -149,7 +229,11 @@ def test_sigterm_ends_cleanly_and_ground_truth_is_logged(tmp_path):
         bad = sim.control({"cmd": "fault", "kind": "meteor", "vehicle": 2})
         assert not bad["ok"] and "kind" in bad["error"]
         assert not sim.control([1, 2])["ok"]  # not even a request: answered, counted
-        assert sim.wait_sim_time(2.0)["control_errors"] == 2
+        bad = sim.control({"cmd": "fault", "kind": "motor_failure", "vehicle": 2, "motor": 7})
+        assert not bad["ok"] and "fault.motor" in bad["error"]
+        bad = sim.control(b'{"cmd": "fault", "kind": "link_outage", "vehicle": 1e999}')
+        assert not bad["ok"] and "fault.vehicle" in bad["error"]
+        assert sim.wait_sim_time(2.0)["control_errors"] == 4
         sim.proc.send_signal(signal.SIGTERM)
         assert sim.proc.wait(timeout=10) == 0
     with log.open() as f:
@@ -158,17 +242,79 @@ def test_sigterm_ends_cleanly_and_ground_truth_is_logged(tmp_path):
     assert rows[0]["north_m"] and float(rows[-1]["t_s"]) > 0.0
 
 
-def test_same_seed_same_flight(tmp_path):
+PUSH = b'"kind": "push", "force_ned_n": [1, 0, 0]'
+
+
+@pytest.mark.parametrize(
+    ("request_", "key"),
+    [
+        (b'{"cmd": "fault", "kind": "motor_failure", "vehicle": 1, "motor": 7}', "fault.motor"),
+        (b'{"cmd": "fault", "kind": "motor_failure", "vehicle": 1, "motor": -1}', "fault.motor"),
+        (b'{"cmd": "fault", ' + PUSH + b', "vehicle": 1e999, "duration_s": 1}', "fault.vehicle"),
+        (b'{"cmd": "fault", ' + PUSH + b', "vehicle": 2.0, "duration_s": 1}', "fault.vehicle"),
+        (b'{"cmd": "fault", ' + PUSH + b', "vehicle": 3, "duration_s": 1}', "fault.vehicle"),
+        (b'{"cmd": "fault", ' + PUSH + b', "vehicle": 1, "duration_s": -1}', "fault.duration_s"),
+        (b'{"cmd": "fault", ' + PUSH + b', "vehicle": 1, "duration_s": 1e999}',
+         "fault.duration_s"),
+        (b'{"cmd": "fault", ' + PUSH + b', "vehicle": 1, "duration_s": 1, "t_s": 5}',
+         "fault.t_s"),
+        (b'{"cmd": "fault", "kind": "gust", "vehicle": 1, "wind_ned_m_s": [1, 0, 0]}',
+         "fault.duration_s"),
+        (b'{"cmd": "fault", "kind": "gps_noise", "vehicle": 1, "duration_s": 1, "sigma_m": 1e6}',
+         "fault.sigma_m"),
+        (b"[1, 2]", "JSON object"),
+        (b"\xff\x00 not json", "not a JSON request"),
+        (b'{"cmd": "fault", "kind": ', "not a JSON request"),
+        (b"[" * 100000 + b"]" * 100000, "RecursionError"),
+        (b'{"cmd": "launch"}', "cmd"),
+    ],
+)  # fmt: skip
+def test_bad_control_requests_are_answered_counted_and_change_nothing(tmp_path, request_, key):
+    fleet = Fleet(load_fleet(write(tmp_path, FLEET.split("[[faults]]")[0])))
+    try:
+        reply = fleet.control_reply(request_)
+        assert reply["ok"] is False and key in reply["error"], reply
+        assert "\n" not in reply["error"]
+        assert fleet.control_errors == 1
+        assert all(ep.vehicle.env.rotor_health == (1.0,) * 4 for ep in fleet.endpoints)
+        assert all(not ep.counters for ep in fleet.endpoints)  # no fault_* counted
+    finally:
+        fleet.close()
+
+
+def test_a_run_time_motor_failure_stops_the_rotor_it_names(tmp_path):
+    fleet = Fleet(load_fleet(write(tmp_path, FLEET.split("[[faults]]")[0])))
+    try:
+        reply = fleet.control_reply(b'{"cmd": "fault", "kind": "motor_failure", "vehicle": 2, '
+                                    b'"motor": 4}')  # fmt: skip
+        assert reply["ok"], reply
+        assert fleet.endpoint(2).vehicle.env.rotor_health == (1.0, 1.0, 1.0, 0.0)
+        assert fleet.endpoint(1).vehicle.env.rotor_health == (1.0,) * 4
+    finally:
+        fleet.close()
+
+
+def test_same_seed_same_flight_however_the_wall_clock_slices_it(tmp_path):
+    """The real loop calls advance() once per wall tick, at whatever simulation time the wall
+    clock says: two runs with one seed and different slicing must fly identically."""
     text = FLEET.replace("seed = 3", "seed = 5\nwind = { gust_sigma_m_s = 1.5, gust_tau_s = 1.0 }")
+    slicings = [lambda k: 0.04, lambda k: 0.013 + 0.05 * ((k * 7919) % 11) / 11]
     runs = []
-    for _ in range(2):
+    for chunk in slicings:
         fleet = Fleet(load_fleet(write(tmp_path, text)))
         try:
             _hover_all(fleet)
-            for _ in range(100):  # gusts are drawn per call, as the real loop does per tick
-                fleet.advance(fleet.t_s + 0.04)
-            runs.append([ep.vehicle.state for ep in fleet.endpoints])
+            gusts, k = [], 0
+            while fleet.t_s < 9.0 - fleet.dt / 2:
+                fleet.advance(min(9.0, fleet.t_s + chunk(k)))
+                gusts.append((round(fleet.t_s, 6), dict(fleet._gust)))
+                k += 1
+            runs.append(([ep.vehicle.state for ep in fleet.endpoints], gusts))
         finally:
             fleet.close()
-    assert runs[0] == runs[1]
-    assert runs[0][0].pos_ned_m != (0.0, 0.0, -3.0)  # the gusts did move it
+    (states_a, gusts_a), (states_b, gusts_b) = runs
+    assert states_a == states_b
+    common = sorted(set(dict(gusts_a)) & set(dict(gusts_b)))
+    assert len(common) > 10
+    assert [dict(gusts_a)[t] for t in common] == [dict(gusts_b)[t] for t in common]
+    assert states_a[0].pos_ned_m != (0.0, 0.0, -3.0)  # the gusts did move it
