@@ -276,11 +276,12 @@ class MavsdkVehicle:
         await self._action_call("takeoff")
 
     async def start_offboard(self, pos_ned_m: np.ndarray, yaw_deg: float) -> None:
-        """Stream a hold-here setpoint first (PX4 requires one), then switch to OFFBOARD."""
+        """Stream a hold-here setpoint for a second (PX4 enters OFFBOARD only while setpoints
+        have been arriving at more than 2 Hz), then switch to OFFBOARD."""
         from mavsdk.plugins.offboard import OffboardError
 
         zero = np.zeros(3)
-        for _ in range(5):
+        for _ in range(25):
             self.send_setpoint(pos_ned_m, zero, zero, yaw_deg)
             await asyncio.sleep(0.05)
 
