@@ -32,7 +32,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from protocol.errors import CpfError, LinkLost
-from protocol.frames import Geodetic, enu_to_geodetic, ned_to_enu
+from protocol.frames import Geodetic, px4_local_to_geodetic
 
 
 class VehicleRefused(CpfError, RuntimeError):
@@ -77,14 +77,14 @@ class VehicleState:
         """The geodetic point where the vehicle's local NED frame is zero.
 
         PX4 reports home both as a geodetic point and in local NED; the local origin is home
-        moved back by home's local position.
+        moved back by home's local position, through PX4's own local/global projection.
         """
         if self.home is None:
             raise LinkLost("no home position received yet")
-        offset_enu_m = ned_to_enu(-np.nan_to_num(self.home_local_ned_m))
-        if not np.any(offset_enu_m):
+        home_local = np.nan_to_num(self.home_local_ned_m)
+        if not np.any(home_local):
             return self.home
-        return enu_to_geodetic(offset_enu_m, self.home)
+        return px4_local_to_geodetic(-home_local, self.home)
 
 
 class VehicleLink(Protocol):
