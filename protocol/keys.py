@@ -34,6 +34,13 @@ def alive(mission_id: int, vehicle: int) -> str:
     return f"{ROOT}/{mission_segment(mission_id)}/{vehicle}/alive"
 
 
+def is_command(key: str) -> bool:
+    """Whether `key` is a mission's command key (`cpf/<mission>/cmd`): delivered reliably and
+    never coalesced by the bus, unlike state and status."""
+    parts = key.split("/")
+    return len(parts) == 3 and parts[0] == ROOT and parts[2] == "cmd"
+
+
 def all_states(mission_id: int) -> str:
     return f"{ROOT}/{mission_segment(mission_id)}/*/state"
 

@@ -13,6 +13,7 @@ from agent_util import wait_for
 
 from agent.netutil import free_tcp_port
 from agent.runtime.bus import (
+    COMMAND_QUEUE,
     MemoryNetwork,
     TlsFiles,
     ZenohBus,
@@ -21,7 +22,7 @@ from agent.runtime.bus import (
     key_matches,
     open_session,
 )
-from protocol import ConfigError, Kind, Receiver, Sender
+from protocol import ConfigError, Kind, Message, Receiver, Sender
 from protocol import keys as keyexpr
 from protocol.wire import mission_id
 
@@ -52,6 +53,33 @@ async def test_memory_bus_delivers_on_the_loop_and_keeps_the_latest_per_key():
     assert [(k, p) for k, p, _ in got] == [("cpf/m/1/state", b"\x04"), ("cpf/m/2/state", b"\x09")]
     assert {t for *_, t in got} == {threading.get_ident()}
     assert b.superseded == 4
+
+
+async def test_memory_bus_delivers_every_command_in_order_abort_before_start():
+    net = MemoryNetwork()
+    a, b = net.bus(), net.bus()
+    got: list[Kind] = []
+    rx = Receiver(MID, key=KEY)
+    b.subscribe(keyexpr.cmd(MID), lambda k, p: got.append(rx.accept(p).kind))
+    op = Sender(MID, 0, key=KEY)
+    a.publish(keyexpr.cmd(MID), op.encode(Kind.ABORT, 0.0))  # one loop turn: ABORT, START
+    a.publish(keyexpr.cmd(MID), op.encode(Kind.START, 100.0))
+    await wait_for(lambda: len(got) == 2)
+    assert got == [Kind.ABORT, Kind.START]
+    assert b.superseded == 0 and b.overflowed == 0
+
+
+async def test_memory_bus_bounds_the_command_queue_and_counts_the_overflow():
+    net = MemoryNetwork()
+    a, b = net.bus(), net.bus()
+    got: list[bytes] = []
+    b.subscribe(keyexpr.cmd(MID), lambda k, p: got.append(p))
+    for i in range(COMMAND_QUEUE + 3):
+        a.publish(keyexpr.cmd(MID), i.to_bytes(2, "little"))
+    await wait_for(lambda: len(got) == COMMAND_QUEUE)
+    assert got[0] == bytes(2) and b.overflowed == 3
+    a.publish(keyexpr.cmd(MID), b"next")  # the queue drained: the next copy gets through
+    await wait_for(lambda: got[-1] == b"next")
 
 
 async def test_memory_bus_liveliness_history_and_loss():
@@ -121,6 +149,27 @@ async def test_zenoh_sessions_exchange_state_and_count_malformed(zenoh_pair):
     assert rx.drops["bad_tag"] == 1
     assert rx.drops["non_neighbour"] == 1
     assert threads == {threading.get_ident()}  # delivered on the loop, not a Zenoh thread
+
+
+@pytest.mark.integration
+async def test_zenoh_delivers_back_to_back_commands_without_coalescing(zenoh_pair):
+    a, b = zenoh_pair
+    rx = Receiver(MID, key=KEY)
+    got: list[Message] = []
+    b.subscribe(keyexpr.cmd(MID), lambda k, p: got.append(rx.accept(p)))
+    op = Sender(MID, 0, key=KEY)
+    while not got:  # declarations take a moment to propagate
+        a.publish(keyexpr.cmd(MID), op.encode(Kind.START, 1.0))
+        await asyncio.sleep(0.05)
+        assert op.sent < 1000, "no command crossed the Zenoh link"
+    await asyncio.sleep(0.2)
+    got.clear()
+    burst = [Kind.ABORT, Kind.START] * 20  # published within one turn of the loop
+    for kind in burst:
+        a.publish(keyexpr.cmd(MID), op.encode(kind, 2.0))
+    await wait_for(lambda: len(got) == len(burst))
+    assert [m.kind for m in got] == burst
+    assert b.superseded == 0 and b.overflowed == 0
 
 
 @pytest.mark.integration

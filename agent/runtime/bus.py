@@ -1,9 +1,19 @@
 """The bus between agents: a `Bus` protocol, a Zenoh adapter and an in-memory adapter.
 
 Both adapters deliver every sample on the asyncio event loop they were made for, never on a
-library thread, and both treat the bus as lossy: between two turns of the loop only the latest
-sample per key is kept (a newer event of a neighbour supersedes an older one), so a burst can
-never queue up behind a busy loop. `superseded` counts the samples dropped that way.
+library thread, one callback call per delivered sample, and both follow the same two rules:
+
+- State and status keys (`cpf/<m>/<vehicle>/state|status`) are lossy: between two turns of the
+  loop only the latest sample per key is kept (a newer event of a neighbour supersedes an older
+  one), so a burst can never queue up behind a busy loop. `superseded` counts the samples
+  dropped that way. Zenoh publishes them with congestion control DROP.
+- Command keys (`protocol.keys.is_command`: `cpf/<m>/cmd`) are never coalesced: every sample is
+  queued and delivered, in arrival order, before the state samples of the same wake-up, so an
+  ABORT followed by a START within one turn of the loop reaches the callback as two calls,
+  ABORT first. The queue holds at most `COMMAND_QUEUE` samples between two turns; a sample
+  arriving at a full queue is dropped and counted in `overflowed` (the operator tools repeat
+  every command, so the next copy gets through). Zenoh publishes commands reliably with
+  congestion control BLOCK and high priority.
 
 Zenoh runs its Python callbacks on its own threads. Those callbacks only store the payload under
 a short lock and, when no wake-up is pending, schedule one with `call_soon_threadsafe`; they
@@ -20,12 +30,18 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from protocol.keys import is_command
+
 SampleCallback = Callable[[str, bytes], None]
 AliveCallback = Callable[[str, bool], None]
 
 
 class Bus(Protocol):
-    """Publish/subscribe with liveliness; callbacks run on the owning event loop."""
+    """Publish/subscribe with liveliness; callbacks run on the owning event loop, one call per
+    delivered sample: latest per state/status key, every command sample (module docstring)."""
+
+    superseded: int  # state samples replaced by a newer one before delivery
+    overflowed: int  # command samples dropped at a full queue
 
     def publish(self, key: str, payload: bytes) -> None: ...
 
@@ -38,23 +54,35 @@ class Bus(Protocol):
     def close(self) -> None: ...
 
 
+COMMAND_QUEUE = 256  # command samples held between two turns of the loop
+
+
 class _Coalescer:
-    """Latest payload per key, drained on the loop in one call per wake-up."""
+    """Latest payload per state key, every payload of a command key, drained on the loop in
+    one batch per wake-up (commands first, in arrival order)."""
 
     def __init__(self, loop: asyncio.AbstractEventLoop, callback: Callable[[str, Any], None]):
         self._loop = loop
         self._callback = callback
         self._lock = threading.Lock()
         self._latest: dict[str, Any] = {}
+        self._commands: list[tuple[str, Any]] = []
         self._pending = False
         self.superseded = 0
+        self.overflowed = 0
 
     def offer(self, key: str, value: Any) -> None:
-        """Callable from any thread; never blocks beyond a dict assignment under a lock."""
+        """Callable from any thread; never blocks beyond a list or dict update under a lock."""
         with self._lock:
-            if key in self._latest:
-                self.superseded += 1
-            self._latest[key] = value
+            if is_command(key):
+                if len(self._commands) >= COMMAND_QUEUE:
+                    self.overflowed += 1
+                    return
+                self._commands.append((key, value))
+            else:
+                if key in self._latest:
+                    self.superseded += 1
+                self._latest[key] = value
             if self._pending:
                 return
             self._pending = True
@@ -65,7 +93,10 @@ class _Coalescer:
 
     def _drain(self) -> None:
         with self._lock:
+            commands, self._commands = self._commands, []
             batch, self._latest, self._pending = self._latest, {}, False
+        for key, value in commands:
+            self._callback(key, value)
         for key, value in batch.items():
             self._callback(key, value)
 
@@ -116,6 +147,10 @@ class MemoryBus:
     @property
     def superseded(self) -> int:
         return sum(c.superseded for _, c in self._subs)
+
+    @property
+    def overflowed(self) -> int:
+        return sum(c.overflowed for _, c in self._subs)
 
     def publish(self, key: str, payload: bytes) -> None:
         if self.closed:
@@ -243,6 +278,10 @@ class ZenohBus:
     def superseded(self) -> int:
         return sum(c.superseded for c in self._coalescers)
 
+    @property
+    def overflowed(self) -> int:
+        return sum(c.overflowed for c in self._coalescers)
+
     def publish(self, key: str, payload: bytes) -> None:
         if self.closed:
             return
@@ -250,9 +289,18 @@ class ZenohBus:
         if publisher is None:
             import zenoh
 
-            publisher = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.DROP, express=True
-            )
+            if is_command(key):  # never dropped by congestion: an ABORT must get through
+                publisher = self.session.declare_publisher(
+                    key,
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                    priority=zenoh.Priority.INTERACTIVE_HIGH,
+                    reliability=zenoh.Reliability.RELIABLE,
+                    express=True,
+                )
+            else:
+                publisher = self.session.declare_publisher(
+                    key, congestion_control=zenoh.CongestionControl.DROP, express=True
+                )
             self._publishers[key] = publisher
         publisher.put(payload)
 
