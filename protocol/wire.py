@@ -9,8 +9,9 @@ One fixed-size little-endian record (43 bytes, 59 with the authentication tag):
     4      1     sender vehicle id (0 = operator / ground tool)
     5      2     flags (u16; bit meanings in FLAG_*, the high byte carries a lifecycle state code)
     7      8     mission id (u64, `mission_id(...)`: vehicles flying different files never mix)
-    15     8     sequence number (u64, strictly increasing per sender; starts at the sender's
-                 wall clock in microseconds so a restarted sender is not mistaken for a replay)
+    15     8     sequence number (u64, strictly increasing per sender; never behind the
+                 sender's wall clock in microseconds, so a restarted sender is not mistaken for
+                 a replay and a receiver can tell how old a command is)
     23     8     t_s: the sender's mission time of the sample, seconds (for START: the start
                  epoch, Unix seconds)
     31     8     gamma: virtual time γ, seconds (f64)
@@ -21,6 +22,14 @@ One fixed-size little-endian record (43 bytes, 59 with the authentication tag):
 With a key the tag is checked (constant time) before any other byte is interpreted. Anything
 that is not exactly one well-formed record raises `ProtocolError`; `Receiver` turns that into a
 counted drop, so malformed network input never crashes a process.
+
+Replays: a `Receiver` refuses any sequence number not newer than the last one it accepted from
+the same sender and kind. That memory dies with the receiver, so a freshly started agent would
+accept a recorded command of the same mission; commands (START, ABORT) are therefore also
+refused as "stale" unless their sequence number, read as the sender's wall clock, is within
+`command_window_s` (default 30 s) of the receiver's wall clock. Vehicles and ground station
+must keep their clocks within a few seconds of each other (GPS or NTP), which a shared START
+epoch requires anyway.
 """
 
 from __future__ import annotations
@@ -31,7 +40,7 @@ import hmac
 import math
 import struct
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -45,6 +54,9 @@ BODY_BYTES = _BODY.size  # 43
 TAGGED_BYTES = BODY_BYTES + TAG_BYTES  # 59
 MIN_KEY_BYTES = 16
 OPERATOR_ID = 0
+COMMAND_WINDOW_S = 30.0  # a command whose sequence number is further from now is stale
+
+WallClock = Callable[[], float]  # Unix seconds, `time.time` unless a test injects one
 
 FLAG_INITIAL = 0x01  # the event every vehicle sends at t = 0
 FLAG_ARRIVED = 0x02  # γ has reached t_f; the sender holds its final point
@@ -93,9 +105,9 @@ def mission_id(name: str, file_bytes: bytes) -> int:
     return int.from_bytes(digest[:8], "big")
 
 
-def initial_seq() -> int:
+def initial_seq(wall_s: WallClock = time.time) -> int:
     """Where a sender's sequence numbers start: wall clock in microseconds."""
-    return time.time_ns() // 1000
+    return int(wall_s() * 1e6)
 
 
 class AuthenticationError(ProtocolError):
@@ -172,7 +184,7 @@ def decode(data: bytes, key: bytes | None = None) -> Message:
     return Message(kind, mid, sender, seq, t_s, gamma, gamma_dot, flags)
 
 
-DROP_REASONS = ("bad_tag", "malformed", "replay", "wrong_mission", "non_neighbour")
+DROP_REASONS = ("bad_tag", "malformed", "replay", "stale", "wrong_mission", "non_neighbour")
 
 
 class Receiver:
@@ -181,7 +193,10 @@ class Receiver:
     Per sender and kind it remembers the last sequence number and refuses anything not newer
     (replays and stale reordered samples). State messages (EVENT, KEEPALIVE) are accepted only
     from `neighbours` (the vehicle's in-neighbours N_i) when given; READY/STATUS from any
-    vehicle of the mission; commands from anyone holding the key.
+    vehicle of the mission; commands from anyone holding the key, and only while fresh: a
+    command whose sequence number (the sender's wall clock, µs) is `command_window_s` or more
+    away from `wall_s()` is dropped as "stale" (a recorded command replayed to a receiver that
+    never saw the original).
     """
 
     def __init__(
@@ -190,8 +205,14 @@ class Receiver:
         *,
         key: bytes | None = None,
         neighbours: Iterable[int] | None = None,
+        command_window_s: float = COMMAND_WINDOW_S,
+        wall_s: WallClock = time.time,
     ) -> None:
         _check_key(key)
+        if not command_window_s > 0:
+            raise ValueError(f"command_window_s must be positive, got {command_window_s!r}")
+        self.command_window_s = command_window_s
+        self.wall_s = wall_s
         self.mission_id = mission
         self.key = key
         self.neighbours = None if neighbours is None else frozenset(neighbours)
@@ -226,6 +247,16 @@ class Receiver:
         ):
             self._drop("non_neighbour", f"state from vehicle {message.sender}")
             return None
+        if message.kind in COMMAND_KINDS:
+            age_s = self.wall_s() - message.seq / 1e6
+            if not abs(age_s) < self.command_window_s:
+                when = f"{age_s:.0f} s old" if age_s > 0 else f"{-age_s:.0f} s in the future"
+                self._drop(
+                    "stale",
+                    f"{message.kind.name} from {message.sender} is {when} "
+                    f"(window {self.command_window_s:g} s)",
+                )
+                return None
         stream = (message.sender, message.kind)
         last = self._last_seq.get(stream)
         if last is not None and message.seq <= last:
@@ -237,15 +268,28 @@ class Receiver:
 
 
 class Sender:
-    """Builds outgoing records for one sender: fills mission, sender id, next sequence number."""
+    """Builds outgoing records for one sender: fills mission, sender id, next sequence number.
 
-    def __init__(self, mission: int, sender: int, *, key: bytes | None = None) -> None:
+    The sequence number is the larger of the previous one plus one and the wall clock in
+    microseconds, so it stays strictly increasing and never falls behind the clock (a long
+    running agent's commands are not stale).
+    """
+
+    def __init__(
+        self,
+        mission: int,
+        sender: int,
+        *,
+        key: bytes | None = None,
+        wall_s: WallClock = time.time,
+    ) -> None:
         _check_key(key)
         self.mission_id = mission
         self.sender = sender
         self.key = key
+        self.wall_s = wall_s
         self.sent = 0
-        self._seq = initial_seq()
+        self._seq = initial_seq(wall_s)
 
     def encode(
         self,
@@ -255,7 +299,7 @@ class Sender:
         gamma_dot: float = 0.0,
         flags: int = 0,
     ) -> bytes:
-        self._seq += 1
+        self._seq = max(self._seq + 1, initial_seq(self.wall_s))
         data = encode(
             Message(kind, self.mission_id, self.sender, self._seq, t_s, gamma, gamma_dot, flags),
             self.key,

@@ -142,6 +142,7 @@ def test_receiver_counts_each_drop_reason_and_never_raises():
         "bad_tag": 1,
         "malformed": 1,
         "replay": 1,
+        "stale": 0,
         "wrong_mission": 1,
         "non_neighbour": 1,
     }
@@ -159,10 +160,59 @@ def test_receiver_rejects_older_sequence_but_tracks_kinds_apart():
     assert rx.drops["replay"] == 1
 
 
+class FakeWall:
+    """An injected wall clock (Unix seconds) that moves only when told."""
+
+    def __init__(self, t_s: float = 1.8e9) -> None:
+        self.t_s = t_s
+
+    def __call__(self) -> float:
+        return self.t_s
+
+
 def test_restarted_sender_is_not_taken_for_a_replay():
-    rx = Receiver(MID)
-    assert rx.accept(Sender(MID, 2).encode(Kind.EVENT, 1.0)) is not None
-    assert rx.accept(Sender(MID, 2).encode(Kind.EVENT, 0.0)) is not None
+    wall = FakeWall()
+    rx = Receiver(MID, wall_s=wall)
+    first = Sender(MID, 2, wall_s=wall)
+    for t_s in (0.0, 0.02, 0.04):
+        assert rx.accept(first.encode(Kind.EVENT, t_s)) is not None
+    wall.t_s += 0.5  # the sender process is restarted half a second later
+    assert rx.accept(Sender(MID, 2, wall_s=wall).encode(Kind.EVENT, 0.0)) is not None
+    assert rx.dropped == 0
+
+
+def test_a_fresh_receiver_refuses_recorded_commands_as_stale():
+    wall = FakeWall()
+    operator = Sender(MID, 0, key=KEY, wall_s=wall)
+    recorded = [operator.encode(Kind.ABORT, wall.t_s), operator.encode(Kind.START, wall.t_s)]
+    wall.t_s += 31.0  # an agent started after the window
+    rx = Receiver(MID, key=KEY, wall_s=wall)
+    assert [rx.accept(r) for r in recorded] == [None, None]
+    assert rx.drops["stale"] == 2 and rx.last_error == "START from 0 is 31 s old (window 30 s)"
+    assert rx.accept(operator.encode(Kind.ABORT, wall.t_s)).kind is Kind.ABORT  # a new one is
+    # fine, and so is a recording inside a window the user chose
+    assert Receiver(MID, key=KEY, command_window_s=60.0, wall_s=wall).accept(recorded[0])
+
+
+def test_commands_from_a_clock_far_ahead_are_stale_and_state_has_no_window():
+    wall = FakeWall()
+    ahead = Sender(MID, 0, key=KEY, wall_s=FakeWall(wall.t_s + 40.0))
+    rx = Receiver(MID, key=KEY, wall_s=wall)
+    assert rx.accept(ahead.encode(Kind.START, wall.t_s)) is None
+    assert rx.drops["stale"] == 1 and "40 s in the future" in rx.last_error
+    assert rx.accept(ahead.encode(Kind.EVENT, 1.0)) is not None
+
+
+def test_a_long_running_sender_keeps_its_sequence_at_the_wall_clock():
+    wall = FakeWall()
+    agent = Sender(MID, 3, key=KEY, wall_s=wall)
+    rx = Receiver(MID, key=KEY, wall_s=wall)
+    for _ in range(3):
+        assert rx.accept(agent.encode(Kind.EVENT, 0.0)) is not None
+    wall.t_s += 600.0  # ten minutes of flight later it publishes the auto START
+    assert rx.accept(agent.encode(Kind.START, wall.t_s + 4.0)).kind is Kind.START
+    wall.t_s -= 5.0  # the clock steps back: sequence numbers still only grow
+    assert rx.accept(agent.encode(Kind.START, wall.t_s + 4.0)) is not None
 
 
 def test_mission_id_depends_on_name_and_contents():
