@@ -39,6 +39,7 @@ import hashlib
 import hmac
 import math
 import struct
+import sys
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -308,12 +309,41 @@ class Sender:
         return data
 
 
+DEMO_KEY_DIR = Path(__file__).resolve().parents[1] / "configs" / "keys"  # the repo's demo keys
+
+
+def _reachable_by_others(path: Path) -> bool:
+    """Whether a user other than the owner may open `path`: the file is readable by group or
+    others and no directory above it shuts group and others out (no search permission)."""
+    if not path.stat().st_mode & 0o044:
+        return False
+    return all(d.stat().st_mode & 0o011 for d in path.resolve().parents)
+
+
 def load_key(path: str) -> bytes:
-    """A pre-shared key from a file holding it as hex (at least 32 hex digits)."""
+    """A pre-shared key from a file holding it as hex (at least 32 hex digits); lines starting
+    with `#` are comments.
+
+    A key file other users can read is refused ("chmod 600 FILE"), unless it is one of the
+    repository's demo keys (`configs/keys/`, never for flight), which only warns on stderr.
+    A file inside a directory closed to group and others counts as private whatever its mode.
+    """
+    p = Path(path)
     try:
-        text = Path(path).read_text(encoding="ascii").strip()
+        lines = p.read_text(encoding="ascii").splitlines()
+        exposed = _reachable_by_others(p)
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: cannot read key file ({exc})") from None
+    if exposed:
+        if p.resolve().parent != DEMO_KEY_DIR:
+            raise ConfigError(f"{path}: key file is readable by other users; run: chmod 600 {path}")
+        print(
+            f"cpf: warning: {path}: demo key readable by other users; simulator use only",
+            file=sys.stderr,
+        )
+    text = "".join(line.strip() for line in lines if not line.lstrip().startswith("#"))
+    if not text:
+        raise ConfigError(f"{path}: key file holds no key, only comments or blank lines")
     try:
         key = bytes.fromhex(text)
     except ValueError:

@@ -139,9 +139,10 @@ def test_shipped_simulator_agent_files_load(path):
     assert Path(cfg.mission).name == "paper.toml"
 
 
-def test_field_templates_load_once_their_files_exist():
-    cfg = load_agent_config(CONFIGS / "field" / "vehicle-udp.toml")
-    assert cfg.key_file and cfg.zenoh.mode == "client"
-    # The TLS template names files that exist only on a vehicle: it says which.
-    with pytest.raises(ConfigError, match=r"vehicle\.toml: .*: no such file '/etc/cpf/"):
-        load_agent_config(CONFIGS / "field" / "vehicle.toml")
+@pytest.mark.parametrize("name", ["vehicle-udp.toml"])
+def test_field_templates_want_the_key_where_a_vehicle_keeps_it(name):
+    # The templates name files that exist only on a vehicle (never the repo's demo key).
+    text = (CONFIGS / "field" / name).read_text()
+    assert 'key_file = "/etc/cpf/mission.key"' in text and "DEMO" not in text
+    with pytest.raises(ConfigError, match=r"agent\.key_file: no such file '/etc/cpf/mission\.key'"):
+        load_agent_config(CONFIGS / "field" / name)

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import shutil
 import struct
+import tempfile
+from pathlib import Path
 
 import pytest
 from hypothesis import given, settings
@@ -232,7 +235,7 @@ def test_key_expressions():
 
 def test_key_files(tmp_path):
     good = tmp_path / "good.key"
-    good.write_text(KEY.hex() + "\n")
+    good.write_text(f"# mission key of the paper fleet\n\n{KEY.hex()}\n  # rotated weekly\n")
     assert load_key(str(good)) == KEY
     short = tmp_path / "short.key"
     short.write_text("abcd")
@@ -242,5 +245,48 @@ def test_key_files(tmp_path):
     bad.write_text("not hex")
     with pytest.raises(protocol.ConfigError, match="bad.key: key file must hold"):
         load_key(str(bad))
+    only_comments = tmp_path / "empty.key"
+    only_comments.write_text("# the key goes here\n")
+    with pytest.raises(protocol.ConfigError, match="empty.key: key file holds no key"):
+        load_key(str(only_comments))
     with pytest.raises(protocol.ConfigError, match="missing.key: cannot read"):
         load_key(str(tmp_path / "missing.key"))
+
+
+@pytest.fixture
+def open_dir():
+    """A directory every user may enter (pytest's own tmp_path sits in a private one)."""
+    path = Path(tempfile.mkdtemp(prefix="cpf-open-"))
+    path.chmod(0o755)
+    yield path
+    shutil.rmtree(path)
+
+
+def test_key_files_other_users_can_read_are_refused(open_dir):
+    key = open_dir / "mission.key"
+    key.write_text(KEY.hex())
+    key.chmod(0o644)
+    with pytest.raises(protocol.ConfigError) as info:
+        load_key(str(key))
+    assert str(info.value) == (f"{key}: key file is readable by other users; run: chmod 600 {key}")
+    key.chmod(0o640)
+    with pytest.raises(protocol.ConfigError, match="chmod 600"):
+        load_key(str(key))
+    key.chmod(0o600)
+    assert load_key(str(key)) == KEY
+    inner = open_dir / "private"
+    inner.mkdir(mode=0o700)
+    (inner / "k.key").write_text(KEY.hex())
+    (inner / "k.key").chmod(0o644)
+    assert load_key(str(inner / "k.key")) == KEY  # nobody else can reach it
+
+
+def test_the_demo_key_says_what_it_is_and_only_warns(capsys):
+    demo = Path(__file__).parents[1] / "configs" / "keys" / "DEMO-INSECURE-sim-only.key"
+    assert "INSECURE" in demo.read_text().splitlines()[0]
+    assert len(load_key(str(demo))) == 32
+    exposed = bool(demo.stat().st_mode & 0o044) and all(
+        d.stat().st_mode & 0o011 for d in demo.resolve().parents
+    )
+    assert ("simulator use only" in capsys.readouterr().err) == exposed
+    assert sorted(p.name for p in demo.parent.iterdir()) == [demo.name]
