@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import difflib
 import math
+from collections.abc import Callable
 from typing import Any
 
 from protocol.errors import ConfigError
@@ -64,6 +65,15 @@ def vec3(p: Problems, key: str, x: Any) -> Vec3 | None:
 
 def check_keys(p: Problems, prefix: str, raw: dict, keys: dict[str, bool]) -> None:
     """Unknown and missing keys; a typo of a missing key is one line, not two."""
+    _check_keys(p, lambda k: f"{prefix}.{k}", raw, keys)
+
+
+def check_tables(p: Problems, raw: dict, keys: dict[str, bool]) -> None:
+    """`check_keys` for the top level of a file (keys without a prefix)."""
+    _check_keys(p, lambda k: k, raw, keys)
+
+
+def _check_keys(p: Problems, name: Callable[[str], str], raw: dict, keys: dict[str, bool]) -> None:
     missing = [k for k, required in keys.items() if required and k not in raw]
     for k in raw:
         if k not in keys:
@@ -71,9 +81,9 @@ def check_keys(p: Problems, prefix: str, raw: dict, keys: dict[str, bool]) -> No
             hint = f"; did you mean {near[0]!r}?" if near else ""
             if near:
                 missing.remove(near[0])
-            p.add(f"{prefix}.{k}", f"unknown key{hint} (allowed: {', '.join(keys)})")
+            p.add(name(k), f"unknown key{hint} (allowed: {', '.join(keys)})")
     for k in missing:
-        p.add(f"{prefix}.{k}", "missing")
+        p.add(name(k), "missing")
 
 
 def within(p: Problems, key: str, x: Any, lo: float, hi: float) -> float | None:

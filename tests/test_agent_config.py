@@ -11,7 +11,12 @@ from pathlib import Path
 
 import pytest
 
-from agent.runtime.config import add_override_options, apply_overrides, load_agent_config
+from agent.runtime.config import (
+    FlightTuning,
+    add_override_options,
+    apply_overrides,
+    load_agent_config,
+)
 from protocol.errors import ConfigError
 
 GOOD = """
@@ -58,21 +63,30 @@ def test_good_file_loads_with_paths_relative_to_it(agent_dir):
     "edit, message",
     [
         (("vehicle_id = 3", "vehicle_id = 3\ncolour = 1"), r"agent\.colour: unknown key"),
-        (("vehicle_id = 3", 'vehicle_id = "3"'), r"agent\.vehicle_id: must be an integer"),
-        (("vehicle_id = 3", "vehicle_id = 0"), r"agent\.vehicle_id: must be an integer"),
+        (("vehicle_id = 3", 'vehicle_id = "3"'), r"agent\.vehicle_id: expected a whole number"),
+        (("vehicle_id = 3", "vehicle_id = 0"), r"agent\.vehicle_id: must be within \[1, 250\]"),
         (('"mission.toml"', '"nope.toml"'), r"agent\.mission: no such file"),
         (("udpin://127.0.0.1:14542", "127.0.0.1:14542"), r"agent\.mavsdk_url: .* not a MAVSDK"),
         (('mode = "peer"', 'mode = "router"'), r"zenoh\.mode: must be 'peer' or 'client'"),
         (('"tcp/127.0.0.1:7448"', '"127.0.0.1:7448"'), r"zenoh\.listen: .*must look like"),
-        (("max_e_pf_m = 6.0", "max_e_pf_m = -1"), r"safety\.max_e_pf_m: must be a positive"),
+        (("max_e_pf_m = 6.0", "max_e_pf_m = -1"), r"safety\.max_e_pf_m: must be more than 0"),
         (("max_e_pf_m = 6.0", "max_epf = 1.0"), r"safety\.max_epf: unknown key"),
-        (("[safety]", "[safty]"), r"\.safty: unknown key"),
+        (("[safety]", "[safty]"), r"agent\.toml: safty: unknown key"),
         (("vehicle_id = 3\n", ""), r"agent\.vehicle_id: missing"),
-        (
-            ('mode = "peer"', 'mode = "peer"\ntls = { certificate = "x" }'),
-            r"zenoh\.tls\.root_ca: missing",
-        ),
         (("[agent]", "[agent"), r"not valid TOML"),
+        (("max_e_pf_m = 6.0", "max_e_pf_m = 1000.0"), r"max_e_pf_m: must be .* at most 100,"),
+        (("max_e_pf_m = 6.0", "watchdog_s = 5.0"), r"safety\.watchdog_s: .* at most 1,"),
+        (("link_loss_timeout_s = 1.0", "link_loss_timeout_s = 60"), r"_timeout_s: .*at most 3,"),
+        (("max_e_pf_m = 6.0", "geofence_radius_m = 1e9"), r"geofence_radius_m: .*at most"),
+        (
+            ("max_e_pf_m = 6.0", "min_altitude_m = 8.0\ntakeoff_altitude_m = 5.0"),
+            r"safety\.takeoff_altitude_m: 5 m is below safety\.min_altitude_m = 8 m",
+        ),
+        (
+            ("[safety]", "[flight]\npf_integral_band_m = 7.0\n[safety]"),
+            r"flight\.pf_integral_band_m: 7 m must be below safety\.max_e_pf_m = 6 m",
+        ),
+        (("[safety]", "[flight]\nyaw_deg = nan\n[safety]"), r"flight\.yaw_deg: .*finite"),
     ],
 )
 def test_each_mistake_names_file_and_key(agent_dir, edit, message):
@@ -82,6 +96,52 @@ def test_each_mistake_names_file_and_key(agent_dir, edit, message):
         load_agent_config(path)
     assert str(info.value).startswith(str(path))
     assert "\n" not in str(info.value)
+
+
+def test_every_problem_of_a_file_is_reported_one_line_each(agent_dir):
+    path = agent_dir / "agent.toml"
+    text = (
+        GOOD.replace("vehicle_id = 3", "vehicle_id = 300")
+        .replace('"mission.toml"', '"../missions/nope.toml"')
+        .replace("[safety]", '[flight]\nyaw_deg = "north"\nstaging_sped_m_s = 2.0\n[safety]')
+        .replace("max_e_pf_m = 6.0", "max_e_pf_m = 0\nwatchdog_s = 2.0")
+        .replace('mode = "peer"', 'mode = "peer"\ntls = { certificate = "x" }')
+    )
+    path.write_text(text)
+    with pytest.raises(ConfigError) as info:
+        load_agent_config(path)
+    lines = str(info.value).splitlines()
+    nope = (agent_dir / ".." / "missions" / "nope.toml").resolve()
+    assert lines == [
+        f"{path}: agent.vehicle_id: must be within [1, 250], got 300",
+        f"{path}: agent.mission: no such file {str(nope)!r}",
+        f"{path}: zenoh.tls.root_ca: missing",
+        f"{path}: zenoh.tls: give both certificate and private_key, or neither",
+        f"{path}: zenoh.tls.certificate: no such file {str(agent_dir / 'x')!r}",
+        f"{path}: safety.max_e_pf_m: must be more than 0 and at most 100, got 0.0",
+        f"{path}: safety.watchdog_s: must be more than 0 and at most 1, got 2.0",
+        f"{path}: flight.staging_sped_m_s: unknown key (allowed: "
+        + ", ".join(f.name for f in dataclasses.fields(FlightTuning))
+        + ")",
+        f"{path}: flight.yaw_deg: expected a number, got str 'north'",
+    ]
+
+
+@pytest.mark.parametrize("yaw, expected", [(-90, -90.0), (270.0, -90.0), (180, -180.0), (0, 0.0)])
+def test_any_finite_yaw_is_accepted_and_normalised(agent_dir, yaw, expected):
+    path = agent_dir / "agent.toml"
+    path.write_text(GOOD.replace("[safety]", f"[flight]\nyaw_deg = {yaw}\n[safety]"))
+    assert load_agent_config(path).flight.yaw_deg == expected
+
+
+def test_limits_at_their_bounds_are_accepted(agent_dir):
+    path = agent_dir / "agent.toml"
+    path.write_text(
+        GOOD.replace("max_e_pf_m = 6.0", "max_e_pf_m = 100.0\nwatchdog_s = 1.0")
+        + "min_altitude_m = 5.0\ntakeoff_altitude_m = 5.0\n"
+    )
+    safety = load_agent_config(path).safety
+    assert (safety.max_e_pf_m, safety.watchdog_s, safety.takeoff_altitude_m) == (100, 1, 5)
 
 
 def test_command_line_overrides(agent_dir):
@@ -106,6 +166,30 @@ def test_command_line_overrides(agent_dir):
     bad = parser.parse_args(["--mavsdk-url", "nonsense"])
     with pytest.raises(ConfigError, match="command line: --mavsdk-url"):
         apply_overrides(cfg, bad)
+
+
+def test_a_client_without_a_router_is_refused_on_the_command_line_too(agent_dir):
+    path = agent_dir / "agent.toml"
+    path.write_text(GOOD.replace('connect = ["tcp/127.0.0.1:7447"]\n', ""))
+    parser = argparse.ArgumentParser()
+    add_override_options(parser)
+    cfg = load_agent_config(path)
+    with pytest.raises(ConfigError) as info:
+        apply_overrides(cfg, parser.parse_args(["--zenoh-mode", "client"]))
+    assert str(info.value) == (
+        "command line: --zenoh-mode: a client needs at least one router endpoint: give "
+        f"--connect ENDPOINT (or zenoh.connect in {path})"
+    )
+    args = parser.parse_args(["--zenoh-mode", "client", "--connect", "tcp/127.0.0.1:9"])
+    assert apply_overrides(cfg, args).zenoh.connect == ("tcp/127.0.0.1:9",)
+    both = parser.parse_args(["--vehicle-id", "0", "--mavsdk-url", "x", "--listen", "y"])
+    with pytest.raises(ConfigError) as info:
+        apply_overrides(cfg, both)
+    assert [line.split(":")[1] for line in str(info.value).splitlines()] == [
+        " --vehicle-id",
+        " --mavsdk-url",
+        " --listen",
+    ]
 
 
 def test_missing_file_is_one_line_and_exit_code_2(tmp_path):
@@ -139,10 +223,17 @@ def test_shipped_simulator_agent_files_load(path):
     assert Path(cfg.mission).name == "paper.toml"
 
 
-@pytest.mark.parametrize("name", ["vehicle-udp.toml"])
+@pytest.mark.parametrize("name", ["vehicle.toml", "vehicle-udp.toml"])
 def test_field_templates_want_the_key_where_a_vehicle_keeps_it(name):
     # The templates name files that exist only on a vehicle (never the repo's demo key).
     text = (CONFIGS / "field" / name).read_text()
     assert 'key_file = "/etc/cpf/mission.key"' in text and "DEMO" not in text
     with pytest.raises(ConfigError, match=r"agent\.key_file: no such file '/etc/cpf/mission\.key'"):
         load_agent_config(CONFIGS / "field" / name)
+
+
+def test_every_safety_and_flight_number_has_bounds():
+    from agent.runtime.config import FLIGHT_BOUNDS, SAFETY_BOUNDS, SafetyLimits
+
+    assert set(SAFETY_BOUNDS) == {f.name for f in dataclasses.fields(SafetyLimits)}
+    assert set(FLIGHT_BOUNDS) | {"yaw_deg"} == {f.name for f in dataclasses.fields(FlightTuning)}
