@@ -54,6 +54,7 @@ _BODY = struct.Struct("<2sBBBHQQddf")
 BODY_BYTES = _BODY.size  # 43
 TAGGED_BYTES = BODY_BYTES + TAG_BYTES  # 59
 MIN_KEY_BYTES = 16
+F32_MAX = struct.unpack("<f", b"\xff\xff\x7f\x7f")[0]  # every decodable γ̇ encodes again
 OPERATOR_ID = 0
 COMMAND_WINDOW_S = 30.0  # a command whose sequence number is further from now is stale
 
@@ -130,7 +131,7 @@ def encode(message: Message, key: bytes | None = None) -> bytes:
     values = (message.t_s, message.gamma, message.gamma_dot)
     if not all(math.isfinite(v) for v in values):
         raise ProtocolError(f"cannot encode non-finite numbers {values}")
-    if abs(message.gamma_dot) > 3.0e38:
+    if abs(message.gamma_dot) > F32_MAX:
         raise ProtocolError(f"gamma_dot {message.gamma_dot} does not fit in 32 bits")
     try:
         kind = Kind(message.kind)
@@ -146,7 +147,7 @@ def encode(message: Message, key: bytes | None = None) -> bytes:
             message.gamma,
             message.gamma_dot,
         )
-    except (struct.error, ValueError) as exc:
+    except (struct.error, ValueError, OverflowError) as exc:
         raise ProtocolError(f"cannot encode {message}: {exc}") from None
     return body + _tag(key, body) if key is not None else body
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import shutil
 import struct
 import tempfile
@@ -12,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import protocol
-from protocol import Kind, Message, ProtocolError, Receiver, Sender
+from protocol import Kind, Message, ProtocolError, Receiver, Sender, wire
 from protocol import keys as keyexpr
 from protocol.wire import BODY_BYTES, TAGGED_BYTES, load_key, mission_id, with_state
 
@@ -122,6 +124,86 @@ def test_mutated_valid_records_decode_or_raise_protocol_error(position, value):
     except ProtocolError:
         return
     assert isinstance(message.kind, Kind)
+
+
+_FIELD_AT = {"t_s": (23, "<Q"), "gamma": (31, "<Q"), "gamma_dot": (39, "<I")}
+
+
+@st.composite
+def _mutated_records(draw):
+    """A valid record (tagged or not, any kind, any float bit pattern) with some damage done
+    to it, and the key to decode it with. A body damaged under a tag is sometimes re-signed, so
+    the damage reaches the field checks behind the tag check."""
+    keyed = draw(st.booleans())
+    message = Message(
+        kind=draw(st.sampled_from(list(Kind))),
+        mission_id=draw(st.integers(0, 2**64 - 1)),
+        sender=draw(st.integers(0, 255)),
+        seq=draw(st.integers(0, 2**64 - 1)),
+        t_s=draw(st.floats(allow_nan=False, allow_infinity=False)),
+        gamma=draw(st.floats(allow_nan=False, allow_infinity=False)),
+        gamma_dot=draw(st.floats(width=32, allow_nan=False, allow_infinity=False)),
+        flags=draw(st.integers(0, 2**16 - 1)),
+    )
+    key = KEY if keyed else None
+    data = bytearray(protocol.encode(message, key))
+    for _ in range(draw(st.integers(1, 4))):
+        op = draw(st.sampled_from(["flip", "kind", "float", "truncate", "extend", "magic"]))
+        if op == "flip" and data:
+            at = draw(st.integers(0, len(data) - 1))
+            data[at] ^= draw(st.integers(1, 255))
+        elif op == "kind" and len(data) > 3:
+            data[3] = draw(st.integers(0, 255))
+        elif op == "float" and len(data) >= BODY_BYTES:
+            at, fmt = _FIELD_AT[draw(st.sampled_from(sorted(_FIELD_AT)))]
+            bits = 64 if fmt == "<Q" else 32
+            special = draw(st.sampled_from(["nan", "inf", "-inf", "any"]))
+            if special == "any":
+                raw = struct.pack(fmt, draw(st.integers(0, 2**bits - 1)))
+            else:
+                raw = struct.pack("<d" if bits == 64 else "<f", float(special))
+            data[at : at + len(raw)] = raw
+        elif op == "truncate":
+            del data[draw(st.integers(0, len(data))) :]
+        elif op == "extend":
+            data += draw(st.binary(min_size=1, max_size=20))
+        elif op == "magic" and len(data) > 2:
+            data[draw(st.integers(0, 2))] = draw(st.integers(0, 255))
+    if keyed and len(data) >= BODY_BYTES and draw(st.booleans()):
+        body = bytes(data[:BODY_BYTES])  # a sender holding the key wrote this damage
+        data = bytearray(body + hmac.new(KEY, body, hashlib.sha256).digest()[:16])
+    return bytes(data), key
+
+
+@settings(max_examples=600, derandomize=True)
+@given(record=_mutated_records())
+def test_damaged_valid_records_raise_only_protocol_error_or_round_trip(record):
+    data, key = record
+    try:
+        message = protocol.decode(data, key)
+    except ProtocolError:
+        pass
+    else:
+        assert protocol.encode(message, key) == data  # nothing decoded that was not sent
+        assert protocol.decode(protocol.encode(message, key), key) == message
+    for rx_key in (None, KEY):  # a receiver never raises: it accepts or counts one drop
+        rx = Receiver(MID, key=rx_key)
+        assert (rx.accept(data) is None) == (rx.dropped == 1)
+
+
+@settings(max_examples=200, derandomize=True)
+@given(record=_mutated_records())
+def test_damaged_records_reach_the_field_checks(record):
+    """The strategy is not vacuous: damage behind a valid tag is caught by the field checks."""
+    data, key = record
+    if key is None or len(data) != TAGGED_BYTES:
+        return
+    try:
+        protocol.decode(data, key)
+    except wire.AuthenticationError:
+        return
+    except ProtocolError as exc:
+        assert any(w in str(exc) for w in ("magic", "version", "kind", "non-finite")), exc
 
 
 def test_receiver_counts_each_drop_reason_and_never_raises():
