@@ -25,6 +25,7 @@ import secrets
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,19 +34,20 @@ from agent.netutil import free_tcp_port, free_udp_block
 from protocol.errors import ConfigError, CpfError
 
 CPF = [sys.executable, "-m", "agent.cli"]
-PHASES = {
-    1: "CONNECT",
-    2: "HEALTH",
-    3: "ARM",
-    4: "TAKEOFF",
-    5: "STAGING",
-    6: "READY",
-    7: "COORDINATING",
-    8: "ARRIVED",
-    9: "LAND",
-    10: "DONE",
-    11: "ABORT",
-}
+START_IN_MAX_S = 60.0
+LAND_WAIT_S = 60.0  # how long the agents get to hold and land before they are stopped
+ESCALATE_WAIT_S = 5.0  # after a second Ctrl-C: SIGTERM to every child, SIGKILL after this
+RUN_FILES = ("summary.json", "flight-*.csv", "events-*.jsonl", "*.png", "agents", "logs")
+
+
+def phase_name(code: int | None) -> str:
+    """The agent's lifecycle phase for the state code its STATUS carries ("-" if unknown)."""
+    from agent.runtime.agent import Phase
+
+    try:
+        return Phase(code).name
+    except ValueError:
+        return "-"
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -58,6 +60,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-auth", action="store_true", help="do not authenticate messages")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    parser.add_argument(
+        "--force", action="store_true", help="move a previous run in --out aside and fly anyway"
+    )
 
 
 @dataclass
@@ -91,33 +96,50 @@ class Processes:
     def pids(self) -> list[int]:
         return [c.proc.pid for c in self.children]
 
+    def agents(self) -> list[Child]:
+        return [c for c in self.children if c.name.startswith("agent-")]
+
     @staticmethod
-    def stop(child: Child, timeout_s: float) -> int:
-        proc = child.proc
-        if proc.poll() is None:
+    def _signal(child: Child, sig: int) -> None:
+        if child.proc.poll() is None:
             try:
-                proc.send_signal(signal.SIGTERM)
+                child.proc.send_signal(sig)
             except ProcessLookupError:
                 pass
-            try:
-                proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        return proc.returncode
 
-    def stop_all(self, agent_timeout_s: float = 60.0) -> None:
-        """Agents first (they hold and land while the simulator still runs), then the rest."""
-        agents = [c for c in self.children if c.name.startswith("agent-")]
+    def _wait(self, children: list[Child], timeout_s: float, hurry: threading.Event) -> bool:
+        """Wait until `children` are gone; False if `timeout_s` passed or `hurry` was set."""
+        deadline = time.monotonic() + timeout_s
+        while any(c.proc.poll() is None for c in children):
+            if hurry.is_set() or time.monotonic() >= deadline:
+                return False
+            time.sleep(0.05)
+        return True
+
+    def stop_all(
+        self, agent_timeout_s: float = LAND_WAIT_S, hurry: threading.Event | None = None
+    ) -> None:
+        """Agents first (SIGTERM: they hold and land while the simulator still runs; up to
+        `agent_timeout_s`), then the rest. Once `hurry` is set (a second Ctrl-C) nobody waits
+        for a landing any more: SIGTERM to every child, SIGKILL to whoever is left after
+        ESCALATE_WAIT_S. Returns when every child is gone."""
+        hurry = hurry or threading.Event()
+        agents = self.agents()
         for child in agents:
-            if child.proc.poll() is None:
-                child.proc.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + agent_timeout_s
-        for child in agents:
-            self.stop(child, max(0.1, deadline - time.monotonic()))
-        for child in reversed(self.children):
-            if child not in agents:
-                self.stop(child, 10.0)
+            self._signal(child, signal.SIGTERM)
+        if self._wait(agents, agent_timeout_s, hurry):
+            rest = [c for c in reversed(self.children) if c not in agents]
+            for child in rest:
+                self._signal(child, signal.SIGTERM)
+            if self._wait(rest, 10.0, hurry):
+                return
+        for child in self.children:
+            self._signal(child, signal.SIGTERM)
+        self._wait(self.children, ESCALATE_WAIT_S, threading.Event())
+        for child in self.children:
+            self._signal(child, signal.SIGKILL)
+        for child in self.children:
+            child.proc.wait()
 
 
 def _tail(path: Path, lines: int = 8) -> str:
@@ -222,9 +244,9 @@ def _progress_line(mission, phases: dict[int, int], tails: dict[int, LogTail]) -
     pace = PaceSchedule.from_spec(mission.pace)
     parts = []
     for vid in mission.ids:
-        phase = PHASES.get(phases.get(vid, 0), "-")
+        phase = phase_name(phases.get(vid))
         row = tails[vid].last()
-        if row is None:
+        if row is None or phase not in ("COORDINATING", "ARRIVED"):
             parts.append(f"{vid}:{phase}")
             continue
         if row.get("arrived", 0.0) > 0.5:
@@ -238,6 +260,28 @@ def _progress_line(mission, phases: dict[int, int], tails: dict[int, LogTail]) -
     return " | ".join(parts)
 
 
+class Progress:
+    """When to print a progress line: whenever a vehicle's phase changes, and every
+    `every_s` seconds while some vehicle is COORDINATING; never just because time passed
+    while everyone sits in one phase (a plain terminal and a CI log stay readable)."""
+
+    def __init__(self, every_s: float = 3.0) -> None:
+        self.every_s = every_s
+        self.last_phases: dict[int, int] | None = None
+        self.last_t_s = -math.inf
+
+    def due(self, phases: dict[int, int], now_s: float) -> bool:
+        from agent.runtime.agent import Phase
+
+        changed = phases != self.last_phases
+        coordinating = any(code == Phase.COORDINATING for code in phases.values())
+        if changed or (coordinating and now_s - self.last_t_s >= self.every_s):
+            self.last_phases = dict(phases)
+            self.last_t_s = now_s
+            return True
+        return False
+
+
 @dataclass(frozen=True)
 class Plan:
     """Key and output directories of one fleet run, prepared before any process starts."""
@@ -248,16 +292,44 @@ class Plan:
     key_path: Path | None
 
 
+def previous_run(out: Path) -> list[Path]:
+    """What a previous fleet (or simulate) run left in `out`: summary, logs, figures."""
+    found: set[Path] = set()
+    for pattern in RUN_FILES:
+        found.update(out.glob(pattern))
+    return sorted(found)
+
+
 def prepare(args: argparse.Namespace, mission, out: Path) -> Plan:
+    """Directories and key of a fresh run in `out`. A previous run there is never deleted:
+    without --force it is refused (a failed run must not look finished thanks to an old
+    summary.json), with --force it is moved into out/previous-<UTC time>/ and that is said."""
+    old = previous_run(out)
+    if old:
+        names = ", ".join(p.name for p in old[:4]) + (", ..." if len(old) > 4 else "")
+        if not args.force:
+            raise ConfigError(
+                f"--out {out}: holds a previous run ({names}); give a new directory, "
+                "or --force to move the old run aside"
+            )
+        aside = out / time.strftime("previous-%Y%m%dT%H%M%SZ", time.gmtime())
+        n = 1
+        while aside.exists():
+            n += 1
+            aside = aside.with_name(aside.name.split("+")[0] + f"+{n}")
+        aside.mkdir()
+        for path in old:
+            path.rename(aside / path.name)
+        print(f"cpf fleet: moved the previous run in {out} ({names}) to {aside}", flush=True)
     (out / "agents").mkdir(parents=True, exist_ok=True)
     (out / "logs").mkdir(parents=True, exist_ok=True)
-    for old in list(out.glob("flight-*.csv")) + list(out.glob("events-*.jsonl")):
-        old.unlink()
     key = key_path = None
     if not args.no_auth:
         key = secrets.token_bytes(32)
         key_path = out / "agents" / "mission.key"
-        key_path.write_text(key.hex() + "\n")
+        fd = os.open(key_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(key.hex() + "\n")
     return Plan(out / "agents" / "fleet.toml", free_udp_block(1), key, key_path)
 
 
@@ -305,7 +377,44 @@ async def start_sim(
     return await _start_retrying(procs, "sim", argv, "sim ready", 60)
 
 
+class Interrupts:
+    """SIGINT/SIGTERM for the whole life of a fleet, until every child is gone: the first
+    asks for a landing (`stop`), a second one no longer waits for it (`hurry`)."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self.loop = loop
+        self.stop = asyncio.Event()
+        self.hurry = threading.Event()
+        self.count = 0
+
+    def __enter__(self) -> Interrupts:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self.loop.add_signal_handler(sig, self._on_signal)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self.loop.remove_signal_handler(sig)
+
+    def _on_signal(self) -> None:
+        self.count += 1
+        if self.count == 1:
+            self.stop.set()
+        elif not self.hurry.is_set():
+            self.hurry.set()
+            print(
+                "cpf fleet: second interrupt; no longer waiting for the landing: SIGTERM to "
+                f"every process, SIGKILL after {ESCALATE_WAIT_S:g} s",
+                flush=True,
+            )
+
+
+def _died(child: Child) -> str:
+    return f"{child.name} (pid {child.proc.pid}) exited with {child.proc.returncode}"
+
+
 async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) -> dict:
+    from agent.runtime.agent import Phase
     from agent.runtime.bus import ZenohBus, ZenohSettings
     from agent.runtime.clock import WallClock
     from protocol import keys
@@ -315,97 +424,102 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
     key = plan.key
     n = len(mission.vehicles)
     procs = Processes(out / "logs")
-    stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, stop.set)
     exit_codes: dict[int, int | None] = {}
     bus = None
-    try:
-        _, router = await start_router(procs)
-        _, base = await start_sim(procs, mission, plan.fleet_path, plan.gcs_port, args.seed)
-        agents = {}
-        for k, vid in enumerate(mission.ids):
-            path = out / "agents" / f"agent-{vid}.toml"
-            path.write_text(
-                agent_file(args.mission.resolve(), vid, base + k, router, plan.key_path, out)
-            )
-            agents[vid] = procs.start(f"agent-{vid}", [*CPF, "agent", "--config", str(path)])
-        print(
-            f"cpf fleet: router {router}, simulator on UDP {base}..{base + n - 1}, "
-            f"{n} agents (pids {', '.join(str(c.proc.pid) for c in agents.values())})",
-            flush=True,
-        )
-        bus = ZenohBus(ZenohSettings(mode="client", connect=(router,)))
-        rx = Receiver(mission.mission_id, key=key)
-        phases: dict[int, int] = {}
-
-        def on_status(key_str: str, payload: bytes) -> None:
-            m = rx.accept(payload)
-            if m is not None:
-                phases[m.sender] = 6 if m.kind is Kind.READY else m.state_code
-
-        bus.subscribe(keys.all_status(mission.mission_id), on_status)
-        tails = {vid: LogTail(out / f"flight-{vid}.csv") for vid in mission.ids}
-
-        def check_children() -> None:
-            for child in procs.children:
-                code = child.proc.poll()
-                if code is not None and not child.name.startswith("agent-"):
-                    raise CpfError(f"{child.name} exited with {code}:\n{_tail(child.log_path)}")
-
-        deadline = time.monotonic() + args.ready_timeout
-        next_line = 0.0
-        while not all(phases.get(v) == 6 for v in mission.ids):
-            check_children()
-            for vid, child in agents.items():
-                if child.proc.poll() is not None:
-                    raise CpfError(
-                        f"agent {vid} exited with {child.proc.returncode} before "
-                        f"READY:\n{_tail(child.log_path)}"
-                    )
-            if stop.is_set():
-                raise CpfError("interrupted before START")
-            if time.monotonic() > deadline:
-                waiting = {v: PHASES.get(phases.get(v, 0), "-") for v in mission.ids}
-                raise CpfError(
-                    f"not every vehicle READY within {args.ready_timeout:g} s: {waiting}"
+    sender = Sender(mission.mission_id, OPERATOR_ID, key=key)
+    with Interrupts(asyncio.get_running_loop()) as interrupts:
+        stop = interrupts.stop
+        try:
+            _, router = await start_router(procs)
+            _, base = await start_sim(procs, mission, plan.fleet_path, plan.gcs_port, args.seed)
+            agents = {}
+            for k, vid in enumerate(mission.ids):
+                path = out / "agents" / f"agent-{vid}.toml"
+                path.write_text(
+                    agent_file(args.mission.resolve(), vid, base + k, router, plan.key_path, out)
                 )
-            if not args.quiet and time.monotonic() >= next_line:
-                next_line = time.monotonic() + 2.0
-                print("cpf fleet: " + _progress_line(mission, phases, tails), flush=True)
-            await asyncio.sleep(0.1)
+                agents[vid] = procs.start(f"agent-{vid}", [*CPF, "agent", "--config", str(path)])
+            print(
+                f"cpf fleet: router {router}, simulator on UDP {base}..{base + n - 1}, "
+                f"{n} agents (pids {', '.join(str(c.proc.pid) for c in agents.values())})",
+                flush=True,
+            )
+            bus = ZenohBus(ZenohSettings(mode="client", connect=(router,)))
+            rx = Receiver(mission.mission_id, key=key)
+            phases: dict[int, int] = {}
 
-        epoch = WallClock().wall_s() + args.start_in
-        sender = Sender(mission.mission_id, OPERATOR_ID, key=key)
-        print(
-            f"cpf fleet: all READY; START at epoch {epoch:.3f} (in {args.start_in:g} s)", flush=True
-        )
-        repeat_until = time.monotonic() + min(args.start_in, 2.0)
-        next_line = 0.0
-        flight_deadline = time.monotonic() + args.start_in + 2 * mission.duration_s + 120.0
-        while any(c.proc.poll() is None for c in agents.values()):
-            now = time.monotonic()
-            if now < repeat_until:
-                bus.publish(keys.cmd(mission.mission_id), sender.encode(Kind.START, epoch))
-            check_children()
-            if stop.is_set():
-                print("cpf fleet: interrupted; landing every vehicle", flush=True)
-                break
-            if now > flight_deadline:
-                raise CpfError("the flight did not end in time; landing every vehicle")
-            if not args.quiet and now >= next_line:
-                next_line = now + 1.0
+            def on_status(key_str: str, payload: bytes) -> None:
+                m = rx.accept(payload)
+                if m is not None:
+                    phases[m.sender] = Phase.READY if m.kind is Kind.READY else m.state_code
+
+            bus.subscribe(keys.all_status(mission.mission_id), on_status)
+            tails = {vid: LogTail(out / f"flight-{vid}.csv") for vid in mission.ids}
+            progress = Progress()
+
+            def show() -> None:
+                if not args.quiet and progress.due(phases, time.monotonic()):
+                    print("cpf fleet: " + _progress_line(mission, phases, tails), flush=True)
+
+            def failed_child() -> Child | None:
+                """The simulator or router gone, or an agent gone with a failure code (an
+                agent that landed and finished exits 0 while the others may still land)."""
+                for child in procs.children:
+                    code = child.proc.poll()
+                    if code is not None and (not child.name.startswith("agent-") or code != 0):
+                        return child
+                return None
+
+            deadline = time.monotonic() + args.ready_timeout
+            while not all(phases.get(v) == Phase.READY for v in mission.ids):
+                dead = failed_child() or next(
+                    (c for c in agents.values() if c.proc.poll() is not None), None
+                )
+                if dead is not None:
+                    raise CpfError(f"before START: {_died(dead)}")
+                if stop.is_set():
+                    raise CpfError("interrupted before START")
+                if time.monotonic() > deadline:
+                    waiting = {v: phase_name(phases.get(v)) for v in mission.ids}
+                    raise CpfError(
+                        f"not every vehicle READY within {args.ready_timeout:g} s: {waiting}"
+                    )
+                show()
+                await asyncio.sleep(0.1)
+
+            epoch = WallClock().wall_s() + args.start_in
+            print(
+                f"cpf fleet: all READY; START at epoch {epoch:.3f} (in {args.start_in:g} s)",
+                flush=True,
+            )
+            repeat_until = time.monotonic() + min(args.start_in, 2.0)
+            flight_deadline = time.monotonic() + args.start_in + 2 * mission.duration_s + 120.0
+            while any(c.proc.poll() is None for c in agents.values()):
+                now = time.monotonic()
+                if now < repeat_until:
+                    bus.publish(keys.cmd(mission.mission_id), sender.encode(Kind.START, epoch))
+                dead = failed_child()
+                if dead is not None:
+                    landed = await abort_and_land(bus, sender, mission, procs, interrupts)
+                    raise CpfError(
+                        f"during the flight: {_died(dead)}; ABORT sent, "
+                        + ("the others landed" if landed else "the others were stopped")
+                    )
+                if stop.is_set():
+                    print("cpf fleet: interrupted; landing every vehicle", flush=True)
+                    break
+                if now > flight_deadline:
+                    raise CpfError("the flight did not end in time; landing every vehicle")
+                show()
+                await asyncio.sleep(0.1)
+            if not args.quiet and not stop.is_set():
                 print("cpf fleet: " + _progress_line(mission, phases, tails), flush=True)
-            await asyncio.sleep(0.1)
-    finally:
-        if bus is not None:
-            bus.close()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.remove_signal_handler(sig)
-        await asyncio.to_thread(procs.stop_all)
-        for child in procs.children:
-            if child.name.startswith("agent-"):
+        finally:
+            if bus is not None:
+                bus.close()
+            # Signals stay handled until every child is gone; a second one hurries this up.
+            await asyncio.to_thread(procs.stop_all, LAND_WAIT_S, interrupts.hurry)
+            for child in procs.agents():
                 exit_codes[int(child.name.split("-")[1])] = child.proc.returncode
     return {
         "wall_time_s": time.monotonic() - wall0,
@@ -413,6 +527,25 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
         "pids": procs.pids(),
         "interrupted": stop.is_set(),
     }
+
+
+async def abort_and_land(bus, sender, mission, procs: Processes, interrupts: Interrupts) -> bool:
+    """A part failed mid-flight: ABORT to every agent (they hold, then land), and wait a
+    bounded time for them to finish before everything is stopped by PID. True if every
+    agent finished within that time."""
+    from protocol import keys
+    from protocol.wire import Kind
+
+    print("cpf fleet: a process failed; ABORT sent, waiting for the vehicles to land", flush=True)
+    deadline = time.monotonic() + LAND_WAIT_S
+    repeat_until = time.monotonic() + 1.5
+    while any(c.proc.poll() is None for c in procs.agents()):
+        if time.monotonic() < repeat_until:
+            bus.publish(keys.cmd(mission.mission_id), sender.encode(Kind.ABORT, time.time()))
+        if interrupts.hurry.is_set() or time.monotonic() > deadline:
+            return False
+        await asyncio.sleep(0.1)
+    return True
 
 
 def run(args: argparse.Namespace) -> int:
@@ -423,6 +556,11 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(
             "cpf fleet flies the bundled simulator only (--sim); in the field run "
             "`cpf agent --config FILE` on each vehicle and `cpf mission start`"
+        )
+    if not 0.0 < args.start_in <= START_IN_MAX_S:
+        raise ConfigError(
+            f"--start-in {args.start_in:g}: give the START lead in seconds, "
+            f"more than 0 and at most {START_IN_MAX_S:g}"
         )
     mission = load_mission(args.mission)
     out = args.out
@@ -435,7 +573,7 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError:
         raise
     except CpfError as exc:
-        print(f"cpf fleet: failed: {exc}", file=sys.stderr)
+        print(f"cpf fleet: failed: {exc}", file=sys.stderr, flush=True)
         print(
             f"cpf fleet: every process it started is stopped; logs in {out / 'logs'}",
             file=sys.stderr,

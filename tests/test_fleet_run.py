@@ -1,0 +1,164 @@
+"""`cpf fleet` around the flight: its output directory, key file, progress lines, bad input,
+and what it does when a part dies mid-flight or the user presses Ctrl-C twice (real
+processes, stopped by PID)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import stat
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+from agent_util import gone
+
+from agent.fleet import CPF, Progress, prepare
+from agent.runtime.agent import Phase
+from protocol.errors import ConfigError
+from protocol.mission import load_mission
+
+PAIR = Path(__file__).parent / "missions" / "pair.toml"
+
+
+def _args(**kw) -> argparse.Namespace:
+    return argparse.Namespace(**({"no_auth": False, "force": False} | kw))
+
+
+def test_key_file_is_readable_only_by_its_owner(tmp_path):
+    plan = prepare(_args(), load_mission(PAIR), tmp_path)
+    mode = stat.S_IMODE(plan.key_path.stat().st_mode)
+    assert mode == 0o600
+    assert bytes.fromhex(plan.key_path.read_text().strip()) == plan.key
+
+
+def test_previous_run_is_refused_without_force(tmp_path):
+    (tmp_path / "summary.json").write_text("{}")
+    (tmp_path / "flight-1.csv").write_text("t_s\n")
+    with pytest.raises(ConfigError, match="holds a previous run.*--force"):
+        prepare(_args(), load_mission(PAIR), tmp_path)
+    assert (tmp_path / "summary.json").read_text() == "{}"  # untouched
+
+
+def test_force_moves_the_previous_run_aside_and_keeps_unrelated_files(tmp_path, capsys):
+    (tmp_path / "summary.json").write_text('{"old": true}')
+    (tmp_path / "trajectories.png").write_bytes(b"png")
+    (tmp_path / "notes.txt").write_text("mine")
+    prepare(_args(force=True), load_mission(PAIR), tmp_path)
+    (aside,) = tmp_path.glob("previous-*")
+    assert json.loads((aside / "summary.json").read_text()) == {"old": True}
+    assert (aside / "trajectories.png").read_bytes() == b"png"
+    assert not (tmp_path / "summary.json").exists()
+    assert (tmp_path / "notes.txt").read_text() == "mine"
+    assert f"moved the previous run in {tmp_path}" in capsys.readouterr().out
+    # A second forced run moves the new leftovers aside again, beside the first.
+    (tmp_path / "summary.json").write_text("{}")
+    prepare(_args(force=True), load_mission(PAIR), tmp_path)
+    assert len(list(tmp_path.glob("previous-*"))) == 2
+
+
+def test_progress_prints_on_phase_changes_and_periodically_only_while_coordinating():
+    p = Progress(every_s=3.0)
+    land = {1: Phase.LAND, 2: Phase.LAND}
+    assert p.due(land, 0.0)
+    assert not any(p.due(land, t) for t in (1.0, 5.0, 30.0))  # everyone sits in LAND
+    assert p.due({1: Phase.LAND, 2: Phase.DONE}, 31.0)
+    coord = {1: Phase.COORDINATING, 2: Phase.COORDINATING}
+    assert p.due(coord, 40.0)
+    assert not p.due(coord, 41.0)
+    assert p.due(coord, 43.5)
+
+
+@pytest.mark.parametrize("lead", ["-100", "0", "61", "nan"])
+def test_bad_start_lead_is_one_line(tmp_path, lead):
+    proc = subprocess.run(
+        [*CPF, "fleet", str(PAIR), "--sim", "--out", str(tmp_path), f"--start-in={lead}"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2
+    assert "--start-in" in proc.stderr and "at most 60" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    assert not list(tmp_path.iterdir())  # nothing started, nothing written
+
+
+def _transitions(out: Path, vid: int) -> list[str]:
+    path = out / f"events-{vid}.jsonl"
+    if not path.exists():
+        return []
+    events = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+    return [e["to"] for e in events if e["event"] == "transition"]
+
+
+def _start_fleet(out: Path):
+    proc = subprocess.Popen(
+        [*CPF, "fleet", str(PAIR), "--sim", "--out", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    pids: list[int] = []
+    for line in proc.stdout:
+        if "agents (pids" in line:
+            pids = [int(p) for p in line.split("pids", 1)[1].strip(" )\n").split(", ")]
+            break
+    return proc, pids
+
+
+def _stop(proc) -> None:
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+    proc.stdout.close()
+
+
+@pytest.mark.e2e
+def test_agent_killed_mid_flight_aborts_the_rest_and_fails(tmp_path):
+    out = tmp_path / "fleet"
+    proc, pids = _start_fleet(out)
+    try:
+        assert len(pids) == 2
+        deadline = time.monotonic() + 150
+        while "COORDINATING" not in _transitions(out, 2):
+            assert time.monotonic() < deadline and proc.poll() is None
+            time.sleep(0.1)
+        victim = pids[0]  # agent-1, still running: the fleet reaps it only after this
+        os.kill(victim, signal.SIGKILL)
+        rest = proc.stdout.read()
+        assert proc.wait(120) == 1
+    finally:
+        _stop(proc)
+    assert f"agent-1 (pid {victim}) exited with -9" in rest
+    assert "ABORT sent" in rest
+    assert "Traceback" not in rest
+    assert not (out / "summary.json").exists()  # a failed run does not look finished
+    assert all(gone(pid) for pid in pids)
+    survivor = _transitions(out, 2)
+    assert survivor[-3:] == ["ABORT", "LAND", "DONE"]  # held, then landed, not flown on
+
+
+@pytest.mark.e2e
+def test_second_ctrl_c_stops_everything_without_a_traceback(tmp_path):
+    out = tmp_path / "fleet"
+    proc, pids = _start_fleet(out)
+    try:
+        assert len(pids) == 2
+        deadline = time.monotonic() + 150
+        while not all("STAGING" in _transitions(out, v) for v in (1, 2)):
+            assert time.monotonic() < deadline and proc.poll() is None
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGINT)
+        time.sleep(1.0)  # the agents are now holding and landing
+        proc.send_signal(signal.SIGINT)
+        rest = proc.stdout.read()
+        assert proc.wait(60) == 1
+    finally:
+        _stop(proc)
+    assert "second interrupt" in rest
+    assert "Traceback" not in rest
+    assert "every process it started is stopped" in rest
+    assert all(gone(pid) for pid in pids)
