@@ -4,11 +4,20 @@ What a user would otherwise do in eight terminals: a `cpf router` on a free loop
 the bundled simulator (`cpf sim`) with one vehicle per mission vehicle spawned under its staging
 point, each with its own home, on a block of free UDP ports, and one `cpf agent` per vehicle
 (client sessions to the router, a fresh pre-shared key, agent files written into DIR/agents).
-It waits until every vehicle is READY, publishes START (epoch a few seconds ahead), prints a
-progress line per vehicle every second (phase, γ, γ̇ − γ̇_d, e_PF, events sent), waits for
-everyone to land, stops every process it started by PID — also on Ctrl-C, on SIGTERM and when
-any part fails — and writes DIR/summary.json and the figures from the flight logs with
-`agent.report.write_report`, exactly as `cpf simulate` does.
+It waits until every vehicle is READY, publishes START (epoch `--start-in` seconds ahead,
+0 < lead <= 60), prints a progress line (per vehicle: phase, γ, γ̇ − γ̇_d, e_PF, events sent)
+when a phase changes and every 3 s while coordinating, waits for everyone to land, stops every
+process it started by PID, and writes DIR/summary.json and the figures from the flight logs
+with `agent.report.write_report`, exactly as `cpf simulate` does. DIR must not hold a previous
+run (summary, flight logs, figures): it is refused, or moved into DIR/previous-<time>/ with
+`--force`; nothing is deleted.
+
+Failures: if any agent exits with a failure code, or the simulator or router exits, during the
+flight, the fleet publishes ABORT (the agents hold, then land), waits up to 60 s for them,
+stops everything by PID and exits 1 with one line naming the dead process and its exit code.
+Ctrl-C / SIGTERM: the agents are told to hold and land (SIGTERM), the rest stops after them;
+signals stay handled until every child is gone, and a second Ctrl-C no longer waits for the
+landing (SIGTERM to every child, SIGKILL 5 s later).
 
 Children run in their own sessions so a terminal's Ctrl-C reaches only this process, which then
 lands the vehicles before it stops the simulator. Their output goes to DIR/logs/<name>.log.
