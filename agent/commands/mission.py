@@ -4,13 +4,16 @@ START carries a start epoch (Unix seconds, `--in` seconds from now): every agent
 is wall-clock seconds since that epoch, so vehicles start together however late the command
 reached each of them. ABORT makes every agent hold, then land. Both are published on
 `cpf/<mission>/cmd` repeatedly for `--repeat-s` seconds (each copy with a new sequence
-number), because a freshly opened Zenoh session may take a moment to reach every agent.
+number), because a freshly opened Zenoh session may take a moment to reach every agent. If no
+agent's liveliness was seen by then, it keeps publishing up to `--alive-wait-s` more seconds;
+still none: the command exits 1 (wrong --connect, wrong mission file, or no agent running).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import sys
 import time
 
 from agent.runtime.bus import ZENOH_MODES, ZenohBus, ZenohSettings, endpoints
@@ -34,6 +37,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mode", choices=ZENOH_MODES[:2], default="client")
     parser.add_argument("--key-file", help="the mission's pre-shared key (hex), if it uses one")
     parser.add_argument("--repeat-s", type=float, default=1.5, help="keep publishing this long")
+    parser.add_argument(
+        "--alive-wait-s",
+        type=float,
+        default=3.0,
+        help="if no agent was seen alive by then, keep publishing at most this much longer",
+    )
 
 
 async def publish_command(
@@ -44,8 +53,10 @@ async def publish_command(
     *,
     key: bytes | None = None,
     repeat_s: float = 1.5,
+    alive_wait_s: float = 0.0,
 ) -> set[int]:
-    """Publish one command repeatedly; returns the vehicles whose liveliness was seen."""
+    """Publish one command repeatedly for `repeat_s`, and on for up to `alive_wait_s` more
+    while no agent's liveliness was seen; returns the vehicles whose liveliness was seen."""
     bus = ZenohBus(settings)
     alive: set[int] = set()
 
@@ -57,10 +68,11 @@ async def publish_command(
     try:
         bus.watch_alive(keys.all_alive(mission), on_alive)
         sender = Sender(mission, OPERATOR_ID, key=key)
-        deadline = time.monotonic() + repeat_s
+        t0 = time.monotonic()
         while True:
             bus.publish(keys.cmd(mission), sender.encode(kind, epoch_s))
-            if time.monotonic() >= deadline:
+            elapsed = time.monotonic() - t0
+            if elapsed >= repeat_s and (alive or elapsed >= repeat_s + alive_wait_s):
                 break
             await asyncio.sleep(0.1)
     finally:
@@ -72,19 +84,33 @@ def run(args: argparse.Namespace) -> int:
     name, mission = mission_id_of_file(args.mission)
     if not args.connect:
         raise ConfigError("cpf mission needs --connect ENDPOINT (a router or an agent)")
-    if args.in_s < 0 or args.repeat_s < 0:
-        raise ConfigError("--in and --repeat-s must not be negative")
+    if not (args.in_s >= 0 and args.repeat_s >= 0 and args.alive_wait_s >= 0):
+        raise ConfigError("--in, --repeat-s and --alive-wait-s must be numbers, not negative")
     settings = ZenohSettings(mode=args.mode, connect=endpoints(args.connect))
     key = load_key(args.key_file) if args.key_file else None
     kind = Kind.START if args.action == "start" else Kind.ABORT
     epoch_s = time.time() + args.in_s if kind is Kind.START else time.time()
     alive = asyncio.run(
-        publish_command(settings, mission, kind, epoch_s, key=key, repeat_s=args.repeat_s)
+        publish_command(
+            settings,
+            mission,
+            kind,
+            epoch_s,
+            key=key,
+            repeat_s=args.repeat_s,
+            alive_wait_s=args.alive_wait_s,
+        )
     )
-    seen = ", ".join(str(v) for v in sorted(alive)) or "none"
     what = f"START at epoch {epoch_s:.3f} (in {args.in_s:g} s)" if kind is Kind.START else "ABORT"
-    print(
-        f"cpf mission: {what} sent to {name} ({keys.mission_segment(mission)}); "
-        f"agents alive: {seen}"
-    )
+    where = f"{name} ({keys.mission_segment(mission)})"
+    if not alive:
+        waited = args.repeat_s + args.alive_wait_s
+        print(
+            f"cpf mission: {what} published for {where} but no agent of it was seen alive "
+            f"within {waited:g} s; check --connect {' '.join(args.connect)} and the mission file",
+            file=sys.stderr,
+        )
+        return 1
+    seen = ", ".join(str(v) for v in sorted(alive))
+    print(f"cpf mission: {what} sent to {where}; agents alive: {seen}")
     return 0
