@@ -1,9 +1,14 @@
 """Measure one agent process: CPU time per wall time while it coordinates at the mission's
 rate (target: under 5 % of one core) and the share of late control ticks (target: under 1 %).
 
-Starts a `cpf router`, the bundled simulator with one vehicle and one `cpf agent` (vehicle 1 of
-the mission; its neighbours stay silent, so it flies on its estimates of them), sends START,
-and samples the agent's CPU time from /proc at the start epoch and at arrival.
+Starts a `cpf router`, the bundled simulator with one vehicle and one `cpf agent` (by default the
+mission's vehicle with the most in-neighbours) with a pre-shared key, so every message it sends
+and receives is HMAC-tagged and checked, as in a real authenticated fleet. Its in-neighbours are
+played by this script: each publishes authenticated state messages (γ on the desired pace,
+γ̇ = γ̇_d) at `--neighbour-rate-hz` (default 5 Hz each, twice the paper's event budget of 5 % of
+50 Hz) from START to arrival, so the agent's receive path (Zenoh callback, tag check, estimator
+updates) is part of what is measured. Sends START and samples the agent's CPU time from /proc at
+the start epoch and at arrival.
 """
 
 from __future__ import annotations
@@ -17,12 +22,15 @@ import tempfile
 import time
 from pathlib import Path
 
+from agent.core.pace import PaceSchedule
 from agent.fleet import CPF, Processes, agent_file, start_router, start_sim
 from agent.netutil import free_udp_block
 from agent.runtime.bus import ZenohBus, ZenohSettings
 from protocol import keys
 from protocol.mission import load_mission
 from protocol.wire import OPERATOR_ID, Kind, Sender
+
+KEY = bytes.fromhex("c3" * 32)  # fixed, so runs are comparable; only ever on loopback
 
 TICKS_PER_S = os.sysconf("SC_CLK_TCK")
 
@@ -44,14 +52,42 @@ def events(path: Path) -> list[dict]:
     return out
 
 
-async def bench(mission_path: Path, vid: int, out: Path) -> dict:
+async def neighbours(bus, mission, senders: dict[int, Sender], epoch: float, rate_hz: float):
+    """In-neighbours on the desired pace: authenticated state messages at `rate_hz` each, on
+    absolute deadlines; returns how many were sent once cancelled."""
+    pace = PaceSchedule.from_spec(mission.pace)
+    sent = 0
+    period = 1.0 / rate_hz
+    next_s = max(0.0, time.time() - epoch)
+    try:
+        while True:
+            for nid, sender in senders.items():
+                t_s = time.time() - epoch
+                gamma = min(pace.integral(0.0, t_s), mission.duration_s)
+                payload = sender.encode(Kind.EVENT, t_s, gamma, pace.rate(t_s))
+                bus.publish(keys.state(mission.mission_id, nid), payload)
+                sent += 1
+            next_s += period
+            await asyncio.sleep(max(0.0, epoch + next_s - time.time()))
+    except asyncio.CancelledError:
+        return sent
+
+
+async def bench(mission_path: Path, vid: int, out: Path, rate_hz: float) -> dict:
     mission = load_mission(mission_path)
     (out / "logs").mkdir(parents=True, exist_ok=True)
     procs = Processes(out / "logs")
+    key_path = out / "mission.key"
+    fd = os.open(key_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(KEY.hex() + "\n")
+    in_ids = mission.in_neighbours(vid)
+    bus = None
+    feeder = None
     try:
         _, router = await start_router(procs)
         _, base = await start_sim(procs, mission, out / "fleet.toml", free_udp_block(1), 0, (vid,))
-        (out / "agent.toml").write_text(agent_file(mission_path, vid, base, router, None, out))
+        (out / "agent.toml").write_text(agent_file(mission_path, vid, base, router, key_path, out))
         agent = procs.start("agent", [*CPF, "agent", "--config", str(out / "agent.toml")])
         log = out / f"events-{vid}.jsonl"
         transitions = lambda: [e["to"] for e in events(log) if e["event"] == "transition"]  # noqa: E731
@@ -63,12 +99,14 @@ async def bench(mission_path: Path, vid: int, out: Path) -> dict:
             await asyncio.sleep(0.1)
         bus = ZenohBus(ZenohSettings(mode="client", connect=(router,)))
         epoch = time.time() + 3.0
-        sender = Sender(mission.mission_id, OPERATOR_ID)
+        sender = Sender(mission.mission_id, OPERATOR_ID, key=KEY)
         for _ in range(10):
             bus.publish(keys.cmd(mission.mission_id), sender.encode(Kind.START, epoch))
             await asyncio.sleep(0.1)
-        bus.close()
         await asyncio.sleep(max(0.0, epoch - time.time()))
+        senders = {n: Sender(mission.mission_id, n, key=KEY) for n in in_ids}
+        if senders:
+            feeder = asyncio.create_task(neighbours(bus, mission, senders, epoch, rate_hz))
         cpu0, wall0 = cpu_s(agent.proc.pid), time.monotonic()
         while "ARRIVED" not in transitions():
             if agent.proc.poll() is not None:
@@ -76,6 +114,11 @@ async def bench(mission_path: Path, vid: int, out: Path) -> dict:
                 raise SystemExit(f"agent exited early ({agent.proc.returncode}):\n{tail}")
             await asyncio.sleep(0.05)
         cpu1, wall1 = cpu_s(agent.proc.pid), time.monotonic()
+        fed = 0
+        if feeder is not None:
+            feeder.cancel()
+            fed = await feeder
+            feeder = None
         lifetime_cpu = cpu1
         while agent.proc.poll() is None:
             try:
@@ -85,6 +128,10 @@ async def bench(mission_path: Path, vid: int, out: Path) -> dict:
             await asyncio.sleep(0.2)
         finished = [e for e in events(log) if e["event"] == "agent_finished"]
     finally:
+        if feeder is not None:
+            feeder.cancel()
+        if bus is not None:
+            bus.close()
         procs.stop_all(agent_timeout_s=60)
     if not finished:
         raise SystemExit(f"agent did not finish cleanly; see {out}")
@@ -95,16 +142,44 @@ async def bench(mission_path: Path, vid: int, out: Path) -> dict:
         "ticks": finished[-1]["ticks"],
         "late_ticks": finished[-1]["late_ticks"],
         "rate_hz": mission.rate_hz,
+        "vehicle": vid,
+        "in_neighbours": in_ids,
+        "neighbour_messages": fed,
+        "finished": finished[-1],
     }
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--mission", type=Path, default=Path("configs/missions/paper.toml"))
-    ap.add_argument("--vehicle", type=int, default=1)
+    ap.add_argument("--vehicle", type=int, help="default: the one with most in-neighbours")
+    ap.add_argument("--neighbour-rate-hz", type=float, default=5.0, help="per in-neighbour")
     args = ap.parse_args()
+    if not args.neighbour_rate_hz > 0:
+        raise SystemExit("--neighbour-rate-hz must be positive")
+    mission = load_mission(args.mission)
+    vid = args.vehicle or max(mission.ids, key=lambda v: (len(mission.in_neighbours(v)), -v))
+    if vid not in mission.ids:
+        raise SystemExit(f"--vehicle {vid}: not in {args.mission} (ids {list(mission.ids)})")
     with tempfile.TemporaryDirectory(prefix="cpf-bench-agent-") as tmp:
-        r = asyncio.run(bench(args.mission.resolve(), args.vehicle, Path(tmp)))
+        r = asyncio.run(bench(args.mission.resolve(), vid, Path(tmp), args.neighbour_rate_hz))
+    rx_rate = r["neighbour_messages"] / max(1e-9, r["coordinating_wall_s"])
+    print(
+        f"vehicle {vid}, authenticated (HMAC-SHA256 tags on every message), in-neighbours "
+        f"{list(r['in_neighbours']) or 'none'} publishing {r['neighbour_messages']} state "
+        f"messages ({rx_rate:.1f} /s in all) while it coordinated"
+    )
+    f = r["finished"]
+    dropped = {
+        f"{topic}.{why}": n
+        for topic, drops in f.get("rx_dropped", {}).items()
+        for why, n in drops.items()
+        if n
+    }
+    print(
+        f"agent counted: {f.get('rx_messages')} messages received, dropped {dropped or 'none'}; "
+        f"{f.get('tx_total')} sent ({f.get('tx_events')} events)"
+    )
     cpu_pct = 100.0 * r["coordinating_cpu_s"] / r["coordinating_wall_s"]
     late_pct = 100.0 * r["late_ticks"] / max(1, r["ticks"])
     print(
