@@ -467,7 +467,7 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
             progress = Progress()
 
             def show() -> None:
-                if not args.quiet and progress.due(phases, time.monotonic()):
+                if not args.quiet and phases and progress.due(phases, time.monotonic()):
                     print("cpf fleet: " + _progress_line(mission, phases, tails), flush=True)
 
             def failed_child() -> Child | None:
@@ -522,7 +522,8 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
                 show()
                 await asyncio.sleep(0.1)
             if not args.quiet and not stop.is_set():
-                print("cpf fleet: " + _progress_line(mission, phases, tails), flush=True)
+                codes = ", ".join(f"{v}:{c.proc.returncode}" for v, c in agents.items())
+                print(f"cpf fleet: every agent finished (exit codes {codes})", flush=True)
         finally:
             if bus is not None:
                 bus.close()
