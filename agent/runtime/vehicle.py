@@ -9,6 +9,12 @@ synchronous plugin objects and two threads of its own:
   setpoint and wakes the thread, which always sends the latest one (older ones are dropped).
 - `cpf-command`: arm, takeoff, offboard start/stop, hold, land, rate requests, one at a time.
 
+Every `set_*` makes MAVSDK resend that setpoint at 20 Hz from its own thread until
+`offboard.stop()`, and a `set_*` after `stop()` starts the resending again. So
+`stop_offboard()` (and the watchdog's `hold_now()`) first closes the gate for new setpoints,
+drops the pending one, waits for a send in flight, and only then calls `offboard.stop()`,
+which ends the resending and asks HOLD; `start_offboard()` opens the gate again.
+
 Telemetry subscriptions (position-velocity NED, home, health, landed state, armed, flight mode,
 connection) run on MAVSDK's threads and only overwrite fields of `VehicleState` (the latest
 value of each); the time of the newest position sample tells the agent whether the link is
@@ -22,10 +28,11 @@ from __future__ import annotations
 
 import asyncio
 import math
+import queue
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -108,6 +115,8 @@ class VehicleLink(Protocol):
         yaw_deg: float,
     ) -> None: ...
 
+    async def stop_offboard(self) -> None: ...
+
     async def hold(self) -> None: ...
 
     def hold_now(self) -> bool: ...
@@ -115,6 +124,76 @@ class VehicleLink(Protocol):
     async def land(self) -> None: ...
 
     async def close(self) -> None: ...
+
+
+class _CommandThread(Executor):
+    """One daemon thread running calls in order. Not a ThreadPoolExecutor: its threads are
+    joined at interpreter exit, so one MAVSDK call that never returns (a command in flight
+    when the link died) would keep the process from exiting."""
+
+    def __init__(self, name: str) -> None:
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def submit(self, fn, /, *args, **kwargs) -> Future:
+        future: Future = Future()
+        self._queue.put((future, fn, args, kwargs))
+        return future
+
+    def _run(self) -> None:
+        while (item := self._queue.get()) is not None:
+            future, fn, args, kwargs = item
+            if not future.set_running_or_notify_cancel():
+                continue
+            try:
+                future.set_result(fn(*args, **kwargs))
+            except BaseException as exc:  # handed to the awaiting side
+                future.set_exception(exc)
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        if cancel_futures:
+            while True:
+                try:
+                    item = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if item is not None:
+                    item[0].cancel()
+        self._queue.put(None)
+        if wait:
+            self.join()
+
+    def join(self, timeout_s: float | None = None) -> None:
+        self._thread.join(timeout_s)
+
+
+def _in_daemon_thread(fn: Callable[[], Any]) -> asyncio.Future:
+    """Run `fn` in a fresh daemon thread; the future may be abandoned (a timeout) without
+    keeping the process alive, unlike `asyncio.to_thread`."""
+    loop = asyncio.get_running_loop()
+    future = loop.create_future()
+
+    def settle(result: Any, error: BaseException | None) -> None:
+        if future.done():
+            return
+        if error is None:
+            future.set_result(result)
+        else:
+            future.set_exception(error)
+
+    def run() -> None:
+        try:
+            outcome: tuple[Any, BaseException | None] = (fn(), None)
+        except BaseException as exc:
+            outcome = (None, exc)
+        try:
+            loop.call_soon_threadsafe(settle, *outcome)
+        except RuntimeError:  # the loop is closed: nobody waits any more
+            pass
+
+    threading.Thread(target=run, name="cpf-close", daemon=True).start()
+    return future
 
 
 def _route_mavsdk_log(sink: Callable[[str, str], None] | None) -> None:
@@ -157,11 +236,13 @@ class MavsdkVehicle:
         self._action: Any = None
         self._offboard: Any = None
         self._telemetry: Any = None
-        self._commands = ThreadPoolExecutor(1, thread_name_prefix="cpf-command")
+        self._commands = _CommandThread("cpf-command")
         self._pending: tuple[Any, ...] | None = None
         self._pending_lock = threading.Condition()
         self._setpoint_thread: threading.Thread | None = None
         self._closing = False
+        self._gate_closed = False  # set by stop_offboard: no setpoint reaches MAVSDK any more
+        self._sending = False  # the worker is inside a set_* call
 
     # --- connection and telemetry ------------------------------------------------------------
 
@@ -280,6 +361,8 @@ class MavsdkVehicle:
         have been arriving at more than 2 Hz), then switch to OFFBOARD."""
         from mavsdk.plugins.offboard import OffboardError
 
+        with self._pending_lock:
+            self._gate_closed = False
         zero = np.zeros(3)
         for _ in range(25):
             self.send_setpoint(pos_ned_m, zero, zero, yaw_deg)
@@ -293,15 +376,47 @@ class MavsdkVehicle:
 
         await self._run_command(start)
 
+    def _close_gate(self, wait_s: float = 1.0) -> None:
+        """No more setpoints to MAVSDK: drop the pending one, wait for a send in flight."""
+        with self._pending_lock:
+            self._gate_closed = True
+            self._pending = None
+            self._pending_lock.wait_for(lambda: not self._sending, wait_s)
+
+    def _stop_stream_and_hold(self) -> None:
+        """Gate closed, then `offboard.stop()`: MAVSDK stops resending and asks HOLD. If that
+        HOLD is refused, `action.hold()` once more. Raises VehicleRefused if neither is acked."""
+        from mavsdk.plugins.action import ActionError
+        from mavsdk.plugins.offboard import OffboardError
+
+        self._close_gate()
+        if self._offboard is None:
+            raise VehicleRefused("offboard stop: not connected")
+        try:
+            self._offboard.stop()
+            return
+        except OffboardError as exc:
+            first = exc
+        try:
+            self._action.hold()
+        except ActionError as exc:
+            raise VehicleRefused(f"offboard stop: {first}; hold: {exc}") from None
+
+    async def stop_offboard(self) -> None:
+        """Stop the setpoint stream (ours and MAVSDK's 20 Hz resending) and hold."""
+        self._close_gate(0.0)  # at once, even if the command thread is busy
+        await self._run_command(self._stop_stream_and_hold)
+
     async def hold(self) -> None:
         await self._action_call("hold")
 
     def hold_now(self) -> bool:
-        """Command HOLD from the calling thread, bypassing the command thread. True if acked."""
+        """Stop the setpoint stream and command HOLD from the calling thread, bypassing the
+        command thread and the event loop (the watchdog's path). True if acked."""
         if self._action is None:
             return False
         try:
-            self._action.hold()
+            self._stop_stream_and_hold()
             return True
         except Exception:  # last-resort path, report and carry on
             return False
@@ -318,15 +433,18 @@ class MavsdkVehicle:
         acc_ned_m_s2: np.ndarray,
         yaw_deg: float,
     ) -> None:
-        """Queue the newest position-velocity-acceleration NED setpoint; never blocks."""
+        """Queue the newest position-velocity-acceleration NED setpoint; never blocks. Dropped
+        after `stop_offboard()` until the next `start_offboard()`."""
         with self._pending_lock:
+            if self._gate_closed:
+                return
             self._pending = (
                 tuple(float(x) for x in pos_ned_m),
                 tuple(float(x) for x in vel_ned_m_s),
                 tuple(float(x) for x in acc_ned_m_s2),
                 float(yaw_deg),
             )
-            self._pending_lock.notify()
+            self._pending_lock.notify_all()
 
     def _setpoint_worker(self) -> None:
         from mavsdk.plugins.offboard import AccelerationNed, PositionNedYaw, VelocityNedYaw
@@ -339,6 +457,7 @@ class MavsdkVehicle:
                     return
                 (pn, pe, pd), (vn, ve, vd), (an, ae, ad), yaw = self._pending
                 self._pending = None
+                self._sending = True
             try:
                 self._offboard.set_position_velocity_acceleration_ned(
                     PositionNedYaw(pn, pe, pd, yaw),
@@ -349,20 +468,32 @@ class MavsdkVehicle:
             except Exception as exc:  # counted; the agent watches the link
                 self.setpoint_errors += 1
                 self.last_setpoint_error = str(exc)
+            finally:
+                with self._pending_lock:
+                    self._sending = False
+                    self._pending_lock.notify_all()
 
     # --- shutdown ----------------------------------------------------------------------------
 
-    async def close(self) -> None:
-        """Stop the threads and release MAVSDK. Does not command the vehicle."""
+    async def close(self, timeout_s: float = 15.0) -> None:
+        """Stop the threads and release MAVSDK, within `timeout_s`. Does not command the
+        vehicle. A command still in flight (MAVSDK times out its retries by itself) ends
+        before MAVSDK is destroyed under it."""
         with self._pending_lock:
             self._closing = True
-            self._pending_lock.notify()
-        if self._setpoint_thread is not None:
-            await asyncio.to_thread(self._setpoint_thread.join, 2.0)
+            self._pending_lock.notify_all()
         self._commands.shutdown(wait=False, cancel_futures=True)
-        if self._mavsdk is not None:
-            mavsdk, self._mavsdk = self._mavsdk, None
-            await asyncio.to_thread(mavsdk.destroy)
+        mavsdk, self._mavsdk = self._mavsdk, None
+        try:
+            async with asyncio.timeout(timeout_s):
+                if self._setpoint_thread is not None:
+                    await _in_daemon_thread(lambda: self._setpoint_thread.join(2.0))
+                await _in_daemon_thread(self._commands.join)
+                if mavsdk is not None:
+                    await _in_daemon_thread(mavsdk.destroy)
+        except TimeoutError:
+            if self._log is not None:
+                self._log("error", f"MAVSDK did not shut down within {timeout_s:g} s")
 
 
 class Watchdog:
@@ -370,7 +501,7 @@ class Watchdog:
 
     The control loop kicks it every tick; if the event loop stalls (a blocking call, a
     runaway computation), the vehicle would keep flying the last setpoint that MAVSDK keeps
-    resending, so the watchdog commands HOLD from its own thread.
+    resending, so the watchdog stops that stream and commands HOLD from its own thread.
     """
 
     def __init__(self, timeout_s: float, on_stall: Callable[[float], None]) -> None:
@@ -389,9 +520,12 @@ class Watchdog:
         self._last = time.monotonic()
 
     def stop(self) -> None:
+        """Never blocks (it is called on the event loop); `join` waits for a hold in flight."""
         self._stop.set()
+
+    def join(self, timeout_s: float) -> None:
         if self._thread.is_alive():
-            self._thread.join(1.0)
+            self._thread.join(timeout_s)
 
     def _run(self) -> None:
         period = self.timeout_s / 4
