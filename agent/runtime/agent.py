@@ -36,6 +36,7 @@ import asyncio
 import enum
 import math
 import time
+import traceback
 from collections.abc import Callable
 from pathlib import Path
 
@@ -143,6 +144,7 @@ class Agent:
         self.abort_request: str | None = None
         self.stop_request: str | None = None
         self.force_exit = False
+        self.fault_request: str | None = None  # test-only fault injection (--fault-injection)
         self.watchdog: Watchdog | None = None
         self.ticker: Ticker | None = None
         self.last_tick = None
@@ -242,10 +244,17 @@ class Agent:
             self.events.write("signal", signal=signal_name, action="stop waiting for touchdown")
 
     def inject_stall(self) -> None:
-        """Fault injection (SIGUSR1): block the event loop past the watchdog's timeout."""
+        """Fault injection (SIGUSR1 with --fault-injection): block the event loop past the
+        watchdog's timeout."""
         stall_s = 2.0 * self.cfg.safety.watchdog_s + 0.5
         self.events.write("stall_injected", stall_s=stall_s)
         time.sleep(stall_s)
+
+    def inject_error(self) -> None:
+        """Fault injection (SIGUSR2 with --fault-injection): the next check raises an error
+        that is not an `Abort`, as a failing log write or a library bug would."""
+        self.fault_request = "injected fault (SIGUSR2)"
+        self.events.write("error_injected")
 
     def _mission_t(self) -> float:
         assert self.mission_clock is not None
@@ -253,6 +262,9 @@ class Agent:
 
     def _check(self, now: float, *, link: bool = True) -> None:
         """Raise `Abort` if anything says the nominal flight must end now."""
+        if self.fault_request is not None:
+            why, self.fault_request = self.fault_request, None
+            raise RuntimeError(why)
         if self.stop_request is not None:
             raise Abort("shutdown", f"{self.stop_request} received")
         if self.abort_request is not None:
@@ -296,6 +308,9 @@ class Agent:
                 await self._abort(
                     Abort("link" if isinstance(exc, LinkLost) else "vehicle", str(exc))
                 )
+            except Exception as exc:  # anything else mid-flight still holds and lands
+                code = 1
+                await self._fatal(exc)
         finally:
             if self.watchdog is not None:
                 self.watchdog.stop()
@@ -305,6 +320,37 @@ class Agent:
                 self._flightlog.close()
             self._final_report(code)
         return code
+
+    async def _fatal(self, exc: Exception) -> None:
+        """An unexpected error: log its traceback, then hold and land, shielded from
+        cancellation and bounded in time; never raises."""
+        why = f"{type(exc).__name__}: {exc}"
+        try:
+            self.events.write("fatal_error", why=why, traceback=traceback.format_exc())
+        except Exception:  # the event log itself may be what failed
+            pass
+        safety = self.cfg.safety
+        bound_s = (
+            safety.link_loss_timeout_s + 1.0 + self.tuning.abort_hold_s + safety.land_timeout_s
+            + 2 * 10.0  # the adapter's command timeouts (stop offboard, land)
+        )
+        task = asyncio.ensure_future(self._abort(Abort("fatal", why)))
+        try:
+            await asyncio.wait_for(asyncio.shield(task), bound_s)
+        except TimeoutError:
+            task.cancel()
+            self._write_quietly("abort_timeout", why=f"hold and land not done in {bound_s:g} s")
+        except asyncio.CancelledError:
+            await asyncio.wait({task}, timeout=bound_s)
+            raise
+        except Exception as err:  # the last line of defence
+            self._write_quietly("abort_failed", why=f"{type(err).__name__}: {err}")
+
+    def _write_quietly(self, event: str, **fields: object) -> None:
+        try:
+            self.events.write(event, **fields)
+        except Exception:
+            pass
 
     def _final_report(self, code: int) -> None:
         self.events.write(
@@ -704,14 +750,27 @@ class Agent:
             )
         await self._land_and_wait()
 
+    async def _stop_watchdog(self) -> None:
+        """Stop the watchdog without blocking the loop; a hold it is sending finishes first,
+        so it cannot arrive after the LAND that follows."""
+        watchdog, self.watchdog = self.watchdog, None
+        if watchdog is not None:
+            watchdog.stop()
+            await asyncio.to_thread(watchdog.join, 2.0)
+
+    async def _stop_offboard(self) -> None:
+        """End the offboard stream (MAVSDK would resend the last setpoint at 20 Hz) and hold."""
+        await self._stop_watchdog()
+        if self.offboard:
+            self.offboard = False
+            await self.vehicle.stop_offboard()
+
     async def _land_and_wait(self) -> None:
-        if self.watchdog is not None:
-            self.watchdog.stop()
-            self.watchdog = None
+        """LAND, then wait (bounded) until the autopilot has disarmed after touchdown."""
+        await self._stop_offboard()
         await self.vehicle.land()
-        self.offboard = False
         deadline = self.clock.monotonic_s() + self.cfg.safety.land_timeout_s
-        while self.vehicle.state.landed != "on_ground" or self.vehicle.state.armed:
+        while self.vehicle.state.armed:
             if self.force_exit:
                 self.events.write("land_not_awaited", why="second signal")
                 return
@@ -724,13 +783,12 @@ class Agent:
     async def _abort(self, exc: Abort) -> None:
         """Hold, then land; bounded, and never raises."""
         self.transition(Phase.ABORT, kind=exc.kind, why=exc.why, **exc.details)
-        if self.watchdog is not None:
-            self.watchdog.stop()
-            self.watchdog = None
+        await self._stop_watchdog()
         st = self.vehicle.state
-        airborne = st.armed and st.landed not in ("on_ground", "unknown")
-        if not airborne and not self.offboard:
-            self.transition(Phase.DONE, why="vehicle on the ground")
+        # Armed counts as flying, whatever the landed state says (it lags an arm or a takeoff
+        # and may be unknown): only a disarmed vehicle is left alone.
+        if not st.armed and not self.offboard:
+            self.transition(Phase.DONE, why="vehicle disarmed on the ground")
             return
         if exc.kind == "link":
             self.events.write(
@@ -740,7 +798,10 @@ class Agent:
             )
         try:
             async with asyncio.timeout(self.cfg.safety.link_loss_timeout_s + 1.0):
-                await self.vehicle.hold()
+                if self.offboard:
+                    await self._stop_offboard()  # stream stopped, then HOLD
+                else:
+                    await self.vehicle.hold()
         except (CpfError, OSError, TimeoutError) as err:
             self.events.write("hold_failed", why=str(err) or "not acknowledged")
         if exc.kind == "link":
