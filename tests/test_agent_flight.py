@@ -1,14 +1,16 @@
 """`cpf agent` processes flying the bundled simulator over real UDP MAVLink and real Zenoh.
 
-Six independent rigs (each its own router, simulator and agents on free ports) fly at the same
+Five independent rigs (each its own router, simulator and agents on free ports) fly at the same
 time, so the whole module costs about one flight of wall time:
 
 - happy: both vehicles of tests/missions/pair.toml with --auto-start, through every phase;
-- no_start: one vehicle that never gets START, then SIGTERM while it hovers;
+- no_start: one vehicle that never gets START, ignores SIGUSR1 (no --fault-injection), then
+  SIGTERM while it hovers;
 - sigterm: one vehicle told to stop (SIGTERM) in the middle of the coordinated flight;
 - sim_killed: one vehicle whose simulator is killed in the middle of the coordinated flight;
-- abort: one vehicle that gets `cpf mission abort` in the middle of the coordinated flight;
-- stall: one vehicle whose event loop is blocked (SIGUSR1 fault injection) mid-flight.
+- abort: one vehicle that gets `cpf mission abort` in the middle of the coordinated flight.
+
+The watchdog, fatal-error and takeoff paths are in tests/test_agent_safety.py.
 """
 
 from __future__ import annotations
@@ -54,6 +56,10 @@ async def _no_start(out: Path) -> dict:
     try:
         waits = lambda: [e for e in rig.events(1) if e["event"] == "waiting_for_start"]  # noqa: E731
         await rig.wait_until(lambda: len(waits()) >= 2, 150, "two waiting_for_start reports")
+        rig.signal_agent(1, signal.SIGUSR1)  # fault injection is off: logged, nothing else
+        await rig.wait_until(
+            lambda: any(e["event"] == "signal_ignored" for e in rig.events(1)), 30, "SIGUSR1 log"
+        )
         phase_before_signal = rig.transitions(1)[-1]
         rig.signal_agent(1)
         codes = await rig.wait_agents(90)
@@ -119,32 +125,20 @@ async def _abort(out: Path) -> dict:
         rig.stop()
 
 
-async def _stall(out: Path) -> dict:
-    rig = await Rig(out, PAIR, (1,)).start()
-    try:
-        await _start_when_ready(rig)
-        await rig.wait_until(lambda: rig.flight_t_s(1) >= 3.0, 60, "3 s of coordinated flight")
-        rig.signal_agent(1, signal.SIGUSR1)
-        codes = await rig.wait_agents(90)
-        return {"rig": rig, "codes": codes, "armed": rig.armed(1)}
-    finally:
-        rig.stop()
-
-
 @pytest.fixture(scope="module")
 def flights(tmp_path_factory):
     base = tmp_path_factory.mktemp("flights")
 
-    async def all_six():
-        names = ("happy", "no_start", "sigterm", "sim_killed", "abort", "stall")
-        runs = (_happy, _no_start, _sigterm, _sim_killed, _abort, _stall)
+    async def all_five():
+        names = ("happy", "no_start", "sigterm", "sim_killed", "abort")
+        runs = (_happy, _no_start, _sigterm, _sim_killed, _abort)
         results = await asyncio.gather(
             *(run(base / name) for name, run in zip(names, runs, strict=True)),
             return_exceptions=True,
         )
         return dict(zip(names, results, strict=True))
 
-    return asyncio.run(all_six())
+    return asyncio.run(all_five())
 
 
 def _result(flights, name: str) -> dict:
@@ -171,7 +165,8 @@ def test_lifecycle_happy_path(flights):
 def test_start_never_received_keeps_hovering_and_says_why(flights):
     r = _result(flights, "no_start")
     rig = r["rig"]
-    assert r["before"] == "READY"
+    assert r["before"] == "READY"  # SIGUSR1 neither stalled nor stopped it
+    assert not [e for e in rig.events(1) if e["event"] in ("stall_injected", "watchdog")]
     for wait in r["waits"]:
         assert "no START received" in wait["why"]
         assert "vehicles not READY: [2]" in wait["why"]
@@ -213,19 +208,6 @@ def test_operator_abort_mid_flight_holds_and_lands(flights):
     assert rig.transitions(1)[-4:] == ["COORDINATING", "ABORT", "LAND", "DONE"]
     abort = [e for e in rig.events(1) if e.get("to") == "ABORT"][0]
     assert abort["kind"] == "operator" and abort["why"] == "ABORT from operator"
-    assert r["codes"] == {1: 1}
-    assert r["armed"] is False
-
-
-def test_stalled_event_loop_is_held_by_the_watchdog(flights):
-    r = _result(flights, "stall")
-    rig = r["rig"]
-    events = rig.events(1)
-    fired = [e for e in events if e["event"] == "watchdog"]
-    assert len(fired) == 1 and fired[0]["hold_acknowledged"] is True
-    abort = [e for e in events if e.get("to") == "ABORT"][0]
-    assert abort["kind"] == "stall"
-    assert rig.transitions(1)[-4:] == ["COORDINATING", "ABORT", "LAND", "DONE"]
     assert r["codes"] == {1: 1}
     assert r["armed"] is False
 

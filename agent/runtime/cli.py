@@ -3,8 +3,10 @@
 Reads the agent file (command-line overrides win) and the mission it names, opens the Zenoh
 session and the MAVSDK link, and flies `agent.runtime.agent.Agent`. Writes
 `<log_dir>/flight-<id>.csv` and `<log_dir>/events-<id>.jsonl`. SIGINT/SIGTERM: hold and land;
-a second signal stops waiting for touchdown. SIGUSR1 is fault injection: it blocks the event
-loop for longer than the watchdog allows, so the watchdog's hold can be seen to work.
+a second signal stops waiting for touchdown. With the hidden test-only `--fault-injection`
+flag, SIGUSR1 blocks the event loop for longer than the watchdog allows (so the watchdog's hold
+can be seen to work) and SIGUSR2 raises an unexpected error in the control loop (so the fatal
+path's hold and land can be seen to work); without it both signals are logged and ignored.
 Exit code 0 after a planned landing or a clean shutdown, 1 after an abort (operator, safety
 limit, lost link, stall), 2 for bad input.
 """
@@ -32,6 +34,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="start once every vehicle of the mission is READY (lowest id sends START)",
     )
+    parser.add_argument("--fault-injection", action="store_true", help=argparse.SUPPRESS)
     add_override_options(parser)
 
 
@@ -39,7 +42,13 @@ def events_path(log_dir: str | Path, vehicle_id: int) -> Path:
     return Path(log_dir) / f"events-{vehicle_id}.jsonl"
 
 
-async def main(config: AgentConfig, mission, key: bytes | None, auto_start: bool) -> int:
+async def main(
+    config: AgentConfig,
+    mission,
+    key: bytes | None,
+    auto_start: bool,
+    fault_injection: bool = False,
+) -> int:
     from agent.runtime.agent import Agent
     from agent.runtime.bus import ZenohBus
     from agent.runtime.clock import WallClock
@@ -59,11 +68,21 @@ async def main(config: AgentConfig, mission, key: bytes | None, auto_start: bool
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, agent.request_stop, sig.name)
-    loop.add_signal_handler(signal.SIGUSR1, agent.inject_stall)
+    faults = {signal.SIGUSR1: agent.inject_stall, signal.SIGUSR2: agent.inject_error}
+    for sig, inject in faults.items():
+        if fault_injection:
+            loop.add_signal_handler(sig, inject)
+        else:
+            loop.add_signal_handler(
+                sig,
+                lambda name=sig.name: events.write(
+                    "signal_ignored", signal=name, why="fault injection is off"
+                ),
+            )
     try:
         return await agent.run()
     finally:
-        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1):
+        for sig in (signal.SIGINT, signal.SIGTERM, *faults):
             loop.remove_signal_handler(sig)
         await vehicle.close()
         bus.close()
@@ -86,4 +105,6 @@ def run(args: argparse.Namespace) -> int:
         Path(config.log_dir).mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ConfigError(f"{config.path}: agent.log_dir: cannot create it ({exc})") from None
-    return asyncio.run(main(config, mission, key, args.auto_start))
+    return asyncio.run(
+        main(config, mission, key, args.auto_start, getattr(args, "fault_injection", False))
+    )

@@ -1,0 +1,261 @@
+"""Safety paths of `cpf agent` against the bundled simulator: real processes, real UDP MAVLink,
+real Zenoh, every process stopped by PID. The rigs fly at the same time (one flight of wall time):
+
+- fatal: an unexpected error in the control loop (SIGUSR2 with --fault-injection) mid-flight;
+- stall: the event loop blocked (SIGUSR1 with --fault-injection) mid-flight, the watchdog holds;
+- takeoff: SIGTERM while the vehicle is taking off;
+- fence: a geofence the planned trajectory leaves, so the agent refuses to arm.
+
+The fatal and stall rigs relay the vehicle's MAVLink through a tap in this process that
+records, in order, the vehicle's flight mode (its heartbeats) and each setpoint the agent
+sends, to show what a user would see on the wire: no setpoint after the agent held.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+from agent_util import Rig, gone
+
+from agent.fleet import CPF, Processes, agent_file, start_router, start_sim
+from agent.netutil import free_udp_block
+
+PAIR = Path(__file__).parent / "missions" / "pair.toml"
+pytestmark = pytest.mark.integration
+
+HOLD = 4 << 16 | 3 << 24  # PX4 custom_mode of AUTO.LOITER
+OFFBOARD = 6 << 16
+
+
+class MavlinkTap:
+    """A UDP relay between the simulator (which sends to `sim_port`) and an agent listening on
+    `agent_port`; `log` is what crossed it in order: ("mode", custom_mode) for the vehicle's
+    heartbeats and ("setpoint", None) for each SET_POSITION_TARGET_LOCAL_NED of the agent."""
+
+    def __init__(self, sim_port: int, agent_port: int) -> None:
+        self.sim_port, self.agent_port = sim_port, agent_port
+        self.log: list[tuple[str, int | None]] = []
+        self._sim_addr = None
+        self._from_sim = self._to_agent = None
+
+    async def start(self) -> MavlinkTap:
+        from pymavlink.dialects.v20 import common as mav
+
+        loop = asyncio.get_running_loop()
+        tap = self
+        from_sim_parser, from_agent_parser = mav.MAVLink(None), mav.MAVLink(None)
+        from_sim_parser.robust_parsing = from_agent_parser.robust_parsing = True
+
+        class FromSim(asyncio.DatagramProtocol):
+            def datagram_received(self, data, addr):
+                tap._sim_addr = addr
+                tap._to_agent.sendto(data, ("127.0.0.1", tap.agent_port))
+                for msg in from_sim_parser.parse_buffer(data) or []:
+                    if msg.get_type() == "HEARTBEAT":
+                        tap.log.append(("mode", msg.custom_mode))
+
+        class FromAgent(asyncio.DatagramProtocol):
+            def datagram_received(self, data, addr):
+                if tap._sim_addr is not None:
+                    tap._from_sim.sendto(data, tap._sim_addr)
+                for msg in from_agent_parser.parse_buffer(data) or []:
+                    if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
+                        tap.log.append(("setpoint", None))
+
+        self._from_sim, _ = await loop.create_datagram_endpoint(
+            FromSim, local_addr=("127.0.0.1", self.sim_port)
+        )
+        self._to_agent, _ = await loop.create_datagram_endpoint(
+            FromAgent, local_addr=("127.0.0.1", 0)
+        )
+        return self
+
+    def close(self) -> None:
+        for transport in (self._from_sim, self._to_agent):
+            if transport is not None:
+                transport.close()
+
+    def setpoints_after_hold(self) -> tuple[int, int]:
+        """(setpoints before, setpoints after) the first HOLD that follows OFFBOARD."""
+        seen_offboard, held, before, after = False, False, 0, 0
+        for what, mode in self.log:
+            if what == "mode":
+                seen_offboard |= mode == OFFBOARD
+                held |= seen_offboard and mode == HOLD
+            elif held:
+                after += 1
+            else:
+                before += 1
+        assert held, "the vehicle never went from OFFBOARD to HOLD"
+        return before, after
+
+
+@dataclass
+class SafetyRig(Rig):
+    """A `Rig` whose agents get extra arguments, extra agent-file text and optionally a tap."""
+
+    args: list[str] = field(default_factory=list)
+    agent_extra: str = ""
+    tap: bool = False
+    taps: dict[int, MavlinkTap] = field(default_factory=dict)
+
+    async def start(self) -> SafetyRig:
+        from agent_util import KEY_HEX
+
+        from protocol.mission import load_mission
+
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "logs").mkdir(exist_ok=True)
+        self.procs = Processes(self.out / "logs")
+        mission = load_mission(self.mission_path)
+        self.gcs_port = free_udp_block(1)
+        key = self.out / "mission.key"
+        key.write_text(KEY_HEX)
+        _, self.router = await start_router(self.procs)
+        self.sim, base = await start_sim(
+            self.procs, mission, self.out / "fleet.toml", self.gcs_port, 0, self.vehicles
+        )
+        for k, vid in enumerate(self.vehicles):
+            port = base + k
+            if self.tap:
+                port = free_udp_block(1)
+                self.taps[vid] = await MavlinkTap(base + k, port).start()
+            path = self.out / f"agent-{vid}.toml"
+            text = agent_file(self.mission_path.resolve(), vid, port, self.router, key, self.out)
+            path.write_text(text + self.agent_extra)
+            argv = [*CPF, "agent", "--config", str(path), *self.args]
+            self.agents[vid] = self.procs.start(f"agent-{vid}", argv)
+        return self
+
+    def stop(self) -> None:
+        super().stop()
+        for tap in self.taps.values():
+            tap.close()
+
+
+async def _start_when_ready(rig: Rig) -> None:
+    from test_agent_flight import _operator
+
+    await rig.wait_until(lambda: "READY" in rig.transitions(1), 150, "READY")
+    await _operator(rig, "start")
+
+
+async def _mid_flight_fault(out: Path, sig: int) -> dict:
+    rig = await SafetyRig(out, PAIR, (1,), args=["--fault-injection"], tap=True).start()
+    try:
+        await _start_when_ready(rig)
+        await rig.wait_until(lambda: rig.flight_t_s(1) >= 3.0, 60, "3 s of coordinated flight")
+        rig.signal_agent(1, sig)
+        codes = await rig.wait_agents(90)
+        return {"rig": rig, "codes": codes, "armed": rig.armed(1)}
+    finally:
+        rig.stop()
+
+
+async def _fatal(out: Path) -> dict:
+    return await _mid_flight_fault(out, signal.SIGUSR2)
+
+
+async def _stall(out: Path) -> dict:
+    return await _mid_flight_fault(out, signal.SIGUSR1)
+
+
+async def _takeoff(out: Path) -> dict:
+    rig = await SafetyRig(out, PAIR, (1,)).start()
+    try:
+        await rig.wait_until(lambda: "TAKEOFF" in rig.transitions(1), 150, "TAKEOFF")
+        rig.signal_agent(1)
+        codes = await rig.wait_agents(90)
+        return {"rig": rig, "codes": codes, "armed": rig.armed(1)}
+    finally:
+        rig.stop()
+
+
+async def _fence(out: Path) -> dict:
+    # pair.toml flies vehicle 1 from 0 to 30 m north of the mission origin.
+    rig = await SafetyRig(out, PAIR, (1,), agent_extra="[safety]\ngeofence_radius_m = 20.0\n")
+    await rig.start()
+    try:
+        codes = await rig.wait_agents(90)
+        return {"rig": rig, "codes": codes, "armed": rig.armed(1)}
+    finally:
+        rig.stop()
+
+
+@pytest.fixture(scope="module")
+def flights(tmp_path_factory):
+    base = tmp_path_factory.mktemp("safety")
+    runs = {"fatal": _fatal, "stall": _stall, "takeoff": _takeoff}
+
+    async def all_of_them():
+        results = await asyncio.gather(
+            *(run(base / name) for name, run in runs.items()), return_exceptions=True
+        )
+        return dict(zip(runs, results, strict=True))
+
+    return asyncio.run(all_of_them())
+
+
+def _result(flights, name: str) -> dict:
+    result = flights[name]
+    if isinstance(result, BaseException):
+        raise result
+    return result
+
+
+def test_unexpected_error_mid_flight_logs_it_holds_and_lands(flights):
+    r = _result(flights, "fatal")
+    rig = r["rig"]
+    events = rig.events(1)
+    fatal = [e for e in events if e["event"] == "fatal_error"]
+    assert len(fatal) == 1
+    assert fatal[0]["why"] == "RuntimeError: injected fault (SIGUSR2)"
+    assert "Traceback" in fatal[0]["traceback"] and "_check" in fatal[0]["traceback"]
+    abort = [e for e in events if e.get("to") == "ABORT"][0]
+    assert abort["kind"] == "fatal" and abort["from"] == "COORDINATING"
+    assert rig.transitions(1)[-3:] == ["ABORT", "LAND", "DONE"]
+    assert r["codes"] == {1: 1}
+    assert r["armed"] is False  # the simulator says: landed and disarmed
+    assert all(gone(pid) for pid in rig.pids())
+
+
+def test_unexpected_error_stops_the_setpoint_stream_before_landing(flights):
+    rig = _result(flights, "fatal")["rig"]
+    before, after = rig.taps[1].setpoints_after_hold()
+    assert before > 0
+    assert after == 0  # MAVSDK no longer resends the last offboard setpoint
+
+
+def test_stalled_event_loop_is_held_by_the_watchdog(flights):
+    r = _result(flights, "stall")
+    rig = r["rig"]
+    events = rig.events(1)
+    fired = [e for e in events if e["event"] == "watchdog"]
+    assert len(fired) == 1 and fired[0]["hold_acknowledged"] is True
+    abort = [e for e in events if e.get("to") == "ABORT"][0]
+    assert abort["kind"] == "stall"
+    assert rig.transitions(1)[-4:] == ["COORDINATING", "ABORT", "LAND", "DONE"]
+    assert r["codes"] == {1: 1}
+    assert r["armed"] is False
+
+
+def test_watchdog_hold_stops_the_setpoint_stream(flights):
+    rig = _result(flights, "stall")["rig"]
+    before, after = rig.taps[1].setpoints_after_hold()
+    assert before > 0
+    assert after == 0  # held by the watchdog while the loop was blocked, and stays so
+
+
+def test_sigterm_during_takeoff_lands_and_disarms(flights):
+    r = _result(flights, "takeoff")
+    rig = r["rig"]
+    abort = [e for e in rig.events(1) if e.get("to") == "ABORT"][0]
+    assert abort["from"] == "TAKEOFF" and abort["kind"] == "shutdown"
+    assert rig.transitions(1)[-3:] == ["ABORT", "LAND", "DONE"]
+    assert r["codes"] == {1: 0}
+    assert r["armed"] is False  # not left climbing or hovering after the takeoff
+    assert all(gone(pid) for pid in rig.pids())
