@@ -7,14 +7,19 @@ real Zenoh, every process stopped by PID. The rigs fly at the same time (one fli
 - fence: a geofence the planned trajectory leaves, so the agent refuses to arm.
 
 The fatal and stall rigs relay the vehicle's MAVLink through a tap in this process that
-records, in order, the vehicle's flight mode (its heartbeats) and each setpoint the agent
-sends, to show what a user would see on the wire: no setpoint after the agent held.
+records, in order, the vehicle's flight mode (its heartbeats), each setpoint the agent sends and
+its commands to HOLD: on the wire, no setpoint follows the agent's command to hold. (MAVSDK 4.1
+itself stops resending once a heartbeat shows the vehicle out of OFFBOARD; the agent no longer
+relies on that, which matters when the HOLD is refused or its heartbeat does not arrive.)
 """
 
 from __future__ import annotations
 
 import asyncio
+import select
 import signal
+import socket
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,70 +32,82 @@ from agent.netutil import free_udp_block
 PAIR = Path(__file__).parent / "missions" / "pair.toml"
 pytestmark = pytest.mark.integration
 
-HOLD = 4 << 16 | 3 << 24  # PX4 custom_mode of AUTO.LOITER
+HOLD = 4 << 16 | 3 << 24  # PX4 custom_mode of AUTO.LOITER (DO_SET_MODE main 4, sub 3)
 OFFBOARD = 6 << 16
 
 
 class MavlinkTap:
     """A UDP relay between the simulator (which sends to `sim_port`) and an agent listening on
     `agent_port`; `log` is what crossed it in order: ("mode", custom_mode) for the vehicle's
-    heartbeats and ("setpoint", None) for each SET_POSITION_TARGET_LOCAL_NED of the agent."""
+    heartbeats, ("setpoint", None) for each SET_POSITION_TARGET_LOCAL_NED of the agent and
+    ("hold", None) for each command of the agent to switch to HOLD.
+    It runs on its own thread: the rigs' event loop also makes blocking calls (`Rig.armed`)."""
 
     def __init__(self, sim_port: int, agent_port: int) -> None:
         self.sim_port, self.agent_port = sim_port, agent_port
         self.log: list[tuple[str, int | None]] = []
-        self._sim_addr = None
-        self._from_sim = self._to_agent = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="mavlink-tap", daemon=True)
+        self._sim_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._agent_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 
     async def start(self) -> MavlinkTap:
-        from pymavlink.dialects.v20 import common as mav
-
-        loop = asyncio.get_running_loop()
-        tap = self
-        from_sim_parser, from_agent_parser = mav.MAVLink(None), mav.MAVLink(None)
-        from_sim_parser.robust_parsing = from_agent_parser.robust_parsing = True
-
-        class FromSim(asyncio.DatagramProtocol):
-            def datagram_received(self, data, addr):
-                tap._sim_addr = addr
-                tap._to_agent.sendto(data, ("127.0.0.1", tap.agent_port))
-                for msg in from_sim_parser.parse_buffer(data) or []:
-                    if msg.get_type() == "HEARTBEAT":
-                        tap.log.append(("mode", msg.custom_mode))
-
-        class FromAgent(asyncio.DatagramProtocol):
-            def datagram_received(self, data, addr):
-                if tap._sim_addr is not None:
-                    tap._from_sim.sendto(data, tap._sim_addr)
-                for msg in from_agent_parser.parse_buffer(data) or []:
-                    if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
-                        tap.log.append(("setpoint", None))
-
-        self._from_sim, _ = await loop.create_datagram_endpoint(
-            FromSim, local_addr=("127.0.0.1", self.sim_port)
-        )
-        self._to_agent, _ = await loop.create_datagram_endpoint(
-            FromAgent, local_addr=("127.0.0.1", 0)
-        )
+        self._sim_sock.bind(("127.0.0.1", self.sim_port))
+        self._agent_sock.bind(("127.0.0.1", 0))
+        self._thread.start()
         return self
 
+    def _run(self) -> None:
+        from pymavlink.dialects.v20 import common as mav
+
+        parsers = {self._sim_sock: mav.MAVLink(None), self._agent_sock: mav.MAVLink(None)}
+        for parser in parsers.values():
+            parser.robust_parsing = True
+        sim_addr = None
+        while not self._stop.is_set():
+            readable, _, _ = select.select(list(parsers), [], [], 0.2)
+            for sock in readable:
+                data, addr = sock.recvfrom(65535)
+                if sock is self._sim_sock:
+                    sim_addr = addr
+                    self._agent_sock.sendto(data, ("127.0.0.1", self.agent_port))
+                elif sim_addr is not None:
+                    self._sim_sock.sendto(data, sim_addr)
+                for msg in parsers[sock].parse_buffer(data) or []:
+                    kind = msg.get_type()
+                    if sock is self._sim_sock and kind == "HEARTBEAT":
+                        self.log.append(("mode", msg.custom_mode))
+                    elif sock is self._agent_sock and kind == "SET_POSITION_TARGET_LOCAL_NED":
+                        self.log.append(("setpoint", None))
+                    elif (
+                        sock is self._agent_sock
+                        and kind == "COMMAND_LONG"
+                        and msg.command == mav.MAV_CMD_DO_SET_MODE
+                        and (msg.param2, msg.param3) == (4, 3)
+                    ):
+                        self.log.append(("hold", None))
+
     def close(self) -> None:
-        for transport in (self._from_sim, self._to_agent):
-            if transport is not None:
-                transport.close()
+        self._stop.set()
+        self._thread.join(2.0)
+        self._sim_sock.close()
+        self._agent_sock.close()
 
     def setpoints_after_hold(self) -> tuple[int, int]:
-        """(setpoints before, setpoints after) the first HOLD that follows OFFBOARD."""
-        seen_offboard, held, before, after = False, False, 0, 0
+        """(setpoints before, setpoints after) the agent's first command to HOLD once the
+        vehicle was in OFFBOARD; asserts that the vehicle then reported HOLD."""
+        seen_offboard, asked, held, before, after = False, False, False, 0, 0
         for what, mode in self.log:
             if what == "mode":
                 seen_offboard |= mode == OFFBOARD
-                held |= seen_offboard and mode == HOLD
-            elif held:
+                held |= asked and mode == HOLD
+            elif what == "hold":
+                asked |= seen_offboard
+            elif asked:
                 after += 1
             else:
                 before += 1
-        assert held, "the vehicle never went from OFFBOARD to HOLD"
+        assert held, "the agent never held the vehicle from OFFBOARD"
         return before, after
 
 
@@ -227,7 +244,7 @@ def test_unexpected_error_stops_the_setpoint_stream_before_landing(flights):
     rig = _result(flights, "fatal")["rig"]
     before, after = rig.taps[1].setpoints_after_hold()
     assert before > 0
-    assert after == 0  # MAVSDK no longer resends the last offboard setpoint
+    assert after == 0  # the stream was stopped before the command to hold, not after
 
 
 def test_stalled_event_loop_is_held_by_the_watchdog(flights):
