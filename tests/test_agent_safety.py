@@ -194,8 +194,8 @@ async def _takeoff(out: Path) -> dict:
 
 async def _fence(out: Path) -> dict:
     # pair.toml flies vehicle 1 from 0 to 30 m north of the mission origin.
-    rig = await SafetyRig(out, PAIR, (1,), agent_extra="[safety]\ngeofence_radius_m = 20.0\n")
-    await rig.start()
+    fence = "[safety]\ngeofence_radius_m = 20.0\n"
+    rig = await SafetyRig(out, PAIR, (1,), agent_extra=fence).start()
     try:
         codes = await rig.wait_agents(90)
         return {"rig": rig, "codes": codes, "armed": rig.armed(1)}
@@ -206,7 +206,7 @@ async def _fence(out: Path) -> dict:
 @pytest.fixture(scope="module")
 def flights(tmp_path_factory):
     base = tmp_path_factory.mktemp("safety")
-    runs = {"fatal": _fatal, "stall": _stall, "takeoff": _takeoff}
+    runs = {"fatal": _fatal, "stall": _stall, "takeoff": _takeoff, "fence": _fence}
 
     async def all_of_them():
         results = await asyncio.gather(
@@ -276,3 +276,18 @@ def test_sigterm_during_takeoff_lands_and_disarms(flights):
     assert r["codes"] == {1: 0}
     assert r["armed"] is False  # not left climbing or hovering after the takeoff
     assert all(gone(pid) for pid in rig.pids())
+
+
+def test_trajectory_outside_the_geofence_is_refused_before_arming(flights):
+    r = _result(flights, "fence")
+    rig = r["rig"]
+    abort = [e for e in rig.events(1) if e.get("to") == "ABORT"][0]
+    assert abort["kind"] == "preflight" and abort["from"] == "HEALTH"
+    assert abort["why"] == (
+        "refusing to arm: the planned trajectory reaches 30.0 m from the mission origin, "
+        "outside geofence_radius_m = 20"
+    )
+    assert "ARM" not in rig.transitions(1)
+    assert rig.transitions(1)[-2:] == ["ABORT", "DONE"]
+    assert r["codes"] == {1: 1}
+    assert r["armed"] is False  # never armed

@@ -159,6 +159,7 @@ class Agent:
         self.staging_ned = np.zeros(3)
         self.pf_int_enu_m = np.zeros(3)
         self._pf_last: float | None = None
+        self._above_min_altitude = False  # min_altitude_m applies once the climb has passed it
 
     # --- bus -----------------------------------------------------------------------------
 
@@ -387,6 +388,7 @@ class Agent:
             home=[st.home.lat_deg, st.home.lon_deg, st.home.alt_m],
             local_origin_enu_m=[float(x) for x in self.frame.local_origin_enu_m],
         )
+        self._preflight()
         if not (st.armed and st.landed == "in_air"):
             self.transition(Phase.ARM)
             await self._guard(self.vehicle.arm())
@@ -414,6 +416,70 @@ class Agent:
         self.transition(Phase.DONE)
 
     # --- helpers for the phases -----------------------------------------------------------
+
+    def _preflight(self) -> None:
+        """Refuse to arm if the plan leaves the safety limits: p_d,i(t) and p_d,i(t) + offset
+        over [0, t_f] (the vehicle converges from one to the other), the run-up start and
+        home must lie inside the geofence, and the flown points at least min_altitude_m
+        above home."""
+        assert self.frame is not None
+        safety = self.cfg.safety
+        traj = self.coordinator.params.trajectory
+        t_f = self.mission.duration_s
+        t = np.linspace(0.0, t_f, max(2, int(math.ceil(t_f * self.mission.rate_hz)) + 1))
+        path = np.asarray(traj.position(t), dtype=float)
+        offset = np.array(self.mission.vehicle(self.vid).initial_offset_enu_m, dtype=float)
+        run_up_start = self._run_up()[1]
+        flown = np.vstack([path, path + offset, run_up_start[None, :]])
+        home = self.frame.mission_pos_from_ned(self.vehicle.state.home_local_ned_m)
+        radius = np.hypot(flown[:, 0], flown[:, 1])
+        worst = int(np.argmax(radius))
+        fence = safety.geofence_radius_m
+        if radius[worst] > fence:
+            where = "run-up start" if worst == len(flown) - 1 else "planned trajectory"
+            raise Abort(
+                "preflight",
+                f"refusing to arm: the {where} reaches {radius[worst]:.1f} m from the mission "
+                f"origin, outside geofence_radius_m = {fence:g}",
+            )
+        home_radius = float(np.hypot(home[0], home[1]))
+        if home_radius > fence:
+            raise Abort(
+                "preflight",
+                f"refusing to arm: home is {home_radius:.1f} m from the mission origin, outside "
+                f"geofence_radius_m = {fence:g}",
+            )
+        lowest = float(np.min(flown[:, 2]) - home[2])
+        if lowest < safety.min_altitude_m:
+            raise Abort(
+                "preflight",
+                f"refusing to arm: the planned trajectory goes down to {lowest:.1f} m above "
+                f"home, below min_altitude_m = {safety.min_altitude_m:g}",
+            )
+
+    def _check_position(self, *, altitude: bool = True) -> None:
+        """Geofence (always) and min altitude (once the climb has passed it) of the measured
+        position, on every offboard tick; raises `Abort`."""
+        st = self.vehicle.state
+        if self.frame is None or st.pos_ned_m is None:
+            return
+        safety = self.cfg.safety
+        pos_enu = self.frame.mission_pos_from_ned(st.pos_ned_m)
+        radius = float(np.hypot(pos_enu[0], pos_enu[1]))
+        if radius > safety.geofence_radius_m:
+            raise Abort(
+                "safety",
+                f"{radius:.0f} m from the mission origin, outside the "
+                f"geofence_radius_m = {safety.geofence_radius_m:g}",
+            )
+        height = self._height_above_home()
+        if height >= safety.min_altitude_m:
+            self._above_min_altitude = True
+        elif altitude and self._above_min_altitude:
+            raise Abort(
+                "safety",
+                f"{height:.1f} m above home, below min_altitude_m = {safety.min_altitude_m:g}",
+            )
 
     def _home_up_m(self) -> float:
         """Home's height in the mission frame (its local-frame point projected to ENU)."""
@@ -476,9 +542,12 @@ class Agent:
         timeout_s: float,
         what: str,
         stop: Callable[[], bool] | None = None,
+        *,
+        min_altitude: bool = True,
     ) -> None:
         """Carrot from the current position to `target_ned` at `speed_m_s`; returns on arrival
-        (within `tol_m`, nearly stopped) or when `stop()` holds."""
+        (within `tol_m`, nearly stopped) or when `stop()` holds. Checks the geofence every tick,
+        and min altitude unless `min_altitude` is False (the descent before LAND)."""
         start = np.array(self.vehicle.state.pos_ned_m)
         leg = target_ned - start
         dist = float(np.linalg.norm(leg))
@@ -490,6 +559,7 @@ class Agent:
             now = await ticker.wait()
             self.watchdog.kick()
             self._check(now)
+            self._check_position(altitude=min_altitude)
             along = min(dist, speed_m_s * (now - t0))
             moving = along < dist
             self.vehicle.send_setpoint(
@@ -567,6 +637,7 @@ class Agent:
             now = await ticker.wait()
             self.watchdog.kick()
             self._check(now)
+            self._check_position()
             self.vehicle.send_setpoint(self.staging_ned, zero, zero, tuning.yaw_deg)
             if self.start_epoch_s is not None:
                 late_s = self.clock.wall_s() - self.start_epoch_s
@@ -636,6 +707,7 @@ class Agent:
             self.events.mission_t_s = t_s
             st = vehicle.state
             if t_s < -1e-9:  # flying start: uniform acceleration onto p_d(0) + offset
+                self._check_position()
                 tau = min(t_run, t_s + t_run)
                 acc = self.run_up_acc
                 vehicle.send_setpoint(
@@ -747,6 +819,7 @@ class Agent:
                 1.0,
                 self.cfg.safety.land_timeout_s,
                 "descent",
+                min_altitude=False,
             )
         await self._land_and_wait()
 
