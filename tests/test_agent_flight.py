@@ -20,6 +20,7 @@ import signal
 import subprocess
 from pathlib import Path
 
+import numpy as np
 import pytest
 from agent_util import KEY_HEX, Rig, gone
 
@@ -157,6 +158,14 @@ def test_lifecycle_happy_path(flights):
         finished = [e for e in rig.events(vid) if e["event"] == "agent_finished"][0]
         assert finished["rx_messages"] > 0  # it heard its neighbour
         assert r["armed"][vid] is False  # the simulator says: landed and disarmed
+    from agent.flightlog import read_flight_log
+
+    log = read_flight_log(rig.out / "flight-1.csv")
+    used = np.column_stack([log["loop_pos_e_m"], log["loop_pos_n_m"], log["loop_pos_u_m"]])
+    carried_m = np.linalg.norm(used - log.pos_enu_m(), axis=1)
+    # pos_* is the measured sample; loop_pos_* carried it forward by its age (at most 0.1 s,
+    # at well under 10 m/s).
+    assert np.any(carried_m > 0) and np.all(carried_m < 0.1 * 10.0)
     started = [e for e in rig.events(2) if e["event"] == "transition" and e["to"] == "COORDINATING"]
     assert started[0]["start_from"] == 1  # --auto-start: the lowest id sent START
     assert all(gone(pid) for pid in rig.pids())

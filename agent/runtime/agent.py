@@ -19,7 +19,8 @@
 - COORDINATING (from t = −T) runs the mission's control rate on absolute deadlines from the
   epoch: telemetry → mission frame → `agent.core.coordination.VehicleCoordinator.step`
   (in-neighbour estimates propagated from each sample's own mission time) → maybe publish an
-  event → the position-velocity-acceleration setpoint in local NED → one flight-log row.
+  event → the position-velocity-acceleration setpoint in local NED → one flight-log row
+  (pos_*_m the measured position; loop_pos_*_m the latency-extrapolated one the loop used).
   The position setpoint carries a small integral correction of e_PF (`pf_integral_per_s`,
   clamped, off outside `pf_integral_band_m`): PX4's velocity-loop integrator leaves an
   along-track lag at speed for seconds, and ᾱ turns every metre of it into a slower γ.
@@ -96,6 +97,11 @@ EXTRA_COLUMNS = (
     "pf_int_e_m",
     "pf_int_n_m",
     "pf_int_u_m",
+    # The position the loop used: the newest sample carried forward by its age (pos_*_m are
+    # the measured sample itself).
+    "loop_pos_e_m",
+    "loop_pos_n_m",
+    "loop_pos_u_m",
 )
 
 
@@ -719,7 +725,9 @@ class Agent:
                 continue
             # The newest position sample, carried forward by its age (a few ms at 50 Hz).
             age_s = min(max(st.age_s(now), 0.0), 0.1)
-            pos_enu = frame.mission_pos_from_ned(st.pos_ned_m + st.vel_ned_m_s * age_s)
+            measured_ned = np.array(st.pos_ned_m)
+            measured_enu = frame.mission_pos_from_ned(measured_ned)
+            pos_enu = frame.mission_pos_from_ned(measured_ned + st.vel_ned_m_s * age_s)
             received = list(self.pending.values())
             self.pending.clear()
             sent = False
@@ -743,7 +751,7 @@ class Agent:
             self.last_tick = tick
             log.write_tick(
                 tick,
-                pos_enu,
+                measured_enu,
                 sent,
                 {
                     "rx_messages": self.rx_messages,
@@ -755,6 +763,9 @@ class Agent:
                     "pf_int_e_m": correction[0],
                     "pf_int_n_m": correction[1],
                     "pf_int_u_m": correction[2],
+                    "loop_pos_e_m": pos_enu[0],
+                    "loop_pos_n_m": pos_enu[1],
+                    "loop_pos_u_m": pos_enu[2],
                 },
             )
             first = False
