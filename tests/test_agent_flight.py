@@ -57,6 +57,7 @@ async def _no_start(out: Path) -> dict:
     try:
         waits = lambda: [e for e in rig.events(1) if e["event"] == "waiting_for_start"]  # noqa: E731
         await rig.wait_until(lambda: len(waits()) >= 2, 150, "two waiting_for_start reports")
+        _publish_misfiled(rig)  # a START on a state key, an EVENT on the command key
         rig.signal_agent(1, signal.SIGUSR1)  # fault injection is off: logged, nothing else
         await rig.wait_until(
             lambda: any(e["event"] == "signal_ignored" for e in rig.events(1)), 30, "SIGUSR1 log"
@@ -73,6 +74,22 @@ async def _no_start(out: Path) -> dict:
         }
     finally:
         rig.stop()
+
+
+def _publish_misfiled(rig: Rig) -> None:
+    """As vehicle 2 (which is not flying): kinds on keys they do not belong on."""
+    from agent.runtime.bus import ZenohBus, ZenohSettings
+    from protocol import keys
+    from protocol.wire import Kind, Sender, mission_id_of_file
+
+    _, mid = mission_id_of_file(PAIR)
+    sender = Sender(mid, 2, key=bytes.fromhex(KEY_HEX))
+    bus = ZenohBus(ZenohSettings(mode="client", connect=(rig.router,)))
+    try:
+        bus.publish(keys.state(mid, 2), sender.encode(Kind.START, 1e9))
+        bus.publish(keys.cmd(mid), sender.encode(Kind.EVENT, 0.0, 0.5, 1.0))
+    finally:
+        bus.close()
 
 
 async def _operator(rig: Rig, action: str) -> None:
@@ -175,6 +192,13 @@ def test_start_never_received_keeps_hovering_and_says_why(flights):
     r = _result(flights, "no_start")
     rig = r["rig"]
     assert r["before"] == "READY"  # SIGUSR1 neither stalled nor stopped it
+    dropped = {e["channel"]: e["why"] for e in rig.events(1) if e["event"] == "message_dropped"}
+    assert dropped["state"].startswith("START from 2 on the state key")
+    assert dropped["cmd"].startswith("EVENT from 2 on the cmd key")
+    finished = [e for e in rig.events(1) if e["event"] == "agent_finished"][0]
+    assert finished["rx_dropped"]["state"]["malformed"] == 1
+    assert finished["rx_dropped"]["cmd"]["malformed"] == 1
+    assert not [e for e in rig.events(1) if e["event"] == "start_received"]
     assert not [e for e in rig.events(1) if e["event"] in ("stall_injected", "watchdog")]
     for wait in r["waits"]:
         assert "no START received" in wait["why"]

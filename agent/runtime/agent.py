@@ -52,15 +52,19 @@ from protocol import keys
 from protocol.errors import CpfError, LinkLost
 from protocol.frames import VehicleFrame
 from protocol.wire import (
+    COMMAND_KINDS,
     FLAG_ARRIVED,
     FLAG_HOLDING,
     FLAG_INITIAL,
+    STATE_KINDS,
     Kind,
     Message,
     Receiver,
     Sender,
     with_state,
 )
+
+STATUS_KINDS = frozenset({Kind.STATUS, Kind.READY})
 
 
 class Phase(enum.IntEnum):
@@ -159,6 +163,7 @@ class Agent:
         self.gamma_dot = 0.0
         self._flightlog = None
         self._alive_declared = False
+        self._misfiled_seen: set[tuple[str, Kind]] = set()  # logged once per channel and kind
         self.run_up_s = 0.0
         self.run_up_enu = np.zeros(3)
         self.run_up_acc = np.zeros(3)
@@ -174,18 +179,32 @@ class Agent:
         self.bus.subscribe(keys.all_status(self.mid), self._on_status)
         self.bus.subscribe(keys.cmd(self.mid), self._on_cmd)
 
-    def _accept(self, rx: Receiver, key: str, payload: bytes) -> Message | None:
+    def _accept(
+        self, rx: Receiver, key: str, payload: bytes, kinds: frozenset[Kind], channel: str
+    ) -> Message | None:
+        """The message if it passes the receiver's checks, was published on its sender's own
+        key and is a kind that belongs on this channel; anything else is counted as
+        malformed (in the final report) and the first of each kind per channel is logged."""
         message = rx.accept(payload)
-        if message is not None and keys.vehicle_of(key) not in (None, message.sender):
-            rx.drops["malformed"] += 1
-            rx.last_error = f"sender {message.sender} published on {key}"
+        if message is None:
             return None
-        return message
+        if keys.vehicle_of(key) not in (None, message.sender):
+            why = f"sender {message.sender} published on {key}"
+        elif message.kind not in kinds:
+            why = f"{message.kind.name} from {message.sender} on the {channel} key {key}"
+        else:
+            return message
+        rx.drops["malformed"] += 1
+        rx.last_error = why
+        if (channel, message.kind) not in self._misfiled_seen:
+            self._misfiled_seen.add((channel, message.kind))
+            self.events.write("message_dropped", channel=channel, why=why)
+        return None
 
     def _on_state(self, key: str, payload: bytes) -> None:
         if keys.vehicle_of(key) == self.vid:
             return  # our own publication, delivered back locally
-        message = self._accept(self.state_rx, key, payload)
+        message = self._accept(self.state_rx, key, payload, STATE_KINDS, "state")
         if message is None:
             return
         from agent.core.coordination import Sample
@@ -198,13 +217,13 @@ class Agent:
     def _on_status(self, key: str, payload: bytes) -> None:
         if keys.vehicle_of(key) == self.vid:
             return
-        message = self._accept(self.status_rx, key, payload)
-        if message is not None and message.kind in (Kind.STATUS, Kind.READY):
+        message = self._accept(self.status_rx, key, payload, STATUS_KINDS, "status")
+        if message is not None:
             code = Phase.READY if message.kind is Kind.READY else message.state_code
             self.peer_phase[message.sender] = (code, self.clock.monotonic_s())
 
     def _on_cmd(self, key: str, payload: bytes) -> None:
-        message = self.cmd_rx.accept(payload)
+        message = self._accept(self.cmd_rx, key, payload, COMMAND_KINDS, "cmd")
         if message is None:
             return
         if message.kind is Kind.ABORT and self.abort_request is None:
