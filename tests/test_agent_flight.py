@@ -18,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import signal
 import subprocess
+import time
 from pathlib import Path
 
 import numpy as np
@@ -62,6 +63,18 @@ async def _no_start(out: Path) -> dict:
         await rig.wait_until(
             lambda: any(e["event"] == "signal_ignored" for e in rig.events(1)), 30, "SIGUSR1 log"
         )
+        # A START an hour ahead is refused; one 50 s ahead is reported while hovering; another
+        # epoch after it is a conflict. SIGTERM comes long before that epoch.
+        now = time.time()
+        _publish_start(rig, now + 3600.0)
+        _publish_start(rig, now + 50.0)
+        await rig.wait_until(
+            lambda: any(e["event"] == "start_pending" for e in rig.events(1)), 30, "START report"
+        )
+        _publish_start(rig, now + 40.0)
+        await rig.wait_until(
+            lambda: any(e["event"] == "start_conflict" for e in rig.events(1)), 30, "conflict"
+        )
         phase_before_signal = rig.transitions(1)[-1]
         rig.signal_agent(1)
         codes = await rig.wait_agents(90)
@@ -74,6 +87,21 @@ async def _no_start(out: Path) -> dict:
         }
     finally:
         rig.stop()
+
+
+def _publish_start(rig: Rig, epoch_s: float) -> None:
+    """As the operator (sender 0): one START with this epoch."""
+    from agent.runtime.bus import ZenohBus, ZenohSettings
+    from protocol import keys
+    from protocol.wire import Kind, Sender, mission_id_of_file
+
+    _, mid = mission_id_of_file(PAIR)
+    sender = Sender(mid, 0, key=bytes.fromhex(KEY_HEX))
+    bus = ZenohBus(ZenohSettings(mode="client", connect=(rig.router,)))
+    try:
+        bus.publish(keys.cmd(mid), sender.encode(Kind.START, epoch_s))
+    finally:
+        bus.close()
 
 
 def _publish_misfiled(rig: Rig) -> None:
@@ -198,7 +226,17 @@ def test_start_never_received_keeps_hovering_and_says_why(flights):
     finished = [e for e in rig.events(1) if e["event"] == "agent_finished"][0]
     assert finished["rx_dropped"]["state"]["malformed"] == 1
     assert finished["rx_dropped"]["cmd"]["malformed"] == 1
-    assert not [e for e in rig.events(1) if e["event"] == "start_received"]
+    events = rig.events(1)
+    refused = [e for e in events if e["event"] == "start_refused"]
+    assert len(refused) == 1 and "s ahead, more than 60 s" in refused[0]["why"]
+    received = [e for e in events if e["event"] == "start_received"]
+    assert len(received) == 1 and received[0]["sender"] == 0  # the 50 s one
+    pending = [e for e in events if e["event"] == "start_pending"][0]
+    assert pending["why"].startswith("START at ") and "(from 0), in " in pending["why"]
+    assert abs(pending["epoch_s"] - received[0]["epoch_s"]) < 1e-3
+    assert 0 < pending["in_s"] < 50
+    conflict = [e for e in events if e["event"] == "start_conflict"]
+    assert len(conflict) == 1 and conflict[0]["why"].startswith("ignored: already starting")
     assert not [e for e in rig.events(1) if e["event"] in ("stall_injected", "watchdog")]
     for wait in r["waits"]:
         assert "no START received" in wait["why"]

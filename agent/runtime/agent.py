@@ -65,6 +65,7 @@ from protocol.wire import (
 )
 
 STATUS_KINDS = frozenset({Kind.STATUS, Kind.READY})
+MAX_START_AHEAD_S = 60.0  # a START epoch further ahead is refused (a wrong clock or a typo)
 
 
 class Phase(enum.IntEnum):
@@ -164,6 +165,7 @@ class Agent:
         self._flightlog = None
         self._alive_declared = False
         self._misfiled_seen: set[tuple[str, Kind]] = set()  # logged once per channel and kind
+        self._starts_seen: set[float] = set()  # START epochs already refused or reported
         self.run_up_s = 0.0
         self.run_up_enu = np.zeros(3)
         self.run_up_acc = np.zeros(3)
@@ -230,10 +232,39 @@ class Agent:
             self.abort_request = (
                 f"ABORT from {'operator' if message.sender == 0 else message.sender}"
             )
-        elif message.kind is Kind.START and self.start_epoch_s is None:
-            self.start_epoch_s = message.t_s
-            self.start_from = message.sender
-            self.events.write("start_received", epoch_s=message.t_s, sender=message.sender)
+        elif message.kind is Kind.START:
+            self._on_start(message)
+
+    def _on_start(self, message: Message) -> None:
+        """The first acceptable START wins; one too far ahead is refused, a different epoch
+        after it is logged as a conflict (each distinct epoch once; repeats are normal)."""
+        epoch, sender = message.t_s, message.sender
+        if self.start_epoch_s is not None:
+            if abs(epoch - self.start_epoch_s) > 1e-3 and epoch not in self._starts_seen:
+                self._starts_seen.add(epoch)
+                self.events.write(
+                    "start_conflict",
+                    epoch_s=epoch,
+                    sender=sender,
+                    why=f"ignored: already starting at epoch {self.start_epoch_s:.3f} "
+                    f"(from {self.start_from})",
+                )
+            return
+        ahead_s = epoch - self.clock.wall_s()
+        if ahead_s > MAX_START_AHEAD_S:
+            if epoch not in self._starts_seen:
+                self._starts_seen.add(epoch)
+                self.events.write(
+                    "start_refused",
+                    epoch_s=epoch,
+                    sender=sender,
+                    why=f"START epoch is {ahead_s:.1f} s ahead, more than "
+                    f"{MAX_START_AHEAD_S:g} s; check the sender's clock and send a new START.",
+                )
+            return
+        self.start_epoch_s = epoch
+        self.start_from = sender
+        self.events.write("start_received", epoch_s=epoch, sender=sender, in_s=ahead_s)
 
     def _publish(self, key: str, kind: Kind, t_s: float, flags: int = 0) -> None:
         payload = self.sender.encode(kind, t_s, self.gamma, self.gamma_dot, flags)
@@ -695,7 +726,17 @@ class Agent:
                 next_auto_publish = now + 0.2
                 if self.start_epoch_s is None:
                     self.start_epoch_s, self.start_from = auto_epoch, self.vid
-            if now >= next_report and self.start_epoch_s is None:
+            if now >= next_report and self.start_epoch_s is not None:
+                next_report = now + tuning.waiting_report_s
+                in_s = self.start_epoch_s - self.clock.wall_s()
+                self.events.write(
+                    "start_pending",
+                    epoch_s=self.start_epoch_s,
+                    in_s=in_s,
+                    why=f"START at {self.start_epoch_s:.3f} (from {self.start_from}), "
+                    f"in {in_s:.1f} s",
+                )
+            elif now >= next_report:
                 next_report = now + tuning.waiting_report_s
                 why = "no START received on " + keys.cmd(self.mid)
                 if missing:
