@@ -1,9 +1,16 @@
 """The agent of one vehicle: an explicit lifecycle around the coordination core.
 
     CONNECT → HEALTH → ARM → TAKEOFF → STAGING → READY → COORDINATING → ARRIVED → LAND → DONE
-                        any phase ──(operator ABORT, safety limit, lost link, stall)──→ ABORT
-    ABORT: hold, then land.   SIGINT/SIGTERM: hold, then land cleanly (a second signal stops
-    waiting for touchdown).   Every transition is a line of the JSON-lines event log.
+          any phase ──(operator ABORT, safety limit, lost link, stall, any error)──→ ABORT
+    ABORT: stop the offboard stream, hold, then land and wait until disarmed (an armed vehicle
+    counts as flying whatever its landed state says). SIGINT/SIGTERM: the same, cleanly (a
+    second signal stops waiting for touchdown). An unexpected exception is logged with its
+    traceback and takes the same path (exit code 1). Every transition is a line of the
+    JSON-lines event log.
+
+- Before ARM the plan is checked against the safety limits (p_d,i(t) and p_d,i(t) + offset
+  over [0, t_f], the run-up start and home inside the geofence, at least min_altitude_m above
+  home); the agent refuses to arm with one line saying why.
 
 - STAGING flies (offboard, a carrot at `staging_speed_m_s`) towards p_d,i(0) + the mission's
   initial offset for this vehicle, converted into the vehicle's own local NED frame
@@ -14,8 +21,11 @@
 - READY hovers there, declares the liveliness token, announces READY on the status key and
   waits for START (a start epoch on the command key; with `auto_start` the lowest vehicle id
   publishes it once every vehicle of the mission is READY). While waiting it says, every
-  `waiting_report_s`, which vehicles are not ready and that no START has arrived. A START
-  whose epoch is more than `max_late_start_s` old is refused (γ would jump).
+  `waiting_report_s`, which vehicles are not ready and that no START has arrived, or when the
+  START it has is due. A START whose epoch is more than `max_late_start_s` old is refused (γ
+  would jump), one more than `MAX_START_AHEAD_S` ahead too; a later START with another epoch
+  is logged as a conflict and ignored. Each key accepts only its kinds (state: EVENT and
+  KEEPALIVE, status: STATUS and READY, cmd: START and ABORT); others count as malformed.
 - COORDINATING (from t = −T) runs the mission's control rate on absolute deadlines from the
   epoch: telemetry → mission frame → `agent.core.coordination.VehicleCoordinator.step`
   (in-neighbour estimates propagated from each sample's own mission time) → maybe publish an
@@ -27,8 +37,10 @@
 - ARRIVED keeps ticking (the core holds p_d(t_f)) for `arrival_hold_s`, then LAND descends in
   offboard to `land_handover_m` above home and hands over to the autopilot's LAND.
 
-Each tick checks the operator, the safety limits, the vehicle link (no position sample for
-`link_loss_timeout_s`) and the watchdog (a stalled loop makes the watchdog thread command HOLD).
+Each tick checks the operator, the safety limits (geofence and min altitude on every offboard
+tick, e_PF while coordinating), the vehicle link (no position sample for
+`link_loss_timeout_s`) and the watchdog (a stalled loop makes the watchdog thread stop the
+setpoint stream and command HOLD).
 """
 
 from __future__ import annotations
