@@ -1,14 +1,16 @@
 """`cpf agent` processes flying the bundled simulator over real UDP MAVLink and real Zenoh.
 
-Six independent rigs (each its own router, simulator and agents on free ports) fly at the same
+Five independent rigs (each its own router, simulator and agents on free ports) fly at the same
 time, so the whole module costs about one flight of wall time:
 
 - happy: both vehicles of tests/missions/pair.toml with --auto-start, through every phase;
-- no_start: one vehicle that never gets START, then SIGTERM while it hovers;
+- no_start: one vehicle that never gets START, ignores SIGUSR1 (no --fault-injection), then
+  SIGTERM while it hovers;
 - sigterm: one vehicle told to stop (SIGTERM) in the middle of the coordinated flight;
 - sim_killed: one vehicle whose simulator is killed in the middle of the coordinated flight;
-- abort: one vehicle that gets `cpf mission abort` in the middle of the coordinated flight;
-- stall: one vehicle whose event loop is blocked (SIGUSR1 fault injection) mid-flight.
+- abort: one vehicle that gets `cpf mission abort` in the middle of the coordinated flight.
+
+The watchdog, fatal-error and takeoff paths are in tests/test_agent_safety.py.
 """
 
 from __future__ import annotations
@@ -16,8 +18,10 @@ from __future__ import annotations
 import asyncio
 import signal
 import subprocess
+import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from agent_util import KEY_HEX, Rig, gone
 
@@ -54,6 +58,23 @@ async def _no_start(out: Path) -> dict:
     try:
         waits = lambda: [e for e in rig.events(1) if e["event"] == "waiting_for_start"]  # noqa: E731
         await rig.wait_until(lambda: len(waits()) >= 2, 150, "two waiting_for_start reports")
+        _publish_misfiled(rig)  # a START on a state key, an EVENT on the command key
+        rig.signal_agent(1, signal.SIGUSR1)  # fault injection is off: logged, nothing else
+        await rig.wait_until(
+            lambda: any(e["event"] == "signal_ignored" for e in rig.events(1)), 30, "SIGUSR1 log"
+        )
+        # A START an hour ahead is refused; one 50 s ahead is reported while hovering; another
+        # epoch after it is a conflict. SIGTERM comes long before that epoch.
+        now = time.time()
+        _publish_start(rig, now + 3600.0)
+        _publish_start(rig, now + 50.0)
+        await rig.wait_until(
+            lambda: any(e["event"] == "start_pending" for e in rig.events(1)), 30, "START report"
+        )
+        _publish_start(rig, now + 40.0)
+        await rig.wait_until(
+            lambda: any(e["event"] == "start_conflict" for e in rig.events(1)), 30, "conflict"
+        )
         phase_before_signal = rig.transitions(1)[-1]
         rig.signal_agent(1)
         codes = await rig.wait_agents(90)
@@ -66,6 +87,37 @@ async def _no_start(out: Path) -> dict:
         }
     finally:
         rig.stop()
+
+
+def _publish_start(rig: Rig, epoch_s: float) -> None:
+    """As the operator (sender 0): one START with this epoch."""
+    from agent.runtime.bus import ZenohBus, ZenohSettings
+    from protocol import keys
+    from protocol.wire import Kind, Sender, mission_id_of_file
+
+    _, mid = mission_id_of_file(PAIR)
+    sender = Sender(mid, 0, key=bytes.fromhex(KEY_HEX))
+    bus = ZenohBus(ZenohSettings(mode="client", connect=(rig.router,)))
+    try:
+        bus.publish(keys.cmd(mid), sender.encode(Kind.START, epoch_s))
+    finally:
+        bus.close()
+
+
+def _publish_misfiled(rig: Rig) -> None:
+    """As vehicle 2 (which is not flying): kinds on keys they do not belong on."""
+    from agent.runtime.bus import ZenohBus, ZenohSettings
+    from protocol import keys
+    from protocol.wire import Kind, Sender, mission_id_of_file
+
+    _, mid = mission_id_of_file(PAIR)
+    sender = Sender(mid, 2, key=bytes.fromhex(KEY_HEX))
+    bus = ZenohBus(ZenohSettings(mode="client", connect=(rig.router,)))
+    try:
+        bus.publish(keys.state(mid, 2), sender.encode(Kind.START, 1e9))
+        bus.publish(keys.cmd(mid), sender.encode(Kind.EVENT, 0.0, 0.5, 1.0))
+    finally:
+        bus.close()
 
 
 async def _operator(rig: Rig, action: str) -> None:
@@ -119,32 +171,20 @@ async def _abort(out: Path) -> dict:
         rig.stop()
 
 
-async def _stall(out: Path) -> dict:
-    rig = await Rig(out, PAIR, (1,)).start()
-    try:
-        await _start_when_ready(rig)
-        await rig.wait_until(lambda: rig.flight_t_s(1) >= 3.0, 60, "3 s of coordinated flight")
-        rig.signal_agent(1, signal.SIGUSR1)
-        codes = await rig.wait_agents(90)
-        return {"rig": rig, "codes": codes, "armed": rig.armed(1)}
-    finally:
-        rig.stop()
-
-
 @pytest.fixture(scope="module")
 def flights(tmp_path_factory):
     base = tmp_path_factory.mktemp("flights")
 
-    async def all_six():
-        names = ("happy", "no_start", "sigterm", "sim_killed", "abort", "stall")
-        runs = (_happy, _no_start, _sigterm, _sim_killed, _abort, _stall)
+    async def all_five():
+        names = ("happy", "no_start", "sigterm", "sim_killed", "abort")
+        runs = (_happy, _no_start, _sigterm, _sim_killed, _abort)
         results = await asyncio.gather(
             *(run(base / name) for name, run in zip(names, runs, strict=True)),
             return_exceptions=True,
         )
         return dict(zip(names, results, strict=True))
 
-    return asyncio.run(all_six())
+    return asyncio.run(all_five())
 
 
 def _result(flights, name: str) -> dict:
@@ -163,6 +203,14 @@ def test_lifecycle_happy_path(flights):
         finished = [e for e in rig.events(vid) if e["event"] == "agent_finished"][0]
         assert finished["rx_messages"] > 0  # it heard its neighbour
         assert r["armed"][vid] is False  # the simulator says: landed and disarmed
+    from agent.flightlog import read_flight_log
+
+    log = read_flight_log(rig.out / "flight-1.csv")
+    used = np.column_stack([log["loop_pos_e_m"], log["loop_pos_n_m"], log["loop_pos_u_m"]])
+    carried_m = np.linalg.norm(used - log.pos_enu_m(), axis=1)
+    # pos_* is the measured sample; loop_pos_* carried it forward by its age (at most 0.1 s,
+    # at well under 10 m/s).
+    assert np.any(carried_m > 0) and np.all(carried_m < 0.1 * 10.0)
     started = [e for e in rig.events(2) if e["event"] == "transition" and e["to"] == "COORDINATING"]
     assert started[0]["start_from"] == 1  # --auto-start: the lowest id sent START
     assert all(gone(pid) for pid in rig.pids())
@@ -171,7 +219,25 @@ def test_lifecycle_happy_path(flights):
 def test_start_never_received_keeps_hovering_and_says_why(flights):
     r = _result(flights, "no_start")
     rig = r["rig"]
-    assert r["before"] == "READY"
+    assert r["before"] == "READY"  # SIGUSR1 neither stalled nor stopped it
+    dropped = {e["channel"]: e["why"] for e in rig.events(1) if e["event"] == "message_dropped"}
+    assert dropped["state"].startswith("START from 2 on the state key")
+    assert dropped["cmd"].startswith("EVENT from 2 on the cmd key")
+    finished = [e for e in rig.events(1) if e["event"] == "agent_finished"][0]
+    assert finished["rx_dropped"]["state"]["malformed"] == 1
+    assert finished["rx_dropped"]["cmd"]["malformed"] == 1
+    events = rig.events(1)
+    refused = [e for e in events if e["event"] == "start_refused"]
+    assert len(refused) == 1 and "s ahead, more than 60 s" in refused[0]["why"]
+    received = [e for e in events if e["event"] == "start_received"]
+    assert len(received) == 1 and received[0]["sender"] == 0  # the 50 s one
+    pending = [e for e in events if e["event"] == "start_pending"][0]
+    assert pending["why"].startswith("START at ") and "(from 0), in " in pending["why"]
+    assert abs(pending["epoch_s"] - received[0]["epoch_s"]) < 1e-3
+    assert 0 < pending["in_s"] < 50
+    conflict = [e for e in events if e["event"] == "start_conflict"]
+    assert len(conflict) == 1 and conflict[0]["why"].startswith("ignored: already starting")
+    assert not [e for e in rig.events(1) if e["event"] in ("stall_injected", "watchdog")]
     for wait in r["waits"]:
         assert "no START received" in wait["why"]
         assert "vehicles not READY: [2]" in wait["why"]
@@ -213,19 +279,6 @@ def test_operator_abort_mid_flight_holds_and_lands(flights):
     assert rig.transitions(1)[-4:] == ["COORDINATING", "ABORT", "LAND", "DONE"]
     abort = [e for e in rig.events(1) if e.get("to") == "ABORT"][0]
     assert abort["kind"] == "operator" and abort["why"] == "ABORT from operator"
-    assert r["codes"] == {1: 1}
-    assert r["armed"] is False
-
-
-def test_stalled_event_loop_is_held_by_the_watchdog(flights):
-    r = _result(flights, "stall")
-    rig = r["rig"]
-    events = rig.events(1)
-    fired = [e for e in events if e["event"] == "watchdog"]
-    assert len(fired) == 1 and fired[0]["hold_acknowledged"] is True
-    abort = [e for e in events if e.get("to") == "ABORT"][0]
-    assert abort["kind"] == "stall"
-    assert rig.transitions(1)[-4:] == ["COORDINATING", "ABORT", "LAND", "DONE"]
     assert r["codes"] == {1: 1}
     assert r["armed"] is False
 

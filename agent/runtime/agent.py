@@ -1,9 +1,16 @@
 """The agent of one vehicle: an explicit lifecycle around the coordination core.
 
     CONNECT → HEALTH → ARM → TAKEOFF → STAGING → READY → COORDINATING → ARRIVED → LAND → DONE
-                        any phase ──(operator ABORT, safety limit, lost link, stall)──→ ABORT
-    ABORT: hold, then land.   SIGINT/SIGTERM: hold, then land cleanly (a second signal stops
-    waiting for touchdown).   Every transition is a line of the JSON-lines event log.
+          any phase ──(operator ABORT, safety limit, lost link, stall, any error)──→ ABORT
+    ABORT: stop the offboard stream, hold, then land and wait until disarmed (an armed vehicle
+    counts as flying whatever its landed state says). SIGINT/SIGTERM: the same, cleanly (a
+    second signal stops waiting for touchdown). An unexpected exception is logged with its
+    traceback and takes the same path (exit code 1). Every transition is a line of the
+    JSON-lines event log.
+
+- Before ARM the plan is checked against the safety limits (p_d,i(t) and p_d,i(t) + offset
+  over [0, t_f], the run-up start and home inside the geofence, at least min_altitude_m above
+  home); the agent refuses to arm with one line saying why.
 
 - STAGING flies (offboard, a carrot at `staging_speed_m_s`) towards p_d,i(0) + the mission's
   initial offset for this vehicle, converted into the vehicle's own local NED frame
@@ -14,20 +21,26 @@
 - READY hovers there, declares the liveliness token, announces READY on the status key and
   waits for START (a start epoch on the command key; with `auto_start` the lowest vehicle id
   publishes it once every vehicle of the mission is READY). While waiting it says, every
-  `waiting_report_s`, which vehicles are not ready and that no START has arrived. A START
-  whose epoch is more than `max_late_start_s` old is refused (γ would jump).
+  `waiting_report_s`, which vehicles are not ready and that no START has arrived, or when the
+  START it has is due. A START whose epoch is more than `max_late_start_s` old is refused (γ
+  would jump), one more than `MAX_START_AHEAD_S` ahead too; a later START with another epoch
+  is logged as a conflict and ignored. Each key accepts only its kinds (state: EVENT and
+  KEEPALIVE, status: STATUS and READY, cmd: START and ABORT); others count as malformed.
 - COORDINATING (from t = −T) runs the mission's control rate on absolute deadlines from the
   epoch: telemetry → mission frame → `agent.core.coordination.VehicleCoordinator.step`
   (in-neighbour estimates propagated from each sample's own mission time) → maybe publish an
-  event → the position-velocity-acceleration setpoint in local NED → one flight-log row.
+  event → the position-velocity-acceleration setpoint in local NED → one flight-log row
+  (pos_*_m the measured position; loop_pos_*_m the latency-extrapolated one the loop used).
   The position setpoint carries a small integral correction of e_PF (`pf_integral_per_s`,
   clamped, off outside `pf_integral_band_m`): PX4's velocity-loop integrator leaves an
   along-track lag at speed for seconds, and ᾱ turns every metre of it into a slower γ.
 - ARRIVED keeps ticking (the core holds p_d(t_f)) for `arrival_hold_s`, then LAND descends in
   offboard to `land_handover_m` above home and hands over to the autopilot's LAND.
 
-Each tick checks the operator, the safety limits, the vehicle link (no position sample for
-`link_loss_timeout_s`) and the watchdog (a stalled loop makes the watchdog thread command HOLD).
+Each tick checks the operator, the safety limits (geofence and min altitude on every offboard
+tick, e_PF while coordinating), the vehicle link (no position sample for
+`link_loss_timeout_s`) and the watchdog (a stalled loop makes the watchdog thread stop the
+setpoint stream and command HOLD).
 """
 
 from __future__ import annotations
@@ -36,6 +49,7 @@ import asyncio
 import enum
 import math
 import time
+import traceback
 from collections.abc import Callable
 from pathlib import Path
 
@@ -50,15 +64,20 @@ from protocol import keys
 from protocol.errors import CpfError, LinkLost
 from protocol.frames import VehicleFrame
 from protocol.wire import (
+    COMMAND_KINDS,
     FLAG_ARRIVED,
     FLAG_HOLDING,
     FLAG_INITIAL,
+    STATE_KINDS,
     Kind,
     Message,
     Receiver,
     Sender,
     with_state,
 )
+
+STATUS_KINDS = frozenset({Kind.STATUS, Kind.READY})
+MAX_START_AHEAD_S = 60.0  # a START epoch further ahead is refused (a wrong clock or a typo)
 
 
 class Phase(enum.IntEnum):
@@ -95,6 +114,11 @@ EXTRA_COLUMNS = (
     "pf_int_e_m",
     "pf_int_n_m",
     "pf_int_u_m",
+    # The position the loop used: the newest sample carried forward by its age (pos_*_m are
+    # the measured sample itself).
+    "loop_pos_e_m",
+    "loop_pos_n_m",
+    "loop_pos_u_m",
 )
 
 
@@ -143,6 +167,7 @@ class Agent:
         self.abort_request: str | None = None
         self.stop_request: str | None = None
         self.force_exit = False
+        self.fault_request: str | None = None  # test-only fault injection (--fault-injection)
         self.watchdog: Watchdog | None = None
         self.ticker: Ticker | None = None
         self.last_tick = None
@@ -151,12 +176,15 @@ class Agent:
         self.gamma_dot = 0.0
         self._flightlog = None
         self._alive_declared = False
+        self._misfiled_seen: set[tuple[str, Kind]] = set()  # logged once per channel and kind
+        self._starts_seen: set[float] = set()  # START epochs already refused or reported
         self.run_up_s = 0.0
         self.run_up_enu = np.zeros(3)
         self.run_up_acc = np.zeros(3)
         self.staging_ned = np.zeros(3)
         self.pf_int_enu_m = np.zeros(3)
         self._pf_last: float | None = None
+        self._above_min_altitude = False  # min_altitude_m applies once the climb has passed it
 
     # --- bus -----------------------------------------------------------------------------
 
@@ -165,18 +193,32 @@ class Agent:
         self.bus.subscribe(keys.all_status(self.mid), self._on_status)
         self.bus.subscribe(keys.cmd(self.mid), self._on_cmd)
 
-    def _accept(self, rx: Receiver, key: str, payload: bytes) -> Message | None:
+    def _accept(
+        self, rx: Receiver, key: str, payload: bytes, kinds: frozenset[Kind], channel: str
+    ) -> Message | None:
+        """The message if it passes the receiver's checks, was published on its sender's own
+        key and is a kind that belongs on this channel; anything else is counted as
+        malformed (in the final report) and the first of each kind per channel is logged."""
         message = rx.accept(payload)
-        if message is not None and keys.vehicle_of(key) not in (None, message.sender):
-            rx.drops["malformed"] += 1
-            rx.last_error = f"sender {message.sender} published on {key}"
+        if message is None:
             return None
-        return message
+        if keys.vehicle_of(key) not in (None, message.sender):
+            why = f"sender {message.sender} published on {key}"
+        elif message.kind not in kinds:
+            why = f"{message.kind.name} from {message.sender} on the {channel} key {key}"
+        else:
+            return message
+        rx.drops["malformed"] += 1
+        rx.last_error = why
+        if (channel, message.kind) not in self._misfiled_seen:
+            self._misfiled_seen.add((channel, message.kind))
+            self.events.write("message_dropped", channel=channel, why=why)
+        return None
 
     def _on_state(self, key: str, payload: bytes) -> None:
         if keys.vehicle_of(key) == self.vid:
             return  # our own publication, delivered back locally
-        message = self._accept(self.state_rx, key, payload)
+        message = self._accept(self.state_rx, key, payload, STATE_KINDS, "state")
         if message is None:
             return
         from agent.core.coordination import Sample
@@ -189,23 +231,52 @@ class Agent:
     def _on_status(self, key: str, payload: bytes) -> None:
         if keys.vehicle_of(key) == self.vid:
             return
-        message = self._accept(self.status_rx, key, payload)
-        if message is not None and message.kind in (Kind.STATUS, Kind.READY):
+        message = self._accept(self.status_rx, key, payload, STATUS_KINDS, "status")
+        if message is not None:
             code = Phase.READY if message.kind is Kind.READY else message.state_code
             self.peer_phase[message.sender] = (code, self.clock.monotonic_s())
 
     def _on_cmd(self, key: str, payload: bytes) -> None:
-        message = self.cmd_rx.accept(payload)
+        message = self._accept(self.cmd_rx, key, payload, COMMAND_KINDS, "cmd")
         if message is None:
             return
         if message.kind is Kind.ABORT and self.abort_request is None:
             self.abort_request = (
                 f"ABORT from {'operator' if message.sender == 0 else message.sender}"
             )
-        elif message.kind is Kind.START and self.start_epoch_s is None:
-            self.start_epoch_s = message.t_s
-            self.start_from = message.sender
-            self.events.write("start_received", epoch_s=message.t_s, sender=message.sender)
+        elif message.kind is Kind.START:
+            self._on_start(message)
+
+    def _on_start(self, message: Message) -> None:
+        """The first acceptable START wins; one too far ahead is refused, a different epoch
+        after it is logged as a conflict (each distinct epoch once; repeats are normal)."""
+        epoch, sender = message.t_s, message.sender
+        if self.start_epoch_s is not None:
+            if abs(epoch - self.start_epoch_s) > 1e-3 and epoch not in self._starts_seen:
+                self._starts_seen.add(epoch)
+                self.events.write(
+                    "start_conflict",
+                    epoch_s=epoch,
+                    sender=sender,
+                    why=f"ignored: already starting at epoch {self.start_epoch_s:.3f} "
+                    f"(from {self.start_from})",
+                )
+            return
+        ahead_s = epoch - self.clock.wall_s()
+        if ahead_s > MAX_START_AHEAD_S:
+            if epoch not in self._starts_seen:
+                self._starts_seen.add(epoch)
+                self.events.write(
+                    "start_refused",
+                    epoch_s=epoch,
+                    sender=sender,
+                    why=f"START epoch is {ahead_s:.1f} s ahead, more than "
+                    f"{MAX_START_AHEAD_S:g} s; check the sender's clock and send a new START.",
+                )
+            return
+        self.start_epoch_s = epoch
+        self.start_from = sender
+        self.events.write("start_received", epoch_s=epoch, sender=sender, in_s=ahead_s)
 
     def _publish(self, key: str, kind: Kind, t_s: float, flags: int = 0) -> None:
         payload = self.sender.encode(kind, t_s, self.gamma, self.gamma_dot, flags)
@@ -242,10 +313,17 @@ class Agent:
             self.events.write("signal", signal=signal_name, action="stop waiting for touchdown")
 
     def inject_stall(self) -> None:
-        """Fault injection (SIGUSR1): block the event loop past the watchdog's timeout."""
+        """Fault injection (SIGUSR1 with --fault-injection): block the event loop past the
+        watchdog's timeout."""
         stall_s = 2.0 * self.cfg.safety.watchdog_s + 0.5
         self.events.write("stall_injected", stall_s=stall_s)
         time.sleep(stall_s)
+
+    def inject_error(self) -> None:
+        """Fault injection (SIGUSR2 with --fault-injection): the next check raises an error
+        that is not an `Abort`, as a failing log write or a library bug would."""
+        self.fault_request = "injected fault (SIGUSR2)"
+        self.events.write("error_injected")
 
     def _mission_t(self) -> float:
         assert self.mission_clock is not None
@@ -253,6 +331,9 @@ class Agent:
 
     def _check(self, now: float, *, link: bool = True) -> None:
         """Raise `Abort` if anything says the nominal flight must end now."""
+        if self.fault_request is not None:
+            why, self.fault_request = self.fault_request, None
+            raise RuntimeError(why)
         if self.stop_request is not None:
             raise Abort("shutdown", f"{self.stop_request} received")
         if self.abort_request is not None:
@@ -296,6 +377,9 @@ class Agent:
                 await self._abort(
                     Abort("link" if isinstance(exc, LinkLost) else "vehicle", str(exc))
                 )
+            except Exception as exc:  # anything else mid-flight still holds and lands
+                code = 1
+                await self._fatal(exc)
         finally:
             if self.watchdog is not None:
                 self.watchdog.stop()
@@ -305,6 +389,37 @@ class Agent:
                 self._flightlog.close()
             self._final_report(code)
         return code
+
+    async def _fatal(self, exc: Exception) -> None:
+        """An unexpected error: log its traceback, then hold and land, shielded from
+        cancellation and bounded in time; never raises."""
+        why = f"{type(exc).__name__}: {exc}"
+        try:
+            self.events.write("fatal_error", why=why, traceback=traceback.format_exc())
+        except Exception:  # the event log itself may be what failed
+            pass
+        safety = self.cfg.safety
+        bound_s = (
+            safety.link_loss_timeout_s + 1.0 + self.tuning.abort_hold_s + safety.land_timeout_s
+            + 2 * 10.0  # the adapter's command timeouts (stop offboard, land)
+        )
+        task = asyncio.ensure_future(self._abort(Abort("fatal", why)))
+        try:
+            await asyncio.wait_for(asyncio.shield(task), bound_s)
+        except TimeoutError:
+            task.cancel()
+            self._write_quietly("abort_timeout", why=f"hold and land not done in {bound_s:g} s")
+        except asyncio.CancelledError:
+            await asyncio.wait({task}, timeout=bound_s)
+            raise
+        except Exception as err:  # the last line of defence
+            self._write_quietly("abort_failed", why=f"{type(err).__name__}: {err}")
+
+    def _write_quietly(self, event: str, **fields: object) -> None:
+        try:
+            self.events.write(event, **fields)
+        except Exception:
+            pass
 
     def _final_report(self, code: int) -> None:
         self.events.write(
@@ -341,6 +456,7 @@ class Agent:
             home=[st.home.lat_deg, st.home.lon_deg, st.home.alt_m],
             local_origin_enu_m=[float(x) for x in self.frame.local_origin_enu_m],
         )
+        self._preflight()
         if not (st.armed and st.landed == "in_air"):
             self.transition(Phase.ARM)
             await self._guard(self.vehicle.arm())
@@ -368,6 +484,70 @@ class Agent:
         self.transition(Phase.DONE)
 
     # --- helpers for the phases -----------------------------------------------------------
+
+    def _preflight(self) -> None:
+        """Refuse to arm if the plan leaves the safety limits: p_d,i(t) and p_d,i(t) + offset
+        over [0, t_f] (the vehicle converges from one to the other), the run-up start and
+        home must lie inside the geofence, and the flown points at least min_altitude_m
+        above home."""
+        assert self.frame is not None
+        safety = self.cfg.safety
+        traj = self.coordinator.params.trajectory
+        t_f = self.mission.duration_s
+        t = np.linspace(0.0, t_f, max(2, int(math.ceil(t_f * self.mission.rate_hz)) + 1))
+        path = np.asarray(traj.position(t), dtype=float)
+        offset = np.array(self.mission.vehicle(self.vid).initial_offset_enu_m, dtype=float)
+        run_up_start = self._run_up()[1]
+        flown = np.vstack([path, path + offset, run_up_start[None, :]])
+        home = self.frame.mission_pos_from_ned(self.vehicle.state.home_local_ned_m)
+        radius = np.hypot(flown[:, 0], flown[:, 1])
+        worst = int(np.argmax(radius))
+        fence = safety.geofence_radius_m
+        if radius[worst] > fence:
+            where = "run-up start" if worst == len(flown) - 1 else "planned trajectory"
+            raise Abort(
+                "preflight",
+                f"refusing to arm: the {where} reaches {radius[worst]:.1f} m from the mission "
+                f"origin, outside geofence_radius_m = {fence:g}",
+            )
+        home_radius = float(np.hypot(home[0], home[1]))
+        if home_radius > fence:
+            raise Abort(
+                "preflight",
+                f"refusing to arm: home is {home_radius:.1f} m from the mission origin, outside "
+                f"geofence_radius_m = {fence:g}",
+            )
+        lowest = float(np.min(flown[:, 2]) - home[2])
+        if lowest < safety.min_altitude_m:
+            raise Abort(
+                "preflight",
+                f"refusing to arm: the planned trajectory goes down to {lowest:.1f} m above "
+                f"home, below min_altitude_m = {safety.min_altitude_m:g}",
+            )
+
+    def _check_position(self, *, altitude: bool = True) -> None:
+        """Geofence (always) and min altitude (once the climb has passed it) of the measured
+        position, on every offboard tick; raises `Abort`."""
+        st = self.vehicle.state
+        if self.frame is None or st.pos_ned_m is None:
+            return
+        safety = self.cfg.safety
+        pos_enu = self.frame.mission_pos_from_ned(st.pos_ned_m)
+        radius = float(np.hypot(pos_enu[0], pos_enu[1]))
+        if radius > safety.geofence_radius_m:
+            raise Abort(
+                "safety",
+                f"{radius:.0f} m from the mission origin, outside the "
+                f"geofence_radius_m = {safety.geofence_radius_m:g}",
+            )
+        height = self._height_above_home()
+        if height >= safety.min_altitude_m:
+            self._above_min_altitude = True
+        elif altitude and self._above_min_altitude:
+            raise Abort(
+                "safety",
+                f"{height:.1f} m above home, below min_altitude_m = {safety.min_altitude_m:g}",
+            )
 
     def _home_up_m(self) -> float:
         """Home's height in the mission frame (its local-frame point projected to ENU)."""
@@ -430,9 +610,12 @@ class Agent:
         timeout_s: float,
         what: str,
         stop: Callable[[], bool] | None = None,
+        *,
+        min_altitude: bool = True,
     ) -> None:
         """Carrot from the current position to `target_ned` at `speed_m_s`; returns on arrival
-        (within `tol_m`, nearly stopped) or when `stop()` holds."""
+        (within `tol_m`, nearly stopped) or when `stop()` holds. Checks the geofence every tick,
+        and min altitude unless `min_altitude` is False (the descent before LAND)."""
         start = np.array(self.vehicle.state.pos_ned_m)
         leg = target_ned - start
         dist = float(np.linalg.norm(leg))
@@ -444,6 +627,7 @@ class Agent:
             now = await ticker.wait()
             self.watchdog.kick()
             self._check(now)
+            self._check_position(altitude=min_altitude)
             along = min(dist, speed_m_s * (now - t0))
             moving = along < dist
             self.vehicle.send_setpoint(
@@ -521,6 +705,7 @@ class Agent:
             now = await ticker.wait()
             self.watchdog.kick()
             self._check(now)
+            self._check_position()
             self.vehicle.send_setpoint(self.staging_ned, zero, zero, tuning.yaw_deg)
             if self.start_epoch_s is not None:
                 late_s = self.clock.wall_s() - self.start_epoch_s
@@ -553,7 +738,17 @@ class Agent:
                 next_auto_publish = now + 0.2
                 if self.start_epoch_s is None:
                     self.start_epoch_s, self.start_from = auto_epoch, self.vid
-            if now >= next_report and self.start_epoch_s is None:
+            if now >= next_report and self.start_epoch_s is not None:
+                next_report = now + tuning.waiting_report_s
+                in_s = self.start_epoch_s - self.clock.wall_s()
+                self.events.write(
+                    "start_pending",
+                    epoch_s=self.start_epoch_s,
+                    in_s=in_s,
+                    why=f"START at {self.start_epoch_s:.3f} (from {self.start_from}), "
+                    f"in {in_s:.1f} s",
+                )
+            elif now >= next_report:
                 next_report = now + tuning.waiting_report_s
                 why = "no START received on " + keys.cmd(self.mid)
                 if missing:
@@ -590,6 +785,7 @@ class Agent:
             self.events.mission_t_s = t_s
             st = vehicle.state
             if t_s < -1e-9:  # flying start: uniform acceleration onto p_d(0) + offset
+                self._check_position()
                 tau = min(t_run, t_s + t_run)
                 acc = self.run_up_acc
                 vehicle.send_setpoint(
@@ -601,7 +797,9 @@ class Agent:
                 continue
             # The newest position sample, carried forward by its age (a few ms at 50 Hz).
             age_s = min(max(st.age_s(now), 0.0), 0.1)
-            pos_enu = frame.mission_pos_from_ned(st.pos_ned_m + st.vel_ned_m_s * age_s)
+            measured_ned = np.array(st.pos_ned_m)
+            measured_enu = frame.mission_pos_from_ned(measured_ned)
+            pos_enu = frame.mission_pos_from_ned(measured_ned + st.vel_ned_m_s * age_s)
             received = list(self.pending.values())
             self.pending.clear()
             sent = False
@@ -625,7 +823,7 @@ class Agent:
             self.last_tick = tick
             log.write_tick(
                 tick,
-                pos_enu,
+                measured_enu,
                 sent,
                 {
                     "rx_messages": self.rx_messages,
@@ -637,6 +835,9 @@ class Agent:
                     "pf_int_e_m": correction[0],
                     "pf_int_n_m": correction[1],
                     "pf_int_u_m": correction[2],
+                    "loop_pos_e_m": pos_enu[0],
+                    "loop_pos_n_m": pos_enu[1],
+                    "loop_pos_u_m": pos_enu[2],
                 },
             )
             first = False
@@ -701,17 +902,31 @@ class Agent:
                 1.0,
                 self.cfg.safety.land_timeout_s,
                 "descent",
+                min_altitude=False,
             )
         await self._land_and_wait()
 
+    async def _stop_watchdog(self) -> None:
+        """Stop the watchdog without blocking the loop; a hold it is sending finishes first,
+        so it cannot arrive after the LAND that follows."""
+        watchdog, self.watchdog = self.watchdog, None
+        if watchdog is not None:
+            watchdog.stop()
+            await asyncio.to_thread(watchdog.join, 2.0)
+
+    async def _stop_offboard(self) -> None:
+        """End the offboard stream (MAVSDK would resend the last setpoint at 20 Hz) and hold."""
+        await self._stop_watchdog()
+        if self.offboard:
+            self.offboard = False
+            await self.vehicle.stop_offboard()
+
     async def _land_and_wait(self) -> None:
-        if self.watchdog is not None:
-            self.watchdog.stop()
-            self.watchdog = None
+        """LAND, then wait (bounded) until the autopilot has disarmed after touchdown."""
+        await self._stop_offboard()
         await self.vehicle.land()
-        self.offboard = False
         deadline = self.clock.monotonic_s() + self.cfg.safety.land_timeout_s
-        while self.vehicle.state.landed != "on_ground" or self.vehicle.state.armed:
+        while self.vehicle.state.armed:
             if self.force_exit:
                 self.events.write("land_not_awaited", why="second signal")
                 return
@@ -724,13 +939,12 @@ class Agent:
     async def _abort(self, exc: Abort) -> None:
         """Hold, then land; bounded, and never raises."""
         self.transition(Phase.ABORT, kind=exc.kind, why=exc.why, **exc.details)
-        if self.watchdog is not None:
-            self.watchdog.stop()
-            self.watchdog = None
+        await self._stop_watchdog()
         st = self.vehicle.state
-        airborne = st.armed and st.landed not in ("on_ground", "unknown")
-        if not airborne and not self.offboard:
-            self.transition(Phase.DONE, why="vehicle on the ground")
+        # Armed counts as flying, whatever the landed state says (it lags an arm or a takeoff
+        # and may be unknown): only a disarmed vehicle is left alone.
+        if not st.armed and not self.offboard:
+            self.transition(Phase.DONE, why="vehicle disarmed on the ground")
             return
         if exc.kind == "link":
             self.events.write(
@@ -740,7 +954,10 @@ class Agent:
             )
         try:
             async with asyncio.timeout(self.cfg.safety.link_loss_timeout_s + 1.0):
-                await self.vehicle.hold()
+                if self.offboard:
+                    await self._stop_offboard()  # stream stopped, then HOLD
+                else:
+                    await self.vehicle.hold()
         except (CpfError, OSError, TimeoutError) as err:
             self.events.write("hold_failed", why=str(err) or "not acknowledged")
         if exc.kind == "link":
