@@ -31,7 +31,7 @@ import numpy as np
 from agent.core.planner import PlanRequest, PlanResult, plan
 from protocol.errors import ConfigError
 from protocol.mission import Mission, format_mission, load_mission, load_toml, mission_from_doc
-from protocol.validate import Problems, check_keys, number, vec3
+from protocol.validate import Problems, check_keys, integer, number, vec3
 
 _PLAN_KEYS = {
     "min_separation_m": True,
@@ -44,6 +44,7 @@ _PLAN_KEYS = {
     "margin_m": False,
 }
 _VEHICLE_KEYS = {"id": True, "start_enu_m": True, "end_enu_m": True, "initial_offset_enu_m": False}
+MAX_DEGREE = 20  # beyond this Bernstein bases lose precision and SLSQP slows to a crawl
 _SPEED_TOLERANCE = 1.01  # the optimiser meets limits on samples; allow 1 % between them
 
 
@@ -52,13 +53,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="mission file to write")
     parser.add_argument("--seed", type=int, help="override [plan].seed")
     parser.add_argument("--force", action="store_true", help="overwrite an existing mission file")
-
-
-def _int(p: Problems, key: str, x: Any, lo: int) -> int | None:
-    if not isinstance(x, int) or isinstance(x, bool) or x < lo:
-        p.add(key, f"expected an integer >= {lo}, got {x!r}")
-        return None
-    return x
 
 
 def _bool(p: Problems, key: str, x: Any) -> bool | None:
@@ -81,8 +75,8 @@ def parse_spec(data: bytes, source: str) -> tuple[Mission, PlanRequest]:
     speed = number(p, "plan.max_speed_m_s", raw_plan.get("max_speed_m_s", 0), positive=True)
     accel = number(p, "plan.max_accel_m_s2", raw_plan.get("max_accel_m_s2", 6.0), positive=True)
     margin = number(p, "plan.margin_m", raw_plan.get("margin_m", 0.5), nonneg=True)
-    degree = _int(p, "plan.degree", raw_plan.get("degree", 7), 3)
-    seed = _int(p, "plan.seed", raw_plan.get("seed", 0), 0)
+    degree = integer(p, "plan.degree", raw_plan.get("degree", 7), 3, MAX_DEGREE)
+    seed = integer(p, "plan.seed", raw_plan.get("seed", 0), 0, 2**32 - 1)
     at_rest = [
         _bool(p, f"plan.{k}", raw_plan.get(k, False)) for k in ("start_at_rest", "end_at_rest")
     ]
