@@ -533,21 +533,26 @@ class Agent:
             return
         safety = self.cfg.safety
         pos_enu = self.frame.mission_pos_from_ned(st.pos_ned_m)
-        radius = float(np.hypot(pos_enu[0], pos_enu[1]))
-        if radius > safety.geofence_radius_m:
-            raise Abort(
-                "safety",
-                f"{radius:.0f} m from the mission origin, outside the "
-                f"geofence_radius_m = {safety.geofence_radius_m:g}",
-            )
+        self._check_geofence(pos_enu)
         height = self._height_above_home()
         if height >= safety.min_altitude_m:
             self._above_min_altitude = True
         elif altitude and self._above_min_altitude:
+            self._below_min_altitude(height)
+
+    def _check_geofence(self, pos_enu: np.ndarray) -> None:
+        limit = self.cfg.safety.geofence_radius_m
+        radius = float(np.hypot(pos_enu[0], pos_enu[1]))
+        if radius > limit:
             raise Abort(
                 "safety",
-                f"{height:.1f} m above home, below min_altitude_m = {safety.min_altitude_m:g}",
+                f"{radius:.0f} m from the mission origin, outside the "
+                f"geofence_radius_m = {limit:g}",
             )
+
+    def _below_min_altitude(self, height: float) -> None:
+        limit = self.cfg.safety.min_altitude_m
+        raise Abort("safety", f"{height:.1f} m above home, below min_altitude_m = {limit:g}")
 
     def _home_up_m(self) -> float:
         """Home's height in the mission frame (its local-frame point projected to ENU)."""
@@ -876,19 +881,10 @@ class Agent:
                 f"max_e_pf_m = {safety.max_e_pf_m:g}",
                 e_pf_m=tick.e_pf_m,
             )
-        radius = float(np.hypot(pos_enu[0], pos_enu[1]))
-        if radius > safety.geofence_radius_m:
-            raise Abort(
-                "safety",
-                f"{radius:.0f} m from the mission origin, outside the "
-                f"geofence_radius_m = {safety.geofence_radius_m:g}",
-            )
+        self._check_geofence(pos_enu)
         height = self._height_above_home()
         if height < safety.min_altitude_m:
-            raise Abort(
-                "safety",
-                f"{height:.1f} m above home, below min_altitude_m = {safety.min_altitude_m:g}",
-            )
+            self._below_min_altitude(height)
 
     async def _land(self) -> None:
         """Descend in offboard to the hand-over height, then the autopilot's LAND."""
