@@ -39,6 +39,8 @@ class Rig:
     mission_path: Path
     vehicles: tuple[int, ...]
     auto_start: bool = False
+    args: list[str] = field(default_factory=list)  # extra `cpf agent` arguments
+    agent_extra: str = ""  # extra agent-file text
     procs: Processes = field(init=False)
     router: str = ""
     gcs_port: int = 0
@@ -60,15 +62,19 @@ class Rig:
             self.procs, mission, self.out / "fleet.toml", self.gcs_port, 0, self.vehicles
         )
         for k, vid in enumerate(self.vehicles):
+            port = await self.link_port(vid, base + k)
             path = self.out / f"agent-{vid}.toml"
-            path.write_text(
-                agent_file(self.mission_path.resolve(), vid, base + k, self.router, key, self.out)
-            )
-            argv = [*CPF, "agent", "--config", str(path)]
-            self.agents[vid] = self.procs.start(
-                f"agent-{vid}", argv + (["--auto-start"] if self.auto_start else [])
-            )
+            text = agent_file(self.mission_path.resolve(), vid, port, self.router, key, self.out)
+            path.write_text(text + self.agent_extra)
+            argv = [*CPF, "agent", "--config", str(path), *self.args]
+            if self.auto_start:
+                argv.append("--auto-start")
+            self.agents[vid] = self.procs.start(f"agent-{vid}", argv)
         return self
+
+    async def link_port(self, vid: int, sim_port: int) -> int:
+        """The UDP port vehicle `vid`'s agent listens on; the simulator sends to `sim_port`."""
+        return sim_port
 
     def events(self, vid: int) -> list[dict]:
         from agent.runtime.events import read_events

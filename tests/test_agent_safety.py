@@ -26,7 +26,6 @@ from pathlib import Path
 import pytest
 from agent_util import Rig, gone
 
-from agent.fleet import CPF, Processes, agent_file, start_router, start_sim
 from agent.netutil import free_udp_block
 
 PAIR = Path(__file__).parent / "missions" / "pair.toml"
@@ -113,40 +112,17 @@ class MavlinkTap:
 
 @dataclass
 class SafetyRig(Rig):
-    """A `Rig` whose agents get extra arguments, extra agent-file text and optionally a tap."""
+    """A `Rig` whose agents optionally talk to the simulator through a MAVLink tap."""
 
-    args: list[str] = field(default_factory=list)
-    agent_extra: str = ""
     tap: bool = False
     taps: dict[int, MavlinkTap] = field(default_factory=dict)
 
-    async def start(self) -> SafetyRig:
-        from agent_util import KEY_HEX
-
-        from protocol.mission import load_mission
-
-        self.out.mkdir(parents=True, exist_ok=True)
-        (self.out / "logs").mkdir(exist_ok=True)
-        self.procs = Processes(self.out / "logs")
-        mission = load_mission(self.mission_path)
-        self.gcs_port = free_udp_block(1)
-        key = self.out / "mission.key"
-        key.write_text(KEY_HEX)
-        _, self.router = await start_router(self.procs)
-        self.sim, base = await start_sim(
-            self.procs, mission, self.out / "fleet.toml", self.gcs_port, 0, self.vehicles
-        )
-        for k, vid in enumerate(self.vehicles):
-            port = base + k
-            if self.tap:
-                port = free_udp_block(1)
-                self.taps[vid] = await MavlinkTap(base + k, port).start()
-            path = self.out / f"agent-{vid}.toml"
-            text = agent_file(self.mission_path.resolve(), vid, port, self.router, key, self.out)
-            path.write_text(text + self.agent_extra)
-            argv = [*CPF, "agent", "--config", str(path), *self.args]
-            self.agents[vid] = self.procs.start(f"agent-{vid}", argv)
-        return self
+    async def link_port(self, vid: int, sim_port: int) -> int:
+        if not self.tap:
+            return sim_port
+        port = free_udp_block(1)
+        self.taps[vid] = await MavlinkTap(sim_port, port).start()
+        return port
 
     def stop(self) -> None:
         super().stop()
