@@ -6,6 +6,7 @@ import asyncio
 import json
 import signal
 import socket
+import subprocess
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -23,6 +24,20 @@ async def wait_for(predicate: Callable[[], bool], timeout_s: float = 5.0) -> Non
             return
         await asyncio.sleep(0.02)
     raise TimeoutError(f"condition not met within {timeout_s} s")
+
+
+def stop_process(proc: subprocess.Popen, timeout_s: float = 10.0) -> None:
+    """SIGTERM `proc` (by its PID), SIGKILL it if it outlives `timeout_s`, close its pipes."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    for pipe in (proc.stdout, proc.stderr):
+        if pipe is not None:
+            pipe.close()
 
 
 # --- a rig of real processes: Zenoh router, bundled simulator, agents ----------------------

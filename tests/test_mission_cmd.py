@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import signal
 import subprocess
 
 import pytest
+from agent_util import stop_process
 
 from agent.fleet import CPF
 
@@ -41,14 +41,7 @@ def test_command_that_reached_no_agent_fails_with_one_line(action, tmp_path):
             timeout=60,
         )
     finally:
-        router.send_signal(signal.SIGTERM)
-        try:
-            router.wait(10)
-        except subprocess.TimeoutExpired:
-            router.kill()
-            router.wait()
-        router.stdout.close()
-        router.stderr.close()
+        stop_process(router)
     assert proc.returncode == 1
     assert "no agent of it was seen alive" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1

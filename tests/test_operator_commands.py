@@ -9,7 +9,7 @@ import sys
 import time
 
 import pytest
-from agent_util import wait_for
+from agent_util import stop_process, wait_for
 
 from agent.netutil import free_tcp_port
 from agent.runtime.bus import ZenohBus, ZenohSettings
@@ -35,15 +35,7 @@ def router():
         assert f"listening on tcp/127.0.0.1:{port}" in line, proc.stderr.read()
         yield proc, f"tcp/127.0.0.1:{port}"
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        proc.stdout.close()
-        proc.stderr.close()
+        stop_process(proc)
 
 
 @pytest.mark.integration

@@ -3,10 +3,10 @@ setup instead of silently running without TLS."""
 
 from __future__ import annotations
 
-import signal
 import subprocess
 
 import pytest
+from agent_util import stop_process
 
 from agent.fleet import CPF
 from agent.runtime.bus import ZenohSettings, open_session
@@ -29,15 +29,7 @@ def test_router_on_port_zero_prints_the_port_it_got_and_accepts_a_client_there()
         session = open_session(ZenohSettings(mode="client", connect=(endpoint,)))  # or raises
         session.close()
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        proc.stdout.close()
-        proc.stderr.close()
+        stop_process(proc)
     assert proc.returncode == 0
 
 
