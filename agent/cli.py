@@ -29,6 +29,7 @@ COMMANDS: dict[str, Command] = {
     "sim": Command("sim.cli", "run the bundled MAVLink quadrotor simulator"),
     "agent": Command("agent.runtime.cli", "run the agent of one vehicle"),
     "fleet": Command("agent.fleet", "fly a whole mission: simulator, agents, Zenoh, report"),
+    "report": Command("agent.commands.report", "summary and figures from agents' flight logs"),
     "mission": Command("agent.commands.mission", "operator commands: start or abort a mission"),
     "router": Command("agent.commands.router", "run a Zenoh router for field deployments"),
 }

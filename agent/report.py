@@ -18,12 +18,12 @@ summary.json keys (times in mission seconds):
     (seed, loss, delay_s, h, ...).
 
 Public API:
-    load_logs(out_dir, mission) -> dict[int, FlightLog]
+    load_logs(out_dir, mission, paths=None) -> dict[int, FlightLog]
     summarize(mission, logs, *, trigger=None, settle_band_s=0.1, sim_time_s=None,
               wall_time_s=None, extra=None) -> dict
     draw_figures(mission, logs, out_dir) -> list[Path]
     write_report(mission, out_dir, *, settle_band_s=0.1, wall_time_s=None, extra=None,
-                 figures=True) -> dict          (reads the logs, writes summary.json + PNGs)
+                 figures=True, paths=None) -> dict   (reads the logs, writes summary.json + PNGs)
 """
 
 from __future__ import annotations
@@ -42,10 +42,13 @@ from protocol.errors import ConfigError
 from protocol.mission import Mission
 
 
-def load_logs(out_dir: str | Path, mission: Mission) -> dict[int, FlightLog]:
+def load_logs(
+    out_dir: str | Path, mission: Mission, paths: dict[int, Path] | None = None
+) -> dict[int, FlightLog]:
+    """Every vehicle's flight log: `paths[id]` where given, else flight-<id>.csv in out_dir."""
     logs = {}
     for i in mission.ids:
-        path = log_path(out_dir, i)
+        path = paths[i] if paths and i in paths else log_path(out_dir, i)
         if not path.exists():
             raise ConfigError(f"{path}: missing flight log of vehicle {i}")
         log = read_flight_log(path)
@@ -288,9 +291,11 @@ def write_report(
     wall_time_s: float | None = None,
     extra: dict | None = None,
     figures: bool = True,
+    paths: dict[int, Path] | None = None,
 ) -> dict:
-    """Read flight-<id>.csv from `out_dir`, write summary.json (and figures), return the dict."""
-    logs = load_logs(out_dir, mission)
+    """Read flight-<id>.csv from `out_dir` (or `paths`), write summary.json (and figures) into
+    `out_dir`, return the dict."""
+    logs = load_logs(out_dir, mission, paths)
     summary = summarize(
         mission,
         logs,
