@@ -62,10 +62,6 @@ def log_path(out_dir: str | Path, vehicle_id: int) -> Path:
     return Path(out_dir) / f"flight-{vehicle_id}.csv"
 
 
-def _fmt(x: float) -> str:
-    return repr(float(x)) if math.isfinite(x) else "nan"
-
-
 class FlightLogWriter:
     def __init__(
         self,
@@ -79,9 +75,10 @@ class FlightLogWriter:
         self.columns = (
             BASE_COLUMNS + tuple(f"gamma_hat_{j}" for j in self.neighbours) + self.extra_columns
         )
+        # One line per tick built by C-level maps (shortest round-trip repr of each float) and
+        # one write + flush, so a killed process loses at most the row being written.
         self._file = self.path.open("w", newline="", encoding="utf-8")
-        self._csv = csv.writer(self._file)
-        self._csv.writerow(self.columns)
+        self._file.write(",".join(self.columns) + "\n")
         self._file.flush()
 
     def write_tick(
@@ -93,7 +90,9 @@ class FlightLogWriter:
     ) -> None:
         sp = tick.setpoint
         p = pos_enu_m
-        row = [
+        extra = extra or {}
+        est = {n.vehicle_id: n.gamma_hat for n in tick.neighbours}
+        row = (
             tick.t_s,
             tick.gamma,
             tick.gamma_dot,
@@ -109,13 +108,14 @@ class FlightLogWriter:
             tick.alpha,
             tick.h,
             tick.self_error,
-        ]
-        cells = [_fmt(x) for x in row] + ["1" if sent else "0", "1" if tick.arrived else "0"]
-        est = {n.vehicle_id: n.gamma_hat for n in tick.neighbours}
-        cells += [_fmt(est.get(j, math.nan)) for j in self.neighbours]
-        extra = extra or {}
-        cells += [_fmt(extra.get(c, math.nan)) for c in self.extra_columns]
-        self._csv.writerow(cells)
+        )
+        rest = (
+            *(est.get(j, math.nan) for j in self.neighbours),
+            *(extra.get(c, math.nan) for c in self.extra_columns),
+        )
+        flags = f",{int(bool(sent))},{int(bool(tick.arrived))}"
+        tail = "," + ",".join(map(repr, map(float, rest))) if rest else ""
+        self._file.write(",".join(map(repr, map(float, row))) + flags + tail + "\n")
         self._file.flush()
 
     def close(self) -> None:

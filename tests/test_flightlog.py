@@ -3,6 +3,8 @@
 import numpy as np
 import pytest
 from conftest import line_mission
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from agent.core.coordination import VehicleCoordinator
 from agent.flightlog import BASE_COLUMNS, FlightLogWriter, read_flight_log
@@ -54,3 +56,21 @@ def test_a_file_that_is_not_a_flight_log_is_refused(tmp_path):
         read_flight_log(path)
     with pytest.raises(ConfigError, match="flight-<id>.csv"):
         read_flight_log(tmp_path / "log.csv")
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=3, max_size=3))
+def test_every_float_reads_back_exactly(tmp_path_factory, values):
+    path = tmp_path_factory.mktemp("log") / "flight-1.csv"
+    c = VehicleCoordinator(line_mission(2), 1)
+    c.start(0.0)
+    tick = c.step(0.0, np.zeros(3))
+    with FlightLogWriter(path, extra_columns=("a", "b", "c")) as w:
+        w.write_tick(tick, np.array([5e-324, -0.0, 1.7976931348623157e308]), sent=True,
+                     extra=dict(zip("abc", values, strict=True)))
+    log = read_flight_log(path)
+    got = [float(log[k][0]) for k in "abc"]
+    assert [repr(x) for x in got] == [repr(float(x)) for x in values]
+    assert [repr(float(log[k][0])) for k in ("pos_e_m", "pos_n_m", "pos_u_m")] == [
+        "5e-324", "-0.0", "1.7976931348623157e+308"]
+    assert log["gamma"][0] == tick.gamma and log["sent"][0] == 1
