@@ -15,6 +15,16 @@ from dataclasses import dataclass
 
 from protocol.errors import CpfError
 
+# The optional part of cpf that brings each import (pyproject.toml's extras).
+EXTRAS = {"pymavlink": "sim", "scipy": "plan", "matplotlib": "report"}
+
+
+def missing_extra(exc: ModuleNotFoundError) -> str | None:
+    """`pip install 'cpf[EXTRA]'` advice for an optional dependency that is not installed."""
+    top = (exc.name or "").split(".")[0]
+    extra = EXTRAS.get(top)
+    return None if extra is None else f"needs {top}: pip install 'cpf[{extra}]' (or 'cpf[all]')"
+
 
 @dataclass(frozen=True)
 class Command:
@@ -60,6 +70,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         module = importlib.import_module(command.module)
     except ModuleNotFoundError as exc:
+        advice = missing_extra(exc)
+        if advice:
+            print(f"cpf {name}: error: {advice}", file=sys.stderr)
+            return 2
         if exc.name and command.module.startswith(exc.name):
             print(f"cpf: error: `cpf {name}` is not available in this build", file=sys.stderr)
             return 2
@@ -71,6 +85,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(module.run(parsed) or 0)
     except CpfError as exc:
         print(f"cpf {name}: error: {exc}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as exc:
+        advice = missing_extra(exc)
+        if advice is None:
+            raise
+        print(f"cpf {name}: error: {advice}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"cpf {name}: interrupted", file=sys.stderr)

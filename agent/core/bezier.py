@@ -7,17 +7,18 @@ Units: control points in metres; t in seconds; derivatives in m/s and m/s².
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
-from scipy.special import comb
 
 
 @lru_cache(maxsize=64)
 def _binomials(degree: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     k = np.arange(degree + 1)
-    return comb(degree, k), k, degree - k
+    binomials = np.array([math.comb(degree, j) for j in range(degree + 1)], dtype=float)
+    return binomials, k, degree - k
 
 
 def bernstein_matrix(degree: int, tau: np.ndarray | float) -> np.ndarray:

@@ -19,11 +19,10 @@ Units: metres, seconds, mission ENU frame.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import minimize
-from scipy.special import comb
 
 from agent.core.bezier import Bezier, bernstein_matrix
 
@@ -83,10 +82,10 @@ def _difference_matrix(degree: int, order: int, t_f_s: float) -> np.ndarray:
 
 def _gram(degree: int, t_f_s: float) -> np.ndarray:
     """G[i, j] = ∫_0^t_f B_i,n(t/t_f) B_j,n(t/t_f) dt (exact)."""
-    k = np.arange(degree + 1)
-    num = comb(degree, k)[:, None] * comb(degree, k)[None, :]
-    den = comb(2 * degree, k[:, None] + k[None, :]) * (2 * degree + 1)
-    return t_f_s * num / den
+    k = range(degree + 1)
+    c = np.array([math.comb(degree, j) for j in k], dtype=float)
+    den = np.array([[math.comb(2 * degree, i + j) for j in k] for i in k], dtype=float)
+    return t_f_s * np.outer(c, c) / (den * (2 * degree + 1))
 
 
 def closest_approach(pos_m: np.ndarray, t_s: np.ndarray) -> Closest:
@@ -196,6 +195,8 @@ def plan(req: PlanRequest) -> PlanResult:
     constraints = [norm_limit(b1, req.max_speed_m_s), norm_limit(b2, req.max_accel_m_s2)]
     if pairs:
         constraints.insert(0, {"type": "ineq", "fun": separation, "jac": separation_jac})
+    from scipy.optimize import minimize  # only planning needs scipy (the `plan` extra)
+
     res = minimize(
         cost,
         x0,
