@@ -25,7 +25,6 @@ is not part of equality, so a formatted copy of a mission compares equal to the 
 from __future__ import annotations
 
 import hashlib
-import math
 import tomllib
 from collections import deque
 from dataclasses import dataclass, field, replace
@@ -36,7 +35,7 @@ from protocol.envelope import DEFAULT_ENVELOPE, Envelope, envelope_from_table
 from protocol.errors import ConfigError
 from protocol.frames import Geodetic
 from protocol.mission_format import format_mission as format_mission  # re-export
-from protocol.validate import Problems, Vec3, check_keys, is_number, number, vec3
+from protocol.validate import Problems, Vec3, bounded, check_keys, integer, number, vec3
 
 
 @dataclass(frozen=True)
@@ -145,6 +144,18 @@ _SCHEMA: dict[str, dict[str, bool]] = {  # table → {key: required}
     "envelope": {},  # optional; its keys are checked by protocol.envelope
 }
 _VEHICLE_KEYS = {"id": True, "control_points_enu_m": True, "initial_offset_enu_m": False}
+# Bounds of every number, chosen for real missions and checked before anything is built from
+# them (a vehicle id of 10**12 must not make anyone allocate range(1, 10**12)).
+MAX_VEHICLES = 250  # MAVLink system ids are 1..255; a few stay for ground stations
+MAX_DURATION_S = 3600.0  # t_f: an hour of coordinated flight
+MIN_DURATION_S = 1.0
+MAX_CONTROL_POINTS = 32  # Bezier degree ≤ 31
+MAX_COORD_M = 20_000.0  # control points within ±20 km of the origin, east/north/up
+MAX_OFFSET_M = 1_000.0  # staging offsets
+ALT_RANGE_M = (-500.0, 9_000.0)  # origin altitude AMSL
+GAIN_MAX = {"a": 100.0, "b": 100.0, "k_pf": 100.0, "eta": 1000.0}
+PACE_RANGE = (0.05, 5.0)  # γ̇_d: desired pace, s of path per s
+MAX_PACE_STEPS = 100
 _ORIGIN_KEYS = ("lat_deg", "lon_deg", "alt_m")
 MIN_RATE_HZ, MAX_RATE_HZ = 5.0, 500.0  # control rate bounds
 
@@ -174,7 +185,8 @@ def load_toml(data: bytes, source: str) -> dict[str, Any]:
     """TOML bytes → document; a syntax error is one ConfigError line naming the file."""
     try:
         return tomllib.loads(data.decode("utf-8"))
-    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError, ValueError) as exc:  # ValueError:
+        # an integer too long for Python's int parser (more than 4300 digits)
         raise ConfigError(f"{source}: not valid TOML: {exc}") from None
 
 
@@ -191,9 +203,9 @@ def mission_from_doc(doc: dict[str, Any], source: str) -> Mission:
     if "name" in m and (not isinstance(name, str) or not name.strip()):
         p.add("mission.name", f"expected a non-empty string, got {name!r}")
         name = ""
-    duration = number(p, "mission.duration_s", m["duration_s"], positive=True) if (
-        "duration_s" in m
-    ) else None
+    duration = bounded(
+        p, "mission.duration_s", m["duration_s"], MIN_DURATION_S, MAX_DURATION_S, "s"
+    ) if "duration_s" in m else None
     rate = number(p, "mission.rate_hz", m.get("rate_hz", 50), positive=True)
     if rate is not None and not MIN_RATE_HZ <= rate <= MAX_RATE_HZ:
         p.add(
@@ -211,17 +223,14 @@ def mission_from_doc(doc: dict[str, Any], source: str) -> Mission:
             for k in o:
                 if k not in _ORIGIN_KEYS:
                     p.add(f"mission.origin.{k}", "unknown key (allowed: lat_deg, lon_deg, alt_m)")
-            vals = []
-            for k in _ORIGIN_KEYS:
-                if k not in o:
+            vals: list[float | None] = []
+            limits = ((-90.0, 90.0, "deg"), (-180.0, 180.0, "deg"), (*ALT_RANGE_M, "m AMSL"))
+            for k, (lo, hi, unit) in zip(_ORIGIN_KEYS, limits, strict=True):
+                if k in o:
+                    vals.append(bounded(p, f"mission.origin.{k}", o[k], lo, hi, unit))
+                else:
                     p.add(f"mission.origin.{k}", "missing")
                     vals.append(None)
-                else:
-                    vals.append(number(p, f"mission.origin.{k}", o[k]))
-            if vals[0] is not None and not -90 <= vals[0] <= 90:
-                p.add("mission.origin.lat_deg", f"must be within [-90, 90], got {vals[0]!r}")
-            if vals[1] is not None and not -180 <= vals[1] <= 180:
-                p.add("mission.origin.lon_deg", f"must be within [-180, 180], got {vals[1]!r}")
             if None not in vals:
                 origin = Geodetic(*vals)
 
@@ -229,34 +238,36 @@ def mission_from_doc(doc: dict[str, Any], source: str) -> Mission:
 
     g = _table(p, doc, "gains")
     gains_vals = {
-        k: number(p, f"gains.{k}", g[k], positive=True) for k in _SCHEMA["gains"] if k in g
+        k: bounded(p, f"gains.{k}", g[k], 0.0, GAIN_MAX[k], open_lo=True)
+        for k in _SCHEMA["gains"]
+        if k in g
     }
 
     t = _table(p, doc, "trigger")
     kind = t.get("kind", "event")
     if "kind" in t and kind not in ("event", "periodic"):
         p.add("trigger.kind", f'expected "event" or "periodic", got {kind!r}')
-    c1 = number(p, "trigger.c1", t.get("c1", 0.03), positive=True)
-    c2 = number(p, "trigger.c2", t.get("c2", 0.0), nonneg=True)
-    c3 = number(p, "trigger.c3", t.get("c3", 0.0), nonneg=True)
+    c1 = bounded(p, "trigger.c1", t.get("c1", 0.03), 0.0, 10.0, "s", open_lo=True)
+    c2 = bounded(p, "trigger.c2", t.get("c2", 0.0), 0.0, 10.0, "s")
+    c3 = bounded(p, "trigger.c3", t.get("c3", 0.0), 0.0, 100.0, "1/s")
 
     pc = _table(p, doc, "pace")
-    initial = number(p, "pace.initial", pc.get("initial", 1.0), positive=True)
+    initial = bounded(p, "pace.initial", pc.get("initial", 1.0), *PACE_RANGE)
     ramp = pc.get("ramp_per_s2")
     if ramp is not None:
-        ramp = number(p, "pace.ramp_per_s2", ramp, positive=True)
+        ramp = bounded(p, "pace.ramp_per_s2", ramp, 0.0, 100.0, "1/s²", open_lo=True)
     steps: list[PaceStep] = []
     raw_steps = pc.get("steps", [])
-    if not isinstance(raw_steps, list):
-        p.add("pace.steps", "expected a list of { t_s = ..., rate = ... }")
+    if not isinstance(raw_steps, list) or len(raw_steps) > MAX_PACE_STEPS:
+        p.add("pace.steps", f"expected a list of at most {MAX_PACE_STEPS} {{ t_s, rate }}")
         raw_steps = []
     for k, s in enumerate(raw_steps):
         key = f"pace.steps[{k}]"
         if not isinstance(s, dict) or set(s) != {"t_s", "rate"}:
             p.add(key, f"expected {{ t_s = ..., rate = ... }}, got {s!r}")
             continue
-        ts = number(p, f"{key}.t_s", s["t_s"], nonneg=True)
-        rt = number(p, f"{key}.rate", s["rate"], positive=True)
+        ts = bounded(p, f"{key}.t_s", s["t_s"], 0.0, MAX_DURATION_S, "s")
+        rt = bounded(p, f"{key}.rate", s["rate"], *PACE_RANGE)
         if ts is not None and rt is not None:
             if steps and ts <= steps[-1].t_s:
                 p.add(f"{key}.t_s", f"steps must be in increasing time, {ts} <= {steps[-1].t_s}")
@@ -270,45 +281,43 @@ def mission_from_doc(doc: dict[str, Any], source: str) -> Mission:
     elif not isinstance(raw_vehicles, list) or not all(isinstance(v, dict) for v in raw_vehicles):
         p.add("vehicles", "expected [[vehicles]] tables")
         raw_vehicles = []
+    elif len(raw_vehicles) > MAX_VEHICLES:
+        p.add("vehicles", f"at most {MAX_VEHICLES} vehicles, got {len(raw_vehicles)}")
+        raw_vehicles = []
     ids_seen: list[int] = []
+    ids_bad = False  # an id that is unreadable, out of bounds or repeated
     for k, v in enumerate(raw_vehicles):
         key = f"vehicles[{k}]"
         check_keys(p, key, v, _VEHICLE_KEYS)
-        vid = v.get("id")
-        if "id" in v and (not isinstance(vid, int) or isinstance(vid, bool) or vid < 1):
-            p.add(f"{key}.id", f"expected a positive integer, got {vid!r}")
-            vid = None
-        if isinstance(vid, int) and vid in ids_seen:
+        vid = integer(p, f"{key}.id", v["id"], 1, MAX_VEHICLES) if "id" in v else None
+        if vid is not None and vid in ids_seen:
             p.add(f"{key}.id", f"duplicate vehicle id {vid}")
             vid = None
-        if isinstance(vid, int):
+        ids_bad |= vid is None
+        if vid is not None:
             ids_seen.append(vid)
         pts_raw = v.get("control_points_enu_m")
         pts = None
         if "control_points_enu_m" in v:
-            if not isinstance(pts_raw, list) or len(pts_raw) < 2 or not all(
-                isinstance(q, list) and len(q) == 3 and all(is_number(c) for c in q)
-                for q in pts_raw
-            ):
-                p.add(
-                    f"{key}.control_points_enu_m",
-                    "expected a list of at least two [x, y, z] points in metres",
-                )
-            elif not all(math.isfinite(float(c)) for q in pts_raw for c in q):
-                p.add(f"{key}.control_points_enu_m", "expected finite numbers (no nan/inf)")
+            ckey = f"{key}.control_points_enu_m"
+            if not isinstance(pts_raw, list) or not 2 <= len(pts_raw) <= MAX_CONTROL_POINTS:
+                p.add(ckey, f"expected a list of 2..{MAX_CONTROL_POINTS} [x, y, z] points, metres")
             else:
-                pts = tuple((float(q[0]), float(q[1]), float(q[2])) for q in pts_raw)
-        off = vec3(p, f"{key}.initial_offset_enu_m", v.get("initial_offset_enu_m", [0, 0, 0]))
+                n_bad = len(p.lines)
+                got = [vec3(p, f"{ckey}[{q}]", c, MAX_COORD_M) for q, c in enumerate(pts_raw)]
+                if len(p.lines) == n_bad:
+                    pts = tuple(c for c in got if c is not None)
+        off = vec3(
+            p, f"{key}.initial_offset_enu_m", v.get("initial_offset_enu_m", [0, 0, 0]), MAX_OFFSET_M
+        )
         if isinstance(vid, int) and pts is not None and off is not None:
             vehicles.append(VehicleSpec(vid, pts, off))
-    n_before = len(p.lines)
-    if ids_seen:
-        missing = sorted(set(range(1, max(ids_seen) + 1)) - set(ids_seen))
-        duplicates = any("duplicate vehicle id" in line for line in p.lines)
-        if missing and not duplicates:
-            p.add("vehicles", f"ids must be 1..n; missing {missing}")
-    # Edges are checked against the ids only once the ids themselves are right.
-    ids_ok = len(p.lines) == n_before and not any(".id:" in line for line in p.lines)
+    # A gap is only worth a line when every id was readable and unique (ids ≤ MAX_VEHICLES, so
+    # the range is small); edges are checked against the ids only once the ids are right.
+    missing = sorted(set(range(1, max(ids_seen, default=0) + 1)) - set(ids_seen))
+    if missing and not ids_bad:
+        p.add("vehicles", f"ids must be 1..n; missing {missing}")
+    ids_ok = not ids_bad and not missing
 
     edges: list[tuple[int, int]] = []
     topo = _table(p, doc, "topology")

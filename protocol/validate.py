@@ -17,17 +17,34 @@ from protocol.errors import ConfigError
 Vec3 = tuple[float, float, float]
 
 
+def printable(text: str) -> str:
+    """`text` with control characters escaped, so one problem stays one terminal line."""
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
 class Problems:
     def __init__(self, source: str) -> None:
         self.source = source
         self.lines: list[str] = []
 
     def add(self, key: str, what: str) -> None:
-        self.lines.append(f"{self.source}: {key}: {what}")
+        self.lines.append(f"{self.source}: {printable(key)}: {printable(what)}")
 
     def raise_if_any(self) -> None:
         if self.lines:
             raise ConfigError("\n".join(self.lines))
+
+
+def _short(x: Any, limit: int = 60) -> str:
+    """repr of a value for an error line, cut so a huge value cannot flood the terminal."""
+    if isinstance(x, int) and abs(x) >= 10**40:  # no str(): Python refuses > 4300 digits
+        digits = math.floor(math.log10(abs(x))) + 1
+        digits -= 10 ** (digits - 1) > abs(x)  # log10 rounds up just below a power of ten
+        return f"an integer of {digits} digits"
+    text = repr(x)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def is_number(x: Any) -> bool:
@@ -38,9 +55,13 @@ def number(
     p: Problems, key: str, x: Any, *, positive: bool = False, nonneg: bool = False
 ) -> float | None:
     if not is_number(x):
-        p.add(key, f"expected a number, got {type(x).__name__} {x!r}")
+        p.add(key, f"expected a number, got {type(x).__name__} {_short(x)}")
         return None
-    x = float(x)
+    try:
+        x = float(x)
+    except OverflowError:
+        p.add(key, f"number too large, got {_short(x)}")
+        return None
     if not math.isfinite(x):
         p.add(key, f"expected a finite number, got {x!r}")
         return None
@@ -53,14 +74,35 @@ def number(
     return x
 
 
-def vec3(p: Problems, key: str, x: Any) -> Vec3 | None:
+def bounded(
+    p: Problems, key: str, x: Any, lo: float, hi: float, unit: str = "", *, open_lo: bool = False
+) -> float | None:
+    """A finite number in [lo, hi] (or (lo, hi] with `open_lo`); `unit` is named in the error."""
+    v = number(p, key, x)
+    if v is not None and not ((v > lo if open_lo else v >= lo) and v <= hi):
+        left = "(" if open_lo else "["
+        p.add(key, f"must be within {left}{lo:g}, {hi:g}]{' ' + unit if unit else ''}, got {v!r}")
+        return None
+    return v
+
+
+def vec3(p: Problems, key: str, x: Any, limit_m: float = math.inf) -> Vec3 | None:
+    """[x, y, z] in metres, each finite and within ±limit_m."""
     if not isinstance(x, list) or len(x) != 3 or not all(is_number(c) for c in x):
-        p.add(key, f"expected [x, y, z] in metres, got {x!r}")
+        p.add(key, f"expected [x, y, z] in metres, got {_short(x)}")
         return None
-    if not all(math.isfinite(float(c)) for c in x):
-        p.add(key, f"expected finite numbers, got {x!r}")
+    try:
+        v = (float(x[0]), float(x[1]), float(x[2]))
+    except OverflowError:
+        p.add(key, f"expected [x, y, z] in metres, got numbers too large: {_short(x)}")
         return None
-    return (float(x[0]), float(x[1]), float(x[2]))
+    if not all(math.isfinite(c) for c in v):
+        p.add(key, f"expected finite numbers, got {_short(x)}")
+        return None
+    if any(abs(c) > limit_m for c in v):
+        p.add(key, f"each coordinate must be within ±{limit_m:g} m, got {_short(x)}")
+        return None
+    return v
 
 
 def check_keys(p: Problems, prefix: str, raw: dict, keys: dict[str, bool]) -> None:
@@ -98,9 +140,9 @@ def within(p: Problems, key: str, x: Any, lo: float, hi: float) -> float | None:
 def integer(p: Problems, key: str, x: Any, lo: int, hi: int) -> int | None:
     """A whole number (not a float, not a bool) in [lo, hi]."""
     if not isinstance(x, int) or isinstance(x, bool):
-        p.add(key, f"expected a whole number, got {type(x).__name__} {x!r}")
+        p.add(key, f"expected a whole number, got {type(x).__name__} {_short(x)}")
         return None
     if not lo <= x <= hi:
-        p.add(key, f"must be within [{lo}, {hi}], got {x!r}")
+        p.add(key, f"must be within [{lo}, {hi}], got {_short(x)}")
         return None
     return x

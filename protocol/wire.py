@@ -365,7 +365,7 @@ def mission_id_of_file(path: str | Path) -> tuple[str, int]:
         raise ConfigError(f"{p}: cannot read mission file ({exc.strerror})") from None
     try:
         name = tomllib.loads(raw.decode("utf-8"))["mission"]["name"]
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError, ValueError) as exc:
         raise ConfigError(f"{p}: not valid TOML ({exc})") from None
     except (KeyError, TypeError):
         raise ConfigError(f"{p}: mission.name: missing") from None

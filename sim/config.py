@@ -213,8 +213,8 @@ def fleet_from_doc(doc: dict[str, Any], source: str) -> FleetConfig:
     }
 
     raw_vehicles = doc.get("vehicles")
-    if not isinstance(raw_vehicles, list) or not raw_vehicles:
-        p.add("vehicles", "give at least one [[vehicles]] table")
+    if not isinstance(raw_vehicles, list) or not 1 <= len(raw_vehicles) <= 254:
+        p.add("vehicles", "give 1..254 [[vehicles]] tables (MAVLink system ids 1..254)")
         raw_vehicles = []
     vehicles: list[VehicleSpec] = []
     ids: list[int] = []  # every valid system id, even of a vehicle with other problems
@@ -244,8 +244,8 @@ def fleet_from_doc(doc: dict[str, Any], source: str) -> FleetConfig:
             p.add(f"sim.{name}", f"{first} + {len(raw_vehicles)} vehicles passes 65535")
 
     raw_faults = doc.get("faults", [])
-    if not isinstance(raw_faults, list):
-        p.add("faults", "expected [[faults]] tables")
+    if not isinstance(raw_faults, list) or len(raw_faults) > 1000:
+        p.add("faults", "expected at most 1000 [[faults]] tables")
         raw_faults = []
     faults = [parse_fault(p, f"faults[{k}]", raw, set(ids)) for k, raw in enumerate(raw_faults)]
     p.raise_if_any()

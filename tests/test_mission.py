@@ -52,28 +52,35 @@ def test_mission_id_is_64_bit_and_follows_the_bytes():
 
 
 finite = st.floats(-1e4, 1e4, allow_nan=False, allow_infinity=False)
-pos = st.floats(1e-3, 1e3, allow_nan=False)
+pos = st.floats(1e-3, 1e2, allow_nan=False)  # within every gain's and trigger's bounds
+pace = st.floats(0.05, 5.0)
 vec = st.tuples(finite, finite, finite)
+offset = st.tuples(*(st.floats(-1e3, 1e3),) * 3)
 
 
 @st.composite
 def missions(draw):
     n = draw(st.integers(1, 5))
     vehicles = tuple(
-        VehicleSpec(i, tuple(draw(st.lists(vec, min_size=2, max_size=6))), draw(vec))
+        VehicleSpec(i, tuple(draw(st.lists(vec, min_size=2, max_size=6))), draw(offset))
         for i in range(1, n + 1)
     )
     edges = tuple((i + 1, i) for i in range(1, n))  # a chain from vehicle 1
     times = sorted(set(draw(st.lists(st.floats(0, 100), max_size=3))))
-    steps = tuple(PaceStep(t, draw(pos)) for t in times)
+    steps = tuple(PaceStep(t, draw(pace)) for t in times)
     return Mission(
         name=draw(st.text(min_size=1, max_size=12).filter(str.strip)),
-        duration_s=draw(pos),
+        duration_s=draw(st.floats(1.0, 3600.0)),
         rate_hz=draw(st.floats(5.0, 500.0)),
-        origin=Geodetic(draw(st.floats(-90, 90)), draw(st.floats(-180, 180)), draw(finite)),
+        origin=Geodetic(
+            draw(st.floats(-90, 90)), draw(st.floats(-180, 180)), draw(st.floats(-500, 9000))
+        ),
         gains=Gains(draw(pos), draw(pos), draw(pos), draw(pos)),
-        trigger=Trigger(draw(st.sampled_from(["event", "periodic"])), draw(pos), 0.0, draw(pos)),
-        pace=PaceSpec(draw(pos), steps, draw(st.none() | pos)),
+        trigger=Trigger(
+            draw(st.sampled_from(["event", "periodic"])), draw(st.floats(1e-3, 10.0)), 0.0,
+            draw(pos),
+        ),
+        pace=PaceSpec(draw(pace), steps, draw(st.none() | pos)),
         edges=edges,
         vehicles=vehicles,
         envelope=Envelope(*(draw(st.floats(0.1, 20.0)) for _ in range(5))),
@@ -116,14 +123,31 @@ BAD = [
     ("typo in a key", lambda t: replace_line(t, "k_pf =", "kpf ="), "gains.kpf", "unknown key"),
     ("missing gain", lambda t: replace_line(t, "eta = 12.0\n", ""), "gains.eta", "missing"),
     ("string gain", lambda t: replace_line(t, "a = 3.75", 'a = "3.75"'), "gains.a", "number"),
-    ("negative gain", lambda t: replace_line(t, "b = 4.82", "b = -4.82"), "gains.b", "positive"),
+    ("negative gain", lambda t: replace_line(t, "b = 4.82", "b = -4.82"), "gains.b",
+     "within (0, 100]"),
     ("zero duration", lambda t: replace_line(t, "duration_s = 21.1", "duration_s = 0"),
-     "mission.duration_s", "positive"),
+     "mission.duration_s", "within [1, 3600] s"),
     ("nan", lambda t: replace_line(t, "eta = 12.0", "eta = nan"), "gains.eta", "finite"),
     ("inf point", lambda t: replace_line(t, "[-20.0, 40.0, 20.0]", "[-20.0, inf, 20.0]"),
-     "vehicles[0].control_points_enu_m", "finite"),
+     "vehicles[0].control_points_enu_m[1]", "finite"),
     ("2-d point", lambda t: replace_line(t, "[-20.0, 40.0, 20.0]", "[-20.0, 40.0]"),
-     "vehicles[0].control_points_enu_m", "[x, y, z]"),
+     "vehicles[0].control_points_enu_m[1]", "[x, y, z]"),
+    ("huge id", lambda t: replace_line(t, "id = 5", "id = 1000000000000"), "vehicles[4].id",
+     "within [1, 250]"),
+    ("id beyond a float", lambda t: replace_line(t, "id = 5", "id = " + "9" * 400),
+     "vehicles[4].id", "an integer of 400 digits"),
+    ("gain beyond a float", lambda t: replace_line(t, "a = 3.75", "a = " + "9" * 400),
+     "gains.a", "number too large"),
+    ("duration of 1e9 s", lambda t: replace_line(t, "duration_s = 21.1", "duration_s = 1e9"),
+     "mission.duration_s", "within [1, 3600] s"),
+    ("absurd pace step", lambda t: replace_line(t, "rate = 1.4", "rate = 1e9"),
+     "pace.steps[0].rate", "within [0.05, 5]"),
+    ("point at 1e300", lambda t: replace_line(t, "[-20.0, 40.0, 20.0]", "[-20.0, 1e300, 20.0]"),
+     "vehicles[0].control_points_enu_m[1]", "±20000 m"),
+    ("origin in orbit", lambda t: replace_line(t, "alt_m = 488.0", "alt_m = 1e18"),
+     "mission.origin.alt_m", "m AMSL"),
+    ("k_pf of 1e308", lambda t: replace_line(t, "k_pf = 1.5", "k_pf = 1e308"), "gains.k_pf",
+     "within (0, 100]"),
     ("bad offset", lambda t: replace_line(t, "initial_offset_enu_m = [0.0, 4.0, 0.0]",
                                           "initial_offset_enu_m = 4.0"),
      "vehicles[2].initial_offset_enu_m", "[x, y, z]"),

@@ -305,7 +305,7 @@ def load_agent_config(path: str | Path) -> AgentConfig:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
         raise ConfigError(f"{name}: cannot read agent file ({exc.strerror})") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError, ValueError) as exc:
         raise ConfigError(f"{name}: not valid TOML ({exc})") from None
     base = path.resolve().parent
     p = Problems(name)
