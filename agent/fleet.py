@@ -1,9 +1,19 @@
-"""`cpf fleet MISSION --sim --out DIR`: a whole mission flown by real processes on one machine.
+"""`cpf fleet MISSION --sim|--sitl --out DIR`: a whole mission flown by real processes.
+
+`--sitl` flies autopilots that are already running: PX4 SITL instance k sends MAVLink to UDP
+`--base-port` + k (PX4: 14540 + k), and is vehicle k+1 unless `--instance VID=K` says otherwise.
+`--sim` first starts the bundled simulator with one vehicle per mission vehicle on free ports;
+from there both are the same flight. Before any agent starts, each autopilot's HOME_POSITION is
+compared with the home the mission's layout gives its vehicle (`protocol.homes`, listed by
+`--print-homes` with the PX4_HOME_* of each instance); one farther than `--home-tolerance-m`
+refuses the flight with one line (`agent.homecheck`).
 
 What a user would otherwise do in eight terminals: a `cpf router` on a free loopback TCP port,
-the bundled simulator (`cpf sim`) with one vehicle per mission vehicle spawned under its staging
-point, each with its own home, on a block of free UDP ports, and one `cpf agent` per vehicle
-(client sessions to the router, a fresh pre-shared key, agent files written into DIR/agents).
+the bundled simulator (`cpf sim`) with one vehicle per mission vehicle at the home
+`protocol.homes` gives it (under its staging point), on a block of free UDP ports, and one
+`cpf agent` per vehicle
+(client sessions to the router, a fresh pre-shared key, agent files written into DIR/agents;
+`--no-auth` runs them unauthenticated with `cpf agent --insecure`, loopback only).
 It waits until every vehicle is READY, publishes START (epoch `--start-in` seconds ahead,
 0 < lead <= 60), prints a progress line (per vehicle: phase, γ, γ̇ − γ̇_d, e_PF, events sent)
 when a phase changes and every 3 s while coordinating, waits for everyone to land, stops every
@@ -40,9 +50,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from agent.netutil import free_tcp_port, free_udp_block
+from agent.sitl import heard_home, home_lines, homes_line, print_homes, sitl_instances
 from protocol.errors import ConfigError, CpfError
+from protocol.homes import HOME_TOLERANCE_M, home_enu_m, layout
 
 CPF = [sys.executable, "-m", "agent.cli"]
+PX4_BASE_PORT = 14540  # PX4 SITL instance k sends to the offboard API on 14540 + k
 START_IN_MAX_S = 60.0
 LAND_WAIT_S = 60.0  # how long the agents get to hold and land before they are stopped
 ESCALATE_WAIT_S = 5.0  # after a second Ctrl-C: SIGTERM to every child, SIGKILL after this
@@ -61,12 +74,49 @@ def phase_name(code: int | None) -> str:
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("mission", type=Path, help="mission file (TOML)")
-    parser.add_argument("--sim", action="store_true", help="fly the bundled simulator")
-    parser.add_argument("--out", type=Path, required=True, help="output directory")
+    world = parser.add_mutually_exclusive_group()
+    world.add_argument("--sim", action="store_true", help="start and fly the bundled simulator")
+    world.add_argument(
+        "--sitl",
+        action="store_true",
+        help="fly autopilots already running: PX4 SITL instance k on UDP --base-port + k",
+    )
+    world.add_argument(
+        "--print-homes",
+        action="store_true",
+        help="print the home each vehicle must have (PX4_HOME_* per SITL instance) and exit",
+    )
+    parser.add_argument(
+        "--base-port",
+        type=int,
+        default=PX4_BASE_PORT,
+        metavar="PORT",
+        help=f"--sitl: instance k sends MAVLink to UDP PORT + k (PX4: {PX4_BASE_PORT})",
+    )
+    parser.add_argument(
+        "--instance",
+        action="append",
+        metavar="VID=K",
+        help="--sitl: vehicle VID is SITL instance K (default: instance VID-1); repeatable",
+    )
+    parser.add_argument(
+        "--home-tolerance-m",
+        type=float,
+        default=HOME_TOLERANCE_M,
+        help="refuse to fly if an autopilot's home is farther than this from its layout home",
+    )
+    parser.add_argument(
+        "--home-timeout-s", type=float, default=60.0, help="wait this long for every home"
+    )
+    parser.add_argument("--out", type=Path, help="output directory (required to fly)")
     parser.add_argument("--seed", type=int, default=0, help="simulator seed (recorded)")
     parser.add_argument("--start-in", type=float, default=3.0, help="START epoch lead, s")
     parser.add_argument("--ready-timeout", type=float, default=180.0, help="s until all READY")
-    parser.add_argument("--no-auth", action="store_true", help="do not authenticate messages")
+    parser.add_argument(
+        "--no-auth",
+        action="store_true",
+        help="do not authenticate messages (the agents run with --insecure: loopback only)",
+    )
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     parser.add_argument(
@@ -206,10 +256,9 @@ class LogTail:
 
 def fleet_file(mission, base_port: int, gcs_port: int, seed: int, vehicles=None) -> str:
     """The simulator's fleet file: one vehicle per mission vehicle (or per id in `vehicles`),
-    on the ground under its staging point (so staging is a vertical climb), system id =
-    vehicle id; the k-th vehicle of the file talks to UDP base_port + k."""
-    from agent.core.bezier import Bezier
-
+    at the home `protocol.homes` gives it (on the ground under its staging point, so staging
+    is a vertical climb), system id = vehicle id; the k-th vehicle of the file talks to UDP
+    base_port + k."""
     o = mission.origin
     lines = [
         "[sim]",
@@ -223,9 +272,7 @@ def fleet_file(mission, base_port: int, gcs_port: int, seed: int, vehicles=None)
     for v in mission.vehicles:
         if vehicles is not None and v.id not in vehicles:
             continue
-        start = Bezier(v.control_points_enu_m, mission.duration_s).position(0.0)
-        e = float(start[0] + v.initial_offset_enu_m[0])
-        n = float(start[1] + v.initial_offset_enu_m[1])
+        e, n, _ = (float(x) for x in home_enu_m(mission, v.id))
         lines += ["[[vehicles]]", f"sysid = {v.id}", f"offset_enu_m = [{e!r}, {n!r}, 0.0]", ""]
     return "\n".join(lines)
 
@@ -299,6 +346,7 @@ class Plan:
     gcs_port: int
     key: bytes | None
     key_path: Path | None
+    instances: dict[int, int] = field(default_factory=dict)  # --sitl: vehicle id → instance
 
 
 def previous_run(out: Path) -> list[Path]:
@@ -339,7 +387,8 @@ def prepare(args: argparse.Namespace, mission, out: Path) -> Plan:
         fd = os.open(key_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
         with os.fdopen(fd, "w") as f:
             f.write(key.hex() + "\n")
-    return Plan(out / "agents" / "fleet.toml", free_udp_block(1), key, key_path)
+    instances = sitl_instances(args, mission) if getattr(args, "sitl", False) else {}
+    return Plan(out / "agents" / "fleet.toml", free_udp_block(1), key, key_path, instances)
 
 
 _PORT_TAKEN = ("Address already in use", "cannot open the simulator's sockets")
@@ -423,6 +472,7 @@ def _died(child: Child) -> str:
 
 
 async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) -> dict:
+    from agent.homecheck import check_homes
     from agent.runtime.agent import Phase
     from agent.runtime.bus import ZenohBus, ZenohSettings
     from agent.runtime.clock import WallClock
@@ -434,22 +484,39 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
     n = len(mission.vehicles)
     procs = Processes(out / "logs")
     exit_codes: dict[int, int | None] = {}
+    heard: dict = {}
     bus = None
     sender = Sender(mission.mission_id, OPERATOR_ID, key=key)
     with Interrupts(asyncio.get_running_loop()) as interrupts:
         stop = interrupts.stop
         try:
+            if args.sim:
+                _, base = await start_sim(procs, mission, plan.fleet_path, plan.gcs_port, args.seed)
+                ports = {vid: base + k for k, vid in enumerate(mission.ids)}
+                where = {vid: f"simulator vehicle {k}" for k, vid in enumerate(mission.ids)}
+                autopilots = f"simulator on UDP {base}..{base + n - 1}"
+            else:
+                ports = {vid: args.base_port + k for vid, k in plan.instances.items()}
+                where = {vid: f"PX4 SITL instance {k}" for vid, k in plan.instances.items()}
+                autopilots = "autopilots on UDP " + ", ".join(map(str, ports.values()))
+                for line in home_lines(mission, plan.instances, args.base_port):
+                    print(f"cpf fleet: {line}", flush=True)
+            heard = await check_homes(
+                ports, layout(mission), args.home_tolerance_m, args.home_timeout_s, where, stop
+            )
+            homes_ok = homes_line(mission, heard)
+            print(f"cpf fleet: {homes_ok}", flush=True)
             _, router = await start_router(procs)
-            _, base = await start_sim(procs, mission, plan.fleet_path, plan.gcs_port, args.seed)
             agents = {}
-            for k, vid in enumerate(mission.ids):
+            for vid, port in ports.items():
                 path = out / "agents" / f"agent-{vid}.toml"
                 path.write_text(
-                    agent_file(args.mission.resolve(), vid, base + k, router, plan.key_path, out)
+                    agent_file(args.mission.resolve(), vid, port, router, plan.key_path, out)
                 )
-                agents[vid] = procs.start(f"agent-{vid}", [*CPF, "agent", "--config", str(path)])
+                argv = [*CPF, "agent", "--config", str(path)]
+                agents[vid] = procs.start(f"agent-{vid}", argv + (["--insecure"] * args.no_auth))
             print(
-                f"cpf fleet: router {router}, simulator on UDP {base}..{base + n - 1}, "
+                f"cpf fleet: router {router}, {autopilots}, "
                 f"{n} agents (pids {', '.join(str(c.proc.pid) for c in agents.values())})",
                 flush=True,
             )
@@ -533,6 +600,7 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
                 exit_codes[int(child.name.split("-")[1])] = child.proc.returncode
     return {
         "wall_time_s": time.monotonic() - wall0,
+        "homes": {vid: heard_home(h) for vid, h in heard.items()},
         "exit_codes": exit_codes,
         "pids": procs.pids(),
         "interrupted": stop.is_set(),
@@ -559,20 +627,37 @@ async def abort_and_land(bus, sender, mission, procs: Processes, interrupts: Int
 
 
 def run(args: argparse.Namespace) -> int:
+    from agent.homecheck import HomeMismatch
     from agent.report import write_report
     from protocol.mission import load_mission
 
-    if not args.sim:
+    if args.print_homes:
+        mission = load_mission(args.mission)
+        print_homes(mission, sitl_instances(args, mission), args.base_port)
+        return 0
+    if not (args.sim or args.sitl):
         raise ConfigError(
-            "cpf fleet flies the bundled simulator only (--sim); in the field run "
-            "`cpf agent --config FILE` on each vehicle and `cpf mission start`"
+            "cpf fleet: give --sim (start the bundled simulator) or --sitl (autopilots already "
+            "running, PX4 SITL instance k on UDP --base-port + k)"
         )
+    if args.out is None:
+        raise ConfigError("cpf fleet: give --out DIR, where the logs and the report go")
     if not 0.0 < args.start_in <= START_IN_MAX_S:
         raise ConfigError(
             f"--start-in {args.start_in:g}: give the START lead in seconds, "
             f"more than 0 and at most {START_IN_MAX_S:g}"
         )
+    if not 0.0 < args.home_tolerance_m <= 1000.0:
+        raise ConfigError(
+            f"--home-tolerance-m {args.home_tolerance_m:g}: give metres, more than 0, at most 1000"
+        )
+    if not 0.0 < args.home_timeout_s <= 600.0:
+        raise ConfigError(
+            f"--home-timeout-s {args.home_timeout_s:g}: give seconds, more than 0, at most 600"
+        )
     mission = load_mission(args.mission)
+    if args.sitl:
+        sitl_instances(args, mission)  # bad --instance / --base-port: before anything is made
     out = args.out
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -582,6 +667,9 @@ def run(args: argparse.Namespace) -> int:
         result = asyncio.run(fly_fleet(args, mission, out, prepare(args, mission, out)))
     except ConfigError:
         raise
+    except HomeMismatch as exc:
+        print(f"cpf fleet: refused before arming: {exc}", file=sys.stderr, flush=True)
+        return 1
     except CpfError as exc:
         print(f"cpf fleet: failed: {exc}", file=sys.stderr, flush=True)
         print(
@@ -602,8 +690,9 @@ def run(args: argparse.Namespace) -> int:
         wall_time_s=result["wall_time_s"],
         figures=not args.no_figures,
         extra={
-            "runner": "cpf fleet --sim",
+            "runner": "cpf fleet --sim" if args.sim else "cpf fleet --sitl",
             "seed": args.seed,
+            "homes_reported": [result["homes"].get(v) for v in mission.ids],
             "authenticated": not args.no_auth,
             "agent_exit_codes": [codes.get(v) for v in mission.ids],
             "pids": result["pids"],

@@ -4,6 +4,14 @@
     cpf sim --fleet configs/fleets/three.toml --speed 2 --log truth.csv
     cpf sim --vehicles 1 --offboard-base-port 24540 --gcs-port 24550 --control-port 24600
     cpf sim --vehicles 2 --px4-ports     # also listen on 14580+k / 18570+k like PX4 SITL
+    cpf sim --mission configs/missions/paper.toml              # the mission's homes
+    cpf sim --mission configs/missions/paper.toml --instance 2 # only vehicle 3, as PX4 SITL -i 2
+
+With --mission every vehicle of the mission (system id = vehicle id, the k-th on offboard base
+port + k) stands at the home `protocol.homes` gives it, under its staging point: the homes
+`cpf fleet` expects. --instance K plays one PX4 SITL instance: vehicle K+1 alone, sending to
+offboard base port + K (and binding local base ports + K), so K processes stand in for K
+instances started one by one.
 
 Output contract (stdout, flushed), one line per vehicle k once its sockets are bound, then one
 ready line:
@@ -35,7 +43,7 @@ from typing import TextIO
 
 from protocol.errors import ConfigError
 from protocol.frames import Geodetic
-from sim.config import DEFAULT_ORIGIN, FleetConfig, line_fleet, load_fleet
+from sim.config import DEFAULT_ORIGIN, FleetConfig, line_fleet, load_fleet, mission_fleet
 from sim.fleet import Fleet
 
 PX4_LOCAL_BASE_PORTS = (14580, 18570)  # where PX4 SITL instance k binds: +k
@@ -45,6 +53,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     which = parser.add_mutually_exclusive_group()
     which.add_argument("--vehicles", type=int, metavar="N", help="N vehicles 5 m apart (east)")
     which.add_argument("--fleet", metavar="FILE", help="fleet file (TOML), see sim/config.py")
+    which.add_argument("--mission", metavar="FILE",
+                       help="one vehicle per mission vehicle, at the homes cpf fleet expects")
+    parser.add_argument("--instance", type=int, metavar="K",
+                        help="with --mission: only vehicle K+1, as PX4 SITL instance K (ports +K)")
     parser.add_argument("--speed", type=float, default=1.0, help="simulation time per wall time")
     parser.add_argument("--seed", type=int, help="seed for wind gusts and GPS noise")
     parser.add_argument("--physics-rate", type=float, metavar="HZ", help="default 250")
@@ -111,10 +123,28 @@ def build_config(args: argparse.Namespace) -> FleetConfig:
             _check(1 <= port <= 65535, option, port, "give a UDP port from 1 to 65535")
     if args.bind is not None:
         _check(bool(args.bind), "--bind", repr(args.bind), "give an IPv4 address")
+    instance = getattr(args, "instance", None)
+    mission_path = getattr(args, "mission", None)
+    if instance is not None:
+        _check(mission_path is not None, "--instance", instance, "give --mission too; instance "
+               "K is the mission's vehicle K+1")  # fmt: skip
     if args.fleet:
         _check(args.origin is None, "--origin", args.origin, "not with --fleet; the fleet "
                "file's [sim] origin applies")  # fmt: skip
         cfg = load_fleet(args.fleet)
+    elif mission_path is not None:
+        from protocol.mission import load_mission
+
+        _check(args.origin is None, "--origin", args.origin, "not with --mission; the "
+               "mission's origin and homes apply")  # fmt: skip
+        mission = load_mission(mission_path)
+        ids = None
+        if instance is not None:
+            _check(instance + 1 in mission.ids, "--instance", instance, f"mission "
+                   f"{mission.name!r} has no vehicle {instance + 1} (it has "
+                   f"{', '.join(map(str, mission.ids))})")  # fmt: skip
+            ids = {instance + 1}
+        cfg = FleetConfig(vehicles=mission_fleet(mission, ids), origin=mission.origin)
     else:
         origin = _origin(args.origin)
         count = 1 if args.vehicles is None else args.vehicles
@@ -128,6 +158,10 @@ def build_config(args: argparse.Namespace) -> FleetConfig:
         if value is not None:
             overrides[name] = value
     cfg = replace(cfg, **overrides)
+    if instance is not None:  # PX4 SITL instance K talks to base + K and binds local base + K
+        cfg = replace(cfg, **{name: getattr(cfg, name) + instance for name in (
+            "offboard_base_port", "offboard_local_base_port", "gcs_local_base_port")
+            if getattr(cfg, name) is not None})  # fmt: skip
     for option, first in (("--offboard-base-port", cfg.offboard_base_port),
                           ("--offboard-local-base-port", cfg.offboard_local_base_port),
                           ("--gcs-local-base-port", cfg.gcs_local_base_port)):  # fmt: skip

@@ -6,6 +6,7 @@ file reports all its problems at once, one line each (protocol.validate, as miss
 physics_rate_hz = 250
 seed = 7
 origin = { lat_deg = 47.397742, lon_deg = 8.545594, alt_m = 488.0 }   # mission origin
+# mission = "../missions/paper.toml"  # origin, and homes by protocol.homes (see below)
 bind = "127.0.0.1"
 offboard_base_port = 14540      # vehicle k sends to offboard_base_port + k
 gcs_port = 14550
@@ -16,6 +17,9 @@ wind = { steady_ned_m_s = [0.0, 0.0, 0.0], gust_sigma_m_s = 0.0, gust_tau_s = 2.
 [[vehicles]]                    # vehicle k: system id k+1 unless `sysid` is given
 offset_enu_m = [0.0, 0.0, 0.0]  # spawn as an offset from the origin, or
 # spawn = { lat_deg = ..., lon_deg = ..., alt_m = ... }
+# With [sim] mission: the origin is the mission's, vehicle k's system id is the mission's k-th
+# vehicle id, a vehicle without spawn/offset_enu_m stands at the home protocol.homes gives it
+# (under its staging point), and without [[vehicles]] there is one per mission vehicle.
 yaw_deg = 0.0
 
 [[faults]]                      # kind: push, gust, link_outage, motor_failure, gps_noise
@@ -38,7 +42,8 @@ import numpy as np
 
 from protocol.errors import ConfigError
 from protocol.frames import Geodetic, enu_to_geodetic
-from protocol.mission import load_toml
+from protocol.homes import home_of
+from protocol.mission import load_mission, load_toml
 from protocol.validate import Problems, Vec3, check_keys, integer, vec3, within
 
 DEFAULT_ORIGIN = Geodetic(47.397742, 8.545594, 488.0)  # PX4 SITL's default home
@@ -94,6 +99,25 @@ def line_fleet(count: int, origin: Geodetic = DEFAULT_ORIGIN, spacing_m: float =
         VehicleSpec(k + 1, enu_to_geodetic(np.array([spacing_m * k, 0.0, 0.0]), origin))
         for k in range(count)
     )
+
+
+def mission_fleet(mission, ids: Collection[int] | None = None) -> tuple[VehicleSpec, ...]:
+    """One vehicle per mission vehicle (or per id in `ids`), system id = vehicle id, each at
+    the home `protocol.homes` gives it."""
+    return tuple(VehicleSpec(vid, home_of(mission, vid)) for vid in mission.ids
+                 if ids is None or vid in ids)  # fmt: skip
+
+
+def _mission(p: Problems, raw: Any, source: str):
+    value = raw if isinstance(raw, str) and raw else None
+    if value is None:
+        p.add("sim.mission", f"expected the path of a mission file, got {raw!r}")
+        return None
+    try:
+        return load_mission(Path(source).parent / value)
+    except ConfigError as exc:
+        p.add("sim.mission", str(exc).splitlines()[0])
+        return None
 
 
 def _vec3_within(p: Problems, key: str, x: Any, limit: float, unit: str) -> Vec3 | None:
@@ -180,7 +204,7 @@ def parse_fault(
 
 _SIM_KEYS = {k: False for k in ("physics_rate_hz", "seed", "origin", "bind",
                                 "offboard_base_port", "gcs_port", "offboard_local_base_port",
-                                "gcs_local_base_port", "wind")}  # fmt: skip
+                                "gcs_local_base_port", "wind", "mission")}  # fmt: skip
 _WIND_KEYS = {"steady_ned_m_s": False, "gust_sigma_m_s": False, "gust_tau_s": False}
 _VEHICLE_KEYS = {"sysid": False, "spawn": False, "offset_enu_m": False, "yaw_deg": False}
 
@@ -192,7 +216,9 @@ def fleet_from_doc(doc: dict[str, Any], source: str) -> FleetConfig:
         if k not in ("sim", "vehicles", "faults"):
             p.add(k, "unknown table (allowed: sim, vehicles, faults)")
     sim = _table(p, "sim", doc.get("sim", {}), _SIM_KEYS)
-    origin = _geodetic(p, "sim.origin", sim["origin"]) if "origin" in sim else DEFAULT_ORIGIN
+    mission = _mission(p, sim["mission"], source) if "mission" in sim else None
+    origin = DEFAULT_ORIGIN if mission is None else mission.origin
+    origin = _geodetic(p, "sim.origin", sim["origin"]) if "origin" in sim else origin
     w = _table(p, "sim.wind", sim.get("wind", {}), _WIND_KEYS)
     wind = (
         _vec3_within(p, "sim.wind.steady_ned_m_s", w.get("steady_ned_m_s", [0, 0, 0]), 30.0,
@@ -213,6 +239,8 @@ def fleet_from_doc(doc: dict[str, Any], source: str) -> FleetConfig:
     }
 
     raw_vehicles = doc.get("vehicles")
+    if raw_vehicles is None and mission is not None:
+        raw_vehicles = [{} for _ in mission.ids]
     if not isinstance(raw_vehicles, list) or not raw_vehicles:
         p.add("vehicles", "give at least one [[vehicles]] table")
         raw_vehicles = []
@@ -221,10 +249,17 @@ def fleet_from_doc(doc: dict[str, Any], source: str) -> FleetConfig:
     for k, raw in enumerate(raw_vehicles):
         key = f"vehicles[{k}]"
         t = _table(p, key, raw, _VEHICLE_KEYS)
-        sysid = integer(p, f"{key}.sysid", t.get("sysid", k + 1), 1, 254)
+        default_id = mission.ids[k] if mission is not None and k < len(mission.ids) else k + 1
+        sysid = integer(p, f"{key}.sysid", t.get("sysid", default_id), 1, 254)
         home = None
         if "spawn" in t and "offset_enu_m" in t:
             p.add(key, "give either spawn or offset_enu_m, not both")
+        elif mission is not None and "spawn" not in t and "offset_enu_m" not in t:
+            if sysid is not None and sysid not in mission.ids:
+                p.add(f"{key}.sysid", f"mission {mission.name!r} has no vehicle {sysid}; give "
+                      "spawn or offset_enu_m, or a vehicle id of the mission")  # fmt: skip
+            elif sysid is not None:
+                home = home_of(mission, sysid)
         elif "spawn" in t:
             home = _geodetic(p, f"{key}.spawn", t["spawn"])
         else:

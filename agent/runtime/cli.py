@@ -9,6 +9,12 @@ can be seen to work) and SIGUSR2 raises an unexpected error in the control loop 
 path's hold and land can be seen to work); without it both signals are logged and ignored.
 Exit code 0 after a planned landing or a clean shutdown, 1 after an abort (operator, safety
 limit, lost link, stall), 2 for bad input.
+
+Authenticated by default: an agent file without `key_file` (and no `--key-file`) refuses to
+start. `--insecure` lets it run unauthenticated, but only where nobody else can speak to it:
+the autopilot on a loopback UDP MAVLink URL (the bundled simulator, or PX4 SITL, on this
+machine: a real flight controller is on serial or another host), every Zenoh endpoint on
+loopback and multicast scouting off. Anything else with --insecure is refused too.
 """
 
 from __future__ import annotations
@@ -34,8 +40,63 @@ def configure(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="start once every vehicle of the mission is READY (lowest id sends START)",
     )
+    parser.add_argument(
+        "--insecure",
+        action="store_true",
+        help="run without a key file (unauthenticated): only with a simulator on loopback",
+    )
     parser.add_argument("--fault-injection", action="store_true", help=argparse.SUPPRESS)
     add_override_options(parser)
+
+
+def _loopback_host(host: str) -> bool:
+    host = host.strip("[]")
+    return host == "localhost" or host == "::1" or host.startswith("127.")
+
+
+def _mavsdk_host(url: str) -> str | None:
+    """The host of a UDP MAVSDK URL (udpin://H:P, udpout://H:P, udp://H:P), else None."""
+    for scheme in ("udpin://", "udpout://", "udp://"):
+        if url.startswith(scheme):
+            host, _, _ = url[len(scheme) :].rpartition(":")
+            return host
+    return None
+
+
+def check_authentication(config: AgentConfig, insecure: bool) -> None:
+    """Refuse an agent without a key unless --insecure, and --insecure unless everything the
+    agent talks to is on this machine (see the module docstring)."""
+    if config.key_file is not None:
+        if insecure:
+            raise ConfigError(
+                f"--insecure: {config.path} names agent.key_file (or --key-file was given); "
+                "drop --insecure to fly authenticated"
+            )
+        return
+    if not insecure:
+        raise ConfigError(
+            f"{config.path}: agent.key_file: missing; every message is authenticated with the "
+            "mission key: give key_file (or --key-file), or --insecure for a simulator on "
+            "loopback"
+        )
+    host = _mavsdk_host(config.mavsdk_url)
+    if host is None or not _loopback_host(host):
+        raise ConfigError(
+            f"--insecure: agent.mavsdk_url {config.mavsdk_url!r} is not a loopback UDP address; "
+            "unauthenticated only with a simulator on this machine (udpin://127.0.0.1:PORT)"
+        )
+    for endpoint in (*config.zenoh.listen, *config.zenoh.connect):
+        _, _, address = endpoint.partition("/")
+        if not _loopback_host(address.rpartition(":")[0]):
+            raise ConfigError(
+                f"--insecure: Zenoh endpoint {endpoint!r} is not on loopback; unauthenticated "
+                "only when every endpoint is 127.0.0.1"
+            )
+    if config.zenoh.multicast_scouting:
+        raise ConfigError(
+            "--insecure: zenoh.multicast_scouting is on, so peers on the network can join; "
+            "turn it off or give a key file"
+        )
 
 
 def events_path(log_dir: str | Path, vehicle_id: int) -> Path:
@@ -100,6 +161,7 @@ def run(args: argparse.Namespace) -> int:
             f"{config.path}: agent.vehicle_id: mission {mission.name!r} has no vehicle "
             f"{config.vehicle_id} (it has {', '.join(map(str, mission.ids))})"
         )
+    check_authentication(config, getattr(args, "insecure", False))
     key = load_key(config.key_file) if config.key_file else None
     try:
         Path(config.log_dir).mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,145 @@
+"""Before anything arms: listen to each autopilot's HOME_POSITION and compare it with the home
+the mission's layout (`protocol.homes`) gives that vehicle.
+
+`cpf fleet` binds, for a moment, the very UDP port its agent will listen on (PX4 SITL instance
+k and the bundled simulator send MAVLink to 127.0.0.1:base+k on their own, and both stream
+HOME_POSITION at 0.5 Hz), reads the first HOME_POSITION of each vehicle, and closes the port
+again before the agents start. It sends nothing, so it cannot disturb an autopilot's link.
+A home farther than the tolerance from the layout's (horizontal distance; altitude is not
+checked: PX4 measures it with its baro/GPS fusion, and the agent takes every height from the
+home it reports) refuses the flight with one line naming the vehicle, both homes and the
+distance, as soon as it is seen.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from dataclasses import dataclass
+
+from protocol.errors import CpfError
+from protocol.frames import Geodetic
+from protocol.homes import format_home, home_error_m, px4_env
+
+HOME_POSITION_ID = 242
+HEARTBEAT_ID = 0
+
+
+class HomeMismatch(CpfError):
+    """An autopilot reports a home that is not the one the mission's layout gives it."""
+
+
+@dataclass
+class Heard:
+    """What one vehicle's port received so far."""
+
+    port: int
+    datagrams: int = 0
+    sysid: int | None = None
+    home: Geodetic | None = None
+
+
+class _Listener(asyncio.DatagramProtocol):
+    def __init__(self, heard: Heard, on_home) -> None:
+        from pymavlink.dialects.v20 import common as mav
+
+        self.heard = heard
+        self.on_home = on_home
+        self.parser = mav.MAVLink(None)
+        self.parser.robust_parsing = True
+
+    def datagram_received(self, data: bytes, addr) -> None:
+        self.heard.datagrams += 1
+        try:
+            messages = self.parser.parse_buffer(data) or []
+        except Exception:  # noqa: BLE001 - a malformed datagram is dropped, never raised
+            return
+        for msg in messages:
+            msg_id = msg.get_msgId()
+            if msg_id == HEARTBEAT_ID and self.heard.sysid is None:
+                self.heard.sysid = msg.get_srcSystem()
+            elif msg_id == HOME_POSITION_ID and self.heard.home is None:
+                self.heard.sysid = msg.get_srcSystem()
+                self.heard.home = Geodetic(msg.latitude / 1e7, msg.longitude / 1e7,
+                                           msg.altitude / 1000.0)  # fmt: skip
+                self.on_home()
+
+
+def mismatch(vid: int, heard: Heard, expected: Geodetic, tolerance_m: float, where: str) -> str:
+    """The refusal line for vehicle `vid`, or "" if its reported home is within tolerance."""
+    assert heard.home is not None
+    horizontal_m, _ = home_error_m(heard.home, expected)
+    if horizontal_m <= tolerance_m:
+        return ""
+    return (
+        f"vehicle {vid} ({where}, UDP {heard.port}) reports home {format_home(heard.home)} but "
+        f"the mission puts it at {format_home(expected)}: {horizontal_m:.1f} m apart "
+        f"(tolerance {tolerance_m:g} m); start it with {px4_env(expected)} "
+        "(`cpf fleet MISSION --print-homes` lists every vehicle's)"
+    )
+
+
+async def check_homes(
+    ports: dict[int, int],
+    expected: dict[int, Geodetic],
+    tolerance_m: float,
+    timeout_s: float,
+    where: dict[int, str],
+    stop: asyncio.Event | None = None,
+    host: str = "127.0.0.1",
+) -> dict[int, Heard]:
+    """Vehicle id → what its port heard, once every vehicle reported a home within
+    `tolerance_m` of `expected`. HomeMismatch on the first one outside it; CpfError if a port
+    cannot be bound, if `stop` is set, or naming the silent vehicles after `timeout_s`."""
+    loop = asyncio.get_running_loop()
+    heard = {vid: Heard(port) for vid, port in ports.items()}
+    changed = asyncio.Event()
+    transports = []
+    try:
+        for vid, port in ports.items():
+            try:
+                transport, _ = await loop.create_datagram_endpoint(
+                    lambda h=heard[vid]: _Listener(h, changed.set), local_addr=(host, port)
+                )
+            except OSError as exc:
+                raise CpfError(
+                    f"vehicle {vid}: cannot listen on UDP {host}:{port} ({exc.strerror}); is "
+                    "an agent or another MAVLink program already connected to that autopilot?"
+                ) from None
+            transports.append(transport)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            for vid, h in heard.items():
+                if h.home is not None and (line := mismatch(
+                        vid, h, expected[vid], tolerance_m, where[vid])):  # fmt: skip
+                    raise HomeMismatch(line)
+            if all(h.home is not None for h in heard.values()):
+                return heard
+            if stop is not None and stop.is_set():
+                raise CpfError("interrupted while checking the autopilots' homes")
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise CpfError(_silent(heard, where, timeout_s))
+            changed.clear()
+            try:
+                await asyncio.wait_for(changed.wait(), min(left, 0.2))
+            except TimeoutError:
+                pass
+    finally:
+        for transport in transports:
+            transport.close()
+
+
+def _silent(heard: dict[int, Heard], where: dict[int, str], timeout_s: float) -> str:
+    parts = []
+    for vid, h in heard.items():
+        if h.home is not None:
+            continue
+        if h.datagrams == 0:
+            parts.append(f"vehicle {vid} ({where[vid]}, UDP {h.port}): no MAVLink at all")
+        else:
+            parts.append(
+                f"vehicle {vid} ({where[vid]}, UDP {h.port}): MAVLink but no HOME_POSITION "
+                "(no position fix yet?)"
+            )
+    return f"no home reported within {timeout_s:g} s: " + "; ".join(parts)
