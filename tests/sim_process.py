@@ -90,13 +90,20 @@ class SimProcess:
 
 
 @contextmanager
-def run_sim(*extra: str, vehicles: int = 1, gcs_port: int | None = None) -> Iterator[SimProcess]:
-    base = free_udp_block(vehicles)
+def run_sim(
+    *extra: str,
+    vehicles: int = 1,
+    gcs_port: int | None = None,
+    offboard_base_port: int | None = None,
+) -> Iterator[SimProcess]:
+    """`cpf sim` with `extra` arguments (`--vehicles N` unless they give --fleet or --mission)
+    on free ports, or sending to `offboard_base_port` + k if given; stopped by PID on exit."""
+    base = offboard_base_port or free_udp_block(vehicles)
     gcs = gcs_port or free_port()
     control = free_port()
     args = ["--offboard-base-port", str(base), "--gcs-port", str(gcs), "--control-port",
             str(control), *extra]  # fmt: skip
-    if "--fleet" not in extra:
+    if "--fleet" not in extra and "--mission" not in extra:
         args = ["--vehicles", str(vehicles), *args]
     proc = subprocess.Popen(
         [sys.executable, "-m", "agent.cli", "sim", *args],

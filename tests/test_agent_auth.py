@@ -1,0 +1,140 @@
+"""Authenticated by default: an agent without a key refuses to start unless --insecure, which
+is for a simulator on loopback only; the shipped SITL agent files and `cpf mission start
+--key-file configs/keys/...` agree out of the box (real processes, real Zenoh, real MAVLink)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import subprocess
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+from sim_process import run_sim
+
+from agent.fleet import CPF, Processes, start_router
+from agent.netutil import free_udp_block
+from agent.runtime.bus import ZenohSettings
+from agent.runtime.cli import check_authentication
+from agent.runtime.config import load_agent_config
+from protocol.errors import ConfigError
+
+ROOT = Path(__file__).parents[1]
+PAIR = Path(__file__).parent / "missions" / "pair.toml"
+DEMO_KEY = ROOT / "configs" / "keys" / "DEMO-INSECURE-sim-only.key"
+SHIPPED = sorted((ROOT / "configs" / "sim").glob("*.toml"))
+
+
+def _agent_file(tmp_path: Path, url: str = "udpin://127.0.0.1:1", extra: str = "") -> Path:
+    path = tmp_path / "agent.toml"
+    path.write_text(
+        f'[agent]\nvehicle_id = 1\nmission = "{PAIR}"\nmavsdk_url = "{url}"\n'
+        f'log_dir = "{tmp_path}"\n{extra}'
+    )
+    return path
+
+
+def _agent(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([*CPF, "agent", *args], capture_output=True, text=True, timeout=60)
+
+
+def test_an_agent_without_a_key_refuses_to_start(tmp_path):
+    proc = _agent("--config", str(_agent_file(tmp_path)))
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert "agent.key_file: missing" in lines[0] and "--insecure" in lines[0]
+    assert not list(tmp_path.glob("events-*.jsonl"))  # it never got as far as connecting
+
+
+@pytest.mark.parametrize(
+    ("url", "zenoh", "needle"),
+    [
+        ("serial:///dev/ttyACM0:921600", "", "not a loopback UDP address"),
+        ("udpin://0.0.0.0:14540", "", "not a loopback UDP address"),
+        ("udp://:14540", "", "not a loopback UDP address"),
+        ("udpin://127.0.0.1:14540", '[zenoh]\nconnect = ["tcp/192.168.10.1:7447"]\n', "192.168"),
+        ("udpin://127.0.0.1:14540", "[zenoh]\nmulticast_scouting = true\n", "scouting"),
+    ],
+)
+def test_insecure_is_refused_unless_everything_is_on_loopback(tmp_path, url, zenoh, needle):
+    proc = _agent("--config", str(_agent_file(tmp_path, url, zenoh)), "--insecure")
+    assert proc.returncode == 2
+    assert needle in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_insecure_is_accepted_for_a_loopback_simulator_and_refused_beside_a_key(tmp_path):
+    cfg = load_agent_config(_agent_file(tmp_path, "udpin://127.0.0.1:24540"))
+    local = ZenohSettings("client", (), ("tcp/127.0.0.1:7447",))
+    check_authentication(replace(cfg, zenoh=local), insecure=True)  # no error
+    check_authentication(replace(cfg, key_file=str(DEMO_KEY)), insecure=False)
+    with pytest.raises(ConfigError, match="drop --insecure"):
+        check_authentication(replace(cfg, key_file=str(DEMO_KEY)), insecure=True)
+
+
+@pytest.mark.parametrize("path", SHIPPED + sorted((ROOT / "configs" / "field").glob("*.toml")),
+                         ids=lambda p: p.name)  # fmt: skip
+def test_every_shipped_agent_file_names_a_key(path):
+    text = path.read_text()
+    assert "\nkey_file = " in text
+    if path.parent.name == "sim":
+        assert Path(load_agent_config(path).key_file) == DEMO_KEY.resolve()
+
+
+def _transitions(path: Path) -> list[str]:
+    if not path.exists():
+        return []
+    events = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+    return [e["to"] for e in events if e["event"] == "transition"]
+
+
+def _tails(logs: Path) -> str:
+    return json.dumps({p.name: p.read_text()[-600:] for p in logs.rglob("*") if p.is_file()})
+
+
+async def _wait(predicate, timeout_s: float, what: str, logs: Path) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{what} not within {timeout_s} s: {_tails(logs)}")
+        await asyncio.sleep(0.2)
+
+
+@pytest.mark.e2e
+async def test_shipped_sitl_agent_file_takes_the_readme_start(tmp_path):
+    """configs/sim/paper-1.toml, pointed at a simulator and router on ports the test picked,
+    accepts the START that `cpf mission start --key-file configs/keys/...` signs."""
+    base = free_udp_block(1)
+    (tmp_path / "logs").mkdir()
+    procs = Processes(tmp_path / "logs")
+    with run_sim("--mission", str(ROOT / "configs/missions/paper.toml"), "--instance", "0",
+                 offboard_base_port=base):  # fmt: skip
+        try:
+            _, router = await start_router(procs)
+            procs.start("agent-1", [*CPF, "agent", "--config", str(SHIPPED[0]), "--mavsdk-url",
+                        f"udpin://127.0.0.1:{base}", "--connect", router,
+                        "--log-dir", str(tmp_path)])  # fmt: skip
+            events = tmp_path / "events-1.jsonl"
+            await _wait(lambda: "READY" in _transitions(events), 150, "READY", tmp_path)
+            start = await asyncio.to_thread(
+                subprocess.run,
+                [*CPF, "mission", "start", str(ROOT / "configs/missions/paper.toml"),
+                 "--connect", router, "--key-file", str(DEMO_KEY), "--in", "1"],
+                capture_output=True, text=True, timeout=60,
+            )  # fmt: skip
+            assert start.returncode == 0, start.stderr
+            assert "agents alive: 1" in start.stdout
+            await _wait(
+                lambda: "COORDINATING" in _transitions(events), 30, "COORDINATING", tmp_path
+            )
+        finally:
+            await asyncio.to_thread(procs.stop_all, 60.0)  # the agent first: it holds, lands
+    assert _transitions(events)[-1] == "DONE"  # SIGTERM: held, then landed
+
+
+def test_agent_help_explains_insecure():
+    # the refusal's advice can be followed: `cpf agent --help` lists --insecure and its limit
+    proc = _agent("--help")
+    assert "--insecure" in proc.stdout and "loopback" in proc.stdout

@@ -1,0 +1,179 @@
+"""`cpf fleet --sitl`: a fleet of autopilots that are already running (here: `cpf sim` processes
+playing PX4 SITL instances, on a free block of ports the test picks), the one home layout of
+`protocol.homes` that every command uses, and the home check before anything arms."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from contextlib import ExitStack
+from pathlib import Path
+
+import numpy as np
+import pytest
+from agent_util import gone
+from sim_process import run_sim
+
+from agent.core.bezier import Bezier
+from agent.fleet import CPF, fleet_file
+from agent.netutil import free_port, free_udp_block
+from protocol.frames import Geodetic, enu_to_geodetic
+from protocol.homes import format_home, home_error_m, home_of, layout, px4_env
+from protocol.mission import load_mission
+from sim.config import fleet_from_doc, load_fleet
+
+ROOT = Path(__file__).parents[1]
+PAPER = ROOT / "configs" / "missions" / "paper.toml"
+PAIR = Path(__file__).parent / "missions" / "pair.toml"
+
+
+def _close(a: Geodetic, b: tuple[float, float, float] | Geodetic, m: float = 0.02) -> bool:
+    b = b if isinstance(b, Geodetic) else Geodetic(*b)
+    horizontal, vertical = home_error_m(a, b)
+    return horizontal < m and abs(vertical) < m
+
+
+def _fleet(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [*CPF, "fleet", *map(str, args)], capture_output=True, text=True, timeout=timeout
+    )
+
+
+def test_home_is_on_the_ground_under_the_staging_point():
+    mission = load_mission(PAIR)
+    for v in mission.vehicles:
+        start = Bezier(v.control_points_enu_m, mission.duration_s).position(0.0)
+        staging = start + np.array(v.initial_offset_enu_m)
+        expected = enu_to_geodetic(np.array([staging[0], staging[1], 0.0]), mission.origin)
+        assert _close(home_of(mission, v.id), expected, 1e-6)
+    # vehicle 2 of the pair starts 2 m behind its path: its home moves with the offset
+    assert home_error_m(home_of(mission, 2), enu_to_geodetic(np.array([12.0, 0, 0]),
+                                                             mission.origin))[0] > 1.9  # fmt: skip
+
+
+def test_every_world_uses_the_same_homes(tmp_path):
+    paper = load_mission(PAPER)
+    homes = layout(paper)
+    # the shipped fleet file
+    shipped = {
+        v.sysid: v.home for v in load_fleet(ROOT / "configs" / "fleets" / "paper5.toml").vehicles
+    }
+    assert shipped.keys() == homes.keys()
+    assert all(_close(shipped[v], homes[v]) for v in homes)
+    # the fleet file cpf fleet --sim writes for its simulator
+    import tomllib
+
+    doc = tomllib.loads(fleet_file(paper, 20000, 20100, 0))
+    written = {v.sysid: v.home for v in fleet_from_doc(doc, "fleet.toml").vehicles}
+    assert all(_close(written[v], homes[v]) for v in homes)
+    # cpf sim --mission, as it reports its vehicles' homes
+    with run_sim("--mission", str(PAPER)) as sim:
+        assert sim.homes.keys() == homes.keys()
+        assert all(_close(homes[v], sim.homes[v]) for v in homes)
+    # cpf fleet --print-homes: what a PX4 SITL user gives each instance
+    proc = _fleet(PAPER, "--print-homes")
+    assert proc.returncode == 0, proc.stderr
+    for vid, home in homes.items():
+        line = next(x for x in proc.stdout.splitlines() if x.startswith(f"vehicle {vid}:"))
+        assert f"PX4 SITL instance {vid - 1}, UDP {14539 + vid}" in line
+        assert format_home(home) in line and px4_env(home) in line
+
+
+def test_a_home_that_does_not_match_is_refused_before_anything_arms(tmp_path):
+    mission = load_mission(PAIR)
+    expected = home_of(mission, 1)
+    wrong = enu_to_geodetic(np.array([20.0, 0.0, 0.0]), expected)  # 20 m east of it
+    out = tmp_path / "fleet"
+    with run_sim("--origin", f"{wrong.lat_deg!r},{wrong.lon_deg!r},{wrong.alt_m!r}") as sim:
+        proc = _fleet(PAIR, "--sitl", "--base-port", sim.port(0), "--out", out)
+        stats = sim.control({"cmd": "stats"})
+    assert proc.returncode == 1
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert "refused before arming: vehicle 1 (PX4 SITL instance 0" in lines[0]
+    assert format_home(expected) in lines[0] and format_home(wrong) in lines[0]
+    assert "20.0 m apart" in lines[0] and "Traceback" not in proc.stderr
+    assert stats["vehicles"]["1"]["armed"] is False
+    assert not list((out / "agents").glob("agent-*.toml"))  # no agent was started
+
+
+def test_a_silent_autopilot_is_named_after_the_home_timeout(tmp_path):
+    base = free_udp_block(2)
+    with run_sim("--mission", str(PAIR), "--instance", "0", offboard_base_port=base) as sim:
+        assert _close(home_of(load_mission(PAIR), 1), sim.homes[1])
+        proc = _fleet(PAIR, "--sitl", "--base-port", base, "--home-timeout-s", "3",
+                      "--out", tmp_path / "fleet")  # fmt: skip
+    assert proc.returncode == 1
+    assert f"vehicle 2 (PX4 SITL instance 1, UDP {base + 1}): no MAVLink at all" in proc.stderr
+    assert "vehicle 1 (" not in proc.stderr  # vehicle 1 reported its home
+    assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--instance", "2"], "give VID=K"),
+        (["--instance", "9=0"], "has no vehicle 9"),
+        (["--instance", "1=1"], "vehicles 1 and 2 are both SITL instance 1"),
+        (["--base-port", "65535"], "--base-port 65535"),
+        (["--home-tolerance-m", "0"], "--home-tolerance-m"),
+    ],
+)
+def test_bad_sitl_options_are_one_line(tmp_path, args, needle):
+    proc = _fleet(PAIR, "--sitl", "--out", tmp_path / "fleet", *args, timeout=60)
+    assert proc.returncode == 2
+    assert needle in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "fleet").exists()  # refused before anything was made
+
+
+def test_fleet_needs_a_world(tmp_path):
+    proc = _fleet(PAIR, "--out", tmp_path, timeout=60)
+    assert proc.returncode == 2 and "--sim" in proc.stderr and "--sitl" in proc.stderr
+
+
+def _transitions(out: Path, vid: int) -> list[str]:
+    events = [json.loads(x) for x in (out / f"events-{vid}.jsonl").read_text().splitlines()]
+    return [e["to"] for e in events if e["event"] == "transition"]
+
+
+@pytest.mark.e2e
+def test_fleet_sitl_flies_the_paper_mission_against_five_running_simulators(tmp_path):
+    mission = load_mission(PAPER)
+    homes = layout(mission)
+    base, gcs = free_udp_block(len(mission.ids)), free_port()
+    out = tmp_path / "fleet"
+    with ExitStack() as stack:
+        # Five `cpf sim` processes, started one by one like PX4 SITL instances 0..4 (px4 -i k),
+        # each sending to base + k and standing at the home the layout gives its vehicle.
+        sims = {
+            vid: stack.enter_context(
+                run_sim(
+                    "--mission",
+                    str(PAPER),
+                    "--instance",
+                    str(vid - 1),
+                    offboard_base_port=base,
+                    gcs_port=gcs,
+                )  # fmt: skip
+            )
+            for vid in mission.ids
+        }
+        for vid, sim in sims.items():
+            assert list(sim.homes) == [vid] and _close(homes[vid], sim.homes[vid])
+        proc = _fleet(PAPER, "--sitl", "--base-port", base, "--out", out, "--quiet", timeout=400)
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+        after = {vid: sim.control({"cmd": "stats"}) for vid, sim in sims.items()}
+        assert all(sim.proc.poll() is None for sim in sims.values())  # not the fleet's to stop
+    assert "every autopilot's home is where the mission puts it" in proc.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["runner"] == "cpf fleet --sitl"
+    assert summary["vehicles"] == list(mission.ids)
+    assert None not in summary["arrival_s"]  # every vehicle arrived
+    assert summary["agent_exit_codes"] == [0] * len(mission.ids)
+    for vid, reported in zip(mission.ids, summary["homes_reported"], strict=True):
+        assert _close(homes[vid], tuple(reported))
+    for vid in mission.ids:
+        assert _transitions(out, vid)[-1] == "DONE"
+        assert after[vid]["vehicles"][str(vid)]["armed"] is False  # landed and disarmed
+    assert len(summary["pids"]) == 1 + len(mission.ids)  # router and agents: all stopped
+    assert all(gone(pid) for pid in summary["pids"])
