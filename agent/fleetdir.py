@@ -1,0 +1,158 @@
+"""What a fleet run writes into its output directory before anything flies: the key, the
+simulator's fleet file and one agent file per vehicle; a previous run there is moved aside
+(never deleted) or refused. Then the processes started from them (router, simulator)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import secrets
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from agent.netutil import free_tcp_port, free_udp_block
+from agent.sitl import sitl_instances
+from agent.supervise import CPF, Child, Processes, wait_for_line
+from protocol.errors import ConfigError, CpfError
+from protocol.homes import home_enu_m
+
+RUN_FILES = ("summary.json", "flight-*.csv", "events-*.jsonl", "*.png", "agents", "logs")
+
+
+def fleet_file(mission, base_port: int, gcs_port: int, seed: int, vehicles=None) -> str:
+    """The simulator's fleet file: one vehicle per mission vehicle (or per id in `vehicles`),
+    at the home `protocol.homes` gives it (on the ground under its staging point, so staging
+    is a vertical climb), system id = vehicle id; the k-th vehicle of the file talks to UDP
+    base_port + k."""
+    o = mission.origin
+    lines = [
+        "[sim]",
+        f"seed = {seed}",
+        f"origin = {{ lat_deg = {o.lat_deg!r}, lon_deg = {o.lon_deg!r}, alt_m = {o.alt_m!r} }}",
+        'bind = "127.0.0.1"',
+        f"offboard_base_port = {base_port}",
+        f"gcs_port = {gcs_port}",
+        "",
+    ]
+    for v in mission.vehicles:
+        if vehicles is not None and v.id not in vehicles:
+            continue
+        e, n, _ = (float(x) for x in home_enu_m(mission, v.id))
+        lines += ["[[vehicles]]", f"sysid = {v.id}", f"offset_enu_m = [{e!r}, {n!r}, 0.0]", ""]
+    return "\n".join(lines)
+
+
+def agent_file(
+    mission_path: Path, vid: int, port: int, router: str, key: Path | None, out: Path
+) -> str:
+    lines = [
+        "# Written by cpf fleet.",
+        "[agent]",
+        f"vehicle_id = {vid}",
+        f"mission = {json.dumps(str(mission_path))}",
+        f'mavsdk_url = "udpin://127.0.0.1:{port}"',
+        f"log_dir = {json.dumps(str(out))}",
+    ]
+    if key is not None:
+        lines.append(f"key_file = {json.dumps(str(key))}")
+    lines += ["", "[zenoh]", 'mode = "client"', f'connect = ["{router}"]', ""]
+    return "\n".join(lines)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Key and output directories of one fleet run, prepared before any process starts."""
+
+    fleet_path: Path
+    gcs_port: int
+    key: bytes | None
+    key_path: Path | None
+    instances: dict[int, int] = field(default_factory=dict)  # --sitl: vehicle id → instance
+
+
+def previous_run(out: Path) -> list[Path]:
+    """What a previous fleet (or simulate) run left in `out`: summary, logs, figures."""
+    found: set[Path] = set()
+    for pattern in RUN_FILES:
+        found.update(out.glob(pattern))
+    return sorted(found)
+
+
+def prepare(args: argparse.Namespace, mission, out: Path) -> Plan:
+    """Directories and key of a fresh run in `out`. A previous run there is never deleted:
+    without --force it is refused (a failed run must not look finished thanks to an old
+    summary.json), with --force it is moved into out/previous-<UTC time>/ and that is said."""
+    old = previous_run(out)
+    if old:
+        names = ", ".join(p.name for p in old[:4]) + (", ..." if len(old) > 4 else "")
+        if not args.force:
+            raise ConfigError(
+                f"--out {out}: holds a previous run ({names}); give a new directory, "
+                "or --force to move the old run aside"
+            )
+        aside = out / time.strftime("previous-%Y%m%dT%H%M%SZ", time.gmtime())
+        n = 1
+        while aside.exists():
+            n += 1
+            aside = aside.with_name(aside.name.split("+")[0] + f"+{n}")
+        aside.mkdir()
+        for path in old:
+            path.rename(aside / path.name)
+        print(f"cpf fleet: moved the previous run in {out} ({names}) to {aside}", flush=True)
+    (out / "agents").mkdir(parents=True, exist_ok=True)
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    key = key_path = None
+    if not args.no_auth:
+        key = secrets.token_bytes(32)
+        key_path = out / "agents" / "mission.key"
+        fd = os.open(key_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(key.hex() + "\n")
+    instances = sitl_instances(args, mission) if getattr(args, "sitl", False) else {}
+    return Plan(out / "agents" / "fleet.toml", free_udp_block(1), key, key_path, instances)
+
+
+_PORT_TAKEN = ("Address already in use", "cannot open the simulator's sockets")
+
+
+async def _start_retrying(procs: Processes, name: str, make_argv, ready: str, timeout_s: float):
+    """Start a child on ports picked just now; if another process took them in the meantime
+    (free ports are only free when asked), pick new ones and try again."""
+    for attempt in range(5):
+        argv, detail = make_argv()
+        child = procs.start(name, argv)
+        try:
+            await wait_for_line(child, ready, timeout_s)
+            return child, detail
+        except CpfError as exc:
+            if attempt == 4 or not any(t in str(exc) for t in _PORT_TAKEN):
+                raise
+            procs.children.remove(child)
+    raise AssertionError("unreachable")
+
+
+async def start_router(procs: Processes) -> tuple[Child, str]:
+    """A `cpf router` on a free loopback TCP port; returns it and its endpoint."""
+
+    def argv():
+        endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+        return [*CPF, "router", "--listen", endpoint], endpoint
+
+    return await _start_retrying(procs, "router", argv, "listening", 30)
+
+
+async def start_sim(
+    procs: Processes, mission, fleet_path: Path, gcs_port: int, seed: int, vehicles=None
+) -> tuple[Child, int]:
+    """The bundled simulator for `mission` on a free block of UDP ports; returns it and the
+    first port (vehicle k of the fleet file talks to first + k)."""
+    count = len(vehicles) if vehicles is not None else len(mission.vehicles)
+
+    def argv():
+        base = free_udp_block(count)
+        fleet_path.write_text(fleet_file(mission, base, gcs_port, seed, vehicles))
+        return [*CPF, "sim", "--fleet", str(fleet_path)], base
+
+    return await _start_retrying(procs, "sim", argv, "sim ready", 60)
