@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from sim_process import run_sim
 
-from agent.fleet import CPF, Processes, start_router
+from agent.fleet import CPF, Processes, agent_file, start_router
 from agent.netutil import free_udp_block
 from agent.runtime.bus import ZenohSettings
 from agent.runtime.cli import check_authentication
@@ -138,3 +138,13 @@ def test_agent_help_explains_insecure():
     # the refusal's advice can be followed: `cpf agent --help` lists --insecure and its limit
     proc = _agent("--help")
     assert "--insecure" in proc.stdout and "loopback" in proc.stdout
+
+
+def test_the_agent_files_cpf_fleet_writes_pass_the_check_with_and_without_a_key(tmp_path):
+    # --no-auth: no key_file, and `cpf fleet` adds --insecure, which its loopback setup allows
+    for key, insecure in ((None, True), (DEMO_KEY, False)):
+        path = tmp_path / f"agent-{insecure}.toml"
+        path.write_text(agent_file(PAIR, 1, 24540, "tcp/127.0.0.1:24547", key, tmp_path))
+        check_authentication(load_agent_config(path), insecure=insecure)
+    with pytest.raises(ConfigError, match="agent.key_file: missing"):
+        check_authentication(load_agent_config(tmp_path / "agent-True.toml"), insecure=False)
