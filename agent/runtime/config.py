@@ -14,7 +14,8 @@ to [-180, 180). Relative paths are relative to the agent file. Example (`configs
     vehicle_id = 1
     mission = "../missions/paper.toml"
     mavsdk_url = "udpin://127.0.0.1:14540"    # serial:///dev/ttyACM0:921600 on hardware
-    key_file = "/etc/cpf/mission.key"         # optional: authenticate (chmod 600)
+    key_file = "/etc/cpf/mission.key"         # authenticates every message (chmod 600); an
+                                              # agent without one needs `cpf agent --insecure`
     log_dir = "../../runs/sim"
 
     [zenoh]
