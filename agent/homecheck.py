@@ -35,6 +35,7 @@ class Heard:
 
     port: int
     datagrams: int = 0
+    garbage: int = 0  # datagrams with no valid MAVLink message in them: counted and dropped
     sysid: int | None = None
     home: Geodetic | None = None
 
@@ -52,9 +53,12 @@ class _Listener(asyncio.DatagramProtocol):
         self.heard.datagrams += 1
         try:
             messages = self.parser.parse_buffer(data) or []
-        except Exception:  # noqa: BLE001 - a malformed datagram is dropped, never raised
-            return
-        for msg in messages:
+        except Exception:  # a malformed datagram is counted and dropped, never raised
+            messages = []
+        valid = [m for m in messages if not m.get_type().startswith(("BAD_DATA", "UNKNOWN"))]
+        if not valid:
+            self.heard.garbage += 1
+        for msg in valid:
             msg_id = msg.get_msgId()
             if msg_id == HEARTBEAT_ID and self.heard.sysid is None:
                 self.heard.sysid = msg.get_srcSystem()
@@ -135,7 +139,7 @@ def _silent(heard: dict[int, Heard], where: dict[int, str], timeout_s: float) ->
     for vid, h in heard.items():
         if h.home is not None:
             continue
-        if h.datagrams == 0:
+        if h.datagrams == h.garbage:
             parts.append(f"vehicle {vid} ({where[vid]}, UDP {h.port}): no MAVLink at all")
         else:
             parts.append(

@@ -4,6 +4,7 @@ playing PX4 SITL instances, on a free block of ports the test picks), the one ho
 
 from __future__ import annotations
 
+import asyncio
 import json
 import subprocess
 from contextlib import ExitStack
@@ -17,6 +18,7 @@ from sim_process import run_sim
 from agent.core.bezier import Bezier
 from agent.fleet import CPF, fleet_file
 from agent.netutil import free_port, free_udp_block
+from protocol.errors import CpfError
 from protocol.frames import Geodetic, enu_to_geodetic
 from protocol.homes import format_home, home_error_m, home_of, layout, px4_env
 from protocol.mission import load_mission
@@ -177,3 +179,46 @@ def test_fleet_sitl_flies_the_paper_mission_against_five_running_simulators(tmp_
         assert after[vid]["vehicles"][str(vid)]["armed"] is False  # landed and disarmed
     assert len(summary["pids"]) == 1 + len(mission.ids)  # router and agents: all stopped
     assert all(gone(pid) for pid in summary["pids"])
+
+
+async def test_the_home_check_drops_garbage_and_reads_a_home_over_real_udp():
+    """Random datagrams on the port are counted and dropped; the HOME_POSITION that follows
+    is read; a second port that hears only garbage is named as silent."""
+    import random
+    import socket
+
+    from pymavlink.dialects.v20 import common as mav
+
+    from agent.homecheck import HomeMismatch, check_homes
+
+    mission = load_mission(PAIR)
+    home = home_of(mission, 1)
+    base = free_udp_block(2)
+    rng = random.Random(7)
+    enc = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+    lat, lon, alt = round(home.lat_deg * 1e7), round(home.lon_deg * 1e7), round(home.alt_m * 1e3)
+    msg = enc.home_position_encode(lat, lon, alt, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0)
+    valid = msg.pack(enc)
+
+    async def send(port: int, with_home: bool) -> None:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            for _ in range(30):
+                s.sendto(rng.randbytes(rng.randint(1, 300)), ("127.0.0.1", port))
+                if with_home:
+                    s.sendto(valid, ("127.0.0.1", port))
+                await asyncio.sleep(0.02)
+
+    where = {1: "test", 2: "test"}
+    task = asyncio.create_task(send(base, True))
+    heard = await check_homes({1: base}, {1: home}, 2.0, 5.0, where)
+    await task
+    assert heard[1].sysid == 1 and _close(heard[1].home, home, 1e-3)
+    # the same home checked against vehicle 2's: refused, naming vehicle 1's port
+    task = asyncio.create_task(send(base, True))
+    with pytest.raises(HomeMismatch, match=f"vehicle 1 \\(test, UDP {base}\\) reports home"):
+        await check_homes({1: base}, {1: home_of(mission, 2)}, 2.0, 5.0, where)
+    await task
+    task = asyncio.create_task(send(base + 1, False))
+    with pytest.raises(CpfError, match=f"vehicle 2 \\(test, UDP {base + 1}\\): no MAVLink at all"):
+        await check_homes({2: base + 1}, {2: home}, 2.0, 1.0, where)
+    await task
