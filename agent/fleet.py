@@ -139,8 +139,15 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
     with Interrupts(asyncio.get_running_loop()) as interrupts:
         stop = interrupts.stop
         try:
+            sim: Child | None = None
+
+            def sim_gone() -> str | None:
+                return died(sim) if sim is not None and sim.proc.poll() is not None else None
+
             if args.sim:
-                _, base = await start_sim(procs, mission, plan.fleet_path, plan.gcs_port, args.seed)
+                sim, base = await start_sim(
+                    procs, mission, plan.fleet_path, plan.gcs_port, args.seed
+                )
                 ports = {vid: base + k for k, vid in enumerate(mission.ids)}
                 where = {vid: f"simulator vehicle {k}" for k, vid in enumerate(mission.ids)}
                 autopilots = f"simulator on UDP {base}..{base + n - 1}"
@@ -151,7 +158,13 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
                 for line in home_lines(mission, plan.instances, args.base_port):
                     print(f"cpf fleet: {line}", flush=True)
             heard = await check_homes(
-                ports, layout(mission), args.home_tolerance_m, args.home_timeout_s, where, stop
+                ports,
+                layout(mission),
+                args.home_tolerance_m,
+                args.home_timeout_s,
+                where,
+                stop,
+                failed=sim_gone,
             )
             homes_ok = homes_line(mission, heard)
             print(f"cpf fleet: {homes_ok}", flush=True)

@@ -91,10 +91,12 @@ async def check_homes(
     where: dict[int, str],
     stop: asyncio.Event | None = None,
     host: str = "127.0.0.1",
+    failed=lambda: None,
 ) -> dict[int, Heard]:
     """Vehicle id → what its port heard, once every vehicle reported a home within
     `tolerance_m` of `expected`. HomeMismatch on the first one outside it; CpfError if a port
-    cannot be bound, if `stop` is set, or naming the silent vehicles after `timeout_s`."""
+    cannot be bound, if `stop` is set, if `failed()` says why the autopilots are gone (e.g. the
+    simulator process exited), or naming the silent vehicles after `timeout_s`."""
     loop = asyncio.get_running_loop()
     heard = {vid: Heard(port) for vid, port in ports.items()}
     changed = asyncio.Event()
@@ -121,6 +123,8 @@ async def check_homes(
                 return heard
             if stop is not None and stop.is_set():
                 raise CpfError("interrupted while checking the autopilots' homes")
+            if why := failed():
+                raise CpfError(f"while checking the autopilots' homes: {why}")
             left = deadline - time.monotonic()
             if left <= 0:
                 raise CpfError(_silent(heard, where, timeout_s))
