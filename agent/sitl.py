@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 
 from protocol.errors import ConfigError
-from protocol.homes import format_home, home_enu_m, home_error_m, home_of, px4_env
+from protocol.homes import format_home, home_enu_m, home_error_m, home_of, homes_warning, px4_env
 
 
 def sitl_instances(args: argparse.Namespace, mission) -> dict[int, int]:
@@ -76,6 +76,8 @@ def print_homes(mission, instances: dict[int, int], base_port: int) -> None:
     )
     for line in home_lines(mission, instances, base_port):
         print(line)
+    if (warning := homes_warning(mission)) is not None:
+        print(f"warning: {warning}")
     print(
         "SIH: start instance K with its PX4_HOME_* (and PX4_SIM_MODEL=sihsim_quadx, px4 -i K); "
         'gz: PX4_GZ_MODEL_POSE="east,north" in a world whose origin is the mission origin; '

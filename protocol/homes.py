@@ -65,3 +65,33 @@ def px4_env(home: Geodetic) -> str:
         f"PX4_HOME_LAT={home.lat_deg:.7f} PX4_HOME_LON={home.lon_deg:.7f} "
         f"PX4_HOME_ALT={home.alt_m:.2f}"
     )
+
+
+HOME_MIN_SEPARATION_M = 3.0  # closer than this, two quadrotors on the ground would touch
+
+
+def closest_homes(mission) -> tuple[int, int, float] | None:
+    """(i, j, horizontal distance m) of the two closest homes; None for a single vehicle.
+    Staging points stacked above each other give homes in the same place."""
+    points = {vid: home_enu_m(mission, vid)[:2] for vid in mission.ids}
+    best = None
+    ids = list(points)
+    for a, i in enumerate(ids):
+        for j in ids[a + 1 :]:
+            d = float(np.hypot(*(points[i] - points[j])))
+            if best is None or d < best[2]:
+                best = (i, j, d)
+    return best
+
+
+def homes_warning(mission) -> str | None:
+    """A warning when two homes are closer than HOME_MIN_SEPARATION_M, else None."""
+    closest = closest_homes(mission)
+    if closest is None or closest[2] >= HOME_MIN_SEPARATION_M:
+        return None
+    i, j, d = closest
+    return (
+        f"homes: vehicles {i} and {j} would stand {d:.1f} m apart (their staging points are "
+        f"above each other); move one with initial_offset_enu_m to at least "
+        f"{HOME_MIN_SEPARATION_M:g} m"
+    )

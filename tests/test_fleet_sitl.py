@@ -222,3 +222,15 @@ async def test_the_home_check_drops_garbage_and_reads_a_home_over_real_udp():
     with pytest.raises(CpfError, match=f"vehicle 2 \\(test, UDP {base + 1}\\): no MAVLink at all"):
         await check_homes({2: base + 1}, {2: home}, 2.0, 1.0, where)
     await task
+
+
+def test_stacked_staging_points_are_warned_about(tmp_path):
+    # vehicle 2 staged 2.2 m from vehicle 1 (horizontally): their homes would nearly touch
+    text = PAIR.read_text().replace("[12.0, ", "[1.0, ")
+    path = tmp_path / "stacked.toml"
+    path.write_text(text)
+    check = subprocess.run([*CPF, "check", str(path)], capture_output=True, text=True, timeout=60)
+    assert check.returncode == 0
+    assert "warning: homes: vehicles 1 and 2 would stand 2.2 m apart" in check.stdout
+    assert "warning: homes:" not in _fleet(PAIR, "--print-homes", timeout=60).stdout
+    assert "warning: homes: vehicles 1 and 2" in _fleet(path, "--print-homes", timeout=60).stdout

@@ -22,6 +22,7 @@ import numpy as np
 
 from agent.core import graph
 from agent.core.coordination import vehicle_trajectory
+from protocol.homes import closest_homes, homes_warning
 from protocol.mission import Mission, load_mission
 
 
@@ -66,6 +67,8 @@ def warnings_for(mission: Mission) -> list[str]:
             f"gains: eta = {g.eta:.3g} ≤ v_max − v_min = {v_max - v_min:.3g} m/s of the desired "
             "speeds: the theorem asks for a larger eta"
         )
+    if (home := homes_warning(mission)) is not None:
+        out.append(home)
     if mission.trigger.kind == "event" and mission.trigger.c1 + mission.trigger.c2 >= 0.2:
         out.append(
             f"trigger: h up to {mission.trigger.c1 + mission.trigger.c2:.3g} s is coarse: "
@@ -103,6 +106,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"trigger: event, h(t) = {t.c1:g} + {t.c2:g}·exp(−{t.c3:g}·t) s")
     else:
         print(f"trigger: periodic at {mission.rate_hz:g} Hz")
+    if (closest := closest_homes(mission)) is not None:
+        print(f"homes: under each staging point, closest vehicles {closest[0]} and {closest[1]} "
+              f"{closest[2]:.1f} m apart (PX4_HOME_* per vehicle: cpf fleet MISSION --print-homes)")
     warns = warnings_for(mission)
     for w in warns:
         print(f"warning: {w}")
