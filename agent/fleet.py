@@ -90,6 +90,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help=f"--sitl: instance k sends MAVLink to UDP PORT + k (PX4: {PX4_BASE_PORT})",
     )
     parser.add_argument(
+        "--mavlink-host",
+        default="127.0.0.1",
+        metavar="ADDR",
+        help="--sitl: where the autopilots send MAVLink (0.0.0.0: PX4 SITL on another host or "
+        "in a container; --no-auth needs 127.0.0.1)",
+    )
+    parser.add_argument(
         "--instance",
         action="append",
         metavar="VID=K",
@@ -157,6 +164,7 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
                 autopilots = "autopilots on UDP " + ", ".join(map(str, ports.values()))
                 for line in home_lines(mission, plan.instances, args.base_port):
                     print(f"cpf fleet: {line}", flush=True)
+            host = "127.0.0.1" if args.sim else args.mavlink_host
             heard = await check_homes(
                 ports,
                 layout(mission),
@@ -164,6 +172,7 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
                 args.home_timeout_s,
                 where,
                 stop,
+                host=host,
                 failed=sim_gone,
             )
             homes_ok = homes_line(mission, heard)
@@ -173,7 +182,7 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
             for vid, port in ports.items():
                 path = out / "agents" / f"agent-{vid}.toml"
                 path.write_text(
-                    agent_file(args.mission.resolve(), vid, port, router, plan.key_path, out)
+                    agent_file(args.mission.resolve(), vid, port, router, plan.key_path, out, host)
                 )
                 argv = [*CPF, "agent", "--config", str(path)]
                 agents[vid] = procs.start(f"agent-{vid}", argv + (["--insecure"] * args.no_auth))
@@ -288,6 +297,22 @@ async def abort_and_land(bus, sender, mission, procs: Processes, interrupts: Int
     return True
 
 
+def _check_host(args: argparse.Namespace) -> None:
+    import ipaddress
+
+    try:
+        address = ipaddress.IPv4Address(args.mavlink_host)
+    except ValueError:
+        raise ConfigError(
+            f"--mavlink-host {args.mavlink_host!r}: give an IPv4 address (127.0.0.1, 0.0.0.0)"
+        ) from None
+    if args.no_auth and not address.is_loopback:
+        raise ConfigError(
+            f"--no-auth: not with --mavlink-host {address}; unauthenticated agents are only "
+            "allowed with autopilots on loopback"
+        )
+
+
 def run(args: argparse.Namespace) -> int:
     from agent.homecheck import HomeMismatch
     from agent.report import write_report
@@ -317,6 +342,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(
             f"--home-timeout-s {args.home_timeout_s:g}: give seconds, more than 0, at most 600"
         )
+    _check_host(args)
     mission = load_mission(args.mission)
     if args.sitl:
         sitl_instances(args, mission)  # bad --instance / --base-port: before anything is made

@@ -45,14 +45,22 @@ def fleet_file(mission, base_port: int, gcs_port: int, seed: int, vehicles=None)
 
 
 def agent_file(
-    mission_path: Path, vid: int, port: int, router: str, key: Path | None, out: Path
+    mission_path: Path,
+    vid: int,
+    port: int,
+    router: str,
+    key: Path | None,
+    out: Path,
+    host: str = "127.0.0.1",
 ) -> str:
+    """The agent file of vehicle `vid`: MAVLink from its autopilot on UDP host:port, a client
+    session to `router`, the key (None: none, the agent then needs --insecure), logs in out."""
     lines = [
         "# Written by cpf fleet.",
         "[agent]",
         f"vehicle_id = {vid}",
         f"mission = {json.dumps(str(mission_path))}",
-        f'mavsdk_url = "udpin://127.0.0.1:{port}"',
+        f'mavsdk_url = "udpin://{host}:{port}"',
         f"log_dir = {json.dumps(str(out))}",
     ]
     if key is not None:

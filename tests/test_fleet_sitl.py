@@ -119,6 +119,8 @@ def test_a_silent_autopilot_is_named_after_the_home_timeout(tmp_path):
         (["--instance", "1=1"], "vehicles 1 and 2 are both SITL instance 1"),
         (["--base-port", "65535"], "--base-port 65535"),
         (["--home-tolerance-m", "0"], "--home-tolerance-m"),
+        (["--mavlink-host", "nowhere"], "give an IPv4 address"),
+        (["--mavlink-host", "0.0.0.0", "--no-auth"], "only allowed with autopilots on loopback"),
     ],
 )
 def test_bad_sitl_options_are_one_line(tmp_path, args, needle):
