@@ -18,7 +18,7 @@ from sim_process import run_sim
 from agent.core.bezier import Bezier
 from agent.fleet import CPF, fleet_file
 from agent.netutil import free_port, free_udp_block
-from protocol.errors import CpfError
+from protocol.errors import ConfigError, CpfError
 from protocol.frames import Geodetic, enu_to_geodetic
 from protocol.homes import format_home, home_error_m, home_of, layout, px4_env
 from protocol.mission import load_mission
@@ -236,3 +236,17 @@ def test_stacked_staging_points_are_warned_about(tmp_path):
     assert "warning: homes: vehicles 1 and 2 would stand 2.2 m apart" in check.stdout
     assert "warning: homes:" not in _fleet(PAIR, "--print-homes", timeout=60).stdout
     assert "warning: homes: vehicles 1 and 2" in _fleet(path, "--print-homes", timeout=60).stdout
+
+
+def test_fleet_file_mission_key_problems_are_one_line_each(tmp_path):
+    source = str(tmp_path / "fleet.toml")
+    with pytest.raises(ConfigError, match=r"fleet\.toml: sim\.mission: .*nope\.toml"):
+        fleet_from_doc({"sim": {"mission": "nope.toml"}}, source)
+    doc = {"sim": {"mission": str(PAIR)}, "vehicles": [{}, {"sysid": 9}]}
+    with pytest.raises(ConfigError, match=r"vehicles\[1\]\.sysid: mission 'pair' has no vehicle 9"):
+        fleet_from_doc(doc, source)
+    # an explicit spawn still wins over the layout (the home check then refuses it)
+    doc = {"sim": {"mission": str(PAIR)}, "vehicles": [{}, {"offset_enu_m": [50.0, 0.0, 0.0]}]}
+    cfg = fleet_from_doc(doc, source)
+    assert _close(cfg.vehicles[0].home, home_of(load_mission(PAIR), 1))
+    assert home_error_m(cfg.vehicles[1].home, home_of(load_mission(PAIR), 2))[0] > 30
