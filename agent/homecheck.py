@@ -97,6 +97,12 @@ async def check_homes(
     `tolerance_m` of `expected`. HomeMismatch on the first one outside it; CpfError if a port
     cannot be bound, if `stop` is set, if `failed()` says why the autopilots are gone (e.g. the
     simulator process exited), or naming the silent vehicles after `timeout_s`."""
+    try:
+        import pymavlink.dialects.v20.common  # noqa: F401  (the parser of every listener)
+    except ModuleNotFoundError:
+        raise CpfError(
+            "reading the autopilots' HOME_POSITION needs pymavlink: pip install 'cpf[sim]'"
+        ) from None
     loop = asyncio.get_running_loop()
     heard = {vid: Heard(port) for vid, port in ports.items()}
     changed = asyncio.Event()
