@@ -31,11 +31,10 @@ Public API:
 
 from __future__ import annotations
 
-import difflib
 from dataclasses import dataclass, fields
 from typing import Any
 
-from protocol.validate import Problems, number
+from protocol.validate import Problems, check_keys, number
 
 
 @dataclass(frozen=True)
@@ -76,12 +75,7 @@ def envelope_from_table(p: Problems, raw: Any) -> Envelope | None:
     if not isinstance(raw, dict):
         p.add("envelope", f"expected a table [envelope], got {type(raw).__name__}")
         return None
-    for k in raw:
-        if k not in ENVELOPE_KEYS:
-            unused = [c for c in ENVELOPE_KEYS if c not in raw]
-            near = difflib.get_close_matches(str(k), unused, n=1)
-            hint = f"; did you mean {near[0]!r}?" if near else ""
-            p.add(f"envelope.{k}", f"unknown key{hint} (allowed: {', '.join(ENVELOPE_KEYS)})")
+    check_keys(p, "envelope", raw, dict.fromkeys(ENVELOPE_KEYS, False), hint_optional=True)
     vals: dict[str, float] = {}
     ok = True
     for k in ENVELOPE_KEYS:

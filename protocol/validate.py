@@ -63,9 +63,12 @@ def vec3(p: Problems, key: str, x: Any) -> Vec3 | None:
     return (float(x[0]), float(x[1]), float(x[2]))
 
 
-def check_keys(p: Problems, prefix: str, raw: dict, keys: dict[str, bool]) -> None:
-    """Unknown and missing keys; a typo of a missing key is one line, not two."""
-    _check_keys(p, lambda k: f"{prefix}.{k}", raw, keys)
+def check_keys(
+    p: Problems, prefix: str, raw: dict, keys: dict[str, bool], *, hint_optional: bool = False
+) -> None:
+    """Unknown and missing keys; a typo of a missing key is one line, not two. With
+    `hint_optional`, a typo of an optional key not given gets the same did-you-mean."""
+    _check_keys(p, lambda k: f"{prefix}.{k}", raw, keys, hint_optional)
 
 
 def check_tables(p: Problems, raw: dict, keys: dict[str, bool]) -> None:
@@ -73,13 +76,22 @@ def check_tables(p: Problems, raw: dict, keys: dict[str, bool]) -> None:
     _check_keys(p, lambda k: k, raw, keys)
 
 
-def _check_keys(p: Problems, name: Callable[[str], str], raw: dict, keys: dict[str, bool]) -> None:
+def _check_keys(
+    p: Problems,
+    name: Callable[[str], str],
+    raw: dict,
+    keys: dict[str, bool],
+    hint_optional: bool = False,
+) -> None:
     missing = [k for k, required in keys.items() if required and k not in raw]
+    unused = [k for k in keys if k not in raw] if hint_optional else []
     for k in raw:
         if k not in keys:
-            near = difflib.get_close_matches(k, missing, n=1)
+            near = difflib.get_close_matches(k, missing, n=1) or difflib.get_close_matches(
+                k, unused, n=1
+            )
             hint = f"; did you mean {near[0]!r}?" if near else ""
-            if near:
+            if near and near[0] in missing:
                 missing.remove(near[0])
             p.add(name(k), f"unknown key{hint} (allowed: {', '.join(keys)})")
     for k in missing:

@@ -10,7 +10,13 @@ is strongly connected, the spanning-tree roots, and warnings about the gains:
   - η should exceed v_max − v_min of the desired speeds (the proof's condition), else ᾱ can
     saturate the pace;
   - trigger: periodic is the continuous-communication baseline; h ≥ 0.2 s is coarse.
-Exit 0 when the mission loads (warnings included), 2 on a bad file.
+Then what the plan asks of the airframe: each vehicle's peak horizontal, climb and descent speed
+and horizontal/vertical acceleration at the schedule's highest pace (agent.core.envelope), and
+the closest approach of the planned curves and of the whole flight as the agents fly it
+(agent.core.flown: hover, run-up before t = 0, coordinated flight, braking after arrival).
+Exit 0 when the mission loads (warnings included); 2 on a bad file, on a plan that exceeds the
+mission's [envelope] (one line per figure naming the file, vehicle, figure and limit), or on a
+flown closest approach below --min-separation-m.
 """
 
 from __future__ import annotations
@@ -22,7 +28,14 @@ import numpy as np
 
 from agent.core import graph
 from agent.core.coordination import vehicle_trajectory
+from agent.core.envelope import describe, exceeded, plan_peaks
+from agent.core.flown import flown
+from agent.core.pace import PaceSchedule
+from agent.core.planner import min_pairwise_distance
+from protocol.errors import ConfigError
 from protocol.mission import Mission, load_mission
+
+RUN_UP_ACCEL_M_S2 = 3.0  # the agent's default run_up_accel_m_s2
 
 
 def _fmt(z: complex) -> str:
@@ -76,6 +89,59 @@ def warnings_for(mission: Mission) -> list[str]:
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("mission", type=Path, help="mission file (TOML)")
+    parser.add_argument(
+        "--run-up-accel-m-s2",
+        type=float,
+        default=RUN_UP_ACCEL_M_S2,
+        help="the agents' run_up_accel_m_s2 (default %(default)s; 0 = start from the hover)",
+    )
+    parser.add_argument(
+        "--min-separation-m",
+        type=float,
+        help="exit 2 when the flown closest approach (run-up and braking included) is below",
+    )
+
+
+def envelope_report(mission: Mission, source: str) -> tuple[list[str], list[str]]:
+    """(lines to print, problem lines) of every vehicle's peaks against the envelope."""
+    pace = PaceSchedule.from_spec(mission.pace)
+    env = mission.envelope
+    lines = [
+        f"envelope: horizontal {env.max_speed_h_m_s:g} m/s, climb {env.max_speed_up_m_s:g} m/s, "
+        f"descent {env.max_speed_down_m_s:g} m/s, acceleration {env.max_accel_h_m_s2:g} m/s² "
+        f"horizontal / {env.max_accel_v_m_s2:g} m/s² vertical"
+    ]
+    problems = []
+    for i in mission.ids:
+        pk = plan_peaks(vehicle_trajectory(mission, i), pace)
+        bad = exceeded(pk, env)
+        lines.append(
+            f"vehicle {i} at pace {pk.pace:g}: {describe(pk)}{'  EXCEEDS' if bad else ''}"
+        )
+        problems += [f"{source}: vehicle {i}: {what}" for what in bad]
+    return lines, problems
+
+
+def separation_report(mission: Mission, run_up_accel_m_s2: float) -> tuple[list[str], float]:
+    """(lines to print, flown closest approach in metres)."""
+    t = np.linspace(0.0, mission.duration_s, 4001)
+    curves = [vehicle_trajectory(mission, i) for i in mission.ids]
+    if len(curves) < 2:
+        return ["closest approach: none, a single vehicle"], float("inf")
+    c = min_pairwise_distance(curves, t)
+    a, b = (mission.ids[k] for k in c.pair)
+    fl = flown(mission, run_up_accel_m_s2)
+    cf = fl.closest()
+    lines = [
+        f"closest approach of the planned p_d on [0, t_f]: {c.distance_m:.2f} m, vehicles {a} "
+        f"and {b} at t = {c.t_s:.2f} s",
+        f"closest approach flown (run-up at {run_up_accel_m_s2:g} m/s², coordination, braking): "
+        f"{cf.distance_m:.2f} m, {fl.where(cf)}",
+    ]
+    for what, lo, hi in fl.windows():
+        cw = fl.closest(lo, hi)
+        lines.append(f"  {what}: {cw.distance_m:.2f} m, {fl.where(cw)}")
+    return lines, cf.distance_m
 
 
 def run(args: argparse.Namespace) -> int:
@@ -98,7 +164,7 @@ def run(args: argparse.Namespace) -> int:
           " 1/s)")
     print(f"strongly connected: {'yes' if graph.strongly_connected(n, mission.edges) else 'no'}; "
           f"spanning-tree roots: {roots}")
-    print(f"desired speeds: {v_min:.2f} .. {v_max:.2f} m/s; eta = {mission.gains.eta:g}")
+    print(f"desired speeds at pace 1: {v_min:.2f} .. {v_max:.2f} m/s; eta = {mission.gains.eta:g}")
     if t.kind == "event":
         print(f"trigger: event, h(t) = {t.c1:g} + {t.c2:g}·exp(−{t.c3:g}·t) s")
     else:
@@ -108,4 +174,20 @@ def run(args: argparse.Namespace) -> int:
         print(f"warning: {w}")
     if not warns:
         print("no warnings")
+    accel = args.run_up_accel_m_s2
+    if not (np.isfinite(accel) and 0.0 <= accel <= 10.0):
+        raise ConfigError(f"--run-up-accel-m-s2: must be within [0, 10] m/s², got {accel!r}")
+    source = args.mission.name
+    env_lines, problems = envelope_report(mission, source)
+    print("\n".join(env_lines))
+    sep_lines, closest = separation_report(mission, accel)
+    print("\n".join(sep_lines))
+    limit = args.min_separation_m
+    if limit is not None and closest < limit:
+        problems.append(
+            f"{source}: flown closest approach {closest:.2f} m is below --min-separation-m "
+            f"{limit:g} ({sep_lines[1].split(': ', 1)[1]})"
+        )
+    if problems:
+        raise ConfigError("\n".join(problems))
     return 0

@@ -8,6 +8,9 @@ rate (γ̈ ≤ ramp_per_s2; a step is taken as no ramp: the law's own gain b sha
 
     peaks = plan_peaks(trajectory, pace_schedule)    # trajectory: agent.core.bezier.Bezier
     peaks.speed_h_m_s, peaks.speed_up_m_s, peaks.speed_down_m_s, peaks.accel_h_m_s2, ...
+    exceeded(peaks, envelope, tolerance=1.0) -> list[str]   # protocol.envelope.Envelope
+        e.g. "descent 1.83 m/s at pace 1.4 exceeds envelope.max_speed_down_m_s = 1.2 (PX4 …)"
+    describe(peaks) -> str                                  one line of the five figures
 
 Horizontal = the east/north components, vertical = up; speeds in m/s, accelerations in m/s².
 """
@@ -20,6 +23,7 @@ import numpy as np
 
 from agent.core.bezier import Bezier
 from agent.core.pace import PaceSchedule
+from protocol.envelope import PX4_PARAM, Envelope
 
 
 class Peaks(NamedTuple):
@@ -58,4 +62,35 @@ def plan_peaks(traj: Bezier, pace: PaceSchedule, samples: int = 2001) -> Peaks:
         t_speed_h_s=float(g[kh]),
         t_speed_up_s=float(g[ku]),
         t_speed_down_s=float(g[kd]),
+    )
+
+
+# (Peaks field, what a user calls it, unit, Envelope field)
+FIGURES: tuple[tuple[str, str, str, str], ...] = (
+    ("speed_h_m_s", "horizontal speed", "m/s", "max_speed_h_m_s"),
+    ("speed_up_m_s", "climb", "m/s", "max_speed_up_m_s"),
+    ("speed_down_m_s", "descent", "m/s", "max_speed_down_m_s"),
+    ("accel_h_m_s2", "horizontal acceleration", "m/s²", "max_accel_h_m_s2"),
+    ("accel_v_m_s2", "vertical acceleration", "m/s²", "max_accel_v_m_s2"),
+)
+
+
+def exceeded(peaks: Peaks, envelope: Envelope, tolerance: float = 1.0) -> list[str]:
+    """One phrase per figure of `peaks` above its `envelope` limit × tolerance."""
+    out = []
+    for field, what, unit, limit_key in FIGURES:
+        value, limit = getattr(peaks, field), getattr(envelope, limit_key)
+        if value > limit * tolerance:
+            out.append(
+                f"{what} {value:.2f} {unit} at pace {peaks.pace:g} exceeds "
+                f"envelope.{limit_key} = {limit:g} ({PX4_PARAM[limit_key]})"
+            )
+    return out
+
+
+def describe(peaks: Peaks) -> str:
+    return (
+        f"horizontal {peaks.speed_h_m_s:.2f} m/s, climb {peaks.speed_up_m_s:.2f} m/s, "
+        f"descent {peaks.speed_down_m_s:.2f} m/s, acceleration {peaks.accel_h_m_s2:.2f} m/s² "
+        f"horizontal / {peaks.accel_v_m_s2:.2f} m/s² vertical"
     )

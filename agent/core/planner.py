@@ -7,8 +7,12 @@ vehicles are optimised together (scipy SLSQP) to minimise the integrated squared
 Σ_i ∫ ‖p̈_d,i‖² dt subject to
 
 - separation: ‖p_d,i(t) − p_d,j(t)‖ ≥ d_min + margin at sample times, for every pair,
-- speed: ‖ṗ_d,i(t)‖ ≤ v_max at sample times,
-- acceleration: ‖p̈_d,i(t)‖ ≤ a_max at sample times,
+- the envelope (protocol.envelope) at the schedule's highest pace r (and its ramp rate ρ, 0 for
+  steps), as agent.core.envelope.plan_peaks measures it: horizontal speed ‖(ṗ_E, ṗ_N)‖·r,
+  climb ṗ_U·r, descent −ṗ_U·r, horizontal and vertical acceleration of p̈·r² + ṗ·ρ, each at most
+  its limit at sample times,
+- optional extra limits at pace 1: speed ‖ṗ_d,i(t)‖ ≤ v_max and acceleration ‖p̈_d,i(t)‖ ≤ a_max
+  (inf: none),
 - optional boundary velocities (start and/or end at rest).
 
 The result is checked again on a dense grid; `PlanResult.min_separation_m` and where it occurs
@@ -26,6 +30,9 @@ from scipy.optimize import minimize
 from scipy.special import comb
 
 from agent.core.bezier import Bezier, bernstein_matrix
+from agent.core.envelope import Peaks, plan_peaks
+from agent.core.pace import PaceSchedule
+from protocol.envelope import DEFAULT_ENVELOPE, Envelope
 
 
 @dataclass(frozen=True)
@@ -34,8 +41,11 @@ class PlanRequest:
     ends_enu_m: np.ndarray  # (n, 3)
     t_f_s: float
     min_separation_m: float
-    max_speed_m_s: float
-    max_accel_m_s2: float = 6.0
+    max_speed_m_s: float = float("inf")  # 3-D, at pace 1 (an extra limit; inf = none)
+    max_accel_m_s2: float = float("inf")  # 3-D, at pace 1
+    envelope: Envelope = DEFAULT_ENVELOPE  # at the highest pace
+    pace: float = 1.0  # the schedule's highest desired pace max γ̇_d
+    pace_ramp_per_s2: float = 0.0  # its ramp rate (0: steps)
     degree: int = 7
     start_at_rest: bool = False
     end_at_rest: bool = False
@@ -63,6 +73,7 @@ class PlanResult:
     iterations: int
     converged: bool
     message: str
+    peaks: tuple[Peaks, ...] = ()  # per vehicle, at the request's highest pace
 
     @property
     def min_separation_m(self) -> float:
@@ -171,19 +182,37 @@ def plan(req: PlanRequest) -> PlanResult:
             rows.append(g[:, :, free_idx].reshape(len(tau), -1))
         return np.concatenate(rows)
 
-    def norm_limit(basis: np.ndarray, limit: float):
+    def norm_limit(basis: np.ndarray, limit: float, axes: tuple[int, ...] = (0, 1, 2)):
+        """limit² − ‖(basis @ P)[axes]‖² ≥ 0 at every sample of every vehicle."""
+        mask = np.zeros(3)
+        mask[list(axes)] = 1.0
+
         def fun(x: np.ndarray) -> np.ndarray:
-            v = np.einsum("ta,nak->ntk", basis, full(x))
+            v = np.einsum("ta,nak->ntk", basis, full(x)) * mask
             return (limit**2 - np.sum(v**2, axis=2)).ravel()
 
         def jac(x: np.ndarray) -> np.ndarray:
-            v = np.einsum("ta,nak->ntk", basis, full(x))
+            v = np.einsum("ta,nak->ntk", basis, full(x)) * mask
             g = np.zeros((n, len(tau), n, m + 1, 3))
             for i in range(n):
                 g[i, :, i] = -2.0 * basis[:, :, None] * v[i][:, None, :]
             return g[:, :, :, free_idx].reshape(n * len(tau), -1)
 
         return {"type": "ineq", "fun": fun, "jac": jac}
+
+    def vertical_limit(basis: np.ndarray, up: float, down: float):
+        """−down ≤ (basis @ P)_U ≤ up at every sample of every vehicle (linear)."""
+        g = np.zeros((n, len(tau), n, m + 1, 3))
+        for i in range(n):
+            g[i, :, i, :, 2] = basis
+        lin = g[:, :, :, free_idx].reshape(n * len(tau), -1)
+        jac = np.concatenate([-lin, lin])
+
+        def fun(x: np.ndarray) -> np.ndarray:
+            w = np.einsum("ta,na->nt", basis, full(x)[:, :, 2]).ravel()
+            return np.concatenate([up - w, w + down])
+
+        return {"type": "ineq", "fun": fun, "jac": lambda x: jac}
 
     # Initial guess: straight lines at constant speed, nudged apart (seeded) so that
     # symmetric crossings do not start the optimiser on a saddle.
@@ -193,7 +222,19 @@ def plan(req: PlanRequest) -> PlanResult:
     bump = np.sin(np.pi * s)[None, :, None] * rng.normal(0.0, req.min_separation_m, (n, 1, 3))
     x0 = grad_full_to_x(guess + bump)
 
-    constraints = [norm_limit(b1, req.max_speed_m_s), norm_limit(b2, req.max_accel_m_s2)]
+    env, r = req.envelope, req.pace
+    vel_at_pace = r * b1  # velocity flown at the highest pace, as a map of P
+    acc_at_pace = r * r * b2 + req.pace_ramp_per_s2 * b1
+    constraints = [
+        norm_limit(vel_at_pace, env.max_speed_h_m_s, (0, 1)),
+        vertical_limit(vel_at_pace, env.max_speed_up_m_s, env.max_speed_down_m_s),
+        norm_limit(acc_at_pace, env.max_accel_h_m_s2, (0, 1)),
+        vertical_limit(acc_at_pace, env.max_accel_v_m_s2, env.max_accel_v_m_s2),
+    ]
+    if np.isfinite(req.max_speed_m_s):
+        constraints.append(norm_limit(b1, req.max_speed_m_s))
+    if np.isfinite(req.max_accel_m_s2):
+        constraints.append(norm_limit(b2, req.max_accel_m_s2))
     if pairs:
         constraints.insert(0, {"type": "ineq", "fun": separation, "jac": separation_jac})
     res = minimize(
@@ -208,6 +249,7 @@ def plan(req: PlanRequest) -> PlanResult:
     curves = [Bezier(p, req.t_f_s) for p in pts]
     dense = np.linspace(0.0, req.t_f_s, 4001)
     closest = min_pairwise_distance(curves, dense)
+    at_pace = PaceSchedule(req.pace, ramp_per_s2=req.pace_ramp_per_s2 or None)
     speed = max(float(np.linalg.norm(c.velocity(dense), axis=1).max()) for c in curves)
     accel = max(float(np.linalg.norm(c.acceleration(dense), axis=1).max()) for c in curves)
     return PlanResult(
@@ -219,4 +261,5 @@ def plan(req: PlanRequest) -> PlanResult:
         iterations=int(res.nit),
         converged=bool(res.success),
         message=str(res.message),
+        peaks=tuple(plan_peaks(c, at_pace, samples=4001) for c in curves),
     )

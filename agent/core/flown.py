@@ -1,0 +1,174 @@
+"""The whole flight the separation check covers: run-up, coordinated flight, braking, at rest.
+
+What `cpf check` and `cpf plan` check for separation is the fleet as the agents fly it, not
+only the planned curves p_d,i on [0, t_f]:
+
+- before the run-up (t < −T_i): hovering at the run-up start (agent.core.maneuvers.run_up,
+  at the agent's run_up_accel_m_s2, default 3.0 m/s²);
+- run-up (−T_i ≤ t < 0): accelerating from rest onto the staging point p_d,i(0) + offset_i,
+  reached at t = 0 with the velocity ṗ_d,i(0)·γ̇_d(0);
+- coordinated (0 ≤ t < arrival): every vehicle's real coordinator (agent.core.coordination)
+  over an ideal network (each event delivered at the next tick), the vehicle tracking its
+  setpoint as PX4's position loop does with velocity feed-forward: the error to the setpoint
+  decays as e^(−K·t), K = MPC_XY_P 0.95 horizontally and MPC_Z_P 1.0 vertically, so the staging
+  offset converges onto p_d,i(γ_i) as it is flown, while γ_i reacts to it through ᾱ_i;
+- braking (after the vehicle's arrival): the brake segment (agent.core.maneuvers.brake) from
+  p_d,i(t_f) at ṗ_d,i(t_f)·γ̇_d, within the envelope's accelerations, then at rest.
+
+    fl = flown(mission, run_up_accel_m_s2=3.0)
+    fl.t_s (T,), fl.pos_enu_m (n, T, 3), fl.phase (n, T) of PHASES indices, fl.arrival_s (n,)
+    c = fl.closest()                     # agent.core.planner.Closest, pair as 0-based indices
+    fl.closest(t_lo_s, t_hi_s), fl.windows() -> [(name, t_lo_s, t_hi_s)] run-up / coord / brake
+    fl.where(c) -> "vehicles 1 and 5 at t = 10.90 s (coordinated / coordinated), (x, y, z) m"
+
+Units: metres, seconds of mission time (t = 0 is the coordinated start), mission ENU frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.core.coordination import CoordinatorParams, coordinator_start, coordinator_step
+from agent.core.maneuvers import Segment, brake, brake_setpoint, run_up, run_up_setpoint
+from agent.core.planner import Closest, closest_approach
+from protocol.mission import Mission
+
+PHASES = ("hover", "run-up", "coordinated", "braking", "at rest")
+HOVER, RUN_UP, COORDINATED, BRAKING, AT_REST = range(5)
+K_POS_XY_PER_S, K_POS_Z_PER_S = 0.95, 1.0  # PX4 MPC_XY_P, MPC_Z_P defaults
+
+_NO_SEGMENT = Segment(0.0, np.zeros(3), np.zeros(3), np.zeros(3))  # a vehicle that never arrived
+
+
+@dataclass(frozen=True)
+class Flown:
+    ids: tuple[int, ...]
+    t_s: np.ndarray  # (T,)
+    pos_enu_m: np.ndarray  # (n, T, 3)
+    phase: np.ndarray  # (n, T) indices into PHASES
+    arrival_s: np.ndarray  # (n,) mission time of each vehicle's arrival (nan: never)
+    run_ups: tuple[Segment, ...]
+    brakes: tuple[Segment, ...]
+
+    def closest(self, t_lo_s: float = -math.inf, t_hi_s: float = math.inf) -> Closest:
+        """Closest approach over the samples with t_lo_s ≤ t < t_hi_s."""
+        k = (self.t_s >= t_lo_s) & (self.t_s < t_hi_s)
+        if not k.any():
+            return Closest(math.inf, 0.0, (0, 0))
+        return closest_approach(self.pos_enu_m[:, k], self.t_s[k])
+
+    def windows(self) -> list[tuple[str, float, float]]:
+        """(name, t_lo_s, t_hi_s): before t = 0 (hover and run-up), the coordinated flight
+        until the first arrival, and from the first arrival on (braking, at rest)."""
+        first = float(np.nanmin(self.arrival_s)) if np.isfinite(self.arrival_s).any() else math.inf
+        return [
+            ("run-up (t < 0)", -math.inf, 0.0),
+            ("coordinated (0 ≤ t < first arrival)", 0.0, first),
+            ("braking (after the first arrival)", first, math.inf),
+        ]
+
+    def where(self, c: Closest) -> str:
+        a, b = c.pair
+        k = int(np.argmin(np.abs(self.t_s - c.t_s)))
+        p = self.pos_enu_m[a, k]
+        return (
+            f"vehicles {self.ids[a]} and {self.ids[b]} at t = {c.t_s:.2f} s "
+            f"({PHASES[self.phase[a, k]]} / {PHASES[self.phase[b, k]]}), "
+            f"near ({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) m ENU"
+        )
+
+
+def flown(
+    mission: Mission, run_up_accel_m_s2: float = 3.0, max_time_factor: float = 2.0
+) -> Flown:
+    """The fleet's flight from the earliest run-up start until every vehicle is at rest."""
+    dt = 1.0 / mission.rate_hz
+    env = mission.envelope
+    params = [CoordinatorParams.from_mission(mission, i) for i in mission.ids]
+    n = len(params)
+    staging = [
+        p.trajectory.position(0.0) + np.array(mission.vehicle(p.vehicle_id).initial_offset_enu_m)
+        for p in params
+    ]
+    run_ups = tuple(
+        run_up(s, p.trajectory.velocity(0.0) * p.gamma_dot0, run_up_accel_m_s2, dt)
+        for s, p in zip(staging, params, strict=True)
+    )
+    t_run = max(ru.duration_s for ru in run_ups)
+    k_pre = int(round(t_run / dt))
+    times: list[float] = [(k - k_pre) * dt for k in range(k_pre)]
+    rows: list[np.ndarray] = []
+    phases: list[list[int]] = []
+    for t in times:  # before t = 0: hover, then run-up
+        row, ph = [], []
+        for ru in run_ups:
+            tau = t + ru.duration_s
+            row.append(run_up_setpoint(ru, max(tau, 0.0))[0])
+            ph.append(RUN_UP if tau >= 0 else HOVER)
+        rows.append(np.array(row))
+        phases.append(ph)
+
+    # Coordinated flight: real coordinators, ideal network, first-order tracking.
+    gain = np.array([K_POS_XY_PER_S, K_POS_XY_PER_S, K_POS_Z_PER_S])
+    states, inbox = [], {i: [] for i in mission.ids}
+    for p in params:
+        st, sample = coordinator_start(p, 0.0)
+        states.append(st)
+        for j in mission.out_neighbours(p.vehicle_id):
+            inbox[j].append(sample)
+    pos = [s.copy() for s in staging]
+    err = [s - p.trajectory.position(0.0) for s, p in zip(staging, params, strict=True)]
+    arrival = np.full(n, math.nan)
+    brakes: list[Segment | None] = [None] * n
+    k_max = int(math.ceil(max_time_factor * mission.duration_s / dt))
+    k = 0
+    while k <= k_max:
+        t = k * dt
+        delivered, inbox = inbox, {i: [] for i in mission.ids}
+        row, ph = [], []
+        for a, p in enumerate(params):
+            if brakes[a] is not None:
+                tau = t - arrival[a]
+                seg = brakes[a]
+                row.append(brake_setpoint(seg, tau)[0])
+                ph.append(BRAKING if tau < seg.duration_s else AT_REST)
+                continue
+            states[a], tick = coordinator_step(p, states[a], t, pos[a], delivered[p.vehicle_id])
+            if tick.event is not None:
+                for j in mission.out_neighbours(p.vehicle_id):
+                    inbox[j].append(tick.event)
+            if tick.arrived:
+                arrival[a] = t
+                v_end = p.trajectory.velocity(p.t_f_s) * p.pace.rate(t)
+                brakes[a] = brake(
+                    p.trajectory.position(p.t_f_s), v_end, env.max_accel_h_m_s2,
+                    env.max_accel_v_m_s2,
+                )
+                row.append(brakes[a].start_enu_m.copy())
+                ph.append(BRAKING)
+                continue
+            row.append(pos[a].copy())
+            ph.append(COORDINATED)
+            # to the next tick: the setpoint moves with its velocity, the error decays
+            sp = tick.setpoint
+            err[a] = (pos[a] - sp.pos_enu_m) * np.exp(-gain * dt)
+            pos[a] = sp.pos_enu_m + sp.vel_enu_m_s * dt + 0.5 * sp.acc_enu_m_s2 * dt * dt + err[a]
+        times.append(t)
+        rows.append(np.array(row))
+        phases.append(ph)
+        if all(x == AT_REST for x in ph):
+            break
+        k += 1
+    return Flown(
+        ids=mission.ids,
+        t_s=np.array(times),
+        pos_enu_m=np.stack(rows, axis=1),
+        phase=np.array(phases, dtype=int).T,
+        arrival_s=arrival,
+        run_ups=run_ups,
+        brakes=tuple(b if b is not None else _NO_SEGMENT for b in brakes),
+    )
+
