@@ -148,3 +148,42 @@ def test_negative_seed_is_a_one_line_error(tmp_path, command):
     proc = cpf(command, str(root / target), "--out", str(tmp_path / "o"), "--seed", "-1")
     assert proc.returncode == 2
     assert "--seed" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_plan_the_envelope_cannot_hold_is_refused_naming_vehicle_and_figure(tmp_path):
+    # 20 m across and 40 m forward in 12 s: 3.7 m/s at the least; an envelope of 3 m/s cannot.
+    spec = SPEC.format(sep=6.0) + "\n[envelope]\nmax_speed_h_m_s = 3.0\n"
+    out = tmp_path / "swap.toml"
+    proc = cpf("plan", str(write(tmp_path, spec)), "--out", str(out))
+    assert proc.returncode == 2 and not out.exists()
+    assert "Traceback" not in proc.stderr
+    assert "spec.toml: vehicle " in proc.stderr
+    assert "exceeds envelope.max_speed_h_m_s = 3" in proc.stderr
+
+
+def test_paper_plan_fits_the_sih_envelope_at_pace_1_4_with_margin():
+    root = Path(__file__).resolve().parents[1]
+    mission = load_mission(root / "configs/missions/paper.toml")
+    from agent.core.envelope import plan_peaks
+    from agent.core.flown import flown
+    from agent.core.pace import PaceSchedule
+
+    pace = PaceSchedule.from_spec(mission.pace)
+    env = mission.envelope
+    for i in mission.ids:
+        p = plan_peaks(vehicle_trajectory(mission, i), pace)
+        assert p.pace == 1.4
+        assert p.speed_h_m_s <= 8.05 < env.max_speed_h_m_s  # 1.4 × 5.7 planned, PX4 ~9.8
+        assert p.speed_down_m_s <= env.max_speed_down_m_s and p.speed_up_m_s <= env.max_speed_up_m_s
+    t = np.linspace(0.0, mission.duration_s, 4001)
+    curves = [vehicle_trajectory(mission, i) for i in mission.ids]
+    assert min_pairwise_distance(curves, t).distance_m >= 10.0
+    assert flown(mission).closest().distance_m >= 9.0
+    # the paper's timing, offsets and gains are kept
+    assert mission.duration_s == 21.1 and [(s.t_s, s.rate) for s in mission.pace.steps] == [
+        (11.58, 1.4)
+    ]
+    assert [mission.vehicle(i).initial_offset_enu_m[1] for i in mission.ids] == [0, 0, 6, -6, 5]
+    assert (mission.gains.a, mission.gains.b, mission.gains.k_pf, mission.gains.eta) == (
+        3.75, 4.82, 1.5, 12.0
+    )

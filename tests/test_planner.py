@@ -67,3 +67,23 @@ def test_infeasible_speed_limit_is_reported_not_hidden():
 def test_degree_too_low_is_rejected(degree):
     with pytest.raises(ValueError, match="degree"):
         plan(crossing_request(degree=degree))
+
+
+def test_envelope_at_the_highest_pace_holds_the_descent_the_optimiser_would_exceed():
+    # Two pairs swap corners and descend 12 m: 1.12 m/s at pace 1.4 on a straight line, but
+    # separating the pairs makes an unconstrained plan dip faster than PX4 descends.
+    from protocol.envelope import Envelope
+
+    ends = np.array([[20.0, 60.0, 8.0], [-20.0, 60.0, 8.0], [20.0, 60.0, 18.0],
+                     [-20.0, 60.0, 18.0]])
+    wide = plan(crossing_request(ends_enu_m=ends, max_speed_m_s=float("inf"), pace=1.4,
+                                 envelope=Envelope(20.0, 20.0, 20.0, 20.0, 20.0)))
+    assert max(p.speed_down_m_s for p in wide.peaks) > 1.3  # the test means something
+    sih = plan(crossing_request(ends_enu_m=ends, max_speed_m_s=float("inf"), pace=1.4))
+    assert sih.converged and sih.min_separation_m >= 8.0
+    for p in sih.peaks:
+        assert p.pace == 1.4
+        assert p.speed_down_m_s <= 1.2 * 1.01 and p.speed_up_m_s <= 2.5 * 1.01
+        assert p.speed_h_m_s <= 8.5 * 1.01
+        assert p.accel_h_m_s2 <= 3.0 * 1.01 and p.accel_v_m_s2 <= 2.0 * 1.01
+

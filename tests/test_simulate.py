@@ -15,6 +15,7 @@ from protocol.mission import load_mission
 from sim.harness import InMemoryBus
 
 PAPER = Path(__file__).parents[1] / "configs" / "missions" / "paper.toml"
+ORIGINAL = PAPER.with_name("paper-original.toml")  # the paper's own geometry (150 m paths)
 
 REQUIRED_KEYS = {
     "mission", "trigger", "vehicles", "arrival_s", "arrival_mean_s", "arrival_spread_s",
@@ -71,7 +72,7 @@ def test_coordination_recovers_within_8_s(event_run):
 
 def test_few_messages_and_no_zeno(event_run):
     _, s = event_run
-    assert s["message_ratio"] <= 0.03
+    assert s["message_ratio"] <= 0.02
     assert all(gap is not None and gap > 0.05 for gap in s["min_inter_event_s"])
 
 
@@ -83,9 +84,18 @@ def test_disturbed_vehicles_talk_more_at_the_start(event_run):
 
 def test_flown_separation_and_path_following_are_reported(event_run):
     _, s = event_run
-    assert s["min_separation_m"] > 5.0
+    assert s["min_separation_m"] >= 9.0  # planned ≥ 10 m
     per = s["max_path_following_error_per_vehicle_m"]
     assert per[2] > per[0] and per[3] > per[1]  # the offsets of 3, 4 show as errors
+
+
+def test_the_papers_own_geometry_still_reproduces_its_figures_headless(tmp_path):
+    """configs/missions/paper-original.toml: 150 m paths the SIH quad cannot fly after the pace
+    step, kept for the paper's figures on the point mass."""
+    s = simulate(load_mission(ORIGINAL), tmp_path, figures=False)
+    assert 18.0 <= s["arrival_mean_s"] <= 18.8  # the paper: 18.38 s
+    assert s["arrival_spread_s"] <= 0.1 and s["coordination_error_at_arrival_s"] <= 0.05
+    assert s["message_ratio"] <= 0.02 and s["min_separation_m"] >= 10.0
 
 
 def test_periodic_baseline_sends_at_the_control_rate(periodic_run, event_run):

@@ -122,12 +122,14 @@ def envelope_report(mission: Mission, source: str) -> tuple[list[str], list[str]
     return lines, problems
 
 
-def separation_report(mission: Mission, run_up_accel_m_s2: float) -> tuple[list[str], float]:
-    """(lines to print, flown closest approach in metres)."""
+def separation_report(
+    mission: Mission, run_up_accel_m_s2: float
+) -> tuple[list[str], float, str]:
+    """(lines to print, flown closest approach in metres, where and when it is)."""
     t = np.linspace(0.0, mission.duration_s, 4001)
     curves = [vehicle_trajectory(mission, i) for i in mission.ids]
     if len(curves) < 2:
-        return ["closest approach: none, a single vehicle"], float("inf")
+        return ["closest approach: none, a single vehicle"], float("inf"), ""
     c = min_pairwise_distance(curves, t)
     a, b = (mission.ids[k] for k in c.pair)
     fl = flown(mission, run_up_accel_m_s2)
@@ -141,7 +143,7 @@ def separation_report(mission: Mission, run_up_accel_m_s2: float) -> tuple[list[
     for what, lo, hi in fl.windows():
         cw = fl.closest(lo, hi)
         lines.append(f"  {what}: {cw.distance_m:.2f} m, {fl.where(cw)}")
-    return lines, cf.distance_m
+    return lines, cf.distance_m, fl.where(cf)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -180,13 +182,13 @@ def run(args: argparse.Namespace) -> int:
     source = args.mission.name
     env_lines, problems = envelope_report(mission, source)
     print("\n".join(env_lines))
-    sep_lines, closest = separation_report(mission, accel)
+    sep_lines, closest, where = separation_report(mission, accel)
     print("\n".join(sep_lines))
     limit = args.min_separation_m
     if limit is not None and closest < limit:
         problems.append(
             f"{source}: flown closest approach {closest:.2f} m is below --min-separation-m "
-            f"{limit:g} ({sep_lines[1].split(': ', 1)[1]})"
+            f"{limit:g}: {where}"
         )
     if problems:
         raise ConfigError("\n".join(problems))
