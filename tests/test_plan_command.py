@@ -187,3 +187,14 @@ def test_paper_plan_fits_the_sih_envelope_at_pace_1_4_with_margin():
     assert (mission.gains.a, mission.gains.b, mission.gains.k_pf, mission.gains.eta) == (
         3.75, 4.82, 1.5, 12.0
     )
+
+
+def test_a_flight_closer_than_min_flown_separation_is_refused(tmp_path):
+    # The swap keeps 6 m planned; asking 25 m of the flight (run-up, braking) cannot be met.
+    spec = SPEC.format(sep=6.0).replace("seed = 2", "seed = 2\nmin_flown_separation_m = 25.0")
+    out = tmp_path / "swap.toml"
+    proc = cpf("plan", str(write(tmp_path, spec)), "--out", str(out))
+    assert proc.returncode == 2 and not out.exists()
+    assert "violates plan.min_flown_separation_m" in proc.stderr
+    assert "vehicles 1 and 2 at t = " in proc.stderr and "(required 25 m)" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
