@@ -76,10 +76,10 @@ def test_envelope_at_the_highest_pace_holds_the_descent_the_optimiser_would_exce
 
     ends = np.array([[20.0, 60.0, 8.0], [-20.0, 60.0, 8.0], [20.0, 60.0, 18.0],
                      [-20.0, 60.0, 18.0]])
-    wide = plan(crossing_request(ends_enu_m=ends, max_speed_m_s=float("inf"), pace=1.4,
+    wide = plan(crossing_request(ends_enu_m=ends, pace=1.4,
                                  envelope=Envelope(20.0, 20.0, 20.0, 20.0, 20.0)))
     assert max(p.speed_down_m_s for p in wide.peaks) > 1.3  # the test means something
-    sih = plan(crossing_request(ends_enu_m=ends, max_speed_m_s=float("inf"), pace=1.4))
+    sih = plan(crossing_request(ends_enu_m=ends, pace=1.4))
     assert sih.converged and sih.min_separation_m >= 8.0
     for p in sih.peaks:
         assert p.pace == 1.4
