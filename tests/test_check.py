@@ -160,3 +160,13 @@ def test_braking_past_the_end_is_checked(tmp_path, capsys):
                   r"t = ([0-9.]+) s \((\w[\w -]*) / (\w[\w -]*)\)", out)
     assert m and float(m.group(1)) < 2.0 and float(m.group(2)) > 21.0
     assert "at rest" in (m.group(3), m.group(4))
+
+
+@pytest.mark.parametrize(
+    "flag,value",
+    [("--run-up-accel-m-s2", "-1"), ("--min-separation-m", "nan"), ("--min-separation-m", "0")],
+)
+def test_bad_options_are_one_line_errors(capsys, flag, value):
+    assert main(["check", str(PAPER), flag, value]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and flag in err[0] and "Traceback" not in err[0]

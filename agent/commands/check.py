@@ -147,6 +147,11 @@ def separation_report(
 
 
 def run(args: argparse.Namespace) -> int:
+    accel, limit = args.run_up_accel_m_s2, args.min_separation_m
+    if not (np.isfinite(accel) and 0.0 <= accel <= 10.0):
+        raise ConfigError(f"--run-up-accel-m-s2: must be within [0, 10] m/s², got {accel!r}")
+    if limit is not None and not (np.isfinite(limit) and limit > 0):
+        raise ConfigError(f"--min-separation-m: must be a positive number of metres, got {limit!r}")
     mission = load_mission(args.mission)
     n = len(mission.vehicles)
     lap = graph.laplacian(n, mission.edges)
@@ -176,15 +181,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"warning: {w}")
     if not warns:
         print("no warnings")
-    accel = args.run_up_accel_m_s2
-    if not (np.isfinite(accel) and 0.0 <= accel <= 10.0):
-        raise ConfigError(f"--run-up-accel-m-s2: must be within [0, 10] m/s², got {accel!r}")
     source = args.mission.name
     env_lines, problems = envelope_report(mission, source)
     print("\n".join(env_lines))
     sep_lines, closest, where = separation_report(mission, accel)
     print("\n".join(sep_lines))
-    limit = args.min_separation_m
     if limit is not None and closest < limit:
         problems.append(
             f"{source}: flown closest approach {closest:.2f} m is below --min-separation-m "
