@@ -6,6 +6,9 @@ Modules:
     coordination  one vehicle's coordinator: law, ᾱ, estimators, trigger, arrival, setpoints
                   (VehicleCoordinator / coordinator_start / coordinator_step)
     graph         Laplacian, Q matrix, spectrum, spanning-tree and strong-connectivity checks
-    planner       collision-free trajectory planning (`cpf plan`)
+    planner       collision-free trajectory planning within the envelope (`cpf plan`)
+    envelope      a plan's peak speeds and accelerations at the highest pace vs the envelope
+    maneuvers     the run-up before t = 0 and the brake after arrival, as uniform segments
+    flown         the whole flight (hover, run-up, coordination, braking) for separation checks
 The same objects run in an agent process, in `cpf simulate`, and in tests.
 """
