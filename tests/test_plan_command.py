@@ -97,7 +97,14 @@ def test_existing_mission_is_not_overwritten_without_force(tmp_path):
     ("edit", "expected"),
     [
         (lambda s: s.replace("[plan]\n", "[plann]\n"), "[plan]: missing table"),
-        (lambda s: s.replace("max_speed_m_s = 8.0", "max_speed = 8.0"), "plan.max_speed"),
+        (lambda s: s.replace("max_speed_m_s = 8.0", "max_speed = 8.0"),
+         "plan.max_speed: unknown key; did you mean 'max_speed_m_s'?"),
+        (lambda s: s.replace("seed = 2", "seed = 2\nmin_flown_separation_m = -1"),
+         "plan.min_flown_separation_m: must be positive"),
+        (lambda s: s.replace("seed = 2", "seed = 2\nrun_up_accel_m_s2 = 30"),
+         "plan.run_up_accel_m_s2: must be within [0, 10]"),
+        (lambda s: s + "\n[envelope]\nmax_speed_h = 5\n",
+         "envelope.max_speed_h: unknown key; did you mean 'max_speed_h_m_s'?"),
         (lambda s: s.replace("end_enu_m = [-10.0, 40.0, 20.0]", ""), "vehicles[0].end_enu_m"),
         (lambda s: s.replace("[-10.0, 0.0, 20.0]", "[-10.0, 0.0]"), "vehicles[1].start_enu_m"),
         (lambda s: s.replace("[[1, 2], [2, 1]]", "[]"), "no directed spanning tree"),
@@ -141,3 +148,53 @@ def test_negative_seed_is_a_one_line_error(tmp_path, command):
     proc = cpf(command, str(root / target), "--out", str(tmp_path / "o"), "--seed", "-1")
     assert proc.returncode == 2
     assert "--seed" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_plan_the_envelope_cannot_hold_is_refused_naming_vehicle_and_figure(tmp_path):
+    # 20 m across and 40 m forward in 12 s: 3.7 m/s at the least; an envelope of 3 m/s cannot.
+    spec = SPEC.format(sep=6.0) + "\n[envelope]\nmax_speed_h_m_s = 3.0\n"
+    out = tmp_path / "swap.toml"
+    proc = cpf("plan", str(write(tmp_path, spec)), "--out", str(out))
+    assert proc.returncode == 2 and not out.exists()
+    assert "Traceback" not in proc.stderr
+    assert "spec.toml: vehicle " in proc.stderr
+    assert "exceeds envelope.max_speed_h_m_s = 3" in proc.stderr
+
+
+def test_paper_plan_fits_the_sih_envelope_at_pace_1_4_with_margin():
+    root = Path(__file__).resolve().parents[1]
+    mission = load_mission(root / "configs/missions/paper.toml")
+    from agent.core.envelope import plan_peaks
+    from agent.core.flown import flown
+    from agent.core.pace import PaceSchedule
+
+    pace = PaceSchedule.from_spec(mission.pace)
+    env = mission.envelope
+    for i in mission.ids:
+        p = plan_peaks(vehicle_trajectory(mission, i), pace)
+        assert p.pace == 1.4
+        assert p.speed_h_m_s <= 8.05 < env.max_speed_h_m_s  # 1.4 × 5.7 planned, PX4 ~9.8
+        assert p.speed_down_m_s <= env.max_speed_down_m_s and p.speed_up_m_s <= env.max_speed_up_m_s
+    t = np.linspace(0.0, mission.duration_s, 4001)
+    curves = [vehicle_trajectory(mission, i) for i in mission.ids]
+    assert min_pairwise_distance(curves, t).distance_m >= 10.0
+    assert flown(mission).closest().distance_m >= 9.0
+    # the paper's timing, offsets and gains are kept
+    assert mission.duration_s == 21.1 and [(s.t_s, s.rate) for s in mission.pace.steps] == [
+        (11.58, 1.4)
+    ]
+    assert [mission.vehicle(i).initial_offset_enu_m[1] for i in mission.ids] == [0, 0, 6, -6, 5]
+    assert (mission.gains.a, mission.gains.b, mission.gains.k_pf, mission.gains.eta) == (
+        3.75, 4.82, 1.5, 12.0
+    )
+
+
+def test_a_flight_closer_than_min_flown_separation_is_refused(tmp_path):
+    # The swap keeps 6 m planned; asking 25 m of the flight (run-up, braking) cannot be met.
+    spec = SPEC.format(sep=6.0).replace("seed = 2", "seed = 2\nmin_flown_separation_m = 25.0")
+    out = tmp_path / "swap.toml"
+    proc = cpf("plan", str(write(tmp_path, spec)), "--out", str(out))
+    assert proc.returncode == 2 and not out.exists()
+    assert "violates plan.min_flown_separation_m" in proc.stderr
+    assert "vehicles 1 and 2 at t = " in proc.stderr and "(required 25 m)" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
