@@ -5,7 +5,8 @@ t_f, rate_hz, origin), `[gains]` (a, b, k_pf, eta), `[trigger]` (kind "event" wi
 c1 + c2·exp(−c3·t), or "periodic"), `[pace]` (γ̇_d(t): initial rate, steps, optional
 ramp_per_s2), `[topology]` (edges [i, j] = i receives from j) and `[[vehicles]]` (id,
 control_points_enu_m of the Bezier p_d,i on [0, t_f] in the mission ENU frame, metres,
-initial_offset_enu_m).
+initial_offset_enu_m). An optional `[envelope]` states what the airframe can fly (speeds and
+accelerations; defaults PX4's SIH quad with margin, see protocol.envelope).
 
 Public API:
     load_mission(path) -> Mission            read + validate; raises ConfigError
@@ -31,8 +32,10 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from protocol.envelope import DEFAULT_ENVELOPE, Envelope, envelope_from_table
 from protocol.errors import ConfigError
 from protocol.frames import Geodetic
+from protocol.mission_format import format_mission as format_mission  # re-export
 from protocol.validate import Problems, Vec3, check_keys, is_number, number, vec3
 
 
@@ -87,6 +90,7 @@ class Mission:
     pace: PaceSpec
     edges: tuple[tuple[int, int], ...]
     vehicles: tuple[VehicleSpec, ...]
+    envelope: Envelope = DEFAULT_ENVELOPE  # what the airframe can fly (protocol.envelope)
     mission_id: int = field(default=0, compare=False)
 
     @property
@@ -138,6 +142,7 @@ _SCHEMA: dict[str, dict[str, bool]] = {  # table → {key: required}
     "trigger": {"kind": True, "c1": False, "c2": False, "c3": False},
     "pace": {"initial": False, "steps": False, "ramp_per_s2": False},
     "topology": {"edges": True},
+    "envelope": {},  # optional; its keys are checked by protocol.envelope
 }
 _VEHICLE_KEYS = {"id": True, "control_points_enu_m": True, "initial_offset_enu_m": False}
 _ORIGIN_KEYS = ("lat_deg", "lon_deg", "alt_m")
@@ -219,6 +224,8 @@ def mission_from_doc(doc: dict[str, Any], source: str) -> Mission:
                 p.add("mission.origin.lon_deg", f"must be within [-180, 180], got {vals[1]!r}")
             if None not in vals:
                 origin = Geodetic(*vals)
+
+    envelope = envelope_from_table(p, doc.get("envelope"))
 
     g = _table(p, doc, "gains")
     gains_vals = {
@@ -345,6 +352,7 @@ def mission_from_doc(doc: dict[str, Any], source: str) -> Mission:
     p.raise_if_any()
     assert duration is not None and rate is not None and origin is not None
     assert initial is not None and c1 is not None and c2 is not None and c3 is not None
+    assert envelope is not None
     return Mission(
         name=name,
         duration_s=duration,
@@ -355,6 +363,7 @@ def mission_from_doc(doc: dict[str, Any], source: str) -> Mission:
         pace=PaceSpec(initial, tuple(steps), ramp),
         edges=tuple(edges),
         vehicles=tuple(sorted(vehicles, key=lambda v: v.id)),
+        envelope=envelope,
     )
 
 
@@ -366,78 +375,3 @@ def load_mission(path: str | Path) -> Mission:
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read mission file: {exc.strerror}") from None
     return parse_mission(data, path.name)
-
-
-# ---------------------------------------------------------------------------------- writing
-
-
-def _f(x: float) -> str:
-    return repr(float(x))
-
-
-def _escape(c: str) -> str:
-    return f"\\u{ord(c):04x}" if ord(c) < 0x10000 else f"\\U{ord(c):08x}"
-
-
-def _toml_str(s: str) -> str:
-    out = s.replace("\\", "\\\\").replace('"', '\\"')
-    out = "".join(c if c.isprintable() else _escape(c) for c in out)
-    return f'"{out}"'
-
-
-def _v(x: Vec3) -> str:
-    return "[" + ", ".join(_f(c) for c in x) + "]"
-
-
-def format_mission(mission: Mission, header: str = "") -> str:
-    """TOML text of `mission`; `parse_mission(text.encode())` gives back an equal Mission.
-
-    `header` (any number of lines) is written first as `#` comments, e.g. how it was made.
-    """
-    m, g, t, pc = mission, mission.gains, mission.trigger, mission.pace
-    o = m.origin
-    lines = [f"# {line}".rstrip() for line in header.splitlines()] + ([""] if header else [])
-    lines += [
-        "[mission]",
-        f"name = {_toml_str(m.name)}",
-        f"duration_s = {_f(m.duration_s)}",
-        f"rate_hz = {_f(m.rate_hz)}",
-        f"origin = {{ lat_deg = {_f(o.lat_deg)}, lon_deg = {_f(o.lon_deg)}, "
-        f"alt_m = {_f(o.alt_m)} }}",
-        "",
-        "[gains]",
-        f"a = {_f(g.a)}",
-        f"b = {_f(g.b)}",
-        f"k_pf = {_f(g.k_pf)}",
-        f"eta = {_f(g.eta)}",
-        "",
-        "[trigger]",
-        f"kind = {_toml_str(t.kind)}",
-        f"c1 = {_f(t.c1)}",
-        f"c2 = {_f(t.c2)}",
-        f"c3 = {_f(t.c3)}",
-        "",
-        "[pace]",
-        f"initial = {_f(pc.initial)}",
-        "steps = ["
-        + ", ".join(f"{{ t_s = {_f(s.t_s)}, rate = {_f(s.rate)} }}" for s in pc.steps)
-        + "]",
-    ]
-    if pc.ramp_per_s2 is not None:
-        lines.append(f"ramp_per_s2 = {_f(pc.ramp_per_s2)}")
-    lines += [
-        "",
-        "[topology]",
-        "edges = [" + ", ".join(f"[{i}, {j}]" for i, j in m.edges) + "]",
-    ]
-    for v in m.vehicles:
-        lines += [
-            "",
-            "[[vehicles]]",
-            f"id = {v.id}",
-            "control_points_enu_m = [",
-            *(f"    {_v(q)}," for q in v.control_points_enu_m),
-            "]",
-            f"initial_offset_enu_m = {_v(v.initial_offset_enu_m)}",
-        ]
-    return "\n".join(lines) + "\n"

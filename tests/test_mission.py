@@ -13,6 +13,7 @@ from agent.core.coordination import vehicle_trajectory
 from protocol.errors import ConfigError
 from protocol.frames import Geodetic
 from protocol.mission import (
+    Envelope,
     Gains,
     Mission,
     PaceSpec,
@@ -75,6 +76,7 @@ def missions(draw):
         pace=PaceSpec(draw(pos), steps, draw(st.none() | pos)),
         edges=edges,
         vehicles=vehicles,
+        envelope=Envelope(*(draw(st.floats(0.1, 20.0)) for _ in range(5))),
     )
 
 
@@ -83,6 +85,18 @@ def missions(draw):
 def test_format_mission_loads_back_equal(mission):
     again = parse_mission(format_mission(mission).encode(), "x.toml")
     assert again == mission
+
+
+def test_envelope_defaults_to_the_sih_quad_with_margin_and_is_part_of_the_id():
+    m = load_mission(FIVE)
+    # below PX4's SIH quad: ~9.8 m/s top speed, ~2.85 climb, MPC_Z_VEL_MAX_DN 1.5
+    assert m.envelope == Envelope(8.5, 2.5, 1.2, 3.0, 2.0)
+    text = five_text() + "\n[envelope]\nmax_speed_down_m_s = 2.5\n"
+    faster = parse_mission(text.encode(), "f.toml")
+    assert faster.envelope.max_speed_down_m_s == 2.5
+    assert faster.envelope.max_speed_h_m_s == 8.5  # the keys not given keep their defaults
+    assert faster.mission_id != m.mission_id
+    assert "[envelope]\nmax_speed_h_m_s = 8.5\n" in format_mission(m)
 
 
 def test_format_mission_header_is_a_comment():
@@ -128,6 +142,15 @@ BAD = [
         t, "steps = [{ t_s = 11.58, rate = 1.4 }]",
         "steps = [{ t_s = 11.58, rate = 1.4 }, { t_s = 5.0, rate = 1.0 }]"),
      "pace.steps[1].t_s", "increasing"),
+    ("envelope typo", lambda t: t + "\n[envelope]\nmax_speed_dwn_m_s = 1.0\n",
+     "envelope.max_speed_dwn_m_s", "did you mean 'max_speed_down_m_s'?"),
+    ("envelope zero", lambda t: t + "\n[envelope]\nmax_accel_v_m_s2 = 0\n",
+     "envelope.max_accel_v_m_s2", "positive"),
+    ("envelope absurd", lambda t: t + "\n[envelope]\nmax_speed_h_m_s = 85\n",
+     "envelope.max_speed_h_m_s", "at most 50"),
+    ("envelope string", lambda t: t + '\n[envelope]\nmax_speed_up_m_s = "fast"\n',
+     "envelope.max_speed_up_m_s", "number"),
+    ("envelope not a table", lambda t: "envelope = 3\n" + t, "envelope", "expected a table"),
 ]
 
 

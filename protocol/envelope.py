@@ -1,0 +1,103 @@
+"""The vehicles' flight envelope a mission is planned for: the optional `[envelope]` table.
+
+    [envelope]                 # every key optional; the defaults are PX4's SIH quad with margin
+    max_speed_h_m_s = 8.5      # horizontal speed (east/north)
+    max_speed_up_m_s = 2.5     # climb
+    max_speed_down_m_s = 1.2   # descent
+    max_accel_h_m_s2 = 3.0     # horizontal acceleration
+    max_accel_v_m_s2 = 2.0     # vertical acceleration (up or down)
+
+A plan must stay inside it at the schedule's highest pace (`cpf check` exits 2 otherwise). The
+defaults are the SIH quadrotor of PX4 SITL (PX4's default simulated airframe), measured in
+`../shared/px4-reference/summary.json`, each with a margin so the coordination law has room to
+catch up (it speeds a vehicle that lags beyond the desired pace):
+
+- horizontal 8.5 m/s: the SIH quad tops out at ~9.8 m/s (drag SIH_KDV = 1 against the 45° tilt
+  limit MPC_TILTMAX_AIR, well below MPC_XY_VEL_MAX = 12); 8.5 leaves 13 % (1.3 m/s).
+- climb 2.5 m/s: MPC_Z_VEL_MAX_UP = 3 and a measured clamp of ~2.85 m/s; 12 % below that.
+- descent 1.2 m/s: MPC_Z_VEL_MAX_DN = 1.5, measured 1.38–1.47 m/s when 1.5 is commanded;
+  20 % below the parameter, 13 % below the lowest measured clamp.
+- horizontal acceleration 3.0 m/s²: MPC_ACC_HOR = 3 (MPC_ACC_HOR_MAX = 5); PX4 follows a
+  feed-forward above it, but a plan that stays within it needs no tilt reserve.
+- vertical acceleration 2.0 m/s²: half of MPC_ACC_UP_MAX = 4, two thirds of MPC_ACC_DOWN_MAX = 3
+  (one figure for both ways, the lower of the two with margin).
+
+Public API:
+    Envelope (frozen; defaults above), DEFAULT_ENVELOPE, ENVELOPE_KEYS
+    envelope_from_table(p: Problems, raw) -> Envelope | None   validate an `[envelope]` table
+    format_envelope(envelope) -> list[str]                     TOML lines of the table
+    PX4_PARAM[field] -> the PX4 parameter (and its SIH default) that bounds each field
+"""
+
+from __future__ import annotations
+
+import difflib
+from dataclasses import dataclass, fields
+from typing import Any
+
+from protocol.validate import Problems, number
+
+
+@dataclass(frozen=True)
+class Envelope:
+    max_speed_h_m_s: float = 8.5
+    max_speed_up_m_s: float = 2.5
+    max_speed_down_m_s: float = 1.2
+    max_accel_h_m_s2: float = 3.0
+    max_accel_v_m_s2: float = 2.0
+
+
+DEFAULT_ENVELOPE = Envelope()
+ENVELOPE_KEYS: tuple[str, ...] = tuple(f.name for f in fields(Envelope))
+
+# What bounds each figure on PX4 (the SIH quad's default; measured figures in the docstring).
+PX4_PARAM: dict[str, str] = {
+    "max_speed_h_m_s": "PX4 SIH quad top speed ~9.8 m/s; MPC_XY_VEL_MAX default 12",
+    "max_speed_up_m_s": "PX4 MPC_Z_VEL_MAX_UP default 3",
+    "max_speed_down_m_s": "PX4 MPC_Z_VEL_MAX_DN default 1.5",
+    "max_accel_h_m_s2": "PX4 MPC_ACC_HOR default 3",
+    "max_accel_v_m_s2": "PX4 MPC_ACC_UP_MAX default 4, MPC_ACC_DOWN_MAX 3",
+}
+
+# Sanity bounds: above these no multicopter cpf flies is meant (a typo such as 85 for 8.5).
+_UPPER: dict[str, float] = {
+    "max_speed_h_m_s": 50.0,
+    "max_speed_up_m_s": 20.0,
+    "max_speed_down_m_s": 20.0,
+    "max_accel_h_m_s2": 20.0,
+    "max_accel_v_m_s2": 20.0,
+}
+
+
+def envelope_from_table(p: Problems, raw: Any) -> Envelope | None:
+    """The `[envelope]` table of a file (None = absent → defaults); problems go to `p`."""
+    if raw is None:
+        return DEFAULT_ENVELOPE
+    if not isinstance(raw, dict):
+        p.add("envelope", f"expected a table [envelope], got {type(raw).__name__}")
+        return None
+    for k in raw:
+        if k not in ENVELOPE_KEYS:
+            unused = [c for c in ENVELOPE_KEYS if c not in raw]
+            near = difflib.get_close_matches(str(k), unused, n=1)
+            hint = f"; did you mean {near[0]!r}?" if near else ""
+            p.add(f"envelope.{k}", f"unknown key{hint} (allowed: {', '.join(ENVELOPE_KEYS)})")
+    vals: dict[str, float] = {}
+    ok = True
+    for k in ENVELOPE_KEYS:
+        if k not in raw:
+            continue
+        v = number(p, f"envelope.{k}", raw[k], positive=True)
+        if v is not None and v > _UPPER[k]:
+            p.add(f"envelope.{k}", f"must be at most {_UPPER[k]:g}, got {v!r}")
+            v = None
+        if v is None:
+            ok = False
+        else:
+            vals[k] = v
+    return Envelope(**vals) if ok else None
+
+
+def format_envelope(envelope: Envelope) -> list[str]:
+    """`[envelope]` as TOML lines (every key written, so the file states what it assumes)."""
+    return ["[envelope]", *(f"{k} = {float(getattr(envelope, k))!r}" for k in ENVELOPE_KEYS)]
