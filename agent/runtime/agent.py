@@ -55,10 +55,14 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.core.envelope import plan_peaks
+from agent.core.maneuvers import Segment, brake, brake_setpoint, run_up, run_up_setpoint
 from agent.runtime.bus import Bus
 from agent.runtime.clock import Clock, MissionClock, Ticker
+from agent.runtime.commanded import CommandedState, TelemetryFlags, armed, on_ground, takeoff_done
 from agent.runtime.config import AgentConfig, FlightTuning
 from agent.runtime.events import EventLog
+from agent.runtime.preflight import autopilot_refusal, plan_refusal, read_autopilot_limits
 from agent.runtime.vehicle import VehicleLink, VehicleRefused, Watchdog
 from protocol import keys
 from protocol.errors import CpfError, LinkLost
@@ -179,8 +183,13 @@ class Agent:
         self._misfiled_seen: set[tuple[str, Kind]] = set()  # logged once per channel and kind
         self._starts_seen: set[float] = set()  # START epochs already refused or reported
         self.run_up_s = 0.0
-        self.run_up_enu = np.zeros(3)
-        self.run_up_acc = np.zeros(3)
+        self.run_up: Segment | None = None
+        self.brake: Segment | None = None
+        self.commanded = CommandedState()  # what the agent asked the vehicle, and when
+        self.outcome = ""  # how the flight ended, for the final report
+        self.on_ground = False  # landed and disarmed per telemetry after our LAND
+        self._takeoff_report_s = -math.inf
+        self._brake_t0 = 0.0
         self.staging_ned = np.zeros(3)
         self.pf_int_enu_m = np.zeros(3)
         self._pf_last: float | None = None
@@ -372,6 +381,8 @@ class Agent:
             except Abort as exc:
                 code = 0 if exc.kind == "shutdown" else 1
                 await self._abort(exc)
+                if not self.on_ground and self.commanded.last("arm", "takeoff") is not None:
+                    code = 1  # commanded into the air and not seen back on the ground
             except (LinkLost, VehicleRefused) as exc:
                 code = 1
                 await self._abort(
@@ -426,6 +437,8 @@ class Agent:
             "agent_finished",
             exit_code=code,
             phase=self.phase.name,
+            outcome=self.outcome,
+            on_ground=self.on_ground,
             tx_events=self.tx_events,
             tx_total=self.sender.sent,
             rx_messages=self.rx_messages,
@@ -457,17 +470,18 @@ class Agent:
             local_origin_enu_m=[float(x) for x in self.frame.local_origin_enu_m],
         )
         self._preflight()
+        await self._preflight_autopilot()
         if not (st.armed and st.landed == "in_air"):
             self.transition(Phase.ARM)
-            await self._guard(self.vehicle.arm())
+            await self._command("arm", self.vehicle.arm())
             self.transition(Phase.TAKEOFF)
             staging_up_m = self._staging_enu()[2] - self._home_up_m()
             altitude = max(1.0, min(safety.takeoff_altitude_m, staging_up_m))
-            await self._guard(self.vehicle.takeoff(altitude))
+            await self._command("takeoff", self.vehicle.takeoff(altitude))
             await self._wait(
-                lambda: self._height_above_home() > 0.8 * altitude,
+                lambda: self._takeoff_done(altitude),
                 safety.staging_timeout_s,
-                "takeoff did not reach its altitude",
+                "takeoff did not complete",
             )
         self.transition(Phase.STAGING)
         await self._start_offboard()
@@ -486,44 +500,60 @@ class Agent:
     # --- helpers for the phases -----------------------------------------------------------
 
     def _preflight(self) -> None:
-        """Refuse to arm if the plan leaves the safety limits: p_d,i(t) and p_d,i(t) + offset
-        over [0, t_f] (the vehicle converges from one to the other), the run-up start and
-        home must lie inside the geofence, and the flown points at least min_altitude_m
-        above home."""
+        """Refuse to arm if the plan leaves the safety limits (`preflight.plan_refusal`)."""
         assert self.frame is not None
-        safety = self.cfg.safety
         traj = self.coordinator.params.trajectory
         t_f = self.mission.duration_s
         t = np.linspace(0.0, t_f, max(2, int(math.ceil(t_f * self.mission.rate_hz)) + 1))
         path = np.asarray(traj.position(t), dtype=float)
         offset = np.array(self.mission.vehicle(self.vid).initial_offset_enu_m, dtype=float)
-        run_up_start = self._run_up()[1]
-        flown = np.vstack([path, path + offset, run_up_start[None, :]])
         home = self.frame.mission_pos_from_ned(self.vehicle.state.home_local_ned_m)
-        radius = np.hypot(flown[:, 0], flown[:, 1])
-        worst = int(np.argmax(radius))
-        fence = safety.geofence_radius_m
-        if radius[worst] > fence:
-            where = "run-up start" if worst == len(flown) - 1 else "planned trajectory"
-            raise Abort(
-                "preflight",
-                f"refusing to arm: the {where} reaches {radius[worst]:.1f} m from the mission "
-                f"origin, outside geofence_radius_m = {fence:g}",
+        why = plan_refusal(
+            np.vstack([path, path + offset]), self._run_up().start_enu_m, home, self.cfg.safety
+        )
+        if why is not None:
+            raise Abort("preflight", why)
+
+    async def _preflight_autopilot(self) -> None:
+        """Refuse to arm if the autopilot would clamp the plan at its highest pace."""
+        params = self.coordinator.params
+        peaks = plan_peaks(params.trajectory, params.pace)
+        limits, why = await self._guard(read_autopilot_limits(self.vehicle, self.vid))
+        self.events.write(
+            "autopilot_limits",
+            **limits,
+            pace=peaks.pace,
+            plan_speed_h_m_s=peaks.speed_h_m_s,
+            plan_speed_up_m_s=peaks.speed_up_m_s,
+            plan_speed_down_m_s=peaks.speed_down_m_s,
+        )
+        why = why or autopilot_refusal(self.vid, peaks, limits)
+        if why is not None:
+            raise Abort("preflight", why)
+
+    async def _command(self, name: str, coro) -> None:
+        """A vehicle command, guarded, remembered as sent before and acknowledged after."""
+        self.commanded = self.commanded.sent(name, self.clock.monotonic_s())
+        await self._guard(coro)
+        self.commanded = self.commanded.acked(name, self.clock.monotonic_s())
+
+    def _takeoff_done(self, altitude_m: float) -> bool:
+        """`commanded.takeoff_done`, with the height above home logged about once a second."""
+        st = self.vehicle.state
+        height = self._height_above_home()
+        done = takeoff_done(self.commanded, TelemetryFlags.of(st), height, altitude_m)
+        now = self.clock.monotonic_s()
+        if done.holds or now >= self._takeoff_report_s:
+            self._takeoff_report_s = now + 1.0
+            self.events.write(
+                "takeoff_complete" if done.holds else "takeoff_climbing",
+                height_above_home_m=height,
+                altitude_m=altitude_m,
+                mode=st.flight_mode,
+                landed=st.landed,
+                why=done.why,
             )
-        home_radius = float(np.hypot(home[0], home[1]))
-        if home_radius > fence:
-            raise Abort(
-                "preflight",
-                f"refusing to arm: home is {home_radius:.1f} m from the mission origin, outside "
-                f"geofence_radius_m = {fence:g}",
-            )
-        lowest = float(np.min(flown[:, 2]) - home[2])
-        if lowest < safety.min_altitude_m:
-            raise Abort(
-                "preflight",
-                f"refusing to arm: the planned trajectory goes down to {lowest:.1f} m above "
-                f"home, below min_altitude_m = {safety.min_altitude_m:g}",
-            )
+        return done.holds
 
     def _check_position(self, *, altitude: bool = True) -> None:
         """Geofence (always) and min altitude (once the climb has passed it) of the measured
@@ -650,33 +680,24 @@ class Agent:
             if now - t0 > timeout_s + dist / speed_m_s:
                 raise Abort("vehicle", f"{what}: still {here:.1f} m away after {now - t0:.0f} s")
 
-    def _run_up(self) -> tuple[float, np.ndarray, np.ndarray]:
-        """(duration T, start point, acceleration) of the flying start, mission ENU.
-
-        Accelerating uniformly from rest at the run-up point for T (a whole number of ticks)
-        reaches the staging point p_d(0) + offset at t = 0 with the velocity ṗ_d(0)·γ̇_d(0)
-        the coordination law starts from. T = 0: the vehicle starts from the hover.
-        """
-        staging = self._staging_enu()
+    def _run_up(self) -> Segment:
+        """The flying start onto p_d(0) + offset at ṗ_d(0)·γ̇_d(0) (`maneuvers.run_up`, as
+        `cpf check` checks it); duration 0: the vehicle starts from the hover."""
         params = self.coordinator.params
         v0 = params.trajectory.velocity(0.0) * params.gamma_dot0
-        speed = float(np.linalg.norm(v0))
-        accel = self.tuning.run_up_accel_m_s2
-        if accel <= 0 or speed < 1e-6:
-            return 0.0, staging, np.zeros(3)
-        t_run = math.ceil(speed / accel / self.period_s) * self.period_s
-        return t_run, staging - 0.5 * v0 * t_run, v0 / t_run
+        return run_up(self._staging_enu(), v0, self.tuning.run_up_accel_m_s2, self.period_s)
 
     async def _stage(self) -> None:
         assert self.frame is not None
-        self.run_up_s, self.run_up_enu, self.run_up_acc = self._run_up()
-        target = self.frame.ned_pos_from_mission(self.run_up_enu)
+        self.run_up = self._run_up()
+        self.run_up_s = self.run_up.duration_s
+        target = self.frame.ned_pos_from_mission(self.run_up.start_enu_m)
         self.staging_ned = target
         if self.run_up_s:
             self.events.write(
                 "run_up",
                 duration_s=self.run_up_s,
-                start_enu_m=[float(x) for x in self.run_up_enu],
+                start_enu_m=[float(x) for x in self.run_up.start_enu_m],
                 staging_enu_m=[float(x) for x in self._staging_enu()],
             )
         await self._fly_to(
@@ -791,11 +812,10 @@ class Agent:
             st = vehicle.state
             if t_s < -1e-9:  # flying start: uniform acceleration onto p_d(0) + offset
                 self._check_position()
-                tau = min(t_run, t_s + t_run)
-                acc = self.run_up_acc
+                pos, vel, acc = run_up_setpoint(self.run_up, t_s + t_run)
                 vehicle.send_setpoint(
-                    frame.ned_pos_from_mission(self.run_up_enu + 0.5 * acc * tau**2),
-                    frame.ned_vector_from_mission(acc * tau),
+                    frame.ned_pos_from_mission(pos),
+                    frame.ned_vector_from_mission(vel),
                     frame.ned_vector_from_mission(acc),
                     self.tuning.yaw_deg,
                 )
@@ -816,13 +836,17 @@ class Agent:
             if tick.event is not None:
                 self._send_event(tick.event, FLAG_ARRIVED if tick.arrived else 0)
                 sent = True
+            pace_before = self.gamma_dot
             self.gamma, self.gamma_dot = tick.gamma, tick.gamma_dot
             sp = tick.setpoint
             correction = self._pf_integral(tick, now)
+            pos, vel, acc = sp.pos_enu_m, sp.vel_enu_m_s, sp.acc_enu_m_s2
+            if tick.arrived:
+                pos, vel, acc, correction = self._braking(t_s, pace_before, correction)
             vehicle.send_setpoint(
-                frame.ned_pos_from_mission(sp.pos_enu_m + correction),
-                frame.ned_vector_from_mission(sp.vel_enu_m_s),
-                frame.ned_vector_from_mission(sp.acc_enu_m_s2),
+                frame.ned_pos_from_mission(pos + correction),
+                frame.ned_vector_from_mission(vel),
+                frame.ned_vector_from_mission(acc),
                 self.tuning.yaw_deg,
             )
             self.last_tick = tick
@@ -850,8 +874,31 @@ class Agent:
             if tick.arrived and arrived_at is None:
                 arrived_at = t_s
                 self.transition(Phase.ARRIVED, gamma=tick.gamma, e_pf_m=tick.e_pf_m)
-            if arrived_at is not None and t_s - arrived_at >= self.tuning.arrival_hold_s:
+            hold_s = max(self.tuning.arrival_hold_s, self.brake.duration_s if self.brake else 0.0)
+            if arrived_at is not None and t_s - arrived_at >= hold_s:
                 return
+
+    def _braking(self, t_s: float, pace: float, correction: np.ndarray):
+        """After arrival: brake from p_d(t_f) along the path's tangent within the mission's
+        envelope (`maneuvers.brake`), the e_PF correction fading out over the braking."""
+        if self.brake is None:
+            traj, env = self.coordinator.params.trajectory, self.mission.envelope
+            end = traj.position(traj.t_f_s)
+            v_end = traj.velocity(traj.t_f_s) * pace
+            self.brake = brake(end, v_end, env.max_accel_h_m_s2, env.max_accel_v_m_s2)
+            self._brake_t0 = t_s
+            stop = self.brake.end_enu_m
+            self.events.write(
+                "braking",
+                speed_m_s=float(np.linalg.norm(v_end)),
+                duration_s=self.brake.duration_s,
+                distance_m=self.brake.distance_m,
+                stop_enu_m=[float(x) for x in stop],
+            )
+        tau = t_s - self._brake_t0
+        pos, vel, acc = brake_setpoint(self.brake, tau)
+        fade = max(0.0, 1.0 - tau / self.brake.duration_s) if self.brake.duration_s > 0 else 0.0
+        return pos, vel, acc, correction * fade
 
     def _pf_integral(self, tick, now: float) -> np.ndarray:
         """The integral correction added to the position setpoint (mission ENU, metres)."""
@@ -918,29 +965,42 @@ class Agent:
             await self.vehicle.stop_offboard()
 
     async def _land_and_wait(self) -> None:
-        """LAND, then wait (bounded) until the autopilot has disarmed after touchdown."""
+        """LAND, then wait (bounded) until telemetry newer than the LAND says landed and
+        disarmed (`commanded.on_ground`)."""
         await self._stop_offboard()
+        self.commanded = self.commanded.sent("land", self.clock.monotonic_s())
         await self.vehicle.land()
-        deadline = self.clock.monotonic_s() + self.cfg.safety.land_timeout_s
-        while self.vehicle.state.armed:
+        self.commanded = self.commanded.acked("land", self.clock.monotonic_s())
+        timeout_s = self.cfg.safety.land_timeout_s
+        deadline = self.clock.monotonic_s() + timeout_s
+        while not (down := on_ground(self.commanded, TelemetryFlags.of(self.vehicle.state))).holds:
             if self.force_exit:
                 self.events.write("land_not_awaited", why="second signal")
+                self.outcome = f"not awaiting touchdown (second signal): {down.why}"
                 return
             if self.clock.monotonic_s() > deadline:
-                raise Abort("vehicle", "not on the ground within land_timeout_s")
+                raise Abort(
+                    "vehicle",
+                    f"not landed and disarmed within land_timeout_s = {timeout_s:g} s: {down.why}",
+                )
             if self.vehicle.state.age_s() > self.cfg.safety.link_loss_timeout_s:
                 raise Abort("link", "vehicle link lost while landing")
             await asyncio.sleep(0.1)
+        self.on_ground = True
+        self.outcome = down.why
 
     async def _abort(self, exc: Abort) -> None:
         """Hold, then land; bounded, and never raises."""
         self.transition(Phase.ABORT, kind=exc.kind, why=exc.why, **exc.details)
         await self._stop_watchdog()
-        st = self.vehicle.state
-        # Armed counts as flying, whatever the landed state says (it lags an arm or a takeoff
-        # and may be unknown): only a disarmed vehicle is left alone.
-        if not st.armed and not self.offboard:
-            self.transition(Phase.DONE, why="vehicle disarmed on the ground")
+        # Armed (commanded or reported) counts as flying, whatever the landed state says: only
+        # a vehicle never armed, or seen disarmed by a heartbeat newer than our commands, is
+        # left alone (`commanded.armed`).
+        belief = armed(self.commanded, TelemetryFlags.of(self.vehicle.state))
+        if not belief.holds and not self.offboard:
+            self.outcome = belief.why
+            self.on_ground = True
+            self.transition(Phase.DONE, why=belief.why)
             return
         if exc.kind == "link":
             self.events.write(
@@ -957,13 +1017,15 @@ class Agent:
         except (CpfError, OSError, TimeoutError) as err:
             self.events.write("hold_failed", why=str(err) or "not acknowledged")
         if exc.kind == "link":
-            self.transition(Phase.DONE, why="link lost; vehicle left to its failsafe")
+            self.outcome = "link lost; vehicle left to its failsafe"
+            self.transition(Phase.DONE, why=self.outcome)
             return
         await asyncio.sleep(self.tuning.abort_hold_s)
         self.transition(Phase.LAND)
         try:
             await self._land_and_wait()
         except (Abort, CpfError, OSError) as err:
+            self.outcome = f"land failed: {err}"
             self.events.write("land_failed", why=str(err))
             return
-        self.transition(Phase.DONE)
+        self.transition(Phase.DONE, why=self.outcome)

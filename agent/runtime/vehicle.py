@@ -61,8 +61,11 @@ class VehicleState:
     home_position_ok: bool = False
     armable: bool = False
     landed: str = "unknown"  # on_ground, in_air, taking_off, landing, unknown
+    landed_monotonic_s: float = -math.inf  # when each of these three last arrived
     armed: bool = False
+    armed_monotonic_s: float = -math.inf  # PX4: from its 1 Hz HEARTBEAT
     flight_mode: str = "unknown"
+    mode_monotonic_s: float = -math.inf
     connected: bool = False
 
     @property
@@ -122,6 +125,8 @@ class VehicleLink(Protocol):
     def hold_now(self) -> bool: ...
 
     async def land(self) -> None: ...
+
+    async def get_param_float(self, name: str) -> float: ...
 
     async def close(self) -> None: ...
 
@@ -236,6 +241,7 @@ class MavsdkVehicle:
         self._action: Any = None
         self._offboard: Any = None
         self._telemetry: Any = None
+        self._param: Any = None
         self._commands = _CommandThread("cpf-command")
         self._pending: tuple[Any, ...] | None = None
         self._pending_lock = threading.Condition()
@@ -298,14 +304,18 @@ class MavsdkVehicle:
             st.home_position_ok = bool(h.is_home_position_ok)
             st.armable = bool(h.is_armable)
 
+        # Each value first, then its stamp: a reader that sees a fresh stamp sees its value.
         def on_landed(value: Any, _ud: Any) -> None:
             st.landed = _LANDED.get(int(value), "unknown")
+            st.landed_monotonic_s = time.monotonic()
 
         def on_armed(value: Any, _ud: Any) -> None:
             st.armed = bool(value)
+            st.armed_monotonic_s = time.monotonic()
 
         def on_mode(value: Any, _ud: Any) -> None:
             st.flight_mode = getattr(value, "name", str(value))
+            st.mode_monotonic_s = time.monotonic()
 
         def on_connected(connected: bool, _ud: Any) -> None:
             st.connected = bool(connected)
@@ -423,6 +433,22 @@ class MavsdkVehicle:
 
     async def land(self) -> None:
         await self._action_call("land")
+
+    async def get_param_float(self, name: str) -> float:
+        """One autopilot parameter through MAVSDK's param plugin, on the command thread (so
+        bounded by `command_timeout_s`); VehicleRefused if it cannot be read."""
+        from mavsdk.plugins.param import Param, ParamError
+
+        def get() -> float:
+            if self._param is None:
+                self._param = Param(self._system)
+            try:
+                return float(self._param.get_param_float(name))
+            except ParamError as exc:
+                raise VehicleRefused(f"{name}: {exc}") from None
+
+        get.__name__ = f"reading {name}"
+        return await self._run_command(get)
 
     # --- setpoints (cpf-setpoint thread) -----------------------------------------------------
 

@@ -1,0 +1,92 @@
+"""Pre-flight: refuse to arm, with one line saying why, a plan the vehicle should not fly.
+
+- `plan_refusal`: the flown points (p_d,i(t) and p_d,i(t) + offset over [0, t_f], the run-up
+  start) and home inside the geofence, and at least min_altitude_m above home.
+- `autopilot_refusal`: the plan's peak speeds at the schedule's highest pace
+  (`agent.core.envelope.plan_peaks`) within the autopilot's own limits MPC_XY_VEL_MAX,
+  MPC_Z_VEL_MAX_UP and MPC_Z_VEL_MAX_DN, read from the vehicle before arming. PX4 clamps its
+  velocity setpoint to them, so a plan above them lags its schedule for as long as it asks for
+  more, and the coordination law turns the lag into a slower fleet.
+- A parameter that cannot be read refuses too: the check is a safety gate, and a gate that
+  opens when it cannot see would hide the very link or autopilot problem it ran into. (The
+  bundled simulator and PX4 both answer these reads.)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agent.core.envelope import Peaks
+
+# (parameter, field of Peaks, how the plan moves)
+AUTOPILOT_LIMITS = (
+    ("MPC_XY_VEL_MAX", "speed_h_m_s", "horizontally"),
+    ("MPC_Z_VEL_MAX_UP", "speed_up_m_s", "climbing"),
+    ("MPC_Z_VEL_MAX_DN", "speed_down_m_s", "descending"),
+)
+PARAM_READ_TIMEOUT_S = 5.0  # for all three reads together
+
+
+def plan_refusal(
+    flown_enu_m: np.ndarray, run_up_start_enu_m: np.ndarray, home_enu_m: np.ndarray, safety
+) -> str | None:
+    """`flown_enu_m` (N × 3) is the planned trajectory with and without the offset; None if the
+    plan, its run-up start and home keep the geofence and min altitude of `safety`."""
+    flown = np.vstack([flown_enu_m, np.asarray(run_up_start_enu_m, dtype=float)[None, :]])
+    radius = np.hypot(flown[:, 0], flown[:, 1])
+    worst = int(np.argmax(radius))
+    fence = safety.geofence_radius_m
+    if radius[worst] > fence:
+        where = "run-up start" if worst == len(flown) - 1 else "planned trajectory"
+        return (
+            f"refusing to arm: the {where} reaches {radius[worst]:.1f} m from the mission "
+            f"origin, outside geofence_radius_m = {fence:g}"
+        )
+    home_radius = float(np.hypot(home_enu_m[0], home_enu_m[1]))
+    if home_radius > fence:
+        return (
+            f"refusing to arm: home is {home_radius:.1f} m from the mission origin, outside "
+            f"geofence_radius_m = {fence:g}"
+        )
+    lowest = float(np.min(flown[:, 2]) - home_enu_m[2])
+    if lowest < safety.min_altitude_m:
+        return (
+            f"refusing to arm: the planned trajectory goes down to {lowest:.1f} m above "
+            f"home, below min_altitude_m = {safety.min_altitude_m:g}"
+        )
+    return None
+
+
+def autopilot_refusal(vehicle_id: int, peaks: Peaks, limits: dict[str, float]) -> str | None:
+    """The first limit of `limits` (parameter → value) the plan exceeds, as one line; None if
+    the autopilot would clamp nothing."""
+    for name, field, how in AUTOPILOT_LIMITS:
+        need = float(getattr(peaks, field))
+        limit = limits[name]
+        if need > limit + 1e-6:
+            return (
+                f"vehicle {vehicle_id}: refusing to arm: the plan needs {need:.1f} m/s {how} "
+                f"at pace {peaks.pace:g}, above the autopilot's {name} = {limit:g} m/s"
+            )
+    return None
+
+
+async def read_autopilot_limits(vehicle, vehicle_id: int) -> tuple[dict[str, float], str | None]:
+    """(parameter → value, None), or what was read and the one line saying what could not be."""
+    import asyncio
+
+    from protocol.errors import CpfError
+
+    limits: dict[str, float] = {}
+    try:
+        async with asyncio.timeout(PARAM_READ_TIMEOUT_S):
+            for name, _, _ in AUTOPILOT_LIMITS:
+                limits[name] = await vehicle.get_param_float(name)
+    except (CpfError, OSError, TimeoutError) as exc:
+        missing = next(n for n, _, _ in AUTOPILOT_LIMITS if n not in limits)
+        why = str(exc) or f"no answer within {PARAM_READ_TIMEOUT_S:g} s"
+        return limits, (
+            f"vehicle {vehicle_id}: refusing to arm: cannot read the autopilot's {missing} "
+            f"({why}), so the plan cannot be checked against it"
+        )
+    return limits, None
