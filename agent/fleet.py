@@ -372,16 +372,23 @@ async def start_router(procs: Processes) -> tuple[Child, str]:
 
 
 async def start_sim(
-    procs: Processes, mission, fleet_path: Path, gcs_port: int, seed: int, vehicles=None
+    procs: Processes,
+    mission,
+    fleet_path: Path,
+    gcs_port: int,
+    seed: int,
+    vehicles=None,
+    extra: tuple[str, ...] = (),
 ) -> tuple[Child, int]:
     """The bundled simulator for `mission` on a free block of UDP ports; returns it and the
-    first port (vehicle k of the fleet file talks to first + k)."""
+    first port (vehicle k of the fleet file talks to first + k). `extra`: more `cpf sim`
+    arguments (e.g. a control port for tests)."""
     count = len(vehicles) if vehicles is not None else len(mission.vehicles)
 
     def argv():
         base = free_udp_block(count)
         fleet_path.write_text(fleet_file(mission, base, gcs_port, seed, vehicles))
-        return [*CPF, "sim", "--fleet", str(fleet_path)], base
+        return [*CPF, "sim", "--fleet", str(fleet_path), *extra], base
 
     return await _start_retrying(procs, "sim", argv, "sim ready", 60)
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from agent.fleet import CPF, Child, Processes, agent_file, start_router, start_sim
-from agent.netutil import free_udp_block
+from agent.netutil import LOOPBACK, free_port, free_udp_block
 from agent.runtime.cli import events_path
 
 
@@ -59,6 +59,7 @@ class Rig:
     procs: Processes = field(init=False)
     router: str = ""
     gcs_port: int = 0
+    control_port: int = 0  # the simulator's JSON control channel (its own state: stats)
     sim: Child | None = None
     agents: dict[int, Child] = field(default_factory=dict)
 
@@ -73,8 +74,15 @@ class Rig:
         key = self.out / "mission.key"
         key.write_text(KEY_HEX)
         _, self.router = await start_router(self.procs)
+        self.control_port = free_port()
         self.sim, base = await start_sim(
-            self.procs, mission, self.out / "fleet.toml", self.gcs_port, 0, self.vehicles
+            self.procs,
+            mission,
+            self.out / "fleet.toml",
+            self.gcs_port,
+            0,
+            self.vehicles,
+            ("--control-port", str(self.control_port)),
         )
         for k, vid in enumerate(self.vehicles):
             port = await self.link_port(vid, base + k)
@@ -157,6 +165,45 @@ class Rig:
                     if msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == sysid:
                         return bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
         return None
+
+    def sim_vehicle(self, sysid: int) -> dict:
+        """The simulator's own state of vehicle `sysid` (armed, mode, pos_ned_m, ...)."""
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.settimeout(5.0)
+            sock.sendto(json.dumps({"cmd": "stats"}).encode(), (LOOPBACK, self.control_port))
+            stats = json.loads(sock.recv(65535))
+        return stats["vehicles"][str(sysid)]
+
+    def set_param(self, sysid: int, name: str, value: float, timeout_s: float = 10.0) -> float:
+        """PARAM_SET over the ground-station link, as a user would; returns the value the
+        simulator echoes in its PARAM_VALUE."""
+        from pymavlink.dialects.v20 import common as mav
+
+        codec = mav.MAVLink(None, srcSystem=255, srcComponent=190)
+        codec.robust_parsing = True
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.bind((LOOPBACK, self.gcs_port))
+            sock.settimeout(0.5)
+            deadline = time.monotonic() + timeout_s
+            sim_addr, sent_at = None, -1.0
+            while time.monotonic() < deadline:
+                if sim_addr is not None and time.monotonic() - sent_at > 0.5:
+                    sent_at = time.monotonic()
+                    msg = codec.param_set_encode(
+                        sysid, 1, name.encode(), float(value), mav.MAV_PARAM_TYPE_REAL32
+                    )
+                    sock.sendto(msg.pack(codec), sim_addr)
+                try:
+                    data, addr = sock.recvfrom(65535)
+                except TimeoutError:
+                    continue
+                for msg in codec.parse_buffer(data) or []:
+                    if msg.get_srcSystem() != sysid:
+                        continue
+                    sim_addr = sim_addr or addr
+                    if msg.get_type() == "PARAM_VALUE" and msg.param_id == name:
+                        return float(msg.param_value)
+        raise TimeoutError(f"no PARAM_VALUE for {name} from vehicle {sysid}")
 
     def stop(self) -> None:
         self.procs.stop_all(agent_timeout_s=20.0)
