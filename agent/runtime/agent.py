@@ -46,6 +46,7 @@ setpoint stream and command HOLD).
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import enum
 import math
 import time
@@ -55,6 +56,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.core.coordination import Setpoint
 from agent.core.envelope import plan_peaks
 from agent.core.maneuvers import Segment, brake, brake_setpoint, run_up, run_up_setpoint
 from agent.runtime.bus import Bus
@@ -495,7 +497,7 @@ class Agent:
         await self._coordinate()
         self.transition(Phase.LAND)
         await self._land()
-        self.transition(Phase.DONE)
+        self.transition(Phase.DONE, why=self.outcome)
 
     # --- helpers for the phases -----------------------------------------------------------
 
@@ -838,15 +840,14 @@ class Agent:
                 sent = True
             pace_before = self.gamma_dot
             self.gamma, self.gamma_dot = tick.gamma, tick.gamma_dot
-            sp = tick.setpoint
             correction = self._pf_integral(tick, now)
-            pos, vel, acc = sp.pos_enu_m, sp.vel_enu_m_s, sp.acc_enu_m_s2
             if tick.arrived:
-                pos, vel, acc, correction = self._braking(t_s, pace_before, correction)
+                tick, correction = self._braking(tick, pos_enu, pace_before, correction)
+            sp = tick.setpoint
             vehicle.send_setpoint(
-                frame.ned_pos_from_mission(pos + correction),
-                frame.ned_vector_from_mission(vel),
-                frame.ned_vector_from_mission(acc),
+                frame.ned_pos_from_mission(sp.pos_enu_m + correction),
+                frame.ned_vector_from_mission(sp.vel_enu_m_s),
+                frame.ned_vector_from_mission(sp.acc_enu_m_s2),
                 self.tuning.yaw_deg,
             )
             self.last_tick = tick
@@ -878,27 +879,35 @@ class Agent:
             if arrived_at is not None and t_s - arrived_at >= hold_s:
                 return
 
-    def _braking(self, t_s: float, pace: float, correction: np.ndarray):
+    def _braking(self, tick, pos_enu: np.ndarray, pace: float, correction: np.ndarray):
         """After arrival: brake from p_d(t_f) along the path's tangent within the mission's
-        envelope (`maneuvers.brake`), the e_PF correction fading out over the braking."""
+        envelope (`maneuvers.brake`) instead of jumping back to hold p_d(t_f). Returns the tick
+        with that setpoint and e_PF measured from it, and the e_PF correction fading out."""
         if self.brake is None:
             traj, env = self.coordinator.params.trajectory, self.mission.envelope
-            end = traj.position(traj.t_f_s)
             v_end = traj.velocity(traj.t_f_s) * pace
-            self.brake = brake(end, v_end, env.max_accel_h_m_s2, env.max_accel_v_m_s2)
-            self._brake_t0 = t_s
-            stop = self.brake.end_enu_m
+            self.brake = brake(
+                traj.position(traj.t_f_s), v_end, env.max_accel_h_m_s2, env.max_accel_v_m_s2
+            )
+            self._brake_t0 = tick.t_s
             self.events.write(
                 "braking",
                 speed_m_s=float(np.linalg.norm(v_end)),
                 duration_s=self.brake.duration_s,
                 distance_m=self.brake.distance_m,
-                stop_enu_m=[float(x) for x in stop],
+                stop_enu_m=[float(x) for x in self.brake.end_enu_m],
             )
-        tau = t_s - self._brake_t0
+        tau = tick.t_s - self._brake_t0
         pos, vel, acc = brake_setpoint(self.brake, tau)
-        fade = max(0.0, 1.0 - tau / self.brake.duration_s) if self.brake.duration_s > 0 else 0.0
-        return pos, vel, acc, correction * fade
+        e_pf = pos_enu - pos
+        tick = dataclasses.replace(
+            tick,
+            setpoint=Setpoint(pos, vel, acc),
+            e_pf_enu_m=e_pf,
+            e_pf_m=float(np.linalg.norm(e_pf)),
+        )
+        duration = self.brake.duration_s
+        return tick, correction * (max(0.0, 1.0 - tau / duration) if duration > 0 else 0.0)
 
     def _pf_integral(self, tick, now: float) -> np.ndarray:
         """The integral correction added to the position setpoint (mission ENU, metres)."""
