@@ -46,7 +46,6 @@ setpoint stream and command HOLD).
 from __future__ import annotations
 
 import asyncio
-import dataclasses
 import enum
 import math
 import time
@@ -56,15 +55,20 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.core.coordination import Setpoint
 from agent.core.envelope import plan_peaks
-from agent.core.maneuvers import Segment, brake, brake_setpoint, run_up, run_up_setpoint
+from agent.core.maneuvers import Segment, run_up, run_up_setpoint
 from agent.runtime.bus import Bus
 from agent.runtime.clock import Clock, MissionClock, Ticker
 from agent.runtime.commanded import CommandedState, TelemetryFlags, armed, on_ground, takeoff_done
 from agent.runtime.config import AgentConfig, FlightTuning
 from agent.runtime.events import EventLog
-from agent.runtime.preflight import autopilot_refusal, plan_refusal, read_autopilot_limits
+from agent.runtime.guidance import arrival_brake, braking_tick
+from agent.runtime.preflight import (
+    autopilot_refusal,
+    plan_refusal,
+    planned_points,
+    read_autopilot_limits,
+)
 from agent.runtime.vehicle import VehicleLink, VehicleRefused, Watchdog
 from protocol import keys
 from protocol.errors import CpfError, LinkLost
@@ -504,15 +508,9 @@ class Agent:
     def _preflight(self) -> None:
         """Refuse to arm if the plan leaves the safety limits (`preflight.plan_refusal`)."""
         assert self.frame is not None
-        traj = self.coordinator.params.trajectory
-        t_f = self.mission.duration_s
-        t = np.linspace(0.0, t_f, max(2, int(math.ceil(t_f * self.mission.rate_hz)) + 1))
-        path = np.asarray(traj.position(t), dtype=float)
-        offset = np.array(self.mission.vehicle(self.vid).initial_offset_enu_m, dtype=float)
         home = self.frame.mission_pos_from_ned(self.vehicle.state.home_local_ned_m)
-        why = plan_refusal(
-            np.vstack([path, path + offset]), self._run_up().start_enu_m, home, self.cfg.safety
-        )
+        flown = planned_points(self.mission, self.vid, self.coordinator.params.trajectory)
+        why = plan_refusal(flown, self._run_up().start_enu_m, home, self.cfg.safety)
         if why is not None:
             raise Abort("preflight", why)
 
@@ -880,34 +878,19 @@ class Agent:
                 return
 
     def _braking(self, tick, pos_enu: np.ndarray, pace: float, correction: np.ndarray):
-        """After arrival: brake from p_d(t_f) along the path's tangent within the mission's
-        envelope (`maneuvers.brake`) instead of jumping back to hold p_d(t_f). Returns the tick
-        with that setpoint and e_PF measured from it, and the e_PF correction fading out."""
+        """After arrival: brake along the path's tangent (`guidance.braking_tick`)."""
         if self.brake is None:
-            traj, env = self.coordinator.params.trajectory, self.mission.envelope
-            v_end = traj.velocity(traj.t_f_s) * pace
-            self.brake = brake(
-                traj.position(traj.t_f_s), v_end, env.max_accel_h_m_s2, env.max_accel_v_m_s2
-            )
+            traj = self.coordinator.params.trajectory
+            self.brake = arrival_brake(traj, pace, self.mission.envelope)
             self._brake_t0 = tick.t_s
             self.events.write(
                 "braking",
-                speed_m_s=float(np.linalg.norm(v_end)),
+                speed_m_s=float(np.linalg.norm(self.brake.v0_enu_m_s)),
                 duration_s=self.brake.duration_s,
                 distance_m=self.brake.distance_m,
                 stop_enu_m=[float(x) for x in self.brake.end_enu_m],
             )
-        tau = tick.t_s - self._brake_t0
-        pos, vel, acc = brake_setpoint(self.brake, tau)
-        e_pf = pos_enu - pos
-        tick = dataclasses.replace(
-            tick,
-            setpoint=Setpoint(pos, vel, acc),
-            e_pf_enu_m=e_pf,
-            e_pf_m=float(np.linalg.norm(e_pf)),
-        )
-        duration = self.brake.duration_s
-        return tick, correction * (max(0.0, 1.0 - tau / duration) if duration > 0 else 0.0)
+        return braking_tick(tick, self.brake, tick.t_s - self._brake_t0, pos_enu, correction)
 
     def _pf_integral(self, tick, now: float) -> np.ndarray:
         """The integral correction added to the position setpoint (mission ENU, metres)."""

@@ -14,6 +14,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from agent.core.envelope import Peaks
@@ -25,6 +27,16 @@ AUTOPILOT_LIMITS = (
     ("MPC_Z_VEL_MAX_DN", "speed_down_m_s", "descending"),
 )
 PARAM_READ_TIMEOUT_S = 5.0  # for all three reads together
+
+
+def planned_points(mission, vehicle_id: int, trajectory) -> np.ndarray:
+    """p_d,i(t) and p_d,i(t) + offset at the control rate over [0, t_f] (the vehicle converges
+    from one to the other), shape (2N, 3)."""
+    t_f = mission.duration_s
+    t = np.linspace(0.0, t_f, max(2, int(math.ceil(t_f * mission.rate_hz)) + 1))
+    path = np.asarray(trajectory.position(t), dtype=float)
+    offset = np.array(mission.vehicle(vehicle_id).initial_offset_enu_m, dtype=float)
+    return np.vstack([path, path + offset])
 
 
 def plan_refusal(
