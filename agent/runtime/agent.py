@@ -2,16 +2,25 @@
 
     CONNECT → HEALTH → ARM → TAKEOFF → STAGING → READY → COORDINATING → ARRIVED → LAND → DONE
           any phase ──(operator ABORT, safety limit, lost link, stall, any error)──→ ABORT
-    ABORT: stop the offboard stream, hold, then land and wait until disarmed (an armed vehicle
-    counts as flying whatever its landed state says). SIGINT/SIGTERM: the same, cleanly (a
-    second signal stops waiting for touchdown). An unexpected exception is logged with its
-    traceback and takes the same path (exit code 1). Every transition is a line of the
-    JSON-lines event log.
+    ABORT: stop the offboard stream, hold, then land and wait until telemetry newer than the
+    LAND says landed and disarmed (bounded by land_timeout_s; a timeout is logged and is the
+    final report's outcome). Whether the vehicle may be flying comes from what the agent
+    commanded (`commanded.py`: an ARM sent means armed, a TAKEOFF flying), which telemetry
+    confirms or, only once newer than the command, contradicts: PX4's armed flag follows its
+    1 Hz HEARTBEAT, and its HOLD does not stop a takeoff already commanded. SIGINT/SIGTERM:
+    the same, cleanly (a second signal stops waiting for touchdown). An unexpected exception
+    is logged with its traceback and takes the same path (exit code 1). Every transition is a
+    line of the JSON-lines event log.
 
 - Before ARM the plan is checked against the safety limits (p_d,i(t) and p_d,i(t) + offset
   over [0, t_f], the run-up start and home inside the geofence, at least min_altitude_m above
-  home); the agent refuses to arm with one line saying why.
-
+  home), and its peak speeds at the schedule's highest pace against the autopilot's
+  MPC_XY_VEL_MAX / MPC_Z_VEL_MAX_UP / MPC_Z_VEL_MAX_DN, read from the vehicle
+  (`preflight.py`); the agent refuses to arm with one line saying why.
+- TAKEOFF is over when the height above home reaches 0.8 × the takeoff altitude, or when
+  telemetry newer than the command says the autopilot left TAKEOFF, is in the air and no longer
+  climbing (PX4 ends its takeoff near 82 % of the altitude, and its home may move at arming);
+  the height is logged about once a second meanwhile.
 - STAGING flies (offboard, a carrot at `staging_speed_m_s`) towards p_d,i(0) + the mission's
   initial offset for this vehicle, converted into the vehicle's own local NED frame
   (`protocol.frames.VehicleFrame` from its home position and the mission origin). With a
@@ -34,7 +43,9 @@
   The position setpoint carries a small integral correction of e_PF (`pf_integral_per_s`,
   clamped, off outside `pf_integral_band_m`): PX4's velocity-loop integrator leaves an
   along-track lag at speed for seconds, and ᾱ turns every metre of it into a slower γ.
-- ARRIVED keeps ticking (the core holds p_d(t_f)) for `arrival_hold_s`, then LAND descends in
+- ARRIVED keeps ticking and brakes from p_d(t_f) along the path's tangent within the mission's
+  envelope (`guidance.py`; the core alone would hold p_d(t_f), and the vehicle overshoot it and
+  fly back) for `arrival_hold_s` or until stopped, whichever is longer; then LAND descends in
   offboard to `land_handover_m` above home and hands over to the autopilot's LAND.
 
 Each tick checks the operator, the safety limits (geofence and min altitude on every offboard
@@ -87,6 +98,7 @@ from protocol.wire import (
 )
 
 STATUS_KINDS = frozenset({Kind.STATUS, Kind.READY})
+LAND_FAILED = "land failed"  # the outcome of an abort whose landing was not confirmed
 MAX_START_AHEAD_S = 60.0  # a START epoch further ahead is refused (a wrong clock or a typo)
 
 
@@ -387,8 +399,8 @@ class Agent:
             except Abort as exc:
                 code = 0 if exc.kind == "shutdown" else 1
                 await self._abort(exc)
-                if not self.on_ground and self.commanded.last("arm", "takeoff") is not None:
-                    code = 1  # commanded into the air and not seen back on the ground
+                if self.outcome.startswith(LAND_FAILED):
+                    code = 1  # a clean shutdown, but the vehicle was not seen on the ground
             except (LinkLost, VehicleRefused) as exc:
                 code = 1
                 await self._abort(
@@ -1017,7 +1029,7 @@ class Agent:
         try:
             await self._land_and_wait()
         except (Abort, CpfError, OSError) as err:
-            self.outcome = f"land failed: {err}"
+            self.outcome = f"{LAND_FAILED}: {err}"
             self.events.write("land_failed", why=str(err))
             return
         self.transition(Phase.DONE, why=self.outcome)

@@ -97,7 +97,7 @@ class FlightTuning:
 
     staging_speed_m_s: float = 3.0  # carrot speed to the staging point
     run_up_accel_m_s2: float = 3.0  # flying start: 0 hovers at p_d(0) + offset until t = 0
-    arrival_hold_s: float = 2.0  # hold the final point this long after γ reaches t_f
+    arrival_hold_s: float = 2.0  # ARRIVED lasts this long (at least the braking) after t_f
     land_handover_m: float = 3.0  # descend in offboard to this height above home, then LAND
     descent_speed_m_s: float = 3.0
     abort_hold_s: float = 1.0  # hold this long before landing after an abort
