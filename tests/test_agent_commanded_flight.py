@@ -5,6 +5,8 @@ real MAVSDK, real Zenoh, every process stopped by PID. Both rigs fly at the same
   HEARTBEAT (so it may still read disarmed then) and does not stop a takeoff already commanded
   on HOLD: the agent must land the vehicle it armed and wait until the simulator's own state
   says landed and disarmed.
+- land_timeout: the same with land_timeout_s = 0.5 (the vehicle cannot be down and disarmed
+  that soon): the agent says it did not see the vehicle landed and disarmed, and exits 1.
 - clamped: MPC_XY_VEL_MAX set below the plan's peak speed (PARAM_SET over MAVLink, as a user
   would) → the agent refuses to arm with one line naming the parameter, figure and vehicle.
 """
@@ -23,8 +25,8 @@ PAIR = Path(__file__).parent / "missions" / "pair.toml"
 pytestmark = pytest.mark.integration
 
 
-async def _takeoff_abort(out: Path) -> dict:
-    rig = await Rig(out, PAIR, (1,)).start()
+async def _takeoff_abort(out: Path, agent_extra: str = "") -> dict:
+    rig = await Rig(out, PAIR, (1,), agent_extra=agent_extra).start()
     try:
         takeoff = lambda: [e for e in rig.events(1) if e.get("to") == "TAKEOFF"]  # noqa: E731
         deadline = time.monotonic() + 150
@@ -38,6 +40,10 @@ async def _takeoff_abort(out: Path) -> dict:
         return {"rig": rig, "codes": codes, "sim": rig.sim_vehicle(1), "signalled": signalled}
     finally:
         rig.stop()
+
+
+async def _land_timeout(out: Path) -> dict:
+    return await _takeoff_abort(out, "[safety]\nland_timeout_s = 0.5\n")
 
 
 @dataclass
@@ -63,7 +69,7 @@ async def _clamped(out: Path) -> dict:
 @pytest.fixture(scope="module")
 def flights(tmp_path_factory):
     base = tmp_path_factory.mktemp("commanded")
-    runs = {"takeoff_abort": _takeoff_abort, "clamped": _clamped}
+    runs = {"takeoff_abort": _takeoff_abort, "land_timeout": _land_timeout, "clamped": _clamped}
 
     async def all_of_them():
         results = await asyncio.gather(
@@ -97,6 +103,21 @@ def test_sigterm_right_after_takeoff_lands_and_disarms_the_vehicle(flights):
     assert finished["event"] == "agent_finished" and finished["on_ground"] is True
     assert finished["outcome"] == done["why"]
     assert r["codes"] == {1: 0}
+    assert all(gone(pid) for pid in rig.pids())
+
+
+def test_a_landing_not_confirmed_in_time_is_reported_not_claimed(flights):
+    r = _result(flights, "land_timeout")
+    rig = r["rig"]
+    events = rig.events(1)
+    assert "DONE" not in rig.transitions(1)
+    failed = [e for e in events if e["event"] == "land_failed"]
+    assert len(failed) == 1
+    assert failed[0]["why"].startswith("not landed and disarmed within land_timeout_s = 0.5 s: ")
+    finished = events[-1]
+    assert finished["event"] == "agent_finished" and finished["on_ground"] is False
+    assert finished["outcome"] == f"land failed: {failed[0]['why']}"
+    assert r["codes"] == {1: 1}
     assert all(gone(pid) for pid in rig.pids())
 
 
