@@ -91,8 +91,8 @@ def test_sigterm_right_after_takeoff_lands_and_disarms_the_vehicle(flights):
     r = _result(flights, "takeoff_abort")
     rig, sim = r["rig"], r["sim"]
     # The simulator's own state: disarmed, on the ground, still.
-    assert sim["armed"] is False
-    assert abs(sim["pos_ned_m"][2]) < 0.3 and max(map(abs, sim["vel_ned_m_s"])) < 0.1
+    assert sim["armed"] is False, f"the simulator's vehicle after the agent exited: {sim}"
+    assert abs(sim["pos_ned_m"][2]) < 0.3 and max(map(abs, sim["vel_ned_m_s"])) < 0.1, sim
     events = rig.events(1)
     abort = [e for e in events if e.get("to") == "ABORT"][0]
     assert abort["from"] == "TAKEOFF" and abort["kind"] == "shutdown"
