@@ -48,6 +48,14 @@ def test_an_arm_sent_but_never_acknowledged_counts_as_armed():
     assert armed(cmd, TelemetryFlags(armed=False, armed_at_s=T_ARM - 0.2)).holds
 
 
+def test_an_arm_the_autopilot_denied_is_not_armed():
+    cmd = CommandedState().sent("arm", T_ARM).denied("arm")
+    assert not armed(cmd, TelemetryFlags(armed=False, armed_at_s=T_ARM - 0.2)).holds
+    # A denied takeoff leaves the arm that was acknowledged before it.
+    cmd = _armed_then().sent("takeoff", T_ARM + 0.1).denied("takeoff")
+    assert cmd.takeoff_sent_s is None and armed(cmd, TelemetryFlags()).holds
+
+
 def test_a_fresh_disarmed_heartbeat_contradicts_an_arm():
     tel = TelemetryFlags(armed=False, armed_at_s=T_ARM + 0.01 + LATE)
     belief = armed(_armed_then(), tel)

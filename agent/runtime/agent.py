@@ -80,7 +80,7 @@ from agent.runtime.preflight import (
     planned_points,
     read_autopilot_limits,
 )
-from agent.runtime.vehicle import VehicleLink, VehicleRefused, Watchdog
+from agent.runtime.vehicle import VehicleDenied, VehicleLink, VehicleRefused, Watchdog
 from protocol import keys
 from protocol.errors import CpfError, LinkLost
 from protocol.frames import VehicleFrame
@@ -546,7 +546,11 @@ class Agent:
     async def _command(self, name: str, coro) -> None:
         """A vehicle command, guarded, remembered as sent before and acknowledged after."""
         self.commanded = self.commanded.sent(name, self.clock.monotonic_s())
-        await self._guard(coro)
+        try:
+            await self._guard(coro)
+        except VehicleDenied:
+            self.commanded = self.commanded.denied(name)
+            raise
         self.commanded = self.commanded.acked(name, self.clock.monotonic_s())
 
     def _takeoff_done(self, altitude_m: float) -> bool:

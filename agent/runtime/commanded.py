@@ -5,7 +5,8 @@ acknowledged the armed flag shows up 0–1 s later, and a flag read just after a
 what the vehicle was before it. So the agent's belief starts from the commands:
 
 - an ARM sent (acknowledged or not: its ACK may be in flight when an abort cancels the wait)
-  means armed and possibly flying; a TAKEOFF sent means flying;
+  means armed and possibly flying; a TAKEOFF sent means flying; only the autopilot's own
+  refusal (a denied COMMAND_ACK) undoes a command, not a timeout;
 - telemetry may confirm it at any time (armed is armed), and may contradict it only with a
   sample that arrived `FRESH_AFTER_S` after the newest command it is about (a heartbeat that
   crossed the ACK on the wire, or whose callback ran late on MAVSDK's threads, is not fresh);
@@ -80,6 +81,11 @@ class CommandedState:
 
     def acked(self, command: str, t_s: float) -> CommandedState:
         return replace(self, **{f"{_name(command)}_acked_s": t_s})
+
+    def denied(self, command: str) -> CommandedState:
+        """The autopilot answered no: the command did not take effect, forget it."""
+        name = _name(command)
+        return replace(self, **{f"{name}_sent_s": None, f"{name}_acked_s": None})
 
     def last(self, *commands: str) -> float | None:
         """The newest send or ACK of any of `commands`."""

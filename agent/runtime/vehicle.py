@@ -46,6 +46,18 @@ class VehicleRefused(CpfError, RuntimeError):
     """The autopilot refused or did not acknowledge a command."""
 
 
+class VehicleDenied(VehicleRefused):
+    """The autopilot answered the command with a refusal: it did not take effect."""
+
+
+# MAVSDK ActionResults that are the autopilot's own "no" (a COMMAND_ACK with a failure result);
+# the others (TIMEOUT, NO_SYSTEM, CONNECTION_ERROR, UNKNOWN) leave open whether it acted.
+_DENIED = frozenset({
+    "BUSY", "COMMAND_DENIED", "COMMAND_DENIED_LANDED_STATE_UNKNOWN", "COMMAND_DENIED_NOT_LANDED",
+    "UNSUPPORTED", "FAILED", "INVALID_ARGUMENT", "PARAMETER_ERROR",
+})  # fmt: skip
+
+
 @dataclass
 class VehicleState:
     """Latest telemetry, overwritten field by field from library threads."""
@@ -354,7 +366,8 @@ class MavsdkVehicle:
             try:
                 getattr(self._action, name)(*args)
             except ActionError as exc:
-                raise VehicleRefused(f"{name}: {exc}") from None
+                denied = getattr(exc.result, "name", "") in _DENIED
+                raise (VehicleDenied if denied else VehicleRefused)(f"{name}: {exc}") from None
 
         call.__name__ = name
         await self._run_command(call)
