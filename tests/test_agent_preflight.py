@@ -9,7 +9,7 @@ import pytest
 
 from agent.core.coordination import CoordinatorParams
 from agent.core.envelope import plan_peaks
-from agent.runtime.preflight import autopilot_refusal, read_autopilot_limits
+from agent.runtime.preflight import autopilot_check, autopilot_refusal, read_autopilot_limits
 from agent.runtime.vehicle import VehicleRefused
 from protocol.mission import load_mission
 
@@ -63,3 +63,13 @@ def test_an_unreadable_limit_refuses_in_one_line(missing):
     _, why = asyncio.run(read_autopilot_limits(_Vehicle(PX4, fail=missing), 4))
     assert why.startswith(f"vehicle 4: refusing to arm: cannot read the autopilot's {missing} (")
     assert "\n" not in why
+
+
+def test_autopilot_check_logs_limits_and_peaks_and_refuses():
+    params = CoordinatorParams.from_mission(load_mission(PAIR), 1)
+    slow = _Vehicle(PX4 | {"MPC_XY_VEL_MAX": 3.0})
+    fields, why = asyncio.run(autopilot_check(slow, 1, params.trajectory, params.pace))
+    assert fields["MPC_XY_VEL_MAX"] == 3.0 and abs(fields["plan_speed_h_m_s"] - 3.6) < 1e-9
+    assert fields["pace"] == 1.2 and "MPC_XY_VEL_MAX = 3 m/s" in why
+    _, why = asyncio.run(autopilot_check(_Vehicle(PX4), 1, params.trajectory, params.pace))
+    assert why is None

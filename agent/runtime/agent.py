@@ -66,7 +66,6 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.core.envelope import plan_peaks
 from agent.core.maneuvers import Segment, run_up, run_up_setpoint
 from agent.runtime.bus import Bus
 from agent.runtime.clock import Clock, MissionClock, Ticker
@@ -74,12 +73,7 @@ from agent.runtime.commanded import CommandedState, TelemetryFlags, armed, on_gr
 from agent.runtime.config import AgentConfig, FlightTuning
 from agent.runtime.events import EventLog
 from agent.runtime.guidance import arrival_brake, braking_tick
-from agent.runtime.preflight import (
-    autopilot_refusal,
-    plan_refusal,
-    planned_points,
-    read_autopilot_limits,
-)
+from agent.runtime.preflight import autopilot_check, plan_refusal, planned_points
 from agent.runtime.vehicle import VehicleDenied, VehicleLink, VehicleRefused, Watchdog
 from protocol import keys
 from protocol.errors import CpfError, LinkLost
@@ -529,17 +523,9 @@ class Agent:
     async def _preflight_autopilot(self) -> None:
         """Refuse to arm if the autopilot would clamp the plan at its highest pace."""
         params = self.coordinator.params
-        peaks = plan_peaks(params.trajectory, params.pace)
-        limits, why = await self._guard(read_autopilot_limits(self.vehicle, self.vid))
-        self.events.write(
-            "autopilot_limits",
-            **limits,
-            pace=peaks.pace,
-            plan_speed_h_m_s=peaks.speed_h_m_s,
-            plan_speed_up_m_s=peaks.speed_up_m_s,
-            plan_speed_down_m_s=peaks.speed_down_m_s,
-        )
-        why = why or autopilot_refusal(self.vid, peaks, limits)
+        check = autopilot_check(self.vehicle, self.vid, params.trajectory, params.pace)
+        fields, why = await self._guard(check)
+        self.events.write("autopilot_limits", **fields)
         if why is not None:
             raise Abort("preflight", why)
 

@@ -14,11 +14,13 @@
 
 from __future__ import annotations
 
+import asyncio
 import math
 
 import numpy as np
 
-from agent.core.envelope import Peaks
+from agent.core.envelope import Peaks, plan_peaks
+from protocol.errors import CpfError
 
 # (parameter, field of Peaks, how the plan moves)
 AUTOPILOT_LIMITS = (
@@ -85,10 +87,6 @@ def autopilot_refusal(vehicle_id: int, peaks: Peaks, limits: dict[str, float]) -
 
 async def read_autopilot_limits(vehicle, vehicle_id: int) -> tuple[dict[str, float], str | None]:
     """(parameter → value, None), or what was read and the one line saying what could not be."""
-    import asyncio
-
-    from protocol.errors import CpfError
-
     limits: dict[str, float] = {}
     try:
         async with asyncio.timeout(PARAM_READ_TIMEOUT_S):
@@ -102,3 +100,19 @@ async def read_autopilot_limits(vehicle, vehicle_id: int) -> tuple[dict[str, flo
             f"({why}), so the plan cannot be checked against it"
         )
     return limits, None
+
+
+async def autopilot_check(
+    vehicle, vehicle_id: int, trajectory, pace
+) -> tuple[dict[str, float], str | None]:
+    """(the limits read and the plan's peaks, for the event log; the refusal line or None)."""
+    peaks = plan_peaks(trajectory, pace)
+    limits, why = await read_autopilot_limits(vehicle, vehicle_id)
+    fields = {
+        **limits,
+        "pace": peaks.pace,
+        "plan_speed_h_m_s": peaks.speed_h_m_s,
+        "plan_speed_up_m_s": peaks.speed_up_m_s,
+        "plan_speed_down_m_s": peaks.speed_down_m_s,
+    }
+    return fields, why or autopilot_refusal(vehicle_id, peaks, limits)
