@@ -1,7 +1,8 @@
 """The rigid-body quadrotor (sim.model) behind the harness's `VehicleModel` protocol.
 
 `cpf simulate` flies `sim.pointmass.PointMass` by default; `RigidBodyModel` is the same
-contract with the full model of `cpf sim` (attitude, rotors, motor lag, tilt limit), so a
+contract with the full model of `cpf sim` (attitude, rotors, motor lag, tilt limit) and its
+default airframe (PX4's SIH quad, sim.airframe; `RigidBodyModel(airframe="lowdrag")`), so a
 headless run shows what the MAVLink simulator would do. Frame: mission ENU in and out; inside,
 a local NED frame with its origin at the mission origin (the ground is up = 0). The harness's
 control step `dt_s` is split into physics steps of at most 1 / physics_rate_hz.
@@ -21,7 +22,17 @@ import math
 import numpy as np
 
 from protocol.frames import enu_to_ned, ned_to_enu
-from sim.model import CALM, GRAVITY_M_S2, Env, QuadParams, QuadState, Setpoint, quat_from_yaw, step
+from sim.model import (
+    CALM,
+    GRAVITY_M_S2,
+    Env,
+    QuadParams,
+    QuadState,
+    Setpoint,
+    quat_from_yaw,
+    rotor_speed_for_thrust,
+    step,
+)
 
 
 def _ned(vec_enu) -> tuple[float, float, float]:
@@ -39,8 +50,13 @@ class RigidBodyModel:
         params: QuadParams | None = None,
         physics_rate_hz: float = 250.0,
         env: Env = CALM,
+        airframe: str | None = None,
     ) -> None:
-        self.params = params or QuadParams()
+        if params is None:
+            from sim.params import quad_params_for
+
+            params = quad_params_for(airframe)
+        self.params = params
         self.max_dt_s = 1.0 / physics_rate_hz
         self.env = env
 
@@ -49,7 +65,7 @@ class RigidBodyModel:
         p = self.params
         pos = _ned(pos_enu_m)
         airborne = pos[2] < 0.0
-        hover = math.sqrt(p.mass_kg * GRAVITY_M_S2 / 4.0 / p.thrust_coeff_n_s2)
+        hover = rotor_speed_for_thrust(p, p.mass_kg * GRAVITY_M_S2 / 4.0)
         return QuadState(
             pos_ned_m=pos,
             vel_ned_m_s=_ned(vel_enu_m_s) if airborne else (0.0, 0.0, 0.0),

@@ -65,13 +65,17 @@ def test_class_and_functional_forms_agree_exactly():
 def test_position_step_respects_tilt_and_velocity_limits():
     params = QuadParams(mpc_xy_vel_max_m_s=4.0)
     s, tilt, speed = fly(airborne(), Setpoint(pos_ned_m=(60.0, 0.0, -5.0)), 25.0, params=params)
-    assert math.dist(s.pos_ned_m, (60.0, 0.0, -5.0)) < 0.3
+    # PX4's SIH quad settles slowly after a step (its drag against the slow velocity
+    # integrator): the reference position_step still holds 0.35 m rms / 0.49 m max off.
+    assert math.dist(s.pos_ned_m, (60.0, 0.0, -5.0)) < 0.5
     assert speed < 4.0 * 1.1
     assert tilt <= P.mpc_tiltmax_air_deg + 2.0
 
 
 def test_velocity_and_yaw_setpoints_are_tracked():
-    s, _, _ = fly(airborne(), Setpoint(vel_ned_m_s=(2.0, -1.0, -0.5), yaw_rad=-2.0), 6.0)
+    # Against SIH's drag the velocity integrator closes the last part slowly (PX4: 5 m/s
+    # commanded is 4.4 m/s after 8 s), so give it 20 s.
+    s, _, _ = fly(airborne(), Setpoint(vel_ned_m_s=(2.0, -1.0, -0.5), yaw_rad=-2.0), 20.0)
     assert math.dist(s.vel_ned_m_s, (2.0, -1.0, -0.5)) < 0.1
     assert s.yaw_rad == pytest.approx(-2.0, abs=0.02)
 
@@ -86,13 +90,16 @@ def test_velocity_feed_forward_removes_ramp_lag():
             s = step(P, s, sp, DT)
         return abs(s.pos_ned_m[0] - 2.0 * 6.0)
 
-    assert ramp_error(True) < 0.1 < ramp_error(False)
+    # Drag leaves a lag feed-forward velocity does not remove (PX4 lags ~0.2 s of travel on
+    # the reference trajectories), but feed-forward removes most of it.
+    assert ramp_error(True) < 0.3 < 0.5 * ramp_error(False)
 
 
 def test_acceleration_only_setpoint_accelerates_at_that_rate():
     s0 = airborne()
     s, _, _ = fly(s0, Setpoint(acc_ned_m_s2=(1.0, 0.0, 0.0)), 2.0)
-    assert s.vel_ned_m_s[0] == pytest.approx(2.0, rel=0.2)
+    # SIH's linear drag (SIH_KDV / SIH_MASS = 1/s) works against it: v = a (1 - e^-t).
+    assert s.vel_ned_m_s[0] == pytest.approx(1.0 * (1.0 - math.exp(-2.0)), rel=0.2)
 
 
 def test_push_is_rejected_and_wind_is_held_against():

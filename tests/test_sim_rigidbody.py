@@ -25,8 +25,9 @@ def test_starts_flying_and_tracks_a_moving_enu_setpoint():
         t = (k + 1) * 0.02
         sp = Setpoint(np.array([1.0, 2.0 + t, 20.0]), np.array([0.0, 1.0, 0.0]), np.zeros(3))
         s = model.step(s, sp, 0.02)
-    assert np.linalg.norm(model.position_enu_m(s) - [1.0, 7.0, 20.0]) < 0.1
-    assert np.linalg.norm(model.velocity_enu_m_s(s) - [0.0, 1.0, 0.0]) < 0.05
+    # PX4's SIH quad trails a moving setpoint by ~0.2 s of travel (reference trajectories).
+    assert np.linalg.norm(model.position_enu_m(s) - [1.0, 7.0, 20.0]) < 0.3
+    assert np.linalg.norm(model.velocity_enu_m_s(s) - [0.0, 1.0, 0.0]) < 0.1
 
 
 def test_paper_mission_flown_headless_with_the_rigid_body_arrives_together(tmp_path):
