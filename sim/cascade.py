@@ -132,9 +132,8 @@ def _position_velocity_control(p: QuadParams, s: QuadState, sp: Setpoint, dt: fl
         err[1] -= arw * (acc[1] - prod[1])
     new_int = [vint[i] + (err[i] * ki[i] * dt if _fin(vsp[i]) else 0.0) for i in range(3)]
     new_int[2] = max(-GRAVITY_M_S2, min(GRAVITY_M_S2, new_int[2]))
-    if s.on_ground:  # PX4 resets the horizontal integrator while landed
+    if s.on_ground:  # resting on the ground: friction holds it, nothing to integrate
         new_int[0] = new_int[1] = 0.0
-        new_int[2] = min(new_int[2], 0.0)
     return (tuple(thr), tuple(new_int), tuple(acc),
             tuple(v if _fin(v) else math.nan for v in vsp))  # fmt: skip
 

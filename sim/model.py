@@ -239,7 +239,7 @@ def step(p: QuadParams, s: QuadState, sp: Setpoint, dt: float, env: Env = CALM) 
         # Resting on the ground: the ground carries the weight, friction holds it still.
         return QuadState(
             s.t_s + dt, (px, py, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
-            quat_from_yaw(s.yaw_rad), (0.0, 0.0, 0.0), rotor, (0.0, 0.0, min(vint[2], 0.0)),
+            quat_from_yaw(s.yaw_rad), (0.0, 0.0, 0.0), rotor, (0.0, 0.0, vint[2]),
             yaw_sp, True, thr_sp, vsp,
         )  # fmt: skip
     vx, vy, vz = vx + ax * dt, vy + ay * dt, vz + az * dt

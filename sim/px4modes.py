@@ -1,0 +1,205 @@
+"""PX4's vocabulary and the small PX4 state machines the simulated vehicle runs.
+
+- Mode: PX4 modes as (main mode, sub mode), custom_mode encoding main << 16 | sub << 24,
+  with PX4's user-facing names ("Offboard", "Hold", ...);
+- MAV_RESULT_* / SEVERITY_* / LANDED_* as MAVLink has them;
+- LandDetector: PX4's multicopter land detector (ground contact → maybe landed → landed,
+  each held for LNDMC_TRIG_TIME / 3, on PX4's thrust and movement conditions);
+- land_descent_speed: PX4's auto-land speed by altitude (MPC_LAND_ALT1/2/3, MPC_Z_V_AUTO_DN,
+  MPC_LAND_SPEED, MPC_LAND_CRWL), and takeoff_ramp_up_m_s: PX4's takeoff thrust ramp
+  (MPC_TKO_RAMP_T from -g / MPC_Z_VEL_P_ACC up to MPC_TKO_SPEED).
+Pure: state in, state out; no clock.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+from sim.model import GRAVITY_M_S2, QuadParams, QuadState, Setpoint
+
+MAV_RESULT_ACCEPTED = 0
+MAV_RESULT_TEMPORARILY_REJECTED = 1
+MAV_RESULT_DENIED = 2
+MAV_RESULT_UNSUPPORTED = 3
+MAV_RESULT_FAILED = 4
+
+SEVERITY_CRITICAL = 2
+SEVERITY_WARNING = 4
+SEVERITY_NOTICE = 5
+SEVERITY_INFO = 6
+
+LANDED_UNDEFINED, LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = range(5)
+FORCE_MAGIC = 21196  # PX4's "force" value for ARM_DISARM param2
+
+
+class Mode(enum.Enum):
+    """PX4 modes as (main mode, sub mode)."""
+
+    MANUAL = (1, 0)
+    ALTCTL = (2, 0)
+    POSCTL = (3, 0)
+    TAKEOFF = (4, 2)
+    HOLD = (4, 3)
+    MISSION = (4, 4)
+    RTL = (4, 5)
+    LAND = (4, 6)
+    ACRO = (5, 0)
+    OFFBOARD = (6, 0)
+    STABILIZED = (7, 0)
+
+    @property
+    def custom_mode(self) -> int:
+        main, sub = self.value
+        return (main << 16) | (sub << 24)
+
+    @property
+    def px4_name(self) -> str:
+        """The name PX4's commander uses in its messages (mode_util nav_state_names)."""
+        return _PX4_NAMES[self]
+
+    @classmethod
+    def from_main_sub(cls, main: int, sub: int) -> Mode | None:
+        for mode in cls:
+            if mode.value == (main, sub) or (mode.value == (main, 0) and main != 4):
+                return mode
+        return None
+
+
+_PX4_NAMES = {
+    Mode.MANUAL: "Manual", Mode.ALTCTL: "Altitude", Mode.POSCTL: "Position",
+    Mode.TAKEOFF: "Takeoff", Mode.HOLD: "Hold", Mode.MISSION: "Mission", Mode.RTL: "Return",
+    Mode.LAND: "Land", Mode.ACRO: "Acro", Mode.OFFBOARD: "Offboard",
+    Mode.STABILIZED: "Stabilized",
+}  # fmt: skip
+# Modes that need a manual control input (RC or joystick); the simulator has none.
+NEEDS_RC = frozenset({Mode.MANUAL, Mode.ALTCTL, Mode.POSCTL, Mode.ACRO, Mode.STABILIZED})
+
+
+# SET_POSITION_TARGET_* type_mask bits (MAVLink POSITION_TARGET_TYPEMASK)
+_IGN_POS, _IGN_VEL, _IGN_ACC = 0x007, 0x038, 0x1C0
+_IGN_YAW, _IGN_YAW_RATE = 0x400, 0x800
+FRAME_LOCAL_NED, FRAME_LOCAL_OFFSET_NED, FRAME_BODY_NED, FRAME_BODY_OFFSET_NED = 1, 7, 8, 9
+
+
+def _finite_or_nan(v: float) -> float:
+    return v if math.isfinite(v) else math.nan
+
+
+def local_target_setpoint(s: QuadState, type_mask: int, frame: int, pos, vel, acc,
+                          yaw_rad: float, yaw_rate_rad_s: float) -> Setpoint | None:  # fmt: skip
+    """A SET_POSITION_TARGET_LOCAL_NED as a local-NED Setpoint for a vehicle in state `s`:
+    None for an unsupported frame or an infinite value in a used field; NaN in a used field
+    means "not given", as in PX4. Body frames rotate by the heading; offset frames add the
+    current position."""
+    if frame not in (FRAME_LOCAL_NED, FRAME_LOCAL_OFFSET_NED, FRAME_BODY_NED,
+                     FRAME_BODY_OFFSET_NED):  # fmt: skip
+        return None
+    nan3 = (math.nan, math.nan, math.nan)
+    p = nan3 if type_mask & _IGN_POS == _IGN_POS else pos
+    v = nan3 if type_mask & _IGN_VEL == _IGN_VEL else vel
+    a = nan3 if type_mask & _IGN_ACC == _IGN_ACC else acc
+    y = math.nan if type_mask & _IGN_YAW else yaw_rad
+    yr = math.nan if type_mask & _IGN_YAW_RATE else yaw_rate_rad_s
+    if any(math.isinf(x) for x in (*p, *v, *a, y, yr)):
+        return None
+    p, v, a = (tuple(_finite_or_nan(c) for c in vec) for vec in (p, v, a))
+    if frame in (FRAME_BODY_NED, FRAME_BODY_OFFSET_NED):
+        cy, sy = math.cos(s.yaw_rad), math.sin(s.yaw_rad)
+        v = (cy * v[0] - sy * v[1], sy * v[0] + cy * v[1], v[2])
+        a = (cy * a[0] - sy * a[1], sy * a[0] + cy * a[1], a[2])
+        if frame == FRAME_BODY_OFFSET_NED:
+            p = (cy * p[0] - sy * p[1], sy * p[0] + cy * p[1], p[2])
+    if frame in (FRAME_LOCAL_OFFSET_NED, FRAME_BODY_OFFSET_NED):
+        p = tuple(c + o for c, o in zip(s.pos_ned_m, p, strict=True))
+    return Setpoint(p, v, a, _finite_or_nan(y), _finite_or_nan(yr))
+
+
+@dataclass
+class StatusText:
+    severity: int
+    text: str
+
+
+def land_descent_speed(params: Mapping[str, float], alt_m: float) -> float:
+    """PX4's auto-land descent speed (m/s, down) at height `alt_m` above home."""
+    fast = params["MPC_Z_V_AUTO_DN"]
+    land, crawl = params["MPC_LAND_SPEED"], params["MPC_LAND_CRWL"]
+    alt1, alt2, alt3 = params["MPC_LAND_ALT1"], params["MPC_LAND_ALT2"], params["MPC_LAND_ALT3"]
+    if alt_m >= alt1:
+        v = fast
+    elif alt_m > alt2 and alt1 > alt2:
+        v = land + (fast - land) * (alt_m - alt2) / (alt1 - alt2)
+    else:
+        v = land
+    if alt_m < alt3:  # SIH has a distance sensor: PX4 crawls the last metre
+        v = min(v, crawl)
+    return max(0.0, v)
+
+
+def takeoff_ramp_up_m_s(params: Mapping[str, float], since_start_s: float) -> float:
+    """PX4's takeoff ramp: the upward velocity setpoint allowed `since_start_s` into it,
+    from -g / MPC_Z_VEL_P_ACC (no thrust) to MPC_TKO_SPEED over MPC_TKO_RAMP_T."""
+    v0 = -GRAVITY_M_S2 / max(0.1, params["MPC_Z_VEL_P_ACC"])
+    v1, ramp = params["MPC_TKO_SPEED"], params["MPC_TKO_RAMP_T"]
+    if ramp <= 0.0 or since_start_s >= ramp:
+        return v1
+    return v0 + (v1 - v0) * max(0.0, since_start_s) / ramp
+
+
+@dataclass
+class LandDetector:
+    """PX4's multicopter land detector on the controller's thrust setpoint and the motion."""
+
+    landed: bool = True
+    maybe_landed: bool = True
+    ground_contact: bool = True
+    _gc_since: float | None = None
+    _ml_since: float | None = None
+    _ld_since: float | None = None
+
+    def update(self, t_s: float, s: QuadState, qp: QuadParams, params: Mapping[str, float],
+               armed: bool) -> None:  # fmt: skip
+        if not armed:
+            self.landed = self.maybe_landed = self.ground_contact = s.on_ground
+            self._gc_since = self._ml_since = self._ld_since = None
+            return
+        hold = params["LNDMC_TRIG_TIME"] / 3.0
+        hover, tmin = qp.hover_thrust, qp.mpc_thr_min
+        thr = s.thrust_sp_frac
+        vz_sp = s.vel_sp_ned_m_s[2]
+        vertical = abs(s.vel_ned_m_s[2]) > params["LNDMC_Z_VEL_MAX"]
+        horizontal = math.hypot(*s.vel_ned_m_s[:2]) > params["LNDMC_XY_VEL_MAX"]
+        # PX4: "low throttle" is 30 % of the range from MPC_THR_MIN to hover, 60 % with the
+        # hover thrust estimator; descending at 90 % of MPC_LAND_SPEED without moving is
+        # "hit ground".
+        share = 0.6 if qp.mpc_use_hte else 0.3
+        low_thrust = thr <= tmin + (hover - tmin) * share
+        land_speed = max(params["MPC_LAND_SPEED"], 0.1)
+        in_descend = math.isfinite(vz_sp) and vz_sp >= 0.9 * land_speed
+        close = -s.pos_ned_m[2] < 1.0  # SIH's distance sensor sees the ground
+        gc = close and not vertical and not horizontal and (low_thrust or in_descend)
+        rotating = max(abs(w) for w in s.omega_frd_rad_s) > math.radians(params["LNDMC_ROT_MAX"])
+        minimal = low_thrust
+        self.ground_contact, self._gc_since = self._held(
+            gc, self.ground_contact, t_s, self._gc_since, hold
+        )
+        ml = self.ground_contact and minimal and not rotating
+        self.maybe_landed, self._ml_since = self._held(
+            ml, self.maybe_landed, t_s, self._ml_since, hold
+        )
+        self.landed, self._ld_since = self._held(
+            self.maybe_landed, self.landed, t_s, self._ld_since, hold
+        )
+
+    @staticmethod
+    def _held(cond: bool, now: bool, t_s: float, since: float | None, hold_s: float):
+        """True once `cond` has held for `hold_s`; False as soon as it fails."""
+        if not cond:
+            return False, None
+        if now:
+            return True, since
+        since = t_s if since is None else since
+        return t_s - since >= hold_s, since
