@@ -4,6 +4,7 @@
     cpf sim --fleet configs/fleets/three.toml --speed 2 --log truth.csv
     cpf sim --vehicles 1 --offboard-base-port 24540 --gcs-port 24550 --control-port 24600
     cpf sim --vehicles 2 --px4-ports     # also listen on 14580+k / 18570+k like PX4 SITL
+    cpf sim --vehicles 3 --airframe lowdrag   # airframe (sim.airframe; default px4-sih-quad)
 
 Output contract (stdout, flushed), one line per vehicle k once its sockets are bound, then one
 ready line:
@@ -35,6 +36,7 @@ from typing import TextIO
 
 from protocol.errors import ConfigError
 from protocol.frames import Geodetic
+from sim.airframe import AIRFRAMES, DEFAULT_AIRFRAME, airframe
 from sim.config import DEFAULT_ORIGIN, FleetConfig, line_fleet, load_fleet
 from sim.fleet import Fleet
 
@@ -60,6 +62,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="bind like PX4 SITL: offboard link 14580+k, ground-station link "
                              "18570+k, so a tool that sends to PX4's known ports connects")
     parser.add_argument("--origin", metavar="LAT,LON,ALT", help="origin for --vehicles")
+    parser.add_argument("--airframe", metavar="NAME",
+                        help=f"airframe of every vehicle that names none: {', '.join(AIRFRAMES)}"
+                             f" (default {DEFAULT_AIRFRAME}, PX4's SIH quad)")  # fmt: skip
     parser.add_argument("--control-port", type=int, metavar="PORT",
                         help="UDP port for JSON fault/stats requests")  # fmt: skip
     parser.add_argument("--log", metavar="CSV", help="write ground truth to this CSV file")
@@ -127,6 +132,8 @@ def build_config(args: argparse.Namespace) -> FleetConfig:
         value = getattr(args, arg)
         if value is not None:
             overrides[name] = value
+    if getattr(args, "airframe", None) is not None:
+        overrides["airframe"] = airframe(args.airframe).name  # ConfigError names the choices
     cfg = replace(cfg, **overrides)
     for option, first in (("--offboard-base-port", cfg.offboard_base_port),
                           ("--offboard-local-base-port", cfg.offboard_local_base_port),

@@ -12,11 +12,14 @@ gcs_port = 14550
 # offboard_local_base_port = 14580  # bind vehicle k's links on fixed ports, as PX4 SITL
 # gcs_local_base_port = 18570       # does (default: ephemeral ports)
 wind = { steady_ned_m_s = [0.0, 0.0, 0.0], gust_sigma_m_s = 0.0, gust_tau_s = 2.0 }
+airframe = "px4-sih-quad"       # every vehicle's airframe (sim.airframe): px4-sih-quad
+                                # (PX4's SIH quad, the default), lowdrag, large-quad
 
 [[vehicles]]                    # vehicle k: system id k+1 unless `sysid` is given
 offset_enu_m = [0.0, 0.0, 0.0]  # spawn as an offset from the origin, or
 # spawn = { lat_deg = ..., lon_deg = ..., alt_m = ... }
 yaw_deg = 0.0
+# airframe = "large-quad"       # this vehicle's own airframe
 
 [[faults]]                      # kind: push, gust, link_outage, motor_failure, gps_noise
 kind = "push"
@@ -40,6 +43,7 @@ from protocol.errors import ConfigError
 from protocol.frames import Geodetic, enu_to_geodetic
 from protocol.mission import load_toml
 from protocol.validate import Problems, Vec3, check_keys, integer, vec3, within
+from sim.airframe import AIRFRAMES, DEFAULT_AIRFRAME
 
 DEFAULT_ORIGIN = Geodetic(47.397742, 8.545594, 488.0)  # PX4 SITL's default home
 FAULT_KINDS = ("push", "gust", "link_outage", "motor_failure", "gps_noise")
@@ -57,6 +61,7 @@ class VehicleSpec:
     sysid: int
     home: Geodetic
     yaw_deg: float = 0.0
+    airframe: str | None = None  # None: the fleet's airframe
 
 
 @dataclass(frozen=True)
@@ -84,6 +89,17 @@ class FleetConfig:
     gcs_local_base_port: int | None = None
     wind: Wind = field(default_factory=Wind)
     faults: tuple[Fault, ...] = ()
+    airframe: str = DEFAULT_AIRFRAME  # for every vehicle that names none
+
+    def airframe_of(self, spec: VehicleSpec) -> str:
+        return spec.airframe or self.airframe
+
+
+def check_airframe(p: Problems, key: str, name: Any) -> str | None:
+    if not isinstance(name, str) or name not in AIRFRAMES:
+        p.add(key, f"unknown airframe {name!r}: give one of {', '.join(sorted(AIRFRAMES))}")
+        return None
+    return name
 
 
 def line_fleet(count: int, origin: Geodetic = DEFAULT_ORIGIN, spacing_m: float = 5.0):
@@ -180,9 +196,10 @@ def parse_fault(
 
 _SIM_KEYS = {k: False for k in ("physics_rate_hz", "seed", "origin", "bind",
                                 "offboard_base_port", "gcs_port", "offboard_local_base_port",
-                                "gcs_local_base_port", "wind")}  # fmt: skip
+                                "gcs_local_base_port", "wind", "airframe")}  # fmt: skip
 _WIND_KEYS = {"steady_ned_m_s": False, "gust_sigma_m_s": False, "gust_tau_s": False}
-_VEHICLE_KEYS = {"sysid": False, "spawn": False, "offset_enu_m": False, "yaw_deg": False}
+_VEHICLE_KEYS = {"sysid": False, "spawn": False, "offset_enu_m": False, "yaw_deg": False,
+                 "airframe": False}  # fmt: skip
 
 
 def fleet_from_doc(doc: dict[str, Any], source: str) -> FleetConfig:
@@ -203,6 +220,7 @@ def fleet_from_doc(doc: dict[str, Any], source: str) -> FleetConfig:
     bind = sim.get("bind", "127.0.0.1")
     if not isinstance(bind, str) or not bind:
         p.add("sim.bind", f"expected an address string, got {bind!r}")
+    fleet_airframe = check_airframe(p, "sim.airframe", sim.get("airframe", DEFAULT_AIRFRAME))
     rate = within(p, "sim.physics_rate_hz", sim.get("physics_rate_hz", 250.0), 50.0, 2000.0)
     seed = integer(p, "sim.seed", sim.get("seed", 0), 0, 2**31 - 1)
     base = integer(p, "sim.offboard_base_port", sim.get("offboard_base_port", 14540), 1, 65535)
@@ -233,10 +251,11 @@ def fleet_from_doc(doc: dict[str, Any], source: str) -> FleetConfig:
             if off is not None and origin is not None:
                 home = enu_to_geodetic(np.array(off), origin)
         yaw = within(p, f"{key}.yaw_deg", t.get("yaw_deg", 0.0), -360.0, 360.0)
+        af = check_airframe(p, f"{key}.airframe", t["airframe"]) if "airframe" in t else None
         if sysid is not None:
             ids.append(sysid)
         if sysid is not None and home is not None and yaw is not None:
-            vehicles.append(VehicleSpec(sysid, home, yaw))
+            vehicles.append(VehicleSpec(sysid, home, yaw, af))
     for dup in sorted({i for i in ids if ids.count(i) > 1}):
         p.add("vehicles", f"system id {dup} appears twice; MAVSDK merges such vehicles")
     for name, first in (("offboard_base_port", base), *local.items()):
@@ -260,6 +279,7 @@ def fleet_from_doc(doc: dict[str, Any], source: str) -> FleetConfig:
         **local,
         wind=Wind(*wind),
         faults=tuple(faults),
+        airframe=fleet_airframe or DEFAULT_AIRFRAME,
     )
 
 

@@ -63,7 +63,8 @@ class Fleet:
         self.control_sock: socket.socket | None = None
         self._socks: list[tuple[socket.socket, Endpoint, Link]] = []
         for k, spec in enumerate(cfg.vehicles):
-            vehicle = Vehicle(spec.sysid, yaw_rad=math.radians(spec.yaw_deg))
+            vehicle = Vehicle(spec.sysid, yaw_rad=math.radians(spec.yaw_deg),
+                              airframe=cfg.airframe_of(spec))  # fmt: skip
             off_local, gcs_local = (
                 0 if base is None else base + k
                 for base in (cfg.offboard_local_base_port, cfg.gcs_local_base_port)

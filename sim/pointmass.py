@@ -6,9 +6,13 @@ It imitates PX4's multicopter position controller in offboard mode, without atti
               (horizontal norm limited to g·tan(tilt_max), vertical to the thrust margin)
     ȧ = (acc_cmd − a) / lag_s                                  thrust/attitude response lag
     v̇ = a − drag·v,  ṗ = v
-Gains and limits default to PX4 v1.14 parameters (MPC_XY_P 0.95, MPC_Z_P 1.0, MPC_XY_VEL_P_ACC
+Gains and limits default to PX4's parameters (MPC_XY_P 0.95, MPC_Z_P 1.0, MPC_XY_VEL_P_ACC
 1.8, MPC_XY_VEL_I_ACC 0.4, MPC_Z_VEL_P_ACC 4.0, MPC_Z_VEL_I_ACC 2.0, MPC_XY_VEL_MAX 12 m/s,
-MPC_Z_VEL_MAX_UP 3 m/s, MPC_Z_VEL_MAX_DN 1.5 m/s, MPC_TILTMAX_AIR 45°). Frame: mission ENU.
+MPC_Z_VEL_MAX_UP 3 m/s, MPC_Z_VEL_MAX_DN 1.5 m/s, MPC_TILTMAX_AIR 45°) and the envelope to
+the default airframe (PX4's SIH quad, sim.airframe): drag SIH_KDV / SIH_MASS = 1/s against at
+most g·tan 45° of horizontal acceleration tops out near 9.8 m/s as PX4 does, and the vertical
+acceleration is what the thrust margin allows. `PointMassParams.for_airframe(name)` gives
+another airframe's envelope. Frame: mission ENU.
 
 Public API:
     VehicleModel (Protocol): initial_state(pos_enu_m, vel_enu_m_s) -> state,
@@ -26,6 +30,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from agent.core.coordination import Setpoint
+from sim.params import quad_params_for
 
 G_M_S2 = 9.80665
 
@@ -40,22 +45,45 @@ class VehicleModel(Protocol):
     def velocity_enu_m_s(self, state: Any) -> np.ndarray: ...
 
 
+_AF = quad_params_for()  # the default airframe with PX4's default tuning
+
+
+def _vertical_acc_max(qp) -> float:
+    """The vertical acceleration the thrust margin allows (full thrust less hover)."""
+    return (qp.mpc_thr_max * qp.thrust_max_n / qp.mass_kg) - G_M_S2
+
+
 @dataclass(frozen=True)
 class PointMassParams:
-    k_pos_xy: float = 0.95
-    k_pos_z: float = 1.0
-    k_vel_xy: float = 1.8
-    k_vel_z: float = 4.0
-    k_int_xy: float = 0.4
-    k_int_z: float = 2.0
-    vel_max_xy_m_s: float = 12.0
-    vel_max_up_m_s: float = 3.0
-    vel_max_down_m_s: float = 1.5
-    tilt_max_deg: float = 45.0
-    acc_max_up_m_s2: float = 4.0
+    k_pos_xy: float = _AF.mpc_xy_p
+    k_pos_z: float = _AF.mpc_z_p
+    k_vel_xy: float = _AF.mpc_xy_vel_p_acc
+    k_vel_z: float = _AF.mpc_z_vel_p_acc
+    k_int_xy: float = _AF.mpc_xy_vel_i_acc
+    k_int_z: float = _AF.mpc_z_vel_i_acc
+    vel_max_xy_m_s: float = _AF.mpc_xy_vel_max_m_s
+    vel_max_up_m_s: float = _AF.mpc_z_vel_max_up_m_s
+    vel_max_down_m_s: float = _AF.mpc_z_vel_max_dn_m_s
+    tilt_max_deg: float = _AF.mpc_tiltmax_air_deg
+    acc_max_up_m_s2: float = _vertical_acc_max(_AF)
     lag_s: float = 0.08
-    drag_per_s: float = 0.05
+    drag_per_s: float = _AF.drag_linear_n_s_m / _AF.mass_kg
     substeps: int = 2
+
+    @classmethod
+    def for_airframe(cls, name: str | None) -> PointMassParams:
+        """The envelope of a named airframe (sim.airframe); None: the default."""
+        qp = quad_params_for(name)
+        return cls(qp.mpc_xy_p, qp.mpc_z_p, qp.mpc_xy_vel_p_acc, qp.mpc_z_vel_p_acc,
+                   qp.mpc_xy_vel_i_acc, qp.mpc_z_vel_i_acc, qp.mpc_xy_vel_max_m_s,
+                   qp.mpc_z_vel_max_up_m_s, qp.mpc_z_vel_max_dn_m_s, qp.mpc_tiltmax_air_deg,
+                   _vertical_acc_max(qp), drag_per_s=qp.drag_linear_n_s_m / qp.mass_kg)  # fmt: skip
+
+    @property
+    def top_speed_xy_m_s(self) -> float:
+        """Where drag balances the tilt-limited acceleration (or MPC_XY_VEL_MAX if lower)."""
+        a = G_M_S2 * math.tan(math.radians(self.tilt_max_deg))
+        return min(self.vel_max_xy_m_s, a / self.drag_per_s if self.drag_per_s > 0 else math.inf)
 
 
 @dataclass(frozen=True)

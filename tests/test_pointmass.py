@@ -20,8 +20,9 @@ def test_converges_onto_a_moving_setpoint_with_feed_forward():
     state = model.initial_state(np.array([3.0, -4.0, 20.0]), np.zeros(3))
     states = run(model, state, lambda t: Setpoint(vel * t, vel, np.zeros(3)), 15.0)
     err = [np.linalg.norm(s.pos_enu_m - vel * 0.02 * (k + 1)) for k, s in enumerate(states)]
-    # Air drag leaves a small lag that only the slow velocity integrator removes, as in PX4.
-    assert err[-1] < 0.25
+    # Air drag leaves a lag that only the slow velocity integrator removes, as in PX4 (its
+    # trajectory_line_6 cruise at 6 m/s is still 0.36 m behind at best after 17 s).
+    assert err[-1] < 0.4
     assert max(err[-50:]) < 0.05 * err[0]
 
 
@@ -35,7 +36,10 @@ def test_respects_speed_and_climb_limits():
     climbs = [s.vel_enu_m_s[2] for s in states]
     assert max(speeds_xy) <= p.vel_max_xy_m_s * 1.05
     assert max(climbs) <= p.vel_max_up_m_s * 1.05
-    assert max(speeds_xy) > 0.9 * p.vel_max_xy_m_s
+    # PX4's SIH quad tops out where drag balances 45° of tilt (~9.8 m/s), not at
+    # MPC_XY_VEL_MAX (reference velocity_horizontal: 12 m/s commanded reaches 9.8).
+    assert abs(max(speeds_xy) - p.top_speed_xy_m_s) <= 0.05 * p.top_speed_xy_m_s
+    assert p.top_speed_xy_m_s < 10.0
 
 
 def test_holds_a_fixed_point_after_braking():

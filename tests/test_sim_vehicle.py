@@ -38,7 +38,7 @@ def flying(alt: float = 3.0) -> tuple[Vehicle, Clock]:
     v.set_param("MIS_TAKEOFF_ALT", alt)
     assert v.arm(c.t) == MAV_RESULT_ACCEPTED
     assert v.takeoff(c.t) == MAV_RESULT_ACCEPTED
-    c.run(6.0)
+    c.run(6.0 + 2.0 * alt)  # PX4: ~3.3 s of ramp, then at most ~1 m/s
     return v, c
 
 
@@ -56,38 +56,44 @@ def test_takeoff_climbs_to_mis_takeoff_alt_then_holds():
     assert any("Takeoff" in s.text for s in v.status)
 
 
-def test_offboard_needs_a_live_setpoint_stream():
+def test_offboard_needs_a_fresh_setpoint_and_one_is_enough():
     v, c = flying()
     assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_TEMPORARILY_REJECTED
-    c.run(1.0, Setpoint(pos_ned_m=(2.0, 0.0, -3.0)))
-    assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_ACCEPTED
-    c.run(1.0, Setpoint(pos_ned_m=(2.0, 0.0, -3.0)), sp_rate_hz=1.5)  # too slow to enter
-    v.request_mode(Mode.HOLD, c.t)
-    c.run(0.7)
-    assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_TEMPORARILY_REJECTED
-
-
-def test_one_setpoint_is_not_a_stream_offboard_needs_over_2_hz_for_a_second():
-    v, c = flying()
-    sp = Setpoint(pos_ned_m=(2.0, 0.0, -3.0))
-    v.offboard_setpoint(c.t, sp)
-    assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_TEMPORARILY_REJECTED
-    c.run(0.3, sp)  # a stream, but only just begun
-    assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_TEMPORARILY_REJECTED
-    c.run(0.3, sp)
+    assert v.status[-1].text == "Switching to Offboard is currently not available"
+    v.offboard_setpoint(c.t, Setpoint(pos_ned_m=(2.0, 0.0, -3.0)))  # MAVSDK: one, then start
     assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_ACCEPTED
     assert v.mode is Mode.OFFBOARD
 
 
-@pytest.mark.parametrize(
-    ("rate_hz", "seconds", "accepted"),
-    [(3.5, 1.2, True), (1.9, 3.0, False), (20.0, 0.45, False), (20.0, 0.55, True)],
-)
-def test_offboard_entry_follows_rate_and_age_of_the_stream(rate_hz, seconds, accepted):
+@pytest.mark.parametrize(("age_s", "accepted"), [(0.0, True), (0.9, True), (1.1, False)])
+def test_offboard_entry_follows_the_age_of_the_last_setpoint(age_s, accepted):
     v, c = flying()
-    c.run(seconds, Setpoint(pos_ned_m=(2.0, 0.0, -3.0)), sp_rate_hz=rate_hz)
+    c.run(0.5, Setpoint(pos_ned_m=(0.0, 0.0, -3.0)))
+    c.run(age_s)  # PX4 offboardCheck: younger than COM_OF_LOSS_T (1 s)
     result = v.request_mode(Mode.OFFBOARD, c.t)
     assert result == (MAV_RESULT_ACCEPTED if accepted else MAV_RESULT_TEMPORARILY_REJECTED)
+
+
+def test_modes_that_need_rc_are_refused_without_rc():
+    v, c = flying()
+    assert v.request_mode(Mode.POSCTL, c.t) == MAV_RESULT_TEMPORARILY_REJECTED
+    assert v.status[-1].text == "Switching to Position is currently not available"
+    assert v.mode is Mode.HOLD
+
+
+def test_offboard_loss_with_default_params_descends_lands_and_disarms():
+    v, c = flying(5.0)
+    c.run(1.0, Setpoint(pos_ned_m=(0.0, 0.0, -5.0)))
+    assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_ACCEPTED
+    c.run(2.0, Setpoint(pos_ned_m=(0.0, 0.0, -5.0)))
+    c.run(1.2)  # the stream stops: lost after COM_OF_LOSS_T
+    assert v.mode is Mode.POSCTL and v.failsafe and v.armed
+    assert any(s.text == "Failsafe activated" for s in v.status)
+    c.run(4.0)
+    assert -v.state.pos_ned_m[2] < 3.0  # descending at MPC_LAND_SPEED
+    c.run(12.0)
+    assert not v.armed and v.landed_state == LANDED_ON_GROUND
+    assert v.mode is Mode.OFFBOARD  # PX4 reports the user's mode again once disarmed
 
 
 def test_offboard_loss_holds_then_applies_com_obl_rc_act():
@@ -99,10 +105,10 @@ def test_offboard_loss_holds_then_applies_com_obl_rc_act():
     assert v.mode is Mode.OFFBOARD
     c.run(v.params["COM_OF_LOSS_T"] + 0.1)
     assert v.mode is Mode.HOLD
-    assert any("offboard" in s.text for s in v.status)
+    assert any(s.text == "Failsafe activated" for s in v.status)
     c.run(v.params["COM_FAIL_ACT_T"])
     assert v.mode is Mode.LAND
-    c.run(15.0)
+    c.run(20.0)
     assert v.landed_state == LANDED_ON_GROUND and not v.armed
 
 
@@ -116,7 +122,7 @@ def test_disarm_in_air_is_refused_and_arming_while_flying_changes_nothing():
 def test_land_touches_down_and_disarms():
     v, c = flying()
     v.land(c.t)
-    c.run(8.0)
+    c.run(15.0)  # 3 m at MPC_LAND_SPEED, the last metre at MPC_LAND_CRWL, ~3 s to detect, 2 s
     assert v.state.on_ground and not v.armed
     assert v.mode is Mode.HOLD
 

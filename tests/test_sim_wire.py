@@ -193,13 +193,14 @@ def test_commands_are_answered_like_px4():
             # unknown commands: UNSUPPORTED, never silence
             for cmd in (31000, mav.MAV_CMD_DO_SET_SERVO, mav.MAV_CMD_PREFLIGHT_CALIBRATION):
                 assert peer.command(1, cmd) == mav.MAV_RESULT_UNSUPPORTED
-            # OFFBOARD without a setpoint stream: refused
+            # OFFBOARD without any setpoint: refused, with PX4's words
             offboard = (mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
             assert peer.command(1, mav.MAV_CMD_DO_SET_MODE, *offboard) == (
                 mav.MAV_RESULT_TEMPORARILY_REJECTED
             )
             text = peer.recv(3, lambda m: m.get_type() == "STATUSTEXT")
-            assert text is not None and "OFFBOARD" in text.text
+            assert text is not None
+            assert text.text == "Switching to Offboard is currently not available"
             # parameters: read, set (echoed), and used by the takeoff
             peer.send(1, peer.mav.param_set_encode(1, 1, b"MIS_TAKEOFF_ALT", 3.5,
                                                    mav.MAV_PARAM_TYPE_REAL32))  # fmt: skip
@@ -219,27 +220,23 @@ def test_commands_are_answered_like_px4():
             )
             hb = peer.recv(3, lambda m: m.get_type() == "HEARTBEAT")
             assert hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
-            # one setpoint is not a stream: refused (PX4 wants > 2 Hz for the last second)
+            # one fresh setpoint is enough (PX4 offboardCheck.cpp), as MAVSDK's offboard.start()
             setpoint = peer.mav.set_position_target_local_ned_encode(
                 0, 1, 1, mav.MAV_FRAME_LOCAL_NED, 0x9F8, 2.0, 0.0, -3.5, 0, 0, 0, 0, 0, 0, 0, 0)
             peer.send(1, setpoint)
-            assert peer.command(1, mav.MAV_CMD_DO_SET_MODE, *offboard) == (
-                mav.MAV_RESULT_TEMPORARILY_REJECTED
-            )
-            # with a stream for a second of simulation time, OFFBOARD is accepted and flown
-            t_end = sim.control({"cmd": "stats"})["t_s"] + 1.0
-            while sim.control({"cmd": "stats"})["t_s"] < t_end:
-                peer.send(1, setpoint)
-                peer.recv(0.02, lambda m: False)  # 20 Hz of wall time, 40 Hz simulated
-            peer.send(1, setpoint)
             assert peer.command(1, mav.MAV_CMD_DO_SET_MODE, *offboard) == mav.MAV_RESULT_ACCEPTED
-            hb = peer.recv(3, lambda m: m.get_type() == "HEARTBEAT")
-            assert hb.custom_mode == 6 << 16
-            # the stream stops: failsafe to hold, announced
-            fs = peer.recv(10, lambda m: m.get_type() == "STATUSTEXT" and "offboard" in m.text)
+            hb = None
+            for _ in range(100):  # keep it alive (20 Hz) until a heartbeat shows OFFBOARD
+                peer.send(1, setpoint)
+                hb = peer.recv(0.05, lambda m: m.get_type() == "HEARTBEAT")
+                if hb is not None:
+                    break
+            assert hb is not None and hb.custom_mode == 6 << 16
+            # the stream stops: PX4's failsafe (no RC, COM_OBL_RC_ACT 0) reports Position mode
+            fs = peer.recv(10, lambda m: m.get_type() == "STATUSTEXT" and "Failsafe" in m.text)
             assert fs is not None and fs.severity <= mav.MAV_SEVERITY_CRITICAL
             hb = peer.recv(3, lambda m: m.get_type() == "HEARTBEAT")
-            assert hb.custom_mode == (4 << 16) | (3 << 24)
+            assert hb.custom_mode == 3 << 16
         finally:
             peer.close()
         assert sim.stop() == 0
@@ -340,7 +337,7 @@ def test_command_int_takeoff_reads_its_altitude_in_the_frame_given(bench, frame,
     takeoff = m.command_int_encode(1, 1, frame, mav.MAV_CMD_NAV_TAKEOFF, 0, 0,
                                    nan, nan, nan, nan, 0, 0, z)  # fmt: skip
     assert bench.command(takeoff) == mav.MAV_RESULT_ACCEPTED
-    bench.run(8.0)
+    bench.run(16.0)  # PX4: climbs ~3.3 s after the command, then at most ~1.5 m/s
     assert -bench.ep.vehicle.state.pos_ned_m[2] == pytest.approx(height_m, abs=0.2)
 
 
