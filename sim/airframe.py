@@ -66,15 +66,16 @@ _LOWDRAG = Airframe(
     {"thrust_exponent": 2.0, "drag_quadratic_n_s2_m2": 0.01},
 )
 
-# A larger quadrotor (650 mm class, 2.5 kg on four 12 N rotors, more drag and inertia,
-# slower motors): the same controller, a heavier and slower response.
+# A larger quadrotor (650 mm class, 2.5 kg on four 12 N rotors, a bigger frontal area: drag
+# 3 N per m/s, so it tops out near 8.2 m/s; more inertia, slower motors): the same
+# controller, a heavier and slower response.
 _LARGE = Airframe(
     "large-quad",
-    "a 650 mm class quadrotor (2.5 kg, 4 x 12 N, linear drag 1.8 N/(m/s), slower motors)",
+    "a 650 mm class quadrotor (2.5 kg, 4 x 12 N, linear drag 3 N/(m/s), slower motors)",
     {
         "SIH_MASS": 2.5, "SIH_IXX": 0.08, "SIH_IYY": 0.08, "SIH_IZZ": 0.14,
         "SIH_T_MAX": 12.0, "SIH_Q_MAX": 0.3, "SIH_L_ROLL": 0.23, "SIH_L_PITCH": 0.23,
-        "SIH_KDV": 1.8, "SIH_KDW": 0.08, "SIH_T_TAU": 0.08,
+        "SIH_KDV": 3.0, "SIH_KDW": 0.08, "SIH_T_TAU": 0.08,
         "MC_ROLL_P": 4.0, "MC_PITCH_P": 4.0, "MPC_THR_HOVER": 0.51,
     },  # fmt: skip
     {"thrust_exponent": 1.0, "drag_quadratic_n_s2_m2": 0.0},

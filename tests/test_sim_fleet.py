@@ -35,13 +35,13 @@ spawn = { lat_deg = 47.001, lon_deg = 8.0, alt_m = 401.0 }
 [[faults]]
 kind = "push"
 vehicle = 2
-t_s = 6.0
+t_s = 14.0
 force_ned_n = [20.0, 0.0, 0.0]
 duration_s = 0.5
 [[faults]]
 kind = "motor_failure"
 vehicle = 7
-t_s = 6.0
+t_s = 14.0
 """
 
 
@@ -173,7 +173,7 @@ def _hover_all(fleet: Fleet, alt: float = 3.0) -> None:
         ep.vehicle.set_param("MIS_TAKEOFF_ALT", alt)
         ep.vehicle.arm(fleet.t_s)
         ep.vehicle.takeoff(fleet.t_s)
-    fleet.advance(5.0)
+    fleet.advance(12.0)  # PX4: ~3.3 s of takeoff ramp, then at most ~1 m/s, then settled
 
 
 def test_faults_from_the_fleet_file_hit_only_their_vehicle(tmp_path):
@@ -181,7 +181,7 @@ def test_faults_from_the_fleet_file_hit_only_their_vehicle(tmp_path):
     try:
         _hover_all(fleet)
         before = {ep.vehicle.sysid: ep.vehicle.state.pos_ned_m for ep in fleet.endpoints}
-        fleet.advance(7.0)
+        fleet.advance(16.0)
         moved = {
             ep.vehicle.sysid: math.dist(ep.vehicle.state.pos_ned_m, before[ep.vehicle.sysid])
             for ep in fleet.endpoints
@@ -190,7 +190,7 @@ def test_faults_from_the_fleet_file_hit_only_their_vehicle(tmp_path):
         assert moved[1] < 0.05
         assert fleet.endpoint(7).vehicle.state.on_ground  # motors failed: fell
         assert not fleet.endpoint(7).vehicle.armed
-        fleet.advance(20.0)
+        fleet.advance(29.0)
         v2 = fleet.endpoint(2).vehicle
         assert math.dist(v2.state.pos_ned_m, before[2]) < 0.1  # and recovered its hold
         assert v2.mode is Mode.HOLD
@@ -305,8 +305,8 @@ def test_same_seed_same_flight_however_the_wall_clock_slices_it(tmp_path):
         try:
             _hover_all(fleet)
             gusts, k = [], 0
-            while fleet.t_s < 9.0 - fleet.dt / 2:
-                fleet.advance(min(9.0, fleet.t_s + chunk(k)))
+            while fleet.t_s < 16.0 - fleet.dt / 2:
+                fleet.advance(min(16.0, fleet.t_s + chunk(k)))
                 gusts.append((round(fleet.t_s, 6), dict(fleet._gust)))
                 k += 1
             runs.append(([ep.vehicle.state for ep in fleet.endpoints], gusts))
