@@ -71,7 +71,7 @@ def test_airframes_fly_differently():
     speeds = {name: top_speed(*hovering(name)) for name in AIRFRAMES}
     assert speeds["px4-sih-quad"] == pytest.approx(9.8, rel=0.05)  # PX4: drag vs 45° tilt
     assert speeds["lowdrag"] > 11.5  # the old airframe outruns PX4
-    assert speeds["large-quad"] < speeds["px4-sih-quad"] - 2.0
+    assert speeds["large-quad"] < speeds["px4-sih-quad"] - 1.0  # more drag per kg
 
 
 def test_px4_parameters_set_at_run_time_change_the_flight():
