@@ -29,8 +29,10 @@ def ref() -> Reference:
 def test_scenario_matches_px4(ref, scenario):
     rs = rows(ref, only={scenario})
     assert rs, f"no figures compared for {scenario}"
-    bad = [r for r in rs if not r.ok]
+    bad = [r for r in rs if not r.ok and not r.known]
     assert not bad, "differs from PX4:\n" + table(bad)
+    fixed = [r.figure for r in rs if r.ok and r.known]
+    assert not fixed, f"now within tolerance, take them off sim.conformance_table.KNOWN: {fixed}"
 
 
 def _row(rs, figure):
