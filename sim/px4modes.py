@@ -161,7 +161,9 @@ class LandDetector:
     _ld_since: float | None = None
 
     def update(self, t_s: float, s: QuadState, qp: QuadParams, params: Mapping[str, float],
-               armed: bool) -> None:  # fmt: skip
+               armed: bool, vz_sp: float = math.nan) -> None:  # fmt: skip
+        """`vz_sp`: the vertical velocity the mode asks for (PX4's trajectory setpoint vz,
+        NaN when it gives none, e.g. a position-only offboard setpoint)."""
         if not armed:
             self.landed = self.maybe_landed = self.ground_contact = s.on_ground
             self._gc_since = self._ml_since = self._ld_since = None
@@ -169,7 +171,6 @@ class LandDetector:
         hold = params["LNDMC_TRIG_TIME"] / 3.0
         hover, tmin = qp.hover_thrust, qp.mpc_thr_min
         thr = s.thrust_sp_frac
-        vz_sp = s.vel_sp_ned_m_s[2]
         vertical = abs(s.vel_ned_m_s[2]) > params["LNDMC_Z_VEL_MAX"]
         horizontal = math.hypot(*s.vel_ned_m_s[:2]) > params["LNDMC_XY_VEL_MAX"]
         # PX4: "low throttle" is 30 % of the range from MPC_THR_MIN to hover, 60 % with the

@@ -303,7 +303,7 @@ class Vehicle:
         self.state = step(self.model_params, self.state, sp, dt, env_now)
         was_landed = self.land_detector.landed
         self.land_detector.update(t_s + dt, self.state, self.model_params, self.params,
-                                  self.armed)  # fmt: skip
+                                  self.armed, sp.vel_ned_m_s[2])  # fmt: skip
         if self.armed and was_landed and not self.land_detector.landed:
             self._flew = True
             self._say(SEVERITY_INFO, "Takeoff detected")

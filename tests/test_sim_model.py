@@ -136,3 +136,18 @@ def test_any_setpoint_keeps_the_state_finite_and_unit(pos, vel, acc, yaw):
     assert all(math.isfinite(c) for c in (*s.pos_ned_m, *s.vel_ned_m_s, *s.q))
     assert math.hypot(*s.q) == pytest.approx(1.0)
     assert s.pos_ned_m[2] <= 0.0
+
+
+def test_attitude_setpoints_fly_the_attitude_and_thrust_given():
+    s0 = airborne(10.0)
+    hover = QuadModel(P).hover_thrust_fraction()
+    level = (1.0, 0.0, 0.0, 0.0)
+    s, _, _ = fly(s0, Setpoint(att_q=level, thrust_frac=hover), 2.0)
+    assert abs(s.pos_ned_m[2] - s0.pos_ned_m[2]) < 0.5 and math.hypot(*s.vel_ned_m_s[:2]) < 0.2
+    half = math.radians(-10.0) / 2.0  # pitch 10° nose down (FRD: negative pitch)
+    s, tilt, _ = fly(s0, Setpoint(att_q=(math.cos(half), 0.0, math.sin(half), 0.0),
+                                  thrust_frac=hover / math.cos(2 * half)), 3.0)  # fmt: skip
+    assert s.vel_ned_m_s[0] > 1.0 and abs(s.vel_ned_m_s[1]) < 0.2
+    assert tilt == pytest.approx(10.0, abs=1.5)
+    s, _, _ = fly(s0, Setpoint(thrust_frac=hover, body_rate_rad_s=(0.0, 0.0, 0.5)), 2.0)
+    assert s.yaw_rad == pytest.approx(1.0, abs=0.15)  # 0.5 rad/s for 2 s
