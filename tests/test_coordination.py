@@ -120,12 +120,14 @@ def test_ahead_vehicle_speeds_up_and_behind_vehicle_slows_down():
 
 
 def test_gamma_holds_t_f_after_arrival():
-    m = line_mission(2, t_f=3.0, steps=())
-    history = fly(m, 250)
+    # 60 m in 8 s: within the default airframe's envelope (PX4's SIH quad tops out near
+    # 9.8 m/s, so the 20 m/s of a 3 s line can never arrive).
+    m = line_mission(2, t_f=8.0, steps=())
+    history = fly(m, 600)
     final = [r[1] for r in history if r[1].arrived]
     assert final, "vehicle 1 never arrived"
-    assert all(t.gamma == 3.0 and t.gamma_dot == 0.0 and t.gamma_ddot == 0.0 for t in final)
-    end = vehicle_trajectory(m, 1).position(3.0)
+    assert all(t.gamma == 8.0 and t.gamma_dot == 0.0 and t.gamma_ddot == 0.0 for t in final)
+    end = vehicle_trajectory(m, 1).position(8.0)
     assert all(np.array_equal(t.setpoint.pos_enu_m, end) for t in final)
     assert all(not t.setpoint.vel_enu_m_s.any() for t in final)
     # Once both have arrived nobody keeps transmitting.
