@@ -15,6 +15,7 @@ In-process use (no sockets, no clock), e.g. for the headless `cpf simulate`:
 `sim.vehicle.Vehicle` adds PX4 modes (arm, takeoff, offboard with loss failsafe, land, RTL)
 and PX4's parameters (sim.params) around the same model; airframes are named (sim.airframe:
 px4-sih-quad, the default, lowdrag, large-quad; `Vehicle(airframe=...)`, `cpf sim --airframe`);
-sim.conformance* fly PX4's recorded reference scenarios (scripts/px4-conformance); `sim.fleet.Fleet` runs many vehicles with their MAVLink endpoints;
+sim.conformance* fly PX4's recorded reference scenarios (scripts/px4-conformance);
+`sim.fleet.Fleet` runs many vehicles with their MAVLink endpoints;
 `cpf sim` (sim/cli.py) is the command. See sim/MAVSDK_NOTES.md for what MAVSDK needs.
 """
