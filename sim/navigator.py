@@ -82,12 +82,15 @@ def mode_setpoint(v: Vehicle) -> Setpoint:
         hx, hy = v._hold_pos[:2]
         return Setpoint((hx, hy, nan), (nan, nan, land_speed(v)), yaw_rad=v._hold_yaw)
     if v.mode == Mode.RTL:
-        ret_d = min(v._hold_pos[2] if v._rtl_phase == "return" else s.pos_ned_m[2],
-                    -p["RTL_RETURN_ALT"])  # fmt: skip
+        ret_d = v._rtl_d
         if v._rtl_phase == "climb":
             return Setpoint((s.pos_ned_m[0], s.pos_ned_m[1], ret_d), yaw_rad=v._hold_yaw)
+        # home at MPC_XY_CRUISE, speeding up and braking at MPC_ACC_HOR (auto modes)
         dist = math.hypot(*s.pos_ned_m[:2])
-        speed = min(p["MPC_XY_CRUISE"], v.model_params.mpc_xy_p * dist)
+        acc = max(0.1, p["MPC_ACC_HOR"])
+        v._rtl_speed = min(p["MPC_XY_CRUISE"], v._rtl_speed + acc * v._dt,
+                           math.sqrt(2.0 * acc * dist), v.model_params.mpc_xy_p * dist + 0.3)
+        speed = v._rtl_speed
         ux, uy = (-s.pos_ned_m[0] / dist, -s.pos_ned_m[1] / dist) if dist > 1e-6 else (0, 0)
         return Setpoint((nan, nan, ret_d), (speed * ux, speed * uy, nan),
                         yaw_rad=v._hold_yaw)  # fmt: skip

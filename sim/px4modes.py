@@ -139,6 +139,24 @@ def land_descent_speed(params: Mapping[str, float], alt_m: float) -> float:
     return max(0.0, v)
 
 
+def rtl_return_alt_m(params: Mapping[str, float], pos_ned_m) -> float:
+    """PX4's RTL return altitude above home (home = the local origin): RTL_RETURN_ALT far
+    away; within RTL_MIN_DIST the cone RTL_CONE_ANG (at least 2 · NAV_ACC_RAD); within
+    NAV_ACC_RAD twice the distance; never below the current altitude (no descent first)."""
+    d = math.hypot(pos_ned_m[0], pos_ned_m[1])
+    full, acc_rad = params["RTL_RETURN_ALT"], params["NAV_ACC_RAD"]
+    floor = 2.0 * acc_rad
+    if d <= acc_rad:
+        alt = 2.0 * d
+    else:
+        alt = full
+        if d <= params["RTL_MIN_DIST"]:
+            cone = math.radians(min(89.0, max(1.0, params["RTL_CONE_ANG"])))
+            alt = min(full, max(floor, d / math.tan(cone)))
+        alt = max(alt, floor)
+    return max(alt, -pos_ned_m[2])
+
+
 def takeoff_ramp_up_m_s(params: Mapping[str, float], since_start_s: float) -> float:
     """PX4's takeoff ramp: the upward velocity setpoint allowed `since_start_s` into it,
     from -g / MPC_Z_VEL_P_ACC (no thrust) to MPC_TKO_SPEED over MPC_TKO_RAMP_T."""

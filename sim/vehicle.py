@@ -59,6 +59,7 @@ from sim.px4modes import (  # noqa: F401  (re-exported: sim.link and tests impor
     StatusText,
     land_descent_speed,
     local_target_setpoint,
+    rtl_return_alt_m,
     takeoff_ramp_up_m_s,
 )
 
@@ -93,6 +94,8 @@ class Vehicle:
         self._land_vz = 0.0
         self._liftoff_hold = False  # HOLD entered during the takeoff ramp: climb as TAKEOFF
         self._rtl_phase = "climb"
+        self._rtl_d = 0.0  # the return altitude (NED down)
+        self._rtl_speed = 0.0
         self._sp: Setpoint | None = None
         self._sp_last_t = -math.inf
         self._failsafe_t: float | None = None
@@ -159,6 +162,7 @@ class Vehicle:
             self._takeoff_xy, self._hold_yaw = s.pos_ned_m[:2], s.yaw_rad
         elif mode == Mode.RTL:
             self._rtl_phase, self._hold_yaw = "climb", s.yaw_rad
+            self._rtl_d, self._rtl_speed = -rtl_return_alt_m(self.params, s.pos_ned_m), 0.0
         if mode != self.mode:
             self.changed = True
         if user:
@@ -326,9 +330,8 @@ class Vehicle:
                 self._hold_pos = (*self._takeoff_xy, -self._takeoff_alt_m)
         if self.mode == Mode.RTL and self.armed:
             s = self.state
-            ret_d = min(s.pos_ned_m[2], -p["RTL_RETURN_ALT"])
-            if self._rtl_phase == "climb" and s.pos_ned_m[2] <= ret_d + 0.5:
-                self._rtl_phase, self._hold_pos = "return", (*s.pos_ned_m[:2], ret_d)
+            if self._rtl_phase == "climb" and s.pos_ned_m[2] <= self._rtl_d + 0.5:
+                self._rtl_phase, self._hold_pos = "return", (*s.pos_ned_m[:2], self._rtl_d)
             elif self._rtl_phase == "return" and math.hypot(*s.pos_ned_m[:2]) < 0.5:
                 self._rtl_phase, self._hold_pos = "land", s.pos_ned_m
                 self._land_vz = 0.0

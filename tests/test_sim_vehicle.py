@@ -163,3 +163,13 @@ def test_a_failed_rotor_is_the_one_named_and_a_bad_number_is_refused():
     assert v.env.rotor_health == (1.0, 1.0, 0.0, 1.0) and v.armed
     c.run(3.0)
     assert -v.state.pos_ned_m[2] < 0.5  # three rotors do not hold a quadrotor up: it fell
+
+
+def test_rtl_from_above_home_descends_without_climbing_first():
+    v, c = flying(5.0)  # PX4's cone (RTL_CONE_ANG) needs no climb right above home
+    v.return_to_launch(c.t)
+    top = 0.0
+    for _ in range(60):
+        c.run(0.5)
+        top = max(top, -v.state.pos_ned_m[2])
+    assert top < 5.3 and v.state.on_ground and not v.armed
