@@ -170,6 +170,7 @@ def fly_takeoff(ref: Reference, airframe: str | None = None, hold_after_s: float
         "final_altitude_m": -after[-1].pos[2],
         "modes": [e for _, e in r.events],
         "final_mode_armed": f"{r.v.mode.name} {'armed' if r.v.armed else 'disarmed'}",
+        "texts": r.texts(),
     }
     end = next((t for t, e in r.events if t > t0 and e.startswith("HOLD")), None)
     if hold_after_s is None and end is not None:

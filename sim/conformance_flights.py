@@ -70,6 +70,7 @@ def fly_land(ref: Reference, airframe: str | None = None):
     r.resend = None
     r.mode_cmd(Mode.HOLD)
     r.run(2.0)
+    r.texts()
     t0 = r.t
     r.v.land(r.t)
     landed_t = None
@@ -87,6 +88,7 @@ def fly_land(ref: Reference, airframe: str | None = None):
         if landed_t is None or r.v.armed
         else (r.t - t0) - landed_t,
         "modes": [e for t, e in r.events if t >= t0],
+        "texts": r.texts(),
     }
     for name, (lo, hi) in bands.items():
         out[f"descent_{name}_m_s"] = _mean(s.vel[2] for s in after if lo <= -s.pos[2] < hi)

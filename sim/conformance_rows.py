@@ -99,6 +99,8 @@ def build(ref: c.Reference, airframe, only, add) -> None:
             [a["result"] for a in j["command_acks"] if a["command"] == 176][0],
             s["hold_ack"],
         )
+        add("abort_after_takeoff", "messages", "same", [t["text"] for t in j["statustext"]],
+            s["texts"])  # fmt: skip
     if want("offboard_entry"):
         e, s = ref.summary["offboard_entry"], c.fly_offboard_entry(ref, airframe)
         b2, cc, a = (
@@ -246,6 +248,7 @@ def build(ref: c.Reference, airframe, only, add) -> None:
         )
     if want("land"):
         j, s = ref.json("land"), cf.fly_land(ref, airframe)
+        j_land = j
         u = j["ulog_precise"]
         add(
             "land",
@@ -289,6 +292,7 @@ def build(ref: c.Reference, airframe, only, add) -> None:
             ],
             s["modes"],
         )
+        add("land", "messages", "same", [t["text"] for t in j_land["statustext"]], s["texts"])
     if want("offboard_loss"):
         j, s = ref.json("offboard_loss"), cf.fly_offboard_loss(ref, airframe)
         u = j["ulog_precise"]
