@@ -147,6 +147,8 @@ def _attitude_from_thrust(thr: Vec3, yaw_sp: float) -> Quat:
     cx, cy = math.cos(yaw_sp), math.sin(yaw_sp)
     yx, yy, yz = -zz * cy, zz * cx, zx * cy - zy * cx
     yn = math.sqrt(yx * yx + yy * yy + yz * yz)
+    if yn < 1e-9:  # body z along the heading, horizontal: no attitude has that yaw
+        return quat_from_yaw(yaw_sp)
     yx, yy, yz = yx / yn, yy / yn, yz / yn
     xx, xy, xz = yy * zz - yz * zy, yz * zx - yx * zz, yx * zy - yy * zx
     return _quat_from_rot(xx, yx, zx, xy, yy, zy, xz, yz, zz)

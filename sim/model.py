@@ -242,9 +242,18 @@ def step(p: QuadParams, s: QuadState, sp: Setpoint, dt: float, env: Env = CALM) 
             quat_from_yaw(s.yaw_rad), (0.0, 0.0, 0.0), rotor, (0.0, 0.0, vint[2]),
             yaw_sp, True, thr_sp, vsp,
         )  # fmt: skip
-    vx, vy, vz = vx + ax * dt, vy + ay * dt, vz + az * dt
+    # Drag and angular damping implicitly (stable for any SIH_KDV / SIH_KDW), the rest explicitly.
+    k = dt * kd / m
+    wn, we, wd = env.wind_ned_m_s
+    nvx = (vx + dt * (fb[0] + env.force_ned_n[0]) / m + k * wn) / (1.0 + k)
+    nvy = (vy + dt * (fb[1] + env.force_ned_n[1]) / m + k * we) / (1.0 + k)
+    nvz = (vz + dt * ((fb[2] + env.force_ned_n[2]) / m + GRAVITY_M_S2) + k * wd) / (1.0 + k)
+    ax, ay, az = (nvx - vx) / dt, (nvy - vy) / dt, (nvz - vz) / dt
+    vx, vy, vz = nvx, nvy, nvz
     px, py, pz = px + vx * dt, py + vy * dt, pz + vz * dt
-    ox, oy, oz = ox + dox * dt, oy + doy * dt, oz + doz * dt
+    ox = (ox + dt * (dox + c * ox / jx)) / (1.0 + dt * c / jx)
+    oy = (oy + dt * (doy + c * oy / jy)) / (1.0 + dt * c / jy)
+    oz = (oz + dt * (doz + c * oz / jz)) / (1.0 + dt * c / jz)
     w, x, y, z = s.q
     h = 0.5 * dt
     qw = w + h * (-x * ox - y * oy - z * oz)

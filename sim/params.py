@@ -75,7 +75,9 @@ MODEL_PARAMS: frozenset[str] = frozenset(_FIELDS) | frozenset(
 # for each is above them).
 _FLOORS = {"mass_kg": 0.05, "rotor_thrust_max_n": 0.01, "rotor_torque_max_nm": 1e-4,
            "motor_tau_s": 1e-3, "inertia_kg_m2": 1e-5, "moment_arm_m": 0.01,
-           "mc_rate_max_rad_s": 0.1, "mpc_thr_max": 0.05, "mpc_tiltmax_air_deg": 1.0}  # fmt: skip
+           "mc_rate_max_rad_s": 0.1, "mpc_thr_max": 0.05, "mpc_tiltmax_air_deg": 1.0,
+           "mpc_xy_vel_p_acc": 0.01, "mpc_thr_hover": 0.05, "drag_linear_n_s_m": 0.0,
+           "angular_damping": 0.0}  # fmt: skip
 
 
 def is_int(name: str) -> bool:

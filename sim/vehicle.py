@@ -304,7 +304,19 @@ class Vehicle:
         env_now = self.env if motors == self.env.motors_on else dataclasses.replace(
             self.env, motors_on=motors
         )
-        self.state = step(self.model_params, self.state, sp, dt, env_now)
+        try:
+            new = step(self.model_params, self.state, sp, dt, env_now)
+            if not all(math.isfinite(c) for c in (*new.pos_ned_m, *new.vel_ned_m_s, *new.q)):
+                raise OverflowError("non-finite state")
+        except (OverflowError, ZeroDivisionError, ValueError):
+            # Gains or airframe figures no vehicle can fly with (a PARAM_SET can give
+            # them): like PX4 it would tumble and crash; the simulator drops it where it was.
+            x, y, _ = self.state.pos_ned_m
+            new = initial_state(self.state.yaw_rad if math.isfinite(self.state.yaw_rad)
+                                else 0.0, (x, y, 0.0) if math.isfinite(x + y) else (0, 0, 0))
+            self.kill()
+            self._say(SEVERITY_CRITICAL, "Vehicle failure: control diverged, motors off")
+        self.state = new
         was_landed = self.land_detector.landed
         self.land_detector.update(t_s + dt, self.state, self.model_params, self.params,
                                   self.armed, sp.vel_ned_m_s[2])  # fmt: skip

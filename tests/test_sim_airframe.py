@@ -110,3 +110,16 @@ def test_an_unknown_airframe_in_a_fleet_file_is_one_line_naming_the_key():
     with pytest.raises(ConfigError) as err:
         fleet_from_doc({"vehicles": [{"airframe": "iris"}]}, "f.toml")
     assert str(err.value).startswith("f.toml: vehicles[0].airframe: unknown airframe 'iris'")
+
+
+@pytest.mark.parametrize("value", [0.0, -5.0, 1e6])
+def test_no_model_parameter_value_breaks_the_simulation(value):
+    from sim.params import MODEL_PARAMS
+
+    for name in sorted(MODEL_PARAMS):
+        v, t = hovering(alt=3.0)
+        v.set_param(name, value)
+        v.set_param("MPC_USE_HTE", 0)
+        t = run(v, t, 1.0, Setpoint(pos_ned_m=(5.0, 0.0, -3.0)))
+        s = v.state
+        assert all(math.isfinite(c) for c in (*s.pos_ned_m, *s.vel_ned_m_s, *s.q)), name
