@@ -123,3 +123,26 @@ def test_no_model_parameter_value_breaks_the_simulation(value):
         t = run(v, t, 1.0, Setpoint(pos_ned_m=(5.0, 0.0, -3.0)))
         s = v.state
         assert all(math.isfinite(c) for c in (*s.pos_ned_m, *s.vel_ned_m_s, *s.q)), name
+
+
+def _cli(*argv: str):
+    import argparse
+
+    from sim import cli as sim_cli
+
+    parser = argparse.ArgumentParser()
+    sim_cli.configure(parser)
+    return sim_cli.build_config(parser.parse_args(argv))
+
+
+def test_cpf_sim_airframe_option_sets_every_vehicle_that_names_none(tmp_path):
+    assert _cli("--vehicles", "2").airframe == "px4-sih-quad"
+    cfg = _cli("--vehicles", "2", "--airframe", "large-quad")
+    assert [cfg.airframe_of(v) for v in cfg.vehicles] == ["large-quad", "large-quad"]
+    fleet = tmp_path / "f.toml"
+    fleet.write_text('[[vehicles]]\n[[vehicles]]\nairframe = "lowdrag"\n')
+    cfg = _cli("--fleet", str(fleet), "--airframe", "large-quad")
+    assert [cfg.airframe_of(v) for v in cfg.vehicles] == ["large-quad", "lowdrag"]
+    with pytest.raises(ConfigError) as err:
+        _cli("--vehicles", "1", "--airframe", "iris")
+    assert "\n" not in str(err.value) and "px4-sih-quad" in str(err.value)
