@@ -112,12 +112,19 @@ def test_an_unknown_airframe_in_a_fleet_file_is_one_line_naming_the_key():
     assert str(err.value).startswith("f.toml: vehicles[0].airframe: unknown airframe 'iris'")
 
 
+@pytest.fixture(scope="module")
+def hovering_3m():
+    return hovering(alt=3.0)
+
+
 @pytest.mark.parametrize("value", [0.0, -5.0, 1e6])
-def test_no_model_parameter_value_breaks_the_simulation(value):
+def test_no_model_parameter_value_breaks_the_simulation(hovering_3m, value):
+    import copy
+
     from sim.params import MODEL_PARAMS
 
     for name in sorted(MODEL_PARAMS):
-        v, t = hovering(alt=3.0)
+        v, t = copy.deepcopy(hovering_3m)
         v.set_param(name, value)
         v.set_param("MPC_USE_HTE", 0)
         t = run(v, t, 1.0, Setpoint(pos_ned_m=(5.0, 0.0, -3.0)))
