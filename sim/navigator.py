@@ -17,12 +17,12 @@ if TYPE_CHECKING:
 
 # Figures measured on PX4 (../shared/px4-reference/takeoff.json) that PX4's parameters do not
 # name: the navigator hands TAKEOFF over to HOLD at 82 % of the takeoff altitude, the takeoff
-# ramp begins about 0.8 s after the command (PX4's auto trajectory start-up: it climbs 3.3 s
+# ramp begins about 1 s after the command (PX4's auto trajectory start-up: it climbs 3.2 s
 # after the command), and the trajectory approaches the takeoff altitude braking at about
-# 0.25 m/s² (PX4 climbs at most 1.0 m/s to 2.5 m).
+# 0.3 m/s² (PX4 climbs at most 1.0 m/s to 2.5 m).
 TAKEOFF_DONE_FRACTION = 0.82
-TAKEOFF_RAMP_DELAY_S = 0.8
-TAKEOFF_TRAJ_ACC_M_S2 = 0.25
+TAKEOFF_RAMP_DELAY_S = 1.0
+TAKEOFF_TRAJ_ACC_M_S2 = 0.3
 _TAKEOFF_WANTED_M = 0.2  # a setpoint this far above the ground asks for a takeoff
 
 
