@@ -105,7 +105,11 @@ def rows(ref: c.Reference, airframe: str | None = None, only: set[str] | None = 
 
 def table(rs: list[Row]) -> str:
     head = ("scenario", "figure", "PX4", "cpf sim", "tolerance", "ok")
-    body = [(r.scenario, r.figure, _fmt(r.px4), _fmt(r.sim), r.tolerance, r.verdict)
+    def cell(x) -> str:  # long message lists stay readable; the test compares them whole
+        text = _fmt(x)
+        return text if len(text) <= 44 else text[:43] + "…"
+
+    body = [(r.scenario, r.figure, cell(r.px4), cell(r.sim), r.tolerance, r.verdict)
             for r in rs]  # fmt: skip
     widths = [max(len(x[i]) for x in [head, *body]) for i in range(6)]
     lines = ["  ".join(h.ljust(w) for h, w in zip(head, widths, strict=True))]
