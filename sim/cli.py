@@ -6,6 +6,7 @@
     cpf sim --vehicles 2 --px4-ports     # also listen on 14580+k / 18570+k like PX4 SITL
     cpf sim --mission configs/missions/paper.toml              # the mission's homes
     cpf sim --mission configs/missions/paper.toml --instance 2 # only vehicle 3, as PX4 SITL -i 2
+    cpf sim --vehicles 3 --airframe lowdrag   # airframe (sim.airframe; default px4-sih-quad)
 
 With --mission every vehicle of the mission (system id = vehicle id, the k-th on offboard base
 port + k) stands at the home `protocol.homes` gives it, under its staging point: the homes
@@ -43,6 +44,7 @@ from typing import TextIO
 
 from protocol.errors import ConfigError
 from protocol.frames import Geodetic
+from sim.airframe import AIRFRAMES, DEFAULT_AIRFRAME, airframe
 from sim.config import DEFAULT_ORIGIN, FleetConfig, line_fleet, load_fleet, mission_fleet
 from sim.fleet import Fleet
 
@@ -72,6 +74,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="bind like PX4 SITL: offboard link 14580+k, ground-station link "
                              "18570+k, so a tool that sends to PX4's known ports connects")
     parser.add_argument("--origin", metavar="LAT,LON,ALT", help="origin for --vehicles")
+    parser.add_argument("--airframe", metavar="NAME",
+                        help=f"airframe of every vehicle that names none: {', '.join(AIRFRAMES)}"
+                             f" (default {DEFAULT_AIRFRAME}, PX4's SIH quad)")  # fmt: skip
     parser.add_argument("--control-port", type=int, metavar="PORT",
                         help="UDP port for JSON fault/stats requests")  # fmt: skip
     parser.add_argument("--log", metavar="CSV", help="write ground truth to this CSV file")
@@ -157,6 +162,8 @@ def build_config(args: argparse.Namespace) -> FleetConfig:
         value = getattr(args, arg)
         if value is not None:
             overrides[name] = value
+    if getattr(args, "airframe", None) is not None:
+        overrides["airframe"] = airframe(args.airframe).name  # ConfigError names the choices
     cfg = replace(cfg, **overrides)
     if instance is not None:  # PX4 SITL instance K talks to base + K and binds local base + K
         cfg = replace(cfg, **{name: getattr(cfg, name) + instance for name in (
