@@ -51,6 +51,7 @@ from agent.fleetdir import (  # noqa: F401  (re-exported: tests and scripts star
     start_sim,
 )
 from agent.progress import LogTail, Progress, phase_name, progress_line
+from agent.report import TRUTH_FILE
 from agent.sitl import heard_home, home_lines, homes_line, print_homes, sitl_instances
 from agent.supervise import (  # noqa: F401  (re-exported)
     CPF,
@@ -153,7 +154,8 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
 
             if args.sim:
                 sim, base = await start_sim(
-                    procs, mission, plan.fleet_path, plan.gcs_port, args.seed
+                    procs, mission, plan.fleet_path, plan.gcs_port, args.seed,
+                    extra=("--log", str(out / TRUTH_FILE), "--log-rate", "20"),
                 )
                 ports = {vid: base + k for k, vid in enumerate(mission.ids)}
                 where = {vid: f"simulator vehicle {k}" for k, vid in enumerate(mission.ids)}
@@ -389,7 +391,9 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"cpf fleet: arrival mean {summary['arrival_mean_s']} s, spread "
         f"{summary['arrival_spread_s']} s, message ratio {summary['message_ratio']}, "
-        f"min separation {summary['min_separation_m']} m",
+        f"min separation {summary['min_separation_m']} m"
+        + (f" (every phase, simulator truth: {summary['min_separation_all_phases_m']} m)"
+           if "min_separation_all_phases_m" in summary else ""),
         flush=True,
     )
     print(f"cpf fleet: report in {out}", flush=True)

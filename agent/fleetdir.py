@@ -18,7 +18,8 @@ from agent.supervise import CPF, Child, Processes, wait_for_line
 from protocol.errors import ConfigError, CpfError
 from protocol.homes import home_enu_m
 
-RUN_FILES = ("summary.json", "flight-*.csv", "events-*.jsonl", "*.png", "agents", "logs")
+RUN_FILES = ("summary.json", "flight-*.csv", "events-*.jsonl", "*.png", "agents", "logs",
+             "sim-truth.csv")
 
 
 def fleet_file(mission, base_port: int, gcs_port: int, seed: int, vehicles=None) -> str:

@@ -92,6 +92,41 @@ def _r(x: float | None, nd: int = 4) -> float | None:
     return None if x is None or not math.isfinite(x) else round(float(x), nd)
 
 
+TRUTH_FILE = "sim-truth.csv"  # the simulator's ground truth, written by `cpf fleet --sim`
+
+
+def truth_separation(path: Path, mission: Mission) -> dict:
+    """Closest approach of any two airborne vehicles over the simulator's ground truth (every
+    phase: takeoff, staging, run-up, coordination, braking, landing), from `cpf sim --log`."""
+    import csv
+
+    from protocol.frames import Geodetic, geodetic_to_enu_m
+
+    rows: dict[float, dict[int, np.ndarray]] = {}
+    with path.open(newline="", encoding="utf-8") as f:
+        for r in csv.DictReader(f):
+            try:
+                if int(r["landed_state"]) == 1:  # on the ground
+                    continue
+                point = Geodetic(float(r["lat_deg"]), float(r["lon_deg"]), float(r["alt_m"]))
+                t, sysid = float(r["t_s"]), int(r["sysid"])
+            except (KeyError, TypeError, ValueError):
+                break  # a truncated last row
+            rows.setdefault(t, {})[sysid] = geodetic_to_enu_m(point, mission.origin)
+    best = (math.inf, None, None)
+    for t, at in rows.items():
+        ids = sorted(at)
+        for a, b in itertools.combinations(ids, 2):
+            d = float(np.linalg.norm(at[a] - at[b]))
+            if d < best[0]:
+                best = (d, [a, b], t)
+    return {
+        "min_separation_all_phases_m": _r(best[0], 3) if best[1] else None,
+        "min_separation_all_phases_pair": best[1],
+        "min_separation_all_phases_sim_t_s": _r(best[2], 2),
+    }
+
+
 def summarize(
     mission: Mission,
     logs: dict[int, FlightLog],
@@ -294,8 +329,12 @@ def write_report(
     paths: dict[int, Path] | None = None,
 ) -> dict:
     """Read flight-<id>.csv from `out_dir` (or `paths`), write summary.json (and figures) into
-    `out_dir`, return the dict."""
+    `out_dir`, return the dict. With the simulator's ground truth beside the logs
+    (`TRUTH_FILE`), the closest approach over every phase is added."""
     logs = load_logs(out_dir, mission, paths)
+    truth = Path(out_dir) / TRUTH_FILE
+    if truth.is_file():
+        extra = {**truth_separation(truth, mission), **(extra or {})}
     summary = summarize(
         mission,
         logs,

@@ -31,10 +31,14 @@ def test_fleet_flies_the_paper_mission(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["vehicles"] == [1, 2, 3, 4, 5]
     assert None not in summary["arrival_s"]  # every vehicle arrived
-    assert summary["arrival_spread_s"] <= 0.2
+    # The paper mission on PX4's SIH quad (the simulator's default airframe): what the paper
+    # promises, within the airframe's envelope.
     assert 18.0 <= summary["arrival_mean_s"] <= 18.8
-    assert summary["message_ratio"] <= 0.05
-    assert summary["min_separation_m"] >= 8.0
+    assert summary["arrival_spread_s"] <= 0.1
+    assert summary["coordination_error_at_arrival_s"] <= 0.05
+    assert summary["message_ratio"] <= 0.02
+    assert summary["min_separation_m"] >= 9.0
+    assert summary["min_separation_all_phases_m"] >= 9.0  # run-up and braking included
     assert summary["agent_exit_codes"] == [0, 0, 0, 0, 0]
     assert summary["figures"]
     for name in summary["figures"]:
@@ -44,6 +48,21 @@ def test_fleet_flies_the_paper_mission(tmp_path):
         assert [e["to"] for e in events if e["event"] == "transition"][-1] == "DONE"
     assert len(summary["pids"]) == 7  # router, simulator, five agents: all stopped
     assert all(gone(pid) for pid in summary["pids"])
+    # `cpf report` on the agents' logs alone, one folder per vehicle, gives the same figures.
+    gathered = tmp_path / "gathered"
+    for vid in summary["vehicles"]:
+        (gathered / str(vid)).mkdir(parents=True)
+        for name in (f"flight-{vid}.csv", f"events-{vid}.jsonl"):
+            (gathered / str(vid) / name).write_bytes((out / name).read_bytes())
+    again = subprocess.run(
+        [*CPF, "report", str(PAPER), str(gathered), "--out", str(tmp_path / "report")],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert again.returncode == 0, again.stderr
+    redo = json.loads((tmp_path / "report" / "summary.json").read_text())
+    for key in ("arrival_s", "arrival_mean_s", "messages_sent", "events", "min_separation_m"):
+        assert redo[key] == summary[key], key
+    assert set(redo["figures"]) == set(summary["figures"])
 
 
 def _reached(out: Path, vid: int, phase: str) -> bool:
