@@ -64,6 +64,16 @@ class Rig:
     agents: dict[int, Child] = field(default_factory=dict)
 
     async def start(self) -> Rig:
+        """Router, simulator and agents; if any of them fails to start, whatever did start is
+        stopped before the error propagates (a failed set-up must not leak processes)."""
+        try:
+            return await self._start()
+        except BaseException:
+            if hasattr(self, "procs"):
+                self.procs.stop_all(agent_timeout_s=5.0)
+            raise
+
+    async def _start(self) -> Rig:
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "logs").mkdir(exist_ok=True)
         self.procs = Processes(self.out / "logs")
