@@ -30,8 +30,12 @@ COMMANDS: dict[str, Command] = {
     "agent": Command("agent.runtime.cli", "run the agent of one vehicle"),
     "fleet": Command("agent.fleet", "fly a whole mission: simulator, agents, Zenoh, report"),
     "report": Command("agent.commands.report", "summary and figures from agents' flight logs"),
-    "mission": Command("agent.commands.mission", "operator commands: start or abort a mission"),
+    "mission": Command(
+        "agent.commands.mission", "operator commands: start, abort or watch a mission"
+    ),
     "router": Command("agent.commands.router", "run a Zenoh router for field deployments"),
+    "certs": Command("agent.commands.certs", "make the CA and TLS certificates of a deployment"),
+    "keygen": Command("agent.commands.keygen", "make a pre-shared mission key file (0600)"),
 }
 
 

@@ -7,6 +7,9 @@ reached each of them. ABORT makes every agent hold, then land. Both are publishe
 number), because a freshly opened Zenoh session may take a moment to reach every agent. If no
 agent's liveliness was seen by then, it keeps publishing up to `--alive-wait-s` more seconds;
 still none: the command exits 1 (wrong --connect, wrong mission file, or no agent running).
+`cpf mission status` watches the fleet instead (`agent.commands.status`). Over `tls/`
+endpoints give the operator's certificate (`--tls-root-ca`, `--tls-certificate`,
+`--tls-private-key`; `agent.runtime.tls`).
 """
 
 from __future__ import annotations
@@ -17,13 +20,19 @@ import sys
 import time
 
 from agent.runtime.bus import ZENOH_MODES, ZenohBus, ZenohSettings, endpoints
+from agent.runtime.tls import add_tls_options, check_tls, route_log, with_tls
 from protocol import keys
 from protocol.errors import ConfigError
 from protocol.wire import OPERATOR_ID, Kind, Sender, load_key, mission_id_of_file
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("action", choices=("start", "abort"))
+    parser.add_argument(
+        "action",
+        choices=("start", "abort", "status"),
+        help="start or abort the fleet, or watch it (status: each vehicle's phase, γ, "
+        "last-heard age; warns when one goes quiet or drops out)",
+    )
     parser.add_argument("mission", metavar="MISSION", help="the mission file the fleet flies")
     parser.add_argument(
         "--in", dest="in_s", type=float, default=3.0, help="start this many seconds from now"
@@ -43,6 +52,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default=3.0,
         help="if no agent was seen alive by then, keep publishing at most this much longer",
     )
+    add_tls_options(parser)
+    from agent.commands.status import add_status_options
+
+    add_status_options(parser)
 
 
 async def publish_command(
@@ -86,8 +99,14 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("cpf mission needs --connect ENDPOINT (a router or an agent)")
     if not (args.in_s >= 0 and args.repeat_s >= 0 and args.alive_wait_s >= 0):
         raise ConfigError("--in, --repeat-s and --alive-wait-s must be numbers, not negative")
-    settings = ZenohSettings(mode=args.mode, connect=endpoints(args.connect))
+    settings = with_tls(ZenohSettings(mode=args.mode, connect=endpoints(args.connect)), args)
+    check_tls(settings)
     key = load_key(args.key_file) if args.key_file else None
+    route_log("cpf mission")
+    if args.action == "status":
+        from agent.commands.status import watch
+
+        return watch(args, settings, mission, key)
     kind = Kind.START if args.action == "start" else Kind.ABORT
     epoch_s = time.time() + args.in_s if kind is Kind.START else time.time()
     alive = asyncio.run(

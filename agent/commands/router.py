@@ -16,7 +16,9 @@ import json
 import signal
 import threading
 
-from agent.runtime.bus import TlsFiles, ZenohSettings, endpoints, zenoh_config
+from agent.runtime.acl import mission_acl
+from agent.runtime.bus import ZenohSettings, endpoints, open_config, zenoh_config
+from agent.runtime.tls import add_tls_options, check_tls, route_log, with_tls
 from protocol.errors import ConfigError
 
 
@@ -25,33 +27,36 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--listen",
         action="append",
         metavar="ENDPOINT",
-        help="where to accept sessions, e.g. tcp/0.0.0.0:7447 (repeatable)",
+        help="where to accept sessions, e.g. tls/192.168.10.1:7447 or tcp/127.0.0.1:7447 "
+        "(repeatable; an address, not 0.0.0.0, so only that interface is served)",
     )
-    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+    parser.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="another router to join (repeatable)",
+    )
     parser.add_argument("--config", metavar="FILE", help="a Zenoh JSON5 configuration file")
-    parser.add_argument("--tls-root-ca", metavar="PEM")
-    parser.add_argument("--tls-certificate", metavar="PEM")
-    parser.add_argument("--tls-private-key", metavar="PEM")
-
-
-def _tls(args: argparse.Namespace) -> TlsFiles | None:
-    cert, key = args.tls_certificate, args.tls_private_key
-    if (cert or key) and not args.tls_root_ca:
-        given = "--tls-certificate" if cert else "--tls-private-key"
-        raise ConfigError(f"{given} needs --tls-root-ca PEM too (TLS is off without)")
-    if bool(cert) != bool(key):
-        missing = "--tls-private-key" if cert else "--tls-certificate"
-        raise ConfigError(f"mutual TLS needs {missing} PEM as well")
-    return TlsFiles(args.tls_root_ca, cert, key) if args.tls_root_ca else None
+    add_tls_options(parser)
+    parser.add_argument(
+        "--acl-mission",
+        action="append",
+        default=[],
+        metavar="MISSION",
+        help="with mutual TLS: only this mission's vehicles (certificate names vehicle-<id>) "
+        "and the operator may publish on its keys, each vehicle only on its own (repeatable)",
+    )
 
 
 def _settings(args: argparse.Namespace) -> ZenohSettings:
-    tls = _tls(args)
-    return ZenohSettings(
-        mode="router",
-        listen=endpoints(args.listen or []),
-        connect=endpoints(args.connect),
-        tls=tls,
+    return with_tls(
+        ZenohSettings(
+            mode="router",
+            listen=endpoints(args.listen or []),
+            connect=endpoints(args.connect),
+        ),
+        args,
     )
 
 
@@ -81,32 +86,30 @@ def open_router(args: argparse.Namespace):
     if not args.config:
         if not settings.listen:
             raise ConfigError("cpf router needs --listen ENDPOINT or --config FILE")
+        check_tls(settings)
         config = zenoh_config(settings)
-        config.insert_json5("adminspace", _ADMIN_READ_ONLY)
+        listen = settings.listen
+    else:
         try:
-            session = zenoh.open(config)
-        except zenoh.ZError as exc:
-            raise ConfigError(
-                f"cannot open a Zenoh router on {', '.join(settings.listen)}: {exc}"
-            ) from None
-        return session, listening_locators(session, settings.listen)
-    try:
-        config = zenoh.Config.from_file(args.config)
-    except (zenoh.ZError, OSError) as exc:
-        raise ConfigError(f"{args.config}: not a usable Zenoh configuration ({exc})") from None
-    config.insert_json5("mode", json.dumps("router"))
+            config = zenoh.Config.from_file(args.config)
+        except (zenoh.ZError, OSError) as exc:
+            raise ConfigError(f"{args.config}: not a usable Zenoh configuration ({exc})") from None
+        config.insert_json5("mode", json.dumps("router"))
+        base = zenoh_config(settings)
+        for key in ("listen/endpoints", "connect/endpoints", "transport/link/tls"):
+            if (key.endswith("endpoints") and json.loads(base.get_json(key))) or (
+                key.endswith("tls") and settings.tls is not None
+            ):
+                config.insert_json5(key, base.get_json(key))
+        listen = tuple(json.loads(config.get_json("listen/endpoints")))
     config.insert_json5("adminspace", _ADMIN_READ_ONLY)
-    base = zenoh_config(settings)
-    for key in ("listen/endpoints", "connect/endpoints", "transport/link/tls"):
-        if (key.endswith("endpoints") and json.loads(base.get_json(key))) or (
-            key.endswith("tls") and settings.tls is not None
-        ):
-            config.insert_json5(key, base.get_json(key))
-    try:
-        session = zenoh.open(config)
-    except zenoh.ZError as exc:
-        raise ConfigError(f"{args.config}: cannot open the router ({exc})") from None
-    listen = tuple(json.loads(config.get_json("listen/endpoints")))
+    if args.acl_mission:
+        if settings.tls is None or not settings.tls.certificate:
+            raise ConfigError("--acl-mission needs mutual TLS (--tls-root-ca, "
+                              "--tls-certificate, --tls-private-key)")  # fmt: skip
+        config.insert_json5("access_control", json.dumps(mission_acl(args.acl_mission)))
+    what = "a Zenoh router" + (f" from {args.config}" if args.config else "")
+    session = open_config(config, settings, what)
     return session, listening_locators(session, listen)
 
 
@@ -115,6 +118,7 @@ def run(args: argparse.Namespace) -> int:
     previous = {
         sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)
     }
+    route_log("cpf router")
     try:
         session, listen = open_router(args)
         print(f"cpf router: listening on {', '.join(listen) or '(no endpoints)'}", flush=True)

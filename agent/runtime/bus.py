@@ -248,17 +248,25 @@ def zenoh_config(settings: ZenohSettings) -> Any:
 
 def open_session(settings: ZenohSettings) -> Any:
     """A Zenoh session for `settings`; a failure says which endpoints could not be used."""
+    return open_config(zenoh_config(settings), settings)
+
+
+def open_config(config: Any, settings: ZenohSettings, what: str = "") -> Any:
+    """`zenoh.open(config)`; a failure says which endpoints could not be used and why (the
+    TLS refusal Zenoh logged, see `agent.runtime.zenoh_log`)."""
     import zenoh
 
+    from agent.runtime.tls import failure_reason
+    from agent.runtime.zenoh_log import clean
     from protocol.errors import ConfigError
 
     try:
-        return zenoh.open(zenoh_config(settings))
+        return zenoh.open(config)
     except zenoh.ZError as exc:
         endpoints = ", ".join(settings.listen + settings.connect) or "no endpoints"
-        raise ConfigError(
-            f"cannot open a Zenoh {settings.mode} session ({endpoints}): {exc}"
-        ) from None
+        what = what or f"a Zenoh {settings.mode} session"
+        why = failure_reason() or clean(str(exc))
+        raise ConfigError(f"cannot open {what} ({endpoints}): {why}") from None
 
 
 class ZenohBus:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import signal
+from dataclasses import replace
 from pathlib import Path
 
 from agent.runtime.config import (
@@ -24,6 +25,7 @@ from agent.runtime.config import (
     apply_overrides,
     load_agent_config,
 )
+from agent.runtime.tls import add_tls_options, check_tls, open_agent_bus, with_tls
 from protocol.errors import ConfigError
 
 
@@ -36,6 +38,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--fault-injection", action="store_true", help=argparse.SUPPRESS)
     add_override_options(parser)
+    add_tls_options(parser)
 
 
 def events_path(log_dir: str | Path, vehicle_id: int) -> Path:
@@ -50,13 +53,12 @@ async def main(
     fault_injection: bool = False,
 ) -> int:
     from agent.runtime.agent import Agent
-    from agent.runtime.bus import ZenohBus
     from agent.runtime.clock import WallClock
     from agent.runtime.events import EventLog
     from agent.runtime.vehicle import MavsdkVehicle
 
     events = EventLog(events_path(config.log_dir, config.vehicle_id), config.vehicle_id)
-    bus = ZenohBus(config.zenoh)
+    bus = await open_agent_bus(config.zenoh, events)
     vehicle = MavsdkVehicle(
         config.mavsdk_url,
         own_system_id=config.own_system_id,
@@ -94,6 +96,8 @@ def run(args: argparse.Namespace) -> int:
     from protocol.wire import load_key
 
     config = apply_overrides(load_agent_config(args.config), args)
+    config = replace(config, zenoh=with_tls(config.zenoh, args))
+    check_tls(config.zenoh, config.path)
     mission = load_mission(config.mission)
     if config.vehicle_id not in mission.ids:
         raise ConfigError(
