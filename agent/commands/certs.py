@@ -12,7 +12,9 @@ Made with the `openssl` command (no Python dependency); ECDSA P-256 keys, X.509 
                                         --vehicle-host templates (`{id}` is the vehicle id)
     operator.pem, operator-key.pem      CN operator: client only, for `cpf mission`
 
-The common names are the subjects of `cpf router --acl-mission` (`agent.runtime.acl`). Private
+The CA's name has a random suffix, so two deployments' CAs never share a name (a client of
+the other would be refused as "bad signature" instead of "unknown CA"). The common names are
+the subjects of `cpf router --acl-mission` (`agent.runtime.acl`). Private
 keys are written 0600. `make_certificates` is the same for `cpf fleet`'s throw-away set.
 `cpf keygen FILE` writes a fresh pre-shared HMAC key (32 random bytes as hex, mode 0600).
 """
@@ -189,8 +191,9 @@ def make_certificates(
     with tempfile.TemporaryDirectory(prefix="cpf-certs-") as tmp_name:
         tmp = Path(tmp_name)
         _key(out / "ca-key.pem", tmp)
-        _openssl("req", "-x509", "-new", "-key", str(out / "ca-key.pem"), "-subj",
-                 "/CN=cpf mission CA", "-days", str(days), "-out", str(out / "ca.pem"),
+        ca_name = f"/CN=cpf mission CA {secrets.token_hex(4)}"  # unique: never two CAs of a name
+        _openssl("req", "-x509", "-new", "-key", str(out / "ca-key.pem"), "-subj", ca_name,
+                 "-days", str(days), "-out", str(out / "ca.pem"),
                  "-addext", "basicConstraints=critical,CA:TRUE",
                  "-addext", "keyUsage=critical,keyCertSign,cRLSign", cwd=tmp)  # fmt: skip
         both = "serverAuth,clientAuth"

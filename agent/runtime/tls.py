@@ -101,7 +101,8 @@ def route_log(prefix: str) -> zenoh_log.ZenohLog | None:
 
 def _outgoing_refusals(log: zenoh_log.ZenohLog) -> list[str]:
     """TLS refusals of links this process opened (not of clients refused by its listener)."""
-    return [r for r in log.tls_refusals() if r.startswith("Unable to connect to tls/")]
+    prefixes = ("Unable to connect to tls/", "Unable to connect to configured peer tls/")
+    return [r for r in log.tls_refusals() if r.startswith(prefixes)]
 
 
 async def refused_at_start(session: Any, settings: ZenohSettings, wait_s: float = 3.0) -> None:
@@ -143,7 +144,7 @@ async def open_agent_bus(settings: ZenohSettings, events: Any) -> Any:
     loop = asyncio.get_running_loop()
 
     def sink(line: zenoh_log.LogLine) -> None:  # the log reader's thread
-        text = (zenoh_log.tls_reason(line.text) if line.level == "WARN" else None) or line.text
+        text = zenoh_log.tls_reason(line.text) or line.text
         try:
             loop.call_soon_threadsafe(
                 lambda: events.write("zenoh", level=line.level, target=line.target, text=text)

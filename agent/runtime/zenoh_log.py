@@ -12,7 +12,8 @@ event log for `cpf agent`); every other line (the command's own prints, a child 
 on to the real stdout unchanged and in order. At exit the pipe is drained and fd 1 restored.
 
 The level is `warn` unless `RUST_LOG` says otherwise (`RUST_LOG=zenoh=debug`); TLS refusals
-are logged at `warn` on both sides. `NO_COLOR` is set so the lines carry no ANSI escapes.
+are logged at `warn` on both sides, except a peer's, which Zenoh logs at `debug` and which are
+kept from that level too. `NO_COLOR` is set so the lines carry no ANSI escapes.
 Installed once per process and only when stdout is the process's real stdout (not inside a
 test's capture); `installed()` is None otherwise and the commands work as before, without
 reasons.
@@ -87,6 +88,8 @@ _HINTS = (
         "the other side's certificate does not name the host connected to: it needs a SAN for "
         "it (an IP SAN when reached by address)",
     ),
+    ("BadSignature", "the certificate's signature does not match the CA of that name"),
+    ("DecryptError", "the other side found our certificate's signature wrong (another CA?)"),
     ("InvalidContentType", "a client spoke plain TCP, not TLS, to this tls/ listener"),
     ("BadCertificate", "the other side refused our certificate"),
     ("invalid peer certificate", "the other side's certificate was refused"),
@@ -112,6 +115,7 @@ class ZenohLog:
         self._lock = threading.Lock()
         self.recent: deque[LogLine] = deque(maxlen=200)
         self._marks = 0
+        self.verbose = "RUST_LOG" in os.environ  # the user chose the levels: keep every line
         self._seen_mark = 0
         self._thread = threading.Thread(target=self._pump, name="zenoh-log", daemon=True)
         self._thread.start()
@@ -135,7 +139,7 @@ class ZenohLog:
         self.sync()
         with self._lock:
             lines = list(self.recent)
-        return [r for r in (tls_reason(x.text) for x in lines if x.level == "WARN") if r]
+        return [r for r in (tls_reason(x.text) for x in lines) if r]
 
     def _pump(self) -> None:
         with open(self._read_fd, "rb", buffering=0) as pipe:
@@ -153,6 +157,9 @@ class ZenohLog:
             self._seen_mark = int(raw[len(_MARK) :])
             return
         line = parse(raw.decode("utf-8", "replace"))
+        if line is not None and not self.verbose and line.level in ("DEBUG", "TRACE"):
+            if not line.text.startswith("Unable to connect"):
+                return  # only the orchestrator's refusals are wanted at debug (see install)
         if line is None:
             try:
                 os.write(self._stdout_fd, raw)
@@ -179,7 +186,7 @@ def stderr_sink(prefix: str) -> Sink:
     it means)."""
 
     def sink(line: LogLine) -> None:
-        text = (tls_reason(line.text) if line.level == "WARN" else None) or line.text
+        text = tls_reason(line.text) or line.text
         print(f"{prefix}: zenoh {line.level} {line.target}: {text}", file=sys.stderr, flush=True)
 
     return sink
@@ -218,7 +225,10 @@ def install(sink: Sink, level: str = "warn") -> ZenohLog | None:
         _INSTALLED.join(1.0)
 
     atexit.register(restore)
-    zenoh.init_log_from_env_or(level)
+    # A peer's refused links are logged at debug only ("Unable to connect to configured peer
+    # ...! <reason>. Retry in 1s."), so the orchestrator is read at debug and its other lines
+    # are dropped by the reader.
+    zenoh.init_log_from_env_or(f"{level},zenoh::net::runtime::orchestrator=debug")
     return _INSTALLED
 
 

@@ -1,0 +1,299 @@
+"""Mutual TLS end to end on loopback: certificates from `cpf certs init`, a real `cpf router`
+with mutual TLS, `cpf mission start|status` with the operator's certificate, real Zenoh
+sessions holding vehicle certificates, one real `cpf agent`; refusals named on both sides."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from agent_util import stop_process, wait_for
+
+from agent.netutil import free_tcp_port, free_udp_block
+from agent.runtime.bus import ZenohBus, ZenohSettings, open_session
+from protocol import Kind, Receiver, Sender
+from protocol import keys as keyexpr
+from protocol.wire import mission_id_of_file, with_state
+
+pytestmark = [
+    pytest.mark.integration,
+    pytest.mark.skipif(shutil.which("openssl") is None, reason="cpf certs needs openssl"),
+]
+
+CPF = [sys.executable, "-m", "agent.cli"]
+PAIR = Path(__file__).parent / "missions" / "pair.toml"
+KEY_HEX = "c3" * 32
+
+
+def cpf(*args: str, timeout_s: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run([*CPF, *args], capture_output=True, text=True, timeout=timeout_s)
+
+
+def tls_args(d: Path, name: str) -> list[str]:
+    return ["--tls-root-ca", str(d / "ca.pem"), "--tls-certificate", str(d / f"{name}.pem"),
+            "--tls-private-key", str(d / f"{name}-key.pem")]  # fmt: skip
+
+
+def settings(d: Path, name: str, endpoint: str) -> ZenohSettings:
+    from agent.runtime.bus import TlsFiles
+
+    tls = TlsFiles(str(d / "ca.pem"), str(d / f"{name}.pem"), str(d / f"{name}-key.pem"))
+    return ZenohSettings(mode="client", connect=(endpoint,), tls=tls)
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory):
+    """The mission's certificates and, in another directory, those of a stranger's CA."""
+    root = tmp_path_factory.mktemp("pki")
+    for name, extra in (("mission", ["--vehicles", "1-3"]), ("other", ["--vehicles", "1"])):
+        proc = cpf("certs", "init", str(root / name), *extra)
+        assert proc.returncode == 0, proc.stderr
+    key = root / "mission.key"
+    assert cpf("keygen", str(key)).returncode == 0
+    assert os.stat(key).st_mode & 0o777 == 0o600
+    return root / "mission", root / "other", key
+
+
+@pytest.fixture
+def router(pki, tmp_path):
+    """`cpf router` with mutual TLS and the pair mission's access control."""
+    ca, _, _ = pki
+    endpoint = f"tls/127.0.0.1:{free_tcp_port()}"
+    err = tmp_path / "router.err"
+    with err.open("w") as err_file:
+        proc = subprocess.Popen(
+            [*CPF, "router", "--listen", endpoint, *tls_args(ca, "router"),
+             "--acl-mission", str(PAIR)],
+            stdout=subprocess.PIPE, stderr=err_file, text=True,
+        )  # fmt: skip
+    try:
+        line = proc.stdout.readline()
+        assert f"listening on {endpoint}" in line, err.read_text()
+        yield endpoint, err
+    finally:
+        stop_process(proc)
+
+
+async def test_mission_start_over_mutual_tls_reaches_the_vehicles(pki, router):
+    ca, _, key = pki
+    endpoint, _ = router
+    _, mid = mission_id_of_file(PAIR)
+    got: dict[int, list] = {1: [], 2: []}
+    buses = []
+    try:
+        for vid in (1, 2):
+            bus = ZenohBus(settings(ca, f"vehicle-{vid}", endpoint))
+            rx = Receiver(mid, key=bytes.fromhex(KEY_HEX))
+            bus.subscribe(
+                keyexpr.cmd(mid), lambda k, p, rx=rx, vid=vid: got[vid].append(rx.accept(p))
+            )
+            bus.declare_alive(keyexpr.alive(mid, vid))
+            buses.append(bus)
+        key.write_text(KEY_HEX)
+        proc = await asyncio.create_subprocess_exec(
+            *CPF, "mission", "start", str(PAIR), "--in", "5", "--connect", endpoint,
+            *tls_args(ca, "operator"), "--key-file", str(key), "--repeat-s", "0.5",
+            stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+        )  # fmt: skip
+        out, err = await proc.communicate()
+        assert proc.returncode == 0, err.decode()
+        assert "agents alive: 1, 2" in out.decode()
+        for vid in (1, 2):
+            await wait_for(lambda v=vid: any(m and m.kind is Kind.START for m in got[v]))
+            start = next(m for m in got[vid] if m is not None)
+            assert start.sender == 0 and start.t_s > time.time()
+        for bus in buses:  # the links really are TLS
+            assert all(link.dst.startswith("tls/") for link in bus.session.info.links())
+    finally:
+        for bus in buses:
+            bus.close()
+
+
+@pytest.mark.parametrize(
+    ("who", "client_says", "router_says"),
+    [
+        ("none", "CertificateRequired", "peer sent no certificates"),
+        ("other", "UnknownCA", "invalid peer certificate: UnknownIssuer"),
+    ],
+)
+def test_a_client_without_the_missions_certificate_is_refused_and_both_sides_say_why(
+    pki, router, who, client_says, router_says
+):
+    ca, other, key = pki
+    endpoint, router_err = router
+    creds = ["--tls-root-ca", str(ca / "ca.pem")]
+    if who == "other":  # trusts the mission's CA, but holds a stranger's certificate
+        creds += tls_args(other, "operator")[2:]
+    proc = cpf("mission", "abort", str(PAIR), "--connect", endpoint, *creds,
+               "--key-file", str(key), "--repeat-s", "0.2", "--alive-wait-s", "0.2")  # fmt: skip
+    assert proc.returncode == 2
+    error = proc.stderr.strip().splitlines()[-1]
+    assert error.startswith("cpf mission: error: cannot open a Zenoh client session")
+    assert "TLS refused" in error and client_says in error, proc.stderr
+    deadline = time.monotonic() + 5
+    while router_says not in router_err.read_text() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert f"cpf router: zenoh WARN zenoh_link_tls::unicast: {router_says}" in (
+        router_err.read_text()
+    )
+
+
+def test_a_router_certificate_without_the_address_as_san_is_refused_by_name(pki, tmp_path):
+    _, _, key = pki
+    d = tmp_path / "pki"
+    assert cpf("certs", "init", str(d), "--router-host", "192.0.2.7").returncode == 0
+    endpoint = f"tls/127.0.0.1:{free_tcp_port()}"
+    argv = [*CPF, "router", "--listen", endpoint, *tls_args(d, "router")]
+    router = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        assert "listening" in router.stdout.readline()
+        creds = [*tls_args(d, "operator"), "--key-file", str(key)]
+        proc = cpf("mission", "abort", str(PAIR), "--connect", endpoint, *creds)
+    finally:
+        stop_process(router)
+    assert proc.returncode == 2
+    assert 'not valid for name "127.0.0.1"' in proc.stderr and "IP SAN" in proc.stderr
+
+
+async def test_only_the_missions_vehicles_publish_and_each_only_as_itself(pki, router):
+    ca, _, _ = pki
+    endpoint, _ = router
+    _, mid = mission_id_of_file(PAIR)
+    heard: list[tuple[str, bytes]] = []
+    names = ("operator", "vehicle-1", "vehicle-2", "vehicle-3")  # vehicle 3 is not in "pair"
+    buses = {n: ZenohBus(settings(ca, n, endpoint)) for n in names}
+    buses["listener"] = ZenohBus(settings(ca, "router", endpoint))  # reads only, via the router
+    try:
+        buses["listener"].subscribe(f"cpf/{keyexpr.mission_segment(mid)}/**",
+                                    lambda k, p: heard.append((k, p)))  # fmt: skip
+        attempts = [
+            ("vehicle-1", keyexpr.state(mid, 1), b"own"),
+            ("vehicle-1", keyexpr.state(mid, 2), b"as-2"),
+            ("vehicle-2", keyexpr.status(mid, 2), b"own"),
+            ("vehicle-3", keyexpr.state(mid, 3), b"stranger"),
+            ("operator", keyexpr.state(mid, 1), b"operator-as-1"),
+            ("operator", keyexpr.cmd(mid), b"command"),
+        ]
+        allowed = {(keyexpr.state(mid, 1), b"own"), (keyexpr.status(mid, 2), b"own"),
+                   (keyexpr.cmd(mid), b"command")}  # fmt: skip
+        for _ in range(60):
+            for name, key, payload in attempts:
+                buses[name].publish(key, payload)
+            await asyncio.sleep(0.05)
+            if allowed <= set(heard):
+                break
+        await asyncio.sleep(0.3)
+        assert set(heard) == allowed
+    finally:
+        for bus in buses.values():
+            bus.close()
+
+
+async def test_mission_status_shows_phases_and_warns_of_a_vehicle_that_drops_out(pki, router):
+    ca, _, key = pki
+    endpoint, _ = router
+    _, mid = mission_id_of_file(PAIR)
+    from agent.runtime.agent import Phase
+
+    buses = {v: ZenohBus(settings(ca, f"vehicle-{v}", endpoint)) for v in (1, 2)}
+    senders = {v: Sender(mid, v, key=bytes.fromhex(KEY_HEX)) for v in (1, 2)}
+    for v, bus in buses.items():
+        bus.declare_alive(keyexpr.alive(mid, v))
+    key.write_text(KEY_HEX)
+    proc = await asyncio.create_subprocess_exec(
+        *CPF, "mission", "status", str(PAIR), "--connect", endpoint, *tls_args(ca, "operator"),
+        "--key-file", str(key), "--once", "--watch-s", "3", "--quiet-s", "1.5",
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+    )  # fmt: skip
+    try:
+        t0 = time.monotonic()
+        while proc.returncode is None and time.monotonic() - t0 < 15:
+            t = time.monotonic() - t0
+            coordinating = with_state(0, int(Phase.COORDINATING))
+            status = senders[1].encode(Kind.STATUS, t, 0.9 * t, 1.25, coordinating)
+            buses[1].publish(keyexpr.status(mid, 1), status)
+            if 2 in buses and t < 1.0:
+                buses[2].publish(keyexpr.status(mid, 2), senders[2].encode(Kind.READY, -1.0))
+            elif 2 in buses:
+                buses.pop(2).close()  # vehicle 2's agent is gone
+            await asyncio.sleep(0.1)
+        out, err = await asyncio.wait_for(proc.communicate(), 15)
+    finally:
+        for bus in buses.values():
+            bus.close()
+    table = out.decode().splitlines()
+    row = {line.split()[0]: line.split() for line in table[2:]}
+    assert row["1"][1] == "COORDINATING" and row["1"][-1] == "yes"
+    assert row["2"][1] == "READY" and "QUIET" in table[3] and row["2"][-1] == "no"
+    assert "vehicle 2 dropped out" in err.decode()
+    assert "vehicle 2 quiet for" in err.decode()
+    assert proc.returncode == 1  # not every vehicle was heard at the end
+
+
+def test_real_agent_over_tls_is_seen_and_one_with_another_cas_certificate_fails(
+    pki, router, tmp_path
+):
+    """The agent flies nothing here (no simulator): in CONNECT it already publishes STATUS
+    and takes START over mutual TLS; with a stranger's certificate it exits at once."""
+    ca, other, key = pki
+    endpoint, router_err = router
+    key.write_text(KEY_HEX)
+    key.chmod(0o600)
+
+    def agent_file(vid: int, d: Path) -> Path:
+        path = tmp_path / f"agent-{vid}-{d.name}.toml"
+        path.write_text(
+            f'[agent]\nvehicle_id = {vid}\nmission = "{PAIR}"\n'
+            f'mavsdk_url = "udpin://127.0.0.1:{free_udp_block(1)}"\nkey_file = "{key}"\n'
+            f'log_dir = "{tmp_path / d.name}"\n\n[zenoh]\nmode = "peer"\n'
+            f'connect = ["{endpoint}"]\ntls = {{ root_ca = "{ca / "ca.pem"}", '
+            f'certificate = "{d / f"vehicle-{vid}.pem"}", '
+            f'private_key = "{d / f"vehicle-{vid}-key.pem"}" }}\n'
+        )
+        return path
+
+    rogue = subprocess.run([*CPF, "agent", "--config", str(agent_file(1, other))],
+                           capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert rogue.returncode == 2
+    assert "TLS refused" in rogue.stderr and "UnknownCA" in rogue.stderr, rogue.stderr
+    from agent.runtime.events import read_events
+
+    logged = [e["text"] for e in read_events(tmp_path / "other" / "events-1.jsonl")
+              if e["event"] == "zenoh"]  # fmt: skip
+    assert any("UnknownCA" in text for text in logged)  # in the agent's own log too
+    _, mid = mission_id_of_file(PAIR)
+    agent = subprocess.Popen([*CPF, "agent", "--config", str(agent_file(1, ca))],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    try:
+        status = cpf("mission", "status", str(PAIR), "--connect", endpoint,
+                     *tls_args(ca, "operator"), "--key-file", str(key), "--once",
+                     "--watch-s", "4")  # fmt: skip
+        rows = {line.split()[0]: line.split() for line in status.stdout.splitlines()[2:]}
+        assert rows["1"][1] == "CONNECT", status.stdout + status.stderr
+
+        events = tmp_path / "mission" / "events-1.jsonl"
+        session = open_session(settings(ca, "vehicle-2", endpoint))  # alive: START goes out
+        try:
+            token = session.liveliness().declare_token(keyexpr.alive(mid, 2))  # noqa: F841
+            start = cpf("mission", "start", str(PAIR), "--in", "5", "--connect", endpoint,
+                        *tls_args(ca, "operator"), "--key-file", str(key))  # fmt: skip
+        finally:
+            session.close()
+        assert start.returncode == 0, start.stderr
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline:
+            if any(e["event"] == "start_received" for e in read_events(events)):
+                break
+            time.sleep(0.1)
+        assert any(e["event"] == "start_received" for e in read_events(events))
+    finally:
+        agent.send_signal(signal.SIGTERM)
+        stop_process(agent, 20)
+    assert "invalid peer certificate: UnknownIssuer" in router_err.read_text()
