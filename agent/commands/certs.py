@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import ipaddress
+import json
 import os
 import re
 import secrets
@@ -124,6 +125,32 @@ class Certificates:
 
     def vehicle(self, vehicle_id: int) -> TlsFiles:
         return self.tls(vehicle_name(vehicle_id))
+
+    def argv(self, name: str) -> list[str]:
+        """The `--tls-*` options of `name` for `cpf router`, `cpf mission`, `cpf agent`."""
+        return tls_argv(self.tls(name))
+
+    def agent_toml(self, vehicle_id: int) -> str:
+        """The agent file's `tls = {...}` line (inside `[zenoh]`) of vehicle `vehicle_id`."""
+        files = self.vehicle(vehicle_id)
+        return (
+            f"tls = {{ root_ca = {json.dumps(files.root_ca)}, certificate = "
+            f"{json.dumps(files.certificate)}, private_key = {json.dumps(files.private_key)} }}"
+        )
+
+
+def tls_argv(files: TlsFiles) -> list[str]:
+    """`files` as the command-line options every cpf command takes."""
+    argv = ["--tls-root-ca", files.root_ca]
+    if files.certificate and files.private_key:
+        argv += ["--tls-certificate", files.certificate, "--tls-private-key", files.private_key]
+    return argv
+
+
+def throwaway(out: str | Path, vehicles: tuple[int, ...]) -> Certificates:
+    """A fresh set for one loopback run (`cpf fleet`): hosts 127.0.0.1 and localhost, valid
+    two days, replacing whatever set was there."""
+    return make_certificates(out, vehicles, days=2, force=True)
 
 
 def _openssl(*args: str, cwd: Path) -> None:

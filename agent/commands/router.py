@@ -4,9 +4,14 @@ Agents in client mode (or peers that cannot reach each other directly) connect t
 endpoints come from `--listen` or from a Zenoh JSON5 file (`--config`, e.g.
 `configs/zenoh/router.json5`); the command-line endpoints win. It prints the locators it
 actually listens on (`tcp/127.0.0.1:0` becomes the port the system gave), read from the
-router's own admin space, which is enabled read-only as `zenohd` does. TLS: `--tls-root-ca`
-alone, or with both `--tls-certificate` and `--tls-private-key` (mutual TLS); any other
-combination is refused. Runs until SIGINT/SIGTERM.
+router's own admin space, which is enabled read-only as `zenohd` does.
+
+TLS (`agent.runtime.tls`, files from `cpf certs init`): a `tls/` listener needs the mission's
+CA, the router's certificate and its key, and then requires mutual TLS: a client without a
+certificate signed by that CA is refused, and the refusal is logged with its reason on stderr
+(`cpf router: zenoh WARN ...: peer sent no certificates`). `--acl-mission MISSION` adds Zenoh
+access control by certificate name (`agent.runtime.acl`). Half a TLS setup is refused.
+Runs until SIGINT/SIGTERM.
 """
 
 from __future__ import annotations
