@@ -297,3 +297,107 @@ def test_real_agent_over_tls_is_seen_and_one_with_another_cas_certificate_fails(
         agent.send_signal(signal.SIGTERM)
         stop_process(agent, 20)
     assert "invalid peer certificate: UnknownIssuer" in router_err.read_text()
+
+
+def _loopback_alias_free(host: str) -> bool:
+    try:
+        free_tcp_port(host)
+        return True
+    except OSError:
+        return False
+
+
+needs_aliases = pytest.mark.skipif(
+    not _loopback_alias_free("127.0.0.12"), reason="needs 127.0.0.0/8 on lo"
+)
+
+
+@pytest.fixture
+def start_router():
+    """Start `cpf router`s with mutual TLS from a certificate directory; stopped by PID."""
+    procs = []
+
+    def start(d: Path) -> str:
+        endpoint = f"tls/127.0.0.1:{free_tcp_port()}"
+        argv = [*CPF, "router", "--listen", endpoint, *tls_args(d, "router")]
+        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        procs.append(proc)
+        assert "listening" in proc.stdout.readline()
+        return endpoint
+
+    yield start
+    for proc in procs:
+        stop_process(proc)
+
+
+def peer_certificates(d: Path, *hosts: str) -> Path:
+    extra = [arg for host in hosts for arg in ("--vehicle-host", host)]
+    assert cpf("certs", "init", str(d), "--vehicles", "1-2", *extra).returncode == 0
+    return d
+
+
+@needs_aliases
+async def test_peers_link_directly_when_their_certificates_name_their_listeners(
+    tmp_path, start_router
+):
+    """Vehicle k listens on 127.0.0.1k (as on 192.168.10.1k in the field); peers learn each
+    other's listeners from the router and connect there, so a vehicle's certificate is a
+    server certificate for its own address: `--vehicle-host 127.0.0.1{id}`."""
+    d = peer_certificates(tmp_path / "pki", "127.0.0.1{id}")
+    endpoint = start_router(d)
+    buses = []
+    try:
+        for v in (1, 2):
+            listen = f"tls/127.0.0.1{v}:{free_tcp_port(f'127.0.0.1{v}')}"
+            tls = settings(d, f"vehicle-{v}", endpoint).tls
+            buses.append(ZenohBus(ZenohSettings("peer", (listen,), (endpoint,), tls)))
+        links = buses[0].session.info.links
+        await wait_for(lambda: any(x.dst.startswith("tls/127.0.0.12:") for x in links()), 10)
+    finally:
+        for bus in buses:
+            bus.close()
+
+
+@needs_aliases
+def test_peers_whose_certificates_lack_their_listen_address_are_refused_by_name_and_say_so(
+    pki, tmp_path, start_router
+):
+    """Certificates for 127.0.0.1 only, agents listening on 127.0.0.11 and .12: the direct link
+    is refused by name and both real agents log why (the router still relays)."""
+    _, _, key = pki
+    d = peer_certificates(tmp_path / "pki")
+    endpoint = start_router(d)
+    logs = tmp_path / "logs"
+    agents = []
+    try:
+        for v in (1, 2):
+            path = tmp_path / f"agent-{v}.toml"
+            port = free_tcp_port(f"127.0.0.1{v}")
+            path.write_text(
+                f'[agent]\nvehicle_id = {v}\nmission = "{PAIR}"\n'
+                f'mavsdk_url = "udpin://127.0.0.1:{free_udp_block(1)}"\nkey_file = "{key}"\n'
+                f'log_dir = "{logs}"\n\n[zenoh]\nmode = "peer"\n'
+                f'connect = ["{endpoint}"]\nlisten = ["tls/127.0.0.1{v}:{port}"]\n'
+                f'tls = {{ root_ca = "{d / "ca.pem"}", certificate = "{d / f"vehicle-{v}.pem"}", '
+                f'private_key = "{d / f"vehicle-{v}-key.pem"}" }}\n'
+            )
+            argv = [*CPF, "agent", "--config", str(path)]
+            agents.append(
+                subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            )
+        from agent.runtime.events import read_events
+
+        def refusals() -> list[str]:
+            paths = [logs / f"events-{v}.jsonl" for v in (1, 2)]
+            name = 'not valid for name "127.0.0.1'
+            return [e["text"] for p in paths if p.exists() for e in read_events(p)
+                    if e["event"] == "zenoh" and name in e["text"]]  # fmt: skip
+
+        deadline = time.monotonic() + 20
+        while not refusals() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert refusals() and "IP SAN" in refusals()[0]
+        assert all(agent.poll() is None for agent in agents)  # not fatal: the router relays
+    finally:
+        for agent in agents:
+            stop_process(agent, 20)

@@ -12,11 +12,11 @@ event log for `cpf agent`); every other line (the command's own prints, a child 
 on to the real stdout unchanged and in order. At exit the pipe is drained and fd 1 restored.
 
 The level is `warn` unless `RUST_LOG` says otherwise (`RUST_LOG=zenoh=debug`); TLS refusals
-are logged at `warn` on both sides, except a peer's, which Zenoh logs at `debug` and which are
-kept from that level too. `NO_COLOR` is set so the lines carry no ANSI escapes.
-Installed once per process and only when stdout is the process's real stdout (not inside a
-test's capture); `installed()` is None otherwise and the commands work as before, without
-reasons.
+are logged at `warn` on both sides, except a peer's (to the configured endpoints at `debug`, to
+peers it learnt of at `trace`), which are kept from those levels too. `NO_COLOR` is set so
+the lines carry no ANSI escapes. Installed once per process and only when stdout is the
+process's real stdout (not inside a test's capture); `installed()` is None otherwise and the
+commands work as before, without reasons.
 """
 
 from __future__ import annotations
@@ -157,9 +157,9 @@ class ZenohLog:
             self._seen_mark = int(raw[len(_MARK) :])
             return
         line = parse(raw.decode("utf-8", "replace"))
-        if line is not None and not self.verbose and line.level in ("DEBUG", "TRACE"):
+        if line is not None and not self.verbose and line.level in ("INFO", "DEBUG", "TRACE"):
             if not line.text.startswith("Unable to connect"):
-                return  # only the orchestrator's refusals are wanted at debug (see install)
+                return  # below warn only the orchestrator's refusals are wanted (see install)
         if line is None:
             try:
                 os.write(self._stdout_fd, raw)
@@ -225,10 +225,11 @@ def install(sink: Sink, level: str = "warn") -> ZenohLog | None:
         _INSTALLED.join(1.0)
 
     atexit.register(restore)
-    # A peer's refused links are logged at debug only ("Unable to connect to configured peer
-    # ...! <reason>. Retry in 1s."), so the orchestrator is read at debug and its other lines
-    # are dropped by the reader.
-    zenoh.init_log_from_env_or(f"{level},zenoh::net::runtime::orchestrator=debug")
+    # A peer's refused links are logged below warn only: "Unable to connect to configured peer
+    # ...! <reason>. Retry in 1s." at debug, "Unable to connect to newly scouted peer ... on
+    # tls/...: <reason>" at trace. So the orchestrator is read at trace and the reader drops
+    # its other lines below warn.
+    zenoh.init_log_from_env_or(f"{level},zenoh::net::runtime::orchestrator=trace")
     return _INSTALLED
 
 
