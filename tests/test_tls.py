@@ -18,7 +18,7 @@ from agent_util import stop_process, wait_for
 
 from agent.netutil import free_tcp_port, free_udp_block
 from agent.runtime.bus import ZenohBus, ZenohSettings, open_session
-from protocol import Kind, Receiver, Sender
+from protocol import ConfigError, Kind, Receiver, Sender
 from protocol import keys as keyexpr
 from protocol.wire import mission_id_of_file, with_state
 
@@ -55,6 +55,13 @@ def pki(tmp_path_factory):
     for name, extra in (("mission", ["--vehicles", "1-3"]), ("other", ["--vehicles", "1"])):
         proc = cpf("certs", "init", str(root / name), *extra)
         assert proc.returncode == 0, proc.stderr
+    # An operator certificate of the mission's CA that expired: `-days -1` ends it before now.
+    d = root / "mission"
+    run = lambda *a: subprocess.run(["openssl", *a], check=True, capture_output=True, cwd=d)  # noqa: E731
+    run("req", "-new", "-key", "operator-key.pem", "-subj", "/CN=operator", "-out", "x.csr")
+    (d / "x.ext").write_text("extendedKeyUsage=clientAuth\n")
+    run("x509", "-req", "-in", "x.csr", "-CA", "ca.pem", "-CAkey", "ca-key.pem", "-set_serial",
+        "7", "-days", "-1", "-extfile", "x.ext", "-out", "expired.pem")  # fmt: skip
     key = root / "mission.key"
     assert cpf("keygen", str(key)).returncode == 0
     assert os.stat(key).st_mode & 0o777 == 0o600
@@ -141,6 +148,30 @@ def test_a_client_without_the_missions_certificate_is_refused_and_both_sides_say
     while router_says not in router_err.read_text() and time.monotonic() < deadline:
         time.sleep(0.05)
     assert f"cpf router: zenoh WARN zenoh_link_tls::unicast: {router_says}" in (
+        router_err.read_text()
+    )
+
+
+def test_an_expired_certificate_is_refused_here_and_by_the_router(pki, router):
+    ca, _, key = pki
+    endpoint, router_err = router
+    creds = ["--tls-root-ca", str(ca / "ca.pem"), "--tls-certificate", str(ca / "expired.pem"),
+             "--tls-private-key", str(ca / "operator-key.pem")]  # fmt: skip
+    proc = cpf("mission", "abort", str(PAIR), "--connect", endpoint, *creds,
+               "--key-file", str(key))  # fmt: skip
+    assert proc.returncode == 2
+    assert "expired.pem: expired on" in proc.stderr and "make a new one" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    # A session that offers it anyway (no local check in the library): the router refuses it.
+    from agent.runtime.bus import TlsFiles
+
+    tls = TlsFiles(str(ca / "ca.pem"), str(ca / "expired.pem"), str(ca / "operator-key.pem"))
+    with pytest.raises(ConfigError, match="cannot open a Zenoh client session"):
+        open_session(ZenohSettings(mode="client", connect=(endpoint,), tls=tls))
+    deadline = time.monotonic() + 5
+    while "Expired" not in router_err.read_text() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert "invalid peer certificate: Expired. (the other side's certificate has expired" in (
         router_err.read_text()
     )
 
@@ -401,3 +432,17 @@ def test_peers_whose_certificates_lack_their_listen_address_are_refused_by_name_
     finally:
         for agent in agents:
             stop_process(agent, 20)
+
+
+def test_a_nodes_own_certificate_is_checked_before_it_connects(pki):
+    from agent.runtime.bus import TlsFiles
+    from agent.runtime.tls import check_certificate
+
+    ca, _, _ = pki
+    mine = TlsFiles(str(ca / "ca.pem"), str(ca / "vehicle-1.pem"), str(ca / "vehicle-1-key.pem"))
+    assert check_certificate(mine, "vehicle-1") == []
+    (warning,) = check_certificate(mine, "vehicle-2")  # a copy-paste slip in an agent file
+    assert "names 'vehicle-1', not 'vehicle-2'" in warning and "--acl-mission" in warning
+    expired = TlsFiles(mine.root_ca, str(ca / "expired.pem"), str(ca / "operator-key.pem"))
+    with pytest.raises(ConfigError, match=r"expired on .*\(this clock"):
+        check_certificate(expired)

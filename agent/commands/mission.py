@@ -20,7 +20,7 @@ import sys
 import time
 
 from agent.runtime.bus import ZENOH_MODES, ZenohBus, ZenohSettings, endpoints
-from agent.runtime.tls import add_tls_options, check_tls, route_log, with_tls
+from agent.runtime.tls import add_tls_options, check_certificate, check_tls, route_log, with_tls
 from protocol import keys
 from protocol.errors import ConfigError
 from protocol.wire import OPERATOR_ID, Kind, Sender, load_key, mission_id_of_file
@@ -101,6 +101,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--in, --repeat-s and --alive-wait-s must be numbers, not negative")
     settings = with_tls(ZenohSettings(mode=args.mode, connect=endpoints(args.connect)), args)
     check_tls(settings)
+    check_certificate(settings.tls)  # expired or not yet valid: say so before connecting
     key = load_key(args.key_file) if args.key_file else None
     route_log("cpf mission")
     if args.action == "status":

@@ -19,11 +19,12 @@ from __future__ import annotations
 import argparse
 import json
 import signal
+import sys
 import threading
 
-from agent.runtime.acl import mission_acl
+from agent.runtime.acl import ROUTER_NAME, mission_acl
 from agent.runtime.bus import ZenohSettings, endpoints, open_config, zenoh_config
-from agent.runtime.tls import add_tls_options, check_tls, route_log, with_tls
+from agent.runtime.tls import add_tls_options, check_certificate, check_tls, route_log, with_tls
 from protocol.errors import ConfigError
 
 
@@ -92,6 +93,8 @@ def open_router(args: argparse.Namespace):
         if not settings.listen:
             raise ConfigError("cpf router needs --listen ENDPOINT or --config FILE")
         check_tls(settings)
+        for warning in check_certificate(settings.tls, ROUTER_NAME):
+            print(f"cpf router: warning: {warning}", file=sys.stderr)
         config = zenoh_config(settings)
         listen = settings.listen
     else:

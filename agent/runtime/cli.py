@@ -58,7 +58,7 @@ async def main(
     from agent.runtime.vehicle import MavsdkVehicle
 
     events = EventLog(events_path(config.log_dir, config.vehicle_id), config.vehicle_id)
-    bus = await open_agent_bus(config.zenoh, events)
+    bus = await open_agent_bus(config.zenoh, events, config.vehicle_id)
     vehicle = MavsdkVehicle(
         config.mavsdk_url,
         own_system_id=config.own_system_id,

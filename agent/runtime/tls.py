@@ -20,7 +20,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -94,6 +94,68 @@ def check_tls(settings: ZenohSettings, where: str = "") -> None:
         )
 
 
+@dataclass(frozen=True)
+class CertificateFacts:
+    common_name: str | None
+    not_before_s: float  # Unix seconds
+    not_after_s: float
+
+
+def certificate_facts(path: str) -> CertificateFacts | None:
+    """Subject name and validity of a PEM certificate, read with the openssl command; None if
+    openssl is missing or cannot read it (then Zenoh will say so)."""
+    import calendar
+    import re
+    import shutil
+    import subprocess
+
+    if shutil.which("openssl") is None:
+        return None
+    try:
+        out = subprocess.run(
+            ["openssl", "x509", "-in", path, "-noout", "-subject", "-startdate", "-enddate",
+             "-nameopt", "multiline"],
+            capture_output=True, text=True, timeout=10, check=True,
+        ).stdout  # fmt: skip
+        when = {k: v for k, _, v in (line.partition("=") for line in out.splitlines())}
+        stamp = lambda text: calendar.timegm(time.strptime(text, "%b %d %H:%M:%S %Y %Z"))  # noqa: E731
+        cn = re.search(r"commonName\s*=\s*(.+)", out)
+        return CertificateFacts(
+            cn.group(1).strip() if cn else None, stamp(when["notBefore"]), stamp(when["notAfter"])
+        )
+    except (OSError, subprocess.SubprocessError, KeyError, ValueError):
+        return None
+
+
+def check_certificate(tls: TlsFiles | None, expected_name: str | None = None) -> list[str]:
+    """Refuse (ConfigError) this node's own certificate if it is expired or not yet valid by
+    this computer's clock (a companion computer without GNSS time may boot in 1970); return
+    warnings, e.g. a common name other than `expected_name` (`--acl-mission` would drop it)."""
+    if tls is None or not tls.certificate:
+        return []
+    facts = certificate_facts(tls.certificate)
+    if facts is None:
+        return []
+    now = time.time()
+    stamp = lambda t: time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(t))  # noqa: E731
+    if now > facts.not_after_s:
+        raise ConfigError(
+            f"{tls.certificate}: expired on {stamp(facts.not_after_s)} (this clock: "
+            f"{stamp(now)}); make a new one with cpf certs init, or fix the clock"
+        )
+    if now < facts.not_before_s:
+        raise ConfigError(
+            f"{tls.certificate}: not valid before {stamp(facts.not_before_s)} but this clock "
+            f"says {stamp(now)}: set the clock (GNSS/NTP) before starting"
+        )
+    if expected_name and facts.common_name != expected_name:
+        return [
+            f"{tls.certificate} names {facts.common_name!r}, not {expected_name!r}: a router "
+            "with --acl-mission will drop what this node publishes"
+        ]
+    return []
+
+
 def route_log(prefix: str) -> zenoh_log.ZenohLog | None:
     """Zenoh's log on stderr as `<prefix>: zenoh WARN ...` (TLS refusals with their reason)."""
     return zenoh_log.install(zenoh_log.stderr_sink(prefix))
@@ -136,10 +198,15 @@ def failure_reason() -> str:
     return f"TLS refused: {refusals[-1]}" if refusals else ""
 
 
-async def open_agent_bus(settings: ZenohSettings, events: Any) -> Any:
+async def open_agent_bus(settings: ZenohSettings, events: Any, vehicle_id: int = 0) -> Any:
     """The agent's Zenoh bus, with Zenoh's log in its event log (`zenoh` events) and a peer
-    whose TLS links are refused failing now, with the reason, instead of hovering in READY."""
+    whose TLS links are refused failing now, with the reason, instead of hovering in READY.
+    Its own certificate is checked first (`check_certificate`; warnings are `tls_warning`)."""
+    from agent.runtime.acl import vehicle_name
     from agent.runtime.bus import ZenohBus
+
+    for warning in check_certificate(settings.tls, vehicle_name(vehicle_id)):
+        events.write("tls_warning", why=warning)
 
     loop = asyncio.get_running_loop()
 
