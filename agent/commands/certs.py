@@ -205,7 +205,7 @@ def make_certificates(
     san(router_hosts)  # refuse a bad host before writing anything
     for v in vehicles:
         san([t.replace("{id}", str(v)) for t in templates])
-    out = Path(out)
+    out = Path(out).resolve()  # openssl runs in a scratch directory
     names = ["ca", ROUTER_NAME, *(vehicle_name(v) for v in vehicles)]
     names += [OPERATOR_NAME] if operator else []
     existing = [p for n in names for p in (out / f"{n}.pem", out / f"{n}-key.pem") if p.exists()]

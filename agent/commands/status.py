@@ -150,7 +150,7 @@ def _num(x: float | None, fmt: str) -> str:
 
 def render(view: FleetView, now_s: float, title: str, refused: dict[str, int]) -> str:
     """The table, one row per vehicle."""
-    head = ("id", "phase", "γ [s]", "γ̇", "t [s]", "heard [s ago]", "msgs", "max gap [s]",
+    head = ("id", "phase", "γ [s]", "dγ/dt", "t [s]", "heard [s ago]", "msgs", "max gap [s]",
             "alive")  # fmt: skip
     rows = [head]
     for v in view.vehicles.values():
@@ -215,6 +215,10 @@ async def _watch(args: argparse.Namespace, settings: ZenohSettings, mission, mid
             if args.once:
                 if now - t0 >= args.watch_s:
                     print(render(view, now, title, rx.drops), flush=True)
+                    never = [v.vehicle for v in view.vehicles.values() if v.heard_s is None]
+                    if never:
+                        print(f"{PROG}: vehicles never heard in {args.watch_s:g} s: "
+                              f"{', '.join(map(str, never))}", file=sys.stderr)  # fmt: skip
                     return 0 if view.all_heard(now) else 1
             elif now - last_table >= args.every_s:
                 last_table = now
