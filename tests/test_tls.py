@@ -446,3 +446,46 @@ def test_a_nodes_own_certificate_is_checked_before_it_connects(pki):
     expired = TlsFiles(mine.root_ca, str(ca / "expired.pem"), str(ca / "operator-key.pem"))
     with pytest.raises(ConfigError, match=r"expired on .*\(this clock"):
         check_certificate(expired)
+
+
+@needs_aliases
+async def test_an_agents_own_access_control_drops_what_a_peer_may_not_publish(tmp_path):
+    """Peer links bypass the router, so `cpf agent --acl` applies the same rules on the
+    agent's own session: vehicle 2 linked directly to vehicle 1 gets its own state through,
+    not a forged state of vehicle 1; a certificate of the CA for a vehicle outside the
+    mission gets nothing through."""
+    from agent.runtime.tls import with_mission_acl
+
+    d = tmp_path / "pki"
+    made = cpf("certs", "init", str(d), "--vehicles", "1-3", "--vehicle-host", "127.0.0.1{id}")
+    assert made.returncode == 0
+    _, mid = mission_id_of_file(PAIR)
+    listen = f"tls/127.0.0.11:{free_tcp_port('127.0.0.11')}"
+
+    def peer(v: int, **where) -> ZenohBus:
+        tls = settings(d, f"vehicle-{v}", "tls/x:1").tls
+        return ZenohBus(with_mission_acl(ZenohSettings("peer", tls=tls, **where), str(PAIR)))
+
+    one = peer(1, listen=(listen,))
+    others = {v: peer(v, connect=(listen,)) for v in (2, 3)}
+    heard: list[tuple[str, bytes]] = []
+    one.subscribe(f"cpf/{keyexpr.mission_segment(mid)}/**", lambda k, p: heard.append((k, p)))
+    try:
+        attempts = [
+            (2, keyexpr.state(mid, 2), b"own"),
+            (2, keyexpr.state(mid, 1), b"as-1"),
+            (3, keyexpr.state(mid, 3), b"stranger"),
+            (3, keyexpr.cmd(mid), b"cmd"),
+        ]
+        for _ in range(60):
+            for v, key, payload in attempts:
+                others[v].publish(key, payload)
+            await asyncio.sleep(0.05)
+            if heard:
+                break
+        await asyncio.sleep(0.3)
+        assert set(heard) == {(keyexpr.state(mid, 2), b"own")}
+        assert any(x.dst.startswith("tls/127.0.0.11:") for x in others[3].session.info.links())
+    finally:
+        for bus in (*others.values(), one):
+            bus.close()

@@ -22,9 +22,16 @@ import signal
 import sys
 import threading
 
-from agent.runtime.acl import ROUTER_NAME, mission_acl
+from agent.runtime.acl import ROUTER_NAME
 from agent.runtime.bus import ZenohSettings, endpoints, open_config, zenoh_config
-from agent.runtime.tls import add_tls_options, check_certificate, check_tls, route_log, with_tls
+from agent.runtime.tls import (
+    add_tls_options,
+    check_certificate,
+    check_tls,
+    route_log,
+    with_mission_acl,
+    with_tls,
+)
 from protocol.errors import ConfigError
 
 
@@ -112,10 +119,8 @@ def open_router(args: argparse.Namespace):
         listen = tuple(json.loads(config.get_json("listen/endpoints")))
     config.insert_json5("adminspace", _ADMIN_READ_ONLY)
     if args.acl_mission:
-        if settings.tls is None or not settings.tls.certificate:
-            raise ConfigError("--acl-mission needs mutual TLS (--tls-root-ca, "
-                              "--tls-certificate, --tls-private-key)")  # fmt: skip
-        config.insert_json5("access_control", json.dumps(mission_acl(args.acl_mission)))
+        for key, value in with_mission_acl(settings, *args.acl_mission).extra:
+            config.insert_json5(key, value)
     what = "a Zenoh router" + (f" from {args.config}" if args.config else "")
     session = open_config(config, settings, what)
     return session, listening_locators(session, listen)

@@ -9,8 +9,10 @@ is denied, other missions' keys included. The HMAC key still authenticates every
 ACL adds that one vehicle's certificate cannot speak for another vehicle, and that a
 certificate of the CA that is neither cannot publish at all.
 
-The router enforces it on the sessions connected to it. Peers that link to each other directly
-(peer mode) exchange samples without passing the router, so there only the HMAC key decides.
+The router enforces it on the sessions connected to it (`cpf router --acl-mission`). Peers
+that link to each other directly (peer mode) exchange samples without passing the router; an
+agent enforces the same rules on its own links with `cpf agent --acl` (or `acl = true` in
+`[zenoh]`), trusting what a `router` certificate relays.
 """
 
 from __future__ import annotations
@@ -32,8 +34,12 @@ _READ = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_quer
 _DELIVER = ["put", "delete", "liveliness_token", "reply"]
 
 
-def mission_acl(mission_files: list[str]) -> dict[str, Any]:
-    """Zenoh's `access_control` object for the missions in `mission_files`."""
+def mission_acl(
+    mission_files: list[str], relays: tuple[str, ...] = (ROUTER_NAME,)
+) -> dict[str, Any]:
+    """Zenoh's `access_control` object for the missions in `mission_files`. Sessions whose
+    certificate names one of `relays` (routers) may forward anything of the mission: they
+    carry every vehicle's samples, and check their own clients."""
     from protocol.mission import load_mission
     from protocol.wire import mission_id_of_file
 
@@ -60,6 +66,11 @@ def mission_acl(mission_files: list[str]) -> dict[str, Any]:
             {"id": f"m{n}-cmd", "messages": ["put"], "flows": ["ingress"],
              "permission": "allow", "key_exprs": [keys.cmd(mid)]},
         ]  # fmt: skip
+        if relays:
+            rules.append({"id": f"m{n}-relay", "messages": ["put", "delete", "liveliness_token"],
+                          "flows": ["ingress"], "permission": "allow",
+                          "key_exprs": [f"{root}/**"]})  # fmt: skip
+            policies.append({"rules": [f"m{n}-relay"], "subjects": [subject(r) for r in relays]})
         policies += [
             {"rules": [f"m{n}-read", f"m{n}-deliver"], "subjects": ["anyone"]},
             {

@@ -218,6 +218,8 @@ class ZenohSettings:
     connect: tuple[str, ...] = ()
     tls: TlsFiles | None = None
     multicast_scouting: bool = False
+    # Further Zenoh settings as (key path, JSON) pairs, inserted last, e.g. access_control.
+    extra: tuple[tuple[str, str], ...] = ()
 
 
 ZENOH_MODES = ("peer", "client", "router")
@@ -243,6 +245,8 @@ def zenoh_config(settings: ZenohSettings) -> Any:
                 "enable_mtls": True,
             }
         config.insert_json5("transport/link/tls", json.dumps(tls))
+    for key, value in settings.extra:
+        config.insert_json5(key, value)
     return config
 
 

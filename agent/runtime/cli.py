@@ -25,7 +25,13 @@ from agent.runtime.config import (
     apply_overrides,
     load_agent_config,
 )
-from agent.runtime.tls import add_tls_options, check_tls, open_agent_bus, with_tls
+from agent.runtime.tls import (
+    add_tls_options,
+    check_tls,
+    open_agent_bus,
+    with_mission_acl,
+    with_tls,
+)
 from protocol.errors import ConfigError
 
 
@@ -39,6 +45,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fault-injection", action="store_true", help=argparse.SUPPRESS)
     add_override_options(parser)
     add_tls_options(parser)
+    parser.add_argument(
+        "--acl",
+        action="store_true",
+        help="with mutual TLS: accept on this agent's own links only what the mission's "
+        "vehicles (certificates vehicle-<id>, each for its own keys), the operator and a "
+        "router may publish (see cpf router --acl-mission)",
+    )
 
 
 def events_path(log_dir: str | Path, vehicle_id: int) -> Path:
@@ -98,6 +111,8 @@ def run(args: argparse.Namespace) -> int:
     config = apply_overrides(load_agent_config(args.config), args)
     config = replace(config, zenoh=with_tls(config.zenoh, args))
     check_tls(config.zenoh, config.path)
+    if getattr(args, "acl", False):
+        config = replace(config, zenoh=with_mission_acl(config.zenoh, config.mission))
     mission = load_mission(config.mission)
     if config.vehicle_id not in mission.ids:
         raise ConfigError(

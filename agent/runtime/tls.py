@@ -74,6 +74,19 @@ def with_tls(settings: ZenohSettings, args: argparse.Namespace) -> ZenohSettings
     return settings if tls is None else replace(settings, tls=tls)
 
 
+def with_mission_acl(settings: ZenohSettings, *mission_files: str) -> ZenohSettings:
+    """`settings` enforcing the missions' access control (`agent.runtime.acl`); needs mutual
+    TLS, since the rules name certificates."""
+    import json
+
+    from agent.runtime.acl import mission_acl
+
+    if settings.tls is None or not settings.tls.certificate:
+        raise ConfigError("access control needs mutual TLS (a root CA, a certificate and a key)")
+    acl = json.dumps(mission_acl(list(mission_files)))
+    return replace(settings, extra=(*settings.extra, ("access_control", acl)))
+
+
 def check_tls(settings: ZenohSettings, where: str = "") -> None:
     """Refuse TLS settings that cannot work (module docstring), in one line."""
     at = f"{where}: " if where else ""
