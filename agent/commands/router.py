@@ -100,7 +100,11 @@ def open_router(args: argparse.Namespace):
         if not settings.listen:
             raise ConfigError("cpf router needs --listen ENDPOINT or --config FILE")
         check_tls(settings)
-        for warning in check_certificate(settings.tls, ROUTER_NAME):
+        warnings = check_certificate(settings.tls, ROUTER_NAME)
+        if settings.tls is not None:
+            warnings += [f"{e} accepts anyone, without TLS or a certificate"
+                         for e in settings.listen if not e.startswith("tls/")]  # fmt: skip
+        for warning in warnings:
             print(f"cpf router: warning: {warning}", file=sys.stderr)
         config = zenoh_config(settings)
         listen = settings.listen
