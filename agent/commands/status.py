@@ -148,7 +148,9 @@ def _num(x: float | None, fmt: str) -> str:
     return "-" if x is None else format(x, fmt)
 
 
-def render(view: FleetView, now_s: float, title: str, refused: dict[str, int]) -> str:
+def render(
+    view: FleetView, now_s: float, title: str, refused: dict[str, int], keyed: bool = True
+) -> str:
     """The table, one row per vehicle."""
     head = ("id", "phase", "γ [s]", "dγ/dt", "t [s]", "heard [s ago]", "msgs", "max gap [s]",
             "alive")  # fmt: skip
@@ -182,6 +184,8 @@ def render(view: FleetView, now_s: float, title: str, refused: dict[str, int]) -
     if bad:
         what = ", ".join(f"{k} {n}" for k, n in bad.items())
         hint = " (different key or mission file?)" if "bad_tag" in bad else ""
+        if not keyed and "malformed" in bad:
+            hint = " (the fleet signs its records: give --key-file)"
         lines.append(f"refused records: {what}{hint}")
     return "\n".join(lines)
 
@@ -214,7 +218,7 @@ async def _watch(args: argparse.Namespace, settings: ZenohSettings, mission, mid
             view.check_quiet(now)
             if args.once:
                 if now - t0 >= args.watch_s:
-                    print(render(view, now, title, rx.drops), flush=True)
+                    print(render(view, now, title, rx.drops, key is not None), flush=True)
                     never = [v.vehicle for v in view.vehicles.values() if v.heard_s is None]
                     if never:
                         print(f"{PROG}: vehicles never heard in {args.watch_s:g} s: "
@@ -223,7 +227,8 @@ async def _watch(args: argparse.Namespace, settings: ZenohSettings, mission, mid
             elif now - last_table >= args.every_s:
                 last_table = now
                 stamp = time.strftime("%H:%M:%S")
-                print(render(view, now, f"{title} at {stamp}", rx.drops) + "\n", flush=True)
+                table = render(view, now, f"{title} at {stamp}", rx.drops, key is not None)
+                print(table + "\n", flush=True)
     finally:
         bus.close()
 
