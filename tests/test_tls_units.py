@@ -125,3 +125,26 @@ def test_the_acl_lets_each_vehicle_publish_only_its_own_keys(five_mission_path):
     op = {k for r in by_subject["operator"] if "put" in rules[r]["messages"]
           and "ingress" in rules[r]["flows"] for k in rules[r]["key_exprs"]}  # fmt: skip
     assert op == {keyexpr.cmd(mid)}
+
+
+def test_the_log_reader_sorts_zenoh_lines_from_the_rest_and_syncs():
+    import os
+
+    from agent.runtime.zenoh_log import ZenohLog
+
+    log_r, log_w = os.pipe()
+    out_r, out_w = os.pipe()
+    got = []
+    log = ZenohLog(log_r, out_w, got.append, write_fd=log_w)
+    chatter = PEER_LINE.replace("Unable to connect to configured peer", "Try to connect to")
+    lines = [ROUTER_LINE, "cpf router: listening on tls/x", chatter, PEER_LINE]
+    os.write(log_w, "\n".join(lines).encode() + b"\n")
+    log.sync()
+    assert log.verbose or [line.level for line in got] == ["WARN", "DEBUG"]  # no chatter
+    assert os.read(out_r, 4096) == b"cpf router: listening on tls/x\n"
+    assert len(log.tls_refusals()) == 2  # the router's and the peer's, with what they mean
+    assert "UnknownCA" in log.tls_refusals()[-1] and "does not trust" in log.tls_refusals()[-1]
+    os.close(log_w)
+    log.join(2.0)
+    os.close(out_r)
+    os.close(out_w)

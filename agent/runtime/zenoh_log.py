@@ -108,8 +108,9 @@ def tls_reason(text: str) -> str | None:
 class ZenohLog:
     """The reader of Zenoh's log: keeps the recent lines, and passes each to the sink."""
 
-    def __init__(self, read_fd: int, stdout_fd: int, sink: Sink) -> None:
+    def __init__(self, read_fd: int, stdout_fd: int, sink: Sink, write_fd: int = 1) -> None:
         self._read_fd = read_fd
+        self._write_fd = write_fd  # the pipe's write end as the process sees it (fd 1)
         self._stdout_fd = stdout_fd
         self._sink = sink
         self._lock = threading.Lock()
@@ -126,10 +127,12 @@ class ZenohLog:
 
     def sync(self, timeout_s: float = 1.0) -> None:
         """Wait until every line written to fd 1 before this call has been read."""
+        if not self._thread.is_alive():
+            return  # fd 1 is the real stdout again: nothing to wait for, no marker to write
         with self._lock:
             self._marks += 1
             mark = self._marks
-        os.write(1, _MARK + str(mark).encode() + b"\n")
+        os.write(self._write_fd, _MARK + str(mark).encode() + b"\n")
         deadline = time.monotonic() + timeout_s
         while self._seen_mark < mark and time.monotonic() < deadline:
             time.sleep(0.005)
@@ -142,17 +145,35 @@ class ZenohLog:
         return [r for r in (tls_reason(x.text) for x in lines) if r]
 
     def _pump(self) -> None:
-        with open(self._read_fd, "rb", buffering=0) as pipe:
-            pending = b""
-            while chunk := pipe.read(65536):
-                pending += chunk
-                *lines, pending = pending.split(b"\n")
-                for raw in lines:
-                    self._one(raw + b"\n")
-            if pending:
-                self._one(pending)
+        """Read the pipe until it closes. Whatever happens, fd 1 ends up on the real stdout
+        again, so a print can never block on a pipe nobody reads (an agent must never stall
+        on its log)."""
+        try:
+            with open(self._read_fd, "rb", buffering=0) as pipe:
+                pending = b""
+                while chunk := pipe.read(65536):
+                    pending += chunk
+                    *lines, pending = pending.split(b"\n")
+                    for raw in lines:
+                        self._one(raw + b"\n")
+                if pending:
+                    self._one(pending)
+        except Exception:  # noqa: BLE001 - see the docstring
+            pass
+        finally:
+            if self._write_fd == 1:
+                try:
+                    os.dup2(self._stdout_fd, 1)
+                except OSError:
+                    pass
 
     def _one(self, raw: bytes) -> None:
+        try:
+            self._sort(raw)
+        except Exception:  # noqa: BLE001 - one odd line must not end the reader
+            pass
+
+    def _sort(self, raw: bytes) -> None:
         if raw.startswith(_MARK):
             self._seen_mark = int(raw[len(_MARK) :])
             return
