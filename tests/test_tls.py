@@ -152,6 +152,18 @@ def test_a_client_without_the_missions_certificate_is_refused_and_both_sides_say
     )
 
 
+def test_an_operator_in_peer_mode_is_refused_with_the_reason_too(pki, router):
+    """A peer's session opens whatever happens to its links; the command still fails at once
+    with the reason instead of waiting for agents it cannot reach."""
+    ca, _, key = pki
+    endpoint, _ = router
+    proc = cpf("mission", "abort", str(PAIR), "--connect", endpoint, "--mode", "peer",
+               "--tls-root-ca", str(ca / "ca.pem"), "--key-file", str(key))  # fmt: skip
+    assert proc.returncode == 2
+    assert "TLS refused" in proc.stderr and "CertificateRequired" in proc.stderr
+    assert "seen alive" not in proc.stderr
+
+
 def test_an_expired_certificate_is_refused_here_and_by_the_router(pki, router):
     ca, _, key = pki
     endpoint, router_err = router

@@ -20,7 +20,14 @@ import sys
 import time
 
 from agent.runtime.bus import ZENOH_MODES, ZenohBus, ZenohSettings, endpoints
-from agent.runtime.tls import add_tls_options, check_certificate, check_tls, route_log, with_tls
+from agent.runtime.tls import (
+    add_tls_options,
+    check_certificate,
+    check_tls,
+    refused_at_start,
+    route_log,
+    with_tls,
+)
 from protocol import keys
 from protocol.errors import ConfigError
 from protocol.wire import OPERATOR_ID, Kind, Sender, load_key, mission_id_of_file
@@ -71,6 +78,11 @@ async def publish_command(
     """Publish one command repeatedly for `repeat_s`, and on for up to `alive_wait_s` more
     while no agent's liveliness was seen; returns the vehicles whose liveliness was seen."""
     bus = ZenohBus(settings)
+    try:
+        await refused_at_start(bus.session, settings)  # a peer's session opens regardless
+    except ConfigError:
+        bus.close()
+        raise
     alive: set[int] = set()
 
     def on_alive(key_str: str, is_alive: bool) -> None:

@@ -24,6 +24,7 @@ import time
 from dataclasses import dataclass, field
 
 from agent.runtime.bus import ZenohBus, ZenohSettings
+from agent.runtime.tls import refused_at_start
 from protocol import keys
 from protocol.errors import ConfigError
 from protocol.wire import FLAG_ARRIVED, FLAG_HOLDING, Kind, Message, Receiver
@@ -207,6 +208,7 @@ async def _watch(args: argparse.Namespace, settings: ZenohSettings, mission, mid
 
     bus = ZenohBus(settings)
     try:
+        await refused_at_start(bus.session, settings)  # a peer's session opens regardless
         bus.subscribe(keys.all_status(mid), on_record)
         bus.subscribe(keys.all_states(mid), on_record)
         bus.watch_alive(keys.all_alive(mid), on_alive)

@@ -187,6 +187,8 @@ async def refused_at_start(session: Any, settings: ZenohSettings, wait_s: float 
     log = zenoh_log.installed()
     if log is None or not any(e.startswith("tls/") for e in settings.connect):
         return
+    if settings.mode == "client":
+        return  # a client's session does not open at all when its link is refused
     deadline = time.monotonic() + wait_s
     while time.monotonic() < deadline:
         refusals = _outgoing_refusals(log)
