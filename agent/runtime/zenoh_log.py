@@ -40,6 +40,9 @@ _SOURCE = re.compile(r"\s+at /\S+\.rs:\d+\.?")  # Rust source locations
 _NOISE = (" Hint: increase the system open file limit.",)  # zenoh adds it to every accept error
 
 _MARK = b"\x00cpf-zenoh-log-sync "
+# Warnings every peer logs at start-up that say nothing to act on (the links are checked by
+# `agent.runtime.tls.refused_at_start`); kept when RUST_LOG is set.
+_QUIET = ("Scouting delay elapsed before start conditions are met.",)
 Sink = Callable[["LogLine"], None]
 
 
@@ -178,9 +181,13 @@ class ZenohLog:
             self._seen_mark = int(raw[len(_MARK) :])
             return
         line = parse(raw.decode("utf-8", "replace"))
-        if line is not None and not self.verbose and line.level in ("INFO", "DEBUG", "TRACE"):
-            if not line.text.startswith("Unable to connect"):
+        if line is not None and not self.verbose:
+            if line.level in ("INFO", "DEBUG", "TRACE") and not line.text.startswith(
+                "Unable to connect"
+            ):
                 return  # below warn only the orchestrator's refusals are wanted (see install)
+            if line.text in _QUIET:
+                return
         if line is None:
             try:
                 os.write(self._stdout_fd, raw)
