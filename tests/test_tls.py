@@ -226,7 +226,7 @@ async def test_only_the_missions_vehicles_publish_and_each_only_as_itself(pki, r
         ]
         allowed = {(keyexpr.state(mid, 1), b"own"), (keyexpr.status(mid, 2), b"own"),
                    (keyexpr.cmd(mid), b"command")}  # fmt: skip
-        for _ in range(60):
+        for _ in range(200):
             for name, key, payload in attempts:
                 buses[name].publish(key, payload)
             await asyncio.sleep(0.05)
@@ -252,19 +252,25 @@ async def test_mission_status_shows_phases_and_warns_of_a_vehicle_that_drops_out
     key.write_text(KEY_HEX)
     proc = await asyncio.create_subprocess_exec(
         *CPF, "mission", "status", str(PAIR), "--connect", endpoint, *tls_args(ca, "operator"),
-        "--key-file", str(key), "--once", "--watch-s", "3", "--quiet-s", "1.5",
+        "--key-file", str(key), "--once", "--watch-s", "4", "--quiet-s", "1.5",
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
     )  # fmt: skip
     try:
+        # Vehicle 2 reports READY for 0.8 s once the status command listens, then is gone.
+        probe = buses[2].session.declare_publisher(keyexpr.status(mid, 2))
         t0 = time.monotonic()
-        while proc.returncode is None and time.monotonic() - t0 < 15:
+        listening_at = None
+        while proc.returncode is None and time.monotonic() - t0 < 20:
             t = time.monotonic() - t0
             coordinating = with_state(0, int(Phase.COORDINATING))
             status = senders[1].encode(Kind.STATUS, t, 0.9 * t, 1.25, coordinating)
             buses[1].publish(keyexpr.status(mid, 1), status)
-            if 2 in buses and t < 1.0:
+            if listening_at is None and probe.matching_status:
+                listening_at = t
+            if 2 in buses and (listening_at is None or t < listening_at + 0.8):
                 buses[2].publish(keyexpr.status(mid, 2), senders[2].encode(Kind.READY, -1.0))
             elif 2 in buses:
+                probe.undeclare()
                 buses.pop(2).close()  # vehicle 2's agent is gone
             await asyncio.sleep(0.1)
         out, err = await asyncio.wait_for(proc.communicate(), 15)
@@ -315,10 +321,13 @@ def test_real_agent_over_tls_is_seen_and_one_with_another_cas_certificate_fails(
     agent = subprocess.Popen([*CPF, "agent", "--config", str(agent_file(1, ca))],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
     try:
-        status = cpf("mission", "status", str(PAIR), "--connect", endpoint,
-                     *tls_args(ca, "operator"), "--key-file", str(key), "--once",
-                     "--watch-s", "4")  # fmt: skip
-        rows = {line.split()[0]: line.split() for line in status.stdout.splitlines()[2:]}
+        for _ in range(6):  # until the agent is up (a STATUS a second from its start)
+            status = cpf("mission", "status", str(PAIR), "--connect", endpoint,
+                         *tls_args(ca, "operator"), "--key-file", str(key), "--once",
+                         "--watch-s", "2.5")  # fmt: skip
+            rows = {line.split()[0]: line.split() for line in status.stdout.splitlines()[2:]}
+            if rows["1"][1] != "-":
+                break
         assert rows["1"][1] == "CONNECT", status.stdout + status.stderr
 
         events = tmp_path / "mission" / "events-1.jsonl"
@@ -489,7 +498,7 @@ async def test_an_agents_own_access_control_drops_what_a_peer_may_not_publish(tm
             (3, keyexpr.state(mid, 3), b"stranger"),
             (3, keyexpr.cmd(mid), b"cmd"),
         ]
-        for _ in range(60):
+        for _ in range(200):
             for v, key, payload in attempts:
                 others[v].publish(key, payload)
             await asyncio.sleep(0.05)
