@@ -148,3 +148,14 @@ def test_the_log_reader_sorts_zenoh_lines_from_the_rest_and_syncs():
     log.join(2.0)
     os.close(out_r)
     os.close(out_w)
+
+
+def test_without_openssl_cpf_certs_says_what_to_install(monkeypatch, tmp_path):
+    import shutil
+
+    from agent.commands.certs import make_certificates
+
+    monkeypatch.setattr(shutil, "which", lambda name: None)
+    with pytest.raises(ConfigError, match="needs the openssl command"):
+        make_certificates(tmp_path / "tls", (1,))
+    assert not (tmp_path / "tls").exists()
