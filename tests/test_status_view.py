@@ -40,6 +40,13 @@ def test_a_vehicle_that_goes_quiet_drops_out_and_comes_back_is_warned_each_time(
     assert "warning: vehicle 2 dropped out" in capsys.readouterr().err
 
 
+def test_before_start_there_is_no_gamma_to_show():
+    view = FleetView((1,), quiet_s=3.0)
+    view.on_record(Message(Kind.READY, 1, 1, 1, -1.0), 1.0)
+    cells = rows(view, 1.5)["1"].split()
+    assert cells[1:5] == ["READY", "-", "-", "-"]
+
+
 def test_refused_records_are_counted_with_what_to_check():
     view = FleetView((1,), quiet_s=3.0)
     assert "never" in rows(view, 1.0)["1"]

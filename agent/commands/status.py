@@ -84,9 +84,10 @@ class VehicleView:
         self.messages += 1
         if message.kind in (Kind.STATUS, Kind.READY):
             self.phase, self.flags = phase_name(message), message.flags
-        if message.t_s >= 0 or self.t_s is None:  # STATUS before START carries t_s = -1
-            self.gamma, self.gamma_dot = message.gamma, message.gamma_dot
-            self.t_s = message.t_s if message.t_s >= 0 else None
+        if message.t_s >= 0:  # before START a STATUS carries t_s = -1 and no γ yet
+            self.gamma, self.gamma_dot, self.t_s = message.gamma, message.gamma_dot, message.t_s
+        elif message.kind in (Kind.STATUS, Kind.READY):
+            self.gamma = self.gamma_dot = self.t_s = None
 
 
 @dataclass
