@@ -40,6 +40,17 @@ def test_a_vehicle_that_goes_quiet_drops_out_and_comes_back_is_warned_each_time(
     assert "warning: vehicle 2 dropped out" in capsys.readouterr().err
 
 
+def test_the_gamma_spread_of_the_coordinating_vehicles_is_carried_to_now():
+    view = FleetView((1, 2, 3), quiet_s=3.0)
+    m = [Message(Kind.STATUS, 1, v, 1, 5.0, g, 1.0, with_state(0, int(Phase.COORDINATING)))
+         for v, g in ((1, 5.0), (2, 5.5))]  # fmt: skip
+    view.on_record(m[0], 10.0)  # γ = 5.0 at 10.0 s: 6.0 at 11.0 s
+    view.on_record(m[1], 11.0)  # γ = 5.5 at 11.0 s
+    view.on_record(status(3, Phase.READY), 11.0)  # not coordinating: not counted
+    assert "γ spread now ≈ 0.50 s" in rows(view, 11.0)["_all"]
+    assert "spread" not in rows(FleetView((1,), 3.0), 11.0)["_all"]
+
+
 def test_before_start_there_is_no_gamma_to_show():
     view = FleetView((1,), quiet_s=3.0)
     view.on_record(Message(Kind.READY, 1, 1, 1, -1.0), 1.0)

@@ -146,6 +146,18 @@ class FleetView:
         )
 
 
+def gamma_spread(view: FleetView, now_s: float) -> float | None:
+    """Largest minus smallest γ of the coordinating vehicles now, each vehicle's last γ
+    carried forward with its γ̇ over its age; None for fewer than two."""
+    now = [
+        v.gamma + v.gamma_dot * (now_s - v.heard_s)
+        for v in view.vehicles.values()
+        if v.phase == "COORDINATING" and not v.quiet and v.heard_s is not None
+        and v.gamma is not None and v.gamma_dot is not None
+    ]  # fmt: skip
+    return max(now) - min(now) if len(now) >= 2 else None
+
+
 def _num(x: float | None, fmt: str) -> str:
     return "-" if x is None else format(x, fmt)
 
@@ -182,6 +194,9 @@ def render(
     widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
     lines = [title]
     lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip() for r in rows]
+    spread = gamma_spread(view, now_s)
+    if spread is not None:
+        lines.append(f"γ spread now ≈ {spread:.2f} s (each γ carried forward with its γ̇)")
     bad = {k: n for k, n in refused.items() if n}
     if bad:
         what = ", ".join(f"{k} {n}" for k, n in bad.items())
