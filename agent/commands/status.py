@@ -6,10 +6,11 @@ state on `cpf/<m>/<id>/state` (fresher γ while coordinating) and the liveliness
 are authenticated with the mission's key like an agent does (a wrong key shows as refused
 records, never as data). One row per vehicle of the mission: phase, γ, γ̇, mission time,
 last-heard age, messages heard, the longest silence between two messages (a link cut shows
-there), and whether its liveliness token is held. A warning line when a vehicle goes quiet
-(nothing for `--quiet-s`), drops out (token gone: agent exited or its link to the bus broke),
-or comes back. The path-following error e_PF is not on the wire (STATUS carries no such field);
-it is in each agent's flight log.
+there), and whether its liveliness token is held; under the table the γ spread of the
+coordinating vehicles, each γ carried forward to now with its γ̇. A warning line when a vehicle
+goes quiet (nothing for `--quiet-s`), drops out (token gone: agent exited or its link to the
+bus broke), or comes back. The path-following error e_PF is not on the wire (STATUS carries
+no such field); it is in each agent's flight log.
 
 Live: the table every `--every-s` until Ctrl-C. `--once`: listen `--watch-s`, print one table
 and exit 0 if every vehicle was heard within `--quiet-s`, else 1.
