@@ -523,3 +523,95 @@ def test_certs_init_takes_a_relative_dir_and_a_missions_vehicles_and_never_overw
     again = subprocess.run(argv, cwd=tmp_path, capture_output=True, text=True, timeout=60)
     assert again.returncode == 2 and "exists; use --force" in again.stderr
     assert len(again.stderr.strip().splitlines()) == 1
+
+
+class Tap:
+    """A TCP relay on loopback, on its own threads, that keeps every byte it forwards: what an
+    eavesdropper on the link between a client and the router would see."""
+
+    def __init__(self, target_port: int) -> None:
+        import socket
+        import threading
+
+        self.target_port = target_port
+        self.seen: dict[int, bytearray] = {}  # per direction of each relayed connection
+        self._lock = threading.Lock()
+        self._server = socket.create_server(("127.0.0.1", 0))
+        self.port = self._server.getsockname()[1]
+        self._sockets: list = [self._server]
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        import socket
+        import threading
+
+        while True:
+            try:
+                down, _ = self._server.accept()
+            except OSError:
+                return
+            up = socket.create_connection(("127.0.0.1", self.target_port))
+            self._sockets += [down, up]
+            for src, dst in ((down, up), (up, down)):
+                threading.Thread(target=self._pipe, args=(src, dst), daemon=True).start()
+
+    def _pipe(self, src, dst) -> None:
+        try:
+            while data := src.recv(65536):
+                with self._lock:
+                    self.seen.setdefault(id(src), bytearray()).extend(data)
+                dst.sendall(data)
+        except OSError:
+            pass
+
+    def captured(self) -> list[bytes]:
+        """What went each way, one byte string per direction."""
+        with self._lock:
+            return [bytes(b) for b in self.seen.values()]
+
+    def close(self) -> None:
+        for sock in self._sockets:
+            sock.close()
+
+
+@pytest.mark.parametrize("scheme", ["tcp", "tls"])
+async def test_an_eavesdropper_reads_a_start_over_tcp_and_nothing_over_tls(pki, scheme, tmp_path):
+    ca, _, _ = pki
+    port = free_tcp_port()
+    argv = [*CPF, "router", "--listen", f"{scheme}/127.0.0.1:{port}"]
+    argv += tls_args(ca, "router") if scheme == "tls" else []
+    proc = await asyncio.create_subprocess_exec(*argv, stdout=asyncio.subprocess.PIPE)
+    tap = None
+    buses = []
+    try:
+        assert b"listening" in await asyncio.wait_for(proc.stdout.readline(), 30)
+        tap = Tap(port)
+
+        def client(name: str, p: int) -> ZenohBus:
+            s = settings(ca, name, f"{scheme}/127.0.0.1:{p}")
+            return ZenohBus(s if scheme == "tls" else ZenohSettings("client", connect=s.connect))
+
+        _, mid = mission_id_of_file(PAIR)
+        got: list[bytes] = []
+        receiver = client("vehicle-1", port)
+        buses.append(receiver)
+        receiver.subscribe(keyexpr.cmd(mid), lambda k, p: got.append(p))
+        operator = client("operator", tap.port)  # the operator's link passes the tap
+        buses.append(operator)
+        record = Sender(mid, 0, key=bytes.fromhex(KEY_HEX)).encode(Kind.START, time.time() + 5)
+        for _ in range(200):
+            operator.publish(keyexpr.cmd(mid), record)
+            await asyncio.sleep(0.05)
+            if got:
+                break
+        assert got and got[0] == record
+        assert sum(map(len, tap.captured())) > len(record)
+        in_clear = any(record in stream for stream in tap.captured())
+        assert in_clear is (scheme == "tcp")  # the key signs; only TLS hides the record
+    finally:
+        for bus in buses:
+            bus.close()
+        if tap is not None:
+            tap.close()
+        proc.terminate()
+        await proc.wait()
