@@ -4,9 +4,14 @@ Agents in client mode (or peers that cannot reach each other directly) connect t
 endpoints come from `--listen` or from a Zenoh JSON5 file (`--config`, e.g.
 `configs/zenoh/router.json5`); the command-line endpoints win. It prints the locators it
 actually listens on (`tcp/127.0.0.1:0` becomes the port the system gave), read from the
-router's own admin space, which is enabled read-only as `zenohd` does. TLS: `--tls-root-ca`
-alone, or with both `--tls-certificate` and `--tls-private-key` (mutual TLS); any other
-combination is refused. Runs until SIGINT/SIGTERM.
+router's own admin space, which is enabled read-only as `zenohd` does.
+
+TLS (`agent.runtime.tls`, files from `cpf certs init`): a `tls/` listener needs the mission's
+CA, the router's certificate and its key, and then requires mutual TLS: a client without a
+certificate signed by that CA is refused, and the refusal is logged with its reason on stderr
+(`cpf router: zenoh WARN ...: peer sent no certificates`). `--acl-mission MISSION` adds Zenoh
+access control by certificate name (`agent.runtime.acl`). Half a TLS setup is refused.
+Runs until SIGINT/SIGTERM.
 """
 
 from __future__ import annotations
@@ -14,9 +19,19 @@ from __future__ import annotations
 import argparse
 import json
 import signal
+import sys
 import threading
 
-from agent.runtime.bus import TlsFiles, ZenohSettings, endpoints, zenoh_config
+from agent.runtime.acl import ROUTER_NAME
+from agent.runtime.bus import ZenohSettings, endpoints, open_config, zenoh_config
+from agent.runtime.tls import (
+    add_tls_options,
+    check_certificate,
+    check_tls,
+    route_log,
+    with_mission_acl,
+    with_tls,
+)
 from protocol.errors import ConfigError
 
 
@@ -25,33 +40,36 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--listen",
         action="append",
         metavar="ENDPOINT",
-        help="where to accept sessions, e.g. tcp/0.0.0.0:7447 (repeatable)",
+        help="where to accept sessions, e.g. tls/192.168.10.1:7447 or tcp/127.0.0.1:7447 "
+        "(repeatable; an address, not 0.0.0.0, so only that interface is served)",
     )
-    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+    parser.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="another router to join (repeatable)",
+    )
     parser.add_argument("--config", metavar="FILE", help="a Zenoh JSON5 configuration file")
-    parser.add_argument("--tls-root-ca", metavar="PEM")
-    parser.add_argument("--tls-certificate", metavar="PEM")
-    parser.add_argument("--tls-private-key", metavar="PEM")
-
-
-def _tls(args: argparse.Namespace) -> TlsFiles | None:
-    cert, key = args.tls_certificate, args.tls_private_key
-    if (cert or key) and not args.tls_root_ca:
-        given = "--tls-certificate" if cert else "--tls-private-key"
-        raise ConfigError(f"{given} needs --tls-root-ca PEM too (TLS is off without)")
-    if bool(cert) != bool(key):
-        missing = "--tls-private-key" if cert else "--tls-certificate"
-        raise ConfigError(f"mutual TLS needs {missing} PEM as well")
-    return TlsFiles(args.tls_root_ca, cert, key) if args.tls_root_ca else None
+    add_tls_options(parser)
+    parser.add_argument(
+        "--acl-mission",
+        action="append",
+        default=[],
+        metavar="MISSION",
+        help="with mutual TLS: only this mission's vehicles (certificate names vehicle-<id>) "
+        "and the operator may publish on its keys, each vehicle only on its own (repeatable)",
+    )
 
 
 def _settings(args: argparse.Namespace) -> ZenohSettings:
-    tls = _tls(args)
-    return ZenohSettings(
-        mode="router",
-        listen=endpoints(args.listen or []),
-        connect=endpoints(args.connect),
-        tls=tls,
+    return with_tls(
+        ZenohSettings(
+            mode="router",
+            listen=endpoints(args.listen or []),
+            connect=endpoints(args.connect),
+        ),
+        args,
     )
 
 
@@ -81,32 +99,34 @@ def open_router(args: argparse.Namespace):
     if not args.config:
         if not settings.listen:
             raise ConfigError("cpf router needs --listen ENDPOINT or --config FILE")
+        check_tls(settings)
+        warnings = check_certificate(settings.tls, ROUTER_NAME)
+        if settings.tls is not None:
+            warnings += [f"{e} accepts anyone, without TLS or a certificate"
+                         for e in settings.listen if not e.startswith("tls/")]  # fmt: skip
+        for warning in warnings:
+            print(f"cpf router: warning: {warning}", file=sys.stderr)
         config = zenoh_config(settings)
-        config.insert_json5("adminspace", _ADMIN_READ_ONLY)
+        listen = settings.listen
+    else:
         try:
-            session = zenoh.open(config)
-        except zenoh.ZError as exc:
-            raise ConfigError(
-                f"cannot open a Zenoh router on {', '.join(settings.listen)}: {exc}"
-            ) from None
-        return session, listening_locators(session, settings.listen)
-    try:
-        config = zenoh.Config.from_file(args.config)
-    except (zenoh.ZError, OSError) as exc:
-        raise ConfigError(f"{args.config}: not a usable Zenoh configuration ({exc})") from None
-    config.insert_json5("mode", json.dumps("router"))
+            config = zenoh.Config.from_file(args.config)
+        except (zenoh.ZError, OSError) as exc:
+            raise ConfigError(f"{args.config}: not a usable Zenoh configuration ({exc})") from None
+        config.insert_json5("mode", json.dumps("router"))
+        base = zenoh_config(settings)
+        for key in ("listen/endpoints", "connect/endpoints", "transport/link/tls"):
+            if (key.endswith("endpoints") and json.loads(base.get_json(key))) or (
+                key.endswith("tls") and settings.tls is not None
+            ):
+                config.insert_json5(key, base.get_json(key))
+        listen = tuple(json.loads(config.get_json("listen/endpoints")))
     config.insert_json5("adminspace", _ADMIN_READ_ONLY)
-    base = zenoh_config(settings)
-    for key in ("listen/endpoints", "connect/endpoints", "transport/link/tls"):
-        if (key.endswith("endpoints") and json.loads(base.get_json(key))) or (
-            key.endswith("tls") and settings.tls is not None
-        ):
-            config.insert_json5(key, base.get_json(key))
-    try:
-        session = zenoh.open(config)
-    except zenoh.ZError as exc:
-        raise ConfigError(f"{args.config}: cannot open the router ({exc})") from None
-    listen = tuple(json.loads(config.get_json("listen/endpoints")))
+    if args.acl_mission:
+        for key, value in with_mission_acl(settings, *args.acl_mission).extra:
+            config.insert_json5(key, value)
+    what = "a Zenoh router" + (f" from {args.config}" if args.config else "")
+    session = open_config(config, settings, what)
     return session, listening_locators(session, listen)
 
 
@@ -115,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
     previous = {
         sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)
     }
+    route_log("cpf router")
     try:
         session, listen = open_router(args)
         print(f"cpf router: listening on {', '.join(listen) or '(no endpoints)'}", flush=True)

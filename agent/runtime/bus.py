@@ -218,6 +218,8 @@ class ZenohSettings:
     connect: tuple[str, ...] = ()
     tls: TlsFiles | None = None
     multicast_scouting: bool = False
+    # Further Zenoh settings as (key path, JSON) pairs, inserted last, e.g. access_control.
+    extra: tuple[tuple[str, str], ...] = ()
 
 
 ZENOH_MODES = ("peer", "client", "router")
@@ -243,22 +245,32 @@ def zenoh_config(settings: ZenohSettings) -> Any:
                 "enable_mtls": True,
             }
         config.insert_json5("transport/link/tls", json.dumps(tls))
+    for key, value in settings.extra:
+        config.insert_json5(key, value)
     return config
 
 
 def open_session(settings: ZenohSettings) -> Any:
     """A Zenoh session for `settings`; a failure says which endpoints could not be used."""
+    return open_config(zenoh_config(settings), settings)
+
+
+def open_config(config: Any, settings: ZenohSettings, what: str = "") -> Any:
+    """`zenoh.open(config)`; a failure says which endpoints could not be used and why (the
+    TLS refusal Zenoh logged, see `agent.runtime.zenoh_log`)."""
     import zenoh
 
+    from agent.runtime.tls import failure_reason
+    from agent.runtime.zenoh_log import clean
     from protocol.errors import ConfigError
 
     try:
-        return zenoh.open(zenoh_config(settings))
+        return zenoh.open(config)
     except zenoh.ZError as exc:
         endpoints = ", ".join(settings.listen + settings.connect) or "no endpoints"
-        raise ConfigError(
-            f"cannot open a Zenoh {settings.mode} session ({endpoints}): {exc}"
-        ) from None
+        what = what or f"a Zenoh {settings.mode} session"
+        why = failure_reason() or clean(str(exc))
+        raise ConfigError(f"cannot open {what} ({endpoints}): {why}") from None
 
 
 class ZenohBus:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import signal
+from dataclasses import replace
 from pathlib import Path
 
 from agent.runtime.config import (
@@ -29,6 +30,13 @@ from agent.runtime.config import (
     add_override_options,
     apply_overrides,
     load_agent_config,
+)
+from agent.runtime.tls import (
+    add_tls_options,
+    check_tls,
+    open_agent_bus,
+    with_mission_acl,
+    with_tls,
 )
 from protocol.errors import ConfigError
 
@@ -47,6 +55,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--fault-injection", action="store_true", help=argparse.SUPPRESS)
     add_override_options(parser)
+    add_tls_options(parser)
+    parser.add_argument(
+        "--acl",
+        action="store_true",
+        help="with mutual TLS: accept on this agent's own links only what the mission's "
+        "vehicles (certificates vehicle-<id>, each for its own keys), the operator and a "
+        "router may publish (see cpf router --acl-mission)",
+    )
 
 
 def _loopback_host(host: str) -> bool:
@@ -111,13 +127,12 @@ async def main(
     fault_injection: bool = False,
 ) -> int:
     from agent.runtime.agent import Agent
-    from agent.runtime.bus import ZenohBus
     from agent.runtime.clock import WallClock
     from agent.runtime.events import EventLog
     from agent.runtime.vehicle import MavsdkVehicle
 
     events = EventLog(events_path(config.log_dir, config.vehicle_id), config.vehicle_id)
-    bus = ZenohBus(config.zenoh)
+    bus = await open_agent_bus(config.zenoh, events, config.vehicle_id)
     vehicle = MavsdkVehicle(
         config.mavsdk_url,
         own_system_id=config.own_system_id,
@@ -155,6 +170,10 @@ def run(args: argparse.Namespace) -> int:
     from protocol.wire import load_key
 
     config = apply_overrides(load_agent_config(args.config), args)
+    config = replace(config, zenoh=with_tls(config.zenoh, args))
+    check_tls(config.zenoh, config.path)
+    if getattr(args, "acl", False):
+        config = replace(config, zenoh=with_mission_acl(config.zenoh, config.mission))
     mission = load_mission(config.mission)
     if config.vehicle_id not in mission.ids:
         raise ConfigError(
