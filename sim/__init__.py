@@ -10,8 +10,9 @@ In-process use (no sockets, no clock), e.g. for the headless `cpf simulate`:
     state = model.step(state, sp, 1 / 250)    # == sim.model.step(params, state, sp, dt, env)
 
 `Env(wind_ned_m_s, force_ned_n, rotor_health, motors_on)` carries disturbances and failures.
-`sim.rigidbody.RigidBodyModel` is the same model behind the harness's `VehicleModel` protocol
-(mission ENU): `run_fleet(mission, out, model=RigidBodyModel())`.
+`sim.rigidbody.RigidBodyModel` is the same model behind the `VehicleModel` protocol of
+`sim.pointmass` (mission ENU), which the headless fleet (`agent.headless`) flies:
+`run_fleet(mission, out, model=RigidBodyModel())`. Nothing in sim/ imports agent/.
 `sim.vehicle.Vehicle` adds PX4 modes (arm, takeoff, offboard with loss failsafe, land, RTL)
 and PX4's parameters (sim.params) around the same model; airframes are named (sim.airframe:
 px4-sih-quad, the default, lowdrag, large-quad; `Vehicle(airframe=...)`, `cpf sim --airframe`);

@@ -17,6 +17,8 @@ another airframe's envelope. Frame: mission ENU.
 Public API:
     VehicleModel (Protocol): initial_state(pos_enu_m, vel_enu_m_s) -> state,
         step(state, setpoint, dt_s) -> state, position_enu_m(state), velocity_enu_m_s(state)
+    EnuSetpoint (Protocol): anything with pos_enu_m, vel_enu_m_s, acc_enu_m_s2 (the
+        coordinator's Setpoint is one; sim/ does not import agent/)
     PointMassParams (frozen), PointMassState (frozen), PointMass(params) implementing it.
 Pure: state in, new state out.
 """
@@ -29,16 +31,26 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from agent.core.coordination import Setpoint
 from sim.params import quad_params_for
 
 G_M_S2 = 9.80665
 
 
+class EnuSetpoint(Protocol):
+    """What a model tracks: any object with these (agent.core.coordination.Setpoint has them)."""
+
+    @property
+    def pos_enu_m(self) -> np.ndarray: ...
+    @property
+    def vel_enu_m_s(self) -> np.ndarray: ...
+    @property
+    def acc_enu_m_s2(self) -> np.ndarray: ...
+
+
 class VehicleModel(Protocol):
     def initial_state(self, pos_enu_m: np.ndarray, vel_enu_m_s: np.ndarray) -> Any: ...
 
-    def step(self, state: Any, setpoint: Setpoint, dt_s: float) -> Any: ...
+    def step(self, state: Any, setpoint: EnuSetpoint, dt_s: float) -> Any: ...
 
     def position_enu_m(self, state: Any) -> np.ndarray: ...
 
@@ -133,7 +145,7 @@ class PointMass:
             a[2] = min(max(a[2], -self.p.acc_max_up_m_s2), self.p.acc_max_up_m_s2)
         return a
 
-    def step(self, state: PointMassState, setpoint: Setpoint, dt_s: float) -> PointMassState:
+    def step(self, state: PointMassState, setpoint: EnuSetpoint, dt_s: float) -> PointMassState:
         p = self.p
         h = dt_s / p.substeps
         keep = math.exp(-h / p.lag_s)

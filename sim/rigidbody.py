@@ -1,15 +1,15 @@
-"""The rigid-body quadrotor (sim.model) behind the harness's `VehicleModel` protocol.
+"""The rigid-body quadrotor (sim.model) behind the headless fleet's `VehicleModel` protocol.
 
 `cpf simulate` flies `sim.pointmass.PointMass` by default; `RigidBodyModel` is the same
 contract with the full model of `cpf sim` (attitude, rotors, motor lag, tilt limit) and its
 default airframe (PX4's SIH quad, sim.airframe; `RigidBodyModel(airframe="lowdrag")`), so a
 headless run shows what the MAVLink simulator would do. Frame: mission ENU in and out; inside,
-a local NED frame with its origin at the mission origin (the ground is up = 0). The harness's
+a local NED frame with its origin at the mission origin (the ground is up = 0). The caller's
 control step `dt_s` is split into physics steps of at most 1 / physics_rate_hz.
 
     model = RigidBodyModel()
     s = model.initial_state(np.array([0.0, 0.0, 20.0]), np.array([0.0, 1.0, 0.0]))
-    s = model.step(s, setpoint, 0.02)      # setpoint: agent.core.coordination.Setpoint
+    s = model.step(s, setpoint, 0.02)      # setpoint: any sim.pointmass.EnuSetpoint
     model.position_enu_m(s), model.velocity_enu_m_s(s)
 
 Pure: state in, new state out.

@@ -1,4 +1,4 @@
-"""The rigid-body model behind the headless harness's VehicleModel contract."""
+"""The rigid-body model behind the headless fleet's VehicleModel contract."""
 
 from __future__ import annotations
 
@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 
 from agent.core.coordination import Setpoint
+from agent.headless import run_fleet
 from agent.report import write_report
 from protocol.frames import enu_to_ned
 from protocol.mission import load_mission
-from sim.harness import run_fleet
 from sim.rigidbody import RigidBodyModel
 
 PAPER = Path(__file__).parents[1] / "configs" / "missions" / "paper.toml"

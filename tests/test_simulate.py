@@ -10,9 +10,9 @@ import pytest
 from agent.cli import main
 from agent.commands.simulate import apply_overrides, simulate
 from agent.flightlog import read_flight_log
+from agent.headless import InMemoryBus
 from agent.report import write_report
 from protocol.mission import load_mission
-from sim.harness import InMemoryBus
 
 PAPER = Path(__file__).parents[1] / "configs" / "missions" / "paper.toml"
 ORIGINAL = PAPER.with_name("paper-original.toml")  # the paper's own geometry (150 m paths)

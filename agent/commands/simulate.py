@@ -1,14 +1,15 @@
 """`cpf simulate MISSION --out DIR`: fly a mission headless, faster than real time.
 
-Runs `sim.harness.run_fleet` (real coordinators, in-memory bus, and the point-mass quadrotor
-or, with `--model rigidbody`, the bundled simulator's rigid-body model) and
-`agent.report.write_report` on the flight logs it wrote: DIR gets summary.json,
+Runs `agent.headless.run_fleet` (real coordinators with the agent's guidance: the run-up
+before t = 0, the e_PF integral correction and the braking after arrival; an in-memory bus;
+the point-mass quadrotor or, with `--model rigidbody`, the bundled simulator's rigid-body
+model) and `agent.report.write_report` on the flight logs it wrote: DIR gets summary.json,
 flight-<id>.csv and the PNG figures. `--trigger`, `--h`, `--loss`, `--delay-s` and `--seed`
 override the mission / bus so the event-triggered flight and the periodic baseline can be
-compared; all of them are recorded in the summary. Vehicles start at p_d,i(0) + offset_i flying
-at the desired velocity (the paper's mid-mission disturbance), or hovering with
-`--start-at-rest`. wall_time_s counts the flight only, not
-the figures.
+compared; all of them are recorded in the summary. Vehicles reach p_d,i(0) + offset_i at t = 0
+flying at the desired velocity after the agent's run-up (the paper's mid-mission disturbance),
+or hovering there with `--start-at-rest` (the agent's run_up_accel_m_s2 = 0). wall_time_s
+counts the flight only, not the figures.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--start-at-rest",
         action="store_true",
-        help="vehicles start hovering instead of already flying at the desired velocity",
+        help="vehicles start from the hover at p_d(0) + offset instead of a run-up onto it",
     )
     parser.add_argument(
         "--model",
@@ -82,8 +83,9 @@ def simulate(
     figures: bool = True,
     model: str = "pointmass",
 ) -> dict:
+    from agent.headless import run_fleet
     from agent.report import write_report
-    from sim.harness import run_fleet
+    from agent.runtime.config import FlightTuning
 
     if not (math.isfinite(loss) and 0.0 <= loss < 1.0):
         raise ConfigError(f"--loss: must be within [0, 1), got {loss!r}")
@@ -97,8 +99,8 @@ def simulate(
         loss=loss,
         delay_s=delay_s,
         seed=seed,
-        start_moving=start_moving,
         model=MODELS[model](),
+        tuning=FlightTuning() if start_moving else FlightTuning(run_up_accel_m_s2=0.0),
     )
     t = mission.trigger
     extra = {

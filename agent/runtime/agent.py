@@ -66,13 +66,13 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.core.maneuvers import Segment, run_up, run_up_setpoint
+from agent.core.maneuvers import Segment, run_up_setpoint
 from agent.runtime.bus import Bus
 from agent.runtime.clock import Clock, MissionClock, Ticker
 from agent.runtime.commanded import CommandedState, TelemetryFlags, armed, on_ground, takeoff_done
 from agent.runtime.config import AgentConfig, FlightTuning
 from agent.runtime.events import EventLog
-from agent.runtime.guidance import arrival_brake, braking_tick
+from agent.runtime.guidance import arrival_brake, braking_tick, pf_integral, vehicle_run_up
 from agent.runtime.preflight import autopilot_check, plan_refusal, planned_points
 from agent.runtime.vehicle import VehicleDenied, VehicleLink, VehicleRefused, Watchdog
 from protocol import keys
@@ -685,9 +685,12 @@ class Agent:
     def _run_up(self) -> Segment:
         """The flying start onto p_d(0) + offset at ṗ_d(0)·γ̇_d(0) (`maneuvers.run_up`, as
         `cpf check` checks it); duration 0: the vehicle starts from the hover."""
-        params = self.coordinator.params
-        v0 = params.trajectory.velocity(0.0) * params.gamma_dot0
-        return run_up(self._staging_enu(), v0, self.tuning.run_up_accel_m_s2, self.period_s)
+        return vehicle_run_up(
+            self.coordinator.params,
+            self._staging_enu(),
+            self.tuning.run_up_accel_m_s2,
+            self.period_s,
+        )
 
     async def _stage(self) -> None:
         assert self.frame is not None
@@ -895,17 +898,11 @@ class Agent:
         return braking_tick(tick, self.brake, tick.t_s - self._brake_t0, pos_enu, correction)
 
     def _pf_integral(self, tick, now: float) -> np.ndarray:
-        """The integral correction added to the position setpoint (mission ENU, metres)."""
-        tuning = self.tuning
+        """The integral correction added to the position setpoint (mission ENU, metres):
+        `guidance.pf_integral` over the time since the previous tick."""
         dt = now - self._pf_last if self._pf_last is not None else 0.0
         self._pf_last = now
-        if tick.arrived or tuning.pf_integral_per_s <= 0:
-            return self.pf_int_enu_m
-        if tick.e_pf_m < tuning.pf_integral_band_m:
-            self.pf_int_enu_m = self.pf_int_enu_m - tuning.pf_integral_per_s * dt * tick.e_pf_enu_m
-            norm = float(np.linalg.norm(self.pf_int_enu_m))
-            if norm > tuning.pf_integral_max_m:
-                self.pf_int_enu_m *= tuning.pf_integral_max_m / norm
+        self.pf_int_enu_m = pf_integral(self.pf_int_enu_m, tick, dt, self.tuning)
         return self.pf_int_enu_m
 
     def _send_event(self, sample, flags: int) -> None:

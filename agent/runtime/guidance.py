@@ -1,21 +1,73 @@
 """Guidance around the coordination core, as pure functions of the tick and the segment.
 
+The agent (`agent.runtime.agent`) and the headless fleet (`agent.headless`, `cpf simulate`)
+both fly these, so what is simulated headless is what the agent commands:
+
+- `vehicle_run_up`: the flying start before t = 0, from rest onto the staging point
+  p_d(0) + offset at ṗ_d(0)·γ̇_d(0) (`agent.core.maneuvers.run_up`, as `cpf check` checks it,
+  at `FlightTuning.run_up_accel_m_s2`); `run_up_setpoint` gives its setpoint at mission time.
+- `pf_integral`: one control period of the integral correction of e_PF added to the position
+  setpoint (PX4's velocity-loop integrator leaves an along-track lag at speed for seconds, and
+  ᾱ turns every metre of it into a slower γ); off after arrival, outside the band, or with a
+  zero rate; clamped in norm.
 - `arrival_brake`: the braking segment after γ reaches t_f, from p_d(t_f) at the arrival
   velocity ṗ_d(t_f)·γ̇ along the path's tangent, within the mission's envelope
   (`agent.core.maneuvers.brake`, the same segment `cpf check` checks for separation).
 - `braking_tick`: the core's arrival tick (which holds p_d(t_f)) with the braking setpoint
   instead and e_PF measured from it; the e_PF integral correction fades out over the braking
   (PX4's along-track lag it compensates vanishes as the vehicle stops).
+
+Units: mission ENU metres and seconds.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from typing import Protocol
 
 import numpy as np
 
-from agent.core.coordination import Setpoint, Tick
-from agent.core.maneuvers import Segment, brake, brake_setpoint
+from agent.core.coordination import CoordinatorParams, Setpoint, Tick
+from agent.core.maneuvers import Segment, brake, brake_setpoint, run_up, run_up_setpoint
+
+
+class PfIntegralTuning(Protocol):
+    """The e_PF integral's tuning (`agent.runtime.config.FlightTuning` has it)."""
+
+    @property
+    def pf_integral_per_s(self) -> float: ...
+    @property
+    def pf_integral_max_m(self) -> float: ...
+    @property
+    def pf_integral_band_m(self) -> float: ...
+
+
+def vehicle_run_up(
+    params: CoordinatorParams, staging_enu_m: np.ndarray, accel_m_s2: float, period_s: float
+) -> Segment:
+    """The flying start onto `staging_enu_m` at ṗ_d(0)·γ̇_d(0); duration 0: from the hover."""
+    v0 = params.trajectory.velocity(0.0) * params.gamma_dot0
+    return run_up(staging_enu_m, v0, accel_m_s2, period_s)
+
+
+def run_up_tick(seg: Segment, t_s: float) -> Setpoint:
+    """The setpoint at mission time `t_s` ≤ 0 of a run-up that ends at t = 0: hovering at its
+    start before it begins (t < −T), then accelerating onto the staging point."""
+    return Setpoint(*run_up_setpoint(seg, max(t_s + seg.duration_s, 0.0)))
+
+
+def pf_integral(
+    correction_enu_m: np.ndarray, tick: Tick, dt_s: float, tuning: PfIntegralTuning
+) -> np.ndarray:
+    """The correction after one period `dt_s` of integrating −e_PF (the same array if off)."""
+    if tick.arrived or tuning.pf_integral_per_s <= 0:
+        return correction_enu_m
+    if tick.e_pf_m < tuning.pf_integral_band_m:
+        correction_enu_m = correction_enu_m - tuning.pf_integral_per_s * dt_s * tick.e_pf_enu_m
+        norm = float(np.linalg.norm(correction_enu_m))
+        if norm > tuning.pf_integral_max_m:
+            correction_enu_m = correction_enu_m * (tuning.pf_integral_max_m / norm)
+    return correction_enu_m
 
 
 def arrival_brake(trajectory, pace: float, envelope) -> Segment:
