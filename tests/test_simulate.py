@@ -154,7 +154,9 @@ def test_command_line_overrides_are_recorded(tmp_path):
     assert s["arrival_spread_s"] <= 0.1
 
 
-@pytest.mark.parametrize("flag,value", [("--loss", "1.5"), ("--h", "-1"), ("--delay-s", "nan")])
+@pytest.mark.parametrize(
+    "flag,value", [("--loss", "1.5"), ("--h", "-1"), ("--delay-s", "nan"), ("--airframe", "x")]
+)
 def test_bad_overrides_are_one_line_errors(tmp_path, capsys, flag, value):
     assert main(["simulate", str(PAPER), "--out", str(tmp_path), flag, value]) == 2
     err = capsys.readouterr().err.strip().splitlines()

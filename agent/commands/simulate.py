@@ -8,8 +8,9 @@ flight-<id>.csv and the PNG figures. `--trigger`, `--h`, `--loss`, `--delay-s` a
 override the mission / bus so the event-triggered flight and the periodic baseline can be
 compared; all of them are recorded in the summary. Vehicles reach p_d,i(0) + offset_i at t = 0
 flying at the desired velocity after the agent's run-up (the paper's mid-mission disturbance),
-or hovering there with `--start-at-rest` (the agent's run_up_accel_m_s2 = 0). wall_time_s
-counts the flight only, not the figures.
+or hovering there with `--start-at-rest` (the agent's run_up_accel_m_s2 = 0). `--airframe`
+names the vehicles' airframe (sim.airframe; default PX4's SIH quad) for either model.
+wall_time_s counts the flight only, not the figures.
 """
 
 from __future__ import annotations
@@ -43,19 +44,25 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="vehicle model: PX4-like translational point mass (fast) or the bundled "
         "simulator's rigid-body quadrotor",
     )
+    parser.add_argument(
+        "--airframe",
+        metavar="NAME",
+        help="the vehicles' airframe (as `cpf sim --airframe`; default px4-sih-quad, PX4's SIH "
+        "quad; lowdrag: the earlier airframe that outruns PX4, for the paper's own geometry)",
+    )
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
 
-def _pointmass():
-    from sim.pointmass import PointMass
+def _pointmass(airframe: str | None):
+    from sim.pointmass import PointMass, PointMassParams
 
-    return PointMass()
+    return PointMass(PointMassParams.for_airframe(airframe))
 
 
-def _rigidbody():
+def _rigidbody(airframe: str | None):
     from sim.rigidbody import RigidBodyModel
 
-    return RigidBodyModel()
+    return RigidBodyModel(airframe=airframe)
 
 
 MODELS = {"pointmass": _pointmass, "rigidbody": _rigidbody}
@@ -82,6 +89,7 @@ def simulate(
     start_moving: bool = True,
     figures: bool = True,
     model: str = "pointmass",
+    airframe: str | None = None,
 ) -> dict:
     from agent.headless import run_fleet
     from agent.report import write_report
@@ -93,13 +101,19 @@ def simulate(
         raise ConfigError(f"--seed: must be a non-negative integer, got {seed}")
     if not (math.isfinite(delay_s) and delay_s >= 0.0):
         raise ConfigError(f"--delay-s: must be a non-negative number of seconds, got {delay_s!r}")
+    from sim.airframe import airframe as named_airframe
+
+    try:
+        airframe_name = named_airframe(airframe).name
+    except ConfigError as exc:
+        raise ConfigError(f"--airframe: {exc}") from None
     run = run_fleet(
         mission,
         out,
         loss=loss,
         delay_s=delay_s,
         seed=seed,
-        model=MODELS[model](),
+        model=MODELS[model](airframe),
         tuning=FlightTuning() if start_moving else FlightTuning(run_up_accel_m_s2=0.0),
     )
     t = mission.trigger
@@ -111,6 +125,7 @@ def simulate(
         "h": {"c1": t.c1, "c2": t.c2, "c3": t.c3} if t.kind == "event" else None,
         "rate_hz": mission.rate_hz,
         "vehicle_model": model,
+        "airframe": airframe_name,
         "start": "moving" if start_moving else "rest",
     }
     return write_report(
@@ -139,6 +154,7 @@ def run(args: argparse.Namespace) -> int:
         start_moving=not args.start_at_rest,
         figures=not args.no_figures,
         model=args.model,
+        airframe=args.airframe,
     )
     print(
         f"{s['mission']} ({s['trigger']}): arrival mean {s['arrival_mean_s']} s, "
