@@ -91,8 +91,8 @@ def test_flown_separation_and_path_following_are_reported(event_run):
 
 def test_the_papers_own_geometry_still_reproduces_its_figures_headless(tmp_path):
     """configs/missions/paper-original.toml: 150 m paths the SIH quad cannot fly after the pace
-    step, kept for the paper's figures on the point mass."""
-    s = simulate(load_mission(ORIGINAL), tmp_path, figures=False)
+    step (11.2 m/s against its 9.8), kept for the paper's figures on an airframe that can."""
+    s = simulate(load_mission(ORIGINAL), tmp_path, airframe="lowdrag", figures=False)
     assert 18.0 <= s["arrival_mean_s"] <= 18.8  # the paper: 18.38 s
     assert s["arrival_spread_s"] <= 0.1 and s["coordination_error_at_arrival_s"] <= 0.05
     assert s["message_ratio"] <= 0.02 and s["min_separation_m"] >= 10.0
