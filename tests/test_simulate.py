@@ -98,6 +98,32 @@ def test_the_papers_own_geometry_still_reproduces_its_figures_headless(tmp_path)
     assert s["message_ratio"] <= 0.02 and s["min_separation_m"] >= 10.0
 
 
+def test_flies_the_agents_run_up_integral_and_braking(event_run, paper):
+    """What `cpf agent` flies: a run-up onto p_d(0) + offset (arriving with the tracking lag the
+    autopilot leaves, not placed there), the e_PF integral against that lag, and the braking
+    beyond p_d(t_f) along the path's tangent; logs from t = 0 with the agent's columns."""
+    from agent.core.coordination import CoordinatorParams
+    from agent.runtime.agent import EXTRA_COLUMNS
+    from agent.runtime.config import FlightTuning
+    from agent.runtime.guidance import arrival_brake
+
+    out, s = event_run
+    for i in paper.ids:
+        log = read_flight_log(out / f"flight-{i}.csv")
+        assert log["t_s"][0] == 0.0 and set(EXTRA_COLUMNS) <= set(log.columns)
+        params = CoordinatorParams.from_mission(paper, i)
+        traj = params.trajectory
+        staging = traj.position(0.0) + np.array(paper.vehicle(i).initial_offset_enu_m)
+        assert 0.1 < np.linalg.norm(log.pos_enu_m()[0] - staging) < 3.0
+        pf = np.column_stack([log[f"pf_int_{c}_m"] for c in "enu"])
+        norms = np.linalg.norm(pf, axis=1)
+        assert 0.2 < norms.max() <= FlightTuning().pf_integral_max_m + 1e-9
+        seg = arrival_brake(traj, params.pace.rate(paper.duration_s), paper.envelope)
+        beyond = (log.pos_enu_m()[-1] - traj.position(traj.t_f_s)) @ seg.v0_enu_m_s
+        assert beyond / np.linalg.norm(seg.v0_enu_m_s) > 0.5 * seg.distance_m > 1.0
+        assert np.linalg.norm(log.pos_enu_m()[-1] - seg.end_enu_m) < 3.0
+
+
 def test_periodic_baseline_sends_at_the_control_rate(periodic_run, event_run):
     s = periodic_run
     assert s["trigger"] == "periodic" and s["message_ratio"] == 1.0
