@@ -66,13 +66,19 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.core.maneuvers import Segment, run_up_setpoint
+from agent.core.maneuvers import Segment
 from agent.runtime.bus import Bus
 from agent.runtime.clock import Clock, MissionClock, Ticker
 from agent.runtime.commanded import CommandedState, TelemetryFlags, armed, on_ground, takeoff_done
 from agent.runtime.config import AgentConfig, FlightTuning
 from agent.runtime.events import EventLog
-from agent.runtime.guidance import arrival_brake, braking_tick, pf_integral, vehicle_run_up
+from agent.runtime.guidance import (
+    arrival_brake,
+    braking_tick,
+    pf_integral,
+    run_up_tick,
+    vehicle_run_up,
+)
 from agent.runtime.preflight import autopilot_check, plan_refusal, planned_points
 from agent.runtime.vehicle import VehicleDenied, VehicleLink, VehicleRefused, Watchdog
 from protocol import keys
@@ -817,11 +823,11 @@ class Agent:
             st = vehicle.state
             if t_s < -1e-9:  # flying start: uniform acceleration onto p_d(0) + offset
                 self._check_position()
-                pos, vel, acc = run_up_setpoint(self.run_up, t_s + t_run)
+                ru = run_up_tick(self.run_up, t_s)  # t_run is the run-up's duration here
                 vehicle.send_setpoint(
-                    frame.ned_pos_from_mission(pos),
-                    frame.ned_vector_from_mission(vel),
-                    frame.ned_vector_from_mission(acc),
+                    frame.ned_pos_from_mission(ru.pos_enu_m),
+                    frame.ned_vector_from_mission(ru.vel_enu_m_s),
+                    frame.ned_vector_from_mission(ru.acc_enu_m_s2),
                     self.tuning.yaw_deg,
                 )
                 continue
