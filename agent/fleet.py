@@ -8,12 +8,14 @@ compared with the home the mission's layout gives its vehicle (`protocol.homes`,
 `--print-homes` with the PX4_HOME_* of each instance); one farther than `--home-tolerance-m`
 refuses the flight with one line (`agent.homecheck`).
 
-What a user would otherwise do in eight terminals: a `cpf router` on a free loopback TCP port,
-the bundled simulator (`cpf sim`) with one vehicle per mission vehicle at the home
-`protocol.homes` gives it (under its staging point), on a block of free UDP ports, and one
-`cpf agent` per vehicle
-(client sessions to the router, a fresh pre-shared key, agent files written into DIR/agents;
-`--no-auth` runs them unauthenticated with `cpf agent --insecure`, loopback only).
+What a user would otherwise do in eight terminals: a `cpf router` on a free loopback port
+(mutual TLS with certificates made for this run in DIR/tls, and Zenoh access control for the
+mission; `--plain-tcp`: plain TCP, for a host without the openssl command), the bundled
+simulator (`cpf sim`) with one vehicle per mission vehicle at the home `protocol.homes` gives
+it (under its staging point), on a block of free UDP ports, and one `cpf agent` per vehicle
+(a client session to the router with its vehicle's certificate, a fresh pre-shared key, agent
+files written into DIR/agents; `--no-auth` runs them unauthenticated with `cpf agent
+--insecure`, loopback only).
 It waits until every vehicle is READY, publishes START (epoch `--start-in` seconds ahead,
 0 < lead <= 60), prints a progress line (per vehicle: phase, γ, γ̇ − γ̇_d, e_PF, events sent)
 when a phase changes and every 3 s while coordinating, waits for everyone to land, stops every
@@ -50,6 +52,12 @@ from agent.fleetdir import (  # noqa: F401  (re-exported: tests and scripts star
     start_router,
     start_sim,
 )
+from agent.fleetopts import (  # noqa: F401  (configure: the command's options)
+    PX4_BASE_PORT,
+    START_IN_MAX_S,
+    check_args,
+    configure,
+)
 from agent.progress import LogTail, Progress, phase_name, progress_line
 from agent.report import TRUTH_FILE
 from agent.sitl import heard_home, home_lines, homes_line, print_homes, sitl_instances
@@ -63,69 +71,7 @@ from agent.supervise import (  # noqa: F401  (re-exported)
     died,
 )
 from protocol.errors import ConfigError, CpfError
-from protocol.homes import HOME_TOLERANCE_M, layout
-
-PX4_BASE_PORT = 14540  # PX4 SITL instance k sends to the offboard API on 14540 + k
-START_IN_MAX_S = 60.0
-
-
-def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("mission", type=Path, help="mission file (TOML)")
-    world = parser.add_mutually_exclusive_group()
-    world.add_argument("--sim", action="store_true", help="start and fly the bundled simulator")
-    world.add_argument(
-        "--sitl",
-        action="store_true",
-        help="fly autopilots already running: PX4 SITL instance k on UDP --base-port + k",
-    )
-    world.add_argument(
-        "--print-homes",
-        action="store_true",
-        help="print the home each vehicle must have (PX4_HOME_* per SITL instance) and exit",
-    )
-    parser.add_argument(
-        "--base-port",
-        type=int,
-        default=PX4_BASE_PORT,
-        metavar="PORT",
-        help=f"--sitl: instance k sends MAVLink to UDP PORT + k (PX4: {PX4_BASE_PORT})",
-    )
-    parser.add_argument(
-        "--mavlink-host",
-        default="127.0.0.1",
-        metavar="ADDR",
-        help="--sitl: where the autopilots send MAVLink (0.0.0.0: PX4 SITL on another host or "
-        "in a container; --no-auth needs 127.0.0.1)",
-    )
-    parser.add_argument(
-        "--instance",
-        action="append",
-        metavar="VID=K",
-        help="--sitl: vehicle VID is SITL instance K (default: instance VID-1); repeatable",
-    )
-    parser.add_argument(
-        "--home-tolerance-m",
-        type=float,
-        default=HOME_TOLERANCE_M,
-        help="refuse to fly if an autopilot's home is farther than this from its layout home",
-    )
-    parser.add_argument(
-        "--home-timeout-s", type=float, default=60.0, help="wait this long for every home"
-    )
-    parser.add_argument("--out", type=Path, help="output directory (required to fly)")
-    parser.add_argument("--seed", type=int, default=0, help="simulator seed (recorded)")
-    parser.add_argument("--start-in", type=float, default=3.0, help="START epoch lead, s")
-    parser.add_argument("--ready-timeout", type=float, default=180.0, help="s until all READY")
-    parser.add_argument(
-        "--no-auth",
-        action="store_true",
-        help="do not authenticate messages (the agents run with --insecure: loopback only)",
-    )
-    parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
-    parser.add_argument("--quiet", action="store_true", help="no progress lines")
-    parser.add_argument(
-        "--force", action="store_true", help="move a previous run in --out aside and fly anyway"
-    )
+from protocol.homes import layout
 
 
 async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) -> dict:
@@ -179,12 +125,15 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
             )
             homes_ok = homes_line(mission, heard)
             print(f"cpf fleet: {homes_ok}", flush=True)
-            _, router = await start_router(procs)
+            certs = plan.certs
+            mission_path = args.mission.resolve()
+            _, router = await start_router(procs, certs, (mission_path,))
             agents = {}
             for vid, port in ports.items():
                 path = out / "agents" / f"agent-{vid}.toml"
+                tls = None if certs is None else certs.agent_toml(vid)
                 path.write_text(
-                    agent_file(args.mission.resolve(), vid, port, router, plan.key_path, out, host)
+                    agent_file(mission_path, vid, port, router, plan.key_path, out, host, tls)
                 )
                 argv = [*CPF, "agent", "--config", str(path)]
                 agents[vid] = procs.start(f"agent-{vid}", argv + (["--insecure"] * args.no_auth))
@@ -193,7 +142,8 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
                 f"{n} agents (pids {', '.join(str(c.proc.pid) for c in agents.values())})",
                 flush=True,
             )
-            bus = ZenohBus(ZenohSettings(mode="client", connect=(router,)))
+            operator = None if certs is None else certs.tls("operator")
+            bus = ZenohBus(ZenohSettings(mode="client", connect=(router,), tls=operator))
             rx = Receiver(mission.mission_id, key=key)
             phases: dict[int, int] = {}
 
@@ -299,22 +249,6 @@ async def abort_and_land(bus, sender, mission, procs: Processes, interrupts: Int
     return True
 
 
-def _check_host(args: argparse.Namespace) -> None:
-    import ipaddress
-
-    try:
-        address = ipaddress.IPv4Address(args.mavlink_host)
-    except ValueError:
-        raise ConfigError(
-            f"--mavlink-host {args.mavlink_host!r}: give an IPv4 address (127.0.0.1, 0.0.0.0)"
-        ) from None
-    if args.no_auth and not address.is_loopback:
-        raise ConfigError(
-            f"--no-auth: not with --mavlink-host {address}; unauthenticated agents are only "
-            "allowed with autopilots on loopback"
-        )
-
-
 def run(args: argparse.Namespace) -> int:
     from agent.homecheck import HomeMismatch
     from agent.report import write_report
@@ -324,27 +258,7 @@ def run(args: argparse.Namespace) -> int:
         mission = load_mission(args.mission)
         print_homes(mission, sitl_instances(args, mission), args.base_port)
         return 0
-    if not (args.sim or args.sitl):
-        raise ConfigError(
-            "cpf fleet: give --sim (start the bundled simulator) or --sitl (autopilots already "
-            "running, PX4 SITL instance k on UDP --base-port + k)"
-        )
-    if args.out is None:
-        raise ConfigError("cpf fleet: give --out DIR, where the logs and the report go")
-    if not 0.0 < args.start_in <= START_IN_MAX_S:
-        raise ConfigError(
-            f"--start-in {args.start_in:g}: give the START lead in seconds, "
-            f"more than 0 and at most {START_IN_MAX_S:g}"
-        )
-    if not 0.0 < args.home_tolerance_m <= 1000.0:
-        raise ConfigError(
-            f"--home-tolerance-m {args.home_tolerance_m:g}: give metres, more than 0, at most 1000"
-        )
-    if not 0.0 < args.home_timeout_s <= 600.0:
-        raise ConfigError(
-            f"--home-timeout-s {args.home_timeout_s:g}: give seconds, more than 0, at most 600"
-        )
-    _check_host(args)
+    check_args(args)
     mission = load_mission(args.mission)
     if args.sitl:
         sitl_instances(args, mission)  # bad --instance / --base-port: before anything is made
@@ -384,6 +298,7 @@ def run(args: argparse.Namespace) -> int:
             "seed": args.seed,
             "homes_reported": [result["homes"].get(v) for v in mission.ids],
             "authenticated": not args.no_auth,
+            "tls": not args.plain_tcp,
             "agent_exit_codes": [codes.get(v) for v in mission.ids],
             "pids": result["pids"],
         },

@@ -1,6 +1,7 @@
 """What a fleet run writes into its output directory before anything flies: the key, the
-simulator's fleet file and one agent file per vehicle; a previous run there is moved aside
-(never deleted) or refused. Then the processes started from them (router, simulator)."""
+throw-away TLS certificates (DIR/tls, `agent.commands.certs.throwaway`), the simulator's fleet
+file and one agent file per vehicle; a previous run there is moved aside (never deleted) or
+refused. Then the processes started from them (router, simulator)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from agent.commands.certs import Certificates, throwaway
 from agent.netutil import free_tcp_port, free_udp_block
 from agent.sitl import sitl_instances
 from agent.supervise import CPF, Child, Processes, wait_for_line
@@ -19,7 +21,7 @@ from protocol.errors import ConfigError, CpfError
 from protocol.homes import home_enu_m
 
 RUN_FILES = ("summary.json", "flight-*.csv", "events-*.jsonl", "*.png", "agents", "logs",
-             "sim-truth.csv")
+             "sim-truth.csv", "tls")
 
 
 def fleet_file(mission, base_port: int, gcs_port: int, seed: int, vehicles=None) -> str:
@@ -53,9 +55,12 @@ def agent_file(
     key: Path | None,
     out: Path,
     host: str = "127.0.0.1",
+    tls: str | None = None,
 ) -> str:
     """The agent file of vehicle `vid`: MAVLink from its autopilot on UDP host:port, a client
-    session to `router`, the key (None: none, the agent then needs --insecure), logs in out."""
+    session to `router`, the key (None: none, the agent then needs --insecure), logs in out;
+    `tls`: the `[zenoh]` line naming its certificates (`Certificates.agent_toml`), for a
+    `tls/` router."""
     lines = [
         "# Written by cpf fleet.",
         "[agent]",
@@ -66,7 +71,8 @@ def agent_file(
     ]
     if key is not None:
         lines.append(f"key_file = {json.dumps(str(key))}")
-    lines += ["", "[zenoh]", 'mode = "client"', f'connect = ["{router}"]', ""]
+    lines += ["", "[zenoh]", 'mode = "client"', f"connect = [{json.dumps(router)}]"]
+    lines += [tls, ""] if tls is not None else [""]
     return "\n".join(lines)
 
 
@@ -79,6 +85,7 @@ class Plan:
     key: bytes | None
     key_path: Path | None
     instances: dict[int, int] = field(default_factory=dict)  # --sitl: vehicle id → instance
+    certs: Certificates | None = None  # throw-away TLS set in DIR/tls; None: --plain-tcp
 
 
 def previous_run(out: Path) -> list[Path]:
@@ -120,7 +127,10 @@ def prepare(args: argparse.Namespace, mission, out: Path) -> Plan:
         with os.fdopen(fd, "w") as f:
             f.write(key.hex() + "\n")
     instances = sitl_instances(args, mission) if getattr(args, "sitl", False) else {}
-    return Plan(out / "agents" / "fleet.toml", free_udp_block(1), key, key_path, instances)
+    certs = None
+    if not getattr(args, "plain_tcp", False):
+        certs = throwaway(out / "tls", tuple(mission.ids))
+    return Plan(out / "agents" / "fleet.toml", free_udp_block(1), key, key_path, instances, certs)
 
 
 _PORT_TAKEN = ("Address already in use", "cannot open the simulator's sockets")
@@ -142,12 +152,21 @@ async def _start_retrying(procs: Processes, name: str, make_argv, ready: str, ti
     raise AssertionError("unreachable")
 
 
-async def start_router(procs: Processes) -> tuple[Child, str]:
-    """A `cpf router` on a free loopback TCP port; returns it and its endpoint."""
+async def start_router(
+    procs: Processes, certs: Certificates | None = None, acl_missions: tuple[Path, ...] = ()
+) -> tuple[Child, str]:
+    """A `cpf router` on a free loopback TCP port; returns it and its endpoint. With `certs`:
+    a `tls/` listener with the router's certificate (mutual TLS: only holders of a certificate
+    of that CA get in) and Zenoh access control for `acl_missions`."""
 
     def argv():
-        endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-        return [*CPF, "router", "--listen", endpoint], endpoint
+        port = free_tcp_port()
+        if certs is None:
+            endpoint = f"tcp/127.0.0.1:{port}"
+            return [*CPF, "router", "--listen", endpoint], endpoint
+        endpoint = f"tls/127.0.0.1:{port}"
+        acl = [a for m in acl_missions for a in ("--acl-mission", str(m))]
+        return [*CPF, "router", "--listen", endpoint, *certs.argv("router"), *acl], endpoint
 
     return await _start_retrying(procs, "router", argv, "listening", 30)
 

@@ -29,6 +29,15 @@ def test_fleet_flies_the_paper_mission(tmp_path):
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     assert f"report in {out}" in proc.stdout
     summary = json.loads((out / "summary.json").read_text())
+    # Over mutual TLS with the run's throw-away certificates, by default.
+    assert summary["tls"] is True
+    router_log = (out / "logs" / "router.log").read_text()
+    assert "cpf router: listening on tls/127.0.0.1:" in router_log
+    assert "router tls/127.0.0.1:" in proc.stdout
+    for vid in (1, 2, 3, 4, 5):
+        text = (out / "agents" / f"agent-{vid}.toml").read_text()
+        assert 'connect = ["tls/127.0.0.1:' in text
+        assert f'certificate = "{out / "tls" / f"vehicle-{vid}.pem"}"' in text
     assert summary["vehicles"] == [1, 2, 3, 4, 5]
     assert None not in summary["arrival_s"]  # every vehicle arrived
     # The paper mission on PX4's SIH quad (the simulator's default airframe): what the paper

@@ -35,6 +35,45 @@ def test_key_file_is_readable_only_by_its_owner(tmp_path):
     assert bytes.fromhex(plan.key_path.read_text().strip()) == plan.key
 
 
+def test_a_fleet_run_gets_its_own_throw_away_certificates_unless_plain_tcp(tmp_path):
+    from agent.fleet import agent_file
+    from agent.runtime.config import load_agent_config
+
+    mission = load_mission(PAIR)
+    plan = prepare(_args(), mission, tmp_path / "tls-run")
+    assert plan.certs is not None and plan.certs.dir == tmp_path / "tls-run" / "tls"
+    for name in ("ca", "router", "operator", "vehicle-1", "vehicle-2"):
+        assert (plan.certs.dir / f"{name}.pem").stat().st_size > 0
+        if name != "ca":
+            key = plan.certs.dir / f"{name}-key.pem"
+            assert stat.S_IMODE(key.stat().st_mode) == 0o600
+    # the agent file the fleet writes names vehicle 1's certificate and a tls/ router
+    path = tmp_path / "tls-run" / "agents" / "agent-1.toml"
+    path.write_text(
+        agent_file(PAIR.resolve(), 1, 24540, "tls/127.0.0.1:24547", plan.key_path,
+                   tmp_path, tls=plan.certs.agent_toml(1))  # fmt: skip
+    )
+    zenoh = load_agent_config(path).zenoh
+    assert zenoh.connect == ("tls/127.0.0.1:24547",)
+    assert zenoh.tls is not None and zenoh.tls.certificate.endswith("vehicle-1.pem")
+    assert zenoh.tls.root_ca == str(plan.certs.ca)
+    # --plain-tcp: no certificates are made
+    plain = prepare(_args(plain_tcp=True), mission, tmp_path / "plain")
+    assert plain.certs is None and not (tmp_path / "plain" / "tls").exists()
+
+
+def test_without_openssl_the_fleet_refuses_unless_told_plain_tcp(tmp_path):
+    env = os.environ | {"PATH": str(tmp_path)}  # no openssl on this PATH
+    proc = subprocess.run(
+        [*CPF, "fleet", str(PAIR), "--sim", "--out", str(tmp_path / "out")],
+        capture_output=True, text=True, timeout=60, env=env,
+    )  # fmt: skip
+    assert proc.returncode == 2
+    assert "openssl" in proc.stderr and "--plain-tcp" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
 def test_previous_run_is_refused_without_force(tmp_path):
     (tmp_path / "summary.json").write_text("{}")
     (tmp_path / "flight-1.csv").write_text("t_s\n")

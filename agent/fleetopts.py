@@ -1,0 +1,130 @@
+"""The options of `cpf fleet` (`agent.fleet`) and the checks made on them before anything is
+written or started: each bad value is one line saying what to give instead."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from protocol.errors import ConfigError
+from protocol.homes import HOME_TOLERANCE_M
+
+PX4_BASE_PORT = 14540  # PX4 SITL instance k sends to the offboard API on 14540 + k
+START_IN_MAX_S = 60.0
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("mission", type=Path, help="mission file (TOML)")
+    world = parser.add_mutually_exclusive_group()
+    world.add_argument("--sim", action="store_true", help="start and fly the bundled simulator")
+    world.add_argument(
+        "--sitl",
+        action="store_true",
+        help="fly autopilots already running: PX4 SITL instance k on UDP --base-port + k",
+    )
+    world.add_argument(
+        "--print-homes",
+        action="store_true",
+        help="print the home each vehicle must have (PX4_HOME_* per SITL instance) and exit",
+    )
+    parser.add_argument(
+        "--base-port",
+        type=int,
+        default=PX4_BASE_PORT,
+        metavar="PORT",
+        help=f"--sitl: instance k sends MAVLink to UDP PORT + k (PX4: {PX4_BASE_PORT})",
+    )
+    parser.add_argument(
+        "--mavlink-host",
+        default="127.0.0.1",
+        metavar="ADDR",
+        help="--sitl: where the autopilots send MAVLink (0.0.0.0: PX4 SITL on another host or "
+        "in a container; --no-auth needs 127.0.0.1)",
+    )
+    parser.add_argument(
+        "--instance",
+        action="append",
+        metavar="VID=K",
+        help="--sitl: vehicle VID is SITL instance K (default: instance VID-1); repeatable",
+    )
+    parser.add_argument(
+        "--home-tolerance-m",
+        type=float,
+        default=HOME_TOLERANCE_M,
+        help="refuse to fly if an autopilot's home is farther than this from its layout home",
+    )
+    parser.add_argument(
+        "--home-timeout-s", type=float, default=60.0, help="wait this long for every home"
+    )
+    parser.add_argument("--out", type=Path, help="output directory (required to fly)")
+    parser.add_argument("--seed", type=int, default=0, help="simulator seed (recorded)")
+    parser.add_argument("--start-in", type=float, default=3.0, help="START epoch lead, s")
+    parser.add_argument("--ready-timeout", type=float, default=180.0, help="s until all READY")
+    parser.add_argument(
+        "--no-auth",
+        action="store_true",
+        help="do not authenticate messages (the agents run with --insecure: loopback only)",
+    )
+    parser.add_argument(
+        "--plain-tcp",
+        action="store_true",
+        help="Zenoh over plain TCP on loopback instead of TLS with throw-away certificates "
+        "(for hosts without the openssl command; anyone on this host can then read the bus)",
+    )
+    parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    parser.add_argument(
+        "--force", action="store_true", help="move a previous run in --out aside and fly anyway"
+    )
+
+
+def _check_host(args: argparse.Namespace) -> None:
+    import ipaddress
+
+    try:
+        address = ipaddress.IPv4Address(args.mavlink_host)
+    except ValueError:
+        raise ConfigError(
+            f"--mavlink-host {args.mavlink_host!r}: give an IPv4 address (127.0.0.1, 0.0.0.0)"
+        ) from None
+    if args.no_auth and not address.is_loopback:
+        raise ConfigError(
+            f"--no-auth: not with --mavlink-host {address}; unauthenticated agents are only "
+            "allowed with autopilots on loopback"
+        )
+
+
+def _check_tls(args: argparse.Namespace) -> None:
+    import shutil
+
+    if not args.plain_tcp and shutil.which("openssl") is None:
+        raise ConfigError(
+            "cpf fleet: TLS needs the openssl command to make the run's throw-away certificates "
+            "(apt install openssl), or give --plain-tcp to use unencrypted TCP on loopback"
+        )
+
+
+def check_args(args: argparse.Namespace) -> None:
+    """Refuse bad options (ConfigError, one line) before anything is made."""
+    if not (args.sim or args.sitl):
+        raise ConfigError(
+            "cpf fleet: give --sim (start the bundled simulator) or --sitl (autopilots already "
+            "running, PX4 SITL instance k on UDP --base-port + k)"
+        )
+    if args.out is None:
+        raise ConfigError("cpf fleet: give --out DIR, where the logs and the report go")
+    if not 0.0 < args.start_in <= START_IN_MAX_S:
+        raise ConfigError(
+            f"--start-in {args.start_in:g}: give the START lead in seconds, "
+            f"more than 0 and at most {START_IN_MAX_S:g}"
+        )
+    if not 0.0 < args.home_tolerance_m <= 1000.0:
+        raise ConfigError(
+            f"--home-tolerance-m {args.home_tolerance_m:g}: give metres, more than 0, at most 1000"
+        )
+    if not 0.0 < args.home_timeout_s <= 600.0:
+        raise ConfigError(
+            f"--home-timeout-s {args.home_timeout_s:g}: give seconds, more than 0, at most 600"
+        )
+    _check_host(args)
+    _check_tls(args)
