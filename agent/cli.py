@@ -2,7 +2,9 @@
 
 Each sub-command lives in its own module exposing ``configure(parser)`` and ``run(args) -> int``.
 Modules are imported only when their command is chosen, so `cpf check` does not pay for Zenoh
-or MAVSDK. Every `CpfError` ends the process with one line on stderr and exit code 2.
+or MAVSDK. Every `CpfError` ends the process with one line on stderr and exit code 2; so does
+a usage error (no command, an unknown one, a bad option: argparse's usage and error on
+stderr), while `cpf --help` and `cpf COMMAND --help` print to stdout and exit 0.
 """
 
 from __future__ import annotations
@@ -58,9 +60,13 @@ def _usage() -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
-    if not args or args[0] in ("-h", "--help"):
+    if not args:  # a usage error: usage on stderr, exit 2, as argparse does
+        print(_usage(), file=sys.stderr)
+        print("cpf: error: give a command", file=sys.stderr)
+        return 2
+    if args[0] in ("-h", "--help"):
         print(_usage())
-        return 0 if args else 2
+        return 0
     if args[0] == "--version":
         from importlib.metadata import version
 
