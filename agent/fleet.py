@@ -16,7 +16,7 @@ it (under its staging point), on a block of free UDP ports, and one `cpf agent` 
 (a client session to the router with its vehicle's certificate, a fresh pre-shared key, agent
 files written into DIR/agents; `--no-auth` runs them unauthenticated with `cpf agent
 --insecure`, loopback only).
-It waits until every vehicle is READY, publishes START (epoch `--start-in` seconds ahead,
+It waits until every vehicle is READY, publishes START (epoch `--start-in-s` seconds ahead,
 0 < lead <= 60), prints a progress line (per vehicle: phase, γ, γ̇ − γ̇_d, e_PF, events sent)
 when a phase changes and every 3 s while coordinating, waits for everyone to land, stops every
 process it started by PID, and writes DIR/summary.json and the figures from the flight logs
@@ -169,7 +169,7 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
                         return child
                 return None
 
-            deadline = time.monotonic() + args.ready_timeout
+            deadline = time.monotonic() + args.ready_timeout_s
             while not all(phases.get(v) == Phase.READY for v in mission.ids):
                 dead = failed_child() or next(
                     (c for c in agents.values() if c.proc.poll() is not None), None
@@ -181,18 +181,18 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
                 if time.monotonic() > deadline:
                     waiting = {v: phase_name(phases.get(v)) for v in mission.ids}
                     raise CpfError(
-                        f"not every vehicle READY within {args.ready_timeout:g} s: {waiting}"
+                        f"not every vehicle READY within {args.ready_timeout_s:g} s: {waiting}"
                     )
                 show()
                 await asyncio.sleep(0.1)
 
-            epoch = WallClock().wall_s() + args.start_in
+            epoch = WallClock().wall_s() + args.start_in_s
             print(
-                f"cpf fleet: all READY; START at epoch {epoch:.3f} (in {args.start_in:g} s)",
+                f"cpf fleet: all READY; START at epoch {epoch:.3f} (in {args.start_in_s:g} s)",
                 flush=True,
             )
-            repeat_until = time.monotonic() + min(args.start_in, 2.0)
-            flight_deadline = time.monotonic() + args.start_in + 2 * mission.duration_s + 120.0
+            repeat_until = time.monotonic() + min(args.start_in_s, 2.0)
+            flight_deadline = time.monotonic() + args.start_in_s + 2 * mission.duration_s + 120.0
             while any(c.proc.poll() is None for c in agents.values()):
                 now = time.monotonic()
                 if now < repeat_until:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from agent.options import add_renamed
 from protocol.errors import ConfigError
 from protocol.homes import HOME_TOLERANCE_M
 
@@ -56,10 +57,18 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--home-timeout-s", type=float, default=60.0, help="wait this long for every home"
     )
-    parser.add_argument("--out", type=Path, help="output directory (required to fly)")
+    parser.add_argument(
+        "--out", type=Path, metavar="DIR", help="output directory (required to fly)"
+    )
     parser.add_argument("--seed", type=int, default=0, help="simulator seed (recorded)")
-    parser.add_argument("--start-in", type=float, default=3.0, help="START epoch lead, s")
-    parser.add_argument("--ready-timeout", type=float, default=180.0, help="s until all READY")
+    add_renamed(
+        parser, "--start-in-s", "--start-in", type=float, default=3.0, metavar="S",
+        help="START this many seconds after every vehicle is READY (default 3, at most 60)",
+    )  # fmt: skip
+    add_renamed(
+        parser, "--ready-timeout-s", "--ready-timeout", type=float, default=180.0, metavar="S",
+        help="give up if not every vehicle is READY within this many seconds (default 180)",
+    )  # fmt: skip
     parser.add_argument(
         "--no-auth",
         action="store_true",
@@ -113,9 +122,9 @@ def check_args(args: argparse.Namespace) -> None:
         )
     if args.out is None:
         raise ConfigError("cpf fleet: give --out DIR, where the logs and the report go")
-    if not 0.0 < args.start_in <= START_IN_MAX_S:
+    if not 0.0 < args.start_in_s <= START_IN_MAX_S:
         raise ConfigError(
-            f"--start-in {args.start_in:g}: give the START lead in seconds, "
+            f"--start-in-s {args.start_in_s:g}: give the START lead in seconds, "
             f"more than 0 and at most {START_IN_MAX_S:g}"
         )
     if not 0.0 < args.home_tolerance_m <= 1000.0:

@@ -121,7 +121,7 @@ async def test_shipped_sitl_agent_file_takes_the_readme_start(tmp_path):
             start = await asyncio.to_thread(
                 subprocess.run,
                 [*CPF, "mission", "start", str(ROOT / "configs/missions/paper.toml"),
-                 "--connect", router, "--key-file", str(DEMO_KEY), "--in", "1"],
+                 "--connect", router, "--key-file", str(DEMO_KEY), "--in-s", "1"],
                 capture_output=True, text=True, timeout=60,
             )  # fmt: skip
             assert start.returncode == 0, start.stderr

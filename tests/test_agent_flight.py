@@ -124,7 +124,7 @@ async def _operator(rig: Rig, action: str) -> None:
     key = rig.out / "mission.key"
     key.write_text(KEY_HEX)
     proc = await asyncio.create_subprocess_exec(
-        *CPF, "mission", action, str(PAIR), "--in", "2", "--connect", rig.router,
+        *CPF, "mission", action, str(PAIR), "--in-s", "2", "--connect", rig.router,
         "--key-file", str(key), "--repeat-s", "0.5", stdout=asyncio.subprocess.DEVNULL,
     )  # fmt: skip
     assert await proc.wait() == 0

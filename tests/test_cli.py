@@ -1,7 +1,11 @@
 """The `cpf` dispatcher: what a user sees before any sub-command runs."""
 
+import argparse
+import importlib
 import subprocess
 import sys
+
+import pytest
 
 from agent.cli import COMMANDS, main
 
@@ -49,3 +53,48 @@ def test_a_bad_option_is_argparse_usage_on_stderr_with_exit_2():
     assert proc.stdout == ""
     assert "usage: cpf check" in proc.stderr
     assert "unrecognized arguments: --no-such-option" in proc.stderr
+
+
+def _parser(name: str) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=f"cpf {name}")
+    importlib.import_module(COMMANDS[name].module).configure(parser)
+    return parser
+
+
+RENAMED = [  # command, new option, old option, the positional arguments it needs
+    ("fleet", "--start-in-s", "--start-in", ["m.toml"]),
+    ("fleet", "--ready-timeout-s", "--ready-timeout", ["m.toml"]),
+    ("mission", "--in-s", "--in", ["start", "m.toml"]),
+    ("simulate", "--threshold-s", "--h", ["m.toml", "--out", "d"]),
+]
+
+
+@pytest.mark.parametrize("name,new,old,positional", RENAMED)
+def test_old_option_spellings_still_work_with_a_warning(capsys, name, new, old, positional):
+    parser = _parser(name)
+    dest = new.lstrip("-").replace("-", "_")
+    assert getattr(parser.parse_args([*positional, new, "7"]), dest) == 7.0
+    assert capsys.readouterr().err == ""
+    assert getattr(parser.parse_args([*positional, old, "7"]), dest) == 7.0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"cpf {name}: warning: {old} is deprecated; use {new}"]
+    default = parser.parse_args(positional)
+    new_action = next(a for a in parser._actions if new in a.option_strings)
+    assert getattr(default, dest) == new_action.default
+    usage = parser.format_help()
+    assert new in usage and f"{old} " not in usage and f"{old}\n" not in usage
+
+
+def _options(parser: argparse.ArgumentParser):
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                yield from _options(sub)
+        elif action.option_strings:
+            yield action
+
+
+@pytest.mark.parametrize("name", [n for n in COMMANDS if n != "sim"])
+def test_every_option_has_a_help_text(name):
+    missing = [a.option_strings[0] for a in _options(_parser(name)) if a.help is None]
+    assert missing == []

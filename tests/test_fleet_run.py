@@ -114,13 +114,13 @@ def test_progress_prints_on_phase_changes_and_periodically_only_while_coordinati
 @pytest.mark.parametrize("lead", ["-100", "0", "61", "nan"])
 def test_bad_start_lead_is_one_line(tmp_path, lead):
     proc = subprocess.run(
-        [*CPF, "fleet", str(PAIR), "--sim", "--out", str(tmp_path), f"--start-in={lead}"],
+        [*CPF, "fleet", str(PAIR), "--sim", "--out", str(tmp_path), f"--start-in-s={lead}"],
         capture_output=True,
         text=True,
         timeout=60,
     )
     assert proc.returncode == 2
-    assert "--start-in" in proc.stderr and "at most 60" in proc.stderr
+    assert "--start-in-s" in proc.stderr and "at most 60" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
     assert not list(tmp_path.iterdir())  # nothing started, nothing written
 

@@ -58,7 +58,7 @@ async def test_mission_start_and_abort_reach_a_subscriber_through_the_router(rou
             "mission",
             "start",
             str(mission),
-            "--in",
+            "--in-s",
             "5",
             "--connect",
             endpoint,

@@ -145,8 +145,8 @@ def test_report_on_unaligned_logs_of_separate_processes(event_run, paper, tmp_pa
 
 def test_command_line_overrides_are_recorded(tmp_path):
     out = tmp_path / "run"
-    rc = main(["simulate", str(PAPER), "--out", str(out), "--h", "0.05", "--delay-s", "0.1",
-               "--loss", "0.1", "--seed", "3", "--no-figures"])
+    rc = main(["simulate", str(PAPER), "--out", str(out), "--threshold-s", "0.05",
+               "--delay-s", "0.1", "--loss", "0.1", "--seed", "3", "--no-figures"])
     assert rc == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["h"] == {"c1": 0.05, "c2": 0.0, "c3": 0.0}
@@ -154,7 +154,9 @@ def test_command_line_overrides_are_recorded(tmp_path):
     assert s["arrival_spread_s"] <= 0.1
 
 
-@pytest.mark.parametrize("flag,value", [("--loss", "1.5"), ("--h", "-1"), ("--delay-s", "nan")])
+@pytest.mark.parametrize(
+    "flag,value", [("--loss", "1.5"), ("--threshold-s", "-1"), ("--delay-s", "nan")]
+)
 def test_bad_overrides_are_one_line_errors(tmp_path, capsys, flag, value):
     assert main(["simulate", str(PAPER), "--out", str(tmp_path), flag, value]) == 2
     err = capsys.readouterr().err.strip().splitlines()

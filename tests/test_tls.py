@@ -105,7 +105,7 @@ async def test_mission_start_over_mutual_tls_reaches_the_vehicles(pki, router):
             buses.append(bus)
         key.write_text(KEY_HEX)
         proc = await asyncio.create_subprocess_exec(
-            *CPF, "mission", "start", str(PAIR), "--in", "5", "--connect", endpoint,
+            *CPF, "mission", "start", str(PAIR), "--in-s", "5", "--connect", endpoint,
             *tls_args(ca, "operator"), "--key-file", str(key), "--repeat-s", "0.5",
             stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
         )  # fmt: skip
@@ -334,7 +334,7 @@ def test_real_agent_over_tls_is_seen_and_one_with_another_cas_certificate_fails(
         session = open_session(settings(ca, "vehicle-2", endpoint))  # alive: START goes out
         try:
             token = session.liveliness().declare_token(keyexpr.alive(mid, 2))  # noqa: F841
-            start = cpf("mission", "start", str(PAIR), "--in", "5", "--connect", endpoint,
+            start = cpf("mission", "start", str(PAIR), "--in-s", "5", "--connect", endpoint,
                         *tls_args(ca, "operator"), "--key-file", str(key))  # fmt: skip
         finally:
             session.close()

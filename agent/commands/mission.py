@@ -1,6 +1,6 @@
 """`cpf mission start|abort MISSION`: the operator's commands to a fleet.
 
-START carries a start epoch (Unix seconds, `--in` seconds from now): every agent's mission clock
+START carries a start epoch (Unix seconds, `--in-s` seconds from now): every agent's mission clock
 is wall-clock seconds since that epoch, so vehicles start together however late the command
 reached each of them. ABORT makes every agent hold, then land. Both are published on
 `cpf/<mission>/cmd` repeatedly for `--repeat-s` seconds (each copy with a new sequence
@@ -19,6 +19,7 @@ import asyncio
 import sys
 import time
 
+from agent.options import add_renamed
 from agent.runtime.bus import ZENOH_MODES, ZenohBus, ZenohSettings, endpoints
 from agent.runtime.tls import (
     add_tls_options,
@@ -41,18 +42,26 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "last-heard age; warns when one goes quiet or drops out)",
     )
     parser.add_argument("mission", metavar="MISSION", help="the mission file the fleet flies")
-    parser.add_argument(
-        "--in", dest="in_s", type=float, default=3.0, help="start this many seconds from now"
-    )
+    add_renamed(
+        parser, "--in-s", "--in", type=float, default=3.0, metavar="S",
+        help="start: the START epoch this many seconds from now (default 3)",
+    )  # fmt: skip
     parser.add_argument(
         "--connect",
         action="append",
         metavar="ENDPOINT",
         help="Zenoh endpoint of a router or agent, e.g. tcp/127.0.0.1:7447 (repeatable)",
     )
-    parser.add_argument("--mode", choices=ZENOH_MODES[:2], default="client")
+    parser.add_argument(
+        "--mode",
+        choices=ZENOH_MODES[:2],
+        default="client",
+        help="Zenoh session mode: client of a router (default) or peer of the agents",
+    )
     parser.add_argument("--key-file", help="the mission's pre-shared key (hex), if it uses one")
-    parser.add_argument("--repeat-s", type=float, default=1.5, help="keep publishing this long")
+    parser.add_argument(
+        "--repeat-s", type=float, default=1.5, help="keep publishing this long (default 1.5)"
+    )
     parser.add_argument(
         "--alive-wait-s",
         type=float,
@@ -110,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.connect:
         raise ConfigError("cpf mission needs --connect ENDPOINT (a router or an agent)")
     if not (args.in_s >= 0 and args.repeat_s >= 0 and args.alive_wait_s >= 0):
-        raise ConfigError("--in, --repeat-s and --alive-wait-s must be numbers, not negative")
+        raise ConfigError("--in-s, --repeat-s and --alive-wait-s must be numbers, not negative")
     settings = with_tls(ZenohSettings(mode=args.mode, connect=endpoints(args.connect)), args)
     check_tls(settings)
     check_certificate(settings.tls)  # expired or not yet valid: say so before connecting

@@ -3,8 +3,8 @@
 Runs `sim.harness.run_fleet` (real coordinators, in-memory bus, and the point-mass quadrotor
 or, with `--model rigidbody`, the bundled simulator's rigid-body model) and
 `agent.report.write_report` on the flight logs it wrote: DIR gets summary.json,
-flight-<id>.csv and the PNG figures. `--trigger`, `--h`, `--loss`, `--delay-s` and `--seed`
-override the mission / bus so the event-triggered flight and the periodic baseline can be
+flight-<id>.csv and the PNG figures. `--trigger`, `--threshold-s`, `--loss`, `--delay-s` and
+`--seed` override the mission / bus so the event-triggered flight and the periodic baseline can be
 compared; all of them are recorded in the summary. Vehicles start at p_d,i(0) + offset_i flying
 at the desired velocity (the paper's mid-mission disturbance), or hovering with
 `--start-at-rest`. wall_time_s counts the flight only, not
@@ -18,6 +18,7 @@ import dataclasses
 import math
 from pathlib import Path
 
+from agent.options import add_renamed
 from protocol.errors import ConfigError
 from protocol.mission import Mission, load_mission
 
@@ -26,7 +27,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("mission", type=Path, help="mission file (TOML)")
     parser.add_argument("--out", type=Path, required=True, help="output directory")
     parser.add_argument("--trigger", choices=("event", "periodic"), help="override trigger kind")
-    parser.add_argument("--h", type=float, help="constant event threshold h (s), sets c1=h, c2=0")
+    add_renamed(
+        parser, "--threshold-s", "--h", type=float, metavar="H", dest="threshold_s",
+        help="a constant event-trigger threshold h in seconds (sets c1 = h, c2 = 0)",
+    )  # fmt: skip
     parser.add_argument("--loss", type=float, default=0.0, help="message loss probability")
     parser.add_argument("--delay-s", type=float, default=0.0, help="bus delay (s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the bus's random losses")
@@ -66,7 +70,7 @@ def apply_overrides(mission: Mission, trigger: str | None, h: float | None) -> M
         trig = dataclasses.replace(trig, kind=trigger)
     if h is not None:
         if not (math.isfinite(h) and h > 0):
-            raise ConfigError(f"--h: must be a positive number of seconds, got {h!r}")
+            raise ConfigError(f"--threshold-s: must be a positive number of seconds, got {h!r}")
         trig = dataclasses.replace(trig, c1=h, c2=0.0)
     return dataclasses.replace(mission, trigger=trig)
 
@@ -123,7 +127,7 @@ def simulate(
 
 
 def run(args: argparse.Namespace) -> int:
-    mission = apply_overrides(load_mission(args.mission), args.trigger, args.h)
+    mission = apply_overrides(load_mission(args.mission), args.trigger, args.threshold_s)
     try:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
