@@ -4,7 +4,9 @@ Each sub-command lives in its own module exposing ``configure(parser)`` and ``ru
 Modules are imported only when their command is chosen, so `cpf check` does not pay for Zenoh
 or MAVSDK. Every `CpfError` ends the process with one line on stderr and exit code 2; so does
 a usage error (no command, an unknown one, a bad option: argparse's usage and error on
-stderr), while `cpf --help` and `cpf COMMAND --help` print to stdout and exit 0.
+stderr), while `cpf --help` and `cpf COMMAND --help` print to stdout and exit 0. These final
+lines are written to stderr directly, not logged: they are the command's answer, shown whatever
+`--log-level` says. Logging is set up here (`agent.logs`) with the command's `--log-level`.
 """
 
 from __future__ import annotations
@@ -91,6 +93,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog=f"cpf {name}", description=command.summary)
     module.configure(parser)
     parsed = parser.parse_args(rest)
+    from agent import logs
+
+    logs.setup(getattr(parsed, "log_level", "info"))
     try:
         return int(module.run(parsed) or 0)
     except CpfError as exc:

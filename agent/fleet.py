@@ -39,10 +39,10 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import sys
 import time
 from pathlib import Path
 
+from agent import logs
 from agent.fleetdir import (  # noqa: F401  (re-exported: tests and scripts start rigs from them)
     Plan,
     agent_file,
@@ -72,6 +72,8 @@ from agent.supervise import (  # noqa: F401  (re-exported)
 )
 from protocol.errors import ConfigError, CpfError
 from protocol.homes import layout
+
+log = logs.get("fleet")  # on the terminal as `cpf fleet: ...`; DIR/logs/fleet.jsonl as JSON
 
 
 async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) -> dict:
@@ -111,7 +113,7 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
                 where = {vid: f"PX4 SITL instance {k}" for vid, k in plan.instances.items()}
                 autopilots = "autopilots on UDP " + ", ".join(map(str, ports.values()))
                 for line in home_lines(mission, plan.instances, args.base_port):
-                    print(f"cpf fleet: {line}", flush=True)
+                    log.info(line)
             host = "127.0.0.1" if args.sim else args.mavlink_host
             heard = await check_homes(
                 ports,
@@ -124,10 +126,11 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
                 failed=sim_gone,
             )
             homes_ok = homes_line(mission, heard)
-            print(f"cpf fleet: {homes_ok}", flush=True)
+            log.info(homes_ok)
             certs = plan.certs
             mission_path = args.mission.resolve()
-            _, router = await start_router(procs, certs, (mission_path,))
+            level = getattr(args, "log_level", "info")
+            _, router = await start_router(procs, certs, (mission_path,), level)
             agents = {}
             for vid, port in ports.items():
                 path = out / "agents" / f"agent-{vid}.toml"
@@ -135,12 +138,11 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
                 path.write_text(
                     agent_file(mission_path, vid, port, router, plan.key_path, out, host, tls)
                 )
-                argv = [*CPF, "agent", "--config", str(path)]
+                argv = [*CPF, "agent", "--config", str(path), "--log-level", level]
                 agents[vid] = procs.start(f"agent-{vid}", argv + (["--insecure"] * args.no_auth))
-            print(
-                f"cpf fleet: router {router}, {autopilots}, "
-                f"{n} agents (pids {', '.join(str(c.proc.pid) for c in agents.values())})",
-                flush=True,
+            log.info(
+                f"router {router}, {autopilots}, "
+                f"{n} agents (pids {', '.join(str(c.proc.pid) for c in agents.values())})"
             )
             operator = None if certs is None else certs.tls("operator")
             bus = ZenohBus(ZenohSettings(mode="client", connect=(router,), tls=operator))
@@ -158,7 +160,7 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
 
             def show() -> None:
                 if not args.quiet and phases and progress.due(phases, time.monotonic()):
-                    print("cpf fleet: " + progress_line(mission, phases, tails), flush=True)
+                    log.info(progress_line(mission, phases, tails))
 
             def failed_child() -> Child | None:
                 """The simulator or router gone, or an agent gone with a failure code (an
@@ -187,10 +189,7 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
                 await asyncio.sleep(0.1)
 
             epoch = WallClock().wall_s() + args.start_in_s
-            print(
-                f"cpf fleet: all READY; START at epoch {epoch:.3f} (in {args.start_in_s:g} s)",
-                flush=True,
-            )
+            log.info(f"all READY; START at epoch {epoch:.3f} (in {args.start_in_s:g} s)")
             repeat_until = time.monotonic() + min(args.start_in_s, 2.0)
             flight_deadline = time.monotonic() + args.start_in_s + 2 * mission.duration_s + 120.0
             while any(c.proc.poll() is None for c in agents.values()):
@@ -205,7 +204,7 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
                         + ("the others landed" if landed else "the others were stopped")
                     )
                 if stop.is_set():
-                    print("cpf fleet: interrupted; landing every vehicle", flush=True)
+                    log.warning("interrupted; landing every vehicle")
                     break
                 if now > flight_deadline:
                     raise CpfError("the flight did not end in time; landing every vehicle")
@@ -213,7 +212,7 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
                 await asyncio.sleep(0.1)
             if not args.quiet and not stop.is_set():
                 codes = ", ".join(f"{v}:{c.proc.returncode}" for v, c in agents.items())
-                print(f"cpf fleet: every agent finished (exit codes {codes})", flush=True)
+                log.info(f"every agent finished (exit codes {codes})")
         finally:
             if bus is not None:
                 bus.close()
@@ -237,7 +236,7 @@ async def abort_and_land(bus, sender, mission, procs: Processes, interrupts: Int
     from protocol import keys
     from protocol.wire import Kind
 
-    print("cpf fleet: a process failed; ABORT sent, waiting for the vehicles to land", flush=True)
+    log.warning("a process failed; ABORT sent, waiting for the vehicles to land")
     deadline = time.monotonic() + LAND_WAIT_S
     repeat_until = time.monotonic() + 1.5
     while any(c.proc.poll() is None for c in procs.agents()):
@@ -250,8 +249,6 @@ async def abort_and_land(bus, sender, mission, procs: Processes, interrupts: Int
 
 
 def run(args: argparse.Namespace) -> int:
-    from agent.homecheck import HomeMismatch
-    from agent.report import write_report
     from protocol.mission import load_mission
 
     if args.print_homes:
@@ -267,26 +264,31 @@ def run(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ConfigError(f"--out {out}: cannot create it ({exc.strerror})") from None
+    plan = prepare(args, mission, out)
+    with logs.json_lines(out / "logs" / "fleet.jsonl"):
+        return fly_and_report(args, mission, out, plan)
+
+
+def fly_and_report(args: argparse.Namespace, mission, out: Path, plan: Plan) -> int:
+    """The flight, then the report from its logs; the exit code."""
+    from agent.homecheck import HomeMismatch
+    from agent.report import write_report
+
     try:
-        result = asyncio.run(fly_fleet(args, mission, out, prepare(args, mission, out)))
+        result = asyncio.run(fly_fleet(args, mission, out, plan))
     except ConfigError:
         raise
     except HomeMismatch as exc:
-        print(f"cpf fleet: refused before arming: {exc}", file=sys.stderr, flush=True)
+        log.error(f"refused before arming: {exc}")
         return 1
     except CpfError as exc:
-        print(f"cpf fleet: failed: {exc}", file=sys.stderr, flush=True)
-        print(
-            f"cpf fleet: every process it started is stopped; logs in {out / 'logs'}",
-            file=sys.stderr,
-        )
+        log.error(f"failed: {exc}")
+        log.error(f"every process it started is stopped; logs in {out / 'logs'}")
         return 1
     codes = result["exit_codes"]
     missing = [v for v in mission.ids if not (out / f"flight-{v}.csv").is_file()]
     if missing:
-        print(
-            f"cpf fleet: no flight log from vehicles {missing}; see {out / 'logs'}", file=sys.stderr
-        )
+        log.error(f"no flight log from vehicles {missing}; see {out / 'logs'}")
         return 1
     summary = write_report(
         mission,
@@ -303,14 +305,13 @@ def run(args: argparse.Namespace) -> int:
             "pids": result["pids"],
         },
     )
-    print(
-        f"cpf fleet: arrival mean {summary['arrival_mean_s']} s, spread "
+    log.info(
+        f"arrival mean {summary['arrival_mean_s']} s, spread "
         f"{summary['arrival_spread_s']} s, message ratio {summary['message_ratio']}, "
         f"min separation {summary['min_separation_m']} m"
         + (f" (every phase, simulator truth: {summary['min_separation_all_phases_m']} m)"
            if "min_separation_all_phases_m" in summary else ""),
-        flush=True,
     )
-    print(f"cpf fleet: report in {out}", flush=True)
+    log.info(f"report in {out}")
     ok = all(codes.get(v) == 0 for v in mission.ids) and not result["interrupted"]
     return 0 if ok else 1

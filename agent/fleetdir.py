@@ -13,6 +13,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from agent import logs
 from agent.commands.certs import Certificates, throwaway
 from agent.netutil import free_tcp_port, free_udp_block
 from agent.sitl import sitl_instances
@@ -116,7 +117,7 @@ def prepare(args: argparse.Namespace, mission, out: Path) -> Plan:
         aside.mkdir()
         for path in old:
             path.rename(aside / path.name)
-        print(f"cpf fleet: moved the previous run in {out} ({names}) to {aside}", flush=True)
+        logs.get("fleet").info(f"moved the previous run in {out} ({names}) to {aside}")
     (out / "agents").mkdir(parents=True, exist_ok=True)
     (out / "logs").mkdir(parents=True, exist_ok=True)
     key = key_path = None
@@ -153,7 +154,10 @@ async def _start_retrying(procs: Processes, name: str, make_argv, ready: str, ti
 
 
 async def start_router(
-    procs: Processes, certs: Certificates | None = None, acl_missions: tuple[Path, ...] = ()
+    procs: Processes,
+    certs: Certificates | None = None,
+    acl_missions: tuple[Path, ...] = (),
+    log_level: str = "info",
 ) -> tuple[Child, str]:
     """A `cpf router` on a free loopback TCP port; returns it and its endpoint. With `certs`:
     a `tls/` listener with the router's certificate (mutual TLS: only holders of a certificate
@@ -163,10 +167,12 @@ async def start_router(
         port = free_tcp_port()
         if certs is None:
             endpoint = f"tcp/127.0.0.1:{port}"
-            return [*CPF, "router", "--listen", endpoint], endpoint
+            return [*CPF, "router", "--listen", endpoint, "--log-level", log_level], endpoint
         endpoint = f"tls/127.0.0.1:{port}"
         acl = [a for m in acl_missions for a in ("--acl-mission", str(m))]
-        return [*CPF, "router", "--listen", endpoint, *certs.argv("router"), *acl], endpoint
+        tls = certs.argv("router")
+        argv = [*CPF, "router", "--listen", endpoint, *tls, *acl, "--log-level", log_level]
+        return argv, endpoint
 
     return await _start_retrying(procs, "router", argv, "listening", 30)
 

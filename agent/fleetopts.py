@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from agent import logs
 from agent.options import add_renamed
 from protocol.errors import ConfigError
 from protocol.homes import HOME_TOLERANCE_M
@@ -80,6 +81,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="Zenoh over plain TCP on loopback instead of TLS with throw-away certificates "
         "(for hosts without the openssl command; anyone on this host can then read the bus)",
     )
+    logs.add_log_level_option(parser)  # also the agents' and the router's --log-level
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     parser.add_argument(

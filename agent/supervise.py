@@ -13,6 +13,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from agent import logs
 from protocol.errors import CpfError
 
 CPF = [sys.executable, "-m", "agent.cli"]
@@ -145,10 +146,9 @@ class Interrupts:
             self.stop.set()
         elif not self.hurry.is_set():
             self.hurry.set()
-            print(
-                "cpf fleet: second interrupt; no longer waiting for the landing: SIGTERM to "
-                f"every process, SIGKILL after {ESCALATE_WAIT_S:g} s",
-                flush=True,
+            logs.get("fleet").warning(
+                "second interrupt; no longer waiting for the landing: SIGTERM to "
+                f"every process, SIGKILL after {ESCALATE_WAIT_S:g} s"
             )
 
 

@@ -37,9 +37,9 @@ from __future__ import annotations
 import enum
 import hashlib
 import hmac
+import logging
 import math
 import struct
-import sys
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -338,9 +338,8 @@ def load_key(path: str) -> bytes:
     if exposed:
         if p.resolve().parent != DEMO_KEY_DIR:
             raise ConfigError(f"{path}: key file is readable by other users; run: chmod 600 {path}")
-        print(
-            f"cpf: warning: {path}: demo key readable by other users; simulator use only",
-            file=sys.stderr,
+        logging.getLogger("cpf").warning(  # on the terminal: `cpf: warning: ...`
+            f"warning: {path}: demo key readable by other users; simulator use only"
         )
     text = "".join(line.strip() for line in lines if not line.lstrip().startswith("#"))
     if not text:

@@ -363,12 +363,14 @@ def test_key_files_other_users_can_read_are_refused(open_dir):
     assert load_key(str(inner / "k.key")) == KEY  # nobody else can reach it
 
 
-def test_the_demo_key_says_what_it_is_and_only_warns(capsys):
+def test_the_demo_key_says_what_it_is_and_only_warns(caplog):
     demo = Path(__file__).parents[1] / "configs" / "keys" / "DEMO-INSECURE-sim-only.key"
     assert "INSECURE" in demo.read_text().splitlines()[0]
     assert len(load_key(str(demo))) == 32
     exposed = bool(demo.stat().st_mode & 0o044) and all(
         d.stat().st_mode & 0o011 for d in demo.resolve().parents
     )
-    assert ("simulator use only" in capsys.readouterr().err) == exposed
+    warned = [r for r in caplog.records if "simulator use only" in r.getMessage()]
+    assert bool(warned) == exposed  # a warning of the `cpf` logger: stderr on the terminal
+    assert all(r.levelname == "WARNING" and r.name == "cpf" for r in warned)
     assert sorted(p.name for p in demo.parent.iterdir()) == [demo.name]

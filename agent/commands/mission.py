@@ -19,6 +19,7 @@ import asyncio
 import sys
 import time
 
+from agent import logs
 from agent.options import add_renamed
 from agent.runtime.bus import ZENOH_MODES, ZenohBus, ZenohSettings, endpoints
 from agent.runtime.tls import (
@@ -69,6 +70,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="if no agent was seen alive by then, keep publishing at most this much longer",
     )
     add_tls_options(parser)
+    logs.add_log_level_option(parser)
     from agent.commands.status import add_status_options
 
     add_status_options(parser)

@@ -19,9 +19,9 @@ from __future__ import annotations
 import argparse
 import json
 import signal
-import sys
 import threading
 
+from agent import logs
 from agent.runtime.acl import ROUTER_NAME
 from agent.runtime.bus import ZenohSettings, endpoints, open_config, zenoh_config
 from agent.runtime.tls import (
@@ -33,6 +33,8 @@ from agent.runtime.tls import (
     with_tls,
 )
 from protocol.errors import ConfigError
+
+log = logs.get("router")
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -52,6 +54,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--config", metavar="FILE", help="a Zenoh JSON5 configuration file")
     add_tls_options(parser)
+    logs.add_log_level_option(parser)
     parser.add_argument(
         "--acl-mission",
         action="append",
@@ -105,7 +108,7 @@ def open_router(args: argparse.Namespace):
             warnings += [f"{e} accepts anyone, without TLS or a certificate"
                          for e in settings.listen if not e.startswith("tls/")]  # fmt: skip
         for warning in warnings:
-            print(f"cpf router: warning: {warning}", file=sys.stderr)
+            log.warning(f"warning: {warning}")
         config = zenoh_config(settings)
         listen = settings.listen
     else:
@@ -138,6 +141,7 @@ def run(args: argparse.Namespace) -> int:
     route_log("cpf router")
     try:
         session, listen = open_router(args)
+        # Machine-read (`cpf fleet` waits for it): printed whatever --log-level says.
         print(f"cpf router: listening on {', '.join(listen) or '(no endpoints)'}", flush=True)
         try:
             stop.wait()
@@ -146,5 +150,5 @@ def run(args: argparse.Namespace) -> int:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    print("cpf router: stopped", flush=True)
+    log.info("stopped")
     return 0

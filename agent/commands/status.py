@@ -20,10 +20,10 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import sys
 import time
 from dataclasses import dataclass, field
 
+from agent import logs
 from agent.runtime.bus import ZenohBus, ZenohSettings
 from agent.runtime.tls import refused_at_start
 from protocol import keys
@@ -31,6 +31,7 @@ from protocol.errors import ConfigError
 from protocol.wire import FLAG_ARRIVED, FLAG_HOLDING, Kind, Message, Receiver
 
 PROG = "cpf mission status"
+log = logs.get("mission.status")  # on the terminal as `cpf mission status: ...`
 
 
 def add_status_options(parser: argparse.ArgumentParser) -> None:
@@ -103,7 +104,7 @@ class FleetView:
 
     def _warn(self, text: str) -> None:
         self.warnings.append(text)
-        print(f"{PROG}: warning: {text}", file=sys.stderr, flush=True)
+        log.warning(f"warning: {text}")
 
     def on_record(self, message: Message, now_s: float) -> None:
         view = self.vehicles.get(message.sender)
@@ -240,8 +241,8 @@ async def _watch(args: argparse.Namespace, settings: ZenohSettings, mission, mid
                     print(render(view, now, title, rx.drops, key is not None), flush=True)
                     never = [v.vehicle for v in view.vehicles.values() if v.heard_s is None]
                     if never:
-                        print(f"{PROG}: vehicles never heard in {args.watch_s:g} s: "
-                              f"{', '.join(map(str, never))}", file=sys.stderr)  # fmt: skip
+                        log.warning(f"vehicles never heard in {args.watch_s:g} s: "
+                                    f"{', '.join(map(str, never))}")  # fmt: skip
                     return 0 if view.all_heard(now) else 1
             elif now - last_table >= args.every_s:
                 last_table = now

@@ -21,10 +21,12 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import logging
 import signal
 from dataclasses import replace
 from pathlib import Path
 
+from agent import logs
 from agent.runtime.config import (
     AgentConfig,
     add_override_options,
@@ -56,6 +58,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fault-injection", action="store_true", help=argparse.SUPPRESS)
     add_override_options(parser)
     add_tls_options(parser)
+    logs.add_log_level_option(parser)
     parser.add_argument(
         "--acl",
         action="store_true",
@@ -133,10 +136,22 @@ async def main(
 
     events = EventLog(events_path(config.log_dir, config.vehicle_id), config.vehicle_id)
     bus = await open_agent_bus(config.zenoh, events, config.vehicle_id)
+    mavsdk_log = logs.get("mavsdk")
+    prog = {"prog": f"cpf agent {config.vehicle_id}"}
+
+    def on_mavsdk(level: str, text: str) -> None:  # MAVSDK's thread
+        """MAVSDK's own log to the `cpf.mavsdk` logger; its warnings and errors also in the
+        event log, as before."""
+        py_level = logs.level_of(level)
+        mavsdk_log.log(py_level, f"mavsdk {level.upper()}: {text}", extra=prog)
+        if py_level >= logging.WARNING:
+            events.write("mavsdk", echo=False, level=level, text=text)
+
     vehicle = MavsdkVehicle(
         config.mavsdk_url,
         own_system_id=config.own_system_id,
-        log=lambda level, text: events.write("mavsdk", level=level, text=text),
+        log=on_mavsdk,
+        log_least="debug" if mavsdk_log.isEnabledFor(logging.DEBUG) else "warn",
     )
     agent = Agent(
         config, mission, vehicle, bus, WallClock(), events, key=key, auto_start=auto_start

@@ -2,19 +2,37 @@
 
 Each line has `wall_s` (Unix seconds), `t_s` (mission time, null before START), `vehicle` and
 `event`, plus fields of that event. Lines are flushed as they are written, and writes are
-serialised by a lock because MAVSDK and the watchdog report from their own threads. Every line
-is echoed to stdout as `cpf agent <id>: ...` so an operator watching a terminal sees it too.
+serialised by a lock because MAVSDK and the watchdog report from their own threads. This file
+is the agent's JSON log. Every line is also echoed through `logging` (logger `cpf.agent.<id>`,
+`agent.logs`) as `cpf agent <id>: <event> k=v ...`, so an operator watching a terminal sees it
+too: failures (`WARNING_EVENTS`, and Zenoh's or MAVSDK's warnings) at WARNING, the rest at INFO.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import math
-import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any
+
+from agent import logs
+
+# Events that say something went wrong: logged at WARNING (stderr on the terminal).
+WARNING_EVENTS = frozenset(
+    {"fatal_error", "hold_failed", "land_failed", "land_not_awaited", "watchdog", "tls_warning"}
+)
+
+
+def event_level(event: str, fields: dict[str, Any]) -> int:
+    """The `logging` level of an event's echo."""
+    if event in WARNING_EVENTS:
+        return logging.WARNING
+    if event in ("zenoh", "mavsdk") and "level" in fields:
+        return logs.level_of(fields["level"])
+    return logging.INFO
 
 
 def _clean(value: Any) -> Any:
@@ -26,16 +44,18 @@ def _clean(value: Any) -> Any:
 
 
 class EventLog:
-    def __init__(self, path: str | Path, vehicle_id: int, echo: TextIO | None = sys.stdout):
+    def __init__(self, path: str | Path, vehicle_id: int, echo: object = True):
+        """`echo`: falsy for no echo through `logging` (the JSON file is written anyway)."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.vehicle_id = vehicle_id
         self._file = self.path.open("a", encoding="utf-8")
-        self._echo = echo
+        self._echo = logs.get(f"agent.{vehicle_id}") if echo else None
         self._lock = threading.Lock()
         self.mission_t_s: float | None = None  # set by the agent once the mission clock runs
 
-    def write(self, event: str, **fields: Any) -> None:
+    def write(self, event: str, echo: bool = True, **fields: Any) -> None:
+        """One event line; `echo=False`: in the file only (its text is logged elsewhere)."""
         record = {
             "wall_s": round(time.time(), 4),
             "t_s": None if self.mission_t_s is None else round(self.mission_t_s, 4),
@@ -49,17 +69,13 @@ class EventLog:
                 return
             self._file.write(line + "\n")
             self._file.flush()
-            if self._echo is not None:
+            if self._echo is not None and echo:
                 details = " ".join(
                     f"{k}={v}"
                     for k, v in record.items()
                     if k not in ("wall_s", "vehicle", "event") and v is not None
                 )
-                print(
-                    f"cpf agent {self.vehicle_id}: {event} {details}".rstrip(),
-                    file=self._echo,
-                    flush=True,
-                )
+                self._echo.log(event_level(event, fields), f"{event} {details}".rstrip())
 
     def close(self) -> None:
         with self._lock:

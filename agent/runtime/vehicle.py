@@ -213,11 +213,13 @@ def _in_daemon_thread(fn: Callable[[], Any]) -> asyncio.Future:
     return future
 
 
-def _route_mavsdk_log(sink: Callable[[str, str], None] | None) -> None:
+def _route_mavsdk_log(sink: Callable[[str, str], None] | None, least: str = "warn") -> None:
     from mavsdk.logging import LogLevel, log_subscribe
 
+    threshold = LogLevel.DEBUG if least == "debug" else LogLevel.WARN
+
     def on_log(level: Any, message: str, _file: Any, _line: int) -> bool:
-        if sink is not None and level >= LogLevel.WARN:
+        if sink is not None and level >= threshold:
             sink(level.name.lower(), message)
         return True  # never MAVSDK's own printing to stdout
 
@@ -237,11 +239,13 @@ class MavsdkVehicle:
         own_system_id: int = 245,
         command_timeout_s: float = 10.0,
         log: Callable[[str, str], None] | None = None,
+        log_least: str = "warn",
     ):
         """`log(level, text)` receives MAVSDK's warnings and errors (from its threads);
-        its chatter below WARN is dropped."""
+        its chatter below WARN is dropped unless `log_least` is "debug" (everything)."""
         self.url = url
         self._log = log
+        self._log_least = log_least
         self.own_system_id = own_system_id
         self.command_timeout_s = command_timeout_s
         self.state = VehicleState()
@@ -269,7 +273,7 @@ class MavsdkVehicle:
         from mavsdk.asyncio import Configuration, Mavsdk, MavsdkConnectionError
         from mavsdk.component_type import ComponentType
 
-        _route_mavsdk_log(self._log)
+        _route_mavsdk_log(self._log, self._log_least)
         config = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
         config.system_id = self.own_system_id
         self._mavsdk = Mavsdk(config)

@@ -210,12 +210,17 @@ _INSTALLED: ZenohLog | None = None
 
 
 def stderr_sink(prefix: str) -> Sink:
-    """Each line on stderr as `<prefix>: zenoh WARN <target>: <text>` (a TLS refusal with what
-    it means)."""
+    """Each line to the `cpf.zenoh` logger, on the terminal as `<prefix>: zenoh WARN <target>:
+    <text>` (a TLS refusal with what it means; stderr from WARN, `agent.logs`)."""
+    from agent import logs
+
+    log = logs.get("zenoh")
+    extra = {"prog": prefix}
 
     def sink(line: LogLine) -> None:
         text = tls_reason(line.text) or line.text
-        print(f"{prefix}: zenoh {line.level} {line.target}: {text}", file=sys.stderr, flush=True)
+        message = f"zenoh {line.level} {line.target}: {text}"
+        log.log(logs.level_of(line.level), message, extra=extra)
 
     return sink
 
