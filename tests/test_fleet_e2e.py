@@ -38,6 +38,9 @@ def test_fleet_flies_the_paper_mission(tmp_path):
         text = (out / "agents" / f"agent-{vid}.toml").read_text()
         assert 'connect = ["tls/127.0.0.1:' in text
         assert f'certificate = "{out / "tls" / f"vehicle-{vid}.pem"}"' in text
+    # Its log as JSON lines beside the processes' logs.
+    records = [json.loads(x) for x in (out / "logs" / "fleet.jsonl").read_text().splitlines()]
+    assert records[-1]["message"] == f"report in {out}" and records[-1]["logger"] == "cpf.fleet"
     assert summary["vehicles"] == [1, 2, 3, 4, 5]
     assert None not in summary["arrival_s"]  # every vehicle arrived
     # The paper mission on PX4's SIH quad (the simulator's default airframe): what the paper
@@ -84,7 +87,7 @@ def test_interrupted_fleet_lands_and_stops_everything(tmp_path):
     pair = Path(__file__).parent / "missions" / "pair.toml"
     out = tmp_path / "fleet"
     proc = subprocess.Popen(
-        [*CPF, "fleet", str(pair), "--sim", "--out", str(out)],
+        [*CPF, "fleet", str(pair), "--sim", "--out", str(out), "--plain-tcp"],  # the opt-out
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -94,6 +97,7 @@ def test_interrupted_fleet_lands_and_stops_everything(tmp_path):
         for line in proc.stdout:
             if "agents (pids" in line:
                 pids = [int(p) for p in line.split("pids", 1)[1].strip(" )\n").split(", ")]
+                assert "router tcp/127.0.0.1:" in line  # --plain-tcp: no TLS
                 break
         assert len(pids) == 2
         deadline = time.monotonic() + 120
