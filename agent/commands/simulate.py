@@ -3,8 +3,8 @@
 Runs `sim.harness.run_fleet` (real coordinators, in-memory bus, and the point-mass quadrotor
 or, with `--model rigidbody`, the bundled simulator's rigid-body model) and
 `agent.report.write_report` on the flight logs it wrote: DIR gets summary.json,
-flight-<id>.csv and the PNG figures. `--trigger`, `--threshold-s`, `--loss`, `--delay-s` and
-`--seed` override the mission / bus so the event-triggered flight and the periodic baseline can be
+flight-<id>.csv and the PNG figures. `--trigger`, `--h`, `--loss`, `--delay-s` and `--seed`
+override the mission / bus so the event-triggered flight and the periodic baseline can be
 compared; all of them are recorded in the summary. Vehicles start at p_d,i(0) + offset_i flying
 at the desired velocity (the paper's mid-mission disturbance), or hovering with
 `--start-at-rest`. wall_time_s counts the flight only, not
