@@ -2,7 +2,11 @@
 
 Each sub-command lives in its own module exposing ``configure(parser)`` and ``run(args) -> int``.
 Modules are imported only when their command is chosen, so `cpf check` does not pay for Zenoh
-or MAVSDK. Every `CpfError` ends the process with one line on stderr and exit code 2.
+or MAVSDK. Every `CpfError` ends the process with one line on stderr and exit code 2; so does
+a usage error (no command, an unknown one, a bad option: argparse's usage and error on
+stderr), while `cpf --help` and `cpf COMMAND --help` print to stdout and exit 0. These final
+lines are written to stderr directly, not logged: they are the command's answer, shown whatever
+`--log-level` says. Logging is set up here (`agent.logs`) with the command's `--log-level`.
 """
 
 from __future__ import annotations
@@ -58,9 +62,13 @@ def _usage() -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
-    if not args or args[0] in ("-h", "--help"):
+    if not args:  # a usage error: usage on stderr, exit 2, as argparse does
+        print(_usage(), file=sys.stderr)
+        print("cpf: error: give a command", file=sys.stderr)
+        return 2
+    if args[0] in ("-h", "--help"):
         print(_usage())
-        return 0 if args else 2
+        return 0
     if args[0] == "--version":
         from importlib.metadata import version
 
@@ -85,6 +93,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog=f"cpf {name}", description=command.summary)
     module.configure(parser)
     parsed = parser.parse_args(rest)
+    from agent import logs
+
+    logs.setup(getattr(parsed, "log_level", "info"))
     try:
         return int(module.run(parsed) or 0)
     except CpfError as exc:

@@ -8,13 +8,15 @@ compared with the home the mission's layout gives its vehicle (`protocol.homes`,
 `--print-homes` with the PX4_HOME_* of each instance); one farther than `--home-tolerance-m`
 refuses the flight with one line (`agent.homecheck`).
 
-What a user would otherwise do in eight terminals: a `cpf router` on a free loopback TCP port,
-the bundled simulator (`cpf sim`) with one vehicle per mission vehicle at the home
-`protocol.homes` gives it (under its staging point), on a block of free UDP ports, and one
-`cpf agent` per vehicle
-(client sessions to the router, a fresh pre-shared key, agent files written into DIR/agents;
-`--no-auth` runs them unauthenticated with `cpf agent --insecure`, loopback only).
-It waits until every vehicle is READY, publishes START (epoch `--start-in` seconds ahead,
+What a user would otherwise do in eight terminals: a `cpf router` on a free loopback port
+(mutual TLS with certificates made for this run in DIR/tls, and Zenoh access control for the
+mission; `--plain-tcp`: plain TCP, for a host without the openssl command), the bundled
+simulator (`cpf sim`) with one vehicle per mission vehicle at the home `protocol.homes` gives
+it (under its staging point), on a block of free UDP ports, and one `cpf agent` per vehicle
+(a client session to the router with its vehicle's certificate, a fresh pre-shared key, agent
+files written into DIR/agents; `--no-auth` runs them unauthenticated with `cpf agent
+--insecure`, loopback only).
+It waits until every vehicle is READY, publishes START (epoch `--start-in-s` seconds ahead,
 0 < lead <= 60), prints a progress line (per vehicle: phase, γ, γ̇ − γ̇_d, e_PF, events sent)
 when a phase changes and every 3 s while coordinating, waits for everyone to land, stops every
 process it started by PID, and writes DIR/summary.json and the figures from the flight logs
@@ -37,10 +39,10 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import sys
 import time
 from pathlib import Path
 
+from agent import logs
 from agent.fleetdir import (  # noqa: F401  (re-exported: tests and scripts start rigs from them)
     Plan,
     agent_file,
@@ -49,6 +51,12 @@ from agent.fleetdir import (  # noqa: F401  (re-exported: tests and scripts star
     previous_run,
     start_router,
     start_sim,
+)
+from agent.fleetopts import (  # noqa: F401  (configure: the command's options)
+    PX4_BASE_PORT,
+    START_IN_MAX_S,
+    check_args,
+    configure,
 )
 from agent.progress import LogTail, Progress, phase_name, progress_line
 from agent.report import TRUTH_FILE
@@ -63,69 +71,9 @@ from agent.supervise import (  # noqa: F401  (re-exported)
     died,
 )
 from protocol.errors import ConfigError, CpfError
-from protocol.homes import HOME_TOLERANCE_M, layout
+from protocol.homes import layout
 
-PX4_BASE_PORT = 14540  # PX4 SITL instance k sends to the offboard API on 14540 + k
-START_IN_MAX_S = 60.0
-
-
-def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("mission", type=Path, help="mission file (TOML)")
-    world = parser.add_mutually_exclusive_group()
-    world.add_argument("--sim", action="store_true", help="start and fly the bundled simulator")
-    world.add_argument(
-        "--sitl",
-        action="store_true",
-        help="fly autopilots already running: PX4 SITL instance k on UDP --base-port + k",
-    )
-    world.add_argument(
-        "--print-homes",
-        action="store_true",
-        help="print the home each vehicle must have (PX4_HOME_* per SITL instance) and exit",
-    )
-    parser.add_argument(
-        "--base-port",
-        type=int,
-        default=PX4_BASE_PORT,
-        metavar="PORT",
-        help=f"--sitl: instance k sends MAVLink to UDP PORT + k (PX4: {PX4_BASE_PORT})",
-    )
-    parser.add_argument(
-        "--mavlink-host",
-        default="127.0.0.1",
-        metavar="ADDR",
-        help="--sitl: where the autopilots send MAVLink (0.0.0.0: PX4 SITL on another host or "
-        "in a container; --no-auth needs 127.0.0.1)",
-    )
-    parser.add_argument(
-        "--instance",
-        action="append",
-        metavar="VID=K",
-        help="--sitl: vehicle VID is SITL instance K (default: instance VID-1); repeatable",
-    )
-    parser.add_argument(
-        "--home-tolerance-m",
-        type=float,
-        default=HOME_TOLERANCE_M,
-        help="refuse to fly if an autopilot's home is farther than this from its layout home",
-    )
-    parser.add_argument(
-        "--home-timeout-s", type=float, default=60.0, help="wait this long for every home"
-    )
-    parser.add_argument("--out", type=Path, help="output directory (required to fly)")
-    parser.add_argument("--seed", type=int, default=0, help="simulator seed (recorded)")
-    parser.add_argument("--start-in", type=float, default=3.0, help="START epoch lead, s")
-    parser.add_argument("--ready-timeout", type=float, default=180.0, help="s until all READY")
-    parser.add_argument(
-        "--no-auth",
-        action="store_true",
-        help="do not authenticate messages (the agents run with --insecure: loopback only)",
-    )
-    parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
-    parser.add_argument("--quiet", action="store_true", help="no progress lines")
-    parser.add_argument(
-        "--force", action="store_true", help="move a previous run in --out aside and fly anyway"
-    )
+log = logs.get("fleet")  # on the terminal as `cpf fleet: ...`; DIR/logs/fleet.jsonl as JSON
 
 
 async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) -> dict:
@@ -165,7 +113,7 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
                 where = {vid: f"PX4 SITL instance {k}" for vid, k in plan.instances.items()}
                 autopilots = "autopilots on UDP " + ", ".join(map(str, ports.values()))
                 for line in home_lines(mission, plan.instances, args.base_port):
-                    print(f"cpf fleet: {line}", flush=True)
+                    log.info(line)
             host = "127.0.0.1" if args.sim else args.mavlink_host
             heard = await check_homes(
                 ports,
@@ -178,22 +126,26 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
                 failed=sim_gone,
             )
             homes_ok = homes_line(mission, heard)
-            print(f"cpf fleet: {homes_ok}", flush=True)
-            _, router = await start_router(procs)
+            log.info(homes_ok)
+            certs = plan.certs
+            mission_path = args.mission.resolve()
+            level = getattr(args, "log_level", "info")
+            _, router = await start_router(procs, certs, (mission_path,), level)
             agents = {}
             for vid, port in ports.items():
                 path = out / "agents" / f"agent-{vid}.toml"
+                tls = None if certs is None else certs.agent_toml(vid)
                 path.write_text(
-                    agent_file(args.mission.resolve(), vid, port, router, plan.key_path, out, host)
+                    agent_file(mission_path, vid, port, router, plan.key_path, out, host, tls)
                 )
-                argv = [*CPF, "agent", "--config", str(path)]
+                argv = [*CPF, "agent", "--config", str(path), "--log-level", level]
                 agents[vid] = procs.start(f"agent-{vid}", argv + (["--insecure"] * args.no_auth))
-            print(
-                f"cpf fleet: router {router}, {autopilots}, "
-                f"{n} agents (pids {', '.join(str(c.proc.pid) for c in agents.values())})",
-                flush=True,
+            log.info(
+                f"router {router}, {autopilots}, "
+                f"{n} agents (pids {', '.join(str(c.proc.pid) for c in agents.values())})"
             )
-            bus = ZenohBus(ZenohSettings(mode="client", connect=(router,)))
+            operator = None if certs is None else certs.tls("operator")
+            bus = ZenohBus(ZenohSettings(mode="client", connect=(router,), tls=operator))
             rx = Receiver(mission.mission_id, key=key)
             phases: dict[int, int] = {}
 
@@ -208,7 +160,7 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
 
             def show() -> None:
                 if not args.quiet and phases and progress.due(phases, time.monotonic()):
-                    print("cpf fleet: " + progress_line(mission, phases, tails), flush=True)
+                    log.info(progress_line(mission, phases, tails))
 
             def failed_child() -> Child | None:
                 """The simulator or router gone, or an agent gone with a failure code (an
@@ -219,7 +171,7 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
                         return child
                 return None
 
-            deadline = time.monotonic() + args.ready_timeout
+            deadline = time.monotonic() + args.ready_timeout_s
             while not all(phases.get(v) == Phase.READY for v in mission.ids):
                 dead = failed_child() or next(
                     (c for c in agents.values() if c.proc.poll() is not None), None
@@ -231,18 +183,15 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
                 if time.monotonic() > deadline:
                     waiting = {v: phase_name(phases.get(v)) for v in mission.ids}
                     raise CpfError(
-                        f"not every vehicle READY within {args.ready_timeout:g} s: {waiting}"
+                        f"not every vehicle READY within {args.ready_timeout_s:g} s: {waiting}"
                     )
                 show()
                 await asyncio.sleep(0.1)
 
-            epoch = WallClock().wall_s() + args.start_in
-            print(
-                f"cpf fleet: all READY; START at epoch {epoch:.3f} (in {args.start_in:g} s)",
-                flush=True,
-            )
-            repeat_until = time.monotonic() + min(args.start_in, 2.0)
-            flight_deadline = time.monotonic() + args.start_in + 2 * mission.duration_s + 120.0
+            epoch = WallClock().wall_s() + args.start_in_s
+            log.info(f"all READY; START at epoch {epoch:.3f} (in {args.start_in_s:g} s)")
+            repeat_until = time.monotonic() + min(args.start_in_s, 2.0)
+            flight_deadline = time.monotonic() + args.start_in_s + 2 * mission.duration_s + 120.0
             while any(c.proc.poll() is None for c in agents.values()):
                 now = time.monotonic()
                 if now < repeat_until:
@@ -255,7 +204,7 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
                         + ("the others landed" if landed else "the others were stopped")
                     )
                 if stop.is_set():
-                    print("cpf fleet: interrupted; landing every vehicle", flush=True)
+                    log.warning("interrupted; landing every vehicle")
                     break
                 if now > flight_deadline:
                     raise CpfError("the flight did not end in time; landing every vehicle")
@@ -263,7 +212,7 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
                 await asyncio.sleep(0.1)
             if not args.quiet and not stop.is_set():
                 codes = ", ".join(f"{v}:{c.proc.returncode}" for v, c in agents.items())
-                print(f"cpf fleet: every agent finished (exit codes {codes})", flush=True)
+                log.info(f"every agent finished (exit codes {codes})")
         finally:
             if bus is not None:
                 bus.close()
@@ -287,7 +236,7 @@ async def abort_and_land(bus, sender, mission, procs: Processes, interrupts: Int
     from protocol import keys
     from protocol.wire import Kind
 
-    print("cpf fleet: a process failed; ABORT sent, waiting for the vehicles to land", flush=True)
+    log.warning("a process failed; ABORT sent, waiting for the vehicles to land")
     deadline = time.monotonic() + LAND_WAIT_S
     repeat_until = time.monotonic() + 1.5
     while any(c.proc.poll() is None for c in procs.agents()):
@@ -299,52 +248,14 @@ async def abort_and_land(bus, sender, mission, procs: Processes, interrupts: Int
     return True
 
 
-def _check_host(args: argparse.Namespace) -> None:
-    import ipaddress
-
-    try:
-        address = ipaddress.IPv4Address(args.mavlink_host)
-    except ValueError:
-        raise ConfigError(
-            f"--mavlink-host {args.mavlink_host!r}: give an IPv4 address (127.0.0.1, 0.0.0.0)"
-        ) from None
-    if args.no_auth and not address.is_loopback:
-        raise ConfigError(
-            f"--no-auth: not with --mavlink-host {address}; unauthenticated agents are only "
-            "allowed with autopilots on loopback"
-        )
-
-
 def run(args: argparse.Namespace) -> int:
-    from agent.homecheck import HomeMismatch
-    from agent.report import write_report
     from protocol.mission import load_mission
 
     if args.print_homes:
         mission = load_mission(args.mission)
         print_homes(mission, sitl_instances(args, mission), args.base_port)
         return 0
-    if not (args.sim or args.sitl):
-        raise ConfigError(
-            "cpf fleet: give --sim (start the bundled simulator) or --sitl (autopilots already "
-            "running, PX4 SITL instance k on UDP --base-port + k)"
-        )
-    if args.out is None:
-        raise ConfigError("cpf fleet: give --out DIR, where the logs and the report go")
-    if not 0.0 < args.start_in <= START_IN_MAX_S:
-        raise ConfigError(
-            f"--start-in {args.start_in:g}: give the START lead in seconds, "
-            f"more than 0 and at most {START_IN_MAX_S:g}"
-        )
-    if not 0.0 < args.home_tolerance_m <= 1000.0:
-        raise ConfigError(
-            f"--home-tolerance-m {args.home_tolerance_m:g}: give metres, more than 0, at most 1000"
-        )
-    if not 0.0 < args.home_timeout_s <= 600.0:
-        raise ConfigError(
-            f"--home-timeout-s {args.home_timeout_s:g}: give seconds, more than 0, at most 600"
-        )
-    _check_host(args)
+    check_args(args)
     mission = load_mission(args.mission)
     if args.sitl:
         sitl_instances(args, mission)  # bad --instance / --base-port: before anything is made
@@ -353,26 +264,31 @@ def run(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ConfigError(f"--out {out}: cannot create it ({exc.strerror})") from None
+    plan = prepare(args, mission, out)
+    with logs.json_lines(out / "logs" / "fleet.jsonl"):
+        return fly_and_report(args, mission, out, plan)
+
+
+def fly_and_report(args: argparse.Namespace, mission, out: Path, plan: Plan) -> int:
+    """The flight, then the report from its logs; the exit code."""
+    from agent.homecheck import HomeMismatch
+    from agent.report import write_report
+
     try:
-        result = asyncio.run(fly_fleet(args, mission, out, prepare(args, mission, out)))
+        result = asyncio.run(fly_fleet(args, mission, out, plan))
     except ConfigError:
         raise
     except HomeMismatch as exc:
-        print(f"cpf fleet: refused before arming: {exc}", file=sys.stderr, flush=True)
+        log.error(f"refused before arming: {exc}")
         return 1
     except CpfError as exc:
-        print(f"cpf fleet: failed: {exc}", file=sys.stderr, flush=True)
-        print(
-            f"cpf fleet: every process it started is stopped; logs in {out / 'logs'}",
-            file=sys.stderr,
-        )
+        log.error(f"failed: {exc}")
+        log.error(f"every process it started is stopped; logs in {out / 'logs'}")
         return 1
     codes = result["exit_codes"]
     missing = [v for v in mission.ids if not (out / f"flight-{v}.csv").is_file()]
     if missing:
-        print(
-            f"cpf fleet: no flight log from vehicles {missing}; see {out / 'logs'}", file=sys.stderr
-        )
+        log.error(f"no flight log from vehicles {missing}; see {out / 'logs'}")
         return 1
     summary = write_report(
         mission,
@@ -384,18 +300,18 @@ def run(args: argparse.Namespace) -> int:
             "seed": args.seed,
             "homes_reported": [result["homes"].get(v) for v in mission.ids],
             "authenticated": not args.no_auth,
+            "tls": not args.plain_tcp,
             "agent_exit_codes": [codes.get(v) for v in mission.ids],
             "pids": result["pids"],
         },
     )
-    print(
-        f"cpf fleet: arrival mean {summary['arrival_mean_s']} s, spread "
+    log.info(
+        f"arrival mean {summary['arrival_mean_s']} s, spread "
         f"{summary['arrival_spread_s']} s, message ratio {summary['message_ratio']}, "
         f"min separation {summary['min_separation_m']} m"
         + (f" (every phase, simulator truth: {summary['min_separation_all_phases_m']} m)"
            if "min_separation_all_phases_m" in summary else ""),
-        flush=True,
     )
-    print(f"cpf fleet: report in {out}", flush=True)
+    log.info(f"report in {out}")
     ok = all(codes.get(v) == 0 for v in mission.ids) and not result["interrupted"]
     return 0 if ok else 1
