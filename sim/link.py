@@ -55,6 +55,19 @@ _CAPABILITIES = (
     | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
     | mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
 )
+# HEARTBEAT base_mode bits per mode, as PX4 sets them for a multicopter: auto modes have
+# AUTO | GUIDED | STABILIZE, manual ones MANUAL_INPUT (+ STABILIZE), offboard position,
+# velocity, acceleration or attitude control STABILIZE only.
+_AUTO_FLAGS = (mav.MAV_MODE_FLAG_AUTO_ENABLED | mav.MAV_MODE_FLAG_GUIDED_ENABLED
+               | mav.MAV_MODE_FLAG_STABILIZE_ENABLED)  # fmt: skip
+_MANUAL_FLAGS = mav.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
+_MODE_FLAGS = {
+    Mode.TAKEOFF: _AUTO_FLAGS, Mode.HOLD: _AUTO_FLAGS, Mode.MISSION: _AUTO_FLAGS,
+    Mode.RTL: _AUTO_FLAGS, Mode.LAND: _AUTO_FLAGS, Mode.MANUAL: _MANUAL_FLAGS,
+    Mode.STABILIZED: _MANUAL_FLAGS, Mode.ALTCTL: _MANUAL_FLAGS, Mode.POSCTL: _MANUAL_FLAGS,
+    Mode.ACRO: mav.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED,
+    Mode.OFFBOARD: mav.MAV_MODE_FLAG_STABILIZE_ENABLED,
+}  # fmt: skip
 _PX4_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # 1.15.0, official
 
 # Streams and their default rates (Hz of simulation time) on each link.
@@ -66,6 +79,16 @@ STREAMS = (
 OFFBOARD_RATES_HZ = dict(zip(STREAMS, (1, 1, 5, 30, 10, 20, 20, 2, 0.5, 1, 0), strict=True))
 GCS_RATES_HZ = dict(zip(STREAMS, (1, 1, 1, 5, 5, 10, 0, 1, 0.5, 1, 4), strict=True))
 _MSG_IDS = {getattr(mav, f"MAVLINK_MSG_ID_{name}"): name for name in STREAMS}
+
+
+def _valid(msg) -> bool:
+    """A message whose CRC pymavlink could check: a known id (the CRC needs the message's
+    CRC_EXTRA, so an "UNKNOWN_<id>" is unverified) and not BAD_DATA."""
+    return (
+        not isinstance(msg, mav.MAVLink_bad_data)
+        and msg.get_msgId() in mav.mavlink_map
+        and msg.get_type() != "BAD_DATA"
+    )
 
 
 def encode_param(value: float, is_int: bool) -> tuple[float, int]:
@@ -128,8 +151,11 @@ class Endpoint:
     def _send(self, link: Link, msg: mav.MAVLink_message) -> None:
         if self._t_s < self.outage_until_s:
             return
+        enc = link.encoder
+        data = msg.pack(enc)
+        enc.seq = (enc.seq + 1) % 256  # PX4 counts every message on a link, sent or not
         try:
-            link.sock.sendto(msg.pack(link.encoder), link.remote)
+            link.sock.sendto(data, link.remote)
             self.counters["tx"] += 1
         except OSError:
             self.counters["tx_errors"] += 1
@@ -139,7 +165,8 @@ class Endpoint:
             self._send(link, msg_factory(link.encoder))
 
     def send_due(self, t_s: float) -> None:
-        """Send what is due at time `t_s`: streams, STATUSTEXT, a heartbeat on any change."""
+        """Send what is due at time `t_s`: STATUSTEXT, then the streams. The HEARTBEAT is a
+        stream like any other (1 Hz): PX4 never sends an extra one on a change."""
         self._t_s = t_s
         v = self.vehicle
         if self.gps_noise_m > 0.0:
@@ -147,9 +174,7 @@ class Endpoint:
             self._noise = (g(0, self.gps_noise_m), g(0, self.gps_noise_m), g(0, self.gps_noise_m))
         else:
             self._noise = (0.0, 0.0, 0.0)
-        if v.changed:
-            v.changed = False
-            self._send_all(self._heartbeat)
+        v.changed = False  # consumed here: a change shows in the next periodic heartbeat
         while v.status:
             st = v.status.popleft()
             text = st.text.encode()[:50]
@@ -168,11 +193,19 @@ class Endpoint:
         return int(self._t_s * 1000) & 0xFFFFFFFF
 
     def _heartbeat(self, enc):
+        """base_mode and system_status as PX4's HEARTBEAT stream derives them from its
+        vehicle_control_mode and vehicle_status (HEARTBEAT.hpp, control_mode.cpp)."""
         v = self.vehicle
-        base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | _MODE_FLAGS.get(v.mode, 0)
         if v.armed:
             base |= mav.MAV_MODE_FLAG_SAFETY_ARMED
-        status = mav.MAV_STATE_ACTIVE if v.armed else mav.MAV_STATE_STANDBY
+            status = mav.MAV_STATE_CRITICAL if getattr(v, "failsafe", False) else (
+                mav.MAV_STATE_ACTIVE
+            )
+        else:
+            status = mav.MAV_STATE_STANDBY
+        if v.killed:
+            status = mav.MAV_STATE_FLIGHT_TERMINATION
         return enc.heartbeat_encode(
             mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, base, v.custom_mode, status
         )
@@ -292,11 +325,12 @@ class Endpoint:
             self.counters["rx_garbage"] += 1
             msgs = msgs or []
         for msg in msgs:
-            if isinstance(msg, mav.MAVLink_bad_data) or msg.get_type() in ("BAD_DATA", "UNKNOWN"):
+            if not _valid(msg):
                 self.counters["rx_garbage"] += 1
                 continue
             if link.remote != addr:
-                link.remote = addr  # reply to whoever talks to us
+                link.remote = addr  # reply to whoever spoke valid MAVLink last
+                self.counters["remote_changes"] += 1
             self.counters["rx"] += 1
             try:
                 self._dispatch(link, msg, t_s)
@@ -340,9 +374,6 @@ class Endpoint:
             frame = None
         result = self._command(link, msg.command, params, frame, t_s)
         self._ack(link, msg, msg.command, result)
-        if self.vehicle.changed:
-            self.vehicle.changed = False
-            self._send_all(self._heartbeat)
 
     def _amsl_m(self, alt_m: float, frame: int | None) -> float | None:
         """A command's altitude as AMSL: COMMAND_LONG and the GLOBAL frames give AMSL, the

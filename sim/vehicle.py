@@ -7,8 +7,9 @@ Behaviour follows PX4 where a MAVSDK user would notice it:
 - modes use PX4's custom_mode encoding (main << 16 | sub << 24);
 - ARM_DISARM / DO_SET_MODE / NAV_TAKEOFF / NAV_LAND / NAV_RETURN_TO_LAUNCH answer like PX4's
   commander: a refused transition is MAV_RESULT_TEMPORARILY_REJECTED with a STATUSTEXT;
-- OFFBOARD is entered only while setpoints stream at more than 2 Hz over the last second
-  (`offboard_stream_ok`); when they stop for COM_OF_LOSS_T the vehicle holds, announces it,
+- OFFBOARD is entered while the newest setpoint is younger than COM_OF_LOSS_T, as in PX4's
+  offboardCheck (`offboard_stream_ok`: one fresh setpoint suffices); when setpoints stop for
+  COM_OF_LOSS_T the vehicle holds, announces it,
   and after COM_FAIL_ACT_T applies COM_OBL_RC_ACT (0,1,2,5 hold · 3 RTL · 4 land ·
   6 terminate · 7 disarm);
 - takeoff climbs to MIS_TAKEOFF_ALT at MPC_TKO_SPEED then holds; land descends at
@@ -329,18 +330,10 @@ class Vehicle:
     # --- offboard ---------------------------------------------------------------------
 
     def offboard_stream_ok(self, t_s: float) -> bool:
-        """PX4's "setpoints at more than 2 Hz for the last second", made exact: the newest
-        setpoint is younger than 0.5 s, setpoints have come without a gap of 0.5 s or more
-        since at least 0.5 s ago (so one setpoint, or a stream just begun, is not enough), and
-        at least 3 came in the last second."""
-        if t_s - self._sp_last_t >= _OFFBOARD_MAX_GAP_S:
-            return False
-        if t_s - self._sp_stream_t < _OFFBOARD_WINDOW_S - _OFFBOARD_MAX_GAP_S:
-            return False
-        return (
-            len(self._sp_times) == _OFFBOARD_MIN_IN_WINDOW
-            and t_s - self._sp_times[0] < _OFFBOARD_WINDOW_S
-        )
+        """PX4's offboardCheck.cpp: OFFBOARD is available while the newest offboard setpoint
+        is younger than COM_OF_LOSS_T (the estimate it needs is always valid here), so one
+        fresh setpoint suffices."""
+        return t_s - self._sp_last_t < self.params["COM_OF_LOSS_T"]
 
     def offboard_local(
         self,

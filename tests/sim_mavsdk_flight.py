@@ -80,9 +80,8 @@ class Flight:
         await self.wait_mode(FlightMode.HOLD)
 
     async def start_offboard(self) -> None:
-        """offboard.start() once the setpoint MAVSDK repeats at 20 Hz has streamed for a
-        second: like PX4, the simulator refuses OFFBOARD on a single setpoint."""
-        await self.sim_sleep(1.0)
+        """MAVSDK's canonical flow: offboard.start() right after one `set_*`; as on PX4
+        (offboardCheck), one fresh setpoint is enough."""
         await self.offboard.start()
 
     async def land(self) -> None:

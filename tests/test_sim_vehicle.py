@@ -56,34 +56,31 @@ def test_takeoff_climbs_to_mis_takeoff_alt_then_holds():
     assert any("Takeoff" in s.text for s in v.status)
 
 
-def test_offboard_needs_a_live_setpoint_stream():
+def test_offboard_needs_a_setpoint_younger_than_com_of_loss_t():
     v, c = flying()
-    assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_TEMPORARILY_REJECTED
+    assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_TEMPORARILY_REJECTED  # none yet
     c.run(1.0, Setpoint(pos_ned_m=(2.0, 0.0, -3.0)))
     assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_ACCEPTED
-    c.run(1.0, Setpoint(pos_ned_m=(2.0, 0.0, -3.0)), sp_rate_hz=1.5)  # too slow to enter
     v.request_mode(Mode.HOLD, c.t)
-    c.run(0.7)
+    c.run(1.1)  # the newest setpoint is now older than COM_OF_LOSS_T = 1 s
     assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_TEMPORARILY_REJECTED
 
 
-def test_one_setpoint_is_not_a_stream_offboard_needs_over_2_hz_for_a_second():
+def test_one_fresh_setpoint_is_enough_as_in_px4s_offboard_check():
+    """The reference's case (a): one set_position_ned, then offboard.start() at once."""
     v, c = flying()
     sp = Setpoint(pos_ned_m=(2.0, 0.0, -3.0))
     v.offboard_setpoint(c.t, sp)
-    assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_TEMPORARILY_REJECTED
-    c.run(0.3, sp)  # a stream, but only just begun
-    assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_TEMPORARILY_REJECTED
-    c.run(0.3, sp)
     assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_ACCEPTED
     assert v.mode is Mode.OFFBOARD
 
 
 @pytest.mark.parametrize(
     ("rate_hz", "seconds", "accepted"),
-    [(3.5, 1.2, True), (1.9, 3.0, False), (20.0, 0.45, False), (20.0, 0.55, True)],
+    # the reference's case (c): raw setpoints at 1 Hz, the switch 0.1 s after the last one
+    [(1.0, 2.1, True), (3.5, 1.2, True), (20.0, 0.05, True)],
 )
-def test_offboard_entry_follows_rate_and_age_of_the_stream(rate_hz, seconds, accepted):
+def test_offboard_entry_does_not_depend_on_the_stream_rate(rate_hz, seconds, accepted):
     v, c = flying()
     c.run(seconds, Setpoint(pos_ned_m=(2.0, 0.0, -3.0)), sp_rate_hz=rate_hz)
     result = v.request_mode(Mode.OFFBOARD, c.t)

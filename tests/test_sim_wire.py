@@ -11,6 +11,7 @@ import time
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from mav_peer import Peer
 from pymavlink.dialects.v20 import common as mav
 from sim_process import run_sim
 
@@ -21,47 +22,6 @@ from sim.link import GCS_RATES_HZ, Endpoint, Link
 from sim.vehicle import Vehicle
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
-
-
-class Peer:
-    """A pymavlink peer bound on `port`: the address the simulator sends to."""
-
-    def __init__(self, port: int, sysid: int = 245, compid: int = 190) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind((LOOPBACK, port))
-        self.sock.settimeout(0.2)
-        self.mav = mav.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-        self.parser = mav.MAVLink(None)
-        self.parser.robust_parsing = True
-        self.sim_addr: dict[int, tuple[str, int]] = {}
-
-    def close(self) -> None:
-        self.sock.close()
-
-    def recv(self, timeout_s: float = 5.0, want=lambda m: True):
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            try:
-                data, addr = self.sock.recvfrom(65535)
-            except TimeoutError:
-                continue
-            for m in self.parser.parse_buffer(data) or []:
-                if m.get_type() == "BAD_DATA":
-                    continue
-                self.sim_addr[m.get_srcSystem()] = addr
-                if want(m):
-                    return m
-        return None
-
-    def send(self, sysid: int, msg) -> None:
-        self.sock.sendto(msg.pack(self.mav), self.sim_addr[sysid])
-
-    def command(self, sysid: int, cmd: int, *params: float, timeout_s: float = 5.0):
-        p = list(params) + [0.0] * (7 - len(params))
-        self.send(sysid, self.mav.command_long_encode(sysid, 1, cmd, 0, *p))
-        ack = self.recv(timeout_s, lambda m: m.get_type() == "COMMAND_ACK" and m.command == cmd)
-        assert ack is not None, f"no COMMAND_ACK for {cmd}"
-        return ack.result
 
 
 def test_ground_station_sees_every_vehicle_with_its_own_id_and_position():
@@ -219,22 +179,17 @@ def test_commands_are_answered_like_px4():
             )
             hb = peer.recv(3, lambda m: m.get_type() == "HEARTBEAT")
             assert hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
-            # one setpoint is not a stream: refused (PX4 wants > 2 Hz for the last second)
+            # one fresh setpoint is enough, as in PX4's offboardCheck
             setpoint = peer.mav.set_position_target_local_ned_encode(
                 0, 1, 1, mav.MAV_FRAME_LOCAL_NED, 0x9F8, 2.0, 0.0, -3.5, 0, 0, 0, 0, 0, 0, 0, 0)
             peer.send(1, setpoint)
-            assert peer.command(1, mav.MAV_CMD_DO_SET_MODE, *offboard) == (
-                mav.MAV_RESULT_TEMPORARILY_REJECTED
-            )
-            # with a stream for a second of simulation time, OFFBOARD is accepted and flown
-            t_end = sim.control({"cmd": "stats"})["t_s"] + 1.0
-            while sim.control({"cmd": "stats"})["t_s"] < t_end:
-                peer.send(1, setpoint)
-                peer.recv(0.02, lambda m: False)  # 20 Hz of wall time, 40 Hz simulated
-            peer.send(1, setpoint)
             assert peer.command(1, mav.MAV_CMD_DO_SET_MODE, *offboard) == mav.MAV_RESULT_ACCEPTED
-            hb = peer.recv(3, lambda m: m.get_type() == "HEARTBEAT")
-            assert hb.custom_mode == 6 << 16
+            hb = None
+            for _ in range(60):  # keep it fed until the next 1 Hz heartbeat shows OFFBOARD
+                peer.send(1, setpoint)
+                if hb := peer.recv(0.05, lambda m: m.get_type() == "HEARTBEAT"):
+                    break
+            assert hb is not None and hb.custom_mode == 6 << 16
             # the stream stops: failsafe to hold, announced
             fs = peer.recv(10, lambda m: m.get_type() == "STATUSTEXT" and "offboard" in m.text)
             assert fs is not None and fs.severity <= mav.MAV_SEVERITY_CRITICAL

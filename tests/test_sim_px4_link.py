@@ -1,0 +1,177 @@
+"""`cpf sim` links behave like PX4's MAVLink module, seen from the receiving side:
+sequence numbers count up per link, HEARTBEAT comes strictly at 1 Hz whatever changes, its
+base_mode carries PX4's flags, and random datagrams never take a vehicle's link."""
+
+from __future__ import annotations
+
+import random
+import socket
+import time
+
+import pytest
+from mav_peer import Peer
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mav
+from sim_process import run_sim
+
+from agent.netutil import LOOPBACK
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
+
+HOLD = (4 << 16) | (3 << 24)
+OFFBOARD = 6 << 16
+# PX4's HEARTBEAT base_mode for a multicopter (HEARTBEAT.hpp from vehicle_control_mode)
+AUTO_FLAGS = 1 | 4 | 8 | 16  # CUSTOM_MODE | AUTO | GUIDED | STABILIZE
+ARMED = 128
+
+
+def test_sequence_numbers_count_up_per_link_and_mavproxy_sees_no_loss():
+    with run_sim(vehicles=1) as sim:
+        conn = mavutil.mavlink_connection(f"udpin:{LOOPBACK}:{sim.port(0)}", source_system=245)
+        gcs = Peer(sim.gcs_port)
+        try:
+            seqs, gcs_seqs = [], []
+            deadline = time.monotonic() + 30
+            while (len(seqs) < 600 or len(gcs_seqs) < 100) and time.monotonic() < deadline:
+                m = conn.recv_match(blocking=True, timeout=0.05)
+                if m is not None and m.get_type() != "BAD_DATA":
+                    seqs.append(m.get_seq())
+                gcs_seqs += [g.get_seq() for g in gcs.drain()]
+            assert len(seqs) >= 600 and len(gcs_seqs) >= 100
+            for link in (seqs, gcs_seqs):
+                steps = {(b - a) % 256 for a, b in zip(link, link[1:], strict=False)}
+                assert steps == {1}, sorted(steps)
+            assert 255 in seqs and seqs.index(0) > seqs.index(255)  # wrapped, mod 256
+            # MAVProxy's link-loss figure comes from these counters (mavutil.post_message)
+            assert conn.mav_count >= 600 and conn.mav_loss == 0
+        finally:
+            conn.close()
+            gcs.close()
+        assert sim.stop() == 0
+
+
+class StampedBeats:
+    """Heartbeats stamped in simulation time: with LOCAL_POSITION_NED asked at 250 Hz, the
+    simulator sends one on every tick right after the tick's heartbeat, so the first stamp
+    after a heartbeat is the heartbeat's own simulation time."""
+
+    def __init__(self, peer: Peer) -> None:
+        self.peer = peer
+        self.beats: list[tuple[float, object]] = []
+        self.acks: list[tuple[float, object]] = []
+        self._pending: list[object] = []
+        self._pending_acks: list[object] = []
+        self.t_s = 0.0
+
+    def pump(self, seconds: float) -> None:
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            m = self.peer.recv(0.05)
+            if m is None:
+                continue
+            kind = m.get_type()
+            if kind == "HEARTBEAT":
+                self._pending.append(m)
+            elif kind == "COMMAND_ACK":
+                self._pending_acks.append(m)
+            elif kind == "LOCAL_POSITION_NED":
+                self.t_s = m.time_boot_ms / 1000.0
+                self.beats += [(self.t_s, hb) for hb in self._pending]
+                self.acks += [(self.t_s, a) for a in self._pending_acks]
+                self._pending, self._pending_acks = [], []
+
+    def command(self, cmd: int, *params: float) -> int:
+        p = list(params) + [0.0] * (7 - len(params))
+        n = len(self.acks)
+        self.peer.send(1, self.peer.mav.command_long_encode(1, 1, cmd, 0, *p))
+        deadline = time.monotonic() + 5
+        while len(self.acks) == n and time.monotonic() < deadline:
+            self.pump(0.05)
+        assert len(self.acks) > n, f"no COMMAND_ACK for {cmd}"
+        return self.acks[-1][1].result
+
+
+def test_heartbeat_is_strictly_1_hz_across_arm_and_mode_changes_with_px4_flags():
+    with run_sim("--speed", "2", vehicles=1) as sim:
+        peer = Peer(sim.port(0))
+        try:
+            assert peer.recv(5, lambda m: m.get_type() == "HEARTBEAT") is not None
+            beats = StampedBeats(peer)
+            local = mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+            assert beats.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, local, 4000) == 0
+            beats.pump(1.5)
+            arm_acks = []
+            for _ in range(3):  # arm and disarm on the ground, as the reference did
+                assert beats.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+                arm_acks.append(beats.acks[-1][0])
+                beats.pump(1.3)
+                assert beats.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == 0
+                beats.pump(0.9)
+            assert beats.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+            assert beats.command(mav.MAV_CMD_NAV_TAKEOFF, *[float("nan")] * 7) == 0
+            beats.pump(4.0)
+            sp = peer.mav.set_position_target_local_ned_encode(
+                0, 1, 1, mav.MAV_FRAME_LOCAL_NED, 0x9F8, 0.0, 0.0, -2.5, 0, 0, 0, 0, 0, 0, 0, 0
+            )
+            peer.send(1, sp)
+            assert beats.command(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == 0  # OFFBOARD
+            for _ in range(30):
+                peer.send(1, sp)
+                beats.pump(0.05)
+            assert beats.command(mav.MAV_CMD_DO_SET_MODE, 1, 4, 3) == 0  # HOLD
+            beats.pump(1.5)
+
+            times = [t for t, _ in beats.beats]
+            gaps = [b - a for a, b in zip(times, times[1:], strict=False)]
+            assert len(gaps) > 10
+            assert min(gaps) >= 0.9, gaps  # never an extra heartbeat on a change
+            for t_ack in arm_acks:  # the armed flag shows with the next periodic heartbeat
+                first = next(t for t, hb in beats.beats if t >= t_ack and hb.base_mode & ARMED)
+                assert first - t_ack <= 1.05
+            seen = {(hb.custom_mode, hb.base_mode, hb.system_status) for _, hb in beats.beats}
+            assert (HOLD, AUTO_FLAGS, mav.MAV_STATE_STANDBY) in seen
+            assert (HOLD, AUTO_FLAGS | ARMED, mav.MAV_STATE_ACTIVE) in seen
+            assert (OFFBOARD, 1 | 16 | ARMED, mav.MAV_STATE_ACTIVE) in seen  # STABILIZE only
+        finally:
+            peer.close()
+        assert sim.stop() == 0
+
+
+def test_random_datagrams_never_take_the_link_nor_get_an_answer():
+    """20,000 seeded random datagrams at a vehicle's offboard port, while a client that
+    spoke valid MAVLink holds the link: nothing reaches the fuzzer, the client sees every
+    message (no sequence gap) and is answered afterwards."""
+    with run_sim(vehicles=1) as sim:
+        client = Peer(0)  # not on the default remote: the link follows who spoke last
+        fuzzer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        fuzzer.bind((LOOPBACK, 0))
+        fuzzer.setblocking(False)
+        default = Peer(sim.port(0))
+        try:
+            assert default.recv(5, lambda m: m.get_type() == "HEARTBEAT") is not None
+            client.sim_addr[1] = default.sim_addr[1]
+            assert client.command(1, mav.MAV_CMD_REQUEST_MESSAGE, 148) == 0  # takes the link
+            before = sim.control({"cmd": "stats"})["vehicles"]["1"]
+            rng = random.Random(20261215)
+            seqs: list[int] = []
+            for k in range(20_000):
+                fuzzer.sendto(rng.randbytes(rng.randint(1, 300)), client.sim_addr[1])
+                if k % 50 == 49:
+                    seqs += [m.get_seq() for m in client.drain()]
+                    time.sleep(0.001)  # let the simulator keep up: every datagram is read
+            after = sim.wait_sim_time(sim.control({"cmd": "stats"})["t_s"] + 1.0)
+            v0, v1 = before, after["vehicles"]["1"]
+            assert v1["rx_garbage"] - v0.get("rx_garbage", 0) >= 20_000  # every one counted
+            assert v1["rx"] == v0["rx"] and v1.get("remote_changes") == v0.get("remote_changes")
+            seqs += [m.get_seq() for m in client.drain()]
+            assert len(seqs) > 50
+            assert {(b - a) % 256 for a, b in zip(seqs, seqs[1:], strict=False)} == {1}
+            with pytest.raises(BlockingIOError):
+                fuzzer.recvfrom(65535)  # not one datagram came back to the fuzzer
+            assert client.command(1, mav.MAV_CMD_REQUEST_MESSAGE, 148) == 0
+            assert sim.proc.poll() is None
+        finally:
+            client.close()
+            default.close()
+            fuzzer.close()
+        assert sim.stop() == 0
