@@ -1,0 +1,191 @@
+"""Commands and setpoints of one simulated vehicle, answered as PX4's commander and MAVLink
+receiver answer them: COMMAND_LONG/COMMAND_INT (always a COMMAND_ACK, never silence),
+SET_POSITION_TARGET_*, SET_MODE, PING, TIMESYNC. Mixed into `sim.link.Endpoint`."""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+from pymavlink.dialects.v20 import common as mav
+
+from protocol.frames import Geodetic, geodetic_to_px4_local
+from sim.link_streams import _MSG_IDS
+from sim.vehicle import (
+    FORCE_MAGIC,
+    MAV_RESULT_ACCEPTED,
+    MAV_RESULT_DENIED,
+    MAV_RESULT_UNSUPPORTED,
+    Mode,
+)
+
+if TYPE_CHECKING:
+    from sim.link import Link
+
+
+class Commands:
+    def _on_command(self, link: Link, msg, t_s: float) -> None:
+        if not self._for_us(msg):
+            return
+        if msg.get_type() == "COMMAND_INT":
+            params = [msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z]
+            frame = msg.frame
+        else:
+            params = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
+                      msg.param7]  # fmt: skip
+            frame = None
+        result = self._command(link, msg.command, params, frame, t_s)
+        self._ack(link, msg, msg.command, result)
+
+    def _amsl_m(self, alt_m: float, frame: int | None) -> float | None:
+        """A command's altitude as AMSL: COMMAND_LONG and the GLOBAL frames give AMSL, the
+        GLOBAL_RELATIVE_ALT frames height above home. None for any other frame."""
+        if frame in (None, mav.MAV_FRAME_GLOBAL, mav.MAV_FRAME_GLOBAL_INT):
+            return alt_m
+        if frame in (mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+            return alt_m + self.home.alt_m
+        return None
+
+    def _command(self, link: Link, cmd: int, p: list[float], frame: int | None,
+                 t_s: float) -> int:  # fmt: skip
+        """`frame` is the COMMAND_INT frame, None for COMMAND_LONG."""
+        v = self.vehicle
+        if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
+            force = int(round(p[1])) == FORCE_MAGIC if math.isfinite(p[1]) else False
+            if p[0] == 1.0:
+                return v.arm(t_s, force)
+            if p[0] == 0.0:
+                if force and v.in_air:
+                    v.kill()
+                    return MAV_RESULT_ACCEPTED
+                return v.disarm(t_s, force)
+            return MAV_RESULT_DENIED
+        if cmd == mav.MAV_CMD_DO_SET_MODE:
+            if not math.isfinite(p[0]) or not int(p[0]) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                return MAV_RESULT_DENIED
+            main = int(p[1]) if math.isfinite(p[1]) else 0
+            sub = int(p[2]) if math.isfinite(p[2]) else 0
+            return v.request_mode(Mode.from_main_sub(main, sub), t_s)
+        if cmd == mav.MAV_CMD_NAV_TAKEOFF:
+            amsl = self._amsl_m(p[6], frame)
+            if amsl is None:
+                return MAV_RESULT_DENIED
+            return v.takeoff(t_s, amsl - self.home.alt_m if math.isfinite(amsl) else math.nan)
+        if cmd == mav.MAV_CMD_NAV_LAND:
+            return v.land(t_s)
+        if cmd == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return v.return_to_launch(t_s)
+        if cmd == mav.MAV_CMD_DO_FLIGHTTERMINATION:
+            if p[0] > 0.5 and v.armed:
+                v.kill()
+                return MAV_RESULT_ACCEPTED
+            return MAV_RESULT_DENIED
+        if cmd == mav.MAV_CMD_DO_REPOSITION:
+            return self._reposition(p, frame, t_s)
+        if cmd == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
+            return self._set_interval(link, p[0], p[1])
+        if cmd in (mav.MAV_CMD_REQUEST_MESSAGE, mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
+            msg_id = int(p[0]) if cmd == mav.MAV_CMD_REQUEST_MESSAGE and math.isfinite(p[0]) else (
+                mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+            )
+            if msg_id == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+                self._send(link, self._autopilot_version(link.encoder))
+                return MAV_RESULT_ACCEPTED
+            if msg_id in _MSG_IDS:
+                self._send(link, self._stream(_MSG_IDS[msg_id], link.encoder))
+                return MAV_RESULT_ACCEPTED
+            return MAV_RESULT_UNSUPPORTED
+        return MAV_RESULT_UNSUPPORTED
+
+    def _set_interval(self, link: Link, msg_id_f: float, interval_us: float) -> int:
+        if not math.isfinite(msg_id_f) or int(msg_id_f) not in _MSG_IDS:
+            return MAV_RESULT_UNSUPPORTED
+        name = _MSG_IDS[int(msg_id_f)]
+        if not math.isfinite(interval_us) or interval_us == 0:
+            link.rates_hz[name] = link.defaults_hz[name]
+        elif interval_us < 0:
+            link.rates_hz[name] = 0.0
+        else:
+            link.rates_hz[name] = min(250.0, 1e6 / interval_us)
+        link.next_due[name] = self._t_s
+        return MAV_RESULT_ACCEPTED
+
+    def _reposition(self, p: list[float], frame: int | None, t_s: float) -> int:
+        """DO_REPOSITION: hold at lat/lon (degrees, ×1e7 in COMMAND_INT), altitude per the
+        frame (NaN: the current one), yaw param4 in degrees (NaN: keep)."""
+        v = self.vehicle
+        lat = p[4] * 1e-7 if frame is not None else p[4]
+        lon = p[5] * 1e-7 if frame is not None else p[5]
+        amsl = self._amsl_m(p[6], frame)
+        if amsl is None or not (math.isfinite(lat) and math.isfinite(lon)) or not v.armed:
+            return MAV_RESULT_DENIED
+        if not math.isfinite(amsl):
+            amsl = self.home.alt_m - v.state.pos_ned_m[2]
+        result = v.request_mode(Mode.HOLD, t_s)
+        if result != MAV_RESULT_ACCEPTED:
+            return result
+        pos_ned_m = geodetic_to_px4_local(Geodetic(lat, lon, amsl), self.home)
+        yaw_rad = math.radians(p[3]) if math.isfinite(p[3]) else math.nan
+        v.hold_at(tuple(float(c) for c in pos_ned_m), yaw_rad)
+        return MAV_RESULT_ACCEPTED
+
+    def _on_setpoint_local(self, link: Link, msg, t_s: float) -> None:
+        if not self._for_us(msg):
+            return
+        ok = self.vehicle.offboard_local(
+            t_s, msg.type_mask, msg.coordinate_frame, (msg.x, msg.y, msg.z),
+            (msg.vx, msg.vy, msg.vz), (msg.afx, msg.afy, msg.afz), msg.yaw, msg.yaw_rate,
+        )  # fmt: skip
+        if not ok:
+            self.counters["rx_bad_setpoint"] += 1
+
+    def _on_setpoint_global(self, link: Link, msg, t_s: float) -> None:
+        if not self._for_us(msg):
+            return
+        if msg.type_mask & 0x7 == 0x7:
+            pos = (math.nan, math.nan, math.nan)
+        else:
+            alt = msg.alt
+            if msg.coordinate_frame in (mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                                        mav.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT):  # fmt: skip
+                alt += self.home.alt_m
+            if not math.isfinite(alt):
+                self.counters["rx_bad_setpoint"] += 1
+                return
+            target = Geodetic(msg.lat_int * 1e-7, msg.lon_int * 1e-7, alt)
+            pos = tuple(float(c) for c in geodetic_to_px4_local(target, self.home))
+        self.vehicle.offboard_local(
+            t_s, msg.type_mask, 1, pos, (msg.vx, msg.vy, msg.vz), (msg.afx, msg.afy, msg.afz),
+            msg.yaw, msg.yaw_rate,
+        )  # fmt: skip
+
+    def _on_set_mode(self, link: Link, msg, t_s: float) -> None:
+        if msg.target_system != self.vehicle.sysid:
+            self.counters["rx_foreign"] += 1
+            return
+        cm = msg.custom_mode
+        self.vehicle.request_mode(Mode.from_main_sub((cm >> 16) & 0xFF, (cm >> 24) & 0xFF), t_s)
+
+    def _on_ping(self, link: Link, msg, t_s: float) -> None:
+        if msg.target_system == 0:
+            self._send(
+                link,
+                link.encoder.ping_encode(
+                    msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()
+                ),
+            )
+
+    def _on_timesync(self, link: Link, msg, t_s: float) -> None:
+        if msg.tc1 == 0:
+            self._send(link, link.encoder.timesync_encode(int(t_s * 1e9), msg.ts1))
+
+
+HANDLERS = {
+    "COMMAND_LONG": Commands._on_command,
+    "COMMAND_INT": Commands._on_command,
+    "SET_POSITION_TARGET_LOCAL_NED": Commands._on_setpoint_local,
+    "SET_POSITION_TARGET_GLOBAL_INT": Commands._on_setpoint_global,
+    "SET_MODE": Commands._on_set_mode,
+    "PING": Commands._on_ping,
+    "TIMESYNC": Commands._on_timesync,
+}

@@ -1,0 +1,184 @@
+"""Telemetry of one simulated vehicle as PX4 streams it: one encoder per MAVLink message,
+mixed into `sim.link.Endpoint` (which holds `vehicle`, `home`, `_t_s` and `_noise`)."""
+
+from __future__ import annotations
+
+import math
+
+from pymavlink.dialects.v20 import common as mav
+
+from protocol.frames import Geodetic, px4_local_to_geodetic
+from sim.vehicle import Mode
+
+_SENSORS = (
+    mav.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | mav.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | mav.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | mav.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | mav.MAV_SYS_STATUS_SENSOR_GPS
+    | mav.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | mav.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | mav.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+    | mav.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+    | mav.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+    | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | mav.MAV_SYS_STATUS_AHRS
+    | mav.MAV_SYS_STATUS_SENSOR_BATTERY
+    | mav.MAV_SYS_STATUS_PREARM_CHECK
+)
+_CAPABILITIES = (
+    mav.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+    | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+    | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
+    | mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+)
+# HEARTBEAT base_mode bits per mode, as PX4 sets them for a multicopter: auto modes have
+# AUTO | GUIDED | STABILIZE, manual ones MANUAL_INPUT (+ STABILIZE), offboard position,
+# velocity, acceleration or attitude control STABILIZE only.
+_AUTO_FLAGS = (mav.MAV_MODE_FLAG_AUTO_ENABLED | mav.MAV_MODE_FLAG_GUIDED_ENABLED
+               | mav.MAV_MODE_FLAG_STABILIZE_ENABLED)  # fmt: skip
+_MANUAL_FLAGS = mav.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
+_MODE_FLAGS = {
+    Mode.TAKEOFF: _AUTO_FLAGS, Mode.HOLD: _AUTO_FLAGS, Mode.MISSION: _AUTO_FLAGS,
+    Mode.RTL: _AUTO_FLAGS, Mode.LAND: _AUTO_FLAGS, Mode.MANUAL: _MANUAL_FLAGS,
+    Mode.STABILIZED: _MANUAL_FLAGS, Mode.ALTCTL: _MANUAL_FLAGS, Mode.POSCTL: _MANUAL_FLAGS,
+    Mode.ACRO: mav.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED,
+    Mode.OFFBOARD: mav.MAV_MODE_FLAG_STABILIZE_ENABLED,
+}  # fmt: skip
+_PX4_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # 1.15.0, official
+
+# Streams and their default rates (Hz of simulation time) on each link.
+STREAMS = (
+    "HEARTBEAT", "SYS_STATUS", "EXTENDED_SYS_STATE", "LOCAL_POSITION_NED",
+    "GLOBAL_POSITION_INT", "ATTITUDE", "ATTITUDE_QUATERNION", "GPS_RAW_INT", "HOME_POSITION",
+    "BATTERY_STATUS", "VFR_HUD",
+)  # fmt: skip
+OFFBOARD_RATES_HZ = dict(zip(STREAMS, (1, 1, 5, 30, 10, 20, 20, 2, 0.5, 1, 0), strict=True))
+GCS_RATES_HZ = dict(zip(STREAMS, (1, 1, 1, 5, 5, 10, 0, 1, 0.5, 1, 4), strict=True))
+_MSG_IDS = {getattr(mav, f"MAVLINK_MSG_ID_{name}"): name for name in STREAMS}
+
+
+
+class Streams:
+    """The stream encoders: `_<message name in lower case>(encoder)` → a message."""
+
+    def _stream(self, name: str, enc: mav.MAVLink) -> mav.MAVLink_message:
+        return getattr(self, "_" + name.lower())(enc)
+
+    def _boot_ms(self) -> int:
+        return int(self._t_s * 1000) & 0xFFFFFFFF
+
+    def _heartbeat(self, enc):
+        """base_mode and system_status as PX4's HEARTBEAT stream derives them from its
+        vehicle_control_mode and vehicle_status (HEARTBEAT.hpp, control_mode.cpp)."""
+        v = self.vehicle
+        base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | _MODE_FLAGS.get(v.mode, 0)
+        if v.armed:
+            base |= mav.MAV_MODE_FLAG_SAFETY_ARMED
+            status = mav.MAV_STATE_CRITICAL if getattr(v, "failsafe", False) else (
+                mav.MAV_STATE_ACTIVE
+            )
+        else:
+            status = mav.MAV_STATE_STANDBY
+        if v.killed:
+            status = mav.MAV_STATE_FLIGHT_TERMINATION
+        return enc.heartbeat_encode(
+            mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, base, v.custom_mode, status
+        )
+
+    def _sys_status(self, enc):
+        health = _SENSORS
+        if any(h <= 0.0 for h in self.vehicle.env.rotor_health):
+            health &= ~(mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mav.MAV_SYS_STATUS_PREARM_CHECK)
+        remaining = self._battery_remaining()
+        return enc.sys_status_encode(
+            _SENSORS, _SENSORS, health, 200, int(self._battery_mv()), -1, remaining,
+            0, 0, 0, 0, 0, 0,
+        )  # fmt: skip
+
+    def _battery_remaining(self) -> int:
+        return max(5, 100 - int(self._t_s / 36.0))  # about an hour of flight
+
+    def _battery_mv(self) -> float:
+        return 16800.0 - 16.0 * (100 - self._battery_remaining())
+
+    def _battery_status(self, enc):
+        cells = [int(self._battery_mv())] + [0xFFFF] * 9
+        return enc.battery_status_encode(
+            0, mav.MAV_BATTERY_FUNCTION_ALL, mav.MAV_BATTERY_TYPE_LIPO, 2500, cells, 1000, -1, -1,
+            self._battery_remaining(),
+        )  # fmt: skip
+
+    def _extended_sys_state(self, enc):
+        landed = self.vehicle.landed_state
+        return enc.extended_sys_state_encode(mav.MAV_VTOL_STATE_UNDEFINED, landed)
+
+    def _reported_pos(self) -> tuple[float, float, float]:
+        p = self.vehicle.state.pos_ned_m
+        n = self._noise
+        return (p[0] + n[0], p[1] + n[1], p[2] + n[2])
+
+    def _local_position_ned(self, enc):
+        s = self.vehicle.state
+        p = self._reported_pos()
+        return enc.local_position_ned_encode(self._boot_ms(), *p, *s.vel_ned_m_s)
+
+    def geodetic(self) -> Geodetic:
+        return px4_local_to_geodetic(self._reported_pos(), self.home)
+
+    def _global_position_int(self, enc):
+        s = self.vehicle.state
+        g = self.geodetic()
+        hdg = int(round(math.degrees(s.yaw_rad) * 100)) % 36000
+        vn, ve, vd = s.vel_ned_m_s
+        return enc.global_position_int_encode(
+            self._boot_ms(), int(round(g.lat_deg * 1e7)), int(round(g.lon_deg * 1e7)),
+            int(round(g.alt_m * 1000)), int(round((g.alt_m - self.home.alt_m) * 1000)),
+            int(vn * 100), int(ve * 100), int(vd * 100), hdg,
+        )  # fmt: skip
+
+    def _gps_raw_int(self, enc):
+        s = self.vehicle.state
+        g = self.geodetic()
+        vn, ve, _ = s.vel_ned_m_s
+        cog = int(round(math.degrees(math.atan2(ve, vn)) * 100)) % 36000
+        return enc.gps_raw_int_encode(
+            int(self._t_s * 1e6), mav.GPS_FIX_TYPE_3D_FIX, int(round(g.lat_deg * 1e7)),
+            int(round(g.lon_deg * 1e7)), int(round(g.alt_m * 1000)), 80, 120,
+            int(math.hypot(vn, ve) * 100), cog, 12, int(round(g.alt_m * 1000)),
+            int(300 + 1000 * self.gps_noise_m), int(500 + 1000 * self.gps_noise_m), 200, 0,
+        )  # fmt: skip
+
+    def _home_position(self, enc):
+        h = self.home
+        return enc.home_position_encode(
+            int(round(h.lat_deg * 1e7)), int(round(h.lon_deg * 1e7)), int(round(h.alt_m * 1000)),
+            0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(self._t_s * 1e6),
+        )  # fmt: skip
+
+    def _attitude(self, enc):
+        s = self.vehicle.state
+        return enc.attitude_encode(self._boot_ms(), *s.euler_rad(), *s.omega_frd_rad_s)
+
+    def _attitude_quaternion(self, enc):
+        s = self.vehicle.state
+        return enc.attitude_quaternion_encode(self._boot_ms(), *s.q, *s.omega_frd_rad_s)
+
+    def _vfr_hud(self, enc):
+        s = self.vehicle.state
+        vn, ve, vd = s.vel_ned_m_s
+        alt = self.home.alt_m - s.pos_ned_m[2]
+        hdg = int(round(math.degrees(s.yaw_rad))) % 360
+        thr = int(100 * sum(s.rotor_rad_s) / (4 * self.vehicle.model_params.rotor_speed_max_rad_s))
+        return enc.vfr_hud_encode(math.hypot(vn, ve), math.hypot(vn, ve), hdg, thr, alt, -vd)
+
+    def _autopilot_version(self, enc):
+        sysid = self.vehicle.sysid
+        return enc.autopilot_version_encode(
+            _CAPABILITIES, _PX4_VERSION, _PX4_VERSION, 0, 0, [0] * 8, [0] * 8, [0] * 8,
+            0x26AC, 0x0011, 0x4350460000000000 + sysid,
+        )  # fmt: skip
