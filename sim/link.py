@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import random
 import socket
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mav
@@ -49,6 +49,7 @@ class Link:
     encoder: mav.MAVLink = field(init=False)
     parser: mav.MAVLink = field(init=False)
     next_due: dict[str, float] = field(default_factory=dict)
+    param_queue: deque[int] = field(default_factory=deque)  # indices of a requested list
 
     def __post_init__(self) -> None:
         self.defaults_hz = dict(self.rates_hz)
@@ -81,6 +82,7 @@ class Endpoint(Streams, Commands, Params, Mission):
         self._rng = random.Random(seed * 1000 + vehicle.sysid)
         self._noise = (0.0, 0.0, 0.0)
         self._t_s = 0.0
+        self._mission_init()
 
     # --- output -----------------------------------------------------------------------
 
@@ -115,7 +117,10 @@ class Endpoint(Streams, Commands, Params, Mission):
             st = v.status.popleft()
             text = st.text.encode()[:50]
             self._send_all(lambda enc, st=st, text=text: enc.statustext_encode(st.severity, text))
+        self.send_mission_events()
         for link in self.links:
+            self.send_params(link)
+            self.mission_tick(link, t_s)
             for name, rate in link.rates_hz.items():
                 if rate <= 0.0 or t_s < link.next_due[name]:
                     continue

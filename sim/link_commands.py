@@ -10,14 +10,22 @@ from typing import TYPE_CHECKING
 from pymavlink.dialects.v20 import common as mav
 
 from protocol.frames import Geodetic, geodetic_to_px4_local
+from sim import auto
 from sim.link_streams import _MSG_IDS
 from sim.vehicle import (
     FORCE_MAGIC,
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_DENIED,
+    MAV_RESULT_TEMPORARILY_REJECTED,
     MAV_RESULT_UNSUPPORTED,
     Mode,
+    StatusText,
 )
+
+# Modes that need manual control input; PX4's names for them in its refusals.
+_NEEDS_RC = (Mode.MANUAL, Mode.STABILIZED, Mode.ALTCTL, Mode.POSCTL, Mode.ACRO)
+_PX4_MODE_NAMES = {Mode.POSCTL: "Position", Mode.ALTCTL: "Altitude", Mode.MANUAL: "Manual",
+                   Mode.STABILIZED: "Stabilized", Mode.ACRO: "Acro"}  # fmt: skip
 
 if TYPE_CHECKING:
     from sim.link import Link
@@ -65,7 +73,7 @@ class Commands:
                 return MAV_RESULT_DENIED
             main = int(p[1]) if math.isfinite(p[1]) else 0
             sub = int(p[2]) if math.isfinite(p[2]) else 0
-            return v.request_mode(Mode.from_main_sub(main, sub), t_s)
+            return self._request_mode(Mode.from_main_sub(main, sub), t_s)
         if cmd == mav.MAV_CMD_NAV_TAKEOFF:
             amsl = self._amsl_m(p[6], frame)
             if amsl is None:
@@ -82,6 +90,15 @@ class Commands:
             return MAV_RESULT_DENIED
         if cmd == mav.MAV_CMD_DO_REPOSITION:
             return self._reposition(p, frame, t_s)
+        if cmd == mav.MAV_CMD_DO_ORBIT:
+            return self._orbit(p, frame, t_s)
+        if cmd == mav.MAV_CMD_INJECT_FAILURE:
+            return self._inject_failure(p)
+        if cmd in (mav.MAV_CMD_DO_SET_MISSION_CURRENT, mav.MAV_CMD_MISSION_START):
+            return self._mission_command(link, cmd, p, t_s)
+        if cmd == mav.MAV_CMD_PREFLIGHT_CALIBRATION:
+            self._tell(mav.MAV_SEVERITY_CRITICAL, "[cal] calibration is not simulated")
+            return MAV_RESULT_UNSUPPORTED
         if cmd == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
             return self._set_interval(link, p[0], p[1])
         if cmd in (mav.MAV_CMD_REQUEST_MESSAGE, mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
@@ -95,6 +112,61 @@ class Commands:
                 self._send(link, self._stream(_MSG_IDS[msg_id], link.encoder))
                 return MAV_RESULT_ACCEPTED
             return MAV_RESULT_UNSUPPORTED
+        return MAV_RESULT_UNSUPPORTED
+
+    def _tell(self, severity: int, text: str) -> None:
+        self.vehicle.status.append(StatusText(severity, text))
+
+    def _request_mode(self, mode: Mode | None, t_s: float) -> int:
+        """PX4 refuses the modes that need manual control input while there is none (no RC,
+        no joystick: COM_RC_IN_MODE with nothing connected), like any unavailable mode."""
+        if mode in _NEEDS_RC and mode != self.vehicle.mode:
+            name = _PX4_MODE_NAMES.get(mode, mode.name.title())
+            self._tell(mav.MAV_SEVERITY_CRITICAL, f"Switching to {name} is currently not available")
+            return MAV_RESULT_TEMPORARILY_REJECTED
+        return self.vehicle.request_mode(mode, t_s)
+
+    def _orbit(self, p: list[float], frame: int | None, t_s: float) -> int:
+        """DO_ORBIT: radius (sign: direction), tangential speed, centre lat/lon, altitude;
+        NaN keeps PX4's default (radius MC_ORBIT_RAD_MAX-limited, 1 m/s, the current
+        position and altitude)."""
+        v = self.vehicle
+        s = v.state
+        radius = p[0] if math.isfinite(p[0]) and p[0] != 0 else 10.0
+        speed = abs(p[1]) if math.isfinite(p[1]) and p[1] != 0 else 1.0
+        if abs(radius) > 1000.0 or not 1.0 <= abs(radius) or speed > 10.0:
+            return MAV_RESULT_DENIED
+        lat = p[4] * 1e-7 if frame is not None else p[4]
+        lon = p[5] * 1e-7 if frame is not None else p[5]
+        amsl = self._amsl_m(p[6], frame)
+        if amsl is None:
+            return MAV_RESULT_DENIED
+        down = s.pos_ned_m[2] if not math.isfinite(amsl) else self.home.alt_m - amsl
+        if math.isfinite(lat) and math.isfinite(lon) and (lat, lon) != (0.0, 0.0):
+            c = geodetic_to_px4_local(Geodetic(lat, lon, self.home.alt_m), self.home)
+            center = (float(c[0]), float(c[1]))
+        else:
+            center = (s.pos_ned_m[0], s.pos_ned_m[1])
+        return v.start_orbit(t_s, auto.Orbit(center, radius, speed, down))
+
+    def _inject_failure(self, p: list[float]) -> int:
+        """MAV_CMD_INJECT_FAILURE as PX4: DENIED while SYS_FAILURE_EN is 0; with it on, a
+        motor off is simulated, anything else (sensors, ...) is UNSUPPORTED."""
+        v = self.vehicle
+        if not v.params.get("SYS_FAILURE_EN", 0):
+            self._tell(mav.MAV_SEVERITY_CRITICAL, "Failure injection disabled")
+            return MAV_RESULT_DENIED
+        unit = int(p[0]) if math.isfinite(p[0]) else -1
+        kind = int(p[1]) if math.isfinite(p[1]) else -1
+        instance = int(p[2]) if math.isfinite(p[2]) else 0
+        if unit == mav.FAILURE_UNIT_SYSTEM_MOTOR and kind == mav.FAILURE_TYPE_OFF:
+            if 0 <= instance <= 4:
+                v.fail_motor(instance)
+                return MAV_RESULT_ACCEPTED
+            return MAV_RESULT_DENIED
+        if kind == mav.FAILURE_TYPE_OK:
+            return MAV_RESULT_ACCEPTED  # nothing simulated is failed but motors, for good
+        self._tell(mav.MAV_SEVERITY_WARNING, "Failure injection: not simulated")
         return MAV_RESULT_UNSUPPORTED
 
     def _set_interval(self, link: Link, msg_id_f: float, interval_us: float) -> int:
@@ -164,7 +236,7 @@ class Commands:
             self.counters["rx_foreign"] += 1
             return
         cm = msg.custom_mode
-        self.vehicle.request_mode(Mode.from_main_sub((cm >> 16) & 0xFF, (cm >> 24) & 0xFF), t_s)
+        self._request_mode(Mode.from_main_sub((cm >> 16) & 0xFF, (cm >> 24) & 0xFF), t_s)
 
     def _on_ping(self, link: Link, msg, t_s: float) -> None:
         if msg.target_system == 0:

@@ -55,10 +55,10 @@ _PX4_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # 1.15.0, official
 STREAMS = (
     "HEARTBEAT", "SYS_STATUS", "EXTENDED_SYS_STATE", "LOCAL_POSITION_NED",
     "GLOBAL_POSITION_INT", "ATTITUDE", "ATTITUDE_QUATERNION", "GPS_RAW_INT", "HOME_POSITION",
-    "BATTERY_STATUS", "VFR_HUD",
+    "BATTERY_STATUS", "VFR_HUD", "MISSION_CURRENT",
 )  # fmt: skip
-OFFBOARD_RATES_HZ = dict(zip(STREAMS, (1, 1, 5, 30, 10, 20, 20, 2, 0.5, 1, 0), strict=True))
-GCS_RATES_HZ = dict(zip(STREAMS, (1, 1, 1, 5, 5, 10, 0, 1, 0.5, 1, 4), strict=True))
+OFFBOARD_RATES_HZ = dict(zip(STREAMS, (1, 1, 5, 30, 10, 20, 20, 2, 0.5, 1, 0, 1), strict=True))
+GCS_RATES_HZ = dict(zip(STREAMS, (1, 1, 1, 5, 5, 10, 0, 1, 0.5, 1, 4, 1), strict=True))
 _MSG_IDS = {getattr(mav, f"MAVLINK_MSG_ID_{name}"): name for name in STREAMS}
 
 

@@ -25,6 +25,7 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
+from sim import auto
 from sim.model import CALM, Env, QuadParams, QuadState, Setpoint, initial_state, step
 
 MAV_RESULT_ACCEPTED = 0
@@ -48,6 +49,7 @@ class Mode(enum.Enum):
     MANUAL = (1, 0)
     ALTCTL = (2, 0)
     POSCTL = (3, 0)
+    ORBIT = (3, 1)  # PX4's NAVIGATION_STATE_ORBIT: main POSCTL, sub ORBIT (DO_ORBIT only)
     TAKEOFF = (4, 2)
     HOLD = (4, 3)
     MISSION = (4, 4)
@@ -169,6 +171,7 @@ class Vehicle:
         self._landed_t: float | None = None
         self._flew = False
         self.t_s = 0.0
+        self.auto = auto.AutoState()  # MISSION / ORBIT / goto guidance (sim/auto.py)
 
     # --- parameters -------------------------------------------------------------------
 
@@ -267,9 +270,12 @@ class Vehicle:
         if mode in (Mode.MANUAL, Mode.ALTCTL, Mode.STABILIZED, Mode.ACRO):
             self._say(SEVERITY_CRITICAL, f"Switching to {mode.name} is not possible: no RC")
             return MAV_RESULT_TEMPORARILY_REJECTED
-        if mode == Mode.MISSION:
+        if mode == Mode.MISSION and not self.auto.has_mission():
             self._say(SEVERITY_CRITICAL, "Switching to MISSION is not possible: no mission")
             return MAV_RESULT_TEMPORARILY_REJECTED
+        if mode == Mode.MISSION and self.mode != Mode.MISSION:
+            self.auto.start(self.state.pos_ned_m, self.state.yaw_rad, self.state.on_ground,
+                            self.params)  # fmt: skip
         if mode == Mode.OFFBOARD and not self.offboard_stream_ok(t_s):
             self._say(SEVERITY_CRITICAL, "Switching to OFFBOARD is not possible: no setpoints")
             return MAV_RESULT_TEMPORARILY_REJECTED
@@ -425,7 +431,8 @@ class Vehicle:
                 self._say(SEVERITY_INFO, "Takeoff complete, holding")
         if self.mode == Mode.RTL and self.armed:
             s = self.state
-            ret_d = min(s.pos_ned_m[2], -self.params["RTL_RETURN_ALT"])
+            ret_d = -auto.rtl_return_alt_m(math.hypot(*s.pos_ned_m[:2]), -s.pos_ned_m[2],
+                                           self.params)  # fmt: skip
             if self._rtl_phase == "climb" and s.pos_ned_m[2] <= ret_d + 0.5:
                 self._rtl_phase, self._hold_pos = "return", (*s.pos_ned_m[:2], ret_d)
             elif self._rtl_phase == "return" and math.hypot(*s.pos_ned_m[:2]) < 0.5:
@@ -444,9 +451,41 @@ class Vehicle:
         if self.mode in (Mode.LAND, Mode.RTL, Mode.TAKEOFF):
             self._set_mode(Mode.HOLD)
 
+    # --- auto guidance hook: MISSION, ORBIT, goto (sim/auto.py, the MAVLink side's) ------
+
+    def start_orbit(self, t_s: float, orbit: auto.Orbit) -> int:
+        """DO_ORBIT: circle `orbit` in PX4's ORBIT mode; only in the air, as PX4."""
+        if not self.armed or self.state.on_ground:
+            self._say(SEVERITY_CRITICAL, "Orbit denied: not flying")
+            return MAV_RESULT_TEMPORARILY_REJECTED
+        self.auto.orbit = orbit
+        self._set_mode(Mode.ORBIT)
+        self._failsafe_t = None
+        return MAV_RESULT_ACCEPTED
+
+    def _auto_setpoint(self) -> Setpoint | None:
+        s, a = self.state, self.auto
+        if self.mode == Mode.ORBIT and a.orbit is not None:
+            return auto.orbit_setpoint(s.pos_ned_m, a.orbit)
+        if self.mode == Mode.HOLD and self.armed and not s.on_ground:
+            return auto.goto_setpoint(s.pos_ned_m, self._hold_pos, self._hold_yaw, self.params)
+        if self.mode == Mode.MISSION and self.armed:
+            sp, then = auto.mission_setpoint(a, s.pos_ned_m, self.t_s, self.params)
+            if then == "rtl":
+                self.return_to_launch(self.t_s)
+            elif then == "hold":
+                self._set_mode(Mode.HOLD)
+                self._say(SEVERITY_INFO, "Mission finished, loitering")
+            return sp
+        return None
+
+    # ----------------------------------------------------------------------------------
+
     def _setpoint(self) -> Setpoint:
         s = self.state
         nan = math.nan
+        if (sp := self._auto_setpoint()) is not None:
+            return sp
         if self.mode == Mode.OFFBOARD and self._sp is not None:
             return self._sp
         if self.mode == Mode.TAKEOFF:
@@ -459,8 +498,8 @@ class Vehicle:
             return Setpoint((hx, hy, nan), (nan, nan, self.params["MPC_LAND_SPEED"]),
                             yaw_rad=self._hold_yaw)  # fmt: skip
         if self.mode == Mode.RTL:
-            ret_d = min(self._hold_pos[2] if self._rtl_phase == "return" else s.pos_ned_m[2],
-                        -self.params["RTL_RETURN_ALT"])  # fmt: skip
+            ret_d = self._hold_pos[2] if self._rtl_phase == "return" else -auto.rtl_return_alt_m(
+                math.hypot(*s.pos_ned_m[:2]), -s.pos_ned_m[2], self.params)
             if self._rtl_phase == "climb":
                 return Setpoint((s.pos_ned_m[0], s.pos_ned_m[1], ret_d), yaw_rad=self._hold_yaw)
             dist = math.hypot(*s.pos_ned_m[:2])

@@ -41,7 +41,7 @@ def test_sequence_numbers_count_up_per_link_and_mavproxy_sees_no_loss():
             for link in (seqs, gcs_seqs):
                 steps = {(b - a) % 256 for a, b in zip(link, link[1:], strict=False)}
                 assert steps == {1}, sorted(steps)
-            assert 255 in seqs and seqs.index(0) > seqs.index(255)  # wrapped, mod 256
+            assert 255 in seqs[:-1]  # and the next one was 0: it wraps mod 256
             # MAVProxy's link-loss figure comes from these counters (mavutil.post_message)
             assert conn.mav_count >= 600 and conn.mav_loss == 0
         finally:

@@ -158,8 +158,8 @@ def test_commands_are_answered_like_px4():
             assert peer.command(1, mav.MAV_CMD_DO_SET_MODE, *offboard) == (
                 mav.MAV_RESULT_TEMPORARILY_REJECTED
             )
-            text = peer.recv(3, lambda m: m.get_type() == "STATUSTEXT")
-            assert text is not None and "OFFBOARD" in text.text
+            text = peer.recv(3, lambda m: m.get_type() == "STATUSTEXT" and "OFFBOARD" in m.text)
+            assert text is not None
             # parameters: read, set (echoed), and used by the takeoff
             peer.send(1, peer.mav.param_set_encode(1, 1, b"MIS_TAKEOFF_ALT", 3.5,
                                                    mav.MAV_PARAM_TYPE_REAL32))  # fmt: skip
