@@ -139,9 +139,10 @@ def orbit_setpoint(pos_ned_m, orbit: Orbit) -> Setpoint:
     )
 
 
-def mission_setpoint(st: AutoState, pos_ned_m, t_s: float, params) -> tuple[Setpoint, str]:
+def mission_setpoint(st: AutoState, pos_ned_m, on_ground: bool, t_s: float,
+                     params) -> tuple[Setpoint, str]:  # fmt: skip
     """The setpoint for this tick and what the vehicle should do: "" (stay in MISSION),
-    "rtl" (hand over to RTL), "hold" (mission finished: hold here)."""
+    "rtl" (hand over to RTL), "hold" (mission finished: hold here, or stay landed)."""
     if st._climb_to_m is not None:  # implicit takeoff from the ground
         if pos_ned_m[2] > st._climb_to_m + param(params, "NAV_MC_ALT_RAD"):
             x, y = st._from_ne or (pos_ned_m[0], pos_ned_m[1])
@@ -167,6 +168,9 @@ def mission_setpoint(st: AutoState, pos_ned_m, t_s: float, params) -> tuple[Setp
         accept = it.param2 if it.command == NAV_WAYPOINT and it.param2 > 0 else (
             param(params, "NAV_ACC_RAD")
         )
+        if it.command == NAV_LAND and d_xy <= accept and on_ground and st._climb_to_m is None:
+            _reached(st, pos_ned_m)  # touched down: the land item is done
+            continue
         if it.command == NAV_LAND and d_xy <= accept:
             land = (target[0], target[1], math.nan)
             sp = Setpoint(land, (math.nan, math.nan, param(params, "MPC_LAND_SPEED")),

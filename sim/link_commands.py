@@ -36,7 +36,9 @@ class Commands:
         if not self._for_us(msg):
             return
         if msg.get_type() == "COMMAND_INT":
-            params = [msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z]
+            unset = (0x7FFFFFFF, -0x80000000)  # INT32_MAX (MAVLink: "not given") or MIN
+            x, y = (math.nan if c in unset else c for c in (msg.x, msg.y))
+            params = [msg.param1, msg.param2, msg.param3, msg.param4, x, y, msg.z]
             frame = msg.frame
         else:
             params = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,

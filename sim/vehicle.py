@@ -100,6 +100,7 @@ PARAM_DEFAULTS: dict[str, tuple[float, bool]] = {
     "NAV_DLL_ACT": (0, True),
     "SYS_AUTOSTART": (10016, True),
     "MAV_SYS_ID": (1, True),
+    "SYS_FAILURE_EN": (0, True),  # as PX4: MAV_CMD_INJECT_FAILURE is refused while 0
 }
 _MODEL_PARAMS = {
     "MPC_XY_VEL_MAX": "mpc_xy_vel_max_m_s",
@@ -470,10 +471,10 @@ class Vehicle:
         if self.mode == Mode.HOLD and self.armed and not s.on_ground:
             return auto.goto_setpoint(s.pos_ned_m, self._hold_pos, self._hold_yaw, self.params)
         if self.mode == Mode.MISSION and self.armed:
-            sp, then = auto.mission_setpoint(a, s.pos_ned_m, self.t_s, self.params)
+            sp, then = auto.mission_setpoint(a, s.pos_ned_m, s.on_ground, self.t_s, self.params)
             if then == "rtl":
                 self.return_to_launch(self.t_s)
-            elif then == "hold":
+            elif then == "hold" and not s.on_ground:
                 self._set_mode(Mode.HOLD)
                 self._say(SEVERITY_INFO, "Mission finished, loitering")
             return sp

@@ -175,3 +175,67 @@ def test_random_datagrams_never_take_the_link_nor_get_an_answer():
             default.close()
             fuzzer.close()
         assert sim.stop() == 0
+
+
+def test_ground_station_basics_param_list_ftp_modes_unknown_param():
+    """What MAVProxy and QGroundControl do first on a PX4: FTP for the parameters (NAK: fall
+    back at once), the full PARAM_VALUE list with true count and indices, a mode change
+    needing RC (refused as PX4 does), an unknown parameter (PARAM_ERROR, not silence)."""
+    from sim.vehicle import Vehicle
+
+    expected = list(Vehicle(1).params)
+    with run_sim(vehicles=1) as sim:
+        gcs = Peer(sim.gcs_port)
+        try:
+            assert gcs.recv(5, lambda m: m.get_type() == "HEARTBEAT") is not None
+            open_ro = bytearray(251)
+            open_ro[0:2] = (7).to_bytes(2, "little")
+            open_ro[3], path = 4, b"@PARAM/param.pck?withdefaults=1"
+            open_ro[4], open_ro[12 : 12 + len(path)] = len(path), path
+            t0 = time.monotonic()
+            gcs.send(1, gcs.mav.file_transfer_protocol_encode(0, 1, 1, list(open_ro)))
+            nak = gcs.recv(2, lambda m: m.get_type() == "FILE_TRANSFER_PROTOCOL")
+            assert nak is not None and time.monotonic() - t0 < 1.0
+            payload = bytes(nak.payload)
+            assert int.from_bytes(payload[0:2], "little") == 8  # seq + 1
+            assert payload[3] == 129 and payload[5] == 4  # NAK of OpenFileRO
+            assert payload[12] == 10  # FileNotFound
+
+            gcs.send(1, gcs.mav.param_request_list_encode(1, 1))
+            got: dict[int, object] = {}
+            deadline = time.monotonic() + 20
+            while len(got) < len(expected) and time.monotonic() < deadline:
+                m = gcs.recv(1.0, lambda m: m.get_type() == "PARAM_VALUE")
+                if m is not None:
+                    got[m.param_index] = m
+            assert sorted(got) == list(range(len(expected)))
+            assert {m.param_count for m in got.values()} == {len(expected)}
+            assert [got[i].param_id for i in range(len(expected))] == expected
+
+            gcs.send(1, gcs.mav.param_request_read_encode(1, 1, b"NO_SUCH_PARAM", -1))
+            err = gcs.recv(3, lambda m: m.get_type() in ("PARAM_ERROR", "PARAM_VALUE"))
+            assert err is not None and err.get_type() == "PARAM_ERROR"
+            assert err.param_id == "NO_SUCH_PARAM"
+            assert err.error == mav.MAV_PARAM_ERROR_DOES_NOT_EXIST
+            gcs.send(1, gcs.mav.param_set_encode(1, 1, b"NO_SUCH_PARAM", 1.0, 9))
+            err = gcs.recv(3, lambda m: m.get_type() in ("PARAM_ERROR", "PARAM_VALUE"))
+            assert err is not None and err.get_type() == "PARAM_ERROR"
+
+            posctl = (mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 3, 0)
+            assert gcs.command(1, mav.MAV_CMD_DO_SET_MODE, *posctl) == (
+                mav.MAV_RESULT_TEMPORARILY_REJECTED
+            )
+            text = gcs.recv(3, lambda m: m.get_type() == "STATUSTEXT")
+            assert text is not None and "Position" in text.text
+            hb = gcs.recv(3, lambda m: m.get_type() == "HEARTBEAT")
+            assert hb.custom_mode == HOLD
+            # what cpf does not simulate is refused, never silence
+            assert gcs.command(1, mav.MAV_CMD_PREFLIGHT_CALIBRATION, 1) == (
+                mav.MAV_RESULT_UNSUPPORTED
+            )
+            assert gcs.command(1, mav.MAV_CMD_INJECT_FAILURE, 101, 1, 1) == (
+                mav.MAV_RESULT_DENIED  # SYS_FAILURE_EN = 0, as on PX4
+            )
+        finally:
+            gcs.close()
+        assert sim.stop() == 0
