@@ -4,6 +4,7 @@ SET_POSITION_TARGET_*, SET_MODE, PING, TIMESYNC. Mixed into `sim.link.Endpoint`.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import TYPE_CHECKING
 
@@ -12,6 +13,7 @@ from pymavlink.dialects.v20 import common as mav
 from protocol.frames import Geodetic, geodetic_to_px4_local
 from sim import auto
 from sim.link_streams import _MSG_IDS
+from sim.model import Setpoint
 from sim.vehicle import (
     FORCE_MAGIC,
     MAV_RESULT_ACCEPTED,
@@ -21,6 +23,12 @@ from sim.vehicle import (
     Mode,
     StatusText,
 )
+
+# SET_ATTITUDE_TARGET needs the model's attitude setpoint form (att_q, thrust_frac, ...)
+ATTITUDE_FORM = "att_q" in {f.name for f in dataclasses.fields(Setpoint)}
+_RATE_IGNORE = (mav.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE,
+                mav.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE,
+                mav.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)  # fmt: skip
 
 # Modes that need manual control input; PX4's names for them in its refusals.
 _NEEDS_RC = (Mode.MANUAL, Mode.STABILIZED, Mode.ALTCTL, Mode.POSCTL, Mode.ACRO)
@@ -213,6 +221,30 @@ class Commands:
         if not ok:
             self.counters["rx_bad_setpoint"] += 1
 
+    def _on_attitude_target(self, link: Link, msg, t_s: float) -> None:
+        """SET_ATTITUDE_TARGET (MAVSDK's set_attitude / set_attitude_rate): quaternion body →
+        NED, body rates, collective thrust 0..1, each unless its type_mask bit says ignore."""
+        if not self._for_us(msg):
+            return
+        if not ATTITUDE_FORM:
+            self.counters["rx_unsupported_attitude"] += 1
+            return
+        m, nan = msg.type_mask, math.nan
+        q = (nan,) * 4 if m & mav.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE else tuple(msg.q)
+        rates = (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate)
+        rates = tuple(nan if m & bit else r for bit, r in zip(_RATE_IGNORE, rates, strict=True))
+        thrust = nan if m & mav.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE else msg.thrust
+        norm = math.sqrt(sum(c * c for c in q))
+        if any(math.isinf(c) for c in (*q, *rates, thrust)) or not (
+            (math.isnan(norm) or norm > 0.5) and (math.isnan(thrust) or 0.0 <= thrust <= 1.0)
+        ):
+            self.counters["rx_bad_setpoint"] += 1
+            return
+        if math.isfinite(norm):
+            q = tuple(c / norm for c in q)
+        fields = {"att_q": q, "thrust_frac": thrust, "body_rate_rad_s": rates}
+        self.vehicle.offboard_setpoint(t_s, Setpoint(**fields))
+
     def _on_setpoint_global(self, link: Link, msg, t_s: float) -> None:
         if not self._for_us(msg):
             return
@@ -259,6 +291,7 @@ HANDLERS = {
     "COMMAND_INT": Commands._on_command,
     "SET_POSITION_TARGET_LOCAL_NED": Commands._on_setpoint_local,
     "SET_POSITION_TARGET_GLOBAL_INT": Commands._on_setpoint_global,
+    "SET_ATTITUDE_TARGET": Commands._on_attitude_target,
     "SET_MODE": Commands._on_set_mode,
     "PING": Commands._on_ping,
     "TIMESYNC": Commands._on_timesync,

@@ -1,7 +1,7 @@
 """The flows of MAVSDK-Python's own examples, run with the installed MAVSDK against `cpf sim`
 as a PX4 SITL user would run them: telemetry/info/params/failure injection, takeoff → goto →
 orbit → RTL → land, offboard started from the ground on one setpoint, mission and
-mission_raw upload / download / clear and flown in MISSION mode.
+mission_raw upload / download / clear and flown in MISSION mode, offboard attitude.
 
 One simulator process with one vehicle per flow (each flow has its own vehicle, so no flow
 depends on another's end state); each flow its own MAVSDK. Simulation at twice real time;
@@ -18,7 +18,7 @@ from mavsdk.asyncio.plugins.failure import FailureAsync
 from mavsdk.asyncio.plugins.info import InfoAsync
 from mavsdk.asyncio.plugins.mission import MissionAsync
 from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
-from mavsdk.asyncio.plugins.offboard import OffboardError, PositionNedYaw
+from mavsdk.asyncio.plugins.offboard import Attitude, OffboardError, PositionNedYaw
 from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import FlightMode
 from mavsdk.plugins.failure import FailureError, FailureResult, FailureType, FailureUnit
@@ -28,11 +28,12 @@ from sim_mavsdk_flight import VelocityBodyYawspeed, connect
 from sim_process import run_sim
 
 from protocol.frames import Geodetic, enu_to_geodetic, geodetic_to_px4_local
+from sim.link_commands import ATTITUDE_FORM
 from sim.vehicle import Vehicle
 
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(180)]
 SPEED = 2.0
-VEHICLES = 5
+VEHICLES = 6
 
 
 @pytest.fixture(scope="module")
@@ -247,6 +248,39 @@ async def test_mission_raw_takeoff_waypoint_land_with_item_reached(sim):
         assert (await raw.mission_progress()).current == 3
         await raw.clear_mission()
         assert len(await raw.download_mission()) == 0
+    finally:
+        await f.close()
+        mavsdk.destroy()
+
+
+@pytest.mark.skipif(not ATTITUDE_FORM, reason="needs sim.model.Setpoint's attitude form")
+async def test_offboard_attitude_example(sim):
+    """offboard_attitude.py: arm, one zero-thrust attitude setpoint, start(), 70 % thrust
+    up, roll ±30° at 60 %, level, stop() → HOLD, land."""
+    sysid = 6
+    mavsdk, f = await connect(sim.port(5), SPEED)
+    try:
+        await f.wait_health()
+        await f.action.arm()
+        await f.offboard.set_attitude(Attitude(0.0, 0.0, 0.0, 0.0))
+        await f.offboard.start()
+        await f.offboard.set_attitude(Attitude(0.0, 0.0, 0.0, 0.7))
+        await f.sim_sleep(2.0)
+        _, p, v = await sim.truth(sysid)
+        assert -p[2] > 0.5 and v[2] < -0.5  # climbing
+        for roll in (30.0, -30.0):
+            await f.offboard.set_attitude(Attitude(roll, 0.0, 0.0, 0.6))
+            await f.sim_sleep(1.5)
+            assert (await f.tel.attitude_euler()).roll_deg == pytest.approx(roll, abs=4.0)
+            _, _, v0 = await sim.truth(sysid)
+            await f.sim_sleep(0.5)
+            _, _, v1 = await sim.truth(sysid)
+            assert (v1[1] - v0[1]) * roll > 0  # rolled right: accelerates east
+        await f.offboard.set_attitude(Attitude(0.0, 0.0, 0.0, 0.6))
+        await f.sim_sleep(1.0)
+        await f.offboard.stop()
+        await f.wait_mode(FlightMode.HOLD)
+        await f.land()
     finally:
         await f.close()
         mavsdk.destroy()
