@@ -4,6 +4,7 @@ base_mode carries PX4's flags, and random datagrams never take a vehicle's link.
 
 from __future__ import annotations
 
+import math
 import random
 import socket
 import time
@@ -236,6 +237,88 @@ def test_ground_station_basics_param_list_ftp_modes_unknown_param():
             assert gcs.command(1, mav.MAV_CMD_INJECT_FAILURE, 101, 1, 1) == (
                 mav.MAV_RESULT_DENIED  # SYS_FAILURE_EN = 0, as on PX4
             )
+        finally:
+            gcs.close()
+        assert sim.stop() == 0
+
+
+def test_mission_protocol_handshake_retries_download_and_progress():
+    """PX4's mission protocol seen by a pymavlink ground station: each item requested in
+    turn (again if it does not come), ACK, the same items back on download, a bad frame
+    refused without touching the stored mission, and MISSION_CURRENT / MISSION_ITEM_REACHED
+    while MISSION mode flies it."""
+    from protocol.frames import Geodetic, enu_to_geodetic
+
+    with run_sim("--speed", "2", vehicles=1) as sim:
+        gcs = Peer(sim.port(0))
+        try:
+            assert gcs.recv(5, lambda m: m.get_type() == "HEARTBEAT") is not None
+            home = Geodetic(*sim.homes[1])
+            north = enu_to_geodetic((0.0, 4.0, 0.0), home)
+            at = (round(north.lat_deg * 1e7), round(north.lon_deg * 1e7))
+            back = (round(home.lat_deg * 1e7), round(home.lon_deg * 1e7))
+            m = gcs.mav
+            rel = mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+            items = [
+                m.mission_item_int_encode(1, 1, 0, rel, 22, 1, 1, 0, 0, 0, math.nan, 0, 0, 3.0),
+                m.mission_item_int_encode(1, 1, 1, rel, 16, 0, 1, 0, 0, 0, math.nan, *at, 3.0),
+                m.mission_item_int_encode(1, 1, 2, rel, 16, 0, 1, 0, 0, 0, math.nan, *back, 3.0),
+            ]
+
+            def request(seq: int):
+                r = gcs.recv(3, lambda x: x.get_type() in ("MISSION_REQUEST_INT", "MISSION_ACK"))
+                assert r is not None and r.get_type() == "MISSION_REQUEST_INT" and r.seq == seq
+                return r
+
+            gcs.send(1, m.mission_count_encode(1, 1, 3, 0))
+            request(0)
+            gcs.send(1, items[0])
+            request(1)
+            request(1)  # not sent: PX4 asks again
+            gcs.send(1, items[1])
+            request(2)
+            gcs.send(1, items[2])
+            ack = gcs.recv(3, lambda x: x.get_type() == "MISSION_ACK")
+            assert ack.type == mav.MAV_MISSION_ACCEPTED
+
+            gcs.send(1, m.mission_request_list_encode(1, 1, 0))
+            assert gcs.recv(3, lambda x: x.get_type() == "MISSION_COUNT").count == 3
+            for want in items:
+                gcs.send(1, m.mission_request_int_encode(1, 1, want.seq, 0))
+                got = gcs.recv(3, lambda x: x.get_type() == "MISSION_ITEM_INT")
+                assert (got.seq, got.command, got.x, got.y, got.z) == (
+                    want.seq, want.command, want.x, want.y, want.z)  # fmt: skip
+
+            gcs.send(1, m.mission_count_encode(1, 1, 1, 0))
+            request(0)
+            gcs.send(1, m.mission_item_int_encode(1, 1, 0, mav.MAV_FRAME_LOCAL_NED, 16, 0, 1,
+                                                  0, 0, 0, 0, 1, 1, -3.0))  # fmt: skip
+            ack = gcs.recv(3, lambda x: x.get_type() == "MISSION_ACK")
+            assert ack.type == mav.MAV_MISSION_UNSUPPORTED_FRAME
+            gcs.send(1, m.mission_request_list_encode(1, 1, 0))
+            assert gcs.recv(3, lambda x: x.get_type() == "MISSION_COUNT").count == 3  # kept
+
+            assert gcs.command(1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+            assert gcs.command(1, mav.MAV_CMD_DO_SET_MODE, 1, 4, 4) == 0  # AUTO.MISSION
+            reached, currents = [], []
+            deadline = time.monotonic() + 40
+            while len(reached) < 3 and time.monotonic() < deadline:
+                x = gcs.recv(1, lambda x: x.get_type() in ("MISSION_ITEM_REACHED",
+                                                            "MISSION_CURRENT"))  # fmt: skip
+                if x is not None and x.get_type() == "MISSION_ITEM_REACHED":
+                    reached.append(x.seq)
+                elif x is not None:
+                    currents.append((x.seq, x.total, x.mission_state))
+            assert reached == [0, 1, 2]
+            assert {c[1] for c in currents} == {3}
+            assert (1, 3, mav.MISSION_STATE_ACTIVE) in currents
+            hb = gcs.recv(5, lambda x: x.get_type() == "HEARTBEAT" and x.custom_mode == HOLD)
+            assert hb is not None  # finished: it holds at the last item
+            gcs.send(1, m.mission_clear_all_encode(1, 1, 0))
+            ack = gcs.recv(3, lambda x: x.get_type() == "MISSION_ACK")
+            assert ack.type == mav.MAV_MISSION_ACCEPTED
+            gcs.send(1, m.mission_request_list_encode(1, 1, 0))
+            assert gcs.recv(3, lambda x: x.get_type() == "MISSION_COUNT").count == 0
         finally:
             gcs.close()
         assert sim.stop() == 0
