@@ -58,6 +58,8 @@ class Orbit:
     radius_m: float  # > 0 clockwise seen from above, < 0 counter-clockwise (as DO_ORBIT)
     speed_m_s: float
     down_m: float
+    t0_s: float = 0.0  # when it began, and the bearing of the point on the circle then
+    bearing0_rad: float = 0.0
 
 
 @dataclass
@@ -121,21 +123,23 @@ def goto_setpoint(pos_ned_m, hold_ned_m, yaw_rad: float, params) -> Setpoint | N
                     param(params, "MPC_XY_P"), yaw_rad)  # fmt: skip
 
 
-def orbit_setpoint(pos_ned_m, orbit: Orbit) -> Setpoint:
-    """On the circle at the vehicle's bearing from the centre, moving along it at the orbit
-    speed with the centripetal acceleration fed forward, nose to the centre (PX4's default
-    yaw behaviour)."""
+def orbit_setpoint(pos_ned_m, orbit: Orbit, t_s: float) -> Setpoint:
+    """A point running round the circle at the orbit speed from where the orbit began, with
+    its velocity and centripetal acceleration fed forward, nose to the centre (PX4's default
+    yaw behaviour): the position loop makes up what drag costs, so the orbit is flown at the
+    speed asked."""
     cn, ce = orbit.center_ne_m
     r = abs(orbit.radius_m)
-    bearing = math.atan2(pos_ned_m[1] - ce, pos_ned_m[0] - cn)
-    cb, sb = math.cos(bearing), math.sin(bearing)
     sense = 1.0 if orbit.radius_m > 0 else -1.0  # clockwise = increasing bearing (NED)
     v = orbit.speed_m_s
+    bearing = orbit.bearing0_rad + sense * v / r * (t_s - orbit.t0_s)
+    cb, sb = math.cos(bearing), math.sin(bearing)
+    yaw = math.atan2(ce - pos_ned_m[1], cn - pos_ned_m[0])
     return Setpoint(
         (cn + r * cb, ce + r * sb, orbit.down_m),
         (-sense * v * sb, sense * v * cb, 0.0),
         (-v * v / r * cb, -v * v / r * sb, 0.0),
-        yaw_rad=math.atan2(-sb, -cb),
+        yaw_rad=yaw,
     )
 
 

@@ -157,7 +157,9 @@ class Commands:
             center = (float(c[0]), float(c[1]))
         else:
             center = (s.pos_ned_m[0], s.pos_ned_m[1])
-        return v.start_orbit(t_s, auto.Orbit(center, radius, speed, down))
+        dn, de = s.pos_ned_m[0] - center[0], s.pos_ned_m[1] - center[1]
+        bearing = math.atan2(de, dn) if math.hypot(dn, de) > 0.1 else 0.0
+        return v.start_orbit(t_s, auto.Orbit(center, radius, speed, down, t_s, bearing))
 
     def _inject_failure(self, p: list[float]) -> int:
         """MAV_CMD_INJECT_FAILURE as PX4: DENIED while SYS_FAILURE_EN is 0; with it on, a

@@ -467,7 +467,7 @@ class Vehicle:
     def _auto_setpoint(self) -> Setpoint | None:
         s, a = self.state, self.auto
         if self.mode == Mode.ORBIT and a.orbit is not None:
-            return auto.orbit_setpoint(s.pos_ned_m, a.orbit)
+            return auto.orbit_setpoint(s.pos_ned_m, a.orbit, self.t_s)
         if self.mode == Mode.HOLD and self.armed and not s.on_ground:
             return auto.goto_setpoint(s.pos_ned_m, self._hold_pos, self._hold_yaw, self.params)
         if self.mode == Mode.MISSION and self.armed:

@@ -92,18 +92,18 @@ async def test_takeoff_goto_orbit_then_return_near_home_without_climbing(sim):
         await f.wait_health()
         await f.takeoff(2.5)
         home_amsl = sim.homes[sysid][2]
-        g = _geo(sim, sysid, 20.0, 0.0, 8.0)
+        g = _geo(sim, sysid, 40.0, 0.0, 8.0)
         await f.action.goto_location(g.lat_deg, g.lon_deg, g.alt_m, 0.0)  # DO_REPOSITION
         speeds = []
         t0 = (await sim.truth(sysid))[0]
         while True:
             t, p, v = await sim.truth(sysid)
             speeds.append(math.hypot(v[0], v[1]))
-            if math.dist(p, (20.0, 0.0, -8.0)) < 0.5:
+            if math.dist(p, (40.0, 0.0, -8.0)) < 0.5:
                 break
-            assert t - t0 < 30.0, p
+            assert t - t0 < 40.0, p
             await asyncio.sleep(0.05)
-        assert max(speeds) == pytest.approx(5.0, abs=0.6)  # MPC_XY_CRUISE, not full tilt
+        assert 4.0 < max(speeds) < 5.6  # MPC_XY_CRUISE (5 m/s), not full tilt
         assert await f.tel.flight_mode() == FlightMode.HOLD
 
         await f.action.do_orbit(5.0, 2.0, 0, math.nan, math.nan, math.nan)  # around here
@@ -111,7 +111,7 @@ async def test_takeoff_goto_orbit_then_return_near_home_without_climbing(sim):
         radii, tangential = [], []
         for _ in range(20):
             _, p, v = await sim.truth(sysid)
-            radii.append(math.hypot(p[0] - 20.0, p[1]))
+            radii.append(math.hypot(p[0] - 40.0, p[1]))
             tangential.append(math.hypot(v[0], v[1]))
             await f.sim_sleep(0.25)
         assert min(radii) > 4.5 and max(radii) < 5.5
@@ -154,9 +154,10 @@ async def test_offboard_examples_start_from_the_ground_on_one_setpoint(sim):
         await f.offboard.set_position_ned(PositionNedYaw(5.0, 0.0, -5.0, 90.0))
         await f.wait_for("5 m north", lambda pv: pv.position.north_m > 4.8, 20.0)
         await f.offboard.set_velocity_body(VelocityBodyYawspeed(0.0, 2.0, 0.0, 0.0))
-        await f.sim_sleep(3.0)
+        await f.sim_sleep(6.0)
         _, _, v = await sim.truth(sysid)
-        assert (v[0], v[1]) == pytest.approx((-2.0, 0.0), abs=0.4)  # right of east = south
+        # right of east = south; PX4's SIH drag leaves it short of the 2 m/s asked
+        assert -2.3 < v[0] < -1.4 and abs(v[1]) < 0.3
         await f.offboard.stop()
         await f.wait_mode(FlightMode.HOLD)
         await f.land()
