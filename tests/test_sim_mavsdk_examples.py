@@ -24,6 +24,7 @@ from mavsdk.asyncio.plugins.telemetry import FlightMode
 from mavsdk.plugins.failure import FailureError, FailureResult, FailureType, FailureUnit
 from mavsdk.plugins.mission import MissionItem, MissionPlan
 from mavsdk.plugins.mission_raw import MissionItem as RawItem
+from mavsdk.plugins.param import ParamError, ParamResult
 from sim_mavsdk_flight import VelocityBodyYawspeed, connect
 from sim_process import run_sim
 
@@ -70,6 +71,9 @@ async def test_telemetry_info_params_and_failure_injection(sim):
         assert names == set(Vehicle(1).params)  # every parameter, each once
         ints = {p.name: p.value for p in allp.int_params}
         assert ints["SYS_FAILURE_EN"] == 0 and "MPC_XY_VEL_MAX" not in ints  # types as PX4
+        with pytest.raises(ParamError) as unknown:  # PARAM_ERROR: answered, not a timeout
+            await params.get_param_int("NO_SUCH_PARAM")
+        assert unknown.value.result == ParamResult.DOES_NOT_EXIST
         failure = FailureAsync(f.system)
         with pytest.raises(FailureError) as refused:  # disabled, as on PX4: refused at once
             await failure.inject(FailureUnit.SYSTEM_MOTOR, FailureType.OFF, 1)
