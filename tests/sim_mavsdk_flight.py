@@ -123,8 +123,11 @@ async def go_to(f: Flight, port: int, north: float, east: float, alt_m: float) -
     await f.start_offboard()
     pv = await f.wait_for("offboard target", lambda pv: dist(pv.position, target) < 0.3, 40.0)
     await f.offboard.stop()
+    await f.wait_mode(FlightMode.HOLD)  # PX4: offboard.stop() asks HOLD
+    mode_after_stop = str(await f.tel.flight_mode())
     await f.land()
     return {
+        "mode_after_stop": mode_after_stop,
         "port": port,
         "sysid": sysid,
         "home": [home.latitude_deg, home.longitude_deg, home.absolute_altitude_m],

@@ -1,7 +1,9 @@
 """MAVSDK 4.1 flies `cpf sim` unchanged, as it would fly PX4 SITL.
 
 One vehicle through every NED offboard setpoint call MAVSDK has, the offboard-loss failsafe,
-landing and auto-disarm; then three vehicles at once, each flown by its own MAVSDK process.
+landing and auto-disarm; then MAVSDK's canonical flow on three vehicles at once, each flown
+by its own MAVSDK process: connect, health, arm, takeoff, one set_position_ned and
+offboard.start() at once, track, offboard.stop() → HOLD, land, disarm.
 The simulator runs at twice real time: MAVSDK still streams setpoints at 20 Hz of wall time,
 10 Hz of simulation time, well above PX4's 2 Hz. Tracking is judged in simulation time on
 the simulator's ground truth (its control channel), so a loaded machine cannot fake a lag.
@@ -181,5 +183,6 @@ def test_three_vehicles_each_flown_by_its_own_mavsdk_process():
             assert r["health_ok"]
             assert r["home"][:2] == pytest.approx(sim.homes[r["sysid"]][:2])
             assert math.dist(r["reached"], (n, e, -alt)) < 0.3
+            assert r["mode_after_stop"].endswith("HOLD")
             assert not r["armed_after"] and not r["in_air_after"]
         assert sim.stop() == 0
