@@ -70,6 +70,19 @@ def _raw(msg) -> RawItem:
     return RawItem(msg.seq, msg.frame, msg.command, msg.autocontinue, p, msg.x, msg.y, msg.z)
 
 
+def _invalid(it: RawItem) -> int | None:
+    """The MISSION_ACK error for an item outside the world, or None."""
+    if it.frame == mav.MAV_FRAME_MISSION:
+        return None
+    if abs(it.x) > 900_000_000:
+        return mav.MAV_MISSION_INVALID_PARAM5_X
+    if abs(it.y) > 1_800_000_000:
+        return mav.MAV_MISSION_INVALID_PARAM6_Y
+    if math.isinf(it.z) or abs(it.z) > 100_000.0:
+        return mav.MAV_MISSION_INVALID_PARAM7
+    return None
+
+
 class Mission:
     """Mission store and transfers; the vehicle's `auto` state flies type-0 missions."""
 
@@ -118,7 +131,13 @@ class Mission:
             del self._uploads[link.name]
             self._mission_ack(link, msg, mav.MAV_MISSION_UNSUPPORTED_FRAME, up.mission_type)
             return
-        up.items.append(_raw(msg))
+        item = _raw(msg)
+        bad = _invalid(item)
+        if bad is not None:  # PX4 refuses an item it could not fly, naming the field
+            del self._uploads[link.name]
+            self._mission_ack(link, msg, bad, up.mission_type)
+            return
+        up.items.append(item)
         up.progress_t_s = t_s
         if len(up.items) < up.count:
             self._request_item(link, up, t_s)

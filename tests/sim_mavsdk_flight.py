@@ -124,7 +124,7 @@ async def go_to(f: Flight, port: int, north: float, east: float, alt_m: float) -
     pv = await f.wait_for("offboard target", lambda pv: dist(pv.position, target) < 0.3, 40.0)
     await f.offboard.stop()
     await f.wait_mode(FlightMode.HOLD)  # PX4: offboard.stop() asks HOLD
-    mode_after_stop = str(await f.tel.flight_mode())
+    mode_after_stop = (await f.tel.flight_mode()).name
     await f.land()
     return {
         "mode_after_stop": mode_after_stop,

@@ -183,6 +183,6 @@ def test_three_vehicles_each_flown_by_its_own_mavsdk_process():
             assert r["health_ok"]
             assert r["home"][:2] == pytest.approx(sim.homes[r["sysid"]][:2])
             assert math.dist(r["reached"], (n, e, -alt)) < 0.3
-            assert r["mode_after_stop"].endswith("HOLD")
+            assert r["mode_after_stop"] == "HOLD"
             assert not r["armed_after"] and not r["in_air_after"]
         assert sim.stop() == 0

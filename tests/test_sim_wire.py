@@ -73,6 +73,14 @@ def _valid_frames() -> list[bytes]:
         m.param_request_read_encode(1, 1, b"", 3),
         m.set_mode_encode(1, 1, 6 << 16),
         m.heartbeat_encode(6, 8, 0, 0, 0),
+        m.mission_count_encode(1, 1, 2, 0),
+        m.mission_item_int_encode(1, 1, 0, 6, 16, 0, 1, 0, 0, 0, nan, 473977420, 85455940, 5.0),
+        m.mission_request_int_encode(1, 1, 0, 0),
+        m.mission_clear_all_encode(1, 1, 0),
+        m.command_long_encode(1, 1, 34, 0, 5, 2, 0, 0, nan, nan, nan),  # DO_ORBIT
+        m.set_attitude_target_encode(0, 1, 1, 7, [1, 0, 0, 0], 0, 0, 0, 0.5),
+        m.file_transfer_protocol_encode(0, 1, 1, [0] * 251),
+        m.param_request_list_encode(1, 1),
     ]
     return [msg.pack(m) for msg in msgs]
 
