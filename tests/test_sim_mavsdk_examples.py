@@ -63,6 +63,20 @@ async def test_telemetry_info_params_and_failure_injection(sim):
     mavsdk, f = await connect(sim.port(0), SPEED)
     try:
         assert all(vars(await f.wait_health()).values())
+        # telemetry.py: the first sample of each stream it prints
+        async def first(stream):
+            async with asyncio.timeout(5.0):
+                async for value in stream:
+                    return value
+
+        pos = await first(f.tel.subscribe_position())
+        lat, lon, alt = sim.homes[1]
+        assert (pos.latitude_deg, pos.longitude_deg) == pytest.approx((lat, lon), abs=1e-6)
+        assert pos.relative_altitude_m == pytest.approx(0.0, abs=0.1)
+        assert 0.0 < (await first(f.tel.subscribe_battery())).remaining_percent <= 100.0
+        assert (await first(f.tel.subscribe_gps_info())).num_satellites > 5
+        assert await first(f.tel.subscribe_flight_mode()) == FlightMode.HOLD
+        assert await first(f.tel.subscribe_in_air()) is False
         version = await InfoAsync(f.system).get_version()
         assert (version.flight_sw_major, version.flight_sw_minor) == (1, 15)
         params = ParamAsync(f.system)
