@@ -74,6 +74,7 @@ class AutoState:
     _speed_m_s: float = math.nan
     _yaw_rad: float = 0.0
     _from_ne: tuple[float, float] | None = None  # where the current leg began (NaN fill)
+    hold_ned_m: tuple[float, float, float] | None = None  # the last item's point: hold there
 
     def has_mission(self) -> bool:
         return any(it.command in _NAV for it in self.items)
@@ -164,6 +165,7 @@ def mission_setpoint(st: AutoState, pos_ned_m, on_ground: bool, t_s: float,
             st.finished = True
             return Setpoint(pos_ned_m, yaw_rad=st._yaw_rad), "rtl"
         target = _fill(it.pos_ned_m, pos_ned_m, st._from_ne)
+        st.hold_ned_m = target
         if it.command == NAV_DELAY:
             target = (*(st._from_ne or pos_ned_m[:2]), pos_ned_m[2])
         d_xy = math.hypot(target[0] - pos_ned_m[0], target[1] - pos_ned_m[1])
@@ -196,7 +198,8 @@ def mission_setpoint(st: AutoState, pos_ned_m, on_ground: bool, t_s: float,
         return approach(pos_ned_m, target, speed, param(params, "MPC_XY_P"), st._yaw_rad), ""
     st.finished = True
     st.current = max(0, len(st.items) - 1)
-    return Setpoint(pos_ned_m, yaw_rad=st._yaw_rad), "hold"
+    end = st.hold_ned_m or tuple(pos_ned_m)
+    return Setpoint(end, yaw_rad=st._yaw_rad), "hold"
 
 
 def _reached(st: AutoState, pos_ned_m) -> None:

@@ -476,6 +476,7 @@ class Vehicle:
                 self.return_to_launch(self.t_s)
             elif then == "hold" and not s.on_ground:
                 self._set_mode(Mode.HOLD)
+                self.hold_at(sp.pos_ned_m)  # PX4 loiters at the last item, not short of it
                 self._say(SEVERITY_INFO, "Mission finished, loitering")
             return sp
         return None
