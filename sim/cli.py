@@ -13,6 +13,9 @@ home=47.3977420,8.5455940,488.00
     sim ready vehicles=1 seed=0 physics_hz=250 speed=1
 
 `home` is the vehicle's spawn point = its HOME_POSITION = the origin of its local NED frame.
+Each link sends to its default destination until a peer sends it a CRC-valid, known MAVLink
+message; from then on it replies to whoever did so last (PX4's behaviour). Anything else is
+counted as rx_garbage and never moves the link.
 SIGINT/SIGTERM end it cleanly: exit code 0 and `sim stopped {json stats}` on stderr.
 
 Control channel (`--control-port`): one JSON datagram per request, one JSON reply:
