@@ -87,11 +87,12 @@ class Endpoint(Streams, Commands, Params, Mission):
     # --- output -----------------------------------------------------------------------
 
     def _send(self, link: Link, msg: mav.MAVLink_message) -> None:
-        if self._t_s < self.outage_until_s:
-            return
         enc = link.encoder
+        if self._t_s < self.outage_until_s:  # lost on the way: a gap the receiver can count
+            enc.seq = (enc.seq + 1) % 256
+            return
         data = msg.pack(enc)
-        enc.seq = (enc.seq + 1) % 256  # PX4 counts every message on a link, sent or not
+        enc.seq = (enc.seq + 1) % 256  # one per message on each link, as PX4 counts
         try:
             link.sock.sendto(data, link.remote)
             self.counters["tx"] += 1
