@@ -41,6 +41,7 @@ class Mode(enum.Enum):
     MANUAL = (1, 0)
     ALTCTL = (2, 0)
     POSCTL = (3, 0)
+    ORBIT = (3, 1)  # PX4's NAVIGATION_STATE_ORBIT: main POSCTL, sub ORBIT (DO_ORBIT)
     TAKEOFF = (4, 2)
     HOLD = (4, 3)
     MISSION = (4, 4)
@@ -62,14 +63,18 @@ class Mode(enum.Enum):
 
     @classmethod
     def from_main_sub(cls, main: int, sub: int) -> Mode | None:
+        for mode in cls:  # an exact match first: (3, 1) is ORBIT, not POSCTL
+            if mode.value == (main, sub):
+                return mode
         for mode in cls:
-            if mode.value == (main, sub) or (mode.value == (main, 0) and main != 4):
+            if mode.value == (main, 0) and main != 4:
                 return mode
         return None
 
 
 _PX4_NAMES = {
     Mode.MANUAL: "Manual", Mode.ALTCTL: "Altitude", Mode.POSCTL: "Position",
+    Mode.ORBIT: "Orbit",
     Mode.TAKEOFF: "Takeoff", Mode.HOLD: "Hold", Mode.MISSION: "Mission", Mode.RTL: "Return",
     Mode.LAND: "Land", Mode.ACRO: "Acro", Mode.OFFBOARD: "Offboard",
     Mode.STABILIZED: "Stabilized",

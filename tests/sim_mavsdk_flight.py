@@ -80,9 +80,8 @@ class Flight:
         await self.wait_mode(FlightMode.HOLD)
 
     async def start_offboard(self) -> None:
-        """offboard.start() once the setpoint MAVSDK repeats at 20 Hz has streamed for a
-        second: like PX4, the simulator refuses OFFBOARD on a single setpoint."""
-        await self.sim_sleep(1.0)
+        """MAVSDK's canonical flow: offboard.start() right after one `set_*`; as on PX4
+        (offboardCheck), one fresh setpoint is enough."""
         await self.offboard.start()
 
     async def land(self) -> None:
@@ -124,8 +123,11 @@ async def go_to(f: Flight, port: int, north: float, east: float, alt_m: float) -
     await f.start_offboard()
     pv = await f.wait_for("offboard target", lambda pv: dist(pv.position, target) < 0.3, 40.0)
     await f.offboard.stop()
+    await f.wait_mode(FlightMode.HOLD)  # PX4: offboard.stop() asks HOLD
+    mode_after_stop = (await f.tel.flight_mode()).name
     await f.land()
     return {
+        "mode_after_stop": mode_after_stop,
         "port": port,
         "sysid": sysid,
         "home": [home.latitude_deg, home.longitude_deg, home.absolute_altitude_m],

@@ -56,13 +56,37 @@ def test_takeoff_climbs_to_mis_takeoff_alt_then_holds():
     assert any("Takeoff" in s.text for s in v.status)
 
 
+def test_offboard_needs_a_setpoint_younger_than_com_of_loss_t():
+    v, c = flying()
+    assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_TEMPORARILY_REJECTED  # none yet
+    c.run(1.0, Setpoint(pos_ned_m=(2.0, 0.0, -3.0)))
+    assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_ACCEPTED
+    v.request_mode(Mode.HOLD, c.t)
+    c.run(1.1)  # the newest setpoint is now older than COM_OF_LOSS_T = 1 s
+    assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_TEMPORARILY_REJECTED
+    assert v.status[-1].text == "Switching to Offboard is currently not available"
+
+
 def test_offboard_needs_a_fresh_setpoint_and_one_is_enough():
+    """The reference's case (a): one set_position_ned, then offboard.start() at once."""
     v, c = flying()
     assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_TEMPORARILY_REJECTED
     assert v.status[-1].text == "Switching to Offboard is currently not available"
     v.offboard_setpoint(c.t, Setpoint(pos_ned_m=(2.0, 0.0, -3.0)))  # MAVSDK: one, then start
     assert v.request_mode(Mode.OFFBOARD, c.t) == MAV_RESULT_ACCEPTED
     assert v.mode is Mode.OFFBOARD
+
+
+@pytest.mark.parametrize(
+    ("rate_hz", "seconds", "accepted"),
+    # the reference's case (c): raw setpoints at 1 Hz, the switch 0.1 s after the last one
+    [(1.0, 2.1, True), (3.5, 1.2, True), (20.0, 0.05, True)],
+)
+def test_offboard_entry_does_not_depend_on_the_stream_rate(rate_hz, seconds, accepted):
+    v, c = flying()
+    c.run(seconds, Setpoint(pos_ned_m=(2.0, 0.0, -3.0)), sp_rate_hz=rate_hz)
+    result = v.request_mode(Mode.OFFBOARD, c.t)
+    assert result == (MAV_RESULT_ACCEPTED if accepted else MAV_RESULT_TEMPORARILY_REJECTED)
 
 
 @pytest.mark.parametrize(("age_s", "accepted"), [(0.0, True), (0.9, True), (1.1, False)])

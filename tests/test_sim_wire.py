@@ -11,6 +11,7 @@ import time
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from mav_peer import Peer
 from pymavlink.dialects.v20 import common as mav
 from sim_process import run_sim
 
@@ -21,47 +22,6 @@ from sim.link import GCS_RATES_HZ, Endpoint, Link
 from sim.vehicle import Vehicle
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
-
-
-class Peer:
-    """A pymavlink peer bound on `port`: the address the simulator sends to."""
-
-    def __init__(self, port: int, sysid: int = 245, compid: int = 190) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind((LOOPBACK, port))
-        self.sock.settimeout(0.2)
-        self.mav = mav.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-        self.parser = mav.MAVLink(None)
-        self.parser.robust_parsing = True
-        self.sim_addr: dict[int, tuple[str, int]] = {}
-
-    def close(self) -> None:
-        self.sock.close()
-
-    def recv(self, timeout_s: float = 5.0, want=lambda m: True):
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            try:
-                data, addr = self.sock.recvfrom(65535)
-            except TimeoutError:
-                continue
-            for m in self.parser.parse_buffer(data) or []:
-                if m.get_type() == "BAD_DATA":
-                    continue
-                self.sim_addr[m.get_srcSystem()] = addr
-                if want(m):
-                    return m
-        return None
-
-    def send(self, sysid: int, msg) -> None:
-        self.sock.sendto(msg.pack(self.mav), self.sim_addr[sysid])
-
-    def command(self, sysid: int, cmd: int, *params: float, timeout_s: float = 5.0):
-        p = list(params) + [0.0] * (7 - len(params))
-        self.send(sysid, self.mav.command_long_encode(sysid, 1, cmd, 0, *p))
-        ack = self.recv(timeout_s, lambda m: m.get_type() == "COMMAND_ACK" and m.command == cmd)
-        assert ack is not None, f"no COMMAND_ACK for {cmd}"
-        return ack.result
 
 
 def test_ground_station_sees_every_vehicle_with_its_own_id_and_position():
@@ -113,6 +73,14 @@ def _valid_frames() -> list[bytes]:
         m.param_request_read_encode(1, 1, b"", 3),
         m.set_mode_encode(1, 1, 6 << 16),
         m.heartbeat_encode(6, 8, 0, 0, 0),
+        m.mission_count_encode(1, 1, 2, 0),
+        m.mission_item_int_encode(1, 1, 0, 6, 16, 0, 1, 0, 0, 0, nan, 473977420, 85455940, 5.0),
+        m.mission_request_int_encode(1, 1, 0, 0),
+        m.mission_clear_all_encode(1, 1, 0),
+        m.command_long_encode(1, 1, 34, 0, 5, 2, 0, 0, nan, nan, nan),  # DO_ORBIT
+        m.set_attitude_target_encode(0, 1, 1, 7, [1, 0, 0, 0], 0, 0, 0, 0.5),
+        m.file_transfer_protocol_encode(0, 1, 1, [0] * 251),
+        m.param_request_list_encode(1, 1),
     ]
     return [msg.pack(m) for msg in msgs]
 
@@ -198,7 +166,7 @@ def test_commands_are_answered_like_px4():
             assert peer.command(1, mav.MAV_CMD_DO_SET_MODE, *offboard) == (
                 mav.MAV_RESULT_TEMPORARILY_REJECTED
             )
-            text = peer.recv(3, lambda m: m.get_type() == "STATUSTEXT")
+            text = peer.recv(3, lambda m: m.get_type() == "STATUSTEXT" and "Offboard" in m.text)
             assert text is not None
             assert text.text == "Switching to Offboard is currently not available"
             # parameters: read, set (echoed), and used by the takeoff
