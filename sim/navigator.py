@@ -1,6 +1,7 @@
 """What PX4's navigator and flight tasks ask of the position controller in each mode
-(TAKEOFF climb, LAND descent profile, RTL, the no-RC Descend failsafe, HOLD), and PX4's
-TakeoffHandling (idle on the ground, the MPC_TKO_RAMP_T thrust ramp, then flight).
+(TAKEOFF climb, LAND descent profile, RTL, the no-RC Descend failsafe, HOLD; MISSION, ORBIT
+and goto through sim.auto), and PX4's TakeoffHandling (idle on the ground, the
+MPC_TKO_RAMP_T thrust ramp, then flight).
 Functions of a sim.vehicle.Vehicle; they read its mode state and return a Setpoint."""
 
 from __future__ import annotations
@@ -9,8 +10,9 @@ import dataclasses
 import math
 from typing import TYPE_CHECKING
 
+from sim import auto
 from sim.model import Setpoint
-from sim.px4modes import Mode, land_descent_speed, takeoff_ramp_up_m_s
+from sim.px4modes import SEVERITY_INFO, Mode, land_descent_speed, takeoff_ramp_up_m_s
 
 if TYPE_CHECKING:
     from sim.vehicle import Vehicle
@@ -65,8 +67,31 @@ def land_speed(v: Vehicle) -> float:
     v._land_vz += max(-step_max, min(step_max, target - v._land_vz))
     return v._land_vz
 
+def auto_setpoint(v: Vehicle) -> Setpoint | None:
+    """MISSION, ORBIT and goto (DO_REPOSITION: HOLD far from the hold point) by sim.auto;
+    a finished mission hands over to RTL or to HOLD at its last item. None: another mode."""
+    s, a = v.state, v.auto
+    if v.mode == Mode.ORBIT and a.orbit is not None:
+        return auto.orbit_setpoint(s.pos_ned_m, a.orbit, v.t_s)
+    if v.mode == Mode.HOLD and v.armed and not v._liftoff_hold and not v.land_detector.landed:
+        return auto.goto_setpoint(s.pos_ned_m, v._hold_pos, v._hold_yaw, v.params)
+    if v.mode == Mode.MISSION and v.armed:
+        landed = v.land_detector.landed  # PX4's land detector ends a NAV_LAND item
+        sp, then = auto.mission_setpoint(a, s.pos_ned_m, landed, v.t_s, v.params)
+        if then == "rtl":
+            v.return_to_launch(v.t_s)
+        elif then == "hold" and not landed:
+            v._set_mode(Mode.HOLD)
+            v.hold_at(sp.pos_ned_m)  # PX4 loiters at the last item, not short of it
+            v._say(SEVERITY_INFO, "Mission finished, loitering")
+        return sp
+    return None
+
+
 def mode_setpoint(v: Vehicle) -> Setpoint:
     s, p, nan = v.state, v.params, math.nan
+    if (sp := auto_setpoint(v)) is not None:
+        return sp
     if v.mode == Mode.OFFBOARD and v._sp is not None:
         return v._sp
     if v.mode == Mode.POSCTL and v.failsafe:  # no RC: PX4's Descend task, level

@@ -17,9 +17,10 @@ Behaviour follows PX4 (752ecd3, SIH quad; ../shared/px4-reference is the contrac
   the takeoff altitude; land descends by altitude band (MPC_LAND_ALT1/2/3);
 - PX4's land detector (sim.px4modes.LandDetector) decides landed; the vehicle disarms
   COM_DISARM_LAND after landing, or COM_DISARM_PRFLT after arming without taking off.
+- MISSION (with an uploaded mission), ORBIT (DO_ORBIT) and goto (DO_REPOSITION in HOLD)
+  fly sim.auto's guidance (`self.auto`, the MAVLink endpoint fills it); RTL's return altitude
+  is PX4's cone rule (sim.px4modes.rtl_return_alt_m), chosen once when RTL begins.
 Parameters: PX4's names and defaults (sim.params), the airframe's values (sim.airframe).
-`changed` is set on every arm/mode change (kept for the MAVLink endpoint; PX4 itself sends
-HEARTBEAT only at 1 Hz).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import dataclasses
 import math
 from collections import deque
 
-from sim import navigator
+from sim import auto, navigator
 from sim.airframe import airframe as _airframe
 from sim.model import CALM, Env, QuadParams, QuadState, Setpoint, initial_state, step
 from sim.navigator import TAKEOFF_DONE_FRACTION
@@ -80,7 +81,6 @@ class Vehicle:
         self.env: Env = CALM
         self.killed = False
         self.status: deque[StatusText] = deque(maxlen=32)
-        self.changed = False  # set on arm/mode change
         self.land_detector = LandDetector()
         self.failsafe = False
         self._user_mode = Mode.HOLD  # what the user last chose (PX4 returns to it)
@@ -104,6 +104,7 @@ class Vehicle:
         self._dt = 0.004
         self._flew = False
         self.t_s = 0.0
+        self.auto = auto.AutoState()  # MISSION / ORBIT / goto guidance (sim.auto)
 
     # --- parameters -------------------------------------------------------------------
 
@@ -163,8 +164,6 @@ class Vehicle:
         elif mode == Mode.RTL:
             self._rtl_phase, self._hold_yaw = "climb", s.yaw_rad
             self._rtl_d, self._rtl_speed = -rtl_return_alt_m(self.params, s.pos_ned_m), 0.0
-        if mode != self.mode:
-            self.changed = True
         if user:
             self._user_mode, self.failsafe, self._failsafe_t = mode, False, None
         if mode != Mode.HOLD:
@@ -182,7 +181,7 @@ class Vehicle:
         if any(h <= 0.0 for h in self.env.rotor_health) and not force:
             self._say(SEVERITY_CRITICAL, "Arming denied: motor failure")
             return MAV_RESULT_TEMPORARILY_REJECTED
-        self.armed, self.killed, self.changed = True, False, True
+        self.armed, self.killed = True, False
         self._armed_t, self._flew, self._tko = t_s, False, "idle"
         self._say(SEVERITY_INFO, "Armed by external command")
         return MAV_RESULT_ACCEPTED
@@ -197,7 +196,7 @@ class Vehicle:
         return MAV_RESULT_ACCEPTED
 
     def _disarmed(self, text: str) -> None:
-        self.armed, self.changed = False, True
+        self.armed = False
         self._say(SEVERITY_INFO, text)
         if self.failsafe:  # PX4 falls back to the mode the user had chosen
             self._set_mode(self._user_mode)
@@ -208,13 +207,16 @@ class Vehicle:
         """DO_SET_MODE / SET_MODE: PX4 answers TEMPORARILY_REJECTED when it cannot switch."""
         if mode is None:
             return MAV_RESULT_DENIED
-        if mode in NEEDS_RC or mode == Mode.MISSION or (
-            mode == Mode.OFFBOARD and not self.offboard_available(t_s)
-        ):
+        if mode in NEEDS_RC or (mode == Mode.ORBIT and self.mode != Mode.ORBIT) or (
+            mode == Mode.MISSION and not self.auto.has_mission()
+        ) or (mode == Mode.OFFBOARD and not self.offboard_available(t_s)):
             self._say(SEVERITY_CRITICAL, f"Switching to {mode.px4_name} is currently not available")
             return MAV_RESULT_TEMPORARILY_REJECTED
         if mode == Mode.TAKEOFF:
             return self.takeoff(t_s)
+        if mode == Mode.MISSION and self.mode != Mode.MISSION:
+            s = self.state
+            self.auto.start(s.pos_ned_m, s.yaw_rad, self.land_detector.landed, self.params)
         if mode != self.mode or self.failsafe:
             self._set_mode(mode)
         return MAV_RESULT_ACCEPTED
@@ -248,6 +250,15 @@ class Vehicle:
             if math.isfinite(yaw_rad):
                 self._hold_yaw = yaw_rad
 
+    def start_orbit(self, t_s: float, orbit: auto.Orbit) -> int:
+        """DO_ORBIT: circle `orbit` in PX4's Orbit mode; only in the air, as PX4."""
+        if not self.armed or self.land_detector.landed:
+            self._say(SEVERITY_CRITICAL, "Orbit denied: not flying")
+            return MAV_RESULT_TEMPORARILY_REJECTED
+        self.auto.orbit = orbit
+        self._set_mode(Mode.ORBIT)
+        return MAV_RESULT_ACCEPTED
+
     def fail_motor(self, motor: int) -> None:
         """Rotor `motor` (1..4) stops for good; 0: all four, the vehicle is off (a fault)."""
         if motor not in range(5):
@@ -263,7 +274,7 @@ class Vehicle:
 
     def kill(self) -> None:
         """Motors off now, whatever the state (flight termination or a vehicle failure)."""
-        self.armed, self.killed, self.changed = False, True, True
+        self.armed, self.killed = False, True
 
     # --- offboard ---------------------------------------------------------------------
 
