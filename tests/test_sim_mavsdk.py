@@ -68,9 +68,11 @@ async def test_mavsdk_flies_every_ned_offboard_call_and_fails_safe():
             await f.offboard.set_position_ned(PositionNedYaw(*target, 30.0))
             await f.start_offboard()
             await f.wait_mode(FlightMode.OFFBOARD)
-            await f.wait_for("position setpoint", lambda pv: dist(pv.position, target) < 0.2)
+            # PX4's SIH quad overshoots a position step and creeps back: it holds within
+            # 0.49 m (0.35 m rms) of a stepped position (px4-reference/position_step.json).
+            await f.wait_for("position setpoint", lambda pv: dist(pv.position, target) < 0.3)
             await f.sim_sleep(2.0)
-            assert dist((await f.pv()).position, target) < 0.2
+            assert dist((await f.pv()).position, target) < 0.5
             yaw = (await f.tel.attitude_euler()).yaw_deg
             assert yaw == pytest.approx(30.0, abs=3.0)
 
@@ -78,11 +80,15 @@ async def test_mavsdk_flies_every_ned_offboard_call_and_fails_safe():
             want = (1.0, -0.5, 0.0)
             await f.offboard.set_velocity_ned(VelocityNedYaw(*want, 30.0))
             await f.sim_sleep(4.0)
-            assert _vel_err(await f.pv(), want) < 0.15
+            # Drag against PX4's slow velocity integrator: PX4 makes 80 % of a velocity step in
+            # ~3.6 s and 86-88 % after 8 s (px4-reference/velocity_horizontal.json).
+            assert _vel_err(await f.pv(), want) < 0.2 * math.hypot(*want)
 
             # Tracking is judged on the simulator's ground truth in simulation time (one
             # control-channel snapshot gives t_s and the state together), never on wall time.
-            # 3. position + velocity feed-forward (0x9C0): a ramp is tracked without lag
+            # 3. position + velocity feed-forward (0x9C0): a ramp is tracked with PX4's drag lag
+            # (SIH drag KDV/m = 1/s against MPC_XY_P·MPC_XY_VEL_P_ACC = 1.71/s²: ~0.6 m at
+            # 1 m/s), which the velocity integrator then wears down.
             t0, start, _ = await sim.truth()
             p0, v = (start[0], start[1], -4.0), (0.0, 1.0, 0.0)
             errs = []
@@ -94,7 +100,7 @@ async def test_mavsdk_flies_every_ned_offboard_call_and_fails_safe():
                     PositionNedYaw(*p, 30.0), VelocityNedYaw(*v, 30.0)
                 )
                 await asyncio.sleep(0.05)
-            assert len(errs) > 5 and max(errs) < 0.35
+            assert len(errs) > 5 and max(errs) < 0.8 and errs[-1] < errs[0]
 
             # 4. position + velocity + acceleration feed-forward (0x800): a circle
             t0, c, _ = await sim.truth()
@@ -112,19 +118,24 @@ async def test_mavsdk_flies_every_ned_offboard_call_and_fails_safe():
                     PositionNedYaw(*p, 30.0), VelocityNedYaw(*vv, 30.0), AccelerationNed(*a)
                 )
                 await asyncio.sleep(0.05)
-            assert len(errs) > 5 and max(errs) < 0.35
+            # The same drag lag as the ramp (PX4 feeds acceleration forward, not drag): PX4's
+            # own 6 m/s circle lags 1.9 m (px4-reference/trajectory_circle_6.json).
+            assert len(errs) > 5 and max(errs) < 0.8
 
-            # 5. acceleration only (0xC3F): velocity grows at the commanded rate (drag and
-            # the attitude transient cost a little; measured after the first 0.5 s)
+            # 5. acceleration only (0xC3F): PX4 turns it into thrust and feeds no drag forward,
+            # so the vehicle speeds up towards a / (SIH_KDV / SIH_MASS), where drag balances it
             await f.offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 30.0))
             await f.wait_for("stop", lambda pv: _vel_err(pv, (0, 0, 0)) < 0.1)
+            drag_per_s = await params.get_param_float("SIH_KDV") / await params.get_param_float(
+                "SIH_MASS"
+            )
             await f.offboard.set_acceleration_ned(AccelerationNed(0.5, 0.0, 0.0))
             await f.sim_sleep(0.5)
             t_a, _, v_a = await sim.truth()
-            await f.sim_sleep(2.0)
+            await f.sim_sleep(4.0)
             t_b, _, v_b = await sim.truth()
-            assert t_b - t_a > 1.0
-            assert (v_b[0] - v_a[0]) / (t_b - t_a) == pytest.approx(0.5, rel=0.35)
+            assert t_b - t_a > 3.0 and v_b[0] > v_a[0] > 0.0
+            assert v_b[0] == pytest.approx(0.5 / drag_per_s, rel=0.25)
 
             # 6. velocity in the body frame: forward at 30° heading
             await f.offboard.set_velocity_body(VelocityBodyYawspeed(1.0, 0.0, 0.0, 0.0))
@@ -142,7 +153,7 @@ async def test_mavsdk_flies_every_ned_offboard_call_and_fails_safe():
             f.offboard.destroy()  # MAVSDK stops streaming; the vehicle stays in OFFBOARD
             await f.wait_mode(FlightMode.HOLD, sim_timeout_s=5.0)
             await f.sim_sleep(3.0)
-            assert any("offboard" in s.lower() for s in f.status), f.status
+            assert "Failsafe activated" in f.status, f.status  # PX4's words for it
             assert dist((await f.pv()).position, target) < 0.3
             assert await f.tel.in_air()
 
