@@ -229,3 +229,23 @@ def gone(pid: int) -> bool:
             return f.read().split()[2] == "Z"
     except FileNotFoundError:
         return True
+
+
+def fly_concurrently(base: Path, runs: dict[str, Callable]) -> dict:
+    """Run each `runs[name](base / name)` coroutine at once (the rigs share the machine's
+    idle time); a failure is kept as its exception and raised by `result()`."""
+
+    async def all_of_them():
+        results = await asyncio.gather(
+            *(run(base / name) for name, run in runs.items()), return_exceptions=True
+        )
+        return dict(zip(runs, results, strict=True))
+
+    return asyncio.run(all_of_them())
+
+
+def result(flights: dict, name: str) -> dict:
+    outcome = flights[name]
+    if isinstance(outcome, BaseException):
+        raise outcome
+    return outcome

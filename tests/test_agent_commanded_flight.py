@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-from agent_util import Rig, gone
+from agent_util import Rig, fly_concurrently, gone, result
 
 PAIR = Path(__file__).parent / "missions" / "pair.toml"
 pytestmark = pytest.mark.integration
@@ -68,27 +68,12 @@ async def _clamped(out: Path) -> dict:
 
 @pytest.fixture(scope="module")
 def flights(tmp_path_factory):
-    base = tmp_path_factory.mktemp("commanded")
     runs = {"takeoff_abort": _takeoff_abort, "land_timeout": _land_timeout, "clamped": _clamped}
-
-    async def all_of_them():
-        results = await asyncio.gather(
-            *(run(base / name) for name, run in runs.items()), return_exceptions=True
-        )
-        return dict(zip(runs, results, strict=True))
-
-    return asyncio.run(all_of_them())
-
-
-def _result(flights, name: str) -> dict:
-    result = flights[name]
-    if isinstance(result, BaseException):
-        raise result
-    return result
+    return fly_concurrently(tmp_path_factory.mktemp("commanded"), runs)
 
 
 def test_sigterm_right_after_takeoff_lands_and_disarms_the_vehicle(flights):
-    r = _result(flights, "takeoff_abort")
+    r = result(flights, "takeoff_abort")
     rig, sim = r["rig"], r["sim"]
     # The simulator's own state: disarmed, on the ground, still.
     assert sim["armed"] is False, f"the simulator's vehicle after the agent exited: {sim}"
@@ -107,7 +92,7 @@ def test_sigterm_right_after_takeoff_lands_and_disarms_the_vehicle(flights):
 
 
 def test_a_landing_not_confirmed_in_time_is_reported_not_claimed(flights):
-    r = _result(flights, "land_timeout")
+    r = result(flights, "land_timeout")
     rig = r["rig"]
     events = rig.events(1)
     assert "DONE" not in rig.transitions(1)
@@ -122,7 +107,7 @@ def test_a_landing_not_confirmed_in_time_is_reported_not_claimed(flights):
 
 
 def test_autopilot_speed_limit_below_the_plan_is_refused_before_arming(flights):
-    r = _result(flights, "clamped")
+    r = result(flights, "clamped")
     rig = r["rig"]
     assert rig.echoed == 3.0  # the simulator took the PARAM_SET
     abort = [e for e in rig.events(1) if e.get("to") == "ABORT"][0]

@@ -15,7 +15,6 @@ relies on that, which matters when the HOLD is refused or its heartbeat does not
 
 from __future__ import annotations
 
-import asyncio
 import select
 import signal
 import socket
@@ -24,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
-from agent_util import Rig, gone
+from agent_util import Rig, fly_concurrently, gone, result
 
 from agent.netutil import free_udp_block
 
@@ -181,27 +180,12 @@ async def _fence(out: Path) -> dict:
 
 @pytest.fixture(scope="module")
 def flights(tmp_path_factory):
-    base = tmp_path_factory.mktemp("safety")
     runs = {"fatal": _fatal, "stall": _stall, "takeoff": _takeoff, "fence": _fence}
-
-    async def all_of_them():
-        results = await asyncio.gather(
-            *(run(base / name) for name, run in runs.items()), return_exceptions=True
-        )
-        return dict(zip(runs, results, strict=True))
-
-    return asyncio.run(all_of_them())
-
-
-def _result(flights, name: str) -> dict:
-    result = flights[name]
-    if isinstance(result, BaseException):
-        raise result
-    return result
+    return fly_concurrently(tmp_path_factory.mktemp("safety"), runs)
 
 
 def test_unexpected_error_mid_flight_logs_it_holds_and_lands(flights):
-    r = _result(flights, "fatal")
+    r = result(flights, "fatal")
     rig = r["rig"]
     events = rig.events(1)
     fatal = [e for e in events if e["event"] == "fatal_error"]
@@ -217,14 +201,14 @@ def test_unexpected_error_mid_flight_logs_it_holds_and_lands(flights):
 
 
 def test_unexpected_error_stops_the_setpoint_stream_before_landing(flights):
-    rig = _result(flights, "fatal")["rig"]
+    rig = result(flights, "fatal")["rig"]
     before, after = rig.taps[1].setpoints_after_hold()
     assert before > 0
     assert after == 0  # the stream was stopped before the command to hold, not after
 
 
 def test_stalled_event_loop_is_held_by_the_watchdog(flights):
-    r = _result(flights, "stall")
+    r = result(flights, "stall")
     rig = r["rig"]
     events = rig.events(1)
     fired = [e for e in events if e["event"] == "watchdog"]
@@ -237,14 +221,14 @@ def test_stalled_event_loop_is_held_by_the_watchdog(flights):
 
 
 def test_watchdog_hold_stops_the_setpoint_stream(flights):
-    rig = _result(flights, "stall")["rig"]
+    rig = result(flights, "stall")["rig"]
     before, after = rig.taps[1].setpoints_after_hold()
     assert before > 0
     assert after == 0  # held by the watchdog while the loop was blocked, and stays so
 
 
 def test_sigterm_during_takeoff_lands_and_disarms(flights):
-    r = _result(flights, "takeoff")
+    r = result(flights, "takeoff")
     rig = r["rig"]
     abort = [e for e in rig.events(1) if e.get("to") == "ABORT"][0]
     assert abort["from"] == "TAKEOFF" and abort["kind"] == "shutdown"
@@ -255,7 +239,7 @@ def test_sigterm_during_takeoff_lands_and_disarms(flights):
 
 
 def test_trajectory_outside_the_geofence_is_refused_before_arming(flights):
-    r = _result(flights, "fence")
+    r = result(flights, "fence")
     rig = r["rig"]
     abort = [e for e in rig.events(1) if e.get("to") == "ABORT"][0]
     assert abort["kind"] == "preflight" and abort["from"] == "HEALTH"
