@@ -109,8 +109,9 @@ class PaceSchedule:
         return total
 
 
-def _segment_step(x: float, v: float, r0: float, s: float, b: float, tau: float):
-    decay = math.exp(-b * tau)
+def _segment_step(x, v, r0, s, b, tau, exp=math.exp):
+    """One segment's closed form; floats with math.exp, arrays over vehicles with np.exp."""
+    decay = exp(-b * tau)
     c = v - r0 + s / b
     x1 = x + r0 * tau + 0.5 * s * tau * tau - s * tau / b + c * (1.0 - decay) / b
     v1 = r0 + s * tau - s / b + c * decay

@@ -1,0 +1,299 @@
+"""The coordination law of `agent.core.coordination`, vectorised over the N vehicles of a fleet.
+
+Same law, same estimator, same trigger, same clamping at t_f, same believability checks and the
+same order of floating-point operations as `coordinator_step` (which stays the per-vehicle
+reference the agent flies, on floats): one tick of all N vehicles at a common mission time is a
+handful of numpy operations over (N,) and (N, 3) arrays instead of N Python calls. The closed
+form of the pace propagation is the one function `agent.core.pace._segment_step`, here given
+arrays. A property test holds both to 1e-12 on random missions (tests/test_fleetcore.py).
+
+Vehicles are indexed 0..N−1 in `params.ids` order. The communication digraph is a list of E
+edges e = (recv[e] ← send[e]), grouped by receiver in id order and, per receiver, in the order
+of its `in_neighbours` (so the coupling sum adds in the scalar reference's order); each edge
+holds the latest sample its receiver has of its sender. Received samples arrive as `Received`
+arrays addressed to edges (routing a sample to the edges of its sender's out-neighbours is the
+bus's business); malformed tuples and strangers are the wire's and the scalar receiver's
+business, not this one's.
+
+Public API (pure):
+    FleetParams.from_mission(mission)
+    fleet_start(params, t_s) -> FleetState        (every vehicle's initial transmission is seq 0)
+    fleet_step(params, state, t_s, pos_enu_m (N, 3), received: Received | None)
+        -> (FleetState, FleetTick)
+    propagate_many(pace, b, x0, v0, t0_s, t1_s, u=0.0) -> (x1, v1)    arrays, as pace.propagate
+    BezierStack(trajectories): .position(γ (N,)), .velocity, .acceleration -> (N, 3)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.core.bezier import Bezier, _binomials
+from agent.core.coordination import (
+    MAX_CLOCK_SKEW_S,
+    MAX_GAMMA_DOT,
+    threshold,
+    vehicle_trajectory,
+)
+from agent.core.pace import PaceSchedule, _segment_step, propagate
+from protocol.mission import Gains, Mission, Trigger
+
+
+class BezierStack:
+    """N Bezier curves on the same [0, t_f], evaluated at one time per curve: one batched
+    Bernstein evaluation per degree present (the paper's missions have one)."""
+
+    def __init__(self, trajectories: list[Bezier] | tuple[Bezier, ...]) -> None:
+        self.t_f_s = float(trajectories[0].t_f_s)
+        self.n = len(trajectories)
+        degrees = sorted({b.degree for b in trajectories})
+        self._groups = []
+        for m in degrees:
+            idx = np.array([k for k, b in enumerate(trajectories) if b.degree == m])
+            sel = [trajectories[k] for k in idx]
+            self._groups.append(
+                (
+                    idx,
+                    np.stack([b.points for b in sel]),
+                    np.stack([b._d1 for b in sel]),
+                    np.stack([b._d2 for b in sel]),
+                )
+            )
+        self._one = len(self._groups) == 1
+
+    def _eval(self, which: int, t_s: np.ndarray) -> np.ndarray:
+        tau_all = np.minimum(np.maximum(np.asarray(t_s, float) / self.t_f_s, 0.0), 1.0)
+        out = None
+        for group in self._groups:
+            idx, pts = group[0], group[which]
+            tau = (tau_all if self._one else tau_all[idx])[:, None]
+            c, k, rest = _binomials(pts.shape[1] - 1)
+            val = np.einsum("nk,nkd->nd", c * tau**k * (1.0 - tau) ** rest, pts)
+            if self._one:
+                return val
+            if out is None:
+                out = np.empty((self.n, pts.shape[2]))
+            out[idx] = val
+        return out
+
+    def position(self, t_s: np.ndarray) -> np.ndarray:
+        return self._eval(1, t_s)
+
+    def velocity(self, t_s: np.ndarray) -> np.ndarray:
+        return self._eval(2, t_s)
+
+    def acceleration(self, t_s: np.ndarray) -> np.ndarray:
+        return self._eval(3, t_s)
+
+
+def propagate_many(pace: PaceSchedule, b: float, x0, v0, t0_s, t1_s, u=0.0):
+    """`pace.propagate` for arrays: the same segments in the same order, element by element."""
+    x0, v0, t0, t1, u = np.broadcast_arrays(
+        *(np.asarray(a, float) for a in (x0, v0, t0_s, t1_s, u))
+    )
+    x, v = x0.astype(float), v0.astype(float)
+    starts = np.asarray(pace._starts)
+    back = t1 < t0
+    k0 = np.searchsorted(starts, t0, side="right") - 1
+    k1 = np.maximum(k0, np.searchsorted(starts, t1, side="left") - 1)
+    ub = u / b
+    for k, seg in enumerate(pace._segs):
+        use = (k0 <= k) & (k <= k1) & ~back
+        if not use.any():
+            continue
+        end = starts[k + 1] if k + 1 < starts.size else math.inf
+        a = np.where(k0[use] == k, t0[use], starts[k])
+        c = np.where(k1[use] == k, t1[use], end)
+        ra = seg.rate0 + seg.slope * (a - seg.t0_s) if seg.slope else seg.rate0
+        x[use], v[use] = _segment_step(x[use], v[use], ra + ub[use], seg.slope, b, c - a, np.exp)
+    for n in np.flatnonzero(back):  # samples stamped in the future: rare, the scalar form
+        x[n], v[n] = propagate(pace, b, x0[n], v0[n], t0[n], t1[n], u[n])
+    return x, v
+
+
+@dataclass(frozen=True)
+class FleetParams:
+    ids: tuple[int, ...]
+    recv: np.ndarray  # (E,) receiver index of each edge
+    send: np.ndarray  # (E,) sender index of each edge
+    gains: Gains
+    trigger: Trigger
+    pace: PaceSchedule
+    t_f_s: float
+    trajectories: BezierStack
+    gamma0: float = 0.0
+    gamma_dot0: float = 1.0
+
+    @classmethod
+    def from_mission(cls, mission: Mission) -> FleetParams:
+        pace = PaceSchedule.from_spec(mission.pace)
+        ids = mission.ids
+        index = {vid: n for n, vid in enumerate(ids)}
+        edges = [(index[i], index[j]) for i in ids for j in mission.in_neighbours(i)]
+        recv = np.array([e[0] for e in edges], dtype=int)
+        send = np.array([e[1] for e in edges], dtype=int)
+        return cls(ids, recv, send, mission.gains, mission.trigger, pace, mission.duration_s,
+                   BezierStack([vehicle_trajectory(mission, i) for i in ids]),
+                   0.0, pace.rate(0.0))  # fmt: skip
+
+    @property
+    def n(self) -> int:
+        return len(self.ids)
+
+    def edges_of_receiver(self, index: int) -> np.ndarray:
+        return np.flatnonzero(self.recv == index)
+
+
+@dataclass(frozen=True)
+class Received:
+    """Samples in delivery order, each addressed to the edge (receiver's slot) it lands in."""
+
+    edge: np.ndarray
+    seq: np.ndarray
+    t_s: np.ndarray
+    gamma: np.ndarray
+    gamma_dot: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.edge.size)
+
+
+@dataclass(frozen=True)
+class FleetState:
+    t_s: float
+    gamma: np.ndarray
+    gamma_dot: np.ndarray
+    u: np.ndarray
+    arrived: np.ndarray  # bool
+    seq: np.ndarray  # int, of the last own transmission
+    own_t_s: np.ndarray  # last own transmission (the self-estimator's reset point)
+    own_gamma: np.ndarray
+    own_gamma_dot: np.ndarray
+    held_t_s: np.ndarray  # (E,) latest sample per edge
+    held_seq: np.ndarray
+    held_gamma: np.ndarray
+    held_gamma_dot: np.ndarray
+    ignored_stale: np.ndarray  # (N,) cumulative
+    ignored_malformed: np.ndarray  # (N,) cumulative: unbelievable
+
+
+@dataclass(frozen=True)
+class FleetTick:
+    t_s: float
+    gamma: np.ndarray
+    gamma_dot: np.ndarray
+    gamma_ddot: np.ndarray
+    gamma_dot_d: float
+    alpha: np.ndarray
+    e_pf_enu_m: np.ndarray  # (N, 3)
+    e_pf_m: np.ndarray
+    h: float
+    self_error: np.ndarray
+    fire: np.ndarray  # bool: publish (seq, t_s, gamma, gamma_dot) now
+    seq: np.ndarray
+    sp_pos_enu_m: np.ndarray  # (N, 3)
+    sp_vel_enu_m_s: np.ndarray
+    sp_acc_enu_m_s2: np.ndarray
+    gamma_hat: np.ndarray  # (E,) estimate of each edge's sender by its receiver
+    gamma_dot_hat: np.ndarray
+    arrived: np.ndarray
+    ignored_stale: np.ndarray
+    ignored_malformed: np.ndarray
+
+
+def fleet_start(params: FleetParams, t_s: float) -> FleetState:
+    """Initial state (γ0, γ̇0) of every vehicle; each sends (seq 0, t_s, γ0, γ̇0) now."""
+    n, e = params.n, params.recv.size
+    full = np.full
+    return FleetState(
+        float(t_s), full(n, params.gamma0), full(n, params.gamma_dot0), np.zeros(n),
+        np.zeros(n, bool), np.zeros(n, int), full(n, float(t_s)), full(n, params.gamma0),
+        full(n, params.gamma_dot0), np.zeros(e), full(e, -1), full(e, params.gamma0),
+        full(e, params.gamma_dot0), np.zeros(n, int), np.zeros(n, int),
+    )  # fmt: skip
+
+
+def _receive(params: FleetParams, state: FleetState, rx: Received | None, t_s: float):
+    held = [a.copy() for a in (state.held_t_s, state.held_seq, state.held_gamma,
+                               state.held_gamma_dot)]  # fmt: skip
+    stale, bad = state.ignored_stale.copy(), state.ignored_malformed.copy()
+    if rx is None or len(rx) == 0:
+        return held, stale, bad
+    t, g, gd = rx.t_s, rx.gamma, rx.gamma_dot
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(t) & np.isfinite(g) & np.isfinite(gd)
+        ok &= (t <= t_s + MAX_CLOCK_SKEW_S) & (t >= -MAX_CLOCK_SKEW_S)
+        ok &= (g >= -params.t_f_s) & (g <= 2.0 * params.t_f_s) & (np.abs(gd) <= MAX_GAMMA_DOT)
+    bad += np.bincount(params.recv[rx.edge[~ok]], minlength=params.n)
+    rest = np.flatnonzero(ok)
+    while rest.size:  # one sample per edge per round, in delivery order
+        _, first = np.unique(rx.edge[rest], return_index=True)
+        now, rest = rest[first], np.delete(rest, first)
+        e = rx.edge[now]
+        newer = (t[now] > held[0][e]) | ((t[now] == held[0][e]) & (rx.seq[now] > held[1][e]))
+        stale += np.bincount(params.recv[e[~newer]], minlength=params.n)
+        e, now = e[newer], now[newer]
+        for a, src in zip(held, (t, rx.seq, g, gd), strict=True):
+            a[e] = src[now]
+    return held, stale, bad
+
+
+def _clamped(params: FleetParams, g: np.ndarray, gd: np.ndarray):
+    done = g >= params.t_f_s
+    return np.where(done, params.t_f_s, g), np.where(done, 0.0, gd)
+
+
+def fleet_step(
+    params: FleetParams,
+    state: FleetState,
+    t_s: float,
+    pos_enu_m: np.ndarray,
+    received: Received | None = None,
+) -> tuple[FleetState, FleetTick]:
+    """Advance every vehicle to mission time `t_s` (≥ the previous tick), at `pos_enu_m`."""
+    t_s = float(t_s)
+    if t_s < state.t_s:
+        raise ValueError(f"coordinator time went backwards: {t_s} < {state.t_s}")
+    gains, b, t_f = params.gains, params.gains.b, params.t_f_s
+    g, gd = propagate_many(params.pace, b, state.gamma, state.gamma_dot, state.t_s, t_s, state.u)
+    arrived = state.arrived | (g >= t_f)
+    gamma = np.where(arrived, t_f, g)
+    gamma_dot = np.where(arrived, 0.0, gd)
+
+    held, stale, bad = _receive(params, state, received, t_s)
+    gh, gdh = _clamped(params, *propagate_many(params.pace, b, held[2], held[3], held[0], t_s))
+    coupling = np.bincount(params.recv, weights=gamma[params.recv] - gh, minlength=params.n)
+
+    traj = params.trajectories
+    pd, pd_dot = traj.position(gamma), traj.velocity(gamma)
+    e_pf = np.asarray(pos_enu_m, dtype=float) - pd
+    speed = np.sqrt(np.einsum("nd,nd->n", pd_dot, pd_dot))
+    alpha = gains.k_pf * np.einsum("nd,nd->n", pd_dot, e_pf) / (speed + gains.eta)
+    gamma_dot_d = params.pace.rate(t_s)
+    u = np.where(arrived, 0.0, -gains.a * coupling + alpha)
+    gamma_ddot = np.where(arrived, 0.0, -b * (gamma_dot - gamma_dot_d) + u)
+
+    h = threshold(params.trigger, t_s)
+    own_hat, _ = _clamped(params, *propagate_many(
+        params.pace, b, state.own_gamma, state.own_gamma_dot, state.own_t_s, t_s))  # fmt: skip
+    self_error = np.abs(own_hat - gamma)
+    fire = t_s > state.own_t_s if params.trigger.kind == "periodic" else self_error > h
+    seq = state.seq + fire
+    keep = arrived[:, None]
+    vel = np.where(keep, 0.0, pd_dot * gamma_dot[:, None])
+    acc_d = traj.acceleration(gamma) * (gamma_dot**2)[:, None] + pd_dot * gamma_ddot[:, None]
+    acc = np.where(keep, 0.0, acc_d)
+    new_state = FleetState(
+        t_s, gamma, gamma_dot, u, arrived, seq,
+        np.where(fire, t_s, state.own_t_s), np.where(fire, gamma, state.own_gamma),
+        np.where(fire, gamma_dot, state.own_gamma_dot), *held, stale, bad,
+    )  # fmt: skip
+    tick = FleetTick(
+        t_s, gamma, gamma_dot, gamma_ddot, gamma_dot_d, alpha, e_pf,
+        np.sqrt(np.einsum("nd,nd->n", e_pf, e_pf)), h, self_error, fire, seq, pd, vel, acc,
+        gh, gdh, arrived, stale, bad,
+    )  # fmt: skip
+    return new_state, tick

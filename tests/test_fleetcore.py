@@ -1,0 +1,172 @@
+"""The coordination law vectorised over vehicles equals the per-vehicle reference to 1e-12."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from agent.core.coordination import Sample, VehicleCoordinator
+from agent.core.fleetcore import (
+    FleetParams,
+    Received,
+    fleet_start,
+    fleet_step,
+    propagate_many,
+)
+from agent.core.pace import PaceSchedule, propagate
+from protocol.frames import Geodetic
+from protocol.mission import Gains, Mission, PaceSpec, PaceStep, Trigger, VehicleSpec
+
+
+def random_mission(rng: np.random.Generator) -> Mission:
+    n = int(rng.integers(1, 7))
+    t_f = float(rng.uniform(4.0, 10.0))
+    order = [int(x) + 1 for x in rng.permutation(n)]
+    edges = {(order[k], order[int(rng.integers(0, k))]) for k in range(1, n)}  # a spanning tree
+    for _ in range(int(rng.integers(0, 2 * n))):
+        i, j = (int(x) + 1 for x in rng.integers(0, n, 2))
+        if i != j:
+            edges.add((i, j))
+    vehicles = []
+    for i in range(1, n + 1):
+        degree = int(rng.integers(1, 8))
+        pts = np.cumsum(rng.uniform(-5, 15, (degree + 1, 3)), axis=0)
+        off = rng.normal(0, 3, 3) * (rng.random() < 0.7)
+        vehicles.append(VehicleSpec(i, tuple(map(tuple, pts)), tuple(map(float, off))))
+    times = sorted(float(x) for x in rng.uniform(0.5, t_f, int(rng.integers(0, 3))))
+    steps = tuple(PaceStep(t, float(rng.uniform(0.6, 1.6))) for t in times)
+    ramp = float(rng.uniform(0.1, 2.0)) if rng.random() < 0.4 else None
+    kind = "periodic" if rng.random() < 0.2 else "event"
+    trig = Trigger(
+        kind,
+        float(rng.uniform(0.002, 0.03)),
+        float(rng.uniform(0, 0.2)),
+        float(rng.uniform(0, 1.0)),
+    )
+    gains = Gains(
+        float(rng.uniform(0.5, 6)),
+        float(rng.uniform(1, 8)),
+        float(rng.uniform(0, 3)),
+        float(rng.uniform(1, 15)),
+    )
+    return Mission(
+        name="random",
+        duration_s=t_f,
+        rate_hz=50.0,
+        origin=Geodetic(47.0, 8.0, 400.0),
+        gains=gains,
+        trigger=trig,
+        pace=PaceSpec(1.0, steps, ramp),
+        edges=tuple(sorted(edges)),
+        vehicles=tuple(vehicles),
+    )
+
+
+def fly_both(mission: Mission, rng: np.random.Generator, ticks: int):
+    """Fly the scalar coordinators and the vectorised fleet on the same positions and the same
+    deliveries (random loss, random delays so samples arrive out of order, some absurd ones),
+    comparing every tick."""
+    ids = mission.ids
+    fp = FleetParams.from_mission(mission)
+    coords = [VehicleCoordinator(mission, i) for i in ids]
+    state = fleet_start(fp, 0.0)
+    edge_of = {(ids[r], ids[s]): e for e, (r, s) in enumerate(zip(fp.recv, fp.send, strict=True))}
+    pending: list[tuple[int, int, Sample]] = []  # (deliver tick, edge, sample)
+
+    def publish(sample: Sample, k: int) -> None:
+        for i in mission.out_neighbours(sample.vehicle_id):
+            if rng.random() < 0.2:
+                continue
+            pending.append((k + int(rng.integers(1, 4)), edge_of[(i, sample.vehicle_id)], sample))
+
+    for c in coords:
+        publish(c.start(0.0), 0)
+    dt = 1.0 / mission.rate_hz
+    fired = 0
+    bias = rng.normal(0, 3.0, (len(ids), 3))  # some vehicles lag, some lead: events
+    for k in range(ticks):
+        t = k * dt + float(rng.uniform(0, 0.3 * dt))
+        now = [p for p in pending if p[0] <= k]
+        pending[:] = [p for p in pending if p[0] > k]
+        if rng.random() < 0.05 and now:
+            d, e, s = now[0]
+            now.append((d, e, s._replace(seq=s.seq + 99, gamma=1e9)))  # unbelievable
+        pos = fp.trajectories.position(state.gamma) + bias + rng.normal(0, 1.0, bias.shape)
+        fields = np.array([(s.seq, s.t_s, s.gamma, s.gamma_dot) for _, _, s in now]).reshape(-1, 4)
+        rx = Received(
+            np.array([e for _, e, _ in now], dtype=int),
+            fields[:, 0].astype(int),
+            fields[:, 1],
+            fields[:, 2],
+            fields[:, 3],
+        )
+        state, tick = fleet_step(fp, state, t, pos, rx)
+        deriv = (fp.trajectories.velocity(state.gamma), fp.trajectories.acceleration(state.gamma))
+        scale = 1.0 + sum(np.abs(d).max(axis=1) for d in deriv)
+        for n, c in enumerate(coords):
+            inbox = [s for _, e, s in now if fp.recv[e] == n]
+            ref = c.step(t, pos[n], inbox)
+            for name in ("gamma", "gamma_dot", "gamma_ddot", "alpha", "self_error", "e_pf_m"):
+                assert abs(getattr(tick, name)[n] - getattr(ref, name)) <= 1e-12, name
+            assert tick.gamma_dot_d == ref.gamma_dot_d and tick.h == ref.h
+            assert bool(tick.arrived[n]) == ref.arrived
+            assert bool(tick.fire[n]) == (ref.event is not None)
+            assert tick.ignored_stale[n] == ref.ignored_stale
+            assert tick.ignored_malformed[n] == ref.ignored_malformed
+            sp = ref.setpoint
+            # The chain rule multiplies γ's terms by the path's derivatives (tens of m/s here).
+            for mine, theirs in (
+                (tick.sp_pos_enu_m, sp.pos_enu_m),
+                (tick.sp_vel_enu_m_s, sp.vel_enu_m_s),
+                (tick.sp_acc_enu_m_s2, sp.acc_enu_m_s2),
+            ):
+                np.testing.assert_allclose(mine[n], theirs, rtol=0, atol=1e-12 * scale[n])
+            np.testing.assert_allclose(tick.e_pf_enu_m[n], ref.e_pf_enu_m, rtol=0, atol=1e-12)
+            est = [tick.gamma_hat[e] for e in fp.edges_of_receiver(n)]
+            np.testing.assert_allclose(est, [x.gamma_hat for x in ref.neighbours], atol=1e-12)
+            if ref.event is not None:
+                fired += 1
+                publish(ref.event, k)
+    return fired, coords
+
+
+@settings(max_examples=25, deadline=None, derandomize=True)
+@given(st.integers(0, 2**32 - 1))
+def test_vectorised_step_equals_the_scalar_reference_on_random_missions(seed):
+    rng = np.random.default_rng(seed)
+    mission = random_mission(rng)
+    ticks = int(mission.duration_s * mission.rate_hz * 1.2)  # past arrival
+    fired, _ = fly_both(mission, rng, ticks)
+    assert fired > 0  # the trigger fired, so events, estimates and resets were all compared
+
+
+@settings(max_examples=50, deadline=None, derandomize=True)
+@given(
+    st.lists(
+        st.tuples(
+            st.floats(-2, 12),
+            st.floats(-2, 12),
+            st.floats(-1, 3),
+            st.floats(-3, 3),
+            st.floats(-1, 1),
+        ),
+        min_size=1,
+        max_size=8,
+    ),
+    st.floats(0.2, 3.0),
+)
+def test_propagate_many_is_propagate_element_by_element(rows, ramp):
+    pace = PaceSchedule(1.0, ((1.0, 1.4), (3.0, 0.7), (3.5, 1.2)), ramp)
+    x0, t0, t1, v0, u = (np.array(c) for c in zip(*rows, strict=True))
+    x, v = propagate_many(pace, 4.8, x0, v0, t0, t1, u)
+    for n in range(len(rows)):
+        ref = propagate(pace, 4.8, x0[n], v0[n], t0[n], t1[n], u[n])
+        assert (x[n], v[n]) == pytest.approx(ref, rel=0, abs=1e-12)
+
+
+def test_time_going_backwards_is_refused():
+    rng = np.random.default_rng(3)
+    fp = FleetParams.from_mission(random_mission(rng))
+    state, _ = fleet_step(fp, fleet_start(fp, 0.0), 1.0, np.zeros((fp.n, 3)))
+    with pytest.raises(ValueError, match="backwards"):
+        fleet_step(fp, state, 0.5, np.zeros((fp.n, 3)))
