@@ -20,7 +20,8 @@ Public API:
     EnuSetpoint (Protocol): anything with pos_enu_m, vel_enu_m_s, acc_enu_m_s2 (the
         coordinator's Setpoint is one; sim/ does not import agent/)
     PointMassParams (frozen), PointMassState (frozen), PointMass(params) implementing it.
-Pure: state in, new state out.
+Pure: state in, new state out. One implementation for one vehicle and for a fleet: the state's
+arrays are (3,) or (N, 3), and so are the setpoint's (`PointMass.vectorised` says so).
 """
 
 from __future__ import annotations
@@ -107,6 +108,8 @@ class PointMassState:
 
 
 class PointMass:
+    vectorised = True  # step() takes the (N, 3) states and setpoints of a whole fleet
+
     def __init__(self, params: PointMassParams | None = None) -> None:
         self.p = params or PointMassParams()
         p = self.p
@@ -116,7 +119,7 @@ class PointMass:
         self._acc_xy_max = G_M_S2 * math.tan(math.radians(p.tilt_max_deg))
 
     def initial_state(self, pos_enu_m: np.ndarray, vel_enu_m_s: np.ndarray) -> PointMassState:
-        z = np.zeros(3)
+        z = np.zeros(np.shape(pos_enu_m))
         return PointMassState(np.array(pos_enu_m, float), np.array(vel_enu_m_s, float), z, z)
 
     def position_enu_m(self, state: PointMassState) -> np.ndarray:
@@ -127,38 +130,39 @@ class PointMass:
 
     def _limit_vel(self, v: np.ndarray) -> np.ndarray:
         p = self.p
-        xy = math.hypot(v[0], v[1])
-        if xy > p.vel_max_xy_m_s:
-            v = v.copy()
-            v[:2] *= p.vel_max_xy_m_s / xy
-        if v[2] > p.vel_max_up_m_s or v[2] < -p.vel_max_down_m_s:
-            v = v.copy()
-            v[2] = min(max(v[2], -p.vel_max_down_m_s), p.vel_max_up_m_s)
-        return v
+        xy = np.hypot(v[..., 0], v[..., 1])
+        over = xy > p.vel_max_xy_m_s
+        scale = np.where(over, p.vel_max_xy_m_s / np.where(over, xy, 1.0), 1.0)[..., None]
+        up = np.minimum(np.maximum(v[..., 2:], -p.vel_max_down_m_s), p.vel_max_up_m_s)
+        return np.concatenate([v[..., :2] * scale, up], axis=-1)
 
-    def _limit_acc(self, a: np.ndarray) -> np.ndarray:
-        xy = math.hypot(a[0], a[1])
-        if xy > self._acc_xy_max or abs(a[2]) > self.p.acc_max_up_m_s2:
-            a = a.copy()
-            if xy > self._acc_xy_max:
-                a[:2] *= self._acc_xy_max / xy
-            a[2] = min(max(a[2], -self.p.acc_max_up_m_s2), self.p.acc_max_up_m_s2)
-        return a
+    def _limit_acc(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(the limited acceleration, whether it was limited) per vehicle."""
+        top = self.p.acc_max_up_m_s2
+        xy = np.hypot(a[..., 0], a[..., 1])
+        over = xy > self._acc_xy_max
+        scale = np.where(over, self._acc_xy_max / np.where(over, xy, 1.0), 1.0)[..., None]
+        up = np.minimum(np.maximum(a[..., 2:], -top), top)
+        saturated = over | (np.abs(a[..., 2]) > top)
+        return np.concatenate([a[..., :2] * scale, up], axis=-1), saturated
 
     def step(self, state: PointMassState, setpoint: EnuSetpoint, dt_s: float) -> PointMassState:
+        """One control period; the arrays may be (3,) for one vehicle or (N, 3) for a fleet."""
         p = self.p
         h = dt_s / p.substeps
         keep = math.exp(-h / p.lag_s)
         pos, vel = state.pos_enu_m, state.vel_enu_m_s
         acc, vi = state.acc_enu_m_s2, state.vel_int_m_s
+        sp_pos, sp_vel = np.asarray(setpoint.pos_enu_m), np.asarray(setpoint.vel_enu_m_s)
+        sp_acc = np.asarray(setpoint.acc_enu_m_s2)
         for _ in range(p.substeps):
-            vel_sp = setpoint.vel_enu_m_s + self._k_pos * (setpoint.pos_enu_m - pos)
+            vel_sp = sp_vel + self._k_pos * (sp_pos - pos)
             vel_cmd = self._limit_vel(vel_sp)
             err = vel_cmd - vel
-            acc_raw = setpoint.acc_enu_m_s2 + self._k_vel * err + self._k_int * vi
-            acc_cmd = self._limit_acc(acc_raw)
-            if acc_cmd is acc_raw:  # anti-windup: integrate only when not saturated
-                vi = vi + err * h
+            acc_raw = sp_acc + self._k_vel * err + self._k_int * vi
+            acc_cmd, saturated = self._limit_acc(acc_raw)
+            # anti-windup: integrate only when not saturated
+            vi = np.where(saturated[..., None], vi, vi + err * h)
             acc = acc_cmd + (acc - acc_cmd) * keep
             vel = vel + (acc - p.drag_per_s * vel) * h
             pos = pos + vel * h

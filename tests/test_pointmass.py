@@ -49,3 +49,32 @@ def test_holds_a_fixed_point_after_braking():
     states = run(model, state, lambda t: hold, 20.0)
     assert np.linalg.norm(states[-1].pos_enu_m) < 0.05
     assert np.linalg.norm(states[-1].vel_enu_m_s) < 0.05
+
+
+def test_a_fleet_steps_at_once_exactly_as_each_vehicle_alone():
+    """(N, 3) states and setpoints, some saturating, give each vehicle's own trajectory."""
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(4)
+    model = PointMass()
+    n = 7
+    pos0, vel0 = rng.normal(0, 5, (n, 3)), rng.normal(0, 4, (n, 3))
+    fleet = model.initial_state(pos0, vel0)
+    alone = [model.initial_state(pos0[i], vel0[i]) for i in range(n)]
+    for k in range(200):
+        sp = SimpleNamespace(
+            pos_enu_m=rng.normal(0, 30, (n, 3)),
+            vel_enu_m_s=rng.normal(0, 8, (n, 3)),
+            acc_enu_m_s2=rng.normal(0, 6, (n, 3)) * (k % 3 == 0),
+        )
+        fleet = model.step(fleet, sp, 0.02)
+        for i in range(n):
+            one = SimpleNamespace(
+                pos_enu_m=sp.pos_enu_m[i],
+                vel_enu_m_s=sp.vel_enu_m_s[i],
+                acc_enu_m_s2=sp.acc_enu_m_s2[i],
+            )
+            alone[i] = model.step(alone[i], one, 0.02)
+    for i in range(n):
+        for name in ("pos_enu_m", "vel_enu_m_s", "acc_enu_m_s2", "vel_int_m_s"):
+            assert np.array_equal(getattr(fleet, name)[i], getattr(alone[i], name)), name
