@@ -17,6 +17,13 @@ One process flies the whole mission as fast as the CPU allows, the way each agen
   flight-log row with the agent's columns;
 - every model is then advanced to t_{k+1} with the setpoint of that tick.
 
+All N vehicles are stepped at once: the coordination law over arrays (`agent.core.fleetcore`),
+the guidance over arrays (`agent.headless_guidance`, the agent's `agent.runtime.guidance` on
+(N, 3) arrays), and the model over (N, 3) arrays when it says `vectorised` (the point mass; any
+other model is stepped vehicle by vehicle). The logs are written when the run ends, with the
+flight-log writer's columns and text. `agent.headless_pervehicle` flies the same fleet vehicle
+by vehicle with the agent's own objects; tests hold the two to the same logs.
+
 A sample published at t_k is delivered to each in-neighbour, lost with probability `loss`
 (independently per receiver, seeded), at t_k + delay_s, and never before the next tick;
 receivers propagate it from its own time, so delay is compensated. The run ends when the last
@@ -38,22 +45,16 @@ from __future__ import annotations
 
 import heapq
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from agent.core.coordination import Sample, Setpoint, VehicleCoordinator
-from agent.flightlog import FlightLogWriter, log_path
-from agent.runtime.agent import EXTRA_COLUMNS
+from agent.core.coordination import Sample, Setpoint
+from agent.core.fleetcore import FleetParams, Received, fleet_start, fleet_step
+from agent.headless_guidance import FleetGuidance, write_logs
 from agent.runtime.config import FlightTuning
-from agent.runtime.guidance import (
-    arrival_brake,
-    braking_tick,
-    pf_integral,
-    run_up_tick,
-    vehicle_run_up,
-)
 from protocol.mission import Mission
 from sim.pointmass import PointMass, VehicleModel
 
@@ -105,80 +106,78 @@ class FleetRun:
     seed: int
 
 
-class _Flyer:
-    """One vehicle as its agent flies it from t = 0: coordinator, e_PF integral, braking."""
+class FleetBus:
+    """`InMemoryBus` for the vectorised fleet: the same deliveries, losses and random draws
+    (one per receiver, in publication order, only when `loss` > 0), over edge arrays."""
 
-    def __init__(self, mission: Mission, vid: int, tuning: FlightTuning, path: Path) -> None:
-        self.coord = VehicleCoordinator(mission, vid)
-        self.envelope = mission.envelope
-        self.tuning = tuning
-        self.correction = np.zeros(3)
-        self.gamma_dot = 0.0  # the agent's γ̇ before the tick (its brake's pace)
-        self.brake = None
-        self.brake_t0_s = 0.0
-        self.arrived_s: float | None = None
-        self.rx = 0
-        self.tx = 0
-        self.setpoints = 0
-        self.started = False
-        self.log = FlightLogWriter(path, self.coord.params.neighbours, EXTRA_COLUMNS)
+    def __init__(self, params: FleetParams, loss: float = 0.0, delay_s: float = 0.0,
+                 seed: int = 0) -> None:  # fmt: skip
+        if not 0.0 <= loss <= 1.0:
+            raise ValueError("loss must be within [0, 1]")
+        if delay_s < 0.0:
+            raise ValueError("delay_s must not be negative")
+        self.params, self.loss, self.delay_s = params, loss, delay_s
+        self._rng = np.random.default_rng(seed)
+        self._out = [np.flatnonzero(params.send == j) for j in range(params.n)]
+        self._queue: deque = deque()  # batches in delivery order (the delay is constant)
+        self.sent = 0
+        self.lost = 0
 
-    @property
-    def done_s(self) -> float | None:
-        """When the agent would end ARRIVED (hold or braking, whichever is longer)."""
-        if self.arrived_s is None:
+    def publish(self, sender, seq, t_s: float, gamma, gamma_dot) -> None:
+        """Samples of `sender` (indices, in publication order) stamped `t_s`."""
+        sender = np.asarray(sender, dtype=int)
+        if sender.size == 0:
+            return
+        self.sent += int(sender.size)
+        counts = np.array([self._out[j].size for j in sender])
+        if counts.sum() == 0:
+            return
+        edges = np.concatenate([self._out[j] for j in sender])
+        which = np.repeat(np.arange(sender.size), counts)
+        if self.loss:
+            kept = self._rng.random(edges.size) >= self.loss
+            self.lost += int(edges.size - kept.sum())
+            edges, which = edges[kept], which[kept]
+        fields = (np.asarray(seq)[which], np.full(edges.size, float(t_s)),
+                  np.asarray(gamma)[which], np.asarray(gamma_dot)[which])  # fmt: skip
+        self._queue.append((t_s + self.delay_s, edges, fields))
+
+    def deliver(self, t_s: float) -> Received | None:
+        got = []
+        while self._queue and self._queue[0][0] <= t_s + 1e-12:
+            got.append(self._queue.popleft())
+        if not got:
             return None
-        brake_s = self.brake.duration_s if self.brake is not None else 0.0
-        return self.arrived_s + max(self.tuning.arrival_hold_s, brake_s)
+        edge = np.concatenate([g[1] for g in got])
+        cols = [np.concatenate([g[2][c] for g in got]) for c in range(4)]
+        return Received(edge, cols[0].astype(int), cols[1], cols[2], cols[3])
 
-    def tick(
-        self, t_s: float, dt_s: float, pos: np.ndarray, inbox: list[Sample], bus: InMemoryBus
-    ) -> Setpoint:
-        self.rx += len(inbox)
-        first = not self.started
-        self.started = True
-        if first:
-            bus.publish(self.coord.start(t_s), t_s)
-            self.tx += 1
-        tick = self.coord.step(t_s, pos, inbox)
-        if tick.event is not None:
-            bus.publish(tick.event, t_s)
-            self.tx += 1
-        pace_before, self.gamma_dot = self.gamma_dot, tick.gamma_dot
-        self.correction = pf_integral(self.correction, tick, 0.0 if first else dt_s, self.tuning)
-        correction = self.correction
-        if tick.arrived:
-            if self.brake is None:
-                traj = self.coord.params.trajectory
-                self.brake = arrival_brake(traj, pace_before, self.envelope)
-                self.brake_t0_s = tick.t_s
-            tick, correction = braking_tick(
-                tick, self.brake, tick.t_s - self.brake_t0_s, pos, correction
-            )
-            if self.arrived_s is None:
-                self.arrived_s = t_s
-        self.setpoints += 1
-        self.log.write_tick(
-            tick,
-            pos,
-            first or tick.event is not None,
-            {
-                "rx_messages": self.rx,
-                "rx_dropped": 0,
-                "tx_messages": self.tx,
-                "late_ticks": 0,
-                "telemetry_age_s": 0.0,
-                "setpoints_sent": self.setpoints,
-                "pf_int_e_m": correction[0],
-                "pf_int_n_m": correction[1],
-                "pf_int_u_m": correction[2],
-                "loop_pos_e_m": pos[0],
-                "loop_pos_n_m": pos[1],
-                "loop_pos_u_m": pos[2],
-            },
-        )
-        sp = tick.setpoint
-        return Setpoint(sp.pos_enu_m + correction, sp.vel_enu_m_s, sp.acc_enu_m_s2)
+
+class _Models:
+    """The model's state of every vehicle: one (N, 3) state if the model is vectorised."""
+
+    def __init__(self, model: VehicleModel, start_enu_m: np.ndarray) -> None:
+        self.model = model
+        self.vectorised = bool(getattr(model, "vectorised", False))
+        zero = np.zeros_like(start_enu_m)
+        if self.vectorised:
+            self.states = model.initial_state(start_enu_m, zero)
+        else:
+            self.states = [
+                model.initial_state(p, z) for p, z in zip(start_enu_m, zero, strict=True)
+            ]
+
+    def position_enu_m(self) -> np.ndarray:
+        if self.vectorised:
+            return np.asarray(self.model.position_enu_m(self.states))
+        return np.array([self.model.position_enu_m(s) for s in self.states])
+
+    def step(self, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, dt_s: float) -> None:
+        if self.vectorised:
+            self.states = self.model.step(self.states, Setpoint(pos, vel, acc), dt_s)
+            return
+        self.states = [self.model.step(s, Setpoint(pos[n], vel[n], acc[n]), dt_s)
+                       for n, s in enumerate(self.states)]  # fmt: skip
 
 
 def run_fleet(
@@ -196,43 +195,47 @@ def run_fleet(
     wall0 = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    model = model or PointMass()
     tuning = tuning or FlightTuning()
-    bus = InMemoryBus(mission, loss, delay_s, seed)
+    params = FleetParams.from_mission(mission)
+    bus = FleetBus(params, loss, delay_s, seed)
     dt = 1.0 / mission.rate_hz
-    flyers = {i: _Flyer(mission, i, tuning, log_path(out, i)) for i in mission.ids}
-    run_ups, states = {}, {}
-    for i, f in flyers.items():
-        staging = f.coord.params.trajectory.position(0.0) + np.array(
-            mission.vehicle(i).initial_offset_enu_m
-        )
-        run_ups[i] = vehicle_run_up(f.coord.params, staging, tuning.run_up_accel_m_s2, dt)
-        states[i] = model.initial_state(run_ups[i].start_enu_m, np.zeros(3))
-    k = -int(round(max(ru.duration_s for ru in run_ups.values()) / dt))
+    guide = FleetGuidance(mission, params, tuning, dt)
+    models = _Models(model or PointMass(), guide.run_up_start_enu_m)
+    k = -int(round(float(guide.run_up_s.max()) / dt))
     k_max = int(np.ceil(max_time_factor * mission.duration_s / dt))
+    rows = []
     try:
         while k < 0:  # hover at the run-up start, then the run-up (no log rows, as the agent)
-            t = k * dt
-            for i in flyers:
-                states[i] = model.step(states[i], run_up_tick(run_ups[i], t), dt)
+            models.step(*guide.run_up(k * dt), dt)
             k += 1
+        state = None
+        n = np.arange(params.n)
         while k <= k_max:
             t = k * dt
-            # Everyone's inbox is taken before anyone steps, so the vehicle order is irrelevant.
-            inboxes = {i: bus.deliver(i, t) for i in flyers}
-            setpoints = {
-                i: f.tick(t, dt, model.position_enu_m(states[i]), inboxes[i], bus)
-                for i, f in flyers.items()
-            }
-            ends = [f.done_s for f in flyers.values()]
-            if None not in ends and t >= max(ends) - 1e-9:
+            inbox = bus.deliver(t)  # everyone's inbox is taken before anyone steps
+            first = state is None
+            if first:
+                state = fleet_start(params, t)
+            pos = models.position_enu_m()
+            state, tick = fleet_step(params, state, t, pos, inbox)
+            if first:  # each vehicle's initial transmission, then its event, in id order
+                fired = tick.fire.astype(int)
+                who = np.repeat(n, 1 + fired)
+                seq = np.concatenate([[0, 1] if f else [0] for f in fired])
+                g = np.where(seq == 0, params.gamma0, tick.gamma[who])
+                gd = np.where(seq == 0, params.gamma_dot0, tick.gamma_dot[who])
+                bus.publish(who, seq, t, g, gd)
+            else:
+                who = n[tick.fire]
+                bus.publish(who, tick.seq[who], t, tick.gamma[who], tick.gamma_dot[who])
+            sp, row = guide.tick(tick, pos, inbox, first, dt)
+            rows.append(row)
+            if guide.all_done(t):
                 break
-            for i in flyers:
-                states[i] = model.step(states[i], setpoints[i], dt)
+            models.step(*sp, dt)
             k += 1
     finally:
-        for f in flyers.values():
-            f.log.close()
+        write_logs(out, mission, params, rows)
     return FleetRun(
         out_dir=out,
         vehicles=mission.ids,

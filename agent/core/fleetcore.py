@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -89,28 +90,45 @@ class BezierStack:
         return self._eval(3, t_s)
 
 
+@lru_cache(maxsize=32)
+def _table(pace: PaceSchedule):
+    """The schedule's segments as arrays: start, end, rate at start, slope, finite start."""
+    starts = np.asarray(pace._starts, dtype=float)
+    ends = np.append(starts[1:], math.inf)
+    rate0 = np.array([s.rate0 for s in pace._segs])
+    slope = np.array([s.slope for s in pace._segs])
+    return starts, ends, rate0, slope, np.where(np.isfinite(starts), starts, 0.0)
+
+
 def propagate_many(pace: PaceSchedule, b: float, x0, v0, t0_s, t1_s, u=0.0):
-    """`pace.propagate` for arrays: the same segments in the same order, element by element."""
-    x0, v0, t0, t1, u = np.broadcast_arrays(
-        *(np.asarray(a, float) for a in (x0, v0, t0_s, t1_s, u))
-    )
-    x, v = x0.astype(float), v0.astype(float)
-    starts = np.asarray(pace._starts)
+    """`pace.propagate` for (n,) arrays: the same segments in the same order, element by element
+    (pass j runs every element's j-th segment of [t0, t1]; usually one pass)."""
+    starts, ends, rate0, slope, start_fin = _table(pace)
+    x, v = np.array(x0, dtype=float), np.array(v0, dtype=float)
+    t0 = np.broadcast_to(np.asarray(t0_s, dtype=float), x.shape)
+    t1 = np.broadcast_to(np.asarray(t1_s, dtype=float), x.shape)
+    ub = np.asarray(u, dtype=float) / b
     back = t1 < t0
     k0 = np.searchsorted(starts, t0, side="right") - 1
     k1 = np.maximum(k0, np.searchsorted(starts, t1, side="left") - 1)
-    ub = u / b
-    for k, seg in enumerate(pace._segs):
-        use = (k0 <= k) & (k <= k1) & ~back
-        if not use.any():
-            continue
-        end = starts[k + 1] if k + 1 < starts.size else math.inf
-        a = np.where(k0[use] == k, t0[use], starts[k])
-        c = np.where(k1[use] == k, t1[use], end)
-        ra = seg.rate0 + seg.slope * (a - seg.t0_s) if seg.slope else seg.rate0
-        x[use], v[use] = _segment_step(x[use], v[use], ra + ub[use], seg.slope, b, c - a, np.exp)
+    span = np.where(back, 0, k1 - k0)
+    top = len(starts) - 1
+    with np.errstate(all="ignore"):  # lanes past their last segment compute garbage, unused
+        for j in range(int(span.max(initial=0)) + 1):
+            k = np.minimum(k0 + j, top)
+            a = t0 if j == 0 else starts[k]
+            c = np.where(k == k1, t1, ends[k])
+            sl = slope[k]
+            ra = np.where(sl != 0.0, rate0[k] + sl * (a - start_fin[k]), rate0[k])
+            xs, vs = _segment_step(x, v, ra + ub, sl, b, c - a, np.exp)
+            if j == 0 and not back.any():
+                x, v = xs, vs
+            else:
+                live = (j <= span) & ~back
+                x, v = np.where(live, xs, x), np.where(live, vs, v)
     for n in np.flatnonzero(back):  # samples stamped in the future: rare, the scalar form
-        x[n], v[n] = propagate(pace, b, x0[n], v0[n], t0[n], t1[n], u[n])
+        uu = float(np.broadcast_to(u, x.shape)[n])
+        x[n], v[n] = propagate(pace, b, float(x0[n]), float(v0[n]), t0[n], t1[n], uu)
     return x, v
 
 
@@ -258,13 +276,24 @@ def fleet_step(
     if t_s < state.t_s:
         raise ValueError(f"coordinator time went backwards: {t_s} < {state.t_s}")
     gains, b, t_f = params.gains, params.gains.b, params.t_f_s
-    g, gd = propagate_many(params.pace, b, state.gamma, state.gamma_dot, state.t_s, t_s, state.u)
+    held, stale, bad = _receive(params, state, received, t_s)
+    # One propagation for all: own (γ, γ̇) under the held u, each held sample and each own last
+    # transmission (the self-estimator), each from its own time to t_s.
+    n, e = params.n, params.recv.size
+    x, v = propagate_many(
+        params.pace,
+        b,
+        np.concatenate([state.gamma, held[2], state.own_gamma]),
+        np.concatenate([state.gamma_dot, held[3], state.own_gamma_dot]),
+        np.concatenate([np.full(n, state.t_s), held[0], state.own_t_s]),
+        t_s,
+        np.concatenate([state.u, np.zeros(e + n)]),
+    )
+    g, gd = x[:n], v[:n]
     arrived = state.arrived | (g >= t_f)
     gamma = np.where(arrived, t_f, g)
     gamma_dot = np.where(arrived, 0.0, gd)
-
-    held, stale, bad = _receive(params, state, received, t_s)
-    gh, gdh = _clamped(params, *propagate_many(params.pace, b, held[2], held[3], held[0], t_s))
+    gh, gdh = _clamped(params, x[n : n + e], v[n : n + e])
     coupling = np.bincount(params.recv, weights=gamma[params.recv] - gh, minlength=params.n)
 
     traj = params.trajectories
@@ -277,8 +306,7 @@ def fleet_step(
     gamma_ddot = np.where(arrived, 0.0, -b * (gamma_dot - gamma_dot_d) + u)
 
     h = threshold(params.trigger, t_s)
-    own_hat, _ = _clamped(params, *propagate_many(
-        params.pace, b, state.own_gamma, state.own_gamma_dot, state.own_t_s, t_s))  # fmt: skip
+    own_hat, _ = _clamped(params, x[n + e :], v[n + e :])
     self_error = np.abs(own_hat - gamma)
     fire = t_s > state.own_t_s if params.trigger.kind == "periodic" else self_error > h
     seq = state.seq + fire

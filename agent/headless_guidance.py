@@ -1,0 +1,159 @@
+"""The agent's guidance around the core, over the arrays of a whole fleet, and its flight logs.
+
+What `agent.runtime.guidance` does for one vehicle, here for N at once with the same formulae
+in the same order: the run-up before t = 0 (`vehicle_run_up` itself builds each vehicle's
+segment once), the e_PF integral correction (`pf_integral`), and after arrival the braking
+(`arrival_brake` builds each segment once; `braking_tick`'s setpoint, e_PF and fading
+correction are evaluated here on arrays). `write_logs` writes each vehicle's flight-<id>.csv
+with `agent.flightlog.FlightLogWriter`'s columns and text (shortest repr of every value), so a
+vectorised run's logs read back exactly as a per-vehicle run's.
+
+Public API:
+    FleetGuidance(mission, params, tuning, period_s): .run_up_start_enu_m, .run_up_s,
+        .run_up(t_s) -> (pos, vel, acc), .tick(fleet_tick, pos, inbox, first, dt_s)
+        -> ((pos, vel, acc) for the models, log row), .all_done(t_s)
+    write_logs(out_dir, mission, params, rows)
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from agent.core.coordination import CoordinatorParams
+from agent.core.fleetcore import FleetParams, FleetTick, Received
+from agent.flightlog import BASE_COLUMNS, log_path
+from agent.runtime.agent import EXTRA_COLUMNS
+from agent.runtime.config import FlightTuning
+from agent.runtime.guidance import arrival_brake, vehicle_run_up
+from protocol.mission import Mission
+
+_N_BASE = len(BASE_COLUMNS)  # ..., sent, arrived are the last two
+
+
+def _norm(v: np.ndarray) -> np.ndarray:
+    return np.sqrt(np.einsum("nd,nd->n", v, v))
+
+
+def _segment(start, v0, acc, duration, tau_s):
+    """maneuvers._setpoint over arrays: (pos, vel, acc, done) τ into each segment."""
+    tau = np.minimum(np.maximum(tau_s, 0.0), duration)[:, None]
+    vel = v0 + acc * tau
+    pos = start + v0 * tau + 0.5 * acc * tau * tau
+    done = tau_s >= duration
+    return pos, vel, np.where(done[:, None], 0.0, acc), done
+
+
+class FleetGuidance:
+    def __init__(
+        self, mission: Mission, params: FleetParams, tuning: FlightTuning, period_s: float
+    ) -> None:
+        self.params, self.tuning, self.envelope = params, tuning, mission.envelope
+        self._scalar = [CoordinatorParams.from_mission(mission, i) for i in params.ids]
+        segs = []
+        for p in self._scalar:
+            off = np.array(mission.vehicle(p.vehicle_id).initial_offset_enu_m)
+            staging = p.trajectory.position(0.0) + off
+            segs.append(vehicle_run_up(p, staging, tuning.run_up_accel_m_s2, period_s))
+        self.run_up_s = np.array([s.duration_s for s in segs])
+        self._ru = [np.array([getattr(s, f) for s in segs]) for f in
+                    ("start_enu_m", "v0_enu_m_s", "acc_enu_m_s2")]  # fmt: skip
+        self.run_up_start_enu_m = self._ru[0].copy()
+        n = params.n
+        self.correction = np.zeros((n, 3))
+        self.gamma_dot = np.zeros(n)  # the agent's γ̇ before the tick (its brake's pace)
+        self.braking = np.zeros(n, bool)
+        self.brake_t0_s = np.zeros(n)
+        self._br = [np.zeros((n, 3)) for _ in range(3)] + [np.zeros(n)]
+        self.arrived_s = np.full(n, np.nan)
+        self.rx = np.zeros(n)
+        self.tx = np.zeros(n)
+        self.setpoints = 0
+
+    def run_up(self, t_s: float):
+        """run_up_tick of every vehicle at mission time `t_s` ≤ 0."""
+        start, v0, acc = self._ru
+        tau = np.maximum(t_s + self.run_up_s, 0.0)
+        pos, vel, acc_out, _ = _segment(start, v0, acc, self.run_up_s, tau)
+        return pos, vel, acc_out
+
+    def all_done(self, t_s: float) -> bool:
+        """Every vehicle has held `arrival_hold_s` (or its braking, if longer) after arrival."""
+        if np.isnan(self.arrived_s).any():
+            return False
+        done = self.arrived_s + np.maximum(self.tuning.arrival_hold_s, self._br[3])
+        return t_s >= float(done.max()) - 1e-9
+
+    def _pf_integral(self, tick: FleetTick, dt_s: float) -> None:
+        tu = self.tuning
+        if tu.pf_integral_per_s <= 0:
+            return
+        on = ~tick.arrived & (tick.e_pf_m < tu.pf_integral_band_m)
+        if not on.any():
+            return
+        c = self.correction[on] - tu.pf_integral_per_s * dt_s * tick.e_pf_enu_m[on]
+        norm = _norm(c)
+        big = norm > tu.pf_integral_max_m
+        c[big] = c[big] * (tu.pf_integral_max_m / norm[big])[:, None]
+        self.correction[on] = c
+
+    def tick(self, tick: FleetTick, pos: np.ndarray, inbox: Received | None, first: bool,
+             dt_s: float):  # fmt: skip
+        p = self.params
+        if inbox is not None:
+            self.rx += np.bincount(p.recv[inbox.edge], minlength=p.n)
+        self.tx += tick.fire + (1 if first else 0)
+        pace_before, self.gamma_dot = self.gamma_dot, tick.gamma_dot
+        self._pf_integral(tick, 0.0 if first else dt_s)
+        sp_pos, sp_vel, sp_acc = tick.sp_pos_enu_m, tick.sp_vel_enu_m_s, tick.sp_acc_enu_m_s2
+        e_pf, e_pf_m, corr = tick.e_pf_enu_m, tick.e_pf_m, self.correction
+        for n in np.flatnonzero(tick.arrived & ~self.braking):
+            seg = arrival_brake(self._scalar[n].trajectory, pace_before[n], self.envelope)
+            for arr, v in zip(self._br, (seg.start_enu_m, seg.v0_enu_m_s, seg.acc_enu_m_s2,
+                                         seg.duration_s), strict=True):  # fmt: skip
+                arr[n] = v
+            self.braking[n], self.brake_t0_s[n], self.arrived_s[n] = True, tick.t_s, tick.t_s
+        if tick.arrived.any():
+            b = tick.arrived
+            tau = tick.t_s - self.brake_t0_s[b]
+            dur = self._br[3][b]
+            bpos, bvel, bacc, done = _segment(*(a[b] for a in self._br[:3]), dur, tau)
+            bvel = np.where(done[:, None], 0.0, bvel)
+            sp_pos, sp_vel, sp_acc = sp_pos.copy(), sp_vel.copy(), sp_acc.copy()
+            sp_pos[b], sp_vel[b], sp_acc[b] = bpos, bvel, bacc
+            e_pf, e_pf_m = e_pf.copy(), e_pf_m.copy()
+            e_pf[b] = pos[b] - bpos
+            e_pf_m[b] = _norm(e_pf[b])
+            safe = np.where(dur > 0, dur, 1.0)
+            fade = np.where(dur > 0, np.maximum(0.0, 1.0 - tau / safe), 0.0)
+            corr = corr.copy()
+            corr[b] = corr[b] * fade[:, None]
+        self.setpoints += 1
+        sent = tick.fire | first
+        zero = np.zeros(p.n)
+        row = np.column_stack([
+            np.full(p.n, tick.t_s), tick.gamma, tick.gamma_dot, tick.gamma_ddot,
+            np.full(p.n, tick.gamma_dot_d), e_pf_m, pos, sp_pos, sp_vel, sp_acc, tick.alpha,
+            np.full(p.n, tick.h), tick.self_error, sent, tick.arrived,
+            self.rx, zero, self.tx, zero, zero, np.full(p.n, float(self.setpoints)), corr, pos,
+        ])  # fmt: skip
+        return (sp_pos + corr, sp_vel, sp_acc), (row, tick.gamma_hat)
+
+
+def write_logs(out_dir: Path, mission: Mission, params: FleetParams, rows: list) -> None:
+    """flight-<id>.csv of every vehicle, as FlightLogWriter writes them row by row."""
+    if rows:
+        mats = np.stack([r[0] for r in rows])  # (K, N, columns)
+        hats = np.stack([r[1] for r in rows]).reshape(len(rows), -1)  # (K, E)
+    for n, vid in enumerate(params.ids):
+        edges = params.edges_of_receiver(n)
+        nbs = mission.in_neighbours(vid)
+        cols = BASE_COLUMNS + tuple(f"gamma_hat_{j}" for j in nbs) + EXTRA_COLUMNS
+        fmt = ",".join(["%r"] * (_N_BASE - 2) + ["%d", "%d"] + ["%r"] * (len(cols) - _N_BASE))
+        text = ",".join(cols) + "\n"
+        if rows:
+            m = mats[:, n, :]
+            table = np.hstack([m[:, :_N_BASE], hats[:, edges], m[:, _N_BASE:]])
+            text += "\n".join(fmt % tuple(r) for r in table.tolist()) + "\n"
+        log_path(out_dir, vid).write_text(text, encoding="utf-8")

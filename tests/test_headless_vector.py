@@ -1,0 +1,49 @@
+"""The headless fleet stepped all at once flies what the vehicle-by-vehicle reference flies."""
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agent.commands.simulate import apply_overrides
+from agent.flightlog import read_flight_log
+from agent.headless import run_fleet
+from agent.headless_pervehicle import run_fleet_per_vehicle
+from protocol.mission import load_mission
+
+PAPER = Path(__file__).parents[1] / "configs" / "missions" / "paper.toml"
+
+
+def assert_same_logs(mission, a: Path, b: Path) -> None:
+    for i in mission.ids:
+        head_a = (a / f"flight-{i}.csv").read_text().split("\n", 1)[0]
+        head_b = (b / f"flight-{i}.csv").read_text().split("\n", 1)[0]
+        assert head_a == head_b
+        la, lb = read_flight_log(a / f"flight-{i}.csv"), read_flight_log(b / f"flight-{i}.csv")
+        assert len(la) == len(lb) > 100
+        for c in la.columns:
+            np.testing.assert_allclose(la[c], lb[c], rtol=0, atol=1e-9, err_msg=f"{i} {c}")
+
+
+@pytest.mark.parametrize(
+    ("trigger", "loss", "delay_s", "rest"),
+    [("event", 0.0, 0.0, False), ("event", 0.3, 0.06, False), ("periodic", 0.1, 0.0, True)],
+)
+def test_vectorised_fleet_writes_the_per_vehicle_logs(tmp_path, trigger, loss, delay_s, rest):
+    from agent.runtime.config import FlightTuning
+
+    mission = apply_overrides(load_mission(PAPER), trigger, None)
+    if rest:  # start from the hover, with uneven offsets
+        mission = dataclasses.replace(mission, vehicles=tuple(
+            dataclasses.replace(v, initial_offset_enu_m=(0.0, 2.0 * v.id - 5.0, 0.0))
+            for v in mission.vehicles))  # fmt: skip
+    tuning = FlightTuning(run_up_accel_m_s2=0.0) if rest else FlightTuning()
+    kw = dict(loss=loss, delay_s=delay_s, seed=7, tuning=tuning)
+    vec = run_fleet(mission, tmp_path / "vec", **kw)
+    ref = run_fleet_per_vehicle(mission, tmp_path / "ref", **kw)
+    assert (vec.messages_sent, vec.messages_lost) == (ref.messages_sent, ref.messages_lost)
+    assert vec.sim_time_s == ref.sim_time_s
+    if loss:
+        assert vec.messages_lost > 0
+    assert_same_logs(mission, tmp_path / "vec", tmp_path / "ref")
