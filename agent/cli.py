@@ -40,6 +40,7 @@ COMMANDS: dict[str, Command] = {
     "check": Command("agent.commands.check", "check a mission file and print its graph spectrum"),
     "plan": Command("agent.commands.plan", "plan collision-free Bezier trajectories"),
     "simulate": Command("agent.commands.simulate", "fly a mission headless, faster than real time"),
+    "sweep": Command("agent.commands.sweep", "Monte Carlo and parameter sweeps, every core"),
     "sim": Command("sim.cli", "run the bundled MAVLink quadrotor simulator"),
     "agent": Command("agent.runtime.cli", "run the agent of one vehicle"),
     "fleet": Command("agent.fleet", "fly a whole mission: simulator, agents, Zenoh, report"),

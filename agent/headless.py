@@ -53,7 +53,7 @@ import numpy as np
 
 from agent.core.coordination import Sample, Setpoint
 from agent.core.fleetcore import FleetParams, Received, fleet_start, fleet_step
-from agent.headless_guidance import FleetGuidance, write_logs
+from agent.headless_guidance import FleetGuidance, fleet_logs, write_logs
 from agent.runtime.config import FlightTuning
 from protocol.mission import Mission
 from sim.pointmass import PointMass, VehicleModel
@@ -95,7 +95,7 @@ class InMemoryBus:
 
 @dataclass(frozen=True)
 class FleetRun:
-    out_dir: Path
+    out_dir: Path | None
     vehicles: tuple[int, ...]
     sim_time_s: float  # mission time flown from t = 0 (the run-up before it not counted)
     wall_time_s: float
@@ -104,6 +104,7 @@ class FleetRun:
     loss: float
     delay_s: float
     seed: int
+    logs: dict | None = None  # {id: FlightLog} when asked for (run_fleet(keep_logs=True))
 
 
 class FleetBus:
@@ -182,7 +183,7 @@ class _Models:
 
 def run_fleet(
     mission: Mission,
-    out_dir: str | Path,
+    out_dir: str | Path | None,
     *,
     loss: float = 0.0,
     delay_s: float = 0.0,
@@ -190,11 +191,14 @@ def run_fleet(
     model: VehicleModel | None = None,
     tuning: FlightTuning | None = None,
     max_time_factor: float = 2.0,
+    keep_logs: bool = False,
 ) -> FleetRun:
-    """Fly `mission` headless and write flight-<id>.csv for every vehicle into `out_dir`."""
+    """Fly `mission` headless and write flight-<id>.csv for every vehicle into `out_dir`
+    (`out_dir` None: write nothing; `keep_logs`: the logs in memory in `FleetRun.logs`)."""
     wall0 = time.perf_counter()
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = None if out_dir is None else Path(out_dir)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
     tuning = tuning or FlightTuning()
     params = FleetParams.from_mission(mission)
     bus = FleetBus(params, loss, delay_s, seed)
@@ -235,7 +239,8 @@ def run_fleet(
             models.step(*sp, dt)
             k += 1
     finally:
-        write_logs(out, mission, params, rows)
+        if out is not None:
+            write_logs(out, mission, params, rows)
     return FleetRun(
         out_dir=out,
         vehicles=mission.ids,
@@ -246,4 +251,5 @@ def run_fleet(
         loss=loss,
         delay_s=delay_s,
         seed=seed,
+        logs=fleet_logs(mission, params, rows) if keep_logs else None,
     )

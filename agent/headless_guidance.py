@@ -12,6 +12,7 @@ Public API:
     FleetGuidance(mission, params, tuning, period_s): .run_up_start_enu_m, .run_up_s,
         .run_up(t_s) -> (pos, vel, acc), .tick(fleet_tick, pos, inbox, first, dt_s)
         -> ((pos, vel, acc) for the models, log row), .all_done(t_s)
+    fleet_logs(mission, params, rows) -> {id: FlightLog}   (in memory, as read back)
     write_logs(out_dir, mission, params, rows)
 """
 
@@ -23,7 +24,7 @@ import numpy as np
 
 from agent.core.coordination import CoordinatorParams
 from agent.core.fleetcore import FleetParams, FleetTick, Received
-from agent.flightlog import BASE_COLUMNS, log_path
+from agent.flightlog import BASE_COLUMNS, FlightLog, log_path
 from agent.runtime.agent import EXTRA_COLUMNS
 from agent.runtime.config import FlightTuning
 from agent.runtime.guidance import arrival_brake, vehicle_run_up
@@ -141,19 +142,36 @@ class FleetGuidance:
         return (sp_pos + corr, sp_vel, sp_acc), (row, tick.gamma_hat)
 
 
-def write_logs(out_dir: Path, mission: Mission, params: FleetParams, rows: list) -> None:
-    """flight-<id>.csv of every vehicle, as FlightLogWriter writes them row by row."""
+def fleet_tables(mission: Mission, params: FleetParams, rows: list) -> dict:
+    """{vehicle id: (columns, (K, C) values)} of every vehicle's flight log."""
     if rows:
         mats = np.stack([r[0] for r in rows])  # (K, N, columns)
         hats = np.stack([r[1] for r in rows]).reshape(len(rows), -1)  # (K, E)
+    out = {}
     for n, vid in enumerate(params.ids):
-        edges = params.edges_of_receiver(n)
         nbs = mission.in_neighbours(vid)
         cols = BASE_COLUMNS + tuple(f"gamma_hat_{j}" for j in nbs) + EXTRA_COLUMNS
-        fmt = ",".join(["%r"] * (_N_BASE - 2) + ["%d", "%d"] + ["%r"] * (len(cols) - _N_BASE))
-        text = ",".join(cols) + "\n"
         if rows:
             m = mats[:, n, :]
+            edges = params.edges_of_receiver(n)
             table = np.hstack([m[:, :_N_BASE], hats[:, edges], m[:, _N_BASE:]])
+        else:
+            table = np.zeros((0, len(cols)))
+        out[vid] = (cols, table)
+    return out
+
+
+def fleet_logs(mission: Mission, params: FleetParams, rows: list) -> dict[int, FlightLog]:
+    """The flight logs in memory, as `read_flight_log` would read the written files."""
+    return {vid: FlightLog(vid, {c: table[:, k] for k, c in enumerate(cols)})
+            for vid, (cols, table) in fleet_tables(mission, params, rows).items()}  # fmt: skip
+
+
+def write_logs(out_dir: Path, mission: Mission, params: FleetParams, rows: list) -> None:
+    """flight-<id>.csv of every vehicle, as FlightLogWriter writes them row by row."""
+    for vid, (cols, table) in fleet_tables(mission, params, rows).items():
+        fmt = ",".join(["%r"] * (_N_BASE - 2) + ["%d", "%d"] + ["%r"] * (len(cols) - _N_BASE))
+        text = ",".join(cols) + "\n"
+        if len(table):
             text += "\n".join(fmt % tuple(r) for r in table.tolist()) + "\n"
         log_path(out_dir, vid).write_text(text, encoding="utf-8")

@@ -83,22 +83,7 @@ def apply_overrides(mission: Mission, trigger: str | None, h: float | None) -> M
     return dataclasses.replace(mission, trigger=trig)
 
 
-def simulate(
-    mission: Mission,
-    out: Path,
-    *,
-    loss: float = 0.0,
-    delay_s: float = 0.0,
-    seed: int = 0,
-    start_moving: bool = True,
-    figures: bool = True,
-    model: str = "pointmass",
-    airframe: str | None = None,
-) -> dict:
-    from agent.headless import run_fleet
-    from agent.report import write_report
-    from agent.runtime.config import FlightTuning
-
+def _checked(loss: float, delay_s: float, seed: int, airframe: str | None) -> str:
     if not (math.isfinite(loss) and 0.0 <= loss < 1.0):
         raise ConfigError(f"--loss: must be within [0, 1), got {loss!r}")
     if seed < 0:
@@ -108,9 +93,17 @@ def simulate(
     from sim.airframe import airframe as named_airframe
 
     try:
-        airframe_name = named_airframe(airframe).name
+        return named_airframe(airframe).name
     except ConfigError as exc:
         raise ConfigError(f"--airframe: {exc}") from None
+
+
+def _fly(mission, out, loss, delay_s, seed, start_moving, model, airframe, keep_logs=False):
+    """(the run, the summary's extras) of one headless flight."""
+    from agent.headless import run_fleet
+    from agent.runtime.config import FlightTuning
+
+    airframe_name = _checked(loss, delay_s, seed, airframe)
     run = run_fleet(
         mission,
         out,
@@ -119,6 +112,7 @@ def simulate(
         seed=seed,
         model=MODELS[model](airframe),
         tuning=FlightTuning() if start_moving else FlightTuning(run_up_accel_m_s2=0.0),
+        keep_logs=keep_logs,
     )
     t = mission.trigger
     extra = {
@@ -132,14 +126,56 @@ def simulate(
         "airframe": airframe_name,
         "start": "moving" if start_moving else "rest",
     }
+    return run, extra
+
+
+def simulate(
+    mission: Mission,
+    out: Path,
+    *,
+    loss: float = 0.0,
+    delay_s: float = 0.0,
+    seed: int = 0,
+    start_moving: bool = True,
+    figures: bool = True,
+    model: str = "pointmass",
+    airframe: str | None = None,
+) -> dict:
+    from agent.report import write_report
+
+    run, extra = _fly(mission, out, loss, delay_s, seed, start_moving, model, airframe)
     return write_report(
         mission,
         out,
-        trigger=t.kind,
+        trigger=mission.trigger.kind,
         sim_time_s=run.sim_time_s,
         wall_time_s=run.wall_time_s,
         extra=extra,
         figures=figures,
+    )
+
+
+def simulate_in_memory(
+    mission: Mission,
+    *,
+    loss: float = 0.0,
+    delay_s: float = 0.0,
+    seed: int = 0,
+    start_moving: bool = True,
+    model: str = "pointmass",
+    airframe: str | None = None,
+) -> dict:
+    """The summary `simulate` would write, from the logs in memory (nothing written)."""
+    from agent.report import summarize
+
+    run, extra = _fly(mission, None, loss, delay_s, seed, start_moving, model, airframe, True)
+    return summarize(
+        mission,
+        run.logs,
+        trigger=mission.trigger.kind,
+        sim_time_s=run.sim_time_s,
+        wall_time_s=run.wall_time_s,
+        extra=extra,
     )
 
 
