@@ -13,7 +13,7 @@ Public API:
         .run_up(t_s) -> (pos, vel, acc), .tick(fleet_tick, pos, inbox, first, dt_s)
         -> ((pos, vel, acc) for the models, log row), .all_done(t_s)
     fleet_logs(mission, params, rows) -> {id: FlightLog}   (in memory, as read back)
-    write_logs(out_dir, mission, params, rows)
+    write_logs(out_dir, mission, params, rows),  write_flight_logs(out_dir, logs)
 """
 
 from __future__ import annotations
@@ -167,11 +167,18 @@ def fleet_logs(mission: Mission, params: FleetParams, rows: list) -> dict[int, F
             for vid, (cols, table) in fleet_tables(mission, params, rows).items()}  # fmt: skip
 
 
-def write_logs(out_dir: Path, mission: Mission, params: FleetParams, rows: list) -> None:
-    """flight-<id>.csv of every vehicle, as FlightLogWriter writes them row by row."""
-    for vid, (cols, table) in fleet_tables(mission, params, rows).items():
-        fmt = ",".join(["%r"] * (_N_BASE - 2) + ["%d", "%d"] + ["%r"] * (len(cols) - _N_BASE))
+def write_flight_logs(out_dir: Path, logs: dict[int, FlightLog]) -> None:
+    """flight-<id>.csv of every log, as FlightLogWriter writes them row by row."""
+    for vid, log in logs.items():
+        cols = tuple(log.columns)
+        table = np.column_stack([log.columns[c] for c in cols]) if cols else np.zeros((0, 0))
+        fmt = ",".join("%d" if c in ("sent", "arrived") else "%r" for c in cols)
         text = ",".join(cols) + "\n"
         if len(table):
             text += "\n".join(fmt % tuple(r) for r in table.tolist()) + "\n"
         log_path(out_dir, vid).write_text(text, encoding="utf-8")
+
+
+def write_logs(out_dir: Path, mission: Mission, params: FleetParams, rows: list) -> None:
+    """flight-<id>.csv of every vehicle, as FlightLogWriter writes them row by row."""
+    write_flight_logs(out_dir, fleet_logs(mission, params, rows))

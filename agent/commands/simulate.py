@@ -10,13 +10,16 @@ compared; all of them are recorded in the summary. Vehicles reach p_d,i(0) + off
 flying at the desired velocity after the agent's run-up (the paper's mid-mission disturbance),
 or hovering there with `--start-at-rest` (the agent's run_up_accel_m_s2 = 0). `--airframe`
 names the vehicles' airframe (sim.airframe; default PX4's SIH quad) for either model.
-wall_time_s counts the flight only, not the figures.
+wall_time_s counts the flight only: not the figures, nor the logs (formatted and written by a
+worker process on the other core while the summary and the figures are made from the same logs
+in memory; the command waits for it).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 from pathlib import Path
 
@@ -141,17 +144,46 @@ def simulate(
     model: str = "pointmass",
     airframe: str | None = None,
 ) -> dict:
-    from agent.report import write_report
+    import multiprocessing
 
-    run, extra = _fly(mission, out, loss, delay_s, seed, start_moving, model, airframe)
-    return write_report(
+    from agent.headless_guidance import write_flight_logs
+    from agent.report import TRUTH_FILE, truth_separation
+
+    Path(out).mkdir(parents=True, exist_ok=True)
+    run, extra = _fly(mission, None, loss, delay_s, seed, start_moving, model, airframe, True)
+    # The logs are formatted and written by a worker on the other core while this process
+    # summarises and draws from the same logs in memory; the command waits for it.
+    writer = multiprocessing.get_context("fork").Process(
+        target=write_flight_logs, args=(Path(out), run.logs), name="cpf-log-writer"
+    )
+    writer.start()
+    try:
+        truth = Path(out) / TRUTH_FILE
+        if truth.is_file():
+            extra = {**truth_separation(truth, mission), **extra}
+        summary = _summary(mission, run, extra)
+        if figures:
+            from agent.report import draw_figures
+
+            summary["figures"] = [p.name for p in draw_figures(mission, run.logs, out)]
+    finally:
+        writer.join()
+    if writer.exitcode != 0:
+        raise ConfigError(f"--out {out}: could not write the flight logs")
+    (Path(out) / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _summary(mission: Mission, run, extra: dict) -> dict:
+    from agent.report import summarize
+
+    return summarize(
         mission,
-        out,
+        run.logs,
         trigger=mission.trigger.kind,
         sim_time_s=run.sim_time_s,
         wall_time_s=run.wall_time_s,
         extra=extra,
-        figures=figures,
     )
 
 
@@ -166,17 +198,8 @@ def simulate_in_memory(
     airframe: str | None = None,
 ) -> dict:
     """The summary `simulate` would write, from the logs in memory (nothing written)."""
-    from agent.report import summarize
-
     run, extra = _fly(mission, None, loss, delay_s, seed, start_moving, model, airframe, True)
-    return summarize(
-        mission,
-        run.logs,
-        trigger=mission.trigger.kind,
-        sim_time_s=run.sim_time_s,
-        wall_time_s=run.wall_time_s,
-        extra=extra,
-    )
+    return _summary(mission, run, extra)
 
 
 def run(args: argparse.Namespace) -> int:
