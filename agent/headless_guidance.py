@@ -71,6 +71,16 @@ class FleetGuidance:
         self.rx = np.zeros(n)
         self.tx = np.zeros(n)
         self.setpoints = 0
+        self._chunk = np.empty((0, n, _N_BASE + len(EXTRA_COLUMNS)))
+        self._used = 0
+
+    def _row(self) -> np.ndarray:
+        """The next log row of every vehicle, (N, columns), in preallocated chunks."""
+        if self._used == len(self._chunk):
+            self._chunk = np.empty((256,) + self._chunk.shape[1:])
+            self._used = 0
+        self._used += 1
+        return self._chunk[self._used - 1]
 
     def run_up(self, t_s: float):
         """run_up_tick of every vehicle at mission time `t_s` ≤ 0."""
@@ -131,14 +141,29 @@ class FleetGuidance:
             corr = corr.copy()
             corr[b] = corr[b] * fade[:, None]
         self.setpoints += 1
-        sent = tick.fire | first
-        zero = np.zeros(p.n)
-        row = np.column_stack([
-            np.full(p.n, tick.t_s), tick.gamma, tick.gamma_dot, tick.gamma_ddot,
-            np.full(p.n, tick.gamma_dot_d), e_pf_m, pos, sp_pos, sp_vel, sp_acc, tick.alpha,
-            np.full(p.n, tick.h), tick.self_error, sent, tick.arrived,
-            self.rx, zero, self.tx, zero, zero, np.full(p.n, float(self.setpoints)), corr, pos,
-        ])  # fmt: skip
+        row = self._row()
+        row[:, 0] = tick.t_s
+        row[:, 1] = tick.gamma
+        row[:, 2] = tick.gamma_dot
+        row[:, 3] = tick.gamma_ddot
+        row[:, 4] = tick.gamma_dot_d
+        row[:, 5] = e_pf_m
+        row[:, 6:9] = pos
+        row[:, 9:12] = sp_pos
+        row[:, 12:15] = sp_vel
+        row[:, 15:18] = sp_acc
+        row[:, 18] = tick.alpha
+        row[:, 19] = tick.h
+        row[:, 20] = tick.self_error
+        row[:, 21] = tick.fire | first
+        row[:, 22] = tick.arrived
+        row[:, 23] = self.rx
+        row[:, 24] = 0.0  # rx_dropped
+        row[:, 25] = self.tx
+        row[:, 26:28] = 0.0  # late_ticks, telemetry_age_s
+        row[:, 28] = self.setpoints
+        row[:, 29:32] = corr
+        row[:, 32:35] = pos
         return (sp_pos + corr, sp_vel, sp_acc), (row, tick.gamma_hat)
 
 

@@ -132,19 +132,27 @@ class PointMass:
         p = self.p
         xy = np.hypot(v[..., 0], v[..., 1])
         over = xy > p.vel_max_xy_m_s
-        scale = np.where(over, p.vel_max_xy_m_s / np.where(over, xy, 1.0), 1.0)[..., None]
-        up = np.minimum(np.maximum(v[..., 2:], -p.vel_max_down_m_s), p.vel_max_up_m_s)
-        return np.concatenate([v[..., :2] * scale, up], axis=-1)
+        z = v[..., 2]
+        z_over = (z > p.vel_max_up_m_s) | (z < -p.vel_max_down_m_s)
+        if not (over.any() or z_over.any()):  # the common case: nothing to limit
+            return v
+        out = v.copy()
+        out[..., :2] *= np.where(over, p.vel_max_xy_m_s / np.where(over, xy, 1.0), 1.0)[..., None]
+        out[..., 2] = np.minimum(np.maximum(z, -p.vel_max_down_m_s), p.vel_max_up_m_s)
+        return out
 
     def _limit_acc(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(the limited acceleration, whether it was limited) per vehicle."""
         top = self.p.acc_max_up_m_s2
         xy = np.hypot(a[..., 0], a[..., 1])
         over = xy > self._acc_xy_max
-        scale = np.where(over, self._acc_xy_max / np.where(over, xy, 1.0), 1.0)[..., None]
-        up = np.minimum(np.maximum(a[..., 2:], -top), top)
         saturated = over | (np.abs(a[..., 2]) > top)
-        return np.concatenate([a[..., :2] * scale, up], axis=-1), saturated
+        if not saturated.any():
+            return a, saturated
+        out = a.copy()
+        out[..., :2] *= np.where(over, self._acc_xy_max / np.where(over, xy, 1.0), 1.0)[..., None]
+        out[..., 2] = np.minimum(np.maximum(a[..., 2], -top), top)
+        return out, saturated
 
     def step(self, state: PointMassState, setpoint: EnuSetpoint, dt_s: float) -> PointMassState:
         """One control period; the arrays may be (3,) for one vehicle or (N, 3) for a fleet."""
@@ -162,7 +170,11 @@ class PointMass:
             acc_raw = sp_acc + self._k_vel * err + self._k_int * vi
             acc_cmd, saturated = self._limit_acc(acc_raw)
             # anti-windup: integrate only when not saturated
-            vi = np.where(saturated[..., None], vi, vi + err * h)
+            vi = (
+                np.where(saturated[..., None], vi, vi + err * h)
+                if saturated.any()
+                else vi + err * h
+            )
             acc = acc_cmd + (acc - acc_cmd) * keep
             vel = vel + (acc - p.drag_per_s * vel) * h
             pos = pos + vel * h

@@ -80,6 +80,22 @@ class BezierStack:
             out[idx] = val
         return out
 
+    def all(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(position, velocity, acceleration) at once, the powers of τ and 1 − τ shared."""
+        if not self._one:
+            return self.position(t_s), self.velocity(t_s), self.acceleration(t_s)
+        _, pts, d1, d2 = self._groups[0]
+        m = pts.shape[1] - 1
+        tau = np.minimum(np.maximum(np.asarray(t_s, float) / self.t_f_s, 0.0), 1.0)[:, None]
+        k = np.arange(m + 1)
+        up, down = tau**k, (1.0 - tau) ** k
+        out = []
+        for q in (pts, d1, d2):
+            d = q.shape[1] - 1
+            basis = _binomials(d)[0] * up[:, : d + 1] * down[:, d::-1]
+            out.append(np.einsum("nk,nkd->nd", basis, q))
+        return out[0], out[1], out[2]
+
     def position(self, t_s: np.ndarray) -> np.ndarray:
         return self._eval(1, t_s)
 
@@ -235,11 +251,12 @@ def fleet_start(params: FleetParams, t_s: float) -> FleetState:
 
 
 def _receive(params: FleetParams, state: FleetState, rx: Received | None, t_s: float):
-    held = [a.copy() for a in (state.held_t_s, state.held_seq, state.held_gamma,
-                               state.held_gamma_dot)]  # fmt: skip
-    stale, bad = state.ignored_stale.copy(), state.ignored_malformed.copy()
-    if rx is None or len(rx) == 0:
+    held = [state.held_t_s, state.held_seq, state.held_gamma, state.held_gamma_dot]
+    stale, bad = state.ignored_stale, state.ignored_malformed
+    if rx is None or len(rx) == 0:  # states are never changed in place: share the arrays
         return held, stale, bad
+    held = [a.copy() for a in held]
+    stale, bad = stale.copy(), bad.copy()
     t, g, gd = rx.t_s, rx.gamma, rx.gamma_dot
     with np.errstate(invalid="ignore"):
         ok = np.isfinite(t) & np.isfinite(g) & np.isfinite(gd)
@@ -291,29 +308,32 @@ def fleet_step(
     )
     g, gd = x[:n], v[:n]
     arrived = state.arrived | (g >= t_f)
-    gamma = np.where(arrived, t_f, g)
-    gamma_dot = np.where(arrived, 0.0, gd)
+    some = bool(arrived.any())  # else the np.where's below would change nothing
+    gamma = np.where(arrived, t_f, g) if some else g
+    gamma_dot = np.where(arrived, 0.0, gd) if some else gd
     gh, gdh = _clamped(params, x[n : n + e], v[n : n + e])
     coupling = np.bincount(params.recv, weights=gamma[params.recv] - gh, minlength=params.n)
 
-    traj = params.trajectories
-    pd, pd_dot = traj.position(gamma), traj.velocity(gamma)
+    pd, pd_dot, pd_ddot = params.trajectories.all(gamma)
     e_pf = np.asarray(pos_enu_m, dtype=float) - pd
     speed = np.sqrt(np.einsum("nd,nd->n", pd_dot, pd_dot))
     alpha = gains.k_pf * np.einsum("nd,nd->n", pd_dot, e_pf) / (speed + gains.eta)
     gamma_dot_d = params.pace.rate(t_s)
-    u = np.where(arrived, 0.0, -gains.a * coupling + alpha)
-    gamma_ddot = np.where(arrived, 0.0, -b * (gamma_dot - gamma_dot_d) + u)
+    u = -gains.a * coupling + alpha
+    gamma_ddot = -b * (gamma_dot - gamma_dot_d) + u
+    if some:
+        u, gamma_ddot = np.where(arrived, 0.0, u), np.where(arrived, 0.0, gamma_ddot)
 
     h = threshold(params.trigger, t_s)
     own_hat, _ = _clamped(params, x[n + e :], v[n + e :])
     self_error = np.abs(own_hat - gamma)
     fire = t_s > state.own_t_s if params.trigger.kind == "periodic" else self_error > h
     seq = state.seq + fire
-    keep = arrived[:, None]
-    vel = np.where(keep, 0.0, pd_dot * gamma_dot[:, None])
-    acc_d = traj.acceleration(gamma) * (gamma_dot**2)[:, None] + pd_dot * gamma_ddot[:, None]
-    acc = np.where(keep, 0.0, acc_d)
+    vel = pd_dot * gamma_dot[:, None]
+    acc = pd_ddot * (gamma_dot**2)[:, None] + pd_dot * gamma_ddot[:, None]
+    if some:
+        keep = arrived[:, None]
+        vel, acc = np.where(keep, 0.0, vel), np.where(keep, 0.0, acc)
     new_state = FleetState(
         t_s, gamma, gamma_dot, u, arrived, seq,
         np.where(fire, t_s, state.own_t_s), np.where(fire, gamma, state.own_gamma),
