@@ -43,6 +43,7 @@ Public API:
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import time
 from collections import deque
@@ -53,7 +54,7 @@ import numpy as np
 
 from agent.core.coordination import Sample, Setpoint
 from agent.core.fleetcore import FleetParams, Received, fleet_start, fleet_step
-from agent.headless_guidance import FleetGuidance, fleet_logs, write_logs
+from agent.headless_guidance import FleetGuidance, fleet_logs, write_flight_logs
 from agent.runtime.config import FlightTuning
 from protocol.mission import Mission
 from sim.pointmass import PointMass, VehicleModel
@@ -195,61 +196,101 @@ def run_fleet(
 ) -> FleetRun:
     """Fly `mission` headless and write flight-<id>.csv for every vehicle into `out_dir`
     (`out_dir` None: write nothing; `keep_logs`: the logs in memory in `FleetRun.logs`)."""
-    wall0 = time.perf_counter()
     out = None if out_dir is None else Path(out_dir)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
+    (run,) = run_batch([mission], [(loss, delay_s, seed)], model=model, tuning=tuning,
+                       max_time_factor=max_time_factor, out_dirs=[out])  # fmt: skip
+    return run if keep_logs else dataclasses.replace(run, logs=None)
+
+
+def run_batch(
+    missions: list[Mission],
+    buses: list[tuple[float, float, int]],
+    *,
+    model: VehicleModel | None = None,
+    tuning: FlightTuning | None = None,
+    max_time_factor: float = 2.0,
+    out_dirs: list[Path | None] | None = None,
+) -> list[FleetRun]:
+    """Fly independent fleets of one mission geometry (the same paths, pace and t_f; gains,
+    thresholds, trigger kinds and offsets may differ) as one vectorised fleet, each with its
+    own bus (loss, delay_s, seed) and its own end; each run exactly as alone. The logs of run
+    r are kept in memory and, if `out_dirs[r]`, written there; wall_time_s is the batch's
+    wall time shared out evenly."""
+    wall0 = time.perf_counter()
     tuning = tuning or FlightTuning()
-    params = FleetParams.from_mission(mission)
-    bus = FleetBus(params, loss, delay_s, seed)
-    dt = 1.0 / mission.rate_hz
-    guide = FleetGuidance(mission, params, tuning, dt)
+    fleets = [FleetParams.from_mission(m) for m in missions]
+    params = fleets[0] if len(fleets) == 1 else FleetParams.batch(fleets)
+    nets = [FleetBus(f, *b) for f, b in zip(fleets, buses, strict=True)]
+    edge0 = np.cumsum([0] + [f.recv.size for f in fleets])
+    dt = 1.0 / missions[0].rate_hz
+    guide = FleetGuidance(missions, params, tuning, dt)
     models = _Models(model or PointMass(), guide.run_up_start_enu_m)
     k = -int(round(float(guide.run_up_s.max()) / dt))
-    k_max = int(np.ceil(max_time_factor * mission.duration_s / dt))
+    k_max = int(np.ceil(max_time_factor * missions[0].duration_s / dt))
+    ends: list[int | None] = [None] * len(missions)
     rows = []
-    try:
-        while k < 0:  # hover at the run-up start, then the run-up (no log rows, as the agent)
-            models.step(*guide.run_up(k * dt), dt)
-            k += 1
-        state = None
-        n = np.arange(params.n)
-        while k <= k_max:
-            t = k * dt
-            inbox = bus.deliver(t)  # everyone's inbox is taken before anyone steps
-            first = state is None
-            if first:
-                state = fleet_start(params, t)
-            pos = models.position_enu_m()
-            state, tick = fleet_step(params, state, t, pos, inbox)
-            if first:  # each vehicle's initial transmission, then its event, in id order
-                fired = tick.fire.astype(int)
-                who = np.repeat(n, 1 + fired)
-                seq = np.concatenate([[0, 1] if f else [0] for f in fired])
-                g = np.where(seq == 0, params.gamma0, tick.gamma[who])
-                gd = np.where(seq == 0, params.gamma_dot0, tick.gamma_dot[who])
-                bus.publish(who, seq, t, g, gd)
-            else:
-                who = n[tick.fire]
-                bus.publish(who, tick.seq[who], t, tick.gamma[who], tick.gamma_dot[who])
-            sp, row = guide.tick(tick, pos, inbox, first, dt)
-            rows.append(row)
-            if guide.all_done(t):
-                break
-            models.step(*sp, dt)
-            k += 1
-    finally:
-        if out is not None:
-            write_logs(out, mission, params, rows)
-    return FleetRun(
-        out_dir=out,
-        vehicles=mission.ids,
-        sim_time_s=min(k, k_max) * dt,
-        wall_time_s=time.perf_counter() - wall0,
-        messages_sent=bus.sent,
-        messages_lost=bus.lost,
-        loss=loss,
-        delay_s=delay_s,
-        seed=seed,
-        logs=fleet_logs(mission, params, rows) if keep_logs else None,
-    )
+    while k < 0:  # hover at the run-up start, then the run-up (no log rows, as the agent)
+        models.step(*guide.run_up(k * dt), dt)
+        k += 1
+    state = None
+    while k <= k_max:
+        t = k * dt
+        got = [(r, net.deliver(t)) for r, net in enumerate(nets)]  # before anyone steps
+        inbox = _merge([(rx, edge0[r]) for r, rx in got if rx is not None])
+        first = state is None
+        if first:
+            state = fleet_start(params, t)
+        pos = models.position_enu_m()
+        state, tick = fleet_step(params, state, t, pos, inbox)
+        for r, (net, sl) in enumerate(zip(nets, guide.runs, strict=True)):
+            if ends[r] is None:  # a run that has ended (its last row written) sends no more
+                _publish(net, tick, sl, t, first, fleets[r])
+        sp, row = guide.tick(tick, pos, inbox, first, dt)
+        rows.append(row)
+        for r, done in enumerate(guide.done(t)):
+            if done and ends[r] is None:
+                ends[r] = k
+        if None not in ends:
+            break
+        models.step(*sp, dt)
+        k += 1
+    wall = (time.perf_counter() - wall0) / len(missions)
+    out = []
+    for r, m in enumerate(missions):
+        end = k_max if ends[r] is None else ends[r]
+        sl, es = guide.runs[r], slice(int(edge0[r]), int(edge0[r + 1]))
+        logs = fleet_logs(m, fleets[r], [(a[sl], g[es]) for a, g in rows[: end + 1]])
+        if out_dirs and out_dirs[r] is not None:
+            Path(out_dirs[r]).mkdir(parents=True, exist_ok=True)
+            write_flight_logs(Path(out_dirs[r]), logs)
+        out.append(FleetRun(out_dirs[r] if out_dirs else None, m.ids, end * dt, wall,
+                            nets[r].sent, nets[r].lost, *buses[r], logs))  # fmt: skip
+    return out
+
+
+def _merge(parts: list[tuple[Received, int]]) -> Received | None:
+    if not parts:
+        return None
+    if len(parts) == 1 and parts[0][1] == 0:
+        return parts[0][0]
+    cols = [np.concatenate([getattr(rx, f) + (o if f == "edge" else 0) for rx, o in parts])
+            for f in ("edge", "seq", "t_s", "gamma", "gamma_dot")]  # fmt: skip
+    return Received(*cols)
+
+
+def _publish(net: FleetBus, tick, sl: slice, t: float, first: bool, fleet: FleetParams) -> None:
+    """Fleet `sl`'s transmissions of this tick: on the first, each vehicle's initial sample
+    and then its event, in id order; afterwards its events."""
+    fire = tick.fire[sl]
+    if first:
+        n = np.arange(fire.size)
+        who = np.repeat(n, 1 + fire.astype(int))
+        seq = np.concatenate([[0, 1] if f else [0] for f in fire]).astype(int)
+        g = np.where(seq == 0, fleet.gamma0, tick.gamma[sl][who])
+        gd = np.where(seq == 0, fleet.gamma_dot0, tick.gamma_dot[sl][who])
+        net.publish(who, seq, t, g, gd)
+    elif fire.any():
+        who = np.flatnonzero(fire)
+        net.publish(who, tick.seq[sl][who], t, tick.gamma[sl][who], tick.gamma_dot[sl][who])

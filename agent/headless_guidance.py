@@ -9,9 +9,9 @@ with `agent.flightlog.FlightLogWriter`'s columns and text (shortest repr of ever
 vectorised run's logs read back exactly as a per-vehicle run's.
 
 Public API:
-    FleetGuidance(mission, params, tuning, period_s): .run_up_start_enu_m, .run_up_s,
+    FleetGuidance(missions, params, tuning, period_s): .run_up_start_enu_m, .run_up_s,
         .run_up(t_s) -> (pos, vel, acc), .tick(fleet_tick, pos, inbox, first, dt_s)
-        -> ((pos, vel, acc) for the models, log row), .all_done(t_s)
+        -> ((pos, vel, acc) for the models, log row), .done(t_s) -> per fleet of the batch
     fleet_logs(mission, params, rows) -> {id: FlightLog}   (in memory, as read back)
     write_logs(out_dir, mission, params, rows),  write_flight_logs(out_dir, logs)
 """
@@ -48,14 +48,21 @@ def _segment(start, v0, acc, duration, tau_s):
 
 class FleetGuidance:
     def __init__(
-        self, mission: Mission, params: FleetParams, tuning: FlightTuning, period_s: float
+        self,
+        missions: Mission | list[Mission],
+        params: FleetParams,
+        tuning: FlightTuning,
+        period_s: float,
     ) -> None:
-        self.params, self.tuning, self.envelope = params, tuning, mission.envelope
-        self._scalar = [CoordinatorParams.from_mission(mission, i) for i in params.ids]
+        missions = [missions] if isinstance(missions, Mission) else list(missions)
+        self.params, self.tuning, self.envelope = params, tuning, missions[0].envelope
+        self._scalar = [CoordinatorParams.from_mission(m, i) for m in missions for i in m.ids]
+        offsets = [m.vehicle(i).initial_offset_enu_m for m in missions for i in m.ids]
+        bounds = np.cumsum([0] + [len(m.ids) for m in missions])
+        self.runs = [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
         segs = []
-        for p in self._scalar:
-            off = np.array(mission.vehicle(p.vehicle_id).initial_offset_enu_m)
-            staging = p.trajectory.position(0.0) + off
+        for p, off in zip(self._scalar, offsets, strict=True):
+            staging = p.trajectory.position(0.0) + np.array(off)
             segs.append(vehicle_run_up(p, staging, tuning.run_up_accel_m_s2, period_s))
         self.run_up_s = np.array([s.duration_s for s in segs])
         self._ru = [np.array([getattr(s, f) for s in segs]) for f in
@@ -89,12 +96,18 @@ class FleetGuidance:
         pos, vel, acc_out, _ = _segment(start, v0, acc, self.run_up_s, tau)
         return pos, vel, acc_out
 
-    def all_done(self, t_s: float) -> bool:
-        """Every vehicle has held `arrival_hold_s` (or its braking, if longer) after arrival."""
-        if np.isnan(self.arrived_s).any():
-            return False
-        done = self.arrived_s + np.maximum(self.tuning.arrival_hold_s, self._br[3])
-        return t_s >= float(done.max()) - 1e-9
+    def done(self, t_s: float) -> list[bool]:
+        """Per fleet of the batch: every vehicle has held `arrival_hold_s` (or its braking,
+        if longer) after its arrival."""
+        out = []
+        for sl in self.runs:
+            arrived = self.arrived_s[sl]
+            if np.isnan(arrived).any():
+                out.append(False)
+                continue
+            ends = arrived + np.maximum(self.tuning.arrival_hold_s, self._br[3][sl])
+            out.append(t_s >= float(ends.max()) - 1e-9)
+        return out
 
     def _pf_integral(self, tick: FleetTick, dt_s: float) -> None:
         tu = self.tuning

@@ -47,3 +47,29 @@ def test_vectorised_fleet_writes_the_per_vehicle_logs(tmp_path, trigger, loss, d
     if loss:
         assert vec.messages_lost > 0
     assert_same_logs(mission, tmp_path / "vec", tmp_path / "ref")
+
+
+def test_a_batch_of_fleets_flies_each_exactly_as_alone(tmp_path):
+    """Different thresholds, trigger kinds, gains, offsets and buses side by side in one
+    vectorised fleet: every run's logs, messages and end are those of the run alone."""
+    from agent.headless import run_batch
+
+    base = load_mission(PAPER)
+    trig = base.trigger
+    missions = [
+        base,
+        dataclasses.replace(base, trigger=dataclasses.replace(trig, kind="periodic")),
+        dataclasses.replace(base, trigger=dataclasses.replace(trig, c1=0.1, c2=0.2, c3=0.5),
+                            gains=dataclasses.replace(base.gains, a=2.0, b=6.0, k_pf=0.8)),
+        dataclasses.replace(base, vehicles=tuple(
+            dataclasses.replace(v, initial_offset_enu_m=(1.0, -3.0 * v.id + 8.0, 0.0))
+            for v in base.vehicles)),
+    ]  # fmt: skip
+    buses = [(0.0, 0.0, 0), (0.2, 0.0, 3), (0.3, 0.06, 4), (0.1, 0.02, 9)]
+    batch = run_batch(missions, buses, out_dirs=[tmp_path / f"b{r}" for r in range(4)])
+    for r, (m, (loss, delay, seed)) in enumerate(zip(missions, buses, strict=True)):
+        alone = run_fleet(m, tmp_path / f"a{r}", loss=loss, delay_s=delay, seed=seed)
+        assert (batch[r].messages_sent, batch[r].messages_lost, batch[r].sim_time_s) == (
+            alone.messages_sent, alone.messages_lost, alone.sim_time_s)  # fmt: skip
+        assert_same_logs(m, tmp_path / f"b{r}", tmp_path / f"a{r}")
+    assert len({b.messages_sent for b in batch}) == 4

@@ -50,6 +50,7 @@ class BezierStack:
     def __init__(self, trajectories: list[Bezier] | tuple[Bezier, ...]) -> None:
         self.t_f_s = float(trajectories[0].t_f_s)
         self.n = len(trajectories)
+        self.trajectories = tuple(trajectories)
         degrees = sorted({b.degree for b in trajectories})
         self._groups = []
         for m in degrees:
@@ -116,7 +117,7 @@ def _table(pace: PaceSchedule):
     return starts, ends, rate0, slope, np.where(np.isfinite(starts), starts, 0.0)
 
 
-def propagate_many(pace: PaceSchedule, b: float, x0, v0, t0_s, t1_s, u=0.0):
+def propagate_many(pace: PaceSchedule, b, x0, v0, t0_s, t1_s, u=0.0):
     """`pace.propagate` for (n,) arrays: the same segments in the same order, element by element
     (pass j runs every element's j-th segment of [t0, t1]; usually one pass)."""
     starts, ends, rate0, slope, start_fin = _table(pace)
@@ -144,7 +145,8 @@ def propagate_many(pace: PaceSchedule, b: float, x0, v0, t0_s, t1_s, u=0.0):
                 x, v = np.where(live, xs, x), np.where(live, vs, v)
     for n in np.flatnonzero(back):  # samples stamped in the future: rare, the scalar form
         uu = float(np.broadcast_to(u, x.shape)[n])
-        x[n], v[n] = propagate(pace, b, float(x0[n]), float(v0[n]), t0[n], t1[n], uu)
+        bb = float(np.broadcast_to(b, x.shape)[n])
+        x[n], v[n] = propagate(pace, bb, float(x0[n]), float(v0[n]), t0[n], t1[n], uu)
     return x, v
 
 
@@ -160,6 +162,32 @@ class FleetParams:
     trajectories: BezierStack
     gamma0: float = 0.0
     gamma_dot0: float = 1.0
+    # Several missions' fleets flown as one (FleetParams.batch): per-vehicle gains a, b, k_pf,
+    # eta, thresholds c1, c2, c3 and periodic flags, (N,) each; None: the mission's, uniform.
+    per_vehicle: tuple[np.ndarray, ...] | None = None
+
+    @classmethod
+    def batch(cls, fleets: list[FleetParams]) -> FleetParams:
+        """Independent fleets of one mission geometry (same pace and t_f), side by side: the
+        vehicles of fleet r follow those of fleet r − 1, no edges between fleets."""
+        first = fleets[0]
+        if any(f.pace is not first.pace and (f.pace.initial, f.pace.steps, f.pace.ramp_per_s2)
+               != (first.pace.initial, first.pace.steps, first.pace.ramp_per_s2)
+               or f.t_f_s != first.t_f_s for f in fleets):  # fmt: skip
+            raise ValueError("a batch of fleets needs one pace schedule and one t_f")
+        offs = np.cumsum([0] + [f.n for f in fleets])
+        cols = []
+        for f in fleets:
+            g, t = f.gains, f.trigger
+            vals = (g.a, g.b, g.k_pf, g.eta, t.c1, t.c2, t.c3, t.kind == "periodic")
+            cols.append([np.full(f.n, v) for v in vals])
+        per = tuple(np.concatenate([c[k] for c in cols]) for k in range(8))
+        trajs = [b for f in fleets for b in f.trajectories.trajectories]
+        return cls(tuple(range(int(offs[-1]))),
+                   np.concatenate([f.recv + o for f, o in zip(fleets, offs, strict=False)]),
+                   np.concatenate([f.send + o for f, o in zip(fleets, offs, strict=False)]),
+                   first.gains, first.trigger, first.pace, first.t_f_s, BezierStack(trajs),
+                   first.gamma0, first.gamma_dot0, per)  # fmt: skip
 
     @classmethod
     def from_mission(cls, mission: Mission) -> FleetParams:
@@ -224,7 +252,7 @@ class FleetTick:
     alpha: np.ndarray
     e_pf_enu_m: np.ndarray  # (N, 3)
     e_pf_m: np.ndarray
-    h: float
+    h: float | np.ndarray  # (N,) in a batch of fleets
     self_error: np.ndarray
     fire: np.ndarray  # bool: publish (seq, t_s, gamma, gamma_dot) now
     seq: np.ndarray
@@ -292,14 +320,20 @@ def fleet_step(
     t_s = float(t_s)
     if t_s < state.t_s:
         raise ValueError(f"coordinator time went backwards: {t_s} < {state.t_s}")
-    gains, b, t_f = params.gains, params.gains.b, params.t_f_s
+    t_f = params.t_f_s
+    if params.per_vehicle is None:
+        g = params.gains
+        a, b, k_pf, eta, b_lanes = g.a, g.b, g.k_pf, g.eta, g.b
+    else:
+        a, b, k_pf, eta = params.per_vehicle[:4]
+        b_lanes = np.concatenate([b, b[params.recv], b])  # an estimator runs its receiver's b
     held, stale, bad = _receive(params, state, received, t_s)
     # One propagation for all: own (γ, γ̇) under the held u, each held sample and each own last
     # transmission (the self-estimator), each from its own time to t_s.
     n, e = params.n, params.recv.size
     x, v = propagate_many(
         params.pace,
-        b,
+        b_lanes,
         np.concatenate([state.gamma, held[2], state.own_gamma]),
         np.concatenate([state.gamma_dot, held[3], state.own_gamma_dot]),
         np.concatenate([np.full(n, state.t_s), held[0], state.own_t_s]),
@@ -317,17 +351,26 @@ def fleet_step(
     pd, pd_dot, pd_ddot = params.trajectories.all(gamma)
     e_pf = np.asarray(pos_enu_m, dtype=float) - pd
     speed = np.sqrt(np.einsum("nd,nd->n", pd_dot, pd_dot))
-    alpha = gains.k_pf * np.einsum("nd,nd->n", pd_dot, e_pf) / (speed + gains.eta)
+    alpha = k_pf * np.einsum("nd,nd->n", pd_dot, e_pf) / (speed + eta)
     gamma_dot_d = params.pace.rate(t_s)
-    u = -gains.a * coupling + alpha
+    u = -a * coupling + alpha
     gamma_ddot = -b * (gamma_dot - gamma_dot_d) + u
     if some:
         u, gamma_ddot = np.where(arrived, 0.0, u), np.where(arrived, 0.0, gamma_ddot)
 
-    h = threshold(params.trigger, t_s)
+    if params.per_vehicle is None:
+        h = threshold(params.trigger, t_s)
+    else:
+        c1, c2, c3, periodic = params.per_vehicle[4:]
+        h = c1 + c2 * np.exp(-c3 * t_s)
     own_hat, _ = _clamped(params, x[n + e :], v[n + e :])
     self_error = np.abs(own_hat - gamma)
-    fire = t_s > state.own_t_s if params.trigger.kind == "periodic" else self_error > h
+    if params.per_vehicle is not None:
+        fire = np.where(periodic, t_s > state.own_t_s, self_error > h)
+    elif params.trigger.kind == "periodic":
+        fire = t_s > state.own_t_s
+    else:
+        fire = self_error > h
     seq = state.seq + fire
     vel = pd_dot * gamma_dot[:, None]
     acc = pd_ddot * (gamma_dot**2)[:, None] + pd_dot * gamma_ddot[:, None]
