@@ -27,7 +27,8 @@ Public API:
     load_spec(path) -> SweepSpec     (ConfigError naming file and key on anything wrong)
     runs(spec, mission) -> list[dict]     the parameters of every run
     run_one(mission, params) -> dict      one row: the parameters and the summary's figures
-    sweep(mission, spec, workers) -> list[dict]
+    run_many(mission, [params]) -> [dict]   runs flown side by side as one vectorised batch
+    sweep(mission, spec, workers) -> list[dict]   batches of up to BATCH runs over the workers
     write_csv(path, rows),  draw_tradeoff(rows, path)
 """
 
@@ -153,14 +154,21 @@ def mission_for(mission: Mission, p: dict) -> Mission:
 
 
 def run_one(mission: Mission, p: dict) -> dict:
-    from agent.commands.simulate import simulate_in_memory
+    return run_many(mission, [p])[0]
 
-    s = simulate_in_memory(mission_for(mission, p), loss=p["loss"], delay_s=p["delay_s"],
-                           seed=p["seed"])  # fmt: skip
-    return {**p, **{k: s.get(k) for k in FIGURES}}
+
+def run_many(mission: Mission, ps: list[dict]) -> list[dict]:
+    """Rows of runs flown side by side as one vectorised batch (each as it would fly alone)."""
+    from agent.commands.simulate import simulate_batch_in_memory
+
+    missions = [mission_for(mission, p) for p in ps]
+    summaries = simulate_batch_in_memory(missions, [(p["loss"], p["delay_s"], p["seed"])
+                                                    for p in ps])  # fmt: skip
+    return [{**p, **{k: s.get(k) for k in FIGURES}} for p, s in zip(ps, summaries, strict=True)]
 
 
 _MISSION: Mission | None = None
+BATCH = 12  # runs per vectorised batch (60 point masses for the paper mission)
 
 
 def _init(mission: Mission) -> None:
@@ -168,18 +176,20 @@ def _init(mission: Mission) -> None:
     _MISSION = mission
 
 
-def _work(p: dict) -> dict:
+def _work(ps: list[dict]) -> list[dict]:
     assert _MISSION is not None
-    return run_one(_MISSION, p)
+    return run_many(_MISSION, ps)
 
 
 def sweep(mission: Mission, spec: SweepSpec, workers: int) -> list[dict]:
     jobs = runs(spec, mission)
-    if workers <= 1:
-        return [run_one(mission, p) for p in jobs]
+    size = max(1, min(BATCH, -(-len(jobs) // workers)))
+    batches = [jobs[i : i + size] for i in range(0, len(jobs), size)]
+    if workers <= 1 or len(batches) == 1:
+        return [row for b in batches for row in run_many(mission, b)]
     ctx = multiprocessing.get_context("fork")
     with ctx.Pool(workers, initializer=_init, initargs=(mission,)) as pool:
-        return list(pool.imap(_work, jobs, chunksize=max(1, len(jobs) // (8 * workers))))
+        return [row for rows in pool.imap(_work, batches) for row in rows]
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:

@@ -117,11 +117,15 @@ def _fly(mission, out, loss, delay_s, seed, start_moving, model, airframe, keep_
         tuning=FlightTuning() if start_moving else FlightTuning(run_up_accel_m_s2=0.0),
         keep_logs=keep_logs,
     )
+    return run, _extra(mission, run, model, airframe_name, start_moving)
+
+
+def _extra(mission: Mission, run, model: str, airframe_name: str, start_moving: bool) -> dict:
     t = mission.trigger
-    extra = {
-        "seed": seed,
-        "loss": loss,
-        "delay_s": delay_s,
+    return {
+        "seed": run.seed,
+        "loss": run.loss,
+        "delay_s": run.delay_s,
         "messages_lost": run.messages_lost,
         "h": {"c1": t.c1, "c2": t.c2, "c3": t.c3} if t.kind == "event" else None,
         "rate_hz": mission.rate_hz,
@@ -129,7 +133,22 @@ def _fly(mission, out, loss, delay_s, seed, start_moving, model, airframe, keep_
         "airframe": airframe_name,
         "start": "moving" if start_moving else "rest",
     }
-    return run, extra
+
+
+def simulate_batch_in_memory(
+    missions: list[Mission], buses: list[tuple[float, float, int]]
+) -> list[dict]:
+    """`simulate_in_memory` of each (mission, (loss, delay_s, seed)), flown as one batch
+    (agent.headless.run_batch: one geometry; the point mass, the default airframe, moving
+    start); each summary is that of the run alone but its wall time, the batch's shared."""
+    from agent.headless import run_batch
+
+    name = ""
+    for loss, delay_s, seed in buses:
+        name = _checked(loss, delay_s, seed, None)
+    runs = run_batch(missions, buses, model=MODELS["pointmass"](None))
+    return [_summary(m, r, _extra(m, r, "pointmass", name, True))
+            for m, r in zip(missions, runs, strict=True)]  # fmt: skip
 
 
 def simulate(
