@@ -146,21 +146,22 @@ def test_vectorised_step_equals_the_scalar_reference_on_random_missions(seed):
         st.tuples(
             st.floats(-2, 12),
             st.floats(-2, 12),
-            st.floats(-1, 3),
             st.floats(-3, 3),
             st.floats(-1, 1),
         ),
         min_size=1,
         max_size=8,
     ),
-    st.floats(0.2, 3.0),
+    st.floats(-2, 12),
+    st.one_of(st.none(), st.floats(0.2, 3.0)),
 )
-def test_propagate_many_is_propagate_element_by_element(rows, ramp):
+def test_propagate_many_is_propagate_element_by_element(rows, t1, ramp):
+    """Samples of any age (across any pace knots, or stamped after t1) to a common time."""
     pace = PaceSchedule(1.0, ((1.0, 1.4), (3.0, 0.7), (3.5, 1.2)), ramp)
-    x0, t0, t1, v0, u = (np.array(c) for c in zip(*rows, strict=True))
+    x0, t0, v0, u = (np.array(c) for c in zip(*rows, strict=True))
     x, v = propagate_many(pace, 4.8, x0, v0, t0, t1, u)
     for n in range(len(rows)):
-        ref = propagate(pace, 4.8, x0[n], v0[n], t0[n], t1[n], u[n])
+        ref = propagate(pace, 4.8, x0[n], v0[n], t0[n], t1, u[n])
         assert (x[n], v[n]) == pytest.approx(ref, rel=0, abs=1e-12)
 
 

@@ -26,6 +26,7 @@ Public API (pure):
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -117,36 +118,39 @@ def _table(pace: PaceSchedule):
     return starts, ends, rate0, slope, np.where(np.isfinite(starts), starts, 0.0)
 
 
-def propagate_many(pace: PaceSchedule, b, x0, v0, t0_s, t1_s, u=0.0):
-    """`pace.propagate` for (n,) arrays: the same segments in the same order, element by element
-    (pass j runs every element's j-th segment of [t0, t1]; usually one pass)."""
+def propagate_many(pace: PaceSchedule, b, x0, v0, t0_s, t1_s: float, u=0.0):
+    """`pace.propagate` for (n,) arrays from their times `t0_s` to the common time `t1_s`: the
+    same segments in the same order, element by element (pass j runs every element's j-th
+    segment of [t0, t1]; usually one pass)."""
     starts, ends, rate0, slope, start_fin = _table(pace)
+    ramps = bool(slope.any())
     x, v = np.array(x0, dtype=float), np.array(v0, dtype=float)
     t0 = np.broadcast_to(np.asarray(t0_s, dtype=float), x.shape)
-    t1 = np.broadcast_to(np.asarray(t1_s, dtype=float), x.shape)
+    t1 = float(t1_s)
     ub = np.asarray(u, dtype=float) / b
-    back = t1 < t0
+    back = t0 > t1
     k0 = np.searchsorted(starts, t0, side="right") - 1
-    k1 = np.maximum(k0, np.searchsorted(starts, t1, side="left") - 1)
-    span = np.where(back, 0, k1 - k0)
+    k1 = np.maximum(k0, bisect.bisect_left(pace._starts, t1) - 1)
+    span = k1 - k0  # 0 where back
     top = len(starts) - 1
     with np.errstate(all="ignore"):  # lanes past their last segment compute garbage, unused
         for j in range(int(span.max(initial=0)) + 1):
-            k = np.minimum(k0 + j, top)
+            k = k0 if j == 0 else np.minimum(k0 + j, top)
             a = t0 if j == 0 else starts[k]
-            c = np.where(k == k1, t1, ends[k])
-            sl = slope[k]
-            ra = np.where(sl != 0.0, rate0[k] + sl * (a - start_fin[k]), rate0[k])
+            c = np.where(k == k1, t1, ends[k]) if j or span.any() else t1
+            sl = slope[k] if ramps else 0.0
+            ra = np.where(sl != 0.0, rate0[k] + sl * (a - start_fin[k]), rate0[k]) if ramps \
+                else rate0[k]  # fmt: skip
             xs, vs = _segment_step(x, v, ra + ub, sl, b, c - a, np.exp)
-            if j == 0 and not back.any():
+            if j == 0:  # every lane has a first segment (the back lanes are redone below)
                 x, v = xs, vs
             else:
-                live = (j <= span) & ~back
+                live = j <= span
                 x, v = np.where(live, xs, x), np.where(live, vs, v)
     for n in np.flatnonzero(back):  # samples stamped in the future: rare, the scalar form
         uu = float(np.broadcast_to(u, x.shape)[n])
         bb = float(np.broadcast_to(b, x.shape)[n])
-        x[n], v[n] = propagate(pace, bb, float(x0[n]), float(v0[n]), t0[n], t1[n], uu)
+        x[n], v[n] = propagate(pace, bb, float(x0[n]), float(v0[n]), float(t0[n]), t1, uu)
     return x, v
 
 
