@@ -30,6 +30,7 @@ import bisect
 import math
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import NamedTuple
 
 import numpy as np
 
@@ -227,8 +228,7 @@ class Received:
         return int(self.edge.size)
 
 
-@dataclass(frozen=True)
-class FleetState:
+class FleetState(NamedTuple):  # a tuple: built every tick, cheaply
     t_s: float
     gamma: np.ndarray
     gamma_dot: np.ndarray
@@ -246,8 +246,7 @@ class FleetState:
     ignored_malformed: np.ndarray  # (N,) cumulative: unbelievable
 
 
-@dataclass(frozen=True)
-class FleetTick:
+class FleetTick(NamedTuple):
     t_s: float
     gamma: np.ndarray
     gamma_dot: np.ndarray
