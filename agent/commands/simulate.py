@@ -10,9 +10,9 @@ compared; all of them are recorded in the summary. Vehicles reach p_d,i(0) + off
 flying at the desired velocity after the agent's run-up (the paper's mid-mission disturbance),
 or hovering there with `--start-at-rest` (the agent's run_up_accel_m_s2 = 0). `--airframe`
 names the vehicles' airframe (sim.airframe; default PX4's SIH quad) for either model.
-wall_time_s counts the flight only: not the figures, nor the logs (formatted and written by a
-worker process on the other core while the summary and the figures are made from the same logs
-in memory; the command waits for it).
+wall_time_s counts the flight only: not writing the logs, nor the figures (drawn from the same
+logs in memory by a worker process on the other core, which imports matplotlib while the flight
+runs; the command waits for it).
 """
 
 from __future__ import annotations
@@ -169,28 +169,64 @@ def simulate(
     from agent.report import TRUTH_FILE, truth_separation
 
     Path(out).mkdir(parents=True, exist_ok=True)
-    run, extra = _fly(mission, None, loss, delay_s, seed, start_moving, model, airframe, True)
-    # The logs are formatted and written by a worker on the other core while this process
-    # summarises and draws from the same logs in memory; the command waits for it.
-    writer = multiprocessing.get_context("fork").Process(
-        target=write_flight_logs, args=(Path(out), run.logs), name="cpf-log-writer"
-    )
-    writer.start()
+    # The figures are drawn by a worker on the other core: it imports matplotlib while this
+    # process flies, then draws from the logs it is sent while this one writes them.
+    painter, pipe = None, None
+    if figures:
+        pipe, theirs = multiprocessing.get_context("fork").Pipe()
+        painter = multiprocessing.get_context("fork").Process(
+            target=_painter, args=(theirs, mission, Path(out)), name="cpf-figures"
+        )
+        painter.start()
     try:
+        run, extra = _fly(mission, None, loss, delay_s, seed, start_moving, model, airframe, True)
+        if pipe is not None:
+            pipe.send(run.logs)
+        write_flight_logs(Path(out), run.logs)
         truth = Path(out) / TRUTH_FILE
         if truth.is_file():
             extra = {**truth_separation(truth, mission), **extra}
         summary = _summary(mission, run, extra)
-        if figures:
-            from agent.report import draw_figures
-
-            summary["figures"] = [p.name for p in draw_figures(mission, run.logs, out)]
+        if pipe is not None:
+            drawn = pipe.recv()
+            if isinstance(drawn, str):
+                raise ConfigError(f"--out {out}: could not draw the figures: {drawn}")
+            summary["figures"] = drawn
     finally:
-        writer.join()
-    if writer.exitcode != 0:
-        raise ConfigError(f"--out {out}: could not write the flight logs")
+        if painter is not None:
+            if painter.is_alive() and pipe is not None and not pipe.closed:
+                try:
+                    pipe.send(None)  # the flight failed: nothing to draw
+                except OSError:
+                    pass
+            painter.join(10.0)
+            if painter.is_alive():
+                painter.terminate()
+                painter.join()
     (Path(out) / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _painter(conn, mission: Mission, out: Path) -> None:
+    """The figure worker: matplotlib first, then the logs, then the names of what it drew."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot  # noqa: F401
+
+        from agent.report import draw_figures
+
+        logs = conn.recv()
+        if logs is not None:
+            conn.send([p.name for p in draw_figures(mission, logs, out)])
+    except (OSError, ValueError, RuntimeError, EOFError) as exc:
+        try:
+            conn.send(f"{type(exc).__name__}: {exc}")
+        except OSError:
+            pass
+    finally:
+        conn.close()
 
 
 def _summary(mission: Mission, run, extra: dict) -> dict:
