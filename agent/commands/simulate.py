@@ -11,8 +11,8 @@ flying at the desired velocity after the agent's run-up (the paper's mid-mission
 or hovering there with `--start-at-rest` (the agent's run_up_accel_m_s2 = 0). `--airframe`
 names the vehicles' airframe (sim.airframe; default PX4's SIH quad) for either model.
 wall_time_s counts the flight only: not writing the logs, nor the figures (drawn from the same
-logs in memory by a worker process on the other core, which imports matplotlib while the flight
-runs; the command waits for it).
+logs in memory by a worker process on the other core while this one writes the logs and the
+summary; the command waits for it).
 """
 
 from __future__ import annotations
@@ -169,8 +169,9 @@ def simulate(
     from agent.report import TRUTH_FILE, truth_separation
 
     Path(out).mkdir(parents=True, exist_ok=True)
-    # The figures are drawn by a worker on the other core: it imports matplotlib while this
-    # process flies, then draws from the logs it is sent while this one writes them.
+    run, extra = _fly(mission, None, loss, delay_s, seed, start_moving, model, airframe, True)
+    # The figures are drawn by a worker on the other core (after the flight, so as not to slow
+    # it), from the logs it is sent, while this process writes them and the summary.
     painter, pipe = None, None
     if figures:
         pipe, theirs = multiprocessing.get_context("fork").Pipe()
@@ -179,7 +180,6 @@ def simulate(
         )
         painter.start()
     try:
-        run, extra = _fly(mission, None, loss, delay_s, seed, start_moving, model, airframe, True)
         if pipe is not None:
             pipe.send(run.logs)
         write_flight_logs(Path(out), run.logs)
@@ -196,7 +196,7 @@ def simulate(
         if painter is not None:
             if painter.is_alive() and pipe is not None and not pipe.closed:
                 try:
-                    pipe.send(None)  # the flight failed: nothing to draw
+                    pipe.send(None)  # something failed here: nothing to draw
                 except OSError:
                     pass
             painter.join(10.0)
