@@ -207,6 +207,7 @@ def draw_tradeoff(rows: list[dict], path: Path) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
     ev = [r for r in rows if r["trigger"] == "event"]
@@ -222,7 +223,9 @@ def draw_tradeoff(rows: list[dict], path: Path) -> Path:
             if style:
                 ax.scatter(x, y, s=14, label="periodic baseline", **style)
             else:
-                sc = ax.scatter(x, y, c=c, s=12, cmap="viridis", label="event-triggered")
+                norm = LogNorm(c.min(), c.max()) if c.min() > 0 and c.max() > c.min() else None
+                sc = ax.scatter(x, y, c=c, s=12, cmap="viridis", norm=norm,
+                                label="event-triggered")  # fmt: skip
                 fig.colorbar(sc, ax=ax, label="c1 (s)")
         ax.set_xscale("log")
         ax.set_xlabel("messages sent per flight")
