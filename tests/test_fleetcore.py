@@ -46,7 +46,7 @@ def random_mission(rng: np.random.Generator) -> Mission:
     gains = Gains(
         float(rng.uniform(0.5, 6)),
         float(rng.uniform(1, 8)),
-        float(rng.uniform(0, 3)),
+        float(rng.uniform(0.5, 3)),  # k_pf: enough for position errors to fire events
         float(rng.uniform(1, 15)),
     )
     return Mission(
