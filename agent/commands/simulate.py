@@ -10,13 +10,16 @@ compared; all of them are recorded in the summary. Vehicles reach p_d,i(0) + off
 flying at the desired velocity after the agent's run-up (the paper's mid-mission disturbance),
 or hovering there with `--start-at-rest` (the agent's run_up_accel_m_s2 = 0). `--airframe`
 names the vehicles' airframe (sim.airframe; default PX4's SIH quad) for either model.
-wall_time_s counts the flight only, not the figures.
+wall_time_s counts the flight only: not writing the logs, nor the figures (drawn from the same
+logs in memory by a worker process on the other core while this one writes the logs and the
+summary; the command waits for it).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 from pathlib import Path
 
@@ -83,6 +86,71 @@ def apply_overrides(mission: Mission, trigger: str | None, h: float | None) -> M
     return dataclasses.replace(mission, trigger=trig)
 
 
+def _checked(loss: float, delay_s: float, seed: int, airframe: str | None) -> str:
+    if not (math.isfinite(loss) and 0.0 <= loss < 1.0):
+        raise ConfigError(f"--loss: must be within [0, 1), got {loss!r}")
+    if seed < 0:
+        raise ConfigError(f"--seed: must be a non-negative integer, got {seed}")
+    if not (math.isfinite(delay_s) and delay_s >= 0.0):
+        raise ConfigError(f"--delay-s: must be a non-negative number of seconds, got {delay_s!r}")
+    from sim.airframe import airframe as named_airframe
+
+    try:
+        return named_airframe(airframe).name
+    except ConfigError as exc:
+        raise ConfigError(f"--airframe: {exc}") from None
+
+
+def _fly(mission, out, loss, delay_s, seed, start_moving, model, airframe, keep_logs=False):
+    """(the run, the summary's extras) of one headless flight."""
+    from agent.headless import run_fleet
+    from agent.runtime.config import FlightTuning
+
+    airframe_name = _checked(loss, delay_s, seed, airframe)
+    run = run_fleet(
+        mission,
+        out,
+        loss=loss,
+        delay_s=delay_s,
+        seed=seed,
+        model=MODELS[model](airframe),
+        tuning=FlightTuning() if start_moving else FlightTuning(run_up_accel_m_s2=0.0),
+        keep_logs=keep_logs,
+    )
+    return run, _extra(mission, run, model, airframe_name, start_moving)
+
+
+def _extra(mission: Mission, run, model: str, airframe_name: str, start_moving: bool) -> dict:
+    t = mission.trigger
+    return {
+        "seed": run.seed,
+        "loss": run.loss,
+        "delay_s": run.delay_s,
+        "messages_lost": run.messages_lost,
+        "h": {"c1": t.c1, "c2": t.c2, "c3": t.c3} if t.kind == "event" else None,
+        "rate_hz": mission.rate_hz,
+        "vehicle_model": model,
+        "airframe": airframe_name,
+        "start": "moving" if start_moving else "rest",
+    }
+
+
+def simulate_batch_in_memory(
+    missions: list[Mission], buses: list[tuple[float, float, int]]
+) -> list[dict]:
+    """`simulate_in_memory` of each (mission, (loss, delay_s, seed)), flown as one batch
+    (agent.headless.run_batch: one geometry; the point mass, the default airframe, moving
+    start); each summary is that of the run alone but its wall time, the batch's shared."""
+    from agent.headless import run_batch
+
+    name = ""
+    for loss, delay_s, seed in buses:
+        name = _checked(loss, delay_s, seed, None)
+    runs = run_batch(missions, buses, model=MODELS["pointmass"](None))
+    return [_summary(m, r, _extra(m, r, "pointmass", name, True))
+            for m, r in zip(missions, runs, strict=True)]  # fmt: skip
+
+
 def simulate(
     mission: Mission,
     out: Path,
@@ -95,52 +163,98 @@ def simulate(
     model: str = "pointmass",
     airframe: str | None = None,
 ) -> dict:
-    from agent.headless import run_fleet
-    from agent.report import write_report
-    from agent.runtime.config import FlightTuning
+    import multiprocessing
 
-    if not (math.isfinite(loss) and 0.0 <= loss < 1.0):
-        raise ConfigError(f"--loss: must be within [0, 1), got {loss!r}")
-    if seed < 0:
-        raise ConfigError(f"--seed: must be a non-negative integer, got {seed}")
-    if not (math.isfinite(delay_s) and delay_s >= 0.0):
-        raise ConfigError(f"--delay-s: must be a non-negative number of seconds, got {delay_s!r}")
-    from sim.airframe import airframe as named_airframe
+    from agent.headless_guidance import write_flight_logs
+    from agent.report import TRUTH_FILE, truth_separation
 
+    Path(out).mkdir(parents=True, exist_ok=True)
+    run, extra = _fly(mission, None, loss, delay_s, seed, start_moving, model, airframe, True)
+    # The figures are drawn by a worker on the other core (after the flight, so as not to slow
+    # it), from the logs it is sent, while this process writes them and the summary.
+    painter, pipe = None, None
+    if figures:
+        pipe, theirs = multiprocessing.get_context("fork").Pipe()
+        painter = multiprocessing.get_context("fork").Process(
+            target=_painter, args=(theirs, mission, Path(out)), name="cpf-figures"
+        )
+        painter.start()
     try:
-        airframe_name = named_airframe(airframe).name
-    except ConfigError as exc:
-        raise ConfigError(f"--airframe: {exc}") from None
-    run = run_fleet(
+        if pipe is not None:
+            pipe.send(run.logs)
+        write_flight_logs(Path(out), run.logs)
+        truth = Path(out) / TRUTH_FILE
+        if truth.is_file():
+            extra = {**truth_separation(truth, mission), **extra}
+        summary = _summary(mission, run, extra)
+        if pipe is not None:
+            drawn = pipe.recv()
+            if isinstance(drawn, str):
+                raise ConfigError(f"--out {out}: could not draw the figures: {drawn}")
+            summary["figures"] = drawn
+    finally:
+        if painter is not None:
+            if painter.is_alive() and pipe is not None and not pipe.closed:
+                try:
+                    pipe.send(None)  # something failed here: nothing to draw
+                except OSError:
+                    pass
+            painter.join(10.0)
+            if painter.is_alive():
+                painter.terminate()
+                painter.join()
+    (Path(out) / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _painter(conn, mission: Mission, out: Path) -> None:
+    """The figure worker: matplotlib first, then the logs, then the names of what it drew."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot  # noqa: F401
+
+        from agent.report import draw_figures
+
+        logs = conn.recv()
+        if logs is not None:
+            conn.send([p.name for p in draw_figures(mission, logs, out)])
+    except (OSError, ValueError, RuntimeError, EOFError) as exc:
+        try:
+            conn.send(f"{type(exc).__name__}: {exc}")
+        except OSError:
+            pass
+    finally:
+        conn.close()
+
+
+def _summary(mission: Mission, run, extra: dict) -> dict:
+    from agent.report import summarize
+
+    return summarize(
         mission,
-        out,
-        loss=loss,
-        delay_s=delay_s,
-        seed=seed,
-        model=MODELS[model](airframe),
-        tuning=FlightTuning() if start_moving else FlightTuning(run_up_accel_m_s2=0.0),
-    )
-    t = mission.trigger
-    extra = {
-        "seed": seed,
-        "loss": loss,
-        "delay_s": delay_s,
-        "messages_lost": run.messages_lost,
-        "h": {"c1": t.c1, "c2": t.c2, "c3": t.c3} if t.kind == "event" else None,
-        "rate_hz": mission.rate_hz,
-        "vehicle_model": model,
-        "airframe": airframe_name,
-        "start": "moving" if start_moving else "rest",
-    }
-    return write_report(
-        mission,
-        out,
-        trigger=t.kind,
+        run.logs,
+        trigger=mission.trigger.kind,
         sim_time_s=run.sim_time_s,
         wall_time_s=run.wall_time_s,
         extra=extra,
-        figures=figures,
     )
+
+
+def simulate_in_memory(
+    mission: Mission,
+    *,
+    loss: float = 0.0,
+    delay_s: float = 0.0,
+    seed: int = 0,
+    start_moving: bool = True,
+    model: str = "pointmass",
+    airframe: str | None = None,
+) -> dict:
+    """The summary `simulate` would write, from the logs in memory (nothing written)."""
+    run, extra = _fly(mission, None, loss, delay_s, seed, start_moving, model, airframe, True)
+    return _summary(mission, run, extra)
 
 
 def run(args: argparse.Namespace) -> int:
