@@ -48,7 +48,14 @@ from typing import TextIO
 from protocol.errors import ConfigError
 from protocol.frames import Geodetic
 from sim.airframe import AIRFRAMES, DEFAULT_AIRFRAME, airframe
-from sim.config import DEFAULT_ORIGIN, FleetConfig, line_fleet, load_fleet, mission_fleet
+from sim.config import (
+    DEFAULT_ORIGIN,
+    FleetConfig,
+    ip_address_or_none,
+    line_fleet,
+    load_fleet,
+    mission_fleet,
+)
 from sim.fleet import Fleet
 
 PX4_LOCAL_BASE_PORTS = (14580, 18570)  # where PX4 SITL instance k binds: +k
@@ -65,7 +72,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--speed", type=float, default=1.0, help="simulation time per wall time")
     parser.add_argument("--seed", type=int, help="seed for wind gusts and GPS noise")
     parser.add_argument("--physics-rate", type=float, metavar="HZ", help="default 250")
-    parser.add_argument("--bind", metavar="ADDR", help="address to bind and send to")
+    parser.add_argument("--bind", metavar="ADDR",
+                        help="address the links bind (and send to, unless --send-to)")
+    parser.add_argument("--send-to", metavar="ADDR",
+                        help="where the links send until a client speaks MAVLink to them, e.g. "
+                             "the companion computer's address (default: the bind address)")
     parser.add_argument("--offboard-base-port", type=int, metavar="PORT",
                         help="vehicle k sends to PORT+k (default 14540)")  # fmt: skip
     parser.add_argument("--gcs-port", type=int, metavar="PORT", help="default 14550")
@@ -131,6 +142,9 @@ def build_config(args: argparse.Namespace) -> FleetConfig:
             _check(1 <= port <= 65535, option, port, "give a UDP port from 1 to 65535")
     if args.bind is not None:
         _check(bool(args.bind), "--bind", repr(args.bind), "give an IPv4 address")
+    if args.send_to is not None:
+        _check(ip_address_or_none(args.send_to) is not None, "--send-to", repr(args.send_to),
+               "give an IP address")  # fmt: skip
     instance = getattr(args, "instance", None)
     mission_path = getattr(args, "mission", None)
     if instance is not None:
@@ -159,6 +173,7 @@ def build_config(args: argparse.Namespace) -> FleetConfig:
         cfg = FleetConfig(vehicles=line_fleet(count, origin), origin=origin)
     overrides = {}
     for name, arg in (("seed", "seed"), ("physics_rate_hz", "physics_rate"), ("bind", "bind"),
+                      ("send_to", "send_to"),
                       ("offboard_base_port", "offboard_base_port"), ("gcs_port", "gcs_port"),
                       ("offboard_local_base_port", "offboard_local_base_port"),
                       ("gcs_local_base_port", "gcs_local_base_port")):

@@ -8,6 +8,7 @@ seed = 7
 origin = { lat_deg = 47.397742, lon_deg = 8.545594, alt_m = 488.0 }   # mission origin
 # mission = "../missions/paper.toml"  # origin, and homes by protocol.homes (see below)
 bind = "127.0.0.1"
+# send_to = "192.168.1.20"      # the companion computer, if it is not on the bind address
 offboard_base_port = 14540      # vehicle k sends to offboard_base_port + k
 gcs_port = 14550
 # offboard_local_base_port = 14580  # bind vehicle k's links on fixed ports, as PX4 SITL
@@ -50,6 +51,17 @@ from protocol.mission import load_mission, load_toml
 from protocol.validate import Problems, Vec3, check_keys, integer, vec3, within
 from sim.airframe import AIRFRAMES, DEFAULT_AIRFRAME
 
+
+def ip_address_or_none(text: Any) -> str | None:
+    """`text` if it is an IPv4 or IPv6 address literal, else None."""
+    import ipaddress
+
+    try:
+        return str(ipaddress.ip_address(text)) if isinstance(text, str) else None
+    except ValueError:
+        return None
+
+
 DEFAULT_ORIGIN = Geodetic(47.397742, 8.545594, 488.0)  # PX4 SITL's default home
 FAULT_KINDS = ("push", "gust", "link_outage", "motor_failure", "gps_noise")
 
@@ -88,6 +100,7 @@ class FleetConfig:
     physics_rate_hz: float = 250.0
     seed: int = 0
     bind: str = "127.0.0.1"
+    send_to: str | None = None  # where links send until a client speaks (None: the bind address)
     offboard_base_port: int = 14540
     gcs_port: int = 14550
     offboard_local_base_port: int | None = None  # None: an ephemeral port per link
@@ -218,7 +231,7 @@ def parse_fault(
     return Fault(kind, sysid, t_s, duration, force, wind, motor, sigma)
 
 
-_SIM_KEYS = {k: False for k in ("physics_rate_hz", "seed", "origin", "bind",
+_SIM_KEYS = {k: False for k in ("physics_rate_hz", "seed", "origin", "bind", "send_to",
                                 "offboard_base_port", "gcs_port", "offboard_local_base_port",
                                 "gcs_local_base_port", "wind", "mission",
                                 "airframe")}  # fmt: skip
@@ -247,6 +260,9 @@ def fleet_from_doc(doc: dict[str, Any], source: str) -> FleetConfig:
     bind = sim.get("bind", "127.0.0.1")
     if not isinstance(bind, str) or not bind:
         p.add("sim.bind", f"expected an address string, got {bind!r}")
+    send_to = sim.get("send_to")
+    if send_to is not None and ip_address_or_none(send_to) is None:
+        p.add("sim.send_to", f"expected an IP address, got {send_to!r}")
     fleet_airframe = check_airframe(p, "sim.airframe", sim.get("airframe", DEFAULT_AIRFRAME))
     rate = within(p, "sim.physics_rate_hz", sim.get("physics_rate_hz", 250.0), 50.0, 2000.0)
     seed = integer(p, "sim.seed", sim.get("seed", 0), 0, 2**31 - 1)
@@ -310,6 +326,7 @@ def fleet_from_doc(doc: dict[str, Any], source: str) -> FleetConfig:
         physics_rate_hz=rate,
         seed=seed,
         bind=bind,
+        send_to=send_to,
         offboard_base_port=base,
         gcs_port=gcs,
         **local,

@@ -69,10 +69,11 @@ class Fleet:
                 0 if base is None else base + k
                 for base in (cfg.offboard_local_base_port, cfg.gcs_local_base_port)
             )
+            dest = cfg.send_to or cfg.bind  # until a client speaks valid MAVLink (then: it)
             links = [
                 Link("offboard", self._socket(off_local),
-                     (cfg.bind, cfg.offboard_base_port + k), dict(OFFBOARD_RATES_HZ)),
-                Link("gcs", self._socket(gcs_local), (cfg.bind, cfg.gcs_port),
+                     (dest, cfg.offboard_base_port + k), dict(OFFBOARD_RATES_HZ)),
+                Link("gcs", self._socket(gcs_local), (dest, cfg.gcs_port),
                      dict(GCS_RATES_HZ)),
             ]  # fmt: skip
             ep = Endpoint(vehicle, spec.home, links, cfg.seed)

@@ -15,7 +15,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav
 from sim_process import run_sim
 
-from agent.netutil import LOOPBACK
+from agent.netutil import LOOPBACK, free_port, free_udp_block
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 
@@ -322,3 +322,54 @@ def test_mission_protocol_handshake_retries_download_and_progress():
         finally:
             gcs.close()
         assert sim.stop() == 0
+
+
+def test_a_remote_flight_controller_sends_to_its_companion_computer_not_its_bind_address():
+    """`cpf sim --bind A --send-to B`: a simulated autopilot on host A talks to the companion
+    computer on B (here two loopback addresses), as a telemetry radio link would, and answers
+    whichever client then speaks valid MAVLink to it (PX4's behaviour)."""
+    companion_ip = "127.0.0.2"
+    base, gcs = free_udp_block(1), free_port()
+    with (
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as companion,
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as on_bind_address,
+    ):
+        companion.bind((companion_ip, base))
+        on_bind_address.bind(("127.0.0.1", base))  # where it would send without --send-to
+        for s in (companion, on_bind_address):
+            s.settimeout(0.2)
+        with run_sim("--bind", "127.0.0.1", "--send-to", companion_ip,
+                     offboard_base_port=base, gcs_port=gcs):  # fmt: skip
+            codec = mav.MAVLink(None, srcSystem=245, srcComponent=190)
+            deadline, sim_addr, seen = time.monotonic() + 10.0, None, set()
+            while time.monotonic() < deadline and "HEARTBEAT" not in seen:
+                try:
+                    data, sim_addr = companion.recvfrom(65535)
+                except TimeoutError:
+                    continue
+                seen |= {m.get_type() for m in codec.parse_buffer(data) or []}
+            assert "HEARTBEAT" in seen and sim_addr[0] == "127.0.0.1"
+            with pytest.raises(TimeoutError):
+                on_bind_address.recvfrom(65535)  # nothing went to the bind address
+            # The companion speaks from another port: the link now answers there.
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as moved:
+                moved.bind((companion_ip, 0))
+                moved.settimeout(0.2)
+                hb = codec.heartbeat_encode(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+                moved.sendto(hb.pack(codec), sim_addr)
+                got = b""
+                deadline = time.monotonic() + 5.0
+                while not got and time.monotonic() < deadline:
+                    try:
+                        got = moved.recv(65535)
+                    except TimeoutError:
+                        continue
+                assert got, "the link did not answer the client that spoke"
+
+
+def test_send_to_must_be_an_address(capsys):
+    from agent.cli import main
+
+    assert main(["sim", "--vehicles", "1", "--send-to", "companion"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--send-to" in err[0] and "IP address" in err[0]
