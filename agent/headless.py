@@ -21,7 +21,7 @@ All N vehicles are stepped at once: the coordination law over arrays (`agent.cor
 the guidance over arrays (`agent.headless_guidance`, the agent's `agent.runtime.guidance` on
 (N, 3) arrays), and the model over (N, 3) arrays when it says `vectorised` (the point mass; any
 other model is stepped vehicle by vehicle). The logs are written when the run ends, with the
-flight-log writer's columns and text. `agent.headless_pervehicle` flies the same fleet vehicle
+flight-log writer's columns and text. `tests/headless_reference.py` flies the same fleet vehicle
 by vehicle with the agent's own objects; tests hold the two to the same logs.
 
 A sample published at t_k is delivered to each in-neighbour, lost with probability `loss`

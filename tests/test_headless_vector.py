@@ -5,11 +5,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from headless_reference import run_fleet_per_vehicle
 
 from agent.commands.simulate import apply_overrides
 from agent.flightlog import read_flight_log
 from agent.headless import run_fleet
-from agent.headless_pervehicle import run_fleet_per_vehicle
 from protocol.mission import load_mission
 
 PAPER = Path(__file__).parents[1] / "configs" / "missions" / "paper.toml"
