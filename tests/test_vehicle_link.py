@@ -4,6 +4,7 @@ watchdog that catches a stalled event loop."""
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import threading
 import time
 
@@ -30,7 +31,7 @@ def test_local_origin_is_home_moved_back_by_its_local_position():
     home = Geodetic(47.397742, 8.545594, 488.0)
     state = VehicleState(home=home)
     assert state.local_origin() == home
-    state.home_local_ned_m = [10.0, -4.0, 0.5]
+    state = dataclasses.replace(state, home_local_ned_m=[10.0, -4.0, 0.5])
     origin = state.local_origin()
     frame = VehicleFrame(mission_origin=home, local_origin=origin)
     # Home, expressed in that vehicle's local NED frame, is where the autopilot says it is.

@@ -980,7 +980,8 @@ class Agent:
                     "vehicle",
                     f"not landed and disarmed within land_timeout_s = {timeout_s:g} s: {down.why}",
                 )
-            if self.vehicle.state.age_s() > self.cfg.safety.link_loss_timeout_s:
+            age_s = self.vehicle.state.age_s(self.clock.monotonic_s())
+            if age_s > self.cfg.safety.link_loss_timeout_s:
                 raise Abort("link", "vehicle link lost while landing")
             await asyncio.sleep(0.1)
         self.on_ground = True

@@ -147,14 +147,16 @@ async def main(
         if py_level >= logging.WARNING:
             events.write("mavsdk", echo=False, level=level, text=text)
 
+    clock = WallClock()
     vehicle = MavsdkVehicle(
         config.mavsdk_url,
+        clock=clock,
         own_system_id=config.own_system_id,
         log=on_mavsdk,
         log_least="debug" if mavsdk_log.isEnabledFor(logging.DEBUG) else "warn",
     )
     agent = Agent(
-        config, mission, vehicle, bus, WallClock(), events, key=key, auto_start=auto_start
+        config, mission, vehicle, bus, clock, events, key=key, auto_start=auto_start
     )
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -18,7 +18,9 @@ from typing import Protocol
 class Clock(Protocol):
     def wall_s(self) -> float: ...  # Unix seconds
 
-    def monotonic_s(self) -> float: ...
+    def monotonic_s(self) -> float: ...  # safe to call from any thread
+
+    async def sleep(self, seconds: float) -> None: ...
 
     async def sleep_until(self, monotonic_s: float) -> None: ...
 
@@ -31,6 +33,9 @@ class WallClock:
 
     def monotonic_s(self) -> float:
         return time.monotonic()
+
+    async def sleep(self, seconds: float) -> None:
+        await asyncio.sleep(max(0.0, seconds))
 
     async def sleep_until(self, monotonic_s: float) -> None:
         delay = monotonic_s - time.monotonic()

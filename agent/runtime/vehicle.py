@@ -16,10 +16,12 @@ drops the pending one, waits for a send in flight, and only then calls `offboard
 which ends the resending and asks HOLD; `start_offboard()` opens the gate again.
 
 Telemetry subscriptions (position-velocity NED, home, health, landed state, armed, flight mode,
-connection) run on MAVSDK's threads and only overwrite fields of `VehicleState` (the latest
-value of each); the time of the newest position sample tells the agent whether the link is
-alive. `hold_now()` is synchronous and safe from any thread, for the watchdog that catches a
-stalled event loop (MAVSDK would otherwise keep resending the last setpoint at 20 Hz).
+connection) run on MAVSDK's threads; each replaces the immutable `VehicleState` snapshot
+(`agent.runtime.link`) as a whole under a lock, stamped with the injected clock, so the loop
+reads one consistent snapshot; the time of the newest position sample tells the agent whether
+the link is alive. The watchdog alone measures real time: it exists to catch the event loop
+itself stalling. `hold_now()` is synchronous and safe from any thread, for the watchdog that
+catches a stalled event loop (MAVSDK would otherwise keep resending the last setpoint at 20 Hz).
 
 One `Mavsdk` instance per process, with the agent's own MAVLink system id.
 """
@@ -27,19 +29,24 @@ One `Mavsdk` instance per process, with the agent's own MAVLink system id.
 from __future__ import annotations
 
 import asyncio
-import math
+import dataclasses
 import queue
 import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Executor, Future
-from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
+from agent.runtime.clock import Clock, WallClock
+from agent.runtime.link import LANDED_NAMES, VehicleLink, VehicleState
 from protocol.errors import CpfError, LinkLost
-from protocol.frames import Geodetic, px4_local_to_geodetic
+from protocol.frames import Geodetic
+
+__all__ = [
+    "MavsdkVehicle", "VehicleDenied", "VehicleLink", "VehicleRefused", "VehicleState", "Watchdog",
+]
 
 
 class VehicleRefused(CpfError, RuntimeError):
@@ -56,91 +63,6 @@ _DENIED = frozenset({
     "BUSY", "COMMAND_DENIED", "COMMAND_DENIED_LANDED_STATE_UNKNOWN", "COMMAND_DENIED_NOT_LANDED",
     "UNSUPPORTED", "FAILED", "INVALID_ARGUMENT", "PARAMETER_ERROR",
 })  # fmt: skip
-
-
-@dataclass
-class VehicleState:
-    """Latest telemetry, overwritten field by field from library threads."""
-
-    pos_ned_m: np.ndarray | None = None
-    vel_ned_m_s: np.ndarray | None = None
-    pos_monotonic_s: float = -math.inf  # when the newest position sample arrived
-    pos_samples: int = 0
-    home: Geodetic | None = None
-    home_local_ned_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    local_position_ok: bool = False
-    global_position_ok: bool = False
-    home_position_ok: bool = False
-    armable: bool = False
-    landed: str = "unknown"  # on_ground, in_air, taking_off, landing, unknown
-    landed_monotonic_s: float = -math.inf  # when each of these three last arrived
-    armed: bool = False
-    armed_monotonic_s: float = -math.inf  # PX4: from its 1 Hz HEARTBEAT
-    flight_mode: str = "unknown"
-    mode_monotonic_s: float = -math.inf
-    connected: bool = False
-
-    @property
-    def healthy(self) -> bool:
-        return (
-            self.local_position_ok
-            and self.global_position_ok
-            and self.home_position_ok
-            and self.home is not None
-            and self.pos_ned_m is not None
-        )
-
-    def age_s(self, now_monotonic_s: float | None = None) -> float:
-        """Seconds since the newest position sample."""
-        now = time.monotonic() if now_monotonic_s is None else now_monotonic_s
-        return now - self.pos_monotonic_s
-
-    def local_origin(self) -> Geodetic:
-        """The geodetic point where the vehicle's local NED frame is zero.
-
-        PX4 reports home both as a geodetic point and in local NED; the local origin is home
-        moved back by home's local position, through PX4's own local/global projection.
-        """
-        if self.home is None:
-            raise LinkLost("no home position received yet")
-        home_local = np.nan_to_num(self.home_local_ned_m)
-        if not np.any(home_local):
-            return self.home
-        return px4_local_to_geodetic(-home_local, self.home)
-
-
-class VehicleLink(Protocol):
-    """What the agent needs from a vehicle. All `async` calls are bounded by the adapter."""
-
-    state: VehicleState
-
-    async def connect(self, timeout_s: float) -> None: ...
-
-    async def arm(self) -> None: ...
-
-    async def takeoff(self, altitude_m: float) -> None: ...
-
-    async def start_offboard(self, pos_ned_m: np.ndarray, yaw_deg: float) -> None: ...
-
-    def send_setpoint(
-        self,
-        pos_ned_m: np.ndarray,
-        vel_ned_m_s: np.ndarray,
-        acc_ned_m_s2: np.ndarray,
-        yaw_deg: float,
-    ) -> None: ...
-
-    async def stop_offboard(self) -> None: ...
-
-    async def hold(self) -> None: ...
-
-    def hold_now(self) -> bool: ...
-
-    async def land(self) -> None: ...
-
-    async def get_param_float(self, name: str) -> float: ...
-
-    async def close(self) -> None: ...
 
 
 class _CommandThread(Executor):
@@ -226,7 +148,6 @@ def _route_mavsdk_log(sink: Callable[[str, str], None] | None, least: str = "war
     log_subscribe(on_log)
 
 
-_LANDED = {0: "unknown", 1: "on_ground", 2: "in_air", 3: "taking_off", 4: "landing"}
 
 
 class MavsdkVehicle:
@@ -240,6 +161,7 @@ class MavsdkVehicle:
         command_timeout_s: float = 10.0,
         log: Callable[[str, str], None] | None = None,
         log_least: str = "warn",
+        clock: Clock | None = None,
     ):
         """`log(level, text)` receives MAVSDK's warnings and errors (from its threads);
         its chatter below WARN is dropped unless `log_least` is "debug" (everything)."""
@@ -248,7 +170,9 @@ class MavsdkVehicle:
         self._log_least = log_least
         self.own_system_id = own_system_id
         self.command_timeout_s = command_timeout_s
-        self.state = VehicleState()
+        self.clock = clock or WallClock()  # stamps telemetry (thread-safe to read)
+        self._state = VehicleState()
+        self._state_lock = threading.Lock()
         self.setpoints_sent = 0
         self.setpoint_errors = 0
         self.last_setpoint_error = ""
@@ -267,6 +191,15 @@ class MavsdkVehicle:
         self._sending = False  # the worker is inside a set_* call
 
     # --- connection and telemetry ------------------------------------------------------------
+
+    @property
+    def state(self) -> VehicleState:
+        """The newest telemetry snapshot (replaced whole from MAVSDK's threads)."""
+        return self._state
+
+    def _update(self, **fields: Any) -> None:
+        with self._state_lock:
+            self._state = dataclasses.replace(self._state, **fields)
 
     async def connect(self, timeout_s: float) -> None:
         """Open the MAVLink connection, wait for the autopilot, subscribe to telemetry."""
@@ -299,42 +232,48 @@ class MavsdkVehicle:
         self._action = Action(self._system)
         self._offboard = Offboard(self._system)
         self._telemetry = tel = Telemetry(self._system)
-        st = self.state
-        st.connected = True
+        now = self.clock.monotonic_s
+        self._update(connected=True)
 
         def on_pv(pv: Any, _ud: Any) -> None:
             p, v = pv.position, pv.velocity
-            st.pos_ned_m = np.array([p.north_m, p.east_m, p.down_m])
-            st.vel_ned_m_s = np.array([v.north_m_s, v.east_m_s, v.down_m_s])
-            st.pos_monotonic_s = time.monotonic()
-            st.pos_samples += 1
+            with self._state_lock:
+                st = self._state
+                self._state = dataclasses.replace(
+                    st,
+                    pos_ned_m=np.array([p.north_m, p.east_m, p.down_m]),
+                    vel_ned_m_s=np.array([v.north_m_s, v.east_m_s, v.down_m_s]),
+                    pos_monotonic_s=now(),
+                    pos_samples=st.pos_samples + 1,
+                )
 
         def on_home(home: Any, _ud: Any) -> None:
             local = [home.local_north_m, home.local_east_m, home.local_down_m]
-            st.home_local_ned_m = np.nan_to_num(np.array(local, dtype=float))
-            st.home = Geodetic(home.latitude_deg, home.longitude_deg, home.absolute_altitude_m)
+            self._update(
+                home_local_ned_m=np.nan_to_num(np.array(local, dtype=float)),
+                home=Geodetic(home.latitude_deg, home.longitude_deg, home.absolute_altitude_m),
+            )
 
         def on_health(h: Any, _ud: Any) -> None:
-            st.local_position_ok = bool(h.is_local_position_ok)
-            st.global_position_ok = bool(h.is_global_position_ok)
-            st.home_position_ok = bool(h.is_home_position_ok)
-            st.armable = bool(h.is_armable)
+            self._update(
+                local_position_ok=bool(h.is_local_position_ok),
+                global_position_ok=bool(h.is_global_position_ok),
+                home_position_ok=bool(h.is_home_position_ok),
+                armable=bool(h.is_armable),
+            )
 
-        # Each value first, then its stamp: a reader that sees a fresh stamp sees its value.
         def on_landed(value: Any, _ud: Any) -> None:
-            st.landed = _LANDED.get(int(value), "unknown")
-            st.landed_monotonic_s = time.monotonic()
+            name = LANDED_NAMES.get(int(value), "unknown")
+            self._update(landed=name, landed_monotonic_s=now())
 
         def on_armed(value: Any, _ud: Any) -> None:
-            st.armed = bool(value)
-            st.armed_monotonic_s = time.monotonic()
+            self._update(armed=bool(value), armed_monotonic_s=now())
 
         def on_mode(value: Any, _ud: Any) -> None:
-            st.flight_mode = getattr(value, "name", str(value))
-            st.mode_monotonic_s = time.monotonic()
+            self._update(flight_mode=getattr(value, "name", str(value)), mode_monotonic_s=now())
 
         def on_connected(connected: bool, _ud: Any) -> None:
-            st.connected = bool(connected)
+            self._update(connected=bool(connected))
 
         tel.subscribe_position_velocity_ned(on_pv)
         tel.subscribe_home(on_home)
@@ -466,6 +405,36 @@ class MavsdkVehicle:
 
         get.__name__ = f"reading {name}"
         return await self._run_command(get)
+
+    async def get_param_int(self, name: str) -> int:
+        """`get_param_float` for an integer parameter (PX4's INT32 ones, e.g. COM_OBL_RC_ACT)."""
+        from mavsdk.plugins.param import Param, ParamError
+
+        def get() -> int:
+            if self._param is None:
+                self._param = Param(self._system)
+            try:
+                return int(self._param.get_param_int(name))
+            except ParamError as exc:
+                raise VehicleRefused(f"{name}: {exc}") from None
+
+        get.__name__ = f"reading {name}"
+        return await self._run_command(get)
+
+    async def set_param_int(self, name: str, value: int) -> None:
+        """Set an integer autopilot parameter, acknowledged by the autopilot's PARAM_VALUE."""
+        from mavsdk.plugins.param import Param, ParamError
+
+        def put() -> None:
+            if self._param is None:
+                self._param = Param(self._system)
+            try:
+                self._param.set_param_int(name, int(value))
+            except ParamError as exc:
+                raise VehicleRefused(f"{name} = {value}: {exc}") from None
+
+        put.__name__ = f"setting {name}"
+        await self._run_command(put)
 
     # --- setpoints (cpf-setpoint thread) -----------------------------------------------------
 
