@@ -18,13 +18,12 @@ Public API:
 (the Bezier p_d,i of a vehicle: agent.core.coordination.vehicle_trajectory(mission, id))
 
 ConfigError carries one line per problem, each `<file>: <key>: <what is wrong / what to do>`.
-`mission_id` is the first 8 bytes (big-endian) of sha256(name UTF-8 + b"\\0" + file bytes); it
+`mission_id` is `protocol.wire.mission_id(name, file bytes)` (the one place it is computed); it
 is not part of equality, so a formatted copy of a mission compares equal to the original.
 """
 
 from __future__ import annotations
 
-import hashlib
 import tomllib
 from collections import deque
 from dataclasses import dataclass, field, replace
@@ -36,6 +35,7 @@ from protocol.errors import ConfigError
 from protocol.frames import Geodetic
 from protocol.mission_format import format_mission as format_mission  # re-export
 from protocol.validate import Problems, Vec3, bounded, check_keys, integer, number, vec3
+from protocol.wire import mission_id
 
 
 @dataclass(frozen=True)
@@ -177,8 +177,7 @@ def _table(p: Problems, doc: dict, name: str) -> dict:
 def parse_mission(data: bytes, source: str = "<mission>") -> Mission:
     """Validate TOML bytes; `source` names the file in error lines."""
     mission = mission_from_doc(load_toml(data, source), source)
-    digest = hashlib.sha256(mission.name.encode("utf-8") + b"\0" + data).digest()
-    return replace(mission, mission_id=int.from_bytes(digest[:8], "big"))
+    return replace(mission, mission_id=mission_id(mission.name, data))
 
 
 def load_toml(data: bytes, source: str) -> dict[str, Any]:
