@@ -23,27 +23,31 @@ catch up (it speeds a vehicle that lags beyond the desired pace):
   (one figure for both ways, the lower of the two with margin).
 
 Public API:
-    Envelope (frozen; defaults above), DEFAULT_ENVELOPE, ENVELOPE_KEYS
-    envelope_from_table(p: Problems, raw) -> Envelope | None   validate an `[envelope]` table
-    format_envelope(envelope) -> list[str]                     TOML lines of the table
+    Envelope (frozen; defaults above; its fields are the schema of the table, protocol.schema)
+    DEFAULT_ENVELOPE, ENVELOPE_KEYS
     PX4_PARAM[field] -> the PX4 parameter (and its SIH default) that bounds each field
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
-from typing import Any
 
-from protocol.validate import Problems, check_keys, number
+from protocol.schema import Number, key
+
+
+def _speed(default: float, upper: float) -> float:
+    """A figure of the envelope: positive, and at most `upper` (no multicopter cpf flies is
+    meant above it: a typo such as 85 for 8.5)."""
+    return key(Number(0.0, upper, open_lo=True, wording="sides"), default)
 
 
 @dataclass(frozen=True)
 class Envelope:
-    max_speed_h_m_s: float = 8.5
-    max_speed_up_m_s: float = 2.5
-    max_speed_down_m_s: float = 1.2
-    max_accel_h_m_s2: float = 3.0
-    max_accel_v_m_s2: float = 2.0
+    max_speed_h_m_s: float = _speed(8.5, 50.0)
+    max_speed_up_m_s: float = _speed(2.5, 20.0)
+    max_speed_down_m_s: float = _speed(1.2, 20.0)
+    max_accel_h_m_s2: float = _speed(3.0, 20.0)
+    max_accel_v_m_s2: float = _speed(2.0, 20.0)
 
 
 DEFAULT_ENVELOPE = Envelope()
@@ -57,41 +61,3 @@ PX4_PARAM: dict[str, str] = {
     "max_accel_h_m_s2": "PX4 MPC_ACC_HOR default 3",
     "max_accel_v_m_s2": "PX4 MPC_ACC_UP_MAX default 4, MPC_ACC_DOWN_MAX 3",
 }
-
-# Sanity bounds: above these no multicopter cpf flies is meant (a typo such as 85 for 8.5).
-_UPPER: dict[str, float] = {
-    "max_speed_h_m_s": 50.0,
-    "max_speed_up_m_s": 20.0,
-    "max_speed_down_m_s": 20.0,
-    "max_accel_h_m_s2": 20.0,
-    "max_accel_v_m_s2": 20.0,
-}
-
-
-def envelope_from_table(p: Problems, raw: Any) -> Envelope | None:
-    """The `[envelope]` table of a file (None = absent → defaults); problems go to `p`."""
-    if raw is None:
-        return DEFAULT_ENVELOPE
-    if not isinstance(raw, dict):
-        p.add("envelope", f"expected a table [envelope], got {type(raw).__name__}")
-        return None
-    check_keys(p, "envelope", raw, dict.fromkeys(ENVELOPE_KEYS, False), hint_optional=True)
-    vals: dict[str, float] = {}
-    ok = True
-    for k in ENVELOPE_KEYS:
-        if k not in raw:
-            continue
-        v = number(p, f"envelope.{k}", raw[k], positive=True)
-        if v is not None and v > _UPPER[k]:
-            p.add(f"envelope.{k}", f"must be at most {_UPPER[k]:g}, got {v!r}")
-            v = None
-        if v is None:
-            ok = False
-        else:
-            vals[k] = v
-    return Envelope(**vals) if ok else None
-
-
-def format_envelope(envelope: Envelope) -> list[str]:
-    """`[envelope]` as TOML lines (every key written, so the file states what it assumes)."""
-    return ["[envelope]", *(f"{k} = {float(getattr(envelope, k))!r}" for k in ENVELOPE_KEYS)]

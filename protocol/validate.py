@@ -10,6 +10,7 @@ from __future__ import annotations
 import difflib
 import math
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from protocol.errors import ConfigError
@@ -25,8 +26,12 @@ def printable(text: str) -> str:
 
 
 class Problems:
-    def __init__(self, source: str) -> None:
+    """The problems of one file, `source` its name in the lines; `base` the folder its relative
+    paths are relative to (None: the file names no paths)."""
+
+    def __init__(self, source: str, base: Path | None = None) -> None:
         self.source = source
+        self.base = base
         self.lines: list[str] = []
 
     def add(self, key: str, what: str) -> None:
@@ -37,7 +42,7 @@ class Problems:
             raise ConfigError("\n".join(self.lines))
 
 
-def _short(x: Any, limit: int = 60) -> str:
+def short(x: Any, limit: int = 60) -> str:
     """repr of a value for an error line, cut so a huge value cannot flood the terminal."""
     if isinstance(x, int) and abs(x) >= 10**40:  # no str(): Python refuses > 4300 digits
         digits = math.floor(math.log10(abs(x))) + 1
@@ -55,12 +60,12 @@ def number(
     p: Problems, key: str, x: Any, *, positive: bool = False, nonneg: bool = False
 ) -> float | None:
     if not is_number(x):
-        p.add(key, f"expected a number, got {type(x).__name__} {_short(x)}")
+        p.add(key, f"expected a number, got {type(x).__name__} {short(x)}")
         return None
     try:
         x = float(x)
     except OverflowError:
-        p.add(key, f"number too large, got {_short(x)}")
+        p.add(key, f"number too large, got {short(x)}")
         return None
     if not math.isfinite(x):
         p.add(key, f"expected a finite number, got {x!r}")
@@ -86,21 +91,22 @@ def bounded(
     return v
 
 
-def vec3(p: Problems, key: str, x: Any, limit_m: float = math.inf) -> Vec3 | None:
-    """[x, y, z] in metres, each finite and within ±limit_m."""
+def vec3(p: Problems, key: str, x: Any, limit_m: float = math.inf, unit: str = "m") -> Vec3 | None:
+    """[x, y, z] (metres, or `unit`), each finite and within ±limit_m."""
+    units = "metres" if unit == "m" else unit
     if not isinstance(x, list) or len(x) != 3 or not all(is_number(c) for c in x):
-        p.add(key, f"expected [x, y, z] in metres, got {_short(x)}")
+        p.add(key, f"expected [x, y, z] in {units}, got {short(x)}")
         return None
     try:
         v = (float(x[0]), float(x[1]), float(x[2]))
     except OverflowError:
-        p.add(key, f"expected [x, y, z] in metres, got numbers too large: {_short(x)}")
+        p.add(key, f"expected [x, y, z] in {units}, got numbers too large: {short(x)}")
         return None
     if not all(math.isfinite(c) for c in v):
-        p.add(key, f"expected finite numbers, got {_short(x)}")
+        p.add(key, f"expected finite numbers, got {short(x)}")
         return None
     if any(abs(c) > limit_m for c in v):
-        p.add(key, f"each coordinate must be within ±{limit_m:g} m, got {_short(x)}")
+        p.add(key, f"each component must be within ±{limit_m:g} {unit}, got {short(x)}")
         return None
     return v
 
@@ -152,9 +158,9 @@ def within(p: Problems, key: str, x: Any, lo: float, hi: float) -> float | None:
 def integer(p: Problems, key: str, x: Any, lo: int, hi: int) -> int | None:
     """A whole number (not a float, not a bool) in [lo, hi]."""
     if not isinstance(x, int) or isinstance(x, bool):
-        p.add(key, f"expected a whole number, got {type(x).__name__} {_short(x)}")
+        p.add(key, f"expected a whole number, got {type(x).__name__} {short(x)}")
         return None
     if not lo <= x <= hi:
-        p.add(key, f"must be within [{lo}, {hi}], got {_short(x)}")
+        p.add(key, f"must be within [{lo}, {hi}], got {short(x)}")
         return None
     return x

@@ -1,0 +1,435 @@
+"""One schema per file kind, declared once on the frozen dataclasses that hold the values, and
+the one loader that reads any of them.
+
+A field of such a dataclass says how its TOML key is read, with its bounds and unit::
+
+    @dataclass(frozen=True)
+    class Gains:
+        a: float = key(Number(0.0, 100.0, open_lo=True))
+        ...
+
+and `read_table(p, "gains", raw, Gains)` checks a table against it: unknown keys (with a
+did-you-mean), missing ones, and each value by its field's check, every problem one line
+`<file>: <key>: <what to fix>` in the `Problems` of the file (protocol.validate). Fields whose
+keys sit in another table of the file carry `table=` (the `[mission]` keys of `Mission`), so a
+whole file kind is one dataclass; `read_file` checks the top level. What only a file kind knows
+(vehicle ids 1..n, edges between known vehicles, pairs of settings that must agree) stays in its
+module, after the tables are read, and runs only on values that were read.
+
+Why dataclass metadata, not msgspec or pydantic: the values are already frozen dataclasses that
+the rest of cpf imports; the base install (what a companion computer needs) stays numpy, MAVSDK
+and Zenoh; and cpf's error contract — every problem of a file at once, one line each naming file
+and key, with the bound, the unit and a did-you-mean for typos, never a traceback — would need a
+translation layer over either library about as long as this loader.
+
+A check is a small frozen object called as `check(p, key, raw)`: it returns the value (converted:
+floats, tuples) or None after adding one line to `p`. TOML has no null, so None never is a value.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+import tomllib
+import types
+from collections.abc import Callable, Mapping
+from dataclasses import Field, dataclass, field, fields, is_dataclass
+from typing import Any, Literal, Protocol
+
+from protocol.errors import ConfigError
+from protocol.validate import (
+    Problems,
+    check_keys,
+    integer,
+    number,
+    printable,
+    short,
+    vec3,
+)
+
+
+class Check(Protocol):
+    def __call__(self, p: Problems, key: str, x: Any) -> Any: ...
+
+
+class _Absent:
+    def __repr__(self) -> str:
+        return "ABSENT"
+
+
+ABSENT: Any = _Absent()  # no default: the key is required
+
+
+@dataclass(frozen=True)
+class Key:
+    """How one TOML key is read: its check, the value when it is absent (`default`, or `absent`:
+    a TOML value read as if written), the table it sits in (None: its dataclass' own) and,
+    when it differs from the field's name, its name in the file."""
+
+    check: Check
+    default: Any = ABSENT
+    absent: Any = ABSENT
+    table: str | None = None
+    name: str | None = None
+
+    @property
+    def required(self) -> bool:
+        return self.default is ABSENT and self.absent is ABSENT
+
+
+def key(
+    check: Check,
+    default: Any = ABSENT,
+    *,
+    absent: Any = ABSENT,
+    table: str | None = None,
+    name: str | None = None,
+) -> Any:
+    """A dataclass field read from TOML by `check`. `default` is the field's default and the
+    value of an absent key; `absent` (instead) is a TOML value an absent key is read as, for
+    fields that have no default in code (`Mission.rate_hz`) or whose default needs the check
+    (a path relative to the file)."""
+    meta = {"cpf": Key(check, default, absent, table, name)}
+    if default is ABSENT:
+        return field(metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def schema(cls: type, table: str | None = None) -> dict[str, tuple[str, Key]]:
+    """TOML key → (field name, Key) of the fields of `cls` that sit in `table`."""
+    out: dict[str, tuple[str, Key]] = {}
+    for f in fields(cls):
+        k = _key_of(f)
+        if k is not None and k.table == table:
+            out[k.name or f.name] = (f.name, k)
+    return out
+
+
+def _key_of(f: Field) -> Key | None:
+    k = f.metadata.get("cpf")
+    return k if isinstance(k, Key) else None
+
+
+def read_table(
+    p: Problems,
+    prefix: str,
+    raw: Any,
+    cls: type,
+    *,
+    table: str | None = None,
+    keys: Mapping[str, tuple[str, Key]] | None = None,
+    hint_optional: bool = False,
+) -> tuple[dict[str, Any], bool]:
+    """(field name → value, all good) of the table `raw` read by the schema of `cls` (or by
+    `keys`). Values that could not be read are left out; every problem is a line of `p`."""
+    if not isinstance(raw, dict):
+        p.add(prefix, f"expected a table, got {type(raw).__name__} {short(raw)}")
+        return {}, False
+    keys = schema(cls, table) if keys is None else keys
+    check_keys(p, prefix, raw, {k: spec.required for k, (_, spec) in keys.items()},
+               hint_optional=hint_optional)  # fmt: skip
+    values: dict[str, Any] = {}
+    ok = True
+    for k, (name, spec) in keys.items():
+        value = _value(p, f"{prefix}.{k}" if prefix else k, raw, k, spec)
+        if value is _BAD:
+            ok = False
+        else:
+            values[name] = value
+    return values, ok
+
+
+_BAD: Any = object()
+
+
+def _value(p: Problems, where: str, raw: dict, k: str, spec: Key) -> Any:
+    """The value of key `k` of `raw`: read by its check, or its default; _BAD if it could not
+    be read or is missing (a default of None is a value)."""
+    if k in raw or spec.absent is not ABSENT:
+        value = spec.check(p, where, raw[k] if k in raw else spec.absent)
+        return _BAD if value is None else value
+    return _BAD if spec.default is ABSENT else spec.default
+
+
+def load_table(p: Problems, prefix: str, raw: Any, cls: type, **kw: Any) -> Any:
+    """An instance of `cls` from the table `raw`, or None (the problems are in `p`)."""
+    values, ok = read_table(p, prefix, raw, cls, **kw)
+    return cls(**values) if ok else None
+
+
+def read_file(
+    p: Problems, doc: dict[str, Any], cls: type, *, noun: Literal["table", "key"] = "table"
+) -> tuple[dict[str, Any], bool]:
+    """(field name → value, all good) of a whole file whose schema is `cls`: its own fields
+    are top-level keys (tables, arrays of tables), fields with `table=T` keys of table [T].
+    An unknown top-level key is an "unknown table" (or "unknown key", `noun`)."""
+    own = schema(cls)
+    tagged = (tag.table for f in fields(cls) if (tag := _key_of(f)) is not None)
+    tables = [t for t in dict.fromkeys(tagged) if t is not None]
+    allowed = [*tables, *own]
+    for k in doc:
+        if k not in allowed:
+            p.add(k, f"unknown {noun} (allowed: {', '.join(allowed)})")
+    values: dict[str, Any] = {}
+    ok = True
+    for t in tables:
+        keys = schema(cls, t)
+        raw = doc.get(t)
+        if raw is None and any(spec.required for _, spec in keys.values()):
+            p.add(f"[{t}]", "missing table")
+            ok = False
+            continue
+        got, good = read_table(p, t, {} if raw is None else raw, cls, table=t)
+        values.update(got)
+        ok &= good
+    for k, (name, spec) in own.items():
+        if k not in doc and spec.required:
+            many = isinstance(spec.check, ListOf)
+            p.add(f"[[{k}]]" if many else f"[{k}]", "missing table")
+            ok = False
+            continue
+        value = _value(p, k, doc, k, spec)
+        if value is _BAD:
+            ok = False
+        else:
+            values[name] = value
+    return values, ok
+
+
+# ------------------------------------------------------------------------------------ checks
+
+
+@dataclass(frozen=True)
+class Number:
+    """A finite number in [lo, hi] (or (lo, hi] with `open_lo`), as a float. `wording` of the
+    line when it is out of bounds: "within" `must be within [lo, hi] unit (note), got x`;
+    "range" `must be more than lo and at most hi, got x`; "sides" `must be positive, got x` or
+    `must be at most hi, got x` (whichever side it broke)."""
+
+    lo: float = -math.inf
+    hi: float = math.inf
+    unit: str = ""
+    open_lo: bool = False
+    wording: Literal["within", "range", "sides"] = "within"
+    note: str = ""
+
+    def __call__(self, p: Problems, key: str, x: Any) -> float | None:
+        v = number(p, key, x)
+        if v is None:
+            return None
+        if (v > self.lo if self.open_lo else v >= self.lo) and v <= self.hi:
+            return v
+        p.add(key, f"{self.bounds(v)}, got {v!r}")
+        return None
+
+    def bounds(self, v: float) -> str:
+        lo, hi, unit = f"{self.lo:g}", f"{self.hi:g}", f" {self.unit}" if self.unit else ""
+        if self.wording == "range":
+            low = f"more than {lo}" if self.open_lo else f"at least {lo}"
+            return f"must be {low} and at most {hi}{unit}"
+        if self.wording == "sides":
+            if v > self.hi:
+                return f"must be at most {hi}{unit}"
+            if self.lo == 0:
+                return "must be positive" if self.open_lo else "must not be negative"
+            return f"must be {'more than' if self.open_lo else 'at least'} {lo}{unit}"
+        note = f" ({self.note})" if self.note else ""
+        return f"must be within {'(' if self.open_lo else '['}{lo}, {hi}]{unit}{note}"
+
+
+@dataclass(frozen=True)
+class Angle:
+    """Any finite angle in degrees, normalised to [-180, 180)."""
+
+    def __call__(self, p: Problems, key: str, x: Any) -> float | None:
+        v = number(p, key, x)
+        return None if v is None else normalise_deg(v)
+
+
+def normalise_deg(angle_deg: float) -> float:
+    """`angle_deg` in [-180, 180)."""
+    return (angle_deg + 180.0) % 360.0 - 180.0
+
+
+@dataclass(frozen=True)
+class Integer:
+    """A whole number (not a float, not a bool) in [lo, hi]."""
+
+    lo: int
+    hi: int
+
+    def __call__(self, p: Problems, key: str, x: Any) -> int | None:
+        return integer(p, key, x, self.lo, self.hi)
+
+
+@dataclass(frozen=True)
+class Text:
+    """A non-empty string (and not only blanks)."""
+
+    def __call__(self, p: Problems, key: str, x: Any) -> str | None:
+        if not isinstance(x, str) or not x.strip():
+            p.add(key, f"expected a non-empty string, got {short(x)}")
+            return None
+        return x
+
+
+@dataclass(frozen=True)
+class Flag:
+    def __call__(self, p: Problems, key: str, x: Any) -> bool | None:
+        if not isinstance(x, bool):
+            p.add(key, f"must be true or false, got {short(x)}")
+            return None
+        return x
+
+
+@dataclass(frozen=True)
+class OneOf:
+    """One of `choices`; `say` words the line, with {got} and {choices} filled in."""
+
+    choices: tuple[str, ...]
+    say: str = "expected one of {choices}, got {got}"
+
+    def __call__(self, p: Problems, key: str, x: Any) -> str | None:
+        if not isinstance(x, str) or x not in self.choices:
+            p.add(key, self.say.format(got=short(x), choices=", ".join(self.choices)))
+            return None
+        return x
+
+
+@dataclass(frozen=True)
+class Vector3:
+    """[x, y, z], each finite and within ±limit (in `unit`), as a tuple of floats."""
+
+    limit: float = math.inf
+    unit: str = "m"
+
+    def __call__(self, p: Problems, key: str, x: Any) -> tuple[float, float, float] | None:
+        return vec3(p, key, x, self.limit, self.unit)
+
+
+@dataclass(frozen=True)
+class Pair:
+    """[i, j] of whole numbers, as a tuple."""
+
+    say: str = "expected [i, j] with whole numbers"
+
+    def __call__(self, p: Problems, key: str, x: Any) -> tuple[int, int] | None:
+        if not (isinstance(x, list) and len(x) == 2
+                and all(isinstance(c, int) and not isinstance(c, bool) for c in x)):  # fmt: skip
+            p.add(key, f"{self.say}, got {short(x)}")
+            return None
+        return (x[0], x[1])
+
+
+@dataclass(frozen=True)
+class ListOf:
+    """A list of lo..hi items, each read by `item` (a check, or a dataclass: a table each), as
+    a tuple; `what` names the expected list in the line when it is not one."""
+
+    item: Check | type
+    lo: int = 0
+    hi: int = 10_000
+    what: str = ""
+
+    def __call__(self, p: Problems, key: str, x: Any) -> tuple[Any, ...] | None:
+        if not isinstance(x, list) or not self.lo <= len(x) <= self.hi:
+            got = f"{len(x)} items" if isinstance(x, list) else f"{type(x).__name__} {short(x)}"
+            p.add(key, f"expected {self.what or f'a list of {self.lo}..{self.hi}'}, got {got}")
+            return None
+        items = [self._one(p, f"{key}[{k}]", v) for k, v in enumerate(x)]
+        return None if any(v is None for v in items) else tuple(items)
+
+    def _one(self, p: Problems, key: str, x: Any) -> Any:
+        if isinstance(self.item, type):
+            return load_table(p, key, x, self.item)
+        return self.item(p, key, x)
+
+
+@dataclass(frozen=True)
+class Table:
+    """A table read by the schema of `cls` (or by `keys`, for a dataclass cpf does not own),
+    as an instance of `cls`."""
+
+    cls: type
+    keys: Mapping[str, tuple[str, Key]] | None = None
+    hint_optional: bool = False
+
+    def __call__(self, p: Problems, key: str, x: Any) -> Any:
+        return load_table(p, key, x, self.cls, keys=self.keys, hint_optional=self.hint_optional)
+
+
+@dataclass(frozen=True)
+class Custom:
+    """A check written as a function `fn(p, key, raw) -> value | None` (a file that must exist,
+    a URL, endpoints): for what no generic check says."""
+
+    fn: Callable[[Problems, str, Any], Any]
+
+    def __call__(self, p: Problems, key: str, x: Any) -> Any:
+        return self.fn(p, key, x)
+
+
+def keys_for(**checks: Check | Key) -> types.MappingProxyType[str, tuple[str, Key]]:
+    """A schema for a dataclass cpf does not declare itself (protocol.frames.Geodetic):
+    field name → check (or Key, for a default)."""
+    return types.MappingProxyType({
+        name: (name, c if isinstance(c, Key) else Key(c)) for name, c in checks.items()
+    })  # fmt: skip
+
+
+ALT_RANGE_M = (-500.0, 9_000.0)  # a geodetic altitude, m AMSL: the Dead Sea to the Himalaya
+GEODETIC = keys_for(
+    lat_deg=Number(-90.0, 90.0, "deg"),
+    lon_deg=Number(-180.0, 180.0, "deg"),
+    alt_m=Number(*ALT_RANGE_M, "m AMSL"),
+)
+
+
+def load_toml(data: bytes, source: str) -> dict[str, Any]:
+    """TOML bytes → document; a syntax error is one ConfigError line naming the file."""
+    try:
+        return tomllib.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError, ValueError) as exc:  # ValueError:
+        # an integer too long for Python's int parser (more than 4300 digits)
+        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+
+
+def to_doc(obj: Any) -> dict[str, Any]:
+    """The TOML document of a dataclass: the inverse of `read_file`/`load_table` for the fields
+    with a schema (a dataclass without one, such as Geodetic, gives all its fields). A value of
+    None is left out (TOML has no null: an absent key reads as None again)."""
+    own = [(f, _key_of(f)) for f in fields(obj)]
+    if not any(k for _, k in own):
+        own = [(f, Key(Text())) for f in fields(obj)]
+    doc: dict[str, Any] = {}
+    for f, k in own:
+        value = getattr(obj, f.name)
+        if k is None or value is None:
+            continue
+        target = doc if k.table is None else doc.setdefault(k.table, {})
+        target[k.name or f.name] = _plain(value)
+    return doc
+
+
+def _plain(value: Any) -> Any:
+    """A value as TOML has it: dataclasses as tables, tuples as arrays, numpy numbers as
+    Python's (np.float64 is a float, np.int64 is not an int)."""
+    if is_dataclass(value) and not isinstance(value, type):
+        return to_doc(value)
+    if isinstance(value, tuple | list):
+        return [_plain(v) for v in value]
+    if isinstance(value, bool | str):
+        return value
+    if isinstance(value, numbers.Integral):
+        return int(value)
+    if isinstance(value, numbers.Real):
+        return float(value)
+    return value
+
+
+def toml_text(doc: Mapping[str, Any], header: str = "") -> str:
+    """TOML of `doc` (tomli_w), after `header` as `#` comment lines."""
+    import tomli_w  # only what writes files needs it
+
+    lines = [f"# {printable(line)}".rstrip() for line in header.splitlines()]
+    return "".join(f"{line}\n" for line in lines) + ("\n" if lines else "") + tomli_w.dumps(doc)
