@@ -32,7 +32,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
-from protocol.schema import Number, key
+from protocol.checks import Number
+from protocol.schema import key
 
 
 def _speed(default: float, upper: float) -> float:

@@ -30,23 +30,12 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from protocol.checks import GEODETIC, Integer, ListOf, Number, OneOf, Pair, Table, Text, Vector3
 from protocol.envelope import DEFAULT_ENVELOPE, Envelope
 from protocol.errors import ConfigError
 from protocol.frames import Geodetic
 from protocol.mission_format import format_mission as format_mission  # re-export
-from protocol.schema import (
-    GEODETIC,
-    Integer,
-    ListOf,
-    Number,
-    OneOf,
-    Pair,
-    Table,
-    Text,
-    Vector3,
-    key,
-    read_file,
-)
+from protocol.schema import key, read_file
 from protocol.schema import load_toml as load_toml  # re-export
 from protocol.validate import Problems
 from protocol.validate import Vec3 as Vec3  # re-export: the type of a point

@@ -22,30 +22,21 @@ and Zenoh; and cpf's error contract — every problem of a file at once, one lin
 and key, with the bound, the unit and a did-you-mean for typos, never a traceback — would need a
 translation layer over either library about as long as this loader.
 
-A check is a small frozen object called as `check(p, key, raw)`: it returns the value (converted:
-floats, tuples) or None after adding one line to `p`. TOML has no null, so None never is a value.
+The checks (Number, Integer, Vector3, ListOf, Table, ...) are in protocol.checks. Writing is the
+inverse: `to_doc(obj)` is the document the schema reads back, `toml_text(doc)` its TOML (tomli_w:
+no TOML is formatted by hand).
 """
 
 from __future__ import annotations
 
-import math
 import numbers
 import tomllib
-import types
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import Field, dataclass, field, fields, is_dataclass
 from typing import Any, Literal, Protocol
 
 from protocol.errors import ConfigError
-from protocol.validate import (
-    Problems,
-    check_keys,
-    integer,
-    number,
-    printable,
-    short,
-    vec3,
-)
+from protocol.validate import Problems, check_keys, printable, short
 
 
 class Check(Protocol):
@@ -184,7 +175,7 @@ def read_file(
         ok &= good
     for k, (name, spec) in own.items():
         if k not in doc and spec.required:
-            many = isinstance(spec.check, ListOf)
+            many = getattr(spec.check, "many", False)  # an array of tables
             p.add(f"[[{k}]]" if many else f"[{k}]", "missing table")
             ok = False
             continue
@@ -194,195 +185,6 @@ def read_file(
         else:
             values[name] = value
     return values, ok
-
-
-# ------------------------------------------------------------------------------------ checks
-
-
-@dataclass(frozen=True)
-class Number:
-    """A finite number in [lo, hi] (or (lo, hi] with `open_lo`), as a float. `wording` of the
-    line when it is out of bounds: "within" `must be within [lo, hi] unit (note), got x`;
-    "range" `must be more than lo and at most hi, got x`; "sides" `must be positive, got x` or
-    `must be at most hi, got x` (whichever side it broke)."""
-
-    lo: float = -math.inf
-    hi: float = math.inf
-    unit: str = ""
-    open_lo: bool = False
-    wording: Literal["within", "range", "sides"] = "within"
-    note: str = ""
-
-    def __call__(self, p: Problems, key: str, x: Any) -> float | None:
-        v = number(p, key, x)
-        if v is None:
-            return None
-        if (v > self.lo if self.open_lo else v >= self.lo) and v <= self.hi:
-            return v
-        p.add(key, f"{self.bounds(v)}, got {v!r}")
-        return None
-
-    def bounds(self, v: float) -> str:
-        lo, hi, unit = f"{self.lo:g}", f"{self.hi:g}", f" {self.unit}" if self.unit else ""
-        if self.wording == "range":
-            low = f"more than {lo}" if self.open_lo else f"at least {lo}"
-            return f"must be {low} and at most {hi}{unit}"
-        if self.wording == "sides":
-            if v > self.hi:
-                return f"must be at most {hi}{unit}"
-            if self.lo == 0:
-                return "must be positive" if self.open_lo else "must not be negative"
-            return f"must be {'more than' if self.open_lo else 'at least'} {lo}{unit}"
-        note = f" ({self.note})" if self.note else ""
-        return f"must be within {'(' if self.open_lo else '['}{lo}, {hi}]{unit}{note}"
-
-
-@dataclass(frozen=True)
-class Angle:
-    """Any finite angle in degrees, normalised to [-180, 180)."""
-
-    def __call__(self, p: Problems, key: str, x: Any) -> float | None:
-        v = number(p, key, x)
-        return None if v is None else normalise_deg(v)
-
-
-def normalise_deg(angle_deg: float) -> float:
-    """`angle_deg` in [-180, 180)."""
-    return (angle_deg + 180.0) % 360.0 - 180.0
-
-
-@dataclass(frozen=True)
-class Integer:
-    """A whole number (not a float, not a bool) in [lo, hi]."""
-
-    lo: int
-    hi: int
-
-    def __call__(self, p: Problems, key: str, x: Any) -> int | None:
-        return integer(p, key, x, self.lo, self.hi)
-
-
-@dataclass(frozen=True)
-class Text:
-    """A non-empty string (and not only blanks)."""
-
-    def __call__(self, p: Problems, key: str, x: Any) -> str | None:
-        if not isinstance(x, str) or not x.strip():
-            p.add(key, f"expected a non-empty string, got {short(x)}")
-            return None
-        return x
-
-
-@dataclass(frozen=True)
-class Flag:
-    def __call__(self, p: Problems, key: str, x: Any) -> bool | None:
-        if not isinstance(x, bool):
-            p.add(key, f"must be true or false, got {short(x)}")
-            return None
-        return x
-
-
-@dataclass(frozen=True)
-class OneOf:
-    """One of `choices`; `say` words the line, with {got} and {choices} filled in."""
-
-    choices: tuple[str, ...]
-    say: str = "expected one of {choices}, got {got}"
-
-    def __call__(self, p: Problems, key: str, x: Any) -> str | None:
-        if not isinstance(x, str) or x not in self.choices:
-            p.add(key, self.say.format(got=short(x), choices=", ".join(self.choices)))
-            return None
-        return x
-
-
-@dataclass(frozen=True)
-class Vector3:
-    """[x, y, z], each finite and within ±limit (in `unit`), as a tuple of floats."""
-
-    limit: float = math.inf
-    unit: str = "m"
-
-    def __call__(self, p: Problems, key: str, x: Any) -> tuple[float, float, float] | None:
-        return vec3(p, key, x, self.limit, self.unit)
-
-
-@dataclass(frozen=True)
-class Pair:
-    """[i, j] of whole numbers, as a tuple."""
-
-    say: str = "expected [i, j] with whole numbers"
-
-    def __call__(self, p: Problems, key: str, x: Any) -> tuple[int, int] | None:
-        if not (isinstance(x, list) and len(x) == 2
-                and all(isinstance(c, int) and not isinstance(c, bool) for c in x)):  # fmt: skip
-            p.add(key, f"{self.say}, got {short(x)}")
-            return None
-        return (x[0], x[1])
-
-
-@dataclass(frozen=True)
-class ListOf:
-    """A list of lo..hi items, each read by `item` (a check, or a dataclass: a table each), as
-    a tuple; `what` names the expected list in the line when it is not one."""
-
-    item: Check | type
-    lo: int = 0
-    hi: int = 10_000
-    what: str = ""
-
-    def __call__(self, p: Problems, key: str, x: Any) -> tuple[Any, ...] | None:
-        if not isinstance(x, list) or not self.lo <= len(x) <= self.hi:
-            got = f"{len(x)} items" if isinstance(x, list) else f"{type(x).__name__} {short(x)}"
-            p.add(key, f"expected {self.what or f'a list of {self.lo}..{self.hi}'}, got {got}")
-            return None
-        items = [self._one(p, f"{key}[{k}]", v) for k, v in enumerate(x)]
-        return None if any(v is None for v in items) else tuple(items)
-
-    def _one(self, p: Problems, key: str, x: Any) -> Any:
-        if isinstance(self.item, type):
-            return load_table(p, key, x, self.item)
-        return self.item(p, key, x)
-
-
-@dataclass(frozen=True)
-class Table:
-    """A table read by the schema of `cls` (or by `keys`, for a dataclass cpf does not own),
-    as an instance of `cls`."""
-
-    cls: type
-    keys: Mapping[str, tuple[str, Key]] | None = None
-    hint_optional: bool = False
-
-    def __call__(self, p: Problems, key: str, x: Any) -> Any:
-        return load_table(p, key, x, self.cls, keys=self.keys, hint_optional=self.hint_optional)
-
-
-@dataclass(frozen=True)
-class Custom:
-    """A check written as a function `fn(p, key, raw) -> value | None` (a file that must exist,
-    a URL, endpoints): for what no generic check says."""
-
-    fn: Callable[[Problems, str, Any], Any]
-
-    def __call__(self, p: Problems, key: str, x: Any) -> Any:
-        return self.fn(p, key, x)
-
-
-def keys_for(**checks: Check | Key) -> types.MappingProxyType[str, tuple[str, Key]]:
-    """A schema for a dataclass cpf does not declare itself (protocol.frames.Geodetic):
-    field name → check (or Key, for a default)."""
-    return types.MappingProxyType({
-        name: (name, c if isinstance(c, Key) else Key(c)) for name, c in checks.items()
-    })  # fmt: skip
-
-
-ALT_RANGE_M = (-500.0, 9_000.0)  # a geodetic altitude, m AMSL: the Dead Sea to the Himalaya
-GEODETIC = keys_for(
-    lat_deg=Number(-90.0, 90.0, "deg"),
-    lon_deg=Number(-180.0, 180.0, "deg"),
-    alt_m=Number(*ALT_RANGE_M, "m AMSL"),
-)
 
 
 def load_toml(data: bytes, source: str) -> dict[str, Any]:
@@ -399,15 +201,15 @@ def to_doc(obj: Any) -> dict[str, Any]:
     with a schema (a dataclass without one, such as Geodetic, gives all its fields). A value of
     None is left out (TOML has no null: an absent key reads as None again)."""
     own = [(f, _key_of(f)) for f in fields(obj)]
-    if not any(k for _, k in own):
-        own = [(f, Key(Text())) for f in fields(obj)]
+    plain = not any(k for _, k in own)
     doc: dict[str, Any] = {}
     for f, k in own:
         value = getattr(obj, f.name)
-        if k is None or value is None:
+        if (k is None and not plain) or value is None:
             continue
-        target = doc if k.table is None else doc.setdefault(k.table, {})
-        target[k.name or f.name] = _plain(value)
+        table, name = (None, None) if k is None else (k.table, k.name)
+        target = doc if table is None else doc.setdefault(table, {})
+        target[name or f.name] = _plain(value)
     return doc
 
 
