@@ -110,15 +110,18 @@ def read_table(
     table: str | None = None,
     keys: Mapping[str, tuple[str, Key]] | None = None,
     hint_optional: bool = False,
+    keys_checked: bool = False,
 ) -> tuple[dict[str, Any], bool]:
     """(field name → value, all good) of the table `raw` read by the schema of `cls` (or by
-    `keys`). Values that could not be read are left out; every problem is a line of `p`."""
+    `keys`). Values that could not be read are left out; every problem is a line of `p`.
+    `keys_checked`: the caller has reported unknown and missing keys already."""
     if not isinstance(raw, dict):
         p.add(prefix, f"expected a table, got {type(raw).__name__} {short(raw)}")
         return {}, False
     keys = schema(cls, table) if keys is None else keys
-    check_keys(p, prefix, raw, {k: spec.required for k, (_, spec) in keys.items()},
-               hint_optional=hint_optional)  # fmt: skip
+    if not keys_checked:
+        required = {k: spec.required for k, (_, spec) in keys.items()}
+        check_keys(p, prefix, raw, required, hint_optional=hint_optional)
     values: dict[str, Any] = {}
     ok = True
     for k, (name, spec) in keys.items():
