@@ -1,5 +1,8 @@
-"""Fleet files (TOML) for `cpf sim`, into frozen dataclasses; unknown keys are errors, and a
-file reports all its problems at once, one line each (protocol.validate, as mission files).
+"""Fleet files (TOML) for `cpf sim`, into frozen dataclasses whose fields declare the file's
+schema (protocol.schema, as mission and agent files): unknown keys are errors, and a file reports
+all its problems at once, one line each. `[sim]` keys are FleetConfig's fields (`table="sim"`),
+`[[vehicles]]` tables are read as VehicleEntry (a spawn, an offset or the mission's home, resolved
+into VehicleSpec), `[[faults]]` as Fault (the keys each kind takes: `_FAULT_FIELDS`).
 
 ```toml
 [sim]
@@ -37,18 +40,21 @@ duration_s = 0.5
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Collection
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from protocol.checks import GEODETIC, Custom, Integer, Number, OneOf, Table, Vector3
 from protocol.errors import ConfigError
 from protocol.frames import Geodetic, enu_to_geodetic
 from protocol.homes import home_of
-from protocol.mission import load_mission, load_toml
-from protocol.validate import Problems, Vec3, check_keys, integer, vec3, within
+from protocol.mission import Mission, load_mission, load_toml
+from protocol.schema import ABSENT, Key, key, read_table, schema
+from protocol.validate import Problems, Vec3
 from sim.airframe import AIRFRAMES, DEFAULT_AIRFRAME
 
 
@@ -64,13 +70,17 @@ def ip_address_or_none(text: Any) -> str | None:
 
 DEFAULT_ORIGIN = Geodetic(47.397742, 8.545594, 488.0)  # PX4 SITL's default home
 FAULT_KINDS = ("push", "gust", "link_outage", "motor_failure", "gps_noise")
+_ZERO = (0.0, 0.0, 0.0)
+_AIRFRAME = OneOf(tuple(sorted(AIRFRAMES)), "unknown airframe {got}: give one of {choices}")
+_PORT = Integer(1, 65535)
+_SYSID = Integer(1, 254)  # MAVLink system ids (255 is a ground station's)
 
 
 @dataclass(frozen=True)
 class Wind:
-    steady_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    gust_sigma_m_s: float = 0.0
-    gust_tau_s: float = 2.0
+    steady_ned_m_s: tuple[float, float, float] = key(Vector3(30.0, "m/s"), _ZERO)
+    gust_sigma_m_s: float = key(Number(0.0, 20.0, "m/s"), 0.0)
+    gust_tau_s: float = key(Number(0.05, 600.0, "s"), 2.0)
 
 
 @dataclass(frozen=True)
@@ -82,42 +92,63 @@ class VehicleSpec:
 
 
 @dataclass(frozen=True)
+class VehicleEntry:
+    """A `[[vehicles]]` table: where the vehicle stands (a spawn, an offset from the origin, or
+    with `[sim] mission` and neither, the home protocol.homes gives it)."""
+
+    sysid: int | None = key(_SYSID, None)  # None: the mission's k-th id, or k + 1
+    spawn: Geodetic | None = key(Table(Geodetic, GEODETIC), None)
+    offset_enu_m: Vec3 | None = key(Vector3(1e5), None)
+    yaw_deg: float = key(Number(-360.0, 360.0, "deg"), 0.0)
+    airframe: str | None = key(_AIRFRAME, None)
+
+
+@dataclass(frozen=True)
 class Fault:
-    kind: str
-    sysid: int
-    t_s: float
-    duration_s: float = 0.0
-    force_ned_n: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    wind_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    motor: int = 0  # 1..4, or 0 for all four
-    sigma_m: float = 0.0
+    kind: str = key(OneOf(FAULT_KINDS))
+    sysid: int = key(_SYSID, name="vehicle")
+    t_s: float = key(Number(0.0, 1e7, "s"))
+    duration_s: float = key(Number(0.0, 1e6, "s", open_lo=True), 0.0)
+    force_ned_n: tuple[float, float, float] = key(Vector3(200.0, "N"), _ZERO)
+    wind_ned_m_s: tuple[float, float, float] = key(Vector3(50.0, "m/s"), _ZERO)
+    motor: int = key(Integer(0, 4), 0)  # 1..4, or 0 for all four
+    sigma_m: float = key(Number(0.0, 50.0, "m"), 0.0)
+
+
+def _address(p: Problems, key: str, x: Any) -> str | None:
+    if not isinstance(x, str) or not x:
+        p.add(key, f"expected an address string, got {x!r}")
+        return None
+    return x
+
+
+def _ip(p: Problems, key: str, x: Any) -> str | None:
+    if ip_address_or_none(x) is None:
+        p.add(key, f"expected an IP address, got {x!r}")
+        return None
+    return x
 
 
 @dataclass(frozen=True)
 class FleetConfig:
     vehicles: tuple[VehicleSpec, ...]
-    origin: Geodetic = DEFAULT_ORIGIN
-    physics_rate_hz: float = 250.0
-    seed: int = 0
-    bind: str = "127.0.0.1"
-    send_to: str | None = None  # where links send until a client speaks (None: the bind address)
-    offboard_base_port: int = 14540
-    gcs_port: int = 14550
-    offboard_local_base_port: int | None = None  # None: an ephemeral port per link
-    gcs_local_base_port: int | None = None
-    wind: Wind = field(default_factory=Wind)
+    origin: Geodetic = key(Table(Geodetic, GEODETIC), DEFAULT_ORIGIN, table="sim")
+    physics_rate_hz: float = key(Number(50.0, 2000.0, "Hz"), 250.0, table="sim")
+    seed: int = key(Integer(0, 2**31 - 1), 0, table="sim")
+    bind: str = key(Custom(_address), "127.0.0.1", table="sim")
+    # where links send until a client speaks (None: the bind address)
+    send_to: str | None = key(Custom(_ip), None, table="sim")
+    offboard_base_port: int = key(_PORT, 14540, table="sim")
+    gcs_port: int = key(_PORT, 14550, table="sim")
+    # None: an ephemeral port per link
+    offboard_local_base_port: int | None = key(_PORT, None, table="sim")
+    gcs_local_base_port: int | None = key(_PORT, None, table="sim")
+    wind: Wind = key(Table(Wind), Wind(), table="sim")
     faults: tuple[Fault, ...] = ()
-    airframe: str = DEFAULT_AIRFRAME  # for every vehicle that names none
+    airframe: str = key(_AIRFRAME, DEFAULT_AIRFRAME, table="sim")  # for every vehicle naming none
 
     def airframe_of(self, spec: VehicleSpec) -> str:
         return spec.airframe or self.airframe
-
-
-def check_airframe(p: Problems, key: str, name: Any) -> str | None:
-    if not isinstance(name, str) or name not in AIRFRAMES:
-        p.add(key, f"unknown airframe {name!r}: give one of {', '.join(sorted(AIRFRAMES))}")
-        return None
-    return name
 
 
 def line_fleet(count: int, origin: Geodetic = DEFAULT_ORIGIN, spacing_m: float = 5.0):
@@ -137,44 +168,15 @@ def mission_fleet(mission, ids: Collection[int] | None = None) -> tuple[VehicleS
                  if ids is None or vid in ids)  # fmt: skip
 
 
-def _mission(p: Problems, raw: Any, source: str):
-    value = raw if isinstance(raw, str) and raw else None
-    if value is None:
-        p.add("sim.mission", f"expected the path of a mission file, got {raw!r}")
+def _mission(p: Problems, key: str, raw: Any) -> Mission | None:
+    if not isinstance(raw, str) or not raw:
+        p.add(key, f"expected the path of a mission file, got {raw!r}")
         return None
     try:
-        return load_mission(Path(source).parent / value)
+        return load_mission((p.base or Path.cwd()) / raw)
     except ConfigError as exc:
-        p.add("sim.mission", str(exc).splitlines()[0])
+        p.add(key, str(exc).splitlines()[0])
         return None
-
-
-def _vec3_within(p: Problems, key: str, x: Any, limit: float, unit: str) -> Vec3 | None:
-    v = vec3(p, key, x)
-    if v is not None and max(abs(c) for c in v) > limit:
-        p.add(key, f"each component must be within ±{limit:g} {unit}, got {list(v)}")
-        return None
-    return v
-
-
-def _geodetic(p: Problems, key: str, raw: Any) -> Geodetic | None:
-    if not isinstance(raw, dict):
-        p.add(key, f"expected {{ lat_deg = ..., lon_deg = ..., alt_m = ... }}, got {raw!r}")
-        return None
-    check_keys(p, key, raw, {"lat_deg": True, "lon_deg": True, "alt_m": True})
-    lat, lon, alt = (
-        within(p, f"{key}.{name}", raw[name], lo, hi) if name in raw else None
-        for name, lo, hi in (("lat_deg", -90, 90), ("lon_deg", -180, 180), ("alt_m", -500, 9000))
-    )
-    return None if None in (lat, lon, alt) else Geodetic(lat, lon, alt)
-
-
-def _table(p: Problems, key: str, raw: Any, keys: dict[str, bool]) -> dict:
-    if not isinstance(raw, dict):
-        p.add(key, f"expected a table, got {type(raw).__name__} {raw!r}")
-        return {}
-    check_keys(p, key, raw, keys)
-    return raw
 
 
 # What each fault kind takes besides kind, vehicle and (in a fleet file) t_s: name → required.
@@ -185,6 +187,17 @@ _FAULT_FIELDS: dict[str, dict[str, bool]] = {
     "motor_failure": {"motor": False},  # permanent: the vehicle is lost
     "gps_noise": {"duration_s": True, "sigma_m": True},
 }
+_FAULT = schema(Fault)
+
+
+def _fault_keys(kind: str, timed: bool) -> dict[str, tuple[str, Key]]:
+    """The keys a fault of `kind` takes, each required or not as that kind wants it."""
+    wanted = {"kind": True, "vehicle": True} | ({"t_s": True} if timed else {})
+    out = {}
+    for k, required in (wanted | _FAULT_FIELDS[kind]).items():
+        name, spec = _FAULT[k]
+        out[k] = (name, dataclasses.replace(spec, default=ABSENT) if required else spec)
+    return out
 
 
 def parse_fault(
@@ -196,82 +209,57 @@ def parse_fault(
     if not isinstance(raw, dict):
         p.add(key, f"expected a table {{ kind = ..., vehicle = ..., ... }}, got {raw!r}")
         return None
-    kind = raw.get("kind")
-    if kind not in FAULT_KINDS:
-        p.add(f"{key}.kind", f"expected one of {', '.join(FAULT_KINDS)}, got {kind!r}")
+    kind = _FAULT["kind"][1].check(p, f"{key}.kind", raw.get("kind"))
+    if kind is None:
         return None
-    before = len(p.lines)
-    fields = _FAULT_FIELDS[kind]
-    check_keys(p, key, raw, {"kind": True, "vehicle": True} | (
-        {"t_s": True} if now_s is None else {}) | fields)  # fmt: skip
-    sysid = integer(p, f"{key}.vehicle", raw["vehicle"], 1, 254) if "vehicle" in raw else None
+    values, ok = read_table(p, key, raw, Fault, keys=_fault_keys(kind, now_s is None))
+    sysid = values.get("sysid")
     if sysid is not None and sysid not in sysids:
         p.add(f"{key}.vehicle", f"no vehicle with system id {sysid} (have {sorted(sysids)})")
-    t_s = now_s
-    if now_s is None and "t_s" in raw:
-        t_s = within(p, f"{key}.t_s", raw["t_s"], 0.0, 1e7)
-    duration = 0.0
-    if "duration_s" in fields and "duration_s" in raw:
-        duration = within(p, f"{key}.duration_s", raw["duration_s"], 0.0, 1e6)
-        if duration == 0.0:
-            p.add(f"{key}.duration_s", "must be positive, got 0.0")
-    force = wind = (0.0, 0.0, 0.0)
-    if "force_ned_n" in fields and "force_ned_n" in raw:
-        force = _vec3_within(p, f"{key}.force_ned_n", raw["force_ned_n"], 200.0, "N")
-    if "wind_ned_m_s" in fields and "wind_ned_m_s" in raw:
-        wind = _vec3_within(p, f"{key}.wind_ned_m_s", raw["wind_ned_m_s"], 50.0, "m/s")
-    motor = 0
-    if "motor" in fields and "motor" in raw:
-        motor = integer(p, f"{key}.motor", raw["motor"], 0, 4)  # 0: all four
-    sigma = 0.0
-    if "sigma_m" in fields and "sigma_m" in raw:
-        sigma = within(p, f"{key}.sigma_m", raw["sigma_m"], 0.0, 50.0)
-    if len(p.lines) > before:
+        ok = False
+    if now_s is not None:
+        values["t_s"] = now_s
+    return Fault(**values) if ok else None
+
+
+def _vehicle(
+    p: Problems, key: str, entry: dict[str, Any], sysid: int, mission: Mission | None,
+    origin: Geodetic | None,
+) -> Geodetic | None:
+    """Where the vehicle of a `[[vehicles]]` table stands (its values as read)."""
+    spawn, offset = entry.get("spawn"), entry.get("offset_enu_m")
+    if spawn is not None and offset is not None:
+        p.add(key, "give either spawn or offset_enu_m, not both")
         return None
-    return Fault(kind, sysid, t_s, duration, force, wind, motor, sigma)
+    if spawn is not None:
+        return spawn
+    if offset is None and mission is not None:
+        if sysid in mission.ids:
+            return home_of(mission, sysid)
+        p.add(f"{key}.sysid", f"mission {mission.name!r} has no vehicle {sysid}; give "
+              "spawn or offset_enu_m, or a vehicle id of the mission")  # fmt: skip
+        return None
+    if origin is None:
+        return None
+    return enu_to_geodetic(np.array(offset or _ZERO), origin)
 
 
-_SIM_KEYS = {k: False for k in ("physics_rate_hz", "seed", "origin", "bind", "send_to",
-                                "offboard_base_port", "gcs_port", "offboard_local_base_port",
-                                "gcs_local_base_port", "wind", "mission",
-                                "airframe")}  # fmt: skip
-_WIND_KEYS = {"steady_ned_m_s": False, "gust_sigma_m_s": False, "gust_tau_s": False}
-_VEHICLE_KEYS = {"sysid": False, "spawn": False, "offset_enu_m": False, "yaw_deg": False,
-                 "airframe": False}  # fmt: skip
+_SIM = schema(FleetConfig, "sim") | {"mission": ("mission", Key(Custom(_mission), None))}
 
 
-def fleet_from_doc(doc: dict[str, Any], source: str) -> FleetConfig:
-    """Validate a parsed fleet document: one ConfigError with a line per problem."""
-    p = Problems(source)
+
+def fleet_from_doc(doc: dict[str, Any], source: str, base: Path | None = None) -> FleetConfig:
+    """Validate a parsed fleet document (paths relative to `base`): one ConfigError with a
+    line per problem."""
+    p = Problems(source, base=base if base is not None else Path(source).parent)
     for k in doc:
         if k not in ("sim", "vehicles", "faults"):
             p.add(k, "unknown table (allowed: sim, vehicles, faults)")
-    sim = _table(p, "sim", doc.get("sim", {}), _SIM_KEYS)
-    mission = _mission(p, sim["mission"], source) if "mission" in sim else None
-    origin = DEFAULT_ORIGIN if mission is None else mission.origin
-    origin = _geodetic(p, "sim.origin", sim["origin"]) if "origin" in sim else origin
-    w = _table(p, "sim.wind", sim.get("wind", {}), _WIND_KEYS)
-    wind = (
-        _vec3_within(p, "sim.wind.steady_ned_m_s", w.get("steady_ned_m_s", [0, 0, 0]), 30.0,
-                     "m/s"),
-        within(p, "sim.wind.gust_sigma_m_s", w.get("gust_sigma_m_s", 0.0), 0.0, 20.0),
-        within(p, "sim.wind.gust_tau_s", w.get("gust_tau_s", 2.0), 0.05, 600.0),
-    )  # fmt: skip
-    bind = sim.get("bind", "127.0.0.1")
-    if not isinstance(bind, str) or not bind:
-        p.add("sim.bind", f"expected an address string, got {bind!r}")
-    send_to = sim.get("send_to")
-    if send_to is not None and ip_address_or_none(send_to) is None:
-        p.add("sim.send_to", f"expected an IP address, got {send_to!r}")
-    fleet_airframe = check_airframe(p, "sim.airframe", sim.get("airframe", DEFAULT_AIRFRAME))
-    rate = within(p, "sim.physics_rate_hz", sim.get("physics_rate_hz", 250.0), 50.0, 2000.0)
-    seed = integer(p, "sim.seed", sim.get("seed", 0), 0, 2**31 - 1)
-    base = integer(p, "sim.offboard_base_port", sim.get("offboard_base_port", 14540), 1, 65535)
-    gcs = integer(p, "sim.gcs_port", sim.get("gcs_port", 14550), 1, 65535)
-    local = {
-        name: integer(p, f"sim.{name}", sim[name], 1, 65535) if name in sim else None
-        for name in ("offboard_local_base_port", "gcs_local_base_port")
-    }
+    raw_sim = doc.get("sim", {})
+    sim, _ = read_table(p, "sim", raw_sim, FleetConfig, keys=_SIM)
+    mission = sim.pop("mission", None)
+    if mission is not None and "origin" not in raw_sim:
+        sim["origin"] = mission.origin
 
     raw_vehicles = doc.get("vehicles")
     if raw_vehicles is None and mission is not None:
@@ -281,36 +269,22 @@ def fleet_from_doc(doc: dict[str, Any], source: str) -> FleetConfig:
         raw_vehicles = []
     vehicles: list[VehicleSpec] = []
     ids: list[int] = []  # every valid system id, even of a vehicle with other problems
-    for k, raw in enumerate(raw_vehicles):
-        key = f"vehicles[{k}]"
-        t = _table(p, key, raw, _VEHICLE_KEYS)
-        default_id = mission.ids[k] if mission is not None and k < len(mission.ids) else k + 1
-        sysid = integer(p, f"{key}.sysid", t.get("sysid", default_id), 1, 254)
-        home = None
-        if "spawn" in t and "offset_enu_m" in t:
-            p.add(key, "give either spawn or offset_enu_m, not both")
-        elif mission is not None and "spawn" not in t and "offset_enu_m" not in t:
-            if sysid is not None and sysid not in mission.ids:
-                p.add(f"{key}.sysid", f"mission {mission.name!r} has no vehicle {sysid}; give "
-                      "spawn or offset_enu_m, or a vehicle id of the mission")  # fmt: skip
-            elif sysid is not None:
-                home = home_of(mission, sysid)
-        elif "spawn" in t:
-            home = _geodetic(p, f"{key}.spawn", t["spawn"])
-        else:
-            off = _vec3_within(p, f"{key}.offset_enu_m", t.get("offset_enu_m", [0, 0, 0]),
-                               1e5, "m")  # fmt: skip
-            if off is not None and origin is not None:
-                home = enu_to_geodetic(np.array(off), origin)
-        yaw = within(p, f"{key}.yaw_deg", t.get("yaw_deg", 0.0), -360.0, 360.0)
-        af = check_airframe(p, f"{key}.airframe", t["airframe"]) if "airframe" in t else None
-        if sysid is not None:
-            ids.append(sysid)
-        if sysid is not None and home is not None and yaw is not None:
-            vehicles.append(VehicleSpec(sysid, home, yaw, af))
+    for n, raw in enumerate(raw_vehicles):
+        where = f"vehicles[{n}]"
+        entry, good = read_table(p, where, raw, VehicleEntry)
+        if isinstance(raw, dict) and "sysid" in raw and "sysid" not in entry:
+            continue  # a system id that could not be read: said already
+        sysid = entry.get("sysid")
+        if sysid is None:
+            sysid = mission.ids[n] if mission is not None and n < len(mission.ids) else n + 1
+        ids.append(sysid)
+        home = _vehicle(p, where, entry, sysid, mission, sim.get("origin"))
+        if good and home is not None:
+            vehicles.append(VehicleSpec(sysid, home, entry["yaw_deg"], entry["airframe"]))
     for dup in sorted({i for i in ids if ids.count(i) > 1}):
         p.add("vehicles", f"system id {dup} appears twice; MAVSDK merges such vehicles")
-    for name, first in (("offboard_base_port", base), *local.items()):
+    for name in ("offboard_base_port", "offboard_local_base_port", "gcs_local_base_port"):
+        first = sim.get(name)
         if first is not None and first + len(raw_vehicles) - 1 > 65535:
             p.add(f"sim.{name}", f"{first} + {len(raw_vehicles)} vehicles passes 65535")
 
@@ -320,20 +294,7 @@ def fleet_from_doc(doc: dict[str, Any], source: str) -> FleetConfig:
         raw_faults = []
     faults = [parse_fault(p, f"faults[{k}]", raw, set(ids)) for k, raw in enumerate(raw_faults)]
     p.raise_if_any()
-    return FleetConfig(
-        vehicles=tuple(vehicles),
-        origin=origin,
-        physics_rate_hz=rate,
-        seed=seed,
-        bind=bind,
-        send_to=send_to,
-        offboard_base_port=base,
-        gcs_port=gcs,
-        **local,
-        wind=Wind(*wind),
-        faults=tuple(faults),
-        airframe=fleet_airframe or DEFAULT_AIRFRAME,
-    )
+    return FleetConfig(vehicles=tuple(vehicles), faults=tuple(f for f in faults if f), **sim)
 
 
 def load_fleet(path: str | Path) -> FleetConfig:
