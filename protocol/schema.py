@@ -32,7 +32,7 @@ from __future__ import annotations
 import numbers
 import tomllib
 from collections.abc import Mapping
-from dataclasses import Field, dataclass, field, fields, is_dataclass
+from dataclasses import MISSING, Field, dataclass, field, fields, is_dataclass
 from typing import Any, Literal, Protocol
 
 from protocol.errors import ConfigError
@@ -199,30 +199,33 @@ def load_toml(data: bytes, source: str) -> dict[str, Any]:
         raise ConfigError(f"{source}: not valid TOML: {exc}") from None
 
 
-def to_doc(obj: Any) -> dict[str, Any]:
+def to_doc(obj: Any, *, defaults: bool = True) -> dict[str, Any]:
     """The TOML document of a dataclass: the inverse of `read_file`/`load_table` for the fields
     with a schema (a dataclass without one, such as Geodetic, gives all its fields). A value of
-    None is left out (TOML has no null: an absent key reads as None again)."""
+    None is left out (TOML has no null: an absent key reads as None again); so is a value equal
+    to its field's default unless `defaults` (a table left empty goes too)."""
     own = [(f, _key_of(f)) for f in fields(obj)]
-    plain = not any(k for _, k in own)
+    untyped = not any(k for _, k in own)
     doc: dict[str, Any] = {}
     for f, k in own:
         value = getattr(obj, f.name)
-        if (k is None and not plain) or value is None:
+        if (k is None and not untyped) or value is None:
+            continue
+        if not defaults and f.default is not MISSING and value == f.default:
             continue
         table, name = (None, None) if k is None else (k.table, k.name)
         target = doc if table is None else doc.setdefault(table, {})
-        target[name or f.name] = _plain(value)
+        target[name or f.name] = plain(value, defaults)
     return doc
 
 
-def _plain(value: Any) -> Any:
+def plain(value: Any, defaults: bool = True) -> Any:
     """A value as TOML has it: dataclasses as tables, tuples as arrays, numpy numbers as
     Python's (np.float64 is a float, np.int64 is not an int)."""
     if is_dataclass(value) and not isinstance(value, type):
-        return to_doc(value)
+        return to_doc(value, defaults=defaults)
     if isinstance(value, tuple | list):
-        return [_plain(v) for v in value]
+        return [plain(v, defaults) for v in value]
     if isinstance(value, bool | str):
         return value
     if isinstance(value, numbers.Integral):

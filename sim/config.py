@@ -53,7 +53,7 @@ from protocol.errors import ConfigError
 from protocol.frames import Geodetic, enu_to_geodetic
 from protocol.homes import home_of
 from protocol.mission import Mission, load_mission, load_toml
-from protocol.schema import ABSENT, Key, key, read_table, schema
+from protocol.schema import ABSENT, Key, key, plain, read_table, schema, to_doc, toml_text
 from protocol.validate import Problems, Vec3
 from sim.airframe import AIRFRAMES, DEFAULT_AIRFRAME
 
@@ -295,6 +295,27 @@ def fleet_from_doc(doc: dict[str, Any], source: str, base: Path | None = None) -
     faults = [parse_fault(p, f"faults[{k}]", raw, set(ids)) for k, raw in enumerate(raw_faults)]
     p.raise_if_any()
     return FleetConfig(vehicles=tuple(vehicles), faults=tuple(f for f in faults if f), **sim)
+
+
+def format_fleet(cfg: FleetConfig, header: str = "") -> str:
+    """TOML of a fleet file that loads back to `cfg`: each vehicle at its home (`spawn`),
+    each fault with the keys its kind takes; keys at their defaults left out."""
+    doc = to_doc(cfg, defaults=False)
+    doc["vehicles"] = [
+        {"sysid": v.sysid, "spawn": to_doc(v.home)}
+        | ({"yaw_deg": v.yaw_deg} if v.yaw_deg else {})
+        | ({"airframe": v.airframe} if v.airframe is not None else {})
+        for v in cfg.vehicles
+    ]
+    if cfg.faults:
+        doc["faults"] = [_fault_doc(f) for f in cfg.faults]
+    return toml_text(doc, header)
+
+
+def _fault_doc(fault: Fault) -> dict[str, Any]:
+    """A `[[faults]]` table: the keys its kind takes."""
+    keys = _fault_keys(fault.kind, timed=True).items()
+    return {k: plain(getattr(fault, name)) for k, (name, _) in keys}
 
 
 def load_fleet(path: str | Path) -> FleetConfig:

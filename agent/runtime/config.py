@@ -45,7 +45,7 @@ from typing import Any
 from agent.runtime.bus import ZENOH_MODES, TlsFiles, ZenohSettings, endpoints
 from protocol.checks import Angle, Custom, Flag, Integer, Number, OneOf, Table, keys_for
 from protocol.errors import ConfigError
-from protocol.schema import Key, key, load_toml, read_file, read_table
+from protocol.schema import Key, key, load_toml, read_file, read_table, to_doc, toml_text
 from protocol.validate import Problems, check_keys
 
 _URL_SCHEMES = ("udpin://", "udpout://", "udp://", "tcpin://", "tcpout://", "tcp://", "serial://")
@@ -249,6 +249,22 @@ def load_agent_config(path: str | Path) -> AgentConfig:
     p.raise_if_any()
     assert ok, "a value that could not be read left no line"
     return AgentConfig(path=name, **values)
+
+
+def format_agent_config(config: AgentConfig, header: str = "") -> str:
+    """TOML of an agent file that loads back to `config` (its `path` aside): the keys of its
+    schema, those at their defaults left out, so a file written for a run says only what is
+    particular to it; `header` as `#` lines first."""
+    doc = to_doc(config, defaults=False)
+    zenoh = config.zenoh
+    table = {k: getattr(zenoh, name) for k, (name, spec) in _ZENOH.items()
+             if getattr(zenoh, name) != spec.default}  # fmt: skip
+    if zenoh.tls is not None:
+        table["tls"] = to_doc(zenoh.tls)
+    doc["zenoh"] = {k: list(v) if isinstance(v, tuple) else v for k, v in table.items()}
+    if not doc["zenoh"]:
+        del doc["zenoh"]
+    return toml_text(doc, header)
 
 
 def add_override_options(parser: argparse.ArgumentParser) -> None:
