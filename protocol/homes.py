@@ -18,32 +18,36 @@ starts apart by the mission's separation), and it is where a field crew puts eac
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from protocol.frames import Geodetic, enu_to_geodetic, geodetic_to_enu_m
 
+if TYPE_CHECKING:
+    from protocol.mission import Mission
+
 HOME_TOLERANCE_M = 2.0  # how far (horizontally) a reported home may be from the layout's
 
 
-def staging_enu_m(mission, vehicle_id: int) -> np.ndarray:
+def staging_enu_m(mission: Mission, vehicle_id: int) -> np.ndarray:
     """p_d,i(0) + initial offset of vehicle `vehicle_id`, mission ENU metres."""
     v = mission.vehicle(vehicle_id)
     return np.asarray(v.control_points_enu_m[0], float) + np.asarray(v.initial_offset_enu_m)
 
 
-def home_enu_m(mission, vehicle_id: int) -> np.ndarray:
+def home_enu_m(mission: Mission, vehicle_id: int) -> np.ndarray:
     """The home of vehicle `vehicle_id` in the mission frame: under its staging point, at up 0."""
     e, n, _ = staging_enu_m(mission, vehicle_id)
     return np.array([e, n, 0.0])
 
 
-def home_of(mission, vehicle_id: int) -> Geodetic:
+def home_of(mission: Mission, vehicle_id: int) -> Geodetic:
     """The geodetic home of vehicle `vehicle_id` (what PX4_HOME_LAT/LON/ALT should say)."""
     return enu_to_geodetic(home_enu_m(mission, vehicle_id), mission.origin)
 
 
-def layout(mission) -> dict[int, Geodetic]:
+def layout(mission: Mission) -> dict[int, Geodetic]:
     """Vehicle id → home, for every vehicle of `mission`."""
     return {vid: home_of(mission, vid) for vid in mission.ids}
 
@@ -70,7 +74,7 @@ def px4_env(home: Geodetic) -> str:
 HOME_MIN_SEPARATION_M = 3.0  # closer than this, two quadrotors on the ground would touch
 
 
-def closest_homes(mission) -> tuple[int, int, float] | None:
+def closest_homes(mission: Mission) -> tuple[int, int, float] | None:
     """(i, j, horizontal distance m) of the two closest homes; None for a single vehicle.
     Staging points stacked above each other give homes in the same place."""
     points = {vid: home_enu_m(mission, vid)[:2] for vid in mission.ids}
@@ -84,7 +88,7 @@ def closest_homes(mission) -> tuple[int, int, float] | None:
     return best
 
 
-def homes_warning(mission) -> str | None:
+def homes_warning(mission: Mission) -> str | None:
     """A warning when two homes are closer than HOME_MIN_SEPARATION_M, else None."""
     closest = closest_homes(mission)
     if closest is None or closest[2] >= HOME_MIN_SEPARATION_M:

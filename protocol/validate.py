@@ -1,4 +1,4 @@
-"""Validation helpers shared by every TOML file cpf reads (missions, planning specs, ...).
+"""The primitives under every file cpf reads (protocol.schema and protocol.checks build on them).
 
 A `Problems` collects one line per problem, `<file>: <key>: <what to fix>`, so a user sees every
 mistake of a file at once; `raise_if_any()` turns them into one ConfigError. The checkers add a
@@ -79,18 +79,6 @@ def number(
     return x
 
 
-def bounded(
-    p: Problems, key: str, x: Any, lo: float, hi: float, unit: str = "", *, open_lo: bool = False
-) -> float | None:
-    """A finite number in [lo, hi] (or (lo, hi] with `open_lo`); `unit` is named in the error."""
-    v = number(p, key, x)
-    if v is not None and not ((v > lo if open_lo else v >= lo) and v <= hi):
-        left = "(" if open_lo else "["
-        p.add(key, f"must be within {left}{lo:g}, {hi:g}]{' ' + unit if unit else ''}, got {v!r}")
-        return None
-    return v
-
-
 def vec3(p: Problems, key: str, x: Any, limit_m: float = math.inf, unit: str = "m") -> Vec3 | None:
     """[x, y, z] (metres, or `unit`), each finite and within ±limit_m."""
     units = "metres" if unit == "m" else unit
@@ -117,11 +105,6 @@ def check_keys(
     """Unknown and missing keys; a typo of a missing key is one line, not two. With
     `hint_optional`, a typo of an optional key not given gets the same did-you-mean."""
     _check_keys(p, lambda k: f"{prefix}.{k}", raw, keys, hint_optional)
-
-
-def check_tables(p: Problems, raw: dict, keys: dict[str, bool]) -> None:
-    """`check_keys` for the top level of a file (keys without a prefix)."""
-    _check_keys(p, lambda k: k, raw, keys)
 
 
 def _check_keys(
