@@ -8,6 +8,11 @@ control_points_enu_m of the Bezier p_d,i on [0, t_f] in the mission ENU frame, m
 initial_offset_enu_m). An optional `[envelope]` states what the airframe can fly (speeds and
 accelerations; defaults PX4's SIH quad with margin, see protocol.envelope).
 
+The schema is declared once, on the dataclasses below: each field's check, bounds and unit
+(protocol.schema, protocol.checks). `mission_from_doc` reads it, then checks what only a whole
+mission knows: steps in increasing time, ids 1..n without repeats, edges between known
+vehicles, a directed spanning tree — each only on values that could be read.
+
 Public API:
     load_mission(path) -> Mission            read + validate; raises ConfigError
     parse_mission(data: bytes, source) -> Mission
