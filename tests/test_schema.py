@@ -7,18 +7,29 @@ import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from agent.runtime.bus import TlsFiles, ZenohSettings
 from agent.runtime.config import AgentConfig, SafetyLimits, format_agent_config, load_agent_config
 from protocol.checks import ListOf, Number, OneOf, Table, Vector3
 from protocol.errors import ConfigError
-from protocol.frames import enu_to_geodetic
+from protocol.frames import Geodetic, enu_to_geodetic
 from protocol.homes import home_enu_m
 from protocol.mission import load_mission
 from protocol.schema import key, read_file, read_table, to_doc
 from protocol.validate import Problems
-from sim.config import Fault, FleetConfig, format_fleet, load_fleet, mission_fleet
+from sim.config import (
+    Fault,
+    FleetConfig,
+    VehicleSpec,
+    Wind,
+    format_fleet,
+    load_fleet,
+    mission_fleet,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "configs" / "missions" / "paper.toml"
@@ -139,3 +150,45 @@ def test_a_bad_default_file_value_is_still_reported(tmp_path):
     with pytest.raises(ConfigError) as info:
         load_fleet(path)
     assert str(info.value) == f"{path}: sim.wind.gust_tau_s: must be within [0.05, 600] s, got 0.0"
+
+
+coord = st.floats(-1e3, 1e3)
+
+
+def vec(limit: float):
+    c = st.floats(-limit, limit)
+    return st.tuples(c, c, c)
+
+
+@st.composite
+def fleets(draw):
+    sysids = draw(st.lists(st.integers(1, 254), min_size=1, max_size=5, unique=True))
+    origin = Geodetic(draw(st.floats(-89, 89)), draw(st.floats(-179, 179)),
+                      draw(st.floats(-400, 8000)))  # fmt: skip
+    vehicles = tuple(
+        VehicleSpec(s, enu_to_geodetic(np.array([draw(coord), draw(coord), 0.0]), origin),
+                    draw(st.floats(-360, 360)), draw(st.none() | st.sampled_from(["lowdrag"])))
+        for s in sysids
+    )  # fmt: skip
+    faults = tuple(
+        draw(st.sampled_from([
+            Fault("push", s, draw(st.floats(0, 100)), 0.5, force_ned_n=draw(vec(200))),
+            Fault("gps_noise", s, draw(st.floats(0, 100)), 2.0, sigma_m=draw(st.floats(0, 50))),
+            Fault("motor_failure", s, draw(st.floats(0, 100)), motor=draw(st.integers(0, 4))),
+        ]))
+        for s in draw(st.lists(st.sampled_from(sysids), max_size=3))
+    )  # fmt: skip
+    return FleetConfig(
+        vehicles, origin=origin, seed=draw(st.integers(0, 2**31 - 1)),
+        physics_rate_hz=draw(st.floats(50, 2000)), send_to=draw(st.none() | st.just("10.0.0.7")),
+        gcs_local_base_port=draw(st.none() | st.integers(1, 60000)), faults=faults,
+        wind=Wind(draw(vec(30)), draw(st.floats(0, 20))),
+    )  # fmt: skip
+
+
+@settings(max_examples=60, deadline=None, derandomize=True)
+@given(fleets())
+def test_any_fleet_written_loads_back_equal(tmp_path_factory, cfg):
+    path = tmp_path_factory.mktemp("fleet") / "fleet.toml"
+    path.write_text(format_fleet(cfg))
+    assert load_fleet(path) == cfg

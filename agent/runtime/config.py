@@ -163,15 +163,6 @@ _TLS = keys_for(
     certificate=Key(Custom(_file), None),
     private_key=Key(Custom(_file), None),
 )
-_ZENOH = keys_for(
-    mode=Key(OneOf(ZENOH_MODES[:2], "must be 'peer' or 'client', got {got}"), "peer"),
-    listen=Key(Custom(_endpoint_list), ()),
-    connect=Key(Custom(_endpoint_list), ()),
-    tls=Key(Custom(lambda p, k, x: _tls(p, k, x)), None),
-    multicast_scouting=Key(Flag(), False),
-)
-
-
 def _tls(p: Problems, key: str, raw: Any) -> TlsFiles | None:
     """`tls = { root_ca, certificate, private_key }`: a certificate comes with its key."""
     if not isinstance(raw, dict):
@@ -183,6 +174,15 @@ def _tls(p: Problems, key: str, raw: Any) -> TlsFiles | None:
         p.add(key, "give both certificate and private_key, or neither")
     values, ok = read_table(p, key, raw, TlsFiles, keys=_TLS, keys_checked=True)
     return TlsFiles(**values) if ok and pair else None
+
+
+_ZENOH = keys_for(
+    mode=Key(OneOf(ZENOH_MODES[:2], "must be 'peer' or 'client', got {got}"), "peer"),
+    listen=Key(Custom(_endpoint_list), ()),
+    connect=Key(Custom(_endpoint_list), ()),
+    tls=Key(Custom(_tls), None),
+    multicast_scouting=Key(Flag(), False),
+)
 
 
 def _zenoh(p: Problems, key: str, raw: Any) -> ZenohSettings | None:
