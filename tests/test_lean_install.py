@@ -68,7 +68,7 @@ def test_a_command_that_needs_an_extra_says_which(args, extra, tmp_path):
 def test_the_base_install_is_the_companion_computers_set():
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     names = {d.split(">")[0].split("<")[0].split("=")[0] for d in project["dependencies"]}
-    assert names == {"numpy", "mavsdk", "eclipse-zenoh"}
+    assert names == {"numpy", "mavsdk", "eclipse-zenoh", "tomli-w"}
     extras = project["optional-dependencies"]
     assert {"sim", "plan", "report", "all"} <= set(extras)
 
