@@ -78,10 +78,10 @@ log = logs.get("fleet")  # on the terminal as `cpf fleet: ...`; DIR/logs/fleet.j
 
 async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) -> dict:
     from agent.homecheck import check_homes
-    from agent.runtime.agent import Phase
     from agent.runtime.bus import ZenohBus, ZenohSettings
     from agent.runtime.clock import WallClock
     from protocol import keys
+    from protocol.lifecycle import Phase
     from protocol.wire import OPERATOR_ID, Kind, Receiver, Sender
 
     wall0 = time.monotonic()

@@ -10,7 +10,7 @@ from pathlib import Path
 
 def phase_name(code: int | None) -> str:
     """The agent's lifecycle phase for the state code its STATUS carries ("-" if unknown)."""
-    from agent.runtime.agent import Phase
+    from protocol.lifecycle import Phase
 
     try:
         return Phase(code).name
@@ -81,7 +81,7 @@ class Progress:
         self.last_t_s = -math.inf
 
     def due(self, phases: dict[int, int], now_s: float) -> bool:
-        from agent.runtime.agent import Phase
+        from protocol.lifecycle import Phase
 
         changed = phases != self.last_phases
         coordinating = any(code == Phase.COORDINATING for code in phases.values())

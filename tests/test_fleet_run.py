@@ -17,8 +17,8 @@ import pytest
 from agent_util import gone
 
 from agent.fleet import CPF, Progress, prepare
-from agent.runtime.agent import Phase
 from protocol.errors import ConfigError
+from protocol.lifecycle import Phase
 from protocol.mission import load_mission
 
 PAIR = Path(__file__).parent / "missions" / "pair.toml"

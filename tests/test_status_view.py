@@ -4,7 +4,7 @@ about vehicles that report, go quiet, drop out and come back, and about refused 
 from __future__ import annotations
 
 from agent.commands.status import FleetView, render
-from agent.runtime.agent import Phase
+from protocol.lifecycle import Phase
 from protocol.wire import FLAG_HOLDING, Kind, Message, with_state
 
 

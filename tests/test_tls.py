@@ -243,7 +243,7 @@ async def test_mission_status_shows_phases_and_warns_of_a_vehicle_that_drops_out
     ca, _, key = pki
     endpoint, _ = router
     _, mid = mission_id_of_file(PAIR)
-    from agent.runtime.agent import Phase
+    from protocol.lifecycle import Phase
 
     buses = {v: ZenohBus(settings(ca, f"vehicle-{v}", endpoint)) for v in (1, 2)}
     senders = {v: Sender(mid, v, key=bytes.fromhex(KEY_HEX)) for v in (1, 2)}

@@ -54,7 +54,7 @@ def add_status_options(parser: argparse.ArgumentParser) -> None:
 def phase_name(message: Message) -> str:
     if message.kind is Kind.READY:
         return "READY"
-    from agent.runtime.agent import Phase
+    from protocol.lifecycle import Phase
 
     try:
         return Phase(message.state_code).name
