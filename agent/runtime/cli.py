@@ -118,6 +118,10 @@ def check_authentication(config: AgentConfig, insecure: bool) -> None:
         )
 
 
+def _ignored(events, name: str) -> None:
+    events.write("signal_ignored", signal=name, why="fault injection is off")
+
+
 def events_path(log_dir: str | Path, vehicle_id: int) -> Path:
     return Path(log_dir) / f"events-{vehicle_id}.jsonl"
 
@@ -134,7 +138,9 @@ async def main(
     from agent.runtime.events import EventLog
     from agent.runtime.vehicle import MavsdkVehicle
 
-    events = EventLog(events_path(config.log_dir, config.vehicle_id), config.vehicle_id)
+    clock = WallClock()
+    vid = config.vehicle_id
+    events = EventLog(events_path(config.log_dir, vid), vid, clock=clock)
     bus = await open_agent_bus(config.zenoh, events, config.vehicle_id)
     mavsdk_log = logs.get("mavsdk")
     prog = {"prog": f"cpf agent {config.vehicle_id}"}
@@ -147,7 +153,6 @@ async def main(
         if py_level >= logging.WARNING:
             events.write("mavsdk", echo=False, level=level, text=text)
 
-    clock = WallClock()
     vehicle = MavsdkVehicle(
         config.mavsdk_url,
         clock=clock,
@@ -166,12 +171,7 @@ async def main(
         if fault_injection:
             loop.add_signal_handler(sig, inject)
         else:
-            loop.add_signal_handler(
-                sig,
-                lambda name=sig.name: events.write(
-                    "signal_ignored", signal=name, why="fault injection is off"
-                ),
-            )
+            loop.add_signal_handler(sig, _ignored, events, sig.name)
     try:
         return await agent.run()
     finally:

@@ -1,11 +1,12 @@
 """The agent's JSON-lines event log: state transitions, commands, errors, one object a line.
 
-Each line has `wall_s` (Unix seconds), `t_s` (mission time, null before START), `vehicle` and
-`event`, plus fields of that event. Lines are flushed as they are written, and writes are
-serialised by a lock because MAVSDK and the watchdog report from their own threads. This file
-is the agent's JSON log. Every line is also echoed through `logging` (logger `cpf.agent.<id>`,
-`agent.logs`) as `cpf agent <id>: <event> k=v ...`, so an operator watching a terminal sees it
-too: failures (`WARNING_EVENTS`, and Zenoh's or MAVSDK's warnings) at WARNING, the rest at INFO.
+Each line has `wall_s` (Unix seconds, from the injected clock), `t_s` (mission time, null
+before START), `vehicle` and `event`, plus fields of that event. Lines are flushed as they are
+written, and writes are serialised by a lock because MAVSDK and the watchdog report from their
+own threads. This file is the agent's JSON log. Every line is also echoed through `logging`
+(logger `cpf.agent.<id>`, `agent.logs`) as `cpf agent <id>: <event> k=v ...`, so an operator
+watching a terminal sees it too: failures (`WARNING_EVENTS`, and Zenoh's or MAVSDK's
+warnings) at WARNING, the rest at INFO.
 """
 
 from __future__ import annotations
@@ -14,11 +15,11 @@ import json
 import logging
 import math
 import threading
-import time
 from pathlib import Path
 from typing import Any
 
 from agent import logs
+from agent.runtime.clock import Clock, WallClock
 
 # Events that say something went wrong: logged at WARNING (stderr on the terminal).
 WARNING_EVENTS = frozenset(
@@ -44,8 +45,12 @@ def _clean(value: Any) -> Any:
 
 
 class EventLog:
-    def __init__(self, path: str | Path, vehicle_id: int, echo: object = True):
-        """`echo`: falsy for no echo through `logging` (the JSON file is written anyway)."""
+    def __init__(
+        self, path: str | Path, vehicle_id: int, echo: object = True, clock: Clock | None = None
+    ):
+        """`echo`: falsy for no echo through `logging` (the JSON file is written anyway);
+        `clock` stamps `wall_s` (default the real one)."""
+        self.clock = clock or WallClock()
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.vehicle_id = vehicle_id
@@ -57,7 +62,7 @@ class EventLog:
     def write(self, event: str, echo: bool = True, **fields: Any) -> None:
         """One event line; `echo=False`: in the file only (its text is logged elsewhere)."""
         record = {
-            "wall_s": round(time.time(), 4),
+            "wall_s": round(self.clock.wall_s(), 4),
             "t_s": None if self.mission_t_s is None else round(self.mission_t_s, 4),
             "vehicle": self.vehicle_id,
             "event": event,
