@@ -17,13 +17,21 @@ both fly these, so what is simulated headless is what the agent commands:
   instead and e_PF measured from it; the e_PF integral correction fades out over the braking
   (PX4's along-track lag it compensates vanishes as the vehicle stops).
 
-Units: mission ENU metres and seconds.
+Before and after coordinating, in the vehicle's own local NED frame (`SetpointNed`):
+
+- `hover`: hold a point (READY, at the staging or run-up point).
+- `go_to`: the carrot of a straight `Leg` at constant speed, `elapsed_s` after it began,
+  and `leg_done`: arrived within a tolerance and nearly stopped (STAGING, the descent).
+- `descent_leg`: straight down to `handover_m` above home, the descent before the
+  autopilot's LAND (None if the vehicle is already below that height).
+
+Units: metres and seconds; mission ENU unless a name says NED.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 
@@ -92,3 +100,76 @@ def braking_tick(
     )
     fade = max(0.0, 1.0 - tau_s / seg.duration_s) if seg.duration_s > 0 else 0.0
     return tick, correction_enu_m * fade
+
+
+# --- before and after coordinating: local NED -------------------------------------------
+
+SETTLED_SPEED_M_S = 0.3  # below this a leg's end counts as reached (with the tolerance)
+
+
+class SetpointNed(NamedTuple):
+    """A position-velocity-acceleration setpoint in the vehicle's local NED frame."""
+
+    pos_ned_m: np.ndarray
+    vel_ned_m_s: np.ndarray
+    acc_ned_m_s2: np.ndarray
+
+
+def hover(pos_ned_m: np.ndarray) -> SetpointNed:
+    """Hold `pos_ned_m`: zero velocity and acceleration."""
+    zero = np.zeros(3)
+    return SetpointNed(np.asarray(pos_ned_m, dtype=float), zero, zero)
+
+
+class Leg(NamedTuple):
+    """A straight leg flown by a carrot at constant speed (local NED)."""
+
+    start_ned_m: np.ndarray
+    target_ned_m: np.ndarray
+    speed_m_s: float
+
+    @property
+    def distance_m(self) -> float:
+        return float(np.linalg.norm(self.target_ned_m - self.start_ned_m))
+
+    @property
+    def unit(self) -> np.ndarray:
+        dist = self.distance_m
+        leg = self.target_ned_m - self.start_ned_m
+        return leg / dist if dist > 1e-6 else np.zeros(3)
+
+    @property
+    def duration_s(self) -> float:
+        return self.distance_m / self.speed_m_s
+
+
+def go_to(leg: Leg, elapsed_s: float) -> tuple[SetpointNed, bool]:
+    """(the carrot `elapsed_s` after the leg began, whether it is still moving): the carrot
+    runs from the start at the leg's speed and stops on the target."""
+    dist = leg.distance_m
+    along = min(dist, leg.speed_m_s * max(elapsed_s, 0.0))
+    moving = along < dist
+    unit = leg.unit
+    vel = unit * leg.speed_m_s if moving else np.zeros(3)
+    return SetpointNed(leg.start_ned_m + unit * along, vel, np.zeros(3)), moving
+
+
+def leg_done(
+    leg: Leg, elapsed_s: float, pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, tol_m: float
+) -> bool:
+    """The carrot has stopped on the target, and the vehicle is within `tol_m` of it and
+    slower than `SETTLED_SPEED_M_S`."""
+    if leg.speed_m_s * max(elapsed_s, 0.0) < leg.distance_m:
+        return False
+    here = float(np.linalg.norm(np.asarray(pos_ned_m) - leg.target_ned_m))
+    return here < tol_m and float(np.linalg.norm(vel_ned_m_s)) < SETTLED_SPEED_M_S
+
+
+def descent_leg(
+    pos_ned_m: np.ndarray, home_local_ned_m: np.ndarray, handover_m: float, speed_m_s: float
+) -> Leg | None:
+    """Straight down to `handover_m` above home; None if already at or below it."""
+    start = np.asarray(pos_ned_m, dtype=float)
+    target = start.copy()
+    target[2] = float(home_local_ned_m[2]) - handover_m
+    return Leg(start, target, speed_m_s) if target[2] > start[2] else None

@@ -1,0 +1,117 @@
+"""The agent's bus intake: decode, authenticate and file each message, keep what it says.
+
+Three keys, each accepting only its kinds (state: EVENT and KEEPALIVE, status: STATUS and
+READY, cmd: START and ABORT); a message of another kind, or published on another vehicle's
+key, counts as malformed (in the final report) and the first of each kind per channel is
+logged. What is kept: the latest sample per in-neighbour (consumed by the next coordinating
+tick), every peer's phase (for auto-start), the first ABORT, and STARTs handed to the START
+negotiation (`start.StartNegotiation`). Callbacks run on the event loop (the bus bridges).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from agent.core.coordination import Sample
+from agent.runtime.bus import Bus
+from agent.runtime.clock import Clock
+from agent.runtime.start import StartNegotiation
+from protocol import keys
+from protocol.lifecycle import Phase
+from protocol.wire import COMMAND_KINDS, STATE_KINDS, Kind, Message, Receiver
+
+STATUS_KINDS = frozenset({Kind.STATUS, Kind.READY})
+
+
+class Inbox:
+    def __init__(
+        self,
+        mission_id: int,
+        vehicle_id: int,
+        neighbours: tuple[int, ...] | list[int],
+        start: StartNegotiation,
+        clock: Clock,
+        events: Any,  # agent.runtime.events.EventLog
+        *,
+        key: bytes | None = None,
+    ) -> None:
+        self.mid = mission_id
+        self.vid = vehicle_id
+        self.start = start
+        self.clock = clock
+        self.events = events
+        self.state_rx = Receiver(mission_id, key=key, neighbours=neighbours)
+        self.status_rx = Receiver(mission_id, key=key)
+        self.cmd_rx = Receiver(mission_id, key=key)
+        self.pending: dict[int, Sample] = {}  # latest Sample per in-neighbour, not yet consumed
+        self.rx_messages = 0
+        self.abort_request: str | None = None
+        self._misfiled_seen: set[tuple[str, Kind]] = set()
+
+    def subscribe(self, bus: Bus) -> None:
+        bus.subscribe(keys.all_states(self.mid), self.on_state)
+        bus.subscribe(keys.all_status(self.mid), self.on_status)
+        bus.subscribe(keys.cmd(self.mid), self.on_cmd)
+
+    def take_samples(self) -> list[Sample]:
+        """The samples received since the last call, one per in-neighbour."""
+        received = list(self.pending.values())
+        self.pending.clear()
+        return received
+
+    def drops(self) -> dict[str, dict[str, int]]:
+        return {"state": self.state_rx.drops, "status": self.status_rx.drops,
+                "cmd": self.cmd_rx.drops}  # fmt: skip
+
+    def _accept(
+        self, rx: Receiver, key: str, payload: bytes, kinds: frozenset[Kind], channel: str
+    ) -> Message | None:
+        """The message if it passes the receiver's checks, was published on its sender's own
+        key and is a kind that belongs on this channel; else counted as malformed."""
+        message = rx.accept(payload)
+        if message is None:
+            return None
+        if keys.vehicle_of(key) not in (None, message.sender):
+            why = f"sender {message.sender} published on {key}"
+        elif message.kind not in kinds:
+            why = f"{message.kind.name} from {message.sender} on the {channel} key {key}"
+        else:
+            return message
+        rx.drops["malformed"] += 1
+        rx.last_error = why
+        if (channel, message.kind) not in self._misfiled_seen:
+            self._misfiled_seen.add((channel, message.kind))
+            self.events.write("message_dropped", channel=channel, why=why)
+        return None
+
+    def on_state(self, key: str, payload: bytes) -> None:
+        if keys.vehicle_of(key) == self.vid:
+            return  # our own publication, delivered back locally
+        message = self._accept(self.state_rx, key, payload, STATE_KINDS, "state")
+        if message is None:
+            return
+        self.rx_messages += 1
+        self.pending[message.sender] = Sample(
+            message.sender, message.seq, message.t_s, message.gamma, message.gamma_dot
+        )
+
+    def on_status(self, key: str, payload: bytes) -> None:
+        if keys.vehicle_of(key) == self.vid:
+            return
+        message = self._accept(self.status_rx, key, payload, STATUS_KINDS, "status")
+        if message is not None:
+            code = Phase.READY if message.kind is Kind.READY else message.state_code
+            self.start.on_peer(message.sender, code, self.clock.monotonic_s())
+
+    def on_cmd(self, key: str, payload: bytes) -> None:
+        message = self._accept(self.cmd_rx, key, payload, COMMAND_KINDS, "cmd")
+        if message is None:
+            return
+        if message.kind is Kind.ABORT and self.abort_request is None:
+            who = "operator" if message.sender == 0 else message.sender
+            self.abort_request = f"ABORT from {who}"
+        elif message.kind is Kind.START:
+            for event, fields in self.start.on_start(
+                message.t_s, message.sender, self.clock.wall_s()
+            ):
+                self.events.write(event, **fields)

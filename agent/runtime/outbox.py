@@ -1,0 +1,59 @@
+"""What the agent publishes: events on its state key, STATUS/READY on its status key, START.
+
+STATUS (READY while hovering for START) goes out every `status_period_s` with the lifecycle
+code in its flags (`protocol.lifecycle.Phase`, `protocol.wire.with_state`), FLAG_ARRIVED once
+the vehicle has arrived, FLAG_HOLDING while aborting, and the vehicle's γ and mission time
+(−1 before START). It is not coordination traffic: events are.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from agent.core.coordination import Sample
+from agent.runtime.bus import Bus
+from agent.runtime.clock import Clock
+from protocol import keys
+from protocol.lifecycle import Phase
+from protocol.wire import FLAG_ARRIVED, FLAG_HOLDING, Kind, Sender, with_state
+
+
+def status_flags(phase: Phase, arrived: bool) -> int:
+    """The flags of a STATUS in `phase` (`arrived`: the coordination reached t_f)."""
+    flags = 0
+    if phase in (Phase.ARRIVED, Phase.LAND, Phase.DONE) and arrived:
+        flags |= FLAG_ARRIVED
+    if phase is Phase.ABORT:
+        flags |= FLAG_HOLDING
+    return with_state(flags, int(phase))
+
+
+class Outbox:
+    def __init__(self, bus: Bus, sender: Sender, mission_id: int, vehicle_id: int) -> None:
+        self.bus, self.sender, self.mid, self.vid = bus, sender, mission_id, vehicle_id
+        self.gamma = 0.0  # what STATUS and START carry: the newest (γ, γ̇)
+        self.gamma_dot = 0.0
+
+    def publish(self, key: str, kind: Kind, t_s: float, flags: int = 0) -> None:
+        payload = self.sender.encode(kind, t_s, self.gamma, self.gamma_dot, flags)
+        self.bus.publish(key, payload)
+
+    def send_event(self, sample: Sample, flags: int) -> None:
+        payload = self.sender.encode(Kind.EVENT, sample.t_s, sample.gamma, sample.gamma_dot, flags)
+        self.bus.publish(keys.state(self.mid, self.vid), payload)
+
+    def start(self, epoch_s: float) -> None:
+        self.publish(keys.cmd(self.mid), Kind.START, epoch_s)
+
+    async def status_loop(
+        self,
+        clock: Clock,
+        period_s: float,
+        now: Callable[[], tuple[Phase, float, bool, float, float]],
+    ) -> None:
+        """Forever: `now()` gives (phase, mission time or −1, arrived, γ, γ̇) to announce."""
+        while True:
+            phase, t_s, arrived, self.gamma, self.gamma_dot = now()
+            kind = Kind.READY if phase is Phase.READY else Kind.STATUS
+            self.publish(keys.status(self.mid, self.vid), kind, t_s, status_flags(phase, arrived))
+            await clock.sleep(period_s)
