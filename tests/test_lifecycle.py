@@ -98,3 +98,27 @@ def test_abort_kinds_keep_the_strings_of_the_event_logs():
         "operator", "safety", "link", "stall", "shutdown", "vehicle", "preflight", "fatal"
     }
     assert AbortKind("link") is AbortKind.LINK and AbortKind.LINK == "link"
+
+
+def test_the_agent_accepts_only_the_transitions_of_the_table(tmp_path):
+    from pathlib import Path
+
+    from agent.runtime.agent import Agent
+    from agent.runtime.clock import WallClock
+    from agent.runtime.config import AgentConfig
+    from agent.runtime.events import EventLog, read_events
+    from protocol.mission import load_mission
+
+    mission = load_mission(Path(__file__).parent / "missions" / "pair.toml")
+    config = AgentConfig(path="agent.toml", vehicle_id=1, mission="pair.toml",
+                         mavsdk_url="udpin://127.0.0.1:1", log_dir=str(tmp_path))  # fmt: skip
+    events = EventLog(tmp_path / "events-1.jsonl", 1, echo=False)
+    agent = Agent(config, mission, vehicle=None, bus=None, clock=WallClock(), events=events)
+    agent.transition(Phase.HEALTH)
+    with pytest.raises(IllegalTransition, match="HEALTH → COORDINATING"):
+        agent.transition(Phase.COORDINATING)
+    assert agent.phase is Phase.HEALTH
+    agent.transition(Phase.ABORT, kind=AbortKind.OPERATOR, why="test")
+    events.close()
+    (record,) = [e for e in read_events(tmp_path / "events-1.jsonl") if e.get("to") == "ABORT"]
+    assert record["from"] == "HEALTH" and record["kind"] == "operator"
