@@ -39,8 +39,9 @@ from agent.runtime.bus import Bus
 from agent.runtime.clock import Clock, MissionClock, Ticker
 from agent.runtime.commanded import CommandedState
 from agent.runtime.config import AgentConfig, FlightTuning
-from agent.runtime.coordinate import EXTRA_COLUMNS, Coordination, Guided
+from agent.runtime.coordinate import EXTRA_COLUMNS, Coordination
 from agent.runtime.events import EventLog
+from agent.runtime.guidance import Guided
 from agent.runtime.intake import Inbox
 from agent.runtime.link import VehicleLink, VehicleState
 from agent.runtime.outbox import Outbox

@@ -15,7 +15,6 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -23,6 +22,7 @@ from agent.core.coordination import Sample, Tick, VehicleCoordinator
 from agent.core.maneuvers import Segment
 from agent.runtime.clock import Clock, MissionClock, Ticker
 from agent.runtime.guidance import (
+    Guided,
     SetpointNed,
     arrival_brake,
     braking_tick,
@@ -51,16 +51,6 @@ EXTRA_COLUMNS = (
     "loop_pos_u_m",
 )
 MAX_EXTRAPOLATION_S = 0.1  # a position sample is carried forward by at most this
-
-
-class Guided(NamedTuple):
-    """What one offboard tick's guidance decided."""
-
-    setpoint: SetpointNed | None
-    e_pf_m: float | None = None  # for the safety monitor, while coordinating
-    event: Event | None = None  # ends the phase (with `done`)
-    why: dict[str, Any] = {}  # fields of the transition the event makes
-    done: bool = False  # ends the loop
 
 
 class Coordination:

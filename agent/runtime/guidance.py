@@ -25,18 +25,22 @@ Before and after coordinating, in the vehicle's own local NED frame (`SetpointNe
 - `descent_leg`: straight down to `handover_m` above home, the descent before the
   autopilot's LAND (None if the vehicle is already below that height).
 
+A phase's guidance answers each offboard tick with a `Guided`: the setpoint, e_PF for the
+safety monitor, and whether (and with which lifecycle event) the phase is over.
+
 Units: metres and seconds; mission ENU unless a name says NED.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
 from agent.core.coordination import CoordinatorParams, Setpoint, Tick
 from agent.core.maneuvers import Segment, brake, brake_setpoint, run_up, run_up_setpoint
+from protocol.lifecycle import Event
 
 
 class PfIntegralTuning(Protocol):
@@ -113,6 +117,16 @@ class SetpointNed(NamedTuple):
     pos_ned_m: np.ndarray
     vel_ned_m_s: np.ndarray
     acc_ned_m_s2: np.ndarray
+
+
+class Guided(NamedTuple):
+    """What one offboard tick's guidance decided."""
+
+    setpoint: SetpointNed | None
+    e_pf_m: float | None = None  # for the safety monitor, while coordinating
+    event: Event | None = None  # ends the phase (with `done`)
+    why: dict[str, Any] = {}  # fields of the transition the event makes
+    done: bool = False  # ends the loop
 
 
 def hover(pos_ned_m: np.ndarray) -> SetpointNed:

@@ -40,7 +40,7 @@ from agent.runtime.commanded import (
     on_ground,
     takeoff_done,
 )
-from agent.runtime.coordinate import Guided
+from agent.runtime.guidance import Guided
 from agent.runtime.link import VehicleLink, VehicleState
 from agent.runtime.safety import Abort
 from agent.runtime.threads import Watchdog, WatchdogFactory, WatchdogLike
