@@ -9,7 +9,10 @@ synchronous plugin objects and threads of its own (`agent.runtime.threads`):
   setpoint and wakes the thread, which always sends the latest one (older ones are dropped).
 - `cpf-command`: arm, takeoff, offboard start, parameters, one at a time.
 - `cpf-urgent`: hold, land and offboard stop, one at a time, on their own path: a call hung on
-  `cpf-command` (an arm or a parameter read nobody answers) cannot queue them behind it.
+  `cpf-command` (an arm or a parameter read nobody answers) cannot queue them behind it. The
+  call already inside MAVSDK there is not stopped: its own retransmissions may still reach the
+  autopilot after the HOLD or LAND (the agent judges the outcome from telemetry, and a landing
+  not confirmed in time is reported as such).
 
 Every `set_*` makes MAVSDK resend that setpoint at 20 Hz from its own thread until
 `offboard.stop()`, and a `set_*` after `stop()` starts the resending again. So
