@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import asyncio
+from pathlib import Path
+
 import pytest
 
+from agent.runtime.link import VehicleState
 from protocol.lifecycle import (
     NOMINAL,
     TABLE,
@@ -100,20 +104,25 @@ def test_abort_kinds_keep_the_strings_of_the_event_logs():
     assert AbortKind("link") is AbortKind.LINK and AbortKind.LINK == "link"
 
 
-def test_the_agent_accepts_only_the_transitions_of_the_table(tmp_path):
-    from pathlib import Path
-
+def _agent(tmp_path):
     from agent.runtime.agent import Agent
     from agent.runtime.clock import WallClock
     from agent.runtime.config import AgentConfig
-    from agent.runtime.events import EventLog, read_events
+    from agent.runtime.events import EventLog
     from protocol.mission import load_mission
 
     mission = load_mission(Path(__file__).parent / "missions" / "pair.toml")
     config = AgentConfig(path="agent.toml", vehicle_id=1, mission="pair.toml",
                          mavsdk_url="udpin://127.0.0.1:1", log_dir=str(tmp_path))  # fmt: skip
     events = EventLog(tmp_path / "events-1.jsonl", 1, echo=False)
-    agent = Agent(config, mission, vehicle=None, bus=None, clock=WallClock(), events=events)
+    return Agent(config, mission, vehicle=None, bus=None, clock=WallClock(), events=events)
+
+
+def test_the_agent_accepts_only_the_transitions_of_the_table(tmp_path):
+    from agent.runtime.events import read_events
+
+    agent = _agent(tmp_path)
+    events = agent.events
     agent.transition(Phase.HEALTH)
     with pytest.raises(IllegalTransition, match="HEALTH → COORDINATING"):
         agent.transition(Phase.COORDINATING)
@@ -122,3 +131,22 @@ def test_the_agent_accepts_only_the_transitions_of_the_table(tmp_path):
     events.close()
     (record,) = [e for e in read_events(tmp_path / "events-1.jsonl") if e.get("to") == "ABORT"]
     assert record["from"] == "HEALTH" and record["kind"] == "operator"
+
+
+async def test_a_dead_status_loop_or_an_injected_fault_is_raised_by_the_next_check(tmp_path):
+    """Not swallowed: the error reaches the flight's fatal path (logged, hold and land)."""
+    agent = _agent(tmp_path)
+
+    async def broken() -> None:
+        raise OSError("bus gone")
+
+    task = asyncio.ensure_future(broken())
+    await asyncio.gather(task, return_exceptions=True)
+    agent._on_status_done(task)
+    with pytest.raises(OSError, match="bus gone"):
+        agent._check(0.0, VehicleState(), link=False)
+    agent._check(0.0, VehicleState(), link=False)  # raised once
+    agent.inject_error()
+    with pytest.raises(RuntimeError, match="injected fault"):
+        agent._check(0.0, VehicleState(), link=False)
+    agent.events.close()

@@ -17,12 +17,11 @@ accepts only what the table allows. The parts, each in its own module:
   runs (tick, watchdog, one telemetry snapshot, checks, guidance, setpoint), the abort
   sequence (hold, then land and wait for telemetry to say landed and disarmed).
 
-HEALTH refuses to arm, in one line, a plan outside the limits or above the autopilot's speed
-limits (`preflight`). SIGINT/SIGTERM abort cleanly (a second one stops waiting for
-touchdown); an unexpected exception is logged with its traceback and aborts too (exit code
-1). Every transition is a line of the JSON-lines event log. Every sleep and time stamp goes
-through the injected clock; the watchdog (default: `threads.Watchdog`, a thread on real time
-that catches a stalled event loop) comes from `watchdog_factory`.
+SIGINT/SIGTERM abort cleanly (a second one stops waiting for touchdown); an unexpected
+exception, or the status loop dying, is logged with its traceback and aborts too (exit 1).
+Every transition is a line of the event log. Every sleep and time stamp goes through the
+injected clock; the watchdog (default `threads.Watchdog`, a thread on real time that catches a
+stalled event loop) comes from `watchdog_factory`.
 """
 
 from __future__ import annotations
@@ -37,7 +36,6 @@ from agent.core.coordination import VehicleCoordinator
 from agent.runtime import guidance, safety
 from agent.runtime.bus import Bus
 from agent.runtime.clock import Clock, MissionClock, Ticker
-from agent.runtime.commanded import CommandedState
 from agent.runtime.config import AgentConfig, FlightTuning
 from agent.runtime.coordinate import EXTRA_COLUMNS, Coordination
 from agent.runtime.events import EventLog
@@ -98,7 +96,8 @@ class Agent:
         self.pilot = Pilot(vehicle, clock, events, config.safety, self.tuning, self.period_s,
                            self._check, watchdog_factory)  # fmt: skip
         self.stop_request: str | None = None
-        self.fault_request: str | None = None  # test-only fault injection (--fault-injection)
+        self.fault: BaseException | None = None  # raised by the next check (a task died, or
+        # fault injection); the fatal path then holds and lands
         self.ticker: Ticker | None = None  # READY's, then COORDINATING's (the final report)
         self.flight: Coordination | None = None  # from COORDINATING on
         self._alive_declared = False
@@ -115,10 +114,6 @@ class Agent:
     @property
     def abort_request(self) -> str | None:
         return self.inbox.abort_request
-
-    @property
-    def commanded(self) -> CommandedState:
-        return self.pilot.commanded
 
     @property
     def last_tick(self):
@@ -175,7 +170,7 @@ class Agent:
     def inject_error(self) -> None:
         """Fault injection (SIGUSR2 with --fault-injection): the next check raises an error
         that is not an `Abort`, as a failing log write or a library bug would."""
-        self.fault_request = "injected fault (SIGUSR2)"
+        self.fault = RuntimeError("injected fault (SIGUSR2)")
         self.events.write("error_injected")
 
     def _check(
@@ -183,9 +178,9 @@ class Agent:
         position: bool = False,
     ) -> None:  # fmt: skip
         """Raise `Abort` if the safety monitor says the nominal flight must end now."""
-        if self.fault_request is not None:
-            why, self.fault_request = self.fault_request, None
-            raise RuntimeError(why)
+        if self.fault is not None:
+            fault, self.fault = self.fault, None
+            raise fault
         st = self.vehicle.state if st is None else st
         pos_enu = None
         if position and self.frame is not None and st.pos_ned_m is not None:
@@ -212,6 +207,7 @@ class Agent:
             self.outbox.status_loop(self.clock, self.tuning.status_period_s, self._status),
             name=f"status-{self.vid}",
         )
+        status.add_done_callback(self._on_status_done)
         code = 0
         try:
             try:
@@ -237,6 +233,12 @@ class Agent:
                 self.flight.log.close()
             self._final_report(code)
         return code
+
+    def _on_status_done(self, task: asyncio.Task) -> None:
+        """The status loop never ends but cancelled: if it died, the next check raises its
+        error (the fatal path: logged with its traceback, hold and land)."""
+        if not task.cancelled() and (error := task.exception()) is not None:
+            self.fault = error
 
     async def _fly(self) -> None:
         first: dict[str, Any] = {"from": None, "to": Phase.CONNECT.name}
