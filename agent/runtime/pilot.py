@@ -7,7 +7,7 @@
 - `start_offboard` streams a hold-here setpoint, switches to OFFBOARD and starts the watchdog
   (`watchdog_factory`, default the real-time thread of `threads.Watchdog`), which commands
   HOLD from its own thread if the loop stops kicking it.
-- `offboard(guide, ticker)` is the one offboard loop: on each of the ticker's deadlines it
+- `offboard_loop(guide, ticker)` is the one offboard loop: on each of the ticker's deadlines it
   kicks the watchdog, reads the telemetry snapshot once, runs the checks, asks `guide` for the
   setpoint, sends it, checks e_PF; until the guidance says it is done. `go` flies a straight
   leg with it (`guidance.go_to`).
