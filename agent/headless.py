@@ -25,7 +25,8 @@ flight-log writer's columns and text. `tests/headless_reference.py` flies the sa
 by vehicle with the agent's own objects; tests hold the two to the same logs.
 
 A sample published at t_k is delivered to each in-neighbour, lost with probability `loss`
-(independently per receiver, seeded), at t_k + delay_s, and never before the next tick;
+(independently per receiver, seeded: `agent.runtime.membus.Delivery`, the same draws as the
+in-memory bus of the in-process fleet), at t_k + delay_s, and never before the next tick;
 receivers propagate it from its own time, so delay is compensated. The run ends when the last
 vehicle has held `arrival_hold_s` (or its braking, if longer) after its arrival, as the agent
 does before landing; every log covers the same ticks. Or it ends at `max_time_factor`·t_f.
@@ -56,6 +57,7 @@ from agent.core.coordination import Sample, Setpoint
 from agent.core.fleetcore import FleetParams, Received, fleet_start, fleet_step
 from agent.headless_guidance import FleetGuidance, fleet_logs, write_flight_logs
 from agent.runtime.config import FlightTuning
+from agent.runtime.membus import Delivery
 from protocol.mission import Mission
 from sim.pointmass import PointMass, VehicleModel
 
@@ -66,12 +68,8 @@ class InMemoryBus:
     def __init__(
         self, mission: Mission, loss: float = 0.0, delay_s: float = 0.0, seed: int = 0
     ) -> None:
-        if not 0.0 <= loss <= 1.0:
-            raise ValueError("loss must be within [0, 1]")
-        if delay_s < 0.0:
-            raise ValueError("delay_s must not be negative")
+        self.delivery = Delivery(loss, delay_s, seed)
         self.loss, self.delay_s = loss, delay_s
-        self._rng = np.random.default_rng(seed)
         self._receivers = {j: mission.out_neighbours(j) for j in mission.ids}
         self._queues: dict[int, list[tuple[float, int, Sample]]] = {i: [] for i in mission.ids}
         self._order = 0
@@ -81,7 +79,7 @@ class InMemoryBus:
     def publish(self, sample: Sample, t_s: float) -> None:
         self.sent += 1
         for i in self._receivers[sample.vehicle_id]:
-            if self.loss and self._rng.random() < self.loss:
+            if not self.delivery.keep():
                 self.lost += 1
                 continue
             self._order += 1
@@ -114,12 +112,8 @@ class FleetBus:
 
     def __init__(self, params: FleetParams, loss: float = 0.0, delay_s: float = 0.0,
                  seed: int = 0) -> None:  # fmt: skip
-        if not 0.0 <= loss <= 1.0:
-            raise ValueError("loss must be within [0, 1]")
-        if delay_s < 0.0:
-            raise ValueError("delay_s must not be negative")
+        self.delivery = Delivery(loss, delay_s, seed)
         self.params, self.loss, self.delay_s = params, loss, delay_s
-        self._rng = np.random.default_rng(seed)
         self._out = [np.flatnonzero(params.send == j) for j in range(params.n)]
         self._queue: deque = deque()  # batches in delivery order (the delay is constant)
         self.sent = 0
@@ -137,7 +131,7 @@ class FleetBus:
         edges = np.concatenate([self._out[j] for j in sender])
         which = np.repeat(np.arange(sender.size), counts)
         if self.loss:
-            kept = self._rng.random(edges.size) >= self.loss
+            kept = self.delivery.kept(edges.size)
             self.lost += int(edges.size - kept.sum())
             edges, which = edges[kept], which[kept]
         fields = (np.asarray(seq)[which], np.full(edges.size, float(t_s)),

@@ -1,4 +1,5 @@
-"""The bus between agents: a `Bus` protocol, a Zenoh adapter and an in-memory adapter.
+"""The bus between agents: a `Bus` protocol and its Zenoh adapter (the in-memory adapter is
+`agent.runtime.membus`, re-exported here).
 
 Both adapters deliver every sample on the asyncio event loop they were made for, never on a
 library thread, one callback call per delivered sample, and both follow the same two rules:
@@ -27,9 +28,15 @@ import asyncio
 import json
 import threading
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Protocol
 
+from agent.runtime.membus import (  # noqa: F401  (the in-memory bus, re-exported)
+    COMMAND_QUEUE,
+    MemoryBus,
+    MemoryNetwork,
+    key_matches,
+)
 from protocol.keys import is_command
 
 SampleCallback = Callable[[str, bytes], None]
@@ -52,9 +59,6 @@ class Bus(Protocol):
     def watch_alive(self, key_expr: str, callback: AliveCallback) -> None: ...
 
     def close(self) -> None: ...
-
-
-COMMAND_QUEUE = 256  # command samples held between two turns of the loop
 
 
 class _Coalescer:
@@ -99,101 +103,6 @@ class _Coalescer:
             self._callback(key, value)
         for key, value in batch.items():
             self._callback(key, value)
-
-
-# --- key expression matching for the in-memory bus (Zenoh semantics for `*` and `**`) -------
-
-
-def key_matches(key_expr: str, key: str) -> bool:
-    """Whether concrete `key` is matched by `key_expr` (`*` one chunk, `**` any chunks)."""
-    return _match(key_expr.split("/"), key.split("/"))
-
-
-def _match(pattern: list[str], chunks: list[str]) -> bool:
-    if not pattern:
-        return not chunks
-    head = pattern[0]
-    if head == "**":
-        return any(_match(pattern[1:], chunks[i:]) for i in range(len(chunks) + 1))
-    if not chunks:
-        return False
-    return (head == "*" or head == chunks[0]) and _match(pattern[1:], chunks[1:])
-
-
-class MemoryNetwork:
-    """A shared in-process 'network' that several `MemoryBus` endpoints join."""
-
-    def __init__(self) -> None:
-        self.buses: list[MemoryBus] = []
-        self.tokens: dict[str, int] = {}
-
-    def bus(self, loop: asyncio.AbstractEventLoop | None = None) -> MemoryBus:
-        bus = MemoryBus(self, loop or asyncio.get_running_loop())
-        self.buses.append(bus)
-        return bus
-
-
-@dataclass
-class MemoryBus:
-    """In-memory adapter: same delivery rules as Zenoh, no sockets. Made by `MemoryNetwork`."""
-
-    network: MemoryNetwork
-    loop: asyncio.AbstractEventLoop
-    _subs: list[tuple[str, _Coalescer]] = field(default_factory=list)
-    _watchers: list[tuple[str, _Coalescer]] = field(default_factory=list)
-    _own_tokens: list[str] = field(default_factory=list)
-    closed: bool = False
-
-    @property
-    def superseded(self) -> int:
-        return sum(c.superseded for _, c in self._subs)
-
-    @property
-    def overflowed(self) -> int:
-        return sum(c.overflowed for _, c in self._subs)
-
-    def publish(self, key: str, payload: bytes) -> None:
-        if self.closed:
-            return
-        for bus in self.network.buses:
-            if bus.closed:
-                continue
-            for expr, coalescer in bus._subs:
-                if key_matches(expr, key):
-                    coalescer.offer(key, bytes(payload))
-
-    def subscribe(self, key_expr: str, callback: SampleCallback) -> None:
-        self._subs.append((key_expr, _Coalescer(self.loop, callback)))
-
-    def _announce(self, key: str, alive: bool) -> None:
-        for bus in self.network.buses:
-            if bus.closed:
-                continue
-            for expr, coalescer in bus._watchers:
-                if key_matches(expr, key):
-                    coalescer.offer(key, alive)
-
-    def declare_alive(self, key: str) -> None:
-        self._own_tokens.append(key)
-        self.network.tokens[key] = self.network.tokens.get(key, 0) + 1
-        self._announce(key, True)
-
-    def watch_alive(self, key_expr: str, callback: AliveCallback) -> None:
-        coalescer = _Coalescer(self.loop, callback)
-        self._watchers.append((key_expr, coalescer))
-        for key, count in self.network.tokens.items():
-            if count and key_matches(key_expr, key):
-                coalescer.offer(key, True)
-
-    def close(self) -> None:
-        if self.closed:
-            return
-        self.closed = True
-        for key in self._own_tokens:
-            self.network.tokens[key] -= 1
-            if not self.network.tokens[key]:
-                self._announce(key, False)
-        self._own_tokens.clear()
 
 
 # --- Zenoh ------------------------------------------------------------------------------------

@@ -1,0 +1,216 @@
+"""The in-memory bus: Zenoh's delivery rules without sockets, with seeded loss and delay.
+
+`MemoryNetwork` is a shared in-process "network" that several `MemoryBus` endpoints (one per
+agent, the operator, ...) join. A `MemoryBus` satisfies `agent.runtime.bus.Bus` and follows
+the rules of `agent.runtime.bus` (its module docstring): state and status keys are coalesced
+to the latest sample per key between two turns of the loop (`superseded` counts the rest),
+command keys are queued in order (at most `COMMAND_QUEUE` between two turns, `overflowed`
+counts the rest) and delivered before the state samples of the same turn; every callback runs
+on the bus's event loop, never inside `publish`. Liveliness tokens (`declare_alive`,
+`watch_alive`) come and go with the bus that declared them.
+
+Loss and delay are the network's (`Delivery`, the one definition of lossy in-memory delivery;
+`cpf simulate`'s buses in `agent.headless` draw from it too, so a seed gives the same draws):
+a sample published by one bus reaches every other bus with a matching subscription, each
+independently lost with probability `loss` (one seeded draw per receiving bus, in the order
+the buses joined, only when loss > 0) and otherwise delivered `delay_s` later on the loop's
+clock (`call_later`, virtual time on `agent.inprocess.loop`). Command samples are delayed but
+never lost (Zenoh sends them reliably). A bus's own publications reach its own subscribers at
+once, as in a Zenoh session. Publish on the loop's thread.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from protocol.keys import is_command
+
+SampleCallback = Callable[[str, bytes], None]
+AliveCallback = Callable[[str, bool], None]
+
+COMMAND_QUEUE = 256  # command samples held between two turns of the loop
+
+
+class Delivery:
+    """Seeded loss and a fixed delay: which copies of a sample arrive, and when."""
+
+    def __init__(self, loss: float = 0.0, delay_s: float = 0.0, seed: int = 0) -> None:
+        if not 0.0 <= loss <= 1.0:
+            raise ValueError("loss must be within [0, 1]")
+        if delay_s < 0.0:
+            raise ValueError("delay_s must not be negative")
+        self.loss, self.delay_s, self.seed = float(loss), float(delay_s), seed
+        self._rng = np.random.default_rng(seed)
+        self.lost = 0
+
+    def kept(self, copies: int) -> np.ndarray:
+        """Which of `copies` receivers get the sample (one draw each, none without loss)."""
+        if not self.loss:
+            return np.ones(copies, dtype=bool)
+        keep = self._rng.random(copies) >= self.loss
+        self.lost += int(copies - keep.sum())
+        return keep
+
+    def keep(self) -> bool:
+        """One receiver: `kept(1)`, the same draw."""
+        if not self.loss:
+            return True
+        if self._rng.random() >= self.loss:
+            return True
+        self.lost += 1
+        return False
+
+
+def key_matches(key_expr: str, key: str) -> bool:
+    """Whether concrete `key` is matched by `key_expr` (Zenoh: `*` one chunk, `**` any)."""
+    return _match(key_expr.split("/"), key.split("/"))
+
+
+def _match(pattern: list[str], chunks: list[str]) -> bool:
+    if not pattern:
+        return not chunks
+    head = pattern[0]
+    if head == "**":
+        return any(_match(pattern[1:], chunks[i:]) for i in range(len(chunks) + 1))
+    if not chunks:
+        return False
+    return (head == "*" or head == chunks[0]) and _match(pattern[1:], chunks[1:])
+
+
+class _Inbox:
+    """Latest value per state key, every value of a command key, drained in one batch per
+    turn of the loop (commands first, in arrival order)."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, callback: Callable[[str, Any], None]):
+        self._loop = loop
+        self._callback = callback
+        self._latest: dict[str, Any] = {}
+        self._commands: list[tuple[str, Any]] = []
+        self._pending = False
+        self.superseded = 0
+        self.overflowed = 0
+
+    def offer(self, key: str, value: Any) -> None:
+        if is_command(key):
+            if len(self._commands) >= COMMAND_QUEUE:
+                self.overflowed += 1
+                return
+            self._commands.append((key, value))
+        else:
+            if key in self._latest:
+                self.superseded += 1
+            self._latest[key] = value
+        if not self._pending:
+            self._pending = True
+            self._loop.call_soon(self._drain)
+
+    def _drain(self) -> None:
+        commands, self._commands = self._commands, []
+        batch, self._latest, self._pending = self._latest, {}, False
+        for key, value in commands:
+            self._callback(key, value)
+        for key, value in batch.items():
+            self._callback(key, value)
+
+
+class MemoryNetwork:
+    """Buses that hear each other, through one `Delivery` (loss, delay, seed)."""
+
+    def __init__(self, loss: float = 0.0, delay_s: float = 0.0, seed: int = 0) -> None:
+        self.delivery = Delivery(loss, delay_s, seed)
+        self.buses: list[MemoryBus] = []
+        self.tokens: dict[str, int] = {}
+        self.published = 0
+
+    def bus(self, loop: asyncio.AbstractEventLoop | None = None) -> MemoryBus:
+        bus = MemoryBus(self, loop or asyncio.get_running_loop())
+        self.buses.append(bus)
+        return bus
+
+    def carry(self, source: MemoryBus, key: str, payload: bytes) -> None:
+        """One publication from `source` to every bus that subscribes to `key`."""
+        self.published += 1
+        command = is_command(key)
+        delay_s = self.delivery.delay_s
+        for bus in self.buses:
+            inboxes = bus.matching(key)
+            if not inboxes:
+                continue
+            if bus is source:
+                bus.offer(inboxes, key, payload)
+            elif command or self.delivery.keep():
+                if delay_s:
+                    bus.loop.call_later(delay_s, bus.offer, inboxes, key, payload)
+                else:
+                    bus.offer(inboxes, key, payload)
+
+
+class MemoryBus:
+    """One endpoint of a `MemoryNetwork`; satisfies `agent.runtime.bus.Bus`."""
+
+    def __init__(self, network: MemoryNetwork, loop: asyncio.AbstractEventLoop) -> None:
+        self.network = network
+        self.loop = loop
+        self._subs: list[tuple[str, _Inbox]] = []
+        self._watchers: list[tuple[str, _Inbox]] = []
+        self._own_tokens: list[str] = []
+        self.closed = False
+
+    @property
+    def superseded(self) -> int:
+        return sum(c.superseded for _, c in self._subs)
+
+    @property
+    def overflowed(self) -> int:
+        return sum(c.overflowed for _, c in self._subs)
+
+    def matching(self, key: str) -> list[_Inbox]:
+        if self.closed:
+            return []
+        return [inbox for expr, inbox in self._subs if key_matches(expr, key)]
+
+    def offer(self, inboxes: list[_Inbox], key: str, payload: bytes) -> None:
+        if not self.closed:
+            for inbox in inboxes:
+                inbox.offer(key, payload)
+
+    def publish(self, key: str, payload: bytes) -> None:
+        if not self.closed:
+            self.network.carry(self, key, bytes(payload))
+
+    def subscribe(self, key_expr: str, callback: SampleCallback) -> None:
+        self._subs.append((key_expr, _Inbox(self.loop, callback)))
+
+    def _announce(self, key: str, alive: bool) -> None:
+        for bus in self.network.buses:
+            if bus.closed:
+                continue
+            for expr, inbox in bus._watchers:
+                if key_matches(expr, key):
+                    inbox.offer(key, alive)
+
+    def declare_alive(self, key: str) -> None:
+        self._own_tokens.append(key)
+        self.network.tokens[key] = self.network.tokens.get(key, 0) + 1
+        self._announce(key, True)
+
+    def watch_alive(self, key_expr: str, callback: AliveCallback) -> None:
+        inbox = _Inbox(self.loop, callback)
+        self._watchers.append((key_expr, inbox))
+        for key, count in self.network.tokens.items():
+            if count and key_matches(key_expr, key):
+                inbox.offer(key, True)
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        for key in self._own_tokens:
+            self.network.tokens[key] -= 1
+            if not self.network.tokens[key]:
+                self._announce(key, False)
+        self._own_tokens.clear()
