@@ -256,6 +256,10 @@ def run(args: argparse.Namespace) -> int:
         print_homes(mission, sitl_instances(args, mission), args.base_port)
         return 0
     check_args(args)
+    if getattr(args, "in_process", False):  # the whole fleet in this process (agent.inprocess)
+        from agent.inprocess.fleet import run as run_in_process
+
+        return run_in_process(args)
     mission = load_mission(args.mission)
     if args.sitl:
         sitl_instances(args, mission)  # bad --instance / --base-port: before anything is made

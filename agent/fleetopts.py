@@ -25,6 +25,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="fly autopilots already running: PX4 SITL instance k on UDP --base-port + k",
     )
     world.add_argument(
+        "--in-process",
+        action="store_true",
+        help="fly the real agents, the bundled simulator's vehicles and an in-memory bus in "
+        "this one process on virtual time, as fast as the CPU allows (same run directory "
+        "and report as --sim)",
+    )
+    world.add_argument(
         "--print-homes",
         action="store_true",
         help="print the home each vehicle must have (PX4_HOME_* per SITL instance) and exit",
@@ -62,6 +69,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--out", type=Path, metavar="DIR", help="output directory (required to fly)"
     )
     parser.add_argument("--seed", type=int, default=0, help="simulator seed (recorded)")
+    parser.add_argument(
+        "--loss", type=float, default=0.0, metavar="P",
+        help="--in-process: each bus sample lost with probability P per receiver (seeded)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--delay-s", type=float, default=0.0, metavar="S",
+        help="--in-process: every bus sample delivered S seconds (virtual) late",
+    )  # fmt: skip
     add_renamed(
         parser, "--start-in-s", "--start-in", type=float, default=3.0, metavar="S",
         help="START this many seconds after every vehicle is READY (default 3, at most 60)",
@@ -117,11 +132,20 @@ def _check_tls(args: argparse.Namespace) -> None:
 
 def check_args(args: argparse.Namespace) -> None:
     """Refuse bad options (ConfigError, one line) before anything is made."""
-    if not (args.sim or args.sitl):
+    in_process = getattr(args, "in_process", False)
+    if not (args.sim or args.sitl or in_process):
         raise ConfigError(
-            "cpf fleet: give --sim (start the bundled simulator) or --sitl (autopilots already "
-            "running, PX4 SITL instance k on UDP --base-port + k)"
+            "cpf fleet: give --sim (start the bundled simulator), --sitl (autopilots already "
+            "running, PX4 SITL instance k on UDP --base-port + k) or --in-process (everything "
+            "in this process, on virtual time)"
         )
+    loss, delay_s = getattr(args, "loss", 0.0), getattr(args, "delay_s", 0.0)
+    if (loss or delay_s) and not in_process:
+        raise ConfigError("--loss/--delay-s: only with --in-process (the in-memory bus)")
+    if not 0.0 <= loss <= 1.0:
+        raise ConfigError(f"--loss {loss:g}: give a probability, from 0 to 1")
+    if not 0.0 <= delay_s <= 10.0:
+        raise ConfigError(f"--delay-s {delay_s:g}: give seconds, from 0 to 10")
     if args.out is None:
         raise ConfigError("cpf fleet: give --out DIR, where the logs and the report go")
     if not 0.0 < args.start_in_s <= START_IN_MAX_S:
@@ -138,4 +162,5 @@ def check_args(args: argparse.Namespace) -> None:
             f"--home-timeout-s {args.home_timeout_s:g}: give seconds, more than 0, at most 600"
         )
     _check_host(args)
-    _check_tls(args)
+    if not in_process:  # no network in process, so no TLS to set up
+        _check_tls(args)
