@@ -78,10 +78,14 @@ class _VirtualSelector(selectors.DefaultSelector):  # type: ignore[misc,valid-ty
 class VirtualTimeLoop(asyncio.SelectorEventLoop):
     """An asyncio loop on virtual time (module docstring)."""
 
-    def __init__(self, start_s: float = 0.0, idle_real_s: float = 5.0) -> None:
+    def __init__(self, start_s: float = 0.0, idle_real_s: float = 5.0,
+                 blocking_clock: Callable[[], float] = time.perf_counter) -> None:  # fmt: skip
+        """`blocking_clock`: what a callback's duration is measured on (`time.thread_time`
+        leaves out the time another process had the CPU, on a loaded machine)."""
         self._virtual_s = float(start_s)
         self.idle_real_s = idle_real_s
         self.blocking = Blocking()
+        self._blocking_clock = blocking_clock
         super().__init__(_VirtualSelector(self))
 
     def time(self) -> float:
@@ -94,11 +98,12 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
 
     # Every callback runs inside `_timed`, which measures its real duration.
     def _timed(self, callback: Callable[..., Any], *args: Any) -> None:
-        t0 = time.perf_counter()
+        clock = self._blocking_clock
+        t0 = clock()
         try:
             callback(*args)
         finally:
-            took = time.perf_counter() - t0
+            took = clock() - t0
             b = self.blocking
             b.callbacks += 1
             if took > b.worst_s:
@@ -162,11 +167,14 @@ class VirtualClock:
         await asyncio.sleep(max(0.0, monotonic_s - self.loop.time()))
 
 
-def run_virtual(main: Callable[[VirtualTimeLoop], Coroutine[Any, Any, T]],
-                start_s: float = 0.0) -> tuple[T, VirtualTimeLoop]:  # fmt: skip
-    """Run `main(loop)` to completion on a fresh `VirtualTimeLoop`; its result and the loop
-    (closed; `loop.time()` and `loop.blocking` still readable)."""
-    loop = VirtualTimeLoop(start_s)
+def run_virtual(
+    main: Callable[[VirtualTimeLoop], Coroutine[Any, Any, T]],
+    start_s: float = 0.0,
+    **loop_options: Any,
+) -> tuple[T, VirtualTimeLoop]:
+    """Run `main(loop)` to completion on a fresh `VirtualTimeLoop(start_s, **loop_options)`;
+    its result and the loop (closed; `loop.time()` and `loop.blocking` still readable)."""
+    loop = VirtualTimeLoop(start_s, **loop_options)
     with asyncio.Runner(loop_factory=lambda: loop) as runner:
         result = runner.run(main(loop))
     return result, loop
