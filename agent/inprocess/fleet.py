@@ -33,6 +33,7 @@ from agent.runtime.config import AgentConfig
 from agent.runtime.membus import MemoryBus, MemoryNetwork
 from protocol import keys
 from protocol.wire import OPERATOR_ID, Kind, Receiver, Sender
+from sim.config import FleetConfig
 
 log = logs.get("fleet")
 TRUTH_RATE_HZ = 20.0  # as `cpf fleet --sim` asks the simulator (--log-rate 20)
@@ -51,6 +52,9 @@ class Options:
     echo: bool = False  # agent events also through `logging` (as `cpf agent` prints them)
     # Each agent's config as the fleet wrote it → the config it flies (tests change limits).
     configure: Callable[[AgentConfig], AgentConfig] | None = field(default=None, compare=False)
+    # The simulator's fleet as the fleet file gives it → the one flown (wind, faults).
+    adjust_fleet: Callable[[FleetConfig], FleetConfig] | None = field(default=None,
+                                                                      compare=False)
 
 
 @dataclass
@@ -87,6 +91,8 @@ class InProcessFleet:
         fleet_path = out / "agents" / "fleet.toml"
         fleet_path.write_text(fleet_file(mission, 14540, 14550, opts.seed))
         cfg = fleet_from_doc(load_toml(fleet_path.read_bytes(), str(fleet_path)), str(fleet_path))
+        if opts.adjust_fleet is not None:
+            cfg = opts.adjust_fleet(cfg)
         from agent.report import TRUTH_FILE
 
         self._truth = (out / TRUTH_FILE).open("w", newline="")
