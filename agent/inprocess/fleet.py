@@ -184,7 +184,7 @@ class InProcessFleet:
                       self.start_epoch_s, b.worst_s, b.worst)  # fmt: skip
 
     def close(self) -> None:
-        self.world.stop()
+        self.world.close()
         for link in self.links.values():
             link._stop_stream()
         for bus in (*self.buses.values(), self.operator):

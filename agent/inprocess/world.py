@@ -89,6 +89,11 @@ class World:
             self._timer.cancel()
             self._timer = None
 
+    def close(self) -> None:
+        """Stop streaming and stop writing the truth log (the vehicles can still be stepped)."""
+        self.stop()
+        self.fleet._log = None
+
     def _tick(self) -> None:
         k = self._k
         self.sync()
