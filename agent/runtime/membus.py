@@ -85,24 +85,25 @@ class _Inbox:
     """Latest value per state key, every value of a command key, drained in one batch per
     turn of the loop (commands first, in arrival order)."""
 
-    def __init__(self, loop: asyncio.AbstractEventLoop, callback: Callable[[str, Any], None]):
+    def __init__(self, loop: asyncio.AbstractEventLoop, callback: Callable[[str, Any], None],
+                 counts: MemoryBus | None = None) -> None:  # fmt: skip
         self._loop = loop
         self._callback = callback
+        self._counts = counts  # the bus whose superseded/overflowed count this inbox's drops
         self._latest: dict[str, Any] = {}
         self._commands: list[tuple[str, Any]] = []
         self._pending = False
-        self.superseded = 0
-        self.overflowed = 0
 
     def offer(self, key: str, value: Any) -> None:
         if is_command(key):
             if len(self._commands) >= COMMAND_QUEUE:
-                self.overflowed += 1
+                if self._counts is not None:
+                    self._counts.overflowed += 1
                 return
             self._commands.append((key, value))
         else:
-            if key in self._latest:
-                self.superseded += 1
+            if key in self._latest and self._counts is not None:
+                self._counts.superseded += 1
             self._latest[key] = value
         if not self._pending:
             self._pending = True
@@ -159,14 +160,8 @@ class MemoryBus:
         self._watchers: list[tuple[str, _Inbox]] = []
         self._own_tokens: list[str] = []
         self.closed = False
-
-    @property
-    def superseded(self) -> int:
-        return sum(c.superseded for _, c in self._subs)
-
-    @property
-    def overflowed(self) -> int:
-        return sum(c.overflowed for _, c in self._subs)
+        self.superseded = 0  # state samples replaced by a newer one before delivery
+        self.overflowed = 0  # command samples dropped at a full queue
 
     def matching(self, key: str) -> list[_Inbox]:
         if self.closed:
@@ -183,7 +178,7 @@ class MemoryBus:
             self.network.carry(self, key, bytes(payload))
 
     def subscribe(self, key_expr: str, callback: SampleCallback) -> None:
-        self._subs.append((key_expr, _Inbox(self.loop, callback)))
+        self._subs.append((key_expr, _Inbox(self.loop, callback, self)))
 
     def _announce(self, key: str, alive: bool) -> None:
         for bus in self.network.buses:
