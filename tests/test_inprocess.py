@@ -102,3 +102,15 @@ def test_cpf_simulate_buses_draw_the_same_losses_from_the_same_seed():
     kept = Delivery(0.4, 0.0, 11).kept(100 * len(receivers)).reshape(100, len(receivers))
     assert got == {(i, k) for k in range(100) for n, i in enumerate(receivers) if kept[k, n]}
     assert bus.lost == int(np.sum(~kept))
+
+
+def test_in_process_options_are_checked_with_one_line_each(tmp_path, capsys):
+    out = str(tmp_path / "run")
+    assert cpf(["fleet", str(PAIR), "--in-process", "--out", out, "--loss", "1.5"]) == 2
+    assert cpf(["fleet", str(PAIR), "--sim", "--out", out, "--delay-s", "0.1"]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines[-2:] == [
+        "cpf fleet: error: --loss 1.5: give a probability, from 0 to 1",
+        "cpf fleet: error: --loss/--delay-s: only with --in-process (the in-memory bus)",
+    ]
+    assert not (tmp_path / "run").exists()
