@@ -83,13 +83,15 @@ def virtual_runtime(clock: Clock) -> Iterator[None]:
     import agent.runtime.events as events_module
 
     saved_watchdog = getattr(agent_module, "Watchdog", None)
-    saved_time = events_module.time
-    events_module.time = types.SimpleNamespace(time=clock.wall_s)  # type: ignore[assignment]
+    saved_time = getattr(events_module, "time", None)  # gone once events.py takes a clock
+    if saved_time is not None:
+        events_module.time = types.SimpleNamespace(time=clock.wall_s)  # type: ignore[assignment]
     if saved_watchdog is not None and not agent_takes_watchdog_factory():
         agent_module.Watchdog = VirtualWatchdog  # type: ignore[misc,assignment]
     try:
         yield
     finally:
-        events_module.time = saved_time
+        if saved_time is not None:
+            events_module.time = saved_time
         if saved_watchdog is not None:
             agent_module.Watchdog = saved_watchdog  # type: ignore[misc]

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import inspect
 import time
 from collections.abc import Callable, Coroutine
 from dataclasses import dataclass, field
@@ -103,6 +104,8 @@ class InProcessFleet:
         self.agents: dict[int, Any] = {}
         self._events: list[EventLog] = []
         extra = {"watchdog_factory": VirtualWatchdog} if agent_takes_watchdog_factory() else {}
+        takes_clock = "clock" in inspect.signature(EventLog).parameters  # issue 9's events.py
+        clock_arg = {"clock": self.clock} if takes_clock else {}
         for k, vid in enumerate(mission.ids):
             path = out / "agents" / f"agent-{vid}.toml"
             text = agent_file(mission_path.resolve(), vid, 14540 + k, "tcp/127.0.0.1:7447",
@@ -113,7 +116,8 @@ class InProcessFleet:
             config = load_agent_config(path)
             if opts.configure is not None:
                 config = opts.configure(config)
-            events = EventLog(events_path(config.log_dir, vid), vid, echo=opts.echo)
+            events = EventLog(events_path(config.log_dir, vid), vid, echo=opts.echo,
+                              **clock_arg)  # fmt: skip
             self._events.append(events)
             self.links[vid] = link = InProcessVehicle(self.world, vid, self.clock)
             self.buses[vid] = bus = self.network.bus(loop)
