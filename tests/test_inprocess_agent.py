@@ -131,3 +131,32 @@ def test_with_auto_start_the_lowest_id_starts_the_mission_once_everyone_is_ready
                            if e["to"] == "COORDINATING"]  # fmt: skip
         assert coordinating["start_from"] == 1 and coordinating["epoch_s"] == auto["epoch_s"]
         assert finished(tmp_path, vid)["on_ground"]
+
+
+def test_a_vehicle_pushed_down_in_flight_aborts_below_min_altitude(tmp_path):
+    async def push_down(fleet: InProcessFleet) -> None:
+        await phase_reached(fleet, 2, Phase.COORDINATING)
+        await asyncio.sleep(3.0)
+        fleet.world.inject(Fault("push", 2, 0.0, duration_s=2.0, force_ned_n=(0.0, 0.0, 40.0)))
+
+    fleet, result = fly(tmp_path, Options(), push_down)
+    (abort,) = aborts(tmp_path, 2)
+    assert abort["kind"] == "safety" and "below min_altitude_m = 2" in abort["why"]
+    assert finished(tmp_path, 2)["on_ground"] and result.exit_codes[2] == 1
+    assert result.exit_codes[1] == 0
+
+
+def test_an_abort_whose_hold_is_not_acknowledged_reports_hold_failed(tmp_path):
+    async def abort_into_a_dead_link(fleet: InProcessFleet) -> None:
+        await phase_reached(fleet, 1, Phase.READY)
+        fleet.links[1].cut()  # the ABORT reaches the agent, nothing reaches the vehicle
+        fleet.command(Kind.ABORT, fleet.clock.wall_s())
+
+    fleet, result = fly(tmp_path, Options(operator=False), abort_into_a_dead_link)
+    (abort,) = aborts(tmp_path, 1)
+    assert abort["kind"] == "operator"
+    (hold_failed,) = events(tmp_path, 1, "hold_failed")
+    assert hold_failed["why"] == "not acknowledged"
+    record = finished(tmp_path, 1)
+    assert record["outcome"].startswith("land failed") and not record["on_ground"]
+    assert result.exit_codes[1] == 1 and finished(tmp_path, 2)["on_ground"]
