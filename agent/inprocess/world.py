@@ -21,6 +21,7 @@ from typing import TextIO
 from sim.config import Fault, FleetConfig
 from sim.fleet import Fleet
 from sim.link import Endpoint
+from sim.model import Env
 
 GRID_HZ = 100.0  # the telemetry grid; every stream rate divides it
 POSITION_EVERY = 2  # 50 Hz
@@ -45,6 +46,17 @@ class _NullSocket:
 class _SocketlessFleet(Fleet):
     def _socket(self, port: int):  # type: ignore[no-untyped-def,override]
         return _NullSocket()
+
+    def _env(self, ep: Endpoint) -> Env:
+        """`Fleet._env`, without building an equal `Env` every physics step when no fault
+        acts and the wind is what the vehicle already has (a fifth of the run's time)."""
+        if not self._active:
+            gust, steady = self._gust[ep.vehicle.sysid], self.cfg.wind.steady_ned_m_s
+            wind = (steady[0] + gust[0], steady[1] + gust[1], steady[2] + gust[2])
+            env = ep.vehicle.env
+            if env.wind_ned_m_s == wind and env.force_ned_n == (0.0, 0.0, 0.0):
+                return env
+        return super()._env(ep)
 
 
 class World:
