@@ -203,3 +203,38 @@ def test_a_blocking_callback_is_caught_and_a_stuck_world_raises():
 
     with pytest.raises(VirtualDeadlock):
         run_virtual(stuck, idle_real_s=0.05)
+
+
+def test_frozen_telemetry_goes_stale_while_commands_still_act():
+    async def main(loop):
+        world, link = one_vehicle(loop)
+        await airborne(link)
+        link.freeze()
+        last = link.state.pos_monotonic_s
+        await link.land()  # acknowledged: the link still carries commands
+        await until(lambda: not link.vehicle.armed, 30.0)  # ground truth: landed, disarmed
+        return last, link.state, loop.time()
+
+    (last, state, now), _ = run_virtual(main)
+    assert state.pos_monotonic_s == last and state.age_s(now) > 5.0
+    assert state.armed and state.flight_mode == "HOLD"  # what telemetry last said
+
+
+def test_the_virtual_watchdog_fires_once_on_a_silent_loop_and_not_while_kicked():
+    from agent.inprocess.compat import VirtualWatchdog
+
+    async def main(loop):
+        stalls: list[tuple[float, float]] = []
+        dog = VirtualWatchdog(1.0, lambda silent: stalls.append((loop.time(), silent)))
+        dog.start()
+        for _ in range(100):  # kicked at 50 Hz for 2 s: quiet
+            await asyncio.sleep(0.02)
+            dog.kick()
+        kicked_until = loop.time()
+        await asyncio.sleep(5.0)  # silent: one stall report, just after 1 s
+        dog.stop()
+        return stalls, kicked_until, dog.fired_after_s
+
+    (stalls, kicked_until, fired), _ = run_virtual(main)
+    assert len(stalls) == 1 and fired == stalls[0][1]
+    assert stalls[0][0] == pytest.approx(kicked_until + 1.0, abs=1e-3) and 1.0 < fired < 1.01
