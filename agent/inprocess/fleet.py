@@ -19,6 +19,8 @@ from __future__ import annotations
 import argparse
 import asyncio
 import inspect
+import signal
+import threading
 import time
 from collections.abc import Callable, Coroutine
 from dataclasses import dataclass, field
@@ -67,6 +69,7 @@ class Result:
     start_epoch_s: float | None
     blocked_worst_s: float
     blocked_by: str
+    interrupted: bool = False  # SIGINT/SIGTERM: every agent was told to hold and land
 
 
 class InProcessFleet:
@@ -130,6 +133,7 @@ class InProcessFleet:
         self.phases: dict[int, int] = {}
         self.operator.subscribe(keys.all_status(mission.mission_id), self._on_status)
         self.start_epoch_s: float | None = None
+        self.interrupted = False
 
     def _on_status(self, key: str, payload: bytes) -> None:
         from agent.runtime.agent import Phase
@@ -163,20 +167,30 @@ class InProcessFleet:
         when the agents are done)."""
         wall0 = time.perf_counter()
         t0 = self.loop.time()
-        with virtual_runtime(self.clock):
-            tasks = [asyncio.create_task(a.run(), name=f"agent-{v}")
-                     for v, a in self.agents.items()]  # fmt: skip
-            side = [asyncio.create_task(c) for c in extra]
-            operator = asyncio.create_task(self._operate(tasks)) if self.opts.operator else None
-            codes = await asyncio.gather(*tasks, return_exceptions=True)
-            ready = False
-            if operator is not None:
-                if not operator.done():
-                    operator.cancel()
-                ready = bool((await asyncio.gather(operator, return_exceptions=True))[0] is True)
-            for task in side:
-                task.cancel()
-            await asyncio.gather(*side, return_exceptions=True)
+        signals = self._handle_signals()
+        try:
+            with virtual_runtime(self.clock):
+                tasks = [asyncio.create_task(a.run(), name=f"agent-{v}")
+                         for v, a in self.agents.items()]  # fmt: skip
+                side = [asyncio.create_task(c) for c in extra]
+                operator = None
+                if self.opts.operator:
+                    operator = asyncio.create_task(self._operate(tasks), name="operator")
+                codes = await asyncio.gather(*tasks, return_exceptions=True)
+                ready = False
+                if operator is not None:
+                    if not operator.done():
+                        operator.cancel()
+                    done = await asyncio.gather(operator, return_exceptions=True)
+                    ready = done[0] is True
+                for task in side:
+                    task.cancel()
+                await asyncio.gather(*side, return_exceptions=True)
+                for link in self.links.values():
+                    await link.close()
+        finally:
+            for sig in signals:
+                self.loop.remove_signal_handler(sig)
         self.close()
         exit_codes = {v: (c if isinstance(c, int) else None)
                       for v, c in zip(self.agents, codes, strict=True)}  # fmt: skip
@@ -185,7 +199,24 @@ class InProcessFleet:
                 log.error(f"agent {v} raised {type(c).__name__}: {c}")
         b = self.loop.blocking
         return Result(exit_codes, self.loop.time() - t0, time.perf_counter() - wall0, ready,
-                      self.start_epoch_s, b.worst_s, b.worst)  # fmt: skip
+                      self.start_epoch_s, b.worst_s, b.worst, self.interrupted)  # fmt: skip
+
+    def _handle_signals(self) -> list[int]:
+        """Ctrl-C / SIGTERM as `cpf fleet` handles them: every agent holds and lands (a
+        second one stops waiting for touchdown). Only on the main thread."""
+        if threading.current_thread() is not threading.main_thread():
+            return []
+        sigs = [signal.SIGINT, signal.SIGTERM]
+        for sig in sigs:
+            self.loop.add_signal_handler(sig, self._interrupt, sig.name)
+        return sigs
+
+    def _interrupt(self, name: str) -> None:
+        if not self.interrupted:
+            log.warning("interrupted; landing every vehicle")
+        self.interrupted = True
+        for agent in self.agents.values():
+            agent.request_stop(name)
 
     def close(self) -> None:
         self.world.close()
@@ -211,7 +242,6 @@ def fly(mission, mission_path: Path, out: Path, options: Options | None = None,
 def run(args: argparse.Namespace) -> int:
     """`cpf fleet MISSION --in-process --out DIR` (options checked by `agent.fleetopts`)."""
     from agent.fleetdir import prepare
-    from agent.report import write_report
     from protocol.errors import ConfigError
     from protocol.mission import load_mission
 
@@ -232,17 +262,13 @@ def run(args: argparse.Namespace) -> int:
         if missing:
             log.error(f"no flight log from vehicles {missing}; see the events in {out}")
             return 1
-        summary = write_report(
-            mission, out, wall_time_s=result.wall_s, figures=not args.no_figures,
-            extra={
-                "runner": "cpf fleet --in-process", "seed": opts.seed, "loss": opts.loss,
-                "delay_s": opts.delay_s, "virtual_time_s": round(result.virtual_s, 3),
-                "speedup": round(result.virtual_s / max(result.wall_s, 1e-9), 1),
-                "epoch_wall_s": opts.epoch_wall_s, "authenticated": plan.key is not None,
-                "tls": False, "agent_exit_codes": [result.exit_codes.get(v) for v in mission.ids],
-                "loop_blocked_worst_ms": round(1000 * result.blocked_worst_s, 1),
-            },
-        )  # fmt: skip
+        try:
+            summary = report(mission, out, result, opts, plan.key is not None, args.no_figures)
+        except ConfigError as exc:
+            if not result.interrupted:
+                raise
+            log.error(f"interrupted; every agent has finished, no report: {exc}")
+            return 1
         log.info(
             f"arrival mean {summary['arrival_mean_s']} s, spread {summary['arrival_spread_s']} s,"
             f" message ratio {summary['message_ratio']}, min separation "
@@ -251,7 +277,25 @@ def run(args: argparse.Namespace) -> int:
         )
         log.info(f"report in {out}")
         ok = result.ready and all(result.exit_codes.get(v) == 0 for v in mission.ids)
-        return 0 if ok else 1
+        return 0 if ok and not result.interrupted else 1
+
+
+def report(mission, out: Path, result: Result, opts: Options, authenticated: bool,
+           no_figures: bool) -> dict:  # fmt: skip
+    """summary.json (and figures) as `cpf fleet --sim` writes them, with the run's figures."""
+    from agent.report import write_report
+
+    return write_report(
+        mission, out, wall_time_s=result.wall_s, figures=not no_figures,
+        extra={
+            "runner": "cpf fleet --in-process", "seed": opts.seed, "loss": opts.loss,
+            "delay_s": opts.delay_s, "virtual_time_s": round(result.virtual_s, 3),
+            "speedup": round(result.virtual_s / max(result.wall_s, 1e-9), 1),
+            "epoch_wall_s": opts.epoch_wall_s, "authenticated": authenticated,
+            "tls": False, "agent_exit_codes": [result.exit_codes.get(v) for v in mission.ids],
+            "loop_blocked_worst_ms": round(1000 * result.blocked_worst_s, 1),
+        },
+    )  # fmt: skip
 
 
 def replace_args(args: argparse.Namespace) -> argparse.Namespace:
