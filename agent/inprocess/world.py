@@ -28,6 +28,11 @@ POSITION_EVERY = 2  # 50 Hz
 RESEND_EVERY = 5  # 20 Hz: MAVSDK resends the latest offboard setpoint
 SLOW_EVERY = 100  # 1 Hz: HEARTBEAT, SYS_STATUS, EXTENDED_SYS_STATE
 HOME_EVERY = 200  # 0.5 Hz
+# The simulator starts this long after the loop: the agents' 50 Hz ticks fall on multiples of
+# 10 ms of virtual time, and a grid in phase with them would hand every tick a sample exactly
+# one period (20 ms) old; on the wire the two clocks are unrelated and a sample is 0-20 ms old
+# (12.5 ms on average measured in `cpf fleet --sim`). So the grid sits 7.5 ms after the ticks.
+PHASE_S = 0.0075
 
 
 class _NullSocket:
@@ -68,10 +73,11 @@ class World:
         loop: asyncio.AbstractEventLoop,
         truth_log: TextIO | None = None,
         truth_rate_hz: float = 20.0,
+        phase_s: float = PHASE_S,
     ) -> None:
         self.loop = loop
         self.fleet = _SocketlessFleet(cfg, log=truth_log, log_rate_hz=truth_rate_hz)
-        self.t0_s = loop.time()  # virtual time of simulation time 0
+        self.t0_s = loop.time() + phase_s  # virtual time of simulation time 0
         self.links: list = []  # InProcessVehicle, in the fleet file's order
         self._k = 0
         self._timer: asyncio.TimerHandle | None = None
