@@ -156,6 +156,8 @@ class InProcessFleet:
                 return False
             await asyncio.sleep(0.1)
         self.start_epoch_s = epoch = self.clock.wall_s() + self.opts.start_in_s
+        log.info(f"all READY at {self.loop.time():.2f} s (virtual); START at epoch {epoch:.3f} "
+                 f"(in {self.opts.start_in_s:g} s)")  # fmt: skip
         repeat_until = self.loop.time() + min(self.opts.start_in_s, 2.0)
         while self.loop.time() < repeat_until:
             self.command(Kind.START, epoch)
@@ -194,6 +196,8 @@ class InProcessFleet:
         self.close()
         exit_codes = {v: (c if isinstance(c, int) else None)
                       for v, c in zip(self.agents, codes, strict=True)}  # fmt: skip
+        log.info(f"every agent finished at {self.loop.time():.2f} s (virtual), exit codes "
+                 + ", ".join(f"{v}:{c}" for v, c in exit_codes.items()))  # fmt: skip
         for v, c in zip(self.agents, codes, strict=True):
             if isinstance(c, BaseException):
                 log.error(f"agent {v} raised {type(c).__name__}: {c}")
