@@ -38,6 +38,7 @@ from agent.runtime.clock import Clock
 from agent.runtime.link import LANDED_NAMES, VehicleState
 from agent.runtime.vehicle import VehicleDenied, VehicleRefused
 from protocol.errors import LinkLost
+from protocol.frames import Geodetic
 from sim.link import Link
 from sim.px4modes import MAV_RESULT_ACCEPTED, Mode
 
@@ -52,6 +53,11 @@ FLIGHT_MODE_NAMES = {
     Mode.MANUAL: "MANUAL", Mode.ALTCTL: "ALTCTL", Mode.POSCTL: "POSCTL", Mode.ACRO: "ACRO",
     Mode.STABILIZED: "STABILIZED", Mode.ORBIT: "UNKNOWN",
 }  # fmt: skip
+
+
+def _float32(values) -> np.ndarray:
+    """A MAVLink float field: float32 on the wire."""
+    return np.asarray(values, dtype=np.float32).astype(float)
 
 
 class InProcessVehicle:
@@ -146,14 +152,17 @@ class InProcessVehicle:
             pos += (g(0, sigma), g(0, sigma), g(0, sigma))
         st = self._state
         self._state = dataclasses.replace(
-            st, pos_ned_m=pos, vel_ned_m_s=np.array(s.vel_ned_m_s, dtype=float),
+            st, pos_ned_m=_float32(pos), vel_ned_m_s=_float32(s.vel_ned_m_s),
             pos_monotonic_s=self.clock.monotonic_s(), pos_samples=st.pos_samples + 1,
             local_position_ok=True,
         )  # fmt: skip
 
     def on_home(self) -> None:
         if self._hears():
-            self._update(home=self.ep.home, home_local_ned_m=np.zeros(3), home_position_ok=True)
+            h = self.ep.home  # HOME_POSITION carries 1e-7 degrees and millimetres
+            home = Geodetic(round(h.lat_deg * 1e7) / 1e7, round(h.lon_deg * 1e7) / 1e7,
+                            round(h.alt_m * 1000) / 1000)  # fmt: skip
+            self._update(home=home, home_local_ned_m=np.zeros(3), home_position_ok=True)
 
     def resend(self) -> None:
         if self._resending and self._setpoint is not None and self._reachable():
@@ -303,7 +312,8 @@ class InProcessVehicle:
 
     def _apply(self, sp: tuple) -> None:
         self.world.sync()
-        pos, vel, acc, yaw_rad = sp
+        pos, vel, acc, yaw_rad = (tuple(_float32(v)) if isinstance(v, tuple) else v
+                                  for v in sp)  # fmt: skip
         self.vehicle.offboard_local(self.world.sim_t_s, PVA_TYPE_MASK, mav.MAV_FRAME_LOCAL_NED,
                                     pos, vel, acc, yaw_rad, math.nan)  # fmt: skip
 
