@@ -205,7 +205,7 @@ class InProcessFleet:
         return Result(exit_codes, self.loop.time() - t0, time.perf_counter() - wall0, ready,
                       self.start_epoch_s, b.worst_s, b.worst, self.interrupted)  # fmt: skip
 
-    def _handle_signals(self) -> list[int]:
+    def _handle_signals(self) -> list[signal.Signals]:
         """Ctrl-C / SIGTERM as `cpf fleet` handles them: every agent holds and lands (a
         second one stops waiting for touchdown). Only on the main thread."""
         if threading.current_thread() is not threading.main_thread():
