@@ -30,6 +30,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import math
+import struct
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mav
@@ -56,8 +57,14 @@ FLIGHT_MODE_NAMES = {
 
 
 def _float32(values) -> np.ndarray:
-    """A MAVLink float field: float32 on the wire."""
+    """MAVLink float fields: float32 on the wire."""
     return np.asarray(values, dtype=np.float32).astype(float)
+
+
+def _float32_tuple(values: tuple[float, float, float]) -> tuple[float, float, float]:
+    """The same as Python floats (the simulator's pure-Python physics is several times slower
+    on numpy scalars)."""
+    return struct.unpack("<3f", struct.pack("<3f", *values))
 
 
 class InProcessVehicle:
@@ -312,7 +319,7 @@ class InProcessVehicle:
 
     def _apply(self, sp: tuple) -> None:
         self.world.sync()
-        pos, vel, acc, yaw_rad = (tuple(_float32(v)) if isinstance(v, tuple) else v
+        pos, vel, acc, yaw_rad = (_float32_tuple(v) if isinstance(v, tuple) else v
                                   for v in sp)  # fmt: skip
         self.vehicle.offboard_local(self.world.sim_t_s, PVA_TYPE_MASK, mav.MAV_FRAME_LOCAL_NED,
                                     pos, vel, acc, yaw_rad, math.nan)  # fmt: skip
