@@ -221,7 +221,7 @@ def test_frozen_telemetry_goes_stale_while_commands_still_act():
 
 
 def test_the_virtual_watchdog_fires_once_on_a_silent_loop_and_not_while_kicked():
-    from agent.inprocess.compat import VirtualWatchdog
+    from agent.inprocess.watchdog import VirtualWatchdog
 
     async def main(loop):
         stalls: list[tuple[float, float]] = []

@@ -7,8 +7,7 @@ in-memory bus in one process, on one event loop whose clock is virtual.
   stepped lazily to virtual time, and the telemetry grid PX4 and MAVSDK deliver;
 - `link`: `InProcessVehicle`, the `VehicleLink` of one vehicle through the simulator's own
   MAVLink command handling, with MAVSDK's acknowledgements, rates and setpoint resending;
-- `compat`: the two places the runtime still reads real time (watchdog, event log), on the
-  virtual clock while a world runs;
+- `watchdog`: the agent's watchdog on the loop's clock (`Agent(..., watchdog_factory=)`);
 - `fleet`: `InProcessFleet` and `cpf fleet MISSION --in-process`.
 
 Imports sim, the runtime and protocol; nothing in sim or protocol imports it.

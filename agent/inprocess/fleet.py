@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import inspect
 import signal
 import threading
 import time
@@ -28,9 +27,9 @@ from pathlib import Path
 from typing import Any
 
 from agent import logs
-from agent.inprocess.compat import VirtualWatchdog, agent_takes_watchdog_factory, virtual_runtime
 from agent.inprocess.link import InProcessVehicle
 from agent.inprocess.loop import DEFAULT_EPOCH_WALL_S, VirtualClock, VirtualTimeLoop
+from agent.inprocess.watchdog import VirtualWatchdog
 from agent.inprocess.world import World
 from agent.runtime.config import AgentConfig
 from agent.runtime.membus import MemoryBus, MemoryNetwork
@@ -106,9 +105,6 @@ class InProcessFleet:
         self.buses: dict[int, MemoryBus] = {}
         self.agents: dict[int, Any] = {}
         self._events: list[EventLog] = []
-        extra = {"watchdog_factory": VirtualWatchdog} if agent_takes_watchdog_factory() else {}
-        takes_clock = "clock" in inspect.signature(EventLog).parameters  # issue 9's events.py
-        clock_arg = {"clock": self.clock} if takes_clock else {}
         for k, vid in enumerate(mission.ids):
             path = out / "agents" / f"agent-{vid}.toml"
             text = agent_file(mission_path.resolve(), vid, 14540 + k, "tcp/127.0.0.1:7447",
@@ -120,13 +116,13 @@ class InProcessFleet:
             if opts.configure is not None:
                 config = opts.configure(config)
             events = EventLog(events_path(config.log_dir, vid), vid, echo=opts.echo,
-                              **clock_arg)  # fmt: skip
+                              clock=self.clock)  # fmt: skip
             self._events.append(events)
             self.links[vid] = link = InProcessVehicle(self.world, vid, self.clock)
             self.buses[vid] = bus = self.network.bus(loop)
             self.agents[vid] = Agent(config, mission, link, bus, self.clock, events, key=key,
                                      auto_start=opts.auto_start, tuning=config.flight,
-                                     **extra)  # fmt: skip
+                                     watchdog_factory=VirtualWatchdog)  # fmt: skip
         self.operator = self.network.bus(loop)
         self.sender = Sender(mission.mission_id, OPERATOR_ID, key=key)
         self._rx = Receiver(mission.mission_id, key=key)
@@ -171,25 +167,24 @@ class InProcessFleet:
         t0 = self.loop.time()
         signals = self._handle_signals()
         try:
-            with virtual_runtime(self.clock):
-                tasks = [asyncio.create_task(a.run(), name=f"agent-{v}")
-                         for v, a in self.agents.items()]  # fmt: skip
-                side = [asyncio.create_task(c) for c in extra]
-                operator = None
-                if self.opts.operator:
-                    operator = asyncio.create_task(self._operate(tasks), name="operator")
-                codes = await asyncio.gather(*tasks, return_exceptions=True)
-                ready = False
-                if operator is not None:
-                    if not operator.done():
-                        operator.cancel()
-                    done = await asyncio.gather(operator, return_exceptions=True)
-                    ready = done[0] is True
-                for task in side:
-                    task.cancel()
-                await asyncio.gather(*side, return_exceptions=True)
-                for link in self.links.values():
-                    await link.close()
+            tasks = [asyncio.create_task(a.run(), name=f"agent-{v}")
+                     for v, a in self.agents.items()]  # fmt: skip
+            side = [asyncio.create_task(c) for c in extra]
+            operator = None
+            if self.opts.operator:
+                operator = asyncio.create_task(self._operate(tasks), name="operator")
+            codes = await asyncio.gather(*tasks, return_exceptions=True)
+            ready = False
+            if operator is not None:
+                if not operator.done():
+                    operator.cancel()
+                done = await asyncio.gather(operator, return_exceptions=True)
+                ready = done[0] is True
+            for task in side:
+                task.cancel()
+            await asyncio.gather(*side, return_exceptions=True)
+            for link in self.links.values():
+                await link.close()
         finally:
             for sig in signals:
                 self.loop.remove_signal_handler(sig)

@@ -36,8 +36,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
 from agent.runtime.clock import Clock
-from agent.runtime.link import LANDED_NAMES, VehicleState
-from agent.runtime.vehicle import VehicleDenied, VehicleRefused
+from agent.runtime.link import LANDED_NAMES, VehicleDenied, VehicleRefused, VehicleState
 from protocol.errors import LinkLost
 from protocol.frames import Geodetic
 from sim.link import Link

@@ -41,14 +41,13 @@ from agent.runtime.coordinate import EXTRA_COLUMNS, Coordination
 from agent.runtime.events import EventLog
 from agent.runtime.guidance import Guided
 from agent.runtime.intake import Inbox
-from agent.runtime.link import VehicleLink, VehicleState
+from agent.runtime.link import VehicleLink, VehicleRefused, VehicleState
 from agent.runtime.outbox import Outbox
 from agent.runtime.pilot import LAND_FAILED, Pilot, height_above_home
 from agent.runtime.preflight import autopilot_check
 from agent.runtime.safety import Abort
 from agent.runtime.start import StartNegotiation
 from agent.runtime.threads import WatchdogFactory
-from agent.runtime.vehicle import VehicleRefused
 from protocol import keys
 from protocol.errors import LinkLost
 from protocol.frames import VehicleFrame

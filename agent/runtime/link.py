@@ -20,8 +20,16 @@ from typing import Protocol
 
 import numpy as np
 
-from protocol.errors import LinkLost
+from protocol.errors import CpfError, LinkLost
 from protocol.frames import Geodetic, px4_local_to_geodetic
+
+
+class VehicleRefused(CpfError, RuntimeError):
+    """The autopilot refused or did not acknowledge a command."""
+
+
+class VehicleDenied(VehicleRefused):
+    """The autopilot answered the command with a refusal: it did not take effect."""
 
 
 @dataclass(frozen=True)

@@ -41,10 +41,9 @@ from agent.runtime.commanded import (
     takeoff_done,
 )
 from agent.runtime.guidance import Guided
-from agent.runtime.link import VehicleLink, VehicleState
+from agent.runtime.link import VehicleDenied, VehicleLink, VehicleState
 from agent.runtime.safety import Abort
 from agent.runtime.threads import Watchdog, WatchdogFactory, WatchdogLike
-from agent.runtime.vehicle import VehicleDenied
 from protocol.errors import CpfError
 from protocol.lifecycle import AbortKind, Event
 

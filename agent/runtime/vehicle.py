@@ -41,22 +41,14 @@ from typing import Any
 import numpy as np
 
 from agent.runtime.clock import Clock, WallClock
-from agent.runtime.link import VehicleLink, VehicleState
+from agent.runtime.link import VehicleDenied, VehicleLink, VehicleRefused, VehicleState
 from agent.runtime.mavsdk_telemetry import TelemetryFeed, route_mavsdk_log
 from agent.runtime.threads import CommandThread, Watchdog, in_daemon_thread
-from protocol.errors import CpfError, LinkLost
+from protocol.errors import LinkLost
 
 __all__ = [
     "MavsdkVehicle", "VehicleDenied", "VehicleLink", "VehicleRefused", "VehicleState", "Watchdog",
 ]
-
-
-class VehicleRefused(CpfError, RuntimeError):
-    """The autopilot refused or did not acknowledge a command."""
-
-
-class VehicleDenied(VehicleRefused):
-    """The autopilot answered the command with a refusal: it did not take effect."""
 
 
 OFFBOARD_PRIME_SETPOINTS = 25  # hold-here setpoints streamed before OFFBOARD is asked ...
