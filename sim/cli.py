@@ -21,6 +21,15 @@ ready line:
 home=47.3977420,8.5455940,488.00
     sim ready vehicles=1 seed=0 physics_hz=250 speed=1
 
+With `--ready-json` (for a supervisor such as `cpf fleet`) the ready line is one JSON object
+instead, naming every socket by what it was bound to (port 0 and `--control-port 0` let the
+system pick, so nothing races for a free port):
+
+    {"ready": "sim", "vehicles": {"1": {"mavlink": "udp://127.0.0.1:51465",
+     "sends_to": "127.0.0.1:14540", "gcs": "udp://127.0.0.1:42569",
+     "home": [47.397742, 8.545594, 488.0]}}, "control": "udp://127.0.0.1:40211",
+     "seed": 0, "physics_hz": 250.0, "speed": 1.0}
+
 `home` is the vehicle's spawn point = its HOME_POSITION = the origin of its local NED frame.
 Each link sends to its default destination until a peer sends it a CRC-valid, known MAVLink
 message; from then on it replies to whoever did so last (PX4's behaviour). Anything else is
@@ -92,7 +101,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help=f"airframe of every vehicle that names none: {', '.join(AIRFRAMES)}"
                              f" (default {DEFAULT_AIRFRAME}, PX4's SIH quad)")  # fmt: skip
     parser.add_argument("--control-port", type=int, metavar="PORT",
-                        help="UDP port for JSON fault/stats requests")  # fmt: skip
+                        help="UDP port for JSON fault/stats requests (0: any free one, "
+                             "named in the --ready-json line)")  # fmt: skip
+    parser.add_argument("--ready-json", action="store_true",
+                        help="print the ready line as one JSON object naming every bound "
+                             "socket")  # fmt: skip
     parser.add_argument("--log", metavar="CSV", help="write ground truth to this CSV file")
     parser.add_argument("--log-rate", type=float, default=50.0, metavar="HZ")
 
@@ -122,8 +135,8 @@ def build_config(args: argparse.Namespace) -> FleetConfig:
     _check(0.05 <= args.speed <= 50, "--speed", args.speed, "give a factor from 0.05 to 50")
     _check(0 < args.log_rate <= 1000, "--log-rate", args.log_rate, "give 0 < HZ <= 1000")
     if args.control_port is not None:
-        _check(1 <= args.control_port <= 65535, "--control-port", args.control_port,
-               "give a UDP port from 1 to 65535")  # fmt: skip
+        _check(0 <= args.control_port <= 65535, "--control-port", args.control_port,
+               "give a UDP port from 1 to 65535 (0: any free one)")  # fmt: skip
     if args.seed is not None:
         _check(0 <= args.seed < 2**31, "--seed", args.seed, "give 0 to 2147483647")
     if args.physics_rate is not None:
@@ -197,6 +210,34 @@ def build_config(args: argparse.Namespace) -> FleetConfig:
     return cfg
 
 
+def ready_doc(fleet: Fleet, cfg: FleetConfig, speed: float) -> dict:
+    """The `--ready-json` line: every socket as it was bound, by vehicle system id."""
+
+    def bound(sock) -> str:
+        host, port = sock.getsockname()[:2]
+        return f"udp://{host}:{port}"
+
+    vehicles = {}
+    for ep in fleet.endpoints:
+        links = {link.name: link for link in ep.links}
+        h = ep.home
+        vehicles[str(ep.vehicle.sysid)] = {
+            "mavlink": bound(links["offboard"].sock),
+            "sends_to": "{}:{}".format(*links["offboard"].remote),
+            "gcs": bound(links["gcs"].sock),
+            "home": [h.lat_deg, h.lon_deg, h.alt_m],
+        }
+    control = fleet.control_sock
+    return {
+        "ready": "sim",
+        "vehicles": vehicles,
+        "control": None if control is None else bound(control),
+        "seed": cfg.seed,
+        "physics_hz": cfg.physics_rate_hz,
+        "speed": speed,
+    }
+
+
 async def _main(args: argparse.Namespace, cfg: FleetConfig, log: TextIO | None) -> dict:
     fleet = Fleet(cfg, speed=args.speed, log=log, log_rate_hz=args.log_rate)
     stop = asyncio.Event()
@@ -211,8 +252,11 @@ async def _main(args: argparse.Namespace, cfg: FleetConfig, log: TextIO | None) 
                          f"(from :{link.sock.getsockname()[1]})" for link in ep.links)
         print(f"vehicle {k} sysid={ep.vehicle.sysid} {ports} home={h.lat_deg:.7f},"
               f"{h.lon_deg:.7f},{h.alt_m:.2f}", flush=True)  # fmt: skip
-    print(f"sim ready vehicles={len(fleet.endpoints)} seed={cfg.seed} "
-          f"physics_hz={cfg.physics_rate_hz:g} speed={args.speed:g}", flush=True)  # fmt: skip
+    if getattr(args, "ready_json", False):
+        print(json.dumps(ready_doc(fleet, cfg, args.speed)), flush=True)
+    else:
+        print(f"sim ready vehicles={len(fleet.endpoints)} seed={cfg.seed} "
+              f"physics_hz={cfg.physics_rate_hz:g} speed={args.speed:g}", flush=True)  # fmt: skip
     await fleet.run(stop)
     return fleet.stats()
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import signal
+import sys
 import threading
 
 from agent import logs
@@ -62,6 +63,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
         metavar="MISSION",
         help="with mutual TLS: only this mission's vehicles (certificate names vehicle-<id>) "
         "and the operator may publish on its keys, each vehicle only on its own (repeatable)",
+    )
+    parser.add_argument(
+        "--ready-json",
+        action="store_true",
+        help='print the ready line as JSON: {"ready": "router", "listen": [locators]}',
     )
 
 
@@ -141,8 +147,13 @@ def run(args: argparse.Namespace) -> int:
     route_log("cpf router")
     try:
         session, listen = open_router(args)
-        # Machine-read (`cpf fleet` waits for it): printed whatever --log-level says.
-        print(f"cpf router: listening on {', '.join(listen) or '(no endpoints)'}", flush=True)
+        # Machine-read: printed whatever --log-level says.
+        human = f"cpf router: listening on {', '.join(listen) or '(no endpoints)'}"
+        if getattr(args, "ready_json", False):
+            print(json.dumps({"ready": "router", "listen": list(listen)}), flush=True)
+            print(human, file=sys.stderr, flush=True)
+        else:
+            print(human, flush=True)
         try:
             stop.wait()
         finally:
