@@ -39,7 +39,9 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import time
+from collections.abc import Awaitable
 from pathlib import Path
 
 from agent import logs
@@ -49,6 +51,7 @@ from agent.fleetdir import (  # noqa: F401  (re-exported: tests and scripts star
     fleet_file,
     prepare,
     previous_run,
+    sim_ports,
     start_router,
     start_sim,
 )
@@ -58,8 +61,12 @@ from agent.fleetopts import (  # noqa: F401  (configure: the command's options)
     check_args,
     configure,
 )
-from agent.progress import LogTail, Progress, phase_name, progress_line
+from agent.outcomes import outcome_lines, vehicle_outcomes
+from agent.progress import FleetWatch, Progress, progress_line
+from agent.repeat import repeat_until
 from agent.report import TRUTH_FILE
+from agent.rigprocs import Child as RigChild  # noqa: F401  (re-exported: the test rigs)
+from agent.rigprocs import Processes  # noqa: F401  (re-exported: the test rigs)
 from agent.sitl import heard_home, home_lines, homes_line, print_homes, sitl_instances
 from agent.supervise import (  # noqa: F401  (re-exported)
     CPF,
@@ -67,45 +74,89 @@ from agent.supervise import (  # noqa: F401  (re-exported)
     LAND_WAIT_S,
     Child,
     Interrupts,
-    Processes,
+    Supervisor,
     died,
 )
 from protocol.errors import ConfigError, CpfError
 from protocol.homes import layout
 
 log = logs.get("fleet")  # on the terminal as `cpf fleet: ...`; DIR/logs/fleet.jsonl as JSON
+START_REPEAT_AFTER_S = 2.0  # START is repeated until taken, at most until epoch + this
+ABORT_REPEAT_S = 5.0  # ABORT is repeated until every running agent holds, at most this long
 
 
-async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) -> dict:
+async def first_of(timeout_s: float | None, **waits: Awaitable) -> tuple[str, object]:
+    """The name and result of the first of `waits` to finish ("timeout", None after
+    `timeout_s`); the others are cancelled."""
+    tasks = {asyncio.ensure_future(w): name for name, w in waits.items()}
+    try:
+        done, _ = await asyncio.wait(tasks, timeout=timeout_s, return_when="FIRST_COMPLETED")
+    finally:
+        for task in tasks:
+            if not task.done():
+                task.cancel()
+    if not done:
+        return "timeout", None
+    task = next(iter(done))
+    return tasks[task], task.result()
+
+
+def failed(child: Child) -> bool:
+    """The simulator or router gone, or an agent gone with a failure code (an agent that
+    landed and finished exits 0 while the others may still land)."""
+    return child.returncode is not None and (not child.is_agent() or child.returncode != 0)
+
+
+async def show_progress(args, mission, watch: FleetWatch) -> None:
+    """A progress line on every phase change, and every 3 s while some vehicle coordinates."""
+    progress = Progress()
+    while True:
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(1.0):
+                await watch.changed.wait()
+        watch.changed.clear()
+        watch.view.check_quiet(time.monotonic())
+        phases = watch.phases()
+        if not args.quiet and phases and progress.due(phases, time.monotonic()):
+            log.info(progress_line(mission, watch))
+
+
+async def fly_fleet(
+    args: argparse.Namespace, mission, out: Path, plan: Plan, record: dict | None = None
+) -> dict:
+    """The flight; its result. `record` gets the exit codes, pids and last phases heard also
+    when the flight fails (CpfError), for the final lines."""
     from agent.homecheck import check_homes
-    from agent.runtime.agent import Phase
     from agent.runtime.bus import ZenohBus, ZenohSettings
     from agent.runtime.clock import WallClock
     from protocol import keys
-    from protocol.wire import OPERATOR_ID, Kind, Receiver, Sender
+    from protocol.wire import OPERATOR_ID, Kind, Sender
 
     wall0 = time.monotonic()
-    key = plan.key
     n = len(mission.vehicles)
-    procs = Processes(out / "logs")
-    exit_codes: dict[int, int | None] = {}
+    sup = Supervisor(out / "logs")
+    agents: dict[int, Child] = {}
     heard: dict = {}
     bus = None
-    sender = Sender(mission.mission_id, OPERATOR_ID, key=key)
+    watch = FleetWatch(mission, plan.key)
+    sender = Sender(mission.mission_id, OPERATOR_ID, key=plan.key)
+    command_key = keys.cmd(mission.mission_id)
     with Interrupts(asyncio.get_running_loop()) as interrupts:
         stop = interrupts.stop
+        progress = None
         try:
             sim: Child | None = None
 
             def sim_gone() -> str | None:
-                return died(sim) if sim is not None and sim.proc.poll() is not None else None
+                return died(sim) if sim is not None and not sim.running() else None
 
             if args.sim:
                 sim, base = await start_sim(
-                    procs, mission, plan.fleet_path, plan.gcs_port, args.seed,
+                    sup, mission, plan.fleet_path, plan.gcs_port, args.seed,
                     extra=("--log", str(out / TRUTH_FILE), "--log-rate", "20"),
-                )
-                ports = {vid: base + k for k, vid in enumerate(mission.ids)}
+                )  # fmt: skip
+                assert sim.ready is not None
+                ports = sim_ports(sim.ready)
                 where = {vid: f"simulator vehicle {k}" for k, vid in enumerate(mission.ids)}
                 autopilots = f"simulator on UDP {base}..{base + n - 1}"
             else:
@@ -116,136 +167,126 @@ async def fly_fleet(args: argparse.Namespace, mission, out: Path, plan: Plan) ->
                     log.info(line)
             host = "127.0.0.1" if args.sim else args.mavlink_host
             heard = await check_homes(
-                ports,
-                layout(mission),
-                args.home_tolerance_m,
-                args.home_timeout_s,
-                where,
-                stop,
-                host=host,
-                failed=sim_gone,
-            )
-            homes_ok = homes_line(mission, heard)
-            log.info(homes_ok)
+                ports, layout(mission), args.home_tolerance_m, args.home_timeout_s, where, stop,
+                host=host, failed=sim_gone,
+            )  # fmt: skip
+            log.info(homes_line(mission, heard))
             certs = plan.certs
             mission_path = args.mission.resolve()
             level = getattr(args, "log_level", "info")
-            _, router = await start_router(procs, certs, (mission_path,), level)
-            agents = {}
-            for vid, port in ports.items():
+            _, router = await start_router(sup, certs, (mission_path,), level)
+            for vid in mission.ids:
                 path = out / "agents" / f"agent-{vid}.toml"
                 tls = None if certs is None else certs.agent_toml(vid)
                 path.write_text(
-                    agent_file(mission_path, vid, port, router, plan.key_path, out, host, tls)
+                    agent_file(mission_path, vid, ports[vid], router, plan.key_path, out, host,
+                               tls)  # fmt: skip
                 )
                 argv = [*CPF, "agent", "--config", str(path), "--log-level", level]
-                agents[vid] = procs.start(f"agent-{vid}", argv + (["--insecure"] * args.no_auth))
+                argv += ["--insecure"] * args.no_auth
+                agents[vid] = await sup.start(f"agent-{vid}", argv)
             log.info(
                 f"router {router}, {autopilots}, "
-                f"{n} agents (pids {', '.join(str(c.proc.pid) for c in agents.values())})"
+                f"{n} agents (pids {', '.join(str(c.pid) for c in agents.values())})"
             )
             operator = None if certs is None else certs.tls("operator")
             bus = ZenohBus(ZenohSettings(mode="client", connect=(router,), tls=operator))
-            rx = Receiver(mission.mission_id, key=key)
-            phases: dict[int, int] = {}
+            watch.subscribe(bus)
+            progress = asyncio.create_task(show_progress(args, mission, watch), name="progress")
 
-            def on_status(key_str: str, payload: bytes) -> None:
-                m = rx.accept(payload)
-                if m is not None:
-                    phases[m.sender] = Phase.READY if m.kind is Kind.READY else m.state_code
+            async def all_ready() -> None:
+                while not watch.all_ready():
+                    watch.changed.clear()
+                    await watch.changed.wait()
 
-            bus.subscribe(keys.all_status(mission.mission_id), on_status)
-            tails = {vid: LogTail(out / f"flight-{vid}.csv") for vid in mission.ids}
-            progress = Progress()
-
-            def show() -> None:
-                if not args.quiet and phases and progress.due(phases, time.monotonic()):
-                    log.info(progress_line(mission, phases, tails))
-
-            def failed_child() -> Child | None:
-                """The simulator or router gone, or an agent gone with a failure code (an
-                agent that landed and finished exits 0 while the others may still land)."""
-                for child in procs.children:
-                    code = child.proc.poll()
-                    if code is not None and (not child.name.startswith("agent-") or code != 0):
-                        return child
-                return None
-
-            deadline = time.monotonic() + args.ready_timeout_s
-            while not all(phases.get(v) == Phase.READY for v in mission.ids):
-                dead = failed_child() or next(
-                    (c for c in agents.values() if c.proc.poll() is not None), None
+            what, result = await first_of(
+                args.ready_timeout_s,
+                ready=all_ready(),
+                exited=sup.first_exit(sup.children),
+                stop=stop.wait(),
+            )
+            if what == "exited":
+                raise CpfError(f"before START: {died(result)}")  # type: ignore[arg-type]
+            if what == "stop":
+                raise CpfError("interrupted before START")
+            if what == "timeout":
+                raise CpfError(
+                    f"not every vehicle READY within {args.ready_timeout_s:g} s: "
+                    f"{watch.waiting()}"
                 )
-                if dead is not None:
-                    raise CpfError(f"before START: {died(dead)}")
-                if stop.is_set():
-                    raise CpfError("interrupted before START")
-                if time.monotonic() > deadline:
-                    waiting = {v: phase_name(phases.get(v)) for v in mission.ids}
-                    raise CpfError(
-                        f"not every vehicle READY within {args.ready_timeout_s:g} s: {waiting}"
-                    )
-                show()
-                await asyncio.sleep(0.1)
 
             epoch = WallClock().wall_s() + args.start_in_s
             log.info(f"all READY; START at epoch {epoch:.3f} (in {args.start_in_s:g} s)")
-            repeat_until = time.monotonic() + min(args.start_in_s, 2.0)
+            start = asyncio.create_task(repeat_until(
+                lambda: bus.publish(command_key, sender.encode(Kind.START, epoch)),
+                watch.started, max_s=args.start_in_s + START_REPEAT_AFTER_S, stop=stop,
+            ), name="start")  # fmt: skip
             flight_deadline = time.monotonic() + args.start_in_s + 2 * mission.duration_s + 120.0
-            while any(c.proc.poll() is None for c in agents.values()):
-                now = time.monotonic()
-                if now < repeat_until:
-                    bus.publish(keys.cmd(mission.mission_id), sender.encode(Kind.START, epoch))
-                dead = failed_child()
-                if dead is not None:
-                    landed = await abort_and_land(bus, sender, mission, procs, interrupts)
-                    raise CpfError(
-                        f"during the flight: {died(dead)}; ABORT sent, "
-                        + ("the others landed" if landed else "the others were stopped")
-                    )
-                if stop.is_set():
+            watched = list(sup.children)
+            while any(c.running() for c in agents.values()):
+                what, result = await first_of(
+                    flight_deadline - time.monotonic(),
+                    exited=sup.first_exit([c for c in watched if c.running()]),
+                    stop=stop.wait(),
+                )
+                if what == "exited":
+                    child: Child = result  # type: ignore[assignment]
+                    if failed(child):
+                        start.cancel()
+                        await abort_and_land(bus, sender, command_key, watch, sup, interrupts)
+                        raise CpfError(f"during the flight: {died(child)}; ABORT sent")
+                elif what == "stop":
                     log.warning("interrupted; landing every vehicle")
                     break
-                if now > flight_deadline:
+                else:
                     raise CpfError("the flight did not end in time; landing every vehicle")
-                show()
-                await asyncio.sleep(0.1)
+            start.cancel()
             if not args.quiet and not stop.is_set():
-                codes = ", ".join(f"{v}:{c.proc.returncode}" for v, c in agents.items())
+                codes = ", ".join(f"{v}:{c.returncode}" for v, c in agents.items())
                 log.info(f"every agent finished (exit codes {codes})")
         finally:
+            if progress is not None:
+                progress.cancel()
             if bus is not None:
                 bus.close()
             # Signals stay handled until every child is gone; a second one hurries this up.
-            await asyncio.to_thread(procs.stop_all, LAND_WAIT_S, interrupts.hurry)
-            for child in procs.agents():
-                exit_codes[int(child.name.split("-")[1])] = child.proc.returncode
-    return {
-        "wall_time_s": time.monotonic() - wall0,
-        "homes": {vid: heard_home(h) for vid, h in heard.items()},
-        "exit_codes": exit_codes,
-        "pids": procs.pids(),
-        "interrupted": stop.is_set(),
-    }
+            await sup.stop_all(LAND_WAIT_S, interrupts.hurry)
+            result = {
+                "wall_time_s": time.monotonic() - wall0,
+                "homes": {vid: heard_home(h) for vid, h in heard.items()},
+                "exit_codes": {vid: c.returncode for vid, c in agents.items()},
+                "pids": sup.pids(),
+                "interrupted": stop.is_set(),
+                "last_phases": watch.waiting(),
+            }
+            if record is not None:
+                record.update(result)
+    return result
 
 
-async def abort_and_land(bus, sender, mission, procs: Processes, interrupts: Interrupts) -> bool:
-    """A part failed mid-flight: ABORT to every agent (they hold, then land), and wait a
-    bounded time for them to finish before everything is stopped by PID. True if every
-    agent finished within that time."""
-    from protocol import keys
+async def abort_and_land(
+    bus, sender, command_key: str, watch: FleetWatch, sup: Supervisor, interrupts: Interrupts
+) -> None:
+    """A part failed mid-flight: ABORT to every agent (they hold, then land), repeated until
+    every agent still running says it holds or lands, then a bounded wait for them to finish
+    before everything is stopped by PID."""
     from protocol.wire import Kind
 
     log.warning("a process failed; ABORT sent, waiting for the vehicles to land")
-    deadline = time.monotonic() + LAND_WAIT_S
-    repeat_until = time.monotonic() + 1.5
-    while any(c.proc.poll() is None for c in procs.agents()):
-        if time.monotonic() < repeat_until:
-            bus.publish(keys.cmd(mission.mission_id), sender.encode(Kind.ABORT, time.time()))
-        if interrupts.hurry.is_set() or time.monotonic() > deadline:
-            return False
-        await asyncio.sleep(0.1)
-    return True
+
+    def running() -> list[int]:
+        return [int(c.name.split("-")[1]) for c in sup.agents() if c.running()]
+
+    taken = await repeat_until(
+        lambda: bus.publish(command_key, sender.encode(Kind.ABORT, time.time())),
+        lambda: watch.aborting(running()),
+        max_s=ABORT_REPEAT_S,
+        stop=interrupts.hurry,
+    )
+    if not taken:
+        silent = [v for v in running() if not watch.aborting([v])]
+        log.warning(f"ABORT not acknowledged on the bus by vehicles {silent}")
+    await sup.wait_all(sup.agents(), LAND_WAIT_S, interrupts.hurry)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -274,8 +315,9 @@ def fly_and_report(args: argparse.Namespace, mission, out: Path, plan: Plan) -> 
     from agent.homecheck import HomeMismatch
     from agent.report import write_report
 
+    record: dict = {}
     try:
-        result = asyncio.run(fly_fleet(args, mission, out, plan))
+        result = asyncio.run(fly_fleet(args, mission, out, plan, record))
     except ConfigError:
         raise
     except HomeMismatch as exc:
@@ -283,9 +325,13 @@ def fly_and_report(args: argparse.Namespace, mission, out: Path, plan: Plan) -> 
         return 1
     except CpfError as exc:
         log.error(f"failed: {exc}")
+        if record.get("exit_codes"):
+            for line in outcome_lines(_outcomes(mission, out, record)):
+                log.error(line)
         log.error(f"every process it started is stopped; logs in {out / 'logs'}")
         return 1
     codes = result["exit_codes"]
+    outcomes = _outcomes(mission, out, result)
     missing = [v for v in mission.ids if not (out / f"flight-{v}.csv").is_file()]
     if missing:
         log.error(f"no flight log from vehicles {missing}; see {out / 'logs'}")
@@ -303,6 +349,8 @@ def fly_and_report(args: argparse.Namespace, mission, out: Path, plan: Plan) -> 
             "tls": not args.plain_tcp,
             "agent_exit_codes": [codes.get(v) for v in mission.ids],
             "pids": result["pids"],
+            "outcomes": {str(v): o for v, o in outcomes.items()},
+            "completed": [v for v, o in outcomes.items() if o["completed"]],
         },
     )
     log.info(
@@ -312,6 +360,13 @@ def fly_and_report(args: argparse.Namespace, mission, out: Path, plan: Plan) -> 
         + (f" (every phase, simulator truth: {summary['min_separation_all_phases_m']} m)"
            if "min_separation_all_phases_m" in summary else ""),
     )
+    for vid, line in zip(outcomes, outcome_lines(outcomes), strict=True):
+        (log.info if outcomes[vid]["completed"] else log.error)(line)
     log.info(f"report in {out}")
     ok = all(codes.get(v) == 0 for v in mission.ids) and not result["interrupted"]
-    return 0 if ok else 1
+    return 0 if ok and all(o["completed"] for o in outcomes.values()) else 1
+
+
+def _outcomes(mission, out: Path, result: dict) -> dict[int, dict]:
+    return vehicle_outcomes(mission, out, result.get("exit_codes", {}),
+                            result.get("last_phases", {}))  # fmt: skip

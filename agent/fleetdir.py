@@ -12,12 +12,14 @@ import secrets
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol, TypeVar
 
 from agent import logs
 from agent.commands.certs import Certificates, throwaway
-from agent.netutil import free_tcp_port, free_udp_block
+from agent.netutil import free_udp_block
+from agent.rigprocs import Child as RigChild
 from agent.sitl import sitl_instances
-from agent.supervise import CPF, Child, Processes, wait_for_line
+from agent.supervise import CPF, Child
 from protocol.errors import ConfigError, CpfError
 from protocol.homes import home_enu_m
 
@@ -134,66 +136,74 @@ def prepare(args: argparse.Namespace, mission, out: Path) -> Plan:
     return Plan(out / "agents" / "fleet.toml", free_udp_block(1), key, key_path, instances, certs)
 
 
-_PORT_TAKEN = ("Address already in use", "cannot open the simulator's sockets")
+def _router_argv(certs: Certificates | None, acl_missions: tuple[Path, ...], level: str):
+    argv = [*CPF, "router", "--ready-json", "--log-level", level]
+    if certs is None:
+        return [*argv, "--listen", "tcp/127.0.0.1:0"]
+    acl = [a for m in acl_missions for a in ("--acl-mission", str(m))]
+    return [*argv, "--listen", "tls/127.0.0.1:0", *certs.argv("router"), *acl]
 
 
-async def _start_retrying(procs: Processes, name: str, make_argv, ready: str, timeout_s: float):
-    """Start a child on ports picked just now; if another process took them in the meantime
-    (free ports are only free when asked), pick new ones and try again."""
-    for attempt in range(5):
-        argv, detail = make_argv()
-        child = procs.start(name, argv)
-        try:
-            await wait_for_line(child, ready, timeout_s)
-            return child, detail
-        except CpfError as exc:
-            if attempt == 4 or not any(t in str(exc) for t in _PORT_TAKEN):
-                raise
-            procs.children.remove(child)
-    raise AssertionError("unreachable")
+C = TypeVar("C", Child, RigChild)
+C_co = TypeVar("C_co", Child, RigChild, covariant=True)
+
+
+class Starter(Protocol[C_co]):
+    """What starts a child and waits for its ready line: `Supervisor`, or `Processes` (rigs)."""
+
+    async def start_ready(
+        self, name: str, argv: list[str], *, ready: str, timeout_s: float = 60.0
+    ) -> C_co: ...
 
 
 async def start_router(
-    procs: Processes,
+    procs: Starter[C],
     certs: Certificates | None = None,
     acl_missions: tuple[Path, ...] = (),
     log_level: str = "info",
-) -> tuple[Child, str]:
-    """A `cpf router` on a free loopback TCP port; returns it and its endpoint. With `certs`:
-    a `tls/` listener with the router's certificate (mutual TLS: only holders of a certificate
-    of that CA get in) and Zenoh access control for `acl_missions`."""
+) -> tuple[C, str]:
+    """A `cpf router` on a loopback TCP port the system picks (port 0, read back from its
+    ready line); returns it and its endpoint. With `certs`: a `tls/` listener with the router's
+    certificate (mutual TLS: only holders of a certificate of that CA get in) and Zenoh access
+    control for `acl_missions`."""
+    argv = _router_argv(certs, acl_missions, log_level)
+    child = await procs.start_ready("router", argv, ready="router", timeout_s=30.0)
+    assert child.ready is not None
+    scheme = "tcp/" if certs is None else "tls/"
+    endpoint = next((e for e in child.ready.get("listen", []) if e.startswith(scheme)), None)
+    if endpoint is None or endpoint.endswith(":0"):
+        raise CpfError(f"router: its ready line names no {scheme} endpoint: {child.ready}")
+    return child, endpoint
 
-    def argv():
-        port = free_tcp_port()
-        if certs is None:
-            endpoint = f"tcp/127.0.0.1:{port}"
-            return [*CPF, "router", "--listen", endpoint, "--log-level", log_level], endpoint
-        endpoint = f"tls/127.0.0.1:{port}"
-        acl = [a for m in acl_missions for a in ("--acl-mission", str(m))]
-        tls = certs.argv("router")
-        argv = [*CPF, "router", "--listen", endpoint, *tls, *acl, "--log-level", log_level]
-        return argv, endpoint
 
-    return await _start_retrying(procs, "router", argv, "listening", 30)
+def _write(path: Path, text: str) -> None:
+    path.write_text(text)  # a few hundred bytes: not worth a thread
+
+
+def sim_ports(ready: dict) -> dict[int, int]:
+    """Vehicle id → the UDP port the simulator sends that vehicle's MAVLink to (its agent's
+    port), from the simulator's ready line."""
+    return {
+        int(sysid): int(v["sends_to"].rsplit(":", 1)[1]) for sysid, v in ready["vehicles"].items()
+    }
 
 
 async def start_sim(
-    procs: Processes,
+    procs: Starter[C],
     mission,
     fleet_path: Path,
     gcs_port: int,
     seed: int,
     vehicles=None,
     extra: tuple[str, ...] = (),
-) -> tuple[Child, int]:
-    """The bundled simulator for `mission` on a free block of UDP ports; returns it and the
-    first port (vehicle k of the fleet file talks to first + k). `extra`: more `cpf sim`
-    arguments (e.g. a control port for tests)."""
+) -> tuple[C, int]:
+    """The bundled simulator for `mission`, its own sockets on ports the system picks, sending
+    vehicle k's MAVLink to first + k of a free block (where vehicle k's agent listens); returns
+    it and that first port (`sim_ports(child.ready)` maps each vehicle). `extra`: more `cpf
+    sim` arguments (e.g. a control port for tests)."""
     count = len(vehicles) if vehicles is not None else len(mission.vehicles)
-
-    def argv():
-        base = free_udp_block(count)
-        fleet_path.write_text(fleet_file(mission, base, gcs_port, seed, vehicles))
-        return [*CPF, "sim", "--fleet", str(fleet_path), *extra], base
-
-    return await _start_retrying(procs, "sim", argv, "sim ready", 60)
+    base = free_udp_block(count)
+    _write(fleet_path, fleet_file(mission, base, gcs_port, seed, vehicles))
+    argv = [*CPF, "sim", "--fleet", str(fleet_path), "--ready-json", *extra]
+    child = await procs.start_ready("sim", argv, ready="sim", timeout_s=60.0)
+    return child, base

@@ -1,72 +1,104 @@
-"""Progress of a fleet run as the operator sees it: each vehicle's phase from its STATUS, and
-γ, γ̇ − γ̇_d, e_PF and events sent from the tail of its growing flight log."""
+"""Progress of a fleet run as the operator sees it, from what the agents publish on the bus
+anyway: each vehicle's STATUS/READY (lifecycle phase, γ, γ̇, mission time, arrived flag) and
+its event-triggered state records (fresher γ, and how many events it sent), authenticated with
+the mission's key like `cpf mission status` (`agent.commands.status.FleetView`, the same view).
+The path-following error e_PF is not on the wire; it is in each agent's flight log.
+
+`FleetWatch` also answers what the supervisor waits for: every vehicle READY (START is gated on
+it), every vehicle past READY (START taken), every running vehicle holding or landing (ABORT
+taken)."""
 
 from __future__ import annotations
 
+import asyncio
 import math
-import os
-from pathlib import Path
+import time
+from collections.abc import Iterable
+
+from agent import logs
+from agent.commands.status import FleetView, VehicleView
+from protocol import keys
+from protocol.wire import FLAG_ARRIVED, Receiver
+
+
+def _phase():
+    from agent.runtime.agent import Phase  # moving to protocol.lifecycle (issue 9)
+
+    return Phase
 
 
 def phase_name(code: int | None) -> str:
     """The agent's lifecycle phase for the state code its STATUS carries ("-" if unknown)."""
-    from agent.runtime.agent import Phase
-
     try:
-        return Phase(code).name
+        return _phase()(code).name
     except ValueError:
         return "-"
 
 
-class LogTail:
-    """The last complete row of a growing flight-<id>.csv, read without blocking the writer."""
+class FleetWatch:
+    """What the bus says about every vehicle of `mission`; `changed` is set on every record."""
 
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.header: list[str] | None = None
+    def __init__(self, mission, key: bytes | None, quiet_s: float = 3.0) -> None:
+        self.mission = mission
+        self.rx = Receiver(mission.mission_id, key=key)
+        self.view = FleetView(tuple(mission.ids), quiet_s, logger=logs.get("fleet"))
+        self.changed = asyncio.Event()
 
-    def last(self) -> dict[str, float] | None:
-        try:
-            with self.path.open("rb") as f:
-                if self.header is None:
-                    self.header = f.readline().decode().strip().split(",")
-                f.seek(0, os.SEEK_END)
-                size = f.tell()
-                f.seek(max(0, size - 8192))
-                chunk = f.read().decode(errors="replace")
-        except OSError:
-            return None
-        rows = [r for r in chunk.split("\n")[:-1] if r and not r.startswith("t_s")]
-        if not rows or self.header is None:
-            return None
-        cells = rows[-1].split(",")
-        if len(cells) != len(self.header):
-            return None
-        try:
-            return {k: float(v) for k, v in zip(self.header, cells, strict=True)}
-        except ValueError:
-            return None
+    def subscribe(self, bus) -> None:
+        bus.subscribe(keys.all_status(self.mission.mission_id), self.on_record)
+        bus.subscribe(keys.all_states(self.mission.mission_id), self.on_record)
+
+    def on_record(self, key_str: str, payload: bytes) -> None:
+        message = self.rx.accept(payload)  # refused records are counted in rx.drops
+        if message is not None and keys.vehicle_of(key_str) == message.sender:
+            self.view.on_record(message, time.monotonic())
+            self.changed.set()
+
+    def vehicle(self, vid: int) -> VehicleView:
+        return self.view.vehicles[vid]
+
+    def phases(self) -> dict[int, int]:
+        """Vehicle id → lifecycle code, for the vehicles whose STATUS was heard."""
+        return {v: w.code for v, w in self.view.vehicles.items() if w.code is not None}
+
+    def all_ready(self) -> bool:
+        return all(w.code == _phase().READY for w in self.view.vehicles.values())
+
+    def started(self, vids: Iterable[int] | None = None) -> bool:
+        """Every one of `vids` (default: all) has left READY or sent an event: START taken."""
+        ready = _phase().READY
+        return all(
+            (w.code is not None and w.code > ready) or w.events > 0
+            for w in (self.vehicle(v) for v in (self.mission.ids if vids is None else vids))
+        )
+
+    def aborting(self, vids: Iterable[int]) -> bool:
+        """Every one of `vids` says it is holding, landing or done: ABORT taken."""
+        phase = _phase()
+        after = {phase.ABORT, phase.LAND, phase.DONE}
+        return all(self.vehicle(v).code in after for v in vids)
+
+    def waiting(self) -> dict[int, str]:
+        return {v: phase_name(w.code) for v, w in self.view.vehicles.items()}
 
 
-def progress_line(mission, phases: dict[int, int], tails: dict[int, LogTail]) -> str:
+def progress_line(mission, watch: FleetWatch) -> str:
+    """One line, per vehicle: phase, and while it coordinates γ, γ̇ − γ̇_d and events sent."""
     from agent.core.pace import PaceSchedule
 
     pace = PaceSchedule.from_spec(mission.pace)
     parts = []
     for vid in mission.ids:
-        phase = phase_name(phases.get(vid))
-        row = tails[vid].last()
-        if row is None or phase not in ("COORDINATING", "ARRIVED"):
+        w = watch.vehicle(vid)
+        phase = phase_name(w.code)
+        if w.gamma is None or phase not in ("COORDINATING", "ARRIVED"):
             parts.append(f"{vid}:{phase}")
-            continue
-        if row.get("arrived", 0.0) > 0.5:
-            parts.append(f"{vid}:{phase} γ=t_f (arrived) tx={int(row.get('tx_messages', 0))}")
-            continue
-        d_rate = row["gamma_dot"] - pace.rate(row["t_s"])
-        parts.append(
-            f"{vid}:{phase} γ={row['gamma']:.2f} γ̇−γ̇d={d_rate:+.3f} "
-            f"ePF={row['e_pf_m']:.2f}m tx={int(row.get('tx_messages', math.nan))}"
-        )
+        elif w.flags & FLAG_ARRIVED or phase == "ARRIVED":
+            parts.append(f"{vid}:{phase} γ=t_f (arrived) events={w.events}")
+        else:
+            rate = w.gamma_dot if w.gamma_dot is not None else math.nan
+            d_rate = rate - pace.rate(w.t_s if w.t_s is not None else 0.0)
+            parts.append(f"{vid}:{phase} γ={w.gamma:.2f} γ̇−γ̇d={d_rate:+.3f} events={w.events}")
     return " | ".join(parts)
 
 
@@ -81,10 +113,8 @@ class Progress:
         self.last_t_s = -math.inf
 
     def due(self, phases: dict[int, int], now_s: float) -> bool:
-        from agent.runtime.agent import Phase
-
         changed = phases != self.last_phases
-        coordinating = any(code == Phase.COORDINATING for code in phases.values())
+        coordinating = any(code == _phase().COORDINATING for code in phases.values())
         if changed or (coordinating and now_s - self.last_t_s >= self.every_s):
             self.last_phases = dict(phases)
             self.last_t_s = now_s

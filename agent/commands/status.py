@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import logging
 import time
 from dataclasses import dataclass, field
 
@@ -51,13 +52,18 @@ def add_status_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--every-s", type=float, default=1.0, help="live table period")
 
 
+def phase_code(message: Message) -> int:
+    """The lifecycle code a STATUS/READY record carries (READY records: Phase.READY)."""
+    from agent.runtime.agent import Phase
+
+    return int(Phase.READY) if message.kind is Kind.READY else message.state_code
+
+
 def phase_name(message: Message) -> str:
-    if message.kind is Kind.READY:
-        return "READY"
     from agent.runtime.agent import Phase
 
     try:
-        return Phase(message.state_code).name
+        return Phase(phase_code(message)).name
     except ValueError:
         return f"state {message.state_code}"
 
@@ -68,12 +74,14 @@ class VehicleView:
 
     vehicle: int
     phase: str = "-"
+    code: int | None = None  # the lifecycle code of `phase` (agent.runtime.agent.Phase)
     flags: int = 0
     gamma: float | None = None
     gamma_dot: float | None = None
     t_s: float | None = None
     heard_s: float | None = None  # monotonic time of the last accepted record
     messages: int = 0
+    events: int = 0  # event-triggered (γ, γ̇) records heard from it
     max_gap_s: float = 0.0
     alive: bool = False
     quiet: bool = False
@@ -84,8 +92,10 @@ class VehicleView:
             self.max_gap_s = max(self.max_gap_s, now_s - self.heard_s)
         self.heard_s = now_s
         self.messages += 1
+        self.events += message.kind is Kind.EVENT
         if message.kind in (Kind.STATUS, Kind.READY):
             self.phase, self.flags = phase_name(message), message.flags
+            self.code = phase_code(message)
         if message.t_s >= 0:  # before START a STATUS carries t_s = -1 and no γ yet
             self.gamma, self.gamma_dot, self.t_s = message.gamma, message.gamma_dot, message.t_s
         elif message.kind in (Kind.STATUS, Kind.READY):
@@ -98,13 +108,14 @@ class FleetView:
     quiet_s: float
     vehicles: dict[int, VehicleView] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    logger: logging.Logger = field(default=log, repr=False)  # where warnings are logged
 
     def __post_init__(self) -> None:
         self.vehicles = {v: VehicleView(v) for v in self.ids}
 
     def _warn(self, text: str) -> None:
         self.warnings.append(text)
-        log.warning(f"warning: {text}")
+        self.logger.warning(f"warning: {text}")
 
     def on_record(self, message: Message, now_s: float) -> None:
         view = self.vehicles.get(message.sender)

@@ -1,0 +1,79 @@
+"""What a fleet run can truthfully say about each vehicle when it ends: only what its agent
+reported from telemetry (the `agent_finished` event in events-<id>.jsonl: `on_ground` means
+landed and disarmed per telemetry after the agent's LAND, `outcome` says why) and what its
+transitions show (ARRIVED or an ABORT). A process exit proves nothing about a vehicle: an
+agent killed mid-flight leaves no report, and then the line says so instead of guessing.
+
+A vehicle *completed* the mission when its agent reports it arrived, was not aborted, and saw
+it landed and disarmed."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def _events(out: Path, vid: int) -> list[dict]:
+    from agent.runtime.events import read_events
+
+    path = out / f"events-{vid}.jsonl"
+    try:
+        return read_events(path) if path.is_file() else []
+    except OSError:
+        return []
+
+
+def vehicle_outcome(out: Path, vid: int, exit_code: int | None, last_phase: str = "-") -> dict:
+    """One vehicle's outcome for summary.json: completed, on_ground (None: no report), what
+    its agent said, its last phase, its agent's exit code."""
+    events = _events(out, vid)
+    transitions = [e.get("to") for e in events if e.get("event") == "transition"]
+    finished = next((e for e in reversed(events) if e.get("event") == "agent_finished"), None)
+    arrived = "ARRIVED" in transitions
+    aborted = "ABORT" in transitions
+    if finished is None:
+        return {
+            "completed": False,
+            "on_ground": None,
+            "outcome": "its agent reported no end of flight",
+            "arrived": arrived,
+            "aborted": aborted,
+            "phase": transitions[-1] if transitions else last_phase,
+            "exit_code": exit_code,
+        }
+    on_ground = bool(finished.get("on_ground"))
+    return {
+        "completed": arrived and not aborted and on_ground,
+        "on_ground": on_ground,
+        "outcome": str(finished.get("outcome") or ""),
+        "arrived": arrived,
+        "aborted": aborted,
+        "phase": str(finished.get("phase")),
+        "exit_code": exit_code if exit_code is not None else finished.get("exit_code"),
+    }
+
+
+def vehicle_outcomes(
+    mission, out: Path, exit_codes: dict[int, int | None], last_phases: dict[int, str]
+) -> dict[int, dict]:
+    return {
+        vid: vehicle_outcome(out, vid, exit_codes.get(vid), last_phases.get(vid, "-"))
+        for vid in mission.ids
+    }
+
+
+def outcome_line(vid: int, o: dict) -> str:
+    """One line a user can act on: what telemetry showed, never what a process exit implies."""
+    flight = "completed" if o["completed"] else (
+        "aborted" if o["aborted"] else "arrived" if o["arrived"] else "not completed")
+    if o["on_ground"] is None:
+        ground = (f"NOT KNOWN to be on the ground: {o['outcome']} (agent exit code "
+                  f"{o['exit_code']}, last phase {o['phase']})")  # fmt: skip
+    elif o["on_ground"]:
+        ground = f"landed and disarmed per telemetry ({o['outcome']})"
+    else:
+        ground = f"NOT seen landed and disarmed: {o['outcome']} (last phase {o['phase']})"
+    return f"vehicle {vid}: {flight}; {ground}"
+
+
+def outcome_lines(outcomes: dict[int, dict]) -> list[str]:
+    return [outcome_line(vid, o) for vid, o in outcomes.items()]
