@@ -69,7 +69,8 @@ def outcome_line(vid: int, o: dict) -> str:
         ground = (f"NOT KNOWN to be on the ground: {o['outcome']} (agent exit code "
                   f"{o['exit_code']}, last phase {o['phase']})")  # fmt: skip
     elif o["on_ground"]:
-        ground = f"landed and disarmed per telemetry ({o['outcome']})"
+        ground = o["outcome"] if "disarmed" in o["outcome"] else (
+            f"on the ground per telemetry ({o['outcome'] or 'no reason given'})")
     else:
         ground = f"NOT seen landed and disarmed: {o['outcome']} (last phase {o['phase']})"
     return f"vehicle {vid}: {flight}; {ground}"

@@ -21,6 +21,7 @@ import time
 
 from agent import logs
 from agent.options import add_renamed
+from agent.repeat import repeat_until
 from agent.runtime.bus import ZENOH_MODES, ZenohBus, ZenohSettings, endpoints
 from agent.runtime.tls import (
     add_tls_options,
@@ -104,13 +105,12 @@ async def publish_command(
     try:
         bus.watch_alive(keys.all_alive(mission), on_alive)
         sender = Sender(mission, OPERATOR_ID, key=key)
-        t0 = time.monotonic()
-        while True:
-            bus.publish(keys.cmd(mission), sender.encode(kind, epoch_s))
-            elapsed = time.monotonic() - t0
-            if elapsed >= repeat_s and (alive or elapsed >= repeat_s + alive_wait_s):
-                break
-            await asyncio.sleep(0.1)
+        await repeat_until(
+            lambda: bus.publish(keys.cmd(mission), sender.encode(kind, epoch_s)),
+            lambda: bool(alive),
+            min_s=repeat_s,
+            max_s=repeat_s + alive_wait_s,
+        )
     finally:
         bus.close()
     return alive
