@@ -58,8 +58,11 @@ class FleetWatch:
         return self.view.vehicles[vid]
 
     def phases(self) -> dict[int, int]:
-        """Vehicle id → lifecycle code, for the vehicles whose STATUS was heard."""
-        return {v: w.code for v, w in self.view.vehicles.items() if w.code is not None}
+        """Vehicle id → lifecycle code, for the vehicles whose STATUS was heard (0 for one gone
+        quiet: a dead agent's last phase is not where its vehicle is)."""
+        return {
+            v: 0 if w.quiet else w.code for v, w in self.view.vehicles.items() if w.code is not None
+        }
 
     def all_ready(self) -> bool:
         return all(w.code == _phase().READY for w in self.view.vehicles.values())
@@ -91,7 +94,9 @@ def progress_line(mission, watch: FleetWatch) -> str:
     for vid in mission.ids:
         w = watch.vehicle(vid)
         phase = phase_name(w.code)
-        if w.gamma is None or phase not in ("COORDINATING", "ARRIVED"):
+        if w.quiet:
+            parts.append(f"{vid}:{phase} (quiet)")
+        elif w.gamma is None or phase not in ("COORDINATING", "ARRIVED"):
             parts.append(f"{vid}:{phase}")
         elif w.flags & FLAG_ARRIVED or phase == "ARRIVED":
             parts.append(f"{vid}:{phase} γ=t_f (arrived) events={w.events}")
