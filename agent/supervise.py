@@ -200,14 +200,17 @@ class Supervisor:
         return all(e.done() for e in exits)
 
     async def stop_all(
-        self, agent_timeout_s: float = LAND_WAIT_S, hurry: asyncio.Event | None = None
+        self,
+        agent_timeout_s: float = LAND_WAIT_S,
+        hurry: asyncio.Event | None = None,
+        escalate_s: float = ESCALATE_WAIT_S,
     ) -> None:
         """Agents first (SIGTERM: they hold and land while the simulator still runs; up to
         `agent_timeout_s`), then the rest in reverse start order. Once `hurry` is set (a second
         Ctrl-C) nobody waits for a landing any more: SIGTERM to every child, SIGKILL to whoever
-        is left after ESCALATE_WAIT_S. Returns when every child is gone, also if cancelled."""
+        is left after `escalate_s`. Returns when every child is gone, also if cancelled."""
         try:
-            await asyncio.shield(self._stop_all(agent_timeout_s, hurry))
+            await asyncio.shield(self._stop_all(agent_timeout_s, hurry, escalate_s))
         finally:
             for child in self.children:  # cancelled or failed mid-way: nobody is left behind
                 child.signal(signal.SIGKILL)
@@ -215,7 +218,9 @@ class Supervisor:
                 if not task.done():
                     task.cancel()
 
-    async def _stop_all(self, agent_timeout_s: float, hurry: asyncio.Event | None) -> None:
+    async def _stop_all(
+        self, agent_timeout_s: float, hurry: asyncio.Event | None, escalate_s: float
+    ) -> None:
         agents = self.agents()
         for child in agents:
             child.signal(signal.SIGTERM)
@@ -227,7 +232,7 @@ class Supervisor:
                 return
         for child in self.children:
             child.signal(signal.SIGTERM)
-        await self.wait_all(self.children, ESCALATE_WAIT_S)
+        await self.wait_all(self.children, escalate_s)
         for child in self.children:
             child.signal(signal.SIGKILL)
         await self.wait_all(self.children, ESCALATE_WAIT_S)
