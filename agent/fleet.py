@@ -40,6 +40,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import functools
 import time
 from collections.abc import Awaitable
 from pathlib import Path
@@ -99,6 +100,10 @@ async def first_of(timeout_s: float | None, **waits: Awaitable) -> tuple[str, ob
         return "timeout", None
     task = next(iter(done))
     return tasks[task], task.result()
+
+
+def _exited(watch: FleetWatch, vid: int, task: asyncio.Task[int]) -> None:
+    watch.agent_exited(vid, task.result())
 
 
 def failed(child: Child) -> bool:
@@ -185,6 +190,7 @@ async def fly_fleet(
                 argv = [*CPF, "agent", "--config", str(path), "--log-level", level]
                 argv += ["--insecure"] * args.no_auth
                 agents[vid] = await sup.start(f"agent-{vid}", argv)
+                agents[vid].exited.add_done_callback(functools.partial(_exited, watch, vid))
             log.info(
                 f"router {router}, {autopilots}, "
                 f"{n} agents (pids {', '.join(str(c.pid) for c in agents.values())})"

@@ -43,6 +43,14 @@ class FleetWatch:
         self.rx = Receiver(mission.mission_id, key=key)
         self.view = FleetView(tuple(mission.ids), quiet_s, logger=logs.get("fleet"))
         self.changed = asyncio.Event()
+        self.exit_codes: dict[int, int] = {}  # agents whose process is gone
+
+    def agent_exited(self, vid: int, code: int) -> None:
+        """Its agent's process is gone: its silence from now on is no news (no warning), and
+        its last phase is not where its vehicle is."""
+        self.exit_codes[vid] = code
+        self.view.vehicles[vid].quiet = True
+        self.changed.set()
 
     def subscribe(self, bus) -> None:
         bus.subscribe(keys.all_status(self.mission.mission_id), self.on_record)
@@ -94,7 +102,9 @@ def progress_line(mission, watch: FleetWatch) -> str:
     for vid in mission.ids:
         w = watch.vehicle(vid)
         phase = phase_name(w.code)
-        if w.quiet:
+        if vid in watch.exit_codes:
+            parts.append(f"{vid}:{phase} (agent exited {watch.exit_codes[vid]})")
+        elif w.quiet:
             parts.append(f"{vid}:{phase} (quiet)")
         elif w.gamma is None or phase not in ("COORDINATING", "ARRIVED"):
             parts.append(f"{vid}:{phase}")

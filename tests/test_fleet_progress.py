@@ -67,7 +67,7 @@ def test_a_forged_record_moves_nothing():
 
 
 def test_abort_is_taken_when_every_running_agent_says_it_holds_or_lands():
-    _, watch, status, _ = _watch()
+    mission, watch, status, _ = _watch()
     status(1, Phase.COORDINATING, 5.0)
     status(2, Phase.COORDINATING, 5.0)
     assert not watch.aborting([1, 2])
@@ -75,6 +75,12 @@ def test_abort_is_taken_when_every_running_agent_says_it_holds_or_lands():
     assert watch.aborting([2]) and not watch.aborting([1, 2])
     status(1, Phase.LAND, 6.0)
     assert watch.aborting([1, 2])
+    watch.agent_exited(2, -9)  # its last phase is not where its vehicle is
+    assert watch.phases() == {1: Phase.LAND, 2: 0}
+    assert progress_line(mission, watch) == "1:LAND | 2:ABORT (agent exited -9)"
+    watch.view.check_quiet(1e9)
+    (warning,) = watch.view.warnings  # the exited agent's silence is no news
+    assert warning.startswith("vehicle 1 quiet for")
 
 
 def _events(out: Path, vid: int, transitions: list[str], finished: dict | None) -> None:
