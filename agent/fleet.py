@@ -2,31 +2,43 @@
 
 `--sitl` flies autopilots that are already running: PX4 SITL instance k sends MAVLink to UDP
 `--base-port` + k (PX4: 14540 + k), and is vehicle k+1 unless `--instance VID=K` says otherwise.
-`--sim` first starts the bundled simulator with one vehicle per mission vehicle on free ports;
-from there both are the same flight. Before any agent starts, each autopilot's HOME_POSITION is
-compared with the home the mission's layout gives its vehicle (`protocol.homes`, listed by
-`--print-homes` with the PX4_HOME_* of each instance); one farther than `--home-tolerance-m`
-refuses the flight with one line (`agent.homecheck`).
+`--sim` first starts the bundled simulator with one vehicle per mission vehicle; from there both
+are the same flight. Before any agent starts, each autopilot's HOME_POSITION is compared with
+the home the mission's layout gives its vehicle (`protocol.homes`, listed by `--print-homes`
+with the PX4_HOME_* of each instance); one farther than `--home-tolerance-m` refuses the flight
+with one line (`agent.homecheck`).
 
-What a user would otherwise do in eight terminals: a `cpf router` on a free loopback port
-(mutual TLS with certificates made for this run in DIR/tls, and Zenoh access control for the
-mission; `--plain-tcp`: plain TCP, for a host without the openssl command), the bundled
-simulator (`cpf sim`) with one vehicle per mission vehicle at the home `protocol.homes` gives
-it (under its staging point), on a block of free UDP ports, and one `cpf agent` per vehicle
-(a client session to the router with its vehicle's certificate, a fresh pre-shared key, agent
-files written into DIR/agents; `--no-auth` runs them unauthenticated with `cpf agent
---insecure`, loopback only).
+What a user would otherwise do in eight terminals: a `cpf router` on loopback (mutual TLS with
+certificates made for this run in DIR/tls, and Zenoh access control for the mission;
+`--plain-tcp`: plain TCP, for a host without the openssl command), the bundled simulator
+(`cpf sim`) with one vehicle per mission vehicle at the home `protocol.homes` gives it (under
+its staging point), and one `cpf agent` per vehicle (a client session to the router with its
+vehicle's certificate, a fresh pre-shared key, agent files written into DIR/agents;
+`--no-auth` runs them unauthenticated with `cpf agent --insecure`, loopback only).
+
+The processes are asyncio subprocesses of `agent.supervise.Supervisor`: their exits are
+awaited, each is stopped by its PID by the code that started it. The router and the simulator
+bind their sockets on ports the system picks and say so in one JSON ready line
+(`--ready-json`); the simulator sends vehicle k's MAVLink to a port of a free block, where
+vehicle k's agent (MAVSDK, `udpin://`) listens. An agent is ready when its READY is heard over
+the bus. Everything the fleet knows about the vehicles in flight comes from the agents'
+authenticated STATUS and event records (`agent.progress`), not from their log files.
+
 It waits until every vehicle is READY, publishes START (epoch `--start-in-s` seconds ahead,
-0 < lead <= 60), prints a progress line (per vehicle: phase, γ, γ̇ − γ̇_d, e_PF, events sent)
-when a phase changes and every 3 s while coordinating, waits for everyone to land, stops every
+0 < lead <= 60; repeated until every vehicle is seen to take it, `agent.repeat`), prints a
+progress line (per vehicle: phase, γ, γ̇ − γ̇_d, events sent; e_PF is not on the wire) when a
+phase changes and every 3 s while coordinating, waits for every agent to finish, stops every
 process it started by PID, and writes DIR/summary.json and the figures from the flight logs
-with `agent.report.write_report`, exactly as `cpf simulate` does. DIR must not hold a previous
-run (summary, flight logs, figures): it is refused, or moved into DIR/previous-<time>/ with
-`--force`; nothing is deleted.
+with `agent.report.write_report`, exactly as `cpf simulate` does. It ends with one line per
+vehicle saying what its agent reported from telemetry (`agent.outcomes`: completed or not,
+landed and disarmed or not known to be), and exits 1 unless every vehicle completed. DIR must
+not hold a previous run (summary, flight logs, figures): it is refused, or moved into
+DIR/previous-<time>/ with `--force`; nothing is deleted.
 
 Failures: if any agent exits with a failure code, or the simulator or router exits, during the
-flight, the fleet publishes ABORT (the agents hold, then land), waits up to 60 s for them,
-stops everything by PID and exits 1 with one line naming the dead process and its exit code.
+flight, the fleet publishes ABORT (the agents hold, then land; repeated until every running
+agent says it holds or lands, at most 5 s), waits up to 60 s for them, stops everything by PID
+and exits 1 with one line naming the dead process and its exit code, then the line per vehicle.
 Ctrl-C / SIGTERM: the agents are told to hold and land (SIGTERM), the rest stops after them;
 signals stay handled until every child is gone, and a second Ctrl-C no longer waits for the
 landing (SIGTERM to every child, SIGKILL 5 s later).
@@ -39,10 +51,8 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import functools
 import time
-from collections.abc import Awaitable
 from pathlib import Path
 
 from agent import logs
@@ -63,7 +73,7 @@ from agent.fleetopts import (  # noqa: F401  (configure: the command's options)
     configure,
 )
 from agent.outcomes import outcome_lines, vehicle_outcomes
-from agent.progress import FleetWatch, Progress, progress_line
+from agent.progress import FleetWatch, Progress, show_progress  # noqa: F401  (Progress: tests)
 from agent.repeat import repeat_until
 from agent.report import TRUTH_FILE
 from agent.rigprocs import Child as RigChild  # noqa: F401  (re-exported: the test rigs)
@@ -77,6 +87,7 @@ from agent.supervise import (  # noqa: F401  (re-exported)
     Interrupts,
     Supervisor,
     died,
+    first_of,
 )
 from protocol.errors import ConfigError, CpfError
 from protocol.homes import layout
@@ -84,22 +95,6 @@ from protocol.homes import layout
 log = logs.get("fleet")  # on the terminal as `cpf fleet: ...`; DIR/logs/fleet.jsonl as JSON
 START_REPEAT_AFTER_S = 2.0  # START is repeated until taken, at most until epoch + this
 ABORT_REPEAT_S = 5.0  # ABORT is repeated until every running agent holds, at most this long
-
-
-async def first_of(timeout_s: float | None, **waits: Awaitable) -> tuple[str, object]:
-    """The name and result of the first of `waits` to finish ("timeout", None after
-    `timeout_s`); the others are cancelled."""
-    tasks = {asyncio.ensure_future(w): name for name, w in waits.items()}
-    try:
-        done, _ = await asyncio.wait(tasks, timeout=timeout_s, return_when="FIRST_COMPLETED")
-    finally:
-        for task in tasks:
-            if not task.done():
-                task.cancel()
-    if not done:
-        return "timeout", None
-    task = next(iter(done))
-    return tasks[task], task.result()
 
 
 def _exited(watch: FleetWatch, vid: int, task: asyncio.Task[int]) -> None:
@@ -110,20 +105,6 @@ def failed(child: Child) -> bool:
     """The simulator or router gone, or an agent gone with a failure code (an agent that
     landed and finished exits 0 while the others may still land)."""
     return child.returncode is not None and (not child.is_agent() or child.returncode != 0)
-
-
-async def show_progress(args, mission, watch: FleetWatch) -> None:
-    """A progress line on every phase change, and every 3 s while some vehicle coordinates."""
-    progress = Progress()
-    while True:
-        with contextlib.suppress(TimeoutError):
-            async with asyncio.timeout(1.0):
-                await watch.changed.wait()
-        watch.changed.clear()
-        watch.view.check_quiet(time.monotonic())
-        phases = watch.phases()
-        if not args.quiet and phases and progress.due(phases, time.monotonic()):
-            log.info(progress_line(mission, watch))
 
 
 async def fly_fleet(

@@ -11,6 +11,7 @@ taken)."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import time
 from collections.abc import Iterable
@@ -135,3 +136,17 @@ class Progress:
             self.last_t_s = now_s
             return True
         return False
+
+
+async def show_progress(args, mission, watch: FleetWatch) -> None:
+    """A progress line on every phase change, and every 3 s while some vehicle coordinates."""
+    progress = Progress()
+    while True:
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(1.0):
+                await watch.changed.wait()
+        watch.changed.clear()
+        watch.view.check_quiet(time.monotonic())
+        phases = watch.phases()
+        if not args.quiet and phases and progress.due(phases, time.monotonic()):
+            logs.get("fleet").info(progress_line(mission, watch))

@@ -17,7 +17,7 @@ import contextlib
 import json
 import signal
 import sys
-from collections.abc import Iterable
+from collections.abc import Awaitable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -236,6 +236,22 @@ class Supervisor:
         for child in self.children:
             child.signal(signal.SIGKILL)
         await self.wait_all(self.children, ESCALATE_WAIT_S)
+
+
+async def first_of(timeout_s: float | None, **waits: Awaitable) -> tuple[str, object]:
+    """The name and result of the first of `waits` to finish ("timeout", None after
+    `timeout_s`); the others are cancelled."""
+    tasks = {asyncio.ensure_future(w): name for name, w in waits.items()}
+    try:
+        done, _ = await asyncio.wait(tasks, timeout=timeout_s, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        for task in tasks:
+            if not task.done():
+                task.cancel()
+    if not done:
+        return "timeout", None
+    task = next(iter(done))
+    return tasks[task], task.result()
 
 
 class Interrupts:
