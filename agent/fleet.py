@@ -312,33 +312,20 @@ def fly_and_report(args: argparse.Namespace, mission, out: Path, plan: Plan) -> 
         return 1
     except CpfError as exc:
         log.error(f"failed: {exc}")
-        if record.get("exit_codes"):
-            for line in outcome_lines(_outcomes(mission, out, record)):
-                log.error(line)
-        log.error(f"every process it started is stopped; logs in {out / 'logs'}")
-        return 1
+        return _failed(args, mission, out, record, str(exc))
     codes = result["exit_codes"]
     outcomes = _outcomes(mission, out, result)
     missing = [v for v in mission.ids if not (out / f"flight-{v}.csv").is_file()]
     if missing:
-        log.error(f"no flight log from vehicles {missing}; see {out / 'logs'}")
-        return 1
+        why = f"no flight log from vehicles {missing}; see {out / 'logs'}"
+        log.error(why)
+        return _failed(args, mission, out, result, why)
     summary = write_report(
         mission,
         out,
         wall_time_s=result["wall_time_s"],
         figures=not args.no_figures,
-        extra={
-            "runner": "cpf fleet --sim" if args.sim else "cpf fleet --sitl",
-            "seed": args.seed,
-            "homes_reported": [result["homes"].get(v) for v in mission.ids],
-            "authenticated": not args.no_auth,
-            "tls": not args.plain_tcp,
-            "agent_exit_codes": [codes.get(v) for v in mission.ids],
-            "pids": result["pids"],
-            "outcomes": {str(v): o for v, o in outcomes.items()},
-            "completed": [v for v, o in outcomes.items() if o["completed"]],
-        },
+        extra={**_run_facts(args, mission, result, outcomes), "ok": True},
     )
     log.info(
         f"arrival mean {summary['arrival_mean_s']} s, spread "
@@ -357,3 +344,41 @@ def fly_and_report(args: argparse.Namespace, mission, out: Path, plan: Plan) -> 
 def _outcomes(mission, out: Path, result: dict) -> dict[int, dict]:
     return vehicle_outcomes(mission, out, result.get("exit_codes", {}),
                             result.get("last_phases", {}))  # fmt: skip
+
+
+def _run_facts(args: argparse.Namespace, mission, result: dict, outcomes: dict) -> dict:
+    """What summary.json says about the run itself, whether it flew or failed."""
+    codes = result.get("exit_codes", {})
+    return {
+        "runner": "cpf fleet --sim" if args.sim else "cpf fleet --sitl",
+        "seed": args.seed,
+        "homes_reported": [result.get("homes", {}).get(v) for v in mission.ids],
+        "authenticated": not args.no_auth,
+        "tls": not args.plain_tcp,
+        "agent_exit_codes": [codes.get(v) for v in mission.ids],
+        "pids": result.get("pids", []),
+        "outcomes": {str(v): o for v, o in outcomes.items()},
+        "completed": [v for v, o in outcomes.items() if o["completed"]],
+    }
+
+
+def _failed(args: argparse.Namespace, mission, out: Path, record: dict, why: str) -> int:
+    """A run that failed: the line per vehicle, and a summary.json that says it failed (no
+    coordination figures), so a failed run never looks finished; exit code 1."""
+    import json
+
+    outcomes = _outcomes(mission, out, record)
+    if record.get("exit_codes"):
+        for line in outcome_lines(outcomes):
+            log.error(line)
+    summary = {
+        "mission": mission.name,
+        "vehicles": list(mission.ids),
+        "ok": False,
+        "failure": why,
+        "wall_time_s": record.get("wall_time_s"),
+        **_run_facts(args, mission, record, outcomes),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    log.error(f"every process it started is stopped; logs in {out / 'logs'}")
+    return 1

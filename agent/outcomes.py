@@ -26,6 +26,9 @@ def vehicle_outcome(out: Path, vid: int, exit_code: int | None, last_phase: str 
     """One vehicle's outcome for summary.json: completed, on_ground (None: no report), what
     its agent said, its last phase, its agent's exit code."""
     events = _events(out, vid)
+    if exit_code is None and not events:
+        return {"completed": False, "on_ground": None, "outcome": "no agent was started for it",
+                "arrived": False, "aborted": False, "phase": last_phase, "exit_code": None}
     transitions = [e.get("to") for e in events if e.get("event") == "transition"]
     finished = next((e for e in reversed(events) if e.get("event") == "agent_finished"), None)
     arrived = "ARRIVED" in transitions

@@ -174,7 +174,14 @@ def test_agent_killed_mid_flight_aborts_the_rest_and_fails(tmp_path):
     assert f"agent-1 (pid {victim}) exited with -9" in rest
     assert "ABORT sent" in rest
     assert "Traceback" not in rest
-    assert not (out / "summary.json").exists()  # a failed run does not look finished
+    # The last lines say per vehicle what its agent reported, never "the others landed".
+    assert "vehicle 1: not completed; NOT KNOWN to be on the ground" in rest
+    assert "vehicle 2: aborted; landed and disarmed per telemetry" in rest
+    summary = json.loads((out / "summary.json").read_text())  # always written, and says so
+    assert summary["ok"] is False and "agent-1" in summary["failure"]
+    assert summary["completed"] == [] and "arrival_mean_s" not in summary
+    assert summary["outcomes"]["1"]["on_ground"] is None
+    assert summary["outcomes"]["2"]["on_ground"] is True
     assert all(gone(pid) for pid in pids)
     survivor = _transitions(out, 2)
     assert survivor[-3:] == ["ABORT", "LAND", "DONE"]  # held, then landed, not flown on
