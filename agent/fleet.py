@@ -72,7 +72,7 @@ from agent.fleetopts import (  # noqa: F401  (configure: the command's options)
     check_args,
     configure,
 )
-from agent.outcomes import outcome_lines, vehicle_outcomes
+from agent.outcomes import outcome_lines, run_facts, vehicle_outcomes, write_failure_summary
 from agent.progress import FleetWatch, Progress, show_progress  # noqa: F401  (Progress: tests)
 from agent.repeat import repeat_until
 from agent.report import TRUTH_FILE
@@ -129,7 +129,7 @@ async def fly_fleet(
     command_key = keys.cmd(mission.mission_id)
     with Interrupts(asyncio.get_running_loop()) as interrupts:
         stop = interrupts.stop
-        progress = None
+        tasks: list[asyncio.Task] = []  # progress lines, START repeats: ended on the way out
         try:
             sim: Child | None = None
 
@@ -179,7 +179,7 @@ async def fly_fleet(
             operator = None if certs is None else certs.tls("operator")
             bus = ZenohBus(ZenohSettings(mode="client", connect=(router,), tls=operator))
             watch.subscribe(bus)
-            progress = asyncio.create_task(show_progress(args, mission, watch), name="progress")
+            tasks.append(asyncio.create_task(show_progress(args, mission, watch), name="progress"))
 
             async def all_ready() -> None:
                 while not watch.all_ready():
@@ -208,6 +208,7 @@ async def fly_fleet(
                 lambda: bus.publish(command_key, sender.encode(Kind.START, epoch)),
                 watch.started, max_s=args.start_in_s + START_REPEAT_AFTER_S, stop=stop,
             ), name="start")  # fmt: skip
+            tasks.append(start)
             flight_deadline = time.monotonic() + args.start_in_s + 2 * mission.duration_s + 120.0
             watched = list(sup.children)
             while any(c.running() for c in agents.values()):
@@ -232,8 +233,12 @@ async def fly_fleet(
                 codes = ", ".join(f"{v}:{c.returncode}" for v, c in agents.items())
                 log.info(f"every agent finished (exit codes {codes})")
         finally:
-            if progress is not None:
-                progress.cancel()
+            for task in tasks:
+                task.cancel()
+            ended = await asyncio.gather(*tasks, return_exceptions=True)
+            for task, exc in zip(tasks, ended, strict=True):  # a failure is logged, not lost
+                if isinstance(exc, Exception):
+                    log.warning(f"{task.get_name()} failed: {type(exc).__name__}: {exc}")
             if bus is not None:
                 bus.close()
             # Signals stay handled until every child is gone; a second one hurries this up.
@@ -314,7 +319,7 @@ def fly_and_report(args: argparse.Namespace, mission, out: Path, plan: Plan) -> 
         log.error(f"failed: {exc}")
         return _failed(args, mission, out, record, str(exc))
     codes = result["exit_codes"]
-    outcomes = _outcomes(mission, out, result)
+    outcomes = vehicle_outcomes(mission, out, result)
     missing = [v for v in mission.ids if not (out / f"flight-{v}.csv").is_file()]
     if missing:
         why = f"no flight log from vehicles {missing}; see {out / 'logs'}"
@@ -325,7 +330,7 @@ def fly_and_report(args: argparse.Namespace, mission, out: Path, plan: Plan) -> 
         out,
         wall_time_s=result["wall_time_s"],
         figures=not args.no_figures,
-        extra={**_run_facts(args, mission, result, outcomes), "ok": True},
+        extra={**run_facts(args, mission, result, outcomes), "ok": True},
     )
     log.info(
         f"arrival mean {summary['arrival_mean_s']} s, spread "
@@ -341,44 +346,14 @@ def fly_and_report(args: argparse.Namespace, mission, out: Path, plan: Plan) -> 
     return 0 if ok and all(o["completed"] for o in outcomes.values()) else 1
 
 
-def _outcomes(mission, out: Path, result: dict) -> dict[int, dict]:
-    return vehicle_outcomes(mission, out, result.get("exit_codes", {}),
-                            result.get("last_phases", {}))  # fmt: skip
-
-
-def _run_facts(args: argparse.Namespace, mission, result: dict, outcomes: dict) -> dict:
-    """What summary.json says about the run itself, whether it flew or failed."""
-    codes = result.get("exit_codes", {})
-    return {
-        "runner": "cpf fleet --sim" if args.sim else "cpf fleet --sitl",
-        "seed": args.seed,
-        "homes_reported": [result.get("homes", {}).get(v) for v in mission.ids],
-        "authenticated": not args.no_auth,
-        "tls": not args.plain_tcp,
-        "agent_exit_codes": [codes.get(v) for v in mission.ids],
-        "pids": result.get("pids", []),
-        "outcomes": {str(v): o for v, o in outcomes.items()},
-        "completed": [v for v, o in outcomes.items() if o["completed"]],
-    }
-
-
 def _failed(args: argparse.Namespace, mission, out: Path, record: dict, why: str) -> int:
     """A run that failed: the line per vehicle, and a summary.json that says it failed (no
     coordination figures), so a failed run never looks finished; exit code 1."""
-    import json
-
-    outcomes = _outcomes(mission, out, record)
+    outcomes = vehicle_outcomes(mission, out, record)
     if record.get("exit_codes"):
         for line in outcome_lines(outcomes):
             log.error(line)
-    summary = {
-        "mission": mission.name,
-        "vehicles": list(mission.ids),
-        "ok": False,
-        "failure": why,
-        "wall_time_s": record.get("wall_time_s"),
-        **_run_facts(args, mission, record, outcomes),
-    }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    facts = run_facts(args, mission, record, outcomes)
+    write_failure_summary(out, mission, why, {**facts, "wall_time_s": record.get("wall_time_s")})
     log.error(f"every process it started is stopped; logs in {out / 'logs'}")
     return 1

@@ -9,6 +9,7 @@ it landed and disarmed."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 
@@ -55,13 +56,35 @@ def vehicle_outcome(out: Path, vid: int, exit_code: int | None, last_phase: str 
     }
 
 
-def vehicle_outcomes(
-    mission, out: Path, exit_codes: dict[int, int | None], last_phases: dict[int, str]
-) -> dict[int, dict]:
+def vehicle_outcomes(mission, out: Path, result: dict) -> dict[int, dict]:
+    """Every vehicle's outcome, from the run's logs in `out` and what the fleet recorded
+    (`result`: exit_codes, last_phases heard on the bus)."""
+    codes, phases = result.get("exit_codes", {}), result.get("last_phases", {})
+    return {vid: vehicle_outcome(out, vid, codes.get(vid), phases.get(vid, "-"))
+            for vid in mission.ids}  # fmt: skip
+
+
+def run_facts(args, mission, result: dict, outcomes: dict[int, dict]) -> dict:
+    """What summary.json says about a `cpf fleet` run itself, whether it flew or failed."""
+    codes = result.get("exit_codes", {})
     return {
-        vid: vehicle_outcome(out, vid, exit_codes.get(vid), last_phases.get(vid, "-"))
-        for vid in mission.ids
+        "runner": "cpf fleet --sim" if args.sim else "cpf fleet --sitl",
+        "seed": args.seed,
+        "homes_reported": [result.get("homes", {}).get(v) for v in mission.ids],
+        "authenticated": not args.no_auth,
+        "tls": not args.plain_tcp,
+        "agent_exit_codes": [codes.get(v) for v in mission.ids],
+        "pids": result.get("pids", []),
+        "outcomes": {str(v): o for v, o in outcomes.items()},
+        "completed": [v for v, o in outcomes.items() if o["completed"]],
     }
+
+
+def write_failure_summary(out: Path, mission, why: str, facts: dict) -> None:
+    """summary.json of a run that failed: `"ok": false`, why, the outcomes; no coordination
+    figures (they would describe a flight that did not happen as planned)."""
+    doc = {"mission": mission.name, "vehicles": list(mission.ids), "ok": False, "failure": why}
+    (out / "summary.json").write_text(json.dumps({**doc, **facts}, indent=2) + "\n")
 
 
 def outcome_line(vid: int, o: dict) -> str:

@@ -98,7 +98,8 @@ def test_the_final_lines_say_only_what_telemetry_showed(tmp_path):
     _events(tmp_path, 1, flown, {"exit_code": 0, "phase": "DONE", "on_ground": True,
                                  "outcome": landed})  # fmt: skip
     _events(tmp_path, 2, flown[:3], None)  # killed -9 mid-flight: no report
-    outcomes = vehicle_outcomes(mission, tmp_path, {1: 0, 2: -9}, {2: "COORDINATING"})
+    outcomes = vehicle_outcomes(
+        mission, tmp_path, {"exit_codes": {1: 0, 2: -9}, "last_phases": {2: "COORDINATING"}})
     assert outcomes[1]["completed"] and outcomes[1]["on_ground"] is True
     assert outcome_line(1, outcomes[1]) == f"vehicle 1: completed; {landed}"
     assert not outcomes[2]["completed"] and outcomes[2]["on_ground"] is None
@@ -108,11 +109,11 @@ def test_the_final_lines_say_only_what_telemetry_showed(tmp_path):
     # SIGTERM mid-flight: held, landed, exit 0; on the ground, but the mission not completed
     _events(tmp_path, 2, [*flown[:3], "ABORT", "LAND", "DONE"],
             {"exit_code": 0, "phase": "DONE", "on_ground": True, "outcome": landed})  # fmt: skip
-    o = vehicle_outcomes(mission, tmp_path, {2: 0}, {})[2]
+    o = vehicle_outcomes(mission, tmp_path, {"exit_codes": {2: 0}})[2]
     assert not o["completed"] and outcome_line(2, o) == f"vehicle 2: aborted; {landed}"
     # a landing that was never confirmed
     _events(tmp_path, 2, [*flown[:3], "ABORT", "LAND"],
             {"exit_code": 1, "phase": "LAND", "on_ground": False,
              "outcome": "land failed: not landed and disarmed within land_timeout_s"})  # fmt: skip
-    line = outcome_line(2, vehicle_outcomes(mission, tmp_path, {2: 1}, {})[2])
+    line = outcome_line(2, vehicle_outcomes(mission, tmp_path, {"exit_codes": {2: 1}})[2])
     assert line.startswith("vehicle 2: aborted; NOT seen landed and disarmed: land failed")
