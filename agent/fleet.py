@@ -325,13 +325,18 @@ def fly_and_report(args: argparse.Namespace, mission, out: Path, plan: Plan) -> 
         why = f"no flight log from vehicles {missing}; see {out / 'logs'}"
         log.error(why)
         return _failed(args, mission, out, result, why)
-    summary = write_report(
-        mission,
-        out,
-        wall_time_s=result["wall_time_s"],
-        figures=not args.no_figures,
-        extra={**run_facts(args, mission, result, outcomes), "ok": True},
-    )
+    try:
+        summary = write_report(
+            mission,
+            out,
+            wall_time_s=result["wall_time_s"],
+            figures=not args.no_figures,
+            extra={**run_facts(args, mission, result, outcomes),
+                   "ok": all(o["completed"] for o in outcomes.values())},  # fmt: skip
+        )
+    except ConfigError as exc:  # a flight log the report cannot use (e.g. stopped before a row)
+        log.error(f"no report: {exc}")
+        return _failed(args, mission, out, result, f"no report: {exc}")
     log.info(
         f"arrival mean {summary['arrival_mean_s']} s, spread "
         f"{summary['arrival_spread_s']} s, message ratio {summary['message_ratio']}, "

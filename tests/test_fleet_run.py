@@ -208,3 +208,31 @@ def test_second_ctrl_c_stops_everything_without_a_traceback(tmp_path):
     assert "Traceback" not in rest
     assert "every process it started is stopped" in rest
     assert all(gone(pid) for pid in pids)
+
+
+@pytest.mark.e2e
+def test_an_agent_stopped_mid_flight_lands_and_the_fleet_says_so_and_fails(tmp_path):
+    """SIGTERM to one agent mid-flight: it holds and lands and exits 0, the other flies on.
+    A clean exit is not a completed mission: the last lines and summary.json say which
+    vehicle completed, and the fleet exits 1."""
+    out = tmp_path / "fleet"
+    proc, pids = _start_fleet(out)
+    try:
+        assert len(pids) == 2
+        deadline = time.monotonic() + 150
+        log = out / "flight-1.csv"  # one second into the mission
+        while not (log.exists() and len(log.read_text().splitlines()) > 50):
+            assert time.monotonic() < deadline and proc.poll() is None
+            time.sleep(0.1)
+        os.kill(pids[0], signal.SIGTERM)
+        rest = proc.stdout.read()
+        assert proc.wait(120) == 1
+    finally:
+        _stop(proc)
+    assert "vehicle 1: aborted; landed and disarmed per telemetry" in rest
+    assert "vehicle 2: completed; landed and disarmed per telemetry" in rest
+    assert "Traceback" not in rest
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["ok"] is False and summary["completed"] == [2]
+    assert summary["agent_exit_codes"] == [0, 0]
+    assert all(gone(pid) for pid in pids)
