@@ -186,14 +186,14 @@ async def fly_fleet(
                     watch.changed.clear()
                     await watch.changed.wait()
 
-            what, result = await first_of(
+            what, got = await first_of(
                 args.ready_timeout_s,
                 ready=all_ready(),
                 exited=sup.first_exit(sup.children),
                 stop=stop.wait(),
             )
             if what == "exited":
-                raise CpfError(f"before START: {died(result)}")  # type: ignore[arg-type]
+                raise CpfError(f"before START: {died(got)}")
             if what == "stop":
                 raise CpfError("interrupted before START")
             if what == "timeout":
@@ -212,13 +212,13 @@ async def fly_fleet(
             flight_deadline = time.monotonic() + args.start_in_s + 2 * mission.duration_s + 120.0
             watched = list(sup.children)
             while any(c.running() for c in agents.values()):
-                what, result = await first_of(
+                what, got = await first_of(
                     flight_deadline - time.monotonic(),
                     exited=sup.first_exit([c for c in watched if c.running()]),
                     stop=stop.wait(),
                 )
                 if what == "exited":
-                    child: Child = result  # type: ignore[assignment]
+                    child: Child = got
                     if failed(child):
                         start.cancel()
                         await abort_and_land(bus, sender, command_key, watch, sup, interrupts)

@@ -52,7 +52,8 @@ class Processes:
 
     def start(self, name: str, argv: list[str], stdout: int | None = None) -> Child:
         path = self.log_dir / f"{name}.log"
-        with path.open("wb") as log:
+        path.write_bytes(b"")  # then O_APPEND for every writer: stderr and copied stdout
+        with path.open("ab") as log:
             proc = subprocess.Popen(
                 argv,
                 stdout=log if stdout is None else stdout,

@@ -128,7 +128,8 @@ class Supervisor:
         wait up to `timeout_s` for that line: CpfError with the log's tail if the child exits,
         says something else, or stays silent."""
         path = self.log_dir / f"{name}.log"
-        with path.open("wb") as log:
+        path.write_bytes(b"")  # then O_APPEND for every writer: stderr and copied stdout
+        with path.open("ab") as log:
             proc = await asyncio.create_subprocess_exec(
                 *argv,
                 stdout=asyncio.subprocess.PIPE if ready else log,
@@ -238,7 +239,7 @@ class Supervisor:
         await self.wait_all(self.children, ESCALATE_WAIT_S)
 
 
-async def first_of(timeout_s: float | None, **waits: Awaitable) -> tuple[str, object]:
+async def first_of(timeout_s: float | None, **waits: Awaitable) -> tuple[str, Any]:
     """The name and result of the first of `waits` to finish ("timeout", None after
     `timeout_s`); the others are cancelled."""
     tasks = {asyncio.ensure_future(w): name for name, w in waits.items()}
