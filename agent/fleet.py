@@ -19,10 +19,13 @@ vehicle's certificate, a fresh pre-shared key, agent files written into DIR/agen
 The processes are asyncio subprocesses of `agent.supervise.Supervisor`: their exits are
 awaited, each is stopped by its PID by the code that started it. The router and the simulator
 bind their sockets on ports the system picks and say so in one JSON ready line
-(`--ready-json`); the simulator sends vehicle k's MAVLink to a port of a free block, where
-vehicle k's agent (MAVSDK, `udpin://`) listens. An agent is ready when its READY is heard over
-the bus. Everything the fleet knows about the vehicles in flight comes from the agents'
-authenticated STATUS and event records (`agent.progress`), not from their log files.
+(`--ready-json`). With `--sim` each agent's MAVSDK speaks first (`udpout://`) to the socket the
+simulator bound for its vehicle, which answers whoever spoke last, as PX4 does; until then the
+simulator sends to a block of free ports, where the home check listens for HOME_POSITION
+before any agent starts. With `--sitl` the agents listen (`udpin://`) where PX4 sends. An
+agent is ready when its READY is heard over the bus. Everything the fleet knows about the
+vehicles in flight comes from the agents' authenticated STATUS and event records
+(`agent.progress`), not from their log files.
 
 It waits until every vehicle is READY, publishes START (epoch `--start-in-s` seconds ahead,
 0 < lead <= 60; repeated until every vehicle is seen to take it, `agent.repeat`), prints a
@@ -63,6 +66,7 @@ from agent.fleetdir import (  # noqa: F401  (re-exported: tests and scripts star
     prepare,
     previous_run,
     sim_ports,
+    sim_urls,
     start_router,
     start_sim,
 )
@@ -137,18 +141,21 @@ async def fly_fleet(
                 return died(sim) if sim is not None and not sim.running() else None
 
             if args.sim:
-                sim, base = await start_sim(
+                sim, _ = await start_sim(
                     sup, mission, plan.fleet_path, plan.gcs_port, args.seed,
                     extra=("--log", str(out / TRUTH_FILE), "--log-rate", "20"),
                 )  # fmt: skip
                 assert sim.ready is not None
-                ports = sim_ports(sim.ready)
+                ports, urls = sim_ports(sim.ready), sim_urls(sim.ready)
                 where = {vid: f"simulator vehicle {k}" for k, vid in enumerate(mission.ids)}
-                autopilots = f"simulator on UDP {base}..{base + n - 1}"
+                autopilots = "simulator at " + ", ".join(
+                    v["mavlink"] for v in sim.ready["vehicles"].values()
+                )
             else:
                 ports = {vid: args.base_port + k for vid, k in plan.instances.items()}
                 where = {vid: f"PX4 SITL instance {k}" for vid, k in plan.instances.items()}
                 autopilots = "autopilots on UDP " + ", ".join(map(str, ports.values()))
+                urls = {}
                 for line in home_lines(mission, plan.instances, args.base_port):
                     log.info(line)
             host = "127.0.0.1" if args.sim else args.mavlink_host
@@ -166,7 +173,7 @@ async def fly_fleet(
                 tls = None if certs is None else certs.agent_toml(vid)
                 path.write_text(
                     agent_file(mission_path, vid, ports[vid], router, plan.key_path, out, host,
-                               tls)  # fmt: skip
+                               tls, urls.get(vid))  # fmt: skip
                 )
                 argv = [*CPF, "agent", "--config", str(path), "--log-level", level]
                 argv += ["--insecure"] * args.no_auth

@@ -59,17 +59,18 @@ def agent_file(
     out: Path,
     host: str = "127.0.0.1",
     tls: str | None = None,
+    mavsdk_url: str | None = None,
 ) -> str:
-    """The agent file of vehicle `vid`: MAVLink from its autopilot on UDP host:port, a client
-    session to `router`, the key (None: none, the agent then needs --insecure), logs in out;
-    `tls`: the `[zenoh]` line naming its certificates (`Certificates.agent_toml`), for a
-    `tls/` router."""
+    """The agent file of vehicle `vid`: MAVLink from its autopilot on UDP host:port (or at
+    `mavsdk_url`), a client session to `router`, the key (None: none, the agent then needs
+    --insecure), logs in out; `tls`: the `[zenoh]` line naming its certificates
+    (`Certificates.agent_toml`), for a `tls/` router."""
     lines = [
         "# Written by cpf fleet.",
         "[agent]",
         f"vehicle_id = {vid}",
         f"mission = {json.dumps(str(mission_path))}",
-        f'mavsdk_url = "udpin://{host}:{port}"',
+        f"mavsdk_url = {json.dumps(mavsdk_url or f'udpin://{host}:{port}')}",
         f"log_dir = {json.dumps(str(out))}",
     ]
     if key is not None:
@@ -181,10 +182,20 @@ def _write(path: Path, text: str) -> None:
 
 
 def sim_ports(ready: dict) -> dict[int, int]:
-    """Vehicle id → the UDP port the simulator sends that vehicle's MAVLink to (its agent's
-    port), from the simulator's ready line."""
+    """Vehicle id → the UDP port the simulator sends that vehicle's MAVLink to until a client
+    speaks to it (where the home check listens), from the simulator's ready line."""
     return {
         int(sysid): int(v["sends_to"].rsplit(":", 1)[1]) for sysid, v in ready["vehicles"].items()
+    }
+
+
+def sim_urls(ready: dict) -> dict[int, str]:
+    """Vehicle id → the MAVSDK URL of the socket the simulator bound for that vehicle's
+    offboard link (port 0: the system's pick): the agent speaks first (`udpout://`), and
+    the simulator answers whoever spoke last, as PX4 does, so the agent binds no fixed port."""
+    return {
+        int(sysid): "udpout://" + v["mavlink"].removeprefix("udp://")
+        for sysid, v in ready["vehicles"].items()
     }
 
 
