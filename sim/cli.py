@@ -22,8 +22,8 @@ home=47.3977420,8.5455940,488.00
     sim ready vehicles=1 seed=0 physics_hz=250 speed=1
 
 With `--ready-json` (for a supervisor such as `cpf fleet`) the ready line is one JSON object
-instead, naming every socket by what it was bound to (port 0 and `--control-port 0` let the
-system pick, so nothing races for a free port):
+instead, naming every socket by what it was bound to (the links bind ephemeral ports unless
+told otherwise, so a client connects to what this line names instead of racing for a port):
 
     {"ready": "sim", "vehicles": {"1": {"mavlink": "udp://127.0.0.1:51465",
      "sends_to": "127.0.0.1:14540", "gcs": "udp://127.0.0.1:42569",
@@ -101,8 +101,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help=f"airframe of every vehicle that names none: {', '.join(AIRFRAMES)}"
                              f" (default {DEFAULT_AIRFRAME}, PX4's SIH quad)")  # fmt: skip
     parser.add_argument("--control-port", type=int, metavar="PORT",
-                        help="UDP port for JSON fault/stats requests (0: any free one, "
-                             "named in the --ready-json line)")  # fmt: skip
+                        help="UDP port for JSON fault/stats requests")  # fmt: skip
     parser.add_argument("--ready-json", action="store_true",
                         help="print the ready line as one JSON object naming every bound "
                              "socket")  # fmt: skip
@@ -135,8 +134,8 @@ def build_config(args: argparse.Namespace) -> FleetConfig:
     _check(0.05 <= args.speed <= 50, "--speed", args.speed, "give a factor from 0.05 to 50")
     _check(0 < args.log_rate <= 1000, "--log-rate", args.log_rate, "give 0 < HZ <= 1000")
     if args.control_port is not None:
-        _check(0 <= args.control_port <= 65535, "--control-port", args.control_port,
-               "give a UDP port from 1 to 65535 (0: any free one)")  # fmt: skip
+        _check(1 <= args.control_port <= 65535, "--control-port", args.control_port,
+               "give a UDP port from 1 to 65535")  # fmt: skip
     if args.seed is not None:
         _check(0 <= args.seed < 2**31, "--seed", args.seed, "give 0 to 2147483647")
     if args.physics_rate is not None:

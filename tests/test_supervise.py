@@ -15,6 +15,7 @@ import sys
 import pytest
 from agent_util import gone, stop_process
 
+from agent.netutil import free_port
 from agent.repeat import repeat_until
 from agent.supervise import CPF, Supervisor, ready_of
 from protocol.errors import CpfError
@@ -143,14 +144,14 @@ async def test_a_command_is_repeated_until_its_effect_is_seen_and_no_longer():
 
 
 def test_ready_lines_of_the_real_router_and_simulator(tmp_path):
-    """`cpf router --ready-json` on port 0 and `cpf sim --ready-json`: the ports they name are
-    the ones they bound."""
+    """`cpf router --ready-json` on port 0 and `cpf sim --ready-json` (links on ephemeral
+    ports): the sockets they name are the ones they bound."""
     router = subprocess.Popen(
         [*CPF, "router", "--listen", "tcp/127.0.0.1:0", "--ready-json"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     sim = subprocess.Popen(
-        [*CPF, "sim", "--vehicles", "2", "--ready-json", "--control-port", "0",
+        [*CPF, "sim", "--vehicles", "2", "--ready-json", "--control-port", str(free_port()),
          "--offboard-base-port", "1", "--gcs-port", "1"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
