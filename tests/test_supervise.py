@@ -17,7 +17,7 @@ from agent_util import gone, stop_process
 
 from agent.netutil import free_port
 from agent.repeat import repeat_until
-from agent.supervise import CPF, Supervisor, ready_of
+from agent.supervise import CPF, Supervisor, first_of, ready_of
 from protocol.errors import CpfError
 
 PY = [sys.executable, "-c"]
@@ -141,6 +141,15 @@ async def test_a_command_is_repeated_until_its_effect_is_seen_and_no_longer():
     stop.set()
     assert not await repeat_until(lambda: sent.append(1), lambda: False, max_s=30, stop=stop)
     assert len(sent) == 1
+
+
+async def test_first_of_names_the_winner_and_cancels_the_rest():
+    never = asyncio.Event()
+    loser = asyncio.ensure_future(never.wait())
+    assert await first_of(30, done=asyncio.sleep(0, "yes"), other=loser) == ("done", "yes")
+    await asyncio.sleep(0)
+    assert loser.cancelled()  # nothing is left waiting behind the fleet's back
+    assert await first_of(0.01, other=never.wait()) == ("timeout", None)
 
 
 def test_ready_lines_of_the_real_router_and_simulator(tmp_path):
