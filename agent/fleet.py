@@ -228,8 +228,10 @@ async def fly_fleet(
                     child: Child = got
                     if failed(child):
                         start.cancel()
-                        await abort_and_land(bus, sender, command_key, watch, sup, interrupts)
-                        raise CpfError(f"during the flight: {died(child)}; ABORT sent")
+                        silent = await abort_and_land(bus, sender, command_key, watch, sup,
+                                                      interrupts)  # fmt: skip
+                        raise CpfError(f"during the flight: {died(child)}; ABORT sent" + (
+                            f", never acknowledged by vehicles {silent}" if silent else ""))
                 elif what == "stop":
                     log.warning("interrupted; landing every vehicle")
                     break
@@ -265,10 +267,10 @@ async def fly_fleet(
 
 async def abort_and_land(
     bus, sender, command_key: str, watch: FleetWatch, sup: Supervisor, interrupts: Interrupts
-) -> None:
+) -> list[int]:
     """A part failed mid-flight: ABORT to every agent (they hold, then land), repeated until
     every agent still running says it holds or lands, then a bounded wait for them to finish
-    before everything is stopped by PID."""
+    before everything is stopped by PID. Returns the vehicles never seen to take it."""
     from protocol.wire import Kind
 
     log.warning("a process failed; ABORT sent, waiting for the vehicles to land")
@@ -282,10 +284,11 @@ async def abort_and_land(
         max_s=ABORT_REPEAT_S,
         stop=interrupts.hurry,
     )
-    if not taken:
-        silent = [v for v in running() if not watch.aborting([v])]
+    silent = [] if taken else [v for v in running() if not watch.aborting([v])]
+    if silent:
         log.warning(f"ABORT not acknowledged on the bus by vehicles {silent}")
     await sup.wait_all(sup.agents(), LAND_WAIT_S, interrupts.hurry)
+    return silent
 
 
 def run(args: argparse.Namespace) -> int:
