@@ -51,7 +51,7 @@ def test_a_fleet_run_gets_its_own_throw_away_certificates_unless_plain_tcp(tmp_p
     path = tmp_path / "tls-run" / "agents" / "agent-1.toml"
     path.write_text(
         agent_file(PAIR.resolve(), 1, 24540, "tls/127.0.0.1:24547", plan.key_path,
-                   tmp_path, tls=plan.certs.agent_toml(1))  # fmt: skip
+                   tmp_path, tls=plan.certs.vehicle(1))  # fmt: skip
     )
     zenoh = load_agent_config(path).zenoh
     assert zenoh.connect == ("tls/127.0.0.1:24547",)
@@ -174,7 +174,14 @@ def test_agent_killed_mid_flight_aborts_the_rest_and_fails(tmp_path):
     assert f"agent-1 (pid {victim}) exited with -9" in rest
     assert "ABORT sent" in rest
     assert "Traceback" not in rest
-    assert not (out / "summary.json").exists()  # a failed run does not look finished
+    # The last lines say per vehicle what its agent reported, never "the others landed".
+    assert "vehicle 1: not completed; NOT KNOWN to be on the ground" in rest
+    assert "vehicle 2: aborted; landed and disarmed per telemetry" in rest
+    summary = json.loads((out / "summary.json").read_text())  # always written, and says so
+    assert summary["ok"] is False and "agent-1" in summary["failure"]
+    assert summary["completed"] == [] and "arrival_mean_s" not in summary
+    assert summary["outcomes"]["1"]["on_ground"] is None
+    assert summary["outcomes"]["2"]["on_ground"] is True
     assert all(gone(pid) for pid in pids)
     survivor = _transitions(out, 2)
     assert survivor[-3:] == ["ABORT", "LAND", "DONE"]  # held, then landed, not flown on
@@ -200,4 +207,32 @@ def test_second_ctrl_c_stops_everything_without_a_traceback(tmp_path):
     assert "second interrupt" in rest
     assert "Traceback" not in rest
     assert "every process it started is stopped" in rest
+    assert all(gone(pid) for pid in pids)
+
+
+@pytest.mark.e2e
+def test_an_agent_stopped_mid_flight_lands_and_the_fleet_says_so_and_fails(tmp_path):
+    """SIGTERM to one agent mid-flight: it holds and lands and exits 0, the other flies on.
+    A clean exit is not a completed mission: the last lines and summary.json say which
+    vehicle completed, and the fleet exits 1."""
+    out = tmp_path / "fleet"
+    proc, pids = _start_fleet(out)
+    try:
+        assert len(pids) == 2
+        deadline = time.monotonic() + 150
+        log = out / "flight-1.csv"  # one second into the mission
+        while not (log.exists() and len(log.read_text().splitlines()) > 50):
+            assert time.monotonic() < deadline and proc.poll() is None
+            time.sleep(0.1)
+        os.kill(pids[0], signal.SIGTERM)
+        rest = proc.stdout.read()
+        assert proc.wait(120) == 1
+    finally:
+        _stop(proc)
+    assert "vehicle 1: aborted; landed and disarmed per telemetry" in rest
+    assert "vehicle 2: completed; landed and disarmed per telemetry" in rest
+    assert "Traceback" not in rest
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["ok"] is False and summary["completed"] == [2]
+    assert summary["agent_exit_codes"] == [0, 0]
     assert all(gone(pid) for pid in pids)

@@ -10,8 +10,8 @@ from pathlib import Path
 
 from agent.inprocess.fleet import InProcessFleet, Options, Result
 from agent.inprocess.loop import VirtualTimeLoop
-from agent.runtime.agent import Phase
 from agent.runtime.events import read_events
+from protocol.lifecycle import Phase
 from protocol.mission import load_mission
 from protocol.wire import Kind
 from sim.config import Fault, Wind

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import ipaddress
-import json
 import os
 import re
 import secrets
@@ -130,13 +129,6 @@ class Certificates:
         """The `--tls-*` options of `name` for `cpf router`, `cpf mission`, `cpf agent`."""
         return tls_argv(self.tls(name))
 
-    def agent_toml(self, vehicle_id: int) -> str:
-        """The agent file's `tls = {...}` line (inside `[zenoh]`) of vehicle `vehicle_id`."""
-        files = self.vehicle(vehicle_id)
-        return (
-            f"tls = {{ root_ca = {json.dumps(files.root_ca)}, certificate = "
-            f"{json.dumps(files.certificate)}, private_key = {json.dumps(files.private_key)} }}"
-        )
 
 
 def tls_argv(files: TlsFiles) -> list[str]:

@@ -132,7 +132,7 @@ class InProcessFleet:
         self.interrupted = False
 
     def _on_status(self, key: str, payload: bytes) -> None:
-        from agent.runtime.agent import Phase
+        from protocol.lifecycle import Phase
 
         m = self._rx.accept(payload)
         if m is not None:
@@ -144,7 +144,7 @@ class InProcessFleet:
 
     async def _operate(self, tasks: list[asyncio.Task]) -> bool:
         """`cpf fleet`'s operator: every READY, then START `start_in_s` ahead, repeated."""
-        from agent.runtime.agent import Phase
+        from protocol.lifecycle import Phase
 
         deadline = self.loop.time() + self.opts.ready_timeout_s
         while not all(self.phases.get(v) == Phase.READY for v in self.mission.ids):
