@@ -26,9 +26,13 @@ by vehicle with the agent's own objects; tests hold the two to the same logs.
 
 A sample published at t_k is delivered to each in-neighbour, lost with probability `loss`
 (independently per receiver, seeded), at t_k + delay_s, and never before the next tick;
-receivers propagate it from its own time, so delay is compensated. The run ends when the last
-vehicle has held `arrival_hold_s` (or its braking, if longer) after its arrival, as the agent
-does before landing; every log covers the same ticks. Or it ends at `max_time_factor`·t_f.
+receivers propagate it from its own time, so delay is compensated. Keepalives (each vehicle
+repeating its last event sample on `agent.core.keepalive`'s schedule; `keepalive=KEEPALIVE_OFF`
+sends none) go the same way, with the same draws, stamped with the sample's own time.
+
+The run ends when the last vehicle has held `arrival_hold_s` (or its braking, if longer)
+after its arrival, as the agent does before landing; every log covers the same ticks. Or it
+ends at `max_time_factor`·t_f.
 
 What the agent does and this does not: lifecycle (arm, takeoff, staging, START), safety
 limits, MAVLink/MAVSDK and Zenoh, latency extrapolation (here the position is exact at t_k).
@@ -36,9 +40,10 @@ limits, MAVLink/MAVSDK and Zenoh, latency extrapolation (here the position is ex
 Public API:
     InMemoryBus(mission, loss=0.0, delay_s=0.0, seed=0): publish(sample, t_s),
         deliver(vehicle_id, t_s) -> list[Sample], .sent, .lost
-    FleetRun (result: out_dir, sim_time_s, wall_time_s, messages per vehicle, ...)
+    FleetRun (result: out_dir, sim_time_s, wall_time_s, messages (events and keepalives),
+        keepalives_sent, ...)
     run_fleet(mission, out_dir, *, loss=0.0, delay_s=0.0, seed=0, model=None, tuning=None,
-              max_time_factor=2.0) -> FleetRun
+              max_time_factor=2.0, keepalive=DEFAULT_KEEPALIVE) -> FleetRun
 """
 
 from __future__ import annotations
@@ -54,6 +59,7 @@ import numpy as np
 
 from agent.core.coordination import Sample, Setpoint
 from agent.core.fleetcore import FleetParams, Received, fleet_start, fleet_step
+from agent.core.keepalive import DEFAULT_KEEPALIVE, KeepaliveSchedule
 from agent.headless_guidance import FleetGuidance, fleet_logs, write_flight_logs
 from agent.runtime.config import FlightTuning
 from protocol.mission import Mission
@@ -100,12 +106,13 @@ class FleetRun:
     vehicles: tuple[int, ...]
     sim_time_s: float  # mission time flown from t = 0 (the run-up before it not counted)
     wall_time_s: float
-    messages_sent: int
+    messages_sent: int  # every publication: initial, events and keepalives
     messages_lost: int
     loss: float
     delay_s: float
     seed: int
     logs: dict | None = None  # {id: FlightLog} when asked for (run_fleet(keep_logs=True))
+    keepalives_sent: int = 0  # of messages_sent
 
 
 class FleetBus:
@@ -125,8 +132,9 @@ class FleetBus:
         self.sent = 0
         self.lost = 0
 
-    def publish(self, sender, seq, t_s: float, gamma, gamma_dot) -> None:
-        """Samples of `sender` (indices, in publication order) stamped `t_s`."""
+    def publish(self, sender, seq, t_s: float, gamma, gamma_dot, stamp_s=None) -> None:
+        """Samples of `sender` (indices, in publication order) published at `t_s`, stamped
+        `t_s` or, given, `stamp_s` (their own times: keepalives repeat older samples)."""
         sender = np.asarray(sender, dtype=int)
         if sender.size == 0:
             return
@@ -140,7 +148,8 @@ class FleetBus:
             kept = self._rng.random(edges.size) >= self.loss
             self.lost += int(edges.size - kept.sum())
             edges, which = edges[kept], which[kept]
-        fields = (np.asarray(seq)[which], np.full(edges.size, float(t_s)),
+        stamp = np.full(edges.size, float(t_s)) if stamp_s is None else np.asarray(stamp_s)[which]
+        fields = (np.asarray(seq)[which], stamp,
                   np.asarray(gamma)[which], np.asarray(gamma_dot)[which])  # fmt: skip
         self._queue.append((t_s + self.delay_s, edges, fields))
 
@@ -193,6 +202,7 @@ def run_fleet(
     tuning: FlightTuning | None = None,
     max_time_factor: float = 2.0,
     keep_logs: bool = False,
+    keepalive: KeepaliveSchedule = DEFAULT_KEEPALIVE,
 ) -> FleetRun:
     """Fly `mission` headless and write flight-<id>.csv for every vehicle into `out_dir`
     (`out_dir` None: write nothing; `keep_logs`: the logs in memory in `FleetRun.logs`)."""
@@ -200,7 +210,8 @@ def run_fleet(
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
     (run,) = run_batch([mission], [(loss, delay_s, seed)], model=model, tuning=tuning,
-                       max_time_factor=max_time_factor, out_dirs=[out])  # fmt: skip
+                       max_time_factor=max_time_factor, out_dirs=[out],
+                       keepalives=[keepalive])  # fmt: skip
     return run if keep_logs else dataclasses.replace(run, logs=None)
 
 
@@ -212,15 +223,17 @@ def run_batch(
     tuning: FlightTuning | None = None,
     max_time_factor: float = 2.0,
     out_dirs: list[Path | None] | None = None,
+    keepalives: list[KeepaliveSchedule] | None = None,
 ) -> list[FleetRun]:
     """Fly independent fleets of one mission geometry (the same paths, pace and t_f; gains,
     thresholds, trigger kinds and offsets may differ) as one vectorised fleet, each with its
     own bus (loss, delay_s, seed) and its own end; each run exactly as alone. The logs of run
     r are kept in memory and, if `out_dirs[r]`, written there; wall_time_s is the batch's
-    wall time shared out evenly."""
+    wall time shared out evenly. `keepalives`: each run's schedule (default: the default)."""
     wall0 = time.perf_counter()
     tuning = tuning or FlightTuning()
-    fleets = [FleetParams.from_mission(m) for m in missions]
+    kas = keepalives or [DEFAULT_KEEPALIVE] * len(missions)
+    fleets = [FleetParams.from_mission(m, ka) for m, ka in zip(missions, kas, strict=True)]
     params = fleets[0] if len(fleets) == 1 else FleetParams.batch(fleets)
     nets = [FleetBus(f, *b) for f, b in zip(fleets, buses, strict=True)]
     edge0 = np.cumsum([0] + [f.recv.size for f in fleets])
@@ -246,7 +259,7 @@ def run_batch(
         state, tick = fleet_step(params, state, t, pos, inbox)
         for r, (net, sl) in enumerate(zip(nets, guide.runs, strict=True)):
             if ends[r] is None:  # a run that has ended (its last row written) sends no more
-                _publish(net, tick, sl, t, first, fleets[r])
+                _publish(net, tick, state, sl, t, first, fleets[r])
         sp, row = guide.tick(tick, pos, inbox, first, dt)
         rows.append(row)
         for r, done in enumerate(guide.done(t)):
@@ -266,7 +279,8 @@ def run_batch(
             Path(out_dirs[r]).mkdir(parents=True, exist_ok=True)
             write_flight_logs(Path(out_dirs[r]), logs)
         out.append(FleetRun(out_dirs[r] if out_dirs else None, m.ids, end * dt, wall,
-                            nets[r].sent, nets[r].lost, *buses[r], logs))  # fmt: skip
+                            nets[r].sent, nets[r].lost, *buses[r], logs,
+                            int(guide.keepalives[sl].sum())))  # fmt: skip
     return out
 
 
@@ -280,9 +294,11 @@ def _merge(parts: list[tuple[Received, int]]) -> Received | None:
     return Received(*cols)
 
 
-def _publish(net: FleetBus, tick, sl: slice, t: float, first: bool, fleet: FleetParams) -> None:
+def _publish(net: FleetBus, tick, state, sl: slice, t: float, first: bool,
+             fleet: FleetParams) -> None:  # fmt: skip
     """Fleet `sl`'s transmissions of this tick: on the first, each vehicle's initial sample
-    and then its event, in id order; afterwards its events."""
+    and then its event, in id order; afterwards its event or its keepalive (never both), in id
+    order: a keepalive is the vehicle's last event sample (`state.own_*`) with its own seq."""
     fire = tick.fire[sl]
     if first:
         n = np.arange(fire.size)
@@ -291,6 +307,14 @@ def _publish(net: FleetBus, tick, sl: slice, t: float, first: bool, fleet: Fleet
         g = np.where(seq == 0, fleet.gamma0, tick.gamma[sl][who])
         gd = np.where(seq == 0, fleet.gamma_dot0, tick.gamma_dot[sl][who])
         net.publish(who, seq, t, g, gd)
-    elif fire.any():
-        who = np.flatnonzero(fire)
-        net.publish(who, tick.seq[sl][who], t, tick.gamma[sl][who], tick.gamma_dot[sl][who])
+        return
+    ka = tick.keepalive[sl]
+    if not ka.any():
+        if fire.any():
+            who = np.flatnonzero(fire)
+            net.publish(who, tick.seq[sl][who], t, tick.gamma[sl][who], tick.gamma_dot[sl][who])
+        return
+    who = np.flatnonzero(fire | ka)
+    seq = np.where(fire, tick.seq[sl], state.ka_seq[sl])[who]
+    net.publish(who, seq, t, state.own_gamma[sl][who], state.own_gamma_dot[sl][who],
+                state.own_t_s[sl][who])  # fmt: skip

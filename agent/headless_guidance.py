@@ -31,6 +31,11 @@ from agent.runtime.guidance import arrival_brake, vehicle_run_up
 from protocol.mission import Mission
 
 _N_BASE = len(BASE_COLUMNS)  # ..., sent, arrived are the last two
+# Keepalives sent so far (cumulative, as tx_messages; not in `sent`, which marks events): the
+# agent's flight log gains it when its runtime sends keepalives.
+KEEPALIVE_COLUMN = "tx_keepalives"
+LOG_EXTRA_COLUMNS = EXTRA_COLUMNS + ((KEEPALIVE_COLUMN,) if KEEPALIVE_COLUMN not in
+                                     EXTRA_COLUMNS else ())  # fmt: skip
 
 
 def _norm(v: np.ndarray) -> np.ndarray:
@@ -77,8 +82,9 @@ class FleetGuidance:
         self.arrived_s = np.full(n, np.nan)
         self.rx = np.zeros(n)
         self.tx = np.zeros(n)
+        self.keepalives = np.zeros(n)
         self.setpoints = 0
-        self._chunk = np.empty((0, n, _N_BASE + len(EXTRA_COLUMNS)))
+        self._chunk = np.empty((0, n, _N_BASE + len(LOG_EXTRA_COLUMNS)))
         self._used = 0
 
     def _row(self) -> np.ndarray:
@@ -128,6 +134,7 @@ class FleetGuidance:
         if inbox is not None:
             self.rx += np.bincount(p.recv[inbox.edge], minlength=p.n)
         self.tx += tick.fire + (1 if first else 0)
+        self.keepalives += tick.keepalive
         pace_before, self.gamma_dot = self.gamma_dot, tick.gamma_dot
         self._pf_integral(tick, 0.0 if first else dt_s)
         sp_pos, sp_vel, sp_acc = tick.sp_pos_enu_m, tick.sp_vel_enu_m_s, tick.sp_acc_enu_m_s2
@@ -177,6 +184,7 @@ class FleetGuidance:
         row[:, 28] = self.setpoints
         row[:, 29:32] = corr
         row[:, 32:35] = pos
+        row[:, _N_BASE + LOG_EXTRA_COLUMNS.index(KEEPALIVE_COLUMN)] = self.keepalives
         return (sp_pos + corr, sp_vel, sp_acc), (row, tick.gamma_hat)
 
 
@@ -188,7 +196,7 @@ def fleet_tables(mission: Mission, params: FleetParams, rows: list) -> dict:
     out = {}
     for n, vid in enumerate(params.ids):
         nbs = mission.in_neighbours(vid)
-        cols = BASE_COLUMNS + tuple(f"gamma_hat_{j}" for j in nbs) + EXTRA_COLUMNS
+        cols = BASE_COLUMNS + tuple(f"gamma_hat_{j}" for j in nbs) + LOG_EXTRA_COLUMNS
         if rows:
             m = mats[:, n, :]
             edges = params.edges_of_receiver(n)

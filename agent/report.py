@@ -12,7 +12,11 @@ summary.json keys (times in mission seconds):
     events (sent rows after each log's first row, which is the initial transmission),
     events_first_5s, min_inter_event_s (null if fewer than two events), messages_sent (all sent
     rows), periodic_messages (ticks logged: what a broadcast at the control rate would send),
-    message_ratio, max_path_following_error_m (per vehicle and overall, until each vehicle's
+    message_ratio (events and the initial transmission: messages_sent / periodic_messages),
+    keepalives (per vehicle: repeats of the last event sample, the `tx_keepalives` column's
+    last value; 0 where a log has no such column), keepalives_sent, keepalive_ratio,
+    messages_total (messages_sent + keepalives_sent), messages_total_ratio,
+    max_path_following_error_m (per vehicle and overall, until each vehicle's
     arrival; the hold at the final point is max_path_following_error_after_arrival_m),
     min_separation_m (flown, and when/which pair), sim_time_s, wall_time_s, plus caller extras
     (seed, loss, delay_s, h, ...).
@@ -86,6 +90,14 @@ def _on_grid(log: FlightLog, name: str, grid: np.ndarray) -> np.ndarray:
 def _event_times(log: FlightLog) -> np.ndarray:
     t, s = log["t_s"], log["sent"]
     return t[1:][s[1:] > 0.5]
+
+
+def _keepalives(log: FlightLog) -> int:
+    """Keepalives the log's vehicle sent (its cumulative `tx_keepalives`; 0 without one)."""
+    if "tx_keepalives" not in log.columns or not len(log):
+        return 0
+    last = float(log["tx_keepalives"][-1])
+    return int(last) if math.isfinite(last) else 0
 
 
 def _r(x: float | None, nd: int = 4) -> float | None:
@@ -166,6 +178,8 @@ def summarize(
         min_gap.append(_r(float(np.diff(ev).min())) if ev.size >= 2 else None)
         sent.append(int((logs[i]["sent"] > 0.5).sum()))
     periodic = sum(len(logs[i]) for i in ids)
+    keepalives = [_keepalives(logs[i]) for i in ids]
+    total = sum(sent) + sum(keepalives)
 
     pos = np.stack([np.column_stack([_on_grid(logs[i], c, grid) for c in
                                      ("pos_e_m", "pos_n_m", "pos_u_m")]) for i in ids])
@@ -204,6 +218,11 @@ def summarize(
         "messages_sent_per_vehicle": sent,
         "periodic_messages": int(periodic),
         "message_ratio": _r(sum(sent) / periodic, 5) if periodic else None,
+        "keepalives": keepalives,
+        "keepalives_sent": int(sum(keepalives)),
+        "keepalive_ratio": _r(sum(keepalives) / periodic, 5) if periodic else None,
+        "messages_total": int(total),
+        "messages_total_ratio": _r(total / periodic, 5) if periodic else None,
         "max_path_following_error_m": _r(float(np.nanmax(epf)), 3)
         if not all(math.isnan(e) for e in epf) else None,
         "max_path_following_error_per_vehicle_m": [_r(e, 3) for e in epf],

@@ -8,7 +8,8 @@ call chain per vehicle and tick); kept as the definition of what the vectorised 
 
 Public API:
     run_fleet_per_vehicle(mission, out_dir, *, loss=0.0, delay_s=0.0, seed=0, model=None,
-                          tuning=None, max_time_factor=2.0) -> FleetRun
+                          tuning=None, max_time_factor=2.0, keepalive=DEFAULT_KEEPALIVE)
+        -> FleetRun
 """
 
 from __future__ import annotations
@@ -19,9 +20,10 @@ from pathlib import Path
 import numpy as np
 
 from agent.core.coordination import Sample, Setpoint, VehicleCoordinator
+from agent.core.keepalive import DEFAULT_KEEPALIVE, KeepaliveSchedule
 from agent.flightlog import FlightLogWriter, log_path
 from agent.headless import FleetRun, InMemoryBus
-from agent.runtime.agent import EXTRA_COLUMNS
+from agent.headless_guidance import LOG_EXTRA_COLUMNS
 from agent.runtime.config import FlightTuning
 from agent.runtime.guidance import (
     arrival_brake,
@@ -37,8 +39,15 @@ from sim.pointmass import PointMass, VehicleModel
 class _Flyer:
     """One vehicle as its agent flies it from t = 0: coordinator, e_PF integral, braking."""
 
-    def __init__(self, mission: Mission, vid: int, tuning: FlightTuning, path: Path) -> None:
-        self.coord = VehicleCoordinator(mission, vid)
+    def __init__(
+        self,
+        mission: Mission,
+        vid: int,
+        tuning: FlightTuning,
+        path: Path,
+        keepalive: KeepaliveSchedule = DEFAULT_KEEPALIVE,
+    ) -> None:
+        self.coord = VehicleCoordinator(mission, vid, keepalive)
         self.envelope = mission.envelope
         self.tuning = tuning
         self.correction = np.zeros(3)
@@ -48,9 +57,10 @@ class _Flyer:
         self.arrived_s: float | None = None
         self.rx = 0
         self.tx = 0
+        self.keepalives = 0
         self.setpoints = 0
         self.started = False
-        self.log = FlightLogWriter(path, self.coord.params.neighbours, EXTRA_COLUMNS)
+        self.log = FlightLogWriter(path, self.coord.params.neighbours, LOG_EXTRA_COLUMNS)
 
     @property
     def done_s(self) -> float | None:
@@ -73,6 +83,9 @@ class _Flyer:
         if tick.event is not None:
             bus.publish(tick.event, t_s)
             self.tx += 1
+        if tick.keepalive is not None:
+            bus.publish(tick.keepalive, t_s)
+            self.keepalives += 1
         pace_before, self.gamma_dot = self.gamma_dot, tick.gamma_dot
         self.correction = pf_integral(self.correction, tick, 0.0 if first else dt_s, self.tuning)
         correction = self.correction
@@ -104,6 +117,7 @@ class _Flyer:
                 "loop_pos_e_m": pos[0],
                 "loop_pos_n_m": pos[1],
                 "loop_pos_u_m": pos[2],
+                "tx_keepalives": self.keepalives,
             },
         )
         sp = tick.setpoint
@@ -120,6 +134,7 @@ def run_fleet_per_vehicle(
     model: VehicleModel | None = None,
     tuning: FlightTuning | None = None,
     max_time_factor: float = 2.0,
+    keepalive: KeepaliveSchedule = DEFAULT_KEEPALIVE,
 ) -> FleetRun:
     """Fly `mission` headless and write flight-<id>.csv for every vehicle into `out_dir`."""
     wall0 = time.perf_counter()
@@ -129,7 +144,7 @@ def run_fleet_per_vehicle(
     tuning = tuning or FlightTuning()
     bus = InMemoryBus(mission, loss, delay_s, seed)
     dt = 1.0 / mission.rate_hz
-    flyers = {i: _Flyer(mission, i, tuning, log_path(out, i)) for i in mission.ids}
+    flyers = {i: _Flyer(mission, i, tuning, log_path(out, i), keepalive) for i in mission.ids}
     run_ups, states = {}, {}
     for i, f in flyers.items():
         staging = f.coord.params.trajectory.position(0.0) + np.array(
@@ -172,4 +187,5 @@ def run_fleet_per_vehicle(
         loss=loss,
         delay_s=delay_s,
         seed=seed,
+        keepalives_sent=sum(f.keepalives for f in flyers.values()),
     )

@@ -6,10 +6,13 @@ the point-mass quadrotor or, with `--model rigidbody`, the bundled simulator's r
 model) and `agent.report.write_report` on the flight logs it wrote: DIR gets summary.json,
 flight-<id>.csv and the PNG figures. `--trigger`, `--h`, `--loss`, `--delay-s` and `--seed`
 override the mission / bus so the event-triggered flight and the periodic baseline can be
-compared; all of them are recorded in the summary. Vehicles reach p_d,i(0) + offset_i at t = 0
-flying at the desired velocity after the agent's run-up (the paper's mid-mission disturbance),
-or hovering there with `--start-at-rest` (the agent's run_up_accel_m_s2 = 0). `--airframe`
-names the vehicles' airframe (sim.airframe; default PX4's SIH quad) for either model.
+compared; all of them are recorded in the summary. `--keepalive off` sends no keepalives (the
+behaviour before them: a lost event is never repaired); `--keepalive FIRST_S[:MAX_S]` sets the
+backing-off repeat of the last event sample (agent.core.keepalive; default 0.5:4). Vehicles
+reach p_d,i(0) + offset_i at t = 0 flying at the desired velocity after the agent's run-up
+(the paper's mid-mission disturbance), or hovering there with `--start-at-rest` (the agent's
+run_up_accel_m_s2 = 0). `--airframe` names the vehicles' airframe (sim.airframe; default PX4's
+SIH quad) for either model.
 wall_time_s counts the flight only: not writing the logs, nor the figures (drawn from the same
 logs in memory by a worker process on the other core while this one writes the logs and the
 summary; the command waits for it).
@@ -23,6 +26,14 @@ import json
 import math
 from pathlib import Path
 
+from agent.core.keepalive import (
+    DEFAULT_KEEPALIVE,
+    KEEPALIVE_FIRST_BOUNDS_S,
+    KEEPALIVE_FIRST_S,
+    KEEPALIVE_MAX_INTERVAL_S,
+    KEEPALIVE_OFF,
+    KeepaliveSchedule,
+)
 from agent.options import add_renamed
 from protocol.errors import ConfigError
 from protocol.mission import Mission, load_mission
@@ -39,6 +50,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loss", type=float, default=0.0, help="message loss probability")
     parser.add_argument("--delay-s", type=float, default=0.0, help="bus delay (s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the bus's random losses")
+    parser.add_argument(
+        "--keepalive",
+        metavar="off|FIRST_S[:MAX_S]",
+        type=str,
+        default=None,
+        help="repeat each vehicle's last event sample FIRST_S after the event, then at doubling "
+        "gaps up to MAX_S (default "
+        f"{KEEPALIVE_FIRST_S:g}:{KEEPALIVE_MAX_INTERVAL_S:g}); off: never (no repair of losses)",
+    )
     parser.add_argument(
         "--start-at-rest",
         action="store_true",
@@ -86,6 +106,34 @@ def apply_overrides(mission: Mission, trigger: str | None, h: float | None) -> M
     return dataclasses.replace(mission, trigger=trig)
 
 
+def parse_keepalive(text: str | None) -> KeepaliveSchedule:
+    """--keepalive's value: None (the default schedule), "off", "FIRST_S" or "FIRST_S:MAX_S"."""
+    if text is None:
+        return DEFAULT_KEEPALIVE
+    if text.strip().lower() == "off":
+        return KEEPALIVE_OFF
+    lo, hi = KEEPALIVE_FIRST_BOUNDS_S
+    first_text, _, max_text = text.partition(":")
+    try:
+        first = float(first_text)
+        longest = float(max_text) if max_text else max(first, KEEPALIVE_MAX_INTERVAL_S)
+    except ValueError:
+        first = longest = math.nan
+    if not (lo <= first <= hi and lo <= longest <= hi and first <= longest):
+        raise ConfigError(
+            f"--keepalive: off, or FIRST_S[:MAX_S] seconds with {lo:g} <= FIRST_S <= MAX_S "
+            f"<= {hi:g}, got {text!r}"
+        )
+    return KeepaliveSchedule(first, longest)
+
+
+def keepalive_summary(schedule: KeepaliveSchedule) -> dict | None:
+    """How a summary records the schedule: None when off."""
+    if not schedule.enabled:
+        return None
+    return {"first_s": float(schedule.first_s), "max_interval_s": float(schedule.max_interval_s)}
+
+
 def _checked(loss: float, delay_s: float, seed: int, airframe: str | None) -> str:
     if not (math.isfinite(loss) and 0.0 <= loss < 1.0):
         raise ConfigError(f"--loss: must be within [0, 1), got {loss!r}")
@@ -101,7 +149,8 @@ def _checked(loss: float, delay_s: float, seed: int, airframe: str | None) -> st
         raise ConfigError(f"--airframe: {exc}") from None
 
 
-def _fly(mission, out, loss, delay_s, seed, start_moving, model, airframe, keep_logs=False):
+def _fly(mission, out, loss, delay_s, seed, start_moving, model, airframe, keep_logs=False,
+         keepalive=DEFAULT_KEEPALIVE):  # fmt: skip
     """(the run, the summary's extras) of one headless flight."""
     from agent.headless import run_fleet
     from agent.runtime.config import FlightTuning
@@ -116,11 +165,13 @@ def _fly(mission, out, loss, delay_s, seed, start_moving, model, airframe, keep_
         model=MODELS[model](airframe),
         tuning=FlightTuning() if start_moving else FlightTuning(run_up_accel_m_s2=0.0),
         keep_logs=keep_logs,
+        keepalive=keepalive,
     )
-    return run, _extra(mission, run, model, airframe_name, start_moving)
+    return run, _extra(mission, run, model, airframe_name, start_moving, keepalive)
 
 
-def _extra(mission: Mission, run, model: str, airframe_name: str, start_moving: bool) -> dict:
+def _extra(mission: Mission, run, model: str, airframe_name: str, start_moving: bool,
+           keepalive: KeepaliveSchedule = DEFAULT_KEEPALIVE) -> dict:  # fmt: skip
     t = mission.trigger
     return {
         "seed": run.seed,
@@ -132,11 +183,14 @@ def _extra(mission: Mission, run, model: str, airframe_name: str, start_moving: 
         "vehicle_model": model,
         "airframe": airframe_name,
         "start": "moving" if start_moving else "rest",
+        "keepalive": keepalive_summary(keepalive),
     }
 
 
 def simulate_batch_in_memory(
-    missions: list[Mission], buses: list[tuple[float, float, int]]
+    missions: list[Mission],
+    buses: list[tuple[float, float, int]],
+    keepalives: list[KeepaliveSchedule] | None = None,
 ) -> list[dict]:
     """`simulate_in_memory` of each (mission, (loss, delay_s, seed)), flown as one batch
     (agent.headless.run_batch: one geometry; the point mass, the default airframe, moving
@@ -146,9 +200,10 @@ def simulate_batch_in_memory(
     name = ""
     for loss, delay_s, seed in buses:
         name = _checked(loss, delay_s, seed, None)
-    runs = run_batch(missions, buses, model=MODELS["pointmass"](None))
-    return [_summary(m, r, _extra(m, r, "pointmass", name, True))
-            for m, r in zip(missions, runs, strict=True)]  # fmt: skip
+    kas = keepalives or [DEFAULT_KEEPALIVE] * len(missions)
+    runs = run_batch(missions, buses, model=MODELS["pointmass"](None), keepalives=kas)
+    return [_summary(m, r, _extra(m, r, "pointmass", name, True, ka))
+            for m, r, ka in zip(missions, runs, kas, strict=True)]  # fmt: skip
 
 
 def simulate(
@@ -162,6 +217,7 @@ def simulate(
     figures: bool = True,
     model: str = "pointmass",
     airframe: str | None = None,
+    keepalive: KeepaliveSchedule = DEFAULT_KEEPALIVE,
 ) -> dict:
     import multiprocessing
 
@@ -169,7 +225,8 @@ def simulate(
     from agent.report import TRUTH_FILE, truth_separation
 
     Path(out).mkdir(parents=True, exist_ok=True)
-    run, extra = _fly(mission, None, loss, delay_s, seed, start_moving, model, airframe, True)
+    run, extra = _fly(mission, None, loss, delay_s, seed, start_moving, model, airframe, True,
+                      keepalive)  # fmt: skip
     # The figures are drawn by a worker on the other core (after the flight, so as not to slow
     # it), from the logs it is sent, while this process writes them and the summary.
     painter, pipe = None, None
@@ -251,14 +308,17 @@ def simulate_in_memory(
     start_moving: bool = True,
     model: str = "pointmass",
     airframe: str | None = None,
+    keepalive: KeepaliveSchedule = DEFAULT_KEEPALIVE,
 ) -> dict:
     """The summary `simulate` would write, from the logs in memory (nothing written)."""
-    run, extra = _fly(mission, None, loss, delay_s, seed, start_moving, model, airframe, True)
+    run, extra = _fly(mission, None, loss, delay_s, seed, start_moving, model, airframe, True,
+                      keepalive)  # fmt: skip
     return _summary(mission, run, extra)
 
 
 def run(args: argparse.Namespace) -> int:
     mission = apply_overrides(load_mission(args.mission), args.trigger, args.threshold_s)
+    keepalive = parse_keepalive(args.keepalive)
     try:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -273,11 +333,13 @@ def run(args: argparse.Namespace) -> int:
         figures=not args.no_figures,
         model=args.model,
         airframe=args.airframe,
+        keepalive=keepalive,
     )
     print(
         f"{s['mission']} ({s['trigger']}): arrival mean {s['arrival_mean_s']} s, "
         f"spread {s['arrival_spread_s']} s, messages {s['messages_sent']} "
-        f"({100 * (s['message_ratio'] or 0):.2f} % of periodic), "
+        f"({100 * (s['message_ratio'] or 0):.2f} % of periodic) + keepalives "
+        f"{s['keepalives_sent']} ({100 * (s['keepalive_ratio'] or 0):.2f} %), "
         f"{s['realtime_factor']}x real time"
     )
     print(f"wrote {args.out}/summary.json, flight-<id>.csv, *.png")

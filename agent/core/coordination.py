@@ -6,7 +6,11 @@
 Between events every receiver propagates γ̂̈_j = −b(γ̂̇_j − γ̇_d(t)) from the sample's OWN time
 (transport delay compensated), in closed form (agent.core.pace.propagate). Vehicle i runs the
 same estimator of itself and transmits (γ_i, γ̇_i) when |γ̂_i − γ_i| > h(t) = c1 + c2·e^(−c3 t)
-("event" trigger), or on every tick ("periodic" baseline). Between ticks the coupling term
+("event" trigger), or on every tick ("periodic" baseline). Between events it repeats its last
+event sample unchanged as a keepalive on the backing-off schedule of `agent.core.keepalive`
+(`Tick.keepalive`), so a receiver that lost the event is repaired; a receiver replaces the
+sample it holds only by one stamped later (a repeat of what it holds is a no-op, an older
+sample never replaces a newer one). Between ticks the coupling term
 u = −a Σ(γ_i − γ̂_j) + ᾱ_i is held and (γ, γ̇) is advanced exactly, so ticks may be irregular.
 γ is clamped at t_f: on reaching it the vehicle is `arrived` for good, holds p_d(t_f) and
 γ̇ = γ̈ = 0; estimates of neighbours are clamped at t_f as well. Before anything is heard from a
@@ -15,10 +19,10 @@ propagated. Units: γ in seconds of mission time; t_s in seconds of mission time
 
 Public API (pure: no clock, no I/O; the runtime and `cpf simulate` call exactly this):
     Sample(vehicle_id, seq, t_s, gamma, gamma_dot)           what goes on the wire
-    CoordinatorParams.from_mission(mission, vehicle_id)
+    CoordinatorParams.from_mission(mission, vehicle_id, keepalive=DEFAULT_KEEPALIVE)
     coordinator_start(params, t_s) -> (CoordinatorState, Sample)      the initial transmission
     coordinator_step(params, state, t_s, pos_enu_m, received) -> (CoordinatorState, Tick)
-    VehicleCoordinator(mission, vehicle_id): .start(t_s) -> Sample,
+    VehicleCoordinator(mission, vehicle_id, keepalive=...): .start(t_s) -> Sample,
         .step(t_s, pos_enu_m, received: Iterable[Sample]) -> Tick, .state, .params
     vehicle_trajectory(mission, vehicle_id) -> Bezier
     alpha_bar(k_pf, eta, pd_dot_enu_m_s, e_pf_enu_m) -> float
@@ -37,6 +41,7 @@ from typing import NamedTuple
 import numpy as np
 
 from agent.core.bezier import Bezier
+from agent.core.keepalive import DEFAULT_KEEPALIVE, KeepaliveSchedule, keepalive_due
 from agent.core.pace import PaceSchedule, propagate
 from protocol.mission import Gains, Mission, Trigger
 
@@ -85,6 +90,9 @@ class Tick:
     ignored_non_neighbour: int  # cumulative
     ignored_stale: int  # cumulative: older than (or same as) the sample held
     ignored_malformed: int  # cumulative: not a 5-tuple of numbers, non-finite or unbelievable
+    # The last event sample to repeat now as a KEEPALIVE (its own t_s, γ, γ̇; seq counts the
+    # keepalives from 0), or None; never on a tick that has an event.
+    keepalive: Sample | None = None
 
 
 @dataclass(frozen=True)
@@ -98,9 +106,12 @@ class CoordinatorParams:
     trajectory: Bezier
     gamma0: float = 0.0
     gamma_dot0: float = 1.0
+    keepalive: KeepaliveSchedule = DEFAULT_KEEPALIVE
 
     @classmethod
-    def from_mission(cls, mission: Mission, vehicle_id: int) -> CoordinatorParams:
+    def from_mission(
+        cls, mission: Mission, vehicle_id: int, keepalive: KeepaliveSchedule = DEFAULT_KEEPALIVE
+    ) -> CoordinatorParams:
         pace = PaceSchedule.from_spec(mission.pace)
         return cls(
             vehicle_id=vehicle_id,
@@ -112,6 +123,7 @@ class CoordinatorParams:
             trajectory=vehicle_trajectory(mission, vehicle_id),
             gamma0=0.0,
             gamma_dot0=pace.rate(0.0),
+            keepalive=keepalive,
         )
 
 
@@ -128,6 +140,8 @@ class CoordinatorState:
     ignored_non_neighbour: int = 0
     ignored_stale: int = 0
     ignored_malformed: int = 0
+    keepalive_t_s: float = -math.inf  # of the last keepalive sent (−inf: none yet)
+    keepalive_seq: int = -1  # of the last keepalive sent
 
 
 def vehicle_trajectory(mission: Mission, vehicle_id: int) -> Bezier:
@@ -210,7 +224,9 @@ def _receive(
         if not _believable(params, s, t_s):
             bad += 1
             continue
-        if (s.t_s, s.seq) <= (held[k].t_s, held[k].seq):
+        # Only a sample stamped later replaces the held one (a keepalive repeating it is a
+        # no-op, an older one never wins), or the first one heard at the prior's time.
+        if not (s.t_s > held[k].t_s or (s.t_s == held[k].t_s and held[k].seq < 0)):
             stale += 1
             continue
         held[k] = s
@@ -268,10 +284,14 @@ def coordinator_step(
         fire = t_s > own.t_s
     else:
         fire = self_error > h
-    event = None
+    event = keepalive = None
+    ka_t_s, ka_seq = state.keepalive_t_s, state.keepalive_seq
     if fire:
         seq += 1
         event = own = Sample(params.vehicle_id, seq, t_s, gamma, gamma_dot)
+    elif keepalive_due(params.keepalive, t_s, own.t_s, ka_t_s):
+        ka_t_s, ka_seq = t_s, ka_seq + 1
+        keepalive = own._replace(seq=ka_seq)
 
     if arrived:
         vel = np.zeros(3)
@@ -292,6 +312,8 @@ def coordinator_step(
         ignored_non_neighbour=non_nb,
         ignored_stale=stale,
         ignored_malformed=bad,
+        keepalive_t_s=ka_t_s,
+        keepalive_seq=ka_seq,
     )
     tick = Tick(
         t_s=t_s,
@@ -311,6 +333,7 @@ def coordinator_step(
         ignored_non_neighbour=non_nb,
         ignored_stale=stale,
         ignored_malformed=bad,
+        keepalive=keepalive,
     )
     return new_state, tick
 
@@ -318,8 +341,10 @@ def coordinator_step(
 class VehicleCoordinator:
     """The coordination core of one vehicle: `start` once, then `step` every control tick."""
 
-    def __init__(self, mission: Mission, vehicle_id: int) -> None:
-        self.params = CoordinatorParams.from_mission(mission, vehicle_id)
+    def __init__(
+        self, mission: Mission, vehicle_id: int, keepalive: KeepaliveSchedule = DEFAULT_KEEPALIVE
+    ) -> None:
+        self.params = CoordinatorParams.from_mission(mission, vehicle_id, keepalive)
         self.state: CoordinatorState | None = None
 
     @property

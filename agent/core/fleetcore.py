@@ -13,15 +13,17 @@ of its `in_neighbours` (so the coupling sum adds in the scalar reference's order
 holds the latest sample its receiver has of its sender. Received samples arrive as `Received`
 arrays addressed to edges (routing a sample to the edges of its sender's out-neighbours is the
 bus's business); malformed tuples and strangers are the wire's and the scalar receiver's
-business, not this one's.
+business, not this one's. Each tick may also repeat a vehicle's last event sample as a
+keepalive (`agent.core.keepalive`, the same schedule `coordinator_step` applies): `FleetTick.
+keepalive` says who, with (ka_seq, own_t_s, own_gamma, own_gamma_dot) of the new state.
 
 Public API (pure):
-    FleetParams.from_mission(mission)
+    FleetParams.from_mission(mission, keepalive=DEFAULT_KEEPALIVE)
     fleet_start(params, t_s) -> FleetState        (every vehicle's initial transmission is seq 0)
     fleet_step(params, state, t_s, pos_enu_m (N, 3), received: Received | None)
         -> (FleetState, FleetTick)
     propagate_many(pace, b, x0, v0, t0_s, t1_s, u=0.0) -> (x1, v1)    arrays, as pace.propagate
-    BezierStack(trajectories): .position(γ (N,)), .velocity, .acceleration -> (N, 3)
+    BezierStack (agent.core.bezierstack): the N trajectories evaluated at once
 """
 
 from __future__ import annotations
@@ -34,79 +36,16 @@ from typing import NamedTuple
 
 import numpy as np
 
-from agent.core.bezier import Bezier, _binomials
+from agent.core.bezierstack import BezierStack
 from agent.core.coordination import (
     MAX_CLOCK_SKEW_S,
     MAX_GAMMA_DOT,
     threshold,
     vehicle_trajectory,
 )
+from agent.core.keepalive import DEFAULT_KEEPALIVE, KeepaliveSchedule, keepalive_due
 from agent.core.pace import PaceSchedule, _segment_step, propagate
 from protocol.mission import Gains, Mission, Trigger
-
-
-class BezierStack:
-    """N Bezier curves on the same [0, t_f], evaluated at one time per curve: one batched
-    Bernstein evaluation per degree present (the paper's missions have one)."""
-
-    def __init__(self, trajectories: list[Bezier] | tuple[Bezier, ...]) -> None:
-        self.t_f_s = float(trajectories[0].t_f_s)
-        self.n = len(trajectories)
-        self.trajectories = tuple(trajectories)
-        degrees = sorted({b.degree for b in trajectories})
-        self._groups = []
-        for m in degrees:
-            idx = np.array([k for k, b in enumerate(trajectories) if b.degree == m])
-            sel = [trajectories[k] for k in idx]
-            self._groups.append(
-                (
-                    idx,
-                    np.stack([b.points for b in sel]),
-                    np.stack([b._d1 for b in sel]),
-                    np.stack([b._d2 for b in sel]),
-                )
-            )
-        self._one = len(self._groups) == 1
-
-    def _eval(self, which: int, t_s: np.ndarray) -> np.ndarray:
-        tau_all = np.minimum(np.maximum(np.asarray(t_s, float) / self.t_f_s, 0.0), 1.0)
-        out = None
-        for group in self._groups:
-            idx, pts = group[0], group[which]
-            tau = (tau_all if self._one else tau_all[idx])[:, None]
-            c, k, rest = _binomials(pts.shape[1] - 1)
-            val = np.einsum("nk,nkd->nd", c * tau**k * (1.0 - tau) ** rest, pts)
-            if self._one:
-                return val
-            if out is None:
-                out = np.empty((self.n, pts.shape[2]))
-            out[idx] = val
-        return out
-
-    def all(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(position, velocity, acceleration) at once, the powers of τ and 1 − τ shared."""
-        if not self._one:
-            return self.position(t_s), self.velocity(t_s), self.acceleration(t_s)
-        _, pts, d1, d2 = self._groups[0]
-        m = pts.shape[1] - 1
-        tau = np.minimum(np.maximum(np.asarray(t_s, float) / self.t_f_s, 0.0), 1.0)[:, None]
-        k = np.arange(m + 1)
-        up, down = tau**k, (1.0 - tau) ** k
-        out = []
-        for q in (pts, d1, d2):
-            d = q.shape[1] - 1
-            basis = _binomials(d)[0] * up[:, : d + 1] * down[:, d::-1]
-            out.append(np.einsum("nk,nkd->nd", basis, q))
-        return out[0], out[1], out[2]
-
-    def position(self, t_s: np.ndarray) -> np.ndarray:
-        return self._eval(1, t_s)
-
-    def velocity(self, t_s: np.ndarray) -> np.ndarray:
-        return self._eval(2, t_s)
-
-    def acceleration(self, t_s: np.ndarray) -> np.ndarray:
-        return self._eval(3, t_s)
 
 
 @lru_cache(maxsize=32)
@@ -170,6 +109,7 @@ class FleetParams:
     # Several missions' fleets flown as one (FleetParams.batch): per-vehicle gains a, b, k_pf,
     # eta, thresholds c1, c2, c3 and periodic flags, (N,) each; None: the mission's, uniform.
     per_vehicle: tuple[np.ndarray, ...] | None = None
+    keepalive: KeepaliveSchedule = DEFAULT_KEEPALIVE  # per-vehicle arrays in a mixed batch
 
     @classmethod
     def batch(cls, fleets: list[FleetParams]) -> FleetParams:
@@ -188,14 +128,21 @@ class FleetParams:
             cols.append([np.full(f.n, v) for v in vals])
         per = tuple(np.concatenate([c[k] for c in cols]) for k in range(8))
         trajs = [b for f in fleets for b in f.trajectories.trajectories]
+        ka = first.keepalive
+        if any(f.keepalive != ka for f in fleets):
+            ka = KeepaliveSchedule(*(np.concatenate([np.full(f.n, getattr(f.keepalive, k))
+                                                     for f in fleets])
+                                     for k in ("first_s", "max_interval_s")))  # fmt: skip
         return cls(tuple(range(int(offs[-1]))),
                    np.concatenate([f.recv + o for f, o in zip(fleets, offs, strict=False)]),
                    np.concatenate([f.send + o for f, o in zip(fleets, offs, strict=False)]),
                    first.gains, first.trigger, first.pace, first.t_f_s, BezierStack(trajs),
-                   first.gamma0, first.gamma_dot0, per)  # fmt: skip
+                   first.gamma0, first.gamma_dot0, per, ka)  # fmt: skip
 
     @classmethod
-    def from_mission(cls, mission: Mission) -> FleetParams:
+    def from_mission(
+        cls, mission: Mission, keepalive: KeepaliveSchedule = DEFAULT_KEEPALIVE
+    ) -> FleetParams:
         pace = PaceSchedule.from_spec(mission.pace)
         ids = mission.ids
         index = {vid: n for n, vid in enumerate(ids)}
@@ -204,7 +151,7 @@ class FleetParams:
         send = np.array([e[1] for e in edges], dtype=int)
         return cls(ids, recv, send, mission.gains, mission.trigger, pace, mission.duration_s,
                    BezierStack([vehicle_trajectory(mission, i) for i in ids]),
-                   0.0, pace.rate(0.0))  # fmt: skip
+                   0.0, pace.rate(0.0), None, keepalive)  # fmt: skip
 
     @property
     def n(self) -> int:
@@ -244,6 +191,8 @@ class FleetState(NamedTuple):  # a tuple: built every tick, cheaply
     held_gamma_dot: np.ndarray
     ignored_stale: np.ndarray  # (N,) cumulative
     ignored_malformed: np.ndarray  # (N,) cumulative: unbelievable
+    ka_t_s: np.ndarray  # (N,) of the last keepalive (−inf: none yet)
+    ka_seq: np.ndarray  # (N,) int, of the last keepalive
 
 
 class FleetTick(NamedTuple):
@@ -267,6 +216,7 @@ class FleetTick(NamedTuple):
     arrived: np.ndarray
     ignored_stale: np.ndarray
     ignored_malformed: np.ndarray
+    keepalive: np.ndarray  # bool: repeat (ka_seq, own_t_s, own_gamma, own_gamma_dot) now
 
 
 def fleet_start(params: FleetParams, t_s: float) -> FleetState:
@@ -277,7 +227,8 @@ def fleet_start(params: FleetParams, t_s: float) -> FleetState:
         float(t_s), full(n, params.gamma0), full(n, params.gamma_dot0), np.zeros(n),
         np.zeros(n, bool), np.zeros(n, int), full(n, float(t_s)), full(n, params.gamma0),
         full(n, params.gamma_dot0), np.zeros(e), full(e, -1), full(e, params.gamma0),
-        full(e, params.gamma_dot0), np.zeros(n, int), np.zeros(n, int),
+        full(e, params.gamma_dot0), np.zeros(n, int), np.zeros(n, int), full(n, -math.inf),
+        full(n, -1),
     )  # fmt: skip
 
 
@@ -299,7 +250,7 @@ def _receive(params: FleetParams, state: FleetState, rx: Received | None, t_s: f
         _, first = np.unique(rx.edge[rest], return_index=True)
         now, rest = rest[first], np.delete(rest, first)
         e = rx.edge[now]
-        newer = (t[now] > held[0][e]) | ((t[now] == held[0][e]) & (rx.seq[now] > held[1][e]))
+        newer = (t[now] > held[0][e]) | ((t[now] == held[0][e]) & (held[1][e] < 0))
         stale += np.bincount(params.recv[e[~newer]], minlength=params.n)
         e, now = e[newer], now[newer]
         for a, src in zip(held, (t, rx.seq, g, gd), strict=True):
@@ -375,6 +326,11 @@ def fleet_step(
     else:
         fire = self_error > h
     seq = state.seq + fire
+    if params.keepalive.enabled:
+        ka = keepalive_due(params.keepalive, t_s, state.own_t_s, state.ka_t_s) & ~fire
+        ka_t, ka_seq = np.where(ka, t_s, state.ka_t_s), state.ka_seq + ka
+    else:
+        ka, ka_t, ka_seq = np.zeros(params.n, bool), state.ka_t_s, state.ka_seq
     vel = pd_dot * gamma_dot[:, None]
     acc = pd_ddot * (gamma_dot**2)[:, None] + pd_dot * gamma_ddot[:, None]
     if some:
@@ -383,11 +339,11 @@ def fleet_step(
     new_state = FleetState(
         t_s, gamma, gamma_dot, u, arrived, seq,
         np.where(fire, t_s, state.own_t_s), np.where(fire, gamma, state.own_gamma),
-        np.where(fire, gamma_dot, state.own_gamma_dot), *held, stale, bad,
+        np.where(fire, gamma_dot, state.own_gamma_dot), *held, stale, bad, ka_t, ka_seq,
     )  # fmt: skip
     tick = FleetTick(
         t_s, gamma, gamma_dot, gamma_ddot, gamma_dot_d, alpha, e_pf,
         np.sqrt(np.einsum("nd,nd->n", e_pf, e_pf)), h, self_error, fire, seq, pd, vel, acc,
-        gh, gdh, arrived, stale, bad,
+        gh, gdh, arrived, stale, bad, ka,
     )  # fmt: skip
     return new_state, tick

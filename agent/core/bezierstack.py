@@ -1,0 +1,77 @@
+"""N Bezier trajectories on one [0, t_f] evaluated at one time each, as arrays: the vectorised
+fleet's p_d,i(γ_i), ṗ_d,i, p̈_d,i (`agent.core.fleetcore`), equal to `Bezier`'s per curve.
+
+Public API:
+    BezierStack(trajectories): .all(γ (N,)) -> (pos, vel, acc), .position, .velocity,
+        .acceleration -> (N, 3)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agent.core.bezier import Bezier, _binomials
+
+
+class BezierStack:
+    """N Bezier curves on the same [0, t_f], evaluated at one time per curve: one batched
+    Bernstein evaluation per degree present (the paper's missions have one)."""
+
+    def __init__(self, trajectories: list[Bezier] | tuple[Bezier, ...]) -> None:
+        self.t_f_s = float(trajectories[0].t_f_s)
+        self.n = len(trajectories)
+        self.trajectories = tuple(trajectories)
+        degrees = sorted({b.degree for b in trajectories})
+        self._groups = []
+        for m in degrees:
+            idx = np.array([k for k, b in enumerate(trajectories) if b.degree == m])
+            sel = [trajectories[k] for k in idx]
+            self._groups.append(
+                (
+                    idx,
+                    np.stack([b.points for b in sel]),
+                    np.stack([b._d1 for b in sel]),
+                    np.stack([b._d2 for b in sel]),
+                )
+            )
+        self._one = len(self._groups) == 1
+
+    def _eval(self, which: int, t_s: np.ndarray) -> np.ndarray:
+        tau_all = np.minimum(np.maximum(np.asarray(t_s, float) / self.t_f_s, 0.0), 1.0)
+        out = None
+        for group in self._groups:
+            idx, pts = group[0], group[which]
+            tau = (tau_all if self._one else tau_all[idx])[:, None]
+            c, k, rest = _binomials(pts.shape[1] - 1)
+            val = np.einsum("nk,nkd->nd", c * tau**k * (1.0 - tau) ** rest, pts)
+            if self._one:
+                return val
+            if out is None:
+                out = np.empty((self.n, pts.shape[2]))
+            out[idx] = val
+        return out
+
+    def all(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(position, velocity, acceleration) at once, the powers of τ and 1 − τ shared."""
+        if not self._one:
+            return self.position(t_s), self.velocity(t_s), self.acceleration(t_s)
+        _, pts, d1, d2 = self._groups[0]
+        m = pts.shape[1] - 1
+        tau = np.minimum(np.maximum(np.asarray(t_s, float) / self.t_f_s, 0.0), 1.0)[:, None]
+        k = np.arange(m + 1)
+        up, down = tau**k, (1.0 - tau) ** k
+        out = []
+        for q in (pts, d1, d2):
+            d = q.shape[1] - 1
+            basis = _binomials(d)[0] * up[:, : d + 1] * down[:, d::-1]
+            out.append(np.einsum("nk,nkd->nd", basis, q))
+        return out[0], out[1], out[2]
+
+    def position(self, t_s: np.ndarray) -> np.ndarray:
+        return self._eval(1, t_s)
+
+    def velocity(self, t_s: np.ndarray) -> np.ndarray:
+        return self._eval(2, t_s)
+
+    def acceleration(self, t_s: np.ndarray) -> np.ndarray:
+        return self._eval(3, t_s)
