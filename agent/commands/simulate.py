@@ -7,8 +7,8 @@ model) and `agent.report.write_report` on the flight logs it wrote: DIR gets sum
 flight-<id>.csv and the PNG figures. `--trigger`, `--h`, `--loss`, `--delay-s` and `--seed`
 override the mission / bus so the event-triggered flight and the periodic baseline can be
 compared; all of them are recorded in the summary. `--keepalive off` sends no keepalives (the
-behaviour before them: a lost event is never repaired); `--keepalive FIRST_S[:MAX_S]` sets the
-backing-off repeat of the last event sample (agent.core.keepalive; default 0.5:4). Vehicles
+behaviour before them: a lost event is never repaired); `--keepalive FIRST_S:MAX_S[/L:LMAX]`
+sets the backing-off repeats of the last event sample (agent.core.keepalive). Vehicles
 reach p_d,i(0) + offset_i at t = 0 flying at the desired velocity after the agent's run-up
 (the paper's mid-mission disturbance), or hovering there with `--start-at-rest` (the agent's
 run_up_accel_m_s2 = 0). `--airframe` names the vehicles' airframe (sim.airframe; default PX4's
@@ -28,8 +28,10 @@ from pathlib import Path
 
 from agent.core.keepalive import (
     DEFAULT_KEEPALIVE,
-    KEEPALIVE_FIRST_BOUNDS_S,
+    KEEPALIVE_BOUNDS_S,
     KEEPALIVE_FIRST_S,
+    KEEPALIVE_LOSSY_FIRST_S,
+    KEEPALIVE_LOSSY_MAX_INTERVAL_S,
     KEEPALIVE_MAX_INTERVAL_S,
     KEEPALIVE_OFF,
     KeepaliveSchedule,
@@ -52,12 +54,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the bus's random losses")
     parser.add_argument(
         "--keepalive",
-        metavar="off|FIRST_S[:MAX_S]",
+        metavar="SCHEDULE",
         type=str,
         default=None,
-        help="repeat each vehicle's last event sample FIRST_S after the event, then at doubling "
-        "gaps up to MAX_S (default "
-        f"{KEEPALIVE_FIRST_S:g}:{KEEPALIVE_MAX_INTERVAL_S:g}); off: never (no repair of losses)",
+        help="off (no repeats: a lost event is never repaired), FIRST_S:MAX_S (repeat each "
+        "vehicle's last event sample FIRST_S after the event, then at doubling gaps up to MAX_S) "
+        "or FIRST_S:MAX_S/LOSSY_FIRST_S:LOSSY_MAX_S (the second while the vehicle has seen a "
+        f"loss); default {KEEPALIVE_FIRST_S:g}:{KEEPALIVE_MAX_INTERVAL_S:g}/"
+        f"{KEEPALIVE_LOSSY_FIRST_S:g}:{KEEPALIVE_LOSSY_MAX_INTERVAL_S:g}",
     )
     parser.add_argument(
         "--start-at-rest",
@@ -107,31 +111,35 @@ def apply_overrides(mission: Mission, trigger: str | None, h: float | None) -> M
 
 
 def parse_keepalive(text: str | None) -> KeepaliveSchedule:
-    """--keepalive's value: None (the default schedule), "off", "FIRST_S" or "FIRST_S:MAX_S"."""
+    """--keepalive's value: None (the default schedule), "off", "FIRST_S:MAX_S" (one schedule
+    whatever the loss) or "FIRST_S:MAX_S/LOSSY_FIRST_S:LOSSY_MAX_S" (the sparse and the dense
+    schedule, the default hold and miss factor)."""
     if text is None:
         return DEFAULT_KEEPALIVE
     if text.strip().lower() == "off":
         return KEEPALIVE_OFF
-    lo, hi = KEEPALIVE_FIRST_BOUNDS_S
-    first_text, _, max_text = text.partition(":")
+    lo, hi = KEEPALIVE_BOUNDS_S
     try:
-        first = float(first_text)
-        longest = float(max_text) if max_text else max(first, KEEPALIVE_MAX_INTERVAL_S)
+        pairs = [tuple(float(x) for x in part.split(":")) for part in text.split("/")]
     except ValueError:
-        first = longest = math.nan
-    if not (lo <= first <= hi and lo <= longest <= hi and first <= longest):
+        pairs = []
+    if not (1 <= len(pairs) <= 2 and all(len(p) == 2 and lo <= p[0] <= p[1] <= hi
+                                         for p in pairs)):  # fmt: skip
         raise ConfigError(
-            f"--keepalive: off, or FIRST_S[:MAX_S] seconds with {lo:g} <= FIRST_S <= MAX_S "
-            f"<= {hi:g}, got {text!r}"
+            f"--keepalive: off, FIRST_S:MAX_S or FIRST_S:MAX_S/LOSSY_FIRST_S:LOSSY_MAX_S "
+            f"seconds, each {lo:g} <= FIRST_S <= MAX_S <= {hi:g}; got {text!r}"
         )
-    return KeepaliveSchedule(first, longest)
+    if len(pairs) == 1:
+        return KeepaliveSchedule.fixed(*pairs[0])
+    return KeepaliveSchedule(*pairs[0], *pairs[1])
 
 
 def keepalive_summary(schedule: KeepaliveSchedule) -> dict | None:
-    """How a summary records the schedule: None when off."""
+    """How a summary records the schedule: its parameters, None when off."""
     if not schedule.enabled:
         return None
-    return {"first_s": float(schedule.first_s), "max_interval_s": float(schedule.max_interval_s)}
+    out = {f.name: float(getattr(schedule, f.name)) for f in dataclasses.fields(schedule)}
+    return {k: (v if math.isfinite(v) else None) for k, v in out.items()}
 
 
 def _checked(loss: float, delay_s: float, seed: int, airframe: str | None) -> str:

@@ -8,7 +8,9 @@ Between events every receiver propagates γ̂̈_j = −b(γ̂̇_j − γ̇_d(t))
 same estimator of itself and transmits (γ_i, γ̇_i) when |γ̂_i − γ_i| > h(t) = c1 + c2·e^(−c3 t)
 ("event" trigger), or on every tick ("periodic" baseline). Between events it repeats its last
 event sample unchanged as a keepalive on the backing-off schedule of `agent.core.keepalive`
-(`Tick.keepalive`), so a receiver that lost the event is repaired; a receiver replaces the
+(`Tick.keepalive`; densely while this vehicle has recently seen one of its estimates jump by
+more than a lost sample would explain), so a receiver that lost the event is repaired; a
+receiver replaces the
 sample it holds only by one stamped later (a repeat of what it holds is a no-op, an older
 sample never replaces a newer one). Between ticks the coupling term
 u = −a Σ(γ_i − γ̂_j) + ᾱ_i is held and (γ, γ̇) is advanced exactly, so ticks may be irregular.
@@ -41,7 +43,7 @@ from typing import NamedTuple
 import numpy as np
 
 from agent.core.bezier import Bezier
-from agent.core.keepalive import DEFAULT_KEEPALIVE, KeepaliveSchedule, keepalive_due
+from agent.core.keepalive import DEFAULT_KEEPALIVE, KeepaliveSchedule
 from agent.core.pace import PaceSchedule, propagate
 from protocol.mission import Gains, Mission, Trigger
 
@@ -93,6 +95,7 @@ class Tick:
     # The last event sample to repeat now as a KEEPALIVE (its own t_s, γ, γ̇; seq counts the
     # keepalives from 0), or None; never on a tick that has an event.
     keepalive: Sample | None = None
+    misses_seen: int = 0  # cumulative: new samples whose estimate jump says one was lost
 
 
 @dataclass(frozen=True)
@@ -142,6 +145,8 @@ class CoordinatorState:
     ignored_malformed: int = 0
     keepalive_t_s: float = -math.inf  # of the last keepalive sent (−inf: none yet)
     keepalive_seq: int = -1  # of the last keepalive sent
+    loss_seen_t_s: float = -math.inf  # when a new sample last showed that one had been lost
+    misses_seen: int = 0
 
 
 def vehicle_trajectory(mission: Mission, vehicle_id: int) -> Bezier:
@@ -256,12 +261,17 @@ def coordinator_step(
             gamma, gamma_dot, arrived = params.t_f_s, 0.0, True
 
     held, non_nb, stale, bad = _receive(params, state, received, t_s)
+    h = threshold(params.trigger, t_s)
+    ka_params = params.keepalive
+    loss_seen, misses = state.loss_seen_t_s, state.misses_seen
     estimates = []
     coupling = 0.0
-    for s in held:
+    for s, old in zip(held, state.held, strict=True):
         gh, gdh = estimate(params, s, t_s)
         estimates.append(NeighbourEstimate(s.vehicle_id, gh, gdh, s.t_s, s.seq >= 0))
         coupling += gamma - gh
+        if s is not old and ka_params.missed(abs(gh - estimate(params, old, t_s)[0]), h):
+            loss_seen, misses = t_s, misses + 1
 
     traj = params.trajectory
     pd = traj.position(gamma)
@@ -277,7 +287,6 @@ def coordinator_step(
         gamma_ddot = -b_ * (gamma_dot - gamma_dot_d) + u
 
     own, seq = state.own, state.seq
-    h = threshold(params.trigger, t_s)
     own_hat, _ = estimate(params, own, t_s)
     self_error = abs(own_hat - gamma)
     if params.trigger.kind == "periodic":
@@ -289,7 +298,7 @@ def coordinator_step(
     if fire:
         seq += 1
         event = own = Sample(params.vehicle_id, seq, t_s, gamma, gamma_dot)
-    elif keepalive_due(params.keepalive, t_s, own.t_s, ka_t_s):
+    elif ka_params.due(t_s, own.t_s, ka_t_s, loss_seen):
         ka_t_s, ka_seq = t_s, ka_seq + 1
         keepalive = own._replace(seq=ka_seq)
 
@@ -314,6 +323,8 @@ def coordinator_step(
         ignored_malformed=bad,
         keepalive_t_s=ka_t_s,
         keepalive_seq=ka_seq,
+        loss_seen_t_s=loss_seen,
+        misses_seen=misses,
     )
     tick = Tick(
         t_s=t_s,
@@ -334,6 +345,7 @@ def coordinator_step(
         ignored_stale=stale,
         ignored_malformed=bad,
         keepalive=keepalive,
+        misses_seen=misses,
     )
     return new_state, tick
 

@@ -29,6 +29,7 @@ Public API (pure):
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -43,7 +44,7 @@ from agent.core.coordination import (
     threshold,
     vehicle_trajectory,
 )
-from agent.core.keepalive import DEFAULT_KEEPALIVE, KeepaliveSchedule, keepalive_due
+from agent.core.keepalive import DEFAULT_KEEPALIVE, KeepaliveSchedule
 from agent.core.pace import PaceSchedule, _segment_step, propagate
 from protocol.mission import Gains, Mission, Trigger
 
@@ -130,9 +131,9 @@ class FleetParams:
         trajs = [b for f in fleets for b in f.trajectories.trajectories]
         ka = first.keepalive
         if any(f.keepalive != ka for f in fleets):
-            ka = KeepaliveSchedule(*(np.concatenate([np.full(f.n, getattr(f.keepalive, k))
+            ka = KeepaliveSchedule(*(np.concatenate([np.full(f.n, getattr(f.keepalive, k.name))
                                                      for f in fleets])
-                                     for k in ("first_s", "max_interval_s")))  # fmt: skip
+                                     for k in dataclasses.fields(KeepaliveSchedule)))  # fmt: skip
         return cls(tuple(range(int(offs[-1]))),
                    np.concatenate([f.recv + o for f, o in zip(fleets, offs, strict=False)]),
                    np.concatenate([f.send + o for f, o in zip(fleets, offs, strict=False)]),
@@ -193,6 +194,8 @@ class FleetState(NamedTuple):  # a tuple: built every tick, cheaply
     ignored_malformed: np.ndarray  # (N,) cumulative: unbelievable
     ka_t_s: np.ndarray  # (N,) of the last keepalive (−inf: none yet)
     ka_seq: np.ndarray  # (N,) int, of the last keepalive
+    loss_seen_t_s: np.ndarray  # (N,) when a new sample last showed one had been lost
+    misses_seen: np.ndarray  # (N,) int, cumulative
 
 
 class FleetTick(NamedTuple):
@@ -217,6 +220,7 @@ class FleetTick(NamedTuple):
     ignored_stale: np.ndarray
     ignored_malformed: np.ndarray
     keepalive: np.ndarray  # bool: repeat (ka_seq, own_t_s, own_gamma, own_gamma_dot) now
+    misses_seen: np.ndarray
 
 
 def fleet_start(params: FleetParams, t_s: float) -> FleetState:
@@ -228,7 +232,7 @@ def fleet_start(params: FleetParams, t_s: float) -> FleetState:
         np.zeros(n, bool), np.zeros(n, int), full(n, float(t_s)), full(n, params.gamma0),
         full(n, params.gamma_dot0), np.zeros(e), full(e, -1), full(e, params.gamma0),
         full(e, params.gamma_dot0), np.zeros(n, int), np.zeros(n, int), full(n, -math.inf),
-        full(n, -1),
+        full(n, -1), full(n, -math.inf), np.zeros(n, int),
     )  # fmt: skip
 
 
@@ -300,6 +304,24 @@ def fleet_step(
     gamma = np.where(arrived, t_f, g) if some else g
     gamma_dot = np.where(arrived, 0.0, gd) if some else gd
     gh, gdh = _clamped(params, x[n : n + e], v[n : n + e])
+    if params.per_vehicle is None:
+        h = threshold(params.trigger, t_s)
+    else:
+        c1, c2, c3, periodic = params.per_vehicle[4:]
+        h = c1 + c2 * np.exp(-c3 * t_s)
+    loss_seen, misses = state.loss_seen_t_s, state.misses_seen
+    if held[0] is not state.held_t_s:  # something was received: did an estimate jump?
+        ch = np.flatnonzero((held[0] != state.held_t_s) | (held[1] != state.held_seq))
+        if ch.size:
+            rc = params.recv[ch]
+            xo, vo = propagate_many(params.pace, b if np.ndim(b) == 0 else b[rc],
+                                    state.held_gamma[ch], state.held_gamma_dot[ch],
+                                    state.held_t_s[ch], t_s)  # fmt: skip
+            jump = np.abs(gh[ch] - _clamped(params, xo, vo)[0])
+            miss = params.keepalive.missed(jump, h if np.ndim(h) == 0 else h[rc], rc)
+            if miss.any():
+                loss_seen, misses = loss_seen.copy(), misses + np.bincount(rc[miss], minlength=n)
+                loss_seen[rc[miss]] = t_s
     coupling = np.bincount(params.recv, weights=gamma[params.recv] - gh, minlength=params.n)
 
     pd, pd_dot, pd_ddot = params.trajectories.all(gamma)
@@ -312,11 +334,6 @@ def fleet_step(
     if some:
         u, gamma_ddot = np.where(arrived, 0.0, u), np.where(arrived, 0.0, gamma_ddot)
 
-    if params.per_vehicle is None:
-        h = threshold(params.trigger, t_s)
-    else:
-        c1, c2, c3, periodic = params.per_vehicle[4:]
-        h = c1 + c2 * np.exp(-c3 * t_s)
     own_hat, _ = _clamped(params, x[n + e :], v[n + e :])
     self_error = np.abs(own_hat - gamma)
     if params.per_vehicle is not None:
@@ -327,7 +344,7 @@ def fleet_step(
         fire = self_error > h
     seq = state.seq + fire
     if params.keepalive.enabled:
-        ka = keepalive_due(params.keepalive, t_s, state.own_t_s, state.ka_t_s) & ~fire
+        ka = params.keepalive.due(t_s, state.own_t_s, state.ka_t_s, loss_seen) & ~fire
         ka_t, ka_seq = np.where(ka, t_s, state.ka_t_s), state.ka_seq + ka
     else:
         ka, ka_t, ka_seq = np.zeros(params.n, bool), state.ka_t_s, state.ka_seq
@@ -340,10 +357,11 @@ def fleet_step(
         t_s, gamma, gamma_dot, u, arrived, seq,
         np.where(fire, t_s, state.own_t_s), np.where(fire, gamma, state.own_gamma),
         np.where(fire, gamma_dot, state.own_gamma_dot), *held, stale, bad, ka_t, ka_seq,
+        loss_seen, misses,
     )  # fmt: skip
     tick = FleetTick(
         t_s, gamma, gamma_dot, gamma_ddot, gamma_dot_d, alpha, e_pf,
         np.sqrt(np.einsum("nd,nd->n", e_pf, e_pf)), h, self_error, fire, seq, pd, vel, acc,
-        gh, gdh, arrived, stale, bad, ka,
+        gh, gdh, arrived, stale, bad, ka, misses,
     )  # fmt: skip
     return new_state, tick

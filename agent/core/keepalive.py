@@ -1,4 +1,5 @@
-"""When a vehicle repeats its last event sample as a KEEPALIVE: repeats that back off.
+"""When a vehicle repeats its last event sample as a KEEPALIVE: backing-off repeats, denser
+while the vehicle sees loss.
 
 The event trigger sends (γ_i, γ̇_i) once, when the self-estimate drifts past h; a receiver that
 lost that one message keeps propagating the previous sample until the sender's next event,
@@ -8,38 +9,49 @@ message's sequence number is new), so a receiver that holds it already learns no
 treats it as a no-op (`coordination._receive`: a sample replaces the held one only if it is
 stamped later), and one that missed it is repaired.
 
-Schedule: after each event (or the initial transmission) the sample is repeated at
+Schedule. After each event (or the initial transmission) at t_e the sample is repeated at
 t_e + first_s·2^k, k = 0, 1, 2, …, the gaps doubling until they reach max_interval_s and then
-staying there; the next event starts over. In one rule over the time of the last event t_e
-and of the last keepalive t_k (t_k < t_e: none since that event):
+staying there; the next event starts over. In one rule over t_e and the time of the last
+keepalive t_k (t_k < t_e: none since that event):
 
     ref = max(t_e, t_k),   due when  t − ref ≥ clip(ref − t_e, first_s, max_interval_s)
 
-Why this one (figures from `cpf simulate configs/missions/paper.toml`, seeds 1–5; the module
-constants below are the defaults, the mission fields proposed for them are
-[coordination] keepalive_first_s and keepalive_max_interval_s):
-- An event is sent because receivers' estimates are about to be wrong by more than h, and
-  right after it the sender does not know who missed it; the error of a receiver that missed
-  it grows with the time since the event, so the repair is worth most soon after the event
-  and the repeats thin out later: with loss p a receiver is still unrepaired after k repeats
-  with probability p^(k+1), while the cost per silent stretch of length T is about
-  log2(T / first_s) messages, not T·rate.
-- While the trigger fires often (the transient, the pace step) events are closer than
-  first_s and no keepalive is sent at all: repair costs nothing where events repair by
-  themselves. The cost is paid in the long silences, where a missed sample hurts most.
-- The cap bounds how long a loss can last late in a long silence.
-Alternatives measured (see the report of the keepalive branch): a slow periodic repeat (every
-P seconds) costs ≈ 1/(P·rate) of a broadcast (1 s: +2 %, over budget) and repairs late; a
-single repeat after each event leaves p² unrepaired.
+Two such schedules: a sparse one (first_s, max_interval_s) while the vehicle has seen no loss,
+and a dense one (lossy_first_s, lossy_max_interval_s) for lossy_hold_s after it last saw one.
+A vehicle sees a loss on its own in-links, without any acknowledgement on the wire: when a
+sample replaces the one it holds of neighbour j, its estimate of j jumps by |γ̂_new − γ̂_old|.
+Without loss that jump is the sender's own self-estimate error at its event, just past h (the
+receiver propagates the same sample the sender's self-estimator does): ≤ 1.25 h on the paper
+mission, ≤ 1.8 h with 0.1 s of delay. A receiver that missed an event jumps by the error it
+carried, 2–7 h at 30–60 % loss. So a jump > miss_factor·h (`missed`) means "I lost something";
+the vehicle takes the network to be lossy and repeats its own samples densely.
 
-Pure and array-friendly: `due` takes floats or (N,) arrays (parameters may be per-lane
-arrays too, a batch of fleets); "off" is first_s = inf (never due).
+Why (figures from `cpf simulate configs/missions/paper.toml`, seeds 1–5; the defaults are the
+module constants below; the mission fields proposed for them are in [coordination]:
+keepalive_first_s, keepalive_max_interval_s, keepalive_lossy_first_s,
+keepalive_lossy_max_interval_s, keepalive_lossy_hold_s, keepalive_miss_factor):
+- An event is sent because receivers' estimates are about to be wrong by more than h; right
+  after it the sender cannot know who missed it. Backing off puts the repeats where a miss is
+  most likely still uncorrected and costs log2(T/first_s) per silence of length T, not T·rate;
+  while the trigger fires more often than first_s (the transient, the pace step) it costs
+  nothing, because events repair by themselves.
+- Without loss the paper mission's events are 0.2–1.5 s apart: a repeat 0.5 s after each one
+  would double the traffic (1.41 % + 1.84 % of a 50 Hz broadcast). The sparse schedule (2 s,
+  doubling to 8 s) costs 0.41 % there and repairs the long silences.
+- At 60 % loss no fixed schedule within 2 % keeps the coordination error at arrival below
+  0.05 s on every seed (0.5:4 → 0.062 s at 3.2 %; 2:8 → 0.119 s); a dense repeat does (0.5 s
+  constant: 0.033 s, but 4.6 % without loss). Detecting loss gives each regime its schedule.
+Alternatives measured are listed in the report of the keepalive branch.
+
+Pure and array-friendly: `due` and `missed` take floats or (N,) arrays (parameters may be
+per-lane arrays too, a batch of fleets); "off" is first_s = lossy_first_s = inf.
 
 Public API:
-    KeepaliveSchedule(first_s, max_interval_s): .due(t_s, last_event_t_s, last_keepalive_t_s)
-        -> bool or (N,) bool;  KeepaliveSchedule.off();  .enabled
+    KeepaliveSchedule(first_s, max_interval_s, lossy_first_s, lossy_max_interval_s,
+        lossy_hold_s, miss_factor): .due(t_s, last_event_t_s, last_keepalive_t_s,
+        loss_seen_t_s) -> bool or (N,) bool; .missed(jump, h) -> bool or (N,) bool;
+        KeepaliveSchedule.off(); .enabled
     DEFAULT_KEEPALIVE (the module constants), KEEPALIVE_OFF
-    keepalive_due(schedule, t_s, last_event_t_s, last_keepalive_t_s)  (the same, a function)
 """
 
 from __future__ import annotations
@@ -49,9 +61,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-KEEPALIVE_FIRST_S = 0.5  # the first repeat after an event ([coordination] keepalive_first_s)
-KEEPALIVE_MAX_INTERVAL_S = 4.0  # the longest gap between repeats (keepalive_max_interval_s)
-KEEPALIVE_FIRST_BOUNDS_S = (0.02, 60.0)  # proposed bounds of both fields (0 or absent: off)
+KEEPALIVE_FIRST_S = 2.0  # first repeat after an event while no loss has been seen
+KEEPALIVE_MAX_INTERVAL_S = 8.0  # longest gap between repeats, no loss seen
+KEEPALIVE_LOSSY_FIRST_S = 0.5  # the same while loss has been seen
+KEEPALIVE_LOSSY_MAX_INTERVAL_S = 0.5
+KEEPALIVE_LOSSY_HOLD_S = 10.0  # how long one seen loss keeps the dense schedule
+KEEPALIVE_MISS_FACTOR = 2.0  # an estimate jump > factor·h means a sample was lost
+KEEPALIVE_BOUNDS_S = (0.02, 60.0)  # proposed bounds of the intervals (0 or absent: off)
 _EPS_S = 1e-9  # ticks land on k·dt in floating point
 
 
@@ -59,28 +75,45 @@ _EPS_S = 1e-9  # ticks land on k·dt in floating point
 class KeepaliveSchedule:
     first_s: float | np.ndarray = KEEPALIVE_FIRST_S
     max_interval_s: float | np.ndarray = KEEPALIVE_MAX_INTERVAL_S
+    lossy_first_s: float | np.ndarray = KEEPALIVE_LOSSY_FIRST_S
+    lossy_max_interval_s: float | np.ndarray = KEEPALIVE_LOSSY_MAX_INTERVAL_S
+    lossy_hold_s: float | np.ndarray = KEEPALIVE_LOSSY_HOLD_S
+    miss_factor: float | np.ndarray = KEEPALIVE_MISS_FACTOR
 
     @classmethod
     def off(cls) -> KeepaliveSchedule:
-        return cls(math.inf, math.inf)
+        return cls(math.inf, math.inf, math.inf, math.inf, 0.0)  # misses still counted
+
+    @classmethod
+    def fixed(cls, first_s: float, max_interval_s: float) -> KeepaliveSchedule:
+        """One backing-off schedule whatever the loss (the detector unused)."""
+        return cls(first_s, max_interval_s, first_s, max_interval_s, 0.0, math.inf)
 
     @property
     def enabled(self) -> bool:
-        return bool(np.any(np.isfinite(self.first_s)))
+        return bool(np.any(np.isfinite(self.first_s)) or np.any(np.isfinite(self.lossy_first_s)))
 
-    def due(self, t_s, last_event_t_s, last_keepalive_t_s):
+    def due(self, t_s, last_event_t_s, last_keepalive_t_s, loss_seen_t_s=-math.inf):
         """Whether a keepalive is due at `t_s`, given the time of the last event (or initial
-        transmission) and of the last keepalive (−inf or anything before the event: none)."""
-        return keepalive_due(self, t_s, last_event_t_s, last_keepalive_t_s)
+        transmission), of the last keepalive (−inf or anything before the event: none) and of
+        the last loss seen (−inf: none)."""
+        lossy = t_s - loss_seen_t_s <= self.lossy_hold_s
+        first = np.where(lossy, self.lossy_first_s, self.first_s)
+        longest = np.where(lossy, self.lossy_max_interval_s, self.max_interval_s)
+        ref = np.maximum(last_event_t_s, last_keepalive_t_s)
+        gap = np.minimum(np.maximum(ref - last_event_t_s, first), longest)
+        due = t_s - ref >= gap - _EPS_S
+        return bool(due) if np.ndim(due) == 0 else due
+
+    def missed(self, jump, h, lanes=None):
+        """Whether an estimate's jump at a new sample says the receiver had lost one (`lanes`:
+        the receivers' indices into per-lane parameters, for arrays of jumps)."""
+        factor = self.miss_factor
+        if lanes is not None and np.ndim(factor):
+            factor = np.asarray(factor)[lanes]
+        out = jump > factor * h
+        return bool(out) if np.ndim(out) == 0 else out
 
 
 DEFAULT_KEEPALIVE = KeepaliveSchedule()
 KEEPALIVE_OFF = KeepaliveSchedule.off()
-
-
-def keepalive_due(schedule: KeepaliveSchedule, t_s, last_event_t_s, last_keepalive_t_s):
-    ref = np.maximum(last_event_t_s, last_keepalive_t_s)
-    since = ref - last_event_t_s
-    gap = np.minimum(np.maximum(since, schedule.first_s), schedule.max_interval_s)
-    due = t_s - ref >= gap - _EPS_S
-    return bool(due) if np.ndim(due) == 0 else due
