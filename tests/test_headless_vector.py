@@ -8,6 +8,7 @@ import pytest
 from headless_reference import run_fleet_per_vehicle
 
 from agent.commands.simulate import apply_overrides
+from agent.core.keepalive import DEFAULT_KEEPALIVE, KEEPALIVE_OFF, KeepaliveSchedule
 from agent.flightlog import read_flight_log
 from agent.headless import run_fleet
 from protocol.mission import load_mission
@@ -43,9 +44,30 @@ def test_vectorised_fleet_writes_the_per_vehicle_logs(tmp_path, trigger, loss, d
     vec = run_fleet(mission, tmp_path / "vec", **kw)
     ref = run_fleet_per_vehicle(mission, tmp_path / "ref", **kw)
     assert (vec.messages_sent, vec.messages_lost) == (ref.messages_sent, ref.messages_lost)
+    assert vec.keepalives_sent == ref.keepalives_sent
+    assert (vec.keepalives_sent > 0) == (trigger == "event")  # a broadcast repeats nothing
     assert vec.sim_time_s == ref.sim_time_s
     if loss:
         assert vec.messages_lost > 0
+    assert_same_logs(mission, tmp_path / "vec", tmp_path / "ref")
+
+
+@pytest.mark.parametrize(("loss", "keepalive"), [(0.6, None), (0.3, KEEPALIVE_OFF)])
+def test_vectorised_fleet_repeats_and_repairs_as_the_per_vehicle_fleet(tmp_path, loss, keepalive):
+    """At 60 % loss the receivers see losses and repeat densely: the same keepalives, the same
+    repairs, the same logs; with keepalives off neither sends any."""
+    mission = load_mission(PAPER)
+    kw = dict(loss=loss, seed=3)
+    if keepalive is not None:
+        kw["keepalive"] = keepalive
+    vec = run_fleet(mission, tmp_path / "vec", **kw)
+    ref = run_fleet_per_vehicle(mission, tmp_path / "ref", **kw)
+    assert (vec.messages_sent, vec.messages_lost, vec.keepalives_sent) == (
+        ref.messages_sent, ref.messages_lost, ref.keepalives_sent)  # fmt: skip
+    if keepalive is None:  # far more than the sparse schedule's 22 without loss
+        assert vec.keepalives_sent > 100
+    else:
+        assert vec.keepalives_sent == 0
     assert_same_logs(mission, tmp_path / "vec", tmp_path / "ref")
 
 
@@ -66,10 +88,16 @@ def test_a_batch_of_fleets_flies_each_exactly_as_alone(tmp_path):
             for v in base.vehicles)),
     ]  # fmt: skip
     buses = [(0.0, 0.0, 0), (0.2, 0.0, 3), (0.3, 0.06, 4), (0.1, 0.02, 9)]
-    batch = run_batch(missions, buses, out_dirs=[tmp_path / f"b{r}" for r in range(4)])
+    kas = [DEFAULT_KEEPALIVE, KEEPALIVE_OFF, KeepaliveSchedule.fixed(0.5, 2.0),
+           DEFAULT_KEEPALIVE]  # fmt: skip
+    batch = run_batch(missions, buses, out_dirs=[tmp_path / f"b{r}" for r in range(4)],
+                      keepalives=kas)  # fmt: skip
     for r, (m, (loss, delay, seed)) in enumerate(zip(missions, buses, strict=True)):
-        alone = run_fleet(m, tmp_path / f"a{r}", loss=loss, delay_s=delay, seed=seed)
-        assert (batch[r].messages_sent, batch[r].messages_lost, batch[r].sim_time_s) == (
-            alone.messages_sent, alone.messages_lost, alone.sim_time_s)  # fmt: skip
+        alone = run_fleet(m, tmp_path / f"a{r}", loss=loss, delay_s=delay, seed=seed,
+                          keepalive=kas[r])  # fmt: skip
+        assert (batch[r].messages_sent, batch[r].messages_lost, batch[r].sim_time_s,
+                batch[r].keepalives_sent) == (alone.messages_sent, alone.messages_lost,
+                                              alone.sim_time_s, alone.keepalives_sent)  # fmt: skip
         assert_same_logs(m, tmp_path / f"b{r}", tmp_path / f"a{r}")
     assert len({b.messages_sent for b in batch}) == 4
+    assert batch[1].keepalives_sent == 0 and len({b.keepalives_sent for b in batch}) == 4

@@ -22,6 +22,7 @@ REQUIRED_KEYS = {
     "coordination_error_at_arrival_s", "settle_band_s", "settle_s", "events", "events_first_5s",
     "min_inter_event_s", "messages_sent", "periodic_messages", "message_ratio",
     "max_path_following_error_m", "min_separation_m", "sim_time_s", "wall_time_s", "seed",
+    "keepalives", "keepalives_sent", "keepalive_ratio", "messages_total", "messages_total_ratio",
 }
 
 
@@ -73,6 +74,7 @@ def test_coordination_recovers_within_8_s(event_run):
 def test_few_messages_and_no_zeno(event_run):
     _, s = event_run
     assert s["message_ratio"] <= 0.02
+    assert s["messages_total_ratio"] <= 0.02 and s["keepalives_sent"] > 0  # with keepalives
     assert all(gap is not None and gap > 0.05 for gap in s["min_inter_event_s"])
 
 
@@ -186,12 +188,24 @@ def test_command_line_overrides_are_recorded(tmp_path):
 
 @pytest.mark.parametrize(
     "flag,value",
-    [("--loss", "1.5"), ("--threshold-s", "-1"), ("--delay-s", "nan"), ("--airframe", "x")],
+    [("--loss", "1.5"), ("--threshold-s", "-1"), ("--delay-s", "nan"), ("--airframe", "x"),
+     ("--keepalive", "8:2")],
 )
 def test_bad_overrides_are_one_line_errors(tmp_path, capsys, flag, value):
     assert main(["simulate", str(PAPER), "--out", str(tmp_path), flag, value]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and flag in err[0]
+
+
+def test_keepalive_off_is_the_flight_without_repeats(tmp_path, event_run):
+    out = tmp_path / "run"
+    rc = main(["simulate", str(PAPER), "--out", str(out), "--keepalive", "off", "--no-figures"])
+    assert rc == 0
+    s, on = json.loads((out / "summary.json").read_text()), event_run[1]
+    assert s["keepalive"] is None and on["keepalive"]["first_s"] == 2.0
+    assert s["keepalives_sent"] == 0 and s["messages_total"] == s["messages_sent"]
+    assert s["events"] == on["events"]  # without loss the repeats change nothing
+    assert s["arrival_s"] == on["arrival_s"]
 
 
 def test_bus_loses_the_asked_fraction_and_delays_delivery(paper):
