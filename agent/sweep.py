@@ -4,7 +4,8 @@ A sweep spec (TOML) names lists of values per axis; the runs are the Cartesian p
 axes, each repeated for every seed. Every run is `cpf simulate` with those parameters, flown
 in memory (`agent.commands.simulate.simulate_in_memory`: the same flight and summary, no files),
 one row of the table per run. The periodic baseline is the axis `trigger = ["event",
-"periodic"]`; its runs ignore h, so the h axes are not multiplied into it.
+"periodic"]`; its runs ignore h and repeat nothing, so neither the h axes nor the keepalive
+axis are multiplied into it.
 
     [sweep]
     seeds = 20                  # 0..19, or a list of seeds; the bus's losses and random offsets
@@ -19,6 +20,7 @@ one row of the table per run. The periodic baseline is the axis `trigger = ["eve
     loss = [0.0, 0.3]           # message loss probability, in [0, 1)
     delay_s = [0.0]             # bus delay, seconds
     offset_sigma_m = [0.0]      # random extra initial offset per vehicle (east, north), metres
+    keepalive = ["default", "off", "0.5:4"]   # `cpf simulate --keepalive` values; absent: default
 
 Each run's seed seeds the bus and, with offset_sigma_m > 0, the offsets
 (numpy default_rng([seed, 1])); both are recorded in the row.
@@ -58,12 +60,15 @@ FIGURES = (
     "messages_sent",
     "message_ratio",
     "messages_lost",
+    "keepalives_sent",
+    "messages_total",
+    "messages_total_ratio",
     "max_path_following_error_m",
     "min_separation_m",
     "sim_time_s",
     "wall_time_s",
 )
-COLUMNS = ("run", "seed", "trigger", *NUMBER_AXES, *FIGURES)
+COLUMNS = ("run", "seed", "trigger", "keepalive", *NUMBER_AXES, *FIGURES)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,6 +76,7 @@ class SweepSpec:
     seeds: tuple[int, ...] = (0,)
     trigger: tuple[str, ...] = ("event",)
     axes: tuple[tuple[str, tuple[float, ...]], ...] = ()  # only the axes the spec names
+    keepalive: tuple[str, ...] = ("default",)
 
 
 def _numbers(where: str, key: str, value) -> tuple[float, ...]:
@@ -93,7 +99,7 @@ def parse_spec(data: dict, where: str) -> SweepSpec:
         extra = sorted(set(data) - {"sweep"})
         raise ConfigError(f"{where}: needs exactly one [sweep] table" + (
             f", not {extra}" if extra else ""))  # fmt: skip
-    unknown = sorted(set(table) - {"seeds", "trigger", *NUMBER_AXES})
+    unknown = sorted(set(table) - {"seeds", "trigger", "keepalive", *NUMBER_AXES})
     if unknown:
         raise ConfigError(f"{where}: unknown key {unknown[0]!r} in [sweep]")
     seeds = table.get("seeds", 1)
@@ -109,7 +115,22 @@ def parse_spec(data: dict, where: str) -> SweepSpec:
     if not trig or any(t not in ("event", "periodic") for t in trig):
         raise ConfigError(f'{where}: trigger must be "event", "periodic" or a list of them')
     axes = tuple((k, _numbers(where, k, table[k])) for k in NUMBER_AXES if k in table)
-    return SweepSpec(seeds, tuple(dict.fromkeys(trig)), axes)
+    kas = table.get("keepalive", ["default"])
+    kas = kas if isinstance(kas, list) else [kas]
+    if not kas or not all(isinstance(k, str) for k in kas):
+        raise ConfigError(f"{where}: keepalive must be a string or a non-empty list of strings")
+    for k in kas:
+        try:
+            _schedule(k)
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: keepalive {k!r}: {exc}") from None
+    return SweepSpec(seeds, tuple(dict.fromkeys(trig)), axes, tuple(dict.fromkeys(kas)))
+
+
+def _schedule(text: str):
+    from agent.commands.simulate import parse_keepalive
+
+    return parse_keepalive(None if text == "default" else text)
 
 
 def load_spec(path: str | Path) -> SweepSpec:
@@ -132,8 +153,10 @@ def runs(spec: SweepSpec, mission: Mission) -> list[dict]:
     for trig in spec.trigger:
         names = [k for k in NUMBER_AXES if k in axes and not (trig == "periodic" and k in H_AXES)]
         for combo in itertools.product(*(axes[k] for k in names)):
-            for seed in spec.seeds:
-                p = {**base, **dict(zip(names, combo, strict=True)), "trigger": trig, "seed": seed}
+            kas = spec.keepalive if trig == "event" else spec.keepalive[:1]  # nothing to repeat
+            for ka, seed in itertools.product(kas, spec.seeds):
+                p = {**base, **dict(zip(names, combo, strict=True)), "trigger": trig,
+                     "keepalive": ka, "seed": seed}  # fmt: skip
                 out.append({"run": len(out), **p})
     return out
 
@@ -163,7 +186,9 @@ def run_many(mission: Mission, ps: list[dict]) -> list[dict]:
 
     missions = [mission_for(mission, p) for p in ps]
     summaries = simulate_batch_in_memory(missions, [(p["loss"], p["delay_s"], p["seed"])
-                                                    for p in ps])  # fmt: skip
+                                                    for p in ps],
+                                         [_schedule(p.get("keepalive", "default"))
+                                          for p in ps])  # fmt: skip
     return [{**p, **{k: s.get(k) for k in FIGURES}} for p, s in zip(ps, summaries, strict=True)]
 
 
@@ -216,7 +241,7 @@ def draw_tradeoff(rows: list[dict], path: Path) -> Path:
                             "at first arrival (s)"), (axes[1], "arrival_spread_s",
                             "arrival spread (s)")):  # fmt: skip
         for group, style in ((ev, {}), (per, {"color": "k", "marker": "s"})):
-            pts = [(r["messages_sent"], r[key], r["c1"]) for r in group if r[key] is not None]
+            pts = [(r["messages_total"], r[key], r["c1"]) for r in group if r[key] is not None]
             if not pts:
                 continue
             x, y, c = (np.array(v, dtype=float) for v in zip(*pts, strict=True))
@@ -228,7 +253,7 @@ def draw_tradeoff(rows: list[dict], path: Path) -> Path:
                                 label="event-triggered")  # fmt: skip
                 fig.colorbar(sc, ax=ax, label="c1 (s)")
         ax.set_xscale("log")
-        ax.set_xlabel("messages sent per flight")
+        ax.set_xlabel("messages sent per flight (events and keepalives)")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
