@@ -196,3 +196,43 @@ def test_at_60_percent_loss_keepalives_keep_the_fleet_coordinated(paper_runs):
         assert s_on["arrival_spread_s"] <= 0.05
     worst_off = max(s["coordination_error_at_arrival_s"] for s in off[1:])
     assert worst_off > 0.05  # without repair, losses do show at arrival
+
+
+def test_the_sweep_compares_repair_with_none(tmp_path):
+    """`cpf sweep` with a keepalive axis: one row per schedule and seed (the periodic baseline
+    has nothing to repeat), keepalives apart from events in the table."""
+    import csv
+
+    from agent.cli import main
+
+    spec = tmp_path / "spec.toml"
+    spec.write_text('[sweep]\nseeds = [1, 2]\nloss = [0.6]\nkeepalive = ["default", "off"]\n'
+                    'trigger = ["event", "periodic"]\n')  # fmt: skip
+    out = tmp_path / "sweep"
+    assert main(["sweep", str(PAPER), str(spec), "--out", str(out), "--workers", "1"]) == 0
+    rows = list(csv.DictReader((out / "sweep.csv").read_text().splitlines()))
+    assert [(r["trigger"], r["keepalive"], r["seed"]) for r in rows] == [
+        ("event", "default", "1"), ("event", "default", "2"), ("event", "off", "1"),
+        ("event", "off", "2"), ("periodic", "default", "1"),
+        ("periodic", "default", "2")]  # fmt: skip
+    on, off = rows[:2], rows[2:4]
+    assert all(int(r["keepalives_sent"]) > 0 for r in on)
+    assert all(r["keepalives_sent"] == "0" and r["messages_total"] == r["messages_sent"]
+               for r in off + rows[4:])  # fmt: skip
+    err = [max(float(r["coordination_error_at_arrival_s"]) for r in g) for g in (on, off)]
+    assert err[0] < err[1]  # seeds 1, 2 at 60 % loss: 0.040 s repaired, 0.094 s without
+
+
+@pytest.mark.parametrize(
+    ("body", "message"),
+    [('[sweep]\nkeepalive = ["often"]\n', "keepalive 'often': --keepalive: off,"),
+     ("[sweep]\nkeepalive = [1]\n", "keepalive must be a string")],
+)
+def test_bad_keepalive_axes_are_one_line_errors(tmp_path, capsys, body, message):
+    from agent.cli import main
+
+    spec = tmp_path / "spec.toml"
+    spec.write_text(body)
+    assert main(["sweep", str(PAPER), str(spec), "--out", str(tmp_path / "o")]) != 0
+    err = capsys.readouterr().err.strip()
+    assert message in err and str(spec) in err and "\n" not in err

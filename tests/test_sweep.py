@@ -54,25 +54,6 @@ def test_rows_equal_individual_simulate_runs(tmp_path):
     assert len({r["messages_lost"] for r in rows}) > 1  # the seeds change the losses
 
 
-def test_keepalive_axis_compares_repair_with_none(tmp_path):
-    spec = tmp_path / "spec.toml"
-    spec.write_text('[sweep]\nseeds = [1, 2]\nloss = [0.6]\nkeepalive = ["default", "off"]\n'
-                    'trigger = ["event", "periodic"]\n')  # fmt: skip
-    out = tmp_path / "sweep"
-    assert main(["sweep", str(PAPER), str(spec), "--out", str(out), "--workers", "1"]) == 0
-    rows = list(csv.DictReader((out / "sweep.csv").read_text().splitlines()))
-    assert [(r["trigger"], r["keepalive"], r["seed"]) for r in rows] == [
-        ("event", "default", "1"), ("event", "default", "2"), ("event", "off", "1"),
-        ("event", "off", "2"), ("periodic", "default", "1"),
-        ("periodic", "default", "2")]  # fmt: skip
-    on, off = rows[:2], rows[2:4]
-    assert all(int(r["keepalives_sent"]) > 0 for r in on)
-    assert all(r["keepalives_sent"] == "0" and r["messages_total"] == r["messages_sent"]
-               for r in off + rows[4:])  # fmt: skip
-    err = [max(float(r["coordination_error_at_arrival_s"]) for r in g) for g in (on, off)]
-    assert err[0] < err[1]  # seeds 1, 2 at 60 % loss: 0.040 s repaired, 0.094 s without
-
-
 @pytest.mark.parametrize(
     ("body", "message"),
     [
@@ -84,8 +65,6 @@ def test_keepalive_axis_compares_repair_with_none(tmp_path):
         ("[sweep]\nc1 = [0.0]\n", "c1 must be positive"),
         ("[sweeps]\n", "needs exactly one [sweep] table"),
         ("[sweep\n", "not valid TOML"),
-        ('[sweep]\nkeepalive = ["often"]\n', "keepalive 'often': --keepalive: off,"),
-        ("[sweep]\nkeepalive = [1]\n", "keepalive must be a string"),
     ],
 )
 def test_bad_sweep_specs_are_one_line_errors(tmp_path, capsys, body, message):
