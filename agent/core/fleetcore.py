@@ -196,6 +196,7 @@ class FleetState(NamedTuple):  # a tuple: built every tick, cheaply
     ka_seq: np.ndarray  # (N,) int, of the last keepalive
     loss_seen_t_s: np.ndarray  # (N,) when a new sample last showed one had been lost
     misses_seen: np.ndarray  # (N,) int, cumulative
+    ka_check_t_s: float  # no keepalive is due before this (KeepaliveSchedule.earliest_due_t_s)
 
 
 class FleetTick(NamedTuple):
@@ -232,7 +233,7 @@ def fleet_start(params: FleetParams, t_s: float) -> FleetState:
         np.zeros(n, bool), np.zeros(n, int), full(n, float(t_s)), full(n, params.gamma0),
         full(n, params.gamma_dot0), np.zeros(e), full(e, -1), full(e, params.gamma0),
         full(e, params.gamma_dot0), np.zeros(n, int), np.zeros(n, int), full(n, -math.inf),
-        full(n, -1), full(n, -math.inf), np.zeros(n, int),
+        full(n, -1), full(n, -math.inf), np.zeros(n, int), -math.inf,
     )  # fmt: skip
 
 
@@ -309,7 +310,7 @@ def fleet_step(
     else:
         c1, c2, c3, periodic = params.per_vehicle[4:]
         h = c1 + c2 * np.exp(-c3 * t_s)
-    loss_seen, misses = state.loss_seen_t_s, state.misses_seen
+    loss_seen, misses, seen = state.loss_seen_t_s, state.misses_seen, False
     if held[0] is not state.held_t_s:  # something was received: did an estimate jump?
         ch = np.flatnonzero((held[0] != state.held_t_s) | (held[1] != state.held_seq))
         if ch.size:
@@ -322,6 +323,7 @@ def fleet_step(
             if miss.any():
                 loss_seen, misses = loss_seen.copy(), misses + np.bincount(rc[miss], minlength=n)
                 loss_seen[rc[miss]] = t_s
+                seen = True
     coupling = np.bincount(params.recv, weights=gamma[params.recv] - gh, minlength=params.n)
 
     pd, pd_dot, pd_ddot = params.trajectories.all(gamma)
@@ -343,11 +345,20 @@ def fleet_step(
     else:
         fire = self_error > h
     seq = state.seq + fire
-    if params.keepalive.enabled:
+    fired = bool(fire.any())
+    own = (np.where(fire, t_s, state.own_t_s), np.where(fire, gamma, state.own_gamma),
+           np.where(fire, gamma_dot, state.own_gamma_dot)) if fired else state[6:9]  # fmt: skip
+    # Keepalives: the schedule is asked only from the earliest time one can be due (what it
+    # would answer before is False), found again whenever its arguments change.
+    ka, ka_t, ka_seq, ka_check = np.zeros(n, bool), state.ka_t_s, state.ka_seq, state.ka_check_t_s
+    sent_ka = False
+    if t_s >= ka_check - 2e-9 or seen:  # a loss seen now may make one due at once
         ka = params.keepalive.due(t_s, state.own_t_s, state.ka_t_s, loss_seen) & ~fire
-        ka_t, ka_seq = np.where(ka, t_s, state.ka_t_s), state.ka_seq + ka
-    else:
-        ka, ka_t, ka_seq = np.zeros(params.n, bool), state.ka_t_s, state.ka_seq
+        sent_ka = bool(ka.any())
+        if sent_ka:
+            ka_t, ka_seq = np.where(ka, t_s, state.ka_t_s), state.ka_seq + ka
+    if fired or sent_ka or seen or ka_check == -math.inf:
+        ka_check = float(params.keepalive.earliest_due_t_s(t_s, own[0], ka_t, loss_seen).min())
     vel = pd_dot * gamma_dot[:, None]
     acc = pd_ddot * (gamma_dot**2)[:, None] + pd_dot * gamma_ddot[:, None]
     if some:
@@ -355,9 +366,7 @@ def fleet_step(
         vel, acc = np.where(keep, 0.0, vel), np.where(keep, 0.0, acc)
     new_state = FleetState(
         t_s, gamma, gamma_dot, u, arrived, seq,
-        np.where(fire, t_s, state.own_t_s), np.where(fire, gamma, state.own_gamma),
-        np.where(fire, gamma_dot, state.own_gamma_dot), *held, stale, bad, ka_t, ka_seq,
-        loss_seen, misses,
+        *own, *held, stale, bad, ka_t, ka_seq, loss_seen, misses, ka_check,
     )  # fmt: skip
     tick = FleetTick(
         t_s, gamma, gamma_dot, gamma_ddot, gamma_dot_d, alpha, e_pf,

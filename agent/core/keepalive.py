@@ -50,6 +50,7 @@ Public API:
     KeepaliveSchedule(first_s, max_interval_s, lossy_first_s, lossy_max_interval_s,
         lossy_hold_s, miss_factor): .due(t_s, last_event_t_s, last_keepalive_t_s,
         loss_seen_t_s) -> bool or (N,) bool; .missed(jump, h) -> bool or (N,) bool;
+        .earliest_due_t_s(same arguments) (a lower bound of the next due time);
         KeepaliveSchedule.off(); .enabled
     DEFAULT_KEEPALIVE (the module constants), KEEPALIVE_OFF
 """
@@ -104,6 +105,17 @@ class KeepaliveSchedule:
         gap = np.minimum(np.maximum(ref - last_event_t_s, first), longest)
         due = t_s - ref >= gap - _EPS_S
         return bool(due) if np.ndim(due) == 0 else due
+
+    def earliest_due_t_s(self, t_s, last_event_t_s, last_keepalive_t_s, loss_seen_t_s):
+        """A time before which `due` is False as long as neither an event, a keepalive nor a
+        new loss seen changes its arguments (the vectorised fleet asks `due` only from then
+        on): the sparse gap, or the smaller of both while loss is seen (its hold may end)."""
+        ref = np.maximum(last_event_t_s, last_keepalive_t_s)
+        since = ref - last_event_t_s
+        quiet = np.minimum(np.maximum(since, self.first_s), self.max_interval_s)
+        lossy = np.minimum(np.maximum(since, self.lossy_first_s), self.lossy_max_interval_s)
+        return ref + np.where(t_s - loss_seen_t_s <= self.lossy_hold_s,
+                              np.minimum(quiet, lossy), quiet)  # fmt: skip
 
     def missed(self, jump, h, lanes=None):
         """Whether an estimate's jump at a new sample says the receiver had lost one (`lanes`:
