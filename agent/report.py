@@ -92,6 +92,12 @@ def _event_times(log: FlightLog) -> np.ndarray:
     return t[1:][s[1:] > 0.5]
 
 
+def _keepalive_times(log: FlightLog) -> np.ndarray:
+    if "tx_keepalives" not in log.columns or len(log) < 2:
+        return np.zeros(0)
+    return log["t_s"][1:][np.diff(log["tx_keepalives"]) > 0.5]
+
+
 def _keepalives(log: FlightLog) -> int:
     """Keepalives the log's vehicle sent (its cumulative `tx_keepalives`; 0 without one)."""
     if "tx_keepalives" not in log.columns or not len(log):
@@ -318,18 +324,22 @@ def draw_figures(mission: Mission, logs: dict[int, FlightLog], out_dir: str | Pa
     save(fig, "path_following_error.png")
 
     fig, ax = plt.subplots(figsize=(8, 0.5 * len(ids) + 1.8))
-    counts = []
+    counts, repeats = [], []
     for i in ids:
-        ev = _event_times(logs[i])
+        ev, ka = _event_times(logs[i]), _keepalive_times(logs[i])
         counts.append(ev.size)
+        repeats.append(ka.size)
         ax.scatter(ev, np.full(ev.size, i), marker="|", s=140, color=colours[i])
-    ax.set_yticks(ids, [f"{i} ({c})" for i, c in zip(ids, counts, strict=True)])
+        ax.scatter(ka, np.full(ka.size, i - 0.25), marker="|", s=40, color="0.55")
+    ax.set_yticks(ids, [f"{i} ({c}" + (f" + {k}" if k else "") + ")"
+                        for i, c, k in zip(ids, counts, repeats, strict=True)])  # fmt: skip
     ax.set_ylim(min(ids) - 0.7, max(ids) + 0.7)
     ax.set_xlim(min(float(logs[i]["t_s"][0]) for i in ids),
                 max(float(logs[i]["t_s"][-1]) for i in ids))
     ax.set_xlabel("mission time t (s)")
-    ax.set_ylabel("vehicle (events)")
-    ax.set_title("Event-triggered transmission instants")
+    ax.set_ylabel("vehicle (events + keepalives)" if any(repeats) else "vehicle (events)")
+    ax.set_title("Event-triggered transmission instants" + (
+        " (grey: keepalives)" if any(repeats) else ""))  # fmt: skip
     ax.grid(axis="x", alpha=0.3)
     save(fig, "events.png")
     return paths
