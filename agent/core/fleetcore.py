@@ -315,11 +315,11 @@ def fleet_step(
         ch = np.flatnonzero((held[0] != state.held_t_s) | (held[1] != state.held_seq))
         if ch.size:
             rc = params.recv[ch]
-            xo, vo = propagate_many(params.pace, b if np.ndim(b) == 0 else b[rc],
+            xo, vo = propagate_many(params.pace, b if np.ndim(b) == 0 else np.asarray(b)[rc],
                                     state.held_gamma[ch], state.held_gamma_dot[ch],
                                     state.held_t_s[ch], t_s)  # fmt: skip
             jump = np.abs(gh[ch] - _clamped(params, xo, vo)[0])
-            miss = params.keepalive.missed(jump, h if np.ndim(h) == 0 else h[rc], rc)
+            miss = params.keepalive.missed(jump, h if np.ndim(h) == 0 else np.asarray(h)[rc], rc)
             if miss.any():
                 loss_seen, misses = loss_seen.copy(), misses + np.bincount(rc[miss], minlength=n)
                 loss_seen[rc[miss]] = t_s
