@@ -29,6 +29,7 @@ Public API (pure):
 from __future__ import annotations
 
 import bisect
+import contextlib
 import dataclasses
 import math
 from dataclasses import dataclass
@@ -51,34 +52,40 @@ from protocol.mission import Gains, Mission, Trigger
 
 @lru_cache(maxsize=32)
 def _table(pace: PaceSchedule):
-    """The schedule's segments as arrays: start, end, rate at start, slope, finite start."""
+    """The schedule's segments as arrays: start, end, rate at start, slope, finite start, and
+    whether any segment ramps."""
     starts = np.asarray(pace._starts, dtype=float)
     ends = np.append(starts[1:], math.inf)
     rate0 = np.array([s.rate0 for s in pace._segs])
     slope = np.array([s.slope for s in pace._segs])
-    return starts, ends, rate0, slope, np.where(np.isfinite(starts), starts, 0.0)
+    return (starts, ends, rate0, slope, np.where(np.isfinite(starts), starts, 0.0),
+            bool(slope.any()))  # fmt: skip
 
 
 def propagate_many(pace: PaceSchedule, b, x0, v0, t0_s, t1_s: float, u=0.0):
     """`pace.propagate` for (n,) arrays from their times `t0_s` to the common time `t1_s`: the
     same segments in the same order, element by element (pass j runs every element's j-th
     segment of [t0, t1]; usually one pass)."""
-    starts, ends, rate0, slope, start_fin = _table(pace)
-    ramps = bool(slope.any())
+    starts, ends, rate0, slope, start_fin, ramps = _table(pace)
     x, v = np.array(x0, dtype=float), np.array(v0, dtype=float)
-    t0 = np.broadcast_to(np.asarray(t0_s, dtype=float), x.shape)
+    t0 = np.asarray(t0_s, dtype=float)
+    if t0.shape != x.shape:
+        t0 = np.broadcast_to(t0, x.shape)
     t1 = float(t1_s)
     ub = np.asarray(u, dtype=float) / b
     back = t0 > t1
+    some_back = bool(back.any())
     k0 = np.searchsorted(starts, t0, side="right") - 1
     k1 = np.maximum(k0, bisect.bisect_left(pace._starts, t1) - 1)
     span = k1 - k0  # 0 where back
+    passes = int(span.max(initial=0)) + 1
     top = len(starts) - 1
-    with np.errstate(all="ignore"):  # lanes past their last segment compute garbage, unused
-        for j in range(int(span.max(initial=0)) + 1):
+    # Lanes past their last segment compute garbage, unused; so may the back lanes.
+    with np.errstate(all="ignore") if passes > 1 or some_back else contextlib.nullcontext():
+        for j in range(passes):
             k = k0 if j == 0 else np.minimum(k0 + j, top)
             a = t0 if j == 0 else starts[k]
-            c = np.where(k == k1, t1, ends[k]) if j or span.any() else t1
+            c = np.where(k == k1, t1, ends[k]) if passes > 1 else t1
             sl = slope[k] if ramps else 0.0
             ra = np.where(sl != 0.0, rate0[k] + sl * (a - start_fin[k]), rate0[k]) if ramps \
                 else rate0[k]  # fmt: skip
@@ -88,7 +95,7 @@ def propagate_many(pace: PaceSchedule, b, x0, v0, t0_s, t1_s: float, u=0.0):
             else:
                 live = j <= span
                 x, v = np.where(live, xs, x), np.where(live, vs, v)
-    for n in np.flatnonzero(back):  # samples stamped in the future: rare, the scalar form
+    for n in np.flatnonzero(back) if some_back else ():  # stamped in the future: rare, scalar
         uu = float(np.broadcast_to(u, x.shape)[n])
         bb = float(np.broadcast_to(b, x.shape)[n])
         x[n], v[n] = propagate(pace, bb, float(x0[n]), float(v0[n]), float(t0[n]), t1, uu)
