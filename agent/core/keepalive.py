@@ -26,7 +26,7 @@ mission, ≤ 1.8 h with 0.1 s of delay. A receiver that missed an event jumps by
 carried, 2–7 h at 30–60 % loss. So a jump > miss_factor·h (`missed`) means "I lost something";
 the vehicle takes the network to be lossy and repeats its own samples densely.
 
-Why (figures from `cpf simulate configs/missions/paper.toml`, seeds 1–5; the defaults are the
+Why (figures from `cpf simulate configs/missions/paper.toml --loss L --seed S`; the defaults are the
 module constants below; the mission fields proposed for them are in [coordination]:
 keepalive_first_s, keepalive_max_interval_s, keepalive_lossy_first_s,
 keepalive_lossy_max_interval_s, keepalive_lossy_hold_s, keepalive_miss_factor):
@@ -39,9 +39,26 @@ keepalive_lossy_max_interval_s, keepalive_lossy_hold_s, keepalive_miss_factor):
   would double the traffic (1.41 % + 1.84 % of a 50 Hz broadcast). The sparse schedule (2 s,
   doubling to 8 s) costs 0.41 % there and repairs the long silences.
 - At 60 % loss no fixed schedule within 2 % keeps the coordination error at arrival below
-  0.05 s on every seed (0.5:4 → 0.062 s at 3.2 %; 2:8 → 0.119 s); a dense repeat does (0.5 s
-  constant: 0.033 s, but 4.6 % without loss). Detecting loss gives each regime its schedule.
-Alternatives measured are listed in the report of the keepalive branch.
+  0.05 s on every seed (the undisturbed fleet's own is 0.039 s); a dense repeat does, but
+  costs as much without loss. Detecting loss gives each regime its schedule:
+
+  schedule (`--keepalive`)   no loss: total   60 %: error at arrival     30 %: spread
+                             (events 1.41 %)  max s1-5 / s1-20, total %   max s1-5
+  off                        1.41 %           0.094 / 0.118, 1.31 %      0.031 s
+  0.5:4 (fixed)              3.24 %           0.062 / -,     3.03 %      0.039 s
+  1:4                        2.36 %           0.055 / -,     2.24 %      0.043 s
+  2:8                        1.82 %           0.119 / -,     1.71 %      0.041 s
+  0.5:0.5 (2 Hz repeat)      4.59 %           0.033 / 0.058, 4.56 %      0.032 s
+  2:8/0.5:4                  1.82 %           0.046 / 0.114, 2.88 %      0.039 s
+  2:8/0.5:1                  1.82 %           0.048 / 0.096, 3.06 %      0.035 s
+  2:8/0.5:0.5 (default)      1.82 %           0.040 / 0.054, 3.74 %      0.039 s
+  2:8/0.1:0.5                1.82 %           - / 0.062,     5.39 %      (s1-20) 0.042 s
+  (the default's hold and factor: seeds 1-5, hold 5 s 0.059, 20 s 0.060; seeds 1-20, hold
+  30 s 0.060, miss factor 1.5 0.061, 3 0.147: at 3 most single misses go unseen)
+  `cpf sweep` with a `keepalive = [...]` axis re-measures any of these.
+- Delay is not loss as long as a delivered event's jump stays below miss_factor·h: at 0.2 s
+  of delay without loss vehicles take delay for loss (keepalives 0.90 % instead of 0.41 %).
+- A vehicle with no in-neighbour never sees a loss and keeps the sparse schedule.
 
 Pure and array-friendly: `due` and `missed` take floats or (N,) arrays (parameters may be
 per-lane arrays too, a batch of fleets); "off" is first_s = lossy_first_s = inf.
