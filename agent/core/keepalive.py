@@ -27,9 +27,10 @@ carried, 2–7 h at 30–60 % loss. So a jump > miss_factor·h (`missed`) means 
 the vehicle takes the network to be lossy and repeats its own samples densely.
 
 Why (figures from `cpf simulate configs/missions/paper.toml --loss L --seed S`; the defaults are the
-module constants below; the mission fields proposed for them are in [coordination]:
-keepalive_first_s, keepalive_max_interval_s, keepalive_lossy_first_s,
-keepalive_lossy_max_interval_s, keepalive_lossy_hold_s, keepalive_miss_factor):
+module constants below; the mission fields proposed for them, shared by every vehicle as h is,
+are in [trigger]: keepalive_first_s (0: off), keepalive_max_interval_s,
+keepalive_lossy_first_s, keepalive_lossy_max_interval_s, keepalive_lossy_hold_s,
+keepalive_miss_factor):
 - An event is sent because receivers' estimates are about to be wrong by more than h; right
   after it the sender cannot know who missed it. Backing off puts the repeats where a miss is
   most likely still uncorrected and costs log2(T/first_s) per silence of length T, not T·rate;
@@ -54,7 +55,7 @@ keepalive_lossy_max_interval_s, keepalive_lossy_hold_s, keepalive_miss_factor):
   2:8/0.5:0.5 (default)      1.82 %           0.040 / 0.054, 3.74 %      0.039 s
   2:8/0.1:0.5                1.82 %           - / 0.062,     5.39 %      (s1-20) 0.042 s
   (the default's hold and factor: seeds 1-5, hold 5 s 0.059, 20 s 0.060; seeds 1-20, hold
-  30 s 0.060, miss factor 1.5 0.061, 3 0.147: at 3 most single misses go unseen)
+  30 s 0.060, miss factor 1.5 0.061, 3 0.147)
   `cpf sweep` with a `keepalive = [...]` axis re-measures any of these.
 - Delay is not loss as long as a delivered event's jump stays below miss_factor·h: at 0.2 s
   of delay without loss vehicles take delay for loss (keepalives 0.90 % instead of 0.41 %).
