@@ -73,6 +73,11 @@ def propagate_many(pace: PaceSchedule, b, x0, v0, t0_s, t1_s: float, u=0.0):
         t0 = np.broadcast_to(t0, x.shape)
     t1 = float(t1_s)
     ub = np.asarray(u, dtype=float) / b
+    k = bisect.bisect_left(pace._starts, t1) - 1
+    if x.size and starts[k] <= t0.min() and t0.max() <= t1:  # all in t1's segment: one pass
+        sl = slope[k] if ramps else 0.0
+        ra = rate0[k] + sl * (t0 - start_fin[k]) if sl != 0.0 else rate0[k]
+        return _segment_step(x, v, ra + ub, sl, b, t1 - t0, np.exp)
     back = t0 > t1
     some_back = bool(back.any())
     k0 = np.searchsorted(starts, t0, side="right") - 1
