@@ -1,6 +1,7 @@
 """The headless fleet flown vehicle by vehicle: the reference the vectorised fleet is held to.
 
-Each vehicle as its agent flies it: its own `VehicleCoordinator` and the scalar guidance of
+Each vehicle as its agent flies it: its own `VehicleCoordinator` (publishing its events and
+the keepalives `Tick.keepalive` asks for, as the agent's tick should) and the scalar guidance of
 `agent.runtime.guidance` (run-up, e_PF integral, braking), one `FlightLogWriter` row per tick,
 its own model state. `agent.headless.run_fleet` flies the same fleet with every vehicle stepped
 at once; tests/test_headless_vector.py holds the two to the same logs. Slower (one Python

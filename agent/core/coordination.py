@@ -9,11 +9,11 @@ same estimator of itself and transmits (γ_i, γ̇_i) when |γ̂_i − γ_i| > h
 ("event" trigger), or on every tick ("periodic" baseline). Between events it repeats its last
 event sample unchanged as a keepalive on the backing-off schedule of `agent.core.keepalive`
 (`Tick.keepalive`; densely while this vehicle has recently seen one of its estimates jump by
-more than a lost sample would explain), so a receiver that lost the event is repaired; a
-receiver replaces the
-sample it holds only by one stamped later (a repeat of what it holds is a no-op, an older
-sample never replaces a newer one). Between ticks the coupling term
-u = −a Σ(γ_i − γ̂_j) + ᾱ_i is held and (γ, γ̇) is advanced exactly, so ticks may be irregular.
+more than a delivered event explains: it lost one), so a receiver that lost the event is
+repaired. A receiver replaces the sample it holds only by one stamped later: a repeat of what
+it holds is a no-op, an older sample never replaces a newer one, whatever the sequence
+numbers. Between ticks the coupling term u = −a Σ(γ_i − γ̂_j) + ᾱ_i is held and (γ, γ̇) is
+advanced exactly, so ticks may be irregular.
 γ is clamped at t_f: on reaching it the vehicle is `arrived` for good, holds p_d(t_f) and
 γ̇ = γ̈ = 0; estimates of neighbours are clamped at t_f as well. Before anything is heard from a
 neighbour its estimate is the mission's initial condition (γ = 0, γ̇ = γ̇_d(0) at t = 0)
