@@ -26,13 +26,13 @@ by vehicle with the agent's own objects; tests hold the two to the same logs.
 
 A sample published at t_k is delivered to each in-neighbour, lost with probability `loss`
 (independently per receiver, seeded), at t_k + delay_s, and never before the next tick;
-receivers propagate it from its own time, so delay is compensated. Keepalives (each vehicle
-repeating its last event sample on `agent.core.keepalive`'s schedule; `keepalive=KEEPALIVE_OFF`
-sends none) go the same way, with the same draws, stamped with the sample's own time.
+receivers propagate it from its own time, so delay is compensated. The run ends when the last
+vehicle has held `arrival_hold_s` (or its braking, if longer) after its arrival, as the agent
+does before landing; every log covers the same ticks. Or it ends at `max_time_factor`·t_f.
 
-The run ends when the last vehicle has held `arrival_hold_s` (or its braking, if longer)
-after its arrival, as the agent does before landing; every log covers the same ticks. Or it
-ends at `max_time_factor`·t_f.
+Keepalives (each vehicle repeating its last event sample on `agent.core.keepalive`'s
+schedule; `keepalive=KEEPALIVE_OFF` sends none) go the same way, with the same draws,
+stamped with the sample's own time.
 
 What the agent does and this does not: lifecycle (arm, takeoff, staging, START), safety
 limits, MAVLink/MAVSDK and Zenoh, latency extrapolation (here the position is exact at t_k).
