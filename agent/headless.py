@@ -43,7 +43,7 @@ Public API:
     FleetRun (result: out_dir, sim_time_s, wall_time_s, messages (events and keepalives),
         keepalives_sent, ...)
     run_fleet(mission, out_dir, *, loss=0.0, delay_s=0.0, seed=0, model=None, tuning=None,
-              max_time_factor=2.0, keepalive=DEFAULT_KEEPALIVE) -> FleetRun
+              max_time_factor=2.0, keepalive=None) -> FleetRun   (None: the mission's)
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ import numpy as np
 
 from agent.core.coordination import Sample, Setpoint
 from agent.core.fleetcore import FleetParams, Received, fleet_start, fleet_step
-from agent.core.keepalive import DEFAULT_KEEPALIVE, KeepaliveSchedule
+from agent.core.keepalive import KeepaliveSchedule
 from agent.headless_guidance import FleetGuidance, fleet_logs, write_flight_logs
 from agent.runtime.config import FlightTuning
 from protocol.mission import Mission
@@ -202,7 +202,7 @@ def run_fleet(
     tuning: FlightTuning | None = None,
     max_time_factor: float = 2.0,
     keep_logs: bool = False,
-    keepalive: KeepaliveSchedule = DEFAULT_KEEPALIVE,
+    keepalive: KeepaliveSchedule | None = None,
 ) -> FleetRun:
     """Fly `mission` headless and write flight-<id>.csv for every vehicle into `out_dir`
     (`out_dir` None: write nothing; `keep_logs`: the logs in memory in `FleetRun.logs`)."""
@@ -223,16 +223,16 @@ def run_batch(
     tuning: FlightTuning | None = None,
     max_time_factor: float = 2.0,
     out_dirs: list[Path | None] | None = None,
-    keepalives: list[KeepaliveSchedule] | None = None,
+    keepalives: list[KeepaliveSchedule | None] | None = None,
 ) -> list[FleetRun]:
     """Fly independent fleets of one mission geometry (the same paths, pace and t_f; gains,
     thresholds, trigger kinds and offsets may differ) as one vectorised fleet, each with its
     own bus (loss, delay_s, seed) and its own end; each run exactly as alone. The logs of run
     r are kept in memory and, if `out_dirs[r]`, written there; wall_time_s is the batch's
-    wall time shared out evenly. `keepalives`: each run's schedule (default: the default)."""
+    wall time shared out evenly. `keepalives`: each run's schedule (None: its mission's)."""
     wall0 = time.perf_counter()
     tuning = tuning or FlightTuning()
-    kas = keepalives or [DEFAULT_KEEPALIVE] * len(missions)
+    kas = keepalives or [None] * len(missions)
     fleets = [FleetParams.from_mission(m, ka) for m, ka in zip(missions, kas, strict=True)]
     params = fleets[0] if len(fleets) == 1 else FleetParams.batch(fleets)
     nets = [FleetBus(f, *b) for f, b in zip(fleets, buses, strict=True)]

@@ -9,7 +9,7 @@ call chain per vehicle and tick); kept as the definition of what the vectorised 
 
 Public API:
     run_fleet_per_vehicle(mission, out_dir, *, loss=0.0, delay_s=0.0, seed=0, model=None,
-                          tuning=None, max_time_factor=2.0, keepalive=DEFAULT_KEEPALIVE)
+                          tuning=None, max_time_factor=2.0, keepalive=None)
         -> FleetRun
 """
 
@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from agent.core.coordination import Sample, Setpoint, VehicleCoordinator
-from agent.core.keepalive import DEFAULT_KEEPALIVE, KeepaliveSchedule
+from agent.core.keepalive import KeepaliveSchedule
 from agent.flightlog import FlightLogWriter, log_path
 from agent.headless import FleetRun, InMemoryBus
 from agent.headless_guidance import LOG_EXTRA_COLUMNS
@@ -46,7 +46,7 @@ class _Flyer:
         vid: int,
         tuning: FlightTuning,
         path: Path,
-        keepalive: KeepaliveSchedule = DEFAULT_KEEPALIVE,
+        keepalive: KeepaliveSchedule | None = None,
     ) -> None:
         self.coord = VehicleCoordinator(mission, vid, keepalive)
         self.envelope = mission.envelope
@@ -135,7 +135,7 @@ def run_fleet_per_vehicle(
     model: VehicleModel | None = None,
     tuning: FlightTuning | None = None,
     max_time_factor: float = 2.0,
-    keepalive: KeepaliveSchedule = DEFAULT_KEEPALIVE,
+    keepalive: KeepaliveSchedule | None = None,
 ) -> FleetRun:
     """Fly `mission` headless and write flight-<id>.csv for every vehicle into `out_dir`."""
     wall0 = time.perf_counter()

@@ -10,7 +10,12 @@ from conftest import line_mission
 
 from agent.commands.simulate import parse_keepalive, simulate_batch_in_memory
 from agent.core.coordination import Sample, VehicleCoordinator, vehicle_trajectory
-from agent.core.keepalive import DEFAULT_KEEPALIVE, KEEPALIVE_OFF, KeepaliveSchedule
+from agent.core.keepalive import (
+    DEFAULT_KEEPALIVE,
+    KEEPALIVE_OFF,
+    KeepaliveSchedule,
+    schedule_for,
+)
 from protocol.errors import ConfigError
 from protocol.mission import load_mission
 from sim.pointmass import PointMass
@@ -153,8 +158,19 @@ def test_an_estimate_jump_beyond_twice_h_counts_as_a_loss_and_densifies_repeats(
     assert tick.misses_seen == 1 and c.state.loss_seen_t_s == 0.6
 
 
+def test_the_missions_trigger_gives_the_schedule_where_it_names_one():
+    from types import SimpleNamespace
+
+    paper = load_mission(PAPER)
+    assert schedule_for(paper.trigger) is DEFAULT_KEEPALIVE  # no keepalive_* fields yet
+    assert schedule_for(SimpleNamespace(keepalive_first_s=0.0)) == KEEPALIVE_OFF
+    mine = schedule_for(SimpleNamespace(keepalive_first_s=1.0, keepalive_lossy_hold_s=3.0))
+    assert (mine.first_s, mine.max_interval_s, mine.lossy_hold_s) == (1.0, 8.0, 3.0)
+    assert VehicleCoordinator(paper, 1).params.keepalive is DEFAULT_KEEPALIVE
+
+
 def test_keepalive_option_parses_and_refuses_nonsense():
-    assert parse_keepalive(None) == DEFAULT_KEEPALIVE
+    assert parse_keepalive(None) is None  # the mission's
     assert parse_keepalive("off") == KEEPALIVE_OFF and not KEEPALIVE_OFF.enabled
     assert parse_keepalive("1:4") == KeepaliveSchedule.fixed(1.0, 4.0)
     assert parse_keepalive("2:8/0.25:1").lossy_first_s == 0.25

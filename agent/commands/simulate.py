@@ -27,7 +27,6 @@ import math
 from pathlib import Path
 
 from agent.core.keepalive import (
-    DEFAULT_KEEPALIVE,
     KEEPALIVE_BOUNDS_S,
     KEEPALIVE_FIRST_S,
     KEEPALIVE_LOSSY_FIRST_S,
@@ -35,6 +34,7 @@ from agent.core.keepalive import (
     KEEPALIVE_MAX_INTERVAL_S,
     KEEPALIVE_OFF,
     KeepaliveSchedule,
+    schedule_for,
 )
 from agent.options import add_renamed
 from protocol.errors import ConfigError
@@ -110,12 +110,12 @@ def apply_overrides(mission: Mission, trigger: str | None, h: float | None) -> M
     return dataclasses.replace(mission, trigger=trig)
 
 
-def parse_keepalive(text: str | None) -> KeepaliveSchedule:
-    """--keepalive's value: None (the default schedule), "off", "FIRST_S:MAX_S" (one schedule
+def parse_keepalive(text: str | None) -> KeepaliveSchedule | None:
+    """--keepalive's value: None (the mission's schedule), "off", "FIRST_S:MAX_S" (one schedule
     whatever the loss) or "FIRST_S:MAX_S/LOSSY_FIRST_S:LOSSY_MAX_S" (the sparse and the dense
     schedule, the default hold and miss factor)."""
     if text is None:
-        return DEFAULT_KEEPALIVE
+        return None
     if text.strip().lower() == "off":
         return KEEPALIVE_OFF
     lo, hi = KEEPALIVE_BOUNDS_S
@@ -158,12 +158,13 @@ def _checked(loss: float, delay_s: float, seed: int, airframe: str | None) -> st
 
 
 def _fly(mission, out, loss, delay_s, seed, start_moving, model, airframe, keep_logs=False,
-         keepalive=DEFAULT_KEEPALIVE):  # fmt: skip
+         keepalive=None):  # fmt: skip
     """(the run, the summary's extras) of one headless flight."""
     from agent.headless import run_fleet
     from agent.runtime.config import FlightTuning
 
     airframe_name = _checked(loss, delay_s, seed, airframe)
+    keepalive = schedule_for(mission.trigger) if keepalive is None else keepalive
     run = run_fleet(
         mission,
         out,
@@ -179,7 +180,7 @@ def _fly(mission, out, loss, delay_s, seed, start_moving, model, airframe, keep_
 
 
 def _extra(mission: Mission, run, model: str, airframe_name: str, start_moving: bool,
-           keepalive: KeepaliveSchedule = DEFAULT_KEEPALIVE) -> dict:  # fmt: skip
+           keepalive: KeepaliveSchedule) -> dict:  # fmt: skip
     t = mission.trigger
     return {
         "seed": run.seed,
@@ -198,7 +199,7 @@ def _extra(mission: Mission, run, model: str, airframe_name: str, start_moving: 
 def simulate_batch_in_memory(
     missions: list[Mission],
     buses: list[tuple[float, float, int]],
-    keepalives: list[KeepaliveSchedule] | None = None,
+    keepalives: list[KeepaliveSchedule | None] | None = None,
 ) -> list[dict]:
     """`simulate_in_memory` of each (mission, (loss, delay_s, seed)), flown as one batch
     (agent.headless.run_batch: one geometry; the point mass, the default airframe, moving
@@ -208,7 +209,8 @@ def simulate_batch_in_memory(
     name = ""
     for loss, delay_s, seed in buses:
         name = _checked(loss, delay_s, seed, None)
-    kas = keepalives or [DEFAULT_KEEPALIVE] * len(missions)
+    kas = [schedule_for(m.trigger) if ka is None else ka
+           for m, ka in zip(missions, keepalives or [None] * len(missions), strict=True)]
     runs = run_batch(missions, buses, model=MODELS["pointmass"](None), keepalives=kas)
     return [_summary(m, r, _extra(m, r, "pointmass", name, True, ka))
             for m, r, ka in zip(missions, runs, kas, strict=True)]  # fmt: skip
@@ -225,7 +227,7 @@ def simulate(
     figures: bool = True,
     model: str = "pointmass",
     airframe: str | None = None,
-    keepalive: KeepaliveSchedule = DEFAULT_KEEPALIVE,
+    keepalive: KeepaliveSchedule | None = None,
 ) -> dict:
     import multiprocessing
 
@@ -316,7 +318,7 @@ def simulate_in_memory(
     start_moving: bool = True,
     model: str = "pointmass",
     airframe: str | None = None,
-    keepalive: KeepaliveSchedule = DEFAULT_KEEPALIVE,
+    keepalive: KeepaliveSchedule | None = None,
 ) -> dict:
     """The summary `simulate` would write, from the logs in memory (nothing written)."""
     run, extra = _fly(mission, None, loss, delay_s, seed, start_moving, model, airframe, True,

@@ -21,7 +21,7 @@ propagated. Units: γ in seconds of mission time; t_s in seconds of mission time
 
 Public API (pure: no clock, no I/O; the runtime and `cpf simulate` call exactly this):
     Sample(vehicle_id, seq, t_s, gamma, gamma_dot)           what goes on the wire
-    CoordinatorParams.from_mission(mission, vehicle_id, keepalive=DEFAULT_KEEPALIVE)
+    CoordinatorParams.from_mission(mission, vehicle_id, keepalive=None)   (None: the mission's)
     coordinator_start(params, t_s) -> (CoordinatorState, Sample)      the initial transmission
     coordinator_step(params, state, t_s, pos_enu_m, received) -> (CoordinatorState, Tick)
     VehicleCoordinator(mission, vehicle_id, keepalive=...): .start(t_s) -> Sample,
@@ -43,7 +43,7 @@ from typing import NamedTuple
 import numpy as np
 
 from agent.core.bezier import Bezier
-from agent.core.keepalive import DEFAULT_KEEPALIVE, KeepaliveSchedule
+from agent.core.keepalive import DEFAULT_KEEPALIVE, KeepaliveSchedule, schedule_for
 from agent.core.pace import PaceSchedule, propagate
 from protocol.mission import Gains, Mission, Trigger
 
@@ -113,7 +113,7 @@ class CoordinatorParams:
 
     @classmethod
     def from_mission(
-        cls, mission: Mission, vehicle_id: int, keepalive: KeepaliveSchedule = DEFAULT_KEEPALIVE
+        cls, mission: Mission, vehicle_id: int, keepalive: KeepaliveSchedule | None = None
     ) -> CoordinatorParams:
         pace = PaceSchedule.from_spec(mission.pace)
         return cls(
@@ -126,7 +126,7 @@ class CoordinatorParams:
             trajectory=vehicle_trajectory(mission, vehicle_id),
             gamma0=0.0,
             gamma_dot0=pace.rate(0.0),
-            keepalive=keepalive,
+            keepalive=schedule_for(mission.trigger) if keepalive is None else keepalive,
         )
 
 
@@ -354,7 +354,7 @@ class VehicleCoordinator:
     """The coordination core of one vehicle: `start` once, then `step` every control tick."""
 
     def __init__(
-        self, mission: Mission, vehicle_id: int, keepalive: KeepaliveSchedule = DEFAULT_KEEPALIVE
+        self, mission: Mission, vehicle_id: int, keepalive: KeepaliveSchedule | None = None
     ) -> None:
         self.params = CoordinatorParams.from_mission(mission, vehicle_id, keepalive)
         self.state: CoordinatorState | None = None

@@ -18,7 +18,7 @@ keepalive (`agent.core.keepalive`, the same schedule `coordinator_step` applies)
 keepalive` says who, with (ka_seq, own_t_s, own_gamma, own_gamma_dot) of the new state.
 
 Public API (pure):
-    FleetParams.from_mission(mission, keepalive=DEFAULT_KEEPALIVE)
+    FleetParams.from_mission(mission, keepalive=None)   (None: the mission's schedule)
     fleet_start(params, t_s) -> FleetState        (every vehicle's initial transmission is seq 0)
     fleet_step(params, state, t_s, pos_enu_m (N, 3), received: Received | None)
         -> (FleetState, FleetTick)
@@ -45,7 +45,7 @@ from agent.core.coordination import (
     threshold,
     vehicle_trajectory,
 )
-from agent.core.keepalive import DEFAULT_KEEPALIVE, KeepaliveSchedule
+from agent.core.keepalive import DEFAULT_KEEPALIVE, KeepaliveSchedule, schedule_for
 from agent.core.pace import PaceSchedule, _segment_step, propagate
 from protocol.mission import Gains, Mission, Trigger
 
@@ -154,8 +154,9 @@ class FleetParams:
 
     @classmethod
     def from_mission(
-        cls, mission: Mission, keepalive: KeepaliveSchedule = DEFAULT_KEEPALIVE
+        cls, mission: Mission, keepalive: KeepaliveSchedule | None = None
     ) -> FleetParams:
+        keepalive = schedule_for(mission.trigger) if keepalive is None else keepalive
         pace = PaceSchedule.from_spec(mission.pace)
         ids = mission.ids
         index = {vid: n for n, vid in enumerate(ids)}

@@ -71,6 +71,8 @@ Public API:
         .earliest_due_t_s(same arguments) (a lower bound of the next due time);
         KeepaliveSchedule.off(); .enabled
     DEFAULT_KEEPALIVE (the module constants), KEEPALIVE_OFF
+    schedule_for(trigger) -> the mission's schedule (its [trigger] fields, once the schema has
+        them; until then DEFAULT_KEEPALIVE)
 """
 
 from __future__ import annotations
@@ -147,3 +149,16 @@ class KeepaliveSchedule:
 
 DEFAULT_KEEPALIVE = KeepaliveSchedule()
 KEEPALIVE_OFF = KeepaliveSchedule.off()
+_FIELDS = ("first_s", "max_interval_s", "lossy_first_s", "lossy_max_interval_s", "lossy_hold_s",
+           "miss_factor")  # fmt: skip
+
+
+def schedule_for(trigger: object) -> KeepaliveSchedule:
+    """The schedule a mission's [trigger] asks for: its keepalive_<field> values where the
+    schema has them (keepalive_first_s = 0: off), the module constants for the others."""
+    values = {f: getattr(trigger, f"keepalive_{f}", getattr(DEFAULT_KEEPALIVE, f))
+              for f in _FIELDS}  # fmt: skip
+    if values["first_s"] == 0:
+        return KEEPALIVE_OFF
+    return DEFAULT_KEEPALIVE if values == {f: getattr(DEFAULT_KEEPALIVE, f) for f in _FIELDS} \
+        else KeepaliveSchedule(**values)  # fmt: skip
