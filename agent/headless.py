@@ -52,6 +52,7 @@ import dataclasses
 import heapq
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -223,7 +224,7 @@ def run_batch(
     tuning: FlightTuning | None = None,
     max_time_factor: float = 2.0,
     out_dirs: list[Path | None] | None = None,
-    keepalives: list[KeepaliveSchedule | None] | None = None,
+    keepalives: Sequence[KeepaliveSchedule | None] | None = None,
 ) -> list[FleetRun]:
     """Fly independent fleets of one mission geometry (the same paths, pace and t_f; gains,
     thresholds, trigger kinds and offsets may differ) as one vectorised fleet, each with its
