@@ -13,20 +13,24 @@ of its `in_neighbours` (so the coupling sum adds in the scalar reference's order
 holds the latest sample its receiver has of its sender. Received samples arrive as `Received`
 arrays addressed to edges (routing a sample to the edges of its sender's out-neighbours is the
 bus's business); malformed tuples and strangers are the wire's and the scalar receiver's
-business, not this one's.
+business, not this one's. Each tick may also repeat a vehicle's last event sample as a
+keepalive (`agent.core.keepalive`, the same schedule `coordinator_step` applies): `FleetTick.
+keepalive` says who, with (ka_seq, own_t_s, own_gamma, own_gamma_dot) of the new state.
 
 Public API (pure):
-    FleetParams.from_mission(mission)
+    FleetParams.from_mission(mission, keepalive=None)   (None: the mission's schedule)
     fleet_start(params, t_s) -> FleetState        (every vehicle's initial transmission is seq 0)
     fleet_step(params, state, t_s, pos_enu_m (N, 3), received: Received | None)
         -> (FleetState, FleetTick)
     propagate_many(pace, b, x0, v0, t0_s, t1_s, u=0.0) -> (x1, v1)    arrays, as pace.propagate
-    BezierStack(trajectories): .position(γ (N,)), .velocity, .acceleration -> (N, 3)
+    BezierStack (agent.core.bezierstack): the N trajectories evaluated at once
 """
 
 from __future__ import annotations
 
 import bisect
+import contextlib
+import dataclasses
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -34,111 +38,59 @@ from typing import NamedTuple
 
 import numpy as np
 
-from agent.core.bezier import Bezier, _binomials
+from agent.core.bezierstack import BezierStack
 from agent.core.coordination import (
     MAX_CLOCK_SKEW_S,
     MAX_GAMMA_DOT,
     threshold,
     vehicle_trajectory,
 )
+from agent.core.keepalive import DEFAULT_KEEPALIVE, KeepaliveSchedule, schedule_for
 from agent.core.pace import PaceSchedule, _segment_step, propagate
 from protocol.mission import Gains, Mission, Trigger
 
 
-class BezierStack:
-    """N Bezier curves on the same [0, t_f], evaluated at one time per curve: one batched
-    Bernstein evaluation per degree present (the paper's missions have one)."""
-
-    def __init__(self, trajectories: list[Bezier] | tuple[Bezier, ...]) -> None:
-        self.t_f_s = float(trajectories[0].t_f_s)
-        self.n = len(trajectories)
-        self.trajectories = tuple(trajectories)
-        degrees = sorted({b.degree for b in trajectories})
-        self._groups = []
-        for m in degrees:
-            idx = np.array([k for k, b in enumerate(trajectories) if b.degree == m])
-            sel = [trajectories[k] for k in idx]
-            self._groups.append(
-                (
-                    idx,
-                    np.stack([b.points for b in sel]),
-                    np.stack([b._d1 for b in sel]),
-                    np.stack([b._d2 for b in sel]),
-                )
-            )
-        self._one = len(self._groups) == 1
-
-    def _eval(self, which: int, t_s: np.ndarray) -> np.ndarray:
-        tau_all = np.minimum(np.maximum(np.asarray(t_s, float) / self.t_f_s, 0.0), 1.0)
-        out = None
-        for group in self._groups:
-            idx, pts = group[0], group[which]
-            tau = (tau_all if self._one else tau_all[idx])[:, None]
-            c, k, rest = _binomials(pts.shape[1] - 1)
-            val = np.einsum("nk,nkd->nd", c * tau**k * (1.0 - tau) ** rest, pts)
-            if self._one:
-                return val
-            if out is None:
-                out = np.empty((self.n, pts.shape[2]))
-            out[idx] = val
-        return out
-
-    def all(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(position, velocity, acceleration) at once, the powers of τ and 1 − τ shared."""
-        if not self._one:
-            return self.position(t_s), self.velocity(t_s), self.acceleration(t_s)
-        _, pts, d1, d2 = self._groups[0]
-        m = pts.shape[1] - 1
-        tau = np.minimum(np.maximum(np.asarray(t_s, float) / self.t_f_s, 0.0), 1.0)[:, None]
-        k = np.arange(m + 1)
-        up, down = tau**k, (1.0 - tau) ** k
-        out = []
-        for q in (pts, d1, d2):
-            d = q.shape[1] - 1
-            basis = _binomials(d)[0] * up[:, : d + 1] * down[:, d::-1]
-            out.append(np.einsum("nk,nkd->nd", basis, q))
-        return out[0], out[1], out[2]
-
-    def position(self, t_s: np.ndarray) -> np.ndarray:
-        return self._eval(1, t_s)
-
-    def velocity(self, t_s: np.ndarray) -> np.ndarray:
-        return self._eval(2, t_s)
-
-    def acceleration(self, t_s: np.ndarray) -> np.ndarray:
-        return self._eval(3, t_s)
-
-
 @lru_cache(maxsize=32)
 def _table(pace: PaceSchedule):
-    """The schedule's segments as arrays: start, end, rate at start, slope, finite start."""
+    """The schedule's segments as arrays: start, end, rate at start, slope, finite start, and
+    whether any segment ramps."""
     starts = np.asarray(pace._starts, dtype=float)
     ends = np.append(starts[1:], math.inf)
     rate0 = np.array([s.rate0 for s in pace._segs])
     slope = np.array([s.slope for s in pace._segs])
-    return starts, ends, rate0, slope, np.where(np.isfinite(starts), starts, 0.0)
+    return (starts, ends, rate0, slope, np.where(np.isfinite(starts), starts, 0.0),
+            bool(slope.any()))  # fmt: skip
 
 
 def propagate_many(pace: PaceSchedule, b, x0, v0, t0_s, t1_s: float, u=0.0):
     """`pace.propagate` for (n,) arrays from their times `t0_s` to the common time `t1_s`: the
     same segments in the same order, element by element (pass j runs every element's j-th
     segment of [t0, t1]; usually one pass)."""
-    starts, ends, rate0, slope, start_fin = _table(pace)
-    ramps = bool(slope.any())
+    starts, ends, rate0, slope, start_fin, ramps = _table(pace)
     x, v = np.array(x0, dtype=float), np.array(v0, dtype=float)
-    t0 = np.broadcast_to(np.asarray(t0_s, dtype=float), x.shape)
+    t0 = np.asarray(t0_s, dtype=float)
+    if t0.shape != x.shape:
+        t0 = np.broadcast_to(t0, x.shape)
     t1 = float(t1_s)
     ub = np.asarray(u, dtype=float) / b
+    k = bisect.bisect_left(pace._starts, t1) - 1
+    if x.size and starts[k] <= t0.min() and t0.max() <= t1:  # all in t1's segment: one pass
+        sl = slope[k] if ramps else 0.0
+        ra = rate0[k] + sl * (t0 - start_fin[k]) if sl != 0.0 else rate0[k]
+        return _segment_step(x, v, ra + ub, sl, b, t1 - t0, np.exp)
     back = t0 > t1
+    some_back = bool(back.any())
     k0 = np.searchsorted(starts, t0, side="right") - 1
     k1 = np.maximum(k0, bisect.bisect_left(pace._starts, t1) - 1)
     span = k1 - k0  # 0 where back
+    passes = int(span.max(initial=0)) + 1
     top = len(starts) - 1
-    with np.errstate(all="ignore"):  # lanes past their last segment compute garbage, unused
-        for j in range(int(span.max(initial=0)) + 1):
+    # Lanes past their last segment compute garbage, unused; so may the back lanes.
+    with np.errstate(all="ignore") if passes > 1 or some_back else contextlib.nullcontext():
+        for j in range(passes):
             k = k0 if j == 0 else np.minimum(k0 + j, top)
             a = t0 if j == 0 else starts[k]
-            c = np.where(k == k1, t1, ends[k]) if j or span.any() else t1
+            c = np.where(k == k1, t1, ends[k]) if passes > 1 else t1
             sl = slope[k] if ramps else 0.0
             ra = np.where(sl != 0.0, rate0[k] + sl * (a - start_fin[k]), rate0[k]) if ramps \
                 else rate0[k]  # fmt: skip
@@ -148,7 +100,7 @@ def propagate_many(pace: PaceSchedule, b, x0, v0, t0_s, t1_s: float, u=0.0):
             else:
                 live = j <= span
                 x, v = np.where(live, xs, x), np.where(live, vs, v)
-    for n in np.flatnonzero(back):  # samples stamped in the future: rare, the scalar form
+    for n in np.flatnonzero(back) if some_back else ():  # stamped in the future: rare, scalar
         uu = float(np.broadcast_to(u, x.shape)[n])
         bb = float(np.broadcast_to(b, x.shape)[n])
         x[n], v[n] = propagate(pace, bb, float(x0[n]), float(v0[n]), float(t0[n]), t1, uu)
@@ -170,6 +122,7 @@ class FleetParams:
     # Several missions' fleets flown as one (FleetParams.batch): per-vehicle gains a, b, k_pf,
     # eta, thresholds c1, c2, c3 and periodic flags, (N,) each; None: the mission's, uniform.
     per_vehicle: tuple[np.ndarray, ...] | None = None
+    keepalive: KeepaliveSchedule = DEFAULT_KEEPALIVE  # per-vehicle arrays in a mixed batch
 
     @classmethod
     def batch(cls, fleets: list[FleetParams]) -> FleetParams:
@@ -188,14 +141,22 @@ class FleetParams:
             cols.append([np.full(f.n, v) for v in vals])
         per = tuple(np.concatenate([c[k] for c in cols]) for k in range(8))
         trajs = [b for f in fleets for b in f.trajectories.trajectories]
+        ka = first.keepalive
+        if any(f.keepalive != ka for f in fleets):
+            ka = KeepaliveSchedule(*(np.concatenate([np.full(f.n, getattr(f.keepalive, k.name))
+                                                     for f in fleets])
+                                     for k in dataclasses.fields(KeepaliveSchedule)))  # fmt: skip
         return cls(tuple(range(int(offs[-1]))),
                    np.concatenate([f.recv + o for f, o in zip(fleets, offs, strict=False)]),
                    np.concatenate([f.send + o for f, o in zip(fleets, offs, strict=False)]),
                    first.gains, first.trigger, first.pace, first.t_f_s, BezierStack(trajs),
-                   first.gamma0, first.gamma_dot0, per)  # fmt: skip
+                   first.gamma0, first.gamma_dot0, per, ka)  # fmt: skip
 
     @classmethod
-    def from_mission(cls, mission: Mission) -> FleetParams:
+    def from_mission(
+        cls, mission: Mission, keepalive: KeepaliveSchedule | None = None
+    ) -> FleetParams:
+        keepalive = schedule_for(mission.trigger) if keepalive is None else keepalive
         pace = PaceSchedule.from_spec(mission.pace)
         ids = mission.ids
         index = {vid: n for n, vid in enumerate(ids)}
@@ -204,7 +165,7 @@ class FleetParams:
         send = np.array([e[1] for e in edges], dtype=int)
         return cls(ids, recv, send, mission.gains, mission.trigger, pace, mission.duration_s,
                    BezierStack([vehicle_trajectory(mission, i) for i in ids]),
-                   0.0, pace.rate(0.0))  # fmt: skip
+                   0.0, pace.rate(0.0), None, keepalive)  # fmt: skip
 
     @property
     def n(self) -> int:
@@ -244,6 +205,11 @@ class FleetState(NamedTuple):  # a tuple: built every tick, cheaply
     held_gamma_dot: np.ndarray
     ignored_stale: np.ndarray  # (N,) cumulative
     ignored_malformed: np.ndarray  # (N,) cumulative: unbelievable
+    ka_t_s: np.ndarray  # (N,) of the last keepalive (−inf: none yet)
+    ka_seq: np.ndarray  # (N,) int, of the last keepalive
+    loss_seen_t_s: np.ndarray  # (N,) when a new sample last showed one had been lost
+    misses_seen: np.ndarray  # (N,) int, cumulative
+    ka_check_t_s: float  # no keepalive is due before this (KeepaliveSchedule.earliest_due_t_s)
 
 
 class FleetTick(NamedTuple):
@@ -267,6 +233,8 @@ class FleetTick(NamedTuple):
     arrived: np.ndarray
     ignored_stale: np.ndarray
     ignored_malformed: np.ndarray
+    keepalive: np.ndarray  # bool: repeat (ka_seq, own_t_s, own_gamma, own_gamma_dot) now
+    misses_seen: np.ndarray
 
 
 def fleet_start(params: FleetParams, t_s: float) -> FleetState:
@@ -277,7 +245,8 @@ def fleet_start(params: FleetParams, t_s: float) -> FleetState:
         float(t_s), full(n, params.gamma0), full(n, params.gamma_dot0), np.zeros(n),
         np.zeros(n, bool), np.zeros(n, int), full(n, float(t_s)), full(n, params.gamma0),
         full(n, params.gamma_dot0), np.zeros(e), full(e, -1), full(e, params.gamma0),
-        full(e, params.gamma_dot0), np.zeros(n, int), np.zeros(n, int),
+        full(e, params.gamma_dot0), np.zeros(n, int), np.zeros(n, int), full(n, -math.inf),
+        full(n, -1), full(n, -math.inf), np.zeros(n, int), -math.inf,
     )  # fmt: skip
 
 
@@ -299,7 +268,7 @@ def _receive(params: FleetParams, state: FleetState, rx: Received | None, t_s: f
         _, first = np.unique(rx.edge[rest], return_index=True)
         now, rest = rest[first], np.delete(rest, first)
         e = rx.edge[now]
-        newer = (t[now] > held[0][e]) | ((t[now] == held[0][e]) & (rx.seq[now] > held[1][e]))
+        newer = (t[now] > held[0][e]) | ((t[now] == held[0][e]) & (held[1][e] < 0))
         stale += np.bincount(params.recv[e[~newer]], minlength=params.n)
         e, now = e[newer], now[newer]
         for a, src in zip(held, (t, rx.seq, g, gd), strict=True):
@@ -349,6 +318,25 @@ def fleet_step(
     gamma = np.where(arrived, t_f, g) if some else g
     gamma_dot = np.where(arrived, 0.0, gd) if some else gd
     gh, gdh = _clamped(params, x[n : n + e], v[n : n + e])
+    if params.per_vehicle is None:
+        h = threshold(params.trigger, t_s)
+    else:
+        c1, c2, c3, periodic = params.per_vehicle[4:]
+        h = c1 + c2 * np.exp(-c3 * t_s)
+    loss_seen, misses, seen = state.loss_seen_t_s, state.misses_seen, False
+    if held[0] is not state.held_t_s:  # something was received: did an estimate jump?
+        ch = np.flatnonzero((held[0] != state.held_t_s) | (held[1] != state.held_seq))
+        if ch.size:
+            rc = params.recv[ch]
+            xo, vo = propagate_many(params.pace, b if np.ndim(b) == 0 else np.asarray(b)[rc],
+                                    state.held_gamma[ch], state.held_gamma_dot[ch],
+                                    state.held_t_s[ch], t_s)  # fmt: skip
+            jump = np.abs(gh[ch] - _clamped(params, xo, vo)[0])
+            miss = params.keepalive.missed(jump, h if np.ndim(h) == 0 else np.asarray(h)[rc], rc)
+            if miss.any():
+                loss_seen, misses = loss_seen.copy(), misses + np.bincount(rc[miss], minlength=n)
+                loss_seen[rc[miss]] = t_s
+                seen = True
     coupling = np.bincount(params.recv, weights=gamma[params.recv] - gh, minlength=params.n)
 
     pd, pd_dot, pd_ddot = params.trajectories.all(gamma)
@@ -361,11 +349,6 @@ def fleet_step(
     if some:
         u, gamma_ddot = np.where(arrived, 0.0, u), np.where(arrived, 0.0, gamma_ddot)
 
-    if params.per_vehicle is None:
-        h = threshold(params.trigger, t_s)
-    else:
-        c1, c2, c3, periodic = params.per_vehicle[4:]
-        h = c1 + c2 * np.exp(-c3 * t_s)
     own_hat, _ = _clamped(params, x[n + e :], v[n + e :])
     self_error = np.abs(own_hat - gamma)
     if params.per_vehicle is not None:
@@ -375,6 +358,20 @@ def fleet_step(
     else:
         fire = self_error > h
     seq = state.seq + fire
+    fired = bool(fire.any())
+    own = (np.where(fire, t_s, state.own_t_s), np.where(fire, gamma, state.own_gamma),
+           np.where(fire, gamma_dot, state.own_gamma_dot)) if fired else state[6:9]  # fmt: skip
+    # Keepalives: the schedule is asked only from the earliest time one can be due (what it
+    # would answer before is False), found again whenever its arguments change.
+    ka, ka_t, ka_seq, ka_check = np.zeros(n, bool), state.ka_t_s, state.ka_seq, state.ka_check_t_s
+    sent_ka = False
+    if t_s >= ka_check - 2e-9 or seen:  # a loss seen now may make one due at once
+        ka = params.keepalive.due(t_s, state.own_t_s, state.ka_t_s, loss_seen) & ~fire
+        sent_ka = bool(ka.any())
+        if sent_ka:
+            ka_t, ka_seq = np.where(ka, t_s, state.ka_t_s), state.ka_seq + ka
+    if fired or sent_ka or seen or ka_check == -math.inf:
+        ka_check = float(params.keepalive.earliest_due_t_s(t_s, own[0], ka_t, loss_seen).min())
     vel = pd_dot * gamma_dot[:, None]
     acc = pd_ddot * (gamma_dot**2)[:, None] + pd_dot * gamma_ddot[:, None]
     if some:
@@ -382,12 +379,11 @@ def fleet_step(
         vel, acc = np.where(keep, 0.0, vel), np.where(keep, 0.0, acc)
     new_state = FleetState(
         t_s, gamma, gamma_dot, u, arrived, seq,
-        np.where(fire, t_s, state.own_t_s), np.where(fire, gamma, state.own_gamma),
-        np.where(fire, gamma_dot, state.own_gamma_dot), *held, stale, bad,
+        *own, *held, stale, bad, ka_t, ka_seq, loss_seen, misses, ka_check,
     )  # fmt: skip
     tick = FleetTick(
         t_s, gamma, gamma_dot, gamma_ddot, gamma_dot_d, alpha, e_pf,
         np.sqrt(np.einsum("nd,nd->n", e_pf, e_pf)), h, self_error, fire, seq, pd, vel, acc,
-        gh, gdh, arrived, stale, bad,
+        gh, gdh, arrived, stale, bad, ka, misses,
     )  # fmt: skip
     return new_state, tick
