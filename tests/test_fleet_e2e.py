@@ -7,6 +7,7 @@ import json
 import signal
 import subprocess
 import time
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -35,9 +36,9 @@ def test_fleet_flies_the_paper_mission(tmp_path):
     assert "cpf router: listening on tls/127.0.0.1:" in router_log
     assert "router tls/127.0.0.1:" in proc.stdout
     for vid in (1, 2, 3, 4, 5):
-        text = (out / "agents" / f"agent-{vid}.toml").read_text()
-        assert 'connect = ["tls/127.0.0.1:' in text
-        assert f'certificate = "{out / "tls" / f"vehicle-{vid}.pem"}"' in text
+        zenoh = tomllib.loads((out / "agents" / f"agent-{vid}.toml").read_text())["zenoh"]
+        assert [c.split(":")[0] for c in zenoh["connect"]] == ["tls/127.0.0.1"]
+        assert zenoh["tls"]["certificate"] == str(out / "tls" / f"vehicle-{vid}.pem")
     # Its log as JSON lines beside the processes' logs.
     records = [json.loads(x) for x in (out / "logs" / "fleet.jsonl").read_text().splitlines()]
     assert records[-1]["message"] == f"report in {out}" and records[-1]["logger"] == "cpf.fleet"
