@@ -34,8 +34,7 @@ _N_BASE = len(BASE_COLUMNS)  # ..., sent, arrived are the last two
 # Keepalives sent so far (cumulative, as tx_messages; not in `sent`, which marks events): the
 # agent's flight log gains it when its runtime sends keepalives.
 KEEPALIVE_COLUMN = "tx_keepalives"
-LOG_EXTRA_COLUMNS = EXTRA_COLUMNS + ((KEEPALIVE_COLUMN,) if KEEPALIVE_COLUMN not in
-                                     EXTRA_COLUMNS else ())  # fmt: skip
+LOG_EXTRA_COLUMNS = EXTRA_COLUMNS  # the agent's columns, tx_keepalives last
 
 
 def _norm(v: np.ndarray) -> np.ndarray:

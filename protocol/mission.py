@@ -85,6 +85,16 @@ class Trigger:
     c1: float = key(Number(0.0, 10.0, "s", open_lo=True), 0.03)
     c2: float = key(Number(0.0, 10.0, "s"), 0.0)
     c3: float = key(Number(0.0, 100.0, "1/s"), 0.0)
+    # Keepalives (`agent.core.keepalive`): the last event sample repeated first_s after an
+    # event, the interval doubling up to max_interval_s (first_s = 0: none); after a vehicle
+    # sees an in-neighbour's estimate jump by more than miss_factor·h (a lost event), every
+    # lossy_first_s (doubling to lossy_max_interval_s) for lossy_hold_s.
+    keepalive_first_s: float = key(Number(0.0, 60.0, "s"), 2.0)
+    keepalive_max_interval_s: float = key(Number(0.0, 60.0, "s", open_lo=True), 8.0)
+    keepalive_lossy_first_s: float = key(Number(0.0, 60.0, "s", open_lo=True), 0.5)
+    keepalive_lossy_max_interval_s: float = key(Number(0.0, 60.0, "s", open_lo=True), 0.5)
+    keepalive_lossy_hold_s: float = key(Number(0.0, 3600.0, "s"), 10.0)
+    keepalive_miss_factor: float = key(Number(1.0, 100.0, ""), 2.0)
 
 
 @dataclass(frozen=True)
@@ -200,6 +210,8 @@ def mission_from_doc(doc: dict[str, Any], source: str) -> Mission:
     values, ok = read_file(p, doc, Mission)
     if "pace" in values:
         _steps_in_order(p, values["pace"].steps)
+    if "trigger" in values:
+        _keepalive_intervals(p, values["trigger"])
     if "vehicles" in values:
         ids = _vehicle_ids(p, values["vehicles"])
         values["vehicles"] = tuple(sorted(values["vehicles"], key=lambda v: v.id))
@@ -215,6 +227,14 @@ def _steps_in_order(p: Problems, steps: tuple[PaceStep, ...]) -> None:
         if step.t_s <= before.t_s:
             p.add(f"pace.steps[{k}].t_s",
                   f"steps must be in increasing time, {step.t_s} <= {before.t_s}")  # fmt: skip
+
+
+def _keepalive_intervals(p: Problems, trigger: Trigger) -> None:
+    for first, most in (("first_s", "max_interval_s"), ("lossy_first_s", "lossy_max_interval_s")):
+        lo, hi = getattr(trigger, f"keepalive_{first}"), getattr(trigger, f"keepalive_{most}")
+        if hi < lo:
+            p.add(f"trigger.keepalive_{most}",
+                  f"must be at least keepalive_{first} = {lo:g}, got {hi:g}")  # fmt: skip
 
 
 def _vehicle_ids(p: Problems, vehicles: tuple[VehicleSpec, ...]) -> tuple[int, ...] | None:

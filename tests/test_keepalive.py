@@ -162,11 +162,26 @@ def test_the_missions_trigger_gives_the_schedule_where_it_names_one():
     from types import SimpleNamespace
 
     paper = load_mission(PAPER)
-    assert schedule_for(paper.trigger) is DEFAULT_KEEPALIVE  # no keepalive_* fields yet
+    assert schedule_for(paper.trigger) is DEFAULT_KEEPALIVE  # the [trigger] defaults
     assert schedule_for(SimpleNamespace(keepalive_first_s=0.0)) == KEEPALIVE_OFF
     mine = schedule_for(SimpleNamespace(keepalive_first_s=1.0, keepalive_lossy_hold_s=3.0))
     assert (mine.first_s, mine.max_interval_s, mine.lossy_hold_s) == (1.0, 8.0, 3.0)
     assert VehicleCoordinator(paper, 1).params.keepalive is DEFAULT_KEEPALIVE
+
+
+def test_the_mission_file_sets_or_switches_off_keepalives_and_checks_the_intervals(tmp_path):
+    text = PAPER.read_text()
+    assert "[trigger]" in text
+    off = tmp_path / "off.toml"
+    off.write_text(text.replace("[trigger]", "[trigger]\nkeepalive_first_s = 0", 1))
+    assert schedule_for(load_mission(off).trigger) == KEEPALIVE_OFF
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace("[trigger]", "[trigger]\nkeepalive_first_s = 4\n"
+                                "keepalive_max_interval_s = 3", 1))  # fmt: skip
+    with pytest.raises(ConfigError) as err:
+        load_mission(bad)
+    (line,) = str(err.value).splitlines()
+    assert "trigger.keepalive_max_interval_s" in line and "keepalive_first_s = 4" in line
 
 
 def test_keepalive_option_parses_and_refuses_nonsense():

@@ -344,7 +344,7 @@ class Agent:
             clock=self.clock, mission_clock=self.mission_clock, period_s=self.period_s,
             run_up=self.run_up, run_up_s=self.run_up_s, tuning=self.tuning, events=self.events,
             inbox=self.inbox, vehicle=self.vehicle, log_dir=self.cfg.log_dir,
-            send_event=self.outbox.send_event,
+            send_event=self.outbox.send_event, send_keepalive=self.outbox.send_keepalive,
         )  # fmt: skip
         self.ticker = self.flight.ticker
 
@@ -385,6 +385,7 @@ class Agent:
         self.events.write(
             "agent_finished", exit_code=code, phase=self.phase.name, outcome=self.outcome,
             on_ground=self.on_ground, tx_events=0 if flight is None else flight.tx_events,
+            tx_keepalives=0 if flight is None else flight.tx_keepalives,
             tx_total=self.sender.sent, rx_messages=self.inbox.rx_messages,
             rx_dropped=self.inbox.drops(), ticks=self.ticker.ticks if self.ticker else 0,
             late_ticks=self.ticker.late_ticks if self.ticker else 0,

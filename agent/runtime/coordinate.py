@@ -49,6 +49,7 @@ EXTRA_COLUMNS = (
     "loop_pos_e_m",
     "loop_pos_n_m",
     "loop_pos_u_m",
+    "tx_keepalives",  # last: `cpf simulate`'s logs write the others at fixed positions
 )
 MAX_EXTRAPOLATION_S = 0.1  # a position sample is carried forward by at most this
 
@@ -75,6 +76,7 @@ class Coordination:
         vehicle: VehicleLink,
         log_dir: str | Path,
         send_event: Callable[[Sample, int], None],
+        send_keepalive: Callable[[Sample, int], None],
     ) -> None:
         from agent.flightlog import FlightLogWriter, log_path
 
@@ -92,10 +94,12 @@ class Coordination:
         self.inbox = inbox
         self.vehicle = vehicle
         self.send_event = send_event
+        self.send_keepalive = send_keepalive
         self.gamma = 0.0
         self.gamma_dot = 0.0
         self.last_tick: Tick | None = None
         self.tx_events = 0
+        self.tx_keepalives = 0  # repeats of the last event sample (`agent.core.keepalive`)
         self.pf_int_enu_m = np.zeros(3)
         self.brake: Segment | None = None
         self._brake_t0 = 0.0
@@ -132,6 +136,9 @@ class Coordination:
         if tick.event is not None:
             self._send(tick.event, FLAG_ARRIVED if tick.arrived else 0)
             sent = True
+        elif tick.keepalive is not None:
+            self.send_keepalive(tick.keepalive, FLAG_ARRIVED if tick.arrived else 0)
+            self.tx_keepalives += 1
         pace_before = self.gamma_dot
         self.gamma, self.gamma_dot = tick.gamma, tick.gamma_dot
         correction = self._pf_integral(tick, now)
@@ -173,6 +180,7 @@ class Coordination:
                 "loop_pos_e_m": pos_enu[0],
                 "loop_pos_n_m": pos_enu[1],
                 "loop_pos_u_m": pos_enu[2],
+                "tx_keepalives": self.tx_keepalives,
             },
         )
 

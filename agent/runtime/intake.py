@@ -91,9 +91,11 @@ class Inbox:
         if message is None:
             return
         self.rx_messages += 1
-        self.pending[message.sender] = Sample(
-            message.sender, message.seq, message.t_s, message.gamma, message.gamma_dot
-        )
+        held = self.pending.get(message.sender)
+        if held is None or message.t_s > held.t_s:  # a repeat never displaces a newer sample
+            self.pending[message.sender] = Sample(
+                message.sender, message.seq, message.t_s, message.gamma, message.gamma_dot
+            )
 
     def on_status(self, key: str, payload: bytes) -> None:
         if keys.vehicle_of(key) == self.vid:

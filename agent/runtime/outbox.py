@@ -42,6 +42,13 @@ class Outbox:
         payload = self.sender.encode(Kind.EVENT, sample.t_s, sample.gamma, sample.gamma_dot, flags)
         self.bus.publish(keys.state(self.mid, self.vid), payload)
 
+    def send_keepalive(self, sample: Sample, flags: int) -> None:
+        """The last event sample again (its own t_s, γ, γ̇; a new seq): repairs a loss."""
+        payload = self.sender.encode(
+            Kind.KEEPALIVE, sample.t_s, sample.gamma, sample.gamma_dot, flags
+        )
+        self.bus.publish(keys.state(self.mid, self.vid), payload)
+
     def start(self, epoch_s: float) -> None:
         self.publish(keys.cmd(self.mid), Kind.START, epoch_s)
 
