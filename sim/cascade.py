@@ -169,10 +169,9 @@ def control(p: QuadParams, s: QuadState, sp: Setpoint, dt: float) -> ControlOutp
             yaw_sp = yaw_from_quat(qd)
         else:
             yaw_sp = s.yaw_rad
-        rate_ff = tuple(
-            max(-m, min(m, r)) if _fin(r) else 0.0
-            for r, m in zip(sp.body_rate_rad_s, rmax, strict=True)
-        )
+        rf = [max(-m, min(m, r)) if _fin(r) else 0.0
+              for r, m in zip(sp.body_rate_rad_s, rmax, strict=True)]  # fmt: skip
+        rate_ff = (rf[0], rf[1], rf[2])
         if qd is None and not any(_fin(r) for r in sp.body_rate_rad_s):
             qd = quat_from_yaw(s.yaw_rad)  # thrust only: hold level
         vint = (0.0, 0.0, 0.0)

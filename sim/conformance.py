@@ -18,6 +18,7 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from sim.model import Setpoint
 from sim.vehicle import Mode, Vehicle
@@ -194,7 +195,7 @@ def fly_offboard_entry(ref: Reference, airframe: str | None = None):
     r.resend, r.v._sp = None, None  # a fresh client: no setpoint ever sent
     r.run(3.0)
     r.texts()
-    out = {"b2_ack": r.mode_cmd(Mode.OFFBOARD), "b2_text": r.texts()[-1:]}
+    out: dict[str, Any] = {"b2_ack": r.mode_cmd(Mode.OFFBOARD), "b2_text": r.texts()[-1:]}
     here = r.v.state.pos_ned_m
     t_last = 0.0
     for _ in range(3):
@@ -243,7 +244,7 @@ def _segments(r: Rig, plan, axis: int, sign: float):
         t0 = r.t
         v = [0.0, 0.0, 0.0]
         v[axis] = cmd * (1 if axis == 2 else sign)
-        r.send(Setpoint(vel_ned_m_s=tuple(v), yaw_rad=0.0))
+        r.send(Setpoint(vel_ned_m_s=(v[0], v[1], v[2]), yaw_rad=0.0))
         r.run(seconds)
         seg = r.since(t0)
         out[name] = (t0, seg)

@@ -6,12 +6,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from pymavlink.dialects.v20 import common as mav
 
 from protocol.frames import Geodetic, geodetic_to_px4_local
 from sim import auto
+from sim.link_host import LinkHost
 from sim.link_streams import _MSG_IDS
 from sim.model import Setpoint
 from sim.vehicle import (
@@ -39,7 +40,7 @@ if TYPE_CHECKING:
     from sim.link import Link
 
 
-class Commands:
+class Commands(LinkHost):
     def _on_command(self, link: Link, msg, t_s: float) -> None:
         if not self._for_us(msg):
             return
@@ -210,7 +211,7 @@ class Commands:
             return result
         pos_ned_m = geodetic_to_px4_local(Geodetic(lat, lon, amsl), self.home)
         yaw_rad = math.radians(p[3]) if math.isfinite(p[3]) else math.nan
-        v.hold_at(tuple(float(c) for c in pos_ned_m), yaw_rad)
+        v.hold_at((float(pos_ned_m[0]), float(pos_ned_m[1]), float(pos_ned_m[2])), yaw_rad)
         return MAV_RESULT_ACCEPTED
 
     def _on_setpoint_local(self, link: Link, msg, t_s: float) -> None:
@@ -232,9 +233,13 @@ class Commands:
             self.counters["rx_unsupported_attitude"] += 1
             return
         m, nan = msg.type_mask, math.nan
-        q = (nan,) * 4 if m & mav.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE else tuple(msg.q)
-        rates = (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate)
-        rates = tuple(nan if m & bit else r for bit, r in zip(_RATE_IGNORE, rates, strict=True))
+        q: tuple[float, float, float, float] = (
+            (nan, nan, nan, nan) if m & mav.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
+            else (msg.q[0], msg.q[1], msg.q[2], msg.q[3])
+        )  # fmt: skip
+        given = (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate)
+        r = [nan if m & bit else c for bit, c in zip(_RATE_IGNORE, given, strict=True)]
+        rates = (r[0], r[1], r[2])
         thrust = nan if m & mav.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE else msg.thrust
         norm = math.sqrt(sum(c * c for c in q))
         if any(math.isinf(c) for c in (*q, *rates, thrust)) or not (
@@ -243,13 +248,14 @@ class Commands:
             self.counters["rx_bad_setpoint"] += 1
             return
         if math.isfinite(norm):
-            q = tuple(c / norm for c in q)
-        fields = {"att_q": q, "thrust_frac": thrust, "body_rate_rad_s": rates}
+            q = (q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm)
+        fields: dict[str, Any] = {"att_q": q, "thrust_frac": thrust, "body_rate_rad_s": rates}
         self.vehicle.offboard_setpoint(t_s, Setpoint(**fields))
 
     def _on_setpoint_global(self, link: Link, msg, t_s: float) -> None:
         if not self._for_us(msg):
             return
+        pos: tuple[float, float, float]
         if msg.type_mask & 0x7 == 0x7:
             pos = (math.nan, math.nan, math.nan)
         else:
@@ -261,7 +267,8 @@ class Commands:
                 self.counters["rx_bad_setpoint"] += 1
                 return
             target = Geodetic(msg.lat_int * 1e-7, msg.lon_int * 1e-7, alt)
-            pos = tuple(float(c) for c in geodetic_to_px4_local(target, self.home))
+            c = geodetic_to_px4_local(target, self.home)
+            pos = (float(c[0]), float(c[1]), float(c[2]))
         self.vehicle.offboard_local(
             t_s, msg.type_mask, 1, pos, (msg.vx, msg.vy, msg.vz), (msg.afx, msg.afy, msg.afz),
             msg.yaw, msg.yaw_rate,

@@ -18,12 +18,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from functools import partial
+from typing import TYPE_CHECKING, Any
 
 from pymavlink.dialects.v20 import common as mav
 
 from protocol.frames import Geodetic, geodetic_to_px4_local
 from sim import auto
+from sim.link_host import LinkHost
 from sim.vehicle import MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED, Mode
 
 if TYPE_CHECKING:
@@ -70,6 +72,10 @@ def _raw(msg) -> RawItem:
     return RawItem(msg.seq, msg.frame, msg.command, msg.autocontinue, p, msg.x, msg.y, msg.z)
 
 
+def _item_reached(seq: int, enc: Any) -> Any:
+    return enc.mission_item_reached_encode(seq)
+
+
 def _invalid(it: RawItem) -> int | None:
     """The MISSION_ACK error for an item outside the world, or None."""
     if it.frame == mav.MAV_FRAME_MISSION:
@@ -83,7 +89,7 @@ def _invalid(it: RawItem) -> int | None:
     return None
 
 
-class Mission:
+class Mission(LinkHost):
     """Mission store and transfers; the vehicle's `auto` state flies type-0 missions."""
 
     def _mission_init(self) -> None:
@@ -271,7 +277,7 @@ class Mission:
         a = self.vehicle.auto
         while a.reached:
             seq = a.reached.popleft()
-            self._send_all(lambda enc, seq=seq: enc.mission_item_reached_encode(seq))
+            self._send_all(partial(_item_reached, seq))
         now = (a.current, int(a.finished), int(self.vehicle.mode == Mode.MISSION))
         if now != self._sent_current:
             self._sent_current = now

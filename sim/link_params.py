@@ -10,6 +10,8 @@ from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import common as mav
 
+from sim.link_host import LinkHost
+
 if TYPE_CHECKING:
     from sim.link import Link
 
@@ -36,7 +38,7 @@ _FTP_ERR_INVALID_SESSION, _FTP_ERR_UNKNOWN_COMMAND, _FTP_ERR_FILE_NOT_FOUND = 4,
 PARAMS_PER_TICK = 20  # PX4 sends up to 20 PARAM_VALUE per iteration on UDP
 
 
-class Params:
+class Params(LinkHost):
     def _param_value(self, link: Link, name: str, index: int | None = None) -> None:
         params = self.vehicle.params
         if index is None:

@@ -8,6 +8,7 @@ import math
 from pymavlink.dialects.v20 import common as mav
 
 from protocol.frames import Geodetic, px4_local_to_geodetic
+from sim.link_host import LinkHost
 from sim.vehicle import Mode
 
 _SENSORS = (
@@ -64,7 +65,7 @@ _MSG_IDS = {getattr(mav, f"MAVLINK_MSG_ID_{name}"): name for name in STREAMS}
 
 
 
-class Streams:
+class Streams(LinkHost):
     """The stream encoders: `_<message name in lower case>(encoder)` → a message."""
 
     def _stream(self, name: str, enc: mav.MAVLink) -> mav.MAVLink_message:

@@ -203,10 +203,9 @@ def step(p: QuadParams, s: QuadState, sp: Setpoint, dt: float, env: Env = CALM) 
         w_cmd = [0.0, 0.0, 0.0, 0.0]
         vint, yaw_sp = (0.0, 0.0, 0.0), s.yaw_rad
     alpha = 1.0 - math.exp(-dt / p.motor_tau_s)
-    rotor = tuple(
-        (wi + alpha * (wc - wi)) * (1.0 if h > 0.0 else 0.0)
-        for wi, wc, h in zip(s.rotor_rad_s, w_cmd, env.rotor_health, strict=True)
-    )
+    wr = [(wi + alpha * (wc - wi)) * (1.0 if h > 0.0 else 0.0)
+         for wi, wc, h in zip(s.rotor_rad_s, w_cmd, env.rotor_health, strict=True)]  # fmt: skip
+    rotor = (wr[0], wr[1], wr[2], wr[3])
     k = p.thrust_exponent
     rotor_thrust = tuple(
         p.rotor_thrust_max_n * (wi / wmax) ** k * h

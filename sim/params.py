@@ -17,8 +17,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from importlib import resources
+from typing import Any
 
 from sim.airframe import airframe
 from sim.model import QuadParams
@@ -34,7 +35,7 @@ def _load() -> tuple[dict[str, float], frozenset[str]]:
 PX4_DEFAULTS, _INT_PARAMS = _load()
 
 # PX4 name → (QuadParams field, conversion). Each one changes the model when set.
-_FIELDS: dict[str, tuple[str, object]] = {
+_FIELDS: dict[str, tuple[str, Callable[[float], Any]]] = {
     "SIH_MASS": ("mass_kg", float),
     "SIH_T_MAX": ("rotor_thrust_max_n", float),
     "SIH_Q_MAX": ("rotor_torque_max_nm", float),
@@ -97,7 +98,7 @@ def quad_params(params: Mapping[str, float], extras: Mapping[str, float] | None 
                 base: QuadParams | None = None) -> QuadParams:  # fmt: skip
     """The model's QuadParams from PX4 parameters (missing names keep `base`'s values)."""
     base = base or QuadParams()
-    values: dict[str, object] = dict(extras or {})
+    values: dict[str, Any] = dict(extras or {})
     for name, (fld, conv) in _FIELDS.items():
         if name in params:
             values[fld] = conv(params[name])

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import enum
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from sim.model import GRAVITY_M_S2, QuadParams, QuadState, Setpoint
@@ -93,8 +93,13 @@ def _finite_or_nan(v: float) -> float:
     return v if math.isfinite(v) else math.nan
 
 
-def local_target_setpoint(s: QuadState, type_mask: int, frame: int, pos, vel, acc,
-                          yaw_rad: float, yaw_rate_rad_s: float) -> Setpoint | None:  # fmt: skip
+def _finite3(vec: Sequence[float]) -> tuple[float, float, float]:
+    return (_finite_or_nan(vec[0]), _finite_or_nan(vec[1]), _finite_or_nan(vec[2]))
+
+
+def local_target_setpoint(s: QuadState, type_mask: int, frame: int, pos: Sequence[float],
+                          vel: Sequence[float], acc: Sequence[float], yaw_rad: float,
+                          yaw_rate_rad_s: float) -> Setpoint | None:  # fmt: skip
     """A SET_POSITION_TARGET_LOCAL_NED as a local-NED Setpoint for a vehicle in state `s`:
     None for an unsupported frame or an infinite value in a used field; NaN in a used field
     means "not given", as in PX4. Body frames rotate by the heading; offset frames add the
@@ -110,7 +115,7 @@ def local_target_setpoint(s: QuadState, type_mask: int, frame: int, pos, vel, ac
     yr = math.nan if type_mask & _IGN_YAW_RATE else yaw_rate_rad_s
     if any(math.isinf(x) for x in (*p, *v, *a, y, yr)):
         return None
-    p, v, a = (tuple(_finite_or_nan(c) for c in vec) for vec in (p, v, a))
+    p, v, a = _finite3(p), _finite3(v), _finite3(a)
     if frame in (FRAME_BODY_NED, FRAME_BODY_OFFSET_NED):
         cy, sy = math.cos(s.yaw_rad), math.sin(s.yaw_rad)
         v = (cy * v[0] - sy * v[1], sy * v[0] + cy * v[1], v[2])
@@ -118,7 +123,8 @@ def local_target_setpoint(s: QuadState, type_mask: int, frame: int, pos, vel, ac
         if frame == FRAME_BODY_OFFSET_NED:
             p = (cy * p[0] - sy * p[1], sy * p[0] + cy * p[1], p[2])
     if frame in (FRAME_LOCAL_OFFSET_NED, FRAME_BODY_OFFSET_NED):
-        p = tuple(c + o for c, o in zip(s.pos_ned_m, p, strict=True))
+        here = s.pos_ned_m
+        p = (here[0] + p[0], here[1] + p[1], here[2] + p[2])
     return Setpoint(p, v, a, _finite_or_nan(y), _finite_or_nan(yr))
 
 

@@ -266,7 +266,8 @@ class Vehicle:
         health = [0.0] * 4 if motor == 0 else list(self.env.rotor_health)
         if motor:
             health[motor - 1] = 0.0
-        self.env = dataclasses.replace(self.env, rotor_health=tuple(health))
+        rotor_health = (health[0], health[1], health[2], health[3])
+        self.env = dataclasses.replace(self.env, rotor_health=rotor_health)
         self._say(SEVERITY_CRITICAL, "Motor failure detected" if motor else
                   "Vehicle failure: motors off")  # fmt: skip
         if motor == 0:
