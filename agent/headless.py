@@ -53,7 +53,7 @@ from pathlib import Path
 import numpy as np
 
 from agent.core.coordination import Sample, Setpoint
-from agent.core.fleetcore import FleetParams, Received, fleet_start, fleet_step
+from agent.core.fleetcore import FleetParams, FleetState, Received, fleet_start, fleet_step
 from agent.headless_guidance import FleetGuidance, fleet_logs, write_flight_logs
 from agent.runtime.config import FlightTuning
 from protocol.mission import Mission
@@ -234,13 +234,13 @@ def run_batch(
     while k < 0:  # hover at the run-up start, then the run-up (no log rows, as the agent)
         models.step(*guide.run_up(k * dt), dt)
         k += 1
-    state = None
+    state: FleetState | None = None
     while k <= k_max:
         t = k * dt
         got = [(r, net.deliver(t)) for r, net in enumerate(nets)]  # before anyone steps
         inbox = _merge([(rx, edge0[r]) for r, rx in got if rx is not None])
         first = state is None
-        if first:
+        if state is None:
             state = fleet_start(params, t)
         pos = models.position_enu_m()
         state, tick = fleet_step(params, state, t, pos, inbox)
@@ -259,13 +259,15 @@ def run_batch(
     wall = (time.perf_counter() - wall0) / len(missions)
     out = []
     for r, m in enumerate(missions):
-        end = k_max if ends[r] is None else ends[r]
+        end_r = ends[r]
+        end = k_max if end_r is None else end_r
         sl, es = guide.runs[r], slice(int(edge0[r]), int(edge0[r + 1]))
         logs = fleet_logs(m, fleets[r], [(a[sl], g[es]) for a, g in rows[: end + 1]])
-        if out_dirs and out_dirs[r] is not None:
-            Path(out_dirs[r]).mkdir(parents=True, exist_ok=True)
-            write_flight_logs(Path(out_dirs[r]), logs)
-        out.append(FleetRun(out_dirs[r] if out_dirs else None, m.ids, end * dt, wall,
+        out_dir = out_dirs[r] if out_dirs else None
+        if out_dir is not None:
+            Path(out_dir).mkdir(parents=True, exist_ok=True)
+            write_flight_logs(Path(out_dir), logs)
+        out.append(FleetRun(out_dir, m.ids, end * dt, wall,
                             nets[r].sent, nets[r].lost, *buses[r], logs))  # fmt: skip
     return out
 

@@ -89,7 +89,7 @@ class FleetGuidance:
         self._used += 1
         return self._chunk[self._used - 1]
 
-    def run_up(self, t_s: float):
+    def run_up(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """run_up_tick of every vehicle at mission time `t_s` ≤ 0."""
         start, v0, acc = self._ru
         tau = np.maximum(t_s + self.run_up_s, 0.0)
@@ -123,7 +123,9 @@ class FleetGuidance:
         self.correction[on] = c
 
     def tick(self, tick: FleetTick, pos: np.ndarray, inbox: Received | None, first: bool,
-             dt_s: float):  # fmt: skip
+             dt_s: float) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray],
+                                   tuple[np.ndarray, np.ndarray]]:  # fmt: skip
+        """(position, velocity, acceleration setpoints), (log row, γ̂ per edge)."""
         p = self.params
         if inbox is not None:
             self.rx += np.bincount(p.recv[inbox.edge], minlength=p.n)
@@ -134,15 +136,16 @@ class FleetGuidance:
         e_pf, e_pf_m, corr = tick.e_pf_enu_m, tick.e_pf_m, self.correction
         for n in np.flatnonzero(tick.arrived & ~self.braking):
             seg = arrival_brake(self._scalar[n].trajectory, pace_before[n], self.envelope)
-            for arr, v in zip(self._br, (seg.start_enu_m, seg.v0_enu_m_s, seg.acc_enu_m_s2,
-                                         seg.duration_s), strict=True):  # fmt: skip
-                arr[n] = v
+            br = self._br
+            br[0][n], br[1][n], br[2][n] = seg.start_enu_m, seg.v0_enu_m_s, seg.acc_enu_m_s2
+            br[3][n] = seg.duration_s
             self.braking[n], self.brake_t0_s[n], self.arrived_s[n] = True, tick.t_s, tick.t_s
         if tick.arrived.any():
             b = tick.arrived
             tau = tick.t_s - self.brake_t0_s[b]
             dur = self._br[3][b]
-            bpos, bvel, bacc, done = _segment(*(a[b] for a in self._br[:3]), dur, tau)
+            br = self._br
+            bpos, bvel, bacc, done = _segment(br[0][b], br[1][b], br[2][b], dur, tau)
             bvel = np.where(done[:, None], 0.0, bvel)
             sp_pos, sp_vel, sp_acc = sp_pos.copy(), sp_vel.copy(), sp_acc.copy()
             sp_pos[b], sp_vel[b], sp_acc[b] = bpos, bvel, bacc

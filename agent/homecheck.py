@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import time
 from dataclasses import dataclass
+from functools import partial
 
 from protocol.errors import CpfError
 from protocol.frames import Geodetic
@@ -111,7 +112,7 @@ async def check_homes(
         for vid, port in ports.items():
             try:
                 transport, _ = await loop.create_datagram_endpoint(
-                    lambda h=heard[vid]: _Listener(h, changed.set), local_addr=(host, port)
+                    partial(_Listener, heard[vid], changed.set), local_addr=(host, port)
                 )
             except OSError as exc:
                 raise CpfError(

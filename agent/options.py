@@ -37,12 +37,11 @@ def add_renamed(
     `parser` may be an argument group."""
     action = parser.add_argument(new, **kwargs)
     if old:
+        same = {k: kwargs[k] for k in ("type", "choices", "metavar") if k in kwargs}
         parser.add_argument(
             *old,
             dest=action.dest,
-            type=kwargs.get("type"),
-            choices=kwargs.get("choices"),
-            metavar=kwargs.get("metavar"),
+            **same,
             default=argparse.SUPPRESS,  # the new option's default stands
             action=_Deprecated,
             new=new,

@@ -113,7 +113,7 @@ def truth_separation(path: Path, mission: Mission) -> dict:
             except (KeyError, TypeError, ValueError):
                 break  # a truncated last row
             rows.setdefault(t, {})[sysid] = geodetic_to_enu_m(point, mission.origin)
-    best = (math.inf, None, None)
+    best: tuple[float, list[int] | None, float | None] = (math.inf, None, None)
     for t, at in rows.items():
         ids = sorted(at)
         for a, b in itertools.combinations(ids, 2):

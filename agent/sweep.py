@@ -74,10 +74,10 @@ class SweepSpec:
 
 
 def _numbers(where: str, key: str, value) -> tuple[float, ...]:
-    vals = value if isinstance(value, list) else [value]
-    if not vals or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in vals):
+    given = value if isinstance(value, list) else [value]
+    if not given or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in given):
         raise ConfigError(f"{where}: {key} must be a number or a non-empty list of numbers")
-    vals = tuple(float(v) for v in vals)
+    vals = tuple(float(v) for v in given)
     bad = [v for v in vals if not math.isfinite(v)]
     low = {"loss", "delay_s", "offset_sigma_m", "c1", "c2", "c3", "k_pf"}
     if bad or (key in low and min(vals) < 0) or (key == "loss" and max(vals) >= 1.0):
@@ -128,7 +128,7 @@ def runs(spec: SweepSpec, mission: Mission) -> list[dict]:
     base = {"c1": t.c1, "c2": t.c2, "c3": t.c3, "a": g.a, "b": g.b, "k_pf": g.k_pf,
             "eta": g.eta, "loss": 0.0, "delay_s": 0.0, "offset_sigma_m": 0.0}  # fmt: skip
     axes = dict(spec.axes)
-    out = []
+    out: list[dict] = []
     for trig in spec.trigger:
         names = [k for k in NUMBER_AXES if k in axes and not (trig == "periodic" and k in H_AXES)]
         for combo in itertools.product(*(axes[k] for k in names)):

@@ -179,9 +179,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"trigger: event, h(t) = {t.c1:g} + {t.c2:g}·exp(−{t.c3:g}·t) s")
     else:
         print(f"trigger: periodic at {mission.rate_hz:g} Hz")
-    if (closest := closest_homes(mission)) is not None:
-        print(f"homes: under each staging point, closest vehicles {closest[0]} and {closest[1]} "
-              f"{closest[2]:.1f} m apart (PX4_HOME_* per vehicle: cpf fleet MISSION --print-homes)")
+    if (homes := closest_homes(mission)) is not None:
+        print(f"homes: under each staging point, closest vehicles {homes[0]} and {homes[1]} "
+              f"{homes[2]:.1f} m apart (PX4_HOME_* per vehicle: cpf fleet MISSION --print-homes)")
     warns = warnings_for(mission)
     for w in warns:
         print(f"warning: {w}")

@@ -126,7 +126,8 @@ def parse_spec(data: bytes, source: str) -> tuple[Mission, PlanRequest, FlightCh
     p.raise_if_any()
     # The mission part is checked exactly like a mission file (ids, edges, gains, ...).
     mission = mission_from_doc(doc, source)
-    order = np.argsort([int(v["id"]) for v in raw_vehicles])  # Mission.vehicles is id-sorted
+    # Mission.vehicles is id-sorted; doc["vehicles"] is a list of tables (mission_from_doc said so)
+    order = np.argsort([int(v["id"]) for v in doc["vehicles"]])
     assert sep is not None and speed is not None and accel is not None and margin is not None
     assert degree is not None and seed is not None and None not in at_rest and run_up is not None
     pace = PaceSchedule.from_spec(mission.pace)
@@ -221,7 +222,8 @@ def run(args: argparse.Namespace) -> int:
     planned = replace(
         mission,
         vehicles=tuple(
-            replace(v, control_points_enu_m=tuple(tuple(float(c) for c in q) for q in pts))
+            replace(v, control_points_enu_m=tuple((float(q[0]), float(q[1]), float(q[2]))
+                                                  for q in pts))
             for v, pts in zip(mission.vehicles, result.control_points_enu_m, strict=True)
         ),
     )

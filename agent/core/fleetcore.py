@@ -70,7 +70,7 @@ class BezierStack:
 
     def _eval(self, which: int, t_s: np.ndarray) -> np.ndarray:
         tau_all = np.minimum(np.maximum(np.asarray(t_s, float) / self.t_f_s, 0.0), 1.0)
-        out = None
+        out: np.ndarray | None = None
         for group in self._groups:
             idx, pts = group[0], group[which]
             tau = (tau_all if self._one else tau_all[idx])[:, None]
@@ -81,6 +81,7 @@ class BezierStack:
             if out is None:
                 out = np.empty((self.n, pts.shape[2]))
             out[idx] = val
+        assert out is not None, "a fleet has at least one vehicle, so one group"
         return out
 
     def all(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -324,6 +325,11 @@ def fleet_step(
     if t_s < state.t_s:
         raise ValueError(f"coordinator time went backwards: {t_s} < {state.t_s}")
     t_f = params.t_f_s
+    a: float | np.ndarray  # scalars for one set of gains, arrays (N,) per vehicle
+    b: float | np.ndarray
+    k_pf: float | np.ndarray
+    eta: float | np.ndarray
+    b_lanes: float | np.ndarray
     if params.per_vehicle is None:
         g = params.gains
         a, b, k_pf, eta, b_lanes = g.a, g.b, g.k_pf, g.eta, g.b
@@ -383,7 +389,8 @@ def fleet_step(
     new_state = FleetState(
         t_s, gamma, gamma_dot, u, arrived, seq,
         np.where(fire, t_s, state.own_t_s), np.where(fire, gamma, state.own_gamma),
-        np.where(fire, gamma_dot, state.own_gamma_dot), *held, stale, bad,
+        np.where(fire, gamma_dot, state.own_gamma_dot), held[0], held[1], held[2], held[3],
+        stale, bad,
     )  # fmt: skip
     tick = FleetTick(
         t_s, gamma, gamma_dot, gamma_ddot, gamma_dot_d, alpha, e_pf,

@@ -31,7 +31,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.core.coordination import CoordinatorParams, coordinator_start, coordinator_step
+from agent.core.coordination import (
+    CoordinatorParams,
+    CoordinatorState,
+    Sample,
+    coordinator_start,
+    coordinator_step,
+)
 from agent.core.maneuvers import Segment, brake, brake_setpoint, run_up, run_up_setpoint
 from agent.core.planner import Closest, closest_approach
 from protocol.mission import Mission
@@ -113,7 +119,8 @@ def flown(
 
     # Coordinated flight: real coordinators, ideal network, first-order tracking.
     gain = np.array([K_POS_XY_PER_S, K_POS_XY_PER_S, K_POS_Z_PER_S])
-    states, inbox = [], {i: [] for i in mission.ids}
+    states: list[CoordinatorState] = []
+    inbox: dict[int, list[Sample]] = {i: [] for i in mission.ids}
     for p in params:
         st, sample = coordinator_start(p, 0.0)
         states.append(st)
@@ -130,9 +137,9 @@ def flown(
         delivered, inbox = inbox, {i: [] for i in mission.ids}
         row, ph = [], []
         for a, p in enumerate(params):
-            if brakes[a] is not None:
+            seg = brakes[a]
+            if seg is not None:
                 tau = t - arrival[a]
-                seg = brakes[a]
                 row.append(brake_setpoint(seg, tau)[0])
                 ph.append(BRAKING if tau < seg.duration_s else AT_REST)
                 continue
@@ -143,11 +150,11 @@ def flown(
             if tick.arrived:
                 arrival[a] = t
                 v_end = p.trajectory.velocity(p.t_f_s) * p.pace.rate(t)
-                brakes[a] = brake(
+                seg = brakes[a] = brake(
                     p.trajectory.position(p.t_f_s), v_end, env.max_accel_h_m_s2,
                     env.max_accel_v_m_s2,
                 )
-                row.append(brakes[a].start_enu_m.copy())
+                row.append(seg.start_enu_m.copy())
                 ph.append(BRAKING)
                 continue
             row.append(pos[a].copy())
