@@ -91,7 +91,11 @@ class Endpoint(Streams, Commands, Params, Mission):
         if self._t_s < self.outage_until_s:  # lost on the way: a gap the receiver can count
             enc.seq = (enc.seq + 1) % 256
             return
-        data = msg.pack(enc)
+        self._send_frame(link, msg.pack(enc))
+
+    def _send_frame(self, link: Link, data: bytes) -> None:
+        """`data`, packed with the link's current sequence number, which then counts on."""
+        enc = link.encoder
         enc.seq = (enc.seq + 1) % 256  # one per message on each link, as PX4 counts
         try:
             link.sock.sendto(data, link.remote)
@@ -125,7 +129,10 @@ class Endpoint(Streams, Commands, Params, Mission):
                 if rate <= 0.0 or t_s < link.next_due[name]:
                     continue
                 link.next_due[name] = max(link.next_due[name] + 1.0 / rate, t_s)
-                self._send(link, self._stream(name, link.encoder))
+                if t_s < self.outage_until_s:
+                    link.encoder.seq = (link.encoder.seq + 1) % 256
+                else:
+                    self._send_frame(link, self._stream_frame(name, link.encoder))
 
     # --- input ------------------------------------------------------------------------
 

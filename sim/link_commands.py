@@ -19,6 +19,7 @@ from sim.vehicle import (
     FORCE_MAGIC,
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_DENIED,
+    MAV_RESULT_FAILED,
     MAV_RESULT_TEMPORARILY_REJECTED,
     MAV_RESULT_UNSUPPORTED,
     Mode,
@@ -183,9 +184,13 @@ class Commands(LinkHost):
         return MAV_RESULT_UNSUPPORTED
 
     def _set_interval(self, link: Link, msg_id_f: float, interval_us: float) -> int:
-        if not math.isfinite(msg_id_f) or int(msg_id_f) not in _MSG_IDS:
-            return MAV_RESULT_UNSUPPORTED
-        name = _MSG_IDS[int(msg_id_f)]
+        """SET_MESSAGE_INTERVAL as PX4's MavlinkReceiver::set_message_interval: interval < 0
+        stops the stream, 0 (or NaN) restores the link's default, > 0 sets it (µs); HEARTBEAT
+        cannot be changed and a message without a stream is refused, both FAILED."""
+        msg_id = round(msg_id_f) if math.isfinite(msg_id_f) else -1
+        if msg_id not in _MSG_IDS or msg_id == mav.MAVLINK_MSG_ID_HEARTBEAT:
+            return MAV_RESULT_FAILED
+        name = _MSG_IDS[msg_id]
         if not math.isfinite(interval_us) or interval_us == 0:
             link.rates_hz[name] = link.defaults_hz[name]
         elif interval_us < 0:

@@ -256,7 +256,10 @@ class Mission(LinkHost):
 
     # --- progress --------------------------------------------------------------------
 
-    def _mission_current(self, enc):
+    def _mission_current(self, enc: Any) -> Any:
+        return enc.mission_current_encode(*self._v_mission_current())
+
+    def _v_mission_current(self) -> tuple[Any, ...]:
         a, v = self.vehicle.auto, self.vehicle
         total = len(self._plans[0])
         if not total:
@@ -270,7 +273,7 @@ class Mission(LinkHost):
                 mav.MISSION_STATE_PAUSED
             )
         mode = int(v.mode == Mode.MISSION)
-        return enc.mission_current_encode(a.current, total if total else 0xFFFF, state, mode)
+        return (a.current, total if total else 0xFFFF, state, mode)
 
     def send_mission_events(self) -> None:
         """MISSION_ITEM_REACHED for each item reached, MISSION_CURRENT on any change."""

@@ -1,13 +1,16 @@
-"""Telemetry of one simulated vehicle as PX4 streams it: one encoder per MAVLink message,
-mixed into `sim.link.Endpoint` (which holds `vehicle`, `home`, `_t_s` and `_noise`)."""
+"""Telemetry of one simulated vehicle as PX4 streams it: which messages at which default
+rates on each link, and one function per message giving its field values; mixed into
+`sim.link.Endpoint` (which holds `vehicle`, `home`, `_t_s` and `_noise`)."""
 
 from __future__ import annotations
 
 import math
+from typing import Any
 
 from pymavlink.dialects.v20 import common as mav
 
 from protocol.frames import Geodetic, px4_local_to_geodetic
+from sim.link_frames import framer
 from sim.link_host import LinkHost
 from sim.vehicle import Mode
 
@@ -53,28 +56,48 @@ _MODE_FLAGS = {
 }  # fmt: skip
 _PX4_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # 1.15.0, official
 
-# Streams and their default rates (Hz of simulation time) on each link.
+# What PX4 SITL streams by default, Hz of simulation time, for the messages simulated here.
+# px4-rc.mavlink (ROMFS/px4fmu_common/init.d-posix) starts the API/offboard link (UDP
+# 14540 + k) with `mavlink start ... -m onboard` and the GCS link (14550) in the default
+# "normal" mode, then raises LOCAL_POSITION_NED, GLOBAL_POSITION_INT, ATTITUDE and
+# ATTITUDE_QUATERNION to 50 Hz on the GCS link (`mavlink stream -r 50 -s ...`).
+# mavlink_main.cpp: HEARTBEAT at 1 Hz on every link (Mavlink::task_main), the rest from the
+# mode's table in configure_streams_to_default (streams_mode_onboard / streams_mode_normal).
+# GPS_RAW_INT is "unlimited" on onboard links: every GPS sample, and SITL's simulated GPS
+# (sensor_gps_sim, SensorGpsSim::init) samples at 8 Hz. MISSION_CURRENT comes from the
+# mission manager (1 Hz, and at once on a change), not from the stream tables.
+# The recorded reference (px4-reference/) holds no per-message rates on these links.
 STREAMS = (
     "HEARTBEAT", "SYS_STATUS", "EXTENDED_SYS_STATE", "LOCAL_POSITION_NED",
     "GLOBAL_POSITION_INT", "ATTITUDE", "ATTITUDE_QUATERNION", "GPS_RAW_INT", "HOME_POSITION",
     "BATTERY_STATUS", "VFR_HUD", "MISSION_CURRENT",
 )  # fmt: skip
-OFFBOARD_RATES_HZ = dict(zip(STREAMS, (1, 1, 5, 30, 10, 20, 20, 2, 0.5, 1, 0, 1), strict=True))
-GCS_RATES_HZ = dict(zip(STREAMS, (1, 1, 1, 5, 5, 10, 0, 1, 0.5, 1, 4, 1), strict=True))
+OFFBOARD_RATES_HZ = dict(zip(STREAMS, (1, 5, 5, 30, 50, 100, 50, 8, 0.5, 0.5, 10, 1), strict=True))
+GCS_RATES_HZ = dict(zip(STREAMS, (1, 1, 1, 50, 50, 50, 50, 5, 0.5, 0.5, 4, 1), strict=True))
 _MSG_IDS = {getattr(mav, f"MAVLINK_MSG_ID_{name}"): name for name in STREAMS}
-
+FRAMERS = {name: framer(name) for name in STREAMS}
 
 
 class Streams(LinkHost):
-    """The stream encoders: `_<message name in lower case>(encoder)` → a message."""
+    """The streams: `_v_<message name in lower case>()` → the message's field values, in
+    pymavlink's `*_encode` argument order (packed by `FRAMERS`, or encoded on request)."""
 
-    def _stream(self, name: str, enc: mav.MAVLink) -> mav.MAVLink_message:
-        return getattr(self, "_" + name.lower())(enc)
+    def _stream_values(self, name: str) -> tuple[Any, ...]:
+        return getattr(self, "_v_" + name.lower())()
+
+    def _stream(self, name: str, enc: Any) -> Any:
+        """Stream `name` as a pymavlink message (for REQUEST_MESSAGE)."""
+        return getattr(enc, name.lower() + "_encode")(*self._stream_values(name))
+
+    def _stream_frame(self, name: str, enc: Any) -> bytes:
+        """Stream `name` as a MAVLink 2 frame with `enc`'s sequence number and ids."""
+        return FRAMERS[name].frame(enc.seq, enc.srcSystem, enc.srcComponent,
+                                   self._stream_values(name))  # fmt: skip
 
     def _boot_ms(self) -> int:
         return int(self._t_s * 1000) & 0xFFFFFFFF
 
-    def _heartbeat(self, enc):
+    def _v_heartbeat(self) -> tuple[Any, ...]:
         """base_mode and system_status as PX4's HEARTBEAT stream derives them from its
         vehicle_control_mode and vehicle_status (HEARTBEAT.hpp, control_mode.cpp)."""
         v = self.vehicle
@@ -88,19 +111,15 @@ class Streams(LinkHost):
             status = mav.MAV_STATE_STANDBY
         if v.killed:
             status = mav.MAV_STATE_FLIGHT_TERMINATION
-        return enc.heartbeat_encode(
-            mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, base, v.custom_mode, status
-        )
+        return (mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, base, v.custom_mode, status, 3)
 
-    def _sys_status(self, enc):
+    def _v_sys_status(self) -> tuple[Any, ...]:
         health = _SENSORS
         if any(h <= 0.0 for h in self.vehicle.env.rotor_health):
             health &= ~(mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mav.MAV_SYS_STATUS_PREARM_CHECK)
         remaining = self._battery_remaining()
-        return enc.sys_status_encode(
-            _SENSORS, _SENSORS, health, 200, int(self._battery_mv()), -1, remaining,
-            0, 0, 0, 0, 0, 0,
-        )  # fmt: skip
+        return (_SENSORS, _SENSORS, health, 200, int(self._battery_mv()), -1, remaining,
+                0, 0, 0, 0, 0, 0)  # fmt: skip
 
     def _battery_remaining(self) -> int:
         return max(5, 100 - int(self._t_s / 36.0))  # about an hour of flight
@@ -108,77 +127,73 @@ class Streams(LinkHost):
     def _battery_mv(self) -> float:
         return 16800.0 - 16.0 * (100 - self._battery_remaining())
 
-    def _battery_status(self, enc):
+    def _v_battery_status(self) -> tuple[Any, ...]:
         cells = [int(self._battery_mv())] + [0xFFFF] * 9
-        return enc.battery_status_encode(
-            0, mav.MAV_BATTERY_FUNCTION_ALL, mav.MAV_BATTERY_TYPE_LIPO, 2500, cells, 1000, -1, -1,
-            self._battery_remaining(),
-        )  # fmt: skip
+        return (0, mav.MAV_BATTERY_FUNCTION_ALL, mav.MAV_BATTERY_TYPE_LIPO, 2500, cells, 1000,
+                -1, -1, self._battery_remaining())  # fmt: skip
 
-    def _extended_sys_state(self, enc):
-        landed = self.vehicle.landed_state
-        return enc.extended_sys_state_encode(mav.MAV_VTOL_STATE_UNDEFINED, landed)
+    def _v_extended_sys_state(self) -> tuple[Any, ...]:
+        return (mav.MAV_VTOL_STATE_UNDEFINED, self.vehicle.landed_state)
 
     def _reported_pos(self) -> tuple[float, float, float]:
         p = self.vehicle.state.pos_ned_m
         n = self._noise
         return (p[0] + n[0], p[1] + n[1], p[2] + n[2])
 
-    def _local_position_ned(self, enc):
+    def _v_local_position_ned(self) -> tuple[Any, ...]:
         s = self.vehicle.state
-        p = self._reported_pos()
-        return enc.local_position_ned_encode(self._boot_ms(), *p, *s.vel_ned_m_s)
+        return (self._boot_ms(), *self._reported_pos(), *s.vel_ned_m_s)
 
     def geodetic(self) -> Geodetic:
         return px4_local_to_geodetic(self._reported_pos(), self.home)
 
-    def _global_position_int(self, enc):
+    def _v_global_position_int(self) -> tuple[Any, ...]:
         s = self.vehicle.state
         g = self.geodetic()
         hdg = int(round(math.degrees(s.yaw_rad) * 100)) % 36000
         vn, ve, vd = s.vel_ned_m_s
-        return enc.global_position_int_encode(
+        return (
             self._boot_ms(), int(round(g.lat_deg * 1e7)), int(round(g.lon_deg * 1e7)),
             int(round(g.alt_m * 1000)), int(round((g.alt_m - self.home.alt_m) * 1000)),
             int(vn * 100), int(ve * 100), int(vd * 100), hdg,
         )  # fmt: skip
 
-    def _gps_raw_int(self, enc):
+    def _v_gps_raw_int(self) -> tuple[Any, ...]:
         s = self.vehicle.state
         g = self.geodetic()
         vn, ve, _ = s.vel_ned_m_s
         cog = int(round(math.degrees(math.atan2(ve, vn)) * 100)) % 36000
-        return enc.gps_raw_int_encode(
+        return (
             int(self._t_s * 1e6), mav.GPS_FIX_TYPE_3D_FIX, int(round(g.lat_deg * 1e7)),
             int(round(g.lon_deg * 1e7)), int(round(g.alt_m * 1000)), 80, 120,
             int(math.hypot(vn, ve) * 100), cog, 12, int(round(g.alt_m * 1000)),
             int(300 + 1000 * self.gps_noise_m), int(500 + 1000 * self.gps_noise_m), 200, 0,
         )  # fmt: skip
 
-    def _home_position(self, enc):
+    def _v_home_position(self) -> tuple[Any, ...]:
         h = self.home
-        return enc.home_position_encode(
+        return (
             int(round(h.lat_deg * 1e7)), int(round(h.lon_deg * 1e7)), int(round(h.alt_m * 1000)),
             0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(self._t_s * 1e6),
         )  # fmt: skip
 
-    def _attitude(self, enc):
+    def _v_attitude(self) -> tuple[Any, ...]:
         s = self.vehicle.state
-        return enc.attitude_encode(self._boot_ms(), *s.euler_rad(), *s.omega_frd_rad_s)
+        return (self._boot_ms(), *s.euler_rad(), *s.omega_frd_rad_s)
 
-    def _attitude_quaternion(self, enc):
+    def _v_attitude_quaternion(self) -> tuple[Any, ...]:
         s = self.vehicle.state
-        return enc.attitude_quaternion_encode(self._boot_ms(), *s.q, *s.omega_frd_rad_s)
+        return (self._boot_ms(), *s.q, *s.omega_frd_rad_s)
 
-    def _vfr_hud(self, enc):
+    def _v_vfr_hud(self) -> tuple[Any, ...]:
         s = self.vehicle.state
         vn, ve, vd = s.vel_ned_m_s
         alt = self.home.alt_m - s.pos_ned_m[2]
         hdg = int(round(math.degrees(s.yaw_rad))) % 360
         thr = int(100 * sum(s.rotor_rad_s) / (4 * self.vehicle.model_params.rotor_speed_max_rad_s))
-        return enc.vfr_hud_encode(math.hypot(vn, ve), math.hypot(vn, ve), hdg, thr, alt, -vd)
+        return (math.hypot(vn, ve), math.hypot(vn, ve), hdg, thr, alt, -vd)
 
-    def _autopilot_version(self, enc):
+    def _autopilot_version(self, enc: Any) -> Any:
         sysid = self.vehicle.sysid
         return enc.autopilot_version_encode(
             _CAPABILITIES, _PX4_VERSION, _PX4_VERSION, 0, 0, [0] * 8, [0] * 8, [0] * 8,

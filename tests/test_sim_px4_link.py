@@ -152,6 +152,11 @@ def test_random_datagrams_never_take_the_link_nor_get_an_answer():
             assert default.recv(5, lambda m: m.get_type() == "HEARTBEAT") is not None
             client.sim_addr[1] = default.sim_addr[1]
             assert client.command(1, mav.MAV_CMD_REQUEST_MESSAGE, 148) == 0  # takes the link
+            for unused in (mav.MAVLINK_MSG_ID_ATTITUDE, mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+                           mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT):  # fmt: skip
+                # what a client that does not use them does (PX4 streams them at 100 and
+                # 50 Hz on this link): on a loaded machine this process must keep up
+                assert client.command(1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, unused, -1) == 0
             before = sim.control({"cmd": "stats"})["vehicles"]["1"]
             rng = random.Random(20261215)
             seqs: list[int] = []

@@ -243,7 +243,7 @@ def test_message_intervals_follow_set_message_interval():
             peer.recv(0.5, lambda m: False)  # let in-flight ones pass
             assert peer.recv(1.5, lambda m: m.get_type() == "LOCAL_POSITION_NED") is None
             assert peer.command(1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1000) == (
-                mav.MAV_RESULT_UNSUPPORTED
+                mav.MAV_RESULT_FAILED  # PX4: no stream for that id
             )
         finally:
             peer.close()

@@ -1,0 +1,80 @@
+"""MAVLink 2 frames of the telemetry streams, packed straight from field values.
+
+pymavlink builds a message object per message and packs it through a header object and a
+bytearray; at PX4's stream rates (several hundred messages a second per vehicle) that is a
+visible share of the simulator's cost. A `Framer` does the same packing once per message
+type: the field order, arrays, CRC_EXTRA and wire layout come from pymavlink's own message
+class, so a frame is byte for byte what `msg.pack(encoder)` gives (tests/test_sim_streams.py
+holds the two together). Unsigned frames only, as PX4 SITL sends them.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Sequence
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mav
+
+_MAGIC_V2 = 0xFD
+_HEADER = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sys, comp, id lo/hi
+_CRC = struct.Struct("<H")
+
+_fast_crc = getattr(mav, "mcrf4xx", None)  # fastcrc, a pymavlink dependency, when installed
+
+
+def _crc(data: bytes) -> int:
+    if _fast_crc is not None:
+        return int(_fast_crc(data, 0xFFFF))
+    return int(mav.x25crc(data).crc)
+
+
+class Framer:
+    """Packs one message type: `frame(seq, sysid, compid, values)` with `values` in the
+    message's field order (pymavlink's `*_encode` argument order; trailing extension fields
+    may be left out and are then zero)."""
+
+    def __init__(self, cls: Any) -> None:
+        self.msg_id: int = cls.id
+        self.name: str = cls.msgname
+        self._crc_extra = bytes((cls.crc_extra,))
+        self._struct: struct.Struct = cls.unpacker
+        names: list[str] = cls.fieldnames
+        self._n_fields = len(names)
+        # wire position k holds field names.index(ordered[k]), an array of length n or a scalar
+        self._wire = [(names.index(f), n) for f, n in
+                      zip(cls.ordered_fieldnames, cls.array_lengths, strict=True)]  # fmt: skip
+        self._scalar_only = all(n == 0 for _, n in self._wire)
+        self._defaults: list[Any] = [[0] * n if n else 0 for _, n in
+                                     sorted(self._wire)]  # fmt: skip
+        self._id_lo, self._id_hi = self.msg_id & 0xFFFF, self.msg_id >> 16
+
+    def payload(self, values: Sequence[Any]) -> bytes:
+        if len(values) < self._n_fields:
+            values = [*values, *self._defaults[len(values):]]
+        if self._scalar_only:
+            flat: list[Any] = [values[i] for i, _ in self._wire]
+        else:
+            flat = []
+            for i, n in self._wire:
+                if n:
+                    flat.extend(values[i])
+                else:
+                    flat.append(values[i])
+        body = self._struct.pack(*flat)
+        end = len(body)
+        while end > 1 and body[end - 1] == 0:  # MAVLink 2 drops trailing zero bytes
+            end -= 1
+        return body[:end]
+
+    def frame(self, seq: int, sysid: int, compid: int, values: Sequence[Any]) -> bytes:
+        body = self.payload(values)
+        head = _HEADER.pack(_MAGIC_V2, len(body), 0, 0, seq, sysid, compid, self._id_lo,
+                            self._id_hi)  # fmt: skip
+        crc = _crc(head[1:] + body + self._crc_extra)
+        return head + body + _CRC.pack(crc)
+
+
+def framer(name: str) -> Framer:
+    """The Framer of MAVLink message `name` (e.g. "ATTITUDE")."""
+    return Framer(mav.mavlink_map[getattr(mav, f"MAVLINK_MSG_ID_{name}")])
