@@ -1,0 +1,220 @@
+"""The simulator's telemetry streams are PX4 SITL's: what it sends unasked on each link, at
+PX4's default rates, and what a client changes with SET_MESSAGE_INTERVAL (MAVSDK's
+`set_rate_*`) or asks once with REQUEST_MESSAGE.
+
+One endpoint in this process, its links on real loopback UDP sockets, stepped in simulation
+time (so every rate is exact and nothing depends on the machine's load); the frames are
+decoded by pymavlink as a client would.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import socket
+from collections import Counter
+
+import pytest
+from pymavlink.dialects.v20 import common as mav
+
+from agent.netutil import LOOPBACK
+from protocol.frames import Geodetic
+from sim.link import GCS_RATES_HZ, OFFBOARD_RATES_HZ, STREAMS, Endpoint, Link
+from sim.link_frames import framer
+from sim.vehicle import Vehicle
+
+pytestmark = pytest.mark.integration
+
+DT_S = 0.004  # the physics step: send_due runs at least this often
+
+# PX4's default streams of the two SITL links (mavlink_main.cpp configure_streams_to_default:
+# streams_mode_onboard for the API/offboard link started with `-m onboard` by px4-rc.mavlink,
+# streams_mode_normal plus px4-rc.mavlink's `mavlink stream -r 50` for the GCS link), with
+# HEARTBEAT (every link) and MISSION_CURRENT (the mission manager). Whatever the simulator
+# sends unasked must be among them, at no more than PX4's rate.
+PX4_ONBOARD_DEFAULT_HZ = {
+    "HEARTBEAT": 1, "MISSION_CURRENT": 1, "TIMESYNC": 10, "HIGHRES_IMU": 50,
+    "LOCAL_POSITION_NED": 30, "ATTITUDE": 100, "ALTITUDE": 10, "ODOMETRY": 30,
+    "ATTITUDE_QUATERNION": 50, "ATTITUDE_TARGET": 10, "BATTERY_STATUS": 0.5,
+    "ESTIMATOR_STATUS": 1, "EXTENDED_SYS_STATE": 5, "GLOBAL_POSITION_INT": 50,
+    "GPS_RAW_INT": 8, "HOME_POSITION": 0.5, "SYS_STATUS": 5, "VFR_HUD": 10, "PING": 1,
+    "POSITION_TARGET_LOCAL_NED": 10, "POSITION_TARGET_GLOBAL_INT": 10, "SYSTEM_TIME": 1,
+    "SCALED_PRESSURE": 1, "SERVO_OUTPUT_RAW": 10, "VIBRATION": 0.5, "WIND_COV": 10,
+}  # fmt: skip
+PX4_GCS_DEFAULT_HZ = {
+    "HEARTBEAT": 1, "MISSION_CURRENT": 1, "ALTITUDE": 1, "ATTITUDE": 50,
+    "ATTITUDE_QUATERNION": 50, "ATTITUDE_TARGET": 50, "BATTERY_STATUS": 0.5,
+    "EXTENDED_SYS_STATE": 1, "GLOBAL_POSITION_INT": 50, "GPS_RAW_INT": 5,
+    "HOME_POSITION": 0.5, "LOCAL_POSITION_NED": 50, "SYS_STATUS": 1, "VFR_HUD": 4,
+    "POSITION_TARGET_LOCAL_NED": 50, "SCALED_PRESSURE": 1, "SERVO_OUTPUT_RAW": 50,
+}  # fmt: skip
+
+
+class Rig:
+    """An endpoint with an offboard and a GCS link, each sending to its own client socket."""
+
+    HOME = Geodetic(47.397742, 8.545594, 488.0)
+
+    def __init__(self) -> None:
+        self.socks: list[socket.socket] = []
+        self.clients: dict[str, socket.socket] = {}
+        links = []
+        for name, rates in (("offboard", OFFBOARD_RATES_HZ), ("gcs", GCS_RATES_HZ)):
+            sim_sock, client = self._sock(), self._sock()
+            self.clients[name] = client
+            links.append(Link(name, sim_sock, client.getsockname(), dict(rates)))
+        self.ep = Endpoint(Vehicle(1), self.HOME, links)
+        self.links = {link.name: link for link in links}
+        self.mav = mav.MAVLink(None, srcSystem=245, srcComponent=190)
+        self.parsers = {name: mav.MAVLink(None) for name in self.clients}
+        self.t_s = 0.0
+        self.seen: dict[str, list] = {name: [] for name in self.clients}
+
+    def _sock(self) -> socket.socket:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind((LOOPBACK, 0))
+        s.setblocking(False)
+        self.socks.append(s)
+        return s
+
+    def close(self) -> None:
+        for s in self.socks:
+            s.close()
+
+    def _drain(self) -> None:
+        for name, client in self.clients.items():
+            while True:
+                try:
+                    data = client.recv(65535)
+                except BlockingIOError:
+                    break
+                msgs = self.parsers[name].parse_buffer(data) or []
+                self.seen[name] += [m for m in msgs if m.get_type() != "BAD_DATA"]
+
+    def run(self, seconds: float) -> None:
+        for _ in range(int(round(seconds / DT_S))):
+            self.ep.vehicle.tick(self.t_s, DT_S)
+            self.t_s += DT_S
+            self.ep.send_due(self.t_s)
+            self._drain()
+
+    def counts(self, name: str, seconds: float) -> Counter[str]:
+        """Messages of each type received on link `name` during the last `seconds`."""
+        self.seen[name].clear()
+        self.run(seconds)
+        return Counter(m.get_type() for m in self.seen[name])
+
+    def command(self, link: str, cmd: int, *params: float) -> int:
+        p = [*params] + [0.0] * (7 - len(params))
+        msg = self.mav.command_long_encode(1, 1, cmd, 0, *p)
+        self.seen[link].clear()
+        addr = self.clients[link].getsockname()
+        self.ep.receive(self.links[link], msg.pack(self.mav), addr, self.t_s)
+        self._drain()
+        acks = [m for m in self.seen[link] if m.get_type() == "COMMAND_ACK" and m.command == cmd]
+        assert len(acks) == 1, f"one COMMAND_ACK for {cmd} expected, got {acks}"
+        return int(acks[0].result)
+
+
+@pytest.fixture
+def rig():
+    r = Rig()
+    r.run(1.0)  # everything due at t = 0 has gone
+    yield r
+    r.close()
+
+
+@pytest.mark.parametrize(("link", "px4"), [("offboard", PX4_ONBOARD_DEFAULT_HZ),
+                                           ("gcs", PX4_GCS_DEFAULT_HZ)])  # fmt: skip
+def test_each_link_streams_what_px4_streams_by_default_at_its_rate(rig, link, px4):
+    seconds = 20.0
+    got = rig.counts(link, seconds)
+    not_px4 = sorted(set(got) - set(px4))
+    assert not_px4 == [], f"{link}: PX4 does not stream {not_px4} on this link by default"
+    rates = {name: n / seconds for name, n in got.items()}
+    for name, hz in rates.items():
+        assert hz == pytest.approx(px4[name], rel=0.03, abs=0.06), name
+    # and the simulated telemetry a client needs is all there (the agent: position, state)
+    assert {"HEARTBEAT", "LOCAL_POSITION_NED", "EXTENDED_SYS_STATE", "GLOBAL_POSITION_INT",
+            "HOME_POSITION", "SYS_STATUS", "ATTITUDE"} <= set(got)  # fmt: skip
+
+
+def test_autopilot_version_is_not_streamed_only_answered(rig):
+    got = rig.counts("offboard", 5.0)
+    assert "AUTOPILOT_VERSION" not in got
+    assert rig.command("offboard", mav.MAV_CMD_REQUEST_MESSAGE,
+                       mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == mav.MAV_RESULT_ACCEPTED  # fmt: skip
+    assert [m.get_type() for m in rig.seen["offboard"]].count("AUTOPILOT_VERSION") == 1
+
+
+def test_a_requested_interval_is_honoured_on_that_link_only(rig):
+    local = mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+    # MAVSDK's set_rate_position_velocity_ned(50): interval 20000 us
+    assert rig.command("offboard", mav.MAV_CMD_SET_MESSAGE_INTERVAL, local, 20000) == 0
+    got = rig.counts("offboard", 10.0)
+    assert got["LOCAL_POSITION_NED"] == pytest.approx(500, abs=2)
+    gcs = rig.counts("gcs", 10.0)
+    assert gcs["LOCAL_POSITION_NED"] == pytest.approx(500, abs=2)  # its own 50 Hz default
+    assert got["ATTITUDE"] == pytest.approx(1000, abs=2)  # the others are untouched
+
+
+def test_a_stream_turned_off_stops_and_interval_0_restores_px4s_default(rig):
+    att = mav.MAVLINK_MSG_ID_ATTITUDE
+    assert rig.command("offboard", mav.MAV_CMD_SET_MESSAGE_INTERVAL, att, -1) == 0
+    assert rig.counts("offboard", 5.0)["ATTITUDE"] == 0
+    assert rig.counts("gcs", 1.0)["ATTITUDE"] == pytest.approx(50, abs=1)
+    assert rig.command("offboard", mav.MAV_CMD_SET_MESSAGE_INTERVAL, att, 0) == 0
+    assert rig.counts("offboard", 5.0)["ATTITUDE"] == pytest.approx(500, abs=2)
+    # and any other interval: 2 Hz
+    assert rig.command("offboard", mav.MAV_CMD_SET_MESSAGE_INTERVAL, att, 500_000) == 0
+    assert rig.counts("offboard", 10.0)["ATTITUDE"] == pytest.approx(20, abs=1)
+
+
+def test_heartbeat_and_messages_without_a_stream_refuse_a_new_interval(rig):
+    hb = mav.MAVLINK_MSG_ID_HEARTBEAT
+    assert rig.command("offboard", mav.MAV_CMD_SET_MESSAGE_INTERVAL, hb, 100_000) == (
+        mav.MAV_RESULT_FAILED
+    )
+    assert rig.command("offboard", mav.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1000) == (
+        mav.MAV_RESULT_FAILED
+    )
+    assert rig.counts("offboard", 10.0)["HEARTBEAT"] == pytest.approx(10, abs=1)  # 1 Hz
+
+
+def test_request_message_sends_one_now_without_changing_the_stream(rig):
+    home = mav.MAVLINK_MSG_ID_HOME_POSITION
+    assert rig.command("offboard", mav.MAV_CMD_REQUEST_MESSAGE, home) == 0
+    assert [m.get_type() for m in rig.seen["offboard"]].count("HOME_POSITION") == 1
+    assert rig.counts("offboard", 10.0)["HOME_POSITION"] == pytest.approx(5, abs=1)  # 0.5 Hz
+
+
+def test_frames_are_byte_for_byte_pymavlinks():
+    """sim.link_frames packs the stream messages exactly as pymavlink's msg.pack does, for
+    seeded random field values of every type (arrays, extensions, trailing zeros)."""
+    rng = random.Random(20261215)
+    enc = mav.MAVLink(None, srcSystem=7, srcComponent=1)
+    for name in (*STREAMS, "AUTOPILOT_VERSION"):
+        cls = mav.mavlink_map[getattr(mav, f"MAVLINK_MSG_ID_{name}")]
+        f = framer(name)
+        array_len = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
+        for k in range(50):
+            zero = k % 5 == 0  # all-zero payloads: truncated to one byte
+            values: list = []
+            for fname, ftype in zip(cls.fieldnames, cls.fieldtypes, strict=True):
+                n = array_len[fname]
+                values.append([_random_value(rng, ftype, zero) for _ in range(n)] if n
+                              else _random_value(rng, ftype, zero))  # fmt: skip
+            enc.seq = k % 256
+            want = getattr(enc, name.lower() + "_encode")(*values).pack(enc)
+            assert f.frame(k % 256, 7, 1, values) == want, (name, values)
+
+
+def _random_value(rng: random.Random, ftype: str, zero: bool) -> float | int:
+    if zero:
+        return 0
+    if ftype in ("float", "double"):
+        return rng.choice([rng.uniform(-1e6, 1e6), math.nan, 0.0, 1.0])
+    bits = int("".join(c for c in ftype if c.isdigit()))
+    if ftype.startswith("u"):
+        return rng.randrange(0, 2**bits)
+    return rng.randrange(-(2 ** (bits - 1)), 2 ** (bits - 1))
