@@ -1,11 +1,15 @@
 """Cost of `cpf sim`: CPU time of the simulator process over wall time, with a flying fleet.
 
-Starts `cpf sim --vehicles N` on free ports, plays a ground station on every offboard port
-(arm, take off, then stream position setpoints at 20 Hz like MAVSDK), and after the climb
-measures the simulator's own user+system CPU time over a window of wall time. Prints the
-figures; the issue's budget is 10 vehicles at 250 Hz under 50 % of one core.
+For each fleet size N: starts `cpf sim --vehicles N` on free ports and plays the agents on
+every offboard port as MAVSDK does for them (LOCAL_POSITION_NED at 50 Hz by
+SET_MESSAGE_INTERVAL, arm, take off, then position setpoints at `--setpoint-hz` and OFFBOARD);
+after the climb it measures the simulator's own user+system CPU time over a window of wall
+time. Prints % of one core in all and per vehicle, the datagrams it sent per second, and the
+machine's load (1-minute load average, cores) beside them: on a shared machine the figure
+moves with the load. The ground-station port is left unbound as in `cpf fleet --sim`
+(`--gcs-listener` binds it, as a QGroundControl would).
 
-    scripts/bench-sim [--vehicles 10] [--seconds 20] [--physics-rate 250]
+    scripts/bench-sim [--vehicles 5,20] [--seconds 20] [--physics-rate 250]
 """
 
 from __future__ import annotations
@@ -30,13 +34,13 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="scripts/bench-sim")
-    ap.add_argument("--vehicles", type=int, default=10)
-    ap.add_argument("--seconds", type=float, default=20.0)
-    ap.add_argument("--physics-rate", type=float, default=250.0)
-    args = ap.parse_args(argv)
-    n = args.vehicles
+def _load() -> str:
+    with open("/proc/loadavg") as f:
+        return f.read().split()[0]
+
+
+def measure(n: int, seconds: float, physics_rate: float, setpoint_hz: float,
+            gcs_listener: bool) -> dict:  # fmt: skip
     base = free_udp_block(n)
     gcs_port = free_port()
     socks = []
@@ -45,72 +49,83 @@ def main(argv: list[str] | None = None) -> int:
         s.bind((LOOPBACK, base + k))
         s.setblocking(False)
         socks.append(s)
-    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    gcs.bind((LOOPBACK, gcs_port))
-    gcs.setblocking(False)
+    listen = list(socks)
+    if gcs_listener:
+        gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        gcs.bind((LOOPBACK, gcs_port))
+        gcs.setblocking(False)
+        listen.append(gcs)
     proc = subprocess.Popen(
         [sys.executable, "-m", "agent.cli", "sim", "--vehicles", str(n),
          "--offboard-base-port", str(base), "--gcs-port", str(gcs_port),
-         "--physics-rate", str(args.physics_rate)],
+         "--physics-rate", str(physics_rate)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
+    out: dict = {"vehicles": n}
     try:
+        assert proc.stdout is not None
         ready = [proc.stdout.readline() for _ in range(n + 1)]
         if not ready[-1].startswith("sim ready"):
-            print("simulator did not start:", ready, proc.stderr.read(), file=sys.stderr)
-            return 1
-        gcs_mav = mav.MAVLink(None, srcSystem=245, srcComponent=190)
+            raise RuntimeError(f"simulator did not start: {ready}")
+        client = mav.MAVLink(None, srcSystem=245, srcComponent=190)
         peers: dict[int, tuple[str, int]] = {}
-        rx = {"msgs": 0}
+        rx = {"offboard": 0}
 
         def drain(wait_s: float) -> None:
-            r, _, _ = select.select([*socks, gcs], [], [], wait_s)
+            r, _, _ = select.select(listen, [], [], wait_s)
             for s in r:
                 while True:
                     try:
-                        data, addr = s.recvfrom(65535)
+                        _, addr = s.recvfrom(65535)
                     except BlockingIOError:
                         break
-                    rx["msgs"] += 1
-                    if s is not gcs:
+                    if s in socks:
+                        rx["offboard"] += 1
                         peers[socks.index(s)] = addr
 
         def to_all(make) -> None:
             for k, s in enumerate(socks):
                 if k in peers:
-                    s.sendto(make(k + 1).pack(gcs_mav), peers[k])
+                    s.sendto(make(k + 1).pack(client), peers[k])
 
-        t_end = time.monotonic() + 5.0
+        t_end = time.monotonic() + 10.0
         while len(peers) < n and time.monotonic() < t_end:
             drain(0.1)
-        def cmd(c, *p):
-            return lambda sysid: gcs_mav.command_long_encode(sysid, 1, c, 0, *p)
 
+        def cmd(c, *p):
+            return lambda sysid: client.command_long_encode(sysid, 1, c, 0, *p)
+
+        nan = float("nan")
+        to_all(cmd(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                   20000, 0, 0, 0, 0, 0))  # fmt: skip
         to_all(cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, 0, 0, 0, 0, 0, 0))
         drain(0.2)
-        to_all(cmd(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), float("nan"),
-                   float("nan"), float("nan")))  # fmt: skip
+        to_all(cmd(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, nan))
 
         def setpoint(sysid: int):
-            return gcs_mav.set_position_target_local_ned_encode(
+            return client.set_position_target_local_ned_encode(
                 0, sysid, 1, 1, 0x9F8, 2.0, 1.0, -5.0, 0, 0, 0, 0, 0, 0, 0.0, 0.0
             )
 
-        def stream(seconds: float) -> None:
-            t_stop = time.monotonic() + seconds
+        def stream(secs: float) -> None:
+            t_stop = time.monotonic() + secs
             next_sp = time.monotonic()
             while time.monotonic() < t_stop:
                 if time.monotonic() >= next_sp:
                     to_all(setpoint)
-                    next_sp += 0.05
-                drain(0.01)
+                    next_sp += 1.0 / setpoint_hz
+                drain(0.005)
 
         stream(4.0)
         to_all(cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0, 0, 0, 0, 0))
         stream(2.0)
+        load0 = _load()
+        rx0 = rx["offboard"]
         cpu0, wall0 = _cpu_s(proc.pid), time.monotonic()
-        stream(args.seconds)
+        stream(seconds)
         cpu1, wall1 = _cpu_s(proc.pid), time.monotonic()
+        out["load"] = f"{load0}..{_load()}"
+        out["offboard_rx_per_s"] = (rx["offboard"] - rx0) / (wall1 - wall0)
     finally:
         proc.send_signal(signal.SIGINT)
         try:
@@ -119,16 +134,36 @@ def main(argv: list[str] | None = None) -> int:
             proc.kill()
             proc.wait()
             err = ""
-        for s in [*socks, gcs]:
+        for s in listen:
             s.close()
-    frac = (cpu1 - cpu0) / (wall1 - wall0)
+    out["window_s"] = wall1 - wall0
+    out["cpu_frac"] = (cpu1 - cpu0) / (wall1 - wall0)
+    out["exit"] = proc.returncode
     stopped = [line for line in err.splitlines() if line.startswith("sim stopped")]
-    print(f"vehicles={n} physics_hz={args.physics_rate:g} window_s={wall1 - wall0:.1f} "
-          f"sim_cpu_s={cpu1 - cpu0:.2f} cpu_per_wall={100 * frac:.1f}% of one core "
-          f"datagrams_received_by_bench={rx['msgs']} exit={proc.returncode}")  # fmt: skip
-    if stopped:
-        print(stopped[0][:400])
-    return 0 if proc.returncode == 0 else 1
+    out["stopped"] = stopped[0][:300] if stopped else ""
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="scripts/bench-sim")
+    ap.add_argument("--vehicles", default="5,20", help="fleet sizes, comma-separated")
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--physics-rate", type=float, default=250.0)
+    ap.add_argument("--setpoint-hz", type=float, default=50.0, help="the agents' tick rate")
+    ap.add_argument("--gcs-listener", action="store_true")
+    args = ap.parse_args(argv)
+    sizes = [int(v) for v in args.vehicles.split(",") if v.strip()]
+    cores = os.cpu_count()
+    failed = 0
+    for n in sizes:
+        r = measure(n, args.seconds, args.physics_rate, args.setpoint_hz, args.gcs_listener)
+        print(f"vehicles={n} physics_hz={args.physics_rate:g} window_s={r['window_s']:.1f} "
+              f"sim_cpu={100 * r['cpu_frac']:.1f}% of one core, "
+              f"{100 * r['cpu_frac'] / n:.2f}% per vehicle; offboard datagrams "
+              f"{r['offboard_rx_per_s'] / n:.0f}/s per vehicle; machine load {r['load']} "
+              f"on {cores} cores; exit={r['exit']}", flush=True)  # fmt: skip
+        failed += r["exit"] != 0
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":
