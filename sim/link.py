@@ -83,6 +83,7 @@ class Endpoint(Streams, Commands, Params, Mission):
         self._noise = (0.0, 0.0, 0.0)
         self._t_s = 0.0
         self._mission_init()
+        self._bind_streams()
 
     # --- output -----------------------------------------------------------------------
 

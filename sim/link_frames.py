@@ -62,10 +62,7 @@ class Framer:
                 else:
                     flat.append(values[i])
         body = self._struct.pack(*flat)
-        end = len(body)
-        while end > 1 and body[end - 1] == 0:  # MAVLink 2 drops trailing zero bytes
-            end -= 1
-        return body[:end]
+        return body.rstrip(b"\x00") or body[:1]  # MAVLink 2 drops trailing zeros, keeps 1 byte
 
     def frame(self, seq: int, sysid: int, compid: int, values: Sequence[Any]) -> bytes:
         body = self.payload(values)

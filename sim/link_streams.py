@@ -82,8 +82,13 @@ class Streams(LinkHost):
     """The streams: `_v_<message name in lower case>()` → the message's field values, in
     pymavlink's `*_encode` argument order (packed by `FRAMERS`, or encoded on request)."""
 
+    def _bind_streams(self) -> None:
+        """Look the value functions up once (called by the endpoint's constructor)."""
+        self._values = {name: getattr(self, "_v_" + name.lower()) for name in STREAMS}
+        self._geodetic_at: tuple[tuple[float, float, float], Geodetic] | None = None
+
     def _stream_values(self, name: str) -> tuple[Any, ...]:
-        return getattr(self, "_v_" + name.lower())()
+        return self._values[name]()
 
     def _stream(self, name: str, enc: Any) -> Any:
         """Stream `name` as a pymavlink message (for REQUEST_MESSAGE)."""
@@ -145,7 +150,12 @@ class Streams(LinkHost):
         return (self._boot_ms(), *self._reported_pos(), *s.vel_ned_m_s)
 
     def geodetic(self) -> Geodetic:
-        return px4_local_to_geodetic(self._reported_pos(), self.home)
+        """The reported position as latitude, longitude, altitude (computed once per
+        position: several streams on two links send it in the same tick)."""
+        pos = self._reported_pos()
+        if self._geodetic_at is None or self._geodetic_at[0] != pos:
+            self._geodetic_at = (pos, px4_local_to_geodetic(pos, self.home))
+        return self._geodetic_at[1]
 
     def _v_global_position_int(self) -> tuple[Any, ...]:
         s = self.vehicle.state
