@@ -9,7 +9,7 @@ machine's load (1-minute load average, cores) beside them: on a shared machine t
 moves with the load. The ground-station port is left unbound as in `cpf fleet --sim`
 (`--gcs-listener` binds it, as a QGroundControl would).
 
-    scripts/bench-sim [--vehicles 5,20] [--seconds 20] [--physics-rate 250]
+    scripts/bench-sim [--vehicles 5,20] [--seconds 20] [--physics-rate 250] [--off NAMES]
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ def _load() -> str:
 
 
 def measure(n: int, seconds: float, physics_rate: float, setpoint_hz: float,
-            gcs_listener: bool) -> dict:  # fmt: skip
+            gcs_listener: bool, off: list[str]) -> dict:  # fmt: skip
     base = free_udp_block(n)
     gcs_port = free_port()
     socks = []
@@ -98,6 +98,9 @@ def measure(n: int, seconds: float, physics_rate: float, setpoint_hz: float,
         nan = float("nan")
         to_all(cmd(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
                    20000, 0, 0, 0, 0, 0))  # fmt: skip
+        for name in off:  # streams this client does not use: SET_MESSAGE_INTERVAL -1
+            to_all(cmd(mav.MAV_CMD_SET_MESSAGE_INTERVAL, getattr(mav, f"MAVLINK_MSG_ID_{name}"),
+                       -1, 0, 0, 0, 0, 0))  # fmt: skip
         to_all(cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, 0, 0, 0, 0, 0, 0))
         drain(0.2)
         to_all(cmd(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, nan))
@@ -151,12 +154,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--physics-rate", type=float, default=250.0)
     ap.add_argument("--setpoint-hz", type=float, default=50.0, help="the agents' tick rate")
     ap.add_argument("--gcs-listener", action="store_true")
+    ap.add_argument("--off", default="", metavar="NAMES",
+                    help="streams the clients turn off, e.g. ATTITUDE,ATTITUDE_QUATERNION")
     args = ap.parse_args(argv)
     sizes = [int(v) for v in args.vehicles.split(",") if v.strip()]
     cores = os.cpu_count()
     failed = 0
     for n in sizes:
-        r = measure(n, args.seconds, args.physics_rate, args.setpoint_hz, args.gcs_listener)
+        off = [s.strip().upper() for s in args.off.split(",") if s.strip()]
+        r = measure(n, args.seconds, args.physics_rate, args.setpoint_hz, args.gcs_listener, off)
         print(f"vehicles={n} physics_hz={args.physics_rate:g} window_s={r['window_s']:.1f} "
               f"sim_cpu={100 * r['cpu_frac']:.1f}% of one core, "
               f"{100 * r['cpu_frac'] / n:.2f}% per vehicle; offboard datagrams "
