@@ -15,6 +15,8 @@ moves with the load. The ground-station port is left unbound as in `cpf fleet --
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import os
 import select
 import signal
@@ -142,8 +144,12 @@ def measure(n: int, seconds: float, physics_rate: float, setpoint_hz: float,
     out["window_s"] = wall1 - wall0
     out["cpu_frac"] = (cpu1 - cpu0) / (wall1 - wall0)
     out["exit"] = proc.returncode
-    stopped = [line for line in err.splitlines() if line.startswith("sim stopped")]
-    out["stopped"] = stopped[0][:300] if stopped else ""
+    stopped = [line for line in err.splitlines() if line.startswith("sim stopped ")]
+    stats = json.loads(stopped[0][len("sim stopped "):]) if stopped else {}
+    out["overruns"] = stats.get("overruns", "?")  # the simulator fell behind and skipped ahead
+    t_s = stats.get("t_s") or math.nan
+    tx = sum(v.get("tx", 0) for v in stats.get("vehicles", {}).values())
+    out["tx_per_s"] = tx / t_s / n  # both links, the whole run
     return out
 
 
@@ -165,8 +171,9 @@ def main(argv: list[str] | None = None) -> int:
         r = measure(n, args.seconds, args.physics_rate, args.setpoint_hz, args.gcs_listener, off)
         print(f"vehicles={n} physics_hz={args.physics_rate:g} window_s={r['window_s']:.1f} "
               f"sim_cpu={100 * r['cpu_frac']:.1f}% of one core, "
-              f"{100 * r['cpu_frac'] / n:.2f}% per vehicle; offboard datagrams "
-              f"{r['offboard_rx_per_s'] / n:.0f}/s per vehicle; machine load {r['load']} "
+              f"{100 * r['cpu_frac'] / n:.2f}% per vehicle; sent {r['tx_per_s']:.0f} "
+              f"datagrams/s per vehicle ({r['offboard_rx_per_s'] / n:.0f}/s received on "
+              f"the offboard port); overruns={r['overruns']}; machine load {r['load']} "
               f"on {cores} cores; exit={r['exit']}", flush=True)  # fmt: skip
         failed += r["exit"] != 0
     return 1 if failed else 0
