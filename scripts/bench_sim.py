@@ -10,6 +10,7 @@ moves with the load. The ground-station port is left unbound as in `cpf fleet --
 (`--gcs-listener` binds it, as a QGroundControl would).
 
     scripts/bench-sim [--vehicles 5,20] [--seconds 20] [--physics-rate 250] [--off NAMES]
+                      [--in-process]
 """
 
 from __future__ import annotations
@@ -153,6 +154,55 @@ def measure(n: int, seconds: float, physics_rate: float, setpoint_hz: float,
     return out
 
 
+def in_process(n: int, seconds: float, physics_rate: float) -> tuple[float, float, float]:
+    """The same fleet hovering in this process, physics and streams timed apart in CPU time
+    (little moved by the machine's load): (% of a core per vehicle for physics, for the
+    streams, datagrams per second per vehicle). The links send to sockets bound here."""
+    from protocol.frames import Geodetic
+    from sim.config import FleetConfig, line_fleet
+    from sim.fleet import Fleet
+
+    origin = Geodetic(47.397742, 8.545594, 488.0)
+    base, gcs_port = free_udp_block(n), free_port()
+    sinks = []
+    for port in [*range(base, base + n), gcs_port]:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind((LOOPBACK, port))
+        s.setblocking(False)
+        sinks.append(s)
+    fleet = Fleet(FleetConfig(vehicles=line_fleet(n, origin), origin=origin,
+                              offboard_base_port=base, gcs_port=gcs_port,
+                              physics_rate_hz=physics_rate))  # fmt: skip
+    try:
+        for ep in fleet.endpoints:
+            ep.vehicle.arm(0.0, False)
+            ep.vehicle.takeoff(0.0, 5.0)
+        fleet.advance(8.0)
+        fleet.send_due()
+        tx0 = sum(ep.counters["tx"] for ep in fleet.endpoints)
+        physics = streams = 0.0
+        end = fleet.t_s + seconds
+        while fleet.t_s < end:  # the simulator's loop: 10 ms ticks
+            t0 = time.process_time()
+            fleet.advance(fleet.t_s + 0.01)
+            t1 = time.process_time()
+            fleet.send_due()
+            physics, streams = physics + t1 - t0, streams + time.process_time() - t1
+            for s in sinks:
+                while True:
+                    try:
+                        s.recv(65535)
+                    except BlockingIOError:
+                        break
+        tx = sum(ep.counters["tx"] for ep in fleet.endpoints) - tx0
+    finally:
+        fleet.close()
+        for s in sinks:
+            s.close()
+    per = seconds * n / 100
+    return physics / per, streams / per, tx / seconds / n
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="scripts/bench-sim")
     ap.add_argument("--vehicles", default="5,20", help="fleet sizes, comma-separated")
@@ -160,6 +210,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--physics-rate", type=float, default=250.0)
     ap.add_argument("--setpoint-hz", type=float, default=50.0, help="the agents' tick rate")
     ap.add_argument("--gcs-listener", action="store_true")
+    ap.add_argument("--in-process", action="store_true",
+                    help="also time physics and streams apart in this process")
     ap.add_argument("--off", default="", metavar="NAMES",
                     help="streams the clients turn off, e.g. ATTITUDE,ATTITUDE_QUATERNION")
     args = ap.parse_args(argv)
@@ -176,6 +228,10 @@ def main(argv: list[str] | None = None) -> int:
               f"the offboard port); overruns={r['overruns']}; machine load {r['load']} "
               f"on {cores} cores; exit={r['exit']}", flush=True)  # fmt: skip
         failed += r["exit"] != 0
+        if args.in_process:
+            phys, streams, tx = in_process(n, args.seconds, args.physics_rate)
+            print(f"  in process, CPU time: physics {phys:.2f}% + streams {streams:.2f}% of a "
+                  f"core per vehicle, {tx:.0f} datagrams/s per vehicle", flush=True)
     return 1 if failed else 0
 
 
