@@ -293,6 +293,11 @@ def fleet_step(
     if t_s < state.t_s:
         raise ValueError(f"coordinator time went backwards: {t_s} < {state.t_s}")
     t_f = params.t_f_s
+    a: float | np.ndarray  # scalars for one set of gains, arrays (N,) per vehicle
+    b: float | np.ndarray
+    k_pf: float | np.ndarray
+    eta: float | np.ndarray
+    b_lanes: float | np.ndarray
     if params.per_vehicle is None:
         g = params.gains
         a, b, k_pf, eta, b_lanes = g.a, g.b, g.k_pf, g.eta, g.b
