@@ -40,7 +40,7 @@ class _Console(logging.StreamHandler):
         super().__init__()
 
     @property
-    def stream(self):  # type: ignore[override]
+    def stream(self):
         return sys.stderr if self.err else sys.stdout
 
     @stream.setter

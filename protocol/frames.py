@@ -18,9 +18,11 @@ the small rotation between the two tangent planes at the origins.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 _A = 6378137.0  # WGS-84 semi-major axis, m
 _F = 1.0 / 298.257223563
@@ -37,12 +39,12 @@ class Geodetic:
     alt_m: float
 
 
-def enu_to_ned(vec_enu: np.ndarray) -> np.ndarray:
+def enu_to_ned(vec_enu: npt.ArrayLike) -> np.ndarray:
     """(e, n, u) → (n, e, d); works on (3,) and (..., 3) arrays."""
     return np.asarray(vec_enu, dtype=float) @ _ENU_NED.T
 
 
-def ned_to_enu(vec_ned: np.ndarray) -> np.ndarray:
+def ned_to_enu(vec_ned: npt.ArrayLike) -> np.ndarray:
     """(n, e, d) → (e, n, u); works on (3,) and (..., 3) arrays."""
     return np.asarray(vec_ned, dtype=float) @ _ENU_NED.T
 
@@ -98,7 +100,7 @@ def enu_to_geodetic(pos_enu_m: np.ndarray, origin: Geodetic) -> Geodetic:
 PX4_EARTH_RADIUS_M = 6371000.0  # the sphere of PX4's local ↔ global projection
 
 
-def px4_local_to_geodetic(pos_ned_m: np.ndarray, origin: Geodetic) -> Geodetic:
+def px4_local_to_geodetic(pos_ned_m: Sequence[float] | np.ndarray, origin: Geodetic) -> Geodetic:
     """Where PX4 says a vehicle is, given its local NED position about `origin`."""
     x, y, z = (float(c) for c in pos_ned_m)
     lat0, lon0 = math.radians(origin.lat_deg), math.radians(origin.lon_deg)

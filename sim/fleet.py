@@ -151,7 +151,8 @@ class Fleet:
                 force = [force[i] + a.fault.force_ned_n[i] for i in range(3)]
             elif a.fault.kind == "gust":
                 wind = [wind[i] + a.fault.wind_ned_m_s[i] for i in range(3)]
-        return replace(ep.vehicle.env, wind_ned_m_s=tuple(wind), force_ned_n=tuple(force))
+        return replace(ep.vehicle.env, wind_ned_m_s=(wind[0], wind[1], wind[2]),
+                       force_ned_n=(force[0], force[1], force[2]))  # fmt: skip
 
     def _update_gusts(self, dt: float) -> None:
         w = self.cfg.wind
@@ -183,6 +184,7 @@ class Fleet:
                 self._write_log()
 
     def _write_log(self) -> None:
+        assert self._log is not None
         for ep in self.endpoints:
             v = ep.vehicle
             s = v.state
@@ -272,6 +274,7 @@ class Fleet:
             raw = {k: v for k, v in req.items() if k != "cmd"}
             fault = parse_fault(p, "fault", raw, self._by_sysid, now_s=self.t_s)
             p.raise_if_any()
+            assert fault is not None, "parse_fault gives a fault or a problem line"
             self.inject(fault)
             return {"ok": True, "t_s": round(self.t_s, 3)}
         raise ConfigError(f"control: cmd: expected 'stats' or 'fault', got {cmd!r}")

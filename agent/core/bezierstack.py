@@ -38,7 +38,7 @@ class BezierStack:
 
     def _eval(self, which: int, t_s: np.ndarray) -> np.ndarray:
         tau_all = np.minimum(np.maximum(np.asarray(t_s, float) / self.t_f_s, 0.0), 1.0)
-        out = None
+        out: np.ndarray | None = None
         for group in self._groups:
             idx, pts = group[0], group[which]
             tau = (tau_all if self._one else tau_all[idx])[:, None]
@@ -49,6 +49,7 @@ class BezierStack:
             if out is None:
                 out = np.empty((self.n, pts.shape[2]))
             out[idx] = val
+        assert out is not None, "a fleet has at least one vehicle, so one group"
         return out
 
     def all(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

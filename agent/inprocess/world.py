@@ -49,7 +49,7 @@ class _NullSocket:
 
 
 class _SocketlessFleet(Fleet):
-    def _socket(self, port: int):  # type: ignore[no-untyped-def,override]
+    def _socket(self, port: int):
         return _NullSocket()
 
     def _env(self, ep: Endpoint) -> Env:

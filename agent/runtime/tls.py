@@ -64,7 +64,10 @@ def tls_from_args(args: argparse.Namespace) -> TlsFiles | None:
                          ("--tls-private-key", key)):  # fmt: skip
         if path is not None and not Path(path).is_file():
             raise ConfigError(f"{option}: no such file {path!r}")
-    resolve = lambda p: None if p is None else str(Path(p).resolve())  # noqa: E731
+    def resolve(path: str | None) -> str:
+        assert path is not None, "checked above: root, certificate and key come together"
+        return str(Path(path).resolve())
+
     return TlsFiles(resolve(root), resolve(cert), resolve(key))
 
 
