@@ -64,11 +64,10 @@ def tls_from_args(args: argparse.Namespace) -> TlsFiles | None:
                          ("--tls-private-key", key)):  # fmt: skip
         if path is not None and not Path(path).is_file():
             raise ConfigError(f"{option}: no such file {path!r}")
-    def resolve(path: str | None) -> str:
-        assert path is not None, "checked above: root, certificate and key come together"
-        return str(Path(path).resolve())
+    def resolve(path: str | None) -> str | None:
+        return None if path is None else str(Path(path).resolve())
 
-    return TlsFiles(resolve(root), resolve(cert), resolve(key))
+    return TlsFiles(str(Path(root).resolve()), resolve(cert), resolve(key))
 
 
 def with_tls(settings: ZenohSettings, args: argparse.Namespace) -> ZenohSettings:
