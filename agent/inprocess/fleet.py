@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import signal
 import threading
 import time
@@ -51,6 +52,9 @@ class Options:
     epoch_wall_s: float = DEFAULT_EPOCH_WALL_S
     auto_start: bool = False  # the agents' --auto-start (the operator then sends no START)
     operator: bool = True  # the fleet's operator: START once every vehicle is READY
+    # Only these vehicles of the mission fly (None: all): the others' agents never start and
+    # their vehicles are not simulated, as when a test runs some of a mission's agents.
+    vehicles: tuple[int, ...] | None = None
     echo: bool = False  # agent events also through `logging` (as `cpf agent` prints them)
     # Each agent's config as the fleet wrote it → the config it flies (tests change limits).
     configure: Callable[[AgentConfig], AgentConfig] | None = field(default=None, compare=False)
@@ -94,6 +98,11 @@ class InProcessFleet:
         fleet_path = out / "agents" / "fleet.toml"
         fleet_path.write_text(fleet_file(mission, 14540, 14550, opts.seed))
         cfg = fleet_from_doc(load_toml(fleet_path.read_bytes(), str(fleet_path)), str(fleet_path))
+        self.ids = tuple(mission.ids if opts.vehicles is None else opts.vehicles)
+        if unknown := set(self.ids) - set(mission.ids):
+            raise ValueError(f"vehicles {sorted(unknown)} are not in mission {mission.name!r}")
+        cfg = dataclasses.replace(cfg, vehicles=tuple(v for v in cfg.vehicles
+                                                      if v.sysid in self.ids))  # fmt: skip
         if opts.adjust_fleet is not None:
             cfg = opts.adjust_fleet(cfg)
         from agent.report import TRUTH_FILE
@@ -106,6 +115,8 @@ class InProcessFleet:
         self.agents: dict[int, Any] = {}
         self._events: list[EventLog] = []
         for k, vid in enumerate(mission.ids):
+            if vid not in self.ids:
+                continue
             path = out / "agents" / f"agent-{vid}.toml"
             text = agent_file(mission_path.resolve(), vid, 14540 + k, "tcp/127.0.0.1:7447",
                               key_path, out.resolve())  # fmt: skip
@@ -147,7 +158,7 @@ class InProcessFleet:
         from agent.runtime.agent import Phase
 
         deadline = self.loop.time() + self.opts.ready_timeout_s
-        while not all(self.phases.get(v) == Phase.READY for v in self.mission.ids):
+        while not all(self.phases.get(v) == Phase.READY for v in self.ids):
             if self.loop.time() > deadline or any(t.done() for t in tasks):
                 return False
             await asyncio.sleep(0.1)

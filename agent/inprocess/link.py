@@ -22,7 +22,10 @@ clock, delivered by the world's grid at PX4's and MAVSDK's rates (`agent.inproce
 the armed flag and the flight mode only from the 1 Hz HEARTBEAT, so they lag commands as on
 PX4. Faults for tests: `cut()` (the link dead both ways: no telemetry, no setpoint, no
 command reaches the vehicle; the simulator's link_outage fault does the same), `freeze()`
-(telemetry stops, commands still act), `restore()`.
+(telemetry stops, commands still act), `restore()`. `wire`, when a test sets it to a list,
+records in order what crossed the link, as a MAVLink tap on the wire would: ("setpoint",
+None) for each setpoint that reached the vehicle (sent or resent), ("command", name) for each
+command the vehicle handled and ("mode", Mode) for each HEARTBEAT the agent heard.
 """
 
 from __future__ import annotations
@@ -90,6 +93,7 @@ class InProcessVehicle:
         self._resending = False
         self._offboard_since: float | None = None  # sim time of the last accepted start()
         self._mode_seen_offboard = -math.inf
+        self.wire: list[tuple[str, object]] | None = None  # module docstring
         world.links.append(self)
 
     # --- faults ------------------------------------------------------------------------
@@ -127,6 +131,8 @@ class InProcessVehicle:
             return
         v = self.vehicle
         now = self.clock.monotonic_s()
+        if self.wire is not None:
+            self.wire.append(("mode", v.mode))
         if v.mode == Mode.OFFBOARD:
             self._mode_seen_offboard = self.world.sim_t_s
         elif (self._resending and self._offboard_since is not None
@@ -204,6 +210,8 @@ class InProcessVehicle:
         t_s = self.world.sim_t_s
         result = self.ep._command(self._link, command, list(params), None, t_s)
         self.commands.append((t_s, name, result))
+        if self.wire is not None:
+            self.wire.append(("command", name))
         return result
 
     async def _action(self, name: str, command: int, params: list[float]) -> None:
@@ -318,6 +326,8 @@ class InProcessVehicle:
 
     def _apply(self, sp: tuple) -> None:
         self.world.sync()
+        if self.wire is not None:
+            self.wire.append(("setpoint", None))
         pos, vel, acc, yaw_rad = (_float32_tuple(v) if isinstance(v, tuple) else v
                                   for v in sp)  # fmt: skip
         self.vehicle.offboard_local(self.world.sim_t_s, PVA_TYPE_MASK, mav.MAV_FRAME_LOCAL_NED,

@@ -15,9 +15,17 @@ Two things would make a run depend on real time, and are closed off here:
   virtual world can produce: it waits `idle_real_s` of real time for a thread's wake-up, then
   raises `VirtualDeadlock` rather than hang.
 
-Blocking: every callback's REAL duration (perf_counter) is measured; `blocking.worst_s` and
-`blocking.worst` (what ran) record the longest. `assert_not_blocked(loop, 0.05)` is the
-opt-in check tests can make (a callback that blocks on the real loop blocks every agent).
+Blocking: a callback blocks the loop (and so every agent on it) when it keeps the thread
+for longer than a limit, and what counts is what the callback did, not what the machine did
+to it. A callback counts as blocking when its thread's CPU time exceeds the limit (a runaway
+computation), or when its real time does and the thread gave up the CPU of its own accord
+during it (a voluntary context switch: a blocking sleep, recv, fsync or lock); a callback
+that only waited for the CPU because the operating system ran someone else (involuntary
+switches alone) does not, so a loaded machine does not fail the check. The measurement
+reads `perf_counter` and one `getrusage(RUSAGE_THREAD)` around every callback, and a second
+`getrusage` only for the few that took `LOOK_S` of real time (about 1.5 µs a callback);
+`blocking` records the worst of each kind. `assert_not_blocked(loop, 0.05)` is the check
+tests make. Without RUSAGE_THREAD (not Linux) real time alone decides, as a fallback.
 
 `VirtualClock` is the `agent.runtime.clock.Clock` of this loop: monotonic = virtual seconds,
 wall = a fixed recorded epoch + virtual seconds.
@@ -45,11 +53,50 @@ class VirtualDeadlock(RuntimeError):
 
 @dataclass
 class Blocking:
-    """The longest real time one callback of the loop took."""
+    """What the loop's callbacks did to it (module docstring), each worst with what ran."""
 
-    worst_s: float = 0.0
+    worst_s: float = 0.0  # the longest callback that blocked (CPU, or real time with a wait)
     worst: str = ""
+    cpu_worst_s: float = 0.0  # the most CPU time of one callback
+    cpu_worst: str = ""
+    waited_worst_s: float = 0.0  # the longest real time of one that waited voluntarily
+    waited_worst: str = ""
+    # the longest real time of one that never waited of its own accord: its CPU time plus
+    # the time the operating system ran others (not blocking, shown for what the machine did)
+    descheduled_worst_s: float = 0.0
+    descheduled_worst: str = ""
     callbacks: int = 0
+    looked_at: int = 0  # callbacks that took LOOK_S of real time or more
+
+    def record(self, callback: Callable[..., Any], wall_s: float, cpu_s: float,
+               voluntary: int) -> None:  # fmt: skip
+        """One callback that took `wall_s` of real time and `cpu_s` of its thread's CPU,
+        with `voluntary` context switches (-1: unknown, real time decides)."""
+        self.looked_at += 1
+        if voluntary < 0:
+            cpu_s, waited_s = wall_s, wall_s
+        else:
+            waited_s = wall_s if voluntary > 0 else 0.0
+        if cpu_s > self.cpu_worst_s:
+            self.cpu_worst_s, self.cpu_worst = cpu_s, _describe(callback)
+        if waited_s > self.waited_worst_s:
+            self.waited_worst_s, self.waited_worst = waited_s, _describe(callback)
+        if not waited_s and wall_s > self.descheduled_worst_s:
+            self.descheduled_worst_s, self.descheduled_worst = wall_s, _describe(callback)
+        blocked_s = max(cpu_s, waited_s)
+        if blocked_s > self.worst_s:
+            kind = "waiting" if waited_s >= cpu_s else "computing"
+            self.worst_s, self.worst = blocked_s, f"{_describe(callback)}, {kind}"
+
+
+try:
+    import resource
+
+    _RUSAGE_THREAD: int | None = resource.RUSAGE_THREAD
+except (ImportError, AttributeError):  # not Linux
+    _RUSAGE_THREAD = None
+
+LOOK_S = 0.001  # callbacks shorter than this in real time cannot have blocked for longer
 
 
 class _VirtualSelector(selectors.DefaultSelector):  # type: ignore[misc,valid-type]
@@ -78,14 +125,10 @@ class _VirtualSelector(selectors.DefaultSelector):  # type: ignore[misc,valid-ty
 class VirtualTimeLoop(asyncio.SelectorEventLoop):
     """An asyncio loop on virtual time (module docstring)."""
 
-    def __init__(self, start_s: float = 0.0, idle_real_s: float = 5.0,
-                 blocking_clock: Callable[[], float] = time.perf_counter) -> None:  # fmt: skip
-        """`blocking_clock`: what a callback's duration is measured on (`time.thread_time`
-        leaves out the time another process had the CPU, on a loaded machine)."""
+    def __init__(self, start_s: float = 0.0, idle_real_s: float = 5.0) -> None:
         self._virtual_s = float(start_s)
         self.idle_real_s = idle_real_s
         self.blocking = Blocking()
-        self._blocking_clock = blocking_clock
         super().__init__(_VirtualSelector(self))
 
     def time(self) -> float:
@@ -96,18 +139,23 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         if t_s > self._virtual_s:
             self._virtual_s = t_s
 
-    # Every callback runs inside `_timed`, which measures its real duration.
+    # Every callback runs inside `_timed`, which measures what it did (module docstring).
     def _timed(self, callback: Callable[..., Any], *args: Any) -> None:
-        clock = self._blocking_clock
-        t0 = clock()
+        usage = _rusage()
+        t0 = time.perf_counter()
         try:
             callback(*args)
         finally:
-            took = clock() - t0
-            b = self.blocking
-            b.callbacks += 1
-            if took > b.worst_s:
-                b.worst_s, b.worst = took, _describe(callback)
+            wall_s = time.perf_counter() - t0
+            self.blocking.callbacks += 1
+            if wall_s >= LOOK_S:
+                if usage is None:
+                    self.blocking.record(callback, wall_s, wall_s, -1)
+                else:
+                    after = _rusage()
+                    assert after is not None
+                    cpu_s = (after.ru_utime + after.ru_stime) - (usage.ru_utime + usage.ru_stime)
+                    self.blocking.record(callback, wall_s, cpu_s, after.ru_nvcsw - usage.ru_nvcsw)
 
     def call_soon(self, callback, *args, context=None):  # type: ignore[no-untyped-def]
         return super().call_soon(self._timed, callback, *args, context=context)
@@ -136,8 +184,14 @@ def _describe(callback: Callable[..., Any]) -> str:
     return getattr(callback, "__qualname__", repr(callback))
 
 
+def _rusage() -> Any:
+    """This thread's resource usage (CPU time, context switches), or None off Linux."""
+    return None if _RUSAGE_THREAD is None else resource.getrusage(_RUSAGE_THREAD)
+
+
 def assert_not_blocked(loop: VirtualTimeLoop, limit_s: float = 0.05) -> None:
-    """AssertionError if one callback of `loop` ran longer than `limit_s` of real time."""
+    """AssertionError if one callback of `loop` blocked it (module docstring) for longer
+    than `limit_s`: computed for longer, or waited voluntarily within a longer real time."""
     b = loop.blocking
     if b.worst_s > limit_s:
         raise AssertionError(
@@ -181,6 +235,6 @@ def run_virtual(
 
 
 __all__ = [
-    "DEFAULT_EPOCH_WALL_S", "Blocking", "VirtualClock", "VirtualDeadlock",
+    "DEFAULT_EPOCH_WALL_S", "LOOK_S", "Blocking", "VirtualClock", "VirtualDeadlock",
     "VirtualTimeLoop", "assert_not_blocked", "run_virtual",
 ]  # fmt: skip
