@@ -56,6 +56,9 @@ class Rig:
     auto_start: bool = False
     args: list[str] = field(default_factory=list)  # extra `cpf agent` arguments
     agent_extra: str = ""  # extra agent-file text
+    # an agent file to run as it is (a shipped one), pointed at the rig's simulator, router
+    # and output directory by `cpf agent`'s overrides; None: one written for the rig
+    agent_config: Path | None = None
     procs: Processes = field(init=False)
     router: str = ""
     gcs_port: int = 0
@@ -96,10 +99,16 @@ class Rig:
         )
         for k, vid in enumerate(self.vehicles):
             port = await self.link_port(vid, base + k)
-            path = self.out / f"agent-{vid}.toml"
-            text = agent_file(self.mission_path.resolve(), vid, port, self.router, key, self.out)
-            path.write_text(text + self.agent_extra)
-            argv = [*CPF, "agent", "--config", str(path), *self.args]
+            if self.agent_config is None:
+                path = self.out / f"agent-{vid}.toml"
+                text = agent_file(self.mission_path.resolve(), vid, port, self.router, key,
+                                  self.out)  # fmt: skip
+                path.write_text(text + self.agent_extra)
+                argv = [*CPF, "agent", "--config", str(path), *self.args]
+            else:
+                argv = [*CPF, "agent", "--config", str(self.agent_config), "--mavsdk-url",
+                        f"udpin://127.0.0.1:{port}", "--connect", self.router, "--log-dir",
+                        str(self.out), *self.args]  # fmt: skip
             if self.auto_start:
                 argv.append("--auto-start")
             self.agents[vid] = self.procs.start(f"agent-{vid}", argv)
@@ -117,10 +126,6 @@ class Rig:
 
     def transitions(self, vid: int) -> list[str]:
         return [e["to"] for e in self.events(vid) if e["event"] == "transition"]
-
-    def rows(self, vid: int) -> int:
-        path = self.out / f"flight-{vid}.csv"
-        return max(0, len(path.read_text().splitlines()) - 1) if path.exists() else 0
 
     def flight_t_s(self, vid: int) -> float:
         path = self.out / f"flight-{vid}.csv"
@@ -151,31 +156,6 @@ class Rig:
     def signal_agent(self, vid: int, sig: int = signal.SIGTERM) -> None:
         self.agents[vid].proc.send_signal(sig)
 
-    def kill_sim(self) -> None:
-        assert self.sim is not None
-        self.sim.proc.kill()
-        self.sim.proc.wait()
-
-    def armed(self, sysid: int, timeout_s: float = 5.0) -> bool | None:
-        """What the simulator tells a ground station: is vehicle `sysid` armed? None if silent."""
-        from pymavlink.dialects.v20 import common as mav
-
-        parser = mav.MAVLink(None)
-        parser.robust_parsing = True
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-            sock.bind(("127.0.0.1", self.gcs_port))
-            sock.settimeout(0.5)
-            deadline = time.monotonic() + timeout_s
-            while time.monotonic() < deadline:
-                try:
-                    data = sock.recv(4096)
-                except TimeoutError:
-                    continue
-                for msg in parser.parse_buffer(data) or []:
-                    if msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == sysid:
-                        return bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
-        return None
-
     def sim_vehicle(self, sysid: int) -> dict:
         """The simulator's own state of vehicle `sysid` (armed, mode, pos_ned_m, ...)."""
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
@@ -183,37 +163,6 @@ class Rig:
             sock.sendto(json.dumps({"cmd": "stats"}).encode(), (LOOPBACK, self.control_port))
             stats = json.loads(sock.recv(65535))
         return stats["vehicles"][str(sysid)]
-
-    def set_param(self, sysid: int, name: str, value: float, timeout_s: float = 10.0) -> float:
-        """PARAM_SET over the ground-station link, as a user would; returns the value the
-        simulator echoes in its PARAM_VALUE."""
-        from pymavlink.dialects.v20 import common as mav
-
-        codec = mav.MAVLink(None, srcSystem=255, srcComponent=190)
-        codec.robust_parsing = True
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-            sock.bind((LOOPBACK, self.gcs_port))
-            sock.settimeout(0.5)
-            deadline = time.monotonic() + timeout_s
-            sim_addr, sent_at = None, -1.0
-            while time.monotonic() < deadline:
-                if sim_addr is not None and time.monotonic() - sent_at > 0.5:
-                    sent_at = time.monotonic()
-                    msg = codec.param_set_encode(
-                        sysid, 1, name.encode(), float(value), mav.MAV_PARAM_TYPE_REAL32
-                    )
-                    sock.sendto(msg.pack(codec), sim_addr)
-                try:
-                    data, addr = sock.recvfrom(65535)
-                except TimeoutError:
-                    continue
-                for msg in codec.parse_buffer(data) or []:
-                    if msg.get_srcSystem() != sysid:
-                        continue
-                    sim_addr = sim_addr or addr
-                    if msg.get_type() == "PARAM_VALUE" and msg.param_id == name:
-                        return float(msg.param_value)
-        raise TimeoutError(f"no PARAM_VALUE for {name} from vehicle {sysid}")
 
     def stop(self) -> None:
         self.procs.stop_all(agent_timeout_s=20.0)
@@ -229,23 +178,3 @@ def gone(pid: int) -> bool:
             return f.read().split()[2] == "Z"
     except FileNotFoundError:
         return True
-
-
-def fly_concurrently(base: Path, runs: dict[str, Callable]) -> dict:
-    """Run each `runs[name](base / name)` coroutine at once (the rigs share the machine's
-    idle time); a failure is kept as its exception and raised by `result()`."""
-
-    async def all_of_them():
-        results = await asyncio.gather(
-            *(run(base / name) for name, run in runs.items()), return_exceptions=True
-        )
-        return dict(zip(runs, results, strict=True))
-
-    return asyncio.run(all_of_them())
-
-
-def result(flights: dict, name: str) -> dict:
-    outcome = flights[name]
-    if isinstance(outcome, BaseException):
-        raise outcome
-    return outcome

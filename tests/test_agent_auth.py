@@ -1,21 +1,17 @@
 """Authenticated by default: an agent without a key refuses to start unless --insecure, which
-is for a simulator on loopback only; the shipped SITL agent files and `cpf mission start
---key-file configs/keys/...` agree out of the box (real processes, real Zenoh, real MAVLink)."""
+is for a simulator on loopback only; the shipped SITL agent files name the demo key that
+`cpf mission start --key-file configs/keys/...` signs with (that they agree out of the box, in
+a real flight, is tests/test_agent_e2e.py::test_shipped_sitl_agent_file_takes_the_readme_start)."""
 
 from __future__ import annotations
 
-import asyncio
-import json
 import subprocess
-import time
 from dataclasses import replace
 from pathlib import Path
 
 import pytest
-from sim_process import run_sim
 
-from agent.fleet import CPF, Processes, agent_file, start_router
-from agent.netutil import free_udp_block
+from agent.fleet import CPF, agent_file
 from agent.runtime.bus import ZenohSettings
 from agent.runtime.cli import check_authentication
 from agent.runtime.config import load_agent_config
@@ -81,57 +77,6 @@ def test_every_shipped_agent_file_names_a_key(path):
     assert "\nkey_file = " in text
     if path.parent.name == "sim":
         assert Path(load_agent_config(path).key_file) == DEMO_KEY.resolve()
-
-
-def _transitions(path: Path) -> list[str]:
-    if not path.exists():
-        return []
-    events = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
-    return [e["to"] for e in events if e["event"] == "transition"]
-
-
-def _tails(logs: Path) -> str:
-    return json.dumps({p.name: p.read_text()[-600:] for p in logs.rglob("*") if p.is_file()})
-
-
-async def _wait(predicate, timeout_s: float, what: str, logs: Path) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{what} not within {timeout_s} s: {_tails(logs)}")
-        await asyncio.sleep(0.2)
-
-
-@pytest.mark.e2e
-async def test_shipped_sitl_agent_file_takes_the_readme_start(tmp_path):
-    """configs/sim/paper-1.toml, pointed at a simulator and router on ports the test picked,
-    accepts the START that `cpf mission start --key-file configs/keys/...` signs."""
-    base = free_udp_block(1)
-    (tmp_path / "logs").mkdir()
-    procs = Processes(tmp_path / "logs")
-    with run_sim("--mission", str(ROOT / "configs/missions/paper.toml"), "--instance", "0",
-                 offboard_base_port=base):  # fmt: skip
-        try:
-            _, router = await start_router(procs)
-            procs.start("agent-1", [*CPF, "agent", "--config", str(SHIPPED[0]), "--mavsdk-url",
-                        f"udpin://127.0.0.1:{base}", "--connect", router,
-                        "--log-dir", str(tmp_path)])  # fmt: skip
-            events = tmp_path / "events-1.jsonl"
-            await _wait(lambda: "READY" in _transitions(events), 150, "READY", tmp_path)
-            start = await asyncio.to_thread(
-                subprocess.run,
-                [*CPF, "mission", "start", str(ROOT / "configs/missions/paper.toml"),
-                 "--connect", router, "--key-file", str(DEMO_KEY), "--in-s", "1"],
-                capture_output=True, text=True, timeout=60,
-            )  # fmt: skip
-            assert start.returncode == 0, start.stderr
-            assert "agents alive: 1" in start.stdout
-            await _wait(
-                lambda: "COORDINATING" in _transitions(events), 30, "COORDINATING", tmp_path
-            )
-        finally:
-            await asyncio.to_thread(procs.stop_all, 60.0)  # the agent first: it holds, lands
-    assert _transitions(events)[-1] == "DONE"  # SIGTERM: held, then landed
 
 
 def test_agent_help_explains_insecure():
