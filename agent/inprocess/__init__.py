@@ -1,8 +1,9 @@
 """The in-process world: every agent of a mission, the bundled simulator's vehicles and an
 in-memory bus in one process, on one event loop whose clock is virtual.
 
-- `loop`: `VirtualTimeLoop` (time moves to the next timer instead of sleeping; callbacks'
-  real durations measured), `VirtualClock` (the runtime's `Clock` on it), `run_virtual`;
+- `loop`: `VirtualTimeLoop` (time moves to the next timer instead of sleeping; what each
+  callback blocks measured: CPU time, voluntary waits), `VirtualClock` (the runtime's `Clock`
+  on it), `run_virtual`;
 - `world`: the simulator's `Fleet` (physics, gusts, faults, ground truth) without sockets,
   stepped lazily to virtual time, and the telemetry grid PX4 and MAVSDK deliver;
 - `link`: `InProcessVehicle`, the `VehicleLink` of one vehicle through the simulator's own

@@ -4,8 +4,9 @@ The real watchdog (`agent.runtime.threads.Watchdog`) is a thread on real time: i
 event loop that stalls. On virtual time a callback that blocks does not advance the clock, so
 this one sees a control loop that stops ticking (awaiting something for longer than
 `timeout_s`), and the loop's blocking measurement (`agent.inprocess.loop.assert_not_blocked`)
-sees real-time blocking. Same interface and rule: `on_stall` once when `kick()` has not come
-for `timeout_s`. Passed to the agent as `Agent(..., watchdog_factory=VirtualWatchdog)`.
+sees a callback that blocks (computing or waiting). Same interface and rule: `on_stall` once
+when `kick()` has not come for `timeout_s`. Passed to the agent as
+`Agent(..., watchdog_factory=VirtualWatchdog)`.
 """
 
 from __future__ import annotations
