@@ -5,6 +5,7 @@ that the operating system only kept off the CPU (a loaded machine) does not."""
 from __future__ import annotations
 
 import asyncio
+import gc
 import os
 import subprocess
 import sys
@@ -54,6 +55,20 @@ def test_short_sleeps_and_computations_pass():
     _, loop = run_virtual(brief)
     assert_not_blocked(loop, 0.05)
     assert loop.blocking.callbacks > 20 and loop.blocking.looked_at >= 20
+
+
+def test_time_in_the_garbage_collector_is_not_counted():
+    heap = [[] for _ in range(300_000)]  # a full collection has these to scan
+
+    async def collects(loop):
+        await asyncio.sleep(1.0)
+        gc.collect()
+
+    _, loop = run_virtual(collects)
+    b = loop.blocking
+    assert b.gc_worst_s > 0.0 and "collects" in b.gc_worst
+    assert_not_blocked(loop, b.gc_worst_s / 2)  # the collection is not the callback's work
+    del heap
 
 
 def test_real_time_counts_only_with_a_voluntary_wait_or_as_cpu():

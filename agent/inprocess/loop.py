@@ -24,8 +24,11 @@ that only waited for the CPU because the operating system ran someone else (invo
 switches alone) does not, so a loaded machine does not fail the check. The measurement
 reads `perf_counter` and one `getrusage(RUSAGE_THREAD)` around every callback, and a second
 `getrusage` only for the few that took `LOOK_S` of real time (about 1.5 µs a callback);
-`blocking` records the worst of each kind. `assert_not_blocked(loop, 0.05)` is the check
-tests make. Without RUSAGE_THREAD (not Linux) real time alone decides, as a fallback.
+`blocking` records the worst of each kind. Time the garbage collector spends inside a
+callback is left out (and recorded as `gc_worst_s`): a full collection scans the whole heap of
+the process, 40 ms of CPU in a test process that has imported matplotlib and scipy, whatever the
+callback did. `assert_not_blocked(loop, 0.05)` is the check tests make. Without RUSAGE_THREAD
+(not Linux) real time alone decides, as a fallback.
 
 `VirtualClock` is the `agent.runtime.clock.Clock` of this loop: monotonic = virtual seconds,
 wall = a fixed recorded epoch + virtual seconds.
@@ -34,7 +37,9 @@ wall = a fixed recorded epoch + virtual seconds.
 from __future__ import annotations
 
 import asyncio
+import gc
 import selectors
+import threading
 import time
 from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
@@ -65,14 +70,19 @@ class Blocking:
     # the time the operating system ran others (not blocking, shown for what the machine did)
     descheduled_worst_s: float = 0.0
     descheduled_worst: str = ""
+    gc_worst_s: float = 0.0  # the longest garbage collection within one callback (not counted)
+    gc_worst: str = ""
     callbacks: int = 0
     looked_at: int = 0  # callbacks that took LOOK_S of real time or more
 
     def record(self, callback: Callable[..., Any], wall_s: float, cpu_s: float,
-               voluntary: int) -> None:  # fmt: skip
-        """One callback that took `wall_s` of real time and `cpu_s` of its thread's CPU,
-        with `voluntary` context switches (-1: unknown, real time decides)."""
+               voluntary: int, gc_s: float = 0.0) -> None:  # fmt: skip
+        """One callback that took `wall_s` of real time and `cpu_s` of its thread's CPU
+        (both without the `gc_s` the garbage collector took within it), with `voluntary`
+        context switches (-1: unknown, real time decides)."""
         self.looked_at += 1
+        if gc_s > self.gc_worst_s:
+            self.gc_worst_s, self.gc_worst = gc_s, _describe(callback)
         if voluntary < 0:
             cpu_s, waited_s = wall_s, wall_s
         else:
@@ -97,6 +107,27 @@ except (ImportError, AttributeError):  # not Linux
     _RUSAGE_THREAD = None
 
 LOOK_S = 0.001  # callbacks shorter than this in real time cannot have blocked for longer
+
+
+class _GcTime(threading.local):
+    """CPU seconds this thread has spent in the garbage collector (`gc.callbacks`)."""
+
+    total_s = 0.0
+    started_s = 0.0
+
+
+_GC = _GcTime()
+
+
+def _on_gc(phase: str, info: dict[str, int]) -> None:
+    if phase == "start":
+        _GC.started_s = time.thread_time()
+    else:
+        _GC.total_s += time.thread_time() - _GC.started_s
+
+
+if _on_gc not in gc.callbacks:
+    gc.callbacks.append(_on_gc)
 
 
 class _VirtualSelector(selectors.DefaultSelector):  # type: ignore[misc,valid-type]
@@ -142,6 +173,7 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
     # Every callback runs inside `_timed`, which measures what it did (module docstring).
     def _timed(self, callback: Callable[..., Any], *args: Any) -> None:
         usage = _rusage()
+        gc0 = _GC.total_s
         t0 = time.perf_counter()
         try:
             callback(*args)
@@ -149,13 +181,15 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
             wall_s = time.perf_counter() - t0
             self.blocking.callbacks += 1
             if wall_s >= LOOK_S:
+                gc_s = _GC.total_s - gc0
                 if usage is None:
-                    self.blocking.record(callback, wall_s, wall_s, -1)
+                    self.blocking.record(callback, wall_s - gc_s, wall_s - gc_s, -1, gc_s)
                 else:
                     after = _rusage()
                     assert after is not None
                     cpu_s = (after.ru_utime + after.ru_stime) - (usage.ru_utime + usage.ru_stime)
-                    self.blocking.record(callback, wall_s, cpu_s, after.ru_nvcsw - usage.ru_nvcsw)
+                    self.blocking.record(callback, wall_s - gc_s, cpu_s - gc_s,
+                                         after.ru_nvcsw - usage.ru_nvcsw, gc_s)  # fmt: skip
 
     def call_soon(self, callback, *args, context=None):  # type: ignore[no-untyped-def]
         return super().call_soon(self._timed, callback, *args, context=context)
