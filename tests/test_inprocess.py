@@ -52,6 +52,7 @@ def test_one_seed_gives_the_same_flight_twice_and_another_seed_another(tmp_path)
         out.mkdir()
         result = fly(mission, PAIR, out, Options(seed=seed, loss=0.3, delay_s=0.02))
         assert result.exit_codes == {1: 0, 2: 0}
+        assert result.blocked_worst_s <= 0.05, result.blocked_by  # the loop never blocked
         return {p.name: p.read_bytes() for p in sorted(out.glob("*-*.*"))}
 
     first, again, other = flight("a", 3), flight("b", 3), flight("c", 4)

@@ -8,8 +8,10 @@ import asyncio
 import dataclasses
 from pathlib import Path
 
+from inprocess_util import BLOCK_LIMIT_S
+
 from agent.inprocess.fleet import InProcessFleet, Options, Result
-from agent.inprocess.loop import VirtualTimeLoop
+from agent.inprocess.loop import VirtualTimeLoop, assert_not_blocked
 from agent.runtime.agent import Phase
 from agent.runtime.events import read_events
 from protocol.mission import load_mission
@@ -21,11 +23,13 @@ PAIR = Path(__file__).resolve().parent / "missions" / "pair.toml"
 
 def fly(tmp_path: Path, options: Options, *side) -> tuple[InProcessFleet, Result]:
     """The pair mission in process; `side`: functions of the fleet giving coroutines run
-    alongside the agents."""
+    alongside the agents; fails if the loop was blocked for more than `BLOCK_LIMIT_S`."""
     loop = VirtualTimeLoop()
     with asyncio.Runner(loop_factory=lambda: loop) as runner:
         fleet = InProcessFleet(load_mission(PAIR), PAIR, tmp_path, loop, options)
-        return fleet, runner.run(fleet.run(*(make(fleet) for make in side)))
+        result = runner.run(fleet.run(*(make(fleet) for make in side)))
+    assert_not_blocked(loop, BLOCK_LIMIT_S)  # no callback blocked the loop (computing, waiting)
+    return fleet, result
 
 
 async def phase_reached(fleet: InProcessFleet, vid: int, phase: Phase) -> None:
