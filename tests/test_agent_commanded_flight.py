@@ -51,6 +51,8 @@ def test_sigterm_right_after_takeoff_lands_and_disarms_the_vehicle(tmp_path):
 def test_a_landing_not_confirmed_in_time_is_reported_not_claimed(tmp_path):
     hurried = Options(vehicles=(1,), configure=with_safety(land_timeout_s=0.5))
     fleet, result = fly(tmp_path, hurried, _sigterm_after_takeoff)
+    (abort,) = aborts(tmp_path, 1)
+    assert abort["from"] == "TAKEOFF" and abort["kind"] == "shutdown"
     assert "DONE" not in transitions(tmp_path, 1)
     (failed,) = events(tmp_path, 1, "land_failed")
     assert failed["why"].startswith("not landed and disarmed within land_timeout_s = 0.5 s: ")
