@@ -34,7 +34,6 @@ def test_paper_mission_in_process_lands_every_vehicle_with_the_fleet_sim_figures
     assert abs(s["message_ratio"] / FLEET_SIM_MESSAGE_RATIO - 1.0) <= 0.10
     assert s["arrival_spread_s"] <= 0.1 and s["min_separation_m"] > 10.0
     assert s["virtual_time_s"] > s["sim_time_s"]  # the whole lifecycle, not just the mission
-    assert s["loop_blocked_worst_ms"] <= 50  # no callback blocked the loop (computing or waiting)
     for vid in range(1, 6):  # what cpf fleet --sim writes, and every vehicle down
         assert (out / "agents" / f"agent-{vid}.toml").is_file()
         (finished,) = [e for e in read_events(out / f"events-{vid}.jsonl")
@@ -42,6 +41,7 @@ def test_paper_mission_in_process_lands_every_vehicle_with_the_fleet_sim_figures
         assert finished["on_ground"] and finished["exit_code"] == 0, finished
     assert (out / "sim-truth.csv").is_file() and (out / "agents" / "mission.key").is_file()
     assert "min_separation_all_phases_m" in s  # the report read the simulator's truth
+    assert s["loop_blocked_worst_ms"] <= 50  # no callback blocked the loop (computing or waiting)
 
 
 def test_one_seed_gives_the_same_flight_twice_and_another_seed_another(tmp_path):

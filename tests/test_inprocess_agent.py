@@ -8,10 +8,10 @@ import asyncio
 import dataclasses
 from pathlib import Path
 
-from inprocess_util import BLOCK_LIMIT_S
+from inprocess_util import BLOCK_LIMIT_S, assert_not_blocked
 
 from agent.inprocess.fleet import InProcessFleet, Options, Result
-from agent.inprocess.loop import VirtualTimeLoop, assert_not_blocked
+from agent.inprocess.loop import VirtualTimeLoop
 from agent.runtime.agent import Phase
 from agent.runtime.events import read_events
 from protocol.mission import load_mission
