@@ -130,7 +130,7 @@ if _on_gc not in gc.callbacks:
     gc.callbacks.append(_on_gc)
 
 
-class _VirtualSelector(selectors.DefaultSelector):  # type: ignore[misc,valid-type]
+class _VirtualSelector(selectors.DefaultSelector):
     """The platform selector, polled without waiting; a wait becomes a jump of virtual time."""
 
     def __init__(self, loop: VirtualTimeLoop) -> None:
@@ -191,16 +191,16 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
                     self.blocking.record(callback, wall_s - gc_s, cpu_s - gc_s,
                                          after.ru_nvcsw - usage.ru_nvcsw, gc_s)  # fmt: skip
 
-    def call_soon(self, callback, *args, context=None):  # type: ignore[no-untyped-def]
+    def call_soon(self, callback, *args, context=None):
         return super().call_soon(self._timed, callback, *args, context=context)
 
-    def call_at(self, when, callback, *args, context=None):  # type: ignore[no-untyped-def]
+    def call_at(self, when, callback, *args, context=None):
         return super().call_at(when, self._timed, callback, *args, context=context)
 
-    def call_soon_threadsafe(self, callback, *args, context=None):  # type: ignore[no-untyped-def]
+    def call_soon_threadsafe(self, callback, *args, context=None):
         return super().call_soon_threadsafe(self._timed, callback, *args, context=context)
 
-    def run_in_executor(self, executor, func, *args):  # type: ignore[no-untyped-def]
+    def run_in_executor(self, executor, func, *args):
         """Run `func(*args)` now, on this thread (module docstring); the future is done."""
         future: asyncio.Future = self.create_future()
         try:
