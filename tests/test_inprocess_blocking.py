@@ -11,10 +11,12 @@ import subprocess
 import sys
 import textwrap
 import time
+from types import SimpleNamespace
 
 import pytest
 
-from agent.inprocess.loop import Blocking, assert_not_blocked, run_virtual
+from agent.inprocess.blocking import Blocking, measure
+from agent.inprocess.loop import assert_not_blocked, run_virtual
 
 
 def _cpu_for(seconds: float) -> None:
@@ -31,7 +33,7 @@ def test_a_callback_that_sleeps_80_ms_blocks_the_loop():
     _, loop = run_virtual(sleeps)
     with pytest.raises(AssertionError, match=r"blocked for \d+ ms by task .*sleeps.*waiting"):
         assert_not_blocked(loop, 0.05)
-    assert loop.blocking.waited_worst_s >= 0.08
+    assert loop.blocking.worst_s >= 0.08 and loop.blocking.waited_worst_s > 0.05
 
 
 def test_a_callback_that_computes_80_ms_blocks_the_loop():
@@ -42,7 +44,7 @@ def test_a_callback_that_computes_80_ms_blocks_the_loop():
     _, loop = run_virtual(computes)
     with pytest.raises(AssertionError, match=r"blocked for \d+ ms by task .*computes.*computing"):
         assert_not_blocked(loop, 0.05)
-    assert loop.blocking.cpu_worst_s >= 0.08 and loop.blocking.waited_worst_s == 0.0
+    assert loop.blocking.worst_s >= 0.08 and loop.blocking.cpu_worst_s > 0.05
 
 
 def test_short_sleeps_and_computations_pass():
@@ -71,15 +73,35 @@ def test_time_in_the_garbage_collector_is_not_counted():
     del heap
 
 
-def test_real_time_counts_only_with_a_voluntary_wait_or_as_cpu():
+def test_held_time_leaves_out_the_time_spent_waiting_for_a_cpu():
+    # schedstat: "cpu_ns run_delay_ns timeslices"; 200 ms of real time, 190 ms of it runnable
+    # but not running, 10 ms on the CPU: held 10 ms, computing.
+    held_s, cpu_s = measure(b"1000000 5000 3\n", b"11000000 190005000 9\n", 0.2)
+    assert held_s == pytest.approx(0.01) and cpu_s == pytest.approx(0.01)
+    # 60 ms of real time, 1 ms of CPU, never runnable-but-waiting: it slept 59 ms.
+    held_s, cpu_s = measure(b"0 0 1\n", b"1000000 0 2\n", 0.06)
+    assert held_s == pytest.approx(0.06) and cpu_s == pytest.approx(0.001)
+
+
+def test_without_schedstat_real_time_counts_only_with_a_voluntary_switch():
+    def usage(cpu_s: float, voluntary: int) -> SimpleNamespace:
+        return SimpleNamespace(ru_utime=cpu_s, ru_stime=0.0, ru_nvcsw=voluntary)
+
+    assert measure(usage(1.0, 5), usage(1.01, 5), 0.2) == pytest.approx((0.01, 0.01))
+    assert measure(usage(1.0, 5), usage(1.001, 6), 0.06) == pytest.approx((0.06, 0.001))
+    assert measure(None, None, 0.07) == (0.07, 0.07)  # neither: real time
+
+
+def test_the_worst_of_each_kind_is_kept_apart():
     b = Blocking()
-    b.record(_cpu_for, wall_s=0.2, cpu_s=0.01, voluntary=0)  # descheduled only
-    assert b.worst_s == 0.01 and b.descheduled_worst_s == 0.2  # its CPU, not its 200 ms
-    b.record(_cpu_for, wall_s=0.06, cpu_s=0.001, voluntary=1)  # a 60 ms blocking recv
+    b.record(_cpu_for, wall_s=0.2, held_s=0.01, cpu_s=0.01)  # descheduled for 190 ms
+    assert b.worst_s == 0.01 and b.descheduled_worst_s == pytest.approx(0.19)
+    b.record(_cpu_for, wall_s=0.06, held_s=0.06, cpu_s=0.001)  # a 59 ms blocking recv
     assert b.worst_s == 0.06 and b.worst.endswith("waiting")
-    b.record(_cpu_for, wall_s=0.3, cpu_s=0.07, voluntary=0)  # computing, and descheduled
+    b.record(_cpu_for, wall_s=0.3, held_s=0.07, cpu_s=0.07)  # computing, and descheduled
     assert b.worst_s == 0.07 and b.worst.endswith("computing")
-    assert b.descheduled_worst_s == 0.3 and b.looked_at == 3
+    b.record(_cpu_for, wall_s=0.5, held_s=0.5, cpu_s=0.5, gc_s=0.45)  # mostly the collector
+    assert b.worst_s == 0.07 and b.gc_worst_s == 0.45 and b.looked_at == 4
 
 
 _DESCHEDULED = textwrap.dedent(
@@ -108,7 +130,7 @@ _DESCHEDULED = textwrap.dedent(
         hog.wait()
     b = loop.blocking
     assert_not_blocked(loop, 0.05)
-    assert b.descheduled_worst_s >= 0.15 and b.cpu_worst_s < 0.05, b
+    assert b.descheduled_worst_s >= 0.1 and b.cpu_worst_s < 0.05, b  # off the CPU, not held
     print("ok", b.cpu_worst_s, b.descheduled_worst_s)
     """
 )
@@ -118,7 +140,8 @@ _DESCHEDULED = textwrap.dedent(
 def test_a_callback_the_os_kept_off_the_cpu_does_not_block_the_loop():
     """A callback that spins 150 ms of real time while a busier process has its CPU (pinned
     to one CPU beside a spinning process, at nice 19) used little CPU and never waited: the
-    check passes. In a child process, so the test's own process keeps its CPUs and priority."""
+    check passes (the real time it took would fail it). In a child process, so the test's own
+    process keeps its CPUs and priority."""
     cpu = min(os.sched_getaffinity(0))
     proc = subprocess.run([sys.executable, "-c", _DESCHEDULED, str(cpu)], capture_output=True,
                           text=True, timeout=60)  # fmt: skip
