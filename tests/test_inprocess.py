@@ -43,6 +43,7 @@ def test_paper_mission_in_process_lands_every_vehicle_with_the_fleet_sim_figures
         assert finished["on_ground"] and finished["exit_code"] == 0, finished
     assert (out / "sim-truth.csv").is_file() and (out / "agents" / "mission.key").is_file()
     assert "min_separation_all_phases_m" in s  # the report read the simulator's truth
+    assert s["loop_blocked_worst_ms"] <= 50  # no callback blocked the loop (computing or waiting)
 
 
 def test_one_seed_gives_the_same_flight_twice_and_another_seed_another(tmp_path):
@@ -53,6 +54,7 @@ def test_one_seed_gives_the_same_flight_twice_and_another_seed_another(tmp_path)
         out.mkdir()
         result = fly(mission, PAIR, out, Options(seed=seed, loss=0.3, delay_s=0.02))
         assert result.exit_codes == {1: 0, 2: 0}
+        assert result.blocked_worst_s <= 0.05, result.blocked_by  # the loop never blocked
         return {p.name: p.read_bytes() for p in sorted(out.glob("*-*.*"))}
 
     first, again, other = flight("a", 3), flight("b", 3), flight("c", 4)

@@ -15,9 +15,10 @@ Two things would make a run depend on real time, and are closed off here:
   virtual world can produce: it waits `idle_real_s` of real time for a thread's wake-up, then
   raises `VirtualDeadlock` rather than hang.
 
-Blocking: every callback's REAL duration (perf_counter) is measured; `blocking.worst_s` and
-`blocking.worst` (what ran) record the longest. `assert_not_blocked(loop, 0.05)` is the
-opt-in check tests can make (a callback that blocks on the real loop blocks every agent).
+Blocking (`agent.inprocess.blocking`): every callback runs inside `blocking.timed`, which
+records how long it held the loop's thread, computing or waiting of its own accord, but not
+the time the operating system ran someone else; `loop.blocking` keeps the worst of each kind,
+and `assert_not_blocked(loop, 0.05)` is the check tests make.
 
 `VirtualClock` is the `agent.runtime.clock.Clock` of this loop: monotonic = virtual seconds,
 wall = a fixed recorded epoch + virtual seconds.
@@ -27,10 +28,10 @@ from __future__ import annotations
 
 import asyncio
 import selectors
-import time
 from collections.abc import Callable, Coroutine
-from dataclasses import dataclass
 from typing import Any, TypeVar
+
+from agent.inprocess.blocking import LOOK_S, Blocking, check, timed
 
 T = TypeVar("T")
 
@@ -43,16 +44,7 @@ class VirtualDeadlock(RuntimeError):
     """Nothing is scheduled and nothing can wake the loop: the virtual world is stuck."""
 
 
-@dataclass
-class Blocking:
-    """The longest real time one callback of the loop took."""
-
-    worst_s: float = 0.0
-    worst: str = ""
-    callbacks: int = 0
-
-
-class _VirtualSelector(selectors.DefaultSelector):  # type: ignore[misc,valid-type]
+class _VirtualSelector(selectors.DefaultSelector):
     """The platform selector, polled without waiting; a wait becomes a jump of virtual time."""
 
     def __init__(self, loop: VirtualTimeLoop) -> None:
@@ -78,14 +70,10 @@ class _VirtualSelector(selectors.DefaultSelector):  # type: ignore[misc,valid-ty
 class VirtualTimeLoop(asyncio.SelectorEventLoop):
     """An asyncio loop on virtual time (module docstring)."""
 
-    def __init__(self, start_s: float = 0.0, idle_real_s: float = 5.0,
-                 blocking_clock: Callable[[], float] = time.perf_counter) -> None:  # fmt: skip
-        """`blocking_clock`: what a callback's duration is measured on (`time.thread_time`
-        leaves out the time another process had the CPU, on a loaded machine)."""
+    def __init__(self, start_s: float = 0.0, idle_real_s: float = 5.0) -> None:
         self._virtual_s = float(start_s)
         self.idle_real_s = idle_real_s
         self.blocking = Blocking()
-        self._blocking_clock = blocking_clock
         super().__init__(_VirtualSelector(self))
 
     def time(self) -> float:
@@ -96,29 +84,16 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         if t_s > self._virtual_s:
             self._virtual_s = t_s
 
-    # Every callback runs inside `_timed`, which measures its real duration.
-    def _timed(self, callback: Callable[..., Any], *args: Any) -> None:
-        clock = self._blocking_clock
-        t0 = clock()
-        try:
-            callback(*args)
-        finally:
-            took = clock() - t0
-            b = self.blocking
-            b.callbacks += 1
-            if took > b.worst_s:
-                b.worst_s, b.worst = took, _describe(callback)
+    def call_soon(self, callback, *args, context=None):
+        return super().call_soon(timed, self.blocking, callback, *args, context=context)
 
-    def call_soon(self, callback, *args, context=None):  # type: ignore[no-untyped-def]
-        return super().call_soon(self._timed, callback, *args, context=context)
+    def call_at(self, when, callback, *args, context=None):
+        return super().call_at(when, timed, self.blocking, callback, *args, context=context)
 
-    def call_at(self, when, callback, *args, context=None):  # type: ignore[no-untyped-def]
-        return super().call_at(when, self._timed, callback, *args, context=context)
+    def call_soon_threadsafe(self, callback, *args, context=None):
+        return super().call_soon_threadsafe(timed, self.blocking, callback, *args, context=context)
 
-    def call_soon_threadsafe(self, callback, *args, context=None):  # type: ignore[no-untyped-def]
-        return super().call_soon_threadsafe(self._timed, callback, *args, context=context)
-
-    def run_in_executor(self, executor, func, *args):  # type: ignore[no-untyped-def]
+    def run_in_executor(self, executor, func, *args):
         """Run `func(*args)` now, on this thread (module docstring); the future is done."""
         future: asyncio.Future = self.create_future()
         try:
@@ -128,22 +103,10 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         return future
 
 
-def _describe(callback: Callable[..., Any]) -> str:
-    owner = getattr(callback, "__self__", None)
-    if isinstance(owner, asyncio.Task):
-        coro = owner.get_coro()
-        return f"task {owner.get_name()} ({getattr(coro, '__qualname__', coro)})"
-    return getattr(callback, "__qualname__", repr(callback))
-
-
 def assert_not_blocked(loop: VirtualTimeLoop, limit_s: float = 0.05) -> None:
-    """AssertionError if one callback of `loop` ran longer than `limit_s` of real time."""
-    b = loop.blocking
-    if b.worst_s > limit_s:
-        raise AssertionError(
-            f"the event loop was blocked for {1000 * b.worst_s:.0f} ms by {b.worst} "
-            f"(limit {1000 * limit_s:.0f} ms)"
-        )
+    """AssertionError if one callback of `loop` held its thread (computing, or waiting of its
+    own accord) for longer than `limit_s` (`agent.inprocess.blocking`)."""
+    check(loop.blocking, limit_s)
 
 
 class VirtualClock:
@@ -181,6 +144,6 @@ def run_virtual(
 
 
 __all__ = [
-    "DEFAULT_EPOCH_WALL_S", "Blocking", "VirtualClock", "VirtualDeadlock",
+    "DEFAULT_EPOCH_WALL_S", "LOOK_S", "Blocking", "VirtualClock", "VirtualDeadlock",
     "VirtualTimeLoop", "assert_not_blocked", "run_virtual",
 ]  # fmt: skip
