@@ -235,5 +235,6 @@ def test_field_templates_want_the_key_where_a_vehicle_keeps_it(name):
 def test_every_safety_and_flight_number_has_bounds():
     from agent.runtime.config import FLIGHT_BOUNDS, SAFETY_BOUNDS, SafetyLimits
 
-    assert set(SAFETY_BOUNDS) == {f.name for f in dataclasses.fields(SafetyLimits)}
+    safety = {f.name for f in dataclasses.fields(SafetyLimits)}
+    assert set(SAFETY_BOUNDS) | {"offboard_loss"} == safety  # a choice of words, not a number
     assert set(FLIGHT_BOUNDS) | {"yaw_deg"} == {f.name for f in dataclasses.fields(FlightTuning)}

@@ -281,6 +281,7 @@ class Agent:
         self.events.write("autopilot_limits", **fields)
         if why is not None:
             raise Abort(AbortKind.PREFLIGHT, why)
+        await self.pilot.secure_failsafe(self.vid)  # the vehicle lands by itself if we die
         return (Event.IN_AIR if st.armed and st.landed == "in_air" else Event.ON_GROUND), {}
 
     async def _arm(self) -> Outcome:

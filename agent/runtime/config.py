@@ -30,6 +30,8 @@ to [-180, 180). Relative paths are relative to the agent file. Example (`configs
     geofence_radius_m = 500.0                 # horizontal, about the mission origin
     min_altitude_m = 2.0                      # above home, while coordinating
     link_loss_timeout_s = 1.5                 # no vehicle telemetry for this long: link lost
+    offboard_loss = "land"                    # the autopilot lands if this agent dies:
+                                              # COM_OBL_RC_ACT set to 4 (or "descend", "verify")
 
     [flight]                                  # optional, see FlightTuning
     run_up_accel_m_s2 = 3.0                   # flying start; 0 = start from the hover
@@ -69,6 +71,12 @@ class SafetyLimits:
     staging_tolerance_m: float = _within(1.0, 0.0, 10.0)
     takeoff_altitude_m: float = _within(5.0, 0.0, 500.0)  # above home, before staging
     land_timeout_s: float = _within(60.0, 0.0, 600.0)
+    # What pre-flight makes of the autopilot's offboard-loss action (PX4 COM_OBL_RC_ACT), so a
+    # vehicle whose agent dies lands by itself: "land" sets 4 (Land), "descend" sets 0
+    # (Position: without RC PX4 descends where it is), "verify" sets nothing and refuses to
+    # arm on an action that would not land it (agent.runtime.preflight.failsafe_check).
+    offboard_loss: str = key(OneOf(("land", "descend", "verify"),
+                                   "must be 'land', 'descend' or 'verify', got {got}"), "land")
 
 
 @dataclass(frozen=True)

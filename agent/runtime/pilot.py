@@ -42,6 +42,7 @@ from agent.runtime.commanded import (
 )
 from agent.runtime.guidance import Guided
 from agent.runtime.link import VehicleDenied, VehicleLink, VehicleState
+from agent.runtime.preflight import failsafe_check
 from agent.runtime.safety import Abort
 from agent.runtime.threads import Watchdog, WatchdogFactory, WatchdogLike
 from protocol.errors import CpfError
@@ -140,6 +141,16 @@ class Pilot:
                 mode=st.flight_mode, landed=st.landed, why=done.why,
             )  # fmt: skip
         return done.holds
+
+    async def secure_failsafe(self, vehicle_id: int) -> None:
+        """Pre-flight: the autopilot's offboard-loss action set or verified so that the vehicle
+        lands by itself if this agent dies (`preflight.failsafe_check`, as the agent file's
+        `safety.offboard_loss` says); one `autopilot_failsafe` event; Abort if it cannot be."""
+        check = failsafe_check(self.vehicle, vehicle_id, self.limits.offboard_loss)
+        fields, why = await self.guard(check)
+        self.events.write("autopilot_failsafe", **fields, refused=why)
+        if why is not None:
+            raise Abort(AbortKind.PREFLIGHT, why)
 
     # --- offboard --------------------------------------------------------------------------
 

@@ -7,6 +7,17 @@
   MPC_Z_VEL_MAX_UP and MPC_Z_VEL_MAX_DN, read from the vehicle before arming. PX4 clamps its
   velocity setpoint to them, so a plan above them lags its schedule for as long as it asks for
   more, and the coordination law turns the lag into a slower fleet.
+- `failsafe_check`: what the autopilot does when the agent's setpoints stop (its process died
+  or froze): PX4 waits COM_OF_LOSS_T, then acts on COM_OBL_RC_ACT. With no agent and no RC,
+  only an action that lands brings the vehicle down: 0-2 (Position/Altitude/Manual: without RC
+  PX4 descends at MPC_LAND_SPEED where it is, lands and disarms — the reference trace's
+  offboard_loss; an RC pilot gets the sticks), 3 (RTL: lands at home) and 4 (Land, after
+  COM_FAIL_ACT_T in Hold). 5 (Hold) hovers until the battery fails, 6 (terminate) and 7
+  (disarm) drop it. The agent file's `safety.offboard_loss` decides: "land" (the default)
+  sets 4 unless it already is (Land lands where the vehicle is, RC or not, and descends
+  faster than Position from altitude); "descend" sets 0; "verify" sets nothing and refuses to
+  arm on 5-7. COM_OF_LOSS_T above `OFFBOARD_LOSS_MAX_S` refuses to arm (the vehicle would fly
+  its last setpoint that long). One `autopilot_failsafe` event has the values.
 - A parameter that cannot be read refuses too: the check is a safety gate, and a gate that
   opens when it cannot see would hide the very link or autopilot problem it ran into. (The
   bundled simulator and PX4 both answer these reads.)
@@ -29,6 +40,13 @@ AUTOPILOT_LIMITS = (
     ("MPC_Z_VEL_MAX_DN", "speed_down_m_s", "descending"),
 )
 PARAM_READ_TIMEOUT_S = 5.0  # for all three reads together
+
+# COM_OBL_RC_ACT: PX4's offboard-loss actions (commander's COM_OBL_RC_ACT enum).
+OFFBOARD_LOSS_ACTIONS = {0: "Position", 1: "Altitude", 2: "Manual", 3: "Return", 4: "Land",
+                         5: "Hold", 6: "Terminate", 7: "Disarm"}  # fmt: skip
+LANDS_AN_ORPHAN = frozenset({0, 1, 2, 3, 4})  # without RC or agent the vehicle comes down
+OFFBOARD_LOSS_SETS = {"land": 4, "descend": 0, "verify": None}  # safety.offboard_loss
+OFFBOARD_LOSS_MAX_S = 5.0  # COM_OF_LOSS_T above this refuses to arm (PX4's default is 1 s)
 
 
 def planned_points(mission, vehicle_id: int, trajectory) -> np.ndarray:
@@ -116,3 +134,50 @@ async def autopilot_check(
         "plan_speed_down_m_s": peaks.speed_down_m_s,
     }
     return fields, why or autopilot_refusal(vehicle_id, peaks, limits)
+
+
+def _action(value: int) -> str:
+    return f"{value} ({OFFBOARD_LOSS_ACTIONS.get(value, 'unknown')})"
+
+
+async def failsafe_check(vehicle, vehicle_id: int, choice: str) -> tuple[dict, str | None]:
+    """Read COM_OF_LOSS_T and COM_OBL_RC_ACT, set COM_OBL_RC_ACT as `choice` (a key of
+    `OFFBOARD_LOSS_SETS`) says, read it back: (the values, for the `autopilot_failsafe`
+    event; the refusal line or None)."""
+    fields: dict = {"choice": choice}
+    want = OFFBOARD_LOSS_SETS[choice]
+    step = "reading COM_OF_LOSS_T"
+    try:
+        async with asyncio.timeout(PARAM_READ_TIMEOUT_S):
+            loss_s = fields["COM_OF_LOSS_T"] = await vehicle.get_param_float("COM_OF_LOSS_T")
+            step = "reading COM_OBL_RC_ACT"
+            action = fields["COM_OBL_RC_ACT_found"] = await vehicle.get_param_int("COM_OBL_RC_ACT")
+            if want is not None and action != want:
+                step = f"setting COM_OBL_RC_ACT = {want}"
+                await vehicle.set_param_int("COM_OBL_RC_ACT", want)
+                step = "reading COM_OBL_RC_ACT back"
+                action = await vehicle.get_param_int("COM_OBL_RC_ACT")
+            fields["COM_OBL_RC_ACT"] = action
+    except (CpfError, OSError, TimeoutError) as exc:
+        why = str(exc) or f"no answer within {PARAM_READ_TIMEOUT_S:g} s"
+        return fields, (f"vehicle {vehicle_id}: refusing to arm: {step} failed ({why}), so "
+                        "what the autopilot does if this agent dies is unknown")  # fmt: skip
+    fields["action"] = OFFBOARD_LOSS_ACTIONS.get(action, "unknown")
+    fields["changed"] = action != fields["COM_OBL_RC_ACT_found"]
+    if want is not None and action != want:
+        return fields, (f"vehicle {vehicle_id}: refusing to arm: COM_OBL_RC_ACT reads "
+                        f"{_action(action)} after setting it to {_action(want)}")  # fmt: skip
+    if action not in LANDS_AN_ORPHAN:
+        return fields, (
+            f"vehicle {vehicle_id}: refusing to arm: the autopilot's offboard-loss action "
+            f"COM_OBL_RC_ACT = {_action(action)} would not land the vehicle if this agent "
+            "died; set COM_OBL_RC_ACT to 4 (Land), or safety.offboard_loss = \"land\" in the "
+            "agent file"
+        )
+    if not 0.0 <= loss_s <= OFFBOARD_LOSS_MAX_S:
+        return fields, (
+            f"vehicle {vehicle_id}: refusing to arm: the autopilot's COM_OF_LOSS_T = "
+            f"{loss_s:g} s, the vehicle would fly its last setpoint that long if this agent "
+            f"died; set COM_OF_LOSS_T to at most {OFFBOARD_LOSS_MAX_S:g} s (PX4's default 1 s)"
+        )
+    return fields, None

@@ -1,0 +1,150 @@
+"""No orphan left in the air (issue 10), in process on virtual time: pre-flight sets or verifies
+the autopilot's offboard-loss action (COM_OBL_RC_ACT), so the vehicle of an agent that dies
+mid-flight lands and disarms by itself through the simulator's PX4 failsafe; and a fleet's
+summary gives coordination figures over the vehicles that completed only."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from agent.inprocess.fleet import InProcessFleet, Options, Result
+from agent.inprocess.loop import VirtualTimeLoop
+from agent.runtime.events import read_events
+from protocol.lifecycle import Phase
+from protocol.mission import load_mission
+
+PAIR = Path(__file__).resolve().parent / "missions" / "pair.toml"
+ORPHAN_LANDS_WITHIN_S = 60.0  # issue 10: a killed agent's vehicle lands and disarms within this
+
+
+def events(out: Path, vid: int, name: str) -> list[dict]:
+    return [e for e in read_events(out / f"events-{vid}.jsonl") if e["event"] == name]
+
+
+def offboard_loss(choice: str):
+    return lambda c: dataclasses.replace(c, safety=dataclasses.replace(c.safety,
+                                                                       offboard_loss=choice))
+
+
+def kill(fleet: InProcessFleet, vid: int) -> None:
+    """What kill -9 does to an agent process: its task ends at once (no hold, no land), the
+    MAVSDK resend of its last setpoint stops with it, and its bus session goes away."""
+    (task,) = [t for t in asyncio.all_tasks() if t.get_name() == f"agent-{vid}"]
+    task.cancel()
+    fleet.links[vid]._stop_stream()
+    fleet.buses[vid].close()
+
+
+def build(tmp_path: Path, options: Options, action: int | None) -> tuple[InProcessFleet, Any]:
+    loop = VirtualTimeLoop()
+    runner = asyncio.Runner(loop_factory=lambda: loop)
+    runner.get_loop()
+    fleet = InProcessFleet(load_mission(PAIR), PAIR, tmp_path, loop, options)
+    if action is not None:  # the autopilots as someone left them
+        for vid in fleet.mission.ids:
+            fleet.world.endpoint(vid).vehicle.params["COM_OBL_RC_ACT"] = action
+    return fleet, runner
+
+
+def on_ground(fleet: InProcessFleet, vid: int) -> bool:
+    v = fleet.world.endpoint(vid).vehicle
+    return v.land_detector.landed and not v.armed
+
+
+def test_preflight_sets_a_hold_failsafe_to_land_and_a_killed_agents_vehicle_lands_by_itself(
+    tmp_path,
+):
+    # COM_OBL_RC_ACT = 5 (Hold): with no agent and no RC nobody would ever land the vehicle.
+    fleet, runner = build(tmp_path, Options(), action=5)
+    killed_at: list[float] = []
+
+    async def kill_mid_flight(fleet: InProcessFleet) -> None:
+        while fleet.agents[1].phase is not Phase.COORDINATING:  # noqa: ASYNC110 (virtual time)
+            await asyncio.sleep(0.02)
+        await asyncio.sleep(2.0)
+        fleet.world.sync()
+        killed_at.append(fleet.world.sim_t_s)
+        kill(fleet, 1)
+
+    with runner:
+        result: Result = runner.run(fleet.run(kill_mid_flight(fleet)))
+    for vid in (1, 2):
+        (record,) = events(tmp_path, vid, "autopilot_failsafe")
+        assert (record["COM_OBL_RC_ACT_found"], record["COM_OBL_RC_ACT"]) == (5, 4)
+        assert record["changed"] and record["action"] == "Land" and record["refused"] is None
+        assert fleet.world.endpoint(vid).vehicle.params["COM_OBL_RC_ACT"] == 4
+    assert killed_at and result.exit_codes[1] is None and result.exit_codes[2] == 0
+    v1 = fleet.world.endpoint(1).vehicle
+    assert v1.armed and -v1.state.pos_ned_m[2] > 3.0 or on_ground(fleet, 1)
+    # the agents are gone; the simulator's PX4 failsafe goes on stepping on its own
+    sim = fleet.world.fleet
+    while not on_ground(fleet, 1) and sim.t_s < killed_at[0] + 2 * ORPHAN_LANDS_WITHIN_S:
+        sim.advance(sim.t_s + 0.1)
+    landed_after_s = sim.t_s - killed_at[0]
+    print(f"vehicle 1 landed and disarmed {landed_after_s:.1f} s after its agent was killed")
+    assert on_ground(fleet, 1) and landed_after_s <= ORPHAN_LANDS_WITHIN_S
+    assert abs(v1.state.pos_ned_m[0]) < 40.0  # it came down near where it was, not at home
+
+
+def test_preflight_can_set_the_position_descend_failsafe_instead(tmp_path):
+    fleet, runner = build(tmp_path, Options(configure=offboard_loss("descend"),
+                                            operator=False), action=5)
+
+    async def until_checked(fleet: InProcessFleet) -> None:
+        while not all(a.phase in (Phase.TAKEOFF, Phase.STAGING, Phase.READY)  # noqa: ASYNC110
+                      for a in fleet.agents.values()):  # fmt: skip
+            await asyncio.sleep(0.1)
+        for agent in fleet.agents.values():
+            agent.request_stop("SIGTERM")
+
+    with runner:
+        runner.run(fleet.run(until_checked(fleet)))
+    for vid in (1, 2):
+        (record,) = events(tmp_path, vid, "autopilot_failsafe")
+        assert (record["COM_OBL_RC_ACT_found"], record["COM_OBL_RC_ACT"]) == (5, 0)
+        assert fleet.world.endpoint(vid).vehicle.params["COM_OBL_RC_ACT"] == 0
+
+
+@pytest.mark.parametrize(("action", "name"), [(5, "Hold"), (6, "Terminate"), (7, "Disarm")])
+def test_verify_refuses_to_arm_on_a_failsafe_that_would_not_land_an_orphan(
+    tmp_path, action, name
+):
+    fleet, runner = build(tmp_path, Options(configure=offboard_loss("verify")), action=action)
+    with runner:
+        result = runner.run(fleet.run())
+    for vid in (1, 2):
+        (abort,) = [e for e in events(tmp_path, vid, "transition") if e["to"] == "ABORT"]
+        assert abort["kind"] == "preflight"
+        assert abort["why"] == (
+            f"vehicle {vid}: refusing to arm: the autopilot's offboard-loss action "
+            f"COM_OBL_RC_ACT = {action} ({name}) would not land the vehicle if this agent "
+            'died; set COM_OBL_RC_ACT to 4 (Land), or safety.offboard_loss = "land" in the '
+            "agent file"
+        )
+        assert not fleet.world.endpoint(vid).vehicle.armed and result.exit_codes[vid] == 1
+        assert fleet.world.endpoint(vid).vehicle.params["COM_OBL_RC_ACT"] == action  # untouched
+        assert not any(e["to"] == "ARM" for e in events(tmp_path, vid, "transition"))
+
+
+def test_verify_keeps_a_landing_failsafe_and_refuses_a_long_offboard_loss_timeout(tmp_path):
+    fleet, runner = build(tmp_path, Options(configure=offboard_loss("verify")), action=3)
+    fleet.world.endpoint(2).vehicle.params["COM_OF_LOSS_T"] = 30.0
+
+    async def stop_the_other(fleet: InProcessFleet) -> None:
+        while fleet.agents[2].phase is not Phase.DONE:  # noqa: ASYNC110 (virtual time)
+            await asyncio.sleep(0.1)
+        fleet.agents[1].request_stop("SIGTERM")
+
+    with runner:
+        result = runner.run(fleet.run(stop_the_other(fleet)))
+    (one,) = events(tmp_path, 1, "autopilot_failsafe")
+    assert one["COM_OBL_RC_ACT"] == 3 and not one["changed"] and one["refused"] is None
+    (two,) = events(tmp_path, 2, "autopilot_failsafe")
+    assert two["refused"].startswith("vehicle 2: refusing to arm: the autopilot's "
+                                     "COM_OF_LOSS_T = 30 s")  # fmt: skip
+    assert result.exit_codes[2] == 1 and not fleet.world.endpoint(2).vehicle.armed
