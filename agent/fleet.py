@@ -55,6 +55,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import functools
+import signal
 import time
 from pathlib import Path
 
@@ -70,6 +71,7 @@ from agent.fleetdir import (  # noqa: F401  (re-exported: tests and scripts star
     start_router,
     start_sim,
 )
+from agent.fleetgcs import FREEZE_S, FleetGround, abort_and_land, gcs_addresses
 from agent.fleetopts import (  # noqa: F401  (configure: the command's options)
     PX4_BASE_PORT,
     START_IN_MAX_S,
@@ -98,7 +100,6 @@ from protocol.homes import layout
 
 log = logs.get("fleet")  # on the terminal as `cpf fleet: ...`; DIR/logs/fleet.jsonl as JSON
 START_REPEAT_AFTER_S = 2.0  # START is repeated until taken, at most until epoch + this
-ABORT_REPEAT_S = 5.0  # ABORT is repeated until every running agent holds, at most this long
 
 
 def _exited(watch: FleetWatch, vid: int, task: asyncio.Task[int]) -> None:
@@ -129,6 +130,7 @@ async def fly_fleet(
     heard: dict = {}
     bus = None
     watch = FleetWatch(mission, plan.key)
+    ground: FleetGround | None = None
     sender = Sender(mission.mission_id, OPERATOR_ID, key=plan.key)
     command_key = keys.cmd(mission.mission_id)
     with Interrupts(asyncio.get_running_loop()) as interrupts:
@@ -164,6 +166,9 @@ async def fly_fleet(
                 host=host, failed=sim_gone,
             )  # fmt: skip
             log.info(homes_line(mission, heard))
+            ground = FleetGround(gcs_addresses(args, mission, sim.ready if sim else None,
+                                               plan.instances))  # fmt: skip
+            await ground.open()
             certs = plan.certs
             mission_path = args.mission.resolve()
             level = getattr(args, "log_level", "info")
@@ -218,18 +223,30 @@ async def fly_fleet(
             tasks.append(start)
             flight_deadline = time.monotonic() + args.start_in_s + 2 * mission.duration_s + 120.0
             watched = list(sup.children)
+            frozen: dict[int, str] = {}
             while any(c.running() for c in agents.values()):
                 what, got = await first_of(
-                    flight_deadline - time.monotonic(),
+                    min(1.0, flight_deadline - time.monotonic()),
                     exited=sup.first_exit([c for c in watched if c.running()]),
                     stop=stop.wait(),
                 )
-                if what == "exited":
+                if what == "timeout" and time.monotonic() < flight_deadline:
+                    running = [v for v, c in agents.items() if c.running()]
+                    for vid in ground.frozen(watch, running) if watch.started() else []:
+                        frozen[vid] = f"froze (no STATUS for {FREEZE_S:g} s; killed, pid " \
+                                      f"{agents[vid].pid})"  # fmt: skip
+                        log.error(f"agent-{vid} {frozen[vid]}")
+                        agents[vid].signal(signal.SIGKILL)
+                elif what == "exited":
                     child: Child = got
                     if failed(child):
                         start.cancel()
+                        for vid, c in agents.items():
+                            if not c.running() and c.returncode != 0:
+                                why = frozen.get(vid, f"died (exit code {c.returncode})")
+                                ground.land(vid, why)
                         silent = await abort_and_land(bus, sender, command_key, watch, sup,
-                                                      interrupts)  # fmt: skip
+                                                      interrupts, ground)  # fmt: skip
                         raise CpfError(f"during the flight: {died(child)}; ABORT sent" + (
                             f", never acknowledged by vehicles {silent}" if silent else ""))
                 elif what == "stop":
@@ -250,8 +267,17 @@ async def fly_fleet(
                     log.warning(f"{task.get_name()} failed: {type(exc).__name__}: {exc}")
             if bus is not None:
                 bus.close()
+            telemetry: dict[int, str] = {}
+
+            async def agents_gone() -> None:  # before the simulator is stopped
+                if ground is not None:
+                    await ground.sweep(agents, interrupts.hurry)
+                    telemetry.update(ground.telemetry())
+
             # Signals stay handled until every child is gone; a second one hurries this up.
-            await sup.stop_all(LAND_WAIT_S, interrupts.hurry)
+            await sup.stop_all(LAND_WAIT_S, interrupts.hurry, agents_gone=agents_gone)
+            if ground is not None:
+                ground.close()
             result = {
                 "wall_time_s": time.monotonic() - wall0,
                 "homes": {vid: heard_home(h) for vid, h in heard.items()},
@@ -259,36 +285,12 @@ async def fly_fleet(
                 "pids": sup.pids(),
                 "interrupted": stop.is_set(),
                 "last_phases": watch.waiting(),
+                "telemetry": telemetry,
+                "orphans": {} if ground is None else ground.results,
             }
             if record is not None:
                 record.update(result)
     return result
-
-
-async def abort_and_land(
-    bus, sender, command_key: str, watch: FleetWatch, sup: Supervisor, interrupts: Interrupts
-) -> list[int]:
-    """A part failed mid-flight: ABORT to every agent (they hold, then land), repeated until
-    every agent still running says it holds or lands, then a bounded wait for them to finish
-    before everything is stopped by PID. Returns the vehicles never seen to take it."""
-    from protocol.wire import Kind
-
-    log.warning("a process failed; ABORT sent, waiting for the vehicles to land")
-
-    def running() -> list[int]:
-        return [int(c.name.split("-")[1]) for c in sup.agents() if c.running()]
-
-    taken = await repeat_until(
-        lambda: bus.publish(command_key, sender.encode(Kind.ABORT, time.time())),
-        lambda: watch.aborting(running()),
-        max_s=ABORT_REPEAT_S,
-        stop=interrupts.hurry,
-    )
-    silent = [] if taken else [v for v in running() if not watch.aborting([v])]
-    if silent:
-        log.warning(f"ABORT not acknowledged on the bus by vehicles {silent}")
-    await sup.wait_all(sup.agents(), LAND_WAIT_S, interrupts.hurry)
-    return silent
 
 
 def run(args: argparse.Namespace) -> int:

@@ -5,7 +5,12 @@ transitions show (ARRIVED or an ABORT). A process exit proves nothing about a ve
 agent killed mid-flight leaves no report, and then the line says so instead of guessing.
 
 A vehicle *completed* the mission when its agent reports it arrived, was not aborted, and saw
-it landed and disarmed."""
+it landed and disarmed.
+
+The fleet's own ground-station link (`agent.fleetgcs`) adds what the autopilot itself said:
+a vehicle the fleet landed after its agent died is "landed and disarmed per telemetry (landed
+by cpf fleet after its agent died ...)" (still not completed), and a vehicle not known to be
+down gets where telemetry last put it and in which mode."""
 
 from __future__ import annotations
 
@@ -60,8 +65,18 @@ def vehicle_outcomes(mission, out: Path, result: dict) -> dict[int, dict]:
     """Every vehicle's outcome, from the run's logs in `out` and what the fleet recorded
     (`result`: exit_codes, last_phases heard on the bus)."""
     codes, phases = result.get("exit_codes", {}), result.get("last_phases", {})
-    return {vid: vehicle_outcome(out, vid, codes.get(vid), phases.get(vid, "-"))
-            for vid in mission.ids}  # fmt: skip
+    outcomes = {vid: vehicle_outcome(out, vid, codes.get(vid), phases.get(vid, "-"))
+                for vid in mission.ids}  # fmt: skip
+    telemetry, orphans = result.get("telemetry", {}), result.get("orphans", {})
+    for vid, o in outcomes.items():
+        landing = orphans.get(vid)
+        if landing is not None and not o["on_ground"]:
+            o.update(on_ground=landing["on_ground"], outcome=landing["outcome"],
+                     landed_by_fleet=landing["on_ground"],
+                     landed_after_s=landing["landed_after_s"])  # fmt: skip
+        if vid in telemetry:
+            o["telemetry"] = telemetry[vid]
+    return outcomes
 
 
 def run_facts(args, mission, result: dict, outcomes: dict[int, dict]) -> dict:
@@ -99,6 +114,8 @@ def outcome_line(vid: int, o: dict) -> str:
             f"on the ground per telemetry ({o['outcome'] or 'no reason given'})")
     else:
         ground = f"NOT seen landed and disarmed: {o['outcome']} (last phase {o['phase']})"
+    if not o["on_ground"] and o.get("telemetry"):
+        ground += f"; its autopilot last said: {o['telemetry']}"
     return f"vehicle {vid}: {flight}; {ground}"
 
 

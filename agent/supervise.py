@@ -17,7 +17,7 @@ import contextlib
 import json
 import signal
 import sys
-from collections.abc import Awaitable, Iterable
+from collections.abc import Awaitable, Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -205,13 +205,16 @@ class Supervisor:
         agent_timeout_s: float = LAND_WAIT_S,
         hurry: asyncio.Event | None = None,
         escalate_s: float = ESCALATE_WAIT_S,
+        agents_gone: Callable[[], Awaitable[None]] | None = None,
     ) -> None:
         """Agents first (SIGTERM: they hold and land while the simulator still runs; up to
-        `agent_timeout_s`), then the rest in reverse start order. Once `hurry` is set (a second
+        `agent_timeout_s`), then `agents_gone()` (the fleet lands what they left flying and
+        reads telemetry, while the simulator still runs), then the rest in reverse start
+        order. Once `hurry` is set (a second
         Ctrl-C) nobody waits for a landing any more: SIGTERM to every child, SIGKILL to whoever
         is left after `escalate_s`. Returns when every child is gone, also if cancelled."""
         try:
-            await asyncio.shield(self._stop_all(agent_timeout_s, hurry, escalate_s))
+            await asyncio.shield(self._stop_all(agent_timeout_s, hurry, escalate_s, agents_gone))
         finally:
             for child in self.children:  # cancelled or failed mid-way: nobody is left behind
                 child.signal(signal.SIGKILL)
@@ -220,12 +223,19 @@ class Supervisor:
                     task.cancel()
 
     async def _stop_all(
-        self, agent_timeout_s: float, hurry: asyncio.Event | None, escalate_s: float
+        self, agent_timeout_s: float, hurry: asyncio.Event | None, escalate_s: float,
+        agents_gone: Callable[[], Awaitable[None]] | None = None,
     ) -> None:
         agents = self.agents()
         for child in agents:
             child.signal(signal.SIGTERM)
-        if await self.wait_all(agents, agent_timeout_s, hurry):
+        gone = await self.wait_all(agents, agent_timeout_s, hurry)
+        if agents_gone is not None:
+            try:
+                await agents_gone()
+            except Exception as exc:  # stopping the rest must not depend on it
+                logs.get("fleet").warning(f"after the agents: {type(exc).__name__}: {exc}")
+        if gone:
             rest = [c for c in reversed(self.children) if not c.is_agent()]
             for child in rest:
                 child.signal(signal.SIGTERM)

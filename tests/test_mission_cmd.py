@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import subprocess
+import time
 
 import pytest
 from agent_util import stop_process
@@ -46,3 +47,79 @@ def test_command_that_reached_no_agent_fails_with_one_line(action, tmp_path):
     assert "no agent of it was seen alive" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
     assert proc.stdout == ""
+
+
+def _fly_up(sim, height_m: float) -> None:
+    """Arm and take off vehicle 1 as its agent would on the offboard port, then go silent
+    there (the agent is gone): the vehicle hovers in HOLD."""
+    from mav_peer import Peer
+    from pymavlink.dialects.v20 import common as mav
+
+    peer = Peer(sim.port(0))
+    try:
+        assert peer.recv(5.0, lambda m: m.get_type() == "HEARTBEAT") is not None
+        home_alt_m = sim.homes[1][2]
+        deadline = time.monotonic() + 20.0
+        while peer.command(1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) != 0:
+            assert time.monotonic() < deadline, "not armable"
+            time.sleep(0.5)
+        nan = float("nan")
+        assert peer.command(1, mav.MAV_CMD_NAV_TAKEOFF, nan, nan, nan, nan, nan, nan,
+                            home_alt_m + height_m) == 0  # fmt: skip
+        while -sim.control({"cmd": "stats"})["vehicles"]["1"]["pos_ned_m"][2] < height_m - 2:
+            assert time.monotonic() < deadline + 30.0, "takeoff did not climb"
+            time.sleep(0.2)
+    finally:
+        peer.close()
+
+
+@pytest.mark.integration
+def test_mission_land_lands_a_vehicle_over_mavlink_and_follows_it_down(tmp_path):
+    from sim_process import run_sim
+
+    with run_sim(vehicles=1) as sim:
+        _fly_up(sim, 8.0)
+        t0 = time.monotonic()
+        proc = subprocess.run(
+            [*CPF, "mission", "land", PAIR, "--vehicle", "1", "--mavlink",
+             f"udpin://127.0.0.1:{sim.gcs_port}", "--land-timeout-s", "60"],
+            capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        took_s = time.monotonic() - t0
+        truth = sim.control({"cmd": "stats"})["vehicles"]["1"]
+    lines = proc.stdout.strip().splitlines()
+    print(proc.stdout, proc.stderr, f"{took_s:.1f} s")
+    assert proc.returncode == 0, proc.stderr
+    assert lines[0].startswith("cpf mission land: vehicle 1: LAND; now in the air")
+    assert lines[-1] == "cpf mission land: vehicle 1: landed and disarmed per telemetry"
+    assert not truth["armed"] and -truth["pos_ned_m"][2] < 0.5  # the simulator agrees
+    # and again: already down, nothing sent
+    with run_sim(vehicles=1) as sim:
+        again = subprocess.run(
+            [*CPF, "mission", "land", PAIR, "--all", "--mavlink",
+             f"udpin://127.0.0.1:{sim.gcs_port}"], capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+    assert again.returncode == 1  # vehicle 2 of the pair is not there
+    assert "vehicle 1: already landed and disarmed per telemetry; nothing sent" in again.stdout
+    assert again.stderr.strip().splitlines() == [
+        f"cpf mission land: vehicle 2: no MAVLink heard from system id 2 within 5 s on "
+        f"in:127.0.0.1:{sim.gcs_port}"
+    ]
+
+
+@pytest.mark.parametrize(
+    ("argv", "error"),
+    [
+        (["--mavlink", "udp://127.0.0.1:18570"], "needs --vehicle ID (repeatable) or --all"),
+        (["--vehicle", "7", "--mavlink", "udp://127.0.0.1:18570"], "--vehicle 7: not a vehicle"),
+        (["--vehicle", "1"], "needs --mavlink URL"),
+        (["--vehicle", "1", "--mavlink", "serial:///dev/ttyACM0"], "expected udp://HOST:PORT"),
+        (["--vehicle", "1", "--mavlink", "udp://127.0.0.1:18570", "--land-timeout-s", "-1"],
+         "--land-timeout-s -1: must be in (0, 3600]"),
+    ],
+)
+def test_mission_land_bad_input_is_one_line(argv, error):
+    proc = subprocess.run([*CPF, "mission", "land", PAIR, *argv], capture_output=True,
+                          text=True, timeout=60)  # fmt: skip
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert len(proc.stderr.strip().splitlines()) == 1 and error in proc.stderr

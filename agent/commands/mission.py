@@ -1,4 +1,5 @@
-"""`cpf mission start|abort MISSION`: the operator's commands to a fleet.
+"""`cpf mission start|abort MISSION`: the operator's commands to a fleet (and `cpf mission land`,
+over MAVLink instead of the bus: `agent.commands.missionland`).
 
 START carries a start epoch (Unix seconds, `--in-s` seconds from now): every agent's mission clock
 is wall-clock seconds since that epoch, so vehicles start together however late the command
@@ -39,9 +40,10 @@ from protocol.wire import OPERATOR_ID, Kind, Sender, load_key, mission_id_of_fil
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "action",
-        choices=("start", "abort", "status"),
+        choices=("start", "abort", "status", "land"),
         help="start or abort the fleet, or watch it (status: each vehicle's phase, γ, "
-        "last-heard age; warns when one goes quiet or drops out)",
+        "last-heard age; warns when one goes quiet or drops out); land: LAND over a "
+        "vehicle's MAVLink ground-station link, followed until landed and disarmed",
     )
     parser.add_argument("mission", metavar="MISSION", help="the mission file the fleet flies")
     add_renamed(
@@ -75,6 +77,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     from agent.commands.status import add_status_options
 
     add_status_options(parser)
+    from agent.commands.missionland import configure as configure_land
+
+    configure_land(parser)
 
 
 async def publish_command(
@@ -117,6 +122,10 @@ async def publish_command(
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.action == "land":  # over MAVLink, not the bus (agent.commands.missionland)
+        from agent.commands.missionland import run as land
+
+        return land(args)
     name, mission = mission_id_of_file(args.mission)
     if not args.connect:
         raise ConfigError("cpf mission needs --connect ENDPOINT (a router or an agent)")
