@@ -341,20 +341,23 @@ def fly_and_report(args: argparse.Namespace, mission, out: Path, plan: Plan) -> 
         why = f"no flight log from vehicles {missing}; see {out / 'logs'}"
         log.error(why)
         return _failed(args, mission, out, result, why)
-    try:
+    completed = [v for v, o in outcomes.items() if o["completed"]]
+    if not completed:
+        return _failed(args, mission, out, result, "no vehicle completed the mission")
+    try:  # the coordination figures over the vehicles that completed, the others named
         summary = write_report(
-            mission,
-            out,
-            wall_time_s=result["wall_time_s"],
-            figures=not args.no_figures,
+            mission, out, wall_time_s=result["wall_time_s"], figures=not args.no_figures,
             extra={**run_facts(args, mission, result, outcomes),
-                   "ok": all(o["completed"] for o in outcomes.values())},  # fmt: skip
-        )
+                   "ok": len(completed) == len(mission.ids)},
+            vehicles=None if len(completed) == len(mission.ids) else completed,
+        )  # fmt: skip
     except ConfigError as exc:  # a flight log the report cannot use (e.g. stopped before a row)
         log.error(f"no report: {exc}")
         return _failed(args, mission, out, result, f"no report: {exc}")
+    over = "" if "lost" not in summary else (
+        f"over vehicles {completed} (not completed: {summary['lost']}): ")
     log.info(
-        f"arrival mean {summary['arrival_mean_s']} s, spread "
+        f"{over}arrival mean {summary['arrival_mean_s']} s, spread "
         f"{summary['arrival_spread_s']} s, message ratio {summary['message_ratio']}, "
         f"min separation {summary['min_separation_m']} m"
         + (f" (every phase, simulator truth: {summary['min_separation_all_phases_m']} m)"

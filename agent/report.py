@@ -19,7 +19,8 @@ summary.json keys (times in mission seconds):
     max_path_following_error_m (per vehicle and overall, until each vehicle's
     arrival; the hold at the final point is max_path_following_error_after_arrival_m),
     min_separation_m (flown, and when/which pair), sim_time_s, wall_time_s, plus caller extras
-    (seed, loss, delay_s, h, ...).
+    (seed, loss, delay_s, h, ...). `write_report(..., vehicles=[...])` computes all of them over
+    those vehicles only (`cpf fleet`: the ones that completed) and adds figures_over and lost.
 
 Public API:
     load_logs(out_dir, mission, paths=None) -> dict[int, FlightLog]
@@ -47,11 +48,13 @@ from protocol.mission import Mission
 
 
 def load_logs(
-    out_dir: str | Path, mission: Mission, paths: dict[int, Path] | None = None
+    out_dir: str | Path, mission: Mission, paths: dict[int, Path] | None = None,
+    vehicles: list[int] | None = None,
 ) -> dict[int, FlightLog]:
-    """Every vehicle's flight log: `paths[id]` where given, else flight-<id>.csv in out_dir."""
+    """Every vehicle's flight log (or of `vehicles` only): `paths[id]` where given, else
+    flight-<id>.csv in out_dir."""
     logs = {}
-    for i in mission.ids:
+    for i in mission.ids if vehicles is None else [i for i in mission.ids if i in vehicles]:
         path = paths[i] if paths and i in paths else log_path(out_dir, i)
         if not path.exists():
             raise ConfigError(f"{path}: missing flight log of vehicle {i}")
@@ -356,11 +359,16 @@ def write_report(
     extra: dict | None = None,
     figures: bool = True,
     paths: dict[int, Path] | None = None,
+    vehicles: list[int] | None = None,
 ) -> dict:
     """Read flight-<id>.csv from `out_dir` (or `paths`), write summary.json (and figures) into
     `out_dir`, return the dict. With the simulator's ground truth beside the logs
-    (`TRUTH_FILE`), the closest approach over every phase is added."""
-    logs = load_logs(out_dir, mission, paths)
+    (`TRUTH_FILE`), the closest approach over every phase is added. `vehicles`: the figures
+    over these only (a fleet's vehicles that completed; the others are named in `lost`)."""
+    logs = load_logs(out_dir, mission, paths, vehicles)
+    if vehicles is not None:
+        lost = [i for i in mission.ids if i not in vehicles]
+        extra = {**(extra or {}), "figures_over": list(logs), "lost": lost}
     truth = Path(out_dir) / TRUTH_FILE
     if truth.is_file():
         extra = {**truth_separation(truth, mission), **(extra or {})}

@@ -5,6 +5,7 @@ processes, stopped by PID)."""
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import os
 import signal
@@ -174,14 +175,23 @@ def test_agent_killed_mid_flight_aborts_the_rest_and_fails(tmp_path):
     assert f"agent-1 (pid {victim}) exited with -9" in rest
     assert "ABORT sent" in rest
     assert "Traceback" not in rest
-    # The last lines say per vehicle what its agent reported, never "the others landed".
-    assert "vehicle 1: not completed; NOT KNOWN to be on the ground" in rest
+    # The last lines say per vehicle what telemetry showed, never "the others landed": the
+    # orphan was landed by the fleet over its ground-station link, within 60 s of the kill.
+    assert "vehicle 1: its agent died (exit code -9); LAND over its ground-station link" in rest
+    assert ("vehicle 1: not completed; landed and disarmed per telemetry (landed by cpf fleet "
+            "after its agent died (exit code -9))") in rest  # fmt: skip
     assert "vehicle 2: aborted; landed and disarmed per telemetry" in rest
     summary = json.loads((out / "summary.json").read_text())  # always written, and says so
     assert summary["ok"] is False and "agent-1" in summary["failure"]
     assert summary["completed"] == [] and "arrival_mean_s" not in summary
-    assert summary["outcomes"]["1"]["on_ground"] is None
+    one = summary["outcomes"]["1"]
+    assert one["on_ground"] is True and one["landed_by_fleet"] is True
+    print(f"vehicle 1 landed and disarmed {one['landed_after_s']} s after its agent died")
+    assert one["landed_after_s"] <= 60.0
     assert summary["outcomes"]["2"]["on_ground"] is True
+    truth = list(csv.DictReader((out / "sim-truth.csv").open()))
+    last = [r for r in truth if r["sysid"] == "1"][-1]  # the simulator agrees, to the end
+    assert last["armed"] == "0" and float(last["down_m"]) > -0.5
     assert all(gone(pid) for pid in pids)
     survivor = _transitions(out, 2)
     assert survivor[-3:] == ["ABORT", "LAND", "DONE"]  # held, then landed, not flown on
@@ -235,4 +245,7 @@ def test_an_agent_stopped_mid_flight_lands_and_the_fleet_says_so_and_fails(tmp_p
     summary = json.loads((out / "summary.json").read_text())
     assert summary["ok"] is False and summary["completed"] == [2]
     assert summary["agent_exit_codes"] == [0, 0]
+    # the coordination figures are over the vehicle that completed; the other one is named
+    assert summary["figures_over"] == summary["vehicles"] == [2] and summary["lost"] == [1]
+    assert len(summary["arrival_s"]) == 1
     assert all(gone(pid) for pid in pids)

@@ -89,6 +89,19 @@ def test_preflight_sets_a_hold_failsafe_to_land_and_a_killed_agents_vehicle_land
     print(f"vehicle 1 landed and disarmed {landed_after_s:.1f} s after its agent was killed")
     assert on_ground(fleet, 1) and landed_after_s <= ORPHAN_LANDS_WITHIN_S
     assert abs(v1.state.pos_ned_m[0]) < 40.0  # it came down near where it was, not at home
+    # The report: per vehicle what its agent said, figures over the one that completed only.
+    from agent.outcomes import vehicle_outcomes
+    from agent.report import write_report
+
+    outcomes = vehicle_outcomes(fleet.mission, tmp_path, {"exit_codes": result.exit_codes})
+    assert not outcomes[1]["on_ground"] and not outcomes[1]["completed"]  # never claimed
+    completed = [v for v, o in outcomes.items() if o["completed"]]
+    assert completed == [2]
+    summary = write_report(fleet.mission, tmp_path, figures=False, vehicles=completed)
+    assert summary["vehicles"] == summary["figures_over"] == [2] and summary["lost"] == [1]
+    assert len(summary["arrival_s"]) == 1 and summary["arrival_spread_s"] == 0.0
+    everyone = write_report(fleet.mission, tmp_path, figures=False)
+    assert everyone["arrival_spread_s"] is None  # vehicle 1 never arrived: no spread at all
 
 
 def test_preflight_can_set_the_position_descend_failsafe_instead(tmp_path):
