@@ -95,8 +95,7 @@ class FleetGround:
             down, line = False, str(exc)
         took_s = time.monotonic() - t0
         outcome = f"{line} ({LANDED_BY_FLEET.format(why=why)})" if down else line
-        (log.info if down else log.error)(
-            f"vehicle {vid}: {outcome}, {took_s:.1f} s after its agent {why}")
+        (log.info if down else log.error)(f"vehicle {vid}: {outcome}; {took_s:.1f} s after LAND")
         self.results[vid] = result = {"on_ground": down, "outcome": outcome,
                                       "landed_after_s": round(took_s, 1)}  # fmt: skip
         return result

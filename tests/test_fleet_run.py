@@ -189,7 +189,8 @@ def test_agent_killed_mid_flight_aborts_the_rest_and_fails(tmp_path):
     print(f"vehicle 1 landed and disarmed {one['landed_after_s']} s after its agent died")
     assert one["landed_after_s"] <= 60.0
     assert summary["outcomes"]["2"]["on_ground"] is True
-    truth = list(csv.DictReader((out / "sim-truth.csv").open()))
+    with (out / "sim-truth.csv").open() as f:
+        truth = list(csv.DictReader(f))
     last = [r for r in truth if r["sysid"] == "1"][-1]  # the simulator agrees, to the end
     assert last["armed"] == "0" and float(last["down_m"]) > -0.5
     assert all(gone(pid) for pid in pids)
