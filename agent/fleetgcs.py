@@ -3,14 +3,14 @@ air, and final lines from telemetry.
 
 From before the agents start, the fleet listens to each autopilot's ground-station MAVLink
 link (the bundled simulator's "gcs" socket of its ready line; PX4 SITL instance k on UDP
-18570 + k). When an agent dies mid-flight, or freezes (its process runs but no STATUS from it
-for `FREEZE_S` while the others are heard: it is killed by its PID first, so it cannot fight
-the landing when it wakes), the fleet commands its vehicle LAND over that link and follows it
-until telemetry says landed and disarmed (at most `ORPHAN_LAND_WAIT_S`), one progress line
-every 5 s and one outcome line. Before the simulator is stopped at the end, `sweep` lands any
-vehicle whose agent is gone while telemetry still says it is armed in the air (an agent that
-could not land it). `telemetry()` says, per vehicle, where it is and in which mode as its
-autopilot last reported, for the final lines.
+`--gcs-base-port` + k, PX4's 18570 + k by default). When an agent dies mid-flight, or freezes
+(its process runs but no STATUS from it for `FREEZE_S` while the others are heard: it is
+killed by its PID first, so it cannot fight the landing when it wakes), the fleet commands its
+vehicle LAND over that link and follows it until telemetry says landed and disarmed (at most
+`ORPHAN_LAND_WAIT_S`), one progress line every 5 s and one outcome line. Before the simulator
+is stopped at the end, `sweep` lands any vehicle whose agent is gone while telemetry still
+says it is armed in the air (an agent that could not land it). `telemetry()` says, per
+vehicle, where it is and in which mode as its autopilot last reported, for the final lines.
 """
 
 from __future__ import annotations
@@ -39,8 +39,11 @@ def gcs_addresses(args, mission, sim_ready: dict | None, instances: dict[int, in
             host, _, port = v["gcs"].removeprefix("udp://").rpartition(":")
             out[int(sysid)] = (host, int(port))
         return out
+    base = getattr(args, "gcs_base_port", PX4_GCS_BASE_PORT)
+    if not base:
+        return {}
     host = args.mavlink_host if args.mavlink_host not in ("0.0.0.0", "") else "127.0.0.1"
-    return {vid: (host, PX4_GCS_BASE_PORT + k) for vid, k in instances.items()}
+    return {vid: (host, base + k) for vid, k in instances.items()}
 
 
 class FleetGround:

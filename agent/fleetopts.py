@@ -44,6 +44,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help=f"--sitl: instance k sends MAVLink to UDP PORT + k (PX4: {PX4_BASE_PORT})",
     )
     parser.add_argument(
+        "--gcs-base-port",
+        type=int,
+        default=18570,
+        metavar="PORT",
+        help="--sitl: instance k's ground-station MAVLink port is UDP PORT + k, where cpf fleet "
+        "lands a vehicle whose agent died (PX4: 18570; 0: no ground-station link)",
+    )
+    parser.add_argument(
         "--mavlink-host",
         default="127.0.0.1",
         metavar="ADDR",
@@ -161,6 +169,10 @@ def check_args(args: argparse.Namespace) -> None:
         raise ConfigError(
             f"--home-timeout-s {args.home_timeout_s:g}: give seconds, more than 0, at most 600"
         )
+    gcs_base = getattr(args, "gcs_base_port", 0)
+    if gcs_base and not 1024 <= gcs_base <= 65000:
+        raise ConfigError(f"--gcs-base-port {gcs_base}: give a UDP port from 1024 to 65000, "
+                          "or 0 for no ground-station link")  # fmt: skip
     _check_host(args)
     if not in_process:  # no network in process, so no TLS to set up
         _check_tls(args)
