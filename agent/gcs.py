@@ -117,7 +117,6 @@ class GroundStation(asyncio.DatagramProtocol):
         self.listen = listen
         self.seen: dict[int, Seen] = {}
         self.transport: asyncio.DatagramTransport | None = None
-        self._parsers: dict[tuple[str, int], Any] = {}
         self._encoder = self.mav.MAVLink(None, srcSystem=GCS_SYSTEM_ID,
                                          srcComponent=GCS_COMPONENT_ID)  # fmt: skip
         self._acks: dict[tuple[int, int], asyncio.Future[int]] = {}
@@ -168,10 +167,10 @@ class GroundStation(asyncio.DatagramProtocol):
     # --- receiving ----------------------------------------------------------------------
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
-        parser = self._parsers.get(addr)
-        if parser is None:
-            parser = self._parsers[addr] = self.mav.MAVLink(None)
-            parser.robust_parsing = True
+        # A datagram is whole MAVLink packets: each parsed on its own, so junk in one cannot
+        # swallow the next (and nobody's address costs us state).
+        parser = self.mav.MAVLink(None)
+        parser.robust_parsing = True
         try:
             messages = parser.parse_buffer(data) or []
         except Exception:  # malformed input is counted and dropped

@@ -161,3 +161,73 @@ def test_verify_keeps_a_landing_failsafe_and_refuses_a_long_offboard_loss_timeou
     assert two["refused"].startswith("vehicle 2: refusing to arm: the autopilot's "
                                      "COM_OF_LOSS_T = 30 s")  # fmt: skip
     assert result.exit_codes[2] == 1 and not fleet.world.endpoint(2).vehicle.armed
+
+
+# --- the ground station's parts ------------------------------------------------------------
+
+
+def test_px4_modes_are_named_as_px4_names_them():
+    from agent.gcs import px4_mode
+
+    assert px4_mode(4 << 16 | 6 << 24) == "AUTO.LAND"
+    assert px4_mode(4 << 16 | 3 << 24) == "AUTO.LOITER"
+    assert (px4_mode(3 << 16), px4_mode(6 << 16)) == ("POSCTL", "OFFBOARD")
+
+
+@pytest.mark.parametrize("url", ["udp://127.0.0.1", "udp://:14550", "serial:///dev/ttyACM0",
+                                 "udp://127.0.0.1:0", "udpin://h:99999"])
+def test_a_bad_mavlink_url_is_one_line_naming_both_forms(url):
+    from agent.gcs import parse_url
+    from protocol.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"expected udp://HOST:PORT .* or udpin://HOST:PORT"):
+        parse_url(url)
+
+
+def test_the_ground_station_counts_junk_and_reads_what_an_autopilot_says():
+    import socket
+
+    from pymavlink.dialects.v20 import common as mav
+
+    from agent.gcs import GroundStation
+
+    async def exchange() -> GroundStation:
+        async with GroundStation() as gcs:
+            assert gcs.transport is not None
+            addr = gcs.transport.get_extra_info("sockname")
+            px4 = mav.MAVLink(None, srcSystem=3, srcComponent=1)
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                s.sendto(b"\xfd\x09junk that is no MAVLink" * 3, addr)
+                s.sendto(bytes(range(256)), addr)
+                beat = px4.heartbeat_encode(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4,
+                                            mav.MAV_MODE_FLAG_SAFETY_ARMED, 4 << 16 | 6 << 24,
+                                            mav.MAV_STATE_ACTIVE)  # fmt: skip
+                s.sendto(px4.global_position_int_encode(0, 0, 0, 0, 7250, 0, 0, 0, 0).pack(px4),
+                         addr)  # fmt: skip
+                s.sendto(beat.pack(px4), addr)
+                s.sendto(px4.extended_sys_state_encode(0, 4).pack(px4), addr)
+            assert await gcs.wait_heartbeat(3, 2.0)
+            return gcs
+
+    gcs = asyncio.run(exchange())
+    seen = gcs.seen[3]
+    assert seen.armed is True and seen.mode == "AUTO.LAND" and seen.landed_state == 4
+    assert seen.describe(seen.heard_s).startswith("landing 7.2 m above home, mode AUTO.LAND, armed")
+    assert not seen.down_since(-1e9) and gcs.dropped >= 1
+
+
+def test_a_frozen_agent_is_one_silent_while_the_others_are_heard():
+    import time
+    from types import SimpleNamespace
+
+    from agent.fleetgcs import FREEZE_S, FleetGround
+
+    now = time.monotonic()
+    heard = {1: now - FREEZE_S - 1, 2: now - 0.5, 3: None}
+    watch = SimpleNamespace(mission=SimpleNamespace(ids=(1, 2, 3)),
+                            vehicle=lambda v: SimpleNamespace(heard_s=heard[v]))  # fmt: skip
+    ground = FleetGround({})
+    assert ground.frozen(watch, [1, 2, 3]) == [1]
+    assert ground.frozen(watch, [2, 3]) == []  # agent 1 is no longer running
+    heard[2] = now - FREEZE_S - 1  # nobody heard: the bus is the problem, not an agent
+    assert ground.frozen(watch, [1, 2, 3]) == []
