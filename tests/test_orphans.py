@@ -62,6 +62,7 @@ def test_preflight_sets_a_hold_failsafe_to_land_and_a_killed_agents_vehicle_land
     # COM_OBL_RC_ACT = 5 (Hold): with no agent and no RC nobody would ever land the vehicle.
     fleet, runner = build(tmp_path, Options(), action=5)
     killed_at: list[float] = []
+    down_at: list[float] = []  # when the simulator shows it landed and disarmed
 
     async def kill_mid_flight(fleet: InProcessFleet) -> None:
         while fleet.agents[1].phase is not Phase.COORDINATING:  # noqa: ASYNC110 (virtual time)
@@ -70,6 +71,10 @@ def test_preflight_sets_a_hold_failsafe_to_land_and_a_killed_agents_vehicle_land
         fleet.world.sync()
         killed_at.append(fleet.world.sim_t_s)
         kill(fleet, 1)
+        while not on_ground(fleet, 1):  # noqa: ASYNC110 (virtual time)
+            await asyncio.sleep(0.1)
+            fleet.world.sync()
+        down_at.append(fleet.world.sim_t_s)
 
     with runner:
         result: Result = runner.run(fleet.run(kill_mid_flight(fleet)))
@@ -83,9 +88,11 @@ def test_preflight_sets_a_hold_failsafe_to_land_and_a_killed_agents_vehicle_land
     assert v1.armed and -v1.state.pos_ned_m[2] > 3.0 or on_ground(fleet, 1)
     # the agents are gone; the simulator's PX4 failsafe goes on stepping on its own
     sim = fleet.world.fleet
-    while not on_ground(fleet, 1) and sim.t_s < killed_at[0] + 2 * ORPHAN_LANDS_WITHIN_S:
-        sim.advance(sim.t_s + 0.1)
-    landed_after_s = sim.t_s - killed_at[0]
+    while not down_at and sim.t_s < killed_at[0] + 2 * ORPHAN_LANDS_WITHIN_S:
+        sim.advance(sim.t_s + 0.1)  # the run ended first: step on (nobody flies it now)
+        if on_ground(fleet, 1):
+            down_at.append(sim.t_s)
+    landed_after_s = (down_at or [sim.t_s])[0] - killed_at[0]
     print(f"vehicle 1 landed and disarmed {landed_after_s:.1f} s after its agent was killed")
     assert on_ground(fleet, 1) and landed_after_s <= ORPHAN_LANDS_WITHIN_S
     assert abs(v1.state.pos_ned_m[0]) < 40.0  # it came down near where it was, not at home
