@@ -42,6 +42,9 @@ Failures: if any agent exits with a failure code, or the simulator or router exi
 flight, the fleet publishes ABORT (the agents hold, then land; repeated until every running
 agent says it holds or lands, at most 5 s), waits up to 60 s for them, stops everything by PID
 and exits 1 with one line naming the dead process and its exit code, then the line per vehicle.
+An agent that dies or freezes mid-flight leaves an orphan: the fleet lands it over its
+autopilot's ground-station MAVLink link and follows it until telemetry says landed and
+disarmed (`agent.fleetgcs`); the final lines say what telemetry showed.
 Ctrl-C / SIGTERM: the agents are told to hold and land (SIGTERM), the rest stops after them;
 signals stay handled until every child is gone, and a second Ctrl-C no longer waits for the
 landing (SIGTERM to every child, SIGKILL 5 s later).
