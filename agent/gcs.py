@@ -105,8 +105,9 @@ class Seen:
             n, e, _ = self.pos_ned_m
             where += f" at {n:.1f} m N {e:.1f} m E of its origin"
         armed = {True: "armed", False: "disarmed", None: "armed state unknown"}[self.armed]
+        said = f"{where}, mode {self.mode}, {armed}"
         age = now_s - self.heard_s
-        return f"{where}, mode {self.mode}, {armed}" + (f" ({age:.0f} s ago)" if age > 2 else "")
+        return f"nothing heard for {age:.0f} s; last: {said}" if age > 2 else said
 
 
 class GroundStation(asyncio.DatagramProtocol):
