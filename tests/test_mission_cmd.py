@@ -77,6 +77,8 @@ def _fly_up(sim, height_m: float) -> None:
 def test_mission_land_lands_a_vehicle_over_mavlink_and_follows_it_down(tmp_path):
     from sim_process import run_sim
 
+    from agent.netutil import free_port
+
     with run_sim(vehicles=1) as sim:
         _fly_up(sim, 8.0)
         t0 = time.monotonic()
@@ -93,17 +95,19 @@ def test_mission_land_lands_a_vehicle_over_mavlink_and_follows_it_down(tmp_path)
     assert lines[0].startswith("cpf mission land: vehicle 1: LAND; now in the air")
     assert lines[-1] == "cpf mission land: vehicle 1: landed and disarmed per telemetry"
     assert not truth["armed"] and -truth["pos_ned_m"][2] < 0.5  # the simulator agrees
-    # and again: already down, nothing sent
-    with run_sim(vehicles=1) as sim:
-        again = subprocess.run(
-            [*CPF, "mission", "land", PAIR, "--all", "--mavlink",
-             f"udpin://127.0.0.1:{sim.gcs_port}"], capture_output=True, text=True, timeout=60,
-        )  # fmt: skip
-    assert again.returncode == 1  # vehicle 2 of the pair is not there
-    assert "vehicle 1: already landed and disarmed per telemetry; nothing sent" in again.stdout
+    # and again, speaking first to the autopilot's ground-station port: already down, nothing
+    # sent; and vehicle 2 of the pair is not there at all
+    gcs_local = free_port()
+    with run_sim("--gcs-local-base-port", str(gcs_local), vehicles=1):
+        url = f"udp://127.0.0.1:{gcs_local}"
+        again = subprocess.run([*CPF, "mission", "land", PAIR, "--all", "--mavlink", url],
+                               capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert again.returncode == 1
+    assert again.stdout.strip().splitlines() == [
+        "cpf mission land: vehicle 1: already landed and disarmed per telemetry; nothing sent"
+    ]
     assert again.stderr.strip().splitlines() == [
-        f"cpf mission land: vehicle 2: no MAVLink heard from system id 2 within 5 s on "
-        f"in:127.0.0.1:{sim.gcs_port}"
+        f"cpf mission land: vehicle 2: no MAVLink heard from system id 2 within 5 s on {url}"
     ]
 
 

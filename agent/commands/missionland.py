@@ -64,14 +64,16 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--mavlink: at most one udpin:// URL")
     if not 0 < args.land_timeout_s <= 3600:
         raise ConfigError(f"--land-timeout-s {args.land_timeout_s:g}: must be in (0, 3600]")
-    return asyncio.run(_land(vids, urls, args.land_timeout_s))
+    return asyncio.run(_land(vids, urls, args.land_timeout_s, ", ".join(args.mavlink)))
 
 
 def _say(line: str) -> None:
     print(f"cpf mission land: {line}", flush=True)
 
 
-async def _land(vids: list[int], urls: list[tuple[str, str, int]], timeout_s: float) -> int:
+async def _land(
+    vids: list[int], urls: list[tuple[str, str, int]], timeout_s: float, where: str
+) -> int:
     listen = next(((h, p) for kind, h, p in urls if kind == "in"), ("0.0.0.0", 0))
     async with GroundStation(listen) as gcs:
         for kind, host, port in urls:
@@ -81,8 +83,7 @@ async def _land(vids: list[int], urls: list[tuple[str, str, int]], timeout_s: fl
         silent = [v for v, ok in zip(vids, heard, strict=True) if not ok]
         for vid in silent:
             print(f"cpf mission land: vehicle {vid}: no MAVLink heard from system id {vid} "
-                  f"within {HEAR_WAIT_S:g} s on {', '.join(f'{k}:{h}:{p}' for k, h, p in urls)}",
-                  file=sys.stderr, flush=True)  # fmt: skip
+                  f"within {HEAR_WAIT_S:g} s on {where}", file=sys.stderr, flush=True)
         results = await asyncio.gather(*(_one(gcs, v, timeout_s) for v in vids if v not in silent))
     return 0 if not silent and all(results) else 1
 
