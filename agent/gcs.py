@@ -43,7 +43,7 @@ _AUTO = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND
 
 def _mav() -> Any:
     try:
-        from pymavlink.dialects.v20 import common  # type: ignore[import-untyped]
+        from pymavlink.dialects.v20 import common
     except ImportError:
         raise ConfigError("the ground-station link needs pymavlink: pip install 'cpf[sim]'") \
             from None
@@ -141,7 +141,7 @@ class GroundStation(asyncio.DatagramProtocol):
             self.transport.close()
             self.transport = None
 
-    def connection_made(self, transport) -> None:  # type: ignore[no-untyped-def]
+    def connection_made(self, transport) -> None:
         self.transport = transport
 
     def now(self) -> float:
