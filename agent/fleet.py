@@ -73,6 +73,7 @@ from agent.fleetdir import (  # noqa: F401  (re-exported: tests and scripts star
 from agent.fleetopts import (  # noqa: F401  (configure: the command's options)
     PX4_BASE_PORT,
     START_IN_MAX_S,
+    bus_faults,
     check_args,
     configure,
 )
@@ -173,7 +174,7 @@ async def fly_fleet(
                 tls = None if certs is None else certs.vehicle(vid)
                 path.write_text(
                     agent_file(mission_path, vid, ports[vid], router, plan.key_path, out, host,
-                               tls, urls.get(vid))  # fmt: skip
+                               tls, urls.get(vid), bus_faults(args, vid))  # fmt: skip
                 )
                 argv = [*CPF, "agent", "--config", str(path), "--log-level", level]
                 argv += ["--insecure"] * args.no_auth

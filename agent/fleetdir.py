@@ -18,7 +18,7 @@ from agent.commands.certs import Certificates, throwaway
 from agent.netutil import free_udp_block
 from agent.rigprocs import Child as RigChild
 from agent.runtime.bus import TlsFiles, ZenohSettings
-from agent.runtime.config import AgentConfig, format_agent_config
+from agent.runtime.config import AgentConfig, BusFaults, format_agent_config
 from agent.sitl import sitl_instances
 from agent.supervise import CPF, Child
 from protocol.errors import ConfigError, CpfError
@@ -48,11 +48,12 @@ def agent_file(
     host: str = "127.0.0.1",
     tls: TlsFiles | None = None,
     mavsdk_url: str | None = None,
+    bus_faults: BusFaults | None = None,
 ) -> str:
     """The agent file of vehicle `vid`: MAVLink from its autopilot on UDP host:port (or at
     `mavsdk_url`), a client session to `router`, the key (None: none, the agent then needs
     --insecure), logs in out; `tls`: its certificates (`Certificates.vehicle`), for a `tls/`
-    router."""
+    router; `bus_faults`: loss and delay injected at its receiving side (--loss, --delay-s)."""
     cfg = AgentConfig(
         path="",
         vehicle_id=vid,
@@ -61,6 +62,7 @@ def agent_file(
         log_dir=str(out),
         key_file=None if key is None else str(key),
         zenoh=ZenohSettings("client", connect=(router,), tls=tls),
+        bus_faults=bus_faults or BusFaults(),
     )
     return format_agent_config(cfg, "Written by cpf fleet.")
 

@@ -71,11 +71,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="simulator seed (recorded)")
     parser.add_argument(
         "--loss", type=float, default=0.0, metavar="P",
-        help="--in-process: each bus sample lost with probability P per receiver (seeded)",
+        help="each state/status sample lost with probability P at every receiving agent "
+        "(seeded by --seed; --sim/--sitl: seed + vehicle id per agent; commands are never "
+        "lost); recorded in summary.json",
     )  # fmt: skip
     parser.add_argument(
         "--delay-s", type=float, default=0.0, metavar="S",
-        help="--in-process: every bus sample delivered S seconds (virtual) late",
+        help="every bus sample delivered S seconds late at every receiving agent (virtual "
+        "seconds with --in-process)",
     )  # fmt: skip
     add_renamed(
         parser, "--start-in-s", "--start-in", type=float, default=3.0, metavar="S",
@@ -140,8 +143,6 @@ def check_args(args: argparse.Namespace) -> None:
             "in this process, on virtual time)"
         )
     loss, delay_s = getattr(args, "loss", 0.0), getattr(args, "delay_s", 0.0)
-    if (loss or delay_s) and not in_process:
-        raise ConfigError("--loss/--delay-s: only with --in-process (the in-memory bus)")
     if not 0.0 <= loss <= 1.0:
         raise ConfigError(f"--loss {loss:g}: give a probability, from 0 to 1")
     if not 0.0 <= delay_s <= 10.0:
@@ -161,6 +162,19 @@ def check_args(args: argparse.Namespace) -> None:
         raise ConfigError(
             f"--home-timeout-s {args.home_timeout_s:g}: give seconds, more than 0, at most 600"
         )
+    if not 0 <= args.seed < 2**32 - 1000:
+        raise ConfigError(f"--seed {args.seed}: give a whole number from 0 to {2**32 - 1001}")
     _check_host(args)
     if not in_process:  # no network in process, so no TLS to set up
         _check_tls(args)
+
+
+def bus_faults(args: argparse.Namespace, vid: int):
+    """The [bus_faults] of vehicle `vid`'s agent file for --loss/--delay-s/--seed (seed + vid,
+    so each receiver draws its own losses), or None without loss or delay."""
+    from agent.runtime.config import BusFaults
+
+    loss, delay_s = getattr(args, "loss", 0.0), getattr(args, "delay_s", 0.0)
+    if not (loss or delay_s):
+        return None
+    return BusFaults(loss=loss, delay_s=delay_s, seed=args.seed + vid)

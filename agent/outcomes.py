@@ -70,6 +70,8 @@ def run_facts(args, mission, result: dict, outcomes: dict[int, dict]) -> dict:
     return {
         "runner": "cpf fleet --sim" if args.sim else "cpf fleet --sitl",
         "seed": args.seed,
+        "loss": getattr(args, "loss", 0.0),  # injected at every receiving agent (--loss)
+        "delay_s": getattr(args, "delay_s", 0.0),
         "homes_reported": [result.get("homes", {}).get(v) for v in mission.ids],
         "authenticated": not args.no_auth,
         "tls": not args.plain_tcp,

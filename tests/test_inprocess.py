@@ -109,10 +109,10 @@ def test_cpf_simulate_buses_draw_the_same_losses_from_the_same_seed():
 def test_in_process_options_are_checked_with_one_line_each(tmp_path, capsys):
     out = str(tmp_path / "run")
     assert cpf(["fleet", str(PAIR), "--in-process", "--out", out, "--loss", "1.5"]) == 2
-    assert cpf(["fleet", str(PAIR), "--sim", "--out", out, "--delay-s", "0.1"]) == 2
+    assert cpf(["fleet", str(PAIR), "--sim", "--out", out, "--delay-s", "11"]) == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert lines[-2:] == [
         "cpf fleet: error: --loss 1.5: give a probability, from 0 to 1",
-        "cpf fleet: error: --loss/--delay-s: only with --in-process (the in-memory bus)",
+        "cpf fleet: error: --delay-s 11: give seconds, from 0 to 10",
     ]
     assert not (tmp_path / "run").exists()

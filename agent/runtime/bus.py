@@ -11,15 +11,26 @@ library thread, one callback call per delivered sample, and both follow the same
 - Command keys (`protocol.keys.is_command`: `cpf/<m>/cmd`) are never coalesced: every sample is
   queued and delivered, in arrival order, before the state samples of the same wake-up, so an
   ABORT followed by a START within one turn of the loop reaches the callback as two calls,
-  ABORT first. The queue holds at most `COMMAND_QUEUE` samples between two turns; a sample
-  arriving at a full queue is dropped and counted in `overflowed` (the operator tools repeat
-  every command, so the next copy gets through). Zenoh publishes commands reliably with
-  congestion control BLOCK and high priority.
+  ABORT first. Each subscription has its own queue, so state traffic never shares one with
+  commands; it holds at most `COMMAND_QUEUE` samples between two turns; a sample arriving at
+  a full queue is dropped and counted in `overflowed` (the operator tools repeat every
+  command, so the next copy gets through). Zenoh publishes commands reliably with congestion
+  control BLOCK and high priority.
 
-Zenoh runs its Python callbacks on its own threads. Those callbacks only store the payload under
-a short lock and, when no wake-up is pending, schedule one with `call_soon_threadsafe`; they
-never block and never touch agent state. Liveliness tokens are kept referenced by the bus
-(dropping a token undeclares it).
+A subscription may carry an `Admission` (`agent.runtime.admit`): the cheap checks (size,
+HMAC tag, mission, replay, a rate bound per key) run on the receiving thread before a sample
+is queued, so junk never reaches the queues, let alone the loop; refusals and overflows are
+counted and reported as they happen. One subscription holds at most `MAX_KEYS` distinct keys
+between two turns (a wildcard cannot be made to queue without bound by many junk keys); the
+agent subscribes to exact keys only, so junk on other keys never reaches it at all. The work
+of one wake-up is bounded by that: at most `COMMAND_QUEUE` commands and `MAX_KEYS` samples.
+
+Zenoh runs its Python callbacks on its own threads. Those callbacks only check admission,
+store the payload under a short lock and, when no wake-up is pending, schedule one with
+`call_soon_threadsafe`; they never block and never touch agent state. Liveliness tokens are
+kept referenced by the bus (dropping a token undeclares it). Publishing never blocks the loop
+on state and status (congestion control DROP); `open_bus` and `close_bus` open and close the
+session on a worker thread.
 """
 
 from __future__ import annotations
@@ -31,8 +42,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+from agent.runtime.admit import Admission
 from agent.runtime.membus import (  # noqa: F401  (the in-memory bus, re-exported)
     COMMAND_QUEUE,
+    MAX_KEYS,
     MemoryBus,
     MemoryNetwork,
     key_matches,
@@ -52,7 +65,9 @@ class Bus(Protocol):
 
     def publish(self, key: str, payload: bytes) -> None: ...
 
-    def subscribe(self, key_expr: str, callback: SampleCallback) -> None: ...
+    def subscribe(
+        self, key_expr: str, callback: SampleCallback, admission: Admission | None = None
+    ) -> None: ...
 
     def declare_alive(self, key: str) -> None: ...
 
@@ -65,9 +80,11 @@ class _Coalescer:
     """Latest payload per state key, every payload of a command key, drained on the loop in
     one batch per wake-up (commands first, in arrival order)."""
 
-    def __init__(self, loop: asyncio.AbstractEventLoop, callback: Callable[[str, Any], None]):
+    def __init__(self, loop: asyncio.AbstractEventLoop, callback: Callable[[str, Any], None],
+                 admission: Admission | None = None) -> None:  # fmt: skip
         self._loop = loop
         self._callback = callback
+        self._admission = admission
         self._lock = threading.Lock()
         self._latest: dict[str, Any] = {}
         self._commands: list[tuple[str, Any]] = []
@@ -77,15 +94,24 @@ class _Coalescer:
 
     def offer(self, key: str, value: Any) -> None:
         """Callable from any thread; never blocks beyond a list or dict update under a lock."""
+        admission = self._admission
+        if admission is not None and not admission.admit(key, value):
+            return
         with self._lock:
             if is_command(key):
                 if len(self._commands) >= COMMAND_QUEUE:
                     self.overflowed += 1
+                    if admission is not None:
+                        admission.drop("overflow")
                     return
                 self._commands.append((key, value))
             else:
                 if key in self._latest:
                     self.superseded += 1
+                elif len(self._latest) >= MAX_KEYS:
+                    if admission is not None:
+                        admission.drop("keys")
+                    return
                 self._latest[key] = value
             if self._pending:
                 return
@@ -225,8 +251,10 @@ class ZenohBus:
             self._publishers[key] = publisher
         publisher.put(payload)
 
-    def subscribe(self, key_expr: str, callback: SampleCallback) -> None:
-        coalescer = _Coalescer(self.loop, callback)
+    def subscribe(
+        self, key_expr: str, callback: SampleCallback, admission: Admission | None = None
+    ) -> None:
+        coalescer = _Coalescer(self.loop, callback, admission)
         self._coalescers.append(coalescer)
 
         def on_sample(sample: Any) -> None:  # Zenoh thread
@@ -250,6 +278,11 @@ class ZenohBus:
             self.session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
         )
 
+    async def aclose(self) -> None:
+        """`close` on a worker thread: undeclaring and closing a session may wait on the
+        network, and the event loop must not."""
+        await asyncio.to_thread(self.close)
+
     def close(self) -> None:
         if self.closed:
             return
@@ -261,6 +294,15 @@ class ZenohBus:
         self._declared.clear()
         self._publishers.clear()
         self.session.close()
+
+
+async def open_bus(
+    settings: ZenohSettings, loop: asyncio.AbstractEventLoop | None = None
+) -> ZenohBus:
+    """A `ZenohBus` opened on a worker thread (opening a session can take a while: scouting,
+    TLS handshakes), its callbacks bridged to `loop` (default: the running one)."""
+    loop = loop or asyncio.get_running_loop()
+    return await asyncio.to_thread(ZenohBus, settings, loop)
 
 
 def endpoints(values: Sequence[str]) -> tuple[str, ...]:

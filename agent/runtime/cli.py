@@ -142,6 +142,13 @@ async def main(
     vid = config.vehicle_id
     events = EventLog(events_path(config.log_dir, vid), vid, clock=clock)
     bus = await open_agent_bus(config.zenoh, events, config.vehicle_id)
+    zenoh_bus = bus
+    if config.bus_faults.active:  # injected loss/delay at the receiving side (tests)
+        from agent.runtime.membus import Delivery, LossyBus
+
+        f = config.bus_faults
+        bus = LossyBus(bus, Delivery(f.loss, f.delay_s, f.seed))
+        events.write("bus_faults", loss=f.loss, delay_s=f.delay_s, seed=f.seed)
     mavsdk_log = logs.get("mavsdk")
     prog = {"prog": f"cpf agent {config.vehicle_id}"}
 
@@ -178,7 +185,7 @@ async def main(
         for sig in (signal.SIGINT, signal.SIGTERM, *faults):
             loop.remove_signal_handler(sig)
         await vehicle.close()
-        bus.close()
+        await zenoh_bus.aclose()
         events.close()
 
 

@@ -100,6 +100,22 @@ class FlightTuning:
     pf_integral_band_m: float = _within(3.0, 0.0, 20.0, lo_ok=True)
 
 
+@dataclass(frozen=True)
+class BusFaults:
+    """Loss and delay injected at this agent's receiving side ([bus_faults]; for tests under
+    loss: `cpf fleet --sim --loss P --delay-s D --seed S` writes seed S + vehicle id): each
+    state or status sample is lost with probability `loss` (seeded draws), every sample
+    delivered `delay_s` late; commands are delayed, never lost (`membus.LossyBus`)."""
+
+    loss: float = _within(0.0, 0.0, 1.0, lo_ok=True)
+    delay_s: float = _within(0.0, 0.0, 10.0, lo_ok=True)
+    seed: int = key(Integer(0, 2**32 - 1), 0)
+
+    @property
+    def active(self) -> bool:
+        return bool(self.loss or self.delay_s)
+
+
 def _bounds(cls: type) -> dict[str, tuple[float, float, bool]]:
     """field → (lowest, highest, lowest allowed itself) of the numbers of `cls`."""
     out = {}
@@ -210,6 +226,7 @@ class AgentConfig:
     mavsdk_system_id: int = key(Integer(0, 255), 0, table="agent")  # 0: 200 + vehicle_id
     safety: SafetyLimits = key(Table(SafetyLimits), SafetyLimits())
     flight: FlightTuning = key(Table(FlightTuning), FlightTuning())
+    bus_faults: BusFaults = key(Table(BusFaults), BusFaults())
 
     @property
     def own_system_id(self) -> int:

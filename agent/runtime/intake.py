@@ -6,6 +6,15 @@ key, counts as malformed (in the final report) and the first of each kind per ch
 logged. What is kept: the latest sample per in-neighbour (consumed by the next coordinating
 tick), every peer's phase (for auto-start), the first ABORT, and STARTs handed to the START
 negotiation (`start.StartNegotiation`). Callbacks run on the event loop (the bus bridges).
+
+Subscriptions are exact keys, never wildcards: one state key per in-neighbour (a periodic
+trigger's N − 1 streams cost a vehicle only its in-degree), one status key per other vehicle
+(READY and liveness of the whole fleet, at about 1 Hz each) and the command key; junk on any
+other key never reaches this process. Each channel has an `admit.Admission`: size, tag,
+mission, replay and a per-key rate bound are checked on the bus's receiving thread before a
+sample is queued, and every refusal is counted and reported (`bus_dropped` events, at most one
+per second per channel and reason, with counts). Those counts appear in `drops()` as `bus_*`
+next to the receivers' own.
 """
 
 from __future__ import annotations
@@ -13,6 +22,7 @@ from __future__ import annotations
 from typing import Any
 
 from agent.core.coordination import Sample
+from agent.runtime.admit import Admission
 from agent.runtime.bus import Bus
 from agent.runtime.clock import Clock
 from agent.runtime.start import StartNegotiation
@@ -40,6 +50,9 @@ class Inbox:
         self.start = start
         self.clock = clock
         self.events = events
+        self.key = key
+        self.neighbours = tuple(neighbours)
+        self.admissions: dict[str, Admission] = {}
         self.state_rx = Receiver(mission_id, key=key, neighbours=neighbours)
         self.status_rx = Receiver(mission_id, key=key)
         self.cmd_rx = Receiver(mission_id, key=key)
@@ -49,9 +62,29 @@ class Inbox:
         self._misfiled_seen: set[tuple[str, Kind]] = set()
 
     def subscribe(self, bus: Bus) -> None:
-        bus.subscribe(keys.all_states(self.mid), self.on_state)
-        bus.subscribe(keys.all_status(self.mid), self.on_status)
-        bus.subscribe(keys.cmd(self.mid), self.on_cmd)
+        """Exact keys only (module docstring), each channel behind its admission."""
+        loop = getattr(bus, "loop", None)
+        for channel in ("state", "status", "cmd"):
+            self.admissions[channel] = Admission(
+                self.mid, self.key, report=self._report, loop=loop, channel=channel
+            )
+        for j in self.neighbours:
+            bus.subscribe(keys.state(self.mid, j), self.on_state, self.admissions["state"])
+        for j in self.start.ids:
+            if j != self.vid:
+                bus.subscribe(keys.status(self.mid, j), self.on_status, self.admissions["status"])
+        bus.subscribe(keys.cmd(self.mid), self.on_cmd, self.admissions["cmd"])
+
+    def _report(self, event: str, fields: dict) -> None:
+        self.events.write(event, **fields)
+        if fields["reason"] == "tag":
+            self.start.auth_failures = self.auth_failures()
+
+    def auth_failures(self) -> int:
+        """Records refused for their authentication tag, on every channel."""
+        return sum(a.drops["tag"] for a in self.admissions.values()) + sum(
+            rx.drops["bad_tag"] for rx in (self.state_rx, self.status_rx, self.cmd_rx)
+        )
 
     def take_samples(self) -> list[Sample]:
         """The samples received since the last call, one per in-neighbour."""
@@ -60,8 +93,11 @@ class Inbox:
         return received
 
     def drops(self) -> dict[str, dict[str, int]]:
-        return {"state": self.state_rx.drops, "status": self.status_rx.drops,
-                "cmd": self.cmd_rx.drops}  # fmt: skip
+        out = {"state": dict(self.state_rx.drops), "status": dict(self.status_rx.drops),
+               "cmd": dict(self.cmd_rx.drops)}  # fmt: skip
+        for channel, admission in self.admissions.items():
+            out[channel].update({f"bus_{why}": n for why, n in admission.drops.items()})
+        return out
 
     def _accept(
         self, rx: Receiver, key: str, payload: bytes, kinds: frozenset[Kind], channel: str

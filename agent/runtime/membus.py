@@ -23,16 +23,20 @@ from __future__ import annotations
 
 import asyncio
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from protocol.keys import is_command
 
+if TYPE_CHECKING:
+    from agent.runtime.admit import Admission
+
 SampleCallback = Callable[[str, bytes], None]
 AliveCallback = Callable[[str, bool], None]
 
-COMMAND_QUEUE = 256  # command samples held between two turns of the loop
+COMMAND_QUEUE = 64  # command samples held between two turns of the loop, per subscription
+MAX_KEYS = 256  # distinct state/status keys held between two turns, per subscription
 
 
 class Delivery:
@@ -86,24 +90,36 @@ class _Inbox:
     turn of the loop (commands first, in arrival order)."""
 
     def __init__(self, loop: asyncio.AbstractEventLoop, callback: Callable[[str, Any], None],
-                 counts: MemoryBus | None = None) -> None:  # fmt: skip
+                 counts: MemoryBus | None = None,
+                 admission: Admission | None = None) -> None:  # fmt: skip
         self._loop = loop
         self._callback = callback
+        self._admission = admission
         self._counts = counts  # the bus whose superseded/overflowed count this inbox's drops
         self._latest: dict[str, Any] = {}
         self._commands: list[tuple[str, Any]] = []
         self._pending = False
 
     def offer(self, key: str, value: Any) -> None:
+        admission = self._admission
+        if admission is not None and not admission.admit(key, value):
+            return
         if is_command(key):
             if len(self._commands) >= COMMAND_QUEUE:
                 if self._counts is not None:
                     self._counts.overflowed += 1
+                if admission is not None:
+                    admission.drop("overflow")
                 return
             self._commands.append((key, value))
         else:
-            if key in self._latest and self._counts is not None:
-                self._counts.superseded += 1
+            if key in self._latest:
+                if self._counts is not None:
+                    self._counts.superseded += 1
+            elif len(self._latest) >= MAX_KEYS:
+                if admission is not None:
+                    admission.drop("keys")
+                return
             self._latest[key] = value
         if not self._pending:
             self._pending = True
@@ -177,8 +193,10 @@ class MemoryBus:
         if not self.closed:
             self.network.carry(self, key, bytes(payload))
 
-    def subscribe(self, key_expr: str, callback: SampleCallback) -> None:
-        self._subs.append((key_expr, _Inbox(self.loop, callback, self)))
+    def subscribe(
+        self, key_expr: str, callback: SampleCallback, admission: Admission | None = None
+    ) -> None:
+        self._subs.append((key_expr, _Inbox(self.loop, callback, self, admission)))
 
     def _announce(self, key: str, alive: bool) -> None:
         for bus in self.network.buses:
@@ -209,3 +227,55 @@ class MemoryBus:
             if not self.network.tokens[key]:
                 self._announce(key, False)
         self._own_tokens.clear()
+
+
+class LossyBus:
+    """Another bus's deliveries through a `Delivery` at the receiving side: each state or
+    status sample handed to a subscriber is lost with the delivery's seeded probability, and
+    every kept sample (and every command, never lost: Zenoh sends them reliably) reaches the
+    callback `delay_s` later on the loop. `cpf fleet --sim --loss P --delay-s D --seed S`
+    wraps each agent's Zenoh bus in one (seed S + vehicle id). Publishing is untouched."""
+
+    def __init__(self, bus: Any, delivery: Delivery) -> None:
+        self.bus = bus
+        self.delivery = delivery
+        self.loop: asyncio.AbstractEventLoop = bus.loop
+
+    @property
+    def superseded(self) -> int:
+        return int(self.bus.superseded)
+
+    @property
+    def overflowed(self) -> int:
+        return int(self.bus.overflowed)
+
+    @property
+    def session(self) -> Any:
+        return self.bus.session
+
+    def publish(self, key: str, payload: bytes) -> None:
+        self.bus.publish(key, payload)
+
+    def subscribe(
+        self, key_expr: str, callback: SampleCallback, admission: Admission | None = None
+    ) -> None:
+        delivery, loop = self.delivery, self.loop
+
+        def deliver(key: str, payload: bytes) -> None:  # on the loop
+            if not is_command(key) and not delivery.keep():
+                return
+            if delivery.delay_s:
+                loop.call_later(delivery.delay_s, callback, key, payload)
+            else:
+                callback(key, payload)
+
+        self.bus.subscribe(key_expr, deliver, admission)
+
+    def declare_alive(self, key: str) -> None:
+        self.bus.declare_alive(key)
+
+    def watch_alive(self, key_expr: str, callback: AliveCallback) -> None:
+        self.bus.watch_alive(key_expr, callback)
+
+    def close(self) -> None:
+        self.bus.close()

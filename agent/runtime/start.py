@@ -12,6 +12,12 @@
   periods plus a second), repeated every `AUTO_START_REPEAT_S`, and adopts it itself.
 - Every `waiting_report_s` it says which vehicles are not READY and that no START has
   arrived, or when the START it has is due.
+- After `UNHEARD_AFTER_S` in READY, vehicles from which no authenticated STATUS was ever
+  heard are named once (`unheard_vehicles`: "no authenticated message from vehicles [3]:
+  different key or mission file?"), with the count of records that failed authentication
+  (`auth_failures`, kept up to date by the intake: a record whose tag fails cannot be trusted
+  to say who sent it), and again whenever that set changes. Such a vehicle is never READY, so
+  the auto-start leader never starts without it.
 
 Pure but for its own state: every method takes the time (`now`, monotonic seconds; `wall`,
 Unix seconds) and returns what to log as (event, fields) records.
@@ -27,6 +33,7 @@ from protocol.lifecycle import Phase
 MAX_START_AHEAD_S = 60.0  # a START epoch further ahead is refused (a wrong clock or a typo)
 AUTO_START_REPEAT_S = 0.2  # the leader repeats its START this often (the bus is lossy)
 SAME_EPOCH_S = 1e-3  # START epochs closer than this are the same START
+UNHEARD_AFTER_S = 10.0  # in READY this long without a word from a vehicle: name it
 
 Record = tuple[str, dict[str, Any]]  # one event-log line: (event, fields)
 
@@ -80,6 +87,8 @@ class StartNegotiation:
         self._next_auto_publish = 0.0
         self._origin: float | None = None
         self._next_report = 0.0
+        self.auth_failures = 0  # records refused for their tag (set by the intake)
+        self._unheard_said: tuple[int, ...] = ()
 
     # --- from the bus ----------------------------------------------------------------------
 
@@ -145,6 +154,9 @@ class StartNegotiation:
                         return out  # hover on until one tick before the epoch
                 out.begin = True
                 return out
+        assert self._origin is not None
+        if now - self._origin >= UNHEARD_AFTER_S:
+            out.records.extend(self._unheard())
         ready = self.ready_vehicles(now)
         missing = sorted(set(self.ids) - ready)
         if self.auto_start and self.leader and not missing and self._auto_epoch is None:
@@ -170,7 +182,21 @@ class StartNegotiation:
                 why += f"; vehicles not READY: {missing}"
             elif self.auto_start and not self.leader:
                 why += f"; vehicle {min(self.ids)} starts the mission"
-            assert self._origin is not None
             fields = {"why": why, "ready": sorted(ready), "hovering_s": now - self._origin}
             out.records.append(("waiting_for_start", fields))
         return out
+
+    def _unheard(self) -> list[Record]:
+        """The vehicles never heard from, once per distinct set (module docstring)."""
+        unheard = tuple(v for v in self.ids if v != self.vid and v not in self.peer_phase)
+        if unheard == self._unheard_said:
+            return []
+        self._unheard_said = unheard
+        if not unheard:
+            return []
+        why = (f"no authenticated message from vehicles {list(unheard)}: different key or "
+               "mission file?")  # fmt: skip
+        if self.auth_failures:
+            why += f" ({self.auth_failures} records failed authentication)"
+        fields = {"vehicles": list(unheard), "auth_failures": self.auth_failures, "why": why}
+        return [("unheard_vehicles", fields)]

@@ -218,7 +218,7 @@ async def open_agent_bus(settings: ZenohSettings, events: Any, vehicle_id: int =
     whose TLS links are refused failing now, with the reason, instead of hovering in READY.
     Its own certificate is checked first (`check_certificate`; warnings are `tls_warning`)."""
     from agent.runtime.acl import vehicle_name
-    from agent.runtime.bus import ZenohBus
+    from agent.runtime.bus import open_bus
 
     for warning in check_certificate(settings.tls, vehicle_name(vehicle_id)):
         events.write("tls_warning", why=warning)
@@ -235,10 +235,10 @@ async def open_agent_bus(settings: ZenohSettings, events: Any, vehicle_id: int =
             pass
 
     zenoh_log.install(sink)
-    bus = ZenohBus(settings, loop)
+    bus = await open_bus(settings, loop)
     try:
         await refused_at_start(bus.session, settings)
     except ConfigError:
-        bus.close()
+        await bus.aclose()
         raise
     return bus
