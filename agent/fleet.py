@@ -206,8 +206,8 @@ async def fly_fleet(
                 raise CpfError("interrupted before START")
             if what == "timeout":
                 raise CpfError(
-                    f"not every vehicle READY within {args.ready_timeout_s:g} s: "
-                    f"{watch.waiting()}"
+                    f"not every vehicle READY within {args.ready_timeout_s:g} s, no START "
+                    f"sent: {watch.not_ready_line()}"
                 )
 
             epoch = WallClock().wall_s() + args.start_in_s

@@ -6,7 +6,11 @@ The path-following error e_PF is not on the wire; it is in each agent's flight l
 
 `FleetWatch` also answers what the supervisor waits for: every vehicle READY (START is gated on
 it), every vehicle past READY (START taken), every running vehicle holding or landing (ABORT
-taken)."""
+taken). START is gated on authenticated STATUS only (never on liveliness tokens): a vehicle
+flying with another key or mission file is never READY here, and `unheard_line` names it
+("no authenticated message from vehicles [3]: different key or mission file?") — as a warning
+once `UNHEARD_AFTER_S` have passed without a word from it, and in the line of a READY
+timeout."""
 
 from __future__ import annotations
 
@@ -21,6 +25,8 @@ from agent.commands.status import FleetView, VehicleView
 from protocol import keys
 from protocol.lifecycle import Phase
 from protocol.wire import FLAG_ARRIVED, Receiver
+
+UNHEARD_AFTER_S = 10.0  # no authenticated record from a vehicle this long: say so
 
 
 def phase_name(code: int | None) -> str:
@@ -40,6 +46,8 @@ class FleetWatch:
         self.view = FleetView(tuple(mission.ids), quiet_s, logger=logs.get("fleet"))
         self.changed = asyncio.Event()
         self.exit_codes: dict[int, int] = {}  # agents whose process is gone
+        self.since_s = time.monotonic()  # when the watch began (for `unheard_line`)
+        self._unheard_said: tuple[int, ...] = ()
 
     def agent_exited(self, vid: int, code: int) -> None:
         """Its agent's process is gone: its silence from now on is no news (no warning), and
@@ -83,6 +91,39 @@ class FleetWatch:
         """Every one of `vids` says it is holding, landing or done: ABORT taken."""
         after = {Phase.ABORT, Phase.LAND, Phase.DONE}
         return all(self.vehicle(v).code in after for v in vids)
+
+    def unheard(self) -> list[int]:
+        """The vehicles from which no authenticated record was ever heard."""
+        return [v for v, w in self.view.vehicles.items() if w.messages == 0]
+
+    def unheard_line(self) -> str | None:
+        """Names the vehicles never heard from, with the count of records that failed
+        authentication (their sender cannot be trusted, so it is not named); None if every
+        vehicle was heard."""
+        unheard = self.unheard()
+        if not unheard:
+            return None
+        line = f"no authenticated message from vehicles {unheard}: different key or mission file?"
+        failed = self.rx.drops["bad_tag"] + self.rx.drops["wrong_mission"]
+        if failed:
+            line += f" ({failed} records failed authentication or named another mission)"
+        return line
+
+    def unheard_warning(self, now_s: float) -> str | None:
+        """`unheard_line` once `UNHEARD_AFTER_S` have passed, again when the set changes."""
+        if now_s - self.since_s < UNHEARD_AFTER_S:
+            return None
+        unheard = tuple(self.unheard())
+        if unheard == self._unheard_said:
+            return None
+        self._unheard_said = unheard
+        return self.unheard_line()
+
+    def not_ready_line(self) -> str:
+        """Why not every vehicle is READY: the phases heard, and who was never heard."""
+        line = f"{self.waiting()}"
+        unheard = self.unheard_line()
+        return f"{line}; {unheard}" if unheard else line
 
     def waiting(self) -> dict[int, str]:
         return {v: phase_name(w.code) for v, w in self.view.vehicles.items()}
@@ -141,6 +182,8 @@ async def show_progress(args, mission, watch: FleetWatch) -> None:
                 await watch.changed.wait()
         watch.changed.clear()
         watch.view.check_quiet(time.monotonic())
+        if (unheard := watch.unheard_warning(time.monotonic())) is not None:
+            logs.get("fleet").warning(unheard)
         phases = watch.phases()
         if not args.quiet and phases and progress.due(phases, time.monotonic()):
             logs.get("fleet").info(progress_line(mission, watch))
