@@ -1,0 +1,100 @@
+"""Flood resistance over a real `cpf router`: a hostile client floods junk (and replays of a
+captured genuine record) on the mission's state, status and command keys and on 500 made-up
+keys, while an agent's intake (`ZenohBus` + `Inbox`, exactly as `cpf agent` wires them) keeps
+working: a genuine ABORT sent in the middle of the flood is taken, genuine state still gets
+through, every junk record is refused before it is queued (none reaches the loop's receivers),
+and the refusals are counted and reported at a bounded rate. Timings are for
+`scripts/bench-flood`; this test asserts behaviour only."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import sys
+from pathlib import Path
+
+import pytest
+from agent_util import wait_for
+
+from agent.fleet import Processes, start_router
+from agent.runtime.bus import ZenohSettings, open_bus
+from agent.runtime.clock import WallClock
+from agent.runtime.config import FlightTuning
+from agent.runtime.events import EventLog, read_events
+from agent.runtime.intake import Inbox
+from agent.runtime.start import StartNegotiation
+from protocol import keys
+from protocol.mission import load_mission
+from protocol.wire import OPERATOR_ID, Kind, Sender
+
+ROOT = Path(__file__).resolve().parents[1]
+PAIR = ROOT / "tests" / "missions" / "pair.toml"
+KEY = bytes.fromhex("5a" * 32)
+
+
+@pytest.mark.integration
+async def test_a_genuine_abort_is_taken_in_the_middle_of_a_junk_flood(tmp_path):
+    mission = load_mission(PAIR)
+    mid = mission.mission_id
+    procs = Processes(tmp_path)
+    buses = []
+    events = EventLog(tmp_path / "events-2.jsonl", 2, echo=False, clock=WallClock())
+    try:
+        _, router = await start_router(procs)
+        settings = ZenohSettings(mode="client", connect=(router,))
+        agent_bus, peer_bus = await open_bus(settings), await open_bus(settings)
+        buses += [agent_bus, peer_bus]
+        start = StartNegotiation(2, mission.ids, FlightTuning(), 0.02)
+        inbox = Inbox(mid, 2, mission.in_neighbours(2), start, WallClock(), events, key=KEY)
+        inbox.subscribe(agent_bus)
+        peer, operator = Sender(mid, 1, key=KEY), Sender(mid, OPERATOR_ID, key=KEY)
+
+        t_s = 0.0
+        while 1 not in start.peer_phase:  # declarations take a moment to reach the router
+            peer_bus.publish(keys.status(mid, 1), peer.encode(Kind.READY, -1.0))
+            await asyncio.sleep(0.05)
+            t_s += 0.05
+            assert t_s < 20, "no status crossed the router"
+
+        flooder = procs.start("flooder", [
+            sys.executable, str(ROOT / "scripts" / "flooder.py"), "--connect", router,
+            "--mission-id", keys.mission_segment(mid), "--vehicles", "1,2", "--rate", "20000",
+            "--seconds", "4", "--replay-key-hex", KEY.hex(),
+        ])  # fmt: skip
+        await wait_for(lambda: inbox.admissions["state"].drops["tag"] > 100, timeout_s=20)
+        before = inbox.rx_messages
+        for k in range(5):  # genuine state keeps flowing through the flood
+            peer_bus.publish(keys.state(mid, 1), peer.encode(Kind.EVENT, 1.0 + k, 1.0 + k, 1.0))
+            await asyncio.sleep(0.05)
+        peer_bus.publish(keys.cmd(mid), operator.encode(Kind.ABORT, 0.0))
+        await wait_for(lambda: inbox.abort_request is not None, timeout_s=10)
+        assert flooder.proc.poll() is None, "the ABORT went through after the flood, not in it"
+        await wait_for(lambda: inbox.rx_messages > before, timeout_s=5)
+        await asyncio.to_thread(flooder.proc.wait, 30)
+        published = json.loads(flooder.log_path.read_text().strip().splitlines()[-1])
+    finally:
+        for bus in buses:
+            await bus.aclose()
+        procs.stop_all()
+        events.close()
+
+    assert inbox.abort_request == "ABORT from operator"
+    assert published["published"] >= 40_000
+    admitted = {c: a.drops for c, a in inbox.admissions.items()}
+    for channel in ("state", "status", "cmd"):
+        assert admitted[channel]["tag"] > 0, admitted  # junk refused on every channel
+    assert admitted["state"]["replay"] > 0  # the captured genuine record, replayed
+    assert admitted["cmd"]["overflow"] == 0  # junk never entered the command queue
+    assert admitted["state"]["keys"] == 0  # the 500 made-up keys never reached us at all
+    # Nothing refused by the cheap checks was queued: the loop's receivers saw no junk.
+    assert inbox.state_rx.drops["bad_tag"] == inbox.cmd_rx.drops["bad_tag"] == 0
+    assert inbox.status_rx.drops["bad_tag"] == 0
+    reports = [e for e in read_events(tmp_path / "events-2.jsonl") if e["event"] == "bus_dropped"]
+    assert reports and all(r["count"] > 0 for r in reports)
+    per_reason: dict[tuple[str, str], int] = {}
+    for r in reports:
+        per_reason[r["channel"], r["reason"]] = per_reason.get((r["channel"], r["reason"]), 0) + 1
+    assert max(per_reason.values()) <= 10  # about one line a second per reason, not per record
+    total_reported = sum(r["count"] for r in reports if (r["channel"], r["reason"]) ==
+                         ("state", "tag"))  # fmt: skip
+    assert total_reported <= admitted["state"]["tag"]
