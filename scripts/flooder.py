@@ -2,11 +2,11 @@
 
 Round-robin over the mission's real keys (every vehicle's state and status, the command key),
 and a `--junk-share` of the records over `--junk-keys` distinct made-up keys under the mission
-(`cpf/<m>/junk<k>/state`), so per-key coalescing and exact subscriptions are both exercised. Each record is 59 bytes (the
-size of a tagged record) of seeded random bytes behind the real magic, version and mission id,
-so only the tag tells it from a genuine one; with `--replay-key-hex`, every tenth record is a
-genuine record signed once with that key and then replayed (a captured record) on the first
-vehicle's state key, every other time that key is flooded.
+(`cpf/<m>/junk<k>/state`), so per-key coalescing and exact subscriptions are both exercised.
+Each record is 59 bytes (the size of a tagged record) of seeded random bytes behind the real
+magic, version and mission id, so only the tag tells it from a genuine one; with
+`--replay-key-hex`, a genuine record signed once with that key is replayed (a captured record)
+on the first vehicle's state key, every other time that key is flooded.
 
 Prints one JSON line when done: {"published": N, "seconds": S, "rate": N/S}.
 Usage: python scripts/flooder.py --connect tcp/127.0.0.1:PORT --mission-id HEX --vehicles 1,2
