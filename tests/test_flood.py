@@ -98,3 +98,63 @@ async def test_a_genuine_abort_is_taken_in_the_middle_of_a_junk_flood(tmp_path):
     total_reported = sum(r["count"] for r in reports if (r["channel"], r["reason"]) ==
                          ("state", "tag"))  # fmt: skip
     assert total_reported <= admitted["state"]["tag"]
+
+
+def test_admission_refuses_junk_replays_and_floods_and_reports_once_a_second():
+    from agent.runtime.admit import BURST, Admission
+
+    mid = load_mission(PAIR).mission_id
+    now = [100.0]
+    reports: list[tuple[str, dict]] = []
+    gate = Admission(mid, KEY, report=lambda e, f: reports.append((e, f)), channel="state",
+                     monotonic=lambda: now[0])  # fmt: skip
+    good = Sender(mid, 1, key=KEY)
+    first = good.encode(Kind.EVENT, 0.0)
+    key = keys.state(mid, 1)
+    assert gate.admit(key, first)
+    assert not gate.admit(key, first)  # the same record again: a replay
+    assert not gate.admit(key, first[:-1])  # not one record
+    assert not gate.admit(key, first[:-1] + bytes([first[-1] ^ 1]))  # tag broken
+    other = Sender(mid + 1, 1, key=KEY).encode(Kind.EVENT, 0.0)
+    assert not gate.admit(key, other)  # another mission's record
+    assert not gate.admit(key, Sender(mid, 1, key=bytes(32)).encode(Kind.EVENT, 0.0))
+    assert gate.drops == {"size": 1, "tag": 2, "mission": 1, "replay": 1, "rate": 0,
+                          "overflow": 0, "keys": 0}  # fmt: skip
+    # A key holder gone mad: the burst passes, then the rate bound holds.
+    admitted = sum(gate.admit(key, good.encode(Kind.EVENT, 0.0)) for _ in range(3 * int(BURST)))
+    assert int(BURST) - 2 <= admitted <= int(BURST)
+    assert gate.drops["rate"] == 3 * int(BURST) - admitted
+    now[0] += 1.0
+    assert gate.admit(key, good.encode(Kind.EVENT, 0.0))  # the bucket refills with time
+    # One report per reason as it first happens, then at most one a second with the count.
+    said = [f["reason"] for _, f in reports]
+    assert sorted(said) == ["mission", "rate", "replay", "size", "tag"]
+    for _ in range(50):  # a second after the first report: one more line, then quiet
+        gate.admit(key, first[:-1])
+    assert len(reports) == 6 and reports[-1][1]["count"] == 1
+    now[0] += 1.0
+    gate.admit(key, first[:-1])
+    event, fields = reports[-1]
+    assert event == "bus_dropped" and fields["reason"] == "size" and fields["count"] == 50
+    assert fields["total"] == 52 and len(reports) == 7
+
+
+async def test_lossy_bus_loses_state_with_its_seeded_draws_and_never_a_command():
+    from agent.runtime.membus import Delivery, LossyBus, MemoryNetwork
+
+    net = MemoryNetwork()
+    a, b = net.bus(), net.bus()
+    lossy = LossyBus(b, Delivery(0.3, 0.0, 7))
+    got: list[bytes] = []
+    commands: list[bytes] = []
+    lossy.subscribe("cpf/m/1/state", lambda k, p: got.append(p))
+    lossy.subscribe("cpf/m/cmd", lambda k, p: commands.append(p))
+    for i in range(200):
+        a.publish("cpf/m/1/state", i.to_bytes(2, "little"))
+        a.publish("cpf/m/cmd", i.to_bytes(2, "little"))
+        await asyncio.sleep(0)
+    await asyncio.sleep(0.01)
+    draws = Delivery(0.3, 0.0, 7)
+    expected = [i.to_bytes(2, "little") for i in range(200) if draws.keep()]
+    assert got == expected and lossy.delivery.lost == 200 - len(expected) > 0
+    assert len(commands) == 200

@@ -186,6 +186,8 @@ async def main(
             loop.remove_signal_handler(sig)
         await vehicle.close()
         await zenoh_bus.aclose()
+        if bus is not zenoh_bus:
+            events.write("bus_faults_lost", lost=bus.delivery.lost)  # type: ignore[attr-defined]
         events.close()
 
 
