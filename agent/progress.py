@@ -48,6 +48,7 @@ class FleetWatch:
         self.exit_codes: dict[int, int] = {}  # agents whose process is gone
         self.since_s = time.monotonic()  # when the watch began (for `unheard_line`)
         self._unheard_said: tuple[int, ...] = ()
+        self.admissions: list = []  # agent.runtime.admit.Admission per subscription
 
     def agent_exited(self, vid: int, code: int) -> None:
         """Its agent's process is gone: its silence from now on is no news (no warning), and
@@ -57,8 +58,14 @@ class FleetWatch:
         self.changed.set()
 
     def subscribe(self, bus) -> None:
-        bus.subscribe(keys.all_status(self.mission.mission_id), self.on_record)
-        bus.subscribe(keys.all_states(self.mission.mission_id), self.on_record)
+        """Every vehicle's status and state, behind the cheap checks of `admit.Admission`
+        (junk is refused on Zenoh's thread, before it is queued for this loop)."""
+        from agent.runtime.admit import Admission
+
+        mid, key = self.mission.mission_id, self.rx.key
+        for expr in (keys.all_status(mid), keys.all_states(mid)):
+            self.admissions.append(admission := Admission(mid, key, channel=expr))
+            bus.subscribe(expr, self.on_record, admission)
 
     def on_record(self, key_str: str, payload: bytes) -> None:
         message = self.rx.accept(payload)  # refused records are counted in rx.drops
@@ -104,7 +111,9 @@ class FleetWatch:
         if not unheard:
             return None
         line = f"no authenticated message from vehicles {unheard}: different key or mission file?"
-        failed = self.rx.drops["bad_tag"] + self.rx.drops["wrong_mission"]
+        failed = self.rx.drops["bad_tag"] + self.rx.drops["wrong_mission"] + sum(
+            a.drops["tag"] + a.drops["mission"] for a in self.admissions
+        )
         if failed:
             line += f" ({failed} records failed authentication or named another mission)"
         return line
