@@ -28,15 +28,17 @@ of one wake-up is bounded by that: at most `COMMAND_QUEUE` commands and `MAX_KEY
 Zenoh runs its Python callbacks on its own threads. Those callbacks only check admission,
 store the payload under a short lock and, when no wake-up is pending, schedule one with
 `call_soon_threadsafe`; they never block and never touch agent state. Liveliness tokens are
-kept referenced by the bus (dropping a token undeclares it). Publishing never blocks the loop
-on state and status (congestion control DROP); `open_bus` and `close_bus` open and close the
-session on a worker thread.
+kept referenced by the bus (dropping a token undeclares it). Publishing never blocks the loop:
+state and status go out with congestion control DROP, commands (reliable, BLOCK) are handed in
+order to one publishing thread of the bus; `open_bus` and `ZenohBus.aclose` open and close the
+session on a worker thread (`close` first lets the commands already handed over go out).
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
+import queue
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -52,6 +54,7 @@ from agent.runtime.membus import (  # noqa: F401  (the in-memory bus, re-exporte
 )
 from protocol.keys import is_command
 
+COMMAND_DRAIN_S = 2.0  # close() waits this long for the commands handed over to go out
 SampleCallback = Callable[[str, bytes], None]
 AliveCallback = Callable[[str, bool], None]
 
@@ -220,6 +223,8 @@ class ZenohBus:
         self._declared: list[Any] = []  # subscribers and liveliness tokens, kept referenced
         self._coalescers: list[_Coalescer] = []
         self.closed = False
+        self._commands: queue.SimpleQueue[tuple[str, bytes] | None] = queue.SimpleQueue()
+        self._command_thread: threading.Thread | None = None
 
     @property
     def superseded(self) -> int:
@@ -232,24 +237,50 @@ class ZenohBus:
     def publish(self, key: str, payload: bytes) -> None:
         if self.closed:
             return
+        if is_command(key):  # reliable and blocking under congestion: off the loop, in order
+            if self._command_thread is None:
+                self._command_thread = threading.Thread(
+                    target=self._publish_commands, name="cpf-bus-commands", daemon=True
+                )
+                self._command_thread.start()
+            self._commands.put((key, bytes(payload)))
+            return
         publisher = self._publishers.get(key)
         if publisher is None:
             import zenoh
 
-            if is_command(key):  # never dropped by congestion: an ABORT must get through
-                publisher = self.session.declare_publisher(
-                    key,
-                    congestion_control=zenoh.CongestionControl.BLOCK,
-                    priority=zenoh.Priority.INTERACTIVE_HIGH,
-                    reliability=zenoh.Reliability.RELIABLE,
-                    express=True,
-                )
-            else:
-                publisher = self.session.declare_publisher(
-                    key, congestion_control=zenoh.CongestionControl.DROP, express=True
-                )
+            publisher = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.DROP, express=True
+            )
             self._publishers[key] = publisher
         publisher.put(payload)
+
+    def _publish_commands(self) -> None:
+        """The command publishing thread: never dropped by congestion (an ABORT must get
+        through), so it may block, here rather than on the loop."""
+        import zenoh
+
+        publishers: dict[str, Any] = {}
+        try:
+            while (item := self._commands.get()) is not None:
+                key, payload = item
+                if key not in publishers:
+                    publishers[key] = self.session.declare_publisher(
+                        key,
+                        congestion_control=zenoh.CongestionControl.BLOCK,
+                        priority=zenoh.Priority.INTERACTIVE_HIGH,
+                        reliability=zenoh.Reliability.RELIABLE,
+                        express=True,
+                    )
+                publishers[key].put(payload)
+        except zenoh.ZError:  # the session is closing under us
+            pass
+        finally:
+            for publisher in publishers.values():
+                try:
+                    publisher.undeclare()
+                except zenoh.ZError:
+                    pass
 
     def subscribe(
         self, key_expr: str, callback: SampleCallback, admission: Admission | None = None
@@ -287,6 +318,9 @@ class ZenohBus:
         if self.closed:
             return
         self.closed = True
+        if self._command_thread is not None:
+            self._commands.put(None)
+            self._command_thread.join(timeout=COMMAND_DRAIN_S)
         for entity in reversed(self._declared):
             entity.undeclare()
         for publisher in self._publishers.values():
