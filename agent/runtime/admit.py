@@ -29,6 +29,7 @@ from protocol.wire import BODY_BYTES, MAGIC, TAG_BYTES, TAGGED_BYTES, VERSION
 
 RATE_PER_S = 500.0  # admitted records per second and key (an agent sends ≤ 50 events/s)
 BURST = 100.0
+MAX_KEYS = 1024  # distinct keys with a rate bucket (only admitted records make one)
 REPORT_EVERY_S = 1.0
 _HEAD = struct.Struct("<2sBBBHQQ")  # magic, version, kind, sender, flags, mission, seq
 
@@ -86,7 +87,10 @@ class Admission:
             last = self._last_seq.get(stream)
             if last is not None and seq <= last:
                 return self._drop_locked("replay", now)
-            tokens, at = self._buckets.get(key, (BURST, now))
+            bucket = self._buckets.get(key)
+            if bucket is None and len(self._buckets) >= MAX_KEYS:
+                return self._drop_locked("keys", now)
+            tokens, at = bucket or (BURST, now)
             tokens = min(BURST, tokens + (now - at) * RATE_PER_S)
             if tokens < 1.0:
                 self._buckets[key] = (tokens, now)

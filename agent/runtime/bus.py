@@ -173,7 +173,7 @@ def zenoh_config(settings: ZenohSettings) -> Any:
     config.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     config.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
     if settings.tls is not None:
-        tls = {"root_ca_certificate": settings.tls.root_ca}
+        tls: dict[str, Any] = {"root_ca_certificate": settings.tls.root_ca}
         if settings.tls.certificate and settings.tls.private_key:
             tls |= {
                 "listen_certificate": settings.tls.certificate,
