@@ -158,3 +158,33 @@ async def test_lossy_bus_loses_state_with_its_seeded_draws_and_never_a_command()
     expected = [i.to_bytes(2, "little") for i in range(200) if draws.keep()]
     assert got == expected and lossy.delivery.lost == 200 - len(expected) > 0
     assert len(commands) == 200
+
+
+async def test_an_agent_hears_only_its_in_neighbours_state_and_every_vehicles_status(tmp_path):
+    """Issue 11's periodic-trigger row: the intake subscribes to exact keys, so a vehicle that
+    is not an in-neighbour costs it nothing (not even a decode), whatever N is."""
+    from agent.runtime.membus import MemoryNetwork
+
+    mission = load_mission(ROOT / "configs" / "missions" / "paper.toml")
+    mid = mission.mission_id
+    vid = 1
+    inn = set(mission.in_neighbours(vid))
+    outsiders = [v for v in mission.ids if v != vid and v not in inn]
+    assert inn and outsiders
+    net = MemoryNetwork()
+    mine, others = net.bus(), net.bus()
+    events = EventLog(tmp_path / "events-1.jsonl", vid, echo=False, clock=WallClock())
+    start = StartNegotiation(vid, mission.ids, FlightTuning(), 0.02)
+    inbox = Inbox(mid, vid, sorted(inn), start, WallClock(), events, key=KEY)
+    inbox.subscribe(mine)
+    for v in mission.ids:
+        if v != vid:
+            sender = Sender(mid, v, key=KEY)
+            others.publish(keys.state(mid, v), sender.encode(Kind.EVENT, 1.0, 1.0, 1.0))
+            others.publish(keys.status(mid, v), sender.encode(Kind.READY, -1.0))
+    await asyncio.sleep(0.01)
+    events.close()
+    assert {s.vehicle_id for s in inbox.take_samples()} == inn
+    assert inbox.state_rx.drops["non_neighbour"] == 0  # never even delivered
+    assert inbox.admissions["state"].admitted == len(inn)
+    assert set(start.peer_phase) == set(mission.ids) - {vid}  # READY of everyone
