@@ -31,6 +31,8 @@ UNHEARD_AFTER_S = 10.0  # no authenticated record from a vehicle this long: say 
 
 def phase_name(code: int | None) -> str:
     """The agent's lifecycle phase for the state code its STATUS carries ("-" if unknown)."""
+    if code is None:
+        return "-"
     try:
         return Phase(code).name
     except ValueError:

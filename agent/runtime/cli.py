@@ -187,7 +187,7 @@ async def main(
         await vehicle.close()
         await zenoh_bus.aclose()
         if bus is not zenoh_bus:
-            events.write("bus_faults_lost", lost=bus.delivery.lost)  # type: ignore[attr-defined]
+            events.write("bus_faults_lost", lost=bus.delivery.lost)
         events.close()
 
 
