@@ -78,6 +78,7 @@ from agent.fleetgcs import FREEZE_S, FleetGround, abort_and_land, gcs_addresses
 from agent.fleetopts import (  # noqa: F401  (configure: the command's options)
     PX4_BASE_PORT,
     START_IN_MAX_S,
+    bus_faults,
     check_args,
     configure,
 )
@@ -181,7 +182,7 @@ async def fly_fleet(
                 tls = None if certs is None else certs.vehicle(vid)
                 path.write_text(
                     agent_file(mission_path, vid, ports[vid], router, plan.key_path, out, host,
-                               tls, urls.get(vid))  # fmt: skip
+                               tls, urls.get(vid), bus_faults(args, vid))  # fmt: skip
                 )
                 argv = [*CPF, "agent", "--config", str(path), "--log-level", level]
                 argv += ["--insecure"] * args.no_auth
@@ -213,8 +214,8 @@ async def fly_fleet(
                 raise CpfError("interrupted before START")
             if what == "timeout":
                 raise CpfError(
-                    f"not every vehicle READY within {args.ready_timeout_s:g} s: "
-                    f"{watch.waiting()}"
+                    f"not every vehicle READY within {args.ready_timeout_s:g} s, no START "
+                    f"sent: {watch.not_ready_line()}"
                 )
 
             epoch = WallClock().wall_s() + args.start_in_s

@@ -11,34 +11,50 @@ library thread, one callback call per delivered sample, and both follow the same
 - Command keys (`protocol.keys.is_command`: `cpf/<m>/cmd`) are never coalesced: every sample is
   queued and delivered, in arrival order, before the state samples of the same wake-up, so an
   ABORT followed by a START within one turn of the loop reaches the callback as two calls,
-  ABORT first. The queue holds at most `COMMAND_QUEUE` samples between two turns; a sample
-  arriving at a full queue is dropped and counted in `overflowed` (the operator tools repeat
-  every command, so the next copy gets through). Zenoh publishes commands reliably with
-  congestion control BLOCK and high priority.
+  ABORT first. Each subscription has its own queue, so state traffic never shares one with
+  commands; it holds at most `COMMAND_QUEUE` samples between two turns; a sample arriving at
+  a full queue is dropped and counted in `overflowed` (the operator tools repeat every
+  command, so the next copy gets through). Zenoh publishes commands reliably with congestion
+  control BLOCK and high priority.
 
-Zenoh runs its Python callbacks on its own threads. Those callbacks only store the payload under
-a short lock and, when no wake-up is pending, schedule one with `call_soon_threadsafe`; they
-never block and never touch agent state. Liveliness tokens are kept referenced by the bus
-(dropping a token undeclares it).
+A subscription may carry an `Admission` (`agent.runtime.admit`): the cheap checks (size,
+HMAC tag, mission, replay, a rate bound per key) run on the receiving thread before a sample
+is queued, so junk never reaches the queues, let alone the loop; refusals and overflows are
+counted and reported as they happen. One subscription holds at most `MAX_KEYS` distinct keys
+between two turns (a wildcard cannot be made to queue without bound by many junk keys); the
+agent subscribes to exact keys only, so junk on other keys never reaches it at all. The work
+of one wake-up is bounded by that: at most `COMMAND_QUEUE` commands and `MAX_KEYS` samples.
+
+Zenoh runs its Python callbacks on its own threads. Those callbacks only check admission,
+store the payload under a short lock and, when no wake-up is pending, schedule one with
+`call_soon_threadsafe`; they never block and never touch agent state. Liveliness tokens are
+kept referenced by the bus (dropping a token undeclares it). Publishing never blocks the loop:
+state and status go out with congestion control DROP, commands (reliable, BLOCK) are handed in
+order to one publishing thread of the bus; `open_bus` and `ZenohBus.aclose` open and close the
+session on a worker thread (`close` first lets the commands already handed over go out).
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
+import queue
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+from agent.runtime.admit import Admission
 from agent.runtime.membus import (  # noqa: F401  (the in-memory bus, re-exported)
     COMMAND_QUEUE,
+    MAX_KEYS,
     MemoryBus,
     MemoryNetwork,
     key_matches,
 )
 from protocol.keys import is_command
 
+COMMAND_DRAIN_S = 2.0  # close() waits this long for the commands handed over to go out
 SampleCallback = Callable[[str, bytes], None]
 AliveCallback = Callable[[str, bool], None]
 
@@ -52,7 +68,9 @@ class Bus(Protocol):
 
     def publish(self, key: str, payload: bytes) -> None: ...
 
-    def subscribe(self, key_expr: str, callback: SampleCallback) -> None: ...
+    def subscribe(
+        self, key_expr: str, callback: SampleCallback, admission: Admission | None = None
+    ) -> None: ...
 
     def declare_alive(self, key: str) -> None: ...
 
@@ -65,9 +83,11 @@ class _Coalescer:
     """Latest payload per state key, every payload of a command key, drained on the loop in
     one batch per wake-up (commands first, in arrival order)."""
 
-    def __init__(self, loop: asyncio.AbstractEventLoop, callback: Callable[[str, Any], None]):
+    def __init__(self, loop: asyncio.AbstractEventLoop, callback: Callable[[str, Any], None],
+                 admission: Admission | None = None) -> None:  # fmt: skip
         self._loop = loop
         self._callback = callback
+        self._admission = admission
         self._lock = threading.Lock()
         self._latest: dict[str, Any] = {}
         self._commands: list[tuple[str, Any]] = []
@@ -77,15 +97,24 @@ class _Coalescer:
 
     def offer(self, key: str, value: Any) -> None:
         """Callable from any thread; never blocks beyond a list or dict update under a lock."""
+        admission = self._admission
+        if admission is not None and not admission.admit(key, value):
+            return
         with self._lock:
             if is_command(key):
                 if len(self._commands) >= COMMAND_QUEUE:
                     self.overflowed += 1
+                    if admission is not None:
+                        admission.drop("overflow")
                     return
                 self._commands.append((key, value))
             else:
                 if key in self._latest:
                     self.superseded += 1
+                elif len(self._latest) >= MAX_KEYS:
+                    if admission is not None:
+                        admission.drop("keys")
+                    return
                 self._latest[key] = value
             if self._pending:
                 return
@@ -144,7 +173,7 @@ def zenoh_config(settings: ZenohSettings) -> Any:
     config.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     config.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
     if settings.tls is not None:
-        tls = {"root_ca_certificate": settings.tls.root_ca}
+        tls: dict[str, Any] = {"root_ca_certificate": settings.tls.root_ca}
         if settings.tls.certificate and settings.tls.private_key:
             tls |= {
                 "listen_certificate": settings.tls.certificate,
@@ -194,6 +223,8 @@ class ZenohBus:
         self._declared: list[Any] = []  # subscribers and liveliness tokens, kept referenced
         self._coalescers: list[_Coalescer] = []
         self.closed = False
+        self._commands: queue.SimpleQueue[tuple[str, bytes] | None] = queue.SimpleQueue()
+        self._command_thread: threading.Thread | None = None
 
     @property
     def superseded(self) -> int:
@@ -206,27 +237,55 @@ class ZenohBus:
     def publish(self, key: str, payload: bytes) -> None:
         if self.closed:
             return
+        if is_command(key):  # reliable and blocking under congestion: off the loop, in order
+            if self._command_thread is None:
+                self._command_thread = threading.Thread(
+                    target=self._publish_commands, name="cpf-bus-commands", daemon=True
+                )
+                self._command_thread.start()
+            self._commands.put((key, bytes(payload)))
+            return
         publisher = self._publishers.get(key)
         if publisher is None:
             import zenoh
 
-            if is_command(key):  # never dropped by congestion: an ABORT must get through
-                publisher = self.session.declare_publisher(
-                    key,
-                    congestion_control=zenoh.CongestionControl.BLOCK,
-                    priority=zenoh.Priority.INTERACTIVE_HIGH,
-                    reliability=zenoh.Reliability.RELIABLE,
-                    express=True,
-                )
-            else:
-                publisher = self.session.declare_publisher(
-                    key, congestion_control=zenoh.CongestionControl.DROP, express=True
-                )
+            publisher = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.DROP, express=True
+            )
             self._publishers[key] = publisher
         publisher.put(payload)
 
-    def subscribe(self, key_expr: str, callback: SampleCallback) -> None:
-        coalescer = _Coalescer(self.loop, callback)
+    def _publish_commands(self) -> None:
+        """The command publishing thread: never dropped by congestion (an ABORT must get
+        through), so it may block, here rather than on the loop."""
+        import zenoh
+
+        publishers: dict[str, Any] = {}
+        try:
+            while (item := self._commands.get()) is not None:
+                key, payload = item
+                if key not in publishers:
+                    publishers[key] = self.session.declare_publisher(
+                        key,
+                        congestion_control=zenoh.CongestionControl.BLOCK,
+                        priority=zenoh.Priority.INTERACTIVE_HIGH,
+                        reliability=zenoh.Reliability.RELIABLE,
+                        express=True,
+                    )
+                publishers[key].put(payload)
+        except zenoh.ZError:  # the session is closing under us
+            pass
+        finally:
+            for publisher in publishers.values():
+                try:
+                    publisher.undeclare()
+                except zenoh.ZError:
+                    pass
+
+    def subscribe(
+        self, key_expr: str, callback: SampleCallback, admission: Admission | None = None
+    ) -> None:
+        coalescer = _Coalescer(self.loop, callback, admission)
         self._coalescers.append(coalescer)
 
         def on_sample(sample: Any) -> None:  # Zenoh thread
@@ -250,10 +309,18 @@ class ZenohBus:
             self.session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
         )
 
+    async def aclose(self) -> None:
+        """`close` on a worker thread: undeclaring and closing a session may wait on the
+        network, and the event loop must not."""
+        await asyncio.to_thread(self.close)
+
     def close(self) -> None:
         if self.closed:
             return
         self.closed = True
+        if self._command_thread is not None:
+            self._commands.put(None)
+            self._command_thread.join(timeout=COMMAND_DRAIN_S)
         for entity in reversed(self._declared):
             entity.undeclare()
         for publisher in self._publishers.values():
@@ -261,6 +328,15 @@ class ZenohBus:
         self._declared.clear()
         self._publishers.clear()
         self.session.close()
+
+
+async def open_bus(
+    settings: ZenohSettings, loop: asyncio.AbstractEventLoop | None = None
+) -> ZenohBus:
+    """A `ZenohBus` opened on a worker thread (opening a session can take a while: scouting,
+    TLS handshakes), its callbacks bridged to `loop` (default: the running one)."""
+    loop = loop or asyncio.get_running_loop()
+    return await asyncio.to_thread(ZenohBus, settings, loop)
 
 
 def endpoints(values: Sequence[str]) -> tuple[str, ...]:
