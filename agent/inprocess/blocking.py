@@ -42,6 +42,16 @@ LOOK_S = 0.001  # a callback shorter than this in real time cannot have held the
 SCHEDSTAT = "/proc/thread-self/schedstat"  # "cpu_ns run_delay_ns timeslices" of this thread
 
 
+class _Fd:
+    """A raw descriptor closed when the last reference goes: with its thread's locals."""
+
+    def __init__(self, fd: int) -> None:
+        self.fd = fd
+
+    def __del__(self) -> None:
+        os.close(self.fd)
+
+
 class _Thread(threading.local):
     """Per thread: its schedstat file (opened by the thread itself) and its time in the GC."""
 
@@ -50,9 +60,9 @@ class _Thread(threading.local):
         self.gc_started_s = 0.0
         self.fd = -1
         try:
-            self.file = open(SCHEDSTAT, "rb", buffering=0)  # noqa: SIM115  (closed with the thread)
-            int(os.pread(self.file.fileno(), 64, 0).split()[1])
-            self.fd = self.file.fileno()
+            self.holder = _Fd(os.open(SCHEDSTAT, os.O_RDONLY))
+            int(os.pread(self.holder.fd, 64, 0).split()[1])
+            self.fd = self.holder.fd
         except (OSError, IndexError, ValueError):
             pass
 
