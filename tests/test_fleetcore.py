@@ -62,10 +62,11 @@ def random_mission(rng: np.random.Generator) -> Mission:
     )
 
 
-def fly_both(mission: Mission, rng: np.random.Generator, ticks: int):
+def fly_both(mission: Mission, rng: np.random.Generator, ticks: int, lose: bool = False):
     """Fly the scalar coordinators and the vectorised fleet on the same positions and the same
     deliveries (random loss, random delays so samples arrive out of order, some absurd ones),
-    comparing every tick."""
+    comparing every tick. `lose`: from random ticks on, random receivers hold random
+    in-neighbours lost (left out of the consensus)."""
     ids = mission.ids
     fp = FleetParams.from_mission(mission)
     coords = [VehicleCoordinator(mission, i) for i in ids]
@@ -84,6 +85,8 @@ def fly_both(mission: Mission, rng: np.random.Generator, ticks: int):
     dt = 1.0 / mission.rate_hz
     fired = 0
     bias = rng.normal(0, 3.0, (len(ids), 3))  # some vehicles lag, some lead: events
+    lost_from = np.where(rng.random(fp.recv.size) < 0.5, rng.integers(0, ticks, fp.recv.size),
+                         ticks + 1) if lose else np.full(fp.recv.size, ticks + 1)  # fmt: skip
     for k in range(ticks):
         t = k * dt + float(rng.uniform(0, 0.3 * dt))
         now = [p for p in pending if p[0] <= k]
@@ -100,12 +103,14 @@ def fly_both(mission: Mission, rng: np.random.Generator, ticks: int):
             fields[:, 2],
             fields[:, 3],
         )
-        state, tick = fleet_step(fp, state, t, pos, rx)
+        lost = lost_from <= k
+        state, tick = fleet_step(fp, state, t, pos, rx, lost if lose else None)
         deriv = (fp.trajectories.velocity(state.gamma), fp.trajectories.acceleration(state.gamma))
         scale = 1.0 + sum(np.abs(d).max(axis=1) for d in deriv)
         for n, c in enumerate(coords):
             inbox = [s for _, e, s in now if fp.recv[e] == n]
-            ref = c.step(t, pos[n], inbox)
+            ref = c.step(t, pos[n], inbox, {ids[fp.send[e]] for e in fp.edges_of_receiver(n)
+                                             if lost[e]})  # fmt: skip
             for name in ("gamma", "gamma_dot", "gamma_ddot", "alpha", "self_error", "e_pf_m"):
                 assert abs(getattr(tick, name)[n] - getattr(ref, name)) <= 1e-12, name
             assert tick.gamma_dot_d == ref.gamma_dot_d and tick.h == ref.h
@@ -124,6 +129,8 @@ def fly_both(mission: Mission, rng: np.random.Generator, ticks: int):
             np.testing.assert_allclose(tick.e_pf_enu_m[n], ref.e_pf_enu_m, rtol=0, atol=1e-12)
             est = [tick.gamma_hat[e] for e in fp.edges_of_receiver(n)]
             np.testing.assert_allclose(est, [x.gamma_hat for x in ref.neighbours], atol=1e-12)
+            assert [bool(lost[e]) for e in fp.edges_of_receiver(n)] == [
+                x.lost for x in ref.neighbours]
             if ref.event is not None:
                 fired += 1
                 publish(ref.event, k)
@@ -138,6 +145,16 @@ def test_vectorised_step_equals_the_scalar_reference_on_random_missions(seed):
     ticks = int(mission.duration_s * mission.rate_hz * 1.2)  # past arrival
     fired, _ = fly_both(mission, rng, ticks)
     assert fired > 0  # the trigger fired, so events, estimates and resets were all compared
+
+
+@settings(max_examples=25, deadline=None, derandomize=True)
+@given(st.integers(0, 2**32 - 1))
+def test_both_forms_leave_lost_neighbours_out_of_the_consensus_alike(seed):
+    rng = np.random.default_rng(seed)
+    mission = random_mission(rng)
+    ticks = int(mission.duration_s * mission.rate_hz * 1.2)
+    fired, _ = fly_both(mission, rng, ticks, lose=True)
+    assert fired > 0
 
 
 @settings(max_examples=50, deadline=None, derandomize=True)

@@ -23,9 +23,11 @@ Public API (pure: no clock, no I/O; the runtime and `cpf simulate` call exactly 
     Sample(vehicle_id, seq, t_s, gamma, gamma_dot)           what goes on the wire
     CoordinatorParams.from_mission(mission, vehicle_id, keepalive=None)   (None: the mission's)
     coordinator_start(params, t_s) -> (CoordinatorState, Sample)      the initial transmission
-    coordinator_step(params, state, t_s, pos_enu_m, received) -> (CoordinatorState, Tick)
+    coordinator_step(params, state, t_s, pos_enu_m, received, lost=()) -> (CoordinatorState, Tick)
+        lost: in-neighbours no longer flying the mission (dead, silent, aborted:
+        `agent.runtime.liveness`): left out of the consensus term, their γ̂ reported as NaN
     VehicleCoordinator(mission, vehicle_id, keepalive=...): .start(t_s) -> Sample,
-        .step(t_s, pos_enu_m, received: Iterable[Sample]) -> Tick, .state, .params
+        .step(t_s, pos_enu_m, received: Iterable[Sample], lost=()) -> Tick, .state, .params
     vehicle_trajectory(mission, vehicle_id) -> Bezier
     alpha_bar(k_pf, eta, pd_dot_enu_m_s, e_pf_enu_m) -> float
     threshold(trigger, t_s) -> h(t)
@@ -36,7 +38,7 @@ The class only holds a CoordinatorState and calls the functions, so both agree e
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Collection, Iterable
 from dataclasses import dataclass, replace
 from typing import NamedTuple
 
@@ -64,6 +66,7 @@ class NeighbourEstimate(NamedTuple):
     gamma_dot_hat: float
     sample_t_s: float  # time of the sample it is propagated from
     heard: bool  # False while it is still the mission's initial condition
+    lost: bool = False  # left out of the consensus (γ̂, γ̂̇ NaN): no longer flying the mission
 
 
 @dataclass(frozen=True)
@@ -244,8 +247,10 @@ def coordinator_step(
     t_s: float,
     pos_enu_m: np.ndarray,
     received: Iterable[Sample] = (),
+    lost: Collection[int] = (),
 ) -> tuple[CoordinatorState, Tick]:
-    """Advance to mission time `t_s` (≥ the previous tick) with the vehicle at `pos_enu_m`."""
+    """Advance to mission time `t_s` (≥ the previous tick) with the vehicle at `pos_enu_m`;
+    the in-neighbours in `lost` are left out of the consensus term."""
     t_s = float(t_s)
     if t_s < state.t_s:
         raise ValueError(f"coordinator time went backwards: {t_s} < {state.t_s}")
@@ -268,8 +273,12 @@ def coordinator_step(
     coupling = 0.0
     for s, old in zip(held, state.held, strict=True):
         gh, gdh = estimate(params, s, t_s)
-        estimates.append(NeighbourEstimate(s.vehicle_id, gh, gdh, s.t_s, s.seq >= 0))
-        coupling += gamma - gh
+        if s.vehicle_id in lost:
+            estimates.append(NeighbourEstimate(s.vehicle_id, math.nan, math.nan, s.t_s,
+                                               s.seq >= 0, True))  # fmt: skip
+        else:
+            estimates.append(NeighbourEstimate(s.vehicle_id, gh, gdh, s.t_s, s.seq >= 0))
+            coupling += gamma - gh
         if s is not old and ka_params.missed(abs(gh - estimate(params, old, t_s)[0]), h):
             loss_seen, misses = t_s, misses + 1
 
@@ -368,9 +377,11 @@ class VehicleCoordinator:
         return sample
 
     def step(
-        self, t_s: float, pos_enu_m: np.ndarray, received: Iterable[Sample] = ()
-    ) -> Tick:
+        self, t_s: float, pos_enu_m: np.ndarray, received: Iterable[Sample] = (),
+        lost: Collection[int] = (),
+    ) -> Tick:  # fmt: skip
         if self.state is None:
             raise RuntimeError("VehicleCoordinator.step called before start")
-        self.state, tick = coordinator_step(self.params, self.state, t_s, pos_enu_m, received)
+        self.state, tick = coordinator_step(self.params, self.state, t_s, pos_enu_m, received,
+                                            lost)  # fmt: skip
         return tick

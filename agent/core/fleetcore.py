@@ -20,8 +20,9 @@ keepalive` says who, with (ka_seq, own_t_s, own_gamma, own_gamma_dot) of the new
 Public API (pure):
     FleetParams.from_mission(mission, keepalive=None)   (None: the mission's schedule)
     fleet_start(params, t_s) -> FleetState        (every vehicle's initial transmission is seq 0)
-    fleet_step(params, state, t_s, pos_enu_m (N, 3), received: Received | None)
-        -> (FleetState, FleetTick)
+    fleet_step(params, state, t_s, pos_enu_m (N, 3), received: Received | None, lost=None)
+        -> (FleetState, FleetTick)     lost: (E,) bool, edges whose sender the receiver holds
+        lost (`coordinator_step`'s `lost`): out of the consensus, γ̂ NaN
     propagate_many(pace, b, x0, v0, t0_s, t1_s, u=0.0) -> (x1, v1)    arrays, as pace.propagate
     BezierStack (agent.core.bezierstack): the N trajectories evaluated at once
 """
@@ -287,6 +288,7 @@ def fleet_step(
     t_s: float,
     pos_enu_m: np.ndarray,
     received: Received | None = None,
+    lost: np.ndarray | None = None,
 ) -> tuple[FleetState, FleetTick]:
     """Advance every vehicle to mission time `t_s` (≥ the previous tick), at `pos_enu_m`."""
     t_s = float(t_s)
@@ -337,7 +339,11 @@ def fleet_step(
                 loss_seen, misses = loss_seen.copy(), misses + np.bincount(rc[miss], minlength=n)
                 loss_seen[rc[miss]] = t_s
                 seen = True
-    coupling = np.bincount(params.recv, weights=gamma[params.recv] - gh, minlength=params.n)
+    diff = gamma[params.recv] - gh
+    if lost is not None:  # + 0.0 for a lost edge: the scalar sum without its term, exactly
+        diff, gh, gdh = (np.where(lost, 0.0, diff), np.where(lost, math.nan, gh),
+                         np.where(lost, math.nan, gdh))  # fmt: skip
+    coupling = np.bincount(params.recv, weights=diff, minlength=params.n)
 
     pd, pd_dot, pd_ddot = params.trajectories.all(gamma)
     e_pf = np.asarray(pos_enu_m, dtype=float) - pd
