@@ -3,7 +3,8 @@ transition table.
 
     CONNECT → HEALTH → ARM → TAKEOFF → STAGING → READY → COORDINATING → ARRIVED → LAND → DONE
     HEALTH ──(already armed and in the air)──→ STAGING
-    any phase but DONE ──(operator, safety limit, link, stall, shutdown, vehicle, error)──→ ABORT
+    any phase but DONE ──(operator, safety limit, link, stall, shutdown, vehicle, error,
+                         fleet fault policy)──→ ABORT
     ABORT → LAND (held, now landing) → DONE;  ABORT → DONE (never flying, or left to failsafe)
 
 Each phase runs one activity that ends with an `Event`; `step(phase, event)` gives the next
@@ -45,6 +46,8 @@ class AbortKind(enum.StrEnum):
     VEHICLE = "vehicle"  # the vehicle refused a command or did not do it in time
     PREFLIGHT = "preflight"  # the plan or the autopilot's limits refused before arming
     FATAL = "fatal"  # an unexpected error
+    FLEET = "fleet"  # the fault policy: a vehicle lost and no coordinating without it
+    BUS = "bus"  # the fault policy: nothing from the fleet for faults.bus_lost_s
 
 
 class Event(enum.Enum):

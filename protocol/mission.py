@@ -125,6 +125,38 @@ class VehicleSpec:
     initial_offset_enu_m: Vec3 = key(Vector3(MAX_OFFSET_M), (0.0, 0.0, 0.0))  # staging offset
 
 
+ON_VEHICLE_LOST = ("continue", "land_all", "abort_all")
+FALLBACKS = ("land_all", "abort_all")
+
+
+@dataclass(frozen=True)
+class Faults:
+    """The fleet's fault policy, applied by every agent while COORDINATING
+    (`agent.runtime.liveness`, `agent.runtime.policy`).
+
+    A vehicle is lost when its agent's liveliness token goes (its process died), when its
+    STATUS says it aborted, or when nothing authenticated came from it for `silent_after_s`
+    (left out of the consensus until heard again; for the policy once silent for
+    `bus_lost_s`, by when it is landing by its own bus-loss rule). Then `on_vehicle_lost`:
+    "continue" coordinates with the rest while the remaining digraph has a directed spanning
+    tree and otherwise does `fallback`; "land_all" holds and lands every vehicle; "abort_all"
+    does too and also sends ABORT on the command key, so every agent and operator tool sees
+    one. The bus is lost when nothing comes from any other vehicle for `silent_after_s` (or
+    every other token goes at once): the agent goes on on its estimates for `bus_lost_s`,
+    then holds and lands. `silent_after_s` must exceed the agents' status_period_s."""
+
+    on_vehicle_lost: str = key(
+        OneOf(ON_VEHICLE_LOST, 'expected "continue", "land_all" or "abort_all", got {got}'),
+        "continue",
+    )
+    fallback: str = key(OneOf(FALLBACKS, 'expected "land_all" or "abort_all", got {got}'),
+                        "land_all")  # fmt: skip
+    silent_after_s: float = key(Number(0.2, 30.0, "s"), 1.5)
+    bus_lost_s: float = key(Number(0.0, 120.0, "s"), 5.0)
+
+
+DEFAULT_FAULTS = Faults()
+
 _RATE_NOTE = "PX4 offboard wants > 2 Hz; the paper flies 50 Hz"
 
 
@@ -152,6 +184,7 @@ class Mission:
     envelope: Envelope = key(  # what the airframe can fly (protocol.envelope)
         Table(Envelope, hint_optional=True), DEFAULT_ENVELOPE
     )
+    faults: Faults = key(Table(Faults, hint_optional=True), DEFAULT_FAULTS)  # fault policy
     mission_id: int = field(default=0, compare=False)
 
     @property

@@ -13,6 +13,8 @@ Public API:
     has_spanning_tree(n, edges) -> bool,   spanning_tree_roots(n, edges) -> list of ids
     strongly_connected(n, edges) -> bool
     disagreement_rate(n, edges) -> min Re λ over the nonzero eigenvalues (0 if no tree)
+    remaining_has_spanning_tree(ids, edges, lost) -> bool   the digraph without `lost`
+        (the fault policy's test at run time, `agent.runtime.policy`)
 """
 
 from __future__ import annotations
@@ -80,3 +82,14 @@ def disagreement_rate(n: int, edges: Iterable[tuple[int, int]]) -> float:
     if n < 2 or not has_spanning_tree(n, edges):
         return 0.0
     return float(spectrum(reduced_laplacian(laplacian(n, edges))).real.min())
+
+
+def remaining_has_spanning_tree(
+    ids: Iterable[int], edges: Iterable[tuple[int, int]], lost: Iterable[int]
+) -> bool:
+    """Whether the digraph of the vehicles not in `lost` (and the edges between them) still
+    has a directed spanning tree; True for one vehicle left, False for none."""
+    gone = set(lost)
+    rest = tuple(i for i in ids if i not in gone)
+    kept = tuple((i, j) for i, j in edges if i not in gone and j not in gone)
+    return bool(rest) and (len(rest) == 1 or bool(_roots(rest, kept)))

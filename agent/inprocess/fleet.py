@@ -11,13 +11,17 @@ events-<id>.jsonl, the simulator's ground truth sim-truth.csv, and the report
 (`agent.report.write_report`: summary.json, figures).
 
 `InProcessFleet` is the same run for tests: build it, reach its `world`, `links`, `agents`
-and `operator` bus, add coroutines of your own (faults at chosen phases), run it.
+and `operator` bus, add coroutines of your own (faults at chosen phases), run it. Faults of
+the fleet itself: `kill(vid)` (kill -9 of one agent), `freeze(vid, seconds)` (SIGSTOP, then
+SIGCONT: each agent has its own clock, whose sleeps all wait out the pause) and
+`fail_router()` (every bus hears only itself from then on).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import math
 import signal
 import threading
 import time
@@ -38,6 +42,26 @@ from protocol.wire import OPERATOR_ID, Kind, Receiver, Sender
 from sim.config import FleetConfig
 
 log = logs.get("fleet")
+
+
+class AgentClock(VirtualClock):
+    """One agent's clock: every sleep ends no earlier than `paused_until` (`freeze`)."""
+
+    paused_until = -math.inf
+
+    async def sleep(self, seconds: float) -> None:
+        await super().sleep(seconds)
+        await self._held()
+
+    async def sleep_until(self, monotonic_s: float) -> None:
+        await super().sleep_until(monotonic_s)
+        await self._held()
+
+    async def _held(self) -> None:
+        while (left := self.paused_until - self.loop.time()) > 0:  # noqa: ASYNC110
+            await asyncio.sleep(left)  # (the pause may be extended meanwhile)
+
+
 TRUTH_RATE_HZ = 20.0  # as `cpf fleet --sim` asks the simulator (--log-rate 20)
 
 
@@ -104,6 +128,8 @@ class InProcessFleet:
         self.links: dict[int, InProcessVehicle] = {}
         self.buses: dict[int, MemoryBus] = {}
         self.agents: dict[int, Any] = {}
+        self.clocks: dict[int, AgentClock] = {}
+        self.tasks: dict[int, asyncio.Task] = {}
         self._events: list[EventLog] = []
         for k, vid in enumerate(mission.ids):
             path = out / "agents" / f"agent-{vid}.toml"
@@ -120,7 +146,8 @@ class InProcessFleet:
             self._events.append(events)
             self.links[vid] = link = InProcessVehicle(self.world, vid, self.clock)
             self.buses[vid] = bus = self.network.bus(loop)
-            self.agents[vid] = Agent(config, mission, link, bus, self.clock, events, key=key,
+            self.clocks[vid] = agent_clock = AgentClock(loop, opts.epoch_wall_s)
+            self.agents[vid] = Agent(config, mission, link, bus, agent_clock, events, key=key,
                                      auto_start=opts.auto_start, tuning=config.flight,
                                      watchdog_factory=VirtualWatchdog)  # fmt: skip
         self.operator = self.network.bus(loop)
@@ -167,8 +194,9 @@ class InProcessFleet:
         t0 = self.loop.time()
         signals = self._handle_signals()
         try:
-            tasks = [asyncio.create_task(a.run(), name=f"agent-{v}")
-                     for v, a in self.agents.items()]  # fmt: skip
+            self.tasks = {v: asyncio.create_task(a.run(), name=f"agent-{v}")
+                          for v, a in self.agents.items()}  # fmt: skip
+            tasks = list(self.tasks.values())
             side = [asyncio.create_task(c) for c in extra]
             operator = None
             if self.opts.operator:
@@ -199,6 +227,22 @@ class InProcessFleet:
         b = self.loop.blocking
         return Result(exit_codes, self.loop.time() - t0, time.perf_counter() - wall0, ready,
                       self.start_epoch_s, b.worst_s, b.worst, self.interrupted)  # fmt: skip
+
+    def kill(self, vid: int) -> None:
+        """kill -9 of agent `vid`: its bus goes (and its liveliness token), its vehicle link
+        is cut (the simulator's offboard-loss failsafe acts), its task is cancelled."""
+        self.buses[vid].close()
+        self.links[vid].cut()
+        self.tasks[vid].cancel()
+
+    def freeze(self, vid: int, seconds: float) -> None:
+        """SIGSTOP agent `vid` for `seconds`, then SIGCONT: none of its sleeps ends before
+        then (its bus callbacks still run: deliveries queue, as in the kernel)."""
+        self.clocks[vid].paused_until = self.loop.time() + seconds
+
+    def fail_router(self) -> None:
+        """kill -9 of the router: every bus hears only itself from now on."""
+        self.network.fail_router()
 
     def _handle_signals(self) -> list[signal.Signals]:
         """Ctrl-C / SIGTERM as `cpf fleet` handles them: every agent holds and lands (a

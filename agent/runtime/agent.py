@@ -13,6 +13,7 @@ accepts only what the table allows. The parts, each in its own module:
 - `guidance`: hover, go-to, descend, run-up, e_PF integral, braking (pure);
 - `start`: START negotiation while READY; `intake` and `outbox`: the bus, in and out;
 - `coordinate`: one COORDINATING/ARRIVED tick around `agent.core.coordination`, its flight log;
+- `liveness` (+ `policy`): who still flies and the bus, judged in `_check` while COORDINATING;
 - `pilot`: commands (remembered in `commanded`), the one offboard loop every offboard phase
   runs (tick, watchdog, one telemetry snapshot, checks, guidance, setpoint), the abort
   sequence (hold, then land and wait for telemetry to say landed and disarmed).
@@ -42,6 +43,7 @@ from agent.runtime.events import EventLog
 from agent.runtime.guidance import Guided
 from agent.runtime.intake import Inbox
 from agent.runtime.link import VehicleLink, VehicleRefused, VehicleState
+from agent.runtime.liveness import Liveness
 from agent.runtime.outbox import Outbox
 from agent.runtime.pilot import LAND_FAILED, Pilot, height_above_home
 from agent.runtime.preflight import autopilot_check
@@ -52,7 +54,7 @@ from protocol import keys
 from protocol.errors import LinkLost
 from protocol.frames import VehicleFrame
 from protocol.lifecycle import AbortKind, Action, Event, IllegalTransition, Phase, step, successors
-from protocol.wire import Sender
+from protocol.wire import Kind, Sender
 
 __all__ = ["EXTRA_COLUMNS", "LAND_FAILED", "Abort", "Agent", "Phase"]
 
@@ -92,6 +94,8 @@ class Agent:
             cmd_key=keys.cmd(self.mid),
         )  # fmt: skip
         self.inbox = Inbox(self.mid, self.vid, self.neighbours, self.start, clock, events, key=key)
+        abort_all = lambda: self.outbox.publish(keys.cmd(self.mid), Kind.ABORT, clock.wall_s())  # noqa: E731
+        self.liveness = Liveness(mission, self.vid, clock, events, key=key, publish_abort=abort_all)
         self.pilot = Pilot(vehicle, clock, events, config.safety, self.tuning, self.period_s,
                            self._check, watchdog_factory)  # fmt: skip
         self.stop_request: str | None = None
@@ -100,10 +104,8 @@ class Agent:
         self.ticker: Ticker | None = None  # READY's, then COORDINATING's (the final report)
         self.flight: Coordination | None = None  # from COORDINATING on
         self._alive_declared = False
-        self.run_up = guidance.vehicle_run_up(
-            self.coordinator.params, self._staging_enu(), self.tuning.run_up_accel_m_s2,
-            self.period_s,
-        )  # fmt: skip
+        self.run_up = guidance.vehicle_run_up(self.coordinator.params, self._staging_enu(),
+                                              self.tuning.run_up_accel_m_s2, self.period_s)
         self.run_up_s = self.run_up.duration_s  # 0 once skipped (a START too late for it)
         self.outcome = ""  # how the flight ended, for the final report
         self.on_ground = False  # landed and disarmed per telemetry after our LAND
@@ -192,12 +194,15 @@ class Agent:
         )  # fmt: skip
         abort, self._above_min_altitude = safety.check(snap, self.cfg.safety,
                                                        self._above_min_altitude)  # fmt: skip
+        if abort is None and self.phase is Phase.COORDINATING:
+            abort = self.liveness.check(now)  # a vehicle or the bus lost: the fault policy
         if abort is not None:
             raise abort
 
     async def run(self) -> int:
         """Fly the whole lifecycle; returns the process exit code (0 = landed as planned)."""
         self.inbox.subscribe(self.bus)
+        self.liveness.subscribe(self.bus)
         self.events.write(
             "agent_started", mission=self.mission.name, mission_id=keys.mission_segment(self.mid),
             neighbours=list(self.neighbours), url=self.cfg.mavsdk_url, auto_start=self.auto_start,
@@ -345,8 +350,10 @@ class Agent:
             run_up=self.run_up, run_up_s=self.run_up_s, tuning=self.tuning, events=self.events,
             inbox=self.inbox, vehicle=self.vehicle, log_dir=self.cfg.log_dir,
             send_event=self.outbox.send_event, send_keepalive=self.outbox.send_keepalive,
+            lost=lambda: self.liveness.excluded,
         )  # fmt: skip
         self.ticker = self.flight.ticker
+        self.liveness.begin(self.clock.monotonic_s())
 
     async def _coordinate(self) -> Outcome:
         """COORDINATING until γ reaches t_f, then ARRIVED until the hold is over."""

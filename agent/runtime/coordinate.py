@@ -2,7 +2,8 @@
 
 From t = −T (the run-up, `guidance.run_up_tick`) to t = 0 it flies the flying start; from
 t = 0: telemetry → mission frame (the newest position carried forward by its age, at most
-0.1 s) → `VehicleCoordinator.step` (in-neighbour samples taken from the inbox) → maybe publish
+0.1 s) → `VehicleCoordinator.step` (in-neighbour samples taken from the inbox; those `lost`
+returns, `liveness.Liveness.excluded`, left out of the consensus) → maybe publish
 an event → the e_PF integral correction (`guidance.pf_integral`) → after arrival the braking
 along the path's tangent (`guidance.braking_tick`) → the setpoint in local NED → one
 flight-log row (pos_*_m the measured position; loop_pos_*_m the extrapolated one the loop
@@ -13,7 +14,7 @@ longer) after it ends ARRIVED.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from pathlib import Path
 
 import numpy as np
@@ -77,6 +78,7 @@ class Coordination:
         log_dir: str | Path,
         send_event: Callable[[Sample, int], None],
         send_keepalive: Callable[[Sample, int], None],
+        lost: Callable[[], Collection[int]] = frozenset,
     ) -> None:
         from agent.flightlog import FlightLogWriter, log_path
 
@@ -95,6 +97,7 @@ class Coordination:
         self.vehicle = vehicle
         self.send_event = send_event
         self.send_keepalive = send_keepalive
+        self.lost = lost
         self.gamma = 0.0
         self.gamma_dot = 0.0
         self.last_tick: Tick | None = None
@@ -132,7 +135,7 @@ class Coordination:
         if self._first:
             self._send(self.coord.start(t_s), FLAG_INITIAL)
             sent = True
-        tick = self.coord.step(t_s, pos_enu, received)
+        tick = self.coord.step(t_s, pos_enu, received, self.lost())
         if tick.event is not None:
             self._send(tick.event, FLAG_ARRIVED if tick.arrived else 0)
             sent = True

@@ -16,7 +16,9 @@ independently lost with probability `loss` (one seeded draw per receiving bus, i
 the buses joined, only when loss > 0) and otherwise delivered `delay_s` later on the loop's
 clock (`call_later`, virtual time on `agent.inprocess.loop`). Command samples are delayed but
 never lost (Zenoh sends them reliably). A bus's own publications reach its own subscribers at
-once, as in a Zenoh session. Publish on the loop's thread.
+once, as in a Zenoh session. Publish on the loop's thread. `MemoryNetwork.fail_router()` is a
+dead router: from then on each bus hears only itself, and every bus's watchers see every
+other bus's tokens go (as a Zenoh client's remote tokens go with its router).
 """
 
 from __future__ import annotations
@@ -126,6 +128,7 @@ class MemoryNetwork:
         self.buses: list[MemoryBus] = []
         self.tokens: dict[str, int] = {}
         self.published = 0
+        self.router_failed = False
 
     def bus(self, loop: asyncio.AbstractEventLoop | None = None) -> MemoryBus:
         bus = MemoryBus(self, loop or asyncio.get_running_loop())
@@ -135,6 +138,10 @@ class MemoryNetwork:
     def carry(self, source: MemoryBus, key: str, payload: bytes) -> None:
         """One publication from `source` to every bus that subscribes to `key`."""
         self.published += 1
+        if self.router_failed:
+            if inboxes := source.matching(key):
+                source.offer(inboxes, key, payload)
+            return
         command = is_command(key)
         delay_s = self.delivery.delay_s
         for bus in self.buses:
@@ -148,6 +155,17 @@ class MemoryNetwork:
                     bus.loop.call_later(delay_s, bus.offer, inboxes, key, payload)
                 else:
                     bus.offer(inboxes, key, payload)
+
+
+    def fail_router(self) -> None:
+        """The router dies (module docstring)."""
+        self.router_failed = True
+        for bus in self.buses:
+            for key, count in self.tokens.items():
+                if count and key not in bus._own_tokens:
+                    for expr, inbox in bus._watchers:
+                        if key_matches(expr, key):
+                            inbox.offer(key, False)
 
 
 class MemoryBus:
@@ -181,6 +199,8 @@ class MemoryBus:
         self._subs.append((key_expr, _Inbox(self.loop, callback, self)))
 
     def _announce(self, key: str, alive: bool) -> None:
+        if self.network.router_failed:
+            return
         for bus in self.network.buses:
             if bus.closed:
                 continue
