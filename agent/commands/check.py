@@ -2,7 +2,8 @@
 
 Prints the Laplacian spectrum (L = Δ − A, A_ij = 1 for edge [i, j] = i receives from j), the
 slowest disagreement rate (smallest nonzero Re λ), the spectrum of Q L Qᵀ, whether the digraph
-is strongly connected, the spanning-tree roots, and warnings about the gains:
+is strongly connected, the spanning-tree roots, the fault policy (`[faults]`: and which single
+vehicle's loss would leave no spanning tree), and warnings about the gains:
   - a·λ vs b²/4: the pair (γ, γ̇) of disagreement mode λ has characteristic polynomial
     s² + b s + a λ; if b² < 4 a Re λ the mode is under-damped and coordination oscillates;
   - Remark 2 of the paper: the convergence rate grows with a/b, so a tiny a/b is slow;
@@ -32,6 +33,7 @@ from agent.core.envelope import describe, exceeded, plan_peaks
 from agent.core.flown import flown
 from agent.core.pace import PaceSchedule
 from agent.core.planner import min_pairwise_distance
+from agent.runtime.policy import describe as describe_policy
 from protocol.errors import ConfigError
 from protocol.homes import closest_homes, homes_warning
 from protocol.mission import Mission, load_mission
@@ -88,6 +90,22 @@ def warnings_for(mission: Mission) -> list[str]:
             "coordination error will be at least of that order"
         )
     return out
+
+
+def faults_report(mission: Mission) -> str:
+    """The fault policy (`[faults]`) in words, and which single vehicle's loss alone would
+    leave no directed spanning tree (the run-time test of `agent.runtime.policy`)."""
+    f = mission.faults
+    line = (f"faults: on_vehicle_lost = {f.on_vehicle_lost}, fallback = {f.fallback}, "
+            f"silent_after_s = {f.silent_after_s:g}, bus_lost_s = {f.bus_lost_s:g}: "
+            f"{describe_policy(f)}")  # fmt: skip
+    if f.on_vehicle_lost == "continue" and len(mission.ids) > 1:
+        ids, edges = mission.ids, mission.edges
+        cut = [v for v in ids if not graph.remaining_has_spanning_tree(ids, edges, [v])]
+        line += (f"\nfaults: losing any one of vehicles {cut} leaves no directed spanning tree "
+                 f"({f.fallback})" if cut else "\nfaults: the fleet can coordinate on without any "
+                 "one vehicle")  # fmt: skip
+    return line
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -179,6 +197,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"trigger: event, h(t) = {t.c1:g} + {t.c2:g}·exp(−{t.c3:g}·t) s")
     else:
         print(f"trigger: periodic at {mission.rate_hz:g} Hz")
+    print(faults_report(mission))
     if (closest := closest_homes(mission)) is not None:
         print(f"homes: under each staging point, closest vehicles {closest[0]} and {closest[1]} "
               f"{closest[2]:.1f} m apart (PX4_HOME_* per vehicle: cpf fleet MISSION --print-homes)")

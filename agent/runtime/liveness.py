@@ -128,8 +128,8 @@ class Liveness:
             new.append((j, "aborted", f"its STATUS says {phase} without arriving"))
         for j in self.others:
             silent_s = self._quiet_s(now, self.heard.get(j, -math.inf))
-            if j in self.lost or j in self.finished:
-                continue
+            if j in self.lost or j in self.finished or j in self.aborted:
+                continue  # (an aborted one is lost below, not back)
             if silent_s > f.silent_after_s + f.bus_lost_s:
                 new.append((j, "silent", f"nothing from it for {silent_s:.2f} s"))
             elif silent_s > f.silent_after_s and j not in self.silent:
