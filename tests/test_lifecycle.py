@@ -99,7 +99,8 @@ def test_codes_are_the_ones_on_the_wire_and_survive_a_status():
 
 def test_abort_kinds_keep_the_strings_of_the_event_logs():
     assert {k.value for k in AbortKind} == {
-        "operator", "safety", "link", "stall", "shutdown", "vehicle", "preflight", "fatal"
+        "operator", "safety", "link", "stall", "shutdown", "vehicle", "preflight", "fatal",
+        "fleet", "bus",
     }
     assert AbortKind("link") is AbortKind.LINK and AbortKind.LINK == "link"
 
