@@ -8,13 +8,14 @@ Every agent watches every vehicle (not just its in-neighbours, so all decide ali
 - its authenticated STATUS (own `Receiver`, independent of the intake's): phase ABORT, or
   LAND/DONE without FLAG_ARRIVED → lost, how "aborted"; a STATUS with FLAG_ARRIVED marks it
   finished (never lost: its estimate is clamped at t_f anyway);
-- silence: no STATUS for `faults.silent_after_s` → left out of the consensus
+- silence: no authenticated record (STATUS, EVENT or KEEPALIVE: under loss the keepalives
+  come densely, `agent.core.keepalive`) for `faults.silent_after_s` → left out of the consensus
   (`vehicle_silent`) until heard again (`vehicle_back`); silent for `silent_after_s +
   bus_lost_s` (by then its own agent is landing on its bus-loss rule) → lost, how "silent".
 
 A lost vehicle is one `vehicle_lost` event with the policy's action and why; anything but
 "continue" is an `Abort` of kind fleet (abort_all first publishes ABORT on the command key).
-The bus is lost when no STATUS came from any other vehicle for `silent_after_s`, or every
+The bus is lost when no record came from any other vehicle for `silent_after_s`, or every
 other token went at once (Zenoh drops a client's remote tokens when its router dies): one
 `bus_lost` event; no vehicle is judged while it lasts; heard again → `bus_back`; after
 `bus_lost_s` an `Abort` of kind bus (hold and land). With one other vehicle, its death and
@@ -33,7 +34,7 @@ from agent.runtime.clock import Clock
 from agent.runtime.safety import Abort
 from protocol import keys
 from protocol.lifecycle import AbortKind, Phase
-from protocol.wire import FLAG_ARRIVED, FLAG_HOLDING, Kind, Receiver
+from protocol.wire import FLAG_ARRIVED, FLAG_HOLDING, STATE_KINDS, Kind, Receiver
 
 GRACE_S = 0.25  # a token's loss is judged this long after it went (all gone at once: the bus)
 ENDED = (Phase.LAND, Phase.DONE)
@@ -57,7 +58,7 @@ class Liveness:
         self.others = tuple(i for i in mission.ids if i != vehicle_id)
         self.publish_abort = publish_abort
         self.rx = Receiver(mission.mission_id, key=key)
-        self.heard: dict[int, float] = {}  # last authenticated STATUS, clock monotonic
+        self.heard: dict[int, float] = {}  # last authenticated record, clock monotonic
         self.last_any = -math.inf
         self.tokens: dict[int, bool] = {}  # seen: True while declared
         self.gone_at: dict[int, float] = {}  # tokens gone, not yet judged
@@ -72,6 +73,7 @@ class Liveness:
     def subscribe(self, bus) -> None:
         bus.watch_alive(keys.all_alive(self.mid), self.on_alive)
         bus.subscribe(keys.all_status(self.mid), self.on_status)
+        bus.subscribe(keys.all_states(self.mid), self.on_state)
 
     @property
     def excluded(self) -> frozenset[int]:
@@ -88,6 +90,12 @@ class Liveness:
         elif self.tokens.get(vid):
             self.tokens[vid] = False
             self.gone_at[vid] = self.clock.monotonic_s()
+
+    def on_state(self, key: str, payload: bytes) -> None:
+        m = self.rx.accept(payload)
+        if (m is not None and m.kind in STATE_KINDS and m.sender in self.others
+                and keys.vehicle_of(key) == m.sender):  # fmt: skip
+            self.heard[m.sender] = self.last_any = self.clock.monotonic_s()
 
     def on_status(self, key: str, payload: bytes) -> None:
         m = self.rx.accept(payload)
@@ -162,19 +170,22 @@ class Liveness:
         """Whether the bus is lost now (logging `bus_lost` / `bus_back` as it changes)."""
         f = self.faults
         quiet_s = self._quiet_s(now, self.last_any)
+        live = [j for j in self.others if j not in self.finished and j not in self.lost]
+        if not live:  # nobody left to hear from: silence says nothing about the bus
+            return False
         if self.bus_lost_at is not None:
             if self.last_any > self.bus_lost_at:
                 self.events.write("bus_back", after_s=round(now - self.bus_lost_at, 3))
                 self.bus_lost_at = None
                 self.gone_at.clear()  # the tokens of the living come back with the bus
             return self.bus_lost_at is not None
-        seen = [j for j in self.others if j in self.tokens]
+        seen = [j for j in live if j in self.tokens]
         all_gone = bool(seen) and bool(self.gone_at) and not any(self.tokens[j] for j in seen)
         if quiet_s > f.silent_after_s or all_gone:
             self.bus_lost_at = now
             how = "liveliness" if all_gone and quiet_s <= f.silent_after_s else "silent"
             why = ("every other vehicle's liveliness token went at once" if how == "liveliness"
-                   else f"no STATUS from any other vehicle for {quiet_s:.2f} s")  # fmt: skip
+                   else f"nothing from any other vehicle for {quiet_s:.2f} s")  # fmt: skip
             self.events.write("bus_lost", how=how, why=why, quiet_s=round(quiet_s, 3),
                               action=f"continue on estimates for faults.bus_lost_s = "
                               f"{f.bus_lost_s:g} s, then hold and land")  # fmt: skip
