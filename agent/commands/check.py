@@ -197,7 +197,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"trigger: event, h(t) = {t.c1:g} + {t.c2:g}·exp(−{t.c3:g}·t) s")
     else:
         print(f"trigger: periodic at {mission.rate_hz:g} Hz")
-    print(faults_report(mission))
     if (closest := closest_homes(mission)) is not None:
         print(f"homes: under each staging point, closest vehicles {closest[0]} and {closest[1]} "
               f"{closest[2]:.1f} m apart (PX4_HOME_* per vehicle: cpf fleet MISSION --print-homes)")
@@ -206,6 +205,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"warning: {w}")
     if not warns:
         print("no warnings")
+    print(faults_report(mission))
     source = args.mission.name
     env_lines, problems = envelope_report(mission, source)
     print("\n".join(env_lines))

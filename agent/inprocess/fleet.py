@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import math
 import signal
 import threading
 import time
@@ -47,7 +46,7 @@ log = logs.get("fleet")
 class AgentClock(VirtualClock):
     """One agent's clock: every sleep ends no earlier than `paused_until` (`freeze`)."""
 
-    paused_until = -math.inf
+    paused_until = float("-inf")
 
     async def sleep(self, seconds: float) -> None:
         await super().sleep(seconds)

@@ -8,8 +8,8 @@ Every agent watches every vehicle (not just its in-neighbours, so all decide ali
 - its authenticated STATUS (own `Receiver`, independent of the intake's): phase ABORT, or
   LAND/DONE without FLAG_ARRIVED → lost, how "aborted"; a STATUS with FLAG_ARRIVED marks it
   finished (never lost: its estimate is clamped at t_f anyway);
-- silence: no authenticated record (STATUS, EVENT or KEEPALIVE: under loss the keepalives
-  come densely, `agent.core.keepalive`) for `faults.silent_after_s` → left out of the consensus
+- silence: no authenticated record (STATUS; from an in-neighbour also EVENT or KEEPALIVE:
+  under loss the keepalives come densely, `agent.core.keepalive`) for `faults.silent_after_s` → left out of the consensus
   (`vehicle_silent`) until heard again (`vehicle_back`); silent for `silent_after_s +
   bus_lost_s` (by then its own agent is landing on its bus-loss rule) → lost, how "silent".
 
@@ -71,9 +71,13 @@ class Liveness:
         self.action = policy.CONTINUE
 
     def subscribe(self, bus) -> None:
+        """Every token; exact keys, never wildcards (junk elsewhere never reaches us): each
+        other vehicle's status, each in-neighbour's state."""
         bus.watch_alive(keys.all_alive(self.mid), self.on_alive)
-        bus.subscribe(keys.all_status(self.mid), self.on_status)
-        bus.subscribe(keys.all_states(self.mid), self.on_state)
+        for j in self.others:
+            bus.subscribe(keys.status(self.mid, j), self.on_status)
+        for j in sorted(self.neighbours):
+            bus.subscribe(keys.state(self.mid, j), self.on_state)
 
     @property
     def excluded(self) -> frozenset[int]:
