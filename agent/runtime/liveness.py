@@ -10,8 +10,9 @@ Every agent watches every vehicle (not just its in-neighbours, so all decide ali
   finished (never lost: its estimate is clamped at t_f anyway);
 - silence: no authenticated record (STATUS; from an in-neighbour also EVENT or KEEPALIVE,
   which come densely under loss, `agent.core.keepalive`) for `faults.silent_after_s` → left
-  out of the consensus (`vehicle_silent`) until heard again (`vehicle_back`); silent for `silent_after_s +
-  bus_lost_s` (by then its own agent is landing on its bus-loss rule) → lost, how "silent".
+  out of the consensus (`vehicle_silent`) until heard again (`vehicle_back`); silent for
+  `silent_after_s + bus_lost_s` (by then its own agent is landing on its bus-loss rule) → lost,
+  how "silent".
 
 A lost vehicle is one `vehicle_lost` event with the policy's action and why; anything but
 "continue" is an `Abort` of kind fleet (abort_all first publishes ABORT on the command key).
