@@ -45,16 +45,21 @@ def test_a_frozen_agent_is_marked_silent_within_the_window_and_left_out(tmp_path
         assert silent["vehicle"] == 1 and silent["in_neighbour"]
         # The last STATUS before the freeze is at most a status period old at the freeze.
         assert silent["t_s"] - t_stop <= faults.silent_after_s + 1.0 + 0.05
-        rows = estimates(tmp_path, vid, 1)
-        assert t_stop - 0.05 <= used_until(rows) < silent["t_s"]  # γ̂_1 NaN from then on
-        assert all(math.isnan(g) for t, g in rows if t >= silent["t_s"])
     # After SIGCONT vehicle 1's watchdog has held it: it aborts, and without the leader the
-    # star has no spanning tree: the others land (the default fallback).
+    # star has no spanning tree: the others land (the default fallback). Its first STATUS
+    # after SIGCONT may still say COORDINATING (its checks have not run yet): back, briefly.
     assert aborts(tmp_path, 1)[0]["kind"] == "stall"
     for vid in (2, 3):
+        (silent,) = events(tmp_path, vid, "vehicle_silent")
         (lost,) = events(tmp_path, vid, "vehicle_lost")
         assert lost["vehicle"] == 1 and lost["how"] == "aborted" and lost["action"] == "land_all"
-        assert not events(tmp_path, vid, "vehicle_back")
+        back = [e["t_s"] for e in events(tmp_path, vid, "vehicle_back")]
+        assert all(t_stop + 2.0 - 0.05 <= t <= lost["t_s"] for t in back)
+        rows = estimates(tmp_path, vid, 1)
+        until = min(back) if back else lost["t_s"]
+        assert all(math.isnan(g) for t, g in rows if silent["t_s"] <= t < until)  # left out
+        assert all(math.isnan(g) for t, g in rows if t >= lost["t_s"])  # and for good
+        assert t_stop - 0.05 <= used_until([r for r in rows if r[0] < until]) < silent["t_s"]
     assert all(on_ground_in_the_simulator(fleet, 0.0).values())
 
 

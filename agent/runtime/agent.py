@@ -54,7 +54,7 @@ from protocol import keys
 from protocol.errors import LinkLost
 from protocol.frames import VehicleFrame
 from protocol.lifecycle import AbortKind, Action, Event, IllegalTransition, Phase, step, successors
-from protocol.wire import Kind, Sender
+from protocol.wire import Sender
 
 __all__ = ["EXTRA_COLUMNS", "LAND_FAILED", "Abort", "Agent", "Phase"]
 
@@ -94,8 +94,7 @@ class Agent:
             cmd_key=keys.cmd(self.mid),
         )  # fmt: skip
         self.inbox = Inbox(self.mid, self.vid, self.neighbours, self.start, clock, events, key=key)
-        abort_all = lambda: self.outbox.publish(keys.cmd(self.mid), Kind.ABORT, clock.wall_s())  # noqa: E731
-        self.liveness = Liveness(mission, self.vid, clock, events, key=key, publish_abort=abort_all)
+        self.liveness = Liveness(mission, self.vid, clock, events, key=key, outbox=self.outbox)
         self.pilot = Pilot(vehicle, clock, events, config.safety, self.tuning, self.period_s,
                            self._check, watchdog_factory)  # fmt: skip
         self.stop_request: str | None = None
@@ -194,8 +193,8 @@ class Agent:
         )  # fmt: skip
         abort, self._above_min_altitude = safety.check(snap, self.cfg.safety,
                                                        self._above_min_altitude)  # fmt: skip
-        if abort is None and self.phase is Phase.COORDINATING:
-            abort = self.liveness.check(now)  # a vehicle or the bus lost: the fault policy
+        if abort is None and self.phase is Phase.COORDINATING:  # a vehicle or the bus lost?
+            abort = self.liveness.check(now)
         if abort is not None:
             raise abort
 

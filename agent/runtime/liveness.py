@@ -27,7 +27,6 @@ the router's look the same and count as the bus. Bus callbacks record the clock'
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from typing import Any
 
 from agent.runtime import policy
@@ -50,14 +49,14 @@ class Liveness:
         events: Any,  # agent.runtime.events.EventLog
         *,
         key: bytes | None = None,
-        publish_abort: Callable[[], None] = lambda: None,
+        outbox: Any = None,  # agent.runtime.outbox.Outbox: abort_all's ABORT goes out on it
     ) -> None:
         self.faults = mission.faults
         self.mid, self.vid, self.clock, self.events = mission.mission_id, vehicle_id, clock, events
         self.ids, self.edges = mission.ids, mission.edges
         self.neighbours = frozenset(mission.in_neighbours(vehicle_id))
         self.others = tuple(i for i in mission.ids if i != vehicle_id)
-        self.publish_abort = publish_abort
+        self.outbox = outbox
         self.rx = Receiver(mission.mission_id, key=key)
         self.heard: dict[int, float] = {}  # last authenticated record, clock monotonic
         self.last_any = -math.inf
@@ -166,8 +165,8 @@ class Liveness:
             self.events.write("vehicle_lost", vehicle=j, how=how, in_neighbour=j in self.neighbours,
                               what=what, action=decision.action, why=decision.why)  # fmt: skip
             if decision.action != policy.CONTINUE:
-                if decision.action == "abort_all":
-                    self.publish_abort()
+                if decision.action == "abort_all" and self.outbox is not None:
+                    self.outbox.publish(keys.cmd(self.mid), Kind.ABORT, self.clock.wall_s())
                 return Abort(AbortKind.FLEET, f"vehicle {j} lost ({how}): {decision.why}")
         return None
 
