@@ -57,9 +57,10 @@ def test_a_frozen_agent_is_marked_silent_within_the_window_and_left_out(tmp_path
         assert all(t_stop + 2.0 - 0.05 <= t <= lost["t_s"] for t in back)
         rows = estimates(tmp_path, vid, 1)
         until = min(back) if back else lost["t_s"]
-        assert all(math.isnan(g) for t, g in rows if silent["t_s"] <= t < until)  # left out
-        assert all(math.isnan(g) for t, g in rows if t >= lost["t_s"])  # and for good
-        assert t_stop - 0.05 <= used_until([r for r in rows if r[0] < until]) < silent["t_s"]
+        # (an event carries the mission time of the tick before the check that wrote it)
+        assert all(math.isnan(g) for t, g in rows if silent["t_s"] < t < until)  # left out
+        assert all(math.isnan(g) for t, g in rows if t > lost["t_s"])  # and for good
+        assert t_stop - 0.05 <= used_until([r for r in rows if r[0] < until]) <= silent["t_s"]
     assert all(on_ground_in_the_simulator(fleet, 0.0).values())
 
 
@@ -73,7 +74,7 @@ def test_a_neighbour_silent_for_a_moment_is_left_out_then_taken_back(tmp_path):
         assert silent["vehicle"] == back["vehicle"] == 1
         assert t_stop < silent["t_s"] < back["t_s"] <= t_stop + 2.5 + 0.1
         rows = estimates(tmp_path, vid, 1)
-        gap = [g for t, g in rows if silent["t_s"] <= t < back["t_s"]]
+        gap = [g for t, g in rows if silent["t_s"] < t < back["t_s"]]
         assert gap and all(math.isnan(g) for g in gap)
         assert not math.isnan(rows[-1][1])  # used again
         assert not events(tmp_path, vid, "vehicle_lost") and not aborts(tmp_path, vid)
