@@ -89,7 +89,7 @@ def propagate_many(pace: PaceSchedule, b, x0, v0, t0_s, t1_s: float, u=0.0):
     # Lanes past their last segment compute garbage, unused; so may the back lanes.
     with np.errstate(all="ignore") if passes > 1 or some_back else contextlib.nullcontext():
         for j in range(passes):
-            k = k0 if j == 0 else np.minimum(k0 + j, top)
+            k = k0 if j == 0 else np.minimum(k0 + j, top)  # type: ignore[assignment]  # int, then per lane
             a = t0 if j == 0 else starts[k]
             c = np.where(k == k1, t1, ends[k]) if passes > 1 else t1
             sl = slope[k] if ramps else 0.0
@@ -390,7 +390,7 @@ def fleet_step(
         vel, acc = np.where(keep, 0.0, vel), np.where(keep, 0.0, acc)
     new_state = FleetState(
         t_s, gamma, gamma_dot, u, arrived, seq,
-        *own, *held, stale, bad, ka_t, ka_seq, loss_seen, misses, ka_check,
+        *own, *held, stale, bad, ka_t, ka_seq, loss_seen, misses, ka_check,  # type: ignore[call-arg]
     )  # fmt: skip
     tick = FleetTick(
         t_s, gamma, gamma_dot, gamma_ddot, gamma_dot_d, alpha, e_pf,
