@@ -38,13 +38,14 @@ landed and disarmed or not known to be), and exits 1 unless every vehicle comple
 not hold a previous run (summary, flight logs, figures): it is refused, or moved into
 DIR/previous-<time>/ with `--force`; nothing is deleted.
 
-Failures: if any agent exits with a failure code, or the simulator or router exits, during the
-flight, the fleet publishes ABORT (the agents hold, then land; repeated until every running
-agent says it holds or lands, at most 5 s), waits up to 60 s for them, stops everything by PID
-and exits 1 with one line naming the dead process and its exit code, then the line per vehicle.
-An agent that dies or freezes mid-flight leaves an orphan: the fleet lands it over its
+Failures: an agent that dies or freezes mid-flight leaves an orphan: the fleet lands it over its
 autopilot's ground-station MAVLink link and follows it until telemetry says landed and
-disarmed (`agent.fleetgcs`); the final lines say what telemetry showed.
+disarmed (`agent.fleetgcs`); the others follow the mission's [faults] policy themselves; the
+fleet waits for them and exits 1 naming the dead agent. If the simulator or router
+exits during the flight, the fleet publishes ABORT (the agents hold, then land; repeated until
+every running agent says it holds or lands, at most 5 s), waits up to 60 s for them, stops
+everything by PID and exits 1 with one line naming the dead process and its exit code. Then
+one line per vehicle says what telemetry showed.
 Ctrl-C / SIGTERM: the agents are told to hold and land (SIGTERM), the rest stops after them;
 signals stay handled until every child is gone, and a second Ctrl-C no longer waits for the
 landing (SIGTERM to every child, SIGKILL 5 s later).
@@ -228,6 +229,7 @@ async def fly_fleet(
             flight_deadline = time.monotonic() + args.start_in_s + 2 * mission.duration_s + 120.0
             watched = list(sup.children)
             frozen: dict[int, str] = {}
+            lost_agents: list[str] = []  # agents that died mid-flight (their orphans landed)
             while any(c.running() for c in agents.values()):
                 what, got = await first_of(
                     min(1.0, flight_deadline - time.monotonic()),
@@ -243,7 +245,16 @@ async def fly_fleet(
                         agents[vid].signal(signal.SIGKILL)
                 elif what == "exited":
                     child: Child = got
-                    if failed(child):
+                    if failed(child) and child.is_agent():
+                        # Its orphan is landed here; the others follow the [faults] policy.
+                        vid, policy = int(child.name[6:]), mission.faults.on_vehicle_lost
+                        lost_agents.append(died(child))
+                        why = frozen.get(vid, f"died (exit code {child.returncode})")
+                        if ground is not None:
+                            ground.land(vid, why)
+                        watched.remove(child)
+                        log.warning(f"{died(child)}; the others follow on_vehicle_lost = {policy}")
+                    elif failed(child):
                         start.cancel()
                         for vid, c in agents.items():
                             if not c.running() and c.returncode != 0:
@@ -259,6 +270,8 @@ async def fly_fleet(
                 else:
                     raise CpfError("the flight did not end in time; landing every vehicle")
             start.cancel()
+            if lost_agents:
+                raise CpfError(f"during the flight: {'; '.join(lost_agents)}")
             if not args.quiet and not stop.is_set():
                 codes = ", ".join(f"{v}:{c.returncode}" for v, c in agents.items())
                 log.info(f"every agent finished (exit codes {codes})")

@@ -18,6 +18,7 @@ import pytest
 from agent_util import gone
 
 from agent.fleet import CPF, Progress, prepare
+from agent.runtime.events import read_events
 from protocol.errors import ConfigError
 from protocol.lifecycle import Phase
 from protocol.mission import load_mission
@@ -157,7 +158,7 @@ def _stop(proc) -> None:
 
 
 @pytest.mark.e2e
-def test_agent_killed_mid_flight_aborts_the_rest_and_fails(tmp_path):
+def test_agent_killed_mid_flight_is_landed_and_the_rest_follow_the_policy(tmp_path):
     out = tmp_path / "fleet"
     proc, pids = _start_fleet(out)
     try:
@@ -173,7 +174,8 @@ def test_agent_killed_mid_flight_aborts_the_rest_and_fails(tmp_path):
     finally:
         _stop(proc)
     assert f"agent-1 (pid {victim}) exited with -9" in rest
-    assert "ABORT sent" in rest
+    assert "ABORT sent" not in rest  # the survivor decides by the mission's [faults] policy
+    assert "the others follow on_vehicle_lost = continue" in rest
     assert "Traceback" not in rest
     # The last lines say per vehicle what telemetry showed, never "the others landed": the
     # orphan was landed by the fleet over its ground-station link, within 60 s of the kill.
@@ -196,6 +198,10 @@ def test_agent_killed_mid_flight_aborts_the_rest_and_fails(tmp_path):
     assert all(gone(pid) for pid in pids)
     survivor = _transitions(out, 2)
     assert survivor[-3:] == ["ABORT", "LAND", "DONE"]  # held, then landed, not flown on
+    # Its only neighbour gone, it cannot tell the neighbour's death from the bus's: it flew on
+    # its estimates for bus_lost_s, then held and landed (agent.runtime.liveness).
+    events = read_events(out / "events-2.jsonl")
+    assert any(e["event"] in ("vehicle_lost", "bus_lost") for e in events)
 
 
 @pytest.mark.e2e
