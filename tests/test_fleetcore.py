@@ -62,6 +62,14 @@ def random_mission(rng: np.random.Generator) -> Mission:
     )
 
 
+def assert_within(mine, theirs, atol, what: str) -> None:
+    """np.testing.assert_allclose(mine, theirs, rtol=0, atol=atol), at a fraction of its cost:
+    it is called about 20 000 times per mission, and its own bookkeeping dominated the test."""
+    diff = np.abs(np.subtract(mine, theirs, dtype=float))
+    if diff.size and not (np.isfinite(diff).all() and (diff <= atol).all()):
+        np.testing.assert_allclose(mine, theirs, rtol=0, atol=atol, err_msg=what)
+
+
 def fly_both(mission: Mission, rng: np.random.Generator, ticks: int):
     """Fly the scalar coordinators and the vectorised fleet on the same positions and the same
     deliveries (random loss, random delays so samples arrive out of order, some absurd ones),
@@ -115,15 +123,16 @@ def fly_both(mission: Mission, rng: np.random.Generator, ticks: int):
             assert tick.ignored_malformed[n] == ref.ignored_malformed
             sp = ref.setpoint
             # The chain rule multiplies γ's terms by the path's derivatives (tens of m/s here).
-            for mine, theirs in (
-                (tick.sp_pos_enu_m, sp.pos_enu_m),
-                (tick.sp_vel_enu_m_s, sp.vel_enu_m_s),
-                (tick.sp_acc_enu_m_s2, sp.acc_enu_m_s2),
+            for what, mine, theirs in (
+                ("sp_pos_enu_m", tick.sp_pos_enu_m, sp.pos_enu_m),
+                ("sp_vel_enu_m_s", tick.sp_vel_enu_m_s, sp.vel_enu_m_s),
+                ("sp_acc_enu_m_s2", tick.sp_acc_enu_m_s2, sp.acc_enu_m_s2),
             ):
-                np.testing.assert_allclose(mine[n], theirs, rtol=0, atol=1e-12 * scale[n])
-            np.testing.assert_allclose(tick.e_pf_enu_m[n], ref.e_pf_enu_m, rtol=0, atol=1e-12)
+                assert_within(mine[n], theirs, 1e-12 * scale[n], what)
+            assert_within(tick.e_pf_enu_m[n], ref.e_pf_enu_m, 1e-12, "e_pf_enu_m")
             est = [tick.gamma_hat[e] for e in fp.edges_of_receiver(n)]
-            np.testing.assert_allclose(est, [x.gamma_hat for x in ref.neighbours], atol=1e-12)
+            assert len(est) == len(ref.neighbours)
+            assert_within(est, [x.gamma_hat for x in ref.neighbours], 1e-12, "gamma_hat")
             if ref.event is not None:
                 fired += 1
                 publish(ref.event, k)

@@ -152,7 +152,10 @@ def test_negative_seed_is_a_one_line_error(tmp_path, command):
 
 def test_plan_the_envelope_cannot_hold_is_refused_naming_vehicle_and_figure(tmp_path):
     # 20 m across and 40 m forward in 12 s: 3.7 m/s at the least; an envelope of 3 m/s cannot.
-    spec = SPEC.format(sep=6.0) + "\n[envelope]\nmax_speed_h_m_s = 3.0\n"
+    # Degree 4 (plan.degree) gives up on it four times sooner than the default 7, with the
+    # same refusal.
+    spec = SPEC.format(sep=6.0).replace("seed = 2", "seed = 2\ndegree = 4")
+    spec += "\n[envelope]\nmax_speed_h_m_s = 3.0\n"
     out = tmp_path / "swap.toml"
     proc = cpf("plan", str(write(tmp_path, spec)), "--out", str(out))
     assert proc.returncode == 2 and not out.exists()

@@ -57,8 +57,11 @@ def test_same_seed_same_plan():
 
 
 def test_infeasible_speed_limit_is_reported_not_hidden():
-    # 60 m in 15 s needs at least 4 m/s on average: a 2 m/s limit cannot be met.
-    req = crossing_request(max_speed_m_s=2.0)
+    # Two vehicles of the crossing (they still have to keep apart): 72 m in 15 s needs at least
+    # 4.8 m/s on average, so a 2 m/s limit cannot be met. (All four take SLSQP ten times longer
+    # to give up, for the same answer.)
+    two = crossing_request().starts_enu_m[:2], crossing_request().ends_enu_m[:2]
+    req = crossing_request(starts_enu_m=two[0], ends_enu_m=two[1], max_speed_m_s=2.0)
     result = plan(req)
     assert not result.converged or result.max_speed_m_s > req.max_speed_m_s * 1.01
 
