@@ -1,13 +1,22 @@
-"""Shared helpers: small missions built in code, and the bundled test mission."""
+"""Shared helpers: small missions built in code, and the bundled test mission; how the suite
+runs side by side (`scripts/test` runs it under pytest-xdist) and hypothesis's settings."""
 
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
 
 from protocol.frames import Geodetic
 from protocol.mission import Gains, Mission, PaceSpec, PaceStep, Trigger, VehicleSpec
 
 MISSIONS = Path(__file__).parent / "missions"
+
+# Every property test the same on every run and every worker (the project's rule: seeds for
+# every random choice), and no per-example deadline: on a loaded 2-core machine with four
+# workers an example can take longer than hypothesis's 200 ms without anything being wrong.
+# A test's own @settings (max_examples, ...) still applies on top.
+settings.register_profile("cpf", derandomize=True, deadline=None, database=None)
+settings.load_profile("cpf")
 
 
 def line_mission(
@@ -49,3 +58,57 @@ def line_mission(
 @pytest.fixture
 def five_mission_path() -> Path:
     return MISSIONS / "five.toml"
+
+
+# Under xdist (`--dist loadgroup`) each test is its own unit of work, handed to whichever
+# worker is free, except that tests sharing a module- or session-scoped fixture (one flight,
+# one simulator, one PKI) stay on one worker, so the fixture is set up once. Units go out in
+# the order below: the longest first, so the run does not end waiting for one that started last.
+# Each worker is handed its next unit before it finishes the current one, so the second round
+# is made of the cheapest tests: none waits long behind a long one.
+LONGEST_FIRST = ("tests/test_fleet_e2e.py::test_fleet_flies_the_paper_mission",)
+
+
+def _shared_fixture_group(item: pytest.Item) -> str | None:
+    info = getattr(item, "_fixtureinfo", None)
+    for name in getattr(item, "fixturenames", ()):
+        for fixturedef in (info.name2fixturedefs.get(name, ()) if info else ()):
+            if fixturedef.scope in ("module", "package", "session") and fixturedef.baseid:
+                return item.nodeid.split("::", 1)[0]  # the module's path
+    return None
+
+
+def _rank(item: pytest.Item) -> int:
+    for k, nodeid in enumerate(LONGEST_FIRST):
+        if item.nodeid.startswith(nodeid):
+            return k
+    if item.get_closest_marker("e2e"):
+        return len(LONGEST_FIRST)
+    if item.get_closest_marker("integration"):
+        return len(LONGEST_FIRST) + 1
+    return len(LONGEST_FIRST) + 2
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    workers = int(getattr(config, "workerinput", {}).get("workercount", 0))
+    if not workers:
+        return  # one process (`-n 0`, plain pytest): the files' own order
+    rank: dict[str, int] = {}
+    for item in items:
+        group = _shared_fixture_group(item)
+        if group is not None and not item.get_closest_marker("xdist_group"):
+            item.add_marker(pytest.mark.xdist_group(group))
+        unit = group or item.nodeid
+        rank[unit] = min(rank.get(unit, 99), _rank(item))
+
+    def unit_of(item: pytest.Item) -> str:
+        mark = item.get_closest_marker("xdist_group")
+        return str(mark.args[0]) if mark and mark.args else item.nodeid
+
+    ordered = sorted(items, key=lambda item: rank.get(unit_of(item), _rank(item)))
+    if len(ordered) > 2 * workers:
+        cheap = [item for item in ordered[-workers:] if unit_of(item) == item.nodeid]
+        moved = {item.nodeid for item in cheap}
+        rest = [item for item in ordered[workers:] if item.nodeid not in moved]
+        ordered = ordered[:workers] + cheap + rest
+    items[:] = ordered

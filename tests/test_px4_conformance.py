@@ -25,9 +25,23 @@ def ref() -> Reference:
     return Reference(path)
 
 
+@pytest.fixture(scope="module")
+def flown(ref):
+    """The rows of one scenario, flown once per module (the flights are deterministic, and
+    the top-speed and climb tests read figures of scenarios the table already flew)."""
+    cache: dict[str, list] = {}
+
+    def rows_of(scenario: str) -> list:
+        if scenario not in cache:
+            cache[scenario] = rows(ref, only={scenario})
+        return cache[scenario]
+
+    return rows_of
+
+
 @pytest.mark.parametrize("scenario", SCENARIOS)
-def test_scenario_matches_px4(ref, scenario):
-    rs = rows(ref, only={scenario})
+def test_scenario_matches_px4(flown, scenario):
+    rs = flown(scenario)
     assert rs, f"no figures compared for {scenario}"
     bad = [r for r in rs if not r.ok and not r.known]
     assert not bad, "differs from PX4:\n" + table(bad)
@@ -39,14 +53,14 @@ def _row(rs, figure):
     return next(r for r in rs if r.figure == figure)
 
 
-def test_commanded_12_m_s_north_reaches_px4s_top_speed(ref):
-    r = _row(rows(ref, only={"velocity_horizontal"}), "north_12 top speed (m/s)")
+def test_commanded_12_m_s_north_reaches_px4s_top_speed(flown):
+    r = _row(flown("velocity_horizontal"), "north_12 top speed (m/s)")
     assert abs(r.sim - r.px4) <= 0.05 * r.px4, (r.px4, r.sim)
     assert r.sim < 10.5  # not the 12 m/s MPC_XY_VEL_MAX allows: drag against 45° of tilt
 
 
-def test_3_m_s_climb_reaches_px4s_climb_rate(ref):
-    r = _row(rows(ref, only={"velocity_vertical"}), "climb_3 speed (m/s)")
+def test_3_m_s_climb_reaches_px4s_climb_rate(flown):
+    r = _row(flown("velocity_vertical"), "climb_3 speed (m/s)")
     assert abs(r.sim - r.px4) <= 0.05 * abs(r.px4), (r.px4, r.sim)
 
 
