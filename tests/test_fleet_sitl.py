@@ -141,19 +141,22 @@ def _transitions(out: Path, vid: int) -> list[str]:
 
 
 @pytest.mark.e2e
-def test_fleet_sitl_flies_the_paper_mission_against_five_running_simulators(tmp_path):
-    mission = load_mission(PAPER)
+def test_fleet_sitl_flies_a_mission_against_simulators_already_running(tmp_path):
+    # The pair mission (10 s, two vehicles): test_fleet_e2e flies the paper mission itself;
+    # here what --sitl adds is tested: autopilots it did not start, one per instance, each
+    # home checked before anything arms, and left running when the fleet is done.
+    mission = load_mission(PAIR)
     homes = layout(mission)
     base, gcs = free_udp_block(len(mission.ids)), free_port()
     out = tmp_path / "fleet"
     with ExitStack() as stack:
-        # Five `cpf sim` processes, started one by one like PX4 SITL instances 0..4 (px4 -i k),
-        # each sending to base + k and standing at the home the layout gives its vehicle.
+        # One `cpf sim` process per vehicle, started one by one like PX4 SITL instances
+        # 0, 1, ... (px4 -i k), each sending to base + k, standing at its vehicle's home.
         sims = {
             vid: stack.enter_context(
                 run_sim(
                     "--mission",
-                    str(PAPER),
+                    str(PAIR),
                     "--instance",
                     str(vid - 1),
                     offboard_base_port=base,
@@ -164,7 +167,7 @@ def test_fleet_sitl_flies_the_paper_mission_against_five_running_simulators(tmp_
         }
         for vid, sim in sims.items():
             assert list(sim.homes) == [vid] and _close(homes[vid], sim.homes[vid])
-        proc = _fleet(PAPER, "--sitl", "--base-port", base, "--out", out, "--quiet", timeout=400)
+        proc = _fleet(PAIR, "--sitl", "--base-port", base, "--out", out, "--quiet", timeout=400)
         assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
         after = {vid: sim.control({"cmd": "stats"}) for vid, sim in sims.items()}
         assert all(sim.proc.poll() is None for sim in sims.values())  # not the fleet's to stop

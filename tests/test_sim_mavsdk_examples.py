@@ -3,9 +3,9 @@ as a PX4 SITL user would run them: telemetry/info/params/failure injection, take
 orbit → RTL → land, offboard started from the ground on one setpoint, mission and
 mission_raw upload / download / clear and flown in MISSION mode, offboard attitude.
 
-One simulator process with one vehicle per flow (each flow has its own vehicle, so no flow
-depends on another's end state); each flow its own MAVSDK. Simulation at twice real time;
-positions are judged on the simulator's ground truth in simulation time.
+Each flow its own simulator process with one vehicle (so no flow depends on another's end
+state, and the flows run side by side under pytest-xdist) and its own MAVSDK. Simulation at
+twice real time; positions are judged on the simulator's ground truth in simulation time.
 """
 
 from __future__ import annotations
@@ -32,14 +32,14 @@ from protocol.frames import Geodetic, enu_to_geodetic, geodetic_to_px4_local
 from sim.link_commands import ATTITUDE_FORM
 from sim.vehicle import Vehicle
 
-pytestmark = [pytest.mark.e2e, pytest.mark.timeout(180)]
+pytestmark = pytest.mark.timeout(180)  # the flights are e2e; the telemetry test does not fly
 SPEED = 2.0
-VEHICLES = 6
+NORTH_M = 25.0  # the goto: long enough to cruise at MPC_XY_CRUISE between accelerating and braking
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def sim():
-    with run_sim("--speed", str(SPEED), vehicles=VEHICLES) as s:
+    with run_sim("--speed", str(SPEED)) as s:
         yield s
         assert s.stop() == 0
 
@@ -59,6 +59,7 @@ async def _max_alt_until(sim, sysid: int, done, timeout_s: float) -> float:
     return top
 
 
+@pytest.mark.integration
 async def test_telemetry_info_params_and_failure_injection(sim):
     mavsdk, f = await connect(sim.port(0), SPEED)
     try:
@@ -103,21 +104,22 @@ async def test_telemetry_info_params_and_failure_injection(sim):
         mavsdk.destroy()
 
 
+@pytest.mark.e2e
 async def test_takeoff_goto_orbit_then_return_near_home_without_climbing(sim):
-    sysid = 2
-    mavsdk, f = await connect(sim.port(1), SPEED)
+    sysid = 1
+    mavsdk, f = await connect(sim.port(0), SPEED)
     try:
         await f.wait_health()
         await f.takeoff(2.5)
         home_amsl = sim.homes[sysid][2]
-        g = _geo(sim, sysid, 40.0, 0.0, 8.0)
+        g = _geo(sim, sysid, NORTH_M, 0.0, 8.0)
         await f.action.goto_location(g.lat_deg, g.lon_deg, g.alt_m, 0.0)  # DO_REPOSITION
         speeds = []
         t0 = (await sim.truth(sysid))[0]
         while True:
             t, p, v = await sim.truth(sysid)
             speeds.append(math.hypot(v[0], v[1]))
-            if math.dist(p, (40.0, 0.0, -8.0)) < 0.5:
+            if math.dist(p, (NORTH_M, 0.0, -8.0)) < 0.5:
                 break
             assert t - t0 < 40.0, p
             await asyncio.sleep(0.05)
@@ -129,7 +131,7 @@ async def test_takeoff_goto_orbit_then_return_near_home_without_climbing(sim):
         radii, tangential = [], []
         for _ in range(20):
             _, p, v = await sim.truth(sysid)
-            radii.append(math.hypot(p[0] - 40.0, p[1]))
+            radii.append(math.hypot(p[0] - NORTH_M, p[1]))
             tangential.append(math.hypot(v[0], v[1]))
             await f.sim_sleep(0.25)
         assert min(radii) > 4.5 and max(radii) < 5.5
@@ -155,11 +157,12 @@ async def test_takeoff_goto_orbit_then_return_near_home_without_climbing(sim):
         mavsdk.destroy()
 
 
+@pytest.mark.e2e
 async def test_offboard_examples_start_from_the_ground_on_one_setpoint(sim):
     """offboard_position_ned.py / offboard_velocity_body.py: arm, one initial setpoint,
     start() at once, fly, stop() → HOLD, land."""
-    sysid = 3
-    mavsdk, f = await connect(sim.port(2), SPEED)
+    sysid = 1
+    mavsdk, f = await connect(sim.port(0), SPEED)
     try:
         await f.wait_health()
         with pytest.raises(OffboardError):  # start() before any set_*: refused by MAVSDK
@@ -184,11 +187,12 @@ async def test_offboard_examples_start_from_the_ground_on_one_setpoint(sim):
         mavsdk.destroy()
 
 
+@pytest.mark.e2e
 async def test_mission_upload_download_fly_and_return(sim):
     """mission.py: three waypoints at 10 m, return to launch after the mission; the last
     waypoint is near home, so PX4's RTL lands without first climbing to RTL_RETURN_ALT."""
-    sysid = 4
-    mavsdk, f = await connect(sim.port(3), SPEED)
+    sysid = 1
+    mavsdk, f = await connect(sim.port(0), SPEED)
     mission = MissionAsync(f.system)
     try:
         await f.wait_health()
@@ -230,12 +234,13 @@ async def test_mission_upload_download_fly_and_return(sim):
         mavsdk.destroy()
 
 
+@pytest.mark.e2e
 async def test_mission_raw_takeoff_waypoint_land_with_item_reached(sim):
     """mission_raw.py: raw MISSION_ITEM_INTs (takeoff, waypoint, land) uploaded and read
     back unchanged; flown in MISSION mode it lands and disarms; the ground-station link sees
     MISSION_CURRENT and MISSION_ITEM_REACHED for every item (MAVSDK's progress)."""
-    sysid = 5
-    mavsdk, f = await connect(sim.port(4), SPEED)
+    sysid = 1
+    mavsdk, f = await connect(sim.port(0), SPEED)
     raw = MissionRawAsync(f.system)
     try:
         await f.wait_health()
@@ -272,12 +277,13 @@ async def test_mission_raw_takeoff_waypoint_land_with_item_reached(sim):
         mavsdk.destroy()
 
 
+@pytest.mark.e2e
 @pytest.mark.skipif(not ATTITUDE_FORM, reason="needs sim.model.Setpoint's attitude form")
 async def test_offboard_attitude_example(sim):
     """offboard_attitude.py: arm, one zero-thrust attitude setpoint, start(), 70 % thrust
     up, roll ±30° at 60 %, level, stop() → HOLD, land."""
-    sysid = 6
-    mavsdk, f = await connect(sim.port(5), SPEED)
+    sysid = 1
+    mavsdk, f = await connect(sim.port(0), SPEED)
     try:
         await f.wait_health()
         await f.action.arm()
