@@ -53,6 +53,7 @@ def test_home_is_on_the_ground_under_the_staging_point():
                                                              mission.origin))[0] > 1.9  # fmt: skip
 
 
+@pytest.mark.integration
 def test_every_world_uses_the_same_homes(tmp_path):
     paper = load_mission(PAPER)
     homes = layout(paper)
@@ -81,6 +82,7 @@ def test_every_world_uses_the_same_homes(tmp_path):
         assert format_home(home) in line and px4_env(home) in line
 
 
+@pytest.mark.integration
 def test_a_home_that_does_not_match_is_refused_before_anything_arms(tmp_path):
     mission = load_mission(PAIR)
     expected = home_of(mission, 1)
@@ -99,6 +101,7 @@ def test_a_home_that_does_not_match_is_refused_before_anything_arms(tmp_path):
     assert not list((out / "agents").glob("agent-*.toml"))  # no agent was started
 
 
+@pytest.mark.integration
 def test_a_silent_autopilot_is_named_after_the_home_timeout(tmp_path):
     base = free_udp_block(2)
     with run_sim("--mission", str(PAIR), "--instance", "0", offboard_base_port=base) as sim:
@@ -167,7 +170,8 @@ def test_fleet_sitl_flies_a_mission_against_simulators_already_running(tmp_path)
         }
         for vid, sim in sims.items():
             assert list(sim.homes) == [vid] and _close(homes[vid], sim.homes[vid])
-        proc = _fleet(PAIR, "--sitl", "--base-port", base, "--out", out, "--quiet", timeout=400)
+        proc = _fleet(PAIR, "--sitl", "--base-port", base, "--out", out, "--quiet", "--no-figures",
+                      timeout=400)  # figures: test_fleet_e2e
         assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
         after = {vid: sim.control({"cmd": "stats"}) for vid, sim in sims.items()}
         assert all(sim.proc.poll() is None for sim in sims.values())  # not the fleet's to stop
@@ -186,6 +190,7 @@ def test_fleet_sitl_flies_a_mission_against_simulators_already_running(tmp_path)
     assert all(gone(pid) for pid in summary["pids"])
 
 
+@pytest.mark.integration
 async def test_the_home_check_drops_garbage_and_reads_a_home_over_real_udp():
     """Random datagrams on the port are counted and dropped; the HOME_POSITION that follows
     is read; a second port that hears only garbage is named as silent."""
