@@ -62,11 +62,28 @@ def five_mission_path() -> Path:
 
 # Under xdist (`--dist loadgroup`) each test is its own unit of work, handed to whichever
 # worker is free, except that tests sharing a module- or session-scoped fixture (one flight,
-# one simulator, one PKI) stay on one worker, so the fixture is set up once. Units go out in
-# the order below: the longest first, so the run does not end waiting for one that started last.
-# Each worker is handed its next unit before it finishes the current one, so the second round
-# is made of the cheapest tests: none waits long behind a long one.
-LONGEST_FIRST = ("tests/test_fleet_e2e.py::test_fleet_flies_the_paper_mission",)
+# one simulator, one PKI) stay on one worker, so the fixture is set up once. Units go out
+# longest first, so the run does not end waiting for one that started last: those named below
+# (a test, or a module for its grouped tests; the longest of the last serial run, longest
+# first: only the order of the work depends on this list, a stale entry costs nothing), then
+# the other e2e tests, then integration, then the rest. Each worker is handed its next unit
+# before it finishes the current one, so that second round is made of the cheapest tests.
+LONGEST_FIRST = (
+    "tests/test_fleet_e2e.py::test_fleet_flies_the_paper_mission",  # 87 s
+    "tests/test_agent_flight.py",  # one flight shared by its tests
+    "tests/test_fleet_sitl.py::test_fleet_sitl_flies",
+    "tests/test_agent_auth.py::test_shipped_sitl_agent_file_takes_the_readme_start",
+    "tests/test_agent_safety.py",
+    "tests/test_sim_mavsdk.py::test_mavsdk_flies_every_ned_offboard_call_and_fails_safe",
+    "tests/test_fleet_run.py::test_agent_killed_mid_flight_aborts_the_rest_and_fails",
+    "tests/test_sim_mavsdk_examples.py::test_takeoff_goto_orbit",
+    "tests/test_fleet_e2e.py::test_interrupted_fleet_lands_and_stops_everything",
+    "tests/test_tls.py",  # its tests share one PKI
+    "tests/test_sim_mavsdk_examples.py::test_mission_upload_download_fly_and_return",
+    "tests/test_fleet_run.py::test_second_ctrl_c_stops_everything_without_a_traceback",
+    "tests/test_agent_commanded_flight.py",
+    "tests/test_sim_px4_link.py::test_heartbeat_is_strictly_1_hz",
+)
 
 
 def _shared_fixture_group(item: pytest.Item) -> str | None:
@@ -93,22 +110,16 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     workers = int(getattr(config, "workerinput", {}).get("workercount", 0))
     if not workers:
         return  # one process (`-n 0`, plain pytest): the files' own order
-    rank: dict[str, int] = {}
+    units: dict[str, list[pytest.Item]] = {}  # unit of work → its tests, in collection order
     for item in items:
-        group = _shared_fixture_group(item)
-        if group is not None and not item.get_closest_marker("xdist_group"):
-            item.add_marker(pytest.mark.xdist_group(group))
-        unit = group or item.nodeid
-        rank[unit] = min(rank.get(unit, 99), _rank(item))
-
-    def unit_of(item: pytest.Item) -> str:
         mark = item.get_closest_marker("xdist_group")
-        return str(mark.args[0]) if mark and mark.args else item.nodeid
-
-    ordered = sorted(items, key=lambda item: rank.get(unit_of(item), _rank(item)))
-    if len(ordered) > 2 * workers:
-        cheap = [item for item in ordered[-workers:] if unit_of(item) == item.nodeid]
-        moved = {item.nodeid for item in cheap}
-        rest = [item for item in ordered[workers:] if item.nodeid not in moved]
+        group = str(mark.args[0]) if mark and mark.args else _shared_fixture_group(item)
+        if group is not None and not mark:
+            item.add_marker(pytest.mark.xdist_group(group))
+        units.setdefault(group or item.nodeid, []).append(item)
+    ordered = sorted(units.values(), key=lambda unit: min(_rank(item) for item in unit))
+    if len(ordered) > 2 * workers:  # the second round: the cheapest single tests
+        cheap = [unit for unit in ordered[-workers:] if len(unit) == 1]
+        rest = [unit for unit in ordered[workers:] if not any(unit is c for c in cheap)]
         ordered = ordered[:workers] + cheap + rest
-    items[:] = ordered
+    items[:] = [item for unit in ordered for item in unit]
