@@ -7,8 +7,10 @@ ephemeral range. Under pytest-xdist (`PYTEST_XDIST_WORKER` = gw0, gw1, ..., inhe
 process a test starts) each worker instead counts through its own block of `WORKER_SPAN`
 ports below the ephemeral range, from `WORKER_BASE` on: workers never pick each other's ports,
 nor one the kernel hands out for an outgoing connection, and one process does not pick the same
-port twice until it has used its whole block. Every candidate is still bound once to check it
-is free.
+port twice until it has used its whole block. It counts in steps of `STRIDE`, not 1, so the
+ports just above one it handed out (where a simulator given one port for several vehicles
+sends the others' traffic) are not the next it hands out. Every candidate is still bound once
+to check it is free.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ LOOPBACK = "127.0.0.1"
 WORKER_BASE = 20000  # below Linux's default ephemeral range (32768-60999)
 WORKER_SPAN = 1500  # ports per xdist worker: gw0 20000-21499, gw1 21500-22999, ...
 _WORKERS = 8  # blocks below 32000; gw8 shares gw0's block (still checked by binding)
+STRIDE = 37  # prime to WORKER_SPAN, so the count visits every port of the block once
 _PX4_PORTS = range(14500, 14601)
 
 
@@ -44,7 +47,8 @@ def _next_in_block(block: range) -> int:
     global _counter, _counter_block
     if _counter is None or _counter_block != block:
         first = (os.getpid() * 7919) % len(block)
-        _counter = itertools.cycle([*block[first:], *block[:first]])
+        span = len(block)
+        _counter = itertools.cycle([block[(first + STRIDE * k) % span] for k in range(span)])
         _counter_block = block
     return next(_counter)
 
@@ -87,9 +91,6 @@ def free_udp_block(count: int, host: str = LOOPBACK, attempts: int = 200) -> int
                 sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
                 socks.append(sock)
                 sock.bind((host, base + k))
-            if block is not None:
-                for _ in range(count - 1):  # the block's other ports are taken now
-                    _next_in_block(block)
             return base
         except OSError:
             continue

@@ -1,13 +1,20 @@
 """Shared helpers: small missions built in code, and the bundled test mission; how the suite
 runs side by side (`scripts/test` runs it under pytest-xdist) and hypothesis's settings."""
 
+import os
 from pathlib import Path
 
-import pytest
-from hypothesis import settings
+# One BLAS thread per process, set before numpy loads here and inherited by every process a
+# test starts: side by side, OpenBLAS's own threads only spin against each other (one plan of
+# the planner's crossing: 1.0 s of CPU alone, 3.1 s with its threads on a loaded machine).
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-from protocol.frames import Geodetic
-from protocol.mission import Gains, Mission, PaceSpec, PaceStep, Trigger, VehicleSpec
+import pytest  # noqa: E402
+from hypothesis import settings  # noqa: E402
+
+from protocol.frames import Geodetic  # noqa: E402
+from protocol.mission import Gains, Mission, PaceSpec, PaceStep, Trigger, VehicleSpec  # noqa: E402
 
 MISSIONS = Path(__file__).parent / "missions"
 

@@ -26,7 +26,18 @@ def test_each_xdist_worker_picks_in_its_own_block_and_skips_bound_ports(monkeypa
     assert len({(b.start, b.stop) for b in blocks.values()}) == 3
     assert max(b.stop for b in blocks.values()) <= 32768  # below the ephemeral range
     monkeypatch.setenv("PYTEST_XDIST_WORKER", "gw2")
+    block = netutil._worker_block()
     nxt = free_port()
+    in_turn = block[(block.index(nxt) + netutil.STRIDE) % len(block)]
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
-        taken.bind((LOOPBACK, nxt + 1))  # the next one in turn is taken by someone else
-        assert free_port() not in (nxt, nxt + 1)
+        taken.bind((LOOPBACK, in_turn))  # the next one in turn is taken by someone else
+        assert free_port() not in (nxt, in_turn)
+
+
+def test_the_ports_just_above_a_pick_are_not_the_next_picks(monkeypatch):
+    # `cpf sim --fleet` given one port for three vehicles sends to the next two as well: the
+    # control port picked right after must not be one of them.
+    monkeypatch.setenv("PYTEST_XDIST_WORKER", "gw1")
+    base = free_udp_block(1)
+    later = [free_port() for _ in range(10)]
+    assert all(not 0 <= p - base < 10 for p in later)

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agent.cli import main
 from agent.core.coordination import vehicle_trajectory
 from agent.core.planner import min_pairwise_distance
 from protocol.mission import load_mission
@@ -53,6 +54,21 @@ def cpf(*args: str) -> subprocess.CompletedProcess:
     )
 
 
+@pytest.fixture
+def cpf_here(capsys):
+    """`cpf` run in this process (`agent.cli.main`, what the console script calls): the same
+    exit code and output, without a new interpreter importing numpy and scipy each time. A
+    traceback here is an exception out of main, which fails the test."""
+
+    def run(*args: str) -> subprocess.CompletedProcess:
+        capsys.readouterr()
+        code = main(list(args))
+        out = capsys.readouterr()
+        return subprocess.CompletedProcess(args, code, out.out, out.err)
+
+    return run
+
+
 def write(tmp_path: Path, text: str) -> Path:
     path = tmp_path / "spec.toml"
     path.write_text(text)
@@ -84,10 +100,10 @@ def test_unreachable_separation_is_refused_and_nothing_is_written(tmp_path):
     assert not out.exists()
 
 
-def test_existing_mission_is_not_overwritten_without_force(tmp_path):
+def test_existing_mission_is_not_overwritten_without_force(tmp_path, cpf_here):
     out = tmp_path / "swap.toml"
     out.write_text("# my hand-edited mission\n")
-    proc = cpf("plan", str(write(tmp_path, SPEC.format(sep=6.0))), "--out", str(out))
+    proc = cpf_here("plan", str(write(tmp_path, SPEC.format(sep=6.0))), "--out", str(out))
     assert proc.returncode == 2
     assert "--force" in proc.stderr
     assert out.read_text() == "# my hand-edited mission\n"
@@ -111,9 +127,9 @@ def test_existing_mission_is_not_overwritten_without_force(tmp_path):
         (lambda s: s.replace("seed = 2", "seed = -1"), "plan.seed"),
     ],
 )
-def test_bad_spec_gives_one_line_naming_the_key(tmp_path, edit, expected):
+def test_bad_spec_gives_one_line_naming_the_key(tmp_path, edit, expected, cpf_here):
     out = tmp_path / "x.toml"
-    proc = cpf("plan", str(write(tmp_path, edit(SPEC.format(sep=6.0)))), "--out", str(out))
+    proc = cpf_here("plan", str(write(tmp_path, edit(SPEC.format(sep=6.0)))), "--out", str(out))
     assert proc.returncode == 2
     assert not out.exists()
     assert expected in proc.stderr
@@ -122,42 +138,42 @@ def test_bad_spec_gives_one_line_naming_the_key(tmp_path, edit, expected):
     assert all(line.startswith(("cpf plan: error:", "spec.toml:")) for line in lines)
 
 
-def test_paper_mission_is_what_its_spec_plans(tmp_path):
+def test_paper_mission_is_what_its_spec_plans(tmp_path, cpf_here):
     """configs/missions/paper.toml must be reproducible from configs/plans/paper.toml."""
     root = Path(__file__).resolve().parents[1]
     out = tmp_path / "paper.toml"
-    proc = cpf("plan", str(root / "configs/plans/paper.toml"), "--out", str(out))
+    proc = cpf_here("plan", str(root / "configs/plans/paper.toml"), "--out", str(out))
     assert proc.returncode == 0, proc.stderr
     assert load_mission(out) == load_mission(root / "configs/missions/paper.toml")
 
 
-def test_single_vehicle_spec_plans_without_a_separation_constraint(tmp_path):
+def test_single_vehicle_spec_plans_without_a_separation_constraint(tmp_path, cpf_here):
     one = SPEC.format(sep=6.0).replace("edges = [[1, 2], [2, 1]]", "edges = []")
     one = one[: one.index("[[vehicles]]\nid = 2")] + one[one.index("[[vehicles]]\nid = 1") :]
     out = tmp_path / "one.toml"
-    proc = cpf("plan", str(write(tmp_path, one)), "--out", str(out))
+    proc = cpf_here("plan", str(write(tmp_path, one)), "--out", str(out))
     assert proc.returncode == 0, proc.stderr
     assert "single vehicle" in proc.stdout
     assert load_mission(out).ids == (1,)
 
 
 @pytest.mark.parametrize("command", ["plan", "simulate"])
-def test_negative_seed_is_a_one_line_error(tmp_path, command):
+def test_negative_seed_is_a_one_line_error(tmp_path, command, cpf_here):
     root = Path(__file__).resolve().parents[1]
     target = "configs/plans/paper.toml" if command == "plan" else "configs/missions/paper.toml"
-    proc = cpf(command, str(root / target), "--out", str(tmp_path / "o"), "--seed", "-1")
+    proc = cpf_here(command, str(root / target), "--out", str(tmp_path / "o"), "--seed", "-1")
     assert proc.returncode == 2
     assert "--seed" in proc.stderr and "Traceback" not in proc.stderr
 
 
-def test_plan_the_envelope_cannot_hold_is_refused_naming_vehicle_and_figure(tmp_path):
+def test_plan_the_envelope_cannot_hold_is_refused_naming_vehicle_and_figure(tmp_path, cpf_here):
     # 20 m across and 40 m forward in 12 s: 3.7 m/s at the least; an envelope of 3 m/s cannot.
     # Degree 4 (plan.degree) gives up on it four times sooner than the default 7, with the
     # same refusal.
     spec = SPEC.format(sep=6.0).replace("seed = 2", "seed = 2\ndegree = 4")
     spec += "\n[envelope]\nmax_speed_h_m_s = 3.0\n"
     out = tmp_path / "swap.toml"
-    proc = cpf("plan", str(write(tmp_path, spec)), "--out", str(out))
+    proc = cpf_here("plan", str(write(tmp_path, spec)), "--out", str(out))
     assert proc.returncode == 2 and not out.exists()
     assert "Traceback" not in proc.stderr
     assert "spec.toml: vehicle " in proc.stderr
@@ -192,11 +208,11 @@ def test_paper_plan_fits_the_sih_envelope_at_pace_1_4_with_margin():
     )
 
 
-def test_a_flight_closer_than_min_flown_separation_is_refused(tmp_path):
+def test_a_flight_closer_than_min_flown_separation_is_refused(tmp_path, cpf_here):
     # The swap keeps 6 m planned; asking 25 m of the flight (run-up, braking) cannot be met.
     spec = SPEC.format(sep=6.0).replace("seed = 2", "seed = 2\nmin_flown_separation_m = 25.0")
     out = tmp_path / "swap.toml"
-    proc = cpf("plan", str(write(tmp_path, spec)), "--out", str(out))
+    proc = cpf_here("plan", str(write(tmp_path, spec)), "--out", str(out))
     assert proc.returncode == 2 and not out.exists()
     assert "violates plan.min_flown_separation_m" in proc.stderr
     assert "vehicles 1 and 2 at t = " in proc.stderr and "(required 25 m)" in proc.stderr
