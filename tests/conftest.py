@@ -7,7 +7,8 @@ from pathlib import Path
 # One BLAS thread per process, set before numpy loads here and inherited by every process a
 # test starts: side by side, OpenBLAS's own threads only spin against each other (one plan of
 # the planner's crossing: 1.0 s of CPU alone, 3.1 s with its threads on a loaded machine).
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+for _var in BLAS_THREADS:
     os.environ.setdefault(_var, "1")
 
 import pytest  # noqa: E402

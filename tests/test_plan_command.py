@@ -1,11 +1,13 @@
 """`cpf plan`: from a planning spec to a mission file, refusing unsafe or bad input."""
 
+import os
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import BLAS_THREADS
 
 from agent.cli import main
 from agent.core.coordination import vehicle_trajectory
@@ -138,11 +140,18 @@ def test_bad_spec_gives_one_line_naming_the_key(tmp_path, edit, expected, cpf_he
     assert all(line.startswith(("cpf plan: error:", "spec.toml:")) for line in lines)
 
 
-def test_paper_mission_is_what_its_spec_plans(tmp_path, cpf_here):
-    """configs/missions/paper.toml must be reproducible from configs/plans/paper.toml."""
+def test_paper_mission_is_what_its_spec_plans(tmp_path):
+    """configs/missions/paper.toml must be reproducible from configs/plans/paper.toml, planned
+    as a user plans it: with OpenBLAS's own threads (conftest pins one per test process, and
+    how BLAS splits its sums moves SLSQP's path in the last digits)."""
     root = Path(__file__).resolve().parents[1]
     out = tmp_path / "paper.toml"
-    proc = cpf_here("plan", str(root / "configs/plans/paper.toml"), "--out", str(out))
+    env = {k: v for k, v in os.environ.items() if k not in BLAS_THREADS}
+    proc = subprocess.run(
+        [sys.executable, "-m", "agent.cli", "plan", str(root / "configs/plans/paper.toml"),
+         "--out", str(out)],
+        capture_output=True, text=True, timeout=120, env=env,
+    )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     assert load_mission(out) == load_mission(root / "configs/missions/paper.toml")
 

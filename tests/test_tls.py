@@ -256,10 +256,13 @@ async def test_mission_status_shows_phases_and_warns_of_a_vehicle_that_drops_out
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
     )  # fmt: skip
     try:
-        # Vehicle 2 reports READY for 0.8 s once the status command listens, then is gone.
+        # Vehicle 2 reports READY for 0.8 s once the status command listens (and at least 8
+        # times: a worker starved on a loaded machine may take longer than 0.1 s a round),
+        # then is gone.
         probe = buses[2].session.declare_publisher(keyexpr.status(mid, 2))
         t0 = time.monotonic()
         listening_at = None
+        ready_heard = 0
         while proc.returncode is None and time.monotonic() - t0 < 20:
             t = time.monotonic() - t0
             coordinating = with_state(0, int(Phase.COORDINATING))
@@ -267,8 +270,9 @@ async def test_mission_status_shows_phases_and_warns_of_a_vehicle_that_drops_out
             buses[1].publish(keyexpr.status(mid, 1), status)
             if listening_at is None and probe.matching_status:
                 listening_at = t
-            if 2 in buses and (listening_at is None or t < listening_at + 0.8):
+            if 2 in buses and (listening_at is None or t < listening_at + 0.8 or ready_heard < 8):
                 buses[2].publish(keyexpr.status(mid, 2), senders[2].encode(Kind.READY, -1.0))
+                ready_heard += listening_at is not None
             elif 2 in buses:
                 probe.undeclare()
                 buses.pop(2).close()  # vehicle 2's agent is gone
