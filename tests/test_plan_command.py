@@ -141,12 +141,14 @@ def test_bad_spec_gives_one_line_naming_the_key(tmp_path, edit, expected, cpf_he
 
 
 def test_paper_mission_is_what_its_spec_plans(tmp_path):
-    """configs/missions/paper.toml must be reproducible from configs/plans/paper.toml, planned
-    as a user plans it: with OpenBLAS's own threads (conftest pins one per test process, and
-    how BLAS splits its sums moves SLSQP's path in the last digits)."""
+    """configs/missions/paper.toml must be reproducible from configs/plans/paper.toml. It was
+    planned with two OpenBLAS threads (the default on a 2-core machine); how BLAS splits its
+    sums moves SLSQP's path in the last digits, so the thread count is fixed here, not left to
+    the machine (conftest pins one thread per test process)."""
     root = Path(__file__).resolve().parents[1]
     out = tmp_path / "paper.toml"
     env = {k: v for k, v in os.environ.items() if k not in BLAS_THREADS}
+    env["OPENBLAS_NUM_THREADS"] = "2"
     proc = subprocess.run(
         [sys.executable, "-m", "agent.cli", "plan", str(root / "configs/plans/paper.toml"),
          "--out", str(out)],
