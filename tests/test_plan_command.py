@@ -1,13 +1,12 @@
 """`cpf plan`: from a planning spec to a mission file, refusing unsafe or bad input."""
 
-import os
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import BLAS_THREADS
 
 from agent.cli import main
 from agent.core.coordination import vehicle_trajectory
@@ -140,22 +139,25 @@ def test_bad_spec_gives_one_line_naming_the_key(tmp_path, edit, expected, cpf_he
     assert all(line.startswith(("cpf plan: error:", "spec.toml:")) for line in lines)
 
 
-def test_paper_mission_is_what_its_spec_plans(tmp_path):
-    """configs/missions/paper.toml must be reproducible from configs/plans/paper.toml. It was
-    planned with two OpenBLAS threads (the default on a 2-core machine); how BLAS splits its
-    sums moves SLSQP's path in the last digits, so the thread count is fixed here, not left to
-    the machine (conftest pins one thread per test process)."""
+def test_paper_mission_is_what_its_spec_plans(tmp_path, cpf_here):
+    """configs/missions/paper.toml must be reproducible from configs/plans/paper.toml: every
+    field equal, the control points to 1e-9 m. Not bit for bit: how OpenBLAS splits its sums
+    (its thread count, i.e. the machine's cores; conftest pins one) moves SLSQP's last digits,
+    1.2e-13 m between one thread and the two the file was planned with."""
     root = Path(__file__).resolve().parents[1]
     out = tmp_path / "paper.toml"
-    env = {k: v for k, v in os.environ.items() if k not in BLAS_THREADS}
-    env["OPENBLAS_NUM_THREADS"] = "2"
-    proc = subprocess.run(
-        [sys.executable, "-m", "agent.cli", "plan", str(root / "configs/plans/paper.toml"),
-         "--out", str(out)],
-        capture_output=True, text=True, timeout=120, env=env,
-    )  # fmt: skip
+    proc = cpf_here("plan", str(root / "configs/plans/paper.toml"), "--out", str(out))
     assert proc.returncode == 0, proc.stderr
-    assert load_mission(out) == load_mission(root / "configs/missions/paper.toml")
+    planned, shipped = load_mission(out), load_mission(root / "configs/missions/paper.toml")
+    assert [v.id for v in planned.vehicles] == [v.id for v in shipped.vehicles]
+    for mine, theirs in zip(planned.vehicles, shipped.vehicles, strict=True):
+        gap = np.subtract(mine.control_points_enu_m, theirs.control_points_enu_m)
+        assert np.abs(gap).max() <= 1e-9, (mine.id, np.abs(gap).max())
+    same_points = tuple(
+        replace(v, control_points_enu_m=theirs.control_points_enu_m)
+        for v, theirs in zip(planned.vehicles, shipped.vehicles, strict=True)
+    )
+    assert replace(planned, vehicles=same_points) == shipped
 
 
 def test_single_vehicle_spec_plans_without_a_separation_constraint(tmp_path, cpf_here):
