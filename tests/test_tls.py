@@ -408,7 +408,9 @@ async def test_peers_link_directly_when_their_certificates_name_their_listeners(
             tls = settings(d, f"vehicle-{v}", endpoint).tls
             buses.append(ZenohBus(ZenohSettings("peer", (listen,), (endpoint,), tls)))
         links = buses[0].session.info.links
-        await wait_for(lambda: any(x.dst.startswith("tls/127.0.0.12:") for x in links()), 10)
+        # Peers find each other through the router and retry with back-off: on a loaded
+        # machine the first direct TLS link can take longer than 10 s (seen once under -n 4).
+        await wait_for(lambda: any(x.dst.startswith("tls/127.0.0.12:") for x in links()), 30)
     finally:
         for bus in buses:
             bus.close()
