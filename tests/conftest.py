@@ -1,13 +1,30 @@
-"""Shared helpers: small missions built in code, and the bundled test mission."""
+"""Shared helpers: small missions built in code, and the bundled test mission; how the suite
+runs side by side (`scripts/test` runs it under pytest-xdist) and hypothesis's settings."""
 
+import os
 from pathlib import Path
 
-import pytest
+# One BLAS thread per process, set before numpy loads here and inherited by every process a
+# test starts: side by side, OpenBLAS's own threads only spin against each other (one plan of
+# the planner's crossing: 1.0 s of CPU alone, 3.1 s with its threads on a loaded machine).
+BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+for _var in BLAS_THREADS:
+    os.environ.setdefault(_var, "1")
 
-from protocol.frames import Geodetic
-from protocol.mission import Gains, Mission, PaceSpec, PaceStep, Trigger, VehicleSpec
+import pytest  # noqa: E402
+from hypothesis import settings  # noqa: E402
+
+from protocol.frames import Geodetic  # noqa: E402
+from protocol.mission import Gains, Mission, PaceSpec, PaceStep, Trigger, VehicleSpec  # noqa: E402
 
 MISSIONS = Path(__file__).parent / "missions"
+
+# Every property test the same on every run and every worker (the project's rule: seeds for
+# every random choice), and no per-example deadline: on a loaded 2-core machine with four
+# workers an example can take longer than hypothesis's 200 ms without anything being wrong.
+# A test's own @settings (max_examples, ...) still applies on top.
+settings.register_profile("cpf", derandomize=True, deadline=None, database=None)
+settings.load_profile("cpf")
 
 
 def line_mission(
@@ -49,3 +66,72 @@ def line_mission(
 @pytest.fixture
 def five_mission_path() -> Path:
     return MISSIONS / "five.toml"
+
+
+# Under xdist (`--dist loadgroup`) each test is its own unit of work, handed to whichever
+# worker is free, except that tests sharing a module- or session-scoped fixture (one flight,
+# one simulator, one PKI) stay on one worker, so the fixture is set up once. Units go out
+# longest first, so the run does not end waiting for one that started last: those named below
+# (a test, or a module for its grouped tests; the longest of the last serial run, longest
+# first: only the order of the work depends on this list, a stale entry costs nothing), then
+# the other e2e tests, then integration, then the rest. Each worker is handed its next unit
+# before it finishes the current one, so that second round is made of the cheapest tests.
+LONGEST_FIRST = (
+    "tests/test_fleet_e2e.py::test_fleet_flies_the_paper_mission",  # 89 s
+    "tests/test_fleet_sitl.py::test_fleet_sitl_flies",  # 56 s
+    "tests/test_fleet_run.py::test_an_agent_stopped_mid_flight",  # 47 s
+    "tests/test_agent_flight.py",  # real-process rigs, while they last
+    "tests/test_agent_safety.py",
+    "tests/test_agent_auth.py::test_shipped_sitl_agent_file_takes_the_readme_start",
+    "tests/test_sim_mavsdk.py::test_mavsdk_flies_every_ned_offboard_call_and_fails_safe",  # 37 s
+    "tests/test_fleet_run.py::test_agent_killed_mid_flight_aborts_the_rest_and_fails",  # 36 s
+    "tests/test_sim_mavsdk_examples.py::test_takeoff_goto_orbit",  # 30 s
+    "tests/test_fleet_e2e.py::test_interrupted_fleet_lands_and_stops_everything",  # 28 s
+    "tests/test_agent_e2e.py",  # one flight shared by its tests, 24 s
+    "tests/test_tls.py",  # its tests share one PKI
+    "tests/test_sim_mavsdk_examples.py::test_mission_upload_download_fly_and_return",
+    "tests/test_fleet_run.py::test_second_ctrl_c_stops_everything_without_a_traceback",
+    "tests/test_inprocess.py::test_paper_mission_in_process",
+    "tests/test_fleetcore.py::test_vectorised_step_equals_the_scalar_reference",
+    "tests/test_agent_commanded_flight.py",
+    "tests/test_sim_px4_link.py::test_heartbeat_is_strictly_1_hz",
+)
+
+
+def _shared_fixture_group(item: pytest.Item) -> str | None:
+    info = getattr(item, "_fixtureinfo", None)
+    for name in getattr(item, "fixturenames", ()):
+        for fixturedef in (info.name2fixturedefs.get(name, ()) if info else ()):
+            if fixturedef.scope in ("module", "package", "session") and fixturedef.baseid:
+                return item.nodeid.split("::", 1)[0]  # the module's path
+    return None
+
+
+def _rank(item: pytest.Item) -> int:
+    for k, nodeid in enumerate(LONGEST_FIRST):
+        if item.nodeid.startswith(nodeid):
+            return k
+    if item.get_closest_marker("e2e"):
+        return len(LONGEST_FIRST)
+    if item.get_closest_marker("integration"):
+        return len(LONGEST_FIRST) + 1
+    return len(LONGEST_FIRST) + 2
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    workers = int(getattr(config, "workerinput", {}).get("workercount", 0))
+    if not workers:
+        return  # one process (`-n 0`, plain pytest): the files' own order
+    units: dict[str, list[pytest.Item]] = {}  # unit of work → its tests, in collection order
+    for item in items:
+        mark = item.get_closest_marker("xdist_group")
+        group = str(mark.args[0]) if mark and mark.args else _shared_fixture_group(item)
+        if group is not None and not mark:
+            item.add_marker(pytest.mark.xdist_group(group))
+        units.setdefault(group or item.nodeid, []).append(item)
+    ordered = sorted(units.values(), key=lambda unit: min(_rank(item) for item in unit))
+    if len(ordered) > 2 * workers:  # the second round: the cheapest single tests
+        cheap = [unit for unit in ordered[-workers:] if len(unit) == 1]
+        rest = [unit for unit in ordered[workers:] if not any(unit is c for c in cheap)]
+        ordered = ordered[:workers] + cheap + rest
+    items[:] = [item for unit in ordered for item in unit]

@@ -252,14 +252,17 @@ async def test_mission_status_shows_phases_and_warns_of_a_vehicle_that_drops_out
     key.write_text(KEY_HEX)
     proc = await asyncio.create_subprocess_exec(
         *CPF, "mission", "status", str(PAIR), "--connect", endpoint, *tls_args(ca, "operator"),
-        "--key-file", str(key), "--once", "--watch-s", "4", "--quiet-s", "1.5",
+        "--key-file", str(key), "--once", "--watch-s", "6", "--quiet-s", "1.5",
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
     )  # fmt: skip
     try:
-        # Vehicle 2 reports READY for 0.8 s once the status command listens, then is gone.
+        # Vehicle 2 reports READY for 2 s once the status command listens (and at least 8
+        # times: a starved worker may take longer than 0.1 s a round, and a congested link
+        # drops STATUS rather than queue it), then is gone: quiet for the rest of the 6 s.
         probe = buses[2].session.declare_publisher(keyexpr.status(mid, 2))
         t0 = time.monotonic()
         listening_at = None
+        ready_heard = 0
         while proc.returncode is None and time.monotonic() - t0 < 20:
             t = time.monotonic() - t0
             coordinating = with_state(0, int(Phase.COORDINATING))
@@ -267,8 +270,9 @@ async def test_mission_status_shows_phases_and_warns_of_a_vehicle_that_drops_out
             buses[1].publish(keyexpr.status(mid, 1), status)
             if listening_at is None and probe.matching_status:
                 listening_at = t
-            if 2 in buses and (listening_at is None or t < listening_at + 0.8):
+            if 2 in buses and (listening_at is None or t < listening_at + 2.0 or ready_heard < 8):
                 buses[2].publish(keyexpr.status(mid, 2), senders[2].encode(Kind.READY, -1.0))
+                ready_heard += listening_at is not None
             elif 2 in buses:
                 probe.undeclare()
                 buses.pop(2).close()  # vehicle 2's agent is gone
@@ -404,7 +408,9 @@ async def test_peers_link_directly_when_their_certificates_name_their_listeners(
             tls = settings(d, f"vehicle-{v}", endpoint).tls
             buses.append(ZenohBus(ZenohSettings("peer", (listen,), (endpoint,), tls)))
         links = buses[0].session.info.links
-        await wait_for(lambda: any(x.dst.startswith("tls/127.0.0.12:") for x in links()), 10)
+        # Peers find each other through the router and retry with back-off: on a loaded
+        # machine the first direct TLS link can take longer than 10 s (seen once under -n 4).
+        await wait_for(lambda: any(x.dst.startswith("tls/127.0.0.12:") for x in links()), 30)
     finally:
         for bus in buses:
             bus.close()
