@@ -44,7 +44,12 @@ def build(tmp_path: Path, options: Options, action: int | None) -> tuple[InProce
     loop = VirtualTimeLoop()
     runner = asyncio.Runner(loop_factory=lambda: loop)
     runner.get_loop()
-    fleet = InProcessFleet(load_mission(PAIR), PAIR, tmp_path, loop, options)
+    # Two vehicles: the survivor cannot tell its neighbour's death from the bus's, so it would
+    # land bus_lost_s after it (agent.runtime.liveness); here it flies on to the end, so the
+    # report has a vehicle that completed.
+    mission = tmp_path / "pair.toml"
+    mission.write_text(PAIR.read_text() + "\n[faults]\nbus_lost_s = 60\n")
+    fleet = InProcessFleet(load_mission(mission), mission, tmp_path, loop, options)
     if action is not None:  # the autopilots as someone left them
         for vid in fleet.mission.ids:
             fleet.world.endpoint(vid).vehicle.params["COM_OBL_RC_ACT"] = action
