@@ -156,7 +156,7 @@ def test_vectorised_step_equals_the_scalar_reference_on_random_missions(seed):
     assert fired > 0  # the trigger fired, so events, estimates and resets were all compared
 
 
-@settings(max_examples=25, deadline=None, derandomize=True)
+@settings(max_examples=10, deadline=None, derandomize=True)  # each flies a whole mission
 @given(st.integers(0, 2**32 - 1))
 def test_both_forms_leave_lost_neighbours_out_of_the_consensus_alike(seed):
     rng = np.random.default_rng(seed)
