@@ -2,7 +2,8 @@
 transition table.
 
     CONNECT → HEALTH → ARM → TAKEOFF → STAGING → READY → COORDINATING → ARRIVED → LAND → DONE
-    HEALTH ──(already armed and in the air)──→ STAGING
+    HEALTH ──(already armed and in the air: a restart)──→ REJOIN ──(the mission under way: γ
+        from the vehicle's place on its path)──→ COORDINATING;  REJOIN ──(not started)──→ STAGING
     any phase but DONE ──(operator, safety limit, link, stall, shutdown, vehicle, error,
                          fleet fault policy)──→ ABORT
     ABORT → LAND (held, now landing) → DONE;  ABORT → DONE (never flying, or left to failsafe)
@@ -33,6 +34,7 @@ class Phase(enum.IntEnum):
     LAND = 9
     DONE = 10
     ABORT = 11
+    REJOIN = 12  # restarted in the air: hovering in offboard, learning the mission's clock
 
 
 class AbortKind(enum.StrEnum):
@@ -48,6 +50,7 @@ class AbortKind(enum.StrEnum):
     FATAL = "fatal"  # an unexpected error
     FLEET = "fleet"  # the fault policy: a vehicle lost and no coordinating without it
     BUS = "bus"  # the fault policy: nothing from the fleet for faults.bus_lost_s
+    REJOIN = "rejoin"  # restarted mid-mission: too far from the path, mission over, on ground
 
 
 class Event(enum.Enum):
@@ -56,6 +59,8 @@ class Event(enum.Enum):
     CONNECTED = "connected"  # CONNECT: the autopilot answered
     ON_GROUND = "on_ground"  # HEALTH: healthy, plan checked, needs arming
     IN_AIR = "in_air"  # HEALTH: healthy, plan checked, already armed and flying
+    REJOINED = "rejoined"  # REJOIN: the mission under way, γ and γ̇ taken from the fleet
+    NOT_STARTED = "not_started"  # REJOIN: no mission under way: stage and wait for START
     ARMED = "armed"  # ARM: the arm was acknowledged
     TAKEN_OFF = "taken_off"  # TAKEOFF: climbed into the takeoff band
     STAGED = "staged"  # STAGING: at the staging (or run-up) point
@@ -94,7 +99,11 @@ NOMINAL: tuple[Phase, ...] = (
 TABLE: dict[tuple[Phase, Event], Edge] = {
     (Phase.CONNECT, Event.CONNECTED): Edge(Phase.HEALTH),
     (Phase.HEALTH, Event.ON_GROUND): Edge(Phase.ARM),
-    (Phase.HEALTH, Event.IN_AIR): Edge(Phase.STAGING, (Action.START_OFFBOARD,)),
+    (Phase.HEALTH, Event.IN_AIR): Edge(Phase.REJOIN, (Action.START_OFFBOARD,)),
+    (Phase.REJOIN, Event.NOT_STARTED): Edge(Phase.STAGING),
+    (Phase.REJOIN, Event.REJOINED): Edge(
+        Phase.COORDINATING, (Action.DECLARE_ALIVE, Action.OPEN_FLIGHT_LOG)
+    ),
     (Phase.ARM, Event.ARMED): Edge(Phase.TAKEOFF),
     (Phase.TAKEOFF, Event.TAKEN_OFF): Edge(Phase.STAGING, (Action.START_OFFBOARD,)),
     (Phase.STAGING, Event.STAGED): Edge(Phase.READY, (Action.DECLARE_ALIVE,)),

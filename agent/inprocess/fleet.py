@@ -14,7 +14,9 @@ events-<id>.jsonl, the simulator's ground truth sim-truth.csv, and the report
 and `operator` bus, add coroutines of your own (faults at chosen phases), run it. Faults of
 the fleet itself: `kill(vid)` (kill -9 of one agent), `freeze(vid, seconds)` (SIGSTOP, then
 SIGCONT: each agent has its own clock, whose sleeps all wait out the pause) and
-`fail_router()` (every bus hears only itself from then on).
+`fail_router()` (every bus hears only itself from then on); `restart(vid)` starts a new agent
+for a killed one (`cpf agent` run again with the same files: a new bus, link and clock, the
+same event log appended to), which `run` waits for too.
 """
 
 from __future__ import annotations
@@ -139,6 +141,7 @@ class InProcessFleet:
         self.clocks: dict[int, AgentClock] = {}
         self.tasks: dict[int, asyncio.Task] = {}
         self._events: list[EventLog] = []
+        self._make_agent: dict[int, Callable[[], Any]] = {}  # a new agent, as first built
         for k, vid in enumerate(mission.ids):
             if vid not in self.ids:
                 continue
@@ -151,15 +154,22 @@ class InProcessFleet:
             config = load_agent_config(path)
             if opts.configure is not None:
                 config = opts.configure(config)
-            events = EventLog(events_path(config.log_dir, vid), vid, echo=opts.echo,
-                              clock=self.clock)  # fmt: skip
-            self._events.append(events)
-            self.links[vid] = link = InProcessVehicle(self.world, vid, self.clock)
-            self.buses[vid] = bus = self.network.bus(loop)
-            self.clocks[vid] = agent_clock = AgentClock(loop, opts.epoch_wall_s)
-            self.agents[vid] = Agent(config, mission, link, bus, agent_clock, events, key=key,
-                                     auto_start=opts.auto_start, tuning=config.flight,
-                                     watchdog_factory=VirtualWatchdog)  # fmt: skip
+
+            def make(vid: int = vid, config: AgentConfig = config) -> Any:
+                events = EventLog(events_path(config.log_dir, vid), vid, echo=opts.echo,
+                                  clock=self.clock)  # fmt: skip
+                self._events.append(events)
+                self.links[vid] = link = InProcessVehicle(self.world, vid, self.clock)
+                self.buses[vid] = bus = self.network.bus(loop)
+                self.clocks[vid] = agent_clock = AgentClock(loop, opts.epoch_wall_s)
+                self.agents[vid] = Agent(config, mission, link, bus, agent_clock, events,
+                                         key=key, auto_start=opts.auto_start,
+                                         tuning=config.flight,
+                                         watchdog_factory=VirtualWatchdog)  # fmt: skip
+                return self.agents[vid]
+
+            self._make_agent[vid] = make
+            make()
         self.operator = self.network.bus(loop)
         self.sender = Sender(mission.mission_id, OPERATOR_ID, key=key)
         self._rx = Receiver(mission.mission_id, key=key)
@@ -211,7 +221,7 @@ class InProcessFleet:
             operator = None
             if self.opts.operator:
                 operator = asyncio.create_task(self._operate(tasks), name="operator")
-            codes = await asyncio.gather(*tasks, return_exceptions=True)
+            codes = await self._wait_agents()
             ready = False
             if operator is not None:
                 if not operator.done():
@@ -237,6 +247,20 @@ class InProcessFleet:
         b = self.loop.blocking
         return Result(exit_codes, self.loop.time() - t0, time.perf_counter() - wall0, ready,
                       self.start_epoch_s, b.worst_s, b.worst, self.interrupted)  # fmt: skip
+
+    async def _wait_agents(self) -> list[Any]:
+        """Every agent's result (exit code or exception), restarted ones' last."""
+        while not all(t.done() for t in self.tasks.values()):
+            await asyncio.gather(*self.tasks.values(), return_exceptions=True)
+        return [None if t.cancelled() else (t.exception() or t.result())
+                for t in self.tasks.values()]  # fmt: skip
+
+    def restart(self, vid: int) -> None:
+        """A new agent for vehicle `vid` (killed before), flying from where it is."""
+        if not self.tasks[vid].done():
+            raise RuntimeError(f"agent {vid} is still running: kill it first")
+        agent = self._make_agent[vid]()
+        self.tasks[vid] = asyncio.create_task(agent.run(), name=f"agent-{vid}-restarted")
 
     def kill(self, vid: int) -> None:
         """kill -9 of agent `vid`: its bus goes (and its liveliness token), its vehicle link

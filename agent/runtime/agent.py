@@ -11,7 +11,7 @@ accepts only what the table allows. The parts, each in its own module:
 - `safety`: the one monitor (the pre-flight plan check; then stop and operator requests, the
   watchdog, the link, geofence, min altitude with one latch, e_PF), read by `_check`;
 - `guidance`: hover, go-to, descend, run-up, e_PF integral, braking (pure);
-- `start`: START negotiation while READY; `intake` and `outbox`: the bus, in and out;
+- `start`: START negotiation; `rejoin`: a restart mid-mission; `intake`, `outbox`: the bus;
 - `coordinate`: one COORDINATING/ARRIVED tick around `agent.core.coordination`, its flight log;
 - `liveness` (+ `policy`): who still flies and the bus, judged in `_check` while COORDINATING;
 - `pilot`: commands (remembered in `commanded`), the one offboard loop every offboard phase
@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from agent.core.coordination import VehicleCoordinator
-from agent.runtime import guidance, safety
+from agent.runtime import guidance, rejoin, safety
 from agent.runtime.bus import Bus
 from agent.runtime.clock import Clock, MissionClock, Ticker
 from agent.runtime.config import AgentConfig, FlightTuning
@@ -250,7 +250,7 @@ class Agent:
             Phase.CONNECT: self._connect, Phase.HEALTH: self._health, Phase.ARM: self._arm,
             Phase.TAKEOFF: self._takeoff, Phase.STAGING: self._stage, Phase.READY: self._ready,
             Phase.COORDINATING: self._coordinate, Phase.ARRIVED: self._coordinate,
-            Phase.LAND: self._land,
+            Phase.LAND: self._land, Phase.REJOIN: lambda: rejoin.rejoin(self),
         }  # fmt: skip
         while self.phase is not Phase.DONE:
             event, fields = await activities[self.phase]()
@@ -286,7 +286,7 @@ class Agent:
         if why is not None:
             raise Abort(AbortKind.PREFLIGHT, why)
         await self.pilot.secure_failsafe(self.vid)  # the vehicle lands by itself if we die
-        return (Event.IN_AIR if st.armed and st.landed == "in_air" else Event.ON_GROUND), {}
+        return await rejoin.after_health(self, st)  # in the air: a restart (`rejoin`)
 
     async def _arm(self) -> Outcome:
         await self.pilot.command("arm", self.vehicle.arm())

@@ -139,7 +139,8 @@ class Inbox:
         message = self._accept(self.status_rx, key, payload, STATUS_KINDS, "status")
         if message is not None:
             code = Phase.READY if message.kind is Kind.READY else message.state_code
-            self.start.on_peer(message.sender, code, self.clock.monotonic_s())
+            self.start.on_peer(message.sender, code, self.clock.monotonic_s(), message,
+                               self.clock.wall_s())  # fmt: skip
 
     def on_cmd(self, key: str, payload: bytes) -> None:
         message = self._accept(self.cmd_rx, key, payload, COMMAND_KINDS, "cmd")

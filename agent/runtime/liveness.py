@@ -14,6 +14,10 @@ Every agent watches every vehicle (not just its in-neighbours, so all decide ali
   `silent_after_s + bus_lost_s` (by then its own agent is landing on its bus-loss rule) → lost,
   how "silent".
 
+A vehicle lost by its token or by silence whose token is back and whose STATUS says
+COORDINATING again (its agent restarted and rejoined, `agent.runtime.rejoin`) is taken back:
+one `vehicle_back` event with how "rejoined"; its estimate is used again.
+
 A lost vehicle is one `vehicle_lost` event with the policy's action and why; anything but
 "continue" is an `Abort` of kind fleet (abort_all first publishes ABORT on the command key).
 The bus is lost when no record came from any other vehicle for `silent_after_s`, or every
@@ -66,6 +70,8 @@ class Liveness:
         self.finished: set[int] = set()  # arrived: never lost
         self.lost: dict[int, str] = {}  # how
         self.silent: set[int] = set()
+        self.coordinating: dict[int, float] = {}  # last STATUS saying COORDINATING, when
+        self.lost_at: dict[int, float] = {}
         self.started_at: float | None = None
         self.bus_lost_at: float | None = None
         self.action = policy.CONTINUE
@@ -108,6 +114,8 @@ class Liveness:
             return
         self.heard[m.sender] = self.last_any = self.clock.monotonic_s()
         code = Phase.READY if m.kind is Kind.READY else m.state_code
+        if code == Phase.COORDINATING:
+            self.coordinating[m.sender] = self.heard[m.sender]
         if m.flags & FLAG_ARRIVED:
             self.finished.add(m.sender)
         elif code == Phase.ABORT or m.flags & FLAG_HOLDING or code in ENDED:
@@ -132,6 +140,7 @@ class Liveness:
         if self._bus(now):
             return self._bus_abort(now)
         f, new = self.faults, []
+        self._rejoined()
         for j, t in list(self.gone_at.items()):
             if now - t >= GRACE_S:
                 del self.gone_at[j]
@@ -159,6 +168,7 @@ class Liveness:
             if j in self.lost or j in self.finished:
                 continue
             self.lost[j] = how
+            self.lost_at[j] = self.clock.monotonic_s()
             self.silent.discard(j)
             decision = policy.on_vehicle_lost(self.faults, self.ids, self.edges, self.lost)
             self.action = decision.action
@@ -169,6 +179,16 @@ class Liveness:
                     self.outbox.publish(keys.cmd(self.mid), Kind.ABORT, self.clock.wall_s())
                 return Abort(AbortKind.FLEET, f"vehicle {j} lost ({how}): {decision.why}")
         return None
+
+    def _rejoined(self) -> None:
+        """Take back a vehicle lost by token or silence that rejoined (module docstring)."""
+        for j, how in list(self.lost.items()):
+            if (how in ("liveliness", "silent") and self.tokens.get(j)
+                    and self.coordinating.get(j, -math.inf) > self.lost_at[j]):  # fmt: skip
+                del self.lost[j]
+                self.gone_at.pop(j, None)
+                self.events.write("vehicle_back", vehicle=j, how="rejoined",
+                                  in_neighbour=j in self.neighbours, was_lost=how)  # fmt: skip
 
     def _bus(self, now: float) -> bool:
         """Whether the bus is lost now (logging `bus_lost` / `bus_back` as it changes)."""

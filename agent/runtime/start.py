@@ -19,6 +19,11 @@
   to say who sent it), and again whenever that set changes. Such a vehicle is never READY, so
   the auto-start leader never starts without it.
 
+- A restarted agent learns the epoch of a mission under way (`under_way`): from a START it
+  heard, else from the authenticated STATUS of vehicles COORDINATING or ARRIVED (each says its
+  mission time t_s at sending: epoch = wall at receipt − t_s, the smallest over the records,
+  as delivery only ever adds delay); `peer_clock` keeps each one's (t_s, γ, γ̇, flags).
+
 Pure but for its own state: every method takes the time (`now`, monotonic seconds; `wall`,
 Unix seconds) and returns what to log as (event, fields) records.
 """
@@ -29,6 +34,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from protocol.lifecycle import Phase
+from protocol.wire import Message
 
 MAX_START_AHEAD_S = 60.0  # a START epoch further ahead is refused (a wrong clock or a typo)
 AUTO_START_REPEAT_S = 0.2  # the leader repeats its START this often (the bus is lossy)
@@ -89,6 +95,8 @@ class StartNegotiation:
         self._next_report = 0.0
         self.auth_failures = 0  # records refused for their tag (set by the intake)
         self._unheard_said: tuple[int, ...] = ()
+        self.peer_clock: dict[int, Message] = {}  # newest STATUS of a vehicle under way
+        self._status_epochs: dict[int, float] = {}  # vehicle → smallest wall − t_s
 
     # --- from the bus ----------------------------------------------------------------------
 
@@ -112,9 +120,30 @@ class StartNegotiation:
         self.epoch_s, self.start_from = epoch_s, sender
         return [("start_received", {"epoch_s": epoch_s, "sender": sender, "in_s": ahead_s})]
 
-    def on_peer(self, sender: int, code: int, now: float) -> None:
-        """A STATUS or READY from another vehicle."""
+    def on_peer(
+        self, sender: int, code: int, now: float, message: Message | None = None,
+        wall: float | None = None,
+    ) -> None:  # fmt: skip
+        """A STATUS or READY from another vehicle (`message` itself, received at `wall`)."""
         self.peer_phase[sender] = (code, now)
+        if message is None or wall is None:
+            return
+        if code in (Phase.COORDINATING, Phase.ARRIVED) and message.t_s >= 0.0:
+            self.peer_clock[sender] = message
+            epoch = wall - message.t_s
+            self._status_epochs[sender] = min(epoch, self._status_epochs.get(sender, epoch))
+        else:
+            self.peer_clock.pop(sender, None)
+
+    def under_way(self) -> tuple[float, str] | None:
+        """The epoch of a mission under way and where it was learnt, if known (module
+        docstring); the START heard wins."""
+        if self.epoch_s is not None:
+            return self.epoch_s, f"START from {self.start_from}"
+        if not self._status_epochs:
+            return None
+        who = sorted(self._status_epochs)
+        return min(self._status_epochs.values()), f"STATUS of vehicles {who}"
 
     def ready_vehicles(self, now: float) -> set[int]:
         fresh_s = 3 * self.tuning.status_period_s + 1.0

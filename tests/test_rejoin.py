@@ -1,0 +1,73 @@
+"""Rejoin, in process on virtual time: the trio (a star) flies, vehicle 2's agent is killed
+(kill -9) while coordinating, its vehicle's offboard-loss failsafe holds it, and a new agent
+for it (the same agent file and mission) starts within the Hold window: it takes the vehicle
+back in offboard, re-enters the coordination from the vehicle's place on its path, the others
+take it back, and the fleet still arrives together and lands."""
+
+from __future__ import annotations
+
+import asyncio
+
+from fleet_faults import TRIO, aborts, events, on_ground_in_the_simulator, phases
+
+from agent.inprocess.fleet import InProcessFleet, Options
+from agent.inprocess.loop import VirtualTimeLoop
+from agent.report import write_report
+from protocol.lifecycle import Phase
+from protocol.mission import load_mission
+
+KILL_AFTER_S = 2.0  # into the coordinated flight (t_f = 10 s)
+RESTART_AFTER_S = 1.5  # after the kill: Hold from +1 s (COM_OF_LOSS_T), Land at +6 s
+
+
+def fly_kill_restart(tmp_path, vid: int):
+    mission = load_mission(TRIO)
+    seen: dict[str, object] = {}
+
+    async def fault(fleet: InProcessFleet) -> None:
+        while fleet.agents[1].phase is not Phase.COORDINATING:  # noqa: ASYNC110
+            await asyncio.sleep(0.02)
+        await asyncio.sleep(KILL_AFTER_S)
+        seen["t_kill"] = fleet.agents[1].mission_clock.t_s(fleet.loop.time())
+        fleet.kill(vid)
+        await asyncio.sleep(RESTART_AFTER_S)
+        seen["mode_at_restart"] = fleet.world.endpoint(vid).vehicle.mode
+        fleet.restart(vid)
+        while fleet.agents[vid].phase is not Phase.COORDINATING:  # noqa: ASYNC110
+            await asyncio.sleep(0.02)
+        await asyncio.sleep(0.5)
+        seen["mode_after"] = fleet.world.endpoint(vid).vehicle.mode
+
+    loop = VirtualTimeLoop()
+    with asyncio.Runner(loop_factory=lambda: loop) as runner:
+        fleet = InProcessFleet(mission, TRIO, tmp_path, loop, Options())
+        result = runner.run(fleet.run(fault(fleet)))
+    return mission, fleet, result, seen
+
+
+def test_a_restarted_agent_rejoins_and_the_fleet_still_arrives_together(tmp_path):
+    from sim.px4modes import Mode
+
+    mission, fleet, result, seen = fly_kill_restart(tmp_path, 2)
+    assert seen["mode_at_restart"] == Mode.HOLD  # the failsafe held it, not yet landing
+    (found,) = [e for e in events(tmp_path, 2, "rejoin") if e.get("decision") == "coordinate"]
+    assert found["mode"] == "HOLD" and found["epoch_from"].startswith("STATUS of vehicles")
+    assert found["distance_m"] < 1.0 and 0.0 < found["gamma"] < found["fleet_gamma"]
+    assert seen["mode_after"] == Mode.OFFBOARD  # taken back
+    # The restart never armed or took off: HEALTH → REJOIN → COORDINATING.
+    second = phases(tmp_path, 2)[phases(tmp_path, 2).index("CONNECT", 1):]
+    assert second[:4] == ["CONNECT", "HEALTH", "REJOIN", "COORDINATING"]
+    assert "ARM" not in second and "TAKEOFF" not in second
+    for other in (1, 3):
+        (lost,) = events(tmp_path, other, "vehicle_lost")
+        assert lost["vehicle"] == 2 and lost["action"] == "continue"
+        (back,) = [e for e in events(tmp_path, other, "vehicle_back") if e["vehicle"] == 2]
+        assert back["how"] == "rejoined" and back["t_s"] > lost["t_s"]
+        assert not aborts(tmp_path, other)
+    assert not aborts(tmp_path, 2)
+    assert result.exit_codes == {1: 0, 2: 0, 3: 0}
+    summary = write_report(mission, tmp_path, wall_time_s=result.wall_s, figures=False)
+    assert all(a is not None for a in summary["arrival_s"])
+    print(f"arrival spread after rejoin: {summary['arrival_spread_s']} s, found {found}")
+    assert summary["arrival_spread_s"] <= 0.2
+    assert all(on_ground_in_the_simulator(fleet, 0.0).values())
