@@ -46,9 +46,20 @@ def test_the_nominal_flight_visits_every_phase_in_order_with_its_actions():
 
 
 def test_a_vehicle_already_flying_skips_arm_and_takeoff():
-    phases, actions = run(Phase.CONNECT, (Event.CONNECTED, Event.IN_AIR, Event.STAGED))
-    assert phases == [Phase.CONNECT, Phase.HEALTH, Phase.STAGING, Phase.READY]
+    events = (Event.CONNECTED, Event.IN_AIR, Event.NOT_STARTED, Event.STAGED)
+    phases, actions = run(Phase.CONNECT, events)
+    assert phases == [Phase.CONNECT, Phase.HEALTH, Phase.REJOIN, Phase.STAGING, Phase.READY]
     assert actions == [Action.START_OFFBOARD, Action.DECLARE_ALIVE]
+
+
+def test_a_restart_mid_mission_rejoins_the_coordination_without_arming():
+    events = (Event.CONNECTED, Event.IN_AIR, Event.REJOINED, Event.ARRIVED)
+    phases, actions = run(Phase.CONNECT, events)
+    assert phases == [Phase.CONNECT, Phase.HEALTH, Phase.REJOIN, Phase.COORDINATING,
+                      Phase.ARRIVED]  # fmt: skip
+    assert actions == [Action.START_OFFBOARD, Action.DECLARE_ALIVE, Action.OPEN_FLIGHT_LOG]
+    assert step(Phase.REJOIN, Event.ABORT).phase is Phase.ABORT  # too far, or mission over
+    assert successors(Phase.REJOIN) == {Phase.COORDINATING, Phase.STAGING, Phase.ABORT}
 
 
 @pytest.mark.parametrize("phase", [p for p in Phase if p not in (Phase.DONE, Phase.ABORT)])
@@ -92,6 +103,7 @@ def test_done_is_terminal_and_every_phase_is_reachable_from_connect():
 
 def test_codes_are_the_ones_on_the_wire_and_survive_a_status():
     assert [int(p) for p in NOMINAL] == list(range(1, 11)) and Phase.ABORT == 11
+    assert Phase.REJOIN == 12
     message = Message(Kind.STATUS, 1, 3, 7, 2.0, 1.0, 1.0, with_state(0, int(Phase.LAND)))
     assert Phase(message.state_code) is Phase.LAND
     assert name_of(message.state_code) == "LAND" and name_of(99) == "?99"
@@ -100,7 +112,7 @@ def test_codes_are_the_ones_on_the_wire_and_survive_a_status():
 def test_abort_kinds_keep_the_strings_of_the_event_logs():
     assert {k.value for k in AbortKind} == {
         "operator", "safety", "link", "stall", "shutdown", "vehicle", "preflight", "fatal",
-        "fleet", "bus",
+        "fleet", "bus", "rejoin",
     }
     assert AbortKind("link") is AbortKind.LINK and AbortKind.LINK == "link"
 

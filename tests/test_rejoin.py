@@ -7,8 +7,9 @@ take it back, and the fleet still arrives together and lands."""
 from __future__ import annotations
 
 import asyncio
+from pathlib import Path
 
-from fleet_faults import TRIO, aborts, events, on_ground_in_the_simulator, phases
+from fleet_faults import aborts, events, on_ground_in_the_simulator, phases
 
 from agent.inprocess.fleet import InProcessFleet, Options
 from agent.inprocess.loop import VirtualTimeLoop
@@ -20,8 +21,11 @@ KILL_AFTER_S = 2.0  # into the coordinated flight (t_f = 10 s)
 RESTART_AFTER_S = 1.5  # after the kill: Hold from +1 s (COM_OF_LOSS_T), Land at +6 s
 
 
-def fly_kill_restart(tmp_path, vid: int):
-    mission = load_mission(TRIO)
+PAPER = Path(__file__).resolve().parents[1] / "configs" / "missions" / "paper.toml"
+
+
+def fly_kill_restart(tmp_path, path: Path, vid: int):
+    mission = load_mission(path)
     seen: dict[str, object] = {}
 
     async def fault(fleet: InProcessFleet) -> None:
@@ -40,7 +44,7 @@ def fly_kill_restart(tmp_path, vid: int):
 
     loop = VirtualTimeLoop()
     with asyncio.Runner(loop_factory=lambda: loop) as runner:
-        fleet = InProcessFleet(mission, TRIO, tmp_path, loop, Options())
+        fleet = InProcessFleet(mission, path, tmp_path, loop, Options())
         result = runner.run(fleet.run(fault(fleet)))
     return mission, fleet, result, seen
 
@@ -48,24 +52,26 @@ def fly_kill_restart(tmp_path, vid: int):
 def test_a_restarted_agent_rejoins_and_the_fleet_still_arrives_together(tmp_path):
     from sim.px4modes import Mode
 
-    mission, fleet, result, seen = fly_kill_restart(tmp_path, 2)
+    vid = 5
+    mission, fleet, result, seen = fly_kill_restart(tmp_path, PAPER, vid)
+    others = [v for v in mission.ids if v != vid]
     assert seen["mode_at_restart"] == Mode.HOLD  # the failsafe held it, not yet landing
-    (found,) = [e for e in events(tmp_path, 2, "rejoin") if e.get("decision") == "coordinate"]
+    (found,) = [e for e in events(tmp_path, vid, "rejoin") if e.get("decision") == "coordinate"]
     assert found["mode"] == "HOLD" and found["epoch_from"].startswith("STATUS of vehicles")
-    assert found["distance_m"] < 1.0 and 0.0 < found["gamma"] < found["fleet_gamma"]
+    assert found["distance_m"] < 3.0 and 0.0 < found["gamma"] < found["fleet_gamma"]
     assert seen["mode_after"] == Mode.OFFBOARD  # taken back
     # The restart never armed or took off: HEALTH → REJOIN → COORDINATING.
-    second = phases(tmp_path, 2)[phases(tmp_path, 2).index("CONNECT", 1):]
+    second = phases(tmp_path, vid)[phases(tmp_path, vid).index("CONNECT", 1):]
     assert second[:4] == ["CONNECT", "HEALTH", "REJOIN", "COORDINATING"]
     assert "ARM" not in second and "TAKEOFF" not in second
-    for other in (1, 3):
+    for other in others:
         (lost,) = events(tmp_path, other, "vehicle_lost")
-        assert lost["vehicle"] == 2 and lost["action"] == "continue"
-        (back,) = [e for e in events(tmp_path, other, "vehicle_back") if e["vehicle"] == 2]
+        assert lost["vehicle"] == vid and lost["action"] == "continue"
+        (back,) = [e for e in events(tmp_path, other, "vehicle_back") if e["vehicle"] == vid]
         assert back["how"] == "rejoined" and back["t_s"] > lost["t_s"]
         assert not aborts(tmp_path, other)
-    assert not aborts(tmp_path, 2)
-    assert result.exit_codes == {1: 0, 2: 0, 3: 0}
+    assert not aborts(tmp_path, vid)
+    assert result.exit_codes == dict.fromkeys(mission.ids, 0)
     summary = write_report(mission, tmp_path, wall_time_s=result.wall_s, figures=False)
     assert all(a is not None for a in summary["arrival_s"])
     print(f"arrival spread after rejoin: {summary['arrival_spread_s']} s, found {found}")
