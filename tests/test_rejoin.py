@@ -9,7 +9,7 @@ from __future__ import annotations
 import asyncio
 from pathlib import Path
 
-from fleet_faults import aborts, events, on_ground_in_the_simulator, phases
+from fleet_faults import TRIO, aborts, events, on_ground_in_the_simulator, phases
 
 from agent.inprocess.fleet import InProcessFleet, Options
 from agent.inprocess.loop import VirtualTimeLoop
@@ -77,3 +77,36 @@ def test_a_restarted_agent_rejoins_and_the_fleet_still_arrives_together(tmp_path
     print(f"arrival spread after rejoin: {summary['arrival_spread_s']} s, found {found}")
     assert summary["arrival_spread_s"] <= 0.2
     assert all(on_ground_in_the_simulator(fleet, 0.0).values())
+
+
+def test_a_restart_on_the_ground_mid_mission_says_so_and_does_not_take_off(tmp_path):
+    """Vehicle 2's agent killed, its vehicle landed by the failsafe; a new agent for it while
+    the others still fly refuses to arm again, with one line saying why."""
+    mission = load_mission(TRIO)
+    seen: dict[str, object] = {}
+
+    async def fault(fleet: InProcessFleet) -> None:
+        while fleet.agents[1].phase is not Phase.COORDINATING:  # noqa: ASYNC110
+            await asyncio.sleep(0.02)
+        await asyncio.sleep(KILL_AFTER_S)
+        fleet.kill(2)
+        vehicle = fleet.world.endpoint(2).vehicle
+        while vehicle.armed or not vehicle.landed:  # the failsafe: Hold, then Land
+            await asyncio.sleep(0.1)
+        seen["others"] = {v: fleet.agents[v].phase for v in (1, 3)}
+        fleet.restart(2)
+
+    loop = VirtualTimeLoop()
+    with asyncio.Runner(loop_factory=lambda: loop) as runner:
+        fleet = InProcessFleet(mission, TRIO, tmp_path, loop, Options())
+        result = runner.run(fleet.run(fault(fleet)))
+    assert Phase.DONE not in seen["others"].values()  # the restart came while they flew
+    (refused,) = events(tmp_path, 2, "rejoin")
+    assert refused["landed"] == "on_ground" and not refused["armed"]
+    assert "mission is under way" in refused["refused"] and "not taking off" in refused["refused"]
+    second = phases(tmp_path, 2)[phases(tmp_path, 2).index("CONNECT", 1):]
+    assert second == ["CONNECT", "HEALTH", "ABORT", "DONE"]  # never ARM, never TAKEOFF
+    (abort,) = aborts(tmp_path, 2)
+    assert abort["kind"] == "rejoin" and abort["why"] == refused["refused"]
+    assert result.exit_codes == {1: 0, 2: 1, 3: 0}
+    assert not fleet.world.endpoint(2).vehicle.armed

@@ -20,9 +20,10 @@
   the auto-start leader never starts without it.
 
 - A restarted agent learns the epoch of a mission under way (`under_way`): from a START it
-  heard, else from the authenticated STATUS of vehicles COORDINATING or ARRIVED (each says its
-  mission time t_s at sending: epoch = wall at receipt − t_s, the smallest over the records,
-  as delivery only ever adds delay); `peer_clock` keeps each one's (t_s, γ, γ̇, flags).
+  heard, else from the authenticated STATUS of vehicles whose mission clock runs (t_s ≥ 0 at
+  sending, in any phase from COORDINATING to DONE: epoch = wall at receipt − t_s, the smallest
+  over the records, as delivery only ever adds delay); `peer_clock` keeps the newest STATUS
+  (t_s, γ, γ̇, flags) of each vehicle COORDINATING or ARRIVED.
 
 Pure but for its own state: every method takes the time (`now`, monotonic seconds; `wall`,
 Unix seconds) and returns what to log as (event, fields) records.
@@ -128,10 +129,11 @@ class StartNegotiation:
         self.peer_phase[sender] = (code, now)
         if message is None or wall is None:
             return
-        if code in (Phase.COORDINATING, Phase.ARRIVED) and message.t_s >= 0.0:
-            self.peer_clock[sender] = message
+        if message.t_s >= 0.0:  # its mission clock runs: the mission started
             epoch = wall - message.t_s
             self._status_epochs[sender] = min(epoch, self._status_epochs.get(sender, epoch))
+        if code in (Phase.COORDINATING, Phase.ARRIVED) and message.t_s >= 0.0:
+            self.peer_clock[sender] = message
         else:
             self.peer_clock.pop(sender, None)
 
