@@ -103,10 +103,38 @@ def test_a_restart_on_the_ground_mid_mission_says_so_and_does_not_take_off(tmp_p
     assert Phase.DONE not in seen["others"].values()  # the restart came while they flew
     (refused,) = events(tmp_path, 2, "rejoin")
     assert refused["landed"] == "on_ground" and not refused["armed"]
-    assert "mission is under way" in refused["refused"] and "not taking off" in refused["refused"]
+    assert "mission started" in refused["refused"] and "not taking off" in refused["refused"]
     second = phases(tmp_path, 2)[phases(tmp_path, 2).index("CONNECT", 1):]
     assert second == ["CONNECT", "HEALTH", "ABORT", "DONE"]  # never ARM, never TAKEOFF
     (abort,) = aborts(tmp_path, 2)
     assert abort["kind"] == "rejoin" and abort["why"] == refused["refused"]
     assert result.exit_codes == {1: 0, 2: 1, 3: 0}
     assert not fleet.world.endpoint(2).vehicle.armed
+
+
+def test_a_restart_in_the_air_after_the_mission_is_over_refuses_to_rejoin_and_lands(tmp_path):
+    """Killed near the end, restarted (still in Hold) after t_f: no rejoin, hold and land."""
+    mission = load_mission(TRIO)
+
+    async def fault(fleet: InProcessFleet) -> None:
+        while fleet.agents[1].phase is not Phase.COORDINATING:  # noqa: ASYNC110
+            await asyncio.sleep(0.02)
+        clock = fleet.agents[1].mission_clock
+        while clock.t_s(fleet.loop.time()) < mission.duration_s - 2.5:  # noqa: ASYNC110
+            await asyncio.sleep(0.05)
+        fleet.kill(2)
+        await asyncio.sleep(RESTART_AFTER_S)
+        fleet.restart(2)
+
+    loop = VirtualTimeLoop()
+    with asyncio.Runner(loop_factory=lambda: loop) as runner:
+        fleet = InProcessFleet(mission, TRIO, tmp_path, loop, Options())
+        result = runner.run(fleet.run(fault(fleet)))
+    (refused,) = events(tmp_path, 2, "rejoin")
+    assert refused["mode"] == "HOLD" and refused["landed"] == "in_air"
+    assert "the mission is over" in refused["refused"] and refused["t_s"] >= mission.duration_s
+    second = phases(tmp_path, 2)[phases(tmp_path, 2).index("CONNECT", 1):]
+    assert second == ["CONNECT", "HEALTH", "REJOIN", "ABORT", "LAND", "DONE"]
+    assert aborts(tmp_path, 2)[-1]["kind"] == "rejoin"
+    assert result.exit_codes == {1: 0, 2: 1, 3: 0}
+    assert all(on_ground_in_the_simulator(fleet, 0.0).values())

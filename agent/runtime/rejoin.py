@@ -95,8 +95,8 @@ async def after_health(agent: Any, st: VehicleState) -> Outcome:
         if t_s > agent.tuning.max_late_start_s:
             state = "armed" if st.armed else "disarmed"
             why = (f"vehicle {agent.vid} is on the ground ({st.landed}, {state}) and the "
-                   f"mission is under way (t = {t_s:.1f} s, epoch from {under[1]}): not "
-                   "taking off again")  # fmt: skip
+                   f"mission started {t_s:.1f} s ago (epoch from {under[1]}): not taking off "
+                   "again")  # fmt: skip
             agent.events.write("rejoin", refused=why, **agent.rejoin_found, t_s=t_s)
             raise Abort(AbortKind.REJOIN, why)
     return Event.ON_GROUND, {}
