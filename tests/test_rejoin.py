@@ -7,6 +7,7 @@ take it back, and the fleet still arrives together and lands."""
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 from pathlib import Path
 
 from fleet_faults import TRIO, aborts, events, on_ground_in_the_simulator, phases
@@ -24,7 +25,7 @@ RESTART_AFTER_S = 1.5  # after the kill: Hold from +1 s (COM_OF_LOSS_T), Land at
 PAPER = Path(__file__).resolve().parents[1] / "configs" / "missions" / "paper.toml"
 
 
-def fly_kill_restart(tmp_path, path: Path, vid: int):
+def fly_kill_restart(tmp_path, path: Path, vid: int, configure=None):
     mission = load_mission(path)
     seen: dict[str, object] = {}
 
@@ -36,8 +37,8 @@ def fly_kill_restart(tmp_path, path: Path, vid: int):
         fleet.kill(vid)
         await asyncio.sleep(RESTART_AFTER_S)
         seen["mode_at_restart"] = fleet.world.endpoint(vid).vehicle.mode
-        fleet.restart(vid)
-        while fleet.agents[vid].phase is not Phase.COORDINATING:  # noqa: ASYNC110
+        fleet.restart(vid, configure)
+        while fleet.agents[vid].phase not in (Phase.COORDINATING, Phase.DONE):  # noqa: ASYNC110
             await asyncio.sleep(0.02)
         await asyncio.sleep(0.5)
         seen["mode_after"] = fleet.world.endpoint(vid).vehicle.mode
@@ -91,7 +92,7 @@ def test_a_restart_on_the_ground_mid_mission_says_so_and_does_not_take_off(tmp_p
         await asyncio.sleep(KILL_AFTER_S)
         fleet.kill(2)
         vehicle = fleet.world.endpoint(2).vehicle
-        while vehicle.armed or not vehicle.landed:  # the failsafe: Hold, then Land
+        while vehicle.armed or not vehicle.landed:  # noqa: ASYNC110 (failsafe: Hold, Land)
             await asyncio.sleep(0.1)
         seen["others"] = {v: fleet.agents[v].phase for v in (1, 3)}
         fleet.restart(2)
@@ -137,4 +138,17 @@ def test_a_restart_in_the_air_after_the_mission_is_over_refuses_to_rejoin_and_la
     assert second == ["CONNECT", "HEALTH", "REJOIN", "ABORT", "LAND", "DONE"]
     assert aborts(tmp_path, 2)[-1]["kind"] == "rejoin"
     assert result.exit_codes == {1: 0, 2: 1, 3: 0}
+    assert all(on_ground_in_the_simulator(fleet, 0.0).values())
+
+
+def test_a_restart_too_far_from_its_path_refuses_to_rejoin_and_lands(tmp_path):
+    """The restarted agent's file says max_e_pf_m = 3 m: its vehicle, 1.8 m from its path,
+    is beyond the rejoin bound (half of it); it holds and lands, the others fly on."""
+    tight = lambda c: dataclasses.replace(  # noqa: E731
+        c, safety=dataclasses.replace(c.safety, max_e_pf_m=3.0))
+    mission, fleet, result, _ = fly_kill_restart(tmp_path, PAPER, 5, tight)
+    (refused,) = events(tmp_path, 5, "rejoin")
+    assert refused["distance_m"] > 1.5 and "more than 1.5 m" in refused["refused"]
+    assert aborts(tmp_path, 5)[-1]["kind"] == "rejoin" and result.exit_codes[5] == 1
+    assert all(result.exit_codes[v] == 0 for v in (1, 2, 3, 4))
     assert all(on_ground_in_the_simulator(fleet, 0.0).values())

@@ -155,7 +155,9 @@ class InProcessFleet:
             if opts.configure is not None:
                 config = opts.configure(config)
 
-            def make(vid: int = vid, config: AgentConfig = config) -> Any:
+            def make(vid: int = vid, config: AgentConfig = config,
+                     edit: Callable[[AgentConfig], AgentConfig] | None = None) -> Any:
+                config = config if edit is None else edit(config)
                 events = EventLog(events_path(config.log_dir, vid), vid, echo=opts.echo,
                                   clock=self.clock)  # fmt: skip
                 self._events.append(events)
@@ -255,11 +257,13 @@ class InProcessFleet:
         return [None if t.cancelled() else (t.exception() or t.result())
                 for t in self.tasks.values()]  # fmt: skip
 
-    def restart(self, vid: int) -> None:
-        """A new agent for vehicle `vid` (killed before), flying from where it is."""
+    def restart(self, vid: int,
+                configure: Callable[[AgentConfig], AgentConfig] | None = None) -> None:
+        """A new agent for vehicle `vid` (killed before), flying from where it is; `configure`:
+        its agent file edited before the restart."""
         if not self.tasks[vid].done():
             raise RuntimeError(f"agent {vid} is still running: kill it first")
-        agent = self._make_agent[vid]()
+        agent = self._make_agent[vid](edit=configure)
         self.tasks[vid] = asyncio.create_task(agent.run(), name=f"agent-{vid}-restarted")
 
     def kill(self, vid: int) -> None:

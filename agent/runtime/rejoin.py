@@ -123,8 +123,9 @@ async def rejoin(agent: Any) -> Outcome:
                                    **agent.rejoin_found)  # fmt: skip
                 return Guided(hover, event=Event.NOT_STARTED, why={"why": why}, done=True)
             return Guided(hover)
-        if not agent.start.peer_clock and not waited:
-            return Guided(hover)  # the epoch from a START: wait a little for the fleet's γ
+        over = clock.wall_s() - under[0] >= agent.mission.duration_s
+        if not agent.start.peer_clock and not waited and not over:
+            return Guided(hover)  # nobody heard coordinating yet: wait a little for their γ
         return Guided(hover, event=Event.REJOINED, why=_take_over(agent, st, under), done=True)
 
     done = await agent.pilot.offboard_loop(guide, ticker)
@@ -144,8 +145,9 @@ def _take_over(agent: Any, st: VehicleState, under: tuple[float, str]) -> dict[s
     found: dict[str, Any] = {**agent.rejoin_found, "t_s": round(t_s, 4), "epoch_s": epoch_s,
                              "epoch_from": source, "heard": sorted(est)}  # fmt: skip
     if t_s >= t_f or (est and len(arrived) == len(est)):
-        why = (f"the mission is over (t = {t_s:.2f} s of t_f = {t_f:g} s; arrived: "
-               f"{sorted(arrived)}): not rejoining")  # fmt: skip
+        why = f"the mission is over (t = {t_s:.2f} s, t_f = {t_f:g} s"
+        why += f"; vehicles {sorted(arrived)} arrived): " if arrived else "): "
+        why += "not rejoining"
         agent.events.write("rejoin", refused=why, **found)
         raise Abort(AbortKind.REJOIN, why)
     if est:
