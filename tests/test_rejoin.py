@@ -152,3 +152,42 @@ def test_a_restart_too_far_from_its_path_refuses_to_rejoin_and_lands(tmp_path):
     assert aborts(tmp_path, 5)[-1]["kind"] == "rejoin" and result.exit_codes[5] == 1
     assert all(result.exit_codes[v] == 0 for v in (1, 2, 3, 4))
     assert all(on_ground_in_the_simulator(fleet, 0.0).values())
+
+
+def test_the_epoch_is_the_earliest_wall_minus_t_s_and_a_start_heard_wins():
+    from agent.runtime.config import FlightTuning
+    from agent.runtime.start import StartNegotiation
+    from protocol.wire import Kind, Message, with_state
+
+    start = StartNegotiation(2, (1, 2, 3), FlightTuning(), 0.02)
+    assert start.under_way() is None
+
+    def status(sender, phase, t_s, wall):
+        m = Message(Kind.STATUS, 1, sender, 1, t_s, t_s, 1.0, with_state(0, int(phase)))
+        start.on_peer(sender, int(phase), 0.0, m, wall)
+
+    status(1, Phase.READY, -1.0, 100.0)  # not started: says nothing about an epoch
+    assert start.under_way() is None and not start.peer_clock
+    status(1, Phase.COORDINATING, 3.0, 103.02)  # delivered 20 ms late
+    status(3, Phase.COORDINATING, 3.5, 103.5)  # on time
+    status(1, Phase.COORDINATING, 4.0, 104.01)
+    assert start.under_way() == (100.0, "STATUS of vehicles [1, 3]")
+    assert set(start.peer_clock) == {1, 3} and start.peer_clock[1].t_s == 4.0
+    status(3, Phase.LAND, 12.0, 112.0)  # landing: its clock still counts, not its γ
+    assert set(start.peer_clock) == {1} and start.under_way()[0] == 100.0
+    start.on_start(99.9, 0, 104.0)
+    assert start.under_way() == (99.9, "START from 0")
+
+
+def test_nearest_gamma_finds_the_place_on_the_path_within_the_window():
+    import numpy as np
+
+    from agent.core.coordination import vehicle_trajectory
+    from agent.runtime.rejoin import nearest_gamma
+
+    mission = load_mission(TRIO)
+    traj = vehicle_trajectory(mission, 2)  # x = 12 m, y from 0 to 30 m in 10 s, 6 m up
+    gamma, d = nearest_gamma(traj, traj.position(3.7) + np.array([0.5, 0.0, 0.0]), 0.0, 8.0)
+    assert abs(gamma - 3.7) < 1e-3 and abs(d - 0.5) < 1e-6
+    gamma, d = nearest_gamma(traj, traj.position(3.7), 5.0, 9.0)  # outside: the window's edge
+    assert gamma == 5.0 and d > 1.0
