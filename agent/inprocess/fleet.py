@@ -141,7 +141,7 @@ class InProcessFleet:
         self.clocks: dict[int, AgentClock] = {}
         self.tasks: dict[int, asyncio.Task] = {}
         self._events: list[EventLog] = []
-        self._make_agent: dict[int, Callable[[], Any]] = {}  # a new agent, as first built
+        self._make_agent: dict[int, Callable[..., Any]] = {}  # a new agent, as first built
         for k, vid in enumerate(mission.ids):
             if vid not in self.ids:
                 continue
