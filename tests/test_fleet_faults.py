@@ -1,13 +1,20 @@
-"""Real processes (`cpf fleet --sim`: simulator, router, one agent each, real Zenoh and MAVLink):
-kill -9 the router mid-flight; every agent logs the loss of the bus within 3 s (Zenoh drops a
-client's remote liveliness tokens with its router), goes on on its estimates for
-`faults.bus_lost_s`, then holds and lands; the simulator's own truth ends with every vehicle
-landed and disarmed."""
+"""Real processes (`cpf fleet --sim`: simulator, router, one agent each, real Zenoh and MAVLink),
+two faults in one flight of the trio (plus an edge: vehicle 3 also hears vehicle 2):
+
+1. SIGSTOP agent 2 for 2 s: the others mark it silent within `faults.silent_after_s` (+ a
+   status period) and vehicle 3 stops using its estimate (its `gamma_hat_2` column turns NaN);
+   after SIGCONT its own watchdog has held it, it aborts, and the others lose it ("aborted")
+   and, a spanning tree being left (1 → 3), go on coordinating;
+2. then kill -9 the router: every agent still coordinating logs the loss of the bus within
+   3 s (Zenoh drops a client's remote liveliness tokens with its router), goes on on its
+   estimates for `faults.bus_lost_s`, then holds and lands; the simulator's own truth ends with
+   every vehicle landed and disarmed."""
 
 from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import signal
 import subprocess
@@ -17,15 +24,18 @@ from pathlib import Path
 import pytest
 
 from agent.supervise import CPF
+from protocol.mission import Faults
 
 TRIO = Path(__file__).parent / "missions" / "trio.toml"
+STAR, STAR_AND_TWO_TO_THREE = "edges = [[2, 1], [3, 1]]", "edges = [[2, 1], [3, 1], [3, 2]]"
 
 
-def _events(out: Path, vid: int) -> list[dict]:
+def _events(out: Path, vid: int, name: str | None = None) -> list[dict]:
     path = out / f"events-{vid}.jsonl"
     if not path.exists():
         return []
-    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+    evs = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+    return [e for e in evs if name is None or e["event"] == name]
 
 
 def _children(pid: int) -> dict[int, str]:
@@ -40,24 +50,48 @@ def _children(pid: int) -> dict[int, str]:
     return out
 
 
+def _estimates(out: Path, receiver: int, sender: int) -> list[tuple[float, float]]:
+    """(t_s, γ̂ of `sender`) from `receiver`'s flight log."""
+    with (out / f"flight-{receiver}.csv").open() as f:
+        return [(float(r["t_s"]), float(r[f"gamma_hat_{sender}"])) for r in csv.DictReader(f)]
+
+
 @pytest.mark.e2e
-def test_kill_9_the_router_every_agent_logs_the_bus_lost_then_lands(tmp_path):
+def test_sigstop_an_agent_then_kill_9_the_router(tmp_path):
+    mission = tmp_path / "trio.toml"
+    assert STAR in TRIO.read_text()
+    mission.write_text(TRIO.read_text().replace(STAR, STAR_AND_TWO_TO_THREE))
     out = tmp_path / "fleet"
-    proc = subprocess.Popen([*CPF, "fleet", str(TRIO), "--sim", "--out", str(out)],
+    proc = subprocess.Popen([*CPF, "fleet", str(mission), "--sim", "--out", str(out)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    frozen = None
     try:
         deadline = time.monotonic() + 150
-        coordinating = lambda v: any(e["event"] == "transition" and e["to"] == "COORDINATING"  # noqa: E731
-                                     for e in _events(out, v))  # fmt: skip
-        while not all(coordinating(v) for v in (1, 2, 3)):
-            assert time.monotonic() < deadline and proc.poll() is None
-            time.sleep(0.2)
-        time.sleep(3.0)
+
+        def wait_until(what) -> None:
+            while not what():
+                assert time.monotonic() < deadline and proc.poll() is None
+                time.sleep(0.1)
+
+        coordinating = lambda v: any(e["to"] == "COORDINATING"  # noqa: E731
+                                     for e in _events(out, v, "transition"))  # fmt: skip
+        wait_until(lambda: all(coordinating(v) for v in (1, 2, 3)))
+        (epoch_s,) = {e["epoch_s"] for e in _events(out, 2, "transition") if "epoch_s" in e}
+        time.sleep(max(0.0, epoch_s + 0.3 - time.time()))  # vehicle 3 uses 2's γ̂ for a while
+        (frozen,) = [pid for pid, cmd in _children(proc.pid).items() if "agent-2.toml" in cmd]
+        os.kill(frozen, signal.SIGSTOP)
+        stopped_wall_s = time.time()
+        time.sleep(2.0)
+        os.kill(frozen, signal.SIGCONT)
+        frozen = None
+        wait_until(lambda: all(_events(out, v, "vehicle_lost") for v in (1, 3)))
         (router,) = [pid for pid, cmd in _children(proc.pid).items() if " router " in cmd]
         os.kill(router, signal.SIGKILL)
         killed_wall_s = time.time()
         proc.wait(150)
     finally:
+        if frozen is not None:
+            os.kill(frozen, signal.SIGCONT)
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT)
             try:
@@ -65,7 +99,35 @@ def test_kill_9_the_router_every_agent_logs_the_bus_lost_then_lands(tmp_path):
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
-    for vid in (1, 2, 3):
+    # 1. The frozen agent: silent within the window, its estimate dropped, then lost for good.
+    faults = Faults()
+    (abort2,) = [e for e in _events(out, 2, "transition") if e["to"] == "ABORT"]
+    print(f"agent 2 after SIGCONT: ABORT kind {abort2['kind']}")
+    assert abort2["wall_s"] > stopped_wall_s + 2.0 - 0.1  # it could not act while stopped
+    for vid in (1, 3):
+        (silent,) = _events(out, vid, "vehicle_silent")
+        assert silent["vehicle"] == 2 and silent["in_neighbour"] == (vid == 3)
+        print(f"vehicle {vid} marked 2 silent {silent['wall_s'] - stopped_wall_s:.2f} s after "
+              "SIGSTOP")  # fmt: skip
+        assert 0.0 < silent["wall_s"] - stopped_wall_s <= faults.silent_after_s + 1.0
+        (lost,) = _events(out, vid, "vehicle_lost")
+        assert lost["vehicle"] == 2 and lost["how"] == "aborted" and lost["action"] == "continue"
+        assert silent["wall_s"] < lost["wall_s"]
+        back = _events(out, vid, "vehicle_back")  # if its first STATUS after SIGCONT came first
+        assert all(silent["wall_s"] < e["wall_s"] <= lost["wall_s"] for e in back)
+    (silent,), (lost,) = _events(out, 3, "vehicle_silent"), _events(out, 3, "vehicle_lost")
+    rows = _estimates(out, 3, 2)  # vehicle 3 hears vehicle 2
+    until = min([e["t_s"] for e in _events(out, 3, "vehicle_back")] or [lost["t_s"]])
+    stopped_t_s = stopped_wall_s - (silent["wall_s"] - silent["t_s"])  # mission time
+    used = [t for t, g in rows if t < until and not math.isnan(g)]
+    # Used up to the freeze and on (propagated) until marked silent, no longer (an event
+    # carries the mission time, to 0.1 ms, of the tick before the check that wrote it).
+    assert stopped_t_s - 0.1 <= max(used) <= silent["t_s"] + 0.001
+    assert all(math.isnan(g) for t, g in rows if silent["t_s"] + 0.001 < t < until)
+    assert all(math.isnan(g) for t, g in rows if t > lost["t_s"] + 0.001)  # and never again
+    assert [e["to"] for e in _events(out, 2, "transition")][-2:] == ["LAND", "DONE"]
+    # 2. The router: the two still coordinating lose the bus, fly on their estimates, land.
+    for vid in (1, 3):
         evs = _events(out, vid)
         (bus,) = [e for e in evs if e["event"] == "bus_lost"]
         assert bus["wall_s"] - killed_wall_s <= 3.0
