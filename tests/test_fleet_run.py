@@ -135,9 +135,9 @@ def _transitions(out: Path, vid: int) -> list[str]:
     return [e["to"] for e in events if e["event"] == "transition"]
 
 
-def _start_fleet(out: Path):
+def _start_fleet(out: Path, *extra: str):
     proc = subprocess.Popen(
-        [*CPF, "fleet", str(PAIR), "--sim", "--out", str(out)],
+        [*CPF, "fleet", str(PAIR), "--sim", "--out", str(out), *extra],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -256,3 +256,58 @@ def test_an_agent_stopped_mid_flight_lands_and_the_fleet_says_so_and_fails(tmp_p
     assert summary["figures_over"] == summary["vehicles"] == [2] and summary["lost"] == [1]
     assert len(summary["arrival_s"]) == 1
     assert all(gone(pid) for pid in pids)
+
+
+def _children(pid: int) -> dict[int, str]:
+    """The child processes of `pid` (ours: the fleet's), by PID, with their command lines."""
+    out = {}
+    for kid in map(int, Path(f"/proc/{pid}/task/{pid}/children").read_text().split()):
+        try:
+            out[kid] = Path(f"/proc/{kid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+    return out
+
+
+@pytest.mark.e2e
+def test_simulator_killed_mid_flight_no_vehicle_is_claimed_landed(tmp_path):
+    """kill -9 `cpf sim` mid-flight: every agent loses its flight-controller link, nothing can
+    be seen landing any more, and the fleet says so: exit 1, no traceback, one line per vehicle
+    that never claims it landed, a summary.json naming the simulator, every process gone."""
+    out = tmp_path / "fleet"
+    proc, pids = _start_fleet(out, "--quiet", "--no-figures", "--plain-tcp")
+    try:
+        assert len(pids) == 2
+        deadline = time.monotonic() + 150
+        log = out / "flight-1.csv"  # one second into the mission
+        while not (log.exists() and len(log.read_text().splitlines()) > 50):
+            assert time.monotonic() < deadline and proc.poll() is None
+            time.sleep(0.1)
+        children = _children(proc.pid)
+        (sim,) = [pid for pid, cmd in children.items() if " sim " in cmd]
+        os.kill(sim, signal.SIGKILL)
+        rest = proc.stdout.read()
+        assert proc.wait(120) == 1
+    finally:
+        _stop(proc)
+    assert "Traceback" not in rest
+    assert f"sim (pid {sim}) exited with -9" in rest
+    for vid in (1, 2):
+        # The agent holds on the fleet's ABORT (or on its own link watchdog): nothing answers.
+        events = read_events(out / f"events-{vid}.jsonl")
+        (abort,) = [e for e in events if e["event"] == "transition" and e["to"] == "ABORT"]
+        assert abort["kind"] in ("operator", "link")
+        names = {e["event"] for e in events}
+        assert "hold_failed" in names and names & {"land_failed", "link_lost"}
+        assert "DONE" not in [e["to"] for e in events if e["event"] == "transition"]
+        finished = [e for e in events if e["event"] == "agent_finished"]
+        assert all(e["on_ground"] is False for e in finished)
+        # Its last line says it was not seen down, never that it landed.
+        (line,) = [x for x in rest.splitlines() if f"vehicle {vid}: " in x]
+        assert "NOT seen landed and disarmed" in line or "NOT KNOWN to be on the ground" in line
+        assert "landed and disarmed per telemetry" not in line
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["ok"] is False and f"sim (pid {sim}) exited with -9" in summary["failure"]
+    assert summary["completed"] == []
+    assert all(o["on_ground"] is not True for o in summary["outcomes"].values())
+    assert all(gone(pid) for pid in children)
