@@ -106,12 +106,12 @@ def test_sigstop_an_agent_then_kill_9_the_router(tmp_path):
     assert abort2["wall_s"] > stopped_wall_s + 2.0 - 0.1  # it could not act while stopped
     for vid in (1, 3):
         (silent,) = _events(out, vid, "vehicle_silent")
-        assert silent["vehicle"] == 2 and silent["in_neighbour"] == (vid == 3)
+        assert silent["peer"] == 2 and silent["in_neighbour"] == (vid == 3)
         print(f"vehicle {vid} marked 2 silent {silent['wall_s'] - stopped_wall_s:.2f} s after "
               "SIGSTOP")  # fmt: skip
         assert 0.0 < silent["wall_s"] - stopped_wall_s <= faults.silent_after_s + 1.0
         (lost,) = _events(out, vid, "vehicle_lost")
-        assert lost["vehicle"] == 2 and lost["how"] == "aborted" and lost["action"] == "continue"
+        assert lost["peer"] == 2 and lost["how"] == "aborted" and lost["action"] == "continue"
         assert silent["wall_s"] < lost["wall_s"]
         back = _events(out, vid, "vehicle_back")  # if its first STATUS after SIGCONT came first
         assert all(silent["wall_s"] < e["wall_s"] <= lost["wall_s"] for e in back)

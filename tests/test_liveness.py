@@ -29,7 +29,7 @@ def test_a_killed_agent_is_lost_by_its_token_within_a_second_and_its_estimate_dr
     fleet, result, t_kill = fly_with_fault(tmp_path, lambda f: f.kill(3))
     for vid in (1, 2):
         (lost,) = events(tmp_path, vid, "vehicle_lost")
-        assert lost["vehicle"] == 3 and lost["how"] == "liveliness"
+        assert lost["peer"] == 3 and lost["how"] == "liveliness"
         assert -0.01 <= lost["t_s"] - t_kill <= 1.0  # (event times to 0.01 s)
         assert lost["action"] == "continue" and "still have a directed spanning tree" in lost["why"]
         assert not aborts(tmp_path, vid) and result.exit_codes[vid] == 0
@@ -42,7 +42,7 @@ def test_a_frozen_agent_is_marked_silent_within_the_window_and_left_out(tmp_path
     faults = Faults()
     for vid in (2, 3):
         (silent,) = events(tmp_path, vid, "vehicle_silent")
-        assert silent["vehicle"] == 1 and silent["in_neighbour"]
+        assert silent["peer"] == 1 and silent["in_neighbour"]
         # The last STATUS before the freeze is at most a status period old at the freeze.
         assert silent["t_s"] - t_stop <= faults.silent_after_s + 1.0 + 0.05
     # After SIGCONT vehicle 1's watchdog has held it: it aborts, and without the leader the
@@ -52,7 +52,7 @@ def test_a_frozen_agent_is_marked_silent_within_the_window_and_left_out(tmp_path
     for vid in (2, 3):
         (silent,) = events(tmp_path, vid, "vehicle_silent")
         (lost,) = events(tmp_path, vid, "vehicle_lost")
-        assert lost["vehicle"] == 1 and lost["how"] == "aborted" and lost["action"] == "land_all"
+        assert lost["peer"] == 1 and lost["how"] == "aborted" and lost["action"] == "land_all"
         back = [e["t_s"] for e in events(tmp_path, vid, "vehicle_back")]
         assert all(t_stop + 2.0 - 0.05 <= t <= lost["t_s"] for t in back)
         rows = estimates(tmp_path, vid, 1)
@@ -71,7 +71,7 @@ def test_a_neighbour_silent_for_a_moment_is_left_out_then_taken_back(tmp_path):
     for vid in (2, 3):
         (silent,) = events(tmp_path, vid, "vehicle_silent")
         (back,) = events(tmp_path, vid, "vehicle_back")
-        assert silent["vehicle"] == back["vehicle"] == 1
+        assert silent["peer"] == back["peer"] == 1
         assert t_stop < silent["t_s"] < back["t_s"] <= t_stop + 2.5 + 0.1
         rows = estimates(tmp_path, vid, 1)
         gap = [g for t, g in rows if silent["t_s"] < t < back["t_s"]]

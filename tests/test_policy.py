@@ -68,7 +68,7 @@ def test_without_the_leader_the_fallback_abort_all_lands_everyone_and_says_abort
     fleet, result, t_kill = fly_with_fault(tmp_path, lambda f: f.kill(1), fallback="abort_all")
     for vid in (2, 3):
         (lost,) = events(tmp_path, vid, "vehicle_lost")
-        assert lost["vehicle"] == 1 and lost["action"] == "abort_all"
+        assert lost["peer"] == 1 and lost["action"] == "abort_all"
         assert "no directed spanning tree" in lost["why"]
         (abort,) = aborts(tmp_path, vid)
         assert abort["kind"] == "fleet" and abort["why"].startswith("vehicle 1 lost (liveliness)")
@@ -83,7 +83,7 @@ def test_on_vehicle_lost_land_all_lands_everyone_even_with_a_spanning_tree_left(
                                            on_vehicle_lost="land_all")  # fmt: skip
     for vid in (1, 2):
         (lost,) = events(tmp_path, vid, "vehicle_lost")
-        assert lost["vehicle"] == 3 and lost["action"] == "land_all"
+        assert lost["peer"] == 3 and lost["action"] == "land_all"
         assert aborts(tmp_path, vid)[0]["kind"] == "fleet"
         assert fleet.agents[vid].abort_request is None  # land_all sends no ABORT
         assert "COORDINATING" in [e["from"] for e in aborts(tmp_path, vid)]
@@ -94,7 +94,7 @@ def test_with_a_spanning_tree_left_the_rest_flies_on_and_arrives(tmp_path):
     fleet, result, t_kill = fly_with_fault(tmp_path, lambda f: f.kill(2))
     for vid in (1, 3):
         (lost,) = events(tmp_path, vid, "vehicle_lost")
-        assert lost["vehicle"] == 2 and lost["action"] == "continue"
+        assert lost["peer"] == 2 and lost["action"] == "continue"
         assert not aborts(tmp_path, vid) and result.exit_codes[vid] == 0
         assert events(tmp_path, vid, "braking")  # arrived, braked, landed as planned
     assert all(on_ground_in_the_simulator(fleet).values())

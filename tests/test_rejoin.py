@@ -67,8 +67,8 @@ def test_a_restarted_agent_rejoins_and_the_fleet_still_arrives_together(tmp_path
     assert "ARM" not in second and "TAKEOFF" not in second
     for other in others:
         (lost,) = events(tmp_path, other, "vehicle_lost")
-        assert lost["vehicle"] == vid and lost["action"] == "continue"
-        (back,) = [e for e in events(tmp_path, other, "vehicle_back") if e["vehicle"] == vid]
+        assert lost["peer"] == vid and lost["action"] == "continue"
+        (back,) = [e for e in events(tmp_path, other, "vehicle_back") if e["peer"] == vid]
         assert back["how"] == "rejoined" and back["t_s"] > lost["t_s"]
         assert not aborts(tmp_path, other)
     assert not aborts(tmp_path, vid)

@@ -155,12 +155,12 @@ class Liveness:
                 new.append((j, "silent", f"nothing from it for {silent_s:.2f} s"))
             elif silent_s > f.silent_after_s and j not in self.silent:
                 self.silent.add(j)
-                self.events.write("vehicle_silent", vehicle=j, silent_s=round(silent_s, 3),
+                self.events.write("vehicle_silent", peer=j, silent_s=round(silent_s, 3),
                                   in_neighbour=j in self.neighbours,
                                   action="left out of the consensus until heard again")  # fmt: skip
             elif silent_s <= f.silent_after_s and j in self.silent:
                 self.silent.discard(j)
-                self.events.write("vehicle_back", vehicle=j, in_neighbour=j in self.neighbours)
+                self.events.write("vehicle_back", peer=j, in_neighbour=j in self.neighbours)
         return self._lose(new)
 
     def _lose(self, new: list[tuple[int, str, str]]) -> Abort | None:
@@ -172,7 +172,7 @@ class Liveness:
             self.silent.discard(j)
             decision = policy.on_vehicle_lost(self.faults, self.ids, self.edges, self.lost)
             self.action = decision.action
-            self.events.write("vehicle_lost", vehicle=j, how=how, in_neighbour=j in self.neighbours,
+            self.events.write("vehicle_lost", peer=j, how=how, in_neighbour=j in self.neighbours,
                               what=what, action=decision.action, why=decision.why)  # fmt: skip
             if decision.action != policy.CONTINUE:
                 if decision.action == "abort_all" and self.outbox is not None:
@@ -187,7 +187,7 @@ class Liveness:
                     and self.coordinating.get(j, -math.inf) > self.lost_at[j]):  # fmt: skip
                 del self.lost[j]
                 self.gone_at.pop(j, None)
-                self.events.write("vehicle_back", vehicle=j, how="rejoined",
+                self.events.write("vehicle_back", peer=j, how="rejoined",
                                   in_neighbour=j in self.neighbours, was_lost=how)  # fmt: skip
 
     def _bus(self, now: float) -> bool:
