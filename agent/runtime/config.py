@@ -88,9 +88,17 @@ class FlightTuning:
     run_up_accel_m_s2: float = _within(3.0, 0.0, 10.0, lo_ok=True)
     # ARRIVED lasts this long (at least the braking) after t_f
     arrival_hold_s: float = _within(2.0, 0.0, 60.0, lo_ok=True)
-    # descend in offboard to this height above home, then LAND
-    land_handover_m: float = _within(3.0, 0.0, 50.0)
+    # Descend in offboard to this height above home, then LAND. Below MPC_LAND_ALT3 (1 m)
+    # PX4's LAND crawls at MPC_LAND_CRWL (0.3 m/s) and above MPC_LAND_ALT2 (5 m) it descends
+    # no faster than offboard may (MPC_Z_VEL_MAX_DN), so a low hand-over lands soonest.
+    land_handover_m: float = _within(0.7, 0.0, 50.0)
+    # at most; the legs (staging, descent) never ask more than the autopilot's own
+    # MPC_XY_VEL_MAX / MPC_Z_VEL_MAX_UP / MPC_Z_VEL_MAX_DN, read from it
     descent_speed_m_s: float = _within(3.0, 0.0, 10.0)
+    # the legs' speed profile: from rest to rest, accelerating and braking at this
+    # (within PX4's MPC_ACC_HOR 3, MPC_ACC_UP_MAX 4, MPC_ACC_DOWN_MAX 3 m/s²); 0 = a carrot
+    # jumping to full speed
+    leg_accel_m_s2: float = _within(2.0, 0.0, 5.0, lo_ok=True)
     abort_hold_s: float = _within(1.0, 0.0, 30.0, lo_ok=True)  # hold before landing on abort
     # STATUS/READY on the status key (not coordination traffic)
     status_period_s: float = _within(1.0, 0.0, 10.0)

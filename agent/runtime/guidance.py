@@ -20,8 +20,10 @@ both fly these, so what is simulated headless is what the agent commands:
 Before and after coordinating, in the vehicle's own local NED frame (`SetpointNed`):
 
 - `hover`: hold a point (READY, at the staging or run-up point).
-- `go_to`: the carrot of a straight `Leg` at constant speed, `elapsed_s` after it began,
-  and `leg_done`: arrived within a tolerance and nearly stopped (STAGING, the descent).
+- `go_to`: the carrot of a straight `Leg` (constant speed, or a trapezoidal profile from rest
+  to rest), `elapsed_s` after it began, and `leg_done`: arrived within a tolerance and nearly
+  stopped (STAGING, the descent); `within_autopilot`: a leg no faster on any axis than the
+  autopilot's MPC_XY_VEL_MAX / MPC_Z_VEL_MAX_UP / MPC_Z_VEL_MAX_DN.
 - `descent_leg`: straight down to `handover_m` above home, the descent before the
   autopilot's LAND (None if the vehicle is already below that height).
 
@@ -34,6 +36,7 @@ Units: metres and seconds; mission ENU unless a name says NED.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
@@ -136,11 +139,15 @@ def hover(pos_ned_m: np.ndarray) -> SetpointNed:
 
 
 class Leg(NamedTuple):
-    """A straight leg flown by a carrot at constant speed (local NED)."""
+    """A straight leg flown by a carrot (local NED): at constant speed from the start, or,
+    with `accel_m_s2` > 0, a trapezoidal speed profile from rest to rest (accelerating and
+    braking at `accel_m_s2`, cruising at `speed_m_s`), whose position, velocity and
+    acceleration agree, so the autopilot follows it without the lag a jumping carrot leaves."""
 
     start_ned_m: np.ndarray
     target_ned_m: np.ndarray
     speed_m_s: float
+    accel_m_s2: float = 0.0
 
     @property
     def distance_m(self) -> float:
@@ -153,19 +160,44 @@ class Leg(NamedTuple):
         return leg / dist if dist > 1e-6 else np.zeros(3)
 
     @property
+    def peak_speed_m_s(self) -> float:
+        """The speed the carrot reaches (below `speed_m_s` on a short profiled leg)."""
+        if self.accel_m_s2 <= 0:
+            return self.speed_m_s
+        return min(self.speed_m_s, math.sqrt(self.accel_m_s2 * self.distance_m))
+
+    @property
     def duration_s(self) -> float:
-        return self.distance_m / self.speed_m_s
+        if self.accel_m_s2 <= 0:
+            return self.distance_m / self.speed_m_s
+        v = self.peak_speed_m_s
+        return self.distance_m / v + v / self.accel_m_s2 if v > 0 else 0.0
+
+    def progress(self, elapsed_s: float) -> tuple[float, float, float]:
+        """(distance along, speed, acceleration along) of the carrot `elapsed_s` in."""
+        t, dist, a = max(elapsed_s, 0.0), self.distance_m, self.accel_m_s2
+        if a <= 0:
+            along = min(dist, self.speed_m_s * t)
+            return along, (self.speed_m_s if along < dist else 0.0), 0.0
+        v = self.peak_speed_m_s
+        t_a, total = v / a, self.duration_s
+        if t >= total:
+            return dist, 0.0, 0.0
+        if t < t_a:
+            return 0.5 * a * t * t, a * t, a
+        left = total - t
+        if left < t_a:
+            return dist - 0.5 * a * left * left, a * left, -a
+        return 0.5 * v * t_a + v * (t - t_a), v, 0.0
 
 
 def go_to(leg: Leg, elapsed_s: float) -> tuple[SetpointNed, bool]:
     """(the carrot `elapsed_s` after the leg began, whether it is still moving): the carrot
-    runs from the start at the leg's speed and stops on the target."""
-    dist = leg.distance_m
-    along = min(dist, leg.speed_m_s * max(elapsed_s, 0.0))
-    moving = along < dist
+    runs from the start along the leg's profile and stops on the target."""
+    along, speed, accel = leg.progress(elapsed_s)
     unit = leg.unit
-    vel = unit * leg.speed_m_s if moving else np.zeros(3)
-    return SetpointNed(leg.start_ned_m + unit * along, vel, np.zeros(3)), moving
+    moving = along < leg.distance_m
+    return SetpointNed(leg.start_ned_m + unit * along, unit * speed, unit * accel), moving
 
 
 def leg_done(
@@ -173,10 +205,26 @@ def leg_done(
 ) -> bool:
     """The carrot has stopped on the target, and the vehicle is within `tol_m` of it and
     slower than `SETTLED_SPEED_M_S`."""
-    if leg.speed_m_s * max(elapsed_s, 0.0) < leg.distance_m:
+    if leg.progress(elapsed_s)[0] < leg.distance_m:
         return False
     here = float(np.linalg.norm(np.asarray(pos_ned_m) - leg.target_ned_m))
     return here < tol_m and float(np.linalg.norm(vel_ned_m_s)) < SETTLED_SPEED_M_S
+
+
+def within_autopilot(leg: Leg, limits: dict[str, float], accel_m_s2: float) -> Leg:
+    """`leg` with its speed lowered so that no axis asks more than the autopilot's own
+    velocity limits (`limits`: MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP, MPC_Z_VEL_MAX_DN as read
+    in pre-flight; a missing one limits nothing) and flown with the trapezoidal profile at
+    `accel_m_s2` (0: the constant-speed carrot). PX4 clamps its velocity setpoint to these
+    limits, so a carrot faster than them only runs away from the vehicle."""
+    unit = leg.unit
+    speed = leg.speed_m_s
+    h = float(np.hypot(unit[0], unit[1]))
+    vertical = "MPC_Z_VEL_MAX_DN" if unit[2] > 0 else "MPC_Z_VEL_MAX_UP"
+    for share, name in ((h, "MPC_XY_VEL_MAX"), (abs(float(unit[2])), vertical)):
+        if share > 1e-9 and name in limits and limits[name] > 0:
+            speed = min(speed, limits[name] / share)
+    return leg._replace(speed_m_s=speed, accel_m_s2=accel_m_s2)
 
 
 def descent_leg(

@@ -42,7 +42,7 @@ from agent.runtime.commanded import (
 )
 from agent.runtime.guidance import Guided
 from agent.runtime.link import VehicleDenied, VehicleLink, VehicleState
-from agent.runtime.preflight import failsafe_check
+from agent.runtime.preflight import failsafe_check, read_autopilot_limits
 from agent.runtime.safety import Abort
 from agent.runtime.threads import Watchdog, WatchdogFactory, WatchdogLike
 from protocol.errors import CpfError
@@ -88,6 +88,7 @@ class Pilot:
         self.offboard = False  # OFFBOARD commanded and the stream not yet stopped
         self.force_exit = False  # a second signal: stop waiting for touchdown
         self._takeoff_report_s = -math.inf
+        self._autopilot_limits: dict[str, float] | None = None
 
     # --- commands and waits ------------------------------------------------------------------
 
@@ -183,8 +184,28 @@ class Pilot:
             if out.done:
                 return out
 
+    async def autopilot_limits(self) -> dict[str, float]:
+        """The autopilot's MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP and MPC_Z_VEL_MAX_DN, read from
+        the vehicle once (as pre-flight reads them) and kept; what could not be read is
+        missing (pre-flight already refused to arm on an unreadable one) and said once."""
+        if self._autopilot_limits is None:
+            limits, why = await self.guard(read_autopilot_limits(self.vehicle, 0))
+            if why is not None:
+                self.events.write("autopilot_limits_unread", why=why)
+            self._autopilot_limits = limits
+        return self._autopilot_limits
+
     async def go(self, leg: guidance.Leg, tol_m: float, timeout_s: float, what: str) -> None:
-        """Fly `leg` until `guidance.leg_done`; Abort `timeout_s` later than the leg takes."""
+        """Fly `leg` until `guidance.leg_done`, no faster on any axis than the autopilot's
+        velocity limits and with the trapezoidal profile at `FlightTuning.leg_accel_m_s2`
+        (`guidance.within_autopilot`); Abort `timeout_s` later than the leg takes."""
+        leg = guidance.within_autopilot(leg, await self.autopilot_limits(),
+                                        self.tuning.leg_accel_m_s2)  # fmt: skip
+        self.events.write(
+            "leg", what=what, distance_m=leg.distance_m, speed_m_s=leg.speed_m_s,
+            peak_speed_m_s=leg.peak_speed_m_s, accel_m_s2=leg.accel_m_s2,
+            duration_s=leg.duration_s, down_m_s=float(leg.unit[2] * leg.peak_speed_m_s),
+        )  # fmt: skip
         ticker = Ticker(self.clock, self.period_s, self.clock.monotonic_s())
         t0 = ticker.origin
 
@@ -229,6 +250,7 @@ class Pilot:
         """LAND, then wait (bounded) until telemetry newer than the LAND says landed and
         disarmed (`commanded.on_ground`): (on the ground, the outcome)."""
         await self.stop_offboard()
+        self.events.write("land_command", height_above_home_m=height_above_home(self.vehicle.state))
         self.commanded = self.commanded.sent("land", self.clock.monotonic_s())
         await self.vehicle.land()
         self.commanded = self.commanded.acked("land", self.clock.monotonic_s())
