@@ -142,6 +142,15 @@ async def fly_fleet(
         tasks: list[asyncio.Task] = []  # progress lines, START repeats: ended on the way out
         try:
             sim: Child | None = None
+            certs = plan.certs
+            mission_path = args.mission.resolve()
+            level = getattr(args, "log_level", "info")
+            # The router comes up while the simulator starts and the homes are checked: nothing
+            # of either needs the other (the agents, which need both, start after the check).
+            router_up = asyncio.create_task(
+                start_router(sup, certs, (mission_path,), level), name="router start"
+            )
+            tasks.append(router_up)  # ended on the way out if the simulator or a home fails
 
             def sim_gone() -> str | None:
                 return died(sim) if sim is not None and not sim.running() else None
@@ -173,10 +182,10 @@ async def fly_fleet(
             ground = FleetGround(gcs_addresses(args, mission, sim.ready if sim else None,
                                                plan.instances))  # fmt: skip
             await ground.open()
-            certs = plan.certs
-            mission_path = args.mission.resolve()
-            level = getattr(args, "log_level", "info")
-            _, router = await start_router(sup, certs, (mission_path,), level)
+            try:
+                _, router = await router_up
+            finally:
+                tasks.remove(router_up)  # its failure is raised here, not logged again
             for vid in mission.ids:
                 path = out / "agents" / f"agent-{vid}.toml"
                 tls = None if certs is None else certs.vehicle(vid)

@@ -17,6 +17,8 @@ from protocol import keys
 from protocol.lifecycle import Phase
 from protocol.wire import FLAG_ARRIVED, FLAG_HOLDING, Kind, Sender, with_state
 
+PHASE_POLL_S = 0.1  # a new phase is announced at most this late
+
 
 def status_flags(phase: Phase, arrived: bool) -> int:
     """The flags of a STATUS in `phase` (`arrived`: the coordination reached t_f)."""
@@ -58,9 +60,13 @@ class Outbox:
         period_s: float,
         now: Callable[[], tuple[Phase, float, bool, float, float]],
     ) -> None:
-        """Forever: `now()` gives (phase, mission time or −1, arrived, γ, γ̇) to announce."""
+        """Forever: `now()` gives (phase, mission time or −1, arrived, γ, γ̇) to announce;
+        every `period_s`, and within `PHASE_POLL_S` of a change of phase (READY heard at once
+        lets the fleet send START without waiting out a period)."""
         while True:
             phase, t_s, arrived, self.gamma, self.gamma_dot = now()
             kind = Kind.READY if phase is Phase.READY else Kind.STATUS
             self.publish(keys.status(self.mid, self.vid), kind, t_s, status_flags(phase, arrived))
-            await clock.sleep(period_s)
+            due = clock.monotonic_s() + period_s
+            while (left := due - clock.monotonic_s()) > 0 and now()[0] is phase:
+                await clock.sleep(min(PHASE_POLL_S, left))
