@@ -20,9 +20,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -82,7 +82,8 @@ def breakdown(out: Path, t0: float, t_end: float) -> str:
     steps = [("connect", "CONNECT", "HEALTH"), ("health", "HEALTH", "ARM"),
              ("arm", "ARM", "TAKEOFF"), ("takeoff", "TAKEOFF", "STAGING"),
              ("staging", "STAGING", "READY"), ("hold", "ARRIVED", "LAND"),
-             ("descent", "LAND", "land_command"), ("LAND→disarm", "land_command", "DONE")]  # fmt: skip
+             ("descent", "LAND", "land_command"),
+             ("LAND→disarm", "land_command", "DONE")]  # fmt: skip
     out_lines.append("  vehicle " + "".join(f"{n:>12}" for n, _, _ in steps))
     for vid, t in sorted(times.items()):
         cells = [f"{t[b] - t[a]:12.1f}" if a in t and b in t else f"{'-':>12}" for _, a, b in steps]
@@ -93,6 +94,8 @@ def breakdown(out: Path, t0: float, t_end: float) -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dir", type=Path, help="a run directory already made (no new run)")
+    parser.add_argument("--out", type=Path, help="where the new run goes (default: "
+                        "runs/bench-demo-<UTC time>)")  # fmt: skip
     parser.add_argument("fleet_args", nargs="*", help="after --: more cpf fleet arguments")
     args = parser.parse_args()
     if args.dir is not None:
@@ -104,26 +107,23 @@ def main() -> int:
               "report)")  # fmt: skip
         print(breakdown(args.dir, t0, t0 + float(summary["wall_time_s"])))
         return 0
-    with tempfile.TemporaryDirectory(prefix="cpf-bench-demo-") as tmp:
-        out = Path(tmp) / "run"
-        argv = [sys.executable, "-m", "agent.cli", "fleet", str(MISSION), "--sim", "--out",
-                str(out), "--quiet", *args.fleet_args]  # fmt: skip
-        t0 = time.time()
-        cpu0 = time.process_time()
-        proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True)
-        t_end = time.time()
-        del cpu0
-        if proc.returncode != 0:
-            print(proc.stdout[-2000:], proc.stderr[-4000:], sep="\n", file=sys.stderr)
-            print(f"cpf fleet exited with {proc.returncode}", file=sys.stderr)
-            return 1
-        with open("/proc/loadavg") as f:
-            load = f.read().split()[:3]
-        print(breakdown(out, t0, t_end))
-        summary = json.loads((out / "summary.json").read_text())
-        print(f"\nload average before the report {' '.join(load)}; arrival spread "
-              f"{summary['arrival_spread_s']} s, min separation (every phase) "
-              f"{summary.get('min_separation_all_phases_m')} m")
+    out = args.out or ROOT / "runs" / time.strftime("bench-demo-%Y%m%dT%H%M%SZ", time.gmtime())
+    argv = [sys.executable, "-m", "agent.cli", "fleet", str(MISSION), "--sim", "--out",
+            str(out), "--quiet", *args.fleet_args]  # fmt: skip
+    with open("/proc/loadavg") as f:
+        load0 = " ".join(f.read().split()[:3])
+    t0 = time.time()
+    proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True)
+    t_end = time.time()
+    if proc.returncode != 0:
+        print(proc.stdout[-2000:], proc.stderr[-4000:], sep="\n", file=sys.stderr)
+        print(f"cpf fleet exited with {proc.returncode}; run in {out}", file=sys.stderr)
+        return 1
+    print(breakdown(out, t0, t_end))
+    summary = json.loads((out / "summary.json").read_text())
+    print(f"\nload average at the start {load0} (1, 5, 15 min; {os.cpu_count()} cores); "
+          f"arrival spread {summary['arrival_spread_s']} s, min separation (every phase) "
+          f"{summary.get('min_separation_all_phases_m')} m; run in {out}")
     return 0
 
 

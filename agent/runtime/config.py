@@ -96,9 +96,9 @@ class FlightTuning:
     # MPC_XY_VEL_MAX / MPC_Z_VEL_MAX_UP / MPC_Z_VEL_MAX_DN, read from it
     descent_speed_m_s: float = _within(3.0, 0.0, 10.0)
     # the legs' speed profile: from rest to rest, accelerating and braking at this
-    # (within PX4's MPC_ACC_HOR 3, MPC_ACC_UP_MAX 4, MPC_ACC_DOWN_MAX 3 m/s²); 0 = a carrot
+    # (PX4's MPC_ACC_HOR and MPC_ACC_DOWN_MAX, below MPC_ACC_UP_MAX 4 m/s²); 0 = a carrot
     # jumping to full speed
-    leg_accel_m_s2: float = _within(2.0, 0.0, 5.0, lo_ok=True)
+    leg_accel_m_s2: float = _within(3.0, 0.0, 5.0, lo_ok=True)
     abort_hold_s: float = _within(1.0, 0.0, 30.0, lo_ok=True)  # hold before landing on abort
     # STATUS/READY on the status key (not coordination traffic)
     status_period_s: float = _within(1.0, 0.0, 10.0)
