@@ -86,8 +86,10 @@ def test_the_descent_keeps_within_the_autopilots_descent_limit_and_the_vehicle_l
         assert on_the_ground(fleet, vid)  # the simulator's own state: landed and disarmed
         (limits,) = events(tmp_path, vid, "autopilot_limits")
         assert limits["MPC_Z_VEL_MAX_DN"] == pytest.approx(max_down_m_s)
-        (descent,) = [e for e in events(tmp_path, vid, "leg") if e["what"] == "descent"]
-        assert descent["down_m_s"] <= max_down_m_s + 1e-6
+        legs = {e["what"]: e for e in events(tmp_path, vid, "leg")}
+        assert legs["descent"]["down_m_s"] <= max_down_m_s + 1e-6
+        assert -legs["staging point not reached"]["down_m_s"] <= limits["MPC_Z_VEL_MAX_UP"]
+        assert not events(tmp_path, vid, "autopilot_limits_unread")  # pre-flight's values
         offboard = [s for s in samples[vid] if s[0] == Mode.OFFBOARD.name]
         assert offboard, "no offboard descent seen"
         assert max(sp_vz for _, sp_vz, _ in offboard) <= max_down_m_s + 1e-6

@@ -42,7 +42,7 @@ from agent.runtime.commanded import (
 )
 from agent.runtime.guidance import Guided
 from agent.runtime.link import VehicleDenied, VehicleLink, VehicleState
-from agent.runtime.preflight import failsafe_check, read_autopilot_limits
+from agent.runtime.preflight import AUTOPILOT_LIMITS, failsafe_check, read_autopilot_limits
 from agent.runtime.safety import Abort
 from agent.runtime.threads import Watchdog, WatchdogFactory, WatchdogLike
 from protocol.errors import CpfError
@@ -184,10 +184,15 @@ class Pilot:
             if out.done:
                 return out
 
+    def remember_limits(self, read: dict[str, float]) -> None:
+        """The autopilot limits pre-flight read (`preflight.autopilot_check`'s fields), so
+        the legs need no second read (a MAVSDK parameter read takes up to ~0.4 s each)."""
+        self._autopilot_limits = {n: float(read[n]) for n, _, _ in AUTOPILOT_LIMITS if n in read}
+
     async def autopilot_limits(self) -> dict[str, float]:
-        """The autopilot's MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP and MPC_Z_VEL_MAX_DN, read from
-        the vehicle once (as pre-flight reads them) and kept; what could not be read is
-        missing (pre-flight already refused to arm on an unreadable one) and said once."""
+        """The autopilot's MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP and MPC_Z_VEL_MAX_DN, as
+        pre-flight read them (`remember_limits`), else read from the vehicle once and kept;
+        what could not be read is missing (pre-flight refuses to arm on an unreadable one)."""
         if self._autopilot_limits is None:
             limits, why = await self.guard(read_autopilot_limits(self.vehicle, 0))
             if why is not None:
