@@ -7,6 +7,7 @@ from the vehicle — also when that is lowered — hands over low, and lands and
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 
 import numpy as np
 import pytest
@@ -69,9 +70,9 @@ def _watch_descent(samples: dict[int, list[tuple[str, float, float]]]):
     return watch
 
 
-@pytest.mark.parametrize("max_down_m_s", [1.5, 0.9])
+@pytest.mark.parametrize(("max_down_m_s", "accel_m_s2"), [(1.5, 0.0), (0.9, 3.0)])
 def test_the_descent_keeps_within_the_autopilots_descent_limit_and_the_vehicle_lands(
-    tmp_path, max_down_m_s
+    tmp_path, max_down_m_s, accel_m_s2
 ):
     samples: dict[int, list[tuple[str, float, float]]] = {1: [], 2: []}
 
@@ -79,7 +80,12 @@ def test_the_descent_keeps_within_the_autopilots_descent_limit_and_the_vehicle_l
         for vid in fleet.ids:
             assert fleet.world.endpoint(vid).vehicle.set_param("MPC_Z_VEL_MAX_DN", max_down_m_s)
 
-    fleet, result = fly(tmp_path, Options(), _watch_descent(samples), prepare=lower_limit)
+    def tuned(c):  # the default carrot, or the trapezoidal profile
+        flight = dataclasses.replace(c.flight, leg_accel_m_s2=accel_m_s2)
+        return dataclasses.replace(c, flight=flight)
+
+    options = Options(configure=tuned)
+    fleet, result = fly(tmp_path, options, _watch_descent(samples), prepare=lower_limit)
     assert result.exit_codes == {1: 0, 2: 0}
     for vid in fleet.ids:
         assert transitions(tmp_path, vid)[-3:] == ["ARRIVED", "LAND", "DONE"]

@@ -95,10 +95,11 @@ class FlightTuning:
     # at most; the legs (staging, descent) never ask more than the autopilot's own
     # MPC_XY_VEL_MAX / MPC_Z_VEL_MAX_UP / MPC_Z_VEL_MAX_DN, read from it
     descent_speed_m_s: float = _within(3.0, 0.0, 10.0)
-    # the legs' speed profile: from rest to rest, accelerating and braking at this
-    # (PX4's MPC_ACC_HOR and MPC_ACC_DOWN_MAX, below MPC_ACC_UP_MAX 4 m/s²); 0 = a carrot
-    # jumping to full speed
-    leg_accel_m_s2: float = _within(3.0, 0.0, 5.0, lo_ok=True)
+    # the legs' speed profile: 0 = a carrot at full speed from the start (PX4 accelerates as
+    # its MPC_ACC_* allow and brakes on its position loop), else from rest to rest,
+    # accelerating and braking at this. Measured on the paper demo: a 3 m/s² profile made
+    # the 30 m staging climb 0.8 s longer and the descent no shorter.
+    leg_accel_m_s2: float = _within(0.0, 0.0, 5.0, lo_ok=True)
     abort_hold_s: float = _within(1.0, 0.0, 30.0, lo_ok=True)  # hold before landing on abort
     # STATUS/READY on the status key (not coordination traffic)
     status_period_s: float = _within(1.0, 0.0, 10.0)
