@@ -83,7 +83,7 @@ from agent.fleetopts import (  # noqa: F401  (configure: the command's options)
     check_args,
     configure,
 )
-from agent.outcomes import outcome_lines, run_facts, vehicle_outcomes, write_failure_summary
+from agent.fleetreport import fly_and_report
 from agent.progress import FleetWatch, Progress, show_progress  # noqa: F401  (Progress: tests)
 from agent.repeat import repeat_until
 from agent.report import TRUTH_FILE
@@ -341,69 +341,4 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--out {out}: cannot create it ({exc.strerror})") from None
     plan = prepare(args, mission, out)
     with logs.json_lines(out / "logs" / "fleet.jsonl"):
-        return fly_and_report(args, mission, out, plan)
-
-
-def fly_and_report(args: argparse.Namespace, mission, out: Path, plan: Plan) -> int:
-    """The flight, then the report from its logs; the exit code."""
-    from agent.homecheck import HomeMismatch
-    from agent.report import write_report
-
-    record: dict = {}
-    try:
-        result = asyncio.run(fly_fleet(args, mission, out, plan, record))
-    except ConfigError:
-        raise
-    except HomeMismatch as exc:
-        log.error(f"refused before arming: {exc}")
-        return 1
-    except CpfError as exc:
-        log.error(f"failed: {exc}")
-        return _failed(args, mission, out, record, str(exc))
-    codes = result["exit_codes"]
-    outcomes = vehicle_outcomes(mission, out, result)
-    missing = [v for v in mission.ids if not (out / f"flight-{v}.csv").is_file()]
-    if missing:
-        why = f"no flight log from vehicles {missing}; see {out / 'logs'}"
-        log.error(why)
-        return _failed(args, mission, out, result, why)
-    completed = [v for v, o in outcomes.items() if o["completed"]]
-    if not completed:
-        return _failed(args, mission, out, result, "no vehicle completed the mission")
-    try:  # the coordination figures over the vehicles that completed, the others named
-        summary = write_report(
-            mission, out, wall_time_s=result["wall_time_s"], figures=not args.no_figures,
-            extra={**run_facts(args, mission, result, outcomes),
-                   "ok": len(completed) == len(mission.ids)},
-            vehicles=None if len(completed) == len(mission.ids) else completed,
-        )  # fmt: skip
-    except ConfigError as exc:  # a flight log the report cannot use (e.g. stopped before a row)
-        log.error(f"no report: {exc}")
-        return _failed(args, mission, out, result, f"no report: {exc}")
-    over = "" if "lost" not in summary else (
-        f"over vehicles {completed} (not completed: {summary['lost']}): ")
-    log.info(
-        f"{over}arrival mean {summary['arrival_mean_s']} s, spread "
-        f"{summary['arrival_spread_s']} s, message ratio {summary['message_ratio']}, "
-        f"min separation {summary['min_separation_m']} m"
-        + (f" (every phase, simulator truth: {summary['min_separation_all_phases_m']} m)"
-           if "min_separation_all_phases_m" in summary else ""),
-    )
-    for vid, line in zip(outcomes, outcome_lines(outcomes), strict=True):
-        (log.info if outcomes[vid]["completed"] else log.error)(line)
-    log.info(f"report in {out}")
-    ok = all(codes.get(v) == 0 for v in mission.ids) and not result["interrupted"]
-    return 0 if ok and all(o["completed"] for o in outcomes.values()) else 1
-
-
-def _failed(args: argparse.Namespace, mission, out: Path, record: dict, why: str) -> int:
-    """A run that failed: the line per vehicle, and a summary.json that says it failed (no
-    coordination figures), so a failed run never looks finished; exit code 1."""
-    outcomes = vehicle_outcomes(mission, out, record)
-    if record.get("exit_codes"):
-        for line in outcome_lines(outcomes):
-            log.error(line)
-    facts = run_facts(args, mission, record, outcomes)
-    write_failure_summary(out, mission, why, {**facts, "wall_time_s": record.get("wall_time_s")})
-    log.error(f"every process it started is stopped; logs in {out / 'logs'}")
-    return 1
+        return fly_and_report(args, mission, out, plan, fly_fleet)

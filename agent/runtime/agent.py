@@ -282,8 +282,7 @@ class Agent:
             raise refusal
         check = autopilot_check(self.vehicle, self.vid, traj, self.coordinator.params.pace)
         fields, why = await self.pilot.guard(check)
-        self.events.write("autopilot_limits", **fields)
-        self.pilot.remember_limits(fields)  # the legs keep within them (`pilot.Pilot.go`)
+        self.pilot.remember_limits(fields)  # logged; the legs keep within them (`Pilot.go`)
         if why is not None:
             raise Abort(AbortKind.PREFLIGHT, why)
         await self.pilot.secure_failsafe(self.vid)  # the vehicle lands by itself if we die

@@ -185,8 +185,10 @@ class Pilot:
                 return out
 
     def remember_limits(self, read: dict[str, float]) -> None:
-        """The autopilot limits pre-flight read (`preflight.autopilot_check`'s fields), so
-        the legs need no second read (a MAVSDK parameter read takes up to ~0.4 s each)."""
+        """The autopilot limits pre-flight read (`preflight.autopilot_check`'s fields), logged
+        as `autopilot_limits` and kept, so the legs need no second read (a MAVSDK parameter
+        read takes up to ~0.4 s each)."""
+        self.events.write("autopilot_limits", **read)
         self._autopilot_limits = {n: float(read[n]) for n, _, _ in AUTOPILOT_LIMITS if n in read}
 
     async def autopilot_limits(self) -> dict[str, float]:
