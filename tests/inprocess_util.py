@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import math
 from collections.abc import Callable, Coroutine
 from pathlib import Path
 from typing import Any
@@ -67,7 +68,7 @@ async def phase_reached(fleet: InProcessFleet, vid: int, phase: Phase) -> None:
 async def flown_s(fleet: InProcessFleet, vid: int, t_s: float) -> None:
     """Until vehicle `vid` has flown `t_s` of coordinated flight (its mission time)."""
     await phase_reached(fleet, vid, Phase.COORDINATING)
-    while fleet.agents[vid].events.mission_t_s < t_s:  # noqa: ASYNC110
+    while (fleet.agents[vid].events.mission_t_s or -math.inf) < t_s:  # noqa: ASYNC110
         await asyncio.sleep(0.01)
 
 

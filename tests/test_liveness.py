@@ -59,7 +59,8 @@ def test_a_frozen_agent_is_marked_silent_within_the_window_and_left_out(tmp_path
         until = min(back) if back else lost["t_s"]
         # (an event carries the mission time of the tick before the check that wrote it)
         assert all(math.isnan(g) for t, g in rows if silent["t_s"] < t < until)  # left out
-        assert all(math.isnan(g) for t, g in rows if t > lost["t_s"])  # and for good
+        # and for good (the event's t_s is rounded to 0.1 ms, the log's is not)
+        assert all(math.isnan(g) for t, g in rows if t > lost["t_s"] + 0.001)
         assert t_stop - 0.05 <= used_until([r for r in rows if r[0] < until]) <= silent["t_s"]
     assert all(on_ground_in_the_simulator(fleet, 0.0).values())
 
@@ -124,6 +125,8 @@ def test_judging_without_a_fleet_silence_arrival_aborts_and_tokens():
     clock, log = _Clock(), _Log()
     live = Liveness(mission, 2, clock, log)
     s1, s3 = Sender(mission.mission_id, 1), Sender(mission.mission_id, 3)
+    for s, vid in ((s1, 1), (s3, 3)):  # both heard READY (a fleet starts only then)
+        live.on_status(*_status(mission, s, vid, Phase.READY))
     live.begin(0.0)
     f = mission.faults
     for k in range(int((f.silent_after_s + f.bus_lost_s) / 0.5)):  # up to 0.5 s before

@@ -148,7 +148,9 @@ class Liveness:
         for j, phase in self.aborted.items():
             new.append((j, "aborted", f"its STATUS says {phase} without arriving"))
         for j in self.others:
-            silent_s = self._quiet_s(now, self.heard.get(j, -math.inf))
+            if j not in self.heard:  # never heard (not flying with us): nothing to lose
+                continue
+            silent_s = self._quiet_s(now, self.heard[j])
             if j in self.lost or j in self.finished or j in self.aborted:
                 continue  # (an aborted one is lost below, not back)
             if silent_s > f.silent_after_s + f.bus_lost_s:
@@ -194,7 +196,8 @@ class Liveness:
         """Whether the bus is lost now (logging `bus_lost` / `bus_back` as it changes)."""
         f = self.faults
         quiet_s = self._quiet_s(now, self.last_any)
-        live = [j for j in self.others if j not in self.finished and j not in self.lost]
+        live = [j for j in self.others
+                if j in self.heard and j not in self.finished and j not in self.lost]  # fmt: skip
         if not live:  # nobody left to hear from: silence says nothing about the bus
             return False
         if self.bus_lost_at is not None:
