@@ -40,6 +40,30 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / TICKS_PER_S  # utime + stime
 
 
+def thread_cpu_s(pid: int) -> dict[int, tuple[str, float]]:
+    """Per-thread (name, user + system CPU seconds) of process `pid`, from /proc."""
+    out = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            text = (task / "stat").read_text()
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        name = text[text.index("(") + 1 : text.rindex(")")]
+        fields = text.rsplit(")", 1)[1].split()
+        out[int(task.name)] = (name, (int(fields[11]) + int(fields[12])) / TICKS_PER_S)
+    return out
+
+
+def thread_split(pid: int, before: dict, after: dict) -> dict[str, float]:
+    """CPU seconds per thread group between two `thread_cpu_s` samples: the main (event loop)
+    thread, and the others grouped by their OS thread name."""
+    split: dict[str, float] = {}
+    for tid, (name, cpu) in after.items():
+        label = "main (event loop)" if tid == pid else name
+        split[label] = split.get(label, 0.0) + cpu - before.get(tid, (name, 0.0))[1]
+    return split
+
+
 def events(path: Path) -> list[dict]:
     if not path.exists():
         return []
@@ -73,7 +97,9 @@ async def neighbours(bus, mission, senders: dict[int, Sender], epoch: float, rat
         return sent
 
 
-async def bench(mission_path: Path, vid: int, out: Path, rate_hz: float) -> dict:
+async def bench(
+    mission_path: Path, vid: int, out: Path, rate_hz: float, profile: Path | None = None
+) -> dict:
     mission = load_mission(mission_path)
     (out / "logs").mkdir(parents=True, exist_ok=True)
     procs = Processes(out / "logs")
@@ -88,7 +114,8 @@ async def bench(mission_path: Path, vid: int, out: Path, rate_hz: float) -> dict
         _, router = await start_router(procs)
         _, base = await start_sim(procs, mission, out / "fleet.toml", free_udp_block(1), 0, (vid,))
         (out / "agent.toml").write_text(agent_file(mission_path, vid, base, router, key_path, out))
-        agent = procs.start("agent", [*CPF, "agent", "--config", str(out / "agent.toml")])
+        cpf = CPF if profile is None else [CPF[0], "-m", "cProfile", "-o", str(profile), *CPF[1:]]
+        agent = procs.start("agent", [*cpf, "agent", "--config", str(out / "agent.toml")])
         log = out / f"events-{vid}.jsonl"
         transitions = lambda: [e["to"] for e in events(log) if e["event"] == "transition"]  # noqa: E731
         deadline = time.monotonic() + 180
@@ -107,13 +134,17 @@ async def bench(mission_path: Path, vid: int, out: Path, rate_hz: float) -> dict
         senders = {n: Sender(mission.mission_id, n, key=KEY) for n in in_ids}
         if senders:
             feeder = asyncio.create_task(neighbours(bus, mission, senders, epoch, rate_hz))
+        threads0 = thread_cpu_s(agent.proc.pid)
         cpu0, wall0 = cpu_s(agent.proc.pid), time.monotonic()
+        load0 = os.getloadavg()[0]
         while "ARRIVED" not in transitions():
             if agent.proc.poll() is not None:
                 tail = "\n".join(agent.log_path.read_text().splitlines()[-15:])
                 raise SystemExit(f"agent exited early ({agent.proc.returncode}):\n{tail}")
             await asyncio.sleep(0.05)
         cpu1, wall1 = cpu_s(agent.proc.pid), time.monotonic()
+        threads1 = thread_cpu_s(agent.proc.pid)
+        load1 = os.getloadavg()[0]
         fed = 0
         if feeder is not None:
             feeder.cancel()
@@ -146,6 +177,8 @@ async def bench(mission_path: Path, vid: int, out: Path, rate_hz: float) -> dict
         "in_neighbours": in_ids,
         "neighbour_messages": fed,
         "finished": finished[-1],
+        "threads_cpu_s": thread_split(agent.proc.pid, threads0, threads1),
+        "load": (load0, load1),
     }
 
 
@@ -154,6 +187,9 @@ def main() -> int:
     ap.add_argument("--mission", type=Path, default=Path("configs/missions/paper.toml"))
     ap.add_argument("--vehicle", type=int, help="default: the one with most in-neighbours")
     ap.add_argument("--neighbour-rate-hz", type=float, default=5.0, help="per in-neighbour")
+    ap.add_argument(
+        "--profile", type=Path, help="run the agent under cProfile, write its stats here"
+    )
     args = ap.parse_args()
     if not args.neighbour_rate_hz > 0:
         raise SystemExit("--neighbour-rate-hz must be positive")
@@ -162,7 +198,15 @@ def main() -> int:
     if vid not in mission.ids:
         raise SystemExit(f"--vehicle {vid}: not in {args.mission} (ids {list(mission.ids)})")
     with tempfile.TemporaryDirectory(prefix="cpf-bench-agent-") as tmp:
-        r = asyncio.run(bench(args.mission.resolve(), vid, Path(tmp), args.neighbour_rate_hz))
+        r = asyncio.run(
+            bench(
+                args.mission.resolve(),
+                vid,
+                Path(tmp),
+                args.neighbour_rate_hz,
+                args.profile and args.profile.resolve(),
+            )
+        )
     rx_rate = r["neighbour_messages"] / max(1e-9, r["coordinating_wall_s"])
     print(
         f"vehicle {vid}, authenticated (HMAC-SHA256 tags on every message), in-neighbours "
@@ -187,6 +231,14 @@ def main() -> int:
         f"({r['coordinating_cpu_s']:.2f} s CPU over {r['coordinating_wall_s']:.1f} s; "
         f"target < 5 %)"
     )
+    split = sorted(r["threads_cpu_s"].items(), key=lambda kv: -kv[1])
+    print(
+        "  by thread: "
+        + ", ".join(
+            f"{name} {100.0 * cpu / r['coordinating_wall_s']:.2f} %" for name, cpu in split if cpu
+        )
+    )
+    print(f"  load average (1 min) at start / arrival: {r['load'][0]:.2f} / {r['load'][1]:.2f}")
     print(f"late ticks: {r['late_ticks']} of {r['ticks']} ({late_pct:.2f} %; target < 1 %)")
     print(
         f"whole agent process (start-up, staging, landing included): "

@@ -4,6 +4,13 @@
 state, armed, flight mode and connection; they run on MAVSDK's threads, and each replaces the
 `VehicleState` snapshot (`agent.runtime.link`) as a whole under a lock, stamped with the
 injected clock, so a reader of `state` sees one consistent sample.
+
+`request_stream_rates` then asks the autopilot (MAVSDK's `set_rate_*`, i.e.
+SET_MESSAGE_INTERVAL on this link only) for what the agent reads at the rate it reads it —
+LOCAL_POSITION_NED at the control rate — and stops the streams PX4 sends an onboard link by
+default that MAVSDK would parse on its threads for nobody (`STOPPED_STREAMS`: ATTITUDE alone
+is 100 Hz). Health comes from SYS_STATUS, landed state from EXTENDED_SYS_STATE, armed and
+flight mode from HEARTBEAT, home from HOME_POSITION: those keep PX4's rates.
 """
 
 from __future__ import annotations
@@ -19,7 +26,27 @@ from agent.runtime.clock import Clock
 from agent.runtime.link import LANDED_NAMES, VehicleState
 from protocol.frames import Geodetic
 
-POSITION_RATE_HZ = 50.0  # asked of the autopilot for position-velocity NED
+POSITION_RATE_HZ = 50.0  # asked of the autopilot for position-velocity NED (the control rate)
+
+# MAVSDK setters (a negative rate: interval −1, "stop the stream") for the onboard-link streams
+# of PX4 (mavlink_main.cpp streams_mode_onboard) that the agent never reads, with the message
+# and PX4's default rate. Order matters: MAVSDK sends GLOBAL_POSITION_INT at the larger of the
+# position and velocity rates, GPS_RAW_INT at the larger of gps-info and raw-gps, and the
+# untouched one counts as 0 (= "PX4's default"), so both of a pair are set, velocity and
+# gps-info first.
+STOPPED_STREAMS = (
+    ("set_rate_attitude_euler", "ATTITUDE", 100.0),
+    ("set_rate_attitude_quaternion", "ATTITUDE_QUATERNION", 50.0),
+    ("set_rate_velocity_ned", "GLOBAL_POSITION_INT", 50.0),
+    ("set_rate_position", "GLOBAL_POSITION_INT", 50.0),
+    ("set_rate_imu", "HIGHRES_IMU", 50.0),
+    ("set_rate_odometry", "ODOMETRY", 30.0),
+    ("set_rate_fixedwing_metrics", "VFR_HUD", 10.0),
+    ("set_rate_altitude", "ALTITUDE", 10.0),
+    ("set_rate_gps_info", "GPS_RAW_INT", 8.0),
+    ("set_rate_raw_gps", "GPS_RAW_INT", 8.0),
+)
+STOP_HZ = -1.0
 
 
 class TelemetryFeed:
@@ -87,10 +114,23 @@ class TelemetryFeed:
         tel.subscribe_armed(on_armed)
         tel.subscribe_flight_mode(on_mode)
         system.subscribe_is_connected(on_connected)
+
+
+def request_stream_rates(tel: Any) -> dict[str, str]:
+    """Position-velocity NED at `POSITION_RATE_HZ`, the `STOPPED_STREAMS` stopped, through
+    MAVSDK's `Telemetry` plugin `tel` (each call waits for the autopilot's COMMAND_ACK).
+    Returns setter → "ok" or the refusal; a refusal is not an error (an autopilot may not
+    have that stream, or refuse rate requests: the agent then gets PX4's defaults)."""
+    calls = [("set_rate_position_velocity_ned", POSITION_RATE_HZ)]
+    calls += [(setter, STOP_HZ) for setter, _, _ in STOPPED_STREAMS]
+    out = {}
+    for setter, rate_hz in calls:
         try:
-            tel.set_rate_position_velocity_ned(POSITION_RATE_HZ)
-        except Exception:  # an autopilot may refuse rate requests
-            pass
+            getattr(tel, setter)(rate_hz)
+            out[setter] = "ok"
+        except Exception as exc:  # TelemetryError: the autopilot's answer, reported
+            out[setter] = getattr(getattr(exc, "result", None), "name", None) or str(exc)
+    return out
 
 
 def route_mavsdk_log(sink: Callable[[str, str], None] | None, least: str = "warn") -> None:

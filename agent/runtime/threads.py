@@ -5,6 +5,9 @@
   parameters), and an urgent one for hold, land and offboard stop, so a hung call on the
   first cannot queue them behind it.
 - `in_daemon_thread`: run one call in a fresh daemon thread and await it.
+- `name_os_thread`: give the calling thread its Python name at the OS level too, so per-thread
+  CPU (`/proc/<pid>/task/*/stat`, `top -H`, `scripts/bench-agent`) can tell ours apart from
+  MAVSDK's and Zenoh's.
 - `Watchdog`: a thread that holds the vehicle when the control loop stops kicking it. It
   measures REAL time on purpose: it exists to catch the event loop itself stalling, which a
   clock driven by that loop would not see. An agent on virtual time passes its own factory
@@ -14,12 +17,33 @@
 from __future__ import annotations
 
 import asyncio
+import ctypes
+import ctypes.util
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Executor, Future
 from typing import Any, Protocol
+
+_PR_SET_NAME = 15  # linux/prctl.h
+_libc: Any = None
+
+
+def name_os_thread() -> None:
+    """Set the OS name of the calling thread to its Python name (first 15 bytes); Linux only,
+    a no-op elsewhere or if libc refuses."""
+    global _libc
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        if _libc is None:
+            _libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+        name = threading.current_thread().name.encode("utf-8", "replace")[:15]
+        _libc.prctl(_PR_SET_NAME, ctypes.c_char_p(name), 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
 
 
 class WatchdogLike(Protocol):
@@ -55,6 +79,7 @@ class CommandThread(Executor):
         return future
 
     def _run(self) -> None:
+        name_os_thread()
         while (item := self._queue.get()) is not None:
             future, fn, args, kwargs = item
             if not future.set_running_or_notify_cancel():
@@ -141,6 +166,7 @@ class Watchdog:
             self._thread.join(timeout_s)
 
     def _run(self) -> None:
+        name_os_thread()
         period = self.timeout_s / 4
         while not self._stop.wait(period):
             silent = time.monotonic() - self._last

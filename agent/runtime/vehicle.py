@@ -21,12 +21,14 @@ drops the pending one, waits for a send in flight, and only then calls `offboard
 which ends the resending and asks HOLD; `start_offboard()` opens the gate again.
 
 Telemetry subscriptions (position-velocity NED, home, health, landed state, armed, flight mode,
-connection) run on MAVSDK's threads; each replaces the immutable `VehicleState` snapshot
-(`agent.runtime.link`) as a whole under a lock, stamped with the injected clock, so the loop
-reads one consistent snapshot; the time of the newest position sample tells the agent whether
-the link is alive. The watchdog alone measures real time: it exists to catch the event loop
-itself stalling. `hold_now()` is synchronous and safe from any thread, for the watchdog that
-catches a stalled event loop (MAVSDK would otherwise keep resending the last setpoint at 20 Hz).
+connection) run on MAVSDK's threads; position-velocity NED is asked at the control rate and
+the streams nobody reads are stopped (`mavsdk_telemetry.request_stream_rates`). Each sample
+replaces the immutable `VehicleState` snapshot (`agent.runtime.link`) as a whole under a lock,
+stamped with the injected clock, so the loop reads one consistent snapshot; the time of the
+newest position sample tells the agent whether the link is alive. The watchdog alone measures
+real time: it exists to catch the event loop itself stalling. `hold_now()` is synchronous and
+safe from any thread, for the watchdog that catches a stalled event loop (MAVSDK would
+otherwise keep resending the last setpoint at 20 Hz).
 
 One `Mavsdk` instance per process, with the agent's own MAVLink system id.
 """
@@ -42,8 +44,8 @@ import numpy as np
 
 from agent.runtime.clock import Clock, WallClock
 from agent.runtime.link import VehicleDenied, VehicleLink, VehicleRefused, VehicleState
-from agent.runtime.mavsdk_telemetry import TelemetryFeed, route_mavsdk_log
-from agent.runtime.threads import CommandThread, Watchdog, in_daemon_thread
+from agent.runtime.mavsdk_telemetry import TelemetryFeed, request_stream_rates, route_mavsdk_log
+from agent.runtime.threads import CommandThread, Watchdog, in_daemon_thread, name_os_thread
 from protocol.errors import LinkLost
 
 __all__ = [
@@ -87,6 +89,7 @@ class MavsdkVehicle:
         self.setpoints_sent = 0
         self.setpoint_errors = 0
         self.last_setpoint_error = ""
+        self.stream_rates: dict[str, str] = {}  # MAVSDK setter → "ok" or the refusal
         self._mavsdk: Any = None
         self._system: Any = None
         self._action: Any = None
@@ -143,6 +146,7 @@ class MavsdkVehicle:
         self._tel.update(connected=True)
         self._telemetry = tel
         self._tel.subscribe(tel, self._system)
+        self.stream_rates = request_stream_rates(tel)
 
     # --- commands (cpf-command thread) -------------------------------------------------------
 
@@ -303,6 +307,7 @@ class MavsdkVehicle:
     def _setpoint_worker(self) -> None:
         from mavsdk.plugins.offboard import AccelerationNed, PositionNedYaw, VelocityNedYaw
 
+        name_os_thread()
         while True:
             with self._pending_lock:
                 while self._pending is None and not self._closing:
