@@ -129,25 +129,51 @@ def geodetic_to_px4_local(point: Geodetic, origin: Geodetic) -> np.ndarray:
     return np.array([x * PX4_EARTH_RADIUS_M, y * PX4_EARTH_RADIUS_M, origin.alt_m - point.alt_m])
 
 
+def _xyz(v: Sequence[float] | np.ndarray) -> tuple[float, float, float]:
+    """Three floats from a (3,) array or sequence (`tolist` is the fast path for arrays)."""
+    x, y, z = v.tolist() if isinstance(v, np.ndarray) else v
+    return float(x), float(y), float(z)
+
+
 @dataclass(frozen=True)
 class VehicleFrame:
     """Converts between the mission ENU frame and one vehicle's local NED frame.
 
     `local_origin` is the geodetic point where the vehicle's local NED frame has its zero
     (PX4 publishes it as the EKF global origin / home at power-on).
+
+    The conversions are the same geodetic round trips as the module's functions
+    (`px4_local_to_geodetic` → `geodetic_to_enu_m` and back), but with everything that depends
+    only on the two origins computed once here — their sines and cosines, the mission origin
+    in ECEF, the ECEF → mission-ENU rotation, the vector rotation — and evaluated on plain
+    floats, so a call costs a few microseconds instead of tens of small-array operations. No
+    affine map can replace them: PX4's projection keeps altitude on a sphere, so a point d
+    away lies d²/2R below any plane (8 cm at 1 km); `tests/test_frames_fast.py` holds these
+    to the reference functions on random points over ±20 km.
     """
 
     mission_origin: Geodetic
     local_origin: Geodetic
 
     def __post_init__(self) -> None:
-        offset = geodetic_to_enu_m(self.local_origin, self.mission_origin)
+        m, o = self.mission_origin, self.local_origin
+        offset = geodetic_to_enu_m(o, m)
+        r_mission = _ecef_to_enu_rotation(m)
         # Rotation from the vehicle's ENU tangent plane to the mission's ENU tangent plane.
-        rot = (
-            _ecef_to_enu_rotation(self.mission_origin) @ _ecef_to_enu_rotation(self.local_origin).T
-        )
-        object.__setattr__(self, "_offset_enu_m", offset)
-        object.__setattr__(self, "_rot", rot)
+        rot = r_mission @ _ecef_to_enu_rotation(o).T
+        lat0, lon0 = math.radians(o.lat_deg), math.radians(o.lon_deg)
+        consts = {
+            "_offset_enu_m": offset,
+            "_rot": rot,
+            # NED vector → mission ENU vector, and back (the axis swap folded in), row-major.
+            "_vec_to_enu": tuple((rot @ _ENU_NED).ravel().tolist()),
+            "_vec_to_ned": tuple((_ENU_NED @ rot.T).ravel().tolist()),
+            "_r_mission": tuple(r_mission.ravel().tolist()),
+            "_ecef0": tuple(geodetic_to_ecef_m(m).tolist()),
+            "_local0": (lat0, lon0, math.sin(lat0), math.cos(lat0), o.alt_m),
+        }
+        for name, value in consts.items():
+            object.__setattr__(self, name, value)
 
     @property
     def local_origin_enu_m(self) -> np.ndarray:
@@ -155,15 +181,80 @@ class VehicleFrame:
         return np.array(self._offset_enu_m)  # type: ignore[attr-defined]
 
     def mission_vector_from_ned(self, vec_ned: np.ndarray) -> np.ndarray:
-        return ned_to_enu(vec_ned) @ self._rot.T  # type: ignore[attr-defined]
+        if np.ndim(vec_ned) != 1:
+            return ned_to_enu(vec_ned) @ self._rot.T  # type: ignore[attr-defined]
+        return _mat3(self._vec_to_enu, _xyz(vec_ned))  # type: ignore[attr-defined]
 
     def ned_vector_from_mission(self, vec_enu: np.ndarray) -> np.ndarray:
-        return enu_to_ned(np.asarray(vec_enu, dtype=float) @ self._rot)  # type: ignore[attr-defined]
+        if np.ndim(vec_enu) != 1:
+            return enu_to_ned(np.asarray(vec_enu, dtype=float) @ self._rot)  # type: ignore[attr-defined]
+        return _mat3(self._vec_to_ned, _xyz(vec_enu))  # type: ignore[attr-defined]
 
     def mission_pos_from_ned(self, pos_ned_m: np.ndarray) -> np.ndarray:
-        point = px4_local_to_geodetic(pos_ned_m, self.local_origin)
-        return geodetic_to_enu_m(point, self.mission_origin)
+        """Mission ENU (m) of a local NED position: PX4's inverse projection about the local
+        origin, then WGS-84 geodetic → ECEF → the mission's tangent plane."""
+        x, y, z = _xyz(pos_ned_m)
+        lat0, lon0, sin_lat0, cos_lat0, alt0 = self._local0  # type: ignore[attr-defined]
+        xr, yr = x / PX4_EARTH_RADIUS_M, y / PX4_EARTH_RADIUS_M
+        c = math.hypot(xr, yr)
+        if c == 0.0:
+            lat, lon = lat0, lon0
+        else:
+            sin_c, cos_c = math.sin(c), math.cos(c)
+            lat = math.asin(cos_c * sin_lat0 + xr * sin_c * cos_lat0 / c)
+            lon = lon0 + math.atan2(yr * sin_c, c * cos_lat0 * cos_c - xr * sin_lat0 * sin_c)
+        alt = alt0 - z
+        sin_lat, cos_lat = math.sin(lat), math.cos(lat)
+        n = _A / math.sqrt(1.0 - _E2 * sin_lat * sin_lat)
+        x0, y0, z0 = self._ecef0  # type: ignore[attr-defined]
+        dx = (n + alt) * cos_lat * math.cos(lon) - x0
+        dy = (n + alt) * cos_lat * math.sin(lon) - y0
+        dz = (n * (1.0 - _E2) + alt) * sin_lat - z0
+        return _mat3(self._r_mission, (dx, dy, dz))  # type: ignore[attr-defined]
 
     def ned_pos_from_mission(self, pos_enu_m: np.ndarray) -> np.ndarray:
-        point = enu_to_geodetic(np.asarray(pos_enu_m, dtype=float), self.mission_origin)
-        return geodetic_to_px4_local(point, self.local_origin)
+        """Local NED (m) of a mission ENU position: mission tangent plane → ECEF → WGS-84
+        geodetic (Bowring's iteration) → PX4's projection about the local origin."""
+        e, n_, u = _xyz(pos_enu_m)
+        r = self._r_mission  # type: ignore[attr-defined]
+        x0, y0, z0 = self._ecef0  # type: ignore[attr-defined]
+        x = x0 + r[0] * e + r[3] * n_ + r[6] * u
+        y = y0 + r[1] * e + r[4] * n_ + r[7] * u
+        z = z0 + r[2] * e + r[5] * n_ + r[8] * u
+        lat, lon, alt = _ecef_to_geodetic_rad(x, y, z)
+        lat0, lon0, sin_lat0, cos_lat0, alt0 = self._local0  # type: ignore[attr-defined]
+        sin_lat, cos_lat = math.sin(lat), math.cos(lat)
+        cos_dlon = math.cos(lon - lon0)
+        arg = sin_lat0 * sin_lat + cos_lat0 * cos_lat * cos_dlon
+        c = math.acos(min(max(arg, -1.0), 1.0))
+        k = c / math.sin(c) if c != 0.0 else 1.0
+        north = k * (cos_lat0 * sin_lat - sin_lat0 * cos_lat * cos_dlon)
+        east = k * cos_lat * math.sin(lon - lon0)
+        return np.array([north * PX4_EARTH_RADIUS_M, east * PX4_EARTH_RADIUS_M, alt0 - alt])
+
+
+def _mat3(m: tuple[float, ...], v: tuple[float, float, float]) -> np.ndarray:
+    """Row-major 3×3 `m` times `v`."""
+    a, b, c = v
+    return np.array(
+        [m[0] * a + m[1] * b + m[2] * c, m[3] * a + m[4] * b + m[5] * c,
+         m[6] * a + m[7] * b + m[8] * c]
+    )  # fmt: skip
+
+
+def _ecef_to_geodetic_rad(x: float, y: float, z: float) -> tuple[float, float, float]:
+    """`ecef_to_geodetic` in radians, stopping once the latitude no longer moves."""
+    lon = math.atan2(y, x)
+    p = math.hypot(x, y)
+    lat = math.atan2(z, p * (1.0 - _E2))
+    alt = 0.0
+    polar = math.radians(89.0)
+    for _ in range(8):
+        sin_lat = math.sin(lat)
+        n = _A / math.sqrt(1.0 - _E2 * sin_lat * sin_lat)
+        alt = p / math.cos(lat) - n if abs(lat) < polar else z / sin_lat - n * (1.0 - _E2)
+        new = math.atan2(z, p * (1.0 - _E2 * n / (n + alt)))
+        if new == lat:
+            break
+        lat = new
+    return lat, lon, alt

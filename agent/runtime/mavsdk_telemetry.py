@@ -24,6 +24,7 @@ import numpy as np
 
 from agent.runtime.clock import Clock
 from agent.runtime.link import LANDED_NAMES, VehicleState
+from agent.runtime.threads import name_os_thread
 from protocol.frames import Geodetic
 
 POSITION_RATE_HZ = 50.0  # asked of the autopilot for position-velocity NED (the control rate)
@@ -54,6 +55,7 @@ class TelemetryFeed:
         self.clock = clock
         self._state = VehicleState()
         self._lock = threading.Lock()
+        self._callback_thread_named = False
 
     @property
     def state(self) -> VehicleState:
@@ -64,6 +66,9 @@ class TelemetryFeed:
             self._state = dataclasses.replace(self._state, **fields)
 
     def on_position_velocity(self, pv: Any, _ud: Any = None) -> None:
+        if not self._callback_thread_named:  # MAVSDK's callback thread, for per-thread CPU
+            self._callback_thread_named = True
+            name_os_thread("mavsdk-callback")
         p, v = pv.position, pv.velocity
         with self._lock:
             st = self._state

@@ -31,17 +31,17 @@ _PR_SET_NAME = 15  # linux/prctl.h
 _libc: Any = None
 
 
-def name_os_thread() -> None:
-    """Set the OS name of the calling thread to its Python name (first 15 bytes); Linux only,
-    a no-op elsewhere or if libc refuses."""
+def name_os_thread(name: str | None = None) -> None:
+    """Set the OS name of the calling thread to `name` or its Python name (first 15 bytes);
+    Linux only, a no-op elsewhere or if libc refuses."""
     global _libc
     if not sys.platform.startswith("linux"):
         return
     try:
         if _libc is None:
             _libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
-        name = threading.current_thread().name.encode("utf-8", "replace")[:15]
-        _libc.prctl(_PR_SET_NAME, ctypes.c_char_p(name), 0, 0, 0)
+        text = threading.current_thread().name if name is None else name
+        _libc.prctl(_PR_SET_NAME, ctypes.c_char_p(text.encode("utf-8", "replace")[:15]), 0, 0, 0)
     except (OSError, AttributeError):
         pass
 
