@@ -58,6 +58,11 @@ BASE_COLUMNS = (
 )
 
 
+def _floats(v) -> list:
+    """A (3,) array's values in one C call (iterating it makes a numpy scalar per value)."""
+    return v.tolist() if isinstance(v, np.ndarray) else list(v)
+
+
 def log_path(out_dir: str | Path, vehicle_id: int) -> Path:
     return Path(out_dir) / f"flight-{vehicle_id}.csv"
 
@@ -89,7 +94,6 @@ class FlightLogWriter:
         extra: Mapping[str, float] | None = None,
     ) -> None:
         sp = tick.setpoint
-        p = pos_enu_m
         extra = extra or {}
         est = {n.vehicle_id: n.gamma_hat for n in tick.neighbours}
         row = (
@@ -99,12 +103,10 @@ class FlightLogWriter:
             tick.gamma_ddot,
             tick.gamma_dot_d,
             tick.e_pf_m,
-            p[0],
-            p[1],
-            p[2],
-            *sp.pos_enu_m,
-            *sp.vel_enu_m_s,
-            *sp.acc_enu_m_s2,
+            *_floats(pos_enu_m),
+            *_floats(sp.pos_enu_m),
+            *_floats(sp.vel_enu_m_s),
+            *_floats(sp.acc_enu_m_s2),
             tick.alpha,
             tick.h,
             tick.self_error,

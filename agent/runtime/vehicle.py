@@ -64,6 +64,11 @@ _DENIED = frozenset({
 })  # fmt: skip
 
 
+def _floats(v: Any) -> tuple[float, ...]:
+    """Plain floats of a (3,) array (one C call) or of any sequence of numbers."""
+    return tuple(v.tolist()) if isinstance(v, np.ndarray) else tuple(map(float, v))
+
+
 class MavsdkVehicle:
     """`VehicleLink` over MAVSDK 4.1 (ctypes), one vehicle per process."""
 
@@ -296,12 +301,8 @@ class MavsdkVehicle:
         with self._pending_lock:
             if self._gate_closed:
                 return
-            self._pending = (
-                tuple(float(x) for x in pos_ned_m),
-                tuple(float(x) for x in vel_ned_m_s),
-                tuple(float(x) for x in acc_ned_m_s2),
-                float(yaw_deg),
-            )
+            self._pending = (_floats(pos_ned_m), _floats(vel_ned_m_s), _floats(acc_ned_m_s2),
+                             float(yaw_deg))  # fmt: skip
             self._pending_lock.notify_all()
 
     def _setpoint_worker(self) -> None:
