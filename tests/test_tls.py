@@ -393,6 +393,7 @@ def peer_certificates(d: Path, *hosts: str) -> Path:
 
 
 @needs_aliases
+@pytest.mark.xdist_group("tls-peers")  # the tests on 127.0.0.11/.12, one after another
 async def test_peers_link_directly_when_their_certificates_name_their_listeners(
     tmp_path, start_router
 ):
@@ -417,6 +418,7 @@ async def test_peers_link_directly_when_their_certificates_name_their_listeners(
 
 
 @needs_aliases
+@pytest.mark.xdist_group("tls-peers")  # the tests on 127.0.0.11/.12, one after another
 def test_peers_whose_certificates_lack_their_listen_address_are_refused_by_name_and_say_so(
     pki, tmp_path, start_router
 ):
@@ -476,6 +478,7 @@ def test_a_nodes_own_certificate_is_checked_before_it_connects(pki):
 
 
 @needs_aliases
+@pytest.mark.xdist_group("tls-peers")  # the tests on 127.0.0.11/.12, one after another
 async def test_an_agents_own_access_control_drops_what_a_peer_may_not_publish(tmp_path):
     """Peer links bypass the router, so `cpf agent --acl` applies the same rules on the
     agent's own session: vehicle 2 linked directly to vehicle 1 gets its own state through,
