@@ -125,7 +125,12 @@ def test_sigstop_an_agent_then_kill_9_the_router(tmp_path):
     assert stopped_t_s - 0.1 <= max(used) <= silent["t_s"] + 0.001
     assert all(math.isnan(g) for t, g in rows if silent["t_s"] + 0.001 < t < until)
     assert all(math.isnan(g) for t, g in rows if t > lost["t_s"] + 0.001)  # and never again
-    assert [e["to"] for e in _events(out, 2, "transition")][-2:] == ["LAND", "DONE"]
+    # Resumed, agent 2 aborts on whichever its first check sees: the watchdog that fired while
+    # it was stopped (stall: it holds, then lands) or its telemetry, frozen with it for 2 s
+    # (link: the autopilot's offboard-loss failsafe lands it). Either way it ends on the
+    # ground: the simulator's truth is checked below.
+    ends = {"stall": ["LAND", "DONE"], "link": ["ABORT", "DONE"]}[abort2["kind"]]
+    assert [e["to"] for e in _events(out, 2, "transition")][-2:] == ends
     # 2. The router: the two still coordinating lose the bus, fly on their estimates, land.
     for vid in (1, 3):
         evs = _events(out, vid)

@@ -408,10 +408,16 @@ async def test_peers_link_directly_when_their_certificates_name_their_listeners(
             listen = f"tls/127.0.0.1{v}:{free_tcp_port(f'127.0.0.1{v}')}"
             tls = settings(d, f"vehicle-{v}", endpoint).tls
             buses.append(ZenohBus(ZenohSettings("peer", (listen,), (endpoint,), tls)))
-        links = buses[0].session.info.links
+        def direct() -> bool:
+            """A peer dialled the other's listener (vehicle 1 to 127.0.0.12, or vehicle 2 to
+            127.0.0.11: which side dials first depends on who hears of the other first)."""
+            return any(str(x.dst).startswith(f"tls/127.0.0.1{3 - v}:")
+                       for v, bus in ((1, buses[0]), (2, buses[1]))
+                       for x in bus.session.info.links())  # fmt: skip
+
         # Peers find each other through the router and retry with back-off: on a loaded
         # machine the first direct TLS link can take longer than 10 s (seen once under -n 4).
-        await wait_for(lambda: any(x.dst.startswith("tls/127.0.0.12:") for x in links()), 30)
+        await wait_for(direct, 30)
     finally:
         for bus in buses:
             bus.close()
