@@ -48,6 +48,7 @@ from agent.runtime.admit import Admission
 from agent.runtime.membus import (  # noqa: F401  (the in-memory bus, re-exported)
     COMMAND_QUEUE,
     MAX_KEYS,
+    Coalescer,
     MemoryBus,
     MemoryNetwork,
     key_matches,
@@ -77,61 +78,6 @@ class Bus(Protocol):
     def watch_alive(self, key_expr: str, callback: AliveCallback) -> None: ...
 
     def close(self) -> None: ...
-
-
-class _Coalescer:
-    """Latest payload per state key, every payload of a command key, drained on the loop in
-    one batch per wake-up (commands first, in arrival order)."""
-
-    def __init__(self, loop: asyncio.AbstractEventLoop, callback: Callable[[str, Any], None],
-                 admission: Admission | None = None) -> None:  # fmt: skip
-        self._loop = loop
-        self._callback = callback
-        self._admission = admission
-        self._lock = threading.Lock()
-        self._latest: dict[str, Any] = {}
-        self._commands: list[tuple[str, Any]] = []
-        self._pending = False
-        self.superseded = 0
-        self.overflowed = 0
-
-    def offer(self, key: str, value: Any) -> None:
-        """Callable from any thread; never blocks beyond a list or dict update under a lock."""
-        admission = self._admission
-        if admission is not None and not admission.admit(key, value):
-            return
-        with self._lock:
-            if is_command(key):
-                if len(self._commands) >= COMMAND_QUEUE:
-                    self.overflowed += 1
-                    if admission is not None:
-                        admission.drop("overflow")
-                    return
-                self._commands.append((key, value))
-            else:
-                if key in self._latest:
-                    self.superseded += 1
-                elif len(self._latest) >= MAX_KEYS:
-                    if admission is not None:
-                        admission.drop("keys")
-                    return
-                self._latest[key] = value
-            if self._pending:
-                return
-            self._pending = True
-        try:
-            self._loop.call_soon_threadsafe(self._drain)
-        except RuntimeError:  # the loop is closed: the process is shutting down
-            pass
-
-    def _drain(self) -> None:
-        with self._lock:
-            commands, self._commands = self._commands, []
-            batch, self._latest, self._pending = self._latest, {}, False
-        for key, value in commands:
-            self._callback(key, value)
-        for key, value in batch.items():
-            self._callback(key, value)
 
 
 # --- Zenoh ------------------------------------------------------------------------------------
@@ -221,7 +167,7 @@ class ZenohBus:
         self.session = open_session(settings)
         self._publishers: dict[str, Any] = {}
         self._declared: list[Any] = []  # subscribers and liveliness tokens, kept referenced
-        self._coalescers: list[_Coalescer] = []
+        self._coalescers: list[Coalescer] = []
         self.closed = False
         self._commands: queue.SimpleQueue[tuple[str, bytes] | None] = queue.SimpleQueue()
         self._command_thread: threading.Thread | None = None
@@ -285,7 +231,7 @@ class ZenohBus:
     def subscribe(
         self, key_expr: str, callback: SampleCallback, admission: Admission | None = None
     ) -> None:
-        coalescer = _Coalescer(self.loop, callback, admission)
+        coalescer = Coalescer(self.loop, callback, admission, threadsafe=True)
         self._coalescers.append(coalescer)
 
         def on_sample(sample: Any) -> None:  # Zenoh thread
@@ -299,7 +245,7 @@ class ZenohBus:
     def watch_alive(self, key_expr: str, callback: AliveCallback) -> None:
         import zenoh
 
-        coalescer = _Coalescer(self.loop, callback)
+        coalescer = Coalescer(self.loop, callback, threadsafe=True)
         self._coalescers.append(coalescer)
 
         def on_sample(sample: Any) -> None:  # Zenoh thread

@@ -24,6 +24,7 @@ other bus's tokens go (as a Zenoh client's remote tokens go with its router).
 from __future__ import annotations
 
 import asyncio
+import threading
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
@@ -87,49 +88,64 @@ def _match(pattern: list[str], chunks: list[str]) -> bool:
     return (head == "*" or head == chunks[0]) and _match(pattern[1:], chunks[1:])
 
 
-class _Inbox:
-    """Latest value per state key, every value of a command key, drained in one batch per
-    turn of the loop (commands first, in arrival order)."""
+class Coalescer:
+    """Latest value per state key, every value of a command key (at most `COMMAND_QUEUE`),
+    at most `MAX_KEYS` distinct keys, drained on the loop in one batch per wake-up (commands
+    first, in arrival order). `threadsafe`: `offer` is called from library threads (Zenoh's),
+    so it takes a lock and wakes the loop thread-safely; else it is called on the loop.
+    Superseded and overflowed samples are counted on `counts` (default: itself)."""
 
     def __init__(self, loop: asyncio.AbstractEventLoop, callback: Callable[[str, Any], None],
-                 counts: MemoryBus | None = None,
-                 admission: Admission | None = None) -> None:  # fmt: skip
+                 admission: Admission | None = None, *, counts: Any = None,
+                 threadsafe: bool = False) -> None:  # fmt: skip
         self._loop = loop
         self._callback = callback
         self._admission = admission
-        self._counts = counts  # the bus whose superseded/overflowed count this inbox's drops
+        self._counts = self if counts is None else counts
+        self._threadsafe = threadsafe
+        self._lock = threading.Lock()
         self._latest: dict[str, Any] = {}
         self._commands: list[tuple[str, Any]] = []
         self._pending = False
+        self.superseded = 0
+        self.overflowed = 0
 
     def offer(self, key: str, value: Any) -> None:
+        """Never blocks beyond a list or dict update under a lock."""
         admission = self._admission
         if admission is not None and not admission.admit(key, value):
             return
-        if is_command(key):
-            if len(self._commands) >= COMMAND_QUEUE:
-                if self._counts is not None:
+        with self._lock:
+            if is_command(key):
+                if len(self._commands) >= COMMAND_QUEUE:
                     self._counts.overflowed += 1
-                if admission is not None:
-                    admission.drop("overflow")
-                return
-            self._commands.append((key, value))
-        else:
-            if key in self._latest:
-                if self._counts is not None:
+                    if admission is not None:
+                        admission.drop("overflow")
+                    return
+                self._commands.append((key, value))
+            else:
+                if key in self._latest:
                     self._counts.superseded += 1
-            elif len(self._latest) >= MAX_KEYS:
-                if admission is not None:
-                    admission.drop("keys")
+                elif len(self._latest) >= MAX_KEYS:
+                    if admission is not None:
+                        admission.drop("keys")
+                    return
+                self._latest[key] = value
+            if self._pending:
                 return
-            self._latest[key] = value
-        if not self._pending:
             self._pending = True
+        if not self._threadsafe:
             self._loop.call_soon(self._drain)
+            return
+        try:
+            self._loop.call_soon_threadsafe(self._drain)
+        except RuntimeError:  # the loop is closed: the process is shutting down
+            pass
 
     def _drain(self) -> None:
-        commands, self._commands = self._commands, []
-        batch, self._latest, self._pending = self._latest, {}, False
+        with self._lock:
+            commands, self._commands = self._commands, []
+            batch, self._latest, self._pending = self._latest, {}, False
         for key, value in commands:
             self._callback(key, value)
         for key, value in batch.items():
@@ -190,19 +206,19 @@ class MemoryBus:
     def __init__(self, network: MemoryNetwork, loop: asyncio.AbstractEventLoop) -> None:
         self.network = network
         self.loop = loop
-        self._subs: list[tuple[str, _Inbox]] = []
-        self._watchers: list[tuple[str, _Inbox]] = []
+        self._subs: list[tuple[str, Coalescer]] = []
+        self._watchers: list[tuple[str, Coalescer]] = []
         self._own_tokens: list[str] = []
         self.closed = False
         self.superseded = 0  # state samples replaced by a newer one before delivery
         self.overflowed = 0  # command samples dropped at a full queue
 
-    def matching(self, key: str) -> list[_Inbox]:
+    def matching(self, key: str) -> list[Coalescer]:
         if self.closed:
             return []
         return [inbox for expr, inbox in self._subs if key_matches(expr, key)]
 
-    def offer(self, inboxes: list[_Inbox], key: str, payload: bytes) -> None:
+    def offer(self, inboxes: list[Coalescer], key: str, payload: bytes) -> None:
         if not self.closed:
             for inbox in inboxes:
                 inbox.offer(key, payload)
@@ -214,7 +230,7 @@ class MemoryBus:
     def subscribe(
         self, key_expr: str, callback: SampleCallback, admission: Admission | None = None
     ) -> None:
-        self._subs.append((key_expr, _Inbox(self.loop, callback, self, admission)))
+        self._subs.append((key_expr, Coalescer(self.loop, callback, admission, counts=self)))
 
     def _announce(self, key: str, alive: bool) -> None:
         if self.network.router_failed:
@@ -232,7 +248,7 @@ class MemoryBus:
         self._announce(key, True)
 
     def watch_alive(self, key_expr: str, callback: AliveCallback) -> None:
-        inbox = _Inbox(self.loop, callback)
+        inbox = Coalescer(self.loop, callback)
         self._watchers.append((key_expr, inbox))
         for key, count in self.network.tokens.items():
             if count and key_matches(key_expr, key):
