@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import os
 import sys
 import tempfile
@@ -26,6 +25,7 @@ from agent.core.pace import PaceSchedule
 from agent.fleet import CPF, Processes, agent_file, start_router, start_sim
 from agent.netutil import free_udp_block
 from agent.runtime.bus import ZenohBus, ZenohSettings
+from agent.runtime.events import read_events
 from protocol import keys
 from protocol.mission import load_mission
 from protocol.wire import OPERATOR_ID, Kind, Sender
@@ -65,15 +65,9 @@ def thread_split(pid: int, before: dict, after: dict) -> dict[str, float]:
 
 
 def events(path: Path) -> list[dict]:
-    if not path.exists():
-        return []
-    out = []
-    for line in path.read_text().splitlines():
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:
-            pass
-    return out
+    """The agent's event log so far (none yet: empty), as `read_events` reads it."""
+    return read_events(path) if path.exists() else []
+
 
 
 async def neighbours(bus, mission, senders: dict[int, Sender], epoch: float, rate_hz: float):

@@ -19,6 +19,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from agent.runtime.events import read_events
+
 TICKS_PER_S = os.sysconf("SC_CLK_TCK")
 
 
@@ -66,13 +68,9 @@ def cpu_s(pid: int) -> float | None:
 
 
 def events(path: Path) -> list[dict]:
-    out = []
-    for line in path.read_text().splitlines() if path.exists() else []:
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:
-            pass
-    return out
+    """The agent's event log so far (none yet: empty), as `read_events` reads it."""
+    return read_events(path) if path.exists() else []
+
 
 
 def main() -> int:
