@@ -256,7 +256,7 @@ async def fly_fleet(
                     child: Child = got
                     if failed(child) and child.is_agent():
                         # Its orphan is landed here; the others follow the [faults] policy.
-                        vid, policy = int(child.name[6:]), mission.faults.on_vehicle_lost
+                        vid, policy = child.vehicle_id, mission.faults.on_vehicle_lost
                         lost_agents.append(died(child))
                         why = frozen.get(vid, f"died (exit code {child.returncode})")
                         if ground is not None:

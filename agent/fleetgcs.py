@@ -160,7 +160,7 @@ async def abort_and_land(
     log.warning("a process failed; ABORT sent, waiting for the vehicles to land")
 
     def running() -> list[int]:
-        return [int(c.name.split("-")[1]) for c in sup.agents() if c.running()]
+        return [c.vehicle_id for c in sup.agents() if c.running()]
 
     taken = await repeat_until(
         lambda: bus.publish(command_key, sender.encode(Kind.ABORT, time.time())),
@@ -173,6 +173,6 @@ async def abort_and_land(
         log.warning(f"ABORT not acknowledged on the bus by vehicles {silent}")
     await sup.wait_all(sup.agents(), LAND_WAIT_S, interrupts.hurry)
     if ground is not None:
-        agents = {int(c.name.split("-")[1]): c for c in sup.agents()}
+        agents = {c.vehicle_id: c for c in sup.agents()}
         await ground.sweep(agents, interrupts.hurry)
     return silent

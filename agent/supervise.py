@@ -77,6 +77,11 @@ class Child:
     def is_agent(self) -> bool:
         return self.name.startswith("agent-")
 
+    @property
+    def vehicle_id(self) -> int:
+        """The vehicle an agent child flies (its name is `agent-<id>`)."""
+        return int(self.name.removeprefix("agent-"))
+
     def signal(self, sig: int) -> None:
         """`sig` to this child's PID, if it still runs (never to a reaped PID)."""
         if self.running():
