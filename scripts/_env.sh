@@ -5,6 +5,12 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="$ROOT/.venv"
 PY="${PYTHON:-python3.11}"
 command -v "$PY" >/dev/null 2>&1 || PY=python3
+# Compiled bytecode is cached (in .venv, not beside the sources) even where the environment
+# says PYTHONDONTWRITEBYTECODE: every agent, simulator, router and test worker otherwise
+# recompiles every module it imports at each start (pytest's collection: 4.4 s of CPU per
+# worker uncached, 1.9 s cached).
+unset PYTHONDONTWRITEBYTECODE
+export PYTHONPYCACHEPREFIX="$VENV/pycache"
 
 ensure_venv() {
     # $1: the extras to install, e.g. "" or "[test]"
