@@ -629,4 +629,10 @@ async def test_an_eavesdropper_reads_a_start_over_tcp_and_nothing_over_tls(pki, 
         if tap is not None:
             tap.close()
         proc.terminate()
-        await proc.wait()
+        try:
+            code = await asyncio.wait_for(proc.wait(), 30)
+        except TimeoutError:
+            proc.kill()
+            await proc.wait()
+            raise AssertionError("cpf router did not stop on SIGTERM within 30 s") from None
+    assert code == 0  # stopped by the signal, cleanly
