@@ -1,8 +1,8 @@
-"""Rejoin, in process on virtual time: the trio (a star) flies, vehicle 2's agent is killed
-(kill -9) while coordinating, its vehicle's offboard-loss failsafe holds it, and a new agent
-for it (the same agent file and mission) starts within the Hold window: it takes the vehicle
-back in offboard, re-enters the coordination from the vehicle's place on its path, the others
-take it back, and the fleet still arrives together and lands."""
+"""Rejoin, in process on virtual time: the trio (a star, and vehicle 3 also hears 2) flies,
+vehicle 2's agent is killed (kill -9) while coordinating, its vehicle's offboard-loss failsafe
+holds it, and a new agent for it (the same agent file and mission) starts within the Hold
+window: it takes the vehicle back in offboard, re-enters the coordination from the vehicle's
+place on its path, the others take it back, and the fleet still arrives together and lands."""
 
 from __future__ import annotations
 
@@ -23,6 +23,21 @@ RESTART_AFTER_S = 1.5  # after the kill: Hold from +1 s (COM_OF_LOSS_T), Land at
 
 
 PAPER = Path(__file__).resolve().parents[1] / "configs" / "missions" / "paper.toml"
+
+
+def trio_heard_by_three(tmp_path: Path) -> Path:
+    """The trio with one more edge, vehicle 3 also hears vehicle 2 (so a vehicle hears the one
+    restarted, and a spanning tree, 1 → 2 and 1 → 3, is left while it is gone), flown in 16 s
+    instead of 10 (time to converge again after the rejoin)."""
+    path = tmp_path / "mission" / "trio.toml"
+    path.parent.mkdir()
+    text = TRIO.read_text()
+    for old, new in (("edges = [[2, 1], [3, 1]]", "edges = [[2, 1], [3, 1], [3, 2]]"),
+                     ("duration_s = 10.0", "duration_s = 16.0")):  # fmt: skip
+        assert old in text
+        text = text.replace(old, new)
+    path.write_text(text)
+    return path
 
 
 def fly_kill_restart(tmp_path, path: Path, vid: int, configure=None):
@@ -53,8 +68,8 @@ def fly_kill_restart(tmp_path, path: Path, vid: int, configure=None):
 def test_a_restarted_agent_rejoins_and_the_fleet_still_arrives_together(tmp_path):
     from sim.px4modes import Mode
 
-    vid = 5
-    mission, fleet, result, seen = fly_kill_restart(tmp_path, PAPER, vid)
+    vid = 2
+    mission, fleet, result, seen = fly_kill_restart(tmp_path, trio_heard_by_three(tmp_path), vid)
     others = [v for v in mission.ids if v != vid]
     assert seen["mode_at_restart"] == Mode.HOLD  # the failsafe held it, not yet landing
     (found,) = [e for e in events(tmp_path, vid, "rejoin") if e.get("decision") == "coordinate"]
@@ -142,7 +157,8 @@ def test_a_restart_in_the_air_after_the_mission_is_over_refuses_to_rejoin_and_la
 
 
 def test_a_restart_too_far_from_its_path_refuses_to_rejoin_and_lands(tmp_path):
-    """The restarted agent's file says max_e_pf_m = 3 m: its vehicle, 1.8 m from its path,
+    """The paper mission (vehicle 5 brakes off its curved path in the failsafe's Hold). The
+    restarted agent's file says max_e_pf_m = 3 m: its vehicle, 1.8 m from its path,
     is beyond the rejoin bound (half of it); it holds and lands, the others fly on."""
     tight = lambda c: dataclasses.replace(  # noqa: E731
         c, safety=dataclasses.replace(c.safety, max_e_pf_m=3.0))
