@@ -61,14 +61,16 @@ def phases(out: Path, vid: int) -> list[str]:
 
 
 def on_ground_in_the_simulator(fleet: InProcessFleet, after_s: float = 60.0) -> dict[int, bool]:
-    """Each vehicle landed and disarmed per the simulator's own state, `after_s` of simulated
-    time after the agents finished (a vehicle left to its failsafe needs the time)."""
-    fleet.world.fleet.advance(fleet.world.sim_t_s + after_s)
-    out = {}
-    for vid in fleet.mission.ids:
-        vehicle = fleet.world.endpoint(vid).vehicle
-        out[vid] = bool(vehicle.landed and not vehicle.armed)
-    return out
+    """Each vehicle landed and disarmed per the simulator's own state, within `after_s` of
+    simulated time after the agents finished (a vehicle left to its failsafe needs the time)."""
+    def down() -> dict[int, bool]:
+        vehicles = {vid: fleet.world.endpoint(vid).vehicle for vid in fleet.mission.ids}
+        return {vid: bool(v.landed and not v.armed) for vid, v in vehicles.items()}
+
+    until = fleet.world.sim_t_s + after_s
+    while not all(down().values()) and fleet.world.sim_t_s < until:  # no longer than needed
+        fleet.world.fleet.advance(min(until, fleet.world.sim_t_s + 0.5))
+    return down()
 
 
 def estimates(out: Path, receiver: int, sender: int) -> list[tuple[float, float]]:
