@@ -1,12 +1,14 @@
 """`cpf fleet --sitl`: a fleet of autopilots that are already running (here: `cpf sim` processes
 playing PX4 SITL instances, on a free block of ports the test picks), the one home layout of
-`protocol.homes` that every command uses, and the home check before anything arms."""
+`protocol.homes` that every command uses, the home check before anything arms; and a fleet
+run under injected bus loss."""
 
 from __future__ import annotations
 
 import asyncio
 import json
 import subprocess
+import tomllib
 from contextlib import ExitStack
 from pathlib import Path
 
@@ -138,16 +140,20 @@ def test_fleet_needs_a_world(tmp_path):
     assert proc.returncode == 2 and "--sim" in proc.stderr and "--sitl" in proc.stderr
 
 
+def _events(out: Path, vid: int) -> list[dict]:
+    return [json.loads(x) for x in (out / f"events-{vid}.jsonl").read_text().splitlines()]
+
+
 def _transitions(out: Path, vid: int) -> list[str]:
-    events = [json.loads(x) for x in (out / f"events-{vid}.jsonl").read_text().splitlines()]
-    return [e["to"] for e in events if e["event"] == "transition"]
+    return [e["to"] for e in _events(out, vid) if e["event"] == "transition"]
 
 
 @pytest.mark.e2e
 def test_fleet_sitl_flies_a_mission_against_simulators_already_running(tmp_path):
     # The pair mission (10 s, two vehicles): test_fleet_e2e flies the paper mission itself;
     # here what --sitl adds is tested: autopilots it did not start, one per instance, each
-    # home checked before anything arms, and left running when the fleet is done.
+    # home checked before anything arms, and left running when the fleet is done; and, in
+    # the same flight, what --loss does to a real-process fleet.
     mission = load_mission(PAIR)
     homes = layout(mission)
     base, gcs = free_udp_block(len(mission.ids)), free_port()
@@ -171,7 +177,7 @@ def test_fleet_sitl_flies_a_mission_against_simulators_already_running(tmp_path)
         for vid, sim in sims.items():
             assert list(sim.homes) == [vid] and _close(homes[vid], sim.homes[vid])
         proc = _fleet(PAIR, "--sitl", "--base-port", base, "--out", out, "--quiet", "--no-figures",
-                      timeout=400)  # figures: test_fleet_e2e
+                      "--loss", "0.3", "--seed", "1", timeout=400)  # figures: test_fleet_e2e
         assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
         after = {vid: sim.control({"cmd": "stats"}) for vid, sim in sims.items()}
         assert all(sim.proc.poll() is None for sim in sims.values())  # not the fleet's to stop
@@ -188,6 +194,17 @@ def test_fleet_sitl_flies_a_mission_against_simulators_already_running(tmp_path)
         assert after[vid]["vehicles"][str(vid)]["armed"] is False  # landed and disarmed
     assert len(summary["pids"]) == 1 + len(mission.ids)  # router and agents: all stopped
     assert all(gone(pid) for pid in summary["pids"])
+    # Under injected loss (every agent drops 30 % of what it receives, seeded, at its receiving
+    # side) the pair still arrives together (the keepalives repair the lost events), and
+    # summary.json says the run was lossy. The paper mission's figure under loss is
+    # `scripts/bench-fleet`'s: spread 0.031 s at --loss 0.3.
+    assert summary["loss"] == 0.3 and summary["delay_s"] == 0.0 and summary["seed"] == 1
+    assert summary["arrival_spread_s"] <= 0.1  # issue 10's figure for the real-process fleet
+    for vid in summary["vehicles"]:
+        faults = tomllib.loads((out / "agents" / f"agent-{vid}.toml").read_text())["bus_faults"]
+        assert faults == {"loss": 0.3, "seed": 1 + vid}  # each receiver its own draws
+        (lost,) = [e for e in _events(out, vid) if e["event"] == "bus_faults_lost"]
+        assert lost["lost"] > 0  # the loss really was applied
 
 
 @pytest.mark.integration
