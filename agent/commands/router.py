@@ -143,9 +143,8 @@ def open_router(args: argparse.Namespace):
 
 
 def _close_bounded(session) -> None:
-    """Close the session, but never let a stuck close (seen once under load, with a TLS link
-    half-way through its handshake) keep a stopped router running: after CLOSE_BOUND_S the
-    process exits without waiting for Zenoh's threads."""
+    """Close the session, but never let a stuck close keep a stopped router running: after
+    CLOSE_BOUND_S the process exits without waiting for Zenoh's threads."""
     closer = threading.Thread(target=session.close, name="zenoh-close", daemon=True)
     closer.start()
     closer.join(CLOSE_BOUND_S)
@@ -172,7 +171,11 @@ def run(args: argparse.Namespace) -> int:
         else:
             print(human, flush=True)
         try:
-            stop.wait()
+            # With a timeout: a signal the kernel hands to one of Zenoh's threads does not
+            # interrupt an untimed wait, and its Python handler would never run (a router
+            # stuck after SIGTERM, seen under load).
+            while not stop.wait(0.5):
+                pass
         finally:
             _close_bounded(session)
     finally:
