@@ -77,24 +77,29 @@ def five_mission_path() -> Path:
 # the other e2e tests, then integration, then the rest. Each worker is handed its next unit
 # before it finishes the current one, so that second round is made of the cheapest tests.
 LONGEST_FIRST = (
-    "tests/test_fleet_e2e.py::test_fleet_flies_the_paper_mission",  # 89 s
-    "tests/test_fleet_sitl.py::test_fleet_sitl_flies",  # 56 s
-    "tests/test_fleet_run.py::test_an_agent_stopped_mid_flight",  # 47 s
-    "tests/test_agent_flight.py",  # real-process rigs, while they last
-    "tests/test_agent_safety.py",
-    "tests/test_agent_auth.py::test_shipped_sitl_agent_file_takes_the_readme_start",
-    "tests/test_sim_mavsdk.py::test_mavsdk_flies_every_ned_offboard_call_and_fails_safe",  # 37 s
-    "tests/test_fleet_run.py::test_agent_killed_mid_flight_aborts_the_rest_and_fails",  # 36 s
-    "tests/test_sim_mavsdk_examples.py::test_takeoff_goto_orbit",  # 30 s
-    "tests/test_fleet_e2e.py::test_interrupted_fleet_lands_and_stops_everything",  # 28 s
-    "tests/test_agent_e2e.py",  # one flight shared by its tests, 24 s
+    "tests/test_fleet_e2e.py::test_fleet_flies_the_paper_mission",  # 84 s
+    "tests/test_fleet_faults.py::test_sigstop_an_agent_then_kill_9_the_router",  # 43 s
+    "tests/test_fleet_run.py::test_an_agent_stopped_mid_flight",  # 43 s
+    "tests/test_fleet_sitl.py::test_fleet_sitl_flies",  # 44 s
+    "tests/test_fleet_run.py::test_agent_killed_mid_flight",  # 40 s
+    "tests/test_sim_mavsdk.py::test_mavsdk_flies_every_ned_offboard_call_and_fails_safe",  # 38 s
+    "tests/test_mission_cmd.py::test_mission_land_lands_a_vehicle",  # 33 s
+    "tests/test_sim_mavsdk_examples.py::test_takeoff_goto_orbit",  # 29 s
+    "tests/test_fleet_e2e.py::test_interrupted_fleet_lands_and_stops_everything",  # 29 s
+    "tests/test_agent_e2e.py",  # one flight shared by its tests, 26 s
+    "tests/test_fleet_run.py::test_simulator_killed_mid_flight",  # 25 s
     "tests/test_tls.py",  # its tests share one PKI
-    "tests/test_sim_mavsdk_examples.py::test_mission_upload_download_fly_and_return",
-    "tests/test_fleet_run.py::test_second_ctrl_c_stops_everything_without_a_traceback",
+    "tests/test_sim_mavsdk_examples.py::test_mission_upload_download_fly_and_return",  # 21 s
+    "tests/test_fleet_run.py::test_second_ctrl_c_stops_everything_without_a_traceback",  # 19 s
+    "tests/test_rejoin.py::test_a_restart_too_far_from_its_path",  # 18 s
+    "tests/test_sim_px4_link.py::test_heartbeat_is_strictly_1_hz",  # 16 s
+    "tests/test_sim_mavsdk_examples.py::test_offboard_examples_start_from_the_ground",  # 16 s
+    "tests/test_sim_mavsdk_examples.py::test_offboard_attitude_example",  # 15 s
+    "tests/test_fleetcore.py::test_vectorised_step_equals_the_scalar_reference",  # 14 s
+    "tests/test_sim_mavsdk.py::test_three_vehicles_each_flown_by_its_own_mavsdk_process",
+    "tests/test_inprocess.py::test_one_seed_gives_the_same_flight_twice",
+    "tests/test_sim_mavsdk_examples.py::test_mission_raw_takeoff_waypoint_land",
     "tests/test_inprocess.py::test_paper_mission_in_process",
-    "tests/test_fleetcore.py::test_vectorised_step_equals_the_scalar_reference",
-    "tests/test_agent_commanded_flight.py",
-    "tests/test_sim_px4_link.py::test_heartbeat_is_strictly_1_hz",
 )
 
 
