@@ -26,29 +26,84 @@ AUTO_FLAGS = 1 | 4 | 8 | 16  # CUSTOM_MODE | AUTO | GUIDED | STABILIZE
 ARMED = 128
 
 
+SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)  # Linux: datagrams the kernel dropped
+
+
+def _capture(ports: tuple[int, ...], until) -> dict[int, tuple[list[bytes], int]]:
+    """port → (every datagram received, how many the kernel dropped on that socket for want
+    of buffer space: on a loaded machine a reader can fall behind 480 datagrams a second,
+    and that loss is the receiver's, not the link's)."""
+    import selectors
+    import struct
+
+    socks = {}
+    for port in ports:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+        s.bind((LOOPBACK, port))
+        s.setblocking(False)
+        socks[port] = s
+    got: dict[int, list[bytes]] = {port: [] for port in ports}
+    dropped = dict.fromkeys(ports, 0)
+    with selectors.DefaultSelector() as sel:
+        for port, s in socks.items():
+            sel.register(s, selectors.EVENT_READ, port)
+        try:
+            while not until(got):
+                for key, _ in sel.select(0.1):
+                    port, s = key.data, key.fileobj
+                    while True:
+                        try:
+                            data, anc, _, _ = s.recvmsg(65535, socket.CMSG_SPACE(4))
+                        except BlockingIOError:
+                            break
+                        got[port].append(data)
+                        for level, kind, value in anc:
+                            if (level, kind) == (socket.SOL_SOCKET, SO_RXQ_OVFL):
+                                dropped[port] = struct.unpack("I", value[:4])[0]
+        finally:
+            for s in socks.values():
+                s.close()
+    return {port: (got[port], dropped[port]) for port in ports}
+
+
 def test_sequence_numbers_count_up_per_link_and_mavproxy_sees_no_loss():
     with run_sim(vehicles=1) as sim:
-        conn = mavutil.mavlink_connection(f"udpin:{LOOPBACK}:{sim.port(0)}", source_system=245)
-        gcs = Peer(sim.gcs_port)
-        try:
-            seqs, gcs_seqs = [], []
-            deadline = time.monotonic() + 30
-            while (len(seqs) < 600 or len(gcs_seqs) < 100) and time.monotonic() < deadline:
-                m = conn.recv_match(blocking=True, timeout=0.05)
-                if m is not None and m.get_type() != "BAD_DATA":
-                    seqs.append(m.get_seq())
-                gcs_seqs += [g.get_seq() for g in gcs.drain()]
-            assert len(seqs) >= 600 and len(gcs_seqs) >= 100
-            for link in (seqs, gcs_seqs):
-                steps = {(b - a) % 256 for a, b in zip(link, link[1:], strict=False)}
-                assert steps == {1}, sorted(steps)
-            assert 255 in seqs[:-1]  # and the next one was 0: it wraps mod 256
-            # MAVProxy's link-loss figure comes from these counters (mavutil.post_message)
-            assert conn.mav_count >= 600 and conn.mav_loss == 0
-        finally:
-            conn.close()
-            gcs.close()
+        ports = (sim.port(0), sim.gcs_port)
+        deadline = time.monotonic() + 30
+        enough = lambda got: (  # noqa: E731
+            (len(got[ports[0]]) >= 600 and len(got[ports[1]]) >= 100)
+            or time.monotonic() > deadline
+        )
+        captured = _capture(ports, enough)
         assert sim.stop() == 0
+    # MAVProxy's link-loss figure comes from these counters (mavutil.post_message): the
+    # datagrams are fed to a mavutil connection as its own recv would.
+    conn = mavutil.mavlink_connection(f"udpin:{LOOPBACK}:{free_port()}", source_system=245)
+    try:
+        links = {}
+        for port, (datagrams, _) in captured.items():
+            parser = mav.MAVLink(None)
+            parser.robust_parsing = True
+            msgs = [m for d in datagrams for m in parser.parse_buffer(d) or []
+                    if m.get_type() != "BAD_DATA"]  # fmt: skip
+            links[port] = msgs
+        for m in links[ports[0]]:
+            conn.post_message(m)
+        for port, msgs in links.items():
+            seqs = [m.get_seq() for m in msgs]
+            assert len(seqs) >= (600 if port == ports[0] else 100)
+            # Every step is one, but where the kernel dropped datagrams for a reader that
+            # fell behind: the gaps then add up to exactly what it dropped.
+            gaps = [(b - a) % 256 - 1 for a, b in zip(seqs, seqs[1:], strict=False)]
+            dropped = captured[port][1]
+            assert sum(gaps) == dropped, (sorted(set(gaps)), dropped)
+            if port == ports[0]:
+                assert 255 in seqs[:-1]  # and the next one was 0: it wraps mod 256
+                assert conn.mav_count >= 600 and conn.mav_loss == dropped
+    finally:
+        conn.close()
 
 
 class StampedBeats:
