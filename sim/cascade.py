@@ -1,9 +1,15 @@
-"""PX4's multicopter control cascade as pure functions (sim.model.step calls `control`).
+"""PX4's multicopter control cascade as pure functions (sim.model.step calls `control_step`).
 
 position P → velocity PID (PX4 PositionControl: velocity limits with the position part kept
 first, tilt limit MPC_TILTMAX_AIR, thrust limits MPC_THR_MIN/MAX with MPC_THR_XY_MARG, vertical
 and tracking anti-windup) → thrust vector → attitude (quaternion P, MC_*_P) → body rates →
 four rotor thrusts (X mixer). The attitude form of a Setpoint enters at the attitude loop.
+
+Cost: this runs 250 times a second per vehicle, so it is written on plain floats, axis by
+axis, with the figures that do not change between steps taken once per QuadParams
+(`Derived`, QuadParams.derived). Every expression is the one PX4's formula gives, evaluated
+in the same order, so the flight is the same to the last bit. `x - x == 0.0` is "x is finite"
+(inf - inf and NaN - NaN are NaN); `a if a < b else b` is min(b, a) as Python evaluates it.
 """
 
 from __future__ import annotations
@@ -25,6 +31,10 @@ from sim.quat import finite as _fin
 if TYPE_CHECKING:
     from sim.model import QuadParams, QuadState, Setpoint
 
+_G = GRAVITY_M_S2
+_G2 = GRAVITY_M_S2**2
+_NAN = math.nan
+
 
 @dataclass(frozen=True)
 class ControlOutput:
@@ -36,114 +46,205 @@ class ControlOutput:
     vel_sp_ned_m_s: Vec3 = field(default=(0.0, 0.0, 0.0))
 
 
-def _constrain_xy(v0: tuple[float, float], v1: tuple[float, float], vmax: float):
+class Derived:
+    """The figures of one QuadParams that the cascade and the rigid body use every step,
+    computed once (QuadParams.derived). Only sums, products and divisions every step makes
+    are taken here, so a QuadParams no vehicle can fly with (a zero moment arm, a zero
+    velocity gain) fails where and when it failed before: in the step that needs it."""
+
+    __slots__ = (
+        "xy_p", "z_p", "xy_vp", "z_vp", "xy_vi", "z_vi", "xy_vd", "z_vd", "xy_vmax",
+        "vz_up_neg", "vz_dn", "tilt_rad", "tilt_sin", "tilt_cos", "hover", "hover_g",
+        "tmin", "tmin_neg", "tmax", "tmax_neg", "tmax2", "xy_marg", "roll2", "pitch2", "yaw2",
+        "r0", "r1", "r2", "jkx", "jky", "jkz", "jzy", "jxz", "jyx", "thrust_max_n", "arm_roll",
+        "arm_pitch", "yaw_per_n", "rotor_max_n", "linear", "exponent", "w_max", "w_idle",
+        "mass", "drag_lin", "drag_quad", "jx", "jy", "jz", "damping", "tau", "by_dt",
+    )  # fmt: skip
+
+    def __init__(self, p: QuadParams) -> None:
+        self.xy_p, self.z_p = p.mpc_xy_p, p.mpc_z_p
+        self.xy_vp, self.z_vp = p.mpc_xy_vel_p_acc, p.mpc_z_vel_p_acc
+        self.xy_vi, self.z_vi = p.mpc_xy_vel_i_acc, p.mpc_z_vel_i_acc
+        self.xy_vd, self.z_vd = p.mpc_xy_vel_d_acc, p.mpc_z_vel_d_acc
+        self.xy_vmax = p.mpc_xy_vel_max_m_s
+        self.vz_up_neg, self.vz_dn = -p.mpc_z_vel_max_up_m_s, p.mpc_z_vel_max_dn_m_s
+        self.tilt_rad = math.radians(p.mpc_tiltmax_air_deg)
+        self.tilt_sin, self.tilt_cos = math.sin(self.tilt_rad), math.cos(self.tilt_rad)
+        # A rotor with no thrust fails here; so did every step (the yaw torque per newton).
+        self.yaw_per_n = p.rotor_torque_max_nm / p.rotor_thrust_max_n
+        self.hover = p.hover_thrust
+        self.hover_g = self.hover / GRAVITY_M_S2
+        self.tmin, self.tmax = max(p.mpc_thr_min, 1e-3), p.mpc_thr_max
+        self.tmin_neg, self.tmax_neg = -self.tmin, -self.tmax
+        self.tmax2 = self.tmax * self.tmax
+        self.xy_marg = p.mpc_thr_xy_marg
+        self.roll2, self.pitch2, self.yaw2 = 2.0 * p.mc_roll_p, 2.0 * p.mc_pitch_p, 2.0 * p.mc_yaw_p
+        self.r0, self.r1, self.r2 = p.mc_rate_max_rad_s
+        jx, jy, jz = self.jx, self.jy, self.jz = p.inertia_kg_m2
+        kr = p.mc_rate_gain_1_s
+        self.jkx, self.jky, self.jkz = jx * kr[0], jy * kr[1], jz * kr[2]
+        self.jzy, self.jxz, self.jyx = jz - jy, jx - jz, jy - jx
+        self.thrust_max_n = p.thrust_max_n
+        self.arm_roll, self.arm_pitch = p.moment_arm_m
+        self.rotor_max_n = p.rotor_thrust_max_n
+        self.exponent = p.thrust_exponent
+        self.linear = p.thrust_exponent == 1.0  # u ** 1.0 is u: no pow
+        self.w_max = p.rotor_speed_max_rad_s
+        self.w_idle = p.rotor_idle_fraction * p.rotor_speed_max_rad_s
+        self.mass = p.mass_kg
+        self.drag_lin, self.drag_quad = p.drag_linear_n_s_m, p.drag_quadratic_n_s2_m2
+        self.damping, self.tau = p.angular_damping, p.motor_tau_s
+        self.by_dt: tuple[float, ...] = (_NAN,)  # (dt, motor lag alpha, 3 damping divisors)
+
+    def for_dt(self, dt: float) -> tuple[float, ...]:
+        """(dt, 1 - e^(-dt / SIH_T_TAU), 1 + dt · SIH_KDW / J for x, y, z) for this step."""
+        d = self.by_dt
+        if d[0] != dt:
+            c = self.damping
+            d = self.by_dt = (dt, 1.0 - math.exp(-dt / self.tau), 1.0 + dt * c / self.jx,
+                              1.0 + dt * c / self.jy, 1.0 + dt * c / self.jz)  # fmt: skip
+        return d
+
+
+def _constrain_xy(v0x: float, v0y: float, v1x: float, v1y: float, vmax: float):
     """PX4 ControlMath::constrainXY: v0 + v1 limited to `vmax`, v0 (the position loop's
     part) kept first, then as much of v1 (the feed-forward) as fits."""
-    sx, sy = v0[0] + v1[0], v0[1] + v1[1]
+    sx, sy = v0x + v1x, v0y + v1y
     if math.hypot(sx, sy) <= vmax:
         return sx, sy
-    n0 = math.hypot(*v0)
+    n0 = math.hypot(v0x, v0y)
     if n0 >= vmax:
-        return (v0[0] * vmax / n0, v0[1] * vmax / n0) if n0 > 0.0 else (0.0, 0.0)
+        return (v0x * vmax / n0, v0y * vmax / n0) if n0 > 0.0 else (0.0, 0.0)
     # |v0 + s v1| = vmax, s in [0, 1]
-    a = v1[0] ** 2 + v1[1] ** 2
-    b = 2.0 * (v0[0] * v1[0] + v0[1] * v1[1])
+    a = v1x**2 + v1y**2
+    b = 2.0 * (v0x * v1x + v0y * v1y)
     c = n0 * n0 - vmax * vmax
     s = (-b + math.sqrt(max(0.0, b * b - 4.0 * a * c))) / (2.0 * a) if a > 0.0 else 0.0
-    return v0[0] + s * v1[0], v0[1] + s * v1[1]
-
-
-def _limit_tilt(bz: Vec3, tilt_max_rad: float) -> Vec3:
-    """PX4 ControlMath::limitTilt against the world z axis."""
-    dot = max(-1.0, min(1.0, bz[2]))
-    if math.acos(dot) <= tilt_max_rad:
-        return bz
-    rx, ry = bz[0], bz[1]
-    rn = math.hypot(rx, ry)
-    if rn < 1e-9:
-        return (0.0, 0.0, 1.0)
-    s, c = math.sin(tilt_max_rad), math.cos(tilt_max_rad)
-    return (s * rx / rn, s * ry / rn, c)
+    return v0x + s * v1x, v0y + s * v1y
 
 
 def _position_velocity_control(p: QuadParams, s: QuadState, sp: Setpoint, dt: float):
     """PX4 PositionControl (position P → velocity PID → thrust vector with PX4's tilt,
     thrust and anti-windup limits). Returns (thrust vector, NED, 0..1 units; integrator;
     acceleration setpoint; velocity setpoint)."""
-    pos, vel = s.pos_ned_m, s.vel_ned_m_s
-    kp = (p.mpc_xy_p, p.mpc_xy_p, p.mpc_z_p)
-    vsp, vpos = [math.nan] * 3, [0.0] * 3
-    for i in range(3):
-        ps, vf = sp.pos_ned_m[i], sp.vel_ned_m_s[i]
-        if _fin(ps):
-            vpos[i] = kp[i] * (ps - pos[i])
-            vsp[i] = vpos[i] + (vf if _fin(vf) else 0.0)
-        elif _fin(vf):
-            vsp[i] = vf
-    has_acc = [_fin(a) for a in sp.acc_ned_m_s2]
-    for i in range(3):  # nothing at all on an axis: hold velocity zero
-        if not _fin(vsp[i]) and not has_acc[i]:
-            vsp[i] = 0.0
-    if _fin(vsp[0]) and _fin(vsp[1]):
-        vsp[0], vsp[1] = _constrain_xy(
-            (vpos[0], vpos[1]), (vsp[0] - vpos[0], vsp[1] - vpos[1]), p.mpc_xy_vel_max_m_s
-        )
-    if _fin(vsp[2]):
-        vsp[2] = max(-p.mpc_z_vel_max_up_m_s, min(p.mpc_z_vel_max_dn_m_s, vsp[2]))
+    tx, ty, tz, vint, acc, vsp = _pos_vel(p, p.derived, s, sp, dt)
+    return (tx, ty, tz), vint, acc, vsp
 
-    kv = (p.mpc_xy_vel_p_acc, p.mpc_xy_vel_p_acc, p.mpc_z_vel_p_acc)
-    ki = (p.mpc_xy_vel_i_acc, p.mpc_xy_vel_i_acc, p.mpc_z_vel_i_acc)
-    kd = (p.mpc_xy_vel_d_acc, p.mpc_xy_vel_d_acc, p.mpc_z_vel_d_acc)
-    vint = s.vel_int_m_s2
-    err = [0.0, 0.0, 0.0]
-    acc = [0.0, 0.0, 0.0]
-    for i in range(3):
-        aff = sp.acc_ned_m_s2[i] if has_acc[i] else 0.0
-        if _fin(vsp[i]):
-            err[i] = vsp[i] - vel[i]
-            acc[i] = aff + kv[i] * err[i] + vint[i] - kd[i] * s.acc_ned_m_s2[i]
+
+def _pos_vel(p: QuadParams, k: Derived, s: QuadState, sp: Setpoint, dt: float):
+    px, py, pz = s.pos_ned_m
+    spx, spy, spz = sp.pos_ned_m
+    ffx, ffy, ffz = sp.vel_ned_m_s
+    # Position P → velocity setpoint (the feed-forward velocity on top); NaN: not given.
+    vpx = vpy = vpz = 0.0
+    wx = wy = wz = _NAN
+    if spx - spx == 0.0:
+        vpx = k.xy_p * (spx - px)
+        wx = vpx + (ffx if ffx - ffx == 0.0 else 0.0)
+    elif ffx - ffx == 0.0:
+        wx = ffx
+    if spy - spy == 0.0:
+        vpy = k.xy_p * (spy - py)
+        wy = vpy + (ffy if ffy - ffy == 0.0 else 0.0)
+    elif ffy - ffy == 0.0:
+        wy = ffy
+    if spz - spz == 0.0:
+        vpz = k.z_p * (spz - pz)
+        wz = vpz + (ffz if ffz - ffz == 0.0 else 0.0)
+    elif ffz - ffz == 0.0:
+        wz = ffz
+    sax, say, saz = sp.acc_ned_m_s2
+    hax, hay, haz = sax - sax == 0.0, say - say == 0.0, saz - saz == 0.0
+    # Nothing at all on an axis: hold velocity zero.
+    fx, fy, fz = wx - wx == 0.0, wy - wy == 0.0, wz - wz == 0.0
+    if not fx and not hax:
+        wx, fx = 0.0, True
+    if not fy and not hay:
+        wy, fy = 0.0, True
+    if not fz and not haz:
+        wz, fz = 0.0, True
+    if fx and fy:
+        sx, sy = vpx + (wx - vpx), vpy + (wy - vpy)
+        if math.hypot(sx, sy) <= k.xy_vmax:
+            wx, wy = sx, sy
         else:
-            acc[i] = aff
+            wx, wy = _constrain_xy(vpx, vpy, wx - vpx, wy - vpy, k.xy_vmax)
+            fx, fy = wx - wx == 0.0, wy - wy == 0.0
+    if fz:
+        wz = wz if wz < k.vz_dn else k.vz_dn
+        wz = wz if wz > k.vz_up_neg else k.vz_up_neg
+
+    # Velocity PID (the derivative on the measured acceleration).
+    vx, vy, vz = s.vel_ned_m_s
+    ix, iy, iz = s.vel_int_m_s2
+    mx, my, mz = s.acc_ned_m_s2
+    ex = ey = ez = 0.0
+    ax = sax if hax else 0.0
+    ay = say if hay else 0.0
+    az = saz if haz else 0.0
+    if fx:
+        ex = wx - vx
+        ax = ax + k.xy_vp * ex + ix - k.xy_vd * mx
+    if fy:
+        ey = wy - vy
+        ay = ay + k.xy_vp * ey + iy - k.xy_vd * my
+    if fz:
+        ez = wz - vz
+        az = az + k.z_vp * ez + iz - k.z_vd * mz
 
     # Acceleration → thrust: body z from the horizontal acceleration and g, tilt-limited.
-    h = p.hover_thrust
-    bz = (-acc[0], -acc[1], GRAVITY_M_S2)
-    n = math.sqrt(bz[0] ** 2 + bz[1] ** 2 + bz[2] ** 2)
-    bz = _limit_tilt((bz[0] / n, bz[1] / n, bz[2] / n), math.radians(p.mpc_tiltmax_air_deg))
-    collective = (acc[2] * (h / GRAVITY_M_S2) - h) / bz[2]
-    thr = [bz[0] * collective, bz[1] * collective, bz[2] * collective]
+    h = k.hover
+    bx, by = -ax, -ay
+    n = math.sqrt(bx**2 + by**2 + _G2)
+    ux, uy, uz = bx / n, by / n, _G / n
+    dot = uz if uz < 1.0 else 1.0
+    dot = dot if dot > -1.0 else -1.0
+    if not math.acos(dot) <= k.tilt_rad:  # PX4 ControlMath::limitTilt against world z
+        rn = math.hypot(ux, uy)
+        if rn < 1e-9:
+            ux, uy, uz = 0.0, 0.0, 1.0
+        else:
+            ux, uy, uz = k.tilt_sin * ux / rn, k.tilt_sin * uy / rn, k.tilt_cos
+    collective = (az * k.hover_g - h) / uz
+    tx, ty, tz = ux * collective, uy * collective, uz * collective
 
     # Vertical anti-windup, then vertical saturation with a margin kept for horizontal.
-    tmin, tmax = max(p.mpc_thr_min, 1e-3), p.mpc_thr_max
-    if (thr[2] >= -tmin and err[2] >= 0.0) or (thr[2] <= -tmax and err[2] <= 0.0):
-        err[2] = 0.0
-    thr[2] = max(-tmax, min(-tmin, thr[2]))
-    txy = math.hypot(thr[0], thr[1])
-    allocated = min(txy, p.mpc_thr_xy_marg)
-    thr[2] = max(thr[2], -math.sqrt(max(0.0, tmax * tmax - allocated * allocated)))
-    txy_max = math.sqrt(max(0.0, tmax * tmax - thr[2] * thr[2]))
+    if (tz >= k.tmin_neg and ez >= 0.0) or (tz <= k.tmax_neg and ez <= 0.0):
+        ez = 0.0
+    tz = tz if tz < k.tmin_neg else k.tmin_neg
+    tz = tz if tz > k.tmax_neg else k.tmax_neg
+    txy = math.hypot(tx, ty)
+    allocated = k.xy_marg if k.xy_marg < txy else txy
+    room = k.tmax2 - allocated * allocated
+    floor = -math.sqrt(room if room > 0.0 else 0.0)
+    tz = floor if floor > tz else tz
+    room = k.tmax2 - tz * tz
+    txy_max = math.sqrt(room if room > 0.0 else 0.0)
     if txy > txy_max:
-        thr[0], thr[1] = thr[0] * txy_max / txy, thr[1] * txy_max / txy
+        tx, ty = tx * txy_max / txy, ty * txy_max / txy
     # Horizontal tracking anti-windup against what the saturated thrust produces.
-    prod = (thr[0] * GRAVITY_M_S2 / h, thr[1] * GRAVITY_M_S2 / h)
-    if acc[0] ** 2 + acc[1] ** 2 > prod[0] ** 2 + prod[1] ** 2:
+    prx, pry = tx * _G / h, ty * _G / h
+    if ax**2 + ay**2 > prx**2 + pry**2:
         arw = 2.0 / p.mpc_xy_vel_p_acc
-        err[0] -= arw * (acc[0] - prod[0])
-        err[1] -= arw * (acc[1] - prod[1])
-    new_int = [vint[i] + (err[i] * ki[i] * dt if _fin(vsp[i]) else 0.0) for i in range(3)]
-    new_int[2] = max(-GRAVITY_M_S2, min(GRAVITY_M_S2, new_int[2]))
+        ex -= arw * (ax - prx)
+        ey -= arw * (ay - pry)
+    nx = ix + (ex * k.xy_vi * dt if fx else 0.0)
+    ny = iy + (ey * k.xy_vi * dt if fy else 0.0)
+    nz = iz + (ez * k.z_vi * dt if fz else 0.0)
+    nz = nz if nz < _G else _G
+    nz = nz if nz > -_G else -_G
     if s.on_ground:  # resting on the ground: friction holds it, nothing to integrate
-        new_int[0] = new_int[1] = 0.0
-    return (tuple(thr), tuple(new_int), tuple(acc),
-            tuple(v if _fin(v) else math.nan for v in vsp))  # fmt: skip
+        nx = ny = 0.0
+    return (tx, ty, tz, (nx, ny, nz), (ax, ay, az),
+            (wx if fx else _NAN, wy if fy else _NAN, wz if fz else _NAN))  # fmt: skip
 
 
-def _attitude_from_thrust(thr: Vec3, yaw_sp: float) -> Quat:
-    """Body z against the thrust vector, heading `yaw_sp` (PX4 bodyzToAttitude)."""
-    fn = math.sqrt(thr[0] ** 2 + thr[1] ** 2 + thr[2] ** 2)
+def _attitude_from_thrust(tx: float, ty: float, tz: float, fn: float, yaw_sp: float) -> Quat:
+    """Body z against the thrust vector (of length `fn`), heading `yaw_sp` (PX4
+    bodyzToAttitude)."""
     if fn < 1e-9:
         return quat_from_yaw(yaw_sp)
-    zx, zy, zz = -thr[0] / fn, -thr[1] / fn, -thr[2] / fn
+    zx, zy, zz = -tx / fn, -ty / fn, -tz / fn
     cx, cy = math.cos(yaw_sp), math.sin(yaw_sp)
     yx, yy, yz = -zz * cy, zz * cx, zx * cy - zy * cx
     yn = math.sqrt(yx * yx + yy * yy + yz * yz)
@@ -156,12 +257,18 @@ def _attitude_from_thrust(thr: Vec3, yaw_sp: float) -> Quat:
 
 def control(p: QuadParams, s: QuadState, sp: Setpoint, dt: float) -> ControlOutput:
     """PX4-like cascade from a setpoint to four rotor thrust commands (N)."""
-    rmax = p.mc_rate_max_rad_s
+    cmd, vint, yaw_sp, acc, collective, vsp = control_step(p, p.derived, s, sp, dt)
+    return ControlOutput(cmd, vint, yaw_sp, acc, collective, vsp)
+
+
+def control_step(p: QuadParams, k: Derived, s: QuadState, sp: Setpoint, dt: float):
+    """`control` as a plain tuple (rotor thrust commands, integrator, yaw setpoint,
+    acceleration setpoint, collective thrust, velocity setpoint), for sim.model.step."""
     yaw_sp, yaw_rate_ff = s.yaw_sp_rad, 0.0
-    rate_ff = (0.0, 0.0, 0.0)
-    vint, acc, vsp = s.vel_int_m_s2, (0.0, 0.0, 0.0), (math.nan, math.nan, math.nan)
+    rf0 = rf1 = rf2 = 0.0
+    vint, acc, vsp = s.vel_int_m_s2, (0.0, 0.0, 0.0), (_NAN, _NAN, _NAN)
     qd: Quat | None = None
-    if sp.is_attitude:
+    if _fin(sp.thrust_frac):  # the attitude form
         collective = max(0.0, min(1.0, sp.thrust_frac))
         if all(_fin(c) for c in sp.att_q):
             qn = math.sqrt(sum(c * c for c in sp.att_q)) or 1.0
@@ -170,21 +277,22 @@ def control(p: QuadParams, s: QuadState, sp: Setpoint, dt: float) -> ControlOutp
         else:
             yaw_sp = s.yaw_rad
         rf = [max(-m, min(m, r)) if _fin(r) else 0.0
-              for r, m in zip(sp.body_rate_rad_s, rmax, strict=True)]  # fmt: skip
-        rate_ff = (rf[0], rf[1], rf[2])
+              for r, m in zip(sp.body_rate_rad_s, (k.r0, k.r1, k.r2), strict=True)]  # fmt: skip
+        rf0, rf1, rf2 = rf
         if qd is None and not any(_fin(r) for r in sp.body_rate_rad_s):
             qd = quat_from_yaw(s.yaw_rad)  # thrust only: hold level
         vint = (0.0, 0.0, 0.0)
     else:
-        thr, vint, acc, vsp = _position_velocity_control(p, s, sp, dt)
-        collective = math.sqrt(thr[0] ** 2 + thr[1] ** 2 + thr[2] ** 2)
-        if _fin(sp.yaw_rad):
-            yaw_sp = sp.yaw_rad
-        elif _fin(sp.yaw_rate_rad_s):
-            yaw_rate_ff = max(-rmax[2], min(rmax[2], sp.yaw_rate_rad_s))
+        tx, ty, tz, vint, acc, vsp = _pos_vel(p, k, s, sp, dt)
+        collective = math.sqrt(tx**2 + ty**2 + tz**2)
+        ysp, yr = sp.yaw_rad, sp.yaw_rate_rad_s
+        if ysp - ysp == 0.0:
+            yaw_sp = ysp
+        elif yr - yr == 0.0:
+            yaw_rate_ff = max(-k.r2, min(k.r2, yr))
             yaw_sp = yaw_sp + yaw_rate_ff * dt
         yaw_sp = math.atan2(math.sin(yaw_sp), math.cos(yaw_sp))
-        qd = _attitude_from_thrust(thr, yaw_sp)
+        qd = _attitude_from_thrust(tx, ty, tz, collective, yaw_sp)
 
     if qd is not None:  # attitude error e = conj(q) ⊗ q_des → body-rate setpoint
         w, x, y, z = s.q
@@ -195,41 +303,68 @@ def control(p: QuadParams, s: QuadState, sp: Setpoint, dt: float) -> ControlOutp
         ez = w * dz - x * dy + y * dx - z * dw
         if ew < 0.0:
             ex, ey, ez = -ex, -ey, -ez
-        wsp = (
-            max(-rmax[0], min(rmax[0], 2.0 * p.mc_roll_p * ex + rate_ff[0])),
-            max(-rmax[1], min(rmax[1], 2.0 * p.mc_pitch_p * ey + rate_ff[1])),
-            max(-rmax[2], min(rmax[2], 2.0 * p.mc_yaw_p * ez + yaw_rate_ff + rate_ff[2])),
-        )
+        r0, r1, r2 = k.r0, k.r1, k.r2
+        w0 = k.roll2 * ex + rf0
+        w0 = w0 if w0 < r0 else r0
+        w0 = w0 if w0 > -r0 else -r0
+        w1 = k.pitch2 * ey + rf1
+        w1 = w1 if w1 < r1 else r1
+        w1 = w1 if w1 > -r1 else -r1
+        w2 = k.yaw2 * ez + yaw_rate_ff + rf2
+        w2 = w2 if w2 < r2 else r2
+        w2 = w2 if w2 > -r2 else -r2
     else:
-        wsp = rate_ff
+        w0, w1, w2 = rf0, rf1, rf2
 
     # Rate loop: angular acceleration command → torque, with gyroscopic compensation.
-    jx, jy, jz = p.inertia_kg_m2
     ox, oy, oz = s.omega_frd_rad_s
-    kr = p.mc_rate_gain_1_s
-    tx = jx * kr[0] * (wsp[0] - ox) + (jz - jy) * oy * oz
-    ty = jy * kr[1] * (wsp[1] - oy) + (jx - jz) * ox * oz
-    tz = jz * kr[2] * (wsp[2] - oz) + (jy - jx) * ox * oy
-    thrust_n = collective * p.thrust_max_n
-    return ControlOutput(_mix(p, thrust_n, tx, ty, tz), vint, yaw_sp, acc, collective, vsp)
+    mx = k.jkx * (w0 - ox) + k.jzy * oy * oz
+    my = k.jky * (w1 - oy) + k.jxz * ox * oz
+    mz = k.jkz * (w2 - oz) + k.jyx * ox * oy
+    cmd = _mix_k(k, collective * k.thrust_max_n, mx, my, mz)
+    return cmd, vint, yaw_sp, acc, collective, vsp
 
 
 def _mix(p: QuadParams, thrust: float, tx: float, ty: float, tz: float):
     """X quad, PX4 rotor order: 1 front-right CCW, 2 back-left CCW, 3 front-left CW, 4 back-right
     CW. Yaw authority is given up first when a rotor would saturate."""
-    dr, dp = p.moment_arm_m
-    a, b, c = -tx / dr, ty / dp, tz / (p.rotor_torque_max_nm / p.rotor_thrust_max_n)
-    tmax = p.rotor_thrust_max_n
-    base = ((thrust + a + b) / 4.0, (thrust - a - b) / 4.0, (thrust - a + b) / 4.0,
-            (thrust + a - b) / 4.0)  # fmt: skip
-    yaw = (c / 4.0, c / 4.0, -c / 4.0, -c / 4.0)
-    k = 1.0  # largest share of the yaw torque that keeps every rotor within [0, tmax]
-    for bi, yi in zip(base, yaw, strict=True):
-        if yi > 0.0 and bi + yi > tmax:
-            k = min(k, max(0.0, (tmax - bi) / yi))
-        elif yi < 0.0 and bi + yi < 0.0:
-            k = min(k, max(0.0, -bi / yi))
-    return tuple(max(0.0, min(tmax, bi + k * yi)) for bi, yi in zip(base, yaw, strict=True))
+    return _mix_k(p.derived, thrust, tx, ty, tz)
+
+
+def _mix_k(k: Derived, thrust: float, tx: float, ty: float, tz: float):
+    a, b, c = -tx / k.arm_roll, ty / k.arm_pitch, tz / k.yaw_per_n
+    tmax = k.rotor_max_n
+    b1, b2 = (thrust + a + b) / 4.0, (thrust - a - b) / 4.0
+    b3, b4 = (thrust - a + b) / 4.0, (thrust + a - b) / 4.0
+    y, ny = c / 4.0, -c / 4.0  # rotors 1, 2 turn one way, 3, 4 the other
+    kk = 1.0  # largest share of the yaw torque that keeps every rotor within [0, tmax]
+    if y > 0.0:
+        if b1 + y > tmax:
+            kk = min(kk, max(0.0, (tmax - b1) / y))
+        if b2 + y > tmax:
+            kk = min(kk, max(0.0, (tmax - b2) / y))
+    elif y < 0.0:
+        if b1 + y < 0.0:
+            kk = min(kk, max(0.0, -b1 / y))
+        if b2 + y < 0.0:
+            kk = min(kk, max(0.0, -b2 / y))
+    if ny > 0.0:
+        if b3 + ny > tmax:
+            kk = min(kk, max(0.0, (tmax - b3) / ny))
+        if b4 + ny > tmax:
+            kk = min(kk, max(0.0, (tmax - b4) / ny))
+    elif ny < 0.0:
+        if b3 + ny < 0.0:
+            kk = min(kk, max(0.0, -b3 / ny))
+        if b4 + ny < 0.0:
+            kk = min(kk, max(0.0, -b4 / ny))
+    t1, t2, t3, t4 = b1 + kk * y, b2 + kk * y, b3 + kk * ny, b4 + kk * ny
+    t1 = t1 if t1 < tmax else tmax
+    t2 = t2 if t2 < tmax else tmax
+    t3 = t3 if t3 < tmax else tmax
+    t4 = t4 if t4 < tmax else tmax
+    return (t1 if t1 > 0.0 else 0.0, t2 if t2 > 0.0 else 0.0, t3 if t3 > 0.0 else 0.0,
+            t4 if t4 > 0.0 else 0.0)  # fmt: skip
 
 
 def _rotor_wrench(p: QuadParams, rotor_thrust: tuple[float, ...]) -> tuple[float, ...]:

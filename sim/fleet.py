@@ -139,20 +139,25 @@ class Fleet:
         self._active = still
 
     def _env(self, ep: Endpoint) -> Env:
+        """The vehicle's Env with this step's wind and pushes: its own Env again when they
+        have not changed (most steps), so no new Env is made."""
         sysid = ep.vehicle.sysid
-        w = self.cfg.wind
-        gust = self._gust[sysid]
-        force = [0.0, 0.0, 0.0]
-        wind = [w.steady_ned_m_s[i] + gust[i] for i in range(3)]
+        sn, se, sd = self.cfg.wind.steady_ned_m_s
+        gn, ge, gd = self._gust[sysid]
+        wind, force = (sn + gn, se + ge, sd + gd), (0.0, 0.0, 0.0)
         for a in self._active:
             if a.fault.sysid != sysid:
                 continue
             if a.fault.kind == "push":
-                force = [force[i] + a.fault.force_ned_n[i] for i in range(3)]
+                fn, fe, fd = a.fault.force_ned_n
+                force = (force[0] + fn, force[1] + fe, force[2] + fd)
             elif a.fault.kind == "gust":
-                wind = [wind[i] + a.fault.wind_ned_m_s[i] for i in range(3)]
-        return replace(ep.vehicle.env, wind_ned_m_s=(wind[0], wind[1], wind[2]),
-                       force_ned_n=(force[0], force[1], force[2]))  # fmt: skip
+                wn, we, wd = a.fault.wind_ned_m_s
+                wind = (wind[0] + wn, wind[1] + we, wind[2] + wd)
+        env = ep.vehicle.env
+        if env.wind_ned_m_s == wind and env.force_ned_n == force:
+            return env
+        return replace(env, wind_ned_m_s=wind, force_ned_n=force)
 
     def _update_gusts(self, dt: float) -> None:
         w = self.cfg.wind

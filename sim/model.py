@@ -25,8 +25,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
-from sim.cascade import ControlOutput, _mix, _rotor_wrench, control, rotor_speed_for_thrust
+from sim.cascade import (
+    ControlOutput,
+    Derived,
+    _mix,
+    _rotor_wrench,
+    control,
+    control_step,
+    rotor_speed_for_thrust,
+)
 from sim.quat import (
     GRAVITY_M_S2,
     Quat,
@@ -96,6 +105,11 @@ class QuadParams:
     mc_yaw_p: float = 2.8
     mc_rate_gain_1_s: Vec3 = (25.0, 25.0, 12.0)
     mc_rate_max_rad_s: Vec3 = (math.radians(220.0), math.radians(220.0), math.radians(200.0))
+
+    @cached_property
+    def derived(self) -> Derived:
+        """The figures the step computes from these params, computed once (sim.cascade)."""
+        return Derived(self)
 
     @property
     def thrust_max_n(self) -> float:
@@ -190,86 +204,111 @@ def initial_state(yaw_rad: float = 0.0, pos_ned_m: Vec3 = (0.0, 0.0, 0.0)) -> Qu
 
 
 def step(p: QuadParams, s: QuadState, sp: Setpoint, dt: float, env: Env = CALM) -> QuadState:
-    """Advance the controlled vehicle by `dt` seconds (semi-implicit Euler, fixed step)."""
-    wmax = p.rotor_speed_max_rad_s
+    """Advance the controlled vehicle by `dt` seconds (semi-implicit Euler, fixed step).
+    Written on plain floats rotor by rotor: it runs 250 times a second per vehicle."""
+    k = p.derived
+    _, alpha, damp_x, damp_y, damp_z = k.for_dt(dt)
+    wmax = k.w_max
     thr_sp, vsp = 0.0, s.vel_sp_ned_m_s
+    h1, h2, h3, h4 = env.rotor_health
+    w1, w2, w3, w4 = s.rotor_rad_s
     if env.motors_on:
-        ctl = control(p, s, sp, dt)
-        w_idle = p.rotor_idle_fraction * wmax
-        w_cmd = [max(w_idle, rotor_speed_for_thrust(p, t)) for t in ctl.rotor_thrust_cmd_n]
-        vint, yaw_sp = ctl.vel_int_m_s2, ctl.yaw_sp_rad
-        thr_sp, vsp = ctl.thrust_sp_frac, ctl.vel_sp_ned_m_s
+        cmd, vint, yaw_sp, _, thr_sp, vsp = control_step(p, k, s, sp, dt)
+        c1, c2, c3, c4 = cmd
+        tm, idle = k.rotor_max_n, k.w_idle
+        u1, u2, u3, u4 = c1 / tm, c2 / tm, c3 / tm, c4 / tm  # the motor commands 0..1
+        u1 = u1 if u1 < 1.0 else 1.0
+        u2 = u2 if u2 < 1.0 else 1.0
+        u3 = u3 if u3 < 1.0 else 1.0
+        u4 = u4 if u4 < 1.0 else 1.0
+        u1, u2 = (u1 if u1 > 0.0 else 0.0), (u2 if u2 > 0.0 else 0.0)
+        u3, u4 = (u3 if u3 > 0.0 else 0.0), (u4 if u4 > 0.0 else 0.0)
+        if not k.linear:
+            e = 1.0 / k.exponent
+            u1, u2, u3, u4 = u1**e, u2**e, u3**e, u4**e
+        c1, c2, c3, c4 = u1 * wmax, u2 * wmax, u3 * wmax, u4 * wmax
+        c1, c2 = (c1 if c1 > idle else idle), (c2 if c2 > idle else idle)
+        c3, c4 = (c3 if c3 > idle else idle), (c4 if c4 > idle else idle)
     else:
-        w_cmd = [0.0, 0.0, 0.0, 0.0]
+        c1 = c2 = c3 = c4 = 0.0
         vint, yaw_sp = (0.0, 0.0, 0.0), s.yaw_rad
-    alpha = 1.0 - math.exp(-dt / p.motor_tau_s)
-    wr = [(wi + alpha * (wc - wi)) * (1.0 if h > 0.0 else 0.0)
-         for wi, wc, h in zip(s.rotor_rad_s, w_cmd, env.rotor_health, strict=True)]  # fmt: skip
-    rotor = (wr[0], wr[1], wr[2], wr[3])
-    k = p.thrust_exponent
-    rotor_thrust = tuple(
-        p.rotor_thrust_max_n * (wi / wmax) ** k * h
-        for wi, h in zip(rotor, env.rotor_health, strict=True)
-    )
-    thrust, tx, ty, tz = _rotor_wrench(p, rotor_thrust)
+    # Motor lag; a failed rotor stops at once.
+    w1 = (w1 + alpha * (c1 - w1)) * (1.0 if h1 > 0.0 else 0.0)
+    w2 = (w2 + alpha * (c2 - w2)) * (1.0 if h2 > 0.0 else 0.0)
+    w3 = (w3 + alpha * (c3 - w3)) * (1.0 if h3 > 0.0 else 0.0)
+    w4 = (w4 + alpha * (c4 - w4)) * (1.0 if h4 > 0.0 else 0.0)
+    rotor = (w1, w2, w3, w4)
+    tm = k.rotor_max_n
+    if k.linear:
+        t1, t2, t3, t4 = tm * (w1 / wmax) * h1, tm * (w2 / wmax) * h2, \
+            tm * (w3 / wmax) * h3, tm * (w4 / wmax) * h4
+    else:
+        e = k.exponent
+        t1, t2, t3, t4 = tm * (w1 / wmax) ** e * h1, tm * (w2 / wmax) ** e * h2, \
+            tm * (w3 / wmax) ** e * h3, tm * (w4 / wmax) ** e * h4
+    thrust = t1 + t2 + t3 + t4
+    tx = -k.arm_roll * (t1 - t2 - t3 + t4)
+    ty = k.arm_pitch * (t1 - t2 + t3 - t4)
+    tz = k.yaw_per_n * (t1 + t2 - t3 - t4)
 
-    # Translation.
-    m = p.mass_kg
-    fb = rotate_body_to_ned(s.q, (0.0, 0.0, -thrust))
+    # Translation: the thrust along body -z, rotated to NED.
+    m = k.mass
+    qw, qx, qy, qz = s.q
+    f = -thrust
+    fn = 2.0 * (qx * qz + qw * qy) * f
+    fe = 2.0 * (qy * qz - qw * qx) * f
+    fd = (1.0 - 2.0 * (qx * qx + qy * qy)) * f
     vx, vy, vz = s.vel_ned_m_s
-    rx, ry, rz = vx - env.wind_ned_m_s[0], vy - env.wind_ned_m_s[1], vz - env.wind_ned_m_s[2]
-    sp_rel = math.sqrt(rx * rx + ry * ry + rz * rz)
-    kd = p.drag_linear_n_s_m + p.drag_quadratic_n_s2_m2 * sp_rel
-    ax = (fb[0] - kd * rx + env.force_ned_n[0]) / m
-    ay = (fb[1] - kd * ry + env.force_ned_n[1]) / m
-    az = (fb[2] - kd * rz + env.force_ned_n[2]) / m + GRAVITY_M_S2
+    wn, we, wd = env.wind_ned_m_s
+    en, ee, ed = env.force_ned_n
+    rx, ry, rz = vx - wn, vy - we, vz - wd
+    kd = k.drag_lin
+    if k.drag_quad != 0.0:
+        kd = kd + k.drag_quad * math.sqrt(rx * rx + ry * ry + rz * rz)
+    az = (fd - kd * rz + ed) / m + GRAVITY_M_S2
 
-    # Rotation.
-    jx, jy, jz = p.inertia_kg_m2
-    ox, oy, oz = s.omega_frd_rad_s
-    c = p.angular_damping
-    dox = (tx - (jz - jy) * oy * oz - c * ox) / jx
-    doy = (ty - (jx - jz) * ox * oz - c * oy) / jy
-    doz = (tz - (jy - jx) * ox * oy - c * oz) / jz
-
-    on_ground = s.on_ground
     px, py, pz = s.pos_ned_m
-    if on_ground and az >= 0.0:
+    if s.on_ground and az >= 0.0:
         # Resting on the ground: the ground carries the weight, friction holds it still.
         return QuadState(
             s.t_s + dt, (px, py, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
             quat_from_yaw(s.yaw_rad), (0.0, 0.0, 0.0), rotor, (0.0, 0.0, vint[2]),
             yaw_sp, True, thr_sp, vsp,
         )  # fmt: skip
+    # Rotation.
+    jx, jy, jz = k.jx, k.jy, k.jz
+    ox, oy, oz = s.omega_frd_rad_s
+    c = k.damping
+    dox = (tx - k.jzy * oy * oz - c * ox) / jx
+    doy = (ty - k.jxz * ox * oz - c * oy) / jy
+    doz = (tz - k.jyx * ox * oy - c * oz) / jz
     # Drag and angular damping implicitly (stable for any SIH_KDV / SIH_KDW), the rest explicitly.
-    k = dt * kd / m
-    wn, we, wd = env.wind_ned_m_s
-    nvx = (vx + dt * (fb[0] + env.force_ned_n[0]) / m + k * wn) / (1.0 + k)
-    nvy = (vy + dt * (fb[1] + env.force_ned_n[1]) / m + k * we) / (1.0 + k)
-    nvz = (vz + dt * ((fb[2] + env.force_ned_n[2]) / m + GRAVITY_M_S2) + k * wd) / (1.0 + k)
+    kk = dt * kd / m
+    nvx = (vx + dt * (fn + en) / m + kk * wn) / (1.0 + kk)
+    nvy = (vy + dt * (fe + ee) / m + kk * we) / (1.0 + kk)
+    nvz = (vz + dt * ((fd + ed) / m + GRAVITY_M_S2) + kk * wd) / (1.0 + kk)
     ax, ay, az = (nvx - vx) / dt, (nvy - vy) / dt, (nvz - vz) / dt
     vx, vy, vz = nvx, nvy, nvz
     px, py, pz = px + vx * dt, py + vy * dt, pz + vz * dt
-    ox = (ox + dt * (dox + c * ox / jx)) / (1.0 + dt * c / jx)
-    oy = (oy + dt * (doy + c * oy / jy)) / (1.0 + dt * c / jy)
-    oz = (oz + dt * (doz + c * oz / jz)) / (1.0 + dt * c / jz)
-    w, x, y, z = s.q
+    ox = (ox + dt * (dox + c * ox / jx)) / damp_x
+    oy = (oy + dt * (doy + c * oy / jy)) / damp_y
+    oz = (oz + dt * (doz + c * oz / jz)) / damp_z
     h = 0.5 * dt
-    qw = w + h * (-x * ox - y * oy - z * oz)
-    qx = x + h * (w * ox + y * oz - z * oy)
-    qy = y + h * (w * oy - x * oz + z * ox)
-    qz = z + h * (w * oz + x * oy - y * ox)
-    n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-    q = (qw / n, qx / n, qy / n, qz / n)
-    on_ground = False
+    nw = qw + h * (-qx * ox - qy * oy - qz * oz)
+    nx = qx + h * (qw * ox + qy * oz - qz * oy)
+    ny = qy + h * (qw * oy - qx * oz + qz * ox)
+    nz = qz + h * (qw * oz + qx * oy - qy * ox)
+    n = math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+    q = (nw / n, nx / n, ny / n, nz / n)
     if pz >= 0.0:  # touchdown
-        pz, on_ground = 0.0, True
-        vx, vy, vz = 0.0, 0.0, 0.0
-        ax, ay, az = 0.0, 0.0, 0.0
-        q, (ox, oy, oz) = quat_from_yaw(yaw_from_quat(q)), (0.0, 0.0, 0.0)
+        return QuadState(
+            s.t_s + dt, (px, py, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
+            quat_from_yaw(yaw_from_quat(q)), (0.0, 0.0, 0.0), rotor, vint,
+            yaw_sp, True, thr_sp, vsp,
+        )  # fmt: skip
     return QuadState(
         s.t_s + dt, (px, py, pz), (vx, vy, vz), (ax, ay, az), q, (ox, oy, oz), rotor,
-        vint, yaw_sp, on_ground, thr_sp, vsp,
+        vint, yaw_sp, False, thr_sp, vsp,
     )  # fmt: skip
 
 

@@ -119,4 +119,7 @@ def mode_setpoint(v: Vehicle) -> Setpoint:
         ux, uy = (-s.pos_ned_m[0] / dist, -s.pos_ned_m[1] / dist) if dist > 1e-6 else (0, 0)
         return Setpoint((nan, nan, ret_d), (speed * ux, speed * uy, nan),
                         yaw_rad=v._hold_yaw)  # fmt: skip
-    return Setpoint(v._hold_pos, yaw_rad=v._hold_yaw)
+    sp = v._hold_sp  # the same hold point as the last step: the same Setpoint
+    if sp is None or sp.pos_ned_m is not v._hold_pos or sp.yaw_rad is not v._hold_yaw:
+        sp = v._hold_sp = Setpoint(v._hold_pos, yaw_rad=v._hold_yaw)
+    return sp

@@ -198,10 +198,11 @@ class LandDetector:
             self._gc_since = self._ml_since = self._ld_since = None
             return
         hold = params["LNDMC_TRIG_TIME"] / 3.0
-        hover, tmin = qp.hover_thrust, qp.mpc_thr_min
+        hover, tmin = qp.derived.hover, qp.mpc_thr_min
         thr = s.thrust_sp_frac
-        vertical = abs(s.vel_ned_m_s[2]) > params["LNDMC_Z_VEL_MAX"]
-        horizontal = math.hypot(*s.vel_ned_m_s[:2]) > params["LNDMC_XY_VEL_MAX"]
+        vn, ve, vd = s.vel_ned_m_s
+        vertical = abs(vd) > params["LNDMC_Z_VEL_MAX"]
+        horizontal = math.hypot(vn, ve) > params["LNDMC_XY_VEL_MAX"]
         # PX4: "low throttle" is 30 % of the range from MPC_THR_MIN to hover, 60 % with the
         # hover thrust estimator; descending at 90 % of MPC_LAND_SPEED without moving is
         # "hit ground".
@@ -211,7 +212,11 @@ class LandDetector:
         in_descend = math.isfinite(vz_sp) and vz_sp >= 0.9 * land_speed
         close = -s.pos_ned_m[2] < 1.0  # SIH's distance sensor sees the ground
         gc = close and not vertical and not horizontal and (low_thrust or in_descend)
-        rotating = max(abs(w) for w in s.omega_frd_rad_s) > math.radians(params["LNDMC_ROT_MAX"])
+        ox, oy, oz = s.omega_frd_rad_s
+        w = abs(ox)  # max(|ω|) as max() takes it, first of equals (and of NaNs) kept
+        w = abs(oy) if abs(oy) > w else w
+        w = abs(oz) if abs(oz) > w else w
+        rotating = w > math.radians(params["LNDMC_ROT_MAX"])
         minimal = low_thrust
         self.ground_contact, self._gc_since = self._held(
             gc, self.ground_contact, t_s, self._gc_since, hold

@@ -79,6 +79,7 @@ class Vehicle:
         self.armed = False
         self.mode = Mode.HOLD
         self.env: Env = CALM
+        self._env_motors: tuple[Env | None, Env] = (None, CALM)  # (env, motors_on flipped)
         self.killed = False
         self.status: deque[StatusText] = deque(maxlen=32)
         self.land_detector = LandDetector()
@@ -86,6 +87,7 @@ class Vehicle:
         self._user_mode = Mode.HOLD  # what the user last chose (PX4 returns to it)
         self._hold_pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self._hold_yaw = yaw_rad
+        self._hold_sp: Setpoint | None = None  # Setpoint(_hold_pos, yaw_rad=_hold_yaw)
         self._takeoff_xy = (0.0, 0.0)
         self._takeoff_alt_m = 2.5
         self._takeoff_t = -math.inf
@@ -313,12 +315,20 @@ class Vehicle:
         self._mode_logic(t_s)
         sp = navigator.takeoff_handling(self, t_s, navigator.mode_setpoint(self))
         motors = self.armed and not self.killed
-        env_now = self.env if motors == self.env.motors_on else dataclasses.replace(
-            self.env, motors_on=motors
-        )
+        env_now = self.env
+        if motors != env_now.motors_on:  # the same Env with the motors off, made once
+            held = self._env_motors
+            if held[0] is not env_now:
+                held = self._env_motors = (env_now, dataclasses.replace(env_now, motors_on=motors))
+            env_now = held[1]
         try:
             new = step(self.model_params, self.state, sp, dt, env_now)
-            if not all(math.isfinite(c) for c in (*new.pos_ned_m, *new.vel_ned_m_s, *new.q)):
+            x, y, z = new.pos_ned_m
+            vx, vy, vz = new.vel_ned_m_s
+            qw, qx, qy, qz = new.q
+            # x - x is 0.0 for a finite x, NaN for inf or NaN: one sum tells all ten
+            if (x - x) + (y - y) + (z - z) + (vx - vx) + (vy - vy) + (vz - vz) + (qw - qw) \
+                    + (qx - qx) + (qy - qy) + (qz - qz) != 0.0:
                 raise OverflowError("non-finite state")
         except (OverflowError, ZeroDivisionError, ValueError):
             # Gains or airframe figures no vehicle can fly with (a PARAM_SET can give
