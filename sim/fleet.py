@@ -28,7 +28,7 @@ from protocol.frames import Geodetic
 from protocol.validate import Problems
 from sim.config import Fault, FleetConfig, parse_fault
 from sim.link import GCS_RATES_HZ, OFFBOARD_RATES_HZ, Endpoint, Link
-from sim.model import Env
+from sim.model import Env, Vec3
 from sim.vehicle import Vehicle
 
 GUST_STEP_S = 0.05  # gusts are redrawn on this simulation-time grid
@@ -85,6 +85,7 @@ class Fleet:
         self._rng = random.Random(cfg.seed)
         self._gust = {ep.vehicle.sysid: (0.0, 0.0, 0.0) for ep in self.endpoints}
         self._gust_every = max(1, round(GUST_STEP_S / self.dt))  # physics steps
+        self._air: dict[int, tuple[Vec3, Vec3]] | None = None  # None: work out again
         self._log = csv.writer(log) if log is not None else None
         self._log_period = 1.0 / log_rate_hz
         self._log_next = 0.0
@@ -125,37 +126,51 @@ class Fleet:
         elif fault.kind == "gps_noise":
             ep.gps_noise_m = fault.sigma_m
         self._active.append(_Active(fault, until))
+        self._air = None
         ep.counters[f"fault_{fault.kind}"] += 1
 
     def _faults_now(self) -> None:
         while self._pending and self._pending[0].t_s <= self.t_s:
             self.inject(self._pending.pop(0))
+        if all(self.t_s < a.until_s for a in self._active):
+            return
         still = []
         for a in self._active:
             if self.t_s < a.until_s:
                 still.append(a)
             elif a.fault.kind == "gps_noise":
                 self._by_sysid[a.fault.sysid].gps_noise_m = 0.0
-        self._active = still
+        self._active, self._air = still, None
+
+    def _airs(self) -> dict[int, tuple[Vec3, Vec3]]:
+        """(wind, external force) on each vehicle: the steady wind, its gust, its gust and
+        push faults."""
+        sn, se, sd = self.cfg.wind.steady_ned_m_s
+        out = {}
+        for sysid, (gn, ge, gd) in self._gust.items():
+            wind: Vec3 = (sn + gn, se + ge, sd + gd)
+            force: Vec3 = (0.0, 0.0, 0.0)
+            for a in self._active:
+                if a.fault.sysid != sysid:
+                    continue
+                if a.fault.kind == "push":
+                    fn, fe, fd = a.fault.force_ned_n
+                    force = (force[0] + fn, force[1] + fe, force[2] + fd)
+                elif a.fault.kind == "gust":
+                    wn, we, wd = a.fault.wind_ned_m_s
+                    wind = (wind[0] + wn, wind[1] + we, wind[2] + wd)
+            out[sysid] = (wind, force)
+        return out
 
     def _env(self, ep: Endpoint) -> Env:
-        """The vehicle's Env with this step's wind and pushes: its own Env again when they
-        have not changed (most steps), so no new Env is made."""
-        sysid = ep.vehicle.sysid
-        sn, se, sd = self.cfg.wind.steady_ned_m_s
-        gn, ge, gd = self._gust[sysid]
-        wind, force = (sn + gn, se + ge, sd + gd), (0.0, 0.0, 0.0)
-        for a in self._active:
-            if a.fault.sysid != sysid:
-                continue
-            if a.fault.kind == "push":
-                fn, fe, fd = a.fault.force_ned_n
-                force = (force[0] + fn, force[1] + fe, force[2] + fd)
-            elif a.fault.kind == "gust":
-                wn, we, wd = a.fault.wind_ned_m_s
-                wind = (wind[0] + wn, wind[1] + we, wind[2] + wd)
+        """The vehicle's Env with this step's wind and pushes. They change only with the
+        gusts (every GUST_STEP_S) and the faults, so they are worked out then (`_air`), and
+        the vehicle keeps its Env object between (no new Env per vehicle per step)."""
+        if self._air is None:
+            self._air = self._airs()
+        wind, force = self._air[ep.vehicle.sysid]
         env = ep.vehicle.env
-        if env.wind_ned_m_s == wind and env.force_ned_n == force:
+        if env.wind_ned_m_s is wind and env.force_ned_n is force:
             return env
         return replace(env, wind_ned_m_s=wind, force_ned_n=force)
 
@@ -169,6 +184,7 @@ class Fleet:
         for sysid, (x, y, z) in self._gust.items():
             gx, gy, gz = g(0.0, 1.0), g(0.0, 1.0), g(0.0, 1.0)
             self._gust[sysid] = (a * x + b * gx, a * y + b * gy, a * z + 0.3 * b * gz)
+        self._air = None
 
     # --- running ----------------------------------------------------------------------
 

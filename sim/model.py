@@ -200,6 +200,23 @@ def initial_state(yaw_rad: float = 0.0, pos_ned_m: Vec3 = (0.0, 0.0, 0.0)) -> Qu
     )
 
 
+_new, _set = object.__new__, object.__setattr__
+
+
+def _state(t_s, pos, vel, acc, q, omega, rotor, vint, yaw_sp, on_ground, thr_sp, vsp):
+    """QuadState(...) as the step makes it 250 times a second per vehicle: the frozen
+    dataclass's __init__ spends most of its time in twelve object.__setattr__ calls; this
+    fills the same fields in one (QuadState has no __post_init__)."""
+    s = _new(QuadState)
+    _set(s, "__dict__", {
+        "t_s": t_s, "pos_ned_m": pos, "vel_ned_m_s": vel, "acc_ned_m_s2": acc, "q": q,
+        "omega_frd_rad_s": omega, "rotor_rad_s": rotor, "vel_int_m_s2": vint,
+        "yaw_sp_rad": yaw_sp, "on_ground": on_ground, "thrust_sp_frac": thr_sp,
+        "vel_sp_ned_m_s": vsp,
+    })  # fmt: skip
+    return s
+
+
 # --- the rigid body -----------------------------------------------------------------------
 
 
@@ -270,7 +287,7 @@ def step(p: QuadParams, s: QuadState, sp: Setpoint, dt: float, env: Env = CALM) 
     px, py, pz = s.pos_ned_m
     if s.on_ground and az >= 0.0:
         # Resting on the ground: the ground carries the weight, friction holds it still.
-        return QuadState(
+        return _state(
             s.t_s + dt, (px, py, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
             quat_from_yaw(s.yaw_rad), (0.0, 0.0, 0.0), rotor, (0.0, 0.0, vint[2]),
             yaw_sp, True, thr_sp, vsp,
@@ -301,12 +318,12 @@ def step(p: QuadParams, s: QuadState, sp: Setpoint, dt: float, env: Env = CALM) 
     n = math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
     q = (nw / n, nx / n, ny / n, nz / n)
     if pz >= 0.0:  # touchdown
-        return QuadState(
+        return _state(
             s.t_s + dt, (px, py, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
             quat_from_yaw(yaw_from_quat(q)), (0.0, 0.0, 0.0), rotor, vint,
             yaw_sp, True, thr_sp, vsp,
         )  # fmt: skip
-    return QuadState(
+    return _state(
         s.t_s + dt, (px, py, pz), (vx, vy, vz), (ax, ay, az), q, (ox, oy, oz), rotor,
         vint, yaw_sp, False, thr_sp, vsp,
     )  # fmt: skip
