@@ -112,6 +112,7 @@ class Endpoint(Streams, Commands, Params, Mission):
         """Send what is due at time `t_s`: STATUSTEXT, then the streams. The HEARTBEAT is a
         stream like any other (1 Hz): PX4 never sends an extra one on a change."""
         self._t_s = t_s
+        self._stream_payloads.clear()  # a new tick: the values have moved on
         v = self.vehicle
         if self.gps_noise_m > 0.0:
             g = self._rng.gauss

@@ -10,6 +10,7 @@ holds the two together). Unsigned frames only, as PX4 SITL sends them.
 
 from __future__ import annotations
 
+import operator
 import struct
 from collections.abc import Sequence
 from typing import Any
@@ -45,6 +46,7 @@ class Framer:
         self._wire = [(names.index(f), n) for f, n in
                       zip(cls.ordered_fieldnames, cls.array_lengths, strict=True)]  # fmt: skip
         self._scalar_only = all(n == 0 for _, n in self._wire)
+        self._wire_order = operator.itemgetter(*(i for i, _ in self._wire))  # fields → wire
         self._defaults: list[Any] = [[0] * n if n else 0 for _, n in
                                      sorted(self._wire)]  # fmt: skip
         self._id_lo, self._id_hi = self.msg_id & 0xFFFF, self.msg_id >> 16
@@ -53,19 +55,23 @@ class Framer:
         if len(values) < self._n_fields:
             values = [*values, *self._defaults[len(values):]]
         if self._scalar_only:
-            flat: list[Any] = [values[i] for i, _ in self._wire]
+            body = self._struct.pack(*self._wire_order(values))
         else:
-            flat = []
+            flat: list[Any] = []
             for i, n in self._wire:
                 if n:
                     flat.extend(values[i])
                 else:
                     flat.append(values[i])
-        body = self._struct.pack(*flat)
+            body = self._struct.pack(*flat)
         return body.rstrip(b"\x00") or body[:1]  # MAVLink 2 drops trailing zeros, keeps 1 byte
 
     def frame(self, seq: int, sysid: int, compid: int, values: Sequence[Any]) -> bytes:
-        body = self.payload(values)
+        return self.frame_payload(seq, sysid, compid, self.payload(values))
+
+    def frame_payload(self, seq: int, sysid: int, compid: int, body: bytes) -> bytes:
+        """The frame around a `payload(values)` (one payload serves both links of a tick:
+        only the header's sequence number differs)."""
         head = _HEADER.pack(_MAGIC_V2, len(body), 0, 0, seq, sysid, compid, self._id_lo,
                             self._id_hi)  # fmt: skip
         crc = _crc(head[1:] + body + self._crc_extra)

@@ -86,6 +86,7 @@ class Streams(LinkHost):
         """Look the value functions up once (called by the endpoint's constructor)."""
         self._values = {name: getattr(self, "_v_" + name.lower()) for name in STREAMS}
         self._geodetic_at: tuple[tuple[float, float, float], Geodetic] | None = None
+        self._stream_payloads: dict[str, bytes] = {}  # this tick's, by stream name
 
     def _stream_values(self, name: str) -> tuple[Any, ...]:
         return self._values[name]()
@@ -95,9 +96,14 @@ class Streams(LinkHost):
         return getattr(enc, name.lower() + "_encode")(*self._stream_values(name))
 
     def _stream_frame(self, name: str, enc: Any) -> bytes:
-        """Stream `name` as a MAVLink 2 frame with `enc`'s sequence number and ids."""
-        return FRAMERS[name].frame(enc.seq, enc.srcSystem, enc.srcComponent,
-                                   self._stream_values(name))  # fmt: skip
+        """Stream `name` as a MAVLink 2 frame with `enc`'s sequence number and ids. Its
+        payload is packed once per tick (`_stream_payloads`, emptied by `send_due`): both
+        links send most streams in the same tick, with the same values."""
+        f = FRAMERS[name]
+        body = self._stream_payloads.get(name)
+        if body is None:
+            body = self._stream_payloads[name] = f.payload(self._values[name]())
+        return f.frame_payload(enc.seq, enc.srcSystem, enc.srcComponent, body)
 
     def _boot_ms(self) -> int:
         return int(self._t_s * 1000) & 0xFFFFFFFF
