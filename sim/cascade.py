@@ -268,7 +268,8 @@ def control_step(p: QuadParams, k: Derived, s: QuadState, sp: Setpoint, dt: floa
     rf0 = rf1 = rf2 = 0.0
     vint, acc, vsp = s.vel_int_m_s2, (0.0, 0.0, 0.0), (_NAN, _NAN, _NAN)
     qd: Quat | None = None
-    if _fin(sp.thrust_frac):  # the attitude form
+    tf = sp.thrust_frac
+    if tf - tf == 0.0:  # a finite thrust: the attitude form
         collective = max(0.0, min(1.0, sp.thrust_frac))
         if all(_fin(c) for c in sp.att_q):
             qn = math.sqrt(sum(c * c for c in sp.att_q)) or 1.0

@@ -74,7 +74,8 @@ class Framer:
         only the header's sequence number differs)."""
         head = _HEADER.pack(_MAGIC_V2, len(body), 0, 0, seq, sysid, compid, self._id_lo,
                             self._id_hi)  # fmt: skip
-        crc = _crc(head[1:] + body + self._crc_extra)
+        data = head[1:] + body + self._crc_extra
+        crc = int(_fast_crc(data, 0xFFFF)) if _fast_crc is not None else _crc(data)
         return head + body + _CRC.pack(crc)
 
 

@@ -224,7 +224,8 @@ def step(p: QuadParams, s: QuadState, sp: Setpoint, dt: float, env: Env = CALM) 
     """Advance the controlled vehicle by `dt` seconds (semi-implicit Euler, fixed step).
     Written on plain floats rotor by rotor: it runs 250 times a second per vehicle."""
     k = p.derived
-    _, alpha, damp_x, damp_y, damp_z = k.for_dt(dt)
+    by_dt = k.by_dt
+    _, alpha, damp_x, damp_y, damp_z = by_dt if by_dt[0] == dt else k.for_dt(dt)
     wmax = k.w_max
     thr_sp, vsp = 0.0, s.vel_sp_ned_m_s
     h1, h2, h3, h4 = env.rotor_health
