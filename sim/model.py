@@ -45,7 +45,6 @@ from sim.quat import (
     rotate_body_to_ned,
     yaw_from_quat,
 )
-from sim.quat import finite as _fin
 
 __all__ = [
     "CALM", "ControlOutput", "Env", "GRAVITY_M_S2", "QuadModel", "QuadParams", "QuadState",
@@ -151,7 +150,8 @@ class Setpoint:
 
     @property
     def is_attitude(self) -> bool:
-        return _fin(self.thrust_frac)
+        tf = self.thrust_frac
+        return tf - tf == 0.0  # finite (every step asks)
 
 
 @dataclass(frozen=True)
