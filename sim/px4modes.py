@@ -197,6 +197,12 @@ class LandDetector:
             self.landed = self.maybe_landed = self.ground_contact = s.on_ground
             self._gc_since = self._ml_since = self._ld_since = None
             return
+        # SIH's distance sensor sees the ground within 1 m: above it (most of a flight) no
+        # ground contact, so none of the three holds and nothing else need be looked at.
+        if not -s.pos_ned_m[2] < 1.0:
+            self.landed = self.maybe_landed = self.ground_contact = False
+            self._gc_since = self._ml_since = self._ld_since = None
+            return
         hold = params["LNDMC_TRIG_TIME"] / 3.0
         hover, tmin = qp.derived.hover, qp.mpc_thr_min
         thr = s.thrust_sp_frac
@@ -210,8 +216,7 @@ class LandDetector:
         low_thrust = thr <= tmin + (hover - tmin) * share
         land_speed = max(params["MPC_LAND_SPEED"], 0.1)
         in_descend = math.isfinite(vz_sp) and vz_sp >= 0.9 * land_speed
-        close = -s.pos_ned_m[2] < 1.0  # SIH's distance sensor sees the ground
-        gc = close and not vertical and not horizontal and (low_thrust or in_descend)
+        gc = not vertical and not horizontal and (low_thrust or in_descend)
         ox, oy, oz = s.omega_frd_rad_s
         w = abs(ox)  # max(|ω|) as max() takes it, first of equals (and of NaNs) kept
         w = abs(oy) if abs(oy) > w else w
