@@ -269,7 +269,8 @@ def step(p: QuadParams, s: QuadState, sp: Setpoint, dt: float, env: Env = CALM) 
     ty = k.arm_pitch * (t1 - t2 + t3 - t4)
     tz = k.yaw_per_n * (t1 + t2 - t3 - t4)
 
-    # Translation: the thrust along body -z, rotated to NED.
+    # Translation: the thrust along body -z, rotated to NED (rotate_body_to_ned's third
+    # column; its body x and y components are zero).
     m = k.mass
     qw, qx, qy, qz = s.q
     f = -thrust
@@ -281,7 +282,7 @@ def step(p: QuadParams, s: QuadState, sp: Setpoint, dt: float, env: Env = CALM) 
     en, ee, ed = env.force_ned_n
     rx, ry, rz = vx - wn, vy - we, vz - wd
     kd = k.drag_lin
-    if k.drag_quad != 0.0:
+    if k.drag_quad != 0.0:  # SIH has none: no airspeed needed
         kd = kd + k.drag_quad * math.sqrt(rx * rx + ry * ry + rz * rz)
     az = (fd - kd * rz + ed) / m + GRAVITY_M_S2
 
