@@ -56,6 +56,7 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -159,6 +160,12 @@ class FleetBus:
         return Received(edge, cols[0].astype(int), cols[1], cols[2], cols[3])
 
 
+class _Setpoints(NamedTuple):  # the fleet's Setpoint, built every tick, cheaply
+    pos_enu_m: np.ndarray
+    vel_enu_m_s: np.ndarray
+    acc_enu_m_s2: np.ndarray
+
+
 class _Models:
     """The model's state of every vehicle: one (N, 3) state if the model is vectorised."""
 
@@ -180,7 +187,7 @@ class _Models:
 
     def step(self, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, dt_s: float) -> None:
         if self.vectorised:
-            self.states = self.model.step(self.states, Setpoint(pos, vel, acc), dt_s)
+            self.states = self.model.step(self.states, _Setpoints(pos, vel, acc), dt_s)
             return
         self.states = [self.model.step(s, Setpoint(pos[n], vel[n], acc[n]), dt_s)
                        for n, s in enumerate(self.states)]  # fmt: skip
@@ -238,7 +245,6 @@ def run_batch(
     k = -int(round(float(guide.run_up_s.max()) / dt))
     k_max = int(np.ceil(max_time_factor * missions[0].duration_s / dt))
     ends: list[int | None] = [None] * len(missions)
-    rows = []
     while k < 0:  # hover at the run-up start, then the run-up (no log rows, as the agent)
         models.step(*guide.run_up(k * dt), dt)
         k += 1
@@ -252,25 +258,27 @@ def run_batch(
             state = fleet_start(params, t)
         pos = models.position_enu_m()
         state, tick = fleet_step(params, state, t, pos, inbox)
-        for r, (net, sl) in enumerate(zip(nets, guide.runs, strict=True)):
-            if ends[r] is None:  # a run that has ended (its last row written) sends no more
-                _publish(net, tick, state, sl, t, first, fleets[r])
-        sp, row = guide.tick(tick, pos, inbox, first, dt)
-        rows.append(row)
-        for r, done in enumerate(guide.done(t)):
-            if done and ends[r] is None:
-                ends[r] = k
-        if None not in ends:
-            break
+        if first or True in tick.fire.tolist() or True in tick.keepalive.tolist():
+            for r, (net, sl) in enumerate(zip(nets, guide.runs, strict=True)):
+                if ends[r] is None:  # a run that has ended (its last row written) sends no more
+                    _publish(net, tick, state, sl, t, first, fleets[r])
+        sp = guide.tick(tick, pos, inbox, first, dt)
+        if guide.any_done(t):
+            for r, done in enumerate(guide.done(t)):
+                if done and ends[r] is None:
+                    ends[r] = k
+            if None not in ends:
+                break
         models.step(*sp, dt)
         k += 1
+    mats, hats = guide.table()  # the rows (the flight's; not yet each vehicle's log)
     wall = (time.perf_counter() - wall0) / len(missions)
     out = []
     for r, m in enumerate(missions):
         end_r = ends[r]
         end = k_max if end_r is None else end_r
         sl, es = guide.runs[r], slice(int(edge0[r]), int(edge0[r + 1]))
-        logs = fleet_logs(m, fleets[r], [(a[sl], g[es]) for a, g in rows[: end + 1]])
+        logs = fleet_logs(m, fleets[r], mats[: end + 1, sl], hats[: end + 1, es])
         out_dir = out_dirs[r] if out_dirs else None
         if out_dir is not None:
             Path(out_dir).mkdir(parents=True, exist_ok=True)
@@ -306,8 +314,8 @@ def _publish(net: FleetBus, tick, state, sl: slice, t: float, first: bool,
         net.publish(who, seq, t, g, gd)
         return
     ka = tick.keepalive[sl]
-    if not ka.any():
-        if fire.any():
+    if True not in ka.tolist():
+        if True in fire.tolist():
             who = np.flatnonzero(fire)
             net.publish(who, tick.seq[sl][who], t, tick.gamma[sl][who], tick.gamma_dot[sl][who])
         return

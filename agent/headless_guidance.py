@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.core.bezierstack import einsum
 from agent.core.coordination import CoordinatorParams
 from agent.core.fleetcore import FleetParams, FleetTick, Received
 from agent.flightlog import BASE_COLUMNS, FlightLog, log_path
@@ -38,7 +39,7 @@ LOG_EXTRA_COLUMNS = EXTRA_COLUMNS  # the agent's columns, tx_keepalives last
 
 
 def _norm(v: np.ndarray) -> np.ndarray:
-    return np.sqrt(np.einsum("nd,nd->n", v, v))
+    return np.sqrt(einsum("nd,nd->n", v, v))
 
 
 def _segment(start, v0, acc, duration, tau_s):
@@ -73,26 +74,19 @@ class FleetGuidance:
                     ("start_enu_m", "v0_enu_m_s", "acc_enu_m_s2")]  # fmt: skip
         self.run_up_start_enu_m = self._ru[0].copy()
         n = params.n
-        self.correction = np.zeros((n, 3))
+        self.correction = np.zeros((n, 3))  # replaced, never changed in place: rows keep it
         self.gamma_dot = np.zeros(n)  # the agent's γ̇ before the tick (its brake's pace)
         self.braking = np.zeros(n, bool)
         self.brake_t0_s = np.zeros(n)
         self._br = [np.zeros((n, 3)) for _ in range(3)] + [np.zeros(n)]
         self.arrived_s = np.full(n, np.nan)
-        self.rx = np.zeros(n)
+        self._ends: list[float | None] = [None] * len(self.runs)  # per fleet, once all arrived
+        self._first_end: float | None = None
+        self.rx = np.zeros(n)  # counters, replaced when they change (rows keep them)
         self.tx = np.zeros(n)
         self.keepalives = np.zeros(n)
         self.setpoints = 0
-        self._chunk = np.empty((0, n, _N_BASE + len(LOG_EXTRA_COLUMNS)))
-        self._used = 0
-
-    def _row(self) -> np.ndarray:
-        """The next log row of every vehicle, (N, columns), in preallocated chunks."""
-        if self._used == len(self._chunk):
-            self._chunk = np.empty((256,) + self._chunk.shape[1:])
-            self._used = 0
-        self._used += 1
-        return self._chunk[self._used - 1]
+        self._rows: list[tuple] = []  # per tick, the arrays of its log rows (`table`)
 
     def run_up(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """run_up_tick of every vehicle at mission time `t_s` ≤ 0."""
@@ -101,52 +95,71 @@ class FleetGuidance:
         pos, vel, acc_out, _ = _segment(start, v0, acc, self.run_up_s, tau)
         return pos, vel, acc_out
 
+    def any_done(self, t_s: float) -> bool:
+        """Whether `done` says True for any fleet of the batch."""
+        return self._first_end is not None and t_s >= self._first_end - 1e-9
+
     def done(self, t_s: float) -> list[bool]:
         """Per fleet of the batch: every vehicle has held `arrival_hold_s` (or its braking,
         if longer) after its arrival."""
-        out = []
-        for sl in self.runs:
-            arrived = self.arrived_s[sl]
-            if np.isnan(arrived).any():
-                out.append(False)
-                continue
-            ends = arrived + np.maximum(self.tuning.arrival_hold_s, self._br[3][sl])
-            out.append(t_s >= float(ends.max()) - 1e-9)
-        return out
+        return [end is not None and t_s >= end - 1e-9 for end in self._ends]
+
+    def _arrive(self, tick: FleetTick, pace_before: np.ndarray) -> None:
+        """The braking segments of the vehicles that arrived at this tick, and the end of
+        each fleet whose vehicles have all arrived."""
+        new = np.flatnonzero(tick.arrived & ~self.braking)
+        if not new.size:
+            return
+        for n in new:
+            seg = arrival_brake(self._scalar[n].trajectory, pace_before[n], self.envelope)
+            br = self._br
+            br[0][n], br[1][n], br[2][n] = seg.start_enu_m, seg.v0_enu_m_s, seg.acc_enu_m_s2
+            br[3][n] = seg.duration_s
+            self.braking[n], self.brake_t0_s[n], self.arrived_s[n] = True, tick.t_s, tick.t_s
+        for r, sl in enumerate(self.runs):
+            if self._ends[r] is None and not np.isnan(self.arrived_s[sl]).any():
+                ends = self.arrived_s[sl] + np.maximum(self.tuning.arrival_hold_s, self._br[3][sl])
+                self._ends[r] = float(ends.max())
+        known = [e for e in self._ends if e is not None]
+        self._first_end = min(known) if known else None
 
     def _pf_integral(self, tick: FleetTick, dt_s: float) -> None:
         tu = self.tuning
         if tu.pf_integral_per_s <= 0:
             return
         on = ~tick.arrived & (tick.e_pf_m < tu.pf_integral_band_m)
-        if not on.any():
+        every = False not in on.tolist()
+        if not (every or True in on.tolist()):
             return
-        c = self.correction[on] - tu.pf_integral_per_s * dt_s * tick.e_pf_enu_m[on]
+        step = tu.pf_integral_per_s * dt_s
+        c = self.correction - step * tick.e_pf_enu_m if every \
+            else self.correction[on] - step * tick.e_pf_enu_m[on]  # fmt: skip
         norm = _norm(c)
         big = norm > tu.pf_integral_max_m
-        c[big] = c[big] * (tu.pf_integral_max_m / norm[big])[:, None]
-        self.correction[on] = c
+        if True in big.tolist():
+            c[big] = c[big] * (tu.pf_integral_max_m / norm[big])[:, None]
+        if not every:
+            c, part = self.correction.copy(), c
+            c[on] = part
+        self.correction = c
 
     def tick(self, tick: FleetTick, pos: np.ndarray, inbox: Received | None, first: bool,
-             dt_s: float) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray],
-                                   tuple[np.ndarray, np.ndarray]]:  # fmt: skip
-        """(position, velocity, acceleration setpoints), (log row, γ̂ per edge)."""
+             dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+        """(position, velocity, acceleration setpoints); the log rows are kept (`table`)."""
         p = self.params
         if inbox is not None:
-            self.rx += np.bincount(p.recv[inbox.edge], minlength=p.n)
-        self.tx += tick.fire + (1 if first else 0)
-        self.keepalives += tick.keepalive
+            self.rx = self.rx + np.bincount(p.recv[inbox.edge], minlength=p.n)
+        fired = first or True in tick.fire.tolist()
+        if fired:
+            self.tx = self.tx + tick.fire + (1 if first else 0)
+        if True in tick.keepalive.tolist():
+            self.keepalives = self.keepalives + tick.keepalive
         pace_before, self.gamma_dot = self.gamma_dot, tick.gamma_dot
         self._pf_integral(tick, 0.0 if first else dt_s)
         sp_pos, sp_vel, sp_acc = tick.sp_pos_enu_m, tick.sp_vel_enu_m_s, tick.sp_acc_enu_m_s2
-        e_pf, e_pf_m, corr = tick.e_pf_enu_m, tick.e_pf_m, self.correction
-        for n in np.flatnonzero(tick.arrived & ~self.braking):
-            seg = arrival_brake(self._scalar[n].trajectory, pace_before[n], self.envelope)
-            br = self._br
-            br[0][n], br[1][n], br[2][n] = seg.start_enu_m, seg.v0_enu_m_s, seg.acc_enu_m_s2
-            br[3][n] = seg.duration_s
-            self.braking[n], self.brake_t0_s[n], self.arrived_s[n] = True, tick.t_s, tick.t_s
-        if tick.arrived.any():
+        e_pf_m, corr = tick.e_pf_m, self.correction
+        if True in tick.arrived.tolist():
+            self._arrive(tick, pace_before)
             b = tick.arrived
             tau = tick.t_s - self.brake_t0_s[b]
             dur = self._br[3][b]
@@ -155,64 +168,61 @@ class FleetGuidance:
             bvel = np.where(done[:, None], 0.0, bvel)
             sp_pos, sp_vel, sp_acc = sp_pos.copy(), sp_vel.copy(), sp_acc.copy()
             sp_pos[b], sp_vel[b], sp_acc[b] = bpos, bvel, bacc
-            e_pf, e_pf_m = e_pf.copy(), e_pf_m.copy()
-            e_pf[b] = pos[b] - bpos
-            e_pf_m[b] = _norm(e_pf[b])
+            e_pf_m = e_pf_m.copy()
+            e_pf_m[b] = _norm(pos[b] - bpos)
             safe = np.where(dur > 0, dur, 1.0)
             fade = np.where(dur > 0, np.maximum(0.0, 1.0 - tau / safe), 0.0)
             corr = corr.copy()
             corr[b] = corr[b] * fade[:, None]
         self.setpoints += 1
-        row = self._row()
-        row[:, 0] = tick.t_s
-        row[:, 1] = tick.gamma
-        row[:, 2] = tick.gamma_dot
-        row[:, 3] = tick.gamma_ddot
-        row[:, 4] = tick.gamma_dot_d
-        row[:, 5] = e_pf_m
-        row[:, 6:9] = pos
-        row[:, 9:12] = sp_pos
-        row[:, 12:15] = sp_vel
-        row[:, 15:18] = sp_acc
-        row[:, 18] = tick.alpha
-        row[:, 19] = tick.h
-        row[:, 20] = tick.self_error
-        row[:, 21] = tick.fire | first
-        row[:, 22] = tick.arrived
-        row[:, 23] = self.rx
-        row[:, 24] = 0.0  # rx_dropped
-        row[:, 25] = self.tx
-        row[:, 26:28] = 0.0  # late_ticks, telemetry_age_s
-        row[:, 28] = self.setpoints
-        row[:, 29:32] = corr
-        row[:, 32:35] = pos
-        row[:, _N_BASE + LOG_EXTRA_COLUMNS.index(KEEPALIVE_COLUMN)] = self.keepalives
-        return (sp_pos + corr, sp_vel, sp_acc), (row, tick.gamma_hat)
+        self._rows.append((tick, e_pf_m, pos, sp_pos, sp_vel, sp_acc, corr, self.rx, self.tx,
+                           self.keepalives))  # fmt: skip
+        return sp_pos + corr, sp_vel, sp_acc
+
+    def table(self) -> tuple[np.ndarray, np.ndarray]:
+        """The log rows of every tick so far: (K, N, columns) and γ̂ per edge (K, E)."""
+        rows, n = self._rows, self.params.n
+        out = np.zeros((len(rows), n, _N_BASE + len(LOG_EXTRA_COLUMNS)))
+        if not rows:
+            return out, np.zeros((0, self.params.recv.size))
+        ticks = [r[0] for r in rows]
+        for col, name in ((0, "t_s"), (4, "gamma_dot_d"), (19, "h")):
+            v = np.array([getattr(t, name) for t in ticks], dtype=float)
+            out[:, :, col] = v[:, None] if v.ndim == 1 else v
+        for col, name in ((1, "gamma"), (2, "gamma_dot"), (3, "gamma_ddot"), (18, "alpha"),
+                          (20, "self_error"), (21, "fire"), (22, "arrived")):  # fmt: skip
+            out[:, :, col] = np.array([getattr(t, name) for t in ticks])
+        out[0, :, 21] = 1.0  # the first tick sends every vehicle's initial sample
+        for col, k in ((5, 1), (23, 7), (25, 8),
+                       (_N_BASE + LOG_EXTRA_COLUMNS.index(KEEPALIVE_COLUMN), 9)):  # fmt: skip
+            out[:, :, col] = np.array([r[k] for r in rows])
+        for at, k in ((6, 2), (9, 3), (12, 4), (15, 5), (29, 6), (32, 2)):  # (N, 3) each
+            out[:, :, at : at + 3] = np.array([r[k] for r in rows])
+        out[:, :, 28] = np.arange(1, len(rows) + 1)[:, None]  # setpoints (rx_dropped, late_ticks,
+        # telemetry_age_s stay 0)
+        return out, np.array([t.gamma_hat for t in ticks]).reshape(len(rows), -1)
 
 
-def fleet_tables(mission: Mission, params: FleetParams, rows: list) -> dict:
-    """{vehicle id: (columns, (K, C) values)} of every vehicle's flight log."""
-    if rows:
-        mats = np.stack([r[0] for r in rows])  # (K, N, columns)
-        hats = np.stack([r[1] for r in rows]).reshape(len(rows), -1)  # (K, E)
+def fleet_tables(mission: Mission, params: FleetParams, mats: np.ndarray,
+                 hats: np.ndarray) -> dict:  # fmt: skip
+    """{vehicle id: (columns, (K, C) values)} of every vehicle's flight log, from
+    `FleetGuidance.table`'s (K, N, columns) and (K, E) of this fleet."""
     out = {}
     for n, vid in enumerate(params.ids):
         nbs = mission.in_neighbours(vid)
         cols = BASE_COLUMNS + tuple(f"gamma_hat_{j}" for j in nbs) + LOG_EXTRA_COLUMNS
-        if rows:
-            m = mats[:, n, :]
-            edges = params.edges_of_receiver(n)
-            table = np.hstack([m[:, :_N_BASE], hats[:, edges], m[:, _N_BASE:]])
-        else:
-            table = np.zeros((0, len(cols)))
+        m = mats[:, n, :]
+        table = np.hstack([m[:, :_N_BASE], hats[:, params.edges_of_receiver(n)], m[:, _N_BASE:]])
         out[vid] = (cols, table)
     return out
 
 
-def fleet_logs(mission: Mission, params: FleetParams, rows: list) -> dict[int, FlightLog]:
+def fleet_logs(mission: Mission, params: FleetParams, mats: np.ndarray,
+               hats: np.ndarray) -> dict[int, FlightLog]:  # fmt: skip
     """The flight logs in memory, as `read_flight_log` would read the written files."""
+    tables = fleet_tables(mission, params, mats, hats)
     return {vid: FlightLog(vid, {c: table[:, k] for k, c in enumerate(cols)})
-            for vid, (cols, table) in fleet_tables(mission, params, rows).items()}  # fmt: skip
+            for vid, (cols, table) in tables.items()}  # fmt: skip
 
 
 def write_flight_logs(out_dir: Path, logs: dict[int, FlightLog]) -> None:
@@ -227,6 +237,7 @@ def write_flight_logs(out_dir: Path, logs: dict[int, FlightLog]) -> None:
         log_path(out_dir, vid).write_text(text, encoding="utf-8")
 
 
-def write_logs(out_dir: Path, mission: Mission, params: FleetParams, rows: list) -> None:
+def write_logs(out_dir: Path, mission: Mission, params: FleetParams, mats: np.ndarray,
+               hats: np.ndarray) -> None:  # fmt: skip
     """flight-<id>.csv of every vehicle, as FlightLogWriter writes them row by row."""
-    write_flight_logs(out_dir, fleet_logs(mission, params, rows))
+    write_flight_logs(out_dir, fleet_logs(mission, params, mats, hats))

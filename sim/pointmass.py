@@ -35,6 +35,7 @@ import numpy as np
 from sim.params import quad_params_for
 
 G_M_S2 = 9.80665
+_max = np.maximum.reduce  # ndarray.max without its Python wrapper
 
 
 class EnuSetpoint(Protocol):
@@ -117,6 +118,26 @@ class PointMass:
         self._k_vel = np.array([p.k_vel_xy, p.k_vel_xy, p.k_vel_z])
         self._k_int = np.array([p.k_int_xy, p.k_int_xy, p.k_int_z])
         self._acc_xy_max = G_M_S2 * math.tan(math.radians(p.tilt_max_deg))
+        # Boxes well inside the limits (by 0.1 %, so rounding cannot matter): a vector in them
+        # needs no limiting, which two or four array operations tell (the common case).
+        side = 0.999 * p.vel_max_xy_m_s / math.sqrt(2.0)
+        self._vel_mid = np.array([0.0, 0.0, 0.5 * (p.vel_max_up_m_s - p.vel_max_down_m_s)])
+        self._vel_inv = 1.0 / np.array([side, side,
+                                        0.999 * 0.5 * (p.vel_max_up_m_s + p.vel_max_down_m_s)])
+        self._acc_inside = 0.999 * min(self._acc_xy_max / math.sqrt(2.0), p.acc_max_up_m_s2)
+        self._tiled: dict = {}
+
+    def _consts(self, shape: tuple, dt_s: float) -> tuple:
+        """step's constants as arrays of the state's shape and 0-d arrays (numpy multiplies
+        those faster than broadcast rows and Python floats, to the same values), per shape and
+        period."""
+        key = (shape, dt_s)
+        if key not in self._tiled:
+            h = dt_s / self.p.substeps
+            rows = (self._k_pos, self._k_vel, self._k_int, self._vel_mid, self._vel_inv)
+            self._tiled[key] = tuple(np.broadcast_to(r, shape).copy() for r in rows) + tuple(
+                np.array(x) for x in (h, math.exp(-h / self.p.lag_s), self.p.drag_per_s))
+        return self._tiled[key]
 
     def initial_state(self, pos_enu_m: np.ndarray, vel_enu_m_s: np.ndarray) -> PointMassState:
         z = np.zeros(np.shape(pos_enu_m))
@@ -128,7 +149,9 @@ class PointMass:
     def velocity_enu_m_s(self, state: PointMassState) -> np.ndarray:
         return state.vel_enu_m_s
 
-    def _limit_vel(self, v: np.ndarray) -> np.ndarray:
+    def _limit_vel(self, v: np.ndarray, mid: np.ndarray, inv: np.ndarray) -> np.ndarray:
+        if _max(np.abs((v - mid) * inv), None) <= 1.0:
+            return v
         p = self.p
         xy = np.hypot(v[..., 0], v[..., 1])
         over = xy > p.vel_max_xy_m_s
@@ -141,14 +164,16 @@ class PointMass:
         out[..., 2] = np.minimum(np.maximum(z, -p.vel_max_down_m_s), p.vel_max_up_m_s)
         return out
 
-    def _limit_acc(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(the limited acceleration, whether it was limited) per vehicle."""
+    def _limit_acc(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """(the limited acceleration, whether it was limited per vehicle; None: none was)."""
+        if _max(np.abs(a), None) <= self._acc_inside:
+            return a, None
         top = self.p.acc_max_up_m_s2
         xy = np.hypot(a[..., 0], a[..., 1])
         over = xy > self._acc_xy_max
         saturated = over | (np.abs(a[..., 2]) > top)
         if not saturated.any():
-            return a, saturated
+            return a, None
         out = a.copy()
         out[..., :2] *= np.where(over, self._acc_xy_max / np.where(over, xy, 1.0), 1.0)[..., None]
         out[..., 2] = np.minimum(np.maximum(a[..., 2], -top), top)
@@ -156,26 +181,21 @@ class PointMass:
 
     def step(self, state: PointMassState, setpoint: EnuSetpoint, dt_s: float) -> PointMassState:
         """One control period; the arrays may be (3,) for one vehicle or (N, 3) for a fleet."""
-        p = self.p
-        h = dt_s / p.substeps
-        keep = math.exp(-h / p.lag_s)
         pos, vel = state.pos_enu_m, state.vel_enu_m_s
         acc, vi = state.acc_enu_m_s2, state.vel_int_m_s
+        k_pos, k_vel, k_int, mid, inv, h, keep, drag = self._consts(pos.shape, dt_s)
         sp_pos, sp_vel = np.asarray(setpoint.pos_enu_m), np.asarray(setpoint.vel_enu_m_s)
         sp_acc = np.asarray(setpoint.acc_enu_m_s2)
-        for _ in range(p.substeps):
-            vel_sp = sp_vel + self._k_pos * (sp_pos - pos)
-            vel_cmd = self._limit_vel(vel_sp)
+        for _ in range(self.p.substeps):
+            vel_sp = sp_vel + k_pos * (sp_pos - pos)
+            vel_cmd = self._limit_vel(vel_sp, mid, inv)
             err = vel_cmd - vel
-            acc_raw = sp_acc + self._k_vel * err + self._k_int * vi
+            acc_raw = sp_acc + k_vel * err + k_int * vi
             acc_cmd, saturated = self._limit_acc(acc_raw)
             # anti-windup: integrate only when not saturated
-            vi = (
-                np.where(saturated[..., None], vi, vi + err * h)
-                if saturated.any()
-                else vi + err * h
-            )
+            vi = vi + err * h if saturated is None \
+                else np.where(saturated[..., None], vi, vi + err * h)  # fmt: skip
             acc = acc_cmd + (acc - acc_cmd) * keep
-            vel = vel + (acc - p.drag_per_s * vel) * h
+            vel = vel + (acc - drag * vel) * h
             pos = pos + vel * h
         return PointMassState(pos, vel, acc, vi)

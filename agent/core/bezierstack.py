@@ -12,6 +12,11 @@ import numpy as np
 
 from agent.core.bezier import Bezier, _binomials
 
+try:  # np.einsum is this C function behind a Python wrapper costing ~1 µs a call (optimize=False)
+    from numpy._core.multiarray import c_einsum as einsum
+except ImportError:  # pragma: no cover - another numpy layout
+    einsum = np.einsum
+
 
 class BezierStack:
     """N Bezier curves on the same [0, t_f], evaluated at one time per curve: one batched
@@ -35,6 +40,19 @@ class BezierStack:
                 )
             )
         self._one = len(self._groups) == 1
+        if self._one:  # `all`'s three bases side by side, the points in blocks of (N, K, 3, 3)
+            qs = self._groups[0][1:]
+            bases = [_binomials(q.shape[1] - 1) for q in qs]
+            self._exp, self._rest, binom = (np.concatenate([c[w] for c in bases])
+                                            for w in (1, 2, 0))  # fmt: skip
+            self._binom = np.broadcast_to(binom, (self.n, binom.size)).copy()
+            self._powers = np.arange(len(bases[0][0]), dtype=float)  # of τ and of 1 − τ
+            self._rest = self._rest + self._powers.size  # into [τ^k..., (1 − τ)^k...]
+            self._blocks = np.zeros((self.n, self._exp.size, 3, 3))
+            at = 0
+            for j, q in enumerate(qs):
+                self._blocks[:, at : at + q.shape[1], j, :] = q
+                at += q.shape[1]
 
     def _eval(self, which: int, t_s: np.ndarray) -> np.ndarray:
         tau_all = np.minimum(np.maximum(np.asarray(t_s, float) / self.t_f_s, 0.0), 1.0)
@@ -53,19 +71,15 @@ class BezierStack:
         return out
 
     def all(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(position, velocity, acceleration) at once, the powers of τ and 1 − τ shared."""
+        """(position, velocity, acceleration) at once: the powers of τ and 1 − τ shared, the
+        three sums in one (the other blocks' zeros add nothing), each result contiguous."""
         if not self._one:
             return self.position(t_s), self.velocity(t_s), self.acceleration(t_s)
-        _, pts, d1, d2 = self._groups[0]
-        m = pts.shape[1] - 1
         tau = np.minimum(np.maximum(np.asarray(t_s, float) / self.t_f_s, 0.0), 1.0)[:, None]
-        k = np.arange(m + 1)
-        up, down = tau**k, (1.0 - tau) ** k
-        out = []
-        for q in (pts, d1, d2):
-            d = q.shape[1] - 1
-            basis = _binomials(d)[0] * up[:, : d + 1] * down[:, d::-1]
-            out.append(np.einsum("nk,nkd->nd", basis, q))
+        both = (np.concatenate([tau, 1.0 - tau], axis=1)[:, :, None] ** self._powers)
+        both = both.reshape(self.n, -1)
+        out = einsum("nk,nkqd->qnd", self._binom * both[:, self._exp] * both[:, self._rest],
+                     self._blocks)  # fmt: skip
         return out[0], out[1], out[2]
 
     def position(self, t_s: np.ndarray) -> np.ndarray:

@@ -23,23 +23,22 @@ Public API (pure):
     fleet_step(params, state, t_s, pos_enu_m (N, 3), received: Received | None, lost=None)
         -> (FleetState, FleetTick)     lost: (E,) bool, edges whose sender the receiver holds
         lost (`coordinator_step`'s `lost`): out of the consensus, γ̂ NaN
-    propagate_many(pace, b, x0, v0, t0_s, t1_s, u=0.0) -> (x1, v1)    arrays, as pace.propagate
+    propagate_many (agent.core.pacelanes): pace.propagate over arrays
     BezierStack (agent.core.bezierstack): the N trajectories evaluated at once
 """
 
 from __future__ import annotations
 
 import bisect
-import contextlib
 import dataclasses
 import math
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property
 from typing import NamedTuple
 
 import numpy as np
 
-from agent.core.bezierstack import BezierStack
+from agent.core.bezierstack import BezierStack, einsum
 from agent.core.coordination import (
     MAX_CLOCK_SKEW_S,
     MAX_GAMMA_DOT,
@@ -47,65 +46,9 @@ from agent.core.coordination import (
     vehicle_trajectory,
 )
 from agent.core.keepalive import DEFAULT_KEEPALIVE, KeepaliveSchedule, schedule_for
-from agent.core.pace import PaceSchedule, _segment_step, propagate
+from agent.core.pace import PaceSchedule, _segment_step
+from agent.core.pacelanes import propagate_many, to_segment_start
 from protocol.mission import Gains, Mission, Trigger
-
-
-@lru_cache(maxsize=32)
-def _table(pace: PaceSchedule):
-    """The schedule's segments as arrays: start, end, rate at start, slope, finite start, and
-    whether any segment ramps."""
-    starts = np.asarray(pace._starts, dtype=float)
-    ends = np.append(starts[1:], math.inf)
-    rate0 = np.array([s.rate0 for s in pace._segs])
-    slope = np.array([s.slope for s in pace._segs])
-    return (starts, ends, rate0, slope, np.where(np.isfinite(starts), starts, 0.0),
-            bool(slope.any()))  # fmt: skip
-
-
-def propagate_many(pace: PaceSchedule, b, x0, v0, t0_s, t1_s: float, u=0.0):
-    """`pace.propagate` for (n,) arrays from their times `t0_s` to the common time `t1_s`: the
-    same segments in the same order, element by element (pass j runs every element's j-th
-    segment of [t0, t1]; usually one pass)."""
-    starts, ends, rate0, slope, start_fin, ramps = _table(pace)
-    x, v = np.array(x0, dtype=float), np.array(v0, dtype=float)
-    t0 = np.asarray(t0_s, dtype=float)
-    if t0.shape != x.shape:
-        t0 = np.broadcast_to(t0, x.shape)
-    t1 = float(t1_s)
-    ub = np.asarray(u, dtype=float) / b
-    k = bisect.bisect_left(pace._starts, t1) - 1
-    if x.size and starts[k] <= t0.min() and t0.max() <= t1:  # all in t1's segment: one pass
-        sl = slope[k] if ramps else 0.0
-        ra = rate0[k] + sl * (t0 - start_fin[k]) if sl != 0.0 else rate0[k]
-        return _segment_step(x, v, ra + ub, sl, b, t1 - t0, np.exp)
-    back = t0 > t1
-    some_back = bool(back.any())
-    k0 = np.searchsorted(starts, t0, side="right") - 1
-    k1 = np.maximum(k0, bisect.bisect_left(pace._starts, t1) - 1)
-    span = k1 - k0  # 0 where back
-    passes = int(span.max(initial=0)) + 1
-    top = len(starts) - 1
-    # Lanes past their last segment compute garbage, unused; so may the back lanes.
-    with np.errstate(all="ignore") if passes > 1 or some_back else contextlib.nullcontext():
-        for j in range(passes):
-            k = k0 if j == 0 else np.minimum(k0 + j, top)  # type: ignore[assignment]  # int, then per lane
-            a = t0 if j == 0 else starts[k]
-            c = np.where(k == k1, t1, ends[k]) if passes > 1 else t1
-            sl = slope[k] if ramps else 0.0
-            ra = np.where(sl != 0.0, rate0[k] + sl * (a - start_fin[k]), rate0[k]) if ramps \
-                else rate0[k]  # fmt: skip
-            xs, vs = _segment_step(x, v, ra + ub, sl, b, c - a, np.exp)
-            if j == 0:  # every lane has a first segment (the back lanes are redone below)
-                x, v = xs, vs
-            else:
-                live = j <= span
-                x, v = np.where(live, xs, x), np.where(live, vs, v)
-    for n in np.flatnonzero(back) if some_back else ():  # stamped in the future: rare, scalar
-        uu = float(np.broadcast_to(u, x.shape)[n])
-        bb = float(np.broadcast_to(b, x.shape)[n])
-        x[n], v[n] = propagate(pace, bb, float(x0[n]), float(v0[n]), float(t0[n]), t1, uu)
-    return x, v
 
 
 @dataclass(frozen=True)
@@ -175,6 +118,31 @@ class FleetParams:
     def edges_of_receiver(self, index: int) -> np.ndarray:
         return np.flatnonzero(self.recv == index)
 
+    @cached_property
+    def _consts(self) -> _Consts:
+        """The arrays every tick uses, built once (scalars as 0-d arrays: numpy combines those
+        with arrays faster than Python floats, to the same values)."""
+        per = self.per_vehicle
+        g = self.gains
+        a, b, k_pf, eta = (np.array(x) for x in (g.a, g.b, g.k_pf, g.eta)) if per is None \
+            else per[:4]  # fmt: skip
+        lanes = b if per is None else np.concatenate([b, b[self.recv], b])  # receiver's b
+        zeros, no = np.zeros(self.recv.size + self.n), np.zeros(self.n, bool)
+        zeros.flags.writeable = no.flags.writeable = False  # shared by every tick
+        return _Consts(a, b, k_pf, eta, lanes, np.array(self.t_f_s), zeros, no, np.array(0.0))
+
+
+class _Consts(NamedTuple):
+    a: np.ndarray  # 0-d, or (N,) in a batch of fleets
+    b: np.ndarray
+    k_pf: np.ndarray
+    eta: np.ndarray
+    b_lanes: np.ndarray  # b of each propagation lane (own, held samples, own transmissions)
+    t_f_s: np.ndarray  # 0-d
+    zeros: np.ndarray  # (E + N,)
+    no: np.ndarray  # (N,) False
+    zero: np.ndarray  # 0-d
+
 
 @dataclass(frozen=True)
 class Received:
@@ -211,6 +179,9 @@ class FleetState(NamedTuple):  # a tuple: built every tick, cheaply
     loss_seen_t_s: np.ndarray  # (N,) when a new sample last showed one had been lost
     misses_seen: np.ndarray  # (N,) int, cumulative
     ka_check_t_s: float  # no keepalive is due before this (KeepaliveSchedule.earliest_due_t_s)
+    # The held samples' and own last transmissions' (γ, γ̇, t) side by side, the propagation's
+    # fixed lanes, and the earliest and latest t; None: to be gathered from the fields above.
+    lanes: tuple | None = None
 
 
 class FleetTick(NamedTuple):
@@ -277,9 +248,47 @@ def _receive(params: FleetParams, state: FleetState, rx: Received | None, t_s: f
     return held, stale, bad
 
 
+def _any(flags: np.ndarray) -> bool:
+    """flags.any(), at a fifth of its cost on a fleet's few lanes."""
+    return True in flags.tolist() if flags.size < 512 else bool(flags.any())
+
+
 def _clamped(params: FleetParams, g: np.ndarray, gd: np.ndarray):
-    done = g >= params.t_f_s
-    return np.where(done, params.t_f_s, g), np.where(done, 0.0, gd)
+    t_f = params._consts.t_f_s
+    done = g >= t_f
+    if not _any(done):  # np.where would copy them unchanged
+        return g, gd
+    return np.where(done, t_f, g), np.where(done, 0.0, gd)
+
+
+def _fixed_lanes(params: FleetParams, held: tuple, own: tuple, k: int) -> tuple:
+    """The propagation's fixed lanes, (x, v, t, min t, max t, k): each held sample and each own
+    last transmission ((t, γ, γ̇) arrays each), moved on to pace segment k's start if older."""
+    x, v, t = (np.concatenate([held[c], own[c]]) for c in (1, 2, 0))
+    b = params._consts.b_lanes
+    x, v, t = to_segment_start(params.pace, b if np.ndim(b) == 0 else b[params.n :], x, v, t, k)
+    return x, v, t, float(t.min()), float(t.max()), k
+
+
+def _propagate(params: FleetParams, state: FleetState, lanes: tuple | None, held: list,
+               t_s: float):  # fmt: skip
+    """(x, v) of `propagate_many` of own (γ, γ̇) under the held u, then the fixed lanes, to
+    t_s, and the fixed lanes: its one pass inlined when every lane is in t_s's segment."""
+    pace, n = params.pace, params.n
+    c = params._consts
+    k = bisect.bisect_left(pace._starts, t_s) - 1
+    if lanes is None or lanes[5] != k:
+        lanes = _fixed_lanes(params, (held[0], held[2], held[3]), state[6:9], k)
+    x_fix, v_fix, t_fix, t_lo, t_hi, _ = lanes
+    x0 = np.concatenate([state.gamma, x_fix])
+    v0 = np.concatenate([state.gamma_dot, v_fix])
+    seg = pace._segs[k]
+    if seg.slope == 0.0 and seg.t0_s <= min(state.t_s, t_lo) and max(state.t_s, t_hi) <= t_s:
+        tau = np.concatenate([np.full(n, t_s - state.t_s), t_s - t_fix])
+        r0 = seg.rate0 + np.concatenate([state.u / c.b, c.zeros])
+        return (*_segment_step(x0, v0, r0, c.zero, c.b_lanes, tau, np.exp), lanes)
+    return (*propagate_many(pace, c.b_lanes, x0, v0, np.concatenate([np.full(n, state.t_s), t_fix]),
+                            t_s, np.concatenate([state.u, c.zeros])), lanes)  # fmt: skip
 
 
 def fleet_step(
@@ -294,34 +303,18 @@ def fleet_step(
     t_s = float(t_s)
     if t_s < state.t_s:
         raise ValueError(f"coordinator time went backwards: {t_s} < {state.t_s}")
-    t_f = params.t_f_s
-    a: float | np.ndarray  # scalars for one set of gains, arrays (N,) per vehicle
-    b: float | np.ndarray
-    k_pf: float | np.ndarray
-    eta: float | np.ndarray
-    b_lanes: float | np.ndarray
-    if params.per_vehicle is None:
-        g = params.gains
-        a, b, k_pf, eta, b_lanes = g.a, g.b, g.k_pf, g.eta, g.b
-    else:
-        a, b, k_pf, eta = params.per_vehicle[:4]
-        b_lanes = np.concatenate([b, b[params.recv], b])  # an estimator runs its receiver's b
+    consts = params._consts
+    t_f = consts.t_f_s
+    a, b, k_pf, eta = consts.a, consts.b, consts.k_pf, consts.eta  # 0-d, or (N,) per vehicle
     held, stale, bad = _receive(params, state, received, t_s)
     # One propagation for all: own (γ, γ̇) under the held u, each held sample and each own last
     # transmission (the self-estimator), each from its own time to t_s.
     n, e = params.n, params.recv.size
-    x, v = propagate_many(
-        params.pace,
-        b_lanes,
-        np.concatenate([state.gamma, held[2], state.own_gamma]),
-        np.concatenate([state.gamma_dot, held[3], state.own_gamma_dot]),
-        np.concatenate([np.full(n, state.t_s), held[0], state.own_t_s]),
-        t_s,
-        np.concatenate([state.u, np.zeros(e + n)]),
-    )
+    x, v, lanes = _propagate(params, state, state.lanes if held[0] is state.held_t_s else None,
+                             held, t_s)  # fmt: skip
     g, gd = x[:n], v[:n]
     arrived = state.arrived | (g >= t_f)
-    some = bool(arrived.any())  # else the np.where's below would change nothing
+    some = _any(arrived)  # else the np.where's below would change nothing
     gamma = np.where(arrived, t_f, g) if some else g
     gamma_dot = np.where(arrived, 0.0, gd) if some else gd
     gh, gdh = _clamped(params, x[n : n + e], v[n : n + e])
@@ -352,8 +345,8 @@ def fleet_step(
 
     pd, pd_dot, pd_ddot = params.trajectories.all(gamma)
     e_pf = np.asarray(pos_enu_m, dtype=float) - pd
-    speed = np.sqrt(np.einsum("nd,nd->n", pd_dot, pd_dot))
-    alpha = k_pf * np.einsum("nd,nd->n", pd_dot, e_pf) / (speed + eta)
+    speed = np.sqrt(einsum("nd,nd->n", pd_dot, pd_dot))
+    alpha = k_pf * einsum("nd,nd->n", pd_dot, e_pf) / (speed + eta)
     gamma_dot_d = params.pace.rate(t_s)
     u = -a * coupling + alpha
     gamma_ddot = -b * (gamma_dot - gamma_dot_d) + u
@@ -368,17 +361,17 @@ def fleet_step(
         fire = t_s > state.own_t_s
     else:
         fire = self_error > h
-    seq = state.seq + fire
-    fired = bool(fire.any())
+    fired = _any(fire)
+    seq = state.seq + fire if fired else state.seq
     own = (np.where(fire, t_s, state.own_t_s), np.where(fire, gamma, state.own_gamma),
            np.where(fire, gamma_dot, state.own_gamma_dot)) if fired else state[6:9]  # fmt: skip
     # Keepalives: the schedule is asked only from the earliest time one can be due (what it
     # would answer before is False), found again whenever its arguments change.
-    ka, ka_t, ka_seq, ka_check = np.zeros(n, bool), state.ka_t_s, state.ka_seq, state.ka_check_t_s
+    ka, ka_t, ka_seq, ka_check = consts.no, state.ka_t_s, state.ka_seq, state.ka_check_t_s
     sent_ka = False
     if t_s >= ka_check - 2e-9 or seen:  # a loss seen now may make one due at once
         ka = params.keepalive.due(t_s, state.own_t_s, state.ka_t_s, loss_seen) & ~fire
-        sent_ka = bool(ka.any())
+        sent_ka = _any(ka)
         if sent_ka:
             ka_t, ka_seq = np.where(ka, t_s, state.ka_t_s), state.ka_seq + ka
     if fired or sent_ka or seen or ka_check == -math.inf:
@@ -391,10 +384,11 @@ def fleet_step(
     new_state = FleetState(
         t_s, gamma, gamma_dot, u, arrived, seq,
         *own, *held, stale, bad, ka_t, ka_seq, loss_seen, misses, ka_check,  # type: ignore[call-arg]
+        None if fired or held[0] is not state.held_t_s else lanes,
     )  # fmt: skip
     tick = FleetTick(
         t_s, gamma, gamma_dot, gamma_ddot, gamma_dot_d, alpha, e_pf,
-        np.sqrt(np.einsum("nd,nd->n", e_pf, e_pf)), h, self_error, fire, seq, pd, vel, acc,
+        np.sqrt(einsum("nd,nd->n", e_pf, e_pf)), h, self_error, fire, seq, pd, vel, acc,
         gh, gdh, arrived, stale, bad, ka, misses,
     )  # fmt: skip
     return new_state, tick
