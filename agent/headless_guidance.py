@@ -26,8 +26,8 @@ from agent.core.bezierstack import einsum
 from agent.core.coordination import CoordinatorParams
 from agent.core.fleetcore import FleetParams, FleetTick, Received
 from agent.flightlog import BASE_COLUMNS, FlightLog, log_path
-from agent.runtime.agent import EXTRA_COLUMNS
 from agent.runtime.config import FlightTuning
+from agent.runtime.coordinate import EXTRA_COLUMNS
 from agent.runtime.guidance import arrival_brake, vehicle_run_up
 from protocol.mission import Mission
 

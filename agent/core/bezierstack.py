@@ -48,6 +48,7 @@ class BezierStack:
             self._binom = np.broadcast_to(binom, (self.n, binom.size)).copy()
             self._powers = np.arange(len(bases[0][0]), dtype=float)  # of τ and of 1 − τ
             self._rest = self._rest + self._powers.size  # into [τ^k..., (1 − τ)^k...]
+            self._consts = tuple(np.array(x) for x in (0.0, 1.0, self.t_f_s))  # fast 0-d
             self._blocks = np.zeros((self.n, self._exp.size, 3, 3))
             at = 0
             for j, q in enumerate(qs):
@@ -75,8 +76,9 @@ class BezierStack:
         three sums in one (the other blocks' zeros add nothing), each result contiguous."""
         if not self._one:
             return self.position(t_s), self.velocity(t_s), self.acceleration(t_s)
-        tau = np.minimum(np.maximum(np.asarray(t_s, float) / self.t_f_s, 0.0), 1.0)[:, None]
-        both = (np.concatenate([tau, 1.0 - tau], axis=1)[:, :, None] ** self._powers)
+        zero, one, t_f = self._consts
+        tau = np.minimum(np.maximum(np.asarray(t_s, float) / t_f, zero), one)[:, None]
+        both = (np.concatenate([tau, one - tau], axis=1)[:, :, None] ** self._powers)
         both = both.reshape(self.n, -1)
         out = einsum("nk,nkqd->qnd", self._binom * both[:, self._exp] * both[:, self._rest],
                      self._blocks)  # fmt: skip

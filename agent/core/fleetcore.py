@@ -306,7 +306,10 @@ def fleet_step(
     consts = params._consts
     t_f = consts.t_f_s
     a, b, k_pf, eta = consts.a, consts.b, consts.k_pf, consts.eta  # 0-d, or (N,) per vehicle
-    held, stale, bad = _receive(params, state, received, t_s)
+    if received is None:  # the common tick
+        held, stale, bad = list(state[9:13]), state.ignored_stale, state.ignored_malformed
+    else:
+        held, stale, bad = _receive(params, state, received, t_s)
     # One propagation for all: own (γ, γ̇) under the held u, each held sample and each own last
     # transmission (the self-estimator), each from its own time to t_s.
     n, e = params.n, params.recv.size
@@ -376,7 +379,8 @@ def fleet_step(
             ka_t, ka_seq = np.where(ka, t_s, state.ka_t_s), state.ka_seq + ka
     if fired or sent_ka or seen or ka_check == -math.inf:
         ka_check = float(params.keepalive.earliest_due_t_s(t_s, own[0], ka_t, loss_seen).min())
-    vel = pd_dot * gamma_dot[:, None]
+    gd_col = gamma_dot[:, None]
+    vel = pd_dot * gd_col
     acc = pd_ddot * (gamma_dot**2)[:, None] + pd_dot * gamma_ddot[:, None]
     if some:
         keep = arrived[:, None]
