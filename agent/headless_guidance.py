@@ -127,11 +127,13 @@ class FleetGuidance:
         tu = self.tuning
         if tu.pf_integral_per_s <= 0:
             return
-        on = ~tick.arrived & (tick.e_pf_m < tu.pf_integral_band_m)
+        on = tick.e_pf_m < tu.pf_integral_band_m
+        if True in tick.arrived.tolist():
+            on &= ~tick.arrived
         every = False not in on.tolist()
         if not (every or True in on.tolist()):
             return
-        step = tu.pf_integral_per_s * dt_s
+        step = np.array(tu.pf_integral_per_s * dt_s)  # 0-d: numpy's fast scalar
         c = self.correction - step * tick.e_pf_enu_m if every \
             else self.correction[on] - step * tick.e_pf_enu_m[on]  # fmt: skip
         norm = _norm(c)

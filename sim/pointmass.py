@@ -118,12 +118,11 @@ class PointMass:
         self._k_vel = np.array([p.k_vel_xy, p.k_vel_xy, p.k_vel_z])
         self._k_int = np.array([p.k_int_xy, p.k_int_xy, p.k_int_z])
         self._acc_xy_max = G_M_S2 * math.tan(math.radians(p.tilt_max_deg))
-        # Boxes well inside the limits (by 0.1 %, so rounding cannot matter): a vector in them
-        # needs no limiting, which two or four array operations tell (the common case).
+        # Boxes about 0 well inside the limits (by 0.1 %, so rounding cannot matter): a vector
+        # in them needs no limiting, which two or three array operations tell (the common case).
         side = 0.999 * p.vel_max_xy_m_s / math.sqrt(2.0)
-        self._vel_mid = np.array([0.0, 0.0, 0.5 * (p.vel_max_up_m_s - p.vel_max_down_m_s)])
         self._vel_inv = 1.0 / np.array([side, side,
-                                        0.999 * 0.5 * (p.vel_max_up_m_s + p.vel_max_down_m_s)])
+                                        0.999 * min(p.vel_max_up_m_s, p.vel_max_down_m_s)])
         self._acc_inside = 0.999 * min(self._acc_xy_max / math.sqrt(2.0), p.acc_max_up_m_s2)
         self._tiled: dict = {}
 
@@ -134,7 +133,7 @@ class PointMass:
         key = (shape, dt_s)
         if key not in self._tiled:
             h = dt_s / self.p.substeps
-            rows = (self._k_pos, self._k_vel, self._k_int, self._vel_mid, self._vel_inv)
+            rows = (self._k_pos, self._k_vel, self._k_int, self._vel_inv)
             self._tiled[key] = tuple(np.broadcast_to(r, shape).copy() for r in rows) + tuple(
                 np.array(x) for x in (h, math.exp(-h / self.p.lag_s), self.p.drag_per_s))
         return self._tiled[key]
@@ -149,9 +148,7 @@ class PointMass:
     def velocity_enu_m_s(self, state: PointMassState) -> np.ndarray:
         return state.vel_enu_m_s
 
-    def _limit_vel(self, v: np.ndarray, mid: np.ndarray, inv: np.ndarray) -> np.ndarray:
-        if _max(np.abs((v - mid) * inv), None) <= 1.0:
-            return v
+    def _limit_vel(self, v: np.ndarray) -> np.ndarray:
         p = self.p
         xy = np.hypot(v[..., 0], v[..., 1])
         over = xy > p.vel_max_xy_m_s
@@ -166,8 +163,6 @@ class PointMass:
 
     def _limit_acc(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """(the limited acceleration, whether it was limited per vehicle; None: none was)."""
-        if _max(np.abs(a), None) <= self._acc_inside:
-            return a, None
         top = self.p.acc_max_up_m_s2
         xy = np.hypot(a[..., 0], a[..., 1])
         over = xy > self._acc_xy_max
@@ -183,15 +178,17 @@ class PointMass:
         """One control period; the arrays may be (3,) for one vehicle or (N, 3) for a fleet."""
         pos, vel = state.pos_enu_m, state.vel_enu_m_s
         acc, vi = state.acc_enu_m_s2, state.vel_int_m_s
-        k_pos, k_vel, k_int, mid, inv, h, keep, drag = self._consts(pos.shape, dt_s)
+        k_pos, k_vel, k_int, inv, h, keep, drag = self._consts(pos.shape, dt_s)
+        acc_inside = self._acc_inside
         sp_pos, sp_vel = np.asarray(setpoint.pos_enu_m), np.asarray(setpoint.vel_enu_m_s)
         sp_acc = np.asarray(setpoint.acc_enu_m_s2)
         for _ in range(self.p.substeps):
             vel_sp = sp_vel + k_pos * (sp_pos - pos)
-            vel_cmd = self._limit_vel(vel_sp, mid, inv)
-            err = vel_cmd - vel
+            inside = _max(np.abs(vel_sp * inv), None) <= 1.0  # the boxes: see __init__
+            err = (vel_sp if inside else self._limit_vel(vel_sp)) - vel
             acc_raw = sp_acc + k_vel * err + k_int * vi
-            acc_cmd, saturated = self._limit_acc(acc_raw)
+            acc_cmd, saturated = (acc_raw, None) if _max(np.abs(acc_raw), None) <= acc_inside \
+                else self._limit_acc(acc_raw)  # fmt: skip
             # anti-windup: integrate only when not saturated
             vi = vi + err * h if saturated is None \
                 else np.where(saturated[..., None], vi, vi + err * h)  # fmt: skip

@@ -43,13 +43,12 @@ class BezierStack:
         if self._one:  # `all`'s three bases side by side, the points in blocks of (N, K, 3, 3)
             qs = self._groups[0][1:]
             bases = [_binomials(q.shape[1] - 1) for q in qs]
-            self._exp, self._rest, binom = (np.concatenate([c[w] for c in bases])
-                                            for w in (1, 2, 0))  # fmt: skip
-            self._binom = np.broadcast_to(binom, (self.n, binom.size)).copy()
-            self._powers = np.arange(len(bases[0][0]), dtype=float)  # of τ and of 1 − τ
-            self._rest = self._rest + self._powers.size  # into [τ^k..., (1 − τ)^k...]
+            exp, rest, binom = (np.concatenate([c[w] for c in bases]) for w in (1, 2, 0))
+            self._binom = np.broadcast_to(binom[:, None], (binom.size, self.n)).copy()  # (K, N)
+            self._powers = np.arange(len(bases[0][0]), dtype=float)[:, None]  # of τ and 1 − τ
+            self._pick = np.concatenate([exp, rest + self._powers.size])  # rows of the powers
             self._consts = tuple(np.array(x) for x in (0.0, 1.0, self.t_f_s))  # fast 0-d
-            self._blocks = np.zeros((self.n, self._exp.size, 3, 3))
+            self._blocks = np.zeros((self.n, exp.size, 3, 3))
             at = 0
             for j, q in enumerate(qs):
                 self._blocks[:, at : at + q.shape[1], j, :] = q
@@ -77,11 +76,11 @@ class BezierStack:
         if not self._one:
             return self.position(t_s), self.velocity(t_s), self.acceleration(t_s)
         zero, one, t_f = self._consts
-        tau = np.minimum(np.maximum(np.asarray(t_s, float) / t_f, zero), one)[:, None]
-        both = (np.concatenate([tau, one - tau], axis=1)[:, :, None] ** self._powers)
-        both = both.reshape(self.n, -1)
-        out = einsum("nk,nkqd->qnd", self._binom * both[:, self._exp] * both[:, self._rest],
-                     self._blocks)  # fmt: skip
+        tau = np.minimum(np.maximum(np.asarray(t_s, float) / t_f, zero), one)
+        powers = (np.concatenate([tau, one - tau]).reshape(2, 1, -1) ** self._powers)
+        both = powers.reshape(-1, self.n)[self._pick]  # (2K, N): τ^k, then (1 − τ)^(d − k)
+        k = len(self._binom)
+        out = einsum("kn,nkqd->qnd", self._binom * both[:k] * both[k:], self._blocks)
         return out[0], out[1], out[2]
 
     def position(self, t_s: np.ndarray) -> np.ndarray:

@@ -32,6 +32,7 @@ from __future__ import annotations
 import bisect
 import dataclasses
 import math
+from collections import namedtuple
 from dataclasses import dataclass
 from functools import cached_property
 from typing import NamedTuple
@@ -132,16 +133,9 @@ class FleetParams:
         return _Consts(a, b, k_pf, eta, lanes, np.array(self.t_f_s), zeros, no, np.array(0.0))
 
 
-class _Consts(NamedTuple):
-    a: np.ndarray  # 0-d, or (N,) in a batch of fleets
-    b: np.ndarray
-    k_pf: np.ndarray
-    eta: np.ndarray
-    b_lanes: np.ndarray  # b of each propagation lane (own, held samples, own transmissions)
-    t_f_s: np.ndarray  # 0-d
-    zeros: np.ndarray  # (E + N,)
-    no: np.ndarray  # (N,) False
-    zero: np.ndarray  # 0-d
+# a, b, k_pf, eta: 0-d, or (N,) in a batch of fleets; b_lanes: b of each propagation lane (own,
+# held samples, own transmissions); t_f_s, zero: 0-d; zeros: (E + N,); no: (N,) False.
+_Consts = namedtuple("_Consts", "a b k_pf eta b_lanes t_f_s zeros no zero")
 
 
 @dataclass(frozen=True)
@@ -237,8 +231,12 @@ def _receive(params: FleetParams, state: FleetState, rx: Received | None, t_s: f
     bad += np.bincount(params.recv[rx.edge[~ok]], minlength=params.n)
     rest = np.flatnonzero(ok)
     while rest.size:  # one sample per edge per round, in delivery order
-        _, first = np.unique(rx.edge[rest], return_index=True)
-        now, rest = rest[first], np.delete(rest, first)
+        edges = rx.edge[rest].tolist()
+        if len(set(edges)) == len(edges):  # the usual case: one round
+            now, rest = rest, rest[:0]
+        else:
+            _, first = np.unique(rx.edge[rest], return_index=True)
+            now, rest = rest[first], np.delete(rest, first)
         e = rx.edge[now]
         newer = (t[now] > held[0][e]) | ((t[now] == held[0][e]) & (held[1][e] < 0))
         stale += np.bincount(params.recv[e[~newer]], minlength=params.n)
@@ -316,11 +314,16 @@ def fleet_step(
     x, v, lanes = _propagate(params, state, state.lanes if held[0] is state.held_t_s else None,
                              held, t_s)  # fmt: skip
     g, gd = x[:n], v[:n]
-    arrived = state.arrived | (g >= t_f)
-    some = _any(arrived)  # else the np.where's below would change nothing
-    gamma = np.where(arrived, t_f, g) if some else g
-    gamma_dot = np.where(arrived, 0.0, gd) if some else gd
-    gh, gdh = _clamped(params, x[n : n + e], v[n : n + e])
+    if _any(x >= t_f) or _any(state.arrived):  # else nothing below is clamped or held
+        arrived = state.arrived | (g >= t_f)
+        some = _any(arrived)
+        gamma = np.where(arrived, t_f, g) if some else g
+        gamma_dot = np.where(arrived, 0.0, gd) if some else gd
+        gh, gdh = _clamped(params, x[n : n + e], v[n : n + e])
+        own_hat = _clamped(params, x[n + e :], v[n + e :])[0]
+    else:
+        arrived, some, gamma, gamma_dot = state.arrived, False, g, gd
+        gh, gdh, own_hat = x[n : n + e], v[n : n + e], x[n + e :]
     if params.per_vehicle is None:
         h = threshold(params.trigger, t_s)
     else:
@@ -356,7 +359,6 @@ def fleet_step(
     if some:
         u, gamma_ddot = np.where(arrived, 0.0, u), np.where(arrived, 0.0, gamma_ddot)
 
-    own_hat, _ = _clamped(params, x[n + e :], v[n + e :])
     self_error = np.abs(own_hat - gamma)
     if params.per_vehicle is not None:
         fire = np.where(periodic, t_s > state.own_t_s, self_error > h)
@@ -387,7 +389,7 @@ def fleet_step(
         vel, acc = np.where(keep, 0.0, vel), np.where(keep, 0.0, acc)
     new_state = FleetState(
         t_s, gamma, gamma_dot, u, arrived, seq,
-        *own, *held, stale, bad, ka_t, ka_seq, loss_seen, misses, ka_check,  # type: ignore[call-arg]
+        *own, *held, stale, bad, ka_t, ka_seq, loss_seen, misses, ka_check,  # type: ignore[call-arg, arg-type]
         None if fired or held[0] is not state.held_t_s else lanes,
     )  # fmt: skip
     tick = FleetTick(
