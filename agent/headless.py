@@ -124,6 +124,7 @@ class FleetBus:
         self.delivery = Delivery(loss, delay_s, seed)
         self.params, self.loss, self.delay_s = params, loss, delay_s
         self._out = [np.flatnonzero(params.send == j) for j in range(params.n)]
+        self._routes: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # senders -> (edges, which)
         self._queue: deque = deque()  # batches in delivery order (the delay is constant)
         self.sent = 0
         self.lost = 0
@@ -135,11 +136,17 @@ class FleetBus:
         if sender.size == 0:
             return
         self.sent += int(sender.size)
-        counts = np.array([self._out[j].size for j in sender])
-        if counts.sum() == 0:
+        key = tuple(sender.tolist())
+        if key not in self._routes:  # a fleet has few sets of senders: route each once
+            counts = np.array([self._out[j].size for j in sender])
+            route = (np.concatenate([self._out[j] for j in sender]),
+                     np.repeat(np.arange(sender.size), counts))
+            for a in route:
+                a.flags.writeable = False  # shared by every publication of these senders
+            self._routes[key] = route
+        edges, which = self._routes[key]
+        if edges.size == 0:
             return
-        edges = np.concatenate([self._out[j] for j in sender])
-        which = np.repeat(np.arange(sender.size), counts)
         if self.loss:
             kept = self.delivery.kept(edges.size)
             self.lost += int(edges.size - kept.sum())
