@@ -6,14 +6,17 @@ segment once), the e_PF integral correction (`pf_integral`), and after arrival t
 (`arrival_brake` builds each segment once; `braking_tick`'s setpoint, e_PF and fading
 correction are evaluated here on arrays). `write_logs` writes each vehicle's flight-<id>.csv
 with `agent.flightlog.FlightLogWriter`'s columns and text (shortest repr of every value), so a
-vectorised run's logs read back exactly as a per-vehicle run's.
+vectorised run's logs read back exactly as a per-vehicle run's. Each tick keeps references to
+its arrays (never changed in place); `table` assembles the rows of all ticks at once.
 
 Public API:
     FleetGuidance(missions, params, tuning, period_s): .run_up_start_enu_m, .run_up_s,
         .run_up(t_s) -> (pos, vel, acc), .tick(fleet_tick, pos, inbox, first, dt_s)
-        -> ((pos, vel, acc) for the models, log row), .done(t_s) -> per fleet of the batch
-    fleet_logs(mission, params, rows) -> {id: FlightLog}   (in memory, as read back)
-    write_logs(out_dir, mission, params, rows),  write_flight_logs(out_dir, logs)
+        -> (pos, vel, acc) for the models, .done(t_s) -> per fleet of the batch, .any_done(t_s),
+        .table() -> ((K, N, columns) log values, (K, E) γ̂ per edge) of the ticks so far
+    fleet_logs(mission, params, mats, hats) -> {id: FlightLog}   (one fleet's part of `table`;
+        in memory, as read back)
+    write_logs(out_dir, mission, params, mats, hats),  write_flight_logs(out_dir, logs)
 """
 
 from __future__ import annotations
