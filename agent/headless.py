@@ -56,6 +56,7 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -123,6 +124,7 @@ class FleetBus:
         self.delivery = Delivery(loss, delay_s, seed)
         self.params, self.loss, self.delay_s = params, loss, delay_s
         self._out = [np.flatnonzero(params.send == j) for j in range(params.n)]
+        self._routes: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # senders -> (edges, which)
         self._queue: deque = deque()  # batches in delivery order (the delay is constant)
         self.sent = 0
         self.lost = 0
@@ -134,11 +136,17 @@ class FleetBus:
         if sender.size == 0:
             return
         self.sent += int(sender.size)
-        counts = np.array([self._out[j].size for j in sender])
-        if counts.sum() == 0:
+        key = tuple(sender.tolist())
+        if key not in self._routes:  # a fleet has few sets of senders: route each once
+            counts = np.array([self._out[j].size for j in sender])
+            route = (np.concatenate([self._out[j] for j in sender]),
+                     np.repeat(np.arange(sender.size), counts))
+            for a in route:
+                a.flags.writeable = False  # shared by every publication of these senders
+            self._routes[key] = route
+        edges, which = self._routes[key]
+        if edges.size == 0:
             return
-        edges = np.concatenate([self._out[j] for j in sender])
-        which = np.repeat(np.arange(sender.size), counts)
         if self.loss:
             kept = self.delivery.kept(edges.size)
             self.lost += int(edges.size - kept.sum())
@@ -157,6 +165,12 @@ class FleetBus:
         edge = np.concatenate([g[1] for g in got])
         cols = [np.concatenate([g[2][c] for g in got]) for c in range(4)]
         return Received(edge, cols[0].astype(int), cols[1], cols[2], cols[3])
+
+
+class _Setpoints(NamedTuple):  # the fleet's Setpoint, built every tick, cheaply
+    pos_enu_m: np.ndarray
+    vel_enu_m_s: np.ndarray
+    acc_enu_m_s2: np.ndarray
 
 
 class _Models:
@@ -180,7 +194,7 @@ class _Models:
 
     def step(self, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, dt_s: float) -> None:
         if self.vectorised:
-            self.states = self.model.step(self.states, Setpoint(pos, vel, acc), dt_s)
+            self.states = self.model.step(self.states, _Setpoints(pos, vel, acc), dt_s)
             return
         self.states = [self.model.step(s, Setpoint(pos[n], vel[n], acc[n]), dt_s)
                        for n, s in enumerate(self.states)]  # fmt: skip
@@ -238,7 +252,6 @@ def run_batch(
     k = -int(round(float(guide.run_up_s.max()) / dt))
     k_max = int(np.ceil(max_time_factor * missions[0].duration_s / dt))
     ends: list[int | None] = [None] * len(missions)
-    rows = []
     while k < 0:  # hover at the run-up start, then the run-up (no log rows, as the agent)
         models.step(*guide.run_up(k * dt), dt)
         k += 1
@@ -252,25 +265,27 @@ def run_batch(
             state = fleet_start(params, t)
         pos = models.position_enu_m()
         state, tick = fleet_step(params, state, t, pos, inbox)
-        for r, (net, sl) in enumerate(zip(nets, guide.runs, strict=True)):
-            if ends[r] is None:  # a run that has ended (its last row written) sends no more
-                _publish(net, tick, state, sl, t, first, fleets[r])
-        sp, row = guide.tick(tick, pos, inbox, first, dt)
-        rows.append(row)
-        for r, done in enumerate(guide.done(t)):
-            if done and ends[r] is None:
-                ends[r] = k
-        if None not in ends:
-            break
+        if first or True in tick.fire.tolist() or True in tick.keepalive.tolist():
+            for r, (net, sl) in enumerate(zip(nets, guide.runs, strict=True)):
+                if ends[r] is None:  # a run that has ended (its last row written) sends no more
+                    _publish(net, tick, state, sl, t, first, fleets[r])
+        sp = guide.tick(tick, pos, inbox, first, dt)
+        if guide.any_done(t):
+            for r, done in enumerate(guide.done(t)):
+                if done and ends[r] is None:
+                    ends[r] = k
+            if None not in ends:
+                break
         models.step(*sp, dt)
         k += 1
+    mats, hats = guide.table()  # the rows (the flight's; not yet each vehicle's log)
     wall = (time.perf_counter() - wall0) / len(missions)
     out = []
     for r, m in enumerate(missions):
         end_r = ends[r]
         end = k_max if end_r is None else end_r
         sl, es = guide.runs[r], slice(int(edge0[r]), int(edge0[r + 1]))
-        logs = fleet_logs(m, fleets[r], [(a[sl], g[es]) for a, g in rows[: end + 1]])
+        logs = fleet_logs(m, fleets[r], mats[: end + 1, sl], hats[: end + 1, es])
         out_dir = out_dirs[r] if out_dirs else None
         if out_dir is not None:
             Path(out_dir).mkdir(parents=True, exist_ok=True)
@@ -306,8 +321,8 @@ def _publish(net: FleetBus, tick, state, sl: slice, t: float, first: bool,
         net.publish(who, seq, t, g, gd)
         return
     ka = tick.keepalive[sl]
-    if not ka.any():
-        if fire.any():
+    if True not in ka.tolist():
+        if True in fire.tolist():
             who = np.flatnonzero(fire)
             net.publish(who, tick.seq[sl][who], t, tick.gamma[sl][who], tick.gamma_dot[sl][who])
         return
