@@ -1,5 +1,6 @@
 """The coordination core of one vehicle: law, estimators, trigger, arrival, setpoints."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -103,6 +104,58 @@ def test_setpoint_is_the_chain_rule_of_the_virtual_target():
         traj.acceleration(tick.gamma) * tick.gamma_dot**2
         + traj.velocity(tick.gamma) * tick.gamma_ddot,
     )
+
+
+@settings(max_examples=30, deadline=None, derandomize=True)
+@given(st.integers(0, 2**32 - 1))
+def test_the_float_step_is_the_law_in_array_form_on_random_missions(seed):
+    """The per-tick step runs on plain floats; on random curves (degree 1 to 7), gains,
+    positions and deliveries each tick equals the paper's law written with arrays (the
+    Bernstein evaluation of `Bezier`, `@`, `np.linalg.norm`) to 1e-12, through arrival."""
+    rng = np.random.default_rng(seed)
+    gains = (rng.uniform(0.5, 6), rng.uniform(1, 8), rng.uniform(0.5, 3), rng.uniform(1, 15))
+    m = line_mission(
+        3,
+        gains=tuple(map(float, gains)),
+        t_f=float(rng.uniform(4, 10)),
+        steps=((float(rng.uniform(1, 3)), float(rng.uniform(0.6, 1.6))),),
+    )
+    curves = [np.cumsum(rng.uniform(-5, 15, (int(rng.integers(2, 9)), 3)), axis=0)
+              for _ in m.ids]  # fmt: skip
+    m = dataclasses.replace(m, vehicles=tuple(
+        dataclasses.replace(v, control_points_enu_m=tuple(map(tuple, c.tolist())))
+        for v, c in zip(m.vehicles, curves, strict=True)))  # fmt: skip
+    params = CoordinatorParams.from_mission(m, 1)
+    state, _ = coordinator_start(params, 0.0)
+    traj, g = params.trajectory, m.gains
+    bias = rng.normal(0, 0.3, 3)
+    for k in range(int(m.duration_s * 100)):  # past arrival
+        t = 0.02 * k + 0.003 * rng.random()
+        pos = traj.position(state.gamma) + bias + rng.normal(0, 0.3, 3)
+        rx = [Sample(j, k, t - 0.01, rng.uniform(0.97, 1.03) * state.gamma, state.gamma_dot)
+              for j in params.neighbours if rng.random() < 0.2]  # fmt: skip
+        state, tick = coordinator_step(params, state, t, pos, rx)
+        gam = np.array([tick.gamma])
+        pd, pd_dot, pd_ddot = (traj.position(gam)[0], traj.velocity(gam)[0],
+                               traj.acceleration(gam)[0])  # fmt: skip
+        e_pf = pos - pd
+        alpha = g.k_pf * float(pd_dot @ e_pf) / (float(np.linalg.norm(pd_dot)) + g.eta)
+        scale = 1.0 + np.abs(pd_dot).max() + np.abs(pd_ddot).max()
+        assert np.abs(tick.e_pf_enu_m - e_pf).max() <= 1e-12 * (1 + np.abs(pos).max())
+        assert abs(tick.e_pf_m - float(np.linalg.norm(e_pf))) <= 1e-12 * (1 + tick.e_pf_m)
+        assert abs(tick.alpha - alpha) <= 1e-12 * scale * (1 + tick.e_pf_m)
+        assert np.abs(tick.setpoint.pos_enu_m - pd).max() <= 1e-12 * (1 + np.abs(pd).max())
+        if tick.arrived:
+            assert not tick.setpoint.vel_enu_m_s.any() and not tick.setpoint.acc_enu_m_s2.any()
+            continue
+        coupling = sum(tick.gamma - n.gamma_hat for n in tick.neighbours)
+        gamma_ddot = -g.b * (tick.gamma_dot - tick.gamma_dot_d) - g.a * coupling + alpha
+        assert abs(tick.gamma_ddot - gamma_ddot) <= 1e-12 * scale * (1 + abs(gamma_ddot))
+        vel = pd_dot * tick.gamma_dot
+        acc = pd_ddot * tick.gamma_dot**2 + pd_dot * tick.gamma_ddot
+        assert np.abs(tick.setpoint.vel_enu_m_s - vel).max() <= 1e-12 * scale
+        assert np.abs(tick.setpoint.acc_enu_m_s2 - acc).max() <= 1e-12 * scale
+    assert tick.arrived
 
 
 def test_alpha_pulls_the_virtual_target_towards_the_vehicle():

@@ -2,6 +2,7 @@
 
 Modules:
     bezier        Bezier curves p_d,i(t) on [0, t_f] and their derivatives
+    vec3          3-vectors as tuples of plain floats (the per-tick arithmetic of one vehicle)
     pace          the desired pace γ̇_d(t) and the exact propagation of γ̈ = −b(γ̇ − γ̇_d) + u
     coordination  one vehicle's coordinator: law, ᾱ, estimators, trigger, arrival, setpoints
                   (VehicleCoordinator / coordinator_start / coordinator_step)

@@ -1,7 +1,10 @@
 """Bezier curves of any degree on a time interval [0, t_f], evaluated in Bernstein form.
 
 p(t) = Σ_k P_k B_k,m(t / t_f). Derivatives are Bezier curves of lower degree with control points
-from forward differences, scaled by 1/t_f per order. Everything is vectorised over t.
+from forward differences, scaled by 1/t_f per order. `position`, `velocity` and `acceleration`
+are vectorised over t; `at(t)` gives all three at one time as plain floats, the same Bernstein
+sums with the powers of τ and 1 − τ shared (the per-tick path of one vehicle's coordination,
+where small-array operations would cost more than the arithmetic).
 Units: control points in metres; t in seconds; derivatives in m/s and m/s².
 """
 
@@ -12,6 +15,8 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
+
+from agent.core.vec3 import Vec3
 
 
 @lru_cache(maxsize=64)
@@ -44,6 +49,8 @@ class Bezier:
     t_f_s: float
     _d1: np.ndarray = field(init=False, repr=False, compare=False)
     _d2: np.ndarray = field(init=False, repr=False, compare=False)
+    # For `at`: per curve (p, ṗ, p̈), its rows C(d, k)·Q_k as plain floats (3-D curves only).
+    _rows: tuple = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         pts = np.array(self.points, dtype=float)
@@ -55,7 +62,13 @@ class Bezier:
         object.__setattr__(self, "points", pts)
         d1 = derivative_points(pts, self.t_f_s)
         object.__setattr__(self, "_d1", d1)
-        object.__setattr__(self, "_d2", derivative_points(d1, self.t_f_s))
+        d2 = derivative_points(d1, self.t_f_s)
+        object.__setattr__(self, "_d2", d2)
+        rows = tuple(
+            tuple(tuple(math.comb(len(q) - 1, k) * x for x in q[k].tolist()) for k in range(len(q)))
+            for q in (pts, d1, d2)
+        )
+        object.__setattr__(self, "_rows", rows if pts.shape[1] == 3 else ())
 
     @property
     def degree(self) -> int:
@@ -79,3 +92,26 @@ class Bezier:
 
     def acceleration(self, t_s: np.ndarray | float) -> np.ndarray:
         return self._eval(self._d2, t_s)
+
+    def at(self, t_s: float) -> tuple[Vec3, Vec3, Vec3]:
+        """(p, ṗ, p̈) at one time `t_s` (clamped to [0, t_f]) as plain floats, 3-D curves only:
+        Σ_k C(d, k) τ^k (1 − τ)^(d−k) Q_k for each of the three (degree d = m, m − 1, m − 2)."""
+        if not self._rows:
+            raise ValueError("Bezier.at evaluates 3-D curves only")
+        tau = min(max(t_s / self.t_f_s, 0.0), 1.0)
+        rest = 1.0 - tau
+        up, down = [1.0], [1.0]  # τ^k and (1 − τ)^k, k = 0..m
+        for _ in range(self.points.shape[0] - 1):
+            up.append(up[-1] * tau)
+            down.append(down[-1] * rest)
+        out = []
+        for rows in self._rows:
+            d = len(rows) - 1
+            x = y = z = 0.0
+            for k, (qx, qy, qz) in enumerate(rows):
+                w = up[k] * down[d - k]
+                x += w * qx
+                y += w * qy
+                z += w * qz
+            out.append((x, y, z))
+        return out[0], out[1], out[2]

@@ -39,11 +39,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Collection, Iterable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 
+from agent.core import vec3
 from agent.core.bezier import Bezier
 from agent.core.keepalive import DEFAULT_KEEPALIVE, KeepaliveSchedule, schedule_for
 from agent.core.pace import PaceSchedule, propagate
@@ -157,9 +158,9 @@ def vehicle_trajectory(mission: Mission, vehicle_id: int) -> Bezier:
     return Bezier(np.array(mission.vehicle(vehicle_id).control_points_enu_m), mission.duration_s)
 
 
-def alpha_bar(k_pf: float, eta: float, pd_dot_enu_m_s: np.ndarray, e_pf_enu_m: np.ndarray) -> float:
-    speed = math.sqrt(float(pd_dot_enu_m_s @ pd_dot_enu_m_s))
-    return k_pf * float(pd_dot_enu_m_s @ e_pf_enu_m) / (speed + eta)
+def alpha_bar(k_pf: float, eta: float, pd_dot_enu_m_s: vec3.Vec3, e_pf_enu_m: vec3.Vec3) -> float:
+    """ᾱ = k_PF ṗ_dᵀ e_PF / (‖ṗ_d‖ + η) of two 3-vectors (floats, or (3,) arrays)."""
+    return k_pf * vec3.dot(pd_dot_enu_m_s, e_pf_enu_m) / (vec3.norm(pd_dot_enu_m_s) + eta)
 
 
 def threshold(trigger: Trigger, t_s: float) -> float:
@@ -282,11 +283,8 @@ def coordinator_step(
         if s is not old and ka_params.missed(abs(gh - estimate(params, old, t_s)[0]), h):
             loss_seen, misses = t_s, misses + 1
 
-    traj = params.trajectory
-    pd = traj.position(gamma)
-    pd_dot = traj.velocity(gamma)
-    pos = np.asarray(pos_enu_m, dtype=float)
-    e_pf = pos - pd
+    pd, pd_dot, pd_ddot = params.trajectory.at(gamma)  # p_d, ṗ_d, p̈_d at γ, plain floats
+    e_pf = vec3.sub(vec3.xyz(pos_enu_m), pd)
     alpha = alpha_bar(g_.k_pf, g_.eta, pd_dot, e_pf)
     gamma_dot_d = params.pace.rate(t_s)
     if arrived:
@@ -312,13 +310,11 @@ def coordinator_step(
         keepalive = own._replace(seq=ka_seq)
 
     if arrived:
-        vel = np.zeros(3)
-        acc = np.zeros(3)
+        vel = acc = (0.0, 0.0, 0.0)
     else:
-        vel = pd_dot * gamma_dot
-        acc = traj.acceleration(gamma) * gamma_dot**2 + pd_dot * gamma_ddot
-    new_state = replace(
-        state,
+        vel = vec3.scaled(pd_dot, gamma_dot)  # ṗ_d γ̇, and p̈_d γ̇² + ṗ_d γ̈
+        acc = vec3.add(vec3.scaled(pd_ddot, gamma_dot**2), vec3.scaled(pd_dot, gamma_ddot))
+    new_state = CoordinatorState(
         t_s=t_s,
         gamma=gamma,
         gamma_dot=gamma_dot,
@@ -342,12 +338,12 @@ def coordinator_step(
         gamma_ddot=gamma_ddot,
         gamma_dot_d=gamma_dot_d,
         alpha=alpha,
-        e_pf_enu_m=e_pf,
-        e_pf_m=float(np.linalg.norm(e_pf)),
+        e_pf_enu_m=np.array(e_pf),
+        e_pf_m=vec3.norm(e_pf),
         h=h,
         self_error=self_error,
         event=event,
-        setpoint=Setpoint(pd, vel, acc),
+        setpoint=Setpoint(np.array(pd), np.array(vel), np.array(acc)),
         neighbours=tuple(estimates),
         arrived=arrived,
         ignored_non_neighbour=non_nb,

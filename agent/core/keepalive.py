@@ -119,6 +119,13 @@ class KeepaliveSchedule:
         transmission), of the last keepalive (−inf or anything before the event: none) and of
         the last loss seen (−inf: none)."""
         lossy = t_s - loss_seen_t_s <= self.lossy_hold_s
+        if isinstance(lossy, bool):  # one vehicle: the same rule on floats, no array calls
+            first = self.lossy_first_s if lossy else self.first_s
+            longest = self.lossy_max_interval_s if lossy else self.max_interval_s
+            given = (first, longest, last_event_t_s, last_keepalive_t_s)
+            if not any(isinstance(x, np.ndarray) for x in given):
+                ref = max(last_event_t_s, last_keepalive_t_s)
+                return bool(t_s - ref >= min(max(ref - last_event_t_s, first), longest) - _EPS_S)
         first = np.where(lossy, self.lossy_first_s, self.first_s)
         longest = np.where(lossy, self.lossy_max_interval_s, self.max_interval_s)
         ref = np.maximum(last_event_t_s, last_keepalive_t_s)

@@ -136,6 +136,11 @@ def propagate(
         seg = pace._seg(t0_s)
         r0 = pace.rate(t0_s) + u / b
         return _segment_step(x0, v0, r0, seg.slope, b, t1_s - t0_s)
+    k = bisect.bisect_right(pace._starts, t0_s) - 1
+    if k + 1 == len(pace._starts) or t1_s <= pace._starts[k + 1]:  # within t0's segment
+        seg = pace._segs[k]
+        r0 = seg.rate0 + seg.slope * (t0_s - seg.t0_s) if seg.slope else seg.rate0
+        return _segment_step(x0, v0, r0 + u / b, seg.slope, b, t1_s - t0_s)
     x, v = x0, v0
     for a, c, seg in pace.pieces(t0_s, t1_s):
         ra = seg.rate0 + seg.slope * (a - seg.t0_s) if seg.slope else seg.rate0
