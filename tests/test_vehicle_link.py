@@ -8,6 +8,7 @@ import dataclasses
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from agent.netutil import free_port
@@ -65,3 +66,18 @@ async def test_watchdog_catches_a_blocked_event_loop():
         assert fired.is_set()
     finally:
         dog.stop()
+
+
+def test_a_position_sample_replaces_only_the_position_fields():
+    """`with_position` (the telemetry thread's path at the control rate) is the same snapshot
+    `dataclasses.replace` makes, and leaves the one it copies untouched."""
+    home = Geodetic(47.397742, 8.545594, 488.0)
+    before = VehicleState(home=home, armed=True, flight_mode="OFFBOARD", pos_samples=7)
+    pos, vel = np.array([1.0, 2.0, -3.0]), np.array([0.5, 0.0, -0.1])
+    after = before.with_position(pos, vel, 12.5)
+    expected = dataclasses.replace(before, pos_ned_m=pos, vel_ned_m_s=vel, pos_monotonic_s=12.5,
+                                   pos_samples=8)  # fmt: skip
+    assert type(after) is VehicleState and after == expected
+    assert before.pos_ned_m is None and before.pos_samples == 7
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        after.armed = False  # type: ignore[misc]

@@ -64,6 +64,18 @@ class VehicleState:
             and self.pos_ned_m is not None
         )
 
+    def with_position(
+        self, pos_ned_m: np.ndarray, vel_ned_m_s: np.ndarray, monotonic_s: float
+    ) -> VehicleState:
+        """This snapshot with one more position-velocity sample, arrived at `monotonic_s`:
+        `dataclasses.replace(...)` without its per-field bookkeeping (~15 µs; a link calls
+        this at the control rate from a library thread). `__init__` computes nothing, so a
+        copy of the fields with these four replaced is the same snapshot."""
+        new = object.__new__(VehicleState)
+        vars(new).update(vars(self), pos_ned_m=pos_ned_m, vel_ned_m_s=vel_ned_m_s,
+                         pos_monotonic_s=monotonic_s, pos_samples=self.pos_samples + 1)  # fmt: skip
+        return new
+
     def age_s(self, now_monotonic_s: float) -> float:
         """Seconds since the newest position sample, on the clock that stamped it."""
         return now_monotonic_s - self.pos_monotonic_s

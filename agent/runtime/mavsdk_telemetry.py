@@ -70,15 +70,10 @@ class TelemetryFeed:
             self._callback_thread_named = True
             name_os_thread("mavsdk-callback")
         p, v = pv.position, pv.velocity
+        pos = np.array([p.north_m, p.east_m, p.down_m])
+        vel = np.array([v.north_m_s, v.east_m_s, v.down_m_s])
         with self._lock:
-            st = self._state
-            self._state = dataclasses.replace(
-                st,
-                pos_ned_m=np.array([p.north_m, p.east_m, p.down_m]),
-                vel_ned_m_s=np.array([v.north_m_s, v.east_m_s, v.down_m_s]),
-                pos_monotonic_s=self.clock.monotonic_s(),
-                pos_samples=st.pos_samples + 1,
-            )
+            self._state = self._state.with_position(pos, vel, self.clock.monotonic_s())
 
     def subscribe(self, tel: Any, system: Any) -> None:
         """Every subscription on MAVSDK's `Telemetry` plugin `tel` and its `system`."""
