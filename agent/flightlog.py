@@ -12,7 +12,7 @@ first row of a flight carries the initial transmission (`sent` = 1 at the start 
 
 Public API:
     FlightLogWriter(path, neighbours=(), extra_columns=()) — context manager;
-        .write_tick(tick, pos_enu_m, sent: bool, extra: dict | None = None), .close()
+        .write_tick(tick, pos_enu_m, sent: bool, extra: dict | sequence | None = None), .close()
     read_flight_log(path) -> FlightLog (column name → float numpy array, .vehicle_id)
     log_path(out_dir, vehicle_id) -> Path
 """
@@ -22,7 +22,7 @@ from __future__ import annotations
 import csv
 import math
 import re
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -91,33 +91,32 @@ class FlightLogWriter:
         tick: Tick,
         pos_enu_m: np.ndarray,
         sent: bool,
-        extra: Mapping[str, float] | None = None,
+        extra: Mapping[str, float] | Sequence[float] | None = None,
     ) -> None:
+        """One row; `extra` by column name, or as values in `extra_columns`' order (the
+        agent's per-tick path: no dictionary to build); a missing one is NaN."""
         sp = tick.setpoint
-        extra = extra or {}
+        head = [tick.t_s, tick.gamma, tick.gamma_dot, tick.gamma_ddot, tick.gamma_dot_d,
+                tick.e_pf_m]  # fmt: skip
+        head += _floats(pos_enu_m)
+        head += _floats(sp.pos_enu_m)
+        head += _floats(sp.vel_enu_m_s)
+        head += _floats(sp.acc_enu_m_s2)
+        head += (tick.alpha, tick.h, tick.self_error)
         est = {n.vehicle_id: n.gamma_hat for n in tick.neighbours}
-        row = (
-            tick.t_s,
-            tick.gamma,
-            tick.gamma_dot,
-            tick.gamma_ddot,
-            tick.gamma_dot_d,
-            tick.e_pf_m,
-            *_floats(pos_enu_m),
-            *_floats(sp.pos_enu_m),
-            *_floats(sp.vel_enu_m_s),
-            *_floats(sp.acc_enu_m_s2),
-            tick.alpha,
-            tick.h,
-            tick.self_error,
-        )
-        rest = (
-            *(est.get(j, math.nan) for j in self.neighbours),
-            *(extra.get(c, math.nan) for c in self.extra_columns),
-        )
-        flags = f",{int(bool(sent))},{int(bool(tick.arrived))}"
-        tail = "," + ",".join(map(repr, map(float, rest))) if rest else ""
-        self._file.write(",".join(map(repr, map(float, row))) + flags + tail + "\n")
+        rest = [est.get(j, math.nan) for j in self.neighbours]
+        if extra is None or isinstance(extra, Mapping):
+            extra = extra or {}
+            rest += [extra.get(c, math.nan) for c in self.extra_columns]
+        elif len(extra) == len(self.extra_columns):
+            rest += extra
+        else:
+            raise ValueError(f"{len(extra)} extra values for columns {self.extra_columns}")
+        line = ",".join(map(repr, map(float, head)))
+        line += f",{int(bool(sent))},{int(bool(tick.arrived))}"
+        if rest:
+            line += "," + ",".join(map(repr, map(float, rest)))
+        self._file.write(line + "\n")
         self._file.flush()
 
     def close(self) -> None:

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.core import vec3
 from agent.core.coordination import Sample, Tick, VehicleCoordinator
 from agent.core.maneuvers import Segment
 from agent.runtime.clock import Clock, MissionClock, Ticker
@@ -127,9 +128,9 @@ class Coordination:
         frame = self.frame
         assert st.pos_ned_m is not None and st.vel_ned_m_s is not None
         age_s = min(max(st.age_s(now), 0.0), MAX_EXTRAPOLATION_S)
-        measured_ned = np.array(st.pos_ned_m)
-        measured_enu = frame.mission_pos_from_ned(measured_ned)
-        pos_enu = frame.mission_pos_from_ned(measured_ned + st.vel_ned_m_s * age_s)
+        measured_enu = frame.mission_pos_from_ned(st.pos_ned_m)
+        moved = vec3.scaled(vec3.xyz(st.vel_ned_m_s), age_s)  # on floats: one vehicle's tick
+        pos_enu = frame.mission_pos_from_ned(np.array(vec3.add(vec3.xyz(st.pos_ned_m), moved)))
         received = self.inbox.take_samples()
         sent = False
         if self._first:
@@ -166,25 +167,23 @@ class Coordination:
         self.tx_events += 1
 
     def _write_row(self, tick, measured_enu, pos_enu, correction, sent, age_s) -> None:
+        """One flight-log row; the extra values in `EXTRA_COLUMNS`' order."""
+        inbox = self.inbox
         self.log.write_tick(
             tick,
             measured_enu,
             sent,
-            {
-                "rx_messages": self.inbox.rx_messages,
-                "rx_dropped": self.inbox.state_rx.dropped,
-                "tx_messages": self.tx_events,
-                "late_ticks": self.ticker.late_ticks,
-                "telemetry_age_s": age_s,
-                "setpoints_sent": getattr(self.vehicle, "setpoints_sent", math.nan),
-                "pf_int_e_m": correction[0],
-                "pf_int_n_m": correction[1],
-                "pf_int_u_m": correction[2],
-                "loop_pos_e_m": pos_enu[0],
-                "loop_pos_n_m": pos_enu[1],
-                "loop_pos_u_m": pos_enu[2],
-                "tx_keepalives": self.tx_keepalives,
-            },
+            (
+                inbox.rx_messages,
+                inbox.state_rx.dropped,
+                self.tx_events,
+                self.ticker.late_ticks,
+                age_s,
+                getattr(self.vehicle, "setpoints_sent", math.nan),
+                *correction.tolist(),  # pf_int_e_m, pf_int_n_m, pf_int_u_m
+                *pos_enu.tolist(),  # loop_pos_e_m, loop_pos_n_m, loop_pos_u_m
+                self.tx_keepalives,
+            ),
         )
 
     def _braking(self, tick: Tick, pos_enu: np.ndarray, pace: float, correction: np.ndarray):

@@ -41,6 +41,7 @@ from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
+from agent.core import vec3
 from agent.core.coordination import CoordinatorParams, Setpoint, Tick
 from agent.core.maneuvers import Segment, brake, brake_setpoint, run_up, run_up_setpoint
 from protocol.lifecycle import Event
@@ -77,11 +78,13 @@ def pf_integral(
     """The correction after one period `dt_s` of integrating −e_PF (the same array if off)."""
     if tick.arrived or tuning.pf_integral_per_s <= 0:
         return correction_enu_m
-    if tick.e_pf_m < tuning.pf_integral_band_m:
-        correction_enu_m = correction_enu_m - tuning.pf_integral_per_s * dt_s * tick.e_pf_enu_m
-        norm = float(np.linalg.norm(correction_enu_m))
+    if tick.e_pf_m < tuning.pf_integral_band_m:  # on plain floats: one vehicle's tick
+        step = vec3.scaled(vec3.xyz(tick.e_pf_enu_m), tuning.pf_integral_per_s * dt_s)
+        corrected = vec3.sub(vec3.xyz(correction_enu_m), step)
+        norm = vec3.norm(corrected)
         if norm > tuning.pf_integral_max_m:
-            correction_enu_m = correction_enu_m * (tuning.pf_integral_max_m / norm)
+            corrected = vec3.scaled(corrected, tuning.pf_integral_max_m / norm)
+        correction_enu_m = np.array(corrected)
     return correction_enu_m
 
 
