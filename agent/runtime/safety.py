@@ -98,7 +98,7 @@ def check_link(age_s: float | None, limits: Limits) -> Abort | None:
 
 
 def check_geofence(pos_enu_m: np.ndarray, limits: Limits) -> Abort | None:
-    radius = float(np.hypot(pos_enu_m[0], pos_enu_m[1]))
+    radius = math.hypot(pos_enu_m[0], pos_enu_m[1])  # (np.hypot of two scalars: 3 µs a tick)
     if radius > limits.geofence_radius_m:
         return Abort(
             AbortKind.SAFETY,
