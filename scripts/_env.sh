@@ -5,12 +5,11 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="$ROOT/.venv"
 PY="${PYTHON:-python3.11}"
 command -v "$PY" >/dev/null 2>&1 || PY=python3
-# Compiled bytecode is cached (in .venv, not beside the sources) even where the environment
-# says PYTHONDONTWRITEBYTECODE: every agent, simulator, router and test worker otherwise
-# recompiles every module it imports at each start (pytest's collection: 4.4 s of CPU per
-# worker uncached, 1.9 s cached).
+# Compiled bytecode is cached (in __pycache__, ignored by git) even where the environment says
+# PYTHONDONTWRITEBYTECODE: every agent, simulator, router and test worker otherwise recompiles
+# every module of ours it imports at each start (pytest's collection: 4.4 s of CPU per worker
+# uncached, 1.9 s cached). pip compiles the installed packages itself.
 unset PYTHONDONTWRITEBYTECODE
-export PYTHONPYCACHEPREFIX="$VENV/pycache"
 
 ensure_venv() {
     # $1: the extras to install, e.g. "" or "[test]"
