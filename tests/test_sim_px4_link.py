@@ -217,9 +217,17 @@ def test_random_datagrams_never_take_the_link_nor_get_an_answer():
             seqs: list[int] = []
             for k in range(20_000):
                 fuzzer.sendto(rng.randbytes(rng.randint(1, 300)), client.sim_addr[1])
-                if k % 50 == 49:
+                if k % 100 == 99:
                     seqs += [m.get_seq() for m in client.drain()]
-                    time.sleep(0.001)  # let the simulator keep up: every datagram is read
+                    # Let the simulator keep up, so that the kernel never drops one for a full
+                    # socket buffer (on a loaded machine it did: 495 of 20,000): every
+                    # datagram is read and counted.
+                    caught_up = time.monotonic() + 10
+                    while (sim.control({"cmd": "stats"})["vehicles"]["1"].get("rx_garbage", 0)
+                           - before.get("rx_garbage", 0) < k + 1 - 10):  # fmt: skip
+                        assert time.monotonic() < caught_up, "the simulator fell behind"
+                        seqs += [m.get_seq() for m in client.drain()]
+                        time.sleep(0.002)
             after = sim.wait_sim_time(sim.control({"cmd": "stats"})["t_s"] + 1.0)
             v0, v1 = before, after["vehicles"]["1"]
             assert v1["rx_garbage"] - v0.get("rx_garbage", 0) >= 20_000  # every one counted
