@@ -79,9 +79,8 @@ def five_mission_path() -> Path:
 LONGEST_FIRST = (
     "tests/test_fleet_e2e.py::test_fleet_flies_the_paper_mission",  # 84 s
     "tests/test_fleet_faults.py::test_sigstop_an_agent_then_kill_9_the_router",  # 43 s
-    "tests/test_fleet_run.py::test_an_agent_stopped_mid_flight",  # 43 s
+    "tests/test_fleet_run.py::test_one_agent_stopped_and_one_killed",  # 45 s
     "tests/test_fleet_sitl.py::test_fleet_sitl_flies",  # 44 s
-    "tests/test_fleet_run.py::test_agent_killed_mid_flight",  # 40 s
     "tests/test_sim_mavsdk.py::test_mavsdk_flies_every_ned_offboard_call_and_fails_safe",  # 38 s
     "tests/test_mission_cmd.py::test_mission_land_lands_a_vehicle",  # 33 s
     "tests/test_sim_mavsdk_examples.py::test_takeoff_goto_orbit",  # 29 s

@@ -24,6 +24,7 @@ from protocol.lifecycle import Phase
 from protocol.mission import load_mission
 
 PAIR = Path(__file__).parent / "missions" / "pair.toml"
+TRIO = Path(__file__).parent / "missions" / "trio.toml"
 
 
 def _args(**kw) -> argparse.Namespace:
@@ -135,9 +136,9 @@ def _transitions(out: Path, vid: int) -> list[str]:
     return [e["to"] for e in events if e["event"] == "transition"]
 
 
-def _start_fleet(out: Path, *extra: str):
+def _start_fleet(out: Path, *extra: str, mission: Path = PAIR):
     proc = subprocess.Popen(
-        [*CPF, "fleet", str(PAIR), "--sim", "--out", str(out), *extra],
+        [*CPF, "fleet", str(mission), "--sim", "--out", str(out), *extra],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -158,50 +159,67 @@ def _stop(proc) -> None:
 
 
 @pytest.mark.e2e
-def test_agent_killed_mid_flight_is_landed_and_the_rest_follow_the_policy(tmp_path):
+def test_one_agent_stopped_and_one_killed_mid_flight_each_vehicle_lands_and_the_fleet_fails(
+    tmp_path,
+):
+    """The trio (vehicles 2 and 3 each hear only vehicle 1), one second into the mission:
+    SIGTERM to agent 2 (it holds, lands its vehicle and exits 0) and kill -9 to agent 3 (its
+    orphaned vehicle is landed by the fleet over its ground-station link, within 60 s).
+    Vehicle 1 flies on to the end. The last lines and summary.json say per vehicle what
+    telemetry showed, never "the others landed"; the fleet exits 1. (What the report says of
+    a run in which every agent exited 0 but one vehicle stopped early:
+    tests/test_fleet_report.py.)"""
     out = tmp_path / "fleet"
-    proc, pids = _start_fleet(out)
+    proc, pids = _start_fleet(out, mission=TRIO)
     try:
-        assert len(pids) == 2
+        assert len(pids) == 3
         deadline = time.monotonic() + 150
-        while "COORDINATING" not in _transitions(out, 2):
+        log = out / "flight-1.csv"  # one second into the mission
+        while not (log.exists() and len(log.read_text().splitlines()) > 50):
             assert time.monotonic() < deadline and proc.poll() is None
             time.sleep(0.1)
-        victim = pids[0]  # agent-1, still running: the fleet reaps it only after this
+        os.kill(pids[1], signal.SIGTERM)
+        victim = pids[2]  # agent-3, still running: the fleet reaps it only after this
         os.kill(victim, signal.SIGKILL)
         rest = proc.stdout.read()
         assert proc.wait(120) == 1
     finally:
         _stop(proc)
-    assert f"agent-1 (pid {victim}) exited with -9" in rest
-    assert "ABORT sent" not in rest  # the survivor decides by the mission's [faults] policy
-    assert "the others follow on_vehicle_lost = continue" in rest
     assert "Traceback" not in rest
-    # The last lines say per vehicle what telemetry showed, never "the others landed": the
-    # orphan was landed by the fleet over its ground-station link, within 60 s of the kill.
-    assert "vehicle 1: its agent died (exit code -9); LAND over its ground-station link" in rest
-    assert ("vehicle 1: not completed; landed and disarmed per telemetry (landed by cpf fleet "
-            "after its agent died (exit code -9))") in rest  # fmt: skip
+    # The stopped agent held and landed its own vehicle, and exited 0.
     assert "vehicle 2: aborted; landed and disarmed per telemetry" in rest
+    assert _transitions(out, 2)[-3:] == ["ABORT", "LAND", "DONE"]
+    (abort,) = [e for e in read_events(out / "events-2.jsonl")
+                if e["event"] == "transition" and e["to"] == "ABORT"]  # fmt: skip
+    assert abort["kind"] == "shutdown" and abort["why"] == "SIGTERM received"
+    # The killed one: no fleet ABORT (the others decide by the mission's [faults] policy),
+    # and the orphan was landed by the fleet.
+    assert f"agent-3 (pid {victim}) exited with -9" in rest
+    assert "ABORT sent" not in rest
+    assert "the others follow on_vehicle_lost = continue" in rest
+    assert "vehicle 3: its agent died (exit code -9); LAND over its ground-station link" in rest
+    assert ("vehicle 3: not completed; landed and disarmed per telemetry (landed by cpf fleet "
+            "after its agent died (exit code -9))") in rest  # fmt: skip
+    assert "vehicle 1: completed; landed and disarmed per telemetry" in rest
     summary = json.loads((out / "summary.json").read_text())  # always written, and says so
-    assert summary["ok"] is False and "agent-1" in summary["failure"]
-    assert summary["completed"] == [] and "arrival_mean_s" not in summary
-    one = summary["outcomes"]["1"]
-    assert one["on_ground"] is True and one["landed_by_fleet"] is True
-    print(f"vehicle 1 landed and disarmed {one['landed_after_s']} s after its agent died")
-    assert one["landed_after_s"] <= 60.0
-    assert summary["outcomes"]["2"]["on_ground"] is True
+    assert summary["ok"] is False and "agent-3" in summary["failure"]
+    assert summary["completed"] == [1] and "arrival_mean_s" not in summary
+    assert summary["agent_exit_codes"] == [0, 0, -9]
+    three = summary["outcomes"]["3"]
+    assert three["on_ground"] is True and three["landed_by_fleet"] is True
+    print(f"vehicle 3 landed and disarmed {three['landed_after_s']} s after its agent died")
+    assert three["landed_after_s"] <= 60.0
+    assert summary["outcomes"]["1"]["on_ground"] is summary["outcomes"]["2"]["on_ground"] is True
     with (out / "sim-truth.csv").open() as f:
         truth = list(csv.DictReader(f))
-    last = [r for r in truth if r["sysid"] == "1"][-1]  # the simulator agrees, to the end
+    last = [r for r in truth if r["sysid"] == "3"][-1]  # the simulator agrees, to the end
     assert last["armed"] == "0" and float(last["down_m"]) > -0.5
     assert all(gone(pid) for pid in pids)
-    survivor = _transitions(out, 2)
-    assert survivor[-3:] == ["ABORT", "LAND", "DONE"]  # held, then landed, not flown on
-    # Its only neighbour gone, it cannot tell the neighbour's death from the bus's: it flew on
-    # its estimates for bus_lost_s, then held and landed (agent.runtime.liveness).
-    events = read_events(out / "events-2.jsonl")
-    assert any(e["event"] in ("vehicle_lost", "bus_lost") for e in events)
+    # Vehicle 1 heard neither: it flew on, and both are lost to it, how each was.
+    events = read_events(out / "events-1.jsonl")
+    lost = {e["peer"]: e for e in events if e["event"] == "vehicle_lost"}
+    assert set(lost) == {2, 3} and lost[2]["how"] == "aborted"
+    assert _transitions(out, 1)[-4:] == ["COORDINATING", "ARRIVED", "LAND", "DONE"]
 
 
 @pytest.mark.e2e
@@ -224,37 +242,6 @@ def test_second_ctrl_c_stops_everything_without_a_traceback(tmp_path):
     assert "second interrupt" in rest
     assert "Traceback" not in rest
     assert "every process it started is stopped" in rest
-    assert all(gone(pid) for pid in pids)
-
-
-@pytest.mark.e2e
-def test_an_agent_stopped_mid_flight_lands_and_the_fleet_says_so_and_fails(tmp_path):
-    """SIGTERM to one agent mid-flight: it holds and lands and exits 0, the other flies on.
-    A clean exit is not a completed mission: the last lines and summary.json say which
-    vehicle completed, and the fleet exits 1."""
-    out = tmp_path / "fleet"
-    proc, pids = _start_fleet(out)
-    try:
-        assert len(pids) == 2
-        deadline = time.monotonic() + 150
-        log = out / "flight-1.csv"  # one second into the mission
-        while not (log.exists() and len(log.read_text().splitlines()) > 50):
-            assert time.monotonic() < deadline and proc.poll() is None
-            time.sleep(0.1)
-        os.kill(pids[0], signal.SIGTERM)
-        rest = proc.stdout.read()
-        assert proc.wait(120) == 1
-    finally:
-        _stop(proc)
-    assert "vehicle 1: aborted; landed and disarmed per telemetry" in rest
-    assert "vehicle 2: completed; landed and disarmed per telemetry" in rest
-    assert "Traceback" not in rest
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["ok"] is False and summary["completed"] == [2]
-    assert summary["agent_exit_codes"] == [0, 0]
-    # the coordination figures are over the vehicle that completed; the other one is named
-    assert summary["figures_over"] == summary["vehicles"] == [2] and summary["lost"] == [1]
-    assert len(summary["arrival_s"]) == 1
     assert all(gone(pid) for pid in pids)
 
 
