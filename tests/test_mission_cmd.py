@@ -66,7 +66,7 @@ def _fly_up(sim, height_m: float) -> None:
         nan = float("nan")
         assert peer.command(1, mav.MAV_CMD_NAV_TAKEOFF, nan, nan, nan, nan, nan, nan,
                             home_alt_m + height_m) == 0  # fmt: skip
-        while -sim.control({"cmd": "stats"})["vehicles"]["1"]["pos_ned_m"][2] < height_m - 2:
+        while -sim.control({"cmd": "stats"})["vehicles"]["1"]["pos_ned_m"][2] < height_m - 0.5:
             assert time.monotonic() < deadline + 30.0, "takeoff did not climb"
             time.sleep(0.2)
     finally:
@@ -80,7 +80,7 @@ def test_mission_land_lands_a_vehicle_over_mavlink_and_follows_it_down(tmp_path)
     from agent.netutil import free_port
 
     with run_sim(vehicles=1) as sim:
-        _fly_up(sim, 8.0)
+        _fly_up(sim, 5.0)  # low: the climb and the landing are real time
         t0 = time.monotonic()
         proc = subprocess.run(
             [*CPF, "mission", "land", PAIR, "--vehicle", "1", "--mavlink",
