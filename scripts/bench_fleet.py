@@ -77,12 +77,14 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("mission", type=Path)
     ap.add_argument("--out", type=Path, help="run directory (default: a temporary one)")
-    ap.add_argument("rest", nargs=argparse.REMAINDER, help="more cpf fleet arguments")
-    args = ap.parse_args()
+    # Everything else goes on to cpf fleet. (A REMAINDER positional here also swallowed a
+    # --out given after MISSION: the fleet wrote there, the bench read its temporary folder
+    # and said the fleet never coordinated.)
+    args, rest = ap.parse_known_args()
     with tempfile.TemporaryDirectory(prefix="cpf-bench-fleet-") as tmp:
         out = args.out or Path(tmp) / "run"
         argv = [sys.executable, "-m", "agent.cli", "fleet", str(args.mission), "--sim", "--out",
-                str(out), "--no-figures", "--quiet", *[a for a in args.rest if a != "--"]]
+                str(out), "--no-figures", "--quiet", *[a for a in rest if a != "--"]]
         fleet = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         samples: list[tuple[float, dict[int, float]]] = []
         names: dict[int, str] = {}
