@@ -332,13 +332,9 @@ def _mix(p: QuadParams, thrust: float, tx: float, ty: float, tz: float):
     return _mix_k(p.derived, thrust, tx, ty, tz)
 
 
-def _mix_k(k: Derived, thrust: float, tx: float, ty: float, tz: float):
-    a, b, c = -tx / k.arm_roll, ty / k.arm_pitch, tz / k.yaw_per_n
-    tmax = k.rotor_max_n
-    b1, b2 = (thrust + a + b) / 4.0, (thrust - a - b) / 4.0
-    b3, b4 = (thrust - a + b) / 4.0, (thrust + a - b) / 4.0
-    y, ny = c / 4.0, -c / 4.0  # rotors 1, 2 turn one way, 3, 4 the other
-    kk = 1.0  # largest share of the yaw torque that keeps every rotor within [0, tmax]
+def _yaw_share(kk: float, b1: float, b2: float, y: float, tmax: float) -> float:
+    """`kk`, lowered as far as two rotors with shares b1, b2 that each get `y` of yaw need to
+    stay within [0, tmax]."""
     if y > 0.0:
         if b1 + y > tmax:
             kk = min(kk, max(0.0, (tmax - b1) / y))
@@ -349,16 +345,17 @@ def _mix_k(k: Derived, thrust: float, tx: float, ty: float, tz: float):
             kk = min(kk, max(0.0, -b1 / y))
         if b2 + y < 0.0:
             kk = min(kk, max(0.0, -b2 / y))
-    if ny > 0.0:
-        if b3 + ny > tmax:
-            kk = min(kk, max(0.0, (tmax - b3) / ny))
-        if b4 + ny > tmax:
-            kk = min(kk, max(0.0, (tmax - b4) / ny))
-    elif ny < 0.0:
-        if b3 + ny < 0.0:
-            kk = min(kk, max(0.0, -b3 / ny))
-        if b4 + ny < 0.0:
-            kk = min(kk, max(0.0, -b4 / ny))
+    return kk
+
+
+def _mix_k(k: Derived, thrust: float, tx: float, ty: float, tz: float):
+    a, b, c = -tx / k.arm_roll, ty / k.arm_pitch, tz / k.yaw_per_n
+    tmax = k.rotor_max_n
+    b1, b2 = (thrust + a + b) / 4.0, (thrust - a - b) / 4.0
+    b3, b4 = (thrust - a + b) / 4.0, (thrust + a - b) / 4.0
+    y, ny = c / 4.0, -c / 4.0  # rotors 1, 2 turn one way, 3, 4 the other
+    # the largest share of the yaw torque that keeps every rotor within [0, tmax]
+    kk = _yaw_share(_yaw_share(1.0, b1, b2, y, tmax), b3, b4, ny, tmax)
     t1, t2, t3, t4 = b1 + kk * y, b2 + kk * y, b3 + kk * ny, b4 + kk * ny
     t1 = t1 if t1 < tmax else tmax
     t2 = t2 if t2 < tmax else tmax
