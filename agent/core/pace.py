@@ -36,6 +36,9 @@ class _Segment:
     rate0: float
     slope: float  # d rate / dt on the segment, 1/s
 
+    def rate_at(self, t_s: float) -> float:
+        return self.rate0 + self.slope * (t_s - self.t0_s) if self.slope else self.rate0
+
 
 class PaceSchedule:
     def __init__(
@@ -68,8 +71,7 @@ class PaceSchedule:
 
     @staticmethod
     def _rate_on(segs: list[_Segment], t_s: float) -> float:
-        seg = segs[-1]
-        return seg.rate0 + seg.slope * (t_s - seg.t0_s) if seg.slope else seg.rate0
+        return segs[-1].rate_at(t_s)
 
     @property
     def knots(self) -> tuple[float, ...]:
@@ -79,8 +81,7 @@ class PaceSchedule:
         return self._segs[bisect.bisect_right(self._starts, t_s) - 1]
 
     def rate(self, t_s: float) -> float:
-        seg = self._seg(t_s)
-        return seg.rate0 + seg.slope * (t_s - seg.t0_s) if seg.slope else seg.rate0
+        return self._seg(t_s).rate_at(t_s)
 
     def accel(self, t_s: float) -> float:
         return self._seg(t_s).slope
@@ -104,7 +105,7 @@ class PaceSchedule:
             return -self.integral(t1_s, t0_s)
         total = 0.0
         for a, c, seg in self.pieces(t0_s, t1_s):
-            ra = seg.rate0 + seg.slope * (a - seg.t0_s) if seg.slope else seg.rate0
+            ra = seg.rate_at(a)
             total += ra * (c - a) + 0.5 * seg.slope * (c - a) ** 2
         return total
 
@@ -139,10 +140,8 @@ def propagate(
     k = bisect.bisect_right(pace._starts, t0_s) - 1
     if k + 1 == len(pace._starts) or t1_s <= pace._starts[k + 1]:  # within t0's segment
         seg = pace._segs[k]
-        r0 = seg.rate0 + seg.slope * (t0_s - seg.t0_s) if seg.slope else seg.rate0
-        return _segment_step(x0, v0, r0 + u / b, seg.slope, b, t1_s - t0_s)
+        return _segment_step(x0, v0, seg.rate_at(t0_s) + u / b, seg.slope, b, t1_s - t0_s)
     x, v = x0, v0
     for a, c, seg in pace.pieces(t0_s, t1_s):
-        ra = seg.rate0 + seg.slope * (a - seg.t0_s) if seg.slope else seg.rate0
-        x, v = _segment_step(x, v, ra + u / b, seg.slope, b, c - a)
+        x, v = _segment_step(x, v, seg.rate_at(a) + u / b, seg.slope, b, c - a)
     return x, v
