@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
-import os
 import signal
 import sys
 import threading
@@ -38,7 +36,6 @@ from agent.runtime.tls import (
 from protocol.errors import ConfigError
 
 log = logs.get("router")
-CLOSE_BOUND_S = 5.0  # a stop that Zenoh's close does not finish in this long exits anyway
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -142,19 +139,6 @@ def open_router(args: argparse.Namespace):
     return session, listening_locators(session, listen)
 
 
-def _close_bounded(session) -> None:
-    """Close the session, but never let a stuck close keep a stopped router running: after
-    CLOSE_BOUND_S the process exits without waiting for Zenoh's threads."""
-    closer = threading.Thread(target=session.close, name="zenoh-close", daemon=True)
-    closer.start()
-    closer.join(CLOSE_BOUND_S)
-    if closer.is_alive():
-        log.warning(f"Zenoh did not close within {CLOSE_BOUND_S:g} s; exiting without it")
-        logging.shutdown()
-        sys.stdout.flush()
-        os._exit(0)
-
-
 def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     previous = {
@@ -177,7 +161,7 @@ def run(args: argparse.Namespace) -> int:
             while not stop.wait(0.5):
                 pass
         finally:
-            _close_bounded(session)
+            session.close()
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
