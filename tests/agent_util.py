@@ -178,3 +178,14 @@ def gone(pid: int) -> bool:
             return f.read().split()[2] == "Z"
     except FileNotFoundError:
         return True
+
+
+def children(pid: int) -> dict[int, str]:
+    """The child processes of `pid` (a test's `cpf fleet`), by PID, with their command lines."""
+    out = {}
+    for kid in map(int, Path(f"/proc/{pid}/task/{pid}/children").read_text().split()):
+        try:
+            out[kid] = Path(f"/proc/{kid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+    return out

@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 import pytest
+from agent_util import children
 
 from agent.supervise import CPF
 from protocol.mission import Faults
@@ -36,18 +37,6 @@ def _events(out: Path, vid: int, name: str | None = None) -> list[dict]:
         return []
     evs = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
     return [e for e in evs if name is None or e["event"] == name]
-
-
-def _children(pid: int) -> dict[int, str]:
-    """The child processes of `pid` (ours: the fleet's), by PID, with their command lines."""
-    kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
-    out = {}
-    for kid in map(int, kids):
-        try:
-            out[kid] = Path(f"/proc/{kid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
-        except OSError:
-            continue
-    return out
 
 
 def _estimates(out: Path, receiver: int, sender: int) -> list[tuple[float, float]]:
@@ -78,14 +67,14 @@ def test_sigstop_an_agent_then_kill_9_the_router(tmp_path):
         wait_until(lambda: all(coordinating(v) for v in (1, 2, 3)))
         (epoch_s,) = {e["epoch_s"] for e in _events(out, 2, "transition") if "epoch_s" in e}
         time.sleep(max(0.0, epoch_s + 0.3 - time.time()))  # vehicle 3 uses 2's γ̂ for a while
-        (frozen,) = [pid for pid, cmd in _children(proc.pid).items() if "agent-2.toml" in cmd]
+        (frozen,) = [pid for pid, cmd in children(proc.pid).items() if "agent-2.toml" in cmd]
         os.kill(frozen, signal.SIGSTOP)
         stopped_wall_s = time.time()
         time.sleep(2.0)
         os.kill(frozen, signal.SIGCONT)
         frozen = None
         wait_until(lambda: all(_events(out, v, "vehicle_lost") for v in (1, 3)))
-        (router,) = [pid for pid, cmd in _children(proc.pid).items() if " router " in cmd]
+        (router,) = [pid for pid, cmd in children(proc.pid).items() if " router " in cmd]
         os.kill(router, signal.SIGKILL)
         killed_wall_s = time.time()
         proc.wait(150)

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
-from agent_util import gone
+from agent_util import children, gone
 
 from agent.fleet import CPF, Progress, prepare
 from agent.runtime.events import read_events
@@ -245,17 +245,6 @@ def test_second_ctrl_c_stops_everything_without_a_traceback(tmp_path):
     assert all(gone(pid) for pid in pids)
 
 
-def _children(pid: int) -> dict[int, str]:
-    """The child processes of `pid` (ours: the fleet's), by PID, with their command lines."""
-    out = {}
-    for kid in map(int, Path(f"/proc/{pid}/task/{pid}/children").read_text().split()):
-        try:
-            out[kid] = Path(f"/proc/{kid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
-        except OSError:
-            continue
-    return out
-
-
 @pytest.mark.e2e
 def test_simulator_killed_mid_flight_no_vehicle_is_claimed_landed(tmp_path):
     """kill -9 `cpf sim` mid-flight: every agent loses its flight-controller link, nothing can
@@ -270,8 +259,8 @@ def test_simulator_killed_mid_flight_no_vehicle_is_claimed_landed(tmp_path):
         while not (log.exists() and len(log.read_text().splitlines()) > 50):
             assert time.monotonic() < deadline and proc.poll() is None
             time.sleep(0.1)
-        children = _children(proc.pid)
-        (sim,) = [pid for pid, cmd in children.items() if " sim " in cmd]
+        kids = children(proc.pid)
+        (sim,) = [pid for pid, cmd in kids.items() if " sim " in cmd]
         os.kill(sim, signal.SIGKILL)
         rest = proc.stdout.read()
         assert proc.wait(120) == 1
@@ -297,4 +286,4 @@ def test_simulator_killed_mid_flight_no_vehicle_is_claimed_landed(tmp_path):
     assert summary["ok"] is False and f"sim (pid {sim}) exited with -9" in summary["failure"]
     assert summary["completed"] == []
     assert all(o["on_ground"] is not True for o in summary["outcomes"].values())
-    assert all(gone(pid) for pid in children)
+    assert all(gone(pid) for pid in kids)

@@ -20,6 +20,7 @@ from sim_process import run_sim
 from agent.core.bezier import Bezier
 from agent.fleet import CPF, fleet_file
 from agent.netutil import free_port, free_udp_block
+from agent.runtime.events import read_events
 from protocol.errors import ConfigError, CpfError
 from protocol.frames import Geodetic, enu_to_geodetic
 from protocol.homes import format_home, home_error_m, home_of, layout, px4_env
@@ -141,7 +142,7 @@ def test_fleet_needs_a_world(tmp_path):
 
 
 def _events(out: Path, vid: int) -> list[dict]:
-    return [json.loads(x) for x in (out / f"events-{vid}.jsonl").read_text().splitlines()]
+    return read_events(out / f"events-{vid}.jsonl")
 
 
 def _transitions(out: Path, vid: int) -> list[str]:
