@@ -122,7 +122,8 @@ async def fly_fleet(
 ) -> dict:
     """The flight; its result. `record` gets the exit codes, pids and last phases heard also
     when the flight fails (CpfError), for the final lines."""
-    from agent.homecheck import check_homes
+    from agent.homecheck import HomeListeners, check_homes
+    from agent.netutil import free_udp_block
     from agent.runtime.bus import ZenohBus, ZenohSettings
     from agent.runtime.clock import WallClock
     from protocol import keys
@@ -156,11 +157,22 @@ async def fly_fleet(
             def sim_gone() -> str | None:
                 return died(sim) if sim is not None and not sim.running() else None
 
+            listeners = None
             if args.sim:
-                sim, _ = await start_sim(
-                    sup, mission, plan.fleet_path, plan.gcs_port, args.seed,
-                    extra=("--log", str(out / TRUTH_FILE), "--log-rate", "20"),
-                )  # fmt: skip
+                # The home check listens before the simulator starts: the HOME_POSITION of its
+                # first tick is heard, not lost (the next comes 2 s later, at 0.5 Hz).
+                base = free_udp_block(n)
+                ports = {vid: base + k for k, vid in enumerate(mission.ids)}
+                listeners = HomeListeners(ports)
+                await listeners.bind()
+                try:
+                    sim, _ = await start_sim(
+                        sup, mission, plan.fleet_path, plan.gcs_port, args.seed, base=base,
+                        extra=("--log", str(out / TRUTH_FILE), "--log-rate", "20"),
+                    )  # fmt: skip
+                except BaseException:
+                    listeners.close()
+                    raise
                 assert sim.ready is not None
                 ports, urls = sim_ports(sim.ready), sim_urls(sim.ready)
                 where = {vid: f"simulator vehicle {k}" for k, vid in enumerate(mission.ids)}
@@ -177,7 +189,7 @@ async def fly_fleet(
             host = "127.0.0.1" if args.sim else args.mavlink_host
             heard = await check_homes(
                 ports, layout(mission), args.home_tolerance_m, args.home_timeout_s, where, stop,
-                host=host, failed=sim_gone,
+                host=host, failed=sim_gone, listeners=listeners,
             )  # fmt: skip
             log.info(homes_line(mission, heard))
             ground = FleetGround(gcs_addresses(args, mission, sim.ready if sim else None,

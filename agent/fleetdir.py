@@ -194,13 +194,15 @@ async def start_sim(
     seed: int,
     vehicles=None,
     extra: tuple[str, ...] = (),
+    base: int | None = None,
 ) -> tuple[C, int]:
     """The bundled simulator for `mission`, its own sockets on ports the system picks, sending
-    vehicle k's MAVLink to first + k of a free block (where vehicle k's agent listens); returns
-    it and that first port (`sim_ports(child.ready)` maps each vehicle). `extra`: more `cpf
-    sim` arguments (e.g. a control port for tests)."""
+    vehicle k's MAVLink to first + k of a free block (where vehicle k's agent listens; `base`:
+    that block's first port, already chosen by the caller); returns it and that first port
+    (`sim_ports(child.ready)` maps each vehicle). `extra`: more `cpf sim` arguments (e.g. a
+    control port for tests)."""
     count = len(vehicles) if vehicles is not None else len(mission.vehicles)
-    base = free_udp_block(count)
+    base = free_udp_block(count) if base is None else base
     _write(fleet_path, fleet_file(mission, base, gcs_port, seed, vehicles))
     argv = [*CPF, "sim", "--fleet", str(fleet_path), "--ready-json", *extra]
     child = await procs.start_ready("sim", argv, ready="sim", timeout_s=60.0)

@@ -84,42 +84,52 @@ def mismatch(vid: int, heard: Heard, expected: Geodetic, tolerance_m: float, whe
     )
 
 
-async def check_homes(
-    ports: dict[int, int],
-    expected: dict[int, Geodetic],
-    tolerance_m: float,
-    timeout_s: float,
-    where: dict[int, str],
-    stop: asyncio.Event | None = None,
-    host: str = "127.0.0.1",
-    failed=lambda: None,
-) -> dict[int, Heard]:
-    """Vehicle id → what its port heard, once every vehicle reported a home within
-    `tolerance_m` of `expected`. HomeMismatch on the first one outside it; CpfError if a port
-    cannot be bound, if `stop` is set, if `failed()` says why the autopilots are gone (e.g. the
-    simulator process exited), or naming the silent vehicles after `timeout_s`."""
-    try:
-        import pymavlink.dialects.v20.common  # noqa: F401  (the parser of every listener)
-    except ModuleNotFoundError:
-        raise CpfError(
-            "reading the autopilots' HOME_POSITION needs pymavlink: pip install 'cpf[sim]'"
-        ) from None
-    loop = asyncio.get_running_loop()
-    heard = {vid: Heard(port) for vid, port in ports.items()}
-    changed = asyncio.Event()
-    transports = []
-    try:
-        for vid, port in ports.items():
+class HomeListeners:
+    """One UDP listener per vehicle port, bound by `bind` and closed by `close`. `cpf fleet
+    --sim` binds them before it starts the simulator, so the HOME_POSITION the simulator sends
+    at its first tick is heard rather than lost on a port not yet bound (the next one comes
+    2 s later: HOME_POSITION streams at 0.5 Hz)."""
+
+    def __init__(self, ports: dict[int, int], host: str = "127.0.0.1") -> None:
+        try:
+            import pymavlink.dialects.v20.common  # noqa: F401  (the parser of every listener)
+        except ModuleNotFoundError:
+            raise CpfError(
+                "reading the autopilots' HOME_POSITION needs pymavlink: pip install 'cpf[sim]'"
+            ) from None
+        self.ports, self.host = dict(ports), host
+        self.heard = {vid: Heard(port) for vid, port in ports.items()}
+        self.changed = asyncio.Event()
+        self._transports: list[asyncio.BaseTransport] = []
+
+    async def bind(self) -> None:
+        """Listen on every port; CpfError naming the vehicle if one cannot be bound."""
+        loop = asyncio.get_running_loop()
+        for vid, port in self.ports.items():
             try:
                 transport, _ = await loop.create_datagram_endpoint(
-                    partial(_Listener, heard[vid], changed.set), local_addr=(host, port)
+                    partial(_Listener, self.heard[vid], self.changed.set),
+                    local_addr=(self.host, port),
                 )
             except OSError as exc:
+                self.close()
                 raise CpfError(
-                    f"vehicle {vid}: cannot listen on UDP {host}:{port} ({exc.strerror}); is "
-                    "an agent or another MAVLink program already connected to that autopilot?"
+                    f"vehicle {vid}: cannot listen on UDP {self.host}:{port} ({exc.strerror}); "
+                    "is an agent or another MAVLink program already connected to that autopilot?"
                 ) from None
-            transports.append(transport)
+            self._transports.append(transport)
+
+    async def homes(
+        self,
+        expected: dict[int, Geodetic],
+        tolerance_m: float,
+        timeout_s: float,
+        where: dict[int, str],
+        stop: asyncio.Event | None = None,
+        failed=lambda: None,
+    ) -> dict[int, Heard]:
+        """`check_homes`'s answer over the bound listeners (which stay open: `close`)."""
+        heard = self.heard
         deadline = time.monotonic() + timeout_s
         while True:
             for vid, h in heard.items():
@@ -135,14 +145,44 @@ async def check_homes(
             left = deadline - time.monotonic()
             if left <= 0:
                 raise CpfError(_silent(heard, where, timeout_s))
-            changed.clear()
+            self.changed.clear()
             try:
-                await asyncio.wait_for(changed.wait(), min(left, 0.2))
+                await asyncio.wait_for(self.changed.wait(), min(left, 0.2))
             except TimeoutError:
                 pass
-    finally:
-        for transport in transports:
+
+    def close(self) -> None:
+        for transport in self._transports:
             transport.close()
+        self._transports.clear()
+
+
+async def check_homes(
+    ports: dict[int, int],
+    expected: dict[int, Geodetic],
+    tolerance_m: float,
+    timeout_s: float,
+    where: dict[int, str],
+    stop: asyncio.Event | None = None,
+    host: str = "127.0.0.1",
+    failed=lambda: None,
+    listeners: HomeListeners | None = None,
+) -> dict[int, Heard]:
+    """Vehicle id → what its port heard, once every vehicle reported a home within
+    `tolerance_m` of `expected`. HomeMismatch on the first one outside it; CpfError if a port
+    cannot be bound, if `stop` is set, if `failed()` says why the autopilots are gone (e.g. the
+    simulator process exited), or naming the silent vehicles after `timeout_s`. `listeners`:
+    already bound on `ports` (`HomeListeners`); closed here either way."""
+    if listeners is None:
+        listeners = HomeListeners(ports, host)
+        await listeners.bind()
+    elif listeners.ports != ports:
+        listeners.close()
+        raise CpfError(f"the home check listens on {listeners.ports}, not on {ports}")
+    try:
+        return await listeners.homes(expected, tolerance_m, timeout_s, where, stop, failed)
+    finally:
+        listeners.close()
 
 
 def _silent(heard: dict[int, Heard], where: dict[int, str], timeout_s: float) -> str:
