@@ -40,7 +40,6 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.core.coordination import vehicle_trajectory
 from agent.core.planner import closest_approach
 from agent.flightlog import FlightLog, log_path, read_flight_log
 from protocol.errors import ConfigError
@@ -249,103 +248,10 @@ def summarize(
 
 
 def draw_figures(mission: Mission, logs: dict[int, FlightLog], out_dir: str | Path) -> list[Path]:
-    import matplotlib
+    """The PNG figures into `out_dir` (`agent.figures`, which imports matplotlib); their paths."""
+    from agent.figures import draw_figures as draw
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    out = Path(out_dir)
-    ids = [i for i in mission.ids if i in logs]
-    colours = {i: f"C{k % 10}" for k, i in enumerate(ids)}
-    paths = []
-
-    def save(fig, name, tight=True):
-        if tight:
-            fig.tight_layout()
-        p = out / name
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        paths.append(p)
-
-    fig = plt.figure(figsize=(8, 6.5))
-    ax = fig.add_subplot(projection="3d")
-    tt = np.linspace(0.0, mission.duration_s, 300)
-    for i in ids:
-        pd = vehicle_trajectory(mission, i).position(tt)
-        ax.plot(pd[:, 0], pd[:, 1], pd[:, 2], "-", color=colours[i], label=f"vehicle {i}")
-        p = logs[i].pos_enu_m()
-        ax.plot(p[:, 0], p[:, 1], p[:, 2], ":", color=colours[i], lw=2)
-        ax.scatter(*pd[0], color="tab:blue", s=18)
-        ax.scatter(*pd[-1], color="tab:red", s=18)
-    ax.set_xlabel("east x (m)")
-    ax.set_ylabel("north y (m)")
-    ax.set_zlabel("up z (m)")
-    ax.set_title("Trajectories: desired (solid), flown (dotted)")
-    ax.legend(loc="upper left", fontsize=8)
-    fig.subplots_adjust(left=0.0, right=0.95, bottom=0.05, top=0.93)
-    save(fig, "trajectories.png", tight=False)
-
-    grid = _grid(logs, mission.rate_hz)
-    gam = {i: _on_grid(logs[i], "gamma", grid) for i in ids}
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    for a, b in itertools.combinations(ids, 2):
-        ax.plot(grid, gam[a] - gam[b], lw=1, label=f"γ{a} − γ{b}")
-    ax.axhline(0.0, color="k", lw=0.5)
-    ax.set_xlabel("mission time t (s)")
-    ax.set_ylabel("γi − γj (s)")
-    ax.set_title("Coordination errors")
-    ax.grid(alpha=0.3)
-    ax.legend(ncol=5, fontsize=7)
-    save(fig, "coordination_error.png")
-
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    for i in ids:
-        ax.plot(logs[i]["t_s"], logs[i]["gamma_dot"], color=colours[i], lw=1, label=f"γ̇{i}")
-    first = logs[ids[0]]
-    ax.plot(first["t_s"], first["gamma_dot_d"], "k--", lw=1.5, label="γ̇d")
-    ax.set_xlabel("mission time t (s)")
-    ax.set_ylabel("γ̇ (s/s)")
-    ax.set_title("Pace γ̇i against the desired pace γ̇d")
-    ax.grid(alpha=0.3)
-    ax.legend(ncol=3, fontsize=8)
-    save(fig, "gamma_dot.png")
-
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    top = 0.0
-    for i in ids:
-        t, e, done = logs[i]["t_s"], logs[i]["e_pf_m"], logs[i]["arrived"] > 0.5
-        ax.plot(t[~done], e[~done], color=colours[i], lw=1, label=f"vehicle {i}")
-        ax.plot(t[done], e[done], color=colours[i], lw=1, ls="--", alpha=0.35)
-        top = max(top, float(np.nanmax(e[~done])) if (~done).any() else 0.0)
-    if top > 0:
-        ax.set_ylim(-0.03 * top, 1.15 * top)
-    ax.set_xlabel("mission time t (s)")
-    ax.set_ylabel("‖e_PF‖ (m)")
-    ax.set_title("Path-following errors (dashed: braking onto the final point after arrival)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    save(fig, "path_following_error.png")
-
-    fig, ax = plt.subplots(figsize=(8, 0.5 * len(ids) + 1.8))
-    counts, repeats = [], []
-    for i in ids:
-        ev, ka = _event_times(logs[i]), _keepalive_times(logs[i])
-        counts.append(ev.size)
-        repeats.append(ka.size)
-        ax.scatter(ev, np.full(ev.size, i), marker="|", s=140, color=colours[i])
-        ax.scatter(ka, np.full(ka.size, i - 0.25), marker="|", s=40, color="0.55")
-    ax.set_yticks(ids, [f"{i} ({c}" + (f" + {k}" if k else "") + ")"
-                        for i, c, k in zip(ids, counts, repeats, strict=True)])  # fmt: skip
-    ax.set_ylim(min(ids) - 0.7, max(ids) + 0.7)
-    ax.set_xlim(min(float(logs[i]["t_s"][0]) for i in ids),
-                max(float(logs[i]["t_s"][-1]) for i in ids))
-    ax.set_xlabel("mission time t (s)")
-    ax.set_ylabel("vehicle (events + keepalives)" if any(repeats) else "vehicle (events)")
-    ax.set_title("Event-triggered transmission instants" + (
-        " (grey: keepalives)" if any(repeats) else ""))  # fmt: skip
-    ax.grid(axis="x", alpha=0.3)
-    save(fig, "events.png")
-    return paths
+    return draw(mission, logs, out_dir)
 
 
 def write_report(

@@ -1,0 +1,181 @@
+"""The report's PNG figures, drawn cheaply: what `agent.report.draw_figures` writes.
+
+trajectories.png (desired solid, flown dotted, start and end points), coordination_error.png
+(γ_i − γ_j of every pair on the common grid), gamma_dot.png (γ̇_i against γ̇_d),
+path_following_error.png (‖e_PF‖, dashed after arrival) and events.png (the transmission
+instants, keepalives in grey).
+
+Why it is fast (0.3 s for the five on the paper mission instead of 0.95 s): matplotlib's
+object API on one Agg canvas per figure without pyplot (no figure manager, no pyplot import),
+fixed margins instead of `tight_layout` (which lays out every text twice), lines decimated to
+the pixel columns they cover (min and max of each column: the same picture), the start and end
+points as one scatter each, and PNGs compressed at zlib level 1 (about 1.5× the bytes of level
+6, a fraction of its time). matplotlib is imported here only, when a figure is drawn.
+"""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import numpy as np
+
+from agent.core.coordination import vehicle_trajectory
+from agent.flightlog import FlightLog
+from protocol.mission import Mission
+
+DPI = 110
+PNG = {"compress_level": 1}
+WIDE = (8.0, 4.5)  # inches: 880 × 495 pixels at DPI
+MARGINS = {"left": 0.085, "right": 0.985, "bottom": 0.115, "top": 0.925}
+
+
+def decimated(t: np.ndarray, y: np.ndarray, columns: int = 1000) -> tuple[np.ndarray, np.ndarray]:
+    """(t, y) with at most two points per one of `columns` equal slices of t's span: each
+    slice's minimum and maximum in their order, so a line drawn at that many pixel columns
+    looks the same. Short series (and NaNs) come back as they are."""
+    n = t.size
+    if n <= 2 * columns or not np.isfinite(y).all():
+        return t, y
+    edges = np.linspace(float(t[0]), float(t[-1]), columns + 1)
+    start = np.unique(np.searchsorted(t, edges[:-1], side="left"))
+    start = start[start < n]
+    lengths = np.diff(np.append(start, n))
+    col = np.repeat(np.arange(start.size), lengths)  # each sample's column
+    order = np.lexsort((y, col))  # by column, then by value
+    last = np.cumsum(lengths) - 1
+    keep = np.zeros(n, dtype=bool)
+    keep[[0, n - 1]] = True
+    keep[order[start]] = True  # each column's minimum
+    keep[order[last]] = True  # and maximum
+    return t[keep], y[keep]
+
+
+def _figure(size: tuple[float, float]):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=size, dpi=DPI)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig, path: Path) -> Path:
+    fig.savefig(path, dpi=DPI, pil_kwargs=PNG)
+    return path
+
+
+def draw_figures(mission: Mission, logs: dict[int, FlightLog], out_dir: str | Path) -> list[Path]:
+    """The five figures into `out_dir`; their paths."""
+    from agent.report import _event_times, _grid, _keepalive_times, _on_grid
+
+    out = Path(out_dir)
+    ids = [i for i in mission.ids if i in logs]
+    colours = {i: f"C{k % 10}" for k, i in enumerate(ids)}
+    paths = [_trajectories(mission, logs, ids, colours, out / "trajectories.png")]
+
+    grid = _grid(logs, mission.rate_hz)
+    gam = {i: _on_grid(logs[i], "gamma", grid) for i in ids}
+    fig = _figure(WIDE)  # one canvas for the three: its renderer's text metrics are reused
+    fig.subplots_adjust(**MARGINS)
+    ax = fig.add_subplot()
+    for a, b in itertools.combinations(ids, 2):
+        ax.plot(*decimated(grid, gam[a] - gam[b]), lw=1, label=f"γ{a} − γ{b}")
+    ax.axhline(0.0, color="k", lw=0.5)
+    ax.set_xlabel("mission time t (s)")
+    ax.set_ylabel("γi − γj (s)")
+    ax.set_title("Coordination errors", y=1.0)
+    ax.grid(alpha=0.3)
+    ax.legend(ncol=5, fontsize=7)
+    paths.append(_save(fig, out / "coordination_error.png"))
+
+    fig.clear()  # which resets the margins
+    fig.subplots_adjust(**MARGINS)
+    ax = fig.add_subplot()
+    for i in ids:
+        ax.plot(*decimated(logs[i]["t_s"], logs[i]["gamma_dot"]), color=colours[i], lw=1,
+                label=f"γ̇{i}")  # fmt: skip
+    first = logs[ids[0]]
+    ax.plot(*decimated(first["t_s"], first["gamma_dot_d"]), "k--", lw=1.5, label="γ̇d")
+    ax.set_xlabel("mission time t (s)")
+    ax.set_ylabel("γ̇ (s/s)")
+    ax.set_title("Pace γ̇i against the desired pace γ̇d", y=1.0)
+    ax.grid(alpha=0.3)
+    ax.legend(ncol=3, fontsize=8)
+    paths.append(_save(fig, out / "gamma_dot.png"))
+
+    fig.clear()  # which resets the margins
+    fig.subplots_adjust(**MARGINS)
+    ax = fig.add_subplot()
+    top = 0.0
+    for i in ids:
+        t, e, done = logs[i]["t_s"], logs[i]["e_pf_m"], logs[i]["arrived"] > 0.5
+        ax.plot(*decimated(t[~done], e[~done]), color=colours[i], lw=1, label=f"vehicle {i}")
+        ax.plot(*decimated(t[done], e[done]), color=colours[i], lw=1, ls="--", alpha=0.35)
+        top = max(top, float(np.nanmax(e[~done])) if (~done).any() else 0.0)
+    if top > 0:
+        ax.set_ylim(-0.03 * top, 1.15 * top)
+    ax.set_xlabel("mission time t (s)")
+    ax.set_ylabel("‖e_PF‖ (m)")
+    ax.set_title("Path-following errors (dashed: braking onto the final point after arrival)",
+                 y=1.0)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    paths.append(_save(fig, out / "path_following_error.png"))
+
+    height = 0.5 * len(ids) + 1.8
+    fig = _figure((8.0, height))
+    fig.subplots_adjust(left=0.14, right=0.985, bottom=0.55 / height, top=1.0 - 0.4 / height)
+    ax = fig.add_subplot()
+    counts, repeats = [], []
+    for i in ids:
+        ev, ka = _event_times(logs[i]), _keepalive_times(logs[i])
+        counts.append(ev.size)
+        repeats.append(ka.size)
+        ax.scatter(ev, np.full(ev.size, i), marker="|", s=140, color=colours[i])
+        ax.scatter(ka, np.full(ka.size, i - 0.25), marker="|", s=40, color="0.55")
+    ax.set_yticks(ids, [f"{i} ({c}" + (f" + {k}" if k else "") + ")"
+                        for i, c, k in zip(ids, counts, repeats, strict=True)])  # fmt: skip
+    ax.set_ylim(min(ids) - 0.7, max(ids) + 0.7)
+    ax.set_xlim(min(float(logs[i]["t_s"][0]) for i in ids),
+                max(float(logs[i]["t_s"][-1]) for i in ids))  # fmt: skip
+    ax.set_xlabel("mission time t (s)")
+    ax.set_ylabel("vehicle (events + keepalives)" if any(repeats) else "vehicle (events)")
+    ax.set_title("Event-triggered transmission instants" + (
+        " (grey: keepalives)" if any(repeats) else ""), y=1.0)  # fmt: skip
+    ax.grid(axis="x", alpha=0.3)
+    paths.append(_save(fig, out / "events.png"))
+    return paths
+
+
+def _trajectories(mission: Mission, logs, ids, colours, path: Path) -> Path:
+    fig = _figure((8.0, 6.5))  # matplotlib.projections has registered "3d" on import
+    ax = fig.add_subplot(projection="3d")
+    tt = np.linspace(0.0, mission.duration_s, 300)
+    starts, ends = [], []
+    for i in ids:
+        pd = vehicle_trajectory(mission, i).position(tt)
+        ax.plot(pd[:, 0], pd[:, 1], pd[:, 2], "-", color=colours[i], label=f"vehicle {i}")
+        p = logs[i].pos_enu_m()
+        step = max(1, len(p) // 600)  # 0.02 s ticks: ~2 per dot of the dotted line
+        p = np.vstack([p[::step], p[-1:]])
+        ax.plot(p[:, 0], p[:, 1], p[:, 2], ":", color=colours[i], lw=2)
+        starts.append(pd[0])
+        ends.append(pd[-1])
+    s, e = np.array(starts), np.array(ends)
+    ax.scatter(s[:, 0], s[:, 1], s[:, 2], color="tab:blue", s=18, depthshade=False)
+    ax.scatter(e[:, 0], e[:, 1], e[:, 2], color="tab:red", s=18, depthshade=False)
+    ax.set_xlabel("east x (m)")
+    ax.set_ylabel("north y (m)")
+    ax.set_zlabel("up z (m)")
+    ax.set_title("Trajectories: desired (solid), flown (dotted)")
+    ax.legend(loc="upper left", fontsize=8)
+    fig.subplots_adjust(left=0.0, right=0.95, bottom=0.05, top=0.93)
+    return _save(fig, path)
+
+
+def prepare() -> None:
+    """Import what drawing needs (matplotlib's Figure, its Agg canvas and, through
+    matplotlib.projections, the 3d axes): the figure worker calls it while the flight runs."""
+    import matplotlib.backends.backend_agg  # noqa: F401
+    import matplotlib.figure  # noqa: F401

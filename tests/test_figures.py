@@ -1,0 +1,75 @@
+"""The report's figures (`agent.figures`): the five PNGs with their content, lines decimated
+without changing what is drawn, and `cpf simulate` returning only once its figure worker has
+drawn them (nothing drawn behind the user's back), or, with --no-figures, never importing
+matplotlib."""
+
+import json
+import multiprocessing
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agent.commands.simulate import simulate
+from agent.figures import decimated
+from protocol.mission import load_mission
+
+ROOT = Path(__file__).resolve().parents[1]
+FIVE = ROOT / "tests" / "missions" / "five.toml"
+NAMES = ("trajectories", "coordination_error", "gamma_dot", "path_following_error", "events")
+
+
+def png_size(path: Path) -> tuple[int, int]:
+    head = path.read_bytes()[:24]
+    assert head[:8] == b"\x89PNG\r\n\x1a\n", path
+    return struct.unpack(">II", head[16:24])
+
+
+def test_decimated_keeps_every_columns_extremes_in_order():
+    rng = np.random.default_rng(3)
+    t = np.sort(rng.uniform(0.0, 50.0, 20_000))
+    y = np.cumsum(rng.normal(size=t.size))
+    td, yd = decimated(t, y, columns=100)
+    assert td.size <= 2 * 100 + 2 and np.all(np.diff(td) >= 0)
+    assert (td[0], td[-1]) == (t[0], t[-1])
+    edges = np.linspace(t[0], t[-1], 101)
+    for a, b in zip(edges[:-1], edges[1:], strict=True):
+        inside, kept = (t >= a) & (t < b), (td >= a) & (td < b)
+        if inside.any():
+            assert yd[kept].max() == y[inside].max() and yd[kept].min() == y[inside].min()
+    short_t, short_y = t[:150], y[:150]
+    assert decimated(short_t, short_y, columns=100)[0] is short_t
+
+
+def test_simulate_returns_with_its_five_figures_drawn_and_no_worker_left(tmp_path):
+    summary = simulate(load_mission(FIVE), tmp_path)
+    assert summary["figures"] == [f"{n}.png" for n in NAMES]
+    assert multiprocessing.active_children() == []
+    sizes = {n: png_size(tmp_path / f"{n}.png") for n in NAMES}
+    assert sizes["trajectories"] == (880, 715)
+    assert sizes["coordination_error"] == sizes["gamma_dot"] == (880, 495)
+    assert sizes["events"][0] == 880
+    for n in NAMES:
+        assert (tmp_path / f"{n}.png").stat().st_size > 15_000, n
+    assert json.loads((tmp_path / "summary.json").read_text())["figures"] == summary["figures"]
+
+
+@pytest.mark.parametrize("figures", [False, True])
+def test_matplotlib_is_imported_only_by_the_figure_worker(tmp_path, figures):
+    """`cpf simulate` itself never imports matplotlib (the worker does, in its own process),
+    so --no-figures costs no matplotlib and a run with figures does not pay it twice."""
+    code = (
+        "import sys\nfrom agent.cli import main\n"
+        f"rc = main(['simulate', {str(FIVE)!r}, '--out', {str(tmp_path)!r}"
+        + ("" if figures else ", '--no-figures'") + "])\n"
+        "print(rc, 'matplotlib' in sys.modules)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120, cwd=ROOT)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().splitlines()[-1] == "0 False"
+    assert (tmp_path / "trajectories.png").is_file() == figures
+    assert ("cpf report" in done.stdout) != figures  # says how to draw them later
