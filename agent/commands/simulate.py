@@ -13,9 +13,11 @@ reach p_d,i(0) + offset_i at t = 0 flying at the desired velocity after the agen
 (the paper's mid-mission disturbance), or hovering there with `--start-at-rest` (the agent's
 run_up_accel_m_s2 = 0). `--airframe` names the vehicles' airframe (sim.airframe; default PX4's
 SIH quad) for either model.
-wall_time_s counts the flight only: not writing the logs, nor the figures (drawn from the same
-logs in memory by a worker process on the other core while this one writes the logs and the
-summary; the command waits for it).
+wall_time_s counts the flight only: not writing the logs, nor the figures (`agent.figures`,
+drawn from the same logs in memory by a worker process forked before the flight, which imports
+matplotlib on the other core meanwhile and draws while this one writes the logs and the
+summary; the command waits for it). `--no-figures` imports neither matplotlib nor
+multiprocessing; `cpf report MISSION DIR` draws the figures of such a run later.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 from pathlib import Path
 
 from agent.core.keepalive import (
@@ -229,65 +232,91 @@ def simulate(
     airframe: str | None = None,
     keepalive: KeepaliveSchedule | None = None,
 ) -> dict:
-    import multiprocessing
-
     from agent.headless_guidance import write_flight_logs
     from agent.report import TRUTH_FILE, truth_separation
 
     Path(out).mkdir(parents=True, exist_ok=True)
-    run, extra = _fly(mission, None, loss, delay_s, seed, start_moving, model, airframe, True,
-                      keepalive)  # fmt: skip
-    # The figures are drawn by a worker on the other core (after the flight, so as not to slow
-    # it), from the logs it is sent, while this process writes them and the summary.
-    painter, pipe = None, None
-    if figures:
-        pipe, theirs = multiprocessing.get_context("fork").Pipe()
-        painter = multiprocessing.get_context("fork").Process(
-            target=_painter, args=(theirs, mission, Path(out)), name="cpf-figures"
-        )
-        painter.start()
+    # The figure worker starts first, so that it imports matplotlib on the other core while
+    # this process flies; it draws from the logs it is sent while this one writes them and
+    # the summary, and this function returns only once it has drawn (or failed).
+    painter = _Painter(mission, Path(out)) if figures else None
     try:
-        if pipe is not None:
-            pipe.send(run.logs)
+        run, extra = _fly(mission, None, loss, delay_s, seed, start_moving, model, airframe,
+                          True, keepalive)  # fmt: skip
+        if painter is not None:
+            painter.draw(run.logs)
         write_flight_logs(Path(out), run.logs)
         truth = Path(out) / TRUTH_FILE
         if truth.is_file():
             extra = {**truth_separation(truth, mission), **extra}
         summary = _summary(mission, run, extra)
-        if pipe is not None:
-            drawn = pipe.recv()
+        if painter is not None:
+            drawn = painter.drawn()
             if isinstance(drawn, str):
                 raise ConfigError(f"--out {out}: could not draw the figures: {drawn}")
             summary["figures"] = drawn
     finally:
         if painter is not None:
-            if painter.is_alive() and pipe is not None and not pipe.closed:
-                try:
-                    pipe.send(None)  # something failed here: nothing to draw
-                except OSError:
-                    pass
-            painter.join(10.0)
-            if painter.is_alive():
-                painter.terminate()
-                painter.join()
+            painter.close()
     (Path(out) / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 
 
-def _painter(conn, mission: Mission, out: Path) -> None:
-    """The figure worker: matplotlib first, then the logs, then the names of what it drew."""
+class _Painter:
+    """The figure worker: a forked process that imports matplotlib at once (at nice 10), then
+    draws the logs it is sent (`draw`) and answers the names of what it drew, or why it could
+    not (`drawn`). `close` waits for it (or ends it after 10 s): it never outlives the
+    command."""
+
+    def __init__(self, mission: Mission, out: Path) -> None:
+        import importlib.util
+        import multiprocessing
+
+        if importlib.util.find_spec("matplotlib") is None:  # said before the flight, not after
+            raise ModuleNotFoundError("No module named 'matplotlib'", name="matplotlib")
+
+        ctx = multiprocessing.get_context("fork")
+        self.pipe, theirs = ctx.Pipe()
+        self.proc = ctx.Process(target=_paint, args=(theirs, mission, out), name="cpf-figures")
+        self.proc.start()
+        theirs.close()
+        self.sent = False
+
+    def draw(self, logs) -> None:
+        self.pipe.send(logs)
+        self.sent = True
+
+    def drawn(self) -> list[str] | str:
+        try:
+            return self.pipe.recv()
+        except EOFError:
+            return f"the figure worker exited (code {self.proc.exitcode})"
+
+    def close(self) -> None:
+        if self.proc.is_alive() and not self.sent:
+            try:
+                self.pipe.send(None)  # something failed here: nothing to draw
+            except OSError:
+                pass
+        self.pipe.close()
+        self.proc.join(10.0)
+        if self.proc.is_alive():
+            self.proc.terminate()
+            self.proc.join()
+
+
+def _paint(conn, mission: Mission, out: Path) -> None:
+    """The figure worker's body: matplotlib first, then the logs, then what it drew. At nice
+    10: where no core is free it yields to the flight, whose speed the summary reports."""
     try:
-        import matplotlib
+        os.nice(10)
+        from agent.figures import draw_figures, prepare
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot  # noqa: F401
-
-        from agent.report import draw_figures
-
+        prepare()
         logs = conn.recv()
         if logs is not None:
             conn.send([p.name for p in draw_figures(mission, logs, out)])
-    except (OSError, ValueError, RuntimeError, EOFError) as exc:
+    except (OSError, ValueError, RuntimeError, EOFError, ImportError) as exc:
         try:
             conn.send(f"{type(exc).__name__}: {exc}")
         except OSError:
@@ -352,5 +381,6 @@ def run(args: argparse.Namespace) -> int:
         f"{s['keepalives_sent']} ({100 * (s['keepalive_ratio'] or 0):.2f} %), "
         f"{s['realtime_factor']}x real time"
     )
-    print(f"wrote {args.out}/summary.json, flight-<id>.csv, *.png")
+    print(f"wrote {args.out}/summary.json, flight-<id>.csv" + (
+        ", *.png" if "figures" in s else f" (figures: cpf report {args.mission} {args.out})"))
     return 0
