@@ -38,9 +38,8 @@ def cpf_here(capsys):
 
 
 def test_demo_mission_is_what_its_spec_plans(tmp_path, cpf_here):
-    """Every field equal, the control points to 1e-6 m. The straight paths leave SLSQP a flat
-    minimum, so how OpenBLAS splits its sums moves its stopping point by ~2e-8 m (planned with
-    one thread, as conftest pins it: identical here; two threads: 2.2e-8 m apart)."""
+    """Every field equal, the control points to 1e-9 m (how OpenBLAS splits its sums, i.e. its
+    thread count, moves SLSQP's last digits: 1.8e-14 m between one thread and two)."""
     out = tmp_path / "demo.toml"
     proc = cpf_here("plan", str(ROOT / "configs/plans/demo.toml"), "--out", str(out))
     assert proc.returncode == 0, proc.stderr
@@ -48,7 +47,7 @@ def test_demo_mission_is_what_its_spec_plans(tmp_path, cpf_here):
     assert [v.id for v in planned.vehicles] == [v.id for v in shipped.vehicles]
     for mine, theirs in zip(planned.vehicles, shipped.vehicles, strict=True):
         gap = np.subtract(mine.control_points_enu_m, theirs.control_points_enu_m)
-        assert np.abs(gap).max() <= 1e-6, (mine.id, np.abs(gap).max())
+        assert np.abs(gap).max() <= 1e-9, (mine.id, np.abs(gap).max())
     same_points = tuple(
         replace(v, control_points_enu_m=theirs.control_points_enu_m)
         for v, theirs in zip(planned.vehicles, shipped.vehicles, strict=True)
