@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import threading
 from pathlib import Path
 
 from agent import logs
@@ -22,6 +23,8 @@ def fly_and_report(args: argparse.Namespace, mission, out: Path, plan: Plan, fly
     from agent.report import write_report
 
     record: dict = {}
+    if not args.no_figures:  # matplotlib imported while the vehicles fly, not after they land
+        threading.Thread(target=_prepare_figures, name="figures import", daemon=True).start()
     try:
         result = asyncio.run(fly(args, mission, out, plan, record))
     except ConfigError:
@@ -66,6 +69,15 @@ def fly_and_report(args: argparse.Namespace, mission, out: Path, plan: Plan, fly
     log.info(f"report in {out}")
     ok = all(codes.get(v) == 0 for v in mission.ids) and not result["interrupted"]
     return 0 if ok and all(o["completed"] for o in outcomes.values()) else 1
+
+
+def _prepare_figures() -> None:
+    try:
+        from agent.figures import prepare
+
+        prepare()
+    except ImportError:  # no matplotlib: the report says so when it draws
+        pass
 
 
 def _failed(args: argparse.Namespace, mission, out: Path, record: dict, why: str) -> int:
