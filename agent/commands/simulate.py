@@ -27,6 +27,7 @@ import dataclasses
 import json
 import math
 import os
+import signal
 from pathlib import Path
 
 from agent.core.keepalive import (
@@ -283,8 +284,11 @@ class _Painter:
         self.sent = False
 
     def draw(self, logs) -> None:
-        self.pipe.send(logs)
         self.sent = True
+        try:
+            self.pipe.send(logs)
+        except OSError:  # the worker is gone; `drawn` says why
+            pass
 
     def drawn(self) -> list[str] | str:
         try:
@@ -308,6 +312,7 @@ class _Painter:
 def _paint(conn, mission: Mission, out: Path) -> None:
     """The figure worker's body: matplotlib first, then the logs, then what it drew. At nice
     10: where no core is free it yields to the flight, whose speed the summary reports."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the command's: it ends the pipe
     try:
         os.nice(10)
         from agent.figures import draw_figures, prepare
