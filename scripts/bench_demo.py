@@ -1,6 +1,7 @@
-"""Where the demo's wall time goes: run `cpf fleet configs/missions/paper.toml --sim` (what
-scripts/demo runs) and print the breakdown from its run directory, or (`--dir DIR`) print the
-breakdown of a run already made.
+"""Where the demo's wall time goes: run `cpf fleet configs/missions/demo.toml --sim
+--start-in-s 2` (what scripts/demo runs; `--paper`: the paper's mission, as `scripts/demo
+--paper`) and print the breakdown from its run directory, or (`--dir DIR`) print the breakdown
+of a run already made.
 
 Phases come from the agents' event logs (`events-<id>.jsonl`: transitions with wall_s, the
 `land_command` record) and the fleet's own log (`logs/fleet.jsonl`: the START line):
@@ -13,7 +14,7 @@ Phases come from the agents' event logs (`events-<id>.jsonl`: transitions with w
                   land detector, auto-disarm)
     shutdown      the last DONE → the command's exit (processes stopped, summary, figures)
 
-Usage: scripts/bench-demo [--dir DIR] [-- cpf fleet args]
+Usage: scripts/bench-demo [--paper] [--dir DIR] [-- cpf fleet args]
 """
 
 from __future__ import annotations
@@ -27,7 +28,9 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-MISSION = ROOT / "configs" / "missions" / "paper.toml"
+MISSIONS = {"demo": ROOT / "configs" / "missions" / "demo.toml",
+            "paper": ROOT / "configs" / "missions" / "paper.toml"}
+START_IN_S = "2"  # as scripts/demo
 PHASES = ("CONNECT", "HEALTH", "ARM", "TAKEOFF", "STAGING", "READY", "COORDINATING",
           "ARRIVED", "LAND", "DONE")  # fmt: skip
 
@@ -94,6 +97,7 @@ def breakdown(out: Path, t0: float, t_end: float) -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dir", type=Path, help="a run directory already made (no new run)")
+    parser.add_argument("--paper", action="store_true", help="fly the paper's mission instead")
     parser.add_argument("--out", type=Path, help="where the new run goes (default: "
                         "runs/bench-demo-<UTC time>)")  # fmt: skip
     parser.add_argument("fleet_args", nargs="*", help="after --: more cpf fleet arguments")
@@ -108,8 +112,9 @@ def main() -> int:
         print(breakdown(args.dir, t0, t0 + float(summary["wall_time_s"])))
         return 0
     out = args.out or ROOT / "runs" / time.strftime("bench-demo-%Y%m%dT%H%M%SZ", time.gmtime())
-    argv = [sys.executable, "-m", "agent.cli", "fleet", str(MISSION), "--sim", "--out",
-            str(out), "--quiet", *args.fleet_args]  # fmt: skip
+    mission = MISSIONS["paper" if args.paper else "demo"]
+    argv = [sys.executable, "-m", "agent.cli", "fleet", str(mission), "--sim", "--out",
+            str(out), "--quiet", "--start-in-s", START_IN_S, *args.fleet_args]  # fmt: skip
     with open("/proc/loadavg") as f:
         load0 = " ".join(f.read().split()[:3])
     t0 = time.time()
