@@ -121,7 +121,8 @@ class FleetBus:
 
     def __init__(self, params: FleetParams, loss: float = 0.0, delay_s: float = 0.0,
                  seed: int = 0) -> None:  # fmt: skip
-        self.delivery = Delivery(loss, delay_s, seed)
+        # Without loss nothing is drawn: no generator (numpy.random's import is 10 ms of a run).
+        self.delivery = Delivery(loss, delay_s, seed) if loss or delay_s < 0.0 else None
         self.params, self.loss, self.delay_s = params, loss, delay_s
         self._out = [np.flatnonzero(params.send == j) for j in range(params.n)]
         self._routes: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # senders -> (edges, which)
@@ -147,7 +148,7 @@ class FleetBus:
         edges, which = self._routes[key]
         if edges.size == 0:
             return
-        if self.loss:
+        if self.delivery is not None:
             kept = self.delivery.kept(edges.size)
             self.lost += int(edges.size - kept.sum())
             edges, which = edges[kept], which[kept]
