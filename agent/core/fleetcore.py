@@ -4,8 +4,9 @@ Same law, same estimator, same trigger, same clamping at t_f, same believability
 same order of floating-point operations as `coordinator_step` (which stays the per-vehicle
 reference the agent flies, on floats): one tick of all N vehicles at a common mission time is a
 handful of numpy operations over (N,) and (N, 3) arrays instead of N Python calls. The closed
-form of the pace propagation is the one function `agent.core.pace._segment_step`, here given
-arrays. A property test holds both to 1e-12 on random missions (tests/test_fleetcore.py).
+form of the pace propagation is `agent.core.pace._segment_step`, given arrays (its flat-segment
+form inside one flat segment: `agent.core.fleetlanes`). A property test holds both to 1e-12 on
+random missions (tests/test_fleetcore.py).
 
 Vehicles are indexed 0..N−1 in `params.ids` order. The communication digraph is a list of E
 edges e = (recv[e] ← send[e]), grouped by receiver in id order and, per receiver, in the order
@@ -29,7 +30,6 @@ Public API (pure):
 
 from __future__ import annotations
 
-import bisect
 import dataclasses
 import math
 from collections import namedtuple
@@ -46,9 +46,10 @@ from agent.core.coordination import (
     threshold,
     vehicle_trajectory,
 )
+from agent.core.fleetlanes import Lanes, propagate_lanes
 from agent.core.keepalive import DEFAULT_KEEPALIVE, KeepaliveSchedule, schedule_for
-from agent.core.pace import PaceSchedule, _segment_step
-from agent.core.pacelanes import propagate_many, to_segment_start
+from agent.core.pace import PaceSchedule
+from agent.core.pacelanes import propagate_many
 from protocol.mission import Gains, Mission, Trigger
 
 
@@ -128,14 +129,18 @@ class FleetParams:
         a, b, k_pf, eta = (np.array(x) for x in (g.a, g.b, g.k_pf, g.eta)) if per is None \
             else per[:4]  # fmt: skip
         lanes = b if per is None else np.concatenate([b, b[self.recv], b])  # receiver's b
+        fixed = b if per is None else lanes[self.n :]
         zeros, no = np.zeros(self.recv.size + self.n), np.zeros(self.n, bool)
         zeros.flags.writeable = no.flags.writeable = False  # shared by every tick
-        return _Consts(a, b, k_pf, eta, lanes, np.array(self.t_f_s), zeros, no, np.array(0.0))
+        return _Consts(a, b, k_pf, eta, lanes, np.array(self.t_f_s), zeros, no, np.array(0.0),
+                       fixed, -a, -b, -fixed)  # fmt: skip
 
 
 # a, b, k_pf, eta: 0-d, or (N,) in a batch of fleets; b_lanes: b of each propagation lane (own,
-# held samples, own transmissions); t_f_s, zero: 0-d; zeros: (E + N,); no: (N,) False.
-_Consts = namedtuple("_Consts", "a b k_pf eta b_lanes t_f_s zeros no zero")
+# held samples, own transmissions), b_fixed of the fixed lanes (the last two); t_f_s, zero: 0-d;
+# zeros: (E + N,); no: (N,) False; neg_*: −a, −b, −b_fixed.
+_Consts = namedtuple("_Consts", "a b k_pf eta b_lanes t_f_s zeros no zero b_fixed neg_a neg_b "
+                                "neg_b_fixed")
 
 
 @dataclass(frozen=True)
@@ -174,8 +179,8 @@ class FleetState(NamedTuple):  # a tuple: built every tick, cheaply
     misses_seen: np.ndarray  # (N,) int, cumulative
     ka_check_t_s: float  # no keepalive is due before this (KeepaliveSchedule.earliest_due_t_s)
     # The held samples' and own last transmissions' (γ, γ̇, t) side by side, the propagation's
-    # fixed lanes, and the earliest and latest t; None: to be gathered from the fields above.
-    lanes: tuple | None = None
+    # fixed lanes (agent.core.fleetlanes); None: to be gathered from the fields above.
+    lanes: Lanes | None = None
 
 
 class FleetTick(NamedTuple):
@@ -259,36 +264,6 @@ def _clamped(params: FleetParams, g: np.ndarray, gd: np.ndarray):
     return np.where(done, t_f, g), np.where(done, 0.0, gd)
 
 
-def _fixed_lanes(params: FleetParams, held: tuple, own: tuple, k: int) -> tuple:
-    """The propagation's fixed lanes, (x, v, t, min t, max t, k): each held sample and each own
-    last transmission ((t, γ, γ̇) arrays each), moved on to pace segment k's start if older."""
-    x, v, t = (np.concatenate([held[c], own[c]]) for c in (1, 2, 0))
-    b = params._consts.b_lanes
-    x, v, t = to_segment_start(params.pace, b if np.ndim(b) == 0 else b[params.n :], x, v, t, k)
-    return x, v, t, float(t.min()), float(t.max()), k
-
-
-def _propagate(params: FleetParams, state: FleetState, lanes: tuple | None, held: list,
-               t_s: float):  # fmt: skip
-    """(x, v) of `propagate_many` of own (γ, γ̇) under the held u, then the fixed lanes, to
-    t_s, and the fixed lanes: its one pass inlined when every lane is in t_s's segment."""
-    pace, n = params.pace, params.n
-    c = params._consts
-    k = bisect.bisect_left(pace._starts, t_s) - 1
-    if lanes is None or lanes[5] != k:
-        lanes = _fixed_lanes(params, (held[0], held[2], held[3]), state[6:9], k)
-    x_fix, v_fix, t_fix, t_lo, t_hi, _ = lanes
-    x0 = np.concatenate([state.gamma, x_fix])
-    v0 = np.concatenate([state.gamma_dot, v_fix])
-    seg = pace._segs[k]
-    if seg.slope == 0.0 and seg.t0_s <= min(state.t_s, t_lo) and max(state.t_s, t_hi) <= t_s:
-        tau = np.concatenate([np.full(n, t_s - state.t_s), t_s - t_fix])
-        r0 = seg.rate0 + np.concatenate([state.u / c.b, c.zeros])
-        return (*_segment_step(x0, v0, r0, c.zero, c.b_lanes, tau, np.exp), lanes)
-    return (*propagate_many(pace, c.b_lanes, x0, v0, np.concatenate([np.full(n, state.t_s), t_fix]),
-                            t_s, np.concatenate([state.u, c.zeros])), lanes)  # fmt: skip
-
-
 def fleet_step(
     params: FleetParams,
     state: FleetState,
@@ -303,7 +278,7 @@ def fleet_step(
         raise ValueError(f"coordinator time went backwards: {t_s} < {state.t_s}")
     consts = params._consts
     t_f = consts.t_f_s
-    a, b, k_pf, eta = consts.a, consts.b, consts.k_pf, consts.eta  # 0-d, or (N,) per vehicle
+    b, k_pf, eta = consts.b, consts.k_pf, consts.eta  # 0-d, or (N,) per vehicle
     if received is None:  # the common tick
         held, stale, bad = list(state[9:13]), state.ignored_stale, state.ignored_malformed
     else:
@@ -311,19 +286,17 @@ def fleet_step(
     # One propagation for all: own (γ, γ̇) under the held u, each held sample and each own last
     # transmission (the self-estimator), each from its own time to t_s.
     n, e = params.n, params.recv.size
-    x, v, lanes = _propagate(params, state, state.lanes if held[0] is state.held_t_s else None,
-                             held, t_s)  # fmt: skip
-    g, gd = x[:n], v[:n]
-    if _any(x >= t_f) or _any(state.arrived):  # else nothing below is clamped or held
+    g, gd, x, v, lanes = propagate_lanes(
+        params, state, state.lanes if held[0] is state.held_t_s else None, held, t_s)
+    if _any(g >= t_f) or _any(x >= t_f) or _any(state.arrived):  # else none clamped or held
         arrived = state.arrived | (g >= t_f)
         some = _any(arrived)
         gamma = np.where(arrived, t_f, g) if some else g
         gamma_dot = np.where(arrived, 0.0, gd) if some else gd
-        gh, gdh = _clamped(params, x[n : n + e], v[n : n + e])
-        own_hat = _clamped(params, x[n + e :], v[n + e :])[0]
+        x, v = _clamped(params, x, v)
     else:
         arrived, some, gamma, gamma_dot = state.arrived, False, g, gd
-        gh, gdh, own_hat = x[n : n + e], v[n : n + e], x[n + e :]
+    gh, gdh, own_hat = x[:e], v[:e], x[e:]
     if params.per_vehicle is None:
         h = threshold(params.trigger, t_s)
     else:
@@ -354,8 +327,8 @@ def fleet_step(
     speed = np.sqrt(einsum("nd,nd->n", pd_dot, pd_dot))
     alpha = k_pf * einsum("nd,nd->n", pd_dot, e_pf) / (speed + eta)
     gamma_dot_d = params.pace.rate(t_s)
-    u = -a * coupling + alpha
-    gamma_ddot = -b * (gamma_dot - gamma_dot_d) + u
+    u = consts.neg_a * coupling + alpha
+    gamma_ddot = consts.neg_b * (gamma_dot - gamma_dot_d) + u
     if some:
         u, gamma_ddot = np.where(arrived, 0.0, u), np.where(arrived, 0.0, gamma_ddot)
 
@@ -390,7 +363,7 @@ def fleet_step(
     new_state = FleetState(
         t_s, gamma, gamma_dot, u, arrived, seq,
         *own, *held, stale, bad, ka_t, ka_seq, loss_seen, misses, ka_check,  # type: ignore[call-arg, arg-type]
-        None if fired or held[0] is not state.held_t_s else lanes,
+        None if fired else lanes,  # built from this tick's held samples: valid unless it fired
     )  # fmt: skip
     tick = FleetTick(
         t_s, gamma, gamma_dot, gamma_ddot, gamma_dot_d, alpha, e_pf,

@@ -1,0 +1,83 @@
+"""The vectorised fleet's estimator lanes (`agent.core.fleetcore`) carried to each tick.
+
+Every tick propagates, from its own time to t_s, each vehicle's own (γ, γ̇) under its held u
+and the *fixed lanes*: each held sample (one per edge) and each vehicle's own last transmission
+(its self-estimator), under u = 0. The fixed lanes change only at an event or a delivery, so
+they are gathered once per change (`fixed_lanes`), with what their closed form needs that does
+not depend on t_s.
+
+Inside one flat pace segment (slope 0: every segment of a step schedule) the closed form of
+`agent.core.pace._segment_step` reduces to
+    x1 = x + r0·τ + c·(1 − e^(−bτ))/b,   v1 = r0 + c·e^(−bτ),   c = v − r0
+bit for bit: its slope terms are +0.0 there, and adding or subtracting +0.0 changes only a
+−0.0, which no lane's r0·τ or γ̇ − r0 can be (γ̇_d > 0, τ ≥ 0). Elsewhere (a ramp, a lane from
+before the segment or stamped in the future) `propagate_many` runs every lane.
+
+Public API (pure):
+    Lanes (x, v, t_s, t_lo, t_hi, k, flat)
+    fixed_lanes(params, held (t, γ, γ̇), own (t, γ, γ̇), k) -> Lanes
+    propagate_lanes(params, state, lanes | None, held, t_s) -> (γ, γ̇, x, v, lanes): own lanes
+        and fixed lanes at t_s
+"""
+
+from __future__ import annotations
+
+import bisect
+from typing import TYPE_CHECKING, NamedTuple
+
+import numpy as np
+
+from agent.core.pacelanes import propagate_many, to_segment_start
+
+if TYPE_CHECKING:
+    from agent.core.fleetcore import FleetParams, FleetState
+
+
+class Lanes(NamedTuple):
+    x: np.ndarray  # (E + N,) γ of each held sample, then of each own last transmission
+    v: np.ndarray
+    t_s: np.ndarray  # moved on to pace segment k's start if older
+    t_lo: float
+    t_hi: float
+    k: int  # the pace segment they were gathered for
+    flat: tuple | None  # segment k is flat: (its rate r0, c = v − r0); None: it ramps
+
+
+def fixed_lanes(params: FleetParams, held: tuple, own: tuple, k: int) -> Lanes:
+    """The fixed lanes ((t, γ, γ̇) arrays each of the held samples and own transmissions),
+    moved on to pace segment k's start if older."""
+    x, v, t = (np.concatenate([held[c], own[c]]) for c in (1, 2, 0))
+    c = params._consts
+    x, v, t = to_segment_start(params.pace, c.b_fixed, x, v, t, k)
+    seg = params.pace._segs[k]
+    flat = (seg.rate0, v - seg.rate0) if seg.slope == 0.0 else None
+    return Lanes(x, v, t, float(t.min()), float(t.max()), k, flat)
+
+
+def propagate_lanes(params: FleetParams, state: FleetState, lanes: Lanes | None, held: list,
+                    t_s: float):  # fmt: skip
+    """(γ, γ̇) of every vehicle, and (x, v) of every fixed lane, at t_s (`propagate_many` of
+    all lanes; the flat segment's form when it applies), and the fixed lanes."""
+    pace, c = params.pace, params._consts
+    k = bisect.bisect_left(pace._starts, t_s) - 1
+    if lanes is None or lanes.k != k:
+        lanes = fixed_lanes(params, (held[0], held[2], held[3]), state[6:9], k)
+    t0 = state.t_s
+    if lanes.flat is not None and pace._segs[k].t0_s <= min(t0, lanes.t_lo) \
+            and lanes.t_hi <= t_s:  # fmt: skip
+        r, cf = lanes.flat
+        tau = t_s - t0
+        r0 = r + state.u / c.b
+        decay = np.exp(c.neg_b * tau)
+        cc = state.gamma_dot - r0
+        g = state.gamma + r0 * tau + cc * (1.0 - decay) / c.b
+        gd = r0 + cc * decay
+        tf = t_s - lanes.t_s
+        df = np.exp(c.neg_b_fixed * tf)
+        return (g, gd, lanes.x + r * tf + cf * (1.0 - df) / c.b_fixed, r + cf * df, lanes)
+    n = params.n
+    x, v = propagate_many(pace, c.b_lanes, np.concatenate([state.gamma, lanes.x]),
+                          np.concatenate([state.gamma_dot, lanes.v]),
+                          np.concatenate([np.full(n, t0), lanes.t_s]), t_s,
+                          np.concatenate([state.u, c.zeros]))  # fmt: skip
+    return x[:n], v[:n], x[n:], v[n:], lanes
