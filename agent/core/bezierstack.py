@@ -78,7 +78,7 @@ class BezierStack:
         zero, one, t_f = self._consts
         tau = np.minimum(np.maximum(np.asarray(t_s, float) / t_f, zero), one)
         powers = (np.concatenate([tau, one - tau]).reshape(2, 1, -1) ** self._powers)
-        both = powers.reshape(-1, self.n)[self._pick]  # (2K, N): τ^k, then (1 − τ)^(d − k)
+        both = powers.reshape(-1, self.n).take(self._pick, 0)  # (2K, N): τ^k, (1 − τ)^(d − k)
         k = len(self._binom)
         out = einsum("kn,nkqd->qnd", self._binom * both[:k] * both[k:], self._blocks)
         return out[0], out[1], out[2]
