@@ -165,9 +165,14 @@ class PointMass:
         """(the limited acceleration, whether it was limited per vehicle; None: none was)."""
         top = self.p.acc_max_up_m_s2
         xy = np.hypot(a[..., 0], a[..., 1])
+        az = a[..., 2]
+        # Flying near top speed, the command is often near the tilt limit but within it: two
+        # reductions say so (every vehicle within both limits) before the per-vehicle flags.
+        if _max(xy, None) <= self._acc_xy_max and _max(np.abs(az), None) <= top:
+            return a, None
         over = xy > self._acc_xy_max
-        saturated = over | (np.abs(a[..., 2]) > top)
-        if not saturated.any():
+        saturated = over | (np.abs(az) > top)
+        if not saturated.any():  # NaN somewhere: nothing to limit, as before
             return a, None
         out = a.copy()
         out[..., :2] *= np.where(over, self._acc_xy_max / np.where(over, xy, 1.0), 1.0)[..., None]
