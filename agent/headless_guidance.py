@@ -187,25 +187,31 @@ class FleetGuidance:
     def table(self) -> tuple[np.ndarray, np.ndarray]:
         """The log rows of every tick so far: (K, N, columns) and γ̂ per edge (K, E)."""
         rows, n = self._rows, self.params.n
-        out = np.zeros((len(rows), n, _N_BASE + len(LOG_EXTRA_COLUMNS)))
+        k = len(rows)
+        out = np.zeros((k, n, _N_BASE + len(LOG_EXTRA_COLUMNS)))
         if not rows:
             return out, np.zeros((0, self.params.recv.size))
-        ticks = [r[0] for r in rows]
+        per_row = list(zip(*rows, strict=True))  # each element of the rows over the ticks
+        per_tick = dict(zip(FleetTick._fields, zip(*per_row[0], strict=True), strict=True))
+
+        def ticks(arrays, shape=()):  # (K, N, *shape) from K arrays of (N, *shape)
+            return np.concatenate(arrays).reshape(k, n, *shape)
+
         for col, name in ((0, "t_s"), (4, "gamma_dot_d"), (19, "h")):
-            v = np.array([getattr(t, name) for t in ticks], dtype=float)
+            v = np.array(per_tick[name], dtype=float)
             out[:, :, col] = v[:, None] if v.ndim == 1 else v
         for col, name in ((1, "gamma"), (2, "gamma_dot"), (3, "gamma_ddot"), (18, "alpha"),
                           (20, "self_error"), (21, "fire"), (22, "arrived")):  # fmt: skip
-            out[:, :, col] = np.array([getattr(t, name) for t in ticks])
+            out[:, :, col] = ticks(per_tick[name])
         out[0, :, 21] = 1.0  # the first tick sends every vehicle's initial sample
-        for col, k in ((5, 1), (23, 7), (25, 8),
+        for col, r in ((5, 1), (23, 7), (25, 8),
                        (_N_BASE + LOG_EXTRA_COLUMNS.index(KEEPALIVE_COLUMN), 9)):  # fmt: skip
-            out[:, :, col] = np.array([r[k] for r in rows])
-        for at, k in ((6, 2), (9, 3), (12, 4), (15, 5), (29, 6), (32, 2)):  # (N, 3) each
-            out[:, :, at : at + 3] = np.array([r[k] for r in rows])
-        out[:, :, 28] = np.arange(1, len(rows) + 1)[:, None]  # setpoints (rx_dropped, late_ticks,
+            out[:, :, col] = ticks(per_row[r])
+        for at, r in ((6, 2), (9, 3), (12, 4), (15, 5), (29, 6), (32, 2)):  # (N, 3) each
+            out[:, :, at : at + 3] = ticks(per_row[r], (3,))
+        out[:, :, 28] = np.arange(1, k + 1)[:, None]  # setpoints (rx_dropped, late_ticks,
         # telemetry_age_s stay 0)
-        return out, np.array([t.gamma_hat for t in ticks]).reshape(len(rows), -1)
+        return out, np.concatenate(per_tick["gamma_hat"]).reshape(k, -1)
 
 
 def fleet_tables(mission: Mission, params: FleetParams, mats: np.ndarray,
