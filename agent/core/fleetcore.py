@@ -46,10 +46,10 @@ from agent.core.coordination import (
     threshold,
     vehicle_trajectory,
 )
-from agent.core.fleetlanes import Lanes, propagate_lanes
+from agent.core.fleetlanes import Lanes, propagate_fixed, propagate_lanes
 from agent.core.keepalive import DEFAULT_KEEPALIVE, KeepaliveSchedule, schedule_for
 from agent.core.pace import PaceSchedule
-from agent.core.pacelanes import propagate_many
+from agent.core.pacelanes import propagate_many as propagate_many  # re-exported (Public API)
 from protocol.mission import Gains, Mission, Trigger
 
 
@@ -227,17 +227,26 @@ def _receive(params: FleetParams, state: FleetState, rx: Received | None, t_s: f
     if rx is None or len(rx) == 0:  # states are never changed in place: share the arrays
         return held, stale, bad
     held = [a.copy() for a in held]
-    stale, bad = stale.copy(), bad.copy()
     t, g, gd = rx.t_s, rx.gamma, rx.gamma_dot
-    with np.errstate(invalid="ignore"):
-        ok = np.isfinite(t) & np.isfinite(g) & np.isfinite(gd)
-        ok &= (t <= t_s + MAX_CLOCK_SKEW_S) & (t >= -MAX_CLOCK_SKEW_S)
-        ok &= (g >= -params.t_f_s) & (g <= 2.0 * params.t_f_s) & (np.abs(gd) <= MAX_GAMMA_DOT)
-    bad += np.bincount(params.recv[rx.edge[~ok]], minlength=params.n)
+    # Believable (each range is False for NaN and ±inf, so finite too).
+    ok = (t <= t_s + MAX_CLOCK_SKEW_S) & (t >= -MAX_CLOCK_SKEW_S) & (g >= -params.t_f_s) \
+        & (g <= 2.0 * params.t_f_s) & (np.abs(gd) <= MAX_GAMMA_DOT)  # fmt: skip
+    edges = rx.edge.tolist()
+    if False not in ok.tolist() and len(set(edges)) == len(edges):  # the usual delivery
+        e, seq = rx.edge, rx.seq
+        newer = (t > held[0][e]) | ((t == held[0][e]) & (held[1][e] < 0))
+        if False in newer.tolist():
+            stale = stale + np.bincount(params.recv[e[~newer]], minlength=params.n)
+            e, t, seq, g, gd = e[newer], t[newer], seq[newer], g[newer], gd[newer]
+        for a, src in zip(held, (t, seq, g, gd), strict=True):
+            a[e] = src
+        return held, stale, bad
+    stale = stale.copy()
+    bad = bad + np.bincount(params.recv[rx.edge[~ok]], minlength=params.n)
     rest = np.flatnonzero(ok)
     while rest.size:  # one sample per edge per round, in delivery order
         edges = rx.edge[rest].tolist()
-        if len(set(edges)) == len(edges):  # the usual case: one round
+        if len(set(edges)) == len(edges):
             now, rest = rest, rest[:0]
         else:
             _, first = np.unique(rx.edge[rest], return_index=True)
@@ -307,9 +316,9 @@ def fleet_step(
         ch = np.flatnonzero((held[0] != state.held_t_s) | (held[1] != state.held_seq))
         if ch.size:
             rc = params.recv[ch]
-            xo, vo = propagate_many(params.pace, b if np.ndim(b) == 0 else np.asarray(b)[rc],
-                                    state.held_gamma[ch], state.held_gamma_dot[ch],
-                                    state.held_t_s[ch], t_s)  # fmt: skip
+            xo, vo = propagate_fixed(params, b if np.ndim(b) == 0 else np.asarray(b)[rc],
+                                     state.held_gamma[ch], state.held_gamma_dot[ch],
+                                     state.held_t_s[ch], t_s)  # fmt: skip
             jump = np.abs(gh[ch] - _clamped(params, xo, vo)[0])
             miss = params.keepalive.missed(jump, h if np.ndim(h) == 0 else np.asarray(h)[rc], rc)
             if miss.any():

@@ -18,6 +18,7 @@ Public API (pure):
     fixed_lanes(params, held (t, γ, γ̇), own (t, γ, γ̇), k) -> Lanes
     propagate_lanes(params, state, lanes | None, held, t_s) -> (γ, γ̇, x, v, lanes): own lanes
         and fixed lanes at t_s
+    propagate_fixed(params, b, x, v, t, t_s) -> (x, v): `propagate_many` of lanes under u = 0
 """
 
 from __future__ import annotations
@@ -51,7 +52,22 @@ def fixed_lanes(params: FleetParams, held: tuple, own: tuple, k: int) -> Lanes:
     x, v, t = to_segment_start(params.pace, c.b_fixed, x, v, t, k)
     seg = params.pace._segs[k]
     flat = (seg.rate0, v - seg.rate0) if seg.slope == 0.0 else None
-    return Lanes(x, v, t, float(t.min()), float(t.max()), k, flat)
+    ts = t.tolist()
+    return Lanes(x, v, t, min(ts), max(ts), k, flat)
+
+
+def propagate_fixed(params: FleetParams, b, x: np.ndarray, v: np.ndarray, t: np.ndarray,
+                    t_s: float):  # fmt: skip
+    """`propagate_many(params.pace, b, x, v, t, t_s)` (u = 0), by the flat segment's form
+    when every lane lies in t_s's segment and it is flat."""
+    pace = params.pace
+    seg = pace._segs[bisect.bisect_left(pace._starts, t_s) - 1]
+    ts = t.tolist()
+    if ts and seg.slope == 0.0 and seg.t0_s <= min(ts) and max(ts) <= t_s:
+        r, tau = seg.rate0, t_s - t
+        decay, c = np.exp(-b * tau), v - r
+        return x + r * tau + c * (1.0 - decay) / b, r + c * decay
+    return propagate_many(pace, b, x, v, t, t_s)
 
 
 def propagate_lanes(params: FleetParams, state: FleetState, lanes: Lanes | None, held: list,
