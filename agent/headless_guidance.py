@@ -89,6 +89,7 @@ class FleetGuidance:
         self.tx = np.zeros(n)
         self.keepalives = np.zeros(n)
         self.setpoints = 0
+        self._pf_steps: dict[float, np.ndarray] = {}  # the integral's gain·dt per dt
         self._rows: list[tuple] = []  # per tick, the arrays of its log rows (`table`)
 
     def run_up(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -131,12 +132,14 @@ class FleetGuidance:
         if tu.pf_integral_per_s <= 0:
             return
         on = tick.e_pf_m < tu.pf_integral_band_m
-        if True in tick.arrived.tolist():
+        if tick.any_arrived:
             on &= ~tick.arrived
         every = False not in on.tolist()
         if not (every or True in on.tolist()):
             return
-        step = np.array(tu.pf_integral_per_s * dt_s)  # 0-d: numpy's fast scalar
+        step = self._pf_steps.get(dt_s)
+        if step is None:  # 0-d: numpy's fast scalar
+            step = self._pf_steps[dt_s] = np.array(tu.pf_integral_per_s * dt_s)
         c = self.correction - step * tick.e_pf_enu_m if every \
             else self.correction[on] - step * tick.e_pf_enu_m[on]  # fmt: skip
         norm = _norm(c)
@@ -154,16 +157,16 @@ class FleetGuidance:
         p = self.params
         if inbox is not None:
             self.rx = self.rx + np.bincount(p.recv[inbox.edge], minlength=p.n)
-        fired = first or True in tick.fire.tolist()
+        fired = first or tick.fired
         if fired:
             self.tx = self.tx + tick.fire + (1 if first else 0)
-        if True in tick.keepalive.tolist():
+        if tick.sent_keepalive:
             self.keepalives = self.keepalives + tick.keepalive
         pace_before, self.gamma_dot = self.gamma_dot, tick.gamma_dot
         self._pf_integral(tick, 0.0 if first else dt_s)
         sp_pos, sp_vel, sp_acc = tick.sp_pos_enu_m, tick.sp_vel_enu_m_s, tick.sp_acc_enu_m_s2
         e_pf_m, corr = tick.e_pf_m, self.correction
-        if True in tick.arrived.tolist():
+        if tick.any_arrived:
             self._arrive(tick, pace_before)
             b = tick.arrived
             tau = tick.t_s - self.brake_t0_s[b]

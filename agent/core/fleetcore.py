@@ -206,6 +206,9 @@ class FleetTick(NamedTuple):
     ignored_malformed: np.ndarray
     keepalive: np.ndarray  # bool: repeat (ka_seq, own_t_s, own_gamma, own_gamma_dot) now
     misses_seen: np.ndarray
+    fired: bool = False  # fire.any(), keepalive.any(), arrived.any()
+    sent_keepalive: bool = False
+    any_arrived: bool = False
 
 
 def fleet_start(params: FleetParams, t_s: float) -> FleetState:
@@ -297,7 +300,7 @@ def fleet_step(
     n, e = params.n, params.recv.size
     g, gd, x, v, lanes = propagate_lanes(
         params, state, state.lanes if held[0] is state.held_t_s else None, held, t_s)
-    if _any(g >= t_f) or _any(x >= t_f) or _any(state.arrived):  # else none clamped or held
+    if _any(state.arrived) or _any(g >= t_f) or _any(x >= t_f):  # else none clamped or held
         arrived = state.arrived | (g >= t_f)
         some = _any(arrived)
         gamma = np.where(arrived, t_f, g) if some else g
@@ -377,6 +380,6 @@ def fleet_step(
     tick = FleetTick(
         t_s, gamma, gamma_dot, gamma_ddot, gamma_dot_d, alpha, e_pf,
         np.sqrt(einsum("nd,nd->n", e_pf, e_pf)), h, self_error, fire, seq, pd, vel, acc,
-        gh, gdh, arrived, stale, bad, ka, misses,
+        gh, gdh, arrived, stale, bad, ka, misses, fired, sent_ka, some,
     )  # fmt: skip
     return new_state, tick
