@@ -180,6 +180,7 @@ class _Models:
     def __init__(self, model: VehicleModel, start_enu_m: np.ndarray) -> None:
         self.model = model
         self.vectorised = bool(getattr(model, "vectorised", False))
+        self._step = getattr(model, "step_arrays", None)  # the setpoint as three arrays
         zero = np.zeros_like(start_enu_m)
         if self.vectorised:
             self.states = model.initial_state(start_enu_m, zero)
@@ -195,7 +196,8 @@ class _Models:
 
     def step(self, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, dt_s: float) -> None:
         if self.vectorised:
-            self.states = self.model.step(self.states, _Setpoints(pos, vel, acc), dt_s)
+            self.states = self._step(self.states, pos, vel, acc, dt_s) if self._step \
+                else self.model.step(self.states, _Setpoints(pos, vel, acc), dt_s)  # fmt: skip
             return
         self.states = [self.model.step(s, Setpoint(pos[n], vel[n], acc[n]), dt_s)
                        for n, s in enumerate(self.states)]  # fmt: skip
@@ -266,7 +268,7 @@ def run_batch(
             state = fleet_start(params, t)
         pos = models.position_enu_m()
         state, tick = fleet_step(params, state, t, pos, inbox)
-        if first or True in tick.fire.tolist() or True in tick.keepalive.tolist():
+        if first or tick.fired or tick.sent_keepalive:
             for r, (net, sl) in enumerate(zip(nets, guide.runs, strict=True)):
                 if ends[r] is None:  # a run that has ended (its last row written) sends no more
                     _publish(net, tick, state, sl, t, first, fleets[r])

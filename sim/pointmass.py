@@ -36,6 +36,7 @@ from sim.params import quad_params_for
 
 G_M_S2 = 9.80665
 _max = np.maximum.reduce  # ndarray.max without its Python wrapper
+_new, _set = object.__new__, object.__setattr__
 
 
 class EnuSetpoint(Protocol):
@@ -125,6 +126,7 @@ class PointMass:
                                         0.999 * min(p.vel_max_up_m_s, p.vel_max_down_m_s)])
         self._acc_inside = 0.999 * min(self._acc_xy_max / math.sqrt(2.0), p.acc_max_up_m_s2)
         self._tiled: dict = {}
+        self._substeps = p.substeps
 
     def _consts(self, shape: tuple, dt_s: float) -> tuple:
         """step's constants as arrays of the state's shape and 0-d arrays (numpy multiplies
@@ -181,13 +183,18 @@ class PointMass:
 
     def step(self, state: PointMassState, setpoint: EnuSetpoint, dt_s: float) -> PointMassState:
         """One control period; the arrays may be (3,) for one vehicle or (N, 3) for a fleet."""
+        return self.step_arrays(state, np.asarray(setpoint.pos_enu_m),
+                                np.asarray(setpoint.vel_enu_m_s),
+                                np.asarray(setpoint.acc_enu_m_s2), dt_s)  # fmt: skip
+
+    def step_arrays(self, state: PointMassState, sp_pos: np.ndarray, sp_vel: np.ndarray,
+                    sp_acc: np.ndarray, dt_s: float) -> PointMassState:  # fmt: skip
+        """`step` given the setpoint's three arrays (the headless fleet's every tick)."""
         pos, vel = state.pos_enu_m, state.vel_enu_m_s
         acc, vi = state.acc_enu_m_s2, state.vel_int_m_s
         k_pos, k_vel, k_int, inv, h, keep, drag = self._consts(pos.shape, dt_s)
         acc_inside = self._acc_inside
-        sp_pos, sp_vel = np.asarray(setpoint.pos_enu_m), np.asarray(setpoint.vel_enu_m_s)
-        sp_acc = np.asarray(setpoint.acc_enu_m_s2)
-        for _ in range(self.p.substeps):
+        for _ in range(self._substeps):
             vel_sp = sp_vel + k_pos * (sp_pos - pos)
             inside = _max(np.abs(vel_sp * inv), None) <= 1.0  # the boxes: see __init__
             err = (vel_sp if inside else self._limit_vel(vel_sp)) - vel
@@ -200,4 +207,7 @@ class PointMass:
             acc = acc_cmd + (acc - acc_cmd) * keep
             vel = vel + (acc - drag * vel) * h
             pos = pos + vel * h
-        return PointMassState(pos, vel, acc, vi)
+        s = _new(PointMassState)  # PointMassState(...) without four object.__setattr__ calls
+        _set(s, "__dict__", {"pos_enu_m": pos, "vel_enu_m_s": vel, "acc_enu_m_s2": acc,
+                             "vel_int_m_s": vi})  # fmt: skip
+        return s
