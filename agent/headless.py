@@ -261,8 +261,11 @@ def run_batch(
     state: FleetState | None = None
     while k <= k_max:
         t = k * dt
-        got = [(r, net.deliver(t)) for r, net in enumerate(nets)]  # before anyone steps
-        inbox = _merge([(rx, edge0[r]) for r, rx in got if rx is not None])
+        if len(nets) == 1:  # before anyone steps
+            inbox = nets[0].deliver(t)
+        else:
+            got = [(r, net.deliver(t)) for r, net in enumerate(nets)]
+            inbox = _merge([(rx, edge0[r]) for r, rx in got if rx is not None])
         first = state is None
         if state is None:
             state = fleet_start(params, t)
