@@ -41,6 +41,9 @@ KEEPALIVE_COLUMN = "tx_keepalives"
 LOG_EXTRA_COLUMNS = EXTRA_COLUMNS  # the agent's columns, tx_keepalives last
 
 
+_max = np.maximum.reduce  # ndarray.max without its Python wrapper
+
+
 def _norm(v: np.ndarray) -> np.ndarray:
     return np.sqrt(einsum("nd,nd->n", v, v))
 
@@ -90,6 +93,7 @@ class FleetGuidance:
         self.keepalives = np.zeros(n)
         self.setpoints = 0
         self._pf_steps: dict[float, np.ndarray] = {}  # the integral's gain·dt per dt
+        self._corr_bound = 0.0  # ≥ every vehicle's ‖correction‖
         self._rows: list[tuple] = []  # per tick, the arrays of its log rows (`table`)
 
     def run_up(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -142,10 +146,20 @@ class FleetGuidance:
             step = self._pf_steps[dt_s] = np.array(tu.pf_integral_per_s * dt_s)
         c = self.correction - step * tick.e_pf_enu_m if every \
             else self.correction[on] - step * tick.e_pf_enu_m[on]  # fmt: skip
-        norm = _norm(c)
-        big = norm > tu.pf_integral_max_m
-        if True in big.tolist():
-            c[big] = c[big] * (tu.pf_integral_max_m / norm[big])[:, None]
+        # ‖c‖ <= ‖correction‖ + gain·dt·‖e_PF‖ < bound + gain·dt·band: the norms are needed
+        # only when that may reach the clamp (rounding well inside the 0.1 % margin).
+        top_m = tu.pf_integral_max_m
+        bound = self._corr_bound + float(step) * tu.pf_integral_band_m * (1.0 + 1e-9)
+        if bound < 0.999 * top_m:
+            self._corr_bound = bound
+        else:
+            norm = _norm(c)
+            big = norm > top_m
+            if True in big.tolist():
+                c[big] = c[big] * (top_m / norm[big])[:, None]
+                norm = np.minimum(norm, top_m)  # the clamped ones' norm, to rounding
+            most = float(_max(norm, None)) * (1.0 + 1e-9)
+            self._corr_bound = most if every else max(most, self._corr_bound)
         if not every:
             c, part = self.correction.copy(), c
             c[on] = part
