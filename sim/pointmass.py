@@ -19,7 +19,8 @@ Public API:
         step(state, setpoint, dt_s) -> state, position_enu_m(state), velocity_enu_m_s(state)
     EnuSetpoint (Protocol): anything with pos_enu_m, vel_enu_m_s, acc_enu_m_s2 (the
         coordinator's Setpoint is one; sim/ does not import agent/)
-    PointMassParams (frozen), PointMassState (frozen), PointMass(params) implementing it.
+    PointMassParams (frozen), PointMassState (frozen), PointMass(params) implementing it;
+        PointMass.step_arrays(state, sp_pos, sp_vel, sp_acc, dt_s): step given the three arrays.
 Pure: state in, new state out. One implementation for one vehicle and for a fleet: the state's
 arrays are (3,) or (N, 3), and so are the setpoint's (`PointMass.vectorised` says so).
 """
