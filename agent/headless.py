@@ -163,9 +163,12 @@ class FleetBus:
             got.append(self._queue.popleft())
         if not got:
             return None
-        edge = np.concatenate([g[1] for g in got])
-        cols = [np.concatenate([g[2][c] for g in got]) for c in range(4)]
-        return Received(edge, cols[0].astype(int), cols[1], cols[2], cols[3])
+        if len(got) == 1:  # one publication's batch (the usual delivery): its arrays as they are
+            edge, cols = got[0][1], list(got[0][2])
+        else:
+            edge = np.concatenate([g[1] for g in got])
+            cols = [np.concatenate([g[2][c] for g in got]) for c in range(4)]
+        return Received(edge, cols[0].astype(int, copy=False), cols[1], cols[2], cols[3])
 
 
 class _Setpoints(NamedTuple):  # the fleet's Setpoint, built every tick, cheaply
