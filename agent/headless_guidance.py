@@ -94,6 +94,7 @@ class FleetGuidance:
         self.setpoints = 0
         self._pf_steps: dict[float, np.ndarray] = {}  # the integral's gain·dt per dt
         self._corr_bound = 0.0  # ≥ every vehicle's ‖correction‖
+        self._pf_band_m = np.array(tuning.pf_integral_band_m)  # 0-d: faster than a float
         self._rows: list[tuple] = []  # per tick, the arrays of its log rows (`table`)
 
     def run_up(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -135,7 +136,7 @@ class FleetGuidance:
         tu = self.tuning
         if tu.pf_integral_per_s <= 0:
             return
-        on = tick.e_pf_m < tu.pf_integral_band_m
+        on = tick.e_pf_m < self._pf_band_m
         if tick.any_arrived:
             on &= ~tick.arrived
         every = False not in on.tolist()

@@ -133,14 +133,14 @@ class FleetParams:
         zeros, no = np.zeros(self.recv.size + self.n), np.zeros(self.n, bool)
         zeros.flags.writeable = no.flags.writeable = False  # shared by every tick
         return _Consts(a, b, k_pf, eta, lanes, np.array(self.t_f_s), zeros, no, np.array(0.0),
-                       fixed, -a, -b, -fixed)  # fmt: skip
+                       fixed, -a, -b, -fixed, np.array(1.0))  # fmt: skip
 
 
 # a, b, k_pf, eta: 0-d, or (N,) in a batch of fleets; b_lanes: b of each propagation lane (own,
 # held samples, own transmissions), b_fixed of the fixed lanes (the last two); t_f_s, zero: 0-d;
-# zeros: (E + N,); no: (N,) False; neg_*: −a, −b, −b_fixed.
+# zeros: (E + N,); no: (N,) False; neg_*: −a, −b, −b_fixed; one: 0-d.
 _Consts = namedtuple("_Consts", "a b k_pf eta b_lanes t_f_s zeros no zero b_fixed neg_a neg_b "
-                                "neg_b_fixed")
+                                "neg_b_fixed one")
 
 
 @dataclass(frozen=True)

@@ -51,7 +51,8 @@ def fixed_lanes(params: FleetParams, held: tuple, own: tuple, k: int) -> Lanes:
     c = params._consts
     x, v, t = to_segment_start(params.pace, c.b_fixed, x, v, t, k)
     seg = params.pace._segs[k]
-    flat = (seg.rate0, v - seg.rate0) if seg.slope == 0.0 else None
+    r = np.array(seg.rate0)  # 0-d: numpy combines it with arrays faster than a float
+    flat = (r, v - r) if seg.slope == 0.0 else None
     ts = t.tolist()
     return Lanes(x, v, t, min(ts), max(ts), k, flat)
 
@@ -82,7 +83,7 @@ def propagate_lanes(params: FleetParams, state: FleetState, lanes: Lanes | None,
     if lanes.flat is not None and pace._segs[k].t0_s <= min(t0, lanes.t_lo) \
             and lanes.t_hi <= t_s:  # fmt: skip
         r, cf = lanes.flat
-        tau = t_s - t0
+        tau = np.array(t_s - t0)  # 0-d, as r
         r0 = r + state.u / c.b
         decay = np.exp(c.neg_b * tau)
         cc = state.gamma_dot - r0
@@ -90,7 +91,7 @@ def propagate_lanes(params: FleetParams, state: FleetState, lanes: Lanes | None,
         gd = r0 + cc * decay
         tf = t_s - lanes.t_s
         df = np.exp(c.neg_b_fixed * tf)
-        return (g, gd, lanes.x + r * tf + cf * (1.0 - df) / c.b_fixed, r + cf * df, lanes)
+        return (g, gd, lanes.x + r * tf + cf * (c.one - df) / c.b_fixed, r + cf * df, lanes)
     n = params.n
     x, v = propagate_many(pace, c.b_lanes, np.concatenate([state.gamma, lanes.x]),
                           np.concatenate([state.gamma_dot, lanes.v]),
