@@ -83,6 +83,7 @@ class FleetGuidance:
         self.correction = np.zeros((n, 3))  # replaced, never changed in place: rows keep it
         self.gamma_dot = np.zeros(n)  # the agent's γ̇ before the tick (its brake's pace)
         self.braking = np.zeros(n, bool)
+        self._all_braking = False
         self.brake_t0_s = np.zeros(n)
         self._br = [np.zeros((n, 3)) for _ in range(3)] + [np.zeros(n)]
         self.arrived_s = np.full(n, np.nan)
@@ -116,6 +117,8 @@ class FleetGuidance:
     def _arrive(self, tick: FleetTick, pace_before: np.ndarray) -> None:
         """The braking segments of the vehicles that arrived at this tick, and the end of
         each fleet whose vehicles have all arrived."""
+        if self._all_braking:  # arrival is for good: nobody new
+            return
         new = np.flatnonzero(tick.arrived & ~self.braking)
         if not new.size:
             return
@@ -129,6 +132,7 @@ class FleetGuidance:
             if self._ends[r] is None and not np.isnan(self.arrived_s[sl]).any():
                 ends = self.arrived_s[sl] + np.maximum(self.tuning.arrival_hold_s, self._br[3][sl])
                 self._ends[r] = float(ends.max())
+        self._all_braking = False not in self.braking.tolist()
         known = [e for e in self._ends if e is not None]
         self._first_end = min(known) if known else None
 

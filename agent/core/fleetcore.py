@@ -263,6 +263,9 @@ def _receive(params: FleetParams, state: FleetState, rx: Received | None, t_s: f
     return held, stale, bad
 
 
+_tuple = tuple.__new__
+
+
 def _any(flags: np.ndarray) -> bool:
     """flags.any(), at a fifth of its cost on a fleet's few lanes."""
     return True in flags.tolist() if flags.size < 512 else bool(flags.any())
@@ -372,14 +375,15 @@ def fleet_step(
     if some:
         keep = arrived[:, None]
         vel, acc = np.where(keep, 0.0, vel), np.where(keep, 0.0, acc)
-    new_state = FleetState(
+    # Both tuples made as tuple.__new__ makes them (a NamedTuple's __new__ is one more call).
+    new_state = _tuple(FleetState, (
         t_s, gamma, gamma_dot, u, arrived, seq,
-        *own, *held, stale, bad, ka_t, ka_seq, loss_seen, misses, ka_check,  # type: ignore[call-arg, arg-type]
+        *own, *held, stale, bad, ka_t, ka_seq, loss_seen, misses, ka_check,
         None if fired else lanes,  # built from this tick's held samples: valid unless it fired
-    )  # fmt: skip
-    tick = FleetTick(
+    ))  # fmt: skip
+    tick = _tuple(FleetTick, (
         t_s, gamma, gamma_dot, gamma_ddot, gamma_dot_d, alpha, e_pf,
         np.sqrt(einsum("nd,nd->n", e_pf, e_pf)), h, self_error, fire, seq, pd, vel, acc,
         gh, gdh, arrived, stale, bad, ka, misses, fired, sent_ka, some,
-    )  # fmt: skip
+    ))  # fmt: skip
     return new_state, tick
