@@ -132,15 +132,18 @@ class FleetParams:
         fixed = b if per is None else lanes[self.n :]
         zeros, no = np.zeros(self.recv.size + self.n), np.zeros(self.n, bool)
         zeros.flags.writeable = no.flags.writeable = False  # shared by every tick
+        trig = self.trigger  # h(t) = c1 + c2·e^(−c3·t) is c1 + c2 at every t if c2 or c3 is 0
+        h = threshold(trig, 0.0) if per is None and 0.0 in (trig.c2, trig.c3) else None
         return _Consts(a, b, k_pf, eta, lanes, np.array(self.t_f_s), zeros, no, np.array(0.0),
-                       fixed, -a, -b, -fixed, np.array(1.0))  # fmt: skip
+                       fixed, -a, -b, -fixed, np.array(1.0), h)  # fmt: skip
 
 
 # a, b, k_pf, eta: 0-d, or (N,) in a batch of fleets; b_lanes: b of each propagation lane (own,
 # held samples, own transmissions), b_fixed of the fixed lanes (the last two); t_f_s, zero: 0-d;
-# zeros: (E + N,); no: (N,) False; neg_*: −a, −b, −b_fixed; one: 0-d.
+# zeros: (E + N,); no: (N,) False; neg_*: −a, −b, −b_fixed; one: 0-d; h: the threshold if
+# constant, else None.
 _Consts = namedtuple("_Consts", "a b k_pf eta b_lanes t_f_s zeros no zero b_fixed neg_a neg_b "
-                                "neg_b_fixed one")
+                                "neg_b_fixed one h")
 
 
 @dataclass(frozen=True)
@@ -312,7 +315,9 @@ def fleet_step(
     else:
         arrived, some, gamma, gamma_dot = state.arrived, False, g, gd
     gh, gdh, own_hat = x[:e], v[:e], x[e:]
-    if params.per_vehicle is None:
+    if consts.h is not None:
+        h = consts.h
+    elif params.per_vehicle is None:
         h = threshold(params.trigger, t_s)
     else:
         c1, c2, c3, periodic = params.per_vehicle[4:]
