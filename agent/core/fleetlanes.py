@@ -71,6 +71,19 @@ def propagate_fixed(params: FleetParams, b, x: np.ndarray, v: np.ndarray, t: np.
     return propagate_many(pace, b, x, v, t, t_s)
 
 
+def _own_decay(c, tau: float) -> tuple:
+    """(τ 0-d, e^(−bτ), 1 − e^(−bτ)) of the own lanes' step τ, remembered: τ = t_k − t_(k−1)
+    takes a dozen values (k·dt − (k − 1)·dt in floating point)."""
+    got = c.decay.get(tau)
+    if got is None:
+        if len(c.decay) >= 256:
+            c.decay.clear()
+        t0d = np.array(tau)  # 0-d: numpy combines it with arrays faster than a float
+        decay = np.exp(c.neg_b * t0d)
+        got = c.decay[tau] = (t0d, decay, 1.0 - decay)
+    return got
+
+
 def propagate_lanes(params: FleetParams, state: FleetState, lanes: Lanes | None, held: list,
                     t_s: float):  # fmt: skip
     """(γ, γ̇) of every vehicle, and (x, v) of every fixed lane, at t_s (`propagate_many` of
@@ -83,11 +96,10 @@ def propagate_lanes(params: FleetParams, state: FleetState, lanes: Lanes | None,
     if lanes.flat is not None and pace._segs[k].t0_s <= min(t0, lanes.t_lo) \
             and lanes.t_hi <= t_s:  # fmt: skip
         r, cf = lanes.flat
-        tau = np.array(t_s - t0)  # 0-d, as r
+        tau, decay, fade = _own_decay(c, t_s - t0)
         r0 = r + state.u / c.b
-        decay = np.exp(c.neg_b * tau)
         cc = state.gamma_dot - r0
-        g = state.gamma + r0 * tau + cc * (1.0 - decay) / c.b
+        g = state.gamma + r0 * tau + cc * fade / c.b
         gd = r0 + cc * decay
         tf = t_s - lanes.t_s
         df = np.exp(c.neg_b_fixed * tf)
