@@ -121,7 +121,8 @@ class FleetBus:
 
     def __init__(self, params: FleetParams, loss: float = 0.0, delay_s: float = 0.0,
                  seed: int = 0) -> None:  # fmt: skip
-        self.delivery = Delivery(loss, delay_s, seed)
+        # Without loss nothing is drawn: no generator (numpy.random's import is 10 ms of a run).
+        self.delivery = Delivery(loss, delay_s, seed) if loss or delay_s < 0.0 else None
         self.params, self.loss, self.delay_s = params, loss, delay_s
         self._out = [np.flatnonzero(params.send == j) for j in range(params.n)]
         self._routes: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # senders -> (edges, which)
@@ -147,7 +148,7 @@ class FleetBus:
         edges, which = self._routes[key]
         if edges.size == 0:
             return
-        if self.loss:
+        if self.delivery is not None:
             kept = self.delivery.kept(edges.size)
             self.lost += int(edges.size - kept.sum())
             edges, which = edges[kept], which[kept]
@@ -162,9 +163,12 @@ class FleetBus:
             got.append(self._queue.popleft())
         if not got:
             return None
-        edge = np.concatenate([g[1] for g in got])
-        cols = [np.concatenate([g[2][c] for g in got]) for c in range(4)]
-        return Received(edge, cols[0].astype(int), cols[1], cols[2], cols[3])
+        if len(got) == 1:  # one publication's batch (the usual delivery): its arrays as they are
+            edge, cols = got[0][1], list(got[0][2])
+        else:
+            edge = np.concatenate([g[1] for g in got])
+            cols = [np.concatenate([g[2][c] for g in got]) for c in range(4)]
+        return Received(edge, cols[0].astype(int, copy=False), cols[1], cols[2], cols[3])
 
 
 class _Setpoints(NamedTuple):  # the fleet's Setpoint, built every tick, cheaply
@@ -179,6 +183,7 @@ class _Models:
     def __init__(self, model: VehicleModel, start_enu_m: np.ndarray) -> None:
         self.model = model
         self.vectorised = bool(getattr(model, "vectorised", False))
+        self._step = getattr(model, "step_arrays", None)  # the setpoint as three arrays
         zero = np.zeros_like(start_enu_m)
         if self.vectorised:
             self.states = model.initial_state(start_enu_m, zero)
@@ -194,7 +199,8 @@ class _Models:
 
     def step(self, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, dt_s: float) -> None:
         if self.vectorised:
-            self.states = self.model.step(self.states, _Setpoints(pos, vel, acc), dt_s)
+            self.states = self._step(self.states, pos, vel, acc, dt_s) if self._step \
+                else self.model.step(self.states, _Setpoints(pos, vel, acc), dt_s)  # fmt: skip
             return
         self.states = [self.model.step(s, Setpoint(pos[n], vel[n], acc[n]), dt_s)
                        for n, s in enumerate(self.states)]  # fmt: skip
@@ -258,14 +264,17 @@ def run_batch(
     state: FleetState | None = None
     while k <= k_max:
         t = k * dt
-        got = [(r, net.deliver(t)) for r, net in enumerate(nets)]  # before anyone steps
-        inbox = _merge([(rx, edge0[r]) for r, rx in got if rx is not None])
+        if len(nets) == 1:  # before anyone steps
+            inbox = nets[0].deliver(t)
+        else:
+            got = [(r, net.deliver(t)) for r, net in enumerate(nets)]
+            inbox = _merge([(rx, edge0[r]) for r, rx in got if rx is not None])
         first = state is None
         if state is None:
             state = fleet_start(params, t)
         pos = models.position_enu_m()
         state, tick = fleet_step(params, state, t, pos, inbox)
-        if first or True in tick.fire.tolist() or True in tick.keepalive.tolist():
+        if first or tick.fired or tick.sent_keepalive:
             for r, (net, sl) in enumerate(zip(nets, guide.runs, strict=True)):
                 if ends[r] is None:  # a run that has ended (its last row written) sends no more
                     _publish(net, tick, state, sl, t, first, fleets[r])

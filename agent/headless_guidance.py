@@ -41,6 +41,9 @@ KEEPALIVE_COLUMN = "tx_keepalives"
 LOG_EXTRA_COLUMNS = EXTRA_COLUMNS  # the agent's columns, tx_keepalives last
 
 
+_max = np.maximum.reduce  # ndarray.max without its Python wrapper
+
+
 def _norm(v: np.ndarray) -> np.ndarray:
     return np.sqrt(einsum("nd,nd->n", v, v))
 
@@ -80,6 +83,7 @@ class FleetGuidance:
         self.correction = np.zeros((n, 3))  # replaced, never changed in place: rows keep it
         self.gamma_dot = np.zeros(n)  # the agent's γ̇ before the tick (its brake's pace)
         self.braking = np.zeros(n, bool)
+        self._all_braking = False
         self.brake_t0_s = np.zeros(n)
         self._br = [np.zeros((n, 3)) for _ in range(3)] + [np.zeros(n)]
         self.arrived_s = np.full(n, np.nan)
@@ -89,6 +93,9 @@ class FleetGuidance:
         self.tx = np.zeros(n)
         self.keepalives = np.zeros(n)
         self.setpoints = 0
+        self._pf_steps: dict[float, np.ndarray] = {}  # the integral's gain·dt per dt
+        self._corr_bound = 0.0  # ≥ every vehicle's ‖correction‖
+        self._pf_band_m = np.array(tuning.pf_integral_band_m)  # 0-d: faster than a float
         self._rows: list[tuple] = []  # per tick, the arrays of its log rows (`table`)
 
     def run_up(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -110,6 +117,8 @@ class FleetGuidance:
     def _arrive(self, tick: FleetTick, pace_before: np.ndarray) -> None:
         """The braking segments of the vehicles that arrived at this tick, and the end of
         each fleet whose vehicles have all arrived."""
+        if self._all_braking:  # arrival is for good: nobody new
+            return
         new = np.flatnonzero(tick.arrived & ~self.braking)
         if not new.size:
             return
@@ -123,6 +132,7 @@ class FleetGuidance:
             if self._ends[r] is None and not np.isnan(self.arrived_s[sl]).any():
                 ends = self.arrived_s[sl] + np.maximum(self.tuning.arrival_hold_s, self._br[3][sl])
                 self._ends[r] = float(ends.max())
+        self._all_braking = False not in self.braking.tolist()
         known = [e for e in self._ends if e is not None]
         self._first_end = min(known) if known else None
 
@@ -130,19 +140,31 @@ class FleetGuidance:
         tu = self.tuning
         if tu.pf_integral_per_s <= 0:
             return
-        on = tick.e_pf_m < tu.pf_integral_band_m
-        if True in tick.arrived.tolist():
+        on = tick.e_pf_m < self._pf_band_m
+        if tick.any_arrived:
             on &= ~tick.arrived
         every = False not in on.tolist()
         if not (every or True in on.tolist()):
             return
-        step = np.array(tu.pf_integral_per_s * dt_s)  # 0-d: numpy's fast scalar
+        step = self._pf_steps.get(dt_s)
+        if step is None:  # 0-d: numpy's fast scalar
+            step = self._pf_steps[dt_s] = np.array(tu.pf_integral_per_s * dt_s)
         c = self.correction - step * tick.e_pf_enu_m if every \
             else self.correction[on] - step * tick.e_pf_enu_m[on]  # fmt: skip
-        norm = _norm(c)
-        big = norm > tu.pf_integral_max_m
-        if True in big.tolist():
-            c[big] = c[big] * (tu.pf_integral_max_m / norm[big])[:, None]
+        # ‖c‖ <= ‖correction‖ + gain·dt·‖e_PF‖ < bound + gain·dt·band: the norms are needed
+        # only when that may reach the clamp (rounding well inside the 0.1 % margin).
+        top_m = tu.pf_integral_max_m
+        bound = self._corr_bound + float(step) * tu.pf_integral_band_m * (1.0 + 1e-9)
+        if bound < 0.999 * top_m:
+            self._corr_bound = bound
+        else:
+            norm = _norm(c)
+            big = norm > top_m
+            if True in big.tolist():
+                c[big] = c[big] * (top_m / norm[big])[:, None]
+                norm = np.minimum(norm, top_m)  # the clamped ones' norm, to rounding
+            most = float(_max(norm, None)) * (1.0 + 1e-9)
+            self._corr_bound = most if every else max(most, self._corr_bound)
         if not every:
             c, part = self.correction.copy(), c
             c[on] = part
@@ -154,18 +176,20 @@ class FleetGuidance:
         p = self.params
         if inbox is not None:
             self.rx = self.rx + np.bincount(p.recv[inbox.edge], minlength=p.n)
-        fired = first or True in tick.fire.tolist()
+        fired = first or tick.fired
         if fired:
             self.tx = self.tx + tick.fire + (1 if first else 0)
-        if True in tick.keepalive.tolist():
+        if tick.sent_keepalive:
             self.keepalives = self.keepalives + tick.keepalive
         pace_before, self.gamma_dot = self.gamma_dot, tick.gamma_dot
         self._pf_integral(tick, 0.0 if first else dt_s)
         sp_pos, sp_vel, sp_acc = tick.sp_pos_enu_m, tick.sp_vel_enu_m_s, tick.sp_acc_enu_m_s2
         e_pf_m, corr = tick.e_pf_m, self.correction
-        if True in tick.arrived.tolist():
+        if tick.any_arrived:
             self._arrive(tick, pace_before)
-            b = tick.arrived
+            # every vehicle braking: views, not gathers
+            b: np.ndarray | slice = slice(None) if False not in tick.arrived.tolist() \
+                else tick.arrived  # fmt: skip
             tau = tick.t_s - self.brake_t0_s[b]
             dur = self._br[3][b]
             br = self._br
@@ -187,25 +211,31 @@ class FleetGuidance:
     def table(self) -> tuple[np.ndarray, np.ndarray]:
         """The log rows of every tick so far: (K, N, columns) and γ̂ per edge (K, E)."""
         rows, n = self._rows, self.params.n
-        out = np.zeros((len(rows), n, _N_BASE + len(LOG_EXTRA_COLUMNS)))
+        k = len(rows)
+        out = np.zeros((k, n, _N_BASE + len(LOG_EXTRA_COLUMNS)))
         if not rows:
             return out, np.zeros((0, self.params.recv.size))
-        ticks = [r[0] for r in rows]
+        per_row = list(zip(*rows, strict=True))  # each element of the rows over the ticks
+        per_tick = dict(zip(FleetTick._fields, zip(*per_row[0], strict=True), strict=True))
+
+        def ticks(arrays, shape=()):  # (K, N, *shape) from K arrays of (N, *shape)
+            return np.concatenate(arrays).reshape(k, n, *shape)
+
         for col, name in ((0, "t_s"), (4, "gamma_dot_d"), (19, "h")):
-            v = np.array([getattr(t, name) for t in ticks], dtype=float)
+            v = np.array(per_tick[name], dtype=float)
             out[:, :, col] = v[:, None] if v.ndim == 1 else v
         for col, name in ((1, "gamma"), (2, "gamma_dot"), (3, "gamma_ddot"), (18, "alpha"),
                           (20, "self_error"), (21, "fire"), (22, "arrived")):  # fmt: skip
-            out[:, :, col] = np.array([getattr(t, name) for t in ticks])
+            out[:, :, col] = ticks(per_tick[name])
         out[0, :, 21] = 1.0  # the first tick sends every vehicle's initial sample
-        for col, k in ((5, 1), (23, 7), (25, 8),
+        for col, r in ((5, 1), (23, 7), (25, 8),
                        (_N_BASE + LOG_EXTRA_COLUMNS.index(KEEPALIVE_COLUMN), 9)):  # fmt: skip
-            out[:, :, col] = np.array([r[k] for r in rows])
-        for at, k in ((6, 2), (9, 3), (12, 4), (15, 5), (29, 6), (32, 2)):  # (N, 3) each
-            out[:, :, at : at + 3] = np.array([r[k] for r in rows])
-        out[:, :, 28] = np.arange(1, len(rows) + 1)[:, None]  # setpoints (rx_dropped, late_ticks,
+            out[:, :, col] = ticks(per_row[r])
+        for at, r in ((6, 2), (9, 3), (12, 4), (15, 5), (29, 6), (32, 2)):  # (N, 3) each
+            out[:, :, at : at + 3] = ticks(per_row[r], (3,))
+        out[:, :, 28] = np.arange(1, k + 1)[:, None]  # setpoints (rx_dropped, late_ticks,
         # telemetry_age_s stay 0)
-        return out, np.array([t.gamma_hat for t in ticks]).reshape(len(rows), -1)
+        return out, np.concatenate(per_tick["gamma_hat"]).reshape(k, -1)
 
 
 def fleet_tables(mission: Mission, params: FleetParams, mats: np.ndarray,
