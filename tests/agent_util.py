@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import re
 import signal
 import socket
 import subprocess
@@ -189,3 +190,19 @@ def children(pid: int) -> dict[int, str]:
         except OSError:
             continue
     return out
+
+
+# What the real-process fleet tests give `cpf fleet` when they look at neither the START lead
+# nor the figures: START one second after every vehicle is READY (not 3), no PNGs.
+QUICK = ("--start-in-s", "1", "--no-figures")
+
+
+def low(mission: Path, tmp_path: Path, up_m: float = 3.0) -> Path:
+    """`mission` (a test mission flown at 6 m) written to `tmp_path` with every control point
+    `up_m` up instead: a real-process flight's take-off and landing a few seconds shorter, the
+    same paths otherwise."""
+    text, n = re.subn(r"(\[-?[\d.]+, -?[\d.]+, )6\.0\]", rf"\g<1>{up_m!r}]", mission.read_text())
+    assert n > 0, f"{mission}: no control point 6 m up"
+    path = tmp_path / mission.name
+    path.write_text(text)
+    return path

@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 import pytest
-from agent_util import children
+from agent_util import QUICK, children, low
 
 from agent.supervise import CPF
 from protocol.mission import Faults
@@ -47,11 +47,11 @@ def _estimates(out: Path, receiver: int, sender: int) -> list[tuple[float, float
 
 @pytest.mark.e2e
 def test_sigstop_an_agent_then_kill_9_the_router(tmp_path):
-    mission = tmp_path / "trio.toml"
-    assert STAR in TRIO.read_text()
-    mission.write_text(TRIO.read_text().replace(STAR, STAR_AND_TWO_TO_THREE))
+    mission = low(TRIO, tmp_path)
+    assert STAR in mission.read_text()
+    mission.write_text(mission.read_text().replace(STAR, STAR_AND_TWO_TO_THREE))
     out = tmp_path / "fleet"
-    proc = subprocess.Popen([*CPF, "fleet", str(mission), "--sim", "--out", str(out)],
+    proc = subprocess.Popen([*CPF, "fleet", str(mission), "--sim", "--out", str(out), *QUICK],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
     frozen = None
     try:

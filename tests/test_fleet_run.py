@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
-from agent_util import children, gone
+from agent_util import QUICK, children, gone, low
 
 from agent.fleet import CPF, Progress, prepare
 from agent.runtime.events import read_events
@@ -170,7 +170,7 @@ def test_one_agent_stopped_and_one_killed_mid_flight_each_vehicle_lands_and_the_
     a run in which every agent exited 0 but one vehicle stopped early:
     tests/test_fleet_report.py.)"""
     out = tmp_path / "fleet"
-    proc, pids = _start_fleet(out, mission=TRIO)
+    proc, pids = _start_fleet(out, *QUICK, mission=low(TRIO, tmp_path))
     try:
         assert len(pids) == 3
         deadline = time.monotonic() + 150
@@ -225,7 +225,7 @@ def test_one_agent_stopped_and_one_killed_mid_flight_each_vehicle_lands_and_the_
 @pytest.mark.e2e
 def test_second_ctrl_c_stops_everything_without_a_traceback(tmp_path):
     out = tmp_path / "fleet"
-    proc, pids = _start_fleet(out)
+    proc, pids = _start_fleet(out, mission=low(PAIR, tmp_path))
     try:
         assert len(pids) == 2
         deadline = time.monotonic() + 150
@@ -251,7 +251,7 @@ def test_simulator_killed_mid_flight_no_vehicle_is_claimed_landed(tmp_path):
     be seen landing any more, and the fleet says so: exit 1, no traceback, one line per vehicle
     that never claims it landed, a summary.json naming the simulator, every process gone."""
     out = tmp_path / "fleet"
-    proc, pids = _start_fleet(out, "--quiet", "--no-figures", "--plain-tcp")
+    proc, pids = _start_fleet(out, "--quiet", *QUICK, "--plain-tcp", mission=low(PAIR, tmp_path))
     try:
         assert len(pids) == 2
         deadline = time.monotonic() + 150

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from agent_util import gone
+from agent_util import QUICK, gone, low
 from sim_process import run_sim
 
 from agent.core.bezier import Bezier
@@ -155,7 +155,8 @@ def test_fleet_sitl_flies_a_mission_against_simulators_already_running(tmp_path)
     # here what --sitl adds is tested: autopilots it did not start, one per instance, each
     # home checked before anything arms, and left running when the fleet is done; and, in
     # the same flight, what --loss does to a real-process fleet.
-    mission = load_mission(PAIR)
+    pair = low(PAIR, tmp_path)
+    mission = load_mission(pair)
     homes = layout(mission)
     base, gcs = free_udp_block(len(mission.ids)), free_port()
     out = tmp_path / "fleet"
@@ -166,7 +167,7 @@ def test_fleet_sitl_flies_a_mission_against_simulators_already_running(tmp_path)
             vid: stack.enter_context(
                 run_sim(
                     "--mission",
-                    str(PAIR),
+                    str(pair),
                     "--instance",
                     str(vid - 1),
                     offboard_base_port=base,
@@ -177,7 +178,7 @@ def test_fleet_sitl_flies_a_mission_against_simulators_already_running(tmp_path)
         }
         for vid, sim in sims.items():
             assert list(sim.homes) == [vid] and _close(homes[vid], sim.homes[vid])
-        proc = _fleet(PAIR, "--sitl", "--base-port", base, "--out", out, "--quiet", "--no-figures",
+        proc = _fleet(pair, "--sitl", "--base-port", base, "--out", out, "--quiet", *QUICK,
                       "--loss", "0.3", "--seed", "1", timeout=400)  # figures: test_fleet_e2e
         assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
         after = {vid: sim.control({"cmd": "stats"}) for vid, sim in sims.items()}
