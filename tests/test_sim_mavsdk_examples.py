@@ -5,7 +5,11 @@ mission_raw upload / download / clear and flown in MISSION mode, offboard attitu
 
 Each flow its own simulator process with one vehicle (so no flow depends on another's end
 state, and the flows run side by side under pytest-xdist) and its own MAVSDK. Simulation at
-twice real time; positions are judged on the simulator's ground truth in simulation time.
+twice real time where MAVSDK streams offboard setpoints (20 Hz of wall time: 10 Hz of
+simulation time; and the simulator's skip-ahead on a stalled CPU, at most 0.25 s of wall time,
+stays below PX4's 1 s offboard-loss timeout), four times in the flows PX4 flies by itself
+(goto, orbit, RTL, missions: nothing of MAVSDK's runs against simulation time there);
+positions are judged on the simulator's ground truth in simulation time.
 """
 
 from __future__ import annotations
@@ -33,7 +37,8 @@ from sim.link_commands import ATTITUDE_FORM
 from sim.vehicle import Vehicle
 
 pytestmark = pytest.mark.timeout(180)  # the flights are e2e; the telemetry test does not fly
-SPEED = 2.0
+SPEED = 2.0  # offboard: MAVSDK's setpoint stream against PX4's offboard-loss timeout
+AUTO_SPEED = 4.0  # PX4's own modes
 NORTH_M = 25.0  # the goto: long enough to cruise at MPC_XY_CRUISE between accelerating and braking
 
 
@@ -44,14 +49,23 @@ def sim():
         assert s.stop() == 0
 
 
+@pytest.fixture
+def auto_sim():
+    """The simulator at AUTO_SPEED, for the flows without offboard."""
+    with run_sim("--speed", str(AUTO_SPEED)) as s:
+        yield s
+        assert s.stop() == 0
+
+
 def _geo(sim, sysid: int, north: float, east: float, up: float) -> Geodetic:
     return enu_to_geodetic((east, north, up), Geodetic(*sim.homes[sysid]))
 
 
 async def _max_alt_until(sim, sysid: int, done, timeout_s: float) -> float:
-    """Poll ground truth until `done()` (an awaitable) is true; the highest altitude seen."""
+    """Poll ground truth until `done()` (an awaitable) is true; the highest altitude seen
+    (`timeout_s` of simulation time at AUTO_SPEED)."""
     top = 0.0
-    async with asyncio.timeout(timeout_s / SPEED):
+    async with asyncio.timeout(timeout_s / AUTO_SPEED):
         while not await done():
             _, p, _ = await sim.truth(sysid)
             top = max(top, -p[2])
@@ -60,8 +74,8 @@ async def _max_alt_until(sim, sysid: int, done, timeout_s: float) -> float:
 
 
 @pytest.mark.integration
-async def test_telemetry_info_params_and_failure_injection(sim):
-    mavsdk, f = await connect(sim.port(0), SPEED)
+async def test_telemetry_info_params_and_failure_injection(auto_sim):
+    mavsdk, f = await connect(auto_sim.port(0), AUTO_SPEED)
     try:
         assert all(vars(await f.wait_health()).values())
         # telemetry.py: the first sample of each stream it prints
@@ -71,7 +85,7 @@ async def test_telemetry_info_params_and_failure_injection(sim):
                     return value
 
         pos = await first(f.tel.subscribe_position())
-        lat, lon, alt = sim.homes[1]
+        lat, lon, alt = auto_sim.homes[1]
         assert (pos.latitude_deg, pos.longitude_deg) == pytest.approx((lat, lon), abs=1e-6)
         assert pos.relative_altitude_m == pytest.approx(0.0, abs=0.1)
         assert 0.0 < (await first(f.tel.subscribe_battery())).remaining_percent <= 100.0
@@ -105,19 +119,19 @@ async def test_telemetry_info_params_and_failure_injection(sim):
 
 
 @pytest.mark.e2e
-async def test_takeoff_goto_orbit_then_return_near_home_without_climbing(sim):
+async def test_takeoff_goto_orbit_then_return_near_home_without_climbing(auto_sim):
     sysid = 1
-    mavsdk, f = await connect(sim.port(0), SPEED)
+    mavsdk, f = await connect(auto_sim.port(0), AUTO_SPEED)
     try:
         await f.wait_health()
         await f.takeoff(2.5)
-        home_amsl = sim.homes[sysid][2]
-        g = _geo(sim, sysid, NORTH_M, 0.0, 8.0)
+        home_amsl = auto_sim.homes[sysid][2]
+        g = _geo(auto_sim, sysid, NORTH_M, 0.0, 8.0)
         await f.action.goto_location(g.lat_deg, g.lon_deg, g.alt_m, 0.0)  # DO_REPOSITION
         speeds = []
-        t0 = (await sim.truth(sysid))[0]
+        t0 = (await auto_sim.truth(sysid))[0]
         while True:
-            t, p, v = await sim.truth(sysid)
+            t, p, v = await auto_sim.truth(sysid)
             speeds.append(math.hypot(v[0], v[1]))
             if math.dist(p, (NORTH_M, 0.0, -8.0)) < 0.5:
                 break
@@ -130,14 +144,14 @@ async def test_takeoff_goto_orbit_then_return_near_home_without_climbing(sim):
         await f.sim_sleep(12.0)
         radii, tangential = [], []
         for _ in range(20):
-            _, p, v = await sim.truth(sysid)
+            _, p, v = await auto_sim.truth(sysid)
             radii.append(math.hypot(p[0] - NORTH_M, p[1]))
             tangential.append(math.hypot(v[0], v[1]))
             await f.sim_sleep(0.25)
         assert min(radii) > 4.5 and max(radii) < 5.5
         assert sum(tangential) / len(tangential) == pytest.approx(2.0, abs=0.3)
 
-        near = _geo(sim, sysid, 1.0, 0.0, 8.0)
+        near = _geo(auto_sim, sysid, 1.0, 0.0, 8.0)
         await f.action.goto_location(near.lat_deg, near.lon_deg, near.alt_m, 0.0)
         await f.wait_for("over home", lambda pv: math.dist(
             (pv.position.north_m, pv.position.east_m, pv.position.down_m), (1.0, 0.0, -8.0)
@@ -147,9 +161,9 @@ async def test_takeoff_goto_orbit_then_return_near_home_without_climbing(sim):
         async def landed() -> bool:
             return not await f.tel.armed()
 
-        top = await _max_alt_until(sim, sysid, landed, 90.0)
+        top = await _max_alt_until(auto_sim, sysid, landed, 90.0)
         assert top < 8.6  # PX4's cone rule near home: no climb to RTL_RETURN_ALT
-        _, p, _ = await sim.truth(sysid)
+        _, p, _ = await auto_sim.truth(sysid)
         assert math.hypot(p[0], p[1]) < 0.6 and -p[2] < 0.3
         assert home_amsl == pytest.approx(g.alt_m - 8.0)
     finally:
@@ -188,18 +202,18 @@ async def test_offboard_examples_start_from_the_ground_on_one_setpoint(sim):
 
 
 @pytest.mark.e2e
-async def test_mission_upload_download_fly_and_return(sim):
+async def test_mission_upload_download_fly_and_return(auto_sim):
     """mission.py: three waypoints at 10 m, return to launch after the mission; the last
     waypoint is near home, so PX4's RTL lands without first climbing to RTL_RETURN_ALT."""
     sysid = 1
-    mavsdk, f = await connect(sim.port(0), SPEED)
+    mavsdk, f = await connect(auto_sim.port(0), AUTO_SPEED)
     mission = MissionAsync(f.system)
     try:
         await f.wait_health()
         spots = [(15.0, 0.0), (15.0, 10.0), (1.0, 1.0)]
         items = []
         for n, e in spots:
-            g = _geo(sim, sysid, n, e, 0.0)
+            g = _geo(auto_sim, sysid, n, e, 0.0)
             items.append(MissionItem(g.lat_deg, g.lon_deg, 10.0, 4.0, True, math.nan,
                                      math.nan, MissionItem.CameraAction.NONE, math.nan,
                                      math.nan, math.nan, math.nan, math.nan,
@@ -221,11 +235,11 @@ async def test_mission_upload_download_fly_and_return(sim):
             progress.append(await mission.mission_progress())
             return not await f.tel.armed()
 
-        top = await _max_alt_until(sim, sysid, finished, 150.0)
+        top = await _max_alt_until(auto_sim, sysid, finished, 150.0)
         assert (progress[-1].current, progress[-1].total) == (3, 3)
         assert any(p.current == 1 for p in progress)  # it went item by item
         assert top < 10.8  # the mission's altitude; RTL near home does not climb
-        _, p, _ = await sim.truth(sysid)
+        _, p, _ = await auto_sim.truth(sysid)
         assert math.hypot(p[0], p[1]) < 0.6
         await mission.clear_mission()
         assert len((await mission.download_mission()).mission_items) == 0
@@ -235,16 +249,16 @@ async def test_mission_upload_download_fly_and_return(sim):
 
 
 @pytest.mark.e2e
-async def test_mission_raw_takeoff_waypoint_land_with_item_reached(sim):
+async def test_mission_raw_takeoff_waypoint_land_with_item_reached(auto_sim):
     """mission_raw.py: raw MISSION_ITEM_INTs (takeoff, waypoint, land) uploaded and read
     back unchanged; flown in MISSION mode it lands and disarms; the ground-station link sees
     MISSION_CURRENT and MISSION_ITEM_REACHED for every item (MAVSDK's progress)."""
     sysid = 1
-    mavsdk, f = await connect(sim.port(0), SPEED)
+    mavsdk, f = await connect(auto_sim.port(0), AUTO_SPEED)
     raw = MissionRawAsync(f.system)
     try:
         await f.wait_health()
-        wp = _geo(sim, sysid, 8.0, -6.0, 0.0)
+        wp = _geo(auto_sim, sysid, 8.0, -6.0, 0.0)
         lat, lon = round(wp.lat_deg * 1e7), round(wp.lon_deg * 1e7)
         items = [
             RawItem(0, 6, 22, 1, 1, 0.0, 0.0, 0.0, math.nan, 0, 0, 6.0, 0),  # takeoff 6 m
@@ -263,11 +277,11 @@ async def test_mission_raw_takeoff_waypoint_land_with_item_reached(sim):
         async def disarmed() -> bool:
             return not await f.tel.armed()
 
-        top = await _max_alt_until(sim, sysid, disarmed, 120.0)
+        top = await _max_alt_until(auto_sim, sysid, disarmed, 120.0)
         assert top == pytest.approx(6.0, abs=0.8)
-        _, p, _ = await sim.truth(sysid)
+        _, p, _ = await auto_sim.truth(sysid)
         want = geodetic_to_px4_local(Geodetic(wp.lat_deg, wp.lon_deg, wp.alt_m),
-                                     Geodetic(*sim.homes[sysid]))  # fmt: skip
+                                     Geodetic(*auto_sim.homes[sysid]))  # fmt: skip
         assert math.hypot(p[0] - want[0], p[1] - want[1]) < 0.6
         assert (await raw.mission_progress()).current == 3
         await raw.clear_mission()
