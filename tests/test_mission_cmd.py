@@ -79,8 +79,10 @@ def test_mission_land_lands_a_vehicle_over_mavlink_and_follows_it_down(tmp_path)
 
     from agent.netutil import free_port
 
-    with run_sim(vehicles=1) as sim:
-        _fly_up(sim, 5.0)  # low: the climb and the landing are real time
+    # Four times real time: the climb and PX4's own LAND (no offboard stream to keep up),
+    # followed by the command in simulation time through the telemetry it reads.
+    with run_sim("--speed", "4", vehicles=1) as sim:
+        _fly_up(sim, 5.0)
         t0 = time.monotonic()
         proc = subprocess.run(
             [*CPF, "mission", "land", PAIR, "--vehicle", "1", "--mavlink",
@@ -98,7 +100,7 @@ def test_mission_land_lands_a_vehicle_over_mavlink_and_follows_it_down(tmp_path)
     # and again, speaking first to the autopilot's ground-station port: already down, nothing
     # sent; and vehicle 2 of the pair is not there at all
     gcs_local = free_port()
-    with run_sim("--gcs-local-base-port", str(gcs_local), vehicles=1):
+    with run_sim("--speed", "4", "--gcs-local-base-port", str(gcs_local), vehicles=1):
         url = f"udp://127.0.0.1:{gcs_local}"
         again = subprocess.run([*CPF, "mission", "land", PAIR, "--all", "--mavlink", url],
                                capture_output=True, text=True, timeout=60)  # fmt: skip
