@@ -155,17 +155,19 @@ def test_heartbeat_is_strictly_1_hz_across_arm_and_mode_changes_with_px4_flags()
             beats = StampedBeats(peer)
             local = mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED
             assert beats.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, local, 4000) == 0
-            beats.pump(1.5)
+            # Pumps in wall time at twice real time: armed for 1.4 s of simulation time (the
+            # next periodic heartbeat is at most 1 s away), disarmed for 1 s, the take-off 4 s.
+            beats.pump(1.0)
             arm_acks = []
             for _ in range(3):  # arm and disarm on the ground, as the reference did
                 assert beats.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
                 arm_acks.append(beats.acks[-1][0])
-                beats.pump(1.3)
+                beats.pump(0.7)
                 assert beats.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == 0
-                beats.pump(0.9)
+                beats.pump(0.5)
             assert beats.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
             assert beats.command(mav.MAV_CMD_NAV_TAKEOFF, *[float("nan")] * 7) == 0
-            beats.pump(4.0)
+            beats.pump(2.0)
             sp = peer.mav.set_position_target_local_ned_encode(
                 0, 1, 1, mav.MAV_FRAME_LOCAL_NED, 0x9F8, 0.0, 0.0, -2.5, 0, 0, 0, 0, 0, 0, 0, 0
             )
@@ -175,7 +177,7 @@ def test_heartbeat_is_strictly_1_hz_across_arm_and_mode_changes_with_px4_flags()
                 peer.send(1, sp)
                 beats.pump(0.05)
             assert beats.command(mav.MAV_CMD_DO_SET_MODE, 1, 4, 3) == 0  # HOLD
-            beats.pump(1.5)
+            beats.pump(1.0)
 
             times = [t for t, _ in beats.beats]
             gaps = [b - a for a, b in zip(times, times[1:], strict=False)]
