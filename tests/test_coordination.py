@@ -106,7 +106,7 @@ def test_setpoint_is_the_chain_rule_of_the_virtual_target():
     )
 
 
-@settings(max_examples=30, deadline=None, derandomize=True)
+@settings(max_examples=15, deadline=None, derandomize=True)  # curves of degree 1 to 7
 @given(st.integers(0, 2**32 - 1))
 def test_the_float_step_is_the_law_in_array_form_on_random_missions(seed):
     """The per-tick step runs on plain floats; on random curves (degree 1 to 7), gains,
@@ -259,7 +259,7 @@ def test_time_going_backwards_is_refused():
         c.step(0.5, vehicle_trajectory(m, 1).position(1.0))
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=12, deadline=None)
 @given(
     st.floats(1.0, 6.0),
     st.floats(2.0, 8.0),

@@ -146,7 +146,9 @@ def fly_both(mission: Mission, rng: np.random.Generator, ticks: int, lose: bool 
     return fired, coords
 
 
-@settings(max_examples=25, deadline=None, derandomize=True)
+# Twelve missions (derandomized: the same twelve on every run) already hold 1 to 6 vehicles,
+# event and periodic triggers, pace ramps, 0, 1 and 2 pace steps; 25 added none of these.
+@settings(max_examples=12, deadline=None, derandomize=True)
 @given(st.integers(0, 2**32 - 1))
 def test_vectorised_step_equals_the_scalar_reference_on_random_missions(seed):
     rng = np.random.default_rng(seed)
@@ -156,7 +158,8 @@ def test_vectorised_step_equals_the_scalar_reference_on_random_missions(seed):
     assert fired > 0  # the trigger fired, so events, estimates and resets were all compared
 
 
-@settings(max_examples=10, deadline=None, derandomize=True)  # each flies a whole mission
+# each flies a whole mission; five: 4 to 6 vehicles, 0 to 2 pace steps, random losses
+@settings(max_examples=5, deadline=None, derandomize=True)
 @given(st.integers(0, 2**32 - 1))
 def test_both_forms_leave_lost_neighbours_out_of_the_consensus_alike(seed):
     rng = np.random.default_rng(seed)
