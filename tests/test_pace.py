@@ -5,7 +5,6 @@ import math
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.integrate import quad, solve_ivp
 
 from agent.core.pace import PaceSchedule, propagate
 
@@ -44,6 +43,8 @@ def test_ramp_interrupted_by_the_next_step_turns_from_where_it_got():
 @settings(max_examples=60, deadline=None)
 @given(schedules(), st.floats(0.0, 25.0), st.floats(0.0, 25.0))
 def test_integral_matches_quadrature(pace, t0, t1):
+    from scipy.integrate import quad  # here, not at collection: 0.4 s of CPU in every worker
+
     knots = [k for k in pace.knots if min(t0, t1) < k < max(t0, t1)]
     ref, _ = quad(pace.rate, t0, t1, points=knots or None, limit=200, epsabs=1e-11)
     assert math.isclose(pace.integral(t0, t1), ref, rel_tol=1e-8, abs_tol=1e-8)
@@ -60,6 +61,8 @@ def test_integral_matches_quadrature(pace, t0, t1):
     st.floats(0.1, 20.0),
 )
 def test_exact_propagation_matches_fine_numerical_integration(pace, b, x0, v0, u, t0, span):
+    from scipy.integrate import solve_ivp
+
     t1 = t0 + span
     x, v = propagate(pace, b, x0, v0, t0, t1, u)
     # Integrate segment by segment so the solver never straddles a pace discontinuity.
