@@ -229,7 +229,9 @@ def test_second_ctrl_c_stops_everything_without_a_traceback(tmp_path):
     try:
         assert len(pids) == 2
         deadline = time.monotonic() + 150
-        while not all("STAGING" in _transitions(out, v) for v in (1, 2)):
+        # Armed and taking off (tests/test_fleet_e2e.py interrupts a fleet staging in the air
+        # and follows it down): the first Ctrl-C, then a second while the agents abort.
+        while not all("TAKEOFF" in _transitions(out, v) for v in (1, 2)):
             assert time.monotonic() < deadline and proc.poll() is None
             time.sleep(0.1)
         proc.send_signal(signal.SIGINT)
