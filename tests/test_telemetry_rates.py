@@ -69,7 +69,7 @@ class Tap:
 
 
 async def test_link_streams_the_position_at_the_control_rate_and_nothing_unread():
-    with run_sim() as sim:
+    with run_sim("--speed", "2") as sim:  # the rates are in simulation time: 4 s counted in 2
         client_port = free_port()
         tap = Tap(sim.port(0), client_port)
         vehicle = MavsdkVehicle(f"udpin://{LOOPBACK}:{client_port}", own_system_id=203)
@@ -85,7 +85,7 @@ async def test_link_streams_the_position_at_the_control_rate_and_nothing_unread(
             await asyncio.sleep(0.5)  # frames already in flight when the last ack came
             tap.counts.clear()
             tap.counting = True
-            await asyncio.sleep(4.0)
+            await asyncio.sleep(2.0)
             tap.counting = False
             counts = dict(tap.counts)
             assert vehicle.state.pos_samples > 0
