@@ -77,28 +77,31 @@ def five_mission_path() -> Path:
 # the other e2e tests, then integration, then the rest. Each worker is handed its next unit
 # before it finishes the current one, so that second round is made of the cheapest tests.
 LONGEST_FIRST = (
-    "tests/test_fleet_e2e.py::test_fleet_flies_the_paper_mission",  # 84 s
-    "tests/test_fleet_faults.py::test_sigstop_an_agent_then_kill_9_the_router",  # 43 s
-    "tests/test_fleet_run.py::test_one_agent_stopped_and_one_killed",  # 45 s
-    "tests/test_fleet_sitl.py::test_fleet_sitl_flies",  # 44 s
+    "tests/test_fleet_e2e.py::test_fleet_flies_the_paper_mission",  # 86 s
+    "tests/test_tls.py",  # its tests share one PKI: one unit, 45 s
+    "tests/test_fleet_sitl.py::test_fleet_sitl_flies",  # 40 s
+    "tests/test_fleet_run.py::test_one_agent_stopped_and_one_killed",  # 39 s
+    "tests/test_fleet_faults.py::test_sigstop_an_agent_then_kill_9_the_router",  # 39 s
     "tests/test_sim_mavsdk.py::test_mavsdk_flies_every_ned_offboard_call_and_fails_safe",  # 38 s
-    "tests/test_mission_cmd.py::test_mission_land_lands_a_vehicle",  # 33 s
-    "tests/test_sim_mavsdk_examples.py::test_takeoff_goto_orbit",  # 29 s
-    "tests/test_fleet_e2e.py::test_interrupted_fleet_lands_and_stops_everything",  # 29 s
+    "tests/test_fleet_e2e.py::test_interrupted_fleet_lands_and_stops_everything",  # 26 s
     "tests/test_agent_e2e.py",  # one flight shared by its tests, 26 s
-    "tests/test_fleet_run.py::test_simulator_killed_mid_flight",  # 25 s
-    "tests/test_tls.py",  # its tests share one PKI
-    "tests/test_sim_mavsdk_examples.py::test_mission_upload_download_fly_and_return",  # 21 s
-    "tests/test_fleet_run.py::test_second_ctrl_c_stops_everything_without_a_traceback",  # 19 s
-    "tests/test_rejoin.py::test_a_restart_too_far_from_its_path",  # 18 s
-    "tests/test_sim_px4_link.py::test_heartbeat_is_strictly_1_hz",  # 16 s
-    "tests/test_sim_mavsdk_examples.py::test_offboard_examples_start_from_the_ground",  # 16 s
+    "tests/test_fleet_run.py::test_simulator_killed_mid_flight",  # 22 s
+    "tests/test_sim_mavsdk_examples.py::test_offboard_examples_start_from_the_ground",  # 17 s
     "tests/test_sim_mavsdk_examples.py::test_offboard_attitude_example",  # 15 s
-    "tests/test_fleetcore.py::test_vectorised_step_equals_the_scalar_reference",  # 14 s
-    "tests/test_sim_mavsdk.py::test_three_vehicles_each_flown_by_its_own_mavsdk_process",
-    "tests/test_inprocess.py::test_one_seed_gives_the_same_flight_twice",
-    "tests/test_sim_mavsdk_examples.py::test_mission_raw_takeoff_waypoint_land",
-    "tests/test_inprocess.py::test_paper_mission_in_process",
+    "tests/test_sim_mavsdk_examples.py::test_takeoff_goto_orbit",  # 15 s
+    "tests/test_sim_mavsdk.py::test_three_vehicles_each_flown_by_its_own_mavsdk_process",  # 15 s
+    "tests/test_mission_cmd.py::test_mission_land_lands_a_vehicle",  # 13 s
+    "tests/test_plan_command.py::test_paper_mission_is_what_its_spec_plans",  # 12 s
+    "tests/test_sim_mavsdk_examples.py::test_mission_upload_download_fly_and_return",  # 11 s
+    "tests/test_sim_px4_link.py::test_heartbeat_is_strictly_1_hz",  # 11 s
+    "tests/test_inprocess.py::test_paper_mission_in_process",  # 10 s
+    "tests/test_fuzz_files.py::test_cpf_check_on_mutated_missions",  # 10 s
+    "tests/test_rejoin.py::test_a_restart_too_far_from_its_path",  # 10 s
+    "tests/test_headless_vector.py::test_a_batch_of_fleets_flies_each_exactly_as_alone",  # 9 s
+    "tests/test_fleet_run.py::test_second_ctrl_c_stops_everything_without_a_traceback",  # 8 s
+    "tests/test_inprocess.py::test_one_seed_gives_the_same_flight_twice",  # 7 s
+    "tests/test_fleetcore.py::test_vectorised_step_equals_the_scalar_reference",  # 7 s
+    "tests/test_sim_mavsdk_examples.py::test_mission_raw_takeoff_waypoint_land",  # 7 s
 )
 
 
