@@ -7,8 +7,9 @@ two faults in one flight of the trio (plus an edge: vehicle 3 also hears vehicle
    and, a spanning tree being left (1 → 3), go on coordinating;
 2. then kill -9 the router: every agent still coordinating logs the loss of the bus within
    3 s (Zenoh drops a client's remote liveliness tokens with its router), goes on on its
-   estimates for `faults.bus_lost_s`, then holds and lands; the simulator's own truth ends with
-   every vehicle landed and disarmed."""
+   estimates for `faults.bus_lost_s` (2 s here, not the default 5: the flight ends sooner),
+   then holds and lands; the simulator's own truth ends with every vehicle landed and
+   disarmed."""
 
 from __future__ import annotations
 
@@ -25,10 +26,11 @@ import pytest
 from agent_util import QUICK, children, low
 
 from agent.supervise import CPF
-from protocol.mission import Faults
+from protocol.mission import load_mission
 
 TRIO = Path(__file__).parent / "missions" / "trio.toml"
 STAR, STAR_AND_TWO_TO_THREE = "edges = [[2, 1], [3, 1]]", "edges = [[2, 1], [3, 1], [3, 2]]"
+FAULTS = "\n[faults]\nbus_lost_s = 2.0\n"
 
 
 def _events(out: Path, vid: int, name: str | None = None) -> list[dict]:
@@ -49,7 +51,9 @@ def _estimates(out: Path, receiver: int, sender: int) -> list[tuple[float, float
 def test_sigstop_an_agent_then_kill_9_the_router(tmp_path):
     mission = low(TRIO, tmp_path)
     assert STAR in mission.read_text()
-    mission.write_text(mission.read_text().replace(STAR, STAR_AND_TWO_TO_THREE))
+    mission.write_text(mission.read_text().replace(STAR, STAR_AND_TWO_TO_THREE) + FAULTS)
+    faults = load_mission(mission).faults
+    assert faults.bus_lost_s == 2.0
     out = tmp_path / "fleet"
     proc = subprocess.Popen([*CPF, "fleet", str(mission), "--sim", "--out", str(out), *QUICK],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
@@ -89,7 +93,6 @@ def test_sigstop_an_agent_then_kill_9_the_router(tmp_path):
                 proc.kill()
                 proc.wait()
     # 1. The frozen agent: silent within the window, its estimate dropped, then lost for good.
-    faults = Faults()
     (abort2,) = [e for e in _events(out, 2, "transition") if e["to"] == "ABORT"]
     print(f"agent 2 after SIGCONT: ABORT kind {abort2['kind']}")
     assert abort2["wall_s"] > stopped_wall_s + 2.0 - 0.1  # it could not act while stopped
@@ -126,7 +129,7 @@ def test_sigstop_an_agent_then_kill_9_the_router(tmp_path):
         (bus,) = [e for e in evs if e["event"] == "bus_lost"]
         assert bus["wall_s"] - killed_wall_s <= 3.0
         abort = next(e for e in evs if e["event"] == "transition" and e["to"] == "ABORT")
-        assert abort["kind"] == "bus" and abort["wall_s"] - bus["wall_s"] >= 5.0 - 0.1
+        assert abort["kind"] == "bus" and abort["wall_s"] - bus["wall_s"] >= faults.bus_lost_s - 0.1
         assert [e["to"] for e in evs if e["event"] == "transition"][-2:] == ["LAND", "DONE"]
     with (out / "sim-truth.csv").open() as f:
         last: dict[str, dict] = {}
