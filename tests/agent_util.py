@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
-import re
 import signal
 import socket
 import subprocess
@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from agent.fleet import CPF, Child, Processes, agent_file, start_router, start_sim
 from agent.netutil import LOOPBACK, free_port, free_udp_block
@@ -197,12 +198,20 @@ def children(pid: int) -> dict[int, str]:
 QUICK = ("--start-in-s", "1", "--no-figures")
 
 
-def low(mission: Path, tmp_path: Path, up_m: float = 3.0) -> Path:
+def low(mission: Path, tmp_path: Path, up_m: float = 3.0, **fields: Any) -> Path:
     """`mission` (a test mission flown at 6 m) written to `tmp_path` with every control point
-    `up_m` up instead: a real-process flight's take-off and landing a few seconds shorter, the
-    same paths otherwise."""
-    text, n = re.subn(r"(\[-?[\d.]+, -?[\d.]+, )6\.0\]", rf"\g<1>{up_m!r}]", mission.read_text())
-    assert n > 0, f"{mission}: no control point 6 m up"
+    `up_m` up: a real-process flight's take-off and landing a few seconds shorter, the same
+    paths otherwise; `fields`: other `Mission` fields replaced. (Not shorter in time: the
+    trio's 10 s are what lets vehicle 1 see a killed agent's token go while it coordinates.)"""
+    from protocol.mission import format_mission, load_mission
+
+    m = load_mission(mission)
+    vehicles = tuple(
+        dataclasses.replace(v, control_points_enu_m=tuple(
+            (x, y, up_m) for x, y, _ in v.control_points_enu_m))
+        for v in m.vehicles
+    )  # fmt: skip
+    m = dataclasses.replace(m, vehicles=vehicles, **fields)
     path = tmp_path / mission.name
-    path.write_text(text)
+    path.write_text(format_mission(m, f"{mission.name}, {up_m:g} m up (tests/agent_util.low)"))
     return path

@@ -14,6 +14,7 @@ two faults in one flight of the trio (plus an edge: vehicle 3 also hears vehicle
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -29,8 +30,7 @@ from agent.supervise import CPF
 from protocol.mission import load_mission
 
 TRIO = Path(__file__).parent / "missions" / "trio.toml"
-STAR, STAR_AND_TWO_TO_THREE = "edges = [[2, 1], [3, 1]]", "edges = [[2, 1], [3, 1], [3, 2]]"
-FAULTS = "\n[faults]\nbus_lost_s = 2.0\n"
+STAR, STAR_AND_TWO_TO_THREE = ((2, 1), (3, 1)), ((2, 1), (3, 1), (3, 2))
 
 
 def _events(out: Path, vid: int, name: str | None = None) -> list[dict]:
@@ -49,11 +49,9 @@ def _estimates(out: Path, receiver: int, sender: int) -> list[tuple[float, float
 
 @pytest.mark.e2e
 def test_sigstop_an_agent_then_kill_9_the_router(tmp_path):
-    mission = low(TRIO, tmp_path)
-    assert STAR in mission.read_text()
-    mission.write_text(mission.read_text().replace(STAR, STAR_AND_TWO_TO_THREE) + FAULTS)
-    faults = load_mission(mission).faults
-    assert faults.bus_lost_s == 2.0
+    assert load_mission(TRIO).edges == STAR
+    faults = dataclasses.replace(load_mission(TRIO).faults, bus_lost_s=2.0)
+    mission = low(TRIO, tmp_path, edges=STAR_AND_TWO_TO_THREE, faults=faults)
     out = tmp_path / "fleet"
     proc = subprocess.Popen([*CPF, "fleet", str(mission), "--sim", "--out", str(out), *QUICK],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
