@@ -28,8 +28,8 @@ def test_straight_lines_would_collide_so_the_test_means_something():
     assert np.linalg.norm(pos[0] - pos[1], axis=1).min() < 1.0
 
 
-def test_plan_separates_crossing_vehicles_and_keeps_end_points():
-    req = crossing_request()
+def test_plan_separates_crossing_vehicles_and_keeps_end_points_and_one_seed_one_plan():
+    req = crossing_request(seed=3)
     result = plan(req)
     assert result.converged, result.message
     assert result.min_separation_m >= req.min_separation_m
@@ -41,6 +41,8 @@ def test_plan_separates_crossing_vehicles_and_keeps_end_points():
     assert min_pairwise_distance(curves, dense).distance_m >= req.min_separation_m
     speed = max(np.linalg.norm(c.velocity(dense), axis=1).max() for c in curves)
     assert speed <= req.max_speed_m_s * 1.01
+    # Determinism: the same seed plans the same control points, bit for bit.
+    assert np.array_equal(plan(crossing_request(seed=3)).control_points_enu_m, pts)
 
 
 def test_start_at_rest_means_zero_initial_velocity():
@@ -48,12 +50,6 @@ def test_start_at_rest_means_zero_initial_velocity():
     result = plan(req)
     for curve in result.curves(req.t_f_s):
         assert np.allclose(curve.velocity(0.0), 0.0)
-
-
-def test_same_seed_same_plan():
-    a = plan(crossing_request(seed=3)).control_points_enu_m
-    b = plan(crossing_request(seed=3)).control_points_enu_m
-    assert np.array_equal(a, b)
 
 
 def test_infeasible_speed_limit_is_reported_not_hidden():
