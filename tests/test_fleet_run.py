@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
-from agent_util import QUICK, children, gone, low
+from agent_util import QUICK, children, cpf_here, gone, low
 
 from agent.fleet import CPF, Progress, prepare
 from agent.runtime.events import read_events
@@ -115,13 +115,9 @@ def test_progress_prints_on_phase_changes_and_periodically_only_while_coordinati
 
 
 @pytest.mark.parametrize("lead", ["-100", "0", "61", "nan"])
-def test_bad_start_lead_is_one_line(tmp_path, lead):
-    proc = subprocess.run(
-        [*CPF, "fleet", str(PAIR), "--sim", "--out", str(tmp_path), f"--start-in-s={lead}"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+def test_bad_start_lead_is_one_line(tmp_path, lead, capsys):
+    proc = cpf_here(capsys, "fleet", str(PAIR), "--sim", "--out", str(tmp_path),
+                    f"--start-in-s={lead}")  # fmt: skip
     assert proc.returncode == 2
     assert "--start-in-s" in proc.stderr and "at most 60" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from agent_util import QUICK, gone, low
+from agent_util import QUICK, cpf_here, gone, low
 from sim_process import run_sim
 
 from agent.core.bezier import Bezier
@@ -129,15 +129,15 @@ def test_a_silent_autopilot_is_named_after_the_home_timeout(tmp_path):
         (["--mavlink-host", "0.0.0.0", "--no-auth"], "only allowed with autopilots on loopback"),
     ],
 )
-def test_bad_sitl_options_are_one_line(tmp_path, args, needle):
-    proc = _fleet(PAIR, "--sitl", "--out", tmp_path / "fleet", *args, timeout=60)
+def test_bad_sitl_options_are_one_line(tmp_path, args, needle, capsys):
+    proc = cpf_here(capsys, "fleet", str(PAIR), "--sitl", "--out", str(tmp_path / "fleet"), *args)
     assert proc.returncode == 2
     assert needle in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "fleet").exists()  # refused before anything was made
 
 
-def test_fleet_needs_a_world(tmp_path):
-    proc = _fleet(PAIR, "--out", tmp_path, timeout=60)
+def test_fleet_needs_a_world(tmp_path, capsys):
+    proc = cpf_here(capsys, "fleet", str(PAIR), "--out", str(tmp_path))
     assert proc.returncode == 2 and "--sim" in proc.stderr and "--sitl" in proc.stderr
 
 

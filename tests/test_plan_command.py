@@ -91,10 +91,10 @@ def test_plan_writes_a_mission_whose_trajectories_keep_apart(tmp_path):
     assert min_pairwise_distance(curves, t).distance_m >= 6.0
 
 
-def test_unreachable_separation_is_refused_and_nothing_is_written(tmp_path):
+def test_unreachable_separation_is_refused_and_nothing_is_written(tmp_path, cpf_here):
     # 40 m apart at most on a 40 m long swap in 12 s at 8 m/s: 35 m cannot be kept.
     out = tmp_path / "swap.toml"
-    proc = cpf("plan", str(write(tmp_path, SPEC.format(sep=35.0))), "--out", str(out))
+    proc = cpf_here("plan", str(write(tmp_path, SPEC.format(sep=35.0))), "--out", str(out))
     assert proc.returncode == 2
     assert "violates the separation" in proc.stderr
     assert "Traceback" not in proc.stderr
