@@ -10,8 +10,9 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
+from agent_util import cpf_here
 
-from agent.fleet import CPF, agent_file
+from agent.fleet import agent_file
 from agent.runtime.bus import ZenohSettings
 from agent.runtime.cli import check_authentication
 from agent.runtime.config import load_agent_config
@@ -32,12 +33,13 @@ def _agent_file(tmp_path: Path, url: str = "udpin://127.0.0.1:1", extra: str = "
     return path
 
 
-def _agent(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([*CPF, "agent", *args], capture_output=True, text=True, timeout=60)
+def _agent(capsys, *args: str) -> subprocess.CompletedProcess:
+    """`cpf agent ARGS`, refused before it connects: run in this process."""
+    return cpf_here(capsys, "agent", *args)
 
 
-def test_an_agent_without_a_key_refuses_to_start(tmp_path):
-    proc = _agent("--config", str(_agent_file(tmp_path)))
+def test_an_agent_without_a_key_refuses_to_start(tmp_path, capsys):
+    proc = _agent(capsys, "--config", str(_agent_file(tmp_path)))
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr
@@ -55,8 +57,10 @@ def test_an_agent_without_a_key_refuses_to_start(tmp_path):
         ("udpin://127.0.0.1:14540", "[zenoh]\nmulticast_scouting = true\n", "scouting"),
     ],
 )
-def test_insecure_is_refused_unless_everything_is_on_loopback(tmp_path, url, zenoh, needle):
-    proc = _agent("--config", str(_agent_file(tmp_path, url, zenoh)), "--insecure")
+def test_insecure_is_refused_unless_everything_is_on_loopback(
+    tmp_path, url, zenoh, needle, capsys
+):
+    proc = _agent(capsys, "--config", str(_agent_file(tmp_path, url, zenoh)), "--insecure")
     assert proc.returncode == 2
     assert needle in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
 
@@ -79,9 +83,9 @@ def test_every_shipped_agent_file_names_a_key(path):
         assert Path(load_agent_config(path).key_file) == DEMO_KEY.resolve()
 
 
-def test_agent_help_explains_insecure():
+def test_agent_help_explains_insecure(capsys):
     # the refusal's advice can be followed: `cpf agent --help` lists --insecure and its limit
-    proc = _agent("--help")
+    proc = _agent(capsys, "--help")
     assert "--insecure" in proc.stdout and "loopback" in proc.stdout
 
 

@@ -5,11 +5,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from agent_util import cpf_here
 
 from agent.runtime.config import (
     FlightTuning,
@@ -192,22 +191,9 @@ def test_a_client_without_a_router_is_refused_on_the_command_line_too(agent_dir)
     ]
 
 
-def test_missing_file_is_one_line_and_exit_code_2(tmp_path):
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "agent.cli",
-            "mission",
-            "start",
-            str(tmp_path / "none.toml"),
-            "--connect",
-            "tcp/127.0.0.1:1",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+def test_missing_file_is_one_line_and_exit_code_2(tmp_path, capsys):
+    proc = cpf_here(capsys, "mission", "start", str(tmp_path / "none.toml"), "--connect",
+                    "tcp/127.0.0.1:1")  # fmt: skip
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0
     assert "none.toml: cannot read mission file" in proc.stderr

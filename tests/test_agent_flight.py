@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from agent_util import stop_process
+from agent_util import cpf_here, stop_process
 from inprocess_util import (
     KEY,
     NOMINAL,
@@ -175,14 +175,12 @@ def test_operator_abort_mid_flight_holds_and_lands(tmp_path):
     assert on_the_ground(fleet, 1)
 
 
-def test_agent_file_for_another_mission_vehicle_is_refused(tmp_path):
+def test_agent_file_for_another_mission_vehicle_is_refused(tmp_path, capsys):
     path = tmp_path / "agent.toml"
     path.write_text(
         f'[agent]\nvehicle_id = 7\nmission = "{PAIR}"\nmavsdk_url = "udpin://127.0.0.1:1"\n'
     )
-    proc = subprocess.run(
-        [*CPF, "agent", "--config", str(path)], capture_output=True, text=True, timeout=60
-    )
+    proc = cpf_here(capsys, "agent", "--config", str(path))
     assert proc.returncode == 2
     assert "agent.vehicle_id: mission 'pair' has no vehicle 7 (it has 1, 2)" in proc.stderr
 

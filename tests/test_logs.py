@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import json
 import logging
-import subprocess
-import sys
+
+from agent_util import cpf_here
 
 from agent import logs
 from agent.runtime.events import EventLog, read_events
@@ -79,10 +79,7 @@ def test_the_agents_event_log_is_its_json_log_and_echoes_through_logging(tmp_pat
     ]  # fmt: skip
 
 
-def test_log_level_option_of_the_long_running_commands():
+def test_log_level_option_of_the_long_running_commands(capsys):
     for name in ("fleet", "agent", "router", "mission"):
-        proc = subprocess.run(
-            [sys.executable, "-m", "agent.cli", name, "--help"],
-            capture_output=True, text=True, timeout=60,
-        )  # fmt: skip
+        proc = cpf_here(capsys, name, "--help")
         assert proc.returncode == 0 and "--log-level" in proc.stdout, name

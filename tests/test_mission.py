@@ -1,11 +1,10 @@
 """Mission files: round trip, mission id, and one clear line per problem in a bad file."""
 
 import dataclasses
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from agent_util import cpf_here
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -223,13 +222,13 @@ def test_not_toml_is_one_line(tmp_path):
 
 
 @pytest.mark.parametrize("command", ["check", "simulate"])
-def test_cpf_exits_2_without_traceback_on_a_bad_mission(tmp_path, command):
+def test_cpf_exits_2_without_traceback_on_a_bad_mission(tmp_path, command, capsys):
     path = tmp_path / "bad.toml"
     path.write_text(replace_line(five_text(), "k_pf =", "kpf ="))
-    args = [sys.executable, "-m", "agent.cli", command, str(path)]
+    args = [command, str(path)]
     if command == "simulate":
         args += ["--out", str(tmp_path / "out")]
-    proc = subprocess.run(args, capture_output=True, text=True)
+    proc = cpf_here(capsys, *args)
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr
     assert proc.stderr.strip().splitlines() == [

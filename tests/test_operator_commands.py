@@ -9,7 +9,7 @@ import sys
 import time
 
 import pytest
-from agent_util import stop_process, wait_for
+from agent_util import cpf_here, stop_process, wait_for
 
 from agent.netutil import free_tcp_port
 from agent.runtime.bus import ZenohBus, ZenohSettings
@@ -110,7 +110,7 @@ async def test_mission_start_and_abort_reach_a_subscriber_through_the_router(rou
     assert "stopped" in proc.stdout.read()
 
 
-def test_router_without_endpoints_says_what_to_give():
-    proc = subprocess.run([*CPF, "router"], capture_output=True, text=True, timeout=60)
+def test_router_without_endpoints_says_what_to_give(capsys):
+    proc = cpf_here(capsys, "router")
     assert proc.returncode == 2
     assert "needs --listen ENDPOINT or --config FILE" in proc.stderr

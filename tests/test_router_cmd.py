@@ -6,7 +6,7 @@ from __future__ import annotations
 import subprocess
 
 import pytest
-from agent_util import stop_process
+from agent_util import cpf_here, stop_process
 
 from agent.fleet import CPF
 from agent.runtime.bus import ZenohSettings, open_session
@@ -42,13 +42,8 @@ def test_router_on_port_zero_prints_the_port_it_got_and_accepts_a_client_there()
         (["--tls-root-ca", "ca.pem", "--tls-private-key", "k.pem"], "needs --tls-certificate"),
     ],
 )
-def test_half_a_tls_setup_is_one_line(given, says):
-    proc = subprocess.run(
-        [*CPF, "router", "--listen", "tls/127.0.0.1:0", *given],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+def test_half_a_tls_setup_is_one_line(given, says, capsys):
+    proc = cpf_here(capsys, "router", "--listen", "tls/127.0.0.1:0", *given)
     assert proc.returncode == 2
     assert says in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
