@@ -57,7 +57,7 @@ def test_home_is_on_the_ground_under_the_staging_point():
 
 
 @pytest.mark.integration
-def test_every_world_uses_the_same_homes(tmp_path):
+def test_every_world_uses_the_same_homes(tmp_path, capsys):
     paper = load_mission(PAPER)
     homes = layout(paper)
     # the shipped fleet file
@@ -77,7 +77,7 @@ def test_every_world_uses_the_same_homes(tmp_path):
         assert sim.homes.keys() == homes.keys()
         assert all(_close(homes[v], sim.homes[v]) for v in homes)
     # cpf fleet --print-homes: what a PX4 SITL user gives each instance
-    proc = _fleet(PAPER, "--print-homes")
+    proc = cpf_here(capsys, "fleet", str(PAPER), "--print-homes")
     assert proc.returncode == 0, proc.stderr
     for vid, home in homes.items():
         line = next(x for x in proc.stdout.splitlines() if x.startswith(f"vehicle {vid}:"))
@@ -253,16 +253,17 @@ async def test_the_home_check_drops_garbage_and_reads_a_home_over_real_udp():
     await task
 
 
-def test_stacked_staging_points_are_warned_about(tmp_path):
+def test_stacked_staging_points_are_warned_about(tmp_path, capsys):
     # vehicle 2 staged 2.2 m from vehicle 1 (horizontally): their homes would nearly touch
     text = PAIR.read_text().replace("[12.0, ", "[1.0, ")
     path = tmp_path / "stacked.toml"
     path.write_text(text)
-    check = subprocess.run([*CPF, "check", str(path)], capture_output=True, text=True, timeout=60)
+    check = cpf_here(capsys, "check", str(path))
     assert check.returncode == 0
     assert "warning: homes: vehicles 1 and 2 would stand 2.2 m apart" in check.stdout
-    assert "warning: homes:" not in _fleet(PAIR, "--print-homes", timeout=60).stdout
-    assert "warning: homes: vehicles 1 and 2" in _fleet(path, "--print-homes", timeout=60).stdout
+    assert "warning: homes:" not in cpf_here(capsys, "fleet", str(PAIR), "--print-homes").stdout
+    warned = cpf_here(capsys, "fleet", str(path), "--print-homes").stdout
+    assert "warning: homes: vehicles 1 and 2" in warned
 
 
 def test_fleet_file_mission_key_problems_are_one_line_each(tmp_path):
