@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import pytest
+from agent_util import cpf_here
 
 from agent.cli import COMMANDS, main
 
@@ -27,28 +28,23 @@ def test_unknown_command_is_one_line_and_exit_2():
     assert "Traceback" not in proc.stderr
 
 
-def _cpf(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "agent.cli", *args], capture_output=True, text=True, timeout=60
-    )
-
-
-def test_no_command_is_a_usage_error_on_stderr():
-    proc = _cpf()
+def test_no_command_is_a_usage_error_on_stderr(capsys):
+    # main() in this process (the unknown command above goes through a real interpreter)
+    proc = cpf_here(capsys)
     assert proc.returncode == 2
     assert proc.stdout == ""
     assert "usage: cpf COMMAND" in proc.stderr and "give a command" in proc.stderr
 
 
-def test_help_goes_to_stdout_with_exit_0():
+def test_help_goes_to_stdout_with_exit_0(capsys):
     for argv in (["--help"], ["-h"], ["check", "--help"]):
-        proc = _cpf(*argv)
+        proc = cpf_here(capsys, *argv)
         assert proc.returncode == 0, argv
         assert "usage: cpf" in proc.stdout and proc.stderr == "", argv
 
 
-def test_a_bad_option_is_argparse_usage_on_stderr_with_exit_2():
-    proc = _cpf("check", "mission.toml", "--no-such-option")
+def test_a_bad_option_is_argparse_usage_on_stderr_with_exit_2(capsys):
+    proc = cpf_here(capsys, "check", "mission.toml", "--no-such-option")
     assert proc.returncode == 2
     assert proc.stdout == ""
     assert "usage: cpf check" in proc.stderr

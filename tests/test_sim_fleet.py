@@ -6,11 +6,10 @@ import argparse
 import csv
 import math
 import signal
-import subprocess
-import sys
 import textwrap
 
 import pytest
+from agent_util import cpf_here
 from sim_process import run_sim
 
 from protocol.errors import ConfigError
@@ -120,10 +119,9 @@ def test_a_fleet_file_reports_every_problem_one_line_each(tmp_path):
     ]), lines
 
 
-def test_bad_fleet_file_is_one_line_and_exit_2(tmp_path):
+def test_bad_fleet_file_is_one_line_and_exit_2(tmp_path, capsys):
     path = write(tmp_path, "[[vehicles]]\ncolour = 'red'\n")
-    proc = subprocess.run([sys.executable, "-m", "agent.cli", "sim", "--fleet", str(path)],
-                          capture_output=True, text=True, timeout=30)  # fmt: skip
+    proc = cpf_here(capsys, "sim", "--fleet", str(path))
     assert proc.returncode == 2
     assert proc.stderr.count("\n") == 1 and "vehicles[0].colour" in proc.stderr
     assert "Traceback" not in proc.stderr
@@ -160,9 +158,8 @@ def test_sim_options_make_the_fleet_they_say():
     assert (cfg.seed, cfg.physics_rate_hz) == (9, 500.0)
 
 
-def test_bad_sim_option_exits_2_without_traceback():
-    proc = subprocess.run([sys.executable, "-m", "agent.cli", "sim", "--control-port", "70000"],
-                          capture_output=True, text=True, timeout=30)  # fmt: skip
+def test_bad_sim_option_exits_2_without_traceback(capsys):
+    proc = cpf_here(capsys, "sim", "--control-port", "70000")
     assert proc.returncode == 2, proc.stderr
     assert proc.stderr.count("\n") == 1 and "--control-port 70000" in proc.stderr
     assert "Traceback" not in proc.stderr
