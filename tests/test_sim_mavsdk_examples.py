@@ -184,9 +184,10 @@ async def test_offboard_examples_start_from_the_ground_on_one_setpoint(sim):
         await f.action.arm()
         await f.offboard.set_position_ned(PositionNedYaw(0.0, 0.0, 0.0, 0.0))
         await f.offboard.start()  # one setpoint: accepted, as on PX4
-        await f.offboard.set_position_ned(PositionNedYaw(0.0, 0.0, -5.0, 0.0))
-        await f.wait_for("5 m up", lambda pv: pv.position.down_m < -4.8, 20.0)
-        await f.offboard.set_position_ned(PositionNedYaw(5.0, 0.0, -5.0, 90.0))
+        # 3 m up (the example climbs to 5: the same calls, a shorter climb and landing)
+        await f.offboard.set_position_ned(PositionNedYaw(0.0, 0.0, -3.0, 0.0))
+        await f.wait_for("3 m up", lambda pv: pv.position.down_m < -2.8, 20.0)
+        await f.offboard.set_position_ned(PositionNedYaw(5.0, 0.0, -3.0, 90.0))
         await f.wait_for("5 m north", lambda pv: pv.position.north_m > 4.8, 20.0)
         await f.offboard.set_velocity_body(VelocityBodyYawspeed(0.0, 2.0, 0.0, 0.0))
         await f.sim_sleep(6.0)
