@@ -3,12 +3,11 @@ matplotlib and pymavlink, and the commands that need them name the extra to inst
 
 The blocked imports stand in for a lean install (scripts/bench-install measures a real one)."""
 
+import json
 import subprocess
 import sys
 import tomllib
 from pathlib import Path
-
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 BLOCK = """
@@ -24,22 +23,41 @@ sys.exit(main(sys.argv[1:]))
 """
 
 
-def lean(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-c", BLOCK, *args], capture_output=True, text=True, cwd=ROOT, timeout=60
-    )
+# Several commands, one after the other, in one lean interpreter (each as its own `cpf` run
+# would give its exit code and output): an interpreter start each cost more than the commands.
+MANY = BLOCK.split("sys.exit(")[0] + """
+import contextlib, io, json
+done = []
+for argv in json.loads(sys.argv[1]):
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main(argv)
+        except SystemExit as exc:
+            code = exc.code
+    done.append([code, out.getvalue(), err.getvalue()])
+print(json.dumps(done))
+"""
 
 
-@pytest.mark.parametrize("command", ["agent", "router", "mission", "check", "report"])
-def test_field_commands_need_no_extra(command):
-    done = lean(command, "--help")
-    assert done.returncode == 0, done.stderr
-    assert "usage: cpf" in done.stdout
+def lean_each(argvs: list[list[str]]) -> list[subprocess.CompletedProcess]:
+    """`cpf ARGV` for each of `argvs` in turn, in one interpreter with the extras blocked."""
+    proc = subprocess.run([sys.executable, "-c", MANY, json.dumps(argvs)], capture_output=True,
+                          text=True, cwd=ROOT, timeout=120)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    results = json.loads(proc.stdout)
+    return [subprocess.CompletedProcess(argv, code, out, err)
+            for argv, (code, out, err) in zip(argvs, results, strict=True)]  # fmt: skip
 
 
-def test_check_validates_a_mission_on_a_lean_install():
-    done = lean("check", "configs/missions/paper.toml")
-    assert done.returncode == 0, done.stderr
+def test_field_commands_need_no_extra_and_check_validates_a_mission():
+    commands = ["agent", "router", "mission", "check", "report"]
+    *helps, check = lean_each([[c, "--help"] for c in commands]
+                              + [["check", "configs/missions/paper.toml"]])  # fmt: skip
+    for command, done in zip(commands, helps, strict=True):
+        assert done.returncode == 0, (command, done.stderr)
+        assert "usage: cpf" in done.stdout, command
+    assert check.returncode == 0, check.stderr
 
 
 def test_the_agent_runtime_imports_without_extras():
@@ -50,19 +68,14 @@ def test_the_agent_runtime_imports_without_extras():
     assert done.returncode == 0, done.stderr
 
 
-@pytest.mark.parametrize(
-    ("args", "extra"),
-    [
-        (["sim", "--help"], "sim"),
-        (["plan", "configs/plans/paper.toml", "--out", "{tmp}/x.toml"], "plan"),
-    ],
-)
-def test_a_command_that_needs_an_extra_says_which(args, extra, tmp_path):
-    done = lean(*(a.format(tmp=tmp_path) for a in args))
-    assert done.returncode == 2
-    lines = done.stderr.strip().splitlines()
-    assert len(lines) == 1 and f"pip install 'cpf[{extra}]'" in lines[0], done.stderr
-    assert "Traceback" not in done.stderr
+def test_a_command_that_needs_an_extra_says_which(tmp_path):
+    cases = [(["sim", "--help"], "sim"),
+             (["plan", "configs/plans/paper.toml", "--out", f"{tmp_path}/x.toml"], "plan")]
+    for (args, extra), done in zip(cases, lean_each([a for a, _ in cases]), strict=True):
+        assert done.returncode == 2, args
+        lines = done.stderr.strip().splitlines()
+        assert len(lines) == 1 and f"pip install 'cpf[{extra}]'" in lines[0], done.stderr
+        assert "Traceback" not in done.stderr
 
 
 def test_the_base_install_is_the_companion_computers_set():
@@ -75,10 +88,12 @@ def test_the_base_install_is_the_companion_computers_set():
 
 def test_simulate_and_report_without_figures_on_a_lean_install(tmp_path):
     mission = str(ROOT / "tests" / "missions" / "five.toml")
-    done = lean("simulate", mission, "--out", str(tmp_path), "--no-figures")
-    assert done.returncode == 0, done.stderr
-    done = lean("report", mission, str(tmp_path), "--no-figures")
-    assert done.returncode == 0, done.stderr
-    assert "arrival mean" in done.stdout
-    figures = lean("report", mission, str(tmp_path))
+    simulated, reported, figures = lean_each([
+        ["simulate", mission, "--out", str(tmp_path), "--no-figures"],
+        ["report", mission, str(tmp_path), "--no-figures"],
+        ["report", mission, str(tmp_path)],
+    ])  # fmt: skip
+    assert simulated.returncode == 0, simulated.stderr
+    assert reported.returncode == 0, reported.stderr
+    assert "arrival mean" in reported.stdout
     assert figures.returncode == 2 and "pip install 'cpf[report]'" in figures.stderr
