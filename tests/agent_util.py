@@ -214,20 +214,12 @@ def children(pid: int) -> dict[int, str]:
 QUICK = ("--start-in-s", "1", "--no-figures")
 
 
-def low(mission: Path, tmp_path: Path, up_m: float = 3.0, **fields: Any) -> Path:
-    """`mission` (a test mission flown at 6 m) written to `tmp_path` with every control point
-    `up_m` up: a real-process flight's take-off and landing a few seconds shorter, the same
-    paths otherwise; `fields`: other `Mission` fields replaced. (Not shorter in time: the
-    trio's 10 s are what lets vehicle 1 see a killed agent's token go while it coordinates.)"""
+def variant(mission: Path, tmp_path: Path, **fields: Any) -> Path:
+    """`mission` with `fields` of its `Mission` replaced, written to `tmp_path` (by
+    protocol's format_mission) under the same file name."""
     from protocol.mission import format_mission, load_mission
 
-    m = load_mission(mission)
-    vehicles = tuple(
-        dataclasses.replace(v, control_points_enu_m=tuple(
-            (x, y, up_m) for x, y, _ in v.control_points_enu_m))
-        for v in m.vehicles
-    )  # fmt: skip
-    m = dataclasses.replace(m, vehicles=vehicles, **fields)
+    m = dataclasses.replace(load_mission(mission), **fields)
     path = tmp_path / mission.name
-    path.write_text(format_mission(m, f"{mission.name}, {up_m:g} m up (tests/agent_util.low)"))
+    path.write_text(format_mission(m, f"{mission.name}, changed: {', '.join(fields)}"))
     return path

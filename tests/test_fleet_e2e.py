@@ -11,7 +11,7 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from agent_util import gone, low
+from agent_util import gone
 
 from agent.fleet import CPF
 
@@ -85,7 +85,7 @@ def _reached(out: Path, vid: int, phase: str) -> bool:
 
 @pytest.mark.e2e
 def test_interrupted_fleet_lands_and_stops_everything(tmp_path):
-    pair = low(Path(__file__).parent / "missions" / "pair.toml", tmp_path)
+    pair = Path(__file__).parent / "missions" / "pair.toml"
     out = tmp_path / "fleet"
     proc = subprocess.Popen(
         [*CPF, "fleet", str(pair), "--sim", "--out", str(out), "--plain-tcp"],  # the opt-out

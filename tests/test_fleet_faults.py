@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 import pytest
-from agent_util import QUICK, children, low
+from agent_util import QUICK, children, variant
 
 from agent.supervise import CPF
 from protocol.mission import load_mission
@@ -51,7 +51,7 @@ def _estimates(out: Path, receiver: int, sender: int) -> list[tuple[float, float
 def test_sigstop_an_agent_then_kill_9_the_router(tmp_path):
     assert load_mission(TRIO).edges == STAR
     faults = dataclasses.replace(load_mission(TRIO).faults, bus_lost_s=2.0)
-    mission = low(TRIO, tmp_path, edges=STAR_AND_TWO_TO_THREE, faults=faults)
+    mission = variant(TRIO, tmp_path, edges=STAR_AND_TWO_TO_THREE, faults=faults)
     out = tmp_path / "fleet"
     proc = subprocess.Popen([*CPF, "fleet", str(mission), "--sim", "--out", str(out), *QUICK],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip

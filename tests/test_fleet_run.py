@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
-from agent_util import QUICK, children, cpf_here, gone, low
+from agent_util import QUICK, children, cpf_here, gone
 
 from agent.fleet import CPF, Progress, prepare
 from agent.runtime.events import read_events
@@ -166,7 +166,7 @@ def test_one_agent_stopped_and_one_killed_mid_flight_each_vehicle_lands_and_the_
     a run in which every agent exited 0 but one vehicle stopped early:
     tests/test_fleet_report.py.)"""
     out = tmp_path / "fleet"
-    proc, pids = _start_fleet(out, *QUICK, mission=low(TRIO, tmp_path))
+    proc, pids = _start_fleet(out, *QUICK, mission=TRIO)
     try:
         assert len(pids) == 3
         deadline = time.monotonic() + 150
@@ -221,7 +221,7 @@ def test_one_agent_stopped_and_one_killed_mid_flight_each_vehicle_lands_and_the_
 @pytest.mark.e2e
 def test_second_ctrl_c_stops_everything_without_a_traceback(tmp_path):
     out = tmp_path / "fleet"
-    proc, pids = _start_fleet(out, mission=low(PAIR, tmp_path))
+    proc, pids = _start_fleet(out)
     try:
         assert len(pids) == 2
         deadline = time.monotonic() + 150
@@ -249,7 +249,7 @@ def test_simulator_killed_mid_flight_no_vehicle_is_claimed_landed(tmp_path):
     be seen landing any more, and the fleet says so: exit 1, no traceback, one line per vehicle
     that never claims it landed, a summary.json naming the simulator, every process gone."""
     out = tmp_path / "fleet"
-    proc, pids = _start_fleet(out, "--quiet", *QUICK, "--plain-tcp", mission=low(PAIR, tmp_path))
+    proc, pids = _start_fleet(out, "--quiet", *QUICK, "--plain-tcp")
     try:
         assert len(pids) == 2
         deadline = time.monotonic() + 150

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from agent_util import QUICK, cpf_here, gone, low
+from agent_util import QUICK, cpf_here, gone
 from sim_process import run_sim
 
 from agent.core.bezier import Bezier
@@ -155,8 +155,7 @@ def test_fleet_sitl_flies_a_mission_against_simulators_already_running(tmp_path)
     # here what --sitl adds is tested: autopilots it did not start, one per instance, each
     # home checked before anything arms, and left running when the fleet is done; and, in
     # the same flight, what --loss does to a real-process fleet.
-    pair = low(PAIR, tmp_path)
-    mission = load_mission(pair)
+    mission = load_mission(PAIR)
     homes = layout(mission)
     base, gcs = free_udp_block(len(mission.ids)), free_port()
     out = tmp_path / "fleet"
@@ -167,7 +166,7 @@ def test_fleet_sitl_flies_a_mission_against_simulators_already_running(tmp_path)
             vid: stack.enter_context(
                 run_sim(
                     "--mission",
-                    str(pair),
+                    str(PAIR),
                     "--instance",
                     str(vid - 1),
                     offboard_base_port=base,
@@ -178,7 +177,7 @@ def test_fleet_sitl_flies_a_mission_against_simulators_already_running(tmp_path)
         }
         for vid, sim in sims.items():
             assert list(sim.homes) == [vid] and _close(homes[vid], sim.homes[vid])
-        proc = _fleet(pair, "--sitl", "--base-port", base, "--out", out, "--quiet", *QUICK,
+        proc = _fleet(PAIR, "--sitl", "--base-port", base, "--out", out, "--quiet", *QUICK,
                       "--loss", "0.3", "--seed", "1", timeout=400)  # figures: test_fleet_e2e
         assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
         after = {vid: sim.control({"cmd": "stats"}) for vid, sim in sims.items()}

@@ -85,9 +85,13 @@ def test_a_neighbour_silent_for_a_moment_is_left_out_then_taken_back(tmp_path):
 
 def test_a_dead_router_is_the_bus_lost_within_3_s_then_every_vehicle_holds_and_lands(tmp_path):
     fleet, result, t_fail = fly_with_fault(tmp_path, lambda f: f.fail_router(), bus_lost_s=4.0)
+    # An event carries the mission time of the tick before the check that wrote it, and the
+    # fault's time is agent 2's: the loss, seen at once, can be stamped one tick before it.
+    tick_s = 1.0 / fleet.mission.rate_hz
     for vid in (1, 2, 3):
         (bus,) = events(tmp_path, vid, "bus_lost")
-        assert -0.01 <= bus["t_s"] - t_fail <= 3.0 and "then hold and land" in bus["action"]
+        assert -tick_s - 0.001 <= bus["t_s"] - t_fail <= 3.0
+        assert "then hold and land" in bus["action"]
         assert not events(tmp_path, vid, "vehicle_lost")  # the bus, not the vehicles
         (abort,) = aborts(tmp_path, vid)
         assert abort["kind"] == "bus" and "faults.bus_lost_s = 4" in abort["why"]

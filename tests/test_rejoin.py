@@ -202,7 +202,7 @@ def test_nearest_gamma_finds_the_place_on_the_path_within_the_window():
     from agent.runtime.rejoin import nearest_gamma
 
     mission = load_mission(TRIO)
-    traj = vehicle_trajectory(mission, 2)  # x = 12 m, y from 0 to 30 m in 10 s, 6 m up
+    traj = vehicle_trajectory(mission, 2)  # x = 12 m, y from 0 to 30 m in 10 s, 3 m up
     gamma, d = nearest_gamma(traj, traj.position(3.7) + np.array([0.5, 0.0, 0.0]), 0.0, 8.0)
     assert abs(gamma - 3.7) < 1e-3 and abs(d - 0.5) < 1e-6
     gamma, d = nearest_gamma(traj, traj.position(3.7), 5.0, 9.0)  # outside: the window's edge
