@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import signal
 import socket
@@ -11,6 +12,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from agent.fleet import CPF, Child, Processes, agent_file, start_router, start_sim
 from agent.netutil import LOOPBACK, free_port, free_udp_block
@@ -38,6 +40,22 @@ def stop_process(proc: subprocess.Popen, timeout_s: float = 10.0) -> None:
     for pipe in (proc.stdout, proc.stderr):
         if pipe is not None:
             pipe.close()
+
+
+def cpf_here(capsys, *args: str) -> subprocess.CompletedProcess:
+    """`cpf ARGS` run in this process (`agent.cli.main`, what the console script calls), with
+    its exit code and output as `subprocess.run` would give them: for the refusals that end
+    before anything starts, without a new interpreter importing the package each time. A
+    traceback here is an exception out of main, which fails the test."""
+    from agent.cli import main
+
+    capsys.readouterr()
+    try:
+        code = main(list(args))
+    except SystemExit as exc:  # argparse's own usage errors
+        code = exc.code if isinstance(exc.code, int) else 2
+    out = capsys.readouterr()
+    return subprocess.CompletedProcess(args, code, out.out, out.err)
 
 
 # --- a rig of real processes: Zenoh router, bundled simulator, agents ----------------------
@@ -189,3 +207,19 @@ def children(pid: int) -> dict[int, str]:
         except OSError:
             continue
     return out
+
+
+# What the real-process fleet tests give `cpf fleet` when they look at neither the START lead
+# nor the figures: START one second after every vehicle is READY (not 3), no PNGs.
+QUICK = ("--start-in-s", "1", "--no-figures")
+
+
+def variant(mission: Path, tmp_path: Path, **fields: Any) -> Path:
+    """`mission` with `fields` of its `Mission` replaced, written to `tmp_path` (by
+    protocol's format_mission) under the same file name."""
+    from protocol.mission import format_mission, load_mission
+
+    m = dataclasses.replace(load_mission(mission), **fields)
+    path = tmp_path / mission.name
+    path.write_text(format_mission(m, f"{mission.name}, changed: {', '.join(fields)}"))
+    return path

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
-from agent_util import children, gone
+from agent_util import QUICK, children, cpf_here, gone
 
 from agent.fleet import CPF, Progress, prepare
 from agent.runtime.events import read_events
@@ -115,13 +115,9 @@ def test_progress_prints_on_phase_changes_and_periodically_only_while_coordinati
 
 
 @pytest.mark.parametrize("lead", ["-100", "0", "61", "nan"])
-def test_bad_start_lead_is_one_line(tmp_path, lead):
-    proc = subprocess.run(
-        [*CPF, "fleet", str(PAIR), "--sim", "--out", str(tmp_path), f"--start-in-s={lead}"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+def test_bad_start_lead_is_one_line(tmp_path, lead, capsys):
+    proc = cpf_here(capsys, "fleet", str(PAIR), "--sim", "--out", str(tmp_path),
+                    f"--start-in-s={lead}")  # fmt: skip
     assert proc.returncode == 2
     assert "--start-in-s" in proc.stderr and "at most 60" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
@@ -170,7 +166,7 @@ def test_one_agent_stopped_and_one_killed_mid_flight_each_vehicle_lands_and_the_
     a run in which every agent exited 0 but one vehicle stopped early:
     tests/test_fleet_report.py.)"""
     out = tmp_path / "fleet"
-    proc, pids = _start_fleet(out, mission=TRIO)
+    proc, pids = _start_fleet(out, *QUICK, mission=TRIO)
     try:
         assert len(pids) == 3
         deadline = time.monotonic() + 150
@@ -229,7 +225,9 @@ def test_second_ctrl_c_stops_everything_without_a_traceback(tmp_path):
     try:
         assert len(pids) == 2
         deadline = time.monotonic() + 150
-        while not all("STAGING" in _transitions(out, v) for v in (1, 2)):
+        # Armed and taking off (tests/test_fleet_e2e.py interrupts a fleet staging in the air
+        # and follows it down): the first Ctrl-C, then a second while the agents abort.
+        while not all("TAKEOFF" in _transitions(out, v) for v in (1, 2)):
             assert time.monotonic() < deadline and proc.poll() is None
             time.sleep(0.1)
         proc.send_signal(signal.SIGINT)
@@ -251,7 +249,7 @@ def test_simulator_killed_mid_flight_no_vehicle_is_claimed_landed(tmp_path):
     be seen landing any more, and the fleet says so: exit 1, no traceback, one line per vehicle
     that never claims it landed, a summary.json naming the simulator, every process gone."""
     out = tmp_path / "fleet"
-    proc, pids = _start_fleet(out, "--quiet", "--no-figures", "--plain-tcp")
+    proc, pids = _start_fleet(out, "--quiet", *QUICK, "--plain-tcp")
     try:
         assert len(pids) == 2
         deadline = time.monotonic() + 150
