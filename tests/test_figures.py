@@ -15,6 +15,7 @@ import pytest
 
 from agent.commands.simulate import simulate
 from agent.figures import decimated
+from protocol.errors import ConfigError
 from protocol.mission import load_mission
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -73,3 +74,43 @@ def test_matplotlib_is_imported_only_by_the_figure_worker(tmp_path, figures):
     assert done.stdout.strip().splitlines()[-1] == "0 False"
     assert (tmp_path / "trajectories.png").is_file() == figures
     assert ("cpf report" in done.stdout) != figures  # says how to draw them later
+
+
+def test_a_figure_worker_that_dies_is_named_with_its_exit_code(tmp_path, monkeypatch):
+    """A worker killed while drawing (out of memory, a signal) fails the command with how it
+    ended, and leaves no process behind."""
+    import os
+
+    import agent.figures
+
+    monkeypatch.setattr(agent.figures, "draw_figures", lambda *a: os._exit(3))
+    with pytest.raises(ConfigError, match=r"figure worker exited \(code 3\)"):
+        simulate(load_mission(FIVE), tmp_path)
+    assert multiprocessing.active_children() == []
+
+
+def test_a_drawing_error_of_any_kind_is_the_commands_message(tmp_path, monkeypatch):
+    import agent.figures
+
+    def broken(*args):
+        raise KeyError("gamma")
+
+    monkeypatch.setattr(agent.figures, "draw_figures", broken)
+    with pytest.raises(ConfigError, match="could not draw the figures: KeyError: 'gamma'"):
+        simulate(load_mission(FIVE), tmp_path)
+    assert multiprocessing.active_children() == []
+
+
+def test_a_run_that_fails_draws_no_figures_and_leaves_no_worker(tmp_path, monkeypatch):
+    """The logs cannot be written: the error is the command's, at once, with no figures of
+    the failed run drawn behind it."""
+    import agent.headless_guidance
+
+    def full_disk(*args):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(agent.headless_guidance, "write_flight_logs", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        simulate(load_mission(FIVE), tmp_path)
+    assert multiprocessing.active_children() == []
+    assert not list(tmp_path.glob("*.png"))

@@ -281,10 +281,9 @@ class _Painter:
         self.proc = ctx.Process(target=_paint, args=(theirs, mission, out), name="cpf-figures")
         self.proc.start()
         theirs.close()
-        self.sent = False
+        self.answered = False
 
     def draw(self, logs) -> None:
-        self.sent = True
         try:
             self.pipe.send(logs)
         except OSError:  # the worker is gone; `drawn` says why
@@ -292,17 +291,19 @@ class _Painter:
 
     def drawn(self) -> list[str] | str:
         try:
-            return self.pipe.recv()
-        except EOFError:
-            return f"the figure worker exited (code {self.proc.exitcode})"
+            answer = self.pipe.recv()
+        except EOFError:  # it died (killed, or out of memory): its exit code says how
+            self.proc.join(5.0)
+            answer = f"the figure worker exited (code {self.proc.exitcode})"
+        self.answered = True
+        return answer
 
     def close(self) -> None:
-        if self.proc.is_alive() and not self.sent:
-            try:
-                self.pipe.send(None)  # something failed here: nothing to draw
-            except OSError:
-                pass
+        """A worker whose answer was not awaited (the command failed or was interrupted) is
+        ended at once: a failed run wants no figures, and Ctrl-C should not wait for them."""
         self.pipe.close()
+        if not self.answered:
+            self.proc.terminate()
         self.proc.join(10.0)
         if self.proc.is_alive():
             self.proc.terminate()
@@ -312,16 +313,17 @@ class _Painter:
 def _paint(conn, mission: Mission, out: Path) -> None:
     """The figure worker's body: matplotlib first, then the logs, then what it drew. At nice
     10: where no core is free it yields to the flight, whose speed the summary reports."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the command's: it ends the pipe
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the command's: it ends the worker
     try:
         os.nice(10)
         from agent.figures import draw_figures, prepare
 
         prepare()
         logs = conn.recv()
-        if logs is not None:
-            conn.send([p.name for p in draw_figures(mission, logs, out)])
-    except (OSError, ValueError, RuntimeError, EOFError, ImportError) as exc:
+        conn.send([p.name for p in draw_figures(mission, logs, out)])
+    except EOFError:  # the command ended first (it failed): nothing to draw, no one to tell
+        pass
+    except Exception as exc:  # whatever stops the drawing is the command's error message
         try:
             conn.send(f"{type(exc).__name__}: {exc}")
         except OSError:
