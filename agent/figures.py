@@ -28,6 +28,7 @@ DPI = 110
 PNG = {"compress_level": 1}
 WIDE = (8.0, 4.5)  # inches: 880 × 495 pixels at DPI
 MARGINS = {"left": 0.085, "right": 0.985, "bottom": 0.115, "top": 0.925}
+LEGEND_MAX = 12  # entries: a longer legend covers the plot (and takes seconds to place)
 
 
 def decimated(t: np.ndarray, y: np.ndarray, columns: int = 1000) -> tuple[np.ndarray, np.ndarray]:
@@ -77,36 +78,23 @@ def draw_figures(mission: Mission, logs: dict[int, FlightLog], out_dir: str | Pa
     grid = _grid(logs, mission.rate_hz)
     gam = {i: _on_grid(logs[i], "gamma", grid) for i in ids}
     fig = _figure(WIDE)  # one canvas for the three: its renderer's text metrics are reused
-    fig.subplots_adjust(**MARGINS)
-    ax = fig.add_subplot()
+    ax = _wide_axes(fig)
     for a, b in itertools.combinations(ids, 2):
         ax.plot(*decimated(grid, gam[a] - gam[b]), lw=1, label=f"γ{a} − γ{b}")
     ax.axhline(0.0, color="k", lw=0.5)
-    ax.set_xlabel("mission time t (s)")
-    ax.set_ylabel("γi − γj (s)")
-    ax.set_title("Coordination errors", y=1.0)
-    ax.grid(alpha=0.3)
-    ax.legend(ncol=5, fontsize=7)
+    _label(ax, "γi − γj (s)", "Coordination errors", ncol=5, fontsize=7)
     paths.append(_save(fig, out / "coordination_error.png"))
 
-    fig.clear()  # which resets the margins
-    fig.subplots_adjust(**MARGINS)
-    ax = fig.add_subplot()
+    ax = _wide_axes(fig)
     for i in ids:
         ax.plot(*decimated(logs[i]["t_s"], logs[i]["gamma_dot"]), color=colours[i], lw=1,
                 label=f"γ̇{i}")  # fmt: skip
     first = logs[ids[0]]
     ax.plot(*decimated(first["t_s"], first["gamma_dot_d"]), "k--", lw=1.5, label="γ̇d")
-    ax.set_xlabel("mission time t (s)")
-    ax.set_ylabel("γ̇ (s/s)")
-    ax.set_title("Pace γ̇i against the desired pace γ̇d", y=1.0)
-    ax.grid(alpha=0.3)
-    ax.legend(ncol=3, fontsize=8)
+    _label(ax, "γ̇ (s/s)", "Pace γ̇i against the desired pace γ̇d", ncol=3, fontsize=8)
     paths.append(_save(fig, out / "gamma_dot.png"))
 
-    fig.clear()  # which resets the margins
-    fig.subplots_adjust(**MARGINS)
-    ax = fig.add_subplot()
+    ax = _wide_axes(fig)
     top = 0.0
     for i in ids:
         t, e, done = logs[i]["t_s"], logs[i]["e_pf_m"], logs[i]["arrived"] > 0.5
@@ -115,12 +103,9 @@ def draw_figures(mission: Mission, logs: dict[int, FlightLog], out_dir: str | Pa
         top = max(top, float(np.nanmax(e[~done])) if (~done).any() else 0.0)
     if top > 0:
         ax.set_ylim(-0.03 * top, 1.15 * top)
-    ax.set_xlabel("mission time t (s)")
-    ax.set_ylabel("‖e_PF‖ (m)")
-    ax.set_title("Path-following errors (dashed: braking onto the final point after arrival)",
-                 y=1.0)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    _label(ax, "‖e_PF‖ (m)",
+           "Path-following errors (dashed: braking onto the final point after arrival)",
+           fontsize=8)  # fmt: skip
     paths.append(_save(fig, out / "path_following_error.png"))
 
     height = 0.5 * len(ids) + 1.8
@@ -148,6 +133,28 @@ def draw_figures(mission: Mission, logs: dict[int, FlightLog], out_dir: str | Pa
     return paths
 
 
+def _wide_axes(fig):
+    """`fig` cleared (which resets its margins) to one axes at the wide figures' margins."""
+    fig.clear()
+    fig.subplots_adjust(**MARGINS)
+    return fig.add_subplot()
+
+
+def _label(ax, ylabel: str, title: str, **legend) -> None:
+    """A wide figure's labels, grid and legend (none beyond LEGEND_MAX entries, none without
+    any: one vehicle has no pairs)."""
+    ax.set_xlabel("mission time t (s)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, y=1.0)
+    ax.grid(alpha=0.3)
+    _legend(ax, **legend)
+
+
+def _legend(ax, **kwargs) -> None:
+    if 0 < len(ax.get_legend_handles_labels()[1]) <= LEGEND_MAX:
+        ax.legend(**kwargs)
+
+
 def _trajectories(mission: Mission, logs, ids, colours, path: Path) -> Path:
     fig = _figure((8.0, 6.5))  # matplotlib.projections has registered "3d" on import
     ax = fig.add_subplot(projection="3d")
@@ -169,7 +176,7 @@ def _trajectories(mission: Mission, logs, ids, colours, path: Path) -> Path:
     ax.set_ylabel("north y (m)")
     ax.set_zlabel("up z (m)")
     ax.set_title("Trajectories: desired (solid), flown (dotted)")
-    ax.legend(loc="upper left", fontsize=8)
+    _legend(ax, loc="upper left", fontsize=8)
     fig.subplots_adjust(left=0.0, right=0.95, bottom=0.05, top=0.93)
     return _save(fig, path)
 

@@ -114,3 +114,15 @@ def test_a_run_that_fails_draws_no_figures_and_leaves_no_worker(tmp_path, monkey
         simulate(load_mission(FIVE), tmp_path)
     assert multiprocessing.active_children() == []
     assert not list(tmp_path.glob("*.png"))
+
+
+@pytest.mark.parametrize("n", [1, 16])
+def test_one_vehicle_and_many_get_their_figures_without_a_warning(tmp_path, n):
+    """One vehicle has no pair to label and 16 have 120 pairs, a legend that would cover the
+    plot: both draw the five figures (warnings are errors here, in the worker too)."""
+    from agent.missiongen import parallel_mission
+
+    mission = parallel_mission(load_mission(ROOT / "configs/missions/paper.toml"), n)
+    summary = simulate(mission, tmp_path)
+    assert summary["figures"] == [f"{name}.png" for name in NAMES]
+    assert png_size(tmp_path / "coordination_error.png") == (880, 495)
