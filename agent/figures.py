@@ -5,8 +5,9 @@ trajectories.png (desired solid, flown dotted, start and end points), coordinati
 path_following_error.png (‖e_PF‖, dashed after arrival) and events.png (the transmission
 instants, keepalives in grey).
 
-Why it is fast (0.3 s for the five on the paper mission instead of 0.95 s): matplotlib's
-object API on one Agg canvas per figure without pyplot (no figure manager, no pyplot import),
+Why it is faster (0.55-0.75 s of CPU for the five on the paper mission, 0.87-0.99 s before;
+measured side by side at load averages 5-7): matplotlib's object API on Agg canvases without
+pyplot (no figure manager, no pyplot import; the three wide figures share one canvas),
 fixed margins instead of `tight_layout` (which lays out every text twice), lines decimated to
 the pixel columns they cover (min and max of each column: the same picture), the start and end
 points as one scatter each, and PNGs compressed at zlib level 1 (about 1.5× the bytes of level
