@@ -122,6 +122,7 @@ class FleetBus:
     def __init__(self, params: FleetParams, loss: float = 0.0, delay_s: float = 0.0,
                  seed: int = 0) -> None:  # fmt: skip
         # Without loss nothing is drawn: no generator (numpy.random's import is 10 ms of a run).
+        # A negative delay still makes one, for Delivery's ValueError, as InMemoryBus raises.
         self.delivery = Delivery(loss, delay_s, seed) if loss or delay_s < 0.0 else None
         self.params, self.loss, self.delay_s = params, loss, delay_s
         self._out = [np.flatnonzero(params.send == j) for j in range(params.n)]
