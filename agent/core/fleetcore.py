@@ -209,9 +209,11 @@ class FleetTick(NamedTuple):
     ignored_malformed: np.ndarray
     keepalive: np.ndarray  # bool: repeat (ka_seq, own_t_s, own_gamma, own_gamma_dot) now
     misses_seen: np.ndarray
-    fired: bool = False  # fire.any(), keepalive.any(), arrived.any()
-    sent_keepalive: bool = False
-    any_arrived: bool = False
+    # The three flags' any(), computed once by fleet_step (no defaults: a tick is made only
+    # there, and a default False would contradict its arrays).
+    fired: bool  # fire.any()
+    sent_keepalive: bool  # keepalive.any()
+    any_arrived: bool  # arrived.any()
 
 
 def fleet_start(params: FleetParams, t_s: float) -> FleetState:
