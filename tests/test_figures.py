@@ -126,3 +126,21 @@ def test_one_vehicle_and_many_get_their_figures_without_a_warning(tmp_path, n):
     summary = simulate(mission, tmp_path)
     assert summary["figures"] == [f"{name}.png" for name in NAMES]
     assert png_size(tmp_path / "coordination_error.png") == (880, 495)
+
+
+def test_without_matplotlib_simulate_says_so_before_it_flies(tmp_path, monkeypatch):
+    """The missing extra is named at once (`cpf` turns it into the pip line), not after a
+    flight whose logs would then be written without their figures."""
+    import importlib.util
+
+    find_spec = importlib.util.find_spec
+
+    def no_matplotlib(name, *args):
+        return None if name == "matplotlib" else find_spec(name, *args)
+
+    monkeypatch.setattr(importlib.util, "find_spec", no_matplotlib)
+    with pytest.raises(ModuleNotFoundError) as err:
+        simulate(load_mission(FIVE), tmp_path)
+    assert err.value.name == "matplotlib"
+    assert not list(tmp_path.iterdir())
+    assert multiprocessing.active_children() == []
