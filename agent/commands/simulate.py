@@ -266,8 +266,8 @@ def simulate(
 class _Painter:
     """The figure worker: a forked process that imports matplotlib at once (at nice 10), then
     draws the logs it is sent (`draw`) and answers the names of what it drew, or why it could
-    not (`drawn`). `close` waits for it (or ends it after 10 s): it never outlives the
-    command."""
+    not (`drawn`). `close` waits for it to exit (10 s at most), or ends it at once when its
+    answer was not awaited: it never outlives the command."""
 
     def __init__(self, mission: Mission, out: Path) -> None:
         import importlib.util
