@@ -4,7 +4,9 @@ the mission's layout (`protocol.homes`) gives that vehicle.
 `cpf fleet` binds, for a moment, the very UDP port its agent will listen on (PX4 SITL instance
 k and the bundled simulator send MAVLink to 127.0.0.1:base+k on their own, and both stream
 HOME_POSITION at 0.5 Hz), reads the first HOME_POSITION of each vehicle, and closes the port
-again before the agents start. It sends nothing, so it cannot disturb an autopilot's link.
+again before the agents start (with `--sim`, bound before the simulator starts:
+`HomeListeners`, so that the home it sends at its first tick is heard). It sends nothing, so it
+cannot disturb an autopilot's link.
 A home farther than the tolerance from the layout's (horizontal distance; altitude is not
 checked: PX4 measures it with its baro/GPS fusion, and the agent takes every height from the
 home it reports) refuses the flight with one line naming the vehicle, both homes and the
