@@ -187,9 +187,9 @@ class FleetGuidance:
         e_pf_m, corr = tick.e_pf_m, self.correction
         if tick.any_arrived:
             self._arrive(tick, pace_before)
-            # every vehicle braking: views, not gathers
-            b: np.ndarray | slice = slice(None) if False not in tick.arrived.tolist() \
-                else tick.arrived  # fmt: skip
+            # The braking vehicles (arrival is for good: the arrived ones); all of them: views,
+            # not gathers.
+            b: np.ndarray | slice = slice(None) if self._all_braking else tick.arrived
             tau = tick.t_s - self.brake_t0_s[b]
             dur = self._br[3][b]
             br = self._br
