@@ -15,6 +15,7 @@ import pytest
 
 from agent.commands.simulate import simulate
 from agent.figures import decimated
+from protocol.errors import ConfigError
 from protocol.mission import load_mission
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -73,3 +74,73 @@ def test_matplotlib_is_imported_only_by_the_figure_worker(tmp_path, figures):
     assert done.stdout.strip().splitlines()[-1] == "0 False"
     assert (tmp_path / "trajectories.png").is_file() == figures
     assert ("cpf report" in done.stdout) != figures  # says how to draw them later
+
+
+def test_a_figure_worker_that_dies_is_named_with_its_exit_code(tmp_path, monkeypatch):
+    """A worker killed while drawing (out of memory, a signal) fails the command with how it
+    ended, and leaves no process behind."""
+    import os
+
+    import agent.figures
+
+    monkeypatch.setattr(agent.figures, "draw_figures", lambda *a: os._exit(3))
+    with pytest.raises(ConfigError, match=r"figure worker exited \(code 3\)"):
+        simulate(load_mission(FIVE), tmp_path)
+    assert multiprocessing.active_children() == []
+
+
+def test_a_drawing_error_of_any_kind_is_the_commands_message(tmp_path, monkeypatch):
+    import agent.figures
+
+    def broken(*args):
+        raise KeyError("gamma")
+
+    monkeypatch.setattr(agent.figures, "draw_figures", broken)
+    with pytest.raises(ConfigError, match="could not draw the figures: KeyError: 'gamma'"):
+        simulate(load_mission(FIVE), tmp_path)
+    assert multiprocessing.active_children() == []
+
+
+def test_a_run_that_fails_draws_no_figures_and_leaves_no_worker(tmp_path, monkeypatch):
+    """The logs cannot be written: the error is the command's, at once, with no figures of
+    the failed run drawn behind it."""
+    import agent.headless_guidance
+
+    def full_disk(*args):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(agent.headless_guidance, "write_flight_logs", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        simulate(load_mission(FIVE), tmp_path)
+    assert multiprocessing.active_children() == []
+    assert not list(tmp_path.glob("*.png"))
+
+
+@pytest.mark.parametrize("n", [1, 16])
+def test_one_vehicle_and_many_get_their_figures_without_a_warning(tmp_path, n):
+    """One vehicle has no pair to label and 16 have 120 pairs, a legend that would cover the
+    plot: both draw the five figures (warnings are errors here, in the worker too)."""
+    from agent.missiongen import parallel_mission
+
+    mission = parallel_mission(load_mission(ROOT / "configs/missions/paper.toml"), n)
+    summary = simulate(mission, tmp_path)
+    assert summary["figures"] == [f"{name}.png" for name in NAMES]
+    assert png_size(tmp_path / "coordination_error.png") == (880, 495)
+
+
+def test_without_matplotlib_simulate_says_so_before_it_flies(tmp_path, monkeypatch):
+    """The missing extra is named at once (`cpf` turns it into the pip line), not after a
+    flight whose logs would then be written without their figures."""
+    import importlib.util
+
+    find_spec = importlib.util.find_spec
+
+    def no_matplotlib(name, *args):
+        return None if name == "matplotlib" else find_spec(name, *args)
+
+    monkeypatch.setattr(importlib.util, "find_spec", no_matplotlib)
+    with pytest.raises(ModuleNotFoundError) as err:
+        simulate(load_mission(FIVE), tmp_path)
+    assert err.value.name == "matplotlib"
+    assert not list(tmp_path.iterdir())
+    assert multiprocessing.active_children() == []
