@@ -26,7 +26,6 @@ import argparse
 import dataclasses
 import json
 import math
-import os
 import signal
 from pathlib import Path
 
@@ -264,7 +263,7 @@ def simulate(
 
 
 class _Painter:
-    """The figure worker: a forked process that imports matplotlib at once (at nice 10), then
+    """The figure worker: a forked process that imports matplotlib at once, then
     draws the logs it is sent (`draw`) and answers the names of what it drew, or why it could
     not (`drawn`). `close` waits for it to exit (10 s at most), or ends it at once when its
     answer was not awaited: it never outlives the command."""
@@ -311,11 +310,11 @@ class _Painter:
 
 
 def _paint(conn, mission: Mission, out: Path) -> None:
-    """The figure worker's body: matplotlib first, then the logs, then what it drew. At nice
-    10: where no core is free it yields to the flight, whose speed the summary reports."""
+    """The figure worker's body: matplotlib first, then the logs, then what it drew. At the
+    command's own priority: niced, it was starved on a busy machine (six test workers on two
+    cores) and the command then waited 20-25 s for figures that take 0.6 s of CPU."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the command's: it ends the worker
     try:
-        os.nice(10)
         from agent.figures import draw_figures, prepare
 
         prepare()
