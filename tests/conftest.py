@@ -68,6 +68,14 @@ def five_mission_path() -> Path:
     return MISSIONS / "five.toml"
 
 
+@pytest.fixture
+def cpf_here(capsys):
+    """`cpf ARGS` run in this process (`agent_util.cpf_here`): its exit code and output."""
+    from agent_util import cpf_here as run_here
+
+    return lambda *args: run_here(capsys, *args)
+
+
 # Under xdist (`--dist loadgroup`) each test is its own unit of work, handed to whichever
 # worker is free, except that tests sharing a module- or session-scoped fixture (one flight,
 # one simulator, one PKI) stay on one worker, so the fixture is set up once. Units go out
@@ -91,7 +99,7 @@ LONGEST_FIRST = (
     "tests/test_sim_mavsdk_examples.py::test_takeoff_goto_orbit",  # 15 s
     "tests/test_sim_mavsdk.py::test_three_vehicles_each_flown_by_its_own_mavsdk_process",  # 15 s
     "tests/test_mission_cmd.py::test_mission_land_lands_a_vehicle",  # 13 s
-    "tests/test_plan_command.py::test_paper_mission_is_what_its_spec_plans",  # 12 s
+    "tests/test_plan_command.py::test_shipped_mission_is_what_its_spec_plans[paper]",  # 12 s
     "tests/test_sim_mavsdk_examples.py::test_mission_upload_download_fly_and_return",  # 11 s
     "tests/test_sim_px4_link.py::test_heartbeat_is_strictly_1_hz",  # 11 s
     "tests/test_inprocess.py::test_paper_mission_in_process",  # 10 s
