@@ -5,8 +5,10 @@ loop's default thread pool, where a few slow commands (arm, takeoff, a parameter
 measured to stall the offboard setpoints behind them for seconds. So this adapter uses the
 synchronous plugin objects and threads of its own (`agent.runtime.threads`):
 
-- `cpf-setpoint`: sends offboard setpoints. `send_setpoint` never blocks: it stores the newest
-  setpoint and wakes the thread, which always sends the latest one (older ones are dropped).
+- no thread for offboard setpoints: `send_setpoint` calls MAVSDK's `set_*` on the caller's
+  thread (the event loop), where it only queues one MAVLink message; handing each setpoint to
+  a thread of its own cost ~0.4 % of a core at 50 Hz in wake-ups alone (issue 11). A `set_*`
+  that hung would stall the loop, which the watchdog catches (HOLD from its own thread).
 - `cpf-command`: arm, takeoff, offboard start, parameters, one at a time.
 - `cpf-urgent`: hold, land and offboard stop, one at a time, on their own path: a call hung on
   `cpf-command` (an arm or a parameter read nobody answers) cannot queue them behind it. The
@@ -17,8 +19,8 @@ synchronous plugin objects and threads of its own (`agent.runtime.threads`):
 Every `set_*` makes MAVSDK resend that setpoint at 20 Hz from its own thread until
 `offboard.stop()`, and a `set_*` after `stop()` starts the resending again. So
 `stop_offboard()` (and the watchdog's `hold_now()`) first closes the gate for new setpoints,
-drops the pending one, waits for a send in flight, and only then calls `offboard.stop()`,
-which ends the resending and asks HOLD; `start_offboard()` opens the gate again.
+waits for a send in flight, and only then calls `offboard.stop()`, which ends the resending
+and asks HOLD; `start_offboard()` opens the gate again.
 
 Telemetry subscriptions (position-velocity NED, home, health, landed state, armed, flight mode,
 connection) run on MAVSDK's threads; position-velocity NED is asked at the control rate and
@@ -45,7 +47,7 @@ import numpy as np
 from agent.runtime.clock import Clock, WallClock
 from agent.runtime.link import VehicleDenied, VehicleLink, VehicleRefused, VehicleState
 from agent.runtime.mavsdk_telemetry import TelemetryFeed, request_stream_rates, route_mavsdk_log
-from agent.runtime.threads import CommandThread, Watchdog, in_daemon_thread, name_os_thread
+from agent.runtime.threads import CommandThread, Watchdog, in_daemon_thread
 from protocol.errors import LinkLost
 
 __all__ = [
@@ -103,12 +105,10 @@ class MavsdkVehicle:
         self._param: Any = None
         self._commands = CommandThread("cpf-command")
         self._urgent = CommandThread("cpf-urgent")  # hold, land, offboard stop
-        self._pending: tuple[Any, ...] | None = None
         self._pending_lock = threading.Condition()
-        self._setpoint_thread: threading.Thread | None = None
-        self._closing = False
         self._gate_closed = False  # set by stop_offboard: no setpoint reaches MAVSDK any more
-        self._sending = False  # the worker is inside a set_* call
+        self._sending = False  # a send_setpoint is inside a set_* call
+        self._setpoint_types: tuple[Any, ...] = ()  # MAVSDK's offboard setpoint classes
 
     # --- connection and telemetry ------------------------------------------------------------
 
@@ -135,18 +135,20 @@ class MavsdkVehicle:
             raise LinkLost(f"no autopilot heard on {self.url} within {timeout_s:g} s")
         self._system = system._system
         await self._run_command(self._attach)
-        self._setpoint_thread = threading.Thread(
-            target=self._setpoint_worker, name="cpf-setpoint", daemon=True
-        )
-        self._setpoint_thread.start()
 
     def _attach(self) -> None:
         from mavsdk.plugins.action import Action
-        from mavsdk.plugins.offboard import Offboard
+        from mavsdk.plugins.offboard import (
+            AccelerationNed,
+            Offboard,
+            PositionNedYaw,
+            VelocityNedYaw,
+        )
         from mavsdk.plugins.telemetry import Telemetry
 
         self._action = Action(self._system)
         self._offboard = Offboard(self._system)
+        self._setpoint_types = (PositionNedYaw, VelocityNedYaw, AccelerationNed)
         tel = Telemetry(self._system)
         self._tel.update(connected=True)
         self._telemetry = tel
@@ -209,10 +211,9 @@ class MavsdkVehicle:
         await self._run_command(start)
 
     def _close_gate(self, wait_s: float = 1.0) -> None:
-        """No more setpoints to MAVSDK: drop the pending one, wait for a send in flight."""
+        """No more setpoints to MAVSDK: wait (at most `wait_s`) for a send in flight."""
         with self._pending_lock:
             self._gate_closed = True
-            self._pending = None
             self._pending_lock.wait_for(lambda: not self._sending, wait_s)
 
     def _stop_stream_and_hold(self) -> None:
@@ -287,7 +288,7 @@ class MavsdkVehicle:
         what = f"{name} = {value}"
         await self._param_call(f"setting {name}", what, lambda p: p.set_param_int(name, int(value)))
 
-    # --- setpoints (cpf-setpoint thread) -----------------------------------------------------
+    # --- setpoints (on the caller's thread) ---------------------------------------------------
 
     def send_setpoint(
         self,
@@ -296,43 +297,30 @@ class MavsdkVehicle:
         acc_ned_m_s2: np.ndarray,
         yaw_deg: float,
     ) -> None:
-        """Queue the newest position-velocity-acceleration NED setpoint; never blocks. Dropped
-        after `stop_offboard()` until the next `start_offboard()`."""
+        """Send a position-velocity-acceleration NED setpoint (MAVSDK queues one MAVLink
+        message). Dropped after `stop_offboard()` until the next `start_offboard()`."""
         with self._pending_lock:
             if self._gate_closed:
                 return
-            self._pending = (_floats(pos_ned_m), _floats(vel_ned_m_s), _floats(acc_ned_m_s2),
-                             float(yaw_deg))  # fmt: skip
-            self._pending_lock.notify_all()
-
-    def _setpoint_worker(self) -> None:
-        from mavsdk.plugins.offboard import AccelerationNed, PositionNedYaw, VelocityNedYaw
-
-        name_os_thread()
-        while True:
+            self._sending = True
+        try:
+            (pn, pe, pd), (vn, ve, vd), (an, ae, ad) = (
+                _floats(pos_ned_m), _floats(vel_ned_m_s), _floats(acc_ned_m_s2))  # fmt: skip
+            yaw = float(yaw_deg)
+            PositionNedYaw, VelocityNedYaw, AccelerationNed = self._setpoint_types
+            self._offboard.set_position_velocity_acceleration_ned(
+                PositionNedYaw(pn, pe, pd, yaw),
+                VelocityNedYaw(vn, ve, vd, yaw),
+                AccelerationNed(an, ae, ad),
+            )
+            self.setpoints_sent += 1
+        except Exception as exc:  # counted; the agent watches the link
+            self.setpoint_errors += 1
+            self.last_setpoint_error = str(exc)
+        finally:
             with self._pending_lock:
-                while self._pending is None and not self._closing:
-                    self._pending_lock.wait()
-                if self._closing:
-                    return
-                pending: Any = self._pending
-                (pn, pe, pd), (vn, ve, vd), (an, ae, ad), yaw = pending
-                self._pending = None
-                self._sending = True
-            try:
-                self._offboard.set_position_velocity_acceleration_ned(
-                    PositionNedYaw(pn, pe, pd, yaw),
-                    VelocityNedYaw(vn, ve, vd, yaw),
-                    AccelerationNed(an, ae, ad),
-                )
-                self.setpoints_sent += 1
-            except Exception as exc:  # counted; the agent watches the link
-                self.setpoint_errors += 1
-                self.last_setpoint_error = str(exc)
-            finally:
-                with self._pending_lock:
-                    self._sending = False
-                    self._pending_lock.notify_all()
+                self._sending = False
+                self._pending_lock.notify_all()
 
     # --- shutdown ----------------------------------------------------------------------------
 
@@ -340,16 +328,11 @@ class MavsdkVehicle:
         """Stop the threads and release MAVSDK, within `timeout_s`. Does not command the
         vehicle. A command still in flight (MAVSDK times out its retries by itself) ends
         before MAVSDK is destroyed under it."""
-        with self._pending_lock:
-            self._closing = True
-            self._pending_lock.notify_all()
         self._commands.shutdown(wait=False, cancel_futures=True)
         self._urgent.shutdown(wait=False, cancel_futures=True)
         mavsdk, self._mavsdk = self._mavsdk, None
         try:
             async with asyncio.timeout(timeout_s):
-                if (worker := self._setpoint_thread) is not None:
-                    await in_daemon_thread(lambda: worker.join(2.0))
                 await in_daemon_thread(self._commands.join)
                 await in_daemon_thread(self._urgent.join)
                 if mavsdk is not None:
