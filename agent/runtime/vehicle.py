@@ -8,7 +8,8 @@ synchronous plugin objects and threads of its own (`agent.runtime.threads`):
 - no thread for offboard setpoints: `send_setpoint` calls MAVSDK's `set_*` on the caller's
   thread (the event loop), where it only queues one MAVLink message; handing each setpoint to
   a thread of its own cost ~0.4 % of a core at 50 Hz in wake-ups alone (issue 11). A `set_*`
-  that hung would stall the loop, which the watchdog catches (HOLD from its own thread).
+  that hung would stall the loop, which the watchdog catches (HOLD from its own thread). The
+  call is the C function itself, without the binding's per-call objects (`mavsdk_offboard`).
 - `cpf-command`: arm, takeoff, offboard start, parameters, one at a time.
 - `cpf-urgent`: hold, land and offboard stop, one at a time, on their own path: a call hung on
   `cpf-command` (an arm or a parameter read nobody answers) cannot queue them behind it. The
@@ -46,6 +47,7 @@ import numpy as np
 
 from agent.runtime.clock import Clock, WallClock
 from agent.runtime.link import VehicleDenied, VehicleLink, VehicleRefused, VehicleState
+from agent.runtime.mavsdk_offboard import SetpointCall, setpoint_call
 from agent.runtime.mavsdk_telemetry import TelemetryFeed, request_stream_rates, route_mavsdk_log
 from agent.runtime.threads import CommandThread, Watchdog, in_daemon_thread
 from protocol.errors import LinkLost
@@ -108,7 +110,7 @@ class MavsdkVehicle:
         self._pending_lock = threading.Condition()
         self._gate_closed = False  # set by stop_offboard: no setpoint reaches MAVSDK any more
         self._sending = False  # a send_setpoint is inside a set_* call
-        self._setpoint_types: tuple[Any, ...] = ()  # MAVSDK's offboard setpoint classes
+        self._set_setpoint: SetpointCall | None = None  # MAVSDK's set_* (`mavsdk_offboard`)
 
     # --- connection and telemetry ------------------------------------------------------------
 
@@ -138,17 +140,12 @@ class MavsdkVehicle:
 
     def _attach(self) -> None:
         from mavsdk.plugins.action import Action
-        from mavsdk.plugins.offboard import (
-            AccelerationNed,
-            Offboard,
-            PositionNedYaw,
-            VelocityNedYaw,
-        )
+        from mavsdk.plugins.offboard import Offboard
         from mavsdk.plugins.telemetry import Telemetry
 
         self._action = Action(self._system)
         self._offboard = Offboard(self._system)
-        self._setpoint_types = (PositionNedYaw, VelocityNedYaw, AccelerationNed)
+        self._set_setpoint = setpoint_call(self._offboard)
         tel = Telemetry(self._system)
         self._tel.update(connected=True)
         self._telemetry = tel
@@ -304,15 +301,11 @@ class MavsdkVehicle:
                 return
             self._sending = True
         try:
+            if self._set_setpoint is None:
+                raise LinkLost("not connected")
             (pn, pe, pd), (vn, ve, vd), (an, ae, ad) = (
                 _floats(pos_ned_m), _floats(vel_ned_m_s), _floats(acc_ned_m_s2))  # fmt: skip
-            yaw = float(yaw_deg)
-            PositionNedYaw, VelocityNedYaw, AccelerationNed = self._setpoint_types
-            self._offboard.set_position_velocity_acceleration_ned(
-                PositionNedYaw(pn, pe, pd, yaw),
-                VelocityNedYaw(vn, ve, vd, yaw),
-                AccelerationNed(an, ae, ad),
-            )
+            self._set_setpoint(pn, pe, pd, vn, ve, vd, an, ae, ad, float(yaw_deg))
             self.setpoints_sent += 1
         except Exception as exc:  # counted; the agent watches the link
             self.setpoint_errors += 1
