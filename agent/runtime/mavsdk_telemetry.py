@@ -15,7 +15,9 @@ flight mode from HEARTBEAT, home from HOME_POSITION: those keep PX4's rates.
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
+import struct
 import threading
 from collections.abc import Callable
 from typing import Any
@@ -66,14 +68,19 @@ class TelemetryFeed:
             self._state = dataclasses.replace(self._state, **fields)
 
     def on_position_velocity(self, pv: Any, _ud: Any = None) -> None:
+        """A position-velocity NED sample as the binding's `PositionVelocityNed`."""
+        p, v = pv.position, pv.velocity
+        self.on_ned(p.north_m, p.east_m, p.down_m, v.north_m_s, v.east_m_s, v.down_m_s)
+
+    def on_ned(self, pn: float, pe: float, pd: float, vn: float, ve: float, vd: float) -> None:
+        """A position-velocity NED sample (m, m/s), on MAVSDK's callback thread."""
         if not self._callback_thread_named:  # MAVSDK's callback thread, for per-thread CPU
             self._callback_thread_named = True
             name_os_thread("mavsdk-callback")
-        p, v = pv.position, pv.velocity
-        pos = np.array([p.north_m, p.east_m, p.down_m])
-        vel = np.array([v.north_m_s, v.east_m_s, v.down_m_s])
+        pos, vel = np.array((pn, pe, pd)), np.array((vn, ve, vd))
+        now = self.clock.monotonic_s()
         with self._lock:
-            self._state = self._state.with_position(pos, vel, self.clock.monotonic_s())
+            self._state = self._state.with_position(pos, vel, now)
 
     def subscribe(self, tel: Any, system: Any) -> None:
         """Every subscription on MAVSDK's `Telemetry` plugin `tel` and its `system`."""
@@ -107,13 +114,48 @@ class TelemetryFeed:
         def on_connected(connected: bool, _ud: Any) -> None:
             update(connected=bool(connected))
 
-        tel.subscribe_position_velocity_ned(self.on_position_velocity)
+        subscribe_position_velocity(tel, self.on_ned, self.on_position_velocity)
         tel.subscribe_home(on_home)
         tel.subscribe_health(on_health)
         tel.subscribe_landed_state(on_landed)
         tel.subscribe_armed(on_armed)
         tel.subscribe_flight_mode(on_mode)
         system.subscribe_is_connected(on_connected)
+
+
+def subscribe_position_velocity(
+    tel: Any, on_ned: Callable[..., None], fallback: Callable[[Any, Any], None]
+) -> None:
+    """`on_ned(pn, pe, pd, vn, ve, vd)` for every position-velocity NED sample, called by a
+    ctypes trampoline of our own on the C function's subscription: the binding's (at the
+    control rate, on MAVSDK's callback thread) built three Python objects per sample from the
+    C structure and called a C destructor on its by-value copy, which holds only floats. The
+    six C floats are read in one `struct` call (widened to float exactly as ctypes does). The
+    trampoline is kept in the plugin's own table, which releases it when the plugin is
+    destroyed. A binding without these internals gets `fallback` through its public
+    subscription."""
+    from mavsdk.plugins.telemetry import telemetry as binding
+
+    try:
+        c_subscribe = tel._lib.mavsdk_telemetry_subscribe_position_velocity_ned
+        c_unsubscribe = tel._lib.mavsdk_telemetry_unsubscribe_position_velocity_ned
+        callback_t = binding.PositionVelocityNedCallback
+        struct_t = binding.PositionVelocityNedCStruct
+        handle, table = tel._require_handle(), tel._subscriptions
+        six_floats = [(n, t) for part in ("position", "velocity")
+                      for n, t in dict(struct_t._fields_)[part]._fields_]  # fmt: skip
+    except (AttributeError, KeyError, TypeError):
+        six_floats = []
+    if len(six_floats) != 6 or any(t is not ctypes.c_float for _, t in six_floats):
+        tel.subscribe_position_velocity_ned(fallback)
+        return
+    unpack = struct.Struct("=6f").unpack_from
+
+    def trampoline(c_data: Any, _ud: Any) -> None:
+        on_ned(*unpack(c_data))
+
+    cb = callback_t(trampoline)
+    table[c_subscribe(handle, cb, None)] = (cb, c_unsubscribe)
 
 
 def request_stream_rates(tel: Any) -> dict[str, str]:
