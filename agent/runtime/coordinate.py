@@ -130,7 +130,7 @@ class Coordination:
         age_s = min(max(st.age_s(now), 0.0), MAX_EXTRAPOLATION_S)
         measured_enu = frame.mission_pos_from_ned(st.pos_ned_m)
         moved = vec3.scaled(vec3.xyz(st.vel_ned_m_s), age_s)  # on floats: one vehicle's tick
-        pos_enu = frame.mission_pos_from_ned(np.array(vec3.add(vec3.xyz(st.pos_ned_m), moved)))
+        pos_enu = frame.mission_pos_from_ned(vec3.add(vec3.xyz(st.pos_ned_m), moved))
         received = self.inbox.take_samples()
         sent = False
         if self._first:
