@@ -38,8 +38,24 @@ class WallClock:
         await asyncio.sleep(max(0.0, seconds))
 
     async def sleep_until(self, monotonic_s: float) -> None:
+        """One timer at the deadline (mapped onto the loop's clock) and one future: what
+        `asyncio.sleep` does, without its relative delay's extra calls, on every tick."""
+        loop = asyncio.get_running_loop()
         delay = monotonic_s - time.monotonic()
-        await asyncio.sleep(max(0.0, delay))
+        if delay <= 0.0:
+            await asyncio.sleep(0)
+            return
+        woken = loop.create_future()
+        timer = loop.call_at(loop.time() + delay, _wake, woken)
+        try:
+            await woken
+        finally:
+            timer.cancel()
+
+
+def _wake(future: asyncio.Future) -> None:
+    if not future.done():  # cancelled meanwhile: the sleeper is already gone
+        future.set_result(None)
 
 
 @dataclass(frozen=True)
