@@ -99,3 +99,15 @@ def test_results_are_fresh_float_arrays():
     a += 1.0
     assert np.allclose(frame.mission_pos_from_ned([1, 2, 3]), b)
     assert frame.mission_pos_from_ned([1.0, 2.0, 3.0]) == pytest.approx(b, abs=0.0)
+
+
+def test_a_sample_converted_again_gives_the_same_position_and_a_changed_one_a_new_one():
+    frame = next(frames(np.random.default_rng(3)))
+    fresh = lambda p: VehicleFrame(frame.mission_origin, frame.local_origin).mission_pos_from_ned(p)  # noqa: E731
+    pos = np.array([120.0, -40.0, -15.0])
+    first = frame.mission_pos_from_ned(pos)
+    first[:] = 0.0  # a caller changing its result does not change the next one
+    again = frame.mission_pos_from_ned(pos)
+    assert again.tolist() == fresh(pos).tolist()
+    pos[0] = 121.0  # the same array moved in place is converted anew
+    assert frame.mission_pos_from_ned(pos).tolist() == fresh(pos).tolist()
