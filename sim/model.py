@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property
+from typing import TypeVar
 
 from sim.cascade import (
     ControlOutput,
@@ -53,7 +54,10 @@ __all__ = [
     "_rotor_wrench",
 ]  # fmt: skip
 
-_NAN3: Vec3 = (math.nan, math.nan, math.nan)
+_NAN = math.nan
+_NAN3: Vec3 = (_NAN, _NAN, _NAN)
+_NAN4: Quat = (_NAN, _NAN, _NAN, _NAN)
+_new, _set = object.__new__, object.__setattr__
 
 
 @dataclass(frozen=True)
@@ -123,7 +127,7 @@ class QuadParams:
         return self.mpc_thr_hover
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class Setpoint:
     """A local-NED setpoint; NaN (or None) components are "not given", like PX4's type_mask.
 
@@ -144,9 +148,21 @@ class Setpoint:
     acc_ned_m_s2: Vec3 = _NAN3
     yaw_rad: float = math.nan
     yaw_rate_rad_s: float = math.nan
-    att_q: Quat = (math.nan, math.nan, math.nan, math.nan)
+    att_q: Quat = _NAN4
     thrust_frac: float = math.nan
     body_rate_rad_s: Vec3 = _NAN3
+
+    def __init__(self, pos_ned_m: Vec3 = _NAN3, vel_ned_m_s: Vec3 = _NAN3,
+                 acc_ned_m_s2: Vec3 = _NAN3, yaw_rad: float = _NAN,
+                 yaw_rate_rad_s: float = _NAN, att_q: Quat = _NAN4, thrust_frac: float = _NAN,
+                 body_rate_rad_s: Vec3 = _NAN3) -> None:  # fmt: skip
+        """The dataclass's __init__, filling the fields in one assignment instead of eight
+        object.__setattr__ calls (the flight modes make a Setpoint every physics step)."""
+        _set(self, "__dict__", {
+            "pos_ned_m": pos_ned_m, "vel_ned_m_s": vel_ned_m_s, "acc_ned_m_s2": acc_ned_m_s2,
+            "yaw_rad": yaw_rad, "yaw_rate_rad_s": yaw_rate_rad_s, "att_q": att_q,
+            "thrust_frac": thrust_frac, "body_rate_rad_s": body_rate_rad_s,
+        })  # fmt: skip
 
     @property
     def is_attitude(self) -> bool:
@@ -200,9 +216,6 @@ def initial_state(yaw_rad: float = 0.0, pos_ned_m: Vec3 = (0.0, 0.0, 0.0)) -> Qu
     )
 
 
-_new, _set = object.__new__, object.__setattr__
-
-
 def _state(t_s, pos, vel, acc, q, omega, rotor, vint, yaw_sp, on_ground, thr_sp, vsp):
     """QuadState(...) as the step makes it 250 times a second per vehicle: the frozen
     dataclass's __init__ spends most of its time in twelve object.__setattr__ calls; this
@@ -215,6 +228,18 @@ def _state(t_s, pos, vel, acc, q, omega, rotor, vint, yaw_sp, on_ground, thr_sp,
         "vel_sp_ned_m_s": vsp,
     })  # fmt: skip
     return s
+
+
+_Frozen = TypeVar("_Frozen", "QuadState", "Setpoint")
+
+
+def replaced(obj: _Frozen, **changes: object) -> _Frozen:
+    """dataclasses.replace(obj, **changes) for a QuadState or a Setpoint (frozen, every field
+    in __init__, no __post_init__: the same fields) in one dict copy; the takeoff ramp makes
+    two a step."""
+    new = _new(type(obj))
+    _set(new, "__dict__", {**obj.__dict__, **changes})
+    return new
 
 
 # --- the rigid body -----------------------------------------------------------------------

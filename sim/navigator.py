@@ -6,12 +6,11 @@ Functions of a sim.vehicle.Vehicle; they read its mode state and return a Setpoi
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import TYPE_CHECKING
 
 from sim import auto
-from sim.model import Setpoint
+from sim.model import Setpoint, replaced
 from sim.px4modes import SEVERITY_INFO, Mode, land_descent_speed, takeoff_ramp_up_m_s
 
 if TYPE_CHECKING:
@@ -50,14 +49,14 @@ def takeoff_handling(v: Vehicle, t_s: float, sp: Setpoint) -> Setpoint:
             v._tko = "flight"
         else:
             if s.on_ground:  # PX4 keeps the integrators reset until it flies
-                v.state = dataclasses.replace(s, vel_int_m_s2=(0.0, 0.0, 0.0))
+                v.state = replaced(s, vel_int_m_s2=(0.0, 0.0, 0.0))
             up = takeoff_ramp_up_m_s(v.params, since)
             vz = sp.vel_ned_m_s[2] if math.isfinite(sp.vel_ned_m_s[2]) else 0.0
             if math.isfinite(sp.pos_ned_m[2]):
                 vz += v.model_params.mpc_z_p * (sp.pos_ned_m[2] - s.pos_ned_m[2])
             vz = max(vz, -up)
-            return dataclasses.replace(sp, pos_ned_m=(*sp.pos_ned_m[:2], math.nan),
-                                       vel_ned_m_s=(*sp.vel_ned_m_s[:2], vz))  # fmt: skip
+            return replaced(sp, pos_ned_m=(*sp.pos_ned_m[:2], math.nan),
+                            vel_ned_m_s=(*sp.vel_ned_m_s[:2], vz))  # fmt: skip
     return sp
 
 def land_speed(v: Vehicle) -> float:
