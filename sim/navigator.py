@@ -11,7 +11,19 @@ from typing import TYPE_CHECKING
 
 from sim import auto
 from sim.model import Setpoint, replaced
-from sim.px4modes import SEVERITY_INFO, Mode, land_descent_speed, takeoff_ramp_up_m_s
+from sim.px4modes import (
+    M_HOLD,
+    M_MISSION,
+    M_OFFBOARD,
+    M_ORBIT,
+    M_POSCTL,
+    M_RTL,
+    M_TAKEOFF,
+    SEVERITY_INFO,
+    Mode,
+    land_descent_speed,
+    takeoff_ramp_up_m_s,
+)
 
 if TYPE_CHECKING:
     from sim.vehicle import Vehicle
@@ -70,11 +82,11 @@ def auto_setpoint(v: Vehicle) -> Setpoint | None:
     """MISSION, ORBIT and goto (DO_REPOSITION: HOLD far from the hold point) by sim.auto;
     a finished mission hands over to RTL or to HOLD at its last item. None: another mode."""
     s, a = v.state, v.auto
-    if v.mode == Mode.ORBIT and a.orbit is not None:
+    if v.mode == M_ORBIT and a.orbit is not None:
         return auto.orbit_setpoint(s.pos_ned_m, a.orbit, v.t_s)
-    if v.mode == Mode.HOLD and v.armed and not v._liftoff_hold and not v.land_detector.landed:
+    if v.mode == M_HOLD and v.armed and not v._liftoff_hold and not v.land_detector.landed:
         return auto.goto_setpoint(s.pos_ned_m, v._hold_pos, v._hold_yaw, v.params)
-    if v.mode == Mode.MISSION and v.armed:
+    if v.mode == M_MISSION and v.armed:
         landed = v.land_detector.landed  # PX4's land detector ends a NAV_LAND item
         sp, then = auto.mission_setpoint(a, s.pos_ned_m, landed, v.t_s, v.params)
         if then == "rtl":
@@ -91,12 +103,12 @@ def mode_setpoint(v: Vehicle) -> Setpoint:
     s, p, nan = v.state, v.params, math.nan
     if (sp := auto_setpoint(v)) is not None:
         return sp
-    if v.mode == Mode.OFFBOARD and v._sp is not None:
+    if v.mode == M_OFFBOARD and v._sp is not None:
         return v._sp
-    if v.mode == Mode.POSCTL and v.failsafe:  # no RC: PX4's Descend task, level
+    if v.mode == M_POSCTL and v.failsafe:  # no RC: PX4's Descend task, level
         return Setpoint(vel_ned_m_s=(nan, nan, p["MPC_LAND_SPEED"]),
                         acc_ned_m_s2=(0.0, 0.0, nan), yaw_rad=v._hold_yaw)  # fmt: skip
-    if v.mode == Mode.TAKEOFF or v._liftoff_hold:
+    if v.mode == M_TAKEOFF or v._liftoff_hold:
         remaining = max(0.0, v._takeoff_alt_m + s.pos_ned_m[2])
         up = min(p["MPC_TKO_SPEED"], math.sqrt(2.0 * TAKEOFF_TRAJ_ACC_M_S2 * remaining))
         if v._liftoff_hold and remaining < 0.05 * v._takeoff_alt_m:
@@ -105,7 +117,7 @@ def mode_setpoint(v: Vehicle) -> Setpoint:
     if v._descending():
         hx, hy = v._hold_pos[:2]
         return Setpoint((hx, hy, nan), (nan, nan, land_speed(v)), yaw_rad=v._hold_yaw)
-    if v.mode == Mode.RTL:
+    if v.mode == M_RTL:
         ret_d = v._rtl_d
         if v._rtl_phase == "climb":
             return Setpoint((s.pos_ned_m[0], s.pos_ned_m[1], ret_d), yaw_rad=v._hold_yaw)

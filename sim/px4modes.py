@@ -72,6 +72,11 @@ class Mode(enum.Enum):
         return None
 
 
+# The members the physics step asks about, as module constants: in Python 3.11 `Mode.HOLD` is
+# a lookup through EnumType.__getattr__ (0.1 µs), and a step compares the mode up to ten times.
+M_HOLD, M_OFFBOARD, M_TAKEOFF, M_LAND = Mode.HOLD, Mode.OFFBOARD, Mode.TAKEOFF, Mode.LAND
+M_RTL, M_ORBIT, M_MISSION, M_POSCTL = Mode.RTL, Mode.ORBIT, Mode.MISSION, Mode.POSCTL
+
 _PX4_NAMES = {
     Mode.MANUAL: "Manual", Mode.ALTCTL: "Altitude", Mode.POSCTL: "Position",
     Mode.ORBIT: "Orbit",

@@ -45,6 +45,11 @@ from sim.px4modes import (  # noqa: F401  (re-exported: sim.link and tests impor
     LANDED_ON_GROUND,
     LANDED_TAKEOFF,
     LANDED_UNDEFINED,
+    M_HOLD,
+    M_LAND,
+    M_OFFBOARD,
+    M_RTL,
+    M_TAKEOFF,
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_DENIED,
     MAV_RESULT_FAILED,
@@ -137,7 +142,7 @@ class Vehicle:
     def landed_state(self) -> int:
         if self.land_detector.landed:
             return LANDED_ON_GROUND
-        if self.mode == Mode.TAKEOFF:
+        if self.mode == M_TAKEOFF:
             return LANDED_TAKEOFF
         if self._descending():
             return LANDED_LANDING
@@ -148,7 +153,7 @@ class Vehicle:
         return not self.land_detector.landed
 
     def _descending(self) -> bool:
-        return self.mode == Mode.LAND or (self.mode == Mode.RTL and self._rtl_phase == "land")
+        return self.mode == M_LAND or (self.mode == M_RTL and self._rtl_phase == "land")
 
     def _say(self, severity: int, text: str) -> None:
         self.status.append(StatusText(severity, text))
@@ -351,18 +356,18 @@ class Vehicle:
 
     def _mode_logic(self, t_s: float) -> None:
         p = self.params
-        if self.mode == Mode.OFFBOARD and self.armed and not self.offboard_available(t_s):
+        if self.mode == M_OFFBOARD and self.armed and not self.offboard_available(t_s):
             self._offboard_lost(t_s)
-        if self._failsafe_t is not None and self.mode == Mode.HOLD:
+        if self._failsafe_t is not None and self.mode == M_HOLD:
             if t_s - self._failsafe_t >= p["COM_FAIL_ACT_T"]:
                 self._failsafe_t = None
                 action = int(p["COM_OBL_RC_ACT"])
                 self._set_mode(Mode.RTL if action == 3 else Mode.LAND, user=False)
-        if self.mode == Mode.TAKEOFF and self.armed:
+        if self.mode == M_TAKEOFF and self.armed:
             if -self.state.pos_ned_m[2] >= TAKEOFF_DONE_FRACTION * self._takeoff_alt_m:
                 self._set_mode(Mode.HOLD)
                 self._hold_pos = (*self._takeoff_xy, -self._takeoff_alt_m)
-        if self.mode == Mode.RTL and self.armed:
+        if self.mode == M_RTL and self.armed:
             s = self.state
             if self._rtl_phase == "climb" and s.pos_ned_m[2] <= self._rtl_d + 0.5:
                 self._rtl_phase, self._hold_pos = "return", (*s.pos_ned_m[:2], self._rtl_d)
