@@ -58,6 +58,7 @@ _NAN = math.nan
 _NAN3: Vec3 = (_NAN, _NAN, _NAN)
 _NAN4: Quat = (_NAN, _NAN, _NAN, _NAN)
 _new, _set = object.__new__, object.__setattr__
+_HEALTHY = (1.0, 1.0, 1.0, 1.0)  # Env's default rotor_health: the step skips its products
 
 
 @dataclass(frozen=True)
@@ -176,7 +177,7 @@ class Env:
 
     wind_ned_m_s: Vec3 = (0.0, 0.0, 0.0)
     force_ned_n: Vec3 = (0.0, 0.0, 0.0)
-    rotor_health: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)  # 0 = failed
+    rotor_health: tuple[float, float, float, float] = _HEALTHY  # 0 = failed
     motors_on: bool = True  # False: disarmed or killed, rotors spin down
 
 
@@ -253,9 +254,10 @@ def step(p: QuadParams, s: QuadState, sp: Setpoint, dt: float, env: Env = CALM) 
     _, alpha, damp_x, damp_y, damp_z = by_dt if by_dt[0] == dt else k.for_dt(dt)
     wmax = k.w_max
     thr_sp, vsp = 0.0, s.vel_sp_ned_m_s
-    h1, h2, h3, h4 = env.rotor_health
+    health = env.rotor_health
     w1, w2, w3, w4 = s.rotor_rad_s
-    if env.motors_on:
+    motors_on = env.motors_on
+    if motors_on:
         cmd, vint, yaw_sp, _, thr_sp, vsp = control_step(p, k, s, sp, dt)
         c1, c2, c3, c4 = cmd
         tm, idle = k.rotor_max_n, k.w_idle
@@ -274,33 +276,38 @@ def step(p: QuadParams, s: QuadState, sp: Setpoint, dt: float, env: Env = CALM) 
         c3, c4 = (c3 if c3 > idle else idle), (c4 if c4 > idle else idle)
     else:
         c1 = c2 = c3 = c4 = 0.0
-        vint, yaw_sp = (0.0, 0.0, 0.0), s.yaw_rad
-    # Motor lag; a failed rotor stops at once.
-    w1 = (w1 + alpha * (c1 - w1)) * (1.0 if h1 > 0.0 else 0.0)
-    w2 = (w2 + alpha * (c2 - w2)) * (1.0 if h2 > 0.0 else 0.0)
-    w3 = (w3 + alpha * (c3 - w3)) * (1.0 if h3 > 0.0 else 0.0)
-    w4 = (w4 + alpha * (c4 - w4)) * (1.0 if h4 > 0.0 else 0.0)
-    rotor = (w1, w2, w3, w4)
+        vint, yaw_sp = (0.0, 0.0, 0.0), s.yaw_rad  # the yaw now (also the ground's below)
+    # Motor lag; a failed rotor stops at once. All four healthy (the default Env's tuple):
+    # the factors are 1.0, and x * 1.0 is x, so the products are left out.
+    w1, w2 = w1 + alpha * (c1 - w1), w2 + alpha * (c2 - w2)
+    w3, w4 = w3 + alpha * (c3 - w3), w4 + alpha * (c4 - w4)
     tm = k.rotor_max_n
-    if k.linear:
-        t1, t2, t3, t4 = tm * (w1 / wmax) * h1, tm * (w2 / wmax) * h2, \
-            tm * (w3 / wmax) * h3, tm * (w4 / wmax) * h4
+    if health is _HEALTHY:
+        if k.linear:
+            t1, t2, t3, t4 = tm * (w1 / wmax), tm * (w2 / wmax), tm * (w3 / wmax), tm * (w4 / wmax)
+        else:
+            e = k.exponent
+            t1, t2, t3, t4 = tm * (w1 / wmax) ** e, tm * (w2 / wmax) ** e, \
+                tm * (w3 / wmax) ** e, tm * (w4 / wmax) ** e
     else:
-        e = k.exponent
-        t1, t2, t3, t4 = tm * (w1 / wmax) ** e * h1, tm * (w2 / wmax) ** e * h2, \
-            tm * (w3 / wmax) ** e * h3, tm * (w4 / wmax) ** e * h4
+        h1, h2, h3, h4 = health
+        w1, w2 = w1 * (1.0 if h1 > 0.0 else 0.0), w2 * (1.0 if h2 > 0.0 else 0.0)
+        w3, w4 = w3 * (1.0 if h3 > 0.0 else 0.0), w4 * (1.0 if h4 > 0.0 else 0.0)
+        if k.linear:
+            t1, t2, t3, t4 = tm * (w1 / wmax) * h1, tm * (w2 / wmax) * h2, \
+                tm * (w3 / wmax) * h3, tm * (w4 / wmax) * h4
+        else:
+            e = k.exponent
+            t1, t2, t3, t4 = tm * (w1 / wmax) ** e * h1, tm * (w2 / wmax) ** e * h2, \
+                tm * (w3 / wmax) ** e * h3, tm * (w4 / wmax) ** e * h4
+    rotor = (w1, w2, w3, w4)
     thrust = t1 + t2 + t3 + t4
-    tx = -k.arm_roll * (t1 - t2 - t3 + t4)
-    ty = k.arm_pitch * (t1 - t2 + t3 - t4)
-    tz = k.yaw_per_n * (t1 + t2 - t3 - t4)
 
     # Translation: the thrust along body -z, rotated to NED (rotate_body_to_ned's third
     # column; its body x and y components are zero).
     m = k.mass
     qw, qx, qy, qz = s.q
     f = -thrust
-    fn = 2.0 * (qx * qz + qw * qy) * f
-    fe = 2.0 * (qy * qz - qw * qx) * f
     fd = (1.0 - 2.0 * (qx * qx + qy * qy)) * f
     vx, vy, vz = s.vel_ned_m_s
     wn, we, wd = env.wind_ned_m_s
@@ -316,9 +323,15 @@ def step(p: QuadParams, s: QuadState, sp: Setpoint, dt: float, env: Env = CALM) 
         # Resting on the ground: the ground carries the weight, friction holds it still.
         return _state(
             s.t_s + dt, (px, py, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
-            quat_from_yaw(s.yaw_rad), (0.0, 0.0, 0.0), rotor, (0.0, 0.0, vint[2]),
-            yaw_sp, True, thr_sp, vsp,
+            quat_from_yaw(s.yaw_rad if motors_on else yaw_sp), (0.0, 0.0, 0.0), rotor,
+            (0.0, 0.0, vint[2]), yaw_sp, True, thr_sp, vsp,
         )  # fmt: skip
+    # The rest only in the air (products and sums: nothing above can raise in their stead).
+    tx = -k.arm_roll * (t1 - t2 - t3 + t4)
+    ty = k.arm_pitch * (t1 - t2 + t3 - t4)
+    tz = k.yaw_per_n * (t1 + t2 - t3 - t4)
+    fn = 2.0 * (qx * qz + qw * qy) * f
+    fe = 2.0 * (qy * qz - qw * qx) * f
     # Rotation.
     jx, jy, jz = k.jx, k.jy, k.jz
     ox, oy, oz = s.omega_frd_rad_s
