@@ -26,7 +26,6 @@ from sim.quat import (
     quat_from_yaw,
     yaw_from_quat,
 )
-from sim.quat import finite as _fin
 
 if TYPE_CHECKING:
     from sim.model import QuadParams, QuadState, Setpoint
@@ -59,6 +58,7 @@ class Derived:
         "r0", "r1", "r2", "jkx", "jky", "jkz", "jzy", "jxz", "jyx", "thrust_max_n", "arm_roll",
         "arm_pitch", "yaw_per_n", "rotor_max_n", "linear", "exponent", "w_max", "w_idle",
         "mass", "drag_lin", "drag_quad", "jx", "jy", "jz", "damping", "tau", "by_dt",
+        "yaw_memo",
     )  # fmt: skip
 
     def __init__(self, p: QuadParams) -> None:
@@ -95,6 +95,8 @@ class Derived:
         self.drag_lin, self.drag_quad = p.drag_linear_n_s_m, p.drag_quadratic_n_s2_m2
         self.damping, self.tau = p.angular_damping, p.motor_tau_s
         self.by_dt: tuple[float, ...] = (_NAN,)  # (dt, motor lag alpha, 3 damping divisors)
+        # (yaw setpoint, it wrapped to [-pi, pi], its cosine, its sine): control_step's last
+        self.yaw_memo: tuple[float, float, float, float] = (_NAN, _NAN, _NAN, _NAN)
 
     def for_dt(self, dt: float) -> tuple[float, ...]:
         """(dt, 1 - e^(-dt / SIH_T_TAU), 1 + dt · SIH_KDW / J for x, y, z) for this step."""
@@ -239,13 +241,13 @@ def _pos_vel(p: QuadParams, k: Derived, s: QuadState, sp: Setpoint, dt: float):
             (wx if fx else _NAN, wy if fy else _NAN, wz if fz else _NAN))  # fmt: skip
 
 
-def _attitude_from_thrust(tx: float, ty: float, tz: float, fn: float, yaw_sp: float) -> Quat:
+def _attitude_from_thrust(tx: float, ty: float, tz: float, fn: float, yaw_sp: float,
+                          cx: float, cy: float) -> Quat:  # fmt: skip
     """Body z against the thrust vector (of length `fn`), heading `yaw_sp` (PX4
-    bodyzToAttitude)."""
+    bodyzToAttitude; `cx`, `cy` its cosine and sine)."""
     if fn < 1e-9:
         return quat_from_yaw(yaw_sp)
     zx, zy, zz = -tx / fn, -ty / fn, -tz / fn
-    cx, cy = math.cos(yaw_sp), math.sin(yaw_sp)
     yx, yy, yz = -zz * cy, zz * cx, zx * cy - zy * cx
     yn = math.sqrt(yx * yx + yy * yy + yz * yz)
     if yn < 1e-9:  # body z along the heading, horizontal: no attitude has that yaw
@@ -264,26 +266,28 @@ def control(p: QuadParams, s: QuadState, sp: Setpoint, dt: float) -> ControlOutp
 def control_step(p: QuadParams, k: Derived, s: QuadState, sp: Setpoint, dt: float):
     """`control` as a plain tuple (rotor thrust commands, integrator, yaw setpoint,
     acceleration setpoint, collective thrust, velocity setpoint), for sim.model.step."""
-    yaw_sp, yaw_rate_ff = s.yaw_sp_rad, 0.0
-    rf0 = rf1 = rf2 = 0.0
-    vint, acc, vsp = s.vel_int_m_s2, (0.0, 0.0, 0.0), (_NAN, _NAN, _NAN)
-    qd: Quat | None = None
+    yaw_rate_ff = 0.0
+    qd: Quat | None
     tf = sp.thrust_frac
     if tf - tf == 0.0:  # a finite thrust: the attitude form
         collective = max(0.0, min(1.0, sp.thrust_frac))
-        if all(_fin(c) for c in sp.att_q):
-            qn = math.sqrt(sum(c * c for c in sp.att_q)) or 1.0
-            qd = (sp.att_q[0] / qn, sp.att_q[1] / qn, sp.att_q[2] / qn, sp.att_q[3] / qn)
+        a0, a1, a2, a3 = sp.att_q
+        if a0 - a0 == 0.0 and a1 - a1 == 0.0 and a2 - a2 == 0.0 and a3 - a3 == 0.0:
+            qn = math.sqrt(sum((a0 * a0, a1 * a1, a2 * a2, a3 * a3))) or 1.0
+            qd = (a0 / qn, a1 / qn, a2 / qn, a3 / qn)
             yaw_sp = yaw_from_quat(qd)
         else:
-            yaw_sp = s.yaw_rad
-        rf = [max(-m, min(m, r)) if _fin(r) else 0.0
-              for r, m in zip(sp.body_rate_rad_s, (k.r0, k.r1, k.r2), strict=True)]  # fmt: skip
-        rf0, rf1, rf2 = rf
-        if qd is None and not any(_fin(r) for r in sp.body_rate_rad_s):
+            qd, yaw_sp = None, s.yaw_rad
+        b0, b1, b2 = sp.body_rate_rad_s
+        f0, f1, f2 = b0 - b0 == 0.0, b1 - b1 == 0.0, b2 - b2 == 0.0
+        rf0 = max(-k.r0, min(k.r0, b0)) if f0 else 0.0
+        rf1 = max(-k.r1, min(k.r1, b1)) if f1 else 0.0
+        rf2 = max(-k.r2, min(k.r2, b2)) if f2 else 0.0
+        if qd is None and not (f0 or f1 or f2):
             qd = quat_from_yaw(s.yaw_rad)  # thrust only: hold level
-        vint = (0.0, 0.0, 0.0)
+        vint, acc, vsp = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (_NAN, _NAN, _NAN)
     else:
+        rf0 = rf1 = rf2 = 0.0
         tx, ty, tz, vint, acc, vsp = _pos_vel(p, k, s, sp, dt)
         collective = math.sqrt(tx**2 + ty**2 + tz**2)
         ysp, yr = sp.yaw_rad, sp.yaw_rate_rad_s
@@ -291,9 +295,20 @@ def control_step(p: QuadParams, k: Derived, s: QuadState, sp: Setpoint, dt: floa
             yaw_sp = ysp
         elif yr - yr == 0.0:
             yaw_rate_ff = max(-k.r2, min(k.r2, yr))
-            yaw_sp = yaw_sp + yaw_rate_ff * dt
-        yaw_sp = math.atan2(math.sin(yaw_sp), math.cos(yaw_sp))
-        qd = _attitude_from_thrust(tx, ty, tz, collective, yaw_sp)
+            yaw_sp = s.yaw_sp_rad + yaw_rate_ff * dt
+        else:
+            yaw_sp = s.yaw_sp_rad
+        # wrapped to [-pi, pi], with its cosine and sine: the last yaw's, when it is the same
+        # (a float equal to another and not zero has its bits; a zero only when it is that one)
+        memo = k.yaw_memo
+        if yaw_sp is memo[0] or (yaw_sp == memo[0] and yaw_sp != 0.0):
+            _, yaw_sp, cy, sy = memo
+        else:
+            key = yaw_sp
+            yaw_sp = math.atan2(math.sin(yaw_sp), math.cos(yaw_sp))
+            cy, sy = math.cos(yaw_sp), math.sin(yaw_sp)
+            k.yaw_memo = (key, yaw_sp, cy, sy)
+        qd = _attitude_from_thrust(tx, ty, tz, collective, yaw_sp, cy, sy)
 
     if qd is not None:  # attitude error e = conj(q) ⊗ q_des → body-rate setpoint
         w, x, y, z = s.q
