@@ -42,7 +42,8 @@ _TAKEOFF_WANTED_M = 0.2  # a setpoint this far above the ground asks for a takeo
 def takeoff_handling(v: Vehicle, t_s: float, sp: Setpoint) -> Setpoint:
     """PX4 TakeoffHandling: idle motors while landed, a thrust ramp when the setpoint asks
     to climb (after COM_SPOOLUP_TIME since arming), then flight."""
-    if not v.armed or sp.is_attitude:
+    tf = sp.thrust_frac
+    if not v.armed or tf - tf == 0.0:  # sp.is_attitude, without the property's call
         return sp
     s = v.state
     if v._tko == "idle":

@@ -94,12 +94,14 @@ _IGN_YAW, _IGN_YAW_RATE = 0x400, 0x800
 FRAME_LOCAL_NED, FRAME_LOCAL_OFFSET_NED, FRAME_BODY_NED, FRAME_BODY_OFFSET_NED = 1, 7, 8, 9
 
 
-def _finite_or_nan(v: float) -> float:
-    return v if math.isfinite(v) else math.nan
+def _not_nan3(vec: Sequence[float]) -> tuple[float, float, float]:
+    """vec[0..2] with a NaN made math.nan, for values known not to be infinite (the same as
+    `v if math.isfinite(v) else math.nan` for each, without three calls)."""
+    x, y, z = vec[0], vec[1], vec[2]
+    return (x if x == x else _NAN, y if y == y else _NAN, z if z == z else _NAN)
 
 
-def _finite3(vec: Sequence[float]) -> tuple[float, float, float]:
-    return (_finite_or_nan(vec[0]), _finite_or_nan(vec[1]), _finite_or_nan(vec[2]))
+_NAN, _INF, _NINF = math.nan, math.inf, -math.inf
 
 
 def local_target_setpoint(s: QuadState, type_mask: int, frame: int, pos: Sequence[float],
@@ -118,9 +120,10 @@ def local_target_setpoint(s: QuadState, type_mask: int, frame: int, pos: Sequenc
     a = nan3 if type_mask & _IGN_ACC == _IGN_ACC else acc
     y = math.nan if type_mask & _IGN_YAW else yaw_rad
     yr = math.nan if type_mask & _IGN_YAW_RATE else yaw_rate_rad_s
-    if any(math.isinf(x) for x in (*p, *v, *a, y, yr)):
+    used = (*p, *v, *a, y, yr)
+    if _INF in used or _NINF in used:  # math.isinf of any: == inf or == -inf
         return None
-    p, v, a = _finite3(p), _finite3(v), _finite3(a)
+    p, v, a = _not_nan3(p), _not_nan3(v), _not_nan3(a)
     if frame in (FRAME_BODY_NED, FRAME_BODY_OFFSET_NED):
         cy, sy = math.cos(s.yaw_rad), math.sin(s.yaw_rad)
         v = (cy * v[0] - sy * v[1], sy * v[0] + cy * v[1], v[2])
@@ -130,7 +133,7 @@ def local_target_setpoint(s: QuadState, type_mask: int, frame: int, pos: Sequenc
     if frame in (FRAME_LOCAL_OFFSET_NED, FRAME_BODY_OFFSET_NED):
         here = s.pos_ned_m
         p = (here[0] + p[0], here[1] + p[1], here[2] + p[2])
-    return Setpoint(p, v, a, _finite_or_nan(y), _finite_or_nan(yr))
+    return Setpoint(p, v, a, y if y == y else _NAN, yr if yr == yr else _NAN)
 
 
 @dataclass
