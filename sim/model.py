@@ -54,7 +54,7 @@ __all__ = [
     "_rotor_wrench",
 ]  # fmt: skip
 
-_NAN = math.nan
+_NAN, _INF = math.nan, math.inf
 _NAN3: Vec3 = (_NAN, _NAN, _NAN)
 _NAN4: Quat = (_NAN, _NAN, _NAN, _NAN)
 _new, _set = object.__new__, object.__setattr__
@@ -262,12 +262,13 @@ def step(p: QuadParams, s: QuadState, sp: Setpoint, dt: float, env: Env = CALM) 
         c1, c2, c3, c4 = cmd
         tm, idle = k.rotor_max_n, k.w_idle
         u1, u2, u3, u4 = c1 / tm, c2 / tm, c3 / tm, c4 / tm  # the motor commands 0..1
-        u1 = u1 if u1 < 1.0 else 1.0
-        u2 = u2 if u2 < 1.0 else 1.0
-        u3 = u3 if u3 < 1.0 else 1.0
-        u4 = u4 if u4 < 1.0 else 1.0
-        u1, u2 = (u1 if u1 > 0.0 else 0.0), (u2 if u2 > 0.0 else 0.0)
-        u3, u4 = (u3 if u3 > 0.0 else 0.0), (u4 if u4 > 0.0 else 0.0)
+        if not 0.0 < tm < _INF:  # else the mixer's commands are +0.0 or in (0, tm]: u in [0, 1]
+            u1 = u1 if u1 < 1.0 else 1.0
+            u2 = u2 if u2 < 1.0 else 1.0
+            u3 = u3 if u3 < 1.0 else 1.0
+            u4 = u4 if u4 < 1.0 else 1.0
+            u1, u2 = (u1 if u1 > 0.0 else 0.0), (u2 if u2 > 0.0 else 0.0)
+            u3, u4 = (u3 if u3 > 0.0 else 0.0), (u4 if u4 > 0.0 else 0.0)
         if not k.linear:
             e = 1.0 / k.exponent
             u1, u2, u3, u4 = u1**e, u2**e, u3**e, u4**e
