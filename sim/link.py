@@ -124,17 +124,20 @@ class Endpoint(Streams, Commands, Params, Mission):
             text = st.text.encode()[:50]
             self._send_all(lambda enc, st=st, text=text: enc.statustext_encode(st.severity, text))
         self.send_mission_events()
-        for link in self.links:
-            self.send_params(link)
-            self.mission_tick(link, t_s)
+        for link in self.links:  # send_params and mission_tick: only with work to do
+            if link.param_queue:
+                self.send_params(link)
+            if self._uploads:
+                self.mission_tick(link, t_s)
+            due, enc = link.next_due, link.encoder
             for name, rate in link.rates_hz.items():
-                if rate <= 0.0 or t_s < link.next_due[name]:
+                if rate <= 0.0 or t_s < due[name]:
                     continue
-                link.next_due[name] = max(link.next_due[name] + 1.0 / rate, t_s)
+                due[name] = max(due[name] + 1.0 / rate, t_s)
                 if t_s < self.outage_until_s:
-                    link.encoder.seq = (link.encoder.seq + 1) % 256
+                    enc.seq = (enc.seq + 1) % 256
                 else:
-                    self._send_frame(link, self._stream_frame(name, link.encoder))
+                    self._send_frame(link, self._stream_frame(name, enc))
 
     # --- input ------------------------------------------------------------------------
 

@@ -26,6 +26,7 @@ from pymavlink.dialects.v20 import common as mav
 from protocol.frames import Geodetic, geodetic_to_px4_local
 from sim import auto
 from sim.link_host import LinkHost
+from sim.px4modes import M_MISSION
 from sim.vehicle import MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED, Mode
 
 if TYPE_CHECKING:
@@ -281,7 +282,7 @@ class Mission(LinkHost):
         while a.reached:
             seq = a.reached.popleft()
             self._send_all(partial(_item_reached, seq))
-        now = (a.current, int(a.finished), int(self.vehicle.mode == Mode.MISSION))
+        now = (a.current, int(a.finished), int(self.vehicle.mode == M_MISSION))
         if now != self._sent_current:
             self._sent_current = now
             self._send_all(self._mission_current)
