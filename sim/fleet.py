@@ -132,8 +132,8 @@ class Fleet:
     def _faults_now(self) -> None:
         while self._pending and self._pending[0].t_s <= self.t_s:
             self.inject(self._pending.pop(0))
-        if all(self.t_s < a.until_s for a in self._active):
-            return
+        if not self._active or all(self.t_s < a.until_s for a in self._active):
+            return  # (no generator made a step when no fault acts)
         still = []
         for a in self._active:
             if self.t_s < a.until_s:

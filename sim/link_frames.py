@@ -75,7 +75,7 @@ class Framer:
         head = _HEADER.pack(_MAGIC_V2, len(body), 0, 0, seq, sysid, compid, self._id_lo,
                             self._id_hi)  # fmt: skip
         data = head[1:] + body + self._crc_extra
-        crc = int(_fast_crc(data, 0xFFFF)) if _fast_crc is not None else _crc(data)
+        crc = _fast_crc(data, 0xFFFF) if _fast_crc is not None else _crc(data)  # an int
         return head + body + _CRC.pack(crc)
 
 
