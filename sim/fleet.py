@@ -196,8 +196,9 @@ class Fleet:
             if self.steps % self._gust_every == 0:
                 self._update_gusts(self._gust_every * dt)
             self._faults_now()
+            t_s, env_of = self.t_s, self._env
             for ep in self.endpoints:
-                ep.vehicle.tick(self.t_s, dt, self._env(ep))
+                ep.vehicle.tick(t_s, dt, env_of(ep))
             self.t_s += dt
             self.steps += 1
             if self._log is not None and self.t_s >= self._log_next:
