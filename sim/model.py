@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property
+from typing import TypeVar
 
 from sim.cascade import (
     ControlOutput,
@@ -53,7 +54,11 @@ __all__ = [
     "_rotor_wrench",
 ]  # fmt: skip
 
-_NAN3: Vec3 = (math.nan, math.nan, math.nan)
+_NAN, _INF = math.nan, math.inf
+_NAN3: Vec3 = (_NAN, _NAN, _NAN)
+_NAN4: Quat = (_NAN, _NAN, _NAN, _NAN)
+_new, _set = object.__new__, object.__setattr__
+_HEALTHY = (1.0, 1.0, 1.0, 1.0)  # Env's default rotor_health: the step skips its products
 
 
 @dataclass(frozen=True)
@@ -123,7 +128,7 @@ class QuadParams:
         return self.mpc_thr_hover
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class Setpoint:
     """A local-NED setpoint; NaN (or None) components are "not given", like PX4's type_mask.
 
@@ -144,9 +149,21 @@ class Setpoint:
     acc_ned_m_s2: Vec3 = _NAN3
     yaw_rad: float = math.nan
     yaw_rate_rad_s: float = math.nan
-    att_q: Quat = (math.nan, math.nan, math.nan, math.nan)
+    att_q: Quat = _NAN4
     thrust_frac: float = math.nan
     body_rate_rad_s: Vec3 = _NAN3
+
+    def __init__(self, pos_ned_m: Vec3 = _NAN3, vel_ned_m_s: Vec3 = _NAN3,
+                 acc_ned_m_s2: Vec3 = _NAN3, yaw_rad: float = _NAN,
+                 yaw_rate_rad_s: float = _NAN, att_q: Quat = _NAN4, thrust_frac: float = _NAN,
+                 body_rate_rad_s: Vec3 = _NAN3) -> None:  # fmt: skip
+        """The dataclass's __init__, filling the fields in one assignment instead of eight
+        object.__setattr__ calls (the flight modes make a Setpoint every physics step)."""
+        _set(self, "__dict__", {
+            "pos_ned_m": pos_ned_m, "vel_ned_m_s": vel_ned_m_s, "acc_ned_m_s2": acc_ned_m_s2,
+            "yaw_rad": yaw_rad, "yaw_rate_rad_s": yaw_rate_rad_s, "att_q": att_q,
+            "thrust_frac": thrust_frac, "body_rate_rad_s": body_rate_rad_s,
+        })  # fmt: skip
 
     @property
     def is_attitude(self) -> bool:
@@ -160,7 +177,7 @@ class Env:
 
     wind_ned_m_s: Vec3 = (0.0, 0.0, 0.0)
     force_ned_n: Vec3 = (0.0, 0.0, 0.0)
-    rotor_health: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)  # 0 = failed
+    rotor_health: tuple[float, float, float, float] = _HEALTHY  # 0 = failed
     motors_on: bool = True  # False: disarmed or killed, rotors spin down
 
 
@@ -200,9 +217,6 @@ def initial_state(yaw_rad: float = 0.0, pos_ned_m: Vec3 = (0.0, 0.0, 0.0)) -> Qu
     )
 
 
-_new, _set = object.__new__, object.__setattr__
-
-
 def _state(t_s, pos, vel, acc, q, omega, rotor, vint, yaw_sp, on_ground, thr_sp, vsp):
     """QuadState(...) as the step makes it 250 times a second per vehicle: the frozen
     dataclass's __init__ spends most of its time in twelve object.__setattr__ calls; this
@@ -217,6 +231,18 @@ def _state(t_s, pos, vel, acc, q, omega, rotor, vint, yaw_sp, on_ground, thr_sp,
     return s
 
 
+_Frozen = TypeVar("_Frozen", "QuadState", "Setpoint")
+
+
+def replaced(obj: _Frozen, **changes: object) -> _Frozen:
+    """dataclasses.replace(obj, **changes) for a QuadState or a Setpoint (frozen, every field
+    in __init__, no __post_init__: the same fields) in one dict copy; the takeoff ramp makes
+    two a step."""
+    new = _new(type(obj))
+    _set(new, "__dict__", {**obj.__dict__, **changes})
+    return new
+
+
 # --- the rigid body -----------------------------------------------------------------------
 
 
@@ -228,19 +254,21 @@ def step(p: QuadParams, s: QuadState, sp: Setpoint, dt: float, env: Env = CALM) 
     _, alpha, damp_x, damp_y, damp_z = by_dt if by_dt[0] == dt else k.for_dt(dt)
     wmax = k.w_max
     thr_sp, vsp = 0.0, s.vel_sp_ned_m_s
-    h1, h2, h3, h4 = env.rotor_health
+    health = env.rotor_health
     w1, w2, w3, w4 = s.rotor_rad_s
-    if env.motors_on:
+    motors_on = env.motors_on
+    if motors_on:
         cmd, vint, yaw_sp, _, thr_sp, vsp = control_step(p, k, s, sp, dt)
         c1, c2, c3, c4 = cmd
         tm, idle = k.rotor_max_n, k.w_idle
         u1, u2, u3, u4 = c1 / tm, c2 / tm, c3 / tm, c4 / tm  # the motor commands 0..1
-        u1 = u1 if u1 < 1.0 else 1.0
-        u2 = u2 if u2 < 1.0 else 1.0
-        u3 = u3 if u3 < 1.0 else 1.0
-        u4 = u4 if u4 < 1.0 else 1.0
-        u1, u2 = (u1 if u1 > 0.0 else 0.0), (u2 if u2 > 0.0 else 0.0)
-        u3, u4 = (u3 if u3 > 0.0 else 0.0), (u4 if u4 > 0.0 else 0.0)
+        if not 0.0 < tm < _INF:  # else the mixer's commands are +0.0 or in (0, tm]: u in [0, 1]
+            u1 = u1 if u1 < 1.0 else 1.0
+            u2 = u2 if u2 < 1.0 else 1.0
+            u3 = u3 if u3 < 1.0 else 1.0
+            u4 = u4 if u4 < 1.0 else 1.0
+            u1, u2 = (u1 if u1 > 0.0 else 0.0), (u2 if u2 > 0.0 else 0.0)
+            u3, u4 = (u3 if u3 > 0.0 else 0.0), (u4 if u4 > 0.0 else 0.0)
         if not k.linear:
             e = 1.0 / k.exponent
             u1, u2, u3, u4 = u1**e, u2**e, u3**e, u4**e
@@ -249,33 +277,38 @@ def step(p: QuadParams, s: QuadState, sp: Setpoint, dt: float, env: Env = CALM) 
         c3, c4 = (c3 if c3 > idle else idle), (c4 if c4 > idle else idle)
     else:
         c1 = c2 = c3 = c4 = 0.0
-        vint, yaw_sp = (0.0, 0.0, 0.0), s.yaw_rad
-    # Motor lag; a failed rotor stops at once.
-    w1 = (w1 + alpha * (c1 - w1)) * (1.0 if h1 > 0.0 else 0.0)
-    w2 = (w2 + alpha * (c2 - w2)) * (1.0 if h2 > 0.0 else 0.0)
-    w3 = (w3 + alpha * (c3 - w3)) * (1.0 if h3 > 0.0 else 0.0)
-    w4 = (w4 + alpha * (c4 - w4)) * (1.0 if h4 > 0.0 else 0.0)
-    rotor = (w1, w2, w3, w4)
+        vint, yaw_sp = (0.0, 0.0, 0.0), s.yaw_rad  # the yaw now (also the ground's below)
+    # Motor lag; a failed rotor stops at once. All four healthy (the default Env's tuple):
+    # the factors are 1.0, and x * 1.0 is x, so the products are left out.
+    w1, w2 = w1 + alpha * (c1 - w1), w2 + alpha * (c2 - w2)
+    w3, w4 = w3 + alpha * (c3 - w3), w4 + alpha * (c4 - w4)
     tm = k.rotor_max_n
-    if k.linear:
-        t1, t2, t3, t4 = tm * (w1 / wmax) * h1, tm * (w2 / wmax) * h2, \
-            tm * (w3 / wmax) * h3, tm * (w4 / wmax) * h4
+    if health is _HEALTHY:
+        if k.linear:
+            t1, t2, t3, t4 = tm * (w1 / wmax), tm * (w2 / wmax), tm * (w3 / wmax), tm * (w4 / wmax)
+        else:
+            e = k.exponent
+            t1, t2, t3, t4 = tm * (w1 / wmax) ** e, tm * (w2 / wmax) ** e, \
+                tm * (w3 / wmax) ** e, tm * (w4 / wmax) ** e
     else:
-        e = k.exponent
-        t1, t2, t3, t4 = tm * (w1 / wmax) ** e * h1, tm * (w2 / wmax) ** e * h2, \
-            tm * (w3 / wmax) ** e * h3, tm * (w4 / wmax) ** e * h4
+        h1, h2, h3, h4 = health
+        w1, w2 = w1 * (1.0 if h1 > 0.0 else 0.0), w2 * (1.0 if h2 > 0.0 else 0.0)
+        w3, w4 = w3 * (1.0 if h3 > 0.0 else 0.0), w4 * (1.0 if h4 > 0.0 else 0.0)
+        if k.linear:
+            t1, t2, t3, t4 = tm * (w1 / wmax) * h1, tm * (w2 / wmax) * h2, \
+                tm * (w3 / wmax) * h3, tm * (w4 / wmax) * h4
+        else:
+            e = k.exponent
+            t1, t2, t3, t4 = tm * (w1 / wmax) ** e * h1, tm * (w2 / wmax) ** e * h2, \
+                tm * (w3 / wmax) ** e * h3, tm * (w4 / wmax) ** e * h4
+    rotor = (w1, w2, w3, w4)
     thrust = t1 + t2 + t3 + t4
-    tx = -k.arm_roll * (t1 - t2 - t3 + t4)
-    ty = k.arm_pitch * (t1 - t2 + t3 - t4)
-    tz = k.yaw_per_n * (t1 + t2 - t3 - t4)
 
     # Translation: the thrust along body -z, rotated to NED (rotate_body_to_ned's third
     # column; its body x and y components are zero).
     m = k.mass
     qw, qx, qy, qz = s.q
     f = -thrust
-    fn = 2.0 * (qx * qz + qw * qy) * f
-    fe = 2.0 * (qy * qz - qw * qx) * f
     fd = (1.0 - 2.0 * (qx * qx + qy * qy)) * f
     vx, vy, vz = s.vel_ned_m_s
     wn, we, wd = env.wind_ned_m_s
@@ -291,9 +324,15 @@ def step(p: QuadParams, s: QuadState, sp: Setpoint, dt: float, env: Env = CALM) 
         # Resting on the ground: the ground carries the weight, friction holds it still.
         return _state(
             s.t_s + dt, (px, py, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
-            quat_from_yaw(s.yaw_rad), (0.0, 0.0, 0.0), rotor, (0.0, 0.0, vint[2]),
-            yaw_sp, True, thr_sp, vsp,
+            quat_from_yaw(s.yaw_rad if motors_on else yaw_sp), (0.0, 0.0, 0.0), rotor,
+            (0.0, 0.0, vint[2]), yaw_sp, True, thr_sp, vsp,
         )  # fmt: skip
+    # The rest only in the air (products and sums: nothing above can raise in their stead).
+    tx = -k.arm_roll * (t1 - t2 - t3 + t4)
+    ty = k.arm_pitch * (t1 - t2 + t3 - t4)
+    tz = k.yaw_per_n * (t1 + t2 - t3 - t4)
+    fn = 2.0 * (qx * qz + qw * qy) * f
+    fe = 2.0 * (qy * qz - qw * qx) * f
     # Rotation.
     jx, jy, jz = k.jx, k.jy, k.jz
     ox, oy, oz = s.omega_frd_rad_s

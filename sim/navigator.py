@@ -6,13 +6,24 @@ Functions of a sim.vehicle.Vehicle; they read its mode state and return a Setpoi
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import TYPE_CHECKING
 
 from sim import auto
-from sim.model import Setpoint
-from sim.px4modes import SEVERITY_INFO, Mode, land_descent_speed, takeoff_ramp_up_m_s
+from sim.model import Setpoint, replaced
+from sim.px4modes import (
+    M_HOLD,
+    M_MISSION,
+    M_OFFBOARD,
+    M_ORBIT,
+    M_POSCTL,
+    M_RTL,
+    M_TAKEOFF,
+    SEVERITY_INFO,
+    Mode,
+    land_descent_speed,
+    takeoff_ramp_up_m_s,
+)
 
 if TYPE_CHECKING:
     from sim.vehicle import Vehicle
@@ -31,7 +42,8 @@ _TAKEOFF_WANTED_M = 0.2  # a setpoint this far above the ground asks for a takeo
 def takeoff_handling(v: Vehicle, t_s: float, sp: Setpoint) -> Setpoint:
     """PX4 TakeoffHandling: idle motors while landed, a thrust ramp when the setpoint asks
     to climb (after COM_SPOOLUP_TIME since arming), then flight."""
-    if not v.armed or sp.is_attitude:
+    tf = sp.thrust_frac
+    if not v.armed or tf - tf == 0.0:  # sp.is_attitude, without the property's call
         return sp
     s = v.state
     if v._tko == "idle":
@@ -50,14 +62,14 @@ def takeoff_handling(v: Vehicle, t_s: float, sp: Setpoint) -> Setpoint:
             v._tko = "flight"
         else:
             if s.on_ground:  # PX4 keeps the integrators reset until it flies
-                v.state = dataclasses.replace(s, vel_int_m_s2=(0.0, 0.0, 0.0))
+                v.state = replaced(s, vel_int_m_s2=(0.0, 0.0, 0.0))
             up = takeoff_ramp_up_m_s(v.params, since)
             vz = sp.vel_ned_m_s[2] if math.isfinite(sp.vel_ned_m_s[2]) else 0.0
             if math.isfinite(sp.pos_ned_m[2]):
                 vz += v.model_params.mpc_z_p * (sp.pos_ned_m[2] - s.pos_ned_m[2])
             vz = max(vz, -up)
-            return dataclasses.replace(sp, pos_ned_m=(*sp.pos_ned_m[:2], math.nan),
-                                       vel_ned_m_s=(*sp.vel_ned_m_s[:2], vz))  # fmt: skip
+            return replaced(sp, pos_ned_m=(*sp.pos_ned_m[:2], math.nan),
+                            vel_ned_m_s=(*sp.vel_ned_m_s[:2], vz))  # fmt: skip
     return sp
 
 def land_speed(v: Vehicle) -> float:
@@ -71,11 +83,11 @@ def auto_setpoint(v: Vehicle) -> Setpoint | None:
     """MISSION, ORBIT and goto (DO_REPOSITION: HOLD far from the hold point) by sim.auto;
     a finished mission hands over to RTL or to HOLD at its last item. None: another mode."""
     s, a = v.state, v.auto
-    if v.mode == Mode.ORBIT and a.orbit is not None:
+    if v.mode == M_ORBIT and a.orbit is not None:
         return auto.orbit_setpoint(s.pos_ned_m, a.orbit, v.t_s)
-    if v.mode == Mode.HOLD and v.armed and not v._liftoff_hold and not v.land_detector.landed:
+    if v.mode == M_HOLD and v.armed and not v._liftoff_hold and not v.land_detector.landed:
         return auto.goto_setpoint(s.pos_ned_m, v._hold_pos, v._hold_yaw, v.params)
-    if v.mode == Mode.MISSION and v.armed:
+    if v.mode == M_MISSION and v.armed:
         landed = v.land_detector.landed  # PX4's land detector ends a NAV_LAND item
         sp, then = auto.mission_setpoint(a, s.pos_ned_m, landed, v.t_s, v.params)
         if then == "rtl":
@@ -92,12 +104,12 @@ def mode_setpoint(v: Vehicle) -> Setpoint:
     s, p, nan = v.state, v.params, math.nan
     if (sp := auto_setpoint(v)) is not None:
         return sp
-    if v.mode == Mode.OFFBOARD and v._sp is not None:
+    if v.mode == M_OFFBOARD and v._sp is not None:
         return v._sp
-    if v.mode == Mode.POSCTL and v.failsafe:  # no RC: PX4's Descend task, level
+    if v.mode == M_POSCTL and v.failsafe:  # no RC: PX4's Descend task, level
         return Setpoint(vel_ned_m_s=(nan, nan, p["MPC_LAND_SPEED"]),
                         acc_ned_m_s2=(0.0, 0.0, nan), yaw_rad=v._hold_yaw)  # fmt: skip
-    if v.mode == Mode.TAKEOFF or v._liftoff_hold:
+    if v.mode == M_TAKEOFF or v._liftoff_hold:
         remaining = max(0.0, v._takeoff_alt_m + s.pos_ned_m[2])
         up = min(p["MPC_TKO_SPEED"], math.sqrt(2.0 * TAKEOFF_TRAJ_ACC_M_S2 * remaining))
         if v._liftoff_hold and remaining < 0.05 * v._takeoff_alt_m:
@@ -106,7 +118,7 @@ def mode_setpoint(v: Vehicle) -> Setpoint:
     if v._descending():
         hx, hy = v._hold_pos[:2]
         return Setpoint((hx, hy, nan), (nan, nan, land_speed(v)), yaw_rad=v._hold_yaw)
-    if v.mode == Mode.RTL:
+    if v.mode == M_RTL:
         ret_d = v._rtl_d
         if v._rtl_phase == "climb":
             return Setpoint((s.pos_ned_m[0], s.pos_ned_m[1], ret_d), yaw_rad=v._hold_yaw)
