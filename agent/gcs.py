@@ -110,6 +110,33 @@ class Seen:
         return f"nothing heard for {age:.0f} s; last: {said}" if age > 2 else said
 
 
+# The messages `GroundStation._on_message` reads: HEARTBEAT, LOCAL_POSITION_NED,
+# GLOBAL_POSITION_INT, COMMAND_ACK, EXTENDED_SYS_STATE.
+_READ_IDS = frozenset({0, 32, 33, 77, 245})
+
+
+def _may_hold_read_messages(data: bytes) -> bool:
+    """False only for a datagram that is whole, well-framed MAVLink packets none of which is a
+    message the ground station reads: those are ignored unparsed. PX4's ground-station link
+    streams about 200 messages a second per vehicle, and pymavlink's pure-Python parser of
+    every one of them was most of `cpf fleet`'s CPU (1 s of 1.8 s in a 35 s pair flight).
+    Anything else (a read id, junk, a cut packet) goes to the parser, which checks the CRC and
+    counts what it drops."""
+    i, n = 0, len(data)
+    while i < n:
+        if data[i] == 0xFD and i + 10 <= n:  # MAVLink 2: msgid in bytes 7-9, signed if flag 1
+            msgid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
+            size = 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+        elif data[i] == 0xFE and i + 6 <= n:  # MAVLink 1: msgid in byte 5
+            msgid, size = data[i + 5], 8 + data[i + 1]
+        else:
+            return True
+        if msgid in _READ_IDS:
+            return True
+        i += size
+    return i != n
+
+
 class GroundStation(asyncio.DatagramProtocol):
     """One UDP socket, many autopilots (module docstring). `async with` opens and closes it."""
 
@@ -170,6 +197,8 @@ class GroundStation(asyncio.DatagramProtocol):
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
         # A datagram is whole MAVLink packets: each parsed on its own, so junk in one cannot
         # swallow the next (and nobody's address costs us state).
+        if not _may_hold_read_messages(data):
+            return
         parser = self.mav.MAVLink(None)
         parser.robust_parsing = True
         try:

@@ -228,6 +228,26 @@ def test_the_ground_station_counts_junk_and_reads_what_an_autopilot_says():
     assert not seen.down_since(-1e9) and gcs.dropped >= 1
 
 
+def test_the_ground_station_skips_only_whole_packets_it_does_not_read():
+    from pymavlink.dialects.v20 import common as mav
+
+    from agent.gcs import _may_hold_read_messages
+
+    px4 = mav.MAVLink(None, srcSystem=3, srcComponent=1)
+    attitude = px4.attitude_encode(0, 0.1, 0.2, 0.3, 0, 0, 0).pack(px4)
+    altitude = px4.altitude_encode(0, 1, 2, 3, 4, 5, 6).pack(px4)
+    beat = px4.heartbeat_encode(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, 0, 0,
+                                mav.MAV_STATE_ACTIVE).pack(px4)  # fmt: skip
+    landed = px4.extended_sys_state_encode(0, 1).pack(px4)
+    assert not _may_hold_read_messages(attitude)
+    assert not _may_hold_read_messages(attitude + altitude)  # PX4 packs several in one
+    assert _may_hold_read_messages(attitude + beat)  # a read one after an unread one
+    assert _may_hold_read_messages(altitude + landed)
+    assert _may_hold_read_messages(attitude[:-1])  # cut: to the parser, which counts it
+    assert _may_hold_read_messages(attitude + b"\x00")  # trailing junk
+    assert _may_hold_read_messages(bytes(range(256)))
+
+
 def test_a_frozen_agent_is_one_silent_while_the_others_are_heard():
     import time
     from types import SimpleNamespace
