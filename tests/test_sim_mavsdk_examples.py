@@ -140,12 +140,22 @@ async def test_takeoff_goto_orbit_then_return_near_home_without_climbing(auto_si
         assert 4.0 < max(speeds) < 5.6  # MPC_XY_CRUISE (5 m/s), not full tilt
         assert await f.tel.flight_mode() == FlightMode.HOLD
 
+        # "Around here" is where the vehicle is when PX4 takes the orbit: it orbits that point,
+        # so the orbit is ordered once the vehicle has come to rest (the loop above ends within
+        # 0.5 m of the goto's target while it still moves; it stops about 1 m past it) and the
+        # radii are measured from there. Measured from the target, the radii depended on how
+        # late a starved test loop sent the command: 5.21-5.55 m once at AUTO_SPEED.
+        while math.hypot(*v) >= 0.05:
+            t, p, v = await auto_sim.truth(sysid)
+            assert t - t0 < 60.0, v
+            await asyncio.sleep(0.05)
+        centre = p
         await f.action.do_orbit(5.0, 2.0, 0, math.nan, math.nan, math.nan)  # around here
         await f.sim_sleep(12.0)
         radii, tangential = [], []
         for _ in range(20):
             _, p, v = await auto_sim.truth(sysid)
-            radii.append(math.hypot(p[0] - NORTH_M, p[1]))
+            radii.append(math.hypot(p[0] - centre[0], p[1] - centre[1]))
             tangential.append(math.hypot(v[0], v[1]))
             await f.sim_sleep(0.25)
         assert min(radii) > 4.5 and max(radii) < 5.5
