@@ -110,18 +110,23 @@ class Seen:
         return f"nothing heard for {age:.0f} s; last: {said}" if age > 2 else said
 
 
-# The messages `GroundStation._on_message` reads: HEARTBEAT, LOCAL_POSITION_NED,
-# GLOBAL_POSITION_INT, COMMAND_ACK, EXTENDED_SYS_STATE.
-_READ_IDS = frozenset({0, 32, 33, 77, 245})
+# The messages `GroundStation._on_message` reads.
+READ_MESSAGES = ("HEARTBEAT", "EXTENDED_SYS_STATE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT",
+                 "COMMAND_ACK")  # fmt: skip
 
 
-def _may_hold_read_messages(data: bytes) -> bool:
-    """False only for a datagram that is whole, well-framed MAVLink packets none of which is a
-    message the ground station reads: those are ignored unparsed. PX4's ground-station link
-    streams about 200 messages a second per vehicle, and pymavlink's pure-Python parser of
-    every one of them was most of `cpf fleet`'s CPU (1 s of 1.8 s in a 35 s pair flight).
-    Anything else (a read id, junk, a cut packet) goes to the parser, which checks the CRC and
-    counts what it drops."""
+def read_ids(mav: Any) -> frozenset[int]:
+    """The MAVLink message ids of READ_MESSAGES in pymavlink's dialect `mav`."""
+    return frozenset(getattr(mav, f"MAVLINK_MSG_ID_{name}") for name in READ_MESSAGES)
+
+
+def _may_hold_read_messages(data: bytes, ids: frozenset[int]) -> bool:
+    """False only for a datagram that is whole, well-framed MAVLink packets none of which has
+    one of `ids` (the messages the ground station reads): those are ignored unparsed. PX4's
+    ground-station link streams about 200 messages a second per vehicle, and pymavlink's
+    pure-Python parser of every one of them was most of `cpf fleet`'s CPU (1 s of 1.8 s in a
+    35 s pair flight). Anything else (a read id, junk, a cut packet) goes to the parser, which
+    checks the CRC and counts what it drops."""
     i, n = 0, len(data)
     while i < n:
         if data[i] == 0xFD and i + 10 <= n:  # MAVLink 2: msgid in bytes 7-9, signed if flag 1
@@ -131,7 +136,7 @@ def _may_hold_read_messages(data: bytes) -> bool:
             msgid, size = data[i + 5], 8 + data[i + 1]
         else:
             return True
-        if msgid in _READ_IDS:
+        if msgid in ids:
             return True
         i += size
     return i != n
@@ -142,6 +147,7 @@ class GroundStation(asyncio.DatagramProtocol):
 
     def __init__(self, listen: tuple[str, int] = ("127.0.0.1", 0)) -> None:
         self.mav = _mav()
+        self._read_ids = read_ids(self.mav)
         self.listen = listen
         self.seen: dict[int, Seen] = {}
         self.transport: asyncio.DatagramTransport | None = None
@@ -197,7 +203,7 @@ class GroundStation(asyncio.DatagramProtocol):
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
         # A datagram is whole MAVLink packets: each parsed on its own, so junk in one cannot
         # swallow the next (and nobody's address costs us state).
-        if not _may_hold_read_messages(data):
+        if not _may_hold_read_messages(data, self._read_ids):
             return
         parser = self.mav.MAVLink(None)
         parser.robust_parsing = True
