@@ -129,8 +129,8 @@ def geodetic_to_px4_local(point: Geodetic, origin: Geodetic) -> np.ndarray:
     return np.array([x * PX4_EARTH_RADIUS_M, y * PX4_EARTH_RADIUS_M, origin.alt_m - point.alt_m])
 
 
-def _xyz(v: Sequence[float] | np.ndarray) -> tuple[float, float, float]:
-    """Three floats from a (3,) array or sequence (`tolist` is the fast path for arrays)."""
+def xyz(v: Sequence[float] | np.ndarray) -> tuple[float, float, float]:
+    """Three plain floats of a (3,) array (`tolist`: one C call) or of any three numbers."""
     x, y, z = v.tolist() if isinstance(v, np.ndarray) else v
     return float(x), float(y), float(z)
 
@@ -184,19 +184,19 @@ class VehicleFrame:
     def mission_vector_from_ned(self, vec_ned: np.ndarray) -> np.ndarray:
         if np.ndim(vec_ned) != 1:
             return ned_to_enu(vec_ned) @ self._rot.T  # type: ignore[attr-defined]
-        return _mat3(self._vec_to_enu, _xyz(vec_ned))  # type: ignore[attr-defined]
+        return _mat3(self._vec_to_enu, xyz(vec_ned))  # type: ignore[attr-defined]
 
     def ned_vector_from_mission(self, vec_enu: np.ndarray) -> np.ndarray:
         if np.ndim(vec_enu) != 1:
             return enu_to_ned(np.asarray(vec_enu, dtype=float) @ self._rot)  # type: ignore[attr-defined]
-        return _mat3(self._vec_to_ned, _xyz(vec_enu))  # type: ignore[attr-defined]
+        return _mat3(self._vec_to_ned, xyz(vec_enu))  # type: ignore[attr-defined]
 
     def mission_pos_from_ned(self, pos_ned_m: Sequence[float] | np.ndarray) -> np.ndarray:
         """Mission ENU (m) of a local NED position: PX4's inverse projection about the local
         origin, then WGS-84 geodetic → ECEF → the mission's tangent plane. The last result is
         kept: the same sample converted again (the control loop's checks, then its tick) costs
         a copy of it (the same array object with the same three values)."""
-        key = x, y, z = _xyz(pos_ned_m)
+        key = x, y, z = xyz(pos_ned_m)
         last_in, last_key, last_enu = self._last_pos  # type: ignore[attr-defined]
         if last_in is pos_ned_m and last_key == key:
             return np.array(last_enu)
@@ -216,16 +216,14 @@ class VehicleFrame:
         dx = (n + alt) * cos_lat * math.cos(lon) - x0
         dy = (n + alt) * cos_lat * math.sin(lon) - y0
         dz = (n * (1.0 - _E2) + alt) * sin_lat - z0
-        m = self._r_mission  # type: ignore[attr-defined]
-        enu = (m[0] * dx + m[1] * dy + m[2] * dz, m[3] * dx + m[4] * dy + m[5] * dz,
-               m[6] * dx + m[7] * dy + m[8] * dz)  # fmt: skip
+        enu = _mat3_t(self._r_mission, (dx, dy, dz))  # type: ignore[attr-defined]
         object.__setattr__(self, "_last_pos", (pos_ned_m, key, enu))
         return np.array(enu)
 
     def ned_pos_from_mission(self, pos_enu_m: np.ndarray) -> np.ndarray:
         """Local NED (m) of a mission ENU position: mission tangent plane → ECEF → WGS-84
         geodetic (Bowring's iteration) → PX4's projection about the local origin."""
-        e, n_, u = _xyz(pos_enu_m)
+        e, n_, u = xyz(pos_enu_m)
         r = self._r_mission  # type: ignore[attr-defined]
         x0, y0, z0 = self._ecef0  # type: ignore[attr-defined]
         x = x0 + r[0] * e + r[3] * n_ + r[6] * u
@@ -243,13 +241,16 @@ class VehicleFrame:
         return np.array([north * PX4_EARTH_RADIUS_M, east * PX4_EARTH_RADIUS_M, alt0 - alt])
 
 
+def _mat3_t(m: tuple[float, ...], v: tuple[float, float, float]) -> tuple[float, float, float]:
+    """Row-major 3×3 `m` times `v`, as three floats."""
+    a, b, c = v
+    return (m[0] * a + m[1] * b + m[2] * c, m[3] * a + m[4] * b + m[5] * c,
+            m[6] * a + m[7] * b + m[8] * c)  # fmt: skip
+
+
 def _mat3(m: tuple[float, ...], v: tuple[float, float, float]) -> np.ndarray:
     """Row-major 3×3 `m` times `v`."""
-    a, b, c = v
-    return np.array(
-        [m[0] * a + m[1] * b + m[2] * c, m[3] * a + m[4] * b + m[5] * c,
-         m[6] * a + m[7] * b + m[8] * c]
-    )  # fmt: skip
+    return np.array(_mat3_t(m, v))
 
 
 def _ecef_to_geodetic_rad(x: float, y: float, z: float) -> tuple[float, float, float]:

@@ -14,15 +14,11 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-import numpy as np
+from protocol.frames import xyz
+
+__all__ = ["Vec3", "add", "dot", "norm", "scaled", "sub", "xyz"]
 
 Vec3 = tuple[float, float, float]
-
-
-def xyz(v: np.ndarray | Sequence[float]) -> Vec3:
-    """Three plain floats of a (3,) array (one C call) or of any three numbers."""
-    x, y, z = v.tolist() if isinstance(v, np.ndarray) else v
-    return float(x), float(y), float(z)
 
 
 def add(a: Vec3, b: Vec3) -> Vec3:

@@ -51,6 +51,7 @@ from agent.runtime.mavsdk_offboard import SetpointCall, setpoint_call
 from agent.runtime.mavsdk_telemetry import TelemetryFeed, request_stream_rates, route_mavsdk_log
 from agent.runtime.threads import CommandThread, Watchdog, in_daemon_thread
 from protocol.errors import LinkLost
+from protocol.frames import xyz
 
 __all__ = [
     "MavsdkVehicle", "VehicleDenied", "VehicleLink", "VehicleRefused", "VehicleState", "Watchdog",
@@ -68,9 +69,6 @@ _DENIED = frozenset({
 })  # fmt: skip
 
 
-def _floats(v: Any) -> tuple[float, ...]:
-    """Plain floats of a (3,) array (one C call) or of any sequence of numbers."""
-    return tuple(v.tolist()) if isinstance(v, np.ndarray) else tuple(map(float, v))
 
 
 class MavsdkVehicle:
@@ -107,7 +105,7 @@ class MavsdkVehicle:
         self._param: Any = None
         self._commands = CommandThread("cpf-command")
         self._urgent = CommandThread("cpf-urgent")  # hold, land, offboard stop
-        self._pending_lock = threading.Condition()
+        self._gate_lock = threading.Condition()
         self._gate_closed = False  # set by stop_offboard: no setpoint reaches MAVSDK any more
         self._sending = False  # a send_setpoint is inside a set_* call
         self._set_setpoint: SetpointCall | None = None  # MAVSDK's set_* (`mavsdk_offboard`)
@@ -192,7 +190,7 @@ class MavsdkVehicle:
         have been arriving at more than 2 Hz), then switch to OFFBOARD."""
         from mavsdk.plugins.offboard import OffboardError
 
-        with self._pending_lock:
+        with self._gate_lock:
             self._gate_closed = False
         zero = np.zeros(3)
         for _ in range(OFFBOARD_PRIME_SETPOINTS):
@@ -209,9 +207,9 @@ class MavsdkVehicle:
 
     def _close_gate(self, wait_s: float = 1.0) -> None:
         """No more setpoints to MAVSDK: wait (at most `wait_s`) for a send in flight."""
-        with self._pending_lock:
+        with self._gate_lock:
             self._gate_closed = True
-            self._pending_lock.wait_for(lambda: not self._sending, wait_s)
+            self._gate_lock.wait_for(lambda: not self._sending, wait_s)
 
     def _stop_stream_and_hold(self) -> None:
         """Gate closed, then `offboard.stop()`: MAVSDK stops resending and asks HOLD. If that
@@ -296,7 +294,7 @@ class MavsdkVehicle:
     ) -> None:
         """Send a position-velocity-acceleration NED setpoint (MAVSDK queues one MAVLink
         message). Dropped after `stop_offboard()` until the next `start_offboard()`."""
-        with self._pending_lock:
+        with self._gate_lock:
             if self._gate_closed:
                 return
             self._sending = True
@@ -304,16 +302,16 @@ class MavsdkVehicle:
             if self._set_setpoint is None:
                 raise LinkLost("not connected")
             (pn, pe, pd), (vn, ve, vd), (an, ae, ad) = (
-                _floats(pos_ned_m), _floats(vel_ned_m_s), _floats(acc_ned_m_s2))  # fmt: skip
+                xyz(pos_ned_m), xyz(vel_ned_m_s), xyz(acc_ned_m_s2))  # fmt: skip
             self._set_setpoint(pn, pe, pd, vn, ve, vd, an, ae, ad, float(yaw_deg))
             self.setpoints_sent += 1
         except Exception as exc:  # counted; the agent watches the link
             self.setpoint_errors += 1
             self.last_setpoint_error = str(exc)
         finally:
-            with self._pending_lock:
+            with self._gate_lock:
                 self._sending = False
-                self._pending_lock.notify_all()
+                self._gate_lock.notify_all()
 
     # --- shutdown ----------------------------------------------------------------------------
 
