@@ -134,15 +134,15 @@ class FleetParams:
         zeros.flags.writeable = no.flags.writeable = False  # shared by every tick
         trig = self.trigger  # h(t) = c1 + c2·e^(−c3·t) is c1 + c2 at every t if c2 or c3 is 0
         h = threshold(trig, 0.0) if per is None and 0.0 in (trig.c2, trig.c3) else None
-        return _Consts(a, b, k_pf, eta, lanes, np.array(self.t_f_s), zeros, no, np.array(0.0),
-                       fixed, -a, -b, -fixed, np.array(1.0), h, {})  # fmt: skip
+        return _Consts(b, k_pf, eta, lanes, np.array(self.t_f_s), zeros, no, fixed, -a, -b,
+                       -fixed, np.array(1.0), h, {})  # fmt: skip
 
 
-# a, b, k_pf, eta: 0-d, or (N,) in a batch of fleets; b_lanes: b of each propagation lane (own,
-# held samples, own transmissions), b_fixed of the fixed lanes (the last two); t_f_s, zero: 0-d;
+# b, k_pf, eta: 0-d, or (N,) in a batch of fleets; b_lanes: b of each propagation lane (own,
+# held samples, own transmissions), b_fixed of the fixed lanes (the last two); t_f_s: 0-d;
 # zeros: (E + N,); no: (N,) False; neg_*: −a, −b, −b_fixed; one: 0-d; h: the threshold if
 # constant, else None; decay: agent.core.fleetlanes' memo of the own lanes' e^(−bτ) per τ.
-_Consts = namedtuple("_Consts", "a b k_pf eta b_lanes t_f_s zeros no zero b_fixed neg_a neg_b "
+_Consts = namedtuple("_Consts", "b k_pf eta b_lanes t_f_s zeros no b_fixed neg_a neg_b "
                                 "neg_b_fixed one h decay")
 
 
@@ -308,8 +308,9 @@ def fleet_step(
     n, e = params.n, params.recv.size
     g, gd, x, v, lanes = propagate_lanes(
         params, state, state.lanes if held[0] is state.held_t_s else None, held, t_s)
-    if _any(state.arrived) or _any(g >= t_f) or _any(x >= t_f):  # else none clamped or held
-        arrived = state.arrived | (g >= t_f)
+    reached = g >= t_f
+    if _any(state.arrived) or _any(reached) or _any(x >= t_f):  # else none clamped or held
+        arrived = state.arrived | reached
         some = _any(arrived)
         gamma = np.where(arrived, t_f, g) if some else g
         gamma_dot = np.where(arrived, 0.0, gd) if some else gd
