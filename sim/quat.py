@@ -12,10 +12,6 @@ Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
 
 
-def finite(v: float) -> bool:
-    return v == v and v not in (math.inf, -math.inf)
-
-
 def quat_from_yaw(yaw_rad: float) -> Quat:
     return (math.cos(yaw_rad / 2.0), 0.0, 0.0, math.sin(yaw_rad / 2.0))
 
