@@ -121,9 +121,7 @@ class FleetBus:
 
     def __init__(self, params: FleetParams, loss: float = 0.0, delay_s: float = 0.0,
                  seed: int = 0) -> None:  # fmt: skip
-        # Without loss nothing is drawn: no generator (numpy.random's import is 10 ms of a run).
-        # A negative delay still makes one, for Delivery's ValueError, as InMemoryBus raises.
-        self.delivery = Delivery(loss, delay_s, seed) if loss or delay_s < 0.0 else None
+        self.delivery = Delivery(loss, delay_s, seed)  # checks loss and delay, draws if lossy
         self.params, self.loss, self.delay_s = params, loss, delay_s
         self._out = [np.flatnonzero(params.send == j) for j in range(params.n)]
         self._routes: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # senders -> (edges, which)
@@ -149,7 +147,7 @@ class FleetBus:
         edges, which = self._routes[key]
         if edges.size == 0:
             return
-        if self.delivery is not None:
+        if self.loss:  # without loss every copy arrives: no mask
             kept = self.delivery.kept(edges.size)
             self.lost += int(edges.size - kept.sum())
             edges, which = edges[kept], which[kept]

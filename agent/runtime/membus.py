@@ -51,12 +51,14 @@ class Delivery:
         if delay_s < 0.0:
             raise ValueError("delay_s must not be negative")
         self.loss, self.delay_s, self.seed = float(loss), float(delay_s), seed
-        self._rng = np.random.default_rng(seed)
+        # Drawn from only with loss; without, no generator is made (importing numpy.random
+        # was 10 ms of a headless run). The same seed makes the same draws whenever it is made.
+        self._rng = np.random.default_rng(seed) if self.loss else None
         self.lost = 0
 
     def kept(self, copies: int) -> np.ndarray:
         """Which of `copies` receivers get the sample (one draw each, none without loss)."""
-        if not self.loss:
+        if self._rng is None:
             return np.ones(copies, dtype=bool)
         keep = self._rng.random(copies) >= self.loss
         self.lost += int(copies - keep.sum())
@@ -64,7 +66,7 @@ class Delivery:
 
     def keep(self) -> bool:
         """One receiver: `kept(1)`, the same draw."""
-        if not self.loss:
+        if self._rng is None:
             return True
         if self._rng.random() >= self.loss:
             return True
