@@ -56,7 +56,6 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 
@@ -170,12 +169,6 @@ class FleetBus:
         return Received(edge, cols[0].astype(int, copy=False), cols[1], cols[2], cols[3])
 
 
-class _Setpoints(NamedTuple):  # the fleet's Setpoint, built every tick, cheaply
-    pos_enu_m: np.ndarray
-    vel_enu_m_s: np.ndarray
-    acc_enu_m_s2: np.ndarray
-
-
 class _Models:
     """The model's state of every vehicle: one (N, 3) state if the model is vectorised."""
 
@@ -199,7 +192,7 @@ class _Models:
     def step(self, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, dt_s: float) -> None:
         if self.vectorised:
             self.states = self._step(self.states, pos, vel, acc, dt_s) if self._step \
-                else self.model.step(self.states, _Setpoints(pos, vel, acc), dt_s)  # fmt: skip
+                else self.model.step(self.states, Setpoint(pos, vel, acc), dt_s)  # fmt: skip
             return
         self.states = [self.model.step(s, Setpoint(pos[n], vel[n], acc[n]), dt_s)
                        for n, s in enumerate(self.states)]  # fmt: skip
