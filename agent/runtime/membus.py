@@ -28,11 +28,11 @@ import threading
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 from protocol.keys import is_command
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from agent.runtime.admit import Admission
 
 SampleCallback = Callable[[str, bytes], None]
@@ -53,11 +53,12 @@ class Delivery:
         self.loss, self.delay_s, self.seed = float(loss), float(delay_s), seed
         # Drawn from only with loss; without, no generator is made (importing numpy.random
         # was 10 ms of a headless run). The same seed makes the same draws whenever it is made.
-        self._rng = np.random.default_rng(seed) if self.loss else None
+        self._rng = _numpy().random.default_rng(seed) if self.loss else None
         self.lost = 0
 
     def kept(self, copies: int) -> np.ndarray:
         """Which of `copies` receivers get the sample (one draw each, none without loss)."""
+        np = _numpy()
         if self._rng is None:
             return np.ones(copies, dtype=bool)
         keep = self._rng.random(copies) >= self.loss
@@ -72,6 +73,15 @@ class Delivery:
             return True
         self.lost += 1
         return False
+
+
+def _numpy() -> Any:
+    # Imported on first use, not with the module: `cpf router`, `cpf mission` and `cpf certs`
+    # import this module (through agent.runtime.bus) and never use numpy, which was 0.1 s of
+    # CPU of each of their starts.
+    import numpy
+
+    return numpy
 
 
 def key_matches(key_expr: str, key: str) -> bool:
