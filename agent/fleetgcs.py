@@ -8,9 +8,14 @@ link (the bundled simulator's "gcs" socket of its ready line; PX4 SITL instance 
 killed by its PID first, so it cannot fight the landing when it wakes), the fleet commands its
 vehicle LAND over that link and follows it until telemetry says landed and disarmed (at most
 `ORPHAN_LAND_WAIT_S`), one progress line every 5 s and one outcome line. Before the simulator
-is stopped at the end, `sweep` lands any vehicle whose agent is gone while telemetry still
-says it is armed in the air (an agent that could not land it). `telemetry()` says, per
-vehicle, where it is and in which mode as its autopilot last reported, for the final lines.
+is stopped at the end, `sweep` lands any vehicle whose agent is gone while the last telemetry
+heard from it, however old, says it is armed in the air (an agent that could not land it):
+telemetry that stopped may be a link too busy to be read (datagrams dropped) while the vehicle
+flies on, so it is landed, not skipped. A vehicle that cannot hear (its simulator or PX4 gone)
+costs only the LAND's own bounded tries (`agent.gcs.TRIES` x `ACK_WAIT_S`, all vehicles at
+once; it is followed only once acknowledged) and is reported as not seen landed. "Landed" is
+only ever what telemetry after the LAND said. `telemetry()` says, per vehicle, where it is and
+in which mode as its autopilot last reported, for the final lines.
 """
 
 from __future__ import annotations
@@ -105,17 +110,19 @@ class FleetGround:
 
     async def sweep(self, agents: dict, hurry: asyncio.Event | None = None) -> None:
         """Land every vehicle whose agent (of `agents`, vehicle id → `Child`) is gone while
-        telemetry heard in the last 3 s still shows it armed and flying; then wait for every
-        orphan landing, at most ORPHAN_LAND_WAIT_S or until `hurry`."""
+        the last telemetry heard from it, however long ago, shows it armed and flying; then
+        wait for every orphan landing, at most ORPHAN_LAND_WAIT_S or until `hurry`. Old
+        telemetry is no proof of a dead vehicle (an overloaded loop drops datagrams while the
+        vehicle flies on); one that never acknowledges the LAND costs its TRIES x ACK_WAIT_S
+        and ends "not acknowledged", never landed."""
         if self.gcs is not None:
-            now = self.gcs.now()
             for vid, seen in self.gcs.seen.items():
                 child = agents.get(vid)
                 if child is None or child.running():
                     continue
                 flying = seen.landed_state in (IN_AIR, 3, 4) or (
                     seen.landed_state == 0 and (seen.height_m or 0.0) > 1.0)
-                if seen.armed and now - seen.heartbeat_s < 3.0 and flying:
+                if seen.armed and flying:
                     self.land(vid, f"exited ({child.returncode}) leaving it armed in the air")
         pending = [t for t in self.tasks.values() if not t.done()]
         if not pending:

@@ -276,10 +276,13 @@ def test_simulator_killed_mid_flight_no_vehicle_is_claimed_landed(tmp_path):
         assert "DONE" not in [e["to"] for e in events if e["event"] == "transition"]
         finished = [e for e in events if e["event"] == "agent_finished"]
         assert all(e["on_ground"] is False for e in finished)
-        # Its last line says it was not seen down, never that it landed.
-        (line,) = [x for x in rest.splitlines() if f"vehicle {vid}: " in x]
+        # The fleet's LAND over the dead link is not acknowledged; its last line says it was
+        # not seen down, and no line ever says it landed.
+        lines = [x for x in rest.splitlines() if f"vehicle {vid}: " in x]
+        assert any("not acknowledged" in x for x in lines[:-1])
+        line = lines[-1]
         assert "NOT seen landed and disarmed" in line or "NOT KNOWN to be on the ground" in line
-        assert "landed and disarmed per telemetry" not in line
+        assert not any("landed and disarmed per telemetry" in x for x in lines)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["ok"] is False and f"sim (pid {sim}) exited with -9" in summary["failure"]
     assert summary["completed"] == []
