@@ -251,10 +251,11 @@ class GroundStation(asyncio.DatagramProtocol):
 
     async def command(self, sysid: int, command: int, *params: float) -> int:
         """COMMAND_LONG to `sysid`, tried TRIES times ACK_WAIT_S apart: its MAV_RESULT;
-        CpfError if never acknowledged."""
+        CpfError if never acknowledged (its line names the command; the caller names the
+        vehicle, as `land_and_follow`'s callers do)."""
         seen = self.seen.get(sysid)
         if seen is None or seen.addr is None:
-            raise CpfError(f"vehicle {sysid}: nothing heard from it on the MAVLink link")
+            raise CpfError("nothing heard from it on the MAVLink link")
         p = [*params, *([0.0] * 7)][:7]
         for attempt in range(TRIES):
             waiter: asyncio.Future[int] = asyncio.get_running_loop().create_future()
@@ -266,7 +267,7 @@ class GroundStation(asyncio.DatagramProtocol):
                 continue
             finally:
                 self._acks.pop((sysid, command), None)
-        raise CpfError(f"vehicle {sysid}: command {command} not acknowledged "
+        raise CpfError(f"{self._name(command)} not acknowledged "
                        f"({TRIES} tries, {TRIES * ACK_WAIT_S:g} s)")  # fmt: skip
 
     async def land(self, sysid: int) -> float:
@@ -275,10 +276,17 @@ class GroundStation(asyncio.DatagramProtocol):
         sent_s = self.now()
         result = await self.command(sysid, self.mav.MAV_CMD_NAV_LAND, *([math.nan] * 7))
         if result not in (self.mav.MAV_RESULT_ACCEPTED, self.mav.MAV_RESULT_IN_PROGRESS):
-            name = self.mav.enums["MAV_RESULT"][result].name if result in \
-                self.mav.enums["MAV_RESULT"] else str(result)  # fmt: skip
-            raise CpfError(f"vehicle {sysid}: LAND refused ({name})")
+            raise CpfError(f"LAND refused ({self._name(result, 'MAV_RESULT')})")
         return sent_s
+
+    def _name(self, value: int, enum: str = "MAV_CMD") -> str:
+        """MAVLink's name of `value` in `enum`, else the number; a command without its
+        MAV_CMD_ (and NAV_) prefix: LAND for MAV_CMD_NAV_LAND."""
+        entry = self.mav.enums[enum].get(value)
+        if entry is None:
+            return str(value)
+        return entry.name.removeprefix("MAV_CMD_").removeprefix("NAV_") if enum == "MAV_CMD" \
+            else entry.name  # fmt: skip
 
     async def wait_heard(self, sysid: int, timeout_s: float) -> bool:
         """Until something was heard from `sysid` (True), at most `timeout_s` (False)."""

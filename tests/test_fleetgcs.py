@@ -153,5 +153,5 @@ def test_sweep_lands_a_vehicle_whose_telemetry_was_starved_and_reports_a_dead_li
     )
     assert outcomes[2]["on_ground"] is False and outcomes[2]["landed_by_fleet"] is False
     assert lines[2].startswith("vehicle 2: not completed; NOT seen landed and disarmed: "
-                               "vehicle 2: command 21 not acknowledged")  # fmt: skip
+                               "LAND not acknowledged")  # fmt: skip
     assert "landed and disarmed per telemetry" not in lines[2]
