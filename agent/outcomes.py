@@ -71,7 +71,11 @@ def vehicle_outcomes(mission, out: Path, result: dict) -> dict[int, dict]:
     for vid, o in outcomes.items():
         landing = orphans.get(vid)
         if landing is not None and not o["on_ground"]:
-            o.update(on_ground=landing["on_ground"], outcome=landing["outcome"],
+            # A landing that failed keeps what the agent said first (e.g. why its link went).
+            said = o["outcome"] if not landing["on_ground"] and o["outcome"] else None
+            outcome = landing["outcome"] if said is None else \
+                f"{said}; then cpf fleet's {landing['outcome']}"  # fmt: skip
+            o.update(on_ground=landing["on_ground"], outcome=outcome,
                      landed_by_fleet=landing["on_ground"],
                      landed_after_s=landing["landed_after_s"])  # fmt: skip
         if vid in telemetry:

@@ -152,6 +152,8 @@ def test_sweep_lands_a_vehicle_whose_telemetry_was_starved_and_reports_a_dead_li
         "cpf fleet after its agent exited (-9) leaving it armed in the air)"
     )
     assert outcomes[2]["on_ground"] is False and outcomes[2]["landed_by_fleet"] is False
+    # What the agent said comes first, then what became of the fleet's LAND.
     assert lines[2].startswith("vehicle 2: not completed; NOT seen landed and disarmed: "
-                               "LAND not acknowledged")  # fmt: skip
+                               "its agent reported no end of flight; then cpf fleet's LAND "
+                               "not acknowledged")  # fmt: skip
     assert "landed and disarmed per telemetry" not in lines[2]
