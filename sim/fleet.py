@@ -27,7 +27,14 @@ from protocol.errors import ConfigError
 from protocol.frames import Geodetic
 from protocol.validate import Problems
 from sim.config import Fault, FleetConfig, parse_fault
-from sim.link import GCS_RATES_HZ, OFFBOARD_RATES_HZ, Endpoint, Link
+from sim.link import (
+    GCS_DEFAULT_HZ,
+    GCS_RATES_HZ,
+    OFFBOARD_DEFAULT_HZ,
+    OFFBOARD_RATES_HZ,
+    Endpoint,
+    Link,
+)
 from sim.model import Env, Vec3
 from sim.vehicle import Vehicle
 
@@ -72,9 +79,10 @@ class Fleet:
             dest = cfg.send_to or cfg.bind  # until a client speaks valid MAVLink (then: it)
             links = [
                 Link("offboard", self._socket(off_local),
-                     (dest, cfg.offboard_base_port + k), dict(OFFBOARD_RATES_HZ)),
+                     (dest, cfg.offboard_base_port + k), dict(OFFBOARD_RATES_HZ),
+                     defaults_hz=dict(OFFBOARD_DEFAULT_HZ)),
                 Link("gcs", self._socket(gcs_local), (dest, cfg.gcs_port),
-                     dict(GCS_RATES_HZ)),
+                     dict(GCS_RATES_HZ), defaults_hz=dict(GCS_DEFAULT_HZ)),
             ]  # fmt: skip
             ep = Endpoint(vehicle, spec.home, links, cfg.seed)
             self.endpoints.append(ep)

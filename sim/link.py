@@ -25,7 +25,14 @@ from sim import link_commands, link_mission, link_params
 from sim.link_commands import Commands
 from sim.link_mission import Mission
 from sim.link_params import Params, decode_param, encode_param
-from sim.link_streams import GCS_RATES_HZ, OFFBOARD_RATES_HZ, STREAMS, Streams
+from sim.link_streams import (
+    GCS_DEFAULT_HZ,
+    GCS_RATES_HZ,
+    OFFBOARD_DEFAULT_HZ,
+    OFFBOARD_RATES_HZ,
+    STREAMS,
+    Streams,
+)
 from sim.model import Setpoint
 from sim.vehicle import Vehicle
 
@@ -50,9 +57,10 @@ class Link:
     parser: mav.MAVLink = field(init=False)
     next_due: dict[str, float] = field(default_factory=dict)
     param_queue: deque[int] = field(default_factory=deque)  # indices of a requested list
+    defaults_hz: dict[str, float] = field(default_factory=dict)  # interval 0; {}: rates_hz
 
     def __post_init__(self) -> None:
-        self.defaults_hz = dict(self.rates_hz)
+        self.defaults_hz = dict(self.defaults_hz or self.rates_hz)
         self.next_due = {name: 0.0 for name in self.rates_hz}
 
     def bind_codec(self, sysid: int) -> None:
@@ -202,6 +210,7 @@ class Endpoint(Streams, Commands, Params, Mission):
 _HANDLERS = link_commands.HANDLERS | link_params.HANDLERS | link_mission.HANDLERS
 
 __all__ = [
-    "Endpoint", "Link", "OFFBOARD_RATES_HZ", "GCS_RATES_HZ", "STREAMS", "Setpoint",
+    "Endpoint", "Link", "OFFBOARD_RATES_HZ", "GCS_RATES_HZ", "OFFBOARD_DEFAULT_HZ",
+    "GCS_DEFAULT_HZ", "STREAMS", "Setpoint",
     "decode_param", "encode_param",
 ]  # fmt: skip

@@ -74,6 +74,14 @@ STREAMS = (
 )  # fmt: skip
 OFFBOARD_RATES_HZ = dict(zip(STREAMS, (1, 5, 5, 30, 50, 100, 50, 8, 0.5, 0.5, 10, 1), strict=True))
 GCS_RATES_HZ = dict(zip(STREAMS, (1, 1, 1, 50, 50, 50, 50, 5, 0.5, 0.5, 4, 1), strict=True))
+# What SET_MESSAGE_INTERVAL with interval 0 restores on each link: PX4's "default rate" is the
+# link mode's table, not what px4-rc.mavlink's `mavlink stream -r 50` set at boot
+# (mavlink_receiver.cpp MavlinkReceiver::set_message_interval: interval 0 → rate -2;
+# mavlink_main.cpp Mavlink::check_requested_subscriptions → configure_streams_to_default(name)).
+# The onboard link had no such boot-time change; the GCS link gets streams_mode_normal's.
+OFFBOARD_DEFAULT_HZ = OFFBOARD_RATES_HZ
+GCS_DEFAULT_HZ = GCS_RATES_HZ | {"LOCAL_POSITION_NED": 1, "GLOBAL_POSITION_INT": 5,
+                                 "ATTITUDE": 15, "ATTITUDE_QUATERNION": 10}  # fmt: skip
 _MSG_IDS = {getattr(mav, f"MAVLINK_MSG_ID_{name}"): name for name in STREAMS}
 FRAMERS = {name: framer(name) for name in STREAMS}
 

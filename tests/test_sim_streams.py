@@ -19,7 +19,15 @@ from pymavlink.dialects.v20 import common as mav
 
 from agent.netutil import LOOPBACK
 from protocol.frames import Geodetic
-from sim.link import GCS_RATES_HZ, OFFBOARD_RATES_HZ, STREAMS, Endpoint, Link
+from sim.link import (
+    GCS_DEFAULT_HZ,
+    GCS_RATES_HZ,
+    OFFBOARD_DEFAULT_HZ,
+    OFFBOARD_RATES_HZ,
+    STREAMS,
+    Endpoint,
+    Link,
+)
 from sim.link_frames import framer
 from sim.vehicle import Vehicle
 
@@ -59,10 +67,12 @@ class Rig:
         self.socks: list[socket.socket] = []
         self.clients: dict[str, socket.socket] = {}
         links = []
-        for name, rates in (("offboard", OFFBOARD_RATES_HZ), ("gcs", GCS_RATES_HZ)):
+        for name, rates, defaults in (("offboard", OFFBOARD_RATES_HZ, OFFBOARD_DEFAULT_HZ),
+                                      ("gcs", GCS_RATES_HZ, GCS_DEFAULT_HZ)):  # as sim.fleet
             sim_sock, client = self._sock(), self._sock()
             self.clients[name] = client
-            links.append(Link(name, sim_sock, client.getsockname(), dict(rates)))
+            links.append(Link(name, sim_sock, client.getsockname(), dict(rates),
+                              defaults_hz=dict(defaults)))  # fmt: skip
         self.ep = Endpoint(Vehicle(1), self.HOME, links)
         self.links = {link.name: link for link in links}
         self.mav = mav.MAVLink(None, srcSystem=245, srcComponent=190)
@@ -168,6 +178,19 @@ def test_a_stream_turned_off_stops_and_interval_0_restores_px4s_default(rig):
     # and any other interval: 2 Hz
     assert rig.command("offboard", mav.MAV_CMD_SET_MESSAGE_INTERVAL, att, 500_000) == 0
     assert rig.counts("offboard", 10.0)["ATTITUDE"] == pytest.approx(20, abs=1)
+
+
+def test_interval_0_on_the_gcs_link_restores_px4s_normal_mode_rate_not_sitls_50_hz(rig):
+    # PX4: interval 0 → configure_streams_to_default(name), the link mode's table
+    # (streams_mode_normal), not the `mavlink stream -r 50` px4-rc.mavlink ran at boot
+    for name, normal_hz in (("ATTITUDE", 15), ("LOCAL_POSITION_NED", 1),
+                            ("GLOBAL_POSITION_INT", 5), ("ATTITUDE_QUATERNION", 10)):  # fmt: skip
+        msg_id = getattr(mav, f"MAVLINK_MSG_ID_{name}")
+        assert rig.counts("gcs", 2.0)[name] == pytest.approx(100, abs=1)  # 50 Hz from boot
+        assert rig.command("gcs", mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, -1) == 0
+        assert rig.counts("gcs", 2.0)[name] == 0
+        assert rig.command("gcs", mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 0) == 0
+        assert rig.counts("gcs", 10.0)[name] == pytest.approx(10 * normal_hz, abs=1), name
 
 
 def test_heartbeat_and_messages_without_a_stream_refuse_a_new_interval(rig):
