@@ -6,12 +6,20 @@ k listens on UDP 18570+k and answers whoever spoke to it last; the bundled simul
 named "gcs" in `cpf sim --ready-json`), told apart by MAVLink system id. It speaks first to the
 addresses it is given (`add`), or listens where the autopilots send (`udpin://`, e.g. PX4's
 14550) and answers each from where it came. It sends no HEARTBEAT (it is not a GCS PX4 would
-miss when it goes), only COMMAND_LONG: SET_MESSAGE_INTERVAL to wake a link, NAV_LAND.
+miss when it goes), only COMMAND_LONG: NAV_LAND, and SET_MESSAGE_INTERVAL (fire and forget,
+on that link only) to ask each autopilot for what it reads and nothing else — when it first
+speaks to it (`add`) and again at the first HEARTBEAT from it (one that came up late) — and,
+on `close`, for PX4's default rate (interval 0) of every stream it changed, so a
+QGroundControl sharing the link gets what PX4 gives it. PX4's default is its link mode's
+table (streams_mode_normal), not the 50 Hz SITL's px4-rc.mavlink sets at boot. An autopilot
+that refuses or never answers just keeps streaming PX4's defaults, which the pre-parse filter
+(`_may_hold_read_messages`) skips.
 
 What it reads (`Seen`, per system id, stamped on the event loop's clock): HEARTBEAT (PX4's
 custom mode and the armed flag, 1 Hz), EXTENDED_SYS_STATE (landed state), LOCAL_POSITION_NED
-and GLOBAL_POSITION_INT (height above home). "Landed and disarmed" is only ever what a
-HEARTBEAT and an EXTENDED_SYS_STATE newer than the LAND said (`Seen.down_since`).
+and GLOBAL_POSITION_INT (height above home), at `agent.gcsstreams.READ_RATES_HZ`. "Landed
+and disarmed" is only ever what a HEARTBEAT and an EXTENDED_SYS_STATE newer than the LAND said
+(`Seen.down_since`).
 
 pymavlink comes with cpf[sim]; it is imported when a ground station is opened.
 """
@@ -24,6 +32,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from agent.gcsstreams import DEFAULT_US, _may_hold_read_messages, intervals, read_ids
 from protocol.errors import ConfigError, CpfError
 
 GCS_SYSTEM_ID = 254  # ours on the wire (QGroundControl is 255)
@@ -110,38 +119,6 @@ class Seen:
         return f"nothing heard for {age:.0f} s; last: {said}" if age > 2 else said
 
 
-# The messages `GroundStation._on_message` reads.
-READ_MESSAGES = ("HEARTBEAT", "EXTENDED_SYS_STATE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT",
-                 "COMMAND_ACK")  # fmt: skip
-
-
-def read_ids(mav: Any) -> frozenset[int]:
-    """The MAVLink message ids of READ_MESSAGES in pymavlink's dialect `mav`."""
-    return frozenset(getattr(mav, f"MAVLINK_MSG_ID_{name}") for name in READ_MESSAGES)
-
-
-def _may_hold_read_messages(data: bytes, ids: frozenset[int]) -> bool:
-    """False only for a datagram that is whole, well-framed MAVLink packets none of which has
-    one of `ids` (the messages the ground station reads): those are ignored unparsed. PX4's
-    ground-station link streams about 200 messages a second per vehicle, and pymavlink's
-    pure-Python parser of every one of them was most of `cpf fleet`'s CPU (1 s of 1.8 s in a
-    35 s pair flight). Anything else (a read id, junk, a cut packet) goes to the parser, which
-    checks the CRC and counts what it drops."""
-    i, n = 0, len(data)
-    while i < n:
-        if data[i] == 0xFD and i + 10 <= n:  # MAVLink 2: msgid in bytes 7-9, signed if flag 1
-            msgid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
-            size = 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
-        elif data[i] == 0xFE and i + 6 <= n:  # MAVLink 1: msgid in byte 5
-            msgid, size = data[i + 5], 8 + data[i + 1]
-        else:
-            return True
-        if msgid in ids:
-            return True
-        i += size
-    return i != n
-
-
 class GroundStation(asyncio.DatagramProtocol):
     """One UDP socket, many autopilots (module docstring). `async with` opens and closes it."""
 
@@ -156,6 +133,8 @@ class GroundStation(asyncio.DatagramProtocol):
         self._acks: dict[tuple[int, int], asyncio.Future[int]] = {}
         self.dropped = 0  # datagrams that were no MAVLink (counted, never raised)
         self.arrived = asyncio.Event()  # a vehicle heard for the first time
+        self._intervals = intervals(self.mav)
+        self._asked: set[int] = set()  # system ids whose streams we changed (`close` restores)
 
     async def __aenter__(self) -> GroundStation:
         loop = asyncio.get_running_loop()
@@ -170,7 +149,14 @@ class GroundStation(asyncio.DatagramProtocol):
         self.close()
 
     def close(self) -> None:
+        """Ask every autopilot we changed for PX4's default rates back (fire and forget,
+        module docstring), then close the socket."""
         if self.transport is not None:
+            for sysid in sorted(self._asked):
+                addr = self.seen[sysid].addr
+                if addr is not None:
+                    self._ask(addr, sysid, restore=True)
+            self._asked.clear()
             self.transport.close()
             self.transport = None
 
@@ -188,15 +174,33 @@ class GroundStation(asyncio.DatagramProtocol):
         return seen
 
     def wake(self, addr: tuple[str, int], sysid: int = 0) -> None:
-        """Ask the autopilot(s) at `addr` (`sysid` 0: whichever system is there) for
-        EXTENDED_SYS_STATE at 2 Hz: a valid message, and PX4 and the simulator answer
-        whoever spoke to them last."""
-        mav = self.mav
-        if self.transport is not None:
+        """Speak to the autopilot(s) at `addr` (PX4 and the simulator answer whoever spoke to
+        them last), asking system `sysid` for what we read (`agent.gcsstreams`). With
+        `sysid` 0 (whichever system is there) only EXTENDED_SYS_STATE at 2 Hz: PX4
+        refuses an untargeted SET_MESSAGE_INTERVAL (MavlinkReceiver::evaluate_target_ok), but
+        the link then speaks to us, and the first HEARTBEAT brings the targeted requests."""
+        if sysid:
+            self._ask(addr, sysid)
+        elif self.transport is not None:
+            mav = self.mav
             msg = self._encoder.command_long_encode(
-                sysid, 1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                0, 1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                 mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 500_000, 0, 0, 0, 0, 0)  # fmt: skip
             self.transport.sendto(msg.pack(self._encoder), addr)
+
+    def _ask(self, addr: tuple[str, int], sysid: int, restore: bool = False) -> None:
+        """SET_MESSAGE_INTERVAL to `sysid` at `addr` for each of our streams (PX4's default
+        rate if `restore`), one datagram each, no ACK awaited. param3 (PX4: the link's data
+        rate if > 0) stays 0."""
+        if self.transport is None:
+            return
+        if not restore:
+            self._asked.add(sysid)
+        enc, cmd = self._encoder, self.mav.MAV_CMD_SET_MESSAGE_INTERVAL
+        for msg_id, interval_us in self._intervals:
+            us = DEFAULT_US if restore else interval_us
+            msg = enc.command_long_encode(sysid, 1, cmd, 0, msg_id, us, 0, 0, 0, 0, 0)
+            self.transport.sendto(msg.pack(enc), addr)
 
     # --- receiving ----------------------------------------------------------------------
 
@@ -228,6 +232,8 @@ class GroundStation(asyncio.DatagramProtocol):
         seen.addr, seen.heard_s = addr, now
         kind = msg.get_type()
         if kind == "HEARTBEAT":
+            if seen.heartbeat_s == -math.inf:  # its first: maybe it was not up at `add`
+                self._ask(addr, sysid)
             seen.heartbeat_s = now
             seen.armed = bool(msg.base_mode & self.mav.MAV_MODE_FLAG_SAFETY_ARMED)
             seen.mode = px4_mode(msg.custom_mode)
