@@ -8,8 +8,8 @@ addresses it is given (`add`), or listens where the autopilots send (`udpin://`,
 14550) and answers each from where it came. It sends no HEARTBEAT (it is not a GCS PX4 would
 miss when it goes), only COMMAND_LONG: NAV_LAND, and SET_MESSAGE_INTERVAL (fire and forget,
 on that link only) to ask each autopilot for what it reads and nothing else — when it first
-speaks to it (`add`) and again at the first HEARTBEAT from it (one that came up late) — and,
-on `close`, for PX4's default rate (interval 0) of every stream it changed, so a
+speaks to it (`add`), and at its first HEARTBEAT unless it answered (one that came up late) —
+and, on `close`, for PX4's default rate (interval 0) of every stream it changed, so a
 QGroundControl sharing the link gets what PX4 gives it. PX4's default is its link mode's
 table (streams_mode_normal), not the 50 Hz SITL's px4-rc.mavlink sets at boot. An autopilot
 that refuses or never answers just keeps streaming PX4's defaults, which the pre-parse filter
@@ -135,6 +135,7 @@ class GroundStation(asyncio.DatagramProtocol):
         self.arrived = asyncio.Event()  # a vehicle heard for the first time
         self._intervals = intervals(self.mav)
         self._asked: set[int] = set()  # system ids whose streams we changed (`close` restores)
+        self._answered: set[int] = set()  # ... that acknowledged one of them (any result)
 
     async def __aenter__(self) -> GroundStation:
         loop = asyncio.get_running_loop()
@@ -232,8 +233,8 @@ class GroundStation(asyncio.DatagramProtocol):
         seen.addr, seen.heard_s = addr, now
         kind = msg.get_type()
         if kind == "HEARTBEAT":
-            if seen.heartbeat_s == -math.inf:  # its first: maybe it was not up at `add`
-                self._ask(addr, sysid)
+            if seen.heartbeat_s == -math.inf and sysid not in self._answered:
+                self._ask(addr, sysid)  # its first, and it was not up at `add` (or not asked)
             seen.heartbeat_s = now
             seen.armed = bool(msg.base_mode & self.mav.MAV_MODE_FLAG_SAFETY_ARMED)
             seen.mode = px4_mode(msg.custom_mode)
@@ -244,6 +245,8 @@ class GroundStation(asyncio.DatagramProtocol):
         elif kind == "GLOBAL_POSITION_INT":
             seen.height_m = msg.relative_alt / 1000.0
         elif kind == "COMMAND_ACK":
+            if msg.command == self.mav.MAV_CMD_SET_MESSAGE_INTERVAL and sysid in self._asked:
+                self._answered.add(sysid)  # our targeted requests reached it
             waiter = self._acks.get((sysid, int(msg.command)))
             if waiter is not None and not waiter.done():
                 waiter.set_result(int(msg.result))

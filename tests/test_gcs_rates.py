@@ -114,8 +114,9 @@ def test_the_link_carries_only_what_it_reads_and_px4s_defaults_again_after_close
 
         async def fly() -> tuple[Counter[str], float, Counter[int]]:
             async with Counting() as gcs:
-                # one request per stream at `add`, and again at the first HEARTBEAT heard
-                gcs.want_acks = 2 * len(intervals(mav))
+                # one request per stream at `add` (again at the first HEARTBEAT only if that
+                # came before any answer)
+                gcs.want_acks = len(intervals(mav))
                 gcs.add(1, link)
                 await asyncio.wait_for(gcs.acked.wait(), 30.0)
                 await settle(sim)
@@ -127,8 +128,10 @@ def test_the_link_carries_only_what_it_reads_and_px4s_defaults_again_after_close
         assert_only_what_it_reads(counts, dt_s)
         # the simulator takes a rate for what it streams, and refuses, as PX4 does, a
         # message it has no stream for; an ACK is all either answer costs
-        simulated = set(PX4_NORMAL_HZ) & {*READ_RATES_HZ, *UNREAD_STREAMS}
-        assert acks[mav.MAV_RESULT_ACCEPTED] == 2 * len(simulated), acks
+        n, simulated = len(intervals(mav)), set(PX4_NORMAL_HZ) & {*READ_RATES_HZ, *UNREAD_STREAMS}
+        asks = acks.total() // n
+        assert acks == {mav.MAV_RESULT_ACCEPTED: asks * len(simulated),
+                        mav.MAV_RESULT_FAILED: asks * (n - len(simulated))}, acks  # fmt: skip
         # closed: the link is PX4's again, which a ground station that only speaks (asks
         # for one AUTOPILOT_VERSION, changing no rate) then gets
         peer = Peer(0)
