@@ -37,6 +37,9 @@ _NEEDS_RC = (Mode.MANUAL, Mode.STABILIZED, Mode.ALTCTL, Mode.POSCTL, Mode.ACRO)
 _PX4_MODE_NAMES = {Mode.POSCTL: "Position", Mode.ALTCTL: "Altitude", Mode.MANUAL: "Manual",
                    Mode.STABILIZED: "Stabilized", Mode.ACRO: "Acro"}  # fmt: skip
 
+_BROADCAST_COMMANDS = (mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+                       mav.MAV_CMD_REQUEST_PROTOCOL_VERSION)  # fmt: skip
+
 if TYPE_CHECKING:
     from sim.link import Link
 
@@ -44,6 +47,13 @@ if TYPE_CHECKING:
 class Commands(LinkHost):
     def _on_command(self, link: Link, msg, t_s: float) -> None:
         if not self._for_us(msg):
+            return
+        if msg.target_system == 0 and msg.command not in _BROADCAST_COMMANDS:
+            # PX4 takes a command only addressed to its own system id, bar these two
+            # (mavlink_receiver.cpp evaluate_target_ok); a broadcast one is answered FAILED and
+            # not carried out (handle_message_command_both).
+            self.counters["rx_broadcast_command"] += 1
+            self._ack(link, msg, msg.command, mav.MAV_RESULT_FAILED)
             return
         if msg.get_type() == "COMMAND_INT":
             unset = (0x7FFFFFFF, -0x80000000)  # INT32_MAX (MAVLink: "not given") or MIN

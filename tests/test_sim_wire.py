@@ -174,6 +174,14 @@ def test_commands_are_answered_like_px4():
                                                    mav.MAV_PARAM_TYPE_REAL32))  # fmt: skip
             echo = peer.recv(3, lambda m: m.get_type() == "PARAM_VALUE")
             assert echo.param_id == "MIS_TAKEOFF_ALT" and echo.param_value == 3.5
+            # a command to no system in particular (target 0) is not carried out: FAILED
+            arm = peer.mav.command_long_encode(0, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+                                               1, 0, 0, 0, 0, 0, 0)  # fmt: skip
+            peer.send(1, arm)
+            ack = peer.recv(3, lambda m: m.get_type() == "COMMAND_ACK")
+            assert ack is not None and ack.result == mav.MAV_RESULT_FAILED
+            hb = peer.recv(3, lambda m: m.get_type() == "HEARTBEAT")
+            assert not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
             assert peer.command(1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
             nan = math.nan
             assert peer.command(1, mav.MAV_CMD_NAV_TAKEOFF, nan, nan, nan, nan, nan, nan,
