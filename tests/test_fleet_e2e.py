@@ -22,7 +22,7 @@ PAPER = Path(__file__).parents[1] / "configs" / "missions" / "paper.toml"
 def test_fleet_flies_the_paper_mission(tmp_path):
     out = tmp_path / "fleet"
     proc = subprocess.run(
-        [*CPF, "fleet", str(PAPER), "--sim", "--out", str(out), "--quiet", "--start-in-s", "1"],
+        [*CPF, "fleet", str(PAPER), "--sim", "--out", str(out), "--quiet"],
         capture_output=True,
         text=True,
         timeout=400,
