@@ -82,6 +82,7 @@ from agent.fleetopts import (  # noqa: F401  (configure: the command's options)
     bus_faults,
     check_args,
     configure,
+    start_lead_warning,
 )
 from agent.fleetreport import fly_and_report
 from agent.progress import FleetWatch, Progress, show_progress  # noqa: F401  (Progress: tests)
@@ -353,4 +354,6 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--out {out}: cannot create it ({exc.strerror})") from None
     plan = prepare(args, mission, out)
     with logs.json_lines(out / "logs" / "fleet.jsonl"):
+        if (lead := start_lead_warning(mission, args.start_in_s)) is not None:
+            log.warning(lead)
         return fly_and_report(args, mission, out, plan, fly_fleet)

@@ -90,7 +90,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     add_renamed(
         parser, "--start-in-s", "--start-in", type=float, default=3.0, metavar="S",
-        help="START this many seconds after every vehicle is READY (default 3, at most 60)",
+        help="START this many seconds after every vehicle is READY (default 3, at most 60; "
+             "less than a vehicle's run-up and it starts from the hover: warned about)",
     )  # fmt: skip
     add_renamed(
         parser, "--ready-timeout-s", "--ready-timeout", type=float, default=180.0, metavar="S",
@@ -190,3 +191,31 @@ def bus_faults(args: argparse.Namespace, vid: int):
     if not (loss or delay_s):
         return None
     return BusFaults(loss=loss, delay_s=delay_s, seed=args.seed + vid)
+
+
+def start_lead_warning(mission, start_in_s: float) -> str | None:
+    """A warning when the START lead is shorter than a vehicle's run-up at the agents' default
+    acceleration: such a vehicle skips its flying start and starts from the hover (its agent
+    writes `run_up_skipped`), later and less together than planned."""
+    import numpy as np
+
+    from agent.core.coordination import CoordinatorParams
+    from agent.core.maneuvers import run_up
+    from agent.runtime.config import FlightTuning
+
+    accel = FlightTuning().run_up_accel_m_s2
+    needs = {}
+    for vid in mission.ids:
+        p = CoordinatorParams.from_mission(mission, vid)
+        staging = p.trajectory.position(0.0) + np.array(mission.vehicle(vid).initial_offset_enu_m)
+        v0 = p.trajectory.velocity(0.0) * p.gamma_dot0
+        seg = run_up(staging, v0, accel, 1.0 / mission.rate_hz)
+        if seg.duration_s > start_in_s:
+            needs[vid] = seg.duration_s
+    if not needs:
+        return None
+    longest = max(needs.values())
+    return (f"--start-in-s {start_in_s:g} is shorter than the run-up of vehicles "
+            f"{', '.join(map(str, needs))} (up to {longest:.2f} s at {accel:g} m/s²): they will "
+            f"start from the hover, later and less together than planned; give --start-in-s "
+            f"{int(longest) + 1} or more")  # fmt: skip

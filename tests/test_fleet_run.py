@@ -124,6 +124,21 @@ def test_bad_start_lead_is_one_line(tmp_path, lead, capsys):
     assert not list(tmp_path.iterdir())  # nothing started, nothing written
 
 
+def test_a_start_lead_shorter_than_the_run_ups_is_warned_about_with_the_lead_to_give():
+    # The paper's flying starts take up to 1.9 s: START 1 s ahead and its agents skip them
+    # (run_up_skipped) and start from the hover, arriving ~0.6 s late.
+    from agent.fleetopts import start_lead_warning
+
+    paper = load_mission(Path(__file__).parents[1] / "configs" / "missions" / "paper.toml")
+    warning = start_lead_warning(paper, 1.0)
+    assert warning is not None and "vehicles 1, 2, 3, 4, 5" in warning
+    assert "start from the hover" in warning
+    advised = float(warning.rsplit("--start-in-s ", 1)[1].split()[0])
+    assert start_lead_warning(paper, advised) is None  # the advice is enough
+    assert start_lead_warning(paper, 3.0) is None  # the default lead
+    assert start_lead_warning(load_mission(PAIR), 1.0) is None  # the test flights' lead
+
+
 def _transitions(out: Path, vid: int) -> list[str]:
     path = out / f"events-{vid}.jsonl"
     if not path.exists():

@@ -323,6 +323,7 @@ def fly(mission, mission_path: Path, out: Path, options: Options | None = None,
 def run(args: argparse.Namespace) -> int:
     """`cpf fleet MISSION --in-process --out DIR` (options checked by `agent.fleetopts`)."""
     from agent.fleetdir import prepare
+    from agent.fleetopts import start_lead_warning
     from protocol.errors import ConfigError
     from protocol.mission import load_mission
 
@@ -338,6 +339,8 @@ def run(args: argparse.Namespace) -> int:
     with logs.json_lines(out / "logs" / "fleet.jsonl"):
         log.info(f"{len(mission.ids)} agents in process on virtual time "
                  f"(seed {opts.seed}, loss {opts.loss:g}, delay {opts.delay_s:g} s)")  # fmt: skip
+        if (lead := start_lead_warning(mission, args.start_in_s)) is not None:
+            log.warning(lead)
         result = fly(mission, args.mission, out, opts, plan.key, plan.key_path)
         missing = [v for v in mission.ids if not (out / f"flight-{v}.csv").is_file()]
         if missing:
