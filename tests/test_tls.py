@@ -252,13 +252,16 @@ async def test_mission_status_shows_phases_and_warns_of_a_vehicle_that_drops_out
     key.write_text(KEY_HEX)
     proc = await asyncio.create_subprocess_exec(
         *CPF, "mission", "status", str(PAIR), "--connect", endpoint, *tls_args(ca, "operator"),
-        "--key-file", str(key), "--once", "--watch-s", "6", "--quiet-s", "1.5",
+        "--key-file", str(key), "--once", "--watch-s", "8", "--quiet-s", "1.5",
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
     )  # fmt: skip
     try:
-        # Vehicle 2 reports READY for 2 s once the status command listens (and at least 8
-        # times: a starved worker may take longer than 0.1 s a round, and a congested link
-        # drops STATUS rather than queue it), then is gone: quiet for the rest of the 6 s.
+        # Vehicle 2 reports READY for 3 s once its status key has a subscriber (and at least
+        # 8 times: a starved worker may take longer than 0.1 s a round, and a congested link
+        # drops STATUS rather than queue it), then is gone: quiet for the rest of the 8 s.
+        # The subscriber seen may be the status command's or one the router still holds for
+        # a process of an earlier test (until its session's lease ends), so the window is
+        # longer than the command's start on a loaded machine (READY went unheard at 2 s).
         probe = buses[2].session.declare_publisher(keyexpr.status(mid, 2))
         t0 = time.monotonic()
         listening_at = None
@@ -270,7 +273,7 @@ async def test_mission_status_shows_phases_and_warns_of_a_vehicle_that_drops_out
             buses[1].publish(keyexpr.status(mid, 1), status)
             if listening_at is None and probe.matching_status:
                 listening_at = t
-            if 2 in buses and (listening_at is None or t < listening_at + 2.0 or ready_heard < 8):
+            if 2 in buses and (listening_at is None or t < listening_at + 3.0 or ready_heard < 8):
                 buses[2].publish(keyexpr.status(mid, 2), senders[2].encode(Kind.READY, -1.0))
                 ready_heard += listening_at is not None
             elif 2 in buses:
