@@ -6,11 +6,13 @@ SET_MESSAGE_INTERVAL, arm, take off, then position setpoints at `--setpoint-hz` 
 after the climb it measures the simulator's own user+system CPU time over a window of wall
 time. Prints % of one core in all and per vehicle, the datagrams it sent per second, and the
 machine's load (1-minute load average, cores) beside them: on a shared machine the figure
-moves with the load. The ground-station port is left unbound as in `cpf fleet --sim`
-(`--gcs-listener` binds it, as a QGroundControl would).
+moves with the load. By default the ground-station port is left unbound and nobody trims
+the streams (`--gcs-listener` binds it, as a QGroundControl would); `--as-fleet` plays what
+`cpf fleet --sim` asks: the agents' unread streams stopped, the ground station's requests
+(agent.gcsstreams) on each GCS link.
 
     scripts/bench-sim [--vehicles 5,20] [--seconds 20] [--physics-rate 250] [--off NAMES]
-                      [--in-process]
+                      [--as-fleet] [--in-process]
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ def _load() -> str:
 
 
 def measure(n: int, seconds: float, physics_rate: float, setpoint_hz: float,
-            gcs_listener: bool, off: list[str]) -> dict:  # fmt: skip
+            gcs_listener: bool, off: list[str], as_fleet: bool = False) -> dict:  # fmt: skip
     base = free_udp_block(n)
     gcs_port = free_port()
     socks = []
@@ -73,18 +75,21 @@ def measure(n: int, seconds: float, physics_rate: float, setpoint_hz: float,
         client = mav.MAVLink(None, srcSystem=245, srcComponent=190)
         peers: dict[int, tuple[str, int]] = {}
         rx = {"offboard": 0}
+        gcs_peers: dict[int, tuple[str, int]] = {}  # system id → its GCS link's address
 
         def drain(wait_s: float) -> None:
             r, _, _ = select.select(listen, [], [], wait_s)
             for s in r:
                 while True:
                     try:
-                        _, addr = s.recvfrom(65535)
+                        data, addr = s.recvfrom(65535)
                     except BlockingIOError:
                         break
                     if s in socks:
                         rx["offboard"] += 1
                         peers[socks.index(s)] = addr
+                    elif data[:1] == b"\xfd" and len(data) > 5:
+                        gcs_peers[data[5]] = addr  # MAVLink 2: the sender's system id
 
         def to_all(make) -> None:
             for k, s in enumerate(socks):
@@ -104,6 +109,16 @@ def measure(n: int, seconds: float, physics_rate: float, setpoint_hz: float,
         for name in off:  # streams this client does not use: SET_MESSAGE_INTERVAL -1
             to_all(cmd(mav.MAV_CMD_SET_MESSAGE_INTERVAL, getattr(mav, f"MAVLINK_MSG_ID_{name}"),
                        -1, 0, 0, 0, 0, 0))  # fmt: skip
+        if as_fleet:  # and cpf fleet's ground station asks each GCS link what it asks
+            from agent.gcsstreams import intervals
+
+            t_end = time.monotonic() + 5.0
+            while len(gcs_peers) < n and time.monotonic() < t_end:
+                drain(0.1)
+            for sysid, addr in gcs_peers.items():
+                for msg_id, us in intervals(mav):
+                    gcs.sendto(cmd(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, us, 0, 0, 0, 0,
+                                   0)(sysid).pack(client), addr)  # fmt: skip
         to_all(cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, 0, 0, 0, 0, 0, 0))
         drain(0.2)
         to_all(cmd(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, nan))
@@ -210,6 +225,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--physics-rate", type=float, default=250.0)
     ap.add_argument("--setpoint-hz", type=float, default=50.0, help="the agents' tick rate")
     ap.add_argument("--gcs-listener", action="store_true")
+    ap.add_argument("--as-fleet", action="store_true",
+                    help="the clients ask what cpf fleet's agents and ground station ask: the "
+                         "agents' unread streams stopped, the GCS link trimmed (agent.gcsstreams)")
     ap.add_argument("--in-process", action="store_true",
                     help="also time physics and streams apart in this process")
     ap.add_argument("--off", default="", metavar="NAMES",
@@ -220,7 +238,12 @@ def main(argv: list[str] | None = None) -> int:
     failed = 0
     for n in sizes:
         off = [s.strip().upper() for s in args.off.split(",") if s.strip()]
-        r = measure(n, args.seconds, args.physics_rate, args.setpoint_hz, args.gcs_listener, off)
+        if args.as_fleet:
+            from agent.runtime.mavsdk_telemetry import STOPPED_STREAMS
+
+            off += sorted({name for _, name, _ in STOPPED_STREAMS} - set(off))
+        r = measure(n, args.seconds, args.physics_rate, args.setpoint_hz,
+                    args.gcs_listener or args.as_fleet, off, args.as_fleet)  # fmt: skip
         print(f"vehicles={n} physics_hz={args.physics_rate:g} window_s={r['window_s']:.1f} "
               f"sim_cpu={100 * r['cpu_frac']:.1f}% of one core, "
               f"{100 * r['cpu_frac'] / n:.2f}% per vehicle; sent {r['tx_per_s']:.0f} "
