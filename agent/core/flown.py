@@ -7,8 +7,10 @@ only the planned curves p_d,i on [0, t_f]:
   at the agent's run_up_accel_m_s2, default 3.0 m/s²);
 - run-up (−T_i ≤ t < 0): accelerating from rest onto the staging point p_d,i(0) + offset_i,
   reached at t = 0 with the velocity ṗ_d,i(0)·γ̇_d(0);
-- coordinated (0 ≤ t < arrival): every vehicle's real coordinator (agent.core.coordination)
-  over an ideal network (each event delivered at the next tick), the vehicle tracking its
+- coordinated (0 ≤ t < arrival): every vehicle's coordination law, all N stepped at once by
+  its vectorised form (agent.core.fleetcore, held to the per-vehicle `coordinator_step` the
+  agent flies to 1e-12 by tests/test_fleetcore.py), over an ideal network (each vehicle's
+  initial sample delivered at t = 0, each event at the next tick), the vehicle tracking its
   setpoint as PX4's position loop does with velocity feed-forward: the error to the setpoint
   decays as e^(−K·t), K = MPC_XY_P 0.95 horizontally and MPC_Z_P 1.0 vertically, so the staging
   offset converges onto p_d,i(γ_i) as it is flown, while γ_i reacts to it through ᾱ_i;
@@ -31,13 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.core.coordination import (
-    CoordinatorParams,
-    CoordinatorState,
-    Sample,
-    coordinator_start,
-    coordinator_step,
-)
+from agent.core.fleetcore import FleetParams, Received, fleet_start, fleet_step
 from agent.core.maneuvers import Segment, brake, brake_setpoint, run_up, run_up_setpoint
 from agent.core.planner import Closest, closest_approach
 from protocol.mission import Mission
@@ -93,15 +89,16 @@ def flown(
     """The fleet's flight from the earliest run-up start until every vehicle is at rest."""
     dt = 1.0 / mission.rate_hz
     env = mission.envelope
-    params = [CoordinatorParams.from_mission(mission, i) for i in mission.ids]
-    n = len(params)
+    fp = FleetParams.from_mission(mission)
+    curves = fp.trajectories.trajectories
+    n, edges = fp.n, fp.recv.size
     staging = [
-        p.trajectory.position(0.0) + np.array(mission.vehicle(p.vehicle_id).initial_offset_enu_m)
-        for p in params
+        c.position(0.0) + np.array(mission.vehicle(i).initial_offset_enu_m)
+        for c, i in zip(curves, fp.ids, strict=True)
     ]
     run_ups = tuple(
-        run_up(s, p.trajectory.velocity(0.0) * p.gamma_dot0, run_up_accel_m_s2, dt)
-        for s, p in zip(staging, params, strict=True)
+        run_up(s, c.velocity(0.0) * fp.gamma_dot0, run_up_accel_m_s2, dt)
+        for s, c in zip(staging, curves, strict=True)
     )
     t_run = max(ru.duration_s for ru in run_ups)
     k_pre = int(round(t_run / dt))
@@ -117,58 +114,59 @@ def flown(
         rows.append(np.array(row))
         phases.append(ph)
 
-    # Coordinated flight: real coordinators, ideal network, first-order tracking.
-    gain = np.array([K_POS_XY_PER_S, K_POS_XY_PER_S, K_POS_Z_PER_S])
-    states: list[CoordinatorState] = []
-    inbox: dict[int, list[Sample]] = {i: [] for i in mission.ids}
-    for p in params:
-        st, sample = coordinator_start(p, 0.0)
-        states.append(st)
-        for j in mission.out_neighbours(p.vehicle_id):
-            inbox[j].append(sample)
-    pos = [s.copy() for s in staging]
-    err = [s - p.trajectory.position(0.0) for s, p in zip(staging, params, strict=True)]
+    # Coordinated flight: the coordination law of every vehicle (agent.core.fleetcore), an
+    # ideal network (each vehicle's initial sample delivered at t = 0, each event at the next
+    # tick; nothing from a vehicle once it has arrived: it brakes, no longer coordinating),
+    # first-order tracking. Once all have arrived only the braking is left to sample.
+    decay = np.exp(-np.array([K_POS_XY_PER_S, K_POS_XY_PER_S, K_POS_Z_PER_S]) * dt)
+    state = fleet_start(fp, 0.0)
+    rx: Received | None = Received(np.arange(edges), np.zeros(edges, int), np.zeros(edges),
+                                   np.full(edges, fp.gamma0),
+                                   np.full(edges, fp.gamma_dot0))  # fmt: skip
+    pos = np.array(staging)
     arrival = np.full(n, math.nan)
     brakes: list[Segment | None] = [None] * n
     k_max = int(math.ceil(max_time_factor * mission.duration_s / dt))
-    k = 0
+    k, flying = 0, True
     while k <= k_max:
         t = k * dt
-        delivered, inbox = inbox, {i: [] for i in mission.ids}
-        row, ph = [], []
-        for a, p in enumerate(params):
-            seg = brakes[a]
-            if seg is not None:
+        if flying:
+            was = state.arrived
+            state, tick = fleet_step(fp, state, t, pos, rx)
+        here, ph = pos.copy(), [COORDINATED] * n
+        if tick.any_arrived:
+            for a in np.flatnonzero(tick.arrived).tolist():
+                seg = brakes[a]
+                if seg is None:  # arrived now: it brakes from p_d(t_f) at the arrival velocity
+                    arrival[a] = t
+                    v_end = curves[a].velocity(fp.t_f_s) * fp.pace.rate(t)
+                    seg = brakes[a] = brake(curves[a].position(fp.t_f_s), v_end,
+                                            env.max_accel_h_m_s2, env.max_accel_v_m_s2)  # fmt: skip
+                    here[a], ph[a] = seg.start_enu_m, BRAKING
+                    continue
                 tau = t - arrival[a]
-                row.append(brake_setpoint(seg, tau)[0])
-                ph.append(BRAKING if tau < seg.duration_s else AT_REST)
-                continue
-            states[a], tick = coordinator_step(p, states[a], t, pos[a], delivered[p.vehicle_id])
-            if tick.event is not None:
-                for j in mission.out_neighbours(p.vehicle_id):
-                    inbox[j].append(tick.event)
-            if tick.arrived:
-                arrival[a] = t
-                v_end = p.trajectory.velocity(p.t_f_s) * p.pace.rate(t)
-                seg = brakes[a] = brake(
-                    p.trajectory.position(p.t_f_s), v_end, env.max_accel_h_m_s2,
-                    env.max_accel_v_m_s2,
-                )
-                row.append(seg.start_enu_m.copy())
-                ph.append(BRAKING)
-                continue
-            row.append(pos[a].copy())
-            ph.append(COORDINATED)
-            # to the next tick: the setpoint moves with its velocity, the error decays
-            sp = tick.setpoint
-            err[a] = (pos[a] - sp.pos_enu_m) * np.exp(-gain * dt)
-            pos[a] = sp.pos_enu_m + sp.vel_enu_m_s * dt + 0.5 * sp.acc_enu_m_s2 * dt * dt + err[a]
+                here[a] = brake_setpoint(seg, tau)[0]
+                ph[a] = BRAKING if tau < seg.duration_s else AT_REST
+            flying = None in brakes
         times.append(t)
-        rows.append(np.array(row))
+        rows.append(here)
         phases.append(ph)
-        if all(x == AT_REST for x in ph):
+        if AT_REST == min(ph):  # every vehicle at rest
             break
         k += 1
+        if not flying:
+            continue
+        fire = tick.fire & ~was if tick.fired else None  # what went out (none once arrived)
+        rx = None
+        if fire is not None and True in fire.tolist():
+            e = np.flatnonzero(fire[fp.send])  # each edge of a sender that fired
+            s = fp.send[e]
+            rx = Received(e, tick.seq[s], np.full(e.size, t), tick.gamma[s], tick.gamma_dot[s])
+        # to the next tick: the setpoint moves with its velocity, the error decays
+        sp = tick.sp_pos_enu_m
+        new = sp + tick.sp_vel_enu_m_s * dt + 0.5 * tick.sp_acc_enu_m_s2 * dt * dt \
+            + (pos - sp) * decay  # fmt: skip
+        pos = np.where(tick.arrived[:, None], pos, new) if tick.any_arrived else new
     return Flown(
         ids=mission.ids,
         t_s=np.array(times),
@@ -178,4 +176,3 @@ def flown(
         run_ups=run_ups,
         brakes=tuple(b if b is not None else _NO_SEGMENT for b in brakes),
     )
-
