@@ -8,6 +8,7 @@ Modules:
                   (VehicleCoordinator / coordinator_start / coordinator_step)
     graph         Laplacian, Q matrix, spectrum, spanning-tree and strong-connectivity checks
     planner       collision-free trajectory planning within the envelope (`cpf plan`)
+    planstack     the planner's constraints as one SLSQP inequality, its Jacobian written in place
     envelope      a plan's peak speeds and accelerations at the highest pace vs the envelope
     maneuvers     the run-up before t = 0 and the brake after arrival, as uniform segments
     flown         the whole flight (hover, run-up, coordination, braking) for separation checks

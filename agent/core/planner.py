@@ -31,6 +31,7 @@ import numpy as np
 from agent.core.bezier import Bezier, bernstein_matrix
 from agent.core.envelope import Peaks, plan_peaks
 from agent.core.pace import PaceSchedule
+from agent.core.planstack import Stack
 from protocol.envelope import DEFAULT_ENVELOPE, Envelope
 
 
@@ -162,56 +163,64 @@ def plan(req: PlanRequest) -> PlanResult:
         hp = np.einsum("ab,nbk->nak", hess, pts)
         return 0.5 * float(np.sum(pts * hp)), grad_full_to_x(hp)
 
-    d_req = req.min_separation_m + req.margin_m
+    # The constraints' Jacobians as index arrays into one stacked Jacobian (agent.core.
+    # planstack): a per-vehicle block's row (vehicle, sample) has nonzeros only in the columns
+    # (vehicle, free point, axis), a pair's row (pair, sample) in those of its two vehicles.
+    n_free, n_t = len(free), len(tau)
+    point, axis = np.arange(n_free)[:, None], np.arange(3)
+    sample = np.arange(n_t)[:, None, None]
 
-    def separation(x: np.ndarray) -> np.ndarray:
-        pos = np.einsum("ta,nak->ntk", b0, full(x))
-        return np.concatenate(
-            [np.sum((pos[i] - pos[j]) ** 2, axis=1) - d_req**2 for i, j in pairs]
-        )
+    def at(rows: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(row, column) grids of shape (block, sample, free point, axis): rows (block, sample,
+        1, 1) by the columns of the points of vehicles v (block, 1, 1, 1)."""
+        r, c = np.broadcast_arrays(rows, (v * n_free + point) * 3 + axis)
+        return r, c
 
-    def separation_jac(x: np.ndarray) -> np.ndarray:
-        pos = np.einsum("ta,nak->ntk", b0, full(x))
-        rows = []
-        for i, j in pairs:
-            diff = 2.0 * (pos[i] - pos[j])  # (T, 3)
-            g = np.zeros((len(tau), n, m + 1, 3))
-            g[:, i] = b0[:, :, None] * diff[:, None, :]
-            g[:, j] = -g[:, i]
-            rows.append(g[:, :, free_idx].reshape(len(tau), -1))
-        return np.concatenate(rows)
+    stack = Stack(n * n_free * 3)
+    each = np.arange(n)[:, None, None, None]
+    per_vehicle = at(each * n_t + sample, each)
 
-    def norm_limit(basis: np.ndarray, limit: float, axes: tuple[int, ...] = (0, 1, 2)):
+    def norm_limit(basis: np.ndarray, limit: float, axes: tuple[int, ...] = (0, 1, 2)) -> None:
         """limit² − ‖(basis @ P)[axes]‖² ≥ 0 at every sample of every vehicle."""
         mask = np.zeros(3)
         mask[list(axes)] = 1.0
+        grad = (-2.0 * basis)[:, free_idx][None, :, :, None]  # ∂/∂P of −‖v‖², times v
 
         def fun(x: np.ndarray) -> np.ndarray:
             v = np.einsum("ta,nak->ntk", basis, full(x)) * mask
             return (limit**2 - np.sum(v**2, axis=2)).ravel()
 
-        def jac(x: np.ndarray) -> np.ndarray:
+        def fill(x: np.ndarray) -> tuple[np.ndarray]:
             v = np.einsum("ta,nak->ntk", basis, full(x)) * mask
-            g = np.zeros((n, len(tau), n, m + 1, 3))
-            for i in range(n):
-                g[i, :, i] = -2.0 * basis[:, :, None] * v[i][:, None, :]
-            return g[:, :, :, free_idx].reshape(n * len(tau), -1)
+            return (grad * v[:, :, None, :],)
 
-        return {"type": "ineq", "fun": fun, "jac": jac}
+        stack.sparse(fun, fill, n * n_t, [per_vehicle])
 
-    def vertical_limit(basis: np.ndarray, up: float, down: float):
+    def vertical_limit(basis: np.ndarray, up: float, down: float) -> None:
         """−down ≤ (basis @ P)_U ≤ up at every sample of every vehicle (linear)."""
-        g = np.zeros((n, len(tau), n, m + 1, 3))
+        g = np.zeros((n, n_t, n, m + 1, 3))
         for i in range(n):
             g[i, :, i, :, 2] = basis
-        lin = g[:, :, :, free_idx].reshape(n * len(tau), -1)
-        jac = np.concatenate([-lin, lin])
+        lin = g[:, :, :, free_idx].reshape(n * n_t, -1)
 
         def fun(x: np.ndarray) -> np.ndarray:
             w = np.einsum("ta,na->nt", basis, full(x)[:, :, 2]).ravel()
             return np.concatenate([up - w, w + down])
 
-        return {"type": "ineq", "fun": fun, "jac": lambda x: jac}
+        stack.dense(fun, np.concatenate([-lin, lin]))
+
+    d_req = req.min_separation_m + req.margin_m
+    first, second = (np.array([p[k] for p in pairs], dtype=int) for k in (0, 1))
+    b0_free = b0[:, free_idx][None, :, :, None]
+
+    def separation(x: np.ndarray) -> np.ndarray:
+        pos = np.einsum("ta,nak->ntk", b0, full(x))
+        return (np.sum((pos[first] - pos[second]) ** 2, axis=2) - d_req**2).ravel()
+
+    def separation_fill(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        pos = np.einsum("ta,nak->ntk", b0, full(x))
+        g = b0_free * (2.0 * (pos[first] - pos[second]))[:, :, None, :]
+        return g, -g
 
     # Initial guess: straight lines at constant speed, nudged apart (seeded) so that
     # symmetric crossings do not start the optimiser on a saddle.
@@ -224,18 +233,18 @@ def plan(req: PlanRequest) -> PlanResult:
     env, r = req.envelope, req.pace
     vel_at_pace = r * b1  # velocity flown at the highest pace, as a map of P
     acc_at_pace = r * r * b2 + req.pace_ramp_per_s2 * b1
-    constraints = [
-        norm_limit(vel_at_pace, env.max_speed_h_m_s, (0, 1)),
-        vertical_limit(vel_at_pace, env.max_speed_up_m_s, env.max_speed_down_m_s),
-        norm_limit(acc_at_pace, env.max_accel_h_m_s2, (0, 1)),
-        vertical_limit(acc_at_pace, env.max_accel_v_m_s2, env.max_accel_v_m_s2),
-    ]
+    if pairs:  # rows in the order SLSQP saw them as separate constraints
+        rows = np.arange(len(pairs))[:, None, None, None] * n_t + sample
+        pair_cols = [at(rows, v[:, None, None, None]) for v in (first, second)]
+        stack.sparse(separation, separation_fill, len(pairs) * n_t, pair_cols)
+    norm_limit(vel_at_pace, env.max_speed_h_m_s, (0, 1))
+    vertical_limit(vel_at_pace, env.max_speed_up_m_s, env.max_speed_down_m_s)
+    norm_limit(acc_at_pace, env.max_accel_h_m_s2, (0, 1))
+    vertical_limit(acc_at_pace, env.max_accel_v_m_s2, env.max_accel_v_m_s2)
     if np.isfinite(req.max_speed_m_s):
-        constraints.append(norm_limit(b1, req.max_speed_m_s))
+        norm_limit(b1, req.max_speed_m_s)
     if np.isfinite(req.max_accel_m_s2):
-        constraints.append(norm_limit(b2, req.max_accel_m_s2))
-    if pairs:
-        constraints.insert(0, {"type": "ineq", "fun": separation, "jac": separation_jac})
+        norm_limit(b2, req.max_accel_m_s2)
     from scipy.optimize import minimize  # only planning needs scipy (the `plan` extra)
 
     res = minimize(
@@ -243,7 +252,7 @@ def plan(req: PlanRequest) -> PlanResult:
         x0,
         jac=True,
         method="SLSQP",
-        constraints=constraints,
+        constraints=[stack.constraint()],
         options={"maxiter": 500, "ftol": 1e-9},
     )
     pts = full(res.x)
