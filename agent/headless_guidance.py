@@ -28,6 +28,7 @@ import numpy as np
 from agent.core.bezierstack import einsum
 from agent.core.coordination import CoordinatorParams
 from agent.core.fleetcore import FleetParams, FleetTick, Received
+from agent.core.maneuvers import segment_arrays
 from agent.flightlog import BASE_COLUMNS, FlightLog, log_path
 from agent.runtime.config import FlightTuning
 from agent.runtime.coordinate import EXTRA_COLUMNS
@@ -46,15 +47,6 @@ _max = np.maximum.reduce  # ndarray.max without its Python wrapper
 
 def _norm(v: np.ndarray) -> np.ndarray:
     return np.sqrt(einsum("nd,nd->n", v, v))
-
-
-def _segment(start, v0, acc, duration, tau_s):
-    """maneuvers._setpoint over arrays: (pos, vel, acc, done) τ into each segment."""
-    tau = np.minimum(np.maximum(tau_s, 0.0), duration)[:, None]
-    vel = v0 + acc * tau
-    pos = start + v0 * tau + 0.5 * acc * tau * tau
-    done = tau_s >= duration
-    return pos, vel, np.where(done[:, None], 0.0, acc), done
 
 
 class FleetGuidance:
@@ -102,7 +94,7 @@ class FleetGuidance:
         """run_up_tick of every vehicle at mission time `t_s` ≤ 0."""
         start, v0, acc = self._ru
         tau = np.maximum(t_s + self.run_up_s, 0.0)
-        pos, vel, acc_out, _ = _segment(start, v0, acc, self.run_up_s, tau)
+        pos, vel, acc_out, _ = segment_arrays(start, v0, acc, self.run_up_s, tau)
         return pos, vel, acc_out
 
     def any_done(self, t_s: float) -> bool:
@@ -193,7 +185,7 @@ class FleetGuidance:
             tau = tick.t_s - self.brake_t0_s[b]
             dur = self._br[3][b]
             br = self._br
-            bpos, bvel, bacc, done = _segment(br[0][b], br[1][b], br[2][b], dur, tau)
+            bpos, bvel, bacc, done = segment_arrays(br[0][b], br[1][b], br[2][b], dur, tau)
             bvel = np.where(done[:, None], 0.0, bvel)
             sp_pos, sp_vel, sp_acc = sp_pos.copy(), sp_vel.copy(), sp_acc.copy()
             sp_pos[b], sp_vel[b], sp_acc[b] = bpos, bvel, bacc

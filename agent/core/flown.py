@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent.core.fleetcore import FleetParams, Received, fleet_start, fleet_step
-from agent.core.maneuvers import Segment, brake, brake_setpoint, run_up, run_up_setpoint
+from agent.core.maneuvers import Segment, brake, brake_setpoint, run_up, segment_arrays
 from agent.core.planner import Closest, closest_approach
 from protocol.mission import Mission
 
@@ -83,6 +83,12 @@ class Flown:
         )
 
 
+def _sampled(seg: Segment, tau_s: np.ndarray) -> np.ndarray:
+    """(K, 3) positions τ into the segment (`run_up_setpoint`'s and `brake_setpoint`'s)."""
+    return segment_arrays(seg.start_enu_m, seg.v0_enu_m_s, seg.acc_enu_m_s2, seg.duration_s,
+                          tau_s)[0]  # fmt: skip
+
+
 def flown(
     mission: Mission, run_up_accel_m_s2: float = 3.0, max_time_factor: float = 2.0
 ) -> Flown:
@@ -100,24 +106,17 @@ def flown(
         run_up(s, c.velocity(0.0) * fp.gamma_dot0, run_up_accel_m_s2, dt)
         for s, c in zip(staging, curves, strict=True)
     )
-    t_run = max(ru.duration_s for ru in run_ups)
-    k_pre = int(round(t_run / dt))
-    times: list[float] = [(k - k_pre) * dt for k in range(k_pre)]
-    rows: list[np.ndarray] = []
-    phases: list[list[int]] = []
-    for t in times:  # before t = 0: hover, then run-up
-        row, ph = [], []
-        for ru in run_ups:
-            tau = t + ru.duration_s
-            row.append(run_up_setpoint(ru, max(tau, 0.0))[0])
-            ph.append(RUN_UP if tau >= 0 else HOVER)
-        rows.append(np.array(row))
-        phases.append(ph)
+    k_pre = int(round(max(ru.duration_s for ru in run_ups) / dt))
+    t_pre = np.arange(-k_pre, 0) * dt  # before t = 0: hover, then run-up
+    pre = [t_pre + ru.duration_s for ru in run_ups]  # τ into each run-up
+    pre_pos = np.stack([_sampled(ru, np.maximum(tau, 0.0))
+                        for ru, tau in zip(run_ups, pre, strict=True)])  # fmt: skip
+    pre_phase = np.where(np.array(pre).reshape(n, -1) >= 0, RUN_UP, HOVER)
 
     # Coordinated flight: the coordination law of every vehicle (agent.core.fleetcore), an
     # ideal network (each vehicle's initial sample delivered at t = 0, each event at the next
     # tick; nothing from a vehicle once it has arrived: it brakes, no longer coordinating),
-    # first-order tracking. Once all have arrived only the braking is left to sample.
+    # first-order tracking. Once all have arrived only their braking is left to sample.
     decay = np.exp(-np.array([K_POS_XY_PER_S, K_POS_XY_PER_S, K_POS_Z_PER_S]) * dt)
     state = fleet_start(fp, 0.0)
     rx: Received | None = Received(np.arange(edges), np.zeros(edges, int), np.zeros(edges),
@@ -126,13 +125,15 @@ def flown(
     pos = np.array(staging)
     arrival = np.full(n, math.nan)
     brakes: list[Segment | None] = [None] * n
+    times: list[float] = []
+    rows: list[np.ndarray] = []
+    phases: list[list[int]] = []
     k_max = int(math.ceil(max_time_factor * mission.duration_s / dt))
-    k, flying = 0, True
+    k = 0
     while k <= k_max:
         t = k * dt
-        if flying:
-            was = state.arrived
-            state, tick = fleet_step(fp, state, t, pos, rx)
+        was = state.arrived
+        state, tick = fleet_step(fp, state, t, pos, rx)
         here, ph = pos.copy(), [COORDINATED] * n
         if tick.any_arrived:
             for a in np.flatnonzero(tick.arrived).tolist():
@@ -147,15 +148,12 @@ def flown(
                 tau = t - arrival[a]
                 here[a] = brake_setpoint(seg, tau)[0]
                 ph[a] = BRAKING if tau < seg.duration_s else AT_REST
-            flying = None in brakes
         times.append(t)
         rows.append(here)
         phases.append(ph)
-        if AT_REST == min(ph):  # every vehicle at rest
+        if None not in brakes:  # all braking: the last has only just begun
             break
         k += 1
-        if not flying:
-            continue
         fire = tick.fire & ~was if tick.fired else None  # what went out (none once arrived)
         rx = None
         if fire is not None and True in fire.tolist():
@@ -167,12 +165,20 @@ def flown(
         new = sp + tick.sp_vel_enu_m_s * dt + 0.5 * tick.sp_acc_enu_m_s2 * dt * dt \
             + (pos - sp) * decay  # fmt: skip
         pos = np.where(tick.arrived[:, None], pos, new) if tick.any_arrived else new
+    segs = [b if b is not None else _NO_SEGMENT for b in brakes]
+    t_end = np.arange(k + 1, k_max + 1) * dt if None not in brakes else np.zeros(0)
+    tau_end = t_end[None, :] - arrival[:, None]  # (n, K) braking, then at rest: until all are
+    at_rest = tau_end >= np.array([b.duration_s for b in segs])[:, None]
+    last = np.flatnonzero(at_rest.all(axis=0))
+    keep = slice(0, last[0] + 1 if last.size else t_end.size)
+    end_pos = np.stack([_sampled(b, tau[keep]) for b, tau in zip(segs, tau_end, strict=True)])
     return Flown(
         ids=mission.ids,
-        t_s=np.array(times),
-        pos_enu_m=np.stack(rows, axis=1),
-        phase=np.array(phases, dtype=int).T,
+        t_s=np.concatenate([t_pre, times, t_end[keep]]),
+        pos_enu_m=np.concatenate([pre_pos, np.stack(rows, axis=1), end_pos], axis=1),
+        phase=np.concatenate([pre_phase, np.array(phases, dtype=int).T,
+                              np.where(at_rest[:, keep], AT_REST, BRAKING)], axis=1),  # fmt: skip
         arrival_s=arrival,
         run_ups=run_ups,
-        brakes=tuple(b if b is not None else _NO_SEGMENT for b in brakes),
+        brakes=tuple(segs),
     )

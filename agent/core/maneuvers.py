@@ -17,6 +17,7 @@ back to hold p_d(t_f).
     pos, vel, acc = run_up_setpoint(ru, tau_s)        # tau_s in [0, ru.duration_s]
     br = brake(end_enu_m, v_end_enu_m_s, max_decel_h_m_s2=3.0, max_decel_v_m_s2=2.0)
     pos, vel, acc = brake_setpoint(br, tau_s)         # tau_s ≥ 0 after arrival; holds at rest
+    pos, vel, acc, done = segment_arrays(start, v0, acc, duration_s, tau_s)   # over arrays
 """
 
 from __future__ import annotations
@@ -51,6 +52,17 @@ def _setpoint(seg: Segment, tau_s: float) -> tuple[np.ndarray, np.ndarray, np.nd
     pos = seg.start_enu_m + seg.v0_enu_m_s * tau + 0.5 * seg.acc_enu_m_s2 * tau * tau
     done = float(tau_s) >= seg.duration_s
     return pos, vel, np.zeros(3) if done else seg.acc_enu_m_s2.copy()
+
+
+def segment_arrays(start_enu_m, v0_enu_m_s, acc_enu_m_s2, duration_s, tau_s: np.ndarray):
+    """`_setpoint` over arrays, the same operations element by element: (pos, vel, acc, done)
+    τ into segments given as arrays that broadcast against τ's (K,) values, e.g. K segments
+    ((K, 3) start, v0, acc; (K,) durations) at one τ each, or one segment at K times."""
+    tau = np.minimum(np.maximum(tau_s, 0.0), duration_s)[:, None]
+    vel = v0_enu_m_s + acc_enu_m_s2 * tau
+    pos = start_enu_m + v0_enu_m_s * tau + 0.5 * acc_enu_m_s2 * tau * tau
+    done = tau_s >= duration_s
+    return pos, vel, np.where(done[:, None], 0.0, acc_enu_m_s2), done
 
 
 def run_up(
