@@ -163,22 +163,13 @@ def plan(req: PlanRequest) -> PlanResult:
         hp = np.einsum("ab,nbk->nak", hess, pts)
         return 0.5 * float(np.sum(pts * hp)), grad_full_to_x(hp)
 
-    # The constraints' Jacobians as index arrays into one stacked Jacobian (agent.core.
-    # planstack): a per-vehicle block's row (vehicle, sample) has nonzeros only in the columns
-    # (vehicle, free point, axis), a pair's row (pair, sample) in those of its two vehicles.
+    # The constraints' Jacobians in rectangles of one stacked Jacobian (agent.core.planstack):
+    # a per-vehicle block's rows (vehicle, sample) have nonzeros only in the columns (vehicle,
+    # free point, axis) of their vehicle, a pair's rows (pair, sample) in those of its two.
     n_free, n_t = len(free), len(tau)
-    point, axis = np.arange(n_free)[:, None], np.arange(3)
-    sample = np.arange(n_t)[:, None, None]
-
-    def at(rows: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(row, column) grids of shape (block, sample, free point, axis): rows (block, sample,
-        1, 1) by the columns of the points of vehicles v (block, 1, 1, 1)."""
-        r, c = np.broadcast_arrays(rows, (v * n_free + point) * 3 + axis)
-        return r, c
-
-    stack = Stack(n * n_free * 3)
-    each = np.arange(n)[:, None, None, None]
-    per_vehicle = at(each * n_t + sample, each)
+    width = n_free * 3  # the columns of one vehicle's points
+    stack = Stack(n * width)
+    per_vehicle = [[(i * n_t, i * width) for i in range(n)]]
 
     def norm_limit(basis: np.ndarray, limit: float, axes: tuple[int, ...] = (0, 1, 2)) -> None:
         """limit² − ‖(basis @ P)[axes]‖² ≥ 0 at every sample of every vehicle."""
@@ -192,9 +183,9 @@ def plan(req: PlanRequest) -> PlanResult:
 
         def fill(x: np.ndarray) -> tuple[np.ndarray]:
             v = np.einsum("ta,nak->ntk", basis, full(x)) * mask
-            return (grad * v[:, :, None, :],)
+            return ((grad * v[:, :, None, :]).reshape(n, n_t, width),)
 
-        stack.sparse(fun, fill, n * n_t, [per_vehicle])
+        stack.sparse(fun, fill, n * n_t, per_vehicle, [(n_t, width)])
 
     def vertical_limit(basis: np.ndarray, up: float, down: float) -> None:
         """−down ≤ (basis @ P)_U ≤ up at every sample of every vehicle (linear)."""
@@ -210,7 +201,8 @@ def plan(req: PlanRequest) -> PlanResult:
         stack.dense(fun, np.concatenate([-lin, lin]))
 
     d_req = req.min_separation_m + req.margin_m
-    first, second = (np.array([p[k] for p in pairs], dtype=int) for k in (0, 1))
+    pairs_t = [[p[k] for p in pairs] for k in (0, 1)]  # each pair's first and second vehicle
+    first, second = (np.array(vs, dtype=int) for vs in pairs_t)
     b0_free = b0[:, free_idx][None, :, :, None]
 
     def separation(x: np.ndarray) -> np.ndarray:
@@ -219,7 +211,7 @@ def plan(req: PlanRequest) -> PlanResult:
 
     def separation_fill(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         pos = np.einsum("ta,nak->ntk", b0, full(x))
-        g = b0_free * (2.0 * (pos[first] - pos[second]))[:, :, None, :]
+        g = (b0_free * (2.0 * (pos[first] - pos[second]))[:, :, None, :]).reshape(-1, n_t, width)
         return g, -g
 
     # Initial guess: straight lines at constant speed, nudged apart (seeded) so that
@@ -234,9 +226,8 @@ def plan(req: PlanRequest) -> PlanResult:
     vel_at_pace = r * b1  # velocity flown at the highest pace, as a map of P
     acc_at_pace = r * r * b2 + req.pace_ramp_per_s2 * b1
     if pairs:  # rows in the order SLSQP saw them as separate constraints
-        rows = np.arange(len(pairs))[:, None, None, None] * n_t + sample
-        pair_cols = [at(rows, v[:, None, None, None]) for v in (first, second)]
-        stack.sparse(separation, separation_fill, len(pairs) * n_t, pair_cols)
+        corners = [[(p * n_t, v * width) for p, v in enumerate(vs)] for vs in pairs_t]
+        stack.sparse(separation, separation_fill, len(pairs) * n_t, corners, [(n_t, width)] * 2)
     norm_limit(vel_at_pace, env.max_speed_h_m_s, (0, 1))
     vertical_limit(vel_at_pace, env.max_speed_up_m_s, env.max_speed_down_m_s)
     norm_limit(acc_at_pace, env.max_accel_h_m_s2, (0, 1))
