@@ -83,3 +83,20 @@ def test_flown_separation_of_the_paper_mission_is_at_least_9_m(fl):
     assert 9.0 <= c.distance_m < 12.0
     for _, lo, hi in fl.windows():
         assert fl.closest(lo, hi).distance_m >= c.distance_m
+
+
+def test_a_mission_whose_coordination_diverges_is_refused_in_one_line_without_warnings():
+    # A random mission of the vectorised core's tests whose law overflows when flown: the
+    # separation check must neither print figures of that flight nor overflow warnings.
+    import warnings
+
+    from test_fleetcore import random_mission
+
+    from protocol.errors import ConfigError
+
+    mission = random_mission(np.random.default_rng(25))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(ConfigError, match="the coordination diverges when flown") as err:
+            flown(mission)
+    assert "\n" not in str(err.value) and "vehicle 1's γ̇ overflows" in str(err.value)

@@ -36,6 +36,7 @@ import numpy as np
 from agent.core.fleetcore import FleetParams, Received, fleet_start, fleet_step
 from agent.core.maneuvers import Segment, brake, brake_setpoint, run_up, segment_arrays
 from agent.core.planner import Closest, closest_approach
+from protocol.errors import ConfigError
 from protocol.mission import Mission
 
 PHASES = ("hover", "run-up", "coordinated", "braking", "at rest")
@@ -133,7 +134,14 @@ def flown(
     while k <= k_max:
         t = k * dt
         was = state.arrived
-        state, tick = fleet_step(fp, state, t, pos, rx)
+        with np.errstate(over="ignore", invalid="ignore"):  # a diverging law: refused below
+            state, tick = fleet_step(fp, state, t, pos, rx)
+        if not np.isfinite(tick.gamma_dot).all():
+            bad = fp.ids[int(np.flatnonzero(~np.isfinite(tick.gamma_dot))[0])]
+            raise ConfigError(
+                f"{mission.name}: the coordination diverges when flown (vehicle {bad}'s γ̇ "
+                f"overflows at t = {t:.2f} s): its gains, pace and topology give no stable flight"
+            )
         here, ph = pos.copy(), [COORDINATED] * n
         if tick.any_arrived:
             for a in np.flatnonzero(tick.arrived).tolist():
