@@ -252,17 +252,25 @@ async def test_mission_status_shows_phases_and_warns_of_a_vehicle_that_drops_out
     key.write_text(KEY_HEX)
     proc = await asyncio.create_subprocess_exec(
         *CPF, "mission", "status", str(PAIR), "--connect", endpoint, *tls_args(ca, "operator"),
-        "--key-file", str(key), "--once", "--watch-s", "8", "--quiet-s", "1.5",
+        "--key-file", str(key), "--once", "--watch-s", "6", "--quiet-s", "1.5",
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
     )  # fmt: skip
     try:
-        # Vehicle 2 reports READY for 3 s once its status key has a subscriber (and at least
-        # 8 times: a starved worker may take longer than 0.1 s a round, and a congested link
-        # drops STATUS rather than queue it), then is gone: quiet for the rest of the 8 s.
-        # The subscriber seen may be the status command's or one the router still holds for
-        # a process of an earlier test (until its session's lease ends), so the window is
-        # longer than the command's start on a loaded machine (READY went unheard at 2 s).
-        probe = buses[2].session.declare_publisher(keyexpr.status(mid, 2))
+        # Vehicle 2 reports READY for 2 s once the status command says it listens (and at
+        # least 8 times: a starved worker may take longer than 0.1 s a round, and a congested
+        # link drops STATUS rather than queue it), then is gone: quiet for the rest of the 6 s.
+        # (Waiting for its status key to have a subscriber instead was not enough on a loaded
+        # machine: the router may still hold one of an earlier test's processes.)
+        stdout = proc.stdout
+        assert stdout is not None
+
+        async def until_listening() -> bytes:  # its first line on stdout, before the table
+            head = b""
+            while b"listening for vehicles" not in head and not stdout.at_eof():
+                head += await stdout.readline()
+            return head
+
+        listening = asyncio.ensure_future(until_listening())
         t0 = time.monotonic()
         listening_at = None
         ready_heard = 0
@@ -271,15 +279,17 @@ async def test_mission_status_shows_phases_and_warns_of_a_vehicle_that_drops_out
             coordinating = with_state(0, int(Phase.COORDINATING))
             status = senders[1].encode(Kind.STATUS, t, 0.9 * t, 1.25, coordinating)
             buses[1].publish(keyexpr.status(mid, 1), status)
-            if listening_at is None and probe.matching_status:
+            if listening_at is None and listening.done():
+                head = listening.result()
+                assert b"cpf mission status: listening for vehicles 1, 2 for 6 s" in head, head
                 listening_at = t
-            if 2 in buses and (listening_at is None or t < listening_at + 3.0 or ready_heard < 8):
+            if 2 in buses and (listening_at is None or t < listening_at + 2.0 or ready_heard < 8):
                 buses[2].publish(keyexpr.status(mid, 2), senders[2].encode(Kind.READY, -1.0))
                 ready_heard += listening_at is not None
             elif 2 in buses:
-                probe.undeclare()
                 buses.pop(2).close()  # vehicle 2's agent is gone
             await asyncio.sleep(0.1)
+        listening.cancel()
         out, err = await asyncio.wait_for(proc.communicate(), 15)
     finally:
         for bus in buses.values():

@@ -239,6 +239,8 @@ async def _watch(args: argparse.Namespace, settings: ZenohSettings, mission, mid
         bus.subscribe(keys.all_states(mid), on_record)
         bus.watch_alive(keys.all_alive(mid), on_alive)
         t0 = time.monotonic()
+        log.info(f"listening for vehicles {', '.join(map(str, mission.ids))}" +
+                 (f" for {args.watch_s:g} s" if args.once else ""))  # fmt: skip
         last_table = t0
         while True:
             await asyncio.sleep(0.1)
