@@ -171,7 +171,6 @@ class VehicleFrame:
             "_r_mission": tuple(r_mission.ravel().tolist()),
             "_ecef0": tuple(geodetic_to_ecef_m(m).tolist()),
             "_local0": (lat0, lon0, math.sin(lat0), math.cos(lat0), o.alt_m),
-            "_last_pos": (None, None, ()),  # `mission_pos_from_ned`'s last (input, key, ENU)
         }
         for name, value in consts.items():
             object.__setattr__(self, name, value)
@@ -193,13 +192,8 @@ class VehicleFrame:
 
     def mission_pos_from_ned(self, pos_ned_m: Sequence[float] | np.ndarray) -> np.ndarray:
         """Mission ENU (m) of a local NED position: PX4's inverse projection about the local
-        origin, then WGS-84 geodetic → ECEF → the mission's tangent plane. The last result is
-        kept: the same sample converted again (the control loop's checks, then its tick) costs
-        a copy of it (the same array object with the same three values)."""
-        key = x, y, z = xyz(pos_ned_m)
-        last_in, last_key, last_enu = self._last_pos  # type: ignore[attr-defined]
-        if last_in is pos_ned_m and last_key == key:
-            return np.array(last_enu)
+        origin, then WGS-84 geodetic → ECEF → the mission's tangent plane."""
+        x, y, z = xyz(pos_ned_m)
         lat0, lon0, sin_lat0, cos_lat0, alt0 = self._local0  # type: ignore[attr-defined]
         xr, yr = x / PX4_EARTH_RADIUS_M, y / PX4_EARTH_RADIUS_M
         c = math.hypot(xr, yr)
@@ -216,9 +210,7 @@ class VehicleFrame:
         dx = (n + alt) * cos_lat * math.cos(lon) - x0
         dy = (n + alt) * cos_lat * math.sin(lon) - y0
         dz = (n * (1.0 - _E2) + alt) * sin_lat - z0
-        enu = _mat3_t(self._r_mission, (dx, dy, dz))  # type: ignore[attr-defined]
-        object.__setattr__(self, "_last_pos", (pos_ned_m, key, enu))
-        return np.array(enu)
+        return _mat3(self._r_mission, (dx, dy, dz))  # type: ignore[attr-defined]
 
     def ned_pos_from_mission(self, pos_enu_m: np.ndarray) -> np.ndarray:
         """Local NED (m) of a mission ENU position: mission tangent plane → ECEF → WGS-84

@@ -175,20 +175,17 @@ class Agent:
 
     def _check(
         self, now: float, st: VehicleState | None = None, *, link: bool = True,
-        position: bool = False,
+        pos_enu_m: np.ndarray | None = None,
     ) -> None:  # fmt: skip
         """Raise `Abort` if the safety monitor says the nominal flight must end now."""
         if self.fault is not None:
             fault, self.fault = self.fault, None
             raise fault
         st = self.vehicle.state if st is None else st
-        pos_enu = None
-        if position and self.frame is not None and st.pos_ned_m is not None:
-            pos_enu = self.frame.mission_pos_from_ned(st.pos_ned_m)
         snap = safety.Snapshot(
             phase=self.phase, stop_request=self.stop_request, abort_request=self.abort_request,
             stalled_s=None if (w := self.pilot.watchdog) is None else w.fired_after_s,
-            telemetry_age_s=st.age_s(now) if link else None, pos_enu_m=pos_enu,
+            telemetry_age_s=st.age_s(now) if link else None, pos_enu_m=pos_enu_m,
             height_m=height_above_home(st),
         )  # fmt: skip
         abort, self._above_min_altitude = safety.check(snap, self.cfg.safety,
@@ -270,7 +267,8 @@ class Agent:
                               "(position, home)")  # fmt: skip
         st = self.vehicle.state
         assert st.home is not None
-        self.frame = frame = VehicleFrame(self.mission.origin, st.local_origin())
+        self.frame = self.pilot.frame = frame = VehicleFrame(self.mission.origin,
+                                                             st.local_origin())
         origin = [float(x) for x in frame.local_origin_enu_m]
         home = [st.home.lat_deg, st.home.lon_deg, st.home.alt_m]
         self.events.write("frame", home=home, local_origin_enu_m=origin)
@@ -323,7 +321,7 @@ class Agent:
         self.start.begin_waiting(ticker.origin)
         hover = guidance.hover(self.staging_ned)
 
-        def guide(now: float, _st: VehicleState) -> Guided:
+        def guide(now: float, _st: VehicleState, _pos_enu: np.ndarray | None) -> Guided:
             decision = self.start.poll(now, self.clock.wall_s(), self.run_up_s)
             for event, fields in decision.records:
                 self.events.write(event, **fields)

@@ -119,7 +119,8 @@ class Coordination:
             f.ned_vector_from_mission(acc_enu_m_s2),
         )
 
-    def __call__(self, now: float, st: VehicleState) -> Guided:
+    def __call__(self, now: float, st: VehicleState, measured_enu: np.ndarray | None) -> Guided:
+        """One tick; `measured_enu`: the snapshot's position in the mission frame."""
         t_s = self.mission_clock.t_s(now)
         self.events.mission_t_s = t_s
         if t_s < -1e-9:  # flying start: uniform acceleration onto p_d(0) + offset
@@ -127,8 +128,8 @@ class Coordination:
             return Guided(self.ned(ru.pos_enu_m, ru.vel_enu_m_s, ru.acc_enu_m_s2))
         frame = self.frame
         assert st.pos_ned_m is not None and st.vel_ned_m_s is not None
+        assert measured_enu is not None
         age_s = min(max(st.age_s(now), 0.0), MAX_EXTRAPOLATION_S)
-        measured_enu = frame.mission_pos_from_ned(st.pos_ned_m)
         moved = vec3.scaled(vec3.xyz(st.vel_ned_m_s), age_s)  # on floats: one vehicle's tick
         pos_enu = frame.mission_pos_from_ned(vec3.add(vec3.xyz(st.pos_ned_m), moved))
         received = self.inbox.take_samples()

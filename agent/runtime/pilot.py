@@ -8,7 +8,8 @@
   (`watchdog_factory`, default the real-time thread of `threads.Watchdog`), which commands
   HOLD from its own thread if the loop stops kicking it.
 - `offboard_loop(guide, ticker)` is the one offboard loop: on each of the ticker's deadlines it
-  kicks the watchdog, reads the telemetry snapshot once, runs the checks, asks `guide` for the
+  kicks the watchdog, reads the telemetry snapshot once and converts its position into the
+  mission frame once (`frame`, fixed at HEALTH), runs the checks, asks `guide` for the
   setpoint, sends it, checks e_PF; until the guidance says it is done. `go` flies a straight
   leg with it (`guidance.go_to`).
 - `stop_offboard` stops the watchdog, then the stream, and holds; `land_and_wait` lands and
@@ -46,6 +47,7 @@ from agent.runtime.preflight import AUTOPILOT_LIMITS, failsafe_check, read_autop
 from agent.runtime.safety import Abort
 from agent.runtime.threads import Watchdog, WatchdogFactory, WatchdogLike
 from protocol.errors import CpfError
+from protocol.frames import VehicleFrame
 from protocol.lifecycle import AbortKind, Event
 
 LAND_FAILED = "land failed"  # the outcome of an abort whose landing was not confirmed
@@ -55,11 +57,18 @@ WATCHDOG_JOIN_S = 2.0  # a hold the watchdog is sending finishes within this
 
 
 class Check(Protocol):
-    """The agent's check: raises `Abort` if the nominal flight must end now."""
+    """The agent's check: raises `Abort` if the nominal flight must end now (`pos_enu_m`: the
+    snapshot's position in the mission frame, for the position limits; None: not judged)."""
 
     def __call__(
-        self, now: float, st: VehicleState, *, link: bool = True, position: bool = False
-    ) -> None: ...
+        self, now: float, st: VehicleState, *, link: bool = True,
+        pos_enu_m: np.ndarray | None = None,
+    ) -> None: ...  # fmt: skip
+
+
+# A phase's guidance: (now, the telemetry snapshot, its position in the mission frame or None
+# before the frame is fixed) → this tick's `Guided`.
+Guide = Callable[[float, VehicleState, np.ndarray | None], Guided]
 
 
 def height_above_home(st: VehicleState) -> float:
@@ -89,6 +98,7 @@ class Pilot:
         self.force_exit = False  # a second signal: stop waiting for touchdown
         self._takeoff_report_s = -math.inf
         self._autopilot_limits: dict[str, float] | None = None
+        self.frame: VehicleFrame | None = None  # the vehicle's frame, once fixed (HEALTH)
 
     # --- commands and waits ------------------------------------------------------------------
 
@@ -166,17 +176,18 @@ class Pilot:
         held = self.vehicle.hold_now()
         self.events.write("watchdog", stalled_s=silent_s, hold_acknowledged=held)
 
-    async def offboard_loop(
-        self, guide: Callable[[float, VehicleState], Guided], ticker: Ticker
-    ) -> Guided:
+    async def offboard_loop(self, guide: Guide, ticker: Ticker) -> Guided:
         """The one offboard loop (module docstring); returns the guidance that ended it."""
         while True:
             now = await ticker.wait()
             if self.watchdog is not None:
                 self.watchdog.kick()
             st = self.vehicle.state
-            self.check(now, st, position=True)
-            out = guide(now, st)
+            pos_enu = None
+            if self.frame is not None and st.pos_ned_m is not None:
+                pos_enu = self.frame.mission_pos_from_ned(st.pos_ned_m)
+            self.check(now, st, pos_enu_m=pos_enu)
+            out = guide(now, st, pos_enu)
             if out.setpoint is not None:
                 self.vehicle.send_setpoint(*out.setpoint, self.tuning.yaw_deg)
             if (abort := safety.check_e_pf(out.e_pf_m, self.limits)) is not None:
@@ -216,7 +227,7 @@ class Pilot:
         ticker = Ticker(self.clock, self.period_s, self.clock.monotonic_s())
         t0 = ticker.origin
 
-        def guide(now: float, st: VehicleState) -> Guided:
+        def guide(now: float, st: VehicleState, _pos_enu: np.ndarray | None) -> Guided:
             setpoint, _ = guidance.go_to(leg, now - t0)
             assert st.pos_ned_m is not None and st.vel_ned_m_s is not None
             if guidance.leg_done(leg, now - t0, st.pos_ned_m, st.vel_ned_m_s, tol_m):

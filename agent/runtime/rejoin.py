@@ -112,7 +112,7 @@ async def rejoin(agent: Any) -> Outcome:
     listen_s = LISTEN_PERIODS * agent.tuning.status_period_s + 1.0
     others = {v for v in agent.mission.ids if v != agent.vid}
 
-    def guide(now: float, st: VehicleState) -> Guided:
+    def guide(now: float, st: VehicleState, _pos_enu: np.ndarray | None) -> Guided:
         under = agent.start.under_way()
         heard = set(agent.start.peer_phase)
         waited = now - t0 >= listen_s
