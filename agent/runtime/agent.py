@@ -136,6 +136,7 @@ class Agent:
         record: dict[str, Any] = {"from": self.phase.name, "to": phase.name, **fields}
         self.phase = phase
         self.events.write("transition", **record)
+        self.outbox.phase_changed()
 
     async def _step(self, event: Event, **fields: object) -> None:
         edge = step(self.phase, event)

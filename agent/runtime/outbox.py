@@ -4,10 +4,18 @@ STATUS (READY while hovering for START) goes out every `status_period_s` with th
 code in its flags (`protocol.lifecycle.Phase`, `protocol.wire.with_state`), FLAG_ARRIVED once
 the vehicle has arrived, FLAG_HOLDING while aborting, and the vehicle's γ and mission time
 (−1 before START). It is not coordination traffic: events are.
+
+A new phase is announced at the first `PHASE_POLL_S` step after the last STATUS that follows
+the change, as a poll of the phase every `PHASE_POLL_S` would find it; but the loop sleeps
+until the period ends or the agent says the phase changed (`phase_changed`): a wake-up of the
+loop costs ~0.1–0.25 ms of CPU on an idle core, and ten polls a second were ~0.1–0.25 % of a
+core per agent.
 """
 
 from __future__ import annotations
 
+import asyncio
+import math
 from collections.abc import Callable
 
 from agent.core.coordination import Sample
@@ -35,6 +43,7 @@ class Outbox:
         self.bus, self.sender, self.mid, self.vid = bus, sender, mission_id, vehicle_id
         self.gamma = 0.0  # what STATUS and START carry: the newest (γ, γ̇)
         self.gamma_dot = 0.0
+        self._changed: asyncio.Future | None = None  # set by `phase_changed`
 
     def publish(self, key: str, kind: Kind, t_s: float, flags: int = 0) -> None:
         payload = self.sender.encode(kind, t_s, self.gamma, self.gamma_dot, flags)
@@ -62,11 +71,25 @@ class Outbox:
     ) -> None:
         """Forever: `now()` gives (phase, mission time or −1, arrived, γ, γ̇) to announce;
         every `period_s`, and within `PHASE_POLL_S` of a change of phase (READY heard at once
-        lets the fleet send START without waiting out a period)."""
+        lets the fleet send START without waiting out a period; module docstring)."""
+        loop = asyncio.get_running_loop()
         while True:
             phase, t_s, arrived, self.gamma, self.gamma_dot = now()
             kind = Kind.READY if phase is Phase.READY else Kind.STATUS
             self.publish(keys.status(self.mid, self.vid), kind, t_s, status_flags(phase, arrived))
-            due = clock.monotonic_s() + period_s
-            while (left := due - clock.monotonic_s()) > 0 and now()[0] is phase:
-                await clock.sleep(min(PHASE_POLL_S, left))
+            sent = clock.monotonic_s()
+            due = sent + period_s
+            self._changed = changed = loop.create_future()
+            period = asyncio.ensure_future(clock.sleep_until(due))
+            try:
+                await asyncio.wait((period, changed), return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                period.cancel()
+            if changed.done() and now()[0] is not phase:
+                steps = math.ceil((clock.monotonic_s() - sent) / PHASE_POLL_S)
+                await clock.sleep_until(min(sent + steps * PHASE_POLL_S, due))
+
+    def phase_changed(self) -> None:
+        """The agent entered a new phase: the status loop announces it (`status_loop`)."""
+        if self._changed is not None and not self._changed.done():
+            self._changed.set_result(None)
