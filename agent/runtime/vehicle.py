@@ -105,9 +105,8 @@ class MavsdkVehicle:
         self._param: Any = None
         self._commands = CommandThread("cpf-command")
         self._urgent = CommandThread("cpf-urgent")  # hold, land, offboard stop
-        self._gate_lock = threading.Condition()
         self._gate_closed = False  # set by stop_offboard: no setpoint reaches MAVSDK any more
-        self._sending = False  # a send_setpoint is inside a set_* call
+        self._send_lock = threading.Lock()  # held by a send_setpoint: the gate and its set_*
         self._set_setpoint: SetpointCall | None = None  # MAVSDK's set_* (`mavsdk_offboard`)
 
     # --- connection and telemetry ------------------------------------------------------------
@@ -190,8 +189,7 @@ class MavsdkVehicle:
         have been arriving at more than 2 Hz), then switch to OFFBOARD."""
         from mavsdk.plugins.offboard import OffboardError
 
-        with self._gate_lock:
-            self._gate_closed = False
+        self._gate_closed = False
         zero = np.zeros(3)
         for _ in range(OFFBOARD_PRIME_SETPOINTS):
             self.send_setpoint(pos_ned_m, zero, zero, yaw_deg)
@@ -206,10 +204,11 @@ class MavsdkVehicle:
         await self._run_command(start)
 
     def _close_gate(self, wait_s: float = 1.0) -> None:
-        """No more setpoints to MAVSDK: wait (at most `wait_s`) for a send in flight."""
-        with self._gate_lock:
-            self._gate_closed = True
-            self._gate_lock.wait_for(lambda: not self._sending, wait_s)
+        """No more setpoints to MAVSDK: wait (at most `wait_s`) for a send in flight. A send
+        that takes the lock after this looks at the gate under it and finds it closed."""
+        self._gate_closed = True
+        if self._send_lock.acquire(timeout=wait_s):
+            self._send_lock.release()
 
     def _stop_stream_and_hold(self) -> None:
         """Gate closed, then `offboard.stop()`: MAVSDK stops resending and asks HOLD. If that
@@ -294,24 +293,19 @@ class MavsdkVehicle:
     ) -> None:
         """Send a position-velocity-acceleration NED setpoint (MAVSDK queues one MAVLink
         message). Dropped after `stop_offboard()` until the next `start_offboard()`."""
-        with self._gate_lock:
+        with self._send_lock:  # (a Condition and a flag cost ~2 µs a tick more)
             if self._gate_closed:
                 return
-            self._sending = True
-        try:
-            if self._set_setpoint is None:
-                raise LinkLost("not connected")
-            (pn, pe, pd), (vn, ve, vd), (an, ae, ad) = (
-                xyz(pos_ned_m), xyz(vel_ned_m_s), xyz(acc_ned_m_s2))  # fmt: skip
-            self._set_setpoint(pn, pe, pd, vn, ve, vd, an, ae, ad, float(yaw_deg))
-            self.setpoints_sent += 1
-        except Exception as exc:  # counted; the agent watches the link
-            self.setpoint_errors += 1
-            self.last_setpoint_error = str(exc)
-        finally:
-            with self._gate_lock:
-                self._sending = False
-                self._gate_lock.notify_all()
+            try:
+                if self._set_setpoint is None:
+                    raise LinkLost("not connected")
+                (pn, pe, pd), (vn, ve, vd), (an, ae, ad) = (
+                    xyz(pos_ned_m), xyz(vel_ned_m_s), xyz(acc_ned_m_s2))  # fmt: skip
+                self._set_setpoint(pn, pe, pd, vn, ve, vd, an, ae, ad, float(yaw_deg))
+                self.setpoints_sent += 1
+            except Exception as exc:  # counted; the agent watches the link
+                self.setpoint_errors += 1
+                self.last_setpoint_error = str(exc)
 
     # --- shutdown ----------------------------------------------------------------------------
 
