@@ -26,7 +26,7 @@ import numpy as np
 
 from agent.runtime.clock import Clock
 from agent.runtime.link import LANDED_NAMES, VehicleState
-from agent.runtime.threads import name_os_thread
+from agent.runtime.threads import keep_thread_state, name_os_thread
 from protocol.frames import Geodetic
 
 POSITION_RATE_HZ = 50.0  # asked of the autopilot for position-velocity NED (the control rate)
@@ -74,9 +74,10 @@ class TelemetryFeed:
 
     def on_ned(self, pn: float, pe: float, pd: float, vn: float, ve: float, vd: float) -> None:
         """A position-velocity NED sample (m, m/s), on MAVSDK's callback thread."""
-        if not self._callback_thread_named:  # MAVSDK's callback thread, for per-thread CPU
+        if not self._callback_thread_named:  # MAVSDK's callback thread (all its callbacks)
             self._callback_thread_named = True
-            name_os_thread("mavsdk-callback")
+            name_os_thread("mavsdk-callback")  # for per-thread CPU
+            keep_thread_state()  # ~54 mmap/munmap pairs a second fewer: 0.1-0.5 % of a core
         pos, vel = np.array((pn, pe, pd)), np.array((vn, ve, vd))
         now = self.clock.monotonic_s()
         with self._lock:

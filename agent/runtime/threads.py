@@ -8,6 +8,8 @@
 - `name_os_thread`: give the calling thread its Python name at the OS level too, so per-thread
   CPU (`/proc/<pid>/task/*/stat`, `top -H`, `scripts/bench-agent`) can tell ours apart from
   MAVSDK's and Zenoh's.
+- `keep_thread_state`: a library thread that calls into Python often keeps its Python thread
+  state between calls.
 - `Watchdog`: a thread that holds the vehicle when the control loop stops kicking it. It
   measures REAL time on purpose: it exists to catch the event loop itself stalling, which a
   clock driven by that loop would not see. An agent on virtual time passes its own factory
@@ -44,6 +46,17 @@ def name_os_thread(name: str | None = None) -> None:
         _libc.prctl(_PR_SET_NAME, ctypes.c_char_p(text.encode("utf-8", "replace")[:15]), 0, 0, 0)
     except (OSError, AttributeError):
         pass
+
+
+def keep_thread_state() -> None:
+    """Keep the Python thread state of the calling thread, one Python did not start, for good.
+
+    A ctypes callback on such a thread (MAVSDK's callback thread) runs between
+    `PyGILState_Ensure` and `PyGILState_Release`, which create the thread's state and destroy
+    it again on every call, frame stack included (one mmap and munmap per call). One more
+    Ensure, never released, keeps it; called from within such a callback. The state is freed
+    when the interpreter exits."""
+    ctypes.pythonapi.PyGILState_Ensure()
 
 
 class WatchdogLike(Protocol):
