@@ -13,7 +13,7 @@ and, on `close`, for PX4's default rate (interval 0) of every stream it changed,
 QGroundControl sharing the link gets what PX4 gives it. PX4's default is its link mode's
 table (streams_mode_normal), not the 50 Hz SITL's px4-rc.mavlink sets at boot. An autopilot
 that refuses or never answers just keeps streaming PX4's defaults, which the pre-parse filter
-(`_may_hold_read_messages`) skips.
+(`may_hold_read_messages`) skips.
 
 What it reads (`Seen`, per system id, stamped on the event loop's clock): HEARTBEAT (PX4's
 custom mode and the armed flag, 1 Hz), EXTENDED_SYS_STATE (landed state), LOCAL_POSITION_NED
@@ -32,7 +32,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from agent.gcsstreams import DEFAULT_US, _may_hold_read_messages, intervals, read_ids
+from agent.gcsstreams import DEFAULT_US, may_hold_read_messages, intervals, read_ids
 from protocol.errors import ConfigError, CpfError
 
 GCS_SYSTEM_ID = 254  # ours on the wire (QGroundControl is 255)
@@ -208,7 +208,7 @@ class GroundStation(asyncio.DatagramProtocol):
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
         # A datagram is whole MAVLink packets: each parsed on its own, so junk in one cannot
         # swallow the next (and nobody's address costs us state).
-        if not _may_hold_read_messages(data, self._read_ids):
+        if not may_hold_read_messages(data, self._read_ids):
             return
         parser = self.mav.MAVLink(None)
         parser.robust_parsing = True

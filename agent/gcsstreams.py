@@ -59,7 +59,7 @@ def read_ids(mav: Any) -> frozenset[int]:
     return frozenset(getattr(mav, f"MAVLINK_MSG_ID_{name}") for name in READ_MESSAGES)
 
 
-def _may_hold_read_messages(data: bytes, ids: frozenset[int]) -> bool:
+def may_hold_read_messages(data: bytes, ids: frozenset[int]) -> bool:
     """False only for a datagram that is whole, well-framed MAVLink packets none of which has
     one of `ids` (the messages the ground station reads): those are ignored unparsed. PX4's
     ground-station link streams about 200 messages a second per vehicle, and pymavlink's

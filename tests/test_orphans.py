@@ -231,7 +231,7 @@ def test_the_ground_station_counts_junk_and_reads_what_an_autopilot_says():
 def test_the_ground_station_skips_only_whole_packets_it_does_not_read():
     from pymavlink.dialects.v20 import common as mav
 
-    from agent.gcs import _may_hold_read_messages, read_ids
+    from agent.gcsstreams import may_hold_read_messages, read_ids
 
     px4 = mav.MAVLink(None, srcSystem=3, srcComponent=1)
     attitude = px4.attitude_encode(0, 0.1, 0.2, 0.3, 0, 0, 0).pack(px4)
@@ -240,13 +240,13 @@ def test_the_ground_station_skips_only_whole_packets_it_does_not_read():
                                 mav.MAV_STATE_ACTIVE).pack(px4)  # fmt: skip
     landed = px4.extended_sys_state_encode(0, 1).pack(px4)
     ids = read_ids(mav)
-    assert not _may_hold_read_messages(attitude, ids)
-    assert not _may_hold_read_messages(attitude + altitude, ids)  # PX4 packs several in one
-    assert _may_hold_read_messages(attitude + beat, ids)  # a read one after an unread one
-    assert _may_hold_read_messages(altitude + landed, ids)
-    assert _may_hold_read_messages(attitude[:-1], ids)  # cut: to the parser, which counts it
-    assert _may_hold_read_messages(attitude + b"\x00", ids)  # trailing junk
-    assert _may_hold_read_messages(bytes(range(256)), ids)
+    assert not may_hold_read_messages(attitude, ids)
+    assert not may_hold_read_messages(attitude + altitude, ids)  # PX4 packs several in one
+    assert may_hold_read_messages(attitude + beat, ids)  # a read one after an unread one
+    assert may_hold_read_messages(altitude + landed, ids)
+    assert may_hold_read_messages(attitude[:-1], ids)  # cut: to the parser, which counts it
+    assert may_hold_read_messages(attitude + b"\x00", ids)  # trailing junk
+    assert may_hold_read_messages(bytes(range(256)), ids)
 
 
 def test_a_frozen_agent_is_one_silent_while_the_others_are_heard():
