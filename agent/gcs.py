@@ -32,7 +32,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from agent.gcsstreams import DEFAULT_US, may_hold_read_messages, intervals, read_ids
+from agent.gcsstreams import DEFAULT_US, intervals, may_hold_read_messages, read_ids
 from protocol.errors import ConfigError, CpfError
 
 GCS_SYSTEM_ID = 254  # ours on the wire (QGroundControl is 255)
