@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -61,7 +62,17 @@ def _usage() -> str:
     return "\n".join(lines)
 
 
+# One BLAS thread, set before numpy loads (as the test suite runs): `cpf plan`'s optimiser took
+# 8.3-10.2 s of CPU for 4.5-5.6 s of wall time with OpenBLAS's threads spinning on two cores,
+# 4.3-5.1 s for the same wall time with one, and its last digits no longer depend on the
+# machine's core count. The agent's and the simulator's arrays are too small for threads.
+# An explicit setting in the environment wins.
+BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    for var in BLAS_THREADS:
+        os.environ.setdefault(var, "1")
     args = list(sys.argv[1:] if argv is None else argv)
     if not args:  # a usage error: usage on stderr, exit 2, as argparse does
         print(_usage(), file=sys.stderr)
