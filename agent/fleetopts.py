@@ -200,16 +200,15 @@ def start_lead_warning(mission, start_in_s: float) -> str | None:
     import numpy as np
 
     from agent.core.coordination import CoordinatorParams
-    from agent.core.maneuvers import run_up
     from agent.runtime.config import FlightTuning
+    from agent.runtime.guidance import vehicle_run_up
 
     accel = FlightTuning().run_up_accel_m_s2
     needs = {}
     for vid in mission.ids:
         p = CoordinatorParams.from_mission(mission, vid)
         staging = p.trajectory.position(0.0) + np.array(mission.vehicle(vid).initial_offset_enu_m)
-        v0 = p.trajectory.velocity(0.0) * p.gamma_dot0
-        seg = run_up(staging, v0, accel, 1.0 / mission.rate_hz)
+        seg = vehicle_run_up(p, staging, accel, 1.0 / mission.rate_hz)  # the agent's run-up
         if seg.duration_s > start_in_s:
             needs[vid] = seg.duration_s
     if not needs:

@@ -69,8 +69,6 @@ _DENIED = frozenset({
 })  # fmt: skip
 
 
-
-
 class MavsdkVehicle:
     """`VehicleLink` over MAVSDK 4.1 (ctypes), one vehicle per process."""
 
