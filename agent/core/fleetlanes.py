@@ -66,9 +66,15 @@ def propagate_fixed(params: FleetParams, b, x: np.ndarray, v: np.ndarray, t: np.
     ts = t.tolist()
     if ts and seg.slope == 0.0 and seg.t0_s <= min(ts) and max(ts) <= t_s:
         r, tau = seg.rate0, t_s - t
-        decay, c = np.exp(-b * tau), v - r
-        return x + r * tau + c * (1.0 - decay) / b, r + c * decay
+        decay = np.exp(-b * tau)
+        return _flat_step(x, r, v - r, b, tau, decay, 1.0 - decay)
     return propagate_many(pace, b, x, v, t, t_s)
+
+
+def _flat_step(x, r0, c, b, tau, decay, fade):
+    """(x1, v1) of the flat segment's form (module docstring): rate r0, c = v − r0, decay =
+    e^(−bτ), fade = 1 − decay (given: the callers have them at hand, or remembered)."""
+    return x + r0 * tau + c * fade / b, r0 + c * decay
 
 
 def _own_decay(c, tau: float) -> tuple:
@@ -98,12 +104,10 @@ def propagate_lanes(params: FleetParams, state: FleetState, lanes: Lanes | None,
         r, cf = lanes.flat
         tau, decay, fade = _own_decay(c, t_s - t0)
         r0 = r + state.u / c.b
-        cc = state.gamma_dot - r0
-        g = state.gamma + r0 * tau + cc * fade / c.b
-        gd = r0 + cc * decay
+        g, gd = _flat_step(state.gamma, r0, state.gamma_dot - r0, c.b, tau, decay, fade)
         tf = t_s - lanes.t_s
         df = np.exp(c.neg_b_fixed * tf)
-        return (g, gd, lanes.x + r * tf + cf * (c.one - df) / c.b_fixed, r + cf * df, lanes)
+        return (g, gd, *_flat_step(lanes.x, r, cf, c.b_fixed, tf, df, c.one - df), lanes)
     n = params.n
     x, v = propagate_many(pace, c.b_lanes, np.concatenate([state.gamma, lanes.x]),
                           np.concatenate([state.gamma_dot, lanes.v]),
