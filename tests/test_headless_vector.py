@@ -9,22 +9,35 @@ from headless_reference import run_fleet_per_vehicle
 
 from agent.commands.simulate import apply_overrides
 from agent.core.keepalive import DEFAULT_KEEPALIVE, KEEPALIVE_OFF, KeepaliveSchedule
-from agent.flightlog import read_flight_log
 from agent.headless import run_fleet
 from protocol.mission import load_mission
 
 PAPER = Path(__file__).parents[1] / "configs" / "missions" / "paper.toml"
 
 
+def _columns(path: Path) -> tuple[str, np.ndarray]:
+    """A complete flight log's header line and its rows as floats (numpy's C parser: a paper
+    run's log, 1000 rows of 40 columns, costs half what `read_flight_log`'s float() per cell
+    does, and this file compares 90 of them)."""
+    text = path.read_text()
+    return text.split("\n", 1)[0], np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+
+
 def assert_same_logs(mission, a: Path, b: Path) -> None:
+    """Every vehicle's flight log in `a` is the one in `b`: the same header, the same number
+    of rows (over 100), every column equal to 1e-9. Files with the same bytes are that at
+    once (a batch's runs and the same runs alone write the same bytes); others are read."""
     for i in mission.ids:
-        head_a = (a / f"flight-{i}.csv").read_text().split("\n", 1)[0]
-        head_b = (b / f"flight-{i}.csv").read_text().split("\n", 1)[0]
+        path_a, path_b = a / f"flight-{i}.csv", b / f"flight-{i}.csv"
+        if path_a.read_bytes() == path_b.read_bytes():
+            assert path_a.read_text().count("\n") - 1 > 100  # rows after the header
+            continue
+        (head_a, la), (head_b, lb) = _columns(path_a), _columns(path_b)
         assert head_a == head_b
-        la, lb = read_flight_log(a / f"flight-{i}.csv"), read_flight_log(b / f"flight-{i}.csv")
-        assert len(la) == len(lb) > 100
-        for c in la.columns:
-            np.testing.assert_allclose(la[c], lb[c], rtol=0, atol=1e-9, err_msg=f"{i} {c}")
+        assert la.shape == lb.shape and la.shape[0] > 100
+        for k, c in enumerate(head_a.split(",")):
+            np.testing.assert_allclose(la[:, k], lb[:, k], rtol=0, atol=1e-9,
+                                       err_msg=f"{i} {c}")  # fmt: skip
 
 
 @pytest.mark.parametrize(
