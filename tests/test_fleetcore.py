@@ -63,23 +63,33 @@ def random_mission(rng: np.random.Generator) -> Mission:
 
 
 def assert_within(mine, theirs, atol, what: str) -> None:
-    """np.testing.assert_allclose(mine, theirs, rtol=0, atol=atol), at a fraction of its cost:
-    it is called about 20 000 times per mission, and its own bookkeeping dominated the test."""
+    """np.testing.assert_allclose(mine, theirs, rtol=0, atol=atol), at a fraction of its cost
+    (it is called for every tick of every mission, and its own bookkeeping dominated the
+    test); `atol` may be an array broadcast against the difference (a tolerance per row)."""
     diff = np.abs(np.subtract(mine, theirs, dtype=float))
     if diff.size and not (np.isfinite(diff).all() and (diff <= atol).all()):
-        np.testing.assert_allclose(mine, theirs, rtol=0, atol=atol, err_msg=what)
+        rows = np.broadcast_to(np.asarray(atol, float), diff.shape)
+        for n, (m, t, tol) in enumerate(zip(np.atleast_1d(mine), np.atleast_1d(theirs),
+                                            np.atleast_1d(rows), strict=True)):  # fmt: skip
+            np.testing.assert_allclose(m, t, rtol=0, atol=np.max(tol), err_msg=f"{what}[{n}]")
+        np.testing.assert_allclose(mine, theirs, rtol=0, atol=np.max(rows), err_msg=what)
 
 
 def fly_both(mission: Mission, rng: np.random.Generator, ticks: int, lose: bool = False):
     """Fly the scalar coordinators and the vectorised fleet on the same positions and the same
     deliveries (random loss, random delays so samples arrive out of order, some absurd ones),
-    comparing every tick. `lose`: from random ticks on, random receivers hold random
-    in-neighbours lost (left out of the consensus)."""
+    comparing every tick, every vehicle. `lose`: from random ticks on, random receivers hold
+    random in-neighbours lost (left out of the consensus). The comparisons of a tick are made
+    over all vehicles at once (arrays of the scalar results), each the same as per vehicle."""
     ids = mission.ids
     fp = FleetParams.from_mission(mission)
     coords = [VehicleCoordinator(mission, i) for i in ids]
     state = fleet_start(fp, 0.0)
     edge_of = {(ids[r], ids[s]): e for e, (r, s) in enumerate(zip(fp.recv, fp.send, strict=True))}
+    recv = fp.recv.tolist()
+    sender_id = [ids[s] for s in fp.send.tolist()]
+    edges_of = [fp.edges_of_receiver(n).tolist() for n in range(len(ids))]
+    edge_order = np.array([e for edges in edges_of for e in edges], dtype=int)  # by receiver
     pending: list[tuple[int, int, Sample]] = []  # (deliver tick, edge, sample)
 
     def publish(sample: Sample, k: int) -> None:
@@ -115,31 +125,33 @@ def fly_both(mission: Mission, rng: np.random.Generator, ticks: int, lose: bool 
         state, tick = fleet_step(fp, state, t, pos, rx, lost if lose else None)
         deriv = (fp.trajectories.velocity(state.gamma), fp.trajectories.acceleration(state.gamma))
         scale = 1.0 + sum(np.abs(d).max(axis=1) for d in deriv)
-        for n, c in enumerate(coords):
-            inbox = [s for _, e, s in now if fp.recv[e] == n]
-            ref = c.step(t, pos[n], inbox, {ids[fp.send[e]] for e in fp.edges_of_receiver(n)
-                                             if lost[e]})  # fmt: skip
-            for name in ("gamma", "gamma_dot", "gamma_ddot", "alpha", "self_error", "e_pf_m"):
-                assert abs(getattr(tick, name)[n] - getattr(ref, name)) <= 1e-12, name
-            assert tick.gamma_dot_d == ref.gamma_dot_d and tick.h == ref.h
-            assert bool(tick.arrived[n]) == ref.arrived
-            assert bool(tick.fire[n]) == (ref.event is not None)
-            assert tick.ignored_stale[n] == ref.ignored_stale
-            assert tick.ignored_malformed[n] == ref.ignored_malformed
-            sp = ref.setpoint
-            # The chain rule multiplies γ's terms by the path's derivatives (tens of m/s here).
-            for what, mine, theirs in (
-                ("sp_pos_enu_m", tick.sp_pos_enu_m, sp.pos_enu_m),
-                ("sp_vel_enu_m_s", tick.sp_vel_enu_m_s, sp.vel_enu_m_s),
-                ("sp_acc_enu_m_s2", tick.sp_acc_enu_m_s2, sp.acc_enu_m_s2),
-            ):
-                assert_within(mine[n], theirs, 1e-12 * scale[n], what)
-            assert_within(tick.e_pf_enu_m[n], ref.e_pf_enu_m, 1e-12, "e_pf_enu_m")
-            est = [tick.gamma_hat[e] for e in fp.edges_of_receiver(n)]
-            assert len(est) == len(ref.neighbours)
-            assert_within(est, [x.gamma_hat for x in ref.neighbours], 1e-12, "gamma_hat")
-            assert [bool(lost[e]) for e in fp.edges_of_receiver(n)] == [
-                x.lost for x in ref.neighbours]
+        inboxes: list[list[Sample]] = [[] for _ in ids]
+        for _, e, s in now:
+            inboxes[recv[e]].append(s)
+        held_lost = lost.tolist()
+        refs = [c.step(t, pos[n], inboxes[n], {sender_id[e] for e in edges_of[n] if held_lost[e]})
+                for n, c in enumerate(coords)]  # fmt: skip
+        for name in ("gamma", "gamma_dot", "gamma_ddot", "alpha", "self_error", "e_pf_m"):
+            theirs = np.array([getattr(ref, name) for ref in refs], dtype=float)
+            assert (np.abs(getattr(tick, name) - theirs) <= 1e-12).all(), name
+        assert all(tick.gamma_dot_d == ref.gamma_dot_d and tick.h == ref.h for ref in refs)
+        assert [bool(x) for x in tick.arrived] == [ref.arrived for ref in refs]
+        assert [bool(x) for x in tick.fire] == [ref.event is not None for ref in refs]
+        assert list(tick.ignored_stale) == [ref.ignored_stale for ref in refs]
+        assert list(tick.ignored_malformed) == [ref.ignored_malformed for ref in refs]
+        # The chain rule multiplies γ's terms by the path's derivatives (tens of m/s here).
+        for what, mine, theirs in (
+            ("sp_pos_enu_m", tick.sp_pos_enu_m, [ref.setpoint.pos_enu_m for ref in refs]),
+            ("sp_vel_enu_m_s", tick.sp_vel_enu_m_s, [ref.setpoint.vel_enu_m_s for ref in refs]),
+            ("sp_acc_enu_m_s2", tick.sp_acc_enu_m_s2, [ref.setpoint.acc_enu_m_s2 for ref in refs]),
+        ):
+            assert_within(mine, theirs, 1e-12 * scale[:, None], what)
+        assert_within(tick.e_pf_enu_m, [ref.e_pf_enu_m for ref in refs], 1e-12, "e_pf_enu_m")
+        assert [len(ref.neighbours) for ref in refs] == [len(edges) for edges in edges_of]
+        assert_within(tick.gamma_hat[edge_order],
+                      [x.gamma_hat for ref in refs for x in ref.neighbours], 1e-12, "gamma_hat")
+        assert lost[edge_order].tolist() == [x.lost for ref in refs for x in ref.neighbours]
+        for ref in refs:
             if ref.event is not None:
                 fired += 1
                 publish(ref.event, k)
