@@ -103,6 +103,7 @@ LONGEST_FIRST = (
     "tests/test_sim_mavsdk_examples.py::test_mission_upload_download_fly_and_return",  # 11 s
     "tests/test_sim_px4_link.py::test_heartbeat_is_strictly_1_hz",  # 11 s
     "tests/test_inprocess.py::test_paper_mission_in_process",  # 10 s
+    "tests/test_figures.py",  # its drawing tests share one matplotlib import: one unit, 10 s
     "tests/test_fuzz_files.py::test_cpf_check_on_mutated_missions",  # 10 s
     "tests/test_rejoin.py::test_a_restart_too_far_from_its_path",  # 10 s
     "tests/test_headless_vector.py::test_a_batch_of_fleets_flies_each_exactly_as_alone",  # 9 s

@@ -23,6 +23,17 @@ FIVE = ROOT / "tests" / "missions" / "five.toml"
 NAMES = ("trajectories", "coordination_error", "gamma_dot", "path_following_error", "events")
 
 
+@pytest.fixture(scope="module")
+def drawing_imported() -> None:
+    """matplotlib imported here once (what the figure worker imports first): the worker that
+    `simulate` forks then inherits it instead of importing it again in every test (0.9 s of
+    CPU each). That the command itself never imports it is tested in a process of its own
+    (test_matplotlib_is_imported_only_by_the_figure_worker)."""
+    from agent.figures import prepare
+
+    prepare()
+
+
 def png_size(path: Path) -> tuple[int, int]:
     head = path.read_bytes()[:24]
     assert head[:8] == b"\x89PNG\r\n\x1a\n", path
@@ -45,6 +56,7 @@ def test_decimated_keeps_every_columns_extremes_in_order():
     assert decimated(short_t, short_y, columns=100)[0] is short_t
 
 
+@pytest.mark.usefixtures("drawing_imported")
 def test_simulate_returns_with_its_five_figures_drawn_and_no_worker_left(tmp_path):
     summary = simulate(load_mission(FIVE), tmp_path)
     assert summary["figures"] == [f"{n}.png" for n in NAMES]
@@ -76,6 +88,7 @@ def test_matplotlib_is_imported_only_by_the_figure_worker(tmp_path, figures):
     assert ("cpf report" in done.stdout) != figures  # says how to draw them later
 
 
+@pytest.mark.usefixtures("drawing_imported")
 def test_a_figure_worker_that_dies_is_named_with_its_exit_code(tmp_path, monkeypatch):
     """A worker killed while drawing (out of memory, a signal) fails the command with how it
     ended, and leaves no process behind."""
@@ -89,6 +102,7 @@ def test_a_figure_worker_that_dies_is_named_with_its_exit_code(tmp_path, monkeyp
     assert multiprocessing.active_children() == []
 
 
+@pytest.mark.usefixtures("drawing_imported")
 def test_a_drawing_error_of_any_kind_is_the_commands_message(tmp_path, monkeypatch):
     import agent.figures
 
@@ -101,6 +115,7 @@ def test_a_drawing_error_of_any_kind_is_the_commands_message(tmp_path, monkeypat
     assert multiprocessing.active_children() == []
 
 
+@pytest.mark.usefixtures("drawing_imported")
 def test_a_run_that_fails_draws_no_figures_and_leaves_no_worker(tmp_path, monkeypatch):
     """The logs cannot be written: the error is the command's, at once, with no figures of
     the failed run drawn behind it."""
@@ -117,6 +132,7 @@ def test_a_run_that_fails_draws_no_figures_and_leaves_no_worker(tmp_path, monkey
 
 
 @pytest.mark.parametrize("n", [1, 16])
+@pytest.mark.usefixtures("drawing_imported")
 def test_one_vehicle_and_many_get_their_figures_without_a_warning(tmp_path, n):
     """One vehicle has no pair to label and 16 have 120 pairs, a legend that would cover the
     plot: both draw the five figures (warnings are errors here, in the worker too)."""
