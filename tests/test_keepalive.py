@@ -196,16 +196,22 @@ def test_keepalive_option_parses_and_refuses_nonsense():
 
 @pytest.fixture(scope="module")
 def paper_runs():
-    """The paper mission without loss and at 60 % loss (seeds 1-5), keepalives on and off."""
+    """The paper mission without loss and at 60 % loss (seeds 1-5), keepalives on and off, and
+    without loss on the sparse schedule alone: one vectorised batch of 13 runs (a batch flies
+    each run as it flies alone, tests/test_headless_vector.py; one batch costs 0.6 s of CPU,
+    the three it was 1.0 s)."""
     m = load_mission(PAPER)
     buses = [(0.0, 0.0, 0)] + [(0.6, 0.0, s) for s in range(1, 6)]
-    on = simulate_batch_in_memory([m] * 6, buses, [DEFAULT_KEEPALIVE] * 6)
-    off = simulate_batch_in_memory([m] * 6, buses, [KEEPALIVE_OFF] * 6)
-    return on, off
+    runs = simulate_batch_in_memory(
+        [m] * 13,
+        buses * 2 + [(0.0, 0.0, 0)],
+        [DEFAULT_KEEPALIVE] * 6 + [KEEPALIVE_OFF] * 6 + [KeepaliveSchedule.fixed(2.0, 8.0)],
+    )
+    return runs[:6], runs[6:12], runs[12]
 
 
 def test_without_loss_events_and_keepalives_stay_within_2_percent_of_a_broadcast(paper_runs):
-    on, off = paper_runs
+    on, off, sparse = paper_runs
     s = on[0]
     assert s["keepalives_sent"] == sum(s["keepalives"]) > 0
     assert s["messages_total"] == s["messages_sent"] + s["keepalives_sent"]
@@ -214,14 +220,11 @@ def test_without_loss_events_and_keepalives_stay_within_2_percent_of_a_broadcast
     assert (s["events"], s["messages_sent"]) == (off[0]["events"], off[0]["messages_sent"])
     assert off[0]["keepalives_sent"] == 0 and off[0]["keepalive"] is None
     # No loss, no loss seen: only the sparse schedule's repeats.
-    sparse = simulate_batch_in_memory(
-        [load_mission(PAPER)], [(0.0, 0.0, 0)], [KeepaliveSchedule.fixed(2.0, 8.0)]
-    )[0]
     assert sparse["keepalives"] == s["keepalives"]
 
 
 def test_at_60_percent_loss_keepalives_keep_the_fleet_coordinated(paper_runs):
-    on, off = paper_runs
+    on, off, _ = paper_runs
     for s_on in on[1:]:
         assert s_on["coordination_error_at_arrival_s"] <= 0.05, s_on["seed"]
         assert s_on["arrival_spread_s"] <= 0.05
