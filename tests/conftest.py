@@ -27,6 +27,18 @@ settings.register_profile("cpf", derandomize=True, deadline=None, database=None)
 settings.load_profile("cpf")
 
 
+@pytest.hookimpl(trylast=True)  # after hypothesis's own: its initialization is then over
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Outside the xdist workers (in scripts/test: its collection run beside ruff and mypy),
+    have hypothesis tabulate which characters its text strategies may draw: it caches that
+    table in .hypothesis/ (absent from a fresh clone), 1.9 s of CPU to build, 0.02 s to read,
+    so the workers that fuzz with text (test_fuzz_files, test_mission) read it, not build it."""
+    if not hasattr(session.config, "workerinput"):
+        from hypothesis import strategies as st
+
+        st.text().validate()
+
+
 def line_mission(
     n: int = 3,
     *,
