@@ -182,15 +182,24 @@ def test_a_stream_turned_off_stops_and_interval_0_restores_px4s_default(rig):
 
 def test_interval_0_on_the_gcs_link_restores_px4s_normal_mode_rate_not_sitls_50_hz(rig):
     # PX4: interval 0 → configure_streams_to_default(name), the link mode's table
-    # (streams_mode_normal), not the `mavlink stream -r 50` px4-rc.mavlink ran at boot
-    for name, normal_hz in (("ATTITUDE", 15), ("LOCAL_POSITION_NED", 1),
-                            ("GLOBAL_POSITION_INT", 5), ("ATTITUDE_QUATERNION", 10)):  # fmt: skip
-        msg_id = getattr(mav, f"MAVLINK_MSG_ID_{name}")
-        assert rig.counts("gcs", 2.0)[name] == pytest.approx(100, abs=1)  # 50 Hz from boot
-        assert rig.command("gcs", mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, -1) == 0
-        assert rig.counts("gcs", 2.0)[name] == 0
-        assert rig.command("gcs", mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 0) == 0
-        assert rig.counts("gcs", 10.0)[name] == pytest.approx(10 * normal_hz, abs=1), name
+    # (streams_mode_normal), not the `mavlink stream -r 50` px4-rc.mavlink ran at boot. The
+    # four streams are turned off and restored side by side (each by its own command), so
+    # one window of each length counts all four.
+    normal_hz = {"ATTITUDE": 15, "LOCAL_POSITION_NED": 1, "GLOBAL_POSITION_INT": 5,
+                 "ATTITUDE_QUATERNION": 10}  # fmt: skip
+    ids = {name: getattr(mav, f"MAVLINK_MSG_ID_{name}") for name in normal_hz}
+    got = rig.counts("gcs", 2.0)
+    for name in normal_hz:
+        assert got[name] == pytest.approx(100, abs=1), name  # 50 Hz from boot
+    for name, msg_id in ids.items():
+        assert rig.command("gcs", mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, -1) == 0, name
+    got = rig.counts("gcs", 2.0)
+    assert {name: got[name] for name in normal_hz} == dict.fromkeys(normal_hz, 0)
+    for name, msg_id in ids.items():
+        assert rig.command("gcs", mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 0) == 0, name
+    got = rig.counts("gcs", 10.0)
+    for name, hz in normal_hz.items():
+        assert got[name] == pytest.approx(10 * hz, abs=1), name
 
 
 def test_heartbeat_and_messages_without_a_stream_refuse_a_new_interval(rig):
