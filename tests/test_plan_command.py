@@ -76,9 +76,12 @@ def test_plan_writes_a_mission_whose_trajectories_keep_apart(tmp_path):
 
 
 def test_unreachable_separation_is_refused_and_nothing_is_written(tmp_path, cpf_here):
-    # 40 m apart at most on a 40 m long swap in 12 s at 8 m/s: 35 m cannot be kept.
+    # 40 m apart at most on a 40 m long swap in 12 s at 8 m/s: 35 m cannot be kept. Degree 4
+    # (plan.degree) gives up on it five times sooner than the default 7, with the same
+    # refusal word for word (20.00 m between vehicles 1 and 2 at t = 0.00 s).
+    spec = SPEC.format(sep=35.0).replace("seed = 2", "seed = 2\ndegree = 4")
     out = tmp_path / "swap.toml"
-    proc = cpf_here("plan", str(write(tmp_path, SPEC.format(sep=35.0))), "--out", str(out))
+    proc = cpf_here("plan", str(write(tmp_path, spec)), "--out", str(out))
     assert proc.returncode == 2
     assert "violates the separation" in proc.stderr
     assert "Traceback" not in proc.stderr
@@ -169,9 +172,10 @@ def test_negative_seed_is_a_one_line_error(tmp_path, command, cpf_here):
 
 def test_plan_the_envelope_cannot_hold_is_refused_naming_vehicle_and_figure(tmp_path, cpf_here):
     # 20 m across and 40 m forward in 12 s: 3.7 m/s at the least; an envelope of 3 m/s cannot.
-    # Degree 4 (plan.degree) gives up on it four times sooner than the default 7, with the
-    # same refusal.
-    spec = SPEC.format(sep=6.0).replace("seed = 2", "seed = 2\ndegree = 4")
+    # Degree 3 (plan.degree) gives up on it eight times sooner than the default 7 (degree 4:
+    # four times), with the same refusal (vehicle 1 over envelope.max_speed_h_m_s, at 4.26
+    # m/s instead of 4.36).
+    spec = SPEC.format(sep=6.0).replace("seed = 2", "seed = 2\ndegree = 3")
     spec += "\n[envelope]\nmax_speed_h_m_s = 3.0\n"
     out = tmp_path / "swap.toml"
     proc = cpf_here("plan", str(write(tmp_path, spec)), "--out", str(out))

@@ -55,9 +55,10 @@ def test_start_at_rest_means_zero_initial_velocity():
 def test_infeasible_speed_limit_is_reported_not_hidden():
     # Two vehicles of the crossing (they still have to keep apart): 72 m in 15 s needs at least
     # 4.8 m/s on average, so a 2 m/s limit cannot be met. (All four take SLSQP ten times longer
-    # to give up, for the same answer.)
+    # to give up, for the same answer; degree 4 curves, a third of the default 7's time, too:
+    # not converged, 5.6 m/s at the fastest instead of 5.7.)
     two = crossing_request().starts_enu_m[:2], crossing_request().ends_enu_m[:2]
-    req = crossing_request(starts_enu_m=two[0], ends_enu_m=two[1], max_speed_m_s=2.0)
+    req = crossing_request(starts_enu_m=two[0], ends_enu_m=two[1], max_speed_m_s=2.0, degree=4)
     result = plan(req)
     assert not result.converged or result.max_speed_m_s > req.max_speed_m_s * 1.01
 
