@@ -20,6 +20,10 @@ from protocol.mission import load_mission
 
 KILL_AFTER_S = 2.0  # into the coordinated flight (t_f = 10 s)
 RESTART_AFTER_S = 1.5  # after the kill: Hold from +1 s (COM_OF_LOSS_T), Land at +6 s
+# START as soon as the run-ups allow (agent.fleet.start_lead_warning: none for the trio, 1.9 s
+# for the paper mission), not the operator's default 3 s: the faults come after the start.
+TRIO_START = Options(start_in_s=1.0)
+PAPER_START = Options(start_in_s=2.0)
 
 
 PAPER = Path(__file__).resolve().parents[1] / "configs" / "missions" / "paper.toml"
@@ -60,7 +64,8 @@ def fly_kill_restart(tmp_path, path: Path, vid: int, configure=None):
 
     loop = VirtualTimeLoop()
     with asyncio.Runner(loop_factory=lambda: loop) as runner:
-        fleet = InProcessFleet(mission, path, tmp_path, loop, Options())
+        fleet = InProcessFleet(mission, path, tmp_path, loop,
+                               PAPER_START if path == PAPER else TRIO_START)
         result = runner.run(fleet.run(fault(fleet)))
     return mission, fleet, result, seen
 
@@ -114,7 +119,7 @@ def test_a_restart_on_the_ground_mid_mission_says_so_and_does_not_take_off(tmp_p
 
     loop = VirtualTimeLoop()
     with asyncio.Runner(loop_factory=lambda: loop) as runner:
-        fleet = InProcessFleet(mission, TRIO, tmp_path, loop, Options())
+        fleet = InProcessFleet(mission, TRIO, tmp_path, loop, TRIO_START)
         result = runner.run(fleet.run(fault(fleet)))
     assert Phase.DONE not in seen["others"].values()  # the restart came while they flew
     (refused,) = events(tmp_path, 2, "rejoin")
@@ -144,7 +149,7 @@ def test_a_restart_in_the_air_after_the_mission_is_over_refuses_to_rejoin_and_la
 
     loop = VirtualTimeLoop()
     with asyncio.Runner(loop_factory=lambda: loop) as runner:
-        fleet = InProcessFleet(mission, TRIO, tmp_path, loop, Options())
+        fleet = InProcessFleet(mission, TRIO, tmp_path, loop, TRIO_START)
         result = runner.run(fleet.run(fault(fleet)))
     (refused,) = events(tmp_path, 2, "rejoin")
     assert refused["mode"] == "HOLD" and refused["landed"] == "in_air"
