@@ -27,6 +27,18 @@ settings.register_profile("cpf", derandomize=True, deadline=None, database=None)
 settings.load_profile("cpf")
 
 
+@pytest.hookimpl(trylast=True)  # after hypothesis's own: its initialization is then over
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Outside the xdist workers (in scripts/test: its collection run beside ruff and mypy),
+    have hypothesis tabulate which characters its text strategies may draw: it caches that
+    table in .hypothesis/ (absent from a fresh clone), 1.9 s of CPU to build, 0.02 s to read,
+    so the workers that fuzz with text (test_fuzz_files, test_mission) read it, not build it."""
+    if not hasattr(session.config, "workerinput"):
+        from hypothesis import strategies as st
+
+        st.text().validate()
+
+
 def line_mission(
     n: int = 3,
     *,
@@ -103,6 +115,7 @@ LONGEST_FIRST = (
     "tests/test_sim_mavsdk_examples.py::test_mission_upload_download_fly_and_return",  # 11 s
     "tests/test_sim_px4_link.py::test_heartbeat_is_strictly_1_hz",  # 11 s
     "tests/test_inprocess.py::test_paper_mission_in_process",  # 10 s
+    "tests/test_figures.py",  # its drawing tests share one matplotlib import: one unit, 10 s
     "tests/test_fuzz_files.py::test_cpf_check_on_mutated_missions",  # 10 s
     "tests/test_rejoin.py::test_a_restart_too_far_from_its_path",  # 10 s
     "tests/test_headless_vector.py::test_a_batch_of_fleets_flies_each_exactly_as_alone",  # 9 s
