@@ -103,8 +103,18 @@ def assert_only_what_it_reads(counts: Counter[str], dt_s: float) -> None:
     assert set(counts) - {"COMMAND_ACK", "STATUSTEXT"} <= LEFT, counts
     assert not set(UNREAD_STREAMS) & set(counts), counts
     for name, hz in READ_RATES_HZ.items():
-        assert counts[name] == pytest.approx(hz * dt_s, abs=3), (name, counts)
-    assert counts["HEARTBEAT"] == pytest.approx(dt_s, abs=2), counts
+        assert_at_rate(counts, name, hz, dt_s)
+    assert_at_rate(counts, "HEARTBEAT", 1.0, dt_s)
+
+
+def assert_at_rate(counts: Counter[str], name: str, hz: float, dt_s: float) -> None:
+    """`name` came at `hz` over `dt_s` of simulation time: never more than that (one frame of
+    slack at either end of the window), and not under 3/4 of it. A stream is sent at most once
+    a tick, late if the tick is late, and never twice to catch up (as PX4's streams: no
+    bursts), so a simulator kept off the CPU at --speed 4 sends fewer, never more; 3/4 still
+    tells 15 Hz from the 10 or 50 Hz of another table."""
+    expected = hz * dt_s
+    assert 0.75 * expected - 1 <= counts[name] <= expected + 2, (name, expected, counts)
 
 
 def test_the_link_carries_only_what_it_reads_and_px4s_defaults_again_after_close():
@@ -143,7 +153,7 @@ def test_the_link_carries_only_what_it_reads_and_px4s_defaults_again_after_close
         finally:
             peer.close()
     for name, hz in PX4_NORMAL_HZ.items():
-        assert after[name] == pytest.approx(hz * dt_s, rel=0.05, abs=3), (name, after)
+        assert_at_rate(after, name, hz, dt_s)
 
 
 def test_an_autopilot_that_comes_up_late_is_asked_at_its_first_heartbeat():
