@@ -8,13 +8,17 @@ played by this script: each publishes authenticated state messages (γ on the de
 γ̇ = γ̇_d) at `--neighbour-rate-hz` (default 5 Hz each, twice the paper's event budget of 5 % of
 50 Hz) from START to arrival, so the agent's receive path (Zenoh callback, tag check, estimator
 updates) is part of what is measured. Sends START and samples the agent's CPU time from /proc at
-the start epoch and at arrival.
+the start epoch and at arrival: the headline figure covers coordinating only (START epoch to
+ARRIVED, the run-up before the epoch excluded). It also prints the whole flight (CONNECT to the
+process's exit) and each phase, split by thread: the event loop, MAVSDK's native threads (its
+threads keep the name "python"), MAVSDK's callback thread, and the rest (Zenoh, ours).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import os
 import sys
 import tempfile
@@ -69,6 +73,70 @@ def events(path: Path) -> list[dict]:
     return read_events(path) if path.exists() else []
 
 
+class Phases:
+    """The agent's transitions as its event log says them, each with the agent's CPU time per
+    thread and the wall time when this bench saw it (polled every `POLL_S`: a phase's figures
+    are off by at most that much at each end)."""
+
+    POLL_S = 0.05
+
+    def __init__(self, path: Path, pid: int) -> None:
+        self.path, self.pid = path, pid
+        self.seen: list[tuple[str, dict, float]] = []  # (phase entered, threads, monotonic s)
+        self._offset = 0
+        self._partial = ""
+        self.known: dict[int, tuple[str, float]] = {}  # every thread's last sample, dead too
+
+    def threads(self) -> dict[int, tuple[str, float]]:
+        """`thread_cpu_s` merged into every earlier sample: a thread that ended (MAVSDK's,
+        destroyed before exit) keeps its last figure."""
+        if Path(f"/proc/{self.pid}").exists():
+            self.known.update(thread_cpu_s(self.pid))
+        return dict(self.known)
+
+    def poll(self) -> None:
+        if not self.path.exists():
+            return
+        with self.path.open(encoding="utf-8") as f:
+            f.seek(self._offset)
+            text = f.read()
+            self._offset = f.tell()
+        lines = (self._partial + text).split("\n")
+        self._partial = lines.pop()
+        stamp = None
+        for line in lines:
+            record = json.loads(line)
+            if record["event"] == "transition":
+                if stamp is None:
+                    stamp = (self.threads(), time.monotonic())
+                self.seen.append((record["to"], *stamp))
+
+    def entered(self) -> list[str]:
+        self.poll()
+        return [name for name, _, _ in self.seen]
+
+    async def follow(self) -> None:
+        """Poll; sample the threads every 5th poll too (1.7 ms of this bench's CPU each)."""
+        polls = 0
+        while True:
+            self.poll()
+            polls += 1
+            if polls % 5 == 0:
+                self.threads()
+            await asyncio.sleep(self.POLL_S)
+
+    def split(self, end: dict, end_s: float) -> list[tuple[str, float, dict[str, float]]]:
+        """(phase, wall s, CPU s per thread group) of each phase in order; the last ends at
+        (`end` threads, `end_s`). The same phase entered twice is summed."""
+        out: dict[str, tuple[float, dict[str, float]]] = {}
+        marks = [*self.seen, ("", end, end_s)]
+        for (name, th0, t0), (_, th1, t1) in zip(marks, marks[1:], strict=False):
+            wall, acc = out.get(name, (0.0, {}))
+            for label, cpu in thread_split(self.pid, th0, th1).items():
+                acc[label] = acc.get(label, 0.0) + cpu
+            out[name] = (wall + t1 - t0, acc)
+        return [(name, wall, acc) for name, (wall, acc) in out.items()]
+
 
 async def neighbours(bus, mission, senders: dict[int, Sender], epoch: float, rate_hz: float):
     """In-neighbours on the desired pace: authenticated state messages at `rate_hz` each, on
@@ -104,6 +172,7 @@ async def bench(
     in_ids = mission.in_neighbours(vid)
     bus = None
     feeder = None
+    follower = None
     try:
         _, router = await start_router(procs)
         _, base = await start_sim(procs, mission, out / "fleet.toml", free_udp_block(1), 0, (vid,))
@@ -111,7 +180,9 @@ async def bench(
         cpf = CPF if profile is None else [CPF[0], "-m", "cProfile", "-o", str(profile), *CPF[1:]]
         agent = procs.start("agent", [*cpf, "agent", "--config", str(out / "agent.toml")])
         log = out / f"events-{vid}.jsonl"
-        transitions = lambda: [e["to"] for e in events(log) if e["event"] == "transition"]  # noqa: E731
+        phases = Phases(log, agent.proc.pid)
+        transitions = phases.entered
+        follower = asyncio.create_task(phases.follow())
         deadline = time.monotonic() + 180
         while "READY" not in transitions():
             if agent.proc.poll() is not None or time.monotonic() > deadline:
@@ -144,15 +215,19 @@ async def bench(
             feeder.cancel()
             fed = await feeder
             feeder = None
-        lifetime_cpu = cpu1
+        lifetime_cpu, lifetime_end = cpu1, time.monotonic()
         while agent.proc.poll() is None:
             try:
-                lifetime_cpu = cpu_s(agent.proc.pid)
+                lifetime_cpu, lifetime_end = cpu_s(agent.proc.pid), time.monotonic()
             except (FileNotFoundError, ProcessLookupError):
                 break
-            await asyncio.sleep(0.2)
+            await asyncio.sleep(0.05)
+        follower.cancel()
+        phases.poll()
         finished = [e for e in events(log) if e["event"] == "agent_finished"]
     finally:
+        if follower is not None:
+            follower.cancel()
         if feeder is not None:
             feeder.cancel()
         if bus is not None:
@@ -173,6 +248,9 @@ async def bench(
         "finished": finished[-1],
         "threads_cpu_s": thread_split(agent.proc.pid, threads0, threads1),
         "load": (load0, load1),
+        "phases": phases.split(dict(phases.known), lifetime_end),
+        "startup_cpu_s": sum(cpu for _, cpu in phases.seen[0][1].values()),  # before CONNECT
+        "lifetime_wall_s": lifetime_end - phases.seen[0][2],
     }
 
 
@@ -234,10 +312,25 @@ def main() -> int:
     )
     print(f"  load average (1 min) at start / arrival: {r['load'][0]:.2f} / {r['load'][1]:.2f}")
     print(f"late ticks: {r['late_ticks']} of {r['ticks']} ({late_pct:.2f} %; target < 1 %)")
+    flight_cpu = r["lifetime_cpu_s"] - r["startup_cpu_s"]
     print(
-        f"whole agent process (start-up, staging, landing included): "
-        f"{r['lifetime_cpu_s']:.2f} s CPU"
+        f"whole agent process: {r['lifetime_cpu_s']:.2f} s CPU; start-up before CONNECT "
+        f"{r['startup_cpu_s']:.2f} s, then the whole flight (CONNECT to exit) {flight_cpu:.2f} s "
+        f"over {r['lifetime_wall_s']:.1f} s: {100.0 * flight_cpu / r['lifetime_wall_s']:.2f} %"
     )
+    print(
+        "  by phase (wall s, % of a core; the main thread, MAVSDK's native threads and its "
+        "callback thread, the rest):"
+    )
+    for name, wall, cpu in r["phases"]:
+        pct = {k: 100.0 * v / max(wall, 1e-9) for k, v in cpu.items()}
+        main_pct = pct.pop("main (event loop)", 0.0)
+        native, callback = pct.pop("python", 0.0), pct.pop("mavsdk-callback", 0.0)
+        other = sum(pct.values())
+        print(
+            f"    {name:<12} {wall:5.1f} s {main_pct + native + callback + other:5.1f} % = main "
+            f"{main_pct:.1f} + MAVSDK {native:.1f} + callback {callback:.1f} + other {other:.1f}"
+        )
     return 0 if cpu_pct < 5.0 and late_pct < 1.0 else 1
 
 
