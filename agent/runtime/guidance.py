@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from functools import cached_property
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
@@ -141,35 +142,41 @@ def hover(pos_ned_m: np.ndarray) -> SetpointNed:
     return SetpointNed(np.asarray(pos_ned_m, dtype=float), zero, zero)
 
 
-class Leg(NamedTuple):
+@dataclasses.dataclass(frozen=True)
+class Leg:
     """A straight leg flown by a carrot (local NED): at constant speed from the start, or,
     with `accel_m_s2` > 0, a trapezoidal speed profile from rest to rest (accelerating and
     braking at `accel_m_s2`, cruising at `speed_m_s`), whose position, velocity and
-    acceleration agree, so the autopilot follows it without the lag a jumping carrot leaves."""
+    acceleration agree, so the autopilot follows it without the lag a jumping carrot leaves.
+    Its derived values are computed once (the carrot asks for them several times a tick;
+    their norms were ~60 % of a staging tick's guidance); `_replace` gives a new leg."""
 
     start_ned_m: np.ndarray
     target_ned_m: np.ndarray
     speed_m_s: float
     accel_m_s2: float = 0.0
 
-    @property
+    def _replace(self, **changes: Any) -> Leg:
+        return dataclasses.replace(self, **changes)
+
+    @cached_property
     def distance_m(self) -> float:
         return float(np.linalg.norm(self.target_ned_m - self.start_ned_m))
 
-    @property
+    @cached_property
     def unit(self) -> np.ndarray:
         dist = self.distance_m
         leg = self.target_ned_m - self.start_ned_m
         return leg / dist if dist > 1e-6 else np.zeros(3)
 
-    @property
+    @cached_property
     def peak_speed_m_s(self) -> float:
         """The speed the carrot reaches (below `speed_m_s` on a short profiled leg)."""
         if self.accel_m_s2 <= 0:
             return self.speed_m_s
         return min(self.speed_m_s, math.sqrt(self.accel_m_s2 * self.distance_m))
 
-    @property
+    @cached_property
     def duration_s(self) -> float:
         if self.accel_m_s2 <= 0:
             return self.distance_m / self.speed_m_s
