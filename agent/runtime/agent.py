@@ -198,8 +198,8 @@ class Agent:
 
     async def run(self) -> int:
         """Fly the whole lifecycle; returns the process exit code (0 = landed as planned)."""
-        self.inbox.subscribe(self.bus)
-        self.liveness.subscribe(self.bus)
+        self.inbox.subscribe(self.bus, also=self.liveness)  # one subscription per key
+        self.liveness.subscribe(self.bus, records=False)
         self.events.write(
             "agent_started", mission=self.mission.name, mission_id=keys.mission_segment(self.mid),
             neighbours=list(self.neighbours), url=self.cfg.mavsdk_url, auto_start=self.auto_start,

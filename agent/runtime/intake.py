@@ -19,7 +19,8 @@ next to the receivers' own.
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Callable
+from typing import Any, Protocol
 
 from agent.core.coordination import Sample
 from agent.runtime.admit import Admission
@@ -31,6 +32,23 @@ from protocol.lifecycle import Phase
 from protocol.wire import COMMAND_KINDS, STATE_KINDS, Kind, Message, Receiver
 
 STATUS_KINDS = frozenset({Kind.STATUS, Kind.READY})
+Callback = Callable[[str, bytes], None]
+
+
+class Listener(Protocol):
+    """Another reader of the intake's state and status samples (`subscribe(also=...)`)."""
+
+    def on_state(self, key: str, payload: bytes) -> None: ...
+
+    def on_status(self, key: str, payload: bytes) -> None: ...
+
+
+def _both(first: Callback, second: Callback) -> Callback:
+    def both(key: str, payload: bytes) -> None:
+        first(key, payload)
+        second(key, payload)
+
+    return both
 
 
 class Inbox:
@@ -61,18 +79,25 @@ class Inbox:
         self.abort_request: str | None = None
         self._misfiled_seen: set[tuple[str, Kind]] = set()
 
-    def subscribe(self, bus: Bus) -> None:
-        """Exact keys only (module docstring), each channel behind its admission."""
+    def subscribe(self, bus: Bus, also: Listener | None = None) -> None:
+        """Exact keys only (module docstring), each channel behind its admission. `also`
+        (the agent's `liveness.Liveness`) gets every state and status sample after the
+        intake, from the same subscription: one Zenoh callback and one wake-up of the loop
+        per sample instead of two, which is what two subscriptions to a key cost."""
         loop = getattr(bus, "loop", None)
         for channel in ("state", "status", "cmd"):
             self.admissions[channel] = Admission(
                 self.mid, self.key, report=self._report, loop=loop, channel=channel
             )
+        on_state: Callback = self.on_state
+        on_status: Callback = self.on_status
+        if also is not None:
+            on_state, on_status = _both(on_state, also.on_state), _both(on_status, also.on_status)
         for j in self.neighbours:
-            bus.subscribe(keys.state(self.mid, j), self.on_state, self.admissions["state"])
+            bus.subscribe(keys.state(self.mid, j), on_state, self.admissions["state"])
         for j in self.start.ids:
             if j != self.vid:
-                bus.subscribe(keys.status(self.mid, j), self.on_status, self.admissions["status"])
+                bus.subscribe(keys.status(self.mid, j), on_status, self.admissions["status"])
         bus.subscribe(keys.cmd(self.mid), self.on_cmd, self.admissions["cmd"])
 
     def _report(self, event: str, fields: dict) -> None:

@@ -76,10 +76,14 @@ class Liveness:
         self.bus_lost_at: float | None = None
         self.action = policy.CONTINUE
 
-    def subscribe(self, bus) -> None:
+    def subscribe(self, bus, *, records: bool = True) -> None:
         """Every token; exact keys, never wildcards (junk elsewhere never reaches us): each
-        other vehicle's status, each in-neighbour's state."""
+        other vehicle's status, each in-neighbour's state. `records=False`: tokens only, the
+        records coming from the intake's subscriptions (`intake.Inbox.subscribe(also=...)`,
+        the agent's way: the same keys, behind the intake's admission)."""
         bus.watch_alive(keys.all_alive(self.mid), self.on_alive)
+        if not records:
+            return
         for j in self.others:
             bus.subscribe(keys.status(self.mid, j), self.on_status)
         for j in sorted(self.neighbours):
