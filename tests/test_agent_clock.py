@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import asyncio
+
 import pytest
 
-from agent.runtime.clock import MissionClock, Ticker
+from agent.runtime.clock import MissionClock, Ticker, WallClock
 
 
 class FakeClock:
@@ -57,3 +59,40 @@ def test_first_tick_index_after_a_late_start():
     assert ticker.first_index_at_or_after(49.0) == 0
     assert ticker.first_index_at_or_after(50.0) == 0
     assert ticker.first_index_at_or_after(50.031) == 2
+
+
+async def test_ticks_on_the_real_clock_run_the_body_on_the_deadlines_until_it_returns():
+    clock = WallClock()
+    ticker = Ticker(clock, 0.01, clock.monotonic_s() + 0.01)
+    starts: list[float] = []
+
+    def body(now: float) -> str | None:
+        starts.append(now)
+        return "done" if len(starts) == 5 else None
+
+    assert await ticker.run(body) == "done"
+    assert ticker.ticks == 5
+    assert all(now >= ticker.origin + k * 0.01 for k, now in enumerate(starts))  # never early
+    assert all(b > a for a, b in zip(starts, starts[1:], strict=False))
+
+
+async def test_a_tick_that_raises_ends_the_ticks_with_its_error_and_cancelling_stops_them():
+    clock = WallClock()
+    ticker = Ticker(clock, 0.005, clock.monotonic_s())
+
+    def failing(now: float) -> None:
+        if ticker.ticks == 3:
+            raise RuntimeError("tick 3 failed")
+
+    with pytest.raises(RuntimeError, match="tick 3 failed"):
+        await ticker.run(failing)
+    assert ticker.ticks == 3
+    calls: list[float] = []
+    task = asyncio.ensure_future(Ticker(clock, 0.005, clock.monotonic_s()).run(calls.append))
+    await asyncio.sleep(0.03)
+    task.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await task
+    seen = len(calls)
+    await asyncio.sleep(0.03)
+    assert seen > 0 and len(calls) == seen  # no tick after the cancel

@@ -11,8 +11,11 @@ from __future__ import annotations
 import asyncio
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, TypeVar
+
+T = TypeVar("T")
 
 
 class Clock(Protocol):
@@ -97,6 +100,10 @@ class Ticker:
         """Sleep until the next deadline; returns the monotonic time the tick starts."""
         deadline = self.origin + self.k * self.period_s
         await self.clock.sleep_until(deadline)
+        return self._started(deadline)
+
+    def _started(self, deadline: float) -> float:
+        """Count the tick due at `deadline` as started now (late ones skipped and counted)."""
         now = self.clock.monotonic_s()
         behind = now - deadline
         if behind > self._late_after_s:
@@ -107,3 +114,47 @@ class Ticker:
         self.k += 1
         self.ticks += 1
         return now
+
+    async def run(self, body: Callable[[float], T | None]) -> T:
+        """`body(now)` at every deadline (as `wait` starts them) until it returns something
+        other than None, which is returned; what it raises is raised here.
+
+        On the real clock each tick is a timer callback of the loop: a coroutine woken by a
+        timer costs a second turn of the loop and a task step (an empty 50 Hz `wait` loop
+        measured 1.05-1.19 % of a core on the project's VM, these callbacks 0.67-0.98 %).
+        On another clock (virtual time) it is the `wait` loop, so a tick keeps its place
+        among the callbacks of its virtual instant."""
+        if not isinstance(self.clock, WallClock):
+            while (out := body(await self.wait())) is None:
+                pass
+            return out
+        loop = asyncio.get_running_loop()
+        done: asyncio.Future[T] = loop.create_future()
+        timer: asyncio.TimerHandle | None = None
+
+        def tick(deadline: float) -> None:
+            nonlocal timer
+            if done.done():
+                return
+            try:
+                out = body(self._started(deadline))
+            except Exception as exc:  # handed to the awaiting coroutine
+                done.set_exception(exc)
+                return
+            if out is not None:
+                done.set_result(out)
+            else:
+                timer = _call_at_monotonic(loop, self.origin + self.k * self.period_s, tick)
+
+        timer = _call_at_monotonic(loop, self.origin + self.k * self.period_s, tick)
+        try:
+            return await done
+        finally:
+            timer.cancel()
+
+
+def _call_at_monotonic(
+    loop: asyncio.AbstractEventLoop, deadline: float, fn: Callable[[float], None]
+) -> asyncio.TimerHandle:
+    """`fn(deadline)` at the monotonic time `deadline`, mapped onto the loop's clock."""
+    return loop.call_at(loop.time() + (deadline - time.monotonic()), fn, deadline)

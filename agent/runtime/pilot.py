@@ -177,9 +177,10 @@ class Pilot:
         self.events.write("watchdog", stalled_s=silent_s, hold_acknowledged=held)
 
     async def offboard_loop(self, guide: Guide, ticker: Ticker) -> Guided:
-        """The one offboard loop (module docstring); returns the guidance that ended it."""
-        while True:
-            now = await ticker.wait()
+        """The one offboard loop (module docstring), on `ticker`'s deadlines (`Ticker.run`);
+        returns the guidance that ended it."""
+
+        def tick(now: float) -> Guided | None:
             if self.watchdog is not None:
                 self.watchdog.kick()
             st = self.vehicle.state
@@ -192,8 +193,9 @@ class Pilot:
                 self.vehicle.send_setpoint(*out.setpoint, self.tuning.yaw_deg)
             if (abort := safety.check_e_pf(out.e_pf_m, self.limits)) is not None:
                 raise abort
-            if out.done:
-                return out
+            return out if out.done else None
+
+        return await ticker.run(tick)
 
     def remember_limits(self, read: dict[str, float]) -> None:
         """The autopilot limits pre-flight read (`preflight.autopilot_check`'s fields), logged
