@@ -40,6 +40,7 @@ AliveCallback = Callable[[str, bool], None]
 
 COMMAND_QUEUE = 64  # command samples held between two turns of the loop, per subscription
 MAX_KEYS = 256  # distinct state/status keys held between two turns, per subscription
+MATCH_CACHE_KEYS = 4096  # keys whose matching subscriptions a bus remembers
 
 
 class Delivery:
@@ -219,6 +220,7 @@ class MemoryBus:
         self.network = network
         self.loop = loop
         self._subs: list[tuple[str, Coalescer]] = []
+        self._matching: dict[str, list[Coalescer]] = {}  # per key, until the next subscribe
         self._watchers: list[tuple[str, Coalescer]] = []
         self._own_tokens: list[str] = []
         self.closed = False
@@ -226,9 +228,16 @@ class MemoryBus:
         self.overflowed = 0  # command samples dropped at a full queue
 
     def matching(self, key: str) -> list[Coalescer]:
+        """The subscriptions `key` reaches, in subscription order (worked out once per key:
+        every publication asks every bus, ~0.5 s of an in-process paper flight's 5 s)."""
         if self.closed:
             return []
-        return [inbox for expr, inbox in self._subs if key_matches(expr, key)]
+        found = self._matching.get(key)
+        if found is None:
+            if len(self._matching) >= MATCH_CACHE_KEYS:  # a flood of distinct keys
+                self._matching.clear()
+            found = self._matching[key] = [c for expr, c in self._subs if key_matches(expr, key)]
+        return found
 
     def offer(self, inboxes: list[Coalescer], key: str, payload: bytes) -> None:
         if not self.closed:
@@ -243,6 +252,7 @@ class MemoryBus:
         self, key_expr: str, callback: SampleCallback, admission: Admission | None = None
     ) -> None:
         self._subs.append((key_expr, Coalescer(self.loop, callback, admission, counts=self)))
+        self._matching.clear()
 
     def _announce(self, key: str, alive: bool) -> None:
         if self.network.router_failed:
