@@ -96,6 +96,8 @@ def cpf_here(capsys):
 # first: only the order of the work depends on this list, a stale entry costs nothing), then
 # the other e2e tests, then integration, then the rest. Each worker is handed its next unit
 # before it finishes the current one, so that second round is made of the cheapest tests.
+# (scripts/test passes --no-loadscope-reorder: xdist would otherwise queue the units by their
+# number of tests, whatever this order.)
 LONGEST_FIRST = (
     "tests/test_fleet_e2e.py::test_fleet_flies_the_paper_mission",  # 86 s
     "tests/test_tls.py",  # its tests share one PKI: one unit, 45 s
