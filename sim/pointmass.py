@@ -36,7 +36,7 @@ import numpy as np
 from sim.params import quad_params_for
 
 G_M_S2 = 9.80665
-_max = np.maximum.reduce  # ndarray.max without its Python wrapper
+_count = np.count_nonzero  # "any of these?" at a quarter of ndarray.max's or .any's cost
 _new, _set = object.__new__, object.__setattr__
 
 
@@ -121,11 +121,11 @@ class PointMass:
         self._k_int = np.array([p.k_int_xy, p.k_int_xy, p.k_int_z])
         self._acc_xy_max = G_M_S2 * math.tan(math.radians(p.tilt_max_deg))
         # Boxes about 0 well inside the limits (by 0.1 %, so rounding cannot matter): a vector
-        # in them needs no limiting, which two or three array operations tell (the common case).
+        # in them needs no limiting, which three array operations tell (the common case).
         side = 0.999 * p.vel_max_xy_m_s / math.sqrt(2.0)
-        self._vel_inv = 1.0 / np.array([side, side,
-                                        0.999 * min(p.vel_max_up_m_s, p.vel_max_down_m_s)])
-        self._acc_inside = 0.999 * min(self._acc_xy_max / math.sqrt(2.0), p.acc_max_up_m_s2)
+        self._vel_box = np.array([side, side, 0.999 * min(p.vel_max_up_m_s, p.vel_max_down_m_s)])
+        side = 0.999 * self._acc_xy_max / math.sqrt(2.0)
+        self._acc_box = np.array([side, side, 0.999 * p.acc_max_up_m_s2])
         self._tiled: dict = {}
         self._substeps = p.substeps
 
@@ -136,7 +136,7 @@ class PointMass:
         key = (shape, dt_s)
         if key not in self._tiled:
             h = dt_s / self.p.substeps
-            rows = (self._k_pos, self._k_vel, self._k_int, self._vel_inv)
+            rows = (self._k_pos, self._k_vel, self._k_int, self._vel_box, self._acc_box)
             self._tiled[key] = tuple(np.broadcast_to(r, shape).copy() for r in rows) + tuple(
                 np.array(x) for x in (h, math.exp(-h / self.p.lag_s), self.p.drag_per_s))
         return self._tiled[key]
@@ -157,7 +157,7 @@ class PointMass:
         over = xy > p.vel_max_xy_m_s
         z = v[..., 2]
         z_over = (z > p.vel_max_up_m_s) | (z < -p.vel_max_down_m_s)
-        if not (over.any() or z_over.any()):  # the common case: nothing to limit
+        if not (_count(over) or _count(z_over)):  # the common case: nothing to limit
             return v
         out = v.copy()
         out[..., :2] *= np.where(over, p.vel_max_xy_m_s / np.where(over, xy, 1.0), 1.0)[..., None]
@@ -168,14 +168,10 @@ class PointMass:
         """(the limited acceleration, whether it was limited per vehicle; None: none was)."""
         top = self.p.acc_max_up_m_s2
         xy = np.hypot(a[..., 0], a[..., 1])
-        az = a[..., 2]
-        # Flying near top speed, the command is often near the tilt limit but within it: two
-        # reductions say so (every vehicle within both limits) before the per-vehicle flags.
-        if _max(xy, None) <= self._acc_xy_max and _max(np.abs(az), None) <= top:
-            return a, None
         over = xy > self._acc_xy_max
-        saturated = over | (np.abs(az) > top)
-        if not saturated.any():  # NaN somewhere: nothing to limit, as before
+        saturated = over | (np.abs(a[..., 2]) > top)
+        # Flying near top speed, the command is often near the tilt limit but within it.
+        if not _count(saturated):  # (NaN is within: nothing to limit)
             return a, None
         out = a.copy()
         out[..., :2] *= np.where(over, self._acc_xy_max / np.where(over, xy, 1.0), 1.0)[..., None]
@@ -193,15 +189,15 @@ class PointMass:
         """`step` given the setpoint's three arrays (the headless fleet's every tick)."""
         pos, vel = state.pos_enu_m, state.vel_enu_m_s
         acc, vi = state.acc_enu_m_s2, state.vel_int_m_s
-        k_pos, k_vel, k_int, inv, h, keep, drag = self._consts(pos.shape, dt_s)
-        acc_inside = self._acc_inside
+        k_pos, k_vel, k_int, vel_box, acc_box, h, keep, drag = self._consts(pos.shape, dt_s)
         for _ in range(self._substeps):
             vel_sp = sp_vel + k_pos * (sp_pos - pos)
-            inside = _max(np.abs(vel_sp * inv), None) <= 1.0  # the boxes: see __init__
-            err = (vel_sp if inside else self._limit_vel(vel_sp)) - vel
+            # Inside the boxes (see __init__) nothing is limited (NaN is inside, as it is
+            # within the limits).
+            err = (self._limit_vel(vel_sp) if _count(np.abs(vel_sp) > vel_box) else vel_sp) - vel
             acc_raw = sp_acc + k_vel * err + k_int * vi
-            acc_cmd, saturated = (acc_raw, None) if _max(np.abs(acc_raw), None) <= acc_inside \
-                else self._limit_acc(acc_raw)  # fmt: skip
+            acc_cmd, saturated = self._limit_acc(acc_raw) if _count(np.abs(acc_raw) > acc_box) \
+                else (acc_raw, None)  # fmt: skip
             # anti-windup: integrate only when not saturated
             vi = vi + err * h if saturated is None \
                 else np.where(saturated[..., None], vi, vi + err * h)  # fmt: skip
