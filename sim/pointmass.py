@@ -36,7 +36,10 @@ import numpy as np
 from sim.params import quad_params_for
 
 G_M_S2 = 9.80665
-_count = np.count_nonzero  # "any of these?" at a quarter of ndarray.max's or .any's cost
+try:  # "any of these?" at a tenth of ndarray.max's or .any's cost (np.count_nonzero is this
+    from numpy._core.multiarray import count_nonzero as _count  # C function behind a wrapper)
+except ImportError:  # pragma: no cover - another numpy layout
+    _count = np.count_nonzero
 _new, _set = object.__new__, object.__setattr__
 
 

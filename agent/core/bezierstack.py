@@ -12,10 +12,12 @@ import numpy as np
 
 from agent.core.bezier import Bezier, _binomials
 
-try:  # np.einsum is this C function behind a Python wrapper costing ~1 µs a call (optimize=False)
+try:  # np.einsum and np.count_nonzero are these C functions behind Python wrappers costing
+    # ~1 µs (einsum, optimize=False) and ~0.3 µs a call
     from numpy._core.multiarray import c_einsum as einsum
+    from numpy._core.multiarray import count_nonzero
 except ImportError:  # pragma: no cover - another numpy layout
-    einsum = np.einsum
+    einsum, count_nonzero = np.einsum, np.count_nonzero
 
 
 class BezierStack:

@@ -40,6 +40,7 @@ from typing import NamedTuple
 import numpy as np
 
 from agent.core.bezierstack import BezierStack, einsum
+from agent.core.bezierstack import count_nonzero as _count
 from agent.core.coordination import (
     MAX_CLOCK_SKEW_S,
     MAX_GAMMA_DOT,
@@ -272,8 +273,9 @@ _tuple = tuple.__new__
 
 
 def _any(flags: np.ndarray) -> bool:
-    """flags.any(), at a fifth of its cost on a fleet's few lanes."""
-    return True in flags.tolist() if flags.size < 512 else bool(flags.any())
+    """flags.any() at a tenth of its cost (0.1-0.2 µs; `True in flags.tolist()` is as fast on
+    5 flags but 2.4 µs on 150, a 50-vehicle fleet's lanes)."""
+    return bool(_count(flags))
 
 
 def _clamped(params: FleetParams, g: np.ndarray, gd: np.ndarray):
@@ -335,7 +337,7 @@ def fleet_step(
                                      state.held_t_s[ch], t_s)  # fmt: skip
             jump = np.abs(gh[ch] - _clamped(params, xo, vo)[0])
             miss = params.keepalive.missed(jump, h if np.ndim(h) == 0 else np.asarray(h)[rc], rc)
-            if miss.any():
+            if _any(miss):
                 loss_seen, misses = loss_seen.copy(), misses + np.bincount(rc[miss], minlength=n)
                 loss_seen[rc[miss]] = t_s
                 seen = True
