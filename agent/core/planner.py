@@ -106,13 +106,12 @@ def closest_approach(pos_m: np.ndarray, t_s: np.ndarray) -> Closest:
     Samples where either track is NaN (not flying there yet, or any more) are skipped; with
     fewer than two tracks the distance is inf."""
     best = Closest(float("inf"), 0.0, (0, 0))
-    for i in range(pos_m.shape[0]):
-        for j in range(i + 1, pos_m.shape[0]):
-            dist = np.linalg.norm(pos_m[i] - pos_m[j], axis=1)
-            dist = np.where(np.isnan(dist), np.inf, dist)
-            k = int(np.argmin(dist))
-            if dist[k] < best.distance_m:
-                best = Closest(float(dist[k]), float(t_s[k]), (i, j))
+    for i in range(pos_m.shape[0] - 1):  # track i against every later one at once
+        dist = np.linalg.norm(pos_m[i] - pos_m[i + 1 :], axis=2)  # (n - i - 1, T)
+        dist[np.isnan(dist)] = np.inf
+        j, k = np.unravel_index(int(np.argmin(dist)), dist.shape)  # first pair, first time
+        if dist[j, k] < best.distance_m:
+            best = Closest(float(dist[j, k]), float(t_s[k]), (i, i + 1 + int(j)))
     return best
 
 
