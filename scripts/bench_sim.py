@@ -2,7 +2,9 @@
 
 For each fleet size N: starts `cpf sim --vehicles N` on free ports and plays the agents on
 every offboard port as MAVSDK does for them (LOCAL_POSITION_NED at 50 Hz by
-SET_MESSAGE_INTERVAL, arm, take off, then position setpoints at `--setpoint-hz` and OFFBOARD);
+SET_MESSAGE_INTERVAL, arm, take off, then position setpoints at `--setpoint-hz` and OFFBOARD;
+all vehicles' setpoints at once, or with `--stagger` each at its own phase, as agents in
+processes of their own send them);
 after the climb it measures the simulator's own user+system CPU time over a window of wall
 time. Prints % of one core in all and per vehicle, the datagrams it sent per second, and the
 machine's load (1-minute load average, cores) beside them: on a shared machine the figure
@@ -12,7 +14,7 @@ the streams (`--gcs-listener` binds it, as a QGroundControl would); `--as-fleet`
 (agent.gcsstreams) on each GCS link.
 
     scripts/bench-sim [--vehicles 5,20] [--seconds 20] [--physics-rate 250] [--off NAMES]
-                      [--as-fleet] [--in-process]
+                      [--as-fleet] [--stagger] [--in-process]
 """
 
 from __future__ import annotations
@@ -45,7 +47,8 @@ def _load() -> str:
 
 
 def measure(n: int, seconds: float, physics_rate: float, setpoint_hz: float,
-            gcs_listener: bool, off: list[str], as_fleet: bool = False) -> dict:  # fmt: skip
+            gcs_listener: bool, off: list[str], as_fleet: bool = False,
+            stagger: bool = False) -> dict:  # fmt: skip
     base = free_udp_block(n)
     gcs_port = free_port()
     socks = []
@@ -128,14 +131,19 @@ def measure(n: int, seconds: float, physics_rate: float, setpoint_hz: float,
                 0, sysid, 1, 1, 0x9F8, 2.0, 1.0, -5.0, 0, 0, 0, 0, 0, 0, 0.0, 0.0
             )
 
+        period = 1.0 / setpoint_hz
+        phase = [k * period / n if stagger else 0.0 for k in range(n)]
+
         def stream(secs: float) -> None:
-            t_stop = time.monotonic() + secs
-            next_sp = time.monotonic()
-            while time.monotonic() < t_stop:
-                if time.monotonic() >= next_sp:
-                    to_all(setpoint)
-                    next_sp += 1.0 / setpoint_hz
-                drain(0.005)
+            t0 = time.monotonic()
+            next_sp = [t0 + ph for ph in phase]
+            while (now := time.monotonic()) < t0 + secs:
+                for k in range(n):
+                    if now >= next_sp[k]:
+                        if k in peers:
+                            socks[k].sendto(setpoint(k + 1).pack(client), peers[k])
+                        next_sp[k] += period
+                drain(max(0.0, min(0.005, min(next_sp) - time.monotonic())))
 
         stream(4.0)
         to_all(cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0, 0, 0, 0, 0))
@@ -228,6 +236,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--as-fleet", action="store_true",
                     help="the clients ask what cpf fleet's agents and ground station ask: the "
                          "agents' unread streams stopped, the GCS link trimmed (agent.gcsstreams)")
+    ap.add_argument("--stagger", action="store_true",
+                    help="each vehicle's setpoints at its own phase of the period, as separate "
+                         "agent processes send them (default: all vehicles' at once)")
     ap.add_argument("--in-process", action="store_true",
                     help="also time physics and streams apart in this process")
     ap.add_argument("--off", default="", metavar="NAMES",
@@ -243,7 +254,8 @@ def main(argv: list[str] | None = None) -> int:
 
             off += sorted({name for _, name, _ in STOPPED_STREAMS} - set(off))
         r = measure(n, args.seconds, args.physics_rate, args.setpoint_hz,
-                    args.gcs_listener or args.as_fleet, off, args.as_fleet)  # fmt: skip
+                    args.gcs_listener or args.as_fleet, off, args.as_fleet,
+                    args.stagger)  # fmt: skip
         print(f"vehicles={n} physics_hz={args.physics_rate:g} window_s={r['window_s']:.1f} "
               f"sim_cpu={100 * r['cpu_frac']:.1f}% of one core, "
               f"{100 * r['cpu_frac'] / n:.2f}% per vehicle; sent {r['tx_per_s']:.0f} "

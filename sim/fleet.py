@@ -3,9 +3,16 @@
 Physics runs at a fixed step (default 1/250 s of simulation time); seeded gusts change every
 GUST_STEP_S of simulation time inside that step loop, so a seed gives one flight however the
 wall clock slices it. The loop wakes every
-`tick_s` of wall time, steps every vehicle until simulation time catches up with
-`speed × wall time` (skipping ahead, and counting it, if the CPU falls behind), then sends the
-telemetry that is due. Datagrams are read by `loop.add_reader` callbacks between ticks.
+`tick_s` of wall time, reads the datagrams that have come in since the last tick, steps every
+vehicle until simulation time catches up with `speed × wall time` (skipping ahead, and
+counting it, if the CPU falls behind), then sends the telemetry that is due.
+
+Datagrams are read at the tick, not as they come: simulation time moves only in the tick, so
+a datagram read as it came (between two ticks) was stamped with the same time and acted from
+the same physics step as it is now, but each cost the process a wake-up of its own (0.1-0.2
+ms of CPU on the machine measured), and a fleet's agents send 50-70 a second each at
+unrelated phases. A reply (COMMAND_ACK, PARAM_VALUE, ...) now leaves 0 to `tick_s` after its
+request (PX4 answered an arm in 3 ms: px4-reference summary.json, arm_call_to_ack_s).
 
 Faults (from the fleet file or the control channel) act on one vehicle:
 push (external force), gust (extra wind), link_outage (both links silent both ways),
@@ -19,6 +26,7 @@ import csv
 import json
 import math
 import random
+import selectors
 import socket
 from dataclasses import dataclass, replace
 from typing import TextIO
@@ -235,6 +243,8 @@ class Fleet:
             ep.send_due(self.t_s)
 
     def _on_readable(self, sock: socket.socket, ep: Endpoint, link: Link) -> None:
+        """At most 64 datagrams a tick from one socket: a flood cannot hold up the tick (the
+        kernel drops what does not fit in the socket's buffer, as it would for PX4)."""
         for _ in range(64):
             try:
                 data, addr = sock.recvfrom(65535)
@@ -317,8 +327,9 @@ class Fleet:
 
     async def run(self, stop: asyncio.Event) -> None:
         loop = asyncio.get_running_loop()
+        waiting = selectors.DefaultSelector()  # the links' sockets, asked once a tick
         for sock, ep, link in self._socks:
-            loop.add_reader(sock.fileno(), self._on_readable, sock, ep, link)
+            waiting.register(sock, selectors.EVENT_READ, (sock, ep, link))
         if self.control_sock is not None:
             loop.add_reader(self.control_sock.fileno(), self._on_control)
         try:
@@ -327,6 +338,8 @@ class Fleet:
             next_wake = wall0
             max_lag_s = 0.25 * self.speed
             while not stop.is_set():
+                for key, _ in waiting.select(0):
+                    self._on_readable(*key.data)
                 target = sim0 + (loop.time() - wall0) * self.speed
                 if target - self.t_s > max_lag_s:  # fell behind: skip ahead, count it
                     self.overruns += 1
@@ -341,8 +354,7 @@ class Fleet:
                     delay = 0
                 await asyncio.sleep(delay)
         finally:
-            for sock, _, _ in self._socks:
-                loop.remove_reader(sock.fileno())
+            waiting.close()
             if self.control_sock is not None:
                 loop.remove_reader(self.control_sock.fileno())
             self.close()
