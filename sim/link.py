@@ -5,9 +5,11 @@ Each link owns a socket bound on the bind address (ephemeral port), a default re
 (counting up by one per message, mod 256, as on PX4) and stream rates, and it replies to
 whichever address last sent it a CRC-valid, known MAVLink message. Anything else is counted
 (`counters["rx_garbage"]`) and dropped, and never moves the link; nothing a peer sends can
-raise out of `receive`. The protocol parts live in their own modules, mixed in here:
-telemetry streams (`sim.link_streams`), commands and setpoints (`sim.link_commands`),
-parameters (`sim.link_params`), missions (`sim.link_mission`).
+raise out of `receive`. A datagram that is one plain frame of the setpoint streams or a
+HEARTBEAT (nearly all that comes in) is read by `sim.link_frames.Unframer`, the rest by
+pymavlink's parser; both check it alike. The protocol parts live in their own modules,
+mixed in here: telemetry streams (`sim.link_streams`), commands and setpoints
+(`sim.link_commands`), parameters (`sim.link_params`), missions (`sim.link_mission`).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from pymavlink.dialects.v20 import common as mav
 from protocol.frames import Geodetic
 from sim import link_commands, link_mission, link_params
 from sim.link_commands import Commands
+from sim.link_frames import Unframer
 from sim.link_mission import Mission
 from sim.link_params import Params, decode_param, encode_param
 from sim.link_streams import (
@@ -35,6 +38,9 @@ from sim.link_streams import (
 )
 from sim.model import Setpoint
 from sim.vehicle import Vehicle
+
+_UNFRAMER = Unframer(("HEARTBEAT", "SET_POSITION_TARGET_LOCAL_NED",
+                      "SET_POSITION_TARGET_GLOBAL_INT"))  # fmt: skip
 
 
 def _valid(msg) -> bool:
@@ -155,6 +161,10 @@ class Endpoint(Streams, Commands, Params, Mission):
         if t_s < self.outage_until_s:
             self.counters["rx_dropped_outage"] += 1
             return
+        one = _UNFRAMER.decode(data)
+        if one is not None:
+            self._take(link, one, addr, t_s)
+            return
         parser = link.parser
         try:
             msgs = parser.parse_buffer(data) or []
@@ -172,14 +182,18 @@ class Endpoint(Streams, Commands, Params, Mission):
             if not _valid(msg):
                 self.counters["rx_garbage"] += 1
                 continue
-            if link.remote != addr:
-                link.remote = addr  # reply to whoever spoke valid MAVLink last
-                self.counters["remote_changes"] += 1
-            self.counters["rx"] += 1
-            try:
-                self._dispatch(link, msg, t_s)
-            except Exception:  # noqa: BLE001 - a malformed but CRC-valid message
-                self.counters["rx_errors"] += 1
+            self._take(link, msg, addr, t_s)
+
+    def _take(self, link: Link, msg, addr: tuple[str, int], t_s: float) -> None:
+        """A CRC-valid message of a known id."""
+        if link.remote != addr:
+            link.remote = addr  # reply to whoever spoke valid MAVLink last
+            self.counters["remote_changes"] += 1
+        self.counters["rx"] += 1
+        try:
+            self._dispatch(link, msg, t_s)
+        except Exception:  # noqa: BLE001 - a malformed but CRC-valid message
+            self.counters["rx_errors"] += 1
 
     def _for_us(self, msg) -> bool:
         ok = getattr(msg, "target_system", 0) in (0, self.vehicle.sysid) and getattr(

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import operator
 import struct
+from collections import namedtuple
 from collections.abc import Sequence
 from typing import Any
 
@@ -82,3 +83,74 @@ class Framer:
 def framer(name: str) -> Framer:
     """The Framer of MAVLink message `name` (e.g. "ATTITUDE")."""
     return Framer(mav.mavlink_map[getattr(mav, f"MAVLINK_MSG_ID_{name}")])
+
+
+
+class _Inbound:
+    """What the endpoint's handlers use of pymavlink's message interface, for the named
+    tuples `Unframer.decode` gives (the fields by name, then the frame's seq, sysid, compid)."""
+
+    __slots__ = ()
+    _name: str
+    _id: int
+    mav_seq: int
+    mav_src: int
+    mav_comp: int
+
+    def get_type(self) -> str:
+        return self._name
+
+    def get_msgId(self) -> int:  # noqa: N802 - pymavlink's names
+        return self._id
+
+    def get_srcSystem(self) -> int:  # noqa: N802
+        return self.mav_src
+
+    def get_srcComponent(self) -> int:  # noqa: N802
+        return self.mav_comp
+
+    def get_seq(self) -> int:
+        return self.mav_seq
+
+
+def _inbound_type(cls: Any) -> type:
+    fields = namedtuple(cls.msgname.title().replace("_", ""),  # type: ignore[misc]
+                        (*cls.fieldnames, "mav_seq", "mav_src", "mav_comp"))  # fmt: skip
+    return type(fields.__name__, (fields, _Inbound), {"__slots__": (), "_name": cls.msgname,
+                                                      "_id": cls.id})  # fmt: skip
+
+
+class Unframer:
+    """Reads a datagram that is exactly one unsigned MAVLink 2 frame of one of `names`, as
+    pymavlink's parser reads it: the length byte matching the datagram, the CRC (with the
+    message's CRC_EXTRA) checked, a payload cut short by MAVLink 2's trailing-zero rule padded
+    with zeros, the fields unpacked by pymavlink's own struct in its field order. Anything
+    else (several frames, MAVLink 1, signed, torn, other messages) gives None and is left to
+    pymavlink. The agents' setpoint streams are most of what a vehicle receives, and
+    pymavlink's byte-by-byte parser takes several times as long per frame."""
+
+    def __init__(self, names: Sequence[str]) -> None:
+        self._types: dict[int, tuple[type, bytes, struct.Struct, Any]] = {}
+        for name in names:
+            cls = mav.mavlink_map[getattr(mav, f"MAVLINK_MSG_ID_{name}")]
+            if any(cls.array_lengths) or "char" in cls.fieldtypes or len(cls.fieldnames) < 2:
+                raise ValueError(f"{name}: only messages of two or more scalar fields")
+            self._types[cls.id] = (_inbound_type(cls), bytes((cls.crc_extra,)), cls.unpacker,
+                                   operator.itemgetter(*cls.orders))  # fmt: skip
+
+    def decode(self, data: bytes) -> Any:
+        """The message in `data` (a named tuple, pymavlink's field names), or None."""
+        n = len(data)
+        if n < 12 or data[0] != _MAGIC_V2 or data[2] != 0 or data[1] + 12 != n:
+            return None
+        kind = self._types.get(data[7] | data[8] << 8 | data[9] << 16)
+        if kind is None:
+            return None
+        inbound, crc_extra, unpacker, order = kind
+        end = n - 2
+        body = data[10:end]
+        room = unpacker.size - len(body)
+        if room < 0 or _crc(data[1:end] + crc_extra) != data[end] | data[end + 1] << 8:
+            return None
+        values = order(unpacker.unpack(body + bytes(room)))
+        return tuple.__new__(inbound, (*values, data[4], data[5], data[6]))

@@ -372,3 +372,75 @@ def test_px4_ports_option_binds_where_px4_sitl_does():
     assert (cfg.offboard_local_base_port, cfg.gcs_local_base_port) == (14580, 18570)
     default = sim_cli.build_config(parser.parse_args(["--vehicles", "3"]))
     assert (default.offboard_local_base_port, default.gcs_local_base_port) == (None, None)
+
+
+def _inbound_datagrams() -> list[bytes]:
+    """Seeded frames of the messages sim.link_frames.Unframer reads (random field values,
+    NaN, sequence numbers and ids), each also torn, extended, bit-flipped, doubled, signed."""
+    rng = random.Random(20261223)
+    m = mav.MAVLink(None, srcSystem=245, srcComponent=190)
+    out = []
+    for k in range(120):
+        m.seq, m.srcSystem, m.srcComponent = k % 256, rng.randrange(256), rng.randrange(256)
+        f = [rng.choice([rng.uniform(-1e4, 1e4), math.nan, 0.0, 1.5]) for _ in range(11)]
+        mask, frame, target = rng.randrange(2**16), rng.randrange(256), rng.choice([0, 1, 2])
+        msg = [
+            m.heartbeat_encode(rng.randrange(256), rng.randrange(256), rng.randrange(256),
+                               rng.randrange(2**32), rng.randrange(256)),
+            m.set_position_target_local_ned_encode(rng.randrange(2**32), target, 1, frame, mask,
+                                                   *f),
+            m.set_position_target_global_int_encode(
+                rng.randrange(2**32), target, rng.choice([0, 1]), frame, mask,
+                rng.randrange(-2**31, 2**31), rng.randrange(-2**31, 2**31), *f[:9]),
+        ][k % 3]  # fmt: skip
+        good = msg.pack(m)
+        out.append(good)
+        out += [good[:-1], good + b"\x00", good * 2, good[:2] + b"\x01" + good[3:]]
+        out.append(_edit(good, [(rng.randrange(len(good)), rng.randrange(256))]))
+    return out + _VALID_FRAMES
+
+
+def test_the_fast_frame_reader_reads_as_pymavlink_does(monkeypatch):
+    """What sim.link_frames.Unframer takes (nearly every datagram a fleet sends), pymavlink
+    reads as one valid message with the same fields, sequence number and ids; what it leaves
+    (anything else) goes to pymavlink. An endpoint fed the same datagrams with it and
+    without it counts the same and flies the same setpoint."""
+    from sim import link
+    from sim.link_frames import Unframer
+
+    fast = Unframer(("HEARTBEAT", "SET_POSITION_TARGET_LOCAL_NED",
+                     "SET_POSITION_TARGET_GLOBAL_INT"))  # fmt: skip
+    taken = 0
+    for data in _inbound_datagrams():
+        got = fast.decode(data)
+        if got is None:
+            continue
+        taken += 1
+        parser = mav.MAVLink(None)
+        parser.robust_parsing = True
+        (msg,) = parser.parse_buffer(data)
+        assert parser.buf_len() == 0 and msg.get_type() == got.get_type()
+        assert (msg.get_srcSystem(), msg.get_srcComponent(), msg.get_seq(), msg.get_msgId()) \
+            == (got.get_srcSystem(), got.get_srcComponent(), got.get_seq(), got.get_msgId())
+        for name in msg.get_fieldnames():
+            a, b = getattr(msg, name), getattr(got, name)
+            assert a == b or (a != a and b != b), (name, a, b)
+    assert taken == 120 + 3  # the genuine frames (and _VALID_FRAMES' three), nothing else
+
+    def fly(unframer) -> tuple:
+        monkeypatch.setattr(link, "_UNFRAMER", unframer)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.bind((LOOPBACK, 0))
+            lk = Link("offboard", sock, (LOOPBACK, free_port()), dict(GCS_RATES_HZ))
+            ep = Endpoint(Vehicle(1), Geodetic(47.0, 8.0, 400.0), [lk])
+            setpoints = []
+            for data in _inbound_datagrams():
+                ep.receive(lk, data, (LOOPBACK, 9), 1.0)
+                setpoints.append(repr(ep.vehicle._sp))
+            return dict(ep.counters), setpoints
+
+    class _Never:
+        def decode(self, data: bytes) -> None:
+            return None
+
+    assert fly(fast) == fly(_Never())
