@@ -6,12 +6,13 @@ SET_MESSAGE_INTERVAL, arm, take off, then position setpoints at `--setpoint-hz` 
 all vehicles' setpoints at once, or with `--stagger` each at its own phase, as agents in
 processes of their own send them);
 after the climb it measures the simulator's own user+system CPU time over a window of wall
-time. Prints % of one core in all and per vehicle, the datagrams it sent per second, and the
-machine's load (1-minute load average, cores) beside them: on a shared machine the figure
-moves with the load. By default the ground-station port is left unbound and nobody trims
-the streams (`--gcs-listener` binds it, as a QGroundControl would); `--as-fleet` plays what
-`cpf fleet --sim` asks: the agents' unread streams stopped, the ground station's requests
-(agent.gcsstreams) on each GCS link.
+time. Prints % of one core in all and per vehicle, how often it was woken (voluntary context
+switches a second: its ticks, and datagrams if it wakes for them), the datagrams it sent
+per second, and the machine's load (1-minute load average, cores) beside them: on a shared
+machine the figure moves with the load. By default the ground-station port is left unbound
+and nobody trims the streams (`--gcs-listener` binds it, as a QGroundControl would);
+`--as-fleet` plays what `cpf fleet --sim` asks: the agents' unread streams stopped, the
+ground station's requests (agent.gcsstreams) on each GCS link.
 
     scripts/bench-sim [--vehicles 5,20] [--seconds 20] [--physics-rate 250] [--off NAMES]
                       [--as-fleet] [--stagger] [--in-process]
@@ -39,6 +40,15 @@ def _cpu_s(pid: int) -> float:
     with open(f"/proc/{pid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _wakeups(pid: int) -> int:
+    """The process's voluntary context switches: each time it slept and was woken."""
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("voluntary_ctxt_switches:"):
+                return int(line.split()[1])
+    return 0
 
 
 def _load() -> str:
@@ -150,9 +160,10 @@ def measure(n: int, seconds: float, physics_rate: float, setpoint_hz: float,
         stream(2.0)
         load0 = _load()
         rx0 = rx["offboard"]
-        cpu0, wall0 = _cpu_s(proc.pid), time.monotonic()
+        cpu0, wall0, wake0 = _cpu_s(proc.pid), time.monotonic(), _wakeups(proc.pid)
         stream(seconds)
-        cpu1, wall1 = _cpu_s(proc.pid), time.monotonic()
+        cpu1, wall1, wake1 = _cpu_s(proc.pid), time.monotonic(), _wakeups(proc.pid)
+        out["wakeups_per_s"] = (wake1 - wake0) / (wall1 - wall0)
         out["load"] = f"{load0}..{_load()}"
         out["offboard_rx_per_s"] = (rx["offboard"] - rx0) / (wall1 - wall0)
     finally:
@@ -258,7 +269,8 @@ def main(argv: list[str] | None = None) -> int:
                     args.stagger)  # fmt: skip
         print(f"vehicles={n} physics_hz={args.physics_rate:g} window_s={r['window_s']:.1f} "
               f"sim_cpu={100 * r['cpu_frac']:.1f}% of one core, "
-              f"{100 * r['cpu_frac'] / n:.2f}% per vehicle; sent {r['tx_per_s']:.0f} "
+              f"{100 * r['cpu_frac'] / n:.2f}% per vehicle, woken {r['wakeups_per_s']:.0f}/s; "
+              f"sent {r['tx_per_s']:.0f} "
               f"datagrams/s per vehicle ({r['offboard_rx_per_s'] / n:.0f}/s received on "
               f"the offboard port); overruns={r['overruns']}; machine load {r['load']} "
               f"on {cores} cores; exit={r['exit']}", flush=True)  # fmt: skip
