@@ -24,6 +24,8 @@ from protocol.lifecycle import Phase
 from protocol.mission import Faults, load_mission
 from protocol.wire import FLAG_ARRIVED, Kind, Sender, with_state
 
+STAMP_S = 1e-4  # events' t_s are rounded to 0.1 ms, the flight logs' times are not
+
 
 def test_a_killed_agent_is_lost_by_its_token_within_a_second_and_its_estimate_dropped(tmp_path):
     fleet, result, t_kill = fly_with_fault(tmp_path, lambda f: f.kill(3))
@@ -57,11 +59,14 @@ def test_a_frozen_agent_is_marked_silent_within_the_window_and_left_out(tmp_path
         assert all(t_stop + 2.0 - 0.05 <= t <= lost["t_s"] for t in back)
         rows = estimates(tmp_path, vid, 1)
         until = min(back) if back else lost["t_s"]
-        # (an event carries the mission time of the tick before the check that wrote it)
-        assert all(math.isnan(g) for t, g in rows if silent["t_s"] < t < until)  # left out
-        # and for good (the event's t_s is rounded to 0.1 ms, the log's is not)
-        assert all(math.isnan(g) for t, g in rows if t > lost["t_s"] + 0.001)
-        assert t_stop - 0.05 <= used_until([r for r in rows if r[0] < until]) <= silent["t_s"]
+        # (an event carries the mission time of the tick before the check that wrote it,
+        # rounded to 0.1 ms: STAMP_S; a log row of that tick may be 3.460000000000001 to its
+        # 3.46, and is neither side of it)
+        inside = [g for t, g in rows if silent["t_s"] + STAMP_S < t < until - STAMP_S]
+        assert all(math.isnan(g) for g in inside)  # left out
+        assert all(math.isnan(g) for t, g in rows if t > lost["t_s"] + 0.001)  # and for good
+        used = used_until([r for r in rows if r[0] < until - STAMP_S])
+        assert t_stop - 0.05 <= used <= silent["t_s"] + STAMP_S
     assert all(on_ground_in_the_simulator(fleet, 0.0).values())
 
 
@@ -75,7 +80,7 @@ def test_a_neighbour_silent_for_a_moment_is_left_out_then_taken_back(tmp_path):
         assert silent["peer"] == back["peer"] == 1
         assert t_stop < silent["t_s"] < back["t_s"] <= t_stop + 2.5 + 0.1
         rows = estimates(tmp_path, vid, 1)
-        gap = [g for t, g in rows if silent["t_s"] < t < back["t_s"]]
+        gap = [g for t, g in rows if silent["t_s"] + STAMP_S < t < back["t_s"] - STAMP_S]
         assert gap and all(math.isnan(g) for g in gap)
         assert not math.isnan(rows[-1][1])  # used again
         assert not events(tmp_path, vid, "vehicle_lost") and not aborts(tmp_path, vid)
