@@ -85,7 +85,6 @@ def framer(name: str) -> Framer:
     return Framer(mav.mavlink_map[getattr(mav, f"MAVLINK_MSG_ID_{name}")])
 
 
-
 class _Inbound:
     """What the endpoint's handlers use of pymavlink's message interface, for the named
     tuples `Unframer.decode` gives (the fields by name, then the frame's seq, sysid, compid)."""
