@@ -72,7 +72,6 @@ def events(path: Path) -> list[dict]:
     return read_events(path) if path.exists() else []
 
 
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("mission", type=Path)
@@ -94,7 +93,11 @@ def main() -> int:
             samples.append((time.time(), sample))
             time.sleep(0.5)
         err = fleet.stderr.read().decode() if fleet.stderr else ""
-        print("\n".join(err.strip().splitlines()[-4:]))
+        lines = err.strip().splitlines()
+        # the last lines, and the one that says why a run failed (40 "landed" lines after it
+        # hid it): the whole log is the run's logs/fleet.jsonl (--out DIR keeps it)
+        why = [ln for ln in lines[:-4] if "failed:" in ln][-1:]
+        print("\n".join(why + lines[-4:]))
         ids = sorted(int(p.stem.split("-")[1]) for p in out.glob("events-*.jsonl"))
         logs = {v: events(out / f"events-{v}.jsonl") for v in ids}
         starts = [e["wall_s"] for v in ids for e in logs[v]
