@@ -76,18 +76,11 @@ class Liveness:
         self.bus_lost_at: float | None = None
         self.action = policy.CONTINUE
 
-    def subscribe(self, bus, *, records: bool = True) -> None:
-        """Every token; exact keys, never wildcards (junk elsewhere never reaches us): each
-        other vehicle's status, each in-neighbour's state. `records=False`: tokens only, the
-        records coming from the intake's subscriptions (`intake.Inbox.subscribe(also=...)`,
-        the agent's way: the same keys, behind the intake's admission)."""
+    def subscribe(self, bus) -> None:
+        """Every token. The records (each other vehicle's status, each in-neighbour's state:
+        exact keys, behind the intake's admission) come from the intake's own subscriptions
+        to them (`intake.Inbox.subscribe(also=...)`), not from a second one."""
         bus.watch_alive(keys.all_alive(self.mid), self.on_alive)
-        if not records:
-            return
-        for j in self.others:
-            bus.subscribe(keys.status(self.mid, j), self.on_status)
-        for j in sorted(self.neighbours):
-            bus.subscribe(keys.state(self.mid, j), self.on_state)
 
     @property
     def excluded(self) -> frozenset[int]:
