@@ -197,9 +197,8 @@ def start_lead_warning(mission, start_in_s: float) -> str | None:
     """A warning when the START lead is shorter than a vehicle's run-up at the agents' default
     acceleration: such a vehicle skips its flying start and starts from the hover (its agent
     writes `run_up_skipped`), later and less together than planned."""
-    import numpy as np
-
     from agent.core.coordination import CoordinatorParams
+    from agent.core.maneuvers import staging_point
     from agent.runtime.config import FlightTuning
     from agent.runtime.guidance import vehicle_run_up
 
@@ -207,7 +206,7 @@ def start_lead_warning(mission, start_in_s: float) -> str | None:
     needs = {}
     for vid in mission.ids:
         p = CoordinatorParams.from_mission(mission, vid)
-        staging = p.trajectory.position(0.0) + np.array(mission.vehicle(vid).initial_offset_enu_m)
+        staging = staging_point(p.trajectory, mission.vehicle(vid).initial_offset_enu_m)
         seg = vehicle_run_up(p, staging, accel, 1.0 / mission.rate_hz)  # the agent's run-up
         if seg.duration_s > start_in_s:
             needs[vid] = seg.duration_s

@@ -28,7 +28,7 @@ import numpy as np
 from agent.core.bezierstack import einsum
 from agent.core.coordination import CoordinatorParams
 from agent.core.fleetcore import FleetParams, FleetTick, Received
-from agent.core.maneuvers import segment_arrays
+from agent.core.maneuvers import segment_arrays, staging_point
 from agent.flightlog import BASE_COLUMNS, FlightLog, log_path
 from agent.runtime.config import FlightTuning
 from agent.runtime.coordinate import EXTRA_COLUMNS
@@ -65,8 +65,8 @@ class FleetGuidance:
         self.runs = [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
         segs = []
         for p, off in zip(self._scalar, offsets, strict=True):
-            staging = p.trajectory.position(0.0) + np.array(off)
-            segs.append(vehicle_run_up(p, staging, tuning.run_up_accel_m_s2, period_s))
+            segs.append(vehicle_run_up(p, staging_point(p.trajectory, off),
+                                       tuning.run_up_accel_m_s2, period_s))  # fmt: skip
         self.run_up_s = np.array([s.duration_s for s in segs])
         self._ru = [np.array([getattr(s, f) for s in segs]) for f in
                     ("start_enu_m", "v0_enu_m_s", "acc_enu_m_s2")]  # fmt: skip

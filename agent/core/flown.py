@@ -34,7 +34,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent.core.fleetcore import FleetParams, Received, fleet_start, fleet_step
-from agent.core.maneuvers import Segment, brake, brake_setpoint, run_up, segment_arrays
+from agent.core.maneuvers import (
+    Segment,
+    brake,
+    brake_setpoint,
+    flying_start,
+    segment_arrays,
+    staging_point,
+)
 from agent.core.planner import Closest, closest_approach
 from protocol.errors import ConfigError
 from protocol.mission import Mission
@@ -100,11 +107,11 @@ def flown(
     curves = fp.trajectories.trajectories
     n, edges = fp.n, fp.recv.size
     staging = [
-        c.position(0.0) + np.array(mission.vehicle(i).initial_offset_enu_m)
+        staging_point(c, mission.vehicle(i).initial_offset_enu_m)
         for c, i in zip(curves, fp.ids, strict=True)
     ]
     run_ups = tuple(
-        run_up(s, c.velocity(0.0) * fp.gamma_dot0, run_up_accel_m_s2, dt)
+        flying_start(c, s, fp.gamma_dot0, run_up_accel_m_s2, dt)
         for s, c in zip(staging, curves, strict=True)
     )
     k_pre = int(round(max(ru.duration_s for ru in run_ups) / dt))

@@ -18,6 +18,8 @@ back to hold p_d(t_f).
     br = brake(end_enu_m, v_end_enu_m_s, max_decel_h_m_s2=3.0, max_decel_v_m_s2=2.0)
     pos, vel, acc = brake_setpoint(br, tau_s)         # tau_s ≥ 0 after arrival; holds at rest
     pos, vel, acc, done = segment_arrays(start, v0, acc, duration_s, tau_s)   # over arrays
+    staging = staging_point(trajectory, offset_enu_m)                       # p_d(0) + offset
+    ru = flying_start(trajectory, staging, gamma_dot0, accel_m_s2, period_s)  # at ṗ_d(0)·γ̇_d(0)
 """
 
 from __future__ import annotations
@@ -63,6 +65,19 @@ def segment_arrays(start_enu_m, v0_enu_m_s, acc_enu_m_s2, duration_s, tau_s: np.
     pos = start_enu_m + v0_enu_m_s * tau + 0.5 * acc_enu_m_s2 * tau * tau
     done = tau_s >= duration_s
     return pos, vel, np.where(done[:, None], 0.0, acc_enu_m_s2), done
+
+
+def staging_point(trajectory, offset_enu_m) -> np.ndarray:
+    """p_d(0) + offset: where a vehicle is at t = 0 (and hovers, waiting for START)."""
+    return trajectory.position(0.0) + np.array(offset_enu_m)
+
+
+def flying_start(
+    trajectory, staging_enu_m: np.ndarray, gamma_dot0: float, accel_m_s2: float, period_s: float
+) -> Segment:
+    """The run-up onto `staging_enu_m` at ṗ_d(0)·γ̇_d(0), the velocity coordination starts
+    with; duration 0: from the hover."""
+    return run_up(staging_enu_m, trajectory.velocity(0.0) * gamma_dot0, accel_m_s2, period_s)
 
 
 def run_up(

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from agent.core.coordination import VehicleCoordinator
+from agent.core.maneuvers import staging_point
 from agent.runtime import guidance, rejoin, safety
 from agent.runtime.bus import Bus
 from agent.runtime.clock import Clock, MissionClock, Ticker
@@ -199,7 +200,7 @@ class Agent:
     async def run(self) -> int:
         """Fly the whole lifecycle; returns the process exit code (0 = landed as planned)."""
         self.inbox.subscribe(self.bus, also=self.liveness)  # one subscription per key
-        self.liveness.subscribe(self.bus, records=False)
+        self.liveness.subscribe(self.bus)  # tokens: the records come through the inbox
         self.events.write(
             "agent_started", mission=self.mission.name, mission_id=keys.mission_segment(self.mid),
             neighbours=list(self.neighbours), url=self.cfg.mavsdk_url, auto_start=self.auto_start,
@@ -376,8 +377,8 @@ class Agent:
         return Event.LANDED, {"why": self.outcome}
 
     def _staging_enu(self) -> np.ndarray:
-        offset = np.array(self.mission.vehicle(self.vid).initial_offset_enu_m)
-        return self.coordinator.params.trajectory.position(0.0) + offset
+        return staging_point(self.coordinator.params.trajectory,
+                             self.mission.vehicle(self.vid).initial_offset_enu_m)
 
     # --- ending: abort, report -------------------------------------------------------------
 

@@ -4,7 +4,7 @@ The agent (`agent.runtime.agent`) and the headless fleet (`agent.headless`, `cpf
 both fly these, so what is simulated headless is what the agent commands:
 
 - `vehicle_run_up`: the flying start before t = 0, from rest onto the staging point
-  p_d(0) + offset at ṗ_d(0)·γ̇_d(0) (`agent.core.maneuvers.run_up`, as `cpf check` checks it,
+  p_d(0) + offset at ṗ_d(0)·γ̇_d(0) (`agent.core.maneuvers.flying_start`, as `cpf check` checks it,
   at `FlightTuning.run_up_accel_m_s2`); `run_up_setpoint` gives its setpoint at mission time.
 - `pf_integral`: one control period of the integral correction of e_PF added to the position
   setpoint (PX4's velocity-loop integrator leaves an along-track lag at speed for seconds, and
@@ -44,7 +44,7 @@ import numpy as np
 
 from agent.core import vec3
 from agent.core.coordination import CoordinatorParams, Setpoint, Tick
-from agent.core.maneuvers import Segment, brake, brake_setpoint, run_up, run_up_setpoint
+from agent.core.maneuvers import Segment, brake, brake_setpoint, flying_start, run_up_setpoint
 from protocol.lifecycle import Event
 
 
@@ -63,8 +63,7 @@ def vehicle_run_up(
     params: CoordinatorParams, staging_enu_m: np.ndarray, accel_m_s2: float, period_s: float
 ) -> Segment:
     """The flying start onto `staging_enu_m` at ṗ_d(0)·γ̇_d(0); duration 0: from the hover."""
-    v0 = params.trajectory.velocity(0.0) * params.gamma_dot0
-    return run_up(staging_enu_m, v0, accel_m_s2, period_s)
+    return flying_start(params.trajectory, staging_enu_m, params.gamma_dot0, accel_m_s2, period_s)
 
 
 def run_up_tick(seg: Segment, t_s: float) -> Setpoint:
