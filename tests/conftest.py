@@ -116,6 +116,7 @@ LONGEST_FIRST = (
     "tests/test_plan_command.py::test_shipped_mission_is_what_its_spec_plans[paper]",  # 12 s
     "tests/test_sim_mavsdk_examples.py::test_mission_upload_download_fly_and_return",  # 11 s
     "tests/test_sim_px4_link.py::test_heartbeat_is_strictly_1_hz",  # 11 s
+    "tests/test_gcs_rates.py::test_the_link_carries_only_what_it_reads_and_px4s",  # 11 s
     "tests/test_inprocess.py::test_paper_mission_in_process",  # 10 s
     "tests/test_figures.py",  # its drawing tests share one matplotlib import: one unit, 10 s
     "tests/test_fuzz_files.py::test_cpf_check_on_mutated_missions",  # 10 s

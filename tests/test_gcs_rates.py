@@ -25,7 +25,7 @@ from agent.netutil import LOOPBACK, free_port
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 
-WINDOW_S = 10.0  # of simulation time
+WINDOW_S = 5.0  # of simulation time
 # PX4's GCS link after interval 0 for each stream (mavlink_main.cpp streams_mode_normal): its
 # mode's defaults, not the 50 Hz px4-rc.mavlink set at boot, for the streams the simulator has.
 PX4_NORMAL_HZ = {
@@ -111,15 +111,16 @@ def assert_at_rate(counts: Counter[str], name: str, hz: float, dt_s: float) -> N
     """`name` came at `hz` over `dt_s` of simulation time: never more than that (one frame of
     slack at either end of the window), and not under 3/4 of it. A stream is sent at most once
     a tick, late if the tick is late, and never twice to catch up (as PX4's streams: no
-    bursts), so a simulator kept off the CPU at --speed 4 sends fewer, never more; 3/4 still
-    tells 15 Hz from the 10 or 50 Hz of another table."""
+    bursts), so a simulator kept off the CPU sends fewer, never more; 3/4 still tells 15 Hz
+    from the 10 or 50 Hz of another table. Streams faster than 2 Hz are counted at --speed 1:
+    at --speed 4 a tick 17 ms late on a loaded machine is a 15 Hz frame lost."""
     expected = hz * dt_s
     assert 0.75 * expected - 1 <= counts[name] <= expected + 2, (name, expected, counts)
 
 
 def test_the_link_carries_only_what_it_reads_and_px4s_defaults_again_after_close():
-    gcs_local = free_port()
-    with run_sim("--speed", "4", "--gcs-local-base-port", str(gcs_local), vehicles=1) as sim:
+    gcs_local = free_port()  # --speed 1: the link is counted again at PX4's 15 Hz ATTITUDE
+    with run_sim("--speed", "1", "--gcs-local-base-port", str(gcs_local), vehicles=1) as sim:
         link = (LOOPBACK, gcs_local)
 
         async def fly() -> tuple[Counter[str], float, Counter[int]]:
