@@ -11,6 +11,8 @@ import math
 from collections.abc import Callable
 from pathlib import Path
 
+from inprocess_util import soon
+
 from agent.inprocess.fleet import InProcessFleet, Options, Result
 from agent.inprocess.loop import VirtualTimeLoop
 from agent.runtime.events import read_events
@@ -43,7 +45,7 @@ def fly_with_fault(
 
     loop = VirtualTimeLoop()
     with asyncio.Runner(loop_factory=lambda: loop) as runner:
-        fleet = InProcessFleet(mission, TRIO, tmp_path, loop, options or Options())
+        fleet = InProcessFleet(mission, TRIO, tmp_path, loop, options or soon(TRIO))
         result = runner.run(fleet.run(inject(fleet)))
     return fleet, result, at[0]
 

@@ -5,17 +5,24 @@ reads afterwards (the event log, exit codes, the simulator's own state of a vehi
 `fly` runs one flight and then fails the test if any callback of the event loop blocked it for
 more than `BLOCK_LIMIT_S` (`agent.inprocess.loop.assert_not_blocked`: CPU time, or real time
 spent waiting of its own accord; a machine busy with other work does not count).
+
+`soon(**fields)` is `Options(**fields)` with START given `shortest_lead_s` ahead, the shortest
+lead `cpf fleet`'s start-lead warning accepts for the mission, instead of the 3 s default: every
+vehicle still flies its whole run-up, and the fleet hovers READY (every agent at 50 Hz, the
+simulator at 250 Hz per vehicle, on real CPU) no longer than that needs.
 """
 
 from __future__ import annotations
 
 import asyncio
 import dataclasses
+import functools
 import math
 from collections.abc import Callable, Coroutine
 from pathlib import Path
 from typing import Any
 
+from agent.fleetopts import START_IN_MAX_S, start_lead_warning
 from agent.inprocess.fleet import InProcessFleet, Options, Result
 from agent.inprocess.link import InProcessVehicle
 from agent.inprocess.loop import VirtualTimeLoop, assert_not_blocked
@@ -34,6 +41,20 @@ HOLD_COMMANDS = ("offboard stop", "hold")  # DO_SET_MODE AUTO.LOITER, as the age
 Side = Callable[[InProcessFleet], Coroutine[Any, Any, Any]]
 
 
+@functools.cache
+def shortest_lead_s(mission_path: Path = PAIR) -> float:
+    """The shortest START lead, in 0.1 s steps, that `agent.fleetopts.start_lead_warning`
+    accepts for the mission: no vehicle's run-up is longer (pair, trio: 1.0 s; paper: 1.9 s)."""
+    mission = load_mission(mission_path)
+    steps = (k / 10 for k in range(int(START_IN_MAX_S * 10) + 1))
+    return next(lead for lead in steps if start_lead_warning(mission, lead) is None)
+
+
+def soon(mission_path: Path = PAIR, **fields: Any) -> Options:
+    """`Options(**fields)` with START `shortest_lead_s(mission_path)` ahead (module docstring)."""
+    return Options(start_in_s=shortest_lead_s(mission_path), **fields)
+
+
 def fly(
     out: Path,
     options: Options | None = None,
@@ -47,7 +68,7 @@ def fly(
     loop = VirtualTimeLoop()
     with asyncio.Runner(loop_factory=lambda: loop) as runner:
         fleet = InProcessFleet(load_mission(mission_path), mission_path, out, loop,
-                               options or Options(), key=KEY)  # fmt: skip
+                               options or soon(mission_path), key=KEY)  # fmt: skip
         if prepare is not None:
             prepare(fleet)
         result = runner.run(fleet.run(*(make(fleet) for make in side)))

@@ -17,9 +17,9 @@ from __future__ import annotations
 
 import asyncio
 
-from inprocess_util import aborts, events, fly, phase_reached, transitions, with_safety
+from inprocess_util import aborts, events, fly, phase_reached, soon, transitions, with_safety
 
-from agent.inprocess.fleet import InProcessFleet, Options
+from agent.inprocess.fleet import InProcessFleet
 from agent.runtime.agent import Phase
 from sim.px4modes import Mode
 
@@ -31,7 +31,7 @@ async def _sigterm_after_takeoff(fleet: InProcessFleet) -> None:
 
 
 def test_sigterm_right_after_takeoff_lands_and_disarms_the_vehicle(tmp_path):
-    fleet, result = fly(tmp_path, Options(vehicles=(1,)), _sigterm_after_takeoff)
+    fleet, result = fly(tmp_path, soon(vehicles=(1,)), _sigterm_after_takeoff)
     vehicle = fleet.world.endpoint(1).vehicle
     # The simulator's own state: disarmed, on the ground, still.
     assert not vehicle.armed, f"the simulator's vehicle after the agent exited: {vehicle.state}"
@@ -49,7 +49,7 @@ def test_sigterm_right_after_takeoff_lands_and_disarms_the_vehicle(tmp_path):
 
 
 def test_a_landing_not_confirmed_in_time_is_reported_not_claimed(tmp_path):
-    hurried = Options(vehicles=(1,), configure=with_safety(land_timeout_s=0.5))
+    hurried = soon(vehicles=(1,), configure=with_safety(land_timeout_s=0.5))
     fleet, result = fly(tmp_path, hurried, _sigterm_after_takeoff)
     (abort,) = aborts(tmp_path, 1)
     assert abort["from"] == "TAKEOFF" and abort["kind"] == "shutdown"
@@ -70,7 +70,7 @@ def test_autopilot_speed_limit_below_the_plan_is_refused_before_arming(tmp_path)
         assert vehicle.set_param("MPC_XY_VEL_MAX", 3.0)  # the simulator took the PARAM_SET
         echoed.append(vehicle.params["MPC_XY_VEL_MAX"])
 
-    fleet, result = fly(tmp_path, Options(vehicles=(1,)), prepare=clamp)
+    fleet, result = fly(tmp_path, soon(vehicles=(1,)), prepare=clamp)
     assert echoed == [3.0]
     abort = aborts(tmp_path, 1)[0]
     assert abort["kind"] == "preflight" and abort["from"] == "HEALTH"

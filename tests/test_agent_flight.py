@@ -35,6 +35,7 @@ from inprocess_util import (
     flown_s,
     fly,
     on_the_ground,
+    soon,
     transitions,
 )
 
@@ -46,7 +47,7 @@ from protocol import keys
 from protocol.wire import Kind, Sender
 from sim.px4modes import Mode
 
-ONE = Options(vehicles=(1,))  # vehicle 1 of the pair alone, as when its peer never starts
+ONE = soon(vehicles=(1,))  # vehicle 1 of the pair alone, as when its peer never starts
 
 
 def last_flight_t_s(out: Path, vid: int) -> float:

@@ -24,14 +24,15 @@ from inprocess_util import (
     on_the_ground,
     phase_reached,
     setpoints_around_hold,
+    soon,
     transitions,
     with_safety,
 )
 
-from agent.inprocess.fleet import InProcessFleet, Options
+from agent.inprocess.fleet import InProcessFleet
 from agent.runtime.agent import Phase
 
-ONE = Options(vehicles=(1,))
+ONE = soon(vehicles=(1,))
 
 
 @pytest.fixture(scope="module")
@@ -85,7 +86,7 @@ def test_sigterm_during_takeoff_lands_and_disarms(tmp_path):
 
 def test_trajectory_outside_the_geofence_is_refused_before_arming(tmp_path):
     # pair.toml flies vehicle 1 from 0 to 30 m north of the mission origin.
-    fenced = Options(vehicles=(1,), configure=with_safety(geofence_radius_m=20.0))
+    fenced = soon(vehicles=(1,), configure=with_safety(geofence_radius_m=20.0))
     fleet, result = fly(tmp_path, fenced)
     abort = aborts(tmp_path, 1)[0]
     assert abort["kind"] == "preflight" and abort["from"] == "HEALTH"

@@ -11,9 +11,9 @@ import dataclasses
 
 import numpy as np
 import pytest
-from inprocess_util import events, fly, on_the_ground, phase_reached, transitions
+from inprocess_util import events, fly, on_the_ground, phase_reached, soon, transitions
 
-from agent.inprocess.fleet import InProcessFleet, Options
+from agent.inprocess.fleet import InProcessFleet
 from agent.runtime.guidance import Leg, go_to, leg_done, within_autopilot
 from protocol.lifecycle import Phase
 from sim.px4modes import Mode
@@ -84,7 +84,7 @@ def test_the_descent_keeps_within_the_autopilots_descent_limit_and_the_vehicle_l
         flight = dataclasses.replace(c.flight, leg_accel_m_s2=accel_m_s2)
         return dataclasses.replace(c, flight=flight)
 
-    options = Options(configure=tuned)
+    options = soon(configure=tuned)
     fleet, result = fly(tmp_path, options, _watch_descent(samples), prepare=lower_limit)
     assert result.exit_codes == {1: 0, 2: 0}
     for vid in fleet.ids:

@@ -12,8 +12,10 @@ import json
 import logging
 from pathlib import Path
 
+from inprocess_util import soon
+
 from agent.fleetreport import fly_and_report
-from agent.inprocess.fleet import InProcessFleet, Options
+from agent.inprocess.fleet import InProcessFleet
 from agent.inprocess.loop import VirtualTimeLoop
 from protocol.lifecycle import Phase
 from protocol.mission import load_mission
@@ -34,7 +36,7 @@ def test_a_vehicle_stopped_mid_flight_is_named_and_the_figures_are_over_the_one_
 
     loop = VirtualTimeLoop()
     with asyncio.Runner(loop_factory=lambda: loop) as runner:
-        fleet = InProcessFleet(mission, PAIR, tmp_path, loop, Options())
+        fleet = InProcessFleet(mission, PAIR, tmp_path, loop, soon(PAIR))
         result = runner.run(fleet.run(stop_one(fleet)))
     assert result.exit_codes == {1: 0, 2: 0}  # both exited cleanly
 

@@ -9,10 +9,11 @@ import json
 from pathlib import Path
 
 import numpy as np
+from inprocess_util import shortest_lead_s, soon
 
 from agent.cli import main as cpf
 from agent.headless import InMemoryBus
-from agent.inprocess.fleet import Options, fly
+from agent.inprocess.fleet import fly
 from agent.inprocess.loop import run_virtual
 from agent.runtime.events import read_events
 from agent.runtime.membus import Delivery, MemoryNetwork
@@ -27,7 +28,8 @@ FLEET_SIM_ARRIVAL_S, FLEET_SIM_MESSAGE_RATIO = 18.62, 0.0155
 
 def test_paper_mission_in_process_lands_every_vehicle_with_the_fleet_sim_figures(tmp_path):
     out = tmp_path / "run"
-    assert cpf(["fleet", str(PAPER), "--in-process", "--out", str(out), "--no-figures"]) == 0
+    lead = ["--start-in-s", str(shortest_lead_s(PAPER))]  # the figures are timed from START
+    assert cpf(["fleet", str(PAPER), "--in-process", "--out", str(out), "--no-figures", *lead]) == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["runner"] == "cpf fleet --in-process" and s["agent_exit_codes"] == [0] * 5
     assert abs(s["arrival_mean_s"] - FLEET_SIM_ARRIVAL_S) <= 0.05
@@ -52,7 +54,7 @@ def test_one_seed_gives_the_same_flight_twice_and_another_seed_another(tmp_path)
     def flight(name: str, seed: int) -> dict[str, bytes]:
         out = tmp_path / name
         out.mkdir()
-        result = fly(mission, PAIR, out, Options(seed=seed, loss=0.3, delay_s=0.02))
+        result = fly(mission, PAIR, out, soon(PAIR, seed=seed, loss=0.3, delay_s=0.02))
         assert result.exit_codes == {1: 0, 2: 0}
         assert result.blocked_worst_s <= 0.05, result.blocked_by  # the loop never blocked
         return {p.name: p.read_bytes() for p in sorted(out.glob("*-*.*"))}

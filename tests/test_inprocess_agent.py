@@ -8,7 +8,7 @@ import asyncio
 import dataclasses
 from pathlib import Path
 
-from inprocess_util import BLOCK_LIMIT_S, assert_not_blocked
+from inprocess_util import BLOCK_LIMIT_S, assert_not_blocked, soon
 
 from agent.inprocess.fleet import InProcessFleet, Options, Result
 from agent.inprocess.loop import VirtualTimeLoop
@@ -63,7 +63,7 @@ def test_a_vehicle_pushed_off_its_path_aborts_on_the_e_pf_limit_and_lands(tmp_pa
         pushed_at.append(fleet.agents[1].events.mission_t_s)
         fleet.world.inject(Fault("push", 1, 0.0, duration_s=3.0, force_ned_n=(0.0, 30.0, 0.0)))
 
-    fleet, result = fly(tmp_path, Options(configure=with_safety(max_e_pf_m=6.0)), push)
+    fleet, result = fly(tmp_path, soon(configure=with_safety(max_e_pf_m=6.0)), push)
     (abort,) = aborts(tmp_path, 1)
     assert abort["kind"] == "safety" and "path-following error" in abort["why"]
     assert abort["e_pf_m"] > 6.0 and abort["t_s"] > pushed_at[0] > 0.0
@@ -91,7 +91,7 @@ def test_a_start_older_than_max_late_start_s_is_refused_and_nobody_moves(tmp_pat
 
 
 def test_a_vehicle_that_cannot_settle_at_its_staging_point_times_out_and_lands(tmp_path):
-    gusty = Options(
+    gusty = soon(
         configure=with_safety(staging_timeout_s=8.0, staging_tolerance_m=0.05),
         adjust_fleet=lambda f: dataclasses.replace(f, wind=Wind(gust_sigma_m_s=2.0)),
     )
@@ -113,7 +113,7 @@ def test_the_link_lost_while_landing_leaves_the_vehicle_to_its_failsafe(tmp_path
             await asyncio.sleep(0.02)
         fleet.links[2].cut()
 
-    fleet, result = fly(tmp_path, Options(), cut_during_land)
+    fleet, result = fly(tmp_path, soon(), cut_during_land)
     (abort,) = aborts(tmp_path, 2)
     assert abort["kind"] == "link" and abort["why"] == "vehicle link lost while landing"
     record = finished(tmp_path, 2)
@@ -143,7 +143,7 @@ def test_a_vehicle_pushed_down_in_flight_aborts_below_min_altitude(tmp_path):
         await asyncio.sleep(3.0)
         fleet.world.inject(Fault("push", 2, 0.0, duration_s=2.0, force_ned_n=(0.0, 0.0, 40.0)))
 
-    fleet, result = fly(tmp_path, Options(), push_down)
+    fleet, result = fly(tmp_path, soon(), push_down)
     (abort,) = aborts(tmp_path, 2)
     assert abort["kind"] == "safety" and "below min_altitude_m = 2" in abort["why"]
     assert finished(tmp_path, 2)["on_ground"] and result.exit_codes[2] == 1

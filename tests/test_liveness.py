@@ -16,8 +16,8 @@ from fleet_faults import (
     on_ground_in_the_simulator,
     used_until,
 )
+from inprocess_util import soon
 
-from agent.inprocess.fleet import Options
 from agent.runtime.liveness import GRACE_S, Liveness
 from protocol import keys
 from protocol.lifecycle import Phase
@@ -71,7 +71,7 @@ def test_a_frozen_agent_is_marked_silent_within_the_window_and_left_out(tmp_path
 
 
 def test_a_neighbour_silent_for_a_moment_is_left_out_then_taken_back(tmp_path):
-    patient = Options(configure=lambda c: dataclasses.replace(
+    patient = soon(TRIO, configure=lambda c: dataclasses.replace(
         c, safety=dataclasses.replace(c.safety, watchdog_s=6.0)))  # fmt: skip
     fleet, result, t_stop = fly_with_fault(tmp_path, lambda f: f.freeze(1, 2.5), patient)
     for vid in (2, 3):

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from inprocess_util import soon
 
 from agent.inprocess.fleet import InProcessFleet, Options, Result
 from agent.inprocess.loop import VirtualTimeLoop
@@ -65,7 +66,7 @@ def test_preflight_sets_a_hold_failsafe_to_land_and_a_killed_agents_vehicle_land
     tmp_path,
 ):
     # COM_OBL_RC_ACT = 5 (Hold): with no agent and no RC nobody would ever land the vehicle.
-    fleet, runner = build(tmp_path, Options(), action=5)
+    fleet, runner = build(tmp_path, soon(), action=5)
     killed_at: list[float] = []
     down_at: list[float] = []  # when the simulator shows it landed and disarmed
 
@@ -139,7 +140,7 @@ def test_preflight_can_set_the_position_descend_failsafe_instead(tmp_path):
 def test_verify_refuses_to_arm_on_a_failsafe_that_would_not_land_an_orphan(
     tmp_path, action, name
 ):
-    fleet, runner = build(tmp_path, Options(configure=offboard_loss("verify")), action=action)
+    fleet, runner = build(tmp_path, soon(configure=offboard_loss("verify")), action=action)
     with runner:
         result = runner.run(fleet.run())
     for vid in (1, 2):
@@ -157,7 +158,7 @@ def test_verify_refuses_to_arm_on_a_failsafe_that_would_not_land_an_orphan(
 
 
 def test_verify_keeps_a_landing_failsafe_and_refuses_a_long_offboard_loss_timeout(tmp_path):
-    fleet, runner = build(tmp_path, Options(configure=offboard_loss("verify")), action=3)
+    fleet, runner = build(tmp_path, soon(configure=offboard_loss("verify")), action=3)
     fleet.world.endpoint(2).vehicle.params["COM_OF_LOSS_T"] = 30.0
 
     async def stop_the_other(fleet: InProcessFleet) -> None:
