@@ -56,8 +56,8 @@ class Derived:
         "vz_up_neg", "vz_dn", "tilt_rad", "tilt_sin", "tilt_cos", "hover", "hover_g",
         "tmin", "tmin_neg", "tmax", "tmax_neg", "tmax2", "xy_marg", "roll2", "pitch2", "yaw2",
         "r0", "r1", "r2", "jkx", "jky", "jkz", "jzy", "jxz", "jyx", "thrust_max_n", "arm_roll",
-        "arm_pitch", "yaw_per_n", "rotor_max_n", "linear", "exponent", "w_max", "w_idle",
-        "mass", "drag_lin", "drag_quad", "jx", "jy", "jz", "damping", "tau", "by_dt",
+        "arm_pitch", "yaw_per_n", "rotor_max_n", "rotor_max_ok", "linear", "exponent", "w_max",
+        "w_idle", "mass", "drag_lin", "drag_quad", "jx", "jy", "jz", "damping", "tau", "by_dt",
         "yaw_memo",
     )  # fmt: skip
 
@@ -87,6 +87,7 @@ class Derived:
         self.thrust_max_n = p.thrust_max_n
         self.arm_roll, self.arm_pitch = p.moment_arm_m
         self.rotor_max_n = p.rotor_thrust_max_n
+        self.rotor_max_ok = 0.0 < p.rotor_thrust_max_n < math.inf  # no clamp of u needed
         self.exponent = p.thrust_exponent
         self.linear = p.thrust_exponent == 1.0  # u ** 1.0 is u: no pow
         self.w_max = p.rotor_speed_max_rad_s

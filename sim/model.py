@@ -54,7 +54,7 @@ __all__ = [
     "_rotor_wrench",
 ]  # fmt: skip
 
-_NAN, _INF = math.nan, math.inf
+_NAN = math.nan
 _NAN3: Vec3 = (_NAN, _NAN, _NAN)
 _NAN4: Quat = (_NAN, _NAN, _NAN, _NAN)
 _new, _set = object.__new__, object.__setattr__
@@ -262,7 +262,7 @@ def step(p: QuadParams, s: QuadState, sp: Setpoint, dt: float, env: Env = CALM) 
         c1, c2, c3, c4 = cmd
         tm, idle = k.rotor_max_n, k.w_idle
         u1, u2, u3, u4 = c1 / tm, c2 / tm, c3 / tm, c4 / tm  # the motor commands 0..1
-        if not 0.0 < tm < _INF:  # else the mixer's commands are +0.0 or in (0, tm]: u in [0, 1]
+        if not k.rotor_max_ok:  # else the mixer's commands are +0.0 or in (0, tm]: u in [0, 1]
             u1 = u1 if u1 < 1.0 else 1.0
             u2 = u2 if u2 < 1.0 else 1.0
             u3 = u3 if u3 < 1.0 else 1.0
@@ -313,14 +313,14 @@ def step(p: QuadParams, s: QuadState, sp: Setpoint, dt: float, env: Env = CALM) 
     vx, vy, vz = s.vel_ned_m_s
     wn, we, wd = env.wind_ned_m_s
     en, ee, ed = env.force_ned_n
-    rx, ry, rz = vx - wn, vy - we, vz - wd
+    rz = vz - wd
     kd = k.drag_lin
     if k.drag_quad != 0.0:  # SIH has none: no airspeed needed
+        rx, ry = vx - wn, vy - we
         kd = kd + k.drag_quad * math.sqrt(rx * rx + ry * ry + rz * rz)
-    az = (fd - kd * rz + ed) / m + GRAVITY_M_S2
 
     px, py, pz = s.pos_ned_m
-    if s.on_ground and az >= 0.0:
+    if s.on_ground and (fd - kd * rz + ed) / m + GRAVITY_M_S2 >= 0.0:
         # Resting on the ground: the ground carries the weight, friction holds it still.
         return _state(
             s.t_s + dt, (px, py, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
@@ -342,9 +342,10 @@ def step(p: QuadParams, s: QuadState, sp: Setpoint, dt: float, env: Env = CALM) 
     doz = (tz - k.jyx * ox * oy - c * oz) / jz
     # Drag and angular damping implicitly (stable for any SIH_KDV / SIH_KDW), the rest explicitly.
     kk = dt * kd / m
-    nvx = (vx + dt * (fn + en) / m + kk * wn) / (1.0 + kk)
-    nvy = (vy + dt * (fe + ee) / m + kk * we) / (1.0 + kk)
-    nvz = (vz + dt * ((fd + ed) / m + GRAVITY_M_S2) + kk * wd) / (1.0 + kk)
+    kk1 = 1.0 + kk
+    nvx = (vx + dt * (fn + en) / m + kk * wn) / kk1
+    nvy = (vy + dt * (fe + ee) / m + kk * we) / kk1
+    nvz = (vz + dt * ((fd + ed) / m + GRAVITY_M_S2) + kk * wd) / kk1
     ax, ay, az = (nvx - vx) / dt, (nvy - vy) / dt, (nvz - vz) / dt
     vx, vy, vz = nvx, nvy, nvz
     px, py, pz = px + vx * dt, py + vy * dt, pz + vz * dt

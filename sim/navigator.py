@@ -45,8 +45,11 @@ def takeoff_handling(v: Vehicle, t_s: float, sp: Setpoint) -> Setpoint:
     tf = sp.thrust_frac
     if not v.armed or tf - tf == 0.0:  # sp.is_attitude, without the property's call
         return sp
+    tko = v._tko
+    if tko == "flight":  # flying: nothing below changes the setpoint
+        return sp
     s = v.state
-    if v._tko == "idle":
+    if tko == "idle":
         if t_s - v._takeoff_t < TAKEOFF_RAMP_DELAY_S:
             wants = False
         else:
@@ -101,11 +104,11 @@ def auto_setpoint(v: Vehicle) -> Setpoint | None:
 
 
 def mode_setpoint(v: Vehicle) -> Setpoint:
+    if v.mode is M_OFFBOARD and v._sp is not None:  # first: auto_setpoint has no OFFBOARD case
+        return v._sp
     s, p, nan = v.state, v.params, math.nan
     if (sp := auto_setpoint(v)) is not None:
         return sp
-    if v.mode == M_OFFBOARD and v._sp is not None:
-        return v._sp
     if v.mode == M_POSCTL and v.failsafe:  # no RC: PX4's Descend task, level
         return Setpoint(vel_ned_m_s=(nan, nan, p["MPC_LAND_SPEED"]),
                         acc_ned_m_s2=(0.0, 0.0, nan), yaw_rad=v._hold_yaw)  # fmt: skip

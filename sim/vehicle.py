@@ -331,9 +331,11 @@ class Vehicle:
             x, y, z = new.pos_ned_m
             vx, vy, vz = new.vel_ned_m_s
             qw, qx, qy, qz = new.q
-            # x - x is 0.0 for a finite x, NaN for inf or NaN: one sum tells all ten
-            if (x - x) + (y - y) + (z - z) + (vx - vx) + (vy - vy) + (vz - vz) + (qw - qw) \
-                    + (qx - qx) + (qy - qy) + (qz - qz) != 0.0:
+            # x - x is 0.0 for a finite x, NaN for inf or NaN: one sum tells all ten; a sum of
+            # finite floats is finite unless it overflows, so that sum only when this one is not
+            total = x + y + z + vx + vy + vz + qw + qx + qy + qz
+            if total - total != 0.0 and (x - x) + (y - y) + (z - z) + (vx - vx) + (vy - vy) \
+                    + (vz - vz) + (qw - qw) + (qx - qx) + (qy - qy) + (qz - qz) != 0.0:
                 raise OverflowError("non-finite state")
         except (OverflowError, ZeroDivisionError, ValueError):
             # Gains or airframe figures no vehicle can fly with (a PARAM_SET can give
@@ -344,30 +346,32 @@ class Vehicle:
             self.kill()
             self._say(SEVERITY_CRITICAL, "Vehicle failure: control diverged, motors off")
         self.state = new
-        was_landed = self.land_detector.landed
-        self.land_detector.update(t_s + dt, self.state, self.model_params, self.params,
-                                  self.armed, sp.vel_ned_m_s[2])  # fmt: skip
-        if self.armed and was_landed and not self.land_detector.landed:
-            self._flew = True
-            self._say(SEVERITY_INFO, "Takeoff detected")
-        elif self.armed and self.land_detector.landed and not was_landed:
-            self._landed_t, self._tko = t_s, "idle"
-            self._say(SEVERITY_INFO, "Landing detected")
+        detector = self.land_detector
+        was_landed = detector.landed
+        detector.update(t_s + dt, new, self.model_params, self.params, self.armed,
+                        sp.vel_ned_m_s[2])  # fmt: skip
+        if detector.landed != was_landed and self.armed:
+            if was_landed:
+                self._flew = True
+                self._say(SEVERITY_INFO, "Takeoff detected")
+            else:
+                self._landed_t, self._tko = t_s, "idle"
+                self._say(SEVERITY_INFO, "Landing detected")
 
     def _mode_logic(self, t_s: float) -> None:
         p = self.params
-        if self.mode == M_OFFBOARD and self.armed and not self.offboard_available(t_s):
+        if self.mode is M_OFFBOARD and self.armed and not self.offboard_available(t_s):
             self._offboard_lost(t_s)
-        if self._failsafe_t is not None and self.mode == M_HOLD:
+        if self._failsafe_t is not None and self.mode is M_HOLD:
             if t_s - self._failsafe_t >= p["COM_FAIL_ACT_T"]:
                 self._failsafe_t = None
                 action = int(p["COM_OBL_RC_ACT"])
                 self._set_mode(Mode.RTL if action == 3 else Mode.LAND, user=False)
-        if self.mode == M_TAKEOFF and self.armed:
+        if self.mode is M_TAKEOFF and self.armed:
             if -self.state.pos_ned_m[2] >= TAKEOFF_DONE_FRACTION * self._takeoff_alt_m:
                 self._set_mode(Mode.HOLD)
                 self._hold_pos = (*self._takeoff_xy, -self._takeoff_alt_m)
-        if self.mode == M_RTL and self.armed:
+        if self.mode is M_RTL and self.armed:
             s = self.state
             if self._rtl_phase == "climb" and s.pos_ned_m[2] <= self._rtl_d + 0.5:
                 self._rtl_phase, self._hold_pos = "return", (*s.pos_ned_m[:2], self._rtl_d)
