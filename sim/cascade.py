@@ -126,14 +126,6 @@ def _constrain_xy(v0x: float, v0y: float, v1x: float, v1y: float, vmax: float):
     return v0x + s * v1x, v0y + s * v1y
 
 
-def _position_velocity_control(p: QuadParams, s: QuadState, sp: Setpoint, dt: float):
-    """PX4 PositionControl (position P → velocity PID → thrust vector with PX4's tilt,
-    thrust and anti-windup limits). Returns (thrust vector, NED, 0..1 units; integrator;
-    acceleration setpoint; velocity setpoint)."""
-    tx, ty, tz, vint, acc, vsp = _pos_vel(p, p.derived, s, sp, dt)
-    return (tx, ty, tz), vint, acc, vsp
-
-
 def _pos_vel(p: QuadParams, k: Derived, s: QuadState, sp: Setpoint, dt: float):
     px, py, pz = s.pos_ned_m
     spx, spy, spz = sp.pos_ned_m
@@ -255,6 +247,10 @@ def _attitude_from_thrust(tx: float, ty: float, tz: float, fn: float, yaw_sp: fl
         return quat_from_yaw(yaw_sp)
     yx, yy, yz = yx / yn, yy / yn, yz / yn
     xx, xy, xz = yy * zz - yz * zy, yz * zx - yx * zz, yx * zy - yy * zx
+    tr = xx + yy + zz
+    if tr > 0.0:  # _quat_from_rot's first case (any flyable attitude), without the call
+        q = math.sqrt(tr + 1.0) * 2.0
+        return (0.25 * q, (yz - zy) / q, (zx - xz) / q, (xy - yx) / q)
     return _quat_from_rot(xx, yx, zx, xy, yy, zy, xz, yz, zz)
 
 
@@ -370,6 +366,9 @@ def _mix_k(k: Derived, thrust: float, tx: float, ty: float, tz: float):
     b1, b2 = (thrust + a + b) / 4.0, (thrust - a - b) / 4.0
     b3, b4 = (thrust - a + b) / 4.0, (thrust + a - b) / 4.0
     y, ny = c / 4.0, -c / 4.0  # rotors 1, 2 turn one way, 3, 4 the other
+    t1, t2, t3, t4 = b1 + y, b2 + y, b3 + ny, b4 + ny
+    if 0.0 < t1 < tmax and 0.0 < t2 < tmax and 0.0 < t3 < tmax and 0.0 < t4 < tmax:
+        return t1, t2, t3, t4  # all of the yaw fits, nothing to clamp (b + 1.0 * y is b + y)
     # the largest share of the yaw torque that keeps every rotor within [0, tmax]
     kk = _yaw_share(_yaw_share(1.0, b1, b2, y, tmax), b3, b4, ny, tmax)
     t1, t2, t3, t4 = b1 + kk * y, b2 + kk * y, b3 + kk * ny, b4 + kk * ny
