@@ -196,6 +196,9 @@ class LandDetector:
     _gc_since: float | None = None
     _ml_since: float | None = None
     _ld_since: float | None = None
+    # The last update found it armed above the distance sensor's range: the six above are at
+    # their in-air values, which another such update leaves as they are (Vehicle.tick skips it).
+    aloft: bool = False
 
     def update(self, t_s: float, s: QuadState, qp: QuadParams, params: Mapping[str, float],
                armed: bool, vz_sp: float = math.nan) -> None:  # fmt: skip
@@ -204,10 +207,12 @@ class LandDetector:
         if not armed:
             self.landed = self.maybe_landed = self.ground_contact = s.on_ground
             self._gc_since = self._ml_since = self._ld_since = None
+            self.aloft = False
             return
         # SIH's distance sensor sees the ground within 1 m: above it (most of a flight) no
         # ground contact, so none of the three holds and nothing else need be looked at.
-        if not -s.pos_ned_m[2] < 1.0:
+        self.aloft = not -s.pos_ned_m[2] < 1.0
+        if self.aloft:
             self.landed = self.maybe_landed = self.ground_contact = False
             self._gc_since = self._ml_since = self._ld_since = None
             return

@@ -291,8 +291,6 @@ class Vehicle:
         (the estimate every setpoint kind needs is always valid here)."""
         return self._sp is not None and t_s < self._sp_last_t + self.params["COM_OF_LOSS_T"]
 
-    offboard_stream_ok = offboard_available  # the name sim.link used before
-
     def offboard_local(self, t_s: float, type_mask: int, frame: int,
                        pos: tuple[float, float, float], vel: tuple[float, float, float],
                        acc: tuple[float, float, float], yaw_rad: float,
@@ -318,7 +316,9 @@ class Vehicle:
             self.env = env
         self.t_s, self._dt = t_s, dt
         self._mode_logic(t_s)
-        sp = navigator.takeoff_handling(self, t_s, navigator.mode_setpoint(self))
+        sp = self._sp  # flying OFFBOARD: what mode_setpoint and takeoff_handling would give
+        if sp is None or self.mode is not M_OFFBOARD or self._tko != "flight":
+            sp = navigator.takeoff_handling(self, t_s, navigator.mode_setpoint(self))
         motors = self.armed and not self.killed
         env_now = self.env
         if motors != env_now.motors_on:  # the same Env with the motors off, made once
@@ -348,8 +348,9 @@ class Vehicle:
         self.state = new
         detector = self.land_detector
         was_landed = detector.landed
-        detector.update(t_s + dt, new, self.model_params, self.params, self.armed,
-                        sp.vel_ned_m_s[2])  # fmt: skip
+        if not (detector.aloft and self.armed and not -new.pos_ned_m[2] < 1.0):  # else a no-op
+            detector.update(t_s + dt, new, self.model_params, self.params, self.armed,
+                            sp.vel_ned_m_s[2])  # fmt: skip
         if detector.landed != was_landed and self.armed:
             if was_landed:
                 self._flew = True
