@@ -63,10 +63,27 @@ def _float32(values) -> np.ndarray:
     return np.asarray(values, dtype=np.float32).astype(float)
 
 
-def _float32_tuple(values: tuple[float, float, float]) -> tuple[float, float, float]:
-    """The same as Python floats (the simulator's pure-Python physics is several times slower
-    on numpy scalars)."""
-    return struct.unpack("<3f", struct.pack("<3f", *values))
+def _float32_arrays(*values: float) -> tuple[np.ndarray, np.ndarray]:
+    """`_float32` of a position and a velocity (six floats) as two (3,) arrays: one struct
+    round trip instead of two numpy conversions (the same IEEE double → float rounding); a
+    value beyond float32's range takes numpy's path (inf) instead of struct's OverflowError."""
+    try:
+        f = struct.unpack("<6f", struct.pack("<6f", *values))
+    except OverflowError:
+        return _float32(values[:3]), _float32(values[3:])
+    return np.array(f[:3]), np.array(f[3:])
+
+
+def _float32_setpoint(pos, vel, acc) -> tuple[tuple[float, float, float], ...]:
+    """A setpoint's three vectors (arrays or three numbers each) as float32 values in Python
+    floats (the simulator's pure-Python physics is several times slower on numpy scalars)."""
+    f = struct.unpack("<9f", struct.pack("<9f", *_floats(pos), *_floats(vel), *_floats(acc)))
+    return f[0:3], f[3:6], f[6:9]
+
+
+def _floats(v) -> list[float]:
+    """Three Python floats of a (3,) array in one C call, or of any three numbers."""
+    return v.tolist() if isinstance(v, np.ndarray) else [float(x) for x in v]
 
 
 class InProcessVehicle:
@@ -89,7 +106,7 @@ class InProcessVehicle:
         self._cut = False
         self._frozen = False
         self._gate_closed = False
-        self._setpoint: tuple | None = None  # the newest one, resent at 20 Hz
+        self._setpoint: tuple | None = None  # the newest one (float32 values), resent at 20 Hz
         self._resending = False
         self._offboard_since: float | None = None  # sim time of the last accepted start()
         self._mode_seen_offboard = -math.inf
@@ -158,16 +175,16 @@ class InProcessVehicle:
         if not self._hears():
             return
         s = self.vehicle.state
-        pos = np.array(s.pos_ned_m, dtype=float)
-        if self.ep.gps_noise_m > 0.0:
+        x, y, z = s.pos_ned_m
+        if self.ep.gps_noise_m > 0.0:  # drawn north, east, down, as one array add did
             g, sigma = self.ep._rng.gauss, self.ep.gps_noise_m
-            pos += (g(0, sigma), g(0, sigma), g(0, sigma))
+            x, y, z = x + g(0, sigma), y + g(0, sigma), z + g(0, sigma)
+        pos, vel = _float32_arrays(x, y, z, *s.vel_ned_m_s)
         st = self._state
-        self._state = dataclasses.replace(
-            st, pos_ned_m=_float32(pos), vel_ned_m_s=_float32(s.vel_ned_m_s),
-            pos_monotonic_s=self.clock.monotonic_s(), pos_samples=st.pos_samples + 1,
-            local_position_ok=True,
-        )  # fmt: skip
+        new = st.with_position(pos, vel, self.clock.monotonic_s())
+        if not st.local_position_ok:
+            new = dataclasses.replace(new, local_position_ok=True)
+        self._state = new
 
     def on_home(self) -> None:
         if self._hears():
@@ -316,8 +333,8 @@ class InProcessVehicle:
                       acc_ned_m_s2: np.ndarray, yaw_deg: float) -> None:  # fmt: skip
         if self._gate_closed:
             return
-        sp = (tuple(float(x) for x in pos_ned_m), tuple(float(x) for x in vel_ned_m_s),
-              tuple(float(x) for x in acc_ned_m_s2), math.radians(yaw_deg))  # fmt: skip
+        # As MAVLink carries it (float32 vectors, yaw as given), converted once for the resends.
+        sp = (*_float32_setpoint(pos_ned_m, vel_ned_m_s, acc_ned_m_s2), math.radians(yaw_deg))
         self._setpoint = sp
         self._resending = True
         self.setpoints_sent += 1
@@ -328,8 +345,7 @@ class InProcessVehicle:
         self.world.sync()
         if self.wire is not None:
             self.wire.append(("setpoint", None))
-        pos, vel, acc, yaw_rad = (_float32_tuple(v) if isinstance(v, tuple) else v
-                                  for v in sp)  # fmt: skip
+        pos, vel, acc, yaw_rad = sp
         self.vehicle.offboard_local(self.world.sim_t_s, PVA_TYPE_MASK, mav.MAV_FRAME_LOCAL_NED,
                                     pos, vel, acc, yaw_rad, math.nan)  # fmt: skip
 
