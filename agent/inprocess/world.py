@@ -21,7 +21,6 @@ from typing import TextIO
 from sim.config import Fault, FleetConfig
 from sim.fleet import Fleet
 from sim.link import Endpoint
-from sim.model import Env
 
 GRID_HZ = 100.0  # the telemetry grid; every stream rate divides it
 POSITION_EVERY = 2  # 50 Hz
@@ -51,17 +50,6 @@ class _NullSocket:
 class _SocketlessFleet(Fleet):
     def _socket(self, port: int):
         return _NullSocket()
-
-    def _env(self, ep: Endpoint) -> Env:
-        """`Fleet._env`, without building an equal `Env` every physics step when no fault
-        acts and the wind is what the vehicle already has (a fifth of the run's time)."""
-        if not self._active:
-            gust, steady = self._gust[ep.vehicle.sysid], self.cfg.wind.steady_ned_m_s
-            wind = (steady[0] + gust[0], steady[1] + gust[1], steady[2] + gust[2])
-            env = ep.vehicle.env
-            if env.wind_ned_m_s == wind and env.force_ned_n == (0.0, 0.0, 0.0):
-                return env
-        return super()._env(ep)
 
 
 class World:
@@ -115,16 +103,18 @@ class World:
     def _tick(self) -> None:
         k = self._k
         self.sync()
+        slow, position = k % SLOW_EVERY == 0, k % POSITION_EVERY == 0
+        home, resend = k % HOME_EVERY == 0, k % RESEND_EVERY == 0
         for link in self.links:
-            if k % SLOW_EVERY == 0:
+            if slow:
                 link.on_heartbeat()
                 link.on_sys_status()
                 link.on_extended_sys_state()
-            if k % POSITION_EVERY == 0:
+            if position:
                 link.on_position()
-            if k % HOME_EVERY == 0:
+            if home:
                 link.on_home()
-            if k % RESEND_EVERY == 0:
+            if resend:
                 link.resend()
         self._k = k + 1
         self._timer = self.loop.call_at(self.t0_s + self._k / GRID_HZ, self._tick)
