@@ -9,8 +9,13 @@ block anything the agents could have used, so a loaded machine does not fail the
     held = real time - time spent runnable, waiting for a CPU - time in the garbage collector
 
 On Linux `/proc/thread-self/schedstat` gives the thread's CPU time and the time it has waited,
-runnable, for a CPU (`run_delay`): one `pread` (about 0.4 µs) before every callback, and one
-after each of the few that took `LOOK_S` of real time or more. Where that file cannot be read,
+runnable, for a CPU (`run_delay`): one `pread` (2-3 µs on a VM, a third of a short callback's
+cost) opens a window, and one after each of the few callbacks that took `LOOK_S` of real time
+or more closes it. A window opened less than `REUSE_S` of real time before a callback started
+is that callback's too (on virtual time callbacks run back to back, tens of µs apart): what
+such a callback is measured by is the window, from its opening to the callback's end, so what
+ran in it before the callback (other callbacks, the loop's own work) is counted with it. That
+never hides a block and adds at most `REUSE_S` to one. Where that file cannot be read,
 `getrusage(RUSAGE_THREAD)` decides as the rule of thumb does: real time counts if the thread
 made a voluntary context switch during the callback (`ru_nvcsw`: it slept), else its CPU time
 (a callback with involuntary switches alone was descheduled); without either, real time.
@@ -24,6 +29,7 @@ from __future__ import annotations
 
 import asyncio
 import gc
+import math
 import os
 import threading
 import time
@@ -39,6 +45,7 @@ except (ImportError, AttributeError):  # not Linux
     _RUSAGE_THREAD = None
 
 LOOK_S = 0.001  # a callback shorter than this in real time cannot have held the thread longer
+REUSE_S = 0.0005  # a window of counters opened less than this before a callback serves it too
 SCHEDSTAT = "/proc/thread-self/schedstat"  # "cpu_ns run_delay_ns timeslices" of this thread
 
 
@@ -58,6 +65,10 @@ class _Thread(threading.local):
     def __init__(self) -> None:
         self.gc_total_s = 0.0
         self.gc_started_s = 0.0
+        # The open window (module docstring): its counters, real time and GC total at opening.
+        self.window: Any = None
+        self.window_s = -math.inf
+        self.window_gc_s = 0.0
         self.fd = -1
         try:
             self.holder = _Fd(os.open(SCHEDSTAT, os.O_RDONLY))
@@ -155,18 +166,23 @@ def _describe(callback: Callable[..., Any]) -> str:
 
 
 def timed(blocking: Blocking, callback: Callable[..., Any], *args: Any) -> None:
-    """Run `callback(*args)` and record in `blocking` how long it held the thread."""
-    before = sample()
-    gc0 = _THREAD.gc_total_s
+    """Run `callback(*args)` and record in `blocking` how long it held the thread (measured
+    over the window it falls in: module docstring)."""
+    t = _THREAD
     t0 = time.perf_counter()
+    if t0 - t.window_s >= REUSE_S:
+        t.window, t.window_s, t.window_gc_s = sample(), t0, t.gc_total_s
     try:
         callback(*args)
     finally:
-        wall_s = time.perf_counter() - t0
+        t1 = time.perf_counter()
         blocking.callbacks += 1
-        if wall_s >= LOOK_S:
-            held_s, cpu_s = measure(before, sample(), wall_s)
-            blocking.record(callback, wall_s, held_s, cpu_s, _THREAD.gc_total_s - gc0)
+        if t1 - t0 >= LOOK_S:
+            after = sample()
+            wall_s = t1 - t.window_s
+            held_s, cpu_s = measure(t.window, after, wall_s)
+            blocking.record(callback, wall_s, held_s, cpu_s, t.gc_total_s - t.window_gc_s)
+            t.window, t.window_s, t.window_gc_s = after, time.perf_counter(), t.gc_total_s
 
 
 def check(blocking: Blocking, limit_s: float = 0.05) -> None:
