@@ -181,12 +181,12 @@ class VehicleFrame:
         return np.array(self._offset_enu_m)  # type: ignore[attr-defined]
 
     def mission_vector_from_ned(self, vec_ned: np.ndarray) -> np.ndarray:
-        if np.ndim(vec_ned) != 1:
+        if _ndim(vec_ned) != 1:
             return ned_to_enu(vec_ned) @ self._rot.T  # type: ignore[attr-defined]
         return _mat3(self._vec_to_enu, xyz(vec_ned))  # type: ignore[attr-defined]
 
     def ned_vector_from_mission(self, vec_enu: np.ndarray) -> np.ndarray:
-        if np.ndim(vec_enu) != 1:
+        if _ndim(vec_enu) != 1:
             return enu_to_ned(np.asarray(vec_enu, dtype=float) @ self._rot)  # type: ignore[attr-defined]
         return _mat3(self._vec_to_ned, xyz(vec_enu))  # type: ignore[attr-defined]
 
@@ -233,6 +233,11 @@ class VehicleFrame:
         return np.array([north * PX4_EARTH_RADIUS_M, east * PX4_EARTH_RADIUS_M, alt0 - alt])
 
 
+def _ndim(v: npt.ArrayLike) -> int:
+    """`np.ndim`, without its dispatch for the (3,) arrays of the per-tick path."""
+    return v.ndim if isinstance(v, np.ndarray) else np.ndim(v)
+
+
 def _mat3_t(m: tuple[float, ...], v: tuple[float, float, float]) -> tuple[float, float, float]:
     """Row-major 3×3 `m` times `v`, as three floats."""
     a, b, c = v
@@ -245,18 +250,23 @@ def _mat3(m: tuple[float, ...], v: tuple[float, float, float]) -> np.ndarray:
     return np.array(_mat3_t(m, v))
 
 
+_POLAR_RAD = math.radians(89.0)
+_1_MINUS_E2 = 1.0 - _E2
+
+
 def _ecef_to_geodetic_rad(x: float, y: float, z: float) -> tuple[float, float, float]:
-    """`ecef_to_geodetic` in radians, stopping once the latitude no longer moves."""
-    lon = math.atan2(y, x)
+    """`ecef_to_geodetic` in radians, stopping once the latitude no longer moves (about six
+    rounds: the math functions are bound to locals, the constants computed once)."""
+    sin, cos, sqrt, atan2 = math.sin, math.cos, math.sqrt, math.atan2
+    lon = atan2(y, x)
     p = math.hypot(x, y)
-    lat = math.atan2(z, p * (1.0 - _E2))
+    lat = atan2(z, p * _1_MINUS_E2)
     alt = 0.0
-    polar = math.radians(89.0)
     for _ in range(8):
-        sin_lat = math.sin(lat)
-        n = _A / math.sqrt(1.0 - _E2 * sin_lat * sin_lat)
-        alt = p / math.cos(lat) - n if abs(lat) < polar else z / sin_lat - n * (1.0 - _E2)
-        new = math.atan2(z, p * (1.0 - _E2 * n / (n + alt)))
+        sin_lat = sin(lat)
+        n = _A / sqrt(1.0 - _E2 * sin_lat * sin_lat)
+        alt = p / cos(lat) - n if abs(lat) < _POLAR_RAD else z / sin_lat - n * _1_MINUS_E2
+        new = atan2(z, p * (1.0 - _E2 * n / (n + alt)))
         if new == lat:
             break
         lat = new
