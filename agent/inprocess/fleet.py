@@ -53,11 +53,13 @@ class AgentClock(VirtualClock):
 
     async def sleep(self, seconds: float) -> None:
         await super().sleep(seconds)
-        await self._held()
+        if self.paused_until > self.loop.time():  # (no coroutine made a sleep otherwise)
+            await self._held()
 
     async def sleep_until(self, monotonic_s: float) -> None:
         await super().sleep_until(monotonic_s)
-        await self._held()
+        if self.paused_until > self.loop.time():
+            await self._held()
 
     async def _held(self) -> None:
         while (left := self.paused_until - self.loop.time()) > 0:  # noqa: ASYNC110
