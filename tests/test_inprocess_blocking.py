@@ -107,9 +107,12 @@ def test_the_worst_of_each_kind_is_kept_apart():
 _DESCHEDULED = textwrap.dedent(
     """
     import asyncio, os, subprocess, sys, time
+    from agent.inprocess import blocking
     from agent.inprocess.loop import assert_not_blocked, run_virtual
 
     cpu = {int(sys.argv[1])}
+    if sys.argv[2] == "getrusage":  # as where /proc/thread-self/schedstat cannot be read
+        blocking._THREAD.fd = -1
     os.sched_setaffinity(0, cpu)
     spin = f"import os; os.sched_setaffinity(0, {cpu}); print('spinning', flush=True)"
     hog = subprocess.Popen([sys.executable, "-c", spin + "\\nwhile True: pass"],
@@ -120,6 +123,8 @@ _DESCHEDULED = textwrap.dedent(
 
         async def spins(loop):
             await asyncio.sleep(1.0)
+            time.sleep(0.0001)  # noqa: ASYNC251  a nap in the callback just before
+            await asyncio.sleep(0)
             t0 = time.perf_counter()
             while time.perf_counter() - t0 < 0.15:  # never sleeps: only descheduled
                 pass
@@ -137,13 +142,15 @@ _DESCHEDULED = textwrap.dedent(
 
 
 @pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="needs Linux CPU affinity")
-def test_a_callback_the_os_kept_off_the_cpu_does_not_block_the_loop():
+@pytest.mark.parametrize("counters", ["schedstat", "getrusage"])
+def test_a_callback_the_os_kept_off_the_cpu_does_not_block_the_loop(counters):
     """A callback that spins 150 ms of real time while a busier process has its CPU (pinned
     to one CPU beside a spinning process, at nice 19) used little CPU and never waited: the
-    check passes (the real time it took would fail it). In a child process, so the test's own
-    process keeps its CPUs and priority."""
+    check passes (the real time it took would fail it), also right after a callback that
+    napped (without schedstat, its voluntary switch must not count for the spinning one). In a
+    child process, so the test's own process keeps its CPUs and priority."""
     cpu = min(os.sched_getaffinity(0))
-    proc = subprocess.run([sys.executable, "-c", _DESCHEDULED, str(cpu)], capture_output=True,
-                          text=True, timeout=60)  # fmt: skip
+    proc = subprocess.run([sys.executable, "-c", _DESCHEDULED, str(cpu), counters],
+                          capture_output=True, text=True, timeout=60)  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.startswith("ok ")

@@ -16,9 +16,11 @@ is that callback's too (on virtual time callbacks run back to back, tens of µs 
 such a callback is measured by is the window, from its opening to the callback's end, so what
 ran in it before the callback (other callbacks, the loop's own work) is counted with it. That
 never hides a block and adds at most `REUSE_S` to one. Where that file cannot be read,
-`getrusage(RUSAGE_THREAD)` decides as the rule of thumb does: real time counts if the thread
-made a voluntary context switch during the callback (`ru_nvcsw`: it slept), else its CPU time
-(a callback with involuntary switches alone was descheduled); without either, real time.
+`getrusage(RUSAGE_THREAD)` decides as the rule of thumb does, over the callback alone (a window
+of its own: another callback's nap must not make this one's descheduled time count): real time
+counts if the thread made a voluntary context switch during the callback (`ru_nvcsw`: it
+slept), else its CPU time (a callback with involuntary switches alone was descheduled); without
+either, real time.
 
 Time the garbage collector spends inside a callback is left out (recorded as `gc_worst_s`): a
 full collection scans the whole heap of the process, about 40 ms of CPU in a test process that
@@ -170,7 +172,7 @@ def timed(blocking: Blocking, callback: Callable[..., Any], *args: Any) -> None:
     over the window it falls in: module docstring)."""
     t = _THREAD
     t0 = time.perf_counter()
-    if t0 - t.window_s >= REUSE_S:
+    if t.fd < 0 or t0 - t.window_s >= REUSE_S:  # getrusage: a window per callback
         t.window, t.window_s, t.window_gc_s = sample(), t0, t.gc_total_s
     try:
         callback(*args)
