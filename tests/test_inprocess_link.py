@@ -101,6 +101,24 @@ def test_hold_stops_the_stream_and_holds_position():
     assert mode == "HOLD" and moved_m < 0.3
 
 
+def test_a_setpoint_beyond_float32_goes_out_as_inf_and_the_autopilot_ignores_it():
+    async def main(loop):
+        world, link = one_vehicle(loop)
+        await airborne(link)
+        here = np.array(link.state.pos_ned_m)
+        await link.start_offboard(here, 0.0)
+        await until(lambda: link.state.flight_mode == "OFFBOARD", 2.0)
+        held_at = np.array(link.vehicle.state.pos_ned_m)
+        with pytest.warns(RuntimeWarning, match="overflow"):  # numpy's float32 cast: inf
+            link.send_setpoint(here + [1e39, 0.0, 0.0], ZERO, ZERO, 0.0)
+        await asyncio.sleep(0.5)  # resent at 20 Hz meanwhile, each ignored
+        moved = float(np.linalg.norm(np.array(link.vehicle.state.pos_ned_m) - held_at))
+        return link.vehicle.mode, moved
+
+    (mode, moved_m), _ = run_virtual(main)
+    assert mode == Mode.OFFBOARD and moved_m < 0.3
+
+
 def test_land_touches_down_then_disarms_and_telemetry_says_so():
     async def main(loop):
         world, link = one_vehicle(loop)

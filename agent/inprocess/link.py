@@ -76,8 +76,13 @@ def _float32_arrays(*values: float) -> tuple[np.ndarray, np.ndarray]:
 
 def _float32_setpoint(pos, vel, acc) -> tuple[tuple[float, float, float], ...]:
     """A setpoint's three vectors (arrays or three numbers each) as float32 values in Python
-    floats (the simulator's pure-Python physics is several times slower on numpy scalars)."""
-    f = struct.unpack("<9f", struct.pack("<9f", *_floats(pos), *_floats(vel), *_floats(acc)))
+    floats (the simulator's pure-Python physics is several times slower on numpy scalars); a
+    value beyond float32's range becomes inf, as on the wire, not struct's OverflowError."""
+    values = (*_floats(pos), *_floats(vel), *_floats(acc))
+    try:
+        f = struct.unpack("<9f", struct.pack("<9f", *values))
+    except OverflowError:
+        f = tuple(_float32(values).tolist())
     return f[0:3], f[3:6], f[6:9]
 
 
