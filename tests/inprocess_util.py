@@ -46,13 +46,19 @@ def shortest_lead_s(mission_path: Path = PAIR) -> float:
     """The shortest START lead, in 0.1 s steps, that `agent.fleetopts.start_lead_warning`
     accepts for the mission: no vehicle's run-up is longer (pair, trio: 1.0 s; paper: 1.9 s)."""
     mission = load_mission(mission_path)
-    steps = (k / 10 for k in range(int(START_IN_MAX_S * 10) + 1))
-    return next(lead for lead in steps if start_lead_warning(mission, lead) is None)
+    for k in range(int(START_IN_MAX_S * 10) + 1):
+        if start_lead_warning(mission, k / 10) is None:
+            return k / 10
+    raise ValueError(f"{mission_path}: no START lead up to {START_IN_MAX_S:g} s fits its run-ups")
 
 
 def soon(mission_path: Path = PAIR, **fields: Any) -> Options:
-    """`Options(**fields)` with START `shortest_lead_s(mission_path)` ahead (module docstring)."""
-    return Options(start_in_s=shortest_lead_s(mission_path), **fields)
+    """`Options(**fields)` with START `shortest_lead_s(mission_path)` ahead (module docstring),
+    plus the bus delay the options give rounded up to 0.1 s: START reaches the agents that much
+    later, and the agent's two-tick tolerance alone would leave a few ms before it skips the
+    run-up."""
+    delay = math.ceil(fields.get("delay_s", 0.0) * 10 - 1e-9) / 10
+    return Options(start_in_s=shortest_lead_s(mission_path) + delay, **fields)
 
 
 def fly(

@@ -64,6 +64,8 @@ def test_one_seed_gives_the_same_flight_twice_and_another_seed_another(tmp_path)
                              "flight-2.csv", "sim-truth.csv"]  # fmt: skip
     assert first == again
     assert first["flight-1.csv"] != other["flight-1.csv"]
+    for flown in (first, other):  # START came in time: every vehicle flew its whole run-up
+        assert all(b"run_up_skipped" not in flown[f"events-{v}.jsonl"] for v in (1, 2))
 
 
 def test_memory_bus_loss_and_delay_are_seeded_and_commands_are_never_lost():
