@@ -186,6 +186,9 @@ def takeoff_ramp_up_m_s(params: Mapping[str, float], since_start_s: float) -> fl
     return v0 + (v1 - v0) * max(0.0, since_start_s) / ramp
 
 
+GROUND_SENSOR_M = 1.0  # SIH's distance sensor range: the land detector looks no higher
+
+
 @dataclass
 class LandDetector:
     """PX4's multicopter land detector on the controller's thrust setpoint and the motion."""
@@ -200,6 +203,10 @@ class LandDetector:
     # their in-air values, which another such update leaves as they are (Vehicle.tick skips it).
     aloft: bool = False
 
+    def unchanged_by(self, s: QuadState, armed: bool) -> bool:
+        """An update with `s` would leave every field as it is: aloft before and after."""
+        return self.aloft and armed and not -s.pos_ned_m[2] < GROUND_SENSOR_M
+
     def update(self, t_s: float, s: QuadState, qp: QuadParams, params: Mapping[str, float],
                armed: bool, vz_sp: float = math.nan) -> None:  # fmt: skip
         """`vz_sp`: the vertical velocity the mode asks for (PX4's trajectory setpoint vz,
@@ -211,7 +218,7 @@ class LandDetector:
             return
         # SIH's distance sensor sees the ground within 1 m: above it (most of a flight) no
         # ground contact, so none of the three holds and nothing else need be looked at.
-        self.aloft = not -s.pos_ned_m[2] < 1.0
+        self.aloft = not -s.pos_ned_m[2] < GROUND_SENSOR_M
         if self.aloft:
             self.landed = self.maybe_landed = self.ground_contact = False
             self._gc_since = self._ml_since = self._ld_since = None

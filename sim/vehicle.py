@@ -348,7 +348,7 @@ class Vehicle:
         self.state = new
         detector = self.land_detector
         was_landed = detector.landed
-        if not (detector.aloft and self.armed and not -new.pos_ned_m[2] < 1.0):  # else a no-op
+        if not detector.unchanged_by(new, self.armed):
             detector.update(t_s + dt, new, self.model_params, self.params, self.armed,
                             sp.vel_ned_m_s[2])  # fmt: skip
         if detector.landed != was_landed and self.armed:

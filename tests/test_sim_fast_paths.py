@@ -12,7 +12,7 @@ import random
 
 from sim.cascade import _attitude_from_thrust, _mix_k, _yaw_share
 from sim.model import QuadParams, Setpoint
-from sim.navigator import mode_setpoint, takeoff_handling
+from sim.navigator import auto_setpoint, mode_setpoint, takeoff_handling
 from sim.quat import _quat_from_rot, quat_from_yaw
 from sim.vehicle import Mode, Vehicle
 
@@ -92,6 +92,7 @@ def test_offboard_flight_takes_the_navigators_setpoint_and_the_detector_skip_cha
         # what tick flies without asking the navigator is what the navigator gives
         assert v._tko == "flight"
         assert takeoff_handling(v, t, mode_setpoint(v)) is sp
+        assert auto_setpoint(v) is None  # so mode_setpoint may answer OFFBOARD before it
         ld = v.land_detector
         assert ld.aloft
         before = dict(vars(ld))
