@@ -78,10 +78,11 @@ async def settle(sim: SimProcess) -> None:
     await sim_time_after(sim, 0.5)
 
 
-async def count_window(gcs: Counting, sim: SimProcess) -> tuple[Counter[str], float]:
-    """What reached `gcs` during WINDOW_S of simulation time, and the window's length."""
+async def count_window(gcs: Counting, sim: SimProcess,
+                       seconds: float = WINDOW_S) -> tuple[Counter[str], float]:  # fmt: skip
+    """What reached `gcs` during `seconds` of simulation time, and the window's length."""
     gcs.counts.clear()
-    t0, t1 = await sim_time_after(sim, WINDOW_S)
+    t0, t1 = await sim_time_after(sim, seconds)
     return Counter(gcs.counts), t1 - t0
 
 
@@ -172,8 +173,8 @@ def test_an_autopilot_that_comes_up_late_is_asked_at_its_first_heartbeat():
                 try:
                     gcs.want_acks = len(intervals(mav))  # those of the first HEARTBEAT
                     await asyncio.wait_for(gcs.acked.wait(), 30.0)
-                    await settle(sim)
-                    return await count_window(gcs, sim)
+                    await settle(sim)  # 2.5 s at --speed 4: 20 frames of the 2 Hz streams
+                    return await count_window(gcs, sim, 2 * WINDOW_S)
                 finally:
                     await asyncio.to_thread(stack.close)
 
