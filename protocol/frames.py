@@ -256,8 +256,8 @@ _1_MINUS_E2 = 1.0 - _E2
 
 def _ecef_to_geodetic_rad(x: float, y: float, z: float) -> tuple[float, float, float]:
     """`ecef_to_geodetic` in radians, stopping once the latitude no longer moves (about six
-    rounds: the math functions are bound to locals, the constants computed once)."""
-    sin, cos, sqrt, atan2 = math.sin, math.cos, math.sqrt, math.atan2
+    rounds)."""
+    sin, cos, sqrt, atan2 = math.sin, math.cos, math.sqrt, math.atan2  # per tick: locals
     lon = atan2(y, x)
     p = math.hypot(x, y)
     lat = atan2(z, p * _1_MINUS_E2)

@@ -53,7 +53,7 @@ class AgentClock(VirtualClock):
 
     async def sleep(self, seconds: float) -> None:
         await super().sleep(seconds)
-        if self.paused_until > self.loop.time():  # (no coroutine made a sleep otherwise)
+        if self.paused_until > self.loop.time():  # only while frozen: saves a coroutine a sleep
             await self._held()
 
     async def sleep_until(self, monotonic_s: float) -> None:
