@@ -50,6 +50,21 @@ async def airborne(link: InProcessVehicle, height_m: float = 5.0) -> None:
     await until(lambda: link.state.flight_mode == "HOLD" and link.state.landed == "in_air", 30.0)
 
 
+async def in_offboard(link: InProcessVehicle) -> np.ndarray:
+    """Airborne, then OFFBOARD holding where it was (as telemetry reports the mode); that
+    position."""
+    await airborne(link)
+    here = np.array(link.state.pos_ned_m)
+    await link.start_offboard(here, 0.0)
+    await until(lambda: link.state.flight_mode == "OFFBOARD", 2.0)
+    return here
+
+
+def distance_moved(link: InProcessVehicle, since: np.ndarray) -> float:
+    """How far the simulated vehicle (not telemetry) is from `since`."""
+    return float(np.linalg.norm(np.array(link.vehicle.state.pos_ned_m) - since))
+
+
 def test_armed_follows_the_1_hz_heartbeat_not_the_acknowledgement():
     async def main(loop):
         world, link = one_vehicle(loop)
@@ -86,16 +101,12 @@ def test_offboard_entry_needs_one_fresh_setpoint_and_mavsdk_keeps_it_fresh():
 def test_hold_stops_the_stream_and_holds_position():
     async def main(loop):
         world, link = one_vehicle(loop)
-        await airborne(link)
-        here = np.array(link.state.pos_ned_m)
-        await link.start_offboard(here, 0.0)
-        await until(lambda: link.state.flight_mode == "OFFBOARD", 2.0)
+        await in_offboard(link)
         await link.stop_offboard()
         held_at = np.array(link.vehicle.state.pos_ned_m)
         link.send_setpoint(held_at + [0.0, 20.0, 0.0], ZERO, ZERO, 0.0)  # dropped: gate closed
         await asyncio.sleep(4.0)
-        moved = float(np.linalg.norm(np.array(link.vehicle.state.pos_ned_m) - held_at))
-        return link.state.flight_mode, moved
+        return link.state.flight_mode, distance_moved(link, held_at)
 
     (mode, moved_m), _ = run_virtual(main)
     assert mode == "HOLD" and moved_m < 0.3
@@ -104,16 +115,12 @@ def test_hold_stops_the_stream_and_holds_position():
 def test_a_setpoint_beyond_float32_goes_out_as_inf_and_the_autopilot_ignores_it():
     async def main(loop):
         world, link = one_vehicle(loop)
-        await airborne(link)
-        here = np.array(link.state.pos_ned_m)
-        await link.start_offboard(here, 0.0)
-        await until(lambda: link.state.flight_mode == "OFFBOARD", 2.0)
+        here = await in_offboard(link)
         held_at = np.array(link.vehicle.state.pos_ned_m)
         with pytest.warns(RuntimeWarning, match="overflow"):  # numpy's float32 cast: inf
             link.send_setpoint(here + [1e39, 0.0, 0.0], ZERO, ZERO, 0.0)
         await asyncio.sleep(0.5)  # resent at 20 Hz meanwhile, each ignored
-        moved = float(np.linalg.norm(np.array(link.vehicle.state.pos_ned_m) - held_at))
-        return link.vehicle.mode, moved
+        return link.vehicle.mode, distance_moved(link, held_at)
 
     (mode, moved_m), _ = run_virtual(main)
     assert mode == Mode.OFFBOARD and moved_m < 0.3
