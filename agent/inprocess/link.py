@@ -63,26 +63,29 @@ def _float32(values) -> np.ndarray:
     return np.asarray(values, dtype=np.float32).astype(float)
 
 
-def _float32_arrays(*values: float) -> tuple[np.ndarray, np.ndarray]:
-    """`_float32` of a position and a velocity (six floats) as two (3,) arrays: one struct
-    round trip instead of two numpy conversions (the same IEEE double → float rounding); a
-    value beyond float32's range takes numpy's path (inf) instead of struct's OverflowError."""
+_F6, _F9 = struct.Struct("<6f"), struct.Struct("<9f")
+
+
+def _float32_floats(values: tuple[float, ...], fmt: struct.Struct) -> tuple[float, ...]:
+    """`_float32` of `values` (as many as `fmt` packs) as Python floats: one struct round trip
+    instead of numpy conversions (the same IEEE double → float rounding); a value beyond
+    float32's range takes numpy's path (inf, as on the wire) instead of struct's OverflowError."""
     try:
-        f = struct.unpack("<6f", struct.pack("<6f", *values))
+        return fmt.unpack(fmt.pack(*values))
     except OverflowError:
-        return _float32(values[:3]), _float32(values[3:])
+        return tuple(_float32(values).tolist())
+
+
+def _float32_arrays(*values: float) -> tuple[np.ndarray, np.ndarray]:
+    """`_float32` of a position and a velocity (six floats) as two (3,) arrays."""
+    f = _float32_floats(values, _F6)
     return np.array(f[:3]), np.array(f[3:])
 
 
-def _float32_setpoint(pos, vel, acc) -> tuple[tuple[float, float, float], ...]:
+def _float32_setpoint(pos, vel, acc) -> tuple[tuple[float, ...], ...]:
     """A setpoint's three vectors (arrays or three numbers each) as float32 values in Python
-    floats (the simulator's pure-Python physics is several times slower on numpy scalars); a
-    value beyond float32's range becomes inf, as on the wire, not struct's OverflowError."""
-    values = (*_floats(pos), *_floats(vel), *_floats(acc))
-    try:
-        f = struct.unpack("<9f", struct.pack("<9f", *values))
-    except OverflowError:
-        f = tuple(_float32(values).tolist())
+    floats (the simulator's pure-Python physics is several times slower on numpy scalars)."""
+    f = _float32_floats((*_floats(pos), *_floats(vel), *_floats(acc)), _F9)
     return f[0:3], f[3:6], f[6:9]
 
 
