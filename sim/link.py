@@ -64,10 +64,20 @@ class Link:
     next_due: dict[str, float] = field(default_factory=dict)
     param_queue: deque[int] = field(default_factory=deque)  # indices of a requested list
     defaults_hz: dict[str, float] = field(default_factory=dict)  # interval 0; {}: rates_hz
+    # The streams with a rate, in rates_hz's order (None: list them again), and a time
+    # before which none of them is due: most ticks send nothing on a link (send_due).
+    streaming: list[tuple[str, float]] | None = field(default=None, init=False, repr=False)
+    wake_s: float = field(default=-math.inf, init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.defaults_hz = dict(self.defaults_hz or self.rates_hz)
         self.next_due = {name: 0.0 for name in self.rates_hz}
+
+    def set_rate(self, name: str, hz: float, t_s: float) -> None:
+        """Stream `name` at `hz` (0: stopped) from `t_s` on (its next message is due then)."""
+        self.rates_hz[name] = hz
+        self.next_due[name] = t_s
+        self.streaming, self.wake_s = None, -math.inf
 
     def bind_codec(self, sysid: int) -> None:
         self.encoder = mav.MAVLink(None, srcSystem=sysid, srcComponent=1)
@@ -143,15 +153,27 @@ class Endpoint(Streams, Commands, Params, Mission):
                 self.send_params(link)
             if self._uploads:
                 self.mission_tick(link, t_s)
-            due, enc = link.next_due, link.encoder
-            for name, rate in link.rates_hz.items():
-                if rate <= 0.0 or t_s < due[name]:
-                    continue
-                due[name] = max(due[name] + 1.0 / rate, t_s)
+            if t_s >= link.wake_s:
+                link.wake_s = self._send_streams(link, t_s)
+
+    def _send_streams(self, link: Link, t_s: float) -> float:
+        """The link's streams due at `t_s`, in rates_hz's order; gives when the next is due."""
+        streaming = link.streaming
+        if streaming is None:
+            streaming = link.streaming = [(n, r) for n, r in link.rates_hz.items() if r > 0.0]
+        due, enc = link.next_due, link.encoder
+        wake = math.inf
+        for name, rate in streaming:
+            t_due = due[name]
+            if t_s >= t_due:
+                t_due = due[name] = max(t_due + 1.0 / rate, t_s)
                 if t_s < self.outage_until_s:
                     enc.seq = (enc.seq + 1) % 256
                 else:
                     self._send_frame(link, self._stream_frame(name, enc))
+            if t_due < wake:
+                wake = t_due
+        return wake
 
     # --- input ------------------------------------------------------------------------
 

@@ -202,12 +202,12 @@ class Commands(LinkHost):
             return MAV_RESULT_FAILED
         name = _MSG_IDS[msg_id]
         if not math.isfinite(interval_us) or interval_us == 0:
-            link.rates_hz[name] = link.defaults_hz[name]
+            hz = link.defaults_hz[name]
         elif interval_us < 0:
-            link.rates_hz[name] = 0.0
+            hz = 0.0
         else:
-            link.rates_hz[name] = min(250.0, 1e6 / interval_us)
-        link.next_due[name] = self._t_s
+            hz = min(250.0, 1e6 / interval_us)
+        link.set_rate(name, hz, self._t_s)
         return MAV_RESULT_ACCEPTED
 
     def _reposition(self, p: list[float], frame: int | None, t_s: float) -> int:
