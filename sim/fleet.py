@@ -43,7 +43,7 @@ from sim.link import (
     Endpoint,
     Link,
 )
-from sim.model import Env, Vec3
+from sim.model import Vec3
 from sim.vehicle import Vehicle
 
 GUST_STEP_S = 0.05  # gusts are redrawn on this simulation-time grid
@@ -102,6 +102,7 @@ class Fleet:
         self._gust = {ep.vehicle.sysid: (0.0, 0.0, 0.0) for ep in self.endpoints}
         self._gust_every = max(1, round(GUST_STEP_S / self.dt))  # physics steps
         self._air: dict[int, tuple[Vec3, Vec3]] | None = None  # None: work out again
+        self._air_list: list[tuple[Vehicle, Vec3, Vec3]] = []  # _air by endpoint (advance)
         self._log = csv.writer(log) if log is not None else None
         self._log_period = 1.0 / log_rate_hz
         self._log_next = 0.0
@@ -178,17 +179,15 @@ class Fleet:
             out[sysid] = (wind, force)
         return out
 
-    def _env(self, ep: Endpoint) -> Env:
-        """The vehicle's Env with this step's wind and pushes. They change only with the
-        gusts (every GUST_STEP_S) and the faults, so they are worked out then (`_air`), and
-        the vehicle keeps its Env object between (no new Env per vehicle per step)."""
+    def _vehicle_airs(self) -> list[tuple[Vehicle, Vec3, Vec3]]:
+        """(vehicle, wind, external force) in the endpoints' order, from `_air`. The wind and
+        pushes change only with the gusts (every GUST_STEP_S) and the faults, so they are
+        worked out then (`_air`, None when they changed), not in every step."""
         if self._air is None:
             self._air = self._airs()
-        wind, force = self._air[ep.vehicle.sysid]
-        env = ep.vehicle.env
-        if env.wind_ned_m_s is wind and env.force_ned_n is force:
-            return env
-        return replace(env, wind_ned_m_s=wind, force_ned_n=force)
+            air = self._air
+            self._air_list = [(ep.vehicle, *air[ep.vehicle.sysid]) for ep in self.endpoints]
+        return self._air_list
 
     def _update_gusts(self, dt: float) -> None:
         w = self.cfg.wind
@@ -211,10 +210,16 @@ class Fleet:
         while self.t_s + dt <= until_s + 1e-12:
             if self.steps % self._gust_every == 0:
                 self._update_gusts(self._gust_every * dt)
-            self._faults_now()
-            t_s, env_of = self.t_s, self._env
-            for ep in self.endpoints:
-                ep.vehicle.tick(t_s, dt, env_of(ep))
+            if self._pending or self._active:
+                self._faults_now()
+            t_s = self.t_s
+            for vehicle, wind, force in self._vehicle_airs():
+                # the vehicle's Env with this step's wind and pushes: the one it has, unless
+                # they changed (no new Env per vehicle per step)
+                env = vehicle.env
+                if env.wind_ned_m_s is not wind or env.force_ned_n is not force:
+                    env = replace(env, wind_ned_m_s=wind, force_ned_n=force)
+                vehicle.tick(t_s, dt, env)
             self.t_s += dt
             self.steps += 1
             if self._log is not None and self.t_s >= self._log_next:
