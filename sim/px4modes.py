@@ -102,6 +102,18 @@ def _not_nan3(vec: Sequence[float]) -> tuple[float, float, float]:
 
 
 _NAN, _INF, _NINF = math.nan, math.inf, -math.inf
+_INFS = (_INF, _NINF)
+
+
+def _used3(vec: Sequence[float]) -> tuple[float, float, float] | None:
+    """vec[0..2] of a field the setpoint uses: None if one is infinite, a NaN made math.nan."""
+    x, y, z = vec[0], vec[1], vec[2]
+    total = x + y + z
+    if total - total == 0.0:  # all finite (a sum of finite values that overflows: below)
+        return (x, y, z)
+    if x in _INFS or y in _INFS or z in _INFS:  # math.isinf: == inf or == -inf
+        return None
+    return _not_nan3(vec)
 
 
 def local_target_setpoint(s: QuadState, type_mask: int, frame: int, pos: Sequence[float],
@@ -115,15 +127,13 @@ def local_target_setpoint(s: QuadState, type_mask: int, frame: int, pos: Sequenc
                      FRAME_BODY_OFFSET_NED):  # fmt: skip
         return None
     nan3 = (math.nan, math.nan, math.nan)
-    p = nan3 if type_mask & _IGN_POS == _IGN_POS else pos
-    v = nan3 if type_mask & _IGN_VEL == _IGN_VEL else vel
-    a = nan3 if type_mask & _IGN_ACC == _IGN_ACC else acc
+    p = nan3 if type_mask & _IGN_POS == _IGN_POS else _used3(pos)
+    v = nan3 if type_mask & _IGN_VEL == _IGN_VEL else _used3(vel)
+    a = nan3 if type_mask & _IGN_ACC == _IGN_ACC else _used3(acc)
     y = math.nan if type_mask & _IGN_YAW else yaw_rad
     yr = math.nan if type_mask & _IGN_YAW_RATE else yaw_rate_rad_s
-    used = (*p, *v, *a, y, yr)
-    if _INF in used or _NINF in used:  # math.isinf of any: == inf or == -inf
+    if p is None or v is None or a is None or y in _INFS or yr in _INFS:
         return None
-    p, v, a = _not_nan3(p), _not_nan3(v), _not_nan3(a)
     if frame in (FRAME_BODY_NED, FRAME_BODY_OFFSET_NED):
         cy, sy = math.cos(s.yaw_rad), math.sin(s.yaw_rad)
         v = (cy * v[0] - sy * v[1], sy * v[0] + cy * v[1], v[2])
