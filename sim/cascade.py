@@ -190,7 +190,8 @@ def _pos_vel(p: QuadParams, k: Derived, s: QuadState, sp: Setpoint, dt: float):
     # Acceleration → thrust: body z from the horizontal acceleration and g, tilt-limited.
     h = k.hover
     bx, by = -ax, -ay
-    n = math.sqrt(bx**2 + by**2 + _G2)
+    a2 = bx**2 + by**2  # ax**2 + ay**2 to the bit (x**2 of a float is |x|**2), used again
+    n = math.sqrt(a2 + _G2)
     ux, uy, uz = bx / n, by / n, _G / n
     dot = uz if uz < 1.0 else 1.0
     dot = dot if dot > -1.0 else -1.0
@@ -219,7 +220,7 @@ def _pos_vel(p: QuadParams, k: Derived, s: QuadState, sp: Setpoint, dt: float):
         tx, ty = tx * txy_max / txy, ty * txy_max / txy
     # Horizontal tracking anti-windup against what the saturated thrust produces.
     prx, pry = tx * _G / h, ty * _G / h
-    if ax**2 + ay**2 > prx**2 + pry**2:
+    if a2 > prx**2 + pry**2:
         arw = 2.0 / p.mpc_xy_vel_p_acc
         ex -= arw * (ax - prx)
         ey -= arw * (ay - pry)
