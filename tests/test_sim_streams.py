@@ -202,6 +202,21 @@ def test_interval_0_on_the_gcs_link_restores_px4s_normal_mode_rate_not_sitls_50_
         assert got[name] == pytest.approx(10 * hz, abs=1), name
 
 
+def test_a_stream_asked_for_on_a_quiet_link_starts_with_the_next_tick(rig):
+    # Every GCS stream off but HEARTBEAT (1 Hz, fixed): nothing else is due on the link for up
+    # to a second. A stream asked for then goes out in the next tick, not with the link's next
+    # heartbeat (PX4 sends a stream that has never been sent at once).
+    for name in STREAMS:
+        if name != "HEARTBEAT":
+            msg_id = getattr(mav, f"MAVLINK_MSG_ID_{name}")
+            assert rig.command("gcs", mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, -1) == 0, name
+    assert set(rig.counts("gcs", 2.3)) == {"HEARTBEAT"}  # 0.3 s to the next one
+    att = mav.MAVLINK_MSG_ID_ATTITUDE
+    assert rig.command("gcs", mav.MAV_CMD_SET_MESSAGE_INTERVAL, att, 100_000) == 0
+    assert rig.counts("gcs", DT_S) == {"ATTITUDE": 1}
+    assert rig.counts("gcs", 0.5)["ATTITUDE"] == pytest.approx(5, abs=1)  # 10 Hz from then on
+
+
 def test_heartbeat_and_messages_without_a_stream_refuse_a_new_interval(rig):
     hb = mav.MAVLINK_MSG_ID_HEARTBEAT
     assert rig.command("offboard", mav.MAV_CMD_SET_MESSAGE_INTERVAL, hb, 100_000) == (
