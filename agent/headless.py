@@ -250,9 +250,11 @@ def run_batch(
     k = -int(round(float(guide.run_up_s.max()) / dt))
     k_max = int(np.ceil(max_time_factor * missions[0].duration_s / dt))
     ends: list[int | None] = [None] * len(missions)
-    while k < 0:  # hover at the run-up start, then the run-up (no log rows, as the agent)
-        models.step(*guide.run_up(k * dt), dt)
-        k += 1
+    if k < 0:  # hover at the run-up start, then the run-up (no log rows, as the agent)
+        ups = guide.run_ups(np.arange(k, 0) * dt)  # each k·dt, as the loop below computes t
+        for sp_up in zip(*ups, strict=True):
+            models.step(*sp_up, dt)
+        k = 0
     state: FleetState | None = None
     while k <= k_max:
         t = k * dt

@@ -11,7 +11,8 @@ its arrays (never changed in place); `table` assembles the rows of all ticks at 
 
 Public API:
     FleetGuidance(missions, params, tuning, period_s): .run_up_start_enu_m, .run_up_s,
-        .run_up(t_s) -> (pos, vel, acc), .tick(fleet_tick, pos, inbox, first, dt_s)
+        .run_up(t_s) -> (pos, vel, acc), .run_ups(K times) -> (K, N, 3) each,
+        .tick(fleet_tick, pos, inbox, first, dt_s)
         -> (pos, vel, acc) for the models, .done(t_s) -> per fleet of the batch, .any_done(t_s),
         .table() -> ((K, N, columns) log values, (K, E) γ̂ per edge) of the ticks so far
     fleet_logs(mission, params, mats, hats) -> {id: FlightLog}   (one fleet's part of `table`;
@@ -28,6 +29,7 @@ import numpy as np
 from agent.core.bezierstack import einsum
 from agent.core.coordination import CoordinatorParams
 from agent.core.fleetcore import FleetParams, FleetTick, Received
+from agent.core.fleetlanes import AHEAD_TICKS
 from agent.core.maneuvers import segment_arrays, staging_point
 from agent.flightlog import BASE_COLUMNS, FlightLog, log_path
 from agent.runtime.config import FlightTuning
@@ -89,6 +91,8 @@ class FleetGuidance:
         self._corr_bound = 0.0  # ≥ every vehicle's ‖correction‖
         self._pf_band_m = np.array(tuning.pf_integral_band_m)  # 0-d: faster than a float
         self._rows: list[tuple] = []  # per tick, the arrays of its log rows (`table`)
+        self.period_s = period_s
+        self._brakes: dict = {}  # {t_s: (rows, j)} of `_braking`, while the braking set holds
 
     def run_up(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """run_up_tick of every vehicle at mission time `t_s` ≤ 0."""
@@ -96,6 +100,15 @@ class FleetGuidance:
         tau = np.maximum(t_s + self.run_up_s, 0.0)
         pos, vel, acc_out, _ = segment_arrays(start, v0, acc, self.run_up_s, tau)
         return pos, vel, acc_out
+
+    def run_ups(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`run_up` at K times at once, (K, N, 3) each: the same operations element by element
+        (segment_arrays of the K·N (segment, τ) pairs)."""
+        k, n = len(t_s), self.params.n
+        tau = np.maximum(np.asarray(t_s)[:, None] + self.run_up_s, 0.0).ravel()
+        start, v0, acc = (np.tile(a, (k, 1)) for a in self._ru)
+        pos, vel, acc_out, _ = segment_arrays(start, v0, acc, np.tile(self.run_up_s, k), tau)
+        return pos.reshape(k, n, 3), vel.reshape(k, n, 3), acc_out.reshape(k, n, 3)
 
     def any_done(self, t_s: float) -> bool:
         """Whether `done` says True for any fleet of the batch."""
@@ -120,6 +133,7 @@ class FleetGuidance:
             br[0][n], br[1][n], br[2][n] = seg.start_enu_m, seg.v0_enu_m_s, seg.acc_enu_m_s2
             br[3][n] = seg.duration_s
             self.braking[n], self.brake_t0_s[n], self.arrived_s[n] = True, tick.t_s, tick.t_s
+        self._brakes.clear()
         for r, sl in enumerate(self.runs):
             if self._ends[r] is None and not np.isnan(self.arrived_s[sl]).any():
                 ends = self.arrived_s[sl] + np.maximum(self.tuning.arrival_hold_s, self._br[3][sl])
@@ -128,6 +142,29 @@ class FleetGuidance:
         known = [e for e in self._ends if e is not None]
         self._first_end = min(known) if known else None
 
+    def _braking(self, t_s: float, b) -> tuple:
+        """(position, velocity, acceleration setpoints, (·, 1) correction fade) of the braking
+        vehicles `b` at t_s, and at the next ticks too when t_s is one (k·period_s, as the
+        loop computes t): `segment_arrays` of every (segment, τ) pair at once, element by
+        element what each tick would compute; remembered until the braking set changes."""
+        got = self._brakes.get(t_s)
+        if got is not None:
+            return got
+        dt = self.period_s
+        k = round(t_s / dt)
+        times = [(k + j) * dt for j in range(AHEAD_TICKS)] if k * dt == t_s else [t_s]
+        tau = np.array(times)[:, None] - self.brake_t0_s[b]  # (K, B)
+        dur, br, m = self._br[3][b], self._br, len(times)
+        start, v0, a0 = (np.tile(br[i][b], (m, 1)) for i in range(3))
+        pos, vel, acc, done = segment_arrays(start, v0, a0, np.tile(dur, m), tau.ravel())
+        shape = tau.shape + (3,)
+        vel = np.where(done[:, None], 0.0, vel)
+        safe = np.where(dur > 0, dur, 1.0)
+        fade = np.where(dur > 0, np.maximum(0.0, 1.0 - tau / safe), 0.0)[..., None]
+        rows = (pos.reshape(shape), vel.reshape(shape), acc.reshape(shape), fade)
+        self._brakes = {t: (rows, j) for j, t in enumerate(times)}
+        return rows, 0
+
     def _pf_integral(self, tick: FleetTick, dt_s: float) -> None:
         tu = self.tuning
         if tu.pf_integral_per_s <= 0:
@@ -135,8 +172,9 @@ class FleetGuidance:
         on = tick.e_pf_m < self._pf_band_m
         if tick.any_arrived:
             on &= ~tick.arrived
-        every = False not in on.tolist()
-        if not (every or True in on.tolist()):
+        flags = on.tolist()
+        every = False not in flags
+        if not (every or True in flags):
             return
         step = self._pf_steps.get(dt_s)
         if step is None:  # 0-d: numpy's fast scalar
@@ -182,19 +220,18 @@ class FleetGuidance:
             # The braking vehicles (arrival is for good: the arrived ones); all of them: views,
             # not gathers.
             b: np.ndarray | slice = slice(None) if self._all_braking else tick.arrived
-            tau = tick.t_s - self.brake_t0_s[b]
-            dur = self._br[3][b]
-            br = self._br
-            bpos, bvel, bacc, done = segment_arrays(br[0][b], br[1][b], br[2][b], dur, tau)
-            bvel = np.where(done[:, None], 0.0, bvel)
-            sp_pos, sp_vel, sp_acc = sp_pos.copy(), sp_vel.copy(), sp_acc.copy()
-            sp_pos[b], sp_vel[b], sp_acc[b] = bpos, bvel, bacc
-            e_pf_m = e_pf_m.copy()
-            e_pf_m[b] = _norm(pos[b] - bpos)
-            safe = np.where(dur > 0, dur, 1.0)
-            fade = np.where(dur > 0, np.maximum(0.0, 1.0 - tau / safe), 0.0)
-            corr = corr.copy()
-            corr[b] = corr[b] * fade[:, None]
+            rows, j = self._braking(tick.t_s, b)
+            bpos, bvel, bacc, fade = (a[j] for a in rows)
+            if self._all_braking:  # every row replaced: the braking arrays themselves
+                sp_pos, sp_vel, sp_acc = bpos, bvel, bacc
+                e_pf_m, corr = _norm(pos - bpos), corr * fade
+            else:
+                sp_pos, sp_vel, sp_acc = sp_pos.copy(), sp_vel.copy(), sp_acc.copy()
+                sp_pos[b], sp_vel[b], sp_acc[b] = bpos, bvel, bacc
+                e_pf_m = e_pf_m.copy()
+                e_pf_m[b] = _norm(pos[b] - bpos)
+                corr = corr.copy()
+                corr[b] = corr[b] * fade
         self.setpoints += 1
         self._rows.append((tick, e_pf_m, pos, sp_pos, sp_vel, sp_acc, corr, self.rx, self.tx,
                            self.keepalives))  # fmt: skip
@@ -223,8 +260,9 @@ class FleetGuidance:
         for col, r in ((5, 1), (23, 7), (25, 8),
                        (_N_BASE + LOG_EXTRA_COLUMNS.index(KEEPALIVE_COLUMN), 9)):  # fmt: skip
             out[:, :, col] = ticks(per_row[r])
-        for at, r in ((6, 2), (9, 3), (12, 4), (15, 5), (29, 6), (32, 2)):  # (N, 3) each
+        for at, r in ((6, 2), (9, 3), (12, 4), (15, 5), (29, 6)):  # (N, 3) each
             out[:, :, at : at + 3] = ticks(per_row[r], (3,))
+        out[:, :, 32:35] = out[:, :, 6:9]  # the position again
         out[:, :, 28] = np.arange(1, k + 1)[:, None]  # setpoints (rx_dropped, late_ticks,
         # telemetry_age_s stay 0)
         return out, np.concatenate(per_tick["gamma_hat"]).reshape(k, -1)

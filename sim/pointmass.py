@@ -130,6 +130,7 @@ class PointMass:
         side = 0.999 * self._acc_xy_max / math.sqrt(2.0)
         self._acc_box = np.array([side, side, 0.999 * p.acc_max_up_m_s2])
         self._tiled: dict = {}
+        self._last: tuple = (None, None)  # the last (key, constants) of _consts
         self._substeps = p.substeps
 
     def _consts(self, shape: tuple, dt_s: float) -> tuple:
@@ -137,12 +138,15 @@ class PointMass:
         those faster than broadcast rows and Python floats, to the same values), per shape and
         period."""
         key = (shape, dt_s)
+        if key == self._last[0]:  # the fleet's every step: one comparison, no hashing
+            return self._last[1]
         if key not in self._tiled:
             h = dt_s / self.p.substeps
             rows = (self._k_pos, self._k_vel, self._k_int, self._vel_box, self._acc_box)
             self._tiled[key] = tuple(np.broadcast_to(r, shape).copy() for r in rows) + tuple(
                 np.array(x) for x in (h, math.exp(-h / self.p.lag_s), self.p.drag_per_s))
-        return self._tiled[key]
+        self._last = (key, self._tiled[key])
+        return self._last[1]
 
     def initial_state(self, pos_enu_m: np.ndarray, vel_enu_m_s: np.ndarray) -> PointMassState:
         z = np.zeros(np.shape(pos_enu_m))
@@ -160,11 +164,15 @@ class PointMass:
         over = xy > p.vel_max_xy_m_s
         z = v[..., 2]
         z_over = (z > p.vel_max_up_m_s) | (z < -p.vel_max_down_m_s)
-        if not (_count(over) or _count(z_over)):  # the common case: nothing to limit
+        horizontal, vertical = _count(over), _count(z_over)
+        if not (horizontal or vertical):  # the common case: nothing to limit
             return v
-        out = v.copy()
-        out[..., :2] *= np.where(over, p.vel_max_xy_m_s / np.where(over, xy, 1.0), 1.0)[..., None]
-        out[..., 2] = np.minimum(np.maximum(z, -p.vel_max_down_m_s), p.vel_max_up_m_s)
+        out = v.copy()  # below, each part only if limited (else ×1.0 and a clamp within: as is)
+        if horizontal:
+            out[..., :2] *= np.where(over, p.vel_max_xy_m_s / np.where(over, xy, 1.0),
+                                     1.0)[..., None]  # fmt: skip
+        if vertical:
+            out[..., 2] = np.minimum(np.maximum(z, -p.vel_max_down_m_s), p.vel_max_up_m_s)
         return out
 
     def _limit_acc(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
@@ -172,14 +180,18 @@ class PointMass:
         top = self.p.acc_max_up_m_s2
         xy = np.hypot(a[..., 0], a[..., 1])
         over = xy > self._acc_xy_max
-        saturated = over | (np.abs(a[..., 2]) > top)
+        z_over = np.abs(a[..., 2]) > top
         # Flying near top speed, the command is often near the tilt limit but within it.
-        if not _count(saturated):  # (NaN is within: nothing to limit)
+        horizontal, vertical = _count(over), _count(z_over)
+        if not (horizontal or vertical):  # (NaN is within: nothing to limit)
             return a, None
-        out = a.copy()
-        out[..., :2] *= np.where(over, self._acc_xy_max / np.where(over, xy, 1.0), 1.0)[..., None]
-        out[..., 2] = np.minimum(np.maximum(a[..., 2], -top), top)
-        return out, saturated
+        out = a.copy()  # below, each part only if limited (else ×1.0 and a clamp within: as is)
+        if horizontal:
+            out[..., :2] *= np.where(over, self._acc_xy_max / np.where(over, xy, 1.0),
+                                     1.0)[..., None]  # fmt: skip
+        if vertical:
+            out[..., 2] = np.minimum(np.maximum(a[..., 2], -top), top)
+        return out, over | z_over
 
     def step(self, state: PointMassState, setpoint: EnuSetpoint, dt_s: float) -> PointMassState:
         """One control period; the arrays may be (3,) for one vehicle or (N, 3) for a fleet."""

@@ -78,7 +78,7 @@ class BezierStack:
         if not self._one:
             return self.position(t_s), self.velocity(t_s), self.acceleration(t_s)
         zero, one, t_f = self._consts
-        tau = np.minimum(np.maximum(np.asarray(t_s, float) / t_f, zero), one)
+        tau = np.minimum(np.maximum(t_s / t_f, zero), one)  # (t_s / t_f: float, as asarray(float))
         powers = (np.concatenate([tau, one - tau]).reshape(2, 1, -1) ** self._powers)
         both = powers.reshape(-1, self.n).take(self._pick, 0)  # (2K, N): τ^k, (1 − τ)^(d − k)
         k = len(self._binom)

@@ -70,6 +70,7 @@ class FleetParams:
     # eta, thresholds c1, c2, c3 and periodic flags, (N,) each; None: the mission's, uniform.
     per_vehicle: tuple[np.ndarray, ...] | None = None
     keepalive: KeepaliveSchedule = DEFAULT_KEEPALIVE  # per-vehicle arrays in a mixed batch
+    period_s: float | None = None  # the ticks k·period_s (the lanes' look-ahead); None: any
 
     @classmethod
     def batch(cls, fleets: list[FleetParams]) -> FleetParams:
@@ -97,7 +98,7 @@ class FleetParams:
                    np.concatenate([f.recv + o for f, o in zip(fleets, offs, strict=False)]),
                    np.concatenate([f.send + o for f, o in zip(fleets, offs, strict=False)]),
                    first.gains, first.trigger, first.pace, first.t_f_s, BezierStack(trajs),
-                   first.gamma0, first.gamma_dot0, per, ka)  # fmt: skip
+                   first.gamma0, first.gamma_dot0, per, ka, first.period_s)  # fmt: skip
 
     @classmethod
     def from_mission(
@@ -112,7 +113,7 @@ class FleetParams:
         send = np.array([e[1] for e in edges], dtype=int)
         return cls(ids, recv, send, mission.gains, mission.trigger, pace, mission.duration_s,
                    BezierStack([vehicle_trajectory(mission, i) for i in ids]),
-                   0.0, pace.rate(0.0), None, keepalive)  # fmt: skip
+                   0.0, pace.rate(0.0), None, keepalive, 1.0 / mission.rate_hz)  # fmt: skip
 
     @property
     def n(self) -> int:
@@ -308,10 +309,10 @@ def fleet_step(
     # One propagation for all: own (γ, γ̇) under the held u, each held sample and each own last
     # transmission (the self-estimator), each from its own time to t_s.
     n, e = params.n, params.recv.size
-    g, gd, x, v, lanes = propagate_lanes(
+    g, gd, x, v, lanes, at_t_f = propagate_lanes(
         params, state, state.lanes if held[0] is state.held_t_s else None, held, t_s)
     reached = g >= t_f
-    if _any(state.arrived) or _any(reached) or _any(x >= t_f):  # else none clamped or held
+    if _any(state.arrived) or _any(reached) or (_any(x >= t_f) if at_t_f is None else at_t_f):
         arrived = state.arrived | reached
         some = _any(arrived)
         gamma = np.where(arrived, t_f, g) if some else g
@@ -348,7 +349,7 @@ def fleet_step(
     coupling = np.bincount(params.recv, weights=diff, minlength=params.n)
 
     pd, pd_dot, pd_ddot = params.trajectories.all(gamma)
-    e_pf = np.asarray(pos_enu_m, dtype=float) - pd
+    e_pf = pos_enu_m - pd  # float, as np.asarray(pos_enu_m, dtype=float) - pd
     speed = np.sqrt(einsum("nd,nd->n", pd_dot, pd_dot))
     alpha = k_pf * einsum("nd,nd->n", pd_dot, e_pf) / (speed + eta)
     gamma_dot_d = params.pace.rate(t_s)
@@ -381,7 +382,7 @@ def fleet_step(
         ka_check = float(params.keepalive.earliest_due_t_s(t_s, own[0], ka_t, loss_seen).min())
     gd_col = gamma_dot[:, None]
     vel = pd_dot * gd_col
-    acc = pd_ddot * (gamma_dot**2)[:, None] + pd_dot * gamma_ddot[:, None]
+    acc = pd_ddot * (gd_col * gd_col) + pd_dot * gamma_ddot[:, None]  # γ̇² as γ̇**2 squares
     if some:
         keep = arrived[:, None]
         vel, acc = np.where(keep, 0.0, vel), np.where(keep, 0.0, acc)

@@ -14,10 +14,10 @@ bit for bit: its slope terms are +0.0 there, and adding or subtracting +0.0 chan
 before the segment or stamped in the future) `propagate_many` runs every lane.
 
 Public API (pure):
-    Lanes (x, v, t_s, t_lo, t_hi, k, flat)
+    Lanes (x, v, t_s, t_lo, t_hi, k, flat, ahead)
     fixed_lanes(params, held (t, γ, γ̇), own (t, γ, γ̇), k) -> Lanes
-    propagate_lanes(params, state, lanes | None, held, t_s) -> (γ, γ̇, x, v, lanes): own lanes
-        and fixed lanes at t_s
+    propagate_lanes(params, state, lanes | None, held, t_s) -> (γ, γ̇, x, v, lanes, clamped):
+        own lanes and fixed lanes at t_s
     propagate_fixed(params, b, x, v, t, t_s) -> (x, v): `propagate_many` of lanes under u = 0
 """
 
@@ -42,6 +42,9 @@ class Lanes(NamedTuple):
     t_hi: float
     k: int  # the pace segment they were gathered for
     flat: tuple | None  # segment k is flat: (its rate r0, c = v − r0); None: it ramps
+    # In a flat segment, the lanes at the next ticks (`_ahead`): {t_s: row} of (x, v) arrays
+    # (K, E + N), clamped at t_f, and whether any was clamped, per row; filled at first use.
+    ahead: dict
 
 
 def fixed_lanes(params: FleetParams, held: tuple, own: tuple, k: int) -> Lanes:
@@ -54,7 +57,7 @@ def fixed_lanes(params: FleetParams, held: tuple, own: tuple, k: int) -> Lanes:
     r = np.array(seg.rate0)  # 0-d: numpy combines it with arrays faster than a float
     flat = (r, v - r) if seg.slope == 0.0 else None
     ts = t.tolist()
-    return Lanes(x, v, t, min(ts), max(ts), k, flat)
+    return Lanes(x, v, t, min(ts), max(ts), k, flat, {})
 
 
 def propagate_fixed(params: FleetParams, b, x: np.ndarray, v: np.ndarray, t: np.ndarray,
@@ -90,10 +93,37 @@ def _own_decay(c, tau: float) -> tuple:
     return got
 
 
+AHEAD_TICKS = 16  # fixed lanes propagated at once: a fleet's lanes change every ~12 ticks
+
+
+def _ahead(params: FleetParams, lanes: Lanes, t_s: float) -> tuple:
+    """The fixed lanes at t_s and, if t_s is a tick k·period_s, at the next AHEAD_TICKS − 1
+    ticks (k + j)·period_s, as the callers compute their times: the flat segment's form over
+    (K, E + N) arrays, element by element what one tick computes; clamped at t_f."""
+    c, memo, dt = params._consts, lanes.ahead, params.period_s
+    k = round(t_s / dt) if dt else 0
+    if not dt or k * dt != t_s:  # a time off that grid: this one alone
+        times = [t_s]
+    else:
+        times = [(k + j) * dt for j in range(AHEAD_TICKS)]
+    tf = np.array(times)[:, None] - lanes.t_s
+    df = np.exp(c.neg_b_fixed * tf)
+    assert lanes.flat is not None, "the flat segment's form: the caller's condition"
+    r, cf = lanes.flat
+    x, v = _flat_step(lanes.x, r, cf, c.b_fixed, tf, df, c.one - df)
+    done = x >= c.t_f_s
+    x, v = np.where(done, c.t_f_s, x), np.where(done, 0.0, v)
+    rows = (x, v, done.any(axis=1).tolist())
+    memo.clear()
+    memo.update((t, (rows, j)) for j, t in enumerate(times))
+    return rows, 0
+
+
 def propagate_lanes(params: FleetParams, state: FleetState, lanes: Lanes | None, held: list,
                     t_s: float):  # fmt: skip
     """(γ, γ̇) of every vehicle, and (x, v) of every fixed lane, at t_s (`propagate_many` of
-    all lanes; the flat segment's form when it applies), and the fixed lanes."""
+    all lanes; the flat segment's form when it applies), the fixed lanes, and whether a fixed
+    lane is at t_f (None: not known; then x and v are not clamped yet)."""
     pace, c = params.pace, params._consts
     k = bisect.bisect_left(pace._starts, t_s) - 1
     if lanes is None or lanes.k != k:
@@ -102,15 +132,14 @@ def propagate_lanes(params: FleetParams, state: FleetState, lanes: Lanes | None,
     if lanes.flat is not None and pace._segs[k].t0_s <= min(t0, lanes.t_lo) \
             and lanes.t_hi <= t_s:  # fmt: skip
         r, cf = lanes.flat
-        tau, decay, fade = _own_decay(c, t_s - t0)
+        tau, decay, fade = c.decay.get(t_s - t0) or _own_decay(c, t_s - t0)
         r0 = r + state.u / c.b
         g, gd = _flat_step(state.gamma, r0, state.gamma_dot - r0, c.b, tau, decay, fade)
-        tf = t_s - lanes.t_s
-        df = np.exp(c.neg_b_fixed * tf)
-        return (g, gd, *_flat_step(lanes.x, r, cf, c.b_fixed, tf, df, c.one - df), lanes)
+        (x, v, clamped), j = lanes.ahead.get(t_s) or _ahead(params, lanes, t_s)
+        return g, gd, x[j], v[j], lanes, clamped[j]
     n = params.n
     x, v = propagate_many(pace, c.b_lanes, np.concatenate([state.gamma, lanes.x]),
                           np.concatenate([state.gamma_dot, lanes.v]),
                           np.concatenate([np.full(n, t0), lanes.t_s]), t_s,
                           np.concatenate([state.u, c.zeros]))  # fmt: skip
-    return x[:n], v[:n], x[n:], v[n:], lanes
+    return x[:n], v[:n], x[n:], v[n:], lanes, None
