@@ -50,6 +50,11 @@ class BezierStack:
             self._powers = np.arange(len(bases[0][0]), dtype=float)[:, None]  # of τ and 1 − τ
             self._pick = np.concatenate([exp, rest + self._powers.size])  # rows of the powers
             self._consts = tuple(np.array(x) for x in (0.0, 1.0, self.t_f_s))  # fast 0-d
+            # [τ, 1 − τ] as (2, 1, N) in two operations: −0.0 + 1·τ is τ (−0.0 and NaN too),
+            # 1.0 + (−1)·τ is 1 − τ.
+            self._sides = (np.array([-0.0, 1.0]).reshape(2, 1, 1), np.array([1.0, -1.0])
+                           .reshape(2, 1, 1))  # fmt: skip
+            self._last: tuple = (b"", None)  # the last call's γ bytes and its result
             self._blocks = np.zeros((self.n, exp.size, 3, 3))
             at = 0
             for j, q in enumerate(qs):
@@ -77,13 +82,19 @@ class BezierStack:
         three sums in one (the other blocks' zeros add nothing), each result contiguous."""
         if not self._one:
             return self.position(t_s), self.velocity(t_s), self.acceleration(t_s)
+        t_s = np.asarray(t_s, float)
+        key = t_s.tobytes()  # once every vehicle has arrived, each tick asks for γ = t_f again
+        if key == self._last[0]:
+            return self._last[1]
         zero, one, t_f = self._consts
-        tau = np.minimum(np.maximum(t_s / t_f, zero), one)  # (t_s / t_f: float, as asarray(float))
-        powers = (np.concatenate([tau, one - tau]).reshape(2, 1, -1) ** self._powers)
+        tau = np.minimum(np.maximum(t_s / t_f, zero), one)
+        offset, sign = self._sides
+        powers = (offset + sign * tau) ** self._powers  # (2, K, N)
         both = powers.reshape(-1, self.n).take(self._pick, 0)  # (2K, N): τ^k, (1 − τ)^(d − k)
         k = len(self._binom)
         out = einsum("kn,nkqd->qnd", self._binom * both[:k] * both[k:], self._blocks)
-        return out[0], out[1], out[2]
+        self._last = (key, (out[0], out[1], out[2]))
+        return self._last[1]
 
     def position(self, t_s: np.ndarray) -> np.ndarray:
         return self._eval(1, t_s)
