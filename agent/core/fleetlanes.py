@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
+from agent.core.bezierstack import count_nonzero as _count
 from agent.core.pacelanes import propagate_many, to_segment_start
 
 if TYPE_CHECKING:
@@ -93,29 +94,36 @@ def _own_decay(c, tau: float) -> tuple:
     return got
 
 
-AHEAD_TICKS = 16  # fixed lanes propagated at once: a fleet's lanes change every ~12 ticks
+# Ticks of fixed lanes propagated at once: a fleet's lanes last from one tick to hundreds (a
+# dozen in the paper's flight), so the first look-ahead is short and the next ones longer.
+AHEAD_TICKS = 16
+_FIRST_AHEAD_TICKS = 6
 
 
 def _ahead(params: FleetParams, lanes: Lanes, t_s: float) -> tuple:
-    """The fixed lanes at t_s and, if t_s is a tick k·period_s, at the next AHEAD_TICKS − 1
-    ticks (k + j)·period_s, as the callers compute their times: the flat segment's form over
+    """The fixed lanes at t_s and, if t_s is a tick k·period_s, at the next ticks
+    (k + j)·period_s, as the callers compute their times: the flat segment's form over
     (K, E + N) arrays, element by element what one tick computes; clamped at t_f."""
     c, memo, dt = params._consts, lanes.ahead, params.period_s
     k = round(t_s / dt) if dt else 0
     if not dt or k * dt != t_s:  # a time off that grid: this one alone
         times = [t_s]
     else:
-        times = [(k + j) * dt for j in range(AHEAD_TICKS)]
+        times = [(k + j) * dt for j in range(AHEAD_TICKS if memo else _FIRST_AHEAD_TICKS)]
     tf = np.array(times)[:, None] - lanes.t_s
     df = np.exp(c.neg_b_fixed * tf)
     assert lanes.flat is not None, "the flat segment's form: the caller's condition"
     r, cf = lanes.flat
     x, v = _flat_step(lanes.x, r, cf, c.b_fixed, tf, df, c.one - df)
     done = x >= c.t_f_s
-    x, v = np.where(done, c.t_f_s, x), np.where(done, 0.0, v)
-    rows = (x, v, done.any(axis=1).tolist())
+    if _count(done):  # else nothing to clamp (np.where would copy x and v)
+        x, v = np.where(done, c.t_f_s, x), np.where(done, 0.0, v)
+        flags = np.logical_or.reduce(done, axis=1).tolist()
+    else:
+        flags = [False] * len(times)
+    rows = (x, v, flags)
     memo.clear()
-    memo.update((t, (rows, j)) for j, t in enumerate(times))
+    memo.update(zip(times, zip([rows] * len(times), range(len(times)), strict=True), strict=True))
     return rows, 0
 
 
