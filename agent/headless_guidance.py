@@ -248,7 +248,7 @@ class FleetGuidance:
         per_tick = dict(zip(FleetTick._fields, zip(*per_row[0], strict=True), strict=True))
 
         def ticks(arrays, shape=()):  # (K, N, *shape) from K arrays of (N, *shape)
-            return np.concatenate(arrays).reshape(k, n, *shape)
+            return _joined(arrays).reshape(k, n, *shape)
 
         for col, name in ((0, "t_s"), (4, "gamma_dot_d"), (19, "h")):
             v = np.array(per_tick[name], dtype=float)
@@ -265,7 +265,17 @@ class FleetGuidance:
         out[:, :, 32:35] = out[:, :, 6:9]  # the position again
         out[:, :, 28] = np.arange(1, k + 1)[:, None]  # setpoints (rx_dropped, late_ticks,
         # telemetry_age_s stay 0)
-        return out, np.concatenate(per_tick["gamma_hat"]).reshape(k, -1)
+        return out, _joined(per_tick["gamma_hat"]).reshape(k, -1)
+
+
+def _joined(arrays) -> np.ndarray:
+    """np.concatenate of the ticks' arrays (each of one dtype by construction: float, or bool
+    for the flags) at half its cost: their bytes joined, read back (read-only)."""
+    first = arrays[0]
+    data = b"".join(map(np.ndarray.tobytes, arrays))
+    if len(data) != first.nbytes * len(arrays):  # not all alike after all
+        return np.concatenate(arrays)
+    return np.frombuffer(data, first.dtype)
 
 
 def fleet_tables(mission: Mission, params: FleetParams, mats: np.ndarray,
