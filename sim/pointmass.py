@@ -168,9 +168,8 @@ class PointMass:
         if not (horizontal or vertical):  # the common case: nothing to limit
             return v
         out = v.copy()  # below, each part only if limited (else ×1.0 and a clamp within: as is)
-        if horizontal:
-            out[..., :2] *= np.where(over, p.vel_max_xy_m_s / np.where(over, xy, 1.0),
-                                     1.0)[..., None]  # fmt: skip
+        if horizontal:  # limit / max(xy, limit): limit / xy where over, exactly 1.0 elsewhere
+            out[..., :2] *= (p.vel_max_xy_m_s / np.fmax(xy, p.vel_max_xy_m_s))[..., None]
         if vertical:
             out[..., 2] = np.minimum(np.maximum(z, -p.vel_max_down_m_s), p.vel_max_up_m_s)
         return out
@@ -186,9 +185,8 @@ class PointMass:
         if not (horizontal or vertical):  # (NaN is within: nothing to limit)
             return a, None
         out = a.copy()  # below, each part only if limited (else ×1.0 and a clamp within: as is)
-        if horizontal:
-            out[..., :2] *= np.where(over, self._acc_xy_max / np.where(over, xy, 1.0),
-                                     1.0)[..., None]  # fmt: skip
+        if horizontal:  # (fmax: a NaN xy, never over, scales by 1.0 as np.where had it)
+            out[..., :2] *= (self._acc_xy_max / np.fmax(xy, self._acc_xy_max))[..., None]
         if vertical:
             out[..., 2] = np.minimum(np.maximum(a[..., 2], -top), top)
         return out, over | z_over
