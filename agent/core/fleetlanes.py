@@ -94,10 +94,14 @@ def _own_decay(c, tau: float) -> tuple:
     return got
 
 
-# Ticks of fixed lanes propagated at once: a fleet's lanes last from one tick to hundreds (a
-# dozen in the paper's flight), so the first look-ahead is short and the next ones longer.
+# Ticks of fixed lanes propagated at once: lanes last from one tick to hundreds (half of the
+# paper's five vehicles' under 8 ticks, most of a 50-vehicle fleet's one or two), and a row
+# costs little only where the lanes are few; so the first look-ahead of new lanes is of about
+# _FIRST_LANE_TICKS lane-ticks (7 ticks for the paper's 13 lanes, 1 for 150), the next ones of
+# _NEXT_LANE_TICKS, each 1 to AHEAD_TICKS ticks.
 AHEAD_TICKS = 16
-_FIRST_AHEAD_TICKS = 6
+_FIRST_LANE_TICKS = 96
+_NEXT_LANE_TICKS = 600
 
 
 def _ahead(params: FleetParams, lanes: Lanes, t_s: float) -> tuple:
@@ -109,7 +113,8 @@ def _ahead(params: FleetParams, lanes: Lanes, t_s: float) -> tuple:
     if not dt or k * dt != t_s:  # a time off that grid: this one alone
         times = [t_s]
     else:
-        times = [(k + j) * dt for j in range(AHEAD_TICKS if memo else _FIRST_AHEAD_TICKS)]
+        m = (_NEXT_LANE_TICKS if memo else _FIRST_LANE_TICKS) // lanes.x.size
+        times = [(k + j) * dt for j in range(max(1, min(AHEAD_TICKS, m)))]
     tf = np.array(times)[:, None] - lanes.t_s
     df = np.exp(c.neg_b_fixed * tf)
     assert lanes.flat is not None, "the flat segment's form: the caller's condition"
