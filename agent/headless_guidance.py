@@ -45,6 +45,9 @@ LOG_EXTRA_COLUMNS = EXTRA_COLUMNS  # the agent's columns, tx_keepalives last
 
 
 _max = np.maximum.reduce  # ndarray.max without its Python wrapper
+# Braking setpoints computed at once, vehicle-ticks (16 ticks of 5 vehicles, 4 of 50: a large
+# fleet's braking set changes at most ticks while its vehicles arrive).
+_BRAKE_TICKS = 240
 
 
 def _norm(v: np.ndarray) -> np.ndarray:
@@ -152,7 +155,8 @@ class FleetGuidance:
             return got
         dt = self.period_s
         k = round(t_s / dt)
-        times = [(k + j) * dt for j in range(AHEAD_TICKS)] if k * dt == t_s else [t_s]
+        m = max(1, min(AHEAD_TICKS, _BRAKE_TICKS // len(self.brake_t0_s[b])))
+        times = [(k + j) * dt for j in range(m)] if k * dt == t_s else [t_s]
         tau = np.array(times)[:, None] - self.brake_t0_s[b]  # (K, B)
         dur, br, m = self._br[3][b], self._br, len(times)
         start, v0, a0 = (np.tile(br[i][b], (m, 1)) for i in range(3))

@@ -43,8 +43,8 @@ class Lanes(NamedTuple):
     t_hi: float
     k: int  # the pace segment they were gathered for
     flat: tuple | None  # segment k is flat: (its rate r0, c = v − r0); None: it ramps
-    # In a flat segment, the lanes at the next ticks (`_ahead`): {t_s: row} of (x, v) arrays
-    # (K, E + N), clamped at t_f, and whether any was clamped, per row; filled at first use.
+    # In a flat segment, the lanes at the next ticks (`_ahead`): {t_s: row j}, and under None
+    # the rows: (x, v) arrays (K, E + N) clamped at t_f and, per row, whether any was.
     ahead: dict
 
 
@@ -94,27 +94,27 @@ def _own_decay(c, tau: float) -> tuple:
     return got
 
 
-# Ticks of fixed lanes propagated at once: lanes last from one tick to hundreds (half of the
-# paper's five vehicles' under 8 ticks, most of a 50-vehicle fleet's one or two), and a row
-# costs little only where the lanes are few; so the first look-ahead of new lanes is of about
-# _FIRST_LANE_TICKS lane-ticks (7 ticks for the paper's 13 lanes, 1 for 150), the next ones of
-# _NEXT_LANE_TICKS, each 1 to AHEAD_TICKS ticks.
+# Fixed lanes propagated for the next ticks at once: lanes last from one tick to hundreds (half
+# of the paper's five vehicles' under 8 ticks; most of a 50-vehicle fleet's one or two), and a
+# row is cheap only where the lanes are few. So new lanes are propagated for their first tick
+# alone, as one tick does, and when they are still there at the next tick, for about
+# _LANE_TICKS lane-ticks at once (16 ticks of the paper's 13 lanes, 4 of 150).
 AHEAD_TICKS = 16
-_FIRST_LANE_TICKS = 96
-_NEXT_LANE_TICKS = 600
+_LANE_TICKS = 600
 
 
-def _ahead(params: FleetParams, lanes: Lanes, t_s: float) -> tuple:
-    """The fixed lanes at t_s and, if t_s is a tick k·period_s, at the next ticks
-    (k + j)·period_s, as the callers compute their times: the flat segment's form over
+def _ahead(params: FleetParams, lanes: Lanes, t_s: float) -> int:
+    """Row j of the fixed lanes at t_s, the rows (x, v, whether a lane was clamped) kept in
+    `lanes.ahead[None]`: at t_s and, if t_s is a tick k·period_s, at the next ticks
+    (k + j)·period_s, as the callers compute their times; the flat segment's form over
     (K, E + N) arrays, element by element what one tick computes; clamped at t_f."""
     c, memo, dt = params._consts, lanes.ahead, params.period_s
     k = round(t_s / dt) if dt else 0
     if not dt or k * dt != t_s:  # a time off that grid: this one alone
         times = [t_s]
     else:
-        m = (_NEXT_LANE_TICKS if memo else _FIRST_LANE_TICKS) // lanes.x.size
-        times = [(k + j) * dt for j in range(max(1, min(AHEAD_TICKS, m)))]
+        times = [(k + j) * dt for j in range(max(1, min(AHEAD_TICKS,
+                                                         _LANE_TICKS // lanes.x.size)))]
     tf = np.array(times)[:, None] - lanes.t_s
     df = np.exp(c.neg_b_fixed * tf)
     assert lanes.flat is not None, "the flat segment's form: the caller's condition"
@@ -126,10 +126,10 @@ def _ahead(params: FleetParams, lanes: Lanes, t_s: float) -> tuple:
         flags = np.logical_or.reduce(done, axis=1).tolist()
     else:
         flags = [False] * len(times)
-    rows = (x, v, flags)
     memo.clear()
-    memo.update(zip(times, zip([rows] * len(times), range(len(times)), strict=True), strict=True))
-    return rows, 0
+    memo.update(zip(times, range(len(times)), strict=True))
+    memo[None] = (x, v, flags)
+    return 0
 
 
 def propagate_lanes(params: FleetParams, state: FleetState, lanes: Lanes | None, held: list,
@@ -148,7 +148,17 @@ def propagate_lanes(params: FleetParams, state: FleetState, lanes: Lanes | None,
         tau, decay, fade = c.decay.get(t_s - t0) or _own_decay(c, t_s - t0)
         r0 = r + state.u / c.b
         g, gd = _flat_step(state.gamma, r0, state.gamma_dot - r0, c.b, tau, decay, fade)
-        (x, v, clamped), j = lanes.ahead.get(t_s) or _ahead(params, lanes, t_s)
+        memo = lanes.ahead
+        j = memo.get(t_s)
+        if j is None:
+            if not memo:  # new lanes: this tick alone, as one tick does (then unclamped)
+                memo[None] = None
+                tf = t_s - lanes.t_s
+                df = np.exp(c.neg_b_fixed * tf)
+                return (g, gd, *_flat_step(lanes.x, r, cf, c.b_fixed, tf, df, c.one - df),
+                        lanes, None)  # fmt: skip
+            j = _ahead(params, lanes, t_s)
+        x, v, clamped = memo[None]
         return g, gd, x[j], v[j], lanes, clamped[j]
     n = params.n
     x, v = propagate_many(pace, c.b_lanes, np.concatenate([state.gamma, lanes.x]),
