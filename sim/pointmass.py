@@ -43,6 +43,16 @@ except ImportError:  # pragma: no cover - another numpy layout
 _new, _set = object.__new__, object.__setattr__
 
 
+def _xy_scale(xy: np.ndarray, over: np.ndarray, limit: float) -> np.ndarray:
+    """The horizontal factor of a limited vector: limit / xy where over, exactly 1.0
+    elsewhere (a NaN xy is never over). With a finite limit other than 0 that is limit /
+    max(xy, limit), in one ufunc less; a limit of 0 (or ±inf) would give 0 / 0 (inf / inf)
+    where a vector is within."""
+    if limit != 0.0 and math.isfinite(limit):
+        return limit / np.fmax(xy, limit)
+    return np.where(over, limit / np.where(over, xy, 1.0), 1.0)
+
+
 class EnuSetpoint(Protocol):
     """What a model tracks: any object with these (agent.core.coordination.Setpoint has them)."""
 
@@ -168,8 +178,8 @@ class PointMass:
         if not (horizontal or vertical):  # the common case: nothing to limit
             return v
         out = v.copy()  # below, each part only if limited (else ×1.0 and a clamp within: as is)
-        if horizontal:  # limit / max(xy, limit): limit / xy where over, exactly 1.0 elsewhere
-            out[..., :2] *= (p.vel_max_xy_m_s / np.fmax(xy, p.vel_max_xy_m_s))[..., None]
+        if horizontal:
+            out[..., :2] *= _xy_scale(xy, over, p.vel_max_xy_m_s)[..., None]
         if vertical:
             out[..., 2] = np.minimum(np.maximum(z, -p.vel_max_down_m_s), p.vel_max_up_m_s)
         return out
@@ -185,8 +195,8 @@ class PointMass:
         if not (horizontal or vertical):  # (NaN is within: nothing to limit)
             return a, None
         out = a.copy()  # below, each part only if limited (else ×1.0 and a clamp within: as is)
-        if horizontal:  # (fmax: a NaN xy, never over, scales by 1.0 as np.where had it)
-            out[..., :2] *= (self._acc_xy_max / np.fmax(xy, self._acc_xy_max))[..., None]
+        if horizontal:
+            out[..., :2] *= _xy_scale(xy, over, self._acc_xy_max)[..., None]
         if vertical:
             out[..., 2] = np.minimum(np.maximum(a[..., 2], -top), top)
         return out, over | z_over

@@ -78,3 +78,19 @@ def test_a_fleet_steps_at_once_exactly_as_each_vehicle_alone():
     for i in range(n):
         for name in ("pos_enu_m", "vel_enu_m_s", "acc_enu_m_s2", "vel_int_m_s"):
             assert np.array_equal(getattr(fleet, name)[i], getattr(alone[i], name)), name
+
+
+def test_a_zero_horizontal_limit_holds_every_vehicle_in_place_without_nan():
+    """With no horizontal speed (or no tilt) allowed, a vehicle asked to move stays where it
+    is, and so does one beside it that was asked for nothing: the limit is applied to the
+    fleet at once, and the one within it must not become 0 / 0."""
+    for params in (PointMassParams(vel_max_xy_m_s=0.0), PointMassParams(tilt_max_deg=0.0)):
+        model = PointMass(params)
+        start = np.array([[0.0, 0.0, 10.0], [20.0, 0.0, 10.0]])
+        state = model.initial_state(start, np.zeros((2, 3)))
+        goal = np.array([[0.0, 0.0, 10.0], [20.0, 15.0, 10.0]])  # the second one asked to move
+        for _ in range(100):
+            state = model.step(state, Setpoint(goal, np.zeros((2, 3)), np.zeros((2, 3))), 0.02)
+        assert np.isfinite(state.pos_enu_m).all()
+        assert np.allclose(state.pos_enu_m[0], start[0])
+        assert abs(state.pos_enu_m[1, 1] - start[1, 1]) < 1e-9
