@@ -277,8 +277,9 @@ def _joined(arrays) -> np.ndarray:
     for the flags) at half its cost: their bytes joined, read back (read-only)."""
     first = arrays[0]
     data = b"".join(map(np.ndarray.tobytes, arrays))
-    if len(data) != first.nbytes * len(arrays):  # not all alike after all
-        return np.concatenate(arrays)
+    dtype = first.dtype
+    if len(data) != first.nbytes * len(arrays) or any(a.dtype != dtype for a in arrays):
+        return np.concatenate(arrays)  # not all alike after all: concatenate promotes
     return np.frombuffer(data, first.dtype)
 
 

@@ -93,6 +93,7 @@ class BezierStack:
         both = powers.reshape(-1, self.n).take(self._pick, 0)  # (2K, N): τ^k, (1 − τ)^(d − k)
         k = len(self._binom)
         out = einsum("kn,nkqd->qnd", self._binom * both[:k] * both[k:], self._blocks)
+        out.flags.writeable = False  # returned again for the same γ: a caller may not edit it
         self._last = (key, (out[0], out[1], out[2]))
         return self._last[1]
 

@@ -349,7 +349,7 @@ def fleet_step(
     coupling = np.bincount(params.recv, weights=diff, minlength=params.n)
 
     pd, pd_dot, pd_ddot = params.trajectories.all(gamma)
-    e_pf = pos_enu_m - pd  # float, as np.asarray(pos_enu_m, dtype=float) - pd
+    e_pf = pos_enu_m - pd  # as np.asarray(pos, float) - pd for float64 or narrower positions
     speed = np.sqrt(einsum("nd,nd->n", pd_dot, pd_dot))
     alpha = k_pf * einsum("nd,nd->n", pd_dot, e_pf) / (speed + eta)
     gamma_dot_d = params.pace.rate(t_s)
