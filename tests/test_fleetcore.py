@@ -217,7 +217,9 @@ def test_time_going_backwards_is_refused():
 @pytest.mark.parametrize("seed", range(6))
 def test_the_lanes_look_ahead_gives_the_ticks_bit_for_bit(seed):
     """The fixed lanes propagated for the next ticks at once (FleetParams.period_s) give every
-    tick's values to the last bit, as the lanes propagated tick by tick (period_s None)."""
+    tick's values to the last bit, as the lanes gathered afresh and propagated alone at each
+    tick (the state's lanes dropped before every step, period_s None); events are delivered
+    one to three ticks after they fire, so the held samples change between batches."""
     import dataclasses
 
     rng = np.random.default_rng(100 + seed)
@@ -225,18 +227,22 @@ def test_the_lanes_look_ahead_gives_the_ticks_bit_for_bit(seed):
     ahead = FleetParams.from_mission(mission)
     alone = dataclasses.replace(ahead, period_s=None)
     dt = 1.0 / mission.rate_hz
+    delay = 1 + seed % 3  # ticks
     runs = []
     for params in (ahead, alone):
-        state, rx, ticks = fleet_start(params, 0.0), None, []
+        state, ticks, inflight = fleet_start(params, 0.0), [], {}
         pos = params.trajectories.position(np.zeros(params.n)) + 0.5
         for k in range(int(1.3 * mission.duration_s / dt)):
-            state, tick = fleet_step(params, state, k * dt, pos, rx)
+            if params is alone:
+                state = state._replace(lanes=None)
+            state, tick = fleet_step(params, state, k * dt, pos, inflight.pop(k, None))
             ticks.append(tick)
             pos = tick.sp_pos_enu_m + 0.3 * np.sin(k * dt + np.arange(params.n))[:, None]
-            edges = np.flatnonzero(tick.fire[params.send])  # each event at the next tick
-            rx = Received(edges, tick.seq[params.send[edges]], np.full(edges.size, k * dt),
-                          tick.gamma[params.send[edges]],
-                          tick.gamma_dot[params.send[edges]]) if edges.size else None  # fmt: skip
+            edges = np.flatnonzero(tick.fire[params.send])
+            if edges.size:
+                inflight[k + delay] = Received(
+                    edges, tick.seq[params.send[edges]], np.full(edges.size, k * dt),
+                    tick.gamma[params.send[edges]], tick.gamma_dot[params.send[edges]])
         runs.append(ticks)
     for a, b in zip(*runs, strict=True):
         for name, x, y in zip(a._fields, a, b, strict=True):
