@@ -202,6 +202,19 @@ def test_interval_0_on_the_gcs_link_restores_px4s_normal_mode_rate_not_sitls_50_
         assert got[name] == pytest.approx(10 * hz, abs=1), name
 
 
+def test_every_stream_goes_out_in_the_first_tick():
+    # A new link has sent nothing: each of its streams is due at once, as PX4 sends a stream
+    # that has never been sent (and the per-link wake time starts before the first tick).
+    r = Rig()
+    try:
+        r.run(DT_S)
+        for link, rates in (("offboard", OFFBOARD_RATES_HZ), ("gcs", GCS_RATES_HZ)):
+            got = {m.get_type() for m in r.seen[link]}
+            assert got == {n for n, hz in rates.items() if hz > 0}, link
+    finally:
+        r.close()
+
+
 def test_a_stream_asked_for_on_a_quiet_link_starts_with_the_next_tick(rig):
     # Every GCS stream off but HEARTBEAT (1 Hz, fixed): nothing else is due on the link for up
     # to a second. A stream asked for then goes out in the next tick, not with the link's next
