@@ -155,8 +155,8 @@ class FleetGuidance:
             return got
         dt = self.period_s
         k = round(t_s / dt)
-        m = max(1, min(AHEAD_TICKS, _BRAKE_TICKS // len(self.brake_t0_s[b])))
-        times = [(k + j) * dt for j in range(m)] if k * dt == t_s else [t_s]
+        ahead = max(1, min(AHEAD_TICKS, _BRAKE_TICKS // len(self.brake_t0_s[b])))
+        times = [(k + j) * dt for j in range(ahead)] if k * dt == t_s else [t_s]
         tau = np.array(times)[:, None] - self.brake_t0_s[b]  # (K, B)
         dur, br, m = self._br[3][b], self._br, len(times)
         start, v0, a0 = (np.tile(br[i][b], (m, 1)) for i in range(3))

@@ -4,7 +4,8 @@ Every tick propagates, from its own time to t_s, each vehicle's own (γ, γ̇) u
 and the *fixed lanes*: each held sample (one per edge) and each vehicle's own last transmission
 (its self-estimator), under u = 0. The fixed lanes change only at an event or a delivery, so
 they are gathered once per change (`fixed_lanes`), with what their closed form needs that does
-not depend on t_s.
+not depend on t_s; while they hold in a flat segment, their values at the next ticks are
+computed at once and kept by exact tick time (`_ahead`, the look-ahead).
 
 Inside one flat pace segment (slope 0: every segment of a step schedule) the closed form of
 `agent.core.pace._segment_step` reduces to
@@ -44,7 +45,8 @@ class Lanes(NamedTuple):
     k: int  # the pace segment they were gathered for
     flat: tuple | None  # segment k is flat: (its rate r0, c = v − r0); None: it ramps
     # In a flat segment, the lanes at the next ticks (`_ahead`): {t_s: row j}, and under None
-    # the rows: (x, v) arrays (K, E + N) clamped at t_f and, per row, whether any was.
+    # the rows: (x, v) arrays (K, E + N) clamped at t_f and, per row, whether any was;
+    # {None: None}: propagated once, alone (new lanes), no rows yet; {}: not yet used.
     ahead: dict
 
 
@@ -104,10 +106,11 @@ _LANE_TICKS = 600
 
 
 def _ahead(params: FleetParams, lanes: Lanes, t_s: float) -> int:
-    """Row j of the fixed lanes at t_s, the rows (x, v, whether a lane was clamped) kept in
-    `lanes.ahead[None]`: at t_s and, if t_s is a tick k·period_s, at the next ticks
-    (k + j)·period_s, as the callers compute their times; the flat segment's form over
-    (K, E + N) arrays, element by element what one tick computes; clamped at t_f."""
+    """Fill `lanes.ahead` and give t_s's row in it (always 0: t_s is the first): the rows
+    (x, v, whether a lane was clamped) kept in `lanes.ahead[None]`, at t_s and, if t_s is a
+    tick k·period_s, at the next ticks (k + j)·period_s, as the callers compute their
+    times; the flat segment's form over (K, E + N) arrays, element by element what one
+    tick computes; clamped at t_f."""
     c, memo, dt = params._consts, lanes.ahead, params.period_s
     k = round(t_s / dt) if dt else 0
     if not dt or k * dt != t_s:  # a time off that grid: this one alone
