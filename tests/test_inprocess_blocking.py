@@ -134,7 +134,10 @@ _DESCHEDULED = textwrap.dedent(
         hog.kill()
         hog.wait()
     b = loop.blocking
-    assert_not_blocked(loop, 0.05)
+    if sys.argv[2] == "schedstat":  # the nap's wait for the CPU after it woke is run_delay
+        assert_not_blocked(loop, 0.05)
+    # (with getrusage, the napping callback is held for all its real time, waiting behind the
+    # hog after it woke included: the rule of thumb's known cost, since it did sleep)
     assert b.descheduled_worst_s >= 0.1 and b.cpu_worst_s < 0.05, b  # off the CPU, not held
     print("ok", b.cpu_worst_s, b.descheduled_worst_s)
     """
@@ -145,10 +148,12 @@ _DESCHEDULED = textwrap.dedent(
 @pytest.mark.parametrize("counters", ["schedstat", "getrusage"])
 def test_a_callback_the_os_kept_off_the_cpu_does_not_block_the_loop(counters):
     """A callback that spins 150 ms of real time while a busier process has its CPU (pinned
-    to one CPU beside a spinning process, at nice 19) used little CPU and never waited: the
-    check passes (the real time it took would fail it), also right after a callback that
-    napped (without schedstat, its voluntary switch must not count for the spinning one). In a
-    child process, so the test's own process keeps its CPUs and priority."""
+    to one CPU beside a spinning process, at nice 19) used little CPU and never waited: it is
+    not counted as holding the loop (the real time it took would fail the check), also right
+    after a callback that napped (without schedstat, the nap's voluntary switch must not count
+    for the spinning one; the napping callback itself then counts its real time, and waiting
+    for the CPU after its nap can make that more than 50 ms, so only schedstat's run holds the
+    whole check). In a child process, so the test's own process keeps its CPUs and priority."""
     cpu = min(os.sched_getaffinity(0))
     proc = subprocess.run([sys.executable, "-c", _DESCHEDULED, str(cpu), counters],
                           capture_output=True, text=True, timeout=60)  # fmt: skip
