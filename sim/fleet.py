@@ -101,8 +101,8 @@ class Fleet:
         self._rng = random.Random(cfg.seed)
         self._gust = {ep.vehicle.sysid: (0.0, 0.0, 0.0) for ep in self.endpoints}
         self._gust_every = max(1, round(GUST_STEP_S / self.dt))  # physics steps
-        self._air: dict[int, tuple[Vec3, Vec3]] | None = None  # None: work out again
-        self._air_list: list[tuple[Vehicle, Vec3, Vec3]] = []  # _air by endpoint (advance)
+        # (vehicle, wind, force) in the endpoints' order (`_vehicle_airs`); None: work out again
+        self._air: list[tuple[Vehicle, Vec3, Vec3]] | None = None
         self._log = csv.writer(log) if log is not None else None
         self._log_period = 1.0 / log_rate_hz
         self._log_next = 0.0
@@ -180,14 +180,13 @@ class Fleet:
         return out
 
     def _vehicle_airs(self) -> list[tuple[Vehicle, Vec3, Vec3]]:
-        """(vehicle, wind, external force) in the endpoints' order, from `_air`. The wind and
-        pushes change only with the gusts (every GUST_STEP_S) and the faults, so they are
-        worked out then (`_air`, None when they changed), not in every step."""
+        """(vehicle, wind, external force) in the endpoints' order. The wind and pushes change
+        only with the gusts (every GUST_STEP_S) and the faults, so they are worked out then
+        (`_air`, None when they changed), not in every step."""
         if self._air is None:
-            self._air = self._airs()
-            air = self._air
-            self._air_list = [(ep.vehicle, *air[ep.vehicle.sysid]) for ep in self.endpoints]
-        return self._air_list
+            air = self._airs()
+            self._air = [(ep.vehicle, *air[ep.vehicle.sysid]) for ep in self.endpoints]
+        return self._air
 
     def _update_gusts(self, dt: float) -> None:
         w = self.cfg.wind
