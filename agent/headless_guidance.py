@@ -29,7 +29,7 @@ import numpy as np
 from agent.core.bezierstack import einsum
 from agent.core.coordination import CoordinatorParams
 from agent.core.fleetcore import FleetParams, FleetTick, Received
-from agent.core.fleetlanes import AHEAD_TICKS
+from agent.core.fleetlanes import ahead_times
 from agent.core.maneuvers import segment_arrays, staging_point
 from agent.flightlog import BASE_COLUMNS, FlightLog, log_path
 from agent.runtime.config import FlightTuning
@@ -153,10 +153,7 @@ class FleetGuidance:
         got = self._brakes.get(t_s)
         if got is not None:
             return got
-        dt = self.period_s
-        k = round(t_s / dt)
-        ahead = max(1, min(AHEAD_TICKS, _BRAKE_TICKS // len(self.brake_t0_s[b])))
-        times = [(k + j) * dt for j in range(ahead)] if k * dt == t_s else [t_s]
+        times = ahead_times(t_s, self.period_s, _BRAKE_TICKS, len(self.brake_t0_s[b]))
         tau = np.array(times)[:, None] - self.brake_t0_s[b]  # (K, B)
         dur, br, m = self._br[3][b], self._br, len(times)
         start, v0, a0 = (np.tile(br[i][b], (m, 1)) for i in range(3))

@@ -45,8 +45,9 @@ class Lanes(NamedTuple):
     k: int  # the pace segment they were gathered for
     flat: tuple | None  # segment k is flat: (its rate r0, c = v − r0); None: it ramps
     # In a flat segment, the lanes at the next ticks (`_ahead`): {t_s: row j}, and under None
-    # the rows: (x, v) arrays (K, E + N) clamped at t_f and, per row, whether any was;
-    # {None: None}: propagated once, alone (new lanes), no rows yet; {}: not yet used.
+    # the rows: (x, v) arrays (K, E + N) and, per row, whether a lane is at t_f (fleet_step
+    # clamps such a row); {None: None}: propagated once, alone (new lanes), no rows yet; {}:
+    # not yet used.
     ahead: dict
 
 
@@ -105,30 +106,30 @@ AHEAD_TICKS = 16
 _LANE_TICKS = 600
 
 
+def ahead_times(t_s: float, period_s: float | None, budget: int, width: int) -> list[float]:
+    """t_s and, if it is a tick k·period_s, the next ticks (k + j)·period_s, computed as the
+    callers compute their times: about `budget` element-ticks of `width` elements a tick,
+    1 to AHEAD_TICKS ticks. A time off that grid (or no period): t_s alone."""
+    k = round(t_s / period_s) if period_s else 0
+    if not period_s or k * period_s != t_s:
+        return [t_s]
+    return [(k + j) * period_s for j in range(max(1, min(AHEAD_TICKS, budget // width)))]
+
+
 def _ahead(params: FleetParams, lanes: Lanes, t_s: float) -> int:
     """Fill `lanes.ahead` and give t_s's row in it (always 0: t_s is the first): the rows
-    (x, v, whether a lane was clamped) kept in `lanes.ahead[None]`, at t_s and, if t_s is a
-    tick k·period_s, at the next ticks (k + j)·period_s, as the callers compute their
-    times; the flat segment's form over (K, E + N) arrays, element by element what one
-    tick computes; clamped at t_f."""
-    c, memo, dt = params._consts, lanes.ahead, params.period_s
-    k = round(t_s / dt) if dt else 0
-    if not dt or k * dt != t_s:  # a time off that grid: this one alone
-        times = [t_s]
-    else:
-        times = [(k + j) * dt for j in range(max(1, min(AHEAD_TICKS,
-                                                         _LANE_TICKS // lanes.x.size)))]
+    (x, v, whether a lane is at t_f) kept in `lanes.ahead[None]`, at the `ahead_times` of
+    t_s; the flat segment's form over (K, E + N) arrays, element by element what one tick
+    computes (unclamped, as one tick's: fleet_step clamps a row with a lane at t_f)."""
+    c, memo = params._consts, lanes.ahead
+    times = ahead_times(t_s, params.period_s, _LANE_TICKS, lanes.x.size)
     tf = np.array(times)[:, None] - lanes.t_s
     df = np.exp(c.neg_b_fixed * tf)
     assert lanes.flat is not None, "the flat segment's form: the caller's condition"
     r, cf = lanes.flat
     x, v = _flat_step(lanes.x, r, cf, c.b_fixed, tf, df, c.one - df)
     done = x >= c.t_f_s
-    if _count(done):  # else nothing to clamp (np.where would copy x and v)
-        x, v = np.where(done, c.t_f_s, x), np.where(done, 0.0, v)
-        flags = np.logical_or.reduce(done, axis=1).tolist()
-    else:
-        flags = [False] * len(times)
+    flags = np.logical_or.reduce(done, axis=1).tolist() if _count(done) else [False] * len(times)
     memo.clear()
     memo.update(zip(times, range(len(times)), strict=True))
     memo[None] = (x, v, flags)
@@ -138,8 +139,8 @@ def _ahead(params: FleetParams, lanes: Lanes, t_s: float) -> int:
 def propagate_lanes(params: FleetParams, state: FleetState, lanes: Lanes | None, held: list,
                     t_s: float):  # fmt: skip
     """(γ, γ̇) of every vehicle, and (x, v) of every fixed lane, at t_s (`propagate_many` of
-    all lanes; the flat segment's form when it applies), the fixed lanes, and whether a fixed
-    lane is at t_f (None: not known; then x and v are not clamped yet)."""
+    all lanes; the flat segment's form when it applies; not clamped at t_f), the fixed lanes,
+    and whether a fixed lane is at t_f (None: not known)."""
     pace, c = params.pace, params._consts
     k = bisect.bisect_left(pace._starts, t_s) - 1
     if lanes is None or lanes.k != k:
@@ -154,7 +155,7 @@ def propagate_lanes(params: FleetParams, state: FleetState, lanes: Lanes | None,
         memo = lanes.ahead
         j = memo.get(t_s)
         if j is None:
-            if not memo:  # new lanes: this tick alone, as one tick does (then unclamped)
+            if not memo:  # new lanes: this tick alone, as one tick does
                 memo[None] = None
                 tf = t_s - lanes.t_s
                 df = np.exp(c.neg_b_fixed * tf)
