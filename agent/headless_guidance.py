@@ -11,7 +11,7 @@ its arrays (never changed in place); `table` assembles the rows of all ticks at 
 
 Public API:
     FleetGuidance(missions, params, tuning, period_s): .run_up_start_enu_m, .run_up_s,
-        .run_up(t_s) -> (pos, vel, acc), .run_ups(K times) -> (K, N, 3) each,
+        .run_ups(K times) -> (pos, vel, acc) of the run-up, (K, N, 3) each,
         .tick(fleet_tick, pos, inbox, first, dt_s)
         -> (pos, vel, acc) for the models, .done(t_s) -> per fleet of the batch, .any_done(t_s),
         .table() -> ((K, N, columns) log values, (K, E) γ̂ per edge) of the ticks so far
@@ -97,16 +97,9 @@ class FleetGuidance:
         self.period_s = period_s
         self._brakes: dict = {}  # {t_s: (rows, j)} of `_braking`, while the braking set holds
 
-    def run_up(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """run_up_tick of every vehicle at mission time `t_s` ≤ 0."""
-        start, v0, acc = self._ru
-        tau = np.maximum(t_s + self.run_up_s, 0.0)
-        pos, vel, acc_out, _ = segment_arrays(start, v0, acc, self.run_up_s, tau)
-        return pos, vel, acc_out
-
     def run_ups(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """`run_up` at K times at once, (K, N, 3) each: the same operations element by element
-        (segment_arrays of the K·N (segment, τ) pairs)."""
+        """run_up_tick of every vehicle at K mission times ≤ 0 at once, (K, N, 3) each:
+        segment_arrays of the K·N (segment, τ) pairs."""
         k, n = len(t_s), self.params.n
         tau = np.maximum(np.asarray(t_s)[:, None] + self.run_up_s, 0.0).ravel()
         start, v0, acc = (np.tile(a, (k, 1)) for a in self._ru)
