@@ -41,7 +41,7 @@ from pymavlink.dialects.v20 import common as mav
 from agent.runtime.clock import Clock
 from agent.runtime.link import LANDED_NAMES, VehicleDenied, VehicleRefused, VehicleState
 from protocol.errors import LinkLost
-from protocol.frames import Geodetic
+from protocol.frames import Geodetic, xyz
 from sim.link import Link
 from sim.px4modes import MAV_RESULT_ACCEPTED, Mode
 
@@ -85,13 +85,8 @@ def _float32_arrays(*values: float) -> tuple[np.ndarray, np.ndarray]:
 def _float32_setpoint(pos, vel, acc) -> tuple[tuple[float, ...], ...]:
     """A setpoint's three vectors (arrays or three numbers each) as float32 values in Python
     floats (the simulator's pure-Python physics is several times slower on numpy scalars)."""
-    f = _float32_floats((*_floats(pos), *_floats(vel), *_floats(acc)), _F9)
+    f = _float32_floats((*xyz(pos), *xyz(vel), *xyz(acc)), _F9)
     return f[0:3], f[3:6], f[6:9]
-
-
-def _floats(v) -> list[float]:
-    """Three Python floats of a (3,) array in one C call, or of any three numbers."""
-    return v.tolist() if isinstance(v, np.ndarray) else [float(x) for x in v]
 
 
 class InProcessVehicle:
