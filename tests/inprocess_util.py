@@ -6,10 +6,10 @@ reads afterwards (the event log, exit codes, the simulator's own state of a vehi
 more than `BLOCK_LIMIT_S` (`agent.inprocess.loop.assert_not_blocked`: CPU time, or real time
 spent waiting of its own accord; a machine busy with other work does not count).
 
-`soon(**fields)` is `Options(**fields)` with START given `shortest_lead_s` ahead, the shortest
-lead `cpf fleet`'s start-lead warning accepts for the mission, instead of the 3 s default: every
-vehicle still flies its whole run-up, and the fleet hovers READY (every agent at 50 Hz, the
-simulator at 250 Hz per vehicle, on real CPU) no longer than that needs.
+`soon(mission_path, **fields)` is `Options(**fields)` with START given `shortest_lead_s` ahead,
+the shortest lead `cpf fleet`'s start-lead warning accepts for the mission, instead of the 3 s
+default: every vehicle still flies its whole run-up, and the fleet hovers READY (every agent at
+50 Hz, the simulator at 250 Hz per vehicle, on real CPU) no longer than that needs.
 """
 
 from __future__ import annotations
