@@ -67,35 +67,54 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def draw_figures(mission: Mission, logs: dict[int, FlightLog], out_dir: str | Path) -> list[Path]:
-    """The five figures into `out_dir`; their paths."""
-    from agent.report import _event_times, _grid, _keepalive_times, _on_grid
+FIGURES = ("trajectories", "coordination_error", "gamma_dot", "path_following_error", "events")
 
+
+def draw_figures(mission: Mission, logs: dict[int, FlightLog], out_dir: str | Path,
+                 names: tuple[str, ...] = FIGURES) -> list[Path]:  # fmt: skip
+    """The figures `names` (of FIGURES; default all five) into `out_dir`, in FIGURES' order;
+    their paths. Each is the same image whichever others are drawn beside it."""
+    unknown = set(names) - set(FIGURES)
+    if unknown:
+        raise ValueError(f"no such figures: {sorted(unknown)}")
     out = Path(out_dir)
     ids = [i for i in mission.ids if i in logs]
     colours = {i: f"C{k % 10}" for k, i in enumerate(ids)}
-    paths = [_trajectories(mission, logs, ids, colours, out / "trajectories.png")]
+    paths = []
+    wide = None  # one canvas for the three wide figures: its renderer's text metrics are reused
+    for name in (n for n in FIGURES if n in names):
+        if name in _WIDE:
+            wide = _figure(WIDE) if wide is None else wide
+            _WIDE[name](mission, logs, ids, colours, _wide_axes(wide))
+            paths.append(_save(wide, out / f"{name}.png"))
+        elif name == "trajectories":
+            paths.append(_trajectories(mission, logs, ids, colours, out / f"{name}.png"))
+        else:
+            paths.append(_events(logs, ids, colours, out / f"{name}.png"))
+    return paths
+
+
+def _coordination_error(mission: Mission, logs, ids, colours, ax) -> None:
+    from agent.report import _grid, _on_grid
 
     grid = _grid(logs, mission.rate_hz)
     gam = {i: _on_grid(logs[i], "gamma", grid) for i in ids}
-    fig = _figure(WIDE)  # one canvas for the three: its renderer's text metrics are reused
-    ax = _wide_axes(fig)
     for a, b in itertools.combinations(ids, 2):
         ax.plot(*decimated(grid, gam[a] - gam[b]), lw=1, label=f"γ{a} − γ{b}")
     ax.axhline(0.0, color="k", lw=0.5)
     _label(ax, "γi − γj (s)", "Coordination errors", ncol=5, fontsize=7)
-    paths.append(_save(fig, out / "coordination_error.png"))
 
-    ax = _wide_axes(fig)
+
+def _gamma_dot(mission: Mission, logs, ids, colours, ax) -> None:
     for i in ids:
         ax.plot(*decimated(logs[i]["t_s"], logs[i]["gamma_dot"]), color=colours[i], lw=1,
                 label=f"γ̇{i}")  # fmt: skip
     first = logs[ids[0]]
     ax.plot(*decimated(first["t_s"], first["gamma_dot_d"]), "k--", lw=1.5, label="γ̇d")
     _label(ax, "γ̇ (s/s)", "Pace γ̇i against the desired pace γ̇d", ncol=3, fontsize=8)
-    paths.append(_save(fig, out / "gamma_dot.png"))
 
-    ax = _wide_axes(fig)
+
+def _path_following_error(mission: Mission, logs, ids, colours, ax) -> None:
     top = 0.0
     for i in ids:
         t, e, done = logs[i]["t_s"], logs[i]["e_pf_m"], logs[i]["arrived"] > 0.5
@@ -107,7 +126,14 @@ def draw_figures(mission: Mission, logs: dict[int, FlightLog], out_dir: str | Pa
     _label(ax, "‖e_PF‖ (m)",
            "Path-following errors (dashed: braking onto the final point after arrival)",
            fontsize=8)  # fmt: skip
-    paths.append(_save(fig, out / "path_following_error.png"))
+
+
+_WIDE = {"coordination_error": _coordination_error, "gamma_dot": _gamma_dot,
+         "path_following_error": _path_following_error}  # fmt: skip
+
+
+def _events(logs, ids, colours, path: Path) -> Path:
+    from agent.report import _event_times, _keepalive_times
 
     height = 0.5 * len(ids) + 1.8
     fig = _figure((8.0, height))
@@ -130,8 +156,7 @@ def draw_figures(mission: Mission, logs: dict[int, FlightLog], out_dir: str | Pa
     ax.set_title("Event-triggered transmission instants" + (
         " (grey: keepalives)" if any(repeats) else ""), y=1.0)  # fmt: skip
     ax.grid(axis="x", alpha=0.3)
-    paths.append(_save(fig, out / "events.png"))
-    return paths
+    return _save(fig, path)
 
 
 def _wide_axes(fig):

@@ -14,9 +14,10 @@ reach p_d,i(0) + offset_i at t = 0 flying at the desired velocity after the agen
 run_up_accel_m_s2 = 0). `--airframe` names the vehicles' airframe (sim.airframe; default PX4's
 SIH quad) for either model.
 wall_time_s counts the flight only: not writing the logs, nor the figures (`agent.figures`,
-drawn from the same logs in memory by a worker process forked before the flight, which imports
-matplotlib on the other core meanwhile and draws while this one writes the logs and the
-summary; the command waits for it). `--no-figures` imports neither matplotlib nor
+drawn from the same logs in memory by a worker process forked before the flight,
+`agent.figureworker`, which imports matplotlib on the other core meanwhile and then draws on
+both cores, with a helper of its own, while this one writes the logs and the summary; the
+command waits for them). `--no-figures` imports neither matplotlib nor
 multiprocessing; `cpf report MISSION DIR` draws the figures of such a run later.
 """
 
@@ -26,7 +27,6 @@ import argparse
 import dataclasses
 import json
 import math
-import signal
 from pathlib import Path
 
 from agent.core.keepalive import (
@@ -232,15 +232,20 @@ def simulate(
     airframe: str | None = None,
     keepalive: KeepaliveSchedule | None = None,
 ) -> dict:
-    from agent.headless_guidance import write_flight_logs
-    from agent.report import TRUTH_FILE, truth_separation
-
     Path(out).mkdir(parents=True, exist_ok=True)
-    # The figure worker starts first, so that it imports matplotlib on the other core while
-    # this process flies; it draws from the logs it is sent while this one writes them and
-    # the summary, and this function returns only once it has drawn (or failed).
-    painter = _Painter(mission, Path(out)) if figures else None
+    # The figure worker starts first (before this process imports the flight's modules), so
+    # that it imports matplotlib on the other core while this process flies; it draws from
+    # the logs it is sent while this one writes them and the summary, and this function
+    # returns only once it has drawn (or failed).
+    painter = None
+    if figures:
+        from agent.figureworker import Painter
+
+        painter = Painter(mission, Path(out))
     try:
+        from agent.headless_guidance import write_flight_logs
+        from agent.report import TRUTH_FILE, truth_separation
+
         run, extra = _fly(mission, None, loss, delay_s, seed, start_moving, model, airframe,
                           True, keepalive)  # fmt: skip
         if painter is not None:
@@ -260,75 +265,6 @@ def simulate(
             painter.close()
     (Path(out) / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
-
-
-class _Painter:
-    """The figure worker: a forked process that imports matplotlib at once, then
-    draws the logs it is sent (`draw`) and answers the names of what it drew, or why it could
-    not (`drawn`). `close` waits for it to exit (10 s at most), or ends it at once when its
-    answer was not awaited: it never outlives the command."""
-
-    def __init__(self, mission: Mission, out: Path) -> None:
-        import importlib.util
-        import multiprocessing
-
-        if importlib.util.find_spec("matplotlib") is None:  # said before the flight, not after
-            raise ModuleNotFoundError("No module named 'matplotlib'", name="matplotlib")
-
-        ctx = multiprocessing.get_context("fork")
-        self.pipe, theirs = ctx.Pipe()
-        self.proc = ctx.Process(target=_paint, args=(theirs, mission, out), name="cpf-figures")
-        self.proc.start()
-        theirs.close()
-        self.answered = False
-
-    def draw(self, logs) -> None:
-        try:
-            self.pipe.send(logs)
-        except OSError:  # the worker is gone; `drawn` says why
-            pass
-
-    def drawn(self) -> list[str] | str:
-        try:
-            answer = self.pipe.recv()
-        except EOFError:  # it died (killed, or out of memory): its exit code says how
-            self.proc.join(5.0)
-            answer = f"the figure worker exited (code {self.proc.exitcode})"
-        self.answered = True
-        return answer
-
-    def close(self) -> None:
-        """A worker whose answer was not awaited (the command failed or was interrupted) is
-        ended at once: a failed run wants no figures, and Ctrl-C should not wait for them."""
-        self.pipe.close()
-        if not self.answered:
-            self.proc.terminate()
-        self.proc.join(10.0)
-        if self.proc.is_alive():
-            self.proc.terminate()
-            self.proc.join()
-
-
-def _paint(conn, mission: Mission, out: Path) -> None:
-    """The figure worker's body: matplotlib first, then the logs, then what it drew. At the
-    command's own priority: niced, it was starved on a busy machine (six test workers on two
-    cores) and the command then waited 20-25 s for figures that take 0.6 s of CPU."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the command's: it ends the worker
-    try:
-        from agent.figures import draw_figures, prepare
-
-        prepare()
-        logs = conn.recv()
-        conn.send([p.name for p in draw_figures(mission, logs, out)])
-    except EOFError:  # the command ended first (it failed): nothing to draw, no one to tell
-        pass
-    except Exception as exc:  # whatever stops the drawing is the command's error message
-        try:
-            conn.send(f"{type(exc).__name__}: {exc}")
-        except OSError:
-            pass
-    finally:
-        conn.close()
 
 
 def _summary(mission: Mission, run, extra: dict) -> dict:

@@ -1,0 +1,117 @@
+"""`cpf simulate`'s figure worker draws on two cores (`agent.figureworker`): the worker and a
+helper forked from it each draw some of the five figures. The images are those one process
+draws, a failure of either is the command's message, and neither outlives the command."""
+
+import os
+import time
+from pathlib import Path
+
+import pytest
+
+from agent.commands.simulate import simulate
+from agent.figureworker import HELPER_FIGURES
+from protocol.errors import ConfigError
+from protocol.mission import load_mission
+
+ROOT = Path(__file__).resolve().parents[1]
+FIVE = ROOT / "tests" / "missions" / "five.toml"
+NAMES = ("trajectories", "coordination_error", "gamma_dot", "path_following_error", "events")
+
+
+@pytest.fixture(scope="module")
+def drawing_imported() -> None:
+    from agent.figures import prepare
+
+    prepare()
+
+
+def _gone(pid: int) -> bool:
+    """The process has exited (a zombie not yet reaped by its new parent counts as gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except FileNotFoundError:
+        return True
+
+
+@pytest.mark.usefixtures("drawing_imported")
+def test_the_figures_drawn_on_two_cores_are_those_one_process_draws(tmp_path):
+    from agent.figures import FIGURES, draw_figures
+
+    mission = load_mission(FIVE)
+    summary = simulate(mission, tmp_path / "two")
+    assert summary["figures"] == [f"{n}.png" for n in NAMES]
+    assert FIGURES == NAMES and set(HELPER_FIGURES) < set(NAMES)
+    from agent.report import load_logs
+
+    logs = load_logs(tmp_path / "two", mission)
+    one = tmp_path / "one"
+    one.mkdir()
+    assert [p.name for p in draw_figures(mission, logs, one)] == summary["figures"]
+    for name in summary["figures"]:
+        assert (one / name).read_bytes() == (tmp_path / "two" / name).read_bytes(), name
+
+
+@pytest.mark.usefixtures("drawing_imported")
+def test_a_helper_that_fails_is_the_commands_message(tmp_path, monkeypatch):
+    import agent.figures
+
+    draw = agent.figures.draw_figures
+
+    def helper_breaks(mission, logs, out, names=agent.figures.FIGURES):
+        if set(names) == set(HELPER_FIGURES):
+            raise KeyError("gamma_dot_d")
+        return draw(mission, logs, out, names)
+
+    monkeypatch.setattr(agent.figures, "draw_figures", helper_breaks)
+    with pytest.raises(ConfigError, match="could not draw the figures: KeyError: 'gamma_dot_d'"):
+        simulate(load_mission(FIVE), tmp_path)
+
+
+@pytest.mark.usefixtures("drawing_imported")
+def test_a_helper_that_dies_is_named_with_its_exit_code(tmp_path, monkeypatch):
+    import agent.figures
+
+    draw = agent.figures.draw_figures
+
+    def helper_dies(mission, logs, out, names=agent.figures.FIGURES):
+        if set(names) == set(HELPER_FIGURES):
+            os._exit(5)
+        return draw(mission, logs, out, names)
+
+    monkeypatch.setattr(agent.figures, "draw_figures", helper_dies)
+    with pytest.raises(ConfigError, match=r"figure helper exited \(code 5\)"):
+        simulate(load_mission(FIVE), tmp_path)
+
+
+@pytest.mark.usefixtures("drawing_imported")
+def test_a_run_that_fails_while_both_draw_leaves_neither_behind(tmp_path, monkeypatch):
+    """The logs cannot be written while the worker and its helper are drawing: the command
+    fails at once and ends both (the helper is the worker's child, not the command's)."""
+    import agent.figures
+    import agent.headless_guidance
+
+    def slow_draw(mission, logs, out, names=agent.figures.FIGURES):
+        (tmp_path / f"{names[0]}.pid").write_text(str(os.getpid()))
+        time.sleep(60)
+        return []
+
+    def full_disk(*args):
+        deadline = time.monotonic() + 30
+        while len(list(tmp_path.glob("*.pid"))) < 2 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(agent.figures, "draw_figures", slow_draw)
+    monkeypatch.setattr(agent.headless_guidance, "write_flight_logs", full_disk)
+    t0 = time.monotonic()
+    with pytest.raises(OSError, match="No space left"):
+        simulate(load_mission(FIVE), tmp_path)
+    pids = [int(p.read_text()) for p in tmp_path.glob("*.pid")]
+    assert len(pids) == 2 and os.getpid() not in pids
+    deadline = time.monotonic() + 10
+    while not all(_gone(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert all(_gone(p) for p in pids)
+    assert time.monotonic() - t0 < 40  # not the drawing's 60 s
+    assert not list(tmp_path.glob("*.png"))
