@@ -296,15 +296,42 @@ def fleet_logs(mission: Mission, params: FleetParams, mats: np.ndarray,
 
 
 def write_flight_logs(out_dir: Path, logs: dict[int, FlightLog]) -> None:
-    """flight-<id>.csv of every log, as FlightLogWriter writes them row by row."""
+    """flight-<id>.csv of every log, as FlightLogWriter writes them row by row (each float's
+    shortest repr, sent and arrived as integers). Built column by column: a column seen
+    before (the time, the pace and every counter column several vehicles share) is written
+    again from its strings, and one of few distinct values (bit for bit) reprs each once."""
+    memo: dict = {}
     for vid, log in logs.items():
         cols = tuple(log.columns)
-        table = np.column_stack([log.columns[c] for c in cols]) if cols else np.zeros((0, 0))
-        fmt = ",".join("%d" if c in ("sent", "arrived") else "%r" for c in cols)
+        arrays = [np.asarray(log.columns[c]) for c in cols]
         text = ",".join(cols) + "\n"
-        if len(table):
-            text += "\n".join(fmt % tuple(r) for r in table.tolist()) + "\n"
+        if cols and arrays[0].size:
+            if np.result_type(*arrays) != np.float64:  # not the logs' floats: row by row
+                table = np.column_stack(arrays).tolist()
+                fmt = ",".join("%d" if c in ("sent", "arrived") else "%r" for c in cols)
+                text += "\n".join(fmt % tuple(r) for r in table) + "\n"
+            else:
+                strs = [_column_text(a, c in ("sent", "arrived"), memo)
+                        for c, a in zip(cols, arrays, strict=True)]  # fmt: skip
+                text += "\n".join(map(",".join, zip(*strs, strict=True))) + "\n"
         log_path(out_dir, vid).write_text(text, encoding="utf-8")
+
+
+def _column_text(a: np.ndarray, as_int: bool, memo: dict) -> list[str]:
+    """The strings of a float64 column ("%d" or repr of each value), remembered by its bytes."""
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    key = (as_int, a.tobytes())
+    got = memo.get(key)
+    if got is None:
+        write = "%d".__mod__ if as_int else repr
+        values, at = np.unique(a.view(np.int64), return_inverse=True)  # bit patterns: ±0.0
+        if 2 * values.size <= a.size:
+            words = list(map(write, values.view(np.float64).tolist()))
+            got = list(map(words.__getitem__, at.tolist()))
+        else:
+            got = list(map(write, a.tolist()))
+        memo[key] = got
+    return got
 
 
 def write_logs(out_dir: Path, mission: Mission, params: FleetParams, mats: np.ndarray,
