@@ -6,6 +6,7 @@ any values, the signed zeros, NaN and infinities included."""
 import math
 
 import numpy as np
+import pytest
 
 from agent.flightlog import FlightLog, read_flight_log
 from agent.headless_guidance import write_flight_logs
@@ -47,3 +48,33 @@ def test_the_text_is_the_row_by_row_text_for_any_values(tmp_path):
         num = ~np.isnan(a)  # NaN is written "nan" whatever its sign, as the agent writes it
         assert np.array_equal(np.signbit(a[num]), np.signbit(b[num])), c
         assert np.array_equal(a, b, equal_nan=True), c
+
+
+def test_simulate_writes_every_log_on_two_cores_and_says_how_the_writer_failed(tmp_path,
+                                                                                monkeypatch):
+    """Without figures `cpf simulate` writes part of the logs in a forked process: every log
+    is the same text, and the other process's failure is the command's error (an OSError as
+    itself), never a log missing in silence."""
+    import agent.headless_guidance
+    from agent.commands.simulate import _fly, simulate
+    from protocol.mission import load_mission
+
+    mission = load_mission("configs/missions/paper.toml")
+    simulate(mission, tmp_path / "a", figures=False)
+    run, _ = _fly(mission, None, 0.0, 0.0, 0, True, "pointmass", None, True, None)
+    write = agent.headless_guidance.write_flight_logs
+    write(tmp_path, run.logs)  # every log by this process
+    for vid in mission.ids:
+        name = f"flight-{vid}.csv"
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / name).read_bytes()
+
+    def last_fails(out, logs):
+        if mission.ids[-1] in logs:
+            raise OSError(28, "No space left on device", str(out / "flight-5.csv"))
+        write(out, logs)
+
+    monkeypatch.setattr(agent.headless_guidance, "write_flight_logs", last_fails)
+    with pytest.raises(OSError, match="No space left on device") as err:
+        simulate(mission, tmp_path / "c", figures=False)
+    assert err.value.errno == 28 and err.value.filename.endswith("flight-5.csv")
+    assert not (tmp_path / "c" / "summary.json").exists()
