@@ -115,3 +115,34 @@ def test_a_run_that_fails_while_both_draw_leaves_neither_behind(tmp_path, monkey
     assert all(_gone(p) for p in pids)
     assert time.monotonic() - t0 < 40  # not the drawing's 60 s
     assert not list(tmp_path.glob("*.png"))
+
+
+def test_the_lean_matplotlib_import_draws_the_same_figures(tmp_path):
+    """The worker's `prepare` skips the Artist classes' docstring tables and `set`
+    signatures: in a process of its own, the five figures are those of a plain import."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\nfrom agent.figures import draw_figures, prepare\n"
+        "from agent.report import load_logs\nfrom protocol.mission import load_mission\n"
+        "if sys.argv[1] == 'lean':\n    prepare()\n"
+        "m = load_mission(sys.argv[2])\n"
+        "draw_figures(m, load_logs(sys.argv[3], m), sys.argv[4])\n"
+        "import matplotlib.lines\n"
+        "print(len(matplotlib.lines.Line2D.set.__doc__ or ''))\n"
+    )
+    mission = load_mission(FIVE)
+    simulate(mission, tmp_path, figures=False)
+    docs = {}
+    for how in ("lean", "plain"):
+        (tmp_path / how).mkdir()
+        done = subprocess.run([sys.executable, "-c", code, how, str(FIVE), str(tmp_path),
+                               str(tmp_path / how)], capture_output=True, text=True,
+                              timeout=120, cwd=ROOT)  # fmt: skip
+        assert done.returncode == 0, done.stderr
+        docs[how] = int(done.stdout.split()[-1])
+    assert docs["lean"] < docs["plain"]  # the lean import did skip the tables
+    for name in NAMES:
+        png = f"{name}.png"
+        assert (tmp_path / "lean" / png).read_bytes() == (tmp_path / "plain" / png).read_bytes()
