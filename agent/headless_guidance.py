@@ -22,6 +22,7 @@ Public API:
 
 from __future__ import annotations
 
+import operator
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +46,7 @@ LOG_EXTRA_COLUMNS = EXTRA_COLUMNS  # the agent's columns, tx_keepalives last
 
 
 _max = np.maximum.reduce  # ndarray.max without its Python wrapper
+_dtype_of = operator.attrgetter("dtype")
 # Braking setpoints computed at once, vehicle-ticks (16 ticks of 5 vehicles, 4 of 50: a large
 # fleet's braking set changes at most ticks while its vehicles arrive).
 _BRAKE_TICKS = 240
@@ -268,7 +270,9 @@ def _joined(arrays) -> np.ndarray:
     first = arrays[0]
     data = b"".join(map(np.ndarray.tobytes, arrays))
     dtype = first.dtype
-    if len(data) != first.nbytes * len(arrays) or any(a.dtype != dtype for a in arrays):
+    # Every one of that dtype (list.count tries `is` first: the ticks' arrays share it).
+    if len(data) != first.nbytes * len(arrays) \
+            or list(map(_dtype_of, arrays)).count(dtype) != len(arrays):  # fmt: skip
         return np.concatenate(arrays)  # not all alike after all: concatenate promotes
     return np.frombuffer(data, first.dtype)
 
