@@ -115,7 +115,12 @@ def _draw_on_two_cores(conn, mission: Mission, logs, out: Path) -> list[str] | s
     from agent.figures import FIGURES, draw_figures
 
     read_fd, write_fd = os.pipe()
-    pid = os.fork()
+    try:
+        pid = os.fork()
+    except OSError:  # no process to be had (EAGAIN, ENOMEM): the worker draws all five
+        os.close(read_fd)
+        os.close(write_fd)
+        return [p.name for p in draw_figures(mission, logs, out)]
     if pid == 0:  # the helper: "ok" and its names, or its error, on the pipe; never returns
         try:
             conn.close()  # the command's pipe is the worker's alone: its EOF is the worker's

@@ -146,3 +146,35 @@ def test_the_lean_matplotlib_import_draws_the_same_figures(tmp_path):
     for name in NAMES:
         png = f"{name}.png"
         assert (tmp_path / "lean" / png).read_bytes() == (tmp_path / "plain" / png).read_bytes()
+
+
+@pytest.mark.usefixtures("drawing_imported")
+def test_without_a_process_to_fork_the_worker_draws_all_five_and_the_logs_are_written(
+        tmp_path, monkeypatch):  # fmt: skip
+    """A machine out of processes (fork fails with EAGAIN) still gets its figures and logs:
+    one process draws them all, one writes them all."""
+    import agent.figureworker
+
+    real_fork = os.fork
+
+    def no_fork():
+        if os.getpid() != parent:  # the figure worker: its helper cannot be had
+            raise BlockingIOError(11, "Resource temporarily unavailable")
+        return real_fork()
+
+    parent = os.getpid()
+    monkeypatch.setattr(agent.figureworker.os, "fork", no_fork)
+    summary = simulate(load_mission(FIVE), tmp_path / "figures")
+    assert summary["figures"] == [f"{n}.png" for n in NAMES]
+    assert all((tmp_path / "figures" / f"{n}.png").is_file() for n in NAMES)
+
+    def never():
+        raise BlockingIOError(11, "Resource temporarily unavailable")
+
+    import agent.commands.simulate
+
+    monkeypatch.setattr(agent.commands.simulate.os, "fork", never)
+    mission = load_mission(FIVE)
+    simulate(mission, tmp_path / "logs", figures=False)
+    assert sorted(p.name for p in (tmp_path / "logs").glob("flight-*.csv")) == sorted(
+        f"flight-{i}.csv" for i in mission.ids)

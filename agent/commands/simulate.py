@@ -285,7 +285,13 @@ def _write_logs(out: Path, logs: dict, write, then, on_two_cores: bool):
     ids = list(logs)
     mine, theirs = ids[: (len(ids) + 1) // 2], ids[(len(ids) + 1) // 2 :]
     read_fd, write_fd = os.pipe()
-    pid = os.fork()
+    try:
+        pid = os.fork()
+    except OSError:  # no process to be had (EAGAIN, ENOMEM): this one writes them all
+        os.close(read_fd)
+        os.close(write_fd)
+        write(out, logs)
+        return then()
     if pid == 0:  # the child: nothing on the pipe if it wrote its logs; never returns
         try:
             os.close(read_fd)
