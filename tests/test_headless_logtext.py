@@ -4,6 +4,7 @@ the agent's row by row (the shortest repr of every float, sent and arrived as in
 any values, the signed zeros, NaN and infinities included."""
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -78,3 +79,23 @@ def test_simulate_writes_every_log_on_two_cores_and_says_how_the_writer_failed(t
         simulate(mission, tmp_path / "c", figures=False)
     assert err.value.errno == 28 and err.value.filename.endswith("flight-5.csv")
     assert not (tmp_path / "c" / "summary.json").exists()
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="one core: no forked writer")
+def test_a_log_writer_that_dies_is_the_commands_error(tmp_path, monkeypatch):
+    import agent.headless_guidance
+    from agent.commands.simulate import simulate
+    from protocol.mission import load_mission
+
+    mission = load_mission("configs/missions/paper.toml")
+    write = agent.headless_guidance.write_flight_logs
+
+    def last_dies(out, logs):
+        if mission.ids[-1] in logs and mission.ids[0] not in logs:
+            os._exit(7)  # only in the forked writer (the last vehicles'), never in pytest
+        write(out, logs)
+
+    monkeypatch.setattr(agent.headless_guidance, "write_flight_logs", last_dies)
+    with pytest.raises(RuntimeError, match=r"flight logs' writer exited \(code 7\)"):
+        simulate(mission, tmp_path, figures=False)
+    assert not (tmp_path / "summary.json").exists()

@@ -292,18 +292,21 @@ def _write_logs(out: Path, logs: dict, write, then, on_two_cores: bool):
         os.close(write_fd)
         write(out, logs)
         return then()
-    if pid == 0:  # the child: nothing on the pipe if it wrote its logs; never returns
+    if pid == 0:  # the child: exit 0 once it wrote its logs, else why on the pipe; never returns
+        code = 1
         try:
             os.close(read_fd)
             try:
                 write(out, {i: logs[i] for i in theirs})
+                code = 0
             except OSError as exc:
+                name = None if exc.filename is None else os.fsdecode(exc.filename)
                 os.write(write_fd, json.dumps(["OSError", str(exc), exc.errno, exc.strerror,
-                                               exc.filename]).encode())  # fmt: skip
+                                               name]).encode())  # fmt: skip
             except Exception as exc:
                 os.write(write_fd, json.dumps([type(exc).__name__, str(exc)]).encode())
         finally:
-            os._exit(0)
+            os._exit(code)
     os.close(write_fd)
     try:
         write(out, {i: logs[i] for i in mine})
