@@ -2,6 +2,7 @@
 helper forked from it each draw some of the five figures. The images are those one process
 draws, a failure of either is the command's message, and neither outlives the command."""
 
+import json
 import os
 import time
 from pathlib import Path
@@ -32,24 +33,6 @@ def _gone(pid: int) -> bool:
             return f.read().rsplit(")", 1)[1].split()[0] == "Z"
     except FileNotFoundError:
         return True
-
-
-@pytest.mark.usefixtures("drawing_imported")
-def test_the_figures_drawn_on_two_cores_are_those_one_process_draws(tmp_path):
-    from agent.figures import FIGURES, draw_figures
-
-    mission = load_mission(FIVE)
-    summary = simulate(mission, tmp_path / "two")
-    assert summary["figures"] == [f"{n}.png" for n in NAMES]
-    assert FIGURES == NAMES and set(HELPER_FIGURES) < set(NAMES)
-    from agent.report import load_logs
-
-    logs = load_logs(tmp_path / "two", mission)
-    one = tmp_path / "one"
-    one.mkdir()
-    assert [p.name for p in draw_figures(mission, logs, one)] == summary["figures"]
-    for name in summary["figures"]:
-        assert (one / name).read_bytes() == (tmp_path / "two" / name).read_bytes(), name
 
 
 @pytest.mark.usefixtures("drawing_imported")
@@ -117,35 +100,45 @@ def test_a_run_that_fails_while_both_draw_leaves_neither_behind(tmp_path, monkey
     assert not list(tmp_path.glob("*.png"))
 
 
-def test_the_lean_matplotlib_import_draws_the_same_figures(tmp_path):
-    """The worker's `prepare` skips the Artist classes' docstring tables and `set`
-    signatures: in a process of its own, the five figures are those of a plain import."""
+def test_the_command_draws_on_two_cores_with_the_lean_import_what_one_plain_process_draws(
+    tmp_path,
+):
+    """`cpf simulate` in a process of its own: its worker imports matplotlib lean (`prepare`
+    skips the Artist classes' docstring tables and `set` signatures) and shares the five
+    figures out with its helper; one process with a plain import draws the same five images
+    from the run's logs, byte for byte."""
     import subprocess
     import sys
 
+    from agent.fleet import CPF
+
+    two = tmp_path / "two"
+    done = subprocess.run([*CPF, "simulate", str(FIVE), "--out", str(two)], capture_output=True,
+                          text=True, timeout=120, cwd=ROOT)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    drawn = json.loads((two / "summary.json").read_text())["figures"]
+    assert drawn == [f"{n}.png" for n in NAMES] and set(HELPER_FIGURES) < set(NAMES)
     code = (
         "import sys\nfrom agent.figures import draw_figures, prepare\n"
         "from agent.report import load_logs\nfrom protocol.mission import load_mission\n"
-        "if sys.argv[1] == 'lean':\n    prepare()\n"
-        "m = load_mission(sys.argv[2])\n"
-        "draw_figures(m, load_logs(sys.argv[3], m), sys.argv[4])\n"
+        "if sys.argv[1] == 'lean':\n    prepare()\nelse:\n"
+        "    m = load_mission(sys.argv[2])\n"
+        "    print([p.name for p in draw_figures(m, load_logs(sys.argv[3], m), sys.argv[4])])\n"
         "import matplotlib.lines\n"
         "print(len(matplotlib.lines.Line2D.set.__doc__ or ''))\n"
     )
-    mission = load_mission(FIVE)
-    simulate(mission, tmp_path, figures=False)
     docs = {}
-    for how in ("lean", "plain"):
-        (tmp_path / how).mkdir()
-        done = subprocess.run([sys.executable, "-c", code, how, str(FIVE), str(tmp_path),
-                               str(tmp_path / how)], capture_output=True, text=True,
+    (tmp_path / "one").mkdir()
+    for how in ("lean", "plain"):  # the lean one only imports: its doc is the check
+        done = subprocess.run([sys.executable, "-c", code, how, str(FIVE), str(two),
+                               str(tmp_path / "one")], capture_output=True, text=True,
                               timeout=120, cwd=ROOT)  # fmt: skip
         assert done.returncode == 0, done.stderr
         docs[how] = int(done.stdout.split()[-1])
-    assert docs["lean"] < docs["plain"]  # the lean import did skip the tables
-    for name in NAMES:
-        png = f"{name}.png"
-        assert (tmp_path / "lean" / png).read_bytes() == (tmp_path / "plain" / png).read_bytes()
+    assert docs["lean"] < docs["plain"]  # the lean import does skip the tables
+    assert sorted(p.name for p in (tmp_path / "one").iterdir()) == sorted(drawn)
+    for png in drawn:
+        assert (tmp_path / "one" / png).read_bytes() == (two / png).read_bytes(), png
 
 
 @pytest.mark.usefixtures("drawing_imported")
