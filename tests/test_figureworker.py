@@ -142,10 +142,10 @@ def test_the_command_draws_on_two_cores_with_the_lean_import_what_one_plain_proc
 
 
 @pytest.mark.usefixtures("drawing_imported")
-def test_without_a_process_to_fork_the_worker_draws_all_five_and_the_logs_are_written(
+def test_without_a_process_to_fork_the_worker_draws_all_five(
         tmp_path, monkeypatch):  # fmt: skip
-    """A machine out of processes (fork fails with EAGAIN) still gets its figures and logs:
-    one process draws them all, one writes them all."""
+    """A machine out of processes (fork fails with EAGAIN) still gets its figures: the
+    worker draws all five."""
     import agent.figureworker
 
     real_fork = os.fork
@@ -160,14 +160,3 @@ def test_without_a_process_to_fork_the_worker_draws_all_five_and_the_logs_are_wr
     summary = simulate(load_mission(FIVE), tmp_path / "figures")
     assert summary["figures"] == [f"{n}.png" for n in NAMES]
     assert all((tmp_path / "figures" / f"{n}.png").is_file() for n in NAMES)
-
-    def never():
-        raise BlockingIOError(11, "Resource temporarily unavailable")
-
-    import agent.commands.simulate
-
-    monkeypatch.setattr(agent.commands.simulate.os, "fork", never)
-    mission = load_mission(FIVE)
-    simulate(mission, tmp_path / "logs", figures=False)
-    assert sorted(p.name for p in (tmp_path / "logs").glob("flight-*.csv")) == sorted(
-        f"flight-{i}.csv" for i in mission.ids)

@@ -4,10 +4,8 @@ the agent's row by row (the shortest repr of every float, sent and arrived as in
 any values, the signed zeros, NaN and infinities included."""
 
 import math
-import os
 
 import numpy as np
-import pytest
 
 from agent.flightlog import FlightLog, read_flight_log
 from agent.headless_guidance import write_flight_logs
@@ -49,53 +47,3 @@ def test_the_text_is_the_row_by_row_text_for_any_values(tmp_path):
         num = ~np.isnan(a)  # NaN is written "nan" whatever its sign, as the agent writes it
         assert np.array_equal(np.signbit(a[num]), np.signbit(b[num])), c
         assert np.array_equal(a, b, equal_nan=True), c
-
-
-def test_simulate_writes_every_log_on_two_cores_and_says_how_the_writer_failed(tmp_path,
-                                                                                monkeypatch):
-    """Without figures `cpf simulate` writes part of the logs in a forked process: every log
-    is the same text, and the other process's failure is the command's error (an OSError as
-    itself), never a log missing in silence."""
-    import agent.headless_guidance
-    from agent.commands.simulate import _fly, simulate
-    from protocol.mission import load_mission
-
-    mission = load_mission("configs/missions/paper.toml")
-    simulate(mission, tmp_path / "a", figures=False)
-    run, _ = _fly(mission, None, 0.0, 0.0, 0, True, "pointmass", None, True, None)
-    write = agent.headless_guidance.write_flight_logs
-    write(tmp_path, run.logs)  # every log by this process
-    for vid in mission.ids:
-        name = f"flight-{vid}.csv"
-        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / name).read_bytes()
-
-    def last_fails(out, logs):
-        if mission.ids[-1] in logs:
-            raise OSError(28, "No space left on device", str(out / "flight-5.csv"))
-        write(out, logs)
-
-    monkeypatch.setattr(agent.headless_guidance, "write_flight_logs", last_fails)
-    with pytest.raises(OSError, match="No space left on device") as err:
-        simulate(mission, tmp_path / "c", figures=False)
-    assert err.value.errno == 28 and err.value.filename.endswith("flight-5.csv")
-    assert not (tmp_path / "c" / "summary.json").exists()
-
-
-@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="one core: no forked writer")
-def test_a_log_writer_that_dies_is_the_commands_error(tmp_path, monkeypatch):
-    import agent.headless_guidance
-    from agent.commands.simulate import simulate
-    from protocol.mission import load_mission
-
-    mission = load_mission("configs/missions/paper.toml")
-    write = agent.headless_guidance.write_flight_logs
-
-    def last_dies(out, logs):
-        if mission.ids[-1] in logs and mission.ids[0] not in logs:
-            os._exit(7)  # only in the forked writer (the last vehicles'), never in pytest
-        write(out, logs)
-
-    monkeypatch.setattr(agent.headless_guidance, "write_flight_logs", last_dies)
-    with pytest.raises(RuntimeError, match=r"flight logs' writer exited \(code 7\)"):
-        simulate(mission, tmp_path, figures=False)
-    assert not (tmp_path / "summary.json").exists()

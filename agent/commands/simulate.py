@@ -17,10 +17,8 @@ wall_time_s counts the flight only: not writing the logs, nor the figures (`agen
 drawn from the same logs in memory by a worker process forked before the flight,
 `agent.figureworker`, which imports matplotlib on the other core meanwhile and then draws on
 both cores, with a helper of its own, while this one writes the logs and the summary; the
-command waits for them). `--no-figures` imports neither matplotlib nor
-multiprocessing, and writes part of the logs in a process forked for it on the other core
-while this one writes the rest and the summary; `cpf report MISSION DIR` draws the figures of
-such a run later.
+command waits for them). `--no-figures` imports neither matplotlib nor multiprocessing;
+`cpf report MISSION DIR` draws the figures of such a run later.
 """
 
 from __future__ import annotations
@@ -29,7 +27,6 @@ import argparse
 import dataclasses
 import json
 import math
-import os
 from pathlib import Path
 
 from agent.core.keepalive import (
@@ -253,14 +250,11 @@ def simulate(
                           True, keepalive)  # fmt: skip
         if painter is not None:
             painter.draw(run.logs)
-
-        def summarized() -> dict:  # (the truth file, if any, is no flight log)
-            truth = Path(out) / TRUTH_FILE
-            more = truth_separation(truth, mission) if truth.is_file() else {}
-            return _summary(mission, run, {**more, **extra})
-
-        summary = _write_logs(Path(out), run.logs, write_flight_logs, summarized,
-                              on_two_cores=painter is None)  # fmt: skip
+        write_flight_logs(Path(out), run.logs)
+        truth = Path(out) / TRUTH_FILE
+        if truth.is_file():
+            extra = {**truth_separation(truth, mission), **extra}
+        summary = _summary(mission, run, extra)
         if painter is not None:
             drawn = painter.drawn()
             if isinstance(drawn, str):
@@ -271,59 +265,6 @@ def simulate(
             painter.close()
     (Path(out) / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
-
-
-def _write_logs(out: Path, logs: dict, write, then, on_two_cores: bool):
-    """`write(out, logs)`, then `then()`, its answer. on_two_cores (no figure worker, two
-    cores or more): a process forked for it writes part of the vehicles' logs meanwhile
-    (the float reprs are most of the writing's CPU, and the other core is idle) and says how
-    it failed on a pipe: an OSError is raised here as itself, anything else by its name and
-    message."""
-    if not on_two_cores or len(logs) < 2 or (os.cpu_count() or 1) < 2:
-        write(out, logs)
-        return then()
-    ids = list(logs)
-    mine, theirs = ids[: (len(ids) + 1) // 2], ids[(len(ids) + 1) // 2 :]
-    read_fd, write_fd = os.pipe()
-    try:
-        pid = os.fork()
-    except OSError:  # no process to be had (EAGAIN, ENOMEM): this one writes them all
-        os.close(read_fd)
-        os.close(write_fd)
-        write(out, logs)
-        return then()
-    if pid == 0:  # the child: exit 0 once it wrote its logs, else why on the pipe; never returns
-        code = 1
-        try:
-            os.close(read_fd)
-            try:
-                write(out, {i: logs[i] for i in theirs})
-                code = 0
-            except OSError as exc:
-                name = None if exc.filename is None else os.fsdecode(exc.filename)
-                os.write(write_fd, json.dumps(["OSError", str(exc), exc.errno, exc.strerror,
-                                               name]).encode())  # fmt: skip
-            except Exception as exc:
-                os.write(write_fd, json.dumps([type(exc).__name__, str(exc)]).encode())
-        finally:
-            os._exit(code)
-    os.close(write_fd)
-    try:
-        write(out, {i: logs[i] for i in mine})
-        answer = then()
-    finally:
-        with os.fdopen(read_fd, "rb") as pipe:
-            said = pipe.read()
-        _, status = os.waitpid(pid, 0)
-    if said:
-        name, text, *args = json.loads(said)
-        if name == "OSError":
-            raise OSError(*args) if args[0] is not None else OSError(text)
-        raise RuntimeError(f"writing the flight logs: {name}: {text}")
-    if status:
-        raise RuntimeError(f"the flight logs' writer exited (code "
-                           f"{os.waitstatus_to_exitcode(status)})")  # fmt: skip
-    return answer
 
 
 def _summary(mission: Mission, run, extra: dict) -> dict:
