@@ -23,6 +23,7 @@ Public API:
 from __future__ import annotations
 
 import operator
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -301,9 +302,14 @@ def fleet_logs(mission: Mission, params: FleetParams, mats: np.ndarray,
 
 def write_flight_logs(out_dir: Path, logs: dict[int, FlightLog]) -> None:
     """flight-<id>.csv of every log, as FlightLogWriter writes them row by row (each float's
-    shortest repr, sent and arrived as integers). Built column by column: a column seen
-    before (the time, the pace and every counter column several vehicles share) is written
-    again from its strings, and one of few distinct values (bit for bit) reprs each once."""
+    shortest repr, sent and arrived as integers). Built column by column: a column that comes
+    again (the time, the pace and every counter column several vehicles share) is written
+    again from its strings, kept only until its last use (a fleet's text is never all held at
+    once), and one of few distinct values (bit for bit) reprs each once."""
+    uses: Counter = Counter()  # how often each column's (kind, hash of its bytes) comes
+    for log in logs.values():
+        for c, a in log.columns.items():
+            uses[_column_key(a, c in ("sent", "arrived"))[0]] += 1
     memo: dict = {}
     for vid, log in logs.items():
         cols = tuple(log.columns)
@@ -315,18 +321,26 @@ def write_flight_logs(out_dir: Path, logs: dict[int, FlightLog]) -> None:
                 fmt = ",".join("%d" if c in ("sent", "arrived") else "%r" for c in cols)
                 text += "\n".join(fmt % tuple(r) for r in table) + "\n"
             else:
-                strs = [_column_text(a, c in ("sent", "arrived"), memo)
+                strs = [_column_text(a, c in ("sent", "arrived"), uses, memo)
                         for c, a in zip(cols, arrays, strict=True)]  # fmt: skip
                 text += "\n".join(map(",".join, zip(*strs, strict=True))) + "\n"
         log_path(out_dir, vid).write_text(text, encoding="utf-8")
 
 
-def _column_text(a: np.ndarray, as_int: bool, memo: dict) -> list[str]:
-    """The strings of a float64 column ("%d" or repr of each value), remembered by its bytes."""
-    a = np.ascontiguousarray(a, dtype=np.float64)
-    key = (as_int, a.tobytes())
-    got = memo.get(key)
-    if got is None:
+def _column_key(a: np.ndarray, as_int: bool) -> tuple[tuple[bool, int], bytes]:
+    data = np.ascontiguousarray(a, dtype=np.float64).tobytes()
+    return (as_int, hash(data)), data
+
+
+def _column_text(a: np.ndarray, as_int: bool, uses: Counter, memo: dict) -> list[str]:
+    """The strings of a float64 column ("%d" or repr of each value): those of an equal column
+    (the same bytes) made before, if it is remembered; remembered while it is to come again."""
+    key, data = _column_key(a, as_int)
+    held = memo.get(key)
+    if held is not None and held[0] == data:
+        got = held[1]
+    else:
+        a = np.frombuffer(data, dtype=np.float64)
         write = "%d".__mod__ if as_int else repr
         values, at = np.unique(a.view(np.int64), return_inverse=True)  # bit patterns: ±0.0
         if 2 * values.size <= a.size:
@@ -334,7 +348,11 @@ def _column_text(a: np.ndarray, as_int: bool, memo: dict) -> list[str]:
             got = list(map(words.__getitem__, at.tolist()))
         else:
             got = list(map(write, a.tolist()))
-        memo[key] = got
+    uses[key] -= 1
+    if uses[key] > 0:
+        memo[key] = (data, got)
+    else:
+        memo.pop(key, None)
     return got
 
 
