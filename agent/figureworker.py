@@ -7,7 +7,9 @@ a thread: the worker reads them once matplotlib is imported); `drawn()` waits fo
 what it drew or why it could not; `close()` ends it (at once if its answer was not awaited).
 Once it has the logs the worker forks a helper (matplotlib already imported, the logs already
 received: copy-on-write, a few ms) that draws HELPER_FIGURES on the other core while the worker
-draws the rest, and waits for it: the drawing's wall time is about half its CPU time. Every
+draws the rest, and waits for it: the drawing's wall time is about half its CPU time (with one
+core to run on, or no process to fork, the worker draws all five). A command killed outright
+is the worker's EOF; the worker's SIGTERM ends its helper. Every
 figure is the same image, byte for byte, whichever process draws it (`agent.figures`).
 """
 
@@ -36,11 +38,13 @@ class Painter:
 
         ctx = multiprocessing.get_context("fork")
         self.pipe, theirs = ctx.Pipe()
-        self.proc = ctx.Process(target=_paint, args=(theirs, mission, out), name="cpf-figures")
+        self.proc = ctx.Process(target=_paint, args=(theirs, self.pipe, mission, out),
+                                name="cpf-figures")  # fmt: skip
         self.proc.start()
         theirs.close()
         self.answered = False
         self.sender: Any = None  # the thread sending the logs (`draw`)
+        self.unsent: str | None = None  # why that thread could not send them
 
     def draw(self, logs) -> None:
         """Send the logs from a thread: the worker reads them only once matplotlib is
@@ -52,6 +56,8 @@ class Painter:
                 self.pipe.send(logs)
             except OSError:  # the worker is gone; `drawn` says why
                 pass
+            except BaseException as exc:  # noqa: BLE001 - `drawn` says it, the worker is ended
+                self.unsent = f"the logs could not be sent to it: {type(exc).__name__}: {exc}"
 
         self.sender = threading.Thread(target=send, name="cpf-figures-send", daemon=True)
         self.sender.start()
@@ -59,6 +65,8 @@ class Painter:
     def drawn(self) -> list[str] | str:
         if self.sender is not None:
             self.sender.join()
+        if self.unsent is not None:  # the worker waits for logs that will not come
+            return self.unsent
         try:
             answer = self.pipe.recv()
         except EOFError:  # it died (killed, or out of memory): its exit code says how
@@ -81,10 +89,13 @@ class Painter:
             self.proc.join()
 
 
-def _paint(conn, mission: Mission, out: Path) -> None:
+def _paint(conn, commands, mission: Mission, out: Path) -> None:
     """The figure worker's body: matplotlib first, then the logs, then what it drew. At the
     command's own priority: niced, it was starved on a busy machine (six test workers on two
-    cores) and the command then waited 20-25 s for figures that take 0.6 s of CPU."""
+    cores) and the command then waited 20-25 s for figures that take 0.6 s of CPU. The
+    command's end of the pipe (inherited by the fork) is closed first, so that a command
+    killed outright (SIGKILL, or SIGTERM, which it does not catch) is this one's EOF."""
+    commands.close()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the command's: it ends the worker
     try:
         from agent.figures import prepare
@@ -114,10 +125,16 @@ def _draw_on_two_cores(conn, mission: Mission, logs, out: Path) -> list[str] | s
     of a worker whose answer was not awaited) ends the helper too."""
     from agent.figures import FIGURES, draw_figures
 
+    if _cores() < 2:  # one core to draw on: the worker draws all five
+        return [p.name for p in draw_figures(mission, logs, out)]
     read_fd, write_fd = os.pipe()
+    # SIGTERM is held from before the fork until each side has its own handling: a `close`
+    # landing in between would otherwise end the worker and leave the helper drawing.
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
     try:
         pid = os.fork()
     except OSError:  # no process to be had (EAGAIN, ENOMEM): the worker draws all five
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
         os.close(read_fd)
         os.close(write_fd)
         return [p.name for p in draw_figures(mission, logs, out)]
@@ -126,6 +143,7 @@ def _draw_on_two_cores(conn, mission: Mission, logs, out: Path) -> list[str] | s
             conn.close()  # the command's pipe is the worker's alone: its EOF is the worker's
             os.close(read_fd)
             signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
             try:
                 names = [p.name for p in draw_figures(mission, logs, out, HELPER_FIGURES)]
                 text = "\n".join(["ok", *names])
@@ -137,11 +155,15 @@ def _draw_on_two_cores(conn, mission: Mission, logs, out: Path) -> list[str] | s
     os.close(write_fd)
 
     def end_helper(signum, frame):
-        os.kill(pid, signal.SIGKILL)
-        os.waitpid(pid, 0)
+        try:
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+        except (ProcessLookupError, ChildProcessError):  # already reaped
+            pass
         os._exit(128 + signum)
 
     signal.signal(signal.SIGTERM, end_helper)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
     try:
         mine = [p.name for p in draw_figures(
             mission, logs, out, tuple(n for n in FIGURES if n not in HELPER_FIGURES))]  # fmt: skip
@@ -160,3 +182,9 @@ def _draw_on_two_cores(conn, mission: Mission, logs, out: Path) -> list[str] | s
         return said  # the helper's error
     order = {f"{n}.png": k for k, n in enumerate(FIGURES)}
     return sorted([*mine, *theirs], key=lambda n: order.get(n, len(order)))
+
+
+def _cores() -> int:
+    """The cores this process may run on (its affinity: taskset, a container's cpuset)."""
+    affinity = getattr(os, "sched_getaffinity", None)
+    return len(affinity(0)) if affinity is not None else (os.cpu_count() or 1)

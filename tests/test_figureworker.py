@@ -160,3 +160,38 @@ def test_without_a_process_to_fork_the_worker_draws_all_five(
     summary = simulate(load_mission(FIVE), tmp_path / "figures")
     assert summary["figures"] == [f"{n}.png" for n in NAMES]
     assert all((tmp_path / "figures" / f"{n}.png").is_file() for n in NAMES)
+
+
+def test_logs_that_cannot_be_sent_are_the_commands_message_and_the_worker_ends(tmp_path):
+    from agent.figureworker import Painter
+
+    painter = Painter(load_mission(FIVE), tmp_path)
+    try:
+        painter.draw({1: lambda: None})  # a lambda does not pickle
+        said = painter.drawn()
+    finally:
+        painter.close()
+    assert isinstance(said, str) and said.startswith("the logs could not be sent to it: ")
+    assert not painter.proc.is_alive()
+
+
+def test_a_command_killed_outright_leaves_no_figure_worker(tmp_path):
+    """The command dies without a word (as on SIGKILL) while its worker waits for the logs:
+    the worker sees its pipe close and exits, it is not left running under init."""
+    import subprocess
+    import sys
+
+    code = (
+        "import os, sys\nfrom agent.figureworker import Painter\n"
+        "from protocol.mission import load_mission\n"
+        "p = Painter(load_mission(sys.argv[1]), sys.argv[2])\n"
+        "print(p.proc.pid, flush=True)\nos._exit(9)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code, str(FIVE), str(tmp_path)],
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)  # fmt: skip
+    assert done.returncode == 9, done.stderr
+    worker = int(done.stdout.split()[0])
+    deadline = time.monotonic() + 30  # it may be importing matplotlib first
+    while not _gone(worker) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert _gone(worker)
