@@ -215,7 +215,8 @@ def prepare() -> None:
     """Import what drawing needs (matplotlib's Figure, its Agg canvas and, through
     matplotlib.projections, the 3d axes): the figure worker calls it while the flight runs.
     Lean (`_lean_artists`): half of matplotlib's import is its Artist classes documenting
-    themselves, which no figure shows."""
+    themselves, which no figure shows. That holds for the whole process that calls it first:
+    the figure worker, `cpf fleet` (its report thread), a test process."""
     import sys
 
     if "matplotlib.lines" not in sys.modules:  # its artists not yet defined
@@ -224,12 +225,21 @@ def prepare() -> None:
     import matplotlib.figure  # noqa: F401
 
 
+LEAN_CHECKED = (3, 11)  # the matplotlib (major, minor) `_lean_artists` was checked against
+
+
 def _lean_artists() -> None:
     """Have the Artist classes matplotlib defines from now on skip writing their property
     tables into docstrings (`matplotlib.artist.kwdoc`, for each class and each docstring that
     names one) and the keyword signature of their `set` (an introspection of every method):
     half of its import's CPU (0.96 G instructions instead of 1.94 G with matplotlib 3.11), the
-    same figures byte for byte. Each part only where matplotlib still has it."""
+    same figures byte for byte. Only for the matplotlib release it was checked against
+    (LEAN_CHECKED; `tests/test_figureworker.py` compares the PNGs of both imports), and each
+    part only where it still has it: another release is imported as it comes."""
+    import matplotlib
+
+    if tuple(matplotlib.__version_info__[:2]) != LEAN_CHECKED:
+        return
     import matplotlib.artist
 
     if callable(getattr(matplotlib.artist, "kwdoc", None)):

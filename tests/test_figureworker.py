@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from agent.commands.simulate import simulate
-from agent.figureworker import HELPER_FIGURES
+from agent.figureworker import HELPER_FIGURES, _cores
 from protocol.errors import ConfigError
 from protocol.mission import load_mission
 
@@ -67,6 +67,7 @@ def test_a_helper_that_dies_is_named_with_its_exit_code(tmp_path, monkeypatch):
         simulate(load_mission(FIVE), tmp_path)
 
 
+@pytest.mark.skipif(_cores() < 2, reason="one core: the worker draws alone")
 @pytest.mark.usefixtures("drawing_imported")
 def test_a_run_that_fails_while_both_draw_leaves_neither_behind(tmp_path, monkeypatch):
     """The logs cannot be written while the worker and its helper are drawing: the command
@@ -77,6 +78,7 @@ def test_a_run_that_fails_while_both_draw_leaves_neither_behind(tmp_path, monkey
     def slow_draw(mission, logs, out, names=agent.figures.FIGURES):
         (tmp_path / f"{names[0]}.pid").write_text(str(os.getpid()))
         time.sleep(60)
+        (tmp_path / f"{names[0]}.done").write_text("drew to the end")  # had it not been ended
         return []
 
     def full_disk(*args):
@@ -87,7 +89,6 @@ def test_a_run_that_fails_while_both_draw_leaves_neither_behind(tmp_path, monkey
 
     monkeypatch.setattr(agent.figures, "draw_figures", slow_draw)
     monkeypatch.setattr(agent.headless_guidance, "write_flight_logs", full_disk)
-    t0 = time.monotonic()
     with pytest.raises(OSError, match="No space left"):
         simulate(load_mission(FIVE), tmp_path)
     pids = [int(p.read_text()) for p in tmp_path.glob("*.pid")]
@@ -96,8 +97,7 @@ def test_a_run_that_fails_while_both_draw_leaves_neither_behind(tmp_path, monkey
     while not all(_gone(p) for p in pids) and time.monotonic() < deadline:
         time.sleep(0.02)
     assert all(_gone(p) for p in pids)
-    assert time.monotonic() - t0 < 40  # not the drawing's 60 s
-    assert not list(tmp_path.glob("*.png"))
+    assert not list(tmp_path.glob("*.done"))  # both were ended, neither drew to its end
 
 
 def test_the_command_draws_on_two_cores_with_the_lean_import_what_one_plain_process_draws(
@@ -124,7 +124,8 @@ def test_the_command_draws_on_two_cores_with_the_lean_import_what_one_plain_proc
         "if sys.argv[1] == 'lean':\n    prepare()\nelse:\n"
         "    m = load_mission(sys.argv[2])\n"
         "    print([p.name for p in draw_figures(m, load_logs(sys.argv[3], m), sys.argv[4])])\n"
-        "import matplotlib.lines\n"
+        "import matplotlib.lines\nfrom agent.figures import LEAN_CHECKED\n"
+        "print(int(matplotlib.__version_info__[:2] == LEAN_CHECKED))\n"
         "print(len(matplotlib.lines.Line2D.set.__doc__ or ''))\n"
     )
     docs = {}
@@ -134,8 +135,11 @@ def test_the_command_draws_on_two_cores_with_the_lean_import_what_one_plain_proc
                                str(tmp_path / "one")], capture_output=True, text=True,
                               timeout=120, cwd=ROOT)  # fmt: skip
         assert done.returncode == 0, done.stderr
-        docs[how] = int(done.stdout.split()[-1])
-    assert docs["lean"] < docs["plain"]  # the lean import does skip the tables
+        checked, docs[how] = map(int, done.stdout.split()[-2:])
+    if checked:  # the release it was checked against: the lean import skips the tables
+        assert docs["lean"] < docs["plain"]
+    else:  # another: matplotlib imported as it comes
+        assert docs["lean"] == docs["plain"]
     assert sorted(p.name for p in (tmp_path / "one").iterdir()) == sorted(drawn)
     for png in drawn:
         assert (tmp_path / "one" / png).read_bytes() == (two / png).read_bytes(), png
