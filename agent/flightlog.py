@@ -58,9 +58,9 @@ BASE_COLUMNS = (
 )
 
 
-def _floats(v) -> list:
+def _floats(v) -> list | tuple:
     """A (3,) array's values in one C call (iterating it makes a numpy scalar per value)."""
-    return v.tolist() if isinstance(v, np.ndarray) else list(v)
+    return v.tolist() if isinstance(v, np.ndarray) else v
 
 
 def log_path(out_dir: str | Path, vehicle_id: int) -> Path:
@@ -80,11 +80,21 @@ class FlightLogWriter:
         self.columns = (
             BASE_COLUMNS + tuple(f"gamma_hat_{j}" for j in self.neighbours) + self.extra_columns
         )
-        # One line per tick built by C-level maps (shortest round-trip repr of each float) and
-        # one write + flush, so a killed process loses at most the row being written.
-        self._file = self.path.open("w", newline="", encoding="utf-8")
-        self._file.write(",".join(self.columns) + "\n")
-        self._file.flush()
+        # One row is one `%` format of the row's values (shortest round-trip repr of each float,
+        # the two flags as integers) and one unbuffered write: nothing waits in a buffer of
+        # this process, so a killed process loses at most the row being written.
+        n_head, n_rest = len(BASE_COLUMNS) - 2, len(self.neighbours) + len(self.extra_columns)
+        self._row = ",".join(["%r"] * n_head + ["%d", "%d"] + ["%r"] * n_rest) + "\n"
+        self._neighbour_list = list(self.neighbours)
+        self._file = self.path.open("wb", buffering=0)
+        self._write((",".join(self.columns) + "\n").encode("utf-8"))
+
+    def _write(self, data: bytes) -> None:
+        """All of `data` in one write (a regular file takes it whole), more if it does not."""
+        written = self._file.write(data)
+        while written < len(data):
+            data = data[written:]
+            written = self._file.write(data)
 
     def write_tick(
         self,
@@ -96,28 +106,24 @@ class FlightLogWriter:
         """One row; `extra` by column name, or as values in `extra_columns`' order (the
         agent's per-tick path: no dictionary to build); a missing one is NaN."""
         sp = tick.setpoint
-        head = [tick.t_s, tick.gamma, tick.gamma_dot, tick.gamma_ddot, tick.gamma_dot_d,
-                tick.e_pf_m]  # fmt: skip
-        head += _floats(pos_enu_m)
-        head += _floats(sp.pos_enu_m)
-        head += _floats(sp.vel_enu_m_s)
-        head += _floats(sp.acc_enu_m_s2)
-        head += (tick.alpha, tick.h, tick.self_error)
-        est = {n.vehicle_id: n.gamma_hat for n in tick.neighbours}
-        rest = [est.get(j, math.nan) for j in self.neighbours]
+        row = [tick.t_s, tick.gamma, tick.gamma_dot, tick.gamma_ddot, tick.gamma_dot_d,
+               tick.e_pf_m, *_floats(pos_enu_m), *_floats(sp.pos_enu_m),
+               *_floats(sp.vel_enu_m_s), *_floats(sp.acc_enu_m_s2), tick.alpha, tick.h,
+               tick.self_error, 1 if sent else 0, 1 if tick.arrived else 0]  # fmt: skip
+        estimates = tick.neighbours
+        if [n.vehicle_id for n in estimates] == self._neighbour_list:  # the core's order
+            row += [n.gamma_hat for n in estimates]
+        else:
+            est = {n.vehicle_id: n.gamma_hat for n in estimates}
+            row += [est.get(j, math.nan) for j in self.neighbours]
         if extra is None or isinstance(extra, Mapping):
             extra = extra or {}
-            rest += [extra.get(c, math.nan) for c in self.extra_columns]
+            row += [extra.get(c, math.nan) for c in self.extra_columns]
         elif len(extra) == len(self.extra_columns):
-            rest += extra
+            row += extra
         else:
             raise ValueError(f"{len(extra)} extra values for columns {self.extra_columns}")
-        line = ",".join(map(repr, map(float, head)))
-        line += f",{int(bool(sent))},{int(bool(tick.arrived))}"
-        if rest:
-            line += "," + ",".join(map(repr, map(float, rest)))
-        self._file.write(line + "\n")
-        self._file.flush()
+        self._write((self._row % tuple(map(float, row))).encode("ascii"))
 
     def close(self) -> None:
         self._file.close()
