@@ -76,6 +76,10 @@ class Setpoint:
     vel_enu_m_s: np.ndarray
     acc_enu_m_s2: np.ndarray
 
+    def __init__(self, pos_enu_m, vel_enu_m_s, acc_enu_m_s2) -> None:  # as `Tick.__init__`
+        d = self.__dict__
+        d["pos_enu_m"], d["vel_enu_m_s"], d["acc_enu_m_s2"] = pos_enu_m, vel_enu_m_s, acc_enu_m_s2
+
 
 @dataclass(frozen=True)
 class Tick:
@@ -100,6 +104,24 @@ class Tick:
     # keepalives from 0), or None; never on a tick that has an event.
     keepalive: Sample | None = None
     misses_seen: int = 0  # cumulative: new samples whose estimate jump says one was lost
+
+    # The fields stored straight into the instance dict: the generated frozen __init__ calls
+    # object.__setattr__ once per field, ~2 µs of a vehicle's ~35 µs step (same signature;
+    # tests/test_coordination.py holds it to the fields).
+    def __init__(
+        self, t_s, gamma, gamma_dot, gamma_ddot, gamma_dot_d, alpha, e_pf_enu_m, e_pf_m, h,
+        self_error, event, setpoint, neighbours, arrived, ignored_non_neighbour, ignored_stale,
+        ignored_malformed, keepalive=None, misses_seen=0,
+    ) -> None:  # fmt: skip
+        d = self.__dict__
+        d["t_s"], d["gamma"], d["gamma_dot"], d["gamma_ddot"] = t_s, gamma, gamma_dot, gamma_ddot
+        d["gamma_dot_d"], d["alpha"], d["e_pf_enu_m"], d["e_pf_m"] = (gamma_dot_d, alpha,
+                                                                      e_pf_enu_m, e_pf_m)
+        d["h"], d["self_error"], d["event"], d["setpoint"] = h, self_error, event, setpoint
+        d["neighbours"], d["arrived"] = neighbours, arrived
+        d["ignored_non_neighbour"], d["ignored_stale"] = ignored_non_neighbour, ignored_stale
+        d["ignored_malformed"], d["keepalive"] = ignored_malformed, keepalive
+        d["misses_seen"] = misses_seen
 
 
 @dataclass(frozen=True)
@@ -152,6 +174,20 @@ class CoordinatorState:
     loss_seen_t_s: float = -math.inf  # when a new sample last showed that one had been lost
     misses_seen: int = 0
 
+    # Stored straight into the instance dict, as `Tick.__init__` (same signature).
+    def __init__(
+        self, t_s, gamma, gamma_dot, u, arrived, seq, own, held, ignored_non_neighbour=0,
+        ignored_stale=0, ignored_malformed=0, keepalive_t_s=-math.inf, keepalive_seq=-1,
+        loss_seen_t_s=-math.inf, misses_seen=0,
+    ) -> None:  # fmt: skip
+        d = self.__dict__
+        d["t_s"], d["gamma"], d["gamma_dot"], d["u"] = t_s, gamma, gamma_dot, u
+        d["arrived"], d["seq"], d["own"], d["held"] = arrived, seq, own, held
+        d["ignored_non_neighbour"], d["ignored_stale"] = ignored_non_neighbour, ignored_stale
+        d["ignored_malformed"], d["keepalive_t_s"] = ignored_malformed, keepalive_t_s
+        d["keepalive_seq"], d["loss_seen_t_s"] = keepalive_seq, loss_seen_t_s
+        d["misses_seen"] = misses_seen
+
 
 def vehicle_trajectory(mission: Mission, vehicle_id: int) -> Bezier:
     """p_d,i of `vehicle_id` as a Bezier on [0, t_f], mission ENU metres."""
@@ -167,14 +203,10 @@ def threshold(trigger: Trigger, t_s: float) -> float:
     return trigger.c1 + trigger.c2 * math.exp(-trigger.c3 * t_s)
 
 
-def _clamped(params: CoordinatorParams, g: float, gd: float) -> tuple[float, float]:
-    return (params.t_f_s, 0.0) if g >= params.t_f_s else (g, gd)
-
-
 def estimate(params: CoordinatorParams, sample: Sample, t_s: float) -> tuple[float, float]:
     """γ̂, γ̂̇ at t_s propagated from `sample` (exact, clamped at t_f)."""
     g, gd = propagate(params.pace, params.gains.b, sample.gamma, sample.gamma_dot, sample.t_s, t_s)
-    return _clamped(params, g, gd)
+    return (params.t_f_s, 0.0) if g >= params.t_f_s else (g, gd)  # `_clamped`, inline
 
 
 def coordinator_start(params: CoordinatorParams, t_s: float) -> tuple[CoordinatorState, Sample]:
@@ -216,8 +248,10 @@ def _believable(params: CoordinatorParams, s: Sample, t_now_s: float) -> bool:
 def _receive(
     params: CoordinatorParams, state: CoordinatorState, received: Iterable[Sample], t_s: float
 ):
-    held = list(state.held)
     non_nb, stale, bad = state.ignored_non_neighbour, state.ignored_stale, state.ignored_malformed
+    if isinstance(received, (list, tuple)) and not received:  # most ticks: nothing new
+        return state.held, non_nb, stale, bad
+    held = list(state.held)
     for raw in received:
         try:
             s = Sample(int(raw[0]), int(raw[1]), float(raw[2]), float(raw[3]), float(raw[4]))

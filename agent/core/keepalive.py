@@ -122,8 +122,9 @@ class KeepaliveSchedule:
         if isinstance(lossy, bool):  # one vehicle: the same rule on floats, no array calls
             first = self.lossy_first_s if lossy else self.first_s
             longest = self.lossy_max_interval_s if lossy else self.max_interval_s
-            given = (first, longest, last_event_t_s, last_keepalive_t_s)
-            if not any(isinstance(x, np.ndarray) for x in given):
+            arr = np.ndarray  # (a generator over the four: ~8 % of a vehicle's step)
+            if not (isinstance(first, arr) or isinstance(longest, arr)
+                    or isinstance(last_event_t_s, arr) or isinstance(last_keepalive_t_s, arr)):
                 ref = max(last_event_t_s, last_keepalive_t_s)
                 return bool(t_s - ref >= min(max(ref - last_event_t_s, first), longest) - _EPS_S)
         first = np.where(lossy, self.lossy_first_s, self.first_s)

@@ -110,6 +110,9 @@ class PaceSchedule:
         return total
 
 
+_bisect_right, _exp = bisect.bisect_right, math.exp
+
+
 def _segment_step(x, v, r0, s, b, tau, exp=math.exp):
     """One segment's closed form; floats with math.exp, arrays over vehicles with np.exp."""
     decay = exp(-b * tau)
@@ -137,10 +140,19 @@ def propagate(
         seg = pace._seg(t0_s)
         r0 = pace.rate(t0_s) + u / b
         return _segment_step(x0, v0, r0, seg.slope, b, t1_s - t0_s)
-    k = bisect.bisect_right(pace._starts, t0_s) - 1
-    if k + 1 == len(pace._starts) or t1_s <= pace._starts[k + 1]:  # within t0's segment
+    starts = pace._starts
+    k = _bisect_right(starts, t0_s) - 1
+    if k + 1 == len(starts) or t1_s <= starts[k + 1]:  # within t0's segment
+        # `_segment_step` from `seg.rate_at(t0_s) + u / b`, written out (the same operations
+        # in the same order): the coordination step propagates four times a tick.
         seg = pace._segs[k]
-        return _segment_step(x0, v0, seg.rate_at(t0_s) + u / b, seg.slope, b, t1_s - t0_s)
+        s = seg.slope
+        r0 = (seg.rate0 + s * (t0_s - seg.t0_s) if s else seg.rate0) + u / b
+        tau = t1_s - t0_s
+        decay = _exp(-b * tau)
+        c = v0 - r0 + s / b
+        return (x0 + r0 * tau + 0.5 * s * tau * tau - s * tau / b + c * (1.0 - decay) / b,
+                r0 + s * tau - s / b + c * decay)  # fmt: skip
     x, v = x0, v0
     for a, c, seg in pace.pieces(t0_s, t1_s):
         x, v = _segment_step(x, v, seg.rate_at(a) + u / b, seg.slope, b, c - a)
