@@ -130,8 +130,9 @@ class Coordination:
         assert st.pos_ned_m is not None and st.vel_ned_m_s is not None
         assert measured_enu is not None
         age_s = min(max(st.age_s(now), 0.0), MAX_EXTRAPOLATION_S)
-        moved = vec3.scaled(vec3.xyz(st.vel_ned_m_s), age_s)  # on floats: one vehicle's tick
-        pos_enu = frame.mission_pos_from_ned(vec3.add(vec3.xyz(st.pos_ned_m), moved))
+        (x, y, z), (vx, vy, vz) = vec3.xyz(st.pos_ned_m), vec3.xyz(st.vel_ned_m_s)
+        # pos + vel·age on floats (`vec3.add(pos, vec3.scaled(vel, age))`, written out)
+        pos_enu = frame.mission_pos_from_ned((x + vx * age_s, y + vy * age_s, z + vz * age_s))
         received = self.inbox.take_samples()
         sent = False
         if self._first:
@@ -158,9 +159,10 @@ class Coordination:
             self.arrived_at_s = t_s
             why = {"gamma": tick.gamma, "e_pf_m": tick.e_pf_m}
             return Guided(setpoint, tick.e_pf_m, Event.ARRIVED, why, done=True)
-        hold_s = max(self.tuning.arrival_hold_s, self.brake.duration_s if self.brake else 0.0)
-        if self.arrived_at_s is not None and t_s - self.arrived_at_s >= hold_s:
-            return Guided(setpoint, tick.e_pf_m, Event.HOLD_DONE, done=True)
+        if self.arrived_at_s is not None:
+            hold_s = max(self.tuning.arrival_hold_s, self.brake.duration_s if self.brake else 0.0)
+            if t_s - self.arrived_at_s >= hold_s:
+                return Guided(setpoint, tick.e_pf_m, Event.HOLD_DONE, done=True)
         return Guided(setpoint, tick.e_pf_m)
 
     def _send(self, sample: Sample, flags: int) -> None:

@@ -42,6 +42,7 @@ from protocol.wire import FLAG_ARRIVED, FLAG_HOLDING, STATE_KINDS, Kind, Receive
 
 GRACE_S = 0.25  # a token's loss is judged this long after it went (all gone at once: the bus)
 ENDED = (Phase.LAND, Phase.DONE)
+_NONE: frozenset[int] = frozenset()
 
 
 class Liveness:
@@ -85,6 +86,8 @@ class Liveness:
     @property
     def excluded(self) -> frozenset[int]:
         """In-neighbours left out of the consensus: lost, or silent."""
+        if not self.lost and not self.silent:  # nearly every tick
+            return _NONE
         return self.neighbours & (self.lost.keys() | self.silent)
 
     def on_alive(self, key: str, alive: bool) -> None:
