@@ -70,10 +70,14 @@ class VehicleState:
         """This snapshot with one more position-velocity sample, arrived at `monotonic_s`:
         `dataclasses.replace(...)` without its per-field bookkeeping (~15 µs; a link calls
         this at the control rate from a library thread). `__init__` computes nothing, so a
-        copy of the fields with these four replaced is the same snapshot."""
+        copy of the fields with these four replaced is the same snapshot: a copy of the
+        instance dict given to a new instance (half the instructions of filling the new
+        instance's own dict from this one)."""
+        fields = vars(self).copy()
+        fields["pos_ned_m"], fields["vel_ned_m_s"] = pos_ned_m, vel_ned_m_s
+        fields["pos_monotonic_s"], fields["pos_samples"] = monotonic_s, self.pos_samples + 1
         new = object.__new__(VehicleState)
-        vars(new).update(vars(self), pos_ned_m=pos_ned_m, vel_ned_m_s=vel_ned_m_s,
-                         pos_monotonic_s=monotonic_s, pos_samples=self.pos_samples + 1)  # fmt: skip
+        object.__setattr__(new, "__dict__", fields)
         return new
 
     def age_s(self, now_monotonic_s: float) -> float:
