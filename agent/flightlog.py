@@ -1,4 +1,4 @@
-"""Per-vehicle flight log: one CSV row per control tick, flushed on every row.
+"""Per-vehicle flight log: one CSV row per control tick, each row one unbuffered write.
 
 A killed process loses at most the row being written. The file is `flight-<id>.csv`; the
 first row of a flight carries the initial transmission (`sent` = 1 at the start time), so
