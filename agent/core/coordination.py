@@ -349,43 +349,18 @@ def coordinator_step(
         vel = vec3.scaled(pd_dot, gamma_dot)  # ṗ_d γ̇, and p̈_d γ̇² + ṗ_d γ̈
         acc = vec3.add(vec3.scaled(pd_ddot, gamma_dot**2), vec3.scaled(pd_dot, gamma_ddot))
     new_state = CoordinatorState(
-        t_s=t_s,
-        gamma=gamma,
-        gamma_dot=gamma_dot,
-        u=u,
-        arrived=arrived,
-        seq=seq,
-        own=own,
-        held=held,
-        ignored_non_neighbour=non_nb,
-        ignored_stale=stale,
-        ignored_malformed=bad,
-        keepalive_t_s=ka_t_s,
-        keepalive_seq=ka_seq,
-        loss_seen_t_s=loss_seen,
-        misses_seen=misses,
-    )
+        t_s=t_s, gamma=gamma, gamma_dot=gamma_dot, u=u, arrived=arrived, seq=seq, own=own,
+        held=held, ignored_non_neighbour=non_nb, ignored_stale=stale, ignored_malformed=bad,
+        keepalive_t_s=ka_t_s, keepalive_seq=ka_seq, loss_seen_t_s=loss_seen, misses_seen=misses,
+    )  # fmt: skip
     tick = Tick(
-        t_s=t_s,
-        gamma=gamma,
-        gamma_dot=gamma_dot,
-        gamma_ddot=gamma_ddot,
-        gamma_dot_d=gamma_dot_d,
-        alpha=alpha,
-        e_pf_enu_m=np.array(e_pf),
-        e_pf_m=vec3.norm(e_pf),
-        h=h,
-        self_error=self_error,
-        event=event,
+        t_s=t_s, gamma=gamma, gamma_dot=gamma_dot, gamma_ddot=gamma_ddot,
+        gamma_dot_d=gamma_dot_d, alpha=alpha, e_pf_enu_m=np.array(e_pf), e_pf_m=vec3.norm(e_pf),
+        h=h, self_error=self_error, event=event,
         setpoint=Setpoint(np.array(pd), np.array(vel), np.array(acc)),
-        neighbours=tuple(estimates),
-        arrived=arrived,
-        ignored_non_neighbour=non_nb,
-        ignored_stale=stale,
-        ignored_malformed=bad,
-        keepalive=keepalive,
-        misses_seen=misses,
-    )
+        neighbours=tuple(estimates), arrived=arrived, ignored_non_neighbour=non_nb,
+        ignored_stale=stale, ignored_malformed=bad, keepalive=keepalive, misses_seen=misses,
+    )  # fmt: skip
     return new_state, tick
 
 
