@@ -1,23 +1,26 @@
-"""The per-tick records whose frozen-dataclass __init__ is written by hand (one store per field
-into the instance dict, instead of one object.__setattr__ call each) still behave as the
-dataclass: every field, in order, with the same defaults, set by position or by name; frozen;
-equal field by field; `dataclasses.replace` works."""
+"""The per-tick records whose frozen-dataclass __init__ is `agent.core.records.direct_init`'s
+(one store of every field into the instance dict, instead of one object.__setattr__ call each)
+still behave as the dataclass: every field, in order, with the same defaults, set by position
+or by name; frozen; equal field by field; `dataclasses.replace` and pickling work. What it
+cannot make is refused."""
 
 import dataclasses
 import inspect
 import math
+import pickle
 
 import numpy as np
 import pytest
 
 from agent.core.coordination import CoordinatorState, Setpoint, Tick
+from agent.core.records import direct_init
 from agent.runtime.safety import Snapshot
 
 RECORDS = (Tick, CoordinatorState, Setpoint, Snapshot)
 
 
 @pytest.mark.parametrize("cls", RECORDS, ids=lambda c: c.__name__)
-def test_the_hand_written_init_takes_every_field_with_its_default(cls):
+def test_the_direct_init_takes_every_field_with_its_default(cls):
     params = list(inspect.signature(cls.__init__).parameters.values())[1:]
     fields = dataclasses.fields(cls)
     assert [p.name for p in params] == [f.name for f in fields]
@@ -39,7 +42,7 @@ def test_a_record_is_frozen_and_equal_by_its_fields(cls):
         setattr(by_position, fields[0].name, -1.0)
     changed = dataclasses.replace(by_position, **{fields[-1].name: -1.0})
     assert getattr(changed, fields[-1].name) == -1.0 and changed != by_position
-    assert repr(by_position).startswith(f"{cls.__name__}(")
+    assert pickle.loads(pickle.dumps(by_position)) == by_position
 
 
 def test_the_defaults_are_those_of_the_fields():
@@ -50,3 +53,24 @@ def test_the_defaults_are_those_of_the_fields():
     assert state.loss_seen_t_s == -math.inf and state.misses_seen == 0
     snap = Snapshot("COORDINATING", pos_enu_m=np.zeros(3))
     assert snap.height_m == -math.inf and snap.e_pf_m is None and snap.stalled_s is None
+
+
+def test_what_a_direct_init_cannot_make_is_refused():
+    @dataclasses.dataclass(frozen=True)
+    class Listed:
+        items: list = dataclasses.field(default_factory=list)
+
+    @dataclasses.dataclass(frozen=True)
+    class Checked:
+        x: float
+
+        def __post_init__(self) -> None:
+            pass
+
+    @dataclasses.dataclass(frozen=True, kw_only=True)
+    class Named:
+        x: float
+
+    for cls, what in ((Listed, "plain fields"), (Checked, "__post_init__"), (Named, "plain")):
+        with pytest.raises(TypeError, match=what):
+            direct_init(cls)

@@ -48,6 +48,7 @@ from agent.core import vec3
 from agent.core.bezier import Bezier
 from agent.core.keepalive import DEFAULT_KEEPALIVE, KeepaliveSchedule, schedule_for
 from agent.core.pace import PaceSchedule, propagate
+from agent.core.records import direct_init
 from protocol.mission import Gains, Mission, Trigger
 
 
@@ -70,17 +71,15 @@ class NeighbourEstimate(NamedTuple):
     lost: bool = False  # left out of the consensus (γ̂, γ̂̇ NaN): no longer flying the mission
 
 
+@direct_init  # made every tick: agent.core.records
 @dataclass(frozen=True)
 class Setpoint:
     pos_enu_m: np.ndarray
     vel_enu_m_s: np.ndarray
     acc_enu_m_s2: np.ndarray
 
-    def __init__(self, pos_enu_m, vel_enu_m_s, acc_enu_m_s2) -> None:  # as `Tick.__init__`
-        d = self.__dict__
-        d["pos_enu_m"], d["vel_enu_m_s"], d["acc_enu_m_s2"] = pos_enu_m, vel_enu_m_s, acc_enu_m_s2
 
-
+@direct_init  # made every tick: agent.core.records
 @dataclass(frozen=True)
 class Tick:
     t_s: float
@@ -104,24 +103,6 @@ class Tick:
     # keepalives from 0), or None; never on a tick that has an event.
     keepalive: Sample | None = None
     misses_seen: int = 0  # cumulative: new samples whose estimate jump says one was lost
-
-    # The fields stored straight into the instance dict: the generated frozen __init__ calls
-    # object.__setattr__ once per field, ~2 µs of a vehicle's ~35 µs step (same signature;
-    # tests/test_coordination.py holds it to the fields).
-    def __init__(
-        self, t_s, gamma, gamma_dot, gamma_ddot, gamma_dot_d, alpha, e_pf_enu_m, e_pf_m, h,
-        self_error, event, setpoint, neighbours, arrived, ignored_non_neighbour, ignored_stale,
-        ignored_malformed, keepalive=None, misses_seen=0,
-    ) -> None:  # fmt: skip
-        d = self.__dict__
-        d["t_s"], d["gamma"], d["gamma_dot"], d["gamma_ddot"] = t_s, gamma, gamma_dot, gamma_ddot
-        d["gamma_dot_d"], d["alpha"], d["e_pf_enu_m"], d["e_pf_m"] = (gamma_dot_d, alpha,
-                                                                      e_pf_enu_m, e_pf_m)
-        d["h"], d["self_error"], d["event"], d["setpoint"] = h, self_error, event, setpoint
-        d["neighbours"], d["arrived"] = neighbours, arrived
-        d["ignored_non_neighbour"], d["ignored_stale"] = ignored_non_neighbour, ignored_stale
-        d["ignored_malformed"], d["keepalive"] = ignored_malformed, keepalive
-        d["misses_seen"] = misses_seen
 
 
 @dataclass(frozen=True)
@@ -156,6 +137,7 @@ class CoordinatorParams:
         )
 
 
+@direct_init  # made every tick: agent.core.records
 @dataclass(frozen=True)
 class CoordinatorState:
     t_s: float
@@ -173,20 +155,6 @@ class CoordinatorState:
     keepalive_seq: int = -1  # of the last keepalive sent
     loss_seen_t_s: float = -math.inf  # when a new sample last showed that one had been lost
     misses_seen: int = 0
-
-    # Stored straight into the instance dict, as `Tick.__init__` (same signature).
-    def __init__(
-        self, t_s, gamma, gamma_dot, u, arrived, seq, own, held, ignored_non_neighbour=0,
-        ignored_stale=0, ignored_malformed=0, keepalive_t_s=-math.inf, keepalive_seq=-1,
-        loss_seen_t_s=-math.inf, misses_seen=0,
-    ) -> None:  # fmt: skip
-        d = self.__dict__
-        d["t_s"], d["gamma"], d["gamma_dot"], d["u"] = t_s, gamma, gamma_dot, u
-        d["arrived"], d["seq"], d["own"], d["held"] = arrived, seq, own, held
-        d["ignored_non_neighbour"], d["ignored_stale"] = ignored_non_neighbour, ignored_stale
-        d["ignored_malformed"], d["keepalive_t_s"] = ignored_malformed, keepalive_t_s
-        d["keepalive_seq"], d["loss_seen_t_s"] = keepalive_seq, loss_seen_t_s
-        d["misses_seen"] = misses_seen
 
 
 def vehicle_trajectory(mission: Mission, vehicle_id: int) -> Bezier:

@@ -184,11 +184,11 @@ class Agent:
             fault, self.fault = self.fault, None
             raise fault
         st = self.vehicle.state if st is None else st
-        snap = safety.Snapshot(  # positional (once a tick): phase, stop and abort requests,
-            self.phase, self.stop_request, self.inbox.abort_request,  # the watchdog's stall,
-            None if (w := self.pilot.watchdog) is None else w.fired_after_s,  # telemetry age,
-            st.age_s(now) if link else None, pos_enu_m, height_above_home(st),
-        )  # fmt: skip
+        w = self.pilot.watchdog
+        snap = safety.Snapshot(self.phase, self.stop_request, self.inbox.abort_request,
+                               stalled_s=None if w is None else w.fired_after_s,
+                               telemetry_age_s=st.age_s(now) if link else None,
+                               pos_enu_m=pos_enu_m, height_m=height_above_home(st))  # fmt: skip
         abort, self._above_min_altitude = safety.check(snap, self.cfg.safety,
                                                        self._above_min_altitude)  # fmt: skip
         if abort is None and self.phase is Phase.COORDINATING:  # a vehicle or the bus lost?

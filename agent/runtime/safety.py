@@ -28,6 +28,7 @@ from typing import Protocol
 
 import numpy as np
 
+from agent.core.records import direct_init
 from agent.runtime.preflight import plan_refusal, planned_points
 from protocol.errors import CpfError
 from protocol.lifecycle import AbortKind, Phase
@@ -61,6 +62,7 @@ ALTITUDE_ALWAYS = frozenset({Phase.COORDINATING, Phase.ARRIVED})
 ALTITUDE_NEVER = frozenset({Phase.LAND, Phase.ABORT, Phase.DONE})
 
 
+@direct_init  # made every tick: agent.core.records
 @dataclass(frozen=True)
 class Snapshot:
     """What the monitor judges, read once per tick."""
@@ -73,17 +75,6 @@ class Snapshot:
     pos_enu_m: np.ndarray | None = None  # the measured position, mission ENU
     height_m: float = -math.inf  # above home
     e_pf_m: float | None = None  # while coordinating
-
-    # Stored straight into the instance dict (the generated frozen __init__'s setattr calls
-    # were ~17k instructions; made once a tick). Same signature (tests/test_safety.py).
-    def __init__(
-        self, phase, stop_request=None, abort_request=None, stalled_s=None,
-        telemetry_age_s=None, pos_enu_m=None, height_m=-math.inf, e_pf_m=None,
-    ) -> None:  # fmt: skip
-        d = self.__dict__
-        d["phase"], d["stop_request"], d["abort_request"] = phase, stop_request, abort_request
-        d["stalled_s"], d["telemetry_age_s"], d["pos_enu_m"] = stalled_s, telemetry_age_s, pos_enu_m
-        d["height_m"], d["e_pf_m"] = height_m, e_pf_m
 
 
 def check_requests(snap: Snapshot) -> Abort | None:
