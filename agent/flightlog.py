@@ -58,7 +58,10 @@ BASE_COLUMNS = (
 )
 
 
-def _floats(v) -> list | tuple:
+FLAGS = ("sent", "arrived")  # written as integers, the rest as floats
+
+
+def _floats(v) -> Sequence[float]:
     """A (3,) array's values in one C call (iterating it makes a numpy scalar per value)."""
     return v.tolist() if isinstance(v, np.ndarray) else v
 
@@ -83,8 +86,7 @@ class FlightLogWriter:
         # One row is one `%` format of the row's values (shortest round-trip repr of each float,
         # the two flags as integers) and one unbuffered write: nothing waits in a buffer of
         # this process, so a killed process loses at most the row being written.
-        n_head, n_rest = len(BASE_COLUMNS) - 2, len(self.neighbours) + len(self.extra_columns)
-        self._row = ",".join(["%r"] * n_head + ["%d", "%d"] + ["%r"] * n_rest) + "\n"
+        self._row = ",".join("%d" if c in FLAGS else "%r" for c in self.columns) + "\n"
         self._neighbour_list = list(self.neighbours)
         self._file = self.path.open("wb", buffering=0)
         self._write((",".join(self.columns) + "\n").encode("utf-8"))

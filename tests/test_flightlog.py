@@ -36,6 +36,23 @@ def test_rows_are_flushed_and_read_back(tmp_path):
     assert np.allclose(log.pos_enu_m()[:, 1], [0.0, 0.3, 0.6, 0.9, 1.2])
 
 
+def test_each_estimate_goes_to_its_own_column_in_any_order_and_an_absent_one_is_nan(tmp_path):
+    """The writer's neighbour columns in another order than the tick's estimates, and one
+    neighbour the tick has no estimate of: each gamma_hat_j is j's, the absent one NaN."""
+    m = line_mission(3, edges=((1, 2), (1, 3)))
+    c = VehicleCoordinator(m, 1)
+    c.start(0.0)
+    tick = c.step(0.02, np.array([10.0, 0.0, 10.0]))
+    assert [n.vehicle_id for n in tick.neighbours] == [2, 3]
+    path = tmp_path / "flight-1.csv"
+    with FlightLogWriter(path, (3, 4, 2)) as writer:
+        writer.write_tick(tick, np.array([10.0, 0.0, 10.0]), sent=False)
+    log = read_flight_log(path)
+    hat = {n.vehicle_id: n.gamma_hat for n in tick.neighbours}
+    assert log["gamma_hat_3"].tolist() == [hat[3]] and log["gamma_hat_2"].tolist() == [hat[2]]
+    assert np.isnan(log["gamma_hat_4"][0])
+
+
 def test_a_truncated_last_row_is_dropped(tmp_path):
     path = tmp_path / "flight-3.csv"
     m = line_mission(3)
