@@ -92,3 +92,28 @@ def test_an_estimate_at_the_desired_pace_just_follows_it():
     pace = PaceSchedule(1.0, ((11.58, 1.4),))
     x, v = propagate(pace, 4.82, 0.0, 1.0, 0.0, 11.0)
     assert math.isclose(x, 11.0) and math.isclose(v, 1.0)
+
+
+def test_propagate_within_one_segment_is_the_segment_step_bit_for_bit():
+    """propagate's one-segment case is `_segment_step` written out (the coordination step
+    calls it four times a tick): the same floats, on flat and ramped segments, with and
+    without the coupling term, from a zero interval to one ending on the next knot."""
+    from agent.core.pace import _segment_step
+
+    rng = np.random.default_rng(11)
+    pace = PaceSchedule(1.0, ((2.0, 1.4), (6.0, 0.8)), ramp_per_s2=0.3)
+    knots = pace.knots
+    checked = 0
+    for _ in range(400):
+        t0 = float(rng.uniform(-1.0, 10.0))
+        seg = pace._seg(t0)
+        after = [k for k in knots if k > t0]
+        end = after[0] if after else t0 + 5.0
+        t1 = end if rng.random() < 0.2 else (t0 if rng.random() < 0.1 else
+                                               float(rng.uniform(t0, end)))  # fmt: skip
+        b, u = float(rng.uniform(0.5, 5.0)), float(rng.choice([0.0, rng.normal()]))
+        x0, v0 = float(rng.normal()), float(rng.normal())
+        want = _segment_step(x0, v0, seg.rate_at(t0) + u / b, seg.slope, b, t1 - t0)
+        assert propagate(pace, b, x0, v0, t0, t1, u) == want, (t0, t1, b, u)
+        checked += seg.slope != 0.0
+    assert checked > 50  # ramped segments among them
