@@ -70,22 +70,20 @@ def test_simulate_returns_with_its_five_figures_drawn_and_no_worker_left(tmp_pat
     assert json.loads((tmp_path / "summary.json").read_text())["figures"] == summary["figures"]
 
 
-@pytest.mark.parametrize("figures", [False, True])
-def test_matplotlib_is_imported_only_by_the_figure_worker(tmp_path, figures):
-    """`cpf simulate` itself never imports matplotlib (the worker does, in its own process),
-    so --no-figures costs no matplotlib and a run with figures does not pay it twice."""
+def test_no_figures_imports_no_matplotlib_and_says_how_to_draw_them_later(tmp_path):
+    """`cpf simulate --no-figures` costs no matplotlib (with figures, the command does not
+    import it either: its worker does, `test_figureworker`)."""
     code = (
         "import sys\nfrom agent.cli import main\n"
-        f"rc = main(['simulate', {str(FIVE)!r}, '--out', {str(tmp_path)!r}"
-        + ("" if figures else ", '--no-figures'") + "])\n"
+        f"rc = main(['simulate', {str(FIVE)!r}, '--out', {str(tmp_path)!r}, '--no-figures'])\n"
         "print(rc, 'matplotlib' in sys.modules)\n"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           timeout=120, cwd=ROOT)  # fmt: skip
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip().splitlines()[-1] == "0 False"
-    assert (tmp_path / "trajectories.png").is_file() == figures
-    assert ("cpf report" in done.stdout) != figures  # says how to draw them later
+    assert not (tmp_path / "trajectories.png").exists()
+    assert "cpf report" in done.stdout  # says how to draw them later
 
 
 @pytest.mark.usefixtures("drawing_imported")

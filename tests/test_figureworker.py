@@ -103,19 +103,24 @@ def test_a_run_that_fails_while_both_draw_leaves_neither_behind(tmp_path, monkey
 def test_the_command_draws_on_two_cores_with_the_lean_import_what_one_plain_process_draws(
     tmp_path,
 ):
-    """`cpf simulate` in a process of its own: its worker imports matplotlib lean (`prepare`
-    skips the Artist classes' docstring tables and `set` signatures) and shares the five
-    figures out with its helper; one process with a plain import draws the same five images
-    from the run's logs, byte for byte."""
+    """`cpf simulate` in a process of its own: it never imports matplotlib itself (its worker
+    does, lean: `prepare` skips the Artist classes' docstring tables and `set` signatures) and
+    the worker shares the five figures out with its helper; one process with a plain import
+    draws the same five images from the run's logs, byte for byte."""
     import subprocess
     import sys
 
-    from agent.fleet import CPF
-
     two = tmp_path / "two"
-    done = subprocess.run([*CPF, "simulate", str(FIVE), "--out", str(two)], capture_output=True,
-                          text=True, timeout=120, cwd=ROOT)  # fmt: skip
+    command = (
+        "import sys\nfrom agent.cli import main\n"
+        f"rc = main(['simulate', {str(FIVE)!r}, '--out', {str(two)!r}])\n"
+        "print(rc, 'matplotlib' in sys.modules)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", command], capture_output=True, text=True,
+                          timeout=120, cwd=ROOT)  # fmt: skip
     assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().splitlines()[-1] == "0 False"  # the worker's alone
+    assert "cpf report" not in done.stdout  # nothing left to draw later
     drawn = json.loads((two / "summary.json").read_text())["figures"]
     assert drawn == [f"{n}.png" for n in NAMES] and set(HELPER_FIGURES) < set(NAMES)
     code = (
