@@ -71,6 +71,11 @@ def test_what_a_direct_init_cannot_make_is_refused():
     class Named:
         x: float
 
-    for cls, what in ((Listed, "plain fields"), (Checked, "__post_init__"), (Named, "plain")):
+    @dataclasses.dataclass(frozen=True, slots=True)
+    class Slotted:
+        x: float
+
+    for cls, what in ((Listed, "plain fields"), (Checked, "__post_init__"), (Named, "plain"),
+                      (Slotted, "slots")):  # fmt: skip
         with pytest.raises(TypeError, match=what):
             direct_init(cls)

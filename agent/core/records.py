@@ -8,7 +8,7 @@ by name, with its default) from the fields themselves, so the two cannot drift a
 class stays what the dataclass made it otherwise: frozen, compared and hashed by its fields,
 `dataclasses.replace` and pickling as before. Type checkers see the dataclass's own signature.
 Only plain fields: one with a `default_factory`, keyword-only or left out of `__init__`, or a
-class with `__post_init__`, is refused (the generated `__init__` would have to do more).
+class with `__post_init__` or slots, is refused (the generated `__init__` would have to do more).
 
 Public API:
     direct_init(cls) -> cls      a decorator, above @dataclass(frozen=True)
@@ -26,6 +26,8 @@ def direct_init(cls: type[_T]) -> type[_T]:
     fields = dataclasses.fields(cls)  # type: ignore[arg-type]
     if hasattr(cls, "__post_init__"):
         raise TypeError(f"{cls.__name__}: direct_init cannot call __post_init__")
+    if "__slots__" in vars(cls):
+        raise TypeError(f"{cls.__name__}: direct_init stores into an instance dict, not slots")
     params, env = [], {}
     for f in fields:
         if not f.init or f.kw_only or f.default_factory is not dataclasses.MISSING:
