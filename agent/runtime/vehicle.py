@@ -69,12 +69,13 @@ _DENIED = frozenset({
 })  # fmt: skip
 
 
-def _floats(v: Any) -> Any:
-    """Three floats of a (3,) float array in one C call (`xyz` for anything else)."""
-    return v.tolist() if type(v) is np.ndarray and v.dtype == _F8 else xyz(v)
-
-
 _F8 = np.dtype(float)
+
+
+def _floats(v: Any) -> Any:
+    """Three floats of a (3,) float64 array in one C call, a list (`xyz` for anything else:
+    its tuple, each value made a float)."""
+    return v.tolist() if type(v) is np.ndarray and v.dtype == _F8 else xyz(v)
 
 
 class MavsdkVehicle:
