@@ -26,6 +26,15 @@ def drawing_imported() -> None:
     prepare()
 
 
+def _placeholders(out, names) -> list[Path]:
+    """What `draw_figures` returns, where what is tested is who draws which figures, not the
+    images: a small file per name, their paths."""
+    paths = [Path(out) / f"{n}.png" for n in names]
+    for path in paths:
+        path.write_bytes(b"placeholder")
+    return paths
+
+
 def _gone(pid: int) -> bool:
     """The process has exited (a zombie not yet reaped by its new parent counts as gone)."""
     try:
@@ -39,12 +48,10 @@ def _gone(pid: int) -> bool:
 def test_a_helper_that_fails_is_the_commands_message(tmp_path, monkeypatch):
     import agent.figures
 
-    draw = agent.figures.draw_figures
-
     def helper_breaks(mission, logs, out, names=agent.figures.FIGURES):
         if set(names) == set(HELPER_FIGURES):
             raise KeyError("gamma_dot_d")
-        return draw(mission, logs, out, names)
+        return _placeholders(out, names)  # the worker's part drew (what it drew is not the point)
 
     monkeypatch.setattr(agent.figures, "draw_figures", helper_breaks)
     with pytest.raises(ConfigError, match="could not draw the figures: KeyError: 'gamma_dot_d'"):
@@ -55,12 +62,10 @@ def test_a_helper_that_fails_is_the_commands_message(tmp_path, monkeypatch):
 def test_a_helper_that_dies_is_named_with_its_exit_code(tmp_path, monkeypatch):
     import agent.figures
 
-    draw = agent.figures.draw_figures
-
     def helper_dies(mission, logs, out, names=agent.figures.FIGURES):
         if set(names) == set(HELPER_FIGURES):
             os._exit(5)
-        return draw(mission, logs, out, names)
+        return _placeholders(out, names)
 
     monkeypatch.setattr(agent.figures, "draw_figures", helper_dies)
     with pytest.raises(ConfigError, match=r"figure helper exited \(code 5\)"):
@@ -155,6 +160,7 @@ def test_without_a_process_to_fork_the_worker_draws_all_five(
         tmp_path, monkeypatch):  # fmt: skip
     """A machine out of processes (fork fails with EAGAIN) still gets its figures: the
     worker draws all five."""
+    import agent.figures
     import agent.figureworker
 
     real_fork = os.fork
@@ -166,6 +172,8 @@ def test_without_a_process_to_fork_the_worker_draws_all_five(
 
     parent = os.getpid()
     monkeypatch.setattr(agent.figureworker.os, "fork", no_fork)
+    monkeypatch.setattr(agent.figures, "draw_figures",
+                        lambda mission, logs, out, names=NAMES: _placeholders(out, names))
     summary = simulate(load_mission(FIVE), tmp_path / "figures")
     assert summary["figures"] == [f"{n}.png" for n in NAMES]
     assert all((tmp_path / "figures" / f"{n}.png").is_file() for n in NAMES)
