@@ -190,12 +190,33 @@ class Rig:
 
 
 def gone(pid: int) -> bool:
-    """True if no process with this PID runs any more (or it is a zombie of someone else)."""
+    """True if no process with this PID runs any more (or it is a zombie of someone else).
+    The state is the field after the command name's closing parenthesis (a name may hold
+    spaces)."""
     try:
         with open(f"/proc/{pid}/stat") as f:
-            return f.read().split()[2] == "Z"
+            return f.read().rsplit(")", 1)[1].split()[0] == "Z"
     except FileNotFoundError:
         return True
+
+
+def simulate_apart(
+    mission: Path, out: Path, *extra: str
+) -> tuple[subprocess.CompletedProcess, bool]:
+    """`cpf simulate MISSION --out OUT *extra` through `agent.cli.main` in a Python process of
+    its own: the finished process, and whether that process (not its figure worker) had
+    imported matplotlib by its end. Its exit code is the run's."""
+    import sys
+
+    code = (
+        "import sys\nfrom agent.cli import main\n"
+        f"rc = main(['simulate', {str(mission)!r}, '--out', {str(out)!r}, *{list(extra)!r}])\n"
+        "print('matplotlib' in sys.modules)\nsys.exit(rc)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120, cwd=Path(__file__).parents[1])  # fmt: skip
+    lines = done.stdout.strip().splitlines()
+    return done, bool(lines) and lines[-1] == "True"
 
 
 def children(pid: int) -> dict[int, str]:

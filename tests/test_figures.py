@@ -6,12 +6,11 @@ matplotlib."""
 import json
 import multiprocessing
 import struct
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from agent_util import simulate_apart
 
 from agent.commands.simulate import simulate
 from agent.figures import decimated
@@ -73,15 +72,9 @@ def test_simulate_returns_with_its_five_figures_drawn_and_no_worker_left(tmp_pat
 def test_no_figures_imports_no_matplotlib_and_says_how_to_draw_them_later(tmp_path):
     """`cpf simulate --no-figures` costs no matplotlib (with figures, the command does not
     import it either: its worker does, `test_figureworker`)."""
-    code = (
-        "import sys\nfrom agent.cli import main\n"
-        f"rc = main(['simulate', {str(FIVE)!r}, '--out', {str(tmp_path)!r}, '--no-figures'])\n"
-        "print(rc, 'matplotlib' in sys.modules)\n"
-    )
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=120, cwd=ROOT)  # fmt: skip
+    done, imported = simulate_apart(FIVE, tmp_path, "--no-figures")
     assert done.returncode == 0, done.stderr
-    assert done.stdout.strip().splitlines()[-1] == "0 False"
+    assert not imported
     assert not (tmp_path / "trajectories.png").exists()
     assert "cpf report" in done.stdout  # says how to draw them later
 

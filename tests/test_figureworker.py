@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import pytest
+from agent_util import gone, simulate_apart
 
 from agent.commands.simulate import simulate
 from agent.figureworker import HELPER_FIGURES, _cores
@@ -33,15 +34,6 @@ def _placeholders(out, names) -> list[Path]:
     for path in paths:
         path.write_bytes(b"placeholder")
     return paths
-
-
-def _gone(pid: int) -> bool:
-    """The process has exited (a zombie not yet reaped by its new parent counts as gone)."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] == "Z"
-    except FileNotFoundError:
-        return True
 
 
 @pytest.mark.usefixtures("drawing_imported")
@@ -99,9 +91,9 @@ def test_a_run_that_fails_while_both_draw_leaves_neither_behind(tmp_path, monkey
     pids = [int(p.read_text()) for p in tmp_path.glob("*.pid")]
     assert len(pids) == 2 and os.getpid() not in pids
     deadline = time.monotonic() + 10
-    while not all(_gone(p) for p in pids) and time.monotonic() < deadline:
+    while not all(gone(p) for p in pids) and time.monotonic() < deadline:
         time.sleep(0.02)
-    assert all(_gone(p) for p in pids)
+    assert all(gone(p) for p in pids)
     assert not list(tmp_path.glob("*.done"))  # both were ended, neither drew to its end
 
 
@@ -116,15 +108,9 @@ def test_the_command_draws_on_two_cores_with_the_lean_import_what_one_plain_proc
     import sys
 
     two = tmp_path / "two"
-    command = (
-        "import sys\nfrom agent.cli import main\n"
-        f"rc = main(['simulate', {str(FIVE)!r}, '--out', {str(two)!r}])\n"
-        "print(rc, 'matplotlib' in sys.modules)\n"
-    )
-    done = subprocess.run([sys.executable, "-c", command], capture_output=True, text=True,
-                          timeout=120, cwd=ROOT)  # fmt: skip
+    done, imported = simulate_apart(FIVE, two)
     assert done.returncode == 0, done.stderr
-    assert done.stdout.strip().splitlines()[-1] == "0 False"  # the worker's alone
+    assert not imported  # the worker's alone
     assert "cpf report" not in done.stdout  # nothing left to draw later
     drawn = json.loads((two / "summary.json").read_text())["figures"]
     assert drawn == [f"{n}.png" for n in NAMES] and set(HELPER_FIGURES) < set(NAMES)
@@ -209,6 +195,6 @@ def test_a_command_killed_outright_leaves_no_figure_worker(tmp_path):
     assert done.returncode == 9, done.stderr
     worker = int(done.stdout.split()[0])
     deadline = time.monotonic() + 30  # it may be importing matplotlib first
-    while not _gone(worker) and time.monotonic() < deadline:
+    while not gone(worker) and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert _gone(worker)
+    assert gone(worker)
