@@ -30,6 +30,7 @@ import numpy as np
 
 from agent.core.coordination import Tick
 from protocol.errors import ConfigError
+from protocol.frames import xyz
 
 BASE_COLUMNS = (
     "t_s",
@@ -59,11 +60,6 @@ BASE_COLUMNS = (
 
 
 FLAGS = ("sent", "arrived")  # written as integers, the rest as floats
-
-
-def _floats(v) -> Sequence[float]:
-    """A (3,) array's values in one C call (iterating it makes a numpy scalar per value)."""
-    return v.tolist() if isinstance(v, np.ndarray) else v
 
 
 def log_path(out_dir: str | Path, vehicle_id: int) -> Path:
@@ -109,8 +105,8 @@ class FlightLogWriter:
         agent's per-tick path: no dictionary to build); a missing one is NaN."""
         sp = tick.setpoint
         row = [tick.t_s, tick.gamma, tick.gamma_dot, tick.gamma_ddot, tick.gamma_dot_d,
-               tick.e_pf_m, *_floats(pos_enu_m), *_floats(sp.pos_enu_m),
-               *_floats(sp.vel_enu_m_s), *_floats(sp.acc_enu_m_s2), tick.alpha, tick.h,
+               tick.e_pf_m, *xyz(pos_enu_m), *xyz(sp.pos_enu_m),
+               *xyz(sp.vel_enu_m_s), *xyz(sp.acc_enu_m_s2), tick.alpha, tick.h,
                tick.self_error, 1 if sent else 0, 1 if tick.arrived else 0]  # fmt: skip
         estimates = tick.neighbours
         if [n.vehicle_id for n in estimates] == self._neighbour_list:  # the core's order

@@ -130,9 +130,16 @@ def geodetic_to_px4_local(point: Geodetic, origin: Geodetic) -> np.ndarray:
 
 
 def xyz(v: Sequence[float] | np.ndarray) -> tuple[float, float, float]:
-    """Three plain floats of a (3,) array (`tolist`: one C call) or of any three numbers."""
+    """Three plain floats of a (3,) array (`tolist`: one C call, whose float64 values are
+    floats already) or of any three numbers. Called several times a tick by the agent."""
+    if type(v) is np.ndarray and v.dtype == _F8:
+        x, y, z = v.tolist()
+        return x, y, z
     x, y, z = v.tolist() if isinstance(v, np.ndarray) else v
     return float(x), float(y), float(z)
+
+
+_F8 = np.dtype(np.float64)
 
 
 @dataclass(frozen=True)

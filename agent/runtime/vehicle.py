@@ -69,15 +69,6 @@ _DENIED = frozenset({
 })  # fmt: skip
 
 
-_F8 = np.dtype(float)
-
-
-def _floats(v: Any) -> Any:
-    """Three floats of a (3,) float64 array in one C call, a list (`xyz` for anything else:
-    its tuple, each value made a float)."""
-    return v.tolist() if type(v) is np.ndarray and v.dtype == _F8 else xyz(v)
-
-
 class MavsdkVehicle:
     """`VehicleLink` over MAVSDK 4.1 (ctypes), one vehicle per process."""
 
@@ -307,7 +298,7 @@ class MavsdkVehicle:
                 if self._set_setpoint is None:
                     raise LinkLost("not connected")
                 (pn, pe, pd), (vn, ve, vd), (an, ae, ad) = (
-                    _floats(pos_ned_m), _floats(vel_ned_m_s), _floats(acc_ned_m_s2))  # fmt: skip
+                    xyz(pos_ned_m), xyz(vel_ned_m_s), xyz(acc_ned_m_s2))  # fmt: skip
                 self._set_setpoint(pn, pe, pd, vn, ve, vd, an, ae, ad, float(yaw_deg))
                 self.setpoints_sent += 1
             except Exception as exc:  # counted; the agent watches the link
