@@ -33,7 +33,7 @@ from agent.core.coordination import CoordinatorParams
 from agent.core.fleetcore import FleetParams, FleetTick, Received
 from agent.core.fleetlanes import ahead_times
 from agent.core.maneuvers import segment_arrays, staging_point
-from agent.flightlog import BASE_COLUMNS, FlightLog, log_path
+from agent.flightlog import BASE_COLUMNS, FLAGS, FlightLog, log_path
 from agent.runtime.config import FlightTuning
 from agent.runtime.coordinate import EXTRA_COLUMNS
 from agent.runtime.guidance import arrival_brake, vehicle_run_up
@@ -302,14 +302,14 @@ def fleet_logs(mission: Mission, params: FleetParams, mats: np.ndarray,
 
 def write_flight_logs(out_dir: Path, logs: dict[int, FlightLog]) -> None:
     """flight-<id>.csv of every log, as FlightLogWriter writes them row by row (each float's
-    shortest repr, sent and arrived as integers). Built column by column: a column that comes
+    shortest repr, FLAGS as integers). Built column by column: a column that comes
     again (the time, the pace and every counter column several vehicles share) is written
     again from its strings, kept only until its last use (a fleet's text is never all held at
     once), and one of few distinct values (bit for bit) reprs each once."""
     uses: Counter = Counter()  # how often each column's (kind, hash of its bytes) comes
     for log in logs.values():
         for c, a in log.columns.items():
-            uses[_column_key(a, c in ("sent", "arrived"))[0]] += 1
+            uses[_column_key(a, c in FLAGS)[0]] += 1
     memo: dict = {}
     for vid, log in logs.items():
         cols = tuple(log.columns)
@@ -318,10 +318,10 @@ def write_flight_logs(out_dir: Path, logs: dict[int, FlightLog]) -> None:
         if cols and arrays[0].size:
             if np.result_type(*arrays) != np.float64:  # not the logs' floats: row by row
                 table = np.column_stack(arrays).tolist()
-                fmt = ",".join("%d" if c in ("sent", "arrived") else "%r" for c in cols)
+                fmt = ",".join("%d" if c in FLAGS else "%r" for c in cols)
                 text += "\n".join(fmt % tuple(r) for r in table) + "\n"
             else:
-                strs = [_column_text(a, c in ("sent", "arrived"), uses, memo)
+                strs = [_column_text(a, c in FLAGS, uses, memo)
                         for c, a in zip(cols, arrays, strict=True)]  # fmt: skip
                 text += "\n".join(map(",".join, zip(*strs, strict=True))) + "\n"
         log_path(out_dir, vid).write_text(text, encoding="utf-8")
