@@ -17,16 +17,13 @@ from agent.inprocess.loop import VirtualTimeLoop
 from agent.report import write_report
 from protocol.lifecycle import Phase
 from protocol.mission import load_mission
+from sim.config import Fault
 
 KILL_AFTER_S = 2.0  # into the coordinated flight (t_f = 10 s)
 RESTART_AFTER_S = 1.5  # after the kill: Hold from +1 s (COM_OF_LOSS_T), Land at +6 s
-# START as soon as the run-ups allow (agent.fleet.start_lead_warning: none for the trio, 1.9 s
-# for the paper mission), not the operator's default 3 s: the faults come after the start.
+# START as soon as the run-ups allow (agent.fleet.start_lead_warning: none for the trio), not
+# the operator's default 3 s: the faults come after the start.
 TRIO_START = Options(start_in_s=1.0)
-PAPER_START = Options(start_in_s=2.0)
-
-
-PAPER = Path(__file__).resolve().parents[1] / "configs" / "missions" / "paper.toml"
 
 
 def trio_heard_by_three(tmp_path: Path) -> Path:
@@ -44,7 +41,10 @@ def trio_heard_by_three(tmp_path: Path) -> Path:
     return path
 
 
-def fly_kill_restart(tmp_path, path: Path, vid: int, configure=None):
+def fly_kill_restart(tmp_path, path: Path, vid: int, configure=None, push=None):
+    """Kill agent `vid` KILL_AFTER_S into the coordinated flight and restart it RESTART_AFTER_S
+    later; `push`: (force_ned_n, duration_s) on its vehicle from half a second after the kill,
+    while the failsafe holds it."""
     mission = load_mission(path)
     seen: dict[str, object] = {}
 
@@ -54,7 +54,13 @@ def fly_kill_restart(tmp_path, path: Path, vid: int, configure=None):
         await asyncio.sleep(KILL_AFTER_S)
         seen["t_kill"] = fleet.agents[1].mission_clock.t_s(fleet.loop.time())
         fleet.kill(vid)
-        await asyncio.sleep(RESTART_AFTER_S)
+        if push is not None:
+            await asyncio.sleep(0.5)
+            force, duration_s = push
+            fleet.world.inject(Fault("push", vid, 0.0, duration_s=duration_s, force_ned_n=force))
+            await asyncio.sleep(RESTART_AFTER_S - 0.5)
+        else:
+            await asyncio.sleep(RESTART_AFTER_S)
         seen["mode_at_restart"] = fleet.world.endpoint(vid).vehicle.mode
         fleet.restart(vid, configure)
         while fleet.agents[vid].phase not in (Phase.COORDINATING, Phase.DONE):  # noqa: ASYNC110
@@ -64,8 +70,7 @@ def fly_kill_restart(tmp_path, path: Path, vid: int, configure=None):
 
     loop = VirtualTimeLoop()
     with asyncio.Runner(loop_factory=lambda: loop) as runner:
-        fleet = InProcessFleet(mission, path, tmp_path, loop,
-                               PAPER_START if path == PAPER else TRIO_START)
+        fleet = InProcessFleet(mission, path, tmp_path, loop, TRIO_START)
         result = runner.run(fleet.run(fault(fleet)))
     return mission, fleet, result, seen
 
@@ -162,16 +167,20 @@ def test_a_restart_in_the_air_after_the_mission_is_over_refuses_to_rejoin_and_la
 
 
 def test_a_restart_too_far_from_its_path_refuses_to_rejoin_and_lands(tmp_path):
-    """The paper mission (vehicle 5 brakes off its curved path in the failsafe's Hold). The
-    restarted agent's file says max_e_pf_m = 3 m: its vehicle, 1.8 m from its path,
+    """Vehicle 2 of the trio is pushed sideways (20 N east for 1 s) while the failsafe holds
+    it. The restarted agent's file says max_e_pf_m = 3 m: its vehicle, 3.1 m from its path,
     is beyond the rejoin bound (half of it); it holds and lands, the others fly on."""
     tight = lambda c: dataclasses.replace(  # noqa: E731
         c, safety=dataclasses.replace(c.safety, max_e_pf_m=3.0))
-    mission, fleet, result, _ = fly_kill_restart(tmp_path, PAPER, 5, tight)
-    (refused,) = events(tmp_path, 5, "rejoin")
+    _, fleet, result, _ = fly_kill_restart(tmp_path, TRIO, 2, tight,
+                                           push=((0.0, 20.0, 0.0), 1.0))  # fmt: skip
+    (refused,) = events(tmp_path, 2, "rejoin")
+    assert refused["mode"] == "HOLD" and refused["landed"] == "in_air"
     assert refused["distance_m"] > 1.5 and "more than 1.5 m" in refused["refused"]
-    assert aborts(tmp_path, 5)[-1]["kind"] == "rejoin" and result.exit_codes[5] == 1
-    assert all(result.exit_codes[v] == 0 for v in (1, 2, 3, 4))
+    second = phases(tmp_path, 2)[phases(tmp_path, 2).index("CONNECT", 1):]
+    assert second == ["CONNECT", "HEALTH", "REJOIN", "ABORT", "LAND", "DONE"]
+    assert aborts(tmp_path, 2)[-1]["kind"] == "rejoin" and result.exit_codes[2] == 1
+    assert all(result.exit_codes[v] == 0 for v in (1, 3))
     assert all(on_ground_in_the_simulator(fleet, 0.0).values())
 
 
