@@ -1,7 +1,8 @@
 """The agent's lifecycle paths, with the real `Agent`s, the bundled simulator's vehicles and the
 memory bus in one process on virtual time (`tests/inprocess_util.py`):
 
-- the happy path: both vehicles of tests/missions/pair.toml with auto-start, through every phase;
+- the happy path: both vehicles of tests/missions/pair.toml with auto-start (the lowest id
+  starts the mission), through every phase;
 - START never received: one vehicle hovering READY, misfiled messages, a START too far ahead,
   one pending and a conflicting one, then SIGTERM (`Agent.request_stop`, what `cpf agent`'s
   signal handler calls) while it hovers;
@@ -70,8 +71,15 @@ def test_lifecycle_happy_path(tmp_path):
     # pos_* is the measured sample; loop_pos_* carried it forward by its age (at most 0.1 s,
     # at well under 10 m/s).
     assert np.any(carried_m > 0) and np.all(carried_m < 0.1 * 10.0)
-    started = [e for e in events(tmp_path, 2, "transition") if e["to"] == "COORDINATING"]
-    assert started[0]["start_from"] == 1  # auto-start: the lowest id sent START
+    # Auto-start: the lowest id starts the mission once everyone is READY, once, and both
+    # start from its START (its epoch), and each agent reports itself on the ground.
+    (auto,) = events(tmp_path, 1, "auto_start")
+    assert not events(tmp_path, 2, "auto_start")
+    for vid in (1, 2):
+        (coordinating,) = [e for e in events(tmp_path, vid, "transition")
+                           if e["to"] == "COORDINATING"]  # fmt: skip
+        assert coordinating["start_from"] == 1 and coordinating["epoch_s"] == auto["epoch_s"]
+        assert finished(tmp_path, vid)["on_ground"]
 
 
 async def _until_logged(fleet: InProcessFleet, vid: int, event: str, count: int = 1) -> None:

@@ -125,18 +125,6 @@ def test_the_link_lost_while_landing_leaves_the_vehicle_to_its_failsafe(tmp_path
     assert result.exit_codes[1] == 0
 
 
-def test_with_auto_start_the_lowest_id_starts_the_mission_once_everyone_is_ready(tmp_path):
-    fleet, result = fly(tmp_path, Options(auto_start=True, operator=False))
-    assert result.exit_codes == {1: 0, 2: 0}
-    (auto,) = events(tmp_path, 1, "auto_start")
-    assert not events(tmp_path, 2, "auto_start")
-    for vid in (1, 2):
-        (coordinating,) = [e for e in events(tmp_path, vid, "transition")
-                           if e["to"] == "COORDINATING"]  # fmt: skip
-        assert coordinating["start_from"] == 1 and coordinating["epoch_s"] == auto["epoch_s"]
-        assert finished(tmp_path, vid)["on_ground"]
-
-
 def test_a_vehicle_pushed_down_in_flight_aborts_below_min_altitude(tmp_path):
     async def push_down(fleet: InProcessFleet) -> None:
         await phase_reached(fleet, 2, Phase.COORDINATING)
