@@ -35,6 +35,8 @@ def test_a_killed_agent_is_lost_by_its_token_within_a_second_and_its_estimate_dr
         assert -0.01 <= lost["t_s"] - t_kill <= 1.0  # (event times to 0.01 s)
         assert lost["action"] == "continue" and "still have a directed spanning tree" in lost["why"]
         assert not aborts(tmp_path, vid) and result.exit_codes[vid] == 0
+        # the policy's continue (tests/test_policy.py): the rest flies on and arrives
+        assert events(tmp_path, vid, "braking")  # arrived, braked, landed as planned
     assert result.exit_codes[3] is None  # killed: no exit code
     assert all(on_ground_in_the_simulator(fleet).values())
 

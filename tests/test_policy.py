@@ -90,11 +90,5 @@ def test_on_vehicle_lost_land_all_lands_everyone_even_with_a_spanning_tree_left(
     assert all(on_ground_in_the_simulator(fleet).values())
 
 
-def test_with_a_spanning_tree_left_the_rest_flies_on_and_arrives(tmp_path):
-    fleet, result, t_kill = fly_with_fault(tmp_path, lambda f: f.kill(2))
-    for vid in (1, 3):
-        (lost,) = events(tmp_path, vid, "vehicle_lost")
-        assert lost["peer"] == 2 and lost["action"] == "continue"
-        assert not aborts(tmp_path, vid) and result.exit_codes[vid] == 0
-        assert events(tmp_path, vid, "braking")  # arrived, braked, landed as planned
-    assert all(on_ground_in_the_simulator(fleet).values())
+# With a spanning tree left (a leaf of the star lost, the default policy) the rest flies on and
+# arrives: test_liveness's test_a_killed_agent_is_lost_by_its_token_within_a_second_... flight.
