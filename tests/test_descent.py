@@ -74,7 +74,7 @@ def _watch_descent(samples: dict[int, list[tuple[str, float, float]]]):
 def test_the_descent_keeps_within_the_autopilots_descent_limit_and_the_vehicle_lands(
     tmp_path, max_down_m_s, accel_m_s2
 ):
-    samples: dict[int, list[tuple[str, float, float]]] = {1: [], 2: []}
+    samples: dict[int, list[tuple[str, float, float]]] = {2: []}
 
     def lower_limit(fleet: InProcessFleet) -> None:
         for vid in fleet.ids:
@@ -84,9 +84,11 @@ def test_the_descent_keeps_within_the_autopilots_descent_limit_and_the_vehicle_l
         flight = dataclasses.replace(c.flight, leg_accel_m_s2=accel_m_s2)
         return dataclasses.replace(c, flight=flight)
 
-    options = soon(configure=tuned)
+    # Vehicle 2 of the pair alone (staged 2 m behind its path: a climb and a leg to its
+    # staging point, then the descent): the descent is each agent's own, whoever else flies.
+    options = soon(configure=tuned, vehicles=(2,))
     fleet, result = fly(tmp_path, options, _watch_descent(samples), prepare=lower_limit)
-    assert result.exit_codes == {1: 0, 2: 0}
+    assert result.exit_codes == {2: 0}
     for vid in fleet.ids:
         assert transitions(tmp_path, vid)[-3:] == ["ARRIVED", "LAND", "DONE"]
         assert on_the_ground(fleet, vid)  # the simulator's own state: landed and disarmed
