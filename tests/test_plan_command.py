@@ -1,7 +1,5 @@
 """`cpf plan`: from a planning spec to a mission file, refusing unsafe or bad input."""
 
-import subprocess
-import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -48,21 +46,15 @@ initial_offset_enu_m = [0.0, 3.0, 0.0]
 """
 
 
-def cpf(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "agent.cli", *args], capture_output=True, text=True, timeout=120
-    )
-
-
 def write(tmp_path: Path, text: str) -> Path:
     path = tmp_path / "spec.toml"
     path.write_text(text)
     return path
 
 
-def test_plan_writes_a_mission_whose_trajectories_keep_apart(tmp_path):
+def test_plan_writes_a_mission_whose_trajectories_keep_apart(tmp_path, cpf_here):
     out = tmp_path / "swap.toml"
-    proc = cpf("plan", str(write(tmp_path, SPEC.format(sep=6.0))), "--out", str(out))
+    proc = cpf_here("plan", str(write(tmp_path, SPEC.format(sep=6.0))), "--out", str(out))
     assert proc.returncode == 0, proc.stderr
     assert "closest approach" in proc.stdout
     mission = load_mission(out)
