@@ -85,10 +85,12 @@ def _reached(out: Path, vid: int, phase: str) -> bool:
 
 @pytest.mark.e2e
 def test_interrupted_fleet_lands_and_stops_everything(tmp_path):
-    pair = Path(__file__).parent / "missions" / "pair.toml"
+    # One vehicle (vehicle 1 of the pair alone): holding and landing on the interrupt is each
+    # agent's own; a fleet of several stopped at once: tests/test_fleet_run.py.
+    solo = Path(__file__).parent / "missions" / "solo.toml"
     out = tmp_path / "fleet"
     proc = subprocess.Popen(
-        [*CPF, "fleet", str(pair), "--sim", "--out", str(out), "--plain-tcp"],  # the opt-out
+        [*CPF, "fleet", str(solo), "--sim", "--out", str(out), "--plain-tcp"],  # the opt-out
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -100,9 +102,9 @@ def test_interrupted_fleet_lands_and_stops_everything(tmp_path):
                 pids = [int(p) for p in line.split("pids", 1)[1].strip(" )\n").split(", ")]
                 assert "router tcp/127.0.0.1:" in line  # --plain-tcp: no TLS
                 break
-        assert len(pids) == 2
+        assert len(pids) == 1
         deadline = time.monotonic() + 120
-        while not all(_reached(out, vid, "STAGING") for vid in (1, 2)):  # in the air
+        while not _reached(out, 1, "STAGING"):  # in the air
             assert time.monotonic() < deadline and proc.poll() is None
             time.sleep(0.2)
         proc.send_signal(signal.SIGINT)
@@ -115,7 +117,7 @@ def test_interrupted_fleet_lands_and_stops_everything(tmp_path):
         proc.stdout.close()
     assert "failed: interrupted before START" in rest
     assert all(gone(pid) for pid in pids)
-    for vid in (1, 2):
+    for vid in (1,):  # every vehicle of the solo mission
         events = [json.loads(x) for x in (out / f"events-{vid}.jsonl").read_text().splitlines()]
         transitions = [e["to"] for e in events if e["event"] == "transition"]
         assert transitions[-1] == "DONE"
