@@ -91,27 +91,30 @@ class Rig:
         for s in self.socks:
             s.close()
 
-    def _drain(self) -> None:
+    def _drain(self, decode: tuple[str, ...]) -> None:
+        """Read every datagram the links sent; decode those of the links in `decode` into
+        `seen` (the others' are read and dropped: nothing looks at them)."""
         for name, client in self.clients.items():
             while True:
                 try:
                     data = client.recv(65535)
                 except BlockingIOError:
                     break
-                msgs = self.parsers[name].parse_buffer(data) or []
-                self.seen[name] += [m for m in msgs if m.get_type() != "BAD_DATA"]
+                if name in decode:
+                    msgs = self.parsers[name].parse_buffer(data) or []
+                    self.seen[name] += [m for m in msgs if m.get_type() != "BAD_DATA"]
 
-    def run(self, seconds: float) -> None:
+    def run(self, seconds: float, decode: tuple[str, ...] = ("offboard", "gcs")) -> None:
         for _ in range(int(round(seconds / DT_S))):
             self.ep.vehicle.tick(self.t_s, DT_S)
             self.t_s += DT_S
             self.ep.send_due(self.t_s)
-            self._drain()
+            self._drain(decode)
 
     def counts(self, name: str, seconds: float) -> Counter[str]:
         """Messages of each type received on link `name` during the last `seconds`."""
         self.seen[name].clear()
-        self.run(seconds)
+        self.run(seconds, decode=(name,))
         return Counter(m.get_type() for m in self.seen[name])
 
     def command(self, link: str, cmd: int, *params: float) -> int:
@@ -120,7 +123,7 @@ class Rig:
         self.seen[link].clear()
         addr = self.clients[link].getsockname()
         self.ep.receive(self.links[link], msg.pack(self.mav), addr, self.t_s)
-        self._drain()
+        self._drain(decode=(link,))
         acks = [m for m in self.seen[link] if m.get_type() == "COMMAND_ACK" and m.command == cmd]
         assert len(acks) == 1, f"one COMMAND_ACK for {cmd} expected, got {acks}"
         return int(acks[0].result)
@@ -129,7 +132,7 @@ class Rig:
 @pytest.fixture
 def rig():
     r = Rig()
-    r.run(1.0)  # everything due at t = 0 has gone
+    r.run(1.0, decode=())  # everything due at t = 0 has gone (each test counts afresh)
     yield r
     r.close()
 
