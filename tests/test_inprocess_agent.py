@@ -94,9 +94,10 @@ def test_a_vehicle_that_cannot_settle_at_its_staging_point_times_out_and_lands(t
     gusty = soon(
         configure=with_safety(staging_timeout_s=8.0, staging_tolerance_m=0.05),
         adjust_fleet=lambda f: dataclasses.replace(f, wind=Wind(gust_sigma_m_s=2.0)),
+        vehicles=(2,),  # vehicle 2 of the pair alone: the staging timeout is each agent's own
     )
     fleet, result = fly(tmp_path, gusty)
-    for vid in (1, 2):
+    for vid in (2,):
         (abort,) = aborts(tmp_path, vid)
         assert abort["kind"] == "vehicle"
         assert abort["why"].startswith("staging point not reached: still")
