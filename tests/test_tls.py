@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -87,12 +88,25 @@ def pki(tmp_path_factory):
     return root / "mission", root / "other", key
 
 
-@pytest.fixture
-def router(pki, tmp_path):
-    """`cpf router` with mutual TLS and the pair mission's access control."""
+@dataclass(frozen=True)
+class RouterLog:
+    """What the shared router wrote to stderr since a test began."""
+
+    path: Path
+    start: int
+
+    def read_text(self) -> str:
+        return self.path.read_bytes()[self.start :].decode(errors="replace")
+
+
+@pytest.fixture(scope="module")
+def shared_router(pki, tmp_path_factory):
+    """`cpf router` with mutual TLS and the pair mission's access control, one for the
+    module's tests (a router started and stopped per test cost more than what most of them
+    do); every session a test opens is closed before it ends."""
     ca, _, _ = pki
     endpoint = f"tls/127.0.0.1:{free_tcp_port()}"
-    err = tmp_path / "router.err"
+    err = tmp_path_factory.mktemp("router") / "router.err"
     with err.open("w") as err_file:
         proc = subprocess.Popen(
             [*CPF, "router", "--listen", endpoint, *tls_args(ca, "router"),
@@ -102,9 +116,18 @@ def router(pki, tmp_path):
     try:
         line = proc.stdout.readline()
         assert f"listening on {endpoint}" in line, err.read_text()
-        yield endpoint, err
+        yield endpoint, err, proc
     finally:
         stop_process(proc)
+
+
+@pytest.fixture
+def router(shared_router):
+    """The shared router's endpoint and its log from this test's start on (so a test sees
+    only the refusals its own clients caused)."""
+    endpoint, err, proc = shared_router
+    assert proc.poll() is None, f"the shared router exited: {err.read_text()[-2000:]}"
+    yield endpoint, RouterLog(err, err.stat().st_size)
 
 
 async def test_mission_start_over_mutual_tls_reaches_the_vehicles(pki, router):
