@@ -66,12 +66,9 @@ def test_a_fleet_run_gets_its_own_throw_away_certificates_unless_plain_tcp(tmp_p
     assert plain.certs is None and not (tmp_path / "plain" / "tls").exists()
 
 
-def test_without_openssl_the_fleet_refuses_unless_told_plain_tcp(tmp_path):
-    env = os.environ | {"PATH": str(tmp_path)}  # no openssl on this PATH
-    proc = subprocess.run(
-        [*CPF, "fleet", str(PAIR), "--sim", "--out", str(tmp_path / "out")],
-        capture_output=True, text=True, timeout=60, env=env,
-    )  # fmt: skip
+def test_without_openssl_the_fleet_refuses_unless_told_plain_tcp(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("PATH", str(tmp_path))  # no openssl on this PATH
+    proc = cpf_here(capsys, "fleet", str(PAIR), "--sim", "--out", str(tmp_path / "out"))
     assert proc.returncode == 2
     assert "openssl" in proc.stderr and "--plain-tcp" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
