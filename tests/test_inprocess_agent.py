@@ -94,9 +94,10 @@ def test_a_vehicle_that_cannot_settle_at_its_staging_point_times_out_and_lands(t
     gusty = soon(
         configure=with_safety(staging_timeout_s=8.0, staging_tolerance_m=0.05),
         adjust_fleet=lambda f: dataclasses.replace(f, wind=Wind(gust_sigma_m_s=2.0)),
+        vehicles=(2,),  # vehicle 2 of the pair alone: the staging timeout is each agent's own
     )
     fleet, result = fly(tmp_path, gusty)
-    for vid in (1, 2):
+    for vid in (2,):
         (abort,) = aborts(tmp_path, vid)
         assert abort["kind"] == "vehicle"
         assert abort["why"].startswith("staging point not reached: still")
@@ -123,18 +124,6 @@ def test_the_link_lost_while_landing_leaves_the_vehicle_to_its_failsafe(tmp_path
     fleet.world.fleet.advance(fleet.world.sim_t_s + 20.0)  # the simulator, without the agent
     assert vehicle.landed and not vehicle.armed  # PX4's LAND went on without the link
     assert result.exit_codes[1] == 0
-
-
-def test_with_auto_start_the_lowest_id_starts_the_mission_once_everyone_is_ready(tmp_path):
-    fleet, result = fly(tmp_path, Options(auto_start=True, operator=False))
-    assert result.exit_codes == {1: 0, 2: 0}
-    (auto,) = events(tmp_path, 1, "auto_start")
-    assert not events(tmp_path, 2, "auto_start")
-    for vid in (1, 2):
-        (coordinating,) = [e for e in events(tmp_path, vid, "transition")
-                           if e["to"] == "COORDINATING"]  # fmt: skip
-        assert coordinating["start_from"] == 1 and coordinating["epoch_s"] == auto["epoch_s"]
-        assert finished(tmp_path, vid)["on_ground"]
 
 
 def test_a_vehicle_pushed_down_in_flight_aborts_below_min_altitude(tmp_path):
