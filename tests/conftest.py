@@ -81,11 +81,11 @@ def five_mission_path() -> Path:
 
 
 @pytest.fixture
-def cpf_here(capsys):
+def cpf_here():
     """`cpf ARGS` run in this process (`agent_util.cpf_here`): its exit code and output."""
     from agent_util import cpf_here as run_here
 
-    return lambda *args: run_here(capsys, *args)
+    return run_here
 
 
 # Under xdist (`--dist loadgroup`) each test is its own unit of work, handed to whichever
@@ -100,13 +100,13 @@ def cpf_here(capsys):
 # number of tests, whatever this order.)
 LONGEST_FIRST = (
     "tests/test_fleet_e2e.py::test_fleet_flies_the_paper_mission",  # 86 s
-    "tests/test_tls.py",  # its tests share one PKI: one unit, 45 s
     "tests/test_fleet_sitl.py::test_fleet_sitl_flies",  # 40 s
     "tests/test_fleet_run.py::test_one_agent_stopped_and_one_killed",  # 39 s
     "tests/test_fleet_faults.py::test_sigstop_an_agent_then_kill_9_the_router",  # 39 s
     "tests/test_sim_mavsdk.py::test_mavsdk_flies_every_ned_offboard_call_and_fails_safe",  # 38 s
     "tests/test_fleet_e2e.py::test_interrupted_fleet_lands_and_stops_everything",  # 26 s
     "tests/test_agent_e2e.py",  # one flight shared by its tests, 26 s
+    "tests/test_tls.py",  # its tests share one PKI and one router: one unit, 26 s
     "tests/test_fleet_run.py::test_simulator_killed_mid_flight",  # 22 s
     "tests/test_sim_mavsdk_examples.py::test_offboard_examples_start_from_the_ground",  # 17 s
     "tests/test_sim_mavsdk_examples.py::test_offboard_attitude_example",  # 15 s
@@ -120,7 +120,6 @@ LONGEST_FIRST = (
     "tests/test_inprocess.py::test_paper_mission_in_process",  # 10 s
     "tests/test_figures.py",  # its drawing tests share one matplotlib import: one unit, 10 s
     "tests/test_fuzz_files.py::test_cpf_check_on_mutated_missions",  # 10 s
-    "tests/test_rejoin.py::test_a_restart_too_far_from_its_path",  # 10 s
     "tests/test_headless_vector.py::test_a_batch_of_fleets_flies_each_exactly_as_alone",  # 9 s
     "tests/test_fleet_run.py::test_second_ctrl_c_stops_everything_without_a_traceback",  # 8 s
     "tests/test_inprocess.py::test_one_seed_gives_the_same_flight_twice",  # 7 s
