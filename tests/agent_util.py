@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
+import io
 import json
 import signal
 import socket
@@ -42,20 +44,20 @@ def stop_process(proc: subprocess.Popen, timeout_s: float = 10.0) -> None:
             pipe.close()
 
 
-def cpf_here(capsys, *args: str) -> subprocess.CompletedProcess:
+def cpf_here(*args: str) -> subprocess.CompletedProcess:
     """`cpf ARGS` run in this process (`agent.cli.main`, what the console script calls), with
-    its exit code and output as `subprocess.run` would give them: for the refusals that end
-    before anything starts, without a new interpreter importing the package each time. A
-    traceback here is an exception out of main, which fails the test."""
+    its exit code and output as `subprocess.run` would give them: for the commands that end
+    before anything starts or only make files, without a new interpreter importing the package
+    each time. A traceback here is an exception out of main, which fails the test."""
     from agent.cli import main
 
-    capsys.readouterr()
-    try:
-        code = main(list(args))
-    except SystemExit as exc:  # argparse's own usage errors
-        code = exc.code if isinstance(exc.code, int) else 2
-    out = capsys.readouterr()
-    return subprocess.CompletedProcess(args, code, out.out, out.err)
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main(list(args))
+        except SystemExit as exc:  # argparse's own usage errors
+            code = exc.code if isinstance(exc.code, int) else 2
+    return subprocess.CompletedProcess(args, code, out.getvalue(), err.getvalue())
 
 
 # --- a rig of real processes: Zenoh router, bundled simulator, agents ----------------------

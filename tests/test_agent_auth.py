@@ -33,13 +33,13 @@ def _agent_file(tmp_path: Path, url: str = "udpin://127.0.0.1:1", extra: str = "
     return path
 
 
-def _agent(capsys, *args: str) -> subprocess.CompletedProcess:
+def _agent(*args: str) -> subprocess.CompletedProcess:
     """`cpf agent ARGS`, refused before it connects: run in this process."""
-    return cpf_here(capsys, "agent", *args)
+    return cpf_here("agent", *args)
 
 
-def test_an_agent_without_a_key_refuses_to_start(tmp_path, capsys):
-    proc = _agent(capsys, "--config", str(_agent_file(tmp_path)))
+def test_an_agent_without_a_key_refuses_to_start(tmp_path):
+    proc = _agent("--config", str(_agent_file(tmp_path)))
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr
@@ -57,10 +57,8 @@ def test_an_agent_without_a_key_refuses_to_start(tmp_path, capsys):
         ("udpin://127.0.0.1:14540", "[zenoh]\nmulticast_scouting = true\n", "scouting"),
     ],
 )
-def test_insecure_is_refused_unless_everything_is_on_loopback(
-    tmp_path, url, zenoh, needle, capsys
-):
-    proc = _agent(capsys, "--config", str(_agent_file(tmp_path, url, zenoh)), "--insecure")
+def test_insecure_is_refused_unless_everything_is_on_loopback(tmp_path, url, zenoh, needle):
+    proc = _agent("--config", str(_agent_file(tmp_path, url, zenoh)), "--insecure")
     assert proc.returncode == 2
     assert needle in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
 
@@ -83,9 +81,9 @@ def test_every_shipped_agent_file_names_a_key(path):
         assert Path(load_agent_config(path).key_file) == DEMO_KEY.resolve()
 
 
-def test_agent_help_explains_insecure(capsys):
+def test_agent_help_explains_insecure():
     # the refusal's advice can be followed: `cpf agent --help` lists --insecure and its limit
-    proc = _agent(capsys, "--help")
+    proc = _agent("--help")
     assert "--insecure" in proc.stdout and "loopback" in proc.stdout
 
 

@@ -191,8 +191,8 @@ def test_a_client_without_a_router_is_refused_on_the_command_line_too(agent_dir)
     ]
 
 
-def test_missing_file_is_one_line_and_exit_code_2(tmp_path, capsys):
-    proc = cpf_here(capsys, "mission", "start", str(tmp_path / "none.toml"), "--connect",
+def test_missing_file_is_one_line_and_exit_code_2(tmp_path):
+    proc = cpf_here("mission", "start", str(tmp_path / "none.toml"), "--connect",
                     "tcp/127.0.0.1:1")  # fmt: skip
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0

@@ -184,12 +184,12 @@ def test_operator_abort_mid_flight_holds_and_lands(tmp_path):
     assert on_the_ground(fleet, 1)
 
 
-def test_agent_file_for_another_mission_vehicle_is_refused(tmp_path, capsys):
+def test_agent_file_for_another_mission_vehicle_is_refused(tmp_path):
     path = tmp_path / "agent.toml"
     path.write_text(
         f'[agent]\nvehicle_id = 7\nmission = "{PAIR}"\nmavsdk_url = "udpin://127.0.0.1:1"\n'
     )
-    proc = cpf_here(capsys, "agent", "--config", str(path))
+    proc = cpf_here("agent", "--config", str(path))
     assert proc.returncode == 2
     assert "agent.vehicle_id: mission 'pair' has no vehicle 7 (it has 1, 2)" in proc.stderr
 

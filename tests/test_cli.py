@@ -28,23 +28,23 @@ def test_unknown_command_is_one_line_and_exit_2():
     assert "Traceback" not in proc.stderr
 
 
-def test_no_command_is_a_usage_error_on_stderr(capsys):
+def test_no_command_is_a_usage_error_on_stderr():
     # main() in this process (the unknown command above goes through a real interpreter)
-    proc = cpf_here(capsys)
+    proc = cpf_here()
     assert proc.returncode == 2
     assert proc.stdout == ""
     assert "usage: cpf COMMAND" in proc.stderr and "give a command" in proc.stderr
 
 
-def test_help_goes_to_stdout_with_exit_0(capsys):
+def test_help_goes_to_stdout_with_exit_0():
     for argv in (["--help"], ["-h"], ["check", "--help"]):
-        proc = cpf_here(capsys, *argv)
+        proc = cpf_here(*argv)
         assert proc.returncode == 0, argv
         assert "usage: cpf" in proc.stdout and proc.stderr == "", argv
 
 
-def test_a_bad_option_is_argparse_usage_on_stderr_with_exit_2(capsys):
-    proc = cpf_here(capsys, "check", "mission.toml", "--no-such-option")
+def test_a_bad_option_is_argparse_usage_on_stderr_with_exit_2():
+    proc = cpf_here("check", "mission.toml", "--no-such-option")
     assert proc.returncode == 2
     assert proc.stdout == ""
     assert "usage: cpf check" in proc.stderr

@@ -66,9 +66,9 @@ def test_a_fleet_run_gets_its_own_throw_away_certificates_unless_plain_tcp(tmp_p
     assert plain.certs is None and not (tmp_path / "plain" / "tls").exists()
 
 
-def test_without_openssl_the_fleet_refuses_unless_told_plain_tcp(tmp_path, capsys, monkeypatch):
+def test_without_openssl_the_fleet_refuses_unless_told_plain_tcp(tmp_path, monkeypatch):
     monkeypatch.setenv("PATH", str(tmp_path))  # no openssl on this PATH
-    proc = cpf_here(capsys, "fleet", str(PAIR), "--sim", "--out", str(tmp_path / "out"))
+    proc = cpf_here("fleet", str(PAIR), "--sim", "--out", str(tmp_path / "out"))
     assert proc.returncode == 2
     assert "openssl" in proc.stderr and "--plain-tcp" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
@@ -113,8 +113,8 @@ def test_progress_prints_on_phase_changes_and_periodically_only_while_coordinati
 
 
 @pytest.mark.parametrize("lead", ["-100", "0", "61", "nan"])
-def test_bad_start_lead_is_one_line(tmp_path, lead, capsys):
-    proc = cpf_here(capsys, "fleet", str(PAIR), "--sim", "--out", str(tmp_path),
+def test_bad_start_lead_is_one_line(tmp_path, lead):
+    proc = cpf_here("fleet", str(PAIR), "--sim", "--out", str(tmp_path),
                     f"--start-in-s={lead}")  # fmt: skip
     assert proc.returncode == 2
     assert "--start-in-s" in proc.stderr and "at most 60" in proc.stderr

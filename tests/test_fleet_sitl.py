@@ -57,7 +57,7 @@ def test_home_is_on_the_ground_under_the_staging_point():
 
 
 @pytest.mark.integration
-def test_every_world_uses_the_same_homes(tmp_path, capsys):
+def test_every_world_uses_the_same_homes(tmp_path):
     paper = load_mission(PAPER)
     homes = layout(paper)
     # the shipped fleet file
@@ -77,7 +77,7 @@ def test_every_world_uses_the_same_homes(tmp_path, capsys):
         assert sim.homes.keys() == homes.keys()
         assert all(_close(homes[v], sim.homes[v]) for v in homes)
     # cpf fleet --print-homes: what a PX4 SITL user gives each instance
-    proc = cpf_here(capsys, "fleet", str(PAPER), "--print-homes")
+    proc = cpf_here("fleet", str(PAPER), "--print-homes")
     assert proc.returncode == 0, proc.stderr
     for vid, home in homes.items():
         line = next(x for x in proc.stdout.splitlines() if x.startswith(f"vehicle {vid}:"))
@@ -129,15 +129,15 @@ def test_a_silent_autopilot_is_named_after_the_home_timeout(tmp_path):
         (["--mavlink-host", "0.0.0.0", "--no-auth"], "only allowed with autopilots on loopback"),
     ],
 )
-def test_bad_sitl_options_are_one_line(tmp_path, args, needle, capsys):
-    proc = cpf_here(capsys, "fleet", str(PAIR), "--sitl", "--out", str(tmp_path / "fleet"), *args)
+def test_bad_sitl_options_are_one_line(tmp_path, args, needle):
+    proc = cpf_here("fleet", str(PAIR), "--sitl", "--out", str(tmp_path / "fleet"), *args)
     assert proc.returncode == 2
     assert needle in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "fleet").exists()  # refused before anything was made
 
 
-def test_fleet_needs_a_world(tmp_path, capsys):
-    proc = cpf_here(capsys, "fleet", str(PAIR), "--out", str(tmp_path))
+def test_fleet_needs_a_world(tmp_path):
+    proc = cpf_here("fleet", str(PAIR), "--out", str(tmp_path))
     assert proc.returncode == 2 and "--sim" in proc.stderr and "--sitl" in proc.stderr
 
 
@@ -252,16 +252,16 @@ async def test_the_home_check_drops_garbage_and_reads_a_home_over_real_udp():
     await task
 
 
-def test_stacked_staging_points_are_warned_about(tmp_path, capsys):
+def test_stacked_staging_points_are_warned_about(tmp_path):
     # vehicle 2 staged 2.2 m from vehicle 1 (horizontally): their homes would nearly touch
     text = PAIR.read_text().replace("[12.0, ", "[1.0, ")
     path = tmp_path / "stacked.toml"
     path.write_text(text)
-    check = cpf_here(capsys, "check", str(path))
+    check = cpf_here("check", str(path))
     assert check.returncode == 0
     assert "warning: homes: vehicles 1 and 2 would stand 2.2 m apart" in check.stdout
-    assert "warning: homes:" not in cpf_here(capsys, "fleet", str(PAIR), "--print-homes").stdout
-    warned = cpf_here(capsys, "fleet", str(path), "--print-homes").stdout
+    assert "warning: homes:" not in cpf_here("fleet", str(PAIR), "--print-homes").stdout
+    warned = cpf_here("fleet", str(path), "--print-homes").stdout
     assert "warning: homes: vehicles 1 and 2" in warned
 
 

@@ -79,7 +79,7 @@ def test_the_agents_event_log_is_its_json_log_and_echoes_through_logging(tmp_pat
     ]  # fmt: skip
 
 
-def test_log_level_option_of_the_long_running_commands(capsys):
+def test_log_level_option_of_the_long_running_commands():
     for name in ("fleet", "agent", "router", "mission"):
-        proc = cpf_here(capsys, name, "--help")
+        proc = cpf_here(name, "--help")
         assert proc.returncode == 0 and "--log-level" in proc.stdout, name

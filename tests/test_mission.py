@@ -222,13 +222,13 @@ def test_not_toml_is_one_line(tmp_path):
 
 
 @pytest.mark.parametrize("command", ["check", "simulate"])
-def test_cpf_exits_2_without_traceback_on_a_bad_mission(tmp_path, command, capsys):
+def test_cpf_exits_2_without_traceback_on_a_bad_mission(tmp_path, command):
     path = tmp_path / "bad.toml"
     path.write_text(replace_line(five_text(), "k_pf =", "kpf ="))
     args = [command, str(path)]
     if command == "simulate":
         args += ["--out", str(tmp_path / "out")]
-    proc = cpf_here(capsys, *args)
+    proc = cpf_here(*args)
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr
     assert proc.stderr.strip().splitlines() == [

@@ -124,7 +124,7 @@ def test_mission_land_lands_a_vehicle_over_mavlink_and_follows_it_down(tmp_path)
          "--land-timeout-s -1: must be in (0, 3600]"),
     ],
 )
-def test_mission_land_bad_input_is_one_line(argv, error, capsys):
-    proc = cpf_here(capsys, "mission", "land", PAIR, *argv)
+def test_mission_land_bad_input_is_one_line(argv, error):
+    proc = cpf_here("mission", "land", PAIR, *argv)
     assert proc.returncode == 2 and proc.stdout == ""
     assert len(proc.stderr.strip().splitlines()) == 1 and error in proc.stderr

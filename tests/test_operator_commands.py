@@ -110,7 +110,7 @@ async def test_mission_start_and_abort_reach_a_subscriber_through_the_router(rou
     assert "stopped" in proc.stdout.read()
 
 
-def test_router_without_endpoints_says_what_to_give(capsys):
-    proc = cpf_here(capsys, "router")
+def test_router_without_endpoints_says_what_to_give():
+    proc = cpf_here("router")
     assert proc.returncode == 2
     assert "needs --listen ENDPOINT or --config FILE" in proc.stderr

@@ -42,8 +42,8 @@ def test_router_on_port_zero_prints_the_port_it_got_and_accepts_a_client_there()
         (["--tls-root-ca", "ca.pem", "--tls-private-key", "k.pem"], "needs --tls-certificate"),
     ],
 )
-def test_half_a_tls_setup_is_one_line(given, says, capsys):
-    proc = cpf_here(capsys, "router", "--listen", "tls/127.0.0.1:0", *given)
+def test_half_a_tls_setup_is_one_line(given, says):
+    proc = cpf_here("router", "--listen", "tls/127.0.0.1:0", *given)
     assert proc.returncode == 2
     assert says in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1

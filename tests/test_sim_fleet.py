@@ -119,9 +119,9 @@ def test_a_fleet_file_reports_every_problem_one_line_each(tmp_path):
     ]), lines
 
 
-def test_bad_fleet_file_is_one_line_and_exit_2(tmp_path, capsys):
+def test_bad_fleet_file_is_one_line_and_exit_2(tmp_path):
     path = write(tmp_path, "[[vehicles]]\ncolour = 'red'\n")
-    proc = cpf_here(capsys, "sim", "--fleet", str(path))
+    proc = cpf_here("sim", "--fleet", str(path))
     assert proc.returncode == 2
     assert proc.stderr.count("\n") == 1 and "vehicles[0].colour" in proc.stderr
     assert "Traceback" not in proc.stderr
@@ -158,8 +158,8 @@ def test_sim_options_make_the_fleet_they_say():
     assert (cfg.seed, cfg.physics_rate_hz) == (9, 500.0)
 
 
-def test_bad_sim_option_exits_2_without_traceback(capsys):
-    proc = cpf_here(capsys, "sim", "--control-port", "70000")
+def test_bad_sim_option_exits_2_without_traceback():
+    proc = cpf_here("sim", "--control-port", "70000")
     assert proc.returncode == 2, proc.stderr
     assert proc.stderr.count("\n") == 1 and "--control-port 70000" in proc.stderr
     assert "Traceback" not in proc.stderr

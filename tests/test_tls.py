@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-from agent_util import stop_process, wait_for
+from agent_util import cpf_here, stop_process, wait_for
 
 from agent.netutil import free_tcp_port, free_udp_block
 from agent.runtime.bus import ZenohBus, ZenohSettings, open_session
@@ -37,25 +37,6 @@ def cpf(*args: str, timeout_s: float = 60) -> subprocess.CompletedProcess:
     return subprocess.run([*CPF, *args], capture_output=True, text=True, timeout=timeout_s)
 
 
-def cpf_made(*args: str) -> subprocess.CompletedProcess:
-    """`cpf certs ...` or `cpf keygen ...` run in this process (`agent.cli.main`, what the
-    console script calls): files made, no session opened, so no interpreter of their own to
-    start (its openssl children are still processes). Its exit code and output as `cpf` gives
-    them; test_certs_init_takes_a_relative_dir_... runs the command as a process."""
-    import contextlib
-    import io
-
-    from agent.cli import main
-
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            code = main(list(args))
-        except SystemExit as exc:  # argparse's own usage errors
-            code = exc.code if isinstance(exc.code, int) else 2
-    return subprocess.CompletedProcess(args, code, out.getvalue(), err.getvalue())
-
-
 def tls_args(d: Path, name: str) -> list[str]:
     return ["--tls-root-ca", str(d / "ca.pem"), "--tls-certificate", str(d / f"{name}.pem"),
             "--tls-private-key", str(d / f"{name}-key.pem")]  # fmt: skip
@@ -73,7 +54,7 @@ def pki(tmp_path_factory):
     """The mission's certificates and, in another directory, those of a stranger's CA."""
     root = tmp_path_factory.mktemp("pki")
     for name, extra in (("mission", ["--vehicles", "1-3"]), ("other", ["--vehicles", "1"])):
-        proc = cpf_made("certs", "init", str(root / name), *extra)
+        proc = cpf_here("certs", "init", str(root / name), *extra)
         assert proc.returncode == 0, proc.stderr
     # An operator certificate of the mission's CA that expired: `-days -1` ends it before now.
     d = root / "mission"
@@ -83,7 +64,7 @@ def pki(tmp_path_factory):
     run("x509", "-req", "-in", "x.csr", "-CA", "ca.pem", "-CAkey", "ca-key.pem", "-set_serial",
         "7", "-days", "-1", "-extfile", "x.ext", "-out", "expired.pem")  # fmt: skip
     key = root / "mission.key"
-    assert cpf_made("keygen", str(key)).returncode == 0
+    assert cpf_here("keygen", str(key)).returncode == 0
     assert os.stat(key).st_mode & 0o777 == 0o600
     return root / "mission", root / "other", key
 
@@ -233,7 +214,7 @@ def test_an_expired_certificate_is_refused_here_and_by_the_router(pki, router):
 def test_a_router_certificate_without_the_address_as_san_is_refused_by_name(pki, tmp_path):
     _, _, key = pki
     d = tmp_path / "pki"
-    assert cpf_made("certs", "init", str(d), "--router-host", "192.0.2.7").returncode == 0
+    assert cpf_here("certs", "init", str(d), "--router-host", "192.0.2.7").returncode == 0
     endpoint = f"tls/127.0.0.1:{free_tcp_port()}"
     argv = [*CPF, "router", "--listen", endpoint, *tls_args(d, "router")]
     router = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
@@ -443,7 +424,7 @@ def start_router():
 
 def peer_certificates(d: Path, *hosts: str) -> Path:
     extra = [arg for host in hosts for arg in ("--vehicle-host", host)]
-    assert cpf_made("certs", "init", str(d), "--vehicles", "1-2", *extra).returncode == 0
+    assert cpf_here("certs", "init", str(d), "--vehicles", "1-2", *extra).returncode == 0
     return d
 
 
@@ -548,7 +529,7 @@ async def test_an_agents_own_access_control_drops_what_a_peer_may_not_publish(tm
     from agent.runtime.tls import with_mission_acl
 
     d = tmp_path / "pki"
-    made = cpf_made("certs", "init", str(d), "--vehicles", "1-3",
+    made = cpf_here("certs", "init", str(d), "--vehicles", "1-3",
                     "--vehicle-host", "127.0.0.1{id}")  # fmt: skip
     assert made.returncode == 0
     _, mid = mission_id_of_file(PAIR)
