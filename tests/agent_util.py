@@ -10,6 +10,7 @@ import json
 import signal
 import socket
 import subprocess
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -52,11 +53,16 @@ def cpf_here(*args: str) -> subprocess.CompletedProcess:
     from agent.cli import main
 
     out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            code = main(list(args))
-        except SystemExit as exc:  # argparse's own usage errors
-            code = exc.code if isinstance(exc.code, int) else 2
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = main(list(args))
+            except SystemExit as exc:  # argparse's own usage errors
+                code = exc.code if isinstance(exc.code, int) else 2
+    except BaseException:  # what it printed goes with the failure pytest reports
+        sys.stdout.write(out.getvalue())
+        sys.stderr.write(err.getvalue())
+        raise
     return subprocess.CompletedProcess(args, code, out.getvalue(), err.getvalue())
 
 

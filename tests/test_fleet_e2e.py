@@ -86,7 +86,8 @@ def _reached(out: Path, vid: int, phase: str) -> bool:
 @pytest.mark.e2e
 def test_interrupted_fleet_lands_and_stops_everything(tmp_path):
     # One vehicle (vehicle 1 of the pair alone): holding and landing on the interrupt is each
-    # agent's own; a fleet of several stopped at once: tests/test_fleet_run.py.
+    # agent's own; the pair interrupted, both agents stopped and waited for:
+    # tests/test_fleet_run.py::test_second_ctrl_c_stops_everything_without_a_traceback.
     solo = Path(__file__).parent / "missions" / "solo.toml"
     out = tmp_path / "fleet"
     proc = subprocess.Popen(
@@ -117,8 +118,8 @@ def test_interrupted_fleet_lands_and_stops_everything(tmp_path):
         proc.stdout.close()
     assert "failed: interrupted before START" in rest
     assert all(gone(pid) for pid in pids)
-    for vid in (1,):  # every vehicle of the solo mission
-        events = [json.loads(x) for x in (out / f"events-{vid}.jsonl").read_text().splitlines()]
-        transitions = [e["to"] for e in events if e["event"] == "transition"]
-        assert transitions[-1] == "DONE"
-        assert transitions[-3:] == ["ABORT", "LAND", "DONE"]  # SIGTERM from the fleet: hold, land
+    # vehicle 1, the solo mission's one
+    events = [json.loads(x) for x in (out / "events-1.jsonl").read_text().splitlines()]
+    transitions = [e["to"] for e in events if e["event"] == "transition"]
+    assert transitions[-1] == "DONE"
+    assert transitions[-3:] == ["ABORT", "LAND", "DONE"]  # SIGTERM from the fleet: hold, land

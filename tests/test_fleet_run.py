@@ -25,7 +25,6 @@ from protocol.mission import load_mission
 
 PAIR = Path(__file__).parent / "missions" / "pair.toml"
 TRIO = Path(__file__).parent / "missions" / "trio.toml"
-SOLO = Path(__file__).parent / "missions" / "solo.toml"  # vehicle 1 of the pair alone
 
 
 def _args(**kw) -> argparse.Namespace:
@@ -233,20 +232,18 @@ def test_one_agent_stopped_and_one_killed_mid_flight_each_vehicle_lands_and_the_
 
 @pytest.mark.e2e
 def test_second_ctrl_c_stops_everything_without_a_traceback(tmp_path):
-    # One vehicle: what a second Ctrl-C does is the fleet's, whatever the number of agents
-    # (several stopped at once: test_one_agent_stopped_and_one_killed_...).
     out = tmp_path / "fleet"
-    proc, pids = _start_fleet(out, mission=SOLO)
+    proc, pids = _start_fleet(out)
     try:
-        assert len(pids) == 1
+        assert len(pids) == 2
         deadline = time.monotonic() + 150
         # Armed and taking off (tests/test_fleet_e2e.py interrupts a fleet staging in the air
-        # and follows it down): the first Ctrl-C, then a second while the agent aborts.
-        while "TAKEOFF" not in _transitions(out, 1):
+        # and follows it down): the first Ctrl-C, then a second while the agents abort.
+        while not all("TAKEOFF" in _transitions(out, v) for v in (1, 2)):
             assert time.monotonic() < deadline and proc.poll() is None
             time.sleep(0.1)
         proc.send_signal(signal.SIGINT)
-        time.sleep(1.0)  # the agent is now holding and landing
+        time.sleep(1.0)  # the agents are now holding and landing
         proc.send_signal(signal.SIGINT)
         rest = proc.stdout.read()
         assert proc.wait(60) == 1
@@ -260,14 +257,13 @@ def test_second_ctrl_c_stops_everything_without_a_traceback(tmp_path):
 
 @pytest.mark.e2e
 def test_simulator_killed_mid_flight_no_vehicle_is_claimed_landed(tmp_path):
-    """kill -9 `cpf sim` mid-flight: every agent (here the one of a one-vehicle mission) loses
-    its flight-controller link, nothing can be seen landing any more, and the fleet says so:
-    exit 1, no traceback, one line per vehicle that never claims it landed, a summary.json
-    naming the simulator, every process gone."""
+    """kill -9 `cpf sim` mid-flight: every agent loses its flight-controller link, nothing can
+    be seen landing any more, and the fleet says so: exit 1, no traceback, one line per vehicle
+    that never claims it landed, a summary.json naming the simulator, every process gone."""
     out = tmp_path / "fleet"
-    proc, pids = _start_fleet(out, "--quiet", *QUICK, "--plain-tcp", mission=SOLO)
+    proc, pids = _start_fleet(out, "--quiet", *QUICK, "--plain-tcp")
     try:
-        assert len(pids) == 1
+        assert len(pids) == 2
         deadline = time.monotonic() + 150
         log = out / "flight-1.csv"  # one second into the mission
         while not (log.exists() and len(log.read_text().splitlines()) > 50):
@@ -282,7 +278,7 @@ def test_simulator_killed_mid_flight_no_vehicle_is_claimed_landed(tmp_path):
         _stop(proc)
     assert "Traceback" not in rest
     assert f"sim (pid {sim}) exited with -9" in rest
-    for vid in (1,):  # every vehicle of the solo mission
+    for vid in (1, 2):
         # The agent holds on the fleet's ABORT (or on its own link watchdog): nothing answers.
         events = read_events(out / f"events-{vid}.jsonl")
         (abort,) = [e for e in events if e["event"] == "transition" and e["to"] == "ABORT"]

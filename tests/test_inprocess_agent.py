@@ -97,13 +97,13 @@ def test_a_vehicle_that_cannot_settle_at_its_staging_point_times_out_and_lands(t
         vehicles=(2,),  # vehicle 2 of the pair alone: the staging timeout is each agent's own
     )
     fleet, result = fly(tmp_path, gusty)
-    for vid in (2,):
-        (abort,) = aborts(tmp_path, vid)
-        assert abort["kind"] == "vehicle"
-        assert abort["why"].startswith("staging point not reached: still")
-        phases = [e["to"] for e in events(tmp_path, vid, "transition")]
-        assert "READY" not in phases and phases[-2:] == ["LAND", "DONE"]
-        assert finished(tmp_path, vid)["on_ground"] and result.exit_codes[vid] == 1
+    vid = 2
+    (abort,) = aborts(tmp_path, vid)
+    assert abort["kind"] == "vehicle"
+    assert abort["why"].startswith("staging point not reached: still")
+    phases = [e["to"] for e in events(tmp_path, vid, "transition")]
+    assert "READY" not in phases and phases[-2:] == ["LAND", "DONE"]
+    assert finished(tmp_path, vid)["on_ground"] and result.exit_codes[vid] == 1
     assert not result.ready
 
 

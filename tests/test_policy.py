@@ -1,6 +1,7 @@
 """The fault policy of the mission file (`[faults]`): read and bounded like every table, printed
 by `cpf check`, decided by the graph code at run time, and followed by every agent in process
-(continue with a spanning tree, the fallback without one, land_all, abort_all)."""
+(the fallback without a spanning tree, land_all, abort_all; continue with one left is flown by
+tests/test_liveness.py)."""
 
 from __future__ import annotations
 

@@ -167,16 +167,17 @@ def test_a_restart_in_the_air_after_the_mission_is_over_refuses_to_rejoin_and_la
 
 
 def test_a_restart_too_far_from_its_path_refuses_to_rejoin_and_lands(tmp_path):
-    """Vehicle 2 of the trio is pushed sideways (20 N east for 1 s) while the failsafe holds
-    it. The restarted agent's file says max_e_pf_m = 3 m: its vehicle, 3.1 m from its path,
-    is beyond the rejoin bound (half of it); it holds and lands, the others fly on."""
+    """Vehicle 2 of the trio is pushed sideways (18 N east for 1 s) while the failsafe holds
+    it. The restarted agent's file says max_e_pf_m = 3 m: its vehicle, about 2.2 m from its
+    path, is within that limit but beyond the rejoin bound (half of it); it holds and lands,
+    the others fly on."""
     tight = lambda c: dataclasses.replace(  # noqa: E731
         c, safety=dataclasses.replace(c.safety, max_e_pf_m=3.0))
     _, fleet, result, _ = fly_kill_restart(tmp_path, TRIO, 2, tight,
-                                           push=((0.0, 20.0, 0.0), 1.0))  # fmt: skip
+                                           push=((0.0, 18.0, 0.0), 1.0))  # fmt: skip
     (refused,) = events(tmp_path, 2, "rejoin")
     assert refused["mode"] == "HOLD" and refused["landed"] == "in_air"
-    assert refused["distance_m"] > 1.5 and "more than 1.5 m" in refused["refused"]
+    assert 1.5 < refused["distance_m"] < 3.0 and "more than 1.5 m" in refused["refused"]
     second = phases(tmp_path, 2)[phases(tmp_path, 2).index("CONNECT", 1):]
     assert second == ["CONNECT", "HEALTH", "REJOIN", "ABORT", "LAND", "DONE"]
     assert aborts(tmp_path, 2)[-1]["kind"] == "rejoin" and result.exit_codes[2] == 1

@@ -109,6 +109,13 @@ def router(shared_router):
     endpoint, err, proc = shared_router
     assert proc.poll() is None, f"the shared router exited: {err.read_text()[-2000:]}"
     yield endpoint, RouterLog(err, err.stat().st_size)
+    # The router writes a refusal after the fact: its lines about this test's clients land
+    # here, not in the next test's window (quiet for 0.3 s, at most 3 s).
+    size, quiet_since, deadline = err.stat().st_size, time.monotonic(), time.monotonic() + 3
+    while time.monotonic() - quiet_since < 0.3 and time.monotonic() < deadline:
+        time.sleep(0.05)
+        if err.stat().st_size != size:
+            size, quiet_since = err.stat().st_size, time.monotonic()
 
 
 async def test_mission_start_over_mutual_tls_reaches_the_vehicles(pki, router):
@@ -317,6 +324,9 @@ async def test_mission_status_shows_phases_and_warns_of_a_vehicle_that_drops_out
     finally:
         for bus in buses.values():
             bus.close()
+        if proc.returncode is None:  # a failure above: no session left on the shared router
+            proc.kill()
+            await proc.wait()
     table = out.decode().splitlines()
     row = {line.split()[0]: line.split() for line in table[2:]}
     assert row["1"][1] == "COORDINATING" and row["1"][-1] == "yes"
