@@ -25,10 +25,11 @@ from pymavlink.dialects.v20 import common as mav
 from protocol.frames import Geodetic
 from sim import link_commands, link_mission, link_params
 from sim.link_commands import Commands
-from sim.link_frames import Unframer
+from sim.link_frames import Unframer, assemble
 from sim.link_mission import Mission
 from sim.link_params import Params, decode_param, encode_param
 from sim.link_streams import (
+    FRAMERS,
     GCS_DEFAULT_HZ,
     GCS_RATES_HZ,
     OFFBOARD_DEFAULT_HZ,
@@ -64,9 +65,10 @@ class Link:
     next_due: dict[str, float] = field(default_factory=dict)
     param_queue: deque[int] = field(default_factory=deque)  # indices of a requested list
     defaults_hz: dict[str, float] = field(default_factory=dict)  # interval 0; {}: rates_hz
-    # The streams with a rate, in rates_hz's order (None: list them again), and a time
-    # before which none of them is due: most ticks send nothing on a link (send_due).
-    streaming: list[tuple[str, float]] | None = field(default=None, init=False, repr=False)
+    # The streams with a rate, in rates_hz's order, with their period and header tail
+    # (None: list them again), and a time before which none of them is due: most ticks
+    # send nothing on a link (send_due).
+    streaming: list[tuple[str, float, bytes]] | None = field(default=None, init=False, repr=False)
     wake_s: float = field(default=-math.inf, init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -157,22 +159,43 @@ class Endpoint(Streams, Commands, Params, Mission):
                 link.wake_s = self._send_streams(link, t_s)
 
     def _send_streams(self, link: Link, t_s: float) -> float:
-        """The link's streams due at `t_s`, in rates_hz's order; gives when the next is due."""
+        """The link's streams due at `t_s`, in rates_hz's order; gives when the next is due.
+        Each is one datagram, as PX4 sends it; the sequence number and the counters are kept
+        in locals for the call (`_send_frame` does the same per message)."""
         streaming = link.streaming
         if streaming is None:
-            streaming = link.streaming = [(n, r) for n, r in link.rates_hz.items() if r > 0.0]
+            enc = link.encoder
+            streaming = link.streaming = [
+                (n, 1.0 / r, FRAMERS[n].tail(enc.srcSystem, enc.srcComponent))
+                for n, r in link.rates_hz.items() if r > 0.0
+            ]  # fmt: skip
         due, enc = link.next_due, link.encoder
+        lost = t_s < self.outage_until_s
+        seq = enc.seq
+        sent = 0
         wake = math.inf
-        for name, rate in streaming:
+        for name, period, tail in streaming:
             t_due = due[name]
             if t_s >= t_due:
-                t_due = due[name] = max(t_due + 1.0 / rate, t_s)
-                if t_s < self.outage_until_s:
-                    enc.seq = (enc.seq + 1) % 256
-                else:
-                    self._send_frame(link, self._stream_frame(name, enc))
+                t_due = t_due + period
+                if t_due < t_s:
+                    t_due = t_s
+                due[name] = t_due
+                if not lost:
+                    n, body, body_extra = self._stream_parts(name)
+                    try:
+                        link.sock.sendto(assemble(seq, tail, n, body, body_extra), link.remote)
+                        sent += 1
+                    except OSError:
+                        self.counters["tx"] += sent  # the counters' order as one by one
+                        sent = 0
+                        self.counters["tx_errors"] += 1
+                seq = (seq + 1) % 256
             if t_due < wake:
                 wake = t_due
+        enc.seq = seq
+        if sent:
+            self.counters["tx"] += sent
         return wake
 
     # --- input ------------------------------------------------------------------------

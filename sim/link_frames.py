@@ -19,7 +19,6 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mav
 
 _MAGIC_V2 = 0xFD
-_HEADER = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sys, comp, id lo/hi
 _CRC = struct.Struct("<H")
 
 _fast_crc = getattr(mav, "mcrf4xx", None)  # fastcrc, a pymavlink dependency, when installed
@@ -50,7 +49,6 @@ class Framer:
         self._wire_order = operator.itemgetter(*(i for i, _ in self._wire))  # fields → wire
         self._defaults: list[Any] = [[0] * n if n else 0 for _, n in
                                      sorted(self._wire)]  # fmt: skip
-        self._id_lo, self._id_hi = self.msg_id & 0xFFFF, self.msg_id >> 16
 
     def payload(self, values: Sequence[Any]) -> bytes:
         if len(values) < self._n_fields:
@@ -71,13 +69,32 @@ class Framer:
         return self.frame_payload(seq, sysid, compid, self.payload(values))
 
     def frame_payload(self, seq: int, sysid: int, compid: int, body: bytes) -> bytes:
-        """The frame around a `payload(values)` (one payload serves both links of a tick:
-        only the header's sequence number differs)."""
-        head = _HEADER.pack(_MAGIC_V2, len(body), 0, 0, seq, sysid, compid, self._id_lo,
-                            self._id_hi)  # fmt: skip
-        data = head[1:] + body + self._crc_extra
-        crc = _fast_crc(data, 0xFFFF) if _fast_crc is not None else _crc(data)  # an int
-        return head + body + _CRC.pack(crc)
+        """The frame around a `payload(values)`."""
+        return assemble(seq, self.tail(sysid, compid), len(body), body, body + self._crc_extra)
+
+    def tail(self, sysid: int, compid: int) -> bytes:
+        """The last five bytes of the header (system, component, message id): the same for
+        every message of this type a link sends."""
+        i = self.msg_id
+        return bytes((sysid, compid, i & 0xFF, (i >> 8) & 0xFF, i >> 16))
+
+    def parts(self, values: Sequence[Any]) -> tuple[int, bytes, bytes]:
+        """`payload(values)` as `assemble` takes it: its length, itself, and itself followed by
+        the CRC_EXTRA (one payload serves both links of a tick: only the header's sequence
+        number differs)."""
+        body = self.payload(values)
+        return len(body), body, body + self._crc_extra
+
+
+def assemble(seq: int, tail: bytes, n: int, body: bytes, body_extra: bytes) -> bytes:
+    """A MAVLink 2 frame: magic, length, flags, `seq`, `tail` (`Framer.tail`), the payload
+    `body` of `n` bytes, the CRC over all but the magic and then the CRC_EXTRA (`body_extra` is
+    `body` followed by it: `Framer.parts`)."""
+    head = bytes((n, 0, 0, seq)) + tail
+    crc = _fast_crc(head + body_extra, 0xFFFF) if _fast_crc is not None else _crc(
+        head + body_extra
+    )
+    return b"\xfd" + head + body + _CRC.pack(crc)
 
 
 def framer(name: str) -> Framer:

@@ -94,7 +94,8 @@ class Streams(LinkHost):
         """Look the value functions up once (called by the endpoint's constructor)."""
         self._values = {name: getattr(self, "_v_" + name.lower()) for name in STREAMS}
         self._geodetic_at: tuple[tuple[float, float, float], Geodetic] | None = None
-        self._stream_payloads: dict[str, bytes] = {}  # this tick's, by stream name
+        # this tick's payloads, by stream name (_stream_parts)
+        self._stream_payloads: dict[str, tuple[int, bytes, bytes]] = {}
 
     def _stream_values(self, name: str) -> tuple[Any, ...]:
         return self._values[name]()
@@ -103,15 +104,14 @@ class Streams(LinkHost):
         """Stream `name` as a pymavlink message (for REQUEST_MESSAGE)."""
         return getattr(enc, name.lower() + "_encode")(*self._stream_values(name))
 
-    def _stream_frame(self, name: str, enc: Any) -> bytes:
-        """Stream `name` as a MAVLink 2 frame with `enc`'s sequence number and ids. Its
-        payload is packed once per tick (`_stream_payloads`, emptied by `send_due`): both
-        links send most streams in the same tick, with the same values."""
-        f = FRAMERS[name]
-        body = self._stream_payloads.get(name)
-        if body is None:
-            body = self._stream_payloads[name] = f.payload(self._values[name]())
-        return f.frame_payload(enc.seq, enc.srcSystem, enc.srcComponent, body)
+    def _stream_parts(self, name: str) -> tuple[int, bytes, bytes]:
+        """Stream `name`'s payload as `sim.link_frames.assemble` takes it, packed once per
+        tick (`_stream_payloads`, emptied by `send_due`): both links send most streams in
+        the same tick, with the same values."""
+        parts = self._stream_payloads.get(name)
+        if parts is None:
+            parts = self._stream_payloads[name] = FRAMERS[name].parts(self._values[name]())
+        return parts
 
     def _boot_ms(self) -> int:
         return int(self._t_s * 1000) & 0xFFFFFFFF
