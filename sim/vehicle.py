@@ -31,43 +31,20 @@ from collections import deque
 
 from sim import auto, navigator
 from sim.airframe import airframe as _airframe
-from sim.model import CALM, Env, QuadParams, QuadState, Setpoint, initial_state, step
+from sim.model import CALM, Env, QuadParams, QuadState, Setpoint, initial_state, replaced, step
 from sim.navigator import TAKEOFF_DONE_FRACTION
 from sim.params import MODEL_PARAMS, default_params, is_int, quad_params
+
+# isort: off
 from sim.px4modes import (  # noqa: F401  (re-exported: sim.link and tests import them here)
-    FORCE_MAGIC,
-    FRAME_BODY_NED,
-    FRAME_BODY_OFFSET_NED,
-    FRAME_LOCAL_NED,
-    FRAME_LOCAL_OFFSET_NED,
-    LANDED_IN_AIR,
-    LANDED_LANDING,
-    LANDED_ON_GROUND,
-    LANDED_TAKEOFF,
-    LANDED_UNDEFINED,
-    M_HOLD,
-    M_LAND,
-    M_OFFBOARD,
-    M_RTL,
-    M_TAKEOFF,
-    MAV_RESULT_ACCEPTED,
-    MAV_RESULT_DENIED,
-    MAV_RESULT_FAILED,
-    MAV_RESULT_TEMPORARILY_REJECTED,
-    MAV_RESULT_UNSUPPORTED,
-    NEEDS_RC,
-    SEVERITY_CRITICAL,
-    SEVERITY_INFO,
-    SEVERITY_NOTICE,
-    SEVERITY_WARNING,
-    LandDetector,
-    Mode,
-    StatusText,
-    land_descent_speed,
-    local_target_setpoint,
-    rtl_return_alt_m,
-    takeoff_ramp_up_m_s,
-)
+    FORCE_MAGIC, FRAME_BODY_NED, FRAME_BODY_OFFSET_NED, FRAME_LOCAL_NED, FRAME_LOCAL_OFFSET_NED,
+    LANDED_IN_AIR, LANDED_LANDING, LANDED_ON_GROUND, LANDED_TAKEOFF, LANDED_UNDEFINED, M_HOLD,
+    M_LAND, M_OFFBOARD, M_RTL, M_TAKEOFF, MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED,
+    MAV_RESULT_FAILED, MAV_RESULT_TEMPORARILY_REJECTED, MAV_RESULT_UNSUPPORTED, NEEDS_RC,
+    SEVERITY_CRITICAL, SEVERITY_INFO, SEVERITY_NOTICE, SEVERITY_WARNING, LandDetector, Mode,
+    StatusText, land_descent_speed, local_target_setpoint, rtl_return_alt_m, takeoff_ramp_up_m_s
+)  # fmt: skip
+# isort: on
 
 
 class Vehicle:
@@ -85,6 +62,8 @@ class Vehicle:
         self.mode = Mode.HOLD
         self.env: Env = CALM
         self._env_motors: tuple[Env | None, Env] = (None, CALM)  # (env, motors_on flipped)
+        self._rest: QuadState | None = None  # a state the step gives again, with _rest_key's
+        self._rest_key: tuple[QuadParams, float, Env] | None = None  # params, dt, Env
         self.killed = False
         self.status: deque[StatusText] = deque(maxlen=32)
         self.land_detector = LandDetector()
@@ -326,8 +305,29 @@ class Vehicle:
             if held[0] is not env_now:
                 held = self._env_motors = (env_now, dataclasses.replace(env_now, motors_on=motors))
             env_now = held[1]
+        s = self.state
+        if s is self._rest and self._rest_key == (self.model_params, dt, env_now):
+            new = self._rest = replaced(s, t_s=s.t_s + dt)  # what step gives: s, a step later
+        else:
+            new = self._step(s, sp, dt, env_now)
+        self.state = new
+        detector = self.land_detector
+        was_landed = detector.landed
+        if not detector.unchanged_by(new, self.armed):
+            detector.update(t_s + dt, new, self.model_params, self.params, self.armed,
+                            sp.vel_ned_m_s[2])  # fmt: skip
+        if detector.landed != was_landed and self.armed:
+            if was_landed:
+                self._flew = True
+                self._say(SEVERITY_INFO, "Takeoff detected")
+            else:
+                self._landed_t, self._tko = t_s, "idle"
+                self._say(SEVERITY_INFO, "Landing detected")
+
+    def _step(self, s: QuadState, sp: Setpoint, dt: float, env_now: Env) -> QuadState:
+        """One physics step from `s`, noting a motors-off rest (`_rests`) for tick."""
         try:
-            new = step(self.model_params, self.state, sp, dt, env_now)
+            new = step(self.model_params, s, sp, dt, env_now)
             x, y, z = new.pos_ned_m
             vx, vy, vz = new.vel_ned_m_s
             qw, qx, qy, qz = new.q
@@ -345,19 +345,10 @@ class Vehicle:
                                 else 0.0, (x, y, 0.0) if math.isfinite(x + y) else (0, 0, 0))
             self.kill()
             self._say(SEVERITY_CRITICAL, "Vehicle failure: control diverged, motors off")
-        self.state = new
-        detector = self.land_detector
-        was_landed = detector.landed
-        if not detector.unchanged_by(new, self.armed):
-            detector.update(t_s + dt, new, self.model_params, self.params, self.armed,
-                            sp.vel_ned_m_s[2])  # fmt: skip
-        if detector.landed != was_landed and self.armed:
-            if was_landed:
-                self._flew = True
-                self._say(SEVERITY_INFO, "Takeoff detected")
-            else:
-                self._landed_t, self._tko = t_s, "idle"
-                self._say(SEVERITY_INFO, "Landing detected")
+            return new  # not the step's: no rest
+        self._rest = new if not env_now.motors_on and _rests(s, new) else None
+        self._rest_key = (self.model_params, dt, env_now)
+        return new
 
     def _mode_logic(self, t_s: float) -> None:
         p = self.params
@@ -398,3 +389,12 @@ class Vehicle:
         self._set_mode(mode, user=False)
         self.failsafe = True
         self._failsafe_t = t_s if action in (3, 4) else None
+
+
+def _rests(s: QuadState, new: QuadState) -> bool:
+    """`new`, one motors-off step from `s`, is `s` bit for bit but for the time: the step is a
+    function of the state but its time, the params, dt and the Env (not of the setpoint, with
+    the motors off), so it gives `new` again. repr tells -0.0 from 0.0; NaN is never equal."""
+    b = new.__dict__  # the rotors first: spinning down, the common case, is told at once
+    return new.rotor_rad_s == s.rotor_rad_s and all(k == "t_s" or x is b[k] or (
+        x == b[k] and repr(x) == repr(b[k])) for k, x in s.__dict__.items())  # fmt: skip

@@ -197,3 +197,40 @@ def test_rtl_from_above_home_descends_without_climbing_first():
         c.run(0.5)
         top = max(top, -v.state.pos_ned_m[2])
     assert top < 5.3 and v.state.on_ground and not v.armed
+
+
+def test_a_vehicle_at_rest_on_the_ground_is_the_same_without_the_steps_left_out(monkeypatch):
+    """Disarmed on the ground, tick leaves out the physics steps that would give the same
+    state again (issue 11: an idle simulator's cost); every state, bit for bit, is what the
+    steps give: before arming, after landing and disarming (rotors spinning down), in a
+    changing wind, after a parameter change."""
+    import sim.vehicle as vehicle_mod
+    from sim.model import Env
+
+    def fly(v: Vehicle) -> list[str]:
+        t, out = 0.0, []
+        plan = [(2.0, None), (12.0, "takeoff"), (14.0, "land"), (40.0, "wind"), (3.0, "param")]
+        for seconds, what in plan:
+            if what == "takeoff":
+                v.arm(t)
+                v.takeoff(t, 3.0)
+            elif what == "land":
+                v.land(t)
+            elif what == "param":
+                v.set_param("SIH_MASS", 1.2)
+            for k in range(int(round(seconds / DT))):
+                env = Env(wind_ned_m_s=(0.5 * (k // 25 % 3), 0.0, 0.1)) if what == "wind" else None
+                v.tick(t, DT, env)
+                t += DT
+                out.append(repr(v.state.__dict__))
+        assert not v.armed and v.landed
+        return out
+
+    skipped = []
+    real_replaced = vehicle_mod.replaced
+    monkeypatch.setattr(vehicle_mod, "replaced", lambda *a, **k: skipped.append(1) or
+                        real_replaced(*a, **k))  # fmt: skip
+    with_rest = fly(Vehicle())
+    assert len(skipped) > 2000  # the test does leave steps out
+    monkeypatch.setattr(vehicle_mod, "_rests", lambda s, new: False)
+    assert fly(Vehicle()) == with_rest
