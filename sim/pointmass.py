@@ -28,7 +28,7 @@ arrays are (3,) or (N, 3), and so are the setpoint's (`PointMass.vectorised` say
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
@@ -121,6 +121,9 @@ class PointMassState:
     vel_enu_m_s: np.ndarray
     acc_enu_m_s2: np.ndarray
     vel_int_m_s: np.ndarray  # integral of the velocity error, m
+    # [vel_enu_m_s, vel_int_m_s] as one (2, ...) array, whose rows those two are: set by
+    # step_arrays for its next step (None: built there from the two).
+    _stack: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
 
 
 class PointMass:
@@ -145,16 +148,18 @@ class PointMass:
 
     def _consts(self, shape: tuple, dt_s: float) -> tuple:
         """step's constants as arrays of the state's shape and 0-d arrays (numpy multiplies
-        those faster than broadcast rows and Python floats, to the same values), per shape and
-        period."""
+        those faster than broadcast rows and Python floats, to the same values), and its
+        scratch arrays (`_scratch`), per shape and period."""
         key = (shape, dt_s)
         if key == self._last[0]:  # the fleet's every step: one comparison, no hashing
             return self._last[1]
         if key not in self._tiled:
             h = dt_s / self.p.substeps
             rows = (self._k_pos, self._k_vel, self._k_int, self._vel_box, self._acc_box)
-            self._tiled[key] = tuple(np.broadcast_to(r, shape).copy() for r in rows) + tuple(
-                np.array(x) for x in (h, math.exp(-h / self.p.lag_s), self.p.drag_per_s))
+            tiled = tuple(np.broadcast_to(r, shape).copy() for r in rows)
+            zero_d = tuple(np.array(x) for x in (h, math.exp(-h / self.p.lag_s),
+                                                 self.p.drag_per_s))  # fmt: skip
+            self._tiled[key] = tiled[:2] + zero_d + _scratch(shape, *tiled[2:], *zero_d)
         self._last = (key, self._tiled[key])
         return self._last[1]
 
@@ -209,25 +214,59 @@ class PointMass:
 
     def step_arrays(self, state: PointMassState, sp_pos: np.ndarray, sp_vel: np.ndarray,
                     sp_acc: np.ndarray, dt_s: float) -> PointMassState:  # fmt: skip
-        """`step` given the setpoint's three arrays (the headless fleet's every tick)."""
-        pos, vel = state.pos_enu_m, state.vel_enu_m_s
-        acc, vi = state.acc_enu_m_s2, state.vel_int_m_s
-        k_pos, k_vel, k_int, vel_box, acc_box, h, keep, drag = self._consts(pos.shape, dt_s)
+        """`step` given the setpoint's three arrays (float64 or narrower; the headless fleet's
+        every tick). Velocity and velocity integral are one (2, ...) array (`_stack`), so
+        their products, their steps and both box tests are each one numpy call over stacked
+        arrays (`_scratch`): the same operations, element by element, in 19 ufunc calls and a
+        count a substep instead of 23 and two."""
+        pos, acc = state.pos_enu_m, state.acc_enu_m_s2
+        vel, vv = state.vel_enu_m_s, state._stack  # vv: [vel, vel_int]
+        if vv is None:
+            vv = np.stack([vel, state.vel_int_m_s])
+        (k_pos, k_vel, h, keep, _, m_state, boxes, w, w0, w1, mag, over, d, d0, d1, r,
+         r0, r1, x, x0) = self._consts(pos.shape, dt_s)  # fmt: skip
         for _ in range(self._substeps):
-            vel_sp = sp_vel + k_pos * (sp_pos - pos)
+            np.add(sp_vel, k_pos * (sp_pos - pos), w0)  # vel_sp = vel_ff + K_pos·(p_sp − p)
+            np.multiply(vv, m_state, d)  # [drag·vel, K_int·vel_int]
+            err = w0 - vel
+            np.multiply(err, h, r1)
+            np.add(sp_acc + k_vel * err, d1, w1)  # acc_raw = acc_sp + K_vel·err + K_int·vel_int
             # Inside the boxes (see __init__) nothing is limited (NaN is inside, as it is
-            # within the limits).
-            err = (self._limit_vel(vel_sp) if _count(np.abs(vel_sp) > vel_box) else vel_sp) - vel
-            acc_raw = sp_acc + k_vel * err + k_int * vi
-            acc_cmd, saturated = self._limit_acc(acc_raw) if _count(np.abs(acc_raw) > acc_box) \
-                else (acc_raw, None)  # fmt: skip
-            # anti-windup: integrate only when not saturated
-            vi = vi + err * h if saturated is None \
-                else np.where(saturated[..., None], vi, vi + err * h)  # fmt: skip
+            # within the limits): both asked at once.
+            saturated = None
+            if _count(np.greater(np.absolute(w, mag), boxes, over)):
+                if _count(over[0]):  # the velocity may be over its limit: limit, then again
+                    err = self._limit_vel(w0) - vel
+                    np.multiply(err, h, r1)
+                    acc_cmd = sp_acc + k_vel * err + d1
+                    if _count(np.absolute(acc_cmd) > boxes[1]):
+                        acc_cmd, saturated = self._limit_acc(acc_cmd)
+                else:
+                    acc_cmd, saturated = self._limit_acc(w1)
+            else:
+                acc_cmd = w1
             acc = acc_cmd + (acc - acc_cmd) * keep
-            vel = vel + (acc - drag * vel) * h
-            pos = pos + vel * h
-        s = _new(PointMassState)  # PointMassState(...) without four object.__setattr__ calls
+            np.multiply(acc - d0, h, r0)  # r: [(acc − drag·vel)·h, err·h]
+            new = vv + r  # [vel + (acc − drag·vel)·h, vel_int + err·h]
+            if saturated is not None:  # anti-windup: integrate only when not saturated
+                new[1] = np.where(saturated[..., None], vv[1], new[1])
+            vv, vel = new, new[0]
+            np.multiply(vv, h, x)
+            pos = pos + x0  # p + vel·h
+        s = _new(PointMassState)  # PointMassState(...) without five object.__setattr__ calls
         _set(s, "__dict__", {"pos_enu_m": pos, "vel_enu_m_s": vel, "acc_enu_m_s2": acc,
-                             "vel_int_m_s": vi})  # fmt: skip
+                             "vel_int_m_s": vv[1], "_stack": vv})  # fmt: skip
         return s
+
+
+def _scratch(shape: tuple, k_int, vel_box, acc_box, h, keep, drag) -> tuple:
+    """step_arrays' stacked constants ([drag, K_int], [vel box, acc box]) and scratch arrays
+    with their rows (views made once): w (vel_sp, acc_raw), mag and over (the box test), d
+    (the state's products), r (the state's steps), x (the new [vel, vel_int]·h). Scratch,
+    never returned: a state's arrays are new every step. (Stacked operands have one shape:
+    numpy broadcasts a row against (2, ...) at over twice the cost of a call.)"""
+    m_state = np.stack([np.broadcast_to(drag, shape), k_int])
+    boxes = np.stack([vel_box, acc_box])
+    w, mag, d, r, x = (np.zeros((2, *shape)) for _ in range(5))
+    over = np.zeros((2, *shape), bool)
+    return (m_state, boxes, w, w[0], w[1], mag, over, d, d[0], d[1], r, r[0], r[1], x, x[0])
