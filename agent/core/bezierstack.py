@@ -50,10 +50,15 @@ class BezierStack:
             self._powers = np.arange(len(bases[0][0]), dtype=float)[:, None]  # of τ and 1 − τ
             self._pick = np.concatenate([exp, rest + self._powers.size])  # rows of the powers
             self._consts = tuple(np.array(x) for x in (0.0, 1.0, self.t_f_s))  # fast 0-d
-            # [τ, 1 − τ] as (2, 1, N) in two operations: −0.0 + 1·τ is τ (−0.0 and NaN too),
-            # 1.0 + (−1)·τ is 1 − τ.
-            self._sides = (np.array([-0.0, 1.0]).reshape(2, 1, 1), np.array([1.0, -1.0])
-                           .reshape(2, 1, 1))  # fmt: skip
+            # `all`'s scratch (never returned): [τ, 1 − τ] (2, N) written in place, their powers
+            # (2, K, N) and the rows taken of them, τ^k then (1 − τ)^(d − k), each with its
+            # views made once (a view costs a third of an operation).
+            sides = np.zeros((2, self.n))
+            powers = np.zeros((2, self._powers.size, self.n))
+            taken = np.zeros((self._pick.size, self.n))
+            k = len(self._binom)
+            self._scratch = (sides[0], sides[1], sides.reshape(2, 1, self.n), powers,
+                             powers.reshape(-1, self.n), taken, taken[:k], taken[k:])  # fmt: skip
             self._last: tuple = (b"", None)  # the last call's γ bytes and its result
             self._blocks = np.zeros((self.n, exp.size, 3, 3))
             at = 0
@@ -87,12 +92,12 @@ class BezierStack:
         if key == self._last[0]:
             return self._last[1]
         zero, one, t_f = self._consts
-        tau = np.minimum(np.maximum(t_s / t_f, zero), one)
-        offset, sign = self._sides
-        powers = (offset + sign * tau) ** self._powers  # (2, K, N)
-        both = powers.reshape(-1, self.n).take(self._pick, 0)  # (2K, N): τ^k, (1 − τ)^(d − k)
-        k = len(self._binom)
-        out = einsum("kn,nkqd->qnd", self._binom * both[:k] * both[k:], self._blocks)
+        tau, rest, sides, powers, flat, taken, lo, hi = self._scratch
+        np.minimum(np.maximum(t_s / t_f, zero), one, out=tau)
+        np.subtract(one, tau, rest)
+        np.power(sides, self._powers, powers)  # (2, K, N)
+        flat.take(self._pick, 0, taken, "clip")  # (2K, N): τ^k, (1 − τ)^(d − k); no index clips
+        out = einsum("kn,nkqd->qnd", self._binom * lo * hi, self._blocks)
         out.flags.writeable = False  # returned again for the same γ: a caller may not edit it
         self._last = (key, (out[0], out[1], out[2]))
         return self._last[1]
