@@ -41,13 +41,9 @@ import numpy as np
 
 from agent.core.bezierstack import BezierStack, einsum
 from agent.core.bezierstack import count_nonzero as _count
-from agent.core.coordination import (
-    MAX_CLOCK_SKEW_S,
-    MAX_GAMMA_DOT,
-    threshold,
-    vehicle_trajectory,
-)
+from agent.core.coordination import threshold, vehicle_trajectory
 from agent.core.fleetlanes import Lanes, propagate_fixed, propagate_lanes
+from agent.core.fleetreceive import receive
 from agent.core.keepalive import DEFAULT_KEEPALIVE, KeepaliveSchedule, schedule_for
 from agent.core.pace import PaceSchedule
 from agent.core.pacelanes import propagate_many as propagate_many  # re-exported (Public API)
@@ -133,19 +129,22 @@ class FleetParams:
         lanes = b if per is None else np.concatenate([b, b[self.recv], b])  # receiver's b
         fixed = b if per is None else lanes[self.n :]
         zeros, no = np.zeros(self.recv.size + self.n), np.zeros(self.n, bool)
-        zeros.flags.writeable = no.flags.writeable = False  # shared by every tick
+        landed = (np.full(self.n, self.t_f_s), np.zeros(self.n), np.zeros((self.n, 3)))
+        for c in (zeros, no, *landed):
+            c.flags.writeable = False  # shared by every tick
         trig = self.trigger  # h(t) = c1 + c2·e^(−c3·t) is c1 + c2 at every t if c2 or c3 is 0
         h = threshold(trig, 0.0) if per is None and 0.0 in (trig.c2, trig.c3) else None
         return _Consts(b, k_pf, eta, lanes, np.array(self.t_f_s), zeros, no, fixed, -a, -b,
-                       -fixed, np.array(1.0), h, {})  # fmt: skip
+                       -fixed, np.array(1.0), h, {}, landed)  # fmt: skip
 
 
 # b, k_pf, eta: 0-d, or (N,) in a batch of fleets; b_lanes: b of each propagation lane (own,
 # held samples, own transmissions), b_fixed of the fixed lanes (the last two); t_f_s: 0-d;
 # zeros: (E + N,); no: (N,) False; neg_*: −a, −b, −b_fixed; one: 0-d; h: the threshold if
-# constant, else None; decay: agent.core.fleetlanes' memo of the own lanes' e^(−bτ) per τ.
+# constant, else None; decay: agent.core.fleetlanes' memo of the own lanes' e^(−bτ) per τ;
+# landed: (N,) t_f, (N,) and (N, 3) zeros, the γ, γ̇ (u, γ̈) and (vel, acc) once all arrived.
 _Consts = namedtuple("_Consts", "b k_pf eta b_lanes t_f_s zeros no b_fixed neg_a neg_b "
-                                "neg_b_fixed one h decay")
+                                "neg_b_fixed one h decay landed")  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -231,45 +230,6 @@ def fleet_start(params: FleetParams, t_s: float) -> FleetState:
     )  # fmt: skip
 
 
-def _receive(params: FleetParams, state: FleetState, rx: Received | None, t_s: float):
-    held = [state.held_t_s, state.held_seq, state.held_gamma, state.held_gamma_dot]
-    stale, bad = state.ignored_stale, state.ignored_malformed
-    if rx is None or len(rx) == 0:  # states are never changed in place: share the arrays
-        return held, stale, bad
-    held = [a.copy() for a in held]
-    t, g, gd = rx.t_s, rx.gamma, rx.gamma_dot
-    # Believable (each range is False for NaN and ±inf, so finite too).
-    ok = (t <= t_s + MAX_CLOCK_SKEW_S) & (t >= -MAX_CLOCK_SKEW_S) & (g >= -params.t_f_s) \
-        & (g <= 2.0 * params.t_f_s) & (np.abs(gd) <= MAX_GAMMA_DOT)  # fmt: skip
-    edges = rx.edge.tolist()
-    if False not in ok.tolist() and len(set(edges)) == len(edges):  # the usual delivery
-        e, seq = rx.edge, rx.seq
-        newer = (t > held[0][e]) | ((t == held[0][e]) & (held[1][e] < 0))
-        if False in newer.tolist():
-            stale = stale + np.bincount(params.recv[e[~newer]], minlength=params.n)
-            e, t, seq, g, gd = e[newer], t[newer], seq[newer], g[newer], gd[newer]
-        for a, src in zip(held, (t, seq, g, gd), strict=True):
-            a[e] = src
-        return held, stale, bad
-    stale = stale.copy()
-    bad = bad + np.bincount(params.recv[rx.edge[~ok]], minlength=params.n)
-    rest = np.flatnonzero(ok)
-    while rest.size:  # one sample per edge per round, in delivery order
-        edges = rx.edge[rest].tolist()
-        if len(set(edges)) == len(edges):
-            now, rest = rest, rest[:0]
-        else:
-            _, first = np.unique(rx.edge[rest], return_index=True)
-            now, rest = rest[first], np.delete(rest, first)
-        e = rx.edge[now]
-        newer = (t[now] > held[0][e]) | ((t[now] == held[0][e]) & (held[1][e] < 0))
-        stale += np.bincount(params.recv[e[~newer]], minlength=params.n)
-        e, now = e[newer], now[newer]
-        for a, src in zip(held, (t, rx.seq, g, gd), strict=True):
-            a[e] = src[now]
-    return held, stale, bad
-
-
 _tuple = tuple.__new__
 
 
@@ -305,14 +265,21 @@ def fleet_step(
     if received is None:  # the common tick
         held, stale, bad = list(state[9:13]), state.ignored_stale, state.ignored_malformed
     else:
-        held, stale, bad = _receive(params, state, received, t_s)
-    # One propagation for all: own (γ, γ̇) under the held u, each held sample and each own last
-    # transmission (the self-estimator), each from its own time to t_s.
+        held, stale, bad = receive(params, state, received, t_s)
+    # Every vehicle arrived (for good): γ = t_f, γ̇ = u = γ̈ = 0 and zero velocity and
+    # acceleration setpoints, the values the arrived branches below would give, made once.
     n, e = params.n, params.recv.size
+    landed = _count(state.arrived) == n
+    # One propagation for all: own (γ, γ̇) under the held u (unless landed), each held sample
+    # and each own last transmission (the self-estimator), each from its own time to t_s.
     g, gd, x, v, lanes, at_t_f = propagate_lanes(
-        params, state, state.lanes if held[0] is state.held_t_s else None, held, t_s)
-    reached = g >= t_f
-    if _any(state.arrived) or _any(reached) or (_any(x >= t_f) if at_t_f is None else at_t_f):
+        params, state, state.lanes if held[0] is state.held_t_s else None, held, t_s,
+        not landed)  # fmt: skip
+    reached = consts.no if landed else g >= t_f  # (not asked when landed)
+    if landed:
+        arrived, some, (gamma, gamma_dot, zero3) = state.arrived, True, consts.landed
+        x, v = _clamped(params, x, v)
+    elif _any(state.arrived) or _any(reached) or (_any(x >= t_f) if at_t_f is None else at_t_f):
         arrived = state.arrived | reached
         some = _any(arrived)
         gamma = np.where(arrived, t_f, g) if some else g
@@ -342,21 +309,24 @@ def fleet_step(
                 loss_seen, misses = loss_seen.copy(), misses + np.bincount(rc[miss], minlength=n)
                 loss_seen[rc[miss]] = t_s
                 seen = True
-    diff = gamma[params.recv] - gh
-    if lost is not None:  # + 0.0 for a lost edge: the scalar sum without its term, exactly
-        diff, gh, gdh = (np.where(lost, 0.0, diff), np.where(lost, math.nan, gh),
-                         np.where(lost, math.nan, gdh))  # fmt: skip
-    coupling = np.bincount(params.recv, weights=diff, minlength=params.n)
+    if lost is not None:
+        gh, gdh = np.where(lost, math.nan, gh), np.where(lost, math.nan, gdh)
 
     pd, pd_dot, pd_ddot = params.trajectories.all(gamma)
     e_pf = pos_enu_m - pd  # as np.asarray(pos, float) - pd for float64 or narrower positions
     speed = np.sqrt(einsum("nd,nd->n", pd_dot, pd_dot))
     alpha = k_pf * einsum("nd,nd->n", pd_dot, e_pf) / (speed + eta)
     gamma_dot_d = params.pace.rate(t_s)
-    u = consts.neg_a * coupling + alpha
-    gamma_ddot = consts.neg_b * (gamma_dot - gamma_dot_d) + u
-    if some:
-        u, gamma_ddot = np.where(arrived, 0.0, u), np.where(arrived, 0.0, gamma_ddot)
+    if landed:
+        u = gamma_ddot = gamma_dot
+    else:
+        diff = gamma[params.recv] - x[:e]
+        if lost is not None:  # + 0.0 for a lost edge: the scalar sum without its term, exactly
+            diff = np.where(lost, 0.0, diff)
+        u = consts.neg_a * np.bincount(params.recv, weights=diff, minlength=n) + alpha
+        gamma_ddot = consts.neg_b * (gamma_dot - gamma_dot_d) + u
+        if some:
+            u, gamma_ddot = np.where(arrived, 0.0, u), np.where(arrived, 0.0, gamma_ddot)
 
     self_error = np.abs(own_hat - gamma)
     if params.per_vehicle is not None:
@@ -380,12 +350,15 @@ def fleet_step(
             ka_t, ka_seq = np.where(ka, t_s, state.ka_t_s), state.ka_seq + ka
     if fired or sent_ka or seen or ka_check == -math.inf:
         ka_check = float(params.keepalive.earliest_due_t_s(t_s, own[0], ka_t, loss_seen).min())
-    gd_col = gamma_dot[:, None]
-    vel = pd_dot * gd_col
-    acc = pd_ddot * (gd_col * gd_col) + pd_dot * gamma_ddot[:, None]  # γ̇² as γ̇**2 squares
-    if some:
-        keep = arrived[:, None]
-        vel, acc = np.where(keep, 0.0, vel), np.where(keep, 0.0, acc)
+    if landed:
+        vel = acc = zero3
+    else:
+        gd_col = gamma_dot[:, None]
+        vel = pd_dot * gd_col
+        acc = pd_ddot * (gd_col * gd_col) + pd_dot * gamma_ddot[:, None]  # γ̇² as γ̇**2 does
+        if some:
+            keep = arrived[:, None]
+            vel, acc = np.where(keep, 0.0, vel), np.where(keep, 0.0, acc)
     # Both tuples made as tuple.__new__ makes them (a NamedTuple's __new__ is one more call).
     new_state = _tuple(FleetState, (
         t_s, gamma, gamma_dot, u, arrived, seq,

@@ -17,8 +17,8 @@ before the segment or stamped in the future) `propagate_many` runs every lane.
 Public API (pure):
     Lanes (x, v, t_s, t_lo, t_hi, k, flat, ahead)
     fixed_lanes(params, held (t, γ, γ̇), own (t, γ, γ̇), k) -> Lanes
-    propagate_lanes(params, state, lanes | None, held, t_s) -> (γ, γ̇, x, v, lanes, clamped):
-        own lanes and fixed lanes at t_s
+    propagate_lanes(params, state, lanes | None, held, t_s, own=True)
+        -> (γ, γ̇, x, v, lanes, clamped): own lanes (if `own`) and fixed lanes at t_s
     propagate_fixed(params, b, x, v, t, t_s) -> (x, v): `propagate_many` of lanes under u = 0
 """
 
@@ -137,10 +137,11 @@ def _ahead(params: FleetParams, lanes: Lanes, t_s: float) -> int:
 
 
 def propagate_lanes(params: FleetParams, state: FleetState, lanes: Lanes | None, held: list,
-                    t_s: float):  # fmt: skip
+                    t_s: float, own: bool = True):  # fmt: skip
     """(γ, γ̇) of every vehicle, and (x, v) of every fixed lane, at t_s (`propagate_many` of
     all lanes; the flat segment's form when it applies; not clamped at t_f), the fixed lanes,
-    and whether a fixed lane is at t_f (None: not known)."""
+    and whether a fixed lane is at t_f (None: not known). `own` False: (γ, γ̇) not needed
+    (every vehicle has arrived), None in the flat segment's form."""
     pace, c = params.pace, params._consts
     k = bisect.bisect_left(pace._starts, t_s) - 1
     if lanes is None or lanes.k != k:
@@ -149,9 +150,11 @@ def propagate_lanes(params: FleetParams, state: FleetState, lanes: Lanes | None,
     if lanes.flat is not None and pace._segs[k].t0_s <= min(t0, lanes.t_lo) \
             and lanes.t_hi <= t_s:  # fmt: skip
         r, cf = lanes.flat
-        tau, decay, fade = c.decay.get(t_s - t0) or _own_decay(c, t_s - t0)
-        r0 = r + state.u / c.b
-        g, gd = _flat_step(state.gamma, r0, state.gamma_dot - r0, c.b, tau, decay, fade)
+        g = gd = None
+        if own:
+            tau, decay, fade = c.decay.get(t_s - t0) or _own_decay(c, t_s - t0)
+            r0 = r + state.u / c.b
+            g, gd = _flat_step(state.gamma, r0, state.gamma_dot - r0, c.b, tau, decay, fade)
         memo = lanes.ahead
         j = memo.get(t_s)
         if j is None:
