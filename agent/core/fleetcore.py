@@ -135,16 +135,18 @@ class FleetParams:
         trig = self.trigger  # h(t) = c1 + c2·e^(−c3·t) is c1 + c2 at every t if c2 or c3 is 0
         h = threshold(trig, 0.0) if per is None and 0.0 in (trig.c2, trig.c3) else None
         return _Consts(b, k_pf, eta, lanes, np.array(self.t_f_s), zeros, no, fixed, -a, -b,
-                       -fixed, np.array(1.0), h, {}, landed)  # fmt: skip
+                       -fixed, np.array(1.0), h, None if h is None else np.array(h), {},
+                       landed, {})  # fmt: skip
 
 
 # b, k_pf, eta: 0-d, or (N,) in a batch of fleets; b_lanes: b of each propagation lane (own,
 # held samples, own transmissions), b_fixed of the fixed lanes (the last two); t_f_s: 0-d;
 # zeros: (E + N,); no: (N,) False; neg_*: −a, −b, −b_fixed; one: 0-d; h: the threshold if
-# constant, else None; decay: agent.core.fleetlanes' memo of the own lanes' e^(−bτ) per τ;
-# landed: (N,) t_f, (N,) and (N, 3) zeros, the γ, γ̇ (u, γ̈) and (vel, acc) once all arrived.
+# constant, else None (h_0d: it 0-d); decay: agent.core.fleetlanes' memo of the own lanes'
+# e^(−bτ) per τ; landed: (N,) t_f, (N,) and (N, 3) zeros, the γ, γ̇ (u, γ̈) and (vel, acc)
+# once all arrived; rates: γ̇_d 0-d per value (a schedule has a few, or a ramp's many).
 _Consts = namedtuple("_Consts", "b k_pf eta b_lanes t_f_s zeros no b_fixed neg_a neg_b "
-                                "neg_b_fixed one h decay landed")  # fmt: skip
+                                "neg_b_fixed one h h_0d decay landed rates")  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -324,7 +326,12 @@ def fleet_step(
         if lost is not None:  # + 0.0 for a lost edge: the scalar sum without its term, exactly
             diff = np.where(lost, 0.0, diff)
         u = consts.neg_a * np.bincount(params.recv, weights=diff, minlength=n) + alpha
-        gamma_ddot = consts.neg_b * (gamma_dot - gamma_dot_d) + u
+        rate = consts.rates.get(gamma_dot_d) if gamma_dot_d else gamma_dot_d  # (keyed: ±0.0 alike)
+        if rate is None:
+            if len(consts.rates) >= 256:
+                consts.rates.clear()
+            rate = consts.rates[gamma_dot_d] = np.array(gamma_dot_d)
+        gamma_ddot = consts.neg_b * (gamma_dot - rate) + u
         if some:
             u, gamma_ddot = np.where(arrived, 0.0, u), np.where(arrived, 0.0, gamma_ddot)
 
@@ -334,7 +341,7 @@ def fleet_step(
     elif params.trigger.kind == "periodic":
         fire = t_s > state.own_t_s
     else:
-        fire = self_error > h
+        fire = self_error > (h if consts.h_0d is None else consts.h_0d)
     fired = _any(fire)
     seq = state.seq + fire if fired else state.seq
     own = (np.where(fire, t_s, state.own_t_s), np.where(fire, gamma, state.own_gamma),
