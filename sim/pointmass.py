@@ -217,27 +217,25 @@ class PointMass:
         """`step` given the setpoint's three arrays (float64 or narrower; the headless fleet's
         every tick). Velocity and velocity integral are one (2, ...) array (`_stack`), so
         their products, their steps and both box tests are each one numpy call over stacked
-        arrays (`_scratch`): the same operations, element by element, in 19 ufunc calls and a
+        arrays (`_scratch`): the same operations, element by element, in 18 ufunc calls and a
         count a substep instead of 23 and two."""
         pos, acc = state.pos_enu_m, state.acc_enu_m_s2
         vel, vv = state.vel_enu_m_s, state._stack  # vv: [vel, vel_int]
         if vv is None:
             vv = np.stack([vel, state.vel_int_m_s])
-        (k_pos, k_vel, h, keep, _, m_state, boxes, w, w0, w1, mag, over, d, d0, d1, r,
-         r0, r1, x, x0) = self._consts(pos.shape, dt_s)  # fmt: skip
+        (k_pos, k_vel, h, keep, _, m_state, boxes, w, w0, w1, mag, over, d, d0, d1, q,
+         q0, err, r, x, x0) = self._consts(pos.shape, dt_s)  # fmt: skip
         for _ in range(self._substeps):
             np.add(sp_vel, k_pos * (sp_pos - pos), w0)  # vel_sp = vel_ff + K_pos·(p_sp − p)
             np.multiply(vv, m_state, d)  # [drag·vel, K_int·vel_int]
-            err = w0 - vel
-            np.multiply(err, h, r1)
+            np.subtract(w0, vel, err)  # err = vel_sp − vel (q's second row)
             np.add(sp_acc + k_vel * err, d1, w1)  # acc_raw = acc_sp + K_vel·err + K_int·vel_int
             # Inside the boxes (see __init__) nothing is limited (NaN is inside, as it is
             # within the limits): both asked at once.
             saturated = None
             if _count(np.greater(np.absolute(w, mag), boxes, over)):
                 if _count(over[0]):  # the velocity may be over its limit: limit, then again
-                    err = self._limit_vel(w0) - vel
-                    np.multiply(err, h, r1)
+                    np.subtract(self._limit_vel(w0), vel, err)
                     acc_cmd = sp_acc + k_vel * err + d1
                     if _count(np.absolute(acc_cmd) > boxes[1]):
                         acc_cmd, saturated = self._limit_acc(acc_cmd)
@@ -246,7 +244,8 @@ class PointMass:
             else:
                 acc_cmd = w1
             acc = acc_cmd + (acc - acc_cmd) * keep
-            np.multiply(acc - d0, h, r0)  # r: [(acc − drag·vel)·h, err·h]
+            np.subtract(acc, d0, q0)
+            np.multiply(q, h, r)  # [(acc − drag·vel)·h, err·h]
             new = vv + r  # [vel + (acc − drag·vel)·h, vel_int + err·h]
             if saturated is not None:  # anti-windup: integrate only when not saturated
                 new[1] = np.where(saturated[..., None], vv[1], new[1])
@@ -262,11 +261,12 @@ class PointMass:
 def _scratch(shape: tuple, k_int, vel_box, acc_box, h, keep, drag) -> tuple:
     """step_arrays' stacked constants ([drag, K_int], [vel box, acc box]) and scratch arrays
     with their rows (views made once): w (vel_sp, acc_raw), mag and over (the box test), d
-    (the state's products), r (the state's steps), x (the new [vel, vel_int]·h). Scratch,
-    never returned: a state's arrays are new every step. (Stacked operands have one shape:
-    numpy broadcasts a row against (2, ...) at over twice the cost of a call.)"""
+    (the state's products), q (acc − drag·vel, err), r (q·h: the state's steps), x (the new
+    [vel, vel_int]·h). Scratch, never returned: a state's arrays are new every step.
+    (Stacked operands have one shape: numpy broadcasts a row against (2, ...) at over twice
+    the cost of a call.)"""
     m_state = np.stack([np.broadcast_to(drag, shape), k_int])
     boxes = np.stack([vel_box, acc_box])
-    w, mag, d, r, x = (np.zeros((2, *shape)) for _ in range(5))
+    w, mag, d, q, r, x = (np.zeros((2, *shape)) for _ in range(6))
     over = np.zeros((2, *shape), bool)
-    return (m_state, boxes, w, w[0], w[1], mag, over, d, d[0], d[1], r, r[0], r[1], x, x[0])
+    return (m_state, boxes, w, w[0], w[1], mag, over, d, d[0], d[1], q, q[0], q[1], r, x, x[0])
