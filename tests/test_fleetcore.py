@@ -105,6 +105,9 @@ def fly_both(mission: Mission, rng: np.random.Generator, ticks: int, lose: bool 
     bias = rng.normal(0, 3.0, (len(ids), 3))  # some vehicles lag, some lead: events
     lost_from = np.where(rng.random(fp.recv.size) < 0.5, rng.integers(0, ticks, fp.recv.size),
                          ticks + 1) if lose else np.full(fp.recv.size, ticks + 1)  # fmt: skip
+    # p_d(γ) and its derivatives at the fleet's γ, taken once a tick (after the step, the
+    # stack's `all` has them for that γ already when every path has one degree).
+    path = fp.trajectories.all(state.gamma)
     for k in range(ticks):
         t = k * dt + float(rng.uniform(0, 0.3 * dt))
         now = [p for p in pending if p[0] <= k]
@@ -112,7 +115,7 @@ def fly_both(mission: Mission, rng: np.random.Generator, ticks: int, lose: bool 
         if rng.random() < 0.05 and now:
             d, e, s = now[0]
             now.append((d, e, s._replace(seq=s.seq + 99, gamma=1e9)))  # unbelievable
-        pos = fp.trajectories.position(state.gamma) + bias + rng.normal(0, 1.0, bias.shape)
+        pos = path[0] + bias + rng.normal(0, 1.0, bias.shape)
         fields = np.array([(s.seq, s.t_s, s.gamma, s.gamma_dot) for _, _, s in now]).reshape(-1, 4)
         rx = Received(
             np.array([e for _, e, _ in now], dtype=int),
@@ -123,8 +126,8 @@ def fly_both(mission: Mission, rng: np.random.Generator, ticks: int, lose: bool 
         )
         lost = lost_from <= k
         state, tick = fleet_step(fp, state, t, pos, rx, lost if lose else None)
-        deriv = (fp.trajectories.velocity(state.gamma), fp.trajectories.acceleration(state.gamma))
-        scale = 1.0 + sum(np.abs(d).max(axis=1) for d in deriv)
+        path = fp.trajectories.all(state.gamma)
+        scale = 1.0 + sum(np.abs(d).max(axis=1) for d in path[1:])
         inboxes: list[list[Sample]] = [[] for _ in ids]
         for _, e, s in now:
             inboxes[recv[e]].append(s)

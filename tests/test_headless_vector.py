@@ -40,6 +40,20 @@ def assert_same_logs(mission, a: Path, b: Path) -> None:
                                        err_msg=f"{i} {c}")  # fmt: skip
 
 
+def assert_identical_logs(a: dict, b: dict) -> None:
+    """Flight logs in memory ({id: FlightLog}) alike bit for bit: the same vehicles, columns,
+    dtypes and values, each over 100 rows (what `write_flight_logs` writes in the same bytes,
+    a function of these alone; tests/test_headless_logtext.py holds it to the writer)."""
+    assert list(a) == list(b)
+    for vid, log in a.items():
+        cols, other = log.columns, b[vid].columns
+        assert list(cols) == list(other), vid
+        for c, x in cols.items():
+            x, y = np.asarray(x), np.asarray(other[c])
+            assert x.dtype == y.dtype and x.shape == y.shape and x.shape[0] > 100, (vid, c)
+            assert x.tobytes() == y.tobytes(), (vid, c)
+
+
 @pytest.mark.parametrize(
     ("trigger", "loss", "delay_s", "rest"),
     [("event", 0.0, 0.0, False), ("event", 0.3, 0.06, False), ("periodic", 0.1, 0.0, True)],
@@ -84,9 +98,10 @@ def test_vectorised_fleet_repeats_and_repairs_as_the_per_vehicle_fleet(tmp_path,
     assert_same_logs(mission, tmp_path / "vec", tmp_path / "ref")
 
 
-def test_a_batch_of_fleets_flies_each_exactly_as_alone(tmp_path):
+def test_a_batch_of_fleets_flies_each_exactly_as_alone():
     """Different thresholds, trigger kinds, gains, offsets and buses side by side in one
-    vectorised fleet: every run's logs, messages and end are those of the run alone."""
+    vectorised fleet: every run's logs, messages and end are those of the run alone (the
+    logs compared in memory, bit for bit: the same logs are written in the same bytes)."""
     from agent.headless import run_batch
 
     base = load_mission(PAPER)
@@ -103,14 +118,15 @@ def test_a_batch_of_fleets_flies_each_exactly_as_alone(tmp_path):
     buses = [(0.0, 0.0, 0), (0.2, 0.0, 3), (0.3, 0.06, 4), (0.1, 0.02, 9)]
     kas = [DEFAULT_KEEPALIVE, KEEPALIVE_OFF, KeepaliveSchedule.fixed(0.5, 2.0),
            DEFAULT_KEEPALIVE]  # fmt: skip
-    batch = run_batch(missions, buses, out_dirs=[tmp_path / f"b{r}" for r in range(4)],
-                      keepalives=kas)  # fmt: skip
+    batch = run_batch(missions, buses, keepalives=kas)
     for r, (m, (loss, delay, seed)) in enumerate(zip(missions, buses, strict=True)):
-        alone = run_fleet(m, tmp_path / f"a{r}", loss=loss, delay_s=delay, seed=seed,
-                          keepalive=kas[r])  # fmt: skip
+        alone = run_fleet(m, None, loss=loss, delay_s=delay, seed=seed, keepalive=kas[r],
+                          keep_logs=True)  # fmt: skip
         assert (batch[r].messages_sent, batch[r].messages_lost, batch[r].sim_time_s,
                 batch[r].keepalives_sent) == (alone.messages_sent, alone.messages_lost,
                                               alone.sim_time_s, alone.keepalives_sent)  # fmt: skip
-        assert_same_logs(m, tmp_path / f"b{r}", tmp_path / f"a{r}")
+        assert batch[r].logs is not None and alone.logs is not None
+        assert list(batch[r].logs) == list(m.ids)
+        assert_identical_logs(batch[r].logs, alone.logs)
     assert len({b.messages_sent for b in batch}) == 4
     assert batch[1].keepalives_sent == 0 and len({b.keepalives_sent for b in batch}) == 4

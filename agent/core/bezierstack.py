@@ -42,6 +42,7 @@ class BezierStack:
                 )
             )
         self._one = len(self._groups) == 1
+        self._last: tuple = (b"", None)  # the last call's γ bytes and its result (`all`)
         if self._one:  # `all`'s three bases side by side, the points in blocks of (N, K, 3, 3)
             qs = self._groups[0][1:]
             bases = [_binomials(q.shape[1] - 1) for q in qs]
@@ -59,7 +60,6 @@ class BezierStack:
             k = len(self._binom)
             self._scratch = (sides[0], sides[1], sides.reshape(2, 1, self.n), powers,
                              powers.reshape(-1, self.n), taken, taken[:k], taken[k:])  # fmt: skip
-            self._last: tuple = (b"", None)  # the last call's γ bytes and its result
             self._blocks = np.zeros((self.n, exp.size, 3, 3))
             at = 0
             for j, q in enumerate(qs):
@@ -84,13 +84,19 @@ class BezierStack:
 
     def all(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(position, velocity, acceleration) at once: the powers of τ and 1 − τ shared, the
-        three sums in one (the other blocks' zeros add nothing), each result contiguous."""
-        if not self._one:
-            return self.position(t_s), self.velocity(t_s), self.acceleration(t_s)
+        three sums in one (the other blocks' zeros add nothing), each result contiguous.
+        Several degrees: the three evaluations. Either kept for the next call at the same γ
+        (read-only: a caller may not edit it)."""
         t_s = np.asarray(t_s, float)
         key = t_s.tobytes()  # once every vehicle has arrived, each tick asks for γ = t_f again
         if key == self._last[0]:
             return self._last[1]
+        if not self._one:
+            got = (self.position(t_s), self.velocity(t_s), self.acceleration(t_s))
+            for a in got:
+                a.flags.writeable = False
+            self._last = (key, got)
+            return got
         zero, one, t_f = self._consts
         tau, rest, sides, powers, flat, taken, lo, hi = self._scratch
         np.minimum(np.maximum(t_s / t_f, zero), one, out=tau)
