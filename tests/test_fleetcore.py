@@ -250,3 +250,21 @@ def test_the_lanes_look_ahead_gives_the_ticks_bit_for_bit(seed):
     for a, b in zip(*runs, strict=True):
         for name, x, y in zip(a._fields, a, b, strict=True):
             assert np.asarray(x).tobytes() == np.asarray(y).tobytes(), name
+
+
+def test_the_chain_rule_operand_is_the_paths_derivatives_bit_for_bit():
+    """BezierStack.all_chain's [ṗ, p̈, ṗ] are `all`'s velocity and acceleration exactly (the
+    setpoints' products are taken over it), at γ inside, before and past the path."""
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        mission = random_mission(rng)
+        stack = FleetParams.from_mission(mission).trajectories
+        deg = {b.degree for b in stack.trajectories}
+        for gamma in (rng.uniform(-1, 1.2 * mission.duration_s, stack.n), np.zeros(stack.n)):
+            pos, vel, acc, chain = stack.all_chain(gamma)
+            if len(deg) > 1:
+                assert chain is None
+                continue
+            for got, want in zip(chain, (vel, acc, vel), strict=True):
+                assert got.tobytes() == want.tobytes()
+            assert pos.tobytes() == stack.all(gamma)[0].tobytes()

@@ -3,7 +3,7 @@ fleet's p_d,i(γ_i), ṗ_d,i, p̈_d,i (`agent.core.fleetcore`), equal to `Bezier
 
 Public API:
     BezierStack(trajectories): .all(γ (N,)) -> (pos, vel, acc), .position, .velocity,
-        .acceleration -> (N, 3)
+        .acceleration -> (N, 3), .all_chain(γ) -> (pos, vel, acc, [vel, acc, vel] | None)
 """
 
 from __future__ import annotations
@@ -42,7 +42,8 @@ class BezierStack:
                 )
             )
         self._one = len(self._groups) == 1
-        self._last: tuple = (b"", None)  # the last call's γ bytes and its result (`all`)
+        # The last call's γ bytes, its result and the chain rule's operand (`all_chain`).
+        self._last: tuple = (b"", None, None)
         if self._one:  # `all`'s three bases side by side, the points in blocks of (N, K, 3, 3)
             qs = self._groups[0][1:]
             bases = [_binomials(q.shape[1] - 1) for q in qs]
@@ -60,11 +61,14 @@ class BezierStack:
             k = len(self._binom)
             self._scratch = (sides[0], sides[1], sides.reshape(2, 1, self.n), powers,
                              powers.reshape(-1, self.n), taken, taken[:k], taken[k:])  # fmt: skip
-            self._blocks = np.zeros((self.n, exp.size, 3, 3))
+            # The blocks of p, ṗ, p̈ and ṗ again: the sums give [ṗ, p̈, ṗ] side by side, the
+            # chain rule's operand (`all_chain`), the fourth the second's sums bit for bit.
+            self._blocks = np.zeros((self.n, exp.size, 4, 3))
             at = 0
             for j, q in enumerate(qs):
                 self._blocks[:, at : at + q.shape[1], j, :] = q
                 at += q.shape[1]
+            self._blocks[:, :, 3, :] = self._blocks[:, :, 1, :]
 
     def _eval(self, which: int, t_s: np.ndarray) -> np.ndarray:
         tau_all = np.minimum(np.maximum(np.asarray(t_s, float) / self.t_f_s, 0.0), 1.0)
@@ -95,7 +99,7 @@ class BezierStack:
             got = (self.position(t_s), self.velocity(t_s), self.acceleration(t_s))
             for a in got:
                 a.flags.writeable = False
-            self._last = (key, got)
+            self._last = (key, got, None)
             return got
         zero, one, t_f = self._consts
         tau, rest, sides, powers, flat, taken, lo, hi = self._scratch
@@ -105,8 +109,13 @@ class BezierStack:
         flat.take(self._pick, 0, taken, "clip")  # (2K, N): τ^k, (1 − τ)^(d − k); no index clips
         out = einsum("kn,nkqd->qnd", self._binom * lo * hi, self._blocks)
         out.flags.writeable = False  # returned again for the same γ: a caller may not edit it
-        self._last = (key, (out[0], out[1], out[2]))
+        self._last = (key, (out[0], out[1], out[2]), out[1:])
         return self._last[1]
+
+    def all_chain(self, t_s: np.ndarray) -> tuple:
+        """`all` and the chain rule's operand [ṗ, p̈, ṗ] (3, N, 3) of the same γ (None with
+        several degrees): a setpoint's ṗ·γ̇, p̈·γ̇² and ṗ·γ̈ as one product."""
+        return *self.all(t_s), self._last[2]
 
     def position(self, t_s: np.ndarray) -> np.ndarray:
         return self._eval(1, t_s)

@@ -134,9 +134,10 @@ class FleetParams:
             c.flags.writeable = False  # shared by every tick
         trig = self.trigger  # h(t) = c1 + c2·e^(−c3·t) is c1 + c2 at every t if c2 or c3 is 0
         h = threshold(trig, 0.0) if per is None and 0.0 in (trig.c2, trig.c3) else None
+        grid = np.zeros((3, self.n))  # scratch: the chain rule's multipliers, (3, N, 1)
         return _Consts(b, k_pf, eta, lanes, np.array(self.t_f_s), zeros, no, fixed, -a, -b,
                        -fixed, np.array(1.0), h, None if h is None else np.array(h), {},
-                       landed, {})  # fmt: skip
+                       landed, {}, (*grid, grid[:, :, None]))  # fmt: skip
 
 
 # b, k_pf, eta: 0-d, or (N,) in a batch of fleets; b_lanes: b of each propagation lane (own,
@@ -144,9 +145,10 @@ class FleetParams:
 # zeros: (E + N,); no: (N,) False; neg_*: −a, −b, −b_fixed; one: 0-d; h: the threshold if
 # constant, else None (h_0d: it 0-d); decay: agent.core.fleetlanes' memo of the own lanes'
 # e^(−bτ) per τ; landed: (N,) t_f, (N,) and (N, 3) zeros, the γ, γ̇ (u, γ̈) and (vel, acc)
-# once all arrived; rates: γ̇_d 0-d per value (a schedule has a few, or a ramp's many).
+# once all arrived; rates: γ̇_d 0-d per value (a schedule has a few, or a ramp's many);
+# chain: scratch rows for γ̇, γ̇², γ̈ and the three as (3, N, 1) (BezierStack.all_chain).
 _Consts = namedtuple("_Consts", "b k_pf eta b_lanes t_f_s zeros no b_fixed neg_a neg_b "
-                                "neg_b_fixed one h h_0d decay landed rates")  # fmt: skip
+                                "neg_b_fixed one h h_0d decay landed rates chain")  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -314,7 +316,7 @@ def fleet_step(
     if lost is not None:
         gh, gdh = np.where(lost, math.nan, gh), np.where(lost, math.nan, gdh)
 
-    pd, pd_dot, pd_ddot = params.trajectories.all(gamma)
+    pd, pd_dot, pd_ddot, chain = params.trajectories.all_chain(gamma)
     e_pf = pos_enu_m - pd  # as np.asarray(pos, float) - pd for float64 or narrower positions
     speed = np.sqrt(einsum("nd,nd->n", pd_dot, pd_dot))
     alpha = k_pf * einsum("nd,nd->n", pd_dot, e_pf) / (speed + eta)
@@ -359,6 +361,12 @@ def fleet_step(
         ka_check = float(params.keepalive.earliest_due_t_s(t_s, own[0], ka_t, loss_seen).min())
     if landed:
         vel = acc = zero3
+    elif chain is not None:  # [ṗ, p̈, ṗ]·[γ̇, γ̇², γ̈] in one product (scratch multipliers)
+        g0, g1, g2, col = consts.chain
+        g0[...], g2[...] = gamma_dot, gamma_ddot
+        np.multiply(gamma_dot, gamma_dot, g1)  # γ̇² as γ̇**2 does
+        prod = chain * col
+        vel, acc = prod[0], prod[1] + prod[2]
     else:
         gd_col = gamma_dot[:, None]
         vel = pd_dot * gd_col
