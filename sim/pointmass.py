@@ -159,7 +159,8 @@ class PointMass:
             tiled = tuple(np.broadcast_to(r, shape).copy() for r in rows)
             zero_d = tuple(np.array(x) for x in (h, math.exp(-h / self.p.lag_s),
                                                  self.p.drag_per_s))  # fmt: skip
-            self._tiled[key] = tiled[:2] + zero_d + _scratch(shape, *tiled[2:], *zero_d)
+            circle = np.array((0.999 * self._acc_xy_max) ** 2)
+            self._tiled[key] = tiled[:2] + zero_d + _scratch(shape, tiled[2:], zero_d, circle)
         self._last = (key, self._tiled[key])
         return self._last[1]
 
@@ -223,8 +224,9 @@ class PointMass:
         vel, vv = state.vel_enu_m_s, state._stack  # vv: [vel, vel_int]
         if vv is None:
             vv = np.stack([vel, state.vel_int_m_s])
-        (k_pos, k_vel, h, keep, _, m_state, boxes, w, w0, w1, mag, over, d, d0, d1, q,
-         q0, err, r, x, x0) = self._consts(pos.shape, dt_s)  # fmt: skip
+        (k_pos, k_vel, h, keep, _, m_state, boxes, w, w0, w1, mag, over, d, d0, d1, q, q0, err,
+         r, x, x0, mag1, over_z, sq, sq_x, sq_y, hz, circle) = \
+            self._consts(pos.shape, dt_s)  # fmt: skip
         for _ in range(self._substeps):
             np.add(sp_vel, k_pos * (sp_pos - pos), w0)  # vel_sp = vel_ff + K_pos·(p_sp − p)
             np.multiply(vv, m_state, d)  # [drag·vel, K_int·vel_int]
@@ -239,8 +241,12 @@ class PointMass:
                     acc_cmd = sp_acc + k_vel * err + d1
                     if _count(np.absolute(acc_cmd) > boxes[1]):
                         acc_cmd, saturated = self._limit_acc(acc_cmd)
-                else:
-                    acc_cmd, saturated = self._limit_acc(w1)
+                else:  # the acceleration's box: within the tilt circle (0.1 % inside) and up/down?
+                    np.multiply(mag1, mag1, sq)  # (flying near top speed, a quarter of them)
+                    if _count(over_z) or _count(np.add(sq_x, sq_y, hz) > circle):
+                        acc_cmd, saturated = self._limit_acc(w1)
+                    else:
+                        acc_cmd = w1
             else:
                 acc_cmd = w1
             acc = acc_cmd + (acc - acc_cmd) * keep
@@ -258,15 +264,20 @@ class PointMass:
         return s
 
 
-def _scratch(shape: tuple, k_int, vel_box, acc_box, h, keep, drag) -> tuple:
+def _scratch(shape: tuple, tiled: tuple, zero_d: tuple, circle: np.ndarray) -> tuple:
     """step_arrays' stacked constants ([drag, K_int], [vel box, acc box]) and scratch arrays
     with their rows (views made once): w (vel_sp, acc_raw), mag and over (the box test), d
     (the state's products), q (acc − drag·vel, err), r (q·h: the state's steps), x (the new
-    [vel, vel_int]·h). Scratch, never returned: a state's arrays are new every step.
+    [vel, vel_int]·h), sq and hz (acc_raw's squares, the horizontal sum: a test within the
+    tilt circle, `circle` its radius² less 0.1 %, before the exact one). Scratch, never
+    returned: a state's arrays are new every step.
     (Stacked operands have one shape: numpy broadcasts a row against (2, ...) at over twice
     the cost of a call.)"""
+    (k_int, vel_box, acc_box), drag = tiled, zero_d[2]
     m_state = np.stack([np.broadcast_to(drag, shape), k_int])
     boxes = np.stack([vel_box, acc_box])
     w, mag, d, q, r, x = (np.zeros((2, *shape)) for _ in range(6))
     over = np.zeros((2, *shape), bool)
-    return (m_state, boxes, w, w[0], w[1], mag, over, d, d[0], d[1], q, q[0], q[1], r, x, x[0])
+    sq, hz = np.zeros(shape), np.zeros(shape[:-1])
+    return (m_state, boxes, w, w[0], w[1], mag, over, d, d[0], d[1], q, q[0], q[1], r, x, x[0],
+            mag[1], over[1][..., 2], sq, sq[..., 0], sq[..., 1], hz, circle)  # fmt: skip
