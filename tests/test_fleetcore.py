@@ -1,5 +1,7 @@
 """The coordination law vectorised over vehicles equals the per-vehicle reference to 1e-12."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -150,6 +152,8 @@ def fly_both(mission: Mission, rng: np.random.Generator, ticks: int, lose: bool 
         ):
             assert_within(mine, theirs, 1e-12 * scale[:, None], what)
         assert_within(tick.e_pf_enu_m, [ref.e_pf_enu_m for ref in refs], 1e-12, "e_pf_enu_m")
+        for sp in (tick.sp_vel_enu_m_s[tick.arrived], tick.sp_acc_enu_m_s2[tick.arrived]):
+            assert (sp == 0.0).all() and not np.signbit(sp).any()  # the scalar's +0.0 exactly
         assert [len(ref.neighbours) for ref in refs] == [len(edges) for edges in edges_of]
         assert_within(tick.gamma_hat[edge_order],
                       [x.gamma_hat for ref in refs for x in ref.neighbours], 1e-12, "gamma_hat")
@@ -268,3 +272,22 @@ def test_the_chain_rule_operand_is_the_paths_derivatives_bit_for_bit():
             for got, want in zip(chain, (vel, acc, vel), strict=True):
                 assert got.tobytes() == want.tobytes()
             assert pos.tobytes() == stack.all(gamma)[0].tobytes()
+
+
+def test_one_path_degree_fleets_equal_the_scalar_reference_through_arrival():
+    """Fleets whose paths share one degree (the paper's kind: BezierStack's one-sum form and
+    the setpoints' chain-rule product) equal the scalar reference tick by tick, through the
+    ticks where some vehicles have arrived and the rest fly on."""
+    rng = np.random.default_rng(21)
+    flown = 0
+    while flown < 2:
+        mission = random_mission(rng)
+        if len(mission.ids) < 3:
+            continue
+        degree = len(mission.vehicles[0].control_points_enu_m)
+        mission = dataclasses.replace(mission, vehicles=tuple(
+            dataclasses.replace(v, control_points_enu_m=mission.vehicles[0].control_points_enu_m)
+            if len(v.control_points_enu_m) != degree else v for v in mission.vehicles))  # fmt: skip
+        fired, _ = fly_both(mission, rng, int(mission.duration_s * mission.rate_hz * 1.2))
+        assert fired > 0
+        flown += 1

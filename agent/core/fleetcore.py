@@ -371,9 +371,9 @@ def fleet_step(
         gd_col = gamma_dot[:, None]
         vel = pd_dot * gd_col
         acc = pd_ddot * (gd_col * gd_col) + pd_dot * gamma_ddot[:, None]  # γ̇² as γ̇**2 does
-        if some:
-            keep = arrived[:, None]
-            vel, acc = np.where(keep, 0.0, vel), np.where(keep, 0.0, acc)
+    if some and not landed:
+        keep = arrived[:, None]
+        vel, acc = np.where(keep, 0.0, vel), np.where(keep, 0.0, acc)
     # Both tuples made as tuple.__new__ makes them (a NamedTuple's __new__ is one more call).
     new_state = _tuple(FleetState, (
         t_s, gamma, gamma_dot, u, arrived, seq,
