@@ -1,5 +1,7 @@
 """The coordination law vectorised over vehicles equals the per-vehicle reference to 1e-12."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -105,6 +107,9 @@ def fly_both(mission: Mission, rng: np.random.Generator, ticks: int, lose: bool 
     bias = rng.normal(0, 3.0, (len(ids), 3))  # some vehicles lag, some lead: events
     lost_from = np.where(rng.random(fp.recv.size) < 0.5, rng.integers(0, ticks, fp.recv.size),
                          ticks + 1) if lose else np.full(fp.recv.size, ticks + 1)  # fmt: skip
+    # p_d(γ) and its derivatives at the fleet's γ, taken once a tick (after the step, the
+    # stack's `all` has them for that γ already when every path has one degree).
+    path = fp.trajectories.all(state.gamma)
     for k in range(ticks):
         t = k * dt + float(rng.uniform(0, 0.3 * dt))
         now = [p for p in pending if p[0] <= k]
@@ -112,7 +117,7 @@ def fly_both(mission: Mission, rng: np.random.Generator, ticks: int, lose: bool 
         if rng.random() < 0.05 and now:
             d, e, s = now[0]
             now.append((d, e, s._replace(seq=s.seq + 99, gamma=1e9)))  # unbelievable
-        pos = fp.trajectories.position(state.gamma) + bias + rng.normal(0, 1.0, bias.shape)
+        pos = path[0] + bias + rng.normal(0, 1.0, bias.shape)
         fields = np.array([(s.seq, s.t_s, s.gamma, s.gamma_dot) for _, _, s in now]).reshape(-1, 4)
         rx = Received(
             np.array([e for _, e, _ in now], dtype=int),
@@ -123,8 +128,8 @@ def fly_both(mission: Mission, rng: np.random.Generator, ticks: int, lose: bool 
         )
         lost = lost_from <= k
         state, tick = fleet_step(fp, state, t, pos, rx, lost if lose else None)
-        deriv = (fp.trajectories.velocity(state.gamma), fp.trajectories.acceleration(state.gamma))
-        scale = 1.0 + sum(np.abs(d).max(axis=1) for d in deriv)
+        path = fp.trajectories.all(state.gamma)
+        scale = 1.0 + sum(np.abs(d).max(axis=1) for d in path[1:])
         inboxes: list[list[Sample]] = [[] for _ in ids]
         for _, e, s in now:
             inboxes[recv[e]].append(s)
@@ -147,6 +152,8 @@ def fly_both(mission: Mission, rng: np.random.Generator, ticks: int, lose: bool 
         ):
             assert_within(mine, theirs, 1e-12 * scale[:, None], what)
         assert_within(tick.e_pf_enu_m, [ref.e_pf_enu_m for ref in refs], 1e-12, "e_pf_enu_m")
+        for sp in (tick.sp_vel_enu_m_s[tick.arrived], tick.sp_acc_enu_m_s2[tick.arrived]):
+            assert (sp == 0.0).all() and not np.signbit(sp).any()  # the scalar's +0.0 exactly
         assert [len(ref.neighbours) for ref in refs] == [len(edges) for edges in edges_of]
         assert_within(tick.gamma_hat[edge_order],
                       [x.gamma_hat for ref in refs for x in ref.neighbours], 1e-12, "gamma_hat")
@@ -247,3 +254,40 @@ def test_the_lanes_look_ahead_gives_the_ticks_bit_for_bit(seed):
     for a, b in zip(*runs, strict=True):
         for name, x, y in zip(a._fields, a, b, strict=True):
             assert np.asarray(x).tobytes() == np.asarray(y).tobytes(), name
+
+
+def test_the_chain_rule_operand_is_the_paths_derivatives_bit_for_bit():
+    """BezierStack.all_chain's [ṗ, p̈, ṗ] are `all`'s velocity and acceleration exactly (the
+    setpoints' products are taken over it), at γ inside, before and past the path."""
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        mission = random_mission(rng)
+        stack = FleetParams.from_mission(mission).trajectories
+        deg = {b.degree for b in stack.trajectories}
+        for gamma in (rng.uniform(-1, 1.2 * mission.duration_s, stack.n), np.zeros(stack.n)):
+            pos, vel, acc, chain = stack.all_chain(gamma)
+            if len(deg) > 1:
+                assert chain is None
+                continue
+            for got, want in zip(chain, (vel, acc, vel), strict=True):
+                assert got.tobytes() == want.tobytes()
+            assert pos.tobytes() == stack.all(gamma)[0].tobytes()
+
+
+def test_one_path_degree_fleets_equal_the_scalar_reference_through_arrival():
+    """Fleets whose paths share one degree (the paper's kind: BezierStack's one-sum form and
+    the setpoints' chain-rule product) equal the scalar reference tick by tick, through the
+    ticks where some vehicles have arrived and the rest fly on."""
+    rng = np.random.default_rng(21)
+    flown = 0
+    while flown < 2:
+        mission = random_mission(rng)
+        if len(mission.ids) < 3:
+            continue
+        degree = len(mission.vehicles[0].control_points_enu_m)
+        mission = dataclasses.replace(mission, vehicles=tuple(
+            dataclasses.replace(v, control_points_enu_m=mission.vehicles[0].control_points_enu_m)
+            if len(v.control_points_enu_m) != degree else v for v in mission.vehicles))  # fmt: skip
+        fired, _ = fly_both(mission, rng, int(mission.duration_s * mission.rate_hz * 1.2))
+        assert fired > 0
+        flown += 1

@@ -3,7 +3,7 @@ fleet's p_d,i(γ_i), ṗ_d,i, p̈_d,i (`agent.core.fleetcore`), equal to `Bezier
 
 Public API:
     BezierStack(trajectories): .all(γ (N,)) -> (pos, vel, acc), .position, .velocity,
-        .acceleration -> (N, 3)
+        .acceleration -> (N, 3), .all_chain(γ) -> (pos, vel, acc, [vel, acc, vel] | None)
 """
 
 from __future__ import annotations
@@ -42,6 +42,8 @@ class BezierStack:
                 )
             )
         self._one = len(self._groups) == 1
+        # The last call's γ bytes, its result and the chain rule's operand (`all_chain`).
+        self._last: tuple = (b"", None, None)
         if self._one:  # `all`'s three bases side by side, the points in blocks of (N, K, 3, 3)
             qs = self._groups[0][1:]
             bases = [_binomials(q.shape[1] - 1) for q in qs]
@@ -50,16 +52,23 @@ class BezierStack:
             self._powers = np.arange(len(bases[0][0]), dtype=float)[:, None]  # of τ and 1 − τ
             self._pick = np.concatenate([exp, rest + self._powers.size])  # rows of the powers
             self._consts = tuple(np.array(x) for x in (0.0, 1.0, self.t_f_s))  # fast 0-d
-            # [τ, 1 − τ] as (2, 1, N) in two operations: −0.0 + 1·τ is τ (−0.0 and NaN too),
-            # 1.0 + (−1)·τ is 1 − τ.
-            self._sides = (np.array([-0.0, 1.0]).reshape(2, 1, 1), np.array([1.0, -1.0])
-                           .reshape(2, 1, 1))  # fmt: skip
-            self._last: tuple = (b"", None)  # the last call's γ bytes and its result
-            self._blocks = np.zeros((self.n, exp.size, 3, 3))
+            # `all`'s scratch (never returned): [τ, 1 − τ] (2, N) written in place, their powers
+            # (2, K, N) and the rows taken of them, τ^k then (1 − τ)^(d − k), each with its
+            # views made once (a view costs a third of an operation).
+            sides = np.zeros((2, self.n))
+            powers = np.zeros((2, self._powers.size, self.n))
+            taken = np.zeros((self._pick.size, self.n))
+            k = len(self._binom)
+            self._scratch = (sides[0], sides[1], sides.reshape(2, 1, self.n), powers,
+                             powers.reshape(-1, self.n), taken, taken[:k], taken[k:])  # fmt: skip
+            # The blocks of p, ṗ, p̈ and ṗ again: the sums give [ṗ, p̈, ṗ] side by side, the
+            # chain rule's operand (`all_chain`), the fourth the second's sums bit for bit.
+            self._blocks = np.zeros((self.n, exp.size, 4, 3))
             at = 0
             for j, q in enumerate(qs):
                 self._blocks[:, at : at + q.shape[1], j, :] = q
                 at += q.shape[1]
+            self._blocks[:, :, 3, :] = self._blocks[:, :, 1, :]
 
     def _eval(self, which: int, t_s: np.ndarray) -> np.ndarray:
         tau_all = np.minimum(np.maximum(np.asarray(t_s, float) / self.t_f_s, 0.0), 1.0)
@@ -79,23 +88,34 @@ class BezierStack:
 
     def all(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(position, velocity, acceleration) at once: the powers of τ and 1 − τ shared, the
-        three sums in one (the other blocks' zeros add nothing), each result contiguous."""
-        if not self._one:
-            return self.position(t_s), self.velocity(t_s), self.acceleration(t_s)
+        three sums in one (the other blocks' zeros add nothing), each result contiguous.
+        Several degrees: the three evaluations. Either kept for the next call at the same γ
+        (read-only: a caller may not edit it)."""
         t_s = np.asarray(t_s, float)
         key = t_s.tobytes()  # once every vehicle has arrived, each tick asks for γ = t_f again
         if key == self._last[0]:
             return self._last[1]
+        if not self._one:
+            got = (self.position(t_s), self.velocity(t_s), self.acceleration(t_s))
+            for a in got:
+                a.flags.writeable = False
+            self._last = (key, got, None)
+            return got
         zero, one, t_f = self._consts
-        tau = np.minimum(np.maximum(t_s / t_f, zero), one)
-        offset, sign = self._sides
-        powers = (offset + sign * tau) ** self._powers  # (2, K, N)
-        both = powers.reshape(-1, self.n).take(self._pick, 0)  # (2K, N): τ^k, (1 − τ)^(d − k)
-        k = len(self._binom)
-        out = einsum("kn,nkqd->qnd", self._binom * both[:k] * both[k:], self._blocks)
+        tau, rest, sides, powers, flat, taken, lo, hi = self._scratch
+        np.minimum(np.maximum(t_s / t_f, zero), one, out=tau)
+        np.subtract(one, tau, rest)
+        np.power(sides, self._powers, powers)  # (2, K, N)
+        flat.take(self._pick, 0, taken, "clip")  # (2K, N): τ^k, (1 − τ)^(d − k); no index clips
+        out = einsum("kn,nkqd->qnd", self._binom * lo * hi, self._blocks)
         out.flags.writeable = False  # returned again for the same γ: a caller may not edit it
-        self._last = (key, (out[0], out[1], out[2]))
+        self._last = (key, (out[0], out[1], out[2]), out[1:])
         return self._last[1]
+
+    def all_chain(self, t_s: np.ndarray) -> tuple:
+        """`all` and the chain rule's operand [ṗ, p̈, ṗ] (3, N, 3) of the same γ (None with
+        several degrees): a setpoint's ṗ·γ̇, p̈·γ̇² and ṗ·γ̈ as one product."""
+        return *self.all(t_s), self._last[2]
 
     def position(self, t_s: np.ndarray) -> np.ndarray:
         return self._eval(1, t_s)
