@@ -187,7 +187,8 @@ class Endpoint(Streams, Commands, Params, Mission):
                         link.sock.sendto(assemble(seq, tail, n, body, body_extra), link.remote)
                         sent += 1
                     except OSError:
-                        self.counters["tx"] += sent  # the counters' order as one by one
+                        if sent:  # the counters' keys and order as one by one
+                            self.counters["tx"] += sent
                         sent = 0
                         self.counters["tx_errors"] += 1
                 seq = (seq + 1) % 256

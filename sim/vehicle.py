@@ -346,7 +346,7 @@ class Vehicle:
             self.kill()
             self._say(SEVERITY_CRITICAL, "Vehicle failure: control diverged, motors off")
             return new  # not the step's: no rest
-        self._rest = new if not env_now.motors_on and _rests(s, new) else None
+        self._rest = new if not env_now.motors_on and new.on_ground and _rests(s, new) else None
         self._rest_key = (self.model_params, dt, env_now)
         return new
 
