@@ -129,7 +129,7 @@ class FleetParams:
         lanes = b if per is None else np.concatenate([b, b[self.recv], b])  # receiver's b
         fixed = b if per is None else lanes[self.n :]
         zeros, no = np.zeros(self.recv.size + self.n), np.zeros(self.n, bool)
-        landed = (np.full(self.n, self.t_f_s), np.zeros(self.n), np.zeros((self.n, 3)))
+        landed = (np.full(self.n, float(self.t_f_s)), np.zeros(self.n), np.zeros((self.n, 3)))
         for c in (zeros, no, *landed):
             c.flags.writeable = False  # shared by every tick
         trig = self.trigger  # h(t) = c1 + c2·e^(−c3·t) is c1 + c2 at every t if c2 or c3 is 0
