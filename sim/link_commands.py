@@ -15,7 +15,7 @@ from sim import auto
 from sim.link_host import LinkHost
 from sim.link_streams import _MSG_IDS
 from sim.model import Setpoint
-from sim.vehicle import (
+from sim.px4modes import (
     FORCE_MAGIC,
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_DENIED,

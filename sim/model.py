@@ -385,3 +385,13 @@ class QuadModel:
 
     def hover_thrust_fraction(self) -> float:
         return self.params.mass_kg * GRAVITY_M_S2 / self.params.thrust_max_n
+
+
+def rests(s: QuadState, new: QuadState) -> bool:
+    """`new`, one motors-off `step` from `s`, is `s` bit for bit but for the time. With the
+    motors off `step` reads neither the setpoint nor the state's time, so from `new` it gives
+    `new` again (sim.vehicle then leaves those steps out): keep it so. repr tells -0.0 from
+    0.0; a NaN compares equal only as the same object."""
+    b = new.__dict__  # the rotors first: spinning down, the common case, is told at once
+    return new.rotor_rad_s == s.rotor_rad_s and all(k == "t_s" or x is b[k] or (
+        x == b[k] and repr(x) == repr(b[k])) for k, x in s.__dict__.items())  # fmt: skip

@@ -29,22 +29,41 @@ import dataclasses
 import math
 from collections import deque
 
-from sim import auto, navigator
+from sim import auto, commander, navigator
 from sim.airframe import airframe as _airframe
-from sim.model import CALM, Env, QuadParams, QuadState, Setpoint, initial_state, replaced, step
-from sim.navigator import TAKEOFF_DONE_FRACTION
+from sim.model import (
+    CALM,
+    Env,
+    QuadParams,
+    QuadState,
+    Setpoint,
+    initial_state,
+    replaced,
+    rests,
+    step,
+)
 from sim.params import MODEL_PARAMS, default_params, is_int, quad_params
-
-# isort: off
-from sim.px4modes import (  # noqa: F401  (re-exported: sim.link and tests import them here)
-    FORCE_MAGIC, FRAME_BODY_NED, FRAME_BODY_OFFSET_NED, FRAME_LOCAL_NED, FRAME_LOCAL_OFFSET_NED,
-    LANDED_IN_AIR, LANDED_LANDING, LANDED_ON_GROUND, LANDED_TAKEOFF, LANDED_UNDEFINED, M_HOLD,
-    M_LAND, M_OFFBOARD, M_RTL, M_TAKEOFF, MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED,
-    MAV_RESULT_FAILED, MAV_RESULT_TEMPORARILY_REJECTED, MAV_RESULT_UNSUPPORTED, NEEDS_RC,
-    SEVERITY_CRITICAL, SEVERITY_INFO, SEVERITY_NOTICE, SEVERITY_WARNING, LandDetector, Mode,
-    StatusText, land_descent_speed, local_target_setpoint, rtl_return_alt_m, takeoff_ramp_up_m_s
-)  # fmt: skip
-# isort: on
+from sim.px4modes import (  # Mode, MAV_RESULT_* and LANDED_* are imported from here too
+    LANDED_IN_AIR,
+    LANDED_LANDING,
+    LANDED_ON_GROUND,
+    LANDED_TAKEOFF,
+    M_LAND,
+    M_OFFBOARD,
+    M_RTL,
+    M_TAKEOFF,
+    MAV_RESULT_ACCEPTED,
+    MAV_RESULT_DENIED,
+    MAV_RESULT_TEMPORARILY_REJECTED,
+    NEEDS_RC,
+    SEVERITY_CRITICAL,
+    SEVERITY_INFO,
+    LandDetector,
+    Mode,
+    StatusText,
+    local_target_setpoint,
+    rtl_return_alt_m,
+)
 
 
 class Vehicle:
@@ -294,7 +313,7 @@ class Vehicle:
         if env is not None:
             self.env = env
         self.t_s, self._dt = t_s, dt
-        self._mode_logic(t_s)
+        commander.mode_logic(self, t_s)
         sp = self._sp  # flying OFFBOARD: what mode_setpoint and takeoff_handling would give
         if sp is None or self.mode is not M_OFFBOARD or self._tko != "flight":
             sp = navigator.takeoff_handling(self, t_s, navigator.mode_setpoint(self))
@@ -325,7 +344,7 @@ class Vehicle:
                 self._say(SEVERITY_INFO, "Landing detected")
 
     def _step(self, s: QuadState, sp: Setpoint, dt: float, env_now: Env) -> QuadState:
-        """One physics step from `s`, noting a motors-off rest (`_rests`) for tick."""
+        """One physics step from `s`, noting a motors-off rest (`sim.model.rests`) for tick."""
         try:
             new = step(self.model_params, s, sp, dt, env_now)
             x, y, z = new.pos_ned_m
@@ -346,55 +365,6 @@ class Vehicle:
             self.kill()
             self._say(SEVERITY_CRITICAL, "Vehicle failure: control diverged, motors off")
             return new  # not the step's: no rest
-        self._rest = new if not env_now.motors_on and new.on_ground and _rests(s, new) else None
+        self._rest = new if not env_now.motors_on and new.on_ground and rests(s, new) else None
         self._rest_key = (self.model_params, dt, env_now)
         return new
-
-    def _mode_logic(self, t_s: float) -> None:
-        p = self.params
-        if self.mode is M_OFFBOARD and self.armed and not self.offboard_available(t_s):
-            self._offboard_lost(t_s)
-        if self._failsafe_t is not None and self.mode is M_HOLD:
-            if t_s - self._failsafe_t >= p["COM_FAIL_ACT_T"]:
-                self._failsafe_t = None
-                action = int(p["COM_OBL_RC_ACT"])
-                self._set_mode(Mode.RTL if action == 3 else Mode.LAND, user=False)
-        if self.mode is M_TAKEOFF and self.armed:
-            if -self.state.pos_ned_m[2] >= TAKEOFF_DONE_FRACTION * self._takeoff_alt_m:
-                self._set_mode(Mode.HOLD)
-                self._hold_pos = (*self._takeoff_xy, -self._takeoff_alt_m)
-        if self.mode is M_RTL and self.armed:
-            s = self.state
-            if self._rtl_phase == "climb" and s.pos_ned_m[2] <= self._rtl_d + 0.5:
-                self._rtl_phase, self._hold_pos = "return", (*s.pos_ned_m[:2], self._rtl_d)
-            elif self._rtl_phase == "return" and math.hypot(*s.pos_ned_m[:2]) < 0.5:
-                self._rtl_phase, self._hold_pos = "land", s.pos_ned_m
-                self._land_vz = 0.0
-        if self.armed and self.land_detector.landed:
-            if self._flew:
-                if 0.0 < p["COM_DISARM_LAND"] <= t_s - self._landed_t:
-                    self._disarmed("Disarmed by landing")
-            elif 0.0 < p["COM_DISARM_PRFLT"] <= t_s - self._armed_t:
-                if self.mode != Mode.TAKEOFF and self._tko == "idle":
-                    self._disarmed("Disarmed by auto preflight disarming")
-
-    def _offboard_lost(self, t_s: float) -> None:
-        action = int(self.params["COM_OBL_RC_ACT"])
-        self._say(SEVERITY_CRITICAL, "Failsafe activated")
-        if action in (6, 7):
-            self.failsafe = True
-            self.kill()
-            return
-        mode = Mode.POSCTL if action in (0, 1, 2) else Mode.HOLD
-        self._set_mode(mode, user=False)
-        self.failsafe = True
-        self._failsafe_t = t_s if action in (3, 4) else None
-
-
-def _rests(s: QuadState, new: QuadState) -> bool:
-    """`new`, one motors-off step from `s`, is `s` bit for bit but for the time: the step is a
-    function of the state but its time, the params, dt and the Env (not of the setpoint, with
-    the motors off), so it gives `new` again. repr tells -0.0 from 0.0; NaN is never equal."""
-    b = new.__dict__  # the rotors first: spinning down, the common case, is told at once
-    return new.rotor_rad_s == s.rotor_rad_s and all(k == "t_s" or x is b[k] or (
-        x == b[k] and repr(x) == repr(b[k])) for k, x in s.__dict__.items())  # fmt: skip

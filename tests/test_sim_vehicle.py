@@ -232,5 +232,5 @@ def test_a_vehicle_at_rest_on_the_ground_is_the_same_without_the_steps_left_out(
                         real_replaced(*a, **k))  # fmt: skip
     with_rest = fly(Vehicle())
     assert len(skipped) > 2000  # the test does leave steps out
-    monkeypatch.setattr(vehicle_mod, "_rests", lambda s, new: False)
+    monkeypatch.setattr(vehicle_mod, "rests", lambda s, new: False)
     assert fly(Vehicle()) == with_rest
