@@ -77,12 +77,14 @@ def assert_within(mine, theirs, atol, what: str) -> None:
         np.testing.assert_allclose(mine, theirs, rtol=0, atol=np.max(rows), err_msg=what)
 
 
-def fly_both(mission: Mission, rng: np.random.Generator, ticks: int, lose: bool = False):
+def fly_both(mission: Mission, rng: np.random.Generator, ticks: int, lose: bool = False,
+             arrivals: dict[str, int] | None = None):
     """Fly the scalar coordinators and the vectorised fleet on the same positions and the same
     deliveries (random loss, random delays so samples arrive out of order, some absurd ones),
     comparing every tick, every vehicle. `lose`: from random ticks on, random receivers hold
     random in-neighbours lost (left out of the consensus). The comparisons of a tick are made
-    over all vehicles at once (arrays of the scalar results), each the same as per vehicle."""
+    over all vehicles at once (arrays of the scalar results), each the same as per vehicle.
+    `arrivals`: counts the ticks with some vehicles arrived ("some") and with all ("all")."""
     ids = mission.ids
     fp = FleetParams.from_mission(mission)
     coords = [VehicleCoordinator(mission, i) for i in ids]
@@ -141,6 +143,9 @@ def fly_both(mission: Mission, rng: np.random.Generator, ticks: int, lose: bool 
             assert (np.abs(getattr(tick, name) - theirs) <= 1e-12).all(), name
         assert all(tick.gamma_dot_d == ref.gamma_dot_d and tick.h == ref.h for ref in refs)
         assert [bool(x) for x in tick.arrived] == [ref.arrived for ref in refs]
+        if arrivals is not None and tick.arrived.any():
+            which = "all" if tick.arrived.all() else "some"
+            arrivals[which] = arrivals.get(which, 0) + 1
         assert [bool(x) for x in tick.fire] == [ref.event is not None for ref in refs]
         assert list(tick.ignored_stale) == [ref.ignored_stale for ref in refs]
         assert list(tick.ignored_malformed) == [ref.ignored_malformed for ref in refs]
@@ -266,12 +271,17 @@ def test_the_chain_rule_operand_is_the_paths_derivatives_bit_for_bit():
         deg = {b.degree for b in stack.trajectories}
         for gamma in (rng.uniform(-1, 1.2 * mission.duration_s, stack.n), np.zeros(stack.n)):
             pos, vel, acc, chain = stack.all_chain(gamma)
+            # The same as the per-derivative evaluations (another sum, so to rounding), and
+            # read-only: `all` returns them again for the same γ.
+            each = (stack.position(gamma), stack.velocity(gamma), stack.acceleration(gamma))
+            for got, want in zip((pos, vel, acc), each, strict=True):
+                np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-9)
+                assert not got.flags.writeable
             if len(deg) > 1:
                 assert chain is None
                 continue
             for got, want in zip(chain, (vel, acc, vel), strict=True):
-                assert got.tobytes() == want.tobytes()
-            assert pos.tobytes() == stack.all(gamma)[0].tobytes()
+                assert got.tobytes() == want.tobytes()  # the fourth block's sums bit for bit
 
 
 def test_one_path_degree_fleets_equal_the_scalar_reference_through_arrival():
@@ -288,6 +298,9 @@ def test_one_path_degree_fleets_equal_the_scalar_reference_through_arrival():
         mission = dataclasses.replace(mission, vehicles=tuple(
             dataclasses.replace(v, control_points_enu_m=mission.vehicles[0].control_points_enu_m)
             if len(v.control_points_enu_m) != degree else v for v in mission.vehicles))  # fmt: skip
-        fired, _ = fly_both(mission, rng, int(mission.duration_s * mission.rate_hz * 1.2))
+        arrivals: dict[str, int] = {}
+        fired, _ = fly_both(mission, rng, int(mission.duration_s * mission.rate_hz * 1.2),
+                            arrivals=arrivals)  # fmt: skip
         assert fired > 0
+        assert arrivals.get("some", 0) > 0 and arrivals.get("all", 0) > 0, arrivals  # both kinds
         flown += 1
