@@ -106,7 +106,8 @@ class BezierStack:
         np.minimum(np.maximum(t_s / t_f, zero), one, out=tau)
         np.subtract(one, tau, rest)
         np.power(sides, self._powers, powers)  # (2, K, N)
-        flat.take(self._pick, 0, taken, "clip")  # (2K, N): τ^k, (1 − τ)^(d − k); no index clips
+        flat.take(self._pick, 0, taken, "clip")  # (2K, N): τ^k, (1 − τ)^(d − k); "clip": the
+        # default "raise" takes into a buffer first (no index is out of range to clip)
         out = einsum("kn,nkqd->qnd", self._binom * lo * hi, self._blocks)
         out.flags.writeable = False  # returned again for the same γ: a caller may not edit it
         self._last = (key, (out[0], out[1], out[2]), out[1:])

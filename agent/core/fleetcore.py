@@ -129,26 +129,26 @@ class FleetParams:
         lanes = b if per is None else np.concatenate([b, b[self.recv], b])  # receiver's b
         fixed = b if per is None else lanes[self.n :]
         zeros, no = np.zeros(self.recv.size + self.n), np.zeros(self.n, bool)
-        landed = (np.full(self.n, float(self.t_f_s)), np.zeros(self.n), np.zeros((self.n, 3)))
-        for c in (zeros, no, *landed):
+        arrived = (np.full(self.n, float(self.t_f_s)), np.zeros(self.n), np.zeros((self.n, 3)))
+        for c in (zeros, no, *arrived):
             c.flags.writeable = False  # shared by every tick
         trig = self.trigger  # h(t) = c1 + c2·e^(−c3·t) is c1 + c2 at every t if c2 or c3 is 0
         h = threshold(trig, 0.0) if per is None and 0.0 in (trig.c2, trig.c3) else None
         grid = np.zeros((3, self.n))  # scratch: the chain rule's multipliers, (3, N, 1)
         return _Consts(b, k_pf, eta, lanes, np.array(self.t_f_s), zeros, no, fixed, -a, -b,
                        -fixed, np.array(1.0), h, None if h is None else np.array(h), {},
-                       landed, {}, (*grid, grid[:, :, None]))  # fmt: skip
+                       arrived, {}, (*grid, grid[:, :, None]))  # fmt: skip
 
 
 # b, k_pf, eta: 0-d, or (N,) in a batch of fleets; b_lanes: b of each propagation lane (own,
 # held samples, own transmissions), b_fixed of the fixed lanes (the last two); t_f_s: 0-d;
 # zeros: (E + N,); no: (N,) False; neg_*: −a, −b, −b_fixed; one: 0-d; h: the threshold if
 # constant, else None (h_0d: it 0-d); decay: agent.core.fleetlanes' memo of the own lanes'
-# e^(−bτ) per τ; landed: (N,) t_f, (N,) and (N, 3) zeros, the γ, γ̇ (u, γ̈) and (vel, acc)
+# e^(−bτ) per τ; all_arrived: (N,) t_f, (N,) and (N, 3) zeros, the γ, γ̇ (u, γ̈) and (vel, acc)
 # once all arrived; rates: γ̇_d 0-d per value (a schedule has a few, or a ramp's many);
 # chain: scratch rows for γ̇, γ̇², γ̈ and the three as (3, N, 1) (BezierStack.all_chain).
 _Consts = namedtuple("_Consts", "b k_pf eta b_lanes t_f_s zeros no b_fixed neg_a neg_b "
-                                "neg_b_fixed one h h_0d decay landed rates chain")  # fmt: skip
+                                "neg_b_fixed one h h_0d decay all_arrived rates chain")  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -273,15 +273,15 @@ def fleet_step(
     # Every vehicle arrived (for good): γ = t_f, γ̇ = u = γ̈ = 0 and zero velocity and
     # acceleration setpoints, the values the arrived branches below would give, made once.
     n, e = params.n, params.recv.size
-    landed = _count(state.arrived) == n
-    # One propagation for all: own (γ, γ̇) under the held u (unless landed), each held sample
+    all_arrived = _count(state.arrived) == n
+    # One propagation for all: own (γ, γ̇) under the held u (unless all_arrived), each held sample
     # and each own last transmission (the self-estimator), each from its own time to t_s.
     g, gd, x, v, lanes, at_t_f = propagate_lanes(
         params, state, state.lanes if held[0] is state.held_t_s else None, held, t_s,
-        not landed)  # fmt: skip
-    reached = consts.no if landed else g >= t_f  # (not asked when landed)
-    if landed:
-        arrived, some, (gamma, gamma_dot, zero3) = state.arrived, True, consts.landed
+        not all_arrived)  # fmt: skip
+    reached = consts.no if all_arrived else g >= t_f  # (not asked when all_arrived)
+    if all_arrived:
+        arrived, some, (gamma, gamma_dot, zero3) = state.arrived, True, consts.all_arrived
         x, v = _clamped(params, x, v)
     elif _any(state.arrived) or _any(reached) or (_any(x >= t_f) if at_t_f is None else at_t_f):
         arrived = state.arrived | reached
@@ -321,7 +321,7 @@ def fleet_step(
     speed = np.sqrt(einsum("nd,nd->n", pd_dot, pd_dot))
     alpha = k_pf * einsum("nd,nd->n", pd_dot, e_pf) / (speed + eta)
     gamma_dot_d = params.pace.rate(t_s)
-    if landed:
+    if all_arrived:
         u = gamma_ddot = gamma_dot
     else:
         diff = gamma[params.recv] - x[:e]
@@ -359,7 +359,7 @@ def fleet_step(
             ka_t, ka_seq = np.where(ka, t_s, state.ka_t_s), state.ka_seq + ka
     if fired or sent_ka or seen or ka_check == -math.inf:
         ka_check = float(params.keepalive.earliest_due_t_s(t_s, own[0], ka_t, loss_seen).min())
-    if landed:
+    if all_arrived:
         vel = acc = zero3
     elif chain is not None:  # [ṗ, p̈, ṗ]·[γ̇, γ̇², γ̈] in one product (scratch multipliers)
         g0, g1, g2, col = consts.chain
@@ -371,7 +371,7 @@ def fleet_step(
         gd_col = gamma_dot[:, None]
         vel = pd_dot * gd_col
         acc = pd_ddot * (gd_col * gd_col) + pd_dot * gamma_ddot[:, None]  # γ̇² as γ̇**2 does
-    if some and not landed:
+    if some and not all_arrived:
         keep = arrived[:, None]
         vel, acc = np.where(keep, 0.0, vel), np.where(keep, 0.0, acc)
     # Both tuples made as tuple.__new__ makes them (a NamedTuple's __new__ is one more call).
