@@ -82,6 +82,7 @@ class Link:
         self.streaming, self.wake_s = None, -math.inf
 
     def bind_codec(self, sysid: int) -> None:
+        self.streaming = None  # its header tails hold the system id
         self.encoder = mav.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.parser = mav.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.parser.robust_parsing = True
