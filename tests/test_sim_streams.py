@@ -9,6 +9,7 @@ decoded by pymavlink as a client would.
 
 from __future__ import annotations
 
+import errno
 import math
 import random
 import socket
@@ -281,3 +282,39 @@ def _random_value(rng: random.Random, ftype: str, zero: bool) -> float | int:
     if ftype.startswith("u"):
         return rng.randrange(0, 2**bits)
     return rng.randrange(-(2 ** (bits - 1)), 2 ** (bits - 1))
+
+
+class _Failing:
+    """A link's socket whose every `every`-th send fails as a full send buffer does (ENOBUFS);
+    the others go out on the real socket."""
+
+    def __init__(self, sock: socket.socket, every: int) -> None:
+        self.sock, self.every, self.calls, self.failed = sock, every, 0, 0
+
+    def sendto(self, data: bytes, addr) -> int:
+        self.calls += 1
+        if self.calls % self.every == 0:
+            self.failed += 1
+            raise OSError(errno.ENOBUFS, "No buffer space available")
+        return self.sock.sendto(data, addr)
+
+
+def test_a_failed_send_is_counted_and_the_link_streams_on_with_its_sequence(rig):
+    """Sends that fail are counted as tx_errors, the rest as tx; the messages after them still
+    go out, and each failed message's sequence number is skipped, not reused."""
+    link = rig.links["offboard"]
+    failing = _Failing(link.sock, every=7)
+    link.sock = failing
+    rig.links["gcs"].sock = _Failing(rig.links["gcs"].sock, every=10**9)
+    before = Counter(rig.ep.counters)
+    rig.seen["offboard"].clear()
+    rig.run(2.0, decode=("offboard",))
+    got = rig.seen["offboard"]
+    sent_gcs = rig.links["gcs"].sock.calls
+    assert failing.failed > 10
+    assert rig.ep.counters["tx_errors"] - before["tx_errors"] == failing.failed
+    assert rig.ep.counters["tx"] - before["tx"] == len(got) + sent_gcs
+    assert len(got) == failing.calls - failing.failed
+    # Every message took a sequence number: the gaps between those received are the failures.
+    gaps = sum((b.get_seq() - a.get_seq()) % 256 - 1 for a, b in zip(got, got[1:], strict=False))
+    assert gaps == failing.failed - (failing.calls % failing.every == 0)  # not a trailing one
