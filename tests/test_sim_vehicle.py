@@ -203,13 +203,17 @@ def test_a_vehicle_at_rest_on_the_ground_is_the_same_without_the_steps_left_out(
     """Disarmed on the ground, tick leaves out the physics steps that would give the same
     state again (issue 11: an idle simulator's cost); every state, bit for bit, is what the
     steps give: before arming, after landing and disarming (rotors spinning down), in a
-    changing wind, after a parameter change."""
+    changing wind, after a parameter change, under a sideways push it stands against and one
+    that presses it down, after a motor fails while it stands."""
     import sim.vehicle as vehicle_mod
     from sim.model import Env
 
     def fly(v: Vehicle) -> list[str]:
         t, out = 0.0, []
-        plan = [(2.0, None), (12.0, "takeoff"), (14.0, "land"), (40.0, "wind"), (3.0, "param")]
+        plan = [(2.0, None), (12.0, "takeoff"), (14.0, "land"), (40.0, "wind"), (3.0, "param"),
+                (2.0, "push"), (2.0, None), (1.0, "press"), (2.0, None), (1.0, "motor"),
+                (2.0, None)]  # fmt: skip
+        force = {"push": (20.0, 0.0, 0.0), "press": (0.0, 0.0, 20.0)}
         for seconds, what in plan:
             if what == "takeoff":
                 v.arm(t)
@@ -218,8 +222,11 @@ def test_a_vehicle_at_rest_on_the_ground_is_the_same_without_the_steps_left_out(
                 v.land(t)
             elif what == "param":
                 v.set_param("SIH_MASS", 1.2)
+            elif what == "motor":
+                v.fail_motor(2)
             for k in range(int(round(seconds / DT))):
-                env = Env(wind_ned_m_s=(0.5 * (k // 25 % 3), 0.0, 0.1)) if what == "wind" else None
+                env = Env(wind_ned_m_s=(0.5 * (k // 25 % 3), 0.0, 0.1)) if what == "wind" else (
+                    Env(force_ned_n=force[what]) if what in force else None)
                 v.tick(t, DT, env)
                 t += DT
                 out.append(repr(v.state.__dict__))
