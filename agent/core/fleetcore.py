@@ -135,9 +135,12 @@ class FleetParams:
         trig = self.trigger  # h(t) = c1 + c2·e^(−c3·t) is c1 + c2 at every t if c2 or c3 is 0
         h = threshold(trig, 0.0) if per is None and 0.0 in (trig.c2, trig.c3) else None
         grid = np.zeros((3, self.n))  # scratch: the chain rule's multipliers, (3, N, 1)
-        return _Consts(b, k_pf, eta, lanes, np.array(self.t_f_s), zeros, no, fixed, -a, -b,
-                       -fixed, np.array(1.0), h, None if h is None else np.array(h), {},
-                       arrived, {}, (*grid, grid[:, :, None]))  # fmt: skip
+        return _Consts(
+            b=b, k_pf=k_pf, eta=eta, b_lanes=lanes, t_f_s=np.array(self.t_f_s), zeros=zeros,
+            no=no, b_fixed=fixed, neg_a=-a, neg_b=-b, neg_b_fixed=-fixed, one=np.array(1.0),
+            h=h, h_0d=None if h is None else np.array(h), decay={}, all_arrived=arrived,
+            rates={}, chain=(*grid, grid[:, :, None]),
+        )
 
 
 # b, k_pf, eta: 0-d, or (N,) in a batch of fleets; b_lanes: b of each propagation lane (own,
@@ -328,9 +331,11 @@ def fleet_step(
         if lost is not None:  # + 0.0 for a lost edge: the scalar sum without its term, exactly
             diff = np.where(lost, 0.0, diff)
         u = consts.neg_a * np.bincount(params.recv, weights=diff, minlength=n) + alpha
-        rate = consts.rates.get(gamma_dot_d) if gamma_dot_d else gamma_dot_d  # (keyed: ±0.0 alike)
+        # γ̇_d as a 0-d array, made once per value; a zero stays the float it is (−0.0 and
+        # 0.0 are one key, and the sign of γ̇ − γ̇_d would follow the first one memoised)
+        rate = consts.rates.get(gamma_dot_d) if gamma_dot_d else gamma_dot_d
         if rate is None:
-            if len(consts.rates) >= 256:
+            if len(consts.rates) >= 256:  # a ramp's many rates (a NaN is never found again)
                 consts.rates.clear()
             rate = consts.rates[gamma_dot_d] = np.array(gamma_dot_d)
         gamma_ddot = consts.neg_b * (gamma_dot - rate) + u
