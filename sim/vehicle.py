@@ -365,6 +365,8 @@ class Vehicle:
             self.kill()
             self._say(SEVERITY_CRITICAL, "Vehicle failure: control diverged, motors off")
             return new  # not the step's: no rest
-        self._rest = new if not env_now.motors_on and new.on_ground and rests(s, new) else None
-        self._rest_key = (self.model_params, dt, env_now)
+        if not env_now.motors_on and new.on_ground and rests(s, new):
+            self._rest, self._rest_key = new, (self.model_params, dt, env_now)
+        else:
+            self._rest = None  # (its key is read only with a rest)
         return new
