@@ -20,6 +20,8 @@ import time
 from pathlib import Path
 
 from agent.runtime.events import read_events
+from protocol.errors import ConfigError
+from protocol.mission import load_mission
 
 TICKS_PER_S = os.sysconf("SC_CLK_TCK")
 
@@ -80,6 +82,14 @@ def main() -> int:
     # --out given after MISSION: the fleet wrote there, the bench read its temporary folder
     # and said the fleet never coordinated.)
     args, rest = ap.parse_known_args()
+    try:
+        mission = load_mission(args.mission)
+    except ConfigError as exc:
+        print(f"bench_fleet: {exc}", file=sys.stderr)
+        return 2
+    print(f"{args.mission}: {len(mission.ids)} vehicles, control at {mission.rate_hz:g} Hz, "
+          f"trigger {mission.trigger.kind}; {os.cpu_count()} cores, load "
+          f"{' '.join(f'{x:.2f}' for x in os.getloadavg())} before")  # fmt: skip
     with tempfile.TemporaryDirectory(prefix="cpf-bench-fleet-") as tmp:
         out = args.out or Path(tmp) / "run"
         argv = [sys.executable, "-m", "agent.cli", "fleet", str(args.mission), "--sim", "--out",

@@ -21,3 +21,10 @@ def test_fifty_parallel_vehicles_in_a_ring_round_trip_as_toml():
     gaps = np.linalg.norm(ends[1:] - ends[:-1], axis=2)
     assert gaps.min() >= 10.0 - 1e-9
     assert parse_mission(format_mission(m).encode()) == m
+
+
+def test_a_generated_mission_keeps_the_base_control_rate_unless_given_one():
+    base = load_mission(PAPER)
+    assert parallel_mission(base, 3).rate_hz == base.rate_hz == 50.0
+    m = parallel_mission(base, 3, rate_hz=20)
+    assert m.rate_hz == 20.0 and parse_mission(format_mission(m).encode()).rate_hz == 20.0

@@ -2,11 +2,11 @@
 
 A real `cpf sim` process and a real `MavsdkVehicle`, with a UDP tap between them on loopback
 that counts every message the simulator sends on the agent's link. After `connect()`, the
-link carries LOCAL_POSITION_NED at the control rate (50 Hz instead of PX4's onboard 30 Hz)
-and none of the streams MAVSDK would parse for nobody (ATTITUDE at 100 Hz,
-ATTITUDE_QUATERNION, GLOBAL_POSITION_INT, GPS_RAW_INT, VFR_HUD). Rates are judged against
-SYS_STATUS, which keeps PX4's 5 Hz: both are scheduled in simulation time, so the ratio does
-not depend on the machine's load.
+link carries LOCAL_POSITION_NED at the control rate (20 Hz here, for a 20 Hz mission; PX4's
+onboard default is 30 Hz; at most 50 Hz whatever the control rate) and none of the streams
+MAVSDK would parse for nobody (ATTITUDE at 100 Hz, ATTITUDE_QUATERNION, GLOBAL_POSITION_INT,
+GPS_RAW_INT, VFR_HUD). Rates are judged against SYS_STATUS, which keeps PX4's 5 Hz: both are
+scheduled in simulation time, so the ratio does not depend on the machine's load.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from pymavlink.dialects.v20 import common as mav
 from sim_process import run_sim
 
 from agent.netutil import LOOPBACK, free_port
-from agent.runtime.mavsdk_telemetry import POSITION_RATE_HZ, STOPPED_STREAMS
+from agent.runtime.mavsdk_telemetry import POSITION_RATE_HZ, STOPPED_STREAMS, position_rate_hz
 from agent.runtime.vehicle import MavsdkVehicle
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
@@ -72,7 +72,8 @@ async def test_link_streams_the_position_at_the_control_rate_and_nothing_unread(
     with run_sim("--speed", "2") as sim:  # the rates are in simulation time: 4 s counted in 2
         client_port = free_port()
         tap = Tap(sim.port(0), client_port)
-        vehicle = MavsdkVehicle(f"udpin://{LOOPBACK}:{client_port}", own_system_id=203)
+        url = f"udpin://{LOOPBACK}:{client_port}"
+        vehicle = MavsdkVehicle(url, own_system_id=203, position_rate_hz=position_rate_hz(20.0))
         try:
             await vehicle.connect(20.0)
             # The simulator has every stream the agent stops but HIGHRES_IMU, ODOMETRY and
@@ -94,9 +95,14 @@ async def test_link_streams_the_position_at_the_control_rate_and_nothing_unread(
             tap.close()
     stopped = {name for _, name, _ in STOPPED_STREAMS}
     assert not stopped & set(counts), counts
-    # LOCAL_POSITION_NED at 50 Hz against SYS_STATUS at 5 Hz: 10 (PX4's default 30 Hz: 6).
+    # LOCAL_POSITION_NED at 20 Hz against SYS_STATUS at 5 Hz: 4 (PX4's default 30 Hz: 6).
     assert counts.get("SYS_STATUS", 0) >= 10, counts
     ratio = counts.get("LOCAL_POSITION_NED", 0) / counts["SYS_STATUS"]
-    assert ratio == pytest.approx(POSITION_RATE_HZ / 5.0, rel=0.15), counts
+    assert ratio == pytest.approx(20.0 / 5.0, rel=0.15), counts
     for still in ("HEARTBEAT", "EXTENDED_SYS_STATE", "SYS_STATUS"):  # what the agent reads
         assert counts.get(still, 0) > 0, counts
+
+
+def test_position_is_asked_at_the_control_rate_up_to_fifty_hertz():
+    assert [position_rate_hz(hz) for hz in (5.0, 20.0, 50.0)] == [5.0, 20.0, 50.0]
+    assert position_rate_hz(500.0) == POSITION_RATE_HZ == 50.0  # a faster loop extrapolates

@@ -7,7 +7,8 @@ injected clock, so a reader of `state` sees one consistent sample.
 
 `request_stream_rates` then asks the autopilot (MAVSDK's `set_rate_*`, i.e.
 SET_MESSAGE_INTERVAL on this link only) for what the agent reads at the rate it reads it —
-LOCAL_POSITION_NED at the control rate — and stops the streams PX4 sends an onboard link by
+LOCAL_POSITION_NED at the control rate, at most `POSITION_RATE_HZ` (`position_rate_hz`) — and
+stops the streams PX4 sends an onboard link by
 default that MAVSDK would parse on its threads for nobody (`STOPPED_STREAMS`: ATTITUDE alone
 is 100 Hz). Health comes from SYS_STATUS, landed state from EXTENDED_SYS_STATE, armed and
 flight mode from HEARTBEAT, home from HOME_POSITION: those keep PX4's rates.
@@ -29,7 +30,7 @@ from agent.runtime.link import LANDED_NAMES, VehicleState
 from agent.runtime.threads import keep_thread_state, name_os_thread
 from protocol.frames import Geodetic
 
-POSITION_RATE_HZ = 50.0  # asked of the autopilot for position-velocity NED (the control rate)
+POSITION_RATE_HZ = 50.0  # the most asked of the autopilot for position-velocity NED
 
 # MAVSDK setters (a negative rate: interval −1, "stop the stream") for the onboard-link streams
 # of PX4 (mavlink_main.cpp streams_mode_onboard) that the agent never reads, with the message
@@ -159,12 +160,19 @@ def subscribe_position_velocity(
     table[c_subscribe(handle, cb, None)] = (cb, c_unsubscribe)
 
 
-def request_stream_rates(tel: Any) -> dict[str, str]:
-    """Position-velocity NED at `POSITION_RATE_HZ`, the `STOPPED_STREAMS` stopped, through
+def position_rate_hz(control_rate_hz: float) -> float:
+    """The position-velocity rate for a control loop at `control_rate_hz`: one sample a tick,
+    at most `POSITION_RATE_HZ` (a faster loop extrapolates the newest sample, as between any
+    two samples)."""
+    return min(control_rate_hz, POSITION_RATE_HZ)
+
+
+def request_stream_rates(tel: Any, position_hz: float = POSITION_RATE_HZ) -> dict[str, str]:
+    """Position-velocity NED at `position_hz`, the `STOPPED_STREAMS` stopped, through
     MAVSDK's `Telemetry` plugin `tel` (each call waits for the autopilot's COMMAND_ACK).
     Returns setter → "ok" or the refusal; a refusal is not an error (an autopilot may not
     have that stream, or refuse rate requests: the agent then gets PX4's defaults)."""
-    calls = [("set_rate_position_velocity_ned", POSITION_RATE_HZ)]
+    calls = [("set_rate_position_velocity_ned", position_hz)]
     calls += [(setter, STOP_HZ) for setter, _, _ in STOPPED_STREAMS]
     out = {}
     for setter, rate_hz in calls:

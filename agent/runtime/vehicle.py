@@ -48,7 +48,12 @@ import numpy as np
 from agent.runtime.clock import Clock, WallClock
 from agent.runtime.link import VehicleDenied, VehicleLink, VehicleRefused, VehicleState
 from agent.runtime.mavsdk_offboard import SetpointCall, setpoint_call
-from agent.runtime.mavsdk_telemetry import TelemetryFeed, request_stream_rates, route_mavsdk_log
+from agent.runtime.mavsdk_telemetry import (
+    POSITION_RATE_HZ,
+    TelemetryFeed,
+    request_stream_rates,
+    route_mavsdk_log,
+)
 from agent.runtime.threads import CommandThread, Watchdog, in_daemon_thread
 from protocol.errors import LinkLost
 from protocol.frames import xyz
@@ -81,10 +86,13 @@ class MavsdkVehicle:
         log: Callable[[str, str], None] | None = None,
         log_least: str = "warn",
         clock: Clock | None = None,
+        position_rate_hz: float = POSITION_RATE_HZ,
     ):
         """`log(level, text)` receives MAVSDK's warnings and errors (from its threads);
-        its chatter below WARN is dropped unless `log_least` is "debug" (everything)."""
+        its chatter below WARN is dropped unless `log_least` is "debug" (everything).
+        `position_rate_hz`: asked of the autopilot for position-velocity NED."""
         self.url = url
+        self.position_rate_hz = position_rate_hz
         self._log = log
         self._log_least = log_least
         self.own_system_id = own_system_id
@@ -145,7 +153,7 @@ class MavsdkVehicle:
         self._tel.update(connected=True)
         self._telemetry = tel
         self._tel.subscribe(tel, self._system)
-        self.stream_rates = request_stream_rates(tel)
+        self.stream_rates = request_stream_rates(tel, self.position_rate_hz)
 
     # --- commands (cpf-command thread) -------------------------------------------------------
 
