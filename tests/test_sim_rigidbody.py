@@ -6,9 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.commands.simulate import simulate
 from agent.core.coordination import Setpoint
-from agent.headless import run_fleet
-from agent.report import write_report
 from protocol.frames import enu_to_ned
 from protocol.mission import load_mission
 from sim.rigidbody import RigidBodyModel
@@ -30,14 +29,21 @@ def test_starts_flying_and_tracks_a_moving_enu_setpoint():
     assert np.linalg.norm(model.velocity_enu_m_s(s) - [0.0, 1.0, 0.0]) < 0.1
 
 
-def test_paper_mission_flown_headless_with_the_rigid_body_arrives_together(tmp_path):
-    mission = load_mission(PAPER)
-    run = run_fleet(mission, tmp_path, model=RigidBodyModel())
-    s = write_report(mission, tmp_path, trigger=mission.trigger.kind, sim_time_s=run.sim_time_s,
-                     wall_time_s=run.wall_time_s, extra={}, figures=False)  # fmt: skip
+def test_paper_mission_flown_headless_with_the_rigid_body_arrives_together(
+    tmp_path, monkeypatch
+):
+    """The bundled simulator's full quadrotor as the headless fleet's model, chosen by name
+    (`cpf simulate --model rigidbody`): the same coordination outcome as the point mass."""
+    steps = []
+    step = RigidBodyModel.step
+    monkeypatch.setattr(RigidBodyModel, "step", lambda self, *a: steps.append(1) or step(self, *a))
+    s = simulate(load_mission(PAPER), tmp_path, model="rigidbody", figures=False)
+    assert s["vehicle_model"] == "rigidbody" and len(steps) > 5000  # it flew every tick
     assert s["arrival_spread_s"] <= 0.1
     assert s["coordination_error_at_arrival_s"] <= 0.05
-    assert 18.0 <= s["arrival_mean_s"] <= 19.2  # the paper flew 18.38 s
+    assert 18.0 <= s["arrival_mean_s"] <= 18.8  # the paper flew 18.38 s
+    assert s["message_ratio"] <= 0.03
+    assert s["min_separation_m"] >= 8.0
 
 
 def test_enu_in_and_out_agree_with_protocol_frames():

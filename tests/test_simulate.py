@@ -219,13 +219,3 @@ def test_bus_loses_the_asked_fraction_and_delays_delivery(paper):
     assert all(bus.deliver(i, 0.2) == [] for i in paper.ids)
     got = sum(len(bus.deliver(i, 0.25)) for i in paper.ids)
     assert got == 2000 * len(receivers) - bus.lost
-
-
-def test_rigid_body_model_flies_the_paper_mission_together(paper, tmp_path):
-    """The bundled simulator's full quadrotor, headless: the same coordination outcome."""
-    s = simulate(paper, tmp_path, model="rigidbody", figures=False)
-    assert s["vehicle_model"] == "rigidbody"
-    assert 18.0 <= s["arrival_mean_s"] <= 18.8
-    assert s["arrival_spread_s"] <= 0.1
-    assert s["message_ratio"] <= 0.03
-    assert s["min_separation_m"] >= 8.0
