@@ -137,16 +137,13 @@ def test_periodic_baseline_sends_at_the_control_rate(periodic_run, event_run):
     assert event_run[1]["messages_sent"] * 30 < s["messages_sent"]
 
 
-def test_thirty_percent_loss_still_arrives_together(paper, tmp_path):
-    s = simulate(paper, tmp_path, loss=0.3, seed=11, figures=False)
-    assert s["loss"] == 0.3 and s["seed"] == 11 and s["messages_lost"] > 0
-    assert s["arrival_spread_s"] < 0.2
-
-
-def test_same_seed_same_flight_other_seed_other_losses(paper, tmp_path):
-    a = simulate(paper, tmp_path / "a", loss=0.3, seed=5, figures=False)
-    b = simulate(paper, tmp_path / "b", loss=0.3, seed=5, figures=False)
-    c = simulate(paper, tmp_path / "c", loss=0.3, seed=6, figures=False)
+def test_thirty_percent_loss_still_arrives_together_and_one_seed_is_one_flight(paper, tmp_path):
+    a = simulate(paper, tmp_path / "a", loss=0.3, seed=11, figures=False)
+    assert a["loss"] == 0.3 and a["seed"] == 11 and a["messages_lost"] > 0
+    assert a["arrival_spread_s"] < 0.2
+    # The same seed flies the same flight, another seed loses other messages.
+    b = simulate(paper, tmp_path / "b", loss=0.3, seed=11, figures=False)
+    c = simulate(paper, tmp_path / "c", loss=0.3, seed=12, figures=False)
     assert (tmp_path / "a" / "flight-4.csv").read_bytes() == (
         tmp_path / "b" / "flight-4.csv"
     ).read_bytes()
