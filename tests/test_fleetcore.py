@@ -67,9 +67,14 @@ def random_mission(rng: np.random.Generator) -> Mission:
 def assert_within(mine, theirs, atol, what: str) -> None:
     """np.testing.assert_allclose(mine, theirs, rtol=0, atol=atol), at a fraction of its cost
     (it is called for every tick of every mission, and its own bookkeeping dominated the
-    test); `atol` may be an array broadcast against the difference (a tolerance per row)."""
+    test); `atol` may be an array broadcast against the difference (a tolerance per row).
+    Anything not within atol of its counterpart, nor NaN beside NaN, goes to assert_allclose
+    (which also takes equal infinities as equal, and names the row that differs)."""
     diff = np.abs(np.subtract(mine, theirs, dtype=float))
-    if diff.size and not (np.isfinite(diff).all() and (diff <= atol).all()):
+    close = diff <= atol  # False where either is NaN
+    if not close.all():  # NaN against NaN is equal, as for assert_allclose (γ̂ of the unheard)
+        close |= np.isnan(np.asarray(mine, float)) & np.isnan(np.asarray(theirs, float))
+    if diff.size and not close.all():
         rows = np.broadcast_to(np.asarray(atol, float), diff.shape)
         for n, (m, t, tol) in enumerate(zip(np.atleast_1d(mine), np.atleast_1d(theirs),
                                             np.atleast_1d(rows), strict=True)):  # fmt: skip
@@ -170,10 +175,20 @@ def fly_both(mission: Mission, rng: np.random.Generator, ticks: int, lose: bool 
     return fired, coords
 
 
-# Twelve missions (derandomized: the same twelve on every run) already hold 1 to 6 vehicles,
-# event and periodic triggers, pace ramps, 0, 1 and 2 pace steps; 25 added none of these.
-@settings(max_examples=12, deadline=None, derandomize=True)
-@given(st.integers(0, 2**32 - 1))
+# Seeds of random_mission chosen to hold every kind of mission it makes, each kind the 12 (and
+# 5) hypothesis-drawn seeds before them held, in a third (a half) of their ticks: 1 to 6
+# vehicles, event (9, 106, 22, 86) and periodic (27, 21) triggers, with one or more
+# neighbours, pace ramps (27, 21, 22) or none, 0 (27, 86), 1 (106) and 2 (21, 9, 22) pace
+# steps, Bézier degrees 1 to 7 mixed within a fleet (one degree per fleet:
+# test_one_path_degree_fleets_equal_the_scalar_reference_through_arrival), zero and non-zero
+# initial offsets, a bare spanning tree (106) and extra edges.
+RANDOM_MISSIONS = (27, 21, 9, 106, 22, 86)
+# With neighbours held lost: 4 to 6 vehicles, 0 to 2 pace steps, a ramp, a bare tree, random
+# losses.
+LOSING_MISSIONS = (106, 22, 72)
+
+
+@pytest.mark.parametrize("seed", RANDOM_MISSIONS)
 def test_vectorised_step_equals_the_scalar_reference_on_random_missions(seed):
     rng = np.random.default_rng(seed)
     mission = random_mission(rng)
@@ -182,9 +197,7 @@ def test_vectorised_step_equals_the_scalar_reference_on_random_missions(seed):
     assert fired > 0  # the trigger fired, so events, estimates and resets were all compared
 
 
-# each flies a whole mission; five: 4 to 6 vehicles, 0 to 2 pace steps, random losses
-@settings(max_examples=5, deadline=None, derandomize=True)
-@given(st.integers(0, 2**32 - 1))
+@pytest.mark.parametrize("seed", LOSING_MISSIONS)
 def test_both_forms_leave_lost_neighbours_out_of_the_consensus_alike(seed):
     rng = np.random.default_rng(seed)
     mission = random_mission(rng)
@@ -226,7 +239,10 @@ def test_time_going_backwards_is_refused():
         fleet_step(fp, state, 0.5, np.zeros((fp.n, 3)))
 
 
-@pytest.mark.parametrize("seed", range(6))
+# Seeds 100 + k, k = 3, 4, 5: deliveries 1, 2 and 3 ticks late; event (one pace step, and a
+# ramp with two) and periodic triggers; mixed degrees and one degree (k = 5). k = 0, 1, 2
+# held no other kind.
+@pytest.mark.parametrize("seed", [3, 4, 5])
 def test_the_lanes_look_ahead_gives_the_ticks_bit_for_bit(seed):
     """The fixed lanes propagated for the next ticks at once (FleetParams.period_s) give every
     tick's values to the last bit, as the lanes gathered afresh and propagated alone at each
