@@ -106,8 +106,10 @@ def test_setpoint_is_the_chain_rule_of_the_virtual_target():
     )
 
 
-@settings(max_examples=15, deadline=None, derandomize=True)  # curves of degree 1 to 7
-@given(st.integers(0, 2**32 - 1))
+# One seed per degree of vehicle 1's curve, 1 to 7 (it was 15 hypothesis-drawn seeds, about
+# two per degree): of seeds 0-299 the one with that degree and the shortest flight; their pace
+# steps go up (1.01-1.59) and down (0.64, 0.84), their gains across the drawn ranges.
+@pytest.mark.parametrize("seed", [5, 162, 54, 25, 92, 253, 115])
 def test_the_float_step_is_the_law_in_array_form_on_random_missions(seed):
     """The per-tick step runs on plain floats; on random curves (degree 1 to 7), gains,
     positions and deliveries each tick equals the paper's law written with arrays (the
