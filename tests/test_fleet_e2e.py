@@ -11,8 +11,9 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from agent_util import gone
+from agent_util import cpf_here, gone
 
+from agent.figures import FIGURES
 from agent.fleet import CPF
 
 PAPER = Path(__file__).parents[1] / "configs" / "missions" / "paper.toml"
@@ -61,21 +62,21 @@ def test_fleet_flies_the_paper_mission(tmp_path):
         assert [e["to"] for e in events if e["event"] == "transition"][-1] == "DONE"
     assert len(summary["pids"]) == 7  # router, simulator, five agents: all stopped
     assert all(gone(pid) for pid in summary["pids"])
-    # `cpf report` on the agents' logs alone, one folder per vehicle, gives the same figures.
+    assert summary["figures"] == [f"{name}.png" for name in FIGURES]  # all five
+    # `cpf report` on the agents' logs alone, one folder per vehicle, gives the same figures
+    # (in this process: its own process is not what is tested; the figures it would draw from
+    # one folder per vehicle are tests/test_report_cmd.py's, these logs' are drawn above).
     gathered = tmp_path / "gathered"
     for vid in summary["vehicles"]:
         (gathered / str(vid)).mkdir(parents=True)
         for name in (f"flight-{vid}.csv", f"events-{vid}.jsonl"):
             (gathered / str(vid) / name).write_bytes((out / name).read_bytes())
-    again = subprocess.run(
-        [*CPF, "report", str(PAPER), str(gathered), "--out", str(tmp_path / "report")],
-        capture_output=True, text=True, timeout=120,
-    )
+    again = cpf_here("report", str(PAPER), str(gathered), "--out", str(tmp_path / "report"),
+                     "--no-figures")  # fmt: skip
     assert again.returncode == 0, again.stderr
     redo = json.loads((tmp_path / "report" / "summary.json").read_text())
     for key in ("arrival_s", "arrival_mean_s", "messages_sent", "events", "min_separation_m"):
         assert redo[key] == summary[key], key
-    assert set(redo["figures"]) == set(summary["figures"])
 
 
 def _reached(out: Path, vid: int, phase: str) -> bool:

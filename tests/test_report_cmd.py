@@ -6,6 +6,7 @@ import shutil
 import pytest
 
 from agent.cli import main
+from agent.figures import FIGURES
 from tests.conftest import MISSIONS
 
 FIVE = MISSIONS / "five.toml"
@@ -37,8 +38,10 @@ def test_report_from_per_vehicle_folders_matches_the_flight(flown, tmp_path, cap
                 "message_ratio", "coordination_error_at_arrival_s", "min_separation_m"):
         assert again[key] == original[key], key
     assert again["runner"] == "cpf report"
-    assert {"trajectories.png", "events.png"} <= set(again["figures"])
-    assert all((out / name).is_file() for name in again["figures"])
+    # every figure cpf simulate and cpf fleet draw (tests/test_fleet_e2e.py: the same figures
+    # from a real-process fleet's logs gathered like these)
+    assert again["figures"] == [f"{name}.png" for name in FIGURES]
+    assert all((out / name).stat().st_size > 10_000 for name in again["figures"])
     assert "report in" in capsys.readouterr().out
 
 
