@@ -55,20 +55,6 @@ def test_decimated_keeps_every_columns_extremes_in_order():
     assert decimated(short_t, short_y, columns=100)[0] is short_t
 
 
-@pytest.mark.usefixtures("drawing_imported")
-def test_simulate_returns_with_its_five_figures_drawn_and_no_worker_left(tmp_path):
-    summary = simulate(load_mission(FIVE), tmp_path)
-    assert summary["figures"] == [f"{n}.png" for n in NAMES]
-    assert multiprocessing.active_children() == []
-    sizes = {n: png_size(tmp_path / f"{n}.png") for n in NAMES}
-    assert sizes["trajectories"] == (880, 715)
-    assert sizes["coordination_error"] == sizes["gamma_dot"] == (880, 495)
-    assert sizes["events"][0] == 880
-    for n in NAMES:
-        assert (tmp_path / f"{n}.png").stat().st_size > 15_000, n
-    assert json.loads((tmp_path / "summary.json").read_text())["figures"] == summary["figures"]
-
-
 def test_no_figures_imports_no_matplotlib_and_says_how_to_draw_them_later(tmp_path):
     """`cpf simulate --no-figures` costs no matplotlib (with figures, the command does not
     import it either: its worker does, `test_figureworker`)."""
@@ -125,14 +111,22 @@ def test_a_run_that_fails_draws_no_figures_and_leaves_no_worker(tmp_path, monkey
 @pytest.mark.parametrize("n", [1, 16])
 @pytest.mark.usefixtures("drawing_imported")
 def test_one_vehicle_and_many_get_their_figures_without_a_warning(tmp_path, n):
-    """One vehicle has no pair to label and 16 have 120 pairs, a legend that would cover the
-    plot: both draw the five figures (warnings are errors here, in the worker too)."""
+    """`cpf simulate` returns with its five figures drawn and no worker left. One vehicle has
+    no pair to label and 16 have 120 pairs, a legend that would cover the plot: both draw the
+    five figures (warnings are errors here, in the worker too)."""
     from agent.missiongen import parallel_mission
 
     mission = parallel_mission(load_mission(ROOT / "configs/missions/paper.toml"), n)
     summary = simulate(mission, tmp_path)
     assert summary["figures"] == [f"{name}.png" for name in NAMES]
-    assert png_size(tmp_path / "coordination_error.png") == (880, 495)
+    assert multiprocessing.active_children() == []
+    sizes = {name: png_size(tmp_path / f"{name}.png") for name in NAMES}
+    assert sizes["trajectories"] == (880, 715)
+    assert sizes["coordination_error"] == sizes["gamma_dot"] == (880, 495)
+    assert sizes["events"][0] == 880
+    for name in NAMES:
+        assert (tmp_path / f"{name}.png").stat().st_size > 15_000, name
+    assert json.loads((tmp_path / "summary.json").read_text())["figures"] == summary["figures"]
 
 
 def test_without_matplotlib_simulate_says_so_before_it_flies(tmp_path, monkeypatch):
