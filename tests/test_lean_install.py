@@ -9,6 +9,8 @@ import sys
 import tomllib
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 BLOCK = """
 import importlib.abc, sys
@@ -25,14 +27,25 @@ sys.exit(main(sys.argv[1:]))
 
 # Several commands, one after the other, in one lean interpreter (each as its own `cpf` run
 # would give its exit code and output): an interpreter start each cost more than the commands.
+# An argv ["import", MODULE, ...] imports those modules instead (exit code 1 and the error if
+# one cannot be).
 MANY = BLOCK.split("sys.exit(")[0] + """
-import contextlib, io, json
+import contextlib, importlib, io, json, traceback
 done = []
 for argv in json.loads(sys.argv[1]):
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         try:
-            code = main(argv)
+            if argv[0] == "import":
+                code = 0
+                try:
+                    for name in argv[1:]:
+                        importlib.import_module(name)
+                except ImportError:
+                    code = 1
+                    traceback.print_exc()
+            else:
+                code = main(argv)
         except SystemExit as exc:
             code = exc.code
     done.append([code, out.getvalue(), err.getvalue()])
@@ -50,28 +63,48 @@ def lean_each(argvs: list[list[str]]) -> list[subprocess.CompletedProcess]:
             for argv, (code, out, err) in zip(argvs, results, strict=True)]  # fmt: skip
 
 
-def test_field_commands_need_no_extra_and_check_validates_a_mission():
-    commands = ["agent", "router", "mission", "check", "report"]
-    *helps, check = lean_each([[c, "--help"] for c in commands]
-                              + [["check", "configs/missions/paper.toml"]])  # fmt: skip
-    for command, done in zip(commands, helps, strict=True):
+FIELD_COMMANDS = ["agent", "router", "mission", "check", "report"]
+NEEDS_AN_EXTRA = [
+    (["sim", "--help"], "sim"),
+    (["plan", "configs/plans/paper.toml", "--out", "{tmp}/x.toml"], "plan"),
+]
+FIVE = str(ROOT / "tests" / "missions" / "five.toml")
+
+
+@pytest.fixture(scope="module")
+def lean(tmp_path_factory) -> dict[str, list[subprocess.CompletedProcess]]:
+    """Every command of this file's tests in one lean interpreter (one start, not four), in
+    the order the tests read them; {test: its commands' results}."""
+    tmp = tmp_path_factory.mktemp("lean")
+    groups = {  # the imports first, as in an interpreter of their own
+        "runtime": [["import", "agent.runtime.agent", "agent.runtime.bus", "agent.runtime.vehicle",
+                     "agent.runtime.cli"]],  # fmt: skip
+        "field": [[c, "--help"] for c in FIELD_COMMANDS]
+        + [["check", "configs/missions/paper.toml"]],
+        "extra": [[a.replace("{tmp}", str(tmp)) for a in args] for args, _ in NEEDS_AN_EXTRA],
+        "report": [["simulate", FIVE, "--out", str(tmp / "run"), "--no-figures"],
+                   ["report", FIVE, str(tmp / "run"), "--no-figures"],
+                   ["report", FIVE, str(tmp / "run")]],  # fmt: skip
+    }
+    done = iter(lean_each([argv for argvs in groups.values() for argv in argvs]))
+    return {name: [next(done) for _ in argvs] for name, argvs in groups.items()}
+
+
+def test_field_commands_need_no_extra_and_check_validates_a_mission(lean):
+    *helps, check = lean["field"]
+    for command, done in zip(FIELD_COMMANDS, helps, strict=True):
         assert done.returncode == 0, (command, done.stderr)
         assert "usage: cpf" in done.stdout, command
     assert check.returncode == 0, check.stderr
 
 
-def test_the_agent_runtime_imports_without_extras():
-    code = BLOCK.split("from agent.cli")[0] + (
-        "import agent.runtime.agent, agent.runtime.bus, agent.runtime.vehicle, agent.runtime.cli"
-    )
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+def test_the_agent_runtime_imports_without_extras(lean):
+    (done,) = lean["runtime"]
     assert done.returncode == 0, done.stderr
 
 
-def test_a_command_that_needs_an_extra_says_which(tmp_path):
-    cases = [(["sim", "--help"], "sim"),
-             (["plan", "configs/plans/paper.toml", "--out", f"{tmp_path}/x.toml"], "plan")]
-    for (args, extra), done in zip(cases, lean_each([a for a, _ in cases]), strict=True):
+def test_a_command_that_needs_an_extra_says_which(lean):
+    for (args, extra), done in zip(NEEDS_AN_EXTRA, lean["extra"], strict=True):
         assert done.returncode == 2, args
         lines = done.stderr.strip().splitlines()
         assert len(lines) == 1 and f"pip install 'cpf[{extra}]'" in lines[0], done.stderr
@@ -86,13 +119,8 @@ def test_the_base_install_is_the_companion_computers_set():
     assert {"sim", "plan", "report", "all"} <= set(extras)
 
 
-def test_simulate_and_report_without_figures_on_a_lean_install(tmp_path):
-    mission = str(ROOT / "tests" / "missions" / "five.toml")
-    simulated, reported, figures = lean_each([
-        ["simulate", mission, "--out", str(tmp_path), "--no-figures"],
-        ["report", mission, str(tmp_path), "--no-figures"],
-        ["report", mission, str(tmp_path)],
-    ])  # fmt: skip
+def test_simulate_and_report_without_figures_on_a_lean_install(lean):
+    simulated, reported, figures = lean["report"]
     assert simulated.returncode == 0, simulated.stderr
     assert reported.returncode == 0, reported.stderr
     assert "arrival mean" in reported.stdout
