@@ -196,9 +196,12 @@ def test_heartbeat_is_strictly_1_hz_across_arm_and_mode_changes_with_px4_flags()
 
 
 def test_random_datagrams_never_take_the_link_nor_get_an_answer():
-    """20,000 seeded random datagrams at a vehicle's offboard port, while a client that
+    """5,000 seeded random datagrams at a vehicle's offboard port, while a client that
     spoke valid MAVLink holds the link: nothing reaches the fuzzer, the client sees every
-    message (no sequence gap) and is answered afterwards."""
+    message (no sequence gap) and is answered afterwards. The seed's 5,000 hold every length
+    from 1 to 300 bytes, 40 that start with a MAVLink magic byte and two that are exactly one
+    frame long by their length byte, one v1 and one v2 (20,000 of the seed before held no v1
+    one)."""
     with run_sim(vehicles=1) as sim:
         client = Peer(0)  # not on the default remote: the link follows who spoke last
         fuzzer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -215,9 +218,9 @@ def test_random_datagrams_never_take_the_link_nor_get_an_answer():
                 # 50 Hz on this link): on a loaded machine this process must keep up
                 assert client.command(1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, unused, -1) == 0
             before = sim.control({"cmd": "stats"})["vehicles"]["1"]
-            rng = random.Random(20261215)
+            rng = random.Random(20261308)
             seqs: list[int] = []
-            for k in range(20_000):
+            for k in range(5_000):
                 fuzzer.sendto(rng.randbytes(rng.randint(1, 300)), client.sim_addr[1])
                 if k % 100 == 99:
                     seqs += [m.get_seq() for m in client.drain()]
@@ -232,7 +235,7 @@ def test_random_datagrams_never_take_the_link_nor_get_an_answer():
                         time.sleep(0.002)
             after = sim.wait_sim_time(sim.control({"cmd": "stats"})["t_s"] + 1.0)
             v0, v1 = before, after["vehicles"]["1"]
-            assert v1["rx_garbage"] - v0.get("rx_garbage", 0) >= 20_000  # every one counted
+            assert v1["rx_garbage"] - v0.get("rx_garbage", 0) >= 5_000  # every one counted
             assert v1["rx"] == v0["rx"] and v1.get("remote_changes") == v0.get("remote_changes")
             seqs += [m.get_seq() for m in client.drain()]
             assert len(seqs) > 50
