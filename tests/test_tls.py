@@ -574,15 +574,19 @@ async def test_an_agents_own_access_control_drops_what_a_peer_may_not_publish(tm
             bus.close()
 
 
-def test_certs_init_takes_a_relative_dir_and_a_missions_vehicles_and_never_overwrites(tmp_path):
-    argv = [*CPF, "certs", "init", "tls", "--mission", str(PAIR), "--no-operator"]
-    made = subprocess.run(argv, cwd=tmp_path, capture_output=True, text=True, timeout=60)
+def test_certs_init_takes_a_relative_dir_and_a_missions_vehicles_and_never_overwrites(
+    tmp_path, monkeypatch
+):
+    args = ["certs", "init", "tls", "--mission", str(PAIR), "--no-operator"]
+    monkeypatch.chdir(tmp_path)  # the relative dir is the working directory's (in this process)
+    made = cpf_here(*args)
     assert made.returncode == 0, made.stderr
     names = sorted(p.name for p in (tmp_path / "tls").iterdir())
     nodes = ("ca", "router", "vehicle-1", "vehicle-2")
     assert names == sorted(f"{n}{end}" for n in nodes for end in (".pem", "-key.pem"))
     assert all(os.stat(tmp_path / "tls" / n).st_mode & 0o077 == 0 for n in names if "key" in n)
-    again = subprocess.run(argv, cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    again = subprocess.run([*CPF, *args], cwd=tmp_path, capture_output=True, text=True,
+                           timeout=60)  # fmt: skip
     assert again.returncode == 2 and "exists; use --force" in again.stderr
     assert len(again.stderr.strip().splitlines()) == 1
 
