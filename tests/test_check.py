@@ -10,9 +10,21 @@ from agent.cli import main
 PAPER = Path(__file__).parents[1] / "configs" / "missions" / "paper.toml"
 
 
-def test_paper_mission_spectrum_and_connectivity(capsys):
-    assert main(["check", str(PAPER)]) == 0
-    out = capsys.readouterr().out
+@pytest.fixture(scope="module")
+def paper_checked() -> str:
+    """What `cpf check` prints for the paper mission (one check, its flown separation
+    included, for both tests that read it)."""
+    import contextlib
+    import io
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert main(["check", str(PAPER)]) == 0
+    return out.getvalue()
+
+
+def test_paper_mission_spectrum_and_connectivity(paper_checked):
+    out = paper_checked
     assert "strongly connected: yes" in out
     spectrum = re.search(r"Laplacian spectrum: (.*)", out).group(1).split(", ")
     assert spectrum[0] == "0" and len(spectrum) == 5
@@ -73,9 +85,8 @@ def line_mission(tmp_path, *, z2=30.0, x1=0.0, envelope=""):
     return path
 
 
-def test_paper_mission_prints_every_vehicles_peaks_at_pace_1_4_within_the_envelope(capsys):
-    assert main(["check", str(PAPER)]) == 0
-    out = capsys.readouterr().out
+def test_paper_mission_prints_every_vehicles_peaks_at_pace_1_4_within_the_envelope(paper_checked):
+    out = paper_checked
     peaks = re.findall(
         r"vehicle (\d) at pace 1.4: horizontal ([0-9.]+) m/s, climb ([0-9.]+) m/s, "
         r"descent ([0-9.]+) m/s, acceleration ([0-9.]+) m/s² horizontal / ([0-9.]+) m/s²", out
