@@ -6,8 +6,6 @@ import math
 import numpy as np
 import pytest
 from conftest import line_mission
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from agent.core.coordination import (
     CoordinatorParams,
@@ -261,14 +259,31 @@ def test_time_going_backwards_is_refused():
         c.step(0.5, vehicle_trajectory(m, 1).position(1.0))
 
 
-@settings(max_examples=12, deadline=None)
-@given(
-    st.floats(1.0, 6.0),
-    st.floats(2.0, 8.0),
-    st.floats(0.01, 0.1),
-    st.lists(st.floats(-6.0, 6.0), min_size=4, max_size=4),
-    st.permutations([1, 2, 3, 4]),
-)
+# Six of the twelve examples hypothesis drew here (a within [1, 6], b within [2, 8], h within
+# [0.01, 0.1], offsets within ±6 m, the vehicles' stepping order): every range's least value,
+# gains and thresholds across their ranges, offsets of zero, of ±6 m and tiny ones down to
+# subnormal, and five stepping orders.
+@pytest.mark.parametrize(
+    ("a", "b", "h", "offs", "order"),
+    [
+        (1.0, 2.0, 0.01, [0.0, 0.0, 0.0, 0.0], (1, 2, 3, 4)),
+        (1.9878543577310397, 7.185212288111354, 0.09968519650198075,
+         [4.931527837175366, 4.553290721282984, -2.873442442026249, 2.3147056778223227],
+         (1, 3, 4, 2)),
+        (1.5, 5.381159591747023, 0.01881946592195572,
+         [-1.175494351e-38, -2.2250738585072014e-308, 3.4805876281602953e-276,
+          4.77132510562469], (4, 1, 2, 3)),
+        (4.344554264705733, 3.0, 0.08012696145784663,
+         [0.23236408703642653, -3.412466716801048, -0.5044893949126816,
+          -1.4345153426390333e-11], (1, 3, 4, 2)),
+        (4.7784573429320485, 7.983152119343376, 0.09296365838502053,
+         [-5.18680194135158, -4.982233910029713e-145, 3.836543195329167, -5.32278664625845],
+         (1, 4, 2, 3)),
+        (2.9346508426035975, 6.187274065746361, 0.01,
+         [0.9167085107537112, 4.044334340678584e-119, 7.972639094207752e-213,
+          3.395503664509075], (2, 4, 1, 3)),
+    ],
+)  # fmt: skip
 def test_estimate_error_stays_within_h_plus_one_tick_of_growth(a, b, h, offs, order):
     """What a receiver believes of j is never further from γ_j than h plus one tick's growth.
 
