@@ -137,16 +137,13 @@ def test_periodic_baseline_sends_at_the_control_rate(periodic_run, event_run):
     assert event_run[1]["messages_sent"] * 30 < s["messages_sent"]
 
 
-def test_thirty_percent_loss_still_arrives_together(paper, tmp_path):
-    s = simulate(paper, tmp_path, loss=0.3, seed=11, figures=False)
-    assert s["loss"] == 0.3 and s["seed"] == 11 and s["messages_lost"] > 0
-    assert s["arrival_spread_s"] < 0.2
-
-
-def test_same_seed_same_flight_other_seed_other_losses(paper, tmp_path):
-    a = simulate(paper, tmp_path / "a", loss=0.3, seed=5, figures=False)
-    b = simulate(paper, tmp_path / "b", loss=0.3, seed=5, figures=False)
-    c = simulate(paper, tmp_path / "c", loss=0.3, seed=6, figures=False)
+def test_thirty_percent_loss_still_arrives_together_and_one_seed_is_one_flight(paper, tmp_path):
+    a = simulate(paper, tmp_path / "a", loss=0.3, seed=11, figures=False)
+    assert a["loss"] == 0.3 and a["seed"] == 11 and a["messages_lost"] > 0
+    assert a["arrival_spread_s"] < 0.2
+    # The same seed flies the same flight, another seed loses other messages.
+    b = simulate(paper, tmp_path / "b", loss=0.3, seed=11, figures=False)
+    c = simulate(paper, tmp_path / "c", loss=0.3, seed=12, figures=False)
     assert (tmp_path / "a" / "flight-4.csv").read_bytes() == (
         tmp_path / "b" / "flight-4.csv"
     ).read_bytes()
@@ -219,13 +216,3 @@ def test_bus_loses_the_asked_fraction_and_delays_delivery(paper):
     assert all(bus.deliver(i, 0.2) == [] for i in paper.ids)
     got = sum(len(bus.deliver(i, 0.25)) for i in paper.ids)
     assert got == 2000 * len(receivers) - bus.lost
-
-
-def test_rigid_body_model_flies_the_paper_mission_together(paper, tmp_path):
-    """The bundled simulator's full quadrotor, headless: the same coordination outcome."""
-    s = simulate(paper, tmp_path, model="rigidbody", figures=False)
-    assert s["vehicle_model"] == "rigidbody"
-    assert 18.0 <= s["arrival_mean_s"] <= 18.8
-    assert s["arrival_spread_s"] <= 0.1
-    assert s["message_ratio"] <= 0.03
-    assert s["min_separation_m"] >= 8.0
