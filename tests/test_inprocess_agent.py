@@ -8,6 +8,7 @@ import asyncio
 import dataclasses
 from pathlib import Path
 
+import pytest
 from inprocess_util import BLOCK_LIMIT_S, assert_not_blocked, soon
 
 from agent.inprocess.fleet import InProcessFleet, Options, Result
@@ -21,12 +22,15 @@ from sim.config import Fault, Wind
 PAIR = Path(__file__).resolve().parent / "missions" / "pair.toml"
 
 
-def fly(tmp_path: Path, options: Options, *side) -> tuple[InProcessFleet, Result]:
-    """The pair mission in process; `side`: functions of the fleet giving coroutines run
-    alongside the agents; fails if the loop was blocked for more than `BLOCK_LIMIT_S`."""
+def fly(
+    tmp_path: Path, options: Options, *side, path: Path = PAIR
+) -> tuple[InProcessFleet, Result]:
+    """The pair mission (or `path`'s) in process; `side`: functions of the fleet giving
+    coroutines run alongside the agents; fails if the loop was blocked for more than
+    `BLOCK_LIMIT_S`."""
     loop = VirtualTimeLoop()
     with asyncio.Runner(loop_factory=lambda: loop) as runner:
-        fleet = InProcessFleet(load_mission(PAIR), PAIR, tmp_path, loop, options)
+        fleet = InProcessFleet(load_mission(path), path, tmp_path, loop, options)
         result = runner.run(fleet.run(*(make(fleet) for make in side)))
     assert_not_blocked(loop, BLOCK_LIMIT_S)  # no callback blocked the loop (computing, waiting)
     return fleet, result
@@ -72,6 +76,12 @@ def test_a_vehicle_pushed_off_its_path_aborts_on_the_e_pf_limit_and_lands(tmp_pa
 
 
 def test_a_start_older_than_max_late_start_s_is_refused_and_nobody_moves(tmp_path):
+    """Flown at a 10 Hz control rate, whose agents ask for position at 20 Hz (the least,
+    `agent.runtime.link.position_rate_hz`) and get it."""
+    slow = tmp_path / "pair-10hz.toml"
+    slow.write_text(PAIR.read_text().replace("rate_hz = 50\n", "rate_hz = 10\n"))
+    out = tmp_path / "run"
+
     async def late_start(fleet: InProcessFleet) -> None:
         while not all(fleet.phases.get(v) == Phase.READY for v in fleet.mission.ids):  # noqa: ASYNC110
             await asyncio.sleep(0.1)
@@ -79,15 +89,20 @@ def test_a_start_older_than_max_late_start_s_is_refused_and_nobody_moves(tmp_pat
         await asyncio.sleep(2.0)
         fleet.command(Kind.ABORT, fleet.clock.wall_s())
 
-    fleet, result = fly(tmp_path, Options(operator=False), late_start)
+    fleet, result = fly(out, Options(operator=False), late_start, path=slow)
+    assert fleet.mission.rate_hz == 10.0
     for vid in (1, 2):
-        (refused,) = events(tmp_path, vid, "start_refused")
+        (refused,) = events(out, vid, "start_refused")
         assert "in the past" in refused["why"] and "Send a new START" in refused["why"]
-        phases = [e["to"] for e in events(tmp_path, vid, "transition")]
+        phases = [e["to"] for e in events(out, vid, "transition")]
         assert "COORDINATING" not in phases and phases[-3:] == ["ABORT", "LAND", "DONE"]
-        assert aborts(tmp_path, vid)[0]["kind"] == "operator"
-        assert finished(tmp_path, vid)["on_ground"]
-        assert not (tmp_path / f"flight-{vid}.csv").exists()  # never coordinated
+        assert aborts(out, vid)[0]["kind"] == "operator"
+        assert finished(out, vid)["on_ground"]
+        assert not (out / f"flight-{vid}.csv").exists()  # never coordinated
+        connected = events(out, vid, "transition")[1]
+        assert connected["from"] == "CONNECT" and connected["position_hz"] == 20.0
+    for link in fleet.world.links:  # 20 samples a second of virtual time, not 50
+        assert link.state.pos_samples == pytest.approx(20.0 * fleet.world.sim_t_s, abs=2)
 
 
 def test_a_vehicle_that_cannot_settle_at_its_staging_point_times_out_and_lands(tmp_path):

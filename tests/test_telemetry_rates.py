@@ -22,7 +22,9 @@ from pymavlink.dialects.v20 import common as mav
 from sim_process import run_sim
 
 from agent.netutil import LOOPBACK, free_port
-from agent.runtime.mavsdk_telemetry import POSITION_RATE_HZ, STOPPED_STREAMS, position_rate_hz
+from agent.runtime.coordinate import MAX_EXTRAPOLATION_S
+from agent.runtime.link import MIN_POSITION_RATE_HZ, POSITION_RATE_HZ, position_rate_hz
+from agent.runtime.mavsdk_telemetry import STOPPED_STREAMS
 from agent.runtime.vehicle import MavsdkVehicle
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
@@ -73,9 +75,9 @@ async def test_link_streams_the_position_at_the_control_rate_and_nothing_unread(
         client_port = free_port()
         tap = Tap(sim.port(0), client_port)
         url = f"udpin://{LOOPBACK}:{client_port}"
-        vehicle = MavsdkVehicle(url, own_system_id=203, position_rate_hz=position_rate_hz(20.0))
+        vehicle = MavsdkVehicle(url, own_system_id=203)
         try:
-            await vehicle.connect(20.0)
+            await vehicle.connect(20.0, position_rate_hz(20.0))
             # The simulator has every stream the agent stops but HIGHRES_IMU, ODOMETRY and
             # ALTITUDE, and refuses a rate for a message it does not send.
             unsimulated = {"set_rate_imu", "set_rate_odometry", "set_rate_altitude"}
@@ -103,6 +105,9 @@ async def test_link_streams_the_position_at_the_control_rate_and_nothing_unread(
         assert counts.get(still, 0) > 0, counts
 
 
-def test_position_is_asked_at_the_control_rate_up_to_fifty_hertz():
-    assert [position_rate_hz(hz) for hz in (5.0, 20.0, 50.0)] == [5.0, 20.0, 50.0]
+def test_position_is_asked_at_the_control_rate_between_twenty_and_fifty_hertz():
+    assert [position_rate_hz(hz) for hz in (20.0, 30.0, 50.0)] == [20.0, 30.0, 50.0]
     assert position_rate_hz(500.0) == POSITION_RATE_HZ == 50.0  # a faster loop extrapolates
+    # A slower loop still gets samples young enough for the loop to carry them forward.
+    assert position_rate_hz(5.0) == MIN_POSITION_RATE_HZ == 20.0
+    assert 1.0 / MIN_POSITION_RATE_HZ <= MAX_EXTRAPOLATION_S / 2

@@ -38,8 +38,15 @@ import struct
 import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
+from agent.inprocess.world import GRID_HZ
 from agent.runtime.clock import Clock
-from agent.runtime.link import LANDED_NAMES, VehicleDenied, VehicleRefused, VehicleState
+from agent.runtime.link import (
+    LANDED_NAMES,
+    POSITION_RATE_HZ,
+    VehicleDenied,
+    VehicleRefused,
+    VehicleState,
+)
 from protocol.errors import LinkLost
 from protocol.frames import Geodetic, xyz
 from sim.link import Link
@@ -89,6 +96,11 @@ def _float32_setpoint(pos, vel, acc) -> tuple[tuple[float, ...], ...]:
     return f[0:3], f[3:6], f[6:9]
 
 
+def _grid_steps(rate_hz: float) -> int:
+    """Steps of the world's telemetry grid between two samples of a stream at `rate_hz`."""
+    return max(1, round(GRID_HZ / rate_hz))
+
+
 class InProcessVehicle:
     """One vehicle of a `World` behind the `VehicleLink` protocol (module docstring)."""
 
@@ -103,6 +115,7 @@ class InProcessVehicle:
         self._link: Link = self.ep.links[0]  # the offboard link (its socket is a null one)
         self._state = VehicleState()
         self.setpoints_sent = 0
+        self.position_every = _grid_steps(POSITION_RATE_HZ)  # set by connect()
         self.commands: list[tuple[float, str, int]] = []  # (sim time, command, MAV_RESULT)
         self._attached = False
         self._heard: asyncio.Event | None = None
@@ -202,8 +215,10 @@ class InProcessVehicle:
 
     # --- commands ----------------------------------------------------------------------
 
-    async def connect(self, timeout_s: float) -> None:
-        """Wait for the first HEARTBEAT, then MAVSDK's HOME_POSITION request is answered."""
+    async def connect(self, timeout_s: float, position_hz: float = POSITION_RATE_HZ) -> None:
+        """Wait for the first HEARTBEAT, then MAVSDK's HOME_POSITION request is answered;
+        position-velocity from then on at `position_hz` (the nearest rate of the grid)."""
+        self.position_every = _grid_steps(position_hz)
         self._heard = asyncio.Event()
         self.world.start()
         try:

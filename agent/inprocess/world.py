@@ -7,8 +7,9 @@ is stepped lazily: `sync()` advances every vehicle (`Fleet.advance`, at the simu
 physics rate) to the loop's virtual time, and everything that reads or commands a vehicle
 calls it first, so a command or setpoint acts at the virtual time it is given, whatever the
 wake-up schedule. A 100 Hz grid of virtual time drives what PX4 streams and MAVSDK delivers
-(`InProcessVehicle` in `agent.inprocess.link`): position-velocity at 50 Hz (the rate the
-agent asks for), HEARTBEAT (armed, flight mode) and SYS_STATUS (health) at 1 Hz,
+(`InProcessVehicle` in `agent.inprocess.link`): position-velocity at the rate each link asked
+on connect (`link.position_every` grid steps: the nearest rate that divides the grid, 50 Hz for
+the paper's control rate), HEARTBEAT (armed, flight mode) and SYS_STATUS (health) at 1 Hz,
 EXTENDED_SYS_STATE (landed state) at 1 Hz (MAVSDK's Action plugin sets that rate on connect),
 HOME_POSITION at 0.5 Hz, and MAVSDK's 20 Hz resending of the last offboard setpoint.
 """
@@ -23,7 +24,6 @@ from sim.fleet import Fleet
 from sim.link import Endpoint
 
 GRID_HZ = 100.0  # the telemetry grid; every stream rate divides it
-POSITION_EVERY = 2  # 50 Hz
 RESEND_EVERY = 5  # 20 Hz: MAVSDK resends the latest offboard setpoint
 SLOW_EVERY = 100  # 1 Hz: HEARTBEAT, SYS_STATUS, EXTENDED_SYS_STATE
 HOME_EVERY = 200  # 0.5 Hz
@@ -103,14 +103,14 @@ class World:
     def _tick(self) -> None:
         k = self._k
         self.sync()
-        slow, position = k % SLOW_EVERY == 0, k % POSITION_EVERY == 0
+        slow = k % SLOW_EVERY == 0
         home, resend = k % HOME_EVERY == 0, k % RESEND_EVERY == 0
         for link in self.links:
             if slow:
                 link.on_heartbeat()
                 link.on_sys_status()
                 link.on_extended_sys_state()
-            if position:
+            if k % link.position_every == 0:
                 link.on_position()
             if home:
                 link.on_home()

@@ -258,8 +258,8 @@ class Agent:
 
     async def _connect(self) -> Outcome:
         self._check(self.clock.monotonic_s(), link=False)
-        await self.pilot.guard(self.vehicle.connect(self.cfg.safety.health_timeout_s), link=False)
-        return Event.CONNECTED, {}
+        position_hz = await self.pilot.connect(self.mission.rate_hz)
+        return Event.CONNECTED, {"position_hz": position_hz}  # in the transition's record
 
     async def _health(self) -> Outcome:
         """Healthy, the frame fixed, the plan and the autopilot's limits checked."""

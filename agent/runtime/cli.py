@@ -136,7 +136,6 @@ async def main(
     from agent.runtime.agent import Agent
     from agent.runtime.clock import WallClock
     from agent.runtime.events import EventLog
-    from agent.runtime.mavsdk_telemetry import position_rate_hz
     from agent.runtime.vehicle import MavsdkVehicle
 
     clock = WallClock()
@@ -167,7 +166,6 @@ async def main(
         own_system_id=config.own_system_id,
         log=on_mavsdk,
         log_least="debug" if mavsdk_log.isEnabledFor(logging.DEBUG) else "warn",
-        position_rate_hz=position_rate_hz(mission.rate_hz),
     )
     agent = Agent(
         config, mission, vehicle, bus, clock, events, key=key, auto_start=auto_start

@@ -98,6 +98,19 @@ class VehicleState:
         return px4_local_to_geodetic(-home_local, self.home)
 
 
+# Position-velocity NED is asked of the autopilot at the control rate, within these bounds:
+# at most 50 Hz (a faster loop carries the newest sample forward, as between any two samples),
+# at least 20 Hz, so that a sample is never older at a tick than the 0.1 s the loop carries one
+# forward (`agent.runtime.coordinate.MAX_EXTRAPOLATION_S`) by the sampling alone.
+POSITION_RATE_HZ = 50.0
+MIN_POSITION_RATE_HZ = 20.0
+
+
+def position_rate_hz(control_rate_hz: float) -> float:
+    """The position-velocity rate a link asks for a control loop at `control_rate_hz`."""
+    return min(max(control_rate_hz, MIN_POSITION_RATE_HZ), POSITION_RATE_HZ)
+
+
 # MAVSDK's landed-state enum values, by name (both links report these names).
 LANDED_NAMES = {0: "unknown", 1: "on_ground", 2: "in_air", 3: "taking_off", 4: "landing"}
 
@@ -114,7 +127,9 @@ class VehicleLink(Protocol):
     @property
     def setpoints_sent(self) -> int: ...
 
-    async def connect(self, timeout_s: float) -> None: ...
+    async def connect(self, timeout_s: float, position_hz: float = POSITION_RATE_HZ) -> None:
+        """Connect and ask for position-velocity NED at `position_hz`."""
+        ...
 
     async def arm(self) -> None: ...
 

@@ -7,11 +7,11 @@ injected clock, so a reader of `state` sees one consistent sample.
 
 `request_stream_rates` then asks the autopilot (MAVSDK's `set_rate_*`, i.e.
 SET_MESSAGE_INTERVAL on this link only) for what the agent reads at the rate it reads it —
-LOCAL_POSITION_NED at the control rate, at most `POSITION_RATE_HZ` (`position_rate_hz`) — and
-stops the streams PX4 sends an onboard link by
-default that MAVSDK would parse on its threads for nobody (`STOPPED_STREAMS`: ATTITUDE alone
-is 100 Hz). Health comes from SYS_STATUS, landed state from EXTENDED_SYS_STATE, armed and
-flight mode from HEARTBEAT, home from HOME_POSITION: those keep PX4's rates.
+LOCAL_POSITION_NED at the rate the agent asks (`agent.runtime.link.position_rate_hz`) — and
+stops the streams PX4 sends an onboard link by default that MAVSDK would parse on its threads
+for nobody (`STOPPED_STREAMS`: ATTITUDE alone is 100 Hz). Health comes from SYS_STATUS,
+landed state from EXTENDED_SYS_STATE, armed and flight mode from HEARTBEAT, home from
+HOME_POSITION: those keep PX4's rates.
 """
 
 from __future__ import annotations
@@ -26,11 +26,9 @@ from typing import Any
 import numpy as np
 
 from agent.runtime.clock import Clock
-from agent.runtime.link import LANDED_NAMES, VehicleState
+from agent.runtime.link import LANDED_NAMES, POSITION_RATE_HZ, VehicleState
 from agent.runtime.threads import keep_thread_state, name_os_thread
 from protocol.frames import Geodetic
-
-POSITION_RATE_HZ = 50.0  # the most asked of the autopilot for position-velocity NED
 
 # MAVSDK setters (a negative rate: interval −1, "stop the stream") for the onboard-link streams
 # of PX4 (mavlink_main.cpp streams_mode_onboard) that the agent never reads, with the message
@@ -158,13 +156,6 @@ def subscribe_position_velocity(
 
     cb = callback_t(trampoline)
     table[c_subscribe(handle, cb, None)] = (cb, c_unsubscribe)
-
-
-def position_rate_hz(control_rate_hz: float) -> float:
-    """The position-velocity rate for a control loop at `control_rate_hz`: one sample a tick,
-    at most `POSITION_RATE_HZ` (a faster loop extrapolates the newest sample, as between any
-    two samples)."""
-    return min(control_rate_hz, POSITION_RATE_HZ)
 
 
 def request_stream_rates(tel: Any, position_hz: float = POSITION_RATE_HZ) -> dict[str, str]:

@@ -42,7 +42,7 @@ from agent.runtime.commanded import (
     takeoff_done,
 )
 from agent.runtime.guidance import Guided
-from agent.runtime.link import VehicleDenied, VehicleLink, VehicleState
+from agent.runtime.link import VehicleDenied, VehicleLink, VehicleState, position_rate_hz
 from agent.runtime.preflight import AUTOPILOT_LIMITS, failsafe_check, read_autopilot_limits
 from agent.runtime.safety import Abort
 from agent.runtime.threads import Watchdog, WatchdogFactory, WatchdogLike
@@ -101,6 +101,13 @@ class Pilot:
         self.frame: VehicleFrame | None = None  # the vehicle's frame, once fixed (HEALTH)
 
     # --- commands and waits ------------------------------------------------------------------
+
+    async def connect(self, control_rate_hz: float) -> float:
+        """Connect the vehicle within the health timeout, asking for its position at the
+        control rate within the link's bounds (`link.position_rate_hz`); that rate."""
+        hz = position_rate_hz(control_rate_hz)
+        await self.guard(self.vehicle.connect(self.limits.health_timeout_s, hz), link=False)
+        return hz
 
     async def guard(self, coro: Awaitable[Any], *, link: bool = True) -> Any:
         """Await a vehicle command while still honouring signals, ABORT and the link."""

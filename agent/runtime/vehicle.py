@@ -46,14 +46,15 @@ from typing import Any
 import numpy as np
 
 from agent.runtime.clock import Clock, WallClock
-from agent.runtime.link import VehicleDenied, VehicleLink, VehicleRefused, VehicleState
-from agent.runtime.mavsdk_offboard import SetpointCall, setpoint_call
-from agent.runtime.mavsdk_telemetry import (
+from agent.runtime.link import (
     POSITION_RATE_HZ,
-    TelemetryFeed,
-    request_stream_rates,
-    route_mavsdk_log,
+    VehicleDenied,
+    VehicleLink,
+    VehicleRefused,
+    VehicleState,
 )
+from agent.runtime.mavsdk_offboard import SetpointCall, setpoint_call
+from agent.runtime.mavsdk_telemetry import TelemetryFeed, request_stream_rates, route_mavsdk_log
 from agent.runtime.threads import CommandThread, Watchdog, in_daemon_thread
 from protocol.errors import LinkLost
 from protocol.frames import xyz
@@ -86,13 +87,11 @@ class MavsdkVehicle:
         log: Callable[[str, str], None] | None = None,
         log_least: str = "warn",
         clock: Clock | None = None,
-        position_rate_hz: float = POSITION_RATE_HZ,
     ):
         """`log(level, text)` receives MAVSDK's warnings and errors (from its threads);
-        its chatter below WARN is dropped unless `log_least` is "debug" (everything).
-        `position_rate_hz`: asked of the autopilot for position-velocity NED."""
+        its chatter below WARN is dropped unless `log_least` is "debug" (everything)."""
         self.url = url
-        self.position_rate_hz = position_rate_hz
+        self.position_hz = POSITION_RATE_HZ  # asked of the autopilot by connect()
         self._log = log
         self._log_least = log_least
         self.own_system_id = own_system_id
@@ -122,8 +121,11 @@ class MavsdkVehicle:
         """The newest telemetry snapshot (replaced whole from MAVSDK's threads)."""
         return self._tel.state
 
-    async def connect(self, timeout_s: float) -> None:
-        """Open the MAVLink connection, wait for the autopilot, subscribe to telemetry."""
+    async def connect(self, timeout_s: float, position_hz: float = POSITION_RATE_HZ) -> None:
+        """Open the MAVLink connection, wait for the autopilot, subscribe to telemetry, ask
+        for position-velocity NED at `position_hz` (a refused rate is logged as a warning:
+        the autopilot's default rate is then what arrives)."""
+        self.position_hz = position_hz
         from mavsdk.asyncio import Configuration, Mavsdk, MavsdkConnectionError
         from mavsdk.component_type import ComponentType
 
@@ -153,7 +155,10 @@ class MavsdkVehicle:
         self._tel.update(connected=True)
         self._telemetry = tel
         self._tel.subscribe(tel, self._system)
-        self.stream_rates = request_stream_rates(tel, self.position_rate_hz)
+        self.stream_rates = request_stream_rates(tel, self.position_hz)
+        refused = {setter: why for setter, why in self.stream_rates.items() if why != "ok"}
+        if refused and self._log is not None:
+            self._log("warn", f"the autopilot refused stream rates (its defaults apply): {refused}")
 
     # --- commands (cpf-command thread) -------------------------------------------------------
 
