@@ -105,8 +105,9 @@ def test_setpoint_is_the_chain_rule_of_the_virtual_target():
 
 
 # One seed per degree of vehicle 1's curve, 1 to 7 (it was 15 hypothesis-drawn seeds, about
-# two per degree): of seeds 0-299 the one with that degree and the shortest flight; their pace
-# steps go up (1.01-1.59) and down (0.64, 0.84), their gains across the drawn ranges.
+# two per degree): of seeds 0-299 the one with that degree and the shortest flight (so t_f is
+# 4.0-4.5 s of the drawn 4-10 s); their pace steps go up (1.01-1.59) and down (0.64, 0.84),
+# their gains across the drawn ranges.
 @pytest.mark.parametrize("seed", [5, 162, 54, 25, 92, 253, 115])
 def test_the_float_step_is_the_law_in_array_form_on_random_missions(seed):
     """The per-tick step runs on plain floats; on random curves (degree 1 to 7), gains,
@@ -262,7 +263,7 @@ def test_time_going_backwards_is_refused():
 # Six of the twelve examples hypothesis drew here (a within [1, 6], b within [2, 8], h within
 # [0.01, 0.1], offsets within ±6 m, the vehicles' stepping order): every range's least value,
 # gains and thresholds across their ranges, offsets of zero, of ±6 m and tiny ones down to
-# subnormal, and five stepping orders.
+# the least normal double (2.2e-308), and five stepping orders.
 @pytest.mark.parametrize(
     ("a", "b", "h", "offs", "order"),
     [

@@ -25,7 +25,6 @@ from protocol.mission import load_mission
 
 PAIR = Path(__file__).parent / "missions" / "pair.toml"
 TRIO = Path(__file__).parent / "missions" / "trio.toml"
-SOLO = Path(__file__).parent / "missions" / "solo.toml"
 
 
 def _args(**kw) -> argparse.Namespace:
@@ -260,13 +259,13 @@ def test_second_ctrl_c_stops_everything_without_a_traceback(tmp_path):
 def test_simulator_killed_mid_flight_no_vehicle_is_claimed_landed(tmp_path):
     """kill -9 `cpf sim` mid-flight: every agent loses its flight-controller link, nothing can
     be seen landing any more, and the fleet says so: exit 1, no traceback, one line per vehicle
-    that never claims it landed, a summary.json naming the simulator, every process gone. One
-    vehicle (tests/missions/solo.toml): what each agent and the fleet do per vehicle is the
-    same for every vehicle."""
+    that never claims it landed, a summary.json naming the simulator, every process gone. The
+    pair: several agents lose the simulator at once, and the fleet's LANDs over every dead
+    link end within its bounds."""
     out = tmp_path / "fleet"
-    proc, pids = _start_fleet(out, "--quiet", *QUICK, "--plain-tcp", mission=SOLO)
+    proc, pids = _start_fleet(out, "--quiet", *QUICK, "--plain-tcp")
     try:
-        assert len(pids) == 1
+        assert len(pids) == 2
         deadline = time.monotonic() + 150
         log = out / "flight-1.csv"  # one second into the mission
         while not (log.exists() and len(log.read_text().splitlines()) > 50):
@@ -281,7 +280,7 @@ def test_simulator_killed_mid_flight_no_vehicle_is_claimed_landed(tmp_path):
         _stop(proc)
     assert "Traceback" not in rest
     assert f"sim (pid {sim}) exited with -9" in rest
-    for vid in (1,):
+    for vid in (1, 2):
         # The agent holds on the fleet's ABORT (or on its own link watchdog): nothing answers.
         events = read_events(out / f"events-{vid}.jsonl")
         (abort,) = [e for e in events if e["event"] == "transition" and e["to"] == "ABORT"]

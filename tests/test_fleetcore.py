@@ -241,7 +241,8 @@ def test_time_going_backwards_is_refused():
 
 # Seeds 100 + k, k = 3, 4, 5: deliveries 1, 2 and 3 ticks late; event (one pace step, and a
 # ramp with two) and periodic triggers; mixed degrees and one degree (k = 5). k = 0, 1, 2
-# held no other kind.
+# held no other kind (k = 0's periodic trigger with a ramp and mixed degrees is the one
+# combination no longer flown here).
 @pytest.mark.parametrize("seed", [3, 4, 5])
 def test_the_lanes_look_ahead_gives_the_ticks_bit_for_bit(seed):
     """The fixed lanes propagated for the next ticks at once (FleetParams.period_s) give every
