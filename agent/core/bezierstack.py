@@ -13,11 +13,12 @@ import numpy as np
 from agent.core.bezier import Bezier, _binomials
 
 try:  # np.einsum and np.count_nonzero are these C functions behind Python wrappers costing
-    # ~1 µs (einsum, optimize=False) and ~0.3 µs a call
+    # ~1 µs (einsum, optimize=False) and ~0.3 µs a call; np.clip is the clip ufunc behind one
     from numpy._core.multiarray import c_einsum as einsum
     from numpy._core.multiarray import count_nonzero
+    from numpy._core.umath import clip as _clip
 except ImportError:  # pragma: no cover - another numpy layout
-    einsum, count_nonzero = np.einsum, np.count_nonzero
+    einsum, count_nonzero, _clip = np.einsum, np.count_nonzero, np.clip
 
 
 class BezierStack:
@@ -49,18 +50,22 @@ class BezierStack:
             bases = [_binomials(q.shape[1] - 1) for q in qs]
             exp, rest, binom = (np.concatenate([c[w] for c in bases]) for w in (1, 2, 0))
             self._binom = np.broadcast_to(binom[:, None], (binom.size, self.n)).copy()  # (K, N)
-            self._powers = np.arange(len(bases[0][0]), dtype=float)[:, None]  # of τ and 1 − τ
-            self._pick = np.concatenate([exp, rest + self._powers.size])  # rows of the powers
+            k = len(bases[0][0])  # the powers 0..d of τ and of 1 − τ
+            self._sides = np.repeat([0, 1], k)  # rows of [τ, 1 − τ] that the powers take
+            self._powers = np.tile(np.arange(k, dtype=float), (self.n, 2)).T.copy()  # (2K, N)
+            self._pick = np.concatenate([exp, rest + k])  # rows of the powers
             self._consts = tuple(np.array(x) for x in (0.0, 1.0, self.t_f_s))  # fast 0-d
-            # `all`'s scratch (never returned): [τ, 1 − τ] (2, N) written in place, their powers
-            # (2, K, N) and the rows taken of them, τ^k then (1 − τ)^(d − k), each with its
-            # views made once (a view costs a third of an operation).
+            # `all`'s scratch (never returned): [τ, 1 − τ] (2, N) written in place, its rows
+            # taken K times each (2K, N; the powers' bases, of the exponents' shape: numpy's
+            # broadcasting costs more than the take), their powers and the rows taken of them,
+            # τ^k then (1 − τ)^(d − k), each with its views made once (a view costs a third of
+            # an operation).
             sides = np.zeros((2, self.n))
-            powers = np.zeros((2, self._powers.size, self.n))
+            bases_2k, powers = np.zeros((2, 2 * k, self.n))
             taken = np.zeros((self._pick.size, self.n))
-            k = len(self._binom)
-            self._scratch = (sides[0], sides[1], sides.reshape(2, 1, self.n), powers,
-                             powers.reshape(-1, self.n), taken, taken[:k], taken[k:])  # fmt: skip
+            m = len(self._binom)
+            self._scratch = (sides[0], sides[1], sides, bases_2k, powers, taken, taken[:m],
+                             taken[m:])  # fmt: skip
             # The blocks of p, ṗ, p̈ and ṗ again: the sums give [ṗ, p̈, ṗ] side by side, the
             # chain rule's operand (`all_chain`), the fourth the second's sums bit for bit.
             self._blocks = np.zeros((self.n, exp.size, 4, 3))
@@ -102,14 +107,16 @@ class BezierStack:
             self._last = (key, got, None)
             return got
         zero, one, t_f = self._consts
-        tau, rest, sides, powers, flat, taken, lo, hi = self._scratch
-        np.minimum(np.maximum(t_s / t_f, zero), one, out=tau)
+        tau, rest, sides, bases_2k, powers, taken, lo, hi = self._scratch
+        _clip(t_s / t_f, zero, one, tau)  # as Bezier's min(max(τ, 0.0), 1.0), also at −0.0
         np.subtract(one, tau, rest)
-        np.power(sides, self._powers, powers)  # (2, K, N)
-        flat.take(self._pick, 0, taken, "clip")  # (2K, N): τ^k, (1 − τ)^(d − k); "clip": the
-        # default "raise" takes into a buffer first (no index is out of range to clip)
+        # "clip": the default "raise" takes into a buffer first (no index is out of range)
+        sides.take(self._sides, 0, bases_2k, "clip")  # (2K, N): τ K times, then 1 − τ
+        np.power(bases_2k, self._powers, powers)  # τ^k, then (1 − τ)^k, k = 0..d
+        powers.take(self._pick, 0, taken, "clip")  # τ^k, (1 − τ)^(d − k) of each term
         out = einsum("kn,nkqd->qnd", self._binom * lo * hi, self._blocks)
-        out.flags.writeable = False  # returned again for the same γ: a caller may not edit it
+        out.setflags(False)  # returned again for the same γ: a caller may not edit it
+        # (setflags positionally: a third of the cost of `flags.writeable = False`)
         self._last = (key, (out[0], out[1], out[2]), out[1:])
         return self._last[1]
 
