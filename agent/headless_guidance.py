@@ -247,22 +247,39 @@ class FleetGuidance:
         def ticks(arrays, shape=()):  # (K, N, *shape) from K arrays of (N, *shape)
             return _joined(arrays).reshape(k, n, *shape)
 
+        def held(arrays):  # ticks() of arrays that ticks share while their values hold
+            return _held(arrays).reshape(k, n)
+
         for col, name in ((0, "t_s"), (4, "gamma_dot_d"), (19, "h")):
             v = np.array(per_tick[name], dtype=float)
             out[:, :, col] = v[:, None] if v.ndim == 1 else v
         for col, name in ((1, "gamma"), (2, "gamma_dot"), (3, "gamma_ddot"), (18, "alpha"),
-                          (20, "self_error"), (21, "fire"), (22, "arrived")):  # fmt: skip
+                          (20, "self_error")):  # fmt: skip
             out[:, :, col] = ticks(per_tick[name])
+        for col, name in ((21, "fire"), (22, "arrived")):  # shared by the ticks they hold for
+            out[:, :, col] = held(per_tick[name])
         out[0, :, 21] = 1.0  # the first tick sends every vehicle's initial sample
-        for col, r in ((5, 1), (23, 7), (25, 8),
-                       (_N_BASE + LOG_EXTRA_COLUMNS.index(KEEPALIVE_COLUMN), 9)):  # fmt: skip
-            out[:, :, col] = ticks(per_row[r])
+        out[:, :, 5] = ticks(per_row[1])
+        for col, r in ((23, 7), (25, 8), (_N_BASE + LOG_EXTRA_COLUMNS.index(KEEPALIVE_COLUMN), 9)):
+            out[:, :, col] = held(per_row[r])  # the counters, replaced when they change
         for at, r in ((6, 2), (9, 3), (12, 4), (15, 5), (29, 6)):  # (N, 3) each
             out[:, :, at : at + 3] = ticks(per_row[r], (3,))
         out[:, :, 32:35] = out[:, :, 6:9]  # the position again
         out[:, :, 28] = np.arange(1, k + 1)[:, None]  # setpoints (rx_dropped, late_ticks,
         # telemetry_age_s stay 0)
         return out, _joined(per_tick["gamma_hat"]).reshape(k, -1)
+
+
+def _held(arrays) -> np.ndarray:
+    """`_joined` of arrays that the ticks share while their values hold (a counter replaced
+    when it changes, a flag array kept while nobody's flag changes): each array joined once
+    and repeated over its ticks, if that is fewer than half of them."""
+    changed = np.flatnonzero(list(map(operator.is_not, arrays[1:], arrays[:-1]))) + 1
+    if 2 * changed.size >= len(arrays):
+        return _joined(arrays)
+    starts = [0, *changed.tolist()]
+    firsts = _joined([arrays[s] for s in starts]).reshape(len(starts), -1)
+    return np.repeat(firsts, np.diff([*starts, len(arrays)]), axis=0).ravel()
 
 
 def _joined(arrays) -> np.ndarray:

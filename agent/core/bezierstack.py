@@ -117,7 +117,13 @@ class BezierStack:
         out = einsum("kn,nkqd->qnd", self._binom * lo * hi, self._blocks)
         out.setflags(False)  # returned again for the same γ: a caller may not edit it
         # (setflags positionally: a third of the cost of `flags.writeable = False`)
-        self._last = (key, (out[0], out[1], out[2]), out[1:])
+        # The sums are laid out as the blocks, (N, 4, 3): each (N, 3) is strided, and numpy
+        # operates on a strided (N, 3) at over twice the cost. The position (the setpoint the
+        # fleet adds to and subtracts from) copied contiguous; the derivatives go on as
+        # they are (into einsum and the chain rule's product, which take them as fast).
+        pos = out[0].copy()
+        pos.setflags(False)
+        self._last = (key, (pos, out[1], out[2]), out[1:])
         return self._last[1]
 
     def all_chain(self, t_s: np.ndarray) -> tuple:

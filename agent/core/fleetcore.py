@@ -350,6 +350,8 @@ def fleet_step(
     else:
         fire = self_error > (h if consts.h_0d is None else consts.h_0d)
     fired = _any(fire)
+    if not fired:  # the shared all-False (ticks that share their flags are logged at once)
+        fire = consts.no
     seq = state.seq + fire if fired else state.seq
     own = (np.where(fire, t_s, state.own_t_s), np.where(fire, gamma, state.own_gamma),
            np.where(fire, gamma_dot, state.own_gamma_dot)) if fired else state[6:9]  # fmt: skip
