@@ -243,8 +243,8 @@ class PointMass:
                         acc_cmd, saturated = self._limit_acc(acc_cmd)
                 else:  # the acceleration's box: within the tilt circle (0.1 % inside) and up/down?
                     np.multiply(mag1, mag1, sq)  # (flying near top speed, a quarter of them)
-                    # (not <=: a NaN sum, from NaN and ±inf, goes to the exact test)
-                    if _count(over_z) or _count(~(np.add(sq_x, sq_y, hz) <= circle)):
+                    # (not all <=: a NaN sum, from NaN and ±inf, goes to the exact test)
+                    if _count(over_z) or _count(np.add(sq_x, sq_y, hz) <= circle) != hz.size:
                         acc_cmd, saturated = self._limit_acc(w1)
                     else:
                         acc_cmd = w1

@@ -295,6 +295,7 @@ def fleet_step(
     else:
         arrived, some, gamma, gamma_dot = state.arrived, False, g, gd
     gh, gdh, own_hat = x[:e], v[:e], x[e:]
+    held_hat = gh  # γ̂ of each edge before `lost` (the consensus leaves a lost edge out below)
     if consts.h is not None:
         h = consts.h
     elif params.per_vehicle is None:
@@ -320,17 +321,23 @@ def fleet_step(
         gh, gdh = np.where(lost, math.nan, gh), np.where(lost, math.nan, gdh)
 
     pd, pd_dot, pd_ddot, chain = params.trajectories.all_chain(gamma)
-    e_pf = pos_enu_m - pd  # as np.asarray(pos, float) - pd for float64 or narrower positions
-    speed = np.sqrt(einsum("nd,nd->n", pd_dot, pd_dot))
+    # ṗ and e_PF side by side (new each tick: e_PF stays in the tick as a view of it), so that
+    # their squared norms are one sum (einsum's, the same as each alone) and their norms one
+    # sqrt; e_PF as np.asarray(pos, float) - pd for float64 or narrower positions.
+    both = np.empty((2, *pd.shape))
+    both[0] = pd_dot
+    e_pf = np.subtract(pos_enu_m, pd, both[1])
+    norms = np.sqrt(einsum("knd,knd->kn", both, both))
+    speed, e_pf_m = norms[0], norms[1]
     alpha = k_pf * einsum("nd,nd->n", pd_dot, e_pf) / (speed + eta)
     gamma_dot_d = params.pace.rate(t_s)
     if all_arrived:
         u = gamma_ddot = gamma_dot
     else:
-        diff = gamma[params.recv] - x[:e]
+        diff = gamma[params.recv] - held_hat
         if lost is not None:  # + 0.0 for a lost edge: the scalar sum without its term, exactly
             diff = np.where(lost, 0.0, diff)
-        u = consts.neg_a * np.bincount(params.recv, weights=diff, minlength=n) + alpha
+        u = consts.neg_a * np.bincount(params.recv, diff, n) + alpha  # (weights, minlength)
         # γ̇_d as a 0-d array, made once per value; a zero stays the float it is (−0.0 and
         # 0.0 are one key, and the sign of γ̇ − γ̇_d would follow the first one memoised)
         rate = consts.rates.get(gamma_dot_d) if gamma_dot_d else gamma_dot_d
@@ -389,7 +396,7 @@ def fleet_step(
     ))  # fmt: skip
     tick = _tuple(FleetTick, (
         t_s, gamma, gamma_dot, gamma_ddot, gamma_dot_d, alpha, e_pf,
-        np.sqrt(einsum("nd,nd->n", e_pf, e_pf)), h, self_error, fire, seq, pd, vel, acc,
+        e_pf_m, h, self_error, fire, seq, pd, vel, acc,
         gh, gdh, arrived, stale, bad, ka, misses, fired, sent_ka, some,
     ))  # fmt: skip
     return new_state, tick
