@@ -16,7 +16,7 @@ try:  # np.einsum and np.count_nonzero are these C functions behind Python wrapp
     # ~1 µs (einsum, optimize=False) and ~0.3 µs a call; np.clip is the clip ufunc behind one
     from numpy._core.multiarray import c_einsum as einsum
     from numpy._core.multiarray import count_nonzero
-    from numpy._core.umath import clip as _clip
+    from numpy._core.umath import clip as _clip  # type: ignore[attr-defined]
 except ImportError:  # pragma: no cover - another numpy layout
     einsum, count_nonzero, _clip = np.einsum, np.count_nonzero, np.clip
 

@@ -295,7 +295,6 @@ def fleet_step(
     else:
         arrived, some, gamma, gamma_dot = state.arrived, False, g, gd
     gh, gdh, own_hat = x[:e], v[:e], x[e:]
-    held_hat = gh  # γ̂ of each edge before `lost` (the consensus leaves a lost edge out below)
     if consts.h is not None:
         h = consts.h
     elif params.per_vehicle is None:
@@ -321,9 +320,8 @@ def fleet_step(
         gh, gdh = np.where(lost, math.nan, gh), np.where(lost, math.nan, gdh)
 
     pd, pd_dot, pd_ddot, chain = params.trajectories.all_chain(gamma)
-    # ṗ and e_PF side by side (new each tick: e_PF stays in the tick as a view of it), so that
-    # their squared norms are one sum (einsum's, the same as each alone) and their norms one
-    # sqrt; e_PF as np.asarray(pos, float) - pd for float64 or narrower positions.
+    # ṗ, e_PF side by side (new each tick: e_PF stays in the tick), their norms one einsum and
+    # one sqrt; e_PF as np.asarray(pos, float) - pd for float64 or narrower positions.
     both = np.empty((2, *pd.shape))
     both[0] = pd_dot
     e_pf = np.subtract(pos_enu_m, pd, both[1])
@@ -334,7 +332,7 @@ def fleet_step(
     if all_arrived:
         u = gamma_ddot = gamma_dot
     else:
-        diff = gamma[params.recv] - held_hat
+        diff = gamma[params.recv] - x[:e]
         if lost is not None:  # + 0.0 for a lost edge: the scalar sum without its term, exactly
             diff = np.where(lost, 0.0, diff)
         u = consts.neg_a * np.bincount(params.recv, diff, n) + alpha  # (weights, minlength)
