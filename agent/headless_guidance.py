@@ -284,9 +284,13 @@ def _held(arrays) -> np.ndarray:
 
 def _joined(arrays) -> np.ndarray:
     """np.concatenate of the ticks' arrays (each of one dtype by construction: float, or bool
-    for the flags) at half its cost: their bytes joined, read back (read-only)."""
+    for the flags) at half its cost: their bytes joined, read back (read-only). The join takes
+    each contiguous array's buffer as it is (a strided one: its bytes copied first)."""
     first = arrays[0]
-    data = b"".join(map(np.ndarray.tobytes, arrays))
+    try:
+        data = b"".join(arrays)
+    except TypeError:  # a strided array has no simple buffer
+        data = b"".join(map(np.ndarray.tobytes, arrays))
     dtype = first.dtype
     # Every one of that dtype (list.count tries `is` first: the ticks' arrays share it).
     if len(data) != first.nbytes * len(arrays) \
