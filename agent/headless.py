@@ -59,6 +59,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.core.bezierstack import count_nonzero as _count
 from agent.core.coordination import Sample, Setpoint
 from agent.core.fleetcore import FleetParams, FleetState, Received, fleet_start, fleet_step
 from agent.core.keepalive import KeepaliveSchedule
@@ -324,8 +325,8 @@ def _publish(net: FleetBus, tick, state, sl: slice, t: float, first: bool,
         net.publish(who, seq, t, g, gd)
         return
     ka = tick.keepalive[sl]
-    if True not in ka.tolist():
-        if True in fire.tolist():
+    if not _count(ka):
+        if _count(fire):
             who = np.flatnonzero(fire)
             net.publish(who, tick.seq[sl][who], t, tick.gamma[sl][who], tick.gamma_dot[sl][who])
         return

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.core.bezierstack import count_nonzero as _count
 from agent.core.bezierstack import einsum
 from agent.core.coordination import CoordinatorParams
 from agent.core.fleetcore import FleetParams, FleetTick, Received
@@ -169,10 +170,10 @@ class FleetGuidance:
         on = tick.e_pf_m < self._pf_band_m
         if tick.any_arrived:
             on &= ~tick.arrived
-        flags = on.tolist()
-        every = False not in flags
-        if not (every or True in flags):
+        count = _count(on)  # (not `on.tolist()` searched: a search compares each flag)
+        if not count:
             return
+        every = count == on.size
         step = self._pf_steps.get(dt_s)
         if step is None:  # 0-d: numpy's fast scalar
             step = self._pf_steps[dt_s] = np.array(tu.pf_integral_per_s * dt_s)

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from agent.core.bezierstack import count_nonzero as _count
 from agent.core.coordination import MAX_CLOCK_SKEW_S, MAX_GAMMA_DOT
 
 if TYPE_CHECKING:
@@ -37,10 +38,10 @@ def receive(params: FleetParams, state: FleetState, rx: Received | None, t_s: fl
     ok = (t <= t_s + MAX_CLOCK_SKEW_S) & (t >= -MAX_CLOCK_SKEW_S) & (g >= -params.t_f_s) \
         & (g <= 2.0 * params.t_f_s) & (np.abs(gd) <= MAX_GAMMA_DOT)  # fmt: skip
     edges = rx.edge.tolist()
-    if False not in ok.tolist() and len(set(edges)) == len(edges):  # the usual delivery
+    if _count(ok) == ok.size and len(set(edges)) == len(edges):  # the usual delivery
         e, seq = rx.edge, rx.seq
         newer = (t > held[0][e]) | ((t == held[0][e]) & (held[1][e] < 0))
-        if False in newer.tolist():
+        if _count(newer) != newer.size:
             stale = stale + np.bincount(params.recv[e[~newer]], minlength=params.n)
             e, t, seq, g, gd = e[newer], t[newer], seq[newer], g[newer], gd[newer]
         for a, src in zip(held, (t, seq, g, gd), strict=True):

@@ -17,6 +17,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from agent.core.bezierstack import count_nonzero as _count
 from agent.core.pace import PaceSchedule, _segment_step, propagate
 
 
@@ -83,7 +84,7 @@ def to_segment_start(pace: PaceSchedule, b, x, v, t_s, k: int):
     computes what it would from their own stamps. `b` is 0-d or per lane; new arrays."""
     start = pace._starts[k]
     old = t_s < start
-    if True not in old.tolist():
+    if not _count(old):
         return x, v, t_s
     x, v, t_s = x.copy(), v.copy(), t_s.copy()
     x[old], v[old] = propagate_many(pace, b if np.ndim(b) == 0 else b[old], x[old], v[old],
