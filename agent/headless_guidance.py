@@ -263,9 +263,14 @@ class FleetGuidance:
         out[:, :, 5] = ticks(per_row[1])
         for col, r in ((23, 7), (25, 8), (_N_BASE + LOG_EXTRA_COLUMNS.index(KEEPALIVE_COLUMN), 9)):
             out[:, :, col] = held(per_row[r])  # the counters, replaced when they change
-        for at, r in ((6, 2), (9, 3), (12, 4), (15, 5), (29, 6)):  # (N, 3) each
-            out[:, :, at : at + 3] = ticks(per_row[r], (3,))
-        out[:, :, 32:35] = out[:, :, 6:9]  # the position again
+        # The (N, 3) ones (and the position again at 32) a component at a time: numpy copies
+        # into the table's strided (K, N, 3) slots three values a loop, into (K, N) ones N.
+        for at, r in ((6, 2), (9, 3), (12, 4), (15, 5), (29, 6)):
+            vec = ticks(per_row[r], (3,))
+            for j in range(3):
+                out[:, :, at + j] = vec[:, :, j]
+        for j in range(3):
+            out[:, :, 32 + j] = out[:, :, 6 + j]
         out[:, :, 28] = np.arange(1, k + 1)[:, None]  # setpoints (rx_dropped, late_ticks,
         # telemetry_age_s stay 0)
         return out, _joined(per_tick["gamma_hat"]).reshape(k, -1)
