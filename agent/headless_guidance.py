@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.core.bezierstack import count_nonzero as _count
 from agent.core.bezierstack import einsum
 from agent.core.coordination import CoordinatorParams
 from agent.core.fleetcore import FleetParams, FleetTick, Received
@@ -169,10 +170,10 @@ class FleetGuidance:
         on = tick.e_pf_m < self._pf_band_m
         if tick.any_arrived:
             on &= ~tick.arrived
-        flags = on.tolist()
-        every = False not in flags
-        if not (every or True in flags):
+        count = _count(on)  # (not `on.tolist()` searched: a search compares each flag)
+        if not count:
             return
+        every = count == on.size
         step = self._pf_steps.get(dt_s)
         if step is None:  # 0-d: numpy's fast scalar
             step = self._pf_steps[dt_s] = np.array(tu.pf_integral_per_s * dt_s)
@@ -247,29 +248,55 @@ class FleetGuidance:
         def ticks(arrays, shape=()):  # (K, N, *shape) from K arrays of (N, *shape)
             return _joined(arrays).reshape(k, n, *shape)
 
+        def held(arrays):  # ticks() of arrays that ticks share while their values hold
+            return _held(arrays).reshape(k, n)
+
         for col, name in ((0, "t_s"), (4, "gamma_dot_d"), (19, "h")):
             v = np.array(per_tick[name], dtype=float)
             out[:, :, col] = v[:, None] if v.ndim == 1 else v
         for col, name in ((1, "gamma"), (2, "gamma_dot"), (3, "gamma_ddot"), (18, "alpha"),
-                          (20, "self_error"), (21, "fire"), (22, "arrived")):  # fmt: skip
+                          (20, "self_error")):  # fmt: skip
             out[:, :, col] = ticks(per_tick[name])
+        for col, name in ((21, "fire"), (22, "arrived")):  # shared by the ticks they hold for
+            out[:, :, col] = held(per_tick[name])
         out[0, :, 21] = 1.0  # the first tick sends every vehicle's initial sample
-        for col, r in ((5, 1), (23, 7), (25, 8),
-                       (_N_BASE + LOG_EXTRA_COLUMNS.index(KEEPALIVE_COLUMN), 9)):  # fmt: skip
-            out[:, :, col] = ticks(per_row[r])
-        for at, r in ((6, 2), (9, 3), (12, 4), (15, 5), (29, 6)):  # (N, 3) each
-            out[:, :, at : at + 3] = ticks(per_row[r], (3,))
-        out[:, :, 32:35] = out[:, :, 6:9]  # the position again
+        out[:, :, 5] = ticks(per_row[1])
+        for col, r in ((23, 7), (25, 8), (_N_BASE + LOG_EXTRA_COLUMNS.index(KEEPALIVE_COLUMN), 9)):
+            out[:, :, col] = held(per_row[r])  # the counters, replaced when they change
+        # The (N, 3) ones (and the position again at 32) a component at a time: numpy copies
+        # into the table's strided (K, N, 3) slots three values a loop, into (K, N) ones N.
+        for at, r in ((6, 2), (9, 3), (12, 4), (15, 5), (29, 6)):
+            vec = ticks(per_row[r], (3,))
+            for j in range(3):
+                out[:, :, at + j] = vec[:, :, j]
+        for j in range(3):
+            out[:, :, 32 + j] = out[:, :, 6 + j]
         out[:, :, 28] = np.arange(1, k + 1)[:, None]  # setpoints (rx_dropped, late_ticks,
         # telemetry_age_s stay 0)
         return out, _joined(per_tick["gamma_hat"]).reshape(k, -1)
 
 
+def _held(arrays) -> np.ndarray:
+    """`_joined` of arrays that the ticks share while their values hold (a counter replaced
+    when it changes, a flag array kept while nobody's flag changes): each array joined once
+    and repeated over its ticks, if that is fewer than half of them."""
+    changed = np.flatnonzero(list(map(operator.is_not, arrays[1:], arrays[:-1]))) + 1
+    if 2 * changed.size >= len(arrays):
+        return _joined(arrays)
+    starts = [0, *changed.tolist()]
+    firsts = _joined([arrays[s] for s in starts]).reshape(len(starts), -1)
+    return np.repeat(firsts, np.diff([*starts, len(arrays)]), axis=0).ravel()
+
+
 def _joined(arrays) -> np.ndarray:
     """np.concatenate of the ticks' arrays (each of one dtype by construction: float, or bool
-    for the flags) at half its cost: their bytes joined, read back (read-only)."""
+    for the flags) at half its cost: their bytes joined, read back (read-only). The join takes
+    each contiguous array's buffer as it is (a strided one: its bytes copied first)."""
     first = arrays[0]
-    data = b"".join(map(np.ndarray.tobytes, arrays))
+    try:
+        data = b"".join(arrays)
+    except TypeError:  # a strided array has no simple buffer
+        data = b"".join(map(np.ndarray.tobytes, arrays))
     dtype = first.dtype
     # Every one of that dtype (list.count tries `is` first: the ticks' arrays share it).
     if len(data) != first.nbytes * len(arrays) \
