@@ -97,8 +97,9 @@ def _float32_setpoint(pos, vel, acc) -> tuple[tuple[float, ...], ...]:
 
 
 def _grid_steps(rate_hz: float) -> int:
-    """Steps of the world's telemetry grid between two samples of a stream at `rate_hz`."""
-    return max(1, round(GRID_HZ / rate_hz))
+    """Steps of the world's telemetry grid between two samples of a stream asked at
+    `rate_hz`: the slowest rate of the grid that is not slower than asked (40 Hz: 50 Hz)."""
+    return max(1, math.floor(GRID_HZ / rate_hz + 1e-9))
 
 
 class InProcessVehicle:
@@ -217,7 +218,7 @@ class InProcessVehicle:
 
     async def connect(self, timeout_s: float, position_hz: float = POSITION_RATE_HZ) -> None:
         """Wait for the first HEARTBEAT, then MAVSDK's HOME_POSITION request is answered;
-        position-velocity from then on at `position_hz` (the nearest rate of the grid)."""
+        position-velocity from then on at `position_hz` (or the next faster rate of the grid)."""
         self.position_every = _grid_steps(position_hz)
         self._heard = asyncio.Event()
         self.world.start()

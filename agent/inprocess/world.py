@@ -8,10 +8,11 @@ physics rate) to the loop's virtual time, and everything that reads or commands 
 calls it first, so a command or setpoint acts at the virtual time it is given, whatever the
 wake-up schedule. A 100 Hz grid of virtual time drives what PX4 streams and MAVSDK delivers
 (`InProcessVehicle` in `agent.inprocess.link`): position-velocity at the rate each link asked
-on connect (`link.position_every` grid steps: the nearest rate that divides the grid, 50 Hz for
-the paper's control rate), HEARTBEAT (armed, flight mode) and SYS_STATUS (health) at 1 Hz,
-EXTENDED_SYS_STATE (landed state) at 1 Hz (MAVSDK's Action plugin sets that rate on connect),
-HOME_POSITION at 0.5 Hz, and MAVSDK's 20 Hz resending of the last offboard setpoint.
+on connect (`link.position_every` grid steps: the slowest rate of the grid not slower than
+asked, 50 Hz for the paper's control rate), HEARTBEAT (armed, flight mode) and SYS_STATUS
+(health) at 1 Hz, EXTENDED_SYS_STATE (landed state) at 1 Hz (MAVSDK's Action plugin sets that
+rate on connect), HOME_POSITION at 0.5 Hz, and MAVSDK's 20 Hz resending of the last offboard
+setpoint.
 """
 
 from __future__ import annotations
@@ -31,6 +32,8 @@ HOME_EVERY = 200  # 0.5 Hz
 # 10 ms of virtual time, and a grid in phase with them would hand every tick a sample exactly
 # one period (20 ms) old; on the wire the two clocks are unrelated and a sample is 0-20 ms old
 # (12.5 ms on average measured in `cpf fleet --sim`). So the grid sits 7.5 ms after the ticks.
+# (At other control rates a tick's sample age is one constant, set by where the ticks fall on
+# the grid, not spread as on the wire.)
 PHASE_S = 0.0075
 
 
