@@ -100,7 +100,7 @@ def test_a_start_older_than_max_late_start_s_is_refused_and_nobody_moves(tmp_pat
         assert finished(out, vid)["on_ground"]
         assert not (out / f"flight-{vid}.csv").exists()  # never coordinated
         connected = events(out, vid, "transition")[1]
-        assert connected["from"] == "CONNECT" and connected["position_hz"] == 20.0
+        assert connected["from"] == "CONNECT" and connected["position_asked_hz"] == 20.0
     for link in fleet.world.links:  # 20 samples a second of virtual time, not 50
         assert link.state.pos_samples == pytest.approx(20.0 * fleet.world.sim_t_s, abs=2)
 

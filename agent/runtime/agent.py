@@ -259,7 +259,7 @@ class Agent:
     async def _connect(self) -> Outcome:
         self._check(self.clock.monotonic_s(), link=False)
         position_hz = await self.pilot.connect(self.mission.rate_hz)
-        return Event.CONNECTED, {"position_hz": position_hz}  # in the transition's record
+        return Event.CONNECTED, {"position_asked_hz": position_hz}  # in the transition's record
 
     async def _health(self) -> Outcome:
         """Healthy, the frame fixed, the plan and the autopilot's limits checked."""
