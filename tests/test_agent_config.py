@@ -76,6 +76,7 @@ def test_good_file_loads_with_paths_relative_to_it(agent_dir):
         (("max_e_pf_m = 6.0", "max_e_pf_m = 1000.0"), r"max_e_pf_m: must be .* at most 100,"),
         (("max_e_pf_m = 6.0", "watchdog_s = 5.0"), r"safety\.watchdog_s: .* at most 1,"),
         (("link_loss_timeout_s = 1.0", "link_loss_timeout_s = 60"), r"_timeout_s: .*at most 3,"),
+        (("link_loss_timeout_s = 1.0", "link_loss_timeout_s = 0.05"), r"_s: .*at least 0\.1"),
         (("max_e_pf_m = 6.0", "geofence_radius_m = 1e9"), r"geofence_radius_m: .*at most"),
         (
             ("max_e_pf_m = 6.0", "min_altitude_m = 8.0\ntakeoff_altitude_m = 5.0"),

@@ -63,7 +63,7 @@ class SafetyLimits:
     max_e_pf_m: float = _within(15.0, 0.0, 100.0)
     geofence_radius_m: float = _within(500.0, 0.0, 10_000.0)
     min_altitude_m: float = _within(2.0, 0.0, 500.0)
-    link_loss_timeout_s: float = _within(1.5, 0.0, 3.0)
+    link_loss_timeout_s: float = _within(1.5, 0.1, 3.0, lo_ok=True)  # ≥ 2 samples at 20 Hz
     # control loop silent this long: hold (PX4's COM_OF_LOSS_T default is 1 s)
     watchdog_s: float = _within(1.0, 0.0, 1.0)
     health_timeout_s: float = _within(60.0, 0.0, 600.0)  # CONNECT + HEALTH
