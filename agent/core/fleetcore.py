@@ -332,7 +332,7 @@ def fleet_step(
     if all_arrived:
         u = gamma_ddot = gamma_dot
     else:
-        diff = gamma[params.recv] - x[:e]
+        diff = gamma[params.recv] - x[:e]  # x[:e]: the held γ̂
         if lost is not None:  # + 0.0 for a lost edge: the scalar sum without its term, exactly
             diff = np.where(lost, 0.0, diff)
         u = consts.neg_a * np.bincount(params.recv, diff, n) + alpha  # (weights, minlength)
