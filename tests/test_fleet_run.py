@@ -183,7 +183,7 @@ def test_one_agent_stopped_and_one_killed_mid_flight_each_vehicle_lands_and_the_
         assert len(pids) == 3
         deadline = time.monotonic() + 150
         log = out / "flight-1.csv"  # one second into the mission
-        while not (log.exists() and len(log.read_text().splitlines()) > 50):
+        while not (log.exists() and len(log.read_text().splitlines()) > 20):  # 20 Hz
             assert time.monotonic() < deadline and proc.poll() is None
             time.sleep(0.1)
         os.kill(pids[1], signal.SIGTERM)
@@ -268,7 +268,7 @@ def test_simulator_killed_mid_flight_no_vehicle_is_claimed_landed(tmp_path):
         assert len(pids) == 2
         deadline = time.monotonic() + 150
         log = out / "flight-1.csv"  # one second into the mission
-        while not (log.exists() and len(log.read_text().splitlines()) > 50):
+        while not (log.exists() and len(log.read_text().splitlines()) > 20):  # 20 Hz
             assert time.monotonic() < deadline and proc.poll() is None
             time.sleep(0.1)
         kids = children(proc.pid)

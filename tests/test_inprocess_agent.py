@@ -79,7 +79,7 @@ def test_a_start_older_than_max_late_start_s_is_refused_and_nobody_moves(tmp_pat
     """Flown at a 10 Hz control rate, whose agents ask for position at 20 Hz (the least,
     `agent.runtime.link.position_rate_hz`) and get it."""
     slow = tmp_path / "pair-10hz.toml"
-    slow.write_text(PAIR.read_text().replace("rate_hz = 50\n", "rate_hz = 10\n"))
+    slow.write_text(PAIR.read_text().replace("rate_hz = 20", "rate_hz = 10", 1))
     out = tmp_path / "run"
 
     async def late_start(fleet: InProcessFleet) -> None:
