@@ -73,7 +73,11 @@ def test_a_run_that_fails_while_both_draw_leaves_neither_behind(tmp_path, monkey
     import agent.headless_guidance
 
     def slow_draw(mission, logs, out, names=agent.figures.FIGURES):
-        (tmp_path / f"{names[0]}.pid").write_text(str(os.getpid()))
+        # Written whole, then renamed: a process ended between opening the file and writing
+        # its pid left an empty .pid that full_disk counted.
+        mine = tmp_path / f"{names[0]}.pid.part"
+        mine.write_text(str(os.getpid()))
+        mine.rename(tmp_path / f"{names[0]}.pid")
         time.sleep(60)
         (tmp_path / f"{names[0]}.done").write_text("drew to the end")  # had it not been ended
         return []
