@@ -9,7 +9,7 @@ spent waiting of its own accord; a machine busy with other work does not count).
 `soon(mission_path, **fields)` is `Options(**fields)` with START given `shortest_lead_s` ahead,
 the shortest lead `cpf fleet`'s start-lead warning accepts for the mission, instead of the 3 s
 default: every vehicle still flies its whole run-up, and the fleet hovers READY (every agent at
-50 Hz, the simulator at 250 Hz per vehicle, on real CPU) no longer than that needs.
+the mission's rate, the simulator at 250 Hz per vehicle, on real CPU) no longer than that needs.
 """
 
 from __future__ import annotations

@@ -53,6 +53,9 @@ def test_good_file_loads_with_paths_relative_to_it(agent_dir):
     assert cfg.log_dir == str(agent_dir / "logs")
     assert cfg.zenoh.listen == ("tcp/127.0.0.1:7448",)
     assert cfg.safety.max_e_pf_m == 6.0 and cfg.safety.link_loss_timeout_s == 1.0
+    least = agent_dir / "least.toml"  # the bound is inclusive
+    least.write_text(GOOD.replace("link_loss_timeout_s = 1.0", "link_loss_timeout_s = 0.1"))
+    assert load_agent_config(least).safety.link_loss_timeout_s == 0.1
     assert cfg.own_system_id == 203
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.vehicle_id = 4  # type: ignore[misc]

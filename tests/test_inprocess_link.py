@@ -65,6 +65,12 @@ def distance_moved(link: InProcessVehicle, since: np.ndarray) -> float:
     return float(np.linalg.norm(np.array(link.vehicle.state.pos_ned_m) - since))
 
 
+def test_a_stream_asked_between_the_grids_rates_gets_the_next_faster_one():
+    from agent.inprocess.link import _grid_steps
+
+    assert [_grid_steps(hz) for hz in (20.0, 30.0, 35.0, 40.0, 50.0)] == [5, 3, 2, 2, 2]
+
+
 def test_armed_follows_the_1_hz_heartbeat_not_the_acknowledgement():
     async def main(loop):
         world, link = one_vehicle(loop)

@@ -93,10 +93,9 @@ class BezierStack:
 
     def all(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(position, velocity, acceleration) at once: the powers of τ and 1 − τ shared, the
-        three sums in one (the other blocks' zeros add nothing), the position contiguous and ṗ, p̈
-views of one (N, 4, 3) sum.
-        Several degrees: the three evaluations. Either kept for the next call at the same γ
-        (read-only: a caller may not edit it)."""
+        three sums in one (the other blocks' zeros add nothing); the position contiguous, ṗ and
+        p̈ views of one sum laid out (N, 4, 3). Several degrees: the three evaluations. Either
+        kept for the next call at the same γ (read-only: a caller may not edit it)."""
         t_s = np.asarray(t_s, float)
         key = t_s.tobytes()  # once every vehicle has arrived, each tick asks for γ = t_f again
         if key == self._last[0]:
