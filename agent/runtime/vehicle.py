@@ -91,7 +91,6 @@ class MavsdkVehicle:
         """`log(level, text)` receives MAVSDK's warnings and errors (from its threads);
         its chatter below WARN is dropped unless `log_least` is "debug" (everything)."""
         self.url = url
-        self.position_hz = POSITION_RATE_HZ  # asked of the autopilot by connect()
         self._log = log
         self._log_least = log_least
         self.own_system_id = own_system_id
@@ -125,7 +124,6 @@ class MavsdkVehicle:
         """Open the MAVLink connection, wait for the autopilot, subscribe to telemetry, ask
         for position-velocity NED at `position_hz` (a refused rate is logged as a warning:
         the autopilot's default rate is then what arrives)."""
-        self.position_hz = position_hz
         from mavsdk.asyncio import Configuration, Mavsdk, MavsdkConnectionError
         from mavsdk.component_type import ComponentType
 
@@ -141,9 +139,9 @@ class MavsdkVehicle:
         if system is None:
             raise LinkLost(f"no autopilot heard on {self.url} within {timeout_s:g} s")
         self._system = system._system
-        await self._run_command(self._attach)
+        await self._run_command(lambda: self._attach(position_hz))
 
-    def _attach(self) -> None:
+    def _attach(self, position_hz: float) -> None:
         from mavsdk.plugins.action import Action
         from mavsdk.plugins.offboard import Offboard
         from mavsdk.plugins.telemetry import Telemetry
@@ -155,7 +153,7 @@ class MavsdkVehicle:
         self._tel.update(connected=True)
         self._telemetry = tel
         self._tel.subscribe(tel, self._system)
-        self.stream_rates = request_stream_rates(tel, self.position_hz)
+        self.stream_rates = request_stream_rates(tel, position_hz)
         refused = {setter: why for setter, why in self.stream_rates.items() if why != "ok"}
         if refused and self._log is not None:
             self._log("warn", f"the autopilot refused stream rates (its defaults apply): {refused}")
