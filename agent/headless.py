@@ -59,10 +59,10 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.core.bezierstack import count_nonzero as _count
 from agent.core.coordination import Sample, Setpoint
 from agent.core.fleetcore import FleetParams, FleetState, Received, fleet_start, fleet_step
 from agent.core.keepalive import KeepaliveSchedule
+from agent.core.npcalls import count_nonzero as _count
 from agent.headless_guidance import FleetGuidance, fleet_logs, write_flight_logs
 from agent.runtime.config import FlightTuning
 from agent.runtime.membus import Delivery

@@ -28,12 +28,12 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.core.bezierstack import count_nonzero as _count
-from agent.core.bezierstack import einsum
 from agent.core.coordination import CoordinatorParams
 from agent.core.fleetcore import FleetParams, FleetTick, Received
 from agent.core.fleetlanes import ahead_times
 from agent.core.maneuvers import segment_arrays, staging_point
+from agent.core.npcalls import count_nonzero as _count
+from agent.core.npcalls import einsum
 from agent.flightlog import BASE_COLUMNS, FLAGS, FlightLog, log_path
 from agent.runtime.config import FlightTuning
 from agent.runtime.coordinate import EXTRA_COLUMNS

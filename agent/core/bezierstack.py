@@ -11,14 +11,8 @@ from __future__ import annotations
 import numpy as np
 
 from agent.core.bezier import Bezier, _binomials
-
-try:  # np.einsum and np.count_nonzero are these C functions behind Python wrappers costing
-    # ~1 µs (einsum, optimize=False) and ~0.3 µs a call; np.clip is the clip ufunc behind one
-    from numpy._core.multiarray import c_einsum as einsum
-    from numpy._core.multiarray import count_nonzero
-    from numpy._core.umath import clip as _clip  # type: ignore[attr-defined]
-except ImportError:  # pragma: no cover - another numpy layout
-    einsum, count_nonzero, _clip = np.einsum, np.count_nonzero, np.clip
+from agent.core.npcalls import clip as _clip
+from agent.core.npcalls import einsum
 
 
 class BezierStack:

@@ -39,12 +39,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-from agent.core.bezierstack import BezierStack, einsum
-from agent.core.bezierstack import count_nonzero as _count
+from agent.core.bezierstack import BezierStack
 from agent.core.coordination import threshold, vehicle_trajectory
 from agent.core.fleetlanes import Lanes, propagate_fixed, propagate_lanes
 from agent.core.fleetreceive import receive
 from agent.core.keepalive import DEFAULT_KEEPALIVE, KeepaliveSchedule, schedule_for
+from agent.core.npcalls import count_nonzero, einsum
 from agent.core.pace import PaceSchedule
 from agent.core.pacelanes import propagate_many as propagate_many  # re-exported (Public API)
 from protocol.mission import Gains, Mission, Trigger
@@ -243,7 +243,7 @@ _tuple = tuple.__new__
 def _any(flags: np.ndarray) -> bool:
     """flags.any() at a tenth of its cost (0.1-0.2 µs; `True in flags.tolist()` is as fast on
     5 flags but 2.4 µs on 150, a 50-vehicle fleet's lanes)."""
-    return bool(_count(flags))
+    return bool(count_nonzero(flags))
 
 
 def _clamped(params: FleetParams, g: np.ndarray, gd: np.ndarray):
@@ -276,7 +276,7 @@ def fleet_step(
     # Every vehicle arrived (for good): γ = t_f, γ̇ = u = γ̈ = 0 and zero velocity and
     # acceleration setpoints, the values the arrived branches below would give, made once.
     n, e = params.n, params.recv.size
-    all_arrived = _count(state.arrived) == n
+    all_arrived = count_nonzero(state.arrived) == n
     # One propagation for all: own (γ, γ̇) under the held u (unless all_arrived), each held sample
     # and each own last transmission (the self-estimator), each from its own time to t_s.
     g, gd, x, v, lanes, at_t_f = propagate_lanes(

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
-from agent.core.bezierstack import count_nonzero as _count
+from agent.core.npcalls import count_nonzero as _count
 from agent.core.pacelanes import propagate_many, to_segment_start
 
 if TYPE_CHECKING:

@@ -17,8 +17,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from agent.core.bezierstack import count_nonzero as _count
 from agent.core.coordination import MAX_CLOCK_SKEW_S, MAX_GAMMA_DOT
+from agent.core.npcalls import count_nonzero as _count
 
 if TYPE_CHECKING:
     from agent.core.fleetcore import FleetParams, FleetState, Received

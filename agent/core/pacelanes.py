@@ -17,7 +17,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from agent.core.bezierstack import count_nonzero as _count
+from agent.core.npcalls import count_nonzero as _count
 from agent.core.pace import PaceSchedule, _segment_step, propagate
 
 
