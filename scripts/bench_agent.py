@@ -68,6 +68,16 @@ def thread_split(pid: int, before: dict, after: dict) -> dict[str, float]:
     return split
 
 
+def thread_groups(split: dict[str, float], wall_s: float) -> tuple[float, float, float, float]:
+    """% of a core over `wall_s` of a `thread_split`, in four groups: the main thread, MAVSDK's
+    native threads (they keep the name "python"), MAVSDK's callback thread (named
+    "mavsdk-callback" at its first position sample) and the rest."""
+    pct = {k: 100.0 * v / max(wall_s, 1e-9) for k, v in split.items()}
+    main, native = pct.pop("main (event loop)", 0.0), pct.pop("python", 0.0)
+    callback = pct.pop("mavsdk-callback", 0.0)
+    return main, native, callback, sum(pct.values())
+
+
 def events(path: Path) -> list[dict]:
     """The agent's event log so far (none yet: empty), as `read_events` reads it."""
     return read_events(path) if path.exists() else []
@@ -262,6 +272,12 @@ def main() -> int:
     ap.add_argument(
         "--profile", type=Path, help="run the agent under cProfile, write its stats here"
     )
+    ap.add_argument(
+        "--floor",
+        action="store_true",
+        help="then measure MAVSDK's own floor over as long a window (scripts/bench-mavsdk-floor, "
+        "mode full) and print the agent's cost above it",
+    )
     args = ap.parse_args()
     if not args.neighbour_rate_hz > 0:
         raise SystemExit("--neighbour-rate-hz must be positive")
@@ -323,15 +339,31 @@ def main() -> int:
         "callback thread, the rest):"
     )
     for name, wall, cpu in r["phases"]:
-        pct = {k: 100.0 * v / max(wall, 1e-9) for k, v in cpu.items()}
-        main_pct = pct.pop("main (event loop)", 0.0)
-        native, callback = pct.pop("python", 0.0), pct.pop("mavsdk-callback", 0.0)
-        other = sum(pct.values())
+        main_pct, native, callback, other = thread_groups(cpu, wall)
         print(
             f"    {name:<12} {wall:5.1f} s {main_pct + native + callback + other:5.1f} % = main "
             f"{main_pct:.1f} + MAVSDK {native:.1f} + callback {callback:.1f} + other {other:.1f}"
         )
+    if args.floor:
+        print_floor(args.mission.resolve(), vid, r)
     return 0 if cpu_pct < 5.0 and late_pct < 1.0 else 1
+
+
+def print_floor(mission_path: Path, vid: int, r: dict) -> None:
+    """MAVSDK's floor (`bench_mavsdk_floor`, mode full) over the agent's coordinating window,
+    and the agent's cost above it, by thread group."""
+    from bench_mavsdk_floor import describe, measure_all
+
+    wall = r["coordinating_wall_s"]
+    (floor,) = asyncio.run(measure_all(mission_path, vid, ["full"], wall))
+    print(describe(floor))
+    agent = thread_groups(r["threads_cpu_s"], wall)
+    above = [a - f for a, f in zip(agent, floor["groups_pct"], strict=True)]
+    total = 100.0 * r["coordinating_cpu_s"] / wall - 100.0 * floor["cpu_s"] / floor["wall_s"]
+    print(
+        f"agent above the MAVSDK floor: {total:.2f} % of one core = main {above[0]:.2f} + "
+        f"MAVSDK {above[1]:.2f} + callback {above[2]:.2f} + other {above[3]:.2f}"
+    )
 
 
 if __name__ == "__main__":
