@@ -1,23 +1,32 @@
-"""MAVSDK's own CPU floor under what one agent must do on the wire, per thread, measured the
-way `scripts/bench-agent` measures the agent (`bench_agent.thread_cpu_s`, same thread groups).
+"""MAVSDK's own CPU floor, per thread, under what one agent must do on the wire.
+
+Measured the way `scripts/bench-agent` measures the agent (`bench_agent.thread_cpu_s`, the
+same thread groups, `bench_agent.thread_groups`).
 
 For each mode, starts the bundled simulator with the same vehicle bench-agent flies and one
 minimal MAVSDK client (this file, `--client MODE`), which connects as the agent does
 (`udpin://` on the port the simulator sends to, MAVSDK 4.1's asyncio `Mavsdk`, companion
 computer, system id 245, MAVSDK's log routed away from stdout) and then, by mode:
 
-- `connect`: asks the agent's stream rates (LOCAL_POSITION_NED at 50 Hz, the agent's
+- `connect`: asks the agent's stream rates (LOCAL_POSITION_NED at the rate the agent asks:
+  50 Hz at the paper mission's 50 Hz, `agent.runtime.link.position_rate_hz`; the agent's
   `STOPPED_STREAMS` stopped, `request_stream_rates`), then destroys the Telemetry plugin:
   the same MAVLink arrives and MAVSDK parses it, nothing is subscribed, no plugin is alive;
 - `telemetry`: Action, Offboard and Telemetry plugins as the agent makes them, the agent's
   subscriptions (position-velocity NED through the agent's own cheap trampoline, home,
   health, landed state, armed, flight mode, connection) and stream rates; each callback only
   stores its value; the vehicle stays on the ground, disarmed, no setpoint;
-- `full` (default): `telemetry`, then arm, take off, enter OFFBOARD as the agent does (a
-  second of hold-here setpoints at 20 Hz first) and send the agent's setpoint call
-  (`set_position_velocity_acceleration_ned`, one C call, `mavsdk_offboard.setpoint_call`)
-  at 50 Hz from the asyncio loop on the agent's own ticker (`Ticker` on timer callbacks),
-  flying a straight line north at 0.5 m/s at constant height.
+- `full` (what `scripts/bench-agent --floor` measures): `telemetry`, then arm, take off,
+  enter OFFBOARD as the agent does (a second of hold-here setpoints at 20 Hz first) and send
+  the agent's setpoint call (`set_position_velocity_acceleration_ned`, one C call,
+  `mavsdk_offboard.setpoint_call`) at the mission's control rate (50 Hz; `--rate-hz`) from
+  the asyncio loop on the agent's own ticker (`Ticker` on timer callbacks), flying a straight
+  line north at 0.5 m/s at constant height.
+
+In `connect` and `telemetry` the client receives the same datagrams (strace: about 63 a
+second at 50 Hz: LOCAL_POSITION_NED 50, SYS_STATUS 5, EXTENDED_SYS_STATE 5, HEARTBEAT and
+MISSION_CURRENT 1, HOME_POSITION and BATTERY_STATUS 0.5), so their difference is the cost of
+the subscriptions' callbacks, and `connect` is what parsing that traffic costs MAVSDK.
 
 What the floor omits, by design (the project's part): the coordination law, the estimators,
 Zenoh and its authenticated messages, the flight log and event log, the agent's telemetry
@@ -51,7 +60,6 @@ from protocol.mission import load_mission
 
 MODES = ("connect", "telemetry", "full")
 SETTLE_S = 2.0
-RATE_HZ = 50.0  # the agent's control rate on the paper mission, and the position rate it asks
 TAKEOFF_M = 5.0
 LINE_M_S = 0.5
 SELF = Path(__file__).resolve()
@@ -64,8 +72,11 @@ class Floor:
     """The minimal MAVSDK client of one mode; every MAVSDK call that waits for an answer runs
     in a thread (as the agent's command threads do), never on the loop."""
 
-    def __init__(self, url: str, mode: str) -> None:
-        self.url, self.mode = url, mode
+    def __init__(self, url: str, mode: str, rate_hz: float) -> None:
+        from agent.runtime.link import position_rate_hz
+
+        self.url, self.mode, self.rate_hz = url, mode, rate_hz
+        self.position_hz = position_rate_hz(rate_hz)  # what the agent asks at this rate
         self.ned: tuple[float, ...] | None = None  # the newest position-velocity sample
         self.samples = 0
         self.setpoints = 0
@@ -122,7 +133,7 @@ class Floor:
             for name in ("home", "health", "landed_state", "armed", "flight_mode"):
                 getattr(tel, f"subscribe_{name}")(self._store(name))
             self.system.subscribe_is_connected(self._store("connected"))
-        self.rates = request_stream_rates(tel, RATE_HZ)
+        self.rates = request_stream_rates(tel, self.position_hz)
         if self.mode == "connect":
             tel.destroy()
         self.telemetry = tel
@@ -166,12 +177,13 @@ class Floor:
         await asyncio.to_thread(self.offboard.start)
 
     async def line(self, stop: asyncio.Event) -> None:
-        """The setpoint at 50 Hz on the agent's ticker until `stop`, then stop OFFBOARD."""
+        """The setpoint at the control rate, on the agent's ticker, until `stop`; then stop
+        OFFBOARD."""
         from agent.runtime.clock import Ticker, WallClock
 
         assert self.ned is not None
         pn, pe, pd = self.ned[:3]
-        ticker = Ticker(WallClock(), 1.0 / RATE_HZ, time.monotonic())
+        ticker = Ticker(WallClock(), 1.0 / self.rate_hz, time.monotonic())
         t0 = ticker.origin
 
         def tick(now: float) -> bool | None:
@@ -193,11 +205,11 @@ def mark(floor: Floor) -> None:
                                "setpoints": floor.setpoints}}), flush=True)  # fmt: skip
 
 
-async def client(url: str, mode: str) -> int:
+async def client(url: str, mode: str, rate_hz: float) -> int:
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     loop.add_signal_handler(signal.SIGTERM, stop.set)
-    floor = Floor(url, mode)
+    floor = Floor(url, mode, rate_hz)
     loop.add_signal_handler(signal.SIGUSR1, mark, floor)
     await floor.connect()
     if mode == "full":
@@ -228,16 +240,19 @@ def marks(log: Path) -> list[dict]:
     return out
 
 
-async def measure(mission_path: Path, vid: int, mode: str, window_s: float, out: Path) -> dict:
-    """One mode's window: the client's CPU per thread group (`bench_agent.thread_groups`) and
-    what crossed the wire (position samples and setpoints per second)."""
+async def measure(
+    mission_path: Path, vid: int, mode: str, window_s: float, out: Path, rate_hz: float
+) -> dict:
+    """One mode's window at control rate `rate_hz`: the client's CPU per thread group
+    (`bench_agent.thread_groups`) and what crossed the wire (position samples and setpoints
+    per second)."""
     mission = load_mission(mission_path)
     (out / "logs").mkdir(parents=True, exist_ok=True)
     procs = Processes(out / "logs")
     try:
         _, base = await start_sim(procs, mission, out / "fleet.toml", free_udp_block(1), 0, (vid,))
         argv = [sys.executable, str(SELF), "--client", mode,
-                "--url", f"udpin://127.0.0.1:{base}"]  # fmt: skip
+                "--url", f"udpin://127.0.0.1:{base}", "--rate-hz", str(rate_hz)]  # fmt: skip
         # an "agent-" name: stopped first, while the simulator still runs (it lands)
         child = await procs.start_ready("agent-floor", argv, ready="floor", timeout_s=120.0)
         # refusals as the agent gets them (the simulator has no IMU, odometry or altitude
@@ -266,6 +281,7 @@ async def measure(mission_path: Path, vid: int, mode: str, window_s: float, out:
     wall = wall1 - wall0
     return {
         "mode": mode,
+        "rate_hz": rate_hz,
         "wall_s": wall,
         "cpu_s": cpu1 - cpu0,
         "groups_pct": thread_groups(thread_split(pid, threads0, threads1), wall),
@@ -278,8 +294,9 @@ async def measure(mission_path: Path, vid: int, mode: str, window_s: float, out:
 
 def describe(r: dict) -> str:
     g = r["groups_pct"]
+    pct = 100.0 * r["cpu_s"] / r["wall_s"]
     return (
-        f"MAVSDK floor [{r['mode']}]: {100.0 * r['cpu_s'] / r['wall_s']:.2f} % of one core "
+        f"MAVSDK floor [{r['mode']}, {r['rate_hz']:g} Hz]: {pct:.2f} % of one core "
         f"({r['cpu_s']:.2f} s CPU over {r['wall_s']:.1f} s) = main {g[0]:.2f} + MAVSDK "
         f"{g[1]:.2f} + callback {g[2]:.2f} + other {g[3]:.2f}; wire: position "
         f"{r['position_hz']:.1f} /s in, setpoints {r['setpoint_hz']:.1f} /s out; load "
@@ -287,11 +304,15 @@ def describe(r: dict) -> str:
     )
 
 
-async def measure_all(mission_path: Path, vid: int, modes: list[str], window_s: float) -> list:
+async def measure_all(
+    mission_path: Path, vid: int, modes: list[str], window_s: float, rate_hz: float | None = None
+) -> list:
+    """Each mode in turn, each with a simulator of its own; `rate_hz`: the mission's."""
+    rate = load_mission(mission_path).rate_hz if rate_hz is None else rate_hz
     results = []
     for mode in modes:
         with tempfile.TemporaryDirectory(prefix=f"cpf-bench-floor-{mode}-") as tmp:
-            results.append(await measure(mission_path, vid, mode, window_s, Path(tmp)))
+            results.append(await measure(mission_path, vid, mode, window_s, Path(tmp), rate))
     return results
 
 
@@ -302,15 +323,20 @@ def main() -> int:
     ap.add_argument("--mode", choices=MODES, action="append",
                     help=f"one of {', '.join(MODES)}; repeatable (default: all three)")  # fmt: skip
     ap.add_argument("--window-s", type=float, default=20.0)
+    ap.add_argument("--rate-hz", type=float,
+                    help="control rate (default: the mission's); position asked as the agent "
+                         "asks it at that rate (agent.runtime.link.position_rate_hz)")  # fmt: skip
     ap.add_argument("--client", choices=MODES, help=argparse.SUPPRESS)
     ap.add_argument("--url", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.client:
-        return asyncio.run(client(args.url, args.client))
+        return asyncio.run(client(args.url, args.client, args.rate_hz))
     mission = load_mission(args.mission)
     vid = args.vehicle or max(mission.ids, key=lambda v: (len(mission.in_neighbours(v)), -v))
+    if args.rate_hz is not None and not args.rate_hz > 0:
+        raise SystemExit("--rate-hz must be positive")
     for r in asyncio.run(measure_all(args.mission.resolve(), vid, args.mode or list(MODES),
-                                     args.window_s)):  # fmt: skip
+                                     args.window_s, args.rate_hz)):  # fmt: skip
         print(describe(r))
     return 0
 
