@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections import namedtuple
 from dataclasses import dataclass
 from functools import cached_property
 from typing import NamedTuple
@@ -41,6 +40,7 @@ import numpy as np
 
 from agent.core.bezierstack import BezierStack
 from agent.core.coordination import threshold, vehicle_trajectory
+from agent.core.fleetconsts import Consts, fleet_consts
 from agent.core.fleetlanes import Lanes, propagate_fixed, propagate_lanes
 from agent.core.fleetreceive import receive
 from agent.core.keepalive import DEFAULT_KEEPALIVE, KeepaliveSchedule, schedule_for
@@ -119,39 +119,9 @@ class FleetParams:
         return np.flatnonzero(self.recv == index)
 
     @cached_property
-    def _consts(self) -> _Consts:
-        """The arrays every tick uses, built once (scalars as 0-d arrays: numpy combines those
-        with arrays faster than Python floats, to the same values)."""
-        per = self.per_vehicle
-        g = self.gains
-        a, b, k_pf, eta = (np.array(x) for x in (g.a, g.b, g.k_pf, g.eta)) if per is None \
-            else per[:4]  # fmt: skip
-        lanes = b if per is None else np.concatenate([b, b[self.recv], b])  # receiver's b
-        fixed = b if per is None else lanes[self.n :]
-        zeros, no = np.zeros(self.recv.size + self.n), np.zeros(self.n, bool)
-        arrived = (np.full(self.n, float(self.t_f_s)), np.zeros(self.n), np.zeros((self.n, 3)))
-        for c in (zeros, no, *arrived):
-            c.flags.writeable = False  # shared by every tick
-        trig = self.trigger  # h(t) = c1 + c2·e^(−c3·t) is c1 + c2 at every t if c2 or c3 is 0
-        h = threshold(trig, 0.0) if per is None and 0.0 in (trig.c2, trig.c3) else None
-        grid = np.zeros((3, self.n))  # scratch: the chain rule's multipliers, (3, N, 1)
-        return _Consts(
-            b=b, k_pf=k_pf, eta=eta, b_lanes=lanes, t_f_s=np.array(self.t_f_s), zeros=zeros,
-            no=no, b_fixed=fixed, neg_a=-a, neg_b=-b, neg_b_fixed=-fixed, one=np.array(1.0),
-            h=h, h_0d=None if h is None else np.array(h), decay={}, all_arrived=arrived,
-            rates={}, chain=(*grid, grid[:, :, None]),
-        )
-
-
-# b, k_pf, eta: 0-d, or (N,) in a batch of fleets; b_lanes: b of each propagation lane (own,
-# held samples, own transmissions), b_fixed of the fixed lanes (the last two); t_f_s: 0-d;
-# zeros: (E + N,); no: (N,) False; neg_*: −a, −b, −b_fixed; one: 0-d; h: the threshold if
-# constant, else None (h_0d: it 0-d); decay: agent.core.fleetlanes' memo of the own lanes'
-# e^(−bτ) per τ; all_arrived: (N,) t_f, (N,) and (N, 3) zeros, the γ, γ̇ (u, γ̈) and (vel, acc)
-# once all arrived; rates: γ̇_d 0-d per value (a schedule has a few, or a ramp's many);
-# chain: scratch rows for γ̇, γ̇², γ̈ and the three as (3, N, 1) (BezierStack.all_chain).
-_Consts = namedtuple("_Consts", "b k_pf eta b_lanes t_f_s zeros no b_fixed neg_a neg_b "
-                                "neg_b_fixed one h h_0d decay all_arrived rates chain")  # fmt: skip
+    def _consts(self) -> Consts:
+        """The arrays every tick uses, built once (`agent.core.fleetconsts`)."""
+        return fleet_consts(self)
 
 
 @dataclass(frozen=True)
@@ -320,19 +290,22 @@ def fleet_step(
         gh, gdh = np.where(lost, math.nan, gh), np.where(lost, math.nan, gdh)
 
     pd, pd_dot, pd_ddot, chain = params.trajectories.all_chain(gamma)
-    # ṗ, e_PF side by side (new each tick: e_PF stays in the tick), their norms one einsum and
-    # one sqrt; e_PF as np.asarray(pos, float) - pd for float64 or narrower positions.
+    # ṗ, e_PF side by side (new each tick: e_PF stays in the tick), their dot products one
+    # einsum (into scratch), the norms one sqrt; e_PF as np.asarray(pos, float) - pd for float64
+    # or narrower positions.
     both = np.empty((2, *pd.shape))
     both[0] = pd_dot
     e_pf = np.subtract(pos_enu_m, pd, both[1])
-    norms = np.sqrt(einsum("knd,knd->kn", both, both))
+    dots, diagonal, cross = consts.dots
+    einsum("knd,jnd->kjn", both, both, out=dots)  # (einsum sums each one as "nd,nd->n" does)
+    norms = np.sqrt(diagonal)
     speed, e_pf_m = norms[0], norms[1]
-    alpha = k_pf * einsum("nd,nd->n", pd_dot, e_pf) / (speed + eta)
+    alpha = k_pf * cross / (speed + eta)
     gamma_dot_d = params.pace.rate(t_s)
     if all_arrived:
         u = gamma_ddot = gamma_dot
     else:
-        diff = gamma[params.recv] - x[:e]  # x[:e]: the held γ̂
+        diff = gamma[params.recv] - (gh if lost is None else x[:e])  # the held γ̂
         if lost is not None:  # + 0.0 for a lost edge: the scalar sum without its term, exactly
             diff = np.where(lost, 0.0, diff)
         u = consts.neg_a * np.bincount(params.recv, diff, n) + alpha  # (weights, minlength)
