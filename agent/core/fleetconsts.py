@@ -10,7 +10,9 @@ e^(−bτ) per τ; all_arrived: (N,) t_f, (N,) and (N, 3) zeros, the γ, γ̇ (u
 once all arrived; rates: γ̇_d 0-d per value (a schedule has a few, or a ramp's many);
 chain: scratch rows for γ̇, γ̇², γ̈ and the three as (3, N, 1) (BezierStack.all_chain);
 dots: scratch (2, 2, N) for the dot products of [ṗ, e_PF] with themselves, its diagonal
-(ṗ·ṗ, e_PF·e_PF: (2, N), a contiguous view) and ṗ·e_PF (N,): one einsum for the three.
+(ṗ·ṗ, e_PF·e_PF: (2, N), a contiguous view) and ṗ·e_PF (N,): one einsum for the three;
+own: scratch (2, N) [r0, c] of the own lanes' step, its rows, and (2, N) [r0·τ, c·(1 −
+e^(−bτ))], its rows (agent.core.fleetlanes).
 
 Public API (pure): Consts, fleet_consts(params) -> Consts
 """
@@ -29,7 +31,7 @@ if TYPE_CHECKING:
     from agent.core.fleetcore import FleetParams
 
 Consts = namedtuple("Consts", "b k_pf eta b_lanes t_f_s zeros no b_fixed neg_a neg_b "
-                     "neg_b_fixed one h h_0d decay all_arrived rates chain dots")  # fmt: skip
+                     "neg_b_fixed one h h_0d decay all_arrived rates chain dots own")  # fmt: skip
 
 
 def fleet_consts(params: FleetParams) -> Consts:
@@ -52,10 +54,11 @@ def fleet_consts(params: FleetParams) -> Consts:
     # contiguous (2, N) costs less than of a strided one).
     rows = np.zeros((4, n))
     dots = as_strided(rows[1], (2, 2, n), (2 * rows.strides[0], -rows.strides[0], rows.strides[1]))
+    own, prod = np.zeros((2, n)), np.zeros((2, n))  # scratch: [r0, c], [r0·τ, c·(1 − e^(−bτ))]
     return Consts(
         b=b, k_pf=k_pf, eta=eta, b_lanes=lanes, t_f_s=np.array(params.t_f_s), zeros=zeros,
         no=no, b_fixed=fixed, neg_a=-a, neg_b=-b, neg_b_fixed=-fixed, one=np.array(1.0),
         h=h, h_0d=None if h is None else np.array(h), decay={}, all_arrived=arrived,
         rates={}, chain=(*grid, grid[:, :, None]),
-        dots=(dots, rows[1:3], rows[0]),
+        dots=(dots, rows[1:3], rows[0]), own=(own, *own, prod, *prod),
     )

@@ -85,16 +85,27 @@ def _flat_step(x, r0, c, b, tau, decay, fade):
 
 
 def _own_decay(c, tau: float) -> tuple:
-    """(τ 0-d, e^(−bτ), 1 − e^(−bτ)) of the own lanes' step τ, remembered: τ = t_k − t_(k−1)
-    takes a dozen values (k·dt − (k − 1)·dt in floating point)."""
+    """(e^(−bτ), [τ, 1 − e^(−bτ)] (2, N)) of the own lanes' step τ, remembered: τ = t_k −
+    t_(k−1) takes a dozen values (k·dt − (k − 1)·dt in floating point)."""
     got = c.decay.get(tau)
     if got is None:
         if len(c.decay) >= 256:
             c.decay.clear()
-        t0d = np.array(tau)  # 0-d: numpy combines it with arrays faster than a float
-        decay = np.exp(c.neg_b * t0d)
-        got = c.decay[tau] = (t0d, decay, 1.0 - decay)
+        decay = np.exp(c.neg_b * np.array(tau))
+        n = c.no.size
+        got = c.decay[tau] = (decay, np.stack([np.full(n, tau), np.broadcast_to(1.0 - decay, n)]))
     return got
+
+
+def _own_step(c, gamma, gamma_dot, u, r, t_s: float, t0: float) -> tuple:
+    """`_flat_step` of the own lanes (rate r + u/b) from t0 to t_s: r0·τ and c·(1 − e^(−bτ))
+    as one product of [r0, c] (scratch rows) and [τ, 1 − e^(−bτ)]; the same operations."""
+    decay, tau_fade = c.decay.get(t_s - t0) or _own_decay(c, t_s - t0)
+    both, r0, cv, prod, r0_tau, c_fade = c.own
+    np.add(r, u / c.b, r0)
+    np.subtract(gamma_dot, r0, cv)
+    np.multiply(both, tau_fade, prod)
+    return gamma + r0_tau + c_fade / c.b, r0 + cv * decay
 
 
 # Fixed lanes propagated for the next ticks at once: lanes last from one tick to hundreds (half
@@ -152,9 +163,7 @@ def propagate_lanes(params: FleetParams, state: FleetState, lanes: Lanes | None,
         r, cf = lanes.flat
         g = gd = None
         if own:
-            tau, decay, fade = c.decay.get(t_s - t0) or _own_decay(c, t_s - t0)
-            r0 = r + state.u / c.b
-            g, gd = _flat_step(state.gamma, r0, state.gamma_dot - r0, c.b, tau, decay, fade)
+            g, gd = _own_step(c, state.gamma, state.gamma_dot, state.u, r, t_s, t0)
         memo = lanes.ahead
         j = memo.get(t_s)
         if j is None:
