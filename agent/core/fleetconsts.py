@@ -12,7 +12,8 @@ chain: scratch rows for γ̇, γ̇², γ̈ and the three as (3, N, 1) (BezierSta
 dots: scratch (2, 2, N) for the dot products of [ṗ, e_PF] with themselves, its diagonal
 (ṗ·ṗ, e_PF·e_PF: (2, N), a contiguous view) and ṗ·e_PF (N,): one einsum for the three;
 own: scratch (2, N) [r0, c] of the own lanes' step, its rows, and (2, N) [r0·τ, c·(1 −
-e^(−bτ))], its rows (agent.core.fleetlanes).
+e^(−bτ))], its rows (agent.core.fleetlanes); ext: (E + N,) each edge's receiver, then each
+vehicle (γ gathered to the held and own-transmission lanes).
 
 Public API (pure): Consts, fleet_consts(params) -> Consts
 """
@@ -30,8 +31,8 @@ from agent.core.coordination import threshold
 if TYPE_CHECKING:
     from agent.core.fleetcore import FleetParams
 
-Consts = namedtuple("Consts", "b k_pf eta b_lanes t_f_s zeros no b_fixed neg_a neg_b "
-                     "neg_b_fixed one h h_0d decay all_arrived rates chain dots own")  # fmt: skip
+Consts = namedtuple("Consts", "b k_pf eta b_lanes t_f_s zeros no b_fixed neg_a neg_b neg_b_fixed "
+                     "one h h_0d decay all_arrived rates chain dots own ext")  # fmt: skip
 
 
 def fleet_consts(params: FleetParams) -> Consts:
@@ -61,4 +62,5 @@ def fleet_consts(params: FleetParams) -> Consts:
         h=h, h_0d=None if h is None else np.array(h), decay={}, all_arrived=arrived,
         rates={}, chain=(*grid, grid[:, :, None]),
         dots=(dots, rows[1:3], rows[0]), own=(own, *own, prod, *prod),
+        ext=np.concatenate([params.recv, np.arange(n)]),
     )

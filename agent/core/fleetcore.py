@@ -264,7 +264,7 @@ def fleet_step(
         x, v = _clamped(params, x, v)
     else:
         arrived, some, gamma, gamma_dot = state.arrived, False, g, gd
-    gh, gdh, own_hat = x[:e], v[:e], x[e:]
+    gh, gdh = x[:e], v[:e]
     if consts.h is not None:
         h = consts.h
     elif params.per_vehicle is None:
@@ -301,11 +301,14 @@ def fleet_step(
     norms = np.sqrt(diagonal)
     speed, e_pf_m = norms[0], norms[1]
     alpha = k_pf * cross / (speed + eta)
+    # Each edge's γ_i − γ̂ (x[:e]: the held γ̂) and each vehicle's γ − γ̂_self (x[e:]; the
+    # self error |γ − γ̂_self| is |γ̂_self − γ| exactly): one gather, one subtraction.
+    gaps = gamma[consts.ext] - x
     gamma_dot_d = params.pace.rate(t_s)
     if all_arrived:
         u = gamma_ddot = gamma_dot
     else:
-        diff = gamma[params.recv] - (gh if lost is None else x[:e])  # the held γ̂
+        diff = gaps[:e]
         if lost is not None:  # + 0.0 for a lost edge: the scalar sum without its term, exactly
             diff = np.where(lost, 0.0, diff)
         u = consts.neg_a * np.bincount(params.recv, diff, n) + alpha  # (weights, minlength)
@@ -320,7 +323,7 @@ def fleet_step(
         if some:
             u, gamma_ddot = np.where(arrived, 0.0, u), np.where(arrived, 0.0, gamma_ddot)
 
-    self_error = np.abs(own_hat - gamma)
+    self_error = np.abs(gaps[e:])
     if params.per_vehicle is not None:
         fire = np.where(periodic, t_s > state.own_t_s, self_error > h)
     elif params.trigger.kind == "periodic":
