@@ -22,8 +22,9 @@ from collections.abc import Iterator
 
 LOOPBACK = "127.0.0.1"
 WORKER_BASE = 20000  # below Linux's default ephemeral range (32768-60999)
-WORKER_SPAN = 1500  # ports per xdist worker: gw0 20000-21499, gw1 21500-22999, ...
-_WORKERS = 8  # blocks below 32000; gw8 shares gw0's block (still checked by binding)
+WORKER_SPAN = 1000  # ports per xdist worker: gw0 20000-20999, gw1 21000-21999, ...
+WORKERS = 12  # blocks below 32000: scripts/test runs at most this many workers (gw12 would
+# share gw0's block, where a port handed out but not yet bound could be handed out again)
 STRIDE = 37  # prime to WORKER_SPAN, so the count visits every port of the block once
 _PX4_PORTS = range(14500, 14601)
 
@@ -33,7 +34,7 @@ def _worker_block() -> range | None:
     worker = os.environ.get("PYTEST_XDIST_WORKER", "")
     if not worker.startswith("gw") or not worker[2:].isdigit():
         return None
-    start = WORKER_BASE + (int(worker[2:]) % _WORKERS) * WORKER_SPAN
+    start = WORKER_BASE + (int(worker[2:]) % WORKERS) * WORKER_SPAN
     return range(start, start + WORKER_SPAN)
 
 

@@ -1,6 +1,8 @@
 """Free ports: under pytest-xdist each worker picks from its own block, never a bound port."""
 
+import re
 import socket
+from pathlib import Path
 
 from agent import netutil
 from agent.netutil import LOOPBACK, free_port, free_tcp_port, free_udp_block
@@ -32,6 +34,20 @@ def test_each_xdist_worker_picks_in_its_own_block_and_skips_bound_ports(monkeypa
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
         taken.bind((LOOPBACK, in_turn))  # the next one in turn is taken by someone else
         assert free_port() not in (nxt, in_turn)
+
+
+def test_every_worker_scripts_test_can_start_has_a_block_of_its_own(monkeypatch):
+    # scripts/test starts at most `WORKERS` workers: each gets a block no other worker shares,
+    # all below the kernel's ephemeral range (and above PX4 SITL's 18570+k).
+    script = (Path(__file__).resolve().parents[1] / "scripts" / "test").read_text()
+    (cap,) = re.findall(r"w > (\d+) \? \d+ : w", script)
+    assert int(cap) == netutil.WORKERS
+    blocks = []
+    for k in range(netutil.WORKERS):
+        monkeypatch.setenv("PYTEST_XDIST_WORKER", f"gw{k}")
+        blocks.append(set(netutil._worker_block()))
+    assert sum(len(b) for b in blocks) == len(set().union(*blocks))  # disjoint
+    assert min(min(b) for b in blocks) >= 19000 and max(max(b) for b in blocks) < 32768
 
 
 def test_the_ports_just_above_a_pick_are_not_the_next_picks(monkeypatch):
