@@ -243,8 +243,9 @@ async def bench(
         if bus is not None:
             bus.close()
         procs.stop_all(agent_timeout_s=60)
-    if not finished:
-        raise SystemExit(f"agent did not finish cleanly; see {out}")
+    if not finished:  # `out` is a temporary directory, gone once the bench exits: its tail here
+        tail = "\n".join(agent.log_path.read_text(errors="replace").splitlines()[-15:])
+        raise SystemExit(f"agent did not finish cleanly:\n{tail}")
     return {
         "coordinating_wall_s": wall1 - wall0,
         "coordinating_cpu_s": cpu1 - cpu0,

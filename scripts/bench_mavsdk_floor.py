@@ -93,6 +93,12 @@ class Floor:
         self.ned = (pn, pe, pd, vn, ve, vd)
         self.samples += 1
 
+    def _on_position_velocity(self, sample: Any, _ud: Any) -> None:
+        """The binding's public subscription (a binding without the internals the fast path
+        reads), fed to `on_ned` as the agent's TelemetryFeed feeds its own."""
+        p, v = sample.position, sample.velocity
+        self.on_ned(p.north_m, p.east_m, p.down_m, v.north_m_s, v.east_m_s, v.down_m_s)
+
     def _store(self, name: str) -> Any:
         def callback(value: Any, _ud: Any) -> None:
             self.values[name] = value
@@ -129,7 +135,7 @@ class Floor:
             self.send = setpoint_call(self.offboard)
         tel = Telemetry(self.system)
         if self.mode != "connect":
-            subscribe_position_velocity(tel, self.on_ned, self._store("position_velocity"))
+            subscribe_position_velocity(tel, self.on_ned, self._on_position_velocity)
             for name in ("home", "health", "landed_state", "armed", "flight_mode"):
                 getattr(tel, f"subscribe_{name}")(self._store(name))
             self.system.subscribe_is_connected(self._store("connected"))
@@ -269,11 +275,11 @@ async def measure(
         load1 = os.getloadavg()[0]
         await asyncio.sleep(0.2)  # the second mark reaches the log
         if child.proc.poll() is not None:
-            raise SystemExit(f"floor client exited early; see {child.log_path}")
+            raise SystemExit(f"floor client exited early:\n{_tail(child.log_path)}")
         procs.stop_all(agent_timeout_s=60)
         text = child.log_path.read_text(errors="replace")
         if child.proc.returncode != 0 or "floor_done" not in text:
-            raise SystemExit(f"floor client did not finish cleanly; see {child.log_path}")
+            raise SystemExit(f"floor client did not finish cleanly:\n{_tail(child.log_path)}")
     finally:
         procs.stop_all(agent_timeout_s=60)
     m0, m1 = marks(child.log_path)[:2]
@@ -295,13 +301,20 @@ async def measure(
 def describe(r: dict) -> str:
     g = r["groups_pct"]
     pct = 100.0 * r["cpu_s"] / r["wall_s"]
+    connect = r["mode"] == "connect"
+    position = "n/a (nothing subscribed)" if connect else format(r["position_hz"], ".1f")
     return (
         f"MAVSDK floor [{r['mode']}, {r['rate_hz']:g} Hz]: {pct:.2f} % of one core "
         f"({r['cpu_s']:.2f} s CPU over {r['wall_s']:.1f} s) = main {g[0]:.2f} + MAVSDK "
-        f"{g[1]:.2f} + callback {g[2]:.2f} + other {g[3]:.2f}; wire: position "
-        f"{r['position_hz']:.1f} /s in, setpoints {r['setpoint_hz']:.1f} /s out; load "
+        f"{g[1]:.2f} + callback {g[2]:.2f} + other {g[3]:.2f}; wire: position {position}"
+        f" /s in, setpoints {r['setpoint_hz']:.1f} /s out; load "
         f"{r['load'][0]:.2f} / {r['load'][1]:.2f}"
     )
+
+
+def _tail(path: Path) -> str:
+    """The log's last lines: it is in a temporary directory, gone once the bench exits."""
+    return "\n".join(path.read_text(errors="replace").splitlines()[-15:])
 
 
 async def measure_all(
