@@ -5,9 +5,10 @@ than Python floats, to the same values), shared read-only arrays, memos and scra
 Fields: b, k_pf, eta: 0-d, or (N,) in a batch of fleets; b_lanes: b of each propagation lane
 (own, held samples, own transmissions), b_fixed of the fixed lanes (the last two); t_f_s: 0-d;
 zeros: (E + N,); no: (N,) False; neg_*: −a, −b, −b_fixed; one: 0-d; h: the threshold if
-constant, else None (h_0d: it 0-d); decay: agent.core.fleetlanes' memo of the own lanes'
-e^(−bτ) per τ; all_arrived: (N,) t_f, (N,) and (N, 3) zeros, the γ, γ̇ (u, γ̈) and (vel, acc)
-once all arrived; rates: γ̇_d 0-d per value (a schedule has a few, or a ramp's many);
+constant, else None (h_0d: it 0-d); decay: agent.core.fleetlanes' memo per τ of the own
+lanes' (e^(−bτ), [τ, 1 − e^(−bτ)]); all_arrived: (N,) t_f, (N,) and (N, 3) zeros, the γ, γ̇
+(u, γ̈) and (vel, acc) once all arrived; rates: γ̇_d 0-d per value (a schedule has a few, or
+a ramp's many);
 chain: scratch rows for γ̇, γ̇², γ̈ and the three as (3, N, 1) (BezierStack.all_chain);
 dots: scratch (2, 2, N) for the dot products of [ṗ, e_PF] with themselves, its diagonal
 (ṗ·ṗ, e_PF·e_PF: (2, N), a contiguous view) and ṗ·e_PF (N,): one einsum for the three;
