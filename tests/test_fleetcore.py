@@ -321,3 +321,30 @@ def test_one_path_degree_fleets_equal_the_scalar_reference_through_arrival():
         assert fired > 0
         assert arrivals.get("some", 0) > 0 and arrivals.get("all", 0) > 0, arrivals  # both kinds
         flown += 1
+
+
+def test_a_copied_or_pickled_fleet_flies_as_the_original():
+    """FleetParams and its BezierStack keep scratch arrays that are views of one another;
+    a deep copy or a pickle (e.g. to another process) taken after the original has flown
+    must fly the same ticks, bit for bit, not one with the views parted (α = 0)."""
+    import copy
+    import pickle
+
+    mission = random_mission(np.random.default_rng(5))
+    params = FleetParams.from_mission(mission)
+    state = fleet_start(params, 0.0)
+    dt = 1.0 / mission.rate_hz
+    state, _ = fleet_step(params, state, dt, params.trajectories.all(np.zeros(params.n))[0])
+    copies = [copy.deepcopy(params), pickle.loads(pickle.dumps(params))]
+    states = [state] * 3
+    for k in range(2, 60):
+        pos = params.trajectories.all(np.minimum(state.gamma, params.t_f_s))[0] + 0.3 * np.sin(k)
+        ticks = []
+        for i, p in enumerate([params, *copies]):
+            states[i], tick = fleet_step(p, states[i], k * dt, pos)
+            ticks.append(tick)
+        state = states[0]
+        for tick in ticks[1:]:
+            for name in ("alpha", "gamma", "sp_vel_enu_m_s", "fired"):
+                assert np.asarray(getattr(tick, name)).tobytes() == \
+                    np.asarray(getattr(ticks[0], name)).tobytes(), (k, name)  # fmt: skip

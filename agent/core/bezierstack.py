@@ -19,6 +19,11 @@ class BezierStack:
     """N Bezier curves on the same [0, t_f], evaluated at one time per curve: one batched
     Bernstein evaluation per degree present (the paper's missions have one)."""
 
+    def __reduce__(self) -> tuple:
+        """Copied or pickled as its curves: its scratch arrays are views of one another, which
+        a copy would part."""
+        return (BezierStack, (self.trajectories,))
+
     def __init__(self, trajectories: list[Bezier] | tuple[Bezier, ...]) -> None:
         self.t_f_s = float(trajectories[0].t_f_s)
         self.n = len(trajectories)

@@ -118,6 +118,11 @@ class FleetParams:
     def edges_of_receiver(self, index: int) -> np.ndarray:
         return np.flatnonzero(self.recv == index)
 
+    def __getstate__(self) -> dict:
+        """Copied or pickled without `_consts`: its scratch arrays are views of one another,
+        which a copy would part (the copy builds its own on first use)."""
+        return {k: v for k, v in self.__dict__.items() if k != "_consts"}
+
     @cached_property
     def _consts(self) -> Consts:
         """The arrays every tick uses, built once (`agent.core.fleetconsts`)."""
