@@ -45,7 +45,8 @@ def test_paper_mission_in_process_lands_every_vehicle_with_the_fleet_sim_figures
         assert finished["on_ground"] and finished["exit_code"] == 0, finished
     assert (out / "sim-truth.csv").is_file() and (out / "agents" / "mission.key").is_file()
     assert "min_separation_all_phases_m" in s  # the report read the simulator's truth
-    assert s["loop_blocked_worst_ms"] <= 50  # no callback blocked the loop (computing or waiting)
+    # No callback blocked the loop (computing or waiting); summary.json names the worst one.
+    assert s["loop_blocked_worst_ms"] <= 50, s["loop_blocked_by"]
 
 
 def test_one_seed_gives_the_same_flight_twice_and_another_seed_another(tmp_path):

@@ -380,6 +380,7 @@ def report(mission, out: Path, result: Result, opts: Options, authenticated: boo
             "epoch_wall_s": opts.epoch_wall_s, "authenticated": authenticated,
             "tls": False, "agent_exit_codes": [result.exit_codes.get(v) for v in mission.ids],
             "loop_blocked_worst_ms": round(1000 * result.blocked_worst_s, 1),
+            "loop_blocked_by": result.blocked_by,
         },
     )  # fmt: skip
 
