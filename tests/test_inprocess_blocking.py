@@ -83,6 +83,16 @@ def test_held_time_leaves_out_the_time_spent_waiting_for_a_cpu():
     assert held_s == pytest.approx(0.06) and cpu_s == pytest.approx(0.001)
 
 
+def test_with_schedstat_time_neither_running_nor_runnable_counts_only_if_the_thread_slept():
+    # 60 ms of real time, 1 ms of CPU, never runnable-but-waiting. With a voluntary switch it
+    # slept 59 ms (held); without one, the hypervisor stopped the virtual CPU (not held).
+    assert measure((b"0 0 1\n", 3), (b"1000000 0 2\n", 4), 0.06) == pytest.approx((0.06, 0.001))
+    assert measure((b"0 0 1\n", 3), (b"1000000 0 2\n", 3), 0.06) == pytest.approx((0.001, 0.001))
+    # Descheduled 190 ms, on the CPU 10 ms: 10 ms either way.
+    assert measure((b"1000000 5000 3\n", 1), (b"11000000 190005000 9\n", 2), 0.2) == \
+        pytest.approx((0.01, 0.01))  # fmt: skip
+
+
 def test_without_schedstat_real_time_counts_only_with_a_voluntary_switch():
     def usage(cpu_s: float, voluntary: int) -> SimpleNamespace:
         return SimpleNamespace(ru_utime=cpu_s, ru_stime=0.0, ru_nvcsw=voluntary)

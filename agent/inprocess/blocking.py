@@ -7,6 +7,7 @@ callback that was only kept off the CPU while the operating system ran someone e
 block anything the agents could have used, so a loaded machine does not fail the check.
 
     held = real time - time spent runnable, waiting for a CPU - time in the garbage collector
+    (only its CPU time if it made no voluntary context switch: it never waited of its own accord)
 
 On Linux `/proc/thread-self/schedstat` gives the thread's CPU time and the time it has waited,
 runnable, for a CPU (`run_delay`): one `pread` (2-3 µs on a VM, a third of a short callback's
@@ -15,7 +16,12 @@ or more closes it. A window opened less than `REUSE_S` of real time before a cal
 is that callback's too (on virtual time callbacks run back to back, tens of µs apart): what
 such a callback is measured by is the window, from its opening to the callback's end, so what
 ran in it before the callback (other callbacks, the loop's own work) is counted with it. That
-never hides a block and adds at most `REUSE_S` to one. Where that file cannot be read,
+never hides a block and adds at most `REUSE_S` to one. A window in which the thread made no
+voluntary context switch (`getrusage`'s `ru_nvcsw`, read beside each schedstat sample) holds
+only its CPU time: on a loaded virtual machine the hypervisor can stop the whole virtual CPU
+for tens of milliseconds, which the guest sees as real time passing with the thread neither
+running, nor runnable, nor asleep (a 16 ms "hold" of `_set_result_unless_cancelled`, with no
+switch and no CPU time, under eight spinning processes). Where that file cannot be read,
 `getrusage(RUSAGE_THREAD)` decides as the rule of thumb does, over the callback alone (a window
 of its own: another callback's nap must not make this one's descheduled time count): real time
 counts if the thread made a voluntary context switch during the callback (`ru_nvcsw`: it
@@ -96,10 +102,14 @@ if _on_gc not in gc.callbacks:
 
 
 def sample() -> Any:
-    """This thread's counters now (schedstat bytes, a struct_rusage, or None)."""
+    """This thread's counters now (schedstat bytes with its voluntary switches, schedstat bytes,
+    a struct_rusage, or None)."""
     t = _THREAD
     if t.fd >= 0:
-        return os.pread(t.fd, 64, 0)
+        stat = os.pread(t.fd, 64, 0)
+        if _RUSAGE_THREAD is None:
+            return stat
+        return stat, resource.getrusage(_RUSAGE_THREAD).ru_nvcsw
     if _RUSAGE_THREAD is not None:
         return resource.getrusage(_RUSAGE_THREAD)
     return None
@@ -112,6 +122,9 @@ def gc_total_s() -> float:
 
 def measure(before: Any, after: Any, wall_s: float) -> tuple[float, float]:
     """(held_s, cpu_s) of a callback that took `wall_s` of real time between two samples."""
+    if type(before) is tuple:  # schedstat and voluntary switches (a struct_rusage is a tuple too)
+        held_s, cpu_s = measure(before[0], after[0], wall_s)
+        return (held_s if after[1] > before[1] else cpu_s), cpu_s
     if isinstance(before, bytes):
         b, a = before.split(), after.split()
         cpu_s = (int(a[0]) - int(b[0])) * 1e-9
