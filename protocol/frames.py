@@ -132,7 +132,7 @@ def geodetic_to_px4_local(point: Geodetic, origin: Geodetic) -> np.ndarray:
 def xyz(v: Sequence[float] | np.ndarray) -> tuple[float, float, float]:
     """Three plain floats of a (3,) array (`tolist`: one C call, whose float64 values are
     floats already) or of any three numbers. Called several times a tick by the agent."""
-    if type(v) is np.ndarray and v.dtype == _F8:
+    if type(v) is _ND and v.dtype is _F8:  # (`is`: an equal dtype not the singleton goes below)
         x, y, z = v.tolist()
         return x, y, z
     x, y, z = v.tolist() if isinstance(v, np.ndarray) else v
@@ -140,6 +140,7 @@ def xyz(v: Sequence[float] | np.ndarray) -> tuple[float, float, float]:
 
 
 _F8 = np.dtype(np.float64)
+_ND = np.ndarray
 
 
 @dataclass(frozen=True)
@@ -245,16 +246,11 @@ def _ndim(v: npt.ArrayLike) -> int:
     return v.ndim if isinstance(v, np.ndarray) else np.ndim(v)
 
 
-def _mat3_t(m: tuple[float, ...], v: tuple[float, float, float]) -> tuple[float, float, float]:
-    """Row-major 3×3 `m` times `v`, as three floats."""
-    a, b, c = v
-    return (m[0] * a + m[1] * b + m[2] * c, m[3] * a + m[4] * b + m[5] * c,
-            m[6] * a + m[7] * b + m[8] * c)  # fmt: skip
-
-
 def _mat3(m: tuple[float, ...], v: tuple[float, float, float]) -> np.ndarray:
-    """Row-major 3×3 `m` times `v`."""
-    return np.array(_mat3_t(m, v))
+    """Row-major 3×3 `m` times `v` (written out, no helper call: several a tick)."""
+    a, b, c = v
+    return np.array((m[0] * a + m[1] * b + m[2] * c, m[3] * a + m[4] * b + m[5] * c,
+                     m[6] * a + m[7] * b + m[8] * c))  # fmt: skip
 
 
 _POLAR_RAD = math.radians(89.0)
