@@ -23,8 +23,9 @@ from collections.abc import Iterator
 LOOPBACK = "127.0.0.1"
 WORKER_BASE = 20000  # below Linux's default ephemeral range (32768-60999)
 WORKER_SPAN = 1000  # ports per xdist worker: gw0 20000-20999, gw1 21000-21999, ...
-WORKERS = 12  # blocks below 32000: scripts/test runs at most this many workers (gw12 would
-# share gw0's block, where a port handed out but not yet bound could be handed out again)
+WORKERS = 12  # blocks below 32000: scripts/test runs at most this many workers; gw12 and on
+# get the kernel's ports (sharing a block, a port handed out but not yet bound could be handed
+# out again)
 STRIDE = 37  # prime to WORKER_SPAN, so the count visits every port of the block once
 _PX4_PORTS = range(14500, 14601)
 
@@ -32,9 +33,9 @@ _PX4_PORTS = range(14500, 14601)
 def _worker_block() -> range | None:
     """This process's block of ports under pytest-xdist, or None (the kernel picks)."""
     worker = os.environ.get("PYTEST_XDIST_WORKER", "")
-    if not worker.startswith("gw") or not worker[2:].isdigit():
-        return None
-    start = WORKER_BASE + (int(worker[2:]) % WORKERS) * WORKER_SPAN
+    if not worker.startswith("gw") or not worker[2:].isdigit() or int(worker[2:]) >= WORKERS:
+        return None  # beyond the blocks (scripts/test -n 16): the kernel's range, no one's block
+    start = WORKER_BASE + int(worker[2:]) * WORKER_SPAN
     return range(start, start + WORKER_SPAN)
 
 

@@ -40,7 +40,7 @@ def test_every_worker_scripts_test_can_start_has_a_block_of_its_own(monkeypatch)
     # scripts/test starts at most `WORKERS` workers: each gets a block no other worker shares,
     # all below the kernel's ephemeral range (and above PX4 SITL's 18570+k).
     script = (Path(__file__).resolve().parents[1] / "scripts" / "test").read_text()
-    (cap,) = re.findall(r"w > (\d+) \? \d+ : w", script)
+    (cap,) = re.findall(r"w > (\d+) \? \1 : w", script)
     assert int(cap) == netutil.WORKERS
     blocks = []
     for k in range(netutil.WORKERS):
@@ -48,6 +48,8 @@ def test_every_worker_scripts_test_can_start_has_a_block_of_its_own(monkeypatch)
         blocks.append(set(netutil._worker_block()))
     assert sum(len(b) for b in blocks) == len(set().union(*blocks))  # disjoint
     assert min(min(b) for b in blocks) >= 19000 and max(max(b) for b in blocks) < 32768
+    monkeypatch.setenv("PYTEST_XDIST_WORKER", f"gw{netutil.WORKERS}")  # more workers than blocks
+    assert netutil._worker_block() is None  # the kernel picks, in no worker's block
 
 
 def test_the_ports_just_above_a_pick_are_not_the_next_picks(monkeypatch):
