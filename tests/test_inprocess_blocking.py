@@ -15,6 +15,7 @@ from types import SimpleNamespace
 
 import pytest
 
+from agent.inprocess import blocking
 from agent.inprocess.blocking import Blocking, measure
 from agent.inprocess.loop import assert_not_blocked, run_virtual
 
@@ -34,6 +35,8 @@ def test_a_callback_that_sleeps_80_ms_blocks_the_loop():
     with pytest.raises(AssertionError, match=r"blocked for \d+ ms by task .*sleeps.*waiting"):
         assert_not_blocked(loop, 0.05)
     assert loop.blocking.worst_s >= 0.08 and loop.blocking.waited_worst_s > 0.05
+    if os.path.exists(blocking.SCHEDSTAT):  # Linux: it went through schedstat and the switches
+        assert type(blocking.sample()) is tuple
 
 
 def test_a_callback_that_computes_80_ms_blocks_the_loop():

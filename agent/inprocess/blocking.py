@@ -21,7 +21,9 @@ voluntary context switch (`getrusage`'s `ru_nvcsw`, read beside each schedstat s
 only its CPU time: on a loaded virtual machine the hypervisor can stop the whole virtual CPU
 for tens of milliseconds, which the guest sees as real time passing with the thread neither
 running, nor runnable, nor asleep (a 16 ms "hold" of `_set_result_unless_cancelled`, with no
-switch and no CPU time, under eight spinning processes). Where that file cannot be read,
+switch and no CPU time, under eight spinning processes). The cost: a second system call per
+window (about 3 µs here), and a nap of an earlier callback in a reused window makes the
+hypervisor's time count again for this one (never less than before). Where that file cannot be read,
 `getrusage(RUSAGE_THREAD)` decides as the rule of thumb does, over the callback alone (a window
 of its own: another callback's nap must not make this one's descheduled time count): real time
 counts if the thread made a voluntary context switch during the callback (`ru_nvcsw`: it
@@ -78,6 +80,12 @@ class _Thread(threading.local):
         self.window_s = -math.inf
         self.window_gc_s = 0.0
         self.fd = -1
+        self.switches = _RUSAGE_THREAD  # getrusage beside each schedstat sample (None: not)
+        if self.switches is not None:
+            try:
+                resource.getrusage(self.switches)
+            except OSError:
+                self.switches = None
         try:
             self.holder = _Fd(os.open(SCHEDSTAT, os.O_RDONLY))
             int(os.pread(self.holder.fd, 64, 0).split()[1])
@@ -107,9 +115,9 @@ def sample() -> Any:
     t = _THREAD
     if t.fd >= 0:
         stat = os.pread(t.fd, 64, 0)
-        if _RUSAGE_THREAD is None:
+        if t.switches is None:
             return stat
-        return stat, resource.getrusage(_RUSAGE_THREAD).ru_nvcsw
+        return stat, resource.getrusage(t.switches).ru_nvcsw
     if _RUSAGE_THREAD is not None:
         return resource.getrusage(_RUSAGE_THREAD)
     return None
