@@ -302,12 +302,12 @@ def describe(r: dict) -> str:
     g = r["groups_pct"]
     pct = 100.0 * r["cpu_s"] / r["wall_s"]
     connect = r["mode"] == "connect"
-    position = "n/a (nothing subscribed)" if connect else format(r["position_hz"], ".1f")
+    position = "n/a (nothing subscribed)" if connect else f"{r['position_hz']:.1f} /s"
     return (
         f"MAVSDK floor [{r['mode']}, {r['rate_hz']:g} Hz]: {pct:.2f} % of one core "
         f"({r['cpu_s']:.2f} s CPU over {r['wall_s']:.1f} s) = main {g[0]:.2f} + MAVSDK "
         f"{g[1]:.2f} + callback {g[2]:.2f} + other {g[3]:.2f}; wire: position {position}"
-        f" /s in, setpoints {r['setpoint_hz']:.1f} /s out; load "
+        f" in, setpoints {r['setpoint_hz']:.1f} /s out; load "
         f"{r['load'][0]:.2f} / {r['load'][1]:.2f}"
     )
 

@@ -22,7 +22,7 @@ class BezierStack:
     def __reduce__(self) -> tuple:
         """Copied or pickled as its curves: its scratch arrays are views of one another, which
         a copy would part."""
-        return (BezierStack, (self.trajectories,))
+        return (type(self), (self.trajectories,))
 
     def __init__(self, trajectories: list[Bezier] | tuple[Bezier, ...]) -> None:
         self.t_f_s = float(trajectories[0].t_f_s)
