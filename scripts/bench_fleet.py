@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -108,6 +109,11 @@ def main() -> int:
         # hid it): the whole log is the run's logs/fleet.jsonl (--out DIR keeps it)
         why = [ln for ln in lines[:-4] if "failed:" in ln][-1:]
         print("\n".join(why + lines[-4:]))
+        if fleet.returncode != 0 and args.out is None and out.is_dir():
+            # the fleet's "logs in" names the temporary folder, gone when the bench returns
+            kept = Path(tempfile.mkdtemp(prefix="cpf-bench-fleet-failed-")) / "run"
+            shutil.copytree(out, kept)
+            print(f"the failed run is kept in {kept} (its logs in {kept / 'logs'})")
         ids = sorted(int(p.stem.split("-")[1]) for p in out.glob("events-*.jsonl"))
         logs = {v: events(out / f"events-{v}.jsonl") for v in ids}
         starts = [e["wall_s"] for v in ids for e in logs[v]
