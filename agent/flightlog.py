@@ -30,6 +30,7 @@ import numpy as np
 
 from agent.core.coordination import Tick
 from protocol.errors import ConfigError
+from protocol.frames import xyz
 
 BASE_COLUMNS = (
     "t_s",
@@ -104,14 +105,9 @@ class FlightLogWriter:
         agent's per-tick path: no dictionary to build); a missing one is NaN."""
         sp = tick.setpoint
         row = [tick.t_s, tick.gamma, tick.gamma_dot, tick.gamma_ddot, tick.gamma_dot_d,
-               tick.e_pf_m]  # fmt: skip
-        for v in (pos_enu_m, sp.pos_enu_m, sp.vel_enu_m_s, sp.acc_enu_m_s2):
-            # An array's values in one C call (`float` below makes them floats, as `xyz`).
-            v3 = v.tolist() if type(v) is np.ndarray else v
-            if len(v3) != 3:
-                raise ValueError(f"a position or setpoint vector of {len(v3)} values, not 3")
-            row += v3
-        row += (tick.alpha, tick.h, tick.self_error, 1 if sent else 0, 1 if tick.arrived else 0)
+               tick.e_pf_m, *xyz(pos_enu_m), *xyz(sp.pos_enu_m),
+               *xyz(sp.vel_enu_m_s), *xyz(sp.acc_enu_m_s2), tick.alpha, tick.h,
+               tick.self_error, 1 if sent else 0, 1 if tick.arrived else 0]  # fmt: skip
         estimates = tick.neighbours
         if [n.vehicle_id for n in estimates] == self._neighbour_list:  # the core's order
             row += [n.gamma_hat for n in estimates]
