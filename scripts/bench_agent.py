@@ -30,6 +30,7 @@ from agent.fleet import CPF, Processes, agent_file, start_router, start_sim
 from agent.netutil import free_udp_block
 from agent.runtime.bus import ZenohBus, ZenohSettings
 from agent.runtime.events import read_events
+from agent.supervise import tail
 from protocol import keys
 from protocol.mission import load_mission
 from protocol.wire import OPERATOR_ID, Kind, Sender
@@ -76,6 +77,12 @@ def thread_groups(split: dict[str, float], wall_s: float) -> tuple[float, float,
     main, native = pct.pop("main (event loop)", 0.0), pct.pop("python", 0.0)
     callback = pct.pop("mavsdk-callback", 0.0)
     return main, native, callback, sum(pct.values())
+
+
+def bench_vehicle(mission) -> int:
+    """The vehicle a bench flies unless told: the one with the most in-neighbours (the most
+    to decode and estimate), the lowest id among those."""
+    return max(mission.ids, key=lambda v: (len(mission.in_neighbours(v)), -v))
 
 
 def events(path: Path) -> list[dict]:
@@ -196,8 +203,7 @@ async def bench(
         deadline = time.monotonic() + 180
         while "READY" not in transitions():
             if agent.proc.poll() is not None or time.monotonic() > deadline:
-                tail = "\n".join(agent.log_path.read_text().splitlines()[-15:])
-                raise SystemExit(f"agent did not get READY:\n{tail}")
+                raise SystemExit(f"agent did not get READY:\n{tail(agent.log_path, 15)}")
             await asyncio.sleep(0.1)
         bus = ZenohBus(ZenohSettings(mode="client", connect=(router,)))
         epoch = time.time() + 3.0
@@ -214,8 +220,8 @@ async def bench(
         load0 = os.getloadavg()[0]
         while "ARRIVED" not in transitions():
             if agent.proc.poll() is not None:
-                tail = "\n".join(agent.log_path.read_text().splitlines()[-15:])
-                raise SystemExit(f"agent exited early ({agent.proc.returncode}):\n{tail}")
+                raise SystemExit(f"agent exited early ({agent.proc.returncode}):\n"
+                                 f"{tail(agent.log_path, 15)}")
             await asyncio.sleep(0.05)
         cpu1, wall1 = cpu_s(agent.proc.pid), time.monotonic()
         threads1 = thread_cpu_s(agent.proc.pid)
@@ -244,8 +250,7 @@ async def bench(
             bus.close()
         procs.stop_all(agent_timeout_s=60)
     if not finished:  # `out` is a temporary directory, gone once the bench exits: its tail here
-        tail = "\n".join(agent.log_path.read_text(errors="replace").splitlines()[-15:])
-        raise SystemExit(f"agent did not finish cleanly:\n{tail}")
+        raise SystemExit(f"agent did not finish cleanly:\n{tail(agent.log_path, 15)}")
     return {
         "coordinating_wall_s": wall1 - wall0,
         "coordinating_cpu_s": cpu1 - cpu0,
@@ -283,7 +288,7 @@ def main() -> int:
     if not args.neighbour_rate_hz > 0:
         raise SystemExit("--neighbour-rate-hz must be positive")
     mission = load_mission(args.mission)
-    vid = args.vehicle or max(mission.ids, key=lambda v: (len(mission.in_neighbours(v)), -v))
+    vid = args.vehicle or bench_vehicle(mission)
     if vid not in mission.ids:
         raise SystemExit(f"--vehicle {vid}: not in {args.mission} (ids {list(mission.ids)})")
     with tempfile.TemporaryDirectory(prefix="cpf-bench-agent-") as tmp:

@@ -52,10 +52,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bench_agent import cpu_s, thread_cpu_s, thread_groups, thread_split
+from bench_agent import bench_vehicle, cpu_s, thread_cpu_s, thread_groups, thread_split
 
 from agent.fleet import Processes, start_sim
 from agent.netutil import free_udp_block
+from agent.supervise import tail
 from protocol.mission import load_mission
 
 MODES = ("connect", "telemetry", "full")
@@ -275,11 +276,11 @@ async def measure(
         load1 = os.getloadavg()[0]
         await asyncio.sleep(0.2)  # the second mark reaches the log
         if child.proc.poll() is not None:
-            raise SystemExit(f"floor client exited early:\n{_tail(child.log_path)}")
+            raise SystemExit(f"floor client exited early:\n{tail(child.log_path, 15)}")
         procs.stop_all(agent_timeout_s=60)
         text = child.log_path.read_text(errors="replace")
         if child.proc.returncode != 0 or "floor_done" not in text:
-            raise SystemExit(f"floor client did not finish cleanly:\n{_tail(child.log_path)}")
+            raise SystemExit(f"floor client did not finish cleanly:\n{tail(child.log_path, 15)}")
     finally:
         procs.stop_all(agent_timeout_s=60)
     m0, m1 = marks(child.log_path)[:2]
@@ -312,11 +313,6 @@ def describe(r: dict) -> str:
     )
 
 
-def _tail(path: Path) -> str:
-    """The log's last lines: it is in a temporary directory, gone once the bench exits."""
-    return "\n".join(path.read_text(errors="replace").splitlines()[-15:])
-
-
 async def measure_all(
     mission_path: Path, vid: int, modes: list[str], window_s: float, rate_hz: float | None = None
 ) -> list:
@@ -345,7 +341,7 @@ def main() -> int:
     if args.client:
         return asyncio.run(client(args.url, args.client, args.rate_hz))
     mission = load_mission(args.mission)
-    vid = args.vehicle or max(mission.ids, key=lambda v: (len(mission.in_neighbours(v)), -v))
+    vid = args.vehicle or bench_vehicle(mission)
     if args.rate_hz is not None and not args.rate_hz > 0:
         raise SystemExit("--rate-hz must be positive")
     for r in asyncio.run(measure_all(args.mission.resolve(), vid, args.mode or list(MODES),
