@@ -80,12 +80,12 @@ class _Thread(threading.local):
         self.window_s = -math.inf
         self.window_gc_s = 0.0
         self.fd = -1
-        self.switches = _RUSAGE_THREAD  # getrusage beside each schedstat sample (None: not)
-        if self.switches is not None:
+        self.rusage = _RUSAGE_THREAD  # getrusage's thread counters, if it gives them here
+        if self.rusage is not None:
             try:
-                resource.getrusage(self.switches)
+                resource.getrusage(self.rusage)
             except OSError:
-                self.switches = None
+                self.rusage = None
         try:
             self.holder = _Fd(os.open(SCHEDSTAT, os.O_RDONLY))
             int(os.pread(self.holder.fd, 64, 0).split()[1])
@@ -115,11 +115,11 @@ def sample() -> Any:
     t = _THREAD
     if t.fd >= 0:
         stat = os.pread(t.fd, 64, 0)
-        if t.switches is None:
+        if t.rusage is None:
             return stat
-        return stat, resource.getrusage(t.switches).ru_nvcsw
-    if _RUSAGE_THREAD is not None:
-        return resource.getrusage(_RUSAGE_THREAD)
+        return stat, resource.getrusage(t.rusage).ru_nvcsw
+    if t.rusage is not None:
+        return resource.getrusage(t.rusage)
     return None
 
 
