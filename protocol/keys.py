@@ -41,6 +41,12 @@ def is_command(key: str) -> bool:
     return len(parts) == 3 and parts[0] == ROOT and parts[2] == "cmd"
 
 
+def is_status(key: str) -> bool:
+    """Whether `key` is a vehicle's status key (`cpf/<mission>/<vehicle>/status`)."""
+    parts = key.split("/")
+    return len(parts) == 4 and parts[0] == ROOT and parts[3] == "status"
+
+
 def all_states(mission_id: int) -> str:
     return f"{ROOT}/{mission_segment(mission_id)}/*/state"
 

@@ -173,6 +173,34 @@ async def test_zenoh_delivers_back_to_back_commands_without_coalescing(zenoh_pai
 
 
 @pytest.mark.integration
+async def test_zenoh_sends_state_at_once_and_status_batched_behind_it(zenoh_pair):
+    """What crosses the link: events express, STATUS batched at a lower priority (the module
+    docstring: express STATUS to every vehicle overflowed a link's queue at 40 vehicles)."""
+    import zenoh
+
+    a, b = zenoh_pair
+    seen: dict[str, tuple[bool, object, object]] = {}
+
+    def note(sample) -> None:  # Zenoh thread: what the sample carried on the wire
+        seen[str(sample.key_expr)] = (sample.express, sample.priority, sample.congestion_control)
+
+    subscriber = b.session.declare_subscriber(f"{keyexpr.ROOT}/**", note)
+    tx = Sender(MID, 1, key=KEY)
+    state, status = keyexpr.state(MID, 1), keyexpr.status(MID, 1)
+    try:
+        while len(seen) < 2:  # declarations take a moment to propagate
+            a.publish(state, tx.encode(Kind.EVENT, 0.0))
+            a.publish(status, tx.encode(Kind.STATUS, 0.0))
+            await asyncio.sleep(0.05)
+            assert tx.sent < 2000, "nothing crossed the Zenoh link"
+    finally:
+        subscriber.undeclare()
+    drop = zenoh.CongestionControl.DROP
+    assert seen[state] == (True, zenoh.Priority.DATA, drop)
+    assert seen[status] == (False, zenoh.Priority.DATA_LOW, drop)
+
+
+@pytest.mark.integration
 async def test_zenoh_liveliness_is_seen_and_its_loss_too(zenoh_pair):
     a, b = zenoh_pair
     seen: dict[str, bool] = {}

@@ -7,7 +7,12 @@ library thread, one callback call per delivered sample, and both follow the same
 - State and status keys (`cpf/<m>/<vehicle>/state|status`) are lossy: between two turns of the
   loop only the latest sample per key is kept (a newer event of a neighbour supersedes an older
   one), so a burst can never queue up behind a busy loop. `superseded` counts the samples
-  dropped that way. Zenoh publishes them with congestion control DROP.
+  dropped that way. Zenoh publishes them with congestion control DROP: state as express
+  messages (each sent at once, its own batch), status batched at priority DATA_LOW. A link's
+  queue holds two batches per priority (Zenoh's default) and a DROP message that finds it
+  full waits 1 ms and is dropped, so express status to every vehicle did not fit: with 40
+  agents on two cores the router dropped 857 of 81,816 status deliveries (1 %) and every
+  agent reported about 85 healthy vehicles silent a flight; batched, none of 115,101.
 - Command keys (`protocol.keys.is_command`: `cpf/<m>/cmd`) are never coalesced: every sample is
   queued and delivered, in arrival order, before the state samples of the same wake-up, so an
   ABORT followed by a START within one turn of the loop reaches the callback as two calls,
@@ -53,7 +58,7 @@ from agent.runtime.membus import (  # noqa: F401  (the in-memory bus, re-exporte
     MemoryNetwork,
     key_matches,
 )
-from protocol.keys import is_command
+from protocol.keys import is_command, is_status
 
 COMMAND_DRAIN_S = 2.0  # close() waits this long for the commands handed over to go out
 SampleCallback = Callable[[str, bytes], None]
@@ -195,9 +200,15 @@ class ZenohBus:
         if publisher is None:
             import zenoh
 
-            publisher = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.DROP, express=True
-            )
+            if is_status(key):  # batched, behind events (module docstring)
+                publisher = self.session.declare_publisher(
+                    key, congestion_control=zenoh.CongestionControl.DROP, express=False,
+                    priority=zenoh.Priority.DATA_LOW,
+                )  # fmt: skip
+            else:
+                publisher = self.session.declare_publisher(
+                    key, congestion_control=zenoh.CongestionControl.DROP, express=True
+                )
             self._publishers[key] = publisher
         publisher.put(payload)
 
