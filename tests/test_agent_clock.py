@@ -6,7 +6,7 @@ import asyncio
 
 import pytest
 
-from agent.runtime.clock import MissionClock, Ticker, WallClock
+from agent.runtime.clock import MissionClock, Ticker, WallClock, next_on_grid, slot
 
 
 class FakeClock:
@@ -96,3 +96,17 @@ async def test_a_tick_that_raises_ends_the_ticks_with_its_error_and_cancelling_s
     seen = len(calls)
     await asyncio.sleep(0.03)
     assert seen > 0 and len(calls) == seen  # no tick after the cancel
+
+
+def test_each_vehicle_has_its_own_turn_of_a_period_by_its_rank_in_the_mission():
+    assert [slot([7, 2, 5, 9], vid) for vid in (2, 5, 7, 9)] == [0.0, 0.25, 0.5, 0.75]
+    assert slot([4], 4) == 0.0
+    with pytest.raises(ValueError):
+        slot([1, 2], 3)  # not a vehicle of the mission
+
+
+def test_a_grid_step_is_always_strictly_after_the_instant_asked_about():
+    assert next_on_grid(1.0, 0.25, 3.0) == 3.25
+    assert next_on_grid(1.0, 0.25, 3.25) == 4.25  # on a step: the next one
+    assert next_on_grid(0.1, 10.025, 3.0) == pytest.approx(3.025)  # any phase, any sign
+    assert next_on_grid(1.0, -7.5, -2.0) == -1.5

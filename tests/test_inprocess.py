@@ -65,6 +65,11 @@ def test_one_seed_gives_the_same_flight_twice_and_another_seed_another(tmp_path)
                              "flight-2.csv", "sim-truth.csv"]  # fmt: skip
     assert first == again
     assert first["flight-1.csv"] != other["flight-1.csv"]
+    period_s = 1.0 / mission.rate_hz
+    for vid, turn in ((1, 0.0), (2, 0.5)):  # each ticks on its own turn (`clock.slot`)
+        rows = first[f"flight-{vid}.csv"].splitlines()[1:]
+        phases = {round((float(r.split(b",")[0]) / period_s - turn) % 1.0, 6) for r in rows}
+        assert {p % 1.0 for p in phases} == {0.0}, (vid, sorted(phases)[:5])
     for flown in (first, other):  # START came in time: every vehicle flew its whole run-up
         assert all(b"run_up_skipped" not in flown[f"events-{v}.jsonl"] for v in (1, 2))
 

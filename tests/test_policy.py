@@ -67,12 +67,18 @@ def test_a_bad_faults_table_is_one_line_per_key_and_cpf_check_prints_the_policy(
 
 def test_without_the_leader_the_fallback_abort_all_lands_everyone_and_says_abort(tmp_path):
     fleet, result, t_kill = fly_with_fault(tmp_path, lambda f: f.kill(1), fallback="abort_all")
+    judges = [vid for vid in (2, 3) if events(tmp_path, vid, "vehicle_lost")]
+    assert judges  # the first to judge the loss (on its own turn of the tick) aborts them all
     for vid in (2, 3):
-        (lost,) = events(tmp_path, vid, "vehicle_lost")
-        assert lost["peer"] == 1 and lost["action"] == "abort_all"
-        assert "no directed spanning tree" in lost["why"]
         (abort,) = aborts(tmp_path, vid)
-        assert abort["kind"] == "fleet" and abort["why"].startswith("vehicle 1 lost (liveliness)")
+        if vid in judges:
+            (lost,) = events(tmp_path, vid, "vehicle_lost")
+            assert lost["peer"] == 1 and lost["action"] == "abort_all"
+            assert "no directed spanning tree" in lost["why"]
+            assert abort["kind"] == "fleet"
+            assert abort["why"].startswith("vehicle 1 lost (liveliness)")
+        else:  # it heard a judge's ABORT before its own tick judged
+            assert abort["kind"] == "operator" and abort["why"] == f"ABORT from {judges[0]}"
         # and the ABORT went out on the command key: every agent heard one from a vehicle
         assert fleet.agents[vid].abort_request in ("ABORT from 2", "ABORT from 3")
         assert result.exit_codes[vid] == 1

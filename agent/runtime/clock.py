@@ -11,7 +11,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Protocol, TypeVar
 
@@ -78,6 +78,24 @@ class MissionClock:
 
     def monotonic_at(self, t_s: float) -> float:
         return self.epoch_monotonic_s + t_s
+
+
+def slot(ids: Sequence[int], vehicle_id: int) -> float:
+    """The vehicle's place in [0, 1): its rank among the mission's vehicles over their count.
+
+    Periodic work every vehicle does on one shared grid (the coordination ticks from the
+    epoch, STATUS on the wall clock) is offset by slot × period, so the vehicles of a fleet
+    take turns instead of all waking at one instant. Measured with 40 agents on two cores at
+    20 Hz: ticks on one instant started a median 6.6 ms and at worst 25 ms late, each agent
+    waiting behind the others; offset, a median 1.0 ms. Vehicles on their own computers lose
+    nothing by it: the law is evaluated at the time each tick starts."""
+    ranked = sorted(ids)
+    return ranked.index(vehicle_id) / len(ranked)
+
+
+def next_on_grid(step_s: float, phase_s: float, after_s: float) -> float:
+    """The first instant `phase_s + k·step_s` (any integer k) strictly after `after_s`."""
+    return phase_s + (math.floor((after_s - phase_s) / step_s) + 1) * step_s
 
 
 class Ticker:

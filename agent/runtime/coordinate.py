@@ -22,7 +22,7 @@ import numpy as np
 from agent.core import vec3
 from agent.core.coordination import Sample, Tick, VehicleCoordinator
 from agent.core.maneuvers import Segment
-from agent.runtime.clock import Clock, MissionClock, Ticker
+from agent.runtime.clock import Clock, MissionClock, Ticker, slot
 from agent.runtime.guidance import (
     Guided,
     SetpointNed,
@@ -59,7 +59,8 @@ MAX_EXTRAPOLATION_S = 0.1  # a position sample is carried forward by at most thi
 class Coordination:
     """The guidance of COORDINATING and ARRIVED (module docstring), with its flight log
     (`<log_dir>/flight-<id>.csv`) and its ticker: absolute deadlines from the epoch, from
-    t = −`run_up_s`, the first one at or after `clock`'s now."""
+    t = −`run_up_s` plus the vehicle's turn (`clock.slot` of a period), the first one at or
+    after `clock`'s now."""
 
     def __init__(
         self,
@@ -85,7 +86,8 @@ class Coordination:
 
         path = log_path(Path(log_dir), coordinator.vehicle_id)  # the CLI created log_dir
         self.log = FlightLogWriter(path, coordinator.params.neighbours, EXTRA_COLUMNS)
-        self.ticker = Ticker(clock, period_s, mission_clock.monotonic_at(-run_up_s))
+        offset_s = slot(mission.ids, coordinator.vehicle_id) * period_s  # the fleet's turns
+        self.ticker = Ticker(clock, period_s, mission_clock.monotonic_at(-run_up_s) + offset_s)
         self.ticker.k = self.ticker.first_index_at_or_after(clock.monotonic_s())
         self.mission = mission
         self.coord = coordinator

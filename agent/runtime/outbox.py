@@ -5,11 +5,17 @@ code in its flags (`protocol.lifecycle.Phase`, `protocol.wire.with_state`), FLAG
 the vehicle has arrived, FLAG_HOLDING while aborting, and the vehicle's γ and mission time
 (−1 before START). It is not coordination traffic: events are.
 
-A new phase is announced at the first `PHASE_POLL_S` step after the last STATUS that follows
-the change, as a poll of the phase every `PHASE_POLL_S` would find it; but the loop sleeps
-until the period ends or the agent says the phase changed (`phase_changed`): a wake-up of the
-loop costs ~0.1–0.25 ms of CPU on an idle core, and ten polls a second were ~0.1–0.25 % of a
-core per agent.
+The STATUS goes out on a grid of the wall clock, `turn·period_s + k·period_s` (`turn` is the
+vehicle's `agent.runtime.clock.slot`), so the fleet's vehicles take turns; a new phase is
+announced at the vehicle's next step of the `PHASE_POLL_S` grid (offset by `turn` in the same
+way), as a poll of the phase every `PHASE_POLL_S` would find it, and the STATUS after it is
+again on the period's grid. A grid from the last STATUS instead made every phase the fleet
+enters at once (COORDINATING at START, ARRIVED) line all the STATUS up within 0.1 s for the
+rest of the flight: with 40 agents on two cores, 1,560 deliveries at the same instant every
+second made half the late ticks. The loop sleeps until the period's step or until the agent
+says the phase changed (`phase_changed`), not polling: a wake-up of the loop costs
+~0.1–0.25 ms of CPU on an idle core, and ten polls a second were ~0.1–0.25 % of a core per
+agent.
 """
 
 from __future__ import annotations
@@ -20,7 +26,7 @@ from collections.abc import Callable
 
 from agent.core.coordination import Sample
 from agent.runtime.bus import Bus
-from agent.runtime.clock import Clock
+from agent.runtime.clock import Clock, next_on_grid
 from protocol import keys
 from protocol.lifecycle import Phase
 from protocol.wire import FLAG_ARRIVED, FLAG_HOLDING, Kind, Sender, with_state
@@ -39,8 +45,11 @@ def status_flags(phase: Phase, arrived: bool) -> int:
 
 
 class Outbox:
-    def __init__(self, bus: Bus, sender: Sender, mission_id: int, vehicle_id: int) -> None:
+    def __init__(
+        self, bus: Bus, sender: Sender, mission_id: int, vehicle_id: int, turn: float = 0.0
+    ) -> None:
         self.bus, self.sender, self.mid, self.vid = bus, sender, mission_id, vehicle_id
+        self.turn = turn  # `clock.slot`: where on the fleet's grids this vehicle's STATUS goes
         self.gamma = 0.0  # what STATUS and START carry: the newest (γ, γ̇)
         self.gamma_dot = 0.0
         self._changed: asyncio.Future | None = None  # set by `phase_changed`
@@ -73,21 +82,29 @@ class Outbox:
         every `period_s`, and within `PHASE_POLL_S` of a change of phase (READY heard at once
         lets the fleet send START without waiting out a period; module docstring)."""
         loop = asyncio.get_running_loop()
+        offset = clock.wall_s() - clock.monotonic_s()  # the grids are on the wall clock
+        period_phase, poll_phase = self.turn * period_s - offset, self.turn * PHASE_POLL_S - offset
+        # The last step of the period's grid slept to: the next STATUS is on a later one, not
+        # the same again after a timer that fired a hair early.
+        reached = -math.inf
         while True:
             phase, t_s, arrived, self.gamma, self.gamma_dot = now()
             kind = Kind.READY if phase is Phase.READY else Kind.STATUS
             self.publish(keys.status(self.mid, self.vid), kind, t_s, status_flags(phase, arrived))
-            sent = clock.monotonic_s()
-            due = sent + period_s
+            due = next_on_grid(period_s, period_phase, max(clock.monotonic_s(), reached))
             self._changed = changed = loop.create_future()
             period = asyncio.ensure_future(clock.sleep_until(due))
             try:
                 await asyncio.wait((period, changed), return_when=asyncio.FIRST_COMPLETED)
+                if period.done():
+                    reached = due
             finally:
                 period.cancel()
             if changed.done() and now()[0] is not phase:
-                steps = math.ceil((clock.monotonic_s() - sent) / PHASE_POLL_S)
-                await clock.sleep_until(min(sent + steps * PHASE_POLL_S, due))
+                poll = next_on_grid(PHASE_POLL_S, poll_phase, clock.monotonic_s())
+                await clock.sleep_until(min(poll, due))
+                if poll >= due:
+                    reached = due
 
     def phase_changed(self) -> None:
         """The agent entered a new phase: the status loop announces it (`status_loop`)."""
