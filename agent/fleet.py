@@ -17,7 +17,12 @@ vehicle's certificate, a fresh pre-shared key, agent files written into DIR/agen
 `--no-auth` runs them unauthenticated with `cpf agent --insecure`, loopback only).
 
 The processes are asyncio subprocesses of `agent.supervise.Supervisor`: their exits are
-awaited, each is stopped by its PID by the code that started it. The router and the simulator
+awaited, each is stopped by its PID by the code that started it. The agents run
+`AGENT_NICE` steps nicer than the rest (`cpf agent --nice`): the autopilots, or the simulator
+that stands in for them, and the router come first when the fleet fills the machine, as an
+autopilot on its own board would. At equal priority, 40 agents on two cores left the
+simulator (about 30 % of a core for 40 vehicles) a tenth of a core in a busy second; its
+telemetry stopped for 1.5 s and every agent aborted on the lost link. The router and the simulator
 bind their sockets on ports the system picks and say so in one JSON ready line
 (`--ready-json`). With `--sim` each agent's MAVSDK speaks first (`udpout://`) to the socket the
 simulator bound for its vehicle, which answers whoever spoke last, as PX4 does; until then the
@@ -105,6 +110,7 @@ from protocol.errors import ConfigError, CpfError
 from protocol.homes import layout
 
 log = logs.get("fleet")  # on the terminal as `cpf fleet: ...`; DIR/logs/fleet.jsonl as JSON
+AGENT_NICE = 10  # the agents' `cpf agent --nice` (module docstring)
 START_REPEAT_AFTER_S = 2.0  # START is repeated until taken, at most until epoch + this
 
 
@@ -207,7 +213,8 @@ async def fly_fleet(
                     agent_file(mission_path, vid, ports[vid], router, plan.key_path, out, host,
                                tls, urls.get(vid), bus_faults(args, vid))  # fmt: skip
                 )
-                argv = [*CPF, "agent", "--config", str(path), "--log-level", level]
+                argv = [*CPF, "agent", "--config", str(path), "--log-level", level,
+                        "--nice", str(AGENT_NICE)]  # fmt: skip
                 argv += ["--insecure"] * args.no_auth
                 agents[vid] = await sup.start(f"agent-{vid}", argv)
                 agents[vid].exited.add_done_callback(functools.partial(_exited, watch, vid))

@@ -203,6 +203,15 @@ def test_missing_file_is_one_line_and_exit_code_2(tmp_path):
     assert "none.toml: cannot read mission file" in proc.stderr
 
 
+@pytest.mark.parametrize("steps", ["20", "-1", "ten"])
+def test_a_priority_out_of_range_says_the_range_before_anything_starts(tmp_path, steps):
+    proc = cpf_here("agent", "--config", str(tmp_path / "none.toml"), "--nice", steps)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines()[-1] == (
+        f"cpf agent: error: argument --nice: expected a whole number from 0 to 19, got {steps!r}"
+    )
+
+
 CONFIGS = Path(__file__).parents[1] / "configs"
 
 

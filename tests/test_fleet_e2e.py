@@ -4,6 +4,7 @@ five agents), real UDP MAVLink and real Zenoh, and reports like `cpf simulate`."
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import time
@@ -14,7 +15,7 @@ import pytest
 from agent_util import cpf_here, gone
 
 from agent.figures import FIGURES
-from agent.fleet import CPF
+from agent.fleet import AGENT_NICE, CPF
 
 PAPER = Path(__file__).parents[1] / "configs" / "missions" / "paper.toml"
 
@@ -60,6 +61,10 @@ def test_fleet_flies_the_paper_mission(tmp_path):
     for vid in summary["vehicles"]:
         events = [json.loads(x) for x in (out / f"events-{vid}.jsonl").read_text().splitlines()]
         assert [e["to"] for e in events if e["event"] == "transition"][-1] == "DONE"
+        # The agents yield the CPU to the simulator and the router (agent.fleet's docstring).
+        (process,) = [e for e in events if e["event"] == "agent_process"]
+        assert process["nice"] == min(19, os.nice(0) + AGENT_NICE)
+        assert process["pid"] in summary["pids"]
     assert len(summary["pids"]) == 7  # router, simulator, five agents: all stopped
     assert all(gone(pid) for pid in summary["pids"])
     assert summary["figures"] == [f"{name}.png" for name in FIGURES]  # all five

@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import os
 import signal
 from dataclasses import replace
 from pathlib import Path
@@ -56,6 +57,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="run without a key file (unauthenticated): only with a simulator on loopback",
     )
     parser.add_argument("--fault-injection", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--nice",
+        type=_nice_steps,
+        default=0,
+        metavar="N",
+        help="run N steps nicer (0-19) than what started it, every thread of it alike, so an "
+        "autopilot or simulator on the same machine keeps real time (cpf fleet: 10)",
+    )
     add_override_options(parser)
     add_tls_options(parser)
     logs.add_log_level_option(parser)
@@ -66,6 +75,16 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "vehicles (certificates vehicle-<id>, each for its own keys), the operator and a "
         "router may publish (see cpf router --acl-mission)",
     )
+
+
+def _nice_steps(text: str) -> int:
+    try:
+        steps = int(text)
+    except ValueError:
+        steps = -1
+    if not 0 <= steps <= 19:
+        raise argparse.ArgumentTypeError(f"expected a whole number from 0 to 19, got {text!r}")
+    return steps
 
 
 def _loopback_host(host: str) -> bool:
@@ -141,6 +160,7 @@ async def main(
     clock = WallClock()
     vid = config.vehicle_id
     events = EventLog(events_path(config.log_dir, vid), vid, clock=clock)
+    events.write("agent_process", pid=os.getpid(), nice=os.nice(0))
     bus = await open_agent_bus(config.zenoh, events, config.vehicle_id)
     zenoh_bus = bus
     if config.bus_faults.active:  # injected loss/delay at the receiving side (tests)
@@ -194,6 +214,9 @@ async def main(
 def run(args: argparse.Namespace) -> int:
     from protocol.mission import load_mission
     from protocol.wire import load_key
+
+    if args.nice:  # before the first thread (MAVSDK's, Zenoh's): each inherits its creator's
+        os.nice(args.nice)
 
     config = apply_overrides(load_agent_config(args.config), args)
     config = replace(config, zenoh=with_tls(config.zenoh, args))
