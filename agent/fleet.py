@@ -18,11 +18,13 @@ vehicle's certificate, a fresh pre-shared key, agent files written into DIR/agen
 
 The processes are asyncio subprocesses of `agent.supervise.Supervisor`: their exits are
 awaited, each is stopped by its PID by the code that started it. The agents run
-`AGENT_NICE` steps nicer than the rest (`cpf agent --nice`): the autopilots, or the simulator
-that stands in for them, and the router come first when the fleet fills the machine, as an
-autopilot on its own board would. At equal priority, 40 agents on two cores left the
-simulator (about 30 % of a core for 40 vehicles) a tenth of a core in a busy second; its
-telemetry stopped for 1.5 s and every agent aborted on the lost link. The router and the simulator
+`AGENT_NICE` steps nicer than the rest (`cpf agent --nice`, which sets its session's
+autogroup too: each child leads its own session, and Linux shares the CPU between sessions
+before nice counts): the autopilots, or the simulator that stands in for them, and the router
+come first when the fleet fills the machine, as an autopilot on its own board would. At equal
+priority 40 agents on two cores left the simulator (about 30 % of a core for 40 vehicles)
+10–30 % of a core while it waited on the run queue 50–100 % of the time; its telemetry came
+0.2–0.6 s old, then stopped for 1.5 s, and every agent aborted on the lost link. The router and the simulator
 bind their sockets on ports the system picks and say so in one JSON ready line
 (`--ready-json`). With `--sim` each agent's MAVSDK speaks first (`udpout://`) to the socket the
 simulator bound for its vehicle, which answers whoever spoke last, as PX4 does; until then the

@@ -64,6 +64,9 @@ def test_fleet_flies_the_paper_mission(tmp_path):
         # The agents yield the CPU to the simulator and the router (agent.fleet's docstring).
         (process,) = [e for e in events if e["event"] == "agent_process"]
         assert process["nice"] == min(19, os.nice(0) + AGENT_NICE)
+        # and so does its scheduling group, where the kernel groups by session (autogroup)
+        autogroup = Path("/proc/self/autogroup").exists()
+        assert process["group_nice"] == (process["nice"] if autogroup else None)
         assert process["pid"] in summary["pids"]
     assert len(summary["pids"]) == 7  # router, simulator, five agents: all stopped
     assert all(gone(pid) for pid in summary["pids"])

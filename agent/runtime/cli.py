@@ -87,6 +87,30 @@ def _nice_steps(text: str) -> int:
     return steps
 
 
+def _nicer_group(nice: int) -> None:
+    """The nice of the agent's scheduling group too, under Linux's autogroup scheduling: one
+    group per session, the CPU shared between groups before nice orders the threads within
+    one, so a nice process alone in its session gets no less than any other group. Only when
+    the agent leads its own session (as cpf fleet starts it): a terminal's other jobs keep
+    theirs. Without autogroup (disabled, or not Linux) there is nothing to do."""
+    if os.getsid(0) != os.getpid():
+        return
+    try:
+        with open("/proc/self/autogroup", "w") as group:
+            group.write(str(nice))
+    except OSError:
+        pass
+
+
+def group_nice() -> int | None:
+    """The nice of this process's autogroup, None without autogroup scheduling."""
+    try:
+        with open("/proc/self/autogroup") as group:  # "/autogroup-123 nice 10"
+            return int(group.read().split()[-1])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def _loopback_host(host: str) -> bool:
     host = host.strip("[]")
     return host == "localhost" or host == "::1" or host.startswith("127.")
@@ -160,7 +184,7 @@ async def main(
     clock = WallClock()
     vid = config.vehicle_id
     events = EventLog(events_path(config.log_dir, vid), vid, clock=clock)
-    events.write("agent_process", pid=os.getpid(), nice=os.nice(0))
+    events.write("agent_process", pid=os.getpid(), nice=os.nice(0), group_nice=group_nice())
     bus = await open_agent_bus(config.zenoh, events, config.vehicle_id)
     zenoh_bus = bus
     if config.bus_faults.active:  # injected loss/delay at the receiving side (tests)
@@ -216,7 +240,7 @@ def run(args: argparse.Namespace) -> int:
     from protocol.wire import load_key
 
     if args.nice:  # before the first thread (MAVSDK's, Zenoh's): each inherits its creator's
-        os.nice(args.nice)
+        _nicer_group(os.nice(args.nice))
 
     config = apply_overrides(load_agent_config(args.config), args)
     config = replace(config, zenoh=with_tls(config.zenoh, args))
