@@ -24,15 +24,18 @@ before nice counts): the autopilots, or the simulator that stands in for them, a
 come first when the fleet fills the machine, as an autopilot on its own board would. At equal
 priority 40 agents on two cores left the simulator (about 30 % of a core for 40 vehicles)
 10–30 % of a core while it waited on the run queue 50–100 % of the time; its telemetry came
-0.2–0.6 s old, then stopped for 1.5 s, and every agent aborted on the lost link. The router and the simulator
-bind their sockets on ports the system picks and say so in one JSON ready line
-(`--ready-json`). With `--sim` each agent's MAVSDK speaks first (`udpout://`) to the socket the
-simulator bound for its vehicle, which answers whoever spoke last, as PX4 does; until then the
-simulator sends to a block of free ports, where the home check listens for HOME_POSITION
-before any agent starts. With `--sitl` the agents listen (`udpin://`) where PX4 sends. An
-agent is ready when its READY is heard over the bus. Everything the fleet knows about the
-vehicles in flight comes from the agents' authenticated STATUS and event records
-(`agent.progress`), not from their log files.
+0.2–0.6 s old, then stopped for 1.5 s, and every agent aborted on the lost link. At 10 steps
+the agents waited behind the simulator instead (the worst had 88 % of its ticks late); at 3
+the simulator kept up (telemetry 25 ms old at the median) and ticks started 1.1 ms late.
+
+The router and the simulator bind their sockets on ports the system picks and say so in one JSON
+ready line (`--ready-json`). With `--sim` each agent's MAVSDK speaks first (`udpout://`) to the
+socket the simulator bound for its vehicle, which answers whoever spoke last, as PX4 does; until
+then the simulator sends to a block of free ports, where the home check listens for HOME_POSITION
+before any agent starts. With `--sitl` the agents listen (`udpin://`) where PX4 sends. An agent is
+ready when its READY is heard over the bus. Everything the fleet knows about the vehicles in flight
+comes from the agents' authenticated STATUS and event records (`agent.progress`), not from their log
+files.
 
 It waits until every vehicle is READY, publishes START (epoch `--start-in-s` seconds ahead,
 0 < lead <= 60; repeated until every vehicle is seen to take it, `agent.repeat`), prints a
@@ -112,7 +115,7 @@ from protocol.errors import ConfigError, CpfError
 from protocol.homes import layout
 
 log = logs.get("fleet")  # on the terminal as `cpf fleet: ...`; DIR/logs/fleet.jsonl as JSON
-AGENT_NICE = 10  # the agents' `cpf agent --nice` (module docstring)
+AGENT_NICE = 3  # the agents' `cpf agent --nice` (module docstring)
 START_REPEAT_AFTER_S = 2.0  # START is repeated until taken, at most until epoch + this
 
 

@@ -1,6 +1,7 @@
 """The agent's STATUS loop (`agent.runtime.outbox`): once a period on the vehicle's own turn of
-the fleet's grid, a new phase announced within `PHASE_POLL_S` at that turn too, so a fleet
-that changes phase at one instant does not line its STATUS up for the rest of the flight."""
+the fleet's grid, a new phase announced at that turn too (within `PHASE_POLL_S`, or longer in
+a large fleet, but never for an ABORT), so a fleet that changes phase at one instant does not
+line its STATUS up for the rest of the flight."""
 
 from __future__ import annotations
 
@@ -9,14 +10,14 @@ import asyncio
 import pytest
 
 from agent.inprocess.loop import DEFAULT_EPOCH_WALL_S, VirtualClock, run_virtual
-from agent.runtime.outbox import PHASE_POLL_S, Outbox
+from agent.runtime.outbox import ANNOUNCE_S_PER_VEHICLE, PHASE_POLL_S, Outbox
 from protocol.lifecycle import Phase
 from protocol.wire import Sender, decode
 
 MISSION = 0x1234
 IDS = (1, 2, 3, 4)
 PERIOD_S = 1.0
-CHANGE_AT_S = 2.37  # every vehicle enters COORDINATING at this instant (a START heard by all)
+CHANGE_AT_S = 2.37  # every vehicle enters a new phase at this instant (a START heard by all)
 
 
 class Recorder:
@@ -30,38 +31,45 @@ class Recorder:
         self.sent.append((self.loop.time(), decode(payload, None).state_code))
 
 
-async def fleet_status(loop) -> dict[int, list[tuple[float, int]]]:
-    clock = VirtualClock(loop)
-    phase = {vid: Phase.READY for vid in IDS}
-    buses = {vid: Recorder(loop) for vid in IDS}
-    boxes = {
-        vid: Outbox(buses[vid], Sender(MISSION, vid), MISSION, vid, (vid - 1) / len(IDS))
-        for vid in IDS
-    }
-    loops = [
-        asyncio.create_task(
-            boxes[vid].status_loop(clock, PERIOD_S, lambda v=vid: (phase[v], -1.0, False, 0, 0))
-        )
-        for vid in IDS  # all started at one instant
-    ]
-    await asyncio.sleep(CHANGE_AT_S)
-    for vid in IDS:
-        phase[vid] = Phase.COORDINATING
-        boxes[vid].phase_changed()
-    await asyncio.sleep(6.0)
-    for task in loops:
-        task.cancel()
-    await asyncio.gather(*loops, return_exceptions=True)
-    return {vid: bus.sent for vid, bus in buses.items()}
+def fleet_status(fleet=IDS, flown=IDS, to=Phase.COORDINATING) -> dict[int, list]:
+    """The STATUS of vehicles `flown` of mission `fleet`: READY, then `to` at CHANGE_AT_S."""
+
+    async def fly(loop) -> dict[int, list[tuple[float, int]]]:
+        clock = VirtualClock(loop)
+        phase = {vid: Phase.READY for vid in flown}
+        buses = {vid: Recorder(loop) for vid in flown}
+        boxes = {vid: Outbox(buses[vid], Sender(MISSION, vid), MISSION, vid, fleet)
+                 for vid in flown}  # fmt: skip
+        loops = [
+            asyncio.create_task(
+                boxes[v].status_loop(clock, PERIOD_S, lambda v=v: (phase[v], -1.0, False, 0, 0))
+            )
+            for v in flown  # all started at one instant
+        ]
+        await asyncio.sleep(CHANGE_AT_S)
+        for vid in flown:
+            phase[vid] = to
+            boxes[vid].phase_changed()
+        await asyncio.sleep(6.0)
+        for task in loops:
+            task.cancel()
+        await asyncio.gather(*loops, return_exceptions=True)
+        return {vid: bus.sent for vid, bus in buses.items()}
+
+    return run_virtual(fly)[0]
 
 
 def gaps(times: list[float]) -> list[float]:
     return [b - a for a, b in zip(times, times[1:], strict=False)]
 
 
+def on_turn(t: float, step_s: float, turn: float) -> bool:
+    """Whether `t` (virtual seconds) is on the grid of `step_s` at `turn`, on the wall clock."""
+    return ((DEFAULT_EPOCH_WALL_S + t) / step_s - turn) % 1.0 == pytest.approx(0, abs=1e-6)
+
+
 def test_status_goes_out_on_each_vehicle_turn_and_a_phase_change_keeps_the_turns():
-    sent, _ = run_virtual(fleet_status)
-    wall0 = DEFAULT_EPOCH_WALL_S  # the virtual clock's wall time at 0: the grids are on it
+    sent = fleet_status()
     for vid, notes in sent.items():
         times = [t for t, _ in notes]
         turn = (vid - 1) / len(IDS)
@@ -69,15 +77,15 @@ def test_status_goes_out_on_each_vehicle_turn_and_a_phase_change_keeps_the_turns
         assert max(gaps(times)) <= PERIOD_S + 1e-9  # never rarer than a period
         (announced,) = [t for t, code in notes if code == Phase.COORDINATING
                         and CHANGE_AT_S < t <= CHANGE_AT_S + PHASE_POLL_S]  # fmt: skip
-        assert ((wall0 + announced) / PHASE_POLL_S - turn) % 1.0 == pytest.approx(0, abs=1e-6)
+        assert on_turn(announced, PHASE_POLL_S, turn)  # (4 vehicles: the shortest step)
         periodic = [t for t in times[1:] if t != announced]
-        # One a period, before the change and after it: the announcement moved none of them.
+        # One a period, before the change and after it: the announcement moved none of them,
+        # each on the vehicle's own turn of the period.
         steps = gaps(periodic)
         assert len(steps) >= 7 and steps == pytest.approx([PERIOD_S] * len(steps), abs=1e-9)
-        for t in periodic:  # each on the vehicle's own turn of the period, before and after
-            assert ((wall0 + t) / PERIOD_S - turn) % 1.0 == pytest.approx(0, abs=1e-6)
+        assert all(on_turn(t, PERIOD_S, turn) for t in periodic)
     # Taking turns: no two vehicles' STATUS within a quarter period of each other after the
-    # first, and the announcements of one change spread over the poll interval.
+    # first, and the announcements of one change at distinct instants.
     later = sorted(t for notes in sent.values() for t, _ in notes if t > 0.0)
     first_s = CHANGE_AT_S + PHASE_POLL_S
     coordinating = sorted(t for notes in sent.values() for t, c in notes
@@ -85,3 +93,17 @@ def test_status_goes_out_on_each_vehicle_turn_and_a_phase_change_keeps_the_turns
     assert len(set(coordinating)) == len(IDS)
     periodic_all = [t for t in later if t not in coordinating]
     assert min(gaps(periodic_all)) >= PERIOD_S / 4 - 1e-6
+
+
+@pytest.mark.parametrize("to", [Phase.ARRIVED, Phase.ABORT])
+def test_a_large_fleet_spreads_what_it_announces_together_but_not_an_abort(to):
+    fleet = tuple(range(1, 41))  # 40 vehicles: announcements spread over 0.8 s, ABORT's 0.1 s
+    step_s = PHASE_POLL_S if to is Phase.ABORT else ANNOUNCE_S_PER_VEHICLE * len(fleet)
+    assert step_s == pytest.approx(0.8 if to is Phase.ARRIVED else 0.1)
+    sent = fleet_status(fleet, flown=(1, 11, 21, 31), to=to)
+    for vid, notes in sent.items():
+        turn = (vid - 1) / len(fleet)
+        announced = min(t for t, code in notes if code == to)
+        assert CHANGE_AT_S < announced <= CHANGE_AT_S + step_s
+        # on its turn of the announcing step, or of the period if that came first
+        assert on_turn(announced, step_s, turn) or on_turn(announced, PERIOD_S, turn)

@@ -37,7 +37,7 @@ from agent.core.coordination import VehicleCoordinator
 from agent.core.maneuvers import staging_point
 from agent.runtime import guidance, rejoin, safety
 from agent.runtime.bus import Bus
-from agent.runtime.clock import Clock, MissionClock, Ticker, slot
+from agent.runtime.clock import Clock, MissionClock, Ticker
 from agent.runtime.config import AgentConfig, FlightTuning
 from agent.runtime.coordinate import EXTRA_COLUMNS, Coordination
 from agent.runtime.events import EventLog
@@ -89,7 +89,7 @@ class Agent:
         self.frame: VehicleFrame | None = None
         self.mission_clock: MissionClock | None = None
         self.sender = Sender(self.mid, self.vid, key=key)
-        self.outbox = Outbox(bus, self.sender, self.mid, self.vid, slot(mission.ids, self.vid))
+        self.outbox = Outbox(bus, self.sender, self.mid, self.vid, mission.ids)
         self.start = StartNegotiation(
             self.vid, mission.ids, self.tuning, self.period_s, auto_start=auto_start,
             cmd_key=keys.cmd(self.mid),

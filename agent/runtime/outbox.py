@@ -7,12 +7,16 @@ the vehicle has arrived, FLAG_HOLDING while aborting, and the vehicle's γ and m
 
 The STATUS goes out on a grid of the wall clock, `turn·period_s + k·period_s` (`turn` is the
 vehicle's `agent.runtime.clock.slot`), so the fleet's vehicles take turns; a new phase is
-announced at the vehicle's next step of the `PHASE_POLL_S` grid (offset by `turn` in the same
-way), as a poll of the phase every `PHASE_POLL_S` would find it, and the STATUS after it is
-again on the period's grid. A grid from the last STATUS instead made every phase the fleet
-enters at once (COORDINATING at START, ARRIVED) line all the STATUS up within 0.1 s for the
-rest of the flight: with 40 agents on two cores, 1,560 deliveries at the same instant every
-second made half the late ticks. The loop sleeps until the period's step or until the agent
+announced at the vehicle's next step of a grid of `announce_s` (offset by `turn` in the same
+way), as a poll of the phase that often would find it, and the STATUS after it is again on
+the period's grid. A grid from the last STATUS instead made every phase the fleet enters at
+once (COORDINATING at START, ARRIVED) line all the STATUS up within 0.1 s for the rest of the
+flight: with 40 agents on two cores, 1,560 deliveries at the same instant every second made
+half the late ticks. `announce_s` is `PHASE_POLL_S`, or `ANNOUNCE_S_PER_VEHICLE` per vehicle
+of the fleet if longer (at most a period), so such an announcement costs the fleet no more a
+second than its periodic STATUS: 40 ARRIVED within 0.1 s held every agent's next tick up
+past half a period. ABORT is announced within `PHASE_POLL_S` whatever the fleet's size. The
+loop sleeps until the period's step or until the agent
 says the phase changed (`phase_changed`), not polling: a wake-up of the loop costs
 ~0.1–0.25 ms of CPU on an idle core, and ten polls a second were ~0.1–0.25 % of a core per
 agent.
@@ -22,16 +26,17 @@ from __future__ import annotations
 
 import asyncio
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 from agent.core.coordination import Sample
 from agent.runtime.bus import Bus
-from agent.runtime.clock import Clock, next_on_grid
+from agent.runtime.clock import Clock, next_on_grid, slot
 from protocol import keys
 from protocol.lifecycle import Phase
 from protocol.wire import FLAG_ARRIVED, FLAG_HOLDING, Kind, Sender, with_state
 
-PHASE_POLL_S = 0.1  # a new phase is announced at most this late
+PHASE_POLL_S = 0.1  # a new phase is announced at most this late, or (module docstring)
+ANNOUNCE_S_PER_VEHICLE = 0.02  # this long per vehicle of the fleet
 
 
 def status_flags(phase: Phase, arrived: bool) -> int:
@@ -46,10 +51,17 @@ def status_flags(phase: Phase, arrived: bool) -> int:
 
 class Outbox:
     def __init__(
-        self, bus: Bus, sender: Sender, mission_id: int, vehicle_id: int, turn: float = 0.0
+        self,
+        bus: Bus,
+        sender: Sender,
+        mission_id: int,
+        vehicle_id: int,
+        fleet: Sequence[int] = (),  # the mission's vehicle ids (default: this one alone)
     ) -> None:
         self.bus, self.sender, self.mid, self.vid = bus, sender, mission_id, vehicle_id
-        self.turn = turn  # `clock.slot`: where on the fleet's grids this vehicle's STATUS goes
+        fleet = fleet or (vehicle_id,)
+        self.turn = slot(fleet, vehicle_id)  # where on the fleet's grids its STATUS goes
+        self.vehicles = len(fleet)  # how long a phase change the fleet shares is spread
         self.gamma = 0.0  # what STATUS and START carry: the newest (γ, γ̇)
         self.gamma_dot = 0.0
         self._changed: asyncio.Future | None = None  # set by `phase_changed`
@@ -83,7 +95,8 @@ class Outbox:
         lets the fleet send START without waiting out a period; module docstring)."""
         loop = asyncio.get_running_loop()
         offset = clock.wall_s() - clock.monotonic_s()  # the grids are on the wall clock
-        period_phase, poll_phase = self.turn * period_s - offset, self.turn * PHASE_POLL_S - offset
+        announce_s = min(period_s, max(PHASE_POLL_S, ANNOUNCE_S_PER_VEHICLE * self.vehicles))
+        period_phase = self.turn * period_s - offset
         # The last step of the period's grid slept to: the next STATUS is on a later one, not
         # the same again after a timer that fired a hair early.
         reached = -math.inf
@@ -100,8 +113,9 @@ class Outbox:
                     reached = due
             finally:
                 period.cancel()
-            if changed.done() and now()[0] is not phase:
-                poll = next_on_grid(PHASE_POLL_S, poll_phase, clock.monotonic_s())
+            if changed.done() and (new := now()[0]) is not phase:
+                step_s = PHASE_POLL_S if new is Phase.ABORT else announce_s
+                poll = next_on_grid(step_s, self.turn * step_s - offset, clock.monotonic_s())
                 await clock.sleep_until(min(poll, due))
                 if poll >= due:
                     reached = due
