@@ -60,3 +60,10 @@ async def test_hold_land_and_offboard_stop_are_not_queued_behind_a_hung_arm(link
         ("arm", "cpf-command"), ("hold", "cpf-urgent"), ("land", "cpf-urgent"),
         ("offboard_stop", "cpf-urgent"),
     ]  # fmt: skip
+
+
+async def test_a_command_that_times_out_is_named_by_what_it_does(link):
+    vehicle, plugin = link
+    plugin.stop = lambda: plugin.release.wait(30.0)  # offboard stop: nobody answers
+    with pytest.raises(VehicleRefused, match="^offboard stop not acknowledged within 1 s$"):
+        await vehicle.stop_offboard()

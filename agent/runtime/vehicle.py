@@ -139,7 +139,11 @@ class MavsdkVehicle:
         if system is None:
             raise LinkLost(f"no autopilot heard on {self.url} within {timeout_s:g} s")
         self._system = system._system
-        await self._run_command(lambda: self._attach(position_hz))
+        def attach() -> None:
+            self._attach(position_hz)
+
+        attach.__name__ = "attaching the plugins and asking for stream rates"
+        await self._run_command(attach)
 
     def _attach(self, position_hz: float) -> None:
         from mavsdk.plugins.action import Action
@@ -161,7 +165,8 @@ class MavsdkVehicle:
     # --- commands (cpf-command thread) -------------------------------------------------------
 
     async def _run_command(self, fn: Callable[[], Any], *, urgent: bool = False) -> Any:
-        """`fn` on the command thread (or the urgent one), bounded by `command_timeout_s`."""
+        """`fn` on the command thread (or the urgent one), bounded by `command_timeout_s`; a
+        timeout's error names `fn` by its `__name__` (what the command does)."""
         loop = asyncio.get_running_loop()
         future = loop.run_in_executor(self._urgent if urgent else self._commands, fn)
         try:
@@ -210,6 +215,7 @@ class MavsdkVehicle:
             except OffboardError as exc:
                 raise VehicleRefused(f"offboard start: {exc}") from None
 
+        start.__name__ = "offboard start"
         await self._run_command(start)
 
     def _close_gate(self, wait_s: float = 1.0) -> None:
@@ -241,7 +247,11 @@ class MavsdkVehicle:
     async def stop_offboard(self) -> None:
         """Stop the setpoint stream (ours and MAVSDK's 20 Hz resending) and hold."""
         self._close_gate(0.0)  # at once, even if a command thread is busy
-        await self._run_command(self._stop_stream_and_hold, urgent=True)
+        def stop() -> None:
+            self._stop_stream_and_hold()
+
+        stop.__name__ = "offboard stop"
+        await self._run_command(stop, urgent=True)
 
     async def hold(self) -> None:
         await self._action_call("hold", urgent=True)
