@@ -51,3 +51,14 @@ def test_demo_is_the_paper_fleet_flown_low_and_short_within_limits():
     curves = [vehicle_trajectory(demo, i) for i in demo.ids]
     assert min_pairwise_distance(curves, t).distance_m >= 10.0
     assert flown(demo).closest().distance_m >= 9.0
+
+
+def test_the_demo_script_refuses_an_option_or_a_second_dir_with_its_usage(tmp_path):
+    import subprocess
+
+    for args in (["--bogus"], ["-x"], [str(tmp_path / "a"), str(tmp_path / "b")]):
+        proc = subprocess.run([str(ROOT / "scripts" / "demo"), *args], capture_output=True,
+                              text=True, timeout=30)  # fmt: skip
+        assert proc.returncode == 2, (args, proc.stderr)
+        assert proc.stderr.startswith("Fly the demo mission for real"), args
+        assert not (tmp_path / "a").exists()  # nothing flown, nothing written
