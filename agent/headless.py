@@ -9,7 +9,9 @@ One process flies the whole mission as fast as the CPU allows, the way each agen
   and hovers there until its own run-up begins (the agent hovers at the run-up point waiting
   for START), then accelerates onto p_d,i(0) + offset_i (`vehicle_run_up`, at
   `run_up_accel_m_s2`; 0 hovers at the staging point until t = 0);
-- from t = 0 each control tick t_k = k / rate_hz: every vehicle takes the samples the bus has
+- from t = 0 each control tick t_k = k / rate_hz (one instant for all: an agent ticks at
+  t_k + slot·period, its turn of the period, `agent.runtime.clock.slot`, but starts its
+  coordinator at t = 0 all the same): every vehicle takes the samples the bus has
   delivered by t_k, steps its `VehicleCoordinator` with its model's position (sending its
   initial sample on the first tick, as the agent does), publishes its event (if any), adds the
   e_PF integral correction (`pf_integral`) to the position setpoint and, once arrived, flies

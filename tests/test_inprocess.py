@@ -9,6 +9,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 from inprocess_util import shortest_lead_s, soon
 
 from agent.cli import main as cpf
@@ -70,6 +71,11 @@ def test_one_seed_gives_the_same_flight_twice_and_another_seed_another(tmp_path)
         rows = first[f"flight-{vid}.csv"].splitlines()[1:]
         phases = {round((float(r.split(b",")[0]) / period_s - turn) % 1.0, 6) for r in rows}
         assert {p % 1.0 for p in phases} == {0.0}, (vid, sorted(phases)[:5])
+        # Coordinating from t = 0, where the run-up put it, whatever its turn: γ already
+        # moved at its first tick (t = turn·period), as far as its pace took it meanwhile.
+        t0, gamma0, gamma_dot0 = (float(x) for x in rows[0].split(b",")[:3])
+        assert t0 == pytest.approx(turn * period_s, abs=1e-6)
+        assert gamma0 == pytest.approx(t0 * gamma_dot0, rel=0.05) if turn else gamma0 == 0.0
     for flown in (first, other):  # START came in time: every vehicle flew its whole run-up
         assert all(b"run_up_skipped" not in flown[f"events-{v}.jsonl"] for v in (1, 2))
 

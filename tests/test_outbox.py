@@ -65,7 +65,8 @@ def gaps(times: list[float]) -> list[float]:
 
 def on_turn(t: float, step_s: float, turn: float) -> bool:
     """Whether `t` (virtual seconds) is on the grid of `step_s` at `turn`, on the wall clock."""
-    return ((DEFAULT_EPOCH_WALL_S + t) / step_s - turn) % 1.0 == pytest.approx(0, abs=1e-6)
+    r = ((DEFAULT_EPOCH_WALL_S + t) / step_s - turn) % 1.0
+    return min(r, 1.0 - r) < 1e-5  # (a hair under a whole step wraps to nearly 1)
 
 
 def test_status_goes_out_on_each_vehicle_turn_and_a_phase_change_keeps_the_turns():
@@ -107,3 +108,29 @@ def test_a_large_fleet_spreads_what_it_announces_together_but_not_an_abort(to):
         assert CHANGE_AT_S < announced <= CHANGE_AT_S + step_s
         # on its turn of the announcing step, or of the period if that came first
         assert on_turn(announced, step_s, turn) or on_turn(announced, PERIOD_S, turn)
+
+
+def test_an_abort_while_an_announcement_waits_its_turn_goes_out_within_the_short_step():
+    fleet = tuple(range(1, 41))  # announcements spread over 0.8 s
+    vid, abort_at_s = 31, CHANGE_AT_S + 0.05  # its turn of 0.8 s is 0.6 s after the change
+
+    async def fly(loop) -> list[tuple[float, int]]:
+        clock, bus = VirtualClock(loop), Recorder(loop)
+        box = Outbox(bus, Sender(MISSION, vid), MISSION, vid, fleet)
+        phase = [Phase.READY]
+        task = asyncio.create_task(
+            box.status_loop(clock, PERIOD_S, lambda: (phase[0], -1.0, False, 0, 0))
+        )
+        for at_s, to in ((CHANGE_AT_S, Phase.COORDINATING), (abort_at_s, Phase.ABORT)):
+            await asyncio.sleep(at_s - loop.time())
+            phase[0] = to
+            box.phase_changed()
+        await asyncio.sleep(2.0)
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        return bus.sent
+
+    sent, _ = run_virtual(fly)
+    aborted = min(t for t, code in sent if code == Phase.ABORT)
+    assert abort_at_s < aborted <= abort_at_s + PHASE_POLL_S
+    assert on_turn(aborted, PHASE_POLL_S, (vid - 1) / len(fleet))

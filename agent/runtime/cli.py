@@ -21,9 +21,12 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import errno
 import logging
 import os
+import random
 import signal
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -63,7 +66,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default=0,
         metavar="N",
         help="run N steps nicer (0-19) than what started it, every thread of it alike, so an "
-        "autopilot or simulator on the same machine keeps real time (cpf fleet: 10)",
+        "autopilot or simulator on the same machine keeps real time (cpf fleet: 3)",
     )
     add_override_options(parser)
     add_tls_options(parser)
@@ -95,11 +98,19 @@ def _nicer_group(nice: int) -> None:
     theirs. Without autogroup (disabled, or not Linux) there is nothing to do."""
     if os.getsid(0) != os.getpid():
         return
-    try:
-        with open("/proc/self/autogroup", "w") as group:
-            group.write(str(nice))
-    except OSError:
-        pass
+    deadline = time.monotonic() + GROUP_NICE_TRIES_S
+    while True:
+        try:
+            with open("/proc/self/autogroup", "w") as group:
+                group.write(str(nice))
+            return
+        except OSError as exc:  # EAGAIN: one such write per 0.1 s on the machine, unless
+            if exc.errno != errno.EAGAIN or time.monotonic() > deadline:  # privileged
+                return  # (`group_nice` in agent_process says what it is)
+        time.sleep(random.uniform(0.1, 0.2))  # a fleet's agents, started at once, take turns
+
+
+GROUP_NICE_TRIES_S = 10.0  # an agent of 40 started at once waits its turn this long at most
 
 
 def group_nice() -> int | None:

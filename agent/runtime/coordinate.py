@@ -137,8 +137,10 @@ class Coordination:
         pos_enu = frame.mission_pos_from_ned((x + vx * age_s, y + vy * age_s, z + vz * age_s))
         received = self.inbox.take_samples()
         sent = False
-        if self._first:
-            self._send(self.coord.start(t_s), FLAG_INITIAL)
+        if self._first:  # on time (this vehicle's turn of the first period): from t = 0,
+            # where its run-up put it on p_d(0); else (a START too late) from now
+            start_s = 0.0 if 0.0 <= t_s < self.ticker.period_s else t_s
+            self._send(self.coord.start(start_s), FLAG_INITIAL)
             sent = True
         tick = self.coord.step(t_s, pos_enu, received, self.lost())
         if tick.event is not None:

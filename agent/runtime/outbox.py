@@ -65,6 +65,8 @@ class Outbox:
         self.gamma = 0.0  # what STATUS and START carry: the newest (γ, γ̇)
         self.gamma_dot = 0.0
         self._changed: asyncio.Future | None = None  # set by `phase_changed`
+        self._now: Callable[[], tuple[Phase, float, bool, float, float]] = lambda: (
+            Phase.CONNECT, -1.0, False, 0.0, 0.0)  # the status loop's `now`
 
     def publish(self, key: str, kind: Kind, t_s: float, flags: int = 0) -> None:
         payload = self.sender.encode(kind, t_s, self.gamma, self.gamma_dot, flags)
@@ -91,9 +93,11 @@ class Outbox:
         now: Callable[[], tuple[Phase, float, bool, float, float]],
     ) -> None:
         """Forever: `now()` gives (phase, mission time or −1, arrived, γ, γ̇) to announce;
-        every `period_s`, and within `PHASE_POLL_S` of a change of phase (READY heard at once
-        lets the fleet send START without waiting out a period; module docstring)."""
+        every `period_s`, and at the vehicle's next step of the announcing grid after a change
+        of phase (within `PHASE_POLL_S` for a small fleet and for ABORT: READY heard soon lets
+        the fleet send START without waiting out a period; module docstring)."""
         loop = asyncio.get_running_loop()
+        self._now = now
         offset = clock.wall_s() - clock.monotonic_s()  # the grids are on the wall clock
         announce_s = min(period_s, max(PHASE_POLL_S, ANNOUNCE_S_PER_VEHICLE * self.vehicles))
         period_phase = self.turn * period_s - offset
@@ -113,12 +117,26 @@ class Outbox:
                     reached = due
             finally:
                 period.cancel()
-            if changed.done() and (new := now()[0]) is not phase:
-                step_s = PHASE_POLL_S if new is Phase.ABORT else announce_s
-                poll = next_on_grid(step_s, self.turn * step_s - offset, clock.monotonic_s())
-                await clock.sleep_until(min(poll, due))
-                if poll >= due:
+            if changed.done() and now()[0] is not phase:
+                if await self._announce_at(clock, offset, announce_s, due) >= due:
                     reached = due
+
+    async def _announce_at(self, clock: Clock, offset: float, announce_s: float,
+                           due: float) -> float:  # fmt: skip
+        """Sleep until the vehicle's step of the announcing grid (at most `due`), the short
+        one once the phase is ABORT, also if it became ABORT meanwhile; returns the step."""
+        loop = asyncio.get_running_loop()
+        while True:  # until the step is slept to; a newer phase (ABORT?) recomputes it
+            step_s = PHASE_POLL_S if self._now()[0] is Phase.ABORT else announce_s
+            step = min(next_on_grid(step_s, self.turn * step_s - offset, clock.monotonic_s()), due)
+            self._changed = again = loop.create_future()
+            sleep = asyncio.ensure_future(clock.sleep_until(step))
+            try:
+                await asyncio.wait((sleep, again), return_when=asyncio.FIRST_COMPLETED)
+                if sleep.done():
+                    return step
+            finally:
+                sleep.cancel()
 
     def phase_changed(self) -> None:
         """The agent entered a new phase: the status loop announces it (`status_loop`)."""
