@@ -16,10 +16,9 @@ half the late ticks. `announce_s` is `PHASE_POLL_S`, or `ANNOUNCE_S_PER_VEHICLE`
 of the fleet if longer (at most a period), so such an announcement costs the fleet no more a
 second than its periodic STATUS: 40 ARRIVED within 0.1 s held every agent's next tick up
 past half a period. ABORT is announced within `PHASE_POLL_S` whatever the fleet's size. The
-loop sleeps until the period's step or until the agent
-says the phase changed (`phase_changed`), not polling: a wake-up of the loop costs
-~0.1–0.25 ms of CPU on an idle core, and ten polls a second were ~0.1–0.25 % of a core per
-agent.
+loop sleeps until the period's step or until the agent says the phase changed
+(`phase_changed`), not polling: a wake-up of the loop costs ~0.1–0.25 ms of CPU on an idle
+core, and ten polls a second were ~0.1–0.25 % of a core per agent.
 """
 
 from __future__ import annotations
@@ -65,8 +64,6 @@ class Outbox:
         self.gamma = 0.0  # what STATUS and START carry: the newest (γ, γ̇)
         self.gamma_dot = 0.0
         self._changed: asyncio.Future | None = None  # set by `phase_changed`
-        self._now: Callable[[], tuple[Phase, float, bool, float, float]] = lambda: (
-            Phase.CONNECT, -1.0, False, 0.0, 0.0)  # the status loop's `now`
 
     def publish(self, key: str, kind: Kind, t_s: float, flags: int = 0) -> None:
         payload = self.sender.encode(kind, t_s, self.gamma, self.gamma_dot, flags)
@@ -96,8 +93,6 @@ class Outbox:
         every `period_s`, and at the vehicle's next step of the announcing grid after a change
         of phase (within `PHASE_POLL_S` for a small fleet and for ABORT: READY heard soon lets
         the fleet send START without waiting out a period; module docstring)."""
-        loop = asyncio.get_running_loop()
-        self._now = now
         offset = clock.wall_s() - clock.monotonic_s()  # the grids are on the wall clock
         announce_s = min(period_s, max(PHASE_POLL_S, ANNOUNCE_S_PER_VEHICLE * self.vehicles))
         period_phase = self.turn * period_s - offset
@@ -109,34 +104,28 @@ class Outbox:
             kind = Kind.READY if phase is Phase.READY else Kind.STATUS
             self.publish(keys.status(self.mid, self.vid), kind, t_s, status_flags(phase, arrived))
             due = next_on_grid(period_s, period_phase, max(clock.monotonic_s(), reached))
-            self._changed = changed = loop.create_future()
-            period = asyncio.ensure_future(clock.sleep_until(due))
-            try:
-                await asyncio.wait((period, changed), return_when=asyncio.FIRST_COMPLETED)
-                if period.done():
-                    reached = due
-            finally:
-                period.cancel()
-            if changed.done() and now()[0] is not phase:
-                if await self._announce_at(clock, offset, announce_s, due) >= due:
+            if await self._sleep_unless_changed(clock, due):
+                reached = due
+            elif now()[0] is not phase:
+                # the vehicle's step of the announcing grid (at most `due`), the short one
+                # once the phase is ABORT, also if it became ABORT meanwhile
+                while True:
+                    step_s = PHASE_POLL_S if now()[0] is Phase.ABORT else announce_s
+                    step = next_on_grid(step_s, self.turn * step_s - offset, clock.monotonic_s())
+                    if await self._sleep_unless_changed(clock, min(step, due)):
+                        break
+                if step >= due:
                     reached = due
 
-    async def _announce_at(self, clock: Clock, offset: float, announce_s: float,
-                           due: float) -> float:  # fmt: skip
-        """Sleep until the vehicle's step of the announcing grid (at most `due`), the short
-        one once the phase is ABORT, also if it became ABORT meanwhile; returns the step."""
-        loop = asyncio.get_running_loop()
-        while True:  # until the step is slept to; a newer phase (ABORT?) recomputes it
-            step_s = PHASE_POLL_S if self._now()[0] is Phase.ABORT else announce_s
-            step = min(next_on_grid(step_s, self.turn * step_s - offset, clock.monotonic_s()), due)
-            self._changed = again = loop.create_future()
-            sleep = asyncio.ensure_future(clock.sleep_until(step))
-            try:
-                await asyncio.wait((sleep, again), return_when=asyncio.FIRST_COMPLETED)
-                if sleep.done():
-                    return step
-            finally:
-                sleep.cancel()
+    async def _sleep_unless_changed(self, clock: Clock, until: float) -> bool:
+        """Sleep until `until` or until `phase_changed`; True if slept to `until`."""
+        self._changed = changed = asyncio.get_running_loop().create_future()
+        sleep = asyncio.ensure_future(clock.sleep_until(until))
+        try:
+            await asyncio.wait((sleep, changed), return_when=asyncio.FIRST_COMPLETED)
+            return sleep.done()
+        finally:
+            sleep.cancel()
 
     def phase_changed(self) -> None:
         """The agent entered a new phase: the status loop announces it (`status_loop`)."""
