@@ -200,15 +200,13 @@ class ZenohBus:
         if publisher is None:
             import zenoh
 
-            if is_status(key):  # batched, behind events (module docstring)
-                publisher = self.session.declare_publisher(
-                    key, congestion_control=zenoh.CongestionControl.DROP, express=False,
-                    priority=zenoh.Priority.DATA_LOW,
-                )  # fmt: skip
-            else:
-                publisher = self.session.declare_publisher(
-                    key, congestion_control=zenoh.CongestionControl.DROP, express=True
-                )
+            status = is_status(key)  # batched, behind events (module docstring)
+            publisher = self.session.declare_publisher(
+                key,
+                congestion_control=zenoh.CongestionControl.DROP,
+                express=not status,
+                priority=zenoh.Priority.DATA_LOW if status else zenoh.Priority.DATA,
+            )
             self._publishers[key] = publisher
         publisher.put(payload)
 

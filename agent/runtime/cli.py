@@ -90,6 +90,9 @@ def _nice_steps(text: str) -> int:
     return steps
 
 
+GROUP_NICE_TRIES_S = 10.0  # an agent of 40 started at once waits its turn this long at most
+
+
 def _nicer_group(nice: int) -> None:
     """The nice of the agent's scheduling group too, under Linux's autogroup scheduling: one
     group per session, the CPU shared between groups before nice orders the threads within
@@ -108,9 +111,6 @@ def _nicer_group(nice: int) -> None:
             if exc.errno != errno.EAGAIN or time.monotonic() > deadline:  # privileged
                 return  # (`group_nice` in agent_process says what it is)
         time.sleep(random.uniform(0.1, 0.2))  # a fleet's agents, started at once, take turns
-
-
-GROUP_NICE_TRIES_S = 10.0  # an agent of 40 started at once waits its turn this long at most
 
 
 def group_nice() -> int | None:

@@ -139,11 +139,10 @@ class MavsdkVehicle:
         if system is None:
             raise LinkLost(f"no autopilot heard on {self.url} within {timeout_s:g} s")
         self._system = system._system
-        def attach() -> None:
-            self._attach(position_hz)
-
-        attach.__name__ = "attaching the plugins and asking for stream rates"
-        await self._run_command(attach)
+        await self._run_command(
+            lambda: self._attach(position_hz),
+            what="attaching the plugins and asking for stream rates",
+        )
 
     def _attach(self, position_hz: float) -> None:
         from mavsdk.plugins.action import Action
@@ -164,9 +163,11 @@ class MavsdkVehicle:
 
     # --- commands (cpf-command thread) -------------------------------------------------------
 
-    async def _run_command(self, fn: Callable[[], Any], *, urgent: bool = False) -> Any:
+    async def _run_command(
+        self, fn: Callable[[], Any], *, urgent: bool = False, what: str | None = None
+    ) -> Any:
         """`fn` on the command thread (or the urgent one), bounded by `command_timeout_s`; a
-        timeout's error names `fn` by its `__name__` (what the command does)."""
+        timeout's error names `what` the command does (`fn`'s name if not given)."""
         loop = asyncio.get_running_loop()
         future = loop.run_in_executor(self._urgent if urgent else self._commands, fn)
         try:
@@ -174,7 +175,7 @@ class MavsdkVehicle:
                 return await future
         except TimeoutError:
             raise VehicleRefused(
-                f"{getattr(fn, '__name__', 'command')} not acknowledged within "
+                f"{what or getattr(fn, '__name__', 'command')} not acknowledged within "
                 f"{self.command_timeout_s:g} s"
             ) from None
 
@@ -188,8 +189,7 @@ class MavsdkVehicle:
                 denied = getattr(exc.result, "name", "") in _DENIED
                 raise (VehicleDenied if denied else VehicleRefused)(f"{name}: {exc}") from None
 
-        call.__name__ = name
-        await self._run_command(call, urgent=urgent)
+        await self._run_command(call, urgent=urgent, what=name)
 
     async def arm(self) -> None:
         await self._action_call("arm")
@@ -215,8 +215,7 @@ class MavsdkVehicle:
             except OffboardError as exc:
                 raise VehicleRefused(f"offboard start: {exc}") from None
 
-        start.__name__ = "offboard start"
-        await self._run_command(start)
+        await self._run_command(start, what="offboard start")
 
     def _close_gate(self, wait_s: float = 1.0) -> None:
         """No more setpoints to MAVSDK: wait (at most `wait_s`) for a send in flight. A send
@@ -247,11 +246,7 @@ class MavsdkVehicle:
     async def stop_offboard(self) -> None:
         """Stop the setpoint stream (ours and MAVSDK's 20 Hz resending) and hold."""
         self._close_gate(0.0)  # at once, even if a command thread is busy
-        def stop() -> None:
-            self._stop_stream_and_hold()
-
-        stop.__name__ = "offboard stop"
-        await self._run_command(stop, urgent=True)
+        await self._run_command(self._stop_stream_and_hold, urgent=True, what="offboard stop")
 
     async def hold(self) -> None:
         await self._action_call("hold", urgent=True)
@@ -283,8 +278,7 @@ class MavsdkVehicle:
             except ParamError as exc:
                 raise VehicleRefused(f"{what}: {exc}") from None
 
-        run.__name__ = label
-        return await self._run_command(run)
+        return await self._run_command(run, what=label)
 
     async def get_param_float(self, name: str) -> float:
         """One autopilot parameter through MAVSDK's param plugin."""
