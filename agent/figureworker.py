@@ -125,7 +125,7 @@ def _draw_on_two_cores(conn, mission: Mission, logs, out: Path) -> list[str] | s
     of a worker whose answer was not awaited) ends the helper too."""
     from agent.figures import FIGURES, draw_figures
 
-    if _cores() < 2:  # one core to draw on: the worker draws all five
+    if cores() < 2:  # one core to draw on: the worker draws all five
         return [p.name for p in draw_figures(mission, logs, out)]
     read_fd, write_fd = os.pipe()
     # SIGTERM is held from before the fork until each side has its own handling: a `close`
@@ -184,7 +184,7 @@ def _draw_on_two_cores(conn, mission: Mission, logs, out: Path) -> list[str] | s
     return sorted([*mine, *theirs], key=lambda n: order.get(n, len(order)))
 
 
-def _cores() -> int:
+def cores() -> int:
     """The cores this process may run on (its affinity: taskset, a container's cpuset)."""
     affinity = getattr(os, "sched_getaffinity", None)
     return len(affinity(0)) if affinity is not None else (os.cpu_count() or 1)

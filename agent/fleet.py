@@ -27,6 +27,11 @@ priority 40 agents on two cores left the simulator (about 30 % of a core for 40 
 0.2–0.6 s old, then stopped for 1.5 s, and every agent aborted on the lost link. At 10 steps
 the agents waited behind the simulator instead (the worst had 88 % of its ticks late); at 3
 the simulator kept up (telemetry 25 ms old at the median) and ticks started 1.1 ms late.
+The agents start a few at a time (`--start-at-once`, default 2 per core): the next when the bus
+says fewer are still starting (unheard, or in CONNECT: imports, MAVSDK, the autopilot's
+streams). Started all at once, 40 agents' imports filled both cores for many seconds, and in 3
+of about 15 runs one agent, already waiting on the ground, went 1.5 s without telemetry or
+10 s without its stream-rate requests answered, and the fleet stopped before START.
 
 The router and the simulator bind their sockets on ports the system picks and say so in one JSON
 ready line (`--ready-json`). With `--sim` each agent's MAVSDK speaks first (`udpout://`) to the
@@ -92,6 +97,7 @@ from agent.fleetopts import (  # noqa: F401  (configure: the command's options)
     bus_faults,
     check_args,
     configure,
+    start_at_once,
     start_lead_warning,
 )
 from agent.fleetreport import fly_and_report
@@ -121,6 +127,20 @@ START_REPEAT_AFTER_S = 2.0  # START is repeated until taken, at most until epoch
 
 def _exited(watch: FleetWatch, vid: int, task: asyncio.Task[int]) -> None:
     watch.agent_exited(vid, task.result())
+
+
+def _before_start(args, watch: FleetWatch, what: str, got, not_started=()) -> None:
+    """Raises what ended a wait before START, if not READY or a record heard (CpfError)."""
+    if what == "exited":
+        raise CpfError(f"before START: {died(got)}")
+    if what == "stop":
+        raise CpfError("interrupted before START")
+    if what == "timeout":
+        rest = f"; agents {not_started} not started" if not_started else ""
+        raise CpfError(
+            f"not every vehicle READY within {args.ready_timeout_s:g} s, no START sent: "
+            f"{watch.not_ready_line()}{rest}"
+        )
 
 
 def failed(child: Child) -> bool:
@@ -211,6 +231,18 @@ async def fly_fleet(
                 _, router = await router_up
             finally:
                 tasks.remove(router_up)  # its failure is raised here, not logged again
+            # The operator's session first: the agents are started a few at a time, each when
+            # the bus says fewer than `at_once` are still starting (module docstring).
+            operator = None if certs is None else certs.tls("operator")
+            bus = ZenohBus(ZenohSettings(mode="client", connect=(router,), tls=operator))
+            watch.subscribe(bus)
+            watch.started_s = {}
+            ready_by = time.monotonic() + args.ready_timeout_s
+            at_once = start_at_once(args)
+            if n > at_once:
+                log.info(f"starting {n} agents, {at_once} at a time (each past CONNECT lets "
+                         "the next start)")  # fmt: skip
+            tasks.append(asyncio.create_task(show_progress(args, mission, watch), name="progress"))
             for vid in mission.ids:
                 path = out / "agents" / f"agent-{vid}.toml"
                 tls = None if certs is None else certs.vehicle(vid)
@@ -221,37 +253,31 @@ async def fly_fleet(
                 argv = [*CPF, "agent", "--config", str(path), "--log-level", level,
                         "--nice", str(AGENT_NICE)]  # fmt: skip
                 argv += ["--insecure"] * args.no_auth
+                while len(watch.starting(agents)) >= at_once:
+                    watch.changed.clear()
+                    if len(watch.starting(agents)) < at_once:  # (a record before the clear)
+                        break
+                    _before_start(args, watch, *await first_of(
+                        max(0.0, ready_by - time.monotonic()), changed=watch.changed.wait(),
+                        exited=sup.first_exit(sup.children), stop=stop.wait(),
+                    ), not_started=[v for v in mission.ids if v not in agents])  # fmt: skip
                 agents[vid] = await sup.start(f"agent-{vid}", argv)
+                watch.agent_started(vid)
                 agents[vid].exited.add_done_callback(functools.partial(_exited, watch, vid))
             log.info(
                 f"router {router}, {autopilots}, "
                 f"{n} agents (pids {', '.join(str(c.pid) for c in agents.values())})"
             )
-            operator = None if certs is None else certs.tls("operator")
-            bus = ZenohBus(ZenohSettings(mode="client", connect=(router,), tls=operator))
-            watch.subscribe(bus)
-            tasks.append(asyncio.create_task(show_progress(args, mission, watch), name="progress"))
 
             async def all_ready() -> None:
                 while not watch.all_ready():
                     watch.changed.clear()
                     await watch.changed.wait()
 
-            what, got = await first_of(
-                args.ready_timeout_s,
-                ready=all_ready(),
-                exited=sup.first_exit(sup.children),
-                stop=stop.wait(),
-            )
-            if what == "exited":
-                raise CpfError(f"before START: {died(got)}")
-            if what == "stop":
-                raise CpfError("interrupted before START")
-            if what == "timeout":
-                raise CpfError(
-                    f"not every vehicle READY within {args.ready_timeout_s:g} s, no START "
-                    f"sent: {watch.not_ready_line()}"
-                )
+            _before_start(args, watch, *await first_of(
+                max(0.0, ready_by - time.monotonic()), ready=all_ready(),
+                exited=sup.first_exit(sup.children), stop=stop.wait(),
+            ))  # fmt: skip
 
             epoch = WallClock().wall_s() + args.start_in_s
             log.info(f"all READY; START at epoch {epoch:.3f} (in {args.start_in_s:g} s)")

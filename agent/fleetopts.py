@@ -7,12 +7,14 @@ import argparse
 from pathlib import Path
 
 from agent import logs
+from agent.figureworker import cores
 from agent.options import add_renamed
 from protocol.errors import ConfigError
 from protocol.homes import HOME_TOLERANCE_M
 
 PX4_BASE_PORT = 14540  # PX4 SITL instance k sends to the offboard API on 14540 + k
 START_IN_MAX_S = 60.0
+START_PER_CORE = 2  # agents starting at once per core (`start_at_once`, agent.fleet's docstring)
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -95,7 +97,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     add_renamed(
         parser, "--ready-timeout-s", "--ready-timeout", type=float, default=180.0, metavar="S",
-        help="give up if not every vehicle is READY within this many seconds (default 180)",
+        help="give up if not every vehicle is READY within this many seconds of the first "
+             "agent's start (default 180)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--start-at-once", type=int, metavar="N",
+        help="start at most N agents at a time: the next when one is past CONNECT (default: 2 "
+             f"per core this process may use, {START_PER_CORE * cores()} here)",
     )  # fmt: skip
     parser.add_argument(
         "--no-auth",
@@ -175,6 +183,10 @@ def check_args(args: argparse.Namespace) -> None:
     if gcs_base and not 1024 <= gcs_base <= 65000:
         raise ConfigError(f"--gcs-base-port {gcs_base}: give a UDP port from 1024 to 65000, "
                           "or 0 for no ground-station link")  # fmt: skip
+    at_once = getattr(args, "start_at_once", None)
+    if at_once is not None and at_once < 1:
+        raise ConfigError(f"--start-at-once {at_once}: give how many agents may start at a time, "
+                          "1 or more")  # fmt: skip
     if not 0 <= args.seed < 2**32 - 1000:
         raise ConfigError(f"--seed {args.seed}: give a whole number from 0 to {2**32 - 1001}")
     _check_host(args)
@@ -217,3 +229,9 @@ def start_lead_warning(mission, start_in_s: float) -> str | None:
             f"{', '.join(map(str, needs))} (up to {longest:.2f} s at {accel:g} m/s²): they will "
             f"start from the hover, later and less together than planned; give --start-in-s "
             f"{int(longest) + 1} or more")  # fmt: skip
+
+
+def start_at_once(args: argparse.Namespace) -> int:
+    """How many agents `cpf fleet` lets start at a time (`--start-at-once`, default 2 a core)."""
+    given = getattr(args, "start_at_once", None)
+    return given if given is not None else START_PER_CORE * cores()

@@ -48,7 +48,10 @@ class FleetWatch:
         self.view = FleetView(tuple(mission.ids), quiet_s, logger=logs.get("fleet"))
         self.changed = asyncio.Event()
         self.exit_codes: dict[int, int] = {}  # agents whose process is gone
-        self.since_s = time.monotonic()  # when the watch began (for `unheard_line`)
+        self.since_s = time.monotonic()  # when the watch began (for `unheard_warning`)
+        # When each vehicle's agent was started (`agent_started`), for a supervisor that starts
+        # them a few at a time; None: every agent started when the watch began.
+        self.started_s: dict[int, float] | None = None
         self._unheard_said: tuple[int, ...] = ()
         self.admissions: list = []  # agent.runtime.admit.Admission per subscription
 
@@ -58,6 +61,19 @@ class FleetWatch:
         self.exit_codes[vid] = code
         self.view.vehicles[vid].quiet = True
         self.changed.set()
+
+    def agent_started(self, vid: int) -> None:
+        """Its agent's process was started now: its silence counts from here."""
+        if self.started_s is None:
+            self.started_s = {}
+        self.started_s[vid] = time.monotonic()
+
+    def starting(self, vids: Iterable[int]) -> list[int]:
+        """Of `vids`, the agents still starting: never heard, or heard in CONNECT (importing,
+        starting MAVSDK, connecting to the autopilot and asking its streams: the CPU-heavy
+        part of an agent's start). An agent whose process is gone is not starting."""
+        return [v for v in vids if v not in self.exit_codes
+                and self.vehicle(v).code in (None, Phase.CONNECT)]  # fmt: skip
 
     def subscribe(self, bus) -> None:
         """Every vehicle's status and state, behind the cheap checks of `admit.Admission`
@@ -105,11 +121,11 @@ class FleetWatch:
         """The vehicles from which no authenticated record was ever heard."""
         return [v for v, w in self.view.vehicles.items() if w.messages == 0]
 
-    def unheard_line(self) -> str | None:
-        """Names the vehicles never heard from, with the count of records that failed
-        authentication (their sender cannot be trusted, so it is not named); None if every
-        vehicle was heard."""
-        unheard = self.unheard()
+    def unheard_line(self, unheard: list[int] | None = None) -> str | None:
+        """Names the vehicles never heard from (or those of `unheard`), with the count of
+        records that failed authentication (their sender cannot be trusted, so it is not
+        named); None if every vehicle was heard."""
+        unheard = self.unheard() if unheard is None else unheard
         if not unheard:
             return None
         line = f"no authenticated message from vehicles {unheard}: different key or mission file?"
@@ -122,13 +138,15 @@ class FleetWatch:
 
     def unheard_warning(self, now_s: float) -> str | None:
         """`unheard_line` once `UNHEARD_AFTER_S` have passed, again when the set changes."""
-        if now_s - self.since_s < UNHEARD_AFTER_S:
+        started = self.started_s
+        if started is None and now_s - self.since_s < UNHEARD_AFTER_S:
             return None
-        unheard = tuple(self.unheard())
+        unheard = tuple(v for v in self.unheard()
+                        if started is None or now_s - started.get(v, now_s) >= UNHEARD_AFTER_S)
         if unheard == self._unheard_said:
             return None
         self._unheard_said = unheard
-        return self.unheard_line()
+        return self.unheard_line(list(unheard))
 
     def not_ready_line(self) -> str:
         """Why not every vehicle is READY: the phases heard, and who was never heard."""

@@ -11,7 +11,7 @@ import pytest
 from agent_util import gone, simulate_apart
 
 from agent.commands.simulate import simulate
-from agent.figureworker import HELPER_FIGURES, _cores
+from agent.figureworker import HELPER_FIGURES, cores
 from protocol.errors import ConfigError
 from protocol.mission import load_mission
 
@@ -64,7 +64,7 @@ def test_a_helper_that_dies_is_named_with_its_exit_code(tmp_path, monkeypatch):
         simulate(load_mission(FIVE), tmp_path)
 
 
-@pytest.mark.skipif(_cores() < 2, reason="one core: the worker draws alone")
+@pytest.mark.skipif(cores() < 2, reason="one core: the worker draws alone")
 @pytest.mark.usefixtures("drawing_imported")
 def test_a_run_that_fails_while_both_draw_leaves_neither_behind(tmp_path, monkeypatch):
     """The logs cannot be written while the worker and its helper are drawing: the command

@@ -24,7 +24,8 @@ PAPER = Path(__file__).parents[1] / "configs" / "missions" / "paper.toml"
 def test_fleet_flies_the_paper_mission(tmp_path):
     out = tmp_path / "fleet"
     proc = subprocess.run(
-        [*CPF, "fleet", str(PAPER), "--sim", "--out", str(out), "--quiet"],
+        [*CPF, "fleet", str(PAPER), "--sim", "--out", str(out), "--quiet", "--start-at-once",
+         "2"],
         capture_output=True,
         text=True,
         timeout=400,
@@ -68,6 +69,17 @@ def test_fleet_flies_the_paper_mission(tmp_path):
         autogroup = Path("/proc/self/autogroup").exists()
         assert process["group_nice"] == (process["nice"] if autogroup else None)
         assert process["pid"] in summary["pids"]
+    # At most two agents starting at any time: from its process's first record until it left
+    # CONNECT (the fleet starts the next one only after hearing that, later still).
+    spans = []
+    for vid in summary["vehicles"]:
+        events = [json.loads(x) for x in (out / f"events-{vid}.jsonl").read_text().splitlines()]
+        began = next(e["wall_s"] for e in events if e["event"] == "agent_process")
+        left = next(e["wall_s"] for e in events
+                    if e["event"] == "transition" and e["from"] == "CONNECT")  # fmt: skip
+        spans.append((began, left))
+    assert max(sum(b <= t < e for b, e in spans) for t, _ in spans) <= 2
+    assert "starting 5 agents, 2 at a time" in proc.stdout
     assert len(summary["pids"]) == 7  # router, simulator, five agents: all stopped
     assert all(gone(pid) for pid in summary["pids"])
     assert summary["figures"] == [f"{name}.png" for name in FIGURES]  # all five

@@ -128,9 +128,12 @@ def test_in_process_options_are_checked_with_one_line_each(tmp_path, capsys):
     out = str(tmp_path / "run")
     assert cpf(["fleet", str(PAIR), "--in-process", "--out", out, "--loss", "1.5"]) == 2
     assert cpf(["fleet", str(PAIR), "--sim", "--out", out, "--delay-s", "11"]) == 2
+    assert cpf(["fleet", str(PAIR), "--sim", "--out", out, "--start-at-once", "0"]) == 2
     lines = capsys.readouterr().err.strip().splitlines()
-    assert lines[-2:] == [
+    assert lines[-3:] == [
         "cpf fleet: error: --loss 1.5: give a probability, from 0 to 1",
         "cpf fleet: error: --delay-s 11: give seconds, from 0 to 10",
+        "cpf fleet: error: --start-at-once 0: give how many agents may start at a time, 1 or "
+        "more",
     ]
     assert not (tmp_path / "run").exists()

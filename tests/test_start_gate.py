@@ -13,9 +13,10 @@ from agent.inprocess.watchdog import VirtualWatchdog
 from agent.progress import UNHEARD_AFTER_S, FleetWatch
 from agent.runtime.agent import Agent
 from agent.runtime.events import read_events
+from protocol import keys
 from protocol.lifecycle import Phase
 from protocol.mission import load_mission
-from protocol.wire import Kind, Sender
+from protocol.wire import Kind, Sender, with_state
 
 MISSIONS = Path(__file__).resolve().parent / "missions"
 PAIR = MISSIONS / "pair.toml"
@@ -77,8 +78,6 @@ def test_the_fleet_names_a_vehicle_it_never_heard_and_counts_failed_records(tmp_
     watch = FleetWatch(mission, KEY)
     good, bad = Sender(mission.mission_id, 1, key=KEY), Sender(mission.mission_id, 2,
                                                                 key=OTHER_KEY)  # fmt: skip
-    from protocol import keys
-
     for _ in range(3):
         watch.on_record(keys.status(mission.mission_id, 1), good.encode(Kind.READY, -1.0))
         watch.on_record(keys.status(mission.mission_id, 2), bad.encode(Kind.READY, -1.0))
@@ -90,3 +89,30 @@ def test_the_fleet_names_a_vehicle_it_never_heard_and_counts_failed_records(tmp_
                     "file? (3 records failed authentication or named another mission)")  # fmt: skip
     assert watch.unheard_warning(later + 1.0) is None  # said once
     assert "vehicles [2]" in watch.not_ready_line() and "1: 'READY'" in watch.not_ready_line()
+
+
+def test_agents_started_a_few_at_a_time_are_starting_until_past_connect_and_not_named_early():
+    """`cpf fleet` starts the next agent when fewer than its limit are still starting: an
+    agent is starting until its STATUS says it left CONNECT (or its process is gone), and
+    one not yet started is not named as unheard; one started and silent is, ten seconds on."""
+    mission = load_mission(PAIR)
+    watch = FleetWatch(mission, KEY)
+    watch.agent_started(1)
+    status = keys.status(mission.mission_id, 1)
+    one = Sender(mission.mission_id, 1, key=KEY)
+    assert watch.starting([1]) == [1]  # not heard yet
+    watch.on_record(status, one.encode(Kind.STATUS, -1.0, flags=with_state(0, Phase.CONNECT)))
+    assert watch.starting([1]) == [1]
+    watch.on_record(status, one.encode(Kind.STATUS, -1.0, flags=with_state(0, Phase.HEALTH)))
+    assert watch.starting([1]) == []
+    watch.agent_started(2)
+    assert watch.starting([1, 2]) == [2]
+    watch.agent_exited(2, 1)
+    assert watch.starting([1, 2]) == []  # gone: the fleet fails on its exit, not waits
+    # Vehicle 2 started at once but never heard: named ten seconds after its start, not
+    # before; a vehicle whose agent has not been started is never named.
+    watch = FleetWatch(mission, KEY)
+    watch.agent_started(2)
+    assert watch.unheard_warning(watch.started_s[2] + UNHEARD_AFTER_S - 0.5) is None
+    line = watch.unheard_warning(watch.started_s[2] + UNHEARD_AFTER_S + 0.1)
+    assert line is not None and line.startswith("no authenticated message from vehicles [2]:")
