@@ -7,6 +7,8 @@ a usage error (no command, an unknown one, a bad option: argparse's usage and er
 stderr), while `cpf --help` and `cpf COMMAND --help` print to stdout and exit 0. These final
 lines are written to stderr directly, not logged: they are the command's answer, shown whatever
 `--log-level` says. Logging is set up here (`agent.logs`) with the command's `--log-level`.
+A command whose standard output is closed under it (`cpf simulate ... | head -1`) stops with
+exit code 141, as one killed by SIGPIPE, without a traceback.
 """
 
 from __future__ import annotations
@@ -122,6 +124,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"cpf {name}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # stdout's reader is gone (`| head`): no traceback, the shell's
+        # code for a write to a closed pipe; stdout pointed at /dev/null so that the flush at
+        # exit does not raise again
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@ import argparse
 import importlib
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from agent_util import cpf_here
@@ -94,3 +95,19 @@ def _options(parser: argparse.ArgumentParser):
 def test_every_option_has_a_help_text(name):
     missing = [a.option_strings[0] for a in _options(_parser(name)) if a.help is None]
     assert missing == []
+
+
+def test_a_closed_standard_output_ends_the_command_without_a_traceback(tmp_path):
+    """`cpf simulate ... | head -0`: the reader is gone before the command's last lines; the
+    flight's files are written all the same, and the command stops with SIGPIPE's code."""
+    out = tmp_path / "run"
+    paper = str(Path(__file__).parents[1] / "configs" / "missions" / "paper.toml")
+    proc = subprocess.Popen([sys.executable, "-m", "agent.cli", "simulate", paper, "--out",
+                             str(out), "--no-figures"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)  # fmt: skip
+    proc.stdout.close()  # before it prints anything
+    with proc.stderr:
+        err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 141, err
+    assert "Traceback" not in err and err == ""
+    assert (out / "summary.json").exists()
