@@ -137,7 +137,9 @@ class FleetWatch:
         return line
 
     def unheard_warning(self, now_s: float) -> str | None:
-        """`unheard_line` once `UNHEARD_AFTER_S` have passed, again when the set changes."""
+        """`unheard_line` once `UNHEARD_AFTER_S` have passed since the watch began (or, for
+        agents started one by one, since each one's start: one not yet started is not named),
+        again when the set changes."""
         started = self.started_s
         if started is None and now_s - self.since_s < UNHEARD_AFTER_S:
             return None
