@@ -77,10 +77,11 @@ def test_without_the_leader_the_fallback_abort_all_lands_everyone_and_says_abort
             assert "no directed spanning tree" in lost["why"]
             assert abort["kind"] == "fleet"
             assert abort["why"].startswith("vehicle 1 lost (liveliness)")
-        else:  # it heard a judge's ABORT before its own tick judged
-            assert abort["kind"] == "operator" and abort["why"] == f"ABORT from {judges[0]}"
+        else:  # it heard a judge's ABORT before its own tick judged: the fleet's fault policy
+            assert abort["kind"] == "fleet"
+            assert abort["why"] == f"ABORT from vehicle {judges[0]}"
         # and the ABORT went out on the command key: every agent heard one from a vehicle
-        assert fleet.agents[vid].abort_request in ("ABORT from 2", "ABORT from 3")
+        assert fleet.agents[vid].abort_request in ("ABORT from vehicle 2", "ABORT from vehicle 3")
         assert result.exit_codes[vid] == 1
     assert all(on_ground_in_the_simulator(fleet).values())
 

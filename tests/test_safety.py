@@ -28,6 +28,7 @@ def test_nothing_wrong_is_no_abort():
     [
         ({"stop_request": "SIGTERM"}, AbortKind.SHUTDOWN, "SIGTERM received"),
         ({"abort_request": "ABORT from operator"}, AbortKind.OPERATOR, "ABORT from operator"),
+        ({"abort_request": "ABORT from vehicle 2"}, AbortKind.FLEET, "ABORT from vehicle 2"),
         ({"stalled_s": 1.3}, AbortKind.STALL, "stalled for 1.30 s"),
         ({"telemetry_age_s": 1.6}, AbortKind.LINK, "no telemetry for 1.60 s"),
         ({"pos_enu_m": np.array([80.0, 61.0, 20.0])}, AbortKind.SAFETY, "geofence_radius_m = 100"),
@@ -46,7 +47,8 @@ def test_limits_are_not_crossed_at_their_values():
 
 
 def test_requests_come_first_then_the_link_then_the_position():
-    abort, _ = judge(stop_request="SIGINT", abort_request="ABORT from 2", telemetry_age_s=9.0)
+    abort, _ = judge(stop_request="SIGINT", abort_request="ABORT from vehicle 2",
+                     telemetry_age_s=9.0)  # fmt: skip
     assert abort is not None and abort.kind is AbortKind.SHUTDOWN
     abort, _ = judge(telemetry_age_s=9.0, height_m=0.0)
     assert abort is not None and abort.kind is AbortKind.LINK and abort.details["silent_s"] == 9.0

@@ -26,10 +26,11 @@ from agent.core.coordination import Sample
 from agent.runtime.admit import Admission
 from agent.runtime.bus import Bus
 from agent.runtime.clock import Clock
+from agent.runtime.safety import OPERATOR_ABORT
 from agent.runtime.start import StartNegotiation
 from protocol import keys
 from protocol.lifecycle import Phase
-from protocol.wire import COMMAND_KINDS, STATE_KINDS, Kind, Message, Receiver
+from protocol.wire import COMMAND_KINDS, OPERATOR_ID, STATE_KINDS, Kind, Message, Receiver
 
 STATUS_KINDS = frozenset({Kind.STATUS, Kind.READY})
 Callback = Callable[[str, bytes], None]
@@ -172,8 +173,8 @@ class Inbox:
         if message is None:
             return
         if message.kind is Kind.ABORT and self.abort_request is None:
-            who = "operator" if message.sender == 0 else message.sender
-            self.abort_request = f"ABORT from {who}"
+            self.abort_request = OPERATOR_ABORT if message.sender == OPERATOR_ID \
+                else f"ABORT from vehicle {message.sender}"  # fmt: skip
         elif message.kind is Kind.START:
             for event, fields in self.start.on_start(
                 message.t_s, message.sender, self.clock.wall_s()

@@ -57,6 +57,10 @@ class Limits(Protocol):
     def link_loss_timeout_s(self) -> float: ...
 
 
+# The abort request of an ABORT the operator sent (`agent.runtime.intake`); one a vehicle sent
+# ("ABORT from vehicle 3": its fault policy, abort_all) is judged a FLEET abort.
+OPERATOR_ABORT = "ABORT from operator"
+
 # Phases in which min altitude applies whatever the latch says, and in which it never does.
 ALTITUDE_ALWAYS = frozenset({Phase.COORDINATING, Phase.ARRIVED})
 ALTITUDE_NEVER = frozenset({Phase.LAND, Phase.ABORT, Phase.DONE})
@@ -69,7 +73,7 @@ class Snapshot:
 
     phase: Phase
     stop_request: str | None = None  # the signal's name
-    abort_request: str | None = None  # "ABORT from operator", ...
+    abort_request: str | None = None  # OPERATOR_ABORT, "ABORT from vehicle 3"
     stalled_s: float | None = None  # the watchdog fired after this long
     telemetry_age_s: float | None = None  # None: the link is not judged (no sample yet)
     pos_enu_m: np.ndarray | None = None  # the measured position, mission ENU
@@ -80,8 +84,9 @@ class Snapshot:
 def check_requests(snap: Snapshot) -> Abort | None:
     if snap.stop_request is not None:
         return Abort(AbortKind.SHUTDOWN, f"{snap.stop_request} received")
-    if snap.abort_request is not None:
-        return Abort(AbortKind.OPERATOR, snap.abort_request)
+    if snap.abort_request is not None:  # the operator's, or a vehicle's fault policy's
+        kind = AbortKind.OPERATOR if snap.abort_request == OPERATOR_ABORT else AbortKind.FLEET
+        return Abort(kind, snap.abort_request)
     if snap.stalled_s is not None:
         return Abort(
             AbortKind.STALL,
