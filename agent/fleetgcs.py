@@ -11,9 +11,11 @@ vehicle LAND over that link and follows it until telemetry says landed and disar
 is stopped at the end, `sweep` lands any vehicle whose agent is gone while the last telemetry
 heard from it, however old, says it is armed in the air (an agent that could not land it):
 telemetry that stopped may be a link too busy to be read (datagrams dropped) while the vehicle
-flies on, so it is landed, not skipped. A vehicle that cannot hear (its simulator or PX4 gone)
-costs only the LAND's own bounded tries (`agent.gcs.TRIES` x `ACK_WAIT_S`, all vehicles at
-once; it is followed only once acknowledged) and is reported as not seen landed. "Landed" is
+flies on, so it is landed, not skipped; nor does old or missing telemetry clear a vehicle
+(the sweep judges what it hears again each second while it waits, `UNSURE_WATCH_S` at least).
+A vehicle that cannot hear (its simulator or PX4 gone) costs only the LAND's own bounded
+tries (`agent.gcs.TRIES` x `ACK_WAIT_S`, all vehicles at once; it is followed only once
+acknowledged) and is reported as not seen landed. "Landed" is
 only ever what telemetry after the LAND said. `telemetry()` says, per vehicle, where it is and
 in which mode as its autopilot last reported, for the final lines.
 """
@@ -34,6 +36,11 @@ ABORT_REPEAT_S = 5.0  # ABORT is repeated until every running agent holds, at mo
 ORPHAN_LAND_WAIT_S = 90.0  # LAND to landed and disarmed, from up to ~60 m at PX4's speeds
 FREEZE_S = 5.0  # a running agent silent this long on a working bus is frozen (STATUS: 1 Hz)
 LANDED_BY_FLEET = "landed by cpf fleet after its agent {why}"
+# An orphan's telemetry older than this (HEARTBEAT: 1 Hz) may hide a vehicle in the air: the
+# sweep watches it for at least UNSURE_WATCH_S (50 agents overloading two cores left one armed
+# in the air, which the sweep's one look had not judged flying, while it landed the other 49).
+UNSURE_S = 2.0
+UNSURE_WATCH_S = 10.0
 
 
 def gcs_addresses(args, mission, sim_ready: dict | None, instances: dict[int, int]):
@@ -114,29 +121,50 @@ class FleetGround:
         wait for every orphan landing, at most ORPHAN_LAND_WAIT_S or until `hurry`. Old
         telemetry is no proof of a dead vehicle (an overloaded loop drops datagrams while the
         vehicle flies on); one that never acknowledges the LAND costs its TRIES x ACK_WAIT_S
-        and ends "not acknowledged", never landed."""
-        if self.gcs is not None:
-            for vid, seen in self.gcs.seen.items():
-                child = agents.get(vid)
-                if child is None or child.running():
-                    continue
-                flying = seen.landed_state in (IN_AIR, 3, 4) or (
-                    seen.landed_state == 0 and (seen.height_m or 0.0) > 1.0)
-                if seen.armed and flying:
-                    self.land(vid, f"exited ({child.returncode}) leaving it armed in the air")
-        pending = [t for t in self.tasks.values() if not t.done()]
-        if not pending:
+        and ends "not acknowledged", never landed. Nor is old telemetry that says on the
+        ground proof of a vehicle down: while landings are followed, and for at least
+        UNSURE_WATCH_S while such a vehicle's telemetry is older than UNSURE_S (or was never
+        heard), what is heard is judged again each second, and one now seen armed in the air
+        is landed too."""
+        if self.gcs is None:
             return
-        gone = asyncio.ensure_future(asyncio.wait(pending))
-        waits: set[asyncio.Future] = {gone}
-        if hurry is not None:
-            waits.add(asyncio.ensure_future(hurry.wait()))
-        try:
-            await asyncio.wait(waits, timeout=ORPHAN_LAND_WAIT_S,
-                               return_when=asyncio.FIRST_COMPLETED)  # fmt: skip
-        finally:
-            for w in waits:
-                w.cancel()
+        t0 = time.monotonic()
+        while True:
+            unsure = self._land_orphans(agents)
+            pending = [t for t in self.tasks.values() if not t.done()]
+            waited_s = time.monotonic() - t0
+            if hurry is not None and hurry.is_set() or waited_s >= ORPHAN_LAND_WAIT_S:
+                return
+            if not pending and (not unsure or waited_s >= UNSURE_WATCH_S):
+                return
+            waits: set[asyncio.Future] = set(pending)
+            if hurry is not None:
+                waits.add(asyncio.ensure_future(hurry.wait()))
+            try:
+                if waits:
+                    await asyncio.wait(waits, timeout=1.0, return_when=asyncio.FIRST_COMPLETED)
+                else:
+                    await asyncio.sleep(1.0)
+            finally:
+                for w in waits - set(pending):
+                    w.cancel()
+
+    def _land_orphans(self, agents: dict) -> list[int]:
+        """`sweep`'s LAND of each orphan seen armed in the air (once each); the vehicles whose
+        agent is gone and whose telemetry is too old, or missing, to say (`UNSURE_S`)."""
+        assert self.gcs is not None
+        now, unsure = self.gcs.now(), []
+        for vid, seen in self.gcs.seen.items():
+            child = agents.get(vid)
+            if child is None or child.running() or vid in self.tasks:
+                continue
+            flying = seen.landed_state in (IN_AIR, 3, 4) or (
+                seen.landed_state == 0 and (seen.height_m or 0.0) > 1.0)
+            if seen.armed and flying:
+                self.land(vid, f"exited ({child.returncode}) leaving it armed in the air")
+            elif now - seen.heard_s > UNSURE_S:
+                unsure.append(vid)
+        return unsure
 
     def telemetry(self) -> dict[int, str]:
         """Vehicle id → where its autopilot last said it is, and in which mode."""

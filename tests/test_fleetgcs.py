@@ -157,3 +157,61 @@ def test_sweep_lands_a_vehicle_whose_telemetry_was_starved_and_reports_a_dead_li
                                "its agent reported no end of flight; then cpf fleet's LAND "
                                "not acknowledged")  # fmt: skip
     assert "landed and disarmed per telemetry" not in lines[2]
+
+
+@pytest.mark.integration
+def test_sweep_watches_an_orphan_it_never_heard_and_lands_it_once_heard_flying(tmp_path):
+    """Vehicle 1 took off and its agent is gone, but the ground station never heard it (its
+    datagrams dropped from the start): the sweep's first look cannot tell it flies. Its link
+    carries again a second into the sweep: the sweep, still watching a vehicle it could not
+    judge, sees it armed in the air, lands it and follows it down."""
+    cfg = FleetConfig(vehicles=line_fleet(1), offboard_base_port=free_udp_block(1),
+                      gcs_port=free_port())  # fmt: skip
+
+    async def scenario() -> tuple[FleetGround, Fleet]:
+        loop = asyncio.get_running_loop()
+        sim = Fleet(cfg, speed=SPEED)
+        stop = asyncio.Event()
+        stepping = asyncio.create_task(sim.run(stop), name="sim")
+        relay = None
+        try:
+            (ep,) = sim.endpoints
+            (link,) = [x for x in ep.links if x.name == "gcs"]
+            _, relay = await loop.create_datagram_endpoint(
+                lambda: Relay(link.sock.getsockname()[:2]), local_addr=(LOOPBACK, free_port())
+            )
+            relay.starved = True
+            ground = FleetGround({1: relay.transport.get_extra_info("sockname")[:2]})
+            await ground.open()
+            assert ground.gcs is not None
+            try:
+                vehicle = ep.vehicle  # flown up as its agent would, not over this link
+                assert vehicle.arm(sim.t_s) == mav.MAV_RESULT_ACCEPTED
+                assert vehicle.takeoff(sim.t_s) == mav.MAV_RESULT_ACCEPTED
+                async with asyncio.timeout(30.0):
+                    while not (vehicle.in_air and -vehicle.state.pos_ned_m[2] > 1.5):  # noqa: ASYNC110
+                        await asyncio.sleep(0.05)  # (the simulator steps in this loop)
+                assert ground.gcs.seen[1].armed is None  # never heard
+
+                async def carry_again() -> None:
+                    await asyncio.sleep(1.0)
+                    relay.starved = False
+
+                again = asyncio.create_task(carry_again())
+                await ground.sweep({1: Gone()})
+                await again
+            finally:
+                ground.close()
+            return ground, sim
+        finally:
+            stop.set()
+            await stepping
+            if relay is not None and relay.transport is not None:
+                relay.transport.close()
+            sim.close()
+
+    ground, sim = asyncio.run(scenario())
+    one = sim.endpoint(1).vehicle
+    assert not one.armed and one.land_detector.landed  # the simulator agrees: it is down
+    assert ground.results[1]["on_ground"] is True
+    assert "leaving it armed in the air" in ground.results[1]["outcome"]
