@@ -141,6 +141,30 @@ def test_the_link_lost_while_landing_leaves_the_vehicle_to_its_failsafe(tmp_path
     assert result.exit_codes[1] == 0
 
 
+def test_telemetry_that_stalls_and_comes_back_after_a_lost_link_abort_lands_the_vehicle(tmp_path):
+    """Vehicle 2's telemetry stops for 2 s while it hovers READY (its commands still reach it,
+    as under an overloaded host): the lost link aborts it and the hold takes it out of
+    offboard, where no offboard-loss failsafe would ever land it. The telemetry is back within
+    the link-loss limit, so the agent lands it and says so."""
+
+    async def stall_in_ready(fleet: InProcessFleet) -> None:
+        await phase_reached(fleet, 2, Phase.READY)
+        fleet.links[2].freeze()
+        await asyncio.sleep(2.0)
+        fleet.links[2].restore()
+
+    fleet, result = fly(tmp_path, soon(), stall_in_ready)
+    (abort,) = aborts(tmp_path, 2)
+    assert abort["kind"] == "link" and abort["why"].startswith("vehicle link lost")
+    (back,) = events(tmp_path, 2, "link_back")
+    assert back["telemetry_age_s"] <= 1.5
+    phases = [e["to"] for e in events(tmp_path, 2, "transition")]
+    assert phases[-3:] == ["ABORT", "LAND", "DONE"]
+    assert finished(tmp_path, 2)["on_ground"] and result.exit_codes[2] == 1
+    vehicle = fleet.world.endpoint(2).vehicle
+    assert vehicle.landed and not vehicle.armed  # the simulator agrees
+
+
 def test_a_vehicle_pushed_down_in_flight_aborts_below_min_altitude(tmp_path):
     async def push_down(fleet: InProcessFleet) -> None:
         await phase_reached(fleet, 2, Phase.COORDINATING)

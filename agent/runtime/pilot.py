@@ -302,7 +302,9 @@ class Pilot:
     async def abort(
         self, exc: Abort, step: Callable[..., Awaitable[None]]
     ) -> tuple[bool, str]:
-        """After the ABORT transition: hold, then land, each bounded; never raises.
+        """After the ABORT transition: hold, then land, each bounded; never raises. A lost
+        link: hold, then land if telemetry is heard again within link_loss_timeout_s
+        (`_link_back`), or else the vehicle is left to its failsafe.
         `step(event, **fields)` makes the lifecycle's next transitions. Returns (on the
         ground, the outcome); a landing not confirmed is `LAND_FAILED: why`."""
         await self.stop_watchdog()
@@ -321,7 +323,7 @@ class Pilot:
                 await self.hold()
         except (CpfError, OSError, TimeoutError) as err:
             self.events.write("hold_failed", why=str(err) or "not acknowledged")
-        if exc.kind is AbortKind.LINK:
+        if exc.kind is AbortKind.LINK and not await self._link_back():
             outcome = "link lost; vehicle left to its failsafe"
             await step(Event.SETTLED, why=outcome)
             return False, outcome
@@ -334,6 +336,21 @@ class Pilot:
             return False, f"{LAND_FAILED}: {err}"
         await step(Event.LANDED, why=outcome)
         return down, outcome
+
+    async def _link_back(self) -> bool:
+        """After a lost link's hold: whether telemetry came back within link_loss_timeout_s
+        more (a stall, not a dead link). Then the abort lands the vehicle as any other: a
+        vehicle held out of offboard has no offboard-loss failsafe to land it, and PX4 holds
+        it in the air until its battery runs low."""
+        limit_s = self.limits.link_loss_timeout_s
+        deadline = self.clock.monotonic_s() + limit_s
+        while (age_s := self.vehicle.state.age_s(self.clock.monotonic_s())) > limit_s:
+            if self.clock.monotonic_s() > deadline:
+                return False
+            await self.clock.sleep(POLL_S)
+        self.events.write("link_back", telemetry_age_s=round(age_s, 3),
+                          why="telemetry heard again: holding, then landing")  # fmt: skip
+        return True
 
     async def fatal(self, exc: Exception, abort: Callable[[Abort], Awaitable[None]]) -> None:
         """An unexpected error: log its traceback, then `abort` (hold and land), shielded
