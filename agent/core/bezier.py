@@ -51,6 +51,7 @@ class Bezier:
     _d2: np.ndarray = field(init=False, repr=False, compare=False)
     # For `at`: per curve (p, ṗ, p̈), its rows C(d, k)·Q_k as plain floats (3-D curves only).
     _rows: tuple = field(init=False, repr=False, compare=False)
+    _degree: int = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         pts = np.array(self.points, dtype=float)
@@ -69,6 +70,7 @@ class Bezier:
             for q in (pts, d1, d2)
         )
         object.__setattr__(self, "_rows", rows if pts.shape[1] == 3 else ())
+        object.__setattr__(self, "_degree", pts.shape[0] - 1)
 
     @property
     def degree(self) -> int:
@@ -100,10 +102,13 @@ class Bezier:
             raise ValueError("Bezier.at evaluates 3-D curves only")
         tau = min(max(t_s / self.t_f_s, 0.0), 1.0)
         rest = 1.0 - tau
-        up, down = [1.0], [1.0]  # τ^k and (1 − τ)^k, k = 0..m
-        for _ in range(self.points.shape[0] - 1):
-            up.append(up[-1] * tau)
-            down.append(down[-1] * rest)
+        u = dn = 1.0
+        up, down = [u], [dn]  # τ^k and (1 − τ)^k, k = 0..m
+        for _ in range(self._degree):
+            u *= tau
+            dn *= rest
+            up.append(u)
+            down.append(dn)
         out = []
         for rows in self._rows:
             d = len(rows) - 1

@@ -313,9 +313,10 @@ def coordinator_step(
 
     if arrived:
         vel = acc = (0.0, 0.0, 0.0)
-    else:
-        vel = vec3.scaled(pd_dot, gamma_dot)  # ṗ_d γ̇, and p̈_d γ̇² + ṗ_d γ̈
-        acc = vec3.add(vec3.scaled(pd_ddot, gamma_dot**2), vec3.scaled(pd_dot, gamma_ddot))
+    else:  # ṗ_d γ̇, and p̈_d γ̇² + ṗ_d γ̈ (`vec3.scaled`, `vec3.add`, written out)
+        (dx, dy, dz), (ddx, ddy, ddz), gd, gd2 = pd_dot, pd_ddot, gamma_ddot, gamma_dot**2
+        vel = (dx * gamma_dot, dy * gamma_dot, dz * gamma_dot)
+        acc = (ddx * gd2 + dx * gd, ddy * gd2 + dy * gd, ddz * gd2 + dz * gd)
     new_state = CoordinatorState(
         t_s=t_s, gamma=gamma, gamma_dot=gamma_dot, u=u, arrived=arrived, seq=seq, own=own,
         held=held, ignored_non_neighbour=non_nb, ignored_stale=stale, ignored_malformed=bad,
