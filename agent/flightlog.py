@@ -24,6 +24,7 @@ import math
 import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from operator import attrgetter
 from pathlib import Path
 
 import numpy as np
@@ -60,6 +61,7 @@ BASE_COLUMNS = (
 
 
 FLAGS = ("sent", "arrived")  # written as integers, the rest as floats
+_VEHICLE_ID, _GAMMA_HAT = attrgetter("vehicle_id"), attrgetter("gamma_hat")  # of an estimate
 
 
 def log_path(out_dir: str | Path, vehicle_id: int) -> Path:
@@ -109,12 +111,13 @@ class FlightLogWriter:
                *xyz(sp.vel_enu_m_s), *xyz(sp.acc_enu_m_s2), tick.alpha, tick.h,
                tick.self_error, 1 if sent else 0, 1 if tick.arrived else 0]  # fmt: skip
         estimates = tick.neighbours
-        if [n.vehicle_id for n in estimates] == self._neighbour_list:  # the core's order
-            row += [n.gamma_hat for n in estimates]
+        if list(map(_VEHICLE_ID, estimates)) == self._neighbour_list:  # the core's order
+            row += map(_GAMMA_HAT, estimates)
         else:
             est = {n.vehicle_id: n.gamma_hat for n in estimates}
             row += [est.get(j, math.nan) for j in self.neighbours]
-        if extra is None or isinstance(extra, Mapping):
+        # (a tuple is no Mapping: the agent's per-tick path skips the ABC's instance check)
+        if extra is None or (type(extra) is not tuple and isinstance(extra, Mapping)):
             extra = extra or {}
             row += [extra.get(c, math.nan) for c in self.extra_columns]
         elif len(extra) == len(self.extra_columns):
