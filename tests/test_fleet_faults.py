@@ -117,13 +117,15 @@ def test_sigstop_an_agent_then_kill_9_the_router(tmp_path):
     assert all(math.isnan(g) for t, g in rows if t > lost["t_s"] + 0.001)  # and never again
     # Resumed, agent 2 aborts on whichever its first check sees: the watchdog that fired while
     # it was stopped (stall: it holds, then lands), its telemetry, frozen with it for 2 s
-    # (link: the autopilot's offboard-loss failsafe lands it), or, if a fresh sample came in
+    # (link: it holds, and lands once telemetry is heard again, `link_back`; if none came
+    # back, the autopilot's offboard-loss failsafe lands it), or, if a fresh sample came in
     # first, its path-following error: the mission clock ran on for 2 s while the autopilot
     # held the vehicle (safety, at the e_PF limit: it holds, then lands). Either way it ends
     # on the ground: the simulator's truth is checked below.
     if abort2["kind"] == "safety":
         assert "max_e_pf_m" in abort2["why"], abort2
-    ends = {"stall": ["LAND", "DONE"], "link": ["ABORT", "DONE"],
+    back = bool(_events(out, 2, "link_back"))
+    ends = {"stall": ["LAND", "DONE"], "link": ["LAND" if back else "ABORT", "DONE"],
             "safety": ["LAND", "DONE"]}[abort2["kind"]]  # fmt: skip
     assert [e["to"] for e in _events(out, 2, "transition")][-2:] == ends
     # 2. The router: the two still coordinating lose the bus, fly on their estimates, land.
