@@ -130,7 +130,7 @@ def _exited(watch: FleetWatch, vid: int, task: asyncio.Task[int]) -> None:
 
 
 def _before_start(args, watch: FleetWatch, what: str, got, not_started=()) -> None:
-    """Raises what ended a wait before START, if not READY or a record heard (CpfError)."""
+    """Raises what ended a wait before START, unless it was what was waited for (CpfError)."""
     if what == "exited":
         raise CpfError(f"before START: {died(got)}")
     if what == "stop":
@@ -253,12 +253,10 @@ async def fly_fleet(
                 argv = [*CPF, "agent", "--config", str(path), "--log-level", level,
                         "--nice", str(AGENT_NICE)]  # fmt: skip
                 argv += ["--insecure"] * args.no_auth
-                while len(watch.starting(agents)) >= at_once:
-                    watch.changed.clear()
-                    if len(watch.starting(agents)) < at_once:  # (a record before the clear)
-                        break
+                if len(watch.starting(agents)) >= at_once:
                     _before_start(args, watch, *await first_of(
-                        max(0.0, ready_by - time.monotonic()), changed=watch.changed.wait(),
+                        max(0.0, ready_by - time.monotonic()),
+                        turn=watch.until(lambda: len(watch.starting(agents)) < at_once),
                         exited=sup.first_exit(sup.children), stop=stop.wait(),
                     ), not_started=[v for v in mission.ids if v not in agents])  # fmt: skip
                 agents[vid] = await sup.start(f"agent-{vid}", argv)
@@ -269,13 +267,8 @@ async def fly_fleet(
                 f"{n} agents (pids {', '.join(str(c.pid) for c in agents.values())})"
             )
 
-            async def all_ready() -> None:
-                while not watch.all_ready():
-                    watch.changed.clear()
-                    await watch.changed.wait()
-
             _before_start(args, watch, *await first_of(
-                max(0.0, ready_by - time.monotonic()), ready=all_ready(),
+                max(0.0, ready_by - time.monotonic()), ready=watch.until(watch.all_ready),
                 exited=sup.first_exit(sup.children), stop=stop.wait(),
             ))  # fmt: skip
 

@@ -18,7 +18,7 @@ import asyncio
 import contextlib
 import math
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 
 from agent import logs
 from agent.commands.status import FleetView, VehicleView
@@ -67,6 +67,15 @@ class FleetWatch:
         if self.started_s is None:
             self.started_s = {}
         self.started_s[vid] = time.monotonic()
+
+    async def until(self, ok: Callable[[], bool]) -> None:
+        """Returns once `ok()` holds, asked again on every record (cleared before it is
+        asked, so a record arriving meanwhile is not missed)."""
+        while True:
+            self.changed.clear()
+            if ok():
+                return
+            await self.changed.wait()
 
     def starting(self, vids: Iterable[int]) -> list[int]:
         """Of `vids`, the agents still starting: never heard, or heard in CONNECT (importing,
