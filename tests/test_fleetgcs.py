@@ -7,8 +7,9 @@ whose link never answers again is reported as not seen landed, never as landed."
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
 from types import SimpleNamespace
 
 import pytest
@@ -61,6 +62,47 @@ class Gone:
         return False
 
 
+@contextlib.asynccontextmanager
+async def rig(n: int, starved: bool = False
+              ) -> AsyncIterator[tuple[Fleet, dict[int, Relay], FleetGround]]:  # fmt: skip
+    """The bundled simulator stepping n vehicles in this loop, a relay in front of each one's
+    ground-station link (`starved` from the start: the ground station hears nothing), and the
+    fleet's ground station speaking through the relays; all of it closed on the way out (the
+    simulator after its stepping has stopped)."""
+    loop = asyncio.get_running_loop()
+    cfg = FleetConfig(vehicles=line_fleet(n), offboard_base_port=free_udp_block(n),
+                      gcs_port=free_port())  # fmt: skip
+    sim = Fleet(cfg, speed=SPEED)
+    stop = asyncio.Event()
+    stepping = asyncio.create_task(sim.run(stop), name="sim")
+    relays: dict[int, Relay] = {}
+    try:
+        for ep in sim.endpoints:
+            (link,) = [x for x in ep.links if x.name == "gcs"]
+            sim_addr = link.sock.getsockname()[:2]
+            _, relay = await loop.create_datagram_endpoint(
+                lambda a=sim_addr: Relay(a), local_addr=(LOOPBACK, free_port())
+            )
+            relay.starved = starved
+            relays[ep.vehicle.sysid] = relay
+        addresses = {vid: r.transport.get_extra_info("sockname")[:2]
+                     for vid, r in relays.items() if r.transport is not None}  # fmt: skip
+        ground = FleetGround(addresses)
+        await ground.open()
+        assert ground.gcs is not None
+        try:
+            yield sim, relays, ground
+        finally:
+            ground.close()
+    finally:
+        stop.set()
+        await stepping
+        for relay in relays.values():
+            if relay.transport is not None:
+                relay.transport.close()
+        sim.close()
+
+
 async def until(seen: Seen, ok: Callable[[Seen], bool], timeout_s: float = 30.0) -> None:
     async with asyncio.timeout(timeout_s):
         while not ok(seen):
@@ -86,54 +128,25 @@ def test_sweep_lands_a_vehicle_whose_telemetry_was_starved_and_reports_a_dead_li
     either for more than 3 s (their datagrams dropped). Vehicle 1's link carries again once the
     sweep runs: it is landed, and the result says so. Vehicle 2's never does: its LAND is not
     acknowledged, it is still in the air, and nothing claims it landed."""
-    cfg = FleetConfig(vehicles=line_fleet(2), offboard_base_port=free_udp_block(2),
-                      gcs_port=free_port())  # fmt: skip
-
     async def scenario() -> tuple[FleetGround, Fleet]:
-        loop = asyncio.get_running_loop()
-        sim = Fleet(cfg, speed=SPEED)
-        stop = asyncio.Event()
-        stepping = asyncio.create_task(sim.run(stop), name="sim")
-        relays: dict[int, Relay] = {}
-        try:
-            for ep in sim.endpoints:
-                (link,) = [x for x in ep.links if x.name == "gcs"]
-                sim_addr = link.sock.getsockname()[:2]
-                _, relay = await loop.create_datagram_endpoint(
-                    lambda a=sim_addr: Relay(a), local_addr=(LOOPBACK, free_port())
-                )
-                relays[ep.vehicle.sysid] = relay
-            addresses = {vid: r.transport.get_extra_info("sockname")[:2]
-                         for vid, r in relays.items() if r.transport is not None}  # fmt: skip
-            ground = FleetGround(addresses)
-            await ground.open()
+        async with rig(2) as (sim, relays, ground):
             gcs = ground.gcs
             assert gcs is not None
-            try:
-                await asyncio.gather(*(fly_up(gcs, sim, vid) for vid in relays))
-                for relay in relays.values():
-                    relay.starved = True
-                await asyncio.sleep(STALE_S + 0.5)
-                for vid in relays:  # the telemetry it last gave, and the truth: flying
-                    seen, truth = gcs.seen[vid], sim.endpoint(vid).vehicle
-                    assert gcs.now() - seen.heartbeat_s > STALE_S  # nothing heard since
-                    assert seen.armed and seen.landed_state == IN_AIR
-                    assert truth.armed and truth.in_air
-                # The link of vehicle 1 carries again from the sweep on (the loop has time for
-                # it once the agents are gone); vehicle 2's is dead, as under a killed
-                # simulator. The sweep chooses what to land before it yields to the loop.
-                relays[1].starved, relays[2].cut = False, True
-                await ground.sweep({1: Gone(), 2: Gone()})
-            finally:
-                ground.close()
-            return ground, sim
-        finally:
-            stop.set()
-            await stepping
+            await asyncio.gather(*(fly_up(gcs, sim, vid) for vid in relays))
             for relay in relays.values():
-                if relay.transport is not None:
-                    relay.transport.close()
-            sim.close()
+                relay.starved = True
+            await asyncio.sleep(STALE_S + 0.5)
+            for vid in relays:  # the telemetry it last gave, and the truth: flying
+                seen, truth = gcs.seen[vid], sim.endpoint(vid).vehicle
+                assert gcs.now() - seen.heartbeat_s > STALE_S  # nothing heard since
+                assert seen.armed and seen.landed_state == IN_AIR
+                assert truth.armed and truth.in_air
+            # The link of vehicle 1 carries again from the sweep on (the loop has time for
+            # it once the agents are gone); vehicle 2's is dead, as under a killed
+            # simulator. The sweep chooses what to land before it yields to the loop.
+            relays[1].starved, relays[2].cut = False, True
+            await ground.sweep({1: Gone(), 2: Gone()})
+        return ground, sim
 
     ground, sim = asyncio.run(scenario())
     one, two = sim.endpoint(1).vehicle, sim.endpoint(2).vehicle
@@ -165,50 +178,25 @@ def test_sweep_watches_an_orphan_it_never_heard_and_lands_it_once_heard_flying(t
     datagrams dropped from the start): the sweep's first look cannot tell it flies. Its link
     carries again a second into the sweep: the sweep, still watching a vehicle it could not
     judge, sees it armed in the air, lands it and follows it down."""
-    cfg = FleetConfig(vehicles=line_fleet(1), offboard_base_port=free_udp_block(1),
-                      gcs_port=free_port())  # fmt: skip
-
     async def scenario() -> tuple[FleetGround, Fleet]:
-        loop = asyncio.get_running_loop()
-        sim = Fleet(cfg, speed=SPEED)
-        stop = asyncio.Event()
-        stepping = asyncio.create_task(sim.run(stop), name="sim")
-        relay = None
-        try:
-            (ep,) = sim.endpoints
-            (link,) = [x for x in ep.links if x.name == "gcs"]
-            _, relay = await loop.create_datagram_endpoint(
-                lambda: Relay(link.sock.getsockname()[:2]), local_addr=(LOOPBACK, free_port())
-            )
-            relay.starved = True
-            ground = FleetGround({1: relay.transport.get_extra_info("sockname")[:2]})
-            await ground.open()
+        async with rig(1, starved=True) as (sim, relays, ground):
             assert ground.gcs is not None
-            try:
-                vehicle = ep.vehicle  # flown up as its agent would, not over this link
-                assert vehicle.arm(sim.t_s) == mav.MAV_RESULT_ACCEPTED
-                assert vehicle.takeoff(sim.t_s) == mav.MAV_RESULT_ACCEPTED
-                async with asyncio.timeout(30.0):
-                    while not (vehicle.in_air and -vehicle.state.pos_ned_m[2] > 1.5):  # noqa: ASYNC110
-                        await asyncio.sleep(0.05)  # (the simulator steps in this loop)
-                assert ground.gcs.seen[1].armed is None  # never heard
+            vehicle = sim.endpoint(1).vehicle  # flown up as its agent would, not over this link
+            assert vehicle.arm(sim.t_s) == mav.MAV_RESULT_ACCEPTED
+            assert vehicle.takeoff(sim.t_s) == mav.MAV_RESULT_ACCEPTED
+            async with asyncio.timeout(30.0):
+                while not (vehicle.in_air and -vehicle.state.pos_ned_m[2] > 1.5):  # noqa: ASYNC110
+                    await asyncio.sleep(0.05)  # (the simulator steps in this loop)
+            assert ground.gcs.seen[1].armed is None  # never heard
 
-                async def carry_again() -> None:
-                    await asyncio.sleep(1.0)
-                    relay.starved = False
+            async def carry_again() -> None:
+                await asyncio.sleep(1.0)
+                relays[1].starved = False
 
-                again = asyncio.create_task(carry_again())
-                await ground.sweep({1: Gone()})
-                await again
-            finally:
-                ground.close()
-            return ground, sim
-        finally:
-            stop.set()
-            await stepping
-            if relay is not None and relay.transport is not None:
-                relay.transport.close()
-            sim.close()
+            again = asyncio.create_task(carry_again())
+            await ground.sweep({1: Gone()})
+            await again
+        return ground, sim
 
     ground, sim = asyncio.run(scenario())
     one = sim.endpoint(1).vehicle
