@@ -1,5 +1,5 @@
 """Measure one agent process: CPU time per wall time while it coordinates at the mission's
-rate (target: under 5 % of one core) and the share of late control ticks (target: under 1 %).
+rate (target: at most 3 % of one core) and the share of late control ticks (target: under 1 %).
 
 Starts a `cpf router`, the bundled simulator with one vehicle and one `cpf agent` (by default the
 mission's vehicle with the most in-neighbours) with a pre-shared key, so every message it sends
@@ -24,6 +24,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import hostspeed  # scripts/hostspeed.py: this script runs from scripts/
 
 from agent.core.pace import PaceSchedule
 from agent.fleet import CPF, Processes, agent_file, start_router, start_sim
@@ -291,6 +293,7 @@ def main() -> int:
     vid = args.vehicle or bench_vehicle(mission)
     if vid not in mission.ids:
         raise SystemExit(f"--vehicle {vid}: not in {args.mission} (ids {list(mission.ids)})")
+    before = hostspeed.line()  # not while the agent runs: it would take a core
     with tempfile.TemporaryDirectory(prefix="cpf-bench-agent-") as tmp:
         r = asyncio.run(
             bench(
@@ -301,6 +304,7 @@ def main() -> int:
                 args.profile and args.profile.resolve(),
             )
         )
+    print(f"before: {before}")
     rx_rate = r["neighbour_messages"] / max(1e-9, r["coordinating_wall_s"])
     print(
         f"vehicle {vid}, authenticated (HMAC-SHA256 tags on every message), in-neighbours "
@@ -323,7 +327,7 @@ def main() -> int:
     print(
         f"agent CPU while coordinating at {r['rate_hz']:g} Hz: {cpu_pct:.2f} % of one core "
         f"({r['coordinating_cpu_s']:.2f} s CPU over {r['coordinating_wall_s']:.1f} s; "
-        f"target < 5 %)"
+        f"target ≤ 3 %)"
     )
     split = sorted(r["threads_cpu_s"].items(), key=lambda kv: -kv[1])
     print(
@@ -345,6 +349,9 @@ def main() -> int:
         "callback thread, the rest):"
     )
     for name, wall, cpu in r["phases"]:
+        if wall < 0.1:  # (DONE: the exit's teardown) a CPU time with no wall time to speak of
+            print(f"    {name:<12} {wall:5.1f} s {sum(cpu.values()):.2f} s CPU")
+            continue
         main_pct, native, callback, other = thread_groups(cpu, wall)
         print(
             f"    {name:<12} {wall:5.1f} s {main_pct + native + callback + other:5.1f} % = main "
@@ -352,7 +359,8 @@ def main() -> int:
         )
     if args.floor:
         print_floor(args.mission.resolve(), vid, r)
-    return 0 if cpu_pct < 5.0 and late_pct < 1.0 else 1
+    print(f"after: {hostspeed.line()}")
+    return 0 if cpu_pct <= 3.0 and late_pct < 1.0 else 1
 
 
 def print_floor(mission_path: Path, vid: int, r: dict) -> None:

@@ -27,6 +27,8 @@ import sys
 import time
 from pathlib import Path
 
+import hostspeed  # scripts/hostspeed.py: this script runs from scripts/
+
 ROOT = Path(__file__).resolve().parent.parent
 MISSIONS = {"demo": ROOT / "configs" / "missions" / "demo.toml",
             "paper": ROOT / "configs" / "missions" / "paper.toml"}
@@ -117,6 +119,7 @@ def main() -> int:
             str(out), "--quiet", "--start-in-s", START_IN_S, *args.fleet_args]  # fmt: skip
     with open("/proc/loadavg") as f:
         load0 = " ".join(f.read().split()[:3])
+    speed0 = hostspeed.line()
     t0 = time.time()
     proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True)
     t_end = time.time()
@@ -129,6 +132,7 @@ def main() -> int:
     print(f"\nload average at the start {load0} (1, 5, 15 min; {os.cpu_count()} cores); "
           f"arrival spread {summary['arrival_spread_s']} s, min separation (every phase) "
           f"{summary.get('min_separation_all_phases_m')} m; run in {out}")
+    print(f"before: {speed0}\nafter: {hostspeed.line()}")
     return 0
 
 

@@ -20,6 +20,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import hostspeed  # scripts/hostspeed.py: this script runs from scripts/
+
 from agent.runtime.events import read_events
 from protocol.errors import ConfigError
 from protocol.mission import load_mission
@@ -91,6 +93,7 @@ def main() -> int:
     print(f"{args.mission}: {len(mission.ids)} vehicles, control at {mission.rate_hz:g} Hz, "
           f"trigger {mission.trigger.kind}; {os.cpu_count()} cores, load "
           f"{' '.join(f'{x:.2f}' for x in os.getloadavg())} before")  # fmt: skip
+    print(f"before: {hostspeed.line()}")
     with tempfile.TemporaryDirectory(prefix="cpf-bench-fleet-") as tmp:
         out = args.out or Path(tmp) / "run"
         argv = [sys.executable, "-m", "agent.cli", "fleet", str(args.mission), "--sim", "--out",
@@ -133,16 +136,25 @@ def main() -> int:
             if pid in first and pid in last and name != "?":
                 pct = 100.0 * (last[pid] - first[pid]) / window_s
                 print(f"  {name:10s} {pct:6.2f} % of one core")
+        late: dict[int, tuple[int, int]] = {}  # vehicle → (late ticks, ticks)
         for v in ids:
             fin = [e for e in logs[v] if e["event"] == "agent_finished"]
             if not fin:
                 print(f"  vehicle {v}: no agent_finished")
                 continue
             f = fin[-1]
+            late[v] = (f["late_ticks"], f["ticks"])
             drops = {f"{t}.{w}": n for t, d in f.get("rx_dropped", {}).items()
                      for w, n in d.items() if n}  # fmt: skip
             print(f"  vehicle {v}: late ticks {f['late_ticks']} of {f['ticks']}, decoded "
                   f"{f['rx_messages']} neighbour records, dropped {drops or 'none'}")
+        if late:
+            worst = max(late, key=lambda v: late[v][0] / max(1, late[v][1]))
+            (n, of), total = late[worst], [sum(x) for x in zip(*late.values(), strict=True)]
+            print(f"late ticks: worst agent vehicle {worst}, {n} of {of} "
+                  f"({100.0 * n / max(1, of):.2f} %); the fleet {total[0]} of {total[1]}; "
+                  f"{len(late)} of {len(ids)} agents finished")
+        print(f"after: {hostspeed.line()}")
         summary = json.loads((out / "summary.json").read_text())
         print(f"arrival spread {summary.get('arrival_spread_s')} s, loss {summary.get('loss')}, "
               f"ok {summary.get('ok')}")
