@@ -5,7 +5,11 @@ than Python floats, to the same values), shared read-only arrays, memos and scra
 Fields: b, k_pf, eta: 0-d, or (N,) in a batch of fleets; b_lanes: b of each propagation lane
 (own, held samples, own transmissions), b_fixed of the fixed lanes (the last two); t_f_s: 0-d;
 zeros: (E + N,); no: (N,) False; neg_*: −a, −b, −b_fixed; one: 0-d; h: the threshold if
-constant, else None (h_0d: it 0-d); decay: agent.core.fleetlanes' memo per τ of the own
+constant, else None (h_0d: it 0-d); h_runs: in a batch, the distinct (c1, c2, c3) as floats
+and each vehicle's index among them (the threshold is computed per distinct triple as
+`agent.core.coordination.threshold` computes it, with math.exp: numpy's exp of an array differs
+from libm's in the last bit on some machines (AVX-512), and a run of a batch must fly
+bit for bit as alone), else None; decay: agent.core.fleetlanes' memo per τ of the own
 lanes' (e^(−bτ), [τ, 1 − e^(−bτ)]); all_arrived: (N,) t_f, (N,) and (N, 3) zeros, the γ, γ̇
 (u, γ̈) and (vel, acc) once all arrived; rates: γ̇_d 0-d per value (a schedule has a few, or
 a ramp's many);
@@ -33,7 +37,7 @@ if TYPE_CHECKING:
     from agent.core.fleetcore import FleetParams
 
 Consts = namedtuple("Consts", "b k_pf eta b_lanes t_f_s zeros no b_fixed neg_a neg_b neg_b_fixed "
-                     "one h h_0d decay all_arrived rates chain dots own ext")  # fmt: skip
+                     "one h h_0d h_runs decay all_arrived rates chain dots own ext")  # fmt: skip
 
 
 def fleet_consts(params: FleetParams) -> Consts:
@@ -50,6 +54,10 @@ def fleet_consts(params: FleetParams) -> Consts:
         c.flags.writeable = False  # shared by every tick
     trig = params.trigger  # h(t) = c1 + c2·e^(−c3·t) is c1 + c2 at every t if c2 or c3 is 0
     h = threshold(trig, 0.0) if per is None and 0.0 in (trig.c2, trig.c3) else None
+    h_runs = None
+    if per is not None:
+        triples, which = np.unique(np.stack(per[4:7], axis=1), axis=0, return_inverse=True)
+        h_runs = ([tuple(row) for row in triples.tolist()], which.ravel())
     grid = np.zeros((3, n))  # scratch: the chain rule's multipliers, (3, N, 1)
     # Scratch rows [ṗ·e_PF, ṗ·ṗ, e_PF·e_PF, e_PF·ṗ], written as the (2, 2, N) [[ṗ·ṗ, ṗ·e_PF],
     # [e_PF·ṗ, e_PF·e_PF]] (row 1 + 2k − j): the two norms² contiguous (numpy's sqrt of a
@@ -60,7 +68,7 @@ def fleet_consts(params: FleetParams) -> Consts:
     return Consts(
         b=b, k_pf=k_pf, eta=eta, b_lanes=lanes, t_f_s=np.array(params.t_f_s), zeros=zeros,
         no=no, b_fixed=fixed, neg_a=-a, neg_b=-b, neg_b_fixed=-fixed, one=np.array(1.0),
-        h=h, h_0d=None if h is None else np.array(h), decay={}, all_arrived=arrived,
+        h=h, h_0d=None if h is None else np.array(h), h_runs=h_runs, decay={}, all_arrived=arrived,
         rates={}, chain=(*grid, grid[:, :, None]),
         dots=(dots, rows[1:3], rows[0]), own=(own, *own, prod, *prod),
         ext=np.concatenate([params.recv, np.arange(n)]),

@@ -275,8 +275,9 @@ def fleet_step(
     elif params.per_vehicle is None:
         h = threshold(params.trigger, t_s)
     else:
-        c1, c2, c3, periodic = params.per_vehicle[4:]
-        h = c1 + c2 * np.exp(-c3 * t_s)
+        periodic = params.per_vehicle[7]
+        triples, which = consts.h_runs  # (`agent.core.fleetconsts`: math.exp, as alone)
+        h = np.array([c1 + c2 * math.exp(-c3 * t_s) for c1, c2, c3 in triples])[which]
     loss_seen, misses, seen = state.loss_seen_t_s, state.misses_seen, False
     if held[0] is not state.held_t_s:  # something was received: did an estimate jump?
         ch = np.flatnonzero((held[0] != state.held_t_s) | (held[1] != state.held_seq))
