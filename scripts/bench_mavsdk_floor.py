@@ -9,7 +9,7 @@ minimal MAVSDK client (this file, `--client MODE`), which connects as the agent 
 computer, system id 245, MAVSDK's log routed away from stdout) and then, by mode:
 
 - `connect`: asks the agent's stream rates (LOCAL_POSITION_NED at the rate the agent asks:
-  50 Hz at the paper mission's 50 Hz, `agent.runtime.link.position_rate_hz`; the agent's
+  25 Hz at the paper mission's 50 Hz, `agent.runtime.link.position_rate_hz`; the agent's
   `STOPPED_STREAMS` stopped, `request_stream_rates`), then destroys the Telemetry plugin:
   the same MAVLink arrives and MAVSDK parses it, nothing is subscribed, no plugin is alive;
 - `telemetry`: Action, Offboard and Telemetry plugins as the agent makes them, the agent's
@@ -23,10 +23,11 @@ computer, system id 245, MAVSDK's log routed away from stdout) and then, by mode
   the asyncio loop on the agent's own ticker (`Ticker` on timer callbacks), flying a straight
   line north at 0.5 m/s at constant height.
 
-In `connect` and `telemetry` the client receives the same datagrams (strace: about 63 a
-second at 50 Hz: LOCAL_POSITION_NED 50, SYS_STATUS 5, EXTENDED_SYS_STATE 5, HEARTBEAT and
-MISSION_CURRENT 1, HOME_POSITION and BATTERY_STATUS 0.5), so their difference is the cost of
-the subscriptions' callbacks, and `connect` is what parsing that traffic costs MAVSDK.
+In `connect` and `telemetry` the client receives the same datagrams (strace, when the
+position was asked at the control rate: about 63 a second at 50 Hz: LOCAL_POSITION_NED 50,
+SYS_STATUS 5, EXTENDED_SYS_STATE 5, HEARTBEAT and MISSION_CURRENT 1, HOME_POSITION and
+BATTERY_STATUS 0.5), so their difference is the cost of the subscriptions' callbacks, and
+`connect` is what parsing that traffic costs MAVSDK.
 
 What the floor omits, by design (the project's part): the coordination law, the estimators,
 Zenoh and its authenticated messages, the flight log and event log, the agent's telemetry

@@ -70,7 +70,7 @@ class Tap:
         self.inner.close()
 
 
-async def test_link_streams_the_position_at_the_control_rate_and_nothing_unread():
+async def test_link_streams_the_position_at_the_rate_asked_and_nothing_unread():
     with run_sim("--speed", "2") as sim:  # the rates are in simulation time: 4 s counted in 2
         client_port = free_port()
         tap = Tap(sim.port(0), client_port)
@@ -105,8 +105,8 @@ async def test_link_streams_the_position_at_the_control_rate_and_nothing_unread(
         assert counts.get(still, 0) > 0, counts
 
 
-def test_position_is_asked_at_the_control_rate_between_twenty_and_fifty_hertz():
-    assert [position_rate_hz(hz) for hz in (20.0, 30.0, 50.0)] == [20.0, 30.0, 50.0]
+def test_position_is_asked_at_half_the_control_rate_between_twenty_and_fifty_hertz():
+    assert [position_rate_hz(hz) for hz in (20.0, 40.0, 50.0, 80.0)] == [20.0, 20.0, 25.0, 40.0]
     assert position_rate_hz(500.0) == POSITION_RATE_HZ == 50.0  # a faster loop extrapolates
     # A slower loop still gets samples young enough for the loop to carry them forward.
     assert position_rate_hz(5.0) == MIN_POSITION_RATE_HZ == 20.0

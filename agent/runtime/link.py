@@ -98,17 +98,21 @@ class VehicleState:
         return px4_local_to_geodetic(-home_local, self.home)
 
 
-# Position-velocity NED is asked of the autopilot at the control rate, within these bounds:
-# at most 50 Hz (a faster loop carries the newest sample forward, as between any two samples),
-# at least 20 Hz, so that a sample is never older at a tick than the 0.1 s the loop carries one
-# forward (`agent.runtime.coordinate.MAX_EXTRAPOLATION_S`) by the sampling alone.
+# Position-velocity NED is asked of the autopilot at half the control rate, within these
+# bounds. The loop carries the newest sample forward by its age (position + velocity × age) at
+# every tick, and PX4 closes its own position loop on its estimator, so a sample every other
+# tick is enough: flown in-process, the paper mission's arrival times, spread and messages came
+# out the same to the digit and its path-following error within 1 mm, while MAVSDK parses half
+# as many datagrams and the agent cost a quarter less of a core (`scripts/bench-agent`). At most
+# 50 Hz; at least 20 Hz, so that a sample is never older at a tick than the 0.1 s the loop
+# carries one forward (`agent.runtime.coordinate.MAX_EXTRAPOLATION_S`) by the sampling alone.
 POSITION_RATE_HZ = 50.0
 MIN_POSITION_RATE_HZ = 20.0
 
 
 def position_rate_hz(control_rate_hz: float) -> float:
     """The position-velocity rate a link asks for a control loop at `control_rate_hz`."""
-    return min(max(control_rate_hz, MIN_POSITION_RATE_HZ), POSITION_RATE_HZ)
+    return min(max(control_rate_hz / 2.0, MIN_POSITION_RATE_HZ), POSITION_RATE_HZ)
 
 
 # MAVSDK's landed-state enum values, by name (both links report these names).

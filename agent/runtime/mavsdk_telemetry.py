@@ -128,7 +128,7 @@ def subscribe_position_velocity(
 ) -> None:
     """`on_ned(pn, pe, pd, vn, ve, vd)` for every position-velocity NED sample, called by a
     ctypes trampoline of our own on the C function's subscription: the binding's (at the
-    control rate, on MAVSDK's callback thread) built three Python objects per sample from the
+    position rate, on MAVSDK's callback thread) built three Python objects per sample from the
     C structure and called a C destructor on its by-value copy, which holds only floats. The
     six C floats are read in one `struct` call (widened to float exactly as ctypes does). The
     trampoline is kept in the plugin's own table, which releases it when the plugin is

@@ -103,8 +103,8 @@ class Pilot:
     # --- commands and waits ------------------------------------------------------------------
 
     async def connect(self, control_rate_hz: float) -> float:
-        """Connect the vehicle within the health timeout, asking for its position at the
-        control rate within the link's bounds (`link.position_rate_hz`); that rate."""
+        """Connect the vehicle within the health timeout, asking for its position at
+        half the control rate within the link's bounds (`link.position_rate_hz`); that rate."""
         hz = position_rate_hz(control_rate_hz)
         await self.guard(self.vehicle.connect(self.limits.health_timeout_s, hz), link=False)
         return hz

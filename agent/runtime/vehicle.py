@@ -24,7 +24,7 @@ waits for a send in flight, and only then calls `offboard.stop()`, which ends th
 and asks HOLD; `start_offboard()` opens the gate again.
 
 Telemetry subscriptions (position-velocity NED, home, health, landed state, armed, flight mode,
-connection) run on MAVSDK's threads; position-velocity NED is asked at the control rate and
+connection) run on MAVSDK's threads; position-velocity NED is asked at half the control rate and
 the streams nobody reads are stopped (`mavsdk_telemetry.request_stream_rates`). Each sample
 replaces the immutable `VehicleState` snapshot (`agent.runtime.link`) as a whole under a lock,
 stamped with the injected clock, so the loop reads one consistent snapshot; the time of the
