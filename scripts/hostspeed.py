@@ -8,8 +8,10 @@ returns the best of three, in ms. The VM has read about 75 ms when fast and 200 
 The loop does not show everything: an agent's cost has been seen to treble while the loop
 slowed by a third, so `roundtrip_us()` also times what an agent does besides computing: a
 message to another thread and back over a socket pair (two system calls and two thread wake-ups
-each way), as CPU µs per round trip, the best of three runs of 3,000. `line()` is the printed
-form of both. Run it as a script to print that line alone.
+each way), as CPU µs per round trip, the best of three runs of 3,000. Neither follows every
+slow spell: for the agent, MAVSDK's own floor measured the same way and in the same run
+(`scripts/bench-agent --floor`) is the better yardstick. `line()` is the printed form of both.
+Run it as a script to print that line alone.
 """
 
 from __future__ import annotations
