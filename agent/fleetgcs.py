@@ -26,7 +26,7 @@ import asyncio
 import time
 
 from agent import logs
-from agent.gcs import IN_AIR, PX4_GCS_BASE_PORT, GroundStation, Seen, land_and_follow
+from agent.gcs import PX4_GCS_BASE_PORT, GroundStation, Seen, land_and_follow
 from agent.repeat import repeat_until
 from agent.supervise import LAND_WAIT_S
 from protocol.errors import CpfError
@@ -158,9 +158,7 @@ class FleetGround:
             child = agents.get(vid)
             if child is None or child.running() or vid in self.tasks:
                 continue
-            flying = seen.landed_state in (IN_AIR, 3, 4) or (
-                seen.landed_state == 0 and (seen.height_m or 0.0) > 1.0)
-            if seen.armed and flying:
+            if seen.armed_in_air():
                 self.land(vid, f"exited ({child.returncode}) leaving it armed in the air")
             elif now - seen.heard_s > UNSURE_S:
                 unsure.append(vid)

@@ -40,9 +40,9 @@ GCS_COMPONENT_ID = 190  # MAV_COMP_ID_MISSIONPLANNER
 ACK_WAIT_S = 1.0  # per try of a command
 TRIES = 3
 PX4_GCS_BASE_PORT = 18570  # PX4 SITL instance k: its ground-station link on UDP 18570 + k
-ON_GROUND, IN_AIR = 1, 2  # MAV_LANDED_STATE
-LANDED_NAMES = {0: "landed state unknown", 1: "on the ground", 2: "in the air",
-                3: "taking off", 4: "landing"}  # fmt: skip
+UNDEFINED, ON_GROUND, IN_AIR, TAKEOFF, LANDING = range(5)  # MAV_LANDED_STATE
+LANDED_NAMES = {UNDEFINED: "landed state unknown", ON_GROUND: "on the ground",
+                IN_AIR: "in the air", TAKEOFF: "taking off", LANDING: "landing"}  # fmt: skip
 # PX4's custom_mode: main mode << 16 | sub mode << 24 (px4_custom_mode.h)
 _MAIN = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
          7: "STABILIZED", 8: "RATTITUDE"}  # fmt: skip
@@ -102,6 +102,13 @@ class Seen:
         """Landed and disarmed per a HEARTBEAT and an EXTENDED_SYS_STATE both newer than t_s."""
         return (self.heartbeat_s > t_s and self.armed is False and self.landed_s > t_s
                 and self.landed_state == ON_GROUND)  # fmt: skip
+
+    def armed_in_air(self) -> bool:
+        """Armed and, as last heard, in the air, taking off or landing (or, the landed state
+        unknown, more than 1 m above home)."""
+        flying = self.landed_state in (IN_AIR, TAKEOFF, LANDING) or (
+            self.landed_state == UNDEFINED and (self.height_m or 0.0) > 1.0)
+        return bool(self.armed) and flying
 
     def describe(self, now_s: float) -> str:
         """Where it is and in which mode, as telemetry said (and how long ago)."""

@@ -21,7 +21,7 @@ import argparse
 import asyncio
 import sys
 
-from agent.gcs import GroundStation, Seen, land_and_follow, parse_url
+from agent.gcs import ON_GROUND, GroundStation, Seen, land_and_follow, parse_url
 from protocol.errors import ConfigError
 
 HEAR_WAIT_S = 5.0  # for the first word from each vehicle
@@ -91,7 +91,7 @@ async def _land(
 async def _one(gcs: GroundStation, vid: int, timeout_s: float) -> bool:
     seen = gcs.seen[vid]
     await gcs.wait_heartbeat(vid, 2.0)
-    if seen.armed is False and seen.landed_state == 1:
+    if seen.armed is False and seen.landed_state == ON_GROUND:
         _say(f"vehicle {vid}: already landed and disarmed per telemetry; nothing sent")
         return True
 
