@@ -174,6 +174,7 @@ async def fly_fleet(
     with Interrupts(asyncio.get_running_loop()) as interrupts:
         stop = interrupts.stop
         tasks: list[asyncio.Task] = []  # progress lines, START repeats: ended on the way out
+        listeners = None  # --sim: the simulator's default remotes, held (`HomeListeners.hold`)
         try:
             sim: Child | None = None
             certs = plan.certs
@@ -189,7 +190,6 @@ async def fly_fleet(
             def sim_gone() -> str | None:
                 return died(sim) if sim is not None and not sim.running() else None
 
-            listeners = None
             if args.sim:
                 # The home check listens before the simulator starts: the HOME_POSITION of its
                 # first tick is heard, not lost (the next comes 2 s later, at 0.5 Hz).
@@ -221,7 +221,7 @@ async def fly_fleet(
             host = "127.0.0.1" if args.sim else args.mavlink_host
             heard = await check_homes(
                 ports, layout(mission), args.home_tolerance_m, args.home_timeout_s, where, stop,
-                host=host, failed=sim_gone, listeners=listeners,
+                host=host, failed=sim_gone, listeners=listeners, hold=args.sim,
             )  # fmt: skip
             log.info(homes_line(mission, heard))
             ground = FleetGround(gcs_addresses(args, mission, sim.ready if sim else None,
@@ -346,6 +346,8 @@ async def fly_fleet(
 
             # Signals stay handled until every child is gone; a second one hurries this up.
             await sup.stop_all(LAND_WAIT_S, interrupts.hurry, agents_gone=agents_gone)
+            if listeners is not None:
+                listeners.close()
             if ground is not None:
                 ground.close()
             result = {

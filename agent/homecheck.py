@@ -153,6 +153,17 @@ class HomeListeners:
             except TimeoutError:
                 pass
 
+    def hold(self) -> None:
+        """Stop reading, keep every port bound. `cpf fleet --sim` holds them for the whole
+        flight: the simulator sends vehicle k's MAVLink to its port until vehicle k's agent
+        speaks (as PX4 sends to 14540 + k), so a port let go could become another process's
+        ephemeral port, such as an agent's MAVSDK socket. That MAVSDK would hear vehicle k,
+        answer it, and the simulator would then reply to the wrong agent. Of 40 random
+        ephemeral ports, one lands in a block of 40 among ~28,000 about one run in 18. It was
+        seen: a 40-vehicle run lost vehicle 29's telemetry during takeoff."""
+        for transport in self._transports:
+            transport.pause_reading()  # type: ignore[attr-defined]
+
     def close(self) -> None:
         for transport in self._transports:
             transport.close()
@@ -169,12 +180,14 @@ async def check_homes(
     host: str = "127.0.0.1",
     failed=lambda: None,
     listeners: HomeListeners | None = None,
+    hold: bool = False,
 ) -> dict[int, Heard]:
     """Vehicle id → what its port heard, once every vehicle reported a home within
     `tolerance_m` of `expected`. HomeMismatch on the first one outside it; CpfError if a port
     cannot be bound, if `stop` is set, if `failed()` says why the autopilots are gone (e.g. the
     simulator process exited), or naming the silent vehicles after `timeout_s`. `listeners`:
-    already bound on `ports` (`HomeListeners`); closed here either way."""
+    already bound on `ports` (`HomeListeners`); closed here, or with `hold` held
+    (`HomeListeners.hold`) once the homes are checked, for the caller to close."""
     if listeners is None:
         listeners = HomeListeners(ports, host)
         await listeners.bind()
@@ -182,9 +195,15 @@ async def check_homes(
         listeners.close()
         raise CpfError(f"the home check listens on {listeners.ports}, not on {ports}")
     try:
-        return await listeners.homes(expected, tolerance_m, timeout_s, where, stop, failed)
-    finally:
+        heard = await listeners.homes(expected, tolerance_m, timeout_s, where, stop, failed)
+    except BaseException:
         listeners.close()
+        raise
+    if hold:
+        listeners.hold()
+    else:
+        listeners.close()
+    return heard
 
 
 def _silent(heard: dict[int, Heard], where: dict[int, str], timeout_s: float) -> str:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import time
 import tomllib
@@ -129,6 +130,13 @@ def test_interrupted_fleet_lands_and_stops_everything(tmp_path):
         while not _reached(out, 1, "STAGING"):  # in the air
             assert time.monotonic() < deadline and proc.poll() is None
             time.sleep(0.2)
+        # The simulator's default remote for the vehicle (where it sends until the agent
+        # speaks) stays the fleet's in flight: no other program's socket can be given it.
+        fleet = tomllib.loads((out / "agents" / "fleet.toml").read_text())
+        base = fleet["sim"]["offboard_base_port"]
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            with pytest.raises(OSError, match="in use"):
+                sock.bind(("127.0.0.1", base))
         proc.send_signal(signal.SIGINT)
         rest = proc.stdout.read()
         assert proc.wait(120) == 1
