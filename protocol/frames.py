@@ -182,6 +182,13 @@ class VehicleFrame:
         }
         for name, value in consts.items():
             object.__setattr__(self, name, value)
+        # The exact map's derivative at the local origin (central differences over ±1 m: its
+        # second derivative is ~1/R, so they are exact to ~1e-13): not a rotation, as PX4's
+        # sphere and WGS-84 differ in scale (east by 0.3 % at 47°).
+        h = 1.0
+        cols = [(self.mission_pos_from_ned(d) - self.mission_pos_from_ned(-d)) / (2.0 * h)
+                for d in np.eye(3) * h]  # fmt: skip
+        object.__setattr__(self, "_carry", tuple(np.column_stack(cols).ravel().tolist()))
 
     @property
     def local_origin_enu_m(self) -> np.ndarray:
@@ -197,6 +204,23 @@ class VehicleFrame:
         if _ndim(vec_enu) != 1:
             return enu_to_ned(np.asarray(vec_enu, dtype=float) @ self._rot)  # type: ignore[attr-defined]
         return _mat3(self._vec_to_ned, xyz(vec_enu))  # type: ignore[attr-defined]
+
+    def carried_forward(
+        self, pos_enu_m: Sequence[float] | np.ndarray, vel_ned_m_s: Sequence[float] | np.ndarray,
+        dt_s: float,
+    ) -> np.ndarray:  # fmt: skip
+        """Mission ENU (m) of `pos_enu_m` moved `dt_s` at the local NED velocity
+        `vel_ned_m_s`: pos + J·v·dt, J the derivative of `mission_pos_from_ned` at the local
+        origin, where `mission_pos_from_ned(ned + v·dt)` is a second geodetic round trip a
+        tick. J at a point d from the origin differs by about d/R, so the two differ by about
+        |v·dt|·d/R, plus a second-order term: 7 µm for 1.5 m near the origin, 20 µm at 20 km
+        (`tests/test_frames_fast.py`)."""
+        e, n_, u = xyz(pos_enu_m)
+        a, b, c = xyz(vel_ned_m_s)
+        a, b, c = a * dt_s, b * dt_s, c * dt_s
+        m = self._carry  # type: ignore[attr-defined]
+        return np.array((e + m[0] * a + m[1] * b + m[2] * c, n_ + m[3] * a + m[4] * b + m[5] * c,
+                         u + m[6] * a + m[7] * b + m[8] * c))  # fmt: skip
 
     def mission_pos_from_ned(self, pos_ned_m: Sequence[float] | np.ndarray) -> np.ndarray:
         """Mission ENU (m) of a local NED position: PX4's inverse projection about the local

@@ -111,3 +111,28 @@ def test_a_sample_converted_again_gives_the_same_position_and_a_changed_one_a_ne
     assert again.tolist() == fresh(pos).tolist()
     pos[0] = 121.0  # the same array moved in place is converted anew
     assert frame.mission_pos_from_ned(pos).tolist() == fresh(pos).tolist()
+
+
+def test_a_position_carried_forward_is_the_exact_map_to_a_fraction_of_a_millimetre():
+    """What the agent's loop does every tick: the measured position carried forward by its
+    age at the measured velocity, on the frame's rotation instead of a second geodetic round
+    trip; within |v·dt|·d/R of the round trip (d the distance from the local origin)."""
+    rng = np.random.default_rng(11)
+    mission = Geodetic(47.397742, 8.545594, 488.0)
+    for _ in range(20):
+        local = Geodetic(mission.lat_deg + rng.uniform(-0.01, 0.01),
+                         mission.lon_deg + rng.uniform(-0.01, 0.01), 488.0 + rng.uniform(-5, 5))
+        frame = VehicleFrame(mission, local)
+        for _ in range(50):
+            ned = rng.uniform(-20_000.0, 20_000.0, 3) * np.array([1.0, 1.0, 0.01])
+            vel = rng.uniform(-15.0, 15.0, 3)
+            dt = rng.uniform(0.0, 0.1)
+            exact = frame.mission_pos_from_ned(ned + vel * dt)
+            got = frame.carried_forward(frame.mission_pos_from_ned(ned), vel, dt)
+            step = np.linalg.norm(vel * dt)
+            bound = (1.5 * step * np.linalg.norm(ned) + 50.0 * step**2) / 6_371_000.0
+            assert np.linalg.norm(got - exact) <= bound
+        near = frame.carried_forward(frame.mission_pos_from_ned([300.0, -400.0, -30.0]),
+                                     [10.0, 10.0, -1.0], 0.1)
+        exact = frame.mission_pos_from_ned([301.0, -399.0, -30.1])
+        assert np.linalg.norm(near - exact) < 2e-5  # a mission's scale: under 0.02 mm

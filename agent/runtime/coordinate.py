@@ -19,7 +19,6 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.core import vec3
 from agent.core.coordination import Sample, Tick, VehicleCoordinator
 from agent.core.maneuvers import Segment
 from agent.runtime.clock import Clock, MissionClock, Ticker, slot
@@ -132,9 +131,7 @@ class Coordination:
         assert st.pos_ned_m is not None and st.vel_ned_m_s is not None
         assert measured_enu is not None
         age_s = min(max(st.age_s(now), 0.0), MAX_EXTRAPOLATION_S)
-        (x, y, z), (vx, vy, vz) = vec3.xyz(st.pos_ned_m), vec3.xyz(st.vel_ned_m_s)
-        # pos + vel·age on floats (`vec3.add(pos, vec3.scaled(vel, age))`, written out)
-        pos_enu = frame.mission_pos_from_ned((x + vx * age_s, y + vy * age_s, z + vz * age_s))
+        pos_enu = frame.carried_forward(measured_enu, st.vel_ned_m_s, age_s)  # pos + vel·age
         received = self.inbox.take_samples()
         sent = False
         if self._first:  # on time (this vehicle's turn of the first period): from t = 0,
