@@ -82,6 +82,38 @@ async def test_memory_bus_bounds_the_command_queue_and_counts_the_overflow():
     await wait_for(lambda: got[-1] == b"next")
 
 
+async def test_deferred_samples_wait_for_the_tick_and_commands_still_wake_the_loop():
+    """While a control loop ticks (`defer(True)`), a state sample wakes nobody: it waits,
+    superseded by newer ones as ever, for `deliver()`; a command is delivered at once and
+    takes what waits with it; `defer(False)` delivers what still waits."""
+    net = MemoryNetwork()
+    a, b = net.bus(), net.bus()
+    got: list[tuple[str, bytes]] = []
+    b.subscribe("cpf/m/*/state", lambda k, p: got.append((k, p)))
+    b.subscribe(keyexpr.cmd(MID), lambda k, p: got.append((k, p)))
+    b.defer(True)
+    for i in range(3):
+        a.publish("cpf/m/1/state", bytes([i]))
+    for _ in range(5):
+        await asyncio.sleep(0)
+    assert got == []  # five turns of the loop: nothing delivered
+    b.deliver()  # the tick
+    assert got == [("cpf/m/1/state", b"\x02")] and b.superseded == 2
+    a.publish("cpf/m/2/state", b"\x07")
+    a.publish(keyexpr.cmd(MID), b"abort")
+    await wait_for(lambda: len(got) == 2)
+    assert got[1] == (keyexpr.cmd(MID), b"abort")
+    # (the state sample waited in another subscription's queue: still waiting)
+    for _ in range(5):
+        await asyncio.sleep(0)
+    assert len(got) == 2
+    b.defer(False)  # the loop stopped ticking: what waits is delivered without a tick
+    await wait_for(lambda: len(got) == 3)
+    assert got[2] == ("cpf/m/2/state", b"\x07")
+    a.publish("cpf/m/1/state", b"\x05")  # and new samples wake the loop again
+    await wait_for(lambda: len(got) == 4)
+
+
 async def test_memory_bus_liveliness_history_and_loss():
     net = MemoryNetwork()
     a, b = net.bus(), net.bus()
@@ -198,6 +230,31 @@ async def test_zenoh_sends_state_at_once_and_status_batched_behind_it(zenoh_pair
     drop = zenoh.CongestionControl.DROP
     assert seen[state] == (True, zenoh.Priority.DATA, drop)
     assert seen[status] == (False, zenoh.Priority.DATA_LOW, drop)
+
+
+@pytest.mark.integration
+async def test_zenoh_defers_state_samples_to_the_tick(zenoh_pair):
+    a, b = zenoh_pair
+    got: list[tuple[bytes, int]] = []
+    b.subscribe("cpf/m/*/state", lambda k, p: got.append((p, threading.get_ident())))
+    while not got:  # declarations take a moment to propagate
+        a.publish("cpf/m/1/state", b"link")
+        await asyncio.sleep(0.05)
+    await asyncio.sleep(0.2)
+    got.clear()
+    b.defer(True)
+    a.publish("cpf/m/1/state", b"first")
+    for _ in range(20):  # a second of loop turns without a tick: not delivered
+        await asyncio.sleep(0.05)
+        assert got == []
+    await wait_for(lambda: (b.deliver(), got)[1])  # by the tick,
+    assert got == [(b"first", threading.get_ident())]  # on the loop's thread
+    a.publish("cpf/m/1/state", b"second")
+    await asyncio.sleep(0.5)
+    assert len(got) == 1
+    b.defer(False)
+    await wait_for(lambda: len(got) == 2)
+    assert got[1][0] == b"second"
 
 
 @pytest.mark.integration

@@ -97,7 +97,7 @@ class Agent:
         self.inbox = Inbox(self.mid, self.vid, self.neighbours, self.start, clock, events, key=key)
         self.liveness = Liveness(mission, self.vid, clock, events, key=key, outbox=self.outbox)
         self.pilot = Pilot(vehicle, clock, events, config.safety, self.tuning, self.period_s,
-                           self._check, watchdog_factory)  # fmt: skip
+                           self._check, watchdog_factory, bus)  # fmt: skip
         self.stop_request: str | None = None
         self.fault: BaseException | None = None  # raised by the next check (a task died, or
         # fault injection); the fatal path then holds and lands

@@ -22,6 +22,13 @@ library thread, one callback call per delivered sample, and both follow the same
   command, so the next copy gets through). Zenoh publishes commands reliably with congestion
   control BLOCK and high priority.
 
+While a control loop ticks, the agent asks its bus to `defer(True)`: a state or status sample
+then wakes nobody and waits, coalesced by the same rule, for `deliver()` at the start of the
+next tick, which is where the samples are used (the coordination step, the liveness judgement):
+one wake-up of the loop a tick, where each sample was one more (a woken loop costs this VM's
+agent about 0.1 ms of CPU whatever it does). Commands still wake the loop at once, and take
+what waits with them. `defer(False)` (the loop stopped) wakes the loop for what waits.
+
 A subscription may carry an `Admission` (`agent.runtime.admit`): the cheap checks (size,
 HMAC tag, mission, replay, a rate bound per key) run on the receiving thread before a sample
 is queued, so junk never reaches the queues, let alone the loop; refusals and overflows are
@@ -56,6 +63,7 @@ from agent.runtime.membus import (  # noqa: F401  (the in-memory bus, re-exporte
     Coalescer,
     MemoryBus,
     MemoryNetwork,
+    deliver_waiting,
     key_matches,
 )
 from protocol.keys import is_command, is_status
@@ -77,6 +85,10 @@ class Bus(Protocol):
     def subscribe(
         self, key_expr: str, callback: SampleCallback, admission: Admission | None = None
     ) -> None: ...
+
+    def defer(self, on: bool) -> None: ...
+
+    def deliver(self) -> None: ...
 
     def declare_alive(self, key: str) -> None: ...
 
@@ -173,6 +185,8 @@ class ZenohBus:
         self._publishers: dict[str, Any] = {}
         self._declared: list[Any] = []  # subscribers and liveliness tokens, kept referenced
         self._coalescers: list[Coalescer] = []
+        self._samples: list[Coalescer] = []  # the subscriptions' (not liveliness watchers')
+        self._waiting: set[Coalescer] = set()  # deferred samples wait in these
         self.closed = False
         self._commands: queue.SimpleQueue[tuple[str, bytes] | None] = queue.SimpleQueue()
         self._command_thread: threading.Thread | None = None
@@ -240,13 +254,23 @@ class ZenohBus:
     def subscribe(
         self, key_expr: str, callback: SampleCallback, admission: Admission | None = None
     ) -> None:
-        coalescer = Coalescer(self.loop, callback, admission, threadsafe=True)
+        coalescer = Coalescer(self.loop, callback, admission, threadsafe=True,
+                              waiting=self._waiting)  # fmt: skip
         self._coalescers.append(coalescer)
+        self._samples.append(coalescer)
 
         def on_sample(sample: Any) -> None:  # Zenoh thread
             coalescer.offer(str(sample.key_expr), sample.payload.to_bytes())
 
         self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
+
+    def defer(self, on: bool) -> None:
+        """State and status samples wait for `deliver` (module docstring)."""
+        for coalescer in self._samples:
+            coalescer.defer(on)
+
+    def deliver(self) -> None:
+        deliver_waiting(self._waiting)
 
     def declare_alive(self, key: str) -> None:
         self._declared.append(self.session.liveliness().declare_token(key))

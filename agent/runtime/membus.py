@@ -106,12 +106,19 @@ class Coalescer:
     at most `MAX_KEYS` distinct keys, drained on the loop in one batch per wake-up (commands
     first, in arrival order). `threadsafe`: `offer` is called from library threads (Zenoh's),
     so it takes a lock and wakes the loop thread-safely; else it is called on the loop.
-    Superseded and overflowed samples are counted on `counts` (default: itself)."""
+    Superseded and overflowed samples are counted on `counts` (default: itself).
+
+    `defer(True)` (a control loop ticks): a state or status sample no longer wakes the loop;
+    it waits, coalesced as ever, for `deliver()` at the loop's next tick, or for the next
+    command's wake-up. Commands wake the loop at once either way. `defer(False)` wakes it for
+    whatever waits. A deferred sample puts its coalescer in `waiting` (a set the bus shares
+    among its coalescers), so a tick with nothing new costs the bus one test of that set."""
 
     def __init__(self, loop: asyncio.AbstractEventLoop, callback: Callable[[str, Any], None],
                  admission: Admission | None = None, *, counts: Any = None,
-                 threadsafe: bool = False) -> None:  # fmt: skip
+                 threadsafe: bool = False, waiting: set | None = None) -> None:  # fmt: skip
         self._loop = loop
+        self._waiting = set() if waiting is None else waiting  # deferred: those holding some
         self._callback = callback
         self._admission = admission
         self._counts = self if counts is None else counts
@@ -120,6 +127,7 @@ class Coalescer:
         self._latest: dict[str, Any] = {}
         self._commands: list[tuple[str, Any]] = []
         self._pending = False
+        self._deferred = False
         self.superseded = 0
         self.overflowed = 0
 
@@ -144,9 +152,15 @@ class Coalescer:
                         admission.drop("keys")
                     return
                 self._latest[key] = value
+                if self._deferred:
+                    self._waiting.add(self)
+                    return
             if self._pending:
                 return
             self._pending = True
+        self._wake()
+
+    def _wake(self) -> None:
         if not self._threadsafe:
             self._loop.call_soon(self._drain)
             return
@@ -154,6 +168,21 @@ class Coalescer:
             self._loop.call_soon_threadsafe(self._drain)
         except RuntimeError:  # the loop is closed: the process is shutting down
             pass
+
+    def defer(self, on: bool) -> None:
+        """On the loop (class docstring)."""
+        with self._lock:
+            self._deferred = on
+            if on or self._pending or not (self._latest or self._commands):
+                return
+            self._pending = True
+        self._wake()
+
+    def deliver(self) -> None:
+        """On the loop: what waits, delivered now (a wake-up already scheduled then finds
+        nothing)."""
+        if self._latest or self._commands:  # (read without the lock: `_drain` takes it)
+            self._drain()
 
     def _drain(self) -> None:
         with self._lock:
@@ -163,6 +192,16 @@ class Coalescer:
             self._callback(key, value)
         for key, value in batch.items():
             self._callback(key, value)
+
+
+def deliver_waiting(waiting: set[Coalescer]) -> None:
+    """On the loop: every coalescer in `waiting` delivers what waits (`Coalescer.defer`)."""
+    while waiting:
+        try:
+            inbox = waiting.pop()
+        except KeyError:  # (emptied between the test and the pop: nothing else does that)
+            return
+        inbox.deliver()
 
 
 class MemoryNetwork:
@@ -220,6 +259,7 @@ class MemoryBus:
         self.network = network
         self.loop = loop
         self._subs: list[tuple[str, Coalescer]] = []
+        self._waiting: set[Coalescer] = set()  # deferred samples wait in these
         self._matching: dict[str, list[Coalescer]] = {}  # per key, until the next subscribe
         self._watchers: list[tuple[str, Coalescer]] = []
         self._own_tokens: list[str] = []
@@ -251,8 +291,17 @@ class MemoryBus:
     def subscribe(
         self, key_expr: str, callback: SampleCallback, admission: Admission | None = None
     ) -> None:
-        self._subs.append((key_expr, Coalescer(self.loop, callback, admission, counts=self)))
+        inbox = Coalescer(self.loop, callback, admission, counts=self, waiting=self._waiting)
+        self._subs.append((key_expr, inbox))
         self._matching.clear()
+
+    def defer(self, on: bool) -> None:
+        """State and status samples wait for `deliver` (`Coalescer`, `agent.runtime.bus`)."""
+        for _, inbox in self._subs:
+            inbox.defer(on)
+
+    def deliver(self) -> None:
+        deliver_waiting(self._waiting)
 
     def _announce(self, key: str, alive: bool) -> None:
         if self.network.router_failed:
@@ -328,6 +377,12 @@ class LossyBus:
                 callback(key, payload)
 
         self.bus.subscribe(key_expr, deliver, admission)
+
+    def defer(self, on: bool) -> None:
+        self.bus.defer(on)
+
+    def deliver(self) -> None:
+        self.bus.deliver()
 
     def declare_alive(self, key: str) -> None:
         self.bus.declare_alive(key)

@@ -8,7 +8,8 @@
   (`watchdog_factory`, default the real-time thread of `threads.Watchdog`), which commands
   HOLD from its own thread if the loop stops kicking it.
 - `offboard_loop(guide, ticker)` is the one offboard loop: on each of the ticker's deadlines it
-  kicks the watchdog, reads the telemetry snapshot once and converts its position into the
+  kicks the watchdog, takes what the bus deferred to the tick (`bus.defer`,
+  `agent.runtime.bus`), reads the telemetry snapshot once and converts its position into the
   mission frame once (`frame`, fixed at HEALTH), runs the checks, asks `guide` for the
   setpoint, sends it, checks e_PF; until the guidance says it is done. `go` flies a straight
   leg with it (`guidance.go_to`).
@@ -88,8 +89,9 @@ class Pilot:
         period_s: float,
         check: Check,
         watchdog_factory: WatchdogFactory | None = None,
+        bus: Any = None,  # agent.runtime.bus.Bus: its samples wait for the loop's ticks
     ) -> None:
-        self.vehicle, self.clock, self.events = vehicle, clock, events
+        self.vehicle, self.clock, self.events, self.bus = vehicle, clock, events, bus
         self.limits, self.tuning, self.period_s, self.check = limits, tuning, period_s, check
         self.watchdog_factory: WatchdogFactory = watchdog_factory or Watchdog
         self.watchdog: WatchdogLike | None = None
@@ -187,9 +189,13 @@ class Pilot:
         """The one offboard loop (module docstring), on `ticker`'s deadlines (`Ticker.run`);
         returns the guidance that ended it."""
 
+        bus = self.bus
+
         def tick(now: float) -> Guided | None:
             if self.watchdog is not None:
                 self.watchdog.kick()
+            if bus is not None:
+                bus.deliver()
             st = self.vehicle.state
             pos_enu = None
             if self.frame is not None and st.pos_ned_m is not None:
@@ -202,7 +208,13 @@ class Pilot:
                 raise abort
             return out if out.done else None
 
-        return await ticker.run(tick)
+        if bus is None:
+            return await ticker.run(tick)
+        bus.defer(True)  # one wake-up a tick, not one more a sample
+        try:
+            return await ticker.run(tick)
+        finally:
+            bus.defer(False)
 
     def remember_limits(self, read: dict[str, float]) -> None:
         """The autopilot limits pre-flight read (`preflight.autopilot_check`'s fields), logged
