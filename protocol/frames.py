@@ -212,9 +212,10 @@ class VehicleFrame:
         """Mission ENU (m) of `pos_enu_m` moved `dt_s` at the local NED velocity
         `vel_ned_m_s`: pos + J·v·dt, J the derivative of `mission_pos_from_ned` at the local
         origin, where `mission_pos_from_ned(ned + v·dt)` is a second geodetic round trip a
-        tick. J at a point d from the origin differs by about d/R, so the two differ by about
-        |v·dt|·d/R, plus a second-order term: 7 µm for 1.5 m near the origin, 20 µm at 20 km
-        (`tests/test_frames_fast.py`)."""
+        tick. J at a point d from the origin differs by up to about d/R (the sphere's drop,
+        for a step towards or away from the origin), so the two differ by at most about
+        |v·dt|·d/R: for 1.5 m, 0.02 mm at 100 m, 0.24 mm at 1 km, 4.7 mm at 20 km, and 7 µm
+        for a step across (`tests/test_frames_fast.py`)."""
         e, n_, u = xyz(pos_enu_m)
         a, b, c = xyz(vel_ned_m_s)
         a, b, c = a * dt_s, b * dt_s, c * dt_s
