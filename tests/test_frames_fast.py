@@ -113,10 +113,11 @@ def test_a_sample_converted_again_gives_the_same_position_and_a_changed_one_a_ne
     assert frame.mission_pos_from_ned(pos).tolist() == fresh(pos).tolist()
 
 
-def test_a_position_carried_forward_is_the_exact_map_to_a_fraction_of_a_millimetre():
+def test_a_position_carried_forward_is_the_exact_map_within_its_step_times_d_over_r():
     """What the agent's loop does every tick: the measured position carried forward by its
-    age at the measured velocity, on the frame's rotation instead of a second geodetic round
-    trip; within |v·dt|·d/R of the round trip (d the distance from the local origin)."""
+    age at the measured velocity, on the exact map's derivative at the local origin instead
+    of a second geodetic round trip; within about |v·dt|·d/R of the round trip (d the
+    distance from the local origin), and not a rotation's 4.5 mm per 1.5 m."""
     rng = np.random.default_rng(11)
     mission = Geodetic(47.397742, 8.545594, 488.0)
     for _ in range(20):
@@ -135,4 +136,4 @@ def test_a_position_carried_forward_is_the_exact_map_to_a_fraction_of_a_millimet
         near = frame.carried_forward(frame.mission_pos_from_ned([300.0, -400.0, -30.0]),
                                      [10.0, 10.0, -1.0], 0.1)
         exact = frame.mission_pos_from_ned([301.0, -399.0, -30.1])
-        assert np.linalg.norm(near - exact) < 2e-5  # a mission's scale: under 0.02 mm
+        assert np.linalg.norm(near - exact) < 1e-4  # a mission's scale, 500 m out: < 0.1 mm
