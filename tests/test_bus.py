@@ -114,6 +114,25 @@ async def test_deferred_samples_wait_for_the_tick_and_commands_still_wake_the_lo
     await wait_for(lambda: len(got) == 4)
 
 
+async def test_deferred_samples_are_delivered_in_the_order_they_began_to_wait():
+    """The order the wake-ups they replace would have run in: an in-process run must not
+    depend on where its objects sit in memory (a set's order did, and a fault test's outcome
+    with it)."""
+    net = MemoryNetwork()
+    a, b = net.bus(), net.bus()
+    got: list[str] = []
+    keys = [f"cpf/m/{j}/state" for j in range(12)]
+    for key in keys:
+        b.subscribe(key, lambda k, p: got.append(k))
+    b.defer(True)
+    order = [keys[j] for j in (7, 2, 11, 0, 5, 9, 1, 10, 3, 8, 6, 4)]
+    for key in order:
+        a.publish(key, b"x")
+    a.publish(order[0], b"y")  # a newer sample keeps its subscription's place
+    b.deliver()
+    assert got == order
+
+
 async def test_memory_bus_liveliness_history_and_loss():
     net = MemoryNetwork()
     a, b = net.bus(), net.bus()

@@ -186,7 +186,7 @@ class ZenohBus:
         self._declared: list[Any] = []  # subscribers and liveliness tokens, kept referenced
         self._coalescers: list[Coalescer] = []
         self._samples: list[Coalescer] = []  # the subscriptions' (not liveliness watchers')
-        self._waiting: set[Coalescer] = set()  # deferred samples wait in these
+        self._waiting: dict[Coalescer, None] = {}  # deferred samples wait in these, in order
         self.closed = False
         self._commands: queue.SimpleQueue[tuple[str, bytes] | None] = queue.SimpleQueue()
         self._command_thread: threading.Thread | None = None

@@ -111,14 +111,17 @@ class Coalescer:
     `defer(True)` (a control loop ticks): a state or status sample no longer wakes the loop;
     it waits, coalesced as ever, for `deliver()` at the loop's next tick, or for the next
     command's wake-up. Commands wake the loop at once either way. `defer(False)` wakes it for
-    whatever waits. A deferred sample puts its coalescer in `waiting` (a set the bus shares
-    among its coalescers), so a tick with nothing new costs the bus one test of that set."""
+    whatever waits. A deferred sample puts its coalescer in `waiting` (a dict used as an
+    ordered set, which the bus shares among its coalescers): a tick with nothing new costs the
+    bus one test of it, and `deliver_waiting` takes the coalescers in the order their first
+    sample waited, as the wake-ups they replace would have run (a set's order follows memory
+    addresses, and made an in-process run differ from one process to the next)."""
 
     def __init__(self, loop: asyncio.AbstractEventLoop, callback: Callable[[str, Any], None],
                  admission: Admission | None = None, *, counts: Any = None,
-                 threadsafe: bool = False, waiting: set | None = None) -> None:  # fmt: skip
+                 threadsafe: bool = False, waiting: dict | None = None) -> None:  # fmt: skip
         self._loop = loop
-        self._waiting = set() if waiting is None else waiting  # deferred: those holding some
+        self._waiting = {} if waiting is None else waiting  # deferred: those holding some
         self._callback = callback
         self._admission = admission
         self._counts = self if counts is None else counts
@@ -153,7 +156,7 @@ class Coalescer:
                     return
                 self._latest[key] = value
                 if self._deferred:
-                    self._waiting.add(self)
+                    self._waiting[self] = None
                     return
             if self._pending:
                 return
@@ -194,14 +197,14 @@ class Coalescer:
             self._callback(key, value)
 
 
-def deliver_waiting(waiting: set[Coalescer]) -> None:
-    """On the loop: every coalescer in `waiting` delivers what waits (`Coalescer.defer`)."""
-    while waiting:
-        try:
-            inbox = waiting.pop()
-        except KeyError:  # (emptied between the test and the pop: nothing else does that)
-            return
-        inbox.deliver()
+def deliver_waiting(waiting: dict[Coalescer, None]) -> None:
+    """On the loop: every coalescer in `waiting` delivers what waits (`Coalescer.defer`), in
+    the order they began to wait; what comes meanwhile waits for the next call. Library
+    threads only add to `waiting` (the copy is one C call, which their adding cannot split)."""
+    if waiting:
+        for inbox in list(waiting):
+            del waiting[inbox]
+            inbox.deliver()
 
 
 class MemoryNetwork:
@@ -259,7 +262,7 @@ class MemoryBus:
         self.network = network
         self.loop = loop
         self._subs: list[tuple[str, Coalescer]] = []
-        self._waiting: set[Coalescer] = set()  # deferred samples wait in these
+        self._waiting: dict[Coalescer, None] = {}  # deferred samples wait in these, in order
         self._matching: dict[str, list[Coalescer]] = {}  # per key, until the next subscribe
         self._watchers: list[tuple[str, Coalescer]] = []
         self._own_tokens: list[str] = []
