@@ -287,6 +287,8 @@ def test_simulator_killed_mid_flight_no_vehicle_is_claimed_landed(tmp_path):
         assert abort["kind"] in ("operator", "link")
         names = {e["event"] for e in events}
         assert "hold_failed" in names and names & {"land_failed", "link_lost"}
+        # Its own autopilot went quiet; MAVSDK had heard no other system on its link.
+        assert all(e["mavlink_systems"] == 1 for e in events if e["event"] == "link_lost")
         assert "DONE" not in [e["to"] for e in events if e["event"] == "transition"]
         finished = [e for e in events if e["event"] == "agent_finished"]
         assert all(e["on_ground"] is False for e in finished)

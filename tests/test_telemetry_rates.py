@@ -92,6 +92,7 @@ async def test_link_streams_the_position_at_the_rate_asked_and_nothing_unread():
             tap.counting = False
             counts = dict(tap.counts)
             assert vehicle.state.pos_samples > 0
+            assert vehicle.systems_heard() == 1  # the simulated autopilot, nothing else
         finally:
             await vehicle.close()
             tap.close()

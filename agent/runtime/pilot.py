@@ -329,7 +329,9 @@ class Pilot:
             return True, belief.why
         if exc.kind is AbortKind.LINK:
             why = "the autopilot's own offboard-loss failsafe takes over"
-            self.events.write("link_lost", silent_s=exc.details.get("silent_s"), why=why)
+            heard = getattr(self.vehicle, "systems_heard", lambda: None)()  # (MAVSDK's count)
+            self.events.write("link_lost", silent_s=exc.details.get("silent_s"), why=why,
+                              mavlink_systems=heard)  # fmt: skip
         try:
             async with asyncio.timeout(self.limits.link_loss_timeout_s + 1.0):
                 await self.hold()

@@ -251,6 +251,17 @@ class MavsdkVehicle:
     async def hold(self) -> None:
         await self._action_call("hold", urgent=True)
 
+    def systems_heard(self) -> int | None:
+        """How many MAVLink systems MAVSDK has discovered on this link (one: the autopilot),
+        or None before `connect`. A diagnostic for a lost link: two or more say another
+        system's MAVLink reached this agent, one that the autopilot's went quiet."""
+        if self._mavsdk is None:
+            return None
+        try:
+            return int(self._mavsdk._mavsdk.system_count())  # the binding's C call, no wait
+        except Exception:  # a diagnostic never fails the path that asks for it
+            return None
+
     def hold_now(self) -> bool:
         """Stop the setpoint stream and command HOLD from the calling thread, bypassing the
         command threads and the event loop (the watchdog's path). True if acked."""
