@@ -74,7 +74,7 @@ class Bezier:
 
     @property
     def degree(self) -> int:
-        return int(self.points.shape[0] - 1)
+        return self._degree
 
     def _eval(self, pts: np.ndarray, t_s: np.ndarray | float) -> np.ndarray:
         if isinstance(t_s, float | int):  # the per-tick hot path: one time, no array overhead

@@ -81,9 +81,9 @@ class PaceSchedule:
         return self._segs[bisect.bisect_right(self._starts, t_s) - 1]
 
     def rate(self, t_s: float) -> float:
-        seg = self._segs[_bisect_right(self._starts, t_s) - 1]  # `_seg(t_s).rate_at(t_s)`,
-        s = seg.slope  # written out: the coordination step asks it every tick
-        return seg.rate0 + s * (t_s - seg.t0_s) if s else seg.rate0
+        # `_seg` written out (the coordination step asks this every tick); the rate is the
+        # segment's own `rate_at`, not a copy of its formula
+        return self._segs[_bisect_right(self._starts, t_s) - 1].rate_at(t_s)
 
     def accel(self, t_s: float) -> float:
         return self._seg(t_s).slope
