@@ -196,15 +196,11 @@ async def fly_fleet(
                 base = free_udp_block(n)
                 ports = {vid: base + k for k, vid in enumerate(mission.ids)}
                 listeners = HomeListeners(ports)
-                await listeners.bind()
-                try:
-                    sim, _ = await start_sim(
-                        sup, mission, plan.fleet_path, plan.gcs_port, args.seed, base=base,
-                        extra=("--log", str(out / TRUTH_FILE), "--log-rate", "20"),
-                    )  # fmt: skip
-                except BaseException:
-                    listeners.close()
-                    raise
+                await listeners.bind()  # (closed on the way out, whatever happens)
+                sim, _ = await start_sim(
+                    sup, mission, plan.fleet_path, plan.gcs_port, args.seed, base=base,
+                    extra=("--log", str(out / TRUTH_FILE), "--log-rate", "20"),
+                )  # fmt: skip
                 assert sim.ready is not None
                 ports, urls = sim_ports(sim.ready), sim_urls(sim.ready)
                 where = {vid: f"simulator vehicle {k}" for k, vid in enumerate(mission.ids)}
